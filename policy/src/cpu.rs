@@ -1,0 +1,70 @@
+//! Which SIMD kernels this CPU can run, detected once.
+//!
+//! Every accelerated kernel has a portable twin that gives the same result
+//! (bit-identical for the integer kernels); `VTP_PORTABLE=1` in the
+//! environment forces the portable twins, so tests and benchmarks can
+//! compare both on one machine.
+
+use std::sync::OnceLock;
+
+#[derive(Clone, Copy, Debug)]
+struct Features {
+    avx512_vbmi: bool,
+    avx512_vnni: bool,
+    avx2_fma: bool,
+}
+
+fn features() -> Features {
+    static FEATURES: OnceLock<Features> = OnceLock::new();
+    *FEATURES.get_or_init(|| {
+        let portable = std::env::var_os("VTP_PORTABLE").is_some_and(|value| value != "0");
+        detect(portable)
+    })
+}
+
+#[cfg(target_arch = "x86_64")]
+fn detect(portable: bool) -> Features {
+    let avx512 = !portable
+        && std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx512bw");
+    Features {
+        avx512_vbmi: avx512 && std::arch::is_x86_feature_detected!("avx512vbmi"),
+        avx512_vnni: avx512 && std::arch::is_x86_feature_detected!("avx512vnni"),
+        avx2_fma: !portable
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma"),
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+fn detect(_portable: bool) -> Features {
+    Features {
+        avx512_vbmi: false,
+        avx512_vnni: false,
+        avx2_fma: false,
+    }
+}
+
+/// AVX-512 with VBMI byte permutes (look-up tables).
+pub fn has_avx512_vbmi() -> bool {
+    features().avx512_vbmi
+}
+
+/// AVX-512 with VNNI u8 x i8 dot products (projection, Gram matrix).
+pub fn has_avx512_vnni() -> bool {
+    features().avx512_vnni
+}
+
+/// AVX2 with FMA (f32 kernels).
+pub fn has_avx2_fma() -> bool {
+    features().avx2_fma
+}
+
+/// One line for reports: which kernels run here.
+pub fn describe() -> String {
+    let f = features();
+    format!(
+        "avx512-vnni: {}, avx512-vbmi: {}, avx2+fma: {}",
+        f.avx512_vnni, f.avx512_vbmi, f.avx2_fma
+    )
+}

@@ -1,0 +1,25 @@
+//! The view-based policy of the paper, as pure synchronous math shared by
+//! the trainer (fitting) and the edge (30 Hz playback).
+//!
+//! - [`lighting`]: gray-level normalization (eq. 5) and diversification
+//!   (eq. 6) as 256-entry look-up tables;
+//! - [`projection`]: factor scores of a frame (f32 or int8 components);
+//! - [`mlp`]: forward pass of the 3-layer network (eq. 1);
+//! - [`termination`]: eq. 2-3;
+//! - [`novelty`]: how unlike the training views a view is;
+//! - [`Policy`]: all of the above for one playback step.
+//!
+//! Nothing here does I/O, blocks, or depends on time; the same inputs give
+//! the same outputs on the same CPU. The accelerated kernels have portable
+//! twins ([`cpu`]).
+
+pub mod cpu;
+pub mod lighting;
+pub mod mlp;
+pub mod novelty;
+mod policy;
+pub mod projection;
+pub mod termination;
+
+pub use policy::{Policy, PolicyError, Step};
+pub use projection::{ComponentPrecision, Projector};

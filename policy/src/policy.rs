@@ -1,0 +1,156 @@
+//! One playback step: frame -> (normalize) -> factor scores -> network,
+//! with the termination check and the novelty score.
+
+use crate::lighting::{GrayLut, Histogram};
+use crate::mlp::{Mlp, MlpError};
+use crate::novelty::{NoveltyDetector, NoveltyError};
+use crate::projection::{CHUNK, ComponentPrecision, Partial, ProjectionError, Projector};
+use crate::termination::{self, TerminationCheck};
+use vtp_proto::{Model, Preprocessing, Termination};
+
+/// Why a model cannot be played back or a frame not processed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PolicyError {
+    #[error(transparent)]
+    Projection(#[from] ProjectionError),
+    #[error(transparent)]
+    Network(#[from] MlpError),
+    #[error(transparent)]
+    Novelty(#[from] NoveltyError),
+    #[error("network takes {inputs} inputs, expected N + 2 = {expected}")]
+    NetworkInputs { inputs: usize, expected: usize },
+}
+
+/// What one step decided.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Step {
+    /// Movement(t) = (dx, dy) in mm, eq. 4.
+    pub movement: [f32; 2],
+    /// Eq. 2-3 for this view and hand position.
+    pub termination: TerminationCheck,
+    /// Novelty of this view (see [`crate::novelty`]).
+    pub novelty: f32,
+}
+
+/// A model ready for the 30 Hz loop; holds its own scratch buffers so a
+/// step allocates nothing.
+pub struct Policy {
+    preprocessing: Preprocessing,
+    projector: Projector,
+    network: Mlp,
+    termination: Termination,
+    novelty: NoveltyDetector,
+    /// The normalized frame (empty without normalization).
+    normalized: Vec<u8>,
+    /// Partial projection sums of the two halves of the frame.
+    partials: [Partial; 2],
+    /// Factor scores of the last step.
+    scores: Vec<f32>,
+    /// Network input: scores, then the previous movement.
+    network_input: Vec<f32>,
+}
+
+impl Policy {
+    /// Prepares a decoded model for playback.
+    pub fn new(model: &Model, precision: ComponentPrecision) -> Result<Policy, PolicyError> {
+        let projector = Projector::new(&model.pca, model.image, precision)?;
+        let network = Mlp::new(&model.network)?;
+        let n = projector.component_count();
+        if network.inputs() != n + 2 || network.outputs() != 2 {
+            return Err(PolicyError::NetworkInputs {
+                inputs: network.inputs(),
+                expected: n + 2,
+            });
+        }
+        let novelty = NoveltyDetector::new(&model.novelty, n)?;
+        let normalized = match model.preprocessing {
+            Preprocessing::Normalize => vec![0; model.image.pixels()],
+            Preprocessing::None => Vec::new(),
+        };
+        Ok(Policy {
+            preprocessing: model.preprocessing,
+            partials: [projector.partial(), projector.partial()],
+            projector,
+            network,
+            termination: model.termination.clone(),
+            novelty,
+            normalized,
+            scores: vec![0.0; n],
+            network_input: vec![0.0; n + 2],
+        })
+    }
+
+    /// Factor scores of the last frame stepped.
+    pub fn scores(&self) -> &[f32] {
+        &self.scores
+    }
+
+    /// The projector (for error bounds and precision).
+    pub fn projector(&self) -> &Projector {
+        &self.projector
+    }
+
+    /// Factor scores of a frame, with the model's preprocessing, into
+    /// [`scores`](Self::scores).
+    pub fn encode(&mut self, frame: &[u8]) -> Result<&[f32], PolicyError> {
+        self.projector.check(frame)?;
+        let split = self.projector.split_chunk() * CHUNK;
+        let split = split.min(frame.len());
+        let [first, second] = &mut self.partials;
+        let projector = &self.projector;
+        *first = projector.partial();
+        *second = projector.partial();
+        let (head, tail) = frame.split_at(split);
+        match self.preprocessing {
+            Preprocessing::None => {
+                rayon::join(
+                    || projector.accumulate(0, head, first),
+                    || projector.accumulate(split / CHUNK, tail, second),
+                );
+            }
+            Preprocessing::Normalize => {
+                let (mut histogram, rest) =
+                    rayon::join(|| Histogram::of(head), || Histogram::of(tail));
+                histogram.merge(&rest);
+                let lut = match histogram.stats() {
+                    Some(stats) => GrayLut::normalization(stats),
+                    None => GrayLut::identity(),
+                };
+                let (normalized_head, normalized_tail) = self.normalized.split_at_mut(split);
+                rayon::join(
+                    || {
+                        lut.apply(head, normalized_head);
+                        projector.accumulate(0, normalized_head, first);
+                    },
+                    || {
+                        lut.apply(tail, normalized_tail);
+                        projector.accumulate(split / CHUNK, normalized_tail, second);
+                    },
+                );
+            }
+        }
+        self.projector.finish(&[first, second], &mut self.scores);
+        Ok(&self.scores)
+    }
+
+    /// One playback step: eq. 1 for this frame, the previous movement and
+    /// the hand position (for eq. 3).
+    pub fn step(
+        &mut self,
+        frame: &[u8],
+        previous_movement: [f32; 2],
+        hand_mm: [f32; 2],
+    ) -> Result<Step, PolicyError> {
+        self.encode(frame)?;
+        let n = self.scores.len();
+        self.network_input[..n].copy_from_slice(&self.scores);
+        self.network_input[n..].copy_from_slice(&previous_movement);
+        let mut movement = [0f32; 2];
+        self.network.forward(&self.network_input, &mut movement);
+        Ok(Step {
+            movement,
+            termination: termination::check(&self.termination, &self.scores, hand_mm),
+            novelty: self.novelty.score(&self.scores),
+        })
+    }
+}

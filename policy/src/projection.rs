@@ -1,0 +1,446 @@
+//! Factor scores: the projection of a frame onto the principal components.
+//!
+//! `FS_k = c_k . (x - mean)` for each of the N component rows `c_k`. This is
+//! the playback hot path: at VGA and N = 50 the f32 components are 61 MB, so
+//! one frame's projection is bound by memory bandwidth (about 1.1 ms at the
+//! ~54 GB/s two threads reach here). Two storages:
+//!
+//! - [`ComponentPrecision::F32`]: the model's components as they are; the
+//!   reference, and the default.
+//! - [`ComponentPrecision::Int8`]: each row quantized to i8 with its own
+//!   scale (`c ~ scale * q`), 15 MB, which stays in a 32 MB L3 cache. The
+//!   frame is u8, so the dot products are exact integer u8 x i8 sums (VNNI
+//!   `vpdpbusd`). The only error is the quantization of the components; it
+//!   is bounded per frame by [`Projector::error_bound`]:
+//!   `|FS_k - FS~_k| <= scale_k / 2 * ||x - mean||_1`, and measured on real
+//!   frames by the benchmark.
+
+use crate::cpu;
+use vtp_proto::{ImageSize, PcaBasis};
+
+/// Pixels per chunk: one 512-bit register of u8.
+pub const CHUNK: usize = 64;
+/// Component rows per pass of the int8 kernel: each row keeps one
+/// accumulator register, the frame chunk is loaded once per pass.
+const GROUP_ROWS: usize = 8;
+/// Chunks accumulated in i32 before spilling to i64: a lane adds at most
+/// 4 * 255 * 127 per chunk, and 8192 * 129540 < 2^31.
+const SPILL_CHUNKS: usize = 8192;
+/// Frames smaller than this are projected on one thread: splitting costs
+/// more than it saves.
+const PARALLEL_MIN_PIXELS: usize = 1 << 16;
+
+/// How the component rows are stored for projection.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ComponentPrecision {
+    /// f32, as in the model.
+    F32,
+    /// i8 with a per-row scale; see the module docs for the error bound.
+    Int8,
+}
+
+impl std::str::FromStr for ComponentPrecision {
+    type Err = String;
+    fn from_str(text: &str) -> Result<Self, String> {
+        match text {
+            "f32" => Ok(ComponentPrecision::F32),
+            "int8" => Ok(ComponentPrecision::Int8),
+            other => Err(format!("unknown precision {other:?}: use f32 or int8")),
+        }
+    }
+}
+
+/// Why a projector cannot be built or used.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ProjectionError {
+    #[error(
+        "PCA basis does not fit a {image} image: {mean} mean values and {components} component values for N = {n}"
+    )]
+    BasisMismatch {
+        image: ImageSize,
+        mean: usize,
+        components: usize,
+        n: usize,
+    },
+    #[error("frame has {found} pixels, the model expects {expected} ({image})")]
+    WrongFrameSize {
+        found: usize,
+        expected: usize,
+        image: ImageSize,
+    },
+}
+
+enum Storage {
+    F32 {
+        /// N x D row-major, as in the model.
+        rows: Vec<f32>,
+    },
+    Int8 {
+        /// Rows in groups of GROUP_ROWS; inside a group, chunk-major:
+        /// `[chunk][row in group][64 pixels]`, zero-padded to whole chunks,
+        /// so a pass reads one contiguous stream.
+        quantized: Vec<i8>,
+        /// Per-row scale: component ~ scale * quantized.
+        scales: Vec<f32>,
+    },
+}
+
+/// Projects frames of one size onto one PCA basis.
+pub struct Projector {
+    image: ImageSize,
+    /// N.
+    components: usize,
+    /// D rounded up to whole chunks, over CHUNK.
+    chunks: usize,
+    storage: Storage,
+    /// The mean frame, kept for the per-frame error bound.
+    mean: Vec<f32>,
+    /// `row_k . mean` in f64, for the stored (possibly quantized) rows, so
+    /// that the hot loop projects the raw frame and subtracts once.
+    mean_dot: Vec<f64>,
+}
+
+/// Per-thread partial sums of one projection.
+#[derive(Clone, Debug)]
+pub struct Partial {
+    integer: Vec<i64>,
+    float: Vec<f64>,
+}
+
+impl Projector {
+    /// Prepares the basis in the requested storage.
+    pub fn new(
+        basis: &PcaBasis,
+        image: ImageSize,
+        precision: ComponentPrecision,
+    ) -> Result<Projector, ProjectionError> {
+        let pixels = image.pixels();
+        let n = basis.component_count as usize;
+        if basis.mean.len() != pixels || basis.components.len() != n * pixels || n == 0 {
+            return Err(ProjectionError::BasisMismatch {
+                image,
+                mean: basis.mean.len(),
+                components: basis.components.len(),
+                n,
+            });
+        }
+        let chunks = pixels.div_ceil(CHUNK);
+        let rows = |k: usize| &basis.components[k * pixels..(k + 1) * pixels];
+        let (storage, mean_dot) = match precision {
+            ComponentPrecision::F32 => {
+                let mean_dot = (0..n).map(|k| dot_f64(rows(k), &basis.mean)).collect();
+                (
+                    Storage::F32 {
+                        rows: basis.components.clone(),
+                    },
+                    mean_dot,
+                )
+            }
+            ComponentPrecision::Int8 => {
+                let mut quantized = vec![0i8; n * chunks * CHUNK];
+                let mut scales = Vec::with_capacity(n);
+                let mut mean_dot = Vec::with_capacity(n);
+                for k in 0..n {
+                    let row = rows(k);
+                    let largest = row.iter().fold(0f32, |max, value| max.max(value.abs()));
+                    let scale = if largest > 0.0 { largest / 127.0 } else { 1.0 };
+                    let (group_start, group_rows) = group_of(k, n);
+                    let row_in_group = k - group_start;
+                    let base = group_start * chunks * CHUNK;
+                    let mut row_mean_dot = 0f64;
+                    for (pixel, &value) in row.iter().enumerate() {
+                        let q = (value / scale).round().clamp(-127.0, 127.0) as i8;
+                        let (chunk, lane) = (pixel / CHUNK, pixel % CHUNK);
+                        quantized[base + (chunk * group_rows + row_in_group) * CHUNK + lane] = q;
+                        row_mean_dot += q as f64 * basis.mean[pixel] as f64;
+                    }
+                    scales.push(scale);
+                    mean_dot.push(row_mean_dot);
+                }
+                (Storage::Int8 { quantized, scales }, mean_dot)
+            }
+        };
+        Ok(Projector {
+            image,
+            components: n,
+            chunks,
+            storage,
+            mean: basis.mean.clone(),
+            mean_dot,
+        })
+    }
+
+    /// N.
+    pub fn component_count(&self) -> usize {
+        self.components
+    }
+
+    /// Frame size this projector takes.
+    pub fn image(&self) -> ImageSize {
+        self.image
+    }
+
+    /// The storage in use.
+    pub fn precision(&self) -> ComponentPrecision {
+        match self.storage {
+            Storage::F32 { .. } => ComponentPrecision::F32,
+            Storage::Int8 { .. } => ComponentPrecision::Int8,
+        }
+    }
+
+    /// Zeroed partial sums for [`accumulate`](Self::accumulate).
+    pub fn partial(&self) -> Partial {
+        Partial {
+            integer: vec![0; self.components],
+            float: vec![0.0; self.components],
+        }
+    }
+
+    /// Chunk index splitting the frame in two halves for two threads.
+    pub fn split_chunk(&self) -> usize {
+        if self.image.pixels() < PARALLEL_MIN_PIXELS {
+            self.chunks
+        } else {
+            self.chunks / 2
+        }
+    }
+
+    /// Checks a frame's size.
+    pub fn check(&self, frame: &[u8]) -> Result<(), ProjectionError> {
+        let expected = self.image.pixels();
+        if frame.len() != expected {
+            return Err(ProjectionError::WrongFrameSize {
+                found: frame.len(),
+                expected,
+                image: self.image,
+            });
+        }
+        Ok(())
+    }
+
+    /// Adds `rows . pixels` for the chunks starting at `first_chunk`;
+    /// `pixels` are the frame's pixels from `first_chunk * CHUNK` on (the
+    /// last chunk may be partial).
+    pub fn accumulate(&self, first_chunk: usize, pixels: &[u8], partial: &mut Partial) {
+        let whole_chunks = pixels.len() / CHUNK;
+        let tail = pixels.len() % CHUNK;
+        self.accumulate_whole(first_chunk, &pixels[..whole_chunks * CHUNK], partial);
+        if tail > 0 {
+            let mut padded = [0u8; CHUNK];
+            padded[..tail].copy_from_slice(&pixels[whole_chunks * CHUNK..]);
+            self.accumulate_whole(first_chunk + whole_chunks, &padded, partial);
+        }
+    }
+
+    fn accumulate_whole(&self, first_chunk: usize, pixels: &[u8], partial: &mut Partial) {
+        let chunk_count = pixels.len() / CHUNK;
+        match &self.storage {
+            Storage::F32 { rows } => {
+                let pixel_count = self.image.pixels();
+                let start = first_chunk * CHUNK;
+                // Padding of the final partial chunk lies beyond the rows.
+                let end = (start + pixels.len()).min(pixel_count);
+                let used = &pixels[..end - start];
+                for k in 0..self.components {
+                    let row = &rows[k * pixel_count + start..k * pixel_count + end];
+                    partial.float[k] += dot_u8_f32(row, used);
+                }
+            }
+            Storage::Int8 { quantized, .. } => {
+                let mut group_start = 0;
+                while group_start < self.components {
+                    let (_, group_rows) = group_of(group_start, self.components);
+                    let base = group_start * self.chunks * CHUNK + first_chunk * group_rows * CHUNK;
+                    let block = &quantized[base..base + chunk_count * group_rows * CHUNK];
+                    let sums = &mut partial.integer[group_start..group_start + group_rows];
+                    int8_group(group_rows, pixels, block, sums);
+                    group_start += group_rows;
+                }
+            }
+        }
+    }
+
+    /// Turns the summed partials into factor scores.
+    pub fn finish(&self, partials: &[&Partial], scores: &mut [f32]) {
+        assert_eq!(scores.len(), self.components, "score buffer length");
+        for (k, score) in scores.iter_mut().enumerate() {
+            *score = match &self.storage {
+                Storage::F32 { .. } => {
+                    let sum: f64 = partials.iter().map(|partial| partial.float[k]).sum();
+                    (sum - self.mean_dot[k]) as f32
+                }
+                Storage::Int8 { scales, .. } => {
+                    let sum: i64 = partials.iter().map(|partial| partial.integer[k]).sum();
+                    ((sum as f64 - self.mean_dot[k]) * scales[k] as f64) as f32
+                }
+            };
+        }
+    }
+
+    /// Factor scores of a frame, on two threads for large frames.
+    pub fn project(&self, frame: &[u8], scores: &mut [f32]) -> Result<(), ProjectionError> {
+        self.check(frame)?;
+        let split = self.split_chunk();
+        let (head, tail) = frame.split_at((split * CHUNK).min(frame.len()));
+        let mut first = self.partial();
+        let mut second = self.partial();
+        if tail.is_empty() {
+            self.accumulate(0, head, &mut first);
+        } else {
+            rayon::join(
+                || self.accumulate(0, head, &mut first),
+                || self.accumulate(split, tail, &mut second),
+            );
+        }
+        self.finish(&[&first, &second], scores);
+        Ok(())
+    }
+
+    /// Upper bound of `|FS_k(stored rows) - FS_k(exact rows)|` over k for
+    /// this frame: 0 for f32 storage, `max_k scale_k / 2 * ||x - mean||_1`
+    /// for int8.
+    pub fn error_bound(&self, frame: &[u8]) -> f64 {
+        match &self.storage {
+            Storage::F32 { .. } => 0.0,
+            Storage::Int8 { scales, .. } => {
+                let distance: f64 = frame
+                    .iter()
+                    .zip(&self.mean)
+                    .map(|(&pixel, &mean)| (pixel as f64 - mean as f64).abs())
+                    .sum();
+                let largest = scales.iter().fold(0f32, |max, &scale| max.max(scale));
+                largest as f64 / 2.0 * distance
+            }
+        }
+    }
+}
+
+/// First row and size of the group that row `k` belongs to.
+fn group_of(k: usize, n: usize) -> (usize, usize) {
+    let start = k / GROUP_ROWS * GROUP_ROWS;
+    (start, GROUP_ROWS.min(n - start))
+}
+
+fn dot_f64(a: &[f32], b: &[f32]) -> f64 {
+    a.iter().zip(b).map(|(&x, &y)| x as f64 * y as f64).sum()
+}
+
+/// `row . pixels` with f32 lanes, summed in f64.
+fn dot_u8_f32(row: &[f32], pixels: &[u8]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if cpu::has_avx2_fma() {
+        // SAFETY: AVX2 and FMA were detected.
+        return unsafe { dot_u8_f32_fma(row, pixels) };
+    }
+    dot_u8_f32_body::<false>(row, pixels)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn dot_u8_f32_fma(row: &[f32], pixels: &[u8]) -> f64 {
+    dot_u8_f32_body::<true>(row, pixels)
+}
+
+#[inline(always)]
+fn dot_u8_f32_body<const FUSED: bool>(row: &[f32], pixels: &[u8]) -> f64 {
+    const LANES: usize = 32;
+    let mut lanes = [0f32; LANES];
+    let mut total = 0f64;
+    // Spill to f64 every 4096 pixels so f32 lanes never sum long runs.
+    for (row_block, pixel_block) in row.chunks(4096).zip(pixels.chunks(4096)) {
+        let mut row_chunks = row_block.chunks_exact(LANES);
+        let mut pixel_chunks = pixel_block.chunks_exact(LANES);
+        for (r, p) in (&mut row_chunks).zip(&mut pixel_chunks) {
+            for lane in 0..LANES {
+                lanes[lane] = if FUSED {
+                    r[lane].mul_add(p[lane] as f32, lanes[lane])
+                } else {
+                    lanes[lane] + r[lane] * p[lane] as f32
+                };
+            }
+        }
+        for (&r, &p) in row_chunks.remainder().iter().zip(pixel_chunks.remainder()) {
+            total += r as f64 * p as f64;
+        }
+        total += lanes.iter().map(|&lane| lane as f64).sum::<f64>();
+        lanes = [0f32; LANES];
+    }
+    total
+}
+
+/// Adds `row . chunk` for each row of one group over whole chunks.
+fn int8_group(rows: usize, pixels: &[u8], block: &[i8], sums: &mut [i64]) {
+    debug_assert_eq!(block.len(), pixels.len() * rows);
+    #[cfg(target_arch = "x86_64")]
+    if cpu::has_avx512_vnni() {
+        macro_rules! dispatch {
+            ($($g:literal)*) => {
+                match rows {
+                    // SAFETY: AVX-512 VNNI was detected; lengths checked above.
+                    $($g => unsafe { int8_group_vnni::<$g>(pixels, block, sums) },)*
+                    _ => unreachable!("group of {rows} rows"),
+                }
+            };
+        }
+        dispatch!(1 2 3 4 5 6 7 8);
+        return;
+    }
+    int8_group_portable(rows, pixels, block, sums);
+}
+
+fn int8_group_portable(rows: usize, pixels: &[u8], block: &[i8], sums: &mut [i64]) {
+    for (chunk_index, chunk) in pixels.chunks_exact(CHUNK).enumerate() {
+        for (row, sum) in sums.iter_mut().enumerate() {
+            let start = (chunk_index * rows + row) * CHUNK;
+            let weights = &block[start..start + CHUNK];
+            let dot: i32 = chunk
+                .iter()
+                .zip(weights)
+                .map(|(&pixel, &weight)| pixel as i32 * weight as i32)
+                .sum();
+            *sum += dot as i64;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+unsafe fn int8_group_vnni<const G: usize>(pixels: &[u8], block: &[i8], sums: &mut [i64]) {
+    use std::arch::x86_64::*;
+    assert!(sums.len() == G && block.len() == pixels.len() * G && pixels.len() % CHUNK == 0);
+    let chunk_count = pixels.len() / CHUNK;
+    let mut done = 0;
+    while done < chunk_count {
+        let run = SPILL_CHUNKS.min(chunk_count - done);
+        let mut lanes = [_mm512_setzero_si512(); G];
+        for chunk in done..done + run {
+            // SAFETY: chunk < chunk_count, so both reads are in bounds
+            // (asserted lengths above).
+            unsafe {
+                let x = _mm512_loadu_si512(pixels.as_ptr().add(chunk * CHUNK).cast());
+                let rows = block.as_ptr().add(chunk * G * CHUNK);
+                for (row, lane) in lanes.iter_mut().enumerate() {
+                    let weights = _mm512_loadu_si512(rows.add(row * CHUNK).cast());
+                    *lane = _mm512_dpbusd_epi32(*lane, x, weights);
+                }
+            }
+        }
+        for (sum, lane) in sums.iter_mut().zip(lanes) {
+            *sum += reduce_i32_lanes_to_i64(lane);
+        }
+        done += run;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn reduce_i32_lanes_to_i64(lanes: std::arch::x86_64::__m512i) -> i64 {
+    use std::arch::x86_64::*;
+    // Widen before adding: 16 lanes near 2^31 would overflow an i32 sum.
+    let low = _mm512_cvtepi32_epi64(_mm512_castsi512_si256(lanes));
+    let high = _mm512_cvtepi32_epi64(_mm512_extracti64x4_epi64::<1>(lanes));
+    _mm512_reduce_add_epi64(_mm512_add_epi64(low, high))
+}
+
+#[cfg(test)]
+mod tests;

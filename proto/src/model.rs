@@ -1,0 +1,447 @@
+//! The model artifact: everything a cell needs to play a taught task back.
+//!
+//! Byte layout of an encoded artifact (format version 1):
+//!
+//! ```text
+//! offset 0  4 bytes  magic "VTPM"
+//! offset 4  u16 LE   format version (MODEL_FORMAT_VERSION)
+//! offset 6  ...      postcard encoding of `Model`; large f32 arrays are
+//!                    length-prefixed little-endian byte strings
+//! ```
+//!
+//! [`Model::decode`] is strict: wrong magic, another version, a truncated or
+//! over-long body, and arrays whose sizes do not agree with each other are
+//! all errors. The [`ContentHash`] (blake3 of the encoded bytes) names an
+//! artifact wherever it is stored or sent.
+//!
+//! Factor scores are in gray-level units: frames enter the projection as u8
+//! values 0..=255 (after the optional normalization look-up table), so the
+//! paper's threshold T_S = 400 has its meaning on the same scale.
+
+use serde::{Deserialize, Serialize};
+use std::fmt;
+
+/// First bytes of every encoded model.
+pub const MODEL_MAGIC: [u8; 4] = *b"VTPM";
+/// The only format version this build reads and writes.
+pub const MODEL_FORMAT_VERSION: u16 = 1;
+const HEADER_LEN: usize = 6;
+
+/// A trained view-based policy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Model {
+    /// Size of the frames the model was trained on; a camera with another
+    /// size cannot play it back.
+    pub image: ImageSize,
+    /// What is done to every frame before projection, in teaching and in
+    /// playback alike.
+    pub preprocessing: Preprocessing,
+    /// The PCA basis that turns a frame into factor scores.
+    pub pca: PcaBasis,
+    /// The 3-layer network of eq. 1: (FS(t), Movement(t-1)) -> Movement(t).
+    pub network: Network,
+    /// Eq. 2-3: when playback has reached the goal.
+    pub termination: Termination,
+    /// Reference for the emergency-stop novelty score.
+    pub novelty: NoveltyReference,
+    /// How the model was made, for lineage and for people.
+    pub training: TrainingMeta,
+}
+
+/// Width and height in pixels of a grey u8 frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ImageSize {
+    /// Pixels per row.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+}
+
+impl ImageSize {
+    /// The paper's camera: 640 x 480.
+    pub const VGA: ImageSize = ImageSize {
+        width: 640,
+        height: 480,
+    };
+
+    /// Number of pixels, the PCA dimension D.
+    pub fn pixels(self) -> usize {
+        self.width as usize * self.height as usize
+    }
+}
+
+impl fmt::Display for ImageSize {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(formatter, "{}x{}", self.width, self.height)
+    }
+}
+
+/// Per-frame gray-level preprocessing applied before projection.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Preprocessing {
+    /// Frames are projected as captured.
+    None,
+    /// Gray-level normalization, eq. 5, per frame (teaching and playback).
+    Normalize,
+}
+
+/// Lighting measure used at training time (eq. 5 or eq. 6).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum LightingMeasure {
+    /// Frames used as captured.
+    None,
+    /// Eq. 5 on every frame, in teaching and in playback.
+    Normalize,
+    /// Eq. 6: extra teaching frames fabricated with these gammas (the paper:
+    /// 0.8, 0.9, 1.1, 1.2); playback uses frames as captured.
+    Diversify {
+        /// Gammas of the fabricated copies; 1.0 (the original) is implied.
+        gammas: Vec<f32>,
+    },
+}
+
+impl LightingMeasure {
+    /// The preprocessing that playback must apply for this measure.
+    pub fn preprocessing(&self) -> Preprocessing {
+        match self {
+            LightingMeasure::Normalize => Preprocessing::Normalize,
+            LightingMeasure::None | LightingMeasure::Diversify { .. } => Preprocessing::None,
+        }
+    }
+}
+
+/// Mean and principal components of the teaching frames.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PcaBasis {
+    /// N, the number of factor scores (the paper: 50).
+    pub component_count: u32,
+    /// Mean frame, D values in gray levels.
+    #[serde(with = "crate::f32_bytes")]
+    pub mean: Vec<f32>,
+    /// N orthonormal rows of D values, row-major; row k gives score k.
+    #[serde(with = "crate::f32_bytes")]
+    pub components: Vec<f32>,
+    /// Variance (gray levels squared) along each component, descending; a
+    /// person reads how much of the view each score explains.
+    pub eigenvalues: Vec<f32>,
+}
+
+/// The 3-layer feed-forward network: sigmoid hidden layer, linear output.
+///
+/// Forward: `x' = (x - input_mean) * input_scale`,
+/// `h = sigmoid(hidden_weights x' + hidden_bias)`,
+/// `y' = output_weights h + output_bias`, `y = y' * output_scale + output_mean`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Network {
+    /// Input width: N factor scores + 2 previous-movement components.
+    pub inputs: u32,
+    /// Hidden units (the paper: 50).
+    pub hidden: u32,
+    /// Output width: 2 (dx, dy of eq. 4).
+    pub outputs: u32,
+    /// `hidden x inputs`, row-major.
+    pub hidden_weights: Vec<f32>,
+    /// `hidden` biases.
+    pub hidden_bias: Vec<f32>,
+    /// `outputs x hidden`, row-major.
+    pub output_weights: Vec<f32>,
+    /// `outputs` biases.
+    pub output_bias: Vec<f32>,
+    /// Subtracted from each raw input: the training inputs' mean, so that
+    /// factor scores in the thousands and movements in mm train alike.
+    pub input_mean: Vec<f32>,
+    /// Multiplies each centred input (1 / training standard deviation).
+    pub input_scale: Vec<f32>,
+    /// Added to each scaled output: the training targets' mean.
+    pub output_mean: Vec<f32>,
+    /// Multiplies each network output (the training targets' deviation).
+    pub output_scale: Vec<f32>,
+}
+
+/// Termination condition, eq. 3: `dE_S < T_S and dE_P < T_P`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Termination {
+    /// T_S, RMS factor-score error (gray levels; the paper: 400).
+    pub score_threshold: f32,
+    /// T_P, hand distance in mm (the paper: 1.5).
+    pub position_threshold_mm: f32,
+    /// Factor scores of the goal view: the mean over the demonstrations'
+    /// last frames.
+    pub goal_scores: Vec<f32>,
+    /// Hand position (x, y in mm, robot base frame) at the goal: the mean
+    /// over the demonstrations' last poses.
+    pub goal_hand_mm: [f32; 2],
+}
+
+/// What the training views looked like, for the novelty score.
+///
+/// Novelty of a view = distance from its factor scores to the nearest
+/// reference sample, divided by `spread`. 0 means "seen in training"; 1
+/// means as far from anything seen as a typical training view is from the
+/// mean view.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NoveltyReference {
+    /// Number of reference samples (rows of `samples`).
+    pub sample_count: u32,
+    /// Factor scores of training views, `sample_count x N`, row-major; a
+    /// deterministic subsample when training had more frames.
+    #[serde(with = "crate::f32_bytes")]
+    pub samples: Vec<f32>,
+    /// RMS distance of the training views' scores from their mean.
+    pub spread: f32,
+    /// Suggested emergency-stop level for the novelty score.
+    pub stop_threshold: f32,
+}
+
+/// Parameters of back-propagation with momentum.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BpmParams {
+    /// Hidden units (the paper: 50).
+    pub hidden: u32,
+    /// Step size on the scaled problem.
+    pub learning_rate: f32,
+    /// Momentum factor (the paper: 0.9).
+    pub momentum: f32,
+    /// Samples per weight update; the sample count means full batch.
+    pub batch_size: u32,
+    /// Seed of weight initialisation and sample order.
+    pub seed: u64,
+    /// Upper bound on epochs.
+    pub max_epochs: u32,
+    /// Wall-clock budget in seconds (the paper: 300).
+    pub time_budget_s: f32,
+    /// Converged when the best residual improved by less than this
+    /// fraction over `patience` epochs.
+    pub relative_tolerance: f32,
+    /// Window, in epochs, of the convergence test.
+    pub patience: u32,
+}
+
+impl Default for BpmParams {
+    fn default() -> Self {
+        BpmParams {
+            hidden: 50,
+            learning_rate: 0.05,
+            momentum: 0.9,
+            batch_size: 32,
+            seed: 1,
+            max_epochs: 5000,
+            time_budget_s: 300.0,
+            relative_tolerance: 0.01,
+            patience: 25,
+        }
+    }
+}
+
+/// Why BPM stopped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum StopReason {
+    /// The residual converged (see [`BpmParams::relative_tolerance`]).
+    Converged,
+    /// `max_epochs` reached first.
+    EpochLimit,
+    /// The time budget ran out first.
+    TimeBudget,
+    /// Someone cancelled the run.
+    Cancelled,
+}
+
+/// How a model was made.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainingMeta {
+    /// Captured frames used (before diversification).
+    pub frames: u32,
+    /// Frames PCA and BPM saw (captured + fabricated).
+    pub training_images: u32,
+    /// Demonstrations (episodes) used.
+    pub demonstrations: u32,
+    /// Lighting measure used.
+    pub lighting: LightingMeasure,
+    /// BPM parameters used.
+    pub bpm: BpmParams,
+    /// Epochs BPM ran.
+    pub epochs: u32,
+    /// Final mean squared error on the scaled training targets.
+    pub final_residual: f32,
+    /// Why BPM stopped.
+    pub stop_reason: StopReason,
+    /// Seconds spent in PCA.
+    pub pca_seconds: f32,
+    /// Seconds spent in BPM.
+    pub bpm_seconds: f32,
+    /// Version of the software that trained it.
+    pub trainer_version: String,
+}
+
+/// blake3 hash of an encoded artifact.
+#[derive(Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct ContentHash(pub [u8; 32]);
+
+impl ContentHash {
+    /// Hash of these bytes.
+    pub fn of(bytes: &[u8]) -> ContentHash {
+        ContentHash(*blake3::hash(bytes).as_bytes())
+    }
+}
+
+impl fmt::Display for ContentHash {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for byte in self.0 {
+            write!(formatter, "{byte:02x}")?;
+        }
+        Ok(())
+    }
+}
+
+impl fmt::Debug for ContentHash {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(formatter, "ContentHash({self})")
+    }
+}
+
+/// Why bytes are not a valid model artifact.
+#[derive(Debug, thiserror::Error)]
+pub enum ArtifactError {
+    #[error("artifact is {0} bytes, shorter than its 6-byte header")]
+    TooShort(usize),
+    #[error("not a vtp model artifact (magic bytes {0:02x?}, expected \"VTPM\")")]
+    BadMagic([u8; 4]),
+    #[error(
+        "model format version {found} is not supported (this build reads version {MODEL_FORMAT_VERSION}); re-export the model with a matching vtp"
+    )]
+    UnsupportedVersion { found: u16 },
+    #[error("model artifact is corrupt: {0}")]
+    Malformed(String),
+    #[error("model artifact has {0} unexpected trailing bytes")]
+    TrailingBytes(usize),
+    #[error("model artifact is inconsistent: {0}")]
+    Inconsistent(String),
+}
+
+impl Model {
+    /// Encodes the artifact (header + postcard body).
+    pub fn encode(&self) -> Vec<u8> {
+        let mut bytes = Vec::with_capacity(HEADER_LEN + self.approximate_size());
+        bytes.extend_from_slice(&MODEL_MAGIC);
+        bytes.extend_from_slice(&MODEL_FORMAT_VERSION.to_le_bytes());
+        postcard::to_extend(self, bytes).expect("encoding to a Vec cannot fail")
+    }
+
+    /// Decodes and checks an artifact; see the module docs for what is
+    /// rejected.
+    pub fn decode(bytes: &[u8]) -> Result<Model, ArtifactError> {
+        if bytes.len() < HEADER_LEN {
+            return Err(ArtifactError::TooShort(bytes.len()));
+        }
+        let magic = [bytes[0], bytes[1], bytes[2], bytes[3]];
+        if magic != MODEL_MAGIC {
+            return Err(ArtifactError::BadMagic(magic));
+        }
+        let found = u16::from_le_bytes([bytes[4], bytes[5]]);
+        if found != MODEL_FORMAT_VERSION {
+            return Err(ArtifactError::UnsupportedVersion { found });
+        }
+        let (model, rest): (Model, &[u8]) = postcard::take_from_bytes(&bytes[HEADER_LEN..])
+            .map_err(|error| ArtifactError::Malformed(error.to_string()))?;
+        if !rest.is_empty() {
+            return Err(ArtifactError::TrailingBytes(rest.len()));
+        }
+        model.validate()?;
+        Ok(model)
+    }
+
+    /// N, the number of factor scores.
+    pub fn component_count(&self) -> usize {
+        self.pca.component_count as usize
+    }
+
+    /// Checks that every array has the size the others imply.
+    pub fn validate(&self) -> Result<(), ArtifactError> {
+        let pixels = self.image.pixels();
+        let components = self.component_count();
+        let net = &self.network;
+        let (inputs, hidden, outputs) = (
+            net.inputs as usize,
+            net.hidden as usize,
+            net.outputs as usize,
+        );
+        let checks: [(&str, usize, usize); 15] = [
+            ("mean length vs image pixels", self.pca.mean.len(), pixels),
+            (
+                "components length vs N x pixels",
+                self.pca.components.len(),
+                components * pixels,
+            ),
+            ("eigenvalues vs N", self.pca.eigenvalues.len(), components),
+            ("network inputs vs N + 2", inputs, components + 2),
+            ("network outputs vs 2", outputs, 2),
+            (
+                "hidden weights vs hidden x inputs",
+                net.hidden_weights.len(),
+                hidden * inputs,
+            ),
+            ("hidden bias vs hidden", net.hidden_bias.len(), hidden),
+            (
+                "output weights vs outputs x hidden",
+                net.output_weights.len(),
+                outputs * hidden,
+            ),
+            ("output bias vs outputs", net.output_bias.len(), outputs),
+            ("input mean vs inputs", net.input_mean.len(), inputs),
+            ("input scale vs inputs", net.input_scale.len(), inputs),
+            ("output mean vs outputs", net.output_mean.len(), outputs),
+            ("output scale vs outputs", net.output_scale.len(), outputs),
+            (
+                "goal scores vs N",
+                self.termination.goal_scores.len(),
+                components,
+            ),
+            (
+                "novelty samples vs count x N",
+                self.novelty.samples.len(),
+                self.novelty.sample_count as usize * components,
+            ),
+        ];
+        for (what, found, expected) in checks {
+            if found != expected {
+                return Err(ArtifactError::Inconsistent(format!(
+                    "{what}: {found} != {expected}"
+                )));
+            }
+        }
+        if pixels == 0 || components == 0 || hidden == 0 {
+            return Err(ArtifactError::Inconsistent(
+                "image, N and hidden layer must be non-empty".into(),
+            ));
+        }
+        if self.novelty.sample_count == 0 {
+            return Err(ArtifactError::Inconsistent(
+                "novelty reference has no samples".into(),
+            ));
+        }
+        let finite = [
+            &self.pca.mean,
+            &self.pca.components,
+            &net.hidden_weights,
+            &net.output_weights,
+            &net.input_scale,
+            &net.output_scale,
+            &self.termination.goal_scores,
+        ]
+        .iter()
+        .all(|values| values.iter().all(|value| value.is_finite()));
+        if !finite {
+            return Err(ArtifactError::Inconsistent(
+                "non-finite value in basis, network or goal".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    fn approximate_size(&self) -> usize {
+        4 * (self.pca.mean.len() + self.pca.components.len() + self.novelty.samples.len()) + 4096
+    }
+}
+
+#[cfg(test)]
+mod tests;

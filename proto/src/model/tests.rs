@@ -1,0 +1,201 @@
+use super::*;
+
+/// A 3x2 image, N = 2, 4-3-2 network: small enough to pin its bytes.
+fn tiny_model() -> Model {
+    Model {
+        image: ImageSize {
+            width: 3,
+            height: 2,
+        },
+        preprocessing: Preprocessing::Normalize,
+        pca: PcaBasis {
+            component_count: 2,
+            mean: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
+            components: vec![0.5, 0.5, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5, -0.5],
+            eigenvalues: vec![9.0, 1.0],
+        },
+        network: Network {
+            inputs: 4,
+            hidden: 3,
+            outputs: 2,
+            hidden_weights: (0..12).map(|i| i as f32 * 0.25 - 1.0).collect(),
+            hidden_bias: vec![0.0, 0.5, -0.5],
+            output_weights: vec![1.0, -1.0, 0.5, 0.25, 0.0, -0.25],
+            output_bias: vec![0.125, -0.125],
+            input_mean: vec![0.0; 4],
+            input_scale: vec![1.0; 4],
+            output_mean: vec![0.0, 0.0],
+            output_scale: vec![2.0, 2.0],
+        },
+        termination: Termination {
+            score_threshold: 400.0,
+            position_threshold_mm: 1.5,
+            goal_scores: vec![10.0, -10.0],
+            goal_hand_mm: [300.0, 25.0],
+        },
+        novelty: NoveltyReference {
+            sample_count: 1,
+            samples: vec![1.0, 2.0],
+            spread: 3.0,
+            stop_threshold: 1.0,
+        },
+        training: TrainingMeta {
+            frames: 7,
+            training_images: 7,
+            demonstrations: 1,
+            lighting: LightingMeasure::Diversify {
+                gammas: vec![0.8, 1.2],
+            },
+            bpm: BpmParams::default(),
+            epochs: 12,
+            final_residual: 0.001,
+            stop_reason: StopReason::Converged,
+            pca_seconds: 0.5,
+            bpm_seconds: 0.25,
+            trainer_version: "test".into(),
+        },
+    }
+}
+
+/// The encoding of `tiny_model()`. If this test fails, the artifact format
+/// changed: bump MODEL_FORMAT_VERSION and keep a reader for the old one
+/// instead of editing these bytes.
+const GOLDEN_HEX: &str = concat!(
+    // "VTPM", version 1, image 3 x 2, Normalize, N = 2, mean: 24 bytes = 1.0 ...
+    "5654504d", "0100", "0302", "01", "02", "18", "0000803f",
+    "0000004000004040000080400000a0400000c040300000003f0000003f000000",
+    "3f0000003f000000000000000000000000000000000000000000000000000000",
+    "3f000000bf02000010410000803f0403020c000080bf000040bf000000bf0000",
+    "80be000000000000803e0000003f0000403f0000803f0000a03f0000c03f0000",
+    "e03f03000000000000003f000000bf060000803f000080bf0000003f0000803e",
+    "00000000000080be020000003e000000be040000000000000000000000000000",
+    "0000040000803f0000803f0000803f0000803f02000000000000000002000000",
+    "40000000400000c8430000c03f0200002041000020c1000096430000c8410108",
+    "0000803f00000040000040400000803f0707010202cdcc4c3f9a99993f32cdcc",
+    "4c3d6666663f20018827000096430ad7233c190c6f12833a000000003f000080",
+    "3e0474657374",
+);
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|byte| format!("{byte:02x}")).collect()
+}
+
+#[test]
+fn round_trip_is_exact() {
+    let model = tiny_model();
+    let bytes = model.encode();
+    assert_eq!(Model::decode(&bytes).unwrap(), model);
+}
+
+#[test]
+fn golden_bytes() {
+    let bytes = tiny_model().encode();
+    assert_eq!(&bytes[..4], b"VTPM");
+    assert_eq!(&bytes[4..6], &1u16.to_le_bytes());
+    assert_eq!(hex(&bytes), GOLDEN_HEX);
+}
+
+#[test]
+fn hash_names_the_bytes() {
+    let bytes = tiny_model().encode();
+    let hash = ContentHash::of(&bytes);
+    assert_eq!(hash, ContentHash::of(&bytes.clone()));
+    let mut other = tiny_model();
+    other.termination.score_threshold = 401.0;
+    assert_ne!(hash, ContentHash::of(&other.encode()));
+    assert_eq!(hash.to_string().len(), 64);
+}
+
+#[test]
+fn rejects_bad_header() {
+    let bytes = tiny_model().encode();
+    assert!(matches!(
+        Model::decode(&bytes[..3]),
+        Err(ArtifactError::TooShort(3))
+    ));
+    let mut wrong_magic = bytes.clone();
+    wrong_magic[0] = b'X';
+    assert!(matches!(
+        Model::decode(&wrong_magic),
+        Err(ArtifactError::BadMagic(_))
+    ));
+    let mut wrong_version = bytes.clone();
+    wrong_version[4] = 2;
+    let error = Model::decode(&wrong_version).unwrap_err();
+    assert!(matches!(
+        error,
+        ArtifactError::UnsupportedVersion { found: 2 }
+    ));
+    assert!(error.to_string().contains("reads version 1"));
+}
+
+#[test]
+fn rejects_trailing_and_truncated_bytes() {
+    let bytes = tiny_model().encode();
+    let mut longer = bytes.clone();
+    longer.extend_from_slice(&[0, 0, 0]);
+    assert!(matches!(
+        Model::decode(&longer),
+        Err(ArtifactError::TrailingBytes(3))
+    ));
+    for cut in [7, bytes.len() / 2, bytes.len() - 1] {
+        assert!(
+            matches!(
+                Model::decode(&bytes[..cut]),
+                Err(ArtifactError::Malformed(_))
+            ),
+            "truncated at {cut} accepted"
+        );
+    }
+}
+
+#[test]
+fn every_single_byte_corruption_is_rejected_or_detected() {
+    // A flipped bit either breaks decoding or yields another model; it can
+    // never yield the same model, and the hash always tells.
+    let model = tiny_model();
+    let bytes = model.encode();
+    let hash = ContentHash::of(&bytes);
+    for index in 0..bytes.len() {
+        let mut corrupt = bytes.clone();
+        corrupt[index] ^= 0x10;
+        assert_ne!(ContentHash::of(&corrupt), hash);
+        if let Ok(decoded) = Model::decode(&corrupt) {
+            assert_ne!(decoded, model, "corruption at byte {index} went unseen");
+        }
+    }
+}
+
+#[test]
+fn rejects_inconsistent_dimensions() {
+    let mut model = tiny_model();
+    model.pca.mean.pop();
+    let error = Model::decode(&model.encode()).unwrap_err();
+    assert!(error.to_string().contains("mean length"), "{error}");
+
+    let mut model = tiny_model();
+    model.network.inputs = 5;
+    assert!(matches!(
+        Model::decode(&model.encode()),
+        Err(ArtifactError::Inconsistent(_))
+    ));
+
+    let mut model = tiny_model();
+    model.pca.components[3] = f32::NAN;
+    assert!(matches!(
+        Model::decode(&model.encode()),
+        Err(ArtifactError::Inconsistent(_))
+    ));
+}
+
+#[test]
+fn lighting_measure_implies_preprocessing() {
+    assert_eq!(
+        LightingMeasure::Normalize.preprocessing(),
+        Preprocessing::Normalize
+    );
+    assert_eq!(
+        LightingMeasure::Diversify { gammas: vec![0.8] }.preprocessing(),
+        Preprocessing::None
+    );
+}
