@@ -19,6 +19,6 @@ pub mod model;
 mod f32_bytes;
 
 pub use model::{
-    ArtifactError, BpmParams, ContentHash, ImageSize, LightingMeasure, Model, Network,
+    ArtifactError, BpmParams, ContentHash, Goal, ImageSize, LightingMeasure, Model, Network,
     NoveltyReference, PcaBasis, Preprocessing, StopReason, Termination, TrainingMeta,
 };

@@ -158,19 +158,27 @@ pub struct Network {
     pub output_scale: Vec<f32>,
 }
 
-/// Termination condition, eq. 3: `dE_S < T_S and dE_P < T_P`.
+/// Termination condition, eq. 3: `dE_S < T_S and dE_P < T_P`, for any one
+/// of the goals.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Termination {
     /// T_S, RMS factor-score error (gray levels; the paper: 400).
     pub score_threshold: f32,
     /// T_P, hand distance in mm (the paper: 1.5).
     pub position_threshold_mm: f32,
-    /// Factor scores of the goal view: the mean over the demonstrations'
-    /// last frames.
-    pub goal_scores: Vec<f32>,
-    /// Hand position (x, y in mm, robot base frame) at the goal: the mean
-    /// over the demonstrations' last poses.
-    pub goal_hand_mm: [f32; 2],
+    /// One goal per demonstration: demonstrations from different starts
+    /// may end with the hand in different places, and a mean of those
+    /// places would be a goal no demonstration reached.
+    pub goals: Vec<Goal>,
+}
+
+/// The end of one demonstration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Goal {
+    /// Factor scores of the demonstration's last view.
+    pub scores: Vec<f32>,
+    /// Hand position (x, y in mm, robot base frame) at its last step.
+    pub hand_mm: [f32; 2],
 }
 
 /// What the training views looked like, for the novelty score.
@@ -365,7 +373,7 @@ impl Model {
             net.hidden as usize,
             net.outputs as usize,
         );
-        let checks: [(&str, usize, usize); 15] = [
+        let checks: [(&str, usize, usize); 14] = [
             ("mean length vs image pixels", self.pca.mean.len(), pixels),
             (
                 "components length vs N x pixels",
@@ -392,11 +400,6 @@ impl Model {
             ("output mean vs outputs", net.output_mean.len(), outputs),
             ("output scale vs outputs", net.output_scale.len(), outputs),
             (
-                "goal scores vs N",
-                self.termination.goal_scores.len(),
-                components,
-            ),
-            (
                 "novelty samples vs count x N",
                 self.novelty.samples.len(),
                 self.novelty.sample_count as usize * components,
@@ -414,6 +417,20 @@ impl Model {
                 "image, N and hidden layer must be non-empty".into(),
             ));
         }
+        if self.termination.goals.is_empty() {
+            return Err(ArtifactError::Inconsistent("termination has no goal".into()));
+        }
+        if let Some(goal) = self
+            .termination
+            .goals
+            .iter()
+            .find(|goal| goal.scores.len() != components)
+        {
+            return Err(ArtifactError::Inconsistent(format!(
+                "goal scores vs N: {} != {components}",
+                goal.scores.len()
+            )));
+        }
         if self.novelty.sample_count == 0 {
             return Err(ArtifactError::Inconsistent(
                 "novelty reference has no samples".into(),
@@ -426,10 +443,14 @@ impl Model {
             &net.output_weights,
             &net.input_scale,
             &net.output_scale,
-            &self.termination.goal_scores,
         ]
         .iter()
-        .all(|values| values.iter().all(|value| value.is_finite()));
+        .all(|values| values.iter().all(|value| value.is_finite()))
+            && self
+                .termination
+                .goals
+                .iter()
+                .all(|goal| goal.scores.iter().chain(&goal.hand_mm).all(|v| v.is_finite()));
         if !finite {
             return Err(ArtifactError::Inconsistent(
                 "non-finite value in basis, network or goal".into(),

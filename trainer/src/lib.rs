@@ -1,1 +1,10 @@
-//! placeholder
+//! Fitting a view-based model: PCA, training-set construction, BPM.
+//!
+//! Everything here is synchronous and deterministic under a seed; the
+//! trainer service (a later issue) reaches it through `spawn_blocking`.
+
+pub mod gram;
+pub mod bpm;
+pub mod fit;
+pub mod pca;
+pub mod synthetic;

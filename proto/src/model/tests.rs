@@ -30,8 +30,10 @@ fn tiny_model() -> Model {
         termination: Termination {
             score_threshold: 400.0,
             position_threshold_mm: 1.5,
-            goal_scores: vec![10.0, -10.0],
-            goal_hand_mm: [300.0, 25.0],
+            goals: vec![Goal {
+                scores: vec![10.0, -10.0],
+                hand_mm: [300.0, 25.0],
+            }],
         },
         novelty: NoveltyReference {
             sample_count: 1,
@@ -70,10 +72,10 @@ const GOLDEN_HEX: &str = concat!(
     "e03f03000000000000003f000000bf060000803f000080bf0000003f0000803e",
     "00000000000080be020000003e000000be040000000000000000000000000000",
     "0000040000803f0000803f0000803f0000803f02000000000000000002000000",
-    "40000000400000c8430000c03f0200002041000020c1000096430000c8410108",
-    "0000803f00000040000040400000803f0707010202cdcc4c3f9a99993f32cdcc",
-    "4c3d6666663f20018827000096430ad7233c190c6f12833a000000003f000080",
-    "3e0474657374",
+    "40000000400000c8430000c03f010200002041000020c1000096430000c84101",
+    "080000803f00000040000040400000803f0707010202cdcc4c3f9a99993f32cd",
+    "cc4c3d6666663f20018827000096430ad7233c190c6f12833a000000003f0000",
+    "803e0474657374",
 );
 
 fn hex(bytes: &[u8]) -> String {
@@ -175,6 +177,20 @@ fn rejects_inconsistent_dimensions() {
 
     let mut model = tiny_model();
     model.network.inputs = 5;
+    assert!(matches!(
+        Model::decode(&model.encode()),
+        Err(ArtifactError::Inconsistent(_))
+    ));
+
+    let mut model = tiny_model();
+    model.termination.goals.clear();
+    assert!(matches!(
+        Model::decode(&model.encode()),
+        Err(ArtifactError::Inconsistent(_))
+    ));
+
+    let mut model = tiny_model();
+    model.termination.goals[0].scores.push(1.0);
     assert!(matches!(
         Model::decode(&model.encode()),
         Err(ArtifactError::Inconsistent(_))

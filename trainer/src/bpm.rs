@@ -1,0 +1,550 @@
+//! Back-propagation with momentum (BPM) for the 3-layer network of eq. 1.
+//!
+//! Network: sigmoid hidden layer, linear output (what [`vtp_policy::mlp`]
+//! runs). Inputs and targets are standardised (mean 0, deviation 1 per
+//! column) before training and the scaling goes into the model, so factor
+//! scores in the thousands and movements of a millimetre weigh alike.
+//!
+//! Update, per mini-batch of B samples (B = M is full batch):
+//! `v <- momentum * v - learning_rate * grad(E)`, `w <- w + v`, with
+//! `E = 1 / (2B) * sum |y - f(x)|^2` on the standardised problem.
+//!
+//! Stopping: the residual (mean squared error per output, standardised) of
+//! each epoch is recorded. BPM stops when the best residual has improved by
+//! less than `relative_tolerance` (a fraction) over the last `patience`
+//! epochs ("converged"), or at `max_epochs`, or when `time_budget_s` runs
+//! out (the paper: 300 s), or when the caller cancels.
+
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use std::ops::ControlFlow;
+use std::time::Instant;
+use vtp_policy::mlp::sigmoid;
+use vtp_proto::{BpmParams, Network, StopReason};
+
+/// Input/target pairs, row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainingSet {
+    /// Values per input row.
+    pub input_width: usize,
+    /// Values per target row.
+    pub target_width: usize,
+    /// `len x input_width`.
+    pub inputs: Vec<f32>,
+    /// `len x target_width`.
+    pub targets: Vec<f32>,
+}
+
+impl TrainingSet {
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.inputs.len().checked_div(self.input_width).unwrap_or(0)
+    }
+
+    /// No samples.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Why BPM cannot run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BpmError {
+    #[error("training set is empty")]
+    Empty,
+    #[error("training set arrays disagree: {0}")]
+    Shape(String),
+    #[error("invalid BPM parameter: {0}")]
+    Params(String),
+    #[error(
+        "training diverged at epoch {epoch} (residual is not finite): lower the learning rate"
+    )]
+    Diverged { epoch: u32 },
+}
+
+/// Reported after every epoch.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EpochReport {
+    /// 1-based epoch number.
+    pub epoch: u32,
+    /// Mean squared error per output over the epoch (standardised units).
+    pub residual: f32,
+    /// Seconds since training started.
+    pub elapsed_s: f64,
+}
+
+/// A trained network and how training went.
+#[derive(Clone, Debug)]
+pub struct BpmOutcome {
+    /// The network, with its scaling, ready for [`vtp_policy::mlp::Mlp`].
+    pub network: Network,
+    /// Residual of each epoch.
+    pub residual_history: Vec<f32>,
+    /// Mean squared error per output of the final weights over the whole
+    /// set (standardised units).
+    pub final_residual: f32,
+    /// Epochs run.
+    pub epochs: u32,
+    /// Why it stopped.
+    pub stop_reason: StopReason,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+}
+
+/// Weights in training layout: the input-to-hidden matrix is stored
+/// input-major (`inputs x hidden`) so that both the forward pass and the
+/// gradient are contiguous axpy loops over the hidden units.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct Weights {
+    pub(crate) inputs: usize,
+    pub(crate) hidden: usize,
+    pub(crate) outputs: usize,
+    /// `inputs x hidden`.
+    pub(crate) input_hidden: Vec<f32>,
+    pub(crate) hidden_bias: Vec<f32>,
+    /// `outputs x hidden`.
+    pub(crate) hidden_output: Vec<f32>,
+    pub(crate) output_bias: Vec<f32>,
+}
+
+impl Weights {
+    fn zeros(inputs: usize, hidden: usize, outputs: usize) -> Weights {
+        Weights {
+            inputs,
+            hidden,
+            outputs,
+            input_hidden: vec![0.0; inputs * hidden],
+            hidden_bias: vec![0.0; hidden],
+            hidden_output: vec![0.0; outputs * hidden],
+            output_bias: vec![0.0; outputs],
+        }
+    }
+
+    /// Uniform in +-sqrt(2 / (fan_in + fan_out)) (Glorot's bound for the
+    /// logistic function), biases 0.
+    fn initial(inputs: usize, hidden: usize, outputs: usize, rng: &mut ChaCha8Rng) -> Weights {
+        use rand::Rng;
+        let mut weights = Weights::zeros(inputs, hidden, outputs);
+        let first = (2.0 / (inputs + hidden) as f32).sqrt();
+        let second = (2.0 / (hidden + outputs) as f32).sqrt();
+        weights
+            .input_hidden
+            .iter_mut()
+            .for_each(|w| *w = rng.random_range(-first..first));
+        weights
+            .hidden_output
+            .iter_mut()
+            .for_each(|w| *w = rng.random_range(-second..second));
+        weights
+    }
+
+    fn slices_mut(&mut self) -> [&mut Vec<f32>; 4] {
+        [
+            &mut self.input_hidden,
+            &mut self.hidden_bias,
+            &mut self.hidden_output,
+            &mut self.output_bias,
+        ]
+    }
+
+    fn clear(&mut self) {
+        for values in self.slices_mut() {
+            values.iter_mut().for_each(|v| *v = 0.0);
+        }
+    }
+}
+
+/// Scratch of one sample's forward/backward pass.
+struct Activations {
+    hidden: Vec<f32>,
+    delta: Vec<f32>,
+    output: Vec<f32>,
+}
+
+/// Adds one sample's gradient of `1/2 |f(x) - y|^2` to `gradient` and
+/// returns its squared error.
+#[inline(always)]
+fn accumulate_sample(
+    weights: &Weights,
+    input: &[f32],
+    target: &[f32],
+    scratch: &mut Activations,
+    gradient: &mut Weights,
+) -> f32 {
+    let hidden_count = weights.hidden;
+    let hidden = &mut scratch.hidden;
+    hidden.copy_from_slice(&weights.hidden_bias);
+    for (&x, row) in input.iter().zip(weights.input_hidden.chunks_exact(hidden_count)) {
+        for (h, &w) in hidden.iter_mut().zip(row) {
+            *h += x * w;
+        }
+    }
+    hidden.iter_mut().for_each(|h| *h = sigmoid(*h));
+    let mut squared_error = 0.0;
+    for o in 0..weights.outputs {
+        let row = &weights.hidden_output[o * hidden_count..(o + 1) * hidden_count];
+        let mut out = weights.output_bias[o];
+        for (&w, &h) in row.iter().zip(hidden.iter()) {
+            out += w * h;
+        }
+        let error = out - target[o];
+        scratch.output[o] = error;
+        squared_error += error * error;
+    }
+    let delta = &mut scratch.delta;
+    delta.iter_mut().for_each(|d| *d = 0.0);
+    for o in 0..weights.outputs {
+        let error = scratch.output[o];
+        gradient.output_bias[o] += error;
+        let row = &weights.hidden_output[o * hidden_count..(o + 1) * hidden_count];
+        let gradient_row = &mut gradient.hidden_output[o * hidden_count..(o + 1) * hidden_count];
+        for ((g, d), (&w, &h)) in gradient_row
+            .iter_mut()
+            .zip(delta.iter_mut())
+            .zip(row.iter().zip(hidden.iter()))
+        {
+            *g += error * h;
+            *d += error * w;
+        }
+    }
+    for (d, &h) in delta.iter_mut().zip(hidden.iter()) {
+        *d *= h * (1.0 - h);
+    }
+    for (g, &d) in gradient.hidden_bias.iter_mut().zip(delta.iter()) {
+        *g += d;
+    }
+    for (&x, gradient_row) in input
+        .iter()
+        .zip(gradient.input_hidden.chunks_exact_mut(hidden_count))
+    {
+        for (g, &d) in gradient_row.iter_mut().zip(delta.iter()) {
+            *g += x * d;
+        }
+    }
+    squared_error
+}
+
+/// One epoch over `order`; returns the summed squared error.
+#[inline(always)]
+fn epoch_body(
+    weights: &mut Weights,
+    velocity: &mut Weights,
+    gradient: &mut Weights,
+    scratch: &mut Activations,
+    set: &TrainingSet,
+    order: &[usize],
+    params: &BpmParams,
+) -> f64 {
+    let mut total = 0f64;
+    for batch in order.chunks(params.batch_size as usize) {
+        gradient.clear();
+        for &sample in batch {
+            let input = &set.inputs[sample * set.input_width..(sample + 1) * set.input_width];
+            let target = &set.targets[sample * set.target_width..(sample + 1) * set.target_width];
+            total += accumulate_sample(weights, input, target, scratch, gradient) as f64;
+        }
+        let step = params.learning_rate / batch.len() as f32;
+        let momentum = params.momentum;
+        for ((w, v), g) in weights
+            .slices_mut()
+            .into_iter()
+            .zip(velocity.slices_mut())
+            .zip(gradient.slices_mut())
+        {
+            for ((w, v), &g) in w.iter_mut().zip(v.iter_mut()).zip(g.iter()) {
+                *v = momentum * *v - step * g;
+                *w += *v;
+            }
+        }
+    }
+    total
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn epoch_avx2(
+    weights: &mut Weights,
+    velocity: &mut Weights,
+    gradient: &mut Weights,
+    scratch: &mut Activations,
+    set: &TrainingSet,
+    order: &[usize],
+    params: &BpmParams,
+) -> f64 {
+    epoch_body(weights, velocity, gradient, scratch, set, order, params)
+}
+
+/// Runs one epoch on the widest vector unit available. Both paths do the
+/// same arithmetic in the same order (no fused multiply-add is introduced),
+/// so they give bit-identical weights.
+fn epoch(
+    weights: &mut Weights,
+    velocity: &mut Weights,
+    gradient: &mut Weights,
+    scratch: &mut Activations,
+    set: &TrainingSet,
+    order: &[usize],
+    params: &BpmParams,
+) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if vtp_policy::cpu::has_avx2_fma() {
+        // SAFETY: AVX2 and FMA were detected.
+        return unsafe { epoch_avx2(weights, velocity, gradient, scratch, set, order, params) };
+    }
+    epoch_body(weights, velocity, gradient, scratch, set, order, params)
+}
+
+/// Column means and inverse deviations; constant columns get scale 1.
+fn standardisation(values: &[f32], width: usize) -> (Vec<f32>, Vec<f32>) {
+    let rows = values.len() / width;
+    let mut mean = vec![0f64; width];
+    for row in values.chunks_exact(width) {
+        for (m, &v) in mean.iter_mut().zip(row) {
+            *m += v as f64;
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= rows as f64);
+    let mut variance = vec![0f64; width];
+    for row in values.chunks_exact(width) {
+        for ((s, &v), m) in variance.iter_mut().zip(row).zip(&mean) {
+            *s += (v as f64 - m).powi(2);
+        }
+    }
+    let scale = variance
+        .iter()
+        .zip(&mean)
+        .map(|(&s, m)| {
+            let deviation = (s / rows as f64).sqrt();
+            if deviation > 1e-9 * m.abs().max(1.0) {
+                (1.0 / deviation) as f32
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    (mean.into_iter().map(|m| m as f32).collect(), scale)
+}
+
+fn standardise(values: &[f32], width: usize, mean: &[f32], scale: &[f32]) -> Vec<f32> {
+    values
+        .chunks_exact(width)
+        .flat_map(|row| {
+            row.iter()
+                .zip(mean.iter().zip(scale))
+                .map(|(&v, (&m, &s))| (v - m) * s)
+        })
+        .collect()
+}
+
+fn check(set: &TrainingSet, params: &BpmParams) -> Result<(), BpmError> {
+    if set.input_width == 0 || set.target_width == 0 {
+        return Err(BpmError::Shape("input and target widths must be positive".into()));
+    }
+    if set.inputs.len() % set.input_width != 0 || set.targets.len() % set.target_width != 0 {
+        return Err(BpmError::Shape("array length is not a multiple of its width".into()));
+    }
+    if set.is_empty() {
+        return Err(BpmError::Empty);
+    }
+    if set.targets.len() / set.target_width != set.len() {
+        return Err(BpmError::Shape(format!(
+            "{} input rows but {} target rows",
+            set.len(),
+            set.targets.len() / set.target_width
+        )));
+    }
+    if set.inputs.iter().chain(&set.targets).any(|v| !v.is_finite()) {
+        return Err(BpmError::Shape("training set holds a non-finite value".into()));
+    }
+    let problems = [
+        (params.hidden == 0, "hidden must be at least 1"),
+        (params.batch_size == 0, "batch_size must be at least 1"),
+        (
+            !(params.learning_rate > 0.0 && params.learning_rate.is_finite()),
+            "learning_rate must be positive",
+        ),
+        (
+            !(0.0..1.0).contains(&params.momentum),
+            "momentum must be in [0, 1)",
+        ),
+        (params.max_epochs == 0, "max_epochs must be at least 1"),
+        (params.patience == 0, "patience must be at least 1"),
+        (
+            !(params.time_budget_s > 0.0),
+            "time_budget_s must be positive",
+        ),
+    ];
+    match problems.iter().find(|(bad, _)| *bad) {
+        Some((_, what)) => Err(BpmError::Params((*what).into())),
+        None => Ok(()),
+    }
+}
+
+/// Trains a network on `set`. `on_epoch` sees every epoch and may cancel.
+pub fn train(
+    set: &TrainingSet,
+    params: &BpmParams,
+    on_epoch: &mut dyn FnMut(&EpochReport) -> ControlFlow<()>,
+) -> Result<BpmOutcome, BpmError> {
+    check(set, params)?;
+    let started = Instant::now();
+    let (input_mean, input_scale) = standardisation(&set.inputs, set.input_width);
+    let (target_mean, target_deviation_inverse) = standardisation(&set.targets, set.target_width);
+    let scaled = TrainingSet {
+        input_width: set.input_width,
+        target_width: set.target_width,
+        inputs: standardise(&set.inputs, set.input_width, &input_mean, &input_scale),
+        targets: standardise(
+            &set.targets,
+            set.target_width,
+            &target_mean,
+            &target_deviation_inverse,
+        ),
+    };
+    let hidden = params.hidden as usize;
+    let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
+    let initial = Weights::initial(set.input_width, hidden, set.target_width, &mut rng);
+    let (weights, history, stop_reason) =
+        descend(&scaled, params, initial, &mut rng, started, on_epoch)?;
+    let final_residual = mean_squared_error(&weights, &scaled);
+    Ok(BpmOutcome {
+        network: to_network(
+            &weights,
+            input_mean,
+            input_scale,
+            target_mean,
+            target_deviation_inverse
+                .iter()
+                .map(|&inverse| 1.0 / inverse)
+                .collect(),
+        ),
+        epochs: history.len() as u32,
+        residual_history: history,
+        final_residual,
+        stop_reason,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// The descent loop on an already standardised set.
+fn descend(
+    set: &TrainingSet,
+    params: &BpmParams,
+    mut weights: Weights,
+    rng: &mut ChaCha8Rng,
+    started: Instant,
+    on_epoch: &mut dyn FnMut(&EpochReport) -> ControlFlow<()>,
+) -> Result<(Weights, Vec<f32>, StopReason), BpmError> {
+    let (inputs, hidden, outputs) = (weights.inputs, weights.hidden, weights.outputs);
+    let mut velocity = Weights::zeros(inputs, hidden, outputs);
+    let mut gradient = Weights::zeros(inputs, hidden, outputs);
+    let mut scratch = Activations {
+        hidden: vec![0.0; hidden],
+        delta: vec![0.0; hidden],
+        output: vec![0.0; outputs],
+    };
+    let mut order: Vec<usize> = (0..set.len()).collect();
+    let mut history = Vec::new();
+    // best_so_far[e] = lowest residual up to epoch e.
+    let mut best_so_far: Vec<f32> = Vec::new();
+    let full_batch = params.batch_size as usize >= set.len();
+    let outputs_total = (set.len() * outputs) as f64;
+    let stop_reason = loop {
+        if !full_batch {
+            order.shuffle(rng);
+        }
+        let total = epoch(
+            &mut weights,
+            &mut velocity,
+            &mut gradient,
+            &mut scratch,
+            set,
+            &order,
+            params,
+        );
+        let residual = (total / outputs_total) as f32;
+        let epoch_number = history.len() as u32 + 1;
+        if !residual.is_finite() {
+            return Err(BpmError::Diverged {
+                epoch: epoch_number,
+            });
+        }
+        history.push(residual);
+        let best = best_so_far.last().map_or(residual, |&b| b.min(residual));
+        best_so_far.push(best);
+        let elapsed_s = started.elapsed().as_secs_f64();
+        let report = EpochReport {
+            epoch: epoch_number,
+            residual,
+            elapsed_s,
+        };
+        if on_epoch(&report).is_break() {
+            break StopReason::Cancelled;
+        }
+        let patience = params.patience as usize;
+        if best_so_far.len() > patience {
+            let before = best_so_far[best_so_far.len() - 1 - patience];
+            if before - best <= params.relative_tolerance * before {
+                break StopReason::Converged;
+            }
+        }
+        if epoch_number >= params.max_epochs {
+            break StopReason::EpochLimit;
+        }
+        if elapsed_s >= params.time_budget_s as f64 {
+            break StopReason::TimeBudget;
+        }
+    };
+    Ok((weights, history, stop_reason))
+}
+
+/// Mean squared error per output of `weights` over a standardised set.
+pub(crate) fn mean_squared_error(weights: &Weights, set: &TrainingSet) -> f32 {
+    let mut gradient = Weights::zeros(weights.inputs, weights.hidden, weights.outputs);
+    let mut scratch = Activations {
+        hidden: vec![0.0; weights.hidden],
+        delta: vec![0.0; weights.hidden],
+        output: vec![0.0; weights.outputs],
+    };
+    let mut total = 0f64;
+    for sample in 0..set.len() {
+        let input = &set.inputs[sample * set.input_width..(sample + 1) * set.input_width];
+        let target = &set.targets[sample * set.target_width..(sample + 1) * set.target_width];
+        total += accumulate_sample(weights, input, target, &mut scratch, &mut gradient) as f64;
+    }
+    (total / (set.len() * weights.outputs) as f64) as f32
+}
+
+/// Converts training layout + scaling into the artifact's network.
+fn to_network(
+    weights: &Weights,
+    input_mean: Vec<f32>,
+    input_scale: Vec<f32>,
+    output_mean: Vec<f32>,
+    output_scale: Vec<f32>,
+) -> Network {
+    let (inputs, hidden) = (weights.inputs, weights.hidden);
+    let mut hidden_weights = vec![0f32; hidden * inputs];
+    for i in 0..inputs {
+        for j in 0..hidden {
+            hidden_weights[j * inputs + i] = weights.input_hidden[i * hidden + j];
+        }
+    }
+    Network {
+        inputs: inputs as u32,
+        hidden: hidden as u32,
+        outputs: weights.outputs as u32,
+        hidden_weights,
+        hidden_bias: weights.hidden_bias.clone(),
+        output_weights: weights.hidden_output.clone(),
+        output_bias: weights.output_bias.clone(),
+        input_mean,
+        input_scale,
+        output_mean,
+        output_scale,
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,204 @@
+use super::*;
+use rand::Rng;
+use vtp_policy::mlp::Mlp;
+
+fn quiet(_: &EpochReport) -> ControlFlow<()> {
+    ControlFlow::Continue(())
+}
+
+/// y = (sin(pi x1 / 2) cos(pi x2 / 2), x1 x2) on [-1, 1]^2.
+fn smooth(x: [f32; 2]) -> [f32; 2] {
+    use std::f32::consts::FRAC_PI_2;
+    [(FRAC_PI_2 * x[0]).sin() * (FRAC_PI_2 * x[1]).cos(), x[0] * x[1]]
+}
+
+fn grid(points: usize, offset: f32) -> TrainingSet {
+    let mut inputs = Vec::new();
+    let mut targets = Vec::new();
+    for a in 0..points {
+        for b in 0..points {
+            let x = [
+                -1.0 + 2.0 * (a as f32 + offset) / (points - 1) as f32,
+                -1.0 + 2.0 * (b as f32 + offset) / (points - 1) as f32,
+            ];
+            inputs.extend_from_slice(&x);
+            targets.extend_from_slice(&smooth(x));
+        }
+    }
+    TrainingSet {
+        input_width: 2,
+        target_width: 2,
+        inputs,
+        targets,
+    }
+}
+
+#[test]
+fn gradient_matches_finite_differences() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut weights = Weights::initial(3, 4, 2, &mut rng);
+    weights.hidden_bias.iter_mut().for_each(|b| *b = rng.random_range(-0.5..0.5));
+    weights.output_bias = vec![0.3, -0.2];
+    let inputs: Vec<f32> = (0..15).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let targets: Vec<f32> = (0..10).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let set = TrainingSet {
+        input_width: 3,
+        target_width: 2,
+        inputs,
+        targets,
+    };
+    // E = 1/2 sum |f(x) - y|^2 over the set, in f64 via f32 passes.
+    let loss = |w: &Weights| mean_squared_error(w, &set) as f64 * (set.len() * 2) as f64 / 2.0;
+    let mut gradient = Weights::zeros(3, 4, 2);
+    let mut scratch = Activations {
+        hidden: vec![0.0; 4],
+        delta: vec![0.0; 4],
+        output: vec![0.0; 2],
+    };
+    for sample in 0..set.len() {
+        accumulate_sample(
+            &weights,
+            &set.inputs[sample * 3..sample * 3 + 3],
+            &set.targets[sample * 2..sample * 2 + 2],
+            &mut scratch,
+            &mut gradient,
+        );
+    }
+    let analytic: Vec<f32> = gradient.slices_mut().into_iter().flat_map(|v| v.clone()).collect();
+    let mut index = 0;
+    for part in 0..4 {
+        let length = weights.clone().slices_mut()[part].len();
+        for element in 0..length {
+            let h = 1e-2f32;
+            let mut plus = weights.clone();
+            plus.slices_mut()[part][element] += h;
+            let mut minus = weights.clone();
+            minus.slices_mut()[part][element] -= h;
+            let numeric = (loss(&plus) - loss(&minus)) / (2.0 * h as f64);
+            let exact = analytic[index] as f64;
+            assert!(
+                (numeric - exact).abs() < 2e-3 + 2e-2 * exact.abs(),
+                "part {part} element {element}: numeric {numeric} vs analytic {exact}"
+            );
+            index += 1;
+        }
+    }
+    assert_eq!(index, analytic.len());
+}
+
+#[test]
+fn learns_a_smooth_function() {
+    let set = grid(21, 0.0);
+    let params = BpmParams {
+        hidden: 20,
+        learning_rate: 0.05,
+        batch_size: 16,
+        max_epochs: 3000,
+        relative_tolerance: 0.002,
+        patience: 50,
+        ..BpmParams::default()
+    };
+    let outcome = train(&set, &params, &mut quiet).unwrap();
+    let mlp = Mlp::new(&outcome.network).unwrap();
+    // Held-out points between the training grid's.
+    let test = grid(20, 0.5);
+    let mut squared = 0f64;
+    for sample in 0..test.len() {
+        let mut out = [0f32; 2];
+        mlp.forward(&test.inputs[sample * 2..sample * 2 + 2], &mut out);
+        for o in 0..2 {
+            squared += ((out[o] - test.targets[sample * 2 + o]) as f64).powi(2);
+        }
+    }
+    let rms = (squared / (test.len() * 2) as f64).sqrt();
+    // Targets span [-1, 1]: a 3 % RMS error means the function is learned.
+    assert!(rms < 0.03, "held-out RMS error {rms} after {} epochs", outcome.epochs);
+    assert_eq!(outcome.residual_history.len() as u32, outcome.epochs);
+}
+
+#[test]
+fn momentum_speeds_up_descent() {
+    let set = grid(15, 0.0);
+    let run = |learning_rate, momentum| {
+        let params = BpmParams {
+            hidden: 20,
+            learning_rate,
+            momentum,
+            batch_size: 32,
+            max_epochs: 150,
+            relative_tolerance: 0.0,
+            patience: 1000,
+            ..BpmParams::default()
+        };
+        train(&set, &params, &mut quiet).unwrap().final_residual
+    };
+    let plain = run(0.01, 0.0);
+    let with_momentum = run(0.01, 0.9);
+    let plain_tenfold_step = run(0.1, 0.0);
+    // Momentum 0.9 lengthens the effective step tenfold: a much lower
+    // residual than without it, and about what plain descent reaches with
+    // a tenfold learning rate.
+    assert!(
+        with_momentum < 0.75 * plain,
+        "momentum 0.9: {with_momentum}, momentum 0: {plain}"
+    );
+    let ratio = with_momentum / plain_tenfold_step;
+    assert!(
+        (0.5..2.0).contains(&ratio),
+        "momentum 0.9 at lr 0.01: {with_momentum}; plain at lr 0.1: {plain_tenfold_step}"
+    );
+}
+
+#[test]
+fn deterministic_under_a_seed_and_cancellable() {
+    let set = grid(9, 0.0);
+    let params = BpmParams {
+        hidden: 8,
+        max_epochs: 20,
+        ..BpmParams::default()
+    };
+    let a = train(&set, &params, &mut quiet).unwrap();
+    let b = train(&set, &params, &mut quiet).unwrap();
+    assert_eq!(a.network, b.network);
+    let c = train(&set, &BpmParams { seed: 2, ..params.clone() }, &mut quiet).unwrap();
+    assert_ne!(a.network, c.network);
+    let mut seen = 0;
+    let cancelled = train(&set, &params, &mut |report| {
+        seen = report.epoch;
+        if report.epoch == 3 {
+            ControlFlow::Break(())
+        } else {
+            ControlFlow::Continue(())
+        }
+    })
+    .unwrap();
+    assert_eq!((cancelled.epochs, seen, cancelled.stop_reason), (3, 3, StopReason::Cancelled));
+}
+
+#[test]
+fn bad_input_is_refused() {
+    let set = grid(3, 0.0);
+    let params = BpmParams::default();
+    let empty = TrainingSet {
+        input_width: 2,
+        target_width: 2,
+        inputs: vec![],
+        targets: vec![],
+    };
+    assert_eq!(train(&empty, &params, &mut quiet).unwrap_err(), BpmError::Empty);
+    let mut short = set.clone();
+    short.targets.truncate(4);
+    assert!(matches!(train(&short, &params, &mut quiet), Err(BpmError::Shape(_))));
+    let mut nan = set.clone();
+    nan.inputs[0] = f32::NAN;
+    assert!(matches!(train(&nan, &params, &mut quiet), Err(BpmError::Shape(_))));
+    for bad in [
+        BpmParams { momentum: 1.0, ..params.clone() },
+        BpmParams { learning_rate: 0.0, ..params.clone() },
+        BpmParams { batch_size: 0, ..params.clone() },
+    ] {
+        assert!(matches!(train(&set, &bad, &mut quiet), Err(BpmError::Params(_))));
+    }
+    let diverging = BpmParams { learning_rate: 1e6, max_epochs: 50, ..params };
+    assert!(matches!(train(&set, &diverging, &mut quiet), Err(BpmError::Diverged { .. })));
+}

@@ -1,0 +1,252 @@
+//! From demonstrations to a model: training images, PCA, training set, BPM,
+//! goal and novelty reference.
+//!
+//! Training set (eq. 1): one sample per training image at step t of a
+//! demonstration, input `(FS(t), Movement(t - 1))`, target `Movement(t)`;
+//! the first step of a demonstration has previous movement (0, 0). With
+//! diversification (eq. 6) every fabricated image keeps the movements of
+//! the frame it was made from.
+
+use crate::bpm::{self, BpmError, BpmOutcome, EpochReport, TrainingSet};
+use crate::pca::{self, PcaError, PcaTimings};
+use std::borrow::Cow;
+use std::ops::ControlFlow;
+use vtp_policy::lighting::{self, GrayLut, LightingError};
+use vtp_policy::novelty::{self, NoveltyError};
+use vtp_proto::{
+    BpmParams, Goal, ImageSize, LightingMeasure, Model, PcaBasis, Termination, TrainingMeta,
+};
+
+/// One demonstration as fitting needs it, borrowed from wherever it lives.
+#[derive(Clone, Debug)]
+pub struct Demonstration<'a> {
+    /// Grey frames, one per step, all of the model's image size.
+    pub frames: Vec<&'a [u8]>,
+    /// Commanded movement (dx, dy) in mm at each step.
+    pub movements: Vec<[f32; 2]>,
+    /// Hand position (x, y) in mm at each step; the last one is the goal.
+    pub hand_mm: Vec<[f32; 2]>,
+}
+
+/// What to fit.
+#[derive(Clone, Debug)]
+pub struct FitConfig {
+    /// N, factor scores (the paper: 50).
+    pub components: usize,
+    /// Lighting measure (none, eq. 5, eq. 6).
+    pub lighting: LightingMeasure,
+    /// BPM parameters.
+    pub bpm: BpmParams,
+    /// T_S of eq. 3.
+    pub score_threshold: f32,
+    /// T_P of eq. 3, mm.
+    pub position_threshold_mm: f32,
+    /// At most this many views kept as novelty reference.
+    pub novelty_samples: usize,
+    /// Emergency-stop level written into the model.
+    pub novelty_stop: f32,
+}
+
+impl Default for FitConfig {
+    fn default() -> Self {
+        FitConfig {
+            components: 50,
+            lighting: LightingMeasure::None,
+            bpm: BpmParams::default(),
+            score_threshold: 400.0,
+            position_threshold_mm: 1.5,
+            novelty_samples: 4096,
+            novelty_stop: novelty::DEFAULT_STOP_THRESHOLD,
+        }
+    }
+}
+
+/// Why fitting failed.
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    #[error("no demonstrations to fit")]
+    NoDemonstrations,
+    #[error(
+        "demonstration {demonstration}: {frames} frames, {movements} movements, {poses} hand poses (they must match)"
+    )]
+    Lengths {
+        demonstration: usize,
+        frames: usize,
+        movements: usize,
+        poses: usize,
+    },
+    #[error(
+        "demonstration {demonstration} frame {step} has {found} pixels, the model's image {image} has {expected}"
+    )]
+    FrameSize {
+        demonstration: usize,
+        step: usize,
+        found: usize,
+        expected: usize,
+        image: ImageSize,
+    },
+    #[error("PCA: {0}")]
+    Pca(#[from] PcaError),
+    #[error("BPM: {0}")]
+    Bpm(#[from] BpmError),
+    #[error("lighting: {0}")]
+    Lighting(#[from] LightingError),
+    #[error("novelty reference: {0}")]
+    Novelty(#[from] NoveltyError),
+}
+
+/// A fitted model and how fitting went.
+#[derive(Debug)]
+pub struct FitOutcome {
+    /// The artifact.
+    pub model: Model,
+    /// PCA step timings.
+    pub pca_timings: PcaTimings,
+    /// BPM run, with its residual history.
+    pub bpm: BpmOutcome,
+}
+
+/// Fits a model to demonstrations. `on_epoch` sees BPM's progress and may
+/// cancel it.
+pub fn fit_model(
+    image: ImageSize,
+    demonstrations: &[Demonstration<'_>],
+    config: &FitConfig,
+    on_epoch: &mut dyn FnMut(&EpochReport) -> ControlFlow<()>,
+) -> Result<FitOutcome, FitError> {
+    check(image, demonstrations)?;
+    let captured: usize = demonstrations.iter().map(|d| d.frames.len()).sum();
+
+    // Training images, in order: every captured frame (preprocessed), then
+    // each diversification gamma's copies. `sources[i]` = (demo, step).
+    let mut images: Vec<Cow<'_, [u8]>> = Vec::new();
+    let mut sources: Vec<(usize, usize)> = Vec::new();
+    let captured_images = || {
+        demonstrations.iter().enumerate().flat_map(|(demo, d)| {
+            d.frames.iter().enumerate().map(move |(step, frame)| (demo, step, *frame))
+        })
+    };
+    for (demo, step, frame) in captured_images() {
+        images.push(match config.lighting {
+            LightingMeasure::Normalize => Cow::Owned(lighting::normalize(frame)),
+            _ => Cow::Borrowed(frame),
+        });
+        sources.push((demo, step));
+    }
+    if let LightingMeasure::Diversify { gammas } = &config.lighting {
+        for &gamma in gammas {
+            let lut = GrayLut::gamma(gamma)?;
+            for (demo, step, frame) in captured_images() {
+                images.push(Cow::Owned(lut.applied(frame)));
+                sources.push((demo, step));
+            }
+        }
+    }
+    let rows: Vec<&[u8]> = images.iter().map(|image| image.as_ref()).collect();
+    let fit = pca::fit(&rows, config.components)?;
+    drop(rows);
+    drop(images);
+    let n = config.components;
+
+    let mut set = TrainingSet {
+        input_width: n + 2,
+        target_width: 2,
+        inputs: Vec::with_capacity(sources.len() * (n + 2)),
+        targets: Vec::with_capacity(sources.len() * 2),
+    };
+    for (index, &(demo, step)) in sources.iter().enumerate() {
+        let movements = &demonstrations[demo].movements;
+        let previous = if step == 0 { [0.0, 0.0] } else { movements[step - 1] };
+        set.inputs.extend_from_slice(&fit.scores[index * n..(index + 1) * n]);
+        set.inputs.extend_from_slice(&previous);
+        set.targets.extend_from_slice(&movements[step]);
+    }
+    let outcome = bpm::train(&set, &config.bpm, on_epoch)?;
+
+    // One goal per demonstration: its last captured view and hand pose.
+    let mut goals = Vec::with_capacity(demonstrations.len());
+    let mut offset = 0;
+    for demo in demonstrations {
+        let last = offset + demo.frames.len() - 1;
+        goals.push(Goal {
+            scores: fit.scores[last * n..(last + 1) * n].to_vec(),
+            hand_mm: demo.hand_mm[demo.hand_mm.len() - 1],
+        });
+        offset += demo.frames.len();
+    }
+    let novelty = novelty::build_reference(
+        &fit.scores,
+        n,
+        config.novelty_samples,
+        config.novelty_stop,
+    )?;
+
+    let model = Model {
+        image,
+        preprocessing: config.lighting.preprocessing(),
+        pca: PcaBasis {
+            component_count: n as u32,
+            mean: fit.mean,
+            components: fit.components,
+            eigenvalues: fit.eigenvalues,
+        },
+        network: outcome.network.clone(),
+        termination: Termination {
+            score_threshold: config.score_threshold,
+            position_threshold_mm: config.position_threshold_mm,
+            goals,
+        },
+        novelty,
+        training: TrainingMeta {
+            frames: captured as u32,
+            training_images: sources.len() as u32,
+            demonstrations: demonstrations.len() as u32,
+            lighting: config.lighting.clone(),
+            bpm: config.bpm.clone(),
+            epochs: outcome.epochs,
+            final_residual: outcome.final_residual,
+            stop_reason: outcome.stop_reason,
+            pca_seconds: fit.timings.total_s as f32,
+            bpm_seconds: outcome.seconds as f32,
+            trainer_version: env!("CARGO_PKG_VERSION").to_string(),
+        },
+    };
+    Ok(FitOutcome {
+        model,
+        pca_timings: fit.timings,
+        bpm: outcome,
+    })
+}
+
+fn check(image: ImageSize, demonstrations: &[Demonstration<'_>]) -> Result<(), FitError> {
+    if demonstrations.is_empty() {
+        return Err(FitError::NoDemonstrations);
+    }
+    let expected = image.pixels();
+    for (index, demo) in demonstrations.iter().enumerate() {
+        if demo.frames.is_empty()
+            || demo.movements.len() != demo.frames.len()
+            || demo.hand_mm.len() != demo.frames.len()
+        {
+            return Err(FitError::Lengths {
+                demonstration: index,
+                frames: demo.frames.len(),
+                movements: demo.movements.len(),
+                poses: demo.hand_mm.len(),
+            });
+        }
+        if let Some((step, frame)) = demo.frames.iter().enumerate().find(|(_, f)| f.len() != expected) {
+            return Err(FitError::FrameSize {
+                demonstration: index,
+                step,
+                found: frame.len(),
+                expected,
+                image,
+            });
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,130 @@
+use super::*;
+use crate::synthetic::{self, SyntheticDemo};
+use vtp_policy::{ComponentPrecision, Policy};
+
+const SMALL: ImageSize = ImageSize {
+    width: 160,
+    height: 120,
+};
+
+fn borrowed(demos: &[SyntheticDemo]) -> Vec<Demonstration<'_>> {
+    demos
+        .iter()
+        .map(|d| Demonstration {
+            frames: d.frames.iter().map(Vec::as_slice).collect(),
+            movements: d.movements.clone(),
+            hand_mm: d.hand_mm.clone(),
+        })
+        .collect()
+}
+
+fn quiet(_: &EpochReport) -> ControlFlow<()> {
+    ControlFlow::Continue(())
+}
+
+/// RMS of (predicted - taught) movement over all steps, given the taught
+/// previous movement, relative to the RMS taught movement.
+fn relative_replay_error(model: &Model, demos: &[SyntheticDemo]) -> f64 {
+    let mut policy = Policy::new(model, ComponentPrecision::F32).unwrap();
+    let (mut error, mut norm) = (0f64, 0f64);
+    for demo in demos {
+        for step in 0..demo.frames.len() {
+            let previous = if step == 0 { [0.0, 0.0] } else { demo.movements[step - 1] };
+            let decided = policy.step(&demo.frames[step], previous, demo.hand_mm[step]).unwrap();
+            for axis in 0..2 {
+                error += ((decided.movement[axis] - demo.movements[step][axis]) as f64).powi(2);
+                norm += (demo.movements[step][axis] as f64).powi(2);
+            }
+        }
+    }
+    (error / norm).sqrt()
+}
+
+#[test]
+fn fitted_model_reproduces_the_demonstrations() {
+    let demos = synthetic::demonstrations(SMALL, &synthetic::paper_plans(), 1);
+    let config = FitConfig {
+        components: 20,
+        ..FitConfig::default()
+    };
+    let outcome = fit_model(SMALL, &borrowed(&demos), &config, &mut quiet).unwrap();
+    let model = Model::decode(&outcome.model.encode()).unwrap();
+    assert_eq!(model.training.frames, 817);
+    assert_eq!(model.termination.goals.len(), 2);
+    let error = relative_replay_error(&model, &demos);
+    assert!(error < 0.25, "relative movement error {error}");
+
+    // The last view of each demonstration, at its last pose, terminates;
+    // its first view does not.
+    let mut policy = Policy::new(&model, ComponentPrecision::F32).unwrap();
+    for demo in &demos {
+        let last = demo.frames.len() - 1;
+        let end = policy.step(&demo.frames[last], [0.0, 0.0], demo.hand_mm[last]).unwrap();
+        assert!(end.termination.terminated, "{:?}", end.termination);
+        assert!(end.novelty < 0.05, "training view novelty {}", end.novelty);
+        let start = policy.step(&demo.frames[0], [0.0, 0.0], demo.hand_mm[0]).unwrap();
+        assert!(!start.termination.terminated);
+    }
+}
+
+#[test]
+fn lighting_measures_build_the_right_images() {
+    let plans = synthetic::paper_plans();
+    let demos = synthetic::demonstrations(SMALL, &plans[..1], 2);
+    let base = FitConfig {
+        components: 10,
+        bpm: BpmParams {
+            max_epochs: 5,
+            ..BpmParams::default()
+        },
+        ..FitConfig::default()
+    };
+    let diversified = FitConfig {
+        lighting: LightingMeasure::Diversify {
+            gammas: vec![0.8, 0.9, 1.1, 1.2],
+        },
+        ..base.clone()
+    };
+    let outcome = fit_model(SMALL, &borrowed(&demos), &diversified, &mut quiet).unwrap();
+    // The paper: 336 captured images, five times as many for training.
+    assert_eq!(outcome.model.training.frames, 336);
+    assert_eq!(outcome.model.training.training_images, 1680);
+    assert_eq!(outcome.model.preprocessing, vtp_proto::Preprocessing::None);
+
+    let normalized = FitConfig {
+        lighting: LightingMeasure::Normalize,
+        ..base
+    };
+    let outcome = fit_model(SMALL, &borrowed(&demos), &normalized, &mut quiet).unwrap();
+    assert_eq!(outcome.model.training.training_images, 336);
+    assert_eq!(outcome.model.preprocessing, vtp_proto::Preprocessing::Normalize);
+    // PCA saw the normalized frames: its mean is theirs.
+    let normalized_frames: Vec<Vec<u8>> = demos[0].frames.iter().map(|f| lighting::normalize(f)).collect();
+    for pixel in (0..SMALL.pixels()).step_by(97) {
+        let expected = normalized_frames.iter().map(|f| f[pixel] as f64).sum::<f64>() / 336.0;
+        let found = outcome.model.pca.mean[pixel] as f64;
+        assert!((expected - found).abs() < 1e-3, "pixel {pixel}: {found} vs {expected}");
+    }
+}
+
+#[test]
+fn bad_demonstrations_are_refused() {
+    let demos = synthetic::demonstrations(SMALL, &synthetic::paper_plans()[..1], 3);
+    let config = FitConfig::default();
+    assert!(matches!(
+        fit_model(SMALL, &[], &config, &mut quiet),
+        Err(FitError::NoDemonstrations)
+    ));
+    let mut short = borrowed(&demos);
+    short[0].movements.pop();
+    assert!(matches!(
+        fit_model(SMALL, &short, &config, &mut quiet),
+        Err(FitError::Lengths { .. })
+    ));
+    let wrong = ImageSize {
+        width: 320,
+        height: 240,
+    };
+    let error = fit_model(wrong, &borrowed(&demos), &config, &mut quiet).unwrap_err();
+    assert!(error.to_string().contains("320x240"), "{error}");
+}

@@ -1,0 +1,269 @@
+//! PCA of teaching frames by the snapshot ("Gram") method.
+//!
+//! With M frames of D pixels and M << D, the principal components are
+//! obtained from the M x M matrix `Gc = Xc Xc^T` of centred frames: if
+//! `Gc v = lambda v`, then `u = Xc^T v / sqrt(lambda)` is a unit principal
+//! component and `sqrt(lambda) v` are the factor scores of all M frames
+//! along it. Steps and where they run:
+//!
+//! 1. `G = X X^T` exactly in integers from the u8 frames ([`crate::gram`]);
+//!    centring is algebra on G (`Gc = G - r 1^T/M - 1 r^T/M + s/M^2`, with
+//!    r the row sums and s their sum), done exactly in i128 and rounded
+//!    once to f64, so no centred copy of the frames is ever made.
+//! 2. Eigen-decomposition of `Gc` (faer, f64).
+//! 3. Back-projection `U = V^T Xc / sqrt(lambda)` (faer f32 matmul) over
+//!    blocks of pixels, centring each block as it is converted; the mean
+//!    frame falls out of the same pass.
+//!
+//! Sign convention (deterministic): each component is oriented so that the
+//! largest-magnitude factor score among the frames is positive (the rule
+//! scikit-learn applies to U in `svd_flip`).
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
+use rayon::prelude::*;
+use std::time::Instant;
+
+/// Pixels per back-projection block: M x 256 f32 (0.8 MB at M = 817) stays
+/// in L2.
+const BACKPROJECT_PIXELS: usize = 256;
+/// Eigenvalues below this fraction of the total variance count as zero.
+const RANK_TOLERANCE: f64 = 1e-10;
+
+/// Why PCA cannot be fitted.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PcaError {
+    #[error("no frames to fit")]
+    Empty,
+    #[error("asked for 0 principal components")]
+    NoComponents,
+    #[error("frames have no pixels")]
+    EmptyFrames,
+    #[error(
+        "{frames} frames give at most {} principal components, {components} requested: record more frames or ask for fewer components",
+        frames.saturating_sub(1)
+    )]
+    TooFewFrames { frames: usize, components: usize },
+    #[error("frame {index} has {found} pixels, frame 0 has {expected}")]
+    FrameSize {
+        index: usize,
+        expected: usize,
+        found: usize,
+    },
+    #[error(
+        "the frames span only {rank} independent directions, {requested} components requested (are the frames identical?)"
+    )]
+    RankDeficient { rank: usize, requested: usize },
+    #[error("eigen-decomposition failed: {0}")]
+    Eigen(String),
+}
+
+/// Wall-clock seconds of each PCA step.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PcaTimings {
+    /// Integer Gram matrix.
+    pub gram_s: f64,
+    /// Centring and eigen-decomposition.
+    pub eigen_s: f64,
+    /// Back-projection (components and mean).
+    pub backproject_s: f64,
+    /// All of it.
+    pub total_s: f64,
+}
+
+/// A fitted PCA.
+#[derive(Clone, Debug)]
+pub struct PcaFit {
+    /// Frames fitted, M.
+    pub frames: usize,
+    /// Pixels per frame, D.
+    pub pixels: usize,
+    /// Components, N.
+    pub components_count: usize,
+    /// Mean frame (D values, gray levels).
+    pub mean: Vec<f32>,
+    /// N x D, orthonormal rows, strongest first.
+    pub components: Vec<f32>,
+    /// Variance along each component: `lambda / (M - 1)`.
+    pub eigenvalues: Vec<f32>,
+    /// M x N factor scores of the fitted frames.
+    pub scores: Vec<f32>,
+    /// Total variance of the frames (sum over all M - 1 components).
+    pub total_variance: f64,
+    /// Where the time went.
+    pub timings: PcaTimings,
+}
+
+/// Fits N components to frames of equal size.
+pub fn fit(frames: &[&[u8]], n: usize) -> Result<PcaFit, PcaError> {
+    let started = Instant::now();
+    let m = frames.len();
+    if m == 0 {
+        return Err(PcaError::Empty);
+    }
+    if n == 0 {
+        return Err(PcaError::NoComponents);
+    }
+    let d = frames[0].len();
+    if d == 0 {
+        return Err(PcaError::EmptyFrames);
+    }
+    if let Some((index, frame)) = frames.iter().enumerate().find(|(_, f)| f.len() != d) {
+        return Err(PcaError::FrameSize {
+            index,
+            expected: d,
+            found: frame.len(),
+        });
+    }
+    if m <= n {
+        return Err(PcaError::TooFewFrames {
+            frames: m,
+            components: n,
+        });
+    }
+
+    let gram = crate::gram::gram_u8(frames);
+    let gram_s = started.elapsed().as_secs_f64();
+
+    let eigen_started = Instant::now();
+    let centred = centre_gram(&gram, m);
+    drop(gram);
+    let total_gram_variance: f64 = (0..m).map(|i| centred[(i, i)]).sum();
+    let decomposition = centred
+        .self_adjoint_eigen(Side::Lower)
+        .map_err(|error| PcaError::Eigen(format!("{error:?}")))?;
+    let vectors = decomposition.U();
+    let values = decomposition.S().column_vector();
+    // faer sorts ascending: component k is column m - 1 - k.
+    let column_of = |k: usize| m - 1 - k;
+    let rank = (0..m)
+        .filter(|&k| values[column_of(k)] > RANK_TOLERANCE * total_gram_variance.max(f64::MIN_POSITIVE))
+        .count();
+    if rank < n {
+        return Err(PcaError::RankDeficient { rank, requested: n });
+    }
+    let mut scores = vec![0f32; m * n];
+    let mut back_projection = Mat::<f32>::zeros(n, m);
+    let mut eigenvalues = Vec::with_capacity(n);
+    for k in 0..n {
+        let column = column_of(k);
+        let lambda = values[column];
+        let largest = (0..m)
+            .max_by(|&a, &b| vectors[(a, column)].abs().total_cmp(&vectors[(b, column)].abs()))
+            .expect("m > 0");
+        let sign = if vectors[(largest, column)] < 0.0 { -1.0 } else { 1.0 };
+        let root = lambda.sqrt();
+        for i in 0..m {
+            let v = sign * vectors[(i, column)];
+            scores[i * n + k] = (root * v) as f32;
+            back_projection[(k, i)] = (v / root) as f32;
+        }
+        eigenvalues.push((lambda / (m - 1) as f64) as f32);
+    }
+    let eigen_s = eigen_started.elapsed().as_secs_f64();
+
+    let backproject_started = Instant::now();
+    let mut mean = vec![0f32; d];
+    let mut components = vec![0f32; n * d];
+    back_project(frames, back_projection.as_ref(), &mut mean, &mut components);
+    normalise_rows(&mut components, d);
+    let backproject_s = backproject_started.elapsed().as_secs_f64();
+
+    Ok(PcaFit {
+        frames: m,
+        pixels: d,
+        components_count: n,
+        mean,
+        components,
+        eigenvalues,
+        scores,
+        total_variance: total_gram_variance / (m - 1) as f64,
+        timings: PcaTimings {
+            gram_s,
+            eigen_s,
+            backproject_s,
+            total_s: started.elapsed().as_secs_f64(),
+        },
+    })
+}
+
+/// `Gc = G - r 1^T / M - 1 r^T / M + s / M^2`, exact in i128 (as
+/// `M^2 Gc`), rounded once.
+fn centre_gram(gram: &[i64], m: usize) -> Mat<f64> {
+    let row_sums: Vec<i128> = gram
+        .chunks_exact(m)
+        .map(|row| row.iter().map(|&v| v as i128).sum())
+        .collect();
+    let total: i128 = row_sums.iter().sum();
+    let mi = m as i128;
+    let m_squared = (m * m) as f64;
+    Mat::from_fn(m, m, |i, j| {
+        let scaled = mi * mi * gram[i * m + j] as i128 - mi * row_sums[i] - mi * row_sums[j] + total;
+        scaled as f64 / m_squared
+    })
+}
+
+/// Mean frame and `components = back_projection . (X - mean)`, block by
+/// block of pixels, in parallel.
+fn back_project(
+    frames: &[&[u8]],
+    back_projection: MatRef<'_, f32>,
+    mean: &mut [f32],
+    components: &mut [f32],
+) {
+    let m = frames.len();
+    let n = back_projection.nrows();
+    let d = mean.len();
+    let components = MatMut::from_row_major_slice_mut(components, n, d);
+    mean.par_chunks_mut(BACKPROJECT_PIXELS)
+        .zip(components.par_col_chunks_mut(BACKPROJECT_PIXELS))
+        .enumerate()
+        .for_each_init(
+            || vec![0f32; m * BACKPROJECT_PIXELS],
+            |centred, (block, (block_mean, block_components))| {
+                let start = block * BACKPROJECT_PIXELS;
+                let width = block_mean.len();
+                let mut sums = [0u32; BACKPROJECT_PIXELS];
+                for frame in frames {
+                    for (sum, &pixel) in sums.iter_mut().zip(&frame[start..start + width]) {
+                        *sum += pixel as u32;
+                    }
+                }
+                for (value, &sum) in block_mean.iter_mut().zip(&sums) {
+                    *value = (sum as f64 / m as f64) as f32;
+                }
+                for (i, frame) in frames.iter().enumerate() {
+                    let row = &mut centred[i * width..(i + 1) * width];
+                    for ((out, &pixel), &average) in
+                        row.iter_mut().zip(&frame[start..start + width]).zip(block_mean.iter())
+                    {
+                        *out = pixel as f32 - average;
+                    }
+                }
+                let centred_block = MatRef::from_row_major_slice(&centred[..m * width], m, width);
+                matmul(
+                    block_components,
+                    Accum::Replace,
+                    back_projection,
+                    centred_block,
+                    1.0f32,
+                    Par::Seq,
+                );
+            },
+        );
+}
+
+/// Rescales each row to unit length (removes f32 rounding of the
+/// back-projection; mathematically the rows are unit already).
+fn normalise_rows(components: &mut [f32], d: usize) {
+    components.par_chunks_mut(d).for_each(|row| {
+        let norm = row.iter().map(|&v| v as f64 * v as f64).sum::<f64>().sqrt();
+        if norm > 0.0 {
+            let inverse = (1.0 / norm) as f32;
+            row.iter_mut().for_each(|v| *v *= inverse);
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests;
