@@ -337,6 +337,40 @@ fn standardise(values: &[f32], width: usize, mean: &[f32], scale: &[f32]) -> Vec
         .collect()
 }
 
+/// A training set in standardised units and the scaling that made it.
+#[derive(Clone, Debug)]
+pub struct Standardised {
+    /// `(x - input_mean) * input_scale`, `(y - target_mean) * target_scale`.
+    pub set: TrainingSet,
+    /// Column means of the inputs.
+    pub input_mean: Vec<f32>,
+    /// Inverse column deviations of the inputs (1 for constant columns).
+    pub input_scale: Vec<f32>,
+    /// Column means of the targets.
+    pub target_mean: Vec<f32>,
+    /// Inverse column deviations of the targets.
+    pub target_scale: Vec<f32>,
+}
+
+/// Standardises every column of inputs and targets: the problem BPM
+/// actually solves (and the one to hand to a peer for comparison).
+pub fn standardise_set(set: &TrainingSet) -> Standardised {
+    let (input_mean, input_scale) = standardisation(&set.inputs, set.input_width);
+    let (target_mean, target_scale) = standardisation(&set.targets, set.target_width);
+    Standardised {
+        set: TrainingSet {
+            input_width: set.input_width,
+            target_width: set.target_width,
+            inputs: standardise(&set.inputs, set.input_width, &input_mean, &input_scale),
+            targets: standardise(&set.targets, set.target_width, &target_mean, &target_scale),
+        },
+        input_mean,
+        input_scale,
+        target_mean,
+        target_scale,
+    }
+}
+
 fn check(set: &TrainingSet, params: &BpmParams) -> Result<(), BpmError> {
     if set.input_width == 0 || set.target_width == 0 {
         return Err(BpmError::Shape("input and target widths must be positive".into()));
@@ -389,19 +423,13 @@ pub fn train(
 ) -> Result<BpmOutcome, BpmError> {
     check(set, params)?;
     let started = Instant::now();
-    let (input_mean, input_scale) = standardisation(&set.inputs, set.input_width);
-    let (target_mean, target_deviation_inverse) = standardisation(&set.targets, set.target_width);
-    let scaled = TrainingSet {
-        input_width: set.input_width,
-        target_width: set.target_width,
-        inputs: standardise(&set.inputs, set.input_width, &input_mean, &input_scale),
-        targets: standardise(
-            &set.targets,
-            set.target_width,
-            &target_mean,
-            &target_deviation_inverse,
-        ),
-    };
+    let Standardised {
+        set: scaled,
+        input_mean,
+        input_scale,
+        target_mean,
+        target_scale: target_deviation_inverse,
+    } = standardise_set(set);
     let hidden = params.hidden as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
     let initial = Weights::initial(set.input_width, hidden, set.target_width, &mut rng);

@@ -104,6 +104,8 @@ pub struct FitOutcome {
     pub pca_timings: PcaTimings,
     /// BPM run, with its residual history.
     pub bpm: BpmOutcome,
+    /// The eq. 1 samples BPM was trained on (raw units).
+    pub training_set: TrainingSet,
 }
 
 /// Fits a model to demonstrations. `on_epoch` sees BPM's progress and may
@@ -148,19 +150,7 @@ pub fn fit_model(
     drop(images);
     let n = config.components;
 
-    let mut set = TrainingSet {
-        input_width: n + 2,
-        target_width: 2,
-        inputs: Vec::with_capacity(sources.len() * (n + 2)),
-        targets: Vec::with_capacity(sources.len() * 2),
-    };
-    for (index, &(demo, step)) in sources.iter().enumerate() {
-        let movements = &demonstrations[demo].movements;
-        let previous = if step == 0 { [0.0, 0.0] } else { movements[step - 1] };
-        set.inputs.extend_from_slice(&fit.scores[index * n..(index + 1) * n]);
-        set.inputs.extend_from_slice(&previous);
-        set.targets.extend_from_slice(&movements[step]);
-    }
+    let set = training_set(demonstrations, &sources, &fit.scores, n);
     let outcome = bpm::train(&set, &config.bpm, on_epoch)?;
 
     // One goal per demonstration: its last captured view and hand pose.
@@ -215,7 +205,33 @@ pub fn fit_model(
         model,
         pca_timings: fit.timings,
         bpm: outcome,
+        training_set: set,
     })
+}
+
+/// Eq. 1 samples: for training image `i`, made from step `t` of
+/// demonstration `d` (`sources[i] = (d, t)`), input `(scores[i],
+/// Movement_d(t - 1))` (zero at t = 0) and target `Movement_d(t)`.
+pub fn training_set(
+    demonstrations: &[Demonstration<'_>],
+    sources: &[(usize, usize)],
+    scores: &[f32],
+    n: usize,
+) -> TrainingSet {
+    let mut set = TrainingSet {
+        input_width: n + 2,
+        target_width: 2,
+        inputs: Vec::with_capacity(sources.len() * (n + 2)),
+        targets: Vec::with_capacity(sources.len() * 2),
+    };
+    for (index, &(demo, step)) in sources.iter().enumerate() {
+        let movements = &demonstrations[demo].movements;
+        let previous = if step == 0 { [0.0, 0.0] } else { movements[step - 1] };
+        set.inputs.extend_from_slice(&scores[index * n..(index + 1) * n]);
+        set.inputs.extend_from_slice(&previous);
+        set.targets.extend_from_slice(&movements[step]);
+    }
+    set
 }
 
 fn check(image: ImageSize, demonstrations: &[Demonstration<'_>]) -> Result<(), FitError> {

@@ -1,0 +1,415 @@
+//! `vtp bench`: the figures of the foundation issue, measured on generated
+//! teaching data, optionally beside the Python peers in the same run.
+//!
+//! Data: `vtp_trainer::synthetic` renders the paper's shape of teaching
+//! data, two pushing demonstrations (336 + 481 = 817 frames, 640 x 480
+//! grey) of a bright block, a dark hand and arm over a textured table, with
+//! +-2 gray levels of noise per frame, seeded and deterministic.
+//!
+//! Figures:
+//! - PCA fit (N = 50) of the 817 raw frames: median wall time of `repeat`
+//!   fits and the process's peak RSS during them (frames included);
+//! - BPM: the model is fitted with gray-level normalization; its
+//!   817-sample 52-50-2 problem is trained `repeat` times (median time);
+//! - per-frame playback compute: `Policy::step` (normalization + projection
+//!   + MLP + termination + novelty) over the 817 frames in turn, one call
+//!   path, int8 and f32 component storage.
+
+mod peer;
+
+use crate::process;
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::{Value, json};
+use std::ops::ControlFlow;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+use vtp_policy::lighting;
+use vtp_policy::{ComponentPrecision, Policy, Projector};
+use vtp_proto::{ImageSize, LightingMeasure};
+use vtp_trainer::bpm;
+use vtp_trainer::fit::{self, Demonstration, FitConfig};
+use vtp_trainer::synthetic;
+
+/// Issue targets, printed beside the measurements.
+const PCA_TARGET_S: f64 = 1.0;
+const PCA_PEER_RATIO_TARGET: f64 = 3.0;
+const PCA_PEAK_TARGET_BYTES: u64 = 1_500_000_000;
+const FRAME_MEDIAN_TARGET_MS: f64 = 0.4;
+const FRAME_P99_TARGET_MS: f64 = 1.0;
+const BPM_TARGET_S: f64 = 0.5;
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    /// Print one JSON object instead of tables.
+    #[arg(long)]
+    json: bool,
+    /// Directory of the Python peers (pca_peer.py, bpm_peer.py): run them on
+    /// the same frames and training set in this run and report ratios.
+    /// Needs python3 with numpy (and scikit-learn for BPM).
+    #[arg(long, value_name = "DIR")]
+    peer: Option<PathBuf>,
+    /// Let the PCA peer also time scikit-learn's randomized PCA (~10 s).
+    #[arg(long)]
+    peer_sklearn: bool,
+    /// Timing repetitions of PCA and BPM; the median is reported.
+    #[arg(long, default_value_t = 3, value_name = "R")]
+    repeat: usize,
+    /// Timed playback steps per component precision.
+    #[arg(long, default_value_t = 2000, value_name = "STEPS")]
+    steps: usize,
+    /// Small and fast (160 x 120 frames, N = 20, one repetition): checks
+    /// that the benchmark runs, measures nothing worth quoting.
+    #[arg(long)]
+    quick: bool,
+    /// Write the fitted benchmark model here (a file `vtp model` takes).
+    #[arg(long, value_name = "MODEL.vtpm")]
+    save_model: Option<PathBuf>,
+    /// Seed of the generated data.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+fn spinner(message: &str) -> ProgressBar {
+    let bar = ProgressBar::new_spinner().with_message(message.to_owned());
+    bar.enable_steady_tick(Duration::from_millis(100));
+    bar
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+fn percentile(sorted: &[f64], fraction: f64) -> f64 {
+    let index = ((sorted.len() as f64 * fraction).ceil() as usize).clamp(1, sorted.len()) - 1;
+    sorted[index]
+}
+
+pub fn run(args: &BenchArgs) -> Result<()> {
+    let (image, components, repeat, steps) = if args.quick {
+        (ImageSize { width: 160, height: 120 }, 20, 1, args.steps.min(200))
+    } else {
+        (ImageSize::VGA, 50, args.repeat.max(1), args.steps.max(1))
+    };
+    let d = image.pixels();
+
+    let bar = spinner("rendering 817 teaching frames");
+    let started = Instant::now();
+    let demos = synthetic::demonstrations(image, &synthetic::paper_plans(), args.seed);
+    let mut frames = Vec::with_capacity(817 * d);
+    let mut lengths = Vec::new();
+    let mut motion = Vec::new();
+    for demo in demos {
+        lengths.push(demo.frames.len());
+        for frame in &demo.frames {
+            frames.extend_from_slice(frame);
+        }
+        motion.push((demo.movements, demo.hand_mm));
+    }
+    let render_s = started.elapsed().as_secs_f64();
+    let rows: Vec<&[u8]> = frames.chunks_exact(d).collect();
+    let m = rows.len();
+    bar.finish_and_clear();
+
+    // PCA on the raw frames.
+    let bar = spinner(&format!("PCA of {m} frames of {image}, N = {components}"));
+    let peak_reset = process::reset_peak_rss();
+    let mut pca_runs = Vec::new();
+    let mut pca_timings = Vec::new();
+    for _ in 0..repeat {
+        let started = Instant::now();
+        let fit = vtp_trainer::pca::fit(&rows, components)?;
+        pca_runs.push(started.elapsed().as_secs_f64());
+        pca_timings.push(fit.timings);
+    }
+    let pca_peak = process::peak_rss_bytes();
+    let pca_fit_seconds = median(&mut pca_runs.clone());
+    let typical = pca_timings
+        .iter()
+        .min_by(|a, b| (a.total_s - pca_fit_seconds).abs().total_cmp(&(b.total_s - pca_fit_seconds).abs()))
+        .copied()
+        .unwrap_or_default();
+    bar.finish_and_clear();
+
+    // The model: fit with normalization, BPM with a progress bar.
+    let mut demonstrations = Vec::new();
+    let mut offset = 0;
+    for (length, (movements, hand_mm)) in lengths.iter().zip(&motion) {
+        demonstrations.push(Demonstration {
+            frames: rows[offset..offset + length].to_vec(),
+            movements: movements.clone(),
+            hand_mm: hand_mm.clone(),
+        });
+        offset += length;
+    }
+    let config = FitConfig {
+        components,
+        lighting: LightingMeasure::Normalize,
+        ..FitConfig::default()
+    };
+    let bar = ProgressBar::new(config.bpm.max_epochs as u64).with_style(
+        ProgressStyle::with_template("BPM {bar:30} epoch {pos} {msg}")
+            .expect("valid template"),
+    );
+    let outcome = fit::fit_model(image, &demonstrations, &config, &mut |report| {
+        bar.set_position(report.epoch as u64);
+        bar.set_message(format!("residual {:.4}", report.residual));
+        ControlFlow::Continue(())
+    })?;
+    bar.finish_and_clear();
+    let mut bpm_runs = vec![outcome.bpm.seconds];
+    for _ in 1..repeat {
+        let again = bpm::train(&outcome.training_set, &config.bpm, &mut |_| ControlFlow::Continue(()))?;
+        bpm_runs.push(again.seconds);
+    }
+    let bpm_seconds = median(&mut bpm_runs.clone());
+    let model = outcome.model;
+    if let Some(path) = &args.save_model {
+        std::fs::write(path, model.encode())
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+
+    // Playback steps, both storages, and what int8 changes.
+    let bar = spinner("timing playback steps");
+    let mut playback = serde_json::Map::new();
+    let mut int8_policy = Policy::new(&model, ComponentPrecision::Int8)?;
+    let mut f32_policy = Policy::new(&model, ComponentPrecision::F32)?;
+    let step_inputs: Vec<([f32; 2], [f32; 2])> = motion
+        .iter()
+        .flat_map(|(movements, hands)| {
+            (0..movements.len()).map(move |t| {
+                (if t == 0 { [0.0, 0.0] } else { movements[t - 1] }, hands[t])
+            })
+        })
+        .collect();
+    for (name, policy) in [("int8", &mut int8_policy), ("f32", &mut f32_policy)] {
+        let warmup = 50.min(steps);
+        let mut times = Vec::with_capacity(steps);
+        for call in 0..steps + warmup {
+            let index = call % m;
+            let (previous, hand) = step_inputs[index];
+            let started = Instant::now();
+            let step = policy.step(rows[index], previous, hand)?;
+            let elapsed = started.elapsed().as_secs_f64() * 1e3;
+            std::hint::black_box(step);
+            if call >= warmup {
+                times.push(elapsed);
+            }
+        }
+        times.sort_by(f64::total_cmp);
+        playback.insert(
+            name.into(),
+            json!({
+                "median_ms": percentile(&times, 0.5),
+                "p99_ms": percentile(&times, 0.99),
+                "max_ms": times[times.len() - 1],
+                "steps": times.len(),
+            }),
+        );
+    }
+    let error = int8_error(&model, &rows, &step_inputs, &mut int8_policy, &mut f32_policy)?;
+    bar.finish_and_clear();
+
+    let peer = match &args.peer {
+        Some(directory) => {
+            let bar = spinner("running the Python peers on the same data");
+            let standardised = bpm::standardise_set(&outcome.training_set);
+            let result = peer::run(directory, &frames, m, image, &standardised.set, args.peer_sklearn);
+            bar.finish_and_clear();
+            Some(result)
+        }
+        None => None,
+    };
+
+    let frame_median = playback["int8"]["median_ms"].as_f64().unwrap_or(f64::NAN);
+    let frame_p99 = playback["int8"]["p99_ms"].as_f64().unwrap_or(f64::NAN);
+    let mut report = json!({
+        "machine": {
+            "cpu_kernels": vtp_policy::cpu::describe(),
+            "threads": rayon::current_num_threads(),
+            "quick": args.quick,
+        },
+        "data": {
+            "frames": m,
+            "width": image.width,
+            "height": image.height,
+            "demonstrations": lengths,
+            "generator": "vtp_trainer::synthetic (block pushed by hand over textured table, +-2 gray noise)",
+            "seed": args.seed,
+            "render_seconds": render_s,
+        },
+        "pca_fit_seconds": pca_fit_seconds,
+        "pca_fit_seconds_runs": pca_runs,
+        "pca_gram_seconds": typical.gram_s,
+        "pca_eigen_seconds": typical.eigen_s,
+        "pca_backproject_seconds": typical.backproject_s,
+        "pca_peak_rss_bytes": pca_peak,
+        "pca_peak_rss_covers": if peak_reset { "PCA fits (frames resident)" } else { "whole process" },
+        "components": components,
+        "frame_compute_ms_median": frame_median,
+        "frame_compute_ms_p99": frame_p99,
+        "frame_compute_path": "Policy::step: normalization LUT + int8 projection + MLP + termination + novelty, 2 threads",
+        "playback": playback,
+        "int8_error": error,
+        "bpm_seconds": bpm_seconds,
+        "bpm_seconds_runs": bpm_runs,
+        "bpm_final_residual": model.training.final_residual,
+        "bpm_epochs": model.training.epochs,
+        "bpm_stop_reason": format!("{:?}", model.training.stop_reason),
+        "bpm_params": {
+            "hidden": config.bpm.hidden,
+            "learning_rate": config.bpm.learning_rate,
+            "momentum": config.bpm.momentum,
+            "batch_size": config.bpm.batch_size,
+            "relative_tolerance": config.bpm.relative_tolerance,
+            "patience": config.bpm.patience,
+        },
+    });
+    let mut targets = vec![
+        ("PCA fit <= 1.0 s", pca_fit_seconds <= PCA_TARGET_S),
+        ("PCA peak memory <= 1.5 GB", pca_peak <= PCA_PEAK_TARGET_BYTES),
+        ("frame median <= 0.4 ms", frame_median <= FRAME_MEDIAN_TARGET_MS),
+        ("frame p99 <= 1 ms", frame_p99 <= FRAME_P99_TARGET_MS),
+        (
+            "BPM converged in <= 0.5 s",
+            bpm_seconds <= BPM_TARGET_S && model.training.stop_reason == vtp_proto::StopReason::Converged,
+        ),
+    ];
+    if let Some(Ok(peer)) = &peer {
+        let ratios = peer.ratios(pca_fit_seconds, frame_median, bpm_seconds);
+        if let Some(ratio) = ratios["pca_speedup_vs_numpy_gram"].as_f64() {
+            targets.push(("PCA >= 3x faster than numpy Gram peer", ratio >= PCA_PEER_RATIO_TARGET));
+        }
+        report["peer"] = peer.to_json();
+        report["ratios"] = ratios;
+    } else if let Some(Err(error)) = &peer {
+        report["peer"] = json!({ "skipped": format!("{error:#}") });
+    }
+    report["targets"] = Value::Object(
+        targets
+            .iter()
+            .map(|(name, met)| ((*name).to_owned(), Value::Bool(*met)))
+            .collect(),
+    );
+
+    if args.json {
+        println!("{report}");
+    } else {
+        print_tables(&report);
+    }
+    Ok(())
+}
+
+/// Largest effect of int8 storage over all frames: on the factor scores
+/// (measured, and the proven bound) and on the commanded movement.
+fn int8_error(
+    model: &vtp_proto::Model,
+    rows: &[&[u8]],
+    step_inputs: &[([f32; 2], [f32; 2])],
+    int8_policy: &mut Policy,
+    f32_policy: &mut Policy,
+) -> Result<Value> {
+    let int8_projector = Projector::new(&model.pca, model.image, ComponentPrecision::Int8)?;
+    let (mut worst_score, mut worst_bound, mut worst_movement) = (0f64, 0f64, 0f64);
+    let mut score_sum_squares = 0f64;
+    for (row, &(previous, hand)) in rows.iter().zip(step_inputs) {
+        let fast = int8_policy.step(row, previous, hand)?;
+        let exact = f32_policy.step(row, previous, hand)?;
+        for (a, b) in int8_policy.scores().iter().zip(f32_policy.scores()) {
+            worst_score = worst_score.max((a - b).abs() as f64);
+            score_sum_squares += (*b as f64).powi(2);
+        }
+        for axis in 0..2 {
+            worst_movement = worst_movement.max((fast.movement[axis] - exact.movement[axis]).abs() as f64);
+        }
+        let normalized = lighting::normalize(row);
+        worst_bound = worst_bound.max(int8_projector.error_bound(&normalized));
+    }
+    let score_rms = (score_sum_squares / (rows.len() * model.component_count()) as f64).sqrt();
+    Ok(json!({
+        "max_score_error": worst_score,
+        "max_score_error_bound": worst_bound,
+        "score_rms": score_rms,
+        "max_score_error_over_t_s": worst_score / model.termination.score_threshold as f64,
+        "max_movement_difference_mm": worst_movement,
+    }))
+}
+
+fn print_tables(report: &Value) {
+    let f = |key: &str| report[key].as_f64().unwrap_or(f64::NAN);
+    let data = &report["data"];
+    println!(
+        "vtp bench: {} frames {}x{} ({} kernels), {} threads",
+        data["frames"], data["width"], data["height"], report["machine"]["cpu_kernels"].as_str().unwrap_or("?"),
+        report["machine"]["threads"]
+    );
+    println!();
+    println!("{:<44} {:>12} {:>12}", "figure", "vtp", "target");
+    println!(
+        "{:<44} {:>10.3} s {:>10} s",
+        format!("PCA fit, N = {}", report["components"]),
+        f("pca_fit_seconds"),
+        "<= 1.0"
+    );
+    println!(
+        "{:<44} {:>10.3} s",
+        "  of which Gram / eigen / back-projection",
+        f("pca_gram_seconds")
+    );
+    println!("{:<44} {:>10.3} s / {:.3} s", "", f("pca_eigen_seconds"), f("pca_backproject_seconds"));
+    println!(
+        "{:<44} {:>9.0} MB {:>9} MB",
+        "PCA peak RSS (frames included)",
+        f("pca_peak_rss_bytes") / 1e6,
+        "<= 1500"
+    );
+    println!(
+        "{:<44} {:>9.3} ms {:>9} ms",
+        "playback step, median (int8)",
+        f("frame_compute_ms_median"),
+        "<= 0.4"
+    );
+    println!("{:<44} {:>9.3} ms {:>9} ms", "playback step, p99 (int8)", f("frame_compute_ms_p99"), "<= 1.0");
+    let f32 = &report["playback"]["f32"];
+    println!(
+        "{:<44} {:>9.3} ms",
+        "playback step, median / p99 (f32)",
+        f32["median_ms"].as_f64().unwrap_or(f64::NAN)
+    );
+    println!("{:<44} {:>9.3} ms", "", f32["p99_ms"].as_f64().unwrap_or(f64::NAN));
+    println!(
+        "{:<44} {:>10.3} s {:>10} s",
+        format!("BPM, {} epochs ({})", report["bpm_epochs"], report["bpm_stop_reason"].as_str().unwrap_or("")),
+        f("bpm_seconds"),
+        "<= 0.5"
+    );
+    println!("{:<44} {:>12.2e}", "BPM final residual (standardised MSE)", f("bpm_final_residual"));
+    let error = &report["int8_error"];
+    println!();
+    println!(
+        "int8 components: max factor-score error {:.3} (bound {:.1}; T_S = 400; score RMS {:.0}), max movement change {:.2e} mm",
+        error["max_score_error"].as_f64().unwrap_or(f64::NAN),
+        error["max_score_error_bound"].as_f64().unwrap_or(f64::NAN),
+        error["score_rms"].as_f64().unwrap_or(f64::NAN),
+        error["max_movement_difference_mm"].as_f64().unwrap_or(f64::NAN),
+    );
+    if let Some(ratios) = report.get("ratios").and_then(Value::as_object) {
+        println!();
+        println!("beside the Python peers, same machine, same run (peer time / vtp time):");
+        for (name, value) in ratios {
+            match value.as_f64() {
+                Some(ratio) => println!("  {name:<42} {ratio:>8.1}x"),
+                None => println!("  {name:<42} {:>8}", "n/a"),
+            }
+        }
+        println!("  peer figures: {}", report["peer"]);
+    } else if let Some(skipped) = report["peer"].get("skipped") {
+        println!();
+        println!("peers skipped: {}", skipped.as_str().unwrap_or(""));
+    }
+    println!();
+    for (name, met) in report["targets"].as_object().into_iter().flatten() {
+        println!("  [{}] {name}", if met.as_bool() == Some(true) { "met" } else { "MISSED" });
+    }
+}

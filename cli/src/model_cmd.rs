@@ -1,0 +1,120 @@
+//! `vtp model show` and `vtp model export`.
+
+use crate::npz::Npz;
+use anyhow::{Context, Result};
+use std::path::Path;
+use vtp_proto::{ContentHash, Model};
+
+/// Reads and strictly decodes a model file.
+pub fn load(path: &Path) -> Result<(Model, ContentHash, usize)> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let model = Model::decode(&bytes)
+        .with_context(|| format!("{} is not a usable vtp model", path.display()))?;
+    Ok((model, ContentHash::of(&bytes), bytes.len()))
+}
+
+pub fn show(path: &Path, json: bool) -> Result<()> {
+    let (model, hash, size) = load(path)?;
+    let t = &model.training;
+    let net = &model.network;
+    if json {
+        let summary = serde_json::json!({
+            "path": path.display().to_string(),
+            "hash": hash.to_string(),
+            "bytes": size,
+            "image": {"width": model.image.width, "height": model.image.height},
+            "preprocessing": format!("{:?}", model.preprocessing),
+            "components": model.component_count(),
+            "network": [net.inputs, net.hidden, net.outputs],
+            "score_threshold": model.termination.score_threshold,
+            "position_threshold_mm": model.termination.position_threshold_mm,
+            "goals_hand_mm": model.termination.goals.iter().map(|g| g.hand_mm).collect::<Vec<_>>(),
+            "novelty_samples": model.novelty.sample_count,
+            "novelty_stop_threshold": model.novelty.stop_threshold,
+            "training": {
+                "frames": t.frames,
+                "training_images": t.training_images,
+                "demonstrations": t.demonstrations,
+                "lighting": format!("{:?}", t.lighting),
+                "epochs": t.epochs,
+                "final_residual": t.final_residual,
+                "stop_reason": format!("{:?}", t.stop_reason),
+                "pca_seconds": t.pca_seconds,
+                "bpm_seconds": t.bpm_seconds,
+                "trainer_version": t.trainer_version,
+            },
+        });
+        println!("{summary}");
+        return Ok(());
+    }
+    let explained: f32 = model.pca.eigenvalues.iter().sum();
+    println!("model        {}", path.display());
+    println!("hash         {hash} ({size} bytes)");
+    println!("image        {} grey, preprocessing {:?}", model.image, model.preprocessing);
+    println!(
+        "PCA          N = {}, variance along them {:.1} (gray levels^2)",
+        model.component_count(),
+        explained
+    );
+    println!("network      {}-{}-{} (sigmoid hidden, linear output)", net.inputs, net.hidden, net.outputs);
+    println!(
+        "termination  T_S = {}, T_P = {} mm, {} goal(s) at {:?} mm",
+        model.termination.score_threshold,
+        model.termination.position_threshold_mm,
+        model.termination.goals.len(),
+        model.termination.goals.iter().map(|g| g.hand_mm).collect::<Vec<_>>()
+    );
+    println!(
+        "novelty      {} reference views, stop above {}",
+        model.novelty.sample_count, model.novelty.stop_threshold
+    );
+    println!(
+        "training     {} frames from {} demonstration(s), {} training images, lighting {:?}",
+        t.frames, t.demonstrations, t.training_images, t.lighting
+    );
+    println!(
+        "             BPM {} epochs ({:?}), residual {:.3e}; PCA {:.2} s, BPM {:.2} s; vtp {}",
+        t.epochs, t.stop_reason, t.final_residual, t.pca_seconds, t.bpm_seconds, t.trainer_version
+    );
+    Ok(())
+}
+
+pub fn export(path: &Path, out: &Path) -> Result<()> {
+    let (model, hash, _) = load(path)?;
+    let d = model.image.pixels();
+    let n = model.component_count();
+    let net = &model.network;
+    let (inputs, hidden, outputs) = (net.inputs as usize, net.hidden as usize, net.outputs as usize);
+    let goals = &model.termination.goals;
+    let goal_scores: Vec<f32> = goals.iter().flat_map(|g| g.scores.iter().copied()).collect();
+    let goal_hands: Vec<f32> = goals.iter().flat_map(|g| g.hand_mm).collect();
+    let mut npz = Npz::create(out)?;
+    npz.add("image_shape", &[2], &[model.image.height, model.image.width])?;
+    npz.add("mean", &[d], &model.pca.mean)?;
+    npz.add("components", &[n, d], &model.pca.components)?;
+    npz.add("eigenvalues", &[n], &model.pca.eigenvalues)?;
+    npz.add("hidden_weights", &[hidden, inputs], &net.hidden_weights)?;
+    npz.add("hidden_bias", &[hidden], &net.hidden_bias)?;
+    npz.add("output_weights", &[outputs, hidden], &net.output_weights)?;
+    npz.add("output_bias", &[outputs], &net.output_bias)?;
+    npz.add("input_mean", &[inputs], &net.input_mean)?;
+    npz.add("input_scale", &[inputs], &net.input_scale)?;
+    npz.add("output_mean", &[outputs], &net.output_mean)?;
+    npz.add("output_scale", &[outputs], &net.output_scale)?;
+    npz.add("goal_scores", &[goals.len(), n], &goal_scores)?;
+    npz.add("goal_hand_mm", &[goals.len(), 2], &goal_hands)?;
+    npz.add(
+        "thresholds",
+        &[2],
+        &[model.termination.score_threshold, model.termination.position_threshold_mm],
+    )?;
+    npz.add(
+        "novelty_samples",
+        &[model.novelty.sample_count as usize, n],
+        &model.novelty.samples,
+    )?;
+    npz.add("novelty_spread", &[1], &[model.novelty.spread])?;
+    npz.finish()?;
+    eprintln!("wrote {} (model {hash})", out.display());
+    Ok(())
+}

@@ -1,0 +1,54 @@
+//! Writing named arrays to .npz, atomically: the file appears complete
+//! under its name or not at all.
+
+use anyhow::{Context, Result};
+use ndarray::{ArrayView, IxDyn};
+use ndarray_npy::NpzWriter;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use tempfile::NamedTempFile;
+
+/// An .npz being written (to a temporary file beside its destination).
+pub struct Npz {
+    writer: NpzWriter<BufWriter<NamedTempFile>>,
+    path: PathBuf,
+}
+
+impl Npz {
+    pub fn create(path: &Path) -> Result<Npz> {
+        let directory = match path.parent() {
+            Some(parent) if !parent.as_os_str().is_empty() => parent,
+            _ => Path::new("."),
+        };
+        let file = NamedTempFile::new_in(directory)
+            .with_context(|| format!("cannot create a file in {}", directory.display()))?;
+        Ok(Npz {
+            writer: NpzWriter::new(BufWriter::new(file)),
+            path: path.to_owned(),
+        })
+    }
+
+    /// Adds `values` with `shape` under `name`.
+    pub fn add<T: ndarray_npy::WritableElement>(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        values: &[T],
+    ) -> Result<()> {
+        let view = ArrayView::from_shape(IxDyn(shape), values)
+            .with_context(|| format!("array {name} does not have shape {shape:?}"))?;
+        self.writer
+            .add_array(name, &view)
+            .with_context(|| format!("cannot write {name} to {}", self.path.display()))
+    }
+
+    /// Flushes, syncs and moves the file into place.
+    pub fn finish(self) -> Result<()> {
+        let context = || format!("cannot write {}", self.path.display());
+        let buffered = self.writer.finish().with_context(context)?;
+        let file = buffered.into_inner().map_err(|e| e.into_error()).with_context(context)?;
+        file.as_file().sync_all().with_context(context)?;
+        file.persist(&self.path).with_context(context)?;
+        Ok(())
+    }
+}
