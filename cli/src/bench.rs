@@ -11,8 +11,8 @@
 //!   fits and the process's peak RSS during them (frames included);
 //! - BPM: the model is fitted with gray-level normalization; its
 //!   817-sample 52-50-2 problem is trained `repeat` times (median time);
-//! - per-frame playback compute: `Policy::step` (normalization + projection
-//!   + MLP + termination + novelty) over the 817 frames in turn, one call
+//! - per-frame playback compute: `Policy::step` (normalization, projection,
+//!   MLP, termination and novelty) over the 817 frames in turn, one call
 //!   path, int8 and f32 component storage.
 
 mod peer;
@@ -88,7 +88,15 @@ fn percentile(sorted: &[f64], fraction: f64) -> f64 {
 
 pub fn run(args: &BenchArgs) -> Result<()> {
     let (image, components, repeat, steps) = if args.quick {
-        (ImageSize { width: 160, height: 120 }, 20, 1, args.steps.min(200))
+        (
+            ImageSize {
+                width: 160,
+                height: 120,
+            },
+            20,
+            1,
+            args.steps.min(200),
+        )
     } else {
         (ImageSize::VGA, 50, args.repeat.max(1), args.steps.max(1))
     };
@@ -127,7 +135,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let pca_fit_seconds = median(&mut pca_runs.clone());
     let typical = pca_timings
         .iter()
-        .min_by(|a, b| (a.total_s - pca_fit_seconds).abs().total_cmp(&(b.total_s - pca_fit_seconds).abs()))
+        .min_by(|a, b| {
+            (a.total_s - pca_fit_seconds)
+                .abs()
+                .total_cmp(&(b.total_s - pca_fit_seconds).abs())
+        })
         .copied()
         .unwrap_or_default();
     bar.finish_and_clear();
@@ -149,8 +161,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         ..FitConfig::default()
     };
     let bar = ProgressBar::new(config.bpm.max_epochs as u64).with_style(
-        ProgressStyle::with_template("BPM {bar:30} epoch {pos} {msg}")
-            .expect("valid template"),
+        ProgressStyle::with_template("BPM {bar:30} epoch {pos} {msg}").expect("valid template"),
     );
     let outcome = fit::fit_model(image, &demonstrations, &config, &mut |report| {
         bar.set_position(report.epoch as u64);
@@ -160,7 +171,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     bar.finish_and_clear();
     let mut bpm_runs = vec![outcome.bpm.seconds];
     for _ in 1..repeat {
-        let again = bpm::train(&outcome.training_set, &config.bpm, &mut |_| ControlFlow::Continue(()))?;
+        let again = bpm::train(&outcome.training_set, &config.bpm, &mut |_| {
+            ControlFlow::Continue(())
+        })?;
         bpm_runs.push(again.seconds);
     }
     let bpm_seconds = median(&mut bpm_runs.clone());
@@ -178,9 +191,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let step_inputs: Vec<([f32; 2], [f32; 2])> = motion
         .iter()
         .flat_map(|(movements, hands)| {
-            (0..movements.len()).map(move |t| {
-                (if t == 0 { [0.0, 0.0] } else { movements[t - 1] }, hands[t])
-            })
+            (0..movements.len())
+                .map(move |t| (if t == 0 { [0.0, 0.0] } else { movements[t - 1] }, hands[t]))
         })
         .collect();
     for (name, policy) in [("int8", &mut int8_policy), ("f32", &mut f32_policy)] {
@@ -208,14 +220,27 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             }),
         );
     }
-    let error = int8_error(&model, &rows, &step_inputs, &mut int8_policy, &mut f32_policy)?;
+    let error = int8_error(
+        &model,
+        &rows,
+        &step_inputs,
+        &mut int8_policy,
+        &mut f32_policy,
+    )?;
     bar.finish_and_clear();
 
     let peer = match &args.peer {
         Some(directory) => {
             let bar = spinner("running the Python peers on the same data");
             let standardised = bpm::standardise_set(&outcome.training_set);
-            let result = peer::run(directory, &frames, m, image, &standardised.set, args.peer_sklearn);
+            let result = peer::run(
+                directory,
+                &frames,
+                m,
+                image,
+                &standardised.set,
+                args.peer_sklearn,
+            );
             bar.finish_and_clear();
             Some(result)
         }
@@ -268,18 +293,28 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     });
     let mut targets = vec![
         ("PCA fit <= 1.0 s", pca_fit_seconds <= PCA_TARGET_S),
-        ("PCA peak memory <= 1.5 GB", pca_peak <= PCA_PEAK_TARGET_BYTES),
-        ("frame median <= 0.4 ms", frame_median <= FRAME_MEDIAN_TARGET_MS),
+        (
+            "PCA peak memory <= 1.5 GB",
+            pca_peak <= PCA_PEAK_TARGET_BYTES,
+        ),
+        (
+            "frame median <= 0.4 ms",
+            frame_median <= FRAME_MEDIAN_TARGET_MS,
+        ),
         ("frame p99 <= 1 ms", frame_p99 <= FRAME_P99_TARGET_MS),
         (
             "BPM converged in <= 0.5 s",
-            bpm_seconds <= BPM_TARGET_S && model.training.stop_reason == vtp_proto::StopReason::Converged,
+            bpm_seconds <= BPM_TARGET_S
+                && model.training.stop_reason == vtp_proto::StopReason::Converged,
         ),
     ];
     if let Some(Ok(peer)) = &peer {
         let ratios = peer.ratios(pca_fit_seconds, frame_median, bpm_seconds);
         if let Some(ratio) = ratios["pca_speedup_vs_numpy_gram"].as_f64() {
-            targets.push(("PCA >= 3x faster than numpy Gram peer", ratio >= PCA_PEER_RATIO_TARGET));
+            targets.push((
+                "PCA >= 3x faster than numpy Gram peer",
+                ratio >= PCA_PEER_RATIO_TARGET,
+            ));
         }
         report["peer"] = peer.to_json();
         report["ratios"] = ratios;
@@ -321,7 +356,8 @@ fn int8_error(
             score_sum_squares += (*b as f64).powi(2);
         }
         for axis in 0..2 {
-            worst_movement = worst_movement.max((fast.movement[axis] - exact.movement[axis]).abs() as f64);
+            worst_movement =
+                worst_movement.max((fast.movement[axis] - exact.movement[axis]).abs() as f64);
         }
         let normalized = lighting::normalize(row);
         worst_bound = worst_bound.max(int8_projector.error_bound(&normalized));
@@ -341,7 +377,10 @@ fn print_tables(report: &Value) {
     let data = &report["data"];
     println!(
         "vtp bench: {} frames {}x{} ({} kernels), {} threads",
-        data["frames"], data["width"], data["height"], report["machine"]["cpu_kernels"].as_str().unwrap_or("?"),
+        data["frames"],
+        data["width"],
+        data["height"],
+        report["machine"]["cpu_kernels"].as_str().unwrap_or("?"),
         report["machine"]["threads"]
     );
     println!();
@@ -357,7 +396,12 @@ fn print_tables(report: &Value) {
         "  of which Gram / eigen / back-projection",
         f("pca_gram_seconds")
     );
-    println!("{:<44} {:>10.3} s / {:.3} s", "", f("pca_eigen_seconds"), f("pca_backproject_seconds"));
+    println!(
+        "{:<44} {:>10.3} s / {:.3} s",
+        "",
+        f("pca_eigen_seconds"),
+        f("pca_backproject_seconds")
+    );
     println!(
         "{:<44} {:>9.0} MB {:>9} MB",
         "PCA peak RSS (frames included)",
@@ -370,21 +414,38 @@ fn print_tables(report: &Value) {
         f("frame_compute_ms_median"),
         "<= 0.4"
     );
-    println!("{:<44} {:>9.3} ms {:>9} ms", "playback step, p99 (int8)", f("frame_compute_ms_p99"), "<= 1.0");
+    println!(
+        "{:<44} {:>9.3} ms {:>9} ms",
+        "playback step, p99 (int8)",
+        f("frame_compute_ms_p99"),
+        "<= 1.0"
+    );
     let f32 = &report["playback"]["f32"];
     println!(
         "{:<44} {:>9.3} ms",
         "playback step, median / p99 (f32)",
         f32["median_ms"].as_f64().unwrap_or(f64::NAN)
     );
-    println!("{:<44} {:>9.3} ms", "", f32["p99_ms"].as_f64().unwrap_or(f64::NAN));
+    println!(
+        "{:<44} {:>9.3} ms",
+        "",
+        f32["p99_ms"].as_f64().unwrap_or(f64::NAN)
+    );
     println!(
         "{:<44} {:>10.3} s {:>10} s",
-        format!("BPM, {} epochs ({})", report["bpm_epochs"], report["bpm_stop_reason"].as_str().unwrap_or("")),
+        format!(
+            "BPM, {} epochs ({})",
+            report["bpm_epochs"],
+            report["bpm_stop_reason"].as_str().unwrap_or("")
+        ),
         f("bpm_seconds"),
         "<= 0.5"
     );
-    println!("{:<44} {:>12.2e}", "BPM final residual (standardised MSE)", f("bpm_final_residual"));
+    println!(
+        "{:<44} {:>12.2e}",
+        "BPM final residual (standardised MSE)",
+        f("bpm_final_residual")
+    );
     let error = &report["int8_error"];
     println!();
     println!(
@@ -392,7 +453,9 @@ fn print_tables(report: &Value) {
         error["max_score_error"].as_f64().unwrap_or(f64::NAN),
         error["max_score_error_bound"].as_f64().unwrap_or(f64::NAN),
         error["score_rms"].as_f64().unwrap_or(f64::NAN),
-        error["max_movement_difference_mm"].as_f64().unwrap_or(f64::NAN),
+        error["max_movement_difference_mm"]
+            .as_f64()
+            .unwrap_or(f64::NAN),
     );
     if let Some(ratios) = report.get("ratios").and_then(Value::as_object) {
         println!();
@@ -410,6 +473,13 @@ fn print_tables(report: &Value) {
     }
     println!();
     for (name, met) in report["targets"].as_object().into_iter().flatten() {
-        println!("  [{}] {name}", if met.as_bool() == Some(true) { "met" } else { "MISSED" });
+        println!(
+            "  [{}] {name}",
+            if met.as_bool() == Some(true) {
+                "met"
+            } else {
+                "MISSED"
+            }
+        );
     }
 }

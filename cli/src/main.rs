@@ -16,8 +16,10 @@ use std::path::PathBuf;
 /// a PCA + neural-network policy, play it back from the camera at 30 Hz.
 #[derive(Parser)]
 #[command(name = "vtp", version, about, long_about = None, propagate_version = true)]
-#[command(after_help = "Start with `vtp bench` to see the policy math at work on generated \
-VGA teaching data, or `vtp <COMMAND> --help` for one command.")]
+#[command(
+    after_help = "Start with `vtp bench` to see the policy math at work on generated \
+VGA teaching data, or `vtp <COMMAND> --help` for one command."
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -25,6 +25,7 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
             "image": {"width": model.image.width, "height": model.image.height},
             "preprocessing": format!("{:?}", model.preprocessing),
             "components": model.component_count(),
+            "explained_variance_ratio": model.pca.eigenvalues.iter().sum::<f32>() / model.pca.total_variance.max(f32::MIN_POSITIVE),
             "network": [net.inputs, net.hidden, net.outputs],
             "score_threshold": model.termination.score_threshold,
             "position_threshold_mm": model.termination.position_threshold_mm,
@@ -50,19 +51,30 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
     let explained: f32 = model.pca.eigenvalues.iter().sum();
     println!("model        {}", path.display());
     println!("hash         {hash} ({size} bytes)");
-    println!("image        {} grey, preprocessing {:?}", model.image, model.preprocessing);
     println!(
-        "PCA          N = {}, variance along them {:.1} (gray levels^2)",
-        model.component_count(),
-        explained
+        "image        {} grey, preprocessing {:?}",
+        model.image, model.preprocessing
     );
-    println!("network      {}-{}-{} (sigmoid hidden, linear output)", net.inputs, net.hidden, net.outputs);
+    println!(
+        "PCA          N = {}, explaining {:.1} % of the training views' variance",
+        model.component_count(),
+        100.0 * explained / model.pca.total_variance.max(f32::MIN_POSITIVE)
+    );
+    println!(
+        "network      {}-{}-{} (sigmoid hidden, linear output)",
+        net.inputs, net.hidden, net.outputs
+    );
     println!(
         "termination  T_S = {}, T_P = {} mm, {} goal(s) at {:?} mm",
         model.termination.score_threshold,
         model.termination.position_threshold_mm,
         model.termination.goals.len(),
-        model.termination.goals.iter().map(|g| g.hand_mm).collect::<Vec<_>>()
+        model
+            .termination
+            .goals
+            .iter()
+            .map(|g| g.hand_mm)
+            .collect::<Vec<_>>()
     );
     println!(
         "novelty      {} reference views, stop above {}",
@@ -84,12 +96,23 @@ pub fn export(path: &Path, out: &Path) -> Result<()> {
     let d = model.image.pixels();
     let n = model.component_count();
     let net = &model.network;
-    let (inputs, hidden, outputs) = (net.inputs as usize, net.hidden as usize, net.outputs as usize);
+    let (inputs, hidden, outputs) = (
+        net.inputs as usize,
+        net.hidden as usize,
+        net.outputs as usize,
+    );
     let goals = &model.termination.goals;
-    let goal_scores: Vec<f32> = goals.iter().flat_map(|g| g.scores.iter().copied()).collect();
+    let goal_scores: Vec<f32> = goals
+        .iter()
+        .flat_map(|g| g.scores.iter().copied())
+        .collect();
     let goal_hands: Vec<f32> = goals.iter().flat_map(|g| g.hand_mm).collect();
     let mut npz = Npz::create(out)?;
-    npz.add("image_shape", &[2], &[model.image.height, model.image.width])?;
+    npz.add(
+        "image_shape",
+        &[2],
+        &[model.image.height, model.image.width],
+    )?;
     npz.add("mean", &[d], &model.pca.mean)?;
     npz.add("components", &[n, d], &model.pca.components)?;
     npz.add("eigenvalues", &[n], &model.pca.eigenvalues)?;
@@ -106,7 +129,10 @@ pub fn export(path: &Path, out: &Path) -> Result<()> {
     npz.add(
         "thresholds",
         &[2],
-        &[model.termination.score_threshold, model.termination.position_threshold_mm],
+        &[
+            model.termination.score_threshold,
+            model.termination.position_threshold_mm,
+        ],
     )?;
     npz.add(
         "novelty_samples",

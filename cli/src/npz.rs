@@ -46,7 +46,10 @@ impl Npz {
     pub fn finish(self) -> Result<()> {
         let context = || format!("cannot write {}", self.path.display());
         let buffered = self.writer.finish().with_context(context)?;
-        let file = buffered.into_inner().map_err(|e| e.into_error()).with_context(context)?;
+        let file = buffered
+            .into_inner()
+            .map_err(|e| e.into_error())
+            .with_context(context)?;
         file.as_file().sync_all().with_context(context)?;
         file.persist(&self.path).with_context(context)?;
         Ok(())

@@ -24,7 +24,11 @@ pub fn fit(frames_path: &Path, components: usize, out: &Path) -> Result<()> {
     let frames = frames.as_standard_layout();
     let data = frames.as_slice().context("frames are not contiguous")?;
     let pixels: usize = shape[1..].iter().product();
-    let rows: Vec<&[u8]> = if pixels == 0 { Vec::new() } else { data.chunks_exact(pixels).collect() };
+    let rows: Vec<&[u8]> = if pixels == 0 {
+        Vec::new()
+    } else {
+        data.chunks_exact(pixels).collect()
+    };
 
     let started = Instant::now();
     let fit = vtp_trainer::pca::fit(&rows, components)

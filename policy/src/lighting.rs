@@ -240,10 +240,16 @@ mod tests {
             let stats = Histogram::of(&frame).stats().unwrap();
             let lut = GrayLut::normalization(stats);
             let mapped_median = lut.get(stats.median) as f64;
-            assert!((mapped_median - 127.5).abs() <= 1.0, "{stats:?} -> {mapped_median}");
+            assert!(
+                (mapped_median - 127.5).abs() <= 1.0,
+                "{stats:?} -> {mapped_median}"
+            );
             assert_eq!(lut.get(stats.min), 0);
             assert_eq!(lut.get(stats.max), 255);
-            assert!(lut.0.windows(2).all(|pair| pair[0] <= pair[1]), "not monotone");
+            assert!(
+                lut.0.windows(2).all(|pair| pair[0] <= pair[1]),
+                "not monotone"
+            );
         }
     }
 
@@ -270,8 +276,14 @@ mod tests {
             .map(|(&x, &y)| (x as f64 - y as f64).abs())
             .sum::<f64>()
             / a.len() as f64;
-        assert!(mean_abs_diff < 6.0, "normalized frames differ by {mean_abs_diff}");
-        assert!(raw_diff > 5.0 * mean_abs_diff, "raw {raw_diff} vs {mean_abs_diff}");
+        assert!(
+            mean_abs_diff < 6.0,
+            "normalized frames differ by {mean_abs_diff}"
+        );
+        assert!(
+            raw_diff > 5.0 * mean_abs_diff,
+            "raw {raw_diff} vs {mean_abs_diff}"
+        );
     }
 
     #[test]

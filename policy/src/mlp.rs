@@ -45,9 +45,15 @@ impl Mlp {
             what,
         };
         let checks = [
-            (network.hidden_weights.len() == hidden * inputs, "hidden weights"),
+            (
+                network.hidden_weights.len() == hidden * inputs,
+                "hidden weights",
+            ),
             (network.hidden_bias.len() == hidden, "hidden bias"),
-            (network.output_weights.len() == outputs * hidden, "output weights"),
+            (
+                network.output_weights.len() == outputs * hidden,
+                "output weights",
+            ),
             (network.output_bias.len() == outputs, "output bias"),
             (network.input_mean.len() == inputs, "input mean"),
             (network.input_scale.len() == inputs, "input scale"),

@@ -32,7 +32,7 @@ pub fn build_reference(
     max_samples: usize,
     stop_threshold: f32,
 ) -> Result<NoveltyReference, NoveltyError> {
-    if n == 0 || scores.len() % n != 0 {
+    if n == 0 || !scores.len().is_multiple_of(n) {
         return Err(NoveltyError::Shape {
             values: scores.len(),
             n,
@@ -67,7 +67,11 @@ pub fn build_reference(
         samples,
         // A reference of identical views has no spread; any distance at all
         // is then novel, which a tiny positive spread expresses.
-        spread: if spread > 0.0 { spread } else { f32::MIN_POSITIVE },
+        spread: if spread > 0.0 {
+            spread
+        } else {
+            f32::MIN_POSITIVE
+        },
         stop_threshold,
     })
 }
@@ -149,25 +153,34 @@ mod tests {
 
     #[test]
     fn farther_views_are_more_novel() {
-        let detector = NoveltyDetector::new(&build_reference(&square(), 2, 100, 0.5).unwrap(), 2)
-            .unwrap();
+        let detector =
+            NoveltyDetector::new(&build_reference(&square(), 2, 100, 0.5).unwrap(), 2).unwrap();
         let scores: Vec<f32> = (0..10)
             .map(|step| detector.score(&[1.0 + step as f32, 1.0]))
             .collect();
-        assert!(scores.windows(2).all(|pair| pair[0] < pair[1]), "{scores:?}");
+        assert!(
+            scores.windows(2).all(|pair| pair[0] < pair[1]),
+            "{scores:?}"
+        );
     }
 
     #[test]
     fn subsampling_keeps_evenly_spaced_rows() {
         let scores: Vec<f32> = (0..100).map(|i| i as f32).collect(); // N = 1
         let reference = build_reference(&scores, 1, 10, 0.5).unwrap();
-        assert_eq!(reference.samples, (0..10).map(|i| (i * 10) as f32).collect::<Vec<_>>());
+        assert_eq!(
+            reference.samples,
+            (0..10).map(|i| (i * 10) as f32).collect::<Vec<_>>()
+        );
     }
 
     #[test]
     fn degenerate_inputs() {
         assert_eq!(build_reference(&[], 2, 10, 0.5), Err(NoveltyError::Empty));
-        assert!(matches!(build_reference(&[1.0; 3], 2, 10, 0.5), Err(NoveltyError::Shape { .. })));
+        assert!(matches!(
+            build_reference(&[1.0; 3], 2, 10, 0.5),
+            Err(NoveltyError::Shape { .. })
+        ));
         let same = build_reference(&[5.0; 6], 2, 10, 0.5).unwrap();
         let detector = NoveltyDetector::new(&same, 2).unwrap();
         assert_eq!(detector.score(&[5.0, 5.0]), 0.0);

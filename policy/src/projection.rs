@@ -407,7 +407,9 @@ fn int8_group_portable(rows: usize, pixels: &[u8], block: &[i8], sums: &mut [i64
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 unsafe fn int8_group_vnni<const G: usize>(pixels: &[u8], block: &[i8], sums: &mut [i64]) {
     use std::arch::x86_64::*;
-    assert!(sums.len() == G && block.len() == pixels.len() * G && pixels.len() % CHUNK == 0);
+    assert!(
+        sums.len() == G && block.len() == pixels.len() * G && pixels.len().is_multiple_of(CHUNK)
+    );
     let chunk_count = pixels.len() / CHUNK;
     let mut done = 0;
     while done < chunk_count {

@@ -88,7 +88,10 @@ mod tests {
     #[test]
     fn rms_error_of_known_vectors() {
         // Differences 600, 0, 0, 0 -> sqrt(600^2 / 4) = 300.
-        assert_eq!(score_error(&[400.0, -500.0, 0.0, 0.0], &goal().goals[0].scores), 300.0);
+        assert_eq!(
+            score_error(&[400.0, -500.0, 0.0, 0.0], &goal().goals[0].scores),
+            300.0
+        );
         assert_eq!(position_error([303.0, 24.0], [300.0, 20.0]), 5.0);
     }
 

@@ -25,7 +25,7 @@ struct F32Visitor;
 
 impl F32Visitor {
     fn convert<E: de::Error>(bytes: &[u8]) -> Result<Vec<f32>, E> {
-        if bytes.len() % 4 != 0 {
+        if !bytes.len().is_multiple_of(4) {
             return Err(E::custom(format_args!(
                 "f32 array of {} bytes is not a multiple of 4",
                 bytes.len()

@@ -133,7 +133,18 @@ mod tests {
 
     #[test]
     fn rejects_what_would_break_a_key_or_path() {
-        for bad in ["", "Cell", "a/b", "a*", "-a", "_a", "a b", "ä", "a$", &"x".repeat(65)] {
+        for bad in [
+            "",
+            "Cell",
+            "a/b",
+            "a*",
+            "-a",
+            "_a",
+            "a b",
+            "ä",
+            "a$",
+            &"x".repeat(65),
+        ] {
             assert!(bad.parse::<CellId>().is_err(), "{bad:?} accepted");
         }
     }

@@ -124,6 +124,9 @@ pub struct PcaBasis {
     /// Variance (gray levels squared) along each component, descending; a
     /// person reads how much of the view each score explains.
     pub eigenvalues: Vec<f32>,
+    /// Total variance of the training views (all components), so that the
+    /// share the N scores explain can be shown.
+    pub total_variance: f32,
 }
 
 /// The 3-layer feed-forward network: sigmoid hidden layer, linear output.
@@ -418,7 +421,9 @@ impl Model {
             ));
         }
         if self.termination.goals.is_empty() {
-            return Err(ArtifactError::Inconsistent("termination has no goal".into()));
+            return Err(ArtifactError::Inconsistent(
+                "termination has no goal".into(),
+            ));
         }
         if let Some(goal) = self
             .termination
@@ -446,11 +451,12 @@ impl Model {
         ]
         .iter()
         .all(|values| values.iter().all(|value| value.is_finite()))
-            && self
-                .termination
-                .goals
-                .iter()
-                .all(|goal| goal.scores.iter().chain(&goal.hand_mm).all(|v| v.is_finite()));
+            && self.termination.goals.iter().all(|goal| {
+                goal.scores
+                    .iter()
+                    .chain(&goal.hand_mm)
+                    .all(|v| v.is_finite())
+            });
         if !finite {
             return Err(ArtifactError::Inconsistent(
                 "non-finite value in basis, network or goal".into(),

@@ -57,9 +57,7 @@ pub enum BpmError {
     Shape(String),
     #[error("invalid BPM parameter: {0}")]
     Params(String),
-    #[error(
-        "training diverged at epoch {epoch} (residual is not finite): lower the learning rate"
-    )]
+    #[error("training diverged at epoch {epoch} (residual is not finite): lower the learning rate")]
     Diverged { epoch: u32 },
 }
 
@@ -175,7 +173,10 @@ fn accumulate_sample(
     let hidden_count = weights.hidden;
     let hidden = &mut scratch.hidden;
     hidden.copy_from_slice(&weights.hidden_bias);
-    for (&x, row) in input.iter().zip(weights.input_hidden.chunks_exact(hidden_count)) {
+    for (&x, row) in input
+        .iter()
+        .zip(weights.input_hidden.chunks_exact(hidden_count))
+    {
         for (h, &w) in hidden.iter_mut().zip(row) {
             *h += x * w;
         }
@@ -373,10 +374,16 @@ pub fn standardise_set(set: &TrainingSet) -> Standardised {
 
 fn check(set: &TrainingSet, params: &BpmParams) -> Result<(), BpmError> {
     if set.input_width == 0 || set.target_width == 0 {
-        return Err(BpmError::Shape("input and target widths must be positive".into()));
+        return Err(BpmError::Shape(
+            "input and target widths must be positive".into(),
+        ));
     }
-    if set.inputs.len() % set.input_width != 0 || set.targets.len() % set.target_width != 0 {
-        return Err(BpmError::Shape("array length is not a multiple of its width".into()));
+    if !set.inputs.len().is_multiple_of(set.input_width)
+        || !set.targets.len().is_multiple_of(set.target_width)
+    {
+        return Err(BpmError::Shape(
+            "array length is not a multiple of its width".into(),
+        ));
     }
     if set.is_empty() {
         return Err(BpmError::Empty);
@@ -388,8 +395,15 @@ fn check(set: &TrainingSet, params: &BpmParams) -> Result<(), BpmError> {
             set.targets.len() / set.target_width
         )));
     }
-    if set.inputs.iter().chain(&set.targets).any(|v| !v.is_finite()) {
-        return Err(BpmError::Shape("training set holds a non-finite value".into()));
+    if set
+        .inputs
+        .iter()
+        .chain(&set.targets)
+        .any(|v| !v.is_finite())
+    {
+        return Err(BpmError::Shape(
+            "training set holds a non-finite value".into(),
+        ));
     }
     let problems = [
         (params.hidden == 0, "hidden must be at least 1"),
@@ -405,7 +419,7 @@ fn check(set: &TrainingSet, params: &BpmParams) -> Result<(), BpmError> {
         (params.max_epochs == 0, "max_epochs must be at least 1"),
         (params.patience == 0, "patience must be at least 1"),
         (
-            !(params.time_budget_s > 0.0),
+            params.time_budget_s.is_nan() || params.time_budget_s <= 0.0,
             "time_budget_s must be positive",
         ),
     ];

@@ -125,7 +125,10 @@ pub fn fit_model(
     let mut sources: Vec<(usize, usize)> = Vec::new();
     let captured_images = || {
         demonstrations.iter().enumerate().flat_map(|(demo, d)| {
-            d.frames.iter().enumerate().map(move |(step, frame)| (demo, step, *frame))
+            d.frames
+                .iter()
+                .enumerate()
+                .map(move |(step, frame)| (demo, step, *frame))
         })
     };
     for (demo, step, frame) in captured_images() {
@@ -164,12 +167,8 @@ pub fn fit_model(
         });
         offset += demo.frames.len();
     }
-    let novelty = novelty::build_reference(
-        &fit.scores,
-        n,
-        config.novelty_samples,
-        config.novelty_stop,
-    )?;
+    let novelty =
+        novelty::build_reference(&fit.scores, n, config.novelty_samples, config.novelty_stop)?;
 
     let model = Model {
         image,
@@ -179,6 +178,7 @@ pub fn fit_model(
             mean: fit.mean,
             components: fit.components,
             eigenvalues: fit.eigenvalues,
+            total_variance: fit.total_variance as f32,
         },
         network: outcome.network.clone(),
         termination: Termination {
@@ -226,8 +226,13 @@ pub fn training_set(
     };
     for (index, &(demo, step)) in sources.iter().enumerate() {
         let movements = &demonstrations[demo].movements;
-        let previous = if step == 0 { [0.0, 0.0] } else { movements[step - 1] };
-        set.inputs.extend_from_slice(&scores[index * n..(index + 1) * n]);
+        let previous = if step == 0 {
+            [0.0, 0.0]
+        } else {
+            movements[step - 1]
+        };
+        set.inputs
+            .extend_from_slice(&scores[index * n..(index + 1) * n]);
         set.inputs.extend_from_slice(&previous);
         set.targets.extend_from_slice(&movements[step]);
     }
@@ -251,7 +256,12 @@ fn check(image: ImageSize, demonstrations: &[Demonstration<'_>]) -> Result<(), F
                 poses: demo.hand_mm.len(),
             });
         }
-        if let Some((step, frame)) = demo.frames.iter().enumerate().find(|(_, f)| f.len() != expected) {
+        if let Some((step, frame)) = demo
+            .frames
+            .iter()
+            .enumerate()
+            .find(|(_, f)| f.len() != expected)
+        {
             return Err(FitError::FrameSize {
                 demonstration: index,
                 step,

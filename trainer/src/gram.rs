@@ -91,7 +91,8 @@ fn accumulate_block(
     let m = rows.len();
     let block_end = (first_row + BLOCK_ROWS).min(m);
     // Missing rows of an edge tile read row 0 and are discarded.
-    let row_at = |index: usize| -> &[u8] { &rows[if index < m { index } else { 0 }][depth.clone()] };
+    let row_at =
+        |index: usize| -> &[u8] { &rows[if index < m { index } else { 0 }][depth.clone()] };
     let mut column_tile = 0;
     while column_tile < block_end {
         let columns: [&[u8]; TILE] = std::array::from_fn(|c| row_at(column_tile + c));
@@ -150,8 +151,12 @@ pub fn dot_portable(a: &[u8], b: &[u8]) -> i64 {
 unsafe fn micro_tile_vnni(rows: &[&[u8]; TILE], columns: &[&[u8]; TILE]) -> [[i32; TILE]; TILE] {
     use std::arch::x86_64::*;
     let length = rows[0].len();
-    assert!(length % LANE_BYTES == 0 && length <= DEPTH);
-    assert!(rows.iter().chain(columns).all(|slice| slice.len() == length));
+    assert!(length.is_multiple_of(LANE_BYTES) && length <= DEPTH);
+    assert!(
+        rows.iter()
+            .chain(columns)
+            .all(|slice| slice.len() == length)
+    );
     let shift = _mm512_set1_epi8(-128);
     let mut sums = [[_mm512_setzero_si512(); TILE]; TILE];
     let mut offset = 0;
@@ -200,7 +205,13 @@ mod tests {
     #[test]
     fn matches_naive_on_odd_shapes_and_extremes() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        for (m, d) in [(1, 1), (3, 64), (5, 100), (37, 4096 * 2 + 64 * 3 + 17), (70, 5000)] {
+        for (m, d) in [
+            (1, 1),
+            (3, 64),
+            (5, 100),
+            (37, 4096 * 2 + 64 * 3 + 17),
+            (70, 5000),
+        ] {
             let data: Vec<Vec<u8>> = (0..m)
                 .map(|i| {
                     (0..d)

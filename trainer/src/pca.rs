@@ -137,7 +137,9 @@ pub fn fit(frames: &[&[u8]], n: usize) -> Result<PcaFit, PcaError> {
     // faer sorts ascending: component k is column m - 1 - k.
     let column_of = |k: usize| m - 1 - k;
     let rank = (0..m)
-        .filter(|&k| values[column_of(k)] > RANK_TOLERANCE * total_gram_variance.max(f64::MIN_POSITIVE))
+        .filter(|&k| {
+            values[column_of(k)] > RANK_TOLERANCE * total_gram_variance.max(f64::MIN_POSITIVE)
+        })
         .count();
     if rank < n {
         return Err(PcaError::RankDeficient { rank, requested: n });
@@ -149,9 +151,17 @@ pub fn fit(frames: &[&[u8]], n: usize) -> Result<PcaFit, PcaError> {
         let column = column_of(k);
         let lambda = values[column];
         let largest = (0..m)
-            .max_by(|&a, &b| vectors[(a, column)].abs().total_cmp(&vectors[(b, column)].abs()))
+            .max_by(|&a, &b| {
+                vectors[(a, column)]
+                    .abs()
+                    .total_cmp(&vectors[(b, column)].abs())
+            })
             .expect("m > 0");
-        let sign = if vectors[(largest, column)] < 0.0 { -1.0 } else { 1.0 };
+        let sign = if vectors[(largest, column)] < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
         let root = lambda.sqrt();
         for i in 0..m {
             let v = sign * vectors[(i, column)];
@@ -198,7 +208,8 @@ fn centre_gram(gram: &[i64], m: usize) -> Mat<f64> {
     let mi = m as i128;
     let m_squared = (m * m) as f64;
     Mat::from_fn(m, m, |i, j| {
-        let scaled = mi * mi * gram[i * m + j] as i128 - mi * row_sums[i] - mi * row_sums[j] + total;
+        let scaled =
+            mi * mi * gram[i * m + j] as i128 - mi * row_sums[i] - mi * row_sums[j] + total;
         scaled as f64 / m_squared
     })
 }
@@ -234,8 +245,10 @@ fn back_project(
                 }
                 for (i, frame) in frames.iter().enumerate() {
                     let row = &mut centred[i * width..(i + 1) * width];
-                    for ((out, &pixel), &average) in
-                        row.iter_mut().zip(&frame[start..start + width]).zip(block_mean.iter())
+                    for ((out, &pixel), &average) in row
+                        .iter_mut()
+                        .zip(&frame[start..start + width])
+                        .zip(block_mean.iter())
                     {
                         *out = pixel as f32 - average;
                     }

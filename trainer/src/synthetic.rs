@@ -91,7 +91,10 @@ pub fn demonstrations(image: ImageSize, plans: &[DemoPlan], seed: u64) -> Vec<Sy
 
 fn demonstrate(table: &Table, plan: &DemoPlan, noise_seed: u64) -> SyntheticDemo {
     let steps = plan.steps.max(HOLD_FRAMES + 4);
-    let travel = [plan.goal[0] - plan.block_start[0], plan.goal[1] - plan.block_start[1]];
+    let travel = [
+        plan.goal[0] - plan.block_start[0],
+        plan.goal[1] - plan.block_start[1],
+    ];
     let distance = travel[0].hypot(travel[1]).max(1e-3);
     let direction = [travel[0] / distance, travel[1] / distance];
     let behind = BLOCK_MM[0] / 2.0 + HAND_RADIUS_MM;
@@ -113,13 +116,13 @@ fn demonstrate(table: &Table, plan: &DemoPlan, noise_seed: u64) -> SyntheticDemo
             let offset = [travel[0] * s, travel[1] * s];
             (
                 [contact[0] + offset[0], contact[1] + offset[1]],
-                [plan.block_start[0] + offset[0], plan.block_start[1] + offset[1]],
+                [
+                    plan.block_start[0] + offset[0],
+                    plan.block_start[1] + offset[1],
+                ],
             )
         } else {
-            (
-                [contact[0] + travel[0], contact[1] + travel[1]],
-                plan.goal,
-            )
+            ([contact[0] + travel[0], contact[1] + travel[1]], plan.goal)
         };
         hand.push(h);
         block.push([b[0], b[1], angle]);
@@ -133,7 +136,13 @@ fn demonstrate(table: &Table, plan: &DemoPlan, noise_seed: u64) -> SyntheticDemo
     block.truncate(steps);
     let frames = (0..steps)
         .into_par_iter()
-        .map(|step| table.render(hand[step], block[step], noise_seed.wrapping_add(step as u64)))
+        .map(|step| {
+            table.render(
+                hand[step],
+                block[step],
+                noise_seed.wrapping_add(step as u64),
+            )
+        })
         .collect();
     SyntheticDemo {
         frames,
@@ -173,7 +182,8 @@ impl Table {
         for (index, value) in background.iter_mut().enumerate() {
             let (x, y) = ((index % width) as f32, (index / width) as f32);
             let (xm, ym) = (x / pixels_per_mm, y / pixels_per_mm);
-            let waves = 18.0 * (xm * 0.045).sin() * (ym * 0.06).cos() + 10.0 * (xm * 0.011 + ym * 0.017).sin();
+            let waves = 18.0 * (xm * 0.045).sin() * (ym * 0.06).cos()
+                + 10.0 * (xm * 0.011 + ym * 0.017).sin();
             let grain = (mix(seed ^ (index as u64).wrapping_mul(0x9e37_79b9)) % 17) as f32 - 8.0;
             *value = (105.0 + waves + grain).clamp(60.0, 150.0) as u8;
         }
@@ -205,11 +215,19 @@ impl Table {
         // Arm: a band from the hand straight to the top edge.
         let (hx, hy) = (hand[0] * scale, hand[1] * scale);
         let arm_half = 12.0 * scale;
-        for_box(width, height, hx, hy / 2.0, arm_half, hy / 2.0 + 1.0, |x, y, pixel| {
-            if (x - hx).abs() <= arm_half && y <= hy {
-                frame[pixel] = 55;
-            }
-        });
+        for_box(
+            width,
+            height,
+            hx,
+            hy / 2.0,
+            arm_half,
+            hy / 2.0 + 1.0,
+            |x, y, pixel| {
+                if (x - hx).abs() <= arm_half && y <= hy {
+                    frame[pixel] = 55;
+                }
+            },
+        );
         let radius = HAND_RADIUS_MM * scale;
         for_box(width, height, hx, hy, radius, radius, |x, y, pixel| {
             if (x - hx).hypot(y - hy) <= radius {
@@ -217,7 +235,8 @@ impl Table {
             }
         });
         for (index, value) in frame.iter_mut().enumerate() {
-            let noise = (mix(noise_seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ index as u64) % 5) as i16 - 2;
+            let noise =
+                (mix(noise_seed.wrapping_mul(0x2545_f491_4f6c_dd1d) ^ index as u64) % 5) as i16 - 2;
             *value = (*value as i16 + noise).clamp(0, 255) as u8;
         }
         frame
@@ -256,7 +275,10 @@ mod tests {
             height: 120,
         };
         let demos = demonstrations(image, &paper_plans(), 3);
-        assert_eq!(demos.iter().map(|d| d.frames.len()).collect::<Vec<_>>(), [336, 481]);
+        assert_eq!(
+            demos.iter().map(|d| d.frames.len()).collect::<Vec<_>>(),
+            [336, 481]
+        );
         let again = demonstrations(image, &paper_plans(), 3);
         assert_eq!(demos[1].frames, again[1].frames);
         for demo in &demos {
@@ -267,10 +289,17 @@ mod tests {
             assert_eq!(*demo.movements.last().unwrap(), [0.0, 0.0]);
             // Movements integrate to the hand path.
             let mut hand = demo.hand_mm[0];
-            for (step, movement) in demo.movements.iter().enumerate().take(demo.frames.len() - 1) {
+            for (step, movement) in demo
+                .movements
+                .iter()
+                .enumerate()
+                .take(demo.frames.len() - 1)
+            {
                 hand = [hand[0] + movement[0], hand[1] + movement[1]];
                 let recorded = demo.hand_mm[step + 1];
-                assert!((hand[0] - recorded[0]).abs() < 1e-2 && (hand[1] - recorded[1]).abs() < 1e-2);
+                assert!(
+                    (hand[0] - recorded[0]).abs() < 1e-2 && (hand[1] - recorded[1]).abs() < 1e-2
+                );
             }
         }
         // Consecutive frames differ (noise, motion); the scene is visible.

@@ -33,7 +33,10 @@ fn python(directory: &Path, script: &str, arguments: &[&str]) -> Result<String> 
     if !output.status.success() {
         bail!(
             "{script} failed: {}",
-            String::from_utf8_lossy(&output.stderr).lines().last().unwrap_or("")
+            String::from_utf8_lossy(&output.stderr)
+                .lines()
+                .last()
+                .unwrap_or("")
         );
     }
     Ok(String::from_utf8_lossy(&output.stdout).into_owned())
@@ -47,9 +50,13 @@ pub fn run(
     standardised: &TrainingSet,
     sklearn: bool,
 ) -> Result<PeerResult> {
-    let probe = Command::new("python3").args(["-c", "import numpy"]).output();
+    let probe = Command::new("python3")
+        .args(["-c", "import numpy"])
+        .output();
     if !probe.is_ok_and(|output| output.status.success()) {
-        bail!("python3 with numpy is needed for the peers: pip install numpy scikit-learn threadpoolctl");
+        bail!(
+            "python3 with numpy is needed for the peers: pip install numpy scikit-learn threadpoolctl"
+        );
     }
     let scratch = tempfile::tempdir().context("cannot create a temporary directory")?;
     let frames_path = scratch.path().join("frames.npy");
@@ -70,10 +77,20 @@ pub fn run(
         let inputs = to_f64(&standardised.inputs);
         let targets = to_f64(&standardised.targets);
         let mut npz = NpzWriter::new(std::fs::File::create(&xy_path)?);
-        npz.add_array("X", &ArrayView2::from_shape((rows, standardised.input_width), &inputs)?)?;
-        npz.add_array("Y", &ArrayView2::from_shape((rows, standardised.target_width), &targets)?)?;
+        npz.add_array(
+            "X",
+            &ArrayView2::from_shape((rows, standardised.input_width), &inputs)?,
+        )?;
+        npz.add_array(
+            "Y",
+            &ArrayView2::from_shape((rows, standardised.target_width), &targets)?,
+        )?;
         npz.finish()?;
-        let text = python(directory, "bpm_peer.py", &["--xy", &xy_path.to_string_lossy()])?;
+        let text = python(
+            directory,
+            "bpm_peer.py",
+            &["--xy", &xy_path.to_string_lossy()],
+        )?;
         // "batch 817: 3.40 s, 3812 epochs, loss 1.23e-03"
         let runs: Vec<_> = text
             .lines()
@@ -115,16 +132,17 @@ impl PeerResult {
 
     pub fn to_json(&self) -> Value {
         let bpm = match &self.bpm {
-            Ok(runs) => json!(runs
-                .iter()
-                .map(|&(batch, seconds, epochs, loss)| json!({
-                    "batch": batch,
-                    "seconds": seconds,
-                    "epochs": epochs,
-                    // sklearn's loss is half the mean squared error.
-                    "mse": 2.0 * loss,
-                }))
-                .collect::<Vec<_>>()),
+            Ok(runs) => json!(
+                runs.iter()
+                    .map(|&(batch, seconds, epochs, loss)| json!({
+                        "batch": batch,
+                        "seconds": seconds,
+                        "epochs": epochs,
+                        // sklearn's loss is half the mean squared error.
+                        "mse": 2.0 * loss,
+                    }))
+                    .collect::<Vec<_>>()
+            ),
             Err(error) => json!({ "skipped": error }),
         };
         json!({ "pca": self.pca, "bpm": bpm })

@@ -9,8 +9,11 @@ fn random_basis(seed: u64, image: ImageSize, n: usize) -> PcaBasis {
     PcaBasis {
         component_count: n as u32,
         mean: (0..d).map(|_| rng.random_range(40.0..200.0)).collect(),
-        components: (0..n * d).map(|_| rng.random_range(-2.0..2.0) * scale).collect(),
+        components: (0..n * d)
+            .map(|_| rng.random_range(-2.0..2.0) * scale)
+            .collect(),
         eigenvalues: vec![1.0; n],
+        total_variance: n as f32,
     }
 }
 
@@ -42,7 +45,10 @@ fn f32_projection_matches_f64_reference() {
         let mut scores = vec![0.0; n];
         projector.project(&frame, &mut scores).unwrap();
         for (got, want) in scores.iter().zip(reference_scores(&basis, &frame)) {
-            assert!((*got as f64 - want).abs() <= 1e-4 * want.abs().max(1.0), "{got} vs {want}");
+            assert!(
+                (*got as f64 - want).abs() <= 1e-4 * want.abs().max(1.0),
+                "{got} vs {want}"
+            );
         }
     }
 }
@@ -67,7 +73,10 @@ fn int8_projection_stays_within_its_bound() {
             assert!(worst <= bound, "error {worst} above bound {bound}");
             // The bound is a worst case; over many pixels random
             // quantization errors cancel.
-            assert!(image.pixels() < 10_000 || worst < bound / 10.0, "error {worst} unexpectedly near bound {bound}");
+            assert!(
+                image.pixels() < 10_000 || worst < bound / 10.0,
+                "error {worst} unexpectedly near bound {bound}"
+            );
         }
     }
 }
@@ -82,7 +91,13 @@ fn vnni_and_portable_int8_kernels_agree_exactly() {
             .map(|i| if i % 3 == 0 { 255 } else { rng.random() })
             .collect();
         let block: Vec<i8> = (0..chunks * CHUNK * rows)
-            .map(|i| if i % 5 == 0 { 127 } else { rng.random_range(-127..=127) })
+            .map(|i| {
+                if i % 5 == 0 {
+                    127
+                } else {
+                    rng.random_range(-127..=127)
+                }
+            })
             .collect();
         let mut fast = vec![0i64; rows];
         let mut portable = vec![0i64; rows];
@@ -109,7 +124,10 @@ fn parallel_split_equals_single_pass() {
         let mut single = vec![0.0; 10];
         projector.finish(&[&whole], &mut single);
         for (a, b) in split.iter().zip(&single) {
-            assert!((a - b).abs() <= 1e-3 * b.abs().max(1.0), "{precision:?}: {a} vs {b}");
+            assert!(
+                (a - b).abs() <= 1e-3 * b.abs().max(1.0),
+                "{precision:?}: {a} vs {b}"
+            );
         }
     }
 }

@@ -9,7 +9,10 @@ fn quiet(_: &EpochReport) -> ControlFlow<()> {
 /// y = (sin(pi x1 / 2) cos(pi x2 / 2), x1 x2) on [-1, 1]^2.
 fn smooth(x: [f32; 2]) -> [f32; 2] {
     use std::f32::consts::FRAC_PI_2;
-    [(FRAC_PI_2 * x[0]).sin() * (FRAC_PI_2 * x[1]).cos(), x[0] * x[1]]
+    [
+        (FRAC_PI_2 * x[0]).sin() * (FRAC_PI_2 * x[1]).cos(),
+        x[0] * x[1],
+    ]
 }
 
 fn grid(points: usize, offset: f32) -> TrainingSet {
@@ -37,7 +40,10 @@ fn grid(points: usize, offset: f32) -> TrainingSet {
 fn gradient_matches_finite_differences() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let mut weights = Weights::initial(3, 4, 2, &mut rng);
-    weights.hidden_bias.iter_mut().for_each(|b| *b = rng.random_range(-0.5..0.5));
+    weights
+        .hidden_bias
+        .iter_mut()
+        .for_each(|b| *b = rng.random_range(-0.5..0.5));
     weights.output_bias = vec![0.3, -0.2];
     let inputs: Vec<f32> = (0..15).map(|_| rng.random_range(-1.0..1.0)).collect();
     let targets: Vec<f32> = (0..10).map(|_| rng.random_range(-1.0..1.0)).collect();
@@ -64,7 +70,11 @@ fn gradient_matches_finite_differences() {
             &mut gradient,
         );
     }
-    let analytic: Vec<f32> = gradient.slices_mut().into_iter().flat_map(|v| v.clone()).collect();
+    let analytic: Vec<f32> = gradient
+        .slices_mut()
+        .into_iter()
+        .flat_map(|v| v.clone())
+        .collect();
     let mut index = 0;
     for part in 0..4 {
         let length = weights.clone().slices_mut()[part].len();
@@ -112,7 +122,11 @@ fn learns_a_smooth_function() {
     }
     let rms = (squared / (test.len() * 2) as f64).sqrt();
     // Targets span [-1, 1]: a 3 % RMS error means the function is learned.
-    assert!(rms < 0.03, "held-out RMS error {rms} after {} epochs", outcome.epochs);
+    assert!(
+        rms < 0.03,
+        "held-out RMS error {rms} after {} epochs",
+        outcome.epochs
+    );
     assert_eq!(outcome.residual_history.len() as u32, outcome.epochs);
 }
 
@@ -160,7 +174,15 @@ fn deterministic_under_a_seed_and_cancellable() {
     let a = train(&set, &params, &mut quiet).unwrap();
     let b = train(&set, &params, &mut quiet).unwrap();
     assert_eq!(a.network, b.network);
-    let c = train(&set, &BpmParams { seed: 2, ..params.clone() }, &mut quiet).unwrap();
+    let c = train(
+        &set,
+        &BpmParams {
+            seed: 2,
+            ..params.clone()
+        },
+        &mut quiet,
+    )
+    .unwrap();
     assert_ne!(a.network, c.network);
     let mut seen = 0;
     let cancelled = train(&set, &params, &mut |report| {
@@ -172,7 +194,10 @@ fn deterministic_under_a_seed_and_cancellable() {
         }
     })
     .unwrap();
-    assert_eq!((cancelled.epochs, seen, cancelled.stop_reason), (3, 3, StopReason::Cancelled));
+    assert_eq!(
+        (cancelled.epochs, seen, cancelled.stop_reason),
+        (3, 3, StopReason::Cancelled)
+    );
 }
 
 #[test]
@@ -185,20 +210,48 @@ fn bad_input_is_refused() {
         inputs: vec![],
         targets: vec![],
     };
-    assert_eq!(train(&empty, &params, &mut quiet).unwrap_err(), BpmError::Empty);
+    assert_eq!(
+        train(&empty, &params, &mut quiet).unwrap_err(),
+        BpmError::Empty
+    );
     let mut short = set.clone();
     short.targets.truncate(4);
-    assert!(matches!(train(&short, &params, &mut quiet), Err(BpmError::Shape(_))));
+    assert!(matches!(
+        train(&short, &params, &mut quiet),
+        Err(BpmError::Shape(_))
+    ));
     let mut nan = set.clone();
     nan.inputs[0] = f32::NAN;
-    assert!(matches!(train(&nan, &params, &mut quiet), Err(BpmError::Shape(_))));
+    assert!(matches!(
+        train(&nan, &params, &mut quiet),
+        Err(BpmError::Shape(_))
+    ));
     for bad in [
-        BpmParams { momentum: 1.0, ..params.clone() },
-        BpmParams { learning_rate: 0.0, ..params.clone() },
-        BpmParams { batch_size: 0, ..params.clone() },
+        BpmParams {
+            momentum: 1.0,
+            ..params.clone()
+        },
+        BpmParams {
+            learning_rate: 0.0,
+            ..params.clone()
+        },
+        BpmParams {
+            batch_size: 0,
+            ..params.clone()
+        },
     ] {
-        assert!(matches!(train(&set, &bad, &mut quiet), Err(BpmError::Params(_))));
+        assert!(matches!(
+            train(&set, &bad, &mut quiet),
+            Err(BpmError::Params(_))
+        ));
     }
-    let diverging = BpmParams { learning_rate: 1e6, max_epochs: 50, ..params };
-    assert!(matches!(train(&set, &diverging, &mut quiet), Err(BpmError::Diverged { .. })));
+    let diverging = BpmParams {
+        learning_rate: 1e6,
+        max_epochs: 50,
+        ..params
+    };
+    assert!(matches!(
+        train(&set, &diverging, &mut quiet),
+        Err(BpmError::Diverged { .. })
+    ));
 }

@@ -29,8 +29,14 @@ fn relative_replay_error(model: &Model, demos: &[SyntheticDemo]) -> f64 {
     let (mut error, mut norm) = (0f64, 0f64);
     for demo in demos {
         for step in 0..demo.frames.len() {
-            let previous = if step == 0 { [0.0, 0.0] } else { demo.movements[step - 1] };
-            let decided = policy.step(&demo.frames[step], previous, demo.hand_mm[step]).unwrap();
+            let previous = if step == 0 {
+                [0.0, 0.0]
+            } else {
+                demo.movements[step - 1]
+            };
+            let decided = policy
+                .step(&demo.frames[step], previous, demo.hand_mm[step])
+                .unwrap();
             for axis in 0..2 {
                 error += ((decided.movement[axis] - demo.movements[step][axis]) as f64).powi(2);
                 norm += (demo.movements[step][axis] as f64).powi(2);
@@ -59,10 +65,14 @@ fn fitted_model_reproduces_the_demonstrations() {
     let mut policy = Policy::new(&model, ComponentPrecision::F32).unwrap();
     for demo in &demos {
         let last = demo.frames.len() - 1;
-        let end = policy.step(&demo.frames[last], [0.0, 0.0], demo.hand_mm[last]).unwrap();
+        let end = policy
+            .step(&demo.frames[last], [0.0, 0.0], demo.hand_mm[last])
+            .unwrap();
         assert!(end.termination.terminated, "{:?}", end.termination);
         assert!(end.novelty < 0.05, "training view novelty {}", end.novelty);
-        let start = policy.step(&demo.frames[0], [0.0, 0.0], demo.hand_mm[0]).unwrap();
+        let start = policy
+            .step(&demo.frames[0], [0.0, 0.0], demo.hand_mm[0])
+            .unwrap();
         assert!(!start.termination.terminated);
     }
 }
@@ -97,13 +107,27 @@ fn lighting_measures_build_the_right_images() {
     };
     let outcome = fit_model(SMALL, &borrowed(&demos), &normalized, &mut quiet).unwrap();
     assert_eq!(outcome.model.training.training_images, 336);
-    assert_eq!(outcome.model.preprocessing, vtp_proto::Preprocessing::Normalize);
+    assert_eq!(
+        outcome.model.preprocessing,
+        vtp_proto::Preprocessing::Normalize
+    );
     // PCA saw the normalized frames: its mean is theirs.
-    let normalized_frames: Vec<Vec<u8>> = demos[0].frames.iter().map(|f| lighting::normalize(f)).collect();
+    let normalized_frames: Vec<Vec<u8>> = demos[0]
+        .frames
+        .iter()
+        .map(|f| lighting::normalize(f))
+        .collect();
     for pixel in (0..SMALL.pixels()).step_by(97) {
-        let expected = normalized_frames.iter().map(|f| f[pixel] as f64).sum::<f64>() / 336.0;
+        let expected = normalized_frames
+            .iter()
+            .map(|f| f[pixel] as f64)
+            .sum::<f64>()
+            / 336.0;
         let found = outcome.model.pca.mean[pixel] as f64;
-        assert!((expected - found).abs() < 1e-3, "pixel {pixel}: {found} vs {expected}");
+        assert!(
+            (expected - found).abs() < 1e-3,
+            "pixel {pixel}: {found} vs {expected}"
+        );
     }
 }
 

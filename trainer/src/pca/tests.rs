@@ -28,7 +28,9 @@ fn planted(m: usize, d: usize) -> (Vec<Vec<u8>>, Vec<Vec<f64>>) {
             (0..d)
                 .map(|p| {
                     let signal: f64 = (0..3).map(|k| coefficients[k] * basis[k][p]).sum();
-                    (128.0 + signal + rng.random_range(-1.0..1.0)).round().clamp(0.0, 255.0) as u8
+                    (128.0 + signal + rng.random_range(-1.0..1.0))
+                        .round()
+                        .clamp(0.0, 255.0) as u8
                 })
                 .collect()
         })
@@ -69,7 +71,11 @@ fn components_are_orthonormal_and_scores_are_projections() {
     let row = |k: usize| &fit.components[k * d..(k + 1) * d];
     for a in 0..n {
         for b in 0..n {
-            let dot: f64 = row(a).iter().zip(row(b)).map(|(&x, &y)| x as f64 * y as f64).sum();
+            let dot: f64 = row(a)
+                .iter()
+                .zip(row(b))
+                .map(|(&x, &y)| x as f64 * y as f64)
+                .sum();
             let expected = if a == b { 1.0 } else { 0.0 };
             assert!((dot - expected).abs() < 1e-4, "<c{a}, c{b}> = {dot}");
         }
@@ -82,7 +88,10 @@ fn components_are_orthonormal_and_scores_are_projections() {
                 .map(|(&c, (&x, &m))| c as f64 * (x as f64 - m as f64))
                 .sum();
             let score = fit.scores[i * n + k] as f64;
-            assert!((projected - score).abs() < 1e-2 + 1e-4 * score.abs(), "{projected} vs {score}");
+            assert!(
+                (projected - score).abs() < 1e-2 + 1e-4 * score.abs(),
+                "{projected} vs {score}"
+            );
         }
     }
 }
@@ -120,7 +129,10 @@ fn deterministic_with_sign_convention() {
     assert_eq!(a.scores, b.scores);
     for k in 0..4 {
         let column: Vec<f32> = (0..a.frames).map(|i| a.scores[i * 4 + k]).collect();
-        let largest = column.iter().cloned().fold(0f32, |best, v| if v.abs() > best.abs() { v } else { best });
+        let largest = column
+            .iter()
+            .cloned()
+            .fold(0f32, |best, v| if v.abs() > best.abs() { v } else { best });
         assert!(largest > 0.0, "component {k}");
     }
 }
@@ -130,8 +142,14 @@ fn bad_input_gives_typed_errors() {
     let frame = vec![1u8; 10];
     let other = vec![2u8; 11];
     assert_eq!(fit(&[], 1).unwrap_err(), PcaError::Empty);
-    assert_eq!(fit(&[&frame, &frame], 0).unwrap_err(), PcaError::NoComponents);
-    assert_eq!(fit(&[&[][..], &[][..]], 1).unwrap_err(), PcaError::EmptyFrames);
+    assert_eq!(
+        fit(&[&frame, &frame], 0).unwrap_err(),
+        PcaError::NoComponents
+    );
+    assert_eq!(
+        fit(&[&[][..], &[][..]], 1).unwrap_err(),
+        PcaError::EmptyFrames
+    );
     assert_eq!(
         fit(&[&frame, &frame, &other], 1).unwrap_err(),
         PcaError::FrameSize {
@@ -148,7 +166,10 @@ fn bad_input_gives_typed_errors() {
             components: 2
         }
     );
-    assert!(error.to_string().contains("at most 1 principal components"), "{error}");
+    assert!(
+        error.to_string().contains("at most 1 principal components"),
+        "{error}"
+    );
     assert!(matches!(
         fit(&[&frame, &frame, &frame, &frame], 2).unwrap_err(),
         PcaError::RankDeficient { rank: 0, .. }

@@ -1,0 +1,225 @@
+//! The `vtp` binary, run as a user runs it.
+
+use ndarray::{Array2, Array3, ArrayD};
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn vtp(arguments: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_vtp"))
+        .args(arguments)
+        .output()
+        .expect("vtp runs")
+}
+
+fn stderr(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+/// 40 frames of 12 x 10: a bright square moving over a gradient, + noise.
+fn frames() -> Array3<u8> {
+    Array3::from_shape_fn((40, 10, 12), |(i, y, x)| {
+        let square = (x as i64 - (i as i64 % 10)).abs() < 3 && (y as i64 - 5).abs() < 3;
+        let base = if square {
+            220
+        } else {
+            40 + 10 * x as u8 + y as u8
+        };
+        base.wrapping_add(((i * 7 + x * 3 + y) % 5) as u8)
+    })
+}
+
+#[test]
+fn pca_fit_writes_arrays_and_one_json_line() {
+    let directory = tempfile::tempdir().unwrap();
+    let input = directory.path().join("frames.npy");
+    let output = directory.path().join("pca.npz");
+    ndarray_npy::write_npy(&input, &frames()).unwrap();
+    let run = vtp(&[
+        "pca",
+        "fit",
+        "--frames",
+        input.to_str().unwrap(),
+        "--components",
+        "5",
+        "--out",
+        output.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let stdout = String::from_utf8(run.stdout).unwrap();
+    assert_eq!(stdout.lines().count(), 1, "{stdout}");
+    let summary: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert_eq!(summary["frames"], 40);
+    assert_eq!(summary["pixels"], 120);
+    assert_eq!(summary["components"], 5);
+    assert!(summary["fit_seconds"].as_f64().unwrap() > 0.0);
+    assert!(summary["peak_rss_bytes"].as_u64().unwrap() > 1_000_000);
+
+    let mut npz = ndarray_npy::NpzReader::new(std::fs::File::open(&output).unwrap()).unwrap();
+    let mean: ArrayD<f32> = npz.by_name("mean").unwrap();
+    let components: Array2<f32> = npz.by_name("components").unwrap();
+    let eigenvalues: ArrayD<f32> = npz.by_name("eigenvalues").unwrap();
+    let scores: Array2<f32> = npz.by_name("scores").unwrap();
+    assert_eq!(mean.shape(), [120]);
+    assert_eq!(components.shape(), [5, 120]);
+    assert_eq!(eigenvalues.shape(), [5]);
+    assert_eq!(scores.shape(), [40, 5]);
+
+    // The file holds what the library computes.
+    let data = frames();
+    let rows: Vec<&[u8]> = data.as_slice().unwrap().chunks(120).collect();
+    let fit = vtp_trainer::pca::fit(&rows, 5).unwrap();
+    assert_eq!(components.as_slice().unwrap(), fit.components.as_slice());
+    assert_eq!(scores.as_slice().unwrap(), fit.scores.as_slice());
+}
+
+#[test]
+fn pca_fit_accepts_flat_frames() {
+    let directory = tempfile::tempdir().unwrap();
+    let input = directory.path().join("flat.npy");
+    let flat = frames().into_shape_with_order((40, 120)).unwrap();
+    ndarray_npy::write_npy(&input, &flat).unwrap();
+    let output = directory.path().join("pca.npz");
+    let run = vtp(&[
+        "pca",
+        "fit",
+        "--frames",
+        input.to_str().unwrap(),
+        "--components",
+        "3",
+        "--out",
+        output.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", stderr(&run));
+}
+
+#[test]
+fn pca_fit_explains_bad_input() {
+    let directory = tempfile::tempdir().unwrap();
+    let out = directory.path().join("never.npz");
+    let out = out.to_str().unwrap();
+
+    let missing = vtp(&[
+        "pca",
+        "fit",
+        "--frames",
+        "/nonexistent/frames.npy",
+        "--out",
+        out,
+    ]);
+    assert!(!missing.status.success());
+    assert!(
+        stderr(&missing).contains("/nonexistent/frames.npy"),
+        "{}",
+        stderr(&missing)
+    );
+
+    let floats = directory.path().join("floats.npy");
+    ndarray_npy::write_npy(&floats, &Array2::<f32>::zeros((4, 4))).unwrap();
+    let wrong_type = vtp(&[
+        "pca",
+        "fit",
+        "--frames",
+        floats.to_str().unwrap(),
+        "--out",
+        out,
+    ]);
+    assert!(!wrong_type.status.success());
+    assert!(
+        stderr(&wrong_type).contains("uint8"),
+        "{}",
+        stderr(&wrong_type)
+    );
+
+    let few = directory.path().join("few.npy");
+    ndarray_npy::write_npy(&few, &frames()).unwrap();
+    let too_many = vtp(&[
+        "pca",
+        "fit",
+        "--frames",
+        few.to_str().unwrap(),
+        "--components",
+        "40",
+        "--out",
+        out,
+    ]);
+    assert!(!too_many.status.success());
+    assert!(
+        stderr(&too_many).contains("record more frames"),
+        "{}",
+        stderr(&too_many)
+    );
+    assert!(!Path::new(out).exists(), "a failed fit left an output file");
+}
+
+#[test]
+fn quick_bench_reports_every_figure_and_its_model_is_usable() {
+    let directory = tempfile::tempdir().unwrap();
+    let model = directory.path().join("bench.vtpm");
+    let run = vtp(&[
+        "bench",
+        "--quick",
+        "--json",
+        "--save-model",
+        model.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let report: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    for key in [
+        "pca_fit_seconds",
+        "pca_peak_rss_bytes",
+        "frame_compute_ms_median",
+        "frame_compute_ms_p99",
+        "bpm_seconds",
+        "bpm_final_residual",
+    ] {
+        let value = report[key].as_f64().unwrap_or(-1.0);
+        assert!(value > 0.0, "{key} = {}", report[key]);
+    }
+    assert_eq!(report["data"]["frames"], 817);
+
+    let show = vtp(&["model", "show", "--json", model.to_str().unwrap()]);
+    assert!(show.status.success(), "{}", stderr(&show));
+    let summary: serde_json::Value = serde_json::from_slice(&show.stdout).unwrap();
+    assert_eq!(summary["components"], 20);
+    assert_eq!(summary["network"], serde_json::json!([22, 50, 2]));
+    assert_eq!(summary["training"]["frames"], 817);
+
+    let npz = directory.path().join("model.npz");
+    let export = vtp(&[
+        "model",
+        "export",
+        model.to_str().unwrap(),
+        "--npz",
+        npz.to_str().unwrap(),
+    ]);
+    assert!(export.status.success(), "{}", stderr(&export));
+    let mut reader = ndarray_npy::NpzReader::new(std::fs::File::open(&npz).unwrap()).unwrap();
+    let components: Array2<f32> = reader.by_name("components").unwrap();
+    assert_eq!(components.shape(), [20, 160 * 120]);
+    let goals: Array2<f32> = reader.by_name("goal_scores").unwrap();
+    assert_eq!(goals.shape(), [2, 20]);
+
+    // A corrupted model is refused with a reason, not played.
+    let mut bytes = std::fs::read(&model).unwrap();
+    bytes.truncate(bytes.len() - 10);
+    let corrupt = directory.path().join("corrupt.vtpm");
+    std::fs::write(&corrupt, &bytes).unwrap();
+    let refused = vtp(&["model", "show", corrupt.to_str().unwrap()]);
+    assert!(!refused.status.success());
+    assert!(
+        stderr(&refused).contains("not a usable vtp model"),
+        "{}",
+        stderr(&refused)
+    );
+}
+
+#[test]
+fn help_teaches_the_commands() {
+    let help = vtp(&["--help"]);
+    let text = String::from_utf8(help.stdout).unwrap();
+    for word in ["pca", "bench", "model", "vtp bench"] {
+        assert!(text.contains(word), "--help lacks {word}: {text}");
+    }
+    let fit_help = String::from_utf8(vtp(&["pca", "fit", "--help"]).stdout).unwrap();
+    assert!(fit_help.contains("(M, H, W)"), "{fit_help}");
+}
