@@ -11,6 +11,19 @@ fn vtp(arguments: &[&str]) -> Output {
         .expect("vtp runs")
 }
 
+fn pca_fit(frames: &Path, components: usize, out: &Path) -> Output {
+    vtp(&[
+        "pca",
+        "fit",
+        "--frames",
+        frames.to_str().unwrap(),
+        "--components",
+        &components.to_string(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+}
+
 fn stderr(output: &Output) -> String {
     String::from_utf8_lossy(&output.stderr).into_owned()
 }
@@ -34,16 +47,7 @@ fn pca_fit_writes_arrays_and_one_json_line() {
     let input = directory.path().join("frames.npy");
     let output = directory.path().join("pca.npz");
     ndarray_npy::write_npy(&input, &frames()).unwrap();
-    let run = vtp(&[
-        "pca",
-        "fit",
-        "--frames",
-        input.to_str().unwrap(),
-        "--components",
-        "5",
-        "--out",
-        output.to_str().unwrap(),
-    ]);
+    let run = pca_fit(&input, 5, &output);
     assert!(run.status.success(), "{}", stderr(&run));
     let stdout = String::from_utf8(run.stdout).unwrap();
     assert_eq!(stdout.lines().count(), 1, "{stdout}");
@@ -79,16 +83,7 @@ fn pca_fit_accepts_flat_frames() {
     let flat = frames().into_shape_with_order((40, 120)).unwrap();
     ndarray_npy::write_npy(&input, &flat).unwrap();
     let output = directory.path().join("pca.npz");
-    let run = vtp(&[
-        "pca",
-        "fit",
-        "--frames",
-        input.to_str().unwrap(),
-        "--components",
-        "3",
-        "--out",
-        output.to_str().unwrap(),
-    ]);
+    let run = pca_fit(&input, 3, &output);
     assert!(run.status.success(), "{}", stderr(&run));
 }
 
@@ -98,14 +93,7 @@ fn pca_fit_explains_bad_input() {
     let out = directory.path().join("never.npz");
     let out = out.to_str().unwrap();
 
-    let missing = vtp(&[
-        "pca",
-        "fit",
-        "--frames",
-        "/nonexistent/frames.npy",
-        "--out",
-        out,
-    ]);
+    let missing = pca_fit(Path::new("/nonexistent/frames.npy"), 50, Path::new(out));
     assert!(!missing.status.success());
     assert!(
         stderr(&missing).contains("/nonexistent/frames.npy"),
@@ -115,14 +103,7 @@ fn pca_fit_explains_bad_input() {
 
     let floats = directory.path().join("floats.npy");
     ndarray_npy::write_npy(&floats, &Array2::<f32>::zeros((4, 4))).unwrap();
-    let wrong_type = vtp(&[
-        "pca",
-        "fit",
-        "--frames",
-        floats.to_str().unwrap(),
-        "--out",
-        out,
-    ]);
+    let wrong_type = pca_fit(&floats, 50, Path::new(out));
     assert!(!wrong_type.status.success());
     assert!(
         stderr(&wrong_type).contains("uint8"),
@@ -132,16 +113,7 @@ fn pca_fit_explains_bad_input() {
 
     let few = directory.path().join("few.npy");
     ndarray_npy::write_npy(&few, &frames()).unwrap();
-    let too_many = vtp(&[
-        "pca",
-        "fit",
-        "--frames",
-        few.to_str().unwrap(),
-        "--components",
-        "40",
-        "--out",
-        out,
-    ]);
+    let too_many = pca_fit(&few, 40, Path::new(out));
     assert!(!too_many.status.success());
     assert!(
         stderr(&too_many).contains("record more frames"),

@@ -226,74 +226,87 @@ fn accumulate_sample(
     squared_error
 }
 
-/// One epoch over `order`; returns the summed squared error.
-#[inline(always)]
-fn epoch_body(
-    weights: &mut Weights,
-    velocity: &mut Weights,
-    gradient: &mut Weights,
-    scratch: &mut Activations,
-    set: &TrainingSet,
-    order: &[usize],
-    params: &BpmParams,
-) -> f64 {
-    let mut total = 0f64;
-    for batch in order.chunks(params.batch_size as usize) {
-        gradient.clear();
-        for &sample in batch {
-            let input = &set.inputs[sample * set.input_width..(sample + 1) * set.input_width];
-            let target = &set.targets[sample * set.target_width..(sample + 1) * set.target_width];
-            total += accumulate_sample(weights, input, target, scratch, gradient) as f64;
+/// Everything one descent updates: weights, their velocities (momentum),
+/// the gradient being accumulated and per-sample scratch.
+struct Descent {
+    weights: Weights,
+    velocity: Weights,
+    gradient: Weights,
+    scratch: Activations,
+}
+
+impl Descent {
+    fn new(weights: Weights) -> Descent {
+        let (inputs, hidden, outputs) = (weights.inputs, weights.hidden, weights.outputs);
+        Descent {
+            velocity: Weights::zeros(inputs, hidden, outputs),
+            gradient: Weights::zeros(inputs, hidden, outputs),
+            scratch: Activations {
+                hidden: vec![0.0; hidden],
+                delta: vec![0.0; hidden],
+                output: vec![0.0; outputs],
+            },
+            weights,
         }
-        let step = params.learning_rate / batch.len() as f32;
-        let momentum = params.momentum;
-        for ((w, v), g) in weights
-            .slices_mut()
-            .into_iter()
-            .zip(velocity.slices_mut())
-            .zip(gradient.slices_mut())
-        {
-            for ((w, v), &g) in w.iter_mut().zip(v.iter_mut()).zip(g.iter()) {
-                *v = momentum * *v - step * g;
-                *w += *v;
+    }
+
+    /// Squared error of one sample, its gradient added to `gradient`.
+    fn sample(&mut self, set: &TrainingSet, sample: usize) -> f32 {
+        let input = &set.inputs[sample * set.input_width..(sample + 1) * set.input_width];
+        let target = &set.targets[sample * set.target_width..(sample + 1) * set.target_width];
+        accumulate_sample(
+            &self.weights,
+            input,
+            target,
+            &mut self.scratch,
+            &mut self.gradient,
+        )
+    }
+
+    /// One epoch on the widest vector unit available; returns the summed
+    /// squared error. Both paths do the same arithmetic in the same order
+    /// (no fused multiply-add is introduced), so they give bit-identical
+    /// weights.
+    fn epoch(&mut self, set: &TrainingSet, order: &[usize], params: &BpmParams) -> f64 {
+        #[cfg(target_arch = "x86_64")]
+        if vtp_policy::cpu::has_avx2_fma() {
+            // SAFETY: AVX2 and FMA were detected.
+            return unsafe { self.epoch_avx2(set, order, params) };
+        }
+        self.epoch_body(set, order, params)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn epoch_avx2(&mut self, set: &TrainingSet, order: &[usize], params: &BpmParams) -> f64 {
+        self.epoch_body(set, order, params)
+    }
+
+    #[inline(always)]
+    fn epoch_body(&mut self, set: &TrainingSet, order: &[usize], params: &BpmParams) -> f64 {
+        let mut total = 0f64;
+        for batch in order.chunks(params.batch_size as usize) {
+            self.gradient.clear();
+            for &sample in batch {
+                total += self.sample(set, sample) as f64;
+            }
+            let step = params.learning_rate / batch.len() as f32;
+            let momentum = params.momentum;
+            for ((w, v), g) in self
+                .weights
+                .slices_mut()
+                .into_iter()
+                .zip(self.velocity.slices_mut())
+                .zip(self.gradient.slices_mut())
+            {
+                for ((w, v), &g) in w.iter_mut().zip(v.iter_mut()).zip(g.iter()) {
+                    *v = momentum * *v - step * g;
+                    *w += *v;
+                }
             }
         }
+        total
     }
-    total
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn epoch_avx2(
-    weights: &mut Weights,
-    velocity: &mut Weights,
-    gradient: &mut Weights,
-    scratch: &mut Activations,
-    set: &TrainingSet,
-    order: &[usize],
-    params: &BpmParams,
-) -> f64 {
-    epoch_body(weights, velocity, gradient, scratch, set, order, params)
-}
-
-/// Runs one epoch on the widest vector unit available. Both paths do the
-/// same arithmetic in the same order (no fused multiply-add is introduced),
-/// so they give bit-identical weights.
-fn epoch(
-    weights: &mut Weights,
-    velocity: &mut Weights,
-    gradient: &mut Weights,
-    scratch: &mut Activations,
-    set: &TrainingSet,
-    order: &[usize],
-    params: &BpmParams,
-) -> f64 {
-    #[cfg(target_arch = "x86_64")]
-    if vtp_policy::cpu::has_avx2_fma() {
-        // SAFETY: AVX2 and FMA were detected.
-        return unsafe { epoch_avx2(weights, velocity, gradient, scratch, set, order, params) };
-    }
-    epoch_body(weights, velocity, gradient, scratch, set, order, params)
 }
 
 /// Column means and inverse deviations; constant columns get scale 1.
@@ -473,19 +486,13 @@ pub fn train(
 fn descend(
     set: &TrainingSet,
     params: &BpmParams,
-    mut weights: Weights,
+    weights: Weights,
     rng: &mut ChaCha8Rng,
     started: Instant,
     on_epoch: &mut dyn FnMut(&EpochReport) -> ControlFlow<()>,
 ) -> Result<(Weights, Vec<f32>, StopReason), BpmError> {
-    let (inputs, hidden, outputs) = (weights.inputs, weights.hidden, weights.outputs);
-    let mut velocity = Weights::zeros(inputs, hidden, outputs);
-    let mut gradient = Weights::zeros(inputs, hidden, outputs);
-    let mut scratch = Activations {
-        hidden: vec![0.0; hidden],
-        delta: vec![0.0; hidden],
-        output: vec![0.0; outputs],
-    };
+    let outputs = weights.outputs;
+    let mut descent = Descent::new(weights);
     let mut order: Vec<usize> = (0..set.len()).collect();
     let mut history = Vec::new();
     // best_so_far[e] = lowest residual up to epoch e.
@@ -496,15 +503,7 @@ fn descend(
         if !full_batch {
             order.shuffle(rng);
         }
-        let total = epoch(
-            &mut weights,
-            &mut velocity,
-            &mut gradient,
-            &mut scratch,
-            set,
-            &order,
-            params,
-        );
+        let total = descent.epoch(set, &order, params);
         let residual = (total / outputs_total) as f32;
         let epoch_number = history.len() as u32 + 1;
         if !residual.is_finite() {
@@ -538,23 +537,15 @@ fn descend(
             break StopReason::TimeBudget;
         }
     };
-    Ok((weights, history, stop_reason))
+    Ok((descent.weights, history, stop_reason))
 }
 
 /// Mean squared error per output of `weights` over a standardised set.
 pub(crate) fn mean_squared_error(weights: &Weights, set: &TrainingSet) -> f32 {
-    let mut gradient = Weights::zeros(weights.inputs, weights.hidden, weights.outputs);
-    let mut scratch = Activations {
-        hidden: vec![0.0; weights.hidden],
-        delta: vec![0.0; weights.hidden],
-        output: vec![0.0; weights.outputs],
-    };
-    let mut total = 0f64;
-    for sample in 0..set.len() {
-        let input = &set.inputs[sample * set.input_width..(sample + 1) * set.input_width];
-        let target = &set.targets[sample * set.target_width..(sample + 1) * set.target_width];
-        total += accumulate_sample(weights, input, target, &mut scratch, &mut gradient) as f64;
-    }
+    let mut descent = Descent::new(weights.clone());
+    let total: f64 = (0..set.len())
+        .map(|sample| descent.sample(set, sample) as f64)
+        .sum();
     (total / (set.len() * weights.outputs) as f64) as f32
 }
 

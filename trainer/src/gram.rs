@@ -31,6 +31,12 @@ const LANE_BYTES: usize = 64;
 /// Full symmetric `M x M` Gram matrix, row-major. All rows must have the
 /// same length (the caller checks).
 pub fn gram_u8(rows: &[&[u8]]) -> Vec<i64> {
+    gram_u8_with(rows, vtp_policy::cpu::has_avx512_vnni())
+}
+
+/// [`gram_u8`] with the kernel chosen by the caller (`vnni` only where
+/// AVX-512 VNNI was detected).
+fn gram_u8_with(rows: &[&[u8]], vnni: bool) -> Vec<i64> {
     let m = rows.len();
     let mut gram = vec![0i64; m * m];
     if m == 0 {
@@ -38,7 +44,6 @@ pub fn gram_u8(rows: &[&[u8]]) -> Vec<i64> {
     }
     let depth = rows[0].len();
     let simd_depth = depth / LANE_BYTES * LANE_BYTES;
-    let vnni = vtp_policy::cpu::has_avx512_vnni();
 
     let mut start = 0;
     while start < simd_depth {
@@ -226,6 +231,22 @@ mod tests {
             let rows: Vec<&[u8]> = data.iter().map(Vec::as_slice).collect();
             assert_eq!(gram_u8(&rows), naive(&rows), "m = {m}, d = {d}");
         }
+    }
+
+    #[test]
+    fn vnni_and_portable_kernels_agree_exactly() {
+        if !vtp_policy::cpu::has_avx512_vnni() {
+            eprintln!(
+                "SKIPPED: no AVX-512 VNNI on this CPU; the portable kernel is the one in use"
+            );
+            return;
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let data: Vec<Vec<u8>> = (0..45)
+            .map(|_| (0..4096 * 3 + 100).map(|_| rng.random()).collect())
+            .collect();
+        let rows: Vec<&[u8]> = data.iter().map(Vec::as_slice).collect();
+        assert_eq!(gram_u8_with(&rows, true), gram_u8_with(&rows, false));
     }
 
     #[test]

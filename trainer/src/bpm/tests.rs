@@ -201,6 +201,31 @@ fn deterministic_under_a_seed_and_cancellable() {
 }
 
 #[test]
+fn time_budget_and_epoch_limit_stop_training() {
+    let set = grid(9, 0.0);
+    let quick = |params: BpmParams| train(&set, &params, &mut quiet).unwrap();
+    let budget = quick(BpmParams {
+        time_budget_s: 1e-9,
+        hidden: 8,
+        ..BpmParams::default()
+    });
+    assert_eq!(
+        (budget.epochs, budget.stop_reason),
+        (1, StopReason::TimeBudget)
+    );
+    let limit = quick(BpmParams {
+        max_epochs: 7,
+        relative_tolerance: 0.0,
+        hidden: 8,
+        ..BpmParams::default()
+    });
+    assert_eq!(
+        (limit.epochs, limit.stop_reason),
+        (7, StopReason::EpochLimit)
+    );
+}
+
+#[test]
 fn bad_input_is_refused() {
     let set = grid(3, 0.0);
     let params = BpmParams::default();
