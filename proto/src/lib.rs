@@ -15,6 +15,7 @@
 
 pub mod ids;
 pub mod model;
+pub mod mxt;
 
 mod f32_bytes;
 
