@@ -352,7 +352,7 @@ impl MxtPacket {
         let len = self.len();
         let out = &mut out[..len];
         out.fill(0);
-        let mut put16 = |offset: usize, value: u16, out: &mut [u8]| {
+        let put16 = |offset: usize, value: u16, out: &mut [u8]| {
             out[offset..offset + 2].copy_from_slice(&value.to_le_bytes())
         };
         put16(0, self.command.code(), out);

@@ -1,5 +1,11 @@
-//! The simulated cell: rigid-body pushing, rendered camera with lamps, scripted operator, MXT controller simulator (issue 3; not built yet).
+//! The simulated cell: the physical world the product acts on, and
+//! nothing of the product itself.
 //!
-//! This crate is a placeholder in the workspace layout of ARCHITECTURE.md.
-//! It exports nothing yet, so nothing can depend on behaviour that does not
-//! exist.
+//! - [`world`]: table, wood block and pushing hand in rapier3d, with
+//!   ground-truth poses (the paper's evaluation camera).
+//!
+//! The product reaches the simulated robot only through the MXT protocol
+//! over UDP and the simulated camera only through a camera source, as it
+//! would reach real hardware.
+
+pub mod world;
