@@ -8,6 +8,7 @@ mod model_cmd;
 mod npz;
 mod pca_cmd;
 mod process;
+mod sim_cmd;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -41,6 +42,43 @@ enum Command {
     Model {
         #[command(subcommand)]
         command: ModelCommand,
+    },
+    /// The simulated cell (physics, camera, lamps) that stands in for the
+    /// robot, camera and wood block.
+    Sim {
+        #[command(subcommand)]
+        command: SimCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum SimCommand {
+    /// Render one camera frame of the simulated cell to a PNG, to look at.
+    ///
+    /// Positions are mm in the robot base frame (x forward, y left); the
+    /// block angle is in degrees from the robot's x axis.
+    Snapshot {
+        /// Block centre and angle: X,Y,THETA (mm, mm, degrees).
+        #[arg(long, value_name = "X,Y,THETA", allow_hyphen_values = true)]
+        block: String,
+        /// Hand (end-effector) position: X,Y (mm).
+        #[arg(
+            long,
+            value_name = "X,Y",
+            default_value = "200,-100",
+            allow_hyphen_values = true
+        )]
+        hand: String,
+        /// Lamps on: original (all 6), darker (lamp 1), or a list such as
+        /// 1,3,5 or 1=0.5,2.
+        #[arg(long, default_value = "original")]
+        lamps: String,
+        /// Seed of the sensor noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output PNG.
+        #[arg(long, value_name = "FILE.png")]
+        out: PathBuf,
     },
 }
 
@@ -101,6 +139,15 @@ fn main() -> anyhow::Result<()> {
         Command::Model { command } => match command {
             ModelCommand::Show { model, json } => model_cmd::show(&model, json),
             ModelCommand::Export { model, npz } => model_cmd::export(&model, &npz),
+        },
+        Command::Sim { command } => match command {
+            SimCommand::Snapshot {
+                block,
+                hand,
+                lamps,
+                seed,
+                out,
+            } => sim_cmd::snapshot(&block, &hand, &lamps, seed, &out),
         },
     }
 }

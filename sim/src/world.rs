@@ -126,13 +126,17 @@ impl World {
             .friction_combine_rule(CoefficientCombineRule::Multiply);
         let (block, _) = physics.insert(block_body, block_collider);
 
-        let hand_body = RigidBodyBuilder::kinematic_position_based()
-            .translation(Vector::new(hand_mm[0] * MM, hand_mm[1] * MM, Self::hand_centre_z()));
+        let hand_body = RigidBodyBuilder::kinematic_position_based().translation(Vector::new(
+            hand_mm[0] * MM,
+            hand_mm[1] * MM,
+            Self::hand_centre_z(),
+        ));
         // rapier's cylinder stands along y; turn it to stand along z.
-        let hand_collider = ColliderBuilder::cylinder(HAND_HEIGHT_MM / 2.0 * MM, HAND_RADIUS_MM * MM)
-            .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
-            .friction(config.hand_block_friction)
-            .friction_combine_rule(CoefficientCombineRule::Multiply);
+        let hand_collider =
+            ColliderBuilder::cylinder(HAND_HEIGHT_MM / 2.0 * MM, HAND_RADIUS_MM * MM)
+                .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
+                .friction(config.hand_block_friction)
+                .friction_combine_rule(CoefficientCombineRule::Multiply);
         let (hand, _) = physics.insert(hand_body, hand_collider);
 
         World {
@@ -157,8 +161,11 @@ impl World {
             let fraction = substep as f32 / self.substeps as f32;
             let x = start[0] + (hand_target_mm[0] - start[0]) * fraction;
             let y = start[1] + (hand_target_mm[1] - start[1]) * fraction;
-            self.physics.bodies[self.hand]
-                .set_next_kinematic_translation(Vector::new(x * MM, y * MM, Self::hand_centre_z()));
+            self.physics.bodies[self.hand].set_next_kinematic_translation(Vector::new(
+                x * MM,
+                y * MM,
+                Self::hand_centre_z(),
+            ));
             self.physics.step();
         }
         self.hand_mm = hand_target_mm;

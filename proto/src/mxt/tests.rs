@@ -92,7 +92,15 @@ fn reply_data_is_typed_by_recv_type() {
     let mut reply = move_packet();
     reply.send_type = DataType::Joint;
     let bytes = reply.encode();
-    assert_eq!(MxtPacket::decode_reply(&bytes).unwrap().payload.pose().unwrap().x, 300.0);
+    assert_eq!(
+        MxtPacket::decode_reply(&bytes)
+            .unwrap()
+            .payload
+            .pose()
+            .unwrap()
+            .x,
+        300.0
+    );
     assert!(matches!(
         MxtPacket::decode_command(&bytes).unwrap().payload,
         Payload::Joint(_)
@@ -124,7 +132,11 @@ fn every_type_round_trips_in_the_monitor_slots() {
             Monitor::EMPTY,
             Monitor::EMPTY,
         ]);
-        assert_eq!(MxtPacket::decode_reply(&packet.encode()).unwrap(), packet, "type {code}");
+        assert_eq!(
+            MxtPacket::decode_reply(&packet.encode()).unwrap(),
+            packet,
+            "type {code}"
+        );
     }
 }
 
@@ -133,7 +145,10 @@ fn malformed_packets_are_typed_errors() {
     let good = move_packet().encode();
     for size in [0, 63, 65, 195, 197] {
         let bytes = vec![0u8; size];
-        assert_eq!(MxtPacket::decode_command(&bytes), Err(MxtError::WrongSize(size)));
+        assert_eq!(
+            MxtPacket::decode_command(&bytes),
+            Err(MxtError::WrongSize(size))
+        );
     }
     let mut unknown_command = good.clone();
     unknown_command[0] = 2;
@@ -143,8 +158,14 @@ fn malformed_packets_are_typed_errors() {
     );
     let mut unknown_type = good.clone();
     unknown_type[2] = 12;
-    assert_eq!(MxtPacket::decode_command(&unknown_type), Err(MxtError::UnknownType(12)));
+    assert_eq!(
+        MxtPacket::decode_command(&unknown_type),
+        Err(MxtError::UnknownType(12))
+    );
     let mut unknown_monitor = good;
     unknown_monitor[64 + 44] = 99;
-    assert_eq!(MxtPacket::decode_reply(&unknown_monitor), Err(MxtError::UnknownType(99)));
+    assert_eq!(
+        MxtPacket::decode_reply(&unknown_monitor),
+        Err(MxtError::UnknownType(99))
+    );
 }

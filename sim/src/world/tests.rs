@@ -28,7 +28,11 @@ fn an_unpushed_block_stays_put() {
     let block = world.block();
     assert!(block.distance_mm(&START) < 0.05, "{block:?}");
     assert!(block.theta_rad.abs() < 0.002, "{block:?}");
-    assert!((world.block_height_mm() - 15.0).abs() < 0.6, "{}", world.block_height_mm());
+    assert!(
+        (world.block_height_mm() - 15.0).abs() < 0.6,
+        "{}",
+        world.block_height_mm()
+    );
 }
 
 #[test]
@@ -37,7 +41,10 @@ fn a_push_through_the_centre_travels_without_turning_much() {
     let block = world.block();
     let travelled = block.x_mm - START.x_mm;
     // The hand travelled 120 mm and touched after 3: the block went ~117.
-    assert!((travelled - 117.0).abs() < 3.0, "travelled {travelled} mm: {block:?}");
+    assert!(
+        (travelled - 117.0).abs() < 3.0,
+        "travelled {travelled} mm: {block:?}"
+    );
     assert!(block.y_mm.abs() < 2.0, "{block:?}");
     assert!(block.theta_rad.abs().to_degrees() < 3.0, "{block:?}");
 }
@@ -63,7 +70,10 @@ fn friction_changes_the_outcome() {
     )
     .block();
     let difference = slippery.angle_error_rad(&grippy).to_degrees();
-    assert!(difference > 2.0, "slippery {slippery:?} vs grippy {grippy:?}");
+    assert!(
+        difference > 2.0,
+        "slippery {slippery:?} vs grippy {grippy:?}"
+    );
 }
 
 #[test]
@@ -72,4 +82,3 @@ fn deterministic() {
     let b = push(&WorldConfig::default(), 5.0, 60, 1.2).block();
     assert_eq!(a, b);
 }
-

@@ -1,0 +1,74 @@
+//! `vtp sim ...`: the simulated cell.
+
+use anyhow::{Context, Result, bail};
+use std::path::Path;
+use vtp_sim::camera::{Camera, CameraConfig, HEIGHT, WIDTH};
+use vtp_sim::lamps::Lamps;
+use vtp_sim::world::{BlockPose, World, WorldConfig};
+
+/// Parses "A,B" or "A,B,C" into numbers.
+pub fn numbers<const N: usize>(text: &str, what: &str) -> Result<[f32; N]> {
+    let values: Vec<f32> = text
+        .split(',')
+        .map(|part| part.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("{what} {text:?} must be {N} numbers separated by commas"))?;
+    match <[f32; N]>::try_from(values) {
+        Ok(array) if array.iter().all(|v| v.is_finite()) => Ok(array),
+        _ => bail!("{what} {text:?} must be {N} finite numbers separated by commas"),
+    }
+}
+
+pub fn snapshot(block: &str, hand: &str, lamps: &str, seed: u64, out: &Path) -> Result<()> {
+    let [x, y, theta] = numbers::<3>(block, "--block")?;
+    let hand = numbers::<2>(hand, "--hand")?;
+    let lamps: Lamps = lamps.parse()?;
+    let block = BlockPose {
+        x_mm: x,
+        y_mm: y,
+        theta_rad: theta.to_radians(),
+    };
+    let world = World::new(&WorldConfig::default(), block, hand);
+    let mut camera = Camera::new(
+        CameraConfig {
+            seed,
+            ..CameraConfig::default()
+        },
+        lamps,
+    );
+    let frame = camera.render(&world, 0);
+    write_png(out, &frame, WIDTH, HEIGHT)?;
+    eprintln!(
+        "wrote {} ({WIDTH}x{HEIGHT} grey, block at {x}, {y} mm, {theta} deg, hand at {}, {} mm, lamps {lamps})",
+        out.display(),
+        hand[0],
+        hand[1]
+    );
+    Ok(())
+}
+
+/// Writes a grey u8 image as PNG, atomically.
+pub fn write_png(path: &Path, pixels: &[u8], width: usize, height: usize) -> Result<()> {
+    let directory = match path.parent() {
+        Some(parent) if !parent.as_os_str().is_empty() => parent,
+        _ => Path::new("."),
+    };
+    let file = tempfile::NamedTempFile::new_in(directory)
+        .with_context(|| format!("cannot create a file in {}", directory.display()))?;
+    {
+        let mut encoder = png::Encoder::new(
+            std::io::BufWriter::new(file.as_file()),
+            width as u32,
+            height as u32,
+        );
+        encoder.set_color(png::ColorType::Grayscale);
+        encoder.set_depth(png::BitDepth::Eight);
+        let mut writer = encoder.write_header().context("cannot write PNG header")?;
+        writer
+            .write_image_data(pixels)
+            .context("cannot write PNG data")?;
+    }
+    file.persist(path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}

@@ -1,0 +1,500 @@
+//! The simulated camera: an uncalibrated oblique pinhole camera over the
+//! table, lit by six ceiling lamps, 640 x 480 grey u8 at 30 Hz.
+//!
+//! Image formation, per frame:
+//! 1. radiance of the table (procedural wood texture x Lambertian
+//!    irradiance of the lamps + ambient), cached per lamp setting because
+//!    the camera and table never move;
+//! 2. the block, the hand and the arm as flat-shaded Lambertian polygons,
+//!    drawn far to near with 1-pixel anti-aliased edges (so that sub-pixel
+//!    motion changes the image);
+//! 3. a fixed exposure (no auto-gain: darker light gives a darker image),
+//!    optional lamp flicker, sensor noise of about 2 gray levels, u8.
+//!
+//! Lamps are point sources 1.6 m above the table; irradiance falls off as
+//! `cos / d^2`, so switching lamps changes the direction of the light and
+//! the shading of each face, not just a global scale. The product knows
+//! nothing of this geometry: the view-based method needs no calibration.
+
+use crate::lamps::{LAMP_POSITIONS_MM, Lamps};
+use crate::world::{BLOCK_SIZE_MM, HAND_CLEARANCE_MM, HAND_HEIGHT_MM, HAND_RADIUS_MM, World};
+
+/// Image width in pixels.
+pub const WIDTH: usize = 640;
+/// Image height in pixels.
+pub const HEIGHT: usize = 480;
+
+/// Radiance to gray level: fixed, chosen so the table under all six lamps
+/// sits near gray 120 and the block's top near 210.
+const EXPOSURE: f32 = 280.0;
+/// Irradiance with no lamp on (room light through the door).
+const AMBIENT: f32 = 0.22;
+/// Sides of the polygon that stands for the hand cylinder.
+const CYLINDER_SIDES: usize = 24;
+
+/// Where the camera is and what it sees.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CameraConfig {
+    /// Optical centre, mm, robot base frame.
+    pub position_mm: [f32; 3],
+    /// Point on the table the camera looks at, mm.
+    pub look_at_mm: [f32; 3],
+    /// Focal length in pixels.
+    pub focal_px: f32,
+    /// Standard deviation of the sensor noise, gray levels.
+    pub noise_gray: f32,
+    /// Relative amplitude of 100 Hz lamp flicker as sampled at 30 Hz
+    /// (0: off).
+    pub flicker: f32,
+    /// Seed of the sensor noise.
+    pub seed: u64,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig {
+            position_mm: [560.0, -250.0, 420.0],
+            look_at_mm: [295.0, 15.0, 0.0],
+            focal_px: 980.0,
+            noise_gray: 1.6,
+            flicker: 0.0,
+            seed: 1,
+        }
+    }
+}
+
+/// A flat-shaded convex polygon in the world.
+struct Face {
+    vertices: Vec<[f32; 3]>,
+    albedo: f32,
+}
+
+/// Renders frames of a world.
+pub struct Camera {
+    config: CameraConfig,
+    /// Camera axes in world coordinates: right, down, forward.
+    axes: [[f32; 3]; 3],
+    lamps: Lamps,
+    /// Table radiance per pixel under `lamps` (before exposure).
+    background: Vec<f32>,
+    /// Scratch radiance image of the frame being drawn.
+    radiance: Vec<f32>,
+}
+
+impl Camera {
+    /// A camera under these lamps.
+    pub fn new(config: CameraConfig, lamps: Lamps) -> Camera {
+        let forward = normalize(sub(config.look_at_mm, config.position_mm));
+        let right = normalize(cross(forward, [0.0, 0.0, 1.0]));
+        let down = cross(forward, right);
+        let mut camera = Camera {
+            config,
+            axes: [right, down, forward],
+            lamps,
+            background: vec![0.0; WIDTH * HEIGHT],
+            radiance: vec![0.0; WIDTH * HEIGHT],
+        };
+        camera.light_table();
+        camera
+    }
+
+    /// The lamps now on.
+    pub fn lamps(&self) -> &Lamps {
+        &self.lamps
+    }
+
+    /// Switches lamps (recomputes the cached table).
+    pub fn set_lamps(&mut self, lamps: Lamps) {
+        if lamps != self.lamps {
+            self.lamps = lamps;
+            self.light_table();
+        }
+    }
+
+    /// Pixel coordinates and depth of a world point (None behind the camera).
+    pub fn project(&self, point_mm: [f32; 3]) -> Option<([f32; 2], f32)> {
+        let relative = sub(point_mm, self.config.position_mm);
+        let depth = dot(relative, self.axes[2]);
+        if depth <= 1.0 {
+            return None;
+        }
+        let u = WIDTH as f32 / 2.0 + self.config.focal_px * dot(relative, self.axes[0]) / depth;
+        let v = HEIGHT as f32 / 2.0 + self.config.focal_px * dot(relative, self.axes[1]) / depth;
+        Some(([u, v], depth))
+    }
+
+    /// Irradiance at a point with this surface normal.
+    fn irradiance(&self, point: [f32; 3], normal: [f32; 3]) -> f32 {
+        let mut total = AMBIENT;
+        for (lamp, intensity) in LAMP_POSITIONS_MM.iter().zip(self.lamps.intensities()) {
+            if intensity <= 0.0 {
+                continue;
+            }
+            let to_lamp = sub(*lamp, point);
+            let distance_squared = dot(to_lamp, to_lamp);
+            let cosine = dot(normal, to_lamp) / distance_squared.sqrt();
+            if cosine > 0.0 {
+                // Normalised so one lamp straight above at 1.6 m gives 1/6.
+                total += intensity * cosine * (1600.0 * 1600.0) / distance_squared / 6.0;
+            }
+        }
+        total
+    }
+
+    fn light_table(&mut self) {
+        for y in 0..HEIGHT {
+            for x in 0..WIDTH {
+                let ray = self.ray(x as f32 + 0.5, y as f32 + 0.5);
+                let value = if ray[2] < -1e-6 {
+                    let t = -self.config.position_mm[2] / ray[2];
+                    let point = add(self.config.position_mm, scale(ray, t));
+                    table_albedo(point[0], point[1]) * self.irradiance(point, [0.0, 0.0, 1.0])
+                } else {
+                    0.02
+                };
+                self.background[y * WIDTH + x] = value;
+            }
+        }
+    }
+
+    fn ray(&self, u: f32, v: f32) -> [f32; 3] {
+        let [right, down, forward] = self.axes;
+        let focal = self.config.focal_px;
+        normalize(add(
+            forward,
+            add(
+                scale(right, (u - WIDTH as f32 / 2.0) / focal),
+                scale(down, (v - HEIGHT as f32 / 2.0) / focal),
+            ),
+        ))
+    }
+
+    /// Renders frame number `frame` of the world into `out` (640 x 480).
+    pub fn render_into(&mut self, world: &World, frame: u64, out: &mut [u8]) {
+        assert_eq!(out.len(), WIDTH * HEIGHT, "frame buffer size");
+        self.radiance.copy_from_slice(&self.background);
+        let mut faces = scene_faces(world);
+        // Painter's algorithm: far faces first. The convex objects do not
+        // interpenetrate, so face-centroid depth orders them correctly.
+        let mut drawable: Vec<(f32, Vec<[f32; 2]>, f32)> = Vec::with_capacity(faces.len());
+        for face in faces.drain(..) {
+            let normal = face_normal(&face.vertices);
+            let centroid = centroid(&face.vertices);
+            // Back faces look away from the camera.
+            if dot(normal, sub(self.config.position_mm, centroid)) <= 0.0 {
+                continue;
+            }
+            let projected: Option<Vec<([f32; 2], f32)>> = face
+                .vertices
+                .iter()
+                .map(|&vertex| self.project(vertex))
+                .collect();
+            let Some(projected) = projected else { continue };
+            let depth =
+                projected.iter().map(|(_, depth)| depth).sum::<f32>() / projected.len() as f32;
+            let shade = face.albedo * self.irradiance(centroid, normal);
+            drawable.push((
+                depth,
+                projected.into_iter().map(|(pixel, _)| pixel).collect(),
+                shade,
+            ));
+        }
+        drawable.sort_by(|a, b| b.0.total_cmp(&a.0));
+        for (_, polygon, shade) in &drawable {
+            fill_polygon(&mut self.radiance, polygon, *shade);
+        }
+        let flicker = if self.config.flicker > 0.0 {
+            // 100 Hz mains flicker seen at 30 Hz: a slow, regular beat.
+            let phase = 2.0 * std::f32::consts::PI * 100.0 * frame as f32 / 30.0;
+            1.0 + self.config.flicker * phase.sin()
+        } else {
+            1.0
+        };
+        let mut noise = Noise::new(self.config.seed, frame);
+        let gain = EXPOSURE * flicker;
+        // Triangular noise on [-a, a] has deviation a / sqrt(6).
+        let amplitude = self.config.noise_gray * 6f32.sqrt();
+        for (pixel, &radiance) in out.iter_mut().zip(&self.radiance) {
+            let value = radiance * gain + amplitude * noise.triangular();
+            *pixel = value.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+
+    /// Renders a new frame.
+    pub fn render(&mut self, world: &World, frame: u64) -> Vec<u8> {
+        let mut out = vec![0; WIDTH * HEIGHT];
+        self.render_into(world, frame, &mut out);
+        out
+    }
+}
+
+/// Wood-like table texture, albedo about 0.34..0.50: two octaves of
+/// value noise (stains, 40 and 12 mm) and fine grain along x.
+fn table_albedo(x: f32, y: f32) -> f32 {
+    let stains = value_noise(x / 40.0, y / 40.0) * 0.6 + value_noise(x / 12.0, y / 12.0) * 0.4;
+    let grain = (y * 0.9 + 3.0 * value_noise(x / 60.0, y / 8.0)).sin();
+    0.42 + 0.06 * (stains - 0.5) + 0.012 * grain
+}
+
+/// Smooth noise in [0, 1] over a unit lattice of hashed values.
+fn value_noise(x: f32, y: f32) -> f32 {
+    let (x0, y0) = (x.floor(), y.floor());
+    let (fx, fy) = (x - x0, y - y0);
+    let smooth = |t: f32| t * t * (3.0 - 2.0 * t);
+    let (sx, sy) = (smooth(fx), smooth(fy));
+    let lattice = |i: f32, j: f32| {
+        let mut h = (i as i64 as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+            ^ (j as i64 as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f);
+        h ^= h >> 29;
+        h = h.wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        h ^= h >> 32;
+        (h & 0xffff) as f32 / 65535.0
+    };
+    let top = lattice(x0, y0) + (lattice(x0 + 1.0, y0) - lattice(x0, y0)) * sx;
+    let bottom = lattice(x0, y0 + 1.0) + (lattice(x0 + 1.0, y0 + 1.0) - lattice(x0, y0 + 1.0)) * sx;
+    top + (bottom - top) * sy
+}
+
+/// The block, the hand and the arm as faces.
+fn scene_faces(world: &World) -> Vec<Face> {
+    let mut faces = Vec::with_capacity(6 + CYLINDER_SIDES + 12);
+    let (centre, axes) = world.block_transform();
+    let half = BLOCK_SIZE_MM.map(|size| size / 2.0);
+    push_box(&mut faces, centre, axes, half, 0.78);
+
+    let [hx, hy] = world.hand_mm();
+    let bottom = HAND_CLEARANCE_MM;
+    let top = HAND_CLEARANCE_MM + HAND_HEIGHT_MM;
+    let ring = |z: f32| -> Vec<[f32; 3]> {
+        (0..CYLINDER_SIDES)
+            .map(|side| {
+                let angle = side as f32 / CYLINDER_SIDES as f32 * std::f32::consts::TAU;
+                [
+                    hx + HAND_RADIUS_MM * angle.cos(),
+                    hy + HAND_RADIUS_MM * angle.sin(),
+                    z,
+                ]
+            })
+            .collect()
+    };
+    let (lower, upper) = (ring(bottom), ring(top));
+    for side in 0..CYLINDER_SIDES {
+        let next = (side + 1) % CYLINDER_SIDES;
+        faces.push(Face {
+            vertices: vec![lower[side], lower[next], upper[next], upper[side]],
+            albedo: 0.18,
+        });
+    }
+    faces.push(Face {
+        vertices: upper,
+        albedo: 0.18,
+    });
+
+    // Wrist: a 50 mm flange box above the end-effector.
+    let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    push_box(
+        &mut faces,
+        [hx, hy, top + 20.0],
+        identity,
+        [22.0, 22.0, 20.0],
+        0.62,
+    );
+    // Forearm: from the wrist up and back towards the robot's base.
+    let wrist = [hx, hy, top + 40.0];
+    let elbow = [hx * 0.55, hy * 0.55, 330.0];
+    let along = normalize(sub(elbow, wrist));
+    // Right-handed (along x side = up), so the box's faces wind outward.
+    let side = normalize(cross([0.0, 0.0, 1.0], along));
+    let up = cross(along, side);
+    let length = norm(sub(elbow, wrist));
+    let middle = scale(add(wrist, elbow), 0.5);
+    push_box(
+        &mut faces,
+        middle,
+        [along, side, up],
+        [length / 2.0, 26.0, 26.0],
+        0.7,
+    );
+    faces
+}
+
+/// Six faces of a box (centre, unit axes, half extents), outward-wound.
+fn push_box(
+    faces: &mut Vec<Face>,
+    centre: [f32; 3],
+    axes: [[f32; 3]; 3],
+    half: [f32; 3],
+    albedo: f32,
+) {
+    let corner = |sx: f32, sy: f32, sz: f32| {
+        add(
+            centre,
+            add(
+                scale(axes[0], sx * half[0]),
+                add(scale(axes[1], sy * half[1]), scale(axes[2], sz * half[2])),
+            ),
+        )
+    };
+    let quads: [[(f32, f32, f32); 4]; 6] = [
+        [(1., -1., -1.), (1., 1., -1.), (1., 1., 1.), (1., -1., 1.)],
+        [
+            (-1., 1., -1.),
+            (-1., -1., -1.),
+            (-1., -1., 1.),
+            (-1., 1., 1.),
+        ],
+        [(1., 1., -1.), (-1., 1., -1.), (-1., 1., 1.), (1., 1., 1.)],
+        [
+            (-1., -1., -1.),
+            (1., -1., -1.),
+            (1., -1., 1.),
+            (-1., -1., 1.),
+        ],
+        [(-1., -1., 1.), (1., -1., 1.), (1., 1., 1.), (-1., 1., 1.)],
+        [
+            (-1., 1., -1.),
+            (1., 1., -1.),
+            (1., -1., -1.),
+            (-1., -1., -1.),
+        ],
+    ];
+    for quad in quads {
+        faces.push(Face {
+            vertices: quad.iter().map(|&(x, y, z)| corner(x, y, z)).collect(),
+            albedo,
+        });
+    }
+}
+
+/// Fills a convex polygon (pixel coordinates, either winding) with
+/// anti-aliased edges: coverage is the clamped signed distance of the pixel
+/// centre to the nearest edge, plus one half.
+fn fill_polygon(image: &mut [f32], polygon: &[[f32; 2]], shade: f32) {
+    let count = polygon.len();
+    if count < 3 {
+        return;
+    }
+    let signed_area: f32 = (0..count)
+        .map(|i| {
+            let (a, b) = (polygon[i], polygon[(i + 1) % count]);
+            a[0] * b[1] - b[0] * a[1]
+        })
+        .sum();
+    if signed_area.abs() < 1e-3 {
+        return;
+    }
+    let orientation = signed_area.signum();
+    // Edge lines as (a, b, c) with a x + b y + c = distance, positive inside.
+    let edges: Vec<[f32; 3]> = (0..count)
+        .filter_map(|i| {
+            let (p, q) = (polygon[i], polygon[(i + 1) % count]);
+            let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
+            let length = dx.hypot(dy);
+            if length < 1e-6 {
+                return None;
+            }
+            let (a, b) = (-dy * orientation / length, dx * orientation / length);
+            Some([a, b, -(a * p[0] + b * p[1])])
+        })
+        .collect();
+    let (mut min_x, mut min_y, mut max_x, mut max_y) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
+    for p in polygon {
+        min_x = min_x.min(p[0]);
+        min_y = min_y.min(p[1]);
+        max_x = max_x.max(p[0]);
+        max_y = max_y.max(p[1]);
+    }
+    let x0 = (min_x - 1.0).floor().max(0.0) as usize;
+    let y0 = (min_y - 1.0).floor().max(0.0) as usize;
+    let x1 = ((max_x + 1.0).ceil().max(0.0) as usize).min(WIDTH);
+    let y1 = ((max_y + 1.0).ceil().max(0.0) as usize).min(HEIGHT);
+    for y in y0..y1 {
+        let py = y as f32 + 0.5;
+        let row = &mut image[y * WIDTH..(y + 1) * WIDTH];
+        for (x, value) in row.iter_mut().enumerate().take(x1).skip(x0) {
+            let px = x as f32 + 0.5;
+            let mut distance = f32::MAX;
+            for edge in &edges {
+                distance = distance.min(edge[0] * px + edge[1] * py + edge[2]);
+            }
+            let coverage = (distance + 0.5).clamp(0.0, 1.0);
+            if coverage > 0.0 {
+                *value += (shade - *value) * coverage;
+            }
+        }
+    }
+}
+
+/// Per-frame sensor noise: xorshift64* seeded by (seed, frame).
+struct Noise {
+    state: u64,
+    spare: u64,
+    spare_left: u32,
+}
+
+impl Noise {
+    fn new(seed: u64, frame: u64) -> Noise {
+        let mut state = seed ^ frame.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0x2545_f491_4f6c_dd1d;
+        if state == 0 {
+            state = 1;
+        }
+        Noise {
+            state,
+            spare: 0,
+            spare_left: 0,
+        }
+    }
+
+    /// Triangular on [-1, 1]: the difference of two uniform bytes.
+    fn triangular(&mut self) -> f32 {
+        if self.spare_left == 0 {
+            self.state ^= self.state >> 12;
+            self.state ^= self.state << 25;
+            self.state ^= self.state >> 27;
+            self.spare = self.state.wrapping_mul(0x2545_f491_4f6c_dd1d);
+            self.spare_left = 4;
+        }
+        let a = (self.spare & 0xff) as f32;
+        let b = ((self.spare >> 8) & 0xff) as f32;
+        self.spare >>= 16;
+        self.spare_left -= 1;
+        (a - b) / 255.0
+    }
+}
+
+fn add(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+fn scale(a: [f32; 3], s: f32) -> [f32; 3] {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+fn norm(a: [f32; 3]) -> f32 {
+    dot(a, a).sqrt()
+}
+fn normalize(a: [f32; 3]) -> [f32; 3] {
+    scale(a, 1.0 / norm(a))
+}
+fn centroid(points: &[[f32; 3]]) -> [f32; 3] {
+    let sum = points.iter().fold([0.0; 3], |acc, &p| add(acc, p));
+    scale(sum, 1.0 / points.len() as f32)
+}
+/// Outward normal of a polygon wound counter-clockwise seen from outside.
+fn face_normal(points: &[[f32; 3]]) -> [f32; 3] {
+    normalize(cross(sub(points[1], points[0]), sub(points[2], points[0])))
+}
+
+#[cfg(test)]
+mod tests;

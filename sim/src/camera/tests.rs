@@ -1,0 +1,158 @@
+use super::*;
+use crate::world::{BlockPose, WorldConfig};
+
+fn world_with(block: BlockPose) -> World {
+    World::new(&WorldConfig::default(), block, [200.0, -60.0])
+}
+
+const BLOCK: BlockPose = BlockPose {
+    x_mm: 300.0,
+    y_mm: 0.0,
+    theta_rad: 0.3,
+};
+
+fn pixel_at(camera: &Camera, frame: &[u8], point: [f32; 3]) -> u8 {
+    let ([u, v], _) = camera.project(point).expect("in front of the camera");
+    frame[v as usize * WIDTH + u as usize]
+}
+
+fn mean(values: &[u8]) -> f64 {
+    values.iter().map(|&v| v as f64).sum::<f64>() / values.len() as f64
+}
+
+#[test]
+fn the_block_appears_where_ground_truth_says() {
+    let mut camera = Camera::new(CameraConfig::default(), Lamps::original());
+    for block in [
+        BLOCK,
+        BlockPose {
+            x_mm: 250.0,
+            y_mm: 60.0,
+            theta_rad: -0.5,
+        },
+    ] {
+        let world = world_with(block);
+        let frame = camera.render(&world, 0);
+        let top = pixel_at(&camera, &frame, [block.x_mm, block.y_mm, 30.0]);
+        let table_beside = pixel_at(&camera, &frame, [block.x_mm + 60.0, block.y_mm - 60.0, 0.0]);
+        assert!(top > 190, "block top gray {top}");
+        assert!(
+            (90..160).contains(&table_beside),
+            "table gray {table_beside}"
+        );
+        let hand = pixel_at(&camera, &frame, [200.0, -60.0, 44.0]);
+        assert!(hand < 80, "hand gray {hand}");
+    }
+}
+
+#[test]
+fn moving_the_block_moves_its_image() {
+    let mut camera = Camera::new(
+        CameraConfig {
+            noise_gray: 0.0,
+            ..CameraConfig::default()
+        },
+        Lamps::original(),
+    );
+    let before = camera.render(&world_with(BLOCK), 0);
+    let moved = BlockPose {
+        x_mm: 301.0,
+        ..BLOCK
+    };
+    let after = camera.render(&world_with(moved), 0);
+    // A 1 mm move changes pixels (anti-aliased edges), only near the block.
+    let changed: Vec<usize> = (0..before.len())
+        .filter(|&i| before[i] != after[i])
+        .collect();
+    assert!(
+        changed.len() > 20,
+        "1 mm move changed {} pixels",
+        changed.len()
+    );
+    let ([u, v], _) = camera.project([300.5, 0.0, 15.0]).unwrap();
+    for &index in &changed {
+        let (x, y) = ((index % WIDTH) as f32, (index / WIDTH) as f32);
+        assert!(
+            (x - u).hypot(y - v) < 90.0,
+            "pixel ({x}, {y}) changed far from the block"
+        );
+    }
+}
+
+#[test]
+fn darker_is_darker_and_differently_shaded() {
+    let world = world_with(BLOCK);
+    let mut camera = Camera::new(CameraConfig::default(), Lamps::original());
+    let original = camera.render(&world, 0);
+    camera.set_lamps(Lamps::darker());
+    let darker = camera.render(&world, 0);
+    assert!(
+        mean(&darker) < 0.6 * mean(&original),
+        "{} vs {}",
+        mean(&darker),
+        mean(&original)
+    );
+    // Not a global scale: the ratio darker / original differs between
+    // surfaces lit from different directions.
+    let ratio = |point| {
+        pixel_at(&camera, &darker, point) as f64 / pixel_at(&camera, &original, point) as f64
+    };
+    let table = ratio([300.0, -80.0, 0.0]);
+    let block_top = ratio([300.0, 0.0, 30.0]);
+    // The block's side facing away from lamp 1 (towards -y, turned by
+    // theta): lit by the three lamps on the -y side, not by lamp 1.
+    let (sin, cos) = BLOCK.theta_rad.sin_cos();
+    let block_side = ratio([300.0 + 14.0 * sin, -14.0 * cos, 15.0]);
+    let spread = [table, block_top, block_side];
+    let (low, high) = (
+        spread.iter().cloned().fold(9.0, f64::min),
+        spread.iter().cloned().fold(0.0, f64::max),
+    );
+    assert!(
+        high > 1.15 * low,
+        "ratios {spread:?} look like one global scale"
+    );
+}
+
+#[test]
+fn deterministic_with_two_gray_levels_of_noise() {
+    let world = world_with(BLOCK);
+    let mut a = Camera::new(CameraConfig::default(), Lamps::original());
+    let mut b = Camera::new(CameraConfig::default(), Lamps::original());
+    assert_eq!(a.render(&world, 5), b.render(&world, 5));
+    let first = a.render(&world, 5);
+    let second = a.render(&world, 6);
+    let differences: Vec<f64> = first
+        .iter()
+        .zip(&second)
+        .map(|(&x, &y)| x as f64 - y as f64)
+        .collect();
+    let deviation =
+        (differences.iter().map(|d| d * d).sum::<f64>() / differences.len() as f64).sqrt();
+    // Two independent frames: sqrt(2) x the per-frame deviation of ~1.6.
+    let per_frame = deviation / 2f64.sqrt();
+    assert!(
+        (1.2..2.2).contains(&per_frame),
+        "noise deviation {per_frame}"
+    );
+}
+
+#[test]
+fn flicker_changes_brightness_between_frames() {
+    let world = world_with(BLOCK);
+    let mut camera = Camera::new(
+        CameraConfig {
+            flicker: 0.1,
+            ..CameraConfig::default()
+        },
+        Lamps::original(),
+    );
+    let means: Vec<f64> = (0..6)
+        .map(|frame| mean(&camera.render(&world, frame)))
+        .collect();
+    let (low, high) = (
+        means.iter().cloned().fold(999.0, f64::min),
+        means.iter().cloned().fold(0.0, f64::max),
+    );
+    assert!(high - low > 5.0, "{means:?}");
+}
