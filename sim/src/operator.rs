@@ -1,0 +1,378 @@
+//! The scripted operator: drives the hand with a virtual thumbstick the way
+//! a person teaching the paper's pushing task would.
+//!
+//! It looks at the cell (the block's and hand's true poses, as a person
+//! sees them) and moves the stick: approach a point behind the block on the
+//! line to the goal, going around the block if it is in the way; push
+//! through the block's centre towards the goal, steering sideways when the
+//! block drifts or turns; slow down near the goal; stop when the block is
+//! within its tolerance of the goal. Stick motion is bounded in speed and
+//! acceleration, lags like a hand on a stick, and carries seeded jitter.
+//!
+//! The stick deflection in [-1, 1]^2 times [`OperatorConfig::full_speed_mm`]
+//! is `Movement(t)` of eq. 4, the displacement asked for this 1/30 s.
+
+use crate::world::{BLOCK_SIZE_MM, BlockPose, HAND_RADIUS_MM};
+
+/// How the operator behaves.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OperatorConfig {
+    /// Hand displacement per frame at full stick deflection, mm (45 mm/s).
+    pub full_speed_mm: f32,
+    /// Largest change of the stick per frame (acceleration bound).
+    pub max_stick_change: f32,
+    /// Fraction of the way the stick moves towards the intended deflection
+    /// each frame (a person's lag).
+    pub responsiveness: f32,
+    /// Deviation of the stick's jitter.
+    pub jitter: f32,
+    /// Block-to-goal distance at which the operator is satisfied, mm.
+    pub goal_tolerance_mm: f32,
+    /// Frames held still at the end of a demonstration.
+    pub hold_frames: u32,
+    /// Give up after this many frames.
+    pub max_frames: u32,
+    /// Seed of the jitter.
+    pub seed: u64,
+}
+
+impl Default for OperatorConfig {
+    fn default() -> Self {
+        OperatorConfig {
+            full_speed_mm: 1.5,
+            max_stick_change: 0.08,
+            responsiveness: 0.35,
+            jitter: 0.02,
+            goal_tolerance_mm: 0.5,
+            hold_frames: 10,
+            max_frames: 2400,
+            seed: 1,
+        }
+    }
+}
+
+/// What the operator is doing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Phase {
+    /// Going to the point behind the block.
+    Approach,
+    /// Pushing the block to the goal.
+    Push,
+    /// Goal reached; holding still for the last frames.
+    Hold,
+    /// Demonstration over (goal reached and held).
+    Done,
+    /// Gave up: `max_frames` passed.
+    GaveUp,
+}
+
+/// The operator's decision for one frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StickCommand {
+    /// Deflection, each axis in [-1, 1] (x forward, y left).
+    pub stick: [f32; 2],
+    /// `stick * full_speed_mm`: Movement(t) in mm.
+    pub movement_mm: [f32; 2],
+    /// Phase after this decision.
+    pub phase: Phase,
+}
+
+/// A scripted operator pushing towards one goal.
+pub struct ScriptedOperator {
+    config: OperatorConfig,
+    goal_mm: [f32; 2],
+    phase: Phase,
+    stick: [f32; 2],
+    frames: u32,
+    held: u32,
+    /// Push direction kept fixed for the final millimetres.
+    final_direction: Option<[f32; 2]>,
+    /// Face being pushed (index into the four faces), kept while it serves.
+    face_index: Option<usize>,
+    rng: u64,
+}
+
+/// Gap the operator keeps between hand and block while getting behind it.
+const APPROACH_GAP_MM: f32 = 6.0;
+/// Clearance around the block when walking around it.
+const DETOUR_CLEARANCE_MM: f32 = 10.0;
+/// Within this angle of "behind the block" the operator heads straight in.
+const BEHIND_CONE_RAD: f32 = 0.45;
+/// Angle walked around the block per target update.
+const ORBIT_STEP_RAD: f32 = 0.5;
+/// Block-to-goal distance below which the push direction stays fixed, mm.
+const FINAL_APPROACH_MM: f32 = 8.0;
+/// A face stays the one pushed while its inward normal is within ~50
+/// degrees of the direction to the goal.
+const FACE_SWITCH_COS: f32 = 0.64;
+/// How hard the operator steers by pushing off-centre (offset, in face
+/// half-lengths, per unit of sine between push and goal directions).
+const STEER_GAIN: f32 = 1.0;
+
+/// A face of the block, seen from the hand.
+struct PushFace {
+    /// Inward normal: the direction a push on this face moves the block.
+    push: [f32; 2],
+    /// Centre of the face, mm.
+    centre: [f32; 2],
+    /// Unit vector along the face (push turned +90 degrees).
+    tangent: [f32; 2],
+    /// Half the face's length, mm.
+    half_length: f32,
+}
+
+impl ScriptedOperator {
+    /// An operator who will push the block to `goal_mm`.
+    pub fn new(config: OperatorConfig, goal_mm: [f32; 2]) -> ScriptedOperator {
+        let rng = config.seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        ScriptedOperator {
+            config,
+            goal_mm,
+            phase: Phase::Approach,
+            stick: [0.0, 0.0],
+            frames: 0,
+            held: 0,
+            final_direction: None,
+            face_index: None,
+            rng,
+        }
+    }
+
+    /// The current phase.
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    /// Frames decided so far.
+    pub fn frames(&self) -> u32 {
+        self.frames
+    }
+
+    /// Decides this frame's stick deflection from what the operator sees.
+    pub fn decide(&mut self, block: BlockPose, hand_mm: [f32; 2]) -> StickCommand {
+        self.frames += 1;
+        let to_goal = sub(self.goal_mm, [block.x_mm, block.y_mm]);
+        let remaining = length(to_goal);
+        if matches!(self.phase, Phase::Approach | Phase::Push)
+            && remaining <= self.config.goal_tolerance_mm
+        {
+            self.phase = Phase::Hold;
+        }
+        if self.frames > self.config.max_frames && self.phase != Phase::Done {
+            self.phase = Phase::GaveUp;
+        }
+        let wanted_velocity = match self.phase {
+            Phase::Approach => self.approach(block, hand_mm, to_goal, remaining),
+            Phase::Push => self.push(block, hand_mm, to_goal, remaining),
+            Phase::Hold => {
+                self.held += 1;
+                if self.held >= self.config.hold_frames {
+                    self.phase = Phase::Done;
+                }
+                [0.0, 0.0]
+            }
+            Phase::Done | Phase::GaveUp => [0.0, 0.0],
+        };
+        let stopping = matches!(self.phase, Phase::Hold | Phase::Done | Phase::GaveUp);
+        let mut intended = scale(wanted_velocity, 1.0 / self.config.full_speed_mm);
+        let magnitude = length(intended);
+        if magnitude > 1.0 {
+            intended = scale(intended, 1.0 / magnitude);
+        }
+        for axis in 0..2 {
+            if stopping {
+                // Letting go of the stick: it springs back to centre.
+                self.stick[axis] = 0.0;
+                continue;
+            }
+            let jitter = self.config.jitter * self.gaussian();
+            let step = (intended[axis] - self.stick[axis]) * self.config.responsiveness + jitter;
+            let step = step.clamp(-self.config.max_stick_change, self.config.max_stick_change);
+            self.stick[axis] = (self.stick[axis] + step).clamp(-1.0, 1.0);
+        }
+        StickCommand {
+            stick: self.stick,
+            movement_mm: scale(self.stick, self.config.full_speed_mm),
+            phase: self.phase,
+        }
+    }
+
+    /// The face to push for moving the block along `direction`: the one
+    /// whose inward normal is closest to it, or the current one while it
+    /// stays within [`FACE_SWITCH_COS`] (so the operator does not dither).
+    fn face(&mut self, block: BlockPose, direction: [f32; 2]) -> PushFace {
+        let (sin, cos) = block.theta_rad.sin_cos();
+        let long = [cos, sin];
+        let short = [-sin, cos];
+        let half = [BLOCK_SIZE_MM[0] / 2.0, BLOCK_SIZE_MM[1] / 2.0];
+        // (inward push direction, depth of the face, half-length of the face)
+        let faces = [
+            (long, half[0], half[1]),
+            (scale(long, -1.0), half[0], half[1]),
+            (short, half[1], half[0]),
+            (scale(short, -1.0), half[1], half[0]),
+        ];
+        let best = (0..4)
+            .max_by(|&a, &b| dot(faces[a].0, direction).total_cmp(&dot(faces[b].0, direction)))
+            .expect("four faces");
+        let keep = self
+            .face_index
+            .filter(|&index| dot(faces[index].0, direction) > FACE_SWITCH_COS)
+            .unwrap_or(best);
+        self.face_index = Some(keep);
+        let (push, depth, half_length) = faces[keep];
+        let centre = [block.x_mm, block.y_mm];
+        PushFace {
+            push,
+            centre: sub(centre, scale(push, depth)),
+            tangent: [-push[1], push[0]],
+            half_length,
+        }
+    }
+
+    /// Where the hand's centre should touch the face: off the face's
+    /// centre by as much as turns the block's push direction towards the
+    /// goal direction (an off-centre push turns a block).
+    fn push_point(face: &PushFace, direction: [f32; 2]) -> [f32; 2] {
+        let misalignment = face.push[0] * direction[1] - face.push[1] * direction[0];
+        // Torque of a push at offset s along the tangent: s (tangent x push),
+        // and tangent x push = -1 for tangent = push turned +90 degrees.
+        let offset = (-STEER_GAIN * misalignment).clamp(-0.6, 0.6) * face.half_length;
+        add(
+            sub(face.centre, scale(face.push, HAND_RADIUS_MM)),
+            scale(face.tangent, offset),
+        )
+    }
+
+    fn approach(
+        &mut self,
+        block: BlockPose,
+        hand: [f32; 2],
+        to_goal: [f32; 2],
+        remaining: f32,
+    ) -> [f32; 2] {
+        let direction = self.push_direction(to_goal, remaining);
+        let face = self.face(block, direction);
+        let touch = Self::push_point(&face, direction);
+        let behind = sub(touch, scale(face.push, APPROACH_GAP_MM));
+        let centre = [block.x_mm, block.y_mm];
+        // Go around the block on a circle that clears it, then come in
+        // from behind, as a person steers clear of what they must not bump.
+        let orbit = 0.5 * length([BLOCK_SIZE_MM[0], BLOCK_SIZE_MM[1]])
+            + HAND_RADIUS_MM
+            + DETOUR_CLEARANCE_MM;
+        let relative = sub(hand, centre);
+        let distance = length(relative).max(1e-6);
+        let hand_angle = relative[1].atan2(relative[0]);
+        let behind_relative = sub(behind, centre);
+        let behind_angle = behind_relative[1].atan2(behind_relative[0]);
+        let turn = wrap_angle(behind_angle - hand_angle);
+        let target = if turn.abs() < BEHIND_CONE_RAD {
+            if length(sub(behind, hand)) < 1.0 {
+                self.phase = Phase::Push;
+                return self.push(block, hand, to_goal, remaining);
+            }
+            behind
+        } else if distance < orbit - 3.0 {
+            add(centre, scale(relative, orbit / distance))
+        } else {
+            let angle = hand_angle + turn.signum() * turn.abs().min(ORBIT_STEP_RAD);
+            add(centre, [orbit * angle.cos(), orbit * angle.sin()])
+        };
+        let to_target = sub(target, hand);
+        let speed = self
+            .config
+            .full_speed_mm
+            .min(0.12 * length(to_target) + 0.25);
+        scale(to_target, speed / length(to_target).max(1e-6))
+    }
+
+    /// Unit direction from the block to the goal; frozen once the block is
+    /// close, where the direction to a point a millimetre away would swing
+    /// with every small error.
+    fn push_direction(&mut self, to_goal: [f32; 2], remaining: f32) -> [f32; 2] {
+        if remaining > FINAL_APPROACH_MM {
+            self.final_direction = None;
+            return scale(to_goal, 1.0 / remaining);
+        }
+        *self
+            .final_direction
+            .get_or_insert_with(|| scale(to_goal, 1.0 / remaining.max(1e-6)))
+    }
+
+    fn push(
+        &mut self,
+        block: BlockPose,
+        hand: [f32; 2],
+        to_goal: [f32; 2],
+        remaining: f32,
+    ) -> [f32; 2] {
+        let direction = self.push_direction(to_goal, remaining);
+        let previous_face = self.face_index;
+        let face = self.face(block, direction);
+        if previous_face.is_some() && previous_face != self.face_index {
+            // The block turned (or the goal moved round it): another face.
+            self.phase = Phase::Approach;
+            return self.approach(block, hand, to_goal, remaining);
+        }
+        let along_to_go = dot(to_goal, face.push);
+        if along_to_go < -self.config.goal_tolerance_mm {
+            // Pushed past the goal: come back from the other side.
+            self.phase = Phase::Approach;
+            self.final_direction = None;
+            return self.approach(block, hand, to_goal, remaining);
+        }
+        let touch = Self::push_point(&face, direction);
+        let offset = sub(touch, hand);
+        let behind_by = dot(offset, face.push);
+        let lateral = sub(offset, scale(face.push, behind_by));
+        if length(lateral) > 10.0 || behind_by > 15.0 {
+            // Lost the block (it slid away or turned): get behind it again.
+            self.phase = Phase::Approach;
+            return self.approach(block, hand, to_goal, remaining);
+        }
+        let speed = self
+            .config
+            .full_speed_mm
+            .min(0.05 * along_to_go.max(0.0) + 0.06);
+        add(
+            scale(face.push, speed + 0.3 * behind_by.max(0.0)),
+            scale(lateral, 0.3),
+        )
+    }
+
+    /// Standard normal from xorshift64*: sum of four uniforms, centred.
+    fn gaussian(&mut self) -> f32 {
+        let mut sum = 0.0;
+        for _ in 0..4 {
+            self.rng ^= self.rng >> 12;
+            self.rng ^= self.rng << 25;
+            self.rng ^= self.rng >> 27;
+            let value = self.rng.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 40;
+            sum += value as f32 / (1u64 << 24) as f32;
+        }
+        (sum - 2.0) * 3f32.sqrt()
+    }
+}
+
+fn add(a: [f32; 2], b: [f32; 2]) -> [f32; 2] {
+    [a[0] + b[0], a[1] + b[1]]
+}
+fn sub(a: [f32; 2], b: [f32; 2]) -> [f32; 2] {
+    [a[0] - b[0], a[1] - b[1]]
+}
+fn scale(a: [f32; 2], s: f32) -> [f32; 2] {
+    [a[0] * s, a[1] * s]
+}
+fn dot(a: [f32; 2], b: [f32; 2]) -> f32 {
+    a[0] * b[0] + a[1] * b[1]
+}
+fn wrap_angle(angle: f32) -> f32 {
+    (angle + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI
+}
+fn length(a: [f32; 2]) -> f32 {
+    a[0].hypot(a[1])
+}
+
+#[cfg(test)]
+mod tests;
