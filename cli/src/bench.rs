@@ -38,6 +38,7 @@ const PCA_PEAK_TARGET_BYTES: u64 = 1_500_000_000;
 const FRAME_MEDIAN_TARGET_MS: f64 = 0.4;
 const FRAME_P99_TARGET_MS: f64 = 1.0;
 const BPM_TARGET_S: f64 = 0.5;
+const RENDER_TARGET_MS: f64 = 5.0;
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
@@ -229,6 +230,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     )?;
     bar.finish_and_clear();
 
+    let bar = spinner("timing the simulated cell");
+    let simulator = sim_timing(if args.quick { 60 } else { 600 });
+    bar.finish_and_clear();
+
     let peer = match &args.peer {
         Some(directory) => {
             let bar = spinner("running the Python peers on the same data");
@@ -282,6 +287,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         "bpm_final_residual": model.training.final_residual,
         "bpm_epochs": model.training.epochs,
         "bpm_stop_reason": format!("{:?}", model.training.stop_reason),
+        "sim_render_ms_median": simulator["render_ms_median"],
+        "sim_render_ms_p99": simulator["render_ms_p99"],
+        "sim_physics_ms_median": simulator["physics_ms_median"],
+        "simulator": simulator,
         "bpm_params": {
             "hidden": config.bpm.hidden,
             "learning_rate": config.bpm.learning_rate,
@@ -291,7 +300,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             "patience": config.bpm.patience,
         },
     });
+    let render_median = report["sim_render_ms_median"].as_f64().unwrap_or(f64::NAN);
     let mut targets = vec![
+        (
+            "sim frame render <= 5 ms on one core",
+            render_median <= RENDER_TARGET_MS,
+        ),
         ("PCA fit <= 1.0 s", pca_fit_seconds <= PCA_TARGET_S),
         (
             "PCA peak memory <= 1.5 GB",
@@ -334,6 +348,49 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         print_tables(&report);
     }
     Ok(())
+}
+
+/// Per-frame cost of the simulated cell while the scripted operator
+/// pushes the block: camera render (one thread) and physics step.
+fn sim_timing(frames: usize) -> Value {
+    use vtp_sim::camera::{Camera, CameraConfig, HEIGHT, WIDTH};
+    use vtp_sim::lamps::Lamps;
+    use vtp_sim::operator::{OperatorConfig, ScriptedOperator};
+    use vtp_sim::world::{BlockPose, World, WorldConfig};
+
+    let start = BlockPose {
+        x_mm: 255.0,
+        y_mm: -35.0,
+        theta_rad: 0.0,
+    };
+    let mut world = World::new(&WorldConfig::default(), start, [200.0, -90.0]);
+    let mut camera = Camera::new(CameraConfig::default(), Lamps::original());
+    let mut operator = ScriptedOperator::new(OperatorConfig::default(), [335.0, 15.0]);
+    let mut frame = vec![0u8; WIDTH * HEIGHT];
+    let (mut render, mut physics) = (Vec::with_capacity(frames), Vec::with_capacity(frames));
+    for index in 0..frames {
+        let started = Instant::now();
+        camera.render_into(&world, index as u64, &mut frame);
+        render.push(started.elapsed().as_secs_f64() * 1e3);
+        let hand = world.hand_mm();
+        let command = operator.decide(world.block(), hand);
+        let started = Instant::now();
+        world.step([
+            hand[0] + command.movement_mm[0],
+            hand[1] + command.movement_mm[1],
+        ]);
+        physics.push(started.elapsed().as_secs_f64() * 1e3);
+    }
+    render.sort_by(f64::total_cmp);
+    physics.sort_by(f64::total_cmp);
+    json!({
+        "frames": frames,
+        "render_ms_median": percentile(&render, 0.5),
+        "render_ms_p99": percentile(&render, 0.99),
+        "physics_ms_median": percentile(&physics, 0.5),
+        "physics_ms_p99": percentile(&physics, 0.99),
+        "physics_substeps": WorldConfig::default().substeps,
+    })
 }
 
 /// Largest effect of int8 storage over all frames: on the factor scores
@@ -445,6 +502,17 @@ fn print_tables(report: &Value) {
         "{:<44} {:>12.2e}",
         "BPM final residual (standardised MSE)",
         f("bpm_final_residual")
+    );
+    println!(
+        "{:<44} {:>9.3} ms {:>9} ms",
+        "sim camera frame, median (1 thread)",
+        f("sim_render_ms_median"),
+        "<= 5.0"
+    );
+    println!(
+        "{:<44} {:>9.3} ms",
+        "sim physics step (1/30 s), median",
+        f("sim_physics_ms_median")
     );
     let error = &report["int8_error"];
     println!();

@@ -80,6 +80,22 @@ enum SimCommand {
         #[arg(long, value_name = "FILE.png")]
         out: PathBuf,
     },
+    /// Run a simulated CR1 controller: an MXT real-time external control
+    /// server on UDP, as the RV-1A's controller would be on port 10000.
+    ///
+    /// Prints the bound address on stdout (useful with port 0), then status
+    /// changes on stderr, until Ctrl-C.
+    Controller {
+        /// UDP address to listen on.
+        #[arg(long, default_value = "127.0.0.1:10000")]
+        listen: String,
+        /// MOVE targets faster than this trip the overspeed alarm, mm/s.
+        #[arg(long, default_value_t = 500.0)]
+        max_speed: f32,
+        /// Silence after which the servo stops, ms.
+        #[arg(long, default_value_t = 200)]
+        timeout_ms: u64,
+    },
 }
 
 #[derive(Subcommand)]
@@ -148,6 +164,11 @@ fn main() -> anyhow::Result<()> {
                 seed,
                 out,
             } => sim_cmd::snapshot(&block, &hand, &lamps, seed, &out),
+            SimCommand::Controller {
+                listen,
+                max_speed,
+                timeout_ms,
+            } => sim_cmd::controller(&listen, max_speed, timeout_ms),
         },
     }
 }

@@ -72,3 +72,61 @@ pub fn write_png(path: &Path, pixels: &[u8], width: usize, height: usize) -> Res
         .with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())
 }
+
+/// `vtp sim controller`: serves MXT until Ctrl-C, reporting changes.
+pub fn controller(listen: &str, max_speed_mm_s: f32, timeout_ms: u64) -> Result<()> {
+    use std::sync::mpsc;
+    use std::time::Duration;
+    use vtp_sim::controller::{ControllerConfig, ControllerSim};
+
+    let config = ControllerConfig {
+        max_speed_mm_s,
+        timeout: Duration::from_millis(timeout_ms),
+        ..ControllerConfig::default()
+    };
+    let controller = ControllerSim::spawn(listen, config).with_context(|| {
+        format!("cannot listen on {listen} (UDP): is the address valid and free?")
+    })?;
+    // Stdout gets exactly the address, so scripts can read the bound port.
+    println!("{}", controller.local_addr());
+    eprintln!(
+        "simulated CR1 controller on udp://{}; Ctrl-C stops it",
+        controller.local_addr()
+    );
+    let (stop_sender, stop) = mpsc::channel();
+    ctrlc::set_handler(move || {
+        let _ = stop_sender.send(());
+    })
+    .context("cannot install the Ctrl-C handler")?;
+    let mut last = None;
+    loop {
+        match stop.recv_timeout(Duration::from_millis(250)) {
+            Ok(()) | Err(mpsc::RecvTimeoutError::Disconnected) => break,
+            Err(mpsc::RecvTimeoutError::Timeout) => {}
+        }
+        let status = controller.status();
+        let summary = (
+            status.alarm,
+            status.in_session,
+            (status.pose.x * 10.0).round() as i64,
+            (status.pose.y * 10.0).round() as i64,
+            status.errors,
+        );
+        if last != Some(summary) {
+            eprintln!(
+                "pose x {:.1} y {:.1} z {:.1} mm | session {} | alarm {} | packets {} | malformed {:?}",
+                status.pose.x,
+                status.pose.y,
+                status.pose.z,
+                status.in_session,
+                status.alarm,
+                status.received,
+                status.errors
+            );
+            last = Some(summary);
+        }
+    }
+    controller.shutdown();
+    eprintln!("controller stopped");
+    Ok(())
+}

@@ -73,7 +73,7 @@ impl FromStr for Lamps {
                 None => (item, 1.0),
             };
             let lamp: usize = lamp.trim().parse().map_err(|_| error())?;
-            if !(1..=LAMP_COUNT).contains(&lamp) || !(intensity.is_finite() && intensity >= 0.0) {
+            if !((1..=LAMP_COUNT).contains(&lamp) && intensity.is_finite() && intensity >= 0.0) {
                 return Err(error());
             }
             intensities[lamp - 1] = intensity;
