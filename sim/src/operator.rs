@@ -87,8 +87,6 @@ pub struct ScriptedOperator {
     held: u32,
     /// Push direction kept fixed for the final millimetres.
     final_direction: Option<[f32; 2]>,
-    /// Face being pushed (index into the four faces), kept while it serves.
-    face_index: Option<usize>,
     rng: u64,
 }
 
@@ -102,24 +100,11 @@ const BEHIND_CONE_RAD: f32 = 0.45;
 const ORBIT_STEP_RAD: f32 = 0.5;
 /// Block-to-goal distance below which the push direction stays fixed, mm.
 const FINAL_APPROACH_MM: f32 = 8.0;
-/// A face stays the one pushed while its inward normal is within ~50
-/// degrees of the direction to the goal.
-const FACE_SWITCH_COS: f32 = 0.64;
-/// How hard the operator steers by pushing off-centre (offset, in face
-/// half-lengths, per unit of sine between push and goal directions).
-const STEER_GAIN: f32 = 1.0;
-
-/// A face of the block, seen from the hand.
-struct PushFace {
-    /// Inward normal: the direction a push on this face moves the block.
-    push: [f32; 2],
-    /// Centre of the face, mm.
-    centre: [f32; 2],
-    /// Unit vector along the face (push turned +90 degrees).
-    tangent: [f32; 2],
-    /// Half the face's length, mm.
-    half_length: f32,
-}
+/// Along a final-approach axis, this close counts as done, mm.
+const AXIS_DONE_MM: f32 = 0.25;
+/// Sideways distance from the push line at which the operator decides
+/// it has lost the block, mm.
+const LOST_LATERAL_MM: f32 = 12.0;
 
 impl ScriptedOperator {
     /// An operator who will push the block to `goal_mm`.
@@ -133,7 +118,6 @@ impl ScriptedOperator {
             frames: 0,
             held: 0,
             final_direction: None,
-            face_index: None,
             rng,
         }
     }
@@ -197,53 +181,6 @@ impl ScriptedOperator {
         }
     }
 
-    /// The face to push for moving the block along `direction`: the one
-    /// whose inward normal is closest to it, or the current one while it
-    /// stays within [`FACE_SWITCH_COS`] (so the operator does not dither).
-    fn face(&mut self, block: BlockPose, direction: [f32; 2]) -> PushFace {
-        let (sin, cos) = block.theta_rad.sin_cos();
-        let long = [cos, sin];
-        let short = [-sin, cos];
-        let half = [BLOCK_SIZE_MM[0] / 2.0, BLOCK_SIZE_MM[1] / 2.0];
-        // (inward push direction, depth of the face, half-length of the face)
-        let faces = [
-            (long, half[0], half[1]),
-            (scale(long, -1.0), half[0], half[1]),
-            (short, half[1], half[0]),
-            (scale(short, -1.0), half[1], half[0]),
-        ];
-        let best = (0..4)
-            .max_by(|&a, &b| dot(faces[a].0, direction).total_cmp(&dot(faces[b].0, direction)))
-            .expect("four faces");
-        let keep = self
-            .face_index
-            .filter(|&index| dot(faces[index].0, direction) > FACE_SWITCH_COS)
-            .unwrap_or(best);
-        self.face_index = Some(keep);
-        let (push, depth, half_length) = faces[keep];
-        let centre = [block.x_mm, block.y_mm];
-        PushFace {
-            push,
-            centre: sub(centre, scale(push, depth)),
-            tangent: [-push[1], push[0]],
-            half_length,
-        }
-    }
-
-    /// Where the hand's centre should touch the face: off the face's
-    /// centre by as much as turns the block's push direction towards the
-    /// goal direction (an off-centre push turns a block).
-    fn push_point(face: &PushFace, direction: [f32; 2]) -> [f32; 2] {
-        let misalignment = face.push[0] * direction[1] - face.push[1] * direction[0];
-        // Torque of a push at offset s along the tangent: s (tangent x push),
-        // and tangent x push = -1 for tangent = push turned +90 degrees.
-        let offset = (-STEER_GAIN * misalignment).clamp(-0.6, 0.6) * face.half_length;
-        add(
-            sub(face.centre, scale(face.push, HAND_RADIUS_MM)),
-            scale(face.tangent, offset),
-        )
-    }
-
     fn approach(
         &mut self,
         block: BlockPose,
@@ -251,11 +188,15 @@ impl ScriptedOperator {
         to_goal: [f32; 2],
         remaining: f32,
     ) -> [f32; 2] {
-        let direction = self.push_direction(to_goal, remaining);
-        let face = self.face(block, direction);
-        let touch = Self::push_point(&face, direction);
-        let behind = sub(touch, scale(face.push, APPROACH_GAP_MM));
+        let direction = self.push_direction(block, to_goal, remaining);
         let centre = [block.x_mm, block.y_mm];
+        let behind = sub(
+            centre,
+            scale(
+                direction,
+                Self::contact_distance(block, direction) + APPROACH_GAP_MM,
+            ),
+        );
         // Go around the block on a circle that clears it, then come in
         // from behind, as a person steers clear of what they must not bump.
         let orbit = 0.5 * length([BLOCK_SIZE_MM[0], BLOCK_SIZE_MM[1]])
@@ -264,8 +205,7 @@ impl ScriptedOperator {
         let relative = sub(hand, centre);
         let distance = length(relative).max(1e-6);
         let hand_angle = relative[1].atan2(relative[0]);
-        let behind_relative = sub(behind, centre);
-        let behind_angle = behind_relative[1].atan2(behind_relative[0]);
+        let behind_angle = (-direction[1]).atan2(-direction[0]);
         let turn = wrap_angle(behind_angle - hand_angle);
         let target = if turn.abs() < BEHIND_CONE_RAD {
             if length(sub(behind, hand)) < 1.0 {
@@ -287,17 +227,23 @@ impl ScriptedOperator {
         scale(to_target, speed / length(to_target).max(1e-6))
     }
 
-    /// Unit direction from the block to the goal; frozen once the block is
-    /// close, where the direction to a point a millimetre away would swing
-    /// with every small error.
-    fn push_direction(&mut self, to_goal: [f32; 2], remaining: f32) -> [f32; 2] {
+    /// Direction to push the block: towards the goal while it is far;
+    /// within [`FINAL_APPROACH_MM`], along the block's axis that best
+    /// points at the goal, kept until the next approach. A slippery pusher
+    /// moves a block along a face's normal, so the last millimetres are
+    /// made one axis at a time, square to a face.
+    fn push_direction(&mut self, block: BlockPose, to_goal: [f32; 2], remaining: f32) -> [f32; 2] {
         if remaining > FINAL_APPROACH_MM {
             self.final_direction = None;
             return scale(to_goal, 1.0 / remaining);
         }
-        *self
-            .final_direction
-            .get_or_insert_with(|| scale(to_goal, 1.0 / remaining.max(1e-6)))
+        *self.final_direction.get_or_insert_with(|| {
+            let (sin, cos) = block.theta_rad.sin_cos();
+            [[cos, sin], [-cos, -sin], [-sin, cos], [sin, -cos]]
+                .into_iter()
+                .max_by(|a, b| dot(*a, to_goal).total_cmp(&dot(*b, to_goal)))
+                .expect("four axes")
+        })
     }
 
     fn push(
@@ -307,38 +253,55 @@ impl ScriptedOperator {
         to_goal: [f32; 2],
         remaining: f32,
     ) -> [f32; 2] {
-        let direction = self.push_direction(to_goal, remaining);
-        let previous_face = self.face_index;
-        let face = self.face(block, direction);
-        if previous_face.is_some() && previous_face != self.face_index {
-            // The block turned (or the goal moved round it): another face.
-            self.phase = Phase::Approach;
-            return self.approach(block, hand, to_goal, remaining);
-        }
-        let along_to_go = dot(to_goal, face.push);
-        if along_to_go < -self.config.goal_tolerance_mm {
-            // Pushed past the goal: come back from the other side.
+        let direction = self.push_direction(block, to_goal, remaining);
+        let centre = [block.x_mm, block.y_mm];
+        let along_to_go = dot(to_goal, direction);
+        let axis_done = self.final_direction.is_some() && along_to_go < AXIS_DONE_MM;
+        if along_to_go < -self.config.goal_tolerance_mm || axis_done {
+            // Past the goal, or this axis is done and the error left is
+            // across it: come back from the side that fixes it.
             self.phase = Phase::Approach;
             self.final_direction = None;
             return self.approach(block, hand, to_goal, remaining);
         }
-        let touch = Self::push_point(&face, direction);
-        let offset = sub(touch, hand);
-        let behind_by = dot(offset, face.push);
-        let lateral = sub(offset, scale(face.push, behind_by));
-        if length(lateral) > 10.0 || behind_by > 15.0 {
+        // Stay on the line from the goal through the block's centre and
+        // press along it: a slippery pusher there turns the block until a
+        // face is square to the push, then drives it straight.
+        let contact = sub(
+            centre,
+            scale(direction, Self::contact_distance(block, direction)),
+        );
+        let offset = sub(contact, hand);
+        let behind_by = dot(offset, direction);
+        let lateral = sub(offset, scale(direction, behind_by));
+        if length(lateral) > LOST_LATERAL_MM || behind_by > 15.0 {
             // Lost the block (it slid away or turned): get behind it again.
             self.phase = Phase::Approach;
             return self.approach(block, hand, to_goal, remaining);
         }
-        let speed = self
-            .config
-            .full_speed_mm
-            .min(0.05 * along_to_go.max(0.0) + 0.06);
-        add(
-            scale(face.push, speed + 0.3 * behind_by.max(0.0)),
-            scale(lateral, 0.3),
-        )
+        // Close the gap to the block and push on, but never faster than
+        // lets the block stop at the goal: hand travel left is the gap plus
+        // the block's way to go.
+        let travel_left = behind_by.max(0.0) + along_to_go.max(0.0);
+        let speed = self.config.full_speed_mm.min(0.04 * travel_left + 0.04);
+        add(scale(direction, speed), scale(lateral, 0.3))
+    }
+
+    /// Distance from the block's centre to its boundary along `direction`
+    /// (unit), plus the hand's radius: where the hand's centre touches.
+    fn contact_distance(block: BlockPose, direction: [f32; 2]) -> f32 {
+        let (sin, cos) = block.theta_rad.sin_cos();
+        let along_long = (direction[0] * cos + direction[1] * sin).abs().max(1e-6);
+        let along_short = (-direction[0] * sin + direction[1] * cos).abs().max(1e-6);
+        let half = [BLOCK_SIZE_MM[0] / 2.0, BLOCK_SIZE_MM[1] / 2.0];
+        // The ray leaves through a face; the hand's rim touches that face
+        // when its centre is radius / cos(incidence) beyond the crossing.
+        let (crossing, incidence_cos) = if half[0] / along_long < half[1] / along_short {
+            (half[0] / along_long, along_long)
+        } else {
+            (half[1] / along_short, along_short)
+        };
+        crossing + HAND_RADIUS_MM / incidence_cos.max(0.5)
     }
 
     /// Standard normal from xorshift64*: sum of four uniforms, centred.

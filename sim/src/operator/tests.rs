@@ -80,6 +80,46 @@ fn movements_are_bounded_like_a_thumbstick() {
 }
 
 #[test]
+fn many_seeds_and_starts_all_reach_the_goal() {
+    let starts = [
+        (255.0, -35.0, 0.0),
+        (260.0, 55.0, 0.2),
+        (265.0, -10.0, 0.0),
+        (265.0, 40.0, 0.0),
+        (240.0, 0.0, -0.4),
+    ];
+    for (index, (x, y, theta)) in starts.into_iter().enumerate() {
+        for seed in 1..=4 {
+            let task = Task {
+                block: BlockPose {
+                    x_mm: x,
+                    y_mm: y,
+                    theta_rad: theta,
+                },
+                hand_mm: [190.0, y - 20.0],
+                goal_mm: GOAL,
+            };
+            let config = OperatorConfig {
+                seed,
+                ..OperatorConfig::default()
+            };
+            let demo = demonstrate(&WorldConfig::default(), None, task, &config, 0);
+            let goal = BlockPose {
+                x_mm: GOAL[0],
+                y_mm: GOAL[1],
+                theta_rad: 0.0,
+            };
+            assert!(demo.reached, "start {index} seed {seed} gave up");
+            assert!(
+                demo.final_block.distance_mm(&goal) <= 1.0,
+                "start {index} seed {seed}: {:?}",
+                demo.final_block
+            );
+        }
+    }
+}
+
+#[test]
 fn seeded_and_deterministic() {
     let task = paper_tasks()[1];
     let run = |seed| {
