@@ -87,17 +87,18 @@ pub fn controller(listen: &str, max_speed_mm_s: f32, timeout_ms: u64) -> Result<
     let controller = ControllerSim::spawn(listen, config).with_context(|| {
         format!("cannot listen on {listen} (UDP): is the address valid and free?")
     })?;
+    // Ready for Ctrl-C before telling anyone where we are.
+    let (stop_sender, stop) = mpsc::channel();
+    ctrlc::set_handler(move || {
+        let _ = stop_sender.send(());
+    })
+    .context("cannot install the Ctrl-C handler")?;
     // Stdout gets exactly the address, so scripts can read the bound port.
     println!("{}", controller.local_addr());
     eprintln!(
         "simulated CR1 controller on udp://{}; Ctrl-C stops it",
         controller.local_addr()
     );
-    let (stop_sender, stop) = mpsc::channel();
-    ctrlc::set_handler(move || {
-        let _ = stop_sender.send(());
-    })
-    .context("cannot install the Ctrl-C handler")?;
     let mut last = None;
     loop {
         match stop.recv_timeout(Duration::from_millis(250)) {

@@ -195,3 +195,96 @@ fn help_teaches_the_commands() {
     let fit_help = String::from_utf8(vtp(&["pca", "fit", "--help"]).stdout).unwrap();
     assert!(fit_help.contains("(M, H, W)"), "{fit_help}");
 }
+
+#[test]
+fn sim_snapshot_writes_a_png_to_look_at() {
+    let directory = tempfile::tempdir().unwrap();
+    let out = directory.path().join("frame.png");
+    let run = vtp(&[
+        "sim",
+        "snapshot",
+        "--block",
+        "300,-10,15",
+        "--hand",
+        "240,-20",
+        "--lamps",
+        "darker",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&out).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut pixels = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut pixels).unwrap();
+    assert_eq!(
+        (info.width, info.height, info.color_type),
+        (640, 480, png::ColorType::Grayscale)
+    );
+    // Darker lamps: a dark frame, but not black.
+    let mean = pixels.iter().map(|&v| v as f64).sum::<f64>() / pixels.len() as f64;
+    assert!((15.0..90.0).contains(&mean), "mean gray {mean}");
+
+    let bad = vtp(&[
+        "sim",
+        "snapshot",
+        "--block",
+        "300,0",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success());
+    assert!(stderr(&bad).contains("must be 3"), "{}", stderr(&bad));
+    let bad_lamps = vtp(&[
+        "sim",
+        "snapshot",
+        "--block",
+        "300,0,0",
+        "--lamps",
+        "7",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        stderr(&bad_lamps).contains("original, darker"),
+        "{}",
+        stderr(&bad_lamps)
+    );
+}
+
+#[test]
+fn sim_controller_serves_mxt_and_stops_on_ctrl_c() {
+    use std::io::BufRead;
+    use vtp_proto::mxt::{Command as MxtCommand, DataType, MxtPacket};
+    let mut child = Command::new(env!("CARGO_BIN_EXE_vtp"))
+        .args(["sim", "controller", "--listen", "127.0.0.1:0"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let address: std::net::SocketAddr = line.trim().parse().expect("the bound address on stdout");
+    let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    socket
+        .set_read_timeout(Some(std::time::Duration::from_secs(2)))
+        .unwrap();
+    let mut packet = MxtPacket::new(MxtCommand::Null);
+    packet.recv_type = DataType::Pose;
+    socket.send_to(&packet.encode(), address).unwrap();
+    let mut buffer = [0u8; 256];
+    let (length, _) = socket.recv_from(&mut buffer).unwrap();
+    let reply = MxtPacket::decode_reply(&buffer[..length]).unwrap();
+    assert!(reply.payload.pose().is_some());
+    // Ctrl-C: a graceful stop with exit status 0.
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let output = child.wait_with_output().unwrap();
+    assert!(output.status.success(), "{:?}", output.status);
+    assert!(String::from_utf8_lossy(&output.stderr).contains("controller stopped"));
+}
