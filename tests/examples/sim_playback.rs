@@ -6,7 +6,10 @@
 //!
 //!     cargo run --release -p vtp-tests --example sim_playback [none|normalize|diversify]
 //!
-//! Environment: TOL and PAT set BPM's relative tolerance and patience.
+//! Environment: TOL and PAT set BPM's relative tolerance and patience;
+//! PSEED the playback camera's noise seed (1 = the teaching seed); TRACE
+//! prints demonstration 1's playback beside its teaching every 10 steps;
+//! BEHIND starts the demonstrations with the hand right behind the block.
 //! The real evaluation (`vtp eval`, the demo's tables) replaces this.
 
 use std::ops::ControlFlow;
@@ -29,7 +32,11 @@ fn main() {
                 y_mm: -10.0,
                 theta_rad: 0.0,
             },
-            hand_mm: [200.0, -30.0],
+            hand_mm: if std::env::var_os("BEHIND").is_some() {
+                [222.0, -8.0]
+            } else {
+                [200.0, -30.0]
+            },
             goal_mm: GOAL,
         },
         Task {
@@ -38,7 +45,11 @@ fn main() {
                 y_mm: 40.0,
                 theta_rad: 0.0,
             },
-            hand_mm: [200.0, 50.0],
+            hand_mm: if std::env::var_os("BEHIND").is_some() {
+                [222.0, 38.0]
+            } else {
+                [200.0, 50.0]
+            },
             goal_mm: GOAL,
         },
     ];
@@ -145,7 +156,10 @@ fn main() {
             let mut world = World::new(&WorldConfig::default(), task.block, task.hand_mm);
             let mut camera = Camera::new(
                 CameraConfig {
-                    seed: 99,
+                    seed: std::env::var("PSEED")
+                        .ok()
+                        .and_then(|v| v.parse().ok())
+                        .unwrap_or(99),
                     ..CameraConfig::default()
                 },
                 lamps,
@@ -160,6 +174,22 @@ fn main() {
                 let hand = world.hand_mm();
                 let decision = policy.step(&frame, previous, hand).unwrap();
                 max_novelty = max_novelty.max(decision.novelty);
+                if std::env::var_os("TRACE").is_some()
+                    && name == "demo1"
+                    && lamps == Lamps::original()
+                    && (step as usize) < demos[0].movements.len()
+                    && step % 10 == 0
+                {
+                    eprintln!(
+                        "  t={step} out {:?} taught {:?} hand {:?} taught {:?} novelty {:.3} dES {:.0}",
+                        decision.movement,
+                        demos[0].movements[step as usize],
+                        hand,
+                        demos[0].hand_mm[step as usize],
+                        decision.novelty,
+                        decision.termination.score_error
+                    );
+                }
                 steps = step;
                 if decision.termination.terminated {
                     terminated = true;
