@@ -1,5 +1,10 @@
-//! The cell agent: RV-1A driver, cameras, teleop, durable recorder, 30 Hz playback loop (issue 4; not built yet).
+//! The cell agent (issue 4, under construction): what runs beside the
+//! robot and moves it.
 //!
-//! This crate is a placeholder in the workspace layout of ARCHITECTURE.md.
-//! It exports nothing yet, so nothing can depend on behaviour that does not
-//! exist.
+//! - [`teleop`]: teleoperation devices behind one trait; today the
+//!   simulator's scripted operator, next the gamepad and the keyboard.
+//!
+//! Still to come: the RV-1A driver (MXT over UDP), camera sources, the
+//! durable recorder, fitting at the cell and the 30 Hz playback loop.
+
+pub mod teleop;
