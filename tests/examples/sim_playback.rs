@@ -9,7 +9,9 @@
 //! Environment: TOL and PAT set BPM's relative tolerance and patience;
 //! PSEED the playback camera's noise seed (1 = the teaching seed); TRACE
 //! prints demonstration 1's playback beside its teaching every 10 steps;
-//! BEHIND starts the demonstrations with the hand right behind the block.
+//! BEHIND starts the demonstrations with the hand on the goal line behind
+//! the block; CRISP makes the operator's stick crisp (no lag, no
+//! acceleration bound, no jitter).
 //! The real evaluation (`vtp eval`, the demo's tables) replaces this.
 
 use std::ops::ControlFlow;
@@ -33,7 +35,7 @@ fn main() {
                 theta_rad: 0.0,
             },
             hand_mm: if std::env::var_os("BEHIND").is_some() {
-                [222.0, -8.0]
+                [219.3, -26.3]
             } else {
                 [200.0, -30.0]
             },
@@ -46,7 +48,7 @@ fn main() {
                 theta_rad: 0.0,
             },
             hand_mm: if std::env::var_os("BEHIND").is_some() {
-                [222.0, 38.0]
+                [219.3, 56.3]
             } else {
                 [200.0, 50.0]
             },
@@ -63,6 +65,21 @@ fn main() {
             *task,
             &OperatorConfig {
                 seed: i as u64 + 1,
+                responsiveness: if std::env::var_os("CRISP").is_some() {
+                    1.0
+                } else {
+                    0.35
+                },
+                max_stick_change: if std::env::var_os("CRISP").is_some() {
+                    1.0
+                } else {
+                    0.08
+                },
+                jitter: if std::env::var_os("CRISP").is_some() {
+                    0.0
+                } else {
+                    0.02
+                },
                 ..OperatorConfig::default()
             },
             first,
