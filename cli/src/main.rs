@@ -8,6 +8,7 @@ mod model_cmd;
 mod npz;
 mod pca_cmd;
 mod process;
+mod robot_cmd;
 mod sim_cmd;
 
 use clap::{Parser, Subcommand};
@@ -43,11 +44,44 @@ enum Command {
         #[command(subcommand)]
         command: ModelCommand,
     },
+    /// Drive the robot by hand over MXT real-time external control (the
+    /// RV-1A's CR1 controller, or `vtp sim controller`).
+    Robot {
+        #[command(subcommand)]
+        command: RobotCommand,
+    },
     /// The simulated cell (physics, camera, lamps) that stands in for the
     /// robot, camera and wood block.
     Sim {
         #[command(subcommand)]
         command: SimCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum RobotCommand {
+    /// Read the pose with a NULL packet and print it.
+    Status {
+        /// Controller address, e.g. 192.168.0.20:10000.
+        #[arg(long, value_name = "ADDR")]
+        controller: String,
+        /// One JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Move the hand to a position with the driver's speed and
+    /// acceleration limits, then end real-time control. Ctrl-C stops it.
+    Move {
+        /// Controller address, e.g. 192.168.0.20:10000.
+        #[arg(long, value_name = "ADDR")]
+        controller: String,
+        /// Target X,Y or X,Y,Z in mm, robot base frame (Z defaults to the
+        /// current height).
+        #[arg(long, value_name = "X,Y[,Z]", allow_hyphen_values = true)]
+        to: String,
+        /// Speed limit, mm/s.
+        #[arg(long, value_name = "MM_S", default_value_t = 50.0)]
+        speed: f32,
     },
 }
 
@@ -84,7 +118,8 @@ enum SimCommand {
     /// server on UDP, as the RV-1A's controller would be on port 10000.
     ///
     /// Prints the bound address on stdout (useful with port 0), then status
-    /// changes on stderr, until Ctrl-C.
+    /// changes on stderr, until Ctrl-C. A line `reset` on stdin clears an
+    /// alarm, as the teach pendant's reset would.
     Controller {
         /// UDP address to listen on.
         #[arg(long, default_value = "127.0.0.1:10000")]
@@ -155,6 +190,14 @@ fn main() -> anyhow::Result<()> {
         Command::Model { command } => match command {
             ModelCommand::Show { model, json } => model_cmd::show(&model, json),
             ModelCommand::Export { model, npz } => model_cmd::export(&model, &npz),
+        },
+        Command::Robot { command } => match command {
+            RobotCommand::Status { controller, json } => robot_cmd::status(&controller, json),
+            RobotCommand::Move {
+                controller,
+                to,
+                speed,
+            } => robot_cmd::move_to(&controller, &to, speed),
         },
         Command::Sim { command } => match command {
             SimCommand::Snapshot {

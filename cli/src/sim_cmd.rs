@@ -93,10 +93,20 @@ pub fn controller(listen: &str, max_speed_mm_s: f32, timeout_ms: u64) -> Result<
         let _ = stop_sender.send(());
     })
     .context("cannot install the Ctrl-C handler")?;
+    // The teach pendant: a line "reset" on stdin clears an alarm.
+    let (pendant_sender, pendant) = mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::stdin().lines() {
+            let Ok(line) = line else { break };
+            if pendant_sender.send(line.trim().to_owned()).is_err() {
+                break;
+            }
+        }
+    });
     // Stdout gets exactly the address, so scripts can read the bound port.
     println!("{}", controller.local_addr());
     eprintln!(
-        "simulated CR1 controller on udp://{}; Ctrl-C stops it",
+        "simulated CR1 controller on udp://{}; type `reset` to clear an alarm, Ctrl-C stops it",
         controller.local_addr()
     );
     let mut last = None;
@@ -104,6 +114,16 @@ pub fn controller(listen: &str, max_speed_mm_s: f32, timeout_ms: u64) -> Result<
         match stop.recv_timeout(Duration::from_millis(250)) {
             Ok(()) | Err(mpsc::RecvTimeoutError::Disconnected) => break,
             Err(mpsc::RecvTimeoutError::Timeout) => {}
+        }
+        while let Ok(line) = pendant.try_recv() {
+            match line.as_str() {
+                "reset" => {
+                    controller.reset_alarm();
+                    eprintln!("alarm reset");
+                }
+                "" => {}
+                other => eprintln!("unknown pendant command {other:?}: the only one is `reset`"),
+            }
         }
         let status = controller.status();
         let summary = (

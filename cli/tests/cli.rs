@@ -288,3 +288,60 @@ fn sim_controller_serves_mxt_and_stops_on_ctrl_c() {
     assert!(output.status.success(), "{:?}", output.status);
     assert!(String::from_utf8_lossy(&output.stderr).contains("controller stopped"));
 }
+
+#[test]
+fn robot_status_and_move_drive_a_controller() {
+    use vtp_sim::controller::{ControllerConfig, ControllerSim, alarm};
+    let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
+    let address = controller.local_addr().to_string();
+    let status = vtp(&["robot", "status", "--controller", &address, "--json"]);
+    assert!(status.status.success(), "{}", stderr(&status));
+    let pose: serde_json::Value = serde_json::from_slice(&status.stdout).unwrap();
+    assert_eq!(pose["x_mm"], 200.0);
+
+    let moved = vtp(&[
+        "robot",
+        "move",
+        "--controller",
+        &address,
+        "--to",
+        "230,-80",
+        "--speed",
+        "200",
+    ]);
+    assert!(moved.status.success(), "{}", stderr(&moved));
+    assert_eq!(controller.hand_mm(), [230.0, -80.0]);
+    assert_eq!(controller.status().alarm, alarm::NONE);
+
+    // Out of reach: the controller's alarm, reported in words.
+    let refused = vtp(&[
+        "robot",
+        "move",
+        "--controller",
+        &address,
+        "--to",
+        "600,0",
+        "--speed",
+        "300",
+    ]);
+    assert!(!refused.status.success());
+    assert!(
+        stderr(&refused).contains("outside the workspace"),
+        "{}",
+        stderr(&refused)
+    );
+
+    let silent = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let nobody = vtp(&[
+        "robot",
+        "status",
+        "--controller",
+        &silent.local_addr().unwrap().to_string(),
+    ]);
+    assert!(!nobody.status.success());
+    assert!(
+        stderr(&nobody).contains("real-time external control"),
+        "{}",
+        stderr(&nobody)
+    );
+}

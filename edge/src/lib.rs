@@ -1,10 +1,13 @@
 //! The cell agent (issue 4, under construction): what runs beside the
 //! robot and moves it.
 //!
+//! - [`robot`]: the RV-1A driver, MXT real-time external control over
+//!   UDP on its own thread, with speed and acceleration limits;
 //! - [`teleop`]: teleoperation devices behind one trait; today the
 //!   simulator's scripted operator, next the gamepad and the keyboard.
 //!
-//! Still to come: the RV-1A driver (MXT over UDP), camera sources, the
-//! durable recorder, fitting at the cell and the 30 Hz playback loop.
+//! Still to come: camera sources, the durable recorder, fitting at the cell
+//! and the 30 Hz playback loop.
 
+pub mod robot;
 pub mod teleop;

@@ -1,0 +1,137 @@
+use super::*;
+use vtp_sim::controller::{ControllerConfig, ControllerSim, alarm};
+
+fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !done() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+#[test]
+fn limiter_respects_speed_and_acceleration_and_stops_on_target() {
+    let mut limiter = MotionLimiter {
+        position: [0.0; 3],
+        velocity: [0.0; 3],
+    };
+    let (dt, speed, accel) = (0.0071, 200.0, 1000.0);
+    let mut previous = limiter;
+    for cycle in 0..2000 {
+        limiter.step([100.0, 0.0, 0.0], dt, speed, accel);
+        let velocity = norm(limiter.velocity);
+        assert!(velocity <= speed + 1e-3, "cycle {cycle}: speed {velocity}");
+        let change = norm(sub(limiter.velocity, previous.velocity));
+        let landed = limiter.position == [100.0, 0.0, 0.0] && previous.position != limiter.position;
+        let bound = if landed { 2.0 } else { 1.0 } * accel * dt + 1e-3;
+        assert!(
+            change <= bound,
+            "cycle {cycle}: acceleration {}",
+            change / dt
+        );
+        assert!(
+            limiter.position[0] <= 100.0 + 1e-4,
+            "overshoot at cycle {cycle}"
+        );
+        previous = limiter;
+    }
+    assert_eq!(limiter.position, [100.0, 0.0, 0.0]);
+    assert_eq!(limiter.velocity, [0.0; 3]);
+}
+
+#[test]
+fn moves_the_simulated_arm_without_tripping_the_controller() {
+    let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
+    let home = ControllerConfig::default().home;
+    let driver = RobotDriver::connect(controller.local_addr(), DriverConfig::default()).unwrap();
+    let status = driver.status();
+    assert_eq!((status.feedback.x, status.feedback.y), (home.x, home.y));
+    let target = [home.x + 100.0, home.y + 40.0, home.z];
+    driver.set_target(target).unwrap();
+    wait_until("the arm to reach the target", || {
+        let status = driver.status();
+        status.commanded_mm == target && (status.feedback.x - target[0]).abs() < 1e-3
+    });
+    assert_eq!(controller.status().alarm, alarm::NONE);
+    assert_eq!(controller.hand_mm(), [target[0], target[1]]);
+    let last = driver.stop().unwrap();
+    assert!(last.stopped && last.cycles > 50);
+    wait_until("the controller to see END", || {
+        !controller.status().in_session
+    });
+}
+
+#[test]
+fn a_controller_alarm_stops_the_driver_with_a_clear_error() {
+    // The driver is allowed to go faster than the controller: overspeed.
+    let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
+    let config = DriverConfig {
+        max_speed_mm_s: 3000.0,
+        max_accel_mm_s2: 1e6,
+        ..DriverConfig::default()
+    };
+    let driver = RobotDriver::connect(controller.local_addr(), config).unwrap();
+    let home = ControllerConfig::default().home;
+    driver.set_target([home.x + 100.0, home.y, home.z]).unwrap();
+    wait_until("the driver to stop", || driver.fault().is_some());
+    let error = driver.fault().unwrap();
+    assert_eq!(
+        error,
+        DriverError::Alarm {
+            code: alarm::OVERSPEED
+        }
+    );
+    assert!(error.to_string().contains("overspeed") && error.to_string().contains("teach pendant"));
+    assert_eq!(
+        driver.set_target([home.x, home.y, home.z]),
+        Err(error.clone())
+    );
+    assert_eq!(driver.stop(), Err(error));
+}
+
+#[test]
+fn a_dead_link_stops_the_driver() {
+    let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
+    let driver = RobotDriver::connect(controller.local_addr(), DriverConfig::default()).unwrap();
+    wait_until("cycles to run", || driver.status().cycles > 10);
+    controller.shutdown();
+    wait_until("the driver to notice", || driver.fault().is_some());
+    let error = driver.fault().unwrap();
+    assert!(
+        matches!(error, DriverError::LinkLost { lost: 5, .. }),
+        "{error}"
+    );
+    assert!(driver.status().stopped);
+}
+
+#[test]
+fn legacy_64_byte_packets_work_end_to_end() {
+    let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
+    let config = DriverConfig {
+        legacy_packets: true,
+        ..DriverConfig::default()
+    };
+    let driver = RobotDriver::connect(controller.local_addr(), config).unwrap();
+    let home = ControllerConfig::default().home;
+    let target = [home.x + 10.0, home.y, home.z];
+    driver.set_target(target).unwrap();
+    wait_until("the move", || driver.status().commanded_mm == target);
+    wait_until("feedback", || {
+        (driver.status().feedback.x - target[0]).abs() < 1e-3
+    });
+    driver.stop().unwrap();
+}
+
+#[test]
+fn no_controller_is_a_clear_error() {
+    // A socket that never answers.
+    let silent = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let error = RobotDriver::connect(silent.local_addr().unwrap(), DriverConfig::default())
+        .err()
+        .expect("no controller");
+    assert!(matches!(error, DriverError::NoController { .. }));
+    assert!(
+        error.to_string().contains("real-time external control"),
+        "{error}"
+    );
+}
