@@ -3,11 +3,13 @@
 //!
 //! - [`robot`]: the RV-1A driver, MXT real-time external control over
 //!   UDP on its own thread, with speed and acceleration limits;
+//! - [`spool`]: the durable, append-only, checksummed episode spool;
 //! - [`teleop`]: teleoperation devices behind one trait; today the
 //!   simulator's scripted operator, next the gamepad and the keyboard.
 //!
-//! Still to come: camera sources, the durable recorder, fitting at the cell
-//! and the 30 Hz playback loop.
+//! Still to come: camera sources, the recorder thread in front of the
+//! spool, fitting at the cell and the 30 Hz playback loop.
 
 pub mod robot;
+pub mod spool;
 pub mod teleop;

@@ -13,6 +13,7 @@
 //! - identifiers are validated newtypes ([`ids`]): once you hold a
 //!   [`ids::CellId`], it is valid.
 
+pub mod episode;
 pub mod ids;
 pub mod model;
 pub mod mxt;

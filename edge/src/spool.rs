@@ -1,0 +1,423 @@
+//! The durable spool: where a cell's demonstrations live from the moment
+//! they are recorded.
+//!
+//! Layout: `ROOT/CELL/EPISODE/records` (episode numbers zero-padded to 8
+//! digits) holds framed, checksummed [`Record`]s, append-only: a `Start`,
+//! one `Step` per frame, and an `End` for a complete episode. `COMPLETE`
+//! beside it, created atomically after the `End` record is synced, marks
+//! the episode complete.
+//!
+//! Durability: every record is written to the operating system as soon as
+//! it is appended (so a killed process loses nothing appended), and synced
+//! to the disk at least every [`SYNC_INTERVAL`] and at the end. A reader
+//! stops at the first damaged frame, so a crash leaves a readable prefix
+//! and an episode without `COMPLETE`: incomplete, not lost.
+
+use std::fs::{self, File, OpenOptions};
+use std::io::{self, Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use vtp_proto::episode::{EpisodeEnd, EpisodeStart, Record, Step};
+use vtp_proto::ids::CellId;
+
+/// Longest time appended records may sit unsynced.
+pub const SYNC_INTERVAL: Duration = Duration::from_secs(1);
+const RECORDS_FILE: &str = "records";
+const COMPLETE_MARKER: &str = "COMPLETE";
+
+/// Why the spool cannot do what was asked.
+#[derive(Debug, thiserror::Error)]
+pub enum SpoolError {
+    #[error("spool I/O on {path}: {source}{}", full_disk_hint(source))]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: io::Error,
+    },
+    #[error("step {found} appended where step {expected} was due: steps must be consecutive")]
+    Sequence { expected: u64, found: u64 },
+    #[error("step {sequence} has a frame of {found} bytes, the episode's image has {expected}")]
+    FrameSize {
+        sequence: u64,
+        found: usize,
+        expected: usize,
+    },
+    #[error("episode {0} already exists in the spool")]
+    Exists(PathBuf),
+    #[error("{path} is not an episode: {reason}")]
+    NotAnEpisode { path: PathBuf, reason: String },
+    #[error("step {sequence} is not in the episode (it has {steps} readable steps)")]
+    NoSuchStep { sequence: u64, steps: u64 },
+    #[error("the episode's writer failed earlier and accepts nothing more: {0}")]
+    Broken(String),
+}
+
+fn full_disk_hint(error: &io::Error) -> &'static str {
+    if error.raw_os_error() == Some(28) {
+        " (the disk is full: free space; everything recorded before this point is kept)"
+    } else {
+        ""
+    }
+}
+
+fn io_error(path: &Path) -> impl FnOnce(io::Error) -> SpoolError + '_ {
+    move |source| SpoolError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// A file the writer appends to and syncs.
+pub trait SpoolFile: Write + Send {
+    /// Makes appended bytes durable.
+    fn sync(&mut self) -> io::Result<()>;
+}
+
+impl SpoolFile for File {
+    fn sync(&mut self) -> io::Result<()> {
+        self.sync_data()
+    }
+}
+
+/// A spool directory.
+#[derive(Clone, Debug)]
+pub struct Spool {
+    root: PathBuf,
+}
+
+/// One episode as listed.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeSummary {
+    /// Its directory.
+    pub path: PathBuf,
+    /// Cell.
+    pub cell: CellId,
+    /// Episode number.
+    pub episode: u64,
+    /// Readable steps.
+    pub steps: u64,
+    /// Ended and marked complete.
+    pub complete: bool,
+}
+
+impl Spool {
+    /// Opens (creating) a spool directory.
+    pub fn open(root: impl Into<PathBuf>) -> Result<Spool, SpoolError> {
+        let root = root.into();
+        fs::create_dir_all(&root).map_err(io_error(&root))?;
+        Ok(Spool { root })
+    }
+
+    /// The spool's root directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    fn episode_dir(&self, cell: &CellId, episode: u64) -> PathBuf {
+        self.root.join(cell.as_str()).join(format!("{episode:08}"))
+    }
+
+    /// The number the next episode of `cell` gets.
+    pub fn next_episode(&self, cell: &CellId) -> Result<u64, SpoolError> {
+        let directory = self.root.join(cell.as_str());
+        if !directory.exists() {
+            return Ok(0);
+        }
+        let mut next = 0;
+        for entry in fs::read_dir(&directory).map_err(io_error(&directory))? {
+            let entry = entry.map_err(io_error(&directory))?;
+            if let Some(number) = entry
+                .file_name()
+                .to_str()
+                .and_then(|name| name.parse::<u64>().ok())
+            {
+                next = next.max(number + 1);
+            }
+        }
+        Ok(next)
+    }
+
+    /// Starts a new episode (its directory must not exist).
+    pub fn begin(&self, start: EpisodeStart) -> Result<EpisodeWriter, SpoolError> {
+        let directory = self.episode_dir(&start.cell, start.episode);
+        if directory.exists() {
+            return Err(SpoolError::Exists(directory));
+        }
+        fs::create_dir_all(&directory).map_err(io_error(&directory))?;
+        let path = directory.join(RECORDS_FILE);
+        let file = OpenOptions::new()
+            .create_new(true)
+            .append(true)
+            .open(&path)
+            .map_err(io_error(&path))?;
+        sync_directory(&directory)?;
+        EpisodeWriter::new(directory, Box::new(file), start)
+    }
+
+    /// Every episode in the spool, by cell and number.
+    pub fn episodes(&self) -> Result<Vec<EpisodeSummary>, SpoolError> {
+        let mut episodes = Vec::new();
+        for cell_entry in fs::read_dir(&self.root).map_err(io_error(&self.root))? {
+            let cell_entry = cell_entry.map_err(io_error(&self.root))?;
+            let Some(cell) = cell_entry
+                .file_name()
+                .to_str()
+                .and_then(|name| name.parse::<CellId>().ok())
+            else {
+                continue;
+            };
+            let cell_dir = cell_entry.path();
+            let mut numbers: Vec<u64> = fs::read_dir(&cell_dir)
+                .map_err(io_error(&cell_dir))?
+                .filter_map(|entry| entry.ok()?.file_name().to_str()?.parse().ok())
+                .collect();
+            numbers.sort_unstable();
+            for episode in numbers {
+                let reader = EpisodeReader::open(self.episode_dir(&cell, episode))?;
+                episodes.push(reader.summary(cell.clone(), episode));
+            }
+        }
+        episodes.sort_by(|a, b| (&a.cell, a.episode).cmp(&(&b.cell, b.episode)));
+        Ok(episodes)
+    }
+
+    /// Opens one episode for reading.
+    pub fn read(&self, cell: &CellId, episode: u64) -> Result<EpisodeReader, SpoolError> {
+        EpisodeReader::open(self.episode_dir(cell, episode))
+    }
+}
+
+fn sync_directory(directory: &Path) -> Result<(), SpoolError> {
+    File::open(directory)
+        .and_then(|handle| handle.sync_all())
+        .map_err(io_error(directory))
+}
+
+/// Appends the records of one episode.
+pub struct EpisodeWriter {
+    directory: PathBuf,
+    file: Box<dyn SpoolFile>,
+    start: EpisodeStart,
+    steps: u64,
+    started: Instant,
+    last_sync: Instant,
+    /// Set on the first write error: the episode takes nothing more.
+    broken: Option<String>,
+}
+
+impl EpisodeWriter {
+    /// Writes the `Start` record to `file` (which must be empty).
+    pub fn new(
+        directory: PathBuf,
+        file: Box<dyn SpoolFile>,
+        start: EpisodeStart,
+    ) -> Result<Self, SpoolError> {
+        let mut writer = EpisodeWriter {
+            directory,
+            file,
+            start: start.clone(),
+            steps: 0,
+            started: Instant::now(),
+            last_sync: Instant::now(),
+            broken: None,
+        };
+        writer.write(&Record::Start(start))?;
+        writer.sync()?;
+        Ok(writer)
+    }
+
+    /// Steps appended so far.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    fn records_path(&self) -> PathBuf {
+        self.directory.join(RECORDS_FILE)
+    }
+
+    fn write(&mut self, record: &Record) -> Result<(), SpoolError> {
+        if let Some(reason) = &self.broken {
+            return Err(SpoolError::Broken(reason.clone()));
+        }
+        let bytes = record.encode();
+        if let Err(source) = self.file.write_all(&bytes).and_then(|()| self.file.flush()) {
+            self.broken = Some(source.to_string());
+            return Err(SpoolError::Io {
+                path: self.records_path(),
+                source,
+            });
+        }
+        Ok(())
+    }
+
+    fn sync(&mut self) -> Result<(), SpoolError> {
+        if let Err(source) = self.file.sync() {
+            self.broken = Some(source.to_string());
+            return Err(SpoolError::Io {
+                path: self.records_path(),
+                source,
+            });
+        }
+        self.last_sync = Instant::now();
+        Ok(())
+    }
+
+    /// Appends the next step (its sequence must be [`steps`](Self::steps)).
+    pub fn append(&mut self, step: &Step) -> Result<(), SpoolError> {
+        if step.sequence != self.steps {
+            return Err(SpoolError::Sequence {
+                expected: self.steps,
+                found: step.sequence,
+            });
+        }
+        let expected = self.start.image.pixels();
+        if step.frame.len() != expected {
+            return Err(SpoolError::FrameSize {
+                sequence: step.sequence,
+                found: step.frame.len(),
+                expected,
+            });
+        }
+        // Record::Step owns its data; clone the frame once into it.
+        self.write(&Record::Step(step.clone()))?;
+        self.steps += 1;
+        if self.last_sync.elapsed() >= SYNC_INTERVAL {
+            self.sync()?;
+        }
+        Ok(())
+    }
+
+    /// Ends the episode: `End` record, sync, `COMPLETE` marker.
+    pub fn finish(mut self) -> Result<EpisodeSummary, SpoolError> {
+        let end = EpisodeEnd {
+            steps: self.steps,
+            duration_ns: self.started.elapsed().as_nanos() as u64,
+        };
+        self.write(&Record::End(end))?;
+        self.sync()?;
+        let marker = self.directory.join(COMPLETE_MARKER);
+        let temporary = self.directory.join(format!("{COMPLETE_MARKER}.tmp"));
+        fs::write(&temporary, format!("{}\n", self.steps)).map_err(io_error(&temporary))?;
+        File::open(&temporary)
+            .and_then(|file| file.sync_all())
+            .map_err(io_error(&temporary))?;
+        fs::rename(&temporary, &marker).map_err(io_error(&marker))?;
+        sync_directory(&self.directory)?;
+        Ok(EpisodeSummary {
+            path: self.directory.clone(),
+            cell: self.start.cell.clone(),
+            episode: self.start.episode,
+            steps: self.steps,
+            complete: true,
+        })
+    }
+}
+
+/// A spooled episode, read back.
+#[derive(Debug)]
+pub struct EpisodeReader {
+    directory: PathBuf,
+    /// The `Start` record.
+    pub start: EpisodeStart,
+    /// The `End` record, if the episode ended.
+    pub end: Option<EpisodeEnd>,
+    /// `End` present and the `COMPLETE` marker written.
+    pub complete: bool,
+    /// File offset of each readable step, by sequence number.
+    offsets: Vec<u64>,
+    /// Bytes after the last readable record (a torn write), 0 if none.
+    pub torn_bytes: u64,
+}
+
+impl EpisodeReader {
+    /// Scans an episode directory; a damaged tail ends the scan.
+    pub fn open(directory: impl Into<PathBuf>) -> Result<EpisodeReader, SpoolError> {
+        let directory = directory.into();
+        let path = directory.join(RECORDS_FILE);
+        let bytes = fs::read(&path).map_err(io_error(&path))?;
+        let not_episode = |reason: String| SpoolError::NotAnEpisode {
+            path: directory.clone(),
+            reason,
+        };
+        let (first, mut offset) = Record::decode(&bytes).map_err(|e| not_episode(e.to_string()))?;
+        let Record::Start(start) = first else {
+            return Err(not_episode("first record is not a Start".into()));
+        };
+        let mut offsets = Vec::new();
+        let mut end = None;
+        while offset < bytes.len() && end.is_none() {
+            match Record::decode(&bytes[offset..]) {
+                Ok((Record::Step(step), used)) if step.sequence == offsets.len() as u64 => {
+                    offsets.push(offset as u64);
+                    offset += used;
+                }
+                Ok((Record::End(record), used)) => {
+                    end = Some(record);
+                    offset += used;
+                }
+                // Out-of-order steps, a second Start, or damage: stop.
+                _ => break,
+            }
+        }
+        let complete = end.is_some() && directory.join(COMPLETE_MARKER).exists();
+        Ok(EpisodeReader {
+            torn_bytes: (bytes.len() - offset) as u64,
+            directory,
+            start,
+            end,
+            complete,
+            offsets,
+        })
+    }
+
+    /// Readable steps.
+    pub fn steps(&self) -> u64 {
+        self.offsets.len() as u64
+    }
+
+    fn summary(&self, cell: CellId, episode: u64) -> EpisodeSummary {
+        EpisodeSummary {
+            path: self.directory.clone(),
+            cell,
+            episode,
+            steps: self.steps(),
+            complete: self.complete,
+        }
+    }
+
+    /// Step `sequence`, read from disk and checked again.
+    pub fn step(&self, sequence: u64) -> Result<Step, SpoolError> {
+        let offset = *self
+            .offsets
+            .get(sequence as usize)
+            .ok_or(SpoolError::NoSuchStep {
+                sequence,
+                steps: self.steps(),
+            })?;
+        let path = self.directory.join(RECORDS_FILE);
+        let mut file = File::open(&path).map_err(io_error(&path))?;
+        file.seek(SeekFrom::Start(offset))
+            .map_err(io_error(&path))?;
+        let mut header = [0u8; vtp_proto::episode::FRAME_HEADER_LEN];
+        file.read_exact(&mut header).map_err(io_error(&path))?;
+        let body_len = u32::from_le_bytes([header[4], header[5], header[6], header[7]]) as usize;
+        let mut framed = header.to_vec();
+        framed.resize(header.len() + body_len, 0);
+        file.read_exact(&mut framed[header.len()..])
+            .map_err(io_error(&path))?;
+        match Record::decode(&framed) {
+            Ok((Record::Step(step), _)) => Ok(step),
+            Ok(_) => Err(SpoolError::NotAnEpisode {
+                path: path.clone(),
+                reason: format!("record at step {sequence}'s offset is not a step"),
+            }),
+            Err(error) => Err(SpoolError::NotAnEpisode {
+                path,
+                reason: format!("step {sequence} changed on disk since it was scanned: {error}"),
+            }),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;
