@@ -4,6 +4,7 @@
 //! subcommand lives in its own module.
 
 mod bench;
+mod fit_cmd;
 mod model_cmd;
 mod npz;
 mod pca_cmd;
@@ -39,6 +40,25 @@ enum Command {
     /// generated teaching data (817 VGA frames), optionally beside the
     /// Python peers.
     Bench(bench::BenchArgs),
+    /// Fit a model from spooled episodes at the cell (no server needed),
+    /// with the same code the trainer service runs.
+    Fit {
+        /// Episode directories, SPOOL/CELL/EPISODE (complete ones only).
+        #[arg(long, value_name = "PATH", num_args = 1.., required = true)]
+        episodes: Vec<PathBuf>,
+        /// Output model file (.vtpm), written atomically.
+        #[arg(long, value_name = "MODEL")]
+        out: PathBuf,
+        /// Lighting measure: none, normalize (eq. 5) or diversify (eq. 6).
+        #[arg(long, value_enum, default_value = "none")]
+        lighting: fit_cmd::Lighting,
+        /// Gammas of diversification.
+        #[arg(long, value_delimiter = ',', default_value = "0.8,0.9,1.1,1.2")]
+        gammas: Vec<f32>,
+        /// Number of principal components N.
+        #[arg(long, default_value_t = 50)]
+        components: usize,
+    },
     /// Inspect and export model artifacts.
     Model {
         #[command(subcommand)]
@@ -187,6 +207,19 @@ fn main() -> anyhow::Result<()> {
                 },
         } => pca_cmd::fit(&frames, components, &out),
         Command::Bench(args) => bench::run(&args),
+        Command::Fit {
+            episodes,
+            out,
+            lighting,
+            gammas,
+            components,
+        } => fit_cmd::fit(&fit_cmd::FitArgs {
+            episodes: &episodes,
+            out: &out,
+            lighting,
+            gammas: &gammas,
+            components,
+        }),
         Command::Model { command } => match command {
             ModelCommand::Show { model, json } => model_cmd::show(&model, json),
             ModelCommand::Export { model, npz } => model_cmd::export(&model, &npz),

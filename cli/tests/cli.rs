@@ -345,3 +345,102 @@ fn robot_status_and_move_drive_a_controller() {
         stderr(&nobody)
     );
 }
+
+#[test]
+fn fit_makes_a_model_from_spooled_episodes_and_refuses_incomplete_ones() {
+    use vtp_edge::spool::Spool;
+    use vtp_proto::ImageSize;
+    use vtp_proto::episode::{EpisodeStart, Step};
+    let image = ImageSize {
+        width: 160,
+        height: 120,
+    };
+    let demos =
+        vtp_trainer::synthetic::demonstrations(image, &vtp_trainer::synthetic::paper_plans(), 5);
+    let directory = tempfile::tempdir().unwrap();
+    let spool = Spool::open(directory.path().join("spool")).unwrap();
+    let cell: vtp_proto::ids::CellId = "cell-1".parse().unwrap();
+    let mut paths = Vec::new();
+    for (episode, demo) in demos.iter().enumerate() {
+        let mut writer = spool
+            .begin(EpisodeStart {
+                cell: cell.clone(),
+                task: "push".parse().unwrap(),
+                episode: episode as u64,
+                image,
+                operator: "test".into(),
+                started_unix_ms: 0,
+            })
+            .unwrap();
+        for (sequence, frame) in demo.frames.iter().enumerate() {
+            let hand = demo.hand_mm[sequence];
+            writer
+                .append(&Step {
+                    sequence: sequence as u64,
+                    capture_ns: sequence as u64 * 33_333_333,
+                    frame: frame.clone(),
+                    movement_mm: demo.movements[sequence],
+                    hand_mm: [hand[0], hand[1], 24.0],
+                })
+                .unwrap();
+        }
+        paths.push(writer.finish().unwrap().path);
+    }
+    let model = directory.path().join("model.vtpm");
+    let mut arguments = vec!["fit".to_string(), "--episodes".into()];
+    arguments.extend(paths.iter().map(|p| p.display().to_string()));
+    arguments.extend(
+        [
+            "--out",
+            model.to_str().unwrap(),
+            "--components",
+            "10",
+            "--lighting",
+            "normalize",
+        ]
+        .map(String::from),
+    );
+    let arguments: Vec<&str> = arguments.iter().map(String::as_str).collect();
+    let run = vtp(&arguments);
+    assert!(run.status.success(), "{}", stderr(&run));
+    let show = vtp(&["model", "show", "--json", model.to_str().unwrap()]);
+    let summary: serde_json::Value = serde_json::from_slice(&show.stdout).unwrap();
+    assert_eq!(summary["training"]["frames"], 817);
+    assert_eq!(summary["preprocessing"], "Normalize");
+
+    // An interrupted episode is refused with the reason.
+    let mut writer = spool
+        .begin(EpisodeStart {
+            cell: cell.clone(),
+            task: "push".parse().unwrap(),
+            episode: 9,
+            image,
+            operator: "test".into(),
+            started_unix_ms: 0,
+        })
+        .unwrap();
+    writer
+        .append(&Step {
+            sequence: 0,
+            capture_ns: 0,
+            frame: demos[0].frames[0].clone(),
+            movement_mm: [0.0, 0.0],
+            hand_mm: [0.0; 3],
+        })
+        .unwrap();
+    drop(writer);
+    let broken = directory.path().join("spool/cell-1/00000009");
+    let refused = vtp(&[
+        "fit",
+        "--episodes",
+        broken.to_str().unwrap(),
+        "--out",
+        model.to_str().unwrap(),
+    ]);
+    assert!(!refused.status.success());
+    assert!(
+        stderr(&refused).contains("incomplete"),
+        "{}",
+        stderr(&refused)
+    );
+}

@@ -1,0 +1,144 @@
+//! `vtp fit`: a model from spooled episodes, at the cell, with the library
+//! code the trainer service runs.
+
+use anyhow::{Context, Result, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+use vtp_edge::spool::EpisodeReader;
+use vtp_proto::{ContentHash, LightingMeasure};
+use vtp_trainer::fit::{Demonstration, FitConfig, fit_model};
+
+/// Lighting measure as the command line names it.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum Lighting {
+    /// Frames as captured.
+    None,
+    /// Gray-level normalization (eq. 5), in teaching and playback.
+    Normalize,
+    /// Gray-level diversification (eq. 6) with --gammas.
+    Diversify,
+}
+
+pub struct FitArgs<'a> {
+    pub episodes: &'a [PathBuf],
+    pub out: &'a Path,
+    pub lighting: Lighting,
+    pub gammas: &'a [f32],
+    pub components: usize,
+}
+
+struct Loaded {
+    frames: Vec<Vec<u8>>,
+    movements: Vec<[f32; 2]>,
+    hand_mm: Vec<[f32; 2]>,
+}
+
+pub fn fit(args: &FitArgs<'_>) -> Result<()> {
+    if args.episodes.is_empty() {
+        bail!("give at least one episode directory (SPOOL/CELL/EPISODE)");
+    }
+    let mut loaded = Vec::new();
+    let mut image = None;
+    for path in args.episodes {
+        let reader = EpisodeReader::open(path)
+            .with_context(|| format!("cannot read episode {}", path.display()))?;
+        if !reader.complete {
+            bail!(
+                "episode {} is incomplete ({} readable steps, no end marker): it was interrupted; record it again or leave it out",
+                path.display(),
+                reader.steps()
+            );
+        }
+        match image {
+            None => image = Some(reader.start.image),
+            Some(size) if size != reader.start.image => bail!(
+                "episode {} has {} frames, the others {size}",
+                path.display(),
+                reader.start.image
+            ),
+            Some(_) => {}
+        }
+        let mut episode = Loaded {
+            frames: Vec::new(),
+            movements: Vec::new(),
+            hand_mm: Vec::new(),
+        };
+        for sequence in 0..reader.steps() {
+            let step = reader.step(sequence)?;
+            episode.frames.push(step.frame);
+            episode.movements.push(step.movement_mm);
+            episode.hand_mm.push([step.hand_mm[0], step.hand_mm[1]]);
+        }
+        loaded.push(episode);
+    }
+    let image = image.expect("at least one episode");
+    let demonstrations: Vec<Demonstration<'_>> = loaded
+        .iter()
+        .map(|episode| Demonstration {
+            frames: episode.frames.iter().map(Vec::as_slice).collect(),
+            movements: episode.movements.clone(),
+            hand_mm: episode.hand_mm.clone(),
+        })
+        .collect();
+    let lighting = match args.lighting {
+        Lighting::None => LightingMeasure::None,
+        Lighting::Normalize => LightingMeasure::Normalize,
+        Lighting::Diversify => LightingMeasure::Diversify {
+            gammas: args.gammas.to_vec(),
+        },
+    };
+    let config = FitConfig {
+        components: args.components,
+        lighting,
+        ..FitConfig::default()
+    };
+    let bar = ProgressBar::new(config.bpm.max_epochs as u64).with_style(
+        ProgressStyle::with_template("BPM {bar:30} epoch {pos} {msg}").expect("valid template"),
+    );
+    let outcome = fit_model(image, &demonstrations, &config, &mut |report| {
+        bar.set_position(report.epoch as u64);
+        bar.set_message(format!("residual {:.4}", report.residual));
+        ControlFlow::Continue(())
+    })
+    .context("fitting failed")?;
+    bar.finish_and_clear();
+    let bytes = outcome.model.encode();
+    write_atomically(args.out, &bytes)?;
+    let training = &outcome.model.training;
+    println!(
+        "wrote {} ({} bytes, hash {})",
+        args.out.display(),
+        bytes.len(),
+        ContentHash::of(&bytes)
+    );
+    println!(
+        "{} frames from {} episodes, {} training images; PCA {:.2} s, BPM {} epochs ({:?}) {:.2} s, residual {:.2e}",
+        training.frames,
+        training.demonstrations,
+        training.training_images,
+        training.pca_seconds,
+        training.epochs,
+        training.stop_reason,
+        training.bpm_seconds,
+        training.final_residual
+    );
+    Ok(())
+}
+
+/// Writes a file whole or not at all (temporary file, sync, rename).
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let directory = match path.parent() {
+        Some(parent) if !parent.as_os_str().is_empty() => parent,
+        _ => Path::new("."),
+    };
+    let mut file = tempfile::NamedTempFile::new_in(directory)
+        .with_context(|| format!("cannot create a file in {}", directory.display()))?;
+    file.write_all(bytes)
+        .and_then(|()| file.as_file().sync_all())
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    file.persist(path)
+        .with_context(|| format!("cannot write {}", path.display()))?;
+    Ok(())
+}
