@@ -11,6 +11,7 @@ mod pca_cmd;
 mod process;
 mod robot_cmd;
 mod sim_cmd;
+mod teach_cmd;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -40,6 +41,47 @@ enum Command {
     /// generated teaching data (817 VGA frames), optionally beside the
     /// Python peers.
     Bench(bench::BenchArgs),
+    /// Record a demonstration into the cell's spool: camera frames,
+    /// commanded movements and robot poses at 30 Hz.
+    ///
+    /// Today on the simulated cell only (--sim), with the scripted operator
+    /// as the teleop device, the RV-1A driver talking MXT over UDP to the
+    /// controller simulator, and the simulated camera.
+    Teach {
+        /// This cell's ID.
+        #[arg(long, default_value = "cell-1")]
+        cell: String,
+        /// The task taught.
+        #[arg(long, default_value = "push")]
+        task: String,
+        /// Spool directory.
+        #[arg(long, default_value = "vtp-data/spool")]
+        spool: PathBuf,
+        /// Who teaches (kept with the episode).
+        #[arg(long = "as", default_value = "operator")]
+        operator: String,
+        /// Teach on the simulated cell.
+        #[arg(long)]
+        sim: bool,
+        /// Simulated block start X,Y,THETA (mm, mm, degrees).
+        #[arg(long, default_value = "265,-10,0", allow_hyphen_values = true)]
+        block: String,
+        /// Simulated hand start X,Y (mm).
+        #[arg(long, default_value = "200,-30", allow_hyphen_values = true)]
+        hand: String,
+        /// Where the scripted operator pushes the block, X,Y (mm).
+        #[arg(long, default_value = "335,15", allow_hyphen_values = true)]
+        goal: String,
+        /// Lamps of the simulated cell.
+        #[arg(long, default_value = "original")]
+        lamps: String,
+        /// Seed of the operator's jitter and the camera noise.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Run at 30 Hz wall-clock time instead of as fast as possible.
+        #[arg(long)]
+        real_time: bool,
+    },
     /// Fit a model from spooled episodes at the cell (no server needed),
     /// with the same code the trainer service runs.
     Fit {
@@ -207,6 +249,31 @@ fn main() -> anyhow::Result<()> {
                 },
         } => pca_cmd::fit(&frames, components, &out),
         Command::Bench(args) => bench::run(&args),
+        Command::Teach {
+            cell,
+            task,
+            spool,
+            operator,
+            sim,
+            block,
+            hand,
+            goal,
+            lamps,
+            seed,
+            real_time,
+        } => teach_cmd::run(&teach_cmd::TeachArgs {
+            cell: &cell,
+            task: &task,
+            spool: &spool,
+            operator: &operator,
+            sim,
+            block: &block,
+            hand: &hand,
+            goal: &goal,
+            lamps: &lamps,
+            seed,
+            real_time,
+        }),
         Command::Fit {
             episodes,
             out,

@@ -1,17 +1,23 @@
 //! The cell agent (issue 4, under construction): what runs beside the
 //! robot and moves it.
 //!
+//! - [`camera`]: camera sources behind one trait (today the simulated
+//!   camera, clocked by the simulated controller);
 //! - [`recorder`]: the thread that keeps the teaching loop off the disk;
 //! - [`robot`]: the RV-1A driver, MXT real-time external control over
 //!   UDP on its own thread, with speed and acceleration limits;
 //! - [`spool`]: the durable, append-only, checksummed episode spool;
+//! - [`teach`]: the teaching loop (camera -> teleop -> robot, recorded);
 //! - [`teleop`]: teleoperation devices behind one trait; today the
 //!   simulator's scripted operator, next the gamepad and the keyboard.
 //!
-//! Still to come: camera sources, `vtp teach`, fitting at the cell and the
-//! 30 Hz playback loop with its safety monitor.
+//! Still to come: OpenCV cameras, gamepad and keyboard, the 30 Hz playback
+//! loop with its safety monitor.
 
+pub mod camera;
 pub mod recorder;
 pub mod robot;
+pub mod simulated;
 pub mod spool;
+pub mod teach;
 pub mod teleop;

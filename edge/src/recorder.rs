@@ -82,6 +82,17 @@ impl Recorder {
         }
     }
 
+    /// Writes what is queued and leaves the episode incomplete (an
+    /// interrupted demonstration: kept, never offered as complete).
+    /// Returns the steps written.
+    pub fn abort(mut self) -> Result<u64, RecorderError> {
+        self.queue = None;
+        match self.thread.take().map(JoinHandle::join) {
+            Some(Ok(result)) => Ok(result?.steps()),
+            Some(Err(_)) | None => Err(RecorderError::Overrun),
+        }
+    }
+
     /// Writes what is queued and ends the episode. A complete episode if
     /// nothing went wrong; otherwise the error, with the steps written
     /// before it kept (the episode stays incomplete).

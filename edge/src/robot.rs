@@ -37,6 +37,11 @@ pub struct DriverConfig {
     pub max_following_error_mm: f32,
     /// Send 64-byte packets (pre-H7 firmware).
     pub legacy_packets: bool,
+    /// One packet per `cycle` of wall-clock time, as a real controller
+    /// needs. Off: the next packet as soon as the reply is in, for a
+    /// simulated controller whose clock is the packet count (the whole
+    /// simulated cell then runs faster than real time, consistently).
+    pub real_time: bool,
 }
 
 impl Default for DriverConfig {
@@ -49,6 +54,7 @@ impl Default for DriverConfig {
             max_lost_replies: 5,
             max_following_error_mm: 10.0,
             legacy_packets: false,
+            real_time: true,
         }
     }
 }
@@ -477,7 +483,9 @@ fn cycle_loop(mut link: Link, shared: Arc<Shared>, start: Pose) {
         }
         drop(status);
         let now = Instant::now();
-        if next > now {
+        if !config.real_time {
+            next = now;
+        } else if next > now {
             std::thread::sleep(next - now);
         } else {
             // Fell behind (a slow reply): do not try to catch up in a burst.

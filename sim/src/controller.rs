@@ -26,7 +26,7 @@
 
 use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::{Arc, Condvar, Mutex, PoisonError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use vtp_proto::mxt::{Command, DataType, Monitor, MxtPacket, PACKET_LEN, Payload, Pose};
@@ -114,6 +114,9 @@ pub struct ControllerStatus {
     pub received: u32,
     /// MOVE packets accepted (all sessions).
     pub moves: u64,
+    /// Command packets handled since power-on: the controller's servo
+    /// cycles, and so the simulated cell's clock (one cycle = `cycle`).
+    pub cycles: u64,
     /// Malformed packets.
     pub errors: PacketErrors,
 }
@@ -136,6 +139,7 @@ impl ControllerState {
                 in_session: false,
                 received: 0,
                 moves: 0,
+                cycles: 0,
                 errors: PacketErrors::default(),
             },
             config,
@@ -189,6 +193,7 @@ impl ControllerState {
             self.status.received = 0;
         }
         self.status.received = self.status.received.wrapping_add(1);
+        self.status.cycles += 1;
         self.last_packet = Some(now);
         match packet.command {
             Command::Null => {}
@@ -295,6 +300,8 @@ fn forward_kinematics(joints: [f32; 8]) -> Pose {
 /// The controller on a UDP socket, served by its own thread.
 pub struct ControllerSim {
     state: Arc<Mutex<ControllerState>>,
+    /// Notified after every handled packet (see `wait_for_cycles`).
+    cycle_signal: Arc<Condvar>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
     local_addr: SocketAddr,
@@ -313,16 +320,19 @@ impl ControllerSim {
         socket.set_read_timeout(Some(POLL))?;
         let local_addr = socket.local_addr()?;
         let state = Arc::new(Mutex::new(ControllerState::new(config)));
+        let cycle_signal = Arc::new(Condvar::new());
         let stop = Arc::new(AtomicBool::new(false));
         let thread = std::thread::Builder::new()
             .name("mxt-controller-sim".into())
             .spawn({
                 let state = Arc::clone(&state);
+                let signal = Arc::clone(&cycle_signal);
                 let stop = Arc::clone(&stop);
-                move || serve(socket, state, stop)
+                move || serve(socket, state, signal, stop)
             })?;
         Ok(ControllerSim {
             state,
+            cycle_signal,
             stop,
             thread: Some(thread),
             local_addr,
@@ -343,6 +353,31 @@ impl ControllerSim {
     pub fn hand_mm(&self) -> [f32; 2] {
         let pose = self.status().pose;
         [pose.x, pose.y]
+    }
+
+    /// Waits until the controller has handled `cycles` packets in all, or
+    /// `timeout` passed; returns the count reached. The simulated cell uses
+    /// this as its clock, so it runs as fast as the client drives it.
+    pub fn wait_for_cycles(&self, cycles: u64, timeout: Duration) -> u64 {
+        let deadline = Instant::now() + timeout;
+        let mut state = self.lock();
+        while state.status.cycles < cycles {
+            let now = Instant::now();
+            if now >= deadline {
+                break;
+            }
+            state = self
+                .cycle_signal
+                .wait_timeout(state, deadline - now)
+                .unwrap_or_else(PoisonError::into_inner)
+                .0;
+        }
+        state.status.cycles
+    }
+
+    /// The controller's cycle.
+    pub fn cycle(&self) -> Duration {
+        self.lock().config.cycle
     }
 
     /// The teach pendant's alarm reset.
@@ -374,7 +409,12 @@ impl Drop for ControllerSim {
     }
 }
 
-fn serve(socket: UdpSocket, state: Arc<Mutex<ControllerState>>, stop: Arc<AtomicBool>) {
+fn serve(
+    socket: UdpSocket,
+    state: Arc<Mutex<ControllerState>>,
+    signal: Arc<Condvar>,
+    stop: Arc<AtomicBool>,
+) {
     // One byte more than a packet, so an over-long datagram shows as such.
     let mut buffer = [0u8; PACKET_LEN + 1];
     while !stop.load(Ordering::SeqCst) {
@@ -385,6 +425,7 @@ fn serve(socket: UdpSocket, state: Arc<Mutex<ControllerState>>, stop: Arc<Atomic
             Ok((length, peer)) => {
                 if let Some(reply) = state.receive(&buffer[..length], now) {
                     drop(state);
+                    signal.notify_all();
                     // A lost reply is the client's to notice, as on the wire.
                     let _ = socket.send_to(&reply, peer);
                 }

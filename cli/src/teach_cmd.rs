@@ -1,0 +1,105 @@
+//! `vtp teach`: record a demonstration into the spool.
+
+use crate::sim_cmd::numbers;
+use anyhow::{Context, Result, bail};
+use indicatif::ProgressBar;
+use std::path::Path;
+use std::time::Duration;
+use vtp_edge::robot::{DriverConfig, RobotDriver};
+use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
+use vtp_edge::spool::Spool;
+use vtp_edge::teach::{TeachConfig, teach};
+use vtp_edge::teleop::StickScaling;
+use vtp_sim::camera::CameraConfig;
+use vtp_sim::operator::OperatorConfig;
+use vtp_sim::world::BlockPose;
+
+pub struct TeachArgs<'a> {
+    pub cell: &'a str,
+    pub task: &'a str,
+    pub spool: &'a Path,
+    pub operator: &'a str,
+    pub sim: bool,
+    pub block: &'a str,
+    pub hand: &'a str,
+    pub goal: &'a str,
+    pub lamps: &'a str,
+    pub seed: u64,
+    pub real_time: bool,
+}
+
+pub fn run(args: &TeachArgs<'_>) -> Result<()> {
+    if !args.sim {
+        bail!(
+            "this build teaches on the simulated cell only (--sim): the OpenCV camera and gamepad/keyboard teleop are not built yet"
+        );
+    }
+    let [x, y, theta] = numbers::<3>(args.block, "--block")?;
+    let hand = numbers::<2>(args.hand, "--hand")?;
+    let goal = numbers::<2>(args.goal, "--goal")?;
+    let cell = SimulatedCell::start(&SimulatedCellConfig {
+        block: BlockPose {
+            x_mm: x,
+            y_mm: y,
+            theta_rad: theta.to_radians(),
+        },
+        hand_mm: hand,
+        lamps: args.lamps.parse()?,
+        camera: CameraConfig {
+            seed: args.seed,
+            ..CameraConfig::default()
+        },
+    })
+    .context("cannot start the simulated cell")?;
+    let driver = RobotDriver::connect(
+        cell.controller_address(),
+        DriverConfig {
+            real_time: args.real_time,
+            ..DriverConfig::default()
+        },
+    )
+    .context("cannot take control of the simulated robot")?;
+    let operator = OperatorConfig {
+        seed: args.seed,
+        ..OperatorConfig::default()
+    };
+    let mut teleop = cell.scripted_operator(operator.clone(), goal);
+    let mut camera = cell.camera();
+    let spool = Spool::open(args.spool)?;
+    let config = TeachConfig {
+        cell: args.cell.parse()?,
+        task: args.task.parse()?,
+        operator: args.operator.to_owned(),
+        scaling: StickScaling {
+            full_speed_mm: operator.full_speed_mm,
+            deadzone: 0.0,
+        },
+        max_steps: 30 * 120,
+        max_wait_ticks: 30 * 10,
+    };
+    let bar = ProgressBar::new_spinner()
+        .with_message("teaching on the simulated cell (scripted operator)");
+    bar.enable_steady_tick(Duration::from_millis(100));
+    let result = teach(&config, &mut camera, &mut teleop, &driver, &spool);
+    bar.finish_and_clear();
+    let stopped = driver.stop();
+    let summary = result.context("teaching stopped")?;
+    stopped.context("the robot stopped with an error")?;
+    let truth = cell.ground_truth();
+    println!(
+        "episode {} of {}: {} steps, complete, in {}",
+        summary.episode,
+        summary.cell,
+        summary.steps,
+        summary.path.display()
+    );
+    println!(
+        "block ended at {:.1}, {:.1} mm ({:.1} deg); goal {:.1}, {:.1}",
+        truth.block.x_mm,
+        truth.block.y_mm,
+        truth.block.theta_rad.to_degrees(),
+        goal[0],
+        goal[1]
+    );
+    Ok(())
+}

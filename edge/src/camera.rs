@@ -1,0 +1,118 @@
+//! Camera sources behind one trait.
+//!
+//! A source delivers grey frames of one size, each with a capture time;
+//! [`CameraSource::capture`] waits for the next frame, which is what paces
+//! the 30 Hz loops. Today: the simulated cell's camera. *(planned: OpenCV
+//! `VideoCapture` for devices, video files, image sequences and GStreamer
+//! pipelines.)*
+
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Duration;
+use vtp_proto::ImageSize;
+use vtp_sim::camera::{HEIGHT, WIDTH};
+use vtp_sim::cell::SimCell;
+use vtp_sim::controller::ControllerSim;
+use vtp_sim::world::FRAME_RATE_HZ;
+
+/// When a frame was taken.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CaptureInfo {
+    /// Frames delivered by this source before this one.
+    pub sequence: u64,
+    /// Capture time, ns since the source started (the source's clock).
+    pub capture_ns: u64,
+}
+
+/// Why no frame came.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    #[error("no frame from {source_name} within {waited_ms} ms")]
+    Timeout { source_name: String, waited_ms: u64 },
+    #[error("frame buffer holds {found} bytes, {source_name} delivers {expected}")]
+    BufferSize {
+        source_name: String,
+        found: usize,
+        expected: usize,
+    },
+}
+
+/// A camera.
+pub trait CameraSource: Send {
+    /// A short name for logs and errors.
+    fn name(&self) -> &str;
+    /// Size of every frame.
+    fn image(&self) -> ImageSize;
+    /// Waits for the next frame and writes it into `frame`
+    /// (`image().pixels()` bytes).
+    fn capture(&mut self, frame: &mut [u8]) -> Result<CaptureInfo, CameraError>;
+}
+
+/// The simulated cell's camera. Its clock is the controller simulator's
+/// servo cycles: a frame is due every 1/30 s of cycles, and before it is
+/// taken the world advances that 1/30 s with the hand where the controller
+/// has commanded it. Driven by a real-time client it runs at 30 Hz; driven
+/// as fast as possible, the whole cell runs faster than real time.
+pub struct SimCamera {
+    cell: Arc<Mutex<SimCell>>,
+    controller: Arc<ControllerSim>,
+    cycles_per_frame: f64,
+    next_frame_cycle: f64,
+    frames: u64,
+    timeout: Duration,
+}
+
+impl SimCamera {
+    /// A camera on this cell, clocked by this controller.
+    pub fn new(cell: Arc<Mutex<SimCell>>, controller: Arc<ControllerSim>) -> SimCamera {
+        let cycles_per_frame = 1.0 / (FRAME_RATE_HZ as f64 * controller.cycle().as_secs_f64());
+        let now = controller.status().cycles as f64;
+        SimCamera {
+            cell,
+            controller,
+            cycles_per_frame,
+            next_frame_cycle: now + cycles_per_frame,
+            frames: 0,
+            timeout: Duration::from_secs(1),
+        }
+    }
+}
+
+impl CameraSource for SimCamera {
+    fn name(&self) -> &str {
+        "simulated camera"
+    }
+
+    fn image(&self) -> ImageSize {
+        ImageSize {
+            width: WIDTH as u32,
+            height: HEIGHT as u32,
+        }
+    }
+
+    fn capture(&mut self, frame: &mut [u8]) -> Result<CaptureInfo, CameraError> {
+        if frame.len() != WIDTH * HEIGHT {
+            return Err(CameraError::BufferSize {
+                source_name: self.name().into(),
+                found: frame.len(),
+                expected: WIDTH * HEIGHT,
+            });
+        }
+        let due = self.next_frame_cycle.ceil() as u64;
+        if self.controller.wait_for_cycles(due, self.timeout) < due {
+            return Err(CameraError::Timeout {
+                source_name: self.name().into(),
+                waited_ms: self.timeout.as_millis() as u64,
+            });
+        }
+        self.next_frame_cycle += self.cycles_per_frame;
+        let mut cell = self.cell.lock().unwrap_or_else(PoisonError::into_inner);
+        cell.follow(&self.controller);
+        cell.capture(frame);
+        let info = CaptureInfo {
+            sequence: self.frames,
+            capture_ns: (self.frames as f64 * 1e9 / FRAME_RATE_HZ as f64) as u64,
+        };
+        self.frames += 1;
+        Ok(info)
+    }
+}

@@ -1,0 +1,98 @@
+//! A simulated cell assembled for the edge agent: the controller simulator
+//! on a loopback UDP port, the world and its camera. The agent reaches it
+//! exactly as it reaches real hardware: the robot through
+//! [`RobotDriver`](crate::robot::RobotDriver) over UDP, the camera through
+//! [`SimCamera`]; the scripted operator through the [`Teleop`] trait.
+
+use crate::camera::SimCamera;
+use crate::teleop::ScriptedTeleop;
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex, PoisonError};
+use vtp_sim::camera::CameraConfig;
+use vtp_sim::cell::{GroundTruth, Pacing, SimCell};
+use vtp_sim::controller::{ControllerConfig, ControllerSim};
+use vtp_sim::lamps::Lamps;
+use vtp_sim::operator::OperatorConfig;
+use vtp_sim::world::{BlockPose, WorldConfig};
+
+/// How to set the simulated cell up.
+#[derive(Clone, Debug)]
+pub struct SimulatedCellConfig {
+    /// Initial block pose.
+    pub block: BlockPose,
+    /// Initial hand position, mm (the controller's home).
+    pub hand_mm: [f32; 2],
+    /// Lamps on.
+    pub lamps: Lamps,
+    /// Camera (noise seed etc.).
+    pub camera: CameraConfig,
+}
+
+/// The running simulated cell.
+pub struct SimulatedCell {
+    controller: Arc<ControllerSim>,
+    cell: Arc<Mutex<SimCell>>,
+}
+
+impl SimulatedCell {
+    /// Starts the controller simulator on 127.0.0.1 (a free port) and the
+    /// world.
+    pub fn start(config: &SimulatedCellConfig) -> std::io::Result<SimulatedCell> {
+        let mut controller_config = ControllerConfig::default();
+        controller_config.home.x = config.hand_mm[0];
+        controller_config.home.y = config.hand_mm[1];
+        let controller = Arc::new(ControllerSim::spawn("127.0.0.1:0", controller_config)?);
+        let cell = SimCell::new(
+            &WorldConfig::default(),
+            config.camera.clone(),
+            config.lamps,
+            config.block,
+            config.hand_mm,
+            // The controller's cycles are the clock; see SimCamera.
+            Pacing::AsFastAsPossible,
+        );
+        Ok(SimulatedCell {
+            controller,
+            cell: Arc::new(Mutex::new(cell)),
+        })
+    }
+
+    /// Where the simulated controller listens.
+    pub fn controller_address(&self) -> SocketAddr {
+        self.controller.local_addr()
+    }
+
+    /// The controller simulator (for its status).
+    pub fn controller(&self) -> &ControllerSim {
+        &self.controller
+    }
+
+    /// The cell's camera.
+    pub fn camera(&self) -> SimCamera {
+        SimCamera::new(Arc::clone(&self.cell), Arc::clone(&self.controller))
+    }
+
+    /// The scripted operator, looking at this cell.
+    pub fn scripted_operator(
+        &self,
+        config: OperatorConfig,
+        goal_mm: [f32; 2],
+    ) -> ScriptedTeleop<impl FnMut() -> (BlockPose, [f32; 2]) + Send + use<>> {
+        let cell = Arc::clone(&self.cell);
+        ScriptedTeleop::new(config, goal_mm, move || {
+            let truth = cell
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .ground_truth();
+            (truth.block, truth.hand_mm)
+        })
+    }
+
+    /// The evaluation camera: true block and hand poses now.
+    pub fn ground_truth(&self) -> GroundTruth {
+        self.cell
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .ground_truth()
+    }
+}

@@ -1,0 +1,155 @@
+//! The teaching loop: camera frame -> teleop -> robot target, each step
+//! recorded.
+//!
+//! Paced by the camera (30 Hz). Per tick: take the frame, read the teleop
+//! device, turn its stick into Movement(t), record (frame, Movement(t),
+//! hand feedback, capture time) through the recorder, and move the robot's
+//! target by Movement(t). The loop never waits on the disk (the recorder
+//! queues) or the network (the driver's own thread talks to the
+//! controller).
+
+use crate::camera::{CameraError, CameraSource};
+use crate::recorder::{Recorder, RecorderError};
+use crate::robot::{DriverError, RobotDriver};
+use crate::spool::{EpisodeSummary, Spool, SpoolError};
+use crate::teleop::{StickScaling, Teleop, TeleopError};
+use std::time::{SystemTime, UNIX_EPOCH};
+use vtp_proto::episode::{EpisodeStart, Step};
+use vtp_proto::ids::{CellId, TaskId};
+
+/// What to teach and how.
+#[derive(Clone, Debug)]
+pub struct TeachConfig {
+    /// This cell.
+    pub cell: CellId,
+    /// The task taught.
+    pub task: TaskId,
+    /// Who teaches.
+    pub operator: String,
+    /// Stick to Movement(t).
+    pub scaling: StickScaling,
+    /// An episode longer than this is stopped (incomplete).
+    pub max_steps: u64,
+    /// Ticks to wait for the operator's start before giving up.
+    pub max_wait_ticks: u64,
+}
+
+/// Why teaching ended without a complete episode.
+#[derive(Debug, thiserror::Error)]
+pub enum TeachError {
+    #[error("camera: {0}")]
+    Camera(#[from] CameraError),
+    #[error("robot: {0}")]
+    Robot(#[from] DriverError),
+    #[error("teleop: {0}")]
+    Teleop(#[from] TeleopError),
+    #[error(transparent)]
+    Spool(#[from] SpoolError),
+    #[error(transparent)]
+    Recorder(#[from] RecorderError),
+    #[error(
+        "emergency stop by the operator after {steps} steps; the robot holds; the episode is kept as incomplete"
+    )]
+    EmergencyStop { steps: u64 },
+    #[error("the episode reached {steps} steps without an end; stopped and kept as incomplete")]
+    TooLong { steps: u64 },
+    #[error("the operator did not start an episode within {ticks} ticks")]
+    NeverStarted { ticks: u64 },
+}
+
+/// Teaches one episode into the spool.
+pub fn teach(
+    config: &TeachConfig,
+    camera: &mut dyn CameraSource,
+    teleop: &mut dyn Teleop,
+    robot: &RobotDriver,
+    spool: &Spool,
+) -> Result<EpisodeSummary, TeachError> {
+    let image = camera.image();
+    let mut frame = vec![0u8; image.pixels()];
+    let mut target = robot.status().commanded_mm;
+    let mut recording: Option<(Recorder, u64, u64)> = None; // recorder, steps, start ns
+    let mut waited = 0u64;
+    loop {
+        let info = camera.capture(&mut frame)?;
+        let input = teleop.poll()?;
+        if input.emergency_stop {
+            robot.set_target(robot.status().commanded_mm).ok();
+            let steps = match recording {
+                Some((recorder, ..)) => recorder.abort()?,
+                None => 0,
+            };
+            return Err(TeachError::EmergencyStop { steps });
+        }
+        if recording.is_none() {
+            if !input.start_episode {
+                waited += 1;
+                if waited > config.max_wait_ticks {
+                    return Err(TeachError::NeverStarted { ticks: waited });
+                }
+                continue;
+            }
+            let episode = spool.next_episode(&config.cell)?;
+            let writer = spool.begin(EpisodeStart {
+                cell: config.cell.clone(),
+                task: config.task.clone(),
+                episode,
+                image,
+                operator: config.operator.clone(),
+                started_unix_ms: SystemTime::now()
+                    .duration_since(UNIX_EPOCH)
+                    .map_or(0, |elapsed| elapsed.as_millis() as u64),
+            })?;
+            recording = Some((Recorder::start(writer), 0, info.capture_ns));
+        }
+        let (recorder, steps, start_ns) = recording.as_mut().expect("recording");
+        record_tick(
+            config,
+            robot,
+            &frame,
+            info.capture_ns,
+            &input.stick,
+            &mut target,
+            recorder,
+            steps,
+            *start_ns,
+        )?;
+        if input.stop_episode {
+            let (recorder, ..) = recording.take().expect("recording");
+            return Ok(recorder.finish()?);
+        }
+        if *steps >= config.max_steps {
+            let (recorder, steps, _) = recording.take().expect("recording");
+            recorder.abort()?;
+            return Err(TeachError::TooLong { steps });
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn record_tick(
+    config: &TeachConfig,
+    robot: &RobotDriver,
+    frame: &[u8],
+    capture_ns: u64,
+    stick: &[f32; 2],
+    target: &mut [f32; 3],
+    recorder: &mut Recorder,
+    steps: &mut u64,
+    start_ns: u64,
+) -> Result<(), TeachError> {
+    let movement = config.scaling.movement(*stick);
+    let feedback = robot.status().feedback;
+    recorder.record(Step {
+        sequence: *steps,
+        capture_ns: capture_ns.saturating_sub(start_ns),
+        frame: frame.to_vec(),
+        movement_mm: movement,
+        hand_mm: [feedback.x, feedback.y, feedback.z],
+    })?;
+    *steps += 1;
+    target[0] += movement[0];
+    target[1] += movement[1];
+    robot.set_target(*target)?;
+    Ok(())
+}
