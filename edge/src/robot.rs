@@ -121,6 +121,8 @@ struct Shared {
     status: Mutex<DriverStatus>,
     fault: Mutex<Option<DriverError>>,
     stop: AtomicBool,
+    /// Emergency hold: from the next cycle on, only NULL packets.
+    halted: AtomicBool,
 }
 
 fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -209,6 +211,7 @@ impl RobotDriver {
             }),
             fault: Mutex::new(None),
             stop: AtomicBool::new(false),
+            halted: AtomicBool::new(false),
         });
         let thread = std::thread::Builder::new()
             .name("rv1a-mxt-cycle".into())
@@ -245,6 +248,19 @@ impl RobotDriver {
     /// Current status.
     pub fn status(&self) -> DriverStatus {
         *lock(&self.shared.status)
+    }
+
+    /// Emergency stop: no MOVE leaves the driver after the cycle in
+    /// progress; the arm holds where it was last commanded, the link stays
+    /// up (NULL packets) until [`stop`](Self::stop). Targets are ignored
+    /// from now on.
+    pub fn halt(&self) {
+        self.shared.halted.store(true, Ordering::SeqCst);
+    }
+
+    /// Whether [`halt`](Self::halt) was called.
+    pub fn is_halted(&self) -> bool {
+        self.shared.halted.load(Ordering::SeqCst)
     }
 
     /// Why the driver stopped by itself, if it did.
@@ -435,14 +451,20 @@ fn cycle_loop(mut link: Link, shared: Arc<Shared>, start: Pose) {
         }
         next += config.cycle;
         let target = *lock(&shared.target);
-        limiter.step(target, dt, config.max_speed_mm_s, config.max_accel_mm_s2);
-        let command = Pose {
-            x: limiter.position[0],
-            y: limiter.position[1],
-            z: limiter.position[2],
-            ..start
+        let packet = if shared.halted.load(Ordering::SeqCst) {
+            // Hold: the controller keeps the last commanded pose.
+            limiter.velocity = [0.0; 3];
+            link.packet(Command::Null, None)
+        } else {
+            limiter.step(target, dt, config.max_speed_mm_s, config.max_accel_mm_s2);
+            let command = Pose {
+                x: limiter.position[0],
+                y: limiter.position[1],
+                z: limiter.position[2],
+                ..start
+            };
+            link.packet(Command::Move, Some(command))
         };
-        let packet = link.packet(Command::Move, Some(command));
         let reply = link.exchange(&packet).ok().flatten();
         let mut status = lock(&shared.status);
         status.cycles += 1;

@@ -21,6 +21,6 @@ pub mod mxt;
 mod f32_bytes;
 
 pub use model::{
-    ArtifactError, BpmParams, ContentHash, Goal, ImageSize, LightingMeasure, Model, Network,
-    NoveltyReference, PcaBasis, Preprocessing, StopReason, Termination, TrainingMeta,
+    ArtifactError, BpmParams, ContentHash, Envelope, Goal, ImageSize, LightingMeasure, Model,
+    Network, NoveltyReference, PcaBasis, Preprocessing, StopReason, Termination, TrainingMeta,
 };

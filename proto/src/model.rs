@@ -44,6 +44,8 @@ pub struct Model {
     pub termination: Termination,
     /// Reference for the emergency-stop novelty score.
     pub novelty: NoveltyReference,
+    /// What the demonstrations did, to keep playback inside it.
+    pub envelope: Envelope,
     /// How the model was made, for lineage and for people.
     pub training: TrainingMeta,
 }
@@ -202,6 +204,17 @@ pub struct NoveltyReference {
     pub spread: f32,
     /// Suggested emergency-stop level for the novelty score.
     pub stop_threshold: f32,
+}
+
+/// The taught envelope: playback clamps its commands to it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Envelope {
+    /// Largest movement of one step in the demonstrations, mm.
+    pub max_step_mm: f32,
+    /// Smallest hand x, y reached in the demonstrations, mm.
+    pub hand_min_mm: [f32; 2],
+    /// Largest hand x, y reached in the demonstrations, mm.
+    pub hand_max_mm: [f32; 2],
 }
 
 /// Parameters of back-propagation with momentum.
@@ -419,6 +432,19 @@ impl Model {
             return Err(ArtifactError::Inconsistent(
                 "image, N and hidden layer must be non-empty".into(),
             ));
+        }
+        let envelope = &self.envelope;
+        let envelope_ok = envelope.max_step_mm.is_finite()
+            && envelope.max_step_mm > 0.0
+            && (0..2).all(|axis| {
+                envelope.hand_min_mm[axis].is_finite()
+                    && envelope.hand_max_mm[axis].is_finite()
+                    && envelope.hand_min_mm[axis] <= envelope.hand_max_mm[axis]
+            });
+        if !envelope_ok {
+            return Err(ArtifactError::Inconsistent(format!(
+                "envelope {envelope:?}"
+            )));
         }
         if self.termination.goals.is_empty() {
             return Err(ArtifactError::Inconsistent(

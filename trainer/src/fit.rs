@@ -14,7 +14,8 @@ use std::ops::ControlFlow;
 use vtp_policy::lighting::{self, GrayLut, LightingError};
 use vtp_policy::novelty::{self, NoveltyError};
 use vtp_proto::{
-    BpmParams, Goal, ImageSize, LightingMeasure, Model, PcaBasis, Termination, TrainingMeta,
+    BpmParams, Envelope, Goal, ImageSize, LightingMeasure, Model, PcaBasis, Termination,
+    TrainingMeta,
 };
 
 /// One demonstration as fitting needs it, borrowed from wherever it lives.
@@ -170,6 +171,25 @@ pub fn fit_model(
     let novelty =
         novelty::build_reference(&fit.scores, n, config.novelty_samples, config.novelty_stop)?;
 
+    let mut envelope = Envelope {
+        max_step_mm: 0.0,
+        hand_min_mm: [f32::INFINITY; 2],
+        hand_max_mm: [f32::NEG_INFINITY; 2],
+    };
+    for demo in demonstrations {
+        for movement in &demo.movements {
+            envelope.max_step_mm = envelope.max_step_mm.max(movement[0].hypot(movement[1]));
+        }
+        for hand in &demo.hand_mm {
+            for axis in 0..2 {
+                envelope.hand_min_mm[axis] = envelope.hand_min_mm[axis].min(hand[axis]);
+                envelope.hand_max_mm[axis] = envelope.hand_max_mm[axis].max(hand[axis]);
+            }
+        }
+    }
+    // A demonstration that never moved still has a (tiny) envelope.
+    envelope.max_step_mm = envelope.max_step_mm.max(1e-3);
+
     let model = Model {
         image,
         preprocessing: config.lighting.preprocessing(),
@@ -187,6 +207,7 @@ pub fn fit_model(
             goals,
         },
         novelty,
+        envelope,
         training: TrainingMeta {
             frames: captured as u32,
             training_images: sources.len() as u32,

@@ -135,3 +135,27 @@ fn no_controller_is_a_clear_error() {
         "{error}"
     );
 }
+
+#[test]
+fn halt_stops_moves_within_one_cycle_and_holds() {
+    let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
+    let driver = RobotDriver::connect(controller.local_addr(), DriverConfig::default()).unwrap();
+    let home = ControllerConfig::default().home;
+    driver.set_target([home.x + 200.0, home.y, home.z]).unwrap();
+    wait_until("motion", || driver.status().speed_mm_s > 50.0);
+    driver.halt();
+    let moves_at_halt = controller.status().moves;
+    let cycles_at_halt = driver.status().cycles;
+    wait_until("a few cycles", || {
+        driver.status().cycles > cycles_at_halt + 5
+    });
+    // At most the MOVE of the cycle in progress went out after halt().
+    assert!(controller.status().moves <= moves_at_halt + 1);
+    let held = controller.hand_mm();
+    wait_until("more cycles", || {
+        driver.status().cycles > cycles_at_halt + 10
+    });
+    assert_eq!(controller.hand_mm(), held, "the arm must hold");
+    assert_eq!(controller.status().alarm, alarm::NONE);
+    driver.stop().unwrap();
+}
