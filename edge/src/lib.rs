@@ -3,6 +3,8 @@
 //!
 //! - [`camera`]: camera sources behind one trait (today the simulated
 //!   camera, clocked by the simulated controller);
+//! - [`playback`]: the 30 Hz playback loop, its safety monitor, and the
+//!   open-loop replay of conventional teaching/playback;
 //! - [`recorder`]: the thread that keeps the teaching loop off the disk;
 //! - [`robot`]: the RV-1A driver, MXT real-time external control over
 //!   UDP on its own thread, with speed and acceleration limits;
@@ -11,10 +13,11 @@
 //! - [`teleop`]: teleoperation devices behind one trait; today the
 //!   simulator's scripted operator, next the gamepad and the keyboard.
 //!
-//! Still to come: OpenCV cameras, gamepad and keyboard, the 30 Hz playback
-//! loop with its safety monitor.
+//! Still to come: OpenCV cameras, gamepad and keyboard, `vtp play`, loop
+//! timing benchmarks.
 
 pub mod camera;
+pub mod playback;
 pub mod recorder;
 pub mod robot;
 pub mod simulated;

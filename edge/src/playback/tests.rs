@@ -1,0 +1,307 @@
+use super::*;
+use crate::robot::DriverConfig;
+use crate::simulated::{SimulatedCell, SimulatedCellConfig};
+use crate::spool::Spool;
+use crate::teach::{TeachConfig, teach};
+use crate::teleop::StickScaling;
+use std::ops::ControlFlow;
+use std::sync::OnceLock;
+use vtp_sim::camera::CameraConfig;
+use vtp_sim::lamps::Lamps;
+use vtp_sim::operator::OperatorConfig;
+use vtp_sim::world::BlockPose;
+use vtp_trainer::fit::{Demonstration, FitConfig, fit_model};
+
+fn clean_tick() -> TickObservation {
+    TickObservation {
+        frame_wait: Duration::from_millis(30),
+        compute: Duration::from_millis(1),
+        novelty: 0.1,
+        divergence_mm: 0.2,
+        operator_stop: false,
+        steps: 10,
+    }
+}
+
+#[test]
+fn each_safety_rule_fires_on_a_constructed_case() {
+    let config = PlaybackConfig {
+        max_steps: 100,
+        ..PlaybackConfig::default()
+    };
+    let monitor = SafetyMonitor::new(&config, 0.5);
+    assert_eq!(monitor.check(&clean_tick()), None);
+    let cases = [
+        (
+            TickObservation {
+                operator_stop: true,
+                ..clean_tick()
+            },
+            "Operator",
+        ),
+        (
+            TickObservation {
+                frame_wait: Duration::from_millis(150),
+                ..clean_tick()
+            },
+            "FrameTimeout",
+        ),
+        (
+            TickObservation {
+                novelty: 0.9,
+                ..clean_tick()
+            },
+            "Novelty",
+        ),
+        (
+            TickObservation {
+                divergence_mm: 6.0,
+                ..clean_tick()
+            },
+            "Divergence",
+        ),
+        (
+            TickObservation {
+                compute: Duration::from_millis(25),
+                ..clean_tick()
+            },
+            "LoopOverrun",
+        ),
+        (
+            TickObservation {
+                steps: 100,
+                ..clean_tick()
+            },
+            "TimeLimit",
+        ),
+    ];
+    for (tick, expected) in cases {
+        let cause = monitor.check(&tick).expect(expected);
+        assert!(format!("{cause:?}").starts_with(expected), "{cause:?}");
+        assert!(cause.is_safety_stop());
+    }
+    // The config's novelty level overrides the model's.
+    let strict = SafetyMonitor::new(
+        &PlaybackConfig {
+            novelty_stop: Some(0.05),
+            ..config
+        },
+        0.5,
+    );
+    assert!(matches!(
+        strict.check(&clean_tick()),
+        Some(StopCause::Novelty { .. })
+    ));
+}
+
+const GOAL: [f32; 2] = [335.0, 15.0];
+
+struct Taught {
+    model: Model,
+    _spool_dir: tempfile::TempDir,
+    spool: Spool,
+    /// (start block, start hand, end block, end hand) of each episode.
+    ends: Vec<(BlockPose, [f32; 2], BlockPose, [f32; 2])>,
+}
+
+fn fast_driver(cell: &SimulatedCell) -> RobotDriver {
+    RobotDriver::connect(
+        cell.controller_address(),
+        DriverConfig {
+            real_time: false,
+            ..DriverConfig::default()
+        },
+    )
+    .unwrap()
+}
+
+fn cell_at(block: BlockPose, hand: [f32; 2], lamps: Lamps) -> SimulatedCell {
+    SimulatedCell::start(&SimulatedCellConfig {
+        block,
+        hand_mm: hand,
+        lamps,
+        camera: CameraConfig {
+            seed: 77,
+            ..CameraConfig::default()
+        },
+    })
+    .unwrap()
+}
+
+/// Two demonstrations taught through the product path, and a model.
+fn taught() -> &'static Taught {
+    static TAUGHT: OnceLock<Taught> = OnceLock::new();
+    TAUGHT.get_or_init(|| {
+        let spool_dir = tempfile::tempdir().unwrap();
+        let spool = Spool::open(spool_dir.path()).unwrap();
+        let starts = [
+            (
+                BlockPose {
+                    x_mm: 265.0,
+                    y_mm: -10.0,
+                    theta_rad: 0.0,
+                },
+                [200.0, -30.0],
+            ),
+            (
+                BlockPose {
+                    x_mm: 265.0,
+                    y_mm: 40.0,
+                    theta_rad: 0.0,
+                },
+                [200.0, 50.0],
+            ),
+        ];
+        let mut ends = Vec::new();
+        let mut episodes = Vec::new();
+        for (index, (block, hand)) in starts.into_iter().enumerate() {
+            let cell = SimulatedCell::start(&SimulatedCellConfig {
+                block,
+                hand_mm: hand,
+                lamps: Lamps::original(),
+                camera: CameraConfig {
+                    seed: index as u64 + 1,
+                    ..CameraConfig::default()
+                },
+            })
+            .unwrap();
+            let driver = fast_driver(&cell);
+            let operator = OperatorConfig {
+                seed: index as u64 + 1,
+                ..OperatorConfig::default()
+            };
+            let mut teleop = cell.scripted_operator(operator.clone(), GOAL);
+            let config = TeachConfig {
+                cell: "cell-1".parse().unwrap(),
+                task: "push".parse().unwrap(),
+                operator: "scripted".into(),
+                scaling: StickScaling {
+                    full_speed_mm: operator.full_speed_mm,
+                    deadzone: 0.0,
+                },
+                max_steps: 3000,
+                max_wait_ticks: 30,
+            };
+            let summary = teach(&config, &mut cell.camera(), &mut teleop, &driver, &spool).unwrap();
+            driver.stop().unwrap();
+            let truth = cell.ground_truth();
+            ends.push((block, hand, truth.block, truth.hand_mm));
+            episodes.push(summary);
+        }
+        let readers: Vec<_> = episodes
+            .iter()
+            .map(|e| spool.read(&e.cell, e.episode).unwrap())
+            .collect();
+        let steps: Vec<Vec<vtp_proto::episode::Step>> = readers
+            .iter()
+            .map(|r| (0..r.steps()).map(|s| r.step(s).unwrap()).collect())
+            .collect();
+        let demonstrations: Vec<Demonstration> = steps
+            .iter()
+            .map(|episode| Demonstration {
+                frames: episode.iter().map(|s| s.frame.as_slice()).collect(),
+                movements: episode.iter().map(|s| s.movement_mm).collect(),
+                hand_mm: episode
+                    .iter()
+                    .map(|s| [s.hand_mm[0], s.hand_mm[1]])
+                    .collect(),
+            })
+            .collect();
+        let config = FitConfig {
+            components: 20,
+            ..FitConfig::default()
+        };
+        let model = fit_model(
+            vtp_proto::ImageSize::VGA,
+            &demonstrations,
+            &config,
+            &mut |_| ControlFlow::Continue(()),
+        )
+        .unwrap()
+        .model;
+        Taught {
+            model,
+            _spool_dir: spool_dir,
+            spool,
+            ends,
+        }
+    })
+}
+
+#[test]
+fn playback_from_the_goal_terminates_at_once() {
+    let taught = taught();
+    let (_, _, end_block, end_hand) = taught.ends[0];
+    let cell = cell_at(end_block, end_hand, Lamps::original());
+    let driver = fast_driver(&cell);
+    let outcome = play(
+        &PlaybackConfig::default(),
+        &taught.model,
+        &mut cell.camera(),
+        &driver,
+        None,
+    )
+    .unwrap();
+    assert_eq!(outcome.cause, StopCause::Terminated, "{outcome:?}");
+    assert!(outcome.steps <= 3);
+    assert!(!driver.is_halted());
+    driver.stop().unwrap();
+}
+
+#[test]
+fn novelty_and_time_limit_stop_and_halt_the_robot() {
+    let taught = taught();
+    let (start_block, start_hand, ..) = taught.ends[0];
+    // Any view is too novel for a zero level: stop at the first tick.
+    let cell = cell_at(start_block, start_hand, Lamps::original());
+    let driver = fast_driver(&cell);
+    let strict = PlaybackConfig {
+        novelty_stop: Some(0.0),
+        ..PlaybackConfig::default()
+    };
+    let outcome = play(&strict, &taught.model, &mut cell.camera(), &driver, None).unwrap();
+    assert!(
+        matches!(outcome.cause, StopCause::Novelty { .. }),
+        "{outcome:?}"
+    );
+    assert_eq!(outcome.steps, 1);
+    assert!(driver.is_halted());
+    driver.stop().unwrap();
+
+    let cell = cell_at(start_block, start_hand, Lamps::original());
+    let driver = fast_driver(&cell);
+    let short = PlaybackConfig {
+        max_steps: 5,
+        novelty_stop: Some(f32::INFINITY),
+        ..PlaybackConfig::default()
+    };
+    let outcome = play(&short, &taught.model, &mut cell.camera(), &driver, None).unwrap();
+    assert_eq!(outcome.cause, StopCause::TimeLimit { steps: 5 });
+    assert_eq!(outcome.hand_path_mm.len(), 5);
+    assert!(outcome.compute_ms_max > 0.0);
+    driver.stop().unwrap();
+}
+
+#[test]
+fn replay_reproduces_a_demonstration_from_its_own_start() {
+    let taught = taught();
+    let (start_block, start_hand, end_block, _) = taught.ends[0];
+    let cell = cell_at(start_block, start_hand, Lamps::original());
+    let driver = fast_driver(&cell);
+    let episode = taught.spool.read(&"cell-1".parse().unwrap(), 0).unwrap();
+    let outcome = replay(
+        &PlaybackConfig::default(),
+        &episode,
+        &mut cell.camera(),
+        &driver,
+    )
+    .unwrap();
+    driver.stop().unwrap();
+    assert_eq!(outcome.cause, StopCause::ReplayEnded);
+    let reached = cell.ground_truth().block;
+    let error = reached.distance_mm(&end_block);
+    assert!(
+        error < 2.0,
+        "replay ended {error} mm from the demonstration's end ({reached:?} vs {end_block:?})"
+    );
+}
