@@ -8,6 +8,7 @@ mod fit_cmd;
 mod model_cmd;
 mod npz;
 mod pca_cmd;
+mod play_cmd;
 mod process;
 mod robot_cmd;
 mod sim_cmd;
@@ -81,6 +82,56 @@ enum Command {
         /// Run at 30 Hz wall-clock time instead of as fast as possible.
         #[arg(long)]
         real_time: bool,
+    },
+    /// Play a model back on the cell (or replay a recorded episode open
+    /// loop, conventional teaching/playback), with the safety monitor.
+    ///
+    /// Stops on eq. 3, a safety stop (novelty, divergence, frame timeout,
+    /// loop overrun) or the time limit; the outcome is kept as JSON. Today
+    /// on the simulated cell only (--sim).
+    Play {
+        /// This cell's ID.
+        #[arg(long, default_value = "cell-1")]
+        cell: String,
+        /// Model file to play.
+        #[arg(long, value_name = "FILE", conflicts_with = "replay")]
+        model: Option<PathBuf>,
+        /// Replay this episode's movements open loop instead.
+        #[arg(long, value_name = "EPISODE")]
+        replay: Option<PathBuf>,
+        /// Play on the simulated cell.
+        #[arg(long)]
+        sim: bool,
+        /// Simulated block start X,Y,THETA (mm, mm, degrees).
+        #[arg(long, default_value = "265,-10,0", allow_hyphen_values = true)]
+        block: String,
+        /// Simulated hand start X,Y (mm).
+        #[arg(long, default_value = "200,-30", allow_hyphen_values = true)]
+        hand: String,
+        /// Goal X,Y (mm) to report the positional error against.
+        #[arg(long, allow_hyphen_values = true)]
+        goal: Option<String>,
+        /// Lamps of the simulated cell.
+        #[arg(long, default_value = "original")]
+        lamps: String,
+        /// Camera noise seed.
+        #[arg(long, default_value_t = 99)]
+        seed: u64,
+        /// Run at 30 Hz wall-clock time instead of as fast as possible.
+        #[arg(long)]
+        real_time: bool,
+        /// Component storage: int8 (fast, bounded error) or f32.
+        #[arg(long, default_value = "int8")]
+        precision: vtp_policy::ComponentPrecision,
+        /// Time limit, seconds.
+        #[arg(long, default_value_t = 60.0)]
+        max_seconds: f32,
+        /// Where outcome records are kept.
+        #[arg(long, default_value = "vtp-data/outcomes")]
+        outcomes: PathBuf,
+        /// One JSON object instead of text.
+        #[arg(long)]
+        json: bool,
     },
     /// Fit a model from spooled episodes at the cell (no server needed),
     /// with the same code the trainer service runs.
@@ -273,6 +324,37 @@ fn main() -> anyhow::Result<()> {
             lamps: &lamps,
             seed,
             real_time,
+        }),
+        Command::Play {
+            cell,
+            model,
+            replay,
+            sim,
+            block,
+            hand,
+            goal,
+            lamps,
+            seed,
+            real_time,
+            precision,
+            max_seconds,
+            outcomes,
+            json,
+        } => play_cmd::run(&play_cmd::PlayArgs {
+            cell: &cell,
+            model: model.as_deref(),
+            replay: replay.as_deref(),
+            sim,
+            block: &block,
+            hand: &hand,
+            goal: goal.as_deref(),
+            lamps: &lamps,
+            seed,
+            real_time,
+            precision,
+            max_seconds,
+            outcomes: &outcomes,
+            json,
         }),
         Command::Fit {
             episodes,

@@ -444,3 +444,69 @@ fn fit_makes_a_model_from_spooled_episodes_and_refuses_incomplete_ones() {
         stderr(&refused)
     );
 }
+
+#[test]
+fn teach_fit_and_play_on_the_simulated_cell() {
+    let directory = tempfile::tempdir().unwrap();
+    let spool = directory.path().join("spool");
+    let outcomes = directory.path().join("outcomes");
+    let taught = vtp(&["teach", "--sim", "--spool", spool.to_str().unwrap()]);
+    assert!(taught.status.success(), "{}", stderr(&taught));
+    let episode = spool.join("cell-1/00000000");
+    let model = directory.path().join("m.vtpm");
+    let fitted = vtp(&[
+        "fit",
+        "--episodes",
+        episode.to_str().unwrap(),
+        "--out",
+        model.to_str().unwrap(),
+        "--components",
+        "10",
+    ]);
+    assert!(fitted.status.success(), "{}", stderr(&fitted));
+
+    // Conventional playback from the demonstration's own start.
+    let replayed = vtp(&[
+        "play",
+        "--sim",
+        "--replay",
+        episode.to_str().unwrap(),
+        "--goal",
+        "335,15",
+        "--json",
+        "--outcomes",
+        outcomes.to_str().unwrap(),
+    ]);
+    assert!(replayed.status.success(), "{}", stderr(&replayed));
+    let record: serde_json::Value = serde_json::from_slice(&replayed.stdout).unwrap();
+    assert_eq!(record["outcome"]["cause"], "ReplayEnded");
+    let error = record["ground_truth"]["positional_error_mm"]
+        .as_f64()
+        .unwrap();
+    assert!(error < 2.0, "replay error {error}");
+
+    // The model, with a short time limit: some stop, kept on disk.
+    let played = vtp(&[
+        "play",
+        "--sim",
+        "--model",
+        model.to_str().unwrap(),
+        "--max-seconds",
+        "1",
+        "--json",
+        "--outcomes",
+        outcomes.to_str().unwrap(),
+    ]);
+    assert!(played.status.success(), "{}", stderr(&played));
+    let record: serde_json::Value = serde_json::from_slice(&played.stdout).unwrap();
+    assert!(record["outcome"]["steps"].as_u64().unwrap() >= 1);
+    let kept = std::fs::read_dir(outcomes.join("cell-1")).unwrap().count();
+    assert_eq!(kept, 2, "both outcomes kept");
+
+    let neither = vtp(&["play", "--sim"]);
+    assert!(
+        stderr(&neither).contains("exactly one of --model"),
+        "{}",
+        stderr(&neither)
+    );
+}

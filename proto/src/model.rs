@@ -334,7 +334,7 @@ pub enum ArtifactError {
         "model format version {found} is not supported (this build reads version {MODEL_FORMAT_VERSION}); re-export the model with a matching vtp"
     )]
     UnsupportedVersion { found: u16 },
-    #[error("model artifact is corrupt: {0}")]
+    #[error("model artifact is corrupt or from an incompatible vtp build: {0}")]
     Malformed(String),
     #[error("model artifact has {0} unexpected trailing bytes")]
     TrailingBytes(usize),
