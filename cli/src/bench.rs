@@ -15,6 +15,7 @@
 //!   MLP, termination and novelty) over the 817 frames in turn, one call
 //!   path, int8 and f32 component storage.
 
+mod loop_bench;
 mod peer;
 
 use crate::process;
@@ -69,6 +70,11 @@ pub struct BenchArgs {
     /// Seed of the generated data.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Also run the edge loop in real time on the simulated cell for this
+    /// many seconds (issue target: 600) and report its period error,
+    /// missed controller cycles and emergency-stop latency.
+    #[arg(long, default_value_t = 0.0, value_name = "SECONDS")]
+    loop_seconds: f64,
 }
 
 fn spinner(message: &str) -> ProgressBar {
@@ -234,6 +240,20 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let simulator = sim_timing(if args.quick { 60 } else { 600 });
     bar.finish_and_clear();
 
+    let loop_timing = if args.loop_seconds > 0.0 {
+        let bar = ProgressBar::new(args.loop_seconds.ceil() as u64).with_style(
+            ProgressStyle::with_template("real-time edge loop {bar:30} {pos}/{len} s")
+                .expect("valid template"),
+        );
+        let result = loop_bench::run(&model, args.loop_seconds, &|elapsed| {
+            bar.set_position(elapsed as u64)
+        })?;
+        bar.finish_and_clear();
+        Some(result)
+    } else {
+        None
+    };
+
     let peer = match &args.peer {
         Some(directory) => {
             let bar = spinner("running the Python peers on the same data");
@@ -334,6 +354,22 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         report["ratios"] = ratios;
     } else if let Some(Err(error)) = &peer {
         report["peer"] = json!({ "skipped": format!("{error:#}") });
+    }
+    if let Some(timing) = loop_timing {
+        let f = |key: &str| timing[key].as_f64().unwrap_or(f64::NAN);
+        targets.push((
+            "loop period error p99 <= 1 ms",
+            f("loop_period_error_ms_p99") <= 1.0,
+        ));
+        targets.push((
+            "zero missed controller cycles",
+            timing["missed_controller_cycles"] == 0,
+        ));
+        targets.push((
+            "e-stop latency <= one cycle",
+            f("estop_latency_ms_max") <= f("controller_cycle_ms"),
+        ));
+        report["edge_loop"] = timing;
     }
     report["targets"] = Value::Object(
         targets
@@ -514,6 +550,28 @@ fn print_tables(report: &Value) {
         "sim physics step (1/30 s), median",
         f("sim_physics_ms_median")
     );
+    if let Some(timing) = report.get("edge_loop") {
+        let g = |key: &str| timing[key].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "{:<44} {:>9.3} ms {:>9} ms",
+            format!(
+                "edge loop period error p99 ({:.0} s real time)",
+                g("seconds")
+            ),
+            g("loop_period_error_ms_p99"),
+            "<= 1.0"
+        );
+        println!(
+            "{:<44} {:>12} {:>12}",
+            "missed controller cycles", timing["missed_controller_cycles"], "0"
+        );
+        println!(
+            "{:<44} {:>9.3} ms {:>9.1} ms",
+            "e-stop latency, worst of 20",
+            g("estop_latency_ms_max"),
+            g("controller_cycle_ms")
+        );
+    }
     let error = &report["int8_error"];
     println!();
     println!(

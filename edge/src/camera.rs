@@ -14,6 +14,10 @@ use vtp_sim::cell::SimCell;
 use vtp_sim::controller::ControllerSim;
 use vtp_sim::world::FRAME_RATE_HZ;
 
+/// How long before delivery a wall-clock simulated frame is rendered (the
+/// render takes about 2 ms; the simulator's budget is 5).
+const WALL_CLOCK_EXPOSURE: Duration = Duration::from_millis(6);
+
 /// When a frame was taken.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct CaptureInfo {
@@ -55,6 +59,8 @@ pub trait CameraSource: Send {
 pub struct SimCamera {
     cell: Arc<Mutex<SimCell>>,
     controller: Arc<ControllerSim>,
+    /// Wall-clock 30 Hz instead of the controller's cycles.
+    wall_clock: Option<std::time::Instant>,
     cycles_per_frame: f64,
     next_frame_cycle: f64,
     frames: u64,
@@ -69,11 +75,22 @@ impl SimCamera {
         SimCamera {
             cell,
             controller,
+            wall_clock: None,
             cycles_per_frame,
             next_frame_cycle: now + cycles_per_frame,
             frames: 0,
             timeout: Duration::from_secs(1),
         }
+    }
+}
+
+impl SimCamera {
+    /// Frames at 30 Hz of wall-clock time, like a free-running camera
+    /// beside a real-time controller (the world follows the controller at
+    /// each frame).
+    pub fn wall_clock(mut self) -> SimCamera {
+        self.wall_clock = Some(std::time::Instant::now());
+        self
     }
 }
 
@@ -97,17 +114,38 @@ impl CameraSource for SimCamera {
                 expected: WIDTH * HEIGHT,
             });
         }
-        let due = self.next_frame_cycle.ceil() as u64;
-        if self.controller.wait_for_cycles(due, self.timeout) < due {
-            return Err(CameraError::Timeout {
-                source_name: self.name().into(),
-                waited_ms: self.timeout.as_millis() as u64,
-            });
+        let mut deliver_at = None;
+        if let Some(started) = self.wall_clock {
+            // Like a real camera, the frame is exposed shortly before it is
+            // delivered: render WALL_CLOCK_EXPOSURE ahead, deliver on time.
+            let due =
+                started + Duration::from_secs_f64((self.frames + 1) as f64 / FRAME_RATE_HZ as f64);
+            if let Some(wait) =
+                (due - WALL_CLOCK_EXPOSURE).checked_duration_since(std::time::Instant::now())
+            {
+                std::thread::sleep(wait);
+            }
+            deliver_at = Some(due);
+        } else {
+            let due = self.next_frame_cycle.ceil() as u64;
+            if self.controller.wait_for_cycles(due, self.timeout) < due {
+                return Err(CameraError::Timeout {
+                    source_name: self.name().into(),
+                    waited_ms: self.timeout.as_millis() as u64,
+                });
+            }
+            self.next_frame_cycle += self.cycles_per_frame;
         }
-        self.next_frame_cycle += self.cycles_per_frame;
-        let mut cell = self.cell.lock().unwrap_or_else(PoisonError::into_inner);
-        cell.follow(&self.controller);
-        cell.capture(frame);
+        {
+            let mut cell = self.cell.lock().unwrap_or_else(PoisonError::into_inner);
+            cell.follow(&self.controller);
+            cell.capture(frame);
+        }
+        if let Some(due) = deliver_at
+            && let Some(wait) = due.checked_duration_since(std::time::Instant::now())
+        {
+            std::thread::sleep(wait);
+        }
         let info = CaptureInfo {
             sequence: self.frames,
             capture_ns: (self.frames as f64 * 1e9 / FRAME_RATE_HZ as f64) as u64,

@@ -113,6 +113,10 @@ pub struct DriverStatus {
     pub lost_commands: u64,
     /// The driver has stopped (END sent).
     pub stopped: bool,
+    /// Real-time cycles sent more than one full cycle after their deadline.
+    pub missed_cycles: u64,
+    /// Latest a packet left after its deadline, microseconds.
+    pub max_lateness_us: u64,
 }
 
 struct Shared {
@@ -123,6 +127,9 @@ struct Shared {
     stop: AtomicBool,
     /// Emergency hold: from the next cycle on, only NULL packets.
     halted: AtomicBool,
+    /// When `halt` was called and when the last MOVE left (for the
+    /// emergency-stop latency).
+    halt_timing: Mutex<(Option<Instant>, Option<Instant>)>,
 }
 
 fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -208,10 +215,13 @@ impl RobotDriver {
                 lost_replies: 0,
                 lost_commands: 0,
                 stopped: false,
+                missed_cycles: 0,
+                max_lateness_us: 0,
             }),
             fault: Mutex::new(None),
             stop: AtomicBool::new(false),
             halted: AtomicBool::new(false),
+            halt_timing: Mutex::new((None, None)),
         });
         let thread = std::thread::Builder::new()
             .name("rv1a-mxt-cycle".into())
@@ -255,7 +265,20 @@ impl RobotDriver {
     /// up (NULL packets) until [`stop`](Self::stop). Targets are ignored
     /// from now on.
     pub fn halt(&self) {
+        lock(&self.shared.halt_timing)
+            .0
+            .get_or_insert_with(Instant::now);
         self.shared.halted.store(true, Ordering::SeqCst);
+    }
+
+    /// Time from `halt` to the last MOVE that left after it (zero if none
+    /// did); `None` before `halt`.
+    pub fn halt_latency(&self) -> Option<Duration> {
+        let (halted, last_move) = *lock(&self.shared.halt_timing);
+        let halted = halted?;
+        Some(last_move.map_or(Duration::ZERO, |sent| {
+            sent.saturating_duration_since(halted)
+        }))
     }
 
     /// Whether [`halt`](Self::halt) was called.
@@ -451,6 +474,7 @@ fn cycle_loop(mut link: Link, shared: Arc<Shared>, start: Pose) {
         }
         next += config.cycle;
         let target = *lock(&shared.target);
+        let lateness = Instant::now().saturating_duration_since(next - config.cycle);
         let packet = if shared.halted.load(Ordering::SeqCst) {
             // Hold: the controller keeps the last commanded pose.
             limiter.velocity = [0.0; 3];
@@ -465,9 +489,18 @@ fn cycle_loop(mut link: Link, shared: Arc<Shared>, start: Pose) {
             };
             link.packet(Command::Move, Some(command))
         };
+        if packet.command == Command::Move {
+            lock(&shared.halt_timing).1 = Some(Instant::now());
+        }
         let reply = link.exchange(&packet).ok().flatten();
         let mut status = lock(&shared.status);
         status.cycles += 1;
+        if config.real_time {
+            status.max_lateness_us = status.max_lateness_us.max(lateness.as_micros() as u64);
+            if lateness > config.cycle {
+                status.missed_cycles += 1;
+            }
+        }
         status.commanded_mm = limiter.position;
         status.target_mm = target;
         status.speed_mm_s = norm(limiter.velocity);
