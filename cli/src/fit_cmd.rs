@@ -104,7 +104,7 @@ pub fn fit(args: &FitArgs<'_>) -> Result<()> {
     .context("fitting failed")?;
     bar.finish_and_clear();
     let bytes = outcome.model.encode();
-    write_atomically(args.out, &bytes)?;
+    crate::atomic::write(args.out, &bytes)?;
     let training = &outcome.model.training;
     println!(
         "wrote {} ({} bytes, hash {})",
@@ -123,22 +123,5 @@ pub fn fit(args: &FitArgs<'_>) -> Result<()> {
         training.bpm_seconds,
         training.final_residual
     );
-    Ok(())
-}
-
-/// Writes a file whole or not at all (temporary file, sync, rename).
-pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let directory = match path.parent() {
-        Some(parent) if !parent.as_os_str().is_empty() => parent,
-        _ => Path::new("."),
-    };
-    let mut file = tempfile::NamedTempFile::new_in(directory)
-        .with_context(|| format!("cannot create a file in {}", directory.display()))?;
-    file.write_all(bytes)
-        .and_then(|()| file.as_file().sync_all())
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    file.persist(path)
-        .with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())
 }

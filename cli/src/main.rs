@@ -3,6 +3,7 @@
 //! This binary only parses arguments and hands them to the libraries; each
 //! subcommand lives in its own module.
 
+mod atomic;
 mod bench;
 mod fit_cmd;
 mod model_cmd;

@@ -16,12 +16,7 @@ pub struct Npz {
 
 impl Npz {
     pub fn create(path: &Path) -> Result<Npz> {
-        let directory = match path.parent() {
-            Some(parent) if !parent.as_os_str().is_empty() => parent,
-            _ => Path::new("."),
-        };
-        let file = NamedTempFile::new_in(directory)
-            .with_context(|| format!("cannot create a file in {}", directory.display()))?;
+        let file = crate::atomic::temporary_beside(path)?;
         Ok(Npz {
             writer: NpzWriter::new(BufWriter::new(file)),
             path: path.to_owned(),
@@ -50,8 +45,6 @@ impl Npz {
             .into_inner()
             .map_err(|e| e.into_error())
             .with_context(context)?;
-        file.as_file().sync_all().with_context(context)?;
-        file.persist(&self.path).with_context(context)?;
-        Ok(())
+        crate::atomic::persist(file, &self.path)
     }
 }

@@ -1,18 +1,13 @@
 //! `vtp play`: play a model back (or replay an episode) on the cell.
 
-use crate::fit_cmd::write_atomically;
 use crate::model_cmd;
-use crate::sim_cmd::numbers;
+use crate::sim_cmd::{numbers, simulated_cell_and_driver};
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 use vtp_edge::playback::{PlaybackConfig, play, replay};
-use vtp_edge::robot::{DriverConfig, RobotDriver};
-use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
 use vtp_edge::spool::EpisodeReader;
 use vtp_policy::ComponentPrecision;
-use vtp_sim::camera::CameraConfig;
-use vtp_sim::world::BlockPose;
 
 pub struct PlayArgs<'a> {
     pub cell: &'a str,
@@ -38,34 +33,12 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         );
     }
     let cell_id: vtp_proto::ids::CellId = args.cell.parse()?;
-    let [x, y, theta] = numbers::<3>(args.block, "--block")?;
-    let hand = numbers::<2>(args.hand, "--hand")?;
     let goal = args
         .goal
         .map(|goal| numbers::<2>(goal, "--goal"))
         .transpose()?;
-    let cell = SimulatedCell::start(&SimulatedCellConfig {
-        block: BlockPose {
-            x_mm: x,
-            y_mm: y,
-            theta_rad: theta.to_radians(),
-        },
-        hand_mm: hand,
-        lamps: args.lamps.parse()?,
-        camera: CameraConfig {
-            seed: args.seed,
-            ..CameraConfig::default()
-        },
-    })
-    .context("cannot start the simulated cell")?;
-    let driver = RobotDriver::connect(
-        cell.controller_address(),
-        DriverConfig {
-            real_time: args.real_time,
-            ..DriverConfig::default()
-        },
-    )
-    .context("cannot take control of the simulated robot")?;
+    let (cell, driver) =
+        simulated_cell_and_driver(args.block, args.hand, args.lamps, args.seed, args.real_time)?;
     let config = PlaybackConfig {
         precision: args.precision,
         max_steps: (args.max_seconds * 30.0).max(1.0) as u64,
@@ -109,7 +82,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_millis());
     let path = directory.join(format!("playback-{stamp}.json"));
-    write_atomically(&path, serde_json::to_string_pretty(&record)?.as_bytes())?;
+    crate::atomic::write(&path, serde_json::to_string_pretty(&record)?.as_bytes())?;
     if args.json {
         println!("{record}");
     } else {

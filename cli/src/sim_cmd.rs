@@ -49,12 +49,7 @@ pub fn snapshot(block: &str, hand: &str, lamps: &str, seed: u64, out: &Path) -> 
 
 /// Writes a grey u8 image as PNG, atomically.
 pub fn write_png(path: &Path, pixels: &[u8], width: usize, height: usize) -> Result<()> {
-    let directory = match path.parent() {
-        Some(parent) if !parent.as_os_str().is_empty() => parent,
-        _ => Path::new("."),
-    };
-    let file = tempfile::NamedTempFile::new_in(directory)
-        .with_context(|| format!("cannot create a file in {}", directory.display()))?;
+    let file = crate::atomic::temporary_beside(path)?;
     {
         let mut encoder = png::Encoder::new(
             std::io::BufWriter::new(file.as_file()),
@@ -68,9 +63,7 @@ pub fn write_png(path: &Path, pixels: &[u8], width: usize, height: usize) -> Res
             .write_image_data(pixels)
             .context("cannot write PNG data")?;
     }
-    file.persist(path)
-        .with_context(|| format!("cannot write {}", path.display()))?;
-    Ok(())
+    crate::atomic::persist(file, path)
 }
 
 /// `vtp sim controller`: serves MXT until Ctrl-C, reporting changes.
@@ -150,4 +143,45 @@ pub fn controller(listen: &str, max_speed_mm_s: f32, timeout_ms: u64) -> Result<
     controller.shutdown();
     eprintln!("controller stopped");
     Ok(())
+}
+
+/// The simulated cell of `vtp teach --sim` and `vtp play --sim`, with the
+/// robot driver connected to its controller over UDP.
+pub fn simulated_cell_and_driver(
+    block: &str,
+    hand: &str,
+    lamps: &str,
+    seed: u64,
+    real_time: bool,
+) -> Result<(
+    vtp_edge::simulated::SimulatedCell,
+    vtp_edge::robot::RobotDriver,
+)> {
+    use vtp_edge::robot::{DriverConfig, RobotDriver};
+    use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
+    let [x, y, theta] = numbers::<3>(block, "--block")?;
+    let hand = numbers::<2>(hand, "--hand")?;
+    let cell = SimulatedCell::start(&SimulatedCellConfig {
+        block: BlockPose {
+            x_mm: x,
+            y_mm: y,
+            theta_rad: theta.to_radians(),
+        },
+        hand_mm: hand,
+        lamps: lamps.parse()?,
+        camera: CameraConfig {
+            seed,
+            ..CameraConfig::default()
+        },
+    })
+    .context("cannot start the simulated cell")?;
+    let driver = RobotDriver::connect(
+        cell.controller_address(),
+        DriverConfig {
+            real_time,
+            ..DriverConfig::default()
+        },
+    )
+    .context("cannot take control of the simulated robot")?;
+    Ok((cell, driver))
 }

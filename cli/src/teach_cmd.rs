@@ -1,18 +1,14 @@
 //! `vtp teach`: record a demonstration into the spool.
 
-use crate::sim_cmd::numbers;
+use crate::sim_cmd::{numbers, simulated_cell_and_driver};
 use anyhow::{Context, Result, bail};
 use indicatif::ProgressBar;
 use std::path::Path;
 use std::time::Duration;
-use vtp_edge::robot::{DriverConfig, RobotDriver};
-use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
 use vtp_edge::spool::Spool;
 use vtp_edge::teach::{TeachConfig, teach};
 use vtp_edge::teleop::StickScaling;
-use vtp_sim::camera::CameraConfig;
 use vtp_sim::operator::OperatorConfig;
-use vtp_sim::world::BlockPose;
 
 pub struct TeachArgs<'a> {
     pub cell: &'a str,
@@ -34,31 +30,9 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
             "this build teaches on the simulated cell only (--sim): the OpenCV camera and gamepad/keyboard teleop are not built yet"
         );
     }
-    let [x, y, theta] = numbers::<3>(args.block, "--block")?;
-    let hand = numbers::<2>(args.hand, "--hand")?;
     let goal = numbers::<2>(args.goal, "--goal")?;
-    let cell = SimulatedCell::start(&SimulatedCellConfig {
-        block: BlockPose {
-            x_mm: x,
-            y_mm: y,
-            theta_rad: theta.to_radians(),
-        },
-        hand_mm: hand,
-        lamps: args.lamps.parse()?,
-        camera: CameraConfig {
-            seed: args.seed,
-            ..CameraConfig::default()
-        },
-    })
-    .context("cannot start the simulated cell")?;
-    let driver = RobotDriver::connect(
-        cell.controller_address(),
-        DriverConfig {
-            real_time: args.real_time,
-            ..DriverConfig::default()
-        },
-    )
-    .context("cannot take control of the simulated robot")?;
+    let (cell, driver) =
+        simulated_cell_and_driver(args.block, args.hand, args.lamps, args.seed, args.real_time)?;
     let operator = OperatorConfig {
         seed: args.seed,
         ..OperatorConfig::default()

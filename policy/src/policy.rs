@@ -33,7 +33,9 @@ pub struct Step {
 }
 
 /// A model ready for the 30 Hz loop; holds its own scratch buffers so a
-/// step allocates nothing.
+/// step allocates nothing of its own (rayon's job queue allocates a block
+/// per 63 jobs submitted from outside its pool; see
+/// `tests/no_allocation.rs`).
 pub struct Policy {
     preprocessing: Preprocessing,
     projector: Projector,
@@ -98,8 +100,8 @@ impl Policy {
         let split = split.min(frame.len());
         let [first, second] = &mut self.partials;
         let projector = &self.projector;
-        *first = projector.partial();
-        *second = projector.partial();
+        first.clear();
+        second.clear();
         let (head, tail) = frame.split_at(split);
         match self.preprocessing {
             Preprocessing::None => {

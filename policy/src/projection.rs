@@ -107,6 +107,14 @@ pub struct Partial {
     float: Vec<f64>,
 }
 
+impl Partial {
+    /// Back to zero, keeping the allocation (the playback hot path).
+    pub fn clear(&mut self) {
+        self.integer.iter_mut().for_each(|sum| *sum = 0);
+        self.float.iter_mut().for_each(|sum| *sum = 0.0);
+    }
+}
+
 impl Projector {
     /// Prepares the basis in the requested storage.
     pub fn new(
