@@ -173,6 +173,7 @@ pub fn simulated_cell_and_driver(
             seed,
             ..CameraConfig::default()
         },
+        variation: Some(seed),
     })
     .context("cannot start the simulated cell")?;
     let driver = RobotDriver::connect(

@@ -13,7 +13,7 @@ use vtp_sim::cell::{GroundTruth, Pacing, SimCell};
 use vtp_sim::controller::{ControllerConfig, ControllerSim};
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
-use vtp_sim::world::{BlockPose, WorldConfig};
+use vtp_sim::world::{BlockPose, Variation, WorldConfig};
 
 /// How to set the simulated cell up.
 #[derive(Clone, Debug)]
@@ -26,6 +26,9 @@ pub struct SimulatedCellConfig {
     pub lamps: Lamps,
     /// Camera (noise seed etc.).
     pub camera: CameraConfig,
+    /// Run-to-run variation of friction and block placement (`None`: the
+    /// nominal world, exactly).
+    pub variation: Option<u64>,
 }
 
 /// The running simulated cell.
@@ -42,11 +45,21 @@ impl SimulatedCell {
         controller_config.home.x = config.hand_mm[0];
         controller_config.home.y = config.hand_mm[1];
         let controller = Arc::new(ControllerSim::spawn("127.0.0.1:0", controller_config)?);
+        let (world, block) = match config.variation {
+            Some(seed) => {
+                let variation = Variation::of(seed);
+                (
+                    variation.apply(&WorldConfig::default()),
+                    variation.place(config.block),
+                )
+            }
+            None => (WorldConfig::default(), config.block),
+        };
         let cell = SimCell::new(
-            &WorldConfig::default(),
+            &world,
             config.camera.clone(),
             config.lamps,
-            config.block,
+            block,
             config.hand_mm,
             // The controller's cycles are the clock; see SimCamera.
             Pacing::AsFastAsPossible,

@@ -25,6 +25,7 @@ fn a_scripted_demonstration_lands_complete_in_the_spool() {
         hand_mm: [200.0, -30.0],
         lamps: Lamps::original(),
         camera: CameraConfig::default(),
+        variation: None,
     })
     .unwrap();
     let driver = RobotDriver::connect(

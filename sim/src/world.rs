@@ -77,6 +77,63 @@ impl Default for WorldConfig {
     }
 }
 
+/// Run-to-run variation of a real cell, seeded: friction coefficients
+/// within +-15 % (humidity, dust, wear) and the block placed by hand within
+/// +-0.7 mm and +-0.7 degrees of where it was meant to be. Without it a
+/// replayed demonstration would land exactly where it did when taught,
+/// which no real cell does (the paper: 1.5 mm for conventional playback).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Variation {
+    /// Multiplies the block-table friction.
+    pub block_table_factor: f32,
+    /// Multiplies the hand-block friction.
+    pub hand_block_factor: f32,
+    /// Added to the block's placement, mm and rad.
+    pub placement: [f32; 3],
+}
+
+impl Variation {
+    /// The variation of run `seed`.
+    pub fn of(seed: u64) -> Variation {
+        let mut state = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0xd1b5_4a32_d192_ed03;
+        let mut uniform = || {
+            state ^= state >> 30;
+            state = state.wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            state ^= state >> 27;
+            state = state.wrapping_mul(0x94d0_49bb_1331_11eb);
+            state ^= state >> 31;
+            (state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+        };
+        Variation {
+            block_table_factor: 1.0 + 0.15 * uniform(),
+            hand_block_factor: 1.0 + 0.15 * uniform(),
+            placement: [
+                0.7 * uniform(),
+                0.7 * uniform(),
+                0.7f32.to_radians() * uniform(),
+            ],
+        }
+    }
+
+    /// `config` with this run's friction.
+    pub fn apply(&self, config: &WorldConfig) -> WorldConfig {
+        WorldConfig {
+            block_table_friction: config.block_table_friction * self.block_table_factor,
+            hand_block_friction: config.hand_block_friction * self.hand_block_factor,
+            ..config.clone()
+        }
+    }
+
+    /// Where the block really lands when placed at `intended`.
+    pub fn place(&self, intended: BlockPose) -> BlockPose {
+        BlockPose {
+            x_mm: intended.x_mm + self.placement[0],
+            y_mm: intended.y_mm + self.placement[1],
+            theta_rad: intended.theta_rad + self.placement[2],
+        }
+    }
+}
+
 /// Table, block and hand.
 pub struct World {
     physics: PhysicsWorld,

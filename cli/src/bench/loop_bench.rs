@@ -29,6 +29,7 @@ fn start_cell() -> Result<SimulatedCell> {
         hand_mm: [250.0, -20.0],
         lamps: Lamps::original(),
         camera: CameraConfig::default(),
+        variation: None,
     })
     .context("cannot start the simulated cell")
 }

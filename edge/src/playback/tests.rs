@@ -116,6 +116,15 @@ fn fast_driver(cell: &SimulatedCell) -> RobotDriver {
 }
 
 fn cell_at(block: BlockPose, hand: [f32; 2], lamps: Lamps) -> SimulatedCell {
+    varied_cell_at(block, hand, lamps, None)
+}
+
+fn varied_cell_at(
+    block: BlockPose,
+    hand: [f32; 2],
+    lamps: Lamps,
+    variation: Option<u64>,
+) -> SimulatedCell {
     SimulatedCell::start(&SimulatedCellConfig {
         block,
         hand_mm: hand,
@@ -124,6 +133,7 @@ fn cell_at(block: BlockPose, hand: [f32; 2], lamps: Lamps) -> SimulatedCell {
             seed: 77,
             ..CameraConfig::default()
         },
+        variation,
     })
     .unwrap()
 }
@@ -163,6 +173,7 @@ fn taught() -> &'static Taught {
                     seed: index as u64 + 1,
                     ..CameraConfig::default()
                 },
+                variation: None,
             })
             .unwrap();
             let driver = fast_driver(&cell);
@@ -286,7 +297,9 @@ fn novelty_and_time_limit_stop_and_halt_the_robot() {
 fn replay_reproduces_a_demonstration_from_its_own_start() {
     let taught = taught();
     let (start_block, start_hand, end_block, _) = taught.ends[0];
-    let cell = cell_at(start_block, start_hand, Lamps::original());
+    // Another run of the cell: friction and block placement vary, as when
+    // a person puts the block back.
+    let cell = varied_cell_at(start_block, start_hand, Lamps::original(), Some(1234));
     let driver = fast_driver(&cell);
     let episode = taught.spool.read(&"cell-1".parse().unwrap(), 0).unwrap();
     let outcome = replay(

@@ -195,6 +195,13 @@ fn rejects_inconsistent_dimensions() {
     ));
 
     let mut model = tiny_model();
+    model.envelope.hand_min_mm[0] = 999.0;
+    assert!(matches!(
+        Model::decode(&model.encode()),
+        Err(ArtifactError::Inconsistent(_))
+    ));
+
+    let mut model = tiny_model();
     model.termination.goals.clear();
     assert!(matches!(
         Model::decode(&model.encode()),

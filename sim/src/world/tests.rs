@@ -82,3 +82,33 @@ fn deterministic() {
     let b = push(&WorldConfig::default(), 5.0, 60, 1.2).block();
     assert_eq!(a, b);
 }
+
+#[test]
+fn variation_is_seeded_and_bounded() {
+    assert_eq!(Variation::of(3), Variation::of(3));
+    assert_ne!(Variation::of(3), Variation::of(4));
+    for seed in 0..200 {
+        let variation = Variation::of(seed);
+        assert!((0.85..=1.15).contains(&variation.block_table_factor));
+        assert!((0.85..=1.15).contains(&variation.hand_block_factor));
+        let placed = variation.place(START);
+        assert!(placed.distance_mm(&START) <= 1.0);
+        assert!(placed.angle_error_rad(&START).to_degrees() <= 0.71);
+    }
+    // Different friction, different outcome of the same push.
+    let a = push(
+        &Variation::of(1).apply(&WorldConfig::default()),
+        9.0,
+        120,
+        1.0,
+    )
+    .block();
+    let b = push(
+        &Variation::of(2).apply(&WorldConfig::default()),
+        9.0,
+        120,
+        1.0,
+    )
+    .block();
+    assert_ne!(a, b);
+}
