@@ -109,8 +109,6 @@ pub struct DriverStatus {
     pub cycles: u64,
     /// Replies missing or late (all time).
     pub lost_replies: u64,
-    /// Command packets the controller did not count as received.
-    pub lost_commands: u64,
     /// The driver has stopped (END sent).
     pub stopped: bool,
     /// Real-time cycles sent more than one full cycle after their deadline.
@@ -179,7 +177,6 @@ impl RobotDriver {
             socket,
             config: config.clone(),
             sent: 0,
-            last_reply_count: None,
         };
         // A few tries: the first datagram can be lost too.
         let attempts = 5;
@@ -213,7 +210,6 @@ impl RobotDriver {
                 speed_mm_s: 0.0,
                 cycles: 0,
                 lost_replies: 0,
-                lost_commands: 0,
                 stopped: false,
                 missed_cycles: 0,
                 max_lateness_us: 0,
@@ -315,14 +311,13 @@ impl Drop for RobotDriver {
     }
 }
 
-/// The socket side: builds packets, matches replies.
+/// The socket side: builds packets, matches replies by their echoed
+/// counter.
 struct Link {
     socket: UdpSocket,
     config: DriverConfig,
     /// Command packets sent.
     sent: u32,
-    /// Counter of the newest reply seen (older ones are stale).
-    last_reply_count: Option<u32>,
 }
 
 impl Link {
@@ -363,13 +358,9 @@ impl Link {
             match self.socket.recv(&mut buffer) {
                 Ok(length) => match MxtPacket::decode_reply(&buffer[..length]) {
                     Ok(reply) => {
-                        if self
-                            .last_reply_count
-                            .is_some_and(|last| reply.c_count <= last)
-                        {
+                        if reply.c_count != packet.c_count {
                             continue; // a late reply to an earlier packet
                         }
-                        self.last_reply_count = Some(reply.c_count);
                         return Ok(Some(reply));
                     }
                     Err(_) => continue, // malformed: keep waiting for a good one
@@ -517,7 +508,6 @@ fn cycle_loop(mut link: Link, shared: Arc<Shared>, start: Pose) {
             }
             Some(reply) => {
                 lost_in_a_row = 0;
-                status.lost_commands = (link.sent as u64).saturating_sub(reply.c_count as u64);
                 if let Some(pose) = feedback_pose(&reply) {
                     status.feedback = pose;
                 }

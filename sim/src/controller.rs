@@ -16,8 +16,9 @@
 //! - No packet for `timeout` during a session stops the servo
 //!   (communication-timeout alarm).
 //! - Malformed packets are counted by kind and otherwise ignored.
-//! - Reply `c_count` is the number of command packets received this
-//!   session, so a client can tell packets were lost.
+//! - Reply `c_count` echoes the command's, so a client can match each
+//!   reply to its command and recognise late ones; `received` in the
+//!   status counts what arrived, so lost commands show as a gap.
 //!
 //! Joint space is that of a simplified RV-1A: J1 turns the base, J2 and J3
 //! are shoulder and elbow in the vertical plane, J5 keeps the tool pointing
@@ -203,7 +204,6 @@ impl ControllerState {
         let mut reply = *packet;
         reply.reserve = self.status.alarm;
         reply.payload = self.payload(packet.recv_type);
-        reply.c_count = self.status.received;
         if let Some(monitors) = &mut reply.monitors {
             for monitor in monitors.iter_mut() {
                 *monitor = Monitor {

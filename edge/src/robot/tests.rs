@@ -159,3 +159,50 @@ fn halt_stops_moves_within_one_cycle_and_holds() {
     assert_eq!(controller.status().alarm, alarm::NONE);
     driver.stop().unwrap();
 }
+
+#[test]
+fn late_replies_count_as_lost_and_stop_the_driver() {
+    // A controller that answers the first packet at once and every later
+    // one 40 ms late (the driver waits 20 ms).
+    let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let address = socket.local_addr().unwrap();
+    let responder = std::thread::spawn(move || {
+        let mut buffer = [0u8; 512];
+        let mut answered = 0u32;
+        socket
+            .set_read_timeout(Some(Duration::from_secs(2)))
+            .unwrap();
+        while let Ok((length, peer)) = socket.recv_from(&mut buffer) {
+            let Ok(command) = MxtPacket::decode_command(&buffer[..length]) else {
+                continue;
+            };
+            if command.command == Command::End {
+                break;
+            }
+            answered += 1;
+            if answered > 1 {
+                std::thread::sleep(Duration::from_millis(40));
+            }
+            // The reply echoes the command's counter, as the controller's does.
+            let mut reply = command;
+            reply.payload = Payload::Pose(ControllerConfig::default().home);
+            let _ = socket.send_to(&reply.encode(), peer);
+        }
+    });
+    let driver = RobotDriver::connect(address, DriverConfig::default()).unwrap();
+    wait_until("the driver to give up", || driver.fault().is_some());
+    assert!(
+        matches!(
+            driver.fault(),
+            Some(DriverError::LinkLost {
+                lost: 5,
+                timeout_ms: 20
+            })
+        ),
+        "{:?}",
+        driver.fault()
+    );
+    assert!(driver.status().lost_replies >= 5);
+    drop(driver);
+    responder.join().unwrap();
+}

@@ -37,7 +37,7 @@ fn null_reads_the_pose_and_monitors() {
     let monitors = reply.monitors.unwrap();
     assert_eq!(monitors[0].payload, Payload::Pose(home));
     assert!(matches!(monitors[1].payload, Payload::Joint(_)));
-    assert_eq!(reply.c_count, 1);
+    assert_eq!(state.status().received, 1);
     assert_eq!(reply.reserve, alarm::NONE);
 }
 
@@ -48,9 +48,16 @@ fn small_moves_are_followed_and_counted() {
     let mut pose = state.status().pose;
     for step in 1..=50 {
         pose = shifted(pose, 1.0, 0.5);
-        let reply = state.handle(&move_to(pose), now);
+        let mut packet = move_to(pose);
+        packet.c_count = 1000 + step;
+        let reply = state.handle(&packet, now);
         assert_eq!(reply.payload, Payload::Pose(pose));
-        assert_eq!(reply.c_count, step);
+        assert_eq!(
+            reply.c_count,
+            1000 + step,
+            "the reply echoes the command's counter"
+        );
+        assert_eq!(state.status().received, step);
     }
     assert_eq!(state.status().moves, 50);
     assert!((state.status().pose.x - 250.0).abs() < 1e-3);
