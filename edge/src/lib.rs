@@ -1,8 +1,8 @@
 //! The cell agent (issue 4, under construction): what runs beside the
 //! robot and moves it.
 //!
-//! - [`camera`]: camera sources behind one trait (today the simulated
-//!   camera, clocked by the simulated controller);
+//! - [`camera`]: camera sources behind one trait: the simulated camera
+//!   (clocked by the simulated controller) and OpenCV `VideoCapture`;
 //! - [`playback`]: the 30 Hz playback loop, its safety monitor, and the
 //!   open-loop replay of conventional teaching/playback;
 //! - [`recorder`]: the thread that keeps the teaching loop off the disk;
@@ -13,8 +13,8 @@
 //! - [`teleop`]: teleoperation devices behind one trait; today the
 //!   simulator's scripted operator, next the gamepad and the keyboard.
 //!
-//! Still to come: OpenCV cameras, gamepad and keyboard, `vtp play`, loop
-//! timing benchmarks.
+//! Still to come: gamepad and keyboard teleop, and the OpenCV camera and
+//! a real controller behind `vtp teach` / `vtp play` (today `--sim`).
 
 pub mod camera;
 pub mod playback;

@@ -2,9 +2,11 @@
 //!
 //! A source delivers grey frames of one size, each with a capture time;
 //! [`CameraSource::capture`] waits for the next frame, which is what paces
-//! the 30 Hz loops. Today: the simulated cell's camera. *(planned: OpenCV
-//! `VideoCapture` for devices, video files, image sequences and GStreamer
-//! pipelines.)*
+//! the 30 Hz loops. Sources: the simulated cell's camera ([`SimCamera`])
+//! and OpenCV's `VideoCapture` ([`opencv::OpenCvCamera`]: devices, video
+//! files, image sequences, GStreamer pipelines).
+
+pub mod opencv;
 
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
@@ -30,6 +32,18 @@ pub struct CaptureInfo {
 /// Why no frame came.
 #[derive(Debug, thiserror::Error)]
 pub enum CameraError {
+    #[error(
+        "{source_name} gives {found} frames, {expected} are needed: pass --resize to scale them, or use a {expected} camera"
+    )]
+    FrameSize {
+        source_name: String,
+        found: ImageSize,
+        expected: ImageSize,
+    },
+    #[error("{source_name} has no more frames")]
+    Ended { source_name: String },
+    #[error("{source_name}: {detail}")]
+    Source { source_name: String, detail: String },
     #[error("no frame from {source_name} within {waited_ms} ms")]
     Timeout { source_name: String, waited_ms: u64 },
     #[error("frame buffer holds {found} bytes, {source_name} delivers {expected}")]
