@@ -88,8 +88,9 @@ enum Command {
     /// loop, conventional teaching/playback), with the safety monitor.
     ///
     /// Stops on eq. 3, a safety stop (novelty, divergence, frame timeout,
-    /// loop overrun) or the time limit; the outcome is kept as JSON. Today
-    /// on the simulated cell only (--sim).
+    /// loop overrun, Ctrl-C) or the time limit; the outcome is kept as
+    /// JSON. Either on the simulated cell (--sim) or with a camera and a
+    /// controller (--camera, --controller).
     Play {
         /// This cell's ID.
         #[arg(long, default_value = "cell-1")]
@@ -101,8 +102,18 @@ enum Command {
         #[arg(long, value_name = "EPISODE")]
         replay: Option<PathBuf>,
         /// Play on the simulated cell.
-        #[arg(long)]
+        #[arg(long, conflicts_with_all = ["camera", "controller"])]
         sim: bool,
+        /// Camera: a device number, a video file, an image-sequence pattern
+        /// (frames/f_%04d.png) or a GStreamer pipeline (with `!`).
+        #[arg(long, value_name = "SOURCE")]
+        camera: Option<String>,
+        /// The robot's controller, e.g. 192.168.0.20:10000.
+        #[arg(long, value_name = "ADDR")]
+        controller: Option<String>,
+        /// Scale camera frames of another size to the model's.
+        #[arg(long)]
+        resize: bool,
         /// Simulated block start X,Y,THETA (mm, mm, degrees).
         #[arg(long, default_value = "265,-10,0", allow_hyphen_values = true)]
         block: String,
@@ -331,6 +342,9 @@ fn main() -> anyhow::Result<()> {
             model,
             replay,
             sim,
+            camera,
+            controller,
+            resize,
             block,
             hand,
             goal,
@@ -346,6 +360,9 @@ fn main() -> anyhow::Result<()> {
             model: model.as_deref(),
             replay: replay.as_deref(),
             sim,
+            camera: camera.as_deref(),
+            controller: controller.as_deref(),
+            resize,
             block: &block,
             hand: &hand,
             goal: goal.as_deref(),

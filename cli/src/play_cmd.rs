@@ -5,8 +5,13 @@ use crate::sim_cmd::{numbers, simulated_cell_and_driver};
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
+use vtp_edge::camera::CameraSource;
+use vtp_edge::camera::opencv::OpenCvCamera;
 use vtp_edge::playback::{PlaybackConfig, play, replay};
+use vtp_edge::robot::{DriverConfig, RobotDriver};
+use vtp_edge::simulated::SimulatedCell;
 use vtp_edge::spool::EpisodeReader;
+use vtp_edge::teleop::{Teleop, TeleopInput};
 use vtp_policy::ComponentPrecision;
 
 pub struct PlayArgs<'a> {
@@ -14,6 +19,9 @@ pub struct PlayArgs<'a> {
     pub model: Option<&'a Path>,
     pub replay: Option<&'a Path>,
     pub sim: bool,
+    pub camera: Option<&'a str>,
+    pub controller: Option<&'a str>,
+    pub resize: bool,
     pub block: &'a str,
     pub hand: &'a str,
     pub goal: Option<&'a str>,
@@ -26,53 +34,103 @@ pub struct PlayArgs<'a> {
     pub json: bool,
 }
 
-pub fn run(args: &PlayArgs<'_>) -> Result<()> {
-    if !args.sim {
-        bail!(
-            "this build plays back on the simulated cell only (--sim): the OpenCV camera is not built yet"
-        );
+/// Ctrl-C as the operator's stop button during playback.
+struct CtrlCStop(std::sync::Arc<std::sync::atomic::AtomicBool>);
+
+impl Teleop for CtrlCStop {
+    fn name(&self) -> &str {
+        "Ctrl-C"
     }
+    fn poll(&mut self) -> Result<TeleopInput, vtp_edge::teleop::TeleopError> {
+        Ok(TeleopInput {
+            emergency_stop: self.0.load(std::sync::atomic::Ordering::SeqCst),
+            ..TeleopInput::default()
+        })
+    }
+}
+
+pub fn run(args: &PlayArgs<'_>) -> Result<()> {
     let cell_id: vtp_proto::ids::CellId = args.cell.parse()?;
     let goal = args
         .goal
         .map(|goal| numbers::<2>(goal, "--goal"))
         .transpose()?;
-    let (cell, driver) =
-        simulated_cell_and_driver(args.block, args.hand, args.lamps, args.seed, args.real_time)?;
+    let model = args.model.map(model_cmd::load).transpose()?;
+    let image = model
+        .as_ref()
+        .map_or(vtp_proto::ImageSize::VGA, |(m, ..)| m.image);
+    // The simulated cell, or a camera and a controller.
+    let (simulated, driver, mut camera): (
+        Option<SimulatedCell>,
+        RobotDriver,
+        Box<dyn CameraSource>,
+    ) = if args.sim {
+        let (cell, driver) = simulated_cell_and_driver(
+            args.block,
+            args.hand,
+            args.lamps,
+            args.seed,
+            args.real_time,
+        )?;
+        let camera = Box::new(cell.camera());
+        (Some(cell), driver, camera)
+    } else {
+        let (Some(source), Some(controller)) = (args.camera, args.controller) else {
+            bail!("give --sim, or both --camera SOURCE and --controller ADDR");
+        };
+        let camera = OpenCvCamera::open(source, image, args.resize)
+            .with_context(|| format!("cannot open camera {source}"))?;
+        let driver = RobotDriver::connect(controller, DriverConfig::default())
+            .with_context(|| format!("cannot take control of the robot at {controller}"))?;
+        (None, driver, Box::new(camera))
+    };
+    let pressed = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = std::sync::Arc::clone(&pressed);
+    ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst))
+        .context("cannot install the Ctrl-C handler")?;
+    let mut stop_button = CtrlCStop(pressed);
     let config = PlaybackConfig {
         precision: args.precision,
         max_steps: (args.max_seconds * 30.0).max(1.0) as u64,
         ..PlaybackConfig::default()
     };
-    let mut camera = cell.camera();
-    let outcome = match (args.model, args.replay) {
-        (Some(model), None) => {
-            let (model, hash, _) = model_cmd::load(model)?;
+    let outcome = match (&model, args.replay) {
+        (Some((model, hash, _)), None) => {
             eprintln!("playing model {hash}");
-            play(&config, &model, &mut camera, &driver, None)?
+            play(
+                &config,
+                model,
+                camera.as_mut(),
+                &driver,
+                Some(&mut stop_button),
+            )?
         }
         (None, Some(episode)) => {
             let episode = EpisodeReader::open(episode)
                 .with_context(|| format!("cannot read episode {}", episode.display()))?;
-            replay(&config, &episode, &mut camera, &driver)?
+            replay(&config, &episode, camera.as_mut(), &driver)?
         }
         _ => bail!("give exactly one of --model FILE or --replay EPISODE"),
     };
     let stopped = driver.stop();
-    let truth = cell.ground_truth();
-    let error_mm = goal.map(|goal| (truth.block.x_mm - goal[0]).hypot(truth.block.y_mm - goal[1]));
+    let truth = simulated.as_ref().map(|cell| cell.ground_truth());
+    let error_mm = truth
+        .zip(goal)
+        .map(|(truth, goal)| (truth.block.x_mm - goal[0]).hypot(truth.block.y_mm - goal[1]));
     let record = serde_json::json!({
         "cell": cell_id.as_str(),
         "model": args.model.map(|p| p.display().to_string()),
         "replay": args.replay.map(|p| p.display().to_string()),
+        "camera": args.camera,
+        "controller": args.controller,
         "outcome": outcome,
-        "ground_truth": {
+        "ground_truth": truth.map(|truth| serde_json::json!({
             "block_mm": [truth.block.x_mm, truth.block.y_mm],
             "block_deg": truth.block.theta_rad.to_degrees(),
             "hand_mm": truth.hand_mm,
             "goal_mm": goal,
             "positional_error_mm": error_mm,
-        },
+        })),
         "driver_stopped_cleanly": stopped.is_ok(),
     });
     let directory: PathBuf = args.outcomes.join(cell_id.as_str());
@@ -94,13 +152,15 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
             outcome.final_score_error,
             outcome.final_position_error_mm
         );
-        println!(
-            "block at {:.2}, {:.2} mm ({:.1} deg){}",
-            truth.block.x_mm,
-            truth.block.y_mm,
-            truth.block.theta_rad.to_degrees(),
-            error_mm.map_or(String::new(), |e| format!(", {e:.2} mm from the goal"))
-        );
+        if let Some(truth) = truth {
+            println!(
+                "block at {:.2}, {:.2} mm ({:.1} deg){}",
+                truth.block.x_mm,
+                truth.block.y_mm,
+                truth.block.theta_rad.to_degrees(),
+                error_mm.map_or(String::new(), |e| format!(", {e:.2} mm from the goal"))
+            );
+        }
         println!(
             "loop compute per tick: median {:.3} ms, p99 {:.3} ms, max {:.3} ms; outcome kept in {}",
             outcome.compute_ms_median,

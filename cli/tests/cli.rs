@@ -510,3 +510,84 @@ fn teach_fit_and_play_on_the_simulated_cell() {
         stderr(&neither)
     );
 }
+
+#[test]
+fn play_with_a_camera_source_and_a_controller() {
+    use vtp_sim::controller::{ControllerConfig, ControllerSim};
+    let directory = tempfile::tempdir().unwrap();
+    let model = directory.path().join("quick.vtpm");
+    let bench = vtp(&[
+        "bench",
+        "--quick",
+        "--json",
+        "--save-model",
+        model.to_str().unwrap(),
+    ]);
+    assert!(bench.status.success(), "{}", stderr(&bench));
+    for index in 0..8 {
+        let frame = directory.path().join(format!("f_{index:04}.png"));
+        let block = format!("{},-10,0", 270 + index);
+        let snapshot = vtp(&[
+            "sim",
+            "snapshot",
+            "--block",
+            &block,
+            "--out",
+            frame.to_str().unwrap(),
+        ]);
+        assert!(snapshot.status.success(), "{}", stderr(&snapshot));
+    }
+    let pattern = directory.path().join("f_%04d.png");
+    let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
+    let address = controller.local_addr().to_string();
+    let outcomes = directory.path().join("outcomes");
+    let arguments = |resize: bool| {
+        let mut list = vec![
+            "play",
+            "--camera",
+            pattern.to_str().unwrap(),
+            "--controller",
+            &address,
+            "--model",
+            model.to_str().unwrap(),
+            "--json",
+            "--outcomes",
+            outcomes.to_str().unwrap(),
+        ];
+        if resize {
+            list.push("--resize");
+        }
+        list.iter().map(|s| s.to_string()).collect::<Vec<_>>()
+    };
+    // The quick model is 160 x 120; the frames are 640 x 480.
+    let refused = vtp(&arguments(false)
+        .iter()
+        .map(String::as_str)
+        .collect::<Vec<_>>());
+    assert!(!refused.status.success());
+    assert!(
+        stderr(&refused).contains("--resize"),
+        "{}",
+        stderr(&refused)
+    );
+    // Resized, the model plays until some stop or the sequence's end.
+    let played = vtp(&arguments(true)
+        .iter()
+        .map(String::as_str)
+        .collect::<Vec<_>>());
+    let text = stderr(&played);
+    if played.status.success() {
+        let record: serde_json::Value = serde_json::from_slice(&played.stdout).unwrap();
+        assert!(record["outcome"]["steps"].as_u64().unwrap() >= 1);
+        assert!(
+            record["ground_truth"].is_null(),
+            "no ground truth outside the simulator"
+        );
+    } else {
+        assert!(text.contains("has no more frames"), "{text}");
+    }
+    assert!(
+        controller.status().cycles > 0,
+        "the driver talked to the controller"
+    );
+}

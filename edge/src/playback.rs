@@ -258,13 +258,16 @@ pub fn play(
     let started = Instant::now();
     loop {
         let waiting = Instant::now();
-        camera.capture(&mut frame)?;
+        // No frame, no decision: hold the arm before reporting why.
+        camera.capture(&mut frame).inspect_err(|_| robot.halt())?;
         let computing = Instant::now();
         let frame_wait = computing - waiting;
         let status = robot.status();
         let hand = [status.feedback.x, status.feedback.y];
         path.push(hand);
-        let step = policy.step(&frame, previous, hand)?;
+        let step = policy
+            .step(&frame, previous, hand)
+            .inspect_err(|_| robot.halt())?;
         let errors = (
             step.termination.score_error,
             step.termination.position_error_mm,
@@ -331,7 +334,7 @@ pub fn replay(
     let started = Instant::now();
     for sequence in 0..episode.steps() {
         let waiting = Instant::now();
-        camera.capture(&mut frame)?;
+        camera.capture(&mut frame).inspect_err(|_| robot.halt())?;
         let computing = Instant::now();
         let status = robot.status();
         path.push([status.feedback.x, status.feedback.y]);
