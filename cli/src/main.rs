@@ -46,9 +46,11 @@ enum Command {
     /// Record a demonstration into the cell's spool: camera frames,
     /// commanded movements and robot poses at 30 Hz.
     ///
-    /// Today on the simulated cell only (--sim), with the scripted operator
-    /// as the teleop device, the RV-1A driver talking MXT over UDP to the
-    /// controller simulator, and the simulated camera.
+    /// On the simulated cell (--sim: the scripted operator as the teleop
+    /// device, the RV-1A driver over UDP to the controller simulator, the
+    /// simulated camera), or on a real cell with --camera and --controller,
+    /// driven from the keyboard (arrows/WASD, Space starts and ends the
+    /// episode, Esc is the emergency stop).
     Teach {
         /// This cell's ID.
         #[arg(long, default_value = "cell-1")]
@@ -63,8 +65,18 @@ enum Command {
         #[arg(long = "as", default_value = "operator")]
         operator: String,
         /// Teach on the simulated cell.
-        #[arg(long)]
+        #[arg(long, conflicts_with_all = ["camera", "controller"])]
         sim: bool,
+        /// Camera: a device number, a video file, an image-sequence pattern
+        /// or a GStreamer pipeline.
+        #[arg(long, value_name = "SOURCE")]
+        camera: Option<String>,
+        /// The robot's controller, e.g. 192.168.0.20:10000.
+        #[arg(long, value_name = "ADDR")]
+        controller: Option<String>,
+        /// Scale camera frames of another size to 640 x 480.
+        #[arg(long)]
+        resize: bool,
         /// Simulated block start X,Y,THETA (mm, mm, degrees).
         #[arg(long, default_value = "265,-10,0", allow_hyphen_values = true)]
         block: String,
@@ -318,6 +330,9 @@ fn main() -> anyhow::Result<()> {
             spool,
             operator,
             sim,
+            camera,
+            controller,
+            resize,
             block,
             hand,
             goal,
@@ -330,6 +345,9 @@ fn main() -> anyhow::Result<()> {
             spool: &spool,
             operator: &operator,
             sim,
+            camera: camera.as_deref(),
+            controller: controller.as_deref(),
+            resize,
             block: &block,
             hand: &hand,
             goal: &goal,

@@ -16,6 +16,9 @@ pub struct TeachArgs<'a> {
     pub spool: &'a Path,
     pub operator: &'a str,
     pub sim: bool,
+    pub camera: Option<&'a str>,
+    pub controller: Option<&'a str>,
+    pub resize: bool,
     pub block: &'a str,
     pub hand: &'a str,
     pub goal: &'a str,
@@ -26,9 +29,7 @@ pub struct TeachArgs<'a> {
 
 pub fn run(args: &TeachArgs<'_>) -> Result<()> {
     if !args.sim {
-        bail!(
-            "this build teaches on the simulated cell only (--sim): the OpenCV camera and gamepad/keyboard teleop are not built yet"
-        );
+        return run_on_hardware(args);
     }
     let goal = numbers::<2>(args.goal, "--goal")?;
     let (cell, driver) =
@@ -74,6 +75,49 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
         truth.block.theta_rad.to_degrees(),
         goal[0],
         goal[1]
+    );
+    Ok(())
+}
+
+/// Teaching on a real cell: a camera, the controller, the keyboard.
+fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
+    use vtp_edge::camera::opencv::OpenCvCamera;
+    use vtp_edge::robot::{DriverConfig, RobotDriver};
+    use vtp_edge::teleop::keyboard::KeyboardTeleop;
+    let (Some(source), Some(controller)) = (args.camera, args.controller) else {
+        bail!(
+            "give --sim, or both --camera SOURCE and --controller ADDR (the keyboard is the teleop device)"
+        );
+    };
+    let mut camera = OpenCvCamera::open(source, vtp_proto::ImageSize::VGA, args.resize)
+        .with_context(|| format!("cannot open camera {source}"))?;
+    let mut keyboard =
+        KeyboardTeleop::open().context("the keyboard teleop needs an interactive terminal")?;
+    let driver = RobotDriver::connect(controller, DriverConfig::default())
+        .with_context(|| format!("cannot take control of the robot at {controller}"))?;
+    eprint!(
+        "arrows or W/A/S/D move the hand (Shift: half speed), Space starts and ends the episode, Esc stops\r\n"
+    );
+    let spool = Spool::open(args.spool)?;
+    let config = TeachConfig {
+        cell: args.cell.parse()?,
+        task: args.task.parse()?,
+        operator: args.operator.to_owned(),
+        scaling: StickScaling::default(),
+        max_steps: 30 * 600,
+        max_wait_ticks: 30 * 600,
+    };
+    let result = teach(&config, &mut camera, &mut keyboard, &driver, &spool);
+    drop(keyboard);
+    let stopped = driver.stop();
+    let summary = result.context("teaching stopped")?;
+    stopped.context("the robot stopped with an error")?;
+    println!(
+        "episode {} of {}: {} steps, complete, in {}",
+        summary.episode,
+        summary.cell,
+        summary.steps,
+        summary.path.display()
     );
     Ok(())
 }

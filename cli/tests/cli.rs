@@ -591,3 +591,53 @@ fn play_with_a_camera_source_and_a_controller() {
         "the driver talked to the controller"
     );
 }
+
+#[test]
+fn teaching_on_hardware_needs_a_camera_a_controller_and_a_terminal() {
+    let missing = vtp(&["teach", "--spool", "/tmp/never"]);
+    assert!(!missing.status.success());
+    assert!(
+        stderr(&missing).contains("--camera SOURCE and --controller ADDR"),
+        "{}",
+        stderr(&missing)
+    );
+    // A camera that exists, but no terminal to read keys from (stdin is
+    // not a TTY under the test harness): a clear refusal, before the robot
+    // is touched.
+    let directory = tempfile::tempdir().unwrap();
+    let frame = directory.path().join("f_0000.png");
+    assert!(
+        vtp(&[
+            "sim",
+            "snapshot",
+            "--block",
+            "300,0,0",
+            "--out",
+            frame.to_str().unwrap()
+        ])
+        .status
+        .success()
+    );
+    let pattern = directory.path().join("f_%04d.png");
+    let no_terminal = Command::new(env!("CARGO_BIN_EXE_vtp"))
+        .args([
+            "teach",
+            "--camera",
+            pattern.to_str().unwrap(),
+            "--controller",
+            "127.0.0.1:9",
+            "--spool",
+        ])
+        .arg(directory.path().join("spool"))
+        .stdin(std::process::Stdio::null())
+        .output()
+        .unwrap();
+    assert!(!no_terminal.status.success());
+    // Where the harness does have a controlling terminal, the keyboard
+    // opens and the (absent) controller is the clear refusal instead.
+    let text = stderr(&no_terminal);
+    assert!(
+        text.contains("interactive terminal") || text.contains("cannot take control of the robot"),
+        "{text}"
+    );
+}

@@ -10,11 +10,10 @@
 //!   UDP on its own thread, with speed and acceleration limits;
 //! - [`spool`]: the durable, append-only, checksummed episode spool;
 //! - [`teach`]: the teaching loop (camera -> teleop -> robot, recorded);
-//! - [`teleop`]: teleoperation devices behind one trait; today the
-//!   simulator's scripted operator, next the gamepad and the keyboard.
+//! - [`teleop`]: teleoperation devices behind one trait: the simulator's
+//!   scripted operator and the terminal keyboard (next: the gamepad).
 //!
-//! Still to come: gamepad and keyboard teleop, and the OpenCV camera and
-//! a real controller behind `vtp teach` / `vtp play` (today `--sim`).
+//! Still to come: the gamepad.
 
 pub mod camera;
 pub mod playback;
