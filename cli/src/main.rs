@@ -5,6 +5,7 @@
 
 mod atomic;
 mod bench;
+mod cell_args;
 mod fit_cmd;
 mod model_cmd;
 mod npz;
@@ -52,9 +53,8 @@ enum Command {
     /// driven from the keyboard (arrows/WASD, Space starts and ends the
     /// episode, Esc is the emergency stop).
     Teach {
-        /// This cell's ID.
-        #[arg(long, default_value = "cell-1")]
-        cell: String,
+        #[command(flatten)]
+        place: cell_args::CellArgs,
         /// The task taught.
         #[arg(long, default_value = "push")]
         task: String,
@@ -64,37 +64,13 @@ enum Command {
         /// Who teaches (kept with the episode).
         #[arg(long = "as", default_value = "operator")]
         operator: String,
-        /// Teach on the simulated cell.
-        #[arg(long, conflicts_with_all = ["camera", "controller"])]
-        sim: bool,
-        /// Camera: a device number, a video file, an image-sequence pattern
-        /// or a GStreamer pipeline.
-        #[arg(long, value_name = "SOURCE")]
-        camera: Option<String>,
-        /// The robot's controller, e.g. 192.168.0.20:10000.
-        #[arg(long, value_name = "ADDR")]
-        controller: Option<String>,
-        /// Scale camera frames of another size to 640 x 480.
-        #[arg(long)]
-        resize: bool,
-        /// Simulated block start X,Y,THETA (mm, mm, degrees).
-        #[arg(long, default_value = "265,-10,0", allow_hyphen_values = true)]
-        block: String,
-        /// Simulated hand start X,Y (mm).
-        #[arg(long, default_value = "200,-30", allow_hyphen_values = true)]
-        hand: String,
         /// Where the scripted operator pushes the block, X,Y (mm).
         #[arg(long, default_value = "335,15", allow_hyphen_values = true)]
         goal: String,
-        /// Lamps of the simulated cell.
-        #[arg(long, default_value = "original")]
-        lamps: String,
-        /// Seed of the operator's jitter and the camera noise.
+        /// Seed of the operator's jitter, the camera noise and the cell's
+        /// variation.
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Run at 30 Hz wall-clock time instead of as fast as possible.
-        #[arg(long)]
-        real_time: bool,
     },
     /// Play a model back on the cell (or replay a recorded episode open
     /// loop, conventional teaching/playback), with the safety monitor.
@@ -104,46 +80,20 @@ enum Command {
     /// JSON. Either on the simulated cell (--sim) or with a camera and a
     /// controller (--camera, --controller).
     Play {
-        /// This cell's ID.
-        #[arg(long, default_value = "cell-1")]
-        cell: String,
+        #[command(flatten)]
+        place: cell_args::CellArgs,
         /// Model file to play.
         #[arg(long, value_name = "FILE", conflicts_with = "replay")]
         model: Option<PathBuf>,
         /// Replay this episode's movements open loop instead.
         #[arg(long, value_name = "EPISODE")]
         replay: Option<PathBuf>,
-        /// Play on the simulated cell.
-        #[arg(long, conflicts_with_all = ["camera", "controller"])]
-        sim: bool,
-        /// Camera: a device number, a video file, an image-sequence pattern
-        /// (frames/f_%04d.png) or a GStreamer pipeline (with `!`).
-        #[arg(long, value_name = "SOURCE")]
-        camera: Option<String>,
-        /// The robot's controller, e.g. 192.168.0.20:10000.
-        #[arg(long, value_name = "ADDR")]
-        controller: Option<String>,
-        /// Scale camera frames of another size to the model's.
-        #[arg(long)]
-        resize: bool,
-        /// Simulated block start X,Y,THETA (mm, mm, degrees).
-        #[arg(long, default_value = "265,-10,0", allow_hyphen_values = true)]
-        block: String,
-        /// Simulated hand start X,Y (mm).
-        #[arg(long, default_value = "200,-30", allow_hyphen_values = true)]
-        hand: String,
         /// Goal X,Y (mm) to report the positional error against.
         #[arg(long, allow_hyphen_values = true)]
         goal: Option<String>,
-        /// Lamps of the simulated cell.
-        #[arg(long, default_value = "original")]
-        lamps: String,
-        /// Camera noise seed.
+        /// Camera noise and cell variation seed.
         #[arg(long, default_value_t = 99)]
         seed: u64,
-        /// Run at 30 Hz wall-clock time instead of as fast as possible.
-        #[arg(long)]
-        real_time: bool,
         /// Component storage: int8 (fast, bounded error) or f32.
         #[arg(long, default_value = "int8")]
         precision: vtp_policy::ComponentPrecision,
@@ -325,68 +275,36 @@ fn main() -> anyhow::Result<()> {
         } => pca_cmd::fit(&frames, components, &out),
         Command::Bench(args) => bench::run(&args),
         Command::Teach {
-            cell,
+            place,
             task,
             spool,
             operator,
-            sim,
-            camera,
-            controller,
-            resize,
-            block,
-            hand,
             goal,
-            lamps,
             seed,
-            real_time,
         } => teach_cmd::run(&teach_cmd::TeachArgs {
-            cell: &cell,
+            place: &place,
             task: &task,
             spool: &spool,
             operator: &operator,
-            sim,
-            camera: camera.as_deref(),
-            controller: controller.as_deref(),
-            resize,
-            block: &block,
-            hand: &hand,
             goal: &goal,
-            lamps: &lamps,
             seed,
-            real_time,
         }),
         Command::Play {
-            cell,
+            place,
             model,
             replay,
-            sim,
-            camera,
-            controller,
-            resize,
-            block,
-            hand,
             goal,
-            lamps,
             seed,
-            real_time,
             precision,
             max_seconds,
             outcomes,
             json,
         } => play_cmd::run(&play_cmd::PlayArgs {
-            cell: &cell,
+            place: &place,
             model: model.as_deref(),
             replay: replay.as_deref(),
-            sim,
-            camera: camera.as_deref(),
-            controller: controller.as_deref(),
-            resize,
-            block: &block,
-            hand: &hand,
             goal: goal.as_deref(),
-            lamps: &lamps,
             seed,
-            real_time,
             precision,
             max_seconds,
             outcomes: &outcomes,

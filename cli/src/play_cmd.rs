@@ -15,19 +15,11 @@ use vtp_edge::teleop::{Teleop, TeleopInput};
 use vtp_policy::ComponentPrecision;
 
 pub struct PlayArgs<'a> {
-    pub cell: &'a str,
+    pub place: &'a crate::cell_args::CellArgs,
     pub model: Option<&'a Path>,
     pub replay: Option<&'a Path>,
-    pub sim: bool,
-    pub camera: Option<&'a str>,
-    pub controller: Option<&'a str>,
-    pub resize: bool,
-    pub block: &'a str,
-    pub hand: &'a str,
     pub goal: Option<&'a str>,
-    pub lamps: &'a str,
     pub seed: u64,
-    pub real_time: bool,
     pub precision: ComponentPrecision,
     pub max_seconds: f32,
     pub outcomes: &'a Path,
@@ -50,7 +42,7 @@ impl Teleop for CtrlCStop {
 }
 
 pub fn run(args: &PlayArgs<'_>) -> Result<()> {
-    let cell_id: vtp_proto::ids::CellId = args.cell.parse()?;
+    let cell_id: vtp_proto::ids::CellId = args.place.cell.parse()?;
     let goal = args
         .goal
         .map(|goal| numbers::<2>(goal, "--goal"))
@@ -64,21 +56,24 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         Option<SimulatedCell>,
         RobotDriver,
         Box<dyn CameraSource>,
-    ) = if args.sim {
+    ) = if args.place.sim {
         let (cell, driver) = simulated_cell_and_driver(
-            args.block,
-            args.hand,
-            args.lamps,
+            &args.place.block,
+            &args.place.hand,
+            &args.place.lamps,
             args.seed,
-            args.real_time,
+            args.place.real_time,
         )?;
         let camera = Box::new(cell.camera());
         (Some(cell), driver, camera)
     } else {
-        let (Some(source), Some(controller)) = (args.camera, args.controller) else {
+        let (Some(source), Some(controller)) = (
+            args.place.camera.as_deref(),
+            args.place.controller.as_deref(),
+        ) else {
             bail!("give --sim, or both --camera SOURCE and --controller ADDR");
         };
-        let camera = OpenCvCamera::open(source, image, args.resize)
+        let camera = OpenCvCamera::open(source, image, args.place.resize)
             .with_context(|| format!("cannot open camera {source}"))?;
         let driver = RobotDriver::connect(controller, DriverConfig::default())
             .with_context(|| format!("cannot take control of the robot at {controller}"))?;
@@ -121,8 +116,8 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         "cell": cell_id.as_str(),
         "model": args.model.map(|p| p.display().to_string()),
         "replay": args.replay.map(|p| p.display().to_string()),
-        "camera": args.camera,
-        "controller": args.controller,
+        "camera": args.place.camera,
+        "controller": args.place.controller,
         "outcome": outcome,
         "ground_truth": truth.map(|truth| serde_json::json!({
             "block_mm": [truth.block.x_mm, truth.block.y_mm],

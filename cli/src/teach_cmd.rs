@@ -11,29 +11,26 @@ use vtp_edge::teleop::StickScaling;
 use vtp_sim::operator::OperatorConfig;
 
 pub struct TeachArgs<'a> {
-    pub cell: &'a str,
+    pub place: &'a crate::cell_args::CellArgs,
     pub task: &'a str,
     pub spool: &'a Path,
     pub operator: &'a str,
-    pub sim: bool,
-    pub camera: Option<&'a str>,
-    pub controller: Option<&'a str>,
-    pub resize: bool,
-    pub block: &'a str,
-    pub hand: &'a str,
     pub goal: &'a str,
-    pub lamps: &'a str,
     pub seed: u64,
-    pub real_time: bool,
 }
 
 pub fn run(args: &TeachArgs<'_>) -> Result<()> {
-    if !args.sim {
+    if !args.place.sim {
         return run_on_hardware(args);
     }
     let goal = numbers::<2>(args.goal, "--goal")?;
-    let (cell, driver) =
-        simulated_cell_and_driver(args.block, args.hand, args.lamps, args.seed, args.real_time)?;
+    let (cell, driver) = simulated_cell_and_driver(
+        &args.place.block,
+        &args.place.hand,
+        &args.place.lamps,
+        args.seed,
+        args.place.real_time,
+    )?;
     let operator = OperatorConfig {
         seed: args.seed,
         ..OperatorConfig::default()
@@ -42,7 +39,7 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
     let mut camera = cell.camera();
     let spool = Spool::open(args.spool)?;
     let config = TeachConfig {
-        cell: args.cell.parse()?,
+        cell: args.place.cell.parse()?,
         task: args.task.parse()?,
         operator: args.operator.to_owned(),
         scaling: StickScaling {
@@ -84,12 +81,15 @@ fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
     use vtp_edge::camera::opencv::OpenCvCamera;
     use vtp_edge::robot::{DriverConfig, RobotDriver};
     use vtp_edge::teleop::keyboard::KeyboardTeleop;
-    let (Some(source), Some(controller)) = (args.camera, args.controller) else {
+    let (Some(source), Some(controller)) = (
+        args.place.camera.as_deref(),
+        args.place.controller.as_deref(),
+    ) else {
         bail!(
             "give --sim, or both --camera SOURCE and --controller ADDR (the keyboard is the teleop device)"
         );
     };
-    let mut camera = OpenCvCamera::open(source, vtp_proto::ImageSize::VGA, args.resize)
+    let mut camera = OpenCvCamera::open(source, vtp_proto::ImageSize::VGA, args.place.resize)
         .with_context(|| format!("cannot open camera {source}"))?;
     let mut keyboard =
         KeyboardTeleop::open().context("the keyboard teleop needs an interactive terminal")?;
@@ -100,7 +100,7 @@ fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
     );
     let spool = Spool::open(args.spool)?;
     let config = TeachConfig {
-        cell: args.cell.parse()?,
+        cell: args.place.cell.parse()?,
         task: args.task.parse()?,
         operator: args.operator.to_owned(),
         scaling: StickScaling::default(),

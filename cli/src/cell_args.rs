@@ -1,0 +1,36 @@
+//! Where teaching or playback happens: the simulated cell, or a real cell
+//! given by its camera and its controller.
+
+/// The cell options shared by `vtp teach` and `vtp play`.
+#[derive(clap::Args, Debug)]
+pub struct CellArgs {
+    /// This cell's ID.
+    #[arg(long, default_value = "cell-1")]
+    pub cell: String,
+    /// Use the simulated cell.
+    #[arg(long, conflicts_with_all = ["camera", "controller"])]
+    pub sim: bool,
+    /// Camera: a device number, a video file, an image-sequence pattern
+    /// (frames/f_%04d.png) or a GStreamer pipeline (with `!`).
+    #[arg(long, value_name = "SOURCE")]
+    pub camera: Option<String>,
+    /// The robot's controller, e.g. 192.168.0.20:10000.
+    #[arg(long, value_name = "ADDR")]
+    pub controller: Option<String>,
+    /// Scale camera frames of another size to the model's (640 x 480).
+    #[arg(long)]
+    pub resize: bool,
+    /// Simulated block start X,Y,THETA (mm, mm, degrees).
+    #[arg(long, default_value = "265,-10,0", allow_hyphen_values = true)]
+    pub block: String,
+    /// Simulated hand start X,Y (mm).
+    #[arg(long, default_value = "200,-30", allow_hyphen_values = true)]
+    pub hand: String,
+    /// Lamps of the simulated cell: original, darker or a list like 1,3,5.
+    #[arg(long, default_value = "original")]
+    pub lamps: String,
+    /// Run the simulated cell at 30 Hz wall-clock time instead of as fast
+    /// as possible.
+    #[arg(long)]
+    pub real_time: bool,
+}
