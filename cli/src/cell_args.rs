@@ -1,6 +1,13 @@
 //! Where teaching or playback happens: the simulated cell, or a real cell
 //! given by its camera and its controller.
 
+use crate::sim_cmd::numbers;
+use anyhow::{Context, Result};
+use vtp_edge::robot::{DriverConfig, RobotDriver};
+use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
+use vtp_sim::camera::CameraConfig;
+use vtp_sim::world::BlockPose;
+
 /// The cell options shared by `vtp teach` and `vtp play`.
 #[derive(clap::Args, Debug)]
 pub struct CellArgs {
@@ -33,4 +40,38 @@ pub struct CellArgs {
     /// as possible.
     #[arg(long)]
     pub real_time: bool,
+}
+
+impl CellArgs {
+    /// The simulated cell these options describe (camera noise and cell
+    /// variation from `seed`), with the robot driver connected to its
+    /// controller over UDP.
+    pub fn simulated(&self, seed: u64) -> Result<(SimulatedCell, RobotDriver)> {
+        let [x, y, theta] = numbers::<3>(&self.block, "--block")?;
+        let hand = numbers::<2>(&self.hand, "--hand")?;
+        let cell = SimulatedCell::start(&SimulatedCellConfig {
+            block: BlockPose {
+                x_mm: x,
+                y_mm: y,
+                theta_rad: theta.to_radians(),
+            },
+            hand_mm: hand,
+            lamps: self.lamps.parse()?,
+            camera: CameraConfig {
+                seed,
+                ..CameraConfig::default()
+            },
+            variation: Some(seed),
+        })
+        .context("cannot start the simulated cell")?;
+        let driver = RobotDriver::connect(
+            cell.controller_address(),
+            DriverConfig {
+                real_time: self.real_time,
+                ..DriverConfig::default()
+            },
+        )
+        .context("cannot take control of the simulated robot")?;
+        Ok((cell, driver))
+    }
 }

@@ -1,7 +1,7 @@
 //! `vtp play`: play a model back (or replay an episode) on the cell.
 
 use crate::model_cmd;
-use crate::sim_cmd::{numbers, simulated_cell_and_driver};
+use crate::sim_cmd::numbers;
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
@@ -57,13 +57,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         RobotDriver,
         Box<dyn CameraSource>,
     ) = if args.place.sim {
-        let (cell, driver) = simulated_cell_and_driver(
-            &args.place.block,
-            &args.place.hand,
-            &args.place.lamps,
-            args.seed,
-            args.place.real_time,
-        )?;
+        let (cell, driver) = args.place.simulated(args.seed)?;
         let camera = Box::new(cell.camera());
         (Some(cell), driver, camera)
     } else {

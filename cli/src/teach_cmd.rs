@@ -1,6 +1,6 @@
 //! `vtp teach`: record a demonstration into the spool.
 
-use crate::sim_cmd::{numbers, simulated_cell_and_driver};
+use crate::sim_cmd::numbers;
 use anyhow::{Context, Result, bail};
 use indicatif::ProgressBar;
 use std::path::Path;
@@ -24,13 +24,7 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
         return run_on_hardware(args);
     }
     let goal = numbers::<2>(args.goal, "--goal")?;
-    let (cell, driver) = simulated_cell_and_driver(
-        &args.place.block,
-        &args.place.hand,
-        &args.place.lamps,
-        args.seed,
-        args.place.real_time,
-    )?;
+    let (cell, driver) = args.place.simulated(args.seed)?;
     let operator = OperatorConfig {
         seed: args.seed,
         ..OperatorConfig::default()

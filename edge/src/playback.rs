@@ -331,6 +331,8 @@ pub fn replay(
     let mut target = robot.status().commanded_mm;
     let mut path = Vec::new();
     let mut timing = Timing(Vec::new());
+    // Open loop: no view to judge, so no novelty level.
+    let monitor = SafetyMonitor::new(config, f32::INFINITY);
     let started = Instant::now();
     for sequence in 0..episode.steps() {
         let waiting = Instant::now();
@@ -354,7 +356,7 @@ pub fn replay(
             operator_stop: false,
             steps: path.len() as u64,
         };
-        if let Some(cause) = SafetyMonitor::new(config, f32::INFINITY).check(&tick) {
+        if let Some(cause) = monitor.check(&tick) {
             robot.halt();
             return Ok(timing.outcome(cause, started, (f32::NAN, f32::NAN), path));
         }
