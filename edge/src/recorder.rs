@@ -25,6 +25,8 @@ pub enum RecorderError {
     Overrun,
     #[error("recording stopped: {0}")]
     Spool(#[from] SpoolError),
+    #[error("recording stopped earlier: {0}")]
+    Stopped(String),
 }
 
 /// A running recorder for one episode.
@@ -32,6 +34,8 @@ pub struct Recorder {
     queue: Option<SyncSender<Step>>,
     thread: Option<JoinHandle<Result<EpisodeWriter, SpoolError>>>,
     overrun: bool,
+    /// The writer's error, once reported, for every later call.
+    failed: Option<String>,
 }
 
 impl Recorder {
@@ -52,11 +56,20 @@ impl Recorder {
             queue: Some(queue),
             thread: Some(thread),
             overrun: false,
+            failed: None,
         }
     }
 
     /// Queues a step; never blocks. After an error every call fails.
     pub fn record(&mut self, step: Step) -> Result<(), RecorderError> {
+        if let Some(reason) = &self.failed {
+            return Err(RecorderError::Stopped(reason.clone()));
+        }
+        // A writer that stopped on a spool error is the real cause, even
+        // when the queue filled up behind it.
+        if self.thread.as_ref().is_some_and(JoinHandle::is_finished) {
+            return Err(self.stop_with_error());
+        }
         if self.overrun {
             return Err(RecorderError::Overrun);
         }
@@ -76,10 +89,12 @@ impl Recorder {
 
     fn stop_with_error(&mut self) -> RecorderError {
         self.queue = None;
-        match self.thread.take().map(JoinHandle::join) {
+        let error = match self.thread.take().map(JoinHandle::join) {
             Some(Ok(Err(error))) => RecorderError::Spool(error),
             _ => RecorderError::Overrun,
-        }
+        };
+        self.failed = Some(error.to_string());
+        error
     }
 
     /// Writes what is queued and leaves the episode incomplete (an
@@ -163,9 +178,11 @@ mod tests {
         recorder.record(step(1)).unwrap();
         // A gap in the sequence: the writer refuses it and stops.
         recorder.record(step(5)).unwrap();
+        // The loop keeps ticking: the queue may fill (Overrun) before the
+        // writer has stopped; once it has, its error is what is reported.
         let error = loop {
             match recorder.record(step(6)) {
-                Ok(()) => std::thread::yield_now(),
+                Ok(()) | Err(RecorderError::Overrun) => std::thread::yield_now(),
                 Err(error) => break error,
             }
         };
