@@ -1,13 +1,18 @@
 //! The scripted operator: drives the hand with a virtual thumbstick the way
-//! a person teaching the paper's pushing task would.
+//! the paper's operator taught its pushing task (Fig. 5): one smooth,
+//! mostly straight push from the start to the goal.
 //!
 //! It looks at the cell (the block's and hand's true poses, as a person
-//! sees them) and moves the stick: approach a point behind the block on the
-//! line to the goal, going around the block if it is in the way; push
-//! through the block's centre towards the goal, steering sideways when the
-//! block drifts or turns; slow down near the goal; stop when the block is
-//! within its tolerance of the goal. Stick motion is bounded in speed and
-//! acceleration, lags like a hand on a stick, and carries seeded jitter.
+//! sees them) and moves the stick: if the hand is not yet behind the block
+//! on the line to the goal, it goes there first (around the block if the
+//! block is in the way); from behind it heads in without stopping and
+//! pushes through the block's centre towards the goal, steering sideways
+//! when the block drifts or turns, slowing down smoothly as the goal comes
+//! near. For the last [`FINAL_APPROACH_MM`] it keeps the push direction
+//! fixed and lets the block coast to a stop on the goal: no end-game
+//! nudging back and forth, which a network could not tell apart from the
+//! push itself. Stick motion is bounded in speed and acceleration, lags
+//! like a hand on a stick, and carries seeded jitter.
 //!
 //! The stick deflection in [-1, 1]^2 times [`OperatorConfig::full_speed_mm`]
 //! is `Movement(t)` of eq. 4, the displacement asked for this 1/30 s.
@@ -28,6 +33,10 @@ pub struct OperatorConfig {
     pub jitter: f32,
     /// Block-to-goal distance at which the operator is satisfied, mm.
     pub goal_tolerance_mm: f32,
+    /// When the final push has run its course (the block is level with
+    /// the goal along the push), the operator also accepts a block this
+    /// close to the goal, mm; farther off, it comes back from the side.
+    pub accept_tolerance_mm: f32,
     /// Frames held still at the end of a demonstration.
     pub hold_frames: u32,
     /// Give up after this many frames.
@@ -44,6 +53,7 @@ impl Default for OperatorConfig {
             responsiveness: 0.35,
             jitter: 0.02,
             goal_tolerance_mm: 0.5,
+            accept_tolerance_mm: 1.5,
             hold_frames: 10,
             max_frames: 2400,
             seed: 1,
@@ -99,12 +109,16 @@ const BEHIND_CONE_RAD: f32 = 0.45;
 /// Angle walked around the block per target update.
 const ORBIT_STEP_RAD: f32 = 0.5;
 /// Block-to-goal distance below which the push direction stays fixed, mm.
-const FINAL_APPROACH_MM: f32 = 8.0;
-/// Along a final-approach axis, this close counts as done, mm.
+pub const FINAL_APPROACH_MM: f32 = 8.0;
+/// Along the final push, this close to level with the goal counts as
+/// done, mm.
 const AXIS_DONE_MM: f32 = 0.25;
 /// Sideways distance from the push line at which the operator decides
 /// it has lost the block, mm.
-const LOST_LATERAL_MM: f32 = 12.0;
+const LOST_LATERAL_MM: f32 = 15.0;
+/// Sideways correction towards the push line, per frame, as a fraction
+/// of the distance off it.
+const LATERAL_GAIN: f32 = 0.3;
 
 impl ScriptedOperator {
     /// An operator who will push the block to `goal_mm`.
@@ -208,7 +222,16 @@ impl ScriptedOperator {
         let behind_angle = (-direction[1]).atan2(-direction[0]);
         let turn = wrap_angle(behind_angle - hand_angle);
         let target = if turn.abs() < BEHIND_CONE_RAD {
-            if length(sub(behind, hand)) < 1.0 {
+            // Behind the block already: head in along the push line
+            // without stopping first.
+            let offset = sub(behind, hand);
+            let along = dot(offset, direction);
+            let lateral = length(sub(offset, scale(direction, along)));
+            // (Margins inside the push's own "lost" rule, so that the push
+            // does not hand straight back.)
+            if length(offset) < 1.0
+                || (along > 1.0 - APPROACH_GAP_MM && lateral < LOST_LATERAL_MM - 3.0)
+            {
                 self.phase = Phase::Push;
                 return self.push(block, hand, to_goal, remaining);
             }
@@ -230,8 +253,8 @@ impl ScriptedOperator {
     /// Direction to push the block: towards the goal while it is far;
     /// within [`FINAL_APPROACH_MM`], along the block's axis that best
     /// points at the goal, kept until the next approach. A slippery pusher
-    /// moves a block along a face's normal, so the last millimetres are
-    /// made one axis at a time, square to a face.
+    /// moves a block along a face's normal, so the final push is made
+    /// square to a face, straight.
     fn push_direction(&mut self, block: BlockPose, to_goal: [f32; 2], remaining: f32) -> [f32; 2] {
         if remaining > FINAL_APPROACH_MM {
             self.final_direction = None;
@@ -256,10 +279,20 @@ impl ScriptedOperator {
         let direction = self.push_direction(block, to_goal, remaining);
         let centre = [block.x_mm, block.y_mm];
         let along_to_go = dot(to_goal, direction);
-        let axis_done = self.final_direction.is_some() && along_to_go < AXIS_DONE_MM;
-        if along_to_go < -self.config.goal_tolerance_mm || axis_done {
-            // Past the goal, or this axis is done and the error left is
-            // across it: come back from the side that fixes it.
+        if self.final_direction.is_some() && along_to_go < AXIS_DONE_MM {
+            if remaining <= self.config.accept_tolerance_mm {
+                // The final push has run its course: let go of the stick.
+                self.phase = Phase::Hold;
+                return [0.0, 0.0];
+            }
+            // Too far off across the push: come back from the side that
+            // fixes it.
+            self.phase = Phase::Approach;
+            self.final_direction = None;
+            return self.approach(block, hand, to_goal, remaining);
+        }
+        if along_to_go < -self.config.goal_tolerance_mm {
+            // Past the goal: come back from the other side.
             self.phase = Phase::Approach;
             self.final_direction = None;
             return self.approach(block, hand, to_goal, remaining);
@@ -274,8 +307,8 @@ impl ScriptedOperator {
         let offset = sub(contact, hand);
         let behind_by = dot(offset, direction);
         let lateral = sub(offset, scale(direction, behind_by));
-        if length(lateral) > LOST_LATERAL_MM || behind_by > 15.0 {
-            // Lost the block (it slid away or turned): get behind it again.
+        if length(lateral) > LOST_LATERAL_MM {
+            // Lost the block (it slid or turned away): get behind it again.
             self.phase = Phase::Approach;
             return self.approach(block, hand, to_goal, remaining);
         }
@@ -284,7 +317,7 @@ impl ScriptedOperator {
         // the block's way to go.
         let travel_left = behind_by.max(0.0) + along_to_go.max(0.0);
         let speed = self.config.full_speed_mm.min(0.04 * travel_left + 0.04);
-        add(scale(direction, speed), scale(lateral, 0.3))
+        add(scale(direction, speed), scale(lateral, LATERAL_GAIN))
     }
 
     /// Distance from the block's centre to its boundary along `direction`

@@ -1,105 +1,185 @@
 //! Diagnostic, not a test: teach two demonstrations on the simulated cell
-//! with the scripted operator, fit a model, and play it back in-process
-//! (policy -> world, no edge agent, no MXT) from the demonstrations'
-//! starts, their midpoint and a start outside them, under `original` and
-//! `darker` lamps. Prints what happened.
+//! with the scripted operator, fit a model per lighting measure, and play
+//! each back in-process (policy -> world, no edge agent, no MXT, but the
+//! edge loop's rules: envelope clamp, novelty stop, time limit) from the
+//! demonstrations' starts, their midpoint and a spread of starts inside and
+//! outside the demonstrations' range, under `original` and `darker` lamps.
+//! Prints one line per playback and a summary per model and lamps.
 //!
-//!     cargo run --release -p vtp-tests --example sim_playback [none|normalize|diversify]
+//!     cargo run --release -p vtp-tests --example sim_playback [none|normalize|diversify|all]
 //!
-//! Environment: TOL and PAT set BPM's relative tolerance and patience;
-//! PSEED the playback camera's noise seed (1 = the teaching seed); TRACE
-//! prints demonstration 1's playback beside its teaching every 10 steps;
-//! BEHIND starts the demonstrations with the hand on the goal line behind
-//! the block; CRISP makes the operator's stick crisp (no lag, no
-//! acceleration bound, no jitter).
-//! The real evaluation (`vtp eval`, the demo's tables) replaces this.
+//! Environment: STARTS=core plays only the demos' starts and midpoint;
+//! LAMPS=original|darker one lamp setting; TOL and PAT set BPM's relative
+//! tolerance and patience; PSEED the playback camera's noise seed (1 = the
+//! teaching seed); MAXSTEPS the time limit in ticks (default 1800, the
+//! edge's 60 s); NOVELTY overrides the model's novelty stop level (`inf`:
+//! never); WORKERS playback threads (default 2); TRACE prints demonstration
+//! 1's playback beside its teaching every 10 steps.
+//!
+//! Error: distance of the block's centre from the goal (the operator's
+//! target), and for the demos' starts also from where that demonstration
+//! ended (the paper's definition).
 
 use std::ops::ControlFlow;
+use std::sync::Mutex;
 use vtp_policy::{ComponentPrecision, Policy};
-use vtp_proto::{ImageSize, LightingMeasure};
+use vtp_proto::{ImageSize, LightingMeasure, Model};
 use vtp_sim::camera::{Camera, CameraConfig};
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
-use vtp_sim::teach::{Task, demonstrate};
+use vtp_sim::teach::{SimDemonstration, Task, demonstrate};
 use vtp_sim::world::{BlockPose, World, WorldConfig};
 use vtp_trainer::fit::{Demonstration, FitConfig, fit_model};
 
 const GOAL: [f32; 2] = [335.0, 15.0];
+const GOAL_POSE: BlockPose = BlockPose {
+    x_mm: GOAL[0],
+    y_mm: GOAL[1],
+    theta_rad: 0.0,
+};
 
-fn main() {
-    let tasks = [
-        Task {
-            block: BlockPose {
-                x_mm: 265.0,
-                y_mm: -10.0,
-                theta_rad: 0.0,
-            },
-            hand_mm: if std::env::var_os("BEHIND").is_some() {
-                [219.3, -26.3]
-            } else {
-                [200.0, -30.0]
-            },
-            goal_mm: GOAL,
+fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
+
+/// The demonstrations' tasks: block at (265, y), hand 65 mm behind and
+/// offset sideways, as in the edge tests.
+fn demo_tasks() -> [Task; 2] {
+    [task(265.0, -10.0, -20.0), task(265.0, 40.0, 10.0)]
+}
+
+fn task(x: f32, y: f32, hand_offset_y: f32) -> Task {
+    Task {
+        block: BlockPose {
+            x_mm: x,
+            y_mm: y,
+            theta_rad: 0.0,
         },
-        Task {
-            block: BlockPose {
-                x_mm: 265.0,
-                y_mm: 40.0,
-                theta_rad: 0.0,
-            },
-            hand_mm: if std::env::var_os("BEHIND").is_some() {
-                [219.3, 56.3]
-            } else {
-                [200.0, 50.0]
-            },
-            goal_mm: GOAL,
+        hand_mm: [x - 65.0, y + hand_offset_y],
+        goal_mm: GOAL,
+    }
+}
+
+/// A start at fraction `s` of the way from demo 1's start to demo 2's (in
+/// [0, 1] inside their range), shifted `dx` mm along x.
+fn between(s: f32, dx: f32) -> Task {
+    let [a, b] = demo_tasks();
+    let lerp = |p: f32, q: f32| p + (q - p) * s;
+    task(
+        a.block.x_mm + dx,
+        lerp(a.block.y_mm, b.block.y_mm),
+        lerp(a.hand_mm[1] - a.block.y_mm, b.hand_mm[1] - b.block.y_mm),
+    )
+}
+
+struct Start {
+    name: String,
+    task: Task,
+    /// Inside the range of the demonstrations' starts.
+    inside: bool,
+    /// Index of the demonstration it is the start of.
+    demo: Option<usize>,
+}
+
+fn starts(core_only: bool) -> Vec<Start> {
+    let [a, b] = demo_tasks();
+    let mut starts = vec![
+        Start {
+            name: "demo1".into(),
+            task: a,
+            inside: true,
+            demo: Some(0),
+        },
+        Start {
+            name: "demo2".into(),
+            task: b,
+            inside: true,
+            demo: Some(1),
+        },
+        Start {
+            name: "middle".into(),
+            task: between(0.5, 0.0),
+            inside: true,
+            demo: None,
         },
     ];
+    if core_only {
+        return starts;
+    }
+    // Inside: between the two starts, and up to 5 mm nearer or farther.
+    for s in [0.1, 0.3, 0.5, 0.7, 0.9] {
+        for dx in [-5.0, 0.0, 5.0] {
+            if s == 0.5 && dx == 0.0 {
+                continue; // the midpoint, above
+            }
+            starts.push(Start {
+                name: format!("in s={s:.1} dx={dx:+.0}"),
+                task: between(s, dx),
+                inside: true,
+                demo: None,
+            });
+        }
+    }
+    // Outside: beyond either start sideways, or farther back / nearer.
+    for (s, dx) in [
+        (-0.2, 0.0),
+        (-0.4, 0.0),
+        (1.2, 0.0),
+        (1.4, 0.0),
+        (0.5, -15.0),
+        (0.5, 15.0),
+        (0.0, -15.0),
+        (1.0, 15.0),
+    ] {
+        starts.push(Start {
+            name: format!("out s={s:.1} dx={dx:+.0}"),
+            task: between(s, dx),
+            inside: false,
+            demo: None,
+        });
+    }
+    starts
+}
+
+fn teach() -> Vec<SimDemonstration> {
     let mut camera = Camera::new(CameraConfig::default(), Lamps::original());
     let mut demos = Vec::new();
     let mut first = 0;
-    for (i, task) in tasks.iter().enumerate() {
+    for (i, task) in demo_tasks().iter().enumerate() {
         let demo = demonstrate(
             &WorldConfig::default(),
             Some(&mut camera),
             *task,
             &OperatorConfig {
                 seed: i as u64 + 1,
-                responsiveness: if std::env::var_os("CRISP").is_some() {
-                    1.0
-                } else {
-                    0.35
-                },
-                max_stick_change: if std::env::var_os("CRISP").is_some() {
-                    1.0
-                } else {
-                    0.08
-                },
-                jitter: if std::env::var_os("CRISP").is_some() {
-                    0.0
-                } else {
-                    0.02
-                },
                 ..OperatorConfig::default()
             },
             first,
         );
         first += demo.frames.len() as u64;
+        let turns = demo
+            .movements
+            .windows(2)
+            .filter(|pair| pair[0][0] * pair[1][0] < 0.0 || pair[0][1] * pair[1][1] < 0.0)
+            .count();
         eprintln!(
-            "demo {i}: {} frames, reached {}, final {:?}",
+            "demo {}: {} frames, reached {}, final {:?} ({:.2} mm from the goal), {} sign changes of a movement axis",
+            i + 1,
             demo.frames.len(),
             demo.reached,
-            demo.final_block
+            demo.final_block,
+            demo.final_block.distance_mm(&GOAL_POSE),
+            turns
         );
         demos.push(demo);
     }
-    let lighting = match std::env::args().nth(1).as_deref() {
-        Some("normalize") => LightingMeasure::Normalize,
-        Some("diversify") => LightingMeasure::Diversify {
-            gammas: vec![0.8, 0.9, 1.1, 1.2],
-        },
-        _ => LightingMeasure::None,
-    };
+    demos
+}
+
+fn fit(demos: &[SimDemonstration], lighting: LightingMeasure) -> Model {
     let borrowed: Vec<Demonstration> = demos
         .iter()
         .map(|d| Demonstration {
@@ -108,130 +188,263 @@ fn main() {
             hand_mm: d.hand_mm.clone(),
         })
         .collect();
+    let defaults = FitConfig::default();
     let t = std::time::Instant::now();
     let outcome = fit_model(
         ImageSize::VGA,
         &borrowed,
         &FitConfig {
-            lighting,
+            lighting: lighting.clone(),
             bpm: vtp_proto::BpmParams {
-                relative_tolerance: std::env::var("TOL")
-                    .ok()
-                    .and_then(|v| v.parse().ok())
-                    .unwrap_or(0.01),
-                patience: std::env::var("PAT")
-                    .ok()
-                    .and_then(|v| v.parse().ok())
-                    .unwrap_or(25),
-                max_epochs: 20000,
-                ..Default::default()
+                relative_tolerance: env("TOL", defaults.bpm.relative_tolerance),
+                patience: env("PAT", defaults.bpm.patience),
+                ..defaults.bpm.clone()
             },
-            ..FitConfig::default()
+            ..defaults
         },
         &mut |_| ControlFlow::Continue(()),
     )
     .unwrap();
     eprintln!(
-        "fit {:.2} s, bpm epochs {} residual {} stop {:?}",
+        "fit {lighting:?}: {:.2} s, {} training images, bpm epochs {} residual {:.5} stop {:?}, T_S {:.0}, novelty stop {:.2}",
         t.elapsed().as_secs_f64(),
+        outcome.model.training.training_images,
         outcome.bpm.epochs,
         outcome.bpm.final_residual,
-        outcome.bpm.stop_reason
+        outcome.bpm.stop_reason,
+        outcome.model.termination.score_threshold,
+        outcome.model.novelty.stop_threshold,
     );
-    let model = outcome.model;
-    let mid = |a: f32, b: f32| (a + b) / 2.0;
-    let starts = [
-        ("demo1", tasks[0]),
-        ("demo2", tasks[1]),
-        (
-            "middle",
-            Task {
-                block: BlockPose {
-                    x_mm: 265.0,
-                    y_mm: mid(-10.0, 40.0),
-                    theta_rad: 0.0,
-                },
-                hand_mm: [200.0, mid(-30.0, 50.0)],
-                goal_mm: GOAL,
-            },
-        ),
-        (
-            "outside",
-            Task {
-                block: BlockPose {
-                    x_mm: 265.0,
-                    y_mm: -50.0,
-                    theta_rad: 0.0,
-                },
-                hand_mm: [200.0, -70.0],
-                goal_mm: GOAL,
-            },
-        ),
-    ];
-    for lamps in [Lamps::original(), Lamps::darker()] {
-        for (name, task) in starts {
-            let mut world = World::new(&WorldConfig::default(), task.block, task.hand_mm);
-            let mut camera = Camera::new(
-                CameraConfig {
-                    seed: std::env::var("PSEED")
-                        .ok()
-                        .and_then(|v| v.parse().ok())
-                        .unwrap_or(99),
-                    ..CameraConfig::default()
-                },
-                lamps,
-            );
-            let mut policy = Policy::new(&model, ComponentPrecision::Int8).unwrap();
-            let mut previous = [0.0f32, 0.0];
-            let mut steps = 0;
-            let mut terminated = false;
-            let mut max_novelty = 0f32;
-            for step in 0..1500 {
-                let frame = camera.render(&world, step);
-                let hand = world.hand_mm();
-                let decision = policy.step(&frame, previous, hand).unwrap();
-                max_novelty = max_novelty.max(decision.novelty);
-                if std::env::var_os("TRACE").is_some()
-                    && name == "demo1"
-                    && lamps == Lamps::original()
-                    && (step as usize) < demos[0].movements.len()
-                    && step % 10 == 0
-                {
-                    eprintln!(
-                        "  t={step} out {:?} taught {:?} hand {:?} taught {:?} novelty {:.3} dES {:.0}",
-                        decision.movement,
-                        demos[0].movements[step as usize],
-                        hand,
-                        demos[0].hand_mm[step as usize],
-                        decision.novelty,
-                        decision.termination.score_error
-                    );
-                }
-                steps = step;
-                if decision.termination.terminated {
-                    terminated = true;
-                    break;
-                }
-                let mut m = decision.movement;
-                let len = m[0].hypot(m[1]);
-                if len > 1.5 {
-                    m = [m[0] * 1.5 / len, m[1] * 1.5 / len];
-                }
-                world.step([hand[0] + m[0], hand[1] + m[1]]);
-                previous = m;
-            }
-            let block = world.block();
-            let goal = BlockPose {
-                x_mm: GOAL[0],
-                y_mm: GOAL[1],
-                theta_rad: 0.0,
-            };
+    outcome.model
+}
+
+struct Run {
+    terminated: bool,
+    cause: String,
+    steps: u32,
+    error_goal_mm: f32,
+    error_demo_mm: Option<f32>,
+    block: BlockPose,
+    max_novelty: f32,
+    final_score_error: f32,
+}
+
+/// The edge's playback loop (`vtp_edge::playback::play`) in-process: the
+/// hand goes exactly where it is sent.
+fn play(
+    model: &Model,
+    start: &Start,
+    lamps: Lamps,
+    demos: &[SimDemonstration],
+    trace: bool,
+) -> Run {
+    let task = start.task;
+    let mut world = World::new(&WorldConfig::default(), task.block, task.hand_mm);
+    let mut camera = Camera::new(
+        CameraConfig {
+            seed: env("PSEED", 99),
+            ..CameraConfig::default()
+        },
+        lamps,
+    );
+    let mut policy = Policy::new(model, ComponentPrecision::Int8).unwrap();
+    let novelty_stop: f32 = env("NOVELTY", model.novelty.stop_threshold);
+    let max_steps: u32 = env("MAXSTEPS", 1800);
+    let envelope = &model.envelope;
+    // The edge's defaults: 1.2 x the largest taught step, 20 mm margin.
+    let max_step = envelope.max_step_mm * 1.2;
+    let margin = 20.0;
+    let mut target = task.hand_mm;
+    let mut previous = [0.0f32, 0.0];
+    let mut steps = 0;
+    let mut cause = String::from("time limit");
+    let mut terminated = false;
+    let mut max_novelty = 0f32;
+    let mut final_score_error = f32::NAN;
+    let mut frame = vec![0u8; ImageSize::VGA.pixels()];
+    for step in 0..max_steps {
+        camera.render_into(&world, step as u64, &mut frame);
+        let hand = world.hand_mm();
+        let decision = policy.step(&frame, previous, hand).unwrap();
+        steps = step + 1;
+        max_novelty = max_novelty.max(decision.novelty);
+        final_score_error = decision.termination.score_error;
+        if trace && (step as usize) < demos[0].movements.len() && step % 10 == 0 {
             eprintln!(
-                "{lamps} {name}: terminated {terminated} after {steps} steps, error {:.2} mm, block {:?}, max novelty {:.2}",
-                block.distance_mm(&goal),
-                block,
-                max_novelty
+                "  t={step} out [{:.2}, {:.2}] taught [{:.2}, {:.2}] hand [{:.1}, {:.1}] taught [{:.1}, {:.1}] novelty {:.3} dES {:.0} dEP {:.1}",
+                decision.movement[0],
+                decision.movement[1],
+                demos[0].movements[step as usize][0],
+                demos[0].movements[step as usize][1],
+                hand[0],
+                hand[1],
+                demos[0].hand_mm[step as usize][0],
+                demos[0].hand_mm[step as usize][1],
+                decision.novelty,
+                decision.termination.score_error,
+                decision.termination.position_error_mm,
             );
         }
+        if decision.termination.terminated {
+            terminated = true;
+            cause = "terminated".into();
+            break;
+        }
+        if decision.novelty > novelty_stop {
+            cause = format!("novelty {:.2}", decision.novelty);
+            break;
+        }
+        let mut movement = decision.movement;
+        let length = movement[0].hypot(movement[1]);
+        if length > max_step {
+            movement = [
+                movement[0] * max_step / length,
+                movement[1] * max_step / length,
+            ];
+        }
+        for axis in 0..2 {
+            let low = envelope.hand_min_mm[axis] - margin;
+            let high = envelope.hand_max_mm[axis] + margin;
+            let wanted = (target[axis] + movement[axis]).clamp(low, high);
+            movement[axis] = wanted - target[axis];
+            target[axis] = wanted;
+        }
+        world.step(target);
+        previous = movement;
+    }
+    let block = world.block();
+    Run {
+        terminated,
+        cause,
+        steps,
+        error_goal_mm: block.distance_mm(&GOAL_POSE),
+        error_demo_mm: start.demo.map(|d| block.distance_mm(&demos[d].final_block)),
+        block,
+        max_novelty,
+        final_score_error,
+    }
+}
+
+fn main() {
+    let measures = match std::env::args().nth(1).as_deref() {
+        Some("normalize") => vec![LightingMeasure::Normalize],
+        Some("diversify") => vec![LightingMeasure::Diversify {
+            gammas: vec![0.8, 0.9, 1.1, 1.2],
+        }],
+        Some("all") => vec![
+            LightingMeasure::None,
+            LightingMeasure::Normalize,
+            LightingMeasure::Diversify {
+                gammas: vec![0.8, 0.9, 1.1, 1.2],
+            },
+        ],
+        _ => vec![LightingMeasure::None],
+    };
+    let lamp_settings = match std::env::var("LAMPS").as_deref() {
+        Ok("original") => vec![Lamps::original()],
+        Ok("darker") => vec![Lamps::darker()],
+        _ => vec![Lamps::original(), Lamps::darker()],
+    };
+    let demos = teach();
+    let starts = starts(std::env::var("STARTS").as_deref() == Ok("core"));
+    let workers: usize = env("WORKERS", 2);
+    let mut summary = Vec::new();
+    for lighting in measures {
+        let model = fit(&demos, lighting.clone());
+        for &lamps in &lamp_settings {
+            let next = Mutex::new(0usize);
+            let runs: Mutex<Vec<(usize, Run)>> = Mutex::new(Vec::new());
+            std::thread::scope(|scope| {
+                for _ in 0..workers.max(1) {
+                    scope.spawn(|| {
+                        loop {
+                            let index = {
+                                let mut next = next.lock().unwrap();
+                                *next += 1;
+                                *next - 1
+                            };
+                            let Some(start) = starts.get(index) else {
+                                break;
+                            };
+                            let trace = std::env::var_os("TRACE").is_some()
+                                && index == 0
+                                && lamps == Lamps::original();
+                            let run = play(&model, start, lamps, &demos, trace);
+                            runs.lock().unwrap().push((index, run));
+                        }
+                    });
+                }
+            });
+            let mut runs = runs.into_inner().unwrap();
+            runs.sort_by_key(|(index, _)| *index);
+            for (index, run) in &runs {
+                let start = &starts[*index];
+                eprintln!(
+                    "{lighting:?} {lamps} {:<16} {:<10} after {:4} steps: error {:5.2} mm{} (block {:.1}, {:.1}, {:+.3} rad), dES {:.0}, max novelty {:.2}",
+                    start.name,
+                    run.cause,
+                    run.steps,
+                    run.error_goal_mm,
+                    run.error_demo_mm
+                        .map(|e| format!(" ({e:.2} mm from its demo's end)"))
+                        .unwrap_or_default(),
+                    run.block.x_mm,
+                    run.block.y_mm,
+                    run.block.theta_rad,
+                    run.final_score_error,
+                    run.max_novelty,
+                );
+            }
+            let group = |inside: bool| {
+                let chosen: Vec<&Run> = runs
+                    .iter()
+                    .filter(|(index, _)| starts[*index].inside == inside)
+                    .map(|(_, run)| run)
+                    .collect();
+                let terminated = chosen.iter().filter(|run| run.terminated).count();
+                let within = chosen
+                    .iter()
+                    .filter(|run| run.terminated && run.error_goal_mm <= 2.0)
+                    .count();
+                let errors: Vec<f32> = chosen.iter().map(|run| run.error_goal_mm).collect();
+                let median = {
+                    let mut sorted = errors.clone();
+                    sorted.sort_by(f32::total_cmp);
+                    sorted.get(sorted.len() / 2).copied().unwrap_or(f32::NAN)
+                };
+                format!(
+                    "{terminated}/{} terminated, {within} terminated within 2 mm, median error {median:.2} mm",
+                    chosen.len()
+                )
+            };
+            let demo_errors: Vec<String> = runs
+                .iter()
+                .filter(|(index, _)| {
+                    starts[*index].demo.is_some() || starts[*index].name == "middle"
+                })
+                .map(|(index, run)| {
+                    format!(
+                        "{} {:.2} mm{}",
+                        starts[*index].name,
+                        run.error_goal_mm,
+                        if run.terminated {
+                            ""
+                        } else {
+                            " (not terminated)"
+                        }
+                    )
+                })
+                .collect();
+            summary.push(format!(
+                "{lighting:?} {lamps}: {}; inside {}; outside {}",
+                demo_errors.join(", "),
+                group(true),
+                group(false)
+            ));
+        }
+    }
+    eprintln!("summary:");
+    for line in summary {
+        eprintln!("  {line}");
     }
 }

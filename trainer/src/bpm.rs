@@ -34,6 +34,13 @@ pub struct TrainingSet {
     pub inputs: Vec<f32>,
     /// `len x target_width`.
     pub targets: Vec<f32>,
+    /// The first this many input columns are coordinates in one
+    /// orthonormal basis (factor scores): they are standardised with one
+    /// common deviation, so that distances between inputs stay distances
+    /// between views and a component of little variance (mostly noise)
+    /// does not weigh as much as the first one. The other columns get
+    /// their own deviation each.
+    pub shared_scale_columns: usize,
 }
 
 impl TrainingSet {
@@ -310,7 +317,9 @@ impl Descent {
 }
 
 /// Column means and inverse deviations; constant columns get scale 1.
-fn standardisation(values: &[f32], width: usize) -> (Vec<f32>, Vec<f32>) {
+/// The first `shared` columns get one inverse deviation, that of their
+/// pooled variance (the RMS of their deviations).
+fn standardisation(values: &[f32], width: usize, shared: usize) -> (Vec<f32>, Vec<f32>) {
     let rows = values.len() / width;
     let mut mean = vec![0f64; width];
     for row in values.chunks_exact(width) {
@@ -325,12 +334,24 @@ fn standardisation(values: &[f32], width: usize) -> (Vec<f32>, Vec<f32>) {
             *s += (v as f64 - m).powi(2);
         }
     }
+    let shared = shared.min(width);
+    if shared > 0 {
+        let pooled = variance[..shared].iter().sum::<f64>() / shared as f64;
+        variance[..shared].iter_mut().for_each(|v| *v = pooled);
+    }
     let scale = variance
         .iter()
         .zip(&mean)
-        .map(|(&s, m)| {
+        .enumerate()
+        .map(|(column, (&s, m))| {
             let deviation = (s / rows as f64).sqrt();
-            if deviation > 1e-9 * m.abs().max(1.0) {
+            // A shared deviation is judged against the columns' largest mean.
+            let m = if column < shared {
+                mean[..shared].iter().fold(0f64, |a, b| a.max(b.abs()))
+            } else {
+                m.abs()
+            };
+            if deviation > 1e-9 * m.max(1.0) {
                 (1.0 / deviation) as f32
             } else {
                 1.0
@@ -369,14 +390,16 @@ pub struct Standardised {
 /// Standardises every column of inputs and targets: the problem BPM
 /// actually solves (and the one to hand to a peer for comparison).
 pub fn standardise_set(set: &TrainingSet) -> Standardised {
-    let (input_mean, input_scale) = standardisation(&set.inputs, set.input_width);
-    let (target_mean, target_scale) = standardisation(&set.targets, set.target_width);
+    let (input_mean, input_scale) =
+        standardisation(&set.inputs, set.input_width, set.shared_scale_columns);
+    let (target_mean, target_scale) = standardisation(&set.targets, set.target_width, 0);
     Standardised {
         set: TrainingSet {
             input_width: set.input_width,
             target_width: set.target_width,
             inputs: standardise(&set.inputs, set.input_width, &input_mean, &input_scale),
             targets: standardise(&set.targets, set.target_width, &target_mean, &target_scale),
+            shared_scale_columns: set.shared_scale_columns,
         },
         input_mean,
         input_scale,

@@ -46,6 +46,16 @@ pub struct FitConfig {
     pub novelty_samples: usize,
     /// Emergency-stop level written into the model.
     pub novelty_stop: f32,
+    /// Deviation of the seeded Gaussian noise added to the previous
+    /// movement input of extra copies of the training set, mm (see
+    /// [`with_previous_noise`]). Consecutive taught movements differ by
+    /// a few hundredths of a millimetre, so without it the network learns
+    /// to copy Movement(t - 1) and ignore the view; in closed loop its own
+    /// small errors then feed back and the hand drifts off the taught
+    /// path. The noise makes the view carry the decision.
+    pub previous_noise_mm: f32,
+    /// Noisy copies added (0: none).
+    pub previous_noise_copies: usize,
 }
 
 impl Default for FitConfig {
@@ -58,6 +68,8 @@ impl Default for FitConfig {
             position_threshold_mm: 1.5,
             novelty_samples: 4096,
             novelty_stop: novelty::DEFAULT_STOP_THRESHOLD,
+            previous_noise_mm: 0.2,
+            previous_noise_copies: 8,
         }
     }
 }
@@ -155,6 +167,12 @@ pub fn fit_model(
     let n = config.components;
 
     let set = training_set(demonstrations, &sources, &fit.scores, n);
+    let set = with_previous_noise(
+        set,
+        config.previous_noise_mm,
+        config.previous_noise_copies,
+        config.bpm.seed,
+    );
     let outcome = bpm::train(&set, &config.bpm, on_epoch)?;
 
     // One goal per demonstration: its last captured view and hand pose.
@@ -168,8 +186,14 @@ pub fn fit_model(
         });
         offset += demo.frames.len();
     }
-    let novelty =
+    let mut novelty =
         novelty::build_reference(&fit.scores, n, config.novelty_samples, config.novelty_stop)?;
+    novelty.stop_threshold = novelty.stop_threshold.max(interpolation_gap(
+        &fit.scores[..captured * n],
+        &sources[..captured],
+        n,
+        novelty.spread,
+    ));
 
     let mut envelope = Envelope {
         max_step_mm: 0.0,
@@ -244,6 +268,7 @@ pub fn training_set(
         target_width: 2,
         inputs: Vec::with_capacity(sources.len() * (n + 2)),
         targets: Vec::with_capacity(sources.len() * 2),
+        shared_scale_columns: n,
     };
     for (index, &(demo, step)) in sources.iter().enumerate() {
         let movements = &demonstrations[demo].movements;
@@ -256,6 +281,65 @@ pub fn training_set(
             .extend_from_slice(&scores[index * n..(index + 1) * n]);
         set.inputs.extend_from_slice(&previous);
         set.targets.extend_from_slice(&movements[step]);
+    }
+    set
+}
+
+/// The widest gap between demonstrations, in novelty units: the largest
+/// distance from a captured view of one demonstration to the nearest view
+/// of the others, over the training views' spread. A view between two
+/// demonstrations is that far from the nearest taught view, so playback
+/// from starts inside their range must tolerate that much novelty (0 for
+/// one demonstration).
+pub fn interpolation_gap(scores: &[f32], sources: &[(usize, usize)], n: usize, spread: f32) -> f32 {
+    let mut gap = 0f32;
+    for (row, &(demo, _)) in scores.chunks_exact(n).zip(sources) {
+        let nearest = scores
+            .chunks_exact(n)
+            .zip(sources)
+            .filter(|(_, (other, _))| *other != demo)
+            .map(|(other, _)| {
+                row.iter()
+                    .zip(other)
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum::<f32>()
+            })
+            .fold(f32::INFINITY, f32::min);
+        if nearest.is_finite() {
+            gap = gap.max(nearest.sqrt() / spread);
+        }
+    }
+    gap
+}
+
+/// The set followed by `copies` copies of itself whose previous-movement
+/// inputs (the last two columns) carry seeded Gaussian noise of deviation
+/// `deviation_mm`.
+pub fn with_previous_noise(
+    mut set: TrainingSet,
+    deviation_mm: f32,
+    copies: usize,
+    seed: u64,
+) -> TrainingSet {
+    use rand::{Rng, SeedableRng};
+    if copies == 0 || deviation_mm <= 0.0 {
+        return set;
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x05ee_d0fa_015e);
+    let width = set.input_width;
+    let (inputs, targets) = (set.inputs.clone(), set.targets.clone());
+    for _ in 0..copies {
+        for row in inputs.chunks_exact(width) {
+            set.inputs.extend_from_slice(&row[..width - 2]);
+            for &value in &row[width - 2..] {
+                // Box-Muller.
+                let radius = (-2.0 * (1.0 - rng.random::<f64>()).ln()).sqrt();
+                let angle = std::f64::consts::TAU * rng.random::<f64>();
+                set.inputs
+                    .push(value + deviation_mm * (radius * angle.cos()) as f32);
+            }
+        }
+        set.targets.extend_from_slice(&targets);
     }
     set
 }

@@ -33,6 +33,7 @@ fn grid(points: usize, offset: f32) -> TrainingSet {
         target_width: 2,
         inputs,
         targets,
+        shared_scale_columns: 0,
     }
 }
 
@@ -52,6 +53,7 @@ fn gradient_matches_finite_differences() {
         target_width: 2,
         inputs,
         targets,
+        shared_scale_columns: 0,
     };
     // E = 1/2 sum |f(x) - y|^2 over the set, in f64 via f32 passes.
     let loss = |w: &Weights| mean_squared_error(w, &set) as f64 * (set.len() * 2) as f64 / 2.0;
@@ -234,6 +236,7 @@ fn bad_input_is_refused() {
         target_width: 2,
         inputs: vec![],
         targets: vec![],
+        shared_scale_columns: 0,
     };
     assert_eq!(
         train(&empty, &params, &mut quiet).unwrap_err(),
