@@ -322,7 +322,7 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
 /// The required accuracy: from each demonstration's start, eq. 3 holds
 /// and the block ends within 2 mm of the goal.
 #[test]
-#[ignore = "fails: playback from demo 0's start terminates 2.4 mm from the goal (see the accuracy report); closed loop is not yet robust"]
+#[ignore = "fails: both starts terminate, but one of the two ends 2.2-2.4 mm from the goal (runs differ: the MXT loop is threaded); closed loop is not yet robust"]
 fn model_fitted_on_two_simulated_demos_plays_back_from_the_demos_starts_to_within_2_mm_of_the_goal()
 {
     let taught = taught();
