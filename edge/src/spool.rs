@@ -5,7 +5,9 @@
 //! digits) holds framed, checksummed [`Record`]s, append-only: a `Start`,
 //! one `Step` per frame, and an `End` for a complete episode. `COMPLETE`
 //! beside it, created atomically after the `End` record is synced, marks
-//! the episode complete.
+//! the episode complete. `UPLOADED` beside it records that the trainer
+//! confirmed it holds the whole episode (the spool keeps it regardless:
+//! deleting demonstrations is an operator's decision, not the uploader's).
 //!
 //! Durability: every record is written to the operating system as soon as
 //! it is appended (so a killed process loses nothing appended), and synced
@@ -24,6 +26,10 @@ use vtp_proto::ids::CellId;
 pub const SYNC_INTERVAL: Duration = Duration::from_secs(1);
 const RECORDS_FILE: &str = "records";
 const COMPLETE_MARKER: &str = "COMPLETE";
+const UPLOADED_MARKER: &str = "UPLOADED";
+
+mod log;
+pub use log::RecordLog;
 
 /// Why the spool cannot do what was asked.
 #[derive(Debug, thiserror::Error)]
@@ -179,6 +185,33 @@ impl Spool {
         }
         episodes.sort_by(|a, b| (&a.cell, a.episode).cmp(&(&b.cell, b.episode)));
         Ok(episodes)
+    }
+
+    /// The episode numbers of `cell` in the spool, ascending.
+    pub fn episode_numbers(&self, cell: &CellId) -> Result<Vec<u64>, SpoolError> {
+        let directory = self.root.join(cell.as_str());
+        if !directory.exists() {
+            return Ok(Vec::new());
+        }
+        let mut numbers: Vec<u64> = fs::read_dir(&directory)
+            .map_err(io_error(&directory))?
+            .filter_map(|entry| entry.ok()?.file_name().to_str()?.parse().ok())
+            .collect();
+        numbers.sort_unstable();
+        Ok(numbers)
+    }
+
+    /// An episode's records by index, for streaming while it is written.
+    pub fn record_log(&self, cell: &CellId, episode: u64) -> RecordLog {
+        RecordLog::open(self.episode_dir(cell, episode))
+    }
+
+    /// Records that the trainer confirmed it holds the whole episode.
+    pub fn mark_uploaded(&self, cell: &CellId, episode: u64) -> Result<(), SpoolError> {
+        let directory = self.episode_dir(cell, episode);
+        let marker = directory.join(UPLOADED_MARKER);
+        fs::write(&marker, b"").map_err(io_error(&marker))?;
+        sync_directory(&directory)
     }
 
     /// Opens one episode for reading.

@@ -2,8 +2,9 @@
 //!
 //! This crate is the one place where bytes that leave a process are defined:
 //! the model artifact (what the trainer produces, the registry stores and the
-//! edge plays back) and, as later services arrive, every Zenoh message and
-//! key expression. It performs no I/O and has no async code, so every other
+//! edge plays back), the episode records of a demonstration, the MXT packet
+//! of the robot controller, and every Zenoh message ([`wire`]) and key
+//! expression ([`keys`]). It performs no I/O and has no async code, so every other
 //! crate can depend on it and tests can pin its bytes ("golden bytes").
 //!
 //! Rules kept here:
@@ -15,9 +16,13 @@
 
 pub mod episode;
 pub mod ids;
+pub mod keys;
 pub mod model;
 pub mod mxt;
+pub mod stream;
+pub mod wire;
 
+mod byte_string;
 mod f32_bytes;
 
 pub use model::{

@@ -1,10 +1,14 @@
-//! Fitting a view-based model: PCA, training-set construction, BPM.
+//! The trainer: fitting a view-based model (PCA, training-set construction,
+//! BPM) and the service that many cells share (demonstration store, job
+//! queue, Zenoh ingest).
 //!
-//! Everything here is synchronous and deterministic under a seed; the
-//! trainer service (a later issue) reaches it through `spawn_blocking`.
+//! The fitting modules (`bpm`, `fit`, `gram`, `pca`, `synthetic`) are
+//! synchronous and deterministic under a seed; the async service modules
+//! reach them through `spawn_blocking`.
 
 pub mod bpm;
 pub mod fit;
 pub mod gram;
 pub mod pca;
+pub mod store;
 pub mod synthetic;

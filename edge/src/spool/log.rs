@@ -1,0 +1,164 @@
+//! Reading an episode's records by index while its writer may still be
+//! appending: what the uploader streams and serves back-fill from.
+
+use super::{COMPLETE_MARKER, RECORDS_FILE, SpoolError, UPLOADED_MARKER, io_error};
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::os::unix::fs::FileExt;
+use std::path::PathBuf;
+use vtp_proto::episode::{Record, RecordError};
+use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
+
+/// Bytes read from the file per read call while scanning.
+const SCAN_CHUNK_BYTES: usize = 4 << 20;
+
+/// The readable records of one spooled episode, indexed from 0 (`Start`)
+/// without a gap, extended by [`refresh`](RecordLog::refresh) as the
+/// writer appends. Holds offsets, not data.
+pub struct RecordLog {
+    /// The episode's directory.
+    directory: PathBuf,
+    /// (file offset, length) of each readable record, by index.
+    records: Vec<(u64, u32)>,
+    /// File offset just past the last readable record.
+    scanned: u64,
+    /// Digest of the readable records so far, in order.
+    hasher: EpisodeHasher,
+    /// The `End` record has been read: nothing more will be appended.
+    ended: bool,
+    /// The bytes after `scanned` are damaged (not merely unfinished): a
+    /// crash cut the episode there and it will never grow again.
+    torn: bool,
+}
+
+impl RecordLog {
+    /// Opens the episode in `directory` with nothing scanned yet.
+    pub fn open(directory: impl Into<PathBuf>) -> RecordLog {
+        RecordLog {
+            directory: directory.into(),
+            records: Vec::new(),
+            scanned: 0,
+            hasher: EpisodeHasher::default(),
+            ended: false,
+            torn: false,
+        }
+    }
+
+    /// Readable records, `Start` and (once written) `End` included.
+    pub fn len(&self) -> u64 {
+        self.records.len() as u64
+    }
+
+    /// No record readable yet.
+    pub fn is_empty(&self) -> bool {
+        self.records.is_empty()
+    }
+
+    /// The `End` record is readable.
+    pub fn ended(&self) -> bool {
+        self.ended
+    }
+
+    /// The episode ended, was synced and marked complete by its writer.
+    pub fn complete(&self) -> bool {
+        self.ended && self.directory.join(COMPLETE_MARKER).exists()
+    }
+
+    /// The trainer confirmed it holds the whole episode.
+    pub fn uploaded(&self) -> bool {
+        self.directory.join(UPLOADED_MARKER).exists()
+    }
+
+    /// A crash cut this episode: it will not grow.
+    pub fn torn(&self) -> bool {
+        self.torn
+    }
+
+    /// The digest of every record, once the episode is complete.
+    pub fn digest(&self) -> Option<EpisodeDigest> {
+        self.complete().then(|| self.hasher.finish())
+    }
+
+    /// Reads records appended since the last call, handing each new one
+    /// (its index and framed bytes) to `on_record`. A record still being
+    /// written is left for the next call.
+    pub fn refresh(&mut self, mut on_record: impl FnMut(u64, &[u8])) -> Result<(), SpoolError> {
+        if self.ended || self.torn {
+            return Ok(());
+        }
+        let path = self.directory.join(RECORDS_FILE);
+        let mut file = File::open(&path).map_err(io_error(&path))?;
+        file.seek(SeekFrom::Start(self.scanned))
+            .map_err(io_error(&path))?;
+        let mut pending: Vec<u8> = Vec::new();
+        let mut chunk = vec![0u8; SCAN_CHUNK_BYTES];
+        loop {
+            let read = file.read(&mut chunk).map_err(io_error(&path))?;
+            if read == 0 {
+                return Ok(());
+            }
+            pending.extend_from_slice(&chunk[..read]);
+            let mut used_total = 0;
+            while used_total < pending.len() {
+                match Record::decode(&pending[used_total..]) {
+                    Ok((record, used)) => {
+                        let framed = &pending[used_total..used_total + used];
+                        let index = self.records.len() as u64;
+                        let in_order = match (&record, index) {
+                            (Record::Start(_), 0) => true,
+                            (Record::Step(step), i) if i > 0 => step.sequence == i - 1,
+                            (Record::End(_), i) => i > 0,
+                            _ => false,
+                        };
+                        if !in_order {
+                            self.torn = true;
+                            return Ok(());
+                        }
+                        self.records.push((self.scanned, used as u32));
+                        self.scanned += used as u64;
+                        self.hasher.add(framed);
+                        on_record(index, framed);
+                        used_total += used;
+                        if matches!(record, Record::End(_)) {
+                            self.ended = true;
+                            return Ok(());
+                        }
+                    }
+                    // The writer is part-way through this record.
+                    Err(RecordError::Short { .. }) => break,
+                    Err(_) => {
+                        self.torn = true;
+                        return Ok(());
+                    }
+                }
+            }
+            pending.drain(..used_total);
+            // Part of a record is buffered and the file has no more yet.
+            if !pending.is_empty() && read < chunk.len() {
+                return Ok(());
+            }
+        }
+    }
+
+    /// Framed records `from..` (at most `max`) as they are on disk, each
+    /// checked again; fewer if fewer are readable.
+    pub fn read(&self, from: u64, max: u32) -> Result<Vec<(u64, Vec<u8>)>, SpoolError> {
+        let path = self.directory.join(RECORDS_FILE);
+        let file = File::open(&path).map_err(io_error(&path))?;
+        let mut out = Vec::new();
+        for index in from..(from + max as u64).min(self.len()) {
+            let (offset, length) = self.records[index as usize];
+            let mut framed = vec![0u8; length as usize];
+            file.read_exact_at(&mut framed, offset)
+                .map_err(io_error(&path))?;
+            if let Err(error) = Record::decode(&framed) {
+                return Err(SpoolError::NotAnEpisode {
+                    path,
+                    reason: format!("record {index} changed on disk since it was scanned: {error}"),
+                });
+            }
+            out.push((index, framed));
+        }
+        Ok(out)
+    }
+}

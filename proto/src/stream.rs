@@ -1,0 +1,138 @@
+//! Demonstrations on their way from a cell's spool to the trainer.
+//!
+//! An episode is a sequence of framed [`crate::episode::Record`]s, indexed
+//! from 0: index 0 is the `Start`, 1..=N the N steps, N + 1 the `End` of a
+//! complete episode. The bytes on the wire are the spool's bytes verbatim
+//! (`framed`), so the record checksum written at the cell is the one checked
+//! at the trainer, and the trainer stores what the cell stored, byte for
+//! byte.
+//!
+//! The protocol (see ARCHITECTURE.md, "no demonstration is lost"):
+//! - the edge publishes each record as it is recorded ([`EpisodeRecord`])
+//!   and announces, about once a second and at every episode's end, what its
+//!   spool holds that the trainer has not confirmed ([`EpisodeAnnounce`]);
+//! - the trainer stores records strictly in index order; a record past the
+//!   next expected index means a gap, which it fills by querying the edge's
+//!   spool ([`BackfillRequest`]) rather than buffering;
+//! - the trainer publishes what it has stored ([`Commit`]); an episode is
+//!   complete there when its `End` is stored and the digest of all its
+//!   records equals the one the edge announced.
+
+use crate::ids::CellId;
+use crate::wire::WireMessage;
+use serde::{Deserialize, Serialize};
+
+/// Most records one back-fill query asks for (about 10 MB of VGA frames),
+/// so a reply stream stays short and a slow link shows progress.
+pub const MAX_BACKFILL_RECORDS: u32 = 32;
+
+/// blake3 over the concatenated framed records of an episode, in order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct EpisodeDigest(pub [u8; 32]);
+
+impl EpisodeDigest {
+    /// The digest as lowercase hex.
+    pub fn to_hex(&self) -> String {
+        self.0.iter().map(|b| format!("{b:02x}")).collect()
+    }
+}
+
+/// Computes an [`EpisodeDigest`] record by record.
+#[derive(Default)]
+pub struct EpisodeHasher(blake3::Hasher);
+
+impl EpisodeHasher {
+    /// Adds the next framed record.
+    pub fn add(&mut self, framed: &[u8]) {
+        self.0.update(framed);
+    }
+
+    /// The digest of the records added.
+    pub fn finish(&self) -> EpisodeDigest {
+        EpisodeDigest(*self.0.finalize().as_bytes())
+    }
+}
+
+/// One framed record of an episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// The cell that recorded it.
+    pub cell: CellId,
+    /// Episode number, unique per cell.
+    pub episode: u64,
+    /// Position in the episode: 0 `Start`, 1..=N steps, N + 1 `End`.
+    pub index: u64,
+    /// The record as framed in the spool (magic, length, checksum, body).
+    #[serde(with = "crate::byte_string")]
+    pub framed: Vec<u8>,
+}
+
+impl WireMessage for EpisodeRecord {
+    const TAG: [u8; 4] = *b"VREC";
+    const VERSION: u16 = 1;
+}
+
+/// One episode as a cell's spool holds it.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SpoolEpisode {
+    /// Episode number.
+    pub episode: u64,
+    /// Readable records, `Start` and `End` included.
+    pub records: u64,
+    /// The digest of all records, once the episode is complete.
+    pub complete: Option<EpisodeDigest>,
+}
+
+/// What a cell's spool holds that the trainer has not confirmed complete.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodeAnnounce {
+    /// The cell.
+    pub cell: CellId,
+    /// Its unconfirmed episodes, oldest first.
+    pub episodes: Vec<SpoolEpisode>,
+}
+
+impl WireMessage for EpisodeAnnounce {
+    const TAG: [u8; 4] = *b"VANN";
+    const VERSION: u16 = 1;
+}
+
+/// A `get` on a cell's spool: "send records `from_index..` of `episode`".
+/// Replies are [`EpisodeRecord`]s in index order, at most `max_records`
+/// (capped at [`MAX_BACKFILL_RECORDS`]), fewer if the spool holds fewer.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct BackfillRequest {
+    /// Episode number.
+    pub episode: u64,
+    /// First record wanted.
+    pub from_index: u64,
+    /// Most records wanted.
+    pub max_records: u32,
+}
+
+impl WireMessage for BackfillRequest {
+    const TAG: [u8; 4] = *b"VBFQ";
+    const VERSION: u16 = 1;
+}
+
+/// What the trainer has durably stored of one episode.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Commit {
+    /// The cell.
+    pub cell: CellId,
+    /// Episode number.
+    pub episode: u64,
+    /// Records stored, from index 0 without a gap.
+    pub committed_records: u64,
+    /// Every record stored and the digest verified: the cell may stop
+    /// announcing this episode.
+    pub complete: bool,
+}
+
+impl WireMessage for Commit {
+    const TAG: [u8; 4] = *b"VCOM";
+    const VERSION: u16 = 1;
+}
+
+#[cfg(test)]
+mod tests;

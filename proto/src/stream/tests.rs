@@ -1,0 +1,139 @@
+use super::*;
+use crate::wire::{WireError, decode, encode};
+
+fn cell() -> CellId {
+    "cell-1".parse().unwrap()
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+// Golden bytes: a change here is a wire-format change and needs a version
+// bump of the message type.
+
+#[test]
+fn episode_record_golden_bytes() {
+    let message = EpisodeRecord {
+        cell: cell(),
+        episode: 3,
+        index: 300,
+        framed: vec![0xde, 0xad],
+    };
+    let bytes = encode(&message);
+    assert_eq!(
+        hex(&bytes),
+        concat!("5652454301", "00", "0663656c6c2d31", "03", "ac02", "02dead")
+    );
+    assert_eq!(decode::<EpisodeRecord>(&bytes).unwrap(), message);
+}
+
+#[test]
+fn announce_golden_bytes() {
+    let message = EpisodeAnnounce {
+        cell: cell(),
+        episodes: vec![
+            SpoolEpisode {
+                episode: 1,
+                records: 5,
+                complete: Some(EpisodeDigest([7; 32])),
+            },
+            SpoolEpisode {
+                episode: 2,
+                records: 9,
+                complete: None,
+            },
+        ],
+    };
+    let bytes = encode(&message);
+    assert_eq!(
+        hex(&bytes),
+        format!(
+            "56414e4e0100{}{}{}{}",
+            "0663656c6c2d31",
+            "02",
+            format!("010501{}", "07".repeat(32)),
+            "020900"
+        )
+    );
+    assert_eq!(decode::<EpisodeAnnounce>(&bytes).unwrap(), message);
+}
+
+#[test]
+fn backfill_and_commit_golden_bytes() {
+    let request = BackfillRequest {
+        episode: 2,
+        from_index: 130,
+        max_records: 32,
+    };
+    assert_eq!(hex(&encode(&request)), "56424651010002820120");
+    let commit = Commit {
+        cell: cell(),
+        episode: 2,
+        committed_records: 131,
+        complete: true,
+    };
+    let bytes = encode(&commit);
+    assert_eq!(hex(&bytes), "56434f4d01000663656c6c2d3102830101");
+    assert_eq!(decode::<Commit>(&bytes).unwrap(), commit);
+}
+
+#[test]
+fn strict_decoding_names_what_is_wrong() {
+    let commit = Commit {
+        cell: cell(),
+        episode: 2,
+        committed_records: 131,
+        complete: true,
+    };
+    let bytes = encode(&commit);
+    assert_eq!(decode::<Commit>(&bytes[..3]), Err(WireError::Short(3)));
+    assert!(matches!(
+        decode::<EpisodeRecord>(&bytes),
+        Err(WireError::WrongTag { .. })
+    ));
+    let mut future = bytes.clone();
+    future[4] = 2;
+    assert_eq!(
+        decode::<Commit>(&future),
+        Err(WireError::FutureVersion {
+            found: 2,
+            supported: 1
+        })
+    );
+    let mut old = bytes.clone();
+    old[4] = 0;
+    assert!(matches!(
+        decode::<Commit>(&old),
+        Err(WireError::OldVersion { .. })
+    ));
+    let mut trailing = bytes.clone();
+    trailing.push(0);
+    assert_eq!(
+        decode::<Commit>(&trailing),
+        Err(WireError::TrailingBytes(1))
+    );
+    assert!(matches!(
+        decode::<Commit>(&bytes[..bytes.len() - 1]),
+        Err(WireError::Malformed(_))
+    ));
+    // A cell ID that breaks the ID grammar does not decode either.
+    let mut bad_cell = bytes.clone();
+    bad_cell[7] = b'C';
+    assert!(matches!(
+        decode::<Commit>(&bad_cell),
+        Err(WireError::Malformed(_))
+    ));
+}
+
+#[test]
+fn the_digest_covers_every_record_in_order() {
+    let mut forward = EpisodeHasher::default();
+    forward.add(b"start");
+    forward.add(b"step");
+    let mut swapped = EpisodeHasher::default();
+    swapped.add(b"step");
+    swapped.add(b"start");
+    assert_ne!(forward.finish(), swapped.finish());
+    assert_eq!(forward.finish().to_hex().len(), 64);
+}

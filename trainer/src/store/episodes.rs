@@ -1,0 +1,521 @@
+//! Demonstrations in the store: appended record by record, in order,
+//! checked, synced, then counted.
+
+use super::{Store, StoreError, io_error, now_unix_ms};
+use sqlx::Row;
+use std::fs::{File, OpenOptions};
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::PathBuf;
+use vtp_proto::ImageSize;
+use vtp_proto::episode::{Record, Step};
+use vtp_proto::ids::{CellId, TaskId};
+use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
+
+/// How far an episode has arrived.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EpisodeState {
+    /// Records stored from index 0 without a gap.
+    pub committed_records: u64,
+    /// Steps of the episode, once its `End` is stored.
+    pub steps: Option<u64>,
+    /// Every record stored and the cell's digest matched.
+    pub complete: bool,
+}
+
+impl EpisodeState {
+    /// The `End` record is stored: nothing more will come.
+    pub fn ended(&self) -> bool {
+        self.steps.is_some()
+    }
+}
+
+/// What an append did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct AppendOutcome {
+    /// Records stored from index 0 after this append.
+    pub committed_records: u64,
+    /// Records skipped because they were already stored.
+    pub duplicates: u64,
+    /// The `End` record is stored.
+    pub ended: bool,
+}
+
+/// One demonstration as listed.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpisodeInfo {
+    /// The cell that recorded it.
+    pub cell: CellId,
+    /// Episode number within the cell.
+    pub episode: u64,
+    /// The task taught (known once the `Start` record is stored).
+    pub task: Option<TaskId>,
+    /// Who taught it.
+    pub operator: Option<String>,
+    /// Frame size.
+    pub image: Option<ImageSize>,
+    /// Wall-clock start at the cell, ms since the Unix epoch.
+    pub started_unix_ms: Option<i64>,
+    /// Steps stored so far.
+    pub stored_steps: u64,
+    /// Duration, from the `End` record.
+    pub duration_ns: Option<i64>,
+    /// Every record stored and the digest verified.
+    pub complete: bool,
+    /// The verified digest, hex.
+    pub digest: Option<String>,
+}
+
+impl Store {
+    /// The file holding an episode's records.
+    pub fn episode_path(&self, cell: &CellId, episode: u64) -> PathBuf {
+        self.root
+            .join("episodes")
+            .join(cell.as_str())
+            .join(format!("{episode:08}.records"))
+    }
+
+    /// How far `episode` of `cell` has arrived, if any of it has.
+    pub async fn episode_state(
+        &self,
+        cell: &CellId,
+        episode: u64,
+    ) -> Result<Option<EpisodeState>, StoreError> {
+        let row = sqlx::query(
+            "SELECT committed_records, steps, complete FROM episodes WHERE cell = ? AND episode = ?",
+        )
+        .bind(cell.as_str())
+        .bind(episode as i64)
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(row.map(|row| EpisodeState {
+            committed_records: row.get::<i64, _>(0) as u64,
+            steps: row.get::<Option<i64>, _>(1).map(|s| s as u64),
+            complete: row.get::<i64, _>(2) != 0,
+        }))
+    }
+
+    /// Stores `framed` records, the first of which has index `first_index`.
+    ///
+    /// Records already stored are skipped (counted as duplicates); a first
+    /// new record past the next expected index is a [`StoreError::Gap`] and
+    /// stores nothing. Every record is decoded and checked (checksum,
+    /// order, that it belongs to this cell and episode) before any is
+    /// written; the file is synced before the new count is committed.
+    /// Callers serialise appends to one episode.
+    pub async fn append(
+        &self,
+        cell: &CellId,
+        episode: u64,
+        first_index: u64,
+        framed: Vec<Vec<u8>>,
+    ) -> Result<AppendOutcome, StoreError> {
+        let state = self.episode_state(cell, episode).await?;
+        let (committed_records, committed_bytes, mut steps) = match &state {
+            Some(_) => {
+                let row = sqlx::query(
+                    "SELECT committed_records, committed_bytes, steps FROM episodes WHERE cell = ? AND episode = ?",
+                )
+                .bind(cell.as_str())
+                .bind(episode as i64)
+                .fetch_one(&self.pool)
+                .await?;
+                (
+                    row.get::<i64, _>(0) as u64,
+                    row.get::<i64, _>(1) as u64,
+                    row.get::<Option<i64>, _>(2).map(|s| s as u64),
+                )
+            }
+            None => (0, 0, None),
+        };
+        let skip = committed_records
+            .saturating_sub(first_index)
+            .min(framed.len() as u64);
+        let new = &framed[skip as usize..];
+        if new.is_empty() {
+            return Ok(AppendOutcome {
+                committed_records,
+                duplicates: skip,
+                ended: steps.is_some(),
+            });
+        }
+        let next_index = first_index + skip;
+        if next_index > committed_records {
+            return Err(StoreError::Gap {
+                cell: cell.clone(),
+                episode,
+                index: next_index,
+                committed: committed_records,
+            });
+        }
+
+        let mut start = None;
+        let bad = |index: u64, reason: String| StoreError::BadRecord {
+            cell: cell.clone(),
+            episode,
+            index,
+            reason,
+        };
+        for (offset, bytes) in new.iter().enumerate() {
+            let index = next_index + offset as u64;
+            if steps.is_some() {
+                return Err(bad(index, "the episode already ended".into()));
+            }
+            let (record, used) = Record::decode(bytes).map_err(|e| bad(index, e.to_string()))?;
+            if used != bytes.len() {
+                return Err(bad(
+                    index,
+                    format!("{} bytes after the record", bytes.len() - used),
+                ));
+            }
+            match (index, record) {
+                (0, Record::Start(record)) => {
+                    if record.cell != *cell || record.episode != episode {
+                        return Err(bad(
+                            0,
+                            format!(
+                                "Start names cell {} episode {}",
+                                record.cell, record.episode
+                            ),
+                        ));
+                    }
+                    start = Some(record);
+                }
+                (0, _) => return Err(bad(0, "the first record is not a Start".into())),
+                (_, Record::Start(_)) => return Err(bad(index, "a second Start".into())),
+                (_, Record::Step(step)) if step.sequence == index - 1 => {}
+                (_, Record::Step(step)) => {
+                    return Err(bad(
+                        index,
+                        format!(
+                            "step has sequence {}, expected {}",
+                            step.sequence,
+                            index - 1
+                        ),
+                    ));
+                }
+                (_, Record::End(end)) if end.steps == index - 1 => steps = Some(end.steps),
+                (_, Record::End(end)) => {
+                    return Err(bad(
+                        index,
+                        format!(
+                            "End counts {} steps, {} were recorded",
+                            end.steps,
+                            index - 1
+                        ),
+                    ));
+                }
+            }
+        }
+
+        let path = self.episode_path(cell, episode);
+        let to_write: Vec<Vec<u8>> = new.to_vec();
+        let written = tokio::task::spawn_blocking({
+            let path = path.clone();
+            move || append_synced(&path, committed_bytes, &to_write)
+        })
+        .await
+        .expect("the append thread does not panic")?;
+        let committed_records = committed_records + new.len() as u64;
+        let committed_bytes = match written {
+            Appended::To(bytes) => bytes,
+            Appended::FileShort(file_bytes) => {
+                self.forget(cell, episode).await?;
+                return Err(StoreError::FileShort {
+                    cell: cell.clone(),
+                    episode,
+                    file_bytes,
+                    committed_bytes,
+                });
+            }
+        };
+
+        let mut transaction = self.pool.begin().await?;
+        sqlx::query(
+            "INSERT INTO episodes (cell, episode, first_seen_unix_ms) VALUES (?, ?, ?)
+             ON CONFLICT (cell, episode) DO NOTHING",
+        )
+        .bind(cell.as_str())
+        .bind(episode as i64)
+        .bind(now_unix_ms())
+        .execute(&mut *transaction)
+        .await?;
+        if let Some(start) = &start {
+            sqlx::query(
+                "UPDATE episodes SET task = ?, operator = ?, image_width = ?, image_height = ?,
+                 started_unix_ms = ? WHERE cell = ? AND episode = ?",
+            )
+            .bind(start.task.as_str())
+            .bind(&start.operator)
+            .bind(start.image.width as i64)
+            .bind(start.image.height as i64)
+            .bind(start.started_unix_ms as i64)
+            .bind(cell.as_str())
+            .bind(episode as i64)
+            .execute(&mut *transaction)
+            .await?;
+        }
+        let duration_ns = match new.last().map(|bytes| Record::decode(bytes)) {
+            Some(Ok((Record::End(end), _))) => Some(end.duration_ns as i64),
+            _ => None,
+        };
+        sqlx::query(
+            "UPDATE episodes SET committed_records = ?, committed_bytes = ?,
+             steps = COALESCE(?, steps), duration_ns = COALESCE(?, duration_ns)
+             WHERE cell = ? AND episode = ?",
+        )
+        .bind(committed_records as i64)
+        .bind(committed_bytes as i64)
+        .bind(steps.map(|s| s as i64))
+        .bind(duration_ns)
+        .bind(cell.as_str())
+        .bind(episode as i64)
+        .execute(&mut *transaction)
+        .await?;
+        transaction.commit().await?;
+        Ok(AppendOutcome {
+            committed_records,
+            duplicates: skip,
+            ended: steps.is_some(),
+        })
+    }
+
+    /// Marks an ended episode complete if the digest of its stored records
+    /// is the cell's. Returns whether it is complete. On a mismatch the
+    /// stored records are forgotten (so they are fetched again) and the
+    /// mismatch is an error.
+    pub async fn complete(
+        &self,
+        cell: &CellId,
+        episode: u64,
+        digest: EpisodeDigest,
+    ) -> Result<bool, StoreError> {
+        let Some(state) = self.episode_state(cell, episode).await? else {
+            return Ok(false);
+        };
+        if state.complete {
+            return Ok(true);
+        }
+        if !state.ended() {
+            return Ok(false);
+        }
+        let bytes = self.committed_bytes(cell, episode).await?;
+        let path = self.episode_path(cell, episode);
+        let stored = tokio::task::spawn_blocking(move || digest_of(&path, bytes))
+            .await
+            .expect("the digest thread does not panic")?;
+        if stored != digest {
+            self.forget(cell, episode).await?;
+            return Err(StoreError::BadRecord {
+                cell: cell.clone(),
+                episode,
+                index: 0,
+                reason: format!(
+                    "the stored episode's digest {} is not the cell's {}; fetching it again",
+                    stored.to_hex(),
+                    digest.to_hex()
+                ),
+            });
+        }
+        sqlx::query(
+            "UPDATE episodes SET complete = 1, digest = ?, completed_unix_ms = ?
+             WHERE cell = ? AND episode = ?",
+        )
+        .bind(digest.to_hex())
+        .bind(now_unix_ms())
+        .bind(cell.as_str())
+        .bind(episode as i64)
+        .execute(&self.pool)
+        .await?;
+        Ok(true)
+    }
+
+    async fn committed_bytes(&self, cell: &CellId, episode: u64) -> Result<u64, StoreError> {
+        let row =
+            sqlx::query("SELECT committed_bytes FROM episodes WHERE cell = ? AND episode = ?")
+                .bind(cell.as_str())
+                .bind(episode as i64)
+                .fetch_optional(&self.pool)
+                .await?
+                .ok_or_else(|| StoreError::NoSuchEpisode {
+                    cell: cell.clone(),
+                    episode,
+                })?;
+        Ok(row.get::<i64, _>(0) as u64)
+    }
+
+    /// Resets an episode to nothing stored (its records will be fetched
+    /// again from the cell, which keeps them until the episode is complete).
+    async fn forget(&self, cell: &CellId, episode: u64) -> Result<(), StoreError> {
+        sqlx::query(
+            "UPDATE episodes SET committed_records = 0, committed_bytes = 0, steps = NULL,
+             duration_ns = NULL, complete = 0, digest = NULL WHERE cell = ? AND episode = ?",
+        )
+        .bind(cell.as_str())
+        .bind(episode as i64)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// Every stored episode, of one cell or of all, by cell then episode.
+    pub async fn episodes(&self, cell: Option<&CellId>) -> Result<Vec<EpisodeInfo>, StoreError> {
+        let rows = sqlx::query(
+            "SELECT cell, episode, task, operator, image_width, image_height, started_unix_ms,
+             committed_records, steps, duration_ns, complete, digest
+             FROM episodes WHERE (?1 IS NULL OR cell = ?1) ORDER BY cell, episode",
+        )
+        .bind(cell.map(|c| c.as_str().to_owned()))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.into_iter().map(episode_info).collect()
+    }
+
+    /// The complete demonstrations of one cell's task, oldest first.
+    pub async fn complete_episodes(
+        &self,
+        cell: &CellId,
+        task: &TaskId,
+    ) -> Result<Vec<EpisodeInfo>, StoreError> {
+        Ok(self
+            .episodes(Some(cell))
+            .await?
+            .into_iter()
+            .filter(|e| e.complete && e.task.as_ref() == Some(task))
+            .collect())
+    }
+
+    /// The committed steps of an episode, read back and checked.
+    pub async fn read_steps(&self, cell: &CellId, episode: u64) -> Result<Vec<Step>, StoreError> {
+        let bytes = self.committed_bytes(cell, episode).await?;
+        let path = self.episode_path(cell, episode);
+        let cell = cell.clone();
+        tokio::task::spawn_blocking(move || read_steps(&path, bytes, &cell, episode))
+            .await
+            .expect("the read thread does not panic")
+    }
+}
+
+fn episode_info(row: sqlx::sqlite::SqliteRow) -> Result<EpisodeInfo, StoreError> {
+    let cell: String = row.get(0);
+    let cell: CellId = cell.parse().map_err(|e| {
+        StoreError::Database(sqlx::Error::Decode(format!("stored cell ID: {e}").into()))
+    })?;
+    let task = row
+        .get::<Option<String>, _>(2)
+        .map(|t| t.parse::<TaskId>())
+        .transpose()
+        .map_err(|e| {
+            StoreError::Database(sqlx::Error::Decode(format!("stored task ID: {e}").into()))
+        })?;
+    let image = match (row.get::<Option<i64>, _>(4), row.get::<Option<i64>, _>(5)) {
+        (Some(width), Some(height)) => Some(ImageSize {
+            width: width as u32,
+            height: height as u32,
+        }),
+        _ => None,
+    };
+    let committed: i64 = row.get(7);
+    Ok(EpisodeInfo {
+        cell,
+        episode: row.get::<i64, _>(1) as u64,
+        task,
+        operator: row.get(3),
+        image,
+        started_unix_ms: row.get(6),
+        // Records minus the Start and, once ended, the End.
+        stored_steps: match row.get::<Option<i64>, _>(8) {
+            Some(steps) => steps as u64,
+            None => (committed - 1).max(0) as u64,
+        },
+        duration_ns: row.get(9),
+        complete: row.get::<i64, _>(10) != 0,
+        digest: row.get(11),
+    })
+}
+
+enum Appended {
+    /// The file now holds this many committed-or-new bytes.
+    To(u64),
+    /// The file is shorter than the committed bytes: it was damaged.
+    FileShort(u64),
+}
+
+/// Cuts the file back to `committed_bytes` (a crash may have left more),
+/// appends `records`, syncs.
+fn append_synced(
+    path: &std::path::Path,
+    committed_bytes: u64,
+    records: &[Vec<u8>],
+) -> Result<Appended, StoreError> {
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).map_err(io_error(parent))?;
+    }
+    let mut file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(path)
+        .map_err(io_error(path))?;
+    let length = file.metadata().map_err(io_error(path))?.len();
+    if length < committed_bytes {
+        file.set_len(0).map_err(io_error(path))?;
+        return Ok(Appended::FileShort(length));
+    }
+    if length > committed_bytes {
+        file.set_len(committed_bytes).map_err(io_error(path))?;
+    }
+    file.seek(SeekFrom::Start(committed_bytes))
+        .map_err(io_error(path))?;
+    let mut end = committed_bytes;
+    for record in records {
+        file.write_all(record).map_err(io_error(path))?;
+        end += record.len() as u64;
+    }
+    file.sync_data().map_err(io_error(path))?;
+    Ok(Appended::To(end))
+}
+
+fn committed_prefix(path: &std::path::Path, bytes: u64) -> Result<Vec<u8>, StoreError> {
+    let mut file = File::open(path).map_err(io_error(path))?;
+    let mut data = Vec::with_capacity(bytes as usize);
+    Read::by_ref(&mut file)
+        .take(bytes)
+        .read_to_end(&mut data)
+        .map_err(io_error(path))?;
+    Ok(data)
+}
+
+fn digest_of(path: &std::path::Path, bytes: u64) -> Result<EpisodeDigest, StoreError> {
+    let data = committed_prefix(path, bytes)?;
+    let mut hasher = EpisodeHasher::default();
+    hasher.add(&data);
+    Ok(hasher.finish())
+}
+
+fn read_steps(
+    path: &std::path::Path,
+    bytes: u64,
+    cell: &CellId,
+    episode: u64,
+) -> Result<Vec<Step>, StoreError> {
+    let data = committed_prefix(path, bytes)?;
+    let mut steps = Vec::new();
+    let mut offset = 0;
+    let mut index = 0;
+    while offset < data.len() {
+        let (record, used) =
+            Record::decode(&data[offset..]).map_err(|e| StoreError::BadRecord {
+                cell: cell.clone(),
+                episode,
+                index,
+                reason: format!("stored record no longer reads back: {e}"),
+            })?;
+        if let Record::Step(step) = record {
+            steps.push(step);
+        }
+        offset += used;
+        index += 1;
+    }
+    Ok(steps)
+}

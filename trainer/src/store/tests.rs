@@ -1,0 +1,230 @@
+use super::*;
+use vtp_proto::ImageSize;
+use vtp_proto::episode::{EpisodeEnd, EpisodeStart, Record, Step};
+use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
+
+fn cell() -> CellId {
+    "cell-1".parse().unwrap()
+}
+
+const IMAGE: ImageSize = ImageSize {
+    width: 8,
+    height: 4,
+};
+
+/// The framed records of an episode of `steps` steps, Start and End included.
+fn episode_records(episode: u64, steps: u64) -> Vec<Vec<u8>> {
+    let mut records = vec![
+        Record::Start(EpisodeStart {
+            cell: cell(),
+            task: "push".parse().unwrap(),
+            episode,
+            image: IMAGE,
+            operator: "ada".into(),
+            started_unix_ms: 1_700_000_000_000,
+        })
+        .encode(),
+    ];
+    for sequence in 0..steps {
+        records.push(
+            Record::Step(Step {
+                sequence,
+                capture_ns: sequence * 33_333_333,
+                frame: vec![sequence as u8; IMAGE.pixels()],
+                movement_mm: [0.5, -0.25],
+                hand_mm: [200.0 + sequence as f32, 0.0, 0.0],
+            })
+            .encode(),
+        );
+    }
+    records.push(
+        Record::End(EpisodeEnd {
+            steps,
+            duration_ns: steps * 33_333_333,
+        })
+        .encode(),
+    );
+    records
+}
+
+fn digest(records: &[Vec<u8>]) -> EpisodeDigest {
+    let mut hasher = EpisodeHasher::default();
+    for record in records {
+        hasher.add(record);
+    }
+    hasher.finish()
+}
+
+#[tokio::test]
+async fn records_arrive_once_in_order_and_read_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).await.unwrap();
+    let records = episode_records(4, 5);
+    let first = store
+        .append(&cell(), 4, 0, records[..3].to_vec())
+        .await
+        .unwrap();
+    assert_eq!(first.committed_records, 3);
+    // A resend overlapping what is stored: only the new part is stored.
+    let second = store
+        .append(&cell(), 4, 1, records[1..5].to_vec())
+        .await
+        .unwrap();
+    assert_eq!((second.committed_records, second.duplicates), (5, 2));
+    // A gap stores nothing.
+    let gap = store.append(&cell(), 4, 6, records[6..].to_vec()).await;
+    assert!(
+        matches!(
+            gap,
+            Err(StoreError::Gap {
+                index: 6,
+                committed: 5,
+                ..
+            })
+        ),
+        "{gap:?}"
+    );
+    let last = store
+        .append(&cell(), 4, 5, records[5..].to_vec())
+        .await
+        .unwrap();
+    assert!(last.ended);
+    assert_eq!(last.committed_records, 7);
+    // Not complete until the digest is checked.
+    assert!(
+        !store
+            .episode_state(&cell(), 4)
+            .await
+            .unwrap()
+            .unwrap()
+            .complete
+    );
+    assert!(store.complete(&cell(), 4, digest(&records)).await.unwrap());
+    let steps = store.read_steps(&cell(), 4).await.unwrap();
+    assert_eq!(steps.len(), 5);
+    assert_eq!(steps[3].frame, vec![3u8; IMAGE.pixels()]);
+    let listed = store.episodes(None).await.unwrap();
+    assert_eq!(listed.len(), 1);
+    assert_eq!(listed[0].stored_steps, 5);
+    assert_eq!(listed[0].task.as_ref().unwrap().as_str(), "push");
+    assert!(listed[0].complete);
+    // Anything after the End is refused.
+    let after = store.append(&cell(), 4, 7, vec![records[2].clone()]).await;
+    assert!(
+        matches!(after, Err(StoreError::BadRecord { .. })),
+        "{after:?}"
+    );
+}
+
+#[tokio::test]
+async fn damaged_or_foreign_records_are_refused_and_store_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).await.unwrap();
+    let records = episode_records(1, 3);
+    let mut corrupt = records[0].clone();
+    let last = corrupt.len() - 1;
+    corrupt[last] ^= 1;
+    let refused = store.append(&cell(), 1, 0, vec![corrupt]).await;
+    assert!(
+        matches!(refused, Err(StoreError::BadRecord { index: 0, .. })),
+        "{refused:?}"
+    );
+    // Records of episode 1 offered as episode 2.
+    let foreign = store.append(&cell(), 2, 0, records[..1].to_vec()).await;
+    assert!(
+        matches!(foreign, Err(StoreError::BadRecord { .. })),
+        "{foreign:?}"
+    );
+    // Steps out of order.
+    store
+        .append(&cell(), 1, 0, records[..1].to_vec())
+        .await
+        .unwrap();
+    let swapped = store.append(&cell(), 1, 1, vec![records[2].clone()]).await;
+    assert!(
+        matches!(swapped, Err(StoreError::BadRecord { .. })),
+        "{swapped:?}"
+    );
+    assert_eq!(
+        store
+            .episode_state(&cell(), 1)
+            .await
+            .unwrap()
+            .unwrap()
+            .committed_records,
+        1
+    );
+    assert!(store.episode_state(&cell(), 2).await.unwrap().is_none());
+}
+
+#[tokio::test]
+async fn a_crash_between_file_and_database_loses_nothing_committed() {
+    let dir = tempfile::tempdir().unwrap();
+    let records = episode_records(9, 4);
+    {
+        let store = Store::open(dir.path()).await.unwrap();
+        store
+            .append(&cell(), 9, 0, records[..3].to_vec())
+            .await
+            .unwrap();
+        // The process wrote more bytes and died before committing them,
+        // and the last of them is torn.
+        let path = store.episode_path(&cell(), 9);
+        let mut file = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap();
+        std::io::Write::write_all(&mut file, &records[3]).unwrap();
+        std::io::Write::write_all(&mut file, &records[4][..10]).unwrap();
+        store.close().await;
+    }
+    let store = Store::open(dir.path()).await.unwrap();
+    let state = store.episode_state(&cell(), 9).await.unwrap().unwrap();
+    assert_eq!(state.committed_records, 3);
+    store
+        .append(&cell(), 9, 3, records[3..].to_vec())
+        .await
+        .unwrap();
+    assert!(store.complete(&cell(), 9, digest(&records)).await.unwrap());
+    assert_eq!(store.read_steps(&cell(), 9).await.unwrap().len(), 4);
+}
+
+#[tokio::test]
+async fn a_wrong_digest_or_a_shortened_file_means_fetch_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).await.unwrap();
+    let records = episode_records(2, 3);
+    store.append(&cell(), 2, 0, records.clone()).await.unwrap();
+    let wrong = store.complete(&cell(), 2, EpisodeDigest([0; 32])).await;
+    assert!(wrong.is_err());
+    let state = store.episode_state(&cell(), 2).await.unwrap().unwrap();
+    assert_eq!((state.committed_records, state.complete), (0, false));
+
+    store
+        .append(&cell(), 2, 0, records[..4].to_vec())
+        .await
+        .unwrap();
+    let path = store.episode_path(&cell(), 2);
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_len(20)
+        .unwrap();
+    let short = store.append(&cell(), 2, 4, records[4..].to_vec()).await;
+    assert!(
+        matches!(short, Err(StoreError::FileShort { .. })),
+        "{short:?}"
+    );
+    assert_eq!(
+        store
+            .episode_state(&cell(), 2)
+            .await
+            .unwrap()
+            .unwrap()
+            .committed_records,
+        0
+    );
+    store.append(&cell(), 2, 0, records.clone()).await.unwrap();
+    assert!(store.complete(&cell(), 2, digest(&records)).await.unwrap());
+}
