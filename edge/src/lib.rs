@@ -11,9 +11,9 @@
 //! - [`spool`]: the durable, append-only, checksummed episode spool;
 //! - [`teach`]: the teaching loop (camera -> teleop -> robot, recorded);
 //! - [`teleop`]: teleoperation devices behind one trait: the simulator's
-//!   scripted operator and the terminal keyboard (next: the gamepad).
-//!
-//! Still to come: the gamepad.
+//!   scripted operator and the terminal keyboard (next: the gamepad);
+//! - [`uploader`]: streams the spool to the trainer over Zenoh and serves
+//!   its back-fill queries.
 
 pub mod camera;
 pub mod playback;
@@ -23,3 +23,4 @@ pub mod simulated;
 pub mod spool;
 pub mod teach;
 pub mod teleop;
+pub mod uploader;

@@ -9,6 +9,7 @@
 pub mod bpm;
 pub mod fit;
 pub mod gram;
+pub mod ingest;
 pub mod pca;
 pub mod store;
 pub mod synthetic;

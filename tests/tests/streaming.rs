@@ -1,0 +1,325 @@
+//! Demonstrations streamed from edges to the trainer over real Zenoh
+//! sessions on loopback: every record arrives exactly once whatever goes
+//! down in between.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio_util::sync::CancellationToken;
+use vtp_bus::{BusConfig, free_loopback_endpoint};
+use vtp_edge::spool::Spool;
+use vtp_edge::uploader::{Uploader, UploaderConfig};
+use vtp_proto::ImageSize;
+use vtp_proto::episode::{EpisodeStart, Step};
+use vtp_proto::ids::CellId;
+use vtp_proto::keys::Keys;
+use vtp_trainer::ingest::Ingest;
+use vtp_trainer::store::Store;
+use zenoh::Session;
+
+const IMAGE: ImageSize = ImageSize {
+    width: 64,
+    height: 48,
+};
+
+/// The frame an edge records at a step: different per cell, episode, step.
+fn frame(cell: usize, episode: u64, sequence: u64) -> Vec<u8> {
+    (0..IMAGE.pixels())
+        .map(|i| (i as u64 * 7 + cell as u64 * 31 + episode * 13 + sequence) as u8)
+        .collect()
+}
+
+/// Records `steps` steps into a new episode, one every `period`, calling
+/// `at_step` before each (the test's hook to break things mid-episode).
+fn record_episode(
+    spool: &Spool,
+    cell_index: usize,
+    episode: u64,
+    steps: u64,
+    period: Duration,
+    mut at_step: impl FnMut(u64),
+) {
+    let cell: CellId = format!("cell-{cell_index}").parse().unwrap();
+    let mut writer = spool
+        .begin(EpisodeStart {
+            cell,
+            task: "push".parse().unwrap(),
+            episode,
+            image: IMAGE,
+            operator: "test".into(),
+            started_unix_ms: 0,
+        })
+        .unwrap();
+    for sequence in 0..steps {
+        at_step(sequence);
+        writer
+            .append(&Step {
+                sequence,
+                capture_ns: sequence * 33_333_333,
+                frame: frame(cell_index, episode, sequence),
+                movement_mm: [sequence as f32 * 0.01, 0.0],
+                hand_mm: [200.0, 0.0, 0.0],
+            })
+            .unwrap();
+        std::thread::sleep(period);
+    }
+    writer.finish().unwrap();
+}
+
+async fn trainer_session(endpoint: &str, keys: &Keys) -> Session {
+    vtp_bus::open(&BusConfig::router(endpoint).with_namespace(keys.namespace().clone()))
+        .await
+        .unwrap()
+}
+
+async fn edge_session(endpoint: &str, keys: &Keys) -> Session {
+    vtp_bus::open(&BusConfig::client(endpoint).with_namespace(keys.namespace().clone()))
+        .await
+        .unwrap()
+}
+
+/// Waits until every expected episode is complete in the store.
+async fn until_complete(store: &Store, expected: &[(CellId, u64)], within: Duration) {
+    let deadline = Instant::now() + within;
+    loop {
+        let mut missing = Vec::new();
+        for (cell, episode) in expected {
+            let state = store.episode_state(cell, *episode).await.unwrap();
+            if !state.is_some_and(|s| s.complete) {
+                missing.push((cell.clone(), *episode, state));
+            }
+        }
+        if missing.is_empty() {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "not complete in time: {missing:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// Every step of every episode exactly once, in order, with its content.
+async fn assert_exactly_once(store: &Store, cell_index: usize, episode: u64, steps: u64) {
+    let cell: CellId = format!("cell-{cell_index}").parse().unwrap();
+    let stored = store.read_steps(&cell, episode).await.unwrap();
+    assert_eq!(stored.len() as u64, steps, "cell {cell} episode {episode}");
+    for (sequence, step) in stored.iter().enumerate() {
+        assert_eq!(step.sequence, sequence as u64);
+        assert!(step.frame == frame(cell_index, episode, sequence as u64));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn four_edges_stream_while_a_link_drops_and_the_trainer_restarts() {
+    let keys = Keys::new("t-stream-restart".parse().unwrap());
+    let endpoint = free_loopback_endpoint().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    let mut trainer = trainer_session(&endpoint, &keys).await;
+    let mut store = Store::open(data.path()).await.unwrap();
+    let mut shutdown = CancellationToken::new();
+    let mut ingest = Ingest::start(
+        store.clone(),
+        trainer.clone(),
+        keys.clone(),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
+
+    const EDGES: usize = 4;
+    const STEPS: u64 = 240;
+    let spools: Vec<_> = (0..EDGES).map(|_| tempfile::tempdir().unwrap()).collect();
+    let mut uploaders = Vec::new();
+    for (index, spool) in spools.iter().enumerate() {
+        let session = edge_session(&endpoint, &keys).await;
+        let config = UploaderConfig {
+            cell: format!("cell-{index}").parse().unwrap(),
+            spool: Spool::open(spool.path()).unwrap(),
+            keys: keys.clone(),
+        };
+        uploaders.push(Some((
+            Uploader::start(config.clone(), session.clone()).unwrap(),
+            session,
+            config,
+        )));
+    }
+
+    // Edge 0's link goes down at step 60 and comes back (a new session, as
+    // after a network outage) at step 120.
+    let (link_down, link_down_rx) = std::sync::mpsc::channel::<u64>();
+    // The trainer restarts when every edge has passed step 100.
+    let passed_100 = Arc::new(tokio::sync::Barrier::new(EDGES + 1));
+    let writers: Vec<_> = spools
+        .iter()
+        .enumerate()
+        .map(|(index, dir)| {
+            let spool = Spool::open(dir.path()).unwrap();
+            let link_down = link_down.clone();
+            let passed_100 = passed_100.clone();
+            let runtime = tokio::runtime::Handle::current();
+            std::thread::spawn(move || {
+                record_episode(&spool, index, 0, STEPS, Duration::from_millis(4), |step| {
+                    if index == 0 && (step == 60 || step == 120) {
+                        link_down.send(step).unwrap();
+                    }
+                    if step == 100 {
+                        runtime.block_on(passed_100.wait());
+                    }
+                });
+                record_episode(&spool, index, 1, 30, Duration::from_millis(4), |_| {});
+            })
+        })
+        .collect();
+    drop(link_down);
+
+    // Step 60: close edge 0's session.
+    assert_eq!(link_down_rx.recv().unwrap(), 60);
+    let (uploader, session, config) = uploaders[0].take().unwrap();
+    tokio::task::spawn_blocking(move || uploader.stop())
+        .await
+        .unwrap()
+        .unwrap();
+    session.close().await.unwrap();
+
+    // Step 100 everywhere: restart the trainer (stop, close, reopen).
+    passed_100.wait().await;
+    shutdown.cancel();
+    ingest.stopped().await;
+    trainer.close().await.unwrap();
+    store.close().await;
+    store = Store::open(data.path()).await.unwrap();
+    trainer = trainer_session(&endpoint, &keys).await;
+    shutdown = CancellationToken::new();
+    ingest = Ingest::start(
+        store.clone(),
+        trainer.clone(),
+        keys.clone(),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
+
+    // Step 120: edge 0 is back.
+    assert_eq!(link_down_rx.recv().unwrap(), 120);
+    let session = edge_session(&endpoint, &keys).await;
+    uploaders[0] = Some((
+        Uploader::start(config.clone(), session.clone()).unwrap(),
+        session,
+        config,
+    ));
+
+    for writer in writers {
+        tokio::task::spawn_blocking(move || writer.join().unwrap())
+            .await
+            .unwrap();
+    }
+    let expected: Vec<(CellId, u64)> = (0..EDGES)
+        .flat_map(|i| [0, 1].map(|e| (format!("cell-{i}").parse().unwrap(), e)))
+        .collect();
+    until_complete(&store, &expected, Duration::from_secs(60)).await;
+    for index in 0..EDGES {
+        assert_exactly_once(&store, index, 0, STEPS).await;
+        assert_exactly_once(&store, index, 1, 30).await;
+    }
+    // Some records crossed the outages only by back-fill.
+    assert!(
+        ingest
+            .stats()
+            .backfilled
+            .load(std::sync::atomic::Ordering::Relaxed)
+            > 0
+    );
+    // Every edge learns that the trainer holds its episodes.
+    for (index, spool) in spools.iter().enumerate() {
+        let spool = Spool::open(spool.path()).unwrap();
+        let cell: CellId = format!("cell-{index}").parse().unwrap();
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while ![0, 1]
+            .iter()
+            .all(|&e| spool.record_log(&cell, e).uploaded())
+        {
+            assert!(Instant::now() < deadline, "cell {index} never confirmed");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+    shutdown.cancel();
+    for (uploader, _, _) in uploaders.into_iter().flatten() {
+        tokio::task::spawn_blocking(move || uploader.stop())
+            .await
+            .unwrap()
+            .unwrap();
+    }
+    ingest.stopped().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_and_future_messages_are_counted_and_ingest_goes_on() {
+    let keys = Keys::new("t-stream-bad".parse().unwrap());
+    let endpoint = free_loopback_endpoint().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    let trainer = trainer_session(&endpoint, &keys).await;
+    let store = Store::open(data.path()).await.unwrap();
+    let shutdown = CancellationToken::new();
+    let ingest = Ingest::start(
+        store.clone(),
+        trainer.clone(),
+        keys.clone(),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
+    let edge = edge_session(&endpoint, &keys).await;
+    let cell: CellId = "cell-0".parse().unwrap();
+
+    // Wait until the trainer's subscription reaches the edge.
+    let publisher = edge.declare_publisher(keys.records(&cell)).await.unwrap();
+    let matching = publisher.matching_listener().await.unwrap();
+    while !publisher.matching_status().await.unwrap().matching() {
+        matching.recv_async().await.unwrap();
+    }
+    publisher.put(b"not a message".to_vec()).await.unwrap();
+    let mut future = vtp_proto::wire::encode(&vtp_proto::stream::EpisodeRecord {
+        cell: cell.clone(),
+        episode: 0,
+        index: 0,
+        framed: vec![1, 2, 3],
+    });
+    future[4] = 9; // version 9 of the record message
+    publisher.put(future).await.unwrap();
+    let errors = &ingest.stats().decode_errors;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while errors.total() < 2 {
+        assert!(Instant::now() < deadline, "errors not counted: {errors:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(errors.of_kind("future_version"), 1);
+    assert_eq!(errors.of_kind("wrong_tag"), 1);
+
+    // Still running: a real episode streams and completes.
+    let spool_dir = tempfile::tempdir().unwrap();
+    let spool = Spool::open(spool_dir.path()).unwrap();
+    let uploader = Uploader::start(
+        UploaderConfig {
+            cell: cell.clone(),
+            spool: spool.clone(),
+            keys: keys.clone(),
+        },
+        edge.clone(),
+    )
+    .unwrap();
+    let writer = std::thread::spawn(move || {
+        record_episode(&spool, 0, 0, 20, Duration::from_millis(2), |_| {})
+    });
+    tokio::task::spawn_blocking(move || writer.join().unwrap())
+        .await
+        .unwrap();
+    until_complete(&store, &[(cell, 0)], Duration::from_secs(30)).await;
+    assert_exactly_once(&store, 0, 0, 20).await;
+    shutdown.cancel();
+    tokio::task::spawn_blocking(move || uploader.stop())
+        .await
+        .unwrap()
+        .unwrap();
+    ingest.stopped().await;
+}
