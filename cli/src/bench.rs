@@ -15,6 +15,7 @@
 //!   MLP, termination and novelty) over the 817 frames in turn, one call
 //!   path, int8 and f32 component storage.
 
+mod ingest;
 mod loop_bench;
 mod peer;
 
@@ -40,6 +41,32 @@ const FRAME_MEDIAN_TARGET_MS: f64 = 0.4;
 const FRAME_P99_TARGET_MS: f64 = 1.0;
 const BPM_TARGET_S: f64 = 0.5;
 const RENDER_TARGET_MS: f64 = 5.0;
+
+/// `vtp bench`: the policy math by default, or one service benchmark.
+#[derive(clap::Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct BenchCommand {
+    #[command(subcommand)]
+    target: Option<BenchTarget>,
+    #[command(flatten)]
+    policy: BenchArgs,
+}
+
+#[derive(clap::Subcommand)]
+enum BenchTarget {
+    /// Many simulated cells stream VGA demonstrations at 30 Hz into one
+    /// trainer over Zenoh on loopback; counts records sent, committed,
+    /// lost and duplicated, and the throughput.
+    Ingest(ingest::IngestArgs),
+}
+
+/// Runs the benchmark asked for.
+pub fn run_command(command: &BenchCommand) -> Result<()> {
+    match &command.target {
+        Some(BenchTarget::Ingest(args)) => ingest::run(args),
+        None => run(&command.policy),
+    }
+}
 
 #[derive(clap::Args)]
 pub struct BenchArgs {

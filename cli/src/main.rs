@@ -13,6 +13,7 @@ mod pca_cmd;
 mod play_cmd;
 mod process;
 mod robot_cmd;
+mod service_cmd;
 mod sim_cmd;
 mod teach_cmd;
 
@@ -42,8 +43,8 @@ enum Command {
     },
     /// Measure PCA fit, per-frame playback compute and BPM training on
     /// generated teaching data (817 VGA frames), optionally beside the
-    /// Python peers.
-    Bench(bench::BenchArgs),
+    /// Python peers; `vtp bench ingest` measures demonstration streaming.
+    Bench(bench::BenchCommand),
     /// Record a demonstration into the cell's spool: camera frames,
     /// commanded movements and robot poses at 30 Hz.
     ///
@@ -137,6 +138,14 @@ enum Command {
         #[command(subcommand)]
         command: RobotCommand,
     },
+    /// Run the trainer service: stores the demonstrations cells stream to
+    /// it (none is lost across link drops and restarts) and trains models.
+    Trainer(service_cmd::TrainerArgs),
+    /// Run the edge agent's network side: streams this cell's spool to the
+    /// trainer and answers its back-fill queries.
+    Edge(service_cmd::EdgeArgs),
+    /// List the demonstrations a trainer holds.
+    Demos(service_cmd::DemosArgs),
     /// The simulated cell (physics, camera, lamps) that stands in for the
     /// robot, camera and wood block.
     Sim {
@@ -273,7 +282,7 @@ fn main() -> anyhow::Result<()> {
                     out,
                 },
         } => pca_cmd::fit(&frames, components, &out),
-        Command::Bench(args) => bench::run(&args),
+        Command::Bench(command) => bench::run_command(&command),
         Command::Teach {
             place,
             task,
@@ -335,6 +344,9 @@ fn main() -> anyhow::Result<()> {
                 speed,
             } => robot_cmd::move_to(&controller, &to, speed),
         },
+        Command::Trainer(args) => service_cmd::trainer(&args),
+        Command::Edge(args) => service_cmd::edge(&args),
+        Command::Demos(args) => service_cmd::demos(&args),
         Command::Sim { command } => match command {
             SimCommand::Snapshot {
                 block,

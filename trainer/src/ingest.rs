@@ -28,6 +28,8 @@ use zenoh::query::ConsolidationMode;
 /// Inputs (records and announcements) queued per cell: about 2 s of VGA
 /// records at 30 Hz, 20 MB. See the module comment for when it is full.
 pub const CELL_QUEUE_INPUTS: usize = 64;
+/// Most live records stored in one append (one sync, one transaction).
+pub const MAX_BATCH_RECORDS: usize = 32;
 /// How long one back-fill query may take before it is given up (and
 /// retried at the cell's next announcement).
 pub const BACKFILL_TIMEOUT: Duration = Duration::from_secs(10);
@@ -233,16 +235,42 @@ struct CellWorker {
 
 impl CellWorker {
     async fn run(mut self, mut inputs: mpsc::Receiver<Input>) {
+        // An input taken from the queue while batching that did not fit
+        // the batch; handled next.
+        let mut held: Option<Input> = None;
         loop {
-            let input = tokio::select! {
-                _ = self.shared.shutdown.cancelled() => return,
-                input = inputs.recv() => match input {
-                    Some(input) => input,
-                    None => return,
+            let input = match held.take() {
+                Some(input) => input,
+                None => tokio::select! {
+                    _ = self.shared.shutdown.cancelled() => return,
+                    input = inputs.recv() => match input {
+                        Some(input) => input,
+                        None => return,
+                    },
                 },
             };
             let outcome = match input {
-                Input::Record(record) => self.on_record(record).await,
+                Input::Record(record) => {
+                    // Records queued behind this one that continue it are
+                    // stored with it: one sync and one transaction per batch.
+                    let mut batch = vec![record];
+                    while batch.len() < MAX_BATCH_RECORDS {
+                        match inputs.try_recv() {
+                            Ok(Input::Record(next))
+                                if next.episode == batch[0].episode
+                                    && next.index == batch[batch.len() - 1].index + 1 =>
+                            {
+                                batch.push(next)
+                            }
+                            Ok(other) => {
+                                held = Some(other);
+                                break;
+                            }
+                            Err(_) => break,
+                        }
+                    }
+                    self.on_records(batch).await
+                }
                 Input::Announce(announce) => self.on_announce(announce).await,
             };
             if let Err(error) = outcome {
@@ -270,25 +298,30 @@ impl CellWorker {
         Ok(self.episodes.get_mut(&episode).expect("inserted above"))
     }
 
-    async fn on_record(&mut self, record: EpisodeRecord) -> Result<(), StoreError> {
+    /// Consecutive records of one episode, as they arrived live.
+    async fn on_records(&mut self, batch: Vec<EpisodeRecord>) -> Result<(), StoreError> {
         let stats = self.shared.stats.clone();
-        let progress = self.progress(record.episode).await?;
-        if progress.complete || record.index < progress.committed {
-            stats.duplicates.fetch_add(1, Ordering::Relaxed);
+        let episode = batch[0].episode;
+        let first = batch[0].index;
+        let last = batch[batch.len() - 1].index;
+        let progress = self.progress(episode).await?;
+        if progress.complete || last < progress.committed {
+            stats
+                .duplicates
+                .fetch_add(batch.len() as u64, Ordering::Relaxed);
             return Ok(());
         }
-        if record.index > progress.committed {
+        if first > progress.committed {
             stats.gaps.fetch_add(1, Ordering::Relaxed);
             let target = progress
                 .announced
                 .as_ref()
                 .map_or(0, |a| a.records)
-                .max(record.index + 1);
-            return self.backfill(record.episode, target).await;
+                .max(last + 1);
+            return self.backfill(episode, target).await;
         }
-        let episode = record.episode;
-        self.store(episode, record.index, vec![record.framed], false)
-            .await?;
+        let framed = batch.into_iter().map(|record| record.framed).collect();
+        self.store(episode, first, framed, false).await?;
         self.try_complete(episode).await
     }
 

@@ -11,5 +11,6 @@ pub mod fit;
 pub mod gram;
 pub mod ingest;
 pub mod pca;
+pub mod service;
 pub mod store;
 pub mod synthetic;

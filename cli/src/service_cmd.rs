@@ -1,0 +1,266 @@
+//! `vtp trainer`, `vtp edge`, `vtp demos`: the services and what they hold.
+
+use anyhow::{Context, Result};
+use serde_json::json;
+use std::path::PathBuf;
+use tokio_util::sync::CancellationToken;
+use vtp_bus::{BusConfig, BusMode};
+use vtp_edge::spool::Spool;
+use vtp_edge::uploader::{self, UploaderConfig};
+use vtp_proto::ids::CellId;
+use vtp_proto::keys::Namespace;
+use vtp_trainer::service::{self, TrainerConfig};
+use vtp_trainer::store::Store;
+
+/// How a service joins the Zenoh network.
+#[derive(clap::Args, Clone, Debug)]
+pub struct BusArgs {
+    /// Endpoints to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    #[arg(long, value_name = "ENDPOINT")]
+    listen: Vec<String>,
+    /// Endpoints to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// Zenoh mode: router (the back-end), peer, or client (an edge).
+    #[arg(long, value_enum)]
+    mode: Option<Mode>,
+    /// Prefix of every key; fleets sharing a network use different ones.
+    #[arg(long, default_value = "vtp")]
+    namespace: String,
+    /// Find peers by UDP multicast on the local network.
+    #[arg(long)]
+    multicast_scouting: bool,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum Mode {
+    Router,
+    Peer,
+    Client,
+}
+
+impl BusArgs {
+    fn config(
+        &self,
+        default_mode: BusMode,
+        default_listen: &[&str],
+        default_connect: &[&str],
+    ) -> Result<BusConfig> {
+        let or = |given: &Vec<String>, default: &[&str]| {
+            if given.is_empty() {
+                default.iter().map(|s| s.to_string()).collect()
+            } else {
+                given.clone()
+            }
+        };
+        Ok(BusConfig {
+            mode: match self.mode {
+                None => default_mode,
+                Some(Mode::Router) => BusMode::Router,
+                Some(Mode::Peer) => BusMode::Peer,
+                Some(Mode::Client) => BusMode::Client,
+            },
+            listen: or(&self.listen, default_listen),
+            connect: or(&self.connect, default_connect),
+            namespace: self.namespace.parse::<Namespace>().context("--namespace")?,
+            multicast_scouting: self.multicast_scouting,
+        })
+    }
+}
+
+/// `vtp trainer`.
+#[derive(clap::Args)]
+pub struct TrainerArgs {
+    /// Data directory: the database, demonstrations, models.
+    #[arg(long, default_value = "vtp-data/trainer")]
+    data: PathBuf,
+    #[command(flatten)]
+    bus: BusArgs,
+}
+
+/// `vtp edge`.
+#[derive(clap::Args)]
+pub struct EdgeArgs {
+    /// This cell's ID.
+    #[arg(long)]
+    cell: String,
+    /// The spool `vtp teach` records into.
+    #[arg(long, default_value = "vtp-data/spool")]
+    spool: PathBuf,
+    #[command(flatten)]
+    bus: BusArgs,
+}
+
+/// `vtp demos`.
+#[derive(clap::Args)]
+pub struct DemosArgs {
+    /// The trainer's data directory.
+    #[arg(long, default_value = "vtp-data/trainer")]
+    data: PathBuf,
+    /// Only this cell's demonstrations.
+    #[arg(long)]
+    cell: Option<String>,
+    /// One JSON array instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    Ok(tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?)
+}
+
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("VTP_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Cancels the token on Ctrl-C or SIGTERM.
+fn shutdown_on_signal(runtime: &tokio::runtime::Runtime) -> CancellationToken {
+    let token = CancellationToken::new();
+    let cancel = token.clone();
+    runtime.spawn(async move {
+        let mut terminate =
+            tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                .expect("installing a SIGTERM handler");
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = terminate.recv() => {}
+        }
+        tracing::info!("stopping (signal)");
+        cancel.cancel();
+    });
+    token
+}
+
+pub fn trainer(args: &TrainerArgs) -> Result<()> {
+    init_logging();
+    let bus = args
+        .bus
+        .config(BusMode::Router, &["tcp/0.0.0.0:7447"], &[])?;
+    let runtime = runtime()?;
+    let shutdown = shutdown_on_signal(&runtime);
+    runtime.block_on(async {
+        let session = vtp_bus::open(&bus).await?;
+        eprintln!(
+            "trainer: data {}, listening on {}, namespace {} (Ctrl-C stops)",
+            args.data.display(),
+            bus.listen.join(", "),
+            bus.namespace
+        );
+        service::run(
+            TrainerConfig {
+                data: args.data.clone(),
+                keys: bus.keys(),
+            },
+            session.clone(),
+            shutdown,
+        )
+        .await?;
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(())
+    })
+}
+
+pub fn edge(args: &EdgeArgs) -> Result<()> {
+    init_logging();
+    let cell: CellId = args.cell.parse().context("--cell")?;
+    let bus = args
+        .bus
+        .config(BusMode::Client, &[], &["tcp/127.0.0.1:7447"])?;
+    let spool = Spool::open(&args.spool)?;
+    let runtime = runtime()?;
+    let shutdown = shutdown_on_signal(&runtime);
+    runtime.block_on(async {
+        let session = vtp_bus::open(&bus).await?;
+        eprintln!(
+            "edge {cell}: streaming {} to the trainer via {} (Ctrl-C stops)",
+            args.spool.display(),
+            bus.connect.join(", ")
+        );
+        uploader::run(
+            UploaderConfig {
+                cell,
+                spool,
+                keys: bus.keys(),
+            },
+            session.clone(),
+            shutdown,
+        )
+        .await?;
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(())
+    })
+}
+
+pub fn demos(args: &DemosArgs) -> Result<()> {
+    let cell = args
+        .cell
+        .as_deref()
+        .map(str::parse::<CellId>)
+        .transpose()
+        .context("--cell")?;
+    if !args.data.join(vtp_trainer::store::DATABASE_FILE).exists() {
+        anyhow::bail!(
+            "{} holds no trainer database; pass the trainer's --data directory",
+            args.data.display()
+        );
+    }
+    let runtime = runtime()?;
+    let episodes = runtime.block_on(async {
+        let store = Store::open(&args.data).await?;
+        let episodes = store.episodes(cell.as_ref()).await;
+        store.close().await;
+        episodes
+    })?;
+    if args.json {
+        let rows: Vec<_> = episodes
+            .iter()
+            .map(|e| {
+                json!({
+                    "cell": e.cell.as_str(),
+                    "episode": e.episode,
+                    "task": e.task.as_ref().map(|t| t.as_str()),
+                    "operator": e.operator,
+                    "steps": e.stored_steps,
+                    "duration_s": e.duration_ns.map(|d| d as f64 / 1e9),
+                    "complete": e.complete,
+                    "digest": e.digest,
+                })
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(());
+    }
+    if episodes.is_empty() {
+        println!("no demonstrations yet: record with `vtp teach` and stream with `vtp edge`");
+        return Ok(());
+    }
+    println!(
+        "{:<16} {:>7}  {:<12} {:<12} {:>6} {:>9}  complete",
+        "cell", "episode", "task", "operator", "steps", "duration"
+    );
+    for e in &episodes {
+        println!(
+            "{:<16} {:>7}  {:<12} {:<12} {:>6} {:>9}  {}",
+            e.cell.as_str(),
+            e.episode,
+            e.task.as_ref().map_or("?", |t| t.as_str()),
+            e.operator.as_deref().unwrap_or("?"),
+            e.stored_steps,
+            e.duration_ns
+                .map_or("-".into(), |d| format!("{:.1} s", d as f64 / 1e9)),
+            if e.complete {
+                "yes"
+            } else {
+                "no (arriving or cut)"
+            }
+        );
+    }
+    Ok(())
+}
