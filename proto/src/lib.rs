@@ -16,6 +16,7 @@
 
 pub mod episode;
 pub mod ids;
+pub mod jobs;
 pub mod keys;
 pub mod model;
 pub mod mxt;
