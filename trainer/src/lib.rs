@@ -10,5 +10,6 @@ pub mod bpm;
 pub mod fit;
 pub mod gram;
 pub mod pca;
+pub mod queue;
 pub mod store;
 pub mod synthetic;
