@@ -282,8 +282,8 @@ pub struct JobResult {
     pub model_bytes: u64,
     /// The artifact file, relative to the trainer's data directory.
     pub model_path: String,
-    /// The episodes fitted, ascending: the model's lineage, resolved when
-    /// the job started (also when the spec said "all").
+    /// The episodes fitted, in the order fitted: the model's lineage,
+    /// resolved when the job started (also when the spec said "all").
     pub episodes: Vec<u64>,
     /// Captured frames fitted.
     pub frames: u64,

@@ -11,5 +11,6 @@ pub mod fit;
 pub mod gram;
 pub mod pca;
 pub mod queue;
+pub mod runner;
 pub mod store;
 pub mod synthetic;

@@ -1,0 +1,496 @@
+//! Running one training job: demonstrations from the store, PCA + BPM on a
+//! blocking thread, the artifact written whole or not at all.
+//!
+//! ```text
+//! Loading  resolve the episodes, read their steps          fraction 0.00-0.10
+//! Pca      fit_model: training images, PCA                 fraction 0.10
+//! Bpm      fit_model: back-propagation, per epoch          fraction 0.30-0.95
+//! Saving   encode, hash, temp file + fsync + rename        fraction 0.95
+//! Done     the JobResult                                   fraction 1.00
+//! ```
+//!
+//! Fractions are estimates for a progress bar. Progress is reported through
+//! a callback that must not block (the service hands it to Zenoh); BPM
+//! reports at most every [`PROGRESS_INTERVAL`], however fast its epochs.
+//!
+//! Cancellation: the token is checked between episodes and after every
+//! BPM epoch (PCA itself is not interruptible: on the paper's 817 VGA frames
+//! it takes about a second). If the future of [`run_job`] is dropped, the
+//! fitting thread stops at its next epoch too, rather than burning a core
+//! for a job nobody waits for.
+
+use crate::bpm::EpochReport;
+use crate::fit::{Demonstration, FitConfig, FitError, fit_model};
+use crate::queue::Job;
+use crate::store::{EpisodeInfo, Store, StoreError};
+use std::io::Write;
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use tokio_util::sync::CancellationToken;
+use vtp_proto::episode::Step;
+use vtp_proto::ids::{CellId, TaskId};
+use vtp_proto::jobs::{JobPhase, JobProgress, JobResult};
+use vtp_proto::{ContentHash, ImageSize, StopReason};
+
+/// Least time between two BPM progress reports.
+pub const PROGRESS_INTERVAL: Duration = Duration::from_millis(250);
+
+/// Extension of model artifact files.
+pub const ARTIFACT_EXTENSION: &str = "vtpm";
+
+/// Why a job produced no model.
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    #[error("cell {cell} has no complete demonstration of task {task} to train on")]
+    NoEpisodes { cell: CellId, task: TaskId },
+    #[error("cell {cell} episode {episode} is not in the trainer's store")]
+    MissingEpisode { cell: CellId, episode: u64 },
+    #[error(
+        "cell {cell} episode {episode} is not complete in the trainer's store ({stored_steps} steps so far): wait until its upload completes, or leave it out"
+    )]
+    IncompleteEpisode {
+        cell: CellId,
+        episode: u64,
+        stored_steps: u64,
+    },
+    #[error("cell {cell} episode {episode} teaches task {found}, not {expected}")]
+    WrongTask {
+        cell: CellId,
+        episode: u64,
+        found: String,
+        expected: TaskId,
+    },
+    #[error("cell {cell} episode {episode} has no steps")]
+    EmptyEpisode { cell: CellId, episode: u64 },
+    #[error(
+        "cell {cell} episode {episode} has {found} frames but episode {first} has {expected}: one model is fitted on one frame size"
+    )]
+    FrameSizesDiffer {
+        cell: CellId,
+        episode: u64,
+        found: ImageSize,
+        first: u64,
+        expected: ImageSize,
+    },
+    #[error("cell {cell} episode {episode} step {step}: frame of {found} bytes, not {image}")]
+    FrameLength {
+        cell: CellId,
+        episode: u64,
+        step: usize,
+        found: usize,
+        image: ImageSize,
+    },
+    #[error("reading demonstrations: {0}")]
+    Store(#[from] StoreError),
+    #[error("fitting: {0}")]
+    Fit(#[from] FitError),
+    #[error("writing the model artifact {path}: {source}")]
+    Artifact {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("the fitting thread panicked: {0}")]
+    Panicked(String),
+    #[error("cancelled")]
+    Cancelled,
+}
+
+/// Runs `job` on the demonstrations in `store` and writes its artifact to
+/// `store.models_dir()`. `progress` is called from async and blocking
+/// threads and must return at once; `cancel` stops the job (see the module
+/// docs for when it is seen).
+pub async fn run_job(
+    store: &Store,
+    job: &Job,
+    progress: impl Fn(JobProgress) + Send + Sync + 'static,
+    cancel: CancellationToken,
+) -> Result<JobResult, JobError> {
+    let reporter = Reporter {
+        job: job.clone(),
+        sink: Arc::new(progress),
+    };
+    // Cancelled by `cancel`, and also when this future is dropped.
+    let stop = cancel.child_token();
+    let _stop_when_dropped = stop.clone().drop_guard();
+
+    reporter.report(JobPhase::Loading, 0.0, |p| {
+        p.message = Some(format!("attempt {}", job.attempts));
+    });
+    let episodes = resolve_episodes(store, job).await?;
+    let image = common_image(&job.spec.cell, &episodes)?;
+    let mut loaded = Vec::with_capacity(episodes.len());
+    for (index, episode) in episodes.iter().enumerate() {
+        if stop.is_cancelled() {
+            return Err(JobError::Cancelled);
+        }
+        let steps = store.read_steps(&job.spec.cell, episode.episode).await?;
+        check_steps(&job.spec.cell, episode.episode, image, &steps)?;
+        loaded.push(steps);
+        let fraction = LOADING_END * (index + 1) as f32 / episodes.len() as f32;
+        reporter.report(JobPhase::Loading, fraction, |p| {
+            p.message = Some(format!(
+                "episode {} loaded ({} of {})",
+                episode.episode,
+                index + 1,
+                episodes.len()
+            ));
+        });
+    }
+    if stop.is_cancelled() {
+        return Err(JobError::Cancelled);
+    }
+    let fitting = Fitting {
+        reporter,
+        image,
+        episodes: episodes.iter().map(|e| e.episode).collect(),
+        steps: loaded,
+        models_dir: store.models_dir(),
+        root: store.root().to_owned(),
+        stop: stop.clone(),
+    };
+    match tokio::task::spawn_blocking(move || fitting.run()).await {
+        Ok(outcome) => outcome,
+        Err(join) if join.is_panic() => Err(JobError::Panicked(panic_text(join.into_panic()))),
+        Err(join) => Err(JobError::Panicked(join.to_string())),
+    }
+}
+
+/// The artifact file of a job's result.
+pub fn artifact_path(store: &Store, result: &JobResult) -> PathBuf {
+    store.root().join(&result.model_path)
+}
+
+const LOADING_END: f32 = 0.10;
+const PCA_FRACTION: f32 = 0.10;
+const BPM_START: f32 = 0.30;
+const BPM_END: f32 = 0.95;
+
+/// Builds and sends progress reports of one job.
+#[derive(Clone)]
+struct Reporter {
+    /// The job reported on.
+    job: Job,
+    /// The caller's callback.
+    sink: Arc<dyn Fn(JobProgress) + Send + Sync>,
+}
+
+impl Reporter {
+    fn report(&self, phase: JobPhase, fraction: f32, fill: impl FnOnce(&mut JobProgress)) {
+        let mut progress = JobProgress {
+            job: self.job.id,
+            cell: self.job.spec.cell.clone(),
+            task: self.job.spec.task.clone(),
+            phase,
+            fraction: fraction.clamp(0.0, 1.0),
+            pca_seconds: None,
+            epoch: None,
+            residual: None,
+            eta_seconds: None,
+            message: None,
+        };
+        fill(&mut progress);
+        (self.sink)(progress);
+    }
+}
+
+async fn resolve_episodes(store: &Store, job: &Job) -> Result<Vec<EpisodeInfo>, JobError> {
+    let (cell, task) = (&job.spec.cell, &job.spec.task);
+    let Some(wanted) = &job.spec.episodes else {
+        let complete = store.complete_episodes(cell, task).await?;
+        if complete.is_empty() {
+            return Err(JobError::NoEpisodes {
+                cell: cell.clone(),
+                task: task.clone(),
+            });
+        }
+        return Ok(complete);
+    };
+    let stored = store.episodes(Some(cell)).await?;
+    let mut chosen = Vec::with_capacity(wanted.len());
+    for &number in wanted {
+        let info = stored
+            .iter()
+            .find(|info| info.episode == number)
+            .ok_or_else(|| JobError::MissingEpisode {
+                cell: cell.clone(),
+                episode: number,
+            })?;
+        if !info.complete {
+            return Err(JobError::IncompleteEpisode {
+                cell: cell.clone(),
+                episode: number,
+                stored_steps: info.stored_steps,
+            });
+        }
+        if info.task.as_ref() != Some(task) {
+            return Err(JobError::WrongTask {
+                cell: cell.clone(),
+                episode: number,
+                found: info
+                    .task
+                    .as_ref()
+                    .map_or_else(|| "(unknown)".into(), ToString::to_string),
+                expected: task.clone(),
+            });
+        }
+        chosen.push(info.clone());
+    }
+    if chosen.is_empty() {
+        return Err(JobError::NoEpisodes {
+            cell: cell.clone(),
+            task: task.clone(),
+        });
+    }
+    Ok(chosen)
+}
+
+/// The one image size of complete episodes (which always have one).
+fn common_image(cell: &CellId, episodes: &[EpisodeInfo]) -> Result<ImageSize, JobError> {
+    let first = &episodes[0];
+    let size = |info: &EpisodeInfo| {
+        info.image.ok_or_else(|| JobError::IncompleteEpisode {
+            cell: cell.clone(),
+            episode: info.episode,
+            stored_steps: info.stored_steps,
+        })
+    };
+    let expected = size(first)?;
+    for info in &episodes[1..] {
+        let found = size(info)?;
+        if found != expected {
+            return Err(JobError::FrameSizesDiffer {
+                cell: cell.clone(),
+                episode: info.episode,
+                found,
+                first: first.episode,
+                expected,
+            });
+        }
+    }
+    Ok(expected)
+}
+
+fn check_steps(
+    cell: &CellId,
+    episode: u64,
+    image: ImageSize,
+    steps: &[Step],
+) -> Result<(), JobError> {
+    if steps.is_empty() {
+        return Err(JobError::EmptyEpisode {
+            cell: cell.clone(),
+            episode,
+        });
+    }
+    if let Some((step, bad)) = steps
+        .iter()
+        .enumerate()
+        .find(|(_, s)| s.frame.len() != image.pixels())
+    {
+        return Err(JobError::FrameLength {
+            cell: cell.clone(),
+            episode,
+            step,
+            found: bad.frame.len(),
+            image,
+        });
+    }
+    Ok(())
+}
+
+/// Everything the blocking part of a job owns.
+struct Fitting {
+    /// Reports progress.
+    reporter: Reporter,
+    /// Frame size of every step.
+    image: ImageSize,
+    /// The episodes fitted, in order (the result's lineage).
+    episodes: Vec<u64>,
+    /// Their steps, in the same order.
+    steps: Vec<Vec<Step>>,
+    /// Where the artifact goes.
+    models_dir: PathBuf,
+    /// The data directory, to which the result's path is relative.
+    root: PathBuf,
+    /// Stops BPM at its next epoch.
+    stop: CancellationToken,
+}
+
+impl Fitting {
+    fn run(self) -> Result<JobResult, JobError> {
+        let spec = &self.reporter.job.spec;
+        let demonstrations: Vec<Demonstration<'_>> = self
+            .steps
+            .iter()
+            .map(|steps| Demonstration {
+                frames: steps.iter().map(|s| s.frame.as_slice()).collect(),
+                movements: steps.iter().map(|s| s.movement_mm).collect(),
+                hand_mm: steps.iter().map(|s| [s.hand_mm[0], s.hand_mm[1]]).collect(),
+            })
+            .collect();
+        let frames: usize = demonstrations.iter().map(|d| d.frames.len()).sum();
+        let config = FitConfig {
+            components: spec.components as usize,
+            lighting: spec.lighting.clone(),
+            bpm: spec.bpm_params(),
+            ..FitConfig::default()
+        };
+        self.reporter.report(JobPhase::Pca, PCA_FRACTION, |p| {
+            p.message = Some(format!(
+                "PCA of {frames} frames of {}, N = {}",
+                self.image, config.components
+            ));
+        });
+        let started = Instant::now();
+        let mut epochs = EpochReporter {
+            reporter: &self.reporter,
+            stop: &self.stop,
+            started,
+            max_epochs: config.bpm.max_epochs,
+            time_budget_s: config.bpm.time_budget_s as f64,
+            pca_seconds: None,
+            last_report: None,
+        };
+        let outcome = fit_model(self.image, &demonstrations, &config, &mut |report| {
+            epochs.on_epoch(report)
+        })?;
+        drop(demonstrations);
+        if outcome.bpm.stop_reason == StopReason::Cancelled || self.stop.is_cancelled() {
+            return Err(JobError::Cancelled);
+        }
+        let pca_seconds = outcome.pca_timings.total_s;
+        self.reporter.report(JobPhase::Saving, BPM_END, |p| {
+            p.pca_seconds = Some(pca_seconds);
+            p.epoch = Some(outcome.bpm.epochs);
+            p.residual = Some(outcome.bpm.final_residual);
+        });
+        let bytes = outcome.model.encode();
+        let hash = ContentHash::of(&bytes);
+        let name = format!(
+            "job-{}-{}.{ARTIFACT_EXTENSION}",
+            self.reporter.job.id.0,
+            &hash.to_string()[..12]
+        );
+        let path = self.models_dir.join(name);
+        write_atomically(&path, &bytes)?;
+        let model_path = path
+            .strip_prefix(&self.root)
+            .unwrap_or(&path)
+            .to_string_lossy()
+            .into_owned();
+        let result = JobResult {
+            model_hash: hash,
+            model_bytes: bytes.len() as u64,
+            model_path,
+            episodes: self.episodes.clone(),
+            frames: frames as u64,
+            training_images: outcome.model.training.training_images as u64,
+            pca_seconds,
+            bpm_seconds: outcome.bpm.seconds,
+            epochs: outcome.bpm.epochs,
+            final_residual: outcome.bpm.final_residual,
+            stop_reason: outcome.bpm.stop_reason,
+        };
+        self.reporter.report(JobPhase::Done, 1.0, |p| {
+            p.pca_seconds = Some(pca_seconds);
+            p.epoch = Some(result.epochs);
+            p.residual = Some(result.final_residual);
+            p.eta_seconds = Some(0.0);
+            p.message = Some(format!(
+                "model {} ({} bytes)",
+                result.model_hash,
+                bytes.len()
+            ));
+        });
+        Ok(result)
+    }
+}
+
+/// BPM's epoch callback: throttled progress, cancellation.
+struct EpochReporter<'a> {
+    /// Reports progress.
+    reporter: &'a Reporter,
+    /// Stops BPM.
+    stop: &'a CancellationToken,
+    /// When fitting (PCA) started.
+    started: Instant,
+    /// BPM's epoch limit, for the fraction and the ETA.
+    max_epochs: u32,
+    /// BPM's time budget, for the fraction and the ETA.
+    time_budget_s: f64,
+    /// Seconds before BPM's first epoch started (PCA and the training set),
+    /// measured at the first epoch.
+    pca_seconds: Option<f64>,
+    /// When progress was last reported.
+    last_report: Option<Instant>,
+}
+
+impl EpochReporter<'_> {
+    fn on_epoch(&mut self, report: &EpochReport) -> ControlFlow<()> {
+        if self.stop.is_cancelled() {
+            return ControlFlow::Break(());
+        }
+        let pca_seconds = *self.pca_seconds.get_or_insert_with(|| {
+            (self.started.elapsed().as_secs_f64() - report.elapsed_s).max(0.0)
+        });
+        let due = self
+            .last_report
+            .is_none_or(|last| last.elapsed() >= PROGRESS_INTERVAL);
+        if due {
+            self.last_report = Some(Instant::now());
+            let by_epochs = report.epoch as f64 / self.max_epochs as f64;
+            let by_time = report.elapsed_s / self.time_budget_s;
+            let done = by_epochs.max(by_time).min(1.0) as f32;
+            let seconds_per_epoch = report.elapsed_s / report.epoch as f64;
+            let eta = (self.max_epochs.saturating_sub(report.epoch) as f64 * seconds_per_epoch)
+                .min((self.time_budget_s - report.elapsed_s).max(0.0));
+            self.reporter.report(
+                JobPhase::Bpm,
+                BPM_START + (BPM_END - BPM_START) * done,
+                |p| {
+                    p.pca_seconds = Some(pca_seconds);
+                    p.epoch = Some(report.epoch);
+                    p.residual = Some(report.residual);
+                    p.eta_seconds = Some(eta);
+                },
+            );
+        }
+        ControlFlow::Continue(())
+    }
+}
+
+/// Writes `bytes` to a temporary file beside `path`, syncs it, renames it
+/// over `path` and syncs the directory: after a crash `path` holds either
+/// nothing or all of `bytes`.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), JobError> {
+    let error = |source| JobError::Artifact {
+        path: path.to_owned(),
+        source,
+    };
+    let directory = path.parent().unwrap_or(Path::new("."));
+    let file_name = path.file_name().unwrap_or_default().to_string_lossy();
+    let temporary = directory.join(format!(".{file_name}.partial"));
+    let mut file = std::fs::File::create(&temporary).map_err(error)?;
+    file.write_all(bytes).map_err(error)?;
+    file.sync_all().map_err(error)?;
+    drop(file);
+    std::fs::rename(&temporary, path).map_err(error)?;
+    std::fs::File::open(directory)
+        .and_then(|directory| directory.sync_all())
+        .map_err(error)?;
+    Ok(())
+}
+
+fn panic_text(payload: Box<dyn std::any::Any + Send>) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "(no message)".into())
+}
+
+#[cfg(test)]
+pub(crate) mod tests;
