@@ -12,5 +12,6 @@ pub mod gram;
 pub mod pca;
 pub mod queue;
 pub mod runner;
+pub mod scheduler;
 pub mod store;
 pub mod synthetic;

@@ -6,10 +6,11 @@
 //! Pca      fit_model: training images, PCA                 fraction 0.10
 //! Bpm      fit_model: back-propagation, per epoch          fraction 0.30-0.95
 //! Saving   encode, hash, temp file + fsync + rename        fraction 0.95
-//! Done     the JobResult                                   fraction 1.00
 //! ```
 //!
-//! Fractions are estimates for a progress bar. Progress is reported through
+//! The end (`Done`, `Failed`, `Cancelled`) is the caller's to report, once
+//! it has recorded it, so that whoever sees it can read the job's final
+//! status at once. Fractions are estimates for a progress bar. Progress is reported through
 //! a callback that must not block (the service hands it to Zenoh); BPM
 //! reports at most every [`PROGRESS_INTERVAL`], however fast its epochs.
 //!
@@ -394,17 +395,6 @@ impl Fitting {
             final_residual: outcome.bpm.final_residual,
             stop_reason: outcome.bpm.stop_reason,
         };
-        self.reporter.report(JobPhase::Done, 1.0, |p| {
-            p.pca_seconds = Some(pca_seconds);
-            p.epoch = Some(result.epochs);
-            p.residual = Some(result.final_residual);
-            p.eta_seconds = Some(0.0);
-            p.message = Some(format!(
-                "model {} ({} bytes)",
-                result.model_hash,
-                bytes.len()
-            ));
-        });
         Ok(result)
     }
 }

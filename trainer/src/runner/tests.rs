@@ -215,8 +215,7 @@ async fn a_job_fits_stored_demonstrations_into_a_matching_artifact() {
             JobPhase::Loading,
             JobPhase::Pca,
             JobPhase::Bpm,
-            JobPhase::Saving,
-            JobPhase::Done
+            JobPhase::Saving
         ]
     );
     assert!(reports.windows(2).all(|w| w[0].fraction <= w[1].fraction));
@@ -224,8 +223,8 @@ async fn a_job_fits_stored_demonstrations_into_a_matching_artifact() {
     let bpm = reports.iter().find(|p| p.phase == JobPhase::Bpm).unwrap();
     assert_eq!(bpm.epoch, Some(1));
     assert!(bpm.eta_seconds.unwrap() >= 0.0 && bpm.pca_seconds.is_some());
-    let done = reports.last().unwrap();
-    assert_eq!((done.fraction, done.epoch), (1.0, Some(result.epochs)));
+    let saving = reports.last().unwrap();
+    assert_eq!(saving.epoch, Some(result.epochs));
 }
 
 #[tokio::test]
@@ -358,7 +357,7 @@ async fn dropping_a_running_job_stops_its_fitting_thread() {
     // thread ends, long before BPM's two-minute budget.
     let ended = tokio::time::timeout(PATIENCE, async {
         while let Some(progress) = receiver.recv().await {
-            assert_ne!(progress.phase, JobPhase::Done);
+            assert_ne!(progress.phase, JobPhase::Saving);
         }
     })
     .await;
