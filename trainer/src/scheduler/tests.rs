@@ -301,3 +301,46 @@ fn a_job_interrupted_by_a_killed_trainer_finishes_after_the_restart() {
     // Let the frozen thread of the dead trainer see its job is gone.
     drop(release);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_slots_run_two_jobs_while_the_third_waits() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = demo_store(&dir).await;
+    let none = Scheduler::new(
+        store.clone(),
+        SchedulerConfig {
+            max_concurrent_jobs: 0,
+            ..one_at_a_time()
+        },
+    );
+    let refused = none
+        .run(Arc::new(|_| {}), CancellationToken::new())
+        .await
+        .unwrap_err();
+    assert!(matches!(refused, SchedulerError::NoJobSlots), "{refused}");
+
+    let config = SchedulerConfig {
+        max_concurrent_jobs: 2,
+        ..one_at_a_time()
+    };
+    let mut running = Running::start(store, config).await;
+    let mut jobs = Vec::new();
+    for cell_name in ["cell-a", "cell-b", "cell-a"] {
+        let job = running
+            .handle
+            .submit(&endless_spec(cell_name), "ada")
+            .await
+            .unwrap();
+        jobs.push(job);
+    }
+    running.report(jobs[0], JobPhase::Bpm).await;
+    running.report(jobs[1], JobPhase::Bpm).await;
+    assert_eq!(running.status(jobs[2]).await.state, JobState::Queued);
+    let listed = running.handle.queue().list(None, false).await.unwrap();
+    let states: Vec<JobState> = listed.iter().map(|s| s.state).collect();
+    assert_eq!(
+        states,
+        [JobState::Running, JobState::Running, JobState::Queued]
+    );
+    running.stop().await;
+}
