@@ -112,6 +112,9 @@ impl BusConfig {
             "connect/endpoints",
             serde_json_list(&self.connect),
         )?;
+        // An edge starts before its router is up, or while the link is
+        // down, and must record anyway: keep trying in the background.
+        set(&mut config, "connect/exit_on_failure", "false".into())?;
         set(
             &mut config,
             "scouting/multicast/enabled",

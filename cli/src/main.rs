@@ -16,6 +16,7 @@ mod robot_cmd;
 mod service_cmd;
 mod sim_cmd;
 mod teach_cmd;
+mod train_cmd;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -146,6 +147,12 @@ enum Command {
     Edge(service_cmd::EdgeArgs),
     /// List the demonstrations a trainer holds.
     Demos(service_cmd::DemosArgs),
+    /// Queue a training job on the trainer (PCA + BPM on a cell's
+    /// demonstrations); --wait shows its progress and --out fetches the
+    /// model.
+    Train(train_cmd::TrainArgs),
+    /// List the trainer's job queue, or cancel a job.
+    Jobs(train_cmd::JobsArgs),
     /// The simulated cell (physics, camera, lamps) that stands in for the
     /// robot, camera and wood block.
     Sim {
@@ -347,6 +354,8 @@ fn main() -> anyhow::Result<()> {
         Command::Trainer(args) => service_cmd::trainer(&args),
         Command::Edge(args) => service_cmd::edge(&args),
         Command::Demos(args) => service_cmd::demos(&args),
+        Command::Train(args) => train_cmd::train(&args),
+        Command::Jobs(args) => train_cmd::jobs(&args),
         Command::Sim { command } => match command {
             SimCommand::Snapshot {
                 block,

@@ -7,8 +7,9 @@ use tokio_util::sync::CancellationToken;
 use vtp_bus::{BusConfig, BusMode};
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{self, UploaderConfig};
-use vtp_proto::ids::CellId;
+use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::keys::Namespace;
+use vtp_trainer::scheduler::SchedulerConfig;
 use vtp_trainer::service::{self, TrainerConfig};
 use vtp_trainer::store::Store;
 
@@ -40,7 +41,7 @@ enum Mode {
 }
 
 impl BusArgs {
-    fn config(
+    pub fn config(
         &self,
         default_mode: BusMode,
         default_listen: &[&str],
@@ -74,6 +75,13 @@ pub struct TrainerArgs {
     /// Data directory: the database, demonstrations, models.
     #[arg(long, default_value = "vtp-data/trainer")]
     data: PathBuf,
+    /// Jobs fitted at once.
+    #[arg(long, default_value_t = 1)]
+    max_jobs: usize,
+    /// Retrain CELL:TASK automatically whenever a new demonstration of it
+    /// completes (repeatable).
+    #[arg(long, value_name = "CELL:TASK")]
+    auto_train: Vec<String>,
     #[command(flatten)]
     bus: BusArgs,
 }
@@ -105,7 +113,7 @@ pub struct DemosArgs {
     json: bool,
 }
 
-fn runtime() -> Result<tokio::runtime::Runtime> {
+pub fn runtime() -> Result<tokio::runtime::Runtime> {
     Ok(tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?)
@@ -143,6 +151,16 @@ pub fn trainer(args: &TrainerArgs) -> Result<()> {
     let bus = args
         .bus
         .config(BusMode::Router, &["tcp/0.0.0.0:7447"], &[])?;
+    let auto_train = args
+        .auto_train
+        .iter()
+        .map(|pair| -> Result<(CellId, TaskId)> {
+            let (cell, task) = pair
+                .split_once(':')
+                .with_context(|| format!("--auto-train {pair:?}: write CELL:TASK"))?;
+            Ok((cell.parse()?, task.parse()?))
+        })
+        .collect::<Result<Vec<_>>>()?;
     let runtime = runtime()?;
     let shutdown = shutdown_on_signal(&runtime);
     runtime.block_on(async {
@@ -157,6 +175,11 @@ pub fn trainer(args: &TrainerArgs) -> Result<()> {
             TrainerConfig {
                 data: args.data.clone(),
                 keys: bus.keys(),
+                scheduler: SchedulerConfig {
+                    max_concurrent_jobs: args.max_jobs,
+                    ..SchedulerConfig::default()
+                },
+                auto_train,
             },
             session.clone(),
             shutdown,
@@ -170,9 +193,11 @@ pub fn trainer(args: &TrainerArgs) -> Result<()> {
 pub fn edge(args: &EdgeArgs) -> Result<()> {
     init_logging();
     let cell: CellId = args.cell.parse().context("--cell")?;
+    // Peer, not client: a client cannot open without its router, and an
+    // edge must start (and record) while the link is down.
     let bus = args
         .bus
-        .config(BusMode::Client, &[], &["tcp/127.0.0.1:7447"])?;
+        .config(BusMode::Peer, &[], &["tcp/127.0.0.1:7447"])?;
     let spool = Spool::open(&args.spool)?;
     let runtime = runtime()?;
     let shutdown = shutdown_on_signal(&runtime);

@@ -414,7 +414,21 @@ pub enum JobRequest {
         /// Also finished jobs, not only queued and running ones.
         include_finished: bool,
     },
+    /// Part of a finished job's model artifact: `max_bytes` (at most
+    /// [`MAX_ARTIFACT_CHUNK`]) from `offset`, so that a large model travels
+    /// in pieces that show progress and resume after a drop.
+    Artifact {
+        /// The job.
+        job: JobId,
+        /// First byte wanted.
+        offset: u64,
+        /// Most bytes wanted.
+        max_bytes: u32,
+    },
 }
+
+/// Largest artifact chunk one reply carries (4 MiB).
+pub const MAX_ARTIFACT_CHUNK: u32 = 4 << 20;
 
 impl WireMessage for JobRequest {
     const TAG: [u8; 4] = *b"VJRQ";
@@ -434,6 +448,18 @@ pub enum JobResponse {
     List(Vec<JobStatus>),
     /// The request was not carried out, and why.
     Refused(String),
+    /// A piece of a job's model artifact.
+    ArtifactChunk {
+        /// The job.
+        job: JobId,
+        /// Where in the artifact `bytes` start.
+        offset: u64,
+        /// The artifact's whole size.
+        total: u64,
+        /// The piece.
+        #[serde(with = "crate::byte_string")]
+        bytes: Vec<u8>,
+    },
 }
 
 impl WireMessage for JobResponse {

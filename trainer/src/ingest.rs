@@ -71,8 +71,24 @@ enum Input {
     Announce(EpisodeAnnounce),
 }
 
+/// An episode that just became complete in the store.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct CompletedEpisode {
+    /// The cell.
+    pub cell: CellId,
+    /// Its episode number.
+    pub episode: u64,
+}
+
+/// Completions waiting for the service (auto-training); when full the
+/// notice is dropped and logged: the demonstration itself is stored, only
+/// an automatic job is not queued for it.
+pub const COMPLETED_QUEUE: usize = 1024;
+
 /// Everything a cell worker needs.
 struct Shared {
+    /// Told of every completed episode, if anyone listens.
+    completed: Option<mpsc::Sender<CompletedEpisode>>,
     store: Store,
     session: Session,
     keys: Keys,
@@ -130,9 +146,21 @@ impl Ingest {
         keys: Keys,
         shutdown: CancellationToken,
     ) -> Result<Ingest, IngestError> {
+        Self::start_notifying(store, session, keys, shutdown, None).await
+    }
+
+    /// The same, telling `completed` of every episode that becomes complete.
+    pub async fn start_notifying(
+        store: Store,
+        session: Session,
+        keys: Keys,
+        shutdown: CancellationToken,
+        completed: Option<mpsc::Sender<CompletedEpisode>>,
+    ) -> Result<Ingest, IngestError> {
         let stats = Arc::new(IngestStats::default());
         let router = Arc::new(Router {
             shared: Arc::new(Shared {
+                completed,
                 store,
                 session: session.clone(),
                 keys: keys.clone(),
@@ -500,6 +528,15 @@ impl CellWorker {
                     .fetch_add(1, Ordering::Relaxed);
                 self.publish_commit(episode).await;
                 tracing::info!(cell = %self.cell, episode, "demonstration complete");
+                if let Some(completed) = &self.shared.completed {
+                    let notice = CompletedEpisode {
+                        cell: self.cell.clone(),
+                        episode,
+                    };
+                    if completed.try_send(notice).is_err() {
+                        tracing::warn!(cell = %self.cell, episode, "completion notice dropped");
+                    }
+                }
             }
             Ok(false) => {}
             Err(error) => {

@@ -7,6 +7,7 @@
 //! reach them through `spawn_blocking`.
 
 pub mod bpm;
+pub mod client;
 pub mod fit;
 pub mod gram;
 pub mod ingest;

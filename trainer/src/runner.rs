@@ -460,7 +460,11 @@ pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), JobError> {
         path: path.to_owned(),
         source,
     };
-    let directory = path.parent().unwrap_or(Path::new("."));
+    // A bare file name has the empty path as its parent.
+    let directory = match path.parent() {
+        Some(parent) if !parent.as_os_str().is_empty() => parent,
+        _ => Path::new("."),
+    };
     let file_name = path.file_name().unwrap_or_default().to_string_lossy();
     let temporary = directory.join(format!(".{file_name}.partial"));
     let mut file = std::fs::File::create(&temporary).map_err(error)?;

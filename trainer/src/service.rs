@@ -1,17 +1,40 @@
 //! The trainer service: what `vtp trainer` runs on the back-end PC, shared
 //! by every cell of a fleet.
 //!
-//! It stores the demonstrations cells stream to it ([`crate::ingest`]) and
-//! declares its presence with a liveliness token, so edges and operators
-//! can see whether it is up.
+//! - stores the demonstrations cells stream to it ([`crate::ingest`]);
+//! - runs training jobs from the persistent queue ([`crate::scheduler`]),
+//!   answering [`JobRequest`]s on its jobs queryable and publishing each
+//!   job's [`JobProgress`];
+//! - queues a job by itself when a new demonstration completes for a cell
+//!   and task that opted in (`auto_train`);
+//! - declares its presence with a liveliness token.
+//!
+//! Progress comes from fitting threads, which must never wait on the
+//! network: it goes through a queue of [`PROGRESS_QUEUE`]; when full, the
+//! report is dropped (the next one supersedes it, and the final state is
+//! in the database).
 
-use crate::ingest::{Ingest, IngestError, IngestStats};
+use crate::ingest::{COMPLETED_QUEUE, CompletedEpisode, Ingest, IngestError, IngestStats};
+use crate::queue::QueueError;
+use crate::runner;
+use crate::scheduler::{Scheduler, SchedulerConfig, SchedulerError, SchedulerHandle};
 use crate::store::{Store, StoreError};
 use std::path::PathBuf;
 use std::sync::Arc;
+use tokio::sync::mpsc;
+use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
+use vtp_bus::{DecodeErrors, decode, payload};
+use vtp_proto::ids::{CellId, TaskId};
+use vtp_proto::jobs::{JobId, JobProgress, JobRequest, JobResponse, JobSpec, MAX_ARTIFACT_CHUNK};
 use vtp_proto::keys::Keys;
 use zenoh::Session;
+use zenoh::qos::CongestionControl;
+
+/// Progress reports waiting to be published; see the module comment.
+pub const PROGRESS_QUEUE: usize = 256;
+/// Who the automatic retraining policy says asked.
+pub const AUTO_TRAIN_REQUESTER: &str = "auto-train";
 
 /// How the trainer runs.
 #[derive(Clone, Debug)]
@@ -20,6 +43,11 @@ pub struct TrainerConfig {
     pub data: PathBuf,
     /// Keys of the fleet's namespace.
     pub keys: Keys,
+    /// Jobs and concurrency.
+    pub scheduler: SchedulerConfig,
+    /// (cell, task) pairs retrained automatically, with the paper's
+    /// parameters, whenever a new demonstration of theirs completes.
+    pub auto_train: Vec<(CellId, TaskId)>,
 }
 
 /// Why the trainer stopped.
@@ -29,14 +57,23 @@ pub enum ServiceError {
     Store(#[from] StoreError),
     #[error(transparent)]
     Ingest(#[from] IngestError),
+    #[error(transparent)]
+    Scheduler(#[from] SchedulerError),
     #[error("Zenoh: {0}")]
     Zenoh(String),
+}
+
+fn zenoh_error(error: impl std::fmt::Display) -> ServiceError {
+    ServiceError::Zenoh(error.to_string())
 }
 
 /// A started trainer, for callers that want its counters (the demo, tests).
 pub struct Trainer {
     ingest: Ingest,
     store: Store,
+    scheduler: SchedulerHandle,
+    tasks: JoinSet<Result<(), ServiceError>>,
+    request_errors: Arc<DecodeErrors>,
     _alive: zenoh::liveliness::LivelinessToken,
 }
 
@@ -48,22 +85,63 @@ impl Trainer {
         shutdown: CancellationToken,
     ) -> Result<Trainer, ServiceError> {
         let store = Store::open(&config.data).await?;
-        let ingest = Ingest::start(
+        let (completed_tx, completed_rx) = mpsc::channel(COMPLETED_QUEUE);
+        let ingest = Ingest::start_notifying(
             store.clone(),
             session.clone(),
             config.keys.clone(),
-            shutdown,
+            shutdown.clone(),
+            Some(completed_tx),
         )
         .await?;
+
+        let (progress_tx, progress_rx) = mpsc::channel::<JobProgress>(PROGRESS_QUEUE);
+        let scheduler = Scheduler::new(store.clone(), config.scheduler.clone());
+        let handle = scheduler.handle();
+        let mut tasks = JoinSet::new();
+        tasks.spawn({
+            let shutdown = shutdown.clone();
+            let sink = Arc::new(move |progress: JobProgress| {
+                let _ = progress_tx.try_send(progress);
+            });
+            async move { Ok(scheduler.run(sink, shutdown).await?) }
+        });
+        tasks.spawn(publish_progress(
+            session.clone(),
+            config.keys.clone(),
+            progress_rx,
+        ));
+        tasks.spawn(auto_train(
+            store.clone(),
+            handle.clone(),
+            config.auto_train.clone(),
+            completed_rx,
+            shutdown.clone(),
+        ));
+        let request_errors = Arc::new(DecodeErrors::default());
+        let queryable = session
+            .declare_queryable(config.keys.jobs())
+            .await
+            .map_err(zenoh_error)?;
+        tasks.spawn(serve_jobs(
+            store.clone(),
+            queryable,
+            handle.clone(),
+            request_errors.clone(),
+            shutdown.clone(),
+        ));
         let alive = session
             .liveliness()
             .declare_token(config.keys.trainer_alive())
             .await
-            .map_err(|e| ServiceError::Zenoh(e.to_string()))?;
+            .map_err(zenoh_error)?;
         tracing::info!(data = %config.data.display(), "trainer started");
         Ok(Trainer {
             ingest,
             store,
+            scheduler: handle,
+            tasks,
+            request_errors,
             _alive: alive,
         })
     }
@@ -73,17 +151,37 @@ impl Trainer {
         self.ingest.stats()
     }
 
+    /// Job requests that did not decode.
+    pub fn request_errors(&self) -> &DecodeErrors {
+        &self.request_errors
+    }
+
     /// The store.
     pub fn store(&self) -> &Store {
         &self.store
     }
 
-    /// Waits for the workers (stopped by the shutdown token) and closes
-    /// the store.
-    pub async fn stopped(self) {
+    /// Submits and cancels jobs in-process.
+    pub fn scheduler(&self) -> &SchedulerHandle {
+        &self.scheduler
+    }
+
+    /// Waits for everything (stopped by the shutdown token) and closes the
+    /// store; running jobs are handed back to the queue.
+    pub async fn stopped(mut self) -> Result<(), ServiceError> {
         self.ingest.stopped().await;
+        let mut result = Ok(());
+        while let Some(outcome) = self.tasks.join_next().await {
+            if let Ok(Err(error)) = outcome {
+                tracing::error!(%error, "trainer task");
+                if result.is_ok() {
+                    result = Err(error);
+                }
+            }
+        }
         self.store.close().await;
         tracing::info!("trainer stopped");
+        result
     }
 }
 
@@ -95,6 +193,179 @@ pub async fn run(
 ) -> Result<(), ServiceError> {
     let trainer = Trainer::start(&config, session, shutdown.clone()).await?;
     shutdown.cancelled().await;
-    trainer.stopped().await;
+    trainer.stopped().await
+}
+
+async fn publish_progress(
+    session: Session,
+    keys: Keys,
+    mut reports: mpsc::Receiver<JobProgress>,
+) -> Result<(), ServiceError> {
+    // Ends when the scheduler (the only sender) has ended.
+    while let Some(progress) = reports.recv().await {
+        if let Err(error) = session
+            .put(keys.job_progress(progress.job.0), payload(&progress))
+            // Progress is superseded by the next report: never hold a queue.
+            .congestion_control(CongestionControl::Drop)
+            .await
+        {
+            tracing::warn!(%error, "publishing job progress");
+        }
+    }
     Ok(())
+}
+
+async fn auto_train(
+    store: Store,
+    scheduler: SchedulerHandle,
+    policy: Vec<(CellId, TaskId)>,
+    mut completed: mpsc::Receiver<CompletedEpisode>,
+    shutdown: CancellationToken,
+) -> Result<(), ServiceError> {
+    loop {
+        let notice = tokio::select! {
+            _ = shutdown.cancelled() => return Ok(()),
+            notice = completed.recv() => match notice {
+                Some(notice) => notice,
+                None => return Ok(()),
+            },
+        };
+        let episodes = store.episodes(Some(&notice.cell)).await?;
+        let Some(task) = episodes
+            .iter()
+            .find(|e| e.episode == notice.episode)
+            .and_then(|e| e.task.clone())
+        else {
+            continue;
+        };
+        if !policy.contains(&(notice.cell.clone(), task.clone())) {
+            continue;
+        }
+        let spec = JobSpec::paper(notice.cell.clone(), task.clone());
+        match scheduler.submit(&spec, AUTO_TRAIN_REQUESTER).await {
+            Ok(job) => {
+                tracing::info!(cell = %notice.cell, %task, job = job.0, "retraining after a new demonstration")
+            }
+            Err(error) => {
+                tracing::warn!(cell = %notice.cell, %error, "automatic retraining not queued")
+            }
+        }
+    }
+}
+
+async fn serve_jobs(
+    store: Store,
+    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    scheduler: SchedulerHandle,
+    errors: Arc<DecodeErrors>,
+    shutdown: CancellationToken,
+) -> Result<(), ServiceError> {
+    loop {
+        let query = tokio::select! {
+            _ = shutdown.cancelled() => return Ok(()),
+            query = queryable.recv_async() => match query {
+                Ok(query) => query,
+                Err(_) => return Ok(()),
+            },
+        };
+        let response = match query.payload().map(decode::<JobRequest>) {
+            Some(Ok(request)) => answer(&store, &scheduler, request).await,
+            Some(Err(error)) => {
+                errors.record("job request", query.key_expr().as_str(), &error);
+                JobResponse::Refused(format!("the request does not decode: {error}"))
+            }
+            None => JobResponse::Refused("a job request needs a payload".into()),
+        };
+        if let Err(error) = query
+            .reply(query.key_expr().clone(), payload(&response))
+            .await
+        {
+            tracing::warn!(%error, "replying to a job request");
+        }
+    }
+}
+
+async fn answer(store: &Store, scheduler: &SchedulerHandle, request: JobRequest) -> JobResponse {
+    let refused = |error: QueueError| JobResponse::Refused(error.to_string());
+    match request {
+        JobRequest::Submit { spec, requested_by } => {
+            if let Err(error) = spec.validate() {
+                return JobResponse::Refused(error.to_string());
+            }
+            match scheduler.submit(&spec, &requested_by).await {
+                Ok(job) => JobResponse::Submitted(job),
+                Err(error) => refused(error),
+            }
+        }
+        JobRequest::Status(job) => match scheduler.queue().status(job).await {
+            Ok(status) => JobResponse::Status(Box::new(status)),
+            Err(error) => refused(error),
+        },
+        JobRequest::Cancel { job, requested_by } => {
+            match scheduler.cancel(job, &requested_by).await {
+                Ok(outcome) => match outcome.refusal(job) {
+                    Some(reason) => JobResponse::Refused(reason),
+                    None => JobResponse::Cancelled(job),
+                },
+                Err(error) => refused(error),
+            }
+        }
+        JobRequest::List {
+            cell,
+            include_finished,
+        } => match scheduler
+            .queue()
+            .list(cell.as_ref(), include_finished)
+            .await
+        {
+            Ok(jobs) => JobResponse::List(jobs),
+            Err(error) => refused(error),
+        },
+        JobRequest::Artifact {
+            job,
+            offset,
+            max_bytes,
+        } => artifact_chunk(store, scheduler, job, offset, max_bytes).await,
+    }
+}
+
+async fn artifact_chunk(
+    store: &Store,
+    scheduler: &SchedulerHandle,
+    job: JobId,
+    offset: u64,
+    max_bytes: u32,
+) -> JobResponse {
+    let status = match scheduler.queue().status(job).await {
+        Ok(status) => status,
+        Err(error) => return JobResponse::Refused(error.to_string()),
+    };
+    let Some(result) = status.result else {
+        return JobResponse::Refused(format!(
+            "job {} has no model (it is {:?})",
+            job.0, status.state
+        ));
+    };
+    let path = runner::artifact_path(store, &result);
+    let length = max_bytes.min(MAX_ARTIFACT_CHUNK) as usize;
+    let read = tokio::task::spawn_blocking(move || -> std::io::Result<(u64, Vec<u8>)> {
+        use std::os::unix::fs::FileExt;
+        let file = std::fs::File::open(&path)?;
+        let total = file.metadata()?.len();
+        let length = length.min(total.saturating_sub(offset) as usize);
+        let mut bytes = vec![0u8; length];
+        file.read_exact_at(&mut bytes, offset)?;
+        Ok((total, bytes))
+    })
+    .await
+    .expect("the artifact read does not panic");
+    match read {
+        Ok((total, bytes)) => JobResponse::ArtifactChunk {
+            job,
+            offset,
+            total,
+            bytes,
+        },
+        Err(error) => JobResponse::Refused(format!("job {}'s artifact: {error}", job.0)),
+    }
 }

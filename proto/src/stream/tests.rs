@@ -49,10 +49,10 @@ fn announce_golden_bytes() {
     assert_eq!(
         hex(&bytes),
         format!(
-            "56414e4e0100{}{}{}{}",
+            "56414e4e0100{}{}010501{}{}",
             "0663656c6c2d31",
             "02",
-            format!("010501{}", "07".repeat(32)),
+            "07".repeat(32),
             "020900"
         )
     );

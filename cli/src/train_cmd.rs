@@ -1,0 +1,302 @@
+//! `vtp train` and `vtp jobs`: the trainer's job queue from anywhere on the
+//! Zenoh network.
+
+use crate::fit_cmd::Lighting;
+use crate::service_cmd::BusArgs;
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::time::Duration;
+use vtp_bus::BusMode;
+use vtp_proto::LightingMeasure;
+use vtp_proto::ids::{CellId, TaskId};
+use vtp_proto::jobs::{JobPhase, JobSpec, JobState, JobStatus};
+use vtp_trainer::client::TrainerClient;
+
+/// `vtp train`.
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    /// The cell whose demonstrations to train on.
+    #[arg(long)]
+    cell: String,
+    /// The task.
+    #[arg(long, default_value = "push")]
+    task: String,
+    /// Episode numbers to use (default: every complete demonstration of
+    /// the cell and task when the job starts).
+    #[arg(long, value_delimiter = ',', value_name = "N,...")]
+    episodes: Option<Vec<u64>>,
+    /// Lighting measure: none, normalize (eq. 5) or diversify (eq. 6).
+    #[arg(long, value_enum, default_value = "none")]
+    lighting: Lighting,
+    /// Gammas of diversification.
+    #[arg(long, value_delimiter = ',', default_value = "0.8,0.9,1.1,1.2")]
+    gammas: Vec<f32>,
+    /// Number of principal components N (the paper: 50).
+    #[arg(long, default_value_t = 50)]
+    components: u32,
+    /// BPM's time budget, seconds (the paper: 300).
+    #[arg(long, default_value_t = 300.0)]
+    time_budget: f32,
+    /// Wait for the job, showing its progress, and print the result.
+    #[arg(long)]
+    wait: bool,
+    /// With --wait: write the model here (a file `vtp play` takes).
+    #[arg(long, value_name = "MODEL.vtpm", requires = "wait")]
+    out: Option<PathBuf>,
+    /// Who asks (kept with the job).
+    #[arg(long = "as", default_value = "operator")]
+    requested_by: String,
+    /// One JSON object at the end instead of text.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    bus: BusArgs,
+}
+
+/// `vtp jobs`.
+#[derive(clap::Args)]
+pub struct JobsArgs {
+    /// Only this cell's jobs.
+    #[arg(long)]
+    cell: Option<String>,
+    /// Also finished jobs.
+    #[arg(long)]
+    all: bool,
+    /// Cancel this job (queued: at once; running: at its next BPM epoch).
+    #[arg(long, value_name = "JOB")]
+    cancel: Option<u64>,
+    /// Who asks (for --cancel).
+    #[arg(long = "as", default_value = "operator")]
+    requested_by: String,
+    /// One JSON array instead of a table.
+    #[arg(long)]
+    json: bool,
+    #[command(flatten)]
+    bus: BusArgs,
+}
+
+async fn client(bus: &BusArgs) -> Result<(zenoh::Session, TrainerClient)> {
+    let config = bus.config(BusMode::Client, &[], &["tcp/127.0.0.1:7447"])?;
+    let session = vtp_bus::open(&config).await?;
+    Ok((session.clone(), TrainerClient::new(session, config.keys())))
+}
+
+pub fn train(args: &TrainArgs) -> Result<()> {
+    let cell: CellId = args.cell.parse().context("--cell")?;
+    let task: TaskId = args.task.parse().context("--task")?;
+    let mut spec = JobSpec::paper(cell, task);
+    spec.episodes = args.episodes.clone();
+    spec.components = args.components;
+    spec.training.time_budget_s = args.time_budget;
+    spec.lighting = match args.lighting {
+        Lighting::None => LightingMeasure::None,
+        Lighting::Normalize => LightingMeasure::Normalize,
+        Lighting::Diversify => LightingMeasure::Diversify {
+            gammas: args.gammas.clone(),
+        },
+    };
+    spec.validate().context("the job's parameters")?;
+    crate::service_cmd::runtime()?.block_on(async {
+        let (session, trainer) = client(&args.bus).await?;
+        let job = trainer.submit(spec, &args.requested_by).await?;
+        if !args.wait {
+            if args.json {
+                println!("{}", serde_json::json!({ "job": job.0, "state": "queued" }));
+            } else {
+                println!("job {} queued; follow it with `vtp jobs` or `vtp train ... --wait`", job.0);
+            }
+            return Ok(());
+        }
+        let (mut progress, _subscription) = trainer.watch(job).await?;
+        let bar = if args.json {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(1000)
+        };
+        bar.set_style(ProgressStyle::with_template(
+            "job {prefix} [{bar:30}] {percent:>3}% {msg}",
+        )?);
+        bar.set_prefix(job.0.to_string());
+        bar.set_message("queued");
+        let mut poll = tokio::time::interval(Duration::from_secs(1));
+        let status = loop {
+            tokio::select! {
+                Some(report) = progress.recv() => {
+                    bar.set_position((report.fraction * 1000.0) as u64);
+                    let mut message = format!("{:?}", report.phase);
+                    if let Some(epoch) = report.epoch {
+                        message += &format!(" epoch {epoch}");
+                    }
+                    if let Some(residual) = report.residual {
+                        message += &format!(" residual {residual:.2e}");
+                    }
+                    if let Some(eta) = report.eta_seconds {
+                        message += &format!(" eta <= {eta:.0} s");
+                    }
+                    bar.set_message(message);
+                    if !matches!(report.phase, JobPhase::Done | JobPhase::Failed | JobPhase::Cancelled) {
+                        continue;
+                    }
+                }
+                _ = poll.tick() => {}
+            }
+            // Progress reports may be dropped; the queue's word is final.
+            let status = trainer.status(job).await?;
+            if matches!(status.state, JobState::Succeeded | JobState::Failed | JobState::Cancelled) {
+                break status;
+            }
+        };
+        bar.finish_and_clear();
+        let written = match (&args.out, &status.result) {
+            (Some(out), Some(_)) => {
+                let bar = if args.json { ProgressBar::hidden() } else { ProgressBar::new(0) };
+                bar.set_style(ProgressStyle::with_template(
+                    "model [{bar:30}] {bytes}/{total_bytes}",
+                )?);
+                let size = trainer
+                    .download(job, out, |done, total| {
+                        bar.set_length(total);
+                        bar.set_position(done);
+                    })
+                    .await?;
+                bar.finish_and_clear();
+                Some((out.clone(), size))
+            }
+            _ => None,
+        };
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        report(&status, written.as_ref(), args.json)?;
+        if status.state != JobState::Succeeded {
+            anyhow::bail!(
+                "job {} ended {:?}: {}",
+                job.0,
+                status.state,
+                status.error.as_deref().unwrap_or("no reason recorded")
+            );
+        }
+        Ok(())
+    })
+}
+
+fn report(status: &JobStatus, written: Option<&(PathBuf, u64)>, json: bool) -> Result<()> {
+    let result = status.result.as_ref();
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "job": status.id.0,
+                "state": format!("{:?}", status.state),
+                "error": status.error,
+                "frames": result.map(|r| r.frames),
+                "pca_seconds": result.map(|r| r.pca_seconds),
+                "bpm_seconds": result.map(|r| r.bpm_seconds),
+                "epochs": result.map(|r| r.epochs),
+                "final_residual": result.map(|r| r.final_residual),
+                "stop_reason": result.map(|r| format!("{:?}", r.stop_reason)),
+                "model_hash": result.map(|r| r.model_hash.to_string()),
+                "model_bytes": result.map(|r| r.model_bytes),
+                "model_file": written.map(|(path, _)| path.display().to_string()),
+                "seconds": match (status.started_unix_ms, status.finished_unix_ms) {
+                    (Some(start), Some(end)) => Some((end - start) as f64 / 1e3),
+                    _ => None,
+                },
+            })
+        );
+        return Ok(());
+    }
+    println!("job {}: {:?}", status.id.0, status.state);
+    if let Some(result) = result {
+        println!(
+            "  {} frames of episodes {:?}: PCA {:.2} s, BPM {:.2} s ({} epochs, residual {:.2e}, {:?})",
+            result.frames,
+            result.episodes,
+            result.pca_seconds,
+            result.bpm_seconds,
+            result.epochs,
+            result.final_residual,
+            result.stop_reason
+        );
+        println!(
+            "  model {} ({} bytes)",
+            result.model_hash, result.model_bytes
+        );
+    }
+    if let Some((path, _)) = written {
+        println!(
+            "  written to {} (play it with `vtp play --model {}`)",
+            path.display(),
+            path.display()
+        );
+    }
+    if let Some(error) = &status.error {
+        println!("  error: {error}");
+    }
+    Ok(())
+}
+
+pub fn jobs(args: &JobsArgs) -> Result<()> {
+    let cell = args
+        .cell
+        .as_deref()
+        .map(str::parse::<CellId>)
+        .transpose()
+        .context("--cell")?;
+    crate::service_cmd::runtime()?.block_on(async {
+        let (session, trainer) = client(&args.bus).await?;
+        if let Some(job) = args.cancel {
+            trainer
+                .cancel(vtp_proto::jobs::JobId(job), &args.requested_by)
+                .await?;
+            println!("job {job}: cancelled (a running job stops at its next BPM epoch)");
+        }
+        let jobs = trainer.list(cell, args.all).await?;
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        if args.json {
+            let rows: Vec<_> = jobs
+                .iter()
+                .map(|j| {
+                    serde_json::json!({
+                        "job": j.id.0,
+                        "cell": j.spec.cell.as_str(),
+                        "task": j.spec.task.as_str(),
+                        "state": format!("{:?}", j.state),
+                        "submitted_by": j.submitted_by,
+                        "attempts": j.attempts,
+                        "phase": j.progress.as_ref().map(|p| format!("{:?}", p.phase)),
+                        "error": j.error,
+                    })
+                })
+                .collect();
+            println!("{}", serde_json::to_string_pretty(&rows)?);
+            return Ok(());
+        }
+        if jobs.is_empty() {
+            println!(
+                "no jobs{}",
+                if args.all {
+                    ""
+                } else {
+                    " queued or running (--all shows finished ones)"
+                }
+            );
+            return Ok(());
+        }
+        println!(
+            "{:>5}  {:<16} {:<12} {:<10} {:<12} {:>8}",
+            "job", "cell", "task", "state", "asked by", "attempts"
+        );
+        for j in &jobs {
+            println!(
+                "{:>5}  {:<16} {:<12} {:<10} {:<12} {:>8}",
+                j.id.0,
+                j.spec.cell.as_str(),
+                j.spec.task.as_str(),
+                format!("{:?}", j.state),
+                j.submitted_by,
+                j.attempts
+            );
+        }
+        Ok(())
+    })
+}

@@ -1,0 +1,206 @@
+//! Talking to a trainer over Zenoh: what `vtp train`, `vtp jobs`, the demo
+//! and the tests use.
+
+use std::path::Path;
+use std::time::Duration;
+use tokio::sync::mpsc;
+use vtp_bus::{decode, payload};
+use vtp_proto::ids::CellId;
+use vtp_proto::jobs::{
+    JobId, JobProgress, JobRequest, JobResponse, JobSpec, JobStatus, MAX_ARTIFACT_CHUNK,
+};
+use vtp_proto::keys::Keys;
+use vtp_proto::wire::WireError;
+use zenoh::Session;
+use zenoh::qos::CongestionControl;
+
+/// How long one request may take.
+pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
+/// Progress reports buffered for a watcher; older ones are dropped when
+/// it falls behind (the next report supersedes them).
+pub const WATCH_QUEUE: usize = 64;
+
+/// Why a request failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error(
+        "no trainer answered on {key} within {timeout:?}: is `vtp trainer` running and reachable (--connect)?"
+    )]
+    NoAnswer { key: String, timeout: Duration },
+    #[error("the trainer refused: {0}")]
+    Refused(String),
+    #[error("the trainer's answer does not decode: {0}")]
+    Decode(#[from] WireError),
+    #[error("unexpected answer from the trainer: {0}")]
+    Unexpected(String),
+    #[error("Zenoh: {0}")]
+    Zenoh(String),
+    #[error("writing the model: {0}")]
+    Write(String),
+}
+
+/// A trainer, reached through a session.
+#[derive(Clone)]
+pub struct TrainerClient {
+    session: Session,
+    keys: Keys,
+}
+
+impl TrainerClient {
+    /// A client of the trainer in `keys`' namespace.
+    pub fn new(session: Session, keys: Keys) -> TrainerClient {
+        TrainerClient { session, keys }
+    }
+
+    /// One request, one answer; a `Refused` answer is an error.
+    pub async fn request(&self, request: &JobRequest) -> Result<JobResponse, ClientError> {
+        let key = self.keys.jobs();
+        let replies = self
+            .session
+            .get(&key)
+            .payload(payload(request))
+            .congestion_control(CongestionControl::Block)
+            .timeout(REQUEST_TIMEOUT)
+            .await
+            .map_err(|e| ClientError::Zenoh(e.to_string()))?;
+        // One trainer answers; the first reply is the answer.
+        let Ok(reply) = replies.recv_async().await else {
+            return Err(ClientError::NoAnswer {
+                key,
+                timeout: REQUEST_TIMEOUT,
+            });
+        };
+        match reply.result() {
+            Ok(sample) => match decode::<JobResponse>(sample.payload())? {
+                JobResponse::Refused(reason) => Err(ClientError::Refused(reason)),
+                response => Ok(response),
+            },
+            Err(error) => Err(ClientError::Refused(
+                String::from_utf8_lossy(&error.payload().to_bytes()).into_owned(),
+            )),
+        }
+    }
+
+    /// Queues a job.
+    pub async fn submit(&self, spec: JobSpec, requested_by: &str) -> Result<JobId, ClientError> {
+        match self
+            .request(&JobRequest::Submit {
+                spec,
+                requested_by: requested_by.into(),
+            })
+            .await?
+        {
+            JobResponse::Submitted(job) => Ok(job),
+            other => Err(ClientError::Unexpected(format!("{other:?}"))),
+        }
+    }
+
+    /// One job's status.
+    pub async fn status(&self, job: JobId) -> Result<JobStatus, ClientError> {
+        match self.request(&JobRequest::Status(job)).await? {
+            JobResponse::Status(status) => Ok(*status),
+            other => Err(ClientError::Unexpected(format!("{other:?}"))),
+        }
+    }
+
+    /// Cancels a queued job or stops a running one.
+    pub async fn cancel(&self, job: JobId, requested_by: &str) -> Result<(), ClientError> {
+        match self
+            .request(&JobRequest::Cancel {
+                job,
+                requested_by: requested_by.into(),
+            })
+            .await?
+        {
+            JobResponse::Cancelled(_) => Ok(()),
+            other => Err(ClientError::Unexpected(format!("{other:?}"))),
+        }
+    }
+
+    /// The queue.
+    pub async fn list(
+        &self,
+        cell: Option<CellId>,
+        include_finished: bool,
+    ) -> Result<Vec<JobStatus>, ClientError> {
+        match self
+            .request(&JobRequest::List {
+                cell,
+                include_finished,
+            })
+            .await?
+        {
+            JobResponse::List(jobs) => Ok(jobs),
+            other => Err(ClientError::Unexpected(format!("{other:?}"))),
+        }
+    }
+
+    /// Progress reports of `job` as the trainer publishes them.
+    pub async fn watch(
+        &self,
+        job: JobId,
+    ) -> Result<(mpsc::Receiver<JobProgress>, zenoh::pubsub::Subscriber<()>), ClientError> {
+        let (sender, receiver) = mpsc::channel(WATCH_QUEUE);
+        let subscriber = self
+            .session
+            .declare_subscriber(self.keys.job_progress(job.0))
+            .callback(move |sample| {
+                if let Ok(progress) = decode::<JobProgress>(sample.payload()) {
+                    let _ = sender.try_send(progress);
+                }
+            })
+            .await
+            .map_err(|e| ClientError::Zenoh(e.to_string()))?;
+        Ok((receiver, subscriber))
+    }
+
+    /// Fetches a finished job's model artifact in chunks and writes it to
+    /// `out` atomically; `on_chunk(done, total)` after each chunk. Returns
+    /// the artifact's bytes written.
+    pub async fn download(
+        &self,
+        job: JobId,
+        out: &Path,
+        mut on_chunk: impl FnMut(u64, u64),
+    ) -> Result<u64, ClientError> {
+        let mut artifact = Vec::new();
+        loop {
+            let response = self
+                .request(&JobRequest::Artifact {
+                    job,
+                    offset: artifact.len() as u64,
+                    max_bytes: MAX_ARTIFACT_CHUNK,
+                })
+                .await?;
+            let JobResponse::ArtifactChunk {
+                offset,
+                total,
+                bytes,
+                ..
+            } = response
+            else {
+                return Err(ClientError::Unexpected(format!("{response:?}")));
+            };
+            if offset != artifact.len() as u64 || (bytes.is_empty() && offset < total) {
+                return Err(ClientError::Unexpected(format!(
+                    "artifact chunk at {offset} of {total} with {} bytes",
+                    bytes.len()
+                )));
+            }
+            artifact.extend_from_slice(&bytes);
+            on_chunk(artifact.len() as u64, total);
+            if artifact.len() as u64 >= total {
+                break;
+            }
+        }
+        let size = artifact.len() as u64;
+        let out = out.to_owned();
+        tokio::task::spawn_blocking(move || {
+            crate::runner::write_atomically(&out, &artifact)
+                .map_err(|error| ClientError::Write(error.to_string()))
+        })
+        .await
+        .expect("the artifact write does not panic")?;
+        Ok(size)
+    }
+}
