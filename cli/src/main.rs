@@ -13,8 +13,10 @@ mod pca_cmd;
 mod play_cmd;
 mod process;
 mod robot_cmd;
+mod service_cmd;
 mod sim_cmd;
 mod teach_cmd;
+mod train_cmd;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -42,8 +44,8 @@ enum Command {
     },
     /// Measure PCA fit, per-frame playback compute and BPM training on
     /// generated teaching data (817 VGA frames), optionally beside the
-    /// Python peers.
-    Bench(bench::BenchArgs),
+    /// Python peers; `vtp bench ingest` measures demonstration streaming.
+    Bench(bench::BenchCommand),
     /// Record a demonstration into the cell's spool: camera frames,
     /// commanded movements and robot poses at 30 Hz.
     ///
@@ -137,6 +139,20 @@ enum Command {
         #[command(subcommand)]
         command: RobotCommand,
     },
+    /// Run the trainer service: stores the demonstrations cells stream to
+    /// it (none is lost across link drops and restarts) and trains models.
+    Trainer(service_cmd::TrainerArgs),
+    /// Run the edge agent's network side: streams this cell's spool to the
+    /// trainer and answers its back-fill queries.
+    Edge(service_cmd::EdgeArgs),
+    /// List the demonstrations a trainer holds.
+    Demos(service_cmd::DemosArgs),
+    /// Queue a training job on the trainer (PCA + BPM on a cell's
+    /// demonstrations); --wait shows its progress and --out fetches the
+    /// model.
+    Train(train_cmd::TrainArgs),
+    /// List the trainer's job queue, or cancel a job.
+    Jobs(train_cmd::JobsArgs),
     /// The simulated cell (physics, camera, lamps) that stands in for the
     /// robot, camera and wood block.
     Sim {
@@ -273,7 +289,7 @@ fn main() -> anyhow::Result<()> {
                     out,
                 },
         } => pca_cmd::fit(&frames, components, &out),
-        Command::Bench(args) => bench::run(&args),
+        Command::Bench(command) => bench::run_command(&command),
         Command::Teach {
             place,
             task,
@@ -335,6 +351,11 @@ fn main() -> anyhow::Result<()> {
                 speed,
             } => robot_cmd::move_to(&controller, &to, speed),
         },
+        Command::Trainer(args) => service_cmd::trainer(&args),
+        Command::Edge(args) => service_cmd::edge(&args),
+        Command::Demos(args) => service_cmd::demos(&args),
+        Command::Train(args) => train_cmd::train(&args),
+        Command::Jobs(args) => train_cmd::jobs(&args),
         Command::Sim { command } => match command {
             SimCommand::Snapshot {
                 block,
