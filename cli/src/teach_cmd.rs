@@ -42,6 +42,7 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
         },
         max_steps: 30 * 120,
         max_wait_ticks: 30 * 10,
+        disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
     };
     let bar = ProgressBar::new_spinner()
         .with_message("teaching on the simulated cell (scripted operator)");
@@ -100,6 +101,7 @@ fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
         scaling: StickScaling::default(),
         max_steps: 30 * 600,
         max_wait_ticks: 30 * 600,
+        disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
     };
     let result = teach(&config, &mut camera, &mut keyboard, &driver, &spool);
     drop(keyboard);

@@ -7,6 +7,12 @@
 //! target by Movement(t). The loop never waits on the disk (the recorder
 //! queues) or the network (the driver's own thread talks to the
 //! controller).
+//!
+//! A teaching config may disturb the executed motion (DART, see
+//! [`vtp_sim::disturbance`]): the robot's target then moves by Movement(t)
+//! plus a seeded offset while the recorded Movement(t) stays the
+//! operator's, so that the demonstration shows how the operator recovers.
+//! The hand feedback records where the hand actually went. Off by default.
 
 use crate::camera::{CameraError, CameraSource};
 use crate::recorder::{Recorder, RecorderError};
@@ -16,6 +22,7 @@ use crate::teleop::{StickScaling, Teleop, TeleopError};
 use std::time::{SystemTime, UNIX_EPOCH};
 use vtp_proto::episode::{EpisodeStart, Step};
 use vtp_proto::ids::{CellId, TaskId};
+use vtp_sim::disturbance::{Disturbance, DisturbanceConfig};
 
 /// What to teach and how.
 #[derive(Clone, Debug)]
@@ -32,6 +39,8 @@ pub struct TeachConfig {
     pub max_steps: u64,
     /// Ticks to wait for the operator's start before giving up.
     pub max_wait_ticks: u64,
+    /// Disturbance of the executed motion (off unless configured).
+    pub disturbance: DisturbanceConfig,
 }
 
 /// Why teaching ended without a complete episode.
@@ -70,6 +79,7 @@ pub fn teach(
     let mut target = robot.status().commanded_mm;
     let mut recording: Option<(Recorder, u64, u64)> = None; // recorder, steps, start ns
     let mut waited = 0u64;
+    let mut disturbance = Disturbance::new(config.disturbance.clone());
     loop {
         let info = camera.capture(&mut frame)?;
         let input = teleop.poll()?;
@@ -110,6 +120,7 @@ pub fn teach(
             info.capture_ns,
             &input.stick,
             &mut target,
+            &mut disturbance,
             recorder,
             steps,
             *start_ns,
@@ -134,6 +145,7 @@ fn record_tick(
     capture_ns: u64,
     stick: &[f32; 2],
     target: &mut [f32; 3],
+    disturbance: &mut Disturbance,
     recorder: &mut Recorder,
     steps: &mut u64,
     start_ns: u64,
@@ -148,8 +160,9 @@ fn record_tick(
         hand_mm: [feedback.x, feedback.y, feedback.z],
     })?;
     *steps += 1;
-    target[0] += movement[0];
-    target[1] += movement[1];
+    let executed = disturbance.apply(movement);
+    target[0] += executed[0];
+    target[1] += executed[1];
     robot.set_target(*target)?;
     Ok(())
 }

@@ -8,6 +8,8 @@
 //!   an MXT server on UDP that moves the simulated hand;
 //! - [`operator`]: the scripted operator on a virtual thumbstick, and
 //!   [`teach`], which runs it in-process;
+//! - [`disturbance`]: seeded disturbances of the executed motion while
+//!   teaching, so that demonstrations show recovery;
 //! - [`cell`]: world + camera + pacing, following the controller.
 //!
 //! The product reaches the simulated robot only through the MXT protocol
@@ -17,6 +19,7 @@
 pub mod camera;
 pub mod cell;
 pub mod controller;
+pub mod disturbance;
 pub mod lamps;
 pub mod operator;
 pub mod teach;

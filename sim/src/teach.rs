@@ -4,6 +4,7 @@
 //! MXT link and a camera source instead.
 
 use crate::camera::Camera;
+use crate::disturbance::Disturbance;
 use crate::operator::{OperatorConfig, Phase, ScriptedOperator};
 use crate::world::{BlockPose, World, WorldConfig};
 
@@ -23,7 +24,8 @@ pub struct Task {
 pub struct SimDemonstration {
     /// Camera frames (empty when taught without a camera).
     pub frames: Vec<Vec<u8>>,
-    /// Movement(t) commanded after seeing frame t, mm.
+    /// Movement(t) the operator commanded after seeing frame t, mm (the
+    /// label; the hand moved by this plus any disturbance).
     pub movements: Vec<[f32; 2]>,
     /// Hand position when frame t was taken, mm.
     pub hand_mm: Vec<[f32; 2]>,
@@ -40,9 +42,30 @@ pub struct SimDemonstration {
 /// the frame number).
 pub fn demonstrate(
     world_config: &WorldConfig,
+    camera: Option<&mut Camera>,
+    task: Task,
+    operator_config: &OperatorConfig,
+    first_frame: u64,
+) -> SimDemonstration {
+    demonstrate_disturbed(
+        world_config,
+        camera,
+        task,
+        operator_config,
+        &mut Disturbance::off(),
+        first_frame,
+    )
+}
+
+/// [`demonstrate`] with the executed motion disturbed: the hand moves by
+/// the operator's Movement(t) plus `disturbance`'s offset, while the
+/// recorded movement stays the operator's.
+pub fn demonstrate_disturbed(
+    world_config: &WorldConfig,
     mut camera: Option<&mut Camera>,
     task: Task,
     operator_config: &OperatorConfig,
+    disturbance: &mut Disturbance,
     first_frame: u64,
 ) -> SimDemonstration {
     let mut world = World::new(world_config, task.block, task.hand_mm);
@@ -66,10 +89,8 @@ pub fn demonstrate(
         demo.movements.push(command.movement_mm);
         demo.hand_mm.push(hand);
         demo.blocks.push(block);
-        world.step([
-            hand[0] + command.movement_mm[0],
-            hand[1] + command.movement_mm[1],
-        ]);
+        let executed = disturbance.apply(command.movement_mm);
+        world.step([hand[0] + executed[0], hand[1] + executed[1]]);
         match command.phase {
             Phase::Done => {
                 demo.reached = true;

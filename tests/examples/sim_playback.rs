@@ -14,7 +14,9 @@
 //! teaching seed); MAXSTEPS the time limit in ticks (default 1800, the
 //! edge's 60 s); NOVELTY overrides the model's novelty stop level (`inf`:
 //! never); WORKERS playback threads (default 2); TRACE prints demonstration
-//! 1's playback beside its teaching every 10 steps.
+//! 1's playback beside its teaching every 10 steps. REPEAT, DIST, CORR,
+//! PROP, DFROM: more and disturbed demonstrations (see `teach`); COMPONENTS,
+//! PNOISE, PCOPIES: the fit's components and previous-movement noise.
 //!
 //! Error: distance of the block's centre from the goal (the operator's
 //! target), and for the demos' starts also from where that demonstration
@@ -25,9 +27,10 @@ use std::sync::Mutex;
 use vtp_policy::{ComponentPrecision, Policy};
 use vtp_proto::{ImageSize, LightingMeasure, Model};
 use vtp_sim::camera::{Camera, CameraConfig};
+use vtp_sim::disturbance::{Disturbance, DisturbanceConfig};
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
-use vtp_sim::teach::{SimDemonstration, Task, demonstrate};
+use vtp_sim::teach::{SimDemonstration, Task, demonstrate_disturbed};
 use vtp_sim::world::{BlockPose, World, WorldConfig};
 use vtp_trainer::fit::{Demonstration, FitConfig, fit_model};
 
@@ -144,37 +147,56 @@ fn starts(core_only: bool) -> Vec<Start> {
     starts
 }
 
+/// The demonstrations: `REPEAT` (default 1) rounds over the two starts;
+/// with `DIST` > 0 (mm) the executed motion is disturbed (correlation
+/// `CORR`) in every round from `DFROM` on (default 0: all rounds).
 fn teach() -> Vec<SimDemonstration> {
     let mut camera = Camera::new(CameraConfig::default(), Lamps::original());
     let mut demos = Vec::new();
     let mut first = 0;
-    for (i, task) in demo_tasks().iter().enumerate() {
-        let demo = demonstrate(
-            &WorldConfig::default(),
-            Some(&mut camera),
-            *task,
-            &OperatorConfig {
-                seed: i as u64 + 1,
-                ..OperatorConfig::default()
-            },
-            first,
-        );
-        first += demo.frames.len() as u64;
-        let turns = demo
-            .movements
-            .windows(2)
-            .filter(|pair| pair[0][0] * pair[1][0] < 0.0 || pair[0][1] * pair[1][1] < 0.0)
-            .count();
-        eprintln!(
-            "demo {}: {} frames, reached {}, final {:?} ({:.2} mm from the goal), {} sign changes of a movement axis",
-            i + 1,
-            demo.frames.len(),
-            demo.reached,
-            demo.final_block,
-            demo.final_block.distance_mm(&GOAL_POSE),
-            turns
-        );
-        demos.push(demo);
+    let repeat: usize = env("REPEAT", 1);
+    let disturbed_from: usize = env("DFROM", 0);
+    for round in 0..repeat {
+        for (i, task) in demo_tasks().iter().enumerate() {
+            let seed = (round * 2 + i) as u64 + 1;
+            let mut disturbance = Disturbance::new(DisturbanceConfig {
+                deviation_mm: if round >= disturbed_from {
+                    env("DIST", 0.0)
+                } else {
+                    0.0
+                },
+                correlation: env("CORR", 0.0),
+                proportional: std::env::var_os("PROP").is_some(),
+                seed,
+            });
+            let demo = demonstrate_disturbed(
+                &WorldConfig::default(),
+                Some(&mut camera),
+                *task,
+                &OperatorConfig {
+                    seed,
+                    ..OperatorConfig::default()
+                },
+                &mut disturbance,
+                first,
+            );
+            first += demo.frames.len() as u64;
+            let turns = demo
+                .movements
+                .windows(2)
+                .filter(|pair| pair[0][0] * pair[1][0] < 0.0 || pair[0][1] * pair[1][1] < 0.0)
+                .count();
+            eprintln!(
+                "demo {} (round {round}): {} frames, reached {}, final {:?} ({:.2} mm from the goal), {} sign changes of a movement axis",
+                i + 1,
+                demo.frames.len(),
+                demo.reached,
+                demo.final_block,
+                demo.final_block.distance_mm(&GOAL_POSE),
+                turns
+            );
+            demos.push(demo);
+        }
     }
     demos
 }
@@ -200,6 +222,9 @@ fn fit(demos: &[SimDemonstration], lighting: LightingMeasure) -> Model {
                 patience: env("PAT", defaults.bpm.patience),
                 ..defaults.bpm.clone()
             },
+            components: env("COMPONENTS", defaults.components),
+            previous_noise_mm: env("PNOISE", defaults.previous_noise_mm),
+            previous_noise_copies: env("PCOPIES", defaults.previous_noise_copies),
             ..defaults
         },
         &mut |_| ControlFlow::Continue(()),
@@ -269,20 +294,28 @@ fn play(
         steps = step + 1;
         max_novelty = max_novelty.max(decision.novelty);
         final_score_error = decision.termination.score_error;
-        if trace && (step as usize) < demos[0].movements.len() && step % 10 == 0 {
+        if trace && step % 10 == 0 {
+            let taught = |values: &[[f32; 2]]| {
+                values
+                    .get(step as usize)
+                    .map_or("[-]".to_owned(), |v| format!("[{:.2}, {:.2}]", v[0], v[1]))
+            };
+            let block = world.block();
             eprintln!(
-                "  t={step} out [{:.2}, {:.2}] taught [{:.2}, {:.2}] hand [{:.1}, {:.1}] taught [{:.1}, {:.1}] novelty {:.3} dES {:.0} dEP {:.1}",
+                "  t={step} out [{:.2}, {:.2}] taught {} hand [{:.1}, {:.1}] taught {} block [{:.1}, {:.1}, {:+.2}] novelty {:.3} dES {:.0} dEP {:.1} goal {}",
                 decision.movement[0],
                 decision.movement[1],
-                demos[0].movements[step as usize][0],
-                demos[0].movements[step as usize][1],
+                taught(&demos[0].movements),
                 hand[0],
                 hand[1],
-                demos[0].hand_mm[step as usize][0],
-                demos[0].hand_mm[step as usize][1],
+                taught(&demos[0].hand_mm),
+                block.x_mm,
+                block.y_mm,
+                block.theta_rad,
                 decision.novelty,
                 decision.termination.score_error,
                 decision.termination.position_error_mm,
+                decision.termination.goal,
             );
         }
         if decision.termination.terminated {
