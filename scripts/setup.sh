@@ -6,7 +6,7 @@ set -euo pipefail
 
 # Debian packages the build and the tests need: a C toolchain for -sys
 # crates, clang/libclang for bindgen and OpenCV for cameras and video files.
-VTP_APT_PACKAGES=(build-essential pkg-config clang libclang-dev libopencv-dev)
+VTP_APT_PACKAGES=(build-essential pkg-config clang libclang-dev libopencv-dev libudev-dev)
 
 vtp_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 

@@ -53,7 +53,9 @@ enum Command {
     /// device, the RV-1A driver over UDP to the controller simulator, the
     /// simulated camera), or on a real cell with --camera and --controller,
     /// driven from the keyboard (arrows/WASD, Space starts and ends the
-    /// episode, Esc is the emergency stop).
+    /// episode, Esc is the emergency stop) or, with --gamepad, a gamepad
+    /// (left stick; A or Start starts and ends the episode; B or Select is
+    /// the emergency stop).
     Teach {
         #[command(flatten)]
         place: cell_args::CellArgs,
@@ -73,6 +75,10 @@ enum Command {
         /// variation.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// On a real cell, teach with the first connected gamepad instead
+        /// of the keyboard.
+        #[arg(long, conflicts_with = "sim")]
+        gamepad: bool,
     },
     /// Play a model back on the cell (or replay a recorded episode open
     /// loop, conventional teaching/playback), with the safety monitor.
@@ -297,6 +303,7 @@ fn main() -> anyhow::Result<()> {
             operator,
             goal,
             seed,
+            gamepad,
         } => teach_cmd::run(&teach_cmd::TeachArgs {
             place: &place,
             task: &task,
@@ -304,6 +311,7 @@ fn main() -> anyhow::Result<()> {
             operator: &operator,
             goal: &goal,
             seed,
+            gamepad,
         }),
         Command::Play {
             place,

@@ -17,6 +17,8 @@ pub struct TeachArgs<'a> {
     pub operator: &'a str,
     pub goal: &'a str,
     pub seed: u64,
+    /// A gamepad instead of the keyboard on a real cell.
+    pub gamepad: bool,
 }
 
 pub fn run(args: &TeachArgs<'_>) -> Result<()> {
@@ -70,28 +72,41 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
     Ok(())
 }
 
-/// Teaching on a real cell: a camera, the controller, the keyboard.
+/// Teaching on a real cell: a camera, the controller, the keyboard or a
+/// gamepad.
 fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
     use vtp_edge::camera::opencv::OpenCvCamera;
     use vtp_edge::robot::{DriverConfig, RobotDriver};
+    use vtp_edge::teleop::Teleop;
+    use vtp_edge::teleop::gamepad::GamepadTeleop;
     use vtp_edge::teleop::keyboard::KeyboardTeleop;
     let (Some(source), Some(controller)) = (
         args.place.camera.as_deref(),
         args.place.controller.as_deref(),
     ) else {
         bail!(
-            "give --sim, or both --camera SOURCE and --controller ADDR (the keyboard is the teleop device)"
+            "give --sim, or both --camera SOURCE and --controller ADDR (the keyboard, or --gamepad, is the teleop device)"
         );
     };
     let mut camera = OpenCvCamera::open(source, vtp_proto::ImageSize::VGA, args.place.resize)
         .with_context(|| format!("cannot open camera {source}"))?;
-    let mut keyboard =
-        KeyboardTeleop::open().context("the keyboard teleop needs an interactive terminal")?;
+    let mut teleop: Box<dyn Teleop> = if args.gamepad {
+        let pad = GamepadTeleop::open().context("cannot open the gamepad")?;
+        eprintln!(
+            "{}: left stick moves the hand, A or Start starts and ends the episode, B or Select stops",
+            pad.pad_name()
+        );
+        Box::new(pad)
+    } else {
+        let keyboard =
+            KeyboardTeleop::open().context("the keyboard teleop needs an interactive terminal")?;
+        eprint!(
+            "arrows or W/A/S/D move the hand (Shift: half speed), Space starts and ends the episode, Esc stops\r\n"
+        );
+        Box::new(keyboard)
+    };
     let driver = RobotDriver::connect(controller, DriverConfig::default())
         .with_context(|| format!("cannot take control of the robot at {controller}"))?;
-    eprint!(
-        "arrows or W/A/S/D move the hand (Shift: half speed), Space starts and ends the episode, Esc stops\r\n"
-    );
     let spool = Spool::open(args.spool)?;
     let config = TeachConfig {
         cell: args.place.cell.parse()?,
@@ -101,8 +116,8 @@ fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
         max_steps: 30 * 600,
         max_wait_ticks: 30 * 600,
     };
-    let result = teach(&config, &mut camera, &mut keyboard, &driver, &spool);
-    drop(keyboard);
+    let result = teach(&config, &mut camera, teleop.as_mut(), &driver, &spool);
+    drop(teleop);
     let stopped = driver.stop();
     let summary = result.context("teaching stopped")?;
     stopped.context("the robot stopped with an error")?;

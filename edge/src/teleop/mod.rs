@@ -6,6 +6,7 @@
 //! displacement of eq. 4, the same way for every device, so a
 //! demonstration taught with one device means the same as with another.
 
+pub mod gamepad;
 pub mod keyboard;
 
 use vtp_sim::operator::{OperatorConfig, Phase, ScriptedOperator};
