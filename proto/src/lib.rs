@@ -3,7 +3,8 @@
 //! This crate is the one place where bytes that leave a process are defined:
 //! the model artifact (what the trainer produces, the registry stores and the
 //! edge plays back), the episode records of a demonstration, the MXT packet
-//! of the robot controller, and every Zenoh message ([`wire`]) and key
+//! of the robot controller, the registry's signed deployment orders
+//! ([`registry`]), and every Zenoh message ([`wire`]) and key
 //! expression ([`keys`]). It performs no I/O and has no async code, so every other
 //! crate can depend on it and tests can pin its bytes ("golden bytes").
 //!
@@ -20,6 +21,7 @@ pub mod jobs;
 pub mod keys;
 pub mod model;
 pub mod mxt;
+pub mod registry;
 pub mod stream;
 pub mod wire;
 

@@ -1,0 +1,473 @@
+//! The model registry's messages: signed deployment orders, the edge's
+//! reports, lineage, and the registry's queryable.
+//!
+//! **Signed payloads are canonical bytes.** A [`SignedOrder`] carries the
+//! encoded [`DeploymentOrder`] (tag, version, postcard body) exactly as the
+//! registry signed it, and the signature covers those bytes. A verifier
+//! checks the signature over the bytes it received and only then decodes
+//! them; nothing is ever re-encoded to be verified, so two encoders that
+//! disagree on a byte can never make a valid order look tampered with (or
+//! the reverse). The same holds for [`SignedArtifactHash`]. Because the
+//! signed bytes start with the message tag (`VDOR`, `VAID`), a signature over
+//! one kind of statement can never pass for the other.
+//!
+//! The registry's queryable answers [`RegistryRequest`] with
+//! [`RegistryResponse`]; its record types are in [`status`].
+
+use crate::ids::{CellId, IdError, ModelName, TaskId};
+use crate::jobs::{JobId, JobResult, JobSpec};
+use crate::model::{ContentHash, StopReason};
+use crate::wire::WireMessage;
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+
+pub mod status;
+
+pub use status::{
+    AuditEntry, CellStatus, DeploymentRecord, DeploymentState, ModelSummary, RolloutCellState,
+    RolloutCellStatus, RolloutKind, RolloutState, RolloutStatus, RolloutStrategy, UnknownName,
+    VersionInfo,
+};
+
+/// Length of an ed25519 public key.
+pub const PUBLIC_KEY_LEN: usize = 32;
+/// Length of an ed25519 signature.
+pub const SIGNATURE_LEN: usize = 64;
+
+/// One version of one model, written `NAME@VERSION` (e.g. `push@3`).
+#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub struct ModelVersion {
+    /// The model.
+    pub name: ModelName,
+    /// Its version number: 1 for the first registered, then +1 each time
+    /// (never reused).
+    pub version: u32,
+}
+
+impl ModelVersion {
+    /// `name@version`.
+    pub fn new(name: ModelName, version: u32) -> ModelVersion {
+        ModelVersion { name, version }
+    }
+}
+
+impl fmt::Display for ModelVersion {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(formatter, "{}@{}", self.name, self.version)
+    }
+}
+
+/// Why a string is not `NAME@VERSION`.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum ModelVersionError {
+    #[error("{0:?} is not NAME@VERSION (e.g. push@3)")]
+    NoAt(String),
+    #[error("{value:?}: {source}")]
+    BadName {
+        value: String,
+        #[source]
+        source: IdError,
+    },
+    #[error("{0:?}: the version must be a whole number from 1")]
+    BadVersion(String),
+}
+
+impl FromStr for ModelVersion {
+    type Err = ModelVersionError;
+    fn from_str(value: &str) -> Result<ModelVersion, ModelVersionError> {
+        let (name, version) = value
+            .rsplit_once('@')
+            .ok_or_else(|| ModelVersionError::NoAt(value.to_owned()))?;
+        let name = name.parse().map_err(|source| ModelVersionError::BadName {
+            value: value.to_owned(),
+            source,
+        })?;
+        // Digits only and no leading zero: `Display` and `FromStr` agree.
+        let canonical = !version.is_empty()
+            && version.bytes().all(|b| b.is_ascii_digit())
+            && !version.starts_with('0');
+        let version = version
+            .parse::<u32>()
+            .ok()
+            .filter(|_| canonical)
+            .ok_or_else(|| ModelVersionError::BadVersion(value.to_owned()))?;
+        Ok(ModelVersion { name, version })
+    }
+}
+
+/// A rollout's number in the registry (a rollback is a rollout too), never
+/// reused.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub struct RolloutId(pub u64);
+
+impl fmt::Display for RolloutId {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(formatter, "rollout {}", self.0)
+    }
+}
+
+/// An ed25519 signature (64 bytes, raw on the wire: serde derives stop at
+/// 32-element arrays, hence the hand-written impls).
+#[derive(Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Signature(pub [u8; SIGNATURE_LEN]);
+
+impl fmt::Debug for Signature {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(formatter, "Signature(")?;
+        for byte in &self.0[..8] {
+            write!(formatter, "{byte:02x}")?;
+        }
+        write!(formatter, "...)")
+    }
+}
+
+impl Serialize for Signature {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeTuple;
+        let mut tuple = serializer.serialize_tuple(SIGNATURE_LEN)?;
+        for byte in &self.0 {
+            tuple.serialize_element(byte)?;
+        }
+        tuple.end()
+    }
+}
+
+impl<'de> Deserialize<'de> for Signature {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Signature, D::Error> {
+        struct Bytes;
+        impl<'de> serde::de::Visitor<'de> for Bytes {
+            type Value = Signature;
+            fn expecting(&self, formatter: &mut fmt::Formatter) -> fmt::Result {
+                write!(formatter, "{SIGNATURE_LEN} signature bytes")
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                mut seq: A,
+            ) -> Result<Signature, A::Error> {
+                let mut bytes = [0u8; SIGNATURE_LEN];
+                for (index, byte) in bytes.iter_mut().enumerate() {
+                    *byte = seq
+                        .next_element()?
+                        .ok_or_else(|| serde::de::Error::invalid_length(index, &self))?;
+                }
+                Ok(Signature(bytes))
+            }
+        }
+        deserializer.deserialize_tuple(SIGNATURE_LEN, Bytes)
+    }
+}
+
+/// "Cell X: run this version, whose artifact has this hash." Signed by the
+/// registry; the edge acts only on a [`SignedOrder`] that verifies.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DeploymentOrder {
+    /// The only cell that may act on it: another cell refuses it.
+    pub cell: CellId,
+    /// The version to run.
+    pub model: ModelVersion,
+    /// blake3 of the artifact: the edge runs only bytes with this hash.
+    pub artifact_hash: ContentHash,
+    /// Size of the artifact, so the edge knows how much to fetch and can
+    /// refuse an oversized transfer early.
+    pub artifact_bytes: u64,
+    /// The rollout (or rollback) this order belongs to; the edge's report
+    /// names it.
+    pub rollout: RolloutId,
+    /// When the registry issued it (ms since the Unix epoch, registry clock;
+    /// strictly increasing per cell). The edge's replay guard refuses
+    /// orders older than the newest it accepted.
+    pub issued_unix_ms: u64,
+    /// Random, unique per order: the same order delivered twice is refused.
+    pub nonce: [u8; 16],
+}
+
+impl WireMessage for DeploymentOrder {
+    const TAG: [u8; 4] = *b"VDOR";
+    const VERSION: u16 = 1;
+}
+
+/// A deployment order with the registry's signature over its exact bytes.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SignedOrder {
+    /// The encoded [`DeploymentOrder`], exactly as signed: decode it only
+    /// after the signature verified.
+    #[serde(with = "crate::byte_string")]
+    pub order: Vec<u8>,
+    /// ed25519 over `order`, by the registry's key.
+    pub signature: Signature,
+}
+
+impl WireMessage for SignedOrder {
+    const TAG: [u8; 4] = *b"VSOR";
+    const VERSION: u16 = 1;
+}
+
+/// "These bytes are an artifact the registry holds": what the registry
+/// signs about an artifact, independent of any order (so the edge can
+/// re-check its model cache at start).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ArtifactIdentity {
+    /// blake3 of the artifact's bytes.
+    pub hash: ContentHash,
+    /// Their length.
+    pub bytes: u64,
+}
+
+impl WireMessage for ArtifactIdentity {
+    const TAG: [u8; 4] = *b"VAID";
+    const VERSION: u16 = 1;
+}
+
+/// An [`ArtifactIdentity`] with the registry's signature over its exact
+/// bytes.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SignedArtifactHash {
+    /// The encoded [`ArtifactIdentity`], exactly as signed.
+    #[serde(with = "crate::byte_string")]
+    pub identity: Vec<u8>,
+    /// ed25519 over `identity`, by the registry's key.
+    pub signature: Signature,
+}
+
+impl WireMessage for SignedArtifactHash {
+    const TAG: [u8; 4] = *b"VSAH";
+    const VERSION: u16 = 1;
+}
+
+/// What the edge did with an order.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum DeploymentOutcome {
+    /// The version is installed, passed its health check and is the one the
+    /// cell plays back.
+    Activated,
+    /// The version was installed but failed its health check; the cell is
+    /// back on its last-known-good version. The text says what failed.
+    HealthCheckFailed(String),
+    /// The cell did not install it (bad signature, replay, other cell,
+    /// hash mismatch, fetch failed, ...); the cell runs what it ran before.
+    Refused(String),
+}
+
+/// An edge's report about one order, published to the registry.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DeploymentReport {
+    /// The reporting cell.
+    pub cell: CellId,
+    /// The order's rollout.
+    pub rollout: RolloutId,
+    /// The order's version.
+    pub model: ModelVersion,
+    /// What happened.
+    pub outcome: DeploymentOutcome,
+    /// When it happened, ms since the Unix epoch by the cell's clock: the
+    /// history's "since" for an activation (consistent per cell).
+    pub at_unix_ms: u64,
+}
+
+impl WireMessage for DeploymentReport {
+    const TAG: [u8; 4] = *b"VDRP";
+    const VERSION: u16 = 1;
+}
+
+/// How a training job went, as far as the registry keeps it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainingMetrics {
+    /// Captured frames fitted.
+    pub frames: u64,
+    /// Images PCA and BPM saw (captured plus diversified).
+    pub training_images: u64,
+    /// BPM epochs run.
+    pub epochs: u32,
+    /// Final mean squared error per output (standardised units).
+    pub final_residual: f32,
+    /// Why BPM stopped.
+    pub stop_reason: StopReason,
+    /// Seconds in PCA.
+    pub pca_seconds: f64,
+    /// Seconds in BPM.
+    pub bpm_seconds: f64,
+}
+
+impl From<&JobResult> for TrainingMetrics {
+    fn from(result: &JobResult) -> TrainingMetrics {
+        TrainingMetrics {
+            frames: result.frames,
+            training_images: result.training_images,
+            epochs: result.epochs,
+            final_residual: result.final_residual,
+            stop_reason: result.stop_reason,
+            pca_seconds: result.pca_seconds,
+            bpm_seconds: result.bpm_seconds,
+        }
+    }
+}
+
+/// Where a model version came from (who and when are columns of the
+/// version itself).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Lineage {
+    /// The cell whose demonstrations were fitted.
+    pub cell: CellId,
+    /// The task they teach.
+    pub task: TaskId,
+    /// The episode numbers fitted, in the order fitted.
+    pub episodes: Vec<u64>,
+    /// The trainer's job, when a job made it (not for an imported file).
+    pub job: Option<JobId>,
+    /// The job's parameters (lighting, N, hidden units, BPM, seed).
+    pub parameters: Option<JobSpec>,
+    /// How the fit went.
+    pub metrics: Option<TrainingMetrics>,
+    /// Version of the software that trained it.
+    pub trainer_version: String,
+}
+
+impl WireMessage for Lineage {
+    const TAG: [u8; 4] = *b"VLIN";
+    const VERSION: u16 = 1;
+}
+
+/// Largest artifact chunk one reply carries (4 MiB, as the trainer's).
+pub const MAX_ARTIFACT_CHUNK: u32 = crate::jobs::MAX_ARTIFACT_CHUNK;
+
+/// A `get` on the registry's queryable.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum RegistryRequest {
+    /// Every model, by name.
+    Models,
+    /// Every version of one model, oldest first.
+    Versions(ModelName),
+    /// Every cell the registry has seen.
+    Cells,
+    /// Deployments, oldest first: of one cell or all; with `at_unix_ms`,
+    /// only what ran at that moment (one record per cell at most).
+    History {
+        /// Only this cell.
+        cell: Option<CellId>,
+        /// Only what was running then.
+        at_unix_ms: Option<u64>,
+    },
+    /// Audit entries with an ID above `after`, oldest first, at most
+    /// `limit`.
+    Audit {
+        /// The last entry already seen (0 for the start).
+        after: u64,
+        /// Most entries wanted.
+        limit: u32,
+    },
+    /// One rollout.
+    Rollout(RolloutId),
+    /// Rollouts, newest first.
+    Rollouts {
+        /// Only those not finished.
+        active_only: bool,
+    },
+    /// Start a rollout.
+    StartRollout {
+        /// The version to run.
+        target: ModelVersion,
+        /// The cells (for a canary, it is among them).
+        cells: Vec<CellId>,
+        /// All at once, or a canary first.
+        strategy: RolloutStrategy,
+        /// Who asks, for the audit history.
+        requested_by: String,
+    },
+    /// Put one cell back on an earlier version.
+    RollbackCell {
+        /// The cell.
+        cell: CellId,
+        /// This version; `None` for the one before the current in its
+        /// history.
+        to: Option<ModelVersion>,
+        /// Who asks.
+        requested_by: String,
+    },
+    /// Put every cell of a finished rollout back on what it ran before.
+    RollbackRollout {
+        /// The rollout to undo.
+        rollout: RolloutId,
+        /// Who asks.
+        requested_by: String,
+    },
+    /// The registry's ed25519 public key (for pinning at an edge's
+    /// installation: compare it out of band).
+    PublicKey,
+    /// Part of an artifact: `max_bytes` (at most [`MAX_ARTIFACT_CHUNK`])
+    /// from `offset`.
+    Artifact {
+        /// The artifact.
+        hash: ContentHash,
+        /// First byte wanted.
+        offset: u64,
+        /// Most bytes wanted.
+        max_bytes: u32,
+    },
+}
+
+impl WireMessage for RegistryRequest {
+    const TAG: [u8; 4] = *b"VRRQ";
+    const VERSION: u16 = 1;
+}
+
+/// The registry's reply to a [`RegistryRequest`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum RegistryResponse {
+    /// For `Models`.
+    Models(Vec<ModelSummary>),
+    /// For `Versions`.
+    Versions(Vec<VersionInfo>),
+    /// For `Cells`.
+    Cells(Vec<CellStatus>),
+    /// For `History`.
+    History(Vec<DeploymentRecord>),
+    /// For `Audit`.
+    Audit(Vec<AuditEntry>),
+    /// For `Rollout`.
+    Rollout(Box<RolloutStatus>),
+    /// For `Rollouts`.
+    Rollouts(Vec<RolloutStatus>),
+    /// A rollout or rollback was started under this number.
+    Started(RolloutId),
+    /// For `PublicKey`.
+    PublicKey([u8; PUBLIC_KEY_LEN]),
+    /// A piece of an artifact.
+    ArtifactChunk {
+        /// The artifact.
+        hash: ContentHash,
+        /// Where in the artifact `bytes` start.
+        offset: u64,
+        /// The artifact's whole size.
+        total: u64,
+        /// The piece.
+        #[serde(with = "crate::byte_string")]
+        bytes: Vec<u8>,
+    },
+    /// The request was not carried out, and why.
+    Refused(String),
+}
+
+impl WireMessage for RegistryResponse {
+    const TAG: [u8; 4] = *b"VRRS";
+    const VERSION: u16 = 1;
+}
+
+/// What an edge's replay guard remembers, persisted by the edge between
+/// runs (see `vtp_registry::trust::ReplayGuard`).
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ReplayGuardState {
+    /// `issued_unix_ms` of the newest order accepted.
+    pub newest_issued_unix_ms: u64,
+    /// Nonces of the accepted orders that are still inside the window
+    /// (older ones are refused by their age anyway), with their issue times.
+    pub recent: Vec<(u64, [u8; 16])>,
+}
+
+impl WireMessage for ReplayGuardState {
+    const TAG: [u8; 4] = *b"VRPG";
+    const VERSION: u16 = 1;
+}
+
+#[cfg(test)]
+mod tests;
