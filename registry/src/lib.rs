@@ -1,5 +1,9 @@
-//! Model registry and fleet manager: versions, lineage, signed deployments, rollouts and rollbacks (issue 6; not built yet).
+//! Model registry and fleet manager: versions, lineage, signed deployments,
+//! rollouts and rollbacks.
 //!
-//! This crate is a placeholder in the workspace layout of ARCHITECTURE.md.
-//! It exports nothing yet, so nothing can depend on behaviour that does not
-//! exist.
+//! - [`trust`]: the registry's key, signing, and the checks an edge runs on
+//!   every order and artifact (always built; all an edge needs, with
+//!   `default-features = false`);
+//! - the SQLite registry (feature `store`, on by default): [`Registry`].
+
+pub mod trust;
