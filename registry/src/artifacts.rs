@@ -1,0 +1,239 @@
+//! Artifact files, content-addressed beside the database.
+//!
+//! An artifact lives at `artifacts/ab/abcdef....vtpm`, named by the blake3
+//! of its bytes. It is written to a temporary file in the same directory,
+//! synced and renamed into place, so a reader (or a crash) sees the whole
+//! file or none. Storing bytes already stored writes nothing. Every read
+//! checks size and hash, so a damaged file is reported, never served.
+
+use crate::store::{Registry, RegistryError, io_error, now_unix_ms, sync_directory};
+use sqlx::Row;
+use sqlx::sqlite::SqliteConnection;
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use vtp_proto::ContentHash;
+use vtp_proto::registry::{ArtifactIdentity, MAX_ARTIFACT_CHUNK, SignedArtifactHash};
+use vtp_proto::wire;
+
+/// One piece of an artifact, for transfer in chunks.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ArtifactChunk {
+    /// Where in the artifact `bytes` start.
+    pub offset: u64,
+    /// The artifact's whole size.
+    pub total: u64,
+    /// The piece (empty at the end).
+    pub bytes: Vec<u8>,
+}
+
+/// The file of `hash`, relative to the data directory.
+pub fn artifact_location(hash: &ContentHash) -> PathBuf {
+    let hex = hash.to_string();
+    Path::new(crate::store::ARTIFACTS_DIR)
+        .join(&hex[..2])
+        .join(format!("{hex}.vtpm"))
+}
+
+/// Writes `bytes` as the artifact file at `path` unless a sound copy is
+/// there already. Blocking: run it off the async threads.
+fn write_artifact_file(path: &Path, bytes: &[u8], hash: &ContentHash) -> Result<(), RegistryError> {
+    if let Ok(existing) = std::fs::read(path)
+        && ContentHash::of(&existing) == *hash
+    {
+        return Ok(());
+    }
+    let directory = path.parent().expect("artifact paths have a directory");
+    std::fs::create_dir_all(directory).map_err(io_error(directory))?;
+    // Random: two writers of the same artifact never share a temporary file.
+    let suffix = crate::trust::new_nonce()?;
+    let temporary = directory.join(format!(
+        ".{}.{}.tmp",
+        hash,
+        suffix
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect::<String>()
+    ));
+    let written = (|| {
+        let mut file = std::fs::File::create(&temporary)?;
+        file.write_all(bytes)?;
+        file.sync_all()
+    })();
+    if let Err(error) = written {
+        let _ = std::fs::remove_file(&temporary);
+        return Err(io_error(&temporary)(error));
+    }
+    std::fs::rename(&temporary, path).map_err(io_error(path))?;
+    sync_directory(directory)
+}
+
+impl Registry {
+    /// Stores `bytes` as a signed artifact and returns their hash (nothing
+    /// is written if they are stored already).
+    pub async fn put_artifact(&self, bytes: &[u8]) -> Result<ContentHash, RegistryError> {
+        let hash = self.write_artifact(bytes).await?;
+        let mut connection = self.pool().acquire().await?;
+        self.record_artifact(&mut connection, &hash, bytes.len() as u64)
+            .await?;
+        Ok(hash)
+    }
+
+    /// The file part of [`Registry::put_artifact`].
+    pub(crate) async fn write_artifact(&self, bytes: &[u8]) -> Result<ContentHash, RegistryError> {
+        let hash = ContentHash::of(bytes);
+        let path = self.root().join(artifact_location(&hash));
+        let owned = bytes.to_vec();
+        tokio::task::spawn_blocking(move || write_artifact_file(&path, &owned, &hash))
+            .await
+            .map_err(|error| RegistryError::Io {
+                path: artifact_location(&hash),
+                source: std::io::Error::other(error),
+            })??;
+        Ok(hash)
+    }
+
+    /// The database part: the artifact's row with its signature (kept if
+    /// there is one).
+    pub(crate) async fn record_artifact(
+        &self,
+        connection: &mut SqliteConnection,
+        hash: &ContentHash,
+        bytes: u64,
+    ) -> Result<(), RegistryError> {
+        let signed = self
+            .inner
+            .key
+            .sign_artifact(&ArtifactIdentity { hash: *hash, bytes });
+        sqlx::query(
+            "INSERT INTO artifacts (hash, bytes, location, signature, stored_unix_ms)
+             VALUES (?, ?, ?, ?, ?) ON CONFLICT (hash) DO NOTHING",
+        )
+        .bind(hash.to_string())
+        .bind(bytes as i64)
+        .bind(artifact_location(hash).to_string_lossy().into_owned())
+        .bind(wire::encode(&signed))
+        .bind(now_unix_ms() as i64)
+        .execute(connection)
+        .await?;
+        Ok(())
+    }
+
+    async fn artifact_row(&self, hash: &ContentHash) -> Result<(PathBuf, u64), RegistryError> {
+        let row = sqlx::query("SELECT location, bytes FROM artifacts WHERE hash = ?")
+            .bind(hash.to_string())
+            .fetch_optional(self.pool())
+            .await?
+            .ok_or(RegistryError::NoSuchArtifact { hash: *hash })?;
+        Ok((
+            self.root().join(row.get::<String, _>(0)),
+            row.get::<i64, _>(1) as u64,
+        ))
+    }
+
+    /// The artifact's bytes, checked against its hash and size.
+    pub async fn read_artifact(&self, hash: &ContentHash) -> Result<Vec<u8>, RegistryError> {
+        let (path, size) = self.artifact_row(hash).await?;
+        let hash = *hash;
+        tokio::task::spawn_blocking(move || read_checked(&path, &hash, size))
+            .await
+            .map_err(|error| RegistryError::Io {
+                path: artifact_location(&hash),
+                source: std::io::Error::other(error),
+            })?
+    }
+
+    /// Up to `max_bytes` (capped at [`MAX_ARTIFACT_CHUNK`]) of the artifact
+    /// from `offset`. The chunk at offset 0 checks the whole file's hash
+    /// first, so a transfer of a damaged artifact fails at its start; later
+    /// chunks are read as they are (the receiver checks the hash of the
+    /// whole against the signed order).
+    pub async fn artifact_chunk(
+        &self,
+        hash: &ContentHash,
+        offset: u64,
+        max_bytes: u32,
+    ) -> Result<ArtifactChunk, RegistryError> {
+        let (path, total) = self.artifact_row(hash).await?;
+        if offset > total {
+            return Err(RegistryError::OffsetPastEnd {
+                hash: *hash,
+                offset,
+                total,
+            });
+        }
+        let hash = *hash;
+        let length = (total - offset).min(u64::from(max_bytes.min(MAX_ARTIFACT_CHUNK)));
+        tokio::task::spawn_blocking(move || {
+            if offset == 0 {
+                let mut bytes = read_checked(&path, &hash, total)?;
+                bytes.truncate(length as usize);
+                return Ok(ArtifactChunk {
+                    offset,
+                    total,
+                    bytes,
+                });
+            }
+            let mut bytes = vec![0u8; length as usize];
+            let mut file = std::fs::File::open(&path).map_err(io_error(&path))?;
+            file.seek(SeekFrom::Start(offset))
+                .and_then(|_| file.read_exact(&mut bytes))
+                .map_err(|error| RegistryError::CorruptArtifact {
+                    hash,
+                    path: path.clone(),
+                    found: format!("reading {length} bytes at {offset}: {error}"),
+                })?;
+            Ok(ArtifactChunk {
+                offset,
+                total,
+                bytes,
+            })
+        })
+        .await
+        .map_err(|error| RegistryError::Io {
+            path: artifact_location(&hash),
+            source: std::io::Error::other(error),
+        })?
+    }
+
+    /// The registry's signature over the artifact's hash and size.
+    pub async fn signed_artifact_hash(
+        &self,
+        hash: &ContentHash,
+    ) -> Result<SignedArtifactHash, RegistryError> {
+        let blob: Vec<u8> = sqlx::query_scalar("SELECT signature FROM artifacts WHERE hash = ?")
+            .bind(hash.to_string())
+            .fetch_optional(self.pool())
+            .await?
+            .ok_or(RegistryError::NoSuchArtifact { hash: *hash })?;
+        wire::decode(&blob).map_err(|error| RegistryError::Corrupt {
+            what: "artifact signature",
+            reason: error.to_string(),
+        })
+    }
+}
+
+fn read_checked(path: &Path, hash: &ContentHash, size: u64) -> Result<Vec<u8>, RegistryError> {
+    let corrupt = |found: String| RegistryError::CorruptArtifact {
+        hash: *hash,
+        path: path.to_owned(),
+        found,
+    };
+    let bytes = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(error) if error.kind() == std::io::ErrorKind::NotFound => {
+            return Err(corrupt("the file is missing".into()));
+        }
+        Err(error) => return Err(io_error(path)(error)),
+    };
+    if bytes.len() as u64 != size {
+        return Err(corrupt(format!(
+            "the file is {} bytes, {size} were stored",
+            bytes.len()
+        )));
+    }
+    let found = ContentHash::of(&bytes);
+    if found != *hash {
+        return Err(corrupt(format!("its bytes hash to {found}")));
+    }
+    Ok(bytes)
+}
