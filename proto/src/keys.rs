@@ -13,6 +13,11 @@
 //! NS/trainer/jobs          trainer queryable JobRequest -> JobResponse
 //! NS/trainer/jobs/JOB/progress  trainer -> anyone   JobProgress
 //! NS/trainer/alive         trainer liveliness token
+//! NS/registry              registry queryable RegistryRequest -> RegistryResponse
+//! NS/registry/alive        registry liveliness token
+//! NS/registry/versions     registry -> anyone  a new version was registered
+//! NS/cell/CELL/orders      registry -> edge  SignedOrder
+//! NS/cell/CELL/report      edge -> registry  DeploymentReport
 //! ```
 //!
 //! A cell ID is one key chunk by construction ([`CellId`]'s grammar), so a
@@ -179,6 +184,36 @@ impl Keys {
         format!("{}/trainer/alive", self.namespace)
     }
 
+    /// The registry's queryable.
+    pub fn registry(&self) -> String {
+        format!("{}/registry", self.namespace)
+    }
+
+    /// The registry's liveliness token.
+    pub fn registry_alive(&self) -> String {
+        format!("{}/registry/alive", self.namespace)
+    }
+
+    /// Where the registry announces newly registered versions.
+    pub fn registry_versions(&self) -> String {
+        format!("{}/registry/versions", self.namespace)
+    }
+
+    /// Where the registry sends a cell its signed deployment orders.
+    pub fn orders(&self, cell: &CellId) -> String {
+        self.cell_key(cell, "orders")
+    }
+
+    /// Where a cell reports what it did with an order.
+    pub fn report(&self, cell: &CellId) -> String {
+        self.cell_key(cell, "report")
+    }
+
+    /// Every cell's reports.
+    pub fn all_reports(&self) -> String {
+        format!("{}/cell/*/report", self.namespace)
+    }
+
     /// The cell a per-cell key belongs to, if `key` is one of this
     /// namespace's per-cell keys.
     pub fn cell_of(&self, key: &str) -> Option<CellId> {
@@ -209,6 +244,9 @@ mod tests {
             "fleet/site-a/trainer/jobs/12/progress"
         );
         assert_eq!(Keys::default().trainer_alive(), "vtp/trainer/alive");
+        assert_eq!(keys.orders(&cell()), "fleet/site-a/cell/cell-7/orders");
+        assert_eq!(keys.all_reports(), "fleet/site-a/cell/*/report");
+        assert_eq!(Keys::default().registry(), "vtp/registry");
     }
 
     #[test]
