@@ -6,6 +6,7 @@
 mod atomic;
 mod bench;
 mod cell_args;
+mod eval_cmd;
 mod fit_cmd;
 mod model_cmd;
 mod npz;
@@ -115,6 +116,10 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Play a model back on fresh simulated cells from chosen block starts
+    /// and print, per start, whether eq. 3 ended it and the positional and
+    /// orientational error at the goal.
+    Eval(eval_cmd::EvalArgs),
     /// Fit a model from spooled episodes at the cell (no server needed),
     /// with the same code the trainer service runs.
     Fit {
@@ -359,6 +364,7 @@ fn main() -> anyhow::Result<()> {
                 speed,
             } => robot_cmd::move_to(&controller, &to, speed),
         },
+        Command::Eval(args) => eval_cmd::run(&args),
         Command::Trainer(args) => service_cmd::trainer(&args),
         Command::Edge(args) => service_cmd::edge(&args),
         Command::Demos(args) => service_cmd::demos(&args),

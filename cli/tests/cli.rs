@@ -503,6 +503,26 @@ fn teach_fit_and_play_on_the_simulated_cell() {
     let kept = std::fs::read_dir(outcomes.join("cell-1")).unwrap().count();
     assert_eq!(kept, 2, "both outcomes kept");
 
+    // The model evaluated from two starts on fresh cells, as JSON.
+    let evaluated = vtp(&[
+        "eval",
+        "--model",
+        model.to_str().unwrap(),
+        "--starts",
+        "265,-10,0;265,40,0@200,50",
+        "--max-seconds",
+        "1",
+        "--json",
+    ]);
+    assert!(evaluated.status.success(), "{}", stderr(&evaluated));
+    let report: serde_json::Value = serde_json::from_slice(&evaluated.stdout).unwrap();
+    let results = report["results"].as_array().unwrap();
+    assert_eq!(results.len(), 2);
+    for result in results {
+        assert!(result["positional_error_mm"].as_f64().unwrap().is_finite());
+        assert!(result["steps"].as_u64().unwrap() >= 1);
+    }
+
     let neither = vtp(&["play", "--sim"]);
     assert!(
         stderr(&neither).contains("exactly one of --model"),

@@ -16,6 +16,7 @@
 //!   its back-fill queries.
 
 pub mod camera;
+pub mod evaluation;
 pub mod playback;
 pub mod recorder;
 pub mod robot;

@@ -138,11 +138,41 @@ fn varied_cell_at(
     .unwrap()
 }
 
+/// Prefix of the taught spool's directory.
+const TAUGHT_DIR_PREFIX: &str = "vtp-edge-taught-";
+
+/// A directory for the taught spool. It lives in a static, which is never
+/// dropped, so every test run leaves its directory (about 250 MB) behind:
+/// clear those of runs that ended over an hour ago first.
+fn taught_spool_dir() -> tempfile::TempDir {
+    let hour = std::time::Duration::from_secs(3600);
+    if let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) {
+        for entry in entries.flatten() {
+            let stale = entry
+                .metadata()
+                .and_then(|m| m.modified())
+                .is_ok_and(|modified| modified.elapsed().is_ok_and(|age| age > hour));
+            if stale
+                && entry
+                    .file_name()
+                    .to_string_lossy()
+                    .starts_with(TAUGHT_DIR_PREFIX)
+            {
+                let _ = std::fs::remove_dir_all(entry.path());
+            }
+        }
+    }
+    tempfile::Builder::new()
+        .prefix(TAUGHT_DIR_PREFIX)
+        .tempdir()
+        .unwrap()
+}
+
 /// Two demonstrations taught through the product path, and a model.
 fn taught() -> &'static Taught {
     static TAUGHT: OnceLock<Taught> = OnceLock::new();
     TAUGHT.get_or_init(|| {
-        let spool_dir = tempfile::tempdir().unwrap();
+        let spool_dir = taught_spool_dir();
         let spool = Spool::open(spool_dir.path()).unwrap();
         let starts = [
             (

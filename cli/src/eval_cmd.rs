@@ -1,0 +1,209 @@
+//! `vtp eval`: a model played back on fresh simulated cells from starts a
+//! person chooses, scored against the simulator's ground truth.
+
+use crate::model_cmd;
+use crate::sim_cmd::numbers;
+use anyhow::{Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use vtp_edge::evaluation::{Evaluation, EvaluationConfig, Goal, Start, evaluate_model};
+use vtp_sim::lamps::Lamps;
+use vtp_sim::world::BlockPose;
+
+/// `vtp eval`.
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// The model file (.vtpm) to evaluate.
+    #[arg(long, value_name = "FILE")]
+    model: PathBuf,
+    /// Block starts "X,Y,THETA;X,Y,THETA;..." (mm, mm, degrees; robot base
+    /// frame); "X,Y,THETA@HX,HY" also places the hand (else --hand-offset).
+    #[arg(long, value_name = "X,Y,THETA;...", allow_hyphen_values = true)]
+    starts: String,
+    /// Lamps during playback: original, darker, or a list such as 1,3,5
+    /// (repeat the flag to evaluate each start under several).
+    #[arg(long, default_value = "original")]
+    lamps: Vec<String>,
+    /// Where the hand starts relative to the block's centre, DX,DY mm (the
+    /// demonstrations' own placement: behind and beside the block).
+    #[arg(long, default_value = "-65,-20", allow_hyphen_values = true)]
+    hand_offset: String,
+    /// The block's goal X,Y[,THETA] (mm, mm, degrees).
+    #[arg(long, default_value = "335,15,0", allow_hyphen_values = true)]
+    goal: String,
+    /// Camera noise and cell variation seed.
+    #[arg(long, default_value_t = 99)]
+    seed: u64,
+    /// Time limit per playback, seconds.
+    #[arg(long, default_value_t = 60.0)]
+    max_seconds: f32,
+    /// One JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse_starts(text: &str, hand_offset: [f32; 2]) -> Result<Vec<Start>> {
+    text.split(';')
+        .filter(|part| !part.trim().is_empty())
+        .map(|part| {
+            let (block, hand) = match part.split_once('@') {
+                Some((block, hand)) => (block, Some(numbers::<2>(hand, "a start's hand")?)),
+                None => (part, None),
+            };
+            let [x, y, theta] = numbers::<3>(block, "a start")?;
+            Ok(Start {
+                block: BlockPose {
+                    x_mm: x,
+                    y_mm: y,
+                    theta_rad: theta.to_radians(),
+                },
+                hand_mm: hand.unwrap_or([x + hand_offset[0], y + hand_offset[1]]),
+            })
+        })
+        .collect()
+}
+
+pub fn run(args: &EvalArgs) -> Result<()> {
+    let (model, hash, _) = model_cmd::load(&args.model)?;
+    let hand_offset = numbers::<2>(&args.hand_offset, "--hand-offset")?;
+    let starts = parse_starts(&args.starts, hand_offset)?;
+    anyhow::ensure!(!starts.is_empty(), "--starts names no start");
+    let goal = match args.goal.split(',').count() {
+        2 => {
+            let [x, y] = numbers::<2>(&args.goal, "--goal")?;
+            Goal {
+                position_mm: [x, y],
+                theta_rad: 0.0,
+            }
+        }
+        _ => {
+            let [x, y, theta] = numbers::<3>(&args.goal, "--goal")?;
+            Goal {
+                position_mm: [x, y],
+                theta_rad: theta.to_radians(),
+            }
+        }
+    };
+    let lamp_sets: Vec<(String, Lamps)> = args
+        .lamps
+        .iter()
+        .map(|text| {
+            Ok((
+                text.clone(),
+                text.parse::<Lamps>()
+                    .with_context(|| format!("--lamps {text}"))?,
+            ))
+        })
+        .collect::<Result<_>>()?;
+    let bar = if args.json {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new((starts.len() * lamp_sets.len()) as u64)
+    };
+    bar.set_style(ProgressStyle::with_template(
+        "evaluating [{bar:30}] {pos}/{len} {msg}",
+    )?);
+    let mut rows: Vec<(String, Evaluation)> = Vec::new();
+    for (lamps_name, lamps) in &lamp_sets {
+        for start in &starts {
+            let mut config = EvaluationConfig::lockstep(goal, lamps.clone(), args.seed);
+            config.playback.max_steps = (args.max_seconds * 30.0).max(1.0) as u64;
+            let evaluation = evaluate_model(&model, *start, &config)?;
+            bar.inc(1);
+            bar.set_message(format!("{:.2} mm", evaluation.positional_error_mm));
+            rows.push((lamps_name.clone(), evaluation));
+        }
+    }
+    bar.finish_and_clear();
+    let terminated = rows.iter().filter(|(_, e)| e.terminated).count();
+    if args.json {
+        let results: Vec<_> = rows
+            .iter()
+            .map(|(lamps, e)| {
+                serde_json::json!({
+                    "lamps": lamps,
+                    "start": e.start,
+                    "terminated": e.terminated,
+                    "cause": e.cause,
+                    "positional_error_mm": e.positional_error_mm,
+                    "orientational_error_deg": e.orientational_error_deg,
+                    "block_end": e.block_end,
+                    "steps": e.steps,
+                    "seconds": e.seconds,
+                })
+            })
+            .collect();
+        println!(
+            "{}",
+            serde_json::json!({
+                "model": args.model.display().to_string(),
+                "model_hash": hash.to_string(),
+                "goal_mm": goal.position_mm,
+                "results": results,
+                "terminated": terminated,
+                "playbacks": rows.len(),
+            })
+        );
+        return Ok(());
+    }
+    println!("model {hash}, goal {:?} mm", goal.position_mm);
+    println!(
+        "{:<24} {:<9} {:<11} {:>9} {:>9} {:>6} {:>7}",
+        "start X,Y,THETA", "lamps", "terminated", "error mm", "err deg", "steps", "time s"
+    );
+    for (lamps, e) in &rows {
+        let start = format!(
+            "{:.1},{:.1},{:.1}",
+            e.start.block.x_mm,
+            e.start.block.y_mm,
+            e.start.block.theta_rad.to_degrees()
+        );
+        let stopped = if e.terminated {
+            "yes".to_owned()
+        } else {
+            format!("no: {}", short_cause(&e.cause))
+        };
+        println!(
+            "{:<24} {:<9} {:<11} {:>9.2} {:>9.1} {:>6} {:>7.2}",
+            start,
+            lamps,
+            stopped,
+            e.positional_error_mm,
+            e.orientational_error_deg,
+            e.steps,
+            e.seconds
+        );
+    }
+    println!("{terminated} of {} playbacks ended on eq. 3", rows.len());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn starts_parse_with_and_without_a_hand() {
+        let starts = parse_starts("265,-10,0; 265,40,15@200,50;", [-65.0, -20.0]).unwrap();
+        assert_eq!(starts.len(), 2);
+        assert_eq!(starts[0].hand_mm, [200.0, -30.0]);
+        assert_eq!(starts[1].hand_mm, [200.0, 50.0]);
+        assert!((starts[1].block.theta_rad - 15f32.to_radians()).abs() < 1e-6);
+        assert!(parse_starts("265,-10", [0.0, 0.0]).is_err());
+        assert!(parse_starts("1,2,3@4", [0.0, 0.0]).is_err());
+    }
+}
+
+fn short_cause(cause: &vtp_edge::playback::StopCause) -> &'static str {
+    use vtp_edge::playback::StopCause::*;
+    match cause {
+        Terminated => "eq. 3",
+        Novelty { .. } => "novelty",
+        Divergence { .. } => "divergence",
+        FrameTimeout { .. } => "frame timeout",
+        LoopOverrun { .. } => "overrun",
+        Operator => "operator",
+        TimeLimit { .. } => "time limit",
+        ReplayEnded => "replay end",
+    }
+}
