@@ -106,7 +106,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let mut rows: Vec<(String, Evaluation)> = Vec::new();
     for (lamps_name, lamps) in &lamp_sets {
         for start in &starts {
-            let mut config = EvaluationConfig::lockstep(goal, lamps.clone(), args.seed);
+            let mut config = EvaluationConfig::lockstep(goal, *lamps, args.seed);
             config.playback.max_steps = (args.max_seconds * 30.0).max(1.0) as u64;
             let evaluation = evaluate_model(&model, *start, &config)?;
             bar.inc(1);
@@ -178,6 +178,20 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
+fn short_cause(cause: &vtp_edge::playback::StopCause) -> &'static str {
+    use vtp_edge::playback::StopCause::*;
+    match cause {
+        Terminated => "eq. 3",
+        Novelty { .. } => "novelty",
+        Divergence { .. } => "divergence",
+        FrameTimeout { .. } => "frame timeout",
+        LoopOverrun { .. } => "overrun",
+        Operator => "operator",
+        TimeLimit { .. } => "time limit",
+        ReplayEnded => "replay end",
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -191,19 +205,5 @@ mod tests {
         assert!((starts[1].block.theta_rad - 15f32.to_radians()).abs() < 1e-6);
         assert!(parse_starts("265,-10", [0.0, 0.0]).is_err());
         assert!(parse_starts("1,2,3@4", [0.0, 0.0]).is_err());
-    }
-}
-
-fn short_cause(cause: &vtp_edge::playback::StopCause) -> &'static str {
-    use vtp_edge::playback::StopCause::*;
-    match cause {
-        Terminated => "eq. 3",
-        Novelty { .. } => "novelty",
-        Divergence { .. } => "divergence",
-        FrameTimeout { .. } => "frame timeout",
-        LoopOverrun { .. } => "overrun",
-        Operator => "operator",
-        TimeLimit { .. } => "time limit",
-        ReplayEnded => "replay end",
     }
 }

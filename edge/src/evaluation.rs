@@ -117,7 +117,7 @@ fn fresh_cell(
     let cell = SimulatedCell::start(&SimulatedCellConfig {
         block: start.block,
         hand_mm: start.hand_mm,
-        lamps: config.lamps.clone(),
+        lamps: config.lamps,
         camera: CameraConfig {
             seed: config.seed,
             ..CameraConfig::default()
