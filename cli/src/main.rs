@@ -6,6 +6,7 @@
 mod atomic;
 mod bench;
 mod cell_args;
+mod demo;
 mod eval_cmd;
 mod fit_cmd;
 mod model_cmd;
@@ -37,6 +38,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The whole loop on simulated cells: teach two demonstrations, stream
+    /// them to the trainer, train over Zenoh, play back from the paper's
+    /// starts and lamps, print the paper's tables beside ours and write an
+    /// HTML report.
+    Demo(demo::DemoArgs),
     /// Principal component analysis of frames (the compression step of
     /// teaching).
     Pca {
@@ -365,6 +371,7 @@ fn main() -> anyhow::Result<()> {
             } => robot_cmd::move_to(&controller, &to, speed),
         },
         Command::Eval(args) => eval_cmd::run(&args),
+        Command::Demo(args) => demo::run(&args),
         Command::Trainer(args) => service_cmd::trainer(&args),
         Command::Edge(args) => service_cmd::edge(&args),
         Command::Demos(args) => service_cmd::demos(&args),

@@ -1,0 +1,764 @@
+//! `vtp demo`: the teach-train-playback loop on simulated cells, through
+//! the same services and paths as separate machines would use, reproducing
+//! the paper's experiments side by side with its numbers.
+//!
+//! Embedded layout: one Zenoh router session (the back-end) running the
+//! trainer service (`vtp_trainer::service`, as `vtp trainer` does), and two
+//! simulated cells, each with its own Zenoh session and uploader (as `vtp
+//! edge` does), its controller simulator on UDP and its camera. Teaching
+//! goes through the product's teaching loop and spool; models come back
+//! from the trainer over Zenoh; playback runs the product's 30 Hz loop on
+//! fresh simulated cells (`vtp_edge::evaluation`, as `vtp eval` does).
+//!
+//! Not yet here: the registry's versions and the canary rollout (the
+//! registry service is being built), so models go from the trainer's job
+//! to the cells as files.
+
+mod report;
+
+use anyhow::{Context, Result, bail};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+use tokio_util::sync::CancellationToken;
+use vtp_bus::{BusConfig, free_loopback_endpoint};
+use vtp_edge::evaluation::{
+    Evaluation, EvaluationConfig, Goal, Start, evaluate_model, evaluate_replay,
+};
+use vtp_edge::robot::{DriverConfig, RobotDriver};
+use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
+use vtp_edge::spool::Spool;
+use vtp_edge::teach::{TeachConfig, teach};
+use vtp_edge::teleop::StickScaling;
+use vtp_edge::uploader::{Uploader, UploaderConfig};
+use vtp_proto::ids::{CellId, TaskId};
+use vtp_proto::jobs::{JobPhase, JobSpec, JobState};
+use vtp_proto::keys::Keys;
+use vtp_proto::{LightingMeasure, Model};
+use vtp_sim::camera::CameraConfig;
+use vtp_sim::lamps::Lamps;
+use vtp_sim::operator::OperatorConfig;
+use vtp_sim::world::BlockPose;
+use vtp_trainer::client::TrainerClient;
+use vtp_trainer::scheduler::SchedulerConfig;
+use vtp_trainer::service::{Trainer, TrainerConfig};
+
+/// The paper's goal for the block, mm (robot base frame).
+const GOAL_MM: [f32; 2] = [335.0, 15.0];
+/// The paper's figures (DESIGN.md), printed beside ours.
+const PAPER_ERROR_DEMO_STARTS_MM: [f32; 2] = [0.5, 1.8];
+const PAPER_CONVENTIONAL_MM: f32 = 1.5;
+const PAPER_NORMALIZE_DARKER_MM: f32 = 1.4;
+const PAPER_DIVERSIFY_DARKER_MM: f32 = 1.0;
+const PAPER_PCA_SECONDS: f64 = 163.0;
+const PAPER_BPM_SECONDS: f64 = 73.0;
+/// The accuracy targets.
+const TARGET_DEMO_STARTS_MM: f32 = 1.0;
+const TARGET_INSIDE_MM: f32 = 2.0;
+const TARGET_INSIDE_SHARE: f64 = 0.9;
+const TARGET_DARKER_MM: f32 = 1.5;
+
+#[derive(clap::Args)]
+pub struct DemoArgs {
+    /// Data directory (trainer database, spools, models).
+    #[arg(long, default_value = "vtp-data/demo")]
+    data: PathBuf,
+    /// Where the HTML report goes.
+    #[arg(long, default_value = "report")]
+    report: PathBuf,
+    /// A reduced run for tests: fewer spread starts, smaller N.
+    #[arg(long)]
+    quick: bool,
+    /// Print the summary as one JSON object instead of tables.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One demonstration's start.
+#[derive(Clone, Copy, Debug, Serialize)]
+struct Demonstration {
+    block: [f32; 3],
+    hand_mm: [f32; 2],
+}
+
+const DEMONSTRATIONS: [Demonstration; 2] = [
+    Demonstration {
+        block: [265.0, -10.0, 0.0],
+        hand_mm: [200.0, -30.0],
+    },
+    Demonstration {
+        block: [265.0, 40.0, 0.0],
+        hand_mm: [200.0, 50.0],
+    },
+];
+
+impl Demonstration {
+    fn start(&self) -> Start {
+        Start {
+            block: BlockPose {
+                x_mm: self.block[0],
+                y_mm: self.block[1],
+                theta_rad: self.block[2].to_radians(),
+            },
+            hand_mm: self.hand_mm,
+        }
+    }
+}
+
+/// A model trained by a job of the trainer.
+#[derive(Clone, Debug, Serialize)]
+struct TrainedModel {
+    name: String,
+    job: u64,
+    file: PathBuf,
+    lighting: String,
+    episodes: Vec<u64>,
+    frames: u64,
+    pca_seconds: f64,
+    bpm_seconds: f64,
+    epochs: u32,
+    final_residual: f32,
+    /// (epoch, residual) as the job's progress reported them.
+    residual_curve: Vec<(u32, f32)>,
+    #[serde(skip)]
+    model: Model,
+}
+
+#[derive(Serialize)]
+struct Row {
+    label: String,
+    lamps: String,
+    inside: Option<bool>,
+    #[serde(flatten)]
+    result: EvaluationSummary,
+}
+
+#[derive(Clone, Serialize)]
+struct EvaluationSummary {
+    start: [f32; 3],
+    terminated: bool,
+    cause: String,
+    positional_error_mm: f32,
+    orientational_error_deg: f32,
+    steps: u64,
+    hand_path_mm: Vec<[f32; 2]>,
+    compute_ms_median: f64,
+    compute_ms_p99: f64,
+}
+
+impl From<&Evaluation> for EvaluationSummary {
+    fn from(e: &Evaluation) -> Self {
+        EvaluationSummary {
+            start: [
+                e.start.block.x_mm,
+                e.start.block.y_mm,
+                e.start.block.theta_rad.to_degrees(),
+            ],
+            terminated: e.terminated,
+            cause: format!("{:?}", e.cause),
+            positional_error_mm: e.positional_error_mm,
+            orientational_error_deg: e.orientational_error_deg,
+            steps: e.steps,
+            hand_path_mm: e.outcome.hand_path_mm.clone(),
+            compute_ms_median: e.outcome.compute_ms_median,
+            compute_ms_p99: e.outcome.compute_ms_p99,
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct Target {
+    what: String,
+    target: String,
+    ours: String,
+    met: bool,
+}
+
+#[derive(Serialize)]
+struct Summary {
+    seconds: f64,
+    models: Vec<TrainedModel>,
+    /// Fig. 6 and 7: demonstration starts and their midpoint, model vs replay.
+    demonstration_starts: Vec<Row>,
+    /// Fig. 8: a spread of starts inside and outside the demonstrations.
+    spread: Vec<Row>,
+    /// Table I: demonstration 1 only, three lighting measures, two lamps.
+    lighting: Vec<Row>,
+    /// Teaching hand paths, for Fig. 12.
+    teaching_paths: Vec<Vec<[f32; 2]>>,
+    targets: Vec<Target>,
+    report: PathBuf,
+    ingest: serde_json::Value,
+}
+
+fn bar_style() -> ProgressStyle {
+    ProgressStyle::with_template("{prefix:>12} [{bar:30}] {percent:>3}% {msg}")
+        .expect("a valid template")
+}
+
+pub fn run(args: &DemoArgs) -> Result<()> {
+    let runtime = crate::service_cmd::runtime()?;
+    let summary = runtime.block_on(demo(args))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        print_tables(&summary);
+    }
+    Ok(())
+}
+
+async fn demo(args: &DemoArgs) -> Result<Summary> {
+    let started = Instant::now();
+    let progress = if args.json {
+        MultiProgress::with_draw_target(indicatif::ProgressDrawTarget::hidden())
+    } else {
+        MultiProgress::new()
+    };
+    if args.data.exists() {
+        // A demo run starts from nothing; say so rather than mix runs.
+        std::fs::remove_dir_all(&args.data)
+            .with_context(|| format!("cannot clear {}", args.data.display()))?;
+    }
+    std::fs::create_dir_all(args.data.join("models"))?;
+    let keys = Keys::new("vtp-demo".parse()?);
+    let endpoint = free_loopback_endpoint()?;
+    let router =
+        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
+            .await?;
+    let shutdown = CancellationToken::new();
+    let trainer = Trainer::start(
+        &TrainerConfig {
+            data: args.data.join("trainer"),
+            keys: keys.clone(),
+            scheduler: SchedulerConfig::default(),
+            auto_train: Vec::new(),
+        },
+        router.clone(),
+        shutdown.clone(),
+    )
+    .await?;
+    let cells: Vec<CellId> = vec!["cell-1".parse()?, "cell-2".parse()?];
+    let mut uploaders = Vec::new();
+    let mut spools = Vec::new();
+    for cell in &cells {
+        let session =
+            vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
+                .await?;
+        let spool = Spool::open(args.data.join(format!("spool-{cell}")))?;
+        uploaders.push(Uploader::start(
+            UploaderConfig {
+                cell: cell.clone(),
+                spool: spool.clone(),
+                keys: keys.clone(),
+            },
+            session.clone(),
+        )?);
+        spools.push((spool, session));
+    }
+    let task: TaskId = "push".parse()?;
+
+    // Teach two demonstrations on cell 1 (Fig. 5).
+    let teach_bar = progress.add(ProgressBar::new(2).with_prefix("teaching"));
+    teach_bar.set_style(bar_style());
+    let mut teaching_paths = Vec::new();
+    for (index, demonstration) in DEMONSTRATIONS.iter().enumerate() {
+        teach_bar.set_message(format!("demonstration {}", index + 1));
+        let spool = spools[0].0.clone();
+        let cell = cells[0].clone();
+        let task = task.clone();
+        let demonstration = *demonstration;
+        let path = tokio::task::spawn_blocking(move || {
+            teach_one(&spool, &cell, &task, &demonstration, index as u64 + 1)
+        })
+        .await??;
+        teaching_paths.push(path);
+        teach_bar.inc(1);
+    }
+    teach_bar.finish_with_message("2 demonstrations recorded");
+
+    // They stream to the trainer.
+    let stream_bar = progress.add(ProgressBar::new_spinner().with_prefix("streaming"));
+    stream_bar.enable_steady_tick(Duration::from_millis(100));
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let complete = trainer.store().complete_episodes(&cells[0], &task).await?;
+        stream_bar.set_message(format!("{} of 2 complete at the trainer", complete.len()));
+        if complete.len() == 2 {
+            break;
+        }
+        if Instant::now() > deadline {
+            bail!("the demonstrations did not reach the trainer within 60 s");
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    stream_bar.finish_with_message("both demonstrations stored at the trainer");
+
+    // Train over Zenoh: the model of both demonstrations, and the lighting
+    // models of demonstration 1 (Table I).
+    let client = TrainerClient::new(spools[0].1.clone(), keys.clone());
+    let components = if args.quick { 20 } else { 50 };
+    let gammas = vec![0.8, 0.9, 1.1, 1.2];
+    let plans: Vec<(&str, Option<Vec<u64>>, LightingMeasure)> = vec![
+        ("both-demos", None, LightingMeasure::None),
+        ("demo1-none", Some(vec![0]), LightingMeasure::None),
+        ("demo1-normalize", Some(vec![0]), LightingMeasure::Normalize),
+        (
+            "demo1-diversify",
+            Some(vec![0]),
+            LightingMeasure::Diversify { gammas },
+        ),
+    ];
+    let mut models = Vec::new();
+    for (name, episodes, lighting) in plans {
+        let mut spec = JobSpec::paper(cells[0].clone(), task.clone());
+        spec.episodes = episodes;
+        spec.lighting = lighting.clone();
+        spec.components = components;
+        let bar = progress.add(ProgressBar::new(1000).with_prefix(name.to_owned()));
+        bar.set_style(bar_style());
+        let trained = train(&client, spec, name, &args.data, &bar).await?;
+        bar.finish_with_message(format!(
+            "PCA {:.2} s, BPM {:.2} s, {} epochs",
+            trained.pca_seconds, trained.bpm_seconds, trained.epochs
+        ));
+        models.push(trained);
+    }
+
+    // Playback (Fig. 6, 7, 8) and conventional replay from the same starts.
+    let goal = Goal {
+        position_mm: GOAL_MM,
+        theta_rad: 0.0,
+    };
+    let demo_episodes: Vec<_> = (0..2)
+        .map(|e| spools[0].0.read(&cells[0], e))
+        .collect::<Result<_, _>>()?;
+    let midpoint = Start {
+        block: BlockPose {
+            x_mm: 265.0,
+            y_mm: 15.0,
+            theta_rad: 0.0,
+        },
+        hand_mm: [200.0, 10.0],
+    };
+    let mut starts: Vec<(String, Start, usize)> = DEMONSTRATIONS
+        .iter()
+        .enumerate()
+        .map(|(i, d)| (format!("demonstration {} start", i + 1), d.start(), i))
+        .collect();
+    starts.push(("midpoint".into(), midpoint, 0));
+    let spread = spread_starts(args.quick);
+    let total = starts.len() * 2 + spread.len() + 6;
+    let play_bar = progress.add(ProgressBar::new(total as u64).with_prefix("playback"));
+    play_bar.set_style(bar_style());
+    let both = models[0].model.clone();
+    let original = Lamps::original();
+    let darker = Lamps::darker();
+    let evaluate = |model: Model, start: Start, lamps: Lamps, seed: u64| {
+        tokio::task::spawn_blocking(move || {
+            evaluate_model(
+                &model,
+                start,
+                &EvaluationConfig::lockstep(goal, lamps, seed),
+            )
+        })
+    };
+    let mut demonstration_starts = Vec::new();
+    for (label, start, episode) in &starts {
+        let played = evaluate(both.clone(), *start, original, 99).await??;
+        demonstration_starts.push(Row {
+            label: format!("{label}, vtp"),
+            lamps: "original".into(),
+            inside: Some(true),
+            result: (&played).into(),
+        });
+        let reader = spools[0].0.read(&cells[0], *episode as u64)?;
+        let start = *start;
+        let replayed = tokio::task::spawn_blocking(move || {
+            evaluate_replay(
+                &reader,
+                start,
+                &EvaluationConfig::lockstep(goal, original, 99),
+            )
+        })
+        .await??;
+        demonstration_starts.push(Row {
+            label: format!(
+                "{label}, conventional (replay of demonstration {})",
+                episode + 1
+            ),
+            lamps: "original".into(),
+            inside: Some(true),
+            result: (&replayed).into(),
+        });
+        play_bar.inc(2);
+    }
+    drop(demo_episodes);
+    let mut spread_rows = Vec::new();
+    for (start, inside) in spread {
+        let played = evaluate(both.clone(), start, original, 99).await??;
+        spread_rows.push(Row {
+            label: if inside { "inside" } else { "outside" }.into(),
+            lamps: "original".into(),
+            inside: Some(inside),
+            result: (&played).into(),
+        });
+        play_bar.inc(1);
+    }
+    let mut lighting = Vec::new();
+    for trained in &models[1..] {
+        for (lamps_name, lamps) in [("original", original), ("darker", darker)] {
+            let played =
+                evaluate(trained.model.clone(), DEMONSTRATIONS[0].start(), lamps, 99).await??;
+            lighting.push(Row {
+                label: trained.lighting.clone(),
+                lamps: lamps_name.into(),
+                inside: None,
+                result: (&played).into(),
+            });
+            play_bar.inc(1);
+        }
+    }
+    play_bar.finish_with_message("done");
+
+    let ingest = trainer.ingest_stats();
+    let ingest = serde_json::json!({
+        "records_committed": ingest.records_committed.load(std::sync::atomic::Ordering::Relaxed),
+        "records_backfilled": ingest.backfilled.load(std::sync::atomic::Ordering::Relaxed),
+        "duplicates_dropped": ingest.duplicates.load(std::sync::atomic::Ordering::Relaxed),
+    });
+    shutdown.cancel();
+    for uploader in uploaders {
+        tokio::task::spawn_blocking(move || uploader.stop()).await??;
+    }
+    trainer.stopped().await?;
+    for (_, session) in spools {
+        let _ = session.close().await;
+    }
+    let _ = router.close().await;
+
+    let targets = targets(&demonstration_starts, &spread_rows, &lighting);
+    let mut summary = Summary {
+        seconds: 0.0,
+        models,
+        demonstration_starts,
+        spread: spread_rows,
+        lighting,
+        teaching_paths,
+        targets,
+        report: args.report.join("index.html"),
+        ingest,
+    };
+    report::write(&args.report, &summary).context("writing the report")?;
+    summary.seconds = started.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// Teaches one demonstration on a fresh simulated cell through the
+/// product's teaching loop into `spool`; returns the taught hand path.
+fn teach_one(
+    spool: &Spool,
+    cell: &CellId,
+    task: &TaskId,
+    demonstration: &Demonstration,
+    seed: u64,
+) -> Result<Vec<[f32; 2]>> {
+    let start = demonstration.start();
+    let simulated = SimulatedCell::start(&SimulatedCellConfig {
+        block: start.block,
+        hand_mm: start.hand_mm,
+        lamps: Lamps::original(),
+        camera: CameraConfig {
+            seed,
+            ..CameraConfig::default()
+        },
+        variation: None,
+    })?;
+    let driver = RobotDriver::connect(
+        simulated.controller_address(),
+        DriverConfig {
+            real_time: false,
+            ..DriverConfig::default()
+        },
+    )?;
+    let operator = OperatorConfig {
+        seed,
+        ..OperatorConfig::default()
+    };
+    let mut teleop = simulated.scripted_operator(operator.clone(), GOAL_MM);
+    let config = TeachConfig {
+        cell: cell.clone(),
+        task: task.clone(),
+        operator: "scripted operator".into(),
+        scaling: StickScaling {
+            full_speed_mm: operator.full_speed_mm,
+            deadzone: 0.0,
+        },
+        max_steps: 3000,
+        max_wait_ticks: 30,
+    };
+    let summary = teach(
+        &config,
+        &mut simulated.camera(),
+        &mut teleop,
+        &driver,
+        spool,
+    );
+    driver.stop()?;
+    let summary = summary?;
+    let reader = spool.read(&summary.cell, summary.episode)?;
+    (0..reader.steps())
+        .map(|s| {
+            Ok(reader
+                .step(s)
+                .map(|step| [step.hand_mm[0], step.hand_mm[1]])?)
+        })
+        .collect()
+}
+
+async fn train(
+    client: &TrainerClient,
+    spec: JobSpec,
+    name: &str,
+    data: &Path,
+    bar: &ProgressBar,
+) -> Result<TrainedModel> {
+    let lighting = match &spec.lighting {
+        LightingMeasure::None => "none",
+        LightingMeasure::Normalize => "normalization",
+        LightingMeasure::Diversify { .. } => "diversification",
+    }
+    .to_owned();
+    let job = client.submit(spec, "demo").await?;
+    let (mut reports, _watching) = client.watch(job).await?;
+    let mut curve = Vec::new();
+    let mut poll = tokio::time::interval(Duration::from_millis(500));
+    let status = loop {
+        tokio::select! {
+            Some(report) = reports.recv() => {
+                bar.set_position((report.fraction * 1000.0) as u64);
+                bar.set_message(format!("{:?}", report.phase));
+                if let (Some(epoch), Some(residual)) = (report.epoch, report.residual) {
+                    curve.push((epoch, residual));
+                }
+                if !matches!(report.phase, JobPhase::Done | JobPhase::Failed | JobPhase::Cancelled) {
+                    continue;
+                }
+            }
+            _ = poll.tick() => {}
+        }
+        let status = client.status(job).await?;
+        if matches!(
+            status.state,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled
+        ) {
+            break status;
+        }
+    };
+    let Some(result) = status.result else {
+        bail!(
+            "training job {} ({name}) ended {:?}: {}",
+            job.0,
+            status.state,
+            status.error.unwrap_or_default()
+        );
+    };
+    let file = data.join("models").join(format!("{name}.vtpm"));
+    client.download(job, &file, |_, _| {}).await?;
+    let model = Model::decode(&std::fs::read(&file)?)?;
+    Ok(TrainedModel {
+        name: name.into(),
+        job: job.0,
+        file,
+        lighting,
+        episodes: result.episodes,
+        frames: result.frames,
+        pca_seconds: result.pca_seconds,
+        bpm_seconds: result.bpm_seconds,
+        epochs: result.epochs,
+        final_residual: result.final_residual,
+        residual_curve: curve,
+        model,
+    })
+}
+
+/// Starts for Fig. 8: a grid over and around the demonstrations' range
+/// (block y from -10 to 40 mm at x 265 mm is inside).
+fn spread_starts(quick: bool) -> Vec<(Start, bool)> {
+    let (xs, ys): (Vec<f32>, Vec<f32>) = if quick {
+        (vec![265.0], vec![0.0, 30.0, 60.0])
+    } else {
+        (
+            vec![255.0, 265.0, 275.0],
+            vec![-25.0, -5.0, 5.0, 15.0, 25.0, 35.0, 55.0],
+        )
+    };
+    let mut starts = Vec::new();
+    for &x in &xs {
+        for &y in &ys {
+            let inside = (-10.0..=40.0).contains(&y) && (258.0..=272.0).contains(&x);
+            // The hand where the demonstrations put it: 65 mm behind, on
+            // the side away from the goal line.
+            let t = ((y + 10.0) / 50.0).clamp(0.0, 1.0);
+            let hand_y = y - 20.0 + 30.0 * t;
+            starts.push((
+                Start {
+                    block: BlockPose {
+                        x_mm: x,
+                        y_mm: y,
+                        theta_rad: 0.0,
+                    },
+                    hand_mm: [x - 65.0, hand_y],
+                },
+                inside,
+            ));
+        }
+    }
+    starts
+}
+
+fn targets(demonstration_starts: &[Row], spread: &[Row], lighting: &[Row]) -> Vec<Target> {
+    let mut targets = Vec::new();
+    let ours: Vec<&Row> = demonstration_starts
+        .iter()
+        .filter(|r| r.label.ends_with("vtp") && r.label.starts_with("demonstration"))
+        .collect();
+    let worst = ours
+        .iter()
+        .map(|r| r.result.positional_error_mm)
+        .fold(0.0f32, f32::max);
+    let all_terminated = ours.iter().all(|r| r.result.terminated);
+    targets.push(Target {
+        what: "from the demonstrations' starts".into(),
+        target: format!("terminated, <= {TARGET_DEMO_STARTS_MM} mm"),
+        ours: format!(
+            "{} mm, {}",
+            ours.iter()
+                .map(|r| format!("{:.2}", r.result.positional_error_mm))
+                .collect::<Vec<_>>()
+                .join(" and "),
+            if all_terminated {
+                "terminated"
+            } else {
+                "not all terminated"
+            }
+        ),
+        met: all_terminated && worst <= TARGET_DEMO_STARTS_MM,
+    });
+    let inside: Vec<&Row> = spread.iter().filter(|r| r.inside == Some(true)).collect();
+    let good = inside
+        .iter()
+        .filter(|r| r.result.terminated && r.result.positional_error_mm <= TARGET_INSIDE_MM)
+        .count();
+    let share = good as f64 / inside.len().max(1) as f64;
+    targets.push(Target {
+        what: "starts inside the demonstrations' range".into(),
+        target: format!(
+            ">= {:.0} % terminated within {TARGET_INSIDE_MM} mm",
+            TARGET_INSIDE_SHARE * 100.0
+        ),
+        ours: format!("{good} of {} ({:.0} %)", inside.len(), share * 100.0),
+        met: !inside.is_empty() && share >= TARGET_INSIDE_SHARE,
+    });
+    for measure in ["normalization", "diversification"] {
+        if let Some(row) = lighting
+            .iter()
+            .find(|r| r.label == measure && r.lamps == "darker")
+        {
+            targets.push(Target {
+                what: format!("darker light, {measure}"),
+                target: format!("terminated, <= {TARGET_DARKER_MM} mm"),
+                ours: format!(
+                    "{:.2} mm, {}",
+                    row.result.positional_error_mm,
+                    if row.result.terminated {
+                        "terminated"
+                    } else {
+                        "not terminated"
+                    }
+                ),
+                met: row.result.terminated && row.result.positional_error_mm <= TARGET_DARKER_MM,
+            });
+        }
+    }
+    if let Some(row) = lighting
+        .iter()
+        .find(|r| r.label == "none" && r.lamps == "darker")
+    {
+        targets.push(Target {
+            what: "darker light, no measure (the paper: fails)".into(),
+            target: "not terminated (the paper's failure reproduced)".into(),
+            ours: if row.result.terminated {
+                "terminated".into()
+            } else {
+                format!("not terminated ({})", row.result.cause)
+            },
+            met: !row.result.terminated,
+        });
+    }
+    targets
+}
+
+fn print_rows(rows: &[Row]) {
+    println!(
+        "  {:<58} {:<9} {:<11} {:>9} {:>8} {:>6}",
+        "start", "lamps", "terminated", "error mm", "err deg", "steps"
+    );
+    for row in rows {
+        println!(
+            "  {:<58} {:<9} {:<11} {:>9.2} {:>8.1} {:>6}",
+            format!(
+                "{} ({:.0}, {:.0})",
+                row.label, row.result.start[0], row.result.start[1]
+            ),
+            row.lamps,
+            if row.result.terminated { "yes" } else { "no" },
+            row.result.positional_error_mm,
+            row.result.orientational_error_deg,
+            row.result.steps
+        );
+    }
+}
+
+fn print_tables(summary: &Summary) {
+    println!(
+        "\nFig. 6-7: from the demonstrations' starts and their midpoint (paper: {} and {} mm; conventional {} mm)",
+        PAPER_ERROR_DEMO_STARTS_MM[0], PAPER_ERROR_DEMO_STARTS_MM[1], PAPER_CONVENTIONAL_MM
+    );
+    print_rows(&summary.demonstration_starts);
+    println!("\nFig. 8: a spread of starts");
+    print_rows(&summary.spread);
+    println!(
+        "\nTable I: demonstration 1 only (paper, darker: none not terminated, normalization {PAPER_NORMALIZE_DARKER_MM} mm, diversification {PAPER_DIVERSIFY_DARKER_MM} mm)"
+    );
+    print_rows(&summary.lighting);
+    println!(
+        "\noffline timings (paper: PCA {PAPER_PCA_SECONDS} s, BPM {PAPER_BPM_SECONDS} s on a 2009 Core 2 Quad)"
+    );
+    for model in &summary.models {
+        println!(
+            "  {:<16} {:>4} frames  PCA {:>6.2} s  BPM {:>6.2} s ({} epochs)  {}",
+            model.name,
+            model.frames,
+            model.pca_seconds,
+            model.bpm_seconds,
+            model.epochs,
+            model.file.display()
+        );
+    }
+    println!("\ntargets");
+    for target in &summary.targets {
+        println!(
+            "  [{}] {}: {} (target {})",
+            if target.met { "met" } else { "NOT MET" },
+            target.what,
+            target.ours,
+            target.target
+        );
+    }
+    println!(
+        "\nreport: {} ({:.0} s in all)",
+        summary.report.display(),
+        summary.seconds
+    );
+}

@@ -1,0 +1,347 @@
+//! The demo's report: `index.html` with the tables and PNG figures (start
+//! positions coloured by error, hand paths, the mean image and principal
+//! components, the BPM residual curve). Figures are small rasters drawn
+//! here; their axes and legends are in the HTML beside them.
+
+use super::{Row, Summary};
+use anyhow::{Context, Result};
+use std::fmt::Write as _;
+use std::path::Path;
+
+type Rgb = [u8; 3];
+const GREY: Rgb = [170, 170, 170];
+const BLACK: Rgb = [0, 0, 0];
+const GREEN: Rgb = [30, 160, 60];
+const AMBER: Rgb = [230, 160, 20];
+const RED: Rgb = [210, 40, 40];
+const BLUE: Rgb = [40, 90, 220];
+
+/// A plot area mapping data coordinates onto pixels.
+struct Canvas {
+    width: usize,
+    height: usize,
+    pixels: Vec<u8>,
+    /// Data range shown: (x min, x max, y min, y max).
+    range: (f32, f32, f32, f32),
+}
+
+impl Canvas {
+    fn new(width: usize, height: usize, range: (f32, f32, f32, f32)) -> Canvas {
+        let mut canvas = Canvas {
+            width,
+            height,
+            pixels: vec![255; width * height * 3],
+            range,
+        };
+        for x in 0..width {
+            canvas.set(x as i64, 0, BLACK);
+            canvas.set(x as i64, height as i64 - 1, BLACK);
+        }
+        for y in 0..height {
+            canvas.set(0, y as i64, BLACK);
+            canvas.set(width as i64 - 1, y as i64, BLACK);
+        }
+        canvas
+    }
+
+    fn set(&mut self, x: i64, y: i64, color: Rgb) {
+        if x >= 0 && y >= 0 && (x as usize) < self.width && (y as usize) < self.height {
+            let at = (y as usize * self.width + x as usize) * 3;
+            self.pixels[at..at + 3].copy_from_slice(&color);
+        }
+    }
+
+    /// Data point to pixel; robot y (left) is drawn leftwards, x upwards,
+    /// as a person standing behind the robot sees the table.
+    fn to_pixel(&self, point: [f32; 2]) -> (i64, i64) {
+        let (x0, x1, y0, y1) = self.range;
+        let column = (y1 - point[1]) / (y1 - y0) * (self.width - 1) as f32;
+        let row = (x1 - point[0]) / (x1 - x0) * (self.height - 1) as f32;
+        (column.round() as i64, row.round() as i64)
+    }
+
+    fn dot(&mut self, point: [f32; 2], radius: i64, color: Rgb) {
+        let (cx, cy) = self.to_pixel(point);
+        for dy in -radius..=radius {
+            for dx in -radius..=radius {
+                if dx * dx + dy * dy <= radius * radius {
+                    self.set(cx + dx, cy + dy, color);
+                }
+            }
+        }
+    }
+
+    fn path(&mut self, points: &[[f32; 2]], color: Rgb) {
+        for pair in points.windows(2) {
+            let (a, b) = (self.to_pixel(pair[0]), self.to_pixel(pair[1]));
+            let steps = (b.0 - a.0).abs().max((b.1 - a.1).abs()).max(1);
+            for i in 0..=steps {
+                let t = i as f32 / steps as f32;
+                let x = a.0 as f32 + (b.0 - a.0) as f32 * t;
+                let y = a.1 as f32 + (b.1 - a.1) as f32 * t;
+                self.set(x.round() as i64, y.round() as i64, color);
+            }
+        }
+    }
+
+    fn save(&self, path: &Path) -> Result<()> {
+        save_png(
+            path,
+            self.width,
+            self.height,
+            png::ColorType::Rgb,
+            &self.pixels,
+        )
+    }
+}
+
+fn save_png(
+    path: &Path,
+    width: usize,
+    height: usize,
+    color: png::ColorType,
+    data: &[u8],
+) -> Result<()> {
+    let mut bytes = Vec::new();
+    {
+        let mut encoder = png::Encoder::new(&mut bytes, width as u32, height as u32);
+        encoder.set_color(color);
+        encoder.set_depth(png::BitDepth::Eight);
+        let mut writer = encoder.write_header()?;
+        writer.write_image_data(data)?;
+    }
+    crate::atomic::write(path, &bytes)
+}
+
+fn error_color(row: &Row) -> Rgb {
+    if !row.result.terminated {
+        GREY
+    } else if row.result.positional_error_mm <= 1.0 {
+        GREEN
+    } else if row.result.positional_error_mm <= 2.0 {
+        AMBER
+    } else {
+        RED
+    }
+}
+
+/// Fig. 8: start positions coloured by the error at the goal.
+fn starts_figure(summary: &Summary, path: &Path) -> Result<()> {
+    let mut canvas = Canvas::new(440, 360, (190.0, 350.0, -60.0, 80.0));
+    canvas.dot(super::GOAL_MM, 6, BLACK);
+    for row in summary.spread.iter().chain(
+        summary
+            .demonstration_starts
+            .iter()
+            .filter(|r| r.label.ends_with("vtp")),
+    ) {
+        canvas.dot(
+            [row.result.start[0], row.result.start[1]],
+            5,
+            error_color(row),
+        );
+    }
+    canvas.save(path)
+}
+
+/// Fig. 12: hand paths of teaching (blue) and playback (red), and of the
+/// lighting models under darker lamps (amber).
+fn paths_figure(summary: &Summary, path: &Path) -> Result<()> {
+    let mut canvas = Canvas::new(440, 360, (190.0, 350.0, -60.0, 80.0));
+    for taught in &summary.teaching_paths {
+        canvas.path(taught, BLUE);
+    }
+    for row in summary
+        .demonstration_starts
+        .iter()
+        .filter(|r| r.label.ends_with("vtp"))
+    {
+        canvas.path(&row.result.hand_path_mm, RED);
+    }
+    for row in summary.lighting.iter().filter(|r| r.lamps == "darker") {
+        canvas.path(&row.result.hand_path_mm, AMBER);
+    }
+    canvas.dot(super::GOAL_MM, 4, BLACK);
+    canvas.save(path)
+}
+
+/// The mean image and the first principal components, side by side.
+fn pca_figure(summary: &Summary, path: &Path) -> Result<()> {
+    let model = &summary.models[0].model;
+    let (width, height) = (model.image.width as usize, model.image.height as usize);
+    let pixels = width * height;
+    let shown = 4.min(model.pca.component_count as usize);
+    let (tile_w, tile_h) = (width / 2, height / 2);
+    let mut out = vec![255u8; (shown + 1) * tile_w * tile_h];
+    let stride = (shown + 1) * tile_w;
+    let mut tile = |index: usize, values: &[f32], signed: bool| {
+        let (lo, hi) = if signed {
+            let m = values.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-12);
+            (-m, m)
+        } else {
+            (0.0, 255.0)
+        };
+        for y in 0..tile_h {
+            for x in 0..tile_w {
+                let v = values[(y * 2) * width + x * 2];
+                let g = ((v - lo) / (hi - lo) * 255.0).clamp(0.0, 255.0) as u8;
+                out[y * stride + index * tile_w + x] = g;
+            }
+        }
+    };
+    tile(0, &model.pca.mean, false);
+    for k in 0..shown {
+        tile(
+            k + 1,
+            &model.pca.components[k * pixels..(k + 1) * pixels],
+            true,
+        );
+    }
+    save_png(path, stride, tile_h, png::ColorType::Grayscale, &out)
+}
+
+/// BPM residual (log scale) against epochs, as the job reported it.
+fn residual_figure(summary: &Summary, path: &Path) -> Result<()> {
+    let curve = &summary.models[0].residual_curve;
+    let mut canvas = Canvas::new(440, 240, (0.0, 1.0, 0.0, 1.0));
+    if curve.len() >= 2 {
+        let last_epoch = curve.last().map_or(1, |c| c.0).max(1) as f32;
+        let logs: Vec<f32> = curve.iter().map(|c| c.1.max(1e-9).log10()).collect();
+        let (lo, hi) = logs
+            .iter()
+            .fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        let span = (hi - lo).max(1e-3);
+        // Data x = log residual (up), y = epoch (drawn right to left by
+        // `to_pixel`), so map epoch to 1 - fraction.
+        let points: Vec<[f32; 2]> = curve
+            .iter()
+            .zip(&logs)
+            .map(|((epoch, _), log)| [(log - lo) / span, 1.0 - *epoch as f32 / last_epoch])
+            .collect();
+        canvas.path(&points, BLUE);
+    }
+    canvas.save(path)
+}
+
+fn rows_table(html: &mut String, rows: &[Row]) {
+    html.push_str("<table><tr><th>start</th><th>x, y (mm)</th><th>lamps</th><th>terminated</th><th>error (mm)</th><th>error (deg)</th><th>steps</th><th>why it stopped</th></tr>");
+    for row in rows {
+        let _ = write!(
+            html,
+            "<tr><td>{}</td><td>{:.0}, {:.0}</td><td>{}</td><td>{}</td><td>{:.2}</td><td>{:.1}</td><td>{}</td><td>{}</td></tr>",
+            row.label,
+            row.result.start[0],
+            row.result.start[1],
+            row.lamps,
+            if row.result.terminated { "yes" } else { "no" },
+            row.result.positional_error_mm,
+            row.result.orientational_error_deg,
+            row.result.steps,
+            html_escape(&row.result.cause)
+        );
+    }
+    html.push_str("</table>");
+}
+
+fn html_escape(text: &str) -> String {
+    text.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+/// Writes `DIR/index.html` and its figures.
+pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    starts_figure(summary, &dir.join("starts.png"))?;
+    paths_figure(summary, &dir.join("paths.png"))?;
+    pca_figure(summary, &dir.join("pca.png"))?;
+    residual_figure(summary, &dir.join("residual.png"))?;
+    let mut html = String::from(
+        "<!doctype html><html><head><meta charset=\"utf-8\"><title>vtp demo report</title><style>\
+         body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}\
+         table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;font-size:90%}\
+         .met{color:#1a7f37}.not{color:#c62828}figure{display:inline-block;margin:1em}figcaption{font-size:85%;max-width:440px}\
+         </style></head><body><h1>vtp demo: view-based teaching/playback on simulated cells</h1>",
+    );
+    html.push_str("<h2>Targets</h2><ul>");
+    for target in &summary.targets {
+        let _ = write!(
+            html,
+            "<li class=\"{}\"><b>{}</b> {}: {} (target: {})</li>",
+            if target.met { "met" } else { "not" },
+            if target.met { "met" } else { "NOT MET" },
+            html_escape(&target.what),
+            html_escape(&target.ours),
+            html_escape(&target.target)
+        );
+    }
+    html.push_str("</ul>");
+    let _ = write!(
+        html,
+        "<h2>Fig. 6 and 7: from the demonstrations' starts and their midpoint</h2><p>The paper: {} and {} mm from the demonstrations' starts; conventional teaching/playback {} mm.</p>",
+        super::PAPER_ERROR_DEMO_STARTS_MM[0],
+        super::PAPER_ERROR_DEMO_STARTS_MM[1],
+        super::PAPER_CONVENTIONAL_MM
+    );
+    rows_table(&mut html, &summary.demonstration_starts);
+    html.push_str("<h2>Fig. 8: a spread of starts</h2>");
+    rows_table(&mut html, &summary.spread);
+    html.push_str("<figure><img src=\"starts.png\"><figcaption>Block start positions seen from behind the robot (x up, 190 to 350 mm; y to the left, -60 to 80 mm), coloured by the error at the goal (black dot): green within 1 mm, amber within 2 mm, red more, grey not terminated by eq. 3.</figcaption></figure>");
+    let _ = write!(
+        html,
+        "<h2>Table I: lighting, demonstration 1 only</h2><p>The paper, darker light: without measures not terminated; normalization {} mm; diversification {} mm.</p>",
+        super::PAPER_NORMALIZE_DARKER_MM,
+        super::PAPER_DIVERSIFY_DARKER_MM
+    );
+    rows_table(&mut html, &summary.lighting);
+    html.push_str("<figure><img src=\"paths.png\"><figcaption>Fig. 12: hand paths, same frame as above: teaching (blue), playback of the two-demonstration model from the demonstrations' starts (red), the lighting models under darker lamps (amber).</figcaption></figure>");
+    html.push_str("<h2>The model</h2><figure><img src=\"pca.png\"><figcaption>The mean image and the first four principal components of the two-demonstration model (half resolution; components scaled symmetrically, mid-grey is zero).</figcaption></figure>");
+    html.push_str("<figure><img src=\"residual.png\"><figcaption>BPM residual (log scale, up) against epochs (right), as the training job reported it.</figcaption></figure>");
+    let _ = write!(
+        html,
+        "<h2>Offline timings</h2><p>The paper: PCA {} s and BPM {} s on a 2009 Core 2 Quad.</p><table><tr><th>model</th><th>lighting</th><th>frames</th><th>PCA (s)</th><th>BPM (s)</th><th>epochs</th><th>playback tick median / p99 (ms)</th></tr>",
+        super::PAPER_PCA_SECONDS,
+        super::PAPER_BPM_SECONDS
+    );
+    for model in &summary.models {
+        let ticks: Vec<&Row> = if model.name == "both-demos" {
+            summary
+                .demonstration_starts
+                .iter()
+                .filter(|r| r.label.ends_with("vtp"))
+                .collect()
+        } else {
+            summary
+                .lighting
+                .iter()
+                .filter(|r| r.label == model.lighting)
+                .collect()
+        };
+        let timing = ticks.first().map_or("-".into(), |r| {
+            format!(
+                "{:.2} / {:.2}",
+                r.result.compute_ms_median, r.result.compute_ms_p99
+            )
+        });
+        let _ = write!(
+            html,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:.2}</td><td>{:.2}</td><td>{}</td><td>{}</td></tr>",
+            model.name,
+            model.lighting,
+            model.frames,
+            model.pca_seconds,
+            model.bpm_seconds,
+            model.epochs,
+            timing
+        );
+    }
+    html.push_str("</table>");
+    let _ = write!(
+        html,
+        "<p>Streaming: {} records stored at the trainer ({} by back-fill, {} duplicates dropped).</p></body></html>",
+        summary.ingest["records_committed"],
+        summary.ingest["records_backfilled"],
+        summary.ingest["duplicates_dropped"]
+    );
+    crate::atomic::write(&dir.join("index.html"), html.as_bytes())
+}
