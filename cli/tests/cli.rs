@@ -661,3 +661,56 @@ fn teaching_on_hardware_needs_a_camera_a_controller_and_a_terminal() {
         "{text}"
     );
 }
+
+#[test]
+fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
+    let directory = tempfile::tempdir().unwrap();
+    let data = directory.path().join("data");
+    let report = directory.path().join("report");
+    let demo = vtp(&[
+        "demo",
+        "--quick",
+        "--json",
+        "--data",
+        data.to_str().unwrap(),
+        "--report",
+        report.to_str().unwrap(),
+    ]);
+    assert!(demo.status.success(), "{}", stderr(&demo));
+    let summary: serde_json::Value = serde_json::from_slice(&demo.stdout).unwrap();
+    // Four models came back from the trainer over Zenoh, as files `vtp
+    // play` takes.
+    let models = summary["models"].as_array().unwrap();
+    assert_eq!(models.len(), 4);
+    for model in models {
+        let file = std::path::PathBuf::from(model["file"].as_str().unwrap());
+        let shown = vtp(&["model", "show", file.to_str().unwrap(), "--json"]);
+        assert!(shown.status.success(), "{}", stderr(&shown));
+    }
+    // Both demonstrations reached the trainer, every record once.
+    assert!(summary["ingest"]["records_committed"].as_u64().unwrap() > 200);
+    // Every playback was measured.
+    for table in ["demonstration_starts", "spread", "lighting"] {
+        for row in summary[table].as_array().unwrap() {
+            assert!(row["positional_error_mm"].as_f64().unwrap().is_finite());
+        }
+    }
+    assert_eq!(summary["lighting"].as_array().unwrap().len(), 6);
+    // The target that holds today: without a lighting measure, darker
+    // lamps defeat the model, as in the paper.
+    let targets = summary["targets"].as_array().unwrap();
+    let failure = targets
+        .iter()
+        .find(|t| t["what"].as_str().unwrap().contains("no measure"))
+        .unwrap();
+    assert_eq!(failure["met"], true, "{failure}");
+    for figure in [
+        "index.html",
+        "starts.png",
+        "paths.png",
+        "pca.png",
+        "residual.png",
+    ] {
+        assert!(report.join(figure).exists(), "{figure}");
+    }
+}
