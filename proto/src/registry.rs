@@ -331,8 +331,10 @@ impl WireMessage for Lineage {
 /// Largest artifact chunk one reply carries (4 MiB, as the trainer's).
 pub const MAX_ARTIFACT_CHUNK: u32 = crate::jobs::MAX_ARTIFACT_CHUNK;
 
-/// A `get` on the registry's queryable.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+/// A `get` on the registry's queryable. New variants go at the end, so
+/// that the encoding of the existing ones (their golden bytes) never
+/// changes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum RegistryRequest {
     /// Every model, by name.
     Models,
@@ -404,6 +406,39 @@ pub enum RegistryRequest {
         /// Most bytes wanted.
         max_bytes: u32,
     },
+    /// Part of an artifact to register, sent in order from offset 0 (at
+    /// most [`MAX_ARTIFACT_CHUNK`] each). The registry answers
+    /// [`RegistryResponse::Uploaded`] with how much it holds, so a sender
+    /// that lost an answer (or the registry's restart) continues from
+    /// there; the artifact is stored once the bytes up to `total` hash to
+    /// `hash`.
+    UploadArtifact {
+        /// blake3 of the whole artifact.
+        hash: ContentHash,
+        /// The artifact's whole size.
+        total: u64,
+        /// Where in the artifact `bytes` start.
+        offset: u64,
+        /// The piece.
+        #[serde(with = "crate::byte_string")]
+        bytes: Vec<u8>,
+    },
+    /// Register an uploaded artifact as the next version of `name`.
+    Register {
+        /// The model.
+        name: ModelName,
+        /// The task it plays (the same for every version of a model).
+        task: TaskId,
+        /// The artifact, uploaded before with `UploadArtifact`.
+        artifact: ContentHash,
+        /// Where it came from (boxed: the largest variant by far).
+        lineage: Box<Lineage>,
+        /// Who registers it, for the audit history.
+        created_by: String,
+    },
+    /// The registry's signature over an artifact's hash and size (an edge
+    /// re-checks its model cache with it).
+    ArtifactSignature(ContentHash),
 }
 
 impl WireMessage for RegistryRequest {
@@ -446,6 +481,18 @@ pub enum RegistryResponse {
     },
     /// The request was not carried out, and why.
     Refused(String),
+    /// For `UploadArtifact`: how many bytes of the artifact the registry
+    /// holds (`total` once it is stored).
+    Uploaded {
+        /// The artifact.
+        hash: ContentHash,
+        /// Bytes held from offset 0: where the next piece starts.
+        received: u64,
+    },
+    /// For `Register`: the new version.
+    Registered(Box<VersionInfo>),
+    /// For `ArtifactSignature`.
+    ArtifactSignature(SignedArtifactHash),
 }
 
 impl WireMessage for RegistryResponse {

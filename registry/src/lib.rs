@@ -10,10 +10,20 @@
 //!   ([`catalog`]), content-addressed artifacts ([`artifacts`]), cells,
 //!   history and audit ([`fleet`]), rollouts and rollbacks ([`rollout`]).
 //!
+//! - [`client`] (feature `client`): [`client::RegistryClient`], the
+//!   registry over Zenoh.
+//! - [`service`] (feature `store`): the registry as a Zenoh service: its
+//!   queryable, cell presence, edge reports and signed orders out.
+//!
 //! Who asked is an argument of every command and lands in the append-only
 //! audit history, in the same transaction as the change.
 
 pub mod trust;
+
+#[cfg(feature = "client")]
+pub mod client;
+#[cfg(feature = "store")]
+pub mod service;
 
 #[cfg(feature = "store")]
 pub mod artifacts;

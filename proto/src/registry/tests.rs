@@ -246,6 +246,19 @@ fn request_golden_bytes() {
             },
             format!("{h}0b{}0080808002", "07".repeat(32)),
         ),
+        (
+            RegistryRequest::UploadArtifact {
+                hash: ContentHash([7; 32]),
+                total: 2,
+                offset: 0,
+                bytes: vec![0xde, 0xad],
+            },
+            format!("{h}0c{}020002dead", "07".repeat(32)),
+        ),
+        (
+            RegistryRequest::ArtifactSignature(ContentHash([7; 32])),
+            format!("{h}0e{}", "07".repeat(32)),
+        ),
     ];
     for (request, expected) in requests {
         round_trip(&request, &expected);
@@ -351,6 +364,13 @@ fn response_golden_bytes() {
         (
             RegistryResponse::Refused("no".into()),
             format!("{h}0a026e6f"),
+        ),
+        (
+            RegistryResponse::Uploaded {
+                hash: ContentHash([7; 32]),
+                received: 10,
+            },
+            format!("{h}0b{}0a", "07".repeat(32)),
         ),
     ];
     for (response, expected) in responses {

@@ -1,0 +1,389 @@
+//! Talking to the registry over Zenoh: what the CLI's fleet commands, the
+//! edge's deployment agent (artifact downloads) and the tests use.
+//!
+//! Every call is one `get` on the registry's queryable with an explicit
+//! timeout; a [`RegistryResponse::Refused`] answer is an error carrying the
+//! registry's reason. Artifacts travel in chunks of at most
+//! [`MAX_ARTIFACT_CHUNK`], so a transfer shows progress and resumes where
+//! it stopped.
+
+use std::time::Duration;
+use vtp_bus::{decode, payload};
+use vtp_proto::ContentHash;
+use vtp_proto::ids::{CellId, ModelName, TaskId};
+use vtp_proto::keys::Keys;
+use vtp_proto::registry::{
+    AuditEntry, CellStatus, DeploymentRecord, Lineage, MAX_ARTIFACT_CHUNK, ModelSummary,
+    ModelVersion, PUBLIC_KEY_LEN, RegistryRequest, RegistryResponse, RolloutId, RolloutStatus,
+    RolloutStrategy, SignedArtifactHash, VersionInfo,
+};
+use vtp_proto::wire::WireError;
+use zenoh::Session;
+use zenoh::qos::CongestionControl;
+
+/// How long one request may take (one chunk of an artifact included).
+pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// Why a request failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error(
+        "no registry answered on {key} within {timeout:?}: is `vtp registry` running and reachable (--connect, --namespace)?"
+    )]
+    NoAnswer { key: String, timeout: Duration },
+    #[error("the registry refused: {0}")]
+    Refused(String),
+    #[error("the registry's answer does not decode: {0}")]
+    Decode(#[from] WireError),
+    #[error("unexpected answer from the registry: {0}")]
+    Unexpected(String),
+    #[error("Zenoh: {0}")]
+    Zenoh(String),
+    #[error(
+        "artifact {expected}: the bytes received hash to {found}; the partial copy was discarded"
+    )]
+    ArtifactMismatch {
+        expected: ContentHash,
+        found: ContentHash,
+    },
+    #[error("version {0} does not exist")]
+    NoSuchVersion(ModelVersion),
+}
+
+fn unexpected(response: RegistryResponse) -> ClientError {
+    ClientError::Unexpected(format!("{response:?}"))
+}
+
+/// The registry, reached through a session. Cheap to clone.
+#[derive(Clone)]
+pub struct RegistryClient {
+    /// The session requests go out on.
+    session: Session,
+    /// Where the registry's queryable is.
+    keys: Keys,
+}
+
+impl RegistryClient {
+    /// A client of the registry in `keys`' namespace.
+    pub fn new(session: Session, keys: Keys) -> RegistryClient {
+        RegistryClient { session, keys }
+    }
+
+    /// One request, one answer; a `Refused` answer is an error.
+    pub async fn request(
+        &self,
+        request: &RegistryRequest,
+    ) -> Result<RegistryResponse, ClientError> {
+        let key = self.keys.registry();
+        let replies = self
+            .session
+            .get(&key)
+            .payload(payload(request))
+            // Chunks are up to 4 MiB: never dropped for a busy queue.
+            .congestion_control(CongestionControl::Block)
+            .timeout(REQUEST_TIMEOUT)
+            .await
+            .map_err(|e| ClientError::Zenoh(e.to_string()))?;
+        // One registry answers; the first reply is the answer.
+        let Ok(reply) = replies.recv_async().await else {
+            return Err(ClientError::NoAnswer {
+                key,
+                timeout: REQUEST_TIMEOUT,
+            });
+        };
+        match reply.result() {
+            Ok(sample) => match decode::<RegistryResponse>(sample.payload())? {
+                RegistryResponse::Refused(reason) => Err(ClientError::Refused(reason)),
+                response => Ok(response),
+            },
+            Err(error) => Err(ClientError::Refused(
+                String::from_utf8_lossy(&error.payload().to_bytes()).into_owned(),
+            )),
+        }
+    }
+
+    /// Every model, by name.
+    pub async fn models(&self) -> Result<Vec<ModelSummary>, ClientError> {
+        match self.request(&RegistryRequest::Models).await? {
+            RegistryResponse::Models(models) => Ok(models),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// Every version of `name`, oldest first.
+    pub async fn versions(&self, name: &ModelName) -> Result<Vec<VersionInfo>, ClientError> {
+        match self
+            .request(&RegistryRequest::Versions(name.clone()))
+            .await?
+        {
+            RegistryResponse::Versions(versions) => Ok(versions),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// One version.
+    pub async fn version(&self, model: &ModelVersion) -> Result<VersionInfo, ClientError> {
+        self.versions(&model.name)
+            .await?
+            .into_iter()
+            .find(|info| &info.model == model)
+            .ok_or_else(|| ClientError::NoSuchVersion(model.clone()))
+    }
+
+    /// Every cell the registry has seen.
+    pub async fn cells(&self) -> Result<Vec<CellStatus>, ClientError> {
+        match self.request(&RegistryRequest::Cells).await? {
+            RegistryResponse::Cells(cells) => Ok(cells),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// Deployments, oldest first, of `cell` or every cell; with
+    /// `at_unix_ms`, what ran at that moment (one record per cell at most).
+    pub async fn history(
+        &self,
+        cell: Option<&CellId>,
+        at_unix_ms: Option<u64>,
+    ) -> Result<Vec<DeploymentRecord>, ClientError> {
+        match self
+            .request(&RegistryRequest::History {
+                cell: cell.cloned(),
+                at_unix_ms,
+            })
+            .await?
+        {
+            RegistryResponse::History(records) => Ok(records),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// Audit entries after `after`, oldest first, at most `limit`.
+    pub async fn audit(&self, after: u64, limit: u32) -> Result<Vec<AuditEntry>, ClientError> {
+        match self
+            .request(&RegistryRequest::Audit { after, limit })
+            .await?
+        {
+            RegistryResponse::Audit(entries) => Ok(entries),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// One rollout and its cells.
+    pub async fn rollout(&self, id: RolloutId) -> Result<RolloutStatus, ClientError> {
+        match self.request(&RegistryRequest::Rollout(id)).await? {
+            RegistryResponse::Rollout(status) => Ok(*status),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// Rollouts, newest first; only those holding cells if `active_only`.
+    pub async fn rollouts(&self, active_only: bool) -> Result<Vec<RolloutStatus>, ClientError> {
+        match self
+            .request(&RegistryRequest::Rollouts { active_only })
+            .await?
+        {
+            RegistryResponse::Rollouts(rollouts) => Ok(rollouts),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    fn started(response: RegistryResponse) -> Result<RolloutId, ClientError> {
+        match response {
+            RegistryResponse::Started(id) => Ok(id),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// Starts a rollout of `target` to `cells`; the registry sends the
+    /// first orders before it answers.
+    pub async fn start_rollout(
+        &self,
+        target: &ModelVersion,
+        cells: &[CellId],
+        strategy: &RolloutStrategy,
+        requested_by: &str,
+    ) -> Result<RolloutId, ClientError> {
+        Self::started(
+            self.request(&RegistryRequest::StartRollout {
+                target: target.clone(),
+                cells: cells.to_vec(),
+                strategy: strategy.clone(),
+                requested_by: requested_by.into(),
+            })
+            .await?,
+        )
+    }
+
+    /// Puts `cell` back on `to`, or on the version before its current one.
+    pub async fn rollback_cell(
+        &self,
+        cell: &CellId,
+        to: Option<&ModelVersion>,
+        requested_by: &str,
+    ) -> Result<RolloutId, ClientError> {
+        Self::started(
+            self.request(&RegistryRequest::RollbackCell {
+                cell: cell.clone(),
+                to: to.cloned(),
+                requested_by: requested_by.into(),
+            })
+            .await?,
+        )
+    }
+
+    /// Puts every cell of the succeeded rollout `rollout` back on what it
+    /// ran before.
+    pub async fn rollback_rollout(
+        &self,
+        rollout: RolloutId,
+        requested_by: &str,
+    ) -> Result<RolloutId, ClientError> {
+        Self::started(
+            self.request(&RegistryRequest::RollbackRollout {
+                rollout,
+                requested_by: requested_by.into(),
+            })
+            .await?,
+        )
+    }
+
+    /// The registry's ed25519 public key. Pin it at an edge's installation
+    /// after comparing it out of band (what `vtp registry` prints): a key
+    /// learnt over the network proves nothing by itself.
+    pub async fn public_key(&self) -> Result<[u8; PUBLIC_KEY_LEN], ClientError> {
+        match self.request(&RegistryRequest::PublicKey).await? {
+            RegistryResponse::PublicKey(key) => Ok(key),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// The registry's signature over an artifact's hash and size.
+    pub async fn artifact_signature(
+        &self,
+        hash: &ContentHash,
+    ) -> Result<SignedArtifactHash, ClientError> {
+        match self
+            .request(&RegistryRequest::ArtifactSignature(*hash))
+            .await?
+        {
+            RegistryResponse::ArtifactSignature(signed) => Ok(signed),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// Fetches artifact `hash` into `into`, continuing after the bytes it
+    /// already holds (keep `into` after an error and call again to resume);
+    /// `on_chunk(done, total)` after each chunk. At the end the whole is
+    /// checked against `hash`: on a mismatch `into` is cleared and the
+    /// error says so. The caller still checks the bytes against its signed
+    /// order (`trust::verify_artifact_bytes`).
+    pub async fn download_artifact(
+        &self,
+        hash: &ContentHash,
+        into: &mut Vec<u8>,
+        mut on_chunk: impl FnMut(u64, u64),
+    ) -> Result<(), ClientError> {
+        loop {
+            let response = self
+                .request(&RegistryRequest::Artifact {
+                    hash: *hash,
+                    offset: into.len() as u64,
+                    max_bytes: MAX_ARTIFACT_CHUNK,
+                })
+                .await?;
+            let RegistryResponse::ArtifactChunk {
+                offset,
+                total,
+                bytes,
+                ..
+            } = response
+            else {
+                return Err(unexpected(response));
+            };
+            if offset != into.len() as u64 || (bytes.is_empty() && offset < total) {
+                return Err(ClientError::Unexpected(format!(
+                    "artifact chunk at {offset} of {total} with {} bytes, {} held",
+                    bytes.len(),
+                    into.len()
+                )));
+            }
+            into.extend_from_slice(&bytes);
+            on_chunk(into.len() as u64, total);
+            if into.len() as u64 >= total {
+                break;
+            }
+        }
+        let found = ContentHash::of(into);
+        if found != *hash {
+            into.clear();
+            return Err(ClientError::ArtifactMismatch {
+                expected: *hash,
+                found,
+            });
+        }
+        Ok(())
+    }
+
+    /// Sends `artifact` to the registry in chunks, from where the registry
+    /// says it is (nothing, if it holds the bytes already); returns its
+    /// hash once stored.
+    pub async fn upload_artifact(
+        &self,
+        artifact: &[u8],
+        mut on_chunk: impl FnMut(u64, u64),
+    ) -> Result<ContentHash, ClientError> {
+        let hash = ContentHash::of(artifact);
+        let total = artifact.len() as u64;
+        let mut offset = 0u64;
+        loop {
+            let end = (offset + u64::from(MAX_ARTIFACT_CHUNK)).min(total);
+            let response = self
+                .request(&RegistryRequest::UploadArtifact {
+                    hash,
+                    total,
+                    offset,
+                    bytes: artifact[offset as usize..end as usize].to_vec(),
+                })
+                .await?;
+            let RegistryResponse::Uploaded { received, .. } = response else {
+                return Err(unexpected(response));
+            };
+            if received > total {
+                return Err(ClientError::Unexpected(format!(
+                    "the registry holds {received} bytes of a {total}-byte artifact"
+                )));
+            }
+            on_chunk(received, total);
+            if received == total {
+                return Ok(hash);
+            }
+            offset = received;
+        }
+    }
+
+    /// Uploads `artifact` and registers it as the next version of `name`.
+    pub async fn register(
+        &self,
+        name: &ModelName,
+        task: &TaskId,
+        artifact: &[u8],
+        lineage: &Lineage,
+        created_by: &str,
+        on_chunk: impl FnMut(u64, u64),
+    ) -> Result<VersionInfo, ClientError> {
+        let hash = self.upload_artifact(artifact, on_chunk).await?;
+        match self
+            .request(&RegistryRequest::Register {
+                name: name.clone(),
+                task: task.clone(),
+                artifact: hash,
+                lineage: Box::new(lineage.clone()),
+                created_by: created_by.into(),
+            })
+            .await?
+        {
+            RegistryResponse::Registered(info) => Ok(*info),
+            other => Err(unexpected(other)),
+        }
+    }
+}

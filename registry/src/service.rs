@@ -1,0 +1,682 @@
+//! The registry as a Zenoh service: what `vtp registry` runs on the
+//! back-end PC.
+//!
+//! - answers every [`RegistryRequest`] on its queryable (`NS/registry`);
+//!   a request that does not decode is counted ([`DecodeErrors`]) and
+//!   answered with a refusal;
+//! - follows the cells' liveliness tokens (`NS/cell/*/alive`, with
+//!   history): a cell that comes online is recorded and the orders due to
+//!   it are sent; one that goes away is recorded offline;
+//! - takes the edges' [`DeploymentReport`]s (`NS/cell/*/report`) and feeds
+//!   them to the rollout state machine, then sends the orders that became
+//!   due (the canary's success releases the others, a failure releases
+//!   revert orders);
+//! - sends signed orders on `NS/cell/CELL/orders` with
+//!   `CongestionControl::Block`, after a rollout or rollback is started,
+//!   after a report, and when a cell comes back;
+//! - declares its own liveliness token (`NS/registry/alive`).
+//!
+//! Zenoh callbacks only decode and hand over to one task through bounded
+//! queues ([`PRESENCE_QUEUE`], [`REPORT_QUEUE`]); the task does the
+//! database work and the publishing.
+//!
+//! **For an edge:** declare the subscriber on `orders(cell)` *before* the
+//! liveliness token: the registry sends what is due as soon as it sees the
+//! token.
+
+use crate::store::{Registry, RegistryError};
+use crate::{IssuedOrder, ReportEffect};
+use std::collections::{BTreeSet, HashMap};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+use tokio::sync::{Notify, mpsc};
+use tokio::task::JoinSet;
+use tokio_util::sync::CancellationToken;
+use vtp_bus::{DecodeErrors, decode, payload};
+use vtp_proto::ids::CellId;
+use vtp_proto::keys::Keys;
+use vtp_proto::registry::{DeploymentReport, RegistryRequest, RegistryResponse};
+use vtp_proto::{ContentHash, Model};
+use zenoh::Session;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
+
+/// Presence changes waiting for the fleet task. Full = the change is
+/// dropped and a resynchronisation is flagged: the task then reads every
+/// present token with a liveliness `get` and sets each cell's presence
+/// from that, so no change is lost, only coalesced.
+pub const PRESENCE_QUEUE: usize = 256;
+/// Edge reports waiting for the fleet task. Full = the report is dropped
+/// and counted ([`ServiceStats::reports_dropped`]); its order stays
+/// `ordered`, and is signed and sent again when the cell comes back online
+/// or the registry restarts, which makes the edge report again.
+pub const REPORT_QUEUE: usize = 1024;
+/// Artifacts being uploaded at the same time. Full = a new upload takes
+/// the place of the one touched longest ago, whose sender is answered
+/// `received: 0` at its next chunk and starts over.
+pub const MAX_UPLOADS: usize = 4;
+/// Largest artifact accepted for upload (a VGA model with N = 50 is about
+/// 60 MB).
+pub const MAX_UPLOAD_BYTES: u64 = 512 << 20;
+/// Most audit entries one answer carries (a larger `limit` is cut to it;
+/// page with `after`).
+pub const MAX_AUDIT_PAGE: u32 = 1000;
+
+/// How the registry service runs.
+#[derive(Clone, Debug)]
+pub struct RegistryConfig {
+    /// Data directory: database, signing key, artifacts.
+    pub data: PathBuf,
+    /// Keys of the fleet's namespace.
+    pub keys: Keys,
+}
+
+/// Why the registry service stopped or did not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error(transparent)]
+    Registry(#[from] RegistryError),
+    #[error("Zenoh: {0}")]
+    Zenoh(String),
+}
+
+fn zenoh_error(error: impl std::fmt::Display) -> ServiceError {
+    ServiceError::Zenoh(error.to_string())
+}
+
+/// Counters of the service, for logs, the demo and tests.
+#[derive(Debug, Default)]
+pub struct ServiceStats {
+    /// Signed orders published to cells.
+    pub orders_published: AtomicU64,
+    /// Reports recorded by the rollout state machine (applied, recorded
+    /// only or ignored).
+    pub reports_recorded: AtomicU64,
+    /// Reports dropped because [`REPORT_QUEUE`] was full.
+    pub reports_dropped: AtomicU64,
+    /// Reports refused because the cell in the report is not the cell of
+    /// the key it came on.
+    pub reports_misaddressed: AtomicU64,
+    /// Times [`PRESENCE_QUEUE`] overflowed and presence was read afresh.
+    pub presence_resyncs: AtomicU64,
+}
+
+/// A started registry service.
+pub struct RegistryService {
+    /// The registry it serves, for in-process callers (the demo).
+    registry: Registry,
+    /// The request server and the fleet task.
+    tasks: JoinSet<Result<(), ServiceError>>,
+    /// Requests that did not decode.
+    request_errors: Arc<DecodeErrors>,
+    /// Reports that did not decode.
+    report_errors: Arc<DecodeErrors>,
+    /// Counters.
+    stats: Arc<ServiceStats>,
+    /// Kept alive while serving: the edges' reports.
+    _reports: zenoh::pubsub::Subscriber<()>,
+    /// Kept alive while serving: the cells' presence.
+    _presence: zenoh::pubsub::Subscriber<()>,
+    /// Kept alive while serving: our presence.
+    _alive: zenoh::liveliness::LivelinessToken,
+}
+
+/// What the Zenoh callbacks hand to the fleet task.
+struct FleetInputs {
+    /// Cells that appeared (true) or went away (false).
+    presence: mpsc::Receiver<(CellId, bool)>,
+    /// Raised when a presence change was dropped.
+    resync: Arc<Notify>,
+    /// Edge reports.
+    reports: mpsc::Receiver<DeploymentReport>,
+}
+
+impl RegistryService {
+    /// Opens the registry, resumes what it was doing and starts serving.
+    pub async fn start(
+        config: &RegistryConfig,
+        session: Session,
+        shutdown: CancellationToken,
+    ) -> Result<RegistryService, ServiceError> {
+        let registry = Registry::open(&config.data).await?;
+        let resumed = registry.resume_after_restart().await?;
+        tracing::info!(
+            continuing = resumed.continuing.len(),
+            orders_to_reissue = resumed.orders_to_reissue,
+            "registry resumed"
+        );
+        let keys = config.keys.clone();
+        let stats = Arc::new(ServiceStats::default());
+        let request_errors = Arc::new(DecodeErrors::default());
+        let report_errors = Arc::new(DecodeErrors::default());
+        let mut tasks = JoinSet::new();
+
+        let queryable = session
+            .declare_queryable(keys.registry())
+            .await
+            .map_err(zenoh_error)?;
+        tasks.spawn(serve_requests(
+            Serving {
+                registry: registry.clone(),
+                session: session.clone(),
+                keys: keys.clone(),
+                stats: stats.clone(),
+                uploads: HashMap::new(),
+            },
+            queryable,
+            request_errors.clone(),
+            shutdown.clone(),
+        ));
+
+        let (presence_tx, presence_rx) = mpsc::channel(PRESENCE_QUEUE);
+        let (report_tx, report_rx) = mpsc::channel(REPORT_QUEUE);
+        let resync = Arc::new(Notify::new());
+        tasks.spawn(fleet_events(
+            registry.clone(),
+            session.clone(),
+            keys.clone(),
+            stats.clone(),
+            FleetInputs {
+                presence: presence_rx,
+                resync: resync.clone(),
+                reports: report_rx,
+            },
+            shutdown.clone(),
+        ));
+
+        let reports = session
+            .declare_subscriber(keys.all_reports())
+            .callback({
+                let keys = keys.clone();
+                let errors = report_errors.clone();
+                let stats = stats.clone();
+                move |sample| {
+                    let key = sample.key_expr().as_str();
+                    let report = match decode::<DeploymentReport>(sample.payload()) {
+                        Ok(report) => report,
+                        Err(error) => return errors.record("deployment report", key, &error),
+                    };
+                    if keys.cell_of(key).as_ref() != Some(&report.cell) {
+                        stats.reports_misaddressed.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(%key, cell = %report.cell, "report on another cell's key refused");
+                        return;
+                    }
+                    if report_tx.try_send(report).is_err() {
+                        stats.reports_dropped.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!(%key, "report queue full: report dropped");
+                    }
+                }
+            })
+            .await
+            .map_err(zenoh_error)?;
+
+        let presence = session
+            .liveliness()
+            .declare_subscriber(keys.all_cells_alive())
+            .history(true)
+            .callback({
+                let keys = keys.clone();
+                let resync = resync.clone();
+                move |sample| {
+                    let Some(cell) = keys.cell_of(sample.key_expr().as_str()) else {
+                        return;
+                    };
+                    let online = sample.kind() == SampleKind::Put;
+                    if presence_tx.try_send((cell, online)).is_err() {
+                        resync.notify_one();
+                    }
+                }
+            })
+            .await
+            .map_err(zenoh_error)?;
+
+        let alive = session
+            .liveliness()
+            .declare_token(keys.registry_alive())
+            .await
+            .map_err(zenoh_error)?;
+        tracing::info!(data = %config.data.display(), "registry started");
+        Ok(RegistryService {
+            registry,
+            tasks,
+            request_errors,
+            report_errors,
+            stats,
+            _reports: reports,
+            _presence: presence,
+            _alive: alive,
+        })
+    }
+
+    /// The registry served.
+    pub fn registry(&self) -> &Registry {
+        &self.registry
+    }
+
+    /// Registry requests that did not decode.
+    pub fn request_errors(&self) -> &DecodeErrors {
+        &self.request_errors
+    }
+
+    /// Deployment reports that did not decode.
+    pub fn report_errors(&self) -> &DecodeErrors {
+        &self.report_errors
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> &ServiceStats {
+        &self.stats
+    }
+
+    /// Waits for the tasks (stopped by the shutdown token), undeclares the
+    /// subscriptions and the token, and closes the database.
+    pub async fn stopped(mut self) -> Result<(), ServiceError> {
+        let mut result = Ok(());
+        while let Some(outcome) = self.tasks.join_next().await {
+            if let Ok(Err(error)) = outcome {
+                tracing::error!(%error, "registry task");
+                if result.is_ok() {
+                    result = Err(error);
+                }
+            }
+        }
+        let registry = self.registry.clone();
+        drop(self);
+        registry.close().await;
+        tracing::info!("registry stopped");
+        result
+    }
+}
+
+/// Runs the registry service until `shutdown` is cancelled.
+pub async fn run(
+    config: RegistryConfig,
+    session: Session,
+    shutdown: CancellationToken,
+) -> Result<(), ServiceError> {
+    let service = RegistryService::start(&config, session, shutdown.clone()).await?;
+    shutdown.cancelled().await;
+    service.stopped().await
+}
+
+/// Publishes signed orders, each to its cell, never dropped by Zenoh.
+async fn publish_orders(
+    session: &Session,
+    keys: &Keys,
+    stats: &ServiceStats,
+    orders: &[IssuedOrder],
+) {
+    for issued in orders {
+        match session
+            .put(keys.orders(&issued.cell), payload(&issued.signed))
+            .congestion_control(CongestionControl::Block)
+            .await
+        {
+            Ok(()) => {
+                stats.orders_published.fetch_add(1, Ordering::Relaxed);
+                tracing::info!(cell = %issued.cell, model = %issued.order.model, rollout = issued.order.rollout.0, "order sent");
+            }
+            // The order stays `ordered`: it is signed and sent again when
+            // the cell comes back or the registry restarts.
+            Err(error) => tracing::warn!(cell = %issued.cell, %error, "sending an order"),
+        }
+    }
+}
+
+/// One artifact being uploaded.
+struct Upload {
+    /// Its announced size.
+    total: u64,
+    /// The bytes received so far, from offset 0.
+    bytes: Vec<u8>,
+    /// Last chunk received: the oldest is replaced when [`MAX_UPLOADS`]
+    /// are under way.
+    touched: Instant,
+}
+
+/// What the request server works with.
+struct Serving {
+    /// The registry.
+    registry: Registry,
+    /// Orders go out on it.
+    session: Session,
+    /// Where orders go.
+    keys: Keys,
+    /// Counters.
+    stats: Arc<ServiceStats>,
+    /// Uploads under way, by artifact hash (at most [`MAX_UPLOADS`]).
+    uploads: HashMap<ContentHash, Upload>,
+}
+
+async fn serve_requests(
+    mut serving: Serving,
+    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    errors: Arc<DecodeErrors>,
+    shutdown: CancellationToken,
+) -> Result<(), ServiceError> {
+    loop {
+        let query = tokio::select! {
+            _ = shutdown.cancelled() => return Ok(()),
+            query = queryable.recv_async() => match query {
+                Ok(query) => query,
+                Err(_) => return Ok(()),
+            },
+        };
+        let response = match query.payload().map(decode::<RegistryRequest>) {
+            Some(Ok(request)) => serving.answer(request).await,
+            Some(Err(error)) => {
+                errors.record("registry request", query.key_expr().as_str(), &error);
+                RegistryResponse::Refused(format!("the request does not decode: {error}"))
+            }
+            None => RegistryResponse::Refused("a registry request needs a payload".into()),
+        };
+        if let Err(error) = query
+            // Replies travel with the query's congestion control; our
+            // client asks for Block.
+            .reply(query.key_expr().clone(), payload(&response))
+            .await
+        {
+            tracing::warn!(%error, "replying to a registry request");
+        }
+    }
+}
+
+impl Serving {
+    async fn answer(&mut self, request: RegistryRequest) -> RegistryResponse {
+        match self.try_answer(request).await {
+            Ok(response) => response,
+            Err(error) => RegistryResponse::Refused(error.to_string()),
+        }
+    }
+
+    /// The orders of a just-started rollout, sent before the answer.
+    async fn started(
+        &self,
+        rollout: vtp_proto::registry::RolloutId,
+    ) -> Result<RegistryResponse, RegistryError> {
+        let orders = self.registry.next_orders(rollout).await?;
+        publish_orders(&self.session, &self.keys, &self.stats, &orders).await;
+        Ok(RegistryResponse::Started(rollout))
+    }
+
+    async fn try_answer(
+        &mut self,
+        request: RegistryRequest,
+    ) -> Result<RegistryResponse, RegistryError> {
+        let registry = &self.registry;
+        Ok(match request {
+            RegistryRequest::Models => RegistryResponse::Models(registry.models().await?),
+            RegistryRequest::Versions(name) => {
+                RegistryResponse::Versions(registry.versions(&name).await?)
+            }
+            RegistryRequest::Cells => RegistryResponse::Cells(registry.cells().await?),
+            RegistryRequest::History { cell, at_unix_ms } => {
+                RegistryResponse::History(registry.history(cell.as_ref(), at_unix_ms).await?)
+            }
+            RegistryRequest::Audit { after, limit } => RegistryResponse::Audit(
+                registry
+                    .audit_entries(after, limit.min(MAX_AUDIT_PAGE))
+                    .await?,
+            ),
+            RegistryRequest::Rollout(id) => {
+                RegistryResponse::Rollout(Box::new(registry.rollout(id).await?))
+            }
+            RegistryRequest::Rollouts { active_only } => {
+                RegistryResponse::Rollouts(registry.rollouts(active_only).await?)
+            }
+            RegistryRequest::StartRollout {
+                target,
+                cells,
+                strategy,
+                requested_by,
+            } => {
+                let rollout = registry
+                    .start_rollout(&target, &cells, &strategy, &requested_by)
+                    .await?;
+                self.started(rollout).await?
+            }
+            RegistryRequest::RollbackCell {
+                cell,
+                to,
+                requested_by,
+            } => {
+                let rollout = registry
+                    .rollback_cell(&cell, to.as_ref(), &requested_by)
+                    .await?;
+                self.started(rollout).await?
+            }
+            RegistryRequest::RollbackRollout {
+                rollout,
+                requested_by,
+            } => {
+                let rollout = registry.rollback_rollout(rollout, &requested_by).await?;
+                self.started(rollout).await?
+            }
+            RegistryRequest::PublicKey => RegistryResponse::PublicKey(registry.public_key()),
+            RegistryRequest::Artifact {
+                hash,
+                offset,
+                max_bytes,
+            } => {
+                let chunk = registry.artifact_chunk(&hash, offset, max_bytes).await?;
+                RegistryResponse::ArtifactChunk {
+                    hash,
+                    offset: chunk.offset,
+                    total: chunk.total,
+                    bytes: chunk.bytes,
+                }
+            }
+            RegistryRequest::UploadArtifact {
+                hash,
+                total,
+                offset,
+                bytes,
+            } => self.upload(hash, total, offset, bytes).await?,
+            RegistryRequest::Register {
+                name,
+                task,
+                artifact,
+                lineage,
+                created_by,
+            } => {
+                let bytes = registry.read_artifact(&artifact).await?;
+                let version = registry
+                    .register_version(&name, &task, &bytes, &lineage, &created_by)
+                    .await?;
+                tracing::info!(%version, by = %created_by, "version registered");
+                RegistryResponse::Registered(Box::new(registry.version(&version).await?))
+            }
+            RegistryRequest::ArtifactSignature(hash) => {
+                RegistryResponse::ArtifactSignature(registry.signed_artifact_hash(&hash).await?)
+            }
+        })
+    }
+
+    /// One chunk of an upload (see [`RegistryRequest::UploadArtifact`]).
+    async fn upload(
+        &mut self,
+        hash: ContentHash,
+        total: u64,
+        offset: u64,
+        bytes: Vec<u8>,
+    ) -> Result<RegistryResponse, RegistryError> {
+        let refused = |reason: String| Ok(RegistryResponse::Refused(reason));
+        let held = |received: u64| Ok(RegistryResponse::Uploaded { hash, received });
+        if total > MAX_UPLOAD_BYTES {
+            return refused(format!(
+                "an artifact of {total} bytes is larger than the {MAX_UPLOAD_BYTES} accepted"
+            ));
+        }
+        if self.registry.signed_artifact_hash(&hash).await.is_ok() {
+            self.uploads.remove(&hash);
+            return held(total);
+        }
+        if !self.uploads.contains_key(&hash) {
+            if offset != 0 {
+                return held(0);
+            }
+            if self.uploads.len() >= MAX_UPLOADS
+                && let Some(oldest) = self
+                    .uploads
+                    .iter()
+                    .min_by_key(|(_, upload)| upload.touched)
+                    .map(|(hash, _)| *hash)
+            {
+                tracing::warn!(artifact = %oldest, "upload abandoned for a newer one");
+                self.uploads.remove(&oldest);
+            }
+            self.uploads.insert(
+                hash,
+                Upload {
+                    total,
+                    bytes: Vec::new(),
+                    touched: Instant::now(),
+                },
+            );
+        }
+        let upload = self.uploads.get_mut(&hash).expect("inserted above");
+        if upload.total != total {
+            let announced = upload.total;
+            self.uploads.remove(&hash);
+            return refused(format!(
+                "artifact {hash} was announced as {announced} bytes, now {total}; start again"
+            ));
+        }
+        if offset != upload.bytes.len() as u64 {
+            return held(upload.bytes.len() as u64);
+        }
+        if offset + bytes.len() as u64 > total {
+            self.uploads.remove(&hash);
+            return refused(format!("artifact {hash}: bytes past its {total} announced"));
+        }
+        upload.bytes.extend_from_slice(&bytes);
+        upload.touched = Instant::now();
+        if (upload.bytes.len() as u64) < total {
+            return held(upload.bytes.len() as u64);
+        }
+        let upload = self.uploads.remove(&hash).expect("present");
+        let found = ContentHash::of(&upload.bytes);
+        if found != hash {
+            return refused(format!(
+                "the uploaded bytes hash to {found}, not {hash}; start again"
+            ));
+        }
+        if let Err(error) = Model::decode(&upload.bytes) {
+            return Err(RegistryError::NotAModel(error));
+        }
+        self.registry.put_artifact(&upload.bytes).await?;
+        held(total)
+    }
+}
+
+/// Presence and reports, in the order they arrive, and the orders they make
+/// due. A database error is logged and the input skipped: the order it
+/// concerned stays due and is sent again after a reconnect or a restart.
+async fn fleet_events(
+    registry: Registry,
+    session: Session,
+    keys: Keys,
+    stats: Arc<ServiceStats>,
+    mut inputs: FleetInputs,
+    shutdown: CancellationToken,
+) -> Result<(), ServiceError> {
+    loop {
+        tokio::select! {
+            biased;
+            _ = shutdown.cancelled() => return Ok(()),
+            _ = inputs.resync.notified() => {
+                stats.presence_resyncs.fetch_add(1, Ordering::Relaxed);
+                // Changes queued before the overflow are older than what
+                // the `get` reads: drop them.
+                while inputs.presence.try_recv().is_ok() {}
+                if let Err(error) = resync_presence(&registry, &session, &keys, &stats).await {
+                    tracing::warn!(%error, "reading cell presence afresh");
+                }
+            }
+            change = inputs.presence.recv() => {
+                let Some((cell, online)) = change else { return Ok(()) };
+                if let Err(error) = cell_seen(&registry, &session, &keys, &stats, &cell, online).await {
+                    tracing::warn!(%cell, %error, "recording cell presence");
+                }
+            }
+            report = inputs.reports.recv() => {
+                let Some(report) = report else { return Ok(()) };
+                if let Err(error) = report_received(&registry, &session, &keys, &stats, &report).await {
+                    tracing::warn!(cell = %report.cell, %error, "recording a report");
+                }
+            }
+        }
+    }
+}
+
+async fn cell_seen(
+    registry: &Registry,
+    session: &Session,
+    keys: &Keys,
+    stats: &ServiceStats,
+    cell: &CellId,
+    online: bool,
+) -> Result<(), RegistryError> {
+    let came_online = registry.upsert_cell_seen(cell, online).await?;
+    tracing::info!(%cell, online, "cell presence");
+    if came_online {
+        let orders = registry.pending_orders().await?;
+        publish_orders(session, keys, stats, &orders).await;
+    }
+    Ok(())
+}
+
+async fn report_received(
+    registry: &Registry,
+    session: &Session,
+    keys: &Keys,
+    stats: &ServiceStats,
+    report: &DeploymentReport,
+) -> Result<(), RegistryError> {
+    let effect = registry.record_report(report).await?;
+    stats.reports_recorded.fetch_add(1, Ordering::Relaxed);
+    tracing::info!(cell = %report.cell, rollout = report.rollout.0, outcome = ?report.outcome, effect = ?effect, "report");
+    if let ReportEffect::Applied(_) = effect {
+        let orders = registry.next_orders(report.rollout).await?;
+        publish_orders(session, keys, stats, &orders).await;
+    }
+    Ok(())
+}
+
+/// Sets every cell's presence from the tokens present now.
+async fn resync_presence(
+    registry: &Registry,
+    session: &Session,
+    keys: &Keys,
+    stats: &ServiceStats,
+) -> Result<(), ServiceError> {
+    let replies = session
+        .liveliness()
+        .get(keys.all_cells_alive())
+        .timeout(crate::client::REQUEST_TIMEOUT)
+        .await
+        .map_err(zenoh_error)?;
+    let mut present = BTreeSet::new();
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result()
+            && let Some(cell) = keys.cell_of(sample.key_expr().as_str())
+        {
+            present.insert(cell);
+        }
+    }
+    let known = registry.cells().await?;
+    for status in &known {
+        let online = present.contains(&status.cell);
+        if online != status.online {
+            cell_seen(registry, session, keys, stats, &status.cell, online).await?;
+        }
+    }
+    for cell in &present {
+        if !known.iter().any(|status| &status.cell == cell) {
+            cell_seen(registry, session, keys, stats, cell, true).await?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,429 @@
+//! The registry service over real Zenoh sessions on loopback: versions
+//! registered and fetched in chunks through the client, three fake edges
+//! (a subscriber on their orders, a liveliness token, the trust checks the
+//! real edge runs, reports published), a rollout, a canary rollout, a
+//! rollback of one cell, the history of what ran where, and a malformed
+//! request refused and counted.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+use vtp_bus::{BusConfig, decode, free_loopback_endpoint, payload};
+use vtp_proto::ids::{CellId, ModelName, TaskId};
+use vtp_proto::keys::Keys;
+use vtp_proto::registry::{
+    DeploymentOutcome, DeploymentReport, Lineage, ModelVersion, RegistryResponse, RolloutId,
+    RolloutState, RolloutStrategy, SignedOrder,
+};
+use vtp_proto::{
+    BpmParams, ContentHash, Envelope, Goal, ImageSize, LightingMeasure, Model, Network,
+    NoveltyReference, PcaBasis, Preprocessing, StopReason, Termination, TrainingMeta,
+};
+use vtp_registry::client::RegistryClient;
+use vtp_registry::service::{RegistryConfig, RegistryService};
+use vtp_registry::trust::{ReplayGuard, verify_artifact_bytes, verify_order};
+use zenoh::Session;
+
+/// Orders waiting for a fake edge's task; full = the test fails (a test
+/// edge gets a handful of orders).
+const EDGE_ORDER_QUEUE: usize = 16;
+/// Activations waiting for the test; full = the edge waits (its task, not
+/// a Zenoh callback).
+const ACTIVATION_QUEUE: usize = 16;
+/// How long any step may take before the test fails.
+const STEP_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// A valid model of `width` x `height` pixels; `tag` makes its bytes
+/// distinct.
+fn model_bytes(tag: &str, width: u32, height: u32) -> Vec<u8> {
+    let pixels = (width * height) as usize;
+    Model {
+        image: ImageSize { width, height },
+        preprocessing: Preprocessing::None,
+        pca: PcaBasis {
+            component_count: 1,
+            mean: (0..pixels).map(|i| (i % 251) as f32).collect(),
+            components: vec![0.5; pixels],
+            eigenvalues: vec![1.0],
+            total_variance: 1.0,
+        },
+        network: Network {
+            inputs: 3,
+            hidden: 1,
+            outputs: 2,
+            hidden_weights: vec![0.1, 0.2, 0.3],
+            hidden_bias: vec![0.0],
+            output_weights: vec![1.0, -1.0],
+            output_bias: vec![0.0, 0.0],
+            input_mean: vec![0.0; 3],
+            input_scale: vec![1.0; 3],
+            output_mean: vec![0.0; 2],
+            output_scale: vec![1.0; 2],
+        },
+        termination: Termination {
+            score_threshold: 400.0,
+            position_threshold_mm: 1.5,
+            goals: vec![Goal {
+                scores: vec![1.0],
+                hand_mm: [300.0, 0.0],
+            }],
+        },
+        novelty: NoveltyReference {
+            sample_count: 1,
+            samples: vec![1.0],
+            spread: 1.0,
+            stop_threshold: 1.0,
+        },
+        envelope: Envelope {
+            max_step_mm: 1.5,
+            hand_min_mm: [200.0, -30.0],
+            hand_max_mm: [300.0, 40.0],
+        },
+        training: TrainingMeta {
+            frames: 1,
+            training_images: 1,
+            demonstrations: 1,
+            lighting: LightingMeasure::None,
+            bpm: BpmParams::default(),
+            epochs: 1,
+            final_residual: 0.5,
+            stop_reason: StopReason::Converged,
+            pca_seconds: 0.0,
+            bpm_seconds: 0.0,
+            trainer_version: tag.into(),
+        },
+    }
+    .encode()
+}
+
+fn lineage(cell: &CellId) -> Lineage {
+    Lineage {
+        cell: cell.clone(),
+        task: "push".parse().unwrap(),
+        episodes: vec![0, 1],
+        job: None,
+        parameters: None,
+        metrics: None,
+        trainer_version: "test".into(),
+    }
+}
+
+/// What a fake edge tells the test: it activated a version, or refused an
+/// order (which fails the test).
+type Activation = Result<(CellId, ModelVersion, u64), String>;
+
+/// A fake edge: verifies each order as the real edge must, fetches the
+/// artifact, checks it, reports `Activated` at the cells' shared clock.
+struct FakeEdge {
+    /// Its liveliness token: dropping it takes the cell offline.
+    _alive: zenoh::liveliness::LivelinessToken,
+    /// Its subscription to its orders.
+    _orders: zenoh::pubsub::Subscriber<()>,
+}
+
+async fn start_edge(
+    session: Session,
+    keys: Keys,
+    cell: CellId,
+    pinned: [u8; 32],
+    clock: Arc<AtomicU64>,
+    activations: mpsc::Sender<Activation>,
+) -> FakeEdge {
+    let (order_tx, mut order_rx) = mpsc::channel::<SignedOrder>(EDGE_ORDER_QUEUE);
+    let orders = session
+        .declare_subscriber(keys.orders(&cell))
+        .callback(move |sample| {
+            let signed = decode::<SignedOrder>(sample.payload()).expect("orders decode");
+            order_tx
+                .try_send(signed)
+                .expect("edge order queue has room");
+        })
+        .await
+        .unwrap();
+    let client = RegistryClient::new(session.clone(), keys.clone());
+    tokio::spawn({
+        let cell = cell.clone();
+        let session = session.clone();
+        let keys = keys.clone();
+        async move {
+            let mut guard = ReplayGuard::new(60_000);
+            while let Some(signed) = order_rx.recv().await {
+                let outcome = async {
+                    let order = verify_order(&pinned, &signed, &cell, &mut guard)
+                        .map_err(|e| format!("{cell}: order refused: {e}"))?;
+                    let mut bytes = Vec::new();
+                    client
+                        .download_artifact(&order.artifact_hash, &mut bytes, |_, _| {})
+                        .await
+                        .map_err(|e| format!("{cell}: download: {e}"))?;
+                    verify_artifact_bytes(&order, &bytes)
+                        .map_err(|e| format!("{cell}: artifact refused: {e}"))?;
+                    let at = clock.fetch_add(1, Ordering::SeqCst);
+                    let report = DeploymentReport {
+                        cell: cell.clone(),
+                        rollout: order.rollout,
+                        model: order.model.clone(),
+                        outcome: DeploymentOutcome::Activated,
+                        at_unix_ms: at,
+                    };
+                    session
+                        .put(keys.report(&cell), payload(&report))
+                        .congestion_control(zenoh::qos::CongestionControl::Block)
+                        .await
+                        .map_err(|e| format!("{cell}: report: {e}"))?;
+                    Ok((cell.clone(), order.model, at))
+                }
+                .await;
+                if activations.send(outcome).await.is_err() {
+                    return;
+                }
+            }
+        }
+    });
+    // After the subscriber: the registry sends what is due on seeing it.
+    let alive = session
+        .liveliness()
+        .declare_token(keys.cell_alive(&cell))
+        .await
+        .unwrap();
+    FakeEdge {
+        _alive: alive,
+        _orders: orders,
+    }
+}
+
+async fn next_activation(
+    activations: &mut mpsc::Receiver<Activation>,
+) -> (CellId, ModelVersion, u64) {
+    tokio::time::timeout(STEP_TIMEOUT, activations.recv())
+        .await
+        .expect("an activation in time")
+        .expect("edges running")
+        .unwrap_or_else(|refusal| panic!("{refusal}"))
+}
+
+/// Waits for `rollout` to reach `state` (the registry applies the last
+/// report after the edge sent it: polled, with a deadline).
+async fn until_state(client: &RegistryClient, rollout: RolloutId, state: RolloutState) {
+    let deadline = Instant::now() + STEP_TIMEOUT;
+    loop {
+        let status = client.rollout(rollout).await.unwrap();
+        if status.state == state {
+            return;
+        }
+        assert!(Instant::now() < deadline, "{status:#?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rollouts_canaries_and_rollbacks_reach_edges_over_zenoh() {
+    let keys = Keys::new("t-registry".parse().unwrap());
+    let endpoint = free_loopback_endpoint().unwrap();
+    let data = tempfile::tempdir().unwrap();
+    let bus = |config: BusConfig| config.with_namespace(keys.namespace().clone());
+    let router = vtp_bus::open(&bus(BusConfig::router(&endpoint)))
+        .await
+        .unwrap();
+    let shutdown = CancellationToken::new();
+    let service = RegistryService::start(
+        &RegistryConfig {
+            data: data.path().to_owned(),
+            keys: keys.clone(),
+        },
+        router.clone(),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
+
+    // The fleet manager's side: register two versions, the first larger
+    // than one chunk, and fetch it back with a resumed transfer.
+    let manager = vtp_bus::open(&bus(BusConfig::client(&endpoint)))
+        .await
+        .unwrap();
+    let client = RegistryClient::new(manager.clone(), keys.clone());
+    let pinned = client.public_key().await.unwrap();
+    assert_eq!(pinned, service.registry().public_key());
+    let cells: Vec<CellId> = ["cell-a", "cell-b", "cell-c"]
+        .iter()
+        .map(|c| c.parse().unwrap())
+        .collect();
+    let name: ModelName = "push".parse().unwrap();
+    let task: TaskId = "push".parse().unwrap();
+    let big = model_bytes("v1", 1024, 1024);
+    assert!(big.len() > 2 * vtp_proto::registry::MAX_ARTIFACT_CHUNK as usize);
+    let mut chunks = 0;
+    let v1 = client
+        .register(&name, &task, &big, &lineage(&cells[0]), "ada", |_, _| {
+            chunks += 1
+        })
+        .await
+        .unwrap();
+    assert_eq!(v1.model, ModelVersion::new(name.clone(), 1));
+    assert!(chunks >= 3, "{chunks} upload chunks");
+    let v2 = client
+        .register(
+            &name,
+            &task,
+            &model_bytes("v2", 2, 1),
+            &lineage(&cells[0]),
+            "ada",
+            |_, _| {},
+        )
+        .await
+        .unwrap();
+    assert_eq!(v2.model, ModelVersion::new(name.clone(), 2));
+    assert_eq!(client.versions(&name).await.unwrap().len(), 2);
+    assert_eq!(client.models().await.unwrap()[0].latest_version, 2);
+    let mut fetched = big[..1000].to_vec();
+    client
+        .download_artifact(&v1.artifact_hash, &mut fetched, |_, _| {})
+        .await
+        .unwrap();
+    assert_eq!(fetched, big);
+    let signed = client.artifact_signature(&v1.artifact_hash).await.unwrap();
+    assert!(!signed.identity.is_empty());
+
+    // Three edges come online; the registry sees them.
+    let (activation_tx, mut activations) = mpsc::channel(ACTIVATION_QUEUE);
+    let clock = Arc::new(AtomicU64::new(1_700_000_000_000));
+    let mut edges = Vec::new();
+    for cell in &cells {
+        let session = vtp_bus::open(&bus(BusConfig::client(&endpoint)))
+            .await
+            .unwrap();
+        edges.push(
+            start_edge(
+                session,
+                keys.clone(),
+                cell.clone(),
+                pinned,
+                clock.clone(),
+                activation_tx.clone(),
+            )
+            .await,
+        );
+    }
+    let deadline = Instant::now() + STEP_TIMEOUT;
+    loop {
+        let seen = client.cells().await.unwrap();
+        if seen.iter().filter(|c| c.online).count() == 3 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "{seen:#?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+
+    // push@1 everywhere at once.
+    let first = client
+        .start_rollout(&v1.model, &cells, &RolloutStrategy::List, "ada")
+        .await
+        .unwrap();
+    for _ in 0..3 {
+        assert_eq!(next_activation(&mut activations).await.1, v1.model);
+    }
+    until_state(&client, first, RolloutState::Succeeded).await;
+
+    // push@2 with cell-a as the canary: it goes first, then the others.
+    let canary = client
+        .start_rollout(
+            &v2.model,
+            &cells,
+            &RolloutStrategy::Canary {
+                canary: cells[0].clone(),
+            },
+            "bob",
+        )
+        .await
+        .unwrap();
+    let (first_cell, model, _) = next_activation(&mut activations).await;
+    assert_eq!((&first_cell, &model), (&cells[0], &v2.model));
+    let mut rest = Vec::new();
+    for _ in 0..2 {
+        let (cell, model, _) = next_activation(&mut activations).await;
+        assert_eq!(model, v2.model);
+        rest.push(cell);
+    }
+    rest.sort();
+    assert_eq!(rest, cells[1..]);
+    until_state(&client, canary, RolloutState::Succeeded).await;
+    let between = clock.fetch_add(1, Ordering::SeqCst);
+
+    // cell-b back to the version before.
+    let rollback = client
+        .rollback_cell(&cells[1], None, "carol")
+        .await
+        .unwrap();
+    let (cell, model, _) = next_activation(&mut activations).await;
+    assert_eq!((cell, model), (cells[1].clone(), v1.model.clone()));
+    until_state(&client, rollback, RolloutState::Succeeded).await;
+    let now = client.cells().await.unwrap();
+    let running: Vec<_> = now.iter().map(|c| c.running.clone().unwrap()).collect();
+    assert_eq!(
+        running,
+        [v2.model.clone(), v1.model.clone(), v2.model.clone()]
+    );
+
+    // What ran where: before the rollback cell-b ran push@2, now push@1.
+    let at = |records: Vec<vtp_proto::registry::DeploymentRecord>| {
+        records.into_iter().map(|r| r.model).collect::<Vec<_>>()
+    };
+    assert_eq!(
+        at(client
+            .history(Some(&cells[1]), Some(between))
+            .await
+            .unwrap()),
+        std::slice::from_ref(&v2.model)
+    );
+    assert_eq!(
+        at(client
+            .history(Some(&cells[1]), Some(clock.load(Ordering::SeqCst)))
+            .await
+            .unwrap()),
+        std::slice::from_ref(&v1.model)
+    );
+    let all = client.history(None, None).await.unwrap();
+    assert_eq!(all.len(), 7, "{all:#?}");
+    let rollback_record = all.last().unwrap();
+    assert_eq!(rollback_record.requested_by, "carol");
+    assert!(
+        client
+            .audit(0, 1000)
+            .await
+            .unwrap()
+            .iter()
+            .any(|e| e.actor == "carol"),
+        "who asked is in the audit history"
+    );
+
+    // Refusals: a bad rollback with a reason, a malformed request counted.
+    let again = client.rollback_rollout(first, "dave").await;
+    assert!(
+        matches!(again, Err(vtp_registry::client::ClientError::Refused(_))),
+        "{again:?}"
+    );
+    let replies = manager
+        .get(keys.registry())
+        .payload(b"garbage".to_vec())
+        .timeout(Duration::from_secs(10))
+        .await
+        .unwrap();
+    let reply = replies.recv_async().await.unwrap();
+    let response: RegistryResponse = decode(reply.result().unwrap().payload()).unwrap();
+    assert!(
+        matches!(response, RegistryResponse::Refused(_)),
+        "{response:?}"
+    );
+    assert_eq!(service.request_errors().total(), 1);
+    assert_eq!(service.stats().orders_published.load(Ordering::Relaxed), 7);
+    assert!(activations.try_recv().is_err(), "no order beyond those");
+    let hash_of_big = ContentHash::of(&big);
+    assert_eq!(hash_of_big, v1.artifact_hash);
+
+    drop(edges);
+    shutdown.cancel();
+    service.stopped().await.unwrap();
+}
