@@ -12,6 +12,7 @@ mod npz;
 mod pca_cmd;
 mod play_cmd;
 mod process;
+mod registry_cmd;
 mod robot_cmd;
 mod service_cmd;
 mod sim_cmd;
@@ -159,6 +160,23 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// List the trainer's job queue, or cancel a job.
     Jobs(train_cmd::JobsArgs),
+    /// Run the model registry service: versions, signed deployments,
+    /// rollouts and rollbacks, history. Prints its public key (hex), which
+    /// each edge pins.
+    Registry(registry_cmd::RegistryArgs),
+    /// List the registry's models.
+    Models(registry_cmd::FleetArgs),
+    /// List the cells the registry has seen, with what they run.
+    Cells(registry_cmd::FleetArgs),
+    /// Roll a version out to cells (all at once, or --canary first).
+    Rollout(registry_cmd::RolloutArgs),
+    /// Put a cell (--cell) or a whole rollout (--rollout) back.
+    Rollback(registry_cmd::RollbackArgs),
+    /// What ran where (and when, with --at).
+    History(registry_cmd::HistoryArgs),
+    /// Register a model file (--file) or a trainer job's model (--job) as
+    /// the next version of a model.
+    Register(registry_cmd::RegisterArgs),
     /// The simulated cell (physics, camera, lamps) that stands in for the
     /// robot, camera and wood block.
     Sim {
@@ -266,13 +284,17 @@ enum PcaCommand {
 #[derive(Subcommand)]
 enum ModelCommand {
     /// Print what a model file holds: image size, N, network, goals,
-    /// training metadata and its content hash.
+    /// training metadata and its content hash; or, for NAME@VERSION, what
+    /// the registry holds about that version.
     Show {
-        /// A model artifact (.vtpm), e.g. from `vtp bench --save-model`.
-        model: PathBuf,
+        /// A model artifact (.vtpm), e.g. from `vtp bench --save-model`, or
+        /// NAME@VERSION in the registry.
+        model: String,
         /// One JSON object instead of text.
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        bus: service_cmd::BusArgs,
     },
     /// Write a model's arrays to .npz for numpy users.
     Export {
@@ -348,7 +370,15 @@ fn main() -> anyhow::Result<()> {
             components,
         }),
         Command::Model { command } => match command {
-            ModelCommand::Show { model, json } => model_cmd::show(&model, json),
+            ModelCommand::Show { model, json, bus } => {
+                let path = PathBuf::from(&model);
+                match model.parse::<vtp_proto::registry::ModelVersion>() {
+                    Ok(version) if !path.exists() => {
+                        registry_cmd::show_version(&version, &bus, json)
+                    }
+                    _ => model_cmd::show(&path, json),
+                }
+            }
             ModelCommand::Export { model, npz } => model_cmd::export(&model, &npz),
         },
         Command::Robot { command } => match command {
@@ -364,6 +394,13 @@ fn main() -> anyhow::Result<()> {
         Command::Demos(args) => service_cmd::demos(&args),
         Command::Train(args) => train_cmd::train(&args),
         Command::Jobs(args) => train_cmd::jobs(&args),
+        Command::Registry(args) => registry_cmd::registry(&args),
+        Command::Models(args) => registry_cmd::models(&args),
+        Command::Cells(args) => registry_cmd::cells(&args),
+        Command::Rollout(args) => registry_cmd::rollout(&args),
+        Command::Rollback(args) => registry_cmd::rollback(&args),
+        Command::History(args) => registry_cmd::history(&args),
+        Command::Register(args) => registry_cmd::register(&args),
         Command::Sim { command } => match command {
             SimCommand::Snapshot {
                 block,

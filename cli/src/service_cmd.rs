@@ -119,7 +119,7 @@ pub fn runtime() -> Result<tokio::runtime::Runtime> {
         .build()?)
 }
 
-fn init_logging() {
+pub fn init_logging() {
     let filter = tracing_subscriber::EnvFilter::try_from_env("VTP_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn"));
     let _ = tracing_subscriber::fmt()
@@ -129,7 +129,7 @@ fn init_logging() {
 }
 
 /// Cancels the token on Ctrl-C or SIGTERM.
-fn shutdown_on_signal(runtime: &tokio::runtime::Runtime) -> CancellationToken {
+pub fn shutdown_on_signal(runtime: &tokio::runtime::Runtime) -> CancellationToken {
     let token = CancellationToken::new();
     let cancel = token.clone();
     runtime.spawn(async move {

@@ -1,0 +1,390 @@
+//! `vtp registry` (the service) and the fleet commands that talk to it:
+//! `vtp models`, `vtp model show NAME@VERSION`, `vtp cells`, `vtp rollout`,
+//! `vtp rollback`, `vtp history`, `vtp register`.
+
+use crate::service_cmd::BusArgs;
+use anyhow::{Context, Result};
+use serde_json::json;
+use std::path::PathBuf;
+use vtp_bus::BusMode;
+use vtp_proto::ids::{CellId, ModelName, TaskId};
+use vtp_proto::registry::{Lineage, ModelVersion, RolloutId, RolloutStrategy, VersionInfo};
+use vtp_registry::client::RegistryClient;
+use vtp_registry::service::{self, RegistryConfig};
+
+/// `vtp registry`.
+#[derive(clap::Args)]
+pub struct RegistryArgs {
+    /// Data directory: the database, the signing key, the artifacts.
+    #[arg(long, default_value = "vtp-data/registry")]
+    data: PathBuf,
+    #[command(flatten)]
+    bus: BusArgs,
+}
+
+/// Options every fleet command shares.
+#[derive(clap::Args)]
+pub struct FleetArgs {
+    /// JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Who asks (kept in the registry's audit history).
+    #[arg(long = "as", default_value = "operator")]
+    requested_by: String,
+    #[command(flatten)]
+    bus: BusArgs,
+}
+
+/// `vtp rollout`.
+#[derive(clap::Args)]
+pub struct RolloutArgs {
+    /// The version, NAME@VERSION.
+    target: String,
+    /// The cells, comma-separated.
+    #[arg(long, value_delimiter = ',', required = true)]
+    cells: Vec<String>,
+    /// This cell first; the others once it activated.
+    #[arg(long, value_name = "CELL")]
+    canary: Option<String>,
+    #[command(flatten)]
+    fleet: FleetArgs,
+}
+
+/// `vtp rollback`.
+#[derive(clap::Args)]
+pub struct RollbackArgs {
+    /// Put this cell back.
+    #[arg(long, conflicts_with = "rollout", required_unless_present = "rollout")]
+    cell: Option<String>,
+    /// With --cell: this version (NAME@VERSION); default the one before.
+    #[arg(long, requires = "cell")]
+    to: Option<String>,
+    /// Undo this whole rollout.
+    #[arg(long)]
+    rollout: Option<u64>,
+    #[command(flatten)]
+    fleet: FleetArgs,
+}
+
+/// `vtp history`.
+#[derive(clap::Args)]
+pub struct HistoryArgs {
+    /// Only this cell.
+    #[arg(long)]
+    cell: Option<String>,
+    /// Only what ran at this moment (ms since the Unix epoch).
+    #[arg(long, value_name = "UNIX_MS")]
+    at: Option<u64>,
+    #[command(flatten)]
+    fleet: FleetArgs,
+}
+
+/// `vtp register`.
+#[derive(clap::Args)]
+pub struct RegisterArgs {
+    /// The model's name.
+    #[arg(long)]
+    model: String,
+    /// The task it plays.
+    #[arg(long, default_value = "push")]
+    task: String,
+    /// The cell whose demonstrations it was fitted on (lineage).
+    #[arg(long)]
+    cell: String,
+    /// The model file.
+    #[arg(
+        long,
+        value_name = "MODEL.vtpm",
+        conflicts_with = "job",
+        required_unless_present = "job"
+    )]
+    file: Option<PathBuf>,
+    /// Fetch the model of this finished trainer job instead.
+    #[arg(long)]
+    job: Option<u64>,
+    #[command(flatten)]
+    fleet: FleetArgs,
+}
+
+fn cell(text: &str) -> Result<CellId> {
+    text.parse().with_context(|| format!("cell {text:?}"))
+}
+
+async fn client(bus: &BusArgs) -> Result<(zenoh::Session, RegistryClient)> {
+    let config = bus.config(BusMode::Client, &[], &["tcp/127.0.0.1:7447"])?;
+    let session = vtp_bus::open(&config).await?;
+    Ok((session.clone(), RegistryClient::new(session, config.keys())))
+}
+
+/// Runs `work` with a registry client, then closes the session.
+fn with_client<T>(
+    bus: &BusArgs,
+    work: impl AsyncFnOnce(&RegistryClient) -> Result<T>,
+) -> Result<T> {
+    crate::service_cmd::runtime()?.block_on(async {
+        let (session, registry) = client(bus).await?;
+        let result = work(&registry).await;
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        result
+    })
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+pub fn registry(args: &RegistryArgs) -> Result<()> {
+    crate::service_cmd::init_logging();
+    let bus = args
+        .bus
+        .config(BusMode::Router, &["tcp/0.0.0.0:7447"], &[])?;
+    let runtime = crate::service_cmd::runtime()?;
+    let shutdown = crate::service_cmd::shutdown_on_signal(&runtime);
+    runtime.block_on(async {
+        let session = vtp_bus::open(&bus).await?;
+        let config = RegistryConfig {
+            data: args.data.clone(),
+            keys: bus.keys(),
+        };
+        let started = service::RegistryService::start(&config, session.clone(), shutdown.clone())
+            .await?;
+        println!("{}", hex(&started.registry().public_key()));
+        eprintln!(
+            "registry: data {}, listening on {}, namespace {}; public key above (pin it at each edge); Ctrl-C stops",
+            args.data.display(),
+            bus.listen.join(", "),
+            bus.namespace
+        );
+        shutdown.cancelled().await;
+        started.stopped().await?;
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(())
+    })
+}
+
+pub fn models(args: &FleetArgs) -> Result<()> {
+    let models = with_client(&args.bus, async |r| Ok(r.models().await?))?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&models)?);
+        return Ok(());
+    }
+    if models.is_empty() {
+        println!("no models yet: add one with `vtp register`");
+        return Ok(());
+    }
+    println!(
+        "{:<20} {:<12} {:>7}  {:<12}",
+        "model", "task", "latest", "created by"
+    );
+    for m in &models {
+        println!(
+            "{:<20} {:<12} {:>7}  {:<12}",
+            m.name.as_str(),
+            m.task.as_str(),
+            m.latest_version,
+            m.created_by
+        );
+    }
+    Ok(())
+}
+
+fn print_version(info: &VersionInfo, json: bool) -> Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(info)?);
+        return Ok(());
+    }
+    println!("version      {}", info.model);
+    println!("task         {}", info.task.as_str());
+    println!(
+        "artifact     {} ({} bytes)",
+        info.artifact_hash, info.artifact_bytes
+    );
+    println!(
+        "registered   {} by {}",
+        info.created_unix_ms, info.created_by
+    );
+    let l = &info.lineage;
+    println!(
+        "lineage      cell {}, episodes {:?}, job {}, vtp {}",
+        l.cell,
+        l.episodes,
+        l.job.map_or("-".into(), |j| j.0.to_string()),
+        l.trainer_version
+    );
+    Ok(())
+}
+
+/// `vtp model show NAME@VERSION`.
+pub fn show_version(target: &ModelVersion, bus: &BusArgs, json: bool) -> Result<()> {
+    let info = with_client(bus, async |r| Ok(r.version(target).await?))?;
+    print_version(&info, json)
+}
+
+pub fn cells(args: &FleetArgs) -> Result<()> {
+    let cells = with_client(&args.bus, async |r| Ok(r.cells().await?))?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&cells)?);
+        return Ok(());
+    }
+    if cells.is_empty() {
+        println!("no cells seen yet: start `vtp edge` on a cell");
+        return Ok(());
+    }
+    println!(
+        "{:<16} {:<8} {:<20} {:<10}",
+        "cell", "online", "running", "rollout"
+    );
+    for c in &cells {
+        println!(
+            "{:<16} {:<8} {:<20} {:<10}",
+            c.cell.as_str(),
+            if c.online { "yes" } else { "no" },
+            c.running.as_ref().map_or("-".into(), |m| m.to_string()),
+            c.active_rollout.map_or("-".into(), |r| r.0.to_string())
+        );
+    }
+    Ok(())
+}
+
+fn started(id: RolloutId, what: &str, json: bool) {
+    if json {
+        println!("{}", json!({ "rollout": id.0, "kind": what }));
+    } else {
+        println!("{what} started as {id}; follow it with `vtp cells` and `vtp history`");
+    }
+}
+
+pub fn rollout(args: &RolloutArgs) -> Result<()> {
+    let target: ModelVersion = args.target.parse()?;
+    let cells = args
+        .cells
+        .iter()
+        .map(|c| cell(c))
+        .collect::<Result<Vec<_>>>()?;
+    let strategy = match (&args.canary, cells.len()) {
+        (Some(canary), _) => RolloutStrategy::Canary {
+            canary: cell(canary)?,
+        },
+        (None, 1) => RolloutStrategy::Single,
+        (None, _) => RolloutStrategy::List,
+    };
+    let id = with_client(&args.fleet.bus, async |r| {
+        Ok(
+            r.start_rollout(&target, &cells, &strategy, &args.fleet.requested_by)
+                .await?,
+        )
+    })?;
+    started(id, "rollout", args.fleet.json);
+    Ok(())
+}
+
+pub fn rollback(args: &RollbackArgs) -> Result<()> {
+    let by = &args.fleet.requested_by;
+    let id = match (&args.cell, args.rollout) {
+        (Some(target_cell), _) => {
+            let target_cell = cell(target_cell)?;
+            let to = args
+                .to
+                .as_deref()
+                .map(str::parse::<ModelVersion>)
+                .transpose()?;
+            with_client(&args.fleet.bus, async |r| {
+                Ok(r.rollback_cell(&target_cell, to.as_ref(), by).await?)
+            })?
+        }
+        (None, Some(rollout)) => with_client(&args.fleet.bus, async |r| {
+            Ok(r.rollback_rollout(RolloutId(rollout), by).await?)
+        })?,
+        (None, None) => anyhow::bail!("say --cell ID or --rollout ID"),
+    };
+    started(id, "rollback", args.fleet.json);
+    Ok(())
+}
+
+pub fn history(args: &HistoryArgs) -> Result<()> {
+    let only = args.cell.as_deref().map(cell).transpose()?;
+    let records = with_client(&args.fleet.bus, async |r| {
+        Ok(r.history(only.as_ref(), args.at).await?)
+    })?;
+    if args.fleet.json {
+        println!("{}", serde_json::to_string_pretty(&records)?);
+        return Ok(());
+    }
+    if records.is_empty() {
+        println!("no deployments recorded");
+        return Ok(());
+    }
+    println!(
+        "{:<16} {:<20} {:>8}  {:<20} {:<12} {:>15}",
+        "cell", "version", "rollout", "state", "asked by", "since (unix ms)"
+    );
+    for d in &records {
+        println!(
+            "{:<16} {:<20} {:>8}  {:<20} {:<12} {:>15}",
+            d.cell.as_str(),
+            d.model.to_string(),
+            d.rollout.0,
+            d.state.as_str(),
+            d.requested_by,
+            d.since_unix_ms
+        );
+    }
+    Ok(())
+}
+
+pub fn register(args: &RegisterArgs) -> Result<()> {
+    let name: ModelName = args.model.parse().context("--model")?;
+    let task: TaskId = args.task.parse().context("--task")?;
+    let lineage_cell = cell(&args.cell)?;
+    let info = crate::service_cmd::runtime()?.block_on(async {
+        let (session, registry) = client(&args.fleet.bus).await?;
+        let mut lineage = Lineage {
+            cell: lineage_cell,
+            task: task.clone(),
+            episodes: Vec::new(),
+            job: None,
+            parameters: None,
+            metrics: None,
+            trainer_version: env!("CARGO_PKG_VERSION").into(),
+        };
+        let bytes = match (&args.file, args.job) {
+            (Some(file), _) => {
+                std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?
+            }
+            (None, Some(job)) => {
+                // The trainer and the registry share the Zenoh network: the
+                // CLI glues them, so neither crate depends on the other.
+                let trainer = vtp_trainer::client::TrainerClient::new(
+                    session.clone(),
+                    args.fleet.bus.config(BusMode::Client, &[], &[])?.keys(),
+                );
+                let job = vtp_proto::jobs::JobId(job);
+                let status = trainer.status(job).await?;
+                let result = status
+                    .result
+                    .with_context(|| format!("job {} has no model ({:?})", job.0, status.state))?;
+                lineage.episodes = result.episodes.clone();
+                lineage.job = Some(job);
+                lineage.parameters = Some(status.spec.clone());
+                lineage.metrics = Some((&result).into());
+                let temporary = tempfile::NamedTempFile::new()?;
+                trainer.download(job, temporary.path(), |_, _| {}).await?;
+                std::fs::read(temporary.path())?
+            }
+            (None, None) => anyhow::bail!("say --file MODEL.vtpm or --job N"),
+        };
+        let info = registry
+            .register(
+                &name,
+                &task,
+                &bytes,
+                &lineage,
+                &args.fleet.requested_by,
+                |_, _| {},
+            )
+            .await;
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok::<_, anyhow::Error>(info?)
+    })?;
+    print_version(&info, args.fleet.json)
+}
