@@ -496,6 +496,7 @@ fn teach_one(
         },
         max_steps: 3000,
         max_wait_ticks: 30,
+        lockstep: true,
     };
     let summary = teach(
         &config,

@@ -44,6 +44,7 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
         },
         max_steps: 30 * 120,
         max_wait_ticks: 30 * 10,
+        lockstep: !args.place.real_time,
     };
     let bar = ProgressBar::new_spinner()
         .with_message("teaching on the simulated cell (scripted operator)");
@@ -115,6 +116,7 @@ fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
         scaling: StickScaling::default(),
         max_steps: 30 * 600,
         max_wait_ticks: 30 * 600,
+        lockstep: false,
     };
     let result = teach(&config, &mut camera, teleop.as_mut(), &driver, &spool);
     drop(teleop);

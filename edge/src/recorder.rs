@@ -36,6 +36,9 @@ pub struct Recorder {
     overrun: bool,
     /// The writer's error, once reported, for every later call.
     failed: Option<String>,
+    /// Wait for room instead of stopping when the queue is full: only for
+    /// a simulated cell in lockstep, whose clock waits for the loop.
+    wait_for_room: bool,
 }
 
 impl Recorder {
@@ -57,6 +60,18 @@ impl Recorder {
             thread: Some(thread),
             overrun: false,
             failed: None,
+            wait_for_room: false,
+        }
+    }
+
+    /// A recorder for a simulated cell in lockstep: the cell's time stands
+    /// still while the loop waits, so a full queue waits for the disk
+    /// instead of stopping the episode. Never for a real cell, whose loop
+    /// must not wait on the disk.
+    pub fn start_lockstep(writer: EpisodeWriter) -> Recorder {
+        Recorder {
+            wait_for_room: true,
+            ..Recorder::start(writer)
         }
     }
 
@@ -76,6 +91,12 @@ impl Recorder {
         let Some(queue) = &self.queue else {
             return Err(RecorderError::Overrun);
         };
+        if self.wait_for_room {
+            return match queue.send(step) {
+                Ok(()) => Ok(()),
+                Err(_) => Err(self.stop_with_error()),
+            };
+        }
         match queue.try_send(step) {
             Ok(()) => Ok(()),
             Err(TrySendError::Full(_)) => {
@@ -223,5 +244,21 @@ mod tests {
         let reader = spool.read(&"cell-1".parse().unwrap(), 0).unwrap();
         assert_eq!(reader.steps(), sent, "every accepted step is on disk");
         assert!(!reader.complete);
+    }
+
+    #[test]
+    fn in_lockstep_a_full_queue_waits_for_the_disk() {
+        let directory = tempfile::tempdir().unwrap();
+        let spool = Spool::open(directory.path()).unwrap();
+        let mut recorder = Recorder::start_lockstep(spool.begin(start()).unwrap());
+        // The same burst that overruns a real-time recorder.
+        let burst = (RECORDER_QUEUE_STEPS * 20) as u64;
+        for sequence in 0..burst {
+            recorder.record(step(sequence)).unwrap();
+        }
+        recorder.finish().unwrap();
+        let reader = spool.read(&"cell-1".parse().unwrap(), 0).unwrap();
+        assert_eq!(reader.steps(), burst);
+        assert!(reader.complete);
     }
 }

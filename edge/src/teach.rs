@@ -32,6 +32,11 @@ pub struct TeachConfig {
     pub max_steps: u64,
     /// Ticks to wait for the operator's start before giving up.
     pub max_wait_ticks: u64,
+    /// The cell is simulated in lockstep (its clock waits for this loop),
+    /// so the recorder may wait for the disk instead of stopping the
+    /// episode. Must be false on a real cell, whose loop never waits on
+    /// the disk.
+    pub lockstep: bool,
 }
 
 /// Why teaching ended without a complete episode.
@@ -100,7 +105,12 @@ pub fn teach(
                     .duration_since(UNIX_EPOCH)
                     .map_or(0, |elapsed| elapsed.as_millis() as u64),
             })?;
-            recording = Some((Recorder::start(writer), 0, info.capture_ns));
+            let recorder = if config.lockstep {
+                Recorder::start_lockstep(writer)
+            } else {
+                Recorder::start(writer)
+            };
+            recording = Some((recorder, 0, info.capture_ns));
         }
         let (recorder, steps, start_ns) = recording.as_mut().expect("recording");
         record_tick(

@@ -51,6 +51,7 @@ fn a_scripted_demonstration_lands_complete_in_the_spool() {
         },
         max_steps: 3000,
         max_wait_ticks: 30,
+        lockstep: true,
     };
     let summary = teach(&config, &mut camera, &mut teleop, &driver, &spool).unwrap();
     driver.stop().unwrap();

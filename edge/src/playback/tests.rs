@@ -222,6 +222,7 @@ fn taught() -> &'static Taught {
                 },
                 max_steps: 3000,
                 max_wait_ticks: 30,
+                lockstep: true,
             };
             let summary = teach(&config, &mut cell.camera(), &mut teleop, &driver, &spool).unwrap();
             driver.stop().unwrap();
