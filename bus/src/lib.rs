@@ -178,6 +178,53 @@ pub fn decode<M: WireMessage>(bytes: &ZBytes) -> Result<M, WireError> {
     wire::decode(&bytes.to_bytes())
 }
 
+/// Why [`ask`] got no answer it could read.
+#[derive(Debug, thiserror::Error)]
+pub enum AskError {
+    #[error("nobody answered on {key} within {timeout:?}")]
+    NoAnswer {
+        key: String,
+        timeout: std::time::Duration,
+    },
+    #[error("the queryable replied with an error: {0}")]
+    ErrorReply(String),
+    #[error("the answer does not decode: {0}")]
+    Decode(#[from] WireError),
+    #[error("Zenoh: {0}")]
+    Zenoh(String),
+}
+
+/// One request to a queryable that a single service serves, and its first
+/// reply, decoded. The query asks for `CongestionControl::Block`: replies
+/// travel with the query's congestion control, and an answer may be a
+/// multi-megabyte chunk that must not be dropped.
+pub async fn ask<Request: WireMessage, Response: WireMessage>(
+    session: &Session,
+    key: &str,
+    request: &Request,
+    timeout: std::time::Duration,
+) -> Result<Response, AskError> {
+    let replies = session
+        .get(key)
+        .payload(payload(request))
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .timeout(timeout)
+        .await
+        .map_err(|error| AskError::Zenoh(error.to_string()))?;
+    let Ok(reply) = replies.recv_async().await else {
+        return Err(AskError::NoAnswer {
+            key: key.to_owned(),
+            timeout,
+        });
+    };
+    match reply.result() {
+        Ok(sample) => Ok(decode(sample.payload())?),
+        Err(error) => Err(AskError::ErrorReply(
+            String::from_utf8_lossy(&error.payload().to_bytes()).into_owned(),
+        )),
+    }
+}
+
 /// Counts of messages that did not decode, by key and kind of error: a
 /// service logs and counts them and carries on.
 #[derive(Debug, Default)]

@@ -8,7 +8,7 @@
 //! it stopped.
 
 use std::time::Duration;
-use vtp_bus::{decode, payload};
+use vtp_bus::AskError;
 use vtp_proto::ContentHash;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::keys::Keys;
@@ -19,7 +19,6 @@ use vtp_proto::registry::{
 };
 use vtp_proto::wire::WireError;
 use zenoh::Session;
-use zenoh::qos::CongestionControl;
 
 /// How long one request may take (one chunk of an artifact included).
 pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
@@ -75,30 +74,14 @@ impl RegistryClient {
         request: &RegistryRequest,
     ) -> Result<RegistryResponse, ClientError> {
         let key = self.keys.registry();
-        let replies = self
-            .session
-            .get(&key)
-            .payload(payload(request))
-            // Chunks are up to 4 MiB: never dropped for a busy queue.
-            .congestion_control(CongestionControl::Block)
-            .timeout(REQUEST_TIMEOUT)
-            .await
-            .map_err(|e| ClientError::Zenoh(e.to_string()))?;
-        // One registry answers; the first reply is the answer.
-        let Ok(reply) = replies.recv_async().await else {
-            return Err(ClientError::NoAnswer {
-                key,
-                timeout: REQUEST_TIMEOUT,
-            });
-        };
-        match reply.result() {
-            Ok(sample) => match decode::<RegistryResponse>(sample.payload())? {
-                RegistryResponse::Refused(reason) => Err(ClientError::Refused(reason)),
-                response => Ok(response),
-            },
-            Err(error) => Err(ClientError::Refused(
-                String::from_utf8_lossy(&error.payload().to_bytes()).into_owned(),
-            )),
+        match vtp_bus::ask(&self.session, &key, request, REQUEST_TIMEOUT).await {
+            Ok(RegistryResponse::Refused(reason)) | Err(AskError::ErrorReply(reason)) => {
+                Err(ClientError::Refused(reason))
+            }
+            Ok(response) => Ok(response),
+            Err(AskError::NoAnswer { key, timeout }) => Err(ClientError::NoAnswer { key, timeout }),
+            Err(AskError::Decode(error)) => Err(ClientError::Decode(error)),
+            Err(AskError::Zenoh(error)) => Err(ClientError::Zenoh(error)),
         }
     }
 

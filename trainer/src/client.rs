@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::time::Duration;
 use tokio::sync::mpsc;
-use vtp_bus::{decode, payload};
+use vtp_bus::{AskError, decode};
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{
     JobId, JobProgress, JobRequest, JobResponse, JobSpec, JobStatus, MAX_ARTIFACT_CHUNK,
@@ -12,7 +12,6 @@ use vtp_proto::jobs::{
 use vtp_proto::keys::Keys;
 use vtp_proto::wire::WireError;
 use zenoh::Session;
-use zenoh::qos::CongestionControl;
 
 /// How long one request may take.
 pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
@@ -55,29 +54,14 @@ impl TrainerClient {
     /// One request, one answer; a `Refused` answer is an error.
     pub async fn request(&self, request: &JobRequest) -> Result<JobResponse, ClientError> {
         let key = self.keys.jobs();
-        let replies = self
-            .session
-            .get(&key)
-            .payload(payload(request))
-            .congestion_control(CongestionControl::Block)
-            .timeout(REQUEST_TIMEOUT)
-            .await
-            .map_err(|e| ClientError::Zenoh(e.to_string()))?;
-        // One trainer answers; the first reply is the answer.
-        let Ok(reply) = replies.recv_async().await else {
-            return Err(ClientError::NoAnswer {
-                key,
-                timeout: REQUEST_TIMEOUT,
-            });
-        };
-        match reply.result() {
-            Ok(sample) => match decode::<JobResponse>(sample.payload())? {
-                JobResponse::Refused(reason) => Err(ClientError::Refused(reason)),
-                response => Ok(response),
-            },
-            Err(error) => Err(ClientError::Refused(
-                String::from_utf8_lossy(&error.payload().to_bytes()).into_owned(),
-            )),
+        match vtp_bus::ask(&self.session, &key, request, REQUEST_TIMEOUT).await {
+            Ok(JobResponse::Refused(reason)) | Err(AskError::ErrorReply(reason)) => {
+                Err(ClientError::Refused(reason))
+            }
+            Ok(response) => Ok(response),
+            Err(AskError::NoAnswer { key, timeout }) => Err(ClientError::NoAnswer { key, timeout }),
+            Err(AskError::Decode(error)) => Err(ClientError::Decode(error)),
+            Err(AskError::Zenoh(error)) => Err(ClientError::Zenoh(error)),
         }
     }
 
