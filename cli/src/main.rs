@@ -6,12 +6,15 @@
 mod atomic;
 mod bench;
 mod cell_args;
+mod demo;
+mod eval_cmd;
 mod fit_cmd;
 mod model_cmd;
 mod npz;
 mod pca_cmd;
 mod play_cmd;
 mod process;
+mod registry_cmd;
 mod robot_cmd;
 mod service_cmd;
 mod sim_cmd;
@@ -36,6 +39,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// The whole loop on simulated cells: teach two demonstrations, stream
+    /// them to the trainer, train over Zenoh, play back from the paper's
+    /// starts and lamps, print the paper's tables beside ours and write an
+    /// HTML report.
+    Demo(demo::DemoArgs),
     /// Principal component analysis of frames (the compression step of
     /// teaching).
     Pca {
@@ -53,7 +61,9 @@ enum Command {
     /// device, the RV-1A driver over UDP to the controller simulator, the
     /// simulated camera), or on a real cell with --camera and --controller,
     /// driven from the keyboard (arrows/WASD, Space starts and ends the
-    /// episode, Esc is the emergency stop).
+    /// episode, Esc is the emergency stop) or, with --gamepad, a gamepad
+    /// (left stick; A or Start starts and ends the episode; B or Select is
+    /// the emergency stop).
     Teach {
         #[command(flatten)]
         place: cell_args::CellArgs,
@@ -73,6 +83,10 @@ enum Command {
         /// variation.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// On a real cell, teach with the first connected gamepad instead
+        /// of the keyboard.
+        #[arg(long, conflicts_with = "sim")]
+        gamepad: bool,
     },
     /// Play a model back on the cell (or replay a recorded episode open
     /// loop, conventional teaching/playback), with the safety monitor.
@@ -109,6 +123,10 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Play a model back on fresh simulated cells from chosen block starts
+    /// and print, per start, whether eq. 3 ended it and the positional and
+    /// orientational error at the goal.
+    Eval(eval_cmd::EvalArgs),
     /// Fit a model from spooled episodes at the cell (no server needed),
     /// with the same code the trainer service runs.
     Fit {
@@ -153,6 +171,23 @@ enum Command {
     Train(train_cmd::TrainArgs),
     /// List the trainer's job queue, or cancel a job.
     Jobs(train_cmd::JobsArgs),
+    /// Run the model registry service: versions, signed deployments,
+    /// rollouts and rollbacks, history. Prints its public key (hex), which
+    /// each edge pins.
+    Registry(registry_cmd::RegistryArgs),
+    /// List the registry's models.
+    Models(registry_cmd::FleetArgs),
+    /// List the cells the registry has seen, with what they run.
+    Cells(registry_cmd::FleetArgs),
+    /// Roll a version out to cells (all at once, or --canary first).
+    Rollout(registry_cmd::RolloutArgs),
+    /// Put a cell (--cell) or a whole rollout (--rollout) back.
+    Rollback(registry_cmd::RollbackArgs),
+    /// What ran where (and when, with --at).
+    History(registry_cmd::HistoryArgs),
+    /// Register a model file (--file) or a trainer job's model (--job) as
+    /// the next version of a model.
+    Register(registry_cmd::RegisterArgs),
     /// The simulated cell (physics, camera, lamps) that stands in for the
     /// robot, camera and wood block.
     Sim {
@@ -260,13 +295,17 @@ enum PcaCommand {
 #[derive(Subcommand)]
 enum ModelCommand {
     /// Print what a model file holds: image size, N, network, goals,
-    /// training metadata and its content hash.
+    /// training metadata and its content hash; or, for NAME@VERSION, what
+    /// the registry holds about that version.
     Show {
-        /// A model artifact (.vtpm), e.g. from `vtp bench --save-model`.
-        model: PathBuf,
+        /// A model artifact (.vtpm), e.g. from `vtp bench --save-model`, or
+        /// NAME@VERSION in the registry.
+        model: String,
         /// One JSON object instead of text.
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        bus: service_cmd::BusArgs,
     },
     /// Write a model's arrays to .npz for numpy users.
     Export {
@@ -297,6 +336,7 @@ fn main() -> anyhow::Result<()> {
             operator,
             goal,
             seed,
+            gamepad,
         } => teach_cmd::run(&teach_cmd::TeachArgs {
             place: &place,
             task: &task,
@@ -304,6 +344,7 @@ fn main() -> anyhow::Result<()> {
             operator: &operator,
             goal: &goal,
             seed,
+            gamepad,
         }),
         Command::Play {
             place,
@@ -340,7 +381,15 @@ fn main() -> anyhow::Result<()> {
             components,
         }),
         Command::Model { command } => match command {
-            ModelCommand::Show { model, json } => model_cmd::show(&model, json),
+            ModelCommand::Show { model, json, bus } => {
+                let path = PathBuf::from(&model);
+                match model.parse::<vtp_proto::registry::ModelVersion>() {
+                    Ok(version) if !path.exists() => {
+                        registry_cmd::show_version(&version, &bus, json)
+                    }
+                    _ => model_cmd::show(&path, json),
+                }
+            }
             ModelCommand::Export { model, npz } => model_cmd::export(&model, &npz),
         },
         Command::Robot { command } => match command {
@@ -351,11 +400,20 @@ fn main() -> anyhow::Result<()> {
                 speed,
             } => robot_cmd::move_to(&controller, &to, speed),
         },
+        Command::Eval(args) => eval_cmd::run(&args),
+        Command::Demo(args) => demo::run(&args),
         Command::Trainer(args) => service_cmd::trainer(&args),
         Command::Edge(args) => service_cmd::edge(&args),
         Command::Demos(args) => service_cmd::demos(&args),
         Command::Train(args) => train_cmd::train(&args),
         Command::Jobs(args) => train_cmd::jobs(&args),
+        Command::Registry(args) => registry_cmd::registry(&args),
+        Command::Models(args) => registry_cmd::models(&args),
+        Command::Cells(args) => registry_cmd::cells(&args),
+        Command::Rollout(args) => registry_cmd::rollout(&args),
+        Command::Rollback(args) => registry_cmd::rollback(&args),
+        Command::History(args) => registry_cmd::history(&args),
+        Command::Register(args) => registry_cmd::register(&args),
         Command::Sim { command } => match command {
             SimCommand::Snapshot {
                 block,
