@@ -60,7 +60,9 @@ pub struct EvaluationConfig {
 impl EvaluationConfig {
     /// Settings for lockstep simulation: the controller simulator waits for
     /// the driver, so a slow tick on a busy machine is not a loop overrun
-    /// of a robot; every other safety rule applies as on a real cell.
+    /// of a robot, nor a slow frame a camera fault (the simulated camera is
+    /// clocked by the controller's cycles); every other safety rule applies
+    /// as on a real cell.
     pub fn lockstep(goal: Goal, lamps: Lamps, seed: u64) -> EvaluationConfig {
         EvaluationConfig {
             goal,
@@ -69,6 +71,7 @@ impl EvaluationConfig {
             vary: true,
             playback: PlaybackConfig {
                 max_compute: Duration::from_secs(1),
+                frame_timeout: Duration::from_secs(1),
                 ..PlaybackConfig::default()
             },
         }

@@ -350,3 +350,45 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
         "replay ended {error} mm from the demonstration's end ({reached:?} vs {end_block:?})"
     );
 }
+
+/// Issue 4's accuracy requirement, through the product path: the model
+/// fitted on the two demonstrations taught through the edge loop (see
+/// [`taught`]), played on fresh, varied simulated cells from each
+/// demonstration's start (`evaluation::evaluate_model`: MXT driver,
+/// camera source, the 30 Hz loop and its safety rules), must terminate by
+/// eq. 3 with the block within 2 mm of the goal, on several runs of the
+/// cell (camera noise and run-to-run variation seeded differently).
+#[test]
+#[ignore = "fails today: 1 of 6 runs terminated within 2 mm (demo 1 start 2.2, 1.4, 6.5 mm; \
+            demo 2 start ~25 mm, not terminated); the scripted operator's demonstrations end \
+            with a go-around the network does not reproduce; run with --ignored to measure"]
+fn playback_from_the_demonstrations_starts_reaches_the_goal() {
+    use crate::evaluation::{EvaluationConfig, Goal, Start, evaluate_model};
+    let taught = taught();
+    let goal = Goal {
+        position_mm: GOAL,
+        theta_rad: 0.0,
+    };
+    let mut failures = Vec::new();
+    for (index, &(block, hand_mm, ..)) in taught.ends.iter().enumerate() {
+        for seed in [11, 12, 13] {
+            let config = EvaluationConfig::lockstep(goal, Lamps::original(), seed);
+            let result = evaluate_model(&taught.model, Start { block, hand_mm }, &config).unwrap();
+            eprintln!(
+                "demonstration {} start, run {seed}: {:?} after {} steps, {:.2} mm, {:.1} deg",
+                index + 1,
+                result.cause,
+                result.steps,
+                result.positional_error_mm,
+                result.orientational_error_deg
+            );
+            if !result.terminated || result.positional_error_mm > 2.0 {
+                failures.push((index + 1, seed, result.cause, result.positional_error_mm));
+            }
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "not terminated within 2 mm (demonstration, run, cause, mm): {failures:?}"
+    );
+}
