@@ -9,7 +9,8 @@
 //! Runs with seed > 2 use a seeded run-to-run `Variation` of the world.
 //! TASKS="x,y,theta,hand_x,hand_y;..." replaces the task list
 //! (theta in radians); TRACE=task,seed prints that run every 5 frames
-//! (block, hand, movement, the hand in the block's frame).
+//! (block, hand, movement, the hand in the block's frame); RELAPSES prints
+//! where each push gave up; JITTER sets the operator's stick jitter.
 
 use vtp_sim::operator::{OperatorConfig, Phase, ScriptedOperator};
 use vtp_sim::world::{BlockPose, Variation, World, WorldConfig};
@@ -58,6 +59,10 @@ fn main() {
             let mut operator = ScriptedOperator::new(
                 OperatorConfig {
                     seed,
+                    jitter: std::env::var("JITTER")
+                        .ok()
+                        .and_then(|v| v.parse().ok())
+                        .unwrap_or(OperatorConfig::default().jitter),
                     ..OperatorConfig::default()
                 },
                 GOAL,
@@ -72,6 +77,17 @@ fn main() {
                 let command = operator.decide(block, hand);
                 if previous == Phase::Push && command.phase == Phase::Approach {
                     relapses += 1;
+                    if std::env::var_os("RELAPSES").is_some() {
+                        println!(
+                            "  relapse at t={}: block [{:.1}, {:.1}, {:+.1} deg] hand [{:.1}, {:.1}]",
+                            operator.frames(),
+                            block.x_mm,
+                            block.y_mm,
+                            block.theta_rad.to_degrees(),
+                            hand[0],
+                            hand[1]
+                        );
+                    }
                 }
                 previous = command.phase;
                 if trace == Some((index, seed)) && operator.frames().is_multiple_of(5) {

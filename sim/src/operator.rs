@@ -3,16 +3,18 @@
 //! mostly straight push from the start to the goal.
 //!
 //! It looks at the cell (the block's and hand's true poses, as a person
-//! sees them) and moves the stick: if the hand is not yet behind the block
-//! on the line to the goal, it goes there first (around the block if the
-//! block is in the way); from behind it heads in without stopping and
-//! pushes through the block's centre towards the goal, steering sideways
-//! when the block drifts or turns, slowing down smoothly as the goal comes
-//! near. For the last [`FINAL_APPROACH_MM`] it keeps the push direction
-//! fixed and lets the block coast to a stop on the goal: no end-game
-//! nudging back and forth, which a network could not tell apart from the
-//! push itself. Stick motion is bounded in speed and acceleration, lags
-//! like a hand on a stick, and carries seeded jitter.
+//! sees them) and moves the stick: it picks the block's face whose normal
+//! points most nearly at the goal; if the hand is not yet behind that face,
+//! it goes there first (around the block if the block is in the way);
+//! from behind it heads in without stopping and presses the face's centre
+//! straight along its normal, moving the hand across a little to keep the
+//! block on the line through the goal, slowing down smoothly as the goal
+//! comes near, and lets go when the block is level with the goal. A block
+//! set up facing the goal is so pushed in one smooth push, the same
+//! function of the view all the way (see `push_direction` for why);
+//! one that is not is pushed in legs along its axes. Stick motion is
+//! bounded in speed and acceleration, lags like a hand on a stick, and
+//! carries seeded jitter.
 //!
 //! The stick deflection in [-1, 1]^2 times [`OperatorConfig::full_speed_mm`]
 //! is `Movement(t)` of eq. 4, the displacement asked for this 1/30 s.
@@ -53,8 +55,16 @@ impl Default for OperatorConfig {
             responsiveness: 0.35,
             jitter: 0.02,
             goal_tolerance_mm: 0.5,
-            accept_tolerance_mm: 1.5,
-            hold_frames: 10,
+            // No looser than the goal tolerance: a demonstration that ends
+            // 1.5 mm off leaves conventional replay (which adds the cell's
+            // run-to-run variation) over 2 mm from the goal (measured 2.15
+            // mm in the cli test), and a looser end did not make the closed
+            // loop terminate more often.
+            accept_tolerance_mm: 0.5,
+            // A second of holding still: the network sees the goal's view
+            // with a zero movement often enough to stop there (with 10
+            // frames it crept on in playback).
+            hold_frames: 30,
             max_frames: 2400,
             seed: 1,
         }
@@ -95,7 +105,7 @@ pub struct ScriptedOperator {
     stick: [f32; 2],
     frames: u32,
     held: u32,
-    /// Push direction kept fixed for the final millimetres.
+    /// Push direction of this leg (see `push_direction`).
     final_direction: Option<[f32; 2]>,
     rng: u64,
 }
@@ -108,17 +118,23 @@ const DETOUR_CLEARANCE_MM: f32 = 10.0;
 const BEHIND_CONE_RAD: f32 = 0.45;
 /// Angle walked around the block per target update.
 const ORBIT_STEP_RAD: f32 = 0.5;
-/// Block-to-goal distance below which the push direction stays fixed, mm.
-pub const FINAL_APPROACH_MM: f32 = 8.0;
 /// Along the final push, this close to level with the goal counts as
 /// done, mm.
 const AXIS_DONE_MM: f32 = 0.25;
 /// Sideways distance from the push line at which the operator decides
 /// it has lost the block, mm.
 const LOST_LATERAL_MM: f32 = 15.0;
-/// Sideways correction towards the push line, per frame, as a fraction
-/// of the distance off it.
+/// Sideways correction towards the face's centre before the hand
+/// touches it, per frame, as a fraction of the distance off it.
 const LATERAL_GAIN: f32 = 0.3;
+/// Gap between hand and face below which the operator counts the hand as
+/// pressing the block, mm.
+const CONTACT_MM: f32 = 2.0;
+/// Sideways hand motion per frame that brings the block onto the line
+/// through the goal, as a fraction of the block's distance off it.
+const LINE_GAIN: f32 = 0.2;
+/// Largest sideways motion for that, as a fraction of the push's speed.
+const ACROSS_FRACTION: f32 = 0.2;
 
 impl ScriptedOperator {
     /// An operator who will push the block to `goal_mm`.
@@ -177,16 +193,30 @@ impl ScriptedOperator {
         if magnitude > 1.0 {
             intended = scale(intended, 1.0 / magnitude);
         }
-        for axis in 0..2 {
-            if stopping {
-                // Letting go of the stick: it springs back to centre.
-                self.stick[axis] = 0.0;
-                continue;
+        if stopping {
+            // Letting go of the stick: it springs back to centre.
+            self.stick = [0.0, 0.0];
+        } else {
+            let jitter = [
+                self.config.jitter * self.gaussian(),
+                self.config.jitter * self.gaussian(),
+            ];
+            let mut step = add(
+                scale(sub(intended, self.stick), self.config.responsiveness),
+                jitter,
+            );
+            // The acceleration bound holds for the stick's motion as a
+            // whole, not per axis: a thumb pushing the stick diagonally
+            // keeps its direction while it speeds up (bounded per axis, the
+            // first frames of every push went at 45 degrees, and the hand
+            // met the block off the face's centre, which turns it).
+            let change = length(step);
+            if change > self.config.max_stick_change {
+                step = scale(step, self.config.max_stick_change / change);
             }
-            let jitter = self.config.jitter * self.gaussian();
-            let step = (intended[axis] - self.stick[axis]) * self.config.responsiveness + jitter;
-            let step = step.clamp(-self.config.max_stick_change, self.config.max_stick_change);
-            self.stick[axis] = (self.stick[axis] + step).clamp(-1.0, 1.0);
+            for axis in 0..2 {
+                self.stick[axis] = (self.stick[axis] + step[axis]).clamp(-1.0, 1.0);
+            }
         }
         StickCommand {
             stick: self.stick,
@@ -202,7 +232,7 @@ impl ScriptedOperator {
         to_goal: [f32; 2],
         remaining: f32,
     ) -> [f32; 2] {
-        let direction = self.push_direction(block, to_goal, remaining);
+        let direction = self.push_direction(block, to_goal);
         let centre = [block.x_mm, block.y_mm];
         let behind = sub(
             centre,
@@ -250,16 +280,19 @@ impl ScriptedOperator {
         scale(to_target, speed / length(to_target).max(1e-6))
     }
 
-    /// Direction to push the block: towards the goal while it is far;
-    /// within [`FINAL_APPROACH_MM`], along the block's axis that best
-    /// points at the goal, kept until the next approach. A slippery pusher
-    /// moves a block along a face's normal, so the final push is made
-    /// square to a face, straight.
-    fn push_direction(&mut self, block: BlockPose, to_goal: [f32; 2], remaining: f32) -> [f32; 2] {
-        if remaining > FINAL_APPROACH_MM {
-            self.final_direction = None;
-            return scale(to_goal, 1.0 / remaining);
-        }
+    /// Direction to push the block: along the block's axis that best
+    /// points at the goal, chosen when the approach begins and kept until
+    /// the next one. A slippery pusher moves a block along a face's normal,
+    /// and pressing the face's centre straight along it is the one push
+    /// that neither turns the block nor lets it slide off sideways (in the
+    /// simulator a centred push of 70 mm ends 0.1 mm off its line). Aiming
+    /// through the block's centre at the goal instead, as this operator
+    /// once did, slides the hand across the face, which drags the block
+    /// sideways and turns it; the operator then chased it, and nearly every
+    /// demonstration ended in a go-around that a network averages into a
+    /// stall. A block that starts off the line to the goal is pushed in
+    /// legs along its axes (the next leg after a go-around).
+    fn push_direction(&mut self, block: BlockPose, to_goal: [f32; 2]) -> [f32; 2] {
         *self.final_direction.get_or_insert_with(|| {
             let (sin, cos) = block.theta_rad.sin_cos();
             [[cos, sin], [-cos, -sin], [-sin, cos], [sin, -cos]]
@@ -276,7 +309,7 @@ impl ScriptedOperator {
         to_goal: [f32; 2],
         remaining: f32,
     ) -> [f32; 2] {
-        let direction = self.push_direction(block, to_goal, remaining);
+        let direction = self.push_direction(block, to_goal);
         let centre = [block.x_mm, block.y_mm];
         let along_to_go = dot(to_goal, direction);
         if self.final_direction.is_some() && along_to_go < AXIS_DONE_MM {
@@ -297,9 +330,7 @@ impl ScriptedOperator {
             self.final_direction = None;
             return self.approach(block, hand, to_goal, remaining);
         }
-        // Stay on the line from the goal through the block's centre and
-        // press along it: a slippery pusher there turns the block until a
-        // face is square to the push, then drives it straight.
+        // Press the face's centre along the push direction.
         let contact = sub(
             centre,
             scale(direction, Self::contact_distance(block, direction)),
@@ -317,7 +348,24 @@ impl ScriptedOperator {
         // the block's way to go.
         let travel_left = behind_by.max(0.0) + along_to_go.max(0.0);
         let speed = self.config.full_speed_mm.min(0.04 * travel_left + 0.04);
-        add(scale(direction, speed), scale(lateral, LATERAL_GAIN))
+        // Before touching the block, centre the hand on the face. Once
+        // pressing, never chase the face sideways: a block sliding on the
+        // table goes sideways with the hand that pushes it (the contact
+        // hardly slips), so a hand that follows the block across drags it
+        // further. Instead the operator moves the hand across, a little,
+        // to bring the block onto the line through the goal.
+        let centring = if behind_by > CONTACT_MM {
+            scale(lateral, LATERAL_GAIN)
+        } else {
+            [0.0, 0.0]
+        };
+        let off_line = sub(to_goal, scale(direction, along_to_go));
+        let mut across = scale(off_line, LINE_GAIN);
+        let cap = ACROSS_FRACTION * speed;
+        if length(across) > cap {
+            across = scale(across, cap / length(across));
+        }
+        add(add(scale(direction, speed), centring), across)
     }
 
     /// Distance from the block's centre to its boundary along `direction`

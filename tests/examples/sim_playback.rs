@@ -14,7 +14,11 @@
 //! teaching seed); MAXSTEPS the time limit in ticks (default 1800, the
 //! edge's 60 s); NOVELTY overrides the model's novelty stop level (`inf`:
 //! never); WORKERS playback threads (default 2); TRACE prints demonstration
-//! 1's playback beside its teaching every 10 steps. REPEAT, DIST, CORR,
+//! 1's playback beside its teaching every 10 steps (TRACE=k: start k, beside
+//! its demonstration if it is one's start). ALIGNED: the blocks turned to
+//! face the goal, the hand behind (one smooth push each). VARY=seed: play
+//! on a run-to-run variation of the cell (friction, placement), as
+//! `vtp_edge::evaluation` does. REPEAT, DIST, CORR,
 //! PROP, DFROM: more and disturbed demonstrations (see `teach`); COMPONENTS,
 //! PNOISE, PCOPIES: the fit's components and previous-movement noise.
 //!
@@ -49,8 +53,15 @@ fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
 }
 
 /// The demonstrations' tasks: block at (265, y), hand 65 mm behind and
-/// offset sideways, as in the edge tests.
+/// offset sideways, as in the edge tests; with `ALIGNED` set, the block is
+/// turned to face the goal and the hand 65 mm behind it along that line.
 fn demo_tasks() -> [Task; 2] {
+    if std::env::var_os("ALIGNED").is_some() {
+        return [
+            aligned_task(265.0, -10.0, None),
+            aligned_task(265.0, 40.0, None),
+        ];
+    }
     [task(265.0, -10.0, -20.0), task(265.0, 40.0, 10.0)]
 }
 
@@ -66,11 +77,33 @@ fn task(x: f32, y: f32, hand_offset_y: f32) -> Task {
     }
 }
 
+/// Block at (x, y) turned by `theta` (default: facing the goal), hand
+/// 65 mm behind its centre along its axis.
+fn aligned_task(x: f32, y: f32, theta: Option<f32>) -> Task {
+    let theta = theta.unwrap_or_else(|| (GOAL[1] - y).atan2(GOAL[0] - x));
+    Task {
+        block: BlockPose {
+            x_mm: x,
+            y_mm: y,
+            theta_rad: theta,
+        },
+        hand_mm: [x - 65.0 * theta.cos(), y - 65.0 * theta.sin()],
+        goal_mm: GOAL,
+    }
+}
+
 /// A start at fraction `s` of the way from demo 1's start to demo 2's (in
 /// [0, 1] inside their range), shifted `dx` mm along x.
 fn between(s: f32, dx: f32) -> Task {
     let [a, b] = demo_tasks();
     let lerp = |p: f32, q: f32| p + (q - p) * s;
+    if std::env::var_os("ALIGNED").is_some() {
+        return aligned_task(
+            a.block.x_mm + dx,
+            lerp(a.block.y_mm, b.block.y_mm),
+            Some(lerp(a.block.theta_rad, b.block.theta_rad)),
+        );
+    }
     task(
         a.block.x_mm + dx,
         lerp(a.block.y_mm, b.block.y_mm),
@@ -264,7 +297,22 @@ fn play(
     trace: bool,
 ) -> Run {
     let task = start.task;
-    let mut world = World::new(&WorldConfig::default(), task.block, task.hand_mm);
+    // VARY=seed: a run-to-run variation of the cell (friction, placement),
+    // as `vtp_edge::evaluation` plays on.
+    let mut world = match std::env::var("VARY")
+        .ok()
+        .and_then(|v| v.parse::<u64>().ok())
+    {
+        Some(seed) => {
+            let variation = vtp_sim::world::Variation::of(seed);
+            World::new(
+                &variation.apply(&WorldConfig::default()),
+                variation.place(task.block),
+                task.hand_mm,
+            )
+        }
+        None => World::new(&WorldConfig::default(), task.block, task.hand_mm),
+    };
     let mut camera = Camera::new(
         CameraConfig {
             seed: env("PSEED", 99),
@@ -305,10 +353,10 @@ fn play(
                 "  t={step} out [{:.2}, {:.2}] taught {} hand [{:.1}, {:.1}] taught {} block [{:.1}, {:.1}, {:+.2}] novelty {:.3} dES {:.0} dEP {:.1} goal {}",
                 decision.movement[0],
                 decision.movement[1],
-                taught(&demos[0].movements),
+                taught(&demos[start.demo.unwrap_or(0)].movements),
                 hand[0],
                 hand[1],
-                taught(&demos[0].hand_mm),
+                taught(&demos[start.demo.unwrap_or(0)].hand_mm),
                 block.x_mm,
                 block.y_mm,
                 block.theta_rad,
@@ -399,8 +447,9 @@ fn main() {
                             let Some(start) = starts.get(index) else {
                                 break;
                             };
-                            let trace = std::env::var_os("TRACE").is_some()
-                                && index == 0
+                            // TRACE=k traces start k (default 0).
+                            let trace = std::env::var("TRACE")
+                                .is_ok_and(|v| v.parse().unwrap_or(0) == index)
                                 && lamps == Lamps::original();
                             let run = play(&model, start, lamps, &demos, trace);
                             runs.lock().unwrap().push((index, run));

@@ -168,13 +168,13 @@ fn taught_spool_dir() -> tempfile::TempDir {
         .unwrap()
 }
 
-/// Two demonstrations taught through the product path, and a model.
+/// Two demonstrations taught through the product path, and a model: the
+/// blocks square to the table's x axis, the hand behind and off to the
+/// side (the operator pushes them in legs).
 fn taught() -> &'static Taught {
     static TAUGHT: OnceLock<Taught> = OnceLock::new();
     TAUGHT.get_or_init(|| {
-        let spool_dir = taught_spool_dir();
-        let spool = Spool::open(spool_dir.path()).unwrap();
-        let starts = [
+        teach_and_fit([
             (
                 BlockPose {
                     x_mm: 265.0,
@@ -191,84 +191,111 @@ fn taught() -> &'static Taught {
                 },
                 [200.0, 50.0],
             ),
-        ];
-        let mut ends = Vec::new();
-        let mut episodes = Vec::new();
-        for (index, (block, hand)) in starts.into_iter().enumerate() {
-            let cell = SimulatedCell::start(&SimulatedCellConfig {
-                block,
-                hand_mm: hand,
-                lamps: Lamps::original(),
-                camera: CameraConfig {
-                    seed: index as u64 + 1,
-                    ..CameraConfig::default()
-                },
-                variation: None,
-            })
-            .unwrap();
-            let driver = fast_driver(&cell);
-            let operator = OperatorConfig {
-                seed: index as u64 + 1,
-                ..OperatorConfig::default()
-            };
-            let mut teleop = cell.scripted_operator(operator.clone(), GOAL);
-            let config = TeachConfig {
-                cell: "cell-1".parse().unwrap(),
-                task: "push".parse().unwrap(),
-                operator: "scripted".into(),
-                scaling: StickScaling {
-                    full_speed_mm: operator.full_speed_mm,
-                    deadzone: 0.0,
-                },
-                max_steps: 3000,
-                max_wait_ticks: 30,
-                disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
-                lockstep: true,
-            };
-            let summary = teach(&config, &mut cell.camera(), &mut teleop, &driver, &spool).unwrap();
-            driver.stop().unwrap();
-            let truth = cell.ground_truth();
-            ends.push((block, hand, truth.block, truth.hand_mm));
-            episodes.push(summary);
-        }
-        let readers: Vec<_> = episodes
-            .iter()
-            .map(|e| spool.read(&e.cell, e.episode).unwrap())
-            .collect();
-        let steps: Vec<Vec<vtp_proto::episode::Step>> = readers
-            .iter()
-            .map(|r| (0..r.steps()).map(|s| r.step(s).unwrap()).collect())
-            .collect();
-        let demonstrations: Vec<Demonstration> = steps
-            .iter()
-            .map(|episode| Demonstration {
-                frames: episode.iter().map(|s| s.frame.as_slice()).collect(),
-                movements: episode.iter().map(|s| s.movement_mm).collect(),
-                hand_mm: episode
-                    .iter()
-                    .map(|s| [s.hand_mm[0], s.hand_mm[1]])
-                    .collect(),
-            })
-            .collect();
-        let config = FitConfig {
-            components: 50,
-            ..FitConfig::default()
-        };
-        let model = fit_model(
-            vtp_proto::ImageSize::VGA,
-            &demonstrations,
-            &config,
-            &mut |_| ControlFlow::Continue(()),
-        )
-        .unwrap()
-        .model;
-        Taught {
-            model,
-            _spool_dir: spool_dir,
-            spool,
-            ends,
-        }
+        ])
     })
+}
+
+/// The same two block positions, each block turned to face the goal with
+/// the hand behind it, as a person sets up a push: the operator pushes
+/// each in one smooth push.
+fn taught_facing_the_goal() -> &'static Taught {
+    static TAUGHT: OnceLock<Taught> = OnceLock::new();
+    TAUGHT.get_or_init(|| {
+        teach_and_fit([(265.0, -10.0), (265.0, 40.0)].map(|(x, y): (f32, f32)| {
+            let theta = (GOAL[1] - y).atan2(GOAL[0] - x);
+            (
+                BlockPose {
+                    x_mm: x,
+                    y_mm: y,
+                    theta_rad: theta,
+                },
+                [x - 65.0 * theta.cos(), y - 65.0 * theta.sin()],
+            )
+        }))
+    })
+}
+
+/// Teaches one demonstration from each start through the edge loop into a
+/// fresh spool and fits a model on them with `vtp fit`'s code.
+fn teach_and_fit(starts: [(BlockPose, [f32; 2]); 2]) -> Taught {
+    let spool_dir = taught_spool_dir();
+    let spool = Spool::open(spool_dir.path()).unwrap();
+    let mut ends = Vec::new();
+    let mut episodes = Vec::new();
+    for (index, (block, hand)) in starts.into_iter().enumerate() {
+        let cell = SimulatedCell::start(&SimulatedCellConfig {
+            block,
+            hand_mm: hand,
+            lamps: Lamps::original(),
+            camera: CameraConfig {
+                seed: index as u64 + 1,
+                ..CameraConfig::default()
+            },
+            variation: None,
+        })
+        .unwrap();
+        let driver = fast_driver(&cell);
+        let operator = OperatorConfig {
+            seed: index as u64 + 1,
+            ..OperatorConfig::default()
+        };
+        let mut teleop = cell.scripted_operator(operator.clone(), GOAL);
+        let config = TeachConfig {
+            cell: "cell-1".parse().unwrap(),
+            task: "push".parse().unwrap(),
+            operator: "scripted".into(),
+            scaling: StickScaling {
+                full_speed_mm: operator.full_speed_mm,
+                deadzone: 0.0,
+            },
+            max_steps: 3000,
+            max_wait_ticks: 30,
+            disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
+            lockstep: true,
+        };
+        let summary = teach(&config, &mut cell.camera(), &mut teleop, &driver, &spool).unwrap();
+        driver.stop().unwrap();
+        let truth = cell.ground_truth();
+        ends.push((block, hand, truth.block, truth.hand_mm));
+        episodes.push(summary);
+    }
+    let readers: Vec<_> = episodes
+        .iter()
+        .map(|e| spool.read(&e.cell, e.episode).unwrap())
+        .collect();
+    let steps: Vec<Vec<vtp_proto::episode::Step>> = readers
+        .iter()
+        .map(|r| (0..r.steps()).map(|s| r.step(s).unwrap()).collect())
+        .collect();
+    let demonstrations: Vec<Demonstration> = steps
+        .iter()
+        .map(|episode| Demonstration {
+            frames: episode.iter().map(|s| s.frame.as_slice()).collect(),
+            movements: episode.iter().map(|s| s.movement_mm).collect(),
+            hand_mm: episode
+                .iter()
+                .map(|s| [s.hand_mm[0], s.hand_mm[1]])
+                .collect(),
+        })
+        .collect();
+    let config = FitConfig {
+        components: 50,
+        ..FitConfig::default()
+    };
+    let model = fit_model(
+        vtp_proto::ImageSize::VGA,
+        &demonstrations,
+        &config,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .unwrap()
+    .model;
+    Taught {
+        model,
+        _spool_dir: spool_dir,
+        spool,
+        ends,
+    }
 }
 
 #[test]
@@ -334,13 +361,14 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
     let cell = varied_cell_at(start_block, start_hand, Lamps::original(), Some(1234));
     let driver = fast_driver(&cell);
     let episode = taught.spool.read(&"cell-1".parse().unwrap(), 0).unwrap();
-    let outcome = replay(
-        &PlaybackConfig::default(),
-        &episode,
-        &mut cell.camera(),
-        &driver,
-    )
-    .unwrap();
+    // Lockstep simulation: a slow frame on a busy machine is no camera
+    // fault (see `EvaluationConfig::lockstep`).
+    let lockstep = PlaybackConfig {
+        frame_timeout: std::time::Duration::from_secs(1),
+        max_compute: std::time::Duration::from_secs(1),
+        ..PlaybackConfig::default()
+    };
+    let outcome = replay(&lockstep, &episode, &mut cell.camera(), &driver).unwrap();
     driver.stop().unwrap();
     assert_eq!(outcome.cause, StopCause::ReplayEnded);
     let reached = cell.ground_truth().block;
@@ -353,18 +381,19 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
 
 /// Issue 4's accuracy requirement, through the product path: the model
 /// fitted on the two demonstrations taught through the edge loop (see
-/// [`taught`]), played on fresh, varied simulated cells from each
+/// [`taught_facing_the_goal`]), played on fresh, varied simulated cells from each
 /// demonstration's start (`evaluation::evaluate_model`: MXT driver,
 /// camera source, the 30 Hz loop and its safety rules), must terminate by
 /// eq. 3 with the block within 2 mm of the goal, on several runs of the
 /// cell (camera noise and run-to-run variation seeded differently).
 #[test]
-#[ignore = "fails today: 1 of 6 runs terminated within 2 mm (demo 1 start 2.2, 1.4, 6.5 mm; \
-            demo 2 start ~25 mm, not terminated); the scripted operator's demonstrations end \
-            with a go-around the network does not reproduce; run with --ignored to measure"]
+#[ignore = "fails today: 1 of 6 runs terminated within 2 mm (2026-12-15: demo 1 start \
+            16.6 mm, 2.2 mm, 1.6 mm not terminated; demo 2 start 16.3, 0.4, 15.8 mm): on a varied \
+            cell the block turns differently under the push, the hand ends off the taught goal \
+            pose (eq. 3's T_P) and the network pushes on; run with --ignored to measure"]
 fn playback_from_the_demonstrations_starts_reaches_the_goal() {
     use crate::evaluation::{EvaluationConfig, Goal, Start, evaluate_model};
-    let taught = taught();
+    let taught = taught_facing_the_goal();
     let goal = Goal {
         position_mm: GOAL,
         theta_rad: 0.0,
