@@ -124,12 +124,6 @@ const AXIS_DONE_MM: f32 = 0.25;
 /// Sideways distance from the push line at which the operator decides
 /// it has lost the block, mm.
 const LOST_LATERAL_MM: f32 = 15.0;
-/// Sideways correction towards the face's centre before the hand
-/// touches it, per frame, as a fraction of the distance off it.
-const LATERAL_GAIN: f32 = 0.3;
-/// Gap between hand and face below which the operator counts the hand as
-/// pressing the block, mm.
-const CONTACT_MM: f32 = 2.0;
 /// Sideways hand motion per frame that brings the block onto the line
 /// through the goal, as a fraction of the block's distance off it.
 const LINE_GAIN: f32 = 0.2;
@@ -193,30 +187,16 @@ impl ScriptedOperator {
         if magnitude > 1.0 {
             intended = scale(intended, 1.0 / magnitude);
         }
-        if stopping {
-            // Letting go of the stick: it springs back to centre.
-            self.stick = [0.0, 0.0];
-        } else {
-            let jitter = [
-                self.config.jitter * self.gaussian(),
-                self.config.jitter * self.gaussian(),
-            ];
-            let mut step = add(
-                scale(sub(intended, self.stick), self.config.responsiveness),
-                jitter,
-            );
-            // The acceleration bound holds for the stick's motion as a
-            // whole, not per axis: a thumb pushing the stick diagonally
-            // keeps its direction while it speeds up (bounded per axis, the
-            // first frames of every push went at 45 degrees, and the hand
-            // met the block off the face's centre, which turns it).
-            let change = length(step);
-            if change > self.config.max_stick_change {
-                step = scale(step, self.config.max_stick_change / change);
+        for axis in 0..2 {
+            if stopping {
+                // Letting go of the stick: it springs back to centre.
+                self.stick[axis] = 0.0;
+                continue;
             }
-            for axis in 0..2 {
-                self.stick[axis] = (self.stick[axis] + step[axis]).clamp(-1.0, 1.0);
-            }
+            let jitter = self.config.jitter * self.gaussian();
+            let step = (intended[axis] - self.stick[axis]) * self.config.responsiveness + jitter;
+            let step = step.clamp(-self.config.max_stick_change, self.config.max_stick_change);
+            self.stick[axis] = (self.stick[axis] + step).clamp(-1.0, 1.0);
         }
         StickCommand {
             stick: self.stick,
@@ -348,24 +328,24 @@ impl ScriptedOperator {
         // the block's way to go.
         let travel_left = behind_by.max(0.0) + along_to_go.max(0.0);
         let speed = self.config.full_speed_mm.min(0.04 * travel_left + 0.04);
-        // Before touching the block, centre the hand on the face. Once
-        // pressing, never chase the face sideways: a block sliding on the
-        // table goes sideways with the hand that pushes it (the contact
-        // hardly slips), so a hand that follows the block across drags it
-        // further. Instead the operator moves the hand across, a little,
-        // to bring the block onto the line through the goal.
-        let centring = if behind_by > CONTACT_MM {
-            scale(lateral, LATERAL_GAIN)
-        } else {
-            [0.0, 0.0]
-        };
+        // Once pressing, never chase the face sideways: a block sliding
+        // on the table goes sideways with the hand that pushes it (the
+        // contact hardly slips), so a hand that follows the block across
+        // drags it further. (The approach has already put the hand behind
+        // the face's centre. Centring it again on the way in, with the
+        // stick's acceleration bounded as a vector rather than per axis,
+        // measured worse in closed loop: 1 of 12 demonstration-start
+        // playbacks within 2 mm on varied cells, against 6 of 12 without;
+        // `sim_playback` with ALIGNED and VARY.) Instead the operator moves
+        // the hand across, a little, to bring the block onto the line
+        // through the goal.
         let off_line = sub(to_goal, scale(direction, along_to_go));
         let mut across = scale(off_line, LINE_GAIN);
         let cap = ACROSS_FRACTION * speed;
         if length(across) > cap {
             across = scale(across, cap / length(across));
         }
-        add(add(scale(direction, speed), centring), across)
+        add(scale(direction, speed), across)
     }
 
     /// Distance from the block's centre to its boundary along `direction`

@@ -387,10 +387,10 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
 /// eq. 3 with the block within 2 mm of the goal, on several runs of the
 /// cell (camera noise and run-to-run variation seeded differently).
 #[test]
-#[ignore = "fails today: 1 of 6 runs terminated within 2 mm (2026-12-15: demo 1 start \
-            16.6 mm, 2.2 mm, 1.6 mm not terminated; demo 2 start 16.3, 0.4, 15.8 mm): on a varied \
-            cell the block turns differently under the push, the hand ends off the taught goal \
-            pose (eq. 3's T_P) and the network pushes on; run with --ignored to measure"]
+#[ignore = "fails today: 2 of 6 runs terminated within 2 mm (2026-12-15: demo 1 start \
+            2.5 mm not terminated, 1.3, 1.7 mm; demo 2 start 11.5, 13.9 mm not terminated, \
+            2.3 mm): on a varied cell the block turns differently under the push, the hand ends \
+            off the taught goal pose (eq. 3's T_P) and the network pushes on; run with --ignored"]
 fn playback_from_the_demonstrations_starts_reaches_the_goal() {
     use crate::evaluation::{EvaluationConfig, Goal, Start, evaluate_model};
     let taught = taught_facing_the_goal();
