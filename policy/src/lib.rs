@@ -7,7 +7,8 @@
 //! - [`mlp`]: forward pass of the 3-layer network (eq. 1);
 //! - [`termination`]: eq. 2-3;
 //! - [`novelty`]: how unlike the training views a view is;
-//! - [`Policy`]: all of the above for one playback step.
+//! - [`Policy`]: all of the above for one playback step;
+//! - [`probe`]: the health check a cell runs before it activates a model.
 //!
 //! Nothing here does I/O, blocks, or depends on time; the same inputs give
 //! the same outputs on the same CPU. The accelerated kernels have portable
@@ -18,6 +19,7 @@ pub mod lighting;
 pub mod mlp;
 pub mod novelty;
 mod policy;
+pub mod probe;
 pub mod projection;
 pub mod termination;
 

@@ -91,6 +91,7 @@ fn model(image: ImageSize, n: usize, preprocessing: Preprocessing) -> Model {
             bpm_seconds: 0.0,
             trainer_version: "test".into(),
         },
+        probes: Vec::new(),
     }
 }
 

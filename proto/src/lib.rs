@@ -30,5 +30,6 @@ mod f32_bytes;
 
 pub use model::{
     ArtifactError, BpmParams, ContentHash, Envelope, Goal, ImageSize, LightingMeasure, Model,
-    Network, NoveltyReference, PcaBasis, Preprocessing, StopReason, Termination, TrainingMeta,
+    Network, NoveltyReference, PcaBasis, Preprocessing, Probe, StopReason, Termination,
+    TrainingMeta,
 };

@@ -1,6 +1,7 @@
 //! The model artifact: everything a cell needs to play a taught task back.
 //!
-//! Byte layout of an encoded artifact (format version 1):
+//! Byte layout of an encoded artifact (format version 2; version 1, without
+//! probes, is still read, with no probes):
 //!
 //! ```text
 //! offset 0  4 bytes  magic "VTPM"
@@ -19,12 +20,13 @@
 //! paper's threshold T_S = 400 has its meaning on the same scale.
 
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 use std::fmt;
 
 /// First bytes of every encoded model.
 pub const MODEL_MAGIC: [u8; 4] = *b"VTPM";
 /// The only format version this build reads and writes.
-pub const MODEL_FORMAT_VERSION: u16 = 1;
+pub const MODEL_FORMAT_VERSION: u16 = 2;
 const HEADER_LEN: usize = 6;
 
 /// A trained view-based policy.
@@ -48,6 +50,26 @@ pub struct Model {
     pub envelope: Envelope,
     /// How the model was made, for lineage and for people.
     pub training: TrainingMeta,
+    /// Frames with the outputs the trainer computed for them: a cell's
+    /// health check replays them before it activates the model, so a build
+    /// that computes differently (or an artifact that decodes but is not
+    /// what was trained) never drives the robot.
+    pub probes: Vec<Probe>,
+}
+
+/// One health-check probe: a teaching frame, and what the trainer's forward
+/// pass made of it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Probe {
+    /// The frame as captured (before the model's preprocessing), D pixels.
+    #[serde(with = "crate::byte_string")]
+    pub frame: Vec<u8>,
+    /// Movement(t-1) fed to the network with it, mm.
+    pub previous_movement_mm: [f32; 2],
+    /// Factor scores the trainer computed (f32 components), N values.
+    pub scores: Vec<f32>,
+    /// The network's Movement(t) for `scores` and the previous movement, mm.
+    pub movement_mm: [f32; 2],
 }
 
 /// Width and height in pixels of a grey u8 frame.
@@ -331,7 +353,7 @@ pub enum ArtifactError {
     #[error("not a vtp model artifact (magic bytes {0:02x?}, expected \"VTPM\")")]
     BadMagic([u8; 4]),
     #[error(
-        "model format version {found} is not supported (this build reads version {MODEL_FORMAT_VERSION}); re-export the model with a matching vtp"
+        "model format version {found} is not supported (this build reads versions 1 to {MODEL_FORMAT_VERSION}); re-export the model with a matching vtp"
     )]
     UnsupportedVersion { found: u16 },
     #[error("model artifact is corrupt or from an incompatible vtp build: {0}")]
@@ -362,10 +384,21 @@ impl Model {
             return Err(ArtifactError::BadMagic(magic));
         }
         let found = u16::from_le_bytes([bytes[4], bytes[5]]);
-        if found != MODEL_FORMAT_VERSION {
-            return Err(ArtifactError::UnsupportedVersion { found });
-        }
-        let (model, rest): (Model, &[u8]) = postcard::take_from_bytes(&bytes[HEADER_LEN..])
+        let body = match found {
+            MODEL_FORMAT_VERSION => Cow::Borrowed(&bytes[HEADER_LEN..]),
+            // Version 1 is version 2 without the last field: postcard
+            // concatenates fields, so an empty probe list (length 0)
+            // appended makes it a version-2 body. Such a model plays, but
+            // no cell's health check passes it.
+            1 => {
+                let mut body = Vec::with_capacity(bytes.len() - HEADER_LEN + 1);
+                body.extend_from_slice(&bytes[HEADER_LEN..]);
+                body.push(0);
+                Cow::Owned(body)
+            }
+            found => return Err(ArtifactError::UnsupportedVersion { found }),
+        };
+        let (model, rest): (Model, &[u8]) = postcard::take_from_bytes(&body)
             .map_err(|error| ArtifactError::Malformed(error.to_string()))?;
         if !rest.is_empty() {
             return Err(ArtifactError::TrailingBytes(rest.len()));
@@ -462,6 +495,23 @@ impl Model {
                 goal.scores.len()
             )));
         }
+        for (index, probe) in self.probes.iter().enumerate() {
+            let consistent = probe.frame.len() == pixels
+                && probe.scores.len() == components
+                && probe
+                    .scores
+                    .iter()
+                    .chain(&probe.previous_movement_mm)
+                    .chain(&probe.movement_mm)
+                    .all(|value| value.is_finite());
+            if !consistent {
+                return Err(ArtifactError::Inconsistent(format!(
+                    "probe {index}: {} pixels (image has {pixels}), {} scores (N = {components}), or a non-finite value",
+                    probe.frame.len(),
+                    probe.scores.len()
+                )));
+            }
+        }
         if self.novelty.sample_count == 0 {
             return Err(ArtifactError::Inconsistent(
                 "novelty reference has no samples".into(),
@@ -492,7 +542,10 @@ impl Model {
     }
 
     fn approximate_size(&self) -> usize {
-        4 * (self.pca.mean.len() + self.pca.components.len() + self.novelty.samples.len()) + 4096
+        let probes: usize = self.probes.iter().map(|probe| probe.frame.len()).sum();
+        4 * (self.pca.mean.len() + self.pca.components.len() + self.novelty.samples.len())
+            + probes
+            + 4096
     }
 }
 

@@ -86,6 +86,7 @@ pub(crate) fn model_bytes(tag: &str) -> Vec<u8> {
             bpm_seconds: 0.0,
             trainer_version: tag.into(),
         },
+        probes: Vec::new(),
     }
     .encode()
 }

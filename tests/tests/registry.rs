@@ -94,6 +94,7 @@ fn model_bytes(tag: &str, width: u32, height: u32) -> Vec<u8> {
             bpm_seconds: 0.0,
             trainer_version: tag.into(),
         },
+        probes: Vec::new(),
     }
     .encode()
 }

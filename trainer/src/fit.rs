@@ -13,6 +13,7 @@ use std::borrow::Cow;
 use std::ops::ControlFlow;
 use vtp_policy::lighting::{self, GrayLut, LightingError};
 use vtp_policy::novelty::{self, NoveltyError};
+use vtp_policy::{PolicyError, probe};
 use vtp_proto::{
     BpmParams, Envelope, Goal, ImageSize, LightingMeasure, Model, PcaBasis, Termination,
     TrainingMeta,
@@ -94,6 +95,8 @@ pub enum FitError {
     Lighting(#[from] LightingError),
     #[error("novelty reference: {0}")]
     Novelty(#[from] NoveltyError),
+    #[error("recording the health-check probes: {0}")]
+    Probe(#[from] PolicyError),
 }
 
 /// A fitted model and how fitting went.
@@ -190,7 +193,7 @@ pub fn fit_model(
     // A demonstration that never moved still has a (tiny) envelope.
     envelope.max_step_mm = envelope.max_step_mm.max(1e-3);
 
-    let model = Model {
+    let mut model = Model {
         image,
         preprocessing: config.lighting.preprocessing(),
         pca: PcaBasis {
@@ -221,13 +224,38 @@ pub fn fit_model(
             bpm_seconds: outcome.seconds as f32,
             trainer_version: env!("CARGO_PKG_VERSION").to_string(),
         },
+        probes: Vec::new(),
     };
+    model.probes = probe::record(&model, &probe_inputs(demonstrations))?;
     Ok(FitOutcome {
         model,
         pca_timings: fit.timings,
         bpm: outcome,
         training_set: set,
     })
+}
+
+/// The health-check probes' inputs: the first, middle and last captured
+/// view (start, approach, goal), each with its eq. 1 previous movement.
+fn probe_inputs<'a>(demonstrations: &[Demonstration<'a>]) -> Vec<(&'a [u8], [f32; 2])> {
+    let steps: Vec<(usize, usize)> = demonstrations
+        .iter()
+        .enumerate()
+        .flat_map(|(demo, d)| (0..d.frames.len()).map(move |step| (demo, step)))
+        .collect();
+    let picks = (0..probe::PROBES_PER_MODEL)
+        .map(|k| k * (steps.len() - 1) / (probe::PROBES_PER_MODEL - 1).max(1));
+    picks
+        .map(|index| {
+            let (demo, step) = steps[index];
+            let previous = if step == 0 {
+                [0.0, 0.0]
+            } else {
+                demonstrations[demo].movements[step - 1]
+            };
+            (demonstrations[demo].frames[step], previous)
+        })
+        .collect()
 }
 
 /// Eq. 1 samples: for training image `i`, made from step `t` of

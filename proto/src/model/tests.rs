@@ -1,5 +1,30 @@
 use super::*;
 
+/// Every field before the probes, as both formats encode them (a macro:
+/// `concat!` takes literals only).
+macro_rules! v1_body_hex {
+    () => {
+        concat!(
+            "0302",
+            "01",
+            "02",
+            "18",
+            "0000803f",
+            "0000004000004040000080400000a0400000c040300000003f0000003f000000",
+            "3f0000003f000000000000000000000000000000000000000000000000000000",
+            "3f000000bf02000010410000803f000040410403020c000080bf000040bf0000",
+            "00bf000080be000000000000803e0000003f0000403f0000803f0000a03f0000",
+            "c03f0000e03f03000000000000003f000000bf060000803f000080bf0000003f",
+            "0000803e00000000000080be020000003e000000be0400000000000000000000",
+            "000000000000040000803f0000803f0000803f0000803f020000000000000000",
+            "0200000040000000400000c8430000c03f010200002041000020c10000964300",
+            "00c84101080000803f00000040000040400000803f0000c03f000048430000f0",
+            "c100009643000020420707010202cdcc4c3f9a99993f32cdcc4c3d6666663f20",
+            "018827000096430ad7233c190c6f12833a000000003f0000803e0474657374",
+        )
+    };
+}
+
 /// A 3x2 image, N = 2, 4-3-2 network: small enough to pin its bytes.
 fn tiny_model() -> Model {
     Model {
@@ -62,32 +87,38 @@ fn tiny_model() -> Model {
             bpm_seconds: 0.25,
             trainer_version: "test".into(),
         },
+        probes: vec![Probe {
+            frame: vec![0, 1, 2, 3, 4, 5],
+            previous_movement_mm: [0.5, -0.5],
+            scores: vec![1.0, 2.0],
+            movement_mm: [0.25, -0.25],
+        }],
     }
 }
+
+/// The format-1 encoding of `tiny_model()` without probes, as format 1
+/// wrote it: format 2 must go on reading it.
+const GOLDEN_V1_HEX: &str = concat!(
+    // "VTPM", version 1, image 3 x 2, Normalize, N = 2, mean: 24 bytes = 1.0 ...
+    "5654504d",
+    "0100",
+    v1_body_hex!(),
+);
 
 /// The encoding of `tiny_model()`. If this test fails, the artifact format
 /// changed: bump MODEL_FORMAT_VERSION and keep a reader for the old one
 /// instead of editing these bytes.
 const GOLDEN_HEX: &str = concat!(
-    // "VTPM", version 1, image 3 x 2, Normalize, N = 2, mean: 24 bytes = 1.0 ...
     "5654504d",
-    "0100",
-    "0302",
+    "0200",
+    v1_body_hex!(),
+    // One probe: 6-byte frame 0..=5, previous (0.5, -0.5), scores (1, 2),
+    // movement (0.25, -0.25).
     "01",
-    "02",
-    "18",
-    "0000803f",
-    "0000004000004040000080400000a0400000c040300000003f0000003f000000",
-    "3f0000003f000000000000000000000000000000000000000000000000000000",
-    "3f000000bf02000010410000803f000040410403020c000080bf000040bf0000",
-    "00bf000080be000000000000803e0000003f0000403f0000803f0000a03f0000",
-    "c03f0000e03f03000000000000003f000000bf060000803f000080bf0000003f",
-    "0000803e00000000000080be020000003e000000be0400000000000000000000",
-    "000000000000040000803f0000803f0000803f0000803f020000000000000000",
-    "0200000040000000400000c8430000c03f010200002041000020c10000964300",
-    "00c84101080000803f00000040000040400000803f0000c03f000048430000f0",
-    "c100009643000020420707010202cdcc4c3f9a99993f32cdcc4c3d6666663f20",
-    "018827000096430ad7233c190c6f12833a000000003f0000803e0474657374",
+    "06000102030405",
+    "0000003f000000bf",
+    "020000803f00000040",
+    "0000803e000080be",
 );
 
 fn hex(bytes: &[u8]) -> String {
@@ -105,8 +136,19 @@ fn round_trip_is_exact() {
 fn golden_bytes() {
     let bytes = tiny_model().encode();
     assert_eq!(&bytes[..4], b"VTPM");
-    assert_eq!(&bytes[4..6], &1u16.to_le_bytes());
+    assert_eq!(&bytes[4..6], &2u16.to_le_bytes());
     assert_eq!(hex(&bytes), GOLDEN_HEX);
+}
+
+#[test]
+fn format_1_is_read_with_no_probes() {
+    let bytes: Vec<u8> = (0..GOLDEN_V1_HEX.len())
+        .step_by(2)
+        .map(|at| u8::from_str_radix(&GOLDEN_V1_HEX[at..at + 2], 16).unwrap())
+        .collect();
+    let mut expected = tiny_model();
+    expected.probes.clear();
+    assert_eq!(Model::decode(&bytes).unwrap(), expected);
 }
 
 #[test]
@@ -134,13 +176,13 @@ fn rejects_bad_header() {
         Err(ArtifactError::BadMagic(_))
     ));
     let mut wrong_version = bytes.clone();
-    wrong_version[4] = 2;
+    wrong_version[4] = 3;
     let error = Model::decode(&wrong_version).unwrap_err();
     assert!(matches!(
         error,
-        ArtifactError::UnsupportedVersion { found: 2 }
+        ArtifactError::UnsupportedVersion { found: 3 }
     ));
-    assert!(error.to_string().contains("reads version 1"));
+    assert!(error.to_string().contains("reads versions 1 to 2"));
 }
 
 #[test]
@@ -210,6 +252,18 @@ fn rejects_inconsistent_dimensions() {
 
     let mut model = tiny_model();
     model.termination.goals[0].scores.push(1.0);
+    assert!(matches!(
+        Model::decode(&model.encode()),
+        Err(ArtifactError::Inconsistent(_))
+    ));
+
+    let mut model = tiny_model();
+    model.probes[0].frame.pop();
+    let error = Model::decode(&model.encode()).unwrap_err();
+    assert!(error.to_string().contains("probe 0"), "{error}");
+
+    let mut model = tiny_model();
+    model.probes[0].movement_mm[1] = f32::INFINITY;
     assert!(matches!(
         Model::decode(&model.encode()),
         Err(ArtifactError::Inconsistent(_))

@@ -75,6 +75,14 @@ fn fitted_model_reproduces_the_demonstrations() {
             .unwrap();
         assert!(!start.termination.terminated);
     }
+
+    // It carries probes of the first, a middle and the last view, and a
+    // cell playing it with int8 components passes its health check.
+    assert_eq!(model.probes.len(), vtp_policy::probe::PROBES_PER_MODEL);
+    assert_eq!(model.probes[0].frame, demos[0].frames[0]);
+    let last = demos.last().unwrap();
+    assert_eq!(model.probes[2].frame, last.frames[last.frames.len() - 1]);
+    vtp_policy::probe::check(&model, ComponentPrecision::Int8).unwrap();
 }
 
 #[test]
