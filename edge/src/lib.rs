@@ -3,6 +3,8 @@
 //!
 //! - [`camera`]: camera sources behind one trait: the simulated camera
 //!   (clocked by the simulated controller) and OpenCV `VideoCapture`;
+//! - [`deploy`]: the deployment agent: signed orders from the registry,
+//!   verified, fetched, health-checked and activated between playbacks;
 //! - [`playback`]: the 30 Hz playback loop, its safety monitor, and the
 //!   open-loop replay of conventional teaching/playback;
 //! - [`recorder`]: the thread that keeps the teaching loop off the disk;
@@ -16,6 +18,7 @@
 //!   its back-fill queries.
 
 pub mod camera;
+pub mod deploy;
 pub mod evaluation;
 pub mod playback;
 pub mod recorder;

@@ -112,8 +112,8 @@ pub fn check(model: &Model, precision: ComponentPrecision) -> Result<ProbeCheck,
         for (component, (&found, &expected)) in scores.iter().zip(&probe.scores).enumerate() {
             let allowed = quantization + SCORE_RELATIVE_TOLERANCE * expected.abs().max(1.0);
             let difference = (found - expected).abs();
-            // NaN fails the comparison too.
-            if !(difference <= allowed) {
+            // NaN is outside every tolerance.
+            if difference.is_nan() || difference > allowed {
                 return Err(ProbeFailure::Scores {
                     probe: index,
                     component,
@@ -131,7 +131,7 @@ pub fn check(model: &Model, precision: ComponentPrecision) -> Result<ProbeCheck,
         let difference = (movement[0] - probe.movement_mm[0])
             .abs()
             .max((movement[1] - probe.movement_mm[1]).abs());
-        if !(difference <= MOVEMENT_TOLERANCE_MM) {
+        if difference.is_nan() || difference > MOVEMENT_TOLERANCE_MM {
             return Err(ProbeFailure::Movement {
                 probe: index,
                 found: movement,

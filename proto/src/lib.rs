@@ -4,7 +4,7 @@
 //! the model artifact (what the trainer produces, the registry stores and the
 //! edge plays back), the episode records of a demonstration, the MXT packet
 //! of the robot controller, the registry's signed deployment orders
-//! ([`registry`]), and every Zenoh message ([`wire`]) and key
+//! ([`registry`]), a cell's deployment state ([`deployment`]), and every Zenoh message ([`wire`]) and key
 //! expression ([`keys`]). It performs no I/O and has no async code, so every other
 //! crate can depend on it and tests can pin its bytes ("golden bytes").
 //!
@@ -15,6 +15,7 @@
 //! - identifiers are validated newtypes ([`ids`]): once you hold a
 //!   [`ids::CellId`], it is valid.
 
+pub mod deployment;
 pub mod episode;
 pub mod ids;
 pub mod jobs;

@@ -182,6 +182,20 @@ pub fn verify_order(
     my_cell: &CellId,
     guard: &mut ReplayGuard,
 ) -> Result<DeploymentOrder, OrderRefused> {
+    let order = verify_installed_order(public_key, signed, my_cell)?;
+    guard.check(&order)?;
+    guard.accept(&order);
+    Ok(order)
+}
+
+/// The order in `signed` if the registry signed it for `my_cell`, without
+/// the replay check: for an order the cell accepted before and kept (its
+/// installed model, re-checked at start).
+pub fn verify_installed_order(
+    public_key: &[u8; PUBLIC_KEY_LEN],
+    signed: &SignedOrder,
+    my_cell: &CellId,
+) -> Result<DeploymentOrder, OrderRefused> {
     verify_signature(public_key, &signed.order, &signed.signature)?;
     let order: DeploymentOrder = wire::decode(&signed.order).map_err(OrderRefused::Malformed)?;
     if &order.cell != my_cell {
@@ -190,8 +204,6 @@ pub fn verify_order(
             my_cell: my_cell.clone(),
         });
     }
-    guard.check(&order)?;
-    guard.accept(&order);
     Ok(order)
 }
 
@@ -275,6 +287,16 @@ impl ReplayGuard {
             window_ms,
             state: wire::decode(bytes)?,
         })
+    }
+
+    /// A guard that remembers `state` (kept inside a larger state file).
+    pub fn from_state(window_ms: u64, state: ReplayGuardState) -> ReplayGuard {
+        ReplayGuard { window_ms, state }
+    }
+
+    /// What it remembers, to persist.
+    pub fn state(&self) -> &ReplayGuardState {
+        &self.state
     }
 
     /// What to persist.

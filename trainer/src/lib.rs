@@ -18,3 +18,4 @@ pub mod scheduler;
 pub mod service;
 pub mod store;
 pub mod synthetic;
+pub mod synthetic_model;

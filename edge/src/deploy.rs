@@ -1,0 +1,534 @@
+//! The cell's deployment agent: takes the registry's signed orders, and
+//! plays only what the registry signed for this cell.
+//!
+//! For each order on `NS/cell/CELL/orders`, in arrival order:
+//! 1. verify it against the pinned registry key, this cell, and the replay
+//!    guard (persisted at once, so a replay after a restart is refused);
+//! 2. take the artifact from this cell's model files if they hold it, else
+//!    fetch it from the registry in chunks (resuming a broken transfer),
+//!    and check its size and hash against the order;
+//! 3. health check: the artifact decodes, its image size is the camera's,
+//!    and its probe frames reproduce the trainer's outputs at the precision
+//!    playback uses ([`vtp_policy::probe`]);
+//! 4. write the model file, then switch, only between playbacks: the state
+//!    file names the new model active and the old one last-known-good;
+//! 5. report `Activated`, `HealthCheckFailed` or `Refused` on
+//!    `NS/cell/CELL/report` (Block: a report is never dropped by Zenoh).
+//!
+//! An order for the version already active (the registry signs it again
+//! after a restart, or a rollback to it) is answered `Activated` with no
+//! download. A cell that starts with no link plays its active model after
+//! re-checking it offline ([`installed`]).
+//!
+//! The subscriber is declared before the cell's liveliness token: the
+//! registry sends what is due when it sees the token.
+
+pub mod installed;
+
+use installed::{DeployedModel, InstalledModels, ModelSlot};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+use vtp_bus::{DecodeErrors, decode, payload};
+use vtp_policy::ComponentPrecision;
+use vtp_proto::ids::CellId;
+use vtp_proto::keys::Keys;
+use vtp_proto::registry::{
+    DeploymentOrder, DeploymentOutcome, DeploymentReport, PUBLIC_KEY_LEN, SignedOrder,
+};
+use vtp_proto::{ImageSize, Model, wire};
+use vtp_registry::client::RegistryClient;
+use vtp_registry::trust::{self, ReplayGuard, verify_artifact_bytes, verify_order};
+use zenoh::Session;
+
+/// Orders waiting for the agent. Full = the order is dropped and counted
+/// ([`DeployStats::orders_dropped`]): a registry sends a cell one order per
+/// rollout step, so a full queue means a flood, and the registry signs
+/// what is due again when the cell's token reappears.
+pub const ORDER_QUEUE: usize = 16;
+/// Fetch attempts per order, each resuming after the bytes already held.
+pub const DOWNLOAD_ATTEMPTS: u32 = 3;
+/// Pause between fetch attempts.
+const DOWNLOAD_RETRY_PAUSE: Duration = Duration::from_millis(200);
+
+/// How to run a cell's deployment agent.
+#[derive(Clone, Debug)]
+pub struct DeployConfig {
+    /// This cell: orders for another cell are refused.
+    pub cell: CellId,
+    /// Key expressions of the deployment's namespace.
+    pub keys: Keys,
+    /// The deployment directory (state file and model files).
+    pub dir: PathBuf,
+    /// The registry's public key, pinned when the cell was set up (`vtp
+    /// registry` prints it): nothing signed by another key runs.
+    pub registry_key: [u8; PUBLIC_KEY_LEN],
+    /// The camera's frame size: a model for another size fails its health
+    /// check instead of failing at the first frame.
+    pub image: ImageSize,
+    /// The precision playback projects with; the health check uses it.
+    pub precision: ComponentPrecision,
+}
+
+/// What the agent has done, for status output and tests.
+#[derive(Debug, Default)]
+pub struct DeployStats {
+    /// Orders that decoded.
+    pub orders_received: AtomicU64,
+    /// Orders refused (signature, cell, replay, hash, fetch).
+    pub orders_refused: AtomicU64,
+    /// Orders dropped because [`ORDER_QUEUE`] was full.
+    pub orders_dropped: AtomicU64,
+    /// Artifacts fetched from the registry (not from the cell's files).
+    pub downloads: AtomicU64,
+    /// Models that failed their health check.
+    pub health_checks_failed: AtomicU64,
+    /// Switches to another model.
+    pub activations: AtomicU64,
+    /// Reports published.
+    pub reports_sent: AtomicU64,
+}
+
+/// Why the agent cannot run.
+#[derive(Debug, thiserror::Error)]
+pub enum DeployError {
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(
+        "the deployment state file {} is damaged ({source}); nothing was changed. Move it away to start this cell with no model (the registry's next rollout installs one)",
+        path.display()
+    )]
+    DamagedState {
+        path: PathBuf,
+        source: wire::WireError,
+    },
+}
+
+impl DeployError {
+    fn io(path: &Path, source: std::io::Error) -> DeployError {
+        DeployError::Io {
+            path: path.to_owned(),
+            source,
+        }
+    }
+}
+
+fn zenoh_error(error: impl std::fmt::Display) -> DeployError {
+    DeployError::Zenoh(error.to_string())
+}
+
+fn lock(installed: &Mutex<InstalledModels>) -> MutexGuard<'_, InstalledModels> {
+    // Only the worker locks it; a panic there leaves the last saved state.
+    installed
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+fn now_unix_ms() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |elapsed| elapsed.as_millis() as u64)
+}
+
+/// A running deployment agent.
+pub struct DeployAgent {
+    /// What playback takes its model from.
+    slot: Arc<ModelSlot>,
+    /// Counters.
+    stats: Arc<DeployStats>,
+    /// Orders that did not decode.
+    order_errors: Arc<DecodeErrors>,
+    /// Why installed models were passed over at start.
+    warnings: Vec<String>,
+    /// The order-handling task.
+    task: tokio::task::JoinHandle<Result<(), DeployError>>,
+    /// Keeps the order subscription alive.
+    _orders: zenoh::pubsub::Subscriber<()>,
+    /// Keeps the cell online for the registry.
+    _alive: zenoh::liveliness::LivelinessToken,
+}
+
+impl DeployAgent {
+    /// Opens the deployment directory (the model last activated is ready to
+    /// play at once, link or not), subscribes to this cell's orders, then
+    /// declares the cell's liveliness token.
+    pub async fn start(
+        config: DeployConfig,
+        session: Session,
+        shutdown: CancellationToken,
+    ) -> Result<DeployAgent, DeployError> {
+        let (directory, cell, key) = (config.dir.clone(), config.cell.clone(), config.registry_key);
+        let opened =
+            tokio::task::spawn_blocking(move || InstalledModels::open(&directory, &cell, &key))
+                .await
+                .expect("opening the deployment directory does not panic")?;
+        for warning in &opened.warnings {
+            tracing::warn!(cell = %config.cell, "{warning}");
+        }
+        let slot = ModelSlot::new(opened.model);
+        let stats = Arc::new(DeployStats::default());
+        let order_errors = Arc::new(DecodeErrors::default());
+        let (order_tx, order_rx) = mpsc::channel::<SignedOrder>(ORDER_QUEUE);
+        let orders = session
+            .declare_subscriber(config.keys.orders(&config.cell))
+            .callback({
+                let stats = stats.clone();
+                let errors = order_errors.clone();
+                move |sample| match decode::<SignedOrder>(sample.payload()) {
+                    Ok(order) => {
+                        stats.orders_received.fetch_add(1, Ordering::Relaxed);
+                        if order_tx.try_send(order).is_err() {
+                            stats.orders_dropped.fetch_add(1, Ordering::Relaxed);
+                            tracing::warn!("deployment order queue full: order dropped");
+                        }
+                    }
+                    Err(error) => {
+                        errors.record("deployment order", sample.key_expr().as_str(), &error)
+                    }
+                }
+            })
+            .await
+            .map_err(zenoh_error)?;
+        let guard = ReplayGuard::from_state(
+            trust::DEFAULT_REPLAY_WINDOW_MS,
+            opened.installed.state().replay_guard.clone(),
+        );
+        let worker = Worker {
+            client: RegistryClient::new(session.clone(), config.keys.clone()),
+            session: session.clone(),
+            installed: Arc::new(Mutex::new(opened.installed)),
+            guard,
+            slot: slot.clone(),
+            stats: stats.clone(),
+            config: config.clone(),
+        };
+        let task = tokio::spawn(worker.run(order_rx, shutdown));
+        let alive = session
+            .liveliness()
+            .declare_token(config.keys.cell_alive(&config.cell))
+            .await
+            .map_err(zenoh_error)?;
+        Ok(DeployAgent {
+            slot,
+            stats,
+            order_errors,
+            warnings: opened.warnings,
+            task,
+            _orders: orders,
+            _alive: alive,
+        })
+    }
+
+    /// The model slot playback takes its model from.
+    pub fn slot(&self) -> &Arc<ModelSlot> {
+        &self.slot
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> &Arc<DeployStats> {
+        &self.stats
+    }
+
+    /// Orders that did not decode, by kind.
+    pub fn order_errors(&self) -> &DecodeErrors {
+        &self.order_errors
+    }
+
+    /// Why installed models were passed over at start.
+    pub fn warnings(&self) -> &[String] {
+        &self.warnings
+    }
+
+    /// Waits for the agent to stop (after `shutdown` was cancelled); the
+    /// liveliness token goes with it.
+    pub async fn stopped(self) -> Result<(), DeployError> {
+        let DeployAgent { task, .. } = self;
+        task.await.expect("the deployment agent does not panic")
+    }
+}
+
+/// Runs a cell's deployment agent until `shutdown`.
+pub async fn run(
+    config: DeployConfig,
+    session: Session,
+    shutdown: CancellationToken,
+) -> Result<(), DeployError> {
+    DeployAgent::start(config, session, shutdown)
+        .await?
+        .stopped()
+        .await
+}
+
+/// The order-handling task's state.
+struct Worker {
+    /// Fetches artifacts.
+    client: RegistryClient,
+    /// Publishes reports.
+    session: Session,
+    /// The deployment directory; only this task uses it, the mutex lets
+    /// blocking work on it run off the async threads.
+    installed: Arc<Mutex<InstalledModels>>,
+    /// Accepted orders, persisted in the state file.
+    guard: ReplayGuard,
+    /// What playback uses.
+    slot: Arc<ModelSlot>,
+    /// Counters.
+    stats: Arc<DeployStats>,
+    /// The agent's configuration.
+    config: DeployConfig,
+}
+
+/// Why an order was not carried out, as reported.
+enum Declined {
+    Refused(String),
+    HealthCheckFailed(String),
+}
+
+impl Worker {
+    async fn run(
+        mut self,
+        mut orders: mpsc::Receiver<SignedOrder>,
+        shutdown: CancellationToken,
+    ) -> Result<(), DeployError> {
+        loop {
+            let signed = tokio::select! {
+                _ = shutdown.cancelled() => return Ok(()),
+                signed = orders.recv() => match signed {
+                    Some(signed) => signed,
+                    None => return Ok(()),
+                },
+            };
+            self.handle(signed).await?;
+        }
+    }
+
+    /// Carries out one order and reports; errors only when the cell's own
+    /// state cannot be written (the agent stops: it cannot keep promises).
+    async fn handle(&mut self, signed: SignedOrder) -> Result<(), DeployError> {
+        let order = match verify_order(
+            &self.config.registry_key,
+            &signed,
+            &self.config.cell,
+            &mut self.guard,
+        ) {
+            Ok(order) => order,
+            Err(refusal) => {
+                self.stats.orders_refused.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(cell = %self.config.cell, kind = refusal.kind(), "order refused: {refusal}");
+                // Reported under what the order claims, if it says anything
+                // at all: the registry matches the report against the
+                // orders it issued, and ignores (audits) the rest.
+                if let Ok(claimed) = wire::decode::<DeploymentOrder>(&signed.order) {
+                    self.report(&claimed, DeploymentOutcome::Refused(refusal.to_string()))
+                        .await;
+                }
+                return Ok(());
+            }
+        };
+        let guard_state = self.guard.clone();
+        self.blocking(move |installed| installed.set_replay_guard(&guard_state))
+            .await?;
+        let outcome = match self.install(&order, &signed).await? {
+            Ok(()) => DeploymentOutcome::Activated,
+            Err(Declined::Refused(why)) => {
+                self.stats.orders_refused.fetch_add(1, Ordering::Relaxed);
+                DeploymentOutcome::Refused(why)
+            }
+            Err(Declined::HealthCheckFailed(why)) => {
+                self.stats
+                    .health_checks_failed
+                    .fetch_add(1, Ordering::Relaxed);
+                DeploymentOutcome::HealthCheckFailed(why)
+            }
+        };
+        tracing::info!(cell = %self.config.cell, model = %order.model, outcome = ?outcome, "deployment order");
+        self.report(&order, outcome).await;
+        Ok(())
+    }
+
+    /// Fetches, checks and activates `order`'s model.
+    async fn install(
+        &mut self,
+        order: &DeploymentOrder,
+        signed: &SignedOrder,
+    ) -> Result<Result<(), Declined>, DeployError> {
+        let current = self.slot.current();
+        if let Some(current) = current.filter(|current| current.hash == order.artifact_hash) {
+            // Already running these bytes: only the version's name and the
+            // rollout change.
+            let next = DeployedModel {
+                version: order.model.clone(),
+                hash: order.artifact_hash,
+                rollout: order.rollout,
+                activated_unix_ms: now_unix_ms(),
+                model: current.model.clone(),
+            };
+            self.switch(next, signed).await?;
+            return Ok(Ok(()));
+        }
+        let (bytes, downloaded) = match self.artifact(order).await {
+            Ok(found) => found,
+            Err(why) => return Ok(Err(Declined::Refused(why))),
+        };
+        let (image, precision) = (self.config.image, self.config.precision);
+        let checked = tokio::task::spawn_blocking(move || {
+            health_check(&bytes, image, precision).map(|model| (model, bytes))
+        })
+        .await
+        .expect("the health check does not panic");
+        let (model, bytes) = match checked {
+            Ok(checked) => checked,
+            Err(why) => return Ok(Err(Declined::HealthCheckFailed(why))),
+        };
+        if downloaded {
+            let hash = order.artifact_hash;
+            // A full disk refuses this version and keeps the running one.
+            let stored = self
+                .blocking(move |installed| installed.store_model(&hash, &bytes))
+                .await;
+            if let Err(error) = stored {
+                return Ok(Err(Declined::Refused(format!(
+                    "the cell could not store the model: {error}"
+                ))));
+            }
+        }
+        let next = DeployedModel {
+            version: order.model.clone(),
+            hash: order.artifact_hash,
+            rollout: order.rollout,
+            activated_unix_ms: now_unix_ms(),
+            model: Arc::new(model),
+        };
+        self.switch(next, signed).await?;
+        self.stats.activations.fetch_add(1, Ordering::Relaxed);
+        self.blocking(|installed| {
+            installed.prune();
+            Ok(())
+        })
+        .await?;
+        Ok(Ok(()))
+    }
+
+    /// Makes `next` current once no playback runs, with the state file
+    /// written first.
+    async fn switch(
+        &mut self,
+        next: DeployedModel,
+        signed: &SignedOrder,
+    ) -> Result<(), DeployError> {
+        let slot = self.slot.clone();
+        let (hash, at, signed) = (next.hash, next.activated_unix_ms, signed.clone());
+        // It may wait for a playback to end: orders are handled one at a
+        // time anyway.
+        self.blocking(move |installed| slot.switch(next, || installed.activate(&signed, &hash, at)))
+            .await
+    }
+
+    /// Runs `work` on the deployment directory on a blocking thread.
+    async fn blocking<T: Send + 'static>(
+        &self,
+        work: impl FnOnce(&mut InstalledModels) -> Result<T, DeployError> + Send + 'static,
+    ) -> Result<T, DeployError> {
+        let installed = self.installed.clone();
+        tokio::task::spawn_blocking(move || work(&mut lock(&installed)))
+            .await
+            .expect("work on the deployment directory does not panic")
+    }
+
+    /// The artifact's bytes, from the cell's files or the registry, checked
+    /// against the order; `true` when fetched.
+    async fn artifact(&mut self, order: &DeploymentOrder) -> Result<(Vec<u8>, bool), String> {
+        let wanted = order.clone();
+        let cached = self
+            .blocking(move |installed| Ok(installed.cached_bytes(&wanted)))
+            .await
+            .ok()
+            .flatten();
+        if let Some(bytes) = cached {
+            return Ok((bytes, false));
+        }
+        let mut bytes = Vec::with_capacity(order.artifact_bytes.min(1 << 30) as usize);
+        let mut last_error = String::new();
+        for attempt in 1..=DOWNLOAD_ATTEMPTS {
+            match self
+                .client
+                .download_artifact(&order.artifact_hash, &mut bytes, |_, total| {
+                    // A registry announcing another size than the order's is
+                    // caught after the transfer by the size check below.
+                    let _ = total;
+                })
+                .await
+            {
+                Ok(()) => {
+                    self.stats.downloads.fetch_add(1, Ordering::Relaxed);
+                    verify_artifact_bytes(order, &bytes)
+                        .map_err(|refused| format!("artifact refused: {refused}"))?;
+                    return Ok((bytes, true));
+                }
+                Err(error) => {
+                    last_error = error.to_string();
+                    tracing::warn!(cell = %self.config.cell, attempt, %error, "fetching the artifact");
+                    if attempt < DOWNLOAD_ATTEMPTS {
+                        tokio::time::sleep(DOWNLOAD_RETRY_PAUSE).await;
+                    }
+                }
+            }
+        }
+        Err(format!(
+            "fetching the artifact failed {DOWNLOAD_ATTEMPTS} times: {last_error}"
+        ))
+    }
+
+    /// Publishes a report; a failure is logged (the registry asks again:
+    /// it re-signs unanswered orders when the cell comes back).
+    async fn report(&self, order: &DeploymentOrder, outcome: DeploymentOutcome) {
+        let report = DeploymentReport {
+            cell: self.config.cell.clone(),
+            rollout: order.rollout,
+            model: order.model.clone(),
+            outcome,
+            at_unix_ms: now_unix_ms(),
+        };
+        match self
+            .session
+            .put(self.config.keys.report(&self.config.cell), payload(&report))
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .await
+        {
+            Ok(()) => {
+                self.stats.reports_sent.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(error) => tracing::warn!(cell = %self.config.cell, %error, "publishing a report"),
+        }
+    }
+}
+
+/// Decodes an artifact and checks it can drive this cell: its image size
+/// is the camera's and its probes reproduce the trainer's outputs.
+pub fn health_check(
+    bytes: &[u8],
+    camera: ImageSize,
+    precision: ComponentPrecision,
+) -> Result<Model, String> {
+    let model =
+        Model::decode(bytes).map_err(|error| format!("the artifact does not decode: {error}"))?;
+    if model.image != camera {
+        return Err(format!(
+            "the model is for {} frames, this cell's camera gives {camera}",
+            model.image
+        ));
+    }
+    vtp_policy::probe::check(&model, precision).map_err(|failure| failure.to_string())?;
+    Ok(model)
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,545 @@
+//! The deployment agent on real Zenoh sessions on loopback: against the
+//! real registry service (rollouts, activation between playbacks, restart
+//! with no link, rollback from the cell's own files), and against orders
+//! the test forges (each kind of bad order refused and reported).
+
+use super::*;
+use std::collections::HashMap;
+use std::time::Instant;
+use vtp_bus::{BusConfig, BusMode, free_loopback_endpoint};
+use vtp_proto::ContentHash;
+use vtp_proto::ids::ModelName;
+use vtp_proto::registry::{
+    Lineage, ModelVersion, RegistryRequest, RegistryResponse, RolloutId, RolloutState,
+    RolloutStrategy, Signature,
+};
+use vtp_registry::service::{RegistryConfig, RegistryService};
+use vtp_registry::trust::RegistryKey;
+use vtp_trainer::synthetic_model::probed_model;
+
+/// The cells' camera in these tests: small, so artifacts are quick.
+const IMAGE: ImageSize = ImageSize {
+    width: 48,
+    height: 32,
+};
+/// How long any step may take before the test fails.
+const STEP_TIMEOUT: Duration = Duration::from_secs(60);
+
+fn cell() -> CellId {
+    "cell-1".parse().unwrap()
+}
+
+fn artifact(seed: u64) -> Vec<u8> {
+    probed_model(IMAGE, 3, seed).unwrap().encode()
+}
+
+fn config(keys: &Keys, dir: &Path, registry_key: [u8; 32]) -> DeployConfig {
+    DeployConfig {
+        cell: cell(),
+        keys: keys.clone(),
+        dir: dir.to_owned(),
+        registry_key,
+        image: IMAGE,
+        precision: ComponentPrecision::Int8,
+    }
+}
+
+async fn session(keys: &Keys, mode: BusMode, endpoint: Option<&str>) -> Session {
+    let mut config = match endpoint {
+        Some(endpoint) => BusConfig::client(endpoint),
+        None => BusConfig::router("tcp/127.0.0.1:0"),
+    };
+    config.mode = mode;
+    if endpoint.is_none() {
+        // No link at all: nothing to connect to, nothing listening.
+        config.listen.clear();
+    }
+    vtp_bus::open(&config.with_namespace(keys.namespace().clone()))
+        .await
+        .unwrap()
+}
+
+/// Polls `condition` until it holds (the state it waits for is another
+/// process's, seen through a query), failing after [`STEP_TIMEOUT`].
+async fn until<F: std::future::Future<Output = bool>>(
+    what: &str,
+    mut condition: impl FnMut() -> F,
+) {
+    let deadline = Instant::now() + STEP_TIMEOUT;
+    while !condition().await {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+fn lineage() -> Lineage {
+    Lineage {
+        cell: cell(),
+        task: "push".parse().unwrap(),
+        episodes: vec![0, 1],
+        job: None,
+        parameters: None,
+        metrics: None,
+        trainer_version: "test".into(),
+    }
+}
+
+fn version_of(slot: &ModelSlot) -> Option<String> {
+    slot.current().map(|model| model.version.to_string())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link() {
+    let keys = Keys::new("t-deploy".parse().unwrap());
+    let endpoint = free_loopback_endpoint().unwrap();
+    let registry_dir = tempfile::tempdir().unwrap();
+    let cell_dir = tempfile::tempdir().unwrap();
+    let router =
+        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
+            .await
+            .unwrap();
+    let shutdown = CancellationToken::new();
+    let service = RegistryService::start(
+        &RegistryConfig {
+            data: registry_dir.path().to_owned(),
+            keys: keys.clone(),
+        },
+        router.clone(),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
+    let manager = RegistryClient::new(
+        session(&keys, BusMode::Client, Some(&endpoint)).await,
+        keys.clone(),
+    );
+    let name: ModelName = "push".parse().unwrap();
+    let task = "push".parse().unwrap();
+    let v1 = manager
+        .register(&name, &task, &artifact(1), &lineage(), "ana", |_, _| {})
+        .await
+        .unwrap();
+    let pinned = manager.public_key().await.unwrap();
+
+    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let agent_stop = CancellationToken::new();
+    let agent = DeployAgent::start(
+        config(&keys, cell_dir.path(), pinned),
+        edge_session.clone(),
+        agent_stop.clone(),
+    )
+    .await
+    .unwrap();
+    assert!(
+        agent.slot().current().is_none(),
+        "a fresh cell has no model"
+    );
+    until("the cell online", || async {
+        manager
+            .cells()
+            .await
+            .unwrap()
+            .iter()
+            .any(|c| c.cell == cell() && c.online)
+    })
+    .await;
+
+    let rollout_done = |id: RolloutId| {
+        let manager = &manager;
+        move || async move { manager.rollout(id).await.unwrap().state == RolloutState::Succeeded }
+    };
+    let first = manager
+        .start_rollout(&v1.model, &[cell()], &RolloutStrategy::Single, "ana")
+        .await
+        .unwrap();
+    until("v1 rolled out", rollout_done(first)).await;
+    assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
+    assert_eq!(agent.stats().downloads.load(Ordering::Relaxed), 1);
+
+    // A playback holds v1: v2 is fetched and checked, but the switch waits
+    // for the playback to end.
+    let lease = agent.slot().begin_playback().unwrap();
+    let v2 = manager
+        .register(&name, &task, &artifact(2), &lineage(), "ana", |_, _| {})
+        .await
+        .unwrap();
+    let second = manager
+        .start_rollout(&v2.model, &[cell()], &RolloutStrategy::Single, "ana")
+        .await
+        .unwrap();
+    let slot = agent.slot().clone();
+    until("the switch waiting for the playback", || {
+        let slot = slot.clone();
+        async move { slot.is_switch_waiting() }
+    })
+    .await;
+    assert_eq!(lease.model.version.to_string(), "push@1");
+    assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
+    assert_eq!(
+        manager.rollout(second).await.unwrap().state,
+        RolloutState::Active
+    );
+    drop(lease);
+    until("v2 rolled out", rollout_done(second)).await;
+    assert_eq!(version_of(agent.slot()).as_deref(), Some("push@2"));
+    assert_eq!(agent.stats().activations.load(Ordering::Relaxed), 2);
+
+    // Restart with no link at all: the cell plays v2 at once, v1 is on
+    // disk as last-known-good.
+    agent_stop.cancel();
+    agent.stopped().await.unwrap();
+    drop(edge_session);
+    let offline = session(&keys, BusMode::Peer, None).await;
+    let offline_stop = CancellationToken::new();
+    let restarted = DeployAgent::start(
+        config(&keys, cell_dir.path(), pinned),
+        offline.clone(),
+        offline_stop.clone(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(version_of(restarted.slot()).as_deref(), Some("push@2"));
+    assert!(
+        restarted.warnings().is_empty(),
+        "{:?}",
+        restarted.warnings()
+    );
+    let models = std::fs::read_dir(cell_dir.path().join(installed::MODELS_DIR))
+        .unwrap()
+        .count();
+    assert_eq!(models, 2, "active and last-known-good model files");
+    offline_stop.cancel();
+    restarted.stopped().await.unwrap();
+    drop(offline);
+
+    // Back online: a rollback to v1 is served from the cell's own file.
+    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let agent_stop = CancellationToken::new();
+    let agent = DeployAgent::start(
+        config(&keys, cell_dir.path(), pinned),
+        edge_session,
+        agent_stop.clone(),
+    )
+    .await
+    .unwrap();
+    until("the cell back online", || async {
+        manager
+            .cells()
+            .await
+            .unwrap()
+            .iter()
+            .any(|c| c.cell == cell() && c.online)
+    })
+    .await;
+    let back = manager.rollback_cell(&cell(), None, "ana").await.unwrap();
+    until("rolled back", rollout_done(back)).await;
+    assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
+    assert_eq!(
+        agent.stats().downloads.load(Ordering::Relaxed),
+        0,
+        "v1 came from the cell's disk"
+    );
+    let history = manager.history(Some(&cell()), None).await.unwrap();
+    assert!(history.len() >= 3, "{history:#?}");
+
+    agent_stop.cancel();
+    agent.stopped().await.unwrap();
+    shutdown.cancel();
+    service.stopped().await.unwrap();
+}
+
+/// A stand-in for the registry's artifact queries that serves chosen bytes
+/// under a hash (the tampered case serves other bytes than the hash names).
+async fn serve_artifacts(
+    session: &Session,
+    keys: &Keys,
+    artifacts: HashMap<ContentHash, Vec<u8>>,
+) -> zenoh::query::Queryable<()> {
+    session
+        .declare_queryable(keys.registry())
+        .callback(move |query| {
+            let Some(bytes) = query.payload() else { return };
+            let Ok(RegistryRequest::Artifact {
+                hash,
+                offset,
+                max_bytes,
+            }) = decode::<RegistryRequest>(bytes)
+            else {
+                return;
+            };
+            let response = match artifacts.get(&hash) {
+                Some(artifact) => {
+                    let start = (offset as usize).min(artifact.len());
+                    let end = (start + max_bytes as usize).min(artifact.len());
+                    RegistryResponse::ArtifactChunk {
+                        hash,
+                        offset,
+                        total: artifact.len() as u64,
+                        bytes: artifact[start..end].to_vec(),
+                    }
+                }
+                None => RegistryResponse::Refused("no such artifact".into()),
+            };
+            use zenoh::Wait;
+            query
+                .reply(query.key_expr().clone(), payload(&response))
+                .wait()
+                .unwrap();
+        })
+        .await
+        .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_and_reported() {
+    let keys = Keys::new("t-deploy-refusals".parse().unwrap());
+    let endpoint = free_loopback_endpoint().unwrap();
+    let router =
+        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
+            .await
+            .unwrap();
+    let registry = RegistryKey::generate().unwrap();
+    let impostor = RegistryKey::generate().unwrap();
+
+    let good = artifact(1);
+    let tampered_original = artifact(2);
+    let mut tampered = tampered_original.clone();
+    let flip = tampered.len() / 2;
+    tampered[flip] ^= 0x01;
+    let wrong_size = probed_model(
+        ImageSize {
+            width: 32,
+            height: 32,
+        },
+        3,
+        3,
+    )
+    .unwrap()
+    .encode();
+    let mut bad_probes_model = probed_model(IMAGE, 3, 4).unwrap();
+    bad_probes_model.probes[1].movement_mm[0] += 0.5;
+    let bad_probes = bad_probes_model.encode();
+    let mut served = HashMap::new();
+    served.insert(ContentHash::of(&good), good.clone());
+    served.insert(ContentHash::of(&tampered_original), tampered);
+    served.insert(ContentHash::of(&wrong_size), wrong_size.clone());
+    served.insert(ContentHash::of(&bad_probes), bad_probes.clone());
+    let _artifacts = serve_artifacts(&router, &keys, served).await;
+
+    let (report_tx, mut reports) = mpsc::channel::<DeploymentReport>(32);
+    let _reports = router
+        .declare_subscriber(keys.report(&cell()))
+        .callback(move |sample| {
+            report_tx
+                .try_send(decode(sample.payload()).unwrap())
+                .unwrap();
+        })
+        .await
+        .unwrap();
+    let mut next_report = async || {
+        tokio::time::timeout(STEP_TIMEOUT, reports.recv())
+            .await
+            .expect("a report in time")
+            .unwrap()
+    };
+
+    let cell_dir = tempfile::tempdir().unwrap();
+    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let stop = CancellationToken::new();
+    let agent = DeployAgent::start(
+        config(&keys, cell_dir.path(), registry.public_key()),
+        edge_session.clone(),
+        stop.clone(),
+    )
+    .await
+    .unwrap();
+    // The token is declared after the subscriber: once the router sees
+    // it, orders reach the agent.
+    let token_seen = || async {
+        let replies = router
+            .liveliness()
+            .get(keys.cell_alive(&cell()))
+            .await
+            .unwrap();
+        replies.recv_async().await.is_ok()
+    };
+    until("the cell's token", token_seen).await;
+
+    let mut issued = 1_700_000_000_000u64;
+    let mut order_for = |cell: &str, model: u32, bytes: &[u8]| {
+        issued += 1;
+        DeploymentOrder {
+            cell: cell.parse().unwrap(),
+            model: ModelVersion::new("push".parse().unwrap(), model),
+            artifact_hash: ContentHash::of(bytes),
+            artifact_bytes: bytes.len() as u64,
+            rollout: RolloutId(u64::from(model)),
+            issued_unix_ms: issued,
+            nonce: [model as u8; 16],
+        }
+    };
+    let send = |signed: SignedOrder| {
+        let (router, key) = (router.clone(), keys.orders(&cell()));
+        async move {
+            router
+                .put(key, payload(&signed))
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .await
+                .unwrap()
+        }
+    };
+    let refused_because = |report: DeploymentReport| match report.outcome {
+        DeploymentOutcome::Refused(why) => why,
+        other => panic!("expected a refusal, got {other:?} for {}", report.model),
+    };
+
+    // A good order: activated.
+    let first = registry.sign_order(&order_for("cell-1", 1, &good));
+    send(first.clone()).await;
+    let report = next_report().await;
+    assert_eq!(report.outcome, DeploymentOutcome::Activated);
+    assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
+
+    // The same order again: a replay.
+    send(first.clone()).await;
+    let why = refused_because(next_report().await);
+    assert!(why.contains("replay"), "{why}");
+
+    // Signed by another key; and not signed at all.
+    send(impostor.sign_order(&order_for("cell-1", 2, &good))).await;
+    assert!(refused_because(next_report().await).contains("signature"));
+    let unsigned = SignedOrder {
+        order: wire::encode(&order_for("cell-1", 3, &good)),
+        signature: Signature([0; 64]),
+    };
+    send(unsigned).await;
+    assert!(refused_because(next_report().await).contains("signature"));
+
+    // Tampered with after signing: the cell field changed.
+    let mut altered = registry.sign_order(&order_for("cell-1", 4, &good));
+    let at = altered.order.len() - 20;
+    altered.order[at] ^= 0x01;
+    send(altered).await;
+    assert!(refused_because(next_report().await).contains("signature"));
+
+    // For another cell: the registry signed it, but not for this one.
+    send(registry.sign_order(&order_for("cell-2", 5, &good))).await;
+    let why = refused_because(next_report().await);
+    assert!(why.contains("cell-2"), "{why}");
+
+    // The artifact served is not the one signed.
+    send(registry.sign_order(&order_for("cell-1", 6, &tampered_original))).await;
+    let why = refused_because(next_report().await);
+    assert!(why.contains("hash"), "{why}");
+
+    // Healthy artifacts only: another image size; probes that disagree.
+    send(registry.sign_order(&order_for("cell-1", 7, &wrong_size))).await;
+    match next_report().await.outcome {
+        DeploymentOutcome::HealthCheckFailed(why) => assert!(why.contains("32x32"), "{why}"),
+        other => panic!("{other:?}"),
+    }
+    send(registry.sign_order(&order_for("cell-1", 8, &bad_probes))).await;
+    match next_report().await.outcome {
+        DeploymentOutcome::HealthCheckFailed(why) => assert!(why.contains("probe 1"), "{why}"),
+        other => panic!("{other:?}"),
+    }
+
+    // Through all of it the cell kept running what it was given first.
+    assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
+    assert_eq!(agent.stats().activations.load(Ordering::Relaxed), 1);
+    assert_eq!(
+        agent.stats().health_checks_failed.load(Ordering::Relaxed),
+        2
+    );
+
+    // The replay guard outlives a restart (of the agent and its session:
+    // the old token must be gone before the new one tells the orders will
+    // arrive).
+    stop.cancel();
+    agent.stopped().await.unwrap();
+    edge_session.close().await.unwrap();
+    until("the old token gone", || async { !token_seen().await }).await;
+    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let stop = CancellationToken::new();
+    let agent = DeployAgent::start(
+        config(&keys, cell_dir.path(), registry.public_key()),
+        edge_session.clone(),
+        stop.clone(),
+    )
+    .await
+    .unwrap();
+    until("the new token", token_seen).await;
+    send(first).await;
+    assert!(refused_because(next_report().await).contains("replay"));
+    assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
+
+    // Garbage on the order key is counted, not acted on.
+    router
+        .put(keys.orders(&cell()), vec![1u8, 2, 3])
+        .await
+        .unwrap();
+    until("the garbage counted", || async {
+        agent.order_errors().total() == 1
+    })
+    .await;
+
+    stop.cancel();
+    agent.stopped().await.unwrap();
+}
+
+#[test]
+fn a_damaged_state_file_is_an_error_and_is_left_as_it_was() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join(installed::STATE_FILE);
+    std::fs::write(&path, b"not a state file").unwrap();
+    let key = RegistryKey::generate().unwrap().public_key();
+    let error = installed::InstalledModels::open(dir.path(), &cell(), &key)
+        .err()
+        .expect("refused");
+    assert!(matches!(error, DeployError::DamagedState { .. }));
+    assert!(error.to_string().contains("Move it away"), "{error}");
+    assert_eq!(std::fs::read(&path).unwrap(), b"not a state file");
+}
+
+#[test]
+fn a_missing_active_model_falls_back_to_last_known_good() {
+    let dir = tempfile::tempdir().unwrap();
+    let registry = RegistryKey::generate().unwrap();
+    let (first, second) = (artifact(1), artifact(2));
+    let order = |version: u32, bytes: &[u8]| {
+        registry.sign_order(&DeploymentOrder {
+            cell: cell(),
+            model: ModelVersion::new("push".parse().unwrap(), version),
+            artifact_hash: ContentHash::of(bytes),
+            artifact_bytes: bytes.len() as u64,
+            rollout: RolloutId(u64::from(version)),
+            issued_unix_ms: u64::from(version),
+            nonce: [version as u8; 16],
+        })
+    };
+    {
+        let mut installed =
+            installed::InstalledModels::open(dir.path(), &cell(), &registry.public_key())
+                .unwrap()
+                .installed;
+        for (version, bytes) in [(1, &first), (2, &second)] {
+            let hash = ContentHash::of(bytes);
+            installed.store_model(&hash, bytes).unwrap();
+            installed
+                .activate(&order(version, bytes), &hash, 10)
+                .unwrap();
+        }
+        std::fs::remove_file(installed.model_path(&ContentHash::of(&second))).unwrap();
+    }
+    let opened =
+        installed::InstalledModels::open(dir.path(), &cell(), &registry.public_key()).unwrap();
+    let model = opened.model.expect("last-known-good");
+    assert_eq!(model.version.to_string(), "push@1");
+    assert_eq!(opened.warnings.len(), 1, "{:?}", opened.warnings);
+    assert!(opened.warnings[0].contains("missing or damaged"));
+
+    // Another registry's key trusts neither.
+    let other = RegistryKey::generate().unwrap().public_key();
+    let opened = installed::InstalledModels::open(dir.path(), &cell(), &other).unwrap();
+    assert!(opened.model.is_none());
+}
