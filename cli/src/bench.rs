@@ -18,6 +18,7 @@
 mod ingest;
 mod loop_bench;
 mod peer;
+mod rollout;
 
 use crate::process;
 use anyhow::{Context, Result};
@@ -58,12 +59,18 @@ enum BenchTarget {
     /// trainer over Zenoh on loopback; counts records sent, committed,
     /// lost and duplicated, and the throughput.
     Ingest(ingest::IngestArgs),
+    /// A registry and many cells' deployment agents over Zenoh on
+    /// loopback: a 61 MB model rolled out to every cell (time until all
+    /// passed their health check), then one cell rolled back to the model
+    /// it holds on disk.
+    Rollout(rollout::RolloutArgs),
 }
 
 /// Runs the benchmark asked for.
 pub fn run_command(command: &BenchCommand) -> Result<()> {
     match &command.target {
         Some(BenchTarget::Ingest(args)) => ingest::run(args),
+        Some(BenchTarget::Rollout(args)) => rollout::run(args),
         None => run(&command.policy),
     }
 }

@@ -5,6 +5,7 @@ use serde_json::json;
 use std::path::PathBuf;
 use tokio_util::sync::CancellationToken;
 use vtp_bus::{BusConfig, BusMode};
+use vtp_edge::deploy::{DeployAgent, DeployConfig};
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{self, UploaderConfig};
 use vtp_proto::ids::{CellId, TaskId};
@@ -95,8 +96,40 @@ pub struct EdgeArgs {
     /// The spool `vtp teach` records into.
     #[arg(long, default_value = "vtp-data/spool")]
     spool: PathBuf,
+    /// The registry's public key (64 hex digits, as `vtp registry` prints
+    /// it). Given, the edge also takes the registry's deployment orders:
+    /// it runs only models signed with this key, for this cell.
+    #[arg(long, value_name = "HEX")]
+    registry_key: Option<String>,
+    /// Where deployed models and the deployment state are kept.
+    #[arg(long, default_value = "vtp-data/cell")]
+    models: PathBuf,
+    /// The camera's frame size, WIDTHxHEIGHT: models for another size fail
+    /// their health check.
+    #[arg(long, default_value = "640x480", value_parser = parse_image_size)]
+    camera_size: vtp_proto::ImageSize,
+    /// Component storage playback uses (the health check uses the same).
+    #[arg(long, default_value = "int8")]
+    precision: vtp_policy::ComponentPrecision,
     #[command(flatten)]
     bus: BusArgs,
+}
+
+/// `WIDTHxHEIGHT` in pixels.
+pub fn parse_image_size(text: &str) -> Result<vtp_proto::ImageSize, String> {
+    let (width, height) = text
+        .split_once('x')
+        .ok_or_else(|| format!("{text:?}: expected WIDTHxHEIGHT, e.g. 640x480"))?;
+    let number = |part: &str| {
+        part.parse::<u32>()
+            .ok()
+            .filter(|&value| value > 0)
+            .ok_or_else(|| format!("{text:?}: {part:?} is not a positive whole number"))
+    };
+    Ok(vtp_proto::ImageSize {
+        width: number(width)?,
+        height: number(height)?,
+    })
 }
 
 /// `vtp demos`.
@@ -199,6 +232,12 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
         .bus
         .config(BusMode::Peer, &[], &["tcp/127.0.0.1:7447"])?;
     let spool = Spool::open(&args.spool)?;
+    let registry_key = args
+        .registry_key
+        .as_deref()
+        .map(vtp_registry::trust::parse_public_key)
+        .transpose()
+        .context("--registry-key")?;
     let runtime = runtime()?;
     let shutdown = shutdown_on_signal(&runtime);
     runtime.block_on(async {
@@ -208,6 +247,37 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
             args.spool.display(),
             bus.connect.join(", ")
         );
+        let deployment = match &registry_key {
+            Some(registry_key) => {
+                let agent = DeployAgent::start(
+                    DeployConfig {
+                        cell: cell.clone(),
+                        keys: bus.keys(),
+                        dir: args.models.clone(),
+                        registry_key: *registry_key,
+                        image: args.camera_size,
+                        precision: args.precision,
+                    },
+                    session.clone(),
+                    shutdown.clone(),
+                )
+                .await?;
+                for warning in agent.warnings() {
+                    eprintln!("warning: {warning}");
+                }
+                match agent.slot().current() {
+                    Some(model) => eprintln!(
+                        "edge {cell}: plays {} (activated {}), takes deployment orders",
+                        model.version, model.activated_unix_ms
+                    ),
+                    None => {
+                        eprintln!("edge {cell}: no model deployed yet, takes deployment orders")
+                    }
+                }
+                Some(agent)
+            }
+            None => None,
+        };
         uploader::run(
             UploaderConfig {
                 cell,
@@ -218,6 +288,9 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
             shutdown,
         )
         .await?;
+        if let Some(agent) = deployment {
+            agent.stopped().await?;
+        }
         session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(())
     })

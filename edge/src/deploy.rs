@@ -40,8 +40,8 @@ use vtp_proto::registry::{
     DeploymentOrder, DeploymentOutcome, DeploymentReport, PUBLIC_KEY_LEN, SignedOrder,
 };
 use vtp_proto::{ImageSize, Model, wire};
-use vtp_registry::client::RegistryClient;
-use vtp_registry::trust::{self, ReplayGuard, verify_artifact_bytes, verify_order};
+use vtp_registry::client::{ClientError, RegistryClient};
+use vtp_registry::trust::{self, ReplayGuard, verify_order};
 use zenoh::Session;
 
 /// Orders waiting for the agent. Full = the order is dropped and counted
@@ -469,9 +469,21 @@ impl Worker {
             {
                 Ok(()) => {
                     self.stats.downloads.fetch_add(1, Ordering::Relaxed);
-                    verify_artifact_bytes(order, &bytes)
-                        .map_err(|refused| format!("artifact refused: {refused}"))?;
+                    // The client checked the blake3 of the whole against the
+                    // order's hash; the size is the rest of what was signed.
+                    if bytes.len() as u64 != order.artifact_bytes {
+                        return Err(format!(
+                            "artifact refused: {} bytes, the order says {}",
+                            bytes.len(),
+                            order.artifact_bytes
+                        ));
+                    }
                     return Ok((bytes, true));
+                }
+                Err(error @ ClientError::ArtifactMismatch { .. }) => {
+                    // Tampered or damaged on the way: fetching again would
+                    // get the same bytes from whoever altered them.
+                    return Err(format!("artifact refused: {error}"));
                 }
                 Err(error) => {
                     last_error = error.to_string();

@@ -15,6 +15,10 @@ use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
 use vtp_sim::world::{BlockPose, Variation, WorldConfig};
 
+/// Communication timeout of the simulated cell's controller (the RV-1A
+/// default the simulator models otherwise: 200 ms).
+pub const SIMULATED_LINK_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
 /// How to set the simulated cell up.
 #[derive(Clone, Debug)]
 pub struct SimulatedCellConfig {
@@ -44,6 +48,11 @@ impl SimulatedCell {
         let mut controller_config = ControllerConfig::default();
         controller_config.home.x = config.hand_mm[0];
         controller_config.home.y = config.hand_mm[1];
+        // The cell runs as fast as the driver talks (its clock is the
+        // controller's cycles), so a wall-clock pause of a starved process
+        // on a loaded machine is not a dead link; a driver that really
+        // stopped talking still trips the alarm.
+        controller_config.timeout = SIMULATED_LINK_TIMEOUT;
         let controller = Arc::new(ControllerSim::spawn("127.0.0.1:0", controller_config)?);
         let (world, block) = match config.variation {
             Some(seed) => {

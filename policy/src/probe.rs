@@ -13,7 +13,7 @@
 use crate::lighting;
 use crate::mlp::Mlp;
 use crate::policy::{Policy, PolicyError};
-use crate::projection::{ComponentPrecision, Projector};
+use crate::projection::ComponentPrecision;
 use vtp_proto::{Model, Preprocessing, Probe};
 
 /// Probes a trainer stores per model: first, middle and last teaching view
@@ -94,7 +94,6 @@ pub fn check(model: &Model, precision: ComponentPrecision) -> Result<ProbeCheck,
     }
     let mut policy = Policy::new(model, precision)?;
     let network = Mlp::new(&model.network).map_err(PolicyError::from)?;
-    let bounds = Projector::new(&model.pca, model.image, precision).map_err(PolicyError::from)?;
     let n = model.component_count();
     let mut input = vec![0f32; n + 2];
     let mut passed = ProbeCheck {
@@ -103,12 +102,12 @@ pub fn check(model: &Model, precision: ComponentPrecision) -> Result<ProbeCheck,
         worst_movement_difference_mm: 0.0,
     };
     for (index, probe) in model.probes.iter().enumerate() {
-        let scores = policy.encode(&probe.frame)?;
         let projected = match model.preprocessing {
             Preprocessing::Normalize => lighting::normalize(&probe.frame),
             Preprocessing::None => probe.frame.clone(),
         };
-        let quantization = bounds.error_bound(&projected) as f32;
+        let quantization = policy.projector().error_bound(&projected) as f32;
+        let scores = policy.encode(&probe.frame)?;
         for (component, (&found, &expected)) in scores.iter().zip(&probe.scores).enumerate() {
             let allowed = quantization + SCORE_RELATIVE_TOLERANCE * expected.abs().max(1.0);
             let difference = (found - expected).abs();

@@ -16,6 +16,7 @@
 //!   frames by the benchmark.
 
 use crate::cpu;
+use rayon::prelude::*;
 use vtp_proto::{ImageSize, PcaBasis};
 
 /// Pixels per chunk: one 512-bit register of u8.
@@ -145,26 +146,25 @@ impl Projector {
                 )
             }
             ComponentPrecision::Int8 => {
+                // Groups are independent blocks of `quantized`: quantized
+                // in parallel (a cell's health check and every playback
+                // start pay this for 50 x 307,200 values).
                 let mut quantized = vec![0i8; n * chunks * CHUNK];
-                let mut scales = Vec::with_capacity(n);
-                let mut mean_dot = Vec::with_capacity(n);
-                for k in 0..n {
-                    let row = rows(k);
-                    let largest = row.iter().fold(0f32, |max, value| max.max(value.abs()));
-                    let scale = if largest > 0.0 { largest / 127.0 } else { 1.0 };
-                    let (group_start, group_rows) = group_of(k, n);
-                    let row_in_group = k - group_start;
-                    let base = group_start * chunks * CHUNK;
-                    let mut row_mean_dot = 0f64;
-                    for (pixel, &value) in row.iter().enumerate() {
-                        let q = (value / scale).round().clamp(-127.0, 127.0) as i8;
-                        let (chunk, lane) = (pixel / CHUNK, pixel % CHUNK);
-                        quantized[base + (chunk * group_rows + row_in_group) * CHUNK + lane] = q;
-                        row_mean_dot += q as f64 * basis.mean[pixel] as f64;
-                    }
-                    scales.push(scale);
-                    mean_dot.push(row_mean_dot);
-                }
+                let per_group: Vec<Vec<(f32, f64)>> = quantized
+                    .par_chunks_mut(GROUP_ROWS * chunks * CHUNK)
+                    .enumerate()
+                    .map(|(group, block)| {
+                        let group_start = group * GROUP_ROWS;
+                        let group_rows = GROUP_ROWS.min(n - group_start);
+                        (0..group_rows)
+                            .map(|row_in_group| {
+                                let row = rows(group_start + row_in_group);
+                                quantize_row(row, &basis.mean, row_in_group, group_rows, block)
+                            })
+                            .collect()
+                    })
+                    .collect();
+                let (scales, mean_dot) = per_group.into_iter().flatten().unzip();
                 (Storage::Int8 { quantized, scales }, mean_dot)
             }
         };
@@ -321,6 +321,27 @@ impl Projector {
             }
         }
     }
+}
+
+/// Quantizes one component row into its place in its group's block;
+/// returns its scale and `row . mean` of the quantized row.
+fn quantize_row(
+    row: &[f32],
+    mean: &[f32],
+    row_in_group: usize,
+    group_rows: usize,
+    block: &mut [i8],
+) -> (f32, f64) {
+    let largest = row.iter().fold(0f32, |max, value| max.max(value.abs()));
+    let scale = if largest > 0.0 { largest / 127.0 } else { 1.0 };
+    let mut row_mean_dot = 0f64;
+    for (pixel, &value) in row.iter().enumerate() {
+        let q = (value / scale).round().clamp(-127.0, 127.0) as i8;
+        let (chunk, lane) = (pixel / CHUNK, pixel % CHUNK);
+        block[(chunk * group_rows + row_in_group) * CHUNK + lane] = q;
+        row_mean_dot += q as f64 * mean[pixel] as f64;
+    }
+    (scale, row_mean_dot)
 }
 
 /// First row and size of the group that row `k` belongs to.

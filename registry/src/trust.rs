@@ -123,6 +123,35 @@ impl RegistryKey {
     }
 }
 
+/// Why text is not a registry public key.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "a registry public key is 64 hex digits (as `vtp registry` prints it); got {length} characters{detail}"
+)]
+pub struct PublicKeyParseError {
+    length: usize,
+    detail: &'static str,
+}
+
+/// The public key `vtp registry` prints (64 hex digits), for an edge to pin.
+pub fn parse_public_key(text: &str) -> Result<[u8; PUBLIC_KEY_LEN], PublicKeyParseError> {
+    let text = text.trim();
+    let error = |detail| PublicKeyParseError {
+        length: text.len(),
+        detail,
+    };
+    if text.len() != 2 * PUBLIC_KEY_LEN || !text.is_ascii() {
+        return Err(error(""));
+    }
+    let mut key = [0u8; PUBLIC_KEY_LEN];
+    for (index, byte) in key.iter_mut().enumerate() {
+        *byte = u8::from_str_radix(&text[2 * index..2 * index + 2], 16)
+            .map_err(|_| error(", not all hex digits"))?;
+    }
+    VerifyingKey::from_bytes(&key).map_err(|_| error(", not a valid ed25519 key"))?;
+    Ok(key)
+}
+
 /// Why an edge refuses a deployment order. The text is what the edge shows
 /// in its status and sends back in its report.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]

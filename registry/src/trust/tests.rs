@@ -260,3 +260,15 @@ fn a_pinned_key_that_is_no_key_refuses_everything() {
         "{refused:?}"
     );
 }
+
+#[test]
+fn a_printed_public_key_parses_back_and_bad_text_is_refused() {
+    let registry = key(3);
+    assert_eq!(
+        parse_public_key(&format!(" {} \n", registry.public_key_hex())).unwrap(),
+        registry.public_key()
+    );
+    let error = parse_public_key("abc").unwrap_err();
+    assert!(error.to_string().contains("64 hex digits"), "{error}");
+    assert!(parse_public_key(&"zz".repeat(32)).is_err());
+}
