@@ -10,16 +10,23 @@
 //! from the trainer over Zenoh; playback runs the product's 30 Hz loop on
 //! fresh simulated cells (`vtp_edge::evaluation`, as `vtp eval` does).
 //!
-//! Not yet here: the registry's versions and the canary rollout (the
-//! registry service is being built), so models go from the trainer's job
-//! to the cells as files.
+//! The registry service runs on the back-end's session too (as `vtp
+//! registry` does) and each cell runs a deployment agent (as `vtp edge
+//! --registry-key` does): the model of both demonstrations becomes push@1
+//! in the registry, a canary rollout puts it on cell 1 then cell 2, and
+//! cell 1's playbacks run the model its agent activated. Then the fleet
+//! story: a demonstration on cell 2, a retraining job, push@2 rolled out to
+//! cell 2 as a canary, played there, and rolled back; the history shows
+//! every step and who asked ([`fleet`]).
 
+mod fleet;
 mod report;
 
 use anyhow::{Context, Result, bail};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 use vtp_bus::{BusConfig, free_loopback_endpoint};
@@ -35,7 +42,8 @@ use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::jobs::{JobPhase, JobSpec, JobState};
 use vtp_proto::keys::Keys;
-use vtp_proto::{LightingMeasure, Model};
+use vtp_proto::registry::{RolloutStrategy, TrainingMetrics};
+use vtp_proto::{ImageSize, LightingMeasure, Model};
 use vtp_sim::camera::CameraConfig;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
@@ -74,6 +82,13 @@ pub struct DemoArgs {
     #[arg(long)]
     json: bool,
 }
+
+/// The fleet story's demonstration on cell 2: from the midpoint of the
+/// two on cell 1.
+const CELL2_DEMONSTRATION: Demonstration = Demonstration {
+    block: [265.0, 15.0, 0.0],
+    hand_mm: [200.0, 10.0],
+};
 
 /// One demonstration's start.
 #[derive(Clone, Copy, Debug, Serialize)]
@@ -123,6 +138,13 @@ struct TrainedModel {
     residual_curve: Vec<(u32, f32)>,
     #[serde(skip)]
     model: Model,
+    /// The job's parameters and how it went, for the registry's lineage.
+    #[serde(skip)]
+    spec: JobSpec,
+    #[serde(skip)]
+    metrics: TrainingMetrics,
+    /// The registry version it became, if it was registered.
+    version: Option<String>,
 }
 
 #[derive(Serialize)]
@@ -145,6 +167,8 @@ struct EvaluationSummary {
     hand_path_mm: Vec<[f32; 2]>,
     compute_ms_median: f64,
     compute_ms_p99: f64,
+    /// See `PlaybackOutcome::compute_ms_histogram`.
+    compute_ms_histogram: Vec<u32>,
 }
 
 impl From<&Evaluation> for EvaluationSummary {
@@ -163,6 +187,7 @@ impl From<&Evaluation> for EvaluationSummary {
             hand_path_mm: e.outcome.hand_path_mm.clone(),
             compute_ms_median: e.outcome.compute_ms_median,
             compute_ms_p99: e.outcome.compute_ms_p99,
+            compute_ms_histogram: e.outcome.compute_ms_histogram.clone(),
         }
     }
 }
@@ -190,6 +215,10 @@ struct Summary {
     targets: Vec<Target>,
     report: PathBuf,
     ingest: serde_json::Value,
+    /// Registry, rollouts, rollback and history.
+    fleet: fleet::FleetSummary,
+    /// The cell-2 playback of push@2 before it was rolled back.
+    fleet_playback: Vec<Row>,
 }
 
 fn bar_style() -> ProgressStyle {
@@ -257,6 +286,20 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
         spools.push((spool, session));
     }
     let task: TaskId = "push".parse()?;
+    let cell_sessions: Vec<(CellId, zenoh::Session)> = cells
+        .iter()
+        .cloned()
+        .zip(spools.iter().map(|(_, session)| session.clone()))
+        .collect();
+    let mut fleet = fleet::Fleet::start(
+        &args.data,
+        &keys,
+        router.clone(),
+        &cell_sessions,
+        ImageSize::VGA,
+        shutdown.clone(),
+    )
+    .await?;
 
     // Teach two demonstrations on cell 1 (Fig. 5).
     let teach_bar = progress.add(ProgressBar::new(2).with_prefix("teaching"));
@@ -325,6 +368,26 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
         models.push(trained);
     }
 
+    // The model of both demonstrations becomes push@1 and goes to cell 1
+    // as the canary, then to cell 2.
+    let model_name: vtp_proto::ids::ModelName = "push".parse()?;
+    let fleet_bar = progress.add(ProgressBar::new_spinner().with_prefix("fleet"));
+    fleet_bar.enable_steady_tick(Duration::from_millis(100));
+    fleet_bar.set_message("registering push@1");
+    let v1 = register(&mut fleet, &model_name, &task, &mut models[0]).await?;
+    fleet_bar.set_message(format!("canary rollout of {v1}: cell-1, then cell-2"));
+    fleet
+        .rollout(
+            "canary rollout: cell-1 first, cell-2 after its health check",
+            &v1,
+            &cells,
+            RolloutStrategy::Canary {
+                canary: cells[0].clone(),
+            },
+        )
+        .await?;
+    fleet_bar.finish_with_message(format!("{v1} active on cell-1 and cell-2"));
+
     // Playback (Fig. 6, 7, 8) and conventional replay from the same starts.
     let goal = Goal {
         position_mm: GOAL_MM,
@@ -351,10 +414,12 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     let total = starts.len() * 2 + spread.len() + 6;
     let play_bar = progress.add(ProgressBar::new(total as u64).with_prefix("playback"));
     play_bar.set_style(bar_style());
-    let both = models[0].model.clone();
+    // Cell 1 plays what its agent activated, held for the whole series.
+    let cell1_lease = fleet.lease(&cells[0])?;
+    let both = cell1_lease.model.model.clone();
     let original = Lamps::original();
     let darker = Lamps::darker();
-    let evaluate = |model: Model, start: Start, lamps: Lamps, seed: u64| {
+    let evaluate = |model: Arc<Model>, start: Start, lamps: Lamps, seed: u64| {
         tokio::task::spawn_blocking(move || {
             evaluate_model(
                 &model,
@@ -408,8 +473,13 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     let mut lighting = Vec::new();
     for trained in &models[1..] {
         for (lamps_name, lamps) in [("original", original), ("darker", darker)] {
-            let played =
-                evaluate(trained.model.clone(), DEMONSTRATIONS[0].start(), lamps, 99).await??;
+            let played = evaluate(
+                Arc::new(trained.model.clone()),
+                DEMONSTRATIONS[0].start(),
+                lamps,
+                99,
+            )
+            .await??;
             lighting.push(Row {
                 label: trained.lighting.clone(),
                 lamps: lamps_name.into(),
@@ -420,6 +490,84 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
         }
     }
     play_bar.finish_with_message("done");
+    drop(cell1_lease);
+
+    // The fleet story: a new demonstration on cell 2, retraining, push@2 to
+    // cell 2 as a canary, one playback there, then a rollback.
+    let story_bar = progress.add(ProgressBar::new_spinner().with_prefix("fleet story"));
+    story_bar.enable_steady_tick(Duration::from_millis(100));
+    story_bar.set_message("teaching a demonstration on cell-2");
+    let cell2_demonstration = CELL2_DEMONSTRATION;
+    {
+        let spool = spools[1].0.clone();
+        let cell = cells[1].clone();
+        let task = task.clone();
+        let path = tokio::task::spawn_blocking(move || {
+            teach_one(&spool, &cell, &task, &cell2_demonstration, 3)
+        })
+        .await??;
+        teaching_paths.push(path);
+    }
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while trainer
+        .store()
+        .complete_episodes(&cells[1], &task)
+        .await?
+        .is_empty()
+    {
+        if Instant::now() > deadline {
+            bail!("cell-2's demonstration did not reach the trainer within 60 s");
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    story_bar.set_message("retraining on cell-2's demonstration");
+    let mut spec = JobSpec::paper(cells[1].clone(), task.clone());
+    spec.components = components;
+    let retrain_bar = progress.add(ProgressBar::new(1000).with_prefix("cell2-retrain"));
+    retrain_bar.set_style(bar_style());
+    let mut retrained = train(&client, spec, "cell2-retrain", &args.data, &retrain_bar).await?;
+    retrain_bar.finish_with_message(format!(
+        "PCA {:.2} s, BPM {:.2} s, {} epochs",
+        retrained.pca_seconds, retrained.bpm_seconds, retrained.epochs
+    ));
+    let v2 = register(&mut fleet, &model_name, &task, &mut retrained).await?;
+    story_bar.set_message(format!("{v2} to cell-2 as a canary"));
+    fleet
+        .rollout(
+            "canary rollout of the retrained model to cell-2 only",
+            &v2,
+            &cells[1..],
+            RolloutStrategy::Canary {
+                canary: cells[1].clone(),
+            },
+        )
+        .await?;
+    let mut fleet_playback = Vec::new();
+    {
+        let lease = fleet.lease(&cells[1])?;
+        let played = evaluate(
+            lease.model.model.clone(),
+            cell2_demonstration.start(),
+            original,
+            99,
+        )
+        .await??;
+        fleet_playback.push(Row {
+            label: format!(
+                "cell-2, {} from its demonstration's start",
+                lease.model.version
+            ),
+            lamps: "original".into(),
+            inside: Some(true),
+            result: (&played).into(),
+        });
+    }
+    story_bar.set_message("rolling cell-2 back");
+    fleet
+        .rollback("rollback of cell-2 to its previous version", &cells[1])
+        .await?;
+    story_bar.finish_with_message(format!("{v2} rolled back: cell-2 runs {v1} again"));
+    models.push(retrained);
 
     let ingest = trainer.ingest_stats();
     let ingest = serde_json::json!({
@@ -427,7 +575,7 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
         "records_backfilled": ingest.backfilled.load(std::sync::atomic::Ordering::Relaxed),
         "duplicates_dropped": ingest.duplicates.load(std::sync::atomic::Ordering::Relaxed),
     });
-    shutdown.cancel();
+    let fleet = fleet.finish(&shutdown).await?;
     for uploader in uploaders {
         tokio::task::spawn_blocking(move || uploader.stop()).await??;
     }
@@ -448,10 +596,34 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
         targets,
         report: args.report.join("index.html"),
         ingest,
+        fleet,
+        fleet_playback,
     };
     report::write(&args.report, &summary).context("writing the report")?;
     summary.seconds = started.elapsed().as_secs_f64();
     Ok(summary)
+}
+
+/// Registers a trained model as the next version of `name`.
+async fn register(
+    fleet: &mut fleet::Fleet,
+    name: &vtp_proto::ids::ModelName,
+    task: &TaskId,
+    trained: &mut TrainedModel,
+) -> Result<vtp_proto::registry::ModelVersion> {
+    let version = fleet
+        .register(
+            name,
+            task,
+            &trained.file,
+            trained.job,
+            &trained.spec,
+            &trained.episodes,
+            trained.metrics.clone(),
+        )
+        .await?;
+    trained.version = Some(version.to_string());
+    Ok(version)
 }
 
 /// Teaches one demonstration on a fresh simulated cell through the
@@ -530,7 +702,7 @@ async fn train(
         LightingMeasure::Diversify { .. } => "diversification",
     }
     .to_owned();
-    let job = client.submit(spec, "demo").await?;
+    let job = client.submit(spec.clone(), fleet::OPERATOR).await?;
     let (mut reports, _watching) = client.watch(job).await?;
     let mut curve = Vec::new();
     let mut poll = tokio::time::interval(Duration::from_millis(500));
@@ -567,7 +739,11 @@ async fn train(
     let file = data.join("models").join(format!("{name}.vtpm"));
     client.download(job, &file, |_, _| {}).await?;
     let model = Model::decode(&std::fs::read(&file)?)?;
+    let metrics = TrainingMetrics::from(&result);
     Ok(TrainedModel {
+        spec,
+        metrics,
+        version: None,
         name: name.into(),
         job: job.0,
         file,
@@ -745,6 +921,24 @@ fn print_tables(summary: &Summary) {
             model.bpm_seconds,
             model.epochs,
             model.file.display()
+        );
+    }
+    println!(
+        "\nfleet (registry key {}...; every cell runs only what it signed)",
+        &summary.fleet.registry_key[..16]
+    );
+    for step in &summary.fleet.steps {
+        println!(
+            "  {:<62} {:<8} {:<10} by {:<18} {:>5.2} s",
+            step.what, step.version, step.outcome, step.asked_by, step.seconds
+        );
+    }
+    print_rows(&summary.fleet_playback);
+    println!("  history (what ran where, who asked):");
+    for row in &summary.fleet.history {
+        println!(
+            "    {:<8} {:<8} rollout {:<3} {:<10} asked by {}",
+            row.cell, row.version, row.rollout, row.state, row.requested_by
         );
     }
     println!("\ntargets");

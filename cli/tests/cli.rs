@@ -678,10 +678,13 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
     ]);
     assert!(demo.status.success(), "{}", stderr(&demo));
     let summary: serde_json::Value = serde_json::from_slice(&demo.stdout).unwrap();
-    // Four models came back from the trainer over Zenoh, as files `vtp
-    // play` takes.
+    // Five models came back from the trainer over Zenoh (four from cell
+    // 1's demonstrations, one retrained on cell 2's), as files `vtp play`
+    // takes.
     let models = summary["models"].as_array().unwrap();
-    assert_eq!(models.len(), 4);
+    assert_eq!(models.len(), 5);
+    assert_eq!(models[0]["version"], "push@1");
+    assert_eq!(models[4]["version"], "push@2");
     for model in models {
         let file = std::path::PathBuf::from(model["file"].as_str().unwrap());
         let shown = vtp(&["model", "show", file.to_str().unwrap(), "--json"]);
@@ -704,12 +707,65 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
         .find(|t| t["what"].as_str().unwrap().contains("no measure"))
         .unwrap();
     assert_eq!(failure["met"], true, "{failure}");
+    // The fleet story: push@1 by canary to both cells, push@2 to cell 2,
+    // rolled back; each step succeeded and says who asked; the history
+    // has every activation, and both cells end on push@1.
+    let fleet = &summary["fleet"];
+    let steps = fleet["steps"].as_array().unwrap();
+    let outcomes: Vec<(&str, &str)> = steps
+        .iter()
+        .map(|s| {
+            (
+                s["version"].as_str().unwrap(),
+                s["outcome"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        outcomes,
+        [
+            ("push@1", "registered"),
+            ("push@1", "succeeded"),
+            ("push@2", "registered"),
+            ("push@2", "succeeded"),
+            ("push@1", "succeeded"),
+        ],
+        "{fleet}"
+    );
+    assert!(
+        steps
+            .iter()
+            .all(|s| !s["asked_by"].as_str().unwrap().is_empty())
+    );
+    let activations: Vec<(&str, &str)> = fleet["history"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|h| h["state"] == "activated")
+        .map(|h| (h["cell"].as_str().unwrap(), h["version"].as_str().unwrap()))
+        .collect();
+    assert_eq!(
+        activations,
+        [
+            ("cell-1", "push@1"),
+            ("cell-2", "push@1"),
+            ("cell-2", "push@2"),
+            ("cell-2", "push@1"),
+        ],
+        "{fleet}"
+    );
+    for cell in fleet["cells"].as_array().unwrap() {
+        assert_eq!(cell[1], "push@1", "{cell}");
+    }
+    assert!(fleet["rollback_seconds"].as_f64().unwrap() > 0.0);
+    assert_eq!(summary["fleet_playback"].as_array().unwrap().len(), 1);
     for figure in [
         "index.html",
         "starts.png",
         "paths.png",
         "pca.png",
         "residual.png",
+        "loop.png",
     ] {
         assert!(report.join(figure).exists(), "{figure}");
     }

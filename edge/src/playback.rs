@@ -176,6 +176,23 @@ pub struct PlaybackOutcome {
     pub compute_ms_p99: f64,
     /// Per-tick computation time, ms: largest.
     pub compute_ms_max: f64,
+    /// Ticks per [`COMPUTE_HISTOGRAM_BIN_MS`]-wide bin of computation
+    /// time, from 0 ms; the last bin also counts every longer tick.
+    pub compute_ms_histogram: Vec<u32>,
+}
+
+/// Width of a bin of [`PlaybackOutcome::compute_ms_histogram`], ms.
+pub const COMPUTE_HISTOGRAM_BIN_MS: f64 = 0.05;
+/// Bins of the histogram: 0 to 5 ms, then everything longer.
+pub const COMPUTE_HISTOGRAM_BINS: usize = 101;
+
+fn histogram(sorted_ms: &[f64]) -> Vec<u32> {
+    let mut bins = vec![0u32; COMPUTE_HISTOGRAM_BINS];
+    for &ms in sorted_ms {
+        let bin = ((ms / COMPUTE_HISTOGRAM_BIN_MS) as usize).min(COMPUTE_HISTOGRAM_BINS - 1);
+        bins[bin] += 1;
+    }
+    bins
 }
 
 /// Why playback could not run (as opposed to a stop it decided).
@@ -226,6 +243,7 @@ impl Timing {
             compute_ms_median: percentile(&self.0, 0.5),
             compute_ms_p99: percentile(&self.0, 0.99),
             compute_ms_max: self.0.last().copied().unwrap_or(0.0),
+            compute_ms_histogram: histogram(&self.0),
             hand_path_mm,
         }
     }

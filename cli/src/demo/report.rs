@@ -7,6 +7,7 @@ use super::{Row, Summary};
 use anyhow::{Context, Result};
 use std::fmt::Write as _;
 use std::path::Path;
+use vtp_edge::playback::{COMPUTE_HISTOGRAM_BIN_MS, COMPUTE_HISTOGRAM_BINS};
 
 type Rgb = [u8; 3];
 const GREY: Rgb = [170, 170, 170];
@@ -223,6 +224,107 @@ fn residual_figure(summary: &Summary, path: &Path) -> Result<()> {
     canvas.save(path)
 }
 
+/// Every playback's per-tick computation times, summed bin by bin.
+fn loop_histogram(summary: &Summary) -> Vec<u32> {
+    let mut bins = vec![0u32; COMPUTE_HISTOGRAM_BINS];
+    let played = summary
+        .demonstration_starts
+        .iter()
+        .filter(|row| row.label.ends_with("vtp"))
+        .chain(&summary.spread)
+        .chain(&summary.lighting)
+        .chain(&summary.fleet_playback);
+    for row in played {
+        for (bin, count) in bins.iter_mut().zip(&row.result.compute_ms_histogram) {
+            *bin += count;
+        }
+    }
+    bins
+}
+
+/// Bars of `bins` (0.05 ms each, left to right), heights on a log scale
+/// so a few slow ticks stay visible beside thousands of fast ones.
+fn loop_figure(bins: &[u32], path: &Path) -> Result<()> {
+    const BAR: usize = 4;
+    let (width, height) = (bins.len() * BAR + 2, 200usize);
+    let mut canvas = Canvas::new(width, height, (0.0, 1.0, 0.0, 1.0));
+    let top = bins.iter().copied().max().unwrap_or(0).max(1) as f32;
+    for (index, &count) in bins.iter().enumerate() {
+        if count == 0 {
+            continue;
+        }
+        let fraction = (1.0 + count as f32).ln() / (1.0 + top).ln();
+        let bar = ((height - 2) as f32 * fraction).round().max(1.0) as usize;
+        let color = if index == bins.len() - 1 { RED } else { BLUE };
+        for x in 0..BAR - 1 {
+            for y in 0..bar {
+                canvas.set((1 + index * BAR + x) as i64, (height - 2 - y) as i64, color);
+            }
+        }
+    }
+    canvas.save(path)
+}
+
+fn fleet_section(html: &mut String, summary: &Summary) {
+    let fleet = &summary.fleet;
+    let _ = write!(
+        html,
+        "<h2>Fleet: registry, canary rollout, retraining, rollback</h2><p>Every cell pinned the registry's public key <code>{}</code> and runs only what it signed. Each rollout step waits for the cells' reports: a cell reports Activated after verifying the signed order, fetching the artifact, checking its hash and passing the probe health check, between playbacks.</p><table><tr><th>step</th><th>version</th><th>rollout</th><th>outcome</th><th>asked by</th><th>seconds</th></tr>",
+        fleet.registry_key
+    );
+    for step in &fleet.steps {
+        let _ = write!(
+            html,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.2}</td></tr>",
+            html_escape(&step.what),
+            step.version,
+            step.rollout.map_or("-".into(), |r| r.to_string()),
+            step.outcome,
+            html_escape(&step.asked_by),
+            step.seconds
+        );
+    }
+    html.push_str("</table>");
+    if let Some(seconds) = fleet.rollback_seconds {
+        let _ = write!(
+            html,
+            "<p>The rollback: {:.3} s from the command to the previous model active on cell-2 (from the cell's own disk; target 1 s).</p>",
+            seconds
+        );
+    }
+    rows_table(html, &summary.fleet_playback);
+    html.push_str("<h3>History: what ran where, since when, who asked</h3><table><tr><th>cell</th><th>version</th><th>rollout</th><th>asked by</th><th>state</th><th>since (ms since epoch)</th></tr>");
+    for row in &fleet.history {
+        let _ = write!(
+            html,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            row.cell,
+            row.version,
+            row.rollout,
+            html_escape(&row.requested_by),
+            row.state,
+            row.since_unix_ms
+        );
+    }
+    let _ = write!(
+        html,
+        "</table><details><summary>The registry's audit history ({} entries)</summary><table><tr><th>#</th><th>who</th><th>what</th><th>subject</th><th>detail</th></tr>",
+        fleet.audit.len()
+    );
+    for entry in &fleet.audit {
+        let _ = write!(
+            html,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            entry.id,
+            html_escape(&entry.actor),
+            html_escape(&entry.action),
+            html_escape(&entry.subject),
+            html_escape(&entry.detail)
+        );
+    }
+    html.push_str("</table></details>");
+}
+
 fn rows_table(html: &mut String, rows: &[Row]) {
     html.push_str("<table><tr><th>start</th><th>x, y (mm)</th><th>lamps</th><th>terminated</th><th>error (mm)</th><th>error (deg)</th><th>steps</th><th>why it stopped</th></tr>");
     for row in rows {
@@ -256,6 +358,8 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     paths_figure(summary, &dir.join("paths.png"))?;
     pca_figure(summary, &dir.join("pca.png"))?;
     residual_figure(summary, &dir.join("residual.png"))?;
+    let loop_bins = loop_histogram(summary);
+    loop_figure(&loop_bins, &dir.join("loop.png"))?;
     let mut html = String::from(
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>vtp demo report</title><style>\
          body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}\
@@ -336,6 +440,15 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
         );
     }
     html.push_str("</table>");
+    let ticks: u32 = loop_bins.iter().sum();
+    let _ = write!(
+        html,
+        "<figure><img src=\"loop.png\"><figcaption>Loop timing: computation per playback tick (frame to factor scores to network to clamped target), {} ticks of every playback above, in {} ms bins from 0 (left) to 5 ms; the red bar counts every longer tick ({}). Heights are logarithmic. The 30 Hz period is 33.3 ms.</figcaption></figure>",
+        ticks,
+        COMPUTE_HISTOGRAM_BIN_MS,
+        loop_bins.last().copied().unwrap_or(0)
+    );
+    fleet_section(&mut html, summary);
     let _ = write!(
         html,
         "<p>Streaming: {} records stored at the trainer ({} by back-fill, {} duplicates dropped).</p></body></html>",

@@ -1,0 +1,358 @@
+//! The demo's fleet: the registry service on the back-end's session (as
+//! `vtp registry` runs it) and one deployment agent per cell on the cell's
+//! own session (as `vtp edge --registry-key` runs it). Versions are
+//! registered, rolled out and rolled back through `RegistryClient`, the
+//! same requests `vtp register`, `vtp rollout` and `vtp rollback` send;
+//! each step is kept for the summary with who asked.
+
+use anyhow::{Context, Result, bail};
+use serde::Serialize;
+use std::path::Path;
+use std::time::{Duration, Instant};
+use tokio_util::sync::CancellationToken;
+use vtp_edge::deploy::installed::PlaybackLease;
+use vtp_edge::deploy::{DeployAgent, DeployConfig};
+use vtp_policy::ComponentPrecision;
+use vtp_proto::ImageSize;
+use vtp_proto::ids::{CellId, ModelName, TaskId};
+use vtp_proto::jobs::{JobId, JobSpec};
+use vtp_proto::keys::Keys;
+use vtp_proto::registry::{
+    Lineage, ModelVersion, RolloutId, RolloutState, RolloutStrategy, TrainingMetrics,
+};
+use vtp_registry::client::RegistryClient;
+use vtp_registry::service::{RegistryConfig, RegistryService};
+use zenoh::Session;
+
+/// Who the demo says asked for each step (the audit history keeps it).
+pub const OPERATOR: &str = "operator-ana";
+/// Who rolls versions out and back.
+pub const FLEET_MANAGER: &str = "fleet-manager-ben";
+/// How long a rollout may take before the demo gives up.
+const ROLLOUT_LIMIT: Duration = Duration::from_secs(120);
+/// How often the demo asks how a rollout stands.
+const POLL: Duration = Duration::from_millis(10);
+
+/// One step of the fleet story, as it happened.
+#[derive(Clone, Debug, Serialize)]
+pub struct FleetStep {
+    /// What was done, in words.
+    pub what: String,
+    /// The version concerned.
+    pub version: String,
+    /// The rollout, for rollouts and rollbacks.
+    pub rollout: Option<u64>,
+    /// How it ended (a rollout's final state, or "registered").
+    pub outcome: String,
+    /// Who asked.
+    pub asked_by: String,
+    /// From the command to the registry's final state.
+    pub seconds: f64,
+}
+
+/// A row of the registry's history: what ran where, since when.
+#[derive(Clone, Debug, Serialize)]
+pub struct HistoryRow {
+    pub cell: String,
+    pub version: String,
+    pub rollout: u64,
+    pub requested_by: String,
+    pub state: String,
+    pub since_unix_ms: u64,
+    pub reason: Option<String>,
+}
+
+/// A row of the registry's audit history.
+#[derive(Clone, Debug, Serialize)]
+pub struct AuditRow {
+    pub id: u64,
+    pub actor: String,
+    pub action: String,
+    pub subject: String,
+    pub detail: String,
+}
+
+/// What the fleet did, for the summary and the report.
+#[derive(Clone, Debug, Serialize)]
+pub struct FleetSummary {
+    /// The registry's public key every cell pinned.
+    pub registry_key: String,
+    pub steps: Vec<FleetStep>,
+    /// The registry's history of both cells, oldest first.
+    pub history: Vec<HistoryRow>,
+    /// Every audit entry.
+    pub audit: Vec<AuditRow>,
+    /// What each cell runs at the end, by the registry's account.
+    pub cells: Vec<(String, Option<String>)>,
+    /// The rollback of cell 2: command to the previous model active on
+    /// the cell (taken from its own disk).
+    pub rollback_seconds: Option<f64>,
+}
+
+/// The running registry and deployment agents.
+pub struct Fleet {
+    service: RegistryService,
+    client: RegistryClient,
+    agents: Vec<(CellId, DeployAgent)>,
+    steps: Vec<FleetStep>,
+    registry_key: String,
+    rollback_seconds: Option<f64>,
+}
+
+impl Fleet {
+    /// Starts the registry on `router` and an agent per cell on the cell's
+    /// session; returns once every cell is online at the registry.
+    pub async fn start(
+        data: &Path,
+        keys: &Keys,
+        router: Session,
+        cells: &[(CellId, Session)],
+        camera: ImageSize,
+        shutdown: CancellationToken,
+    ) -> Result<Fleet> {
+        let service = RegistryService::start(
+            &RegistryConfig {
+                data: data.join("registry"),
+                keys: keys.clone(),
+            },
+            router.clone(),
+            shutdown.clone(),
+        )
+        .await
+        .context("starting the registry")?;
+        let client = RegistryClient::new(router, keys.clone());
+        // Each cell pins the key at set-up, as an integrator would with
+        // the key `vtp registry` prints.
+        let pinned = service.registry().public_key();
+        let mut agents = Vec::new();
+        for (cell, session) in cells {
+            let agent = DeployAgent::start(
+                DeployConfig {
+                    cell: cell.clone(),
+                    keys: keys.clone(),
+                    dir: data.join(format!("deployed-{cell}")),
+                    registry_key: pinned,
+                    image: camera,
+                    precision: ComponentPrecision::Int8,
+                },
+                session.clone(),
+                shutdown.clone(),
+            )
+            .await
+            .with_context(|| format!("starting {cell}'s deployment agent"))?;
+            agents.push((cell.clone(), agent));
+        }
+        let deadline = Instant::now() + ROLLOUT_LIMIT;
+        loop {
+            let online = client.cells().await?.iter().filter(|c| c.online).count();
+            if online == cells.len() {
+                break;
+            }
+            if Instant::now() > deadline {
+                bail!(
+                    "only {online} of {} cells came online at the registry",
+                    cells.len()
+                );
+            }
+            tokio::time::sleep(POLL).await;
+        }
+        Ok(Fleet {
+            service,
+            client,
+            agents,
+            steps: Vec::new(),
+            registry_key: pinned.iter().map(|b| format!("{b:02x}")).collect(),
+            rollback_seconds: None,
+        })
+    }
+
+    /// Registers a trained model file as the next version of `name`.
+    #[allow(clippy::too_many_arguments)]
+    pub async fn register(
+        &mut self,
+        name: &ModelName,
+        task: &TaskId,
+        file: &Path,
+        job: u64,
+        spec: &JobSpec,
+        episodes: &[u64],
+        metrics: TrainingMetrics,
+    ) -> Result<ModelVersion> {
+        let started = Instant::now();
+        let bytes = tokio::fs::read(file).await?;
+        let lineage = Lineage {
+            cell: spec.cell.clone(),
+            task: task.clone(),
+            episodes: episodes.to_vec(),
+            job: Some(JobId(job)),
+            parameters: Some(spec.clone()),
+            metrics: Some(metrics),
+            trainer_version: env!("CARGO_PKG_VERSION").into(),
+        };
+        let info = self
+            .client
+            .register(name, task, &bytes, &lineage, OPERATOR, |_, _| {})
+            .await?;
+        self.steps.push(FleetStep {
+            what: format!(
+                "register job {job}'s model (demonstrations of {})",
+                spec.cell
+            ),
+            version: info.model.to_string(),
+            rollout: None,
+            outcome: "registered".into(),
+            asked_by: OPERATOR.into(),
+            seconds: started.elapsed().as_secs_f64(),
+        });
+        Ok(info.model)
+    }
+
+    async fn until_finished(&self, rollout: RolloutId) -> Result<RolloutState> {
+        let deadline = Instant::now() + ROLLOUT_LIMIT;
+        loop {
+            let status = self.client.rollout(rollout).await?;
+            if !status.state.holds_cells() {
+                return Ok(status.state);
+            }
+            if Instant::now() > deadline {
+                bail!(
+                    "rollout {rollout} still {} after {ROLLOUT_LIMIT:?}",
+                    status.state.as_str()
+                );
+            }
+            tokio::time::sleep(POLL).await;
+        }
+    }
+
+    /// Rolls `version` out and waits for the outcome; an unsuccessful
+    /// rollout is an error (the demo's story needs it to succeed).
+    pub async fn rollout(
+        &mut self,
+        what: &str,
+        version: &ModelVersion,
+        cells: &[CellId],
+        strategy: RolloutStrategy,
+    ) -> Result<()> {
+        let started = Instant::now();
+        let rollout = self
+            .client
+            .start_rollout(version, cells, &strategy, FLEET_MANAGER)
+            .await?;
+        let state = self.until_finished(rollout).await?;
+        self.steps.push(FleetStep {
+            what: what.into(),
+            version: version.to_string(),
+            rollout: Some(rollout.0),
+            outcome: state.as_str().into(),
+            asked_by: FLEET_MANAGER.into(),
+            seconds: started.elapsed().as_secs_f64(),
+        });
+        if state != RolloutState::Succeeded {
+            let status = self.client.rollout(rollout).await?;
+            bail!(
+                "{what}: rollout {rollout} ended {}: {status:#?}",
+                state.as_str()
+            );
+        }
+        Ok(())
+    }
+
+    /// Rolls `cell` back to its previous version; records how long the
+    /// cell took to run it again.
+    pub async fn rollback(&mut self, what: &str, cell: &CellId) -> Result<()> {
+        let started = Instant::now();
+        let agent = &self.agent(cell)?.1;
+        let before = agent.slot().current().map(|model| model.version.clone());
+        let rollout = self.client.rollback_cell(cell, None, FLEET_MANAGER).await?;
+        let target = self.client.rollout(rollout).await?.cells[0].target.clone();
+        let deadline = Instant::now() + ROLLOUT_LIMIT;
+        while agent.slot().current().map(|model| model.version.clone()) != Some(target.clone()) {
+            if Instant::now() > deadline {
+                bail!("{cell} did not return from {before:?} to {target}");
+            }
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        self.rollback_seconds = Some(started.elapsed().as_secs_f64());
+        let state = self.until_finished(rollout).await?;
+        self.steps.push(FleetStep {
+            what: what.into(),
+            version: target.to_string(),
+            rollout: Some(rollout.0),
+            outcome: state.as_str().into(),
+            asked_by: FLEET_MANAGER.into(),
+            seconds: started.elapsed().as_secs_f64(),
+        });
+        Ok(())
+    }
+
+    fn agent(&self, cell: &CellId) -> Result<&(CellId, DeployAgent)> {
+        self.agents
+            .iter()
+            .find(|(id, _)| id == cell)
+            .with_context(|| format!("no deployment agent for {cell}"))
+    }
+
+    /// The model `cell` plays now, held for one playback series (no
+    /// switch happens on that cell meanwhile).
+    pub fn lease(&self, cell: &CellId) -> Result<PlaybackLease> {
+        self.agent(cell)?
+            .1
+            .slot()
+            .begin_playback()
+            .with_context(|| format!("{cell} has no model deployed"))
+    }
+
+    /// Reads history and audit, then stops the agents and the registry
+    /// (after the caller cancelled `shutdown`).
+    pub async fn finish(self, shutdown: &CancellationToken) -> Result<FleetSummary> {
+        let mut history: Vec<HistoryRow> = self
+            .client
+            .history(None, None)
+            .await?
+            .into_iter()
+            .map(|record| HistoryRow {
+                cell: record.cell.to_string(),
+                version: record.model.to_string(),
+                rollout: record.rollout.0,
+                requested_by: record.requested_by,
+                state: record.state.as_str().into(),
+                since_unix_ms: record.since_unix_ms,
+                reason: record.reason,
+            })
+            .collect();
+        history.sort_by_key(|row| (row.since_unix_ms, row.rollout));
+        let audit = self
+            .client
+            .audit(0, 10_000)
+            .await?
+            .into_iter()
+            .map(|entry| AuditRow {
+                id: entry.id,
+                actor: entry.actor,
+                action: entry.action,
+                subject: entry.subject,
+                detail: entry.detail,
+            })
+            .collect();
+        let cells = self
+            .client
+            .cells()
+            .await?
+            .into_iter()
+            .map(|cell| (cell.cell.to_string(), cell.running.map(|v| v.to_string())))
+            .collect();
+        shutdown.cancel();
+        for (_, agent) in self.agents {
+            agent.stopped().await?;
+        }
+        self.service.stopped().await?;
+        Ok(FleetSummary {
+            registry_key: self.registry_key,
+            steps: self.steps,
+            history,
+            audit,
+            cells,
+            rollback_seconds: self.rollback_seconds,
+        })
+    }
+}
