@@ -33,7 +33,7 @@ use vtp_edge::teach::{TeachConfig, teach};
 use vtp_edge::teleop::StickScaling;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::ids::{CellId, TaskId};
-use vtp_proto::jobs::{JobPhase, JobSpec, JobState};
+use vtp_proto::jobs::JobSpec;
 use vtp_proto::keys::Keys;
 use vtp_proto::{LightingMeasure, Model};
 use vtp_sim::camera::CameraConfig;
@@ -233,6 +233,7 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
             keys: keys.clone(),
             scheduler: SchedulerConfig::default(),
             auto_train: Vec::new(),
+            publish: false,
         },
         router.clone(),
         shutdown.clone(),
@@ -531,31 +532,16 @@ async fn train(
     }
     .to_owned();
     let job = client.submit(spec, "demo").await?;
-    let (mut reports, _watching) = client.watch(job).await?;
     let mut curve = Vec::new();
-    let mut poll = tokio::time::interval(Duration::from_millis(500));
-    let status = loop {
-        tokio::select! {
-            Some(report) = reports.recv() => {
-                bar.set_position((report.fraction * 1000.0) as u64);
-                bar.set_message(format!("{:?}", report.phase));
-                if let (Some(epoch), Some(residual)) = (report.epoch, report.residual) {
-                    curve.push((epoch, residual));
-                }
-                if !matches!(report.phase, JobPhase::Done | JobPhase::Failed | JobPhase::Cancelled) {
-                    continue;
-                }
+    let status = client
+        .wait(job, |report| {
+            bar.set_position((report.fraction * 1000.0) as u64);
+            bar.set_message(format!("{:?}", report.phase));
+            if let (Some(epoch), Some(residual)) = (report.epoch, report.residual) {
+                curve.push((epoch, residual));
             }
-            _ = poll.tick() => {}
-        }
-        let status = client.status(job).await?;
-        if matches!(
-            status.state,
-            JobState::Succeeded | JobState::Failed | JobState::Cancelled
-        ) {
-            break status;
-        }
-    };
+        })
+        .await?;
     let Some(result) = status.result else {
         bail!(
             "training job {} ({name}) ended {:?}: {}",

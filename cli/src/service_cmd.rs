@@ -82,6 +82,11 @@ pub struct TrainerArgs {
     /// completes (repeatable).
     #[arg(long, value_name = "CELL:TASK")]
     auto_train: Vec<String>,
+    /// Register every model a job produces in the registry (same Zenoh
+    /// network and namespace) as the next version of the model named after
+    /// the job's task; retried until the registry answers.
+    #[arg(long)]
+    publish: bool,
     #[command(flatten)]
     bus: BusArgs,
 }
@@ -166,10 +171,15 @@ pub fn trainer(args: &TrainerArgs) -> Result<()> {
     runtime.block_on(async {
         let session = vtp_bus::open(&bus).await?;
         eprintln!(
-            "trainer: data {}, listening on {}, namespace {} (Ctrl-C stops)",
+            "trainer: data {}, listening on {}, namespace {}{} (Ctrl-C stops)",
             args.data.display(),
             bus.listen.join(", "),
-            bus.namespace
+            bus.namespace,
+            if args.publish {
+                ", publishing models into the registry"
+            } else {
+                ""
+            }
         );
         service::run(
             TrainerConfig {
@@ -180,6 +190,7 @@ pub fn trainer(args: &TrainerArgs) -> Result<()> {
                     ..SchedulerConfig::default()
                 },
                 auto_train,
+                publish: args.publish,
             },
             session.clone(),
             shutdown,

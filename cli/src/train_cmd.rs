@@ -6,11 +6,11 @@ use crate::service_cmd::BusArgs;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
-use std::time::Duration;
 use vtp_bus::BusMode;
 use vtp_proto::LightingMeasure;
 use vtp_proto::ids::{CellId, TaskId};
-use vtp_proto::jobs::{JobPhase, JobSpec, JobState, JobStatus};
+use vtp_proto::jobs::{JobSpec, JobState, JobStatus, Publication};
+use vtp_proto::registry::ModelVersion;
 use vtp_trainer::client::TrainerClient;
 
 /// `vtp train`.
@@ -104,11 +104,13 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             if args.json {
                 println!("{}", serde_json::json!({ "job": job.0, "state": "queued" }));
             } else {
-                println!("job {} queued; follow it with `vtp jobs` or `vtp train ... --wait`", job.0);
+                println!(
+                    "job {} queued; follow it with `vtp jobs` or `vtp train ... --wait`",
+                    job.0
+                );
             }
             return Ok(());
         }
-        let (mut progress, _subscription) = trainer.watch(job).await?;
         let bar = if args.json {
             ProgressBar::hidden()
         } else {
@@ -119,38 +121,30 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         )?);
         bar.set_prefix(job.0.to_string());
         bar.set_message("queued");
-        let mut poll = tokio::time::interval(Duration::from_secs(1));
-        let status = loop {
-            tokio::select! {
-                Some(report) = progress.recv() => {
-                    bar.set_position((report.fraction * 1000.0) as u64);
-                    let mut message = format!("{:?}", report.phase);
-                    if let Some(epoch) = report.epoch {
-                        message += &format!(" epoch {epoch}");
-                    }
-                    if let Some(residual) = report.residual {
-                        message += &format!(" residual {residual:.2e}");
-                    }
-                    if let Some(eta) = report.eta_seconds {
-                        message += &format!(" eta <= {eta:.0} s");
-                    }
-                    bar.set_message(message);
-                    if !matches!(report.phase, JobPhase::Done | JobPhase::Failed | JobPhase::Cancelled) {
-                        continue;
-                    }
+        let status = trainer
+            .wait(job, |report| {
+                bar.set_position((report.fraction * 1000.0) as u64);
+                let mut message = format!("{:?}", report.phase);
+                if let Some(epoch) = report.epoch {
+                    message += &format!(" epoch {epoch}");
                 }
-                _ = poll.tick() => {}
-            }
-            // Progress reports may be dropped; the queue's word is final.
-            let status = trainer.status(job).await?;
-            if matches!(status.state, JobState::Succeeded | JobState::Failed | JobState::Cancelled) {
-                break status;
-            }
-        };
+                if let Some(residual) = report.residual {
+                    message += &format!(" residual {residual:.2e}");
+                }
+                if let Some(eta) = report.eta_seconds {
+                    message += &format!(" eta <= {eta:.0} s");
+                }
+                bar.set_message(message);
+            })
+            .await?;
         bar.finish_and_clear();
         let written = match (&args.out, &status.result) {
             (Some(out), Some(_)) => {
-                let bar = if args.json { ProgressBar::hidden() } else { ProgressBar::new(0) };
+                let bar = if args.json {
+                    ProgressBar::hidden()
+                } else {
+                    ProgressBar::new(0)
+                };
                 bar.set_style(ProgressStyle::with_template(
                     "model [{bar:30}] {bytes}/{total_bytes}",
                 )?);
@@ -179,6 +173,23 @@ pub fn train(args: &TrainArgs) -> Result<()> {
     })
 }
 
+/// The version a job's model was registered as, if it was.
+fn registered_as(status: &JobStatus) -> Option<&ModelVersion> {
+    match &status.publication {
+        Some(Publication::Registered(version)) => Some(version),
+        _ => None,
+    }
+}
+
+/// The `registry` column of `vtp jobs`: the version, or where it stands.
+fn publication_cell(status: &JobStatus) -> String {
+    match &status.publication {
+        None => "-".into(),
+        Some(Publication::Registered(version)) => version.to_string(),
+        Some(other) => other.as_str().into(),
+    }
+}
+
 fn report(status: &JobStatus, written: Option<&(PathBuf, u64)>, json: bool) -> Result<()> {
     let result = status.result.as_ref();
     if json {
@@ -197,6 +208,8 @@ fn report(status: &JobStatus, written: Option<&(PathBuf, u64)>, json: bool) -> R
                 "model_hash": result.map(|r| r.model_hash.to_string()),
                 "model_bytes": result.map(|r| r.model_bytes),
                 "model_file": written.map(|(path, _)| path.display().to_string()),
+                "publication": status.publication.as_ref().map(Publication::as_str),
+                "registered_as": registered_as(status).map(|v| v.to_string()),
                 "seconds": match (status.started_unix_ms, status.finished_unix_ms) {
                     (Some(start), Some(end)) => Some((end - start) as f64 / 1e3),
                     _ => None,
@@ -228,6 +241,9 @@ fn report(status: &JobStatus, written: Option<&(PathBuf, u64)>, json: bool) -> R
             path.display(),
             path.display()
         );
+    }
+    if let Some(publication) = &status.publication {
+        println!("  registry: {publication} (`vtp jobs --all` shows it later)");
     }
     if let Some(error) = &status.error {
         println!("  error: {error}");
@@ -265,6 +281,9 @@ pub fn jobs(args: &JobsArgs) -> Result<()> {
                         "attempts": j.attempts,
                         "phase": j.progress.as_ref().map(|p| format!("{:?}", p.phase)),
                         "error": j.error,
+                        "publication": j.publication.as_ref().map(Publication::as_str),
+                        "registered_as": registered_as(j).map(|v| v.to_string()),
+                        "publication_detail": j.publication.as_ref().map(|p| p.to_string()),
                     })
                 })
                 .collect();
@@ -283,19 +302,29 @@ pub fn jobs(args: &JobsArgs) -> Result<()> {
             return Ok(());
         }
         println!(
-            "{:>5}  {:<16} {:<12} {:<10} {:<12} {:>8}",
-            "job", "cell", "task", "state", "asked by", "attempts"
+            "{:>5}  {:<16} {:<12} {:<10} {:<12} {:>8}  {:<16}",
+            "job", "cell", "task", "state", "asked by", "attempts", "registry"
         );
         for j in &jobs {
             println!(
-                "{:>5}  {:<16} {:<12} {:<10} {:<12} {:>8}",
+                "{:>5}  {:<16} {:<12} {:<10} {:<12} {:>8}  {:<16}",
                 j.id.0,
                 j.spec.cell.as_str(),
                 j.spec.task.as_str(),
                 format!("{:?}", j.state),
                 j.submitted_by,
-                j.attempts
+                j.attempts,
+                publication_cell(j)
             );
+        }
+        for j in &jobs {
+            if let Some(
+                publication @ (Publication::Pending { attempts: 1.., .. }
+                | Publication::Refused { .. }),
+            ) = &j.publication
+            {
+                println!("job {}: registry {publication}", j.id.0);
+            }
         }
         Ok(())
     })

@@ -17,6 +17,7 @@
 
 use crate::ids::{CellId, TaskId};
 use crate::model::{BpmParams, ContentHash, LightingMeasure, StopReason};
+use crate::registry::ModelVersion;
 use crate::wire::WireMessage;
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -334,6 +335,64 @@ pub struct JobStatus {
     pub result: Option<JobResult>,
     /// Its latest progress report, kept across trainer restarts.
     pub progress: Option<JobProgress>,
+    /// Where its model stands in the registry, for a job that succeeded
+    /// while the trainer published models (`None`: not to be published).
+    pub publication: Option<Publication>,
+}
+
+/// A succeeded job's model on its way into the registry (see the trainer's
+/// `publish` module for the retry rule).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Publication {
+    /// Not registered yet: the registry has not been reached, or the
+    /// attempts so far failed.
+    Pending {
+        /// Attempts made so far.
+        attempts: u32,
+        /// Why the latest attempt failed, once one has.
+        last_error: Option<String>,
+    },
+    /// Registered as this version.
+    Registered(ModelVersion),
+    /// The registry refused it every time it was asked; it is not asked
+    /// again (`vtp register --job` registers it by hand).
+    Refused {
+        /// Attempts made.
+        attempts: u32,
+        /// The registry's latest reason.
+        reason: String,
+    },
+}
+
+impl Publication {
+    /// The state's name, as shown and as stored.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Publication::Pending { .. } => "pending",
+            Publication::Registered(_) => "registered",
+            Publication::Refused { .. } => "refused",
+        }
+    }
+}
+
+impl fmt::Display for Publication {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Publication::Pending { attempts: 0, .. } => formatter.write_str("pending"),
+            Publication::Pending {
+                attempts,
+                last_error,
+            } => write!(
+                formatter,
+                "pending after {attempts} attempts: {}",
+                last_error.as_deref().unwrap_or("no reason recorded")
+            ),
+            Publication::Registered(version) => write!(formatter, "{version}"),
+            Publication::Refused { attempts, reason } => {
+                write!(formatter, "refused {attempts} times: {reason}")
+            }
+        }
+    }
 }
 
 /// Which part of a job is running.
@@ -464,7 +523,8 @@ pub enum JobResponse {
 
 impl WireMessage for JobResponse {
     const TAG: [u8; 4] = *b"VJRS";
-    const VERSION: u16 = 1;
+    /// 2: [`JobStatus::publication`].
+    const VERSION: u16 = 2;
 }
 
 #[cfg(test)]

@@ -15,7 +15,7 @@
 //! NS/trainer/alive         trainer liveliness token
 //! NS/registry              registry queryable RegistryRequest -> RegistryResponse
 //! NS/registry/alive        registry liveliness token
-//! NS/registry/versions     registry -> anyone  a new version was registered
+//! NS/registry/versions     registry -> anyone  VersionRegistered, a new version
 //! NS/cell/CELL/orders      registry -> edge  SignedOrder
 //! NS/cell/CELL/report      edge -> registry  DeploymentReport
 //! ```

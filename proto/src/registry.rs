@@ -328,6 +328,51 @@ impl WireMessage for Lineage {
     const VERSION: u16 = 1;
 }
 
+/// "A new version was registered": what the registry publishes on
+/// `NS/registry/versions` after each registration, whoever asked for it
+/// (the trainer publishing a job's model, `vtp register`). A notice only:
+/// it is not stored, and one missed (no subscriber then, a dropped link) is
+/// found with [`RegistryRequest::Versions`].
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct VersionRegistered {
+    /// The new version.
+    pub model: ModelVersion,
+    /// The task it plays.
+    pub task: TaskId,
+    /// blake3 of its artifact, what a cell will be ordered to run.
+    pub artifact_hash: ContentHash,
+    /// Size of its artifact.
+    pub artifact_bytes: u64,
+    /// The cell whose demonstrations it was fitted on (its lineage).
+    pub cell: CellId,
+    /// The trainer's job that made it, if a job did.
+    pub job: Option<JobId>,
+    /// Who registered it.
+    pub created_by: String,
+    /// When, ms since the Unix epoch (registry clock).
+    pub created_unix_ms: u64,
+}
+
+impl From<&VersionInfo> for VersionRegistered {
+    fn from(info: &VersionInfo) -> VersionRegistered {
+        VersionRegistered {
+            model: info.model.clone(),
+            task: info.task.clone(),
+            artifact_hash: info.artifact_hash,
+            artifact_bytes: info.artifact_bytes,
+            cell: info.lineage.cell.clone(),
+            job: info.lineage.job,
+            created_by: info.created_by.clone(),
+            created_unix_ms: info.created_unix_ms,
+        }
+    }
+}
+
+impl WireMessage for VersionRegistered {
+    const TAG: [u8; 4] = *b"VVRG";
+    const VERSION: u16 = 1;
+}
+
 /// Largest artifact chunk one reply carries (4 MiB, as the trainer's).
 pub const MAX_ARTIFACT_CHUNK: u32 = crate::jobs::MAX_ARTIFACT_CHUNK;
 

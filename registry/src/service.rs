@@ -14,6 +14,10 @@
 //! - sends signed orders on `NS/cell/CELL/orders` with
 //!   `CongestionControl::Block`, after a rollout or rollback is started,
 //!   after a report, and when a cell comes back;
+//! - announces every registered version on `NS/registry/versions`
+//!   ([`VersionRegistered`], `CongestionControl::Block`) before it answers
+//!   the registration, whoever registered it (the trainer publishing a
+//!   job's model, `vtp register`);
 //! - declares its own liveliness token (`NS/registry/alive`).
 //!
 //! Zenoh callbacks only decode and hand over to one task through bounded
@@ -37,7 +41,9 @@ use tokio_util::sync::CancellationToken;
 use vtp_bus::{DecodeErrors, decode, payload};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
-use vtp_proto::registry::{DeploymentReport, RegistryRequest, RegistryResponse};
+use vtp_proto::registry::{
+    DeploymentReport, RegistryRequest, RegistryResponse, VersionInfo, VersionRegistered,
+};
 use vtp_proto::{ContentHash, Model};
 use zenoh::Session;
 use zenoh::qos::CongestionControl;
@@ -101,6 +107,8 @@ pub struct ServiceStats {
     pub reports_misaddressed: AtomicU64,
     /// Times [`PRESENCE_QUEUE`] overflowed and presence was read afresh.
     pub presence_resyncs: AtomicU64,
+    /// New versions announced on `NS/registry/versions`.
+    pub versions_announced: AtomicU64,
 }
 
 /// A started registry service.
@@ -340,9 +348,9 @@ struct Upload {
 struct Serving {
     /// The registry.
     registry: Registry,
-    /// Orders go out on it.
+    /// Orders and version notices go out on it.
     session: Session,
-    /// Where orders go.
+    /// Where orders and notices go.
     keys: Keys,
     /// Counters.
     stats: Arc<ServiceStats>,
@@ -486,12 +494,36 @@ impl Serving {
                     .register_version(&name, &task, &bytes, &lineage, &created_by)
                     .await?;
                 tracing::info!(%version, by = %created_by, "version registered");
-                RegistryResponse::Registered(Box::new(registry.version(&version).await?))
+                let info = registry.version(&version).await?;
+                self.announce(&info).await;
+                RegistryResponse::Registered(Box::new(info))
             }
             RegistryRequest::ArtifactSignature(hash) => {
                 RegistryResponse::ArtifactSignature(registry.signed_artifact_hash(&hash).await?)
             }
         })
+    }
+
+    /// Tells whoever listens on `NS/registry/versions` that `info` exists.
+    /// A notice that does not go out is only logged: the version is in the
+    /// database, and a subscriber catches up with `Versions`.
+    async fn announce(&self, info: &VersionInfo) {
+        match self
+            .session
+            .put(
+                self.keys.registry_versions(),
+                payload(&VersionRegistered::from(info)),
+            )
+            .congestion_control(CongestionControl::Block)
+            .await
+        {
+            Ok(()) => {
+                self.stats
+                    .versions_announced
+                    .fetch_add(1, Ordering::Relaxed);
+            }
+            Err(error) => tracing::warn!(version = %info.model, %error, "announcing a version"),
+        }
     }
 
     /// One chunk of an upload (see [`RegistryRequest::UploadArtifact`]).

@@ -7,7 +7,7 @@ use tokio::sync::mpsc;
 use vtp_bus::{AskError, decode};
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{
-    JobId, JobProgress, JobRequest, JobResponse, JobSpec, JobStatus, MAX_ARTIFACT_CHUNK,
+    JobId, JobPhase, JobProgress, JobRequest, JobResponse, JobSpec, JobStatus, MAX_ARTIFACT_CHUNK,
 };
 use vtp_proto::keys::Keys;
 use vtp_proto::wire::WireError;
@@ -18,6 +18,9 @@ pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
 /// Progress reports buffered for a watcher; older ones are dropped when
 /// it falls behind (the next report supersedes them).
 pub const WATCH_QUEUE: usize = 64;
+/// How often [`TrainerClient::wait`] asks for the job's status when no
+/// final report came: reports may be dropped; the queue's word is final.
+pub const WAIT_POLL_INTERVAL: Duration = Duration::from_secs(1);
 
 /// Why a request failed.
 #[derive(Debug, thiserror::Error)]
@@ -136,6 +139,37 @@ impl TrainerClient {
             .await
             .map_err(|e| ClientError::Zenoh(e.to_string()))?;
         Ok((receiver, subscriber))
+    }
+
+    /// Waits until `job` has finished and returns its final status;
+    /// `on_progress` sees each progress report on the way. A final report
+    /// (or, failing reports, every [`WAIT_POLL_INTERVAL`]) makes it ask the
+    /// queue, whose answer decides; the status is also asked for at once,
+    /// so a job that finished before the call returns without a report.
+    pub async fn wait(
+        &self,
+        job: JobId,
+        mut on_progress: impl FnMut(&JobProgress),
+    ) -> Result<JobStatus, ClientError> {
+        let (mut reports, _subscription) = self.watch(job).await?;
+        // The first tick is immediate: the status after subscribing.
+        let mut poll = tokio::time::interval(WAIT_POLL_INTERVAL);
+        poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                Some(report) = reports.recv() => {
+                    on_progress(&report);
+                    if !matches!(report.phase, JobPhase::Done | JobPhase::Failed | JobPhase::Cancelled) {
+                        continue;
+                    }
+                }
+                _ = poll.tick() => {}
+            }
+            let status = self.status(job).await?;
+            if status.state.is_finished() {
+                return Ok(status);
+            }
+        }
     }
 
     /// Fetches a finished job's model artifact in chunks and writes it to

@@ -1,6 +1,6 @@
 //! The trainer: fitting a view-based model (PCA, training-set construction,
 //! BPM) and the service that many cells share (demonstration store, job
-//! queue, Zenoh ingest).
+//! queue, Zenoh ingest, publication into the registry).
 //!
 //! The fitting modules (`bpm`, `fit`, `gram`, `pca`, `synthetic`) are
 //! synchronous and deterministic under a seed; the async service modules
@@ -12,6 +12,7 @@ pub mod fit;
 pub mod gram;
 pub mod ingest;
 pub mod pca;
+pub mod publish;
 pub mod queue;
 pub mod runner;
 pub mod scheduler;

@@ -17,6 +17,10 @@
 //! (`... WHERE state = 'running'`), so claiming, cancelling and finishing
 //! cannot interleave into an impossible state even with several callers.
 
+mod publication;
+
+pub use publication::{MAX_PUBLISH_REFUSALS, PublishAttempt};
+
 use crate::store::now_unix_ms;
 use sqlx::Row;
 use sqlx::sqlite::{SqlitePool, SqliteRow};
@@ -101,16 +105,36 @@ pub struct InterruptedJobs {
 pub struct JobQueue {
     /// The store's pool (the same database as the demonstrations).
     pool: SqlitePool,
+    /// A job that succeeds is marked for publication into the registry in
+    /// the statement that records its success, so a crash cannot lose the
+    /// publication (see [`crate::publish`]).
+    mark_for_publication: bool,
 }
 
 const STATUS_COLUMNS: &str = "id, spec, state, submitted_by, submitted_unix_ms, started_unix_ms,
-    finished_unix_ms, attempts, cancel_requested_by, error, result, progress";
+    finished_unix_ms, attempts, cancel_requested_by, error, result, progress,
+    publication, publish_attempts, publish_error, published_model, published_version";
 
 impl JobQueue {
     /// The queue in the database of `pool` (schema from the store's
     /// migrations).
     pub fn new(pool: SqlitePool) -> JobQueue {
-        JobQueue { pool }
+        JobQueue {
+            pool,
+            mark_for_publication: false,
+        }
+    }
+
+    /// The same queue, marking every job that succeeds from now on for
+    /// publication into the registry.
+    pub fn marking_for_publication(mut self, mark: bool) -> JobQueue {
+        self.mark_for_publication = mark;
+        self
+    }
+
+    /// The database, for the publication statements.
+    pub(crate) fn pool(&self) -> &SqlitePool {
+        &self.pool
     }
 
     /// Queues a job; refuses a spec that cannot run.
@@ -181,14 +205,17 @@ impl JobQueue {
         Ok(())
     }
 
-    /// The running job finished with a model.
+    /// The running job finished with a model (marked for publication if
+    /// the queue marks them).
     pub async fn succeed(&self, job: JobId, result: &JobResult) -> Result<(), QueueError> {
         let done = sqlx::query(
-            "UPDATE jobs SET state = 'succeeded', finished_unix_ms = ?, result = ?, error = NULL
+            "UPDATE jobs SET state = 'succeeded', finished_unix_ms = ?, result = ?, error = NULL,
+                 publication = CASE WHEN ? THEN 'pending' END
              WHERE id = ? AND state = 'running'",
         )
         .bind(now_unix_ms())
         .bind(wire::encode(result))
+        .bind(self.mark_for_publication)
         .bind(job.0 as i64)
         .execute(&self.pool)
         .await?;
@@ -439,6 +466,7 @@ fn job_status(row: &SqliteRow) -> Result<JobStatus, QueueError> {
             .get::<Option<Vec<u8>>, _>(11)
             .map(|bytes| decode_blob(id, "progress", &bytes))
             .transpose()?,
+        publication: publication::from_row(id, row, 12)?,
     })
 }
 

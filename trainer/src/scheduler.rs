@@ -149,9 +149,16 @@ pub async fn run_scheduler(
 impl Scheduler {
     /// A scheduler over the store's job queue.
     pub fn new(store: Store, config: SchedulerConfig) -> Scheduler {
+        let queue = JobQueue::new(store.pool().clone());
+        Scheduler::with_queue(store, config, queue)
+    }
+
+    /// A scheduler over `queue` (the store's, configured by the caller:
+    /// marking succeeded jobs for publication).
+    pub fn with_queue(store: Store, config: SchedulerConfig, queue: JobQueue) -> Scheduler {
         let handle = SchedulerHandle {
             shared: Arc::new(Shared {
-                queue: JobQueue::new(store.pool().clone()),
+                queue,
                 submitted: Notify::new(),
                 running: Mutex::new(HashMap::new()),
             }),

@@ -7,6 +7,8 @@
 //!   job's [`JobProgress`];
 //! - queues a job by itself when a new demonstration completes for a cell
 //!   and task that opted in (`auto_train`);
+//! - with `publish`, registers every model a job produces in the registry
+//!   of the same namespace ([`crate::publish`]), beside the scheduler;
 //! - declares its presence with a liveliness token.
 //!
 //! Progress comes from fitting threads, which must never wait on the
@@ -15,21 +17,26 @@
 //! in the database).
 
 use crate::ingest::{COMPLETED_QUEUE, CompletedEpisode, Ingest, IngestError, IngestStats};
-use crate::queue::QueueError;
+use crate::publish::Publisher;
+use crate::queue::{JobQueue, QueueError};
 use crate::runner;
 use crate::scheduler::{Scheduler, SchedulerConfig, SchedulerError, SchedulerHandle};
 use crate::store::{Store, StoreError};
 use std::path::PathBuf;
 use std::sync::Arc;
-use tokio::sync::mpsc;
+use tokio::sync::{Notify, mpsc, watch};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 use vtp_bus::{DecodeErrors, decode, payload};
 use vtp_proto::ids::{CellId, TaskId};
-use vtp_proto::jobs::{JobId, JobProgress, JobRequest, JobResponse, JobSpec, MAX_ARTIFACT_CHUNK};
+use vtp_proto::jobs::{
+    JobId, JobPhase, JobProgress, JobRequest, JobResponse, JobSpec, MAX_ARTIFACT_CHUNK,
+};
 use vtp_proto::keys::Keys;
+use vtp_registry::client::RegistryClient;
 use zenoh::Session;
 use zenoh::qos::CongestionControl;
+use zenoh::sample::SampleKind;
 
 /// Progress reports waiting to be published; see the module comment.
 pub const PROGRESS_QUEUE: usize = 256;
@@ -48,6 +55,10 @@ pub struct TrainerConfig {
     /// (cell, task) pairs retrained automatically, with the paper's
     /// parameters, whenever a new demonstration of theirs completes.
     pub auto_train: Vec<(CellId, TaskId)>,
+    /// Register every model a job produces from now on in the registry of
+    /// this namespace, as the next version of the model named after the
+    /// job's task ([`crate::publish`]); retried until the registry answers.
+    pub publish: bool,
 }
 
 /// Why the trainer stopped.
@@ -59,6 +70,8 @@ pub enum ServiceError {
     Ingest(#[from] IngestError),
     #[error(transparent)]
     Scheduler(#[from] SchedulerError),
+    #[error("publishing models: {0}")]
+    Publish(#[from] QueueError),
     #[error("Zenoh: {0}")]
     Zenoh(String),
 }
@@ -69,11 +82,23 @@ fn zenoh_error(error: impl std::fmt::Display) -> ServiceError {
 
 /// A started trainer, for callers that want its counters (the demo, tests).
 pub struct Trainer {
+    /// The demonstrations' subscribers and workers.
     ingest: Ingest,
+    /// Database and files, closed when the trainer stops.
     store: Store,
+    /// Submits and cancels, for in-process callers.
     scheduler: SchedulerHandle,
+    /// Scheduler, progress publisher, auto-training, jobs queryable and,
+    /// with `publish`, the publisher: waited for at the stop.
     tasks: JoinSet<Result<(), ServiceError>>,
+    /// Job requests that did not decode.
     request_errors: Arc<DecodeErrors>,
+    /// Versions registered since the start (stays 0 without `publish`).
+    registered: watch::Receiver<u64>,
+    /// Kept alive while publishing: the registry's liveliness wakes the
+    /// publisher.
+    _registry_presence: Option<zenoh::pubsub::Subscriber<()>>,
+    /// Kept alive while serving: our presence.
     _alive: zenoh::liveliness::LivelinessToken,
 }
 
@@ -96,12 +121,21 @@ impl Trainer {
         .await?;
 
         let (progress_tx, progress_rx) = mpsc::channel::<JobProgress>(PROGRESS_QUEUE);
-        let scheduler = Scheduler::new(store.clone(), config.scheduler.clone());
+        let queue = JobQueue::new(store.pool().clone()).marking_for_publication(config.publish);
+        let scheduler = Scheduler::with_queue(store.clone(), config.scheduler.clone(), queue);
         let handle = scheduler.handle();
         let mut tasks = JoinSet::new();
+        // Raised when a job succeeded (its row is pending by then: the end
+        // is reported after it is recorded) or the registry appeared.
+        let publish_wake = Arc::new(Notify::new());
+        let (registered_tx, registered) = watch::channel(0u64);
         tasks.spawn({
             let shutdown = shutdown.clone();
+            let publish_wake = publish_wake.clone();
             let sink = Arc::new(move |progress: JobProgress| {
+                if progress.phase == JobPhase::Done {
+                    publish_wake.notify_one();
+                }
                 let _ = progress_tx.try_send(progress);
             });
             async move { Ok(scheduler.run(sink, shutdown).await?) }
@@ -130,18 +164,49 @@ impl Trainer {
             request_errors.clone(),
             shutdown.clone(),
         ));
+        let registry_presence = if config.publish {
+            let publisher = Publisher {
+                store: store.clone(),
+                queue: handle.queue().clone(),
+                registry: RegistryClient::new(session.clone(), config.keys.clone()),
+                wake: publish_wake.clone(),
+                registered: registered_tx,
+            };
+            tasks.spawn({
+                let shutdown = shutdown.clone();
+                async move { Ok(publisher.run(shutdown).await?) }
+            });
+            // The registry coming (back) online retries at once; history:
+            // one already there counts too.
+            let subscriber = session
+                .liveliness()
+                .declare_subscriber(config.keys.registry_alive())
+                .history(true)
+                .callback(move |sample| {
+                    if sample.kind() == SampleKind::Put {
+                        publish_wake.notify_one();
+                    }
+                })
+                .await
+                .map_err(zenoh_error)?;
+            Some(subscriber)
+        } else {
+            None
+        };
         let alive = session
             .liveliness()
             .declare_token(config.keys.trainer_alive())
             .await
             .map_err(zenoh_error)?;
-        tracing::info!(data = %config.data.display(), "trainer started");
+        tracing::info!(data = %config.data.display(), publish = config.publish, "trainer started");
         Ok(Trainer {
             ingest,
             store,
             scheduler: handle,
             tasks,
             request_errors,
+            registered,
+            _registry_presence: registry_presence,
             _alive: alive,
         })
     }
@@ -159,6 +224,12 @@ impl Trainer {
     /// The store.
     pub fn store(&self) -> &Store {
         &self.store
+    }
+
+    /// How many models this trainer registered in the registry since it
+    /// started (with `publish`); `wait_for` it to follow publication.
+    pub fn registered(&self) -> watch::Receiver<u64> {
+        self.registered.clone()
     }
 
     /// Submits and cancels jobs in-process.

@@ -124,6 +124,10 @@ fn succeeded_status() -> JobStatus {
             stop_reason: StopReason::Converged,
         }),
         progress: None,
+        publication: Some(Publication::Registered(ModelVersion::new(
+            "push".parse().unwrap(),
+            1,
+        ))),
     }
 }
 
@@ -148,34 +152,64 @@ fn response_golden_bytes() {
     assert_eq!(
         hex(&bytes),
         format!(
-            "564a52530100{}{}{CELL_TASK}{}{PAPER_TRAINING}{}{}{}{}{}{}{}{}{}{result}{}",
-            "01",             // Status
-            "0c",             // job 12
-            "00003232",       // all episodes, no lighting, N, hidden
-            "01",             // seed
-            "02",             // succeeded
-            "03616461",       // "ada"
-            "80d095ffbc31",   // submitted
-            "01e8d795ffbc31", // started
-            "01b8e795ffbc31", // finished
-            "01",             // attempts
-            "0000",           // no cancel request, no error
-            "01",             // Some(result)
-            "00"              // no progress
+            "564a52530200{}{}{CELL_TASK}{}{PAPER_TRAINING}{}{}{}{}{}{}{}{}{}{result}{}{}",
+            "01",               // Status
+            "0c",               // job 12
+            "00003232",         // all episodes, no lighting, N, hidden
+            "01",               // seed
+            "02",               // succeeded
+            "03616461",         // "ada"
+            "80d095ffbc31",     // submitted
+            "01e8d795ffbc31",   // started
+            "01b8e795ffbc31",   // finished
+            "01",               // attempts
+            "0000",             // no cancel request, no error
+            "01",               // Some(result)
+            "00",               // no progress
+            "0101047075736801"  // Some(Registered(push@1))
         )
     );
     assert_eq!(decode::<JobResponse>(&bytes).unwrap(), status);
 
+    // The other publication states, in place of the last bytes above.
+    let registered_len = "0101047075736801".len();
+    let before_publication = &hex(&bytes)[..hex(&bytes).len() - registered_len];
+    let publications = [
+        (None, "00".to_owned()),
+        (
+            Some(Publication::Pending {
+                attempts: 2,
+                last_error: Some("no".into()),
+            }),
+            "010002".to_owned() + "01026e6f",
+        ),
+        (
+            Some(Publication::Refused {
+                attempts: 3,
+                reason: "no".into(),
+            }),
+            "010203".to_owned() + "026e6f",
+        ),
+    ];
+    for (publication, expected) in publications {
+        let mut status = succeeded_status();
+        status.publication = publication;
+        let response = JobResponse::Status(Box::new(status));
+        let bytes = encode(&response);
+        assert_eq!(hex(&bytes), format!("{before_publication}{expected}"));
+        assert_eq!(decode::<JobResponse>(&bytes).unwrap(), response);
+    }
+
     let others = [
-        (JobResponse::Submitted(JobId(12)), "564a52530100000c"),
-        (JobResponse::Cancelled(JobId(12)), "564a52530100020c"),
+        (JobResponse::Submitted(JobId(12)), "564a52530200000c"),
+        (JobResponse::Cancelled(JobId(12)), "564a52530200020c"),
         (
             JobResponse::List(vec![]),
-            concat!("564a52530100", "03", "00"),
+            concat!("564a52530200", "03", "00"),
         ),
         (
             JobResponse::Refused("no".into()),
-            concat!("564a52530100", "04", "026e6f"),
+            concat!("564a52530200", "04", "026e6f"),
         ),
     ];
     for (response, expected) in others {
@@ -229,12 +263,12 @@ fn job_result_round_trips_through_its_own_tag() {
 fn a_future_version_is_named_for_every_job_message() {
     fn future<M: WireMessage + std::fmt::Debug>(message: &M) {
         let mut bytes = encode(message);
-        bytes[4] = 2;
+        bytes[4] = M::VERSION as u8 + 1;
         assert_eq!(
             decode::<M>(&bytes).unwrap_err(),
             WireError::FutureVersion {
-                found: 2,
-                supported: 1
+                found: M::VERSION + 1,
+                supported: M::VERSION
             }
         );
     }

@@ -139,9 +139,8 @@ fn report_golden_bytes() {
     );
 }
 
-#[test]
-fn lineage_golden_bytes() {
-    let lineage = Lineage {
+fn lineage() -> Lineage {
+    Lineage {
         cell: cell(),
         task: "push".parse().unwrap(),
         episodes: vec![1, 2],
@@ -157,18 +156,42 @@ fn lineage_golden_bytes() {
             bpm_seconds: 2.0,
         }),
         trainer_version: "0.1.0".into(),
-    };
+    }
+}
+
+/// [`lineage`]'s body (after the tag and version when alone).
+const LINEAGE_BODY: &str = concat!(
+    "0663656c6c2d31",                   // cell-1
+    "0470757368",                       // task
+    "020102",                           // episodes
+    "010c",                             // job 12
+    "00",                               // no parameters
+    "01b106b106640000003f00",           // metrics: frames .. stop reason
+    "000000000000f03f0000000000000040", // PCA 1 s, BPM 2 s
+    "05302e312e30"                      // "0.1.0"
+);
+
+#[test]
+fn lineage_golden_bytes() {
+    round_trip(&lineage(), &format!("564c494e0100{LINEAGE_BODY}"));
+}
+
+#[test]
+fn version_registered_golden_bytes() {
     round_trip(
-        &lineage,
+        &VersionRegistered {
+            model: push(3),
+            task: "push".parse().unwrap(),
+            artifact_hash: ContentHash([7; 32]),
+            artifact_bytes: 1000,
+            cell: cell(),
+            job: Some(JobId(12)),
+            created_by: "ada".into(),
+            created_unix_ms: 1_700_000_000_000,
+        },
         &format!(
-            "564c494e0100{CELL}{}{}{}{}{}{}{}",
-            "0470757368",                       // task
-            "020102",                           // episodes
-            "010c",                             // job 12
-            "00",                               // no parameters
-            "01b106b106640000003f00",           // metrics: frames .. stop reason
-            "000000000000f03f0000000000000040", // PCA 1 s, BPM 2 s
-            "05302e312e30"                      // "0.1.0"
+            "565652470100{PUSH_3}0470757368{}e807{CELL}010c03616461{T0}",
+            "07".repeat(32)
         ),
     );
 }
@@ -254,6 +277,19 @@ fn request_golden_bytes() {
                 bytes: vec![0xde, 0xad],
             },
             format!("{h}0c{}020002dead", "07".repeat(32)),
+        ),
+        (
+            RegistryRequest::Register {
+                name: "push".parse().unwrap(),
+                task: "push".parse().unwrap(),
+                artifact: ContentHash([7; 32]),
+                lineage: Box::new(lineage()),
+                created_by: "ada".into(),
+            },
+            format!(
+                "{h}0d04707573680470757368{}{LINEAGE_BODY}03616461",
+                "07".repeat(32)
+            ),
         ),
         (
             RegistryRequest::ArtifactSignature(ContentHash([7; 32])),
@@ -371,6 +407,28 @@ fn response_golden_bytes() {
                 received: 10,
             },
             format!("{h}0b{}0a", "07".repeat(32)),
+        ),
+        (
+            RegistryResponse::Registered(Box::new(VersionInfo {
+                model: push(3),
+                task: "push".parse().unwrap(),
+                artifact_hash: ContentHash([7; 32]),
+                artifact_bytes: 1000,
+                lineage: lineage(),
+                created_unix_ms: 1_700_000_000_000,
+                created_by: "ada".into(),
+            })),
+            format!(
+                "{h}0c{PUSH_3}0470757368{}e807{LINEAGE_BODY}{T0}03616461",
+                "07".repeat(32)
+            ),
+        ),
+        (
+            RegistryResponse::ArtifactSignature(SignedArtifactHash {
+                identity: vec![1, 2],
+                signature: Signature([5; 64]),
+            }),
+            format!("{h}0d020102{}", "05".repeat(64)),
         ),
     ];
     for (response, expected) in responses {

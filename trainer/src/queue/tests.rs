@@ -283,3 +283,93 @@ async fn progress_is_kept_across_a_restart_but_not_after_the_end() {
     // Job numbers are never reused.
     assert!(queue.submit(&spec("cell-a"), "ada").await.unwrap() > job);
 }
+
+#[tokio::test]
+async fn succeeded_jobs_are_marked_for_publication_and_their_attempts_kept() {
+    use super::{MAX_PUBLISH_REFUSALS, PublishAttempt};
+    use vtp_proto::jobs::Publication;
+    use vtp_proto::registry::ModelVersion;
+    let dir = tempfile::tempdir().unwrap();
+    let (store, plain) = open(&dir).await;
+    let publishing = plain.clone().marking_for_publication(true);
+    // Succeeded while publication was off: never offered.
+    let before = plain.submit(&spec("cell-a"), "ada").await.unwrap();
+    plain.claim_next(1).await.unwrap().unwrap();
+    plain.succeed(before, &result()).await.unwrap();
+    let mut jobs = Vec::new();
+    for _ in 0..2 {
+        let job = publishing.submit(&spec("cell-a"), "ada").await.unwrap();
+        publishing.claim_next(1).await.unwrap().unwrap();
+        publishing.succeed(job, &result()).await.unwrap();
+        jobs.push(job);
+    }
+    // A failed job is not offered either.
+    let failed = publishing.submit(&spec("cell-a"), "ada").await.unwrap();
+    publishing.claim_next(1).await.unwrap().unwrap();
+    publishing.fail(failed, "no").await.unwrap();
+    assert_eq!(plain.status(before).await.unwrap().publication, None);
+    assert_eq!(plain.status(failed).await.unwrap().publication, None);
+    assert_eq!(publishing.pending_publications().await.unwrap(), jobs);
+
+    // Unreachable: pending, without limit; the error is kept.
+    for attempt in 1..=MAX_PUBLISH_REFUSALS + 2 {
+        let after = publishing
+            .record_publish_attempt(jobs[0], &PublishAttempt::Unreachable("down".into()))
+            .await
+            .unwrap();
+        assert_eq!(
+            after,
+            Some(Publication::Pending {
+                attempts: attempt,
+                last_error: Some("down".into())
+            })
+        );
+    }
+    let version = ModelVersion::new("push".parse().unwrap(), 4);
+    let after = publishing
+        .record_publish_attempt(jobs[0], &PublishAttempt::Registered(version.clone()))
+        .await
+        .unwrap();
+    assert_eq!(after, Some(Publication::Registered(version.clone())));
+    // A late answer does not change a registered job.
+    publishing
+        .record_publish_attempt(jobs[0], &PublishAttempt::Refused("late".into()))
+        .await
+        .unwrap();
+    assert_eq!(
+        plain.status(jobs[0]).await.unwrap().publication,
+        Some(Publication::Registered(version))
+    );
+
+    // Refused: offered again up to the limit, then not any more.
+    for _ in 1..MAX_PUBLISH_REFUSALS {
+        let after = publishing
+            .record_publish_attempt(jobs[1], &PublishAttempt::Refused("no".into()))
+            .await
+            .unwrap();
+        assert!(
+            matches!(after, Some(Publication::Pending { .. })),
+            "{after:?}"
+        );
+    }
+    let after = publishing
+        .record_publish_attempt(jobs[1], &PublishAttempt::Refused("no".into()))
+        .await
+        .unwrap();
+    assert_eq!(
+        after,
+        Some(Publication::Refused {
+            attempts: MAX_PUBLISH_REFUSALS,
+            reason: "no".into()
+        })
+    );
+    assert!(publishing.pending_publications().await.unwrap().is_empty());
+
+    // Kept across a restart.
+    store.close().await;
+    let (_store, queue) = open(&dir).await;
+    assert!(matches!(
+        queue.status(jobs[1]).await.unwrap().publication,
+        Some(Publication::Refused { .. })
+    ));
+}
