@@ -2,6 +2,10 @@
 
 use std::path::PathBuf;
 use std::process::Command;
+use vtp_edge::spool::Spool;
+use vtp_proto::ImageSize;
+use vtp_proto::episode::{EpisodeStart, Step};
+use vtp_proto::ids::CellId;
 
 /// The Python peers' directory: `$VTP_PEER_DIR`, else `../shared/bench`
 /// beside the repository, if it holds the peers.
@@ -18,4 +22,53 @@ pub fn python_has(modules: &str) -> bool {
         .args(["-c", &format!("import {modules}")])
         .output()
         .is_ok_and(|output| output.status.success())
+}
+
+/// The frame size of [`record_demonstration`].
+pub const IMAGE: ImageSize = ImageSize {
+    width: 32,
+    height: 24,
+};
+
+/// Records into `spool` a complete demonstration of task `push` that the fit can learn from: a bright blob moving across a
+/// textured background as the hand moves, one pixel per step.
+pub fn record_demonstration(spool: &Spool, cell: &CellId, episode: u64, steps: u64) {
+    let mut writer = spool
+        .begin(EpisodeStart {
+            cell: cell.clone(),
+            task: "push".parse().unwrap(),
+            episode,
+            image: IMAGE,
+            operator: "test".into(),
+            started_unix_ms: 0,
+        })
+        .unwrap();
+    let mut noise = 0x2545_f491_4f6c_dd1d_u64 ^ episode;
+    for sequence in 0..steps {
+        let x = (sequence as usize + episode as usize * 3) % IMAGE.width as usize;
+        let frame = (0..IMAGE.pixels())
+            .map(|i| {
+                noise ^= noise << 13;
+                noise ^= noise >> 7;
+                noise ^= noise << 17;
+                let (row, col) = (i / IMAGE.width as usize, i % IMAGE.width as usize);
+                let blob = if col.abs_diff(x) <= 2 && row.abs_diff(12) <= 3 {
+                    150
+                } else {
+                    0
+                };
+                (40 + (row * 3 + col) % 50 + blob + (noise % 5) as usize) as u8
+            })
+            .collect();
+        writer
+            .append(&Step {
+                sequence,
+                capture_ns: sequence * 33_333_333,
+                frame,
+                movement_mm: [1.0, 0.1 * episode as f32],
+                hand_mm: [200.0 + sequence as f32, 0.0, 0.0],
+            })
+            .unwrap();
+    }
+    writer.finish().unwrap();
 }

@@ -7,62 +7,14 @@ use tokio_util::sync::CancellationToken;
 use vtp_bus::{BusConfig, free_loopback_endpoint};
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
-use vtp_proto::episode::{EpisodeStart, Step};
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{JobPhase, JobSpec, JobState};
 use vtp_proto::keys::Keys;
-use vtp_proto::{ContentHash, ImageSize, Model};
+use vtp_proto::{ContentHash, Model};
+use vtp_tests::record_demonstration as record;
 use vtp_trainer::client::{ClientError, TrainerClient};
 use vtp_trainer::scheduler::SchedulerConfig;
 use vtp_trainer::service::{AUTO_TRAIN_REQUESTER, Trainer, TrainerConfig};
-
-const IMAGE: ImageSize = ImageSize {
-    width: 32,
-    height: 24,
-};
-
-/// A demonstration the fit can learn from: a bright blob moving across a
-/// textured background as the hand moves, one pixel per step.
-fn record(spool: &Spool, cell: &CellId, episode: u64, steps: u64) {
-    let mut writer = spool
-        .begin(EpisodeStart {
-            cell: cell.clone(),
-            task: "push".parse().unwrap(),
-            episode,
-            image: IMAGE,
-            operator: "test".into(),
-            started_unix_ms: 0,
-        })
-        .unwrap();
-    let mut noise = 0x2545_f491_4f6c_dd1d_u64 ^ episode;
-    for sequence in 0..steps {
-        let x = (sequence as usize + episode as usize * 3) % IMAGE.width as usize;
-        let frame = (0..IMAGE.pixels())
-            .map(|i| {
-                noise ^= noise << 13;
-                noise ^= noise >> 7;
-                noise ^= noise << 17;
-                let (row, col) = (i / IMAGE.width as usize, i % IMAGE.width as usize);
-                let blob = if col.abs_diff(x) <= 2 && row.abs_diff(12) <= 3 {
-                    150
-                } else {
-                    0
-                };
-                (40 + (row * 3 + col) % 50 + blob + (noise % 5) as usize) as u8
-            })
-            .collect();
-        writer
-            .append(&Step {
-                sequence,
-                capture_ns: sequence * 33_333_333,
-                frame,
-                movement_mm: [1.0, 0.1 * episode as f32],
-                hand_mm: [200.0 + sequence as f32, 0.0, 0.0],
-            })
-            .unwrap();
-    }
-    writer.finish().unwrap();
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
@@ -81,6 +33,7 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
             keys: keys.clone(),
             scheduler: SchedulerConfig::default(),
             auto_train: vec![(cell.clone(), "push".parse().unwrap())],
+            publish: false,
         },
         router.clone(),
         shutdown.clone(),
@@ -129,27 +82,13 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
     let mut spec = JobSpec::paper(cell.clone(), "push".parse().unwrap());
     spec.components = 10;
     let job = client.submit(spec, "ada").await.unwrap();
-    let (mut progress, _watching) = client.watch(job).await.unwrap();
     let mut phases = Vec::new();
-    let status = loop {
-        tokio::select! {
-            Some(report) = progress.recv() => {
-                phases.push(report.phase);
-                if report.phase != JobPhase::Done {
-                    continue;
-                }
-            }
-            _ = tokio::time::sleep(Duration::from_millis(200)) => {}
-        }
-        let status = client.status(job).await.unwrap();
-        if status.state == JobState::Succeeded {
-            break status;
-        }
-        assert!(
-            Instant::now() < deadline + Duration::from_secs(30),
-            "{status:#?}"
-        );
-    };
+    let status = client
+        .wait(job, |report| phases.push(report.phase))
+        .await
+        .unwrap();
+    assert_eq!(status.state, JobState::Succeeded, "{status:#?}");
+    assert_eq!(status.publication, None, "publication is off");
     assert!(
         phases.contains(&JobPhase::Done),
         "progress seen: {phases:?}"

@@ -1,0 +1,240 @@
+//! The trainer publishing models into the registry, over real Zenoh
+//! sessions on loopback and a real registry on a SQLite file: a job that
+//! finishes while no registry runs stays pending, and the registry started
+//! afterwards gets it as v1 with its lineage; a job that finishes while the
+//! registry runs becomes v2. Every wait is on an event (the commit, the
+//! job's end, the registry's notice, the trainer's count of registrations).
+
+use std::time::Duration;
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+use vtp_bus::{BusConfig, decode, free_loopback_endpoint};
+use vtp_edge::spool::Spool;
+use vtp_edge::uploader::{Uploader, UploaderConfig};
+use vtp_proto::ContentHash;
+use vtp_proto::ids::CellId;
+use vtp_proto::jobs::{JobSpec, JobState, Publication};
+use vtp_proto::keys::Keys;
+use vtp_proto::registry::{ModelVersion, VersionRegistered};
+use vtp_proto::stream::Commit;
+use vtp_registry::client::RegistryClient;
+use vtp_registry::service::{RegistryConfig, RegistryService};
+use vtp_tests::record_demonstration;
+use vtp_trainer::client::TrainerClient;
+use vtp_trainer::publish::TRAINER_VERSION;
+use vtp_trainer::scheduler::SchedulerConfig;
+use vtp_trainer::service::{Trainer, TrainerConfig};
+
+/// How long any step may take before the test fails.
+const STEP_TIMEOUT: Duration = Duration::from_secs(120);
+/// Notices and commits waiting for the test; full = dropped, and the test
+/// then fails on its timeout (a handful arrive).
+const NOTICE_QUEUE: usize = 64;
+
+async fn within<T>(what: &str, future: impl Future<Output = T>) -> T {
+    tokio::time::timeout(STEP_TIMEOUT, future)
+        .await
+        .unwrap_or_else(|_| panic!("{what}: not within {STEP_TIMEOUT:?}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn finished_models_reach_the_registry_also_one_started_later() {
+    let keys = Keys::new("t-publishing".parse().unwrap());
+    let endpoint = free_loopback_endpoint().unwrap();
+    let trainer_data = tempfile::tempdir().unwrap();
+    let registry_data = tempfile::tempdir().unwrap();
+    let cell: CellId = "cell-3".parse().unwrap();
+    let router =
+        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
+            .await
+            .unwrap();
+    let shutdown = CancellationToken::new();
+    let trainer = Trainer::start(
+        &TrainerConfig {
+            data: trainer_data.path().to_owned(),
+            keys: keys.clone(),
+            scheduler: SchedulerConfig::default(),
+            auto_train: Vec::new(),
+            publish: true,
+        },
+        router.clone(),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
+    let mut registered = trainer.registered();
+
+    // An edge streams two demonstrations; the test waits for their commits.
+    let edge =
+        vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
+            .await
+            .unwrap();
+    let (commit_tx, mut commits) = mpsc::channel::<Commit>(NOTICE_QUEUE);
+    let _commits = edge
+        .declare_subscriber(keys.commit(&cell))
+        .callback(move |sample| {
+            if let Ok(commit) = decode::<Commit>(sample.payload()) {
+                let _ = commit_tx.try_send(commit);
+            }
+        })
+        .await
+        .unwrap();
+    let spool_dir = tempfile::tempdir().unwrap();
+    let spool = Spool::open(spool_dir.path()).unwrap();
+    let uploader = Uploader::start(
+        UploaderConfig {
+            cell: cell.clone(),
+            spool: spool.clone(),
+            keys: keys.clone(),
+        },
+        edge.clone(),
+    )
+    .unwrap();
+    record_demonstration(&spool, &cell, 0, 70);
+    record_demonstration(&spool, &cell, 1, 70);
+    within("both demonstrations stored", async {
+        let mut complete = std::collections::BTreeSet::new();
+        while complete.len() < 2 {
+            let commit = commits.recv().await.unwrap();
+            if commit.complete {
+                complete.insert(commit.episode);
+            }
+        }
+    })
+    .await;
+
+    // Whoever watches the registry's notices, from before it exists.
+    let (notice_tx, mut notices) = mpsc::channel::<VersionRegistered>(NOTICE_QUEUE);
+    let _notices = edge
+        .declare_subscriber(keys.registry_versions())
+        .callback(move |sample| {
+            if let Ok(notice) = decode::<VersionRegistered>(sample.payload()) {
+                let _ = notice_tx.try_send(notice);
+            }
+        })
+        .await
+        .unwrap();
+
+    // A job finishes while no registry runs: its model waits, pending.
+    let client = TrainerClient::new(edge.clone(), keys.clone());
+    let mut spec = JobSpec::paper(cell.clone(), "push".parse().unwrap());
+    spec.episodes = Some(vec![0]);
+    spec.components = 8;
+    let first = client.submit(spec.clone(), "ada").await.unwrap();
+    let finished = within("the first job", client.wait(first, |_| {}))
+        .await
+        .unwrap();
+    assert_eq!(finished.state, JobState::Succeeded, "{finished:#?}");
+    assert!(
+        matches!(finished.publication, Some(Publication::Pending { .. })),
+        "{:?}",
+        finished.publication
+    );
+    let result = finished.result.clone().unwrap();
+
+    // The registry starts only now, on its own session and SQLite file.
+    let registry_session =
+        vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
+            .await
+            .unwrap();
+    let registry = RegistryService::start(
+        &RegistryConfig {
+            data: registry_data.path().to_owned(),
+            keys: keys.clone(),
+        },
+        registry_session.clone(),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
+    let v1 = ModelVersion::new("push".parse().unwrap(), 1);
+    let notice = within("the notice of v1", notices.recv()).await.unwrap();
+    assert_eq!(notice.model, v1);
+    assert_eq!(notice.job, Some(first));
+    assert_eq!(notice.cell, cell);
+    assert_eq!(notice.created_by, "ada");
+    assert_eq!(notice.artifact_hash, result.model_hash);
+    within(
+        "the trainer's record of v1",
+        registered.wait_for(|n| *n >= 1),
+    )
+    .await
+    .unwrap();
+    let status = client.status(first).await.unwrap();
+    assert_eq!(
+        status.publication,
+        Some(Publication::Registered(v1.clone()))
+    );
+
+    // The version, as anyone reads it from the registry.
+    let reader = RegistryClient::new(edge.clone(), keys.clone());
+    let info = reader.version(&v1).await.unwrap();
+    assert_eq!(info.task.as_str(), "push");
+    assert_eq!(info.created_by, "ada");
+    assert_eq!(info.artifact_hash, result.model_hash);
+    assert_eq!(info.artifact_bytes, result.model_bytes);
+    let lineage = &info.lineage;
+    assert_eq!(lineage.cell, cell);
+    assert_eq!(lineage.task.as_str(), "push");
+    assert_eq!(lineage.episodes, vec![0]);
+    assert_eq!(lineage.job, Some(first));
+    assert_eq!(lineage.parameters.as_ref(), Some(&spec));
+    let metrics = lineage.metrics.as_ref().unwrap();
+    assert_eq!(metrics.frames, result.frames);
+    assert_eq!(metrics.epochs, result.epochs);
+    assert_eq!(lineage.trainer_version, TRAINER_VERSION);
+    let mut artifact = Vec::new();
+    reader
+        .download_artifact(&info.artifact_hash, &mut artifact, |_, _| {})
+        .await
+        .unwrap();
+    assert_eq!(ContentHash::of(&artifact), result.model_hash);
+
+    // With the registry up, the next job's model is the next version, at
+    // once, and the first is not registered twice.
+    spec.episodes = None;
+    let second = client.submit(spec.clone(), "bob").await.unwrap();
+    let finished = within("the second job", client.wait(second, |_| {}))
+        .await
+        .unwrap();
+    assert_eq!(finished.state, JobState::Succeeded, "{finished:#?}");
+    let notice = within("the notice of v2", notices.recv()).await.unwrap();
+    assert_eq!(notice.model, ModelVersion::new("push".parse().unwrap(), 2));
+    assert_eq!(
+        (notice.job, notice.created_by.as_str()),
+        (Some(second), "bob")
+    );
+    within(
+        "the trainer's record of v2",
+        registered.wait_for(|n| *n >= 2),
+    )
+    .await
+    .unwrap();
+    let versions = reader.versions(&"push".parse().unwrap()).await.unwrap();
+    assert_eq!(versions.len(), 2, "{versions:#?}");
+    assert_eq!(versions[1].lineage.episodes, vec![0, 1]);
+    let listed = client.list(Some(cell), true).await.unwrap();
+    let published: Vec<_> = listed.iter().map(|j| j.publication.clone()).collect();
+    assert_eq!(
+        published,
+        vec![
+            Some(Publication::Registered(v1)),
+            Some(Publication::Registered(notice.model)),
+        ]
+    );
+    assert_eq!(
+        registry
+            .stats()
+            .versions_announced
+            .load(std::sync::atomic::Ordering::Relaxed),
+        2
+    );
+
+    shutdown.cancel();
+    tokio::task::spawn_blocking(move || uploader.stop())
+        .await
+        .unwrap()
+        .unwrap();
+    trainer.stopped().await.unwrap();
+    registry.stopped().await.unwrap();
+}
