@@ -5,7 +5,6 @@ use crate::model_cmd;
 use crate::sim_cmd::numbers;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::PathBuf;
 use vtp_edge::evaluation::{Evaluation, EvaluationConfig, Goal, Start, evaluate_model};
 use vtp_sim::lamps::Lamps;
 use vtp_sim::world::BlockPose;
@@ -13,9 +12,10 @@ use vtp_sim::world::BlockPose;
 /// `vtp eval`.
 #[derive(clap::Args)]
 pub struct EvalArgs {
-    /// The model file (.vtpm) to evaluate.
-    #[arg(long, value_name = "FILE")]
-    model: PathBuf,
+    /// The model to evaluate: a file (.vtpm), or NAME@VERSION fetched from
+    /// the registry (--connect).
+    #[arg(long, value_name = "FILE|NAME@VERSION")]
+    model: String,
     /// Block starts "X,Y,THETA;X,Y,THETA;..." (mm, mm, degrees; robot base
     /// frame); "X,Y,THETA@HX,HY" also places the hand (else --hand-offset).
     #[arg(long, value_name = "X,Y,THETA;...", allow_hyphen_values = true)]
@@ -40,6 +40,9 @@ pub struct EvalArgs {
     /// One JSON object instead of a table.
     #[arg(long)]
     json: bool,
+    /// How to reach the registry, for --model NAME@VERSION.
+    #[command(flatten)]
+    bus: crate::service_cmd::BusArgs,
 }
 
 fn parse_starts(text: &str, hand_offset: [f32; 2]) -> Result<Vec<Start>> {
@@ -64,7 +67,7 @@ fn parse_starts(text: &str, hand_offset: [f32; 2]) -> Result<Vec<Start>> {
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
-    let (model, hash, _) = model_cmd::load(&args.model)?;
+    let (model, hash, _) = model_cmd::load_file_or_version(&args.model, &args.bus)?;
     let hand_offset = numbers::<2>(&args.hand_offset, "--hand-offset")?;
     let starts = parse_starts(&args.starts, hand_offset)?;
     anyhow::ensure!(!starts.is_empty(), "--starts names no start");
@@ -136,7 +139,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         println!(
             "{}",
             serde_json::json!({
-                "model": args.model.display().to_string(),
+                "model": args.model,
                 "model_hash": hash.to_string(),
                 "goal_mm": goal.position_mm,
                 "results": results,

@@ -98,9 +98,10 @@ enum Command {
     Play {
         #[command(flatten)]
         place: cell_args::CellArgs,
-        /// Model file to play.
-        #[arg(long, value_name = "FILE", conflicts_with = "replay")]
-        model: Option<PathBuf>,
+        /// Model to play: a file, or NAME@VERSION fetched from the
+        /// registry (--connect).
+        #[arg(long, value_name = "FILE|NAME@VERSION", conflicts_with = "replay")]
+        model: Option<String>,
         /// Replay this episode's movements open loop instead.
         #[arg(long, value_name = "EPISODE")]
         replay: Option<PathBuf>,
@@ -122,6 +123,9 @@ enum Command {
         /// One JSON object instead of text.
         #[arg(long)]
         json: bool,
+        /// How to reach the registry, for --model NAME@VERSION.
+        #[command(flatten)]
+        bus: service_cmd::BusArgs,
     },
     /// Play a model back on fresh simulated cells from chosen block starts
     /// and print, per start, whether eq. 3 ended it and the positional and
@@ -356,9 +360,11 @@ fn main() -> anyhow::Result<()> {
             max_seconds,
             outcomes,
             json,
+            bus,
         } => play_cmd::run(&play_cmd::PlayArgs {
             place: &place,
             model: model.as_deref(),
+            bus: &bus,
             replay: replay.as_deref(),
             goal: goal.as_deref(),
             seed,

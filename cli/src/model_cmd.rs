@@ -13,6 +13,25 @@ pub fn load(path: &Path) -> Result<(Model, ContentHash, usize)> {
     Ok((model, ContentHash::of(&bytes), bytes.len()))
 }
 
+/// A model named as a file or, when the text is NAME@VERSION and no such
+/// file exists, as a version in the registry (fetched through `bus`, its
+/// hash checked).
+pub fn load_file_or_version(
+    model: &str,
+    bus: &crate::service_cmd::BusArgs,
+) -> Result<(Model, ContentHash, usize)> {
+    let path = Path::new(model);
+    match model.parse::<vtp_proto::registry::ModelVersion>() {
+        Ok(version) if !path.exists() => {
+            let bytes = crate::registry_cmd::fetch_artifact(&version, bus)?;
+            let model = Model::decode(&bytes)
+                .with_context(|| format!("{version} is not a usable vtp model"))?;
+            Ok((model, ContentHash::of(&bytes), bytes.len()))
+        }
+        _ => load(path),
+    }
+}
+
 pub fn show(path: &Path, json: bool) -> Result<()> {
     let (model, hash, size) = load(path)?;
     let t = &model.training;

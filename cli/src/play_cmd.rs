@@ -16,7 +16,10 @@ use vtp_policy::ComponentPrecision;
 
 pub struct PlayArgs<'a> {
     pub place: &'a crate::cell_args::CellArgs,
-    pub model: Option<&'a Path>,
+    /// A model file, or NAME@VERSION in the registry.
+    pub model: Option<&'a str>,
+    /// How to reach the registry.
+    pub bus: &'a crate::service_cmd::BusArgs,
     pub replay: Option<&'a Path>,
     pub goal: Option<&'a str>,
     pub seed: u64,
@@ -47,7 +50,10 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         .goal
         .map(|goal| numbers::<2>(goal, "--goal"))
         .transpose()?;
-    let model = args.model.map(model_cmd::load).transpose()?;
+    let model = args
+        .model
+        .map(|model| model_cmd::load_file_or_version(model, args.bus))
+        .transpose()?;
     let image = model
         .as_ref()
         .map_or(vtp_proto::ImageSize::VGA, |(m, ..)| m.image);
@@ -113,7 +119,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         .map(|(truth, goal)| (truth.block.x_mm - goal[0]).hypot(truth.block.y_mm - goal[1]));
     let record = serde_json::json!({
         "cell": cell_id.as_str(),
-        "model": args.model.map(|p| p.display().to_string()),
+        "model": args.model,
         "replay": args.replay.map(|p| p.display().to_string()),
         "camera": args.place.camera,
         "controller": args.place.controller,

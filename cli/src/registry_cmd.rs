@@ -214,6 +214,26 @@ fn print_version(info: &VersionInfo, json: bool) -> Result<()> {
     Ok(())
 }
 
+/// The artifact of `target`, fetched from the registry in chunks; its bytes
+/// hash to what the registry records for the version (checked by the
+/// client) and have the recorded size.
+pub fn fetch_artifact(target: &ModelVersion, bus: &BusArgs) -> Result<Vec<u8>> {
+    with_client(bus, async |r| {
+        let info = r.version(target).await?;
+        let mut bytes = Vec::new();
+        r.download_artifact(&info.artifact_hash, &mut bytes, |_, _| {})
+            .await
+            .with_context(|| format!("fetching {target}'s artifact"))?;
+        anyhow::ensure!(
+            bytes.len() as u64 == info.artifact_bytes,
+            "{target}'s artifact is {} bytes, the registry records {}",
+            bytes.len(),
+            info.artifact_bytes
+        );
+        Ok(bytes)
+    })
+}
+
 /// `vtp model show NAME@VERSION`.
 pub fn show_version(target: &ModelVersion, bus: &BusArgs, json: bool) -> Result<()> {
     let info = with_client(bus, async |r| Ok(r.version(target).await?))?;
