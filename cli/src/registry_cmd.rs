@@ -372,8 +372,8 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
                 std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?
             }
             (None, Some(job)) => {
-                // The trainer and the registry share the Zenoh network: the
-                // CLI glues them, so neither crate depends on the other.
+                // By hand, for a job that finished while the trainer did not
+                // publish (`vtp trainer --publish` registers by itself).
                 let trainer = vtp_trainer::client::TrainerClient::new(
                     session.clone(),
                     args.fleet.bus.config(BusMode::Client, &[], &[])?.keys(),
