@@ -30,13 +30,19 @@ pub const IMAGE: ImageSize = ImageSize {
     height: 24,
 };
 
-/// Records into `spool` a complete demonstration of task `push` that the fit can learn from: a bright blob moving across a
-/// textured background as the hand moves, one pixel per step.
+/// Records into `spool` a complete demonstration of task `push` that the
+/// fit can learn from: a bright blob moving across a textured background
+/// as the hand moves, one pixel per step.
 pub fn record_demonstration(spool: &Spool, cell: &CellId, episode: u64, steps: u64) {
+    record_demonstration_of(spool, cell, "push", episode, steps);
+}
+
+/// [`record_demonstration`] of another task.
+pub fn record_demonstration_of(spool: &Spool, cell: &CellId, task: &str, episode: u64, steps: u64) {
     let mut writer = spool
         .begin(EpisodeStart {
             cell: cell.clone(),
-            task: "push".parse().unwrap(),
+            task: task.parse().unwrap(),
             episode,
             image: IMAGE,
             operator: "test".into(),

@@ -2,8 +2,10 @@
 //! sessions on loopback and a real registry on a SQLite file: a job that
 //! finishes while no registry runs stays pending, and the registry started
 //! afterwards gets it as v1 with its lineage; a job that finishes while the
-//! registry runs becomes v2. Every wait is on an event (the commit, the
-//! job's end, the registry's notice, the trainer's count of registrations).
+//! registry runs becomes v2; a model the registry refuses (its name is
+//! taken by another task) is offered `MAX_PUBLISH_REFUSALS` times and then
+//! marked refused. Every wait is on an event (the commit, the job's end,
+//! the registry's notice, the trainer's count of settled publications).
 
 use std::time::Duration;
 use tokio::sync::mpsc;
@@ -19,17 +21,22 @@ use vtp_proto::registry::{ModelVersion, VersionRegistered};
 use vtp_proto::stream::Commit;
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
-use vtp_tests::record_demonstration;
+use vtp_tests::{record_demonstration, record_demonstration_of};
 use vtp_trainer::client::TrainerClient;
 use vtp_trainer::publish::TRAINER_VERSION;
+use vtp_trainer::queue::MAX_PUBLISH_REFUSALS;
 use vtp_trainer::scheduler::SchedulerConfig;
 use vtp_trainer::service::{Trainer, TrainerConfig};
 
 /// How long any step may take before the test fails.
 const STEP_TIMEOUT: Duration = Duration::from_secs(120);
-/// Notices and commits waiting for the test; full = dropped, and the test
+/// Version notices waiting for the test; full = dropped, and the test
 /// then fails on its timeout (a handful arrive).
 const NOTICE_QUEUE: usize = 64;
+/// Commits waiting for the test; full = dropped, and the test then fails on
+/// its timeout (at most one per record of a 70-step demonstration arrives
+/// between two drains).
+const COMMIT_QUEUE: usize = 1024;
 
 async fn within<T>(what: &str, future: impl Future<Output = T>) -> T {
     tokio::time::timeout(STEP_TIMEOUT, future)
@@ -62,14 +69,14 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     )
     .await
     .unwrap();
-    let mut registered = trainer.registered();
+    let mut settled = trainer.publications_settled();
 
     // An edge streams two demonstrations; the test waits for their commits.
     let edge =
         vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
             .await
             .unwrap();
-    let (commit_tx, mut commits) = mpsc::channel::<Commit>(NOTICE_QUEUE);
+    let (commit_tx, mut commits) = mpsc::channel::<Commit>(COMMIT_QUEUE);
     let _commits = edge
         .declare_subscriber(keys.commit(&cell))
         .callback(move |sample| {
@@ -92,8 +99,8 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     .unwrap();
     record_demonstration(&spool, &cell, 0, 70);
     record_demonstration(&spool, &cell, 1, 70);
+    let mut complete = std::collections::BTreeSet::new();
     within("both demonstrations stored", async {
-        let mut complete = std::collections::BTreeSet::new();
         while complete.len() < 2 {
             let commit = commits.recv().await.unwrap();
             if commit.complete {
@@ -154,12 +161,9 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     assert_eq!(notice.cell, cell);
     assert_eq!(notice.created_by, "ada");
     assert_eq!(notice.artifact_hash, result.model_hash);
-    within(
-        "the trainer's record of v1",
-        registered.wait_for(|n| *n >= 1),
-    )
-    .await
-    .unwrap();
+    within("the trainer's record of v1", settled.wait_for(|n| *n >= 1))
+        .await
+        .unwrap();
     let status = client.status(first).await.unwrap();
     assert_eq!(
         status.publication,
@@ -204,16 +208,13 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
         (notice.job, notice.created_by.as_str()),
         (Some(second), "bob")
     );
-    within(
-        "the trainer's record of v2",
-        registered.wait_for(|n| *n >= 2),
-    )
-    .await
-    .unwrap();
+    within("the trainer's record of v2", settled.wait_for(|n| *n >= 2))
+        .await
+        .unwrap();
     let versions = reader.versions(&"push".parse().unwrap()).await.unwrap();
     assert_eq!(versions.len(), 2, "{versions:#?}");
     assert_eq!(versions[1].lineage.episodes, vec![0, 1]);
-    let listed = client.list(Some(cell), true).await.unwrap();
+    let listed = client.list(Some(cell.clone()), true).await.unwrap();
     let published: Vec<_> = listed.iter().map(|j| j.publication.clone()).collect();
     assert_eq!(
         published,
@@ -222,12 +223,59 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
             Some(Publication::Registered(notice.model)),
         ]
     );
+
+    // Model `pull` is taken by another task: a job of task `pull` is
+    // refused, offered again, then left refused; nothing else changes.
+    let pull: vtp_proto::ids::ModelName = "pull".parse().unwrap();
+    reader
+        .register(
+            &pull,
+            &"other".parse().unwrap(),
+            &artifact,
+            &info.lineage,
+            "eve",
+            |_, _| {},
+        )
+        .await
+        .unwrap();
+    let notice = within("the notice of pull@1", notices.recv())
+        .await
+        .unwrap();
+    assert_eq!(notice.model, ModelVersion::new(pull.clone(), 1));
+    while commits.try_recv().is_ok() {}
+    record_demonstration_of(&spool, &cell, "pull", 2, 70);
+    within("the pull demonstration stored", async {
+        while !complete.contains(&2) {
+            let commit = commits.recv().await.unwrap();
+            if commit.complete {
+                complete.insert(commit.episode);
+            }
+        }
+    })
+    .await;
+    let mut spec = JobSpec::paper(cell.clone(), "pull".parse().unwrap());
+    spec.components = 8;
+    let third = client.submit(spec, "cy").await.unwrap();
+    let finished = within("the third job", client.wait(third, |_| {}))
+        .await
+        .unwrap();
+    assert_eq!(finished.state, JobState::Succeeded, "{finished:#?}");
+    within("the refusal settled", settled.wait_for(|n| *n >= 3))
+        .await
+        .unwrap();
+    let publication = client.status(third).await.unwrap().publication;
+    let Some(Publication::Refused { attempts, reason }) = &publication else {
+        panic!("{publication:?}");
+    };
+    assert_eq!(*attempts, MAX_PUBLISH_REFUSALS);
+    assert!(reason.contains("plays task other"), "{reason}");
+    assert_eq!(reader.versions(&pull).await.unwrap().len(), 1);
     assert_eq!(
         registry
             .stats()
             .versions_announced
             .load(std::sync::atomic::Ordering::Relaxed),
-        2
+        3
     );
 
     shutdown.cancel();

@@ -16,8 +16,10 @@
 //! tried again after [`PUBLISH_RETRY_FIRST`], doubling up to
 //! [`PUBLISH_RETRY_MAX`], without limit, and at once when the registry's
 //! liveliness token appears or another job succeeds. A refusal counts
-//! towards [`MAX_PUBLISH_REFUSALS`], after which the job's publication is
-//! `refused` (shown by `vtp jobs`; `vtp register --job` still works).
+//! towards [`MAX_PUBLISH_REFUSALS`] (retried on the same schedule), after
+//! which the job's publication is `refused` (shown by `vtp jobs`; `vtp
+//! register --job` still works). A round that leaves nothing pending
+//! resets the wait to [`PUBLISH_RETRY_FIRST`].
 //! Wake-ups are a [`Notify`]: they coalesce, so nothing queues in memory.
 //!
 //! **Exactly one version per job.** An answer lost after the registry
@@ -54,10 +56,12 @@ pub const TRAINER_VERSION: &str = env!("CARGO_PKG_VERSION");
 /// How a round over the pending jobs ended.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Round {
-    /// Every pending job was offered (registered, or refused this time).
-    Finished,
-    /// The registry was not reached: the rest waits for the next round.
-    Unreachable,
+    /// Nothing is left pending (registered, or refused for good).
+    Done,
+    /// Something is left pending: the registry was not reached (the rest
+    /// of the round waits too), or refused a job fewer than
+    /// [`MAX_PUBLISH_REFUSALS`] times.
+    Again,
 }
 
 /// The publisher task's inputs.
@@ -70,9 +74,10 @@ pub struct Publisher {
     pub registry: RegistryClient,
     /// Raised when a job succeeded or the registry appeared.
     pub wake: Arc<Notify>,
-    /// Counts the versions recorded since the start (for tests and the
-    /// demo: `wait_for` it instead of polling the jobs).
-    pub registered: watch::Sender<u64>,
+    /// Counts the publications settled since the start: registered, or
+    /// refused for good (for tests and the demo: `wait_for` it instead of
+    /// polling the jobs).
+    pub settled: watch::Sender<u64>,
 }
 
 impl Publisher {
@@ -85,11 +90,11 @@ impl Publisher {
                 round = self.round() => round,
             };
             let wait = match round {
-                Ok(Round::Finished) => {
+                Ok(Round::Done) => {
                     retry = PUBLISH_RETRY_FIRST;
                     None
                 }
-                Ok(Round::Unreachable) => {
+                Ok(Round::Again) => {
                     let wait = retry;
                     retry = (retry * 2).min(PUBLISH_RETRY_MAX);
                     Some(wait)
@@ -111,6 +116,7 @@ impl Publisher {
     /// Offers every pending job once, oldest first, until the registry is
     /// found unreachable.
     async fn round(&self) -> Result<Round, QueueError> {
+        let mut round = Round::Done;
         for job in self.queue.pending_publications().await? {
             let status = self.queue.status(job).await?;
             let attempt = self.attempt(&status).await;
@@ -119,23 +125,25 @@ impl Publisher {
             match (&attempt, &after) {
                 (PublishAttempt::Registered(version), _) => {
                     tracing::info!(job = job.0, %version, "model registered");
-                    self.registered.send_modify(|count| *count += 1);
+                    self.settled.send_modify(|count| *count += 1);
                 }
                 (PublishAttempt::Unreachable(error), _) => {
                     tracing::info!(job = job.0, %error, "registry not reached; publication retried");
                 }
                 (PublishAttempt::Refused(reason), Some(Publication::Refused { .. })) => {
                     tracing::warn!(job = job.0, %reason, "the registry refused the model {MAX_PUBLISH_REFUSALS} times; not offered again");
+                    self.settled.send_modify(|count| *count += 1);
                 }
                 (PublishAttempt::Refused(reason), _) => {
                     tracing::warn!(job = job.0, %reason, "the registry refused the model; offered again");
+                    round = Round::Again;
                 }
             }
             if unreachable {
-                return Ok(Round::Unreachable);
+                return Ok(Round::Again);
             }
         }
-        Ok(Round::Finished)
+        Ok(round)
     }
 
     /// One attempt at `status`'s model.

@@ -93,8 +93,9 @@ pub struct Trainer {
     tasks: JoinSet<Result<(), ServiceError>>,
     /// Job requests that did not decode.
     request_errors: Arc<DecodeErrors>,
-    /// Versions registered since the start (stays 0 without `publish`).
-    registered: watch::Receiver<u64>,
+    /// Publications settled (registered or refused for good) since the
+    /// start; stays 0 without `publish`.
+    settled: watch::Receiver<u64>,
     /// Kept alive while publishing: the registry's liveliness wakes the
     /// publisher.
     _registry_presence: Option<zenoh::pubsub::Subscriber<()>>,
@@ -128,7 +129,7 @@ impl Trainer {
         // Raised when a job succeeded (its row is pending by then: the end
         // is reported after it is recorded) or the registry appeared.
         let publish_wake = Arc::new(Notify::new());
-        let (registered_tx, registered) = watch::channel(0u64);
+        let (settled_tx, settled) = watch::channel(0u64);
         tasks.spawn({
             let shutdown = shutdown.clone();
             let publish_wake = publish_wake.clone();
@@ -170,7 +171,7 @@ impl Trainer {
                 queue: handle.queue().clone(),
                 registry: RegistryClient::new(session.clone(), config.keys.clone()),
                 wake: publish_wake.clone(),
-                registered: registered_tx,
+                settled: settled_tx,
             };
             tasks.spawn({
                 let shutdown = shutdown.clone();
@@ -205,7 +206,7 @@ impl Trainer {
             scheduler: handle,
             tasks,
             request_errors,
-            registered,
+            settled,
             _registry_presence: registry_presence,
             _alive: alive,
         })
@@ -226,10 +227,11 @@ impl Trainer {
         &self.store
     }
 
-    /// How many models this trainer registered in the registry since it
-    /// started (with `publish`); `wait_for` it to follow publication.
-    pub fn registered(&self) -> watch::Receiver<u64> {
-        self.registered.clone()
+    /// How many jobs' publications this trainer settled since it started
+    /// (registered, or refused for good; with `publish`): `wait_for` it to
+    /// follow publication.
+    pub fn publications_settled(&self) -> watch::Receiver<u64> {
+        self.settled.clone()
     }
 
     /// Submits and cancels jobs in-process.
