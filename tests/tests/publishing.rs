@@ -4,7 +4,9 @@
 //! afterwards gets it as v1 with its lineage; a job that finishes while the
 //! registry runs becomes v2; a model the registry refuses (its name is
 //! taken by another task) is offered `MAX_PUBLISH_REFUSALS` times and then
-//! marked refused. Every wait is on an event (the commit, the job's end,
+//! marked refused; a restarted trainer whose record of a registration was
+//! lost adopts the version instead of registering twice. Every wait is on
+//! an event (the commit, the job's end,
 //! the registry's notice, the trainer's count of settled publications).
 
 use std::time::Duration;
@@ -27,6 +29,7 @@ use vtp_trainer::publish::TRAINER_VERSION;
 use vtp_trainer::queue::MAX_PUBLISH_REFUSALS;
 use vtp_trainer::scheduler::SchedulerConfig;
 use vtp_trainer::service::{Trainer, TrainerConfig};
+use vtp_trainer::store::Store;
 
 /// How long any step may take before the test fails.
 const STEP_TIMEOUT: Duration = Duration::from_secs(120);
@@ -56,19 +59,17 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
             .await
             .unwrap();
     let shutdown = CancellationToken::new();
-    let trainer = Trainer::start(
-        &TrainerConfig {
-            data: trainer_data.path().to_owned(),
-            keys: keys.clone(),
-            scheduler: SchedulerConfig::default(),
-            auto_train: Vec::new(),
-            publish: true,
-        },
-        router.clone(),
-        shutdown.clone(),
-    )
-    .await
-    .unwrap();
+    let trainer_config = TrainerConfig {
+        data: trainer_data.path().to_owned(),
+        keys: keys.clone(),
+        scheduler: SchedulerConfig::default(),
+        auto_train: Vec::new(),
+        publish: true,
+    };
+    let trainer_shutdown = CancellationToken::new();
+    let trainer = Trainer::start(&trainer_config, router.clone(), trainer_shutdown.clone())
+        .await
+        .unwrap();
     let mut settled = trainer.publications_settled();
 
     // An edge streams two demonstrations; the test waits for their commits.
@@ -278,11 +279,48 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
         3
     );
 
+    // A registration whose answer was lost: the trainer stops, and the
+    // first job's row is set back to pending as if push@1's answer had not
+    // come. The restarted trainer takes the row up again and adopts push@1
+    // instead of registering the model a second time.
+    trainer_shutdown.cancel();
+    trainer.stopped().await.unwrap();
+    let store = Store::open(trainer_data.path()).await.unwrap();
+    sqlx::query(
+        "UPDATE jobs SET publication = 'pending', published_model = NULL,
+             published_version = NULL WHERE id = ?",
+    )
+    .bind(first.0 as i64)
+    .execute(store.pool())
+    .await
+    .unwrap();
+    store.close().await;
+    let trainer_shutdown = CancellationToken::new();
+    let trainer = Trainer::start(&trainer_config, router.clone(), trainer_shutdown.clone())
+        .await
+        .unwrap();
+    within(
+        "the restarted trainer's record of v1",
+        trainer.publications_settled().wait_for(|n| *n >= 1),
+    )
+    .await
+    .unwrap();
+    assert_eq!(
+        client.status(first).await.unwrap().publication,
+        Some(Publication::Registered(ModelVersion::new(
+            "push".parse().unwrap(),
+            1
+        )))
+    );
+    let versions = reader.versions(&"push".parse().unwrap()).await.unwrap();
+    assert_eq!(versions.len(), 2, "registered once: {versions:#?}");
+
+    trainer_shutdown.cancel();
+    trainer.stopped().await.unwrap();
     shutdown.cancel();
     tokio::task::spawn_blocking(move || uploader.stop())
         .await
         .unwrap()
         .unwrap();
-    trainer.stopped().await.unwrap();
     registry.stopped().await.unwrap();
 }
