@@ -1,0 +1,230 @@
+//! Fleet deployment end to end with the real pieces: a `RegistryService`
+//! on a real SQLite file and three cells, each a real `DeployAgent` on its
+//! own Zenoh session (the same code `vtp edge --registry-key` runs).
+//!
+//! A version reaches all three; then a canary rollout of a version whose
+//! artifact is damaged at the registry fails on the canary, is aborted, and
+//! every cell stays on the version it ran. The registry restarted in the
+//! middle of a canary rollout finishes it, and nothing registered is lost.
+
+use std::time::{Duration, Instant};
+use tokio_util::sync::CancellationToken;
+use vtp_bus::{BusConfig, free_loopback_endpoint};
+use vtp_edge::deploy::{DeployAgent, DeployConfig};
+use vtp_policy::ComponentPrecision;
+use vtp_proto::ImageSize;
+use vtp_proto::ids::{CellId, ModelName, TaskId};
+use vtp_proto::keys::Keys;
+use vtp_proto::registry::{
+    Lineage, ModelVersion, RolloutCellState, RolloutId, RolloutState, RolloutStrategy,
+};
+use vtp_registry::artifacts::artifact_location;
+use vtp_registry::client::RegistryClient;
+use vtp_registry::service::{RegistryConfig, RegistryService};
+use vtp_trainer::synthetic_model::probed_model;
+use zenoh::Session;
+
+const IMAGE: ImageSize = ImageSize {
+    width: 64,
+    height: 48,
+};
+/// How long any step may take before the test fails.
+const STEP_TIMEOUT: Duration = Duration::from_secs(60);
+
+fn lineage(cell: &CellId) -> Lineage {
+    Lineage {
+        cell: cell.clone(),
+        task: "push".parse().unwrap(),
+        episodes: vec![0],
+        job: None,
+        parameters: None,
+        metrics: None,
+        trainer_version: "test".into(),
+    }
+}
+
+/// Polls the registry (another service's state) until `done` says so.
+async fn until<F: std::future::Future<Output = bool>>(what: &str, mut done: impl FnMut() -> F) {
+    let deadline = Instant::now() + STEP_TIMEOUT;
+    while !done().await {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
+async fn finished(client: &RegistryClient, rollout: RolloutId) -> RolloutState {
+    let mut state = RolloutState::Active;
+    until("the rollout to finish", || async {
+        state = client.rollout(rollout).await.unwrap().state;
+        !state.holds_cells()
+    })
+    .await;
+    state
+}
+
+async fn start_registry(
+    data: &std::path::Path,
+    keys: &Keys,
+    router: &Session,
+) -> (RegistryService, CancellationToken) {
+    let stop = CancellationToken::new();
+    let service = RegistryService::start(
+        &RegistryConfig {
+            data: data.to_owned(),
+            keys: keys.clone(),
+        },
+        router.clone(),
+        stop.clone(),
+    )
+    .await
+    .unwrap();
+    (service, stop)
+}
+
+fn running(agents: &[(CellId, DeployAgent)]) -> Vec<Option<String>> {
+    agents
+        .iter()
+        .map(|(_, agent)| agent.slot().current().map(|m| m.version.to_string()))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_one() {
+    let keys = Keys::new("t-deployment".parse().unwrap());
+    let endpoint = free_loopback_endpoint().unwrap();
+    let bus = |config: BusConfig| config.with_namespace(keys.namespace().clone());
+    let router = vtp_bus::open(&bus(BusConfig::router(&endpoint))).await.unwrap();
+    let registry_dir = tempfile::tempdir().unwrap();
+    let (service, registry_stop) = start_registry(registry_dir.path(), &keys, &router).await;
+    let pinned = service.registry().public_key();
+    let manager = RegistryClient::new(
+        vtp_bus::open(&bus(BusConfig::client(&endpoint))).await.unwrap(),
+        keys.clone(),
+    );
+
+    let cells: Vec<CellId> = ["cell-a", "cell-b", "cell-c"]
+        .iter()
+        .map(|c| c.parse().unwrap())
+        .collect();
+    let cell_dirs: Vec<_> = cells.iter().map(|_| tempfile::tempdir().unwrap()).collect();
+    let agents_stop = CancellationToken::new();
+    let mut agents = Vec::new();
+    for (cell, dir) in cells.iter().zip(&cell_dirs) {
+        let session = vtp_bus::open(&bus(BusConfig::client(&endpoint))).await.unwrap();
+        let agent = DeployAgent::start(
+            DeployConfig {
+                cell: cell.clone(),
+                keys: keys.clone(),
+                dir: dir.path().to_owned(),
+                registry_key: pinned,
+                image: IMAGE,
+                precision: ComponentPrecision::Int8,
+            },
+            session,
+            agents_stop.clone(),
+        )
+        .await
+        .unwrap();
+        agents.push((cell.clone(), agent));
+    }
+    until("three cells online", || async {
+        manager.cells().await.unwrap().iter().filter(|c| c.online).count() == 3
+    })
+    .await;
+
+    let name: ModelName = "push".parse().unwrap();
+    let task: TaskId = "push".parse().unwrap();
+    let mut versions: Vec<ModelVersion> = Vec::new();
+    let mut hashes = Vec::new();
+    for seed in 1..=3 {
+        let bytes = probed_model(IMAGE, 4, seed).unwrap().encode();
+        let info = manager
+            .register(&name, &task, &bytes, &lineage(&cells[0]), "ana", |_, _| {})
+            .await
+            .unwrap();
+        versions.push(info.model);
+        hashes.push(info.artifact_hash);
+    }
+
+    // push@1 to all three.
+    let first = manager
+        .start_rollout(&versions[0], &cells, &RolloutStrategy::List, "ana")
+        .await
+        .unwrap();
+    assert_eq!(finished(&manager, first).await, RolloutState::Succeeded);
+    assert_eq!(running(&agents), vec![Some("push@1".to_string()); 3]);
+
+    // push@2's artifact is damaged on the registry's disk: the canary
+    // cannot get it, the rollout aborts, nobody leaves push@1.
+    let stored = registry_dir.path().join(artifact_location(&hashes[1]));
+    let mut damaged = std::fs::read(&stored).unwrap();
+    damaged[100] ^= 0xff;
+    std::fs::write(&stored, &damaged).unwrap();
+    let canary = manager
+        .start_rollout(
+            &versions[1],
+            &cells,
+            &RolloutStrategy::Canary {
+                canary: cells[0].clone(),
+            },
+            "ana",
+        )
+        .await
+        .unwrap();
+    assert_eq!(finished(&manager, canary).await, RolloutState::Aborted);
+    let status = manager.rollout(canary).await.unwrap();
+    let canary_cell = status.cells.iter().find(|c| c.cell == cells[0]).unwrap();
+    assert_eq!(canary_cell.state, RolloutCellState::Failed, "{status:#?}");
+    assert!(
+        canary_cell.reason.as_deref().unwrap_or("").contains("fetching"),
+        "{status:#?}"
+    );
+    assert_eq!(running(&agents), vec![Some("push@1".to_string()); 3]);
+    for cell in manager.cells().await.unwrap() {
+        assert_eq!(cell.running.as_ref(), Some(&versions[0]), "{cell:?}");
+    }
+
+    // A canary rollout of push@3, with the registry stopped as soon as it
+    // has started and started again on the same data directory: the
+    // rollout ends consistently (here: succeeded on every cell), and every
+    // version registered is still there.
+    let third = manager
+        .start_rollout(
+            &versions[2],
+            &cells,
+            &RolloutStrategy::Canary {
+                canary: cells[1].clone(),
+            },
+            "ana",
+        )
+        .await
+        .unwrap();
+    registry_stop.cancel();
+    service.stopped().await.unwrap();
+    let (service, registry_stop) = start_registry(registry_dir.path(), &keys, &router).await;
+    assert_eq!(finished(&manager, third).await, RolloutState::Succeeded);
+    until("every cell on push@3", || async {
+        running(&agents) == vec![Some("push@3".to_string()); 3]
+    })
+    .await;
+    let registered = manager.versions(&name).await.unwrap();
+    assert_eq!(registered.len(), 3);
+    // What ran on cell-b, by the history: push@1 then push@3.
+    let history: Vec<String> = manager
+        .history(Some(&cells[1]), None)
+        .await
+        .unwrap()
+        .iter()
+        .filter(|r| r.state.as_str() == "activated" || r.state.as_str() == "superseded")
+        .map(|r| r.model.to_string())
+        .collect();
+    assert!(history.contains(&"push@1".to_string()), "{history:?}");
+    assert!(history.contains(&"push@3".to_string()), "{history:?}");
+
+    agents_stop.cancel();
+    for (_, agent) in agents {
+        agent.stopped().await.unwrap();
+    }
+    registry_stop.cancel();
+    service.stopped().await.unwrap();
+}
