@@ -53,13 +53,11 @@ async fn until<F: std::future::Future<Output = bool>>(what: &str, mut done: impl
 }
 
 async fn finished(client: &RegistryClient, rollout: RolloutId) -> RolloutState {
-    let mut state = RolloutState::Active;
     until("the rollout to finish", || async {
-        state = client.rollout(rollout).await.unwrap().state;
-        !state.holds_cells()
+        !client.rollout(rollout).await.unwrap().state.holds_cells()
     })
     .await;
-    state
+    client.rollout(rollout).await.unwrap().state
 }
 
 async fn start_registry(
@@ -93,12 +91,16 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
     let keys = Keys::new("t-deployment".parse().unwrap());
     let endpoint = free_loopback_endpoint().unwrap();
     let bus = |config: BusConfig| config.with_namespace(keys.namespace().clone());
-    let router = vtp_bus::open(&bus(BusConfig::router(&endpoint))).await.unwrap();
+    let router = vtp_bus::open(&bus(BusConfig::router(&endpoint)))
+        .await
+        .unwrap();
     let registry_dir = tempfile::tempdir().unwrap();
     let (service, registry_stop) = start_registry(registry_dir.path(), &keys, &router).await;
     let pinned = service.registry().public_key();
     let manager = RegistryClient::new(
-        vtp_bus::open(&bus(BusConfig::client(&endpoint))).await.unwrap(),
+        vtp_bus::open(&bus(BusConfig::client(&endpoint)))
+            .await
+            .unwrap(),
         keys.clone(),
     );
 
@@ -110,7 +112,9 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
     let agents_stop = CancellationToken::new();
     let mut agents = Vec::new();
     for (cell, dir) in cells.iter().zip(&cell_dirs) {
-        let session = vtp_bus::open(&bus(BusConfig::client(&endpoint))).await.unwrap();
+        let session = vtp_bus::open(&bus(BusConfig::client(&endpoint)))
+            .await
+            .unwrap();
         let agent = DeployAgent::start(
             DeployConfig {
                 cell: cell.clone(),
@@ -128,7 +132,14 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
         agents.push((cell.clone(), agent));
     }
     until("three cells online", || async {
-        manager.cells().await.unwrap().iter().filter(|c| c.online).count() == 3
+        manager
+            .cells()
+            .await
+            .unwrap()
+            .iter()
+            .filter(|c| c.online)
+            .count()
+            == 3
     })
     .await;
 
@@ -174,9 +185,13 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
     assert_eq!(finished(&manager, canary).await, RolloutState::Aborted);
     let status = manager.rollout(canary).await.unwrap();
     let canary_cell = status.cells.iter().find(|c| c.cell == cells[0]).unwrap();
-    assert_eq!(canary_cell.state, RolloutCellState::Failed, "{status:#?}");
+    assert_eq!(canary_cell.state, RolloutCellState::Refused, "{status:#?}");
     assert!(
-        canary_cell.reason.as_deref().unwrap_or("").contains("fetching"),
+        canary_cell
+            .reason
+            .as_deref()
+            .unwrap_or("")
+            .contains("fetching"),
         "{status:#?}"
     );
     assert_eq!(running(&agents), vec![Some("push@1".to_string()); 3]);
