@@ -143,15 +143,16 @@ const TAUGHT_DIR_PREFIX: &str = "vtp-edge-taught-";
 
 /// A directory for the taught spool. It lives in a static, which is never
 /// dropped, so every test run leaves its directory (about 250 MB) behind:
-/// clear those of runs that ended over an hour ago first.
+/// clear those of runs that ended over ten minutes ago first (this crate's
+/// tests take well under a minute; repeated runs filled a disk before).
 fn taught_spool_dir() -> tempfile::TempDir {
-    let hour = std::time::Duration::from_secs(3600);
+    let stale_after = std::time::Duration::from_secs(600);
     if let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) {
         for entry in entries.flatten() {
             let stale = entry
                 .metadata()
                 .and_then(|m| m.modified())
-                .is_ok_and(|modified| modified.elapsed().is_ok_and(|age| age > hour));
+                .is_ok_and(|modified| modified.elapsed().is_ok_and(|age| age > stale_after));
             if stale
                 && entry
                     .file_name()
