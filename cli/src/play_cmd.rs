@@ -84,16 +84,16 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
     ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst))
         .context("cannot install the Ctrl-C handler")?;
     let mut stop_button = CtrlCStop(pressed);
-    let mut config = PlaybackConfig {
+    let base = if args.place.sim && !args.place.real_time {
+        PlaybackConfig::lockstep()
+    } else {
+        PlaybackConfig::default()
+    };
+    let config = PlaybackConfig {
         precision: args.precision,
         max_steps: (args.max_seconds * 30.0).max(1.0) as u64,
-        ..PlaybackConfig::default()
+        ..base
     };
-    if args.place.sim && !args.place.real_time {
-        // Lockstep: the simulated controller waits for the driver, so a
-        // slow tick on a busy machine is not a robot's loop overrun.
-        config.max_compute = std::time::Duration::from_secs(1);
-    }
     let outcome = match (&model, args.replay) {
         (Some((model, hash, _)), None) => {
             eprintln!("playing model {hash}");

@@ -378,28 +378,39 @@ impl Worker {
             Ok(found) => found,
             Err(why) => return Ok(Err(Declined::Refused(why))),
         };
-        let (image, precision) = (self.config.image, self.config.precision);
-        let checked = tokio::task::spawn_blocking(move || {
-            health_check(&bytes, image, precision).map(|model| (model, bytes))
-        })
-        .await
-        .expect("the health check does not panic");
-        let (model, bytes) = match checked {
-            Ok(checked) => checked,
-            Err(why) => return Ok(Err(Declined::HealthCheckFailed(why))),
+        // The health check (CPU) and writing the model file (disk) run at
+        // once; the file is removed again if the check fails.
+        let bytes = Arc::new(bytes);
+        let file = downloaded.then(|| lock(&self.installed).model_path(&order.artifact_hash));
+        let store = {
+            let (bytes, file) = (bytes.clone(), file.clone());
+            tokio::task::spawn_blocking(move || match file {
+                Some(path) => installed::write_atomically(&path, &bytes),
+                None => Ok(()),
+            })
         };
-        if downloaded {
-            let hash = order.artifact_hash;
-            // A full disk refuses this version and keeps the running one.
-            let stored = self
-                .blocking(move |installed| installed.store_model(&hash, &bytes))
-                .await;
-            if let Err(error) = stored {
-                return Ok(Err(Declined::Refused(format!(
-                    "the cell could not store the model: {error}"
-                ))));
+        let (image, precision) = (self.config.image, self.config.precision);
+        let check = tokio::task::spawn_blocking(move || health_check(&bytes, image, precision));
+        let (checked, stored) = tokio::join!(check, store);
+        let checked = checked.expect("the health check does not panic");
+        let stored = stored.expect("storing the model does not panic");
+        let model = match (checked, stored) {
+            (Ok(model), Ok(())) => model,
+            (checked, stored) => {
+                if let (Some(path), Ok(())) = (&file, &stored) {
+                    let _ = std::fs::remove_file(path);
+                }
+                return Ok(Err(match (checked, stored) {
+                    (Err(why), _) => Declined::HealthCheckFailed(why),
+                    // A full disk refuses this version and keeps the
+                    // running one.
+                    (_, Err(error)) => {
+                        Declined::Refused(format!("the cell could not store the model: {error}"))
+                    }
+                    (Ok(_), Ok(())) => unreachable!("handled above"),
+                }));
             }
-        }
+        };
         let next = DeployedModel {
             version: order.model.clone(),
             hash: order.artifact_hash,

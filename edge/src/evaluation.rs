@@ -11,7 +11,6 @@ use crate::robot::{DriverConfig, DriverError, RobotDriver};
 use crate::simulated::{SimulatedCell, SimulatedCellConfig};
 use crate::spool::EpisodeReader;
 use serde::Serialize;
-use std::time::Duration;
 use vtp_proto::Model;
 use vtp_sim::camera::CameraConfig;
 use vtp_sim::lamps::Lamps;
@@ -58,19 +57,14 @@ pub struct EvaluationConfig {
 }
 
 impl EvaluationConfig {
-    /// Settings for lockstep simulation: the controller simulator waits for
-    /// the driver, so a slow tick on a busy machine is not a loop overrun
-    /// of a robot; every other safety rule applies as on a real cell.
+    /// Settings for lockstep simulation ([`PlaybackConfig::lockstep`]).
     pub fn lockstep(goal: Goal, lamps: Lamps, seed: u64) -> EvaluationConfig {
         EvaluationConfig {
             goal,
             lamps,
             seed,
             vary: true,
-            playback: PlaybackConfig {
-                max_compute: Duration::from_secs(1),
-                ..PlaybackConfig::default()
-            },
+            playback: PlaybackConfig::lockstep(),
         }
     }
 }

@@ -56,6 +56,24 @@ impl Default for PlaybackConfig {
     }
 }
 
+impl PlaybackConfig {
+    /// The settings for a simulated cell in lockstep: its controller waits
+    /// for the driver and its camera for the controller, so a slow tick or
+    /// a late frame on a busy machine is not a robot's overrun or a dead
+    /// camera. Those two limits are raised to 1 s (a hung loop still
+    /// stops); every other rule is the real cell's.
+    pub fn lockstep() -> PlaybackConfig {
+        PlaybackConfig {
+            max_compute: LOCKSTEP_LIMIT,
+            frame_timeout: LOCKSTEP_LIMIT,
+            ..PlaybackConfig::default()
+        }
+    }
+}
+
+/// Loop-overrun and frame-timeout limits in lockstep simulation.
+const LOCKSTEP_LIMIT: Duration = Duration::from_secs(1);
+
 /// Why playback stopped.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub enum StopCause {

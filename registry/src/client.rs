@@ -9,7 +9,6 @@
 
 use std::time::Duration;
 use vtp_bus::AskError;
-use vtp_proto::ContentHash;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
@@ -18,6 +17,7 @@ use vtp_proto::registry::{
     RolloutStrategy, SignedArtifactHash, VersionInfo,
 };
 use vtp_proto::wire::WireError;
+use vtp_proto::{ContentHash, ContentHasher};
 use zenoh::Session;
 
 /// How long one request may take (one chunk of an artifact included).
@@ -266,6 +266,10 @@ impl RegistryClient {
         into: &mut Vec<u8>,
         mut on_chunk: impl FnMut(u64, u64),
     ) -> Result<(), ClientError> {
+        // Hashed as it arrives (while the next chunk is on its way), not
+        // read again at the end.
+        let mut hasher = ContentHasher::default();
+        hasher.update(into);
         loop {
             let response = self
                 .request(&RegistryRequest::Artifact {
@@ -290,13 +294,14 @@ impl RegistryClient {
                     into.len()
                 )));
             }
+            hasher.update(&bytes);
             into.extend_from_slice(&bytes);
             on_chunk(into.len() as u64, total);
             if into.len() as u64 >= total {
                 break;
             }
         }
-        let found = ContentHash::of(into);
+        let found = hasher.finish();
         if found != *hash {
             into.clear();
             return Err(ClientError::ArtifactMismatch {

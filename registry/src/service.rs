@@ -69,6 +69,10 @@ pub const MAX_UPLOAD_BYTES: u64 = 512 << 20;
 /// Most audit entries one answer carries (a larger `limit` is cut to it;
 /// page with `after`).
 pub const MAX_AUDIT_PAGE: u32 = 1000;
+/// Artifact chunks read and sent at once. Full = the request loop waits
+/// for one to finish before it takes the next query (Zenoh queues the
+/// rest), which bounds the memory held in chunks to this many x 4 MiB.
+pub const MAX_CHUNK_TRANSFERS: usize = 16;
 
 /// How the registry service runs.
 #[derive(Clone, Debug)]
@@ -364,6 +368,8 @@ async fn serve_requests(
     errors: Arc<DecodeErrors>,
     shutdown: CancellationToken,
 ) -> Result<(), ServiceError> {
+    let chunk_readers = Arc::new(tokio::sync::Semaphore::new(MAX_CHUNK_TRANSFERS));
+    let mut chunk_tasks = JoinSet::new();
     loop {
         let query = tokio::select! {
             _ = shutdown.cancelled() => return Ok(()),
@@ -373,6 +379,37 @@ async fn serve_requests(
             },
         };
         let response = match query.payload().map(decode::<RegistryRequest>) {
+            // Artifact chunks are read-only and large: served by their own
+            // tasks, so one slow cell's transfer does not hold up every
+            // other cell's, nor the fleet manager's commands.
+            Some(Ok(RegistryRequest::Artifact {
+                hash,
+                offset,
+                max_bytes,
+            })) => {
+                let permit = chunk_readers
+                    .clone()
+                    .acquire_owned()
+                    .await
+                    .expect("the chunk semaphore is never closed");
+                let registry = serving.registry.clone();
+                chunk_tasks.spawn(async move {
+                    let response = match registry.artifact_chunk(&hash, offset, max_bytes).await {
+                        Ok(chunk) => RegistryResponse::ArtifactChunk {
+                            hash,
+                            offset: chunk.offset,
+                            total: chunk.total,
+                            bytes: chunk.bytes,
+                        },
+                        Err(error) => RegistryResponse::Refused(error.to_string()),
+                    };
+                    reply(&query, &response).await;
+                    drop(permit);
+                });
+                // Reap finished transfers so the set stays small.
+                while chunk_tasks.try_join_next().is_some() {}
+                continue;
+            }
             Some(Ok(request)) => serving.answer(request).await,
             Some(Err(error)) => {
                 errors.record("registry request", query.key_expr().as_str(), &error);
@@ -380,14 +417,18 @@ async fn serve_requests(
             }
             None => RegistryResponse::Refused("a registry request needs a payload".into()),
         };
-        if let Err(error) = query
-            // Replies travel with the query's congestion control; our
-            // client asks for Block.
-            .reply(query.key_expr().clone(), payload(&response))
-            .await
-        {
-            tracing::warn!(%error, "replying to a registry request");
-        }
+        reply(&query, &response).await;
+    }
+}
+
+async fn reply(query: &zenoh::query::Query, response: &RegistryResponse) {
+    if let Err(error) = query
+        // Replies travel with the query's congestion control; our client
+        // asks for Block.
+        .reply(query.key_expr().clone(), payload(response))
+        .await
+    {
+        tracing::warn!(%error, "replying to a registry request");
     }
 }
 

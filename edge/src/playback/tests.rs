@@ -278,7 +278,7 @@ fn playback_from_the_goal_terminates_at_once() {
     let cell = cell_at(end_block, end_hand, Lamps::original());
     let driver = fast_driver(&cell);
     let outcome = play(
-        &PlaybackConfig::default(),
+        &PlaybackConfig::lockstep(),
         &taught.model,
         &mut cell.camera(),
         &driver,
@@ -300,7 +300,7 @@ fn novelty_and_time_limit_stop_and_halt_the_robot() {
     let driver = fast_driver(&cell);
     let strict = PlaybackConfig {
         novelty_stop: Some(0.0),
-        ..PlaybackConfig::default()
+        ..PlaybackConfig::lockstep()
     };
     let outcome = play(&strict, &taught.model, &mut cell.camera(), &driver, None).unwrap();
     assert!(
@@ -316,7 +316,7 @@ fn novelty_and_time_limit_stop_and_halt_the_robot() {
     let short = PlaybackConfig {
         max_steps: 5,
         novelty_stop: Some(f32::INFINITY),
-        ..PlaybackConfig::default()
+        ..PlaybackConfig::lockstep()
     };
     let outcome = play(&short, &taught.model, &mut cell.camera(), &driver, None).unwrap();
     assert_eq!(outcome.cause, StopCause::TimeLimit { steps: 5 });
@@ -335,7 +335,7 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
     let driver = fast_driver(&cell);
     let episode = taught.spool.read(&"cell-1".parse().unwrap(), 0).unwrap();
     let outcome = replay(
-        &PlaybackConfig::default(),
+        &PlaybackConfig::lockstep(),
         &episode,
         &mut cell.camera(),
         &driver,

@@ -163,6 +163,16 @@ fn hash_names_the_bytes() {
 }
 
 #[test]
+fn a_hash_made_in_pieces_is_the_hash_of_the_whole() {
+    let bytes = tiny_model().encode();
+    let mut hasher = ContentHasher::default();
+    for piece in bytes.chunks(7) {
+        hasher.update(piece);
+    }
+    assert_eq!(hasher.finish(), ContentHash::of(&bytes));
+}
+
+#[test]
 fn rejects_bad_header() {
     let bytes = tiny_model().encode();
     assert!(matches!(
