@@ -5,8 +5,10 @@
 set -euo pipefail
 
 # Debian packages the build and the tests need: a C toolchain for -sys
-# crates, clang/libclang for bindgen and OpenCV for cameras and video files.
-VTP_APT_PACKAGES=(build-essential pkg-config clang libclang-dev libopencv-dev libudev-dev)
+# crates, clang/libclang for bindgen, OpenCV for cameras and video files,
+# libudev for the gamepad, and a headless Chromium that the demo test
+# looks at the report with.
+VTP_APT_PACKAGES=(build-essential pkg-config clang libclang-dev libopencv-dev libudev-dev chromium-headless-shell)
 
 vtp_root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 

@@ -769,4 +769,55 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
     ] {
         assert!(report.join(figure).exists(), "{figure}");
     }
+    look_at_the_report(
+        &report.join("index.html"),
+        &directory.path().join("page.png"),
+    );
+}
+
+/// Opens the report in headless Chromium (installed by scripts/setup.sh)
+/// and checks the screenshot shows a page: the requested size, and more
+/// than a blank or a single colour (text, tables and figures).
+fn look_at_the_report(page: &std::path::Path, screenshot: &std::path::Path) {
+    let shot = Command::new("chromium-headless-shell")
+        .args([
+            "--no-sandbox",
+            "--disable-gpu",
+            "--hide-scrollbars",
+            "--window-size=1100,2400",
+        ])
+        .arg(format!("--screenshot={}", screenshot.display()))
+        .arg(format!("file://{}", page.display()))
+        .output()
+        .expect("chromium-headless-shell runs (scripts/setup.sh installs it)");
+    assert!(
+        shot.status.success(),
+        "{}",
+        String::from_utf8_lossy(&shot.stderr)
+    );
+    let decoder = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(screenshot).unwrap(),
+    ));
+    let mut reader = decoder.read_info().unwrap();
+    let mut pixels = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut pixels).unwrap();
+    assert_eq!((info.width, info.height), (1100, 2400));
+    let channels = info.color_type.samples();
+    let pixels = &pixels[..info.buffer_size()];
+    let dark = pixels
+        .chunks(channels)
+        .filter(|pixel| pixel[..3].iter().map(|&v| v as u32).sum::<u32>() < 3 * 128)
+        .count();
+    let coloured = pixels
+        .chunks(channels)
+        .filter(|pixel| pixel[0].abs_diff(pixel[1]) > 40 || pixel[1].abs_diff(pixel[2]) > 40)
+        .count();
+    let total = pixels.len() / channels;
+    // Text and table lines are dark; the targets (red, green) and figures
+    // are coloured. A blank or failed page has neither.
+    assert!(dark * 200 > total, "only {dark} of {total} pixels are dark");
+    assert!(
+        coloured * 2000 > total,
+        "only {coloured} of {total} pixels are coloured"
+    );
 }

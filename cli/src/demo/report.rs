@@ -269,7 +269,7 @@ fn fleet_section(html: &mut String, summary: &Summary) {
     let fleet = &summary.fleet;
     let _ = write!(
         html,
-        "<h2>Fleet: registry, canary rollout, retraining, rollback</h2><p>Every cell pinned the registry's public key <code>{}</code> and runs only what it signed. Each rollout step waits for the cells' reports: a cell reports Activated after verifying the signed order, fetching the artifact, checking its hash and passing the probe health check, between playbacks.</p><table><tr><th>step</th><th>version</th><th>rollout</th><th>outcome</th><th>asked by</th><th>seconds</th></tr>",
+        "<h2 id=\"fleet\">Fleet: registry, canary rollout, retraining, rollback</h2><p>Every cell pinned the registry's public key <code>{}</code> and runs only what it signed. Each rollout step waits for the cells' reports: a cell reports Activated after verifying the signed order, fetching the artifact, checking its hash and passing the probe health check, between playbacks.</p><table><tr><th>step</th><th>version</th><th>rollout</th><th>outcome</th><th>asked by</th><th>seconds</th></tr>",
         fleet.registry_key
     );
     for step in &fleet.steps {
@@ -403,7 +403,7 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     html.push_str("<figure><img src=\"residual.png\"><figcaption>BPM residual (log scale, up) against epochs (right), as the training job reported it.</figcaption></figure>");
     let _ = write!(
         html,
-        "<h2>Offline timings</h2><p>The paper: PCA {} s and BPM {} s on a 2009 Core 2 Quad.</p><table><tr><th>model</th><th>lighting</th><th>frames</th><th>PCA (s)</th><th>BPM (s)</th><th>epochs</th><th>playback tick median / p99 (ms)</th></tr>",
+        "<h2 id=\"timings\">Offline timings</h2><p>The paper: PCA {} s and BPM {} s on a 2009 Core 2 Quad.</p><table><tr><th>model</th><th>lighting</th><th>frames</th><th>PCA (s)</th><th>BPM (s)</th><th>epochs</th><th>playback tick median / p99 (ms)</th></tr>",
         super::PAPER_PCA_SECONDS,
         super::PAPER_BPM_SECONDS
     );
