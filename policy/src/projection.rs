@@ -336,12 +336,27 @@ fn quantize_row(
     let scale = if largest > 0.0 { largest / 127.0 } else { 1.0 };
     let mut row_mean_dot = 0f64;
     for (pixel, &value) in row.iter().enumerate() {
-        let q = (value / scale).round().clamp(-127.0, 127.0) as i8;
+        let q = round_half_away(value / scale).clamp(-127, 127) as i8;
         let (chunk, lane) = (pixel / CHUNK, pixel % CHUNK);
         block[(chunk * group_rows + row_in_group) * CHUNK + lane] = q;
         row_mean_dot += q as f64 * mean[pixel] as f64;
     }
     (scale, row_mean_dot)
+}
+
+/// `x.round() as i32` for |x| < 2^23, without the libm call baseline
+/// x86-64 makes of `round` (quantizing a 61 MB basis called it 15 million
+/// times). Exact: `x - trunc(x)` has no rounding error in that range.
+fn round_half_away(x: f32) -> i32 {
+    let truncated = x as i32;
+    let fraction = x - truncated as f32;
+    if fraction >= 0.5 {
+        truncated + 1
+    } else if fraction <= -0.5 {
+        truncated - 1
+    } else {
+        truncated
+    }
 }
 
 /// First row and size of the group that row `k` belongs to.

@@ -160,3 +160,33 @@ fn wrong_sizes_are_typed_errors() {
         Err(ProjectionError::BasisMismatch { .. })
     ));
 }
+
+#[test]
+fn quantization_rounds_like_round() {
+    let cases = [
+        0.0f32,
+        0.49999997,
+        0.5,
+        0.50000006,
+        1.5,
+        2.5,
+        -0.5,
+        -0.49999997,
+        -1.5,
+        -2.4999998,
+        126.5,
+        -126.50001,
+        127.0,
+        3.1e-8,
+        -7.75,
+    ];
+    for x in cases {
+        assert_eq!(round_half_away(x), x.round() as i32, "{x}");
+    }
+    // A sweep over the range quantization uses.
+    let mut x = -128.0f32;
+    while x <= 128.0 {
+        assert_eq!(round_half_away(x), x.round() as i32, "{x}");
+        x += 0.003_906_25 * 1.37;
+    }
+}
