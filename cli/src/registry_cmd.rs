@@ -214,6 +214,26 @@ fn print_version(info: &VersionInfo, json: bool) -> Result<()> {
     Ok(())
 }
 
+/// The artifact of `target`, fetched from the registry in chunks; its bytes
+/// hash to what the registry records for the version (checked by the
+/// client) and have the recorded size.
+pub fn fetch_artifact(target: &ModelVersion, bus: &BusArgs) -> Result<Vec<u8>> {
+    with_client(bus, async |r| {
+        let info = r.version(target).await?;
+        let mut bytes = Vec::new();
+        r.download_artifact(&info.artifact_hash, &mut bytes, |_, _| {})
+            .await
+            .with_context(|| format!("fetching {target}'s artifact"))?;
+        anyhow::ensure!(
+            bytes.len() as u64 == info.artifact_bytes,
+            "{target}'s artifact is {} bytes, the registry records {}",
+            bytes.len(),
+            info.artifact_bytes
+        );
+        Ok(bytes)
+    })
+}
+
 /// `vtp model show NAME@VERSION`.
 pub fn show_version(target: &ModelVersion, bus: &BusArgs, json: bool) -> Result<()> {
     let info = with_client(bus, async |r| Ok(r.version(target).await?))?;
@@ -352,8 +372,8 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
                 std::fs::read(file).with_context(|| format!("cannot read {}", file.display()))?
             }
             (None, Some(job)) => {
-                // The trainer and the registry share the Zenoh network: the
-                // CLI glues them, so neither crate depends on the other.
+                // By hand, for a job that finished while the trainer did not
+                // publish (`vtp trainer --publish` registers by itself).
                 let trainer = vtp_trainer::client::TrainerClient::new(
                     session.clone(),
                     args.fleet.bus.config(BusMode::Client, &[], &[])?.keys(),

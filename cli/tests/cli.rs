@@ -678,10 +678,13 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
     ]);
     assert!(demo.status.success(), "{}", stderr(&demo));
     let summary: serde_json::Value = serde_json::from_slice(&demo.stdout).unwrap();
-    // Four models came back from the trainer over Zenoh, as files `vtp
-    // play` takes.
+    // Five models came back from the trainer over Zenoh (four from cell
+    // 1's demonstrations, one retrained on cell 2's), as files `vtp play`
+    // takes.
     let models = summary["models"].as_array().unwrap();
-    assert_eq!(models.len(), 4);
+    assert_eq!(models.len(), 5);
+    assert_eq!(models[0]["version"], "push@1");
+    assert_eq!(models[4]["version"], "push@2");
     for model in models {
         let file = std::path::PathBuf::from(model["file"].as_str().unwrap());
         let shown = vtp(&["model", "show", file.to_str().unwrap(), "--json"]);
@@ -704,13 +707,117 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
         .find(|t| t["what"].as_str().unwrap().contains("no measure"))
         .unwrap();
     assert_eq!(failure["met"], true, "{failure}");
+    // The fleet story: push@1 by canary to both cells, push@2 to cell 2,
+    // rolled back; each step succeeded and says who asked; the history
+    // has every activation, and both cells end on push@1.
+    let fleet = &summary["fleet"];
+    let steps = fleet["steps"].as_array().unwrap();
+    let outcomes: Vec<(&str, &str)> = steps
+        .iter()
+        .map(|s| {
+            (
+                s["version"].as_str().unwrap(),
+                s["outcome"].as_str().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        outcomes,
+        [
+            ("push@1", "registered"),
+            ("push@1", "succeeded"),
+            ("push@2", "registered"),
+            ("push@2", "succeeded"),
+            ("push@1", "succeeded"),
+        ],
+        "{fleet}"
+    );
+    assert!(
+        steps
+            .iter()
+            .all(|s| !s["asked_by"].as_str().unwrap().is_empty())
+    );
+    let activations: Vec<(&str, &str)> = fleet["history"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|h| h["state"] == "activated")
+        .map(|h| (h["cell"].as_str().unwrap(), h["version"].as_str().unwrap()))
+        .collect();
+    assert_eq!(
+        activations,
+        [
+            ("cell-1", "push@1"),
+            ("cell-2", "push@1"),
+            ("cell-2", "push@2"),
+            ("cell-2", "push@1"),
+        ],
+        "{fleet}"
+    );
+    for cell in fleet["cells"].as_array().unwrap() {
+        assert_eq!(cell[1], "push@1", "{cell}");
+    }
+    assert!(fleet["rollback_seconds"].as_f64().unwrap() > 0.0);
+    assert_eq!(summary["fleet_playback"].as_array().unwrap().len(), 1);
     for figure in [
         "index.html",
         "starts.png",
         "paths.png",
         "pca.png",
         "residual.png",
+        "loop.png",
     ] {
         assert!(report.join(figure).exists(), "{figure}");
     }
+    look_at_the_report(
+        &report.join("index.html"),
+        &directory.path().join("page.png"),
+    );
+}
+
+/// Opens the report in headless Chromium (installed by scripts/setup.sh)
+/// and checks the screenshot shows a page: the requested size, and more
+/// than a blank or a single colour (text, tables and figures).
+fn look_at_the_report(page: &std::path::Path, screenshot: &std::path::Path) {
+    let shot = Command::new("chromium-headless-shell")
+        .args([
+            "--no-sandbox",
+            "--disable-gpu",
+            "--hide-scrollbars",
+            "--window-size=1100,2400",
+        ])
+        .arg(format!("--screenshot={}", screenshot.display()))
+        .arg(format!("file://{}", page.display()))
+        .output()
+        .expect("chromium-headless-shell runs (scripts/setup.sh installs it)");
+    assert!(
+        shot.status.success(),
+        "{}",
+        String::from_utf8_lossy(&shot.stderr)
+    );
+    let decoder = png::Decoder::new(std::io::BufReader::new(
+        std::fs::File::open(screenshot).unwrap(),
+    ));
+    let mut reader = decoder.read_info().unwrap();
+    let mut pixels = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut pixels).unwrap();
+    assert_eq!((info.width, info.height), (1100, 2400));
+    let channels = info.color_type.samples();
+    let pixels = &pixels[..info.buffer_size()];
+    let dark = pixels
+        .chunks(channels)
+        .filter(|pixel| pixel[..3].iter().map(|&v| v as u32).sum::<u32>() < 3 * 128)
+        .count();
+    let coloured = pixels
+        .chunks(channels)
+        .filter(|pixel| pixel[0].abs_diff(pixel[1]) > 40 || pixel[1].abs_diff(pixel[2]) > 40)
+        .count();
+    let total = pixels.len() / channels;
+    // Text and table lines are dark; the targets (red, green) and figures
+    // are coloured. A blank or failed page has neither.
+    assert!(dark * 200 > total, "only {dark} of {total} pixels are dark");
+    assert!(
+        coloured * 2000 > total,
+        "only {coloured} of {total} pixels are coloured"
+    );
 }

@@ -14,6 +14,10 @@
 //! - sends signed orders on `NS/cell/CELL/orders` with
 //!   `CongestionControl::Block`, after a rollout or rollback is started,
 //!   after a report, and when a cell comes back;
+//! - announces every registered version on `NS/registry/versions`
+//!   ([`VersionRegistered`], `CongestionControl::Block`) before it answers
+//!   the registration, whoever registered it (the trainer publishing a
+//!   job's model, `vtp register`);
 //! - declares its own liveliness token (`NS/registry/alive`).
 //!
 //! Zenoh callbacks only decode and hand over to one task through bounded
@@ -37,7 +41,9 @@ use tokio_util::sync::CancellationToken;
 use vtp_bus::{DecodeErrors, decode, payload};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
-use vtp_proto::registry::{DeploymentReport, RegistryRequest, RegistryResponse};
+use vtp_proto::registry::{
+    DeploymentReport, RegistryRequest, RegistryResponse, VersionInfo, VersionRegistered,
+};
 use vtp_proto::{ContentHash, Model};
 use zenoh::Session;
 use zenoh::qos::CongestionControl;
@@ -63,6 +69,10 @@ pub const MAX_UPLOAD_BYTES: u64 = 512 << 20;
 /// Most audit entries one answer carries (a larger `limit` is cut to it;
 /// page with `after`).
 pub const MAX_AUDIT_PAGE: u32 = 1000;
+/// Artifact chunks read and sent at once. Full = the request loop waits
+/// for one to finish before it takes the next query (Zenoh queues the
+/// rest), which bounds the memory held in chunks to this many x 4 MiB.
+pub const MAX_CHUNK_TRANSFERS: usize = 16;
 
 /// How the registry service runs.
 #[derive(Clone, Debug)]
@@ -101,6 +111,8 @@ pub struct ServiceStats {
     pub reports_misaddressed: AtomicU64,
     /// Times [`PRESENCE_QUEUE`] overflowed and presence was read afresh.
     pub presence_resyncs: AtomicU64,
+    /// New versions announced on `NS/registry/versions`.
+    pub versions_announced: AtomicU64,
 }
 
 /// A started registry service.
@@ -340,9 +352,9 @@ struct Upload {
 struct Serving {
     /// The registry.
     registry: Registry,
-    /// Orders go out on it.
+    /// Orders and version notices go out on it.
     session: Session,
-    /// Where orders go.
+    /// Where orders and notices go.
     keys: Keys,
     /// Counters.
     stats: Arc<ServiceStats>,
@@ -356,6 +368,8 @@ async fn serve_requests(
     errors: Arc<DecodeErrors>,
     shutdown: CancellationToken,
 ) -> Result<(), ServiceError> {
+    let chunk_readers = Arc::new(tokio::sync::Semaphore::new(MAX_CHUNK_TRANSFERS));
+    let mut chunk_tasks = JoinSet::new();
     loop {
         let query = tokio::select! {
             _ = shutdown.cancelled() => return Ok(()),
@@ -365,6 +379,37 @@ async fn serve_requests(
             },
         };
         let response = match query.payload().map(decode::<RegistryRequest>) {
+            // Artifact chunks are read-only and large: served by their own
+            // tasks, so one slow cell's transfer does not hold up every
+            // other cell's, nor the fleet manager's commands.
+            Some(Ok(RegistryRequest::Artifact {
+                hash,
+                offset,
+                max_bytes,
+            })) => {
+                let permit = chunk_readers
+                    .clone()
+                    .acquire_owned()
+                    .await
+                    .expect("the chunk semaphore is never closed");
+                let registry = serving.registry.clone();
+                chunk_tasks.spawn(async move {
+                    let response = match registry.artifact_chunk(&hash, offset, max_bytes).await {
+                        Ok(chunk) => RegistryResponse::ArtifactChunk {
+                            hash,
+                            offset: chunk.offset,
+                            total: chunk.total,
+                            bytes: chunk.bytes,
+                        },
+                        Err(error) => RegistryResponse::Refused(error.to_string()),
+                    };
+                    reply(&query, &response).await;
+                    drop(permit);
+                });
+                // Reap finished transfers so the set stays small.
+                while chunk_tasks.try_join_next().is_some() {}
+                continue;
+            }
             Some(Ok(request)) => serving.answer(request).await,
             Some(Err(error)) => {
                 errors.record("registry request", query.key_expr().as_str(), &error);
@@ -372,14 +417,18 @@ async fn serve_requests(
             }
             None => RegistryResponse::Refused("a registry request needs a payload".into()),
         };
-        if let Err(error) = query
-            // Replies travel with the query's congestion control; our
-            // client asks for Block.
-            .reply(query.key_expr().clone(), payload(&response))
-            .await
-        {
-            tracing::warn!(%error, "replying to a registry request");
-        }
+        reply(&query, &response).await;
+    }
+}
+
+async fn reply(query: &zenoh::query::Query, response: &RegistryResponse) {
+    if let Err(error) = query
+        // Replies travel with the query's congestion control; our client
+        // asks for Block.
+        .reply(query.key_expr().clone(), payload(response))
+        .await
+    {
+        tracing::warn!(%error, "replying to a registry request");
     }
 }
 
@@ -486,12 +535,36 @@ impl Serving {
                     .register_version(&name, &task, &bytes, &lineage, &created_by)
                     .await?;
                 tracing::info!(%version, by = %created_by, "version registered");
-                RegistryResponse::Registered(Box::new(registry.version(&version).await?))
+                let info = registry.version(&version).await?;
+                self.announce(&info).await;
+                RegistryResponse::Registered(Box::new(info))
             }
             RegistryRequest::ArtifactSignature(hash) => {
                 RegistryResponse::ArtifactSignature(registry.signed_artifact_hash(&hash).await?)
             }
         })
+    }
+
+    /// Tells whoever listens on `NS/registry/versions` that `info` exists.
+    /// A notice that does not go out is only logged: the version is in the
+    /// database, and a subscriber catches up with `Versions`.
+    async fn announce(&self, info: &VersionInfo) {
+        match self
+            .session
+            .put(
+                self.keys.registry_versions(),
+                payload(&VersionRegistered::from(info)),
+            )
+            .congestion_control(CongestionControl::Block)
+            .await
+        {
+            Ok(()) => {
+                self.stats
+                    .versions_announced
+                    .fetch_add(1, Ordering::Relaxed);
+            }
+            Err(error) => tracing::warn!(version = %info.model, %error, "announcing a version"),
+        }
     }
 
     /// One chunk of an upload (see [`RegistryRequest::UploadArtifact`]).

@@ -123,6 +123,35 @@ impl RegistryKey {
     }
 }
 
+/// Why text is not a registry public key.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "a registry public key is 64 hex digits (as `vtp registry` prints it); got {length} characters{detail}"
+)]
+pub struct PublicKeyParseError {
+    length: usize,
+    detail: &'static str,
+}
+
+/// The public key `vtp registry` prints (64 hex digits), for an edge to pin.
+pub fn parse_public_key(text: &str) -> Result<[u8; PUBLIC_KEY_LEN], PublicKeyParseError> {
+    let text = text.trim();
+    let error = |detail| PublicKeyParseError {
+        length: text.len(),
+        detail,
+    };
+    if text.len() != 2 * PUBLIC_KEY_LEN || !text.is_ascii() {
+        return Err(error(""));
+    }
+    let mut key = [0u8; PUBLIC_KEY_LEN];
+    for (index, byte) in key.iter_mut().enumerate() {
+        *byte = u8::from_str_radix(&text[2 * index..2 * index + 2], 16)
+            .map_err(|_| error(", not all hex digits"))?;
+    }
+    VerifyingKey::from_bytes(&key).map_err(|_| error(", not a valid ed25519 key"))?;
+    Ok(key)
+}
+
 /// Why an edge refuses a deployment order. The text is what the edge shows
 /// in its status and sends back in its report.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
@@ -182,6 +211,20 @@ pub fn verify_order(
     my_cell: &CellId,
     guard: &mut ReplayGuard,
 ) -> Result<DeploymentOrder, OrderRefused> {
+    let order = verify_installed_order(public_key, signed, my_cell)?;
+    guard.check(&order)?;
+    guard.accept(&order);
+    Ok(order)
+}
+
+/// The order in `signed` if the registry signed it for `my_cell`, without
+/// the replay check: for an order the cell accepted before and kept (its
+/// installed model, re-checked at start).
+pub fn verify_installed_order(
+    public_key: &[u8; PUBLIC_KEY_LEN],
+    signed: &SignedOrder,
+    my_cell: &CellId,
+) -> Result<DeploymentOrder, OrderRefused> {
     verify_signature(public_key, &signed.order, &signed.signature)?;
     let order: DeploymentOrder = wire::decode(&signed.order).map_err(OrderRefused::Malformed)?;
     if &order.cell != my_cell {
@@ -190,8 +233,6 @@ pub fn verify_order(
             my_cell: my_cell.clone(),
         });
     }
-    guard.check(&order)?;
-    guard.accept(&order);
     Ok(order)
 }
 
@@ -275,6 +316,16 @@ impl ReplayGuard {
             window_ms,
             state: wire::decode(bytes)?,
         })
+    }
+
+    /// A guard that remembers `state` (kept inside a larger state file).
+    pub fn from_state(window_ms: u64, state: ReplayGuardState) -> ReplayGuard {
+        ReplayGuard { window_ms, state }
+    }
+
+    /// What it remembers, to persist.
+    pub fn state(&self) -> &ReplayGuardState {
+        &self.state
     }
 
     /// What to persist.

@@ -143,15 +143,16 @@ const TAUGHT_DIR_PREFIX: &str = "vtp-edge-taught-";
 
 /// A directory for the taught spool. It lives in a static, which is never
 /// dropped, so every test run leaves its directory (about 250 MB) behind:
-/// clear those of runs that ended over an hour ago first.
+/// clear those of runs that ended over ten minutes ago first (this crate's
+/// tests take well under a minute; repeated runs filled a disk before).
 fn taught_spool_dir() -> tempfile::TempDir {
-    let hour = std::time::Duration::from_secs(3600);
+    let stale_after = std::time::Duration::from_secs(600);
     if let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) {
         for entry in entries.flatten() {
             let stale = entry
                 .metadata()
                 .and_then(|m| m.modified())
-                .is_ok_and(|modified| modified.elapsed().is_ok_and(|age| age > hour));
+                .is_ok_and(|modified| modified.elapsed().is_ok_and(|age| age > stale_after));
             if stale
                 && entry
                     .file_name()
@@ -305,7 +306,7 @@ fn playback_from_the_goal_terminates_at_once() {
     let cell = cell_at(end_block, end_hand, Lamps::original());
     let driver = fast_driver(&cell);
     let outcome = play(
-        &PlaybackConfig::default(),
+        &PlaybackConfig::lockstep(),
         &taught.model,
         &mut cell.camera(),
         &driver,
@@ -327,7 +328,7 @@ fn novelty_and_time_limit_stop_and_halt_the_robot() {
     let driver = fast_driver(&cell);
     let strict = PlaybackConfig {
         novelty_stop: Some(0.0),
-        ..PlaybackConfig::default()
+        ..PlaybackConfig::lockstep()
     };
     let outcome = play(&strict, &taught.model, &mut cell.camera(), &driver, None).unwrap();
     assert!(
@@ -343,7 +344,7 @@ fn novelty_and_time_limit_stop_and_halt_the_robot() {
     let short = PlaybackConfig {
         max_steps: 5,
         novelty_stop: Some(f32::INFINITY),
-        ..PlaybackConfig::default()
+        ..PlaybackConfig::lockstep()
     };
     let outcome = play(&short, &taught.model, &mut cell.camera(), &driver, None).unwrap();
     assert_eq!(outcome.cause, StopCause::TimeLimit { steps: 5 });
@@ -361,14 +362,13 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
     let cell = varied_cell_at(start_block, start_hand, Lamps::original(), Some(1234));
     let driver = fast_driver(&cell);
     let episode = taught.spool.read(&"cell-1".parse().unwrap(), 0).unwrap();
-    // Lockstep simulation: a slow frame on a busy machine is no camera
-    // fault (see `EvaluationConfig::lockstep`).
-    let lockstep = PlaybackConfig {
-        frame_timeout: std::time::Duration::from_secs(1),
-        max_compute: std::time::Duration::from_secs(1),
-        ..PlaybackConfig::default()
-    };
-    let outcome = replay(&lockstep, &episode, &mut cell.camera(), &driver).unwrap();
+    let outcome = replay(
+        &PlaybackConfig::lockstep(),
+        &episode,
+        &mut cell.camera(),
+        &driver,
+    )
+    .unwrap();
     driver.stop().unwrap();
     assert_eq!(outcome.cause, StopCause::ReplayEnded);
     let reached = cell.ground_truth().block;
