@@ -517,6 +517,7 @@ impl Worker {
             cell: self.config.cell.clone(),
             rollout: order.rollout,
             model: order.model.clone(),
+            order_nonce: order.nonce,
             outcome,
             at_unix_ms: now_unix_ms(),
         };

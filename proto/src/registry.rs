@@ -258,6 +258,10 @@ pub struct DeploymentReport {
     pub rollout: RolloutId,
     /// The order's version.
     pub model: ModelVersion,
+    /// The nonce of the order answered: a failure answers only that order
+    /// (a replayed old copy refused by the cell cannot fail the order the
+    /// registry issued since); an activation answers every copy.
+    pub order_nonce: [u8; 16],
     /// What happened.
     pub outcome: DeploymentOutcome,
     /// When it happened, ms since the Unix epoch by the cell's clock: the
@@ -267,7 +271,8 @@ pub struct DeploymentReport {
 
 impl WireMessage for DeploymentReport {
     const TAG: [u8; 4] = *b"VDRP";
-    const VERSION: u16 = 1;
+    /// 2: `order_nonce`.
+    const VERSION: u16 = 2;
 }
 
 /// How a training job went, as far as the registry keeps it.

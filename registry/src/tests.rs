@@ -183,6 +183,7 @@ pub(crate) fn report(
         cell: order.cell.clone(),
         rollout: order.rollout,
         model: order.model.clone(),
+        order_nonce: order.nonce,
         outcome,
         at_unix_ms,
     }

@@ -166,6 +166,7 @@ async fn start_edge(
                         cell: cell.clone(),
                         rollout: order.rollout,
                         model: order.model.clone(),
+                        order_nonce: order.nonce,
                         outcome: DeploymentOutcome::Activated,
                         at_unix_ms: at,
                     };

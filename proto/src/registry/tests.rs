@@ -121,10 +121,11 @@ fn report_golden_bytes() {
         cell: cell(),
         rollout: RolloutId(4),
         model: push(3),
+        order_nonce: [9; 16],
         outcome,
         at_unix_ms: 1_700_000_000_000,
     };
-    let prefix = format!("564452500100{CELL}04{PUSH_3}");
+    let prefix = format!("564452500200{CELL}04{PUSH_3}{}", "09".repeat(16));
     round_trip(
         &report(DeploymentOutcome::Activated),
         &format!("{prefix}00{T0}"),

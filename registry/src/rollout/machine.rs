@@ -437,7 +437,7 @@ async fn apply_report(
     let subject = report.rollout.to_string();
     let actor = cell_actor(&report.cell);
     let orders = sqlx::query(
-        "SELECT id, state FROM deployments
+        "SELECT id, state, nonce FROM deployments
          WHERE rollout = ? AND cell = ? AND model = ? AND version = ? ORDER BY id DESC",
     )
     .bind(report.rollout.0 as i64)
@@ -450,17 +450,31 @@ async fn apply_report(
     // the one answered (a report of an older copy answers it too); once
     // it has an answer, another report is a repeat.
     let mut open_order = None;
+    let mut other_copy = false;
     if let Some(row) = orders.first() {
         let state: DeploymentState = parse("deployment state", &row.get::<String, _>(1))?;
         if matches!(
             state,
             DeploymentState::Ordered | DeploymentState::Superseded
         ) {
-            open_order = Some(row.get::<i64, _>(0));
+            // An activation of any copy means the cell runs the version; a
+            // failure answers only the copy it names, so a replayed old
+            // copy the cell refused cannot fail the order issued since.
+            let nonce: Vec<u8> = row.get(2);
+            other_copy = !matches!(report.outcome, DeploymentOutcome::Activated)
+                && nonce.as_slice() != report.order_nonce.as_slice();
+            if !other_copy {
+                open_order = Some(row.get::<i64, _>(0));
+            }
         }
     }
     let Some(deployment) = open_order else {
-        let why = if orders.is_empty() {
+        let why = if other_copy {
+            format!(
+                "a failure report for another copy of the order for {}: the order issued last stays open",
+                report.model
+            )
+        } else if orders.is_empty() {
             format!(
                 "no order for {} to {} was issued in {subject}",
                 report.model, report.cell

@@ -233,6 +233,25 @@ async fn an_order_lost_while_the_cell_was_away_is_signed_again_and_the_old_one_i
     let order = edges[0].accept(&registry, &again).await;
     let stale = edges[0].verify(&lost.signed);
     assert_eq!(stale.unwrap_err().kind(), "stale");
+    // The cell reports its refusal of the old copy (as a real edge does):
+    // that answers the old copy only, and the order issued since stays
+    // open, so a replayed old order cannot fail a rollout.
+    let refused_copy = registry
+        .record_report(&report(
+            &lost.order,
+            DeploymentOutcome::Refused("stale".into()),
+            1500,
+        ))
+        .await
+        .unwrap();
+    assert!(
+        matches!(&refused_copy, ReportEffect::Ignored(why) if why.contains("another copy")),
+        "{refused_copy:?}"
+    );
+    assert_eq!(
+        registry.rollout(rollout).await.unwrap().state,
+        RolloutState::Active
+    );
     registry
         .record_report(&report(&order, DeploymentOutcome::Activated, 2000))
         .await
