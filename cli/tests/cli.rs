@@ -821,3 +821,28 @@ fn look_at_the_report(page: &std::path::Path, screenshot: &std::path::Path) {
         "only {coloured} of {total} pixels are coloured"
     );
 }
+
+#[test]
+fn an_edge_refuses_a_registry_key_that_is_not_one_and_says_what_it_expects() {
+    let spool = tempfile::tempdir().unwrap();
+    let edge = vtp(&[
+        "edge",
+        "--cell",
+        "cell-1",
+        "--spool",
+        spool.path().to_str().unwrap(),
+        "--registry-key",
+        "abc123",
+    ]);
+    assert!(!edge.status.success());
+    let text = stderr(&edge);
+    assert!(text.contains("--registry-key"), "{text}");
+    assert!(text.contains("64 hex digits"), "{text}");
+    let sized = vtp(&["edge", "--cell", "cell-1", "--camera-size", "640-480"]);
+    assert!(!sized.status.success());
+    assert!(
+        stderr(&sized).contains("WIDTHxHEIGHT"),
+        "{}",
+        stderr(&sized)
+    );
+}
