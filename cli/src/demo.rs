@@ -198,6 +198,35 @@ struct Target {
     target: String,
     ours: String,
     met: bool,
+    /// For a target not met: how the playbacks it counts ended, tallied
+    /// by stop cause, so the reason is in the summary, not only in a note.
+    why_not: Option<String>,
+}
+
+/// "novelty stop x3, time limit x1": how `rows` ended, by stop cause.
+fn stop_causes(rows: &[&Row]) -> String {
+    let mut tally: Vec<(String, usize)> = Vec::new();
+    for row in rows {
+        let cause = if row.result.terminated {
+            format!(
+                "terminated {:.1} mm from the goal",
+                row.result.positional_error_mm
+            )
+        } else {
+            // The cause's name, without its numbers.
+            let name = row.result.cause.split([' ', '{', '(']).next().unwrap_or("");
+            format!("stopped by {name}")
+        };
+        match tally.iter_mut().find(|(known, _)| *known == cause) {
+            Some((_, count)) => *count += 1,
+            None => tally.push((cause, 1)),
+        }
+    }
+    tally
+        .iter()
+        .map(|(cause, count)| format!("{cause} x{count}"))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 #[derive(Serialize)]
@@ -807,6 +836,7 @@ fn targets(demonstration_starts: &[Row], spread: &[Row], lighting: &[Row]) -> Ve
             }
         ),
         met: all_terminated && worst <= TARGET_DEMO_STARTS_MM,
+        why_not: Some(stop_causes(&ours)),
     });
     let inside: Vec<&Row> = spread.iter().filter(|r| r.inside == Some(true)).collect();
     let good = inside
@@ -822,6 +852,7 @@ fn targets(demonstration_starts: &[Row], spread: &[Row], lighting: &[Row]) -> Ve
         ),
         ours: format!("{good} of {} ({:.0} %)", inside.len(), share * 100.0),
         met: !inside.is_empty() && share >= TARGET_INSIDE_SHARE,
+        why_not: Some(stop_causes(&inside)),
     });
     for measure in ["normalization", "diversification"] {
         if let Some(row) = lighting
@@ -841,6 +872,7 @@ fn targets(demonstration_starts: &[Row], spread: &[Row], lighting: &[Row]) -> Ve
                     }
                 ),
                 met: row.result.terminated && row.result.positional_error_mm <= TARGET_DARKER_MM,
+                why_not: Some(stop_causes(&[row])),
             });
         }
     }
@@ -857,7 +889,14 @@ fn targets(demonstration_starts: &[Row], spread: &[Row], lighting: &[Row]) -> Ve
                 format!("not terminated ({})", row.result.cause)
             },
             met: !row.result.terminated,
+            why_not: None,
         });
+    }
+    // A met target needs no reason.
+    for target in &mut targets {
+        if target.met {
+            target.why_not = None;
+        }
     }
     targets
 }
@@ -936,6 +975,9 @@ fn print_tables(summary: &Summary) {
             target.ours,
             target.target
         );
+        if let Some(why) = &target.why_not {
+            println!("      how those playbacks ended: {why}");
+        }
     }
     println!(
         "\nreport: {} ({:.0} s in all)",

@@ -707,6 +707,15 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
         .find(|t| t["what"].as_str().unwrap().contains("no measure"))
         .unwrap();
     assert_eq!(failure["met"], true, "{failure}");
+    // A target not met says how the playbacks it counts ended.
+    for target in targets.iter().filter(|t| t["met"] == false) {
+        assert!(
+            target["why_not"]
+                .as_str()
+                .is_some_and(|why| why.contains(" x")),
+            "{target}"
+        );
+    }
     // The fleet story: push@1 by canary to both cells, push@2 to cell 2,
     // rolled back; each step succeeded and says who asked; the history
     // has every activation, and both cells end on push@1.

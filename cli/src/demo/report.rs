@@ -371,12 +371,16 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     for target in &summary.targets {
         let _ = write!(
             html,
-            "<li class=\"{}\"><b>{}</b> {}: {} (target: {})</li>",
+            "<li class=\"{}\"><b>{}</b> {}: {} (target: {}){}</li>",
             if target.met { "met" } else { "not" },
             if target.met { "met" } else { "NOT MET" },
             html_escape(&target.what),
             html_escape(&target.ours),
-            html_escape(&target.target)
+            html_escape(&target.target),
+            target.why_not.as_ref().map_or(String::new(), |why| format!(
+                "<br><small>how those playbacks ended: {}</small>",
+                html_escape(why)
+            ))
         );
     }
     html.push_str("</ul>");
