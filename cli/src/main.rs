@@ -9,6 +9,7 @@ mod cell_args;
 mod demo;
 mod eval_cmd;
 mod fit_cmd;
+mod fleet_wait;
 mod model_cmd;
 mod npz;
 mod pca_cmd;

@@ -9,6 +9,7 @@
 //! probe health check and switching its model slot.
 
 use super::spinner;
+use crate::fleet_wait::{cells_online, rollout_finished, slot_runs};
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -20,15 +21,11 @@ use vtp_policy::ComponentPrecision;
 use vtp_proto::ImageSize;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::keys::Keys;
-use vtp_proto::registry::{
-    Lineage, ModelVersion, RolloutCellState, RolloutId, RolloutState, RolloutStrategy,
-};
+use vtp_proto::registry::{Lineage, ModelVersion, RolloutCellState, RolloutState, RolloutStrategy};
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
 use vtp_trainer::synthetic_model::probed_model;
 
-/// How often the benchmark asks the registry how a rollout stands.
-const POLL: Duration = Duration::from_millis(5);
 /// Longest a step may take before the benchmark gives up.
 const STEP_LIMIT: Duration = Duration::from_secs(300);
 /// Rollbacks timed (the report gives the median and the worst).
@@ -111,23 +108,6 @@ pub fn run(args: &RolloutArgs) -> Result<()> {
         );
     }
     Ok(())
-}
-
-async fn until_finished(client: &RegistryClient, rollout: RolloutId) -> Result<RolloutState> {
-    let deadline = Instant::now() + STEP_LIMIT;
-    loop {
-        let status = client.rollout(rollout).await?;
-        if !status.state.holds_cells() {
-            return Ok(status.state);
-        }
-        if Instant::now() > deadline {
-            bail!(
-                "rollout {rollout} still {} after {STEP_LIMIT:?}",
-                status.state.as_str()
-            );
-        }
-        tokio::time::sleep(POLL).await;
-    }
 }
 
 async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
@@ -218,17 +198,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
         .await?;
         agents.push((session, agent));
     }
-    let deadline = Instant::now() + STEP_LIMIT;
-    loop {
-        let online = manager.cells().await?.iter().filter(|c| c.online).count();
-        if online == cells.len() {
-            break;
-        }
-        if Instant::now() > deadline {
-            bail!("only {online} of {} cells came online", cells.len());
-        }
-        tokio::time::sleep(POLL).await;
-    }
+    cells_online(&manager, cells.len(), STEP_LIMIT).await?;
 
     if let Some(progress) = &progress {
         progress.set_message(format!(
@@ -241,7 +211,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
     let rollout = manager
         .start_rollout(&versions[0], &cells, &RolloutStrategy::List, ACTOR)
         .await?;
-    let state = until_finished(&manager, rollout).await?;
+    let state = rollout_finished(&manager, rollout, STEP_LIMIT).await?;
     let seconds_to_all_healthy = started.elapsed().as_secs_f64();
     let status = manager.rollout(rollout).await?;
     let failed_cells: Vec<String> = status
@@ -278,7 +248,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
         let forward = manager
             .start_rollout(&versions[1], &cells[..1], &RolloutStrategy::Single, ACTOR)
             .await?;
-        if until_finished(&manager, forward).await? != RolloutState::Succeeded {
+        if rollout_finished(&manager, forward, STEP_LIMIT).await? != RolloutState::Succeeded {
             bail!(
                 "rolling {} out to {} failed (round {round})",
                 versions[1],
@@ -287,18 +257,9 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
         }
         let started = Instant::now();
         let back = manager.rollback_cell(&cells[0], None, ACTOR).await?;
-        loop {
-            let current = first_agent.slot().current();
-            if current.is_some_and(|model| model.version == versions[0]) {
-                break;
-            }
-            if started.elapsed() > STEP_LIMIT {
-                bail!("{} did not return to {}", cells[0], versions[0]);
-            }
-            tokio::time::sleep(Duration::from_millis(1)).await;
-        }
+        slot_runs(first_agent.slot(), &versions[0], STEP_LIMIT).await?;
         rollback_seconds_all.push(started.elapsed().as_secs_f64());
-        until_finished(&manager, back).await?;
+        rollout_finished(&manager, back, STEP_LIMIT).await?;
     }
     // The forward rollouts fetch v2 once, then find it on disk (kept as
     // last-known-good while v1 runs).

@@ -5,6 +5,7 @@
 //! same requests `vtp register`, `vtp rollout` and `vtp rollback` send;
 //! each step is kept for the summary with who asked.
 
+use crate::fleet_wait::{cells_online, rollout_finished, slot_runs};
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use std::path::Path;
@@ -30,8 +31,6 @@ pub const OPERATOR: &str = "operator-ana";
 pub const FLEET_MANAGER: &str = "fleet-manager-ben";
 /// How long a rollout may take before the demo gives up.
 const ROLLOUT_LIMIT: Duration = Duration::from_secs(120);
-/// How often the demo asks how a rollout stands.
-const POLL: Duration = Duration::from_millis(10);
 
 /// One step of the fleet story, as it happened.
 #[derive(Clone, Debug, Serialize)]
@@ -142,20 +141,7 @@ impl Fleet {
             .with_context(|| format!("starting {cell}'s deployment agent"))?;
             agents.push((cell.clone(), agent));
         }
-        let deadline = Instant::now() + ROLLOUT_LIMIT;
-        loop {
-            let online = client.cells().await?.iter().filter(|c| c.online).count();
-            if online == cells.len() {
-                break;
-            }
-            if Instant::now() > deadline {
-                bail!(
-                    "only {online} of {} cells came online at the registry",
-                    cells.len()
-                );
-            }
-            tokio::time::sleep(POLL).await;
-        }
+        cells_online(&client, cells.len(), ROLLOUT_LIMIT).await?;
         Ok(Fleet {
             service,
             client,
@@ -208,20 +194,7 @@ impl Fleet {
     }
 
     async fn until_finished(&self, rollout: RolloutId) -> Result<RolloutState> {
-        let deadline = Instant::now() + ROLLOUT_LIMIT;
-        loop {
-            let status = self.client.rollout(rollout).await?;
-            if !status.state.holds_cells() {
-                return Ok(status.state);
-            }
-            if Instant::now() > deadline {
-                bail!(
-                    "rollout {rollout} still {} after {ROLLOUT_LIMIT:?}",
-                    status.state.as_str()
-                );
-            }
-            tokio::time::sleep(POLL).await;
-        }
+        rollout_finished(&self.client, rollout, ROLLOUT_LIMIT).await
     }
 
     /// Rolls `version` out and waits for the outcome; an unsuccessful
@@ -262,16 +235,11 @@ impl Fleet {
     pub async fn rollback(&mut self, what: &str, cell: &CellId) -> Result<()> {
         let started = Instant::now();
         let agent = &self.agent(cell)?.1;
-        let before = agent.slot().current().map(|model| model.version.clone());
         let rollout = self.client.rollback_cell(cell, None, FLEET_MANAGER).await?;
         let target = self.client.rollout(rollout).await?.cells[0].target.clone();
-        let deadline = Instant::now() + ROLLOUT_LIMIT;
-        while agent.slot().current().map(|model| model.version.clone()) != Some(target.clone()) {
-            if Instant::now() > deadline {
-                bail!("{cell} did not return from {before:?} to {target}");
-            }
-            tokio::time::sleep(Duration::from_millis(1)).await;
-        }
+        slot_runs(agent.slot(), &target, ROLLOUT_LIMIT)
+            .await
+            .with_context(|| format!("{cell} rolling back to {target}"))?;
         self.rollback_seconds = Some(started.elapsed().as_secs_f64());
         let state = self.until_finished(rollout).await?;
         self.steps.push(FleetStep {
