@@ -381,36 +381,32 @@ impl Worker {
         // The health check (CPU) and writing the model file (disk) run at
         // once; the file is removed again if the check fails.
         let bytes = Arc::new(bytes);
-        let file = downloaded.then(|| lock(&self.installed).model_path(&order.artifact_hash));
+        let hash = order.artifact_hash;
         let store = {
-            let (bytes, file) = (bytes.clone(), file.clone());
-            tokio::task::spawn_blocking(move || match file {
-                Some(path) => installed::write_atomically(&path, &bytes),
-                None => Ok(()),
+            let bytes = bytes.clone();
+            self.blocking(move |installed| match downloaded {
+                true => installed.store_model(&hash, &bytes),
+                false => Ok(()),
             })
         };
         let (image, precision) = (self.config.image, self.config.precision);
         let check = tokio::task::spawn_blocking(move || health_check(&bytes, image, precision));
         let (checked, stored) = tokio::join!(check, store);
-        let checked = checked.expect("the health check does not panic");
-        let stored = stored.expect("storing the model does not panic");
-        let model = match (checked, stored) {
-            (Ok(model), Ok(())) => model,
-            (checked, stored) => {
-                if let (Some(path), Ok(())) = (&file, &stored) {
-                    let _ = std::fs::remove_file(path);
+        let model = match checked.expect("the health check does not panic") {
+            Ok(model) => model,
+            Err(why) => {
+                if downloaded {
+                    let _ = std::fs::remove_file(lock(&self.installed).model_path(&hash));
                 }
-                return Ok(Err(match (checked, stored) {
-                    (Err(why), _) => Declined::HealthCheckFailed(why),
-                    // A full disk refuses this version and keeps the
-                    // running one.
-                    (_, Err(error)) => {
-                        Declined::Refused(format!("the cell could not store the model: {error}"))
-                    }
-                    (Ok(_), Ok(())) => unreachable!("handled above"),
-                }));
+                return Ok(Err(Declined::HealthCheckFailed(why)));
             }
         };
+        // A full disk refuses this version and keeps the running one.
+        if let Err(error) = stored {
+            return Ok(Err(Declined::Refused(format!(
+                "the cell could not store the model: {error}"
+            ))));
+        }
         let next = DeployedModel {
             version: order.model.clone(),
             hash: order.artifact_hash,
@@ -471,11 +467,7 @@ impl Worker {
         for attempt in 1..=DOWNLOAD_ATTEMPTS {
             match self
                 .client
-                .download_artifact(&order.artifact_hash, &mut bytes, |_, total| {
-                    // A registry announcing another size than the order's is
-                    // caught after the transfer by the size check below.
-                    let _ = total;
-                })
+                .download_artifact(&order.artifact_hash, &mut bytes, |_, _| {})
                 .await
             {
                 Ok(()) => {
