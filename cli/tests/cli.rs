@@ -707,6 +707,15 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
         .find(|t| t["what"].as_str().unwrap().contains("no measure"))
         .unwrap();
     assert_eq!(failure["met"], true, "{failure}");
+    // A target not met says how the playbacks it counts ended.
+    for target in targets.iter().filter(|t| t["met"] == false) {
+        assert!(
+            target["why_not"]
+                .as_str()
+                .is_some_and(|why| why.contains(" x")),
+            "{target}"
+        );
+    }
     // The fleet story: push@1 by canary to both cells, push@2 to cell 2,
     // rolled back; each step succeeded and says who asked; the history
     // has every activation, and both cells end on push@1.
@@ -819,5 +828,30 @@ fn look_at_the_report(page: &std::path::Path, screenshot: &std::path::Path) {
     assert!(
         coloured * 2000 > total,
         "only {coloured} of {total} pixels are coloured"
+    );
+}
+
+#[test]
+fn an_edge_refuses_a_registry_key_that_is_not_one_and_says_what_it_expects() {
+    let spool = tempfile::tempdir().unwrap();
+    let edge = vtp(&[
+        "edge",
+        "--cell",
+        "cell-1",
+        "--spool",
+        spool.path().to_str().unwrap(),
+        "--registry-key",
+        "abc123",
+    ]);
+    assert!(!edge.status.success());
+    let text = stderr(&edge);
+    assert!(text.contains("--registry-key"), "{text}");
+    assert!(text.contains("64 hex digits"), "{text}");
+    let sized = vtp(&["edge", "--cell", "cell-1", "--camera-size", "640-480"]);
+    assert!(!sized.status.success());
+    assert!(
+        stderr(&sized).contains("WIDTHxHEIGHT"),
+        "{}",
+        stderr(&sized)
     );
 }
