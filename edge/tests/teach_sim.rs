@@ -58,7 +58,7 @@ fn a_scripted_demonstration_lands_complete_in_the_spool() {
     driver.stop().unwrap();
     assert!(summary.complete);
     assert!(
-        (200..900).contains(&summary.steps),
+        (100..900).contains(&summary.steps),
         "{} steps",
         summary.steps
     );

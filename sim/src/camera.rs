@@ -17,7 +17,7 @@
 //! nothing of this geometry: the view-based method needs no calibration.
 
 use crate::lamps::{LAMP_POSITIONS_MM, Lamps};
-use crate::world::{BLOCK_SIZE_MM, HAND_CLEARANCE_MM, HAND_HEIGHT_MM, HAND_RADIUS_MM, World};
+use crate::world::{BLOCK_SIZE_MM, HAND_CLEARANCE_MM, HAND_HEIGHT_MM, World, hand_parts};
 
 /// Image width in pixels.
 pub const WIDTH: usize = 640;
@@ -29,8 +29,6 @@ pub const HEIGHT: usize = 480;
 const EXPOSURE: f32 = 280.0;
 /// Irradiance with no lamp on (room light through the door).
 const AMBIENT: f32 = 0.22;
-/// Sides of the polygon that stands for the hand cylinder.
-const CYLINDER_SIDES: usize = 24;
 
 /// Where the camera is and what it sees.
 #[derive(Clone, Debug, PartialEq)]
@@ -257,41 +255,31 @@ fn value_noise(x: f32, y: f32) -> f32 {
 
 /// The block, the hand and the arm as faces.
 fn scene_faces(world: &World) -> Vec<Face> {
-    let mut faces = Vec::with_capacity(6 + CYLINDER_SIDES + 12);
+    let mut faces = Vec::with_capacity(6 * 8);
     let (centre, axes) = world.block_transform();
     let half = BLOCK_SIZE_MM.map(|size| size / 2.0);
     push_box(&mut faces, centre, axes, half, 0.78);
 
     let [hx, hy] = world.hand_mm();
-    let bottom = HAND_CLEARANCE_MM;
     let top = HAND_CLEARANCE_MM + HAND_HEIGHT_MM;
-    let ring = |z: f32| -> Vec<[f32; 3]> {
-        (0..CYLINDER_SIDES)
-            .map(|side| {
-                let angle = side as f32 / CYLINDER_SIDES as f32 * std::f32::consts::TAU;
-                [
-                    hx + HAND_RADIUS_MM * angle.cos(),
-                    hy + HAND_RADIUS_MM * angle.sin(),
-                    z,
-                ]
-            })
-            .collect()
-    };
-    let (lower, upper) = (ring(bottom), ring(top));
-    for side in 0..CYLINDER_SIDES {
-        let next = (side + 1) % CYLINDER_SIDES;
-        faces.push(Face {
-            vertices: vec![lower[side], lower[next], upper[next], upper[side]],
-            albedo: 0.18,
-        });
+    let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    // The pushing cradle.
+    for part in hand_parts() {
+        let (sin, cos) = part.angle_rad.sin_cos();
+        push_box(
+            &mut faces,
+            [
+                hx + part.centre_mm[0],
+                hy + part.centre_mm[1],
+                HAND_CLEARANCE_MM + HAND_HEIGHT_MM / 2.0,
+            ],
+            [[cos, sin, 0.0], [-sin, cos, 0.0], [0.0, 0.0, 1.0]],
+            [part.half_mm[0], part.half_mm[1], HAND_HEIGHT_MM / 2.0],
+            0.18,
+        );
     }
-    faces.push(Face {
-        vertices: upper,
-        albedo: 0.18,
-    });
 
     // Wrist: a 50 mm flange box above the end-effector.
-    let identity = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
     push_box(
         &mut faces,
         [hx, hy, top + 20.0],

@@ -3,23 +3,21 @@
 //! mostly straight push from the start to the goal.
 //!
 //! It looks at the cell (the block's and hand's true poses, as a person
-//! sees them) and moves the stick: it picks the block's face whose normal
-//! points most nearly at the goal; if the hand is not yet behind that face,
-//! it goes there first (around the block if the block is in the way);
-//! from behind it heads in without stopping and presses the face's centre
-//! straight along its normal, moving the hand across a little to keep the
-//! block on the line through the goal, slowing down smoothly as the goal
-//! comes near, and lets go when the block is level with the goal. A block
-//! set up facing the goal is so pushed in one smooth push, the same
-//! function of the view all the way (see `push_direction` for why);
-//! one that is not is pushed in legs along its axes. Stick motion is
-//! bounded in speed and acceleration, lags like a hand on a stick, and
-//! carries seeded jitter.
+//! sees them) and moves the stick: if the pusher plate is not yet behind
+//! the block, it goes there first (sideways clear of the block, then
+//! back); from behind it heads for the middle of the block's back face,
+//! and without stopping pushes the block straight at the goal, slowing
+//! down smoothly as the goal comes near, then lets go and holds still. The
+//! plate carries the block (see `world`), so aiming the hand's motion at
+//! the goal aims the block there too. Stick motion is bounded in speed and
+//! acceleration, lags like a hand on a stick, and carries seeded jitter.
 //!
 //! The stick deflection in [-1, 1]^2 times [`OperatorConfig::full_speed_mm`]
 //! is `Movement(t)` of eq. 4, the displacement asked for this 1/30 s.
 
-use crate::world::{BLOCK_SIZE_MM, BlockPose, HAND_RADIUS_MM};
+use crate::world::{
+    BLOCK_SIZE_MM, BlockPose, HAND_THICKNESS_MM, hand_half_width_mm, hand_reach_mm,
+};
 
 /// How the operator behaves.
 #[derive(Clone, Debug, PartialEq)]
@@ -54,13 +52,13 @@ impl Default for OperatorConfig {
             max_stick_change: 0.08,
             responsiveness: 0.35,
             jitter: 0.02,
-            goal_tolerance_mm: 0.5,
+            goal_tolerance_mm: 0.3,
             // No looser than the goal tolerance: a demonstration that ends
             // 1.5 mm off leaves conventional replay (which adds the cell's
             // run-to-run variation) over 2 mm from the goal (measured 2.15
             // mm in the cli test), and a looser end did not make the closed
             // loop terminate more often.
-            accept_tolerance_mm: 0.5,
+            accept_tolerance_mm: 0.7,
             // A second of holding still: the network sees the goal's view
             // with a zero movement often enough to stop there (with 10
             // frames it crept on in playback).
@@ -105,30 +103,24 @@ pub struct ScriptedOperator {
     stick: [f32; 2],
     frames: u32,
     held: u32,
-    /// Push direction of this leg (see `push_direction`).
-    final_direction: Option<[f32; 2]>,
     rng: u64,
 }
 
-/// Gap the operator keeps between hand and block while getting behind it.
-const APPROACH_GAP_MM: f32 = 6.0;
-/// Clearance around the block when walking around it.
+/// Gap the operator leaves between the cradle's tips and the block when it
+/// arrives behind the block, before pushing in.
+const APPROACH_GAP_MM: f32 = 3.0;
+/// Clearance past the block's side when going round it.
 const DETOUR_CLEARANCE_MM: f32 = 10.0;
-/// Within this angle of "behind the block" the operator heads straight in.
-const BEHIND_CONE_RAD: f32 = 0.45;
-/// Angle walked around the block per target update.
-const ORBIT_STEP_RAD: f32 = 0.5;
-/// Along the final push, this close to level with the goal counts as
+/// Along the push, the block this close to level with the goal counts as
 /// done, mm.
 const AXIS_DONE_MM: f32 = 0.25;
-/// Sideways distance from the push line at which the operator decides
-/// it has lost the block, mm.
-const LOST_LATERAL_MM: f32 = 15.0;
-/// Sideways hand motion per frame that brings the block onto the line
-/// through the goal, as a fraction of the block's distance off it.
-const LINE_GAIN: f32 = 0.2;
-/// Largest sideways motion for that, as a fraction of the push's speed.
-const ACROSS_FRACTION: f32 = 0.2;
+/// The hand this far off the block's centre line (across) has missed it:
+/// the block is outside the cradle's flares.
+const LOST_LATERAL_MM: f32 = 8.0;
+/// A gap this much wider than the approach leaves, between the back plate
+/// and the block while pushing, means the block got away (it slid on, or
+/// the hand went astray): get behind it again.
+const LOST_GAP_MM: f32 = 8.0;
 
 impl ScriptedOperator {
     /// An operator who will push the block to `goal_mm`.
@@ -141,7 +133,6 @@ impl ScriptedOperator {
             stick: [0.0, 0.0],
             frames: 0,
             held: 0,
-            final_direction: None,
             rng,
         }
     }
@@ -193,7 +184,9 @@ impl ScriptedOperator {
                 self.stick[axis] = 0.0;
                 continue;
             }
-            let jitter = self.config.jitter * self.gaussian();
+            // A hand trembles less holding the stick nearly still than
+            // at full deflection.
+            let jitter = self.config.jitter * (0.25 + 0.75 * magnitude.min(1.0)) * self.gaussian();
             let step = (intended[axis] - self.stick[axis]) * self.config.responsiveness + jitter;
             let step = step.clamp(-self.config.max_stick_change, self.config.max_stick_change);
             self.stick[axis] = (self.stick[axis] + step).clamp(-1.0, 1.0);
@@ -212,45 +205,29 @@ impl ScriptedOperator {
         to_goal: [f32; 2],
         remaining: f32,
     ) -> [f32; 2] {
-        let direction = self.push_direction(block, to_goal);
-        let centre = [block.x_mm, block.y_mm];
-        let behind = sub(
-            centre,
-            scale(
-                direction,
-                Self::contact_distance(block, direction) + APPROACH_GAP_MM,
-            ),
-        );
-        // Go around the block on a circle that clears it, then come in
-        // from behind, as a person steers clear of what they must not bump.
-        let orbit = 0.5 * length([BLOCK_SIZE_MM[0], BLOCK_SIZE_MM[1]])
-            + HAND_RADIUS_MM
-            + DETOUR_CLEARANCE_MM;
-        let relative = sub(hand, centre);
-        let distance = length(relative).max(1e-6);
-        let hand_angle = relative[1].atan2(relative[0]);
-        let behind_angle = (-direction[1]).atan2(-direction[0]);
-        let turn = wrap_angle(behind_angle - hand_angle);
-        let target = if turn.abs() < BEHIND_CONE_RAD {
-            // Behind the block already: head in along the push line
-            // without stopping first.
+        let [half_along, half_across] = Self::half_extents(block);
+        let back = block.x_mm - half_along;
+        let behind = [back - hand_reach_mm() - APPROACH_GAP_MM, block.y_mm];
+        let across = hand[1] - block.y_mm;
+        let target = if hand[0] <= back - hand_reach_mm() - 1.0 {
+            // Behind the block: head for the back face's middle, and once
+            // there push in without stopping.
             let offset = sub(behind, hand);
-            let along = dot(offset, direction);
-            let lateral = length(sub(offset, scale(direction, along)));
-            // (Margins inside the push's own "lost" rule, so that the push
-            // does not hand straight back.)
-            if length(offset) < 1.0
-                || (along > 1.0 - APPROACH_GAP_MM && lateral < LOST_LATERAL_MM - 3.0)
-            {
+            if offset[0].abs() < 1.0 && offset[1].abs() < 1.0 {
                 self.phase = Phase::Push;
                 return self.push(block, hand, to_goal, remaining);
             }
             behind
-        } else if distance < orbit - 3.0 {
-            add(centre, scale(relative, orbit / distance))
+        } else if across.abs() >= half_across + hand_half_width_mm() + 3.0 {
+            // Beside the block: back off along x past its back face.
+            [behind[0] - DETOUR_CLEARANCE_MM, hand[1]]
         } else {
-            let angle = hand_angle + turn.signum() * turn.abs().min(ORBIT_STEP_RAD);
-            add(centre, [orbit * angle.cos(), orbit * angle.sin()])
+            // In front of or over the block: out to the nearer side first.
+            let side = if across >= 0.0 { 1.0 } else { -1.0 };
+            [
+                hand[0],
+                block.y_mm + side * (half_across + hand_half_width_mm() + DETOUR_CLEARANCE_MM),
+            ]
         };
         let to_target = sub(target, hand);
         let speed = self
@@ -260,28 +237,6 @@ impl ScriptedOperator {
         scale(to_target, speed / length(to_target).max(1e-6))
     }
 
-    /// Direction to push the block: along the block's axis that best
-    /// points at the goal, chosen when the approach begins and kept until
-    /// the next one. A slippery pusher moves a block along a face's normal,
-    /// and pressing the face's centre straight along it is the one push
-    /// that neither turns the block nor lets it slide off sideways (in the
-    /// simulator a centred push of 70 mm ends 0.1 mm off its line). Aiming
-    /// through the block's centre at the goal instead, as this operator
-    /// once did, slides the hand across the face, which drags the block
-    /// sideways and turns it; the operator then chased it, and nearly every
-    /// demonstration ended in a go-around that a network averages into a
-    /// stall. A block that starts off the line to the goal is pushed in
-    /// legs along its axes (the next leg after a go-around).
-    fn push_direction(&mut self, block: BlockPose, to_goal: [f32; 2]) -> [f32; 2] {
-        *self.final_direction.get_or_insert_with(|| {
-            let (sin, cos) = block.theta_rad.sin_cos();
-            [[cos, sin], [-cos, -sin], [-sin, cos], [sin, -cos]]
-                .into_iter()
-                .max_by(|a, b| dot(*a, to_goal).total_cmp(&dot(*b, to_goal)))
-                .expect("four axes")
-        })
-    }
-
     fn push(
         &mut self,
         block: BlockPose,
@@ -289,80 +244,49 @@ impl ScriptedOperator {
         to_goal: [f32; 2],
         remaining: f32,
     ) -> [f32; 2] {
-        let direction = self.push_direction(block, to_goal);
-        let centre = [block.x_mm, block.y_mm];
-        let along_to_go = dot(to_goal, direction);
-        if self.final_direction.is_some() && along_to_go < AXIS_DONE_MM {
-            if remaining <= self.config.accept_tolerance_mm {
-                // The final push has run its course: let go of the stick.
-                self.phase = Phase::Hold;
-                return [0.0, 0.0];
-            }
-            // Too far off across the push: come back from the side that
-            // fixes it.
-            self.phase = Phase::Approach;
-            self.final_direction = None;
-            return self.approach(block, hand, to_goal, remaining);
+        if to_goal[0] < AXIS_DONE_MM {
+            // Level with the goal: the plate cannot pull the block back, so
+            // this push has run its course.
+            self.phase = if remaining <= self.config.accept_tolerance_mm {
+                Phase::Hold
+            } else {
+                Phase::GaveUp
+            };
+            return [0.0, 0.0];
         }
-        if along_to_go < -self.config.goal_tolerance_mm {
-            // Past the goal: come back from the other side.
-            self.phase = Phase::Approach;
-            self.final_direction = None;
-            return self.approach(block, hand, to_goal, remaining);
-        }
-        // Press the face's centre along the push direction.
-        let contact = sub(
-            centre,
-            scale(direction, Self::contact_distance(block, direction)),
-        );
-        let offset = sub(contact, hand);
-        let behind_by = dot(offset, direction);
-        let lateral = sub(offset, scale(direction, behind_by));
-        if length(lateral) > LOST_LATERAL_MM {
-            // Lost the block (it slid or turned away): get behind it again.
+        let [half_along, _] = Self::half_extents(block);
+        let gap = block.x_mm - half_along - (hand[0] + HAND_THICKNESS_MM / 2.0);
+        let approach_gap = hand_reach_mm() - HAND_THICKNESS_MM / 2.0 + APPROACH_GAP_MM;
+        if gap > approach_gap + LOST_GAP_MM || (hand[1] - block.y_mm).abs() > LOST_LATERAL_MM {
             self.phase = Phase::Approach;
             return self.approach(block, hand, to_goal, remaining);
         }
-        // Close the gap to the block and push on, but never faster than
-        // lets the block stop at the goal: hand travel left is the gap plus
-        // the block's way to go.
-        let travel_left = behind_by.max(0.0) + along_to_go.max(0.0);
+        // Close the gap and push on, but never faster than lets the block
+        // stop at the goal: hand travel left is the gap plus the block's
+        // way to go.
+        let travel_left = gap.max(0.0) + remaining;
         let speed = self.config.full_speed_mm.min(0.04 * travel_left + 0.04);
-        // Once pressing, never chase the face sideways: a block sliding
-        // on the table goes sideways with the hand that pushes it (the
-        // contact hardly slips), so a hand that follows the block across
-        // drags it further. (The approach has already put the hand behind
-        // the face's centre. Centring it again on the way in, with the
-        // stick's acceleration bounded as a vector rather than per axis,
-        // measured worse in closed loop: 1 of 12 demonstration-start
-        // playbacks within 2 mm on varied cells, against 6 of 12 without;
-        // `sim_playback` with ALIGNED and VARY.) Instead the operator moves
-        // the hand across, a little, to bring the block onto the line
-        // through the goal.
-        let off_line = sub(to_goal, scale(direction, along_to_go));
-        let mut across = scale(off_line, LINE_GAIN);
-        let cap = ACROSS_FRACTION * speed;
-        if length(across) > cap {
-            across = scale(across, cap / length(across));
-        }
-        add(scale(direction, speed), across)
+        // Until the block is in the slot, straight in, steering onto its
+        // centre line; then straight at the goal (the block goes where the
+        // cradle goes).
+        let direction = if gap > 0.5 {
+            let across = (block.y_mm - hand[1]).clamp(-1.0, 1.0) * 0.1;
+            scale([1.0, across], 1.0 / length([1.0, across]))
+        } else {
+            scale(to_goal, 1.0 / remaining.max(1e-6))
+        };
+        scale(direction, speed)
     }
 
-    /// Distance from the block's centre to its boundary along `direction`
-    /// (unit), plus the hand's radius: where the hand's centre touches.
-    fn contact_distance(block: BlockPose, direction: [f32; 2]) -> f32 {
+    /// Half the block's extent along x and across (y), mm: how far its
+    /// back face is behind its centre, and how far its sides reach.
+    fn half_extents(block: BlockPose) -> [f32; 2] {
         let (sin, cos) = block.theta_rad.sin_cos();
-        let along_long = (direction[0] * cos + direction[1] * sin).abs().max(1e-6);
-        let along_short = (-direction[0] * sin + direction[1] * cos).abs().max(1e-6);
-        let half = [BLOCK_SIZE_MM[0] / 2.0, BLOCK_SIZE_MM[1] / 2.0];
-        // The ray leaves through a face; the hand's rim touches that face
-        // when its centre is radius / cos(incidence) beyond the crossing.
-        let (crossing, incidence_cos) = if half[0] / along_long < half[1] / along_short {
-            (half[0] / along_long, along_long)
-        } else {
-            (half[1] / along_short, along_short)
-        };
-        crossing + HAND_RADIUS_MM / incidence_cos.max(0.5)
+        let [long, short] = [BLOCK_SIZE_MM[0] / 2.0, BLOCK_SIZE_MM[1] / 2.0];
+        [
+            long * cos.abs() + short * sin.abs(),
+            long * sin.abs() + short * cos.abs(),
+        ]
     }
 
     /// Standard normal from xorshift64*: sum of four uniforms, centred.
@@ -379,20 +303,11 @@ impl ScriptedOperator {
     }
 }
 
-fn add(a: [f32; 2], b: [f32; 2]) -> [f32; 2] {
-    [a[0] + b[0], a[1] + b[1]]
-}
 fn sub(a: [f32; 2], b: [f32; 2]) -> [f32; 2] {
     [a[0] - b[0], a[1] - b[1]]
 }
 fn scale(a: [f32; 2], s: f32) -> [f32; 2] {
     [a[0] * s, a[1] * s]
-}
-fn dot(a: [f32; 2], b: [f32; 2]) -> f32 {
-    a[0] * b[0] + a[1] * b[1]
-}
-fn wrap_angle(angle: f32) -> f32 {
-    (angle + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI
 }
 fn length(a: [f32; 2]) -> f32 {
     a[0].hypot(a[1])

@@ -20,7 +20,8 @@
 //! on a run-to-run variation of the cell (friction, placement), as
 //! `vtp_edge::evaluation` does. REPEAT, DIST, CORR,
 //! PROP, DFROM: more and disturbed demonstrations (see `teach`); COMPONENTS,
-//! PNOISE, PCOPIES: the fit's components and previous-movement noise.
+//! PNOISE, PCOPIES: the fit's components and previous-movement noise; TS,
+//! TP: eq. 3's thresholds.
 //!
 //! Error: distance of the block's centre from the goal (the operator's
 //! target), and for the demos' starts also from where that demonstration
@@ -256,6 +257,8 @@ fn fit(demos: &[SimDemonstration], lighting: LightingMeasure) -> Model {
                 ..defaults.bpm.clone()
             },
             components: env("COMPONENTS", defaults.components),
+            score_threshold: env("TS", defaults.score_threshold),
+            position_threshold_mm: env("TP", defaults.position_threshold_mm),
             previous_noise_mm: env("PNOISE", defaults.previous_noise_mm),
             previous_noise_copies: env("PCOPIES", defaults.previous_noise_copies),
             ..defaults
@@ -285,6 +288,8 @@ struct Run {
     block: BlockPose,
     max_novelty: f32,
     final_score_error: f32,
+    /// Nearest eq. 3 came to holding: (closeness, dE_S, dE_P, block error).
+    nearest: (f32, f32, f32, f32),
 }
 
 /// The edge's playback loop (`vtp_edge::playback::play`) in-process: the
@@ -334,6 +339,8 @@ fn play(
     let mut terminated = false;
     let mut max_novelty = 0f32;
     let mut final_score_error = f32::NAN;
+    // Nearest eq. 3 came to holding: (closeness, dE_S, dE_P, block error).
+    let mut nearest = (f32::INFINITY, 0.0, 0.0, 0.0);
     let mut frame = vec![0u8; ImageSize::VGA.pixels()];
     for step in 0..max_steps {
         camera.render_into(&world, step as u64, &mut frame);
@@ -342,6 +349,16 @@ fn play(
         steps = step + 1;
         max_novelty = max_novelty.max(decision.novelty);
         final_score_error = decision.termination.score_error;
+        let closeness = (decision.termination.score_error / model.termination.score_threshold)
+            .max(decision.termination.position_error_mm / model.termination.position_threshold_mm);
+        if closeness < nearest.0 {
+            nearest = (
+                closeness,
+                decision.termination.score_error,
+                decision.termination.position_error_mm,
+                world.block().distance_mm(&GOAL_POSE),
+            );
+        }
         if trace && step % 10 == 0 {
             let taught = |values: &[[f32; 2]]| {
                 values
@@ -403,6 +420,7 @@ fn play(
         block,
         max_novelty,
         final_score_error,
+        nearest,
     }
 }
 
@@ -462,7 +480,7 @@ fn main() {
             for (index, run) in &runs {
                 let start = &starts[*index];
                 eprintln!(
-                    "{lighting:?} {lamps} {:<16} {:<10} after {:4} steps: error {:5.2} mm{} (block {:.1}, {:.1}, {:+.3} rad), dES {:.0}, max novelty {:.2}",
+                    "{lighting:?} {lamps} {:<16} {:<10} after {:4} steps: error {:5.2} mm{} (block {:.1}, {:.1}, {:+.3} rad), dES {:.0}, max novelty {:.2}; nearest eq. 3: dES {:.0} dEP {:.1} error {:.2}",
                     start.name,
                     run.cause,
                     run.steps,
@@ -475,6 +493,9 @@ fn main() {
                     run.block.theta_rad,
                     run.final_score_error,
                     run.max_novelty,
+                    run.nearest.1,
+                    run.nearest.2,
+                    run.nearest.3,
                 );
             }
             let group = |inside: bool| {

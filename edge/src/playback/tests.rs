@@ -196,26 +196,6 @@ fn taught() -> &'static Taught {
     })
 }
 
-/// The same two block positions, each block turned to face the goal with
-/// the hand behind it, as a person sets up a push: the operator pushes
-/// each in one smooth push.
-fn taught_facing_the_goal() -> &'static Taught {
-    static TAUGHT: OnceLock<Taught> = OnceLock::new();
-    TAUGHT.get_or_init(|| {
-        teach_and_fit([(265.0, -10.0), (265.0, 40.0)].map(|(x, y): (f32, f32)| {
-            let theta = (GOAL[1] - y).atan2(GOAL[0] - x);
-            (
-                BlockPose {
-                    x_mm: x,
-                    y_mm: y,
-                    theta_rad: theta,
-                },
-                [x - 65.0 * theta.cos(), y - 65.0 * theta.sin()],
-            )
-        }))
-    })
-}
-
 /// Teaches one demonstration from each start through the edge loop into a
 /// fresh spool and fits a model on them with `vtp fit`'s code.
 fn teach_and_fit(starts: [(BlockPose, [f32; 2]); 2]) -> Taught {
@@ -381,19 +361,15 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
 
 /// Issue 4's accuracy requirement, through the product path: the model
 /// fitted on the two demonstrations taught through the edge loop (see
-/// [`taught_facing_the_goal`]), played on fresh, varied simulated cells from each
+/// [`taught`]), played on fresh, varied simulated cells from each
 /// demonstration's start (`evaluation::evaluate_model`: MXT driver,
 /// camera source, the 30 Hz loop and its safety rules), must terminate by
 /// eq. 3 with the block within 2 mm of the goal, on several runs of the
 /// cell (camera noise and run-to-run variation seeded differently).
 #[test]
-#[ignore = "fails today: 2 of 6 runs terminated within 2 mm (2026-12-15: demo 1 start \
-            2.5 mm not terminated, 1.3, 1.7 mm; demo 2 start 11.5, 13.9 mm not terminated, \
-            2.3 mm): on a varied cell the block turns differently under the push, the hand ends \
-            off the taught goal pose (eq. 3's T_P) and the network pushes on; run with --ignored"]
 fn playback_from_the_demonstrations_starts_reaches_the_goal() {
     use crate::evaluation::{EvaluationConfig, Goal, Start, evaluate_model};
-    let taught = taught_facing_the_goal();
+    let taught = taught();
     let goal = Goal {
         position_mm: GOAL,
         theta_rad: 0.0,

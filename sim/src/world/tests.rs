@@ -9,8 +9,19 @@ const START: BlockPose = BlockPose {
 /// Pushes along +x from behind the block's short face, offset `lateral_mm`
 /// from its centre line, for `frames` frames at `speed_mm` per frame.
 fn push(config: &WorldConfig, lateral_mm: f32, frames: usize, speed_mm: f32) -> World {
-    let contact_x = START.x_mm - BLOCK_SIZE_MM[0] / 2.0 - HAND_RADIUS_MM - 3.0;
-    let mut world = World::new(config, START, [contact_x, lateral_mm]);
+    let [x, _] = world_start();
+    push_world(World::new(config, START, [x, lateral_mm]), frames, speed_mm)
+}
+
+/// The hand 3 mm behind touching the block's back face with its flares.
+fn world_start() -> [f32; 2] {
+    [
+        START.x_mm - BLOCK_SIZE_MM[0] / 2.0 - hand_reach_mm() - 3.0,
+        0.0,
+    ]
+}
+
+fn push_world(mut world: World, frames: usize, speed_mm: f32) -> World {
     let mut hand = world.hand_mm();
     for _ in 0..frames {
         hand[0] += speed_mm;
@@ -40,9 +51,11 @@ fn a_push_through_the_centre_travels_without_turning_much() {
     let world = push(&WorldConfig::default(), 0.0, 120, 1.0);
     let block = world.block();
     let travelled = block.x_mm - START.x_mm;
-    // The hand travelled 120 mm and touched after 3: the block went ~117.
+    // The hand travelled 120 mm and touched the back plate after 3 plus
+    // the flares' reach beyond it.
+    let expected = 120.0 - 3.0 - (hand_reach_mm() - HAND_THICKNESS_MM / 2.0);
     assert!(
-        (travelled - 117.0).abs() < 3.0,
+        (travelled - expected).abs() < 1.0,
         "travelled {travelled} mm: {block:?}"
     );
     assert!(block.y_mm.abs() < 2.0, "{block:?}");
@@ -50,30 +63,69 @@ fn a_push_through_the_centre_travels_without_turning_much() {
 }
 
 #[test]
-fn a_push_off_centre_turns_the_block() {
+fn a_block_met_off_centre_is_centred_and_squared_up_by_the_cradle() {
+    // 4 mm off: inside the flares' reach; the block's end slides down a
+    // flare into the slot (1 mm play each side) and sits flat on the plate.
+    let world = push(&WorldConfig::default(), 4.0, 120, 1.0);
+    let block = world.block();
+    let across = block.y_mm - world.hand_mm()[1];
+    assert!(across.abs() <= 1.1, "{across} mm across: {block:?}");
+    assert!(block.theta_rad.abs().to_degrees() < 0.5, "{block:?}");
+    let turned = World::new(
+        &WorldConfig::default(),
+        BlockPose {
+            theta_rad: 5f32.to_radians(),
+            ..START
+        },
+        world_start(),
+    );
+    let squared = push_world(turned, 120, 1.0).block();
+    assert!(squared.theta_rad.abs().to_degrees() < 0.5, "{squared:?}");
+}
+
+#[test]
+fn a_block_met_outside_the_flares_turns() {
     let world = push(&WorldConfig::default(), 9.0, 120, 1.0);
     let block = world.block();
     assert!(block.theta_rad.abs().to_degrees() > 10.0, "{block:?}");
 }
 
 #[test]
-fn friction_changes_the_outcome() {
-    let slippery = push(&WorldConfig::default(), 9.0, 120, 1.0).block();
-    let grippy = push(
-        &WorldConfig {
-            hand_block_friction: 0.8,
-            ..WorldConfig::default()
-        },
-        9.0,
-        120,
-        1.0,
-    )
-    .block();
-    let difference = slippery.angle_error_rad(&grippy).to_degrees();
-    assert!(
-        difference > 2.0,
-        "slippery {slippery:?} vs grippy {grippy:?}"
-    );
+fn the_cradle_carries_the_block_sideways_by_its_flare_not_by_friction() {
+    // A push 20 degrees off straight ahead, as the demonstrations' are:
+    // the block goes with the hand, whether the contact is slippery or not
+    // (up to twice the default friction; far grippier, the block sticks
+    // to a flare and turns a little).
+    let diagonal = |friction: f32| {
+        let mut world = World::new(
+            &WorldConfig {
+                hand_block_friction: friction,
+                ..WorldConfig::default()
+            },
+            START,
+            world_start(),
+        );
+        let mut hand = world.hand_mm();
+        let (sin, cos) = 20f32.to_radians().sin_cos();
+        for _ in 0..120 {
+            hand = [hand[0] + cos, hand[1] + sin];
+            world.step(hand);
+        }
+        (world.block(), world.hand_mm())
+    };
+    for friction in [0.05, 0.15, 0.3] {
+        let (block, hand) = diagonal(friction);
+        let across = block.y_mm - hand[1];
+        assert!(
+            across.abs() <= 1.1,
+            "friction {friction}: {across} mm: {block:?}"
+        );
+        assert!(block.y_mm > 30.0, "friction {friction}: {block:?}");
+        assert!(
+            block.theta_rad.abs().to_degrees() < 1.0,
+            "friction {friction}: {block:?}"
+        );
+    }
 }
 
 #[test]
