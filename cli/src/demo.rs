@@ -75,7 +75,7 @@ pub struct DemoArgs {
     /// Where the HTML report goes.
     #[arg(long, default_value = "report")]
     report: PathBuf,
-    /// A reduced run for tests: fewer spread starts, smaller N.
+    /// A reduced run for tests: fewer spread starts.
     #[arg(long)]
     quick: bool,
     /// Print the summary as one JSON object instead of tables.
@@ -370,7 +370,10 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     // Train over Zenoh: the model of both demonstrations, and the lighting
     // models of demonstration 1 (Table I).
     let client = TrainerClient::new(spools[0].1.clone(), keys.clone());
-    let components = if args.quick { 20 } else { 50 };
+    // The paper's N in both runs: eq. 2's dE_S is an RMS over the N
+    // components, larger over fewer (the leading ones carry the most), so
+    // with N = 20 the paper's T_S was out of reach in darker light.
+    let components = 50;
     let gammas = vec![0.8, 0.9, 1.1, 1.2];
     let plans: Vec<(&str, Option<Vec<u64>>, LightingMeasure)> = vec![
         ("both-demos", None, LightingMeasure::None),

@@ -221,9 +221,10 @@ fn sim_snapshot_writes_a_png_to_look_at() {
         (info.width, info.height, info.color_type),
         (640, 480, png::ColorType::Grayscale)
     );
-    // Darker lamps: a dark frame, but not black.
+    // Darker lamps: a little darker than all six (the table near gray 120;
+    // daylight keeps it as mild as the paper's darker condition), not black.
     let mean = pixels.iter().map(|&v| v as f64).sum::<f64>() / pixels.len() as f64;
-    assert!((15.0..90.0).contains(&mean), "mean gray {mean}");
+    assert!((70.0..115.0).contains(&mean), "mean gray {mean}");
 
     let bad = vtp(&[
         "sim",

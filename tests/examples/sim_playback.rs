@@ -21,7 +21,7 @@
 //! `vtp_edge::evaluation` does. REPEAT, DIST, CORR,
 //! PROP, DFROM: more and disturbed demonstrations (see `teach`); COMPONENTS,
 //! PNOISE, PCOPIES: the fit's components and previous-movement noise; TS,
-//! TP: eq. 3's thresholds.
+//! TP: eq. 3's thresholds; ONLY=1 fits on demonstration 1 alone (Table I).
 //!
 //! Error: distance of the block's centre from the goal (the operator's
 //! target), and for the demos' starts also from where that demonstration
@@ -449,7 +449,13 @@ fn main() {
     let workers: usize = env("WORKERS", 2);
     let mut summary = Vec::new();
     for lighting in measures {
-        let model = fit(&demos, lighting.clone());
+        // ONLY=1: fit on demonstration 1 alone, as Table I does.
+        let fitted = if std::env::var("ONLY").as_deref() == Ok("1") {
+            &demos[..1]
+        } else {
+            &demos[..]
+        };
+        let model = fit(fitted, lighting.clone());
         for &lamps in &lamp_settings {
             let next = Mutex::new(0usize);
             let runs: Mutex<Vec<(usize, Run)>> = Mutex::new(Vec::new());

@@ -178,17 +178,21 @@ pub fn fit_model(
     );
     let outcome = bpm::train(&set, &config.bpm, on_epoch)?;
 
-    // One goal per demonstration: its last captured view and hand pose.
-    let mut goals = Vec::with_capacity(demonstrations.len());
-    let mut offset = 0;
-    for demo in demonstrations {
-        let last = offset + demo.frames.len() - 1;
-        goals.push(Goal {
-            scores: fit.scores[last * n..(last + 1) * n].to_vec(),
-            hand_mm: demo.hand_mm[demo.hand_mm.len() - 1],
-        });
-        offset += demo.frames.len();
-    }
+    // One goal per demonstration and training image of its last view: the
+    // captured view, and under diversification each gamma's copy too, so
+    // that in other light the view can still be near a goal image (eq. 2
+    // measures against the goal image, and the fabricated copies are the
+    // goal as it looks in that light).
+    let last_steps: Vec<usize> = demonstrations.iter().map(|d| d.frames.len() - 1).collect();
+    let goals: Vec<Goal> = sources
+        .iter()
+        .enumerate()
+        .filter(|(_, (demo, step))| *step == last_steps[*demo])
+        .map(|(row, &(demo, step))| Goal {
+            scores: fit.scores[row * n..(row + 1) * n].to_vec(),
+            hand_mm: demonstrations[demo].hand_mm[step],
+        })
+        .collect();
     let mut novelty =
         novelty::build_reference(&fit.scores, n, config.novelty_samples, config.novelty_stop)?;
     novelty.stop_threshold = novelty.stop_threshold.max(interpolation_gap(

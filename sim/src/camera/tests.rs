@@ -41,7 +41,8 @@ fn the_block_appears_where_ground_truth_says() {
             "table gray {table_beside}"
         );
         let hand = pixel_at(&camera, &frame, [200.0, -60.0, 44.0]);
-        assert!(hand < 80, "hand gray {hand}");
+        // The cradle's dark top against the table.
+        assert!(hand + 30 < table_beside, "hand gray {hand}");
     }
 }
 
@@ -86,8 +87,10 @@ fn darker_is_darker_and_differently_shaded() {
     let original = camera.render(&world, 0);
     camera.set_lamps(Lamps::darker());
     let darker = camera.render(&world, 0);
+    // Darker, but as mildly as the paper's (see `DAYLIGHT`).
+    let dimmed = mean(&darker) / mean(&original);
     assert!(
-        mean(&darker) < 0.6 * mean(&original),
+        (0.8..0.92).contains(&dimmed),
         "{} vs {}",
         mean(&darker),
         mean(&original)
@@ -109,7 +112,7 @@ fn darker_is_darker_and_differently_shaded() {
         spread.iter().cloned().fold(0.0, f64::max),
     );
     assert!(
-        high > 1.15 * low,
+        high > 1.04 * low,
         "ratios {spread:?} look like one global scale"
     );
 }

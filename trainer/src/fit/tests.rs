@@ -1,6 +1,6 @@
 use super::*;
 use crate::synthetic::{self, SyntheticDemo};
-use vtp_policy::{ComponentPrecision, Policy};
+use vtp_policy::{ComponentPrecision, Policy, termination};
 
 const SMALL: ImageSize = ImageSize {
     width: 160,
@@ -108,6 +108,16 @@ fn lighting_measures_build_the_right_images() {
     assert_eq!(outcome.model.training.frames, 336);
     assert_eq!(outcome.model.training.training_images, 1680);
     assert_eq!(outcome.model.preprocessing, vtp_proto::Preprocessing::None);
+    // The goal image and its four fabricated copies are all goals, with
+    // the demonstration's last hand pose: in other light the view can come
+    // near one of them.
+    let goals = &outcome.model.termination.goals;
+    assert_eq!(goals.len(), 5);
+    assert!(goals.iter().all(|g| g.hand_mm == goals[0].hand_mm));
+    let distinct = goals
+        .windows(2)
+        .all(|pair| termination::score_error(&pair[0].scores, &pair[1].scores) > 1.0);
+    assert!(distinct, "the copies' scores are the original's");
 
     let normalized = FitConfig {
         lighting: LightingMeasure::Normalize,
