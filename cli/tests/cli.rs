@@ -700,14 +700,26 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
         }
     }
     assert_eq!(summary["lighting"].as_array().unwrap().len(), 6);
-    // The target that holds today: without a lighting measure, darker
-    // lamps defeat the model, as in the paper.
+    // The targets that hold today (the simulated cell runs in lockstep, so
+    // the same run comes out every time): starts inside the
+    // demonstrations' range end within 2 mm; in darker light the model
+    // without a measure fails, as in the paper, and normalization and
+    // diversification end within 1.5 mm. (From the demonstrations' own
+    // starts, 1 mm is not reached: eq. 3 with the paper's T_S stops the
+    // block about 1.3 mm short.)
     let targets = summary["targets"].as_array().unwrap();
-    let failure = targets
-        .iter()
-        .find(|t| t["what"].as_str().unwrap().contains("no measure"))
-        .unwrap();
-    assert_eq!(failure["met"], true, "{failure}");
+    for part in [
+        "inside the demonstrations' range",
+        "no measure",
+        "normalization",
+        "diversification",
+    ] {
+        let target = targets
+            .iter()
+            .find(|t| t["what"].as_str().unwrap().contains(part))
+            .unwrap();
+        assert_eq!(target["met"], true, "{target}");
+    }
     // A target not met says how the playbacks it counts ended.
     for target in targets.iter().filter(|t| t["met"] == false) {
         assert!(

@@ -59,6 +59,15 @@ impl Default for DriverConfig {
     }
 }
 
+/// Acceleration limit of a driver that is not real-time (`real_time:
+/// false`, a lockstep simulated cell): it settles on a taught step (1.5 mm,
+/// 1.8 mm at most after the envelope clamp) within 4 cycles, fewer than a
+/// frame's 4.7, so where the hand is in each frame does not depend on how
+/// many cycles the driver managed between frames. With the real 1000 mm/s^2
+/// a 1.5 mm step from rest takes 11 cycles, and lockstep runs differed
+/// with the machine's load.
+pub const LOCKSTEP_MAX_ACCEL_MM_S2: f32 = 20_000.0;
+
 /// Why the driver stopped or could not start.
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum DriverError {
@@ -164,6 +173,14 @@ impl RobotDriver {
             "0.0.0.0:0"
         } else {
             "[::]:0"
+        };
+        let config = if config.real_time {
+            config
+        } else {
+            DriverConfig {
+                max_accel_mm_s2: config.max_accel_mm_s2.max(LOCKSTEP_MAX_ACCEL_MM_S2),
+                ..config
+            }
         };
         let socket = UdpSocket::bind(local).map_err(|e| socket_error(&name, e))?;
         socket

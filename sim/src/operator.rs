@@ -52,7 +52,7 @@ impl Default for OperatorConfig {
             max_stick_change: 0.08,
             responsiveness: 0.35,
             jitter: 0.02,
-            goal_tolerance_mm: 0.3,
+            goal_tolerance_mm: 0.15,
             // No looser than the goal tolerance: a demonstration that ends
             // 1.5 mm off leaves conventional replay (which adds the cell's
             // run-to-run variation) over 2 mm from the goal (measured 2.15
@@ -113,7 +113,7 @@ const APPROACH_GAP_MM: f32 = 3.0;
 const DETOUR_CLEARANCE_MM: f32 = 10.0;
 /// Along the push, the block this close to level with the goal counts as
 /// done, mm.
-const AXIS_DONE_MM: f32 = 0.25;
+const AXIS_DONE_MM: f32 = 0.1;
 /// The hand this far off the block's centre line (across) has missed it:
 /// the block is outside the cradle's flares.
 const LOST_LATERAL_MM: f32 = 8.0;
