@@ -44,6 +44,7 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
         },
         max_steps: 30 * 120,
         max_wait_ticks: 30 * 10,
+        disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
         lockstep: !args.place.real_time,
     };
     let bar = ProgressBar::new_spinner()
@@ -116,6 +117,7 @@ fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
         scaling: StickScaling::default(),
         max_steps: 30 * 600,
         max_wait_ticks: 30 * 600,
+        disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
         lockstep: false,
     };
     let result = teach(&config, &mut camera, teleop.as_mut(), &driver, &spool);

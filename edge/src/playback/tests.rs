@@ -169,13 +169,13 @@ fn taught_spool_dir() -> tempfile::TempDir {
         .unwrap()
 }
 
-/// Two demonstrations taught through the product path, and a model.
+/// Two demonstrations taught through the product path, and a model: the
+/// blocks square to the table's x axis, the hand behind and off to the
+/// side (the operator pushes them in legs).
 fn taught() -> &'static Taught {
     static TAUGHT: OnceLock<Taught> = OnceLock::new();
     TAUGHT.get_or_init(|| {
-        let spool_dir = taught_spool_dir();
-        let spool = Spool::open(spool_dir.path()).unwrap();
-        let starts = [
+        teach_and_fit([
             (
                 BlockPose {
                     x_mm: 265.0,
@@ -192,83 +192,91 @@ fn taught() -> &'static Taught {
                 },
                 [200.0, 50.0],
             ),
-        ];
-        let mut ends = Vec::new();
-        let mut episodes = Vec::new();
-        for (index, (block, hand)) in starts.into_iter().enumerate() {
-            let cell = SimulatedCell::start(&SimulatedCellConfig {
-                block,
-                hand_mm: hand,
-                lamps: Lamps::original(),
-                camera: CameraConfig {
-                    seed: index as u64 + 1,
-                    ..CameraConfig::default()
-                },
-                variation: None,
-            })
-            .unwrap();
-            let driver = fast_driver(&cell);
-            let operator = OperatorConfig {
-                seed: index as u64 + 1,
-                ..OperatorConfig::default()
-            };
-            let mut teleop = cell.scripted_operator(operator.clone(), GOAL);
-            let config = TeachConfig {
-                cell: "cell-1".parse().unwrap(),
-                task: "push".parse().unwrap(),
-                operator: "scripted".into(),
-                scaling: StickScaling {
-                    full_speed_mm: operator.full_speed_mm,
-                    deadzone: 0.0,
-                },
-                max_steps: 3000,
-                max_wait_ticks: 30,
-                lockstep: true,
-            };
-            let summary = teach(&config, &mut cell.camera(), &mut teleop, &driver, &spool).unwrap();
-            driver.stop().unwrap();
-            let truth = cell.ground_truth();
-            ends.push((block, hand, truth.block, truth.hand_mm));
-            episodes.push(summary);
-        }
-        let readers: Vec<_> = episodes
-            .iter()
-            .map(|e| spool.read(&e.cell, e.episode).unwrap())
-            .collect();
-        let steps: Vec<Vec<vtp_proto::episode::Step>> = readers
-            .iter()
-            .map(|r| (0..r.steps()).map(|s| r.step(s).unwrap()).collect())
-            .collect();
-        let demonstrations: Vec<Demonstration> = steps
-            .iter()
-            .map(|episode| Demonstration {
-                frames: episode.iter().map(|s| s.frame.as_slice()).collect(),
-                movements: episode.iter().map(|s| s.movement_mm).collect(),
-                hand_mm: episode
-                    .iter()
-                    .map(|s| [s.hand_mm[0], s.hand_mm[1]])
-                    .collect(),
-            })
-            .collect();
-        let config = FitConfig {
-            components: 20,
-            ..FitConfig::default()
-        };
-        let model = fit_model(
-            vtp_proto::ImageSize::VGA,
-            &demonstrations,
-            &config,
-            &mut |_| ControlFlow::Continue(()),
-        )
-        .unwrap()
-        .model;
-        Taught {
-            model,
-            _spool_dir: spool_dir,
-            spool,
-            ends,
-        }
+        ])
     })
+}
+
+/// Teaches one demonstration from each start through the edge loop into a
+/// fresh spool and fits a model on them with `vtp fit`'s code.
+fn teach_and_fit(starts: [(BlockPose, [f32; 2]); 2]) -> Taught {
+    let spool_dir = taught_spool_dir();
+    let spool = Spool::open(spool_dir.path()).unwrap();
+    let mut ends = Vec::new();
+    let mut episodes = Vec::new();
+    for (index, (block, hand)) in starts.into_iter().enumerate() {
+        let cell = SimulatedCell::start(&SimulatedCellConfig {
+            block,
+            hand_mm: hand,
+            lamps: Lamps::original(),
+            camera: CameraConfig {
+                seed: index as u64 + 1,
+                ..CameraConfig::default()
+            },
+            variation: None,
+        })
+        .unwrap();
+        let driver = fast_driver(&cell);
+        let operator = OperatorConfig {
+            seed: index as u64 + 1,
+            ..OperatorConfig::default()
+        };
+        let mut teleop = cell.scripted_operator(operator.clone(), GOAL);
+        let config = TeachConfig {
+            cell: "cell-1".parse().unwrap(),
+            task: "push".parse().unwrap(),
+            operator: "scripted".into(),
+            scaling: StickScaling {
+                full_speed_mm: operator.full_speed_mm,
+                deadzone: 0.0,
+            },
+            max_steps: 3000,
+            max_wait_ticks: 30,
+            disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
+            lockstep: true,
+        };
+        let summary = teach(&config, &mut cell.camera(), &mut teleop, &driver, &spool).unwrap();
+        driver.stop().unwrap();
+        let truth = cell.ground_truth();
+        ends.push((block, hand, truth.block, truth.hand_mm));
+        episodes.push(summary);
+    }
+    let readers: Vec<_> = episodes
+        .iter()
+        .map(|e| spool.read(&e.cell, e.episode).unwrap())
+        .collect();
+    let steps: Vec<Vec<vtp_proto::episode::Step>> = readers
+        .iter()
+        .map(|r| (0..r.steps()).map(|s| r.step(s).unwrap()).collect())
+        .collect();
+    let demonstrations: Vec<Demonstration> = steps
+        .iter()
+        .map(|episode| Demonstration {
+            frames: episode.iter().map(|s| s.frame.as_slice()).collect(),
+            movements: episode.iter().map(|s| s.movement_mm).collect(),
+            hand_mm: episode
+                .iter()
+                .map(|s| [s.hand_mm[0], s.hand_mm[1]])
+                .collect(),
+        })
+        .collect();
+    let config = FitConfig {
+        components: 50,
+        ..FitConfig::default()
+    };
+    let model = fit_model(
+        vtp_proto::ImageSize::VGA,
+        &demonstrations,
+        &config,
+        &mut |_| ControlFlow::Continue(()),
+    )
+    .unwrap()
+    .model;
+    Taught {
+        model,
+        _spool_dir: spool_dir,
+        spool,
+        ends,
+    }
 }
 
 #[test]
@@ -348,5 +356,44 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
     assert!(
         error < 2.0,
         "replay ended {error} mm from the demonstration's end ({reached:?} vs {end_block:?})"
+    );
+}
+
+/// Issue 4's accuracy requirement, through the product path: the model
+/// fitted on the two demonstrations taught through the edge loop (see
+/// [`taught`]), played on fresh, varied simulated cells from each
+/// demonstration's start (`evaluation::evaluate_model`: MXT driver,
+/// camera source, the 30 Hz loop and its safety rules), must terminate by
+/// eq. 3 with the block within 2 mm of the goal, on several runs of the
+/// cell (camera noise and run-to-run variation seeded differently).
+#[test]
+fn playback_from_the_demonstrations_starts_reaches_the_goal() {
+    use crate::evaluation::{EvaluationConfig, Goal, Start, evaluate_model};
+    let taught = taught();
+    let goal = Goal {
+        position_mm: GOAL,
+        theta_rad: 0.0,
+    };
+    let mut failures = Vec::new();
+    for (index, &(block, hand_mm, ..)) in taught.ends.iter().enumerate() {
+        for seed in [11, 12, 13] {
+            let config = EvaluationConfig::lockstep(goal, Lamps::original(), seed);
+            let result = evaluate_model(&taught.model, Start { block, hand_mm }, &config).unwrap();
+            eprintln!(
+                "demonstration {} start, run {seed}: {:?} after {} steps, {:.2} mm, {:.1} deg",
+                index + 1,
+                result.cause,
+                result.steps,
+                result.positional_error_mm,
+                result.orientational_error_deg
+            );
+            if !result.terminated || result.positional_error_mm > 2.0 {
+                failures.push((index + 1, seed, result.cause, result.positional_error_mm));
+            }
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "not terminated within 2 mm (demonstration, run, cause, mm): {failures:?}"
     );
 }
