@@ -40,7 +40,8 @@ pub struct DriverConfig {
     /// One packet per `cycle` of wall-clock time, as a real controller
     /// needs. Off: the next packet as soon as the reply is in, for a
     /// simulated controller whose clock is the packet count (the whole
-    /// simulated cell then runs faster than real time, consistently).
+    /// simulated cell then runs faster than real time, consistently), with
+    /// `max_accel_mm_s2` raised to [`LOCKSTEP_MAX_ACCEL_MM_S2`].
     pub real_time: bool,
 }
 
