@@ -283,3 +283,29 @@ fn bad_input_is_refused() {
         Err(BpmError::Diverged { .. })
     ));
 }
+
+#[test]
+fn shared_columns_get_one_pooled_deviation() {
+    // Columns 0 and 1 shared (deviations 1 and 3: pooled variance 5),
+    // column 2 its own (deviation 2).
+    let set = TrainingSet {
+        input_width: 3,
+        target_width: 1,
+        inputs: vec![1.0, 3.0, 2.0, -1.0, -3.0, -2.0],
+        targets: vec![0.0, 1.0],
+        shared_scale_columns: 2,
+    };
+    let standardised = standardise_set(&set);
+    let pooled = 1.0 / 5f32.sqrt();
+    assert!((standardised.input_scale[0] - pooled).abs() < 1e-6);
+    assert!((standardised.input_scale[1] - pooled).abs() < 1e-6);
+    assert!((standardised.input_scale[2] - 0.5).abs() < 1e-6);
+    assert_eq!(standardised.input_mean, vec![0.0, 0.0, 0.0]);
+    // Without sharing, each column its own.
+    let own = standardise_set(&TrainingSet {
+        shared_scale_columns: 0,
+        ..set
+    });
+    assert!((own.input_scale[0] - 1.0).abs() < 1e-6);
+    assert!((own.input_scale[1] - 1.0 / 3.0).abs() < 1e-6);
+}

@@ -170,3 +170,50 @@ fn bad_demonstrations_are_refused() {
     let error = fit_model(wrong, &borrowed(&demos), &config, &mut quiet).unwrap_err();
     assert!(error.to_string().contains("320x240"), "{error}");
 }
+
+#[test]
+fn interpolation_gap_is_the_widest_distance_to_the_other_demonstration() {
+    // N = 1: demonstration 0 at 0 and 1, demonstration 1 at 4; spread 2.
+    let scores = [0.0, 1.0, 4.0];
+    let sources = [(0, 0), (0, 1), (1, 0)];
+    // 0 -> 4 is 4, 1 -> 4 is 3, 4 -> 1 is 3: the widest is 4, over 2.
+    assert_eq!(interpolation_gap(&scores, &sources, 1, 2.0), 2.0);
+    // One demonstration has no gap.
+    assert_eq!(interpolation_gap(&scores[..2], &sources[..2], 1, 2.0), 0.0);
+}
+
+#[test]
+fn previous_noise_copies_perturb_only_the_previous_movement() {
+    let set = TrainingSet {
+        input_width: 4,
+        target_width: 2,
+        inputs: vec![10.0, 20.0, 0.5, -0.5, 30.0, 40.0, 1.0, 1.0],
+        targets: vec![0.1, 0.2, 0.3, 0.4],
+        shared_scale_columns: 2,
+    };
+    let noisy = with_previous_noise(set.clone(), 0.2, 3, 7);
+    assert_eq!(noisy.inputs.len(), 4 * set.inputs.len());
+    assert_eq!(noisy.targets.len(), 4 * set.targets.len());
+    assert_eq!(noisy.inputs[..8], set.inputs[..]);
+    for (copy, row) in noisy.inputs.chunks_exact(4).enumerate().skip(2) {
+        let original = &set.inputs[(copy % 2) * 4..(copy % 2) * 4 + 4];
+        // Scores and targets as taught; the movement moved, a little.
+        assert_eq!(row[..2], original[..2]);
+        assert_eq!(
+            noisy.targets[copy * 2..copy * 2 + 2],
+            set.targets[(copy % 2) * 2..(copy % 2) * 2 + 2]
+        );
+        for axis in 2..4 {
+            let moved = (row[axis] - original[axis]).abs();
+            assert!(moved > 0.0 && moved < 1.2, "row {copy}: {row:?}");
+        }
+    }
+    assert_eq!(
+        with_previous_noise(set.clone(), 0.2, 3, 7).inputs,
+        noisy.inputs
+    );
+    assert_eq!(
+        with_previous_noise(set.clone(), 0.0, 3, 7).inputs,
+        set.inputs
+    );
+}
