@@ -37,7 +37,6 @@ use vtp_edge::robot::{DriverConfig, RobotDriver};
 use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
 use vtp_edge::spool::Spool;
 use vtp_edge::teach::{TeachConfig, teach};
-use vtp_edge::teleop::StickScaling;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::jobs::JobSpec;
@@ -691,19 +690,7 @@ fn teach_one(
         ..OperatorConfig::default()
     };
     let mut teleop = simulated.scripted_operator(operator.clone(), GOAL_MM);
-    let config = TeachConfig {
-        cell: cell.clone(),
-        task: task.clone(),
-        operator: "scripted operator".into(),
-        scaling: StickScaling {
-            full_speed_mm: operator.full_speed_mm,
-            deadzone: 0.0,
-        },
-        max_steps: 3000,
-        max_wait_ticks: 30,
-        lockstep: true,
-        disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
-    };
+    let config = TeachConfig::scripted(cell.clone(), task.clone(), &operator);
     let summary = teach(
         &config,
         &mut simulated.camera(),

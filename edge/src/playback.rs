@@ -18,7 +18,7 @@ use crate::teleop::{Teleop, TeleopError};
 use serde::Serialize;
 use std::time::{Duration, Instant};
 use vtp_policy::{ComponentPrecision, Policy, PolicyError};
-use vtp_proto::Model;
+use vtp_proto::{Envelope, Model};
 
 /// How playback runs and when it stops.
 #[derive(Clone, Debug)]
@@ -283,9 +283,6 @@ pub fn play(
     }
     let mut policy = Policy::new(model, config.precision)?;
     let monitor = SafetyMonitor::new(config, model.novelty.stop_threshold);
-    let envelope = &model.envelope;
-    let max_step = envelope.max_step_mm * config.step_margin;
-    let margin = config.workspace_margin_mm;
     let mut frame = vec![0u8; model.image.pixels()];
     let mut target = robot.status().commanded_mm;
     let mut previous = [0f32; 2];
@@ -334,25 +331,40 @@ pub fn play(
             robot.halt();
             return Ok(timing.outcome(cause, started, errors, path));
         }
-        // Clamp to the taught envelope: step length, then workspace.
-        let mut movement = step.movement;
-        let length = movement[0].hypot(movement[1]);
-        if length > max_step {
-            movement = [
-                movement[0] * max_step / length,
-                movement[1] * max_step / length,
-            ];
-        }
-        for axis in 0..2 {
-            let low = envelope.hand_min_mm[axis] - margin;
-            let high = envelope.hand_max_mm[axis] + margin;
-            let wanted = (target[axis] + movement[axis]).clamp(low, high);
-            movement[axis] = wanted - target[axis];
-            target[axis] = wanted;
-        }
+        let movement = clamp_to_envelope(config, &model.envelope, &mut target, step.movement);
         robot.set_target(target)?;
         previous = movement;
     }
+}
+
+/// Clamps the network's `movement` to the taught envelope (its length to
+/// `step_margin` x the largest taught step, then the target to the taught
+/// hand workspace plus `workspace_margin_mm`), moves `target` (x, y first)
+/// by it and returns the movement made: Movement(t - 1) of the next step.
+pub fn clamp_to_envelope(
+    config: &PlaybackConfig,
+    envelope: &Envelope,
+    target: &mut [f32],
+    movement: [f32; 2],
+) -> [f32; 2] {
+    let max_step = envelope.max_step_mm * config.step_margin;
+    let margin = config.workspace_margin_mm;
+    let mut movement = movement;
+    let length = movement[0].hypot(movement[1]);
+    if length > max_step {
+        movement = [
+            movement[0] * max_step / length,
+            movement[1] * max_step / length,
+        ];
+    }
+    for axis in 0..2 {
+        let low = envelope.hand_min_mm[axis] - margin;
+        let high = envelope.hand_max_mm[axis] + margin;
+        let wanted = (target[axis] + movement[axis]).clamp(low, high);
+        movement[axis] = wanted - target[axis];
+        target[axis] = wanted;
+    }
+    movement
 }
 
 /// Conventional teaching/playback: the episode's movements, open loop,

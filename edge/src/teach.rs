@@ -23,6 +23,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use vtp_proto::episode::{EpisodeStart, Step};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_sim::disturbance::{Disturbance, DisturbanceConfig};
+use vtp_sim::operator::OperatorConfig;
 
 /// What to teach and how.
 #[derive(Clone, Debug)]
@@ -46,6 +47,28 @@ pub struct TeachConfig {
     /// episode. Must be false on a real cell, whose loop never waits on
     /// the disk.
     pub lockstep: bool,
+}
+
+impl TeachConfig {
+    /// The simulator's scripted operator teaching `task` on a lockstep
+    /// simulated cell: its stick at full speed is `operator.full_speed_mm`
+    /// (no deadzone), 3000 steps at most (100 s), and it must start within
+    /// a second. Tests and the demo teach this way.
+    pub fn scripted(cell: CellId, task: TaskId, operator: &OperatorConfig) -> TeachConfig {
+        TeachConfig {
+            cell,
+            task,
+            operator: "scripted operator".into(),
+            scaling: StickScaling {
+                full_speed_mm: operator.full_speed_mm,
+                deadzone: 0.0,
+            },
+            max_steps: 3000,
+            max_wait_ticks: 30,
+            disturbance: DisturbanceConfig::default(),
+            lockstep: true,
+        }
+    }
 }
 
 /// Why teaching ended without a complete episode.

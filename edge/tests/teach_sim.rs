@@ -6,7 +6,6 @@ use vtp_edge::robot::{DriverConfig, RobotDriver};
 use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
 use vtp_edge::spool::Spool;
 use vtp_edge::teach::{TeachConfig, teach};
-use vtp_edge::teleop::StickScaling;
 use vtp_sim::camera::CameraConfig;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
@@ -41,19 +40,11 @@ fn a_scripted_demonstration_lands_complete_in_the_spool() {
     let mut camera = cell.camera();
     let directory = tempfile::tempdir().unwrap();
     let spool = Spool::open(directory.path()).unwrap();
-    let config = TeachConfig {
-        cell: "cell-1".parse().unwrap(),
-        task: "push".parse().unwrap(),
-        operator: "scripted".into(),
-        scaling: StickScaling {
-            full_speed_mm: operator.full_speed_mm,
-            deadzone: 0.0,
-        },
-        max_steps: 3000,
-        max_wait_ticks: 30,
-        disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
-        lockstep: true,
-    };
+    let config = TeachConfig::scripted(
+        "cell-1".parse().unwrap(),
+        "push".parse().unwrap(),
+        &operator,
+    );
     let summary = teach(&config, &mut camera, &mut teleop, &driver, &spool).unwrap();
     driver.stop().unwrap();
     assert!(summary.complete);

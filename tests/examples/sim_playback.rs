@@ -29,6 +29,7 @@
 
 use std::ops::ControlFlow;
 use std::sync::Mutex;
+use vtp_edge::playback::{PlaybackConfig, clamp_to_envelope};
 use vtp_policy::{ComponentPrecision, Policy};
 use vtp_proto::{ImageSize, LightingMeasure, Model};
 use vtp_sim::camera::{Camera, CameraConfig};
@@ -328,10 +329,8 @@ fn play(
     let mut policy = Policy::new(model, ComponentPrecision::Int8).unwrap();
     let novelty_stop: f32 = env("NOVELTY", model.novelty.stop_threshold);
     let max_steps: u32 = env("MAXSTEPS", 1800);
-    let envelope = &model.envelope;
-    // The edge's defaults: 1.2 x the largest taught step, 20 mm margin.
-    let max_step = envelope.max_step_mm * 1.2;
-    let margin = 20.0;
+    // The edge's clamp, with its default margins.
+    let clamp = PlaybackConfig::default();
     let mut target = task.hand_mm;
     let mut previous = [0.0f32, 0.0];
     let mut steps = 0;
@@ -392,21 +391,7 @@ fn play(
             cause = format!("novelty {:.2}", decision.novelty);
             break;
         }
-        let mut movement = decision.movement;
-        let length = movement[0].hypot(movement[1]);
-        if length > max_step {
-            movement = [
-                movement[0] * max_step / length,
-                movement[1] * max_step / length,
-            ];
-        }
-        for axis in 0..2 {
-            let low = envelope.hand_min_mm[axis] - margin;
-            let high = envelope.hand_max_mm[axis] + margin;
-            let wanted = (target[axis] + movement[axis]).clamp(low, high);
-            movement[axis] = wanted - target[axis];
-            target[axis] = wanted;
-        }
+        let movement = clamp_to_envelope(&clamp, &model.envelope, &mut target, decision.movement);
         world.step(target);
         previous = movement;
     }

@@ -3,7 +3,6 @@ use crate::robot::DriverConfig;
 use crate::simulated::{SimulatedCell, SimulatedCellConfig};
 use crate::spool::Spool;
 use crate::teach::{TeachConfig, teach};
-use crate::teleop::StickScaling;
 use std::ops::ControlFlow;
 use std::sync::OnceLock;
 use vtp_sim::camera::CameraConfig;
@@ -221,19 +220,11 @@ fn teach_and_fit(starts: [(BlockPose, [f32; 2]); 2]) -> Taught {
             ..OperatorConfig::default()
         };
         let mut teleop = cell.scripted_operator(operator.clone(), GOAL);
-        let config = TeachConfig {
-            cell: "cell-1".parse().unwrap(),
-            task: "push".parse().unwrap(),
-            operator: "scripted".into(),
-            scaling: StickScaling {
-                full_speed_mm: operator.full_speed_mm,
-                deadzone: 0.0,
-            },
-            max_steps: 3000,
-            max_wait_ticks: 30,
-            disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
-            lockstep: true,
-        };
+        let config = TeachConfig::scripted(
+            "cell-1".parse().unwrap(),
+            "push".parse().unwrap(),
+            &operator,
+        );
         let summary = teach(&config, &mut cell.camera(), &mut teleop, &driver, &spool).unwrap();
         driver.stop().unwrap();
         let truth = cell.ground_truth();
