@@ -31,8 +31,9 @@ use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 use vtp_bus::{BusConfig, free_loopback_endpoint};
 use vtp_edge::evaluation::{
-    Evaluation, EvaluationConfig, Goal, Start, evaluate_model, evaluate_replay,
+    Evaluation, EvaluationConfig, Goal, Start, evaluate_model, evaluate_replay, trust_starts,
 };
+use vtp_edge::playback::StopCause;
 use vtp_edge::robot::{DriverConfig, RobotDriver};
 use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
 use vtp_edge::spool::Spool;
@@ -63,8 +64,13 @@ const PAPER_BPM_SECONDS: f64 = 73.0;
 /// The accuracy targets.
 const TARGET_DEMO_STARTS_MM: f32 = 1.0;
 const TARGET_INSIDE_MM: f32 = 2.0;
-const TARGET_INSIDE_SHARE: f64 = 0.9;
-const TARGET_DARKER_MM: f32 = 1.5;
+const TARGET_INSIDE_SHARE: f64 = 0.95;
+const TARGET_DARKER_MM: f32 = 1.0;
+/// Starts of the trust spread (`vtp_edge::evaluation::trust_starts`) in a
+/// full run and in `--quick`, and its seed.
+const TRUST_STARTS: usize = 40;
+const TRUST_STARTS_QUICK: usize = 4;
+const TRUST_SEED: u64 = 13;
 
 #[derive(clap::Args)]
 pub struct DemoArgs {
@@ -158,8 +164,23 @@ struct Row {
 #[derive(Clone, Serialize)]
 struct EvaluationSummary {
     start: [f32; 3],
+    /// Where the hand started, mm.
+    hand_start_mm: [f32; 2],
     terminated: bool,
-    cause: String,
+    /// Why it stopped, in its stable serialised form (`kind` + numbers).
+    cause: StopCause,
+    /// The same in words.
+    cause_text: String,
+    /// Eq. 3 ended it with the part more than 2 mm or 3 deg off.
+    false_success: bool,
+    /// A stop of a playback that had placed the part.
+    false_stop: bool,
+    /// Not ended by eq. 3, and stopped within 3 s of its closest view.
+    stopped_promptly: bool,
+    /// Seconds from the closest view to a goal view to the end.
+    seconds_after_closest: f64,
+    /// How far the block ended past the goal, mm.
+    past_goal_mm: f32,
     positional_error_mm: f32,
     orientational_error_deg: f32,
     steps: u64,
@@ -178,8 +199,15 @@ impl From<&Evaluation> for EvaluationSummary {
                 e.start.block.y_mm,
                 e.start.block.theta_rad.to_degrees(),
             ],
+            hand_start_mm: e.start.hand_mm,
             terminated: e.terminated,
-            cause: format!("{:?}", e.cause),
+            cause: e.cause.clone(),
+            cause_text: e.cause.to_string(),
+            false_success: e.false_success(),
+            false_stop: e.false_stop(),
+            stopped_promptly: e.stopped_promptly(),
+            seconds_after_closest: e.after_closest_s(),
+            past_goal_mm: e.past_goal_mm,
             positional_error_mm: e.positional_error_mm,
             orientational_error_deg: e.orientational_error_deg,
             steps: e.steps,
@@ -212,9 +240,7 @@ fn stop_causes(rows: &[&Row]) -> String {
                 row.result.positional_error_mm
             )
         } else {
-            // The cause's name, without its numbers.
-            let name = row.result.cause.split([' ', '{', '(']).next().unwrap_or("");
-            format!("stopped by {name}")
+            format!("stopped: {}", row.result.cause.name())
         };
         match tally.iter_mut().find(|(known, _)| *known == cause) {
             Some((_, count)) => *count += 1,
@@ -238,6 +264,10 @@ struct Summary {
     spread: Vec<Row>,
     /// Table I: demonstration 1 only, three lighting measures, two lamps.
     lighting: Vec<Row>,
+    /// The trust spread: seeded random starts inside and around the
+    /// demonstrations' range, turned up to +-10 deg, half from the home
+    /// pose; what false successes and stops are counted on.
+    trust: Vec<Row>,
     /// Teaching hand paths, for Fig. 12.
     teaching_paths: Vec<Vec<[f32; 2]>>,
     targets: Vec<Target>,
@@ -443,7 +473,15 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
         .collect();
     starts.push(("midpoint".into(), midpoint, 0));
     let spread = spread_starts(args.quick);
-    let total = starts.len() * 2 + spread.len() + 6;
+    let trust = trust_starts(
+        TRUST_SEED,
+        if args.quick {
+            TRUST_STARTS_QUICK
+        } else {
+            TRUST_STARTS
+        },
+    );
+    let total = starts.len() * 2 + spread.len() + 6 + trust.len();
     let play_bar = progress.add(ProgressBar::new(total as u64).with_prefix("playback"));
     play_bar.set_style(bar_style());
     // Cell 1 plays what its agent activated, held for the whole series.
@@ -498,6 +536,22 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
             label: if inside { "inside" } else { "outside" }.into(),
             lamps: "original".into(),
             inside: Some(inside),
+            result: (&played).into(),
+        });
+        play_bar.inc(1);
+    }
+    let mut trust_rows = Vec::new();
+    for start in trust {
+        let played = evaluate(both.clone(), start, original, 99).await??;
+        trust_rows.push(Row {
+            label: if start.hand_mm == vtp_edge::evaluation::HOME_HAND_MM {
+                "trust, hand at home"
+            } else {
+                "trust, hand behind the block"
+            }
+            .into(),
+            lamps: "original".into(),
+            inside: None,
             result: (&played).into(),
         });
         play_bar.inc(1);
@@ -617,13 +671,20 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     }
     let _ = router.close().await;
 
-    let targets = targets(&demonstration_starts, &spread_rows, &lighting);
+    let targets = targets(
+        &demonstration_starts,
+        &spread_rows,
+        &lighting,
+        &trust_rows,
+        &fleet_playback,
+    );
     let mut summary = Summary {
         seconds: 0.0,
         models,
         demonstration_starts,
         spread: spread_rows,
         lighting,
+        trust: trust_rows,
         teaching_paths,
         targets,
         report: args.report.join("index.html"),
@@ -800,7 +861,13 @@ fn spread_starts(quick: bool) -> Vec<(Start, bool)> {
     starts
 }
 
-fn targets(demonstration_starts: &[Row], spread: &[Row], lighting: &[Row]) -> Vec<Target> {
+fn targets(
+    demonstration_starts: &[Row],
+    spread: &[Row],
+    lighting: &[Row],
+    trust: &[Row],
+    fleet_playback: &[Row],
+) -> Vec<Target> {
     let mut targets = Vec::new();
     let ours: Vec<&Row> = demonstration_starts
         .iter()
@@ -877,12 +944,96 @@ fn targets(demonstration_starts: &[Row], spread: &[Row], lighting: &[Row]) -> Ve
             ours: if row.result.terminated {
                 "terminated".into()
             } else {
-                format!("not terminated ({})", row.result.cause)
+                format!("not terminated ({})", row.result.cause_text)
             },
             met: !row.result.terminated,
             why_not: None,
         });
     }
+    // Trust: every closed-loop playback of the run (not the open-loop
+    // replays), Table I's failure without a measure included.
+    let closed_loop: Vec<&Row> = demonstration_starts
+        .iter()
+        .filter(|r| r.label.ends_with("vtp"))
+        .chain(spread)
+        .chain(lighting)
+        .chain(trust)
+        .chain(fleet_playback)
+        .collect();
+    let false_successes: Vec<&Row> = closed_loop
+        .iter()
+        .copied()
+        .filter(|r| r.result.false_success)
+        .collect();
+    targets.push(Target {
+        what: format!(
+            "false successes (eq. 3 ended > 2 mm or 3 deg off), over all {} playbacks",
+            closed_loop.len()
+        ),
+        target: "0".into(),
+        ours: false_successes.len().to_string(),
+        met: false_successes.is_empty(),
+        why_not: Some(
+            false_successes
+                .iter()
+                .map(|r| {
+                    format!(
+                        "{} from {:.0},{:.0},{:.0}: {:.1} mm, {:.1} deg",
+                        r.label,
+                        r.result.start[0],
+                        r.result.start[1],
+                        r.result.start[2],
+                        r.result.positional_error_mm,
+                        r.result.orientational_error_deg
+                    )
+                })
+                .collect::<Vec<_>>()
+                .join("; "),
+        ),
+    });
+    let failing: Vec<&Row> = closed_loop
+        .iter()
+        .copied()
+        .filter(|r| !r.result.terminated)
+        .collect();
+    let late: Vec<&Row> = failing
+        .iter()
+        .copied()
+        .filter(|r| !r.result.stopped_promptly)
+        .collect();
+    targets.push(Target {
+        what: format!(
+            "failing playbacks stopped within 3 s of their closest view ({} failed)",
+            failing.len()
+        ),
+        target: "all, never by the time limit".into(),
+        ours: format!("{} of {}", failing.len() - late.len(), failing.len()),
+        met: late.is_empty(),
+        why_not: Some(stop_causes(&late)),
+    });
+    let worst_past = failing
+        .iter()
+        .map(|r| r.result.past_goal_mm)
+        .fold(f32::NEG_INFINITY, f32::max);
+    targets.push(Target {
+        what: "failing playbacks: the block pushed past the goal before the stop".into(),
+        target: "<= 5 mm".into(),
+        ours: if failing.is_empty() {
+            "no failing playback".into()
+        } else {
+            format!("at most {worst_past:.1} mm")
+        },
+        met: failing.is_empty() || worst_past <= 5.0,
+        why_not: None,
+    });
+    let false_stops = closed_loop.iter().filter(|r| r.result.false_stop).count();
+    targets.push(Target {
+        what: "false stops (a stop of a playback that had placed the part)".into(),
+        target: "0".into(),
+        ours: false_stops.to_string(),
+        met: false_stops == 0,
+        why_not: None,
+    });
     // A met target needs no reason.
     for target in &mut targets {
         if target.met {
@@ -894,18 +1045,25 @@ fn targets(demonstration_starts: &[Row], spread: &[Row], lighting: &[Row]) -> Ve
 
 fn print_rows(rows: &[Row]) {
     println!(
-        "  {:<58} {:<9} {:<11} {:>9} {:>8} {:>6}",
+        "  {:<58} {:<9} {:<16} {:>9} {:>8} {:>6}",
         "start", "lamps", "terminated", "error mm", "err deg", "steps"
     );
     for row in rows {
+        let ended = if row.result.false_success {
+            "FALSE SUCCESS"
+        } else if row.result.terminated {
+            "yes"
+        } else {
+            row.result.cause.name()
+        };
         println!(
-            "  {:<58} {:<9} {:<11} {:>9.2} {:>8.1} {:>6}",
+            "  {:<58} {:<9} {:<16} {:>9.2} {:>8.1} {:>6}",
             format!(
-                "{} ({:.0}, {:.0})",
-                row.label, row.result.start[0], row.result.start[1]
+                "{} ({:.0}, {:.0}, {:.0})",
+                row.label, row.result.start[0], row.result.start[1], row.result.start[2]
             ),
             row.lamps,
-            if row.result.terminated { "yes" } else { "no" },
+            ended,
             row.result.positional_error_mm,
             row.result.orientational_error_deg,
             row.result.steps
@@ -925,6 +1083,22 @@ fn print_tables(summary: &Summary) {
         "\nTable I: demonstration 1 only (paper, darker: none not terminated, normalization {PAPER_NORMALIZE_DARKER_MM} mm, diversification {PAPER_DIVERSIFY_DARKER_MM} mm)"
     );
     print_rows(&summary.lighting);
+    println!(
+        "\ntrust: {} seeded starts, blocks in x 255-275, y -20-50 mm, turned up to +-10 deg, half with the hand at home (200, 10)",
+        summary.trust.len()
+    );
+    print_rows(&summary.trust);
+    if let Some(model) = summary.models.first() {
+        if let Some(calibration) = &model.model.calibration {
+            println!(
+                "\neq. 3 calibrated from the demonstrations (Fig. 4): T_S = {:.0}, T_P = {:.2} mm (paper: 400, 1.5 by hand); noise floor {:.1}; ends {} ticks after the closest view",
+                model.model.termination.score_threshold,
+                model.model.termination.position_threshold_mm,
+                calibration.noise_floor,
+                calibration.settle_ticks
+            );
+        }
+    }
     println!(
         "\noffline timings (paper: PCA {PAPER_PCA_SECONDS} s, BPM {PAPER_BPM_SECONDS} s on a 2009 Core 2 Quad)"
     );

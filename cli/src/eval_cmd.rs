@@ -5,7 +5,10 @@ use crate::model_cmd;
 use crate::sim_cmd::numbers;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use vtp_edge::evaluation::{Evaluation, EvaluationConfig, Goal, Start, evaluate_model};
+use vtp_edge::evaluation::{
+    Evaluation, EvaluationConfig, Goal, STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM,
+    Start, evaluate_model,
+};
 use vtp_sim::lamps::Lamps;
 use vtp_sim::world::BlockPose;
 
@@ -119,6 +122,12 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     }
     bar.finish_and_clear();
     let terminated = rows.iter().filter(|(_, e)| e.terminated).count();
+    let false_successes = rows.iter().filter(|(_, e)| e.false_success()).count();
+    // Failing playbacks not stopped within 3 s of their closest view.
+    let stopped_late = rows
+        .iter()
+        .filter(|(_, e)| !e.terminated && !e.stopped_promptly())
+        .count();
     if args.json {
         let results: Vec<_> = rows
             .iter()
@@ -128,6 +137,11 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                     "start": e.start,
                     "terminated": e.terminated,
                     "cause": e.cause,
+                    "cause_text": e.cause.to_string(),
+                    "false_success": e.false_success(),
+                    "closest_score_error": e.outcome.closest_score_error,
+                    "closest_step": e.outcome.closest_step,
+                    "seconds_after_closest": e.after_closest_s(),
                     "positional_error_mm": e.positional_error_mm,
                     "orientational_error_deg": e.orientational_error_deg,
                     "block_end": e.block_end,
@@ -144,12 +158,17 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                 "goal_mm": goal.position_mm,
                 "results": results,
                 "terminated": terminated,
+                "false_successes": false_successes,
+                "stopped_late": stopped_late,
                 "playbacks": rows.len(),
             })
         );
         return Ok(());
     }
-    println!("model {hash}, goal {:?} mm", goal.position_mm);
+    println!(
+        "model {hash}, goal {:.1}, {:.1} mm",
+        goal.position_mm[0], goal.position_mm[1]
+    );
     println!(
         "{:<24} {:<9} {:<11} {:>9} {:>9} {:>6} {:>7}",
         "start X,Y,THETA", "lamps", "terminated", "error mm", "err deg", "steps", "time s"
@@ -161,10 +180,12 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             e.start.block.y_mm,
             e.start.block.theta_rad.to_degrees()
         );
-        let stopped = if e.terminated {
+        let stopped = if e.false_success() {
+            "FALSE".to_owned()
+        } else if e.terminated {
             "yes".to_owned()
         } else {
-            format!("no: {}", short_cause(&e.cause))
+            format!("no: {}", e.cause.name())
         };
         println!(
             "{:<24} {:<9} {:<11} {:>9.2} {:>9.1} {:>6} {:>7.2}",
@@ -178,21 +199,22 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         );
     }
     println!("{terminated} of {} playbacks ended on eq. 3", rows.len());
-    Ok(())
-}
-
-fn short_cause(cause: &vtp_edge::playback::StopCause) -> &'static str {
-    use vtp_edge::playback::StopCause::*;
-    match cause {
-        Terminated => "eq. 3",
-        Novelty { .. } => "novelty",
-        Divergence { .. } => "divergence",
-        FrameTimeout { .. } => "frame timeout",
-        LoopOverrun { .. } => "overrun",
-        Operator => "operator",
-        TimeLimit { .. } => "time limit",
-        ReplayEnded => "replay end",
+    println!(
+        "false successes (eq. 3 ended more than {SUCCESS_POSITION_MM} mm or {SUCCESS_ANGLE_DEG} deg off): {false_successes}"
+    );
+    println!(
+        "failing playbacks not stopped within {STOP_AFTER_CLOSEST_S} s of their closest view: {stopped_late}"
+    );
+    for (lamps, e) in rows.iter().filter(|(_, e)| !e.terminated) {
+        println!(
+            "  {:.1},{:.1},{:.1} {lamps}: {}",
+            e.start.block.x_mm,
+            e.start.block.y_mm,
+            e.start.block.theta_rad.to_degrees(),
+            e.cause
+        );
     }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -26,6 +26,10 @@ pub struct FitArgs<'a> {
     pub lighting: Lighting,
     pub gammas: &'a [f32],
     pub components: usize,
+    /// Explicit T_S (else calibrated).
+    pub score_threshold: Option<f32>,
+    /// Explicit T_P, mm (else the calibration's tolerance).
+    pub position_threshold_mm: Option<f32>,
 }
 
 struct Loaded {
@@ -90,6 +94,8 @@ pub fn fit(args: &FitArgs<'_>) -> Result<()> {
     };
     let config = FitConfig {
         components: args.components,
+        score_threshold: args.score_threshold,
+        position_threshold_mm: args.position_threshold_mm,
         lighting,
         ..FitConfig::default()
     };

@@ -150,6 +150,14 @@ enum Command {
         /// Number of principal components N.
         #[arg(long, default_value_t = 50)]
         components: usize,
+        /// T_S of eq. 3, given explicitly (default: read off the
+        /// demonstrations' final approach at the tolerance, the paper's
+        /// Fig. 4 made automatically; `vtp model show` prints both).
+        #[arg(long = "t-s", value_name = "GRAY_LEVELS", value_parser = positive_f32)]
+        t_s: Option<f32>,
+        /// T_P of eq. 3 in mm, given explicitly (default: the tolerance).
+        #[arg(long = "t-p", value_name = "MM", value_parser = positive_f32)]
+        t_p: Option<f32>,
     },
     /// Inspect and export model artifacts.
     Model {
@@ -380,12 +388,16 @@ fn main() -> anyhow::Result<()> {
             lighting,
             gammas,
             components,
+            t_s,
+            t_p,
         } => fit_cmd::fit(&fit_cmd::FitArgs {
             episodes: &episodes,
             out: &out,
             lighting,
             gammas: &gammas,
             components,
+            score_threshold: t_s,
+            position_threshold_mm: t_p,
         }),
         Command::Model { command } => match command {
             ModelCommand::Show { model, json, bus } => {
@@ -435,5 +447,13 @@ fn main() -> anyhow::Result<()> {
                 timeout_ms,
             } => sim_cmd::controller(&listen, max_speed, timeout_ms),
         },
+    }
+}
+
+/// A finite number above zero (thresholds, distances).
+fn positive_f32(text: &str) -> Result<f32, String> {
+    match text.trim().parse::<f32>() {
+        Ok(value) if value.is_finite() && value > 0.0 => Ok(value),
+        _ => Err(format!("{text:?} is not a positive number")),
     }
 }

@@ -42,10 +42,22 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
             "hash": hash.to_string(),
             "bytes": size,
             "image": {"width": model.image.width, "height": model.image.height},
-            "preprocessing": format!("{:?}", model.preprocessing),
+            "format": vtp_proto::format_of(&std::fs::read(path)?),
+            "preprocessing": model.preprocessing.to_string(),
             "components": model.component_count(),
             "explained_variance_ratio": model.pca.eigenvalues.iter().sum::<f32>() / model.pca.total_variance.max(f32::MIN_POSITIVE),
             "network": [net.inputs, net.hidden, net.outputs],
+            "calibration": model.calibration.as_ref().map(|c| serde_json::json!({
+                "tolerance_mm": c.tolerance_mm,
+                "noise_floor": c.noise_floor,
+                "explicit": c.explicit,
+                "settle_ticks": c.settle_ticks,
+                "approach_directions": c.approach_directions,
+                "curves": c.curves.iter().map(|curve| serde_json::json!({
+                    "score_errors": curve.score_errors,
+                    "position_errors_mm": curve.position_errors_mm,
+                })).collect::<Vec<_>>(),
+            })),
             "score_threshold": model.termination.score_threshold,
             "position_threshold_mm": model.termination.position_threshold_mm,
             "goals_hand_mm": model.termination.goals.iter().map(|g| g.hand_mm).collect::<Vec<_>>(),
@@ -55,10 +67,10 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
                 "frames": t.frames,
                 "training_images": t.training_images,
                 "demonstrations": t.demonstrations,
-                "lighting": format!("{:?}", t.lighting),
+                "lighting": t.lighting.to_string(),
                 "epochs": t.epochs,
                 "final_residual": t.final_residual,
-                "stop_reason": format!("{:?}", t.stop_reason),
+                "stop_reason": t.stop_reason.to_string(),
                 "pca_seconds": t.pca_seconds,
                 "bpm_seconds": t.bpm_seconds,
                 "trainer_version": t.trainer_version,
@@ -70,8 +82,16 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
     let explained: f32 = model.pca.eigenvalues.iter().sum();
     println!("model        {}", path.display());
     println!("hash         {hash} ({size} bytes)");
+    match vtp_proto::format_of(&std::fs::read(path)?) {
+        Some(format) if format < vtp_proto::model::MODEL_FORMAT_VERSION => println!(
+            "format       {format}: no checksum of its own and no calibrated eq. 3 (ends at the first crossing); retrain for format {}",
+            vtp_proto::model::MODEL_FORMAT_VERSION
+        ),
+        Some(format) => println!("format       {format} (checksummed)"),
+        None => {}
+    }
     println!(
-        "image        {} grey, preprocessing {:?}",
+        "image        {} grey, preprocessing: {}",
         model.image, model.preprocessing
     );
     println!(
@@ -84,7 +104,7 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
         net.inputs, net.hidden, net.outputs
     );
     println!(
-        "termination  T_S = {}, T_P = {} mm, {} goal(s) at {:?} mm",
+        "termination  T_S = {:.0}, T_P = {:.2} mm, {} goal(s) at {} mm",
         model.termination.score_threshold,
         model.termination.position_threshold_mm,
         model.termination.goals.len(),
@@ -92,19 +112,31 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
             .termination
             .goals
             .iter()
-            .map(|g| g.hand_mm)
+            .map(|g| format!("({:.1}, {:.1})", g.hand_mm[0], g.hand_mm[1]))
             .collect::<Vec<_>>()
+            .join(", ")
     );
+    match &model.calibration {
+        Some(c) => println!(
+            "             {} from {} demonstration(s) (tolerance {:.2} mm, noise floor {:.1}); playback ends {} ticks after the view's closest approach inside eq. 3",
+            if c.explicit { "given explicitly; calibration data" } else { "read off the final approach" },
+            c.curves.len(),
+            c.tolerance_mm,
+            c.noise_floor,
+            c.settle_ticks
+        ),
+        None => println!("             not calibrated (an older model): playback ends at eq. 3's first crossing"),
+    }
     println!(
         "novelty      {} reference views, stop above {}",
         model.novelty.sample_count, model.novelty.stop_threshold
     );
     println!(
-        "training     {} frames from {} demonstration(s), {} training images, lighting {:?}",
+        "training     {} frames from {} demonstration(s), {} training images, lighting: {}",
         t.frames, t.demonstrations, t.training_images, t.lighting
     );
     println!(
-        "             BPM {} epochs ({:?}), residual {:.3e}; PCA {:.2} s, BPM {:.2} s; vtp {}",
+        "             BPM {} epochs ({}), residual {:.3e}; PCA {:.2} s, BPM {:.2} s; vtp {}",
         t.epochs, t.stop_reason, t.final_residual, t.pca_seconds, t.bpm_seconds, t.trainer_version
     );
     Ok(())

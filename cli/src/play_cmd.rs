@@ -145,7 +145,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         println!("{record}");
     } else {
         println!(
-            "{:?} after {} steps ({:.2} s); dE_S {:.0}, dE_P {:.2} mm",
+            "{} after {} steps ({:.2} s); dE_S {:.0}, dE_P {:.2} mm",
             outcome.cause,
             outcome.steps,
             outcome.seconds,

@@ -85,12 +85,100 @@ pub struct Evaluation {
     pub orientational_error_deg: f32,
     /// Where the block ended (x, y mm, theta degrees).
     pub block_end: [f32; 3],
+    /// How far the block ended past the goal, mm: along the line from its
+    /// start to the goal (negative: short of it).
+    pub past_goal_mm: f32,
     /// Ticks run.
     pub steps: u64,
     /// Wall-clock seconds (the simulator runs faster than real time).
     pub seconds: f64,
     /// The loop's record (hand path, timing).
     pub outcome: PlaybackOutcome,
+}
+
+/// A placement counts as a success within this distance of the goal, mm.
+pub const SUCCESS_POSITION_MM: f32 = 2.0;
+/// ... and within this turn of the goal's orientation, degrees.
+pub const SUCCESS_ANGLE_DEG: f32 = 3.0;
+/// A failing playback must be stopped within this long of its closest
+/// view to a goal view, s.
+pub const STOP_AFTER_CLOSEST_S: f64 = 3.0;
+
+impl Evaluation {
+    /// The part ended within [`SUCCESS_POSITION_MM`] and
+    /// [`SUCCESS_ANGLE_DEG`] of the goal.
+    pub fn placed(&self) -> bool {
+        self.positional_error_mm <= SUCCESS_POSITION_MM
+            && self.orientational_error_deg <= SUCCESS_ANGLE_DEG
+    }
+
+    /// Eq. 3 said "done" and the part was not placed: the worst outcome a
+    /// cell can have (the operator is told the part is where it is not).
+    pub fn false_success(&self) -> bool {
+        self.terminated && !self.placed()
+    }
+
+    /// A stop (not eq. 3) of a playback that had placed the part.
+    pub fn false_stop(&self) -> bool {
+        !self.terminated && self.outcome.cause.is_safety_stop() && self.placed()
+    }
+
+    /// Seconds from the closest view to a goal view to the end.
+    pub fn after_closest_s(&self) -> f64 {
+        self.outcome.steps.saturating_sub(self.outcome.closest_step) as f64
+            / crate::playback::TICKS_PER_SECOND
+    }
+
+    /// A playback eq. 3 did not end, stopped within
+    /// [`STOP_AFTER_CLOSEST_S`] of its closest view (never by the time
+    /// limit).
+    pub fn stopped_promptly(&self) -> bool {
+        !matches!(self.cause, StopCause::TimeLimit { .. })
+            && self.after_closest_s() <= STOP_AFTER_CLOSEST_S
+    }
+}
+
+/// The RV-1A's home pose in the simulated cell: where a real cell's hand
+/// waits between parts, mm.
+pub const HOME_HAND_MM: [f32; 2] = [200.0, 10.0];
+
+/// The spread the trust targets are measured on (seeded, so every run
+/// plays the same): blocks uniformly in x 255-275 mm, y -20-50 mm, turned
+/// up to +-10 deg; every other start with the hand at [`HOME_HAND_MM`],
+/// the others where the demonstrations place it (65 mm behind the block,
+/// 20 mm to the goal line's far side at y = -10, 10 mm at y = 40).
+pub fn trust_starts(seed: u64, count: usize) -> Vec<Start> {
+    // SplitMix64: a seeded uniform source without a dependency.
+    let mut state = seed;
+    let mut uniform = move |low: f32, high: f32| {
+        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^= z >> 31;
+        low + (high - low) * ((z >> 40) as f32 / (1u64 << 24) as f32)
+    };
+    (0..count)
+        .map(|index| {
+            let x = uniform(255.0, 275.0);
+            let y = uniform(-20.0, 50.0);
+            let theta = uniform(-10.0, 10.0).to_radians();
+            let hand_mm = if index % 2 == 1 {
+                HOME_HAND_MM
+            } else {
+                let across = ((y + 10.0) / 50.0).clamp(0.0, 1.0);
+                [x - 65.0, y - 20.0 + 30.0 * across]
+            };
+            Start {
+                block: BlockPose {
+                    x_mm: x,
+                    y_mm: y,
+                    theta_rad: theta,
+                },
+                hand_mm,
+            }
+        })
+        .collect()
 }
 
 /// Why an evaluation could not run.
@@ -133,8 +221,17 @@ fn score(start: Start, cell: &SimulatedCell, goal: &Goal, outcome: PlaybackOutco
     let block = cell.ground_truth().block;
     let turn = (block.theta_rad - goal.theta_rad).to_degrees();
     let turn = (turn + 90.0).rem_euclid(180.0) - 90.0;
+    let line = [
+        goal.position_mm[0] - start.block.x_mm,
+        goal.position_mm[1] - start.block.y_mm,
+    ];
+    let length = line[0].hypot(line[1]).max(1e-6);
+    let past_goal_mm = ((block.x_mm - goal.position_mm[0]) * line[0]
+        + (block.y_mm - goal.position_mm[1]) * line[1])
+        / length;
     Evaluation {
         start,
+        past_goal_mm,
         terminated: outcome.cause == StopCause::Terminated,
         cause: outcome.cause.clone(),
         positional_error_mm: (block.x_mm - goal.position_mm[0])

@@ -17,6 +17,7 @@ use crate::spool::{EpisodeReader, SpoolError};
 use crate::teleop::{Teleop, TeleopError};
 use serde::Serialize;
 use std::time::{Duration, Instant};
+use vtp_policy::termination::position_error;
 use vtp_policy::{ComponentPrecision, Policy, PolicyError};
 use vtp_proto::{Envelope, Model};
 
@@ -39,6 +40,35 @@ pub struct PlaybackConfig {
     pub workspace_margin_mm: f32,
     /// Allowed step as a multiple of the largest taught step.
     pub step_margin: f32,
+    /// The progress watchdog: a playback whose view has not come closer to
+    /// a goal view (by `progress_view_fraction`) and whose hand has not
+    /// come closer to a goal (by `progress_hand_mm`) for this many ticks
+    /// is going nowhere. 60 ticks (2 s): successful playbacks on the
+    /// simulated cell went at most ~45 ticks without either.
+    pub progress_window: u64,
+    /// Relative dE_S improvement that counts as progress.
+    pub progress_view_fraction: f32,
+    /// Hand approach that counts as progress, mm.
+    pub progress_hand_mm: f32,
+    /// However the hand moves, a view that has not come closer to a goal
+    /// view at all for this many ticks stops playback: 85 ticks keep every
+    /// stop within 3 s (90 frames) of the closest approach; successful
+    /// playbacks went at most ~75 ticks without a closer view (while the
+    /// hand travels to the part).
+    pub closest_view_window: u64,
+    /// A hand farther than this past every goal, along the direction its
+    /// demonstration approached it, is pushing the part past the goal, mm
+    /// (the part rides in the hand, so it is about as far past).
+    pub overrun_limit_mm: f32,
+    /// Once the hand has come within `retreat_within_mm` of a goal, a hand
+    /// `retreat_limit_mm` farther from every goal than its closest is
+    /// moving away: the part is not where the hand can bring it (on the
+    /// simulated cell successful playbacks went back at most 0.1 mm, while
+    /// pushes that turned the part went on sideways, the part ahead of the
+    /// hand).
+    pub retreat_within_mm: f32,
+    /// See `retreat_within_mm`, mm.
+    pub retreat_limit_mm: f32,
 }
 
 impl Default for PlaybackConfig {
@@ -52,6 +82,13 @@ impl Default for PlaybackConfig {
             max_compute: Duration::from_millis(20),
             workspace_margin_mm: 20.0,
             step_margin: 1.2,
+            progress_window: 60,
+            progress_view_fraction: 0.02,
+            progress_hand_mm: 0.5,
+            closest_view_window: 85,
+            overrun_limit_mm: 3.0,
+            retreat_within_mm: 30.0,
+            retreat_limit_mm: 1.5,
         }
     }
 }
@@ -74,8 +111,11 @@ impl PlaybackConfig {
 /// Loop-overrun and frame-timeout limits in lockstep simulation.
 const LOCKSTEP_LIMIT: Duration = Duration::from_secs(1);
 
-/// Why playback stopped.
+/// Why playback stopped. Serialised with its kind in snake case under
+/// `"kind"` and its numbers beside it (a stable form for JSON readers);
+/// `Display` says it in words for people.
 #[derive(Clone, Debug, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
 pub enum StopCause {
     /// Eq. 3 held: the goal is reached.
     Terminated,
@@ -89,6 +129,20 @@ pub enum StopCause {
     LoopOverrun { compute_ms: f64, limit_ms: f64 },
     /// The operator pressed stop or emergency stop.
     Operator,
+    /// The watchdog: neither the view nor the hand came closer to a goal
+    /// for `seconds`; the closest view was `closest_score_error` (dE_S) at
+    /// `closest_step`.
+    NoProgress {
+        seconds: f32,
+        closest_score_error: f32,
+        closest_step: u64,
+    },
+    /// The hand went `past_mm` past every goal along its demonstration's
+    /// approach: the part is being pushed past the goal.
+    Overrun { past_mm: f32, limit_mm: f32 },
+    /// The hand, after coming within `closest_mm` of a goal, is
+    /// `retreated_mm` farther from every goal.
+    Retreat { retreated_mm: f32, closest_mm: f32 },
     /// The time limit passed.
     TimeLimit { steps: u64 },
     /// A replayed episode ended.
@@ -100,6 +154,116 @@ impl StopCause {
     /// goal or the end of a replay).
     pub fn is_safety_stop(&self) -> bool {
         !matches!(self, StopCause::Terminated | StopCause::ReplayEnded)
+    }
+
+    /// A short name of the kind, without numbers, for tallies.
+    pub fn name(&self) -> &'static str {
+        match self {
+            StopCause::Terminated => "reached the goal",
+            StopCause::Novelty { .. } => "novelty stop",
+            StopCause::Divergence { .. } => "divergence stop",
+            StopCause::FrameTimeout { .. } => "camera timeout",
+            StopCause::LoopOverrun { .. } => "loop overrun",
+            StopCause::Operator => "operator stop",
+            StopCause::NoProgress { .. } => "no progress",
+            StopCause::Overrun { .. } => "overrun",
+            StopCause::Retreat { .. } => "moving away",
+            StopCause::TimeLimit { .. } => "time limit",
+            StopCause::ReplayEnded => "replay ended",
+        }
+    }
+}
+
+impl std::fmt::Display for StopCause {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            StopCause::Terminated => write!(f, "reached the goal (eq. 3 held)"),
+            StopCause::Novelty { novelty, limit } => write!(
+                f,
+                "the view is unlike anything taught (novelty {novelty:.3}, limit {limit:.3})"
+            ),
+            StopCause::Divergence {
+                divergence_mm,
+                limit_mm,
+            } => write!(
+                f,
+                "the hand does not follow the command ({divergence_mm:.1} mm off, limit {limit_mm:.1} mm): a collision or a slip"
+            ),
+            StopCause::FrameTimeout {
+                waited_ms,
+                limit_ms,
+            } => write!(
+                f,
+                "no camera frame for {waited_ms:.0} ms (limit {limit_ms:.0} ms)"
+            ),
+            StopCause::LoopOverrun {
+                compute_ms,
+                limit_ms,
+            } => write!(
+                f,
+                "a control tick took {compute_ms:.1} ms (limit {limit_ms:.1} ms)"
+            ),
+            StopCause::Operator => write!(f, "stopped by the operator"),
+            StopCause::NoProgress {
+                seconds,
+                closest_score_error,
+                closest_step,
+            } => write!(
+                f,
+                "no progress towards the goal for {seconds:.1} s (closest view dE_S {closest_score_error:.0} at step {closest_step})"
+            ),
+            StopCause::Overrun { past_mm, limit_mm } => write!(
+                f,
+                "the hand went {past_mm:.1} mm past the goal (limit {limit_mm:.1} mm): the part is being pushed past it"
+            ),
+            StopCause::Retreat {
+                retreated_mm,
+                closest_mm,
+            } => write!(
+                f,
+                "the hand is moving away from the goal ({retreated_mm:.1} mm farther than its closest, {closest_mm:.1} mm): the part is not where it can be pushed to the goal"
+            ),
+            StopCause::TimeLimit { steps } => write!(
+                f,
+                "time limit: {steps} steps ({:.0} s) without reaching the goal",
+                *steps as f64 / TICKS_PER_SECOND
+            ),
+            StopCause::ReplayEnded => write!(f, "the recorded episode ended"),
+        }
+    }
+}
+
+/// The loop's rate.
+pub const TICKS_PER_SECOND: f64 = 30.0;
+
+/// A goal as the watchdog sees it: where a demonstration's hand ended and
+/// the direction it arrived from.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GoalApproach {
+    /// The goal's hand position, mm.
+    pub hand_mm: [f32; 2],
+    /// Unit direction of the final approach ((0, 0): unknown, no overrun
+    /// rule for this goal).
+    pub direction: [f32; 2],
+}
+
+impl GoalApproach {
+    /// The model's goals with their calibrated approach directions (none
+    /// for a model without a calibration: no overrun rule).
+    pub fn of(model: &Model) -> Vec<GoalApproach> {
+        let Some(calibration) = &model.calibration else {
+            return Vec::new();
+        };
+        model
+            .termination
+            .goals
+            .iter()
+            .zip(&calibration.approach_directions)
+            .map(|(goal, direction)| GoalApproach {
+                hand_mm: goal.hand_mm,
+                direction: *direction,
+            })
+            .collect()
     }
 }
 
@@ -118,26 +282,129 @@ pub struct TickObservation {
     pub operator_stop: bool,
     /// Ticks so far, this one included.
     pub steps: u64,
+    /// dE_S to the nearest goal view (NaN in open-loop replay: no
+    /// watchdog there).
+    pub score_error: f32,
+    /// dE_P to that goal, mm.
+    pub position_error_mm: f32,
+    /// Hand feedback, mm.
+    pub hand_mm: [f32; 2],
 }
 
-/// The safety rules, as a pure function of what a tick saw.
+/// The safety rules over what each tick saw: pure (no clock, no I/O), with
+/// the watchdog's memory of the closest approach so far.
 #[derive(Clone, Debug)]
 pub struct SafetyMonitor {
     config: PlaybackConfig,
     novelty_limit: f32,
+    /// The goals for the overrun rule.
+    goals: Vec<GoalApproach>,
+    /// Closest view so far (smallest dE_S) and its step.
+    closest_view: (f32, u64),
+    /// dE_S and dE_P of the last progress, and its step.
+    last_progress: (f32, f32, u64),
+    /// The hand's closest distance to any goal so far, mm.
+    closest_hand_mm: f32,
 }
 
 impl SafetyMonitor {
-    /// Rules of `config`, novelty level from the config or the model.
-    pub fn new(config: &PlaybackConfig, model_novelty_stop: f32) -> SafetyMonitor {
+    /// Rules of `config`, novelty level from the config or the model, the
+    /// overrun rule against `goals`.
+    pub fn new(
+        config: &PlaybackConfig,
+        model_novelty_stop: f32,
+        goals: Vec<GoalApproach>,
+    ) -> SafetyMonitor {
         SafetyMonitor {
             novelty_limit: config.novelty_stop.unwrap_or(model_novelty_stop),
             config: config.clone(),
+            goals,
+            closest_view: (f32::INFINITY, 0),
+            last_progress: (f32::INFINITY, f32::INFINITY, 0),
+            closest_hand_mm: f32::INFINITY,
         }
     }
 
+    /// The closest view so far: (dE_S, step).
+    pub fn closest_view(&self) -> (f32, u64) {
+        self.closest_view
+    }
+
+    /// How far the hand is past every goal along its approach, mm (None
+    /// without goals that know their approach).
+    pub fn past_goals_mm(&self, hand_mm: [f32; 2]) -> Option<f32> {
+        self.goals
+            .iter()
+            .filter(|goal| goal.direction != [0.0, 0.0])
+            .map(|goal| {
+                (hand_mm[0] - goal.hand_mm[0]) * goal.direction[0]
+                    + (hand_mm[1] - goal.hand_mm[1]) * goal.direction[1]
+            })
+            .reduce(f32::min)
+    }
+
+    /// The watchdog's verdict on this tick (after updating its memory).
+    fn watchdog(&mut self, tick: &TickObservation) -> Option<StopCause> {
+        let config = &self.config;
+        if !tick.score_error.is_finite() {
+            return None;
+        }
+        if tick.score_error < self.closest_view.0 {
+            self.closest_view = (tick.score_error, tick.steps);
+        }
+        let (view, hand, _) = self.last_progress;
+        if tick.score_error < view * (1.0 - config.progress_view_fraction)
+            || tick.position_error_mm < hand - config.progress_hand_mm
+        {
+            self.last_progress = (
+                tick.score_error.min(view),
+                tick.position_error_mm.min(hand),
+                tick.steps,
+            );
+        }
+        let since_progress = tick.steps - self.last_progress.2;
+        let since_closest = tick.steps - self.closest_view.1;
+        if since_progress >= config.progress_window || since_closest >= config.closest_view_window
+        {
+            return Some(StopCause::NoProgress {
+                seconds: (since_progress.min(since_closest) as f64 / TICKS_PER_SECOND) as f32,
+                closest_score_error: self.closest_view.0,
+                closest_step: self.closest_view.1,
+            });
+        }
+        if let Some(past_mm) = self.past_goals_mm(tick.hand_mm)
+            && past_mm > config.overrun_limit_mm
+        {
+            return Some(StopCause::Overrun {
+                past_mm,
+                limit_mm: config.overrun_limit_mm,
+            });
+        }
+        // Against every goal's hand (not the reported goal's, which can
+        // switch between goals a few mm apart).
+        let hand_distance = self
+            .goals
+            .iter()
+            .map(|goal| crate::playback::position_error(tick.hand_mm, goal.hand_mm))
+            .fold(f32::INFINITY, f32::min);
+        if hand_distance.is_finite() {
+            self.closest_hand_mm = self.closest_hand_mm.min(hand_distance);
+            let retreated_mm = hand_distance - self.closest_hand_mm;
+            if self.closest_hand_mm < config.retreat_within_mm
+                && retreated_mm > config.retreat_limit_mm
+            {
+                return Some(StopCause::Retreat {
+                    retreated_mm,
+                    closest_mm: self.closest_hand_mm,
+                });
+            }
+        }
+        None
+    }
+
     /// The first rule this tick breaks, if any.
-    pub fn check(&self, tick: &TickObservation) -> Option<StopCause> {
+    pub fn check(&mut self, tick: &TickObservation) -> Option<StopCause> {
+        let watchdog = self.watchdog(tick);
         let config = &self.config;
         if tick.operator_stop {
             return Some(StopCause::Operator);
@@ -166,6 +433,9 @@ impl SafetyMonitor {
                 limit_ms: config.max_compute.as_secs_f64() * 1e3,
             });
         }
+        if watchdog.is_some() {
+            return watchdog;
+        }
         if tick.steps >= config.max_steps {
             return Some(StopCause::TimeLimit { steps: tick.steps });
         }
@@ -186,6 +456,10 @@ pub struct PlaybackOutcome {
     pub final_score_error: f32,
     /// dE_P at the last tick (mm); NaN for a replay.
     pub final_position_error_mm: f32,
+    /// The closest view to a goal view (smallest dE_S; NaN for a replay).
+    pub closest_score_error: f32,
+    /// The tick of that closest view (1-based, like `steps`).
+    pub closest_step: u64,
     /// Hand feedback per tick (x, y mm).
     pub hand_path_mm: Vec<[f32; 2]>,
     /// Per-tick computation time, ms: median.
@@ -249,6 +523,7 @@ impl Timing {
         cause: StopCause,
         started: Instant,
         errors: (f32, f32),
+        closest: (f32, u64),
         hand_path_mm: Vec<[f32; 2]>,
     ) -> PlaybackOutcome {
         self.0.sort_by(f64::total_cmp);
@@ -258,6 +533,12 @@ impl Timing {
             seconds: started.elapsed().as_secs_f64(),
             final_score_error: errors.0,
             final_position_error_mm: errors.1,
+            closest_score_error: if closest.0.is_finite() {
+                closest.0
+            } else {
+                f32::NAN
+            },
+            closest_step: closest.1,
             compute_ms_median: percentile(&self.0, 0.5),
             compute_ms_p99: percentile(&self.0, 0.99),
             compute_ms_max: self.0.last().copied().unwrap_or(0.0),
@@ -282,7 +563,11 @@ pub fn play(
         });
     }
     let mut policy = Policy::new(model, config.precision)?;
-    let monitor = SafetyMonitor::new(config, model.novelty.stop_threshold);
+    let mut monitor = SafetyMonitor::new(
+        config,
+        model.novelty.stop_threshold,
+        GoalApproach::of(model),
+    );
     let mut frame = vec![0u8; model.image.pixels()];
     let mut target = robot.status().commanded_mm;
     let mut previous = [0f32; 2];
@@ -305,8 +590,14 @@ pub fn play(
             step.termination.score_error,
             step.termination.position_error_mm,
         );
-        if step.termination.terminated {
-            return Ok(timing.outcome(StopCause::Terminated, started, errors, path));
+        if step.reached_goal {
+            let closest = monitor.closest_view();
+            let closest = if errors.0 < closest.0 {
+                (errors.0, path.len() as u64)
+            } else {
+                closest
+            };
+            return Ok(timing.outcome(StopCause::Terminated, started, errors, closest, path));
         }
         let operator_stop = match teleop.as_deref_mut() {
             Some(device) => {
@@ -326,10 +617,14 @@ pub fn play(
             divergence_mm,
             operator_stop,
             steps: path.len() as u64,
+            score_error: errors.0,
+            position_error_mm: errors.1,
+            hand_mm: hand,
         };
         if let Some(cause) = monitor.check(&tick) {
             robot.halt();
-            return Ok(timing.outcome(cause, started, errors, path));
+            let closest = monitor.closest_view();
+            return Ok(timing.outcome(cause, started, errors, closest, path));
         }
         let movement = clamp_to_envelope(config, &model.envelope, &mut target, step.movement);
         robot.set_target(target)?;
@@ -379,8 +674,8 @@ pub fn replay(
     let mut target = robot.status().commanded_mm;
     let mut path = Vec::new();
     let mut timing = Timing(Vec::new());
-    // Open loop: no view to judge, so no novelty level.
-    let monitor = SafetyMonitor::new(config, f32::INFINITY);
+    // Open loop: no view to judge, so no novelty level and no watchdog.
+    let mut monitor = SafetyMonitor::new(config, f32::INFINITY, Vec::new());
     let started = Instant::now();
     for sequence in 0..episode.steps() {
         let waiting = Instant::now();
@@ -403,13 +698,23 @@ pub fn replay(
             divergence_mm,
             operator_stop: false,
             steps: path.len() as u64,
+            score_error: f32::NAN,
+            position_error_mm: f32::NAN,
+            hand_mm: [status.feedback.x, status.feedback.y],
         };
+        let none = (f32::NAN, f32::NAN);
         if let Some(cause) = monitor.check(&tick) {
             robot.halt();
-            return Ok(timing.outcome(cause, started, (f32::NAN, f32::NAN), path));
+            return Ok(timing.outcome(cause, started, none, (f32::NAN, 0), path));
         }
     }
-    Ok(timing.outcome(StopCause::ReplayEnded, started, (f32::NAN, f32::NAN), path))
+    Ok(timing.outcome(
+        StopCause::ReplayEnded,
+        started,
+        (f32::NAN, f32::NAN),
+        (f32::NAN, 0),
+        path,
+    ))
 }
 
 #[cfg(test)]

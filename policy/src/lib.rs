@@ -14,6 +14,7 @@
 //! the same outputs on the same CPU. The accelerated kernels have portable
 //! twins ([`cpu`]).
 
+pub mod calibration;
 pub mod cpu;
 pub mod lighting;
 pub mod mlp;

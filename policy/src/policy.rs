@@ -5,7 +5,7 @@ use crate::lighting::{GrayLut, Histogram};
 use crate::mlp::{Mlp, MlpError};
 use crate::novelty::{NoveltyDetector, NoveltyError};
 use crate::projection::{CHUNK, ComponentPrecision, Partial, ProjectionError, Projector};
-use crate::termination::{self, TerminationCheck};
+use crate::termination::{self, Settling, TerminationCheck};
 use vtp_proto::{Model, Preprocessing, Termination};
 
 /// Why a model cannot be played back or a frame not processed.
@@ -28,6 +28,10 @@ pub struct Step {
     pub movement: [f32; 2],
     /// Eq. 2-3 for this view and hand position.
     pub termination: TerminationCheck,
+    /// Playback ends here at the goal: eq. 3 holds and the view has come
+    /// as close as it will ([`Settling`]; the first crossing for models
+    /// without a calibration).
+    pub reached_goal: bool,
     /// Novelty of this view (see [`crate::novelty`]).
     pub novelty: f32,
 }
@@ -41,6 +45,8 @@ pub struct Policy {
     projector: Projector,
     network: Mlp,
     termination: Termination,
+    /// Where inside eq. 3 playback ends; reset by every new `Policy`.
+    settling: Settling,
     novelty: NoveltyDetector,
     /// The normalized frame (empty without normalization).
     normalized: Vec<u8>,
@@ -75,6 +81,7 @@ impl Policy {
             projector,
             network,
             termination: model.termination.clone(),
+            settling: Settling::new(model.calibration.as_ref()),
             novelty,
             normalized,
             scores: vec![0.0; n],
@@ -149,9 +156,11 @@ impl Policy {
         self.network_input[n..].copy_from_slice(&previous_movement);
         let mut movement = [0f32; 2];
         self.network.forward(&self.network_input, &mut movement);
+        let termination = termination::check(&self.termination, &self.scores, hand_mm);
         Ok(Step {
             movement,
-            termination: termination::check(&self.termination, &self.scores, hand_mm),
+            reached_goal: self.settling.reached(&termination),
+            termination,
             novelty: self.novelty.score(&self.scores),
         })
     }

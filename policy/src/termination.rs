@@ -1,6 +1,7 @@
-//! The termination condition of playback, eq. 2-3.
+//! The termination condition of playback, eq. 2-3, and where it ends
+//! playback ([`Settling`]).
 
-use vtp_proto::Termination;
+use vtp_proto::{Calibration, Termination};
 
 /// Eq. 2: `dE_S`, the RMS difference between current and goal factor scores.
 pub fn score_error(scores: &[f32], goal_scores: &[f32]) -> f32 {
@@ -41,6 +42,10 @@ pub struct TerminationCheck {
 /// Evaluates eq. 3 for the current view and hand position against every
 /// goal of the model.
 pub fn check(termination: &Termination, scores: &[f32], hand_mm: [f32; 2]) -> TerminationCheck {
+    // Among the goals that hold, the one whose view is nearest (so that
+    // where playback ends is judged against one goal, not whichever comes
+    // first in the list); if none holds, the nearest by closeness.
+    let mut holding: Option<TerminationCheck> = None;
     let mut nearest: Option<(f32, TerminationCheck)> = None;
     for (goal, target) in termination.goals.iter().enumerate() {
         let score_error = score_error(scores, &target.scores);
@@ -53,13 +58,19 @@ pub fn check(termination: &Termination, scores: &[f32], hand_mm: [f32; 2]) -> Te
                 && position_error_mm < termination.position_threshold_mm,
         };
         if check.terminated {
-            return check;
+            if holding.is_none_or(|best| score_error < best.score_error) {
+                holding = Some(check);
+            }
+            continue;
         }
         let closeness = (score_error / termination.score_threshold)
             .max(position_error_mm / termination.position_threshold_mm);
         if nearest.is_none_or(|(best, _)| closeness < best) {
             nearest = Some((closeness, check));
         }
+    }
+    if let Some(check) = holding {
+        return check;
     }
     nearest.map(|(_, check)| check).unwrap_or(TerminationCheck {
         score_error: f32::INFINITY,
@@ -69,10 +80,119 @@ pub fn check(termination: &Termination, scores: &[f32], hand_mm: [f32; 2]) -> Te
     })
 }
 
+/// Ends playback at the view's closest approach inside eq. 3 rather than
+/// at its first crossing: the first tick inside eq. 3 is, by
+/// construction, as far from the goal as the thresholds allow (with the
+/// paper's T_S = 400 the part stopped about 1.3 mm short, every time).
+/// Inside, the best dE_S is tracked; playback ends once `settle_ticks`
+/// ticks pass without a view closer by more than the noise floor. Leaving
+/// eq. 3 starts over (a view that touched the boundary through noise is
+/// not a closest approach). A model without a calibration (format 1 and 2)
+/// ends at the first crossing, as it was fitted to.
+#[derive(Clone, Debug)]
+pub struct Settling {
+    /// Ticks without a closer view that end playback (0: first crossing).
+    settle_ticks: u32,
+    /// A view is closer only by more than this (the calibration's noise
+    /// floor): noise alone must not keep postponing the end.
+    margin: f32,
+    /// Best dE_S since the view entered eq. 3, if it is inside.
+    best: Option<f32>,
+    /// Ticks since `best` was set.
+    since_best: u32,
+}
+
+impl Settling {
+    /// The rule a model's calibration asks for.
+    pub fn new(calibration: Option<&Calibration>) -> Settling {
+        Settling {
+            settle_ticks: calibration.map_or(0, |c| c.settle_ticks),
+            margin: calibration.map_or(0.0, |c| c.noise_floor.max(0.0)),
+            best: None,
+            since_best: 0,
+        }
+    }
+
+    /// Whether this tick's check ends playback at the goal.
+    pub fn reached(&mut self, check: &TerminationCheck) -> bool {
+        if self.settle_ticks == 0 {
+            return check.terminated;
+        }
+        if !check.terminated {
+            self.best = None;
+            return false;
+        }
+        match self.best {
+            Some(best) if check.score_error >= best - self.margin => {
+                self.since_best += 1;
+                self.since_best >= self.settle_ticks
+            }
+            _ => {
+                self.best = Some(check.score_error);
+                self.since_best = 0;
+                false
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use vtp_proto::Goal;
+
+    fn settling(ticks: u32, floor: f32) -> Settling {
+        Settling::new(Some(&Calibration {
+            tolerance_mm: 2.0,
+            noise_floor: floor,
+            explicit: false,
+            settle_ticks: ticks,
+            approach_directions: vec![[1.0, 0.0]],
+            curves: Vec::new(),
+        }))
+    }
+
+    fn inside(score_error: f32) -> TerminationCheck {
+        TerminationCheck {
+            score_error,
+            position_error_mm: 0.5,
+            goal: 0,
+            terminated: true,
+        }
+    }
+
+    #[test]
+    fn settling_ends_at_the_closest_approach_not_the_first_crossing() {
+        let mut rule = settling(3, 2.0);
+        // Approaching: every view closer, so no end while it improves.
+        for score in [390.0, 300.0, 200.0, 120.0, 90.0] {
+            assert!(!rule.reached(&inside(score)));
+        }
+        // Past the closest approach (and noise within the floor): the end
+        // comes on the third tick without a closer view.
+        assert!(!rule.reached(&inside(91.0)));
+        assert!(!rule.reached(&inside(88.5)));
+        assert!(rule.reached(&inside(120.0)));
+    }
+
+    #[test]
+    fn leaving_eq_3_starts_over_and_old_models_end_at_the_first_crossing() {
+        let mut rule = settling(2, 0.0);
+        assert!(!rule.reached(&inside(300.0)));
+        assert!(!rule.reached(&inside(310.0)));
+        let outside = TerminationCheck {
+            terminated: false,
+            ..inside(500.0)
+        };
+        assert!(!rule.reached(&outside));
+        assert!(!rule.reached(&inside(320.0)));
+        assert!(!rule.reached(&inside(330.0)));
+        assert!(rule.reached(&inside(330.0)));
+
+        let mut first_crossing = Settling::new(None);
+        assert!(!first_crossing.reached(&outside));
+        assert!(first_crossing.reached(&inside(399.0)));
+    }
 
     fn goal() -> Termination {
         Termination {

@@ -92,6 +92,7 @@ fn model(image: ImageSize, n: usize, preprocessing: Preprocessing) -> Model {
             trainer_version: "test".into(),
         },
         probes: Vec::new(),
+        calibration: None,
     }
 }
 

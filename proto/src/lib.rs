@@ -30,7 +30,7 @@ mod byte_string;
 mod f32_bytes;
 
 pub use model::{
-    ArtifactError, BpmParams, ContentHash, ContentHasher, Envelope, Goal, ImageSize,
-    LightingMeasure, Model, Network, NoveltyReference, PcaBasis, Preprocessing, Probe, StopReason,
-    Termination, TrainingMeta,
+    ArtifactError, BpmParams, Calibration, CalibrationCurve, ContentHash, ContentHasher, Envelope,
+    Goal, ImageSize, LightingMeasure, Model, Network, NoveltyReference, PcaBasis, Preprocessing,
+    Probe, StopReason, Termination, TrainingMeta, format_of,
 };

@@ -1,18 +1,24 @@
 //! The model artifact: everything a cell needs to play a taught task back.
 //!
-//! Byte layout of an encoded artifact (format version 2; version 1, without
-//! probes, is still read, with no probes):
+//! Byte layout of an encoded artifact (format version 3):
 //!
 //! ```text
-//! offset 0  4 bytes  magic "VTPM"
-//! offset 4  u16 LE   format version (MODEL_FORMAT_VERSION)
-//! offset 6  ...      postcard encoding of `Model`; large f32 arrays are
-//!                    length-prefixed little-endian byte strings
+//! offset 0       4 bytes   magic "VTPM"
+//! offset 4       u16 LE    format version (MODEL_FORMAT_VERSION)
+//! offset 6       ...       postcard encoding of `Model`; large f32 arrays
+//!                          are length-prefixed little-endian byte strings
+//! last 32 bytes            blake3 of everything before them
 //! ```
 //!
-//! [`Model::decode`] is strict: wrong magic, another version, a truncated or
-//! over-long body, and arrays whose sizes do not agree with each other are
-//! all errors. The [`ContentHash`] (blake3 of the encoded bytes) names an
+//! The trailing checksum makes a damaged file an error of its own: before
+//! it, most flipped bits in the body decoded into another, plausible model
+//! (a flag turned normalization on). Versions 1 (no probes) and 2 (no
+//! termination calibration) have no checksum; they are still read, and
+//! [`format_of`] lets a reader say so.
+//!
+//! [`Model::decode`] is strict: wrong magic, another version, a checksum
+//! that does not match, a truncated or over-long body, and arrays whose
+//! sizes do not agree with each other are all errors. The [`ContentHash`] (blake3 of the encoded bytes) names an
 //! artifact wherever it is stored or sent.
 //!
 //! Factor scores are in gray-level units: frames enter the projection as u8
@@ -25,9 +31,18 @@ use std::fmt;
 
 /// First bytes of every encoded model.
 pub const MODEL_MAGIC: [u8; 4] = *b"VTPM";
-/// The only format version this build reads and writes.
-pub const MODEL_FORMAT_VERSION: u16 = 2;
+/// The format version this build writes (it reads 1 to this).
+pub const MODEL_FORMAT_VERSION: u16 = 3;
 const HEADER_LEN: usize = 6;
+/// Length of the trailing blake3 checksum of format 3.
+const CHECKSUM_LEN: usize = 32;
+
+/// The format version in an artifact's header, if it has one: format 1 and
+/// 2 files carry no checksum of their own, which a person should be told.
+pub fn format_of(bytes: &[u8]) -> Option<u16> {
+    (bytes.len() >= HEADER_LEN && bytes[..4] == MODEL_MAGIC)
+        .then(|| u16::from_le_bytes([bytes[4], bytes[5]]))
+}
 
 /// A trained view-based policy.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -55,6 +70,47 @@ pub struct Model {
     /// that computes differently (or an artifact that decodes but is not
     /// what was trained) never drives the robot.
     pub probes: Vec<Probe>,
+    /// How eq. 3's thresholds were chosen from the demonstrations, and the
+    /// rule that ends playback at the view's closest approach; `None` in
+    /// models of format 1 and 2, which end at eq. 3's first crossing.
+    pub calibration: Option<Calibration>,
+}
+
+/// The paper's Fig. 4 made from a model's own demonstrations: the relation
+/// of dE_S and dE_P on each demonstration's final approach, and what was
+/// read off it. Only what a real cell has is used (views and hand
+/// positions, never the object's pose).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    /// The hand distance from a goal the task must reach, mm: T_P, and the
+    /// point of the approach where T_S is read off.
+    pub tolerance_mm: f32,
+    /// dE_S of the demonstrations' held goal views against their own goal
+    /// (camera noise and flicker): the least T_S could be.
+    pub noise_floor: f32,
+    /// Whether T_S and T_P were given explicitly rather than read off.
+    pub explicit: bool,
+    /// Ticks inside eq. 3 without a view closer to the goal after which
+    /// playback ends: it ends at the closest approach, not at the first
+    /// crossing (which is, by construction, as far from the goal as eq. 3
+    /// allows).
+    pub settle_ticks: u32,
+    /// Per goal (the same order as `Termination::goals`), the unit
+    /// direction the hand travelled on its final approach, (x, y): a hand
+    /// that goes on past every goal along it is pushing the part past.
+    pub approach_directions: Vec<[f32; 2]>,
+    /// Per demonstration, every captured frame's dE_S and dE_P against
+    /// that demonstration's goal: the points of Fig. 4.
+    pub curves: Vec<CalibrationCurve>,
+}
+
+/// One demonstration's (dE_S, dE_P) per captured frame, in step order.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationCurve {
+    /// dE_S of each frame against the demonstration's goal view.
+    pub score_errors: Vec<f32>,
+    /// dE_P of each frame's hand against the goal's hand, mm.
+    pub position_errors_mm: Vec<f32>,
 }
 
 /// One health-check probe: a teaching frame, and what the trainer's forward
@@ -109,6 +165,15 @@ pub enum Preprocessing {
     Normalize,
 }
 
+impl fmt::Display for Preprocessing {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        formatter.write_str(match self {
+            Preprocessing::None => "none",
+            Preprocessing::Normalize => "gray-level normalization (eq. 5)",
+        })
+    }
+}
+
 /// Lighting measure used at training time (eq. 5 or eq. 6).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum LightingMeasure {
@@ -130,6 +195,23 @@ impl LightingMeasure {
         match self {
             LightingMeasure::Normalize => Preprocessing::Normalize,
             LightingMeasure::None | LightingMeasure::Diversify { .. } => Preprocessing::None,
+        }
+    }
+}
+
+impl fmt::Display for LightingMeasure {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            LightingMeasure::None => formatter.write_str("none"),
+            LightingMeasure::Normalize => formatter.write_str("gray-level normalization (eq. 5)"),
+            LightingMeasure::Diversify { gammas } => {
+                let gammas: Vec<String> = gammas.iter().map(|g| format!("{g}")).collect();
+                write!(
+                    formatter,
+                    "gray-level diversification (eq. 6), gammas {}",
+                    gammas.join(", ")
+                )
+            }
         }
     }
 }
@@ -292,6 +374,17 @@ pub enum StopReason {
     Cancelled,
 }
 
+impl fmt::Display for StopReason {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        formatter.write_str(match self {
+            StopReason::Converged => "converged",
+            StopReason::EpochLimit => "epoch limit reached",
+            StopReason::TimeBudget => "time budget spent",
+            StopReason::Cancelled => "cancelled",
+        })
+    }
+}
+
 /// How a model was made.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainingMeta {
@@ -377,17 +470,25 @@ pub enum ArtifactError {
     Malformed(String),
     #[error("model artifact has {0} unexpected trailing bytes")]
     TrailingBytes(usize),
+    #[error(
+        "model artifact is damaged: its checksum does not match its contents (a flipped or lost byte); fetch or copy the file again"
+    )]
+    Checksum,
     #[error("model artifact is inconsistent: {0}")]
     Inconsistent(String),
 }
 
 impl Model {
-    /// Encodes the artifact (header + postcard body).
+    /// Encodes the artifact (header + postcard body + checksum).
     pub fn encode(&self) -> Vec<u8> {
-        let mut bytes = Vec::with_capacity(HEADER_LEN + self.approximate_size());
+        let mut bytes =
+            Vec::with_capacity(HEADER_LEN + self.approximate_size() + CHECKSUM_LEN);
         bytes.extend_from_slice(&MODEL_MAGIC);
         bytes.extend_from_slice(&MODEL_FORMAT_VERSION.to_le_bytes());
-        postcard::to_extend(self, bytes).expect("encoding to a Vec cannot fail")
+        let mut bytes = postcard::to_extend(self, bytes).expect("encoding to a Vec cannot fail");
+        let checksum = *blake3::hash(&bytes).as_bytes();
+        bytes.extend_from_slice(&checksum);
+        bytes
     }
 
     /// Decodes and checks an artifact; see the module docs for what is
@@ -401,18 +502,34 @@ impl Model {
             return Err(ArtifactError::BadMagic(magic));
         }
         let found = u16::from_le_bytes([bytes[4], bytes[5]]);
+        // Older versions are the current body without its last fields:
+        // postcard concatenates fields, so appending what an absent field
+        // encodes as (an empty probe list, length 0; no calibration, the
+        // `None` tag 0) makes them a current body.
+        let older = |missing: &[u8]| {
+            let mut body = Vec::with_capacity(bytes.len() - HEADER_LEN + missing.len());
+            body.extend_from_slice(&bytes[HEADER_LEN..]);
+            body.extend_from_slice(missing);
+            Cow::Owned(body)
+        };
         let body = match found {
-            MODEL_FORMAT_VERSION => Cow::Borrowed(&bytes[HEADER_LEN..]),
-            // Version 1 is version 2 without the last field: postcard
-            // concatenates fields, so an empty probe list (length 0)
-            // appended makes it a version-2 body. Such a model plays, but
-            // no cell's health check passes it.
-            1 => {
-                let mut body = Vec::with_capacity(bytes.len() - HEADER_LEN + 1);
-                body.extend_from_slice(&bytes[HEADER_LEN..]);
-                body.push(0);
-                Cow::Owned(body)
+            MODEL_FORMAT_VERSION => {
+                if bytes.len() < HEADER_LEN + CHECKSUM_LEN {
+                    return Err(ArtifactError::Malformed(format!(
+                        "{} bytes leave no room for the body and its 32-byte checksum",
+                        bytes.len()
+                    )));
+                }
+                let (content, checksum) = bytes.split_at(bytes.len() - CHECKSUM_LEN);
+                if blake3::hash(content).as_bytes() != checksum {
+                    return Err(ArtifactError::Checksum);
+                }
+                Cow::Borrowed(&content[HEADER_LEN..])
             }
+            // A version-1 model plays, but no cell's health check passes it
+            // (it has no probes).
+            1 => older(&[0, 0]),
+            2 => older(&[0]),
             found => return Err(ArtifactError::UnsupportedVersion { found }),
         };
         let (model, rest): (Model, &[u8]) = postcard::take_from_bytes(&body)
@@ -533,6 +650,50 @@ impl Model {
             return Err(ArtifactError::Inconsistent(
                 "novelty reference has no samples".into(),
             ));
+        }
+        let thresholds_ok = [
+            self.termination.score_threshold,
+            self.termination.position_threshold_mm,
+        ]
+        .iter()
+        .all(|value| value.is_finite() && *value > 0.0);
+        if !thresholds_ok {
+            return Err(ArtifactError::Inconsistent(format!(
+                "termination thresholds T_S = {}, T_P = {} must be positive",
+                self.termination.score_threshold, self.termination.position_threshold_mm
+            )));
+        }
+        if let Some(calibration) = &self.calibration {
+            let directions = calibration.approach_directions.len();
+            if directions != self.termination.goals.len() {
+                return Err(ArtifactError::Inconsistent(format!(
+                    "calibration has {directions} approach directions for {} goals",
+                    self.termination.goals.len()
+                )));
+            }
+            let finite = calibration.tolerance_mm.is_finite()
+                && calibration.noise_floor.is_finite()
+                && calibration
+                    .approach_directions
+                    .iter()
+                    .flatten()
+                    .all(|value| value.is_finite());
+            if !finite {
+                return Err(ArtifactError::Inconsistent(
+                    "non-finite value in the termination calibration".into(),
+                ));
+            }
+            if let Some(curve) = calibration
+                .curves
+                .iter()
+                .find(|curve| curve.score_errors.len() != curve.position_errors_mm.len())
+            {
+                return Err(ArtifactError::Inconsistent(format!(
+                    "calibration curve has {} view errors and {} hand errors",
+                    curve.score_errors.len(),
+                    curve.position_errors_mm.len()
+                )));
+            }
         }
         let finite = [
             &self.pca.mean,

@@ -87,6 +87,7 @@ pub(crate) fn model_bytes(tag: &str) -> Vec<u8> {
             trainer_version: tag.into(),
         },
         probes: Vec::new(),
+        calibration: None,
     }
     .encode()
 }

@@ -147,6 +147,9 @@ fn starts(core_only: bool) -> Vec<Start> {
     if core_only {
         return starts;
     }
+    if std::env::var("STARTS").as_deref() == Ok("wide") {
+        return wide_starts(starts);
+    }
     // Inside: between the two starts, and up to 5 mm nearer or farther.
     for s in [0.1, 0.3, 0.5, 0.7, 0.9] {
         for dx in [-5.0, 0.0, 5.0] {
@@ -180,6 +183,98 @@ fn starts(core_only: bool) -> Vec<Start> {
         });
     }
     starts
+}
+
+/// STARTS=wide: the core starts plus a seeded spread of blocks in x
+/// 255-275, y -20..50, theta +-10 deg, half with the hand placed as the
+/// demonstrations place it (65 mm behind, offset interpolated) and half from
+/// the home pose (200, 10).
+fn wide_starts(mut starts: Vec<Start>) -> Vec<Start> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(env("SSEED", 7));
+    let count: usize = env("COUNT", 40);
+    let [a, b] = demo_tasks();
+    for index in 0..count {
+        let x: f32 = rng.random_range(255.0..275.0);
+        let y: f32 = rng.random_range(-20.0..50.0);
+        let theta: f32 = rng.random_range(-10.0f32..10.0).to_radians();
+        let s = (y - a.block.y_mm) / (b.block.y_mm - a.block.y_mm);
+        let inside = (0.0..=1.0).contains(&s) && (260.0..=270.0).contains(&x);
+        let home = index % 2 == 1;
+        let hand = if home {
+            [200.0, 10.0]
+        } else {
+            let offset = (a.hand_mm[1] - a.block.y_mm)
+                + ((b.hand_mm[1] - b.block.y_mm) - (a.hand_mm[1] - a.block.y_mm)) * s.clamp(0.0, 1.0);
+            [x - 65.0, y + offset]
+        };
+        starts.push(Start {
+            name: format!(
+                "w{index} {x:.0},{y:.0},{:+.0}{}",
+                theta.to_degrees(),
+                if home { " home" } else { "" }
+            ),
+            task: Task {
+                block: BlockPose {
+                    x_mm: x,
+                    y_mm: y,
+                    theta_rad: theta,
+                },
+                hand_mm: hand,
+                goal_mm: GOAL,
+            },
+            inside,
+            demo: None,
+        });
+    }
+    starts
+}
+
+/// DUMP=FILE: the per-frame calibration data of each demonstration
+/// against its own goal (dE_S, dE_P, block error and turn) as CSV.
+fn dump_demonstrations(model: &Model, demos: &[SimDemonstration], lighting: &LightingMeasure) {
+    let Ok(path) = std::env::var("DUMP") else {
+        return;
+    };
+    use std::io::Write;
+    let mut out = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(format!("{path}.demos.csv"))
+        .unwrap();
+    let goals = &model.termination.goals;
+    for (i, a) in goals.iter().enumerate() {
+        for (j, b) in goals.iter().enumerate().skip(i + 1) {
+            eprintln!(
+                "goal {i} hand {:?} vs goal {j} hand {:?}: dE_S {:.1}, dE_P {:.2}",
+                a.hand_mm,
+                b.hand_mm,
+                vtp_policy::termination::score_error(&a.scores, &b.scores),
+                vtp_policy::termination::position_error(a.hand_mm, b.hand_mm)
+            );
+        }
+    }
+    let mut policy = Policy::new(model, ComponentPrecision::Int8).unwrap();
+    for (d, demo) in demos.iter().enumerate() {
+        let goal = &model.termination.goals[d.min(model.termination.goals.len() - 1)];
+        let end_hand = *demo.hand_mm.last().unwrap();
+        for (t, frame) in demo.frames.iter().enumerate() {
+            let scores = policy.encode(frame).unwrap().to_vec();
+            let des = vtp_policy::termination::score_error(&scores, &goal.scores);
+            let hand = demo.hand_mm[t];
+            let dep = (hand[0] - end_hand[0]).hypot(hand[1] - end_hand[1]);
+            let block = demo.blocks[t];
+            writeln!(
+                out,
+                "{lighting:?},{d},{t},{des:.1},{dep:.3},{:.3},{:.3},{:.2},{:.2}",
+                block.distance_mm(&demo.final_block),
+                block.distance_mm(&GOAL_POSE),
+                block.angle_error_rad(&GOAL_POSE).to_degrees(),
+                demo.movements[t][0].hypot(demo.movements[t][1]),
+            )
+            .unwrap();
+        }
+    }
 }
 
 /// The demonstrations: `REPEAT` (default 1) rounds over the two starts;
@@ -258,8 +353,8 @@ fn fit(demos: &[SimDemonstration], lighting: LightingMeasure) -> Model {
                 ..defaults.bpm.clone()
             },
             components: env("COMPONENTS", defaults.components),
-            score_threshold: env("TS", defaults.score_threshold),
-            position_threshold_mm: env("TP", defaults.position_threshold_mm),
+            score_threshold: std::env::var("TS").ok().and_then(|v| v.parse().ok()),
+            position_threshold_mm: std::env::var("TP").ok().and_then(|v| v.parse().ok()),
             previous_noise_mm: env("PNOISE", defaults.previous_noise_mm),
             previous_noise_copies: env("PCOPIES", defaults.previous_noise_copies),
             ..defaults
@@ -268,13 +363,15 @@ fn fit(demos: &[SimDemonstration], lighting: LightingMeasure) -> Model {
     )
     .unwrap();
     eprintln!(
-        "fit {lighting:?}: {:.2} s, {} training images, bpm epochs {} residual {:.5} stop {:?}, T_S {:.0}, novelty stop {:.2}",
+        "fit {lighting:?}: {:.2} s, {} training images, bpm epochs {} residual {:.5} stop {:?}, T_S {:.0}, T_P {:.2}, floor {:.1}, novelty stop {:.2}",
         t.elapsed().as_secs_f64(),
         outcome.model.training.training_images,
         outcome.bpm.epochs,
         outcome.bpm.final_residual,
         outcome.bpm.stop_reason,
         outcome.model.termination.score_threshold,
+        outcome.model.termination.position_threshold_mm,
+        outcome.model.calibration.as_ref().map_or(f32::NAN, |c| c.noise_floor),
         outcome.model.novelty.stop_threshold,
     );
     outcome.model
@@ -330,7 +427,17 @@ fn play(
     let novelty_stop: f32 = env("NOVELTY", model.novelty.stop_threshold);
     let max_steps: u32 = env("MAXSTEPS", 1800);
     // The edge's clamp, with its default margins.
-    let clamp = PlaybackConfig::default();
+    let clamp = PlaybackConfig {
+        novelty_stop: Some(novelty_stop),
+        max_steps: max_steps as u64,
+        ..PlaybackConfig::default()
+    };
+    // The edge's safety rules and watchdog on what each tick saw.
+    let mut monitor = vtp_edge::playback::SafetyMonitor::new(
+        &clamp,
+        model.novelty.stop_threshold,
+        vtp_edge::playback::GoalApproach::of(model),
+    );
     let mut target = task.hand_mm;
     let mut previous = [0.0f32, 0.0];
     let mut steps = 0;
@@ -341,6 +448,7 @@ fn play(
     // Nearest eq. 3 came to holding: (closeness, dE_S, dE_P, block error).
     let mut nearest = (f32::INFINITY, 0.0, 0.0, 0.0);
     let mut frame = vec![0u8; ImageSize::VGA.pixels()];
+    let mut trace_rows = String::new();
     for step in 0..max_steps {
         camera.render_into(&world, step as u64, &mut frame);
         let hand = world.hand_mm();
@@ -356,6 +464,25 @@ fn play(
                 decision.termination.score_error,
                 decision.termination.position_error_mm,
                 world.block().distance_mm(&GOAL_POSE),
+            );
+        }
+        {
+            use std::fmt::Write;
+            let block = world.block();
+            let _ = writeln!(
+                trace_rows,
+                "{},{step},{:.1},{:.3},{},{:.3},{:.2},{:.3},{:.1},{:.1},{:.3},{:.3}",
+                start.name,
+                decision.termination.score_error,
+                decision.termination.position_error_mm,
+                decision.termination.goal,
+                block.distance_mm(&GOAL_POSE),
+                block.angle_error_rad(&GOAL_POSE).to_degrees(),
+                decision.novelty,
+                hand[0],
+                hand[1],
+                decision.movement[0],
+                decision.movement[1],
             );
         }
         if trace && step % 10 == 0 {
@@ -382,18 +509,39 @@ fn play(
                 decision.termination.goal,
             );
         }
-        if decision.termination.terminated {
+        if decision.reached_goal {
             terminated = true;
             cause = "terminated".into();
             break;
         }
-        if decision.novelty > novelty_stop {
-            cause = format!("novelty {:.2}", decision.novelty);
+        let tick = vtp_edge::playback::TickObservation {
+            frame_wait: std::time::Duration::ZERO,
+            compute: std::time::Duration::ZERO,
+            novelty: decision.novelty,
+            divergence_mm: 0.0,
+            operator_stop: false,
+            steps: steps as u64,
+            score_error: decision.termination.score_error,
+            position_error_mm: decision.termination.position_error_mm,
+            hand_mm: hand,
+        };
+        if let Some(stop) = monitor.check(&tick) {
+            let (closest, at) = monitor.closest_view();
+            cause = format!("{} [closest {closest:.0}@{at}]", stop.name());
             break;
         }
         let movement = clamp_to_envelope(&clamp, &model.envelope, &mut target, decision.movement);
         world.step(target);
         previous = movement;
+    }
+    if let Ok(path) = std::env::var("DUMP") {
+        use std::io::Write;
+        let mut out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(format!("{path}.{lamps}.runs.csv"))
+            .unwrap();
+        out.write_all(trace_rows.as_bytes()).unwrap();
     }
     let block = world.block();
     Run {
@@ -441,6 +589,7 @@ fn main() {
             &demos[..]
         };
         let model = fit(fitted, lighting.clone());
+        dump_demonstrations(&model, fitted, &lighting);
         for &lamps in &lamp_settings {
             let next = Mutex::new(0usize);
             let runs: Mutex<Vec<(usize, Run)>> = Mutex::new(Vec::new());

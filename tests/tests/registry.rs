@@ -95,6 +95,7 @@ fn model_bytes(tag: &str, width: u32, height: u32) -> Vec<u8> {
             trainer_version: tag.into(),
         },
         probes: Vec::new(),
+        calibration: None,
     }
     .encode()
 }

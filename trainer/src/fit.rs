@@ -11,6 +11,7 @@ use crate::bpm::{self, BpmError, BpmOutcome, EpochReport, TrainingSet};
 use crate::pca::{self, PcaError, PcaTimings};
 use std::borrow::Cow;
 use std::ops::ControlFlow;
+use vtp_policy::calibration::{self, CalibrationError, CalibrationSettings, DemonstrationErrors};
 use vtp_policy::lighting::{self, GrayLut, LightingError};
 use vtp_policy::novelty::{self, NoveltyError};
 use vtp_policy::{PolicyError, probe};
@@ -39,10 +40,15 @@ pub struct FitConfig {
     pub lighting: LightingMeasure,
     /// BPM parameters.
     pub bpm: BpmParams,
-    /// T_S of eq. 3.
-    pub score_threshold: f32,
-    /// T_P of eq. 3, mm.
-    pub position_threshold_mm: f32,
+    /// T_S of eq. 3 given explicitly; `None` reads it off the
+    /// demonstrations ([`vtp_policy::calibration`]).
+    pub score_threshold: Option<f32>,
+    /// T_P of eq. 3 given explicitly, mm; `None`: the calibration's
+    /// tolerance.
+    pub position_threshold_mm: Option<f32>,
+    /// How eq. 3 is calibrated from the demonstrations (tolerance, where
+    /// playback ends).
+    pub calibration: CalibrationSettings,
     /// At most this many views kept as novelty reference.
     pub novelty_samples: usize,
     /// Emergency-stop level written into the model.
@@ -65,8 +71,9 @@ impl Default for FitConfig {
             components: 50,
             lighting: LightingMeasure::None,
             bpm: BpmParams::default(),
-            score_threshold: 400.0,
-            position_threshold_mm: 1.5,
+            score_threshold: None,
+            position_threshold_mm: None,
+            calibration: CalibrationSettings::default(),
             novelty_samples: 4096,
             novelty_stop: novelty::DEFAULT_STOP_THRESHOLD,
             previous_noise_mm: 0.2,
@@ -109,6 +116,8 @@ pub enum FitError {
     Novelty(#[from] NoveltyError),
     #[error("recording the health-check probes: {0}")]
     Probe(#[from] PolicyError),
+    #[error("calibrating eq. 3: {0}")]
+    Calibration(#[from] CalibrationError),
 }
 
 /// A fitted model and how fitting went.
@@ -193,6 +202,14 @@ pub fn fit_model(
             hand_mm: demonstrations[demo].hand_mm[step],
         })
         .collect();
+    let calibrated = calibrate_termination(demonstrations, &fit.scores, n, config)?;
+    let mut calibration = calibrated.calibration;
+    // Each goal approaches as its demonstration did.
+    calibration.approach_directions = sources
+        .iter()
+        .filter(|(demo, step)| *step == last_steps[*demo])
+        .map(|&(demo, _)| calibration.approach_directions[demo])
+        .collect();
     let mut novelty =
         novelty::build_reference(&fit.scores, n, config.novelty_samples, config.novelty_stop)?;
     novelty.stop_threshold = novelty.stop_threshold.max(interpolation_gap(
@@ -233,8 +250,8 @@ pub fn fit_model(
         },
         network: outcome.network.clone(),
         termination: Termination {
-            score_threshold: config.score_threshold,
-            position_threshold_mm: config.position_threshold_mm,
+            score_threshold: calibrated.score_threshold,
+            position_threshold_mm: calibrated.position_threshold_mm,
             goals,
         },
         novelty,
@@ -253,6 +270,7 @@ pub fn fit_model(
             trainer_version: env!("CARGO_PKG_VERSION").to_string(),
         },
         probes: Vec::new(),
+        calibration: Some(calibration),
     };
     model.probes = probe::record(&model, &probe_inputs(demonstrations))?;
     Ok(FitOutcome {
@@ -261,6 +279,66 @@ pub fn fit_model(
         bpm: outcome,
         training_set: set,
     })
+}
+
+/// Eq. 3's thresholds from the captured views' factor scores (the first
+/// rows of `scores`, in demonstration order), each demonstration against
+/// its own goal view (its last frame); explicit thresholds in `config`
+/// replace what is read off, and the calibration records that.
+fn calibrate_termination(
+    demonstrations: &[Demonstration<'_>],
+    scores: &[f32],
+    n: usize,
+    config: &FitConfig,
+) -> Result<calibration::Calibrated, FitError> {
+    let mut score_errors: Vec<Vec<f32>> = Vec::with_capacity(demonstrations.len());
+    let mut first_row = 0;
+    for demo in demonstrations {
+        let rows = &scores[first_row * n..(first_row + demo.frames.len()) * n];
+        let goal = &rows[rows.len() - n..];
+        score_errors.push(
+            rows.chunks_exact(n)
+                .map(|row| vtp_policy::termination::score_error(row, goal))
+                .collect(),
+        );
+        first_row += demo.frames.len();
+    }
+    let errors: Vec<DemonstrationErrors<'_>> = demonstrations
+        .iter()
+        .zip(&score_errors)
+        .map(|(demo, errors)| DemonstrationErrors {
+            score_errors: errors,
+            hand_mm: &demo.hand_mm,
+        })
+        .collect();
+    let mut settings = config.calibration.clone();
+    if let Some(position) = config.position_threshold_mm {
+        settings.tolerance_mm = position;
+    }
+    let read_off = calibration::calibrate(&errors, &settings);
+    let mut calibrated = match (read_off, config.score_threshold) {
+        (Ok(calibrated), _) => calibrated,
+        // Demonstrations too short to read T_S off still play with an
+        // explicit one.
+        (Err(CalibrationError::NoApproach { .. }), Some(score_threshold)) => {
+            let mut lenient = settings.clone();
+            lenient.tolerance_mm = f32::MIN_POSITIVE;
+            let mut calibrated = calibration::calibrate(&errors, &lenient)?;
+            calibrated.position_threshold_mm = settings.tolerance_mm;
+            calibrated.calibration.tolerance_mm = settings.tolerance_mm;
+            calibrated.score_threshold = score_threshold;
+            calibrated
+        }
+        (Err(error), _) => return Err(error.into()),
+    };
+    if let Some(score_threshold) = config.score_threshold {
+        calibrated.score_threshold = score_threshold;
+        calibrated.calibration.explicit = true;
+    }
+    if config.position_threshold_mm.is_some() {
+        calibrated.calibration.explicit = true;
+    }
+    Ok(calibrated)
 }
 
 /// The health-check probes' inputs: the first, middle and last captured

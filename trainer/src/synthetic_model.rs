@@ -85,6 +85,7 @@ pub fn probed_model(image: ImageSize, components: usize, seed: u64) -> Result<Mo
             trainer_version: format!("synthetic seed {seed}"),
         },
         probes: Vec::new(),
+        calibration: None,
     };
     let frames: Vec<Vec<u8>> = (0..probe::PROBES_PER_MODEL)
         .map(|_| {

@@ -339,7 +339,7 @@ fn rows_table(html: &mut String, rows: &[Row]) {
             row.result.positional_error_mm,
             row.result.orientational_error_deg,
             row.result.steps,
-            html_escape(&row.result.cause)
+            html_escape(&row.result.cause_text)
         );
     }
     html.push_str("</table>");

@@ -19,6 +19,142 @@ fn clean_tick() -> TickObservation {
         divergence_mm: 0.2,
         operator_stop: false,
         steps: 10,
+        score_error: 500.0,
+        position_error_mm: 20.0,
+        hand_mm: [280.0, 15.0],
+    }
+}
+
+/// One goal at (300, 15), approached along +x.
+fn goal_along_x() -> Vec<GoalApproach> {
+    vec![GoalApproach {
+        hand_mm: [300.0, 15.0],
+        direction: [1.0, 0.0],
+    }]
+}
+
+/// A playback as the watchdog sees it: per tick, dE_S and the hand's x.
+fn run_watchdog(ticks: &[(f32, f32)]) -> Option<(u64, StopCause)> {
+    let mut monitor = SafetyMonitor::new(&PlaybackConfig::default(), 0.5, goal_along_x());
+    for (index, &(score_error, hand_x)) in ticks.iter().enumerate() {
+        let tick = TickObservation {
+            steps: index as u64 + 1,
+            score_error,
+            position_error_mm: (300.0 - hand_x).abs(),
+            hand_mm: [hand_x, 15.0],
+            ..clean_tick()
+        };
+        if let Some(cause) = monitor.check(&tick) {
+            return Some((tick.steps, cause));
+        }
+    }
+    None
+}
+
+#[test]
+fn the_watchdog_stops_a_stalled_playback_within_3_s_of_its_closest_view() {
+    // Converging to 200 at step 40, then stuck there with noise, the hand
+    // still 10 mm short.
+    let mut ticks: Vec<(f32, f32)> = (0..40).map(|t| (1000.0 - 20.0 * t as f32, 250.0 + t as f32)).collect();
+    ticks.extend((0..300).map(|t| (205.0 + (t % 3) as f32, 290.0)));
+    let (step, cause) = run_watchdog(&ticks).expect("a stalled playback must be stopped");
+    let StopCause::NoProgress {
+        closest_score_error,
+        closest_step,
+        ..
+    } = cause
+    else {
+        panic!("stopped by {cause}");
+    };
+    assert_eq!((closest_score_error, closest_step), (220.0, 40));
+    assert!(step - closest_step < 90, "stopped at {step}");
+    assert!(cause.to_string().starts_with("no progress towards the goal for 2.0 s"), "{cause}");
+}
+
+#[test]
+fn the_watchdog_stops_a_view_that_drifts_while_the_hand_creeps() {
+    // The hand creeps towards the goal (progress in dE_P) while the view
+    // gets worse from step 30: the closest-view rule still stops it within
+    // 85 ticks of the closest view.
+    let ticks: Vec<(f32, f32)> = (0..300)
+        .map(|t| {
+            let view = if t < 30 { 900.0 - 10.0 * t as f32 } else { 600.0 + t as f32 };
+            (view, 200.0 + 0.6 * t as f32)
+        })
+        .collect();
+    let (step, cause) = run_watchdog(&ticks).expect("a drifting view must be stopped");
+    assert!(matches!(cause, StopCause::NoProgress { closest_step: 30, .. }), "{cause}");
+    assert_eq!(step, 30 + 85);
+}
+
+#[test]
+fn the_watchdog_stops_an_overrun_past_the_goal() {
+    // Approaching well, then pushing on past the goal at 0.2 mm a tick.
+    let ticks: Vec<(f32, f32)> = (0..200)
+        .map(|t| (900.0 - 4.0 * t as f32, 280.0 + 0.2 * t as f32))
+        .collect();
+    let (step, cause) = run_watchdog(&ticks).expect("an overrun must be stopped");
+    let StopCause::Overrun { past_mm, limit_mm } = cause else {
+        panic!("stopped by {cause}");
+    };
+    assert!(past_mm > limit_mm && past_mm < limit_mm + 0.3, "{past_mm}");
+    assert_eq!(step, 117);
+    assert!(cause.to_string().contains("past the goal"), "{cause}");
+}
+
+#[test]
+fn the_watchdog_stops_a_hand_moving_away_from_the_goal() {
+    // The hand comes to 10 mm of the goal, then turns back at 0.2 mm a
+    // tick (while the view still seems to improve).
+    let ticks: Vec<(f32, f32)> = (0..200)
+        .map(|t| {
+            let x = if t < 50 { 240.0 + t as f32 } else { 290.0 - 0.2 * (t - 50) as f32 };
+            (1500.0 - 5.0 * t as f32, x)
+        })
+        .collect();
+    let (step, cause) = run_watchdog(&ticks).expect("a retreat must be stopped");
+    assert!(matches!(cause, StopCause::Retreat { .. }), "{cause}");
+    assert_eq!(step, 59);
+}
+
+#[test]
+fn the_watchdog_leaves_a_converging_playback_alone() {
+    // A slow start (the hand travels to the part: the view does not come
+    // closer for 70 ticks, the hand does), then a steady approach.
+    let mut ticks: Vec<(f32, f32)> = (0..70).map(|t| (1500.0, 230.0 + 0.5 * t as f32)).collect();
+    ticks.extend((0..120).map(|t| (1500.0 - 11.0 * t as f32, 265.0 + 0.29 * t as f32)));
+    assert_eq!(run_watchdog(&ticks), None);
+    // Open-loop replay has no view errors: no watchdog.
+    let replay: Vec<(f32, f32)> = (0..300).map(|_| (f32::NAN, 250.0)).collect();
+    assert_eq!(run_watchdog(&replay), None);
+}
+
+#[test]
+fn stop_causes_read_as_words_and_serialise_by_kind() {
+    let cause = StopCause::Novelty {
+        novelty: 0.6,
+        limit: 0.5,
+    };
+    assert_eq!(
+        cause.to_string(),
+        "the view is unlike anything taught (novelty 0.600, limit 0.500)"
+    );
+    assert_eq!(
+        serde_json::to_string(&cause).unwrap(),
+        r#"{"kind":"novelty","novelty":0.6,"limit":0.5}"#
+    );
+    assert_eq!(
+        StopCause::TimeLimit { steps: 1800 }.to_string(),
+        "time limit: 1800 steps (60 s) without reaching the goal"
+    );
+    for cause in [
+        StopCause::Terminated,
+        StopCause::Operator,
+        StopCause::ReplayEnded,
+        StopCause::TimeLimit { steps: 3 },
+    ] {
+        let text = cause.to_string();
+        assert!(!text.contains('{') && !text.contains("::"), "{text}");
     }
 }
 
@@ -28,7 +164,7 @@ fn each_safety_rule_fires_on_a_constructed_case() {
         max_steps: 100,
         ..PlaybackConfig::default()
     };
-    let monitor = SafetyMonitor::new(&config, 0.5);
+    let mut monitor = SafetyMonitor::new(&config, 0.5, Vec::new());
     assert_eq!(monitor.check(&clean_tick()), None);
     let cases = [
         (
@@ -77,15 +213,17 @@ fn each_safety_rule_fires_on_a_constructed_case() {
     for (tick, expected) in cases {
         let cause = monitor.check(&tick).expect(expected);
         assert!(format!("{cause:?}").starts_with(expected), "{cause:?}");
+        monitor = SafetyMonitor::new(&config, 0.5, Vec::new());
         assert!(cause.is_safety_stop());
     }
     // The config's novelty level overrides the model's.
-    let strict = SafetyMonitor::new(
+    let mut strict = SafetyMonitor::new(
         &PlaybackConfig {
             novelty_stop: Some(0.05),
             ..config
         },
         0.5,
+        Vec::new(),
     );
     assert!(matches!(
         strict.check(&clean_tick()),

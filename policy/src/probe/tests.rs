@@ -75,6 +75,7 @@ fn model(preprocessing: Preprocessing) -> Model {
             trainer_version: "test".into(),
         },
         probes: Vec::new(),
+        calibration: None,
     }
 }
 

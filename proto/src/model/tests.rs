@@ -93,6 +93,17 @@ fn tiny_model() -> Model {
             scores: vec![1.0, 2.0],
             movement_mm: [0.25, -0.25],
         }],
+        calibration: Some(Calibration {
+            tolerance_mm: 2.0,
+            noise_floor: 3.0,
+            explicit: false,
+            settle_ticks: 3,
+            approach_directions: vec![[1.0, 0.0]],
+            curves: vec![CalibrationCurve {
+                score_errors: vec![10.0, 0.0],
+                position_errors_mm: vec![1.0, 0.0],
+            }],
+        }),
     }
 }
 
@@ -105,20 +116,47 @@ const GOLDEN_V1_HEX: &str = concat!(
     v1_body_hex!(),
 );
 
+/// One probe: 6-byte frame 0..=5, previous (0.5, -0.5), scores (1, 2),
+/// movement (0.25, -0.25).
+macro_rules! probe_hex {
+    () => {
+        concat!(
+            "01",
+            "06000102030405",
+            "0000003f000000bf",
+            "020000803f00000040",
+            "0000803e000080be",
+        )
+    };
+}
+
+/// The format-2 encoding of `tiny_model()` without its calibration, as
+/// format 2 wrote it (no checksum): format 3 must go on reading it.
+const GOLDEN_V2_HEX: &str = concat!("5654504d", "0200", v1_body_hex!(), probe_hex!());
+
 /// The encoding of `tiny_model()`. If this test fails, the artifact format
 /// changed: bump MODEL_FORMAT_VERSION and keep a reader for the old one
 /// instead of editing these bytes.
 const GOLDEN_HEX: &str = concat!(
     "5654504d",
-    "0200",
+    "0300",
     v1_body_hex!(),
-    // One probe: 6-byte frame 0..=5, previous (0.5, -0.5), scores (1, 2),
-    // movement (0.25, -0.25).
+    probe_hex!(),
+    // Calibration: Some, tolerance 2.0, floor 3.0, not explicit, settle 3,
+    // one direction (1, 0), one curve (10, 0) / (1, 0).
     "01",
-    "06000102030405",
-    "0000003f000000bf",
-    "020000803f00000040",
-    "0000803e000080be",
+    "00000040",
+    "00004040",
+    "00",
+    "03",
+    "01",
+    "0000803f00000000",
+    "01",
+    "020000204100000000",
+    "020000803f00000000",
+    // blake3 of everything above.
+    "3168ca7eaf751ed20526821c0886e591",
+    "86cd777d732a7add14ec0bdb757d05c4",
 );
 
 fn hex(bytes: &[u8]) -> String {
@@ -136,18 +174,59 @@ fn round_trip_is_exact() {
 fn golden_bytes() {
     let bytes = tiny_model().encode();
     assert_eq!(&bytes[..4], b"VTPM");
-    assert_eq!(&bytes[4..6], &2u16.to_le_bytes());
+    assert_eq!(&bytes[4..6], &3u16.to_le_bytes());
     assert_eq!(hex(&bytes), GOLDEN_HEX);
+}
+
+fn unhex(text: &str) -> Vec<u8> {
+    (0..text.len())
+        .step_by(2)
+        .map(|at| u8::from_str_radix(&text[at..at + 2], 16).unwrap())
+        .collect()
+}
+
+#[test]
+fn format_2_is_read_with_no_calibration_and_no_checksum() {
+    let bytes = unhex(GOLDEN_V2_HEX);
+    assert_eq!(format_of(&bytes), Some(2));
+    let mut expected = tiny_model();
+    expected.calibration = None;
+    assert_eq!(Model::decode(&bytes).unwrap(), expected);
+}
+
+#[test]
+fn every_flipped_bit_of_a_format_3_file_is_refused() {
+    // The checksum covers header and body, so no flip can pass as another
+    // model; a flip in the checksum itself is refused the same way.
+    let bytes = tiny_model().encode();
+    for index in 0..bytes.len() {
+        for bit in 0..8 {
+            let mut corrupt = bytes.clone();
+            corrupt[index] ^= 1 << bit;
+            let error = Model::decode(&corrupt).expect_err("a flipped bit was accepted");
+            if index >= 6 {
+                assert!(
+                    matches!(error, ArtifactError::Checksum),
+                    "byte {index} bit {bit}: {error}"
+                );
+            }
+        }
+    }
+    let error = Model::decode(&{
+        let mut corrupt = bytes.clone();
+        corrupt[10] ^= 1;
+        corrupt
+    })
+    .unwrap_err();
+    assert!(error.to_string().contains("checksum"), "{error}");
 }
 
 #[test]
 fn format_1_is_read_with_no_probes() {
-    let bytes: Vec<u8> = (0..GOLDEN_V1_HEX.len())
-        .step_by(2)
-        .map(|at| u8::from_str_radix(&GOLDEN_V1_HEX[at..at + 2], 16).unwrap())
-        .collect();
+    let bytes = unhex(GOLDEN_V1_HEX);
     let mut expected = tiny_model();
     expected.probes.clear();
+    expected.calibration = None;
     assert_eq!(Model::decode(&bytes).unwrap(), expected);
 }
 
@@ -186,30 +265,46 @@ fn rejects_bad_header() {
         Err(ArtifactError::BadMagic(_))
     ));
     let mut wrong_version = bytes.clone();
-    wrong_version[4] = 3;
+    wrong_version[4] = 4;
     let error = Model::decode(&wrong_version).unwrap_err();
     assert!(matches!(
         error,
-        ArtifactError::UnsupportedVersion { found: 3 }
+        ArtifactError::UnsupportedVersion { found: 4 }
     ));
-    assert!(error.to_string().contains("reads versions 1 to 2"));
+    assert!(error.to_string().contains("reads versions 1 to 3"));
 }
 
 #[test]
 fn rejects_trailing_and_truncated_bytes() {
+    // Format 3: the checksum sees added and missing bytes.
     let bytes = tiny_model().encode();
     let mut longer = bytes.clone();
     longer.extend_from_slice(&[0, 0, 0]);
     assert!(matches!(
         Model::decode(&longer),
+        Err(ArtifactError::Checksum)
+    ));
+    assert!(matches!(
+        Model::decode(&bytes[..7]),
+        Err(ArtifactError::Malformed(_))
+    ));
+    for cut in [bytes.len() / 2, bytes.len() - 1] {
+        assert!(
+            matches!(Model::decode(&bytes[..cut]), Err(ArtifactError::Checksum)),
+            "truncated at {cut} accepted"
+        );
+    }
+    // Format 2 has no checksum: the body's own framing must tell.
+    let old = unhex(GOLDEN_V2_HEX);
+    let mut longer = old.clone();
+    longer.extend_from_slice(&[0, 0, 0]);
+    assert!(matches!(
+        Model::decode(&longer),
         Err(ArtifactError::TrailingBytes(3))
     ));
-    for cut in [7, bytes.len() / 2, bytes.len() - 1] {
+    for cut in [7, old.len() / 2, old.len() - 1] {
         assert!(
-            matches!(
-                Model::decode(&bytes[..cut]),
-                Err(ArtifactError::Malformed(_))
-            ),
+            matches!(Model::decode(&old[..cut]), Err(ArtifactError::Malformed(_))),
             "truncated at {cut} accepted"
         );
     }
@@ -274,6 +369,23 @@ fn rejects_inconsistent_dimensions() {
 
     let mut model = tiny_model();
     model.probes[0].movement_mm[1] = f32::INFINITY;
+    assert!(matches!(
+        Model::decode(&model.encode()),
+        Err(ArtifactError::Inconsistent(_))
+    ));
+
+    let mut model = tiny_model();
+    model
+        .calibration
+        .as_mut()
+        .unwrap()
+        .approach_directions
+        .push([0.0, 1.0]);
+    let error = Model::decode(&model.encode()).unwrap_err();
+    assert!(error.to_string().contains("approach directions"), "{error}");
+
+    let mut model = tiny_model();
+    model.termination.score_threshold = f32::NAN;
     assert!(matches!(
         Model::decode(&model.encode()),
         Err(ArtifactError::Inconsistent(_))
