@@ -1024,7 +1024,13 @@ fn targets(
             format!("at most {worst_past:.1} mm")
         },
         met: failing.is_empty() || worst_past <= 5.0,
-        why_not: None,
+        why_not: Some(stop_causes(
+            &failing
+                .iter()
+                .copied()
+                .filter(|r| r.result.past_goal_mm > 5.0)
+                .collect::<Vec<_>>(),
+        )),
     });
     let false_stops = closed_loop.iter().filter(|r| r.result.false_stop).count();
     targets.push(Target {

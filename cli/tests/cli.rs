@@ -480,7 +480,7 @@ fn teach_fit_and_play_on_the_simulated_cell() {
     ]);
     assert!(replayed.status.success(), "{}", stderr(&replayed));
     let record: serde_json::Value = serde_json::from_slice(&replayed.stdout).unwrap();
-    assert_eq!(record["outcome"]["cause"], "ReplayEnded");
+    assert_eq!(record["outcome"]["cause"]["kind"], "replay_ended");
     let error = record["ground_truth"]["positional_error_mm"]
         .as_f64()
         .unwrap();
@@ -694,25 +694,30 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
     // Both demonstrations reached the trainer, every record once.
     assert!(summary["ingest"]["records_committed"].as_u64().unwrap() > 200);
     // Every playback was measured.
-    for table in ["demonstration_starts", "spread", "lighting"] {
+    for table in ["demonstration_starts", "spread", "lighting", "trust"] {
         for row in summary[table].as_array().unwrap() {
             assert!(row["positional_error_mm"].as_f64().unwrap().is_finite());
         }
     }
     assert_eq!(summary["lighting"].as_array().unwrap().len(), 6);
     // The targets that hold today (the simulated cell runs in lockstep, so
-    // the same run comes out every time): starts inside the
-    // demonstrations' range end within 2 mm; in darker light the model
-    // without a measure fails, as in the paper, and normalization and
-    // diversification end within 1.5 mm. (From the demonstrations' own
-    // starts, 1 mm is not reached: eq. 3 with the paper's T_S stops the
-    // block about 1.3 mm short.)
+    // the same run comes out every time): from the demonstrations' starts
+    // within 1 mm; starts inside their range end within 2 mm; in darker
+    // light the model without a measure fails, as in the paper, and
+    // normalization and diversification end within 1 mm; no false
+    // success, every failing playback stopped within 3 s of its closest
+    // view, no false stop. (The block pushed past the goal before a stop
+    // is not yet within 5 mm everywhere.)
     let targets = summary["targets"].as_array().unwrap();
     for part in [
+        "from the demonstrations' starts",
         "inside the demonstrations' range",
         "no measure",
         "normalization",
         "diversification",
+        "false successes",
+        "stopped within 3 s",
+        "false stops",
     ] {
         let target = targets
             .iter()

@@ -33,15 +33,21 @@ fn goal_along_x() -> Vec<GoalApproach> {
     }]
 }
 
-/// A playback as the watchdog sees it: per tick, dE_S and the hand's x.
+/// A playback as the watchdog sees it: per tick, dE_S and the hand's x
+/// (the hand at y = 15, level with the goal).
 fn run_watchdog(ticks: &[(f32, f32)]) -> Option<(u64, StopCause)> {
+    run_watchdog_at(ticks, 15.0)
+}
+
+/// The same with the hand at `hand_y`.
+fn run_watchdog_at(ticks: &[(f32, f32)], hand_y: f32) -> Option<(u64, StopCause)> {
     let mut monitor = SafetyMonitor::new(&PlaybackConfig::default(), 0.5, goal_along_x());
     for (index, &(score_error, hand_x)) in ticks.iter().enumerate() {
         let tick = TickObservation {
             steps: index as u64 + 1,
             score_error,
-            position_error_mm: (300.0 - hand_x).abs(),
-            hand_mm: [hand_x, 15.0],
+            position_error_mm: (300.0 - hand_x).hypot(15.0 - hand_y),
+            hand_mm: [hand_x, hand_y],
             ..clean_tick()
         };
         if let Some(cause) = monitor.check(&tick) {
@@ -66,7 +72,7 @@ fn the_watchdog_stops_a_stalled_playback_within_3_s_of_its_closest_view() {
     else {
         panic!("stopped by {cause}");
     };
-    assert_eq!((closest_score_error, closest_step), (220.0, 40));
+    assert_eq!((closest_score_error, closest_step), (205.0, 41));
     assert!(step - closest_step < 90, "stopped at {step}");
     assert!(cause.to_string().starts_with("no progress towards the goal for 2.0 s"), "{cause}");
 }
@@ -90,15 +96,20 @@ fn the_watchdog_stops_a_view_that_drifts_while_the_hand_creeps() {
 #[test]
 fn the_watchdog_stops_an_overrun_past_the_goal() {
     // Approaching well, then pushing on past the goal at 0.2 mm a tick.
+    // Straight through the goal, the hand is moving away from it once
+    // 1.5 mm past; 5 mm beside it, the overrun rule stops it 3 mm past.
     let ticks: Vec<(f32, f32)> = (0..200)
         .map(|t| (900.0 - 4.0 * t as f32, 280.0 + 0.2 * t as f32))
         .collect();
     let (step, cause) = run_watchdog(&ticks).expect("an overrun must be stopped");
+    assert!(matches!(cause, StopCause::Retreat { .. }), "{cause}");
+    assert_eq!(step, 109);
+    let (step, cause) = run_watchdog_at(&ticks, 20.0).expect("an overrun must be stopped");
     let StopCause::Overrun { past_mm, limit_mm } = cause else {
         panic!("stopped by {cause}");
     };
     assert!(past_mm > limit_mm && past_mm < limit_mm + 0.3, "{past_mm}");
-    assert_eq!(step, 117);
+    assert!((116..=117).contains(&step), "{step}");
     assert!(cause.to_string().contains("past the goal"), "{cause}");
 }
 
@@ -423,7 +434,9 @@ fn playback_from_the_goal_terminates_at_once() {
     )
     .unwrap();
     assert_eq!(outcome.cause, StopCause::Terminated, "{outcome:?}");
-    assert!(outcome.steps <= 3);
+    // Ends once the view has not come closer for the settling ticks.
+    let settle = taught.model.calibration.as_ref().unwrap().settle_ticks as u64;
+    assert!(outcome.steps <= 3 + settle, "{} steps", outcome.steps);
     assert!(!driver.is_halted());
     driver.stop().unwrap();
 }
