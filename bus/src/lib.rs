@@ -5,7 +5,8 @@
 //! `wait_before_close` for blocking publishers; loopback endpoints for tests
 //! and the embedded demo; and typed messages in and out through
 //! [`vtp_proto::wire`], with every decode error counted by kind instead of
-//! ending a task.
+//! ending a task. Beside that, what every service does with its disk:
+//! [`datadir::DataDirLock`], one process per data directory.
 
 use std::collections::BTreeMap;
 use std::sync::Mutex;
@@ -16,6 +17,8 @@ use zenoh::bytes::ZBytes;
 use zenoh::{Session, Wait};
 
 pub use zenoh;
+
+pub mod datadir;
 
 /// How long a blocking publisher may wait for room in a send queue before
 /// Zenoh closes the transport (dropping what was queued). Zenoh's default,

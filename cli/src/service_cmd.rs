@@ -242,13 +242,14 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
     let bus = args
         .bus
         .config(BusMode::Peer, &[], &["tcp/127.0.0.1:7447"])?;
-    let spool = Spool::open(&args.spool)?;
+    // Every argument is checked before anything is created on disk.
     let registry_key = args
         .registry_key
         .as_deref()
         .map(vtp_registry::trust::parse_public_key)
         .transpose()
         .context("--registry-key")?;
+    let spool = Spool::open(&args.spool)?;
     let runtime = runtime()?;
     let shutdown = shutdown_on_signal(&runtime);
     runtime.block_on(async {
@@ -314,6 +315,12 @@ pub fn demos(args: &DemosArgs) -> Result<()> {
         .map(str::parse::<CellId>)
         .transpose()
         .context("--cell")?;
+    if args.data.exists() && !args.data.is_dir() {
+        anyhow::bail!(
+            "{} is a file, not a directory: pass the trainer's --data directory",
+            args.data.display()
+        );
+    }
     if !args.data.join(vtp_trainer::store::DATABASE_FILE).exists() {
         anyhow::bail!(
             "{} holds no trainer database; pass the trainer's --data directory",
@@ -322,7 +329,7 @@ pub fn demos(args: &DemosArgs) -> Result<()> {
     }
     let runtime = runtime()?;
     let episodes = runtime.block_on(async {
-        let store = Store::open(&args.data).await?;
+        let store = Store::open_read_only(&args.data).await?;
         let episodes = store.episodes(cell.as_ref()).await;
         store.close().await;
         episodes

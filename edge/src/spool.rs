@@ -48,6 +48,10 @@ pub enum SpoolError {
         found: usize,
         expected: usize,
     },
+    #[error(
+        "spool {0} is a file, not a directory: give a directory (it is created if it does not exist)"
+    )]
+    NotADirectory(PathBuf),
     #[error("episode {0} already exists in the spool")]
     Exists(PathBuf),
     #[error("{path} is not an episode: {reason}")]
@@ -110,6 +114,9 @@ impl Spool {
     /// Opens (creating) a spool directory.
     pub fn open(root: impl Into<PathBuf>) -> Result<Spool, SpoolError> {
         let root = root.into();
+        if root.exists() && !root.is_dir() {
+            return Err(SpoolError::NotADirectory(root));
+        }
         fs::create_dir_all(&root).map_err(io_error(&root))?;
         Ok(Spool { root })
     }

@@ -18,7 +18,8 @@
 //!   ([`VersionRegistered`], `CongestionControl::Block`) before it answers
 //!   the registration, whoever registered it (the trainer publishing a
 //!   job's model, `vtp register`);
-//! - declares its own liveliness token (`NS/registry/alive`).
+//! - declares its own liveliness token (`NS/registry/alive`);
+//! - holds its data directory's lock: a second registry on it is refused.
 //!
 //! Zenoh callbacks only decode and hand over to one task through bounded
 //! queues ([`PRESENCE_QUEUE`], [`REPORT_QUEUE`]); the task does the
@@ -38,6 +39,7 @@ use std::time::Instant;
 use tokio::sync::{Notify, mpsc};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
+use vtp_bus::datadir::DataDirLock;
 use vtp_bus::{DecodeErrors, decode, payload};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
@@ -88,6 +90,8 @@ pub struct RegistryConfig {
 pub enum ServiceError {
     #[error(transparent)]
     Registry(#[from] RegistryError),
+    #[error("registry data directory: {0}")]
+    DataDir(#[from] vtp_bus::datadir::DataDirError),
     #[error("Zenoh: {0}")]
     Zenoh(String),
 }
@@ -117,6 +121,10 @@ pub struct ServiceStats {
 
 /// A started registry service.
 pub struct RegistryService {
+    /// Held until the database is closed (an `Option` only so `stopped`
+    /// can keep it past dropping the rest): resuming after a restart signs
+    /// unanswered orders again, which is right only for one process.
+    lock: Option<DataDirLock>,
     /// The registry it serves, for in-process callers (the demo).
     registry: Registry,
     /// The request server and the fleet task.
@@ -152,6 +160,7 @@ impl RegistryService {
         session: Session,
         shutdown: CancellationToken,
     ) -> Result<RegistryService, ServiceError> {
+        let lock = DataDirLock::acquire(&config.data, "vtp registry")?;
         let registry = Registry::open(&config.data).await?;
         let resumed = registry.resume_after_restart().await?;
         tracing::info!(
@@ -251,6 +260,7 @@ impl RegistryService {
             .map_err(zenoh_error)?;
         tracing::info!(data = %config.data.display(), "registry started");
         Ok(RegistryService {
+            lock: Some(lock),
             registry,
             tasks,
             request_errors,
@@ -295,8 +305,10 @@ impl RegistryService {
             }
         }
         let registry = self.registry.clone();
+        let lock = self.lock.take();
         drop(self);
         registry.close().await;
+        drop(lock);
         tracing::info!("registry stopped");
         result
     }

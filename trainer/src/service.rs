@@ -9,7 +9,8 @@
 //!   and task that opted in (`auto_train`);
 //! - with `publish`, registers every model a job produces in the registry
 //!   of the same namespace ([`crate::publish`]), beside the scheduler;
-//! - declares its presence with a liveliness token.
+//! - declares its presence with a liveliness token;
+//! - holds its data directory's lock: a second trainer on it is refused.
 //!
 //! Progress comes from fitting threads, which must never wait on the
 //! network: it goes through a queue of [`PROGRESS_QUEUE`]; when full, the
@@ -27,6 +28,7 @@ use std::sync::Arc;
 use tokio::sync::{Notify, mpsc, watch};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
+use vtp_bus::datadir::DataDirLock;
 use vtp_bus::{DecodeErrors, decode, payload};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::jobs::{
@@ -72,6 +74,8 @@ pub enum ServiceError {
     Scheduler(#[from] SchedulerError),
     #[error("publishing models: {0}")]
     Publish(#[from] QueueError),
+    #[error("trainer data directory: {0}")]
+    DataDir(#[from] vtp_bus::datadir::DataDirError),
     #[error("Zenoh: {0}")]
     Zenoh(String),
 }
@@ -82,6 +86,10 @@ fn zenoh_error(error: impl std::fmt::Display) -> ServiceError {
 
 /// A started trainer, for callers that want its counters (the demo, tests).
 pub struct Trainer {
+    /// Held until the trainer is dropped: its restart logic (requeue the
+    /// jobs that were running) is right only for the one process on the
+    /// directory.
+    _lock: DataDirLock,
     /// The demonstrations' subscribers and workers.
     ingest: Ingest,
     /// Database and files, closed when the trainer stops.
@@ -110,6 +118,7 @@ impl Trainer {
         session: Session,
         shutdown: CancellationToken,
     ) -> Result<Trainer, ServiceError> {
+        let lock = DataDirLock::acquire(&config.data, "vtp trainer")?;
         let store = Store::open(&config.data).await?;
         let (completed_tx, completed_rx) = mpsc::channel(COMPLETED_QUEUE);
         let ingest = Ingest::start_notifying(
@@ -201,6 +210,7 @@ impl Trainer {
             .map_err(zenoh_error)?;
         tracing::info!(data = %config.data.display(), publish = config.publish, "trainer started");
         Ok(Trainer {
+            _lock: lock,
             ingest,
             store,
             scheduler: handle,

@@ -115,6 +115,33 @@ impl Store {
         })
     }
 
+    /// Opens an existing data directory for reading only (`vtp demos`):
+    /// nothing is created, migrated or written, so it works on a
+    /// directory this user may not write (a backup, another user's
+    /// trainer) and never changes what a running trainer holds.
+    pub async fn open_read_only(root: impl Into<PathBuf>) -> Result<Store, StoreError> {
+        let root = root.into();
+        let database = root.join(DATABASE_FILE);
+        // A WAL database is read through its `-shm` index, which a reader
+        // must create if no writer has it open. A running trainer keeps
+        // `-wal` (and `-shm`) present; without them nobody is writing, and
+        // the file can be read as it stands (`immutable`), creating nothing.
+        let nobody_writing = !root.join(format!("{DATABASE_FILE}-wal")).exists();
+        let options = SqliteConnectOptions::new()
+            .filename(&database)
+            .read_only(true)
+            .immutable(nobody_writing)
+            .busy_timeout(Duration::from_secs(10));
+        let pool = SqlitePoolOptions::new()
+            .max_connections(1)
+            .connect_with(options)
+            .await?;
+        Ok(Store {
+            pool,
+            root: Arc::new(root),
+        })
+    }
+
     /// The connection pool, for the job queue beside the episodes.
     pub fn pool(&self) -> &SqlitePool {
         &self.pool

@@ -1,0 +1,244 @@
+//! The `vtp` binary under bad input and faults (issue 16): what it must
+//! refuse, up front and saying why, instead of running into trouble.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Output, Stdio};
+
+fn vtp(arguments: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_vtp"))
+        .args(arguments)
+        .output()
+        .expect("vtp runs")
+}
+
+fn stderr(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+/// Asserts `output` failed and its stderr holds every one of `needles`.
+#[track_caller]
+fn refused(output: &Output, needles: &[&str]) -> String {
+    let text = stderr(output);
+    assert!(
+        !output.status.success(),
+        "accepted: {text}\n{}",
+        String::from_utf8_lossy(&output.stdout)
+    );
+    for needle in needles {
+        assert!(text.contains(needle), "{needle:?} not in: {text}");
+    }
+    assert!(!text.contains("panicked"), "{text}");
+    text
+}
+
+/// A `vtp` service, started and read until it says `ready` on stdout or
+/// stderr; the rest of its output is drained so it never blocks.
+fn service(arguments: &[&str], ready: &str) -> Child {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_vtp"))
+        .args(arguments)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("vtp runs");
+    let (lines_tx, lines) = std::sync::mpsc::channel::<String>();
+    for stream in [
+        Box::new(child.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>,
+        Box::new(child.stderr.take().unwrap()),
+    ] {
+        let lines_tx = lines_tx.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stream).lines().map_while(Result::ok) {
+                let _ = lines_tx.send(line);
+            }
+        });
+    }
+    drop(lines_tx);
+    let mut seen = String::new();
+    for line in lines.iter() {
+        seen.push_str(&line);
+        seen.push('\n');
+        if line.contains(ready) {
+            // Keep draining in the background.
+            std::thread::spawn(move || for _ in lines {});
+            return child;
+        }
+    }
+    panic!("{arguments:?} ended before {ready:?}: {seen}");
+}
+
+#[test]
+fn two_services_never_share_a_data_directory() {
+    let directory = tempfile::tempdir().unwrap();
+    for (service_name, ready) in [
+        ("registry", "registry started"),
+        ("trainer", "trainer started"),
+    ] {
+        let data = directory.path().join(service_name);
+        let data = data.to_str().unwrap();
+        let first_endpoint = vtp_bus::free_loopback_endpoint().unwrap();
+        let mut first = service(
+            &[service_name, "--data", data, "--listen", &first_endpoint],
+            ready,
+        );
+        let second_endpoint = vtp_bus::free_loopback_endpoint().unwrap();
+        let second = vtp(&[service_name, "--data", data, "--listen", &second_endpoint]);
+        let pid = format!("vtp {service_name} (PID {})", first.id());
+        refused(&second, &["in use by", &pid]);
+        // kill -9 leaves the lock file behind, but not the lock: the next
+        // one starts.
+        first.kill().unwrap();
+        first.wait().unwrap();
+        let mut third = service(
+            &[service_name, "--data", data, "--listen", &second_endpoint],
+            ready,
+        );
+        third.kill().unwrap();
+        third.wait().unwrap();
+    }
+}
+
+#[test]
+fn a_data_directory_that_is_a_file_is_named_as_one() {
+    let directory = tempfile::tempdir().unwrap();
+    let file = directory.path().join("plain-file");
+    std::fs::write(&file, b"not a directory").unwrap();
+    let file = file.to_str().unwrap();
+    for service_name in ["registry", "trainer"] {
+        let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
+        let run = vtp(&[service_name, "--data", file, "--listen", &endpoint]);
+        refused(&run, &[file, "is a file, not a directory"]);
+    }
+    refused(
+        &vtp(&["demos", "--data", file]),
+        &[file, "is a file, not a directory"],
+    );
+    refused(
+        &vtp(&["edge", "--cell", "cell-1", "--spool", file]),
+        &[file, "is a file, not a directory"],
+    );
+}
+
+/// Makes `directory` and what is in it unwritable, for root too (root
+/// ignores permission bits, not the immutable attribute), until dropped.
+struct ReadOnly(Vec<std::path::PathBuf>);
+
+impl ReadOnly {
+    fn make(directory: &Path) -> ReadOnly {
+        use std::os::unix::fs::PermissionsExt;
+        let mut paths: Vec<_> = std::fs::read_dir(directory)
+            .unwrap()
+            .map(|entry| entry.unwrap().path())
+            .filter(|path| path.is_file())
+            .collect();
+        paths.push(directory.to_owned());
+        for path in &paths {
+            let mode = if path.is_dir() { 0o555 } else { 0o444 };
+            std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode)).unwrap();
+        }
+        let root = Command::new("id").arg("-u").output().unwrap().stdout == b"0\n";
+        if root {
+            let set = Command::new("chattr").arg("+i").args(&paths).status();
+            assert!(
+                set.is_ok_and(|status| status.success()),
+                "as root, the test needs chattr +i to make {} read-only",
+                directory.display()
+            );
+            return ReadOnly(paths);
+        }
+        ReadOnly(Vec::new())
+    }
+}
+
+impl Drop for ReadOnly {
+    fn drop(&mut self) {
+        if !self.0.is_empty() {
+            let _ = Command::new("chattr").arg("-i").args(&self.0).status();
+        }
+        for path in &self.0 {
+            use std::os::unix::fs::PermissionsExt;
+            let _ = std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o755));
+        }
+    }
+}
+
+/// Every file in `directory` and its bytes.
+fn contents(directory: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut files: Vec<_> = std::fs::read_dir(directory)
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .filter(|path| path.is_file())
+        .map(|path| {
+            let bytes = std::fs::read(&path).unwrap();
+            (
+                path.file_name().unwrap().to_string_lossy().into_owned(),
+                bytes,
+            )
+        })
+        .collect();
+    files.sort();
+    files
+}
+
+#[test]
+fn demos_reads_a_trainer_directory_it_may_not_write() {
+    let directory = tempfile::tempdir().unwrap();
+    // One trainer stopped cleanly (no -wal left), one killed (-wal and
+    // -shm left, as after a crash or while one runs).
+    for (name, signal) in [("stopped", "-TERM"), ("killed", "-KILL")] {
+        let data = directory.path().join(name);
+        let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
+        let mut trainer = service(
+            &[
+                "trainer",
+                "--data",
+                data.to_str().unwrap(),
+                "--listen",
+                &endpoint,
+            ],
+            "trainer started",
+        );
+        let sent = Command::new("kill")
+            .args([signal, &trainer.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(sent.success());
+        trainer.wait().unwrap();
+        let before = contents(&data);
+        let guard = ReadOnly::make(&data);
+        let listed = vtp(&["demos", "--data", data.to_str().unwrap()]);
+        assert!(listed.status.success(), "{name}: {}", stderr(&listed));
+        assert!(
+            String::from_utf8_lossy(&listed.stdout).contains("no demonstrations yet"),
+            "{name}: {}",
+            String::from_utf8_lossy(&listed.stdout)
+        );
+        drop(guard);
+        assert_eq!(
+            contents(&data),
+            before,
+            "{name}: vtp demos changed the directory"
+        );
+    }
+}
+
+#[test]
+fn an_edge_refuses_a_bad_registry_key_before_creating_anything() {
+    let directory = tempfile::tempdir().unwrap();
+    let spool = directory.path().join("spool");
+    let models = directory.path().join("models");
+    let run = vtp(&[
+        "edge",
+        "--cell",
+        "cell-1",
+        "--spool",
+        spool.to_str().unwrap(),
+        "--models",
+        models.to_str().unwrap(),
+        "--registry-key",
+        "abc",
+    ]);
+    refused(&run, &["--registry-key", "64 hex digits"]);
+    assert!(!spool.exists(), "the spool directory was created");
+    assert!(!models.exists(), "the models directory was created");
+}
