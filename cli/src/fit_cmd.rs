@@ -38,18 +38,23 @@ pub fn fit(args: &FitArgs<'_>) -> Result<()> {
     if args.episodes.is_empty() {
         bail!("give at least one episode directory (SPOOL/CELL/EPISODE)");
     }
+    // One demonstration given twice would count twice in the fit.
+    let mut seen = std::collections::HashMap::new();
+    for path in args.episodes {
+        let same = std::fs::canonicalize(path).unwrap_or_else(|_| path.clone());
+        if let Some(first) = seen.insert(same, path) {
+            bail!(
+                "episode {} is given twice (also as {}): each demonstration counts once; leave one out",
+                path.display(),
+                first.display()
+            );
+        }
+    }
     let mut loaded = Vec::new();
     let mut image = None;
     for path in args.episodes {
-        let reader = EpisodeReader::open(path)
-            .with_context(|| format!("cannot read episode {}", path.display()))?;
-        if !reader.complete {
-            bail!(
-                "episode {} is incomplete ({} readable steps, no end marker): it was interrupted; record it again or leave it out",
-                path.display(),
-                reader.steps()
-            );
-        }
+        let reader = EpisodeReader::open_complete(path)
+            .with_context(|| format!("cannot fit from episode {}", path.display()))?;
         match image {
             None => image = Some(reader.start.image),
             Some(size) if size != reader.start.image => bail!(

@@ -54,6 +54,14 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         .model
         .map(|model| model_cmd::load_file_or_version(model, args.bus))
         .transpose()?;
+    // Read (and refuse) the episode before anything moves.
+    let episode = args
+        .replay
+        .map(|path| {
+            EpisodeReader::open_complete(path)
+                .with_context(|| format!("cannot replay episode {}", path.display()))
+        })
+        .transpose()?;
     let image = model
         .as_ref()
         .map_or(vtp_proto::ImageSize::VGA, |(m, ..)| m.image);
@@ -94,7 +102,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         max_steps: (args.max_seconds * 30.0).max(1.0) as u64,
         ..base
     };
-    let outcome = match (&model, args.replay) {
+    let outcome = match (&model, &episode) {
         (Some((model, hash, _)), None) => {
             eprintln!("playing model {hash}");
             play(
@@ -105,11 +113,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
                 Some(&mut stop_button),
             )?
         }
-        (None, Some(episode)) => {
-            let episode = EpisodeReader::open(episode)
-                .with_context(|| format!("cannot read episode {}", episode.display()))?;
-            replay(&config, &episode, camera.as_mut(), &driver)?
-        }
+        (None, Some(episode)) => replay(&config, episode, camera.as_mut(), &driver)?,
         _ => bail!("give exactly one of --model FILE or --replay EPISODE"),
     };
     let stopped = driver.stop();

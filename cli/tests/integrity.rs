@@ -5,8 +5,17 @@ use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 
+/// `vtp` as a person runs it (no backtraces asked for in the environment).
+fn command() -> Command {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_vtp"));
+    command
+        .env_remove("RUST_BACKTRACE")
+        .env_remove("RUST_LIB_BACKTRACE");
+    command
+}
+
 fn vtp(arguments: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vtp"))
+    command()
         .args(arguments)
         .output()
         .expect("vtp runs")
@@ -35,7 +44,7 @@ fn refused(output: &Output, needles: &[&str]) -> String {
 /// A `vtp` service, started and read until it says `ready` on stdout or
 /// stderr; the rest of its output is drained so it never blocks.
 fn service(arguments: &[&str], ready: &str) -> Child {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_vtp"))
+    let mut child = command()
         .args(arguments)
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -241,4 +250,139 @@ fn an_edge_refuses_a_bad_registry_key_before_creating_anything() {
     refused(&run, &["--registry-key", "64 hex digits"]);
     assert!(!spool.exists(), "the spool directory was created");
     assert!(!models.exists(), "the models directory was created");
+}
+
+/// A complete episode of `steps` small steps in `spool` (cell-1, number
+/// `episode`); its directory.
+fn small_episode(spool: &Path, episode: u64, steps: u64) -> std::path::PathBuf {
+    use vtp_proto::episode::{EpisodeStart, Step};
+    let image = vtp_proto::ImageSize {
+        width: 16,
+        height: 12,
+    };
+    let spool = vtp_edge::spool::Spool::open(spool).unwrap();
+    let mut writer = spool
+        .begin(EpisodeStart {
+            cell: "cell-1".parse().unwrap(),
+            task: "push".parse().unwrap(),
+            episode,
+            image,
+            operator: "test".into(),
+            started_unix_ms: 0,
+        })
+        .unwrap();
+    for sequence in 0..steps {
+        writer
+            .append(&Step {
+                sequence,
+                capture_ns: sequence * 33_333_333,
+                frame: vec![sequence as u8; image.pixels()],
+                movement_mm: [1.0, 0.0],
+                hand_mm: [200.0 + sequence as f32, -30.0, 24.0],
+            })
+            .unwrap();
+    }
+    writer.finish().unwrap().path
+}
+
+#[test]
+fn fit_and_replay_refuse_the_same_broken_episodes_the_same_way() {
+    let directory = tempfile::tempdir().unwrap();
+    let spool = directory.path().join("spool");
+    let model = directory.path().join("m.vtpm");
+    let outcomes = directory.path().join("outcomes");
+    let broken = |episode: u64, damage: &dyn Fn(&Path)| {
+        let path = small_episode(&spool, episode, 10);
+        damage(&path);
+        path
+    };
+    let cases: [(&str, std::path::PathBuf, &[&str]); 3] = [
+        (
+            "a flipped bit in step 4",
+            broken(0, &|path| {
+                let records = path.join("records");
+                let mut bytes = std::fs::read(&records).unwrap();
+                // Inside record 5 (step 4), past its 16-byte header.
+                let offset = record_offsets(&bytes)[5] + 16 + 20;
+                bytes[offset] ^= 0x04;
+                std::fs::write(&records, bytes).unwrap();
+            }),
+            &["record 5 is damaged (checksum); 4 steps readable"],
+        ),
+        (
+            "half the records cut off",
+            broken(1, &|path| {
+                let records = path.join("records");
+                let bytes = std::fs::read(&records).unwrap();
+                std::fs::write(&records, &bytes[..bytes.len() / 2]).unwrap();
+            }),
+            &["is damaged", "steps readable"],
+        ),
+        (
+            "no COMPLETE marker",
+            broken(2, &|path| {
+                std::fs::remove_file(path.join("COMPLETE")).unwrap()
+            }),
+            &["incomplete", "never marked complete"],
+        ),
+    ];
+    for (what, episode, needles) in &cases {
+        let episode = episode.to_str().unwrap();
+        let fit = vtp(&[
+            "fit",
+            "--episodes",
+            episode,
+            "--out",
+            model.to_str().unwrap(),
+        ]);
+        let fit_text = refused(&fit, needles);
+        let play = vtp(&[
+            "play",
+            "--sim",
+            "--replay",
+            episode,
+            "--outcomes",
+            outcomes.to_str().unwrap(),
+        ]);
+        let play_text = refused(&play, needles);
+        // One rule: the same reason, word for word, after the command's
+        // own first line.
+        let reason = |text: &str| text.lines().skip(1).collect::<Vec<_>>().join("\n");
+        assert_eq!(reason(&fit_text), reason(&play_text), "{what}");
+        assert!(
+            !model.exists() && !outcomes.exists(),
+            "{what}: something was written"
+        );
+    }
+}
+
+/// Where each framed record of a records file starts (16-byte header:
+/// magic, body length, checksum).
+fn record_offsets(bytes: &[u8]) -> Vec<usize> {
+    let mut offsets = Vec::new();
+    let mut offset = 0;
+    while offset + 16 <= bytes.len() {
+        offsets.push(offset);
+        offset +=
+            16 + u32::from_le_bytes(bytes[offset + 4..offset + 8].try_into().unwrap()) as usize;
+    }
+    offsets
+}
+
+#[test]
+fn fit_counts_each_demonstration_once() {
+    let directory = tempfile::tempdir().unwrap();
+    let episode = small_episode(&directory.path().join("spool"), 0, 3);
+    let model = directory.path().join("m.vtpm");
+    let same = format!("{}/", episode.display());
+    let run = vtp(&[
+        "fit",
+        "--episodes",
+        episode.to_str().unwrap(),
+        &same,
+        "--out",
+        model.to_str().unwrap(),
+    ]);
+    refused(&run, &["is given twice", "counts once"]);
+    assert!(!model.exists());
 }

@@ -217,7 +217,7 @@ mod tests {
             ),
             "{error}"
         );
-        let reader = spool.read(&"cell-1".parse().unwrap(), 0).unwrap();
+        let reader = spool.scan(&"cell-1".parse().unwrap(), 0).unwrap();
         assert_eq!((reader.steps(), reader.complete), (2, false));
     }
 
@@ -241,7 +241,7 @@ mod tests {
             Err(RecorderError::Overrun)
         ));
         assert!(matches!(recorder.finish(), Err(RecorderError::Overrun)));
-        let reader = spool.read(&"cell-1".parse().unwrap(), 0).unwrap();
+        let reader = spool.scan(&"cell-1".parse().unwrap(), 0).unwrap();
         assert_eq!(reader.steps(), sent, "every accepted step is on disk");
         assert!(!reader.complete);
     }

@@ -11,15 +11,22 @@
 //!
 //! Durability: every record is written to the operating system as soon as
 //! it is appended (so a killed process loses nothing appended), and synced
-//! to the disk at least every [`SYNC_INTERVAL`] and at the end. A reader
+//! to the disk at least every [`SYNC_INTERVAL`] and at the end. A scan
 //! stops at the first damaged frame, so a crash leaves a readable prefix
 //! and an episode without `COMPLETE`: incomplete, not lost.
+//!
+//! Reading rule: whoever uses an episode as a demonstration (fitting,
+//! replay, evaluation) opens it with [`EpisodeReader::open_complete`]
+//! (or [`Spool::read`]), which refuses it unless it is whole, and says
+//! whether it was interrupted or damaged (which record, how many steps are
+//! readable). [`EpisodeReader::open`] (and [`Spool::scan`]) read what is
+//! there, for listing and diagnosis.
 
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
-use vtp_proto::episode::{EpisodeEnd, EpisodeStart, Record, Step};
+use vtp_proto::episode::{EpisodeEnd, EpisodeStart, Record, RecordError, Step};
 use vtp_proto::ids::CellId;
 
 /// Longest time appended records may sit unsynced.
@@ -56,6 +63,33 @@ pub enum SpoolError {
     Exists(PathBuf),
     #[error("{path} is not an episode: {reason}")]
     NotAnEpisode { path: PathBuf, reason: String },
+    #[error(
+        "episode {path} is incomplete ({steps} readable steps, {reason}): it was interrupted; record it again or leave it out"
+    )]
+    Incomplete {
+        path: PathBuf,
+        steps: u64,
+        reason: &'static str,
+    },
+    #[error(
+        "episode {path}: record {record} is damaged ({reason}); {steps} steps readable before it. The file changed after it was written (disk or copy fault): record the episode again or leave it out"
+    )]
+    Damaged {
+        path: PathBuf,
+        /// Index of the record in the file (0 is the `Start`, step s is
+        /// record s + 1).
+        record: u64,
+        reason: String,
+        steps: u64,
+    },
+    #[error(
+        "{path} reads {text:?}, not the {steps} steps of the episode's records: the marker is damaged; record the episode again or leave it out"
+    )]
+    BadMarker {
+        path: PathBuf,
+        text: String,
+        steps: u64,
+    },
     #[error("step {sequence} is not in the episode (it has {steps} readable steps)")]
     NoSuchStep { sequence: u64, steps: u64 },
     #[error("the episode's writer failed earlier and accepts nothing more: {0}")]
@@ -221,8 +255,15 @@ impl Spool {
         sync_directory(&directory)
     }
 
-    /// Opens one episode for reading.
+    /// Opens one episode as a demonstration: whole, or refused saying why
+    /// ([`EpisodeReader::open_complete`], the one reading rule).
     pub fn read(&self, cell: &CellId, episode: u64) -> Result<EpisodeReader, SpoolError> {
+        EpisodeReader::open_complete(self.episode_dir(cell, episode))
+    }
+
+    /// Scans one episode as it is, interrupted or damaged: its readable
+    /// prefix and where it stops ([`EpisodeReader::open`]).
+    pub fn scan(&self, cell: &CellId, episode: u64) -> Result<EpisodeReader, SpoolError> {
         EpisodeReader::open(self.episode_dir(cell, episode))
     }
 }
@@ -353,6 +394,42 @@ impl EpisodeWriter {
     }
 }
 
+/// Where and why a scan of an episode's records stopped before its end.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ScanStop {
+    /// The file ends inside this record: the writer was cut off.
+    Cut {
+        /// Index of the record in the file (0 is the `Start`).
+        record: u64,
+    },
+    /// This record does not check or decode although the file goes on.
+    Damaged {
+        /// Index of the record in the file (0 is the `Start`).
+        record: u64,
+        /// What is wrong with it.
+        error: RecordError,
+    },
+    /// This record is whole but out of place (a step out of order, a
+    /// second `Start`).
+    OutOfPlace {
+        /// Index of the record in the file (0 is the `Start`).
+        record: u64,
+    },
+}
+
+/// A short name of what is wrong with a record, for "record K is damaged
+/// (checksum)".
+fn damage_name(error: &RecordError) -> String {
+    match error {
+        RecordError::Checksum => "checksum".into(),
+        RecordError::BadMagic => "wrong magic bytes".into(),
+        RecordError::TooLong(length) => format!("impossible length {length}"),
+        RecordError::Version(version) => format!("unknown format version {version}"),
+        RecordError::Malformed(reason) => format!("does not decode: {reason}"),
+        RecordError::Short { .. } => "its length runs past the end of the file".into(),
+    }
+}
+
 /// A spooled episode, read back.
 #[derive(Debug)]
 pub struct EpisodeReader {
@@ -367,10 +444,19 @@ pub struct EpisodeReader {
     offsets: Vec<u64>,
     /// Bytes after the last readable record (a torn write), 0 if none.
     pub torn_bytes: u64,
+    /// Why the scan stopped before the end of the file, if it did (the
+    /// bytes counted in `torn_bytes` start there).
+    pub stop: Option<ScanStop>,
+    /// The `COMPLETE` marker's text (the step count the writer wrote), if
+    /// the marker exists.
+    marker: Option<Vec<u8>>,
 }
 
 impl EpisodeReader {
-    /// Scans an episode directory; a damaged tail ends the scan.
+    /// Scans an episode directory as it is; a damaged or torn record ends
+    /// the scan ([`stop`](Self::stop) says where). For listing and
+    /// diagnosis: a consumer of a demonstration opens it with
+    /// [`open_complete`](Self::open_complete).
     pub fn open(directory: impl Into<PathBuf>) -> Result<EpisodeReader, SpoolError> {
         let directory = directory.into();
         let path = directory.join(RECORDS_FILE);
@@ -385,7 +471,9 @@ impl EpisodeReader {
         };
         let mut offsets = Vec::new();
         let mut end = None;
+        let mut stop = None;
         while offset < bytes.len() && end.is_none() {
+            let record = offsets.len() as u64 + 1;
             match Record::decode(&bytes[offset..]) {
                 Ok((Record::Step(step), used)) if step.sequence == offsets.len() as u64 => {
                     offsets.push(offset as u64);
@@ -396,10 +484,26 @@ impl EpisodeReader {
                     offset += used;
                 }
                 // Out-of-order steps, a second Start, or damage: stop.
-                _ => break,
+                Ok(_) => {
+                    stop = Some(ScanStop::OutOfPlace { record });
+                    break;
+                }
+                Err(RecordError::Short { .. }) => {
+                    stop = Some(ScanStop::Cut { record });
+                    break;
+                }
+                Err(error) => {
+                    stop = Some(ScanStop::Damaged { record, error });
+                    break;
+                }
             }
         }
-        let complete = end.is_some() && directory.join(COMPLETE_MARKER).exists();
+        let marker = match fs::read(directory.join(COMPLETE_MARKER)) {
+            Ok(text) => Some(text),
+            Err(error) if error.kind() == io::ErrorKind::NotFound => None,
+            Err(error) => return Err(io_error(&directory.join(COMPLETE_MARKER))(error)),
+        };
+        let complete = end.is_some() && marker.is_some();
         Ok(EpisodeReader {
             torn_bytes: (bytes.len() - offset) as u64,
             directory,
@@ -407,7 +511,95 @@ impl EpisodeReader {
             end,
             complete,
             offsets,
+            stop,
+            marker,
         })
+    }
+
+    /// Opens an episode as a demonstration: the one reading rule of every
+    /// consumer of a spooled episode (`vtp fit`, `vtp play --replay`, the
+    /// evaluation's replay). It must be whole: every record checks, the
+    /// `End` record counts exactly the steps read, nothing follows it, and
+    /// the `COMPLETE` marker says the same count. Anything else is refused,
+    /// saying whether the episode was interrupted (a crash or a stop: the
+    /// file ends early, no marker) or damaged after it was written (which
+    /// record, and how many steps are readable).
+    pub fn open_complete(directory: impl Into<PathBuf>) -> Result<EpisodeReader, SpoolError> {
+        let reader = EpisodeReader::open(directory)?;
+        reader.check_complete()?;
+        Ok(reader)
+    }
+
+    /// The reading rule of [`open_complete`](Self::open_complete) on a
+    /// scanned episode.
+    pub fn check_complete(&self) -> Result<(), SpoolError> {
+        let steps = self.steps();
+        let path = self.directory.clone();
+        let damaged = |record: u64, reason: String| SpoolError::Damaged {
+            path: path.clone(),
+            record,
+            reason,
+            steps,
+        };
+        let incomplete = |reason: &'static str| SpoolError::Incomplete {
+            path: path.clone(),
+            steps,
+            reason,
+        };
+        match &self.stop {
+            Some(ScanStop::Damaged { record, error }) => {
+                return Err(damaged(*record, damage_name(error)));
+            }
+            Some(ScanStop::OutOfPlace { record }) => {
+                return Err(damaged(*record, "a whole record out of place".into()));
+            }
+            // The marker is written only after the End record is synced:
+            // with it, a short record is damage, not a crash.
+            Some(ScanStop::Cut { record }) if self.marker.is_some() => {
+                return Err(damaged(
+                    *record,
+                    damage_name(&RecordError::Short {
+                        available: 0,
+                        needed: 0,
+                    }),
+                ));
+            }
+            Some(ScanStop::Cut { .. }) => return Err(incomplete("the file ends inside a record")),
+            None => {}
+        }
+        let Some(end) = &self.end else {
+            return Err(incomplete("no end record"));
+        };
+        let end_record = steps + 1;
+        if self.torn_bytes > 0 {
+            return Err(damaged(
+                end_record + 1,
+                format!("{} bytes after the end record", self.torn_bytes),
+            ));
+        }
+        if end.steps != steps {
+            return Err(damaged(
+                end_record,
+                format!("the end record counts {} steps", end.steps),
+            ));
+        }
+        let Some(marker) = &self.marker else {
+            return Err(incomplete(
+                "ended but never marked complete: it stopped just before the marker was written",
+            ));
+        };
+        let counted = std::str::from_utf8(marker)
+            .ok()
+            .and_then(|text| text.strip_suffix('\n'))
+            .and_then(|text| text.parse::<u64>().ok());
+        if counted != Some(steps) {
+            return Err(SpoolError::BadMarker {
+                path: path.join(COMPLETE_MARKER),
+                text: String::from_utf8_lossy(marker).into_owned(),
+                steps,
+            });
+        }
+        Ok(())
     }
 
     /// Readable steps.

@@ -36,7 +36,7 @@ fn a_killed_recorder_loses_nothing_it_appended() {
         "{} readable, {appended} appended",
         episode.steps
     );
-    let reader = spool.read(&episode.cell, episode.episode).unwrap();
+    let reader = spool.scan(&episode.cell, episode.episode).unwrap();
     for sequence in [0, appended / 2, appended - 1] {
         let step = reader.step(sequence).unwrap();
         assert_eq!(step.sequence, sequence);
