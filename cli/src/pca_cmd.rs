@@ -3,17 +3,37 @@
 use crate::npz::Npz;
 use crate::process;
 use anyhow::{Context, Result, bail};
-use ndarray::ArrayD;
+use ndarray::ArrayViewD;
+use ndarray_npy::{ViewNpyError, ViewNpyExt};
 use std::path::Path;
 use std::time::Instant;
 
 pub fn fit(frames_path: &Path, components: usize, out: &Path) -> Result<()> {
-    let frames: ArrayD<u8> = ndarray_npy::read_npy(frames_path).with_context(|| {
-        format!(
-            "cannot read {} as a uint8 .npy array of shape (M, H, W) or (M, D)",
+    // The whole file, then a view of it: its size is checked against the
+    // shape in its header before anything of that size exists, so a header
+    // claiming (1e11, 640, 480) is refused instead of allocated.
+    let bytes = std::fs::read(frames_path)
+        .with_context(|| format!("cannot read {}", frames_path.display()))?;
+    let frames = match ArrayViewD::<u8>::view_npy(&bytes) {
+        Ok(frames) => frames,
+        Err(ViewNpyError::MissingBytes(missing)) => bail!(
+            "{}: its header claims {missing} bytes more than the file's {} bytes hold: the file is cut short or its header is wrong",
+            frames_path.display(),
+            bytes.len()
+        ),
+        Err(ViewNpyError::LengthOverflow) => bail!(
+            "{}: the shape in its header has more elements than any file can hold: its header is wrong",
             frames_path.display()
-        )
-    })?;
+        ),
+        Err(error) => {
+            return Err(error).with_context(|| {
+                format!(
+                    "cannot read {} as a uint8 .npy array of shape (M, H, W) or (M, D)",
+                    frames_path.display()
+                )
+            });
+        }
+    };
     let shape = frames.shape().to_vec();
     if !(2..=3).contains(&shape.len()) {
         bail!(

@@ -15,10 +15,7 @@ fn command() -> Command {
 }
 
 fn vtp(arguments: &[&str]) -> Output {
-    command()
-        .args(arguments)
-        .output()
-        .expect("vtp runs")
+    command().args(arguments).output().expect("vtp runs")
 }
 
 fn stderr(output: &Output) -> String {
@@ -385,4 +382,53 @@ fn fit_counts_each_demonstration_once() {
     ]);
     refused(&run, &["is given twice", "counts once"]);
     assert!(!model.exists());
+}
+
+/// A .npy file of uint8 whose header claims `shape` and which holds
+/// `data` bytes after it.
+fn npy_claiming(path: &Path, shape: &str, data: usize) {
+    let mut header = format!("{{'descr': '|u1', 'fortran_order': False, 'shape': {shape}, }}");
+    // Magic (6) + version (2) + length (2) + header + '\n', padded to 64.
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    bytes.extend_from_slice(header.as_bytes());
+    bytes.extend((0..data).map(|i| (i * 37 % 251) as u8));
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn pca_fit_checks_a_header_against_the_file_before_allocating() {
+    let directory = tempfile::tempdir().unwrap();
+    let out = directory.path().join("never.npz");
+    let frames = directory.path().join("frames.npy");
+    let fit = |frames: &Path| {
+        vtp(&[
+            "pca",
+            "fit",
+            "--frames",
+            frames.to_str().unwrap(),
+            "--components",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    // The probe's file: 1e11 frames of VGA claimed, 4 KiB present. Before,
+    // an allocation failure aborted the process (exit 134).
+    npy_claiming(&frames, "(100000000000, 640, 480)", 4096);
+    let run = fit(&frames);
+    refused(&run, &["its header claims", "4224 bytes hold", "cut short"]);
+    assert_eq!(run.status.code(), Some(1), "{}", stderr(&run));
+    // More elements than a usize holds.
+    npy_claiming(&frames, "(18446744073709551615, 18446744073709551615)", 16);
+    refused(&fit(&frames), &["more elements than any file can hold"]);
+    // A header that is right still fits.
+    npy_claiming(&frames, "(8, 4, 4)", 8 * 16);
+    let good = fit(&frames);
+    assert!(good.status.success(), "{}", stderr(&good));
+    assert!(out.exists());
 }
