@@ -8,6 +8,21 @@ use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
 use vtp_sim::camera::CameraConfig;
 use vtp_sim::world::BlockPose;
 
+/// Longest time limit a playback takes, seconds: a day (a longer one is a
+/// typo, not a task).
+const MAX_TIME_LIMIT_S: f32 = 86_400.0;
+
+/// `--max-seconds`: a positive, finite number of seconds up to a day
+/// (NaN or a negative limit would end the playback at once, silently).
+pub fn parse_time_limit(text: &str) -> Result<f32, String> {
+    match text.trim().parse::<f32>() {
+        Ok(seconds) if seconds > 0.0 && seconds <= MAX_TIME_LIMIT_S => Ok(seconds),
+        _ => Err(format!(
+            "{text:?} is not a time limit: give seconds, more than 0 and at most {MAX_TIME_LIMIT_S}"
+        )),
+    }
+}
+
 /// The cell options shared by `vtp teach` and `vtp play`.
 #[derive(clap::Args, Debug)]
 pub struct CellArgs {
@@ -49,12 +64,14 @@ impl CellArgs {
     pub fn simulated(&self, seed: u64) -> Result<(SimulatedCell, RobotDriver)> {
         let [x, y, theta] = numbers::<3>(&self.block, "--block")?;
         let hand = numbers::<2>(&self.hand, "--hand")?;
+        let block = BlockPose {
+            x_mm: x,
+            y_mm: y,
+            theta_rad: theta.to_radians(),
+        };
+        vtp_sim::placement::check_start(block, hand).context("--block and --hand")?;
         let cell = SimulatedCell::start(&SimulatedCellConfig {
-            block: BlockPose {
-                x_mm: x,
-                y_mm: y,
-                theta_rad: theta.to_radians(),
-            },
+            block,
             hand_mm: hand,
             lamps: self.lamps.parse()?,
             camera: CameraConfig {

@@ -2,7 +2,7 @@
 //! person chooses, scored against the simulator's ground truth.
 
 use crate::model_cmd;
-use crate::sim_cmd::numbers;
+use crate::sim_cmd::{numbers, two_or_three};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use vtp_edge::evaluation::{Evaluation, EvaluationConfig, Goal, Start, evaluate_model};
@@ -35,7 +35,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 99)]
     seed: u64,
     /// Time limit per playback, seconds.
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 60.0, value_parser = crate::cell_args::parse_time_limit)]
     max_seconds: f32,
     /// One JSON object instead of a table.
     #[arg(long)]
@@ -54,38 +54,30 @@ fn parse_starts(text: &str, hand_offset: [f32; 2]) -> Result<Vec<Start>> {
                 None => (part, None),
             };
             let [x, y, theta] = numbers::<3>(block, "a start")?;
-            Ok(Start {
+            let start = Start {
                 block: BlockPose {
                     x_mm: x,
                     y_mm: y,
                     theta_rad: theta.to_radians(),
                 },
                 hand_mm: hand.unwrap_or([x + hand_offset[0], y + hand_offset[1]]),
-            })
+            };
+            vtp_sim::placement::check_start(start.block, start.hand_mm)
+                .with_context(|| format!("--starts {part:?}"))?;
+            Ok(start)
         })
         .collect()
 }
 
 pub fn run(args: &EvalArgs) -> Result<()> {
-    let (model, hash, _) = model_cmd::load_file_or_version(&args.model, &args.bus)?;
+    // Every argument is checked before the model is loaded or fetched.
     let hand_offset = numbers::<2>(&args.hand_offset, "--hand-offset")?;
     let starts = parse_starts(&args.starts, hand_offset)?;
     anyhow::ensure!(!starts.is_empty(), "--starts names no start");
-    let goal = match args.goal.split(',').count() {
-        2 => {
-            let [x, y] = numbers::<2>(&args.goal, "--goal")?;
-            Goal {
-                position_mm: [x, y],
-                theta_rad: 0.0,
-            }
-        }
-        _ => {
-            let [x, y, theta] = numbers::<3>(&args.goal, "--goal")?;
-            Goal {
-                position_mm: [x, y],
-                theta_rad: theta.to_radians(),
-            }
-        }
+    let (position_mm, theta) = two_or_three(&args.goal, "--goal")?;
+    let goal = Goal {
+        position_mm,
+        theta_rad: theta.unwrap_or(0.0).to_radians(),
     };
     let lamp_sets: Vec<(String, Lamps)> = args
         .lamps
@@ -98,6 +90,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             ))
         })
         .collect::<Result<_>>()?;
+    let (model, hash, _) = model_cmd::load_file_or_version(&args.model, &args.bus)?;
     let bar = if args.json {
         ProgressBar::hidden()
     } else {

@@ -116,7 +116,7 @@ enum Command {
         #[arg(long, default_value = "int8")]
         precision: vtp_policy::ComponentPrecision,
         /// Time limit, seconds.
-        #[arg(long, default_value_t = 60.0)]
+        #[arg(long, default_value_t = 60.0, value_parser = cell_args::parse_time_limit)]
         max_seconds: f32,
         /// Where outcome records are kept.
         #[arg(long, default_value = "vtp-data/outcomes")]
@@ -253,7 +253,7 @@ enum SimCommand {
         /// Seed of the sensor noise.
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Output PNG.
+        /// Output PNG (the name must end in .png).
         #[arg(long, value_name = "FILE.png")]
         out: PathBuf,
     },

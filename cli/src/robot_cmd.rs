@@ -1,6 +1,6 @@
 //! `vtp robot status` and `vtp robot move`: the RV-1A driver by hand.
 
-use crate::sim_cmd::numbers;
+use crate::sim_cmd::two_or_three;
 use anyhow::{Context, Result, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::sync::mpsc;
@@ -46,26 +46,24 @@ pub fn move_to(controller: &str, to: &str, speed_mm_s: f32) -> Result<()> {
     if !(speed_mm_s.is_finite() && speed_mm_s > 0.0 && speed_mm_s <= 1000.0) {
         bail!("--speed {speed_mm_s} must be between 0 and 1000 mm/s");
     }
-    let parts = to.split(',').count();
+    let (horizontal, height) = two_or_three(to, "--to")?;
     let config = DriverConfig {
         max_speed_mm_s: speed_mm_s,
         ..DriverConfig::default()
     };
     let driver = connect(controller, config)?;
     let start = driver.status().commanded_mm;
-    let target = match parts {
-        2 => {
-            let [x, y] = numbers::<2>(to, "--to")?;
-            [x, y, start[2]]
-        }
-        _ => numbers::<3>(to, "--to")?,
-    };
+    let target = [horizontal[0], horizontal[1], height.unwrap_or(start[2])];
+    // A target out of reach is refused before the arm moves at all.
+    if let Err(error) = driver.set_target(target) {
+        driver.stop().ok();
+        return Err(error.into());
+    }
     let (stop_sender, stop) = mpsc::channel();
     ctrlc::set_handler(move || {
         let _ = stop_sender.send(());
     })
     .context("cannot install the Ctrl-C handler")?;
-    driver.set_target(target)?;
     let distance = ((target[0] - start[0]).powi(2)
         + (target[1] - start[1]).powi(2)
         + (target[2] - start[2]).powi(2))

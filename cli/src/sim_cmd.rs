@@ -19,7 +19,36 @@ pub fn numbers<const N: usize>(text: &str, what: &str) -> Result<[f32; N]> {
     }
 }
 
+/// Parses "A,B" or "A,B,C": the first two, and the third if given.
+pub fn two_or_three(text: &str, what: &str) -> Result<([f32; 2], Option<f32>)> {
+    let message = || format!("{what} {text:?} must be 2 or 3 finite numbers separated by commas");
+    let values: Vec<f32> = text
+        .split(',')
+        .map(|part| part.trim().parse::<f32>())
+        .collect::<Result<_, _>>()
+        .with_context(message)?;
+    if !values.iter().all(|v| v.is_finite()) {
+        bail!(message());
+    }
+    match values.as_slice() {
+        [a, b] => Ok(([*a, *b], None)),
+        [a, b, c] => Ok(([*a, *b], Some(*c))),
+        _ => bail!(message()),
+    }
+}
+
 pub fn snapshot(block: &str, hand: &str, lamps: &str, seed: u64, out: &Path) -> Result<()> {
+    // PNG is all this writes: a name that says otherwise is refused, not
+    // filled with PNG bytes.
+    if !out
+        .extension()
+        .is_some_and(|extension| extension.eq_ignore_ascii_case("png"))
+    {
+        bail!(
+            "--out {}: vtp sim snapshot writes PNG images; give a name ending in .png",
+            out.display()
+        );
+    }
     let [x, y, theta] = numbers::<3>(block, "--block")?;
     let hand = numbers::<2>(hand, "--hand")?;
     let lamps: Lamps = lamps.parse()?;
@@ -28,6 +57,7 @@ pub fn snapshot(block: &str, hand: &str, lamps: &str, seed: u64, out: &Path) -> 
         y_mm: y,
         theta_rad: theta.to_radians(),
     };
+    vtp_sim::placement::check_start(block, hand).context("--block and --hand")?;
     let world = World::new(&WorldConfig::default(), block, hand);
     let mut camera = Camera::new(
         CameraConfig {

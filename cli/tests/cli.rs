@@ -314,7 +314,8 @@ fn robot_status_and_move_drive_a_controller() {
     assert_eq!(controller.hand_mm(), [230.0, -80.0]);
     assert_eq!(controller.status().alarm, alarm::NONE);
 
-    // Out of reach: the controller's alarm, reported in words.
+    // Out of reach: refused with the RV-1A's limit before the arm moves
+    // (the controller raises no alarm).
     let refused = vtp(&[
         "robot",
         "move",
@@ -327,10 +328,12 @@ fn robot_status_and_move_drive_a_controller() {
     ]);
     assert!(!refused.status.success());
     assert!(
-        stderr(&refused).contains("outside the workspace"),
+        stderr(&refused).contains("outside the RV-1A's reach: 120-418 mm"),
         "{}",
         stderr(&refused)
     );
+    assert_eq!(controller.hand_mm(), [230.0, -80.0]);
+    assert_eq!(controller.status().alarm, alarm::NONE);
 
     let silent = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let nobody = vtp(&[

@@ -432,3 +432,189 @@ fn pca_fit_checks_a_header_against_the_file_before_allocating() {
     assert!(good.status.success(), "{}", stderr(&good));
     assert!(out.exists());
 }
+
+#[test]
+fn robot_move_refuses_a_target_out_of_reach_before_moving() {
+    use vtp_sim::controller::{ControllerConfig, ControllerSim, alarm};
+    let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
+    let address = controller.local_addr().to_string();
+    let home = controller.hand_mm();
+    let started = std::time::Instant::now();
+    let run = vtp(&[
+        "robot",
+        "move",
+        "--controller",
+        &address,
+        "--to",
+        "1000,1000",
+    ]);
+    refused(
+        &run,
+        &[
+            "outside the RV-1A's reach: 120-418 mm",
+            "1414.2 mm",
+            "nothing was moved",
+        ],
+    );
+    // Before, the arm drove for 5 s until the controller's alarm.
+    assert!(started.elapsed() < std::time::Duration::from_secs(3));
+    assert_eq!(controller.hand_mm(), home);
+    assert_eq!(controller.status().alarm, alarm::NONE);
+    refused(
+        &vtp(&["robot", "move", "--controller", &address, "--to", "335"]),
+        &["--to \"335\" must be 2 or 3 finite numbers"],
+    );
+}
+
+#[test]
+fn a_start_off_the_simulated_table_is_refused_up_front() {
+    let directory = tempfile::tempdir().unwrap();
+    let spool = directory.path().join("spool");
+    let snapshot = directory.path().join("s.png");
+    let snapshot = snapshot.to_str().unwrap();
+    // vtp eval checks its starts before it even loads the model.
+    let missing_model = directory.path().join("none.vtpm");
+    let missing_model = missing_model.to_str().unwrap();
+    for (arguments, needles) in [
+        (
+            vec!["eval", "--model", missing_model, "--starts", "1,2,3"],
+            vec!["--starts \"1,2,3\"", "the arm reaches 120-418 mm"],
+        ),
+        (
+            vec![
+                "eval",
+                "--model",
+                missing_model,
+                "--starts",
+                "265,-10,0;5000,0,0",
+            ],
+            vec![
+                "not on the simulated table",
+                "x -200 to 800 mm and y -500 to 500 mm",
+            ],
+        ),
+        (
+            vec!["eval", "--model", missing_model, "--starts", "265,-10,1e30"],
+            vec!["not a sane angle"],
+        ),
+        (
+            vec!["sim", "snapshot", "--block", "1,2,3", "--out", snapshot],
+            vec!["--block", "the arm reaches 120-418 mm"],
+        ),
+        (
+            vec!["sim", "snapshot", "--block", "2000,0,0", "--out", snapshot],
+            vec!["not on the simulated table", "x -200 to 800 mm"],
+        ),
+        (
+            vec![
+                "teach",
+                "--sim",
+                "--block",
+                "1,2,3",
+                "--spool",
+                spool.to_str().unwrap(),
+            ],
+            vec!["--block", "the arm reaches 120-418 mm"],
+        ),
+        (
+            vec!["teach", "--sim", "--block", "700,0,0", "--hand", "600,-30"],
+            vec!["the arm reaches 120-418 mm"],
+        ),
+    ] {
+        let started = std::time::Instant::now();
+        refused(&vtp(&arguments), &needles);
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(5),
+            "{arguments:?} was not refused up front"
+        );
+    }
+    // Teaching left nothing behind (it used to leave a 25 MB incomplete
+    // episode), and no snapshot was written.
+    assert!(!spool.exists(), "the spool was created");
+    assert!(!Path::new(snapshot).exists());
+}
+
+#[test]
+fn small_arguments_are_refused_saying_what_is_wanted() {
+    let directory = tempfile::tempdir().unwrap();
+    let missing_model = directory.path().join("none.vtpm");
+    let missing_model = missing_model.to_str().unwrap();
+    let outcomes = directory.path().join("outcomes");
+    let outcomes = outcomes.to_str().unwrap();
+    for limit in ["nan", "-1", "0", "inf", "1e30"] {
+        let flag = format!("--max-seconds={limit}");
+        refused(
+            &vtp(&[
+                "eval",
+                "--model",
+                missing_model,
+                "--starts",
+                "265,-10,0",
+                &flag,
+            ]),
+            &["is not a time limit", "more than 0"],
+        );
+        refused(
+            &vtp(&[
+                "play",
+                "--sim",
+                "--model",
+                missing_model,
+                &flag,
+                "--outcomes",
+                outcomes,
+            ]),
+            &["is not a time limit"],
+        );
+    }
+    refused(
+        &vtp(&[
+            "eval",
+            "--model",
+            missing_model,
+            "--starts",
+            "265,-10,0",
+            "--goal",
+            "335",
+        ]),
+        &["--goal \"335\" must be 2 or 3 finite numbers"],
+    );
+    refused(
+        &vtp(&[
+            "eval",
+            "--model",
+            missing_model,
+            "--starts",
+            "265,-10,0",
+            "--lamps",
+            "1,1,1",
+        ]),
+        &["names lamp 1 more than once"],
+    );
+    let jpeg = directory.path().join("s.jpg");
+    refused(
+        &vtp(&[
+            "sim",
+            "snapshot",
+            "--block",
+            "300,-10,15",
+            "--out",
+            jpeg.to_str().unwrap(),
+        ]),
+        &["writes PNG images", "ending in .png"],
+    );
+    assert!(!jpeg.exists());
+    // The same in PNG is written, and is a PNG.
+    let png = directory.path().join("s.PNG");
+    let run = vtp(&[
+        "sim",
+        "snapshot",
+        "--block",
+        "300,-10,15",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(run.status.success(), "{}", stderr(&run));
+    assert_eq!(&std::fs::read(&png).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(!Path::new(outcomes).exists());
+}

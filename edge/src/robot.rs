@@ -93,6 +93,46 @@ pub enum DriverError {
     Following { error_mm: f32, limit_mm: f32 },
     #[error("target {target:?} is not a finite position")]
     BadTarget { target: [f32; 3] },
+    #[error(
+        "target x {:.1} y {:.1} z {:.1} mm is outside the RV-1A's reach: {:.0}-{:.0} mm from the base axis horizontally (this one is {:.1} mm) and {:.0}-{:.0} mm high; nothing was moved",
+        target[0], target[1], target[2],
+        RV1A_REACH.min_radius_mm, RV1A_REACH.max_radius_mm, target[0].hypot(target[1]),
+        RV1A_REACH.min_z_mm, RV1A_REACH.max_z_mm
+    )]
+    OutOfReach { target: [f32; 3] },
+}
+
+/// The positions an arm can reach, in its base frame (mm).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Reach {
+    /// Nearest horizontal distance from the base axis (the arm cannot fold
+    /// closer).
+    pub min_radius_mm: f32,
+    /// Farthest horizontal distance from the base axis (the arm stretched).
+    pub max_radius_mm: f32,
+    /// Lowest hand height.
+    pub min_z_mm: f32,
+    /// Highest hand height.
+    pub max_z_mm: f32,
+}
+
+/// The RV-1A's envelope as its controller enforces it (a target outside
+/// trips the workspace alarm; the controller simulator uses the same
+/// figures): 418 mm reach.
+pub const RV1A_REACH: Reach = Reach {
+    min_radius_mm: 120.0,
+    max_radius_mm: 418.0,
+    min_z_mm: 0.0,
+    max_z_mm: 450.0,
+};
+
+impl Reach {
+    /// Whether the hand can be at `target_mm` (x, y, z).
+    pub fn contains(&self, target_mm: [f32; 3]) -> bool {
+        let radius = target_mm[0].hypot(target_mm[1]);
+        (self.min_radius_mm..=self.max_radius_mm).contains(&radius)
+            && (self.min_z_mm..=self.max_z_mm).contains(&target_mm[2])
+    }
 }
 
 fn alarm_name(code: u16) -> &'static str {
@@ -264,6 +304,11 @@ impl RobotDriver {
         }
         if !target_mm.iter().all(|v| v.is_finite()) {
             return Err(DriverError::BadTarget { target: target_mm });
+        }
+        // Refused here, before the arm heads there: the controller would
+        // only raise its workspace alarm once the arm reached the limit.
+        if !RV1A_REACH.contains(target_mm) {
+            return Err(DriverError::OutOfReach { target: target_mm });
         }
         *lock(&self.shared.target) = target_mm;
         Ok(())

@@ -49,10 +49,18 @@ impl Lamps {
 
 /// Why a lamp setting does not parse.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[error(
-    "bad lamp setting {0:?}: use original, darker, or a list of lamp numbers 1-6 each optionally with =INTENSITY, e.g. 1,3,5 or 1=0.5,2"
-)]
-pub struct LampsError(String);
+pub enum LampsError {
+    #[error(
+        "bad lamp setting {0:?}: use original, darker, or a list of lamp numbers 1-6 each optionally with =INTENSITY, e.g. 1,3,5 or 1=0.5,2"
+    )]
+    Malformed(String),
+    // "1,1,1" is lamp 1 alone (the darker condition), not three lamps:
+    // refused rather than guessed at.
+    #[error(
+        "lamp setting {text:?} names lamp {lamp} more than once: list each lamp once, e.g. 1,3,5 (or 1=0.5 for a dimmer lamp 1)"
+    )]
+    Repeated { text: String, lamp: usize },
+}
 
 impl FromStr for Lamps {
     type Err = LampsError;
@@ -63,8 +71,9 @@ impl FromStr for Lamps {
             "darker" => return Ok(Lamps::darker()),
             _ => {}
         }
-        let error = || LampsError(text.to_owned());
+        let error = || LampsError::Malformed(text.to_owned());
         let mut intensities = [0.0; LAMP_COUNT];
+        let mut listed = [false; LAMP_COUNT];
         for item in text.split(',') {
             let (lamp, intensity) = match item.split_once('=') {
                 Some((lamp, intensity)) => {
@@ -75,6 +84,12 @@ impl FromStr for Lamps {
             let lamp: usize = lamp.trim().parse().map_err(|_| error())?;
             if !((1..=LAMP_COUNT).contains(&lamp) && intensity.is_finite() && intensity >= 0.0) {
                 return Err(error());
+            }
+            if std::mem::replace(&mut listed[lamp - 1], true) {
+                return Err(LampsError::Repeated {
+                    text: text.to_owned(),
+                    lamp,
+                });
             }
             intensities[lamp - 1] = intensity;
         }
@@ -116,6 +131,11 @@ mod tests {
         for bad in ["", "7", "0", "1=x", "1=-1", "dark"] {
             let error = bad.parse::<Lamps>().unwrap_err();
             assert!(error.to_string().contains("original, darker"), "{bad}");
+        }
+        for repeated in ["1,1,1", "2,3,2=0.5"] {
+            let error = repeated.parse::<Lamps>().unwrap_err();
+            assert!(matches!(error, LampsError::Repeated { .. }), "{error}");
+            assert!(error.to_string().contains("more than once"), "{error}");
         }
     }
 }

@@ -22,5 +22,6 @@ pub mod controller;
 pub mod disturbance;
 pub mod lamps;
 pub mod operator;
+pub mod placement;
 pub mod teach;
 pub mod world;

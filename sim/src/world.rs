@@ -57,6 +57,16 @@ pub const FRAME_RATE_HZ: f32 = 30.0;
 
 const MM: f32 = 0.001;
 const TABLE_HALF_MM: [f32; 3] = [500.0, 500.0, 10.0];
+/// Where the table's centre is, on the robot's x axis.
+const TABLE_CENTRE_X_MM: f32 = 300.0;
+/// The table top's extent in the robot base frame, x then y (min, max) mm.
+pub const TABLE_EXTENT_MM: [[f32; 2]; 2] = [
+    [
+        TABLE_CENTRE_X_MM - TABLE_HALF_MM[0],
+        TABLE_CENTRE_X_MM + TABLE_HALF_MM[0],
+    ],
+    [-TABLE_HALF_MM[1], TABLE_HALF_MM[1]],
+];
 
 /// Pose of the block on the table.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -268,7 +278,11 @@ impl World {
             TABLE_HALF_MM[1] * MM,
             TABLE_HALF_MM[2] * MM,
         )
-        .translation(Vector::new(0.3, 0.0, -TABLE_HALF_MM[2] * MM))
+        .translation(Vector::new(
+            TABLE_CENTRE_X_MM * MM,
+            0.0,
+            -TABLE_HALF_MM[2] * MM,
+        ))
         .friction(config.block_table_friction)
         .friction_combine_rule(CoefficientCombineRule::Multiply);
         physics.insert(RigidBodyBuilder::fixed(), table);

@@ -206,3 +206,33 @@ fn late_replies_count_as_lost_and_stop_the_driver() {
     drop(driver);
     responder.join().unwrap();
 }
+
+#[test]
+fn a_target_out_of_reach_is_refused_before_the_arm_moves() {
+    // The controller simulator enforces the same envelope.
+    let sim = ControllerConfig::default();
+    assert_eq!(
+        (sim.min_reach_mm, sim.reach_mm),
+        (RV1A_REACH.min_radius_mm, RV1A_REACH.max_radius_mm)
+    );
+    let controller = ControllerSim::spawn("127.0.0.1:0", sim.clone()).unwrap();
+    let driver = RobotDriver::connect(controller.local_addr(), DriverConfig::default()).unwrap();
+    for target in [
+        [1000.0, 1000.0, 24.0],
+        [50.0, 0.0, 24.0],
+        [300.0, 0.0, 500.0],
+    ] {
+        let error = driver.set_target(target).unwrap_err();
+        assert!(matches!(error, DriverError::OutOfReach { .. }), "{error}");
+        assert!(error.to_string().contains("120-418 mm"), "{error}");
+    }
+    // Still in control, nothing moved, no alarm.
+    assert_eq!(driver.fault(), None);
+    let cycles = driver.status().cycles;
+    wait_until("a few cycles", || driver.status().cycles > cycles + 5);
+    // (The driver's MOVEs each cycle hold the hand where it was.)
+    let home = sim.home;
+    assert_eq!(controller.hand_mm(), [home.x, home.y]);
+    assert_eq!(controller.status().alarm, alarm::NONE);
+    driver.stop().unwrap();
+}
