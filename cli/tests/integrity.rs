@@ -618,3 +618,41 @@ fn small_arguments_are_refused_saying_what_is_wanted() {
     assert_eq!(&std::fs::read(&png).unwrap()[..8], b"\x89PNG\r\n\x1a\n");
     assert!(!Path::new(outcomes).exists());
 }
+
+#[test]
+fn training_a_cell_with_no_demonstrations_is_refused_at_submit() {
+    let directory = tempfile::tempdir().unwrap();
+    let data = directory.path().join("trainer");
+    let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
+    let mut trainer = service(
+        &[
+            "trainer",
+            "--data",
+            data.to_str().unwrap(),
+            "--listen",
+            &endpoint,
+        ],
+        "trainer started",
+    );
+    let train = vtp(&[
+        "train",
+        "--cell",
+        "cell-9",
+        "--wait",
+        "--connect",
+        &endpoint,
+    ]);
+    refused(
+        &train,
+        &[
+            "cell cell-9 has no complete demonstration of task push",
+            "nothing was queued",
+        ],
+    );
+    let jobs = vtp(&["jobs", "--all", "--json", "--connect", &endpoint]);
+    assert!(jobs.status.success(), "{}", stderr(&jobs));
+    let jobs: serde_json::Value = serde_json::from_slice(&jobs.stdout).unwrap();
+    assert_eq!(jobs, serde_json::json!([]), "a job was queued");
+    trainer.kill().unwrap();
+    trainer.wait().unwrap();
+}

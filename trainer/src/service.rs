@@ -375,6 +375,21 @@ async fn answer(store: &Store, scheduler: &SchedulerHandle, request: JobRequest)
             if let Err(error) = spec.validate() {
                 return JobResponse::Refused(error.to_string());
             }
+            // A job over "every complete demonstration" with none to take
+            // would only fail when it starts: refused now, saying so. (A
+            // job naming episodes is queued: they may still be arriving.)
+            if spec.episodes.is_none() {
+                match store.complete_episodes(&spec.cell, &spec.task).await {
+                    Ok(complete) if complete.is_empty() => {
+                        return JobResponse::Refused(format!(
+                            "cell {} has no complete demonstration of task {} in this trainer, so nothing was queued: record one (vtp teach) and stream it (vtp edge); vtp demos lists what the trainer holds",
+                            spec.cell, spec.task
+                        ));
+                    }
+                    Ok(_) => {}
+                    Err(error) => return JobResponse::Refused(error.to_string()),
+                }
+            }
             match scheduler.submit(&spec, &requested_by).await {
                 Ok(job) => JobResponse::Submitted(job),
                 Err(error) => refused(error),
