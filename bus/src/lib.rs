@@ -181,14 +181,61 @@ pub fn decode<M: WireMessage>(bytes: &ZBytes) -> Result<M, WireError> {
     wire::decode(&bytes.to_bytes())
 }
 
+/// What happened when a query got no answer: Zenoh ends a query at once
+/// when nothing on the network serves its key, long before its timeout,
+/// so "within 30 s" would be a wrong story after 0.1 s.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Silence {
+    /// The key asked.
+    pub key: String,
+    /// How long the query took to end.
+    pub waited: std::time::Duration,
+    /// How long it was allowed.
+    pub timeout: std::time::Duration,
+    /// Whether the session was linked to any router or peer when the
+    /// query ended (no link: the address is wrong, refused, or the link is
+    /// still being set up).
+    pub linked: bool,
+}
+
+impl Silence {
+    /// Whether the query ran into its timeout (rather than ending because
+    /// nothing serves its key).
+    pub fn timed_out(&self) -> bool {
+        self.waited >= self.timeout
+    }
+}
+
+impl std::fmt::Display for Silence {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let waited = self.waited.as_secs_f32();
+        if self.timed_out() {
+            write!(
+                f,
+                "{} did not answer: timed out after {waited:.1} s",
+                self.key
+            )
+        } else if !self.linked {
+            write!(
+                f,
+                "this process is connected to no Zenoh router or peer, so nothing could answer on {} (the address may be wrong, refused, or not up yet; gave up after {waited:.1} s)",
+                self.key
+            )
+        } else {
+            write!(
+                f,
+                "nothing on the network this process reaches serves {} (no route; gave up after {waited:.1} s)",
+                self.key
+            )
+        }
+    }
+}
+
 /// Why [`ask`] got no answer it could read.
 #[derive(Debug, thiserror::Error)]
 pub enum AskError {
-    #[error("nobody answered on {key} within {timeout:?}")]
-    NoAnswer {
-        key: String,
-        timeout: std::time::Duration,
-    },
+    #[error("{0}")]
+    NoAnswer(Silence),
     #[error("the queryable replied with an error: {0}")]
     ErrorReply(String),
     #[error("the answer does not decode: {0}")]
@@ -207,6 +254,7 @@ pub async fn ask<Request: WireMessage, Response: WireMessage>(
     request: &Request,
     timeout: std::time::Duration,
 ) -> Result<Response, AskError> {
+    let asked = std::time::Instant::now();
     let replies = session
         .get(key)
         .payload(payload(request))
@@ -215,10 +263,16 @@ pub async fn ask<Request: WireMessage, Response: WireMessage>(
         .await
         .map_err(|error| AskError::Zenoh(error.to_string()))?;
     let Ok(reply) = replies.recv_async().await else {
-        return Err(AskError::NoAnswer {
+        let waited = asked.elapsed();
+        let info = session.info();
+        let linked =
+            info.routers_zid().await.next().is_some() || info.peers_zid().await.next().is_some();
+        return Err(AskError::NoAnswer(Silence {
             key: key.to_owned(),
+            waited,
             timeout,
-        });
+            linked,
+        }));
     };
     match reply.result() {
         Ok(sample) => Ok(decode(sample.payload())?),

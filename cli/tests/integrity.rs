@@ -656,3 +656,38 @@ fn training_a_cell_with_no_demonstrations_is_refused_at_submit() {
     trainer.kill().unwrap();
     trainer.wait().unwrap();
 }
+
+#[test]
+fn a_request_nobody_answers_says_what_happened() {
+    // Nothing listens at the address: a client cannot even open.
+    let nowhere = vtp_bus::free_loopback_endpoint().unwrap();
+    let text = refused(
+        &vtp(&["jobs", "--connect", &nowhere]),
+        &["cannot open a Zenoh session", "Unable to connect"],
+    );
+    assert!(!text.contains("within 30"), "{text}");
+    // A registry there, but no trainer: nothing serves the jobs key.
+    let directory = tempfile::tempdir().unwrap();
+    let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
+    let registry_data = directory.path().join("registry");
+    let mut registry = service(
+        &[
+            "registry",
+            "--data",
+            registry_data.to_str().unwrap(),
+            "--listen",
+            &endpoint,
+        ],
+        "registry started",
+    );
+    let text = refused(
+        &vtp(&["jobs", "--connect", &endpoint]),
+        &[
+            "no trainer answered",
+            "serves vtp/trainer/jobs (no route; gave up after 0.",
+        ],
+    );
+    assert!(!text.contains("within 30"), "{text}");
+    registry.kill().unwrap();
+    registry.wait().unwrap();
+}

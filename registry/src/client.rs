@@ -27,9 +27,9 @@ pub const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
     #[error(
-        "no registry answered on {key} within {timeout:?}: is `vtp registry` running and reachable (--connect, --namespace)?"
+        "no registry answered: {0}; is `vtp registry` running and reachable (--connect, --namespace)?"
     )]
-    NoAnswer { key: String, timeout: Duration },
+    NoAnswer(vtp_bus::Silence),
     #[error("the registry refused: {0}")]
     Refused(String),
     #[error("the registry's answer does not decode: {0}")]
@@ -79,7 +79,7 @@ impl RegistryClient {
                 Err(ClientError::Refused(reason))
             }
             Ok(response) => Ok(response),
-            Err(AskError::NoAnswer { key, timeout }) => Err(ClientError::NoAnswer { key, timeout }),
+            Err(AskError::NoAnswer(silence)) => Err(ClientError::NoAnswer(silence)),
             Err(AskError::Decode(error)) => Err(ClientError::Decode(error)),
             Err(AskError::Zenoh(error)) => Err(ClientError::Zenoh(error)),
         }

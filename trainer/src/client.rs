@@ -25,10 +25,8 @@ pub const WAIT_POLL_INTERVAL: Duration = Duration::from_secs(1);
 /// Why a request failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    #[error(
-        "no trainer answered on {key} within {timeout:?}: is `vtp trainer` running and reachable (--connect)?"
-    )]
-    NoAnswer { key: String, timeout: Duration },
+    #[error("no trainer answered: {0}; is `vtp trainer` running and reachable (--connect)?")]
+    NoAnswer(vtp_bus::Silence),
     #[error("the trainer refused: {0}")]
     Refused(String),
     #[error("the trainer's answer does not decode: {0}")]
@@ -62,7 +60,7 @@ impl TrainerClient {
                 Err(ClientError::Refused(reason))
             }
             Ok(response) => Ok(response),
-            Err(AskError::NoAnswer { key, timeout }) => Err(ClientError::NoAnswer { key, timeout }),
+            Err(AskError::NoAnswer(silence)) => Err(ClientError::NoAnswer(silence)),
             Err(AskError::Decode(error)) => Err(ClientError::Decode(error)),
             Err(AskError::Zenoh(error)) => Err(ClientError::Zenoh(error)),
         }

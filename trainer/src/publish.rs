@@ -227,7 +227,7 @@ pub fn model_name(status: &JobStatus) -> ModelName {
 
 fn classify(error: ClientError) -> PublishAttempt {
     match error {
-        ClientError::NoAnswer { .. }
+        ClientError::NoAnswer(_)
         | ClientError::Zenoh(_)
         | ClientError::Decode(_)
         | ClientError::Unexpected(_) => PublishAttempt::Unreachable(error.to_string()),
