@@ -69,6 +69,14 @@ pub struct PlaybackConfig {
     pub retreat_within_mm: f32,
     /// See `retreat_within_mm`, mm.
     pub retreat_limit_mm: f32,
+    /// Within `retreat_within_mm` of a goal (and outside T_P), a view
+    /// closer to the goal's than this fraction of what the demonstrations
+    /// showed with the hand T_P nearer (the part may sit that much ahead
+    /// in the hand) means the part is ahead of the hand, not in it (a
+    /// turned part pushed by its corner): it will go past the goal.
+    /// Successful playbacks on the simulated cell stayed above 0.89; such
+    /// pushes fell to 0.4-0.5.
+    pub view_ahead_fraction: f32,
 }
 
 impl Default for PlaybackConfig {
@@ -89,6 +97,7 @@ impl Default for PlaybackConfig {
             overrun_limit_mm: 3.0,
             retreat_within_mm: 30.0,
             retreat_limit_mm: 1.5,
+            view_ahead_fraction: 0.75,
         }
     }
 }
@@ -143,6 +152,9 @@ pub enum StopCause {
     /// The hand, after coming within `closest_mm` of a goal, is
     /// `retreated_mm` farther from every goal.
     Retreat { retreated_mm: f32, closest_mm: f32 },
+    /// With the hand `hand_mm` from the goal the view was `fraction` of
+    /// the demonstrations' dE_S there: the part is ahead of the hand.
+    PartAhead { fraction: f32, hand_mm: f32 },
     /// The time limit passed.
     TimeLimit { steps: u64 },
     /// A replayed episode ended.
@@ -168,6 +180,7 @@ impl StopCause {
             StopCause::NoProgress { .. } => "no progress",
             StopCause::Overrun { .. } => "overrun",
             StopCause::Retreat { .. } => "moving away",
+            StopCause::PartAhead { .. } => "part ahead of the hand",
             StopCause::TimeLimit { .. } => "time limit",
             StopCause::ReplayEnded => "replay ended",
         }
@@ -222,6 +235,11 @@ impl std::fmt::Display for StopCause {
             } => write!(
                 f,
                 "the hand is moving away from the goal ({retreated_mm:.1} mm farther than its closest, {closest_mm:.1} mm): the part is not where it can be pushed to the goal"
+            ),
+            StopCause::PartAhead { fraction, hand_mm } => write!(
+                f,
+                "the view is nearer the goal than the hand is ({:.0} % of the demonstrations' dE_S with the hand {hand_mm:.1} mm from the goal, less T_P): the part is ahead of the hand, not in it",
+                fraction * 100.0
             ),
             StopCause::TimeLimit { steps } => write!(
                 f,
@@ -291,6 +309,74 @@ pub struct TickObservation {
     pub hand_mm: [f32; 2],
 }
 
+/// What the demonstrations' views looked like on their final approach:
+/// the smallest dE_S of any demonstration at each hand distance from its
+/// goal, in [`VIEW_CORRIDOR_BIN_MM`] bins up to [`VIEW_CORRIDOR_MM`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct ViewCorridor {
+    /// Smallest taught dE_S per bin (infinite where no frame fell).
+    expected: Vec<f32>,
+}
+
+/// Width of a bin of [`ViewCorridor`], mm.
+pub const VIEW_CORRIDOR_BIN_MM: f32 = 0.5;
+/// The corridor's reach from the goal, mm (the final approach, where the
+/// part rides in the hand).
+pub const VIEW_CORRIDOR_MM: f32 = 40.0;
+
+impl ViewCorridor {
+    /// From a model's calibration curves (`None` without a calibration).
+    pub fn of(model: &Model) -> Option<ViewCorridor> {
+        Some(ViewCorridor::from_curves(&model.calibration.as_ref()?.curves))
+    }
+
+    /// From the demonstrations' (dE_S, dE_P) curves.
+    pub fn from_curves(curves: &[vtp_proto::CalibrationCurve]) -> ViewCorridor {
+        let bins = (VIEW_CORRIDOR_MM / VIEW_CORRIDOR_BIN_MM) as usize + 1;
+        let mut expected = vec![f32::INFINITY; bins];
+        for curve in curves {
+            // The final approach: after the last frame outside the reach.
+            let start = curve
+                .position_errors_mm
+                .iter()
+                .rposition(|&distance| distance >= VIEW_CORRIDOR_MM)
+                .unwrap_or(0);
+            let points: Vec<(f32, f32)> = curve.position_errors_mm[start..]
+                .iter()
+                .copied()
+                .zip(curve.score_errors[start..].iter().copied())
+                .collect();
+            // Linear between consecutive frames, so no bin is skipped by a
+            // fast frame.
+            for pair in points.windows(2) {
+                let ((d0, s0), (d1, s1)) = (pair[0], pair[1]);
+                let (low, high) = (d0.min(d1), d0.max(d1));
+                let first = (low / VIEW_CORRIDOR_BIN_MM).ceil() as usize;
+                let last = ((high / VIEW_CORRIDOR_BIN_MM).floor() as usize).min(bins - 1);
+                for bin in first..=last {
+                    let distance = bin as f32 * VIEW_CORRIDOR_BIN_MM;
+                    let t = if high > low { (distance - d0) / (d1 - d0) } else { 0.0 };
+                    let value = s0 + t.clamp(0.0, 1.0) * (s1 - s0);
+                    expected[bin] = expected[bin].min(value);
+                }
+            }
+        }
+        ViewCorridor { expected }
+    }
+
+    /// The smallest taught dE_S at `hand_mm` from the goal, if taught.
+    pub fn expected(&self, hand_mm: f32) -> Option<f32> {
+        if !(0.0..VIEW_CORRIDOR_MM).contains(&hand_mm) {
+            return None;
+        }
+        let at = hand_mm / VIEW_CORRIDOR_BIN_MM;
+        let (low, high) = (at.floor() as usize, at.ceil() as usize);
+        let (a, b) = (*self.expected.get(low)?, *self.expected.get(high)?);
+        let value = a + (at - low as f32) * (b - a);
+        value.is_finite().then_some(value)
+    }
+}
+
 /// The safety rules over what each tick saw: pure (no clock, no I/O), with
 /// the watchdog's memory of the closest approach so far.
 #[derive(Clone, Debug)]
@@ -305,6 +391,10 @@ pub struct SafetyMonitor {
     last_progress: (f32, f32, u64),
     /// The hand's closest distance to any goal so far, mm.
     closest_hand_mm: f32,
+    /// The taught views of the final approach (none: no part-ahead rule).
+    corridor: Option<ViewCorridor>,
+    /// T_P: inside it eq. 3 judges, not the corridor.
+    position_threshold_mm: f32,
 }
 
 impl SafetyMonitor {
@@ -322,7 +412,29 @@ impl SafetyMonitor {
             closest_view: (f32::INFINITY, 0),
             last_progress: (f32::INFINITY, f32::INFINITY, 0),
             closest_hand_mm: f32::INFINITY,
+            corridor: None,
+            position_threshold_mm: 0.0,
         }
+    }
+
+    /// Adds the part-ahead rule: `corridor` outside `position_threshold_mm`.
+    pub fn with_corridor(mut self, corridor: ViewCorridor, position_threshold_mm: f32) -> Self {
+        self.corridor = Some(corridor);
+        self.position_threshold_mm = position_threshold_mm;
+        self
+    }
+
+    /// The monitor for playing `model`: its novelty level, goals and view
+    /// corridor.
+    pub fn for_model(config: &PlaybackConfig, model: &Model) -> SafetyMonitor {
+        let mut monitor = SafetyMonitor::new(
+            config,
+            model.novelty.stop_threshold,
+            GoalApproach::of(model),
+        );
+        monitor.corridor = ViewCorridor::of(model);
+        monitor.position_threshold_mm = model.termination.position_threshold_mm;
+        monitor
     }
 
     /// The closest view so far: (dE_S, step).
@@ -387,6 +499,21 @@ impl SafetyMonitor {
             .iter()
             .map(|goal| crate::playback::position_error(tick.hand_mm, goal.hand_mm))
             .fold(f32::INFINITY, f32::min);
+        if let Some(corridor) = &self.corridor
+            && hand_distance > self.position_threshold_mm
+            && hand_distance < config.retreat_within_mm
+            && let Some(expected) =
+                corridor.expected(hand_distance - self.position_threshold_mm)
+            && tick.score_error < config.view_ahead_fraction * expected
+        {
+            return Some(StopCause::PartAhead {
+                fraction: tick.score_error
+                    / corridor
+                        .expected(hand_distance - self.position_threshold_mm)
+                        .unwrap_or(f32::INFINITY),
+                hand_mm: hand_distance,
+            });
+        }
         if hand_distance.is_finite() {
             self.closest_hand_mm = self.closest_hand_mm.min(hand_distance);
             let retreated_mm = hand_distance - self.closest_hand_mm;
@@ -563,11 +690,7 @@ pub fn play(
         });
     }
     let mut policy = Policy::new(model, config.precision)?;
-    let mut monitor = SafetyMonitor::new(
-        config,
-        model.novelty.stop_threshold,
-        GoalApproach::of(model),
-    );
+    let mut monitor = SafetyMonitor::for_model(config, model);
     let mut frame = vec![0u8; model.image.pixels()];
     let mut target = robot.status().commanded_mm;
     let mut previous = [0f32; 2];

@@ -433,11 +433,7 @@ fn play(
         ..PlaybackConfig::default()
     };
     // The edge's safety rules and watchdog on what each tick saw.
-    let mut monitor = vtp_edge::playback::SafetyMonitor::new(
-        &clamp,
-        model.novelty.stop_threshold,
-        vtp_edge::playback::GoalApproach::of(model),
-    );
+    let mut monitor = vtp_edge::playback::SafetyMonitor::for_model(&clamp, model);
     let mut target = task.hand_mm;
     let mut previous = [0.0f32, 0.0];
     let mut steps = 0;

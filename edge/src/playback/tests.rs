@@ -128,6 +128,49 @@ fn the_watchdog_stops_a_hand_moving_away_from_the_goal() {
     assert_eq!(step, 59);
 }
 
+/// A taught push from 60 mm to the goal with dE_S = 100 per mm.
+fn taught_corridor() -> ViewCorridor {
+    let distances: Vec<f32> = (0..=120).rev().map(|k| k as f32 * 0.5).collect();
+    ViewCorridor::from_curves(&[vtp_proto::CalibrationCurve {
+        score_errors: distances.iter().map(|d| 100.0 * d).collect(),
+        position_errors_mm: distances,
+    }])
+}
+
+#[test]
+fn the_view_corridor_is_what_the_demonstrations_showed() {
+    let corridor = taught_corridor();
+    assert!((corridor.expected(10.0).unwrap() - 1000.0).abs() < 1e-3);
+    assert!((corridor.expected(2.25).unwrap() - 225.0).abs() < 1e-3);
+    assert_eq!(corridor.expected(45.0), None);
+}
+
+#[test]
+fn the_watchdog_stops_a_part_ahead_of_the_hand() {
+    let monitor = || {
+        SafetyMonitor::new(&PlaybackConfig::default(), 0.5, goal_along_x())
+            .with_corridor(taught_corridor(), 1.0)
+    };
+    let tick = |score_error: f32, hand_x: f32| TickObservation {
+        score_error,
+        position_error_mm: 300.0 - hand_x,
+        hand_mm: [hand_x, 15.0],
+        ..clean_tick()
+    };
+    // The hand 11 mm from the goal (T_P 1 mm): the demonstrations' view
+    // 10 mm off was 1000 away; 800 is the part in the hand, 500 the part
+    // well ahead of it.
+    assert_eq!(monitor().check(&tick(800.0, 289.0)), None);
+    let cause = monitor().check(&tick(500.0, 289.0)).expect("part ahead");
+    assert!(
+        matches!(cause, StopCause::PartAhead { fraction, hand_mm } if (fraction - 0.5).abs() < 1e-3 && (hand_mm - 11.0).abs() < 1e-3),
+        "{cause}"
+    );
+    // Inside T_P eq. 3 judges, and beyond the reach nothing was taught.
+    assert_eq!(monitor().check(&tick(10.0, 299.5)), None);
+    assert_eq!(monitor().check(&tick(100.0, 250.0)), None);
+}
+
 #[test]
 fn the_watchdog_leaves_a_converging_playback_alone() {
     // A slow start (the hand travels to the part: the view does not come
@@ -417,6 +460,28 @@ fn teach_and_fit(starts: [(BlockPose, [f32; 2]); 2]) -> Taught {
         spool,
         ends,
     }
+}
+
+#[test]
+fn a_model_fitted_on_simulated_demonstrations_carries_calibrated_thresholds() {
+    let taught = taught();
+    let model = &taught.model;
+    let calibration = model.calibration.as_ref().expect("fitted models are calibrated");
+    assert!(!calibration.explicit);
+    // T_P is the tolerance; T_S what the final approach showed there: on
+    // the simulated cell 250-400 (the paper picked 400 for 1.5 mm).
+    assert_eq!(model.termination.position_threshold_mm, 1.0);
+    let t_s = model.termination.score_threshold;
+    assert!((200.0..=450.0).contains(&t_s), "T_S {t_s}");
+    // Camera noise on held views is small against it.
+    assert!(calibration.noise_floor > 0.0 && calibration.noise_floor < t_s / 5.0);
+    // Every goal was approached pushing towards +x (the goal is at larger
+    // x than every start).
+    assert_eq!(calibration.approach_directions.len(), model.termination.goals.len());
+    for direction in &calibration.approach_directions {
+        assert!(direction[0] > 0.8, "{direction:?}");
+    }
+    assert_eq!(calibration.curves.len() as u32, model.training.demonstrations);
 }
 
 #[test]
