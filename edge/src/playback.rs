@@ -106,8 +106,9 @@ impl PlaybackConfig {
     /// The settings for a simulated cell in lockstep: its controller waits
     /// for the driver and its camera for the controller, so a slow tick or
     /// a late frame on a busy machine is not a robot's overrun or a dead
-    /// camera. Those two limits are raised to 1 s (a hung loop still
-    /// stops); every other rule is the real cell's.
+    /// camera. Those two limits are raised to 5 s (a hung loop still
+    /// stops; a loaded machine held a lockstep frame off for over 1 s);
+    /// every other rule is the real cell's.
     pub fn lockstep() -> PlaybackConfig {
         PlaybackConfig {
             max_compute: LOCKSTEP_LIMIT,
@@ -118,7 +119,7 @@ impl PlaybackConfig {
 }
 
 /// Loop-overrun and frame-timeout limits in lockstep simulation.
-const LOCKSTEP_LIMIT: Duration = Duration::from_secs(1);
+const LOCKSTEP_LIMIT: Duration = Duration::from_secs(5);
 
 /// Why playback stopped. Serialised with its kind in snake case under
 /// `"kind"` and its numbers beside it (a stable form for JSON readers);

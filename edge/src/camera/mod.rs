@@ -65,6 +65,10 @@ pub trait CameraSource: Send {
     fn capture(&mut self, frame: &mut [u8]) -> Result<CaptureInfo, CameraError>;
 }
 
+/// How long a lockstep simulated camera waits for the controller's cycles
+/// before it reports no frame (a hung cell still stops).
+pub const LOCKSTEP_FRAME_TIMEOUT: Duration = Duration::from_secs(5);
+
 /// The simulated cell's camera. Its clock is the controller simulator's
 /// servo cycles: a frame is due every 1/30 s of cycles, and before it is
 /// taken the world advances that 1/30 s with the hand where the controller
@@ -83,6 +87,10 @@ pub struct SimCamera {
 
 impl SimCamera {
     /// A camera on this cell, clocked by this controller.
+    ///
+    /// A frame waits for the driver's cycles, and a loaded machine (the
+    /// test suite's parallel cells on two cores) can hold the driver's
+    /// thread off for longer than a second: [`LOCKSTEP_FRAME_TIMEOUT`].
     pub fn new(cell: Arc<Mutex<SimCell>>, controller: Arc<ControllerSim>) -> SimCamera {
         let cycles_per_frame = 1.0 / (FRAME_RATE_HZ as f64 * controller.cycle().as_secs_f64());
         let now = controller.status().cycles as f64;
@@ -93,7 +101,7 @@ impl SimCamera {
             cycles_per_frame,
             next_frame_cycle: now + cycles_per_frame,
             frames: 0,
-            timeout: Duration::from_secs(1),
+            timeout: LOCKSTEP_FRAME_TIMEOUT,
         }
     }
 }

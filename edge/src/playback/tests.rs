@@ -594,13 +594,58 @@ fn playback_from_the_demonstrations_starts_reaches_the_goal() {
                 result.positional_error_mm,
                 result.orientational_error_deg
             );
-            if !result.terminated || result.positional_error_mm > 2.0 {
+            // The trust issue's target: within 1 mm of the goal (the
+            // paper: 0.5 and 1.8 mm).
+            if !result.terminated || result.positional_error_mm > 1.0 {
                 failures.push((index + 1, seed, result.cause, result.positional_error_mm));
             }
         }
     }
     assert!(
         failures.is_empty(),
-        "not terminated within 2 mm (demonstration, run, cause, mm): {failures:?}"
+        "not terminated within 1 mm (demonstration, run, cause, mm): {failures:?}"
     );
+}
+
+#[test]
+fn a_playback_known_to_fail_is_stopped_promptly_short_of_an_overrun() {
+    use crate::evaluation::{EvaluationConfig, Goal, HOME_HAND_MM, Start, evaluate_model};
+    // From the home pose with the block between the demonstrations' starts
+    // the two-demonstration model pushes the block by its corner (measured
+    // with the sim_playback diagnostic); it must be stopped, not told done.
+    let taught = taught();
+    let goal = Goal {
+        position_mm: GOAL,
+        theta_rad: 0.0,
+    };
+    let mut failed = 0;
+    for (x, y, theta) in [(265.0, 3.0, 0.0f32), (259.0, 1.0, -1.0)] {
+        let start = Start {
+            block: BlockPose {
+                x_mm: x,
+                y_mm: y,
+                theta_rad: theta.to_radians(),
+            },
+            hand_mm: HOME_HAND_MM,
+        };
+        let config = EvaluationConfig::lockstep(goal, Lamps::original(), 21);
+        let result = evaluate_model(&taught.model, start, &config).unwrap();
+        eprintln!(
+            "{x},{y},{theta} from home: {} after {} steps, {:.2} mm, {:.1} deg, {:.1} mm past, {:.1} s after the closest view",
+            result.cause,
+            result.steps,
+            result.positional_error_mm,
+            result.orientational_error_deg,
+            result.past_goal_mm,
+            result.after_closest_s()
+        );
+        assert!(!result.false_success(), "eq. 3 said done: {}", result.cause);
+        if !result.terminated {
+            failed += 1;
+            assert!(result.stopped_promptly(), "{}", result.cause);
+            assert!(result.outcome.steps - result.outcome.closest_step <= 90);
+            assert!(result.past_goal_mm < 5.0, "{:.1} mm past", result.past_goal_mm);
+        }
+    }
+    assert!(failed > 0, "no start failed: the test would show nothing");
 }
