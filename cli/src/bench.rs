@@ -340,7 +340,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         "bpm_seconds_runs": bpm_runs,
         "bpm_final_residual": model.training.final_residual,
         "bpm_epochs": model.training.epochs,
-        "bpm_stop_reason": format!("{:?}", model.training.stop_reason),
+        "bpm_stop_reason": model.training.stop_reason.to_string(),
         "sim_render_ms_median": simulator["render_ms_median"],
         "sim_render_ms_p99": simulator["render_ms_p99"],
         "sim_physics_ms_median": simulator["physics_ms_median"],

@@ -19,6 +19,7 @@
 //! cell 2 as a canary, played there, and rolled back; the history shows
 //! every step and who asked ([`fleet`]).
 
+mod figure4;
 mod fleet;
 mod report;
 
@@ -789,7 +790,7 @@ async fn train(
     let status = client
         .wait(job, |report| {
             bar.set_position((report.fraction * 1000.0) as u64);
-            bar.set_message(format!("{:?}", report.phase));
+            bar.set_message(report.phase.to_string());
             if let (Some(epoch), Some(residual)) = (report.epoch, report.residual) {
                 curve.push((epoch, residual));
             }
@@ -797,7 +798,7 @@ async fn train(
         .await?;
     let Some(result) = status.result else {
         bail!(
-            "training job {} ({name}) ended {:?}: {}",
+            "training job {} ({name}) ended {}: {}",
             job.0,
             status.state,
             status.error.unwrap_or_default()

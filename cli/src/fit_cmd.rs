@@ -124,7 +124,7 @@ pub fn fit(args: &FitArgs<'_>) -> Result<()> {
         ContentHash::of(&bytes)
     );
     println!(
-        "{} frames from {} episodes, {} training images; PCA {:.2} s, BPM {} epochs ({:?}) {:.2} s, residual {:.2e}",
+        "{} frames from {} episodes, {} training images; PCA {:.2} s, BPM {} epochs ({}) {:.2} s, residual {:.2e}",
         training.frames,
         training.demonstrations,
         training.training_images,

@@ -382,7 +382,7 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
                 let status = trainer.status(job).await?;
                 let result = status
                     .result
-                    .with_context(|| format!("job {} has no model ({:?})", job.0, status.state))?;
+                    .with_context(|| format!("job {} has no model ({})", job.0, status.state))?;
                 lineage.episodes = result.episodes.clone();
                 lineage.job = Some(job);
                 lineage.parameters = Some(status.spec.clone());

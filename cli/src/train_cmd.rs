@@ -124,7 +124,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         let status = trainer
             .wait(job, |report| {
                 bar.set_position((report.fraction * 1000.0) as u64);
-                let mut message = format!("{:?}", report.phase);
+                let mut message = report.phase.to_string();
                 if let Some(epoch) = report.epoch {
                     message += &format!(" epoch {epoch}");
                 }
@@ -163,7 +163,7 @@ pub fn train(args: &TrainArgs) -> Result<()> {
         report(&status, written.as_ref(), args.json)?;
         if status.state != JobState::Succeeded {
             anyhow::bail!(
-                "job {} ended {:?}: {}",
+                "job {} ended {}: {}",
                 job.0,
                 status.state,
                 status.error.as_deref().unwrap_or("no reason recorded")
@@ -197,14 +197,14 @@ fn report(status: &JobStatus, written: Option<&(PathBuf, u64)>, json: bool) -> R
             "{}",
             serde_json::json!({
                 "job": status.id.0,
-                "state": format!("{:?}", status.state),
+                "state": status.state.to_string(),
                 "error": status.error,
                 "frames": result.map(|r| r.frames),
                 "pca_seconds": result.map(|r| r.pca_seconds),
                 "bpm_seconds": result.map(|r| r.bpm_seconds),
                 "epochs": result.map(|r| r.epochs),
                 "final_residual": result.map(|r| r.final_residual),
-                "stop_reason": result.map(|r| format!("{:?}", r.stop_reason)),
+                "stop_reason": result.map(|r| r.stop_reason.to_string()),
                 "model_hash": result.map(|r| r.model_hash.to_string()),
                 "model_bytes": result.map(|r| r.model_bytes),
                 "model_file": written.map(|(path, _)| path.display().to_string()),
@@ -218,10 +218,10 @@ fn report(status: &JobStatus, written: Option<&(PathBuf, u64)>, json: bool) -> R
         );
         return Ok(());
     }
-    println!("job {}: {:?}", status.id.0, status.state);
+    println!("job {}: {}", status.id.0, status.state);
     if let Some(result) = result {
         println!(
-            "  {} frames of episodes {:?}: PCA {:.2} s, BPM {:.2} s ({} epochs, residual {:.2e}, {:?})",
+            "  {} frames of episodes {:?}: PCA {:.2} s, BPM {:.2} s ({} epochs, residual {:.2e}, {})",
             result.frames,
             result.episodes,
             result.pca_seconds,
@@ -276,10 +276,10 @@ pub fn jobs(args: &JobsArgs) -> Result<()> {
                         "job": j.id.0,
                         "cell": j.spec.cell.as_str(),
                         "task": j.spec.task.as_str(),
-                        "state": format!("{:?}", j.state),
+                        "state": j.state.to_string(),
                         "submitted_by": j.submitted_by,
                         "attempts": j.attempts,
-                        "phase": j.progress.as_ref().map(|p| format!("{:?}", p.phase)),
+                        "phase": j.progress.as_ref().map(|p| p.phase.to_string()),
                         "error": j.error,
                         "publication": j.publication.as_ref().map(Publication::as_str),
                         "registered_as": registered_as(j).map(|v| v.to_string()),
@@ -311,7 +311,7 @@ pub fn jobs(args: &JobsArgs) -> Result<()> {
                 j.id.0,
                 j.spec.cell.as_str(),
                 j.spec.task.as_str(),
-                format!("{:?}", j.state),
+                j.state.to_string(),
                 j.submitted_by,
                 j.attempts,
                 publication_cell(j)

@@ -416,6 +416,21 @@ pub enum JobPhase {
     Cancelled,
 }
 
+impl fmt::Display for JobPhase {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        formatter.write_str(match self {
+            JobPhase::Queued => "queued",
+            JobPhase::Loading => "loading demonstrations",
+            JobPhase::Pca => "principal components",
+            JobPhase::Bpm => "training the network",
+            JobPhase::Saving => "saving the model",
+            JobPhase::Done => "done",
+            JobPhase::Failed => "failed",
+            JobPhase::Cancelled => "cancelled",
+        })
+    }
+}
+
 /// How far a job is, published while it runs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct JobProgress {

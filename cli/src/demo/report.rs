@@ -358,6 +358,10 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     paths_figure(summary, &dir.join("paths.png"))?;
     pca_figure(summary, &dir.join("pca.png"))?;
     residual_figure(summary, &dir.join("residual.png"))?;
+    let calibrated = match summary.models.first() {
+        Some(model) => super::figure4::write(&model.model, &dir.join("fig4.svg"))?,
+        None => false,
+    };
     let loop_bins = loop_histogram(summary);
     loop_figure(&loop_bins, &dir.join("loop.png"))?;
     let mut html = String::from(
@@ -402,6 +406,16 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
         super::PAPER_DIVERSIFY_DARKER_MM
     );
     rows_table(&mut html, &summary.lighting);
+    html.push_str("<h2 id=\"trust\">Trust: seeded starts turned up to 10 deg, half from the home pose</h2><p>What false successes and stops are counted on (with every other closed-loop playback above).</p>");
+    rows_table(&mut html, &summary.trust);
+    if calibrated && let Some(model) = summary.models.first() {
+        let _ = write!(
+            html,
+            "<h2 id=\"fig4\">Fig. 4: eq. 3 calibrated from the demonstrations</h2><figure><img src=\"fig4.svg\"><figcaption>Every frame of each demonstration's final approach of the two-demonstration model: its view error dE_S against its hand distance dE_P from where that demonstration ended. T_P is the tolerance ({:.2} mm); T_S ({:.0}) is where the approaches cross it. Playback ends at the view's closest approach inside both, not at the first crossing. The paper chose T_S = 400 and T_P = 1.5 mm by hand from such curves.</figcaption></figure>",
+            model.model.termination.position_threshold_mm,
+            model.model.termination.score_threshold
+        );
+    }
     html.push_str("<figure><img src=\"paths.png\"><figcaption>Fig. 12: hand paths, same frame as above: teaching (blue), playback of the two-demonstration model from the demonstrations' starts (red), the lighting models under darker lamps (amber).</figcaption></figure>");
     html.push_str("<h2>The model</h2><figure><img src=\"pca.png\"><figcaption>The mean image and the first four principal components of the two-demonstration model (half resolution; components scaled symmetrically, mid-grey is zero).</figcaption></figure>");
     html.push_str("<figure><img src=\"residual.png\"><figcaption>BPM residual (log scale, up) against epochs (right), as the training job reported it.</figcaption></figure>");
