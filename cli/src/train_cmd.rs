@@ -5,13 +5,13 @@ use crate::fit_cmd::Lighting;
 use crate::service_cmd::BusArgs;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use vtp_bus::BusMode;
 use vtp_proto::LightingMeasure;
 use vtp_proto::ids::{CellId, TaskId};
-use vtp_proto::jobs::{JobSpec, JobState, JobStatus, Publication};
+use vtp_proto::jobs::{JobId, JobSpec, JobState, JobStatus, Publication};
 use vtp_proto::registry::ModelVersion;
-use vtp_trainer::client::TrainerClient;
+use vtp_trainer::client::{TrainerClient, WaitNotice};
 
 /// `vtp train`.
 #[derive(clap::Args)]
@@ -66,6 +66,16 @@ pub struct JobsArgs {
     /// Cancel this job (queued: at once; running: at its next BPM epoch).
     #[arg(long, value_name = "JOB")]
     cancel: Option<u64>,
+    /// Follow this job until it finishes, showing its progress (as `vtp
+    /// train --wait` does; it keeps waiting while the trainer restarts).
+    #[arg(long, value_name = "JOB", conflicts_with_all = ["cancel", "fetch"])]
+    watch: Option<u64>,
+    /// Fetch this finished job's model into --out.
+    #[arg(long, value_name = "JOB", requires = "out", conflicts_with = "cancel")]
+    fetch: Option<u64>,
+    /// With --fetch or --watch: write the job's model here.
+    #[arg(long, value_name = "MODEL.vtpm")]
+    out: Option<PathBuf>,
     /// Who asks (for --cancel).
     #[arg(long = "as", default_value = "operator")]
     requested_by: String,
@@ -111,18 +121,29 @@ pub fn train(args: &TrainArgs) -> Result<()> {
             }
             return Ok(());
         }
-        let bar = if args.json {
-            ProgressBar::hidden()
-        } else {
-            ProgressBar::new(1000)
-        };
-        bar.set_style(ProgressStyle::with_template(
-            "job {prefix} [{bar:30}] {percent:>3}% {msg}",
-        )?);
-        bar.set_prefix(job.0.to_string());
-        bar.set_message("queued");
-        let status = trainer
-            .wait(job, |report| {
+        follow(&trainer, job, args.out.as_deref(), args.json).await?;
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(())
+    })
+}
+
+/// Follows `job` to its end with a progress bar (or silently for JSON),
+/// through trainer restarts; fetches its model into `out`; reports; fails
+/// if the job did not succeed.
+async fn follow(trainer: &TrainerClient, job: JobId, out: Option<&Path>, json: bool) -> Result<()> {
+    let bar = if json {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(1000)
+    };
+    bar.set_style(ProgressStyle::with_template(
+        "job {prefix} [{bar:30}] {percent:>3}% {msg}",
+    )?);
+    bar.set_prefix(job.0.to_string());
+    bar.set_message("queued");
+    let status = trainer
+        .follow(job, |notice| match notice {
+            WaitNotice::Progress(report) => {
                 bar.set_position((report.fraction * 1000.0) as u64);
                 let mut message = format!("{:?}", report.phase);
                 if let Some(epoch) = report.epoch {
@@ -135,42 +156,53 @@ pub fn train(args: &TrainArgs) -> Result<()> {
                     message += &format!(" eta <= {eta:.0} s");
                 }
                 bar.set_message(message);
-            })
-            .await?;
-        bar.finish_and_clear();
-        let written = match (&args.out, &status.result) {
-            (Some(out), Some(_)) => {
-                let bar = if args.json {
-                    ProgressBar::hidden()
-                } else {
-                    ProgressBar::new(0)
-                };
-                bar.set_style(ProgressStyle::with_template(
-                    "model [{bar:30}] {bytes}/{total_bytes}",
-                )?);
-                let size = trainer
-                    .download(job, out, |done, total| {
-                        bar.set_length(total);
-                        bar.set_position(done);
-                    })
-                    .await?;
-                bar.finish_and_clear();
-                Some((out.clone(), size))
             }
-            _ => None,
-        };
-        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
-        report(&status, written.as_ref(), args.json)?;
-        if status.state != JobState::Succeeded {
-            anyhow::bail!(
-                "job {} ended {:?}: {}",
-                job.0,
-                status.state,
-                status.error.as_deref().unwrap_or("no reason recorded")
-            );
-        }
-        Ok(())
-    })
+            WaitNotice::Unreachable(error) => bar.suspend(|| {
+                eprintln!(
+                    "job {}: the trainer does not answer ({error}); still waiting: the job stays in its queue (Ctrl-C stops waiting, `vtp jobs --watch {}` follows it again)",
+                    job.0, job.0
+                )
+            }),
+            WaitNotice::Back => {
+                bar.suspend(|| eprintln!("job {}: the trainer answers again", job.0))
+            }
+        })
+        .await?;
+    bar.finish_and_clear();
+    let written = match (out, &status.result) {
+        (Some(out), Some(_)) => Some((out.to_owned(), fetch(trainer, job, out, json).await?)),
+        _ => None,
+    };
+    report(&status, written.as_ref(), json)?;
+    if status.state != JobState::Succeeded {
+        anyhow::bail!(
+            "job {} ended {:?}: {}",
+            job.0,
+            status.state,
+            status.error.as_deref().unwrap_or("no reason recorded")
+        );
+    }
+    Ok(())
+}
+
+/// Fetches a finished job's model into `out` with a progress bar; its size.
+async fn fetch(trainer: &TrainerClient, job: JobId, out: &Path, json: bool) -> Result<u64> {
+    let bar = if json {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(0)
+    };
+    bar.set_style(ProgressStyle::with_template(
+        "model [{bar:30}] {bytes}/{total_bytes}",
+    )?);
+    let size = trainer
+        .download(job, out, |done, total| {
+            bar.set_length(total);
+            bar.set_position(done);
+        })
+        .await?;
+    bar.finish_and_clear();
+    Ok(size)
 }
 
 /// The version a job's model was registered as, if it was.
@@ -260,6 +292,29 @@ pub fn jobs(args: &JobsArgs) -> Result<()> {
         .context("--cell")?;
     crate::service_cmd::runtime()?.block_on(async {
         let (session, trainer) = client(&args.bus).await?;
+        if let Some(job) = args.watch {
+            let result = follow(&trainer, JobId(job), args.out.as_deref(), args.json).await;
+            session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+            return result;
+        }
+        if let Some(job) = args.fetch {
+            let out = args.out.as_deref().context("--fetch needs --out FILE")?;
+            let status = trainer.status(JobId(job)).await?;
+            if status.result.is_none() {
+                anyhow::bail!(
+                    "job {job} has no model to fetch: it is {:?}{}",
+                    status.state,
+                    status
+                        .error
+                        .as_deref()
+                        .map_or(String::new(), |error| format!(" ({error})"))
+                );
+            }
+            let size = fetch(&trainer, JobId(job), out, args.json).await?;
+            session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+            report(&status, Some(&(out.to_owned(), size)), args.json)?;
+            return Ok(());
+        }
         if let Some(job) = args.cancel {
             trainer
                 .cancel(vtp_proto::jobs::JobId(job), &args.requested_by)

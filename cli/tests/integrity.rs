@@ -691,3 +691,102 @@ fn a_request_nobody_answers_says_what_happened() {
     registry.kill().unwrap();
     registry.wait().unwrap();
 }
+
+#[test]
+fn a_person_reattaches_to_a_job_and_fetches_its_model_later() {
+    let directory = tempfile::tempdir().unwrap();
+    let spool = directory.path().join("spool");
+    let spool = spool.to_str().unwrap();
+    let taught = vtp(&["teach", "--sim", "--spool", spool]);
+    assert!(taught.status.success(), "{}", stderr(&taught));
+    let data = directory.path().join("trainer");
+    let data = data.to_str().unwrap();
+    let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
+    let mut trainer = service(
+        &["trainer", "--data", data, "--listen", &endpoint],
+        "trainer started",
+    );
+    let mut edge = service(
+        &[
+            "edge",
+            "--cell",
+            "cell-1",
+            "--spool",
+            spool,
+            "--connect",
+            &endpoint,
+        ],
+        "streaming",
+    );
+    // The demonstration is in once the trainer lists it complete.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+    loop {
+        let listed = vtp(&["demos", "--data", data, "--json"]);
+        assert!(listed.status.success(), "{}", stderr(&listed));
+        let rows: serde_json::Value = serde_json::from_slice(&listed.stdout).unwrap();
+        if rows[0]["complete"] == true {
+            break;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "never complete: {rows}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    let connect = ["--connect", endpoint.as_str()];
+    let queued = vtp(&[
+        &[
+            "train",
+            "--cell",
+            "cell-1",
+            "--components",
+            "5",
+            "--time-budget",
+            "1",
+            "--json",
+        ][..],
+        &connect,
+    ]
+    .concat());
+    assert!(queued.status.success(), "{}", stderr(&queued));
+    let job: serde_json::Value = serde_json::from_slice(&queued.stdout).unwrap();
+    let job = job["job"].to_string();
+    // Re-attached: followed to its end.
+    let watched = vtp(&[&["jobs", "--watch", &job, "--json"][..], &connect].concat());
+    assert!(watched.status.success(), "{}", stderr(&watched));
+    let watched: serde_json::Value = serde_json::from_slice(&watched.stdout).unwrap();
+    assert_eq!(watched["state"], "Succeeded", "{watched}");
+    // And its model fetched, later again.
+    let out = directory.path().join("later.vtpm");
+    let fetched = vtp(&[
+        &[
+            "jobs",
+            "--fetch",
+            &job,
+            "--out",
+            out.to_str().unwrap(),
+            "--json",
+        ][..],
+        &connect,
+    ]
+    .concat());
+    assert!(fetched.status.success(), "{}", stderr(&fetched));
+    let fetched: serde_json::Value = serde_json::from_slice(&fetched.stdout).unwrap();
+    assert_eq!(fetched["model_hash"], watched["model_hash"]);
+    let shown = vtp(&["model", "show", out.to_str().unwrap(), "--json"]);
+    assert!(shown.status.success(), "{}", stderr(&shown));
+    let shown: serde_json::Value = serde_json::from_slice(&shown.stdout).unwrap();
+    assert_eq!(shown["hash"], watched["model_hash"]);
+    refused(
+        &vtp(&[
+            &["jobs", "--fetch", "999", "--out", out.to_str().unwrap()][..],
+            &connect,
+        ]
+        .concat()),
+        &["999"],
+    );
+    edge.kill().unwrap();
+    edge.wait().unwrap();
+    trainer.kill().unwrap();
+    trainer.wait().unwrap();
+}

@@ -39,6 +39,17 @@ pub enum ClientError {
     Write(String),
 }
 
+/// What [`TrainerClient::follow`] tells its caller on the way.
+#[derive(Debug)]
+pub enum WaitNotice<'a> {
+    /// A progress report of the job.
+    Progress(&'a JobProgress),
+    /// The trainer stopped answering (said once, until it answers again).
+    Unreachable(&'a ClientError),
+    /// The trainer answers again.
+    Back,
+}
+
 /// A trainer, reached through a session.
 #[derive(Clone)]
 pub struct TrainerClient {
@@ -140,30 +151,66 @@ impl TrainerClient {
     }
 
     /// Waits until `job` has finished and returns its final status;
-    /// `on_progress` sees each progress report on the way. A final report
-    /// (or, failing reports, every [`WAIT_POLL_INTERVAL`]) makes it ask the
-    /// queue, whose answer decides; the status is also asked for at once,
-    /// so a job that finished before the call returns without a report.
+    /// `on_progress` sees each progress report on the way. See
+    /// [`follow`](Self::follow), which this is without the notices.
     pub async fn wait(
         &self,
         job: JobId,
         mut on_progress: impl FnMut(&JobProgress),
     ) -> Result<JobStatus, ClientError> {
+        self.follow(job, |notice| {
+            if let WaitNotice::Progress(report) = notice {
+                on_progress(report);
+            }
+        })
+        .await
+    }
+
+    /// Waits until `job` has finished and returns its final status, telling
+    /// `on_notice` each progress report and when the trainer stops and
+    /// starts answering. A final report (or, failing reports, every
+    /// [`WAIT_POLL_INTERVAL`]) makes it ask the queue, whose answer
+    /// decides; the status is also asked for at once, so a job that
+    /// finished before the call returns without a report.
+    ///
+    /// A trainer that does not answer (restarting, its link down) is
+    /// waited for, however long: the job is in its persistent queue and
+    /// runs again after a restart. Only an answer ends the wait: the job's
+    /// end, or a refusal (no such job).
+    pub async fn follow(
+        &self,
+        job: JobId,
+        mut on_notice: impl FnMut(WaitNotice<'_>),
+    ) -> Result<JobStatus, ClientError> {
         let (mut reports, _subscription) = self.watch(job).await?;
+        let mut unreachable = false;
         // The first tick is immediate: the status after subscribing.
         let mut poll = tokio::time::interval(WAIT_POLL_INTERVAL);
         poll.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         loop {
             tokio::select! {
                 Some(report) = reports.recv() => {
-                    on_progress(&report);
+                    on_notice(WaitNotice::Progress(&report));
                     if !matches!(report.phase, JobPhase::Done | JobPhase::Failed | JobPhase::Cancelled) {
                         continue;
                     }
                 }
                 _ = poll.tick() => {}
             }
-            let status = self.status(job).await?;
+            let status = match self.status(job).await {
+                Ok(status) => status,
+                Err(error @ (ClientError::NoAnswer(_) | ClientError::Zenoh(_))) => {
+                    if !unreachable {
+                        on_notice(WaitNotice::Unreachable(&error));
+                        unreachable = true;
+                    }
+                    continue;
+                }
+                Err(error) => return Err(error),
+            };
+            if std::mem::take(&mut unreachable) {
+                on_notice(WaitNotice::Back);
+            }
             if status.state.is_finished() {
                 return Ok(status);
             }
