@@ -29,7 +29,7 @@ use installed::{DeployedModel, InstalledModels, ModelSlot};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use vtp_bus::{DecodeErrors, decode, payload};
@@ -49,10 +49,18 @@ use zenoh::Session;
 /// rollout step, so a full queue means a flood, and the registry signs
 /// what is due again when the cell's token reappears.
 pub const ORDER_QUEUE: usize = 16;
-/// Fetch attempts per order, each resuming after the bytes already held.
-pub const DOWNLOAD_ATTEMPTS: u32 = 3;
-/// Pause between fetch attempts.
-const DOWNLOAD_RETRY_PAUSE: Duration = Duration::from_millis(200);
+/// How long a cell keeps fetching an order's artifact while the registry
+/// does not deliver it (a blip, a restart, a link down), each attempt
+/// resuming after the bytes already held. The order stays valid that long
+/// unless a newer one arrives (it supersedes it); then the cell reports
+/// why it gave up.
+pub const FETCH_PATIENCE: Duration = Duration::from_secs(600);
+/// First pause between fetch attempts; it doubles up to
+/// [`FETCH_RETRY_MAX_PAUSE`].
+const FETCH_RETRY_PAUSE: Duration = Duration::from_millis(200);
+/// Longest pause between fetch attempts (also how late a newer order is
+/// noticed while the fetch waits).
+const FETCH_RETRY_MAX_PAUSE: Duration = Duration::from_secs(5);
 
 /// How to run a cell's deployment agent.
 #[derive(Clone, Debug)]
@@ -84,6 +92,9 @@ pub struct DeployStats {
     pub orders_dropped: AtomicU64,
     /// Artifacts fetched from the registry (not from the cell's files).
     pub downloads: AtomicU64,
+    /// Fetch attempts that failed and were tried again: how often the
+    /// registry did not deliver.
+    pub fetch_retries: AtomicU64,
     /// Models that failed their health check.
     pub health_checks_failed: AtomicU64,
     /// Switches to another model.
@@ -290,6 +301,17 @@ struct Worker {
 enum Declined {
     Refused(String),
     HealthCheckFailed(String),
+    /// The agent is stopping: nothing is reported (the registry signs
+    /// unanswered orders again when the cell comes back).
+    Stopping,
+}
+
+/// What a fetch may wait for: the agent's stop, and a newer order.
+struct Patience<'a> {
+    /// The agent's stop.
+    shutdown: &'a CancellationToken,
+    /// Orders waiting: one there supersedes the order being fetched.
+    orders: &'a mpsc::Receiver<SignedOrder>,
 }
 
 impl Worker {
@@ -306,13 +328,21 @@ impl Worker {
                     None => return Ok(()),
                 },
             };
-            self.handle(signed).await?;
+            let patience = Patience {
+                shutdown: &shutdown,
+                orders: &orders,
+            };
+            self.handle(signed, &patience).await?;
         }
     }
 
     /// Carries out one order and reports; errors only when the cell's own
     /// state cannot be written (the agent stops: it cannot keep promises).
-    async fn handle(&mut self, signed: SignedOrder) -> Result<(), DeployError> {
+    async fn handle(
+        &mut self,
+        signed: SignedOrder,
+        patience: &Patience<'_>,
+    ) -> Result<(), DeployError> {
         let order = match verify_order(
             &self.config.registry_key,
             &signed,
@@ -336,8 +366,9 @@ impl Worker {
         let guard_state = self.guard.clone();
         self.blocking(move |installed| installed.set_replay_guard(&guard_state))
             .await?;
-        let outcome = match self.install(&order, &signed).await? {
+        let outcome = match self.install(&order, &signed, patience).await? {
             Ok(()) => DeploymentOutcome::Activated,
+            Err(Declined::Stopping) => return Ok(()),
             Err(Declined::Refused(why)) => {
                 self.stats.orders_refused.fetch_add(1, Ordering::Relaxed);
                 DeploymentOutcome::Refused(why)
@@ -359,6 +390,7 @@ impl Worker {
         &mut self,
         order: &DeploymentOrder,
         signed: &SignedOrder,
+        patience: &Patience<'_>,
     ) -> Result<Result<(), Declined>, DeployError> {
         let current = self.slot.current();
         if let Some(current) = current.filter(|current| current.hash == order.artifact_hash) {
@@ -374,9 +406,9 @@ impl Worker {
             self.switch(next, signed).await?;
             return Ok(Ok(()));
         }
-        let (bytes, downloaded) = match self.artifact(order).await {
+        let (bytes, downloaded) = match self.artifact(order, patience).await {
             Ok(found) => found,
-            Err(why) => return Ok(Err(Declined::Refused(why))),
+            Err(declined) => return Ok(Err(declined)),
         };
         // The health check (CPU) and writing the model file (disk) run at
         // once; the file is removed again if the check fails.
@@ -451,8 +483,14 @@ impl Worker {
     }
 
     /// The artifact's bytes, from the cell's files or the registry, checked
-    /// against the order; `true` when fetched.
-    async fn artifact(&mut self, order: &DeploymentOrder) -> Result<(Vec<u8>, bool), String> {
+    /// against the order; `true` when fetched. A registry that does not
+    /// deliver is tried again with a doubling pause for as long as the
+    /// order is valid ([`FETCH_PATIENCE`], no newer order waiting).
+    async fn artifact(
+        &mut self,
+        order: &DeploymentOrder,
+        patience: &Patience<'_>,
+    ) -> Result<(Vec<u8>, bool), Declined> {
         let wanted = order.clone();
         let cached = self
             .blocking(move |installed| Ok(installed.cached_bytes(&wanted)))
@@ -463,9 +501,12 @@ impl Worker {
             return Ok((bytes, false));
         }
         let mut bytes = Vec::with_capacity(order.artifact_bytes.min(1 << 30) as usize);
-        let mut last_error = String::new();
-        for attempt in 1..=DOWNLOAD_ATTEMPTS {
-            match self
+        let started = Instant::now();
+        let mut pause = FETCH_RETRY_PAUSE;
+        let mut attempt = 0u64;
+        loop {
+            attempt += 1;
+            let error = match self
                 .client
                 .download_artifact(&order.artifact_hash, &mut bytes, |_, _| {})
                 .await
@@ -475,31 +516,57 @@ impl Worker {
                     // The client checked the blake3 of the whole against the
                     // order's hash; the size is the rest of what was signed.
                     if bytes.len() as u64 != order.artifact_bytes {
-                        return Err(format!(
+                        return Err(Declined::Refused(format!(
                             "artifact refused: {} bytes, the order says {}",
                             bytes.len(),
                             order.artifact_bytes
-                        ));
+                        )));
                     }
                     return Ok((bytes, true));
                 }
                 Err(error @ ClientError::ArtifactMismatch { .. }) => {
                     // Tampered or damaged on the way: fetching again would
                     // get the same bytes from whoever altered them.
-                    return Err(format!("artifact refused: {error}"));
+                    return Err(Declined::Refused(format!("artifact refused: {error}")));
                 }
-                Err(error) => {
-                    last_error = error.to_string();
-                    tracing::warn!(cell = %self.config.cell, attempt, %error, "fetching the artifact");
-                    if attempt < DOWNLOAD_ATTEMPTS {
-                        tokio::time::sleep(DOWNLOAD_RETRY_PAUSE).await;
-                    }
+                // The registry answered that it cannot: asking again gets
+                // the same answer.
+                Err(error @ (ClientError::Refused(_) | ClientError::NoSuchVersion(_))) => {
+                    return Err(Declined::Refused(format!(
+                        "fetching the artifact was refused: {error}"
+                    )));
                 }
+                Err(error) => error,
+            };
+            tracing::warn!(cell = %self.config.cell, attempt, %error, "fetching the artifact");
+            let tried = || {
+                format!(
+                    "{attempt} attempts over {:.1} s, {} of {} bytes held; the last: {error}",
+                    started.elapsed().as_secs_f32(),
+                    bytes.len(),
+                    order.artifact_bytes
+                )
+            };
+            if !patience.orders.is_empty() {
+                return Err(Declined::Refused(format!(
+                    "a newer order arrived while fetching the artifact failed ({})",
+                    tried()
+                )));
             }
+            if started.elapsed() + pause > FETCH_PATIENCE {
+                return Err(Declined::Refused(format!(
+                    "fetching the artifact failed for {} s, as long as a cell tries ({})",
+                    FETCH_PATIENCE.as_secs(),
+                    tried()
+                )));
+            }
+            self.stats.fetch_retries.fetch_add(1, Ordering::Relaxed);
+            tokio::select! {
+                _ = patience.shutdown.cancelled() => return Err(Declined::Stopping),
+                _ = tokio::time::sleep(pause) => {}
+            }
+            pause = (pause * 2).min(FETCH_RETRY_MAX_PAUSE);
         }
-        Err(format!(
-            "fetching the artifact failed {DOWNLOAD_ATTEMPTS} times: {last_error}"
-        ))
     }
 
     /// Publishes a report; a failure is logged (the registry asks again:

@@ -487,6 +487,120 @@ async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_
     agent.stopped().await.unwrap();
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fetch_the_registry_does_not_deliver_is_retried_while_the_order_is_valid() {
+    let keys = Keys::new("t-deploy-retry".parse().unwrap());
+    let endpoint = free_loopback_endpoint().unwrap();
+    let router =
+        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
+            .await
+            .unwrap();
+    let registry = RegistryKey::generate().unwrap();
+    let (report_tx, mut reports) = mpsc::channel::<DeploymentReport>(32);
+    let _reports = router
+        .declare_subscriber(keys.report(&cell()))
+        .callback(move |sample| {
+            report_tx
+                .try_send(decode(sample.payload()).unwrap())
+                .unwrap();
+        })
+        .await
+        .unwrap();
+    let mut next_report = async || {
+        tokio::time::timeout(STEP_TIMEOUT, reports.recv())
+            .await
+            .expect("a report in time")
+            .unwrap()
+    };
+    let cell_dir = tempfile::tempdir().unwrap();
+    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let stop = CancellationToken::new();
+    let agent = DeployAgent::start(
+        config(&keys, cell_dir.path(), registry.public_key()),
+        edge_session.clone(),
+        stop.clone(),
+    )
+    .await
+    .unwrap();
+    until("the cell's token", || async {
+        let replies = router
+            .liveliness()
+            .get(keys.cell_alive(&cell()))
+            .await
+            .unwrap();
+        replies.recv_async().await.is_ok()
+    })
+    .await;
+    let order = |model: u32, bytes: &[u8]| {
+        registry.sign_order(&DeploymentOrder {
+            cell: cell(),
+            model: ModelVersion::new("push".parse().unwrap(), model),
+            artifact_hash: ContentHash::of(bytes),
+            artifact_bytes: bytes.len() as u64,
+            rollout: RolloutId(u64::from(model)),
+            issued_unix_ms: 1_700_000_000_000 + u64::from(model),
+            nonce: [model as u8; 16],
+        })
+    };
+    let send = |signed: SignedOrder| {
+        let (router, key) = (router.clone(), keys.orders(&cell()));
+        async move {
+            router
+                .put(key, payload(&signed))
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .await
+                .unwrap()
+        }
+    };
+    let retries = || agent.stats().fetch_retries.load(Ordering::Relaxed);
+
+    // The registry is away when the order comes (nothing serves its
+    // artifacts): the cell keeps trying, well past the three attempts in
+    // 0.4 s it used to make, and activates once the registry is back.
+    let good = artifact(1);
+    send(order(1, &good)).await;
+    until("four failed fetches", || async { retries() >= 4 }).await;
+    let served = serve_artifacts(
+        &router,
+        &keys,
+        HashMap::from([(ContentHash::of(&good), good.clone())]),
+    )
+    .await;
+    let report = next_report().await;
+    assert_eq!(report.outcome, DeploymentOutcome::Activated, "{report:?}");
+    assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
+    assert_eq!(agent.stats().downloads.load(Ordering::Relaxed), 1);
+
+    // Away again, and a newer order arrives while the cell tries: the
+    // older one is given up, saying why, and the newer one is carried out
+    // (its bytes are the ones the cell runs).
+    served.undeclare().await.unwrap();
+    let other = artifact(2);
+    send(order(2, &other)).await;
+    let before = retries();
+    until("a failed fetch of v2", || async { retries() > before }).await;
+    send(order(3, &good)).await;
+    let given_up = next_report().await;
+    assert_eq!(given_up.model.to_string(), "push@2");
+    let DeploymentOutcome::Refused(why) = &given_up.outcome else {
+        panic!("{given_up:?}");
+    };
+    assert!(
+        why.contains("a newer order arrived while fetching"),
+        "{why}"
+    );
+    assert!(why.contains("attempts over"), "{why}");
+    let report = next_report().await;
+    assert_eq!(
+        (report.model.to_string(), report.outcome),
+        ("push@3".to_owned(), DeploymentOutcome::Activated)
+    );
+    assert_eq!(version_of(agent.slot()).as_deref(), Some("push@3"));
+
+    stop.cancel();
+    agent.stopped().await.unwrap();
+}
+
 #[test]
 fn a_damaged_state_file_is_an_error_and_is_left_as_it_was() {
     let dir = tempfile::tempdir().unwrap();
