@@ -468,6 +468,39 @@ async fn apply_report(
             }
         }
     }
+    // A failure of an older copy (an order signed again after a restart
+    // or a reconnect) is still an answer the cell gave: the history keeps
+    // it on that copy's row, though it moves nothing.
+    if other_copy {
+        let copy = orders.iter().find(|row| {
+            row.get::<Vec<u8>, _>(2).as_slice() == report.order_nonce.as_slice()
+                && matches!(row.get::<String, _>(1).as_str(), "ordered" | "superseded")
+        });
+        if let Some(copy) = copy {
+            sqlx::query(
+                "UPDATE deployments SET state = ?, since_unix_ms = ?, reason = ? WHERE id = ?",
+            )
+            .bind(deployment_state.as_str())
+            .bind(report.at_unix_ms.min(i64::MAX as u64) as i64)
+            .bind(reason)
+            .bind(copy.get::<i64, _>(0))
+            .execute(&mut *connection)
+            .await?;
+            let why = format!(
+                "a failure report for another copy of the order for {}: recorded on that copy; the order issued last stays open",
+                report.model
+            );
+            audit(
+                connection,
+                &actor,
+                "report",
+                &subject,
+                &format!("{}: {text}; {why}", report.model),
+            )
+            .await?;
+            return Ok(ReportEffect::RecordedOnly(why));
+        }
+    }
     let Some(deployment) = open_order else {
         let why = if other_copy {
             format!(

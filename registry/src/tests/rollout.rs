@@ -235,7 +235,8 @@ async fn an_order_lost_while_the_cell_was_away_is_signed_again_and_the_old_one_i
     assert_eq!(stale.unwrap_err().kind(), "stale");
     // The cell reports its refusal of the old copy (as a real edge does):
     // that answers the old copy only, and the order issued since stays
-    // open, so a replayed old order cannot fail a rollout.
+    // open, so a replayed old order cannot fail a rollout; the history
+    // keeps the answer on the old copy.
     let refused_copy = registry
         .record_report(&report(
             &lost.order,
@@ -245,7 +246,7 @@ async fn an_order_lost_while_the_cell_was_away_is_signed_again_and_the_old_one_i
         .await
         .unwrap();
     assert!(
-        matches!(&refused_copy, ReportEffect::Ignored(why) if why.contains("another copy")),
+        matches!(&refused_copy, ReportEffect::RecordedOnly(why) if why.contains("another copy")),
         "{refused_copy:?}"
     );
     assert_eq!(
@@ -262,10 +263,11 @@ async fn an_order_lost_while_the_cell_was_away_is_signed_again_and_the_old_one_i
         states,
         [
             DeploymentState::Activated,
-            DeploymentState::Superseded,
+            DeploymentState::Refused,
             DeploymentState::Activated
         ]
     );
+    assert_eq!(history[1].reason.as_deref(), Some("stale"), "{history:?}");
     // A repeated report changes nothing.
     let repeated = registry
         .record_report(&report(&order, DeploymentOutcome::Activated, 2000))
