@@ -18,7 +18,8 @@ pub enum StartError {
     )]
     OffTable { x: f32, y: f32 },
     #[error(
-        "the block at {x:.0}, {y:.0} mm is {radius:.0} mm from the robot's base axis; the arm reaches {min:.0}-{max:.0} mm, so it could not push it"
+        "the block at {x:.0}, {y:.0} mm is {radius:.0} mm from the robot's base axis; the arm reaches {min:.0}-{max:.0} mm, so it could not push it (a start must be on the simulated table, x {:.0} to {:.0} mm and y {:.0} to {:.0} mm, within that reach)",
+        TABLE_EXTENT_MM[0][0], TABLE_EXTENT_MM[0][1], TABLE_EXTENT_MM[1][0], TABLE_EXTENT_MM[1][1]
     )]
     BlockOutOfReach {
         x: f32,
