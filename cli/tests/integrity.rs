@@ -755,7 +755,7 @@ fn a_person_reattaches_to_a_job_and_fetches_its_model_later() {
     let watched = vtp(&[&["jobs", "--watch", &job, "--json"][..], &connect].concat());
     assert!(watched.status.success(), "{}", stderr(&watched));
     let watched: serde_json::Value = serde_json::from_slice(&watched.stdout).unwrap();
-    assert_eq!(watched["state"], "Succeeded", "{watched}");
+    assert_eq!(watched["state"], "succeeded", "{watched}");
     // And its model fetched, later again.
     let out = directory.path().join("later.vtpm");
     let fetched = vtp(&[
