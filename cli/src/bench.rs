@@ -89,10 +89,10 @@ pub struct BenchArgs {
     #[arg(long)]
     peer_sklearn: bool,
     /// Timing repetitions of PCA and BPM; the median is reported.
-    #[arg(long, default_value_t = 3, value_name = "R")]
+    #[arg(long, default_value_t = 3, value_name = "R", value_parser = at_least_one)]
     repeat: usize,
     /// Timed playback steps per component precision.
-    #[arg(long, default_value_t = 2000, value_name = "STEPS")]
+    #[arg(long, default_value_t = 2000, value_name = "STEPS", value_parser = at_least_one)]
     steps: usize,
     /// Small and fast (160 x 120 frames, N = 20, one repetition): checks
     /// that the benchmark runs, measures nothing worth quoting.
@@ -117,14 +117,19 @@ fn spinner(message: &str) -> ProgressBar {
     bar
 }
 
+use vtp_edge::playback::percentile;
+
 fn median(values: &mut [f64]) -> f64 {
     values.sort_by(f64::total_cmp);
-    values[values.len() / 2]
+    percentile(values, 0.5)
 }
 
-fn percentile(sorted: &[f64], fraction: f64) -> f64 {
-    let index = ((sorted.len() as f64 * fraction).ceil() as usize).clamp(1, sorted.len()) - 1;
-    sorted[index]
+/// A count of at least one (a benchmark of nothing measures nothing).
+fn at_least_one(text: &str) -> Result<usize, String> {
+    match text.trim().parse::<usize>() {
+        Ok(count) if count >= 1 => Ok(count),
+        _ => Err(format!("{text:?} is not a count of at least 1")),
+    }
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {

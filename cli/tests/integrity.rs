@@ -536,6 +536,13 @@ fn a_start_off_the_simulated_table_is_refused_up_front() {
 
 #[test]
 fn small_arguments_are_refused_saying_what_is_wanted() {
+    // A benchmark of nothing is refused, not a panic on an empty sample.
+    for flag in ["--steps=0", "--repeat=0"] {
+        refused(
+            &vtp(&["bench", "--quick", flag]),
+            &["is not a count of at least 1"],
+        );
+    }
     let directory = tempfile::tempdir().unwrap();
     let missing_model = directory.path().join("none.vtpm");
     let missing_model = missing_model.to_str().unwrap();

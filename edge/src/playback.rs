@@ -635,7 +635,10 @@ pub enum PlaybackError {
     Spool(#[from] SpoolError),
 }
 
-fn percentile(sorted: &[f64], fraction: f64) -> f64 {
+/// The `fraction` quantile of ascending `sorted` values (nearest rank);
+/// 0 for no values, so a report of nothing is not a panic. The one
+/// percentile of the workspace: playback outcomes and the benchmarks.
+pub fn percentile(sorted: &[f64], fraction: f64) -> f64 {
     if sorted.is_empty() {
         return 0.0;
     }

@@ -14,10 +14,7 @@ use vtp_sim::camera::CameraConfig;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::world::BlockPose;
 
-fn percentile(sorted: &[f64], fraction: f64) -> f64 {
-    let index = ((sorted.len() as f64 * fraction).ceil() as usize).clamp(1, sorted.len()) - 1;
-    sorted[index]
-}
+use vtp_edge::playback::percentile;
 
 fn start_cell() -> Result<SimulatedCell> {
     SimulatedCell::start(&SimulatedCellConfig {
