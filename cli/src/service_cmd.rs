@@ -157,11 +157,21 @@ pub fn runtime() -> Result<tokio::runtime::Runtime> {
         .build()?)
 }
 
+/// Logs on stderr, filtered by `VTP_LOG` (default: info, Zenoh's warnings).
+/// Colours only on a terminal and without `NO_COLOR`: a log file or a
+/// pipe gets plain text. Zenoh's "Scouting delay elapsed before start
+/// conditions are met" warning, which every session that connects to a
+/// router with scouting off prints at start, is left out (its module logs
+/// nothing else a person can act on).
 pub fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_from_env("VTP_LOG")
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,zenoh=warn"));
+    use std::io::IsTerminal;
+    let filter = tracing_subscriber::EnvFilter::try_from_env("VTP_LOG").unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh::net::runtime::orchestrator=error")
+    });
+    let colours = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(colours)
         .with_writer(std::io::stderr)
         .try_init();
 }

@@ -65,6 +65,8 @@ fn service(arguments: &[&str], ready: &str) -> Child {
         seen.push_str(&line);
         seen.push('\n');
         if line.contains(ready) {
+            // Output to a pipe is plain text: no colour codes in logs.
+            assert!(!seen.contains('\u{1b}'), "escape codes in {seen}");
             // Keep draining in the background.
             std::thread::spawn(move || for _ in lines {});
             return child;
