@@ -6,8 +6,8 @@ use crate::sim_cmd::{numbers, two_or_three};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use vtp_edge::evaluation::{
-    Evaluation, EvaluationConfig, Goal, STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM,
-    Start, evaluate_model,
+    Evaluation, EvaluationConfig, Goal, STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG,
+    SUCCESS_POSITION_MM, Start, evaluate_model,
 };
 use vtp_sim::lamps::Lamps;
 use vtp_sim::world::BlockPose;

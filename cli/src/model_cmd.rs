@@ -119,13 +119,19 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
     match &model.calibration {
         Some(c) => println!(
             "             {} from {} demonstration(s) (tolerance {:.2} mm, noise floor {:.1}); playback ends {} ticks after the view's closest approach inside eq. 3",
-            if c.explicit { "given explicitly; calibration data" } else { "read off the final approach" },
+            if c.explicit {
+                "given explicitly; calibration data"
+            } else {
+                "read off the final approach"
+            },
             c.curves.len(),
             c.tolerance_mm,
             c.noise_floor,
             c.settle_ticks
         ),
-        None => println!("             not calibrated (an older model): playback ends at eq. 3's first crossing"),
+        None => println!(
+            "             not calibrated (an older model): playback ends at eq. 3's first crossing"
+        ),
     }
     println!(
         "novelty      {} reference views, stop above {}",

@@ -166,7 +166,9 @@ pub fn runtime() -> Result<tokio::runtime::Runtime> {
 pub fn init_logging() {
     use std::io::IsTerminal;
     let filter = tracing_subscriber::EnvFilter::try_from_env("VTP_LOG").unwrap_or_else(|_| {
-        tracing_subscriber::EnvFilter::new("info,zenoh=warn,zenoh::net::runtime::orchestrator=error")
+        tracing_subscriber::EnvFilter::new(
+            "info,zenoh=warn,zenoh::net::runtime::orchestrator=error",
+        )
     });
     let colours = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
     let _ = tracing_subscriber::fmt()

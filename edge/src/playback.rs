@@ -328,7 +328,9 @@ pub const VIEW_CORRIDOR_MM: f32 = 40.0;
 impl ViewCorridor {
     /// From a model's calibration curves (`None` without a calibration).
     pub fn of(model: &Model) -> Option<ViewCorridor> {
-        Some(ViewCorridor::from_curves(&model.calibration.as_ref()?.curves))
+        Some(ViewCorridor::from_curves(
+            &model.calibration.as_ref()?.curves,
+        ))
     }
 
     /// From the demonstrations' (dE_S, dE_P) curves.
@@ -356,7 +358,11 @@ impl ViewCorridor {
                 let last = ((high / VIEW_CORRIDOR_BIN_MM).floor() as usize).min(bins - 1);
                 for bin in first..=last {
                     let distance = bin as f32 * VIEW_CORRIDOR_BIN_MM;
-                    let t = if high > low { (distance - d0) / (d1 - d0) } else { 0.0 };
+                    let t = if high > low {
+                        (distance - d0) / (d1 - d0)
+                    } else {
+                        0.0
+                    };
                     let value = s0 + t.clamp(0.0, 1.0) * (s1 - s0);
                     expected[bin] = expected[bin].min(value);
                 }
@@ -477,8 +483,7 @@ impl SafetyMonitor {
         }
         let since_progress = tick.steps - self.last_progress.2;
         let since_closest = tick.steps - self.closest_view.1;
-        if since_progress >= config.progress_window || since_closest >= config.closest_view_window
-        {
+        if since_progress >= config.progress_window || since_closest >= config.closest_view_window {
             return Some(StopCause::NoProgress {
                 seconds: (since_progress.min(since_closest) as f64 / TICKS_PER_SECOND) as f32,
                 closest_score_error: self.closest_view.0,
@@ -503,8 +508,7 @@ impl SafetyMonitor {
         if let Some(corridor) = &self.corridor
             && hand_distance > self.position_threshold_mm
             && hand_distance < config.retreat_within_mm
-            && let Some(expected) =
-                corridor.expected(hand_distance - self.position_threshold_mm)
+            && let Some(expected) = corridor.expected(hand_distance - self.position_threshold_mm)
             && tick.score_error < config.view_ahead_fraction * expected
         {
             return Some(StopCause::PartAhead {

@@ -161,10 +161,7 @@ pub fn calibrate(
             position_errors_mm: distances,
         });
     }
-    let read_off = crossings
-        .iter()
-        .copied()
-        .fold(f32::INFINITY, f32::min);
+    let read_off = crossings.iter().copied().fold(f32::INFINITY, f32::min);
     if !read_off.is_finite() {
         return Err(CalibrationError::NoApproach {
             tolerance_mm: settings.tolerance_mm,

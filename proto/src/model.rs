@@ -481,8 +481,7 @@ pub enum ArtifactError {
 impl Model {
     /// Encodes the artifact (header + postcard body + checksum).
     pub fn encode(&self) -> Vec<u8> {
-        let mut bytes =
-            Vec::with_capacity(HEADER_LEN + self.approximate_size() + CHECKSUM_LEN);
+        let mut bytes = Vec::with_capacity(HEADER_LEN + self.approximate_size() + CHECKSUM_LEN);
         bytes.extend_from_slice(&MODEL_MAGIC);
         bytes.extend_from_slice(&MODEL_FORMAT_VERSION.to_le_bytes());
         let mut bytes = postcard::to_extend(self, bytes).expect("encoding to a Vec cannot fail");

@@ -205,7 +205,8 @@ fn wide_starts(mut starts: Vec<Start>) -> Vec<Start> {
             [200.0, 10.0]
         } else {
             let offset = (a.hand_mm[1] - a.block.y_mm)
-                + ((b.hand_mm[1] - b.block.y_mm) - (a.hand_mm[1] - a.block.y_mm)) * s.clamp(0.0, 1.0);
+                + ((b.hand_mm[1] - b.block.y_mm) - (a.hand_mm[1] - a.block.y_mm))
+                    * s.clamp(0.0, 1.0);
             [x - 65.0, y + offset]
         };
         starts.push(Start {
@@ -371,7 +372,11 @@ fn fit(demos: &[SimDemonstration], lighting: LightingMeasure) -> Model {
         outcome.bpm.stop_reason,
         outcome.model.termination.score_threshold,
         outcome.model.termination.position_threshold_mm,
-        outcome.model.calibration.as_ref().map_or(f32::NAN, |c| c.noise_floor),
+        outcome
+            .model
+            .calibration
+            .as_ref()
+            .map_or(f32::NAN, |c| c.noise_floor),
         outcome.model.novelty.stop_threshold,
     );
     outcome.model

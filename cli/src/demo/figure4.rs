@@ -63,7 +63,10 @@ pub fn write(model: &Model, path: &Path) -> Result<bool> {
         for (index, curve) in points.iter().enumerate() {
             let colour = DEMONSTRATION_COLOURS[index % DEMONSTRATION_COLOURS.len()];
             chart
-                .draw_series(LineSeries::new(curve.iter().copied(), colour.stroke_width(2)))?
+                .draw_series(LineSeries::new(
+                    curve.iter().copied(),
+                    colour.stroke_width(2),
+                ))?
                 .label(format!("demonstration {}", index + 1))
                 .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour));
             chart.draw_series(
@@ -74,12 +77,18 @@ pub fn write(model: &Model, path: &Path) -> Result<bool> {
         }
         let red = RGBColor(198, 40, 40);
         chart
-            .draw_series(LineSeries::new([(0.0, t_s), (REACH_MM, t_s)], red.stroke_width(1)))?
+            .draw_series(LineSeries::new(
+                [(0.0, t_s), (REACH_MM, t_s)],
+                red.stroke_width(1),
+            ))?
             .label(format!("T_S = {t_s:.0} (paper: 400)"))
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], red));
         let grey = RGBColor(90, 90, 90);
         chart
-            .draw_series(LineSeries::new([(t_p, 0.0), (t_p, top)], grey.stroke_width(1)))?
+            .draw_series(LineSeries::new(
+                [(t_p, 0.0), (t_p, top)],
+                grey.stroke_width(1),
+            ))?
             .label(format!("T_P = {t_p:.2} mm (paper: 1.5)"))
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], grey));
         chart

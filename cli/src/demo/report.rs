@@ -412,8 +412,7 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
         let _ = write!(
             html,
             "<h2 id=\"fig4\">Fig. 4: eq. 3 calibrated from the demonstrations</h2><figure><img src=\"fig4.svg\"><figcaption>Every frame of each demonstration's final approach of the two-demonstration model: its view error dE_S against its hand distance dE_P from where that demonstration ended. T_P is the tolerance ({:.2} mm); T_S ({:.0}) is where the approaches cross it. Playback ends at the view's closest approach inside both, not at the first crossing. The paper chose T_S = 400 and T_P = 1.5 mm by hand from such curves.</figcaption></figure>",
-            model.model.termination.position_threshold_mm,
-            model.model.termination.score_threshold
+            model.model.termination.position_threshold_mm, model.model.termination.score_threshold
         );
     }
     html.push_str("<figure><img src=\"paths.png\"><figcaption>Fig. 12: hand paths, same frame as above: teaching (blue), playback of the two-demonstration model from the demonstrations' starts (red), the lighting models under darker lamps (amber).</figcaption></figure>");

@@ -61,7 +61,9 @@ fn run_watchdog_at(ticks: &[(f32, f32)], hand_y: f32) -> Option<(u64, StopCause)
 fn the_watchdog_stops_a_stalled_playback_within_3_s_of_its_closest_view() {
     // Converging to 200 at step 40, then stuck there with noise, the hand
     // still 10 mm short.
-    let mut ticks: Vec<(f32, f32)> = (0..40).map(|t| (1000.0 - 20.0 * t as f32, 250.0 + t as f32)).collect();
+    let mut ticks: Vec<(f32, f32)> = (0..40)
+        .map(|t| (1000.0 - 20.0 * t as f32, 250.0 + t as f32))
+        .collect();
     ticks.extend((0..300).map(|t| (205.0 + (t % 3) as f32, 290.0)));
     let (step, cause) = run_watchdog(&ticks).expect("a stalled playback must be stopped");
     let StopCause::NoProgress {
@@ -74,7 +76,12 @@ fn the_watchdog_stops_a_stalled_playback_within_3_s_of_its_closest_view() {
     };
     assert_eq!((closest_score_error, closest_step), (205.0, 41));
     assert!(step - closest_step < 90, "stopped at {step}");
-    assert!(cause.to_string().starts_with("no progress towards the goal for 2.0 s"), "{cause}");
+    assert!(
+        cause
+            .to_string()
+            .starts_with("no progress towards the goal for 2.0 s"),
+        "{cause}"
+    );
 }
 
 #[test]
@@ -84,12 +91,25 @@ fn the_watchdog_stops_a_view_that_drifts_while_the_hand_creeps() {
     // 85 ticks of the closest view.
     let ticks: Vec<(f32, f32)> = (0..300)
         .map(|t| {
-            let view = if t < 30 { 900.0 - 10.0 * t as f32 } else { 600.0 + t as f32 };
+            let view = if t < 30 {
+                900.0 - 10.0 * t as f32
+            } else {
+                600.0 + t as f32
+            };
             (view, 200.0 + 0.6 * t as f32)
         })
         .collect();
     let (step, cause) = run_watchdog(&ticks).expect("a drifting view must be stopped");
-    assert!(matches!(cause, StopCause::NoProgress { closest_step: 30, .. }), "{cause}");
+    assert!(
+        matches!(
+            cause,
+            StopCause::NoProgress {
+                closest_step: 30,
+                ..
+            }
+        ),
+        "{cause}"
+    );
     assert_eq!(step, 30 + 85);
 }
 
@@ -119,7 +139,11 @@ fn the_watchdog_stops_a_hand_moving_away_from_the_goal() {
     // tick (while the view still seems to improve).
     let ticks: Vec<(f32, f32)> = (0..200)
         .map(|t| {
-            let x = if t < 50 { 240.0 + t as f32 } else { 290.0 - 0.2 * (t - 50) as f32 };
+            let x = if t < 50 {
+                240.0 + t as f32
+            } else {
+                290.0 - 0.2 * (t - 50) as f32
+            };
             (1500.0 - 5.0 * t as f32, x)
         })
         .collect();
@@ -466,7 +490,10 @@ fn teach_and_fit(starts: [(BlockPose, [f32; 2]); 2]) -> Taught {
 fn a_model_fitted_on_simulated_demonstrations_carries_calibrated_thresholds() {
     let taught = taught();
     let model = &taught.model;
-    let calibration = model.calibration.as_ref().expect("fitted models are calibrated");
+    let calibration = model
+        .calibration
+        .as_ref()
+        .expect("fitted models are calibrated");
     assert!(!calibration.explicit);
     // T_P is the tolerance; T_S what the final approach showed there: on
     // the simulated cell 250-400 (the paper picked 400 for 1.5 mm).
@@ -477,11 +504,17 @@ fn a_model_fitted_on_simulated_demonstrations_carries_calibrated_thresholds() {
     assert!(calibration.noise_floor > 0.0 && calibration.noise_floor < t_s / 5.0);
     // Every goal was approached pushing towards +x (the goal is at larger
     // x than every start).
-    assert_eq!(calibration.approach_directions.len(), model.termination.goals.len());
+    assert_eq!(
+        calibration.approach_directions.len(),
+        model.termination.goals.len()
+    );
     for direction in &calibration.approach_directions {
         assert!(direction[0] > 0.8, "{direction:?}");
     }
-    assert_eq!(calibration.curves.len() as u32, model.training.demonstrations);
+    assert_eq!(
+        calibration.curves.len() as u32,
+        model.training.demonstrations
+    );
 }
 
 #[test]
@@ -644,7 +677,11 @@ fn a_playback_known_to_fail_is_stopped_promptly_short_of_an_overrun() {
             failed += 1;
             assert!(result.stopped_promptly(), "{}", result.cause);
             assert!(result.outcome.steps - result.outcome.closest_step <= 90);
-            assert!(result.past_goal_mm < 5.0, "{:.1} mm past", result.past_goal_mm);
+            assert!(
+                result.past_goal_mm < 5.0,
+                "{:.1} mm past",
+                result.past_goal_mm
+            );
         }
     }
     assert!(failed > 0, "no start failed: the test would show nothing");
