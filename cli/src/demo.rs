@@ -842,10 +842,6 @@ fn spread_starts(quick: bool) -> Vec<(Start, bool)> {
     for &x in &xs {
         for &y in &ys {
             let inside = (-10.0..=40.0).contains(&y) && (258.0..=272.0).contains(&x);
-            // The hand where the demonstrations put it: 65 mm behind, on
-            // the side away from the goal line.
-            let t = ((y + 10.0) / 50.0).clamp(0.0, 1.0);
-            let hand_y = y - 20.0 + 30.0 * t;
             starts.push((
                 Start {
                     block: BlockPose {
@@ -853,7 +849,7 @@ fn spread_starts(quick: bool) -> Vec<(Start, bool)> {
                         y_mm: y,
                         theta_rad: 0.0,
                     },
-                    hand_mm: [x - 65.0, hand_y],
+                    hand_mm: vtp_edge::evaluation::demonstration_hand(x, y),
                 },
                 inside,
             ));

@@ -7,10 +7,22 @@ use vtp_proto::{ContentHash, Model};
 
 /// Reads and strictly decodes a model file.
 pub fn load(path: &Path) -> Result<(Model, ContentHash, usize)> {
+    let (model, hash, size, _) = read(path)?;
+    Ok((model, hash, size))
+}
+
+/// [`load`], with the format version its header names (read once: a
+/// model is tens of MB).
+fn read(path: &Path) -> Result<(Model, ContentHash, usize, Option<u16>)> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     let model = Model::decode(&bytes)
         .with_context(|| format!("{} is not a usable vtp model", path.display()))?;
-    Ok((model, ContentHash::of(&bytes), bytes.len()))
+    Ok((
+        model,
+        ContentHash::of(&bytes),
+        bytes.len(),
+        vtp_proto::format_of(&bytes),
+    ))
 }
 
 /// A model named as a file or, when the text is NAME@VERSION and no such
@@ -33,7 +45,7 @@ pub fn load_file_or_version(
 }
 
 pub fn show(path: &Path, json: bool) -> Result<()> {
-    let (model, hash, size) = load(path)?;
+    let (model, hash, size, format) = read(path)?;
     let t = &model.training;
     let net = &model.network;
     if json {
@@ -42,7 +54,7 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
             "hash": hash.to_string(),
             "bytes": size,
             "image": {"width": model.image.width, "height": model.image.height},
-            "format": vtp_proto::format_of(&std::fs::read(path)?),
+            "format": format,
             "preprocessing": model.preprocessing,
             "components": model.component_count(),
             "explained_variance_ratio": model.pca.eigenvalues.iter().sum::<f32>() / model.pca.total_variance.max(f32::MIN_POSITIVE),
@@ -82,7 +94,7 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
     let explained: f32 = model.pca.eigenvalues.iter().sum();
     println!("model        {}", path.display());
     println!("hash         {hash} ({size} bytes)");
-    match vtp_proto::format_of(&std::fs::read(path)?) {
+    match format {
         Some(format) if format < vtp_proto::model::MODEL_FORMAT_VERSION => println!(
             "format       {format}: no checksum of its own and no calibrated eq. 3 (ends at the first crossing); retrain for format {}",
             vtp_proto::model::MODEL_FORMAT_VERSION

@@ -142,32 +142,30 @@ impl Evaluation {
 /// waits between parts, mm.
 pub const HOME_HAND_MM: [f32; 2] = [200.0, 10.0];
 
+/// Where the demonstrations put the hand for a block at (x, y) mm: 65 mm
+/// behind it, on the goal line's far side, 20 mm across at y = -10 and
+/// 10 mm at y = 40 (in between, in proportion).
+pub fn demonstration_hand(x_mm: f32, y_mm: f32) -> [f32; 2] {
+    let across = ((y_mm + 10.0) / 50.0).clamp(0.0, 1.0);
+    [x_mm - 65.0, y_mm - 20.0 + 30.0 * across]
+}
+
 /// The spread the trust targets are measured on (seeded, so every run
 /// plays the same): blocks uniformly in x 255-275 mm, y -20-50 mm, turned
 /// up to +-10 deg; every other start with the hand at [`HOME_HAND_MM`],
-/// the others where the demonstrations place it (65 mm behind the block,
-/// 20 mm to the goal line's far side at y = -10, 10 mm at y = 40).
+/// the others at [`demonstration_hand`].
 pub fn trust_starts(seed: u64, count: usize) -> Vec<Start> {
-    // SplitMix64: a seeded uniform source without a dependency.
-    let mut state = seed;
-    let mut uniform = move |low: f32, high: f32| {
-        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^= z >> 31;
-        low + (high - low) * ((z >> 40) as f32 / (1u64 << 24) as f32)
-    };
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     (0..count)
         .map(|index| {
-            let x = uniform(255.0, 275.0);
-            let y = uniform(-20.0, 50.0);
-            let theta = uniform(-10.0, 10.0).to_radians();
+            let x = rng.random_range(255.0..275.0);
+            let y = rng.random_range(-20.0..50.0);
+            let theta = rng.random_range(-10.0f32..10.0).to_radians();
             let hand_mm = if index % 2 == 1 {
                 HOME_HAND_MM
             } else {
-                let across = ((y + 10.0) / 50.0).clamp(0.0, 1.0);
-                [x - 65.0, y - 20.0 + 30.0 * across]
+                demonstration_hand(x, y)
             };
             Start {
                 block: BlockPose {

@@ -434,14 +434,17 @@ impl SafetyMonitor {
     /// The monitor for playing `model`: its novelty level, goals and view
     /// corridor.
     pub fn for_model(config: &PlaybackConfig, model: &Model) -> SafetyMonitor {
-        let mut monitor = SafetyMonitor::new(
+        let monitor = SafetyMonitor::new(
             config,
             model.novelty.stop_threshold,
             GoalApproach::of(model),
         );
-        monitor.corridor = ViewCorridor::of(model);
-        monitor.position_threshold_mm = model.termination.position_threshold_mm;
-        monitor
+        match ViewCorridor::of(model) {
+            Some(corridor) => {
+                monitor.with_corridor(corridor, model.termination.position_threshold_mm)
+            }
+            None => monitor,
+        }
     }
 
     /// The closest view so far: (dE_S, step).
@@ -503,7 +506,7 @@ impl SafetyMonitor {
         let hand_distance = self
             .goals
             .iter()
-            .map(|goal| crate::playback::position_error(tick.hand_mm, goal.hand_mm))
+            .map(|goal| position_error(tick.hand_mm, goal.hand_mm))
             .fold(f32::INFINITY, f32::min);
         if let Some(corridor) = &self.corridor
             && hand_distance > self.position_threshold_mm
@@ -512,10 +515,7 @@ impl SafetyMonitor {
             && tick.score_error < config.view_ahead_fraction * expected
         {
             return Some(StopCause::PartAhead {
-                fraction: tick.score_error
-                    / corridor
-                        .expected(hand_distance - self.position_threshold_mm)
-                        .unwrap_or(f32::INFINITY),
+                fraction: tick.score_error / expected,
                 hand_mm: hand_distance,
             });
         }

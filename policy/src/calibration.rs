@@ -39,6 +39,12 @@ pub struct CalibrationSettings {
     /// The final approach's direction is taken from the hand this far from
     /// its goal, mm.
     pub approach_mm: f32,
+    /// T_S given explicitly: used instead of the one read off, which then
+    /// need not exist (demonstrations that never approach from farther
+    /// than the tolerance still calibrate the rest).
+    pub score_threshold: Option<f32>,
+    /// The tolerance was given explicitly (`--t-p`), not the default.
+    pub tolerance_given: bool,
 }
 
 impl Default for CalibrationSettings {
@@ -49,6 +55,8 @@ impl Default for CalibrationSettings {
             hold_mm: 0.05,
             floor_factor: 3.0,
             approach_mm: 10.0,
+            score_threshold: None,
+            tolerance_given: false,
         }
     }
 }
@@ -161,19 +169,25 @@ pub fn calibrate(
             position_errors_mm: distances,
         });
     }
-    let read_off = crossings.iter().copied().fold(f32::INFINITY, f32::min);
-    if !read_off.is_finite() {
-        return Err(CalibrationError::NoApproach {
-            tolerance_mm: settings.tolerance_mm,
-        });
-    }
+    let score_threshold = match settings.score_threshold {
+        Some(given) => given,
+        None => {
+            let read_off = crossings.iter().copied().fold(f32::INFINITY, f32::min);
+            if !read_off.is_finite() {
+                return Err(CalibrationError::NoApproach {
+                    tolerance_mm: settings.tolerance_mm,
+                });
+            }
+            read_off.max(settings.floor_factor * noise_floor)
+        }
+    };
     Ok(Calibrated {
-        score_threshold: read_off.max(settings.floor_factor * noise_floor),
+        score_threshold,
         position_threshold_mm: settings.tolerance_mm,
         calibration: Calibration {
             tolerance_mm: settings.tolerance_mm,
             noise_floor,
-            explicit: false,
+            explicit: settings.score_threshold.is_some() || settings.tolerance_given,
             settle_ticks: settings.settle_ticks,
             approach_directions,
             curves,
@@ -237,6 +251,20 @@ mod tests {
         (scores, hands)
     }
 
+    fn calibrate_one(
+        scores: &[f32],
+        hands: &[[f32; 2]],
+        settings: &CalibrationSettings,
+    ) -> Result<Calibrated, CalibrationError> {
+        calibrate(
+            &[DemonstrationErrors {
+                score_errors: scores,
+                hand_mm: hands,
+            }],
+            settings,
+        )
+    }
+
     #[test]
     fn thresholds_are_read_off_the_approach_at_the_tolerance() {
         let (scores, hands) = push(300.0, 4.0);
@@ -270,28 +298,15 @@ mod tests {
         // dE_P 3 -> 0 mm in one step, dE_S 900 -> 0: at 1 mm, 300.
         let scores = [900.0, 0.0, 0.0];
         let hands = [[97.0, 0.0], [100.0, 0.0], [100.0, 0.0]];
-        let calibrated = calibrate(
-            &[DemonstrationErrors {
-                score_errors: &scores,
-                hand_mm: &hands,
-            }],
-            &CalibrationSettings::default(),
-        )
-        .unwrap();
+        let calibrated = calibrate_one(&scores, &hands, &CalibrationSettings::default()).unwrap();
         assert!((calibrated.score_threshold - 300.0).abs() < 1e-3);
+        assert!(!calibrated.calibration.explicit);
     }
 
     #[test]
     fn the_noise_floor_bounds_t_s_from_below() {
         let (scores, hands) = push(200.0, 250.0);
-        let calibrated = calibrate(
-            &[DemonstrationErrors {
-                score_errors: &scores,
-                hand_mm: &hands,
-            }],
-            &CalibrationSettings::default(),
-        )
-        .unwrap();
+        let calibrated = calibrate_one(&scores, &hands, &CalibrationSettings::default()).unwrap();
         assert_eq!(calibrated.score_threshold, 750.0);
     }
 
@@ -299,16 +314,23 @@ mod tests {
     fn a_demonstration_that_never_approaches_cannot_calibrate() {
         let scores = [10.0, 5.0, 0.0];
         let hands = [[99.5, 0.0], [99.8, 0.0], [100.0, 0.0]];
-        let error = calibrate(
-            &[DemonstrationErrors {
-                score_errors: &scores,
-                hand_mm: &hands,
-            }],
-            &CalibrationSettings::default(),
-        )
-        .unwrap_err();
+        let error = calibrate_one(&scores, &hands, &CalibrationSettings::default()).unwrap_err();
         assert!(matches!(error, CalibrationError::NoApproach { .. }));
         assert!(error.to_string().contains("--t-s"), "{error}");
+        // With T_S given, the rest is still calibrated, and says so.
+        let given = calibrate_one(
+            &scores,
+            &hands,
+            &CalibrationSettings {
+                score_threshold: Some(350.0),
+                ..CalibrationSettings::default()
+            },
+        )
+        .unwrap();
+        assert_eq!(given.score_threshold, 350.0);
+        assert_eq!(given.position_threshold_mm, 1.0);
+        assert!(given.calibration.explicit);
+        assert_eq!(given.calibration.curves[0].position_errors_mm[0], 0.5);
         assert_eq!(
             calibrate(&[], &CalibrationSettings::default()),
             Err(CalibrationError::NoDemonstrations)

@@ -314,31 +314,12 @@ fn calibrate_termination(
     let mut settings = config.calibration.clone();
     if let Some(position) = config.position_threshold_mm {
         settings.tolerance_mm = position;
+        settings.tolerance_given = true;
     }
-    let read_off = calibration::calibrate(&errors, &settings);
-    let mut calibrated = match (read_off, config.score_threshold) {
-        (Ok(calibrated), _) => calibrated,
-        // Demonstrations too short to read T_S off still play with an
-        // explicit one.
-        (Err(CalibrationError::NoApproach { .. }), Some(score_threshold)) => {
-            let mut lenient = settings.clone();
-            lenient.tolerance_mm = f32::MIN_POSITIVE;
-            let mut calibrated = calibration::calibrate(&errors, &lenient)?;
-            calibrated.position_threshold_mm = settings.tolerance_mm;
-            calibrated.calibration.tolerance_mm = settings.tolerance_mm;
-            calibrated.score_threshold = score_threshold;
-            calibrated
-        }
-        (Err(error), _) => return Err(error.into()),
-    };
-    if let Some(score_threshold) = config.score_threshold {
-        calibrated.score_threshold = score_threshold;
-        calibrated.calibration.explicit = true;
+    if config.score_threshold.is_some() {
+        settings.score_threshold = config.score_threshold;
     }
-    if config.position_threshold_mm.is_some() {
-        calibrated.calibration.explicit = true;
-    }
-    Ok(calibrated)
+    Ok(calibration::calibrate(&errors, &settings)?)
 }
 
 /// The health-check probes' inputs: the first, middle and last captured
