@@ -34,7 +34,7 @@ pub enum IdError {
     },
 }
 
-fn validate(kind: &'static str, value: &str) -> Result<(), IdError> {
+pub(crate) fn validate(kind: &'static str, value: &str) -> Result<(), IdError> {
     if value.is_empty() {
         return Err(IdError::Empty { kind });
     }

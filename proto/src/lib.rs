@@ -15,6 +15,7 @@
 //! - identifiers are validated newtypes ([`ids`]): once you hold a
 //!   [`ids::CellId`], it is valid.
 
+pub mod auth;
 pub mod deployment;
 pub mod episode;
 pub mod ids;

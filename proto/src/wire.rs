@@ -67,6 +67,13 @@ pub fn encode<M: WireMessage>(message: &M) -> Vec<u8> {
     postcard::to_extend(message, bytes).expect("encoding to a Vec cannot fail")
 }
 
+/// Whether `bytes` start with `M`'s tag: for a receiver that takes one of
+/// two message types on one key (a plain request or a signed envelope).
+/// Says nothing about the rest; [`decode`] still checks everything.
+pub fn has_tag<M: WireMessage>(bytes: &[u8]) -> bool {
+    bytes.len() >= 4 && bytes[..4] == M::TAG
+}
+
 /// The message in `bytes`, checked strictly.
 pub fn decode<M: WireMessage>(bytes: &[u8]) -> Result<M, WireError> {
     if bytes.len() < WIRE_HEADER_LEN {
