@@ -32,6 +32,16 @@ pub struct BusArgs {
     /// Find peers by UDP multicast on the local network.
     #[arg(long)]
     multicast_scouting: bool,
+    /// Who this process is: a directory written by `vtp pki issue` (key,
+    /// certificates, credential). With it every link is mutual TLS
+    /// (`tls/HOST:PORT` endpoints) and requests are signed with its key;
+    /// without it, only loopback `tcp/` endpoints are accepted.
+    #[arg(long, value_name = "DIR", env = "VTP_IDENTITY")]
+    pub identity: Option<PathBuf>,
+    /// A site's own Zenoh configuration file (JSON5), read first; vtp's
+    /// settings (mode, endpoints, TLS files, access control) apply over it.
+    #[arg(long, value_name = "FILE")]
+    zenoh_config: Option<PathBuf>,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -66,7 +76,22 @@ impl BusArgs {
             connect: or(&self.connect, default_connect),
             namespace: self.namespace.parse::<Namespace>().context("--namespace")?,
             multicast_scouting: self.multicast_scouting,
+            tls: match self.load_identity()? {
+                Some(identity) => Some(identity.tls().into()),
+                None => None,
+            },
+            access_control: None,
+            site_config: self.zenoh_config.clone(),
         })
+    }
+
+    /// The identity given with `--identity`, loaded and checked.
+    pub fn load_identity(&self) -> Result<Option<vtp_auth::Identity>> {
+        self.identity
+            .as_deref()
+            .map(vtp_auth::Identity::load)
+            .transpose()
+            .context("--identity")
     }
 }
 
