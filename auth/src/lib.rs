@@ -21,11 +21,13 @@
 pub mod acl;
 pub mod authority;
 mod files;
+pub mod gate;
 pub mod identity;
 pub mod policy;
 pub mod verify;
 
 pub use authority::{Authority, PkiError, RosterEntry};
+pub use gate::{Admitted, Gate, Refusal};
 pub use identity::{Identity, IdentityError, TlsFiles};
 pub use policy::{Action, Forbidden, authorize};
 pub use verify::{AuthError, Verified, Verifier};

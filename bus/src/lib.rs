@@ -405,10 +405,20 @@ pub async fn ask<Request: WireMessage, Response: WireMessage>(
     request: &Request,
     timeout: std::time::Duration,
 ) -> Result<Response, AskError> {
+    ask_bytes(session, key, wire::encode(request), timeout).await
+}
+
+/// As [`ask`], with the request already encoded (a signed envelope).
+pub async fn ask_bytes<Response: WireMessage>(
+    session: &Session,
+    key: &str,
+    request: Vec<u8>,
+    timeout: std::time::Duration,
+) -> Result<Response, AskError> {
     let asked = std::time::Instant::now();
     let replies = session
         .get(key)
-        .payload(payload(request))
+        .payload(ZBytes::from(request))
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .timeout(timeout)
         .await

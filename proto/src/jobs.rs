@@ -504,6 +504,14 @@ pub enum JobRequest {
 /// Largest artifact chunk one reply carries (4 MiB).
 pub const MAX_ARTIFACT_CHUNK: u32 = 4 << 20;
 
+impl JobRequest {
+    /// Whether carrying it out changes the queue (then it must be signed,
+    /// in a fleet with an authority); the rest only read.
+    pub fn changes_state(&self) -> bool {
+        matches!(self, JobRequest::Submit { .. } | JobRequest::Cancel { .. })
+    }
+}
+
 impl WireMessage for JobRequest {
     const TAG: [u8; 4] = *b"VJRQ";
     const VERSION: u16 = 1;

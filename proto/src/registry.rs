@@ -491,6 +491,21 @@ pub enum RegistryRequest {
     ArtifactSignature(ContentHash),
 }
 
+impl RegistryRequest {
+    /// Whether carrying it out changes the registry (then it must be
+    /// signed, in a fleet with an authority); the rest only read.
+    pub fn changes_state(&self) -> bool {
+        matches!(
+            self,
+            RegistryRequest::StartRollout { .. }
+                | RegistryRequest::RollbackCell { .. }
+                | RegistryRequest::RollbackRollout { .. }
+                | RegistryRequest::UploadArtifact { .. }
+                | RegistryRequest::Register { .. }
+        )
+    }
+}
+
 impl WireMessage for RegistryRequest {
     const TAG: [u8; 4] = *b"VRRQ";
     const VERSION: u16 = 1;

@@ -7,7 +7,9 @@
 //! [`MAX_ARTIFACT_CHUNK`], so a transfer shows progress and resumes where
 //! it stopped.
 
+use std::sync::Arc;
 use std::time::Duration;
+use vtp_auth::Identity;
 use vtp_bus::AskError;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::keys::Keys;
@@ -60,12 +62,25 @@ pub struct RegistryClient {
     session: Session,
     /// Where the registry's queryable is.
     keys: Keys,
+    /// Signs requests that change state; without it they go unsigned (a
+    /// registry with a fleet authority refuses them).
+    identity: Option<Arc<Identity>>,
 }
 
 impl RegistryClient {
     /// A client of the registry in `keys`' namespace.
     pub fn new(session: Session, keys: Keys) -> RegistryClient {
-        RegistryClient { session, keys }
+        RegistryClient {
+            session,
+            keys,
+            identity: None,
+        }
+    }
+
+    /// The same, signing what changes state as `identity`.
+    pub fn with_identity(mut self, identity: Option<Arc<Identity>>) -> RegistryClient {
+        self.identity = identity;
+        self
     }
 
     /// One request, one answer; a `Refused` answer is an error.
@@ -74,7 +89,13 @@ impl RegistryClient {
         request: &RegistryRequest,
     ) -> Result<RegistryResponse, ClientError> {
         let key = self.keys.registry();
-        match vtp_bus::ask(&self.session, &key, request, REQUEST_TIMEOUT).await {
+        let bytes = match &self.identity {
+            Some(identity) if request.changes_state() => identity
+                .sign(request, self.keys.namespace())
+                .map_err(|error| ClientError::Zenoh(error.to_string()))?,
+            _ => vtp_proto::wire::encode(request),
+        };
+        match vtp_bus::ask_bytes(&self.session, &key, bytes, REQUEST_TIMEOUT).await {
             Ok(RegistryResponse::Refused(reason)) | Err(AskError::ErrorReply(reason)) => {
                 Err(ClientError::Refused(reason))
             }

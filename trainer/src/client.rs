@@ -2,8 +2,10 @@
 //! and the tests use.
 
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
+use vtp_auth::Identity;
 use vtp_bus::{AskError, decode};
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{
@@ -53,20 +55,41 @@ pub enum WaitNotice<'a> {
 /// A trainer, reached through a session.
 #[derive(Clone)]
 pub struct TrainerClient {
+    /// The session requests go out on.
     session: Session,
+    /// Where the trainer's queryable is.
     keys: Keys,
+    /// Signs requests that change state; without it they go unsigned (a
+    /// trainer with a fleet authority refuses them).
+    identity: Option<Arc<Identity>>,
 }
 
 impl TrainerClient {
     /// A client of the trainer in `keys`' namespace.
     pub fn new(session: Session, keys: Keys) -> TrainerClient {
-        TrainerClient { session, keys }
+        TrainerClient {
+            session,
+            keys,
+            identity: None,
+        }
+    }
+
+    /// The same, signing what changes state as `identity`.
+    pub fn with_identity(mut self, identity: Option<Arc<Identity>>) -> TrainerClient {
+        self.identity = identity;
+        self
     }
 
     /// One request, one answer; a `Refused` answer is an error.
     pub async fn request(&self, request: &JobRequest) -> Result<JobResponse, ClientError> {
         let key = self.keys.jobs();
-        match vtp_bus::ask(&self.session, &key, request, REQUEST_TIMEOUT).await {
+        let bytes = match &self.identity {
+            Some(identity) if request.changes_state() => identity
+                .sign(request, self.keys.namespace())
+                .map_err(|error| ClientError::Zenoh(error.to_string()))?,
+            _ => vtp_proto::wire::encode(request),
+        };
+        match vtp_bus::ask_bytes(&self.session, &key, bytes, REQUEST_TIMEOUT).await {
             Ok(JobResponse::Refused(reason)) | Err(AskError::ErrorReply(reason)) => {
                 Err(ClientError::Refused(reason))
             }
