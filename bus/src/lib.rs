@@ -19,6 +19,9 @@ use zenoh::{Session, Wait};
 pub use zenoh;
 
 pub mod datadir;
+pub mod ratelog;
+
+pub use ratelog::{REFUSAL_LOG_INTERVAL, RateLimitedLog};
 
 /// How long a blocking publisher may wait for room in a send queue before
 /// Zenoh closes the transport (dropping what was queued). Zenoh's default,
@@ -290,19 +293,40 @@ pub struct DecodeErrors {
     total: AtomicU64,
     /// (what was being decoded, error kind) -> count.
     by_kind: Mutex<BTreeMap<(&'static str, &'static str), u64>>,
+    /// Which of them are logged: one line per kind per
+    /// [`REFUSAL_LOG_INTERVAL`], so a flood of garbage is not a flood of
+    /// log lines.
+    logged: Mutex<RateLimitedLog<(&'static str, &'static str)>>,
 }
 
 impl DecodeErrors {
-    /// Counts and logs one error while decoding `what` from `key`.
+    /// Counts one error while decoding `what` from `key`, and logs it
+    /// unless one of its kind was logged less than
+    /// [`REFUSAL_LOG_INTERVAL`] ago.
     pub fn record(&self, what: &'static str, key: &str, error: &WireError) {
         self.total.fetch_add(1, Ordering::Relaxed);
+        let kind = (what, error.kind());
         *self
             .by_kind
             .lock()
             .expect("counter lock is never poisoned")
-            .entry((what, error.kind()))
+            .entry(kind)
             .or_default() += 1;
-        tracing::warn!(%key, what, %error, "message refused");
+        let admitted = self
+            .logged
+            .lock()
+            .expect("log gate lock is never poisoned")
+            .admit(kind, std::time::Instant::now());
+        match admitted {
+            None => {}
+            Some(0) => tracing::warn!(%key, what, %error, "message refused"),
+            Some(left_out) => tracing::warn!(
+                %key,
+                what,
+                %error,
+                "message refused ({left_out} more like it refused since the last such line)"
+            ),
+        }
     }
 
     /// Errors so far.

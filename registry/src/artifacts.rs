@@ -5,8 +5,11 @@
 //! synced and renamed into place, so a reader (or a crash) sees the whole
 //! file or none. Storing bytes already stored writes nothing. Every read
 //! checks size and hash, so a damaged file is reported, never served.
+//! An upload, staged on disk ([`crate::uploads`]), is renamed into place
+//! instead of written again.
 
 use crate::store::{Registry, RegistryError, io_error, now_unix_ms, sync_directory};
+use crate::uploads::Staged;
 use sqlx::Row;
 use sqlx::sqlite::SqliteConnection;
 use std::io::{Read, Seek, SeekFrom, Write};
@@ -67,6 +70,26 @@ fn write_artifact_file(path: &Path, bytes: &[u8], hash: &ContentHash) -> Result<
     sync_directory(directory)
 }
 
+/// Moves a staged upload to `path`. The rename replaces a file already
+/// there, atomically: its name is the hash the staged bytes were checked
+/// against, so it held the same bytes or was damaged. Blocking.
+fn adopt_staged_file(staged: Staged, path: &Path) -> Result<(), RegistryError> {
+    let directory = path.parent().expect("artifact paths have a directory");
+    std::fs::create_dir_all(directory).map_err(io_error(directory))?;
+    match std::fs::rename(staged.path(), path) {
+        Ok(()) => staged.moved(),
+        // The artifacts directory was put on another file system: copy,
+        // with the same temporary file, sync and rename. Reads the
+        // artifact into memory once (the upload's completion did already).
+        Err(error) if error.kind() == std::io::ErrorKind::CrossesDevices => {
+            let bytes = std::fs::read(staged.path()).map_err(io_error(staged.path()))?;
+            return write_artifact_file(path, &bytes, &staged.hash());
+        }
+        Err(error) => return Err(io_error(path)(error)),
+    }
+    sync_directory(directory)
+}
+
 impl Registry {
     /// Stores `bytes` as a signed artifact and returns their hash (nothing
     /// is written if they are stored already).
@@ -75,6 +98,25 @@ impl Registry {
         let mut connection = self.pool().acquire().await?;
         self.record_artifact(&mut connection, &hash, bytes.len() as u64)
             .await?;
+        Ok(hash)
+    }
+
+    /// Stores a complete upload as a signed artifact by renaming its
+    /// staging file into place (no copy; the upload synced it), then
+    /// syncing the directory, as [`Registry::put_artifact`] does with its
+    /// temporary file. The caller has validated the bytes.
+    pub async fn put_staged_artifact(&self, staged: Staged) -> Result<ContentHash, RegistryError> {
+        let hash = staged.hash();
+        let size = staged.size();
+        let path = self.root().join(artifact_location(&hash));
+        tokio::task::spawn_blocking(move || adopt_staged_file(staged, &path))
+            .await
+            .map_err(|error| RegistryError::Io {
+                path: artifact_location(&hash),
+                source: std::io::Error::other(error),
+            })??;
+        let mut connection = self.pool().acquire().await?;
+        self.record_artifact(&mut connection, &hash, size).await?;
         Ok(hash)
     }
 

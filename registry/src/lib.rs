@@ -13,7 +13,8 @@
 //! - [`client`] (feature `client`): [`client::RegistryClient`], the
 //!   registry over Zenoh.
 //! - [`service`] (feature `store`): the registry as a Zenoh service: its
-//!   queryable, cell presence, edge reports and signed orders out.
+//!   queryable, cell presence, edge reports and signed orders out; its
+//!   uploads are staged on disk by [`uploads`].
 //!
 //! Who asked is an argument of every command and lands in the append-only
 //! audit history, in the same transaction as the change.
@@ -35,6 +36,8 @@ pub mod fleet;
 pub mod rollout;
 #[cfg(feature = "store")]
 pub mod store;
+#[cfg(feature = "store")]
+pub mod uploads;
 
 #[cfg(feature = "store")]
 pub use artifacts::ArtifactChunk;

@@ -30,17 +30,18 @@
 //! token.
 
 use crate::store::{Registry, RegistryError};
+use crate::uploads::{Progress, UploadError, Uploads};
 use crate::{IssuedOrder, ReportEffect};
-use std::collections::{BTreeSet, HashMap};
+use std::collections::BTreeSet;
 use std::path::PathBuf;
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 use tokio::sync::{Notify, mpsc};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 use vtp_bus::datadir::DataDirLock;
-use vtp_bus::{DecodeErrors, decode, payload};
+use vtp_bus::{DecodeErrors, RateLimitedLog, decode, payload};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
@@ -61,13 +62,19 @@ pub const PRESENCE_QUEUE: usize = 256;
 /// `ordered`, and is signed and sent again when the cell comes back online
 /// or the registry restarts, which makes the edge report again.
 pub const REPORT_QUEUE: usize = 1024;
-/// Artifacts being uploaded at the same time. Full = a new upload takes
-/// the place of the one touched longest ago, whose sender is answered
-/// `received: 0` at its next chunk and starts over.
-pub const MAX_UPLOADS: usize = 4;
-/// Largest artifact accepted for upload (a VGA model with N = 50 is about
-/// 60 MB).
-pub const MAX_UPLOAD_BYTES: u64 = 512 << 20;
+pub use crate::uploads::{
+    MAX_UPLOAD_BYTES, MAX_UPLOAD_BYTES_PER_IDENTITY, MAX_UPLOADS, UPLOAD_IDLE_TIMEOUT,
+};
+/// How often uploads idle for [`UPLOAD_IDLE_TIMEOUT`] are looked for and
+/// deleted (each chunk also expires them first): an idle upload's file is
+/// gone at most this long after its timeout.
+pub const UPLOAD_SWEEP_INTERVAL: std::time::Duration = std::time::Duration::from_secs(10);
+/// Who sends an upload, for [`MAX_UPLOAD_BYTES_PER_IDENTITY`], while
+/// requests carry no authenticated identity: until then every uploader
+/// shares this one quota.
+// TODO(auth): pass the request's authenticated identity to
+// `Serving::upload` instead (its one use, in `try_answer`).
+const UNAUTHENTICATED_UPLOADER: &str = "unauthenticated";
 /// Most audit entries one answer carries (a larger `limit` is cut to it;
 /// page with `after`).
 pub const MAX_AUDIT_PAGE: u32 = 1000;
@@ -92,6 +99,8 @@ pub enum ServiceError {
     Registry(#[from] RegistryError),
     #[error("registry data directory: {0}")]
     DataDir(#[from] vtp_bus::datadir::DataDirError),
+    #[error(transparent)]
+    Uploads(#[from] UploadError),
     #[error("Zenoh: {0}")]
     Zenoh(String),
 }
@@ -173,6 +182,16 @@ impl RegistryService {
         let request_errors = Arc::new(DecodeErrors::default());
         let report_errors = Arc::new(DecodeErrors::default());
         let mut tasks = JoinSet::new();
+        let (uploads, leftovers) = Uploads::open(&config.data)?;
+        if leftovers.files > 0 {
+            tracing::info!(
+                files = leftovers.files,
+                bytes = leftovers.bytes,
+                "partial uploads of a previous run deleted"
+            );
+        }
+        let uploads = Arc::new(Mutex::new(uploads));
+        tasks.spawn(sweep_uploads(uploads.clone(), shutdown.clone()));
 
         let queryable = session
             .declare_queryable(keys.registry())
@@ -184,7 +203,8 @@ impl RegistryService {
                 session: session.clone(),
                 keys: keys.clone(),
                 stats: stats.clone(),
-                uploads: HashMap::new(),
+                uploads,
+                upload_refusals: RateLimitedLog::default(),
             },
             queryable,
             request_errors.clone(),
@@ -349,15 +369,43 @@ async fn publish_orders(
     }
 }
 
-/// One artifact being uploaded.
-struct Upload {
-    /// Its announced size.
-    total: u64,
-    /// The bytes received so far, from offset 0.
-    bytes: Vec<u8>,
-    /// Last chunk received: the oldest is replaced when [`MAX_UPLOADS`]
-    /// are under way.
-    touched: Instant,
+/// Deletes idle uploads every [`UPLOAD_SWEEP_INTERVAL`], so a flood that
+/// stops sending frees its disk without waiting for another chunk.
+async fn sweep_uploads(
+    uploads: Arc<Mutex<Uploads>>,
+    shutdown: CancellationToken,
+) -> Result<(), ServiceError> {
+    let mut ticks = tokio::time::interval(UPLOAD_SWEEP_INTERVAL);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = shutdown.cancelled() => return Ok(()),
+            _ = ticks.tick() => {}
+        }
+        let uploads = uploads.clone();
+        // Removing files blocks.
+        let expired =
+            tokio::task::spawn_blocking(move || lock_uploads(&uploads).expire(Instant::now()))
+                .await
+                .unwrap_or_default();
+        for upload in expired {
+            tracing::info!(
+                artifact = %upload.hash,
+                received = upload.received,
+                total = upload.total,
+                idle_s = UPLOAD_IDLE_TIMEOUT.as_secs(),
+                "idle upload deleted"
+            );
+        }
+    }
+}
+
+/// The uploads, whatever a panicking holder left: every change to them is
+/// complete or undone before anything that can panic.
+fn lock_uploads(uploads: &Mutex<Uploads>) -> std::sync::MutexGuard<'_, Uploads> {
+    uploads
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
 /// What the request server works with.
@@ -370,8 +418,11 @@ struct Serving {
     keys: Keys,
     /// Counters.
     stats: Arc<ServiceStats>,
-    /// Uploads under way, by artifact hash (at most [`MAX_UPLOADS`]).
-    uploads: HashMap<ContentHash, Upload>,
+    /// Uploads under way, staged on disk (shared with [`sweep_uploads`]).
+    uploads: Arc<Mutex<Uploads>>,
+    /// Which refused upload chunks are logged (one line per kind per
+    /// [`vtp_bus::REFUSAL_LOG_INTERVAL`]).
+    upload_refusals: RateLimitedLog<&'static str>,
 }
 
 async fn serve_requests(
@@ -534,7 +585,10 @@ impl Serving {
                 total,
                 offset,
                 bytes,
-            } => self.upload(hash, total, offset, bytes).await?,
+            } => {
+                self.upload(UNAUTHENTICATED_UPLOADER, hash, total, offset, bytes)
+                    .await?
+            }
             RegistryRequest::Register {
                 name,
                 task,
@@ -579,79 +633,69 @@ impl Serving {
         }
     }
 
-    /// One chunk of an upload (see [`RegistryRequest::UploadArtifact`]).
+    /// One chunk of `identity`'s upload (see
+    /// [`RegistryRequest::UploadArtifact`]). The chunk is appended to the
+    /// upload's staging file; the only artifact-sized memory is at
+    /// completion (see below).
     async fn upload(
         &mut self,
+        identity: &str,
         hash: ContentHash,
         total: u64,
         offset: u64,
         bytes: Vec<u8>,
     ) -> Result<RegistryResponse, RegistryError> {
-        let refused = |reason: String| Ok(RegistryResponse::Refused(reason));
         let held = |received: u64| Ok(RegistryResponse::Uploaded { hash, received });
-        if total > MAX_UPLOAD_BYTES {
-            return refused(format!(
-                "an artifact of {total} bytes is larger than the {MAX_UPLOAD_BYTES} accepted"
-            ));
-        }
-        if self.registry.signed_artifact_hash(&hash).await.is_ok() {
-            self.uploads.remove(&hash);
+        if total <= MAX_UPLOAD_BYTES && self.registry.signed_artifact_hash(&hash).await.is_ok() {
+            lock_uploads(&self.uploads).forget(identity, &hash);
             return held(total);
         }
-        if !self.uploads.contains_key(&hash) {
-            if offset != 0 {
-                return held(0);
+        let uploads = self.uploads.clone();
+        let uploader = identity.to_owned();
+        // Appending (and, at the end, syncing) blocks.
+        let progress = tokio::task::spawn_blocking(move || {
+            lock_uploads(&uploads).chunk(&uploader, hash, total, offset, &bytes, Instant::now())
+        })
+        .await
+        .map_err(|error| RegistryError::Io {
+            path: crate::uploads::UPLOADS_DIR.into(),
+            source: std::io::Error::other(error),
+        })?;
+        let staged = match progress {
+            Ok(Progress::Held(received)) => return held(received),
+            Ok(Progress::Complete(staged)) => staged,
+            Err(error) => {
+                if let Some(left_out) = self.upload_refusals.admit(error.kind(), Instant::now()) {
+                    tracing::warn!(
+                        artifact = %hash,
+                        uploader = identity,
+                        %error,
+                        left_out,
+                        "upload chunk refused"
+                    );
+                }
+                return Ok(RegistryResponse::Refused(error.to_string()));
             }
-            if self.uploads.len() >= MAX_UPLOADS
-                && let Some(oldest) = self
-                    .uploads
-                    .iter()
-                    .min_by_key(|(_, upload)| upload.touched)
-                    .map(|(hash, _)| *hash)
-            {
-                tracing::warn!(artifact = %oldest, "upload abandoned for a newer one");
-                self.uploads.remove(&oldest);
-            }
-            self.uploads.insert(
-                hash,
-                Upload {
-                    total,
-                    bytes: Vec::new(),
-                    touched: Instant::now(),
-                },
-            );
-        }
-        let upload = self.uploads.get_mut(&hash).expect("inserted above");
-        if upload.total != total {
-            let announced = upload.total;
-            self.uploads.remove(&hash);
-            return refused(format!(
-                "artifact {hash} was announced as {announced} bytes, now {total}; start again"
-            ));
-        }
-        if offset != upload.bytes.len() as u64 {
-            return held(upload.bytes.len() as u64);
-        }
-        if offset + bytes.len() as u64 > total {
-            self.uploads.remove(&hash);
-            return refused(format!("artifact {hash}: bytes past its {total} announced"));
-        }
-        upload.bytes.extend_from_slice(&bytes);
-        upload.touched = Instant::now();
-        if (upload.bytes.len() as u64) < total {
-            return held(upload.bytes.len() as u64);
-        }
-        let upload = self.uploads.remove(&hash).expect("present");
-        let found = ContentHash::of(&upload.bytes);
-        if found != hash {
-            return refused(format!(
-                "the uploaded bytes hash to {found}, not {hash}; start again"
-            ));
-        }
-        if let Err(error) = Model::decode(&upload.bytes) {
-            return Err(RegistryError::NotAModel(error));
-        }
-        self.registry.put_artifact(&upload.bytes).await?;
+        };
+        // Decoding needs the whole artifact in memory: reading the staged
+        // file once here is the peak of an upload, one artifact (at most
+        // MAX_UPLOAD_BYTES) plus the model decoded from it, freed before
+        // the file is moved into the store. Completions happen one at a
+        // time (this loop answers one request after another).
+        let path = staged.path().to_owned();
+        let decoded = tokio::task::spawn_blocking(move || {
+            std::fs::read(&path)
+                .map_err(crate::store::io_error(&path))
+                .map(|bytes| Model::decode(&bytes).map(drop))
+        })
+        .await
+        .map_err(|error| RegistryError::Io {
+            path: crate::uploads::UPLOADS_DIR.into(),
+            source: std::io::Error::other(error),
+        })??;
+        // Not a model: refused, and the staged file goes with `staged`.
+        decoded.map_err(RegistryError::NotAModel)?;
+        self.registry.put_staged_artifact(staged).await?;
         held(total)
     }
 }
