@@ -18,6 +18,9 @@
 //!   ([`VersionRegistered`], `CongestionControl::Block`) before it answers
 //!   the registration, whoever registered it (the trainer publishing a
 //!   job's model, `vtp register`);
+//! - stages uploaded artifacts on disk ([`crate::uploads`]), bounded per
+//!   uploader and in count, idle ones deleted every
+//!   [`UPLOAD_SWEEP_INTERVAL`];
 //! - declares its own liveliness token (`NS/registry/alive`);
 //! - holds its data directory's lock: a second registry on it is refused.
 //!

@@ -5,6 +5,7 @@
 //! DIR/registry.sqlite            models, versions, cells, rollouts, deployments, audit
 //! DIR/registry.key               ed25519 secret (32 bytes, mode 0600), made at first start
 //! DIR/artifacts/ab/abcd....vtpm  artifacts by blake3, written atomically
+//! DIR/uploads/HASH.N.part       uploads under way (crate::uploads), deleted at start
 //! ```
 
 use crate::trust::{RandomnessError, RegistryKey, SECRET_KEY_LEN};

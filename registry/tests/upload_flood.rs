@@ -37,6 +37,12 @@ const FLOOD_CHUNKS: u64 = 16;
 /// buffers (client, Zenoh, decode).
 const RSS_GROWTH_BOUND: u64 = 64 << 20;
 
+// The flood fits the quota and the count; one more upload does not fit
+// the quota.
+const _: () = assert!(FLOOD_UPLOADS < MAX_UPLOADS as u64);
+const _: () = assert!(FLOOD_UPLOADS * FLOOD_TOTAL <= MAX_UPLOAD_BYTES_PER_IDENTITY);
+const _: () = assert!((FLOOD_UPLOADS + 1) * FLOOD_TOTAL > MAX_UPLOAD_BYTES_PER_IDENTITY);
+
 fn resident_bytes() -> u64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap();
     let line = status
@@ -145,9 +151,6 @@ async fn send_chunk(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flood_of_partial_uploads_is_staged_on_disk_and_refused_past_the_quota() {
-    assert!(FLOOD_UPLOADS < MAX_UPLOADS as u64);
-    assert!(FLOOD_UPLOADS * FLOOD_TOTAL <= MAX_UPLOAD_BYTES_PER_IDENTITY);
-    assert!((FLOOD_UPLOADS + 1) * FLOOD_TOTAL > MAX_UPLOAD_BYTES_PER_IDENTITY);
     let keys = Keys::new("t-upload-flood".parse().unwrap());
     let endpoint = free_loopback_endpoint().unwrap();
     let data = tempfile::tempdir().unwrap();
