@@ -231,3 +231,40 @@ async fn the_audit_history_is_append_only() {
     let rest = registry.audit_entries(first[0].id, 100).await.unwrap();
     assert_eq!(first.len() + rest.len(), audit.len());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_finished_upload_is_moved_into_the_store_not_copied() {
+    use crate::uploads::{Progress, UPLOADS_DIR, Uploads};
+    use std::os::unix::fs::MetadataExt;
+    let dir = tempfile::tempdir().unwrap();
+    let registry = Registry::open(dir.path()).await.unwrap();
+    let (mut uploads, _) = Uploads::open(dir.path()).unwrap();
+    let bytes = model_bytes("staged");
+    let hash = ContentHash::of(&bytes);
+    let total = bytes.len() as u64;
+    let now = std::time::Instant::now();
+    let half = bytes.len() / 2;
+    uploads
+        .chunk("ada", hash, total, 0, &bytes[..half], now)
+        .unwrap();
+    let Progress::Complete(staged) = uploads
+        .chunk("ada", hash, total, half as u64, &bytes[half..], now)
+        .unwrap()
+    else {
+        panic!("not complete");
+    };
+    let inode = std::fs::metadata(staged.path()).unwrap().ino();
+    assert_eq!(registry.put_staged_artifact(staged).await.unwrap(), hash);
+    // The same file, renamed: its inode is the staging file's.
+    let stored = dir.path().join(artifact_location(&hash));
+    assert_eq!(std::fs::metadata(&stored).unwrap().ino(), inode);
+    assert_eq!(
+        std::fs::read_dir(dir.path().join(UPLOADS_DIR))
+            .unwrap()
+            .count(),
+        0
+    );
+    // Recorded with its size (read_artifact checks it) and signed.
+    assert_eq!(registry.read_artifact(&hash).await.unwrap(), bytes);
+    registry.signed_artifact_hash(&hash).await.unwrap();
+}
