@@ -67,6 +67,7 @@ pub const PRESENCE_QUEUE: usize = 256;
 pub const REPORT_QUEUE: usize = 1024;
 pub use crate::uploads::{
     MAX_UPLOAD_BYTES, MAX_UPLOAD_BYTES_PER_IDENTITY, MAX_UPLOADS, UPLOAD_IDLE_TIMEOUT,
+    UPLOAD_STALLED_AFTER,
 };
 /// How often uploads idle for [`UPLOAD_IDLE_TIMEOUT`] are looked for and
 /// deleted (each chunk also expires them first): an idle upload's file is

@@ -38,24 +38,32 @@ pub const UPLOADS_DIR: &str = "uploads";
 /// 60 MB).
 pub const MAX_UPLOAD_BYTES: u64 = 512 << 20;
 
-/// Uploads under way at the same time, whoever sends them. Full = a new
-/// upload is refused ([`UploadError::Full`]); the ones under way keep their
-/// place until they finish or sit idle for [`UPLOAD_IDLE_TIMEOUT`].
+/// Uploads under way at the same time, whoever sends them. Full = the
+/// idlest upload gives way if it is stalled (no bytes for
+/// [`UPLOAD_STALLED_AFTER`]; its sender's next chunk is answered `0` and it
+/// starts over); if none is, the new upload is refused
+/// ([`UploadError::Full`]) and the ones under way keep their place until
+/// they finish, stall or sit idle for [`UPLOAD_IDLE_TIMEOUT`].
 ///
-/// Refused rather than the idlest evicted (the rule before uploads were
-/// staged on disk): with eviction, anyone who starts uploads faster than
-/// an honest sender finishes one cancels every honest upload, over and
-/// over; with refusal a flood only makes newcomers retry, and the idle
-/// timeout frees a stalled sender's place within a minute.
+/// Why not evict the idlest whatever its age (the rule before uploads were
+/// staged on disk): anyone who starts uploads faster than an honest sender
+/// finishes one would cancel every honest upload, over and over. Why not
+/// only refuse: a flood that stopped sending would lock every sender out
+/// for the idle timeout, longer than the trainer retries a refused model
+/// (`MAX_PUBLISH_REFUSALS`, seconds apart). A live sender appends a chunk
+/// far more often than every [`UPLOAD_STALLED_AFTER`], so it is never the
+/// one that gives way.
 pub const MAX_UPLOADS: usize = 4;
 
 /// Bytes one identity may have staged at once: the sum of the announced
 /// `total`s of its uploads under way (reserved when an upload starts, so
-/// an upload once accepted never fails half-way on the quota). Two of the
+/// a live upload once accepted never fails half-way on the quota). Two of the
 /// largest artifacts, so a sender can replace an upload before the old one
-/// has timed out. Full = the new upload is refused with
-/// [`UploadError::QuotaExceeded`], which names the limit; the identity's
-/// uploads under way go on. Refused, not evicted, for the reason given at
+/// has timed out. Full = the identity's own stalled uploads (no bytes for
+/// [`UPLOAD_STALLED_AFTER`]) give way, idlest first, until the new one
+/// fits; if they do not free enough, the new upload is refused with
+/// [`UploadError::QuotaExceeded`], which names the limit, and the
+/// identity's uploads under way go on. The reasons are those given at
 /// [`MAX_UPLOADS`]; once identities are authenticated a flood then only
 /// refuses its own sender.
 pub const MAX_UPLOAD_BYTES_PER_IDENTITY: u64 = 2 * MAX_UPLOAD_BYTES;
@@ -65,6 +73,11 @@ pub const MAX_UPLOAD_BYTES_PER_IDENTITY: u64 = 2 * MAX_UPLOAD_BYTES;
 /// starts over. Only chunks that add bytes count: answering a resent chunk
 /// does not keep an upload alive.
 pub const UPLOAD_IDLE_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// An upload with no new bytes for this long gives way to a new upload
+/// when [`MAX_UPLOADS`] or its identity's quota is full. Ten seconds: a
+/// 4 MiB chunk arrives in that time over anything faster than 400 kB/s.
+pub const UPLOAD_STALLED_AFTER: Duration = Duration::from_secs(10);
 
 /// Why a chunk was not taken. The text is for the person who sent it.
 #[derive(Debug, thiserror::Error)]
@@ -77,9 +90,9 @@ pub enum UploadError {
     TooLarge { total: u64 },
     #[error(
         "uploader {identity} has {staged} bytes of uploads under way: another {total} would pass \
-         the {MAX_UPLOAD_BYTES_PER_IDENTITY} bytes one uploader may stage at once; finish them or \
-         wait {} s for idle ones to expire",
-        UPLOAD_IDLE_TIMEOUT.as_secs()
+         the {MAX_UPLOAD_BYTES_PER_IDENTITY} bytes one uploader may stage at once; finish them, or \
+         an upload of yours with no new bytes for {} s gives way",
+        UPLOAD_STALLED_AFTER.as_secs()
     )]
     QuotaExceeded {
         identity: String,
@@ -88,8 +101,8 @@ pub enum UploadError {
     },
     #[error(
         "the registry is receiving {MAX_UPLOADS} uploads already, the most it takes at once; \
-         try again shortly (an idle upload expires after {} s)",
-        UPLOAD_IDLE_TIMEOUT.as_secs()
+         try again shortly (an upload with no new bytes for {} s gives way)",
+        UPLOAD_STALLED_AFTER.as_secs()
     )]
     Full,
     #[error("artifact {hash} was announced as {announced} bytes, now {total}; start again")]
@@ -364,6 +377,7 @@ impl Uploads {
             // restarted): the sender starts over from 0.
             None if offset != 0 => return Ok(Progress::Held(0)),
             None => {
+                self.make_room(identity, total, now);
                 let staged = self.reserved_by(identity);
                 if staged + total > MAX_UPLOAD_BYTES_PER_IDENTITY {
                     return Err(UploadError::QuotaExceeded {
@@ -417,6 +431,40 @@ impl Uploads {
             size: total,
             path: upload.path,
         }))
+    }
+
+    /// Removes stalled uploads, idlest first, while `identity`'s new upload
+    /// of `total` bytes would not fit: its own, for its quota; anyone's,
+    /// for the count (see [`MAX_UPLOADS`]).
+    fn make_room(&mut self, identity: &str, total: u64, now: Instant) {
+        loop {
+            let over_quota = self.reserved_by(identity) + total > MAX_UPLOAD_BYTES_PER_IDENTITY;
+            let full = self.uploads.len() >= MAX_UPLOADS;
+            if !over_quota && !full {
+                return;
+            }
+            let Some(stalled) = self
+                .uploads
+                .iter()
+                .filter(|((who, _), upload)| {
+                    now.saturating_duration_since(upload.touched) >= UPLOAD_STALLED_AFTER
+                        && (!over_quota || who == identity)
+                })
+                .min_by_key(|(_, upload)| upload.touched)
+                .map(|(key, _)| key.clone())
+            else {
+                return;
+            };
+            if let Some(upload) = self.uploads.remove(&stalled) {
+                tracing::info!(
+                    artifact = %stalled.1,
+                    uploader = %stalled.0,
+                    received = upload.received,
+                    total = upload.total,
+                    "a stalled upload gave way to a new one"
+                );
+            }
+        }
     }
 
     fn create(
@@ -662,6 +710,90 @@ mod tests {
         assert!(matches!(error, UploadError::Full), "{error}");
         assert!(error.to_string().contains(&MAX_UPLOADS.to_string()));
         assert_eq!(staging_files(data.path()).len(), MAX_UPLOADS);
+    }
+
+    #[test]
+    fn stalled_uploads_give_way_to_new_ones_and_live_ones_do_not() {
+        let data = tempfile::tempdir().unwrap();
+        let (mut uploads, _) = Uploads::open(data.path()).unwrap();
+        let t0 = Instant::now();
+        let at = |seconds: u64| t0 + Duration::from_secs(seconds);
+        let hash = |n: u8| ContentHash([n; 32]);
+        let start = |uploads: &mut Uploads, who: &str, n: u8, total: u64, time| {
+            uploads.chunk(who, hash(n), total, 0, &[0; 10], time)
+        };
+        // Started 2 s apart: at 13 s, 1 and 2 are stalled, 3 and 4 are not.
+        held(start(&mut uploads, ADA, 1, MAX_UPLOAD_BYTES, at(0)).unwrap());
+        held(start(&mut uploads, "bob", 2, 100, at(2)).unwrap());
+        held(start(&mut uploads, ADA, 3, MAX_UPLOAD_BYTES, at(4)).unwrap());
+        held(start(&mut uploads, "bob", 4, 100, at(6)).unwrap());
+        assert_eq!(uploads.len(), MAX_UPLOADS);
+
+        // The count is full: the idlest stalled upload, whoever's, gives way.
+        held(start(&mut uploads, "eve", 5, 100, at(13)).unwrap());
+        assert_eq!(uploads.len(), MAX_UPLOADS);
+        assert_eq!(
+            held(
+                uploads
+                    .chunk(ADA, hash(1), MAX_UPLOAD_BYTES, 10, &[0; 10], at(13))
+                    .unwrap()
+            ),
+            0,
+            "the upload that gave way starts over"
+        );
+        held(start(&mut uploads, "eve", 6, 100, at(13)).unwrap());
+        // Now none is stalled: refused, and the live ones keep their place.
+        let error = start(&mut uploads, "eve", 7, 100, at(13)).unwrap_err();
+        assert!(matches!(error, UploadError::Full), "{error}");
+        for (who, n, total) in [(ADA, 3, MAX_UPLOAD_BYTES), ("bob", 4, 100), ("eve", 5, 100)] {
+            assert_eq!(
+                held(
+                    uploads
+                        .chunk(who, hash(n), total, 10, &[0; 10], at(13))
+                        .unwrap()
+                ),
+                20
+            );
+        }
+        assert_eq!(staging_files(data.path()).len(), MAX_UPLOADS);
+    }
+
+    #[test]
+    fn past_its_quota_only_an_identitys_own_stalled_uploads_give_way() {
+        let data = tempfile::tempdir().unwrap();
+        let (mut uploads, _) = Uploads::open(data.path()).unwrap();
+        let t0 = Instant::now();
+        let at = |seconds: u64| t0 + Duration::from_secs(seconds);
+        let hash = |n: u8| ContentHash([n; 32]);
+        held(
+            uploads
+                .chunk("bob", hash(9), 100, 0, &[0; 10], at(0))
+                .unwrap(),
+        );
+        held(
+            uploads
+                .chunk(ADA, hash(1), MAX_UPLOAD_BYTES, 0, &[0; 10], at(0))
+                .unwrap(),
+        );
+        held(
+            uploads
+                .chunk(ADA, hash(2), MAX_UPLOAD_BYTES, 0, &[0; 10], at(5))
+                .unwrap(),
+        );
+        // Ada's quota is full; her upload 1 has stalled and gives way.
+        held(uploads.chunk(ADA, hash(3), 1, 0, &[], at(10)).unwrap());
+        assert_eq!(uploads.reserved_by(ADA), MAX_UPLOAD_BYTES + 1);
+        // Another would need ada's live upload 2's room: refused, though
+        // bob's upload has stalled too (it is not ada's to take).
+        let error = uploads
+            .chunk(ADA, hash(4), MAX_UPLOAD_BYTES, 0, &[0; 10], at(10))
+            .unwrap_err();
+        assert!(
+            matches!(error, UploadError::QuotaExceeded { .. }),
+            "{error}"
+        );
+        assert_eq!(uploads.len(), 3);
+        assert_eq!(uploads.reserved_by("bob"), 100);
     }
 
     #[test]
