@@ -3,7 +3,7 @@
 //! live in staging files, not in the registry's memory (the service runs
 //! in this process, so this process's resident set is the registry's), and
 //! one uploader's flood past its quota is refused while an honest artifact
-//! still goes through.
+//! still goes through. Staging files a crash left are gone at start.
 //!
 //! Alone in its test binary, so no other test's allocations move the
 //! resident-set figures.
@@ -158,6 +158,13 @@ async fn a_flood_of_partial_uploads_is_staged_on_disk_and_refused_past_the_quota
     let router = vtp_bus::open(&bus(BusConfig::router(&endpoint)))
         .await
         .unwrap();
+    // What a crashed run left: deleted when the service starts.
+    std::fs::create_dir_all(data.path().join(UPLOADS_DIR)).unwrap();
+    std::fs::write(
+        data.path().join(UPLOADS_DIR).join("left-by-a-crash.part"),
+        vec![0u8; 1 << 20],
+    )
+    .unwrap();
     let shutdown = CancellationToken::new();
     let service = RegistryService::start(
         &RegistryConfig {
@@ -173,6 +180,7 @@ async fn a_flood_of_partial_uploads_is_staged_on_disk_and_refused_past_the_quota
         .await
         .unwrap();
     let client = RegistryClient::new(sender, keys.clone());
+    assert_eq!(staged_on_disk(data.path()), (0, 0));
 
     let chunk = u64::from(MAX_ARTIFACT_CHUNK);
     let hash = |n: u64| ContentHash([n as u8 + 1; 32]);
