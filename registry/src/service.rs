@@ -650,6 +650,8 @@ impl Serving {
         bytes: Vec<u8>,
     ) -> Result<RegistryResponse, RegistryError> {
         let held = |received: u64| Ok(RegistryResponse::Uploaded { hash, received });
+        // Stored already: nothing to receive (a total past the limit is
+        // refused below, stored or not, as before).
         if total <= MAX_UPLOAD_BYTES && self.registry.signed_artifact_hash(&hash).await.is_ok() {
             lock_uploads(&self.uploads).forget(identity, &hash);
             return held(total);
