@@ -465,8 +465,24 @@ impl DecodeErrors {
     /// unless one of its kind was logged less than
     /// [`REFUSAL_LOG_INTERVAL`] ago.
     pub fn record(&self, what: &'static str, key: &str, error: &WireError) {
+        self.record_kind(what, error.kind(), key, error);
+    }
+
+    /// Records a message the admission gate refused (unsigned, forged,
+    /// replayed, a role that may not), counted under its kind.
+    pub fn record_refusal(&self, what: &'static str, key: &str, refusal: &vtp_auth::Refusal) {
+        self.record_kind(what, refusal.kind(), key, refusal);
+    }
+
+    fn record_kind(
+        &self,
+        what: &'static str,
+        kind: &'static str,
+        key: &str,
+        error: &dyn std::fmt::Display,
+    ) {
         self.total.fetch_add(1, Ordering::Relaxed);
-        let kind = (what, error.kind());
+        let kind = (what, kind);
         *self
             .by_kind
             .lock()

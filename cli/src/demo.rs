@@ -322,6 +322,8 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
             scheduler: SchedulerConfig::default(),
             auto_train: Vec::new(),
             publish: false,
+            authority: None,
+            identity: None,
         },
         router.clone(),
         shutdown.clone(),

@@ -28,7 +28,8 @@ pub struct FleetArgs {
     /// JSON instead of a table.
     #[arg(long)]
     json: bool,
-    /// Who asks (kept in the registry's audit history).
+    /// Who asks, for a registry without a fleet authority. With
+    /// --identity the registry records the key's holder instead.
     #[arg(long = "as", default_value = "operator")]
     requested_by: String,
     #[command(flatten)]
@@ -112,8 +113,12 @@ fn cell(text: &str) -> Result<CellId> {
 
 async fn client(bus: &BusArgs) -> Result<(zenoh::Session, RegistryClient)> {
     let config = bus.config(BusMode::Client, &[], &["tcp/127.0.0.1:7447"])?;
+    let identity = bus.load_identity()?.map(std::sync::Arc::new);
     let session = vtp_bus::open(&config).await?;
-    Ok((session.clone(), RegistryClient::new(session, config.keys())))
+    Ok((
+        session.clone(),
+        RegistryClient::new(session, config.keys()).with_identity(identity),
+    ))
 }
 
 /// Runs `work` with a registry client, then closes the session.
@@ -137,14 +142,16 @@ pub fn registry(args: &RegistryArgs) -> Result<()> {
     crate::service_cmd::init_logging();
     let bus = args
         .bus
-        .config(BusMode::Router, &["tcp/0.0.0.0:7447"], &[])?;
+        .config(BusMode::Router, &["tcp/127.0.0.1:7447"], &[])?;
     let runtime = crate::service_cmd::runtime()?;
     let shutdown = crate::service_cmd::shutdown_on_signal(&runtime);
     runtime.block_on(async {
         let session = vtp_bus::open(&bus).await?;
+        let identity = args.bus.service_identity(vtp_proto::auth::Role::Registry)?;
         let config = RegistryConfig {
             data: args.data.clone(),
             keys: bus.keys(),
+            authority: identity.as_ref().map(|identity| identity.authority_key()),
         };
         let started = service::RegistryService::start(&config, session.clone(), shutdown.clone())
             .await?;

@@ -14,10 +14,14 @@ use vtp_trainer::scheduler::SchedulerConfig;
 use vtp_trainer::service::{self, TrainerConfig};
 use vtp_trainer::store::Store;
 
+/// Where the fleet's router is by default for a process with an identity.
+pub const DEFAULT_ROUTER_TLS: &str = "tls/localhost:7447";
+
 /// How a service joins the Zenoh network.
 #[derive(clap::Args, Clone, Debug)]
 pub struct BusArgs {
-    /// Endpoints to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    /// Endpoints to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; beyond
+    /// loopback only tls/ endpoints with --identity).
     #[arg(long, value_name = "ENDPOINT")]
     listen: Vec<String>,
     /// Endpoints to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).
@@ -58,6 +62,21 @@ impl BusArgs {
         default_listen: &[&str],
         default_connect: &[&str],
     ) -> Result<BusConfig> {
+        let identity = self.load_identity()?;
+        // With an identity and nothing else said, the process is a client
+        // of the fleet's router (`vtp router`) on this machine, over TLS.
+        // (An edge stays a peer: a client cannot open while its router is
+        // down, and an edge must record anyway.)
+        let (default_mode, default_listen, default_connect): (BusMode, &[&str], &[&str]) =
+            if identity.is_some() && self.mode.is_none() && self.listen.is_empty() {
+                let mode = match default_mode {
+                    BusMode::Router => BusMode::Client,
+                    other => other,
+                };
+                (mode, &[], &[DEFAULT_ROUTER_TLS])
+            } else {
+                (default_mode, default_listen, default_connect)
+            };
         let or = |given: &Vec<String>, default: &[&str]| {
             if given.is_empty() {
                 default.iter().map(|s| s.to_string()).collect()
@@ -76,13 +95,34 @@ impl BusArgs {
             connect: or(&self.connect, default_connect),
             namespace: self.namespace.parse::<Namespace>().context("--namespace")?,
             multicast_scouting: self.multicast_scouting,
-            tls: match self.load_identity()? {
-                Some(identity) => Some(identity.tls().into()),
-                None => None,
-            },
+            tls: identity.map(|identity| identity.tls().into()),
             access_control: None,
             site_config: self.zenoh_config.clone(),
         })
+    }
+
+    /// The identity given with `--identity`, which a service of `role`
+    /// must hold (the router's access control lets each role use only its
+    /// own keys, so another role's bundle would fail later and obscurely).
+    pub fn service_identity(
+        &self,
+        role: vtp_proto::auth::Role,
+    ) -> Result<Option<vtp_auth::Identity>> {
+        let identity = self.load_identity()?;
+        if let Some(identity) = &identity {
+            if identity.role() != role {
+                anyhow::bail!(
+                    "--identity {}: that is {}'s bundle, issued as {}; this service needs one issued with `vtp pki issue --role {role}`",
+                    self.identity
+                        .as_deref()
+                        .unwrap_or(std::path::Path::new(""))
+                        .display(),
+                    identity.name(),
+                    identity.role(),
+                );
+            }
+        }
+        Ok(identity)
     }
 
     /// The identity given with `--identity`, loaded and checked.
@@ -223,9 +263,10 @@ pub fn shutdown_on_signal(runtime: &tokio::runtime::Runtime) -> CancellationToke
 
 pub fn trainer(args: &TrainerArgs) -> Result<()> {
     init_logging();
+    let identity = args.bus.service_identity(vtp_proto::auth::Role::Trainer)?;
     let bus = args
         .bus
-        .config(BusMode::Router, &["tcp/0.0.0.0:7447"], &[])?;
+        .config(BusMode::Router, &["tcp/127.0.0.1:7447"], &[])?;
     let auto_train = args
         .auto_train
         .iter()
@@ -261,6 +302,8 @@ pub fn trainer(args: &TrainerArgs) -> Result<()> {
                 },
                 auto_train,
                 publish: args.publish,
+                authority: identity.as_ref().map(|identity| identity.authority_key()),
+                identity: identity.map(std::sync::Arc::new),
             },
             session.clone(),
             shutdown,
@@ -274,6 +317,16 @@ pub fn trainer(args: &TrainerArgs) -> Result<()> {
 pub fn edge(args: &EdgeArgs) -> Result<()> {
     init_logging();
     let cell: CellId = args.cell.parse().context("--cell")?;
+    let identity = args.bus.service_identity(vtp_proto::auth::Role::Cell)?;
+    if let Some(identity) = &identity {
+        if identity.name() != cell.as_str() {
+            anyhow::bail!(
+                "--identity is {}'s, not {cell}'s: a cell streams and reports only as itself",
+                identity.name()
+            );
+        }
+    }
+    let identity = identity.map(std::sync::Arc::new);
     // Peer, not client: a client cannot open without its router, and an
     // edge must start (and record) while the link is down.
     let bus = args
@@ -306,6 +359,7 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
                         registry_key: *registry_key,
                         image: args.camera_size,
                         precision: args.precision,
+                        identity: identity.clone(),
                     },
                     session.clone(),
                     shutdown.clone(),

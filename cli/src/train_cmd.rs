@@ -44,7 +44,8 @@ pub struct TrainArgs {
     /// With --wait: write the model here (a file `vtp play` takes).
     #[arg(long, value_name = "MODEL.vtpm", requires = "wait")]
     out: Option<PathBuf>,
-    /// Who asks (kept with the job).
+    /// Who asks, for a trainer without a fleet authority. With --identity
+    /// the trainer records the key's holder instead.
     #[arg(long = "as", default_value = "operator")]
     requested_by: String,
     /// One JSON object at the end instead of text.
@@ -88,8 +89,12 @@ pub struct JobsArgs {
 
 async fn client(bus: &BusArgs) -> Result<(zenoh::Session, TrainerClient)> {
     let config = bus.config(BusMode::Client, &[], &["tcp/127.0.0.1:7447"])?;
+    let identity = bus.load_identity()?.map(std::sync::Arc::new);
     let session = vtp_bus::open(&config).await?;
-    Ok((session.clone(), TrainerClient::new(session, config.keys())))
+    Ok((
+        session.clone(),
+        TrainerClient::new(session, config.keys()).with_identity(identity),
+    ))
 }
 
 pub fn train(args: &TrainArgs) -> Result<()> {

@@ -79,6 +79,10 @@ pub struct DeployConfig {
     pub image: ImageSize,
     /// The precision playback projects with; the health check uses it.
     pub precision: ComponentPrecision,
+    /// The cell's identity: every report is signed with it (a registry
+    /// with a fleet authority takes a cell's reports only from that cell's
+    /// key). `None`: reports go unsigned (a registry without an authority).
+    pub identity: Option<std::sync::Arc<vtp_auth::Identity>>,
 }
 
 /// What the agent has done, for status output and tests.
@@ -580,9 +584,19 @@ impl Worker {
             outcome,
             at_unix_ms: now_unix_ms(),
         };
+        let bytes = match &self.config.identity {
+            Some(identity) => match identity.sign(&report, self.config.keys.namespace()) {
+                Ok(signed) => zenoh::bytes::ZBytes::from(signed),
+                Err(error) => {
+                    tracing::warn!(%error, "signing a report");
+                    return;
+                }
+            },
+            None => payload(&report),
+        };
         match self
             .session
-            .put(self.config.keys.report(&self.config.cell), payload(&report))
+            .put(self.config.keys.report(&self.config.cell), bytes)
             .congestion_control(zenoh::qos::CongestionControl::Block)
             .await
         {

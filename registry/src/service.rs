@@ -43,8 +43,10 @@ use std::time::Instant;
 use tokio::sync::{Notify, mpsc};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
+use vtp_auth::{Action, Admitted, Gate, Refusal, Verifier};
 use vtp_bus::datadir::DataDirLock;
-use vtp_bus::{DecodeErrors, RateLimitedLog, decode, payload};
+use vtp_bus::{DecodeErrors, RateLimitedLog, payload};
+use vtp_proto::auth::{Credential, Role};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
@@ -73,11 +75,10 @@ pub use crate::uploads::{
 /// deleted (each chunk also expires them first): an idle upload's file is
 /// gone at most this long after its timeout.
 pub const UPLOAD_SWEEP_INTERVAL: std::time::Duration = std::time::Duration::from_secs(10);
-/// Who sends an upload, for [`MAX_UPLOAD_BYTES_PER_IDENTITY`], while
-/// requests carry no authenticated identity: until then every uploader
-/// shares this one quota.
-// TODO(auth): pass the request's authenticated identity to
-// `Serving::upload` instead (its one use, in `try_answer`).
+/// Who sends an upload, for [`MAX_UPLOAD_BYTES_PER_IDENTITY`], when the
+/// registry runs without a fleet authority (one machine, open gate): every
+/// uploader then shares this one quota. With an authority, the quota is
+/// the signer's.
 const UNAUTHENTICATED_UPLOADER: &str = "unauthenticated";
 /// Most audit entries one answer carries (a larger `limit` is cut to it;
 /// page with `after`).
@@ -94,6 +95,24 @@ pub struct RegistryConfig {
     pub data: PathBuf,
     /// Keys of the fleet's namespace.
     pub keys: Keys,
+    /// The fleet authority's public key: every state change (rollout,
+    /// rollback, upload, register) must then be signed by a holder whose
+    /// role allows it, and every cell report by that cell. `None`: no
+    /// authority (one machine, loopback only): names are taken as claimed.
+    pub authority: Option<[u8; vtp_proto::auth::PUBLIC_KEY_LEN]>,
+}
+
+impl RegistryConfig {
+    /// The admission rule this configuration asks for.
+    fn gate(&self) -> Result<Gate, ServiceError> {
+        Ok(match &self.authority {
+            Some(key) => Gate::fleet(
+                Verifier::new(key, self.keys.namespace())
+                    .map_err(|error| ServiceError::Authority(error.to_string()))?,
+            ),
+            None => Gate::open(),
+        })
+    }
 }
 
 /// Why the registry service stopped or did not start.
@@ -107,6 +126,8 @@ pub enum ServiceError {
     Uploads(#[from] UploadError),
     #[error("Zenoh: {0}")]
     Zenoh(String),
+    #[error("--authority: {0}")]
+    Authority(String),
 }
 
 fn zenoh_error(error: impl std::fmt::Display) -> ServiceError {
@@ -126,6 +147,12 @@ pub struct ServiceStats {
     /// Reports refused because the cell in the report is not the cell of
     /// the key it came on.
     pub reports_misaddressed: AtomicU64,
+    /// Reports refused by the gate: unsigned, not signed by that cell, a
+    /// replayed nonce, another fleet's credential.
+    pub reports_refused: AtomicU64,
+    /// Requests refused by the gate (unsigned state changes, bad or
+    /// replayed signatures, a role that may not).
+    pub requests_refused: AtomicU64,
     /// Times [`PRESENCE_QUEUE`] overflowed and presence was read afresh.
     pub presence_resyncs: AtomicU64,
     /// New versions announced on `NS/registry/versions`.
@@ -174,6 +201,15 @@ impl RegistryService {
         shutdown: CancellationToken,
     ) -> Result<RegistryService, ServiceError> {
         let lock = DataDirLock::acquire(&config.data, "vtp registry")?;
+        let request_gate = config.gate()?;
+        let report_gate = std::sync::Mutex::new(config.gate()?);
+        if request_gate.checks_signatures() {
+            tracing::info!("signed requests required (fleet authority pinned)");
+        } else {
+            tracing::warn!(
+                "no fleet authority (--authority): requests are taken with the names they claim; use only on one machine"
+            );
+        }
         let registry = Registry::open(&config.data).await?;
         let resumed = registry.resume_after_restart().await?;
         tracing::info!(
@@ -209,6 +245,7 @@ impl RegistryService {
                 stats: stats.clone(),
                 uploads,
                 upload_refusals: RateLimitedLog::default(),
+                gate: request_gate,
             },
             queryable,
             request_errors.clone(),
@@ -239,10 +276,28 @@ impl RegistryService {
                 let stats = stats.clone();
                 move |sample| {
                     let key = sample.key_expr().as_str();
-                    let report = match decode::<DeploymentReport>(sample.payload()) {
-                        Ok(report) => report,
-                        Err(error) => return errors.record("deployment report", key, &error),
+                    let bytes = sample.payload().to_bytes();
+                    let mut gate = report_gate.lock().unwrap_or_else(|poison| poison.into_inner());
+                    let report = match gate.admit::<DeploymentReport>(&bytes) {
+                        Ok(admitted) => {
+                            if let Err(refusal) = gate.authorize(
+                                admitted.signer.as_ref(),
+                                Action::ReportDeployment(&admitted.message.cell),
+                            ) {
+                                stats.reports_refused.fetch_add(1, Ordering::Relaxed);
+                                return errors.record_refusal("deployment report", key, &refusal);
+                            }
+                            admitted.message
+                        }
+                        Err(Refusal::Malformed(error)) => {
+                            return errors.record("deployment report", key, &error);
+                        }
+                        Err(refusal) => {
+                            stats.reports_refused.fetch_add(1, Ordering::Relaxed);
+                            return errors.record_refusal("deployment report", key, &refusal);
+                        }
                     };
+                    drop(gate);
                     if keys.cell_of(key).as_ref() != Some(&report.cell) {
                         stats.reports_misaddressed.fetch_add(1, Ordering::Relaxed);
                         tracing::warn!(%key, cell = %report.cell, "report on another cell's key refused");
@@ -427,6 +482,43 @@ struct Serving {
     /// Which refused upload chunks are logged (one line per kind per
     /// [`vtp_bus::REFUSAL_LOG_INTERVAL`]).
     upload_refusals: RateLimitedLog<&'static str>,
+    /// Who may ask what (signatures, roles, replays).
+    gate: Gate,
+}
+
+/// The state change a request asks for, if any (reads have none).
+fn action_of(request: &RegistryRequest) -> Option<Action<'static>> {
+    match request {
+        RegistryRequest::StartRollout { .. } => Some(Action::StartRollout),
+        RegistryRequest::RollbackCell { .. } | RegistryRequest::RollbackRollout { .. } => {
+            Some(Action::Rollback)
+        }
+        RegistryRequest::UploadArtifact { .. } => Some(Action::UploadArtifact),
+        RegistryRequest::Register { .. } => Some(Action::RegisterModel),
+        _ => None,
+    }
+}
+
+/// Puts the verified signer's name where the request claims one, so the
+/// audit history names the key's holder, never what the sender wrote. The
+/// trainer registers on behalf of the operator who submitted the job (it
+/// checked that signature): both names are kept.
+fn name_the_signer(request: &mut RegistryRequest, signer: &Credential) {
+    match request {
+        RegistryRequest::StartRollout { requested_by, .. }
+        | RegistryRequest::RollbackCell { requested_by, .. }
+        | RegistryRequest::RollbackRollout { requested_by, .. } => {
+            *requested_by = signer.name.to_string();
+        }
+        RegistryRequest::Register { created_by, .. } => {
+            *created_by = if signer.role == Role::Trainer && !created_by.is_empty() {
+                format!("{created_by} via {}", signer.name)
+            } else {
+                signer.name.to_string()
+            };
+        }
+        _ => {}
+    }
 }
 
 async fn serve_requests(
@@ -445,14 +537,21 @@ async fn serve_requests(
                 Err(_) => return Ok(()),
             },
         };
-        let response = match query.payload().map(decode::<RegistryRequest>) {
+        let admitted = query
+            .payload()
+            .map(|bytes| serving.gate.admit::<RegistryRequest>(&bytes.to_bytes()));
+        let response = match admitted {
             // Artifact chunks are read-only and large: served by their own
             // tasks, so one slow cell's transfer does not hold up every
             // other cell's, nor the fleet manager's commands.
-            Some(Ok(RegistryRequest::Artifact {
-                hash,
-                offset,
-                max_bytes,
+            Some(Ok(Admitted {
+                message:
+                    RegistryRequest::Artifact {
+                        hash,
+                        offset,
+                        max_bytes,
+                    },
+                ..
             })) => {
                 let permit = chunk_readers
                     .clone()
@@ -477,10 +576,21 @@ async fn serve_requests(
                 while chunk_tasks.try_join_next().is_some() {}
                 continue;
             }
-            Some(Ok(request)) => serving.answer(request).await,
-            Some(Err(error)) => {
+            Some(Ok(admitted)) => {
+                let key = query.key_expr().as_str().to_owned();
+                serving.answer(admitted, &key, &errors).await
+            }
+            Some(Err(Refusal::Malformed(error))) => {
                 errors.record("registry request", query.key_expr().as_str(), &error);
                 RegistryResponse::Refused(format!("the request does not decode: {error}"))
+            }
+            Some(Err(refusal)) => {
+                serving
+                    .stats
+                    .requests_refused
+                    .fetch_add(1, Ordering::Relaxed);
+                errors.record_refusal("registry request", query.key_expr().as_str(), &refusal);
+                RegistryResponse::Refused(refusal.to_string())
             }
             None => RegistryResponse::Refused("a registry request needs a payload".into()),
         };
@@ -500,8 +610,31 @@ async fn reply(query: &zenoh::query::Query, response: &RegistryResponse) {
 }
 
 impl Serving {
-    async fn answer(&mut self, request: RegistryRequest) -> RegistryResponse {
-        match self.try_answer(request).await {
+    async fn answer(
+        &mut self,
+        admitted: Admitted<RegistryRequest>,
+        key: &str,
+        errors: &DecodeErrors,
+    ) -> RegistryResponse {
+        let Admitted {
+            message: mut request,
+            signer,
+        } = admitted;
+        if let Some(action) = action_of(&request) {
+            if let Err(refusal) = self.gate.authorize(signer.as_ref(), action) {
+                self.stats.requests_refused.fetch_add(1, Ordering::Relaxed);
+                errors.record_refusal("registry request", key, &refusal);
+                return RegistryResponse::Refused(refusal.to_string());
+            }
+        }
+        if let Some(signer) = &signer {
+            name_the_signer(&mut request, signer);
+        }
+        let uploader = signer
+            .as_ref()
+            .map_or(UNAUTHENTICATED_UPLOADER, |signer| signer.name.as_str())
+            .to_owned();
+        match self.try_answer(request, &uploader).await {
             Ok(response) => response,
             Err(error) => RegistryResponse::Refused(error.to_string()),
         }
@@ -520,6 +653,7 @@ impl Serving {
     async fn try_answer(
         &mut self,
         request: RegistryRequest,
+        uploader: &str,
     ) -> Result<RegistryResponse, RegistryError> {
         let registry = &self.registry;
         Ok(match request {
@@ -589,10 +723,7 @@ impl Serving {
                 total,
                 offset,
                 bytes,
-            } => {
-                self.upload(UNAUTHENTICATED_UPLOADER, hash, total, offset, bytes)
-                    .await?
-            }
+            } => self.upload(uploader, hash, total, offset, bytes).await?,
             RegistryRequest::Register {
                 name,
                 task,

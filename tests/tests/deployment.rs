@@ -70,6 +70,7 @@ async fn start_registry(
         &RegistryConfig {
             data: data.to_owned(),
             keys: keys.clone(),
+            authority: None,
         },
         router.clone(),
         stop.clone(),
@@ -123,6 +124,7 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
                 registry_key: pinned,
                 image: IMAGE,
                 precision: ComponentPrecision::Int8,
+                identity: None,
             },
             session,
             agents_stop.clone(),

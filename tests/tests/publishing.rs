@@ -65,6 +65,8 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
         scheduler: SchedulerConfig::default(),
         auto_train: Vec::new(),
         publish: true,
+        authority: None,
+        identity: None,
     };
     let trainer_shutdown = CancellationToken::new();
     let trainer = Trainer::start(&trainer_config, router.clone(), trainer_shutdown.clone())
@@ -149,6 +151,7 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
         &RegistryConfig {
             data: registry_data.path().to_owned(),
             keys: keys.clone(),
+            authority: None,
         },
         registry_session.clone(),
         shutdown.clone(),

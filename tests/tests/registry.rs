@@ -235,6 +235,7 @@ async fn rollouts_canaries_and_rollbacks_reach_edges_over_zenoh() {
         &RegistryConfig {
             data: data.path().to_owned(),
             keys: keys.clone(),
+            authority: None,
         },
         router.clone(),
         shutdown.clone(),

@@ -34,6 +34,8 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
             scheduler: SchedulerConfig::default(),
             auto_train: vec![(cell.clone(), "push".parse().unwrap())],
             publish: false,
+            authority: None,
+            identity: None,
         },
         router.clone(),
         shutdown.clone(),

@@ -43,6 +43,8 @@ async fn start_trainer(
             scheduler: SchedulerConfig::default(),
             auto_train: Vec::new(),
             publish: false,
+            authority: None,
+            identity: None,
         },
         router.clone(),
         shutdown.clone(),

@@ -28,8 +28,9 @@ use std::sync::Arc;
 use tokio::sync::{Notify, mpsc, watch};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
+use vtp_auth::{Action, Admitted, Gate, Refusal, Verifier};
 use vtp_bus::datadir::DataDirLock;
-use vtp_bus::{DecodeErrors, decode, payload};
+use vtp_bus::{DecodeErrors, payload};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::jobs::{
     JobId, JobPhase, JobProgress, JobRequest, JobResponse, JobSpec, MAX_ARTIFACT_CHUNK,
@@ -61,6 +62,13 @@ pub struct TrainerConfig {
     /// this namespace, as the next version of the model named after the
     /// job's task ([`crate::publish`]); retried until the registry answers.
     pub publish: bool,
+    /// The fleet authority's public key: job submissions and cancellations
+    /// must then be signed by an operator. `None`: no authority (one
+    /// machine, loopback only): names are taken as claimed.
+    pub authority: Option<[u8; vtp_proto::auth::PUBLIC_KEY_LEN]>,
+    /// Who the trainer is: it signs its registrations with this (a
+    /// registry with an authority takes them only from a trainer's key).
+    pub identity: Option<Arc<vtp_auth::Identity>>,
 }
 
 /// Why the trainer stopped.
@@ -78,6 +86,8 @@ pub enum ServiceError {
     DataDir(#[from] vtp_bus::datadir::DataDirError),
     #[error("Zenoh: {0}")]
     Zenoh(String),
+    #[error("--identity: {0}")]
+    Authority(String),
 }
 
 fn zenoh_error(error: impl std::fmt::Display) -> ServiceError {
@@ -167,18 +177,34 @@ impl Trainer {
             .declare_queryable(config.keys.jobs())
             .await
             .map_err(zenoh_error)?;
+        let gate = match &config.authority {
+            Some(key) => {
+                tracing::info!("signed job requests required (fleet authority pinned)");
+                Gate::fleet(
+                    Verifier::new(key, config.keys.namespace())
+                        .map_err(|error| ServiceError::Authority(error.to_string()))?,
+                )
+            }
+            None => {
+                tracing::warn!(
+                    "no fleet authority (--identity): job requests are taken with the names they claim; use only on one machine"
+                );
+                Gate::open()
+            }
+        };
         tasks.spawn(serve_jobs(
             store.clone(),
             queryable,
             handle.clone(),
-            request_errors.clone(),
+            (gate, request_errors.clone()),
             shutdown.clone(),
         ));
         let registry_presence = if config.publish {
             let publisher = Publisher {
                 store: store.clone(),
                 queue: handle.queue().clone(),
-                registry: RegistryClient::new(session.clone(), config.keys.clone()),
+                registry: RegistryClient::new(session.clone(), config.keys.clone())
+                    .with_identity(config.identity.clone()),
                 wake: publish_wake.clone(),
                 settled: settled_tx,
             };
@@ -340,7 +366,7 @@ async fn serve_jobs(
     store: Store,
     queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
     scheduler: SchedulerHandle,
-    errors: Arc<DecodeErrors>,
+    (mut gate, errors): (Gate, Arc<DecodeErrors>),
     shutdown: CancellationToken,
 ) -> Result<(), ServiceError> {
     loop {
@@ -351,11 +377,49 @@ async fn serve_jobs(
                 Err(_) => return Ok(()),
             },
         };
-        let response = match query.payload().map(decode::<JobRequest>) {
-            Some(Ok(request)) => answer(&store, &scheduler, request).await,
-            Some(Err(error)) => {
-                errors.record("job request", query.key_expr().as_str(), &error);
+        let key = query.key_expr().as_str().to_owned();
+        let admitted = query
+            .payload()
+            .map(|bytes| gate.admit::<JobRequest>(&bytes.to_bytes()));
+        let response = match admitted {
+            Some(Ok(Admitted {
+                message: mut request,
+                signer,
+            })) => {
+                let action = match &request {
+                    JobRequest::Submit { .. } => Some(Action::SubmitJob),
+                    JobRequest::Cancel { .. } => Some(Action::CancelJob),
+                    _ => None,
+                };
+                let refusal =
+                    action.and_then(|action| gate.authorize(signer.as_ref(), action).err());
+                match refusal {
+                    Some(refusal) => {
+                        errors.record_refusal("job request", &key, &refusal);
+                        JobResponse::Refused(refusal.to_string())
+                    }
+                    None => {
+                        // The job's record names the key's holder, never
+                        // the name the request claims.
+                        if let (
+                            Some(signer),
+                            JobRequest::Submit { requested_by, .. }
+                            | JobRequest::Cancel { requested_by, .. },
+                        ) = (&signer, &mut request)
+                        {
+                            *requested_by = signer.name.to_string();
+                        }
+                        answer(&store, &scheduler, request).await
+                    }
+                }
+            }
+            Some(Err(Refusal::Malformed(error))) => {
+                errors.record("job request", &key, &error);
                 JobResponse::Refused(format!("the request does not decode: {error}"))
+            }
+            Some(Err(refusal)) => {
+                errors.record_refusal("job request", &key, &refusal);
+                JobResponse::Refused(refusal.to_string())
             }
             None => JobResponse::Refused("a job request needs a payload".into()),
         };

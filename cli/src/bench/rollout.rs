@@ -125,6 +125,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
         &RegistryConfig {
             data: scratch.path().join("registry"),
             keys: keys.clone(),
+            authority: None,
         },
         router.clone(),
         shutdown.clone(),
@@ -191,6 +192,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
                 registry_key: pinned,
                 image,
                 precision: ComponentPrecision::Int8,
+                identity: None,
             },
             session.clone(),
             shutdown.clone(),

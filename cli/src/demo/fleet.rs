@@ -113,6 +113,7 @@ impl Fleet {
             &RegistryConfig {
                 data: data.join("registry"),
                 keys: keys.clone(),
+                authority: None,
             },
             router.clone(),
             shutdown.clone(),
@@ -133,6 +134,7 @@ impl Fleet {
                     registry_key: pinned,
                     image: camera,
                     precision: ComponentPrecision::Int8,
+                    identity: None,
                 },
                 session.clone(),
                 shutdown.clone(),

@@ -41,6 +41,7 @@ fn config(keys: &Keys, dir: &Path, registry_key: [u8; 32]) -> DeployConfig {
         registry_key,
         image: IMAGE,
         precision: ComponentPrecision::Int8,
+        identity: None,
     }
 }
 
@@ -103,6 +104,7 @@ async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link(
         &RegistryConfig {
             data: registry_dir.path().to_owned(),
             keys: keys.clone(),
+            authority: None,
         },
         router.clone(),
         shutdown.clone(),
