@@ -31,13 +31,13 @@ pub struct Admitted<M> {
 pub enum Refusal {
     #[error("the request does not decode: {0}")]
     Malformed(WireError),
-    #[error("refused: {0}")]
+    #[error("{0}")]
     Auth(#[from] AuthError),
     #[error(
-        "refused: to {action} the request must be signed: pass --identity DIR (a bundle from `vtp pki issue`)"
+        "to {action} the request must be signed: pass --identity DIR (a bundle from `vtp pki issue`)"
     )]
     Unsigned { action: String },
-    #[error("refused: {0}")]
+    #[error("{0}")]
     Forbidden(#[from] Forbidden),
 }
 

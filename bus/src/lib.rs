@@ -157,6 +157,11 @@ impl BusConfig {
         let endpoints = self.listen.iter().chain(&self.connect);
         match &self.tls {
             None => {
+                if let Some(tls) = endpoints.clone().find(|endpoint| endpoint.starts_with("tls/")) {
+                    return Err(BusError::Insecure(format!(
+                        "{tls} is a TLS endpoint: pass --identity DIR (a bundle from `vtp pki issue`) to show the fleet's certificate"
+                    )));
+                }
                 if let Some(open) = endpoints
                     .clone()
                     .find(|endpoint| !is_loopback_endpoint(endpoint))
@@ -279,9 +284,14 @@ fn path_string(path: &std::path::Path) -> String {
     format!("\"{}\"", text.replace('\\', "\\\\").replace('"', "\\\""))
 }
 
-/// Zenoh's errors carry their source location on later lines.
+/// Zenoh's errors carry their source location (` at /path/file.rs:N.`)
+/// and sometimes more lines: a person needs the first sentence.
 fn first_line(text: &str) -> &str {
-    text.lines().next().unwrap_or(text)
+    let line = text.lines().next().unwrap_or(text);
+    match line.find(" at /") {
+        Some(at) => line[..at].trim_end(),
+        None => line,
+    }
 }
 
 fn serde_json_list(items: &[String]) -> String {

@@ -13,6 +13,7 @@ mod fleet_wait;
 mod model_cmd;
 mod npz;
 mod pca_cmd;
+mod pki_cmd;
 mod play_cmd;
 mod process;
 mod registry_cmd;
@@ -188,6 +189,18 @@ enum Command {
     /// rollouts and rollbacks, history. Prints its public key (hex), which
     /// each edge pins.
     Registry(registry_cmd::RegistryArgs),
+    /// The fleet's certificate authority and enrolment: `init` once,
+    /// `issue` a bundle (key, certificate, credential) per service, cell and
+    /// person, `acl` for the router's access control.
+    Pki {
+        #[command(subcommand)]
+        command: pki_cmd::PkiCommand,
+    },
+    /// Run the fleet's router: the one place every machine connects to,
+    /// over mutual TLS, with access control built from the roster (each
+    /// role may use only its own keys). Registry, trainer, edges and the
+    /// CLI connect to it with --identity.
+    Router(pki_cmd::RouterArgs),
     /// List the registry's models.
     Models(registry_cmd::FleetArgs),
     /// List the cells the registry has seen, with what they run.
@@ -427,6 +440,8 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => train_cmd::train(&args),
         Command::Jobs(args) => train_cmd::jobs(&args),
         Command::Registry(args) => registry_cmd::registry(&args),
+        Command::Pki { command } => pki_cmd::run(&command),
+        Command::Router(args) => pki_cmd::router(&args),
         Command::Models(args) => registry_cmd::models(&args),
         Command::Cells(args) => registry_cmd::cells(&args),
         Command::Rollout(args) => registry_cmd::rollout(&args),

@@ -157,9 +157,9 @@ pub fn registry(args: &RegistryArgs) -> Result<()> {
             .await?;
         println!("{}", hex(&started.registry().public_key()));
         eprintln!(
-            "registry: data {}, listening on {}, namespace {}; public key above (pin it at each edge); Ctrl-C stops",
+            "registry: data {}, {}, namespace {}; public key above (pin it at each edge); Ctrl-C stops",
             args.data.display(),
-            bus.listen.join(", "),
+            crate::service_cmd::links(&bus),
             bus.namespace
         );
         shutdown.cancelled().await;

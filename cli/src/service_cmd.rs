@@ -14,6 +14,20 @@ use vtp_trainer::scheduler::SchedulerConfig;
 use vtp_trainer::service::{self, TrainerConfig};
 use vtp_trainer::store::Store;
 
+/// Where a service's links are, in words.
+pub fn links(bus: &BusConfig) -> String {
+    match (bus.listen.is_empty(), bus.connect.is_empty()) {
+        (false, true) => format!("listening on {}", bus.listen.join(", ")),
+        (true, false) => format!("connected to {}", bus.connect.join(", ")),
+        (false, false) => format!(
+            "listening on {}, connected to {}",
+            bus.listen.join(", "),
+            bus.connect.join(", ")
+        ),
+        (true, true) => "with no links".into(),
+    }
+}
+
 /// Where the fleet's router is by default for a process with an identity.
 pub const DEFAULT_ROUTER_TLS: &str = "tls/localhost:7447";
 
@@ -282,9 +296,9 @@ pub fn trainer(args: &TrainerArgs) -> Result<()> {
     runtime.block_on(async {
         let session = vtp_bus::open(&bus).await?;
         eprintln!(
-            "trainer: data {}, listening on {}, namespace {}{} (Ctrl-C stops)",
+            "trainer: data {}, {}, namespace {}{} (Ctrl-C stops)",
             args.data.display(),
-            bus.listen.join(", "),
+            links(&bus),
             bus.namespace,
             if args.publish {
                 ", publishing models into the registry"

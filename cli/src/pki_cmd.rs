@@ -1,0 +1,211 @@
+//! `vtp pki` (the fleet's authority and enrolment) and `vtp router` (the
+//! hub every machine connects to, with mutual TLS and access control).
+
+use anyhow::{Context, Result};
+use std::path::PathBuf;
+use vtp_auth::authority::{DEFAULT_VALIDITY_DAYS, read_roster};
+use vtp_auth::{Authority, hex};
+use vtp_proto::auth::{PrincipalName, Role};
+use vtp_proto::keys::Namespace;
+
+/// `vtp pki`.
+#[derive(clap::Subcommand)]
+pub enum PkiCommand {
+    /// Create the fleet's certificate authority in a new directory: its
+    /// key (keep it on one trusted machine, mode 0600), its certificate
+    /// (every TLS link's trust root) and an empty roster. Prints the
+    /// authority's public key, which every service pins.
+    Init {
+        /// Where the authority lives.
+        #[arg(long, default_value = "vtp-pki")]
+        pki: PathBuf,
+    },
+    /// Enrol a person or machine: a new key, its vtp credential (name,
+    /// role, validity) and its X.509 certificate, written to --out as a
+    /// bundle for `--identity`. Copy the bundle to that machine only.
+    ///
+    /// Roles: operator (teach, train, register), fleet-manager (rollout,
+    /// rollback), cell (stream and report for itself: --name is the cell
+    /// ID), trainer, registry, router (--host: the names clients dial it
+    /// by), viewer (read only).
+    Issue {
+        /// The authority's directory.
+        #[arg(long, default_value = "vtp-pki")]
+        pki: PathBuf,
+        /// What the holder may do.
+        #[arg(long)]
+        role: Role,
+        /// Who: a cell's ID, a person's login, a service's name.
+        #[arg(long)]
+        name: String,
+        /// Host names and addresses the holder is reached at (a router's;
+        /// repeatable). Default for a router: localhost and 127.0.0.1.
+        #[arg(long, value_name = "HOST")]
+        host: Vec<String>,
+        /// Days the credential is valid.
+        #[arg(long, default_value_t = DEFAULT_VALIDITY_DAYS)]
+        days: u32,
+        /// Issue a name again (a new key; the old one stays valid until it
+        /// expires, and the router must restart to pick up the roster).
+        #[arg(long)]
+        replace: bool,
+        /// Where the bundle goes (default: PKI/NAME).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Print the roster: every credential issued.
+    List {
+        /// The authority's directory.
+        #[arg(long, default_value = "vtp-pki")]
+        pki: PathBuf,
+    },
+    /// Print the router's Zenoh access control (JSON) for the roster:
+    /// deny by default, each holder allowed only its role's keys. For a
+    /// site that runs zenohd itself; `vtp router` builds the same.
+    Acl {
+        /// The authority's directory.
+        #[arg(long, default_value = "vtp-pki")]
+        pki: PathBuf,
+        /// The fleet's namespace.
+        #[arg(long, default_value = "vtp")]
+        namespace: String,
+    },
+}
+
+pub fn run(command: &PkiCommand) -> Result<()> {
+    match command {
+        PkiCommand::Init { pki } => {
+            let authority = Authority::init(pki)?;
+            println!("{}", hex(&authority.public_key()));
+            eprintln!(
+                "fleet authority created in {}; its public key is above. Next: `vtp pki issue --pki {} --role router --name router --host HOSTNAME`, then one bundle per service, cell and person",
+                pki.display(),
+                pki.display()
+            );
+        }
+        PkiCommand::Issue {
+            pki,
+            role,
+            name,
+            host,
+            days,
+            replace,
+            out,
+        } => {
+            let name: PrincipalName = name.parse().context("--name")?;
+            if *days == 0 {
+                anyhow::bail!("--days 0: a credential must be valid for at least a day");
+            }
+            let hosts = if host.is_empty() && *role == Role::Router {
+                vec!["localhost".to_string(), "127.0.0.1".to_string()]
+            } else {
+                host.clone()
+            };
+            let authority = Authority::open(pki)?;
+            let out = out.clone().unwrap_or_else(|| pki.join(name.as_str()));
+            let entry = authority.issue(&name, *role, &hosts, *days, *replace, &out)?;
+            println!("{}", out.display());
+            eprintln!(
+                "issued {} as {} (key {}), valid {days} days; bundle in {} (key.pem is secret: copy the directory to that machine only and pass --identity {}){}",
+                entry.name,
+                entry.role,
+                &entry.public_key[..16],
+                out.display(),
+                out.display(),
+                if *role == Role::Router {
+                    String::new()
+                } else {
+                    "; restart `vtp router` so its access control includes it".into()
+                }
+            );
+        }
+        PkiCommand::List { pki } => {
+            let roster = read_roster(pki)?;
+            println!("{:<24} {:<14} {:<18} valid for", "name", "role", "key");
+            let now = vtp_auth::now_unix_ms();
+            for entry in roster {
+                let left = entry.not_after_unix_ms.saturating_sub(now) / 86_400_000;
+                println!(
+                    "{:<24} {:<14} {:<18} {}",
+                    entry.name.as_str(),
+                    entry.role.name(),
+                    &entry.public_key[..16],
+                    if entry.not_after_unix_ms <= now {
+                        "expired".to_string()
+                    } else {
+                        format!("{left} more days")
+                    }
+                );
+            }
+        }
+        PkiCommand::Acl { pki, namespace } => {
+            let namespace: Namespace = namespace.parse().context("--namespace")?;
+            let roster = read_roster(pki)?;
+            let acl = vtp_auth::acl::access_control(&namespace, &roster);
+            println!("{}", serde_json::to_string_pretty(&acl)?);
+        }
+    }
+    Ok(())
+}
+
+/// `vtp router`.
+#[derive(clap::Args)]
+pub struct RouterArgs {
+    /// The router's bundle (`vtp pki issue --role router --host ...`).
+    #[arg(long, value_name = "DIR", env = "VTP_IDENTITY")]
+    identity: PathBuf,
+    /// The authority's roster to build access control from: the
+    /// authority's directory, or a copy of its roster.json's directory.
+    #[arg(long, default_value = "vtp-pki")]
+    pki: PathBuf,
+    /// Endpoints to listen on (tls/ only), e.g. tls/0.0.0.0:7447.
+    #[arg(long, value_name = "ENDPOINT", default_value = "tls/127.0.0.1:7447")]
+    listen: Vec<String>,
+    /// The fleet's namespace.
+    #[arg(long, default_value = "vtp")]
+    namespace: String,
+    /// A site's own Zenoh configuration file (JSON5), read first.
+    #[arg(long, value_name = "FILE")]
+    zenoh_config: Option<PathBuf>,
+}
+
+pub fn router(args: &RouterArgs) -> Result<()> {
+    crate::service_cmd::init_logging();
+    let identity = vtp_auth::Identity::load(&args.identity).context("--identity")?;
+    if identity.role() != Role::Router {
+        anyhow::bail!(
+            "--identity is {}'s bundle, issued as {}: the router needs one issued with --role router",
+            identity.name(),
+            identity.role()
+        );
+    }
+    let namespace: Namespace = args.namespace.parse().context("--namespace")?;
+    let roster = read_roster(&args.pki).context("--pki")?;
+    let mut config = vtp_bus::secure::router_config(
+        &identity,
+        args.listen.first().cloned().unwrap_or_default(),
+        &namespace,
+        &roster,
+    );
+    config.listen = args.listen.clone();
+    config.site_config = args.zenoh_config.clone();
+    let runtime = crate::service_cmd::runtime()?;
+    let shutdown = crate::service_cmd::shutdown_on_signal(&runtime);
+    runtime.block_on(async {
+        let session = vtp_bus::open(&config).await?;
+        tracing::info!(
+            listen = %config.listen.join(", "),
+            members = roster.len(),
+            "router up: mutual TLS, access control from the roster (read now only: restart after issuing)"
+        );
+        eprintln!(
+            "router {}: listening on {} for {} enrolled members of namespace {namespace} (Ctrl-C stops)",
+            identity.name(),
+            config.listen.join(", "),
+            roster.len()
+        );
+        shutdown.cancelled().await;
+        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(())
+    })
+}
