@@ -78,3 +78,67 @@ pub fn record_demonstration_of(spool: &Spool, cell: &CellId, task: &str, episode
     }
     writer.finish().unwrap();
 }
+
+/// A throwaway secure fleet for a test: its own authority and bundles in a
+/// temporary directory, the router (mutual TLS, access control from the
+/// roster) open, and sessions opened as any member. What every service
+/// test runs on, so the suite goes through the same certificates, access
+/// control and signed requests as a real fleet.
+pub struct TestFleet {
+    /// The authority and the bundles (kept until the test ends).
+    _dir: tempfile::TempDir,
+    /// The fleet's setup.
+    pub fleet: vtp_bus::secure::SecureFleet,
+    /// The router's session (kept open).
+    pub router: zenoh::Session,
+}
+
+impl TestFleet {
+    /// A fleet in `namespace` with these members, its router open.
+    pub async fn start(namespace: &str, members: &[(&str, vtp_proto::auth::Role)]) -> TestFleet {
+        let dir = tempfile::tempdir().unwrap();
+        let fleet = vtp_bus::secure::SecureFleet::create(
+            dir.path(),
+            namespace.parse().unwrap(),
+            members,
+        )
+        .unwrap();
+        let router = vtp_bus::open(&fleet.router().unwrap()).await.unwrap();
+        TestFleet {
+            _dir: dir,
+            fleet,
+            router,
+        }
+    }
+
+    /// A session as `name`, linked to the router.
+    pub async fn open_as(&self, name: &str) -> zenoh::Session {
+        let session = vtp_bus::open(&self.fleet.client(name).unwrap())
+            .await
+            .unwrap();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while session.info().routers_zid().await.next().is_none() {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "{name} did not link to the router"
+            );
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
+        session
+    }
+
+    /// `name`'s identity, shared.
+    pub fn identity(&self, name: &str) -> std::sync::Arc<vtp_auth::Identity> {
+        std::sync::Arc::new(self.fleet.identity(name).unwrap())
+    }
+
+    /// The authority's public key, what services pin.
+    pub fn authority(&self) -> Option<[u8; 32]> {
+        Some(self.fleet.authority_key())
+    }
+
+    /// The namespace's keys.
+    pub fn keys(&self) -> vtp_proto::keys::Keys {
+        vtp_proto::keys::Keys::new(self.fleet.namespace().clone())
+    }
+}

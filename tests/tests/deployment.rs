@@ -6,10 +6,15 @@
 //! artifact is damaged at the registry fails on the canary, is aborted, and
 //! every cell stays on the version it ran. The registry restarted in the
 //! middle of a canary rollout finishes it, and nothing registered is lost.
+//!
+//! All of it on the secure setup: a router with mutual TLS and access
+//! control, every state change signed (the operator registers, the fleet
+//! manager rolls out, each cell signs its reports).
 
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{BusConfig, free_loopback_endpoint};
+use vtp_proto::auth::Role;
+use vtp_tests::TestFleet;
 use vtp_edge::deploy::{DeployAgent, DeployConfig};
 use vtp_policy::ComponentPrecision;
 use vtp_proto::ImageSize;
@@ -62,17 +67,17 @@ async fn finished(client: &RegistryClient, rollout: RolloutId) -> RolloutState {
 
 async fn start_registry(
     data: &std::path::Path,
-    keys: &Keys,
-    router: &Session,
+    fleet: &TestFleet,
+    session: &Session,
 ) -> (RegistryService, CancellationToken) {
     let stop = CancellationToken::new();
     let service = RegistryService::start(
         &RegistryConfig {
             data: data.to_owned(),
-            keys: keys.clone(),
-            authority: None,
+            keys: fleet.keys(),
+            authority: fleet.authority(),
         },
-        router.clone(),
+        session.clone(),
         stop.clone(),
     )
     .await
@@ -89,21 +94,29 @@ fn running(agents: &[(CellId, DeployAgent)]) -> Vec<Option<String>> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_one() {
-    let keys = Keys::new("t-deployment".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
-    let bus = |config: BusConfig| config.with_namespace(keys.namespace().clone());
-    let router = vtp_bus::open(&bus(BusConfig::router(&endpoint)))
-        .await
-        .unwrap();
+    let fleet = TestFleet::start(
+        "t-deployment",
+        &[
+            ("registry", Role::Registry),
+            ("ana", Role::Operator),
+            ("bob", Role::FleetManager),
+            ("cell-a", Role::Cell),
+            ("cell-b", Role::Cell),
+            ("cell-c", Role::Cell),
+        ],
+    )
+    .await;
+    let keys: Keys = fleet.keys();
+    let registry_session = fleet.open_as("registry").await;
     let registry_dir = tempfile::tempdir().unwrap();
-    let (service, registry_stop) = start_registry(registry_dir.path(), &keys, &router).await;
+    let (service, registry_stop) =
+        start_registry(registry_dir.path(), &fleet, &registry_session).await;
     let pinned = service.registry().public_key();
-    let manager = RegistryClient::new(
-        vtp_bus::open(&bus(BusConfig::client(&endpoint)))
-            .await
-            .unwrap(),
-        keys.clone(),
-    );
+    // The fleet manager rolls out; the operator registers.
+    let manager = RegistryClient::new(fleet.open_as("bob").await, keys.clone())
+        .with_identity(Some(fleet.identity("bob")));
+    let operator = RegistryClient::new(fleet.open_as("ana").await, keys.clone())
+        .with_identity(Some(fleet.identity("ana")));
 
     let cells: Vec<CellId> = ["cell-a", "cell-b", "cell-c"]
         .iter()
@@ -113,9 +126,7 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
     let agents_stop = CancellationToken::new();
     let mut agents = Vec::new();
     for (cell, dir) in cells.iter().zip(&cell_dirs) {
-        let session = vtp_bus::open(&bus(BusConfig::client(&endpoint)))
-            .await
-            .unwrap();
+        let session = fleet.open_as(cell.as_str()).await;
         let agent = DeployAgent::start(
             DeployConfig {
                 cell: cell.clone(),
@@ -124,7 +135,7 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
                 registry_key: pinned,
                 image: IMAGE,
                 precision: ComponentPrecision::Int8,
-                identity: None,
+                identity: Some(fleet.identity(cell.as_str())),
             },
             session,
             agents_stop.clone(),
@@ -151,7 +162,7 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
     let mut hashes = Vec::new();
     for seed in 1..=3 {
         let bytes = probed_model(IMAGE, 4, seed).unwrap().encode();
-        let info = manager
+        let info = operator
             .register(&name, &task, &bytes, &lineage(&cells[0]), "ana", |_, _| {})
             .await
             .unwrap();
@@ -218,7 +229,8 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
         .unwrap();
     registry_stop.cancel();
     service.stopped().await.unwrap();
-    let (service, registry_stop) = start_registry(registry_dir.path(), &keys, &router).await;
+    let (service, registry_stop) =
+        start_registry(registry_dir.path(), &fleet, &registry_session).await;
     assert_eq!(finished(&manager, third).await, RolloutState::Succeeded);
     until("every cell on push@3", || async {
         running(&agents) == vec![Some("push@3".to_string()); 3]
