@@ -157,7 +157,10 @@ impl BusConfig {
         let endpoints = self.listen.iter().chain(&self.connect);
         match &self.tls {
             None => {
-                if let Some(tls) = endpoints.clone().find(|endpoint| endpoint.starts_with("tls/")) {
+                if let Some(tls) = endpoints
+                    .clone()
+                    .find(|endpoint| endpoint.starts_with("tls/"))
+                {
                     return Err(BusError::Insecure(format!(
                         "{tls} is a TLS endpoint: pass --identity DIR (a bundle from `vtp pki issue`) to show the fleet's certificate"
                     )));

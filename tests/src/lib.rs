@@ -97,12 +97,9 @@ impl TestFleet {
     /// A fleet in `namespace` with these members, its router open.
     pub async fn start(namespace: &str, members: &[(&str, vtp_proto::auth::Role)]) -> TestFleet {
         let dir = tempfile::tempdir().unwrap();
-        let fleet = vtp_bus::secure::SecureFleet::create(
-            dir.path(),
-            namespace.parse().unwrap(),
-            members,
-        )
-        .unwrap();
+        let fleet =
+            vtp_bus::secure::SecureFleet::create(dir.path(), namespace.parse().unwrap(), members)
+                .unwrap();
         let router = vtp_bus::open(&fleet.router().unwrap()).await.unwrap();
         TestFleet {
             _dir: dir,

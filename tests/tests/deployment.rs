@@ -13,11 +13,10 @@
 
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
-use vtp_proto::auth::Role;
-use vtp_tests::TestFleet;
 use vtp_edge::deploy::{DeployAgent, DeployConfig};
 use vtp_policy::ComponentPrecision;
 use vtp_proto::ImageSize;
+use vtp_proto::auth::Role;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
@@ -26,6 +25,7 @@ use vtp_proto::registry::{
 use vtp_registry::artifacts::artifact_location;
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
+use vtp_tests::TestFleet;
 use vtp_trainer::synthetic_model::probed_model;
 use zenoh::Session;
 

@@ -12,10 +12,11 @@
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{BusConfig, decode, free_loopback_endpoint};
+use vtp_bus::decode;
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::ContentHash;
+use vtp_proto::auth::Role;
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{JobSpec, JobState, Publication};
 use vtp_proto::keys::Keys;
@@ -23,6 +24,7 @@ use vtp_proto::registry::{ModelVersion, VersionRegistered};
 use vtp_proto::stream::Commit;
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
+use vtp_tests::TestFleet;
 use vtp_tests::{record_demonstration, record_demonstration_of};
 use vtp_trainer::client::TrainerClient;
 use vtp_trainer::publish::TRAINER_VERSION;
@@ -49,15 +51,26 @@ async fn within<T>(what: &str, future: impl Future<Output = T>) -> T {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn finished_models_reach_the_registry_also_one_started_later() {
-    let keys = Keys::new("t-publishing".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
+    // On the secure setup: the trainer registers with its own key on
+    // behalf of the operator whose signed job it ran.
+    let fleet = TestFleet::start(
+        "t-publishing",
+        &[
+            ("trainer", Role::Trainer),
+            ("registry", Role::Registry),
+            ("cell-3", Role::Cell),
+            ("ada", Role::Operator),
+            ("bob", Role::Operator),
+            ("cy", Role::Operator),
+            ("eve", Role::Operator),
+        ],
+    )
+    .await;
+    let keys: Keys = fleet.keys();
     let trainer_data = tempfile::tempdir().unwrap();
     let registry_data = tempfile::tempdir().unwrap();
     let cell: CellId = "cell-3".parse().unwrap();
-    let router =
-        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
+    let router = fleet.open_as("trainer").await;
     let shutdown = CancellationToken::new();
     let trainer_config = TrainerConfig {
         data: trainer_data.path().to_owned(),
@@ -65,8 +78,8 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
         scheduler: SchedulerConfig::default(),
         auto_train: Vec::new(),
         publish: true,
-        authority: None,
-        identity: None,
+        authority: fleet.authority(),
+        identity: Some(fleet.identity("trainer")),
     };
     let trainer_shutdown = CancellationToken::new();
     let trainer = Trainer::start(&trainer_config, router.clone(), trainer_shutdown.clone())
@@ -75,10 +88,9 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     let mut settled = trainer.publications_settled();
 
     // An edge streams two demonstrations; the test waits for their commits.
-    let edge =
-        vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
+    let edge = fleet.open_as("cell-3").await;
+    // The operators' side: notices, jobs, the registry.
+    let desk = fleet.open_as("ada").await;
     let (commit_tx, mut commits) = mpsc::channel::<Commit>(COMMIT_QUEUE);
     let _commits = edge
         .declare_subscriber(keys.commit(&cell))
@@ -115,7 +127,7 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
 
     // Whoever watches the registry's notices, from before it exists.
     let (notice_tx, mut notices) = mpsc::channel::<VersionRegistered>(NOTICE_QUEUE);
-    let _notices = edge
+    let _notices = desk
         .declare_subscriber(keys.registry_versions())
         .callback(move |sample| {
             if let Ok(notice) = decode::<VersionRegistered>(sample.payload()) {
@@ -126,7 +138,10 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
         .unwrap();
 
     // A job finishes while no registry runs: its model waits, pending.
-    let client = TrainerClient::new(edge.clone(), keys.clone());
+    let as_operator = |name: &str| {
+        TrainerClient::new(desk.clone(), keys.clone()).with_identity(Some(fleet.identity(name)))
+    };
+    let client = as_operator("ada");
     let mut spec = JobSpec::paper(cell.clone(), "push".parse().unwrap());
     spec.episodes = Some(vec![0]);
     spec.components = 8;
@@ -143,15 +158,12 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     let result = finished.result.clone().unwrap();
 
     // The registry starts only now, on its own session and SQLite file.
-    let registry_session =
-        vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
+    let registry_session = fleet.open_as("registry").await;
     let registry = RegistryService::start(
         &RegistryConfig {
             data: registry_data.path().to_owned(),
             keys: keys.clone(),
-            authority: None,
+            authority: fleet.authority(),
         },
         registry_session.clone(),
         shutdown.clone(),
@@ -163,7 +175,7 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     assert_eq!(notice.model, v1);
     assert_eq!(notice.job, Some(first));
     assert_eq!(notice.cell, cell);
-    assert_eq!(notice.created_by, "ada");
+    assert_eq!(notice.created_by, "ada via trainer");
     assert_eq!(notice.artifact_hash, result.model_hash);
     within("the trainer's record of v1", settled.wait_for(|n| *n >= 1))
         .await
@@ -175,10 +187,11 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     );
 
     // The version, as anyone reads it from the registry.
-    let reader = RegistryClient::new(edge.clone(), keys.clone());
+    let reader =
+        RegistryClient::new(desk.clone(), keys.clone()).with_identity(Some(fleet.identity("eve")));
     let info = reader.version(&v1).await.unwrap();
     assert_eq!(info.task.as_str(), "push");
-    assert_eq!(info.created_by, "ada");
+    assert_eq!(info.created_by, "ada via trainer");
     assert_eq!(info.artifact_hash, result.model_hash);
     assert_eq!(info.artifact_bytes, result.model_bytes);
     let lineage = &info.lineage;
@@ -201,7 +214,10 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     // With the registry up, the next job's model is the next version, at
     // once, and the first is not registered twice.
     spec.episodes = None;
-    let second = client.submit(spec.clone(), "bob").await.unwrap();
+    let second = as_operator("bob")
+        .submit(spec.clone(), "bob")
+        .await
+        .unwrap();
     let finished = within("the second job", client.wait(second, |_| {}))
         .await
         .unwrap();
@@ -210,7 +226,7 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     assert_eq!(notice.model, ModelVersion::new("push".parse().unwrap(), 2));
     assert_eq!(
         (notice.job, notice.created_by.as_str()),
-        (Some(second), "bob")
+        (Some(second), "bob via trainer")
     );
     within("the trainer's record of v2", settled.wait_for(|n| *n >= 2))
         .await
@@ -259,7 +275,7 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     .await;
     let mut spec = JobSpec::paper(cell.clone(), "pull".parse().unwrap());
     spec.components = 8;
-    let third = client.submit(spec, "cy").await.unwrap();
+    let third = as_operator("cy").submit(spec, "cy").await.unwrap();
     let finished = within("the third job", client.wait(third, |_| {}))
         .await
         .unwrap();

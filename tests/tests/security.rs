@@ -11,7 +11,8 @@ use vtp_proto::ImageSize;
 use vtp_proto::auth::Role;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::registry::{
-    DeploymentOutcome, DeploymentReport, Lineage, ModelVersion, RegistryResponse, RolloutId, RolloutState, RolloutStrategy,
+    DeploymentOutcome, DeploymentReport, Lineage, ModelVersion, RegistryResponse, RolloutId,
+    RolloutState, RolloutStrategy,
 };
 use vtp_registry::client::{ClientError, RegistryClient};
 use vtp_registry::service::{RegistryConfig, RegistryService};
@@ -124,7 +125,13 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
     // Ana's certificate on the link, but no signature on the request.
     let unsigned = RegistryClient::new(ana_session.clone(), keys.clone());
     until("both cells online", || async {
-        bob.cells().await.unwrap().iter().filter(|c| c.online).count() == 2
+        bob.cells()
+            .await
+            .unwrap()
+            .iter()
+            .filter(|c| c.online)
+            .count()
+            == 2
     })
     .await;
 
@@ -135,13 +142,30 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
     // Registering: a cell's key and an unsigned request are refused.
     let reason = refused(
         as_cell
-            .register(&name, &task, &bytes, &lineage(&cells[0]), "mallory", |_, _| {})
+            .register(
+                &name,
+                &task,
+                &bytes,
+                &lineage(&cells[0]),
+                "mallory",
+                |_, _| {},
+            )
             .await,
     );
-    assert!(reason.contains("cell-b (cell) may not upload models"), "{reason}");
+    assert!(
+        reason.contains("cell-b (cell) may not upload models"),
+        "{reason}"
+    );
     let reason = refused(
         unsigned
-            .register(&name, &task, &bytes, &lineage(&cells[0]), "mallory", |_, _| {})
+            .register(
+                &name,
+                &task,
+                &bytes,
+                &lineage(&cells[0]),
+                "mallory",
+                |_, _| {},
+            )
             .await,
     );
     assert!(reason.contains("must be signed"), "{reason}");
@@ -149,7 +173,14 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
 
     // The operator registers; the audit names her, not what she claimed.
     let info = ana
-        .register(&name, &task, &bytes, &lineage(&cells[0]), "plant-manager", |_, _| {})
+        .register(
+            &name,
+            &task,
+            &bytes,
+            &lineage(&cells[0]),
+            "plant-manager",
+            |_, _| {},
+        )
         .await
         .unwrap();
     assert_eq!(info.created_by, "ana");
@@ -160,7 +191,10 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
         ana.start_rollout(&version, &cells, &RolloutStrategy::List, "bob")
             .await,
     );
-    assert!(reason.contains("ana (operator) may not start rollouts"), "{reason}");
+    assert!(
+        reason.contains("ana (operator) may not start rollouts"),
+        "{reason}"
+    );
     let reason = refused(ana.rollback_cell(&cells[0], None, "safety-officer").await);
     assert!(reason.contains("may not roll cells back"), "{reason}");
     assert!(bob.rollouts(false).await.unwrap().is_empty());
@@ -217,7 +251,10 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
         .put(keys.report(&cells[1]), once)
         .await
         .unwrap();
-    until("the replayed report refused", || async { stats().1 > before }).await;
+    until("the replayed report refused", || async {
+        stats().1 > before
+    })
+    .await;
     // Nothing of it changed what the registry knows runs on the cells.
     for cell in bob.cells().await.unwrap() {
         assert_eq!(cell.running.as_ref(), Some(&version), "{cell:?}");

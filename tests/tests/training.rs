@@ -4,13 +4,14 @@
 
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{BusConfig, free_loopback_endpoint};
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
+use vtp_proto::auth::Role;
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{JobPhase, JobSpec, JobState};
 use vtp_proto::keys::Keys;
 use vtp_proto::{ContentHash, Model};
+use vtp_tests::TestFleet;
 use vtp_tests::record_demonstration as record;
 use vtp_trainer::client::{ClientError, TrainerClient};
 use vtp_trainer::scheduler::SchedulerConfig;
@@ -18,14 +19,20 @@ use vtp_trainer::service::{AUTO_TRAIN_REQUESTER, Trainer, TrainerConfig};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
-    let keys = Keys::new("t-training".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
+    // On the secure setup: episodes stream over mutual TLS through the
+    // router's access control, and jobs are submitted with signatures.
+    let fleet = TestFleet::start(
+        "t-training",
+        &[
+            ("trainer", Role::Trainer),
+            ("cell-9", Role::Cell),
+            ("ada", Role::Operator),
+        ],
+    )
+    .await;
+    let keys: Keys = fleet.keys();
     let data = tempfile::tempdir().unwrap();
     let cell: CellId = "cell-9".parse().unwrap();
-    let router =
-        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
     let shutdown = CancellationToken::new();
     let trainer = Trainer::start(
         &TrainerConfig {
@@ -34,19 +41,16 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
             scheduler: SchedulerConfig::default(),
             auto_train: vec![(cell.clone(), "push".parse().unwrap())],
             publish: false,
-            authority: None,
-            identity: None,
+            authority: fleet.authority(),
+            identity: Some(fleet.identity("trainer")),
         },
-        router.clone(),
+        fleet.open_as("trainer").await,
         shutdown.clone(),
     )
     .await
     .unwrap();
 
-    let edge =
-        vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
+    let edge = fleet.open_as("cell-9").await;
     let spool_dir = tempfile::tempdir().unwrap();
     let spool = Spool::open(spool_dir.path()).unwrap();
     let uploader = Uploader::start(
@@ -62,7 +66,9 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
     record(&spool, &cell, 1, 70);
 
     // Each completed demonstration queued a job by itself.
-    let client = TrainerClient::new(edge.clone(), keys.clone());
+    let operator = fleet.open_as("ada").await;
+    let client = TrainerClient::new(operator.clone(), keys.clone())
+        .with_identity(Some(fleet.identity("ada")));
     let deadline = Instant::now() + Duration::from_secs(60);
     let automatic = loop {
         let jobs = client.list(Some(cell.clone()), true).await.unwrap();
@@ -110,7 +116,7 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
         matches!(cancel_done, Err(ClientError::Refused(_))),
         "{cancel_done:?}"
     );
-    let replies = edge
+    let replies = operator
         .get(keys.jobs())
         .payload(b"garbage".to_vec())
         .timeout(Duration::from_secs(10))
@@ -121,7 +127,32 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
         vtp_bus::decode(reply.result().unwrap().payload()).unwrap();
     assert!(matches!(response, vtp_proto::jobs::JobResponse::Refused(_)));
     assert_eq!(trainer.request_errors().total(), 1);
-    assert_eq!(client.list(Some(cell), true).await.unwrap().len(), 3);
+    // Unsigned, and signed by a cell: refused, nothing queued.
+    let unsigned = TrainerClient::new(operator.clone(), keys.clone());
+    let refused = unsigned.submit(JobSpec::paper(cell.clone(), "push".parse().unwrap()), "ada");
+    match refused.await {
+        Err(ClientError::Refused(reason)) => assert!(reason.contains("must be signed"), "{reason}"),
+        other => panic!("an unsigned submit: {other:?}"),
+    }
+    let as_cell = TrainerClient::new(operator.clone(), keys.clone())
+        .with_identity(Some(fleet.identity("cell-9")));
+    match as_cell
+        .submit(JobSpec::paper(cell.clone(), "push".parse().unwrap()), "ada")
+        .await
+    {
+        Err(ClientError::Refused(reason)) => {
+            assert!(reason.contains("may not submit training jobs"), "{reason}")
+        }
+        other => panic!("a cell's submit: {other:?}"),
+    }
+    assert_eq!(trainer.request_errors().total(), 3);
+    let jobs = client.list(Some(cell), true).await.unwrap();
+    assert_eq!(jobs.len(), 3);
+    // The job's record names the key's holder.
+    assert!(
+        jobs.iter().any(|job| job.submitted_by == "ada"),
+        "{jobs:#?}"
+    );
 
     shutdown.cancel();
     tokio::task::spawn_blocking(move || uploader.stop())
