@@ -152,6 +152,7 @@ pub fn registry(args: &RegistryArgs) -> Result<()> {
             data: args.data.clone(),
             keys: bus.keys(),
             authority: identity.as_ref().map(|identity| identity.authority_key()),
+            identity: identity.map(std::sync::Arc::new),
         };
         let started = service::RegistryService::start(&config, session.clone(), shutdown.clone())
             .await?;
@@ -223,8 +224,12 @@ fn print_version(info: &VersionInfo, json: bool) -> Result<()> {
 
 /// The artifact of `target`, fetched from the registry in chunks; its bytes
 /// hash to what the registry records for the version (checked by the
-/// client) and have the recorded size.
+/// client) and have the recorded size. With an identity, the registry's
+/// signature over the artifact is checked against the registry's credential,
+/// which the fleet authority pinned in the caller's bundle vouches for: an
+/// answer from anything but the fleet's registry is refused.
 pub fn fetch_artifact(target: &ModelVersion, bus: &BusArgs) -> Result<Vec<u8>> {
+    let identity = bus.load_identity()?;
     with_client(bus, async |r| {
         let info = r.version(target).await?;
         let mut bytes = Vec::new();
@@ -237,6 +242,20 @@ pub fn fetch_artifact(target: &ModelVersion, bus: &BusArgs) -> Result<Vec<u8>> {
             bytes.len(),
             info.artifact_bytes
         );
+        match &identity {
+            Some(identity) => {
+                let registry_key = r
+                    .verified_registry_key(&identity.authority_key())
+                    .await
+                    .with_context(|| format!("checking who signed {target}"))?;
+                let signed = r.artifact_signature(&info.artifact_hash).await?;
+                vtp_registry::trust::verify_artifact(&registry_key, &signed, &bytes)
+                    .with_context(|| format!("{target}'s artifact is not the registry's"))?;
+            }
+            None => eprintln!(
+                "note: {target} is not checked against the fleet's registry (no --identity): use this only on one machine"
+            ),
+        }
         Ok(bytes)
     })
 }

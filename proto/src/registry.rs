@@ -489,6 +489,10 @@ pub enum RegistryRequest {
     /// The registry's signature over an artifact's hash and size (an edge
     /// re-checks its model cache with it).
     ArtifactSignature(ContentHash),
+    /// The registry's fleet credential: the authority vouching that the
+    /// registry's signing key is a registry's (what a CLI checks a fetched
+    /// model's signature against, instead of trusting whoever answered).
+    Credential,
 }
 
 impl RegistryRequest {
@@ -558,6 +562,8 @@ pub enum RegistryResponse {
     Registered(Box<VersionInfo>),
     /// For `ArtifactSignature`.
     ArtifactSignature(SignedArtifactHash),
+    /// The registry's fleet credential (see [`RegistryRequest::Credential`]).
+    Credential(crate::auth::IssuedCredential),
 }
 
 impl WireMessage for RegistryResponse {

@@ -49,6 +49,8 @@ pub enum ClientError {
     },
     #[error("version {0} does not exist")]
     NoSuchVersion(ModelVersion),
+    #[error("not trusted: {0}")]
+    Untrusted(String),
 }
 
 fn unexpected(response: RegistryResponse) -> ClientError {
@@ -249,6 +251,37 @@ impl RegistryClient {
             })
             .await?,
         )
+    }
+
+    /// The registry's fleet credential, checked against the fleet
+    /// authority `authority` (pinned in the caller's own bundle): the key
+    /// a registry signs with, vouched for as a registry's. Whoever answers
+    /// without the registry's credential is not the registry.
+    pub async fn verified_registry_key(
+        &self,
+        authority: &[u8; PUBLIC_KEY_LEN],
+    ) -> Result<[u8; PUBLIC_KEY_LEN], ClientError> {
+        let issued = match self.request(&RegistryRequest::Credential).await? {
+            RegistryResponse::Credential(issued) => issued,
+            other => return Err(unexpected(other)),
+        };
+        let authority = ed25519_dalek::VerifyingKey::from_bytes(authority).map_err(|_| {
+            ClientError::Untrusted("the pinned fleet authority key is not a valid key".into())
+        })?;
+        let credential = vtp_auth::verify::verify_credential(
+            &authority,
+            &issued.credential,
+            &issued.authority_signature,
+            vtp_auth::now_unix_ms(),
+        )
+        .map_err(|error| ClientError::Untrusted(format!("the registry's credential: {error}")))?;
+        if credential.role != vtp_proto::auth::Role::Registry {
+            return Err(ClientError::Untrusted(format!(
+                "what answered on the registry's key holds {}'s credential, a {}: not a registry",
+                credential.name, credential.role
+            )));
+        }
+        Ok(credential.public_key)
     }
 
     /// The registry's ed25519 public key. Pin it at an edge's installation

@@ -100,6 +100,10 @@ pub struct RegistryConfig {
     /// role allows it, and every cell report by that cell. `None`: no
     /// authority (one machine, loopback only): names are taken as claimed.
     pub authority: Option<[u8; vtp_proto::auth::PUBLIC_KEY_LEN]>,
+    /// The registry's fleet identity: it signs orders and artifacts with
+    /// this key (edges and the CLI check them against its credential, which
+    /// it hands out). `None`: the data directory's own key.
+    pub identity: Option<Arc<vtp_auth::Identity>>,
 }
 
 impl RegistryConfig {
@@ -210,7 +214,14 @@ impl RegistryService {
                 "no fleet authority (--authority): requests are taken with the names they claim; use only on one machine"
             );
         }
-        let registry = Registry::open(&config.data).await?;
+        let registry = Registry::open_signing_with(
+            &config.data,
+            config
+                .identity
+                .as_ref()
+                .map(|identity| identity.secret_bytes()),
+        )
+        .await?;
         let resumed = registry.resume_after_restart().await?;
         tracing::info!(
             continuing = resumed.continuing.len(),
@@ -246,6 +257,10 @@ impl RegistryService {
                 uploads,
                 upload_refusals: RateLimitedLog::default(),
                 gate: request_gate,
+                credential: config
+                    .identity
+                    .as_ref()
+                    .map(|identity| identity.issued().clone()),
             },
             queryable,
             request_errors.clone(),
@@ -484,6 +499,8 @@ struct Serving {
     upload_refusals: RateLimitedLog<&'static str>,
     /// Who may ask what (signatures, roles, replays).
     gate: Gate,
+    /// The registry's credential, handed to whoever checks its signatures.
+    credential: Option<vtp_proto::auth::IssuedCredential>,
 }
 
 /// The state change a request asks for, if any (reads have none).
@@ -743,6 +760,12 @@ impl Serving {
             RegistryRequest::ArtifactSignature(hash) => {
                 RegistryResponse::ArtifactSignature(registry.signed_artifact_hash(&hash).await?)
             }
+            RegistryRequest::Credential => match &self.credential {
+                Some(credential) => RegistryResponse::Credential(credential.clone()),
+                None => RegistryResponse::Refused(
+                    "this registry runs without a fleet identity (--identity): its signatures can be checked only against the key it prints".into(),
+                ),
+            },
         })
     }
 

@@ -210,11 +210,24 @@ impl Registry {
     /// up to date, and the signing key (made on first start). Call
     /// [`Registry::resume_after_restart`] before serving.
     pub async fn open(root: impl Into<PathBuf>) -> Result<Registry, RegistryError> {
+        Registry::open_signing_with(root, None).await
+    }
+
+    /// As [`Registry::open`], signing with `secret` (the registry's fleet
+    /// identity's key, so that what it signs can be checked against its
+    /// credential) instead of the data directory's own key.
+    pub async fn open_signing_with(
+        root: impl Into<PathBuf>,
+        secret: Option<[u8; SECRET_KEY_LEN]>,
+    ) -> Result<Registry, RegistryError> {
         let root = root.into();
         for directory in [root.clone(), root.join(ARTIFACTS_DIR)] {
             std::fs::create_dir_all(&directory).map_err(io_error(&directory))?;
         }
-        let key = load_or_create_key(&root.join(KEY_FILE))?;
+        let key = match secret {
+            Some(secret) => RegistryKey::from_secret_bytes(&secret),
+            None => load_or_create_key(&root.join(KEY_FILE))?,
+        };
         let options = SqliteConnectOptions::new()
             .filename(root.join(DATABASE_FILE))
             .create_if_missing(true)

@@ -171,6 +171,7 @@ async fn a_flood_of_partial_uploads_is_staged_on_disk_and_refused_past_the_quota
             data: data.path().to_owned(),
             keys: keys.clone(),
             authority: None,
+            identity: None,
         },
         router.clone(),
         shutdown.clone(),

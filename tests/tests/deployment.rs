@@ -76,6 +76,7 @@ async fn start_registry(
             data: data.to_owned(),
             keys: fleet.keys(),
             authority: fleet.authority(),
+            identity: Some(fleet.identity("registry")),
         },
         session.clone(),
         stop.clone(),

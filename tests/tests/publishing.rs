@@ -164,6 +164,7 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
             data: registry_data.path().to_owned(),
             keys: keys.clone(),
             authority: fleet.authority(),
+            identity: Some(fleet.identity("registry")),
         },
         registry_session.clone(),
         shutdown.clone(),

@@ -236,6 +236,7 @@ async fn rollouts_canaries_and_rollbacks_reach_edges_over_zenoh() {
             data: data.path().to_owned(),
             keys: keys.clone(),
             authority: None,
+            identity: None,
         },
         router.clone(),
         shutdown.clone(),

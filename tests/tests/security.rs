@@ -73,6 +73,7 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
             data: registry_dir.path().to_owned(),
             keys: keys.clone(),
             authority: fleet.authority(),
+            identity: Some(fleet.identity("registry")),
         },
         fleet.open_as("registry").await,
         stop.clone(),
@@ -273,6 +274,23 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
         let models = bob.models().await.unwrap();
         assert_eq!(models.len(), 1, "an answer from the rogue: {models:?}");
     }
+    // What a CLI checks a fetched model against: the registry's key, as the
+    // fleet authority vouches for it.
+    let vouched = bob
+        .verified_registry_key(&fleet.authority().unwrap())
+        .await
+        .unwrap();
+    assert_eq!(vouched, pinned);
+    let other_fleet = TestFleet::start("t-security", &[("x", Role::Viewer)]).await;
+    let refused_key = bob
+        .verified_registry_key(&other_fleet.authority().unwrap())
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(
+        refused_key.contains("not signed by this fleet"),
+        "{refused_key}"
+    );
     drop(rogue);
 
     agents_stop.cancel();

@@ -233,6 +233,7 @@ fn classify(error: ClientError) -> PublishAttempt {
         | ClientError::Unexpected(_) => PublishAttempt::Unreachable(error.to_string()),
         ClientError::Refused(_)
         | ClientError::ArtifactMismatch { .. }
-        | ClientError::NoSuchVersion(_) => PublishAttempt::Refused(error.to_string()),
+        | ClientError::NoSuchVersion(_)
+        | ClientError::Untrusted(_) => PublishAttempt::Refused(error.to_string()),
     }
 }

@@ -126,6 +126,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
             data: scratch.path().join("registry"),
             keys: keys.clone(),
             authority: None,
+            identity: None,
         },
         router.clone(),
         shutdown.clone(),

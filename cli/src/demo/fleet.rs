@@ -114,6 +114,7 @@ impl Fleet {
                 data: data.join("registry"),
                 keys: keys.clone(),
                 authority: None,
+                identity: None,
             },
             router.clone(),
             shutdown.clone(),

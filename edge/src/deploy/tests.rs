@@ -105,6 +105,7 @@ async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link(
             data: registry_dir.path().to_owned(),
             keys: keys.clone(),
             authority: None,
+            identity: None,
         },
         router.clone(),
         shutdown.clone(),
