@@ -15,6 +15,7 @@
 //!   MLP, termination and novelty) over the 817 frames in turn, one call
 //!   path, int8 and f32 component storage.
 
+mod fleet;
 mod ingest;
 mod loop_bench;
 mod peer;

@@ -10,14 +10,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{BusConfig, free_loopback_endpoint};
+use super::fleet::BenchFleet;
+use vtp_proto::auth::Role;
 use vtp_edge::recorder::Recorder;
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::ImageSize;
 use vtp_proto::episode::{EpisodeStart, Step};
 use vtp_proto::ids::CellId;
-use vtp_proto::keys::Keys;
 use vtp_trainer::ingest::Ingest;
 use vtp_trainer::store::Store;
 
@@ -53,10 +53,16 @@ pub struct IngestArgs {
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
+    /// Plain TCP on loopback, without certificates or access control (the
+    /// default is the secure setup): what security costs.
+    #[arg(long)]
+    plain: bool,
 }
 
 #[derive(Serialize)]
 struct IngestReport {
+    /// The Zenoh setup measured.
+    transport: &'static str,
     cells: usize,
     seconds: f64,
     image: String,
@@ -99,8 +105,8 @@ pub fn run(args: &IngestArgs) -> Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "ingest: {} cells x {:.0} s of {} frames at 30 Hz -> one trainer on loopback",
-            report.cells, report.seconds, report.image
+            "ingest: {} cells x {:.0} s of {} frames at 30 Hz -> one trainer on loopback, over {}",
+            report.cells, report.seconds, report.image, report.transport
         );
         println!(
             "  records sent {}  committed {}  lost {}  duplicated {}  ({:.1} MB/s)",
@@ -136,11 +142,20 @@ async fn measure(args: &IngestArgs) -> Result<IngestReport> {
         .prefix("vtp-bench-ingest-")
         .tempdir_in(&parent)
         .with_context(|| format!("creating a scratch directory in {}", parent.display()))?;
-    let keys = Keys::new("bench-ingest".parse()?);
-    let endpoint = free_loopback_endpoint()?;
-    let trainer =
-        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
-            .await?;
+    let cells: Vec<CellId> = (0..args.cells)
+        .map(|i| format!("bench-{i:02}").parse())
+        .collect::<Result<_, _>>()?;
+    let mut members = vec![("trainer", Role::Trainer)];
+    members.extend(cells.iter().map(|cell| (cell.as_str(), Role::Cell)));
+    let fleet = BenchFleet::start(
+        &scratch.path().join("pki"),
+        "bench-ingest",
+        &members,
+        args.plain,
+    )
+    .await?;
+    let keys = fleet.keys();
+    let trainer = fleet.open_as("trainer").await?;
     let store = Store::open(scratch.path().join("trainer")).await?;
     let shutdown = CancellationToken::new();
     let ingest = Ingest::start(
@@ -151,14 +166,9 @@ async fn measure(args: &IngestArgs) -> Result<IngestReport> {
     )
     .await?;
 
-    let cells: Vec<CellId> = (0..args.cells)
-        .map(|i| format!("bench-{i:02}").parse())
-        .collect::<Result<_, _>>()?;
     let mut uploaders = Vec::new();
     for cell in &cells {
-        let session =
-            vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
-                .await?;
+        let session = fleet.open_as(cell.as_str()).await?;
         let spool = Spool::open(scratch.path().join("spool").join(cell.as_str()))?;
         uploaders.push(Uploader::start(
             UploaderConfig {
@@ -316,6 +326,7 @@ async fn measure(args: &IngestArgs) -> Result<IngestReport> {
 
     let frame_bytes = image.pixels() as f64;
     Ok(IngestReport {
+        transport: fleet.transport(),
         cells: args.cells,
         seconds: recording_seconds,
         image: format!("{}x{}", image.width, image.height),

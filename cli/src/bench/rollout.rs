@@ -15,12 +15,12 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{BusConfig, free_loopback_endpoint};
+use super::fleet::BenchFleet;
+use vtp_proto::auth::Role;
 use vtp_edge::deploy::{DeployAgent, DeployConfig};
 use vtp_policy::ComponentPrecision;
 use vtp_proto::ImageSize;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
-use vtp_proto::keys::Keys;
 use vtp_proto::registry::{Lineage, ModelVersion, RolloutCellState, RolloutState, RolloutStrategy};
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
@@ -53,10 +53,16 @@ pub struct RolloutArgs {
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
+    /// Plain TCP on loopback, without certificates, access control or
+    /// signatures (the default is the secure setup): what security costs.
+    #[arg(long)]
+    plain: bool,
 }
 
 #[derive(Serialize)]
 struct RolloutReport {
+    /// The Zenoh setup measured.
+    transport: &'static str,
     cells: usize,
     image: String,
     components: usize,
@@ -90,6 +96,7 @@ pub fn run(args: &RolloutArgs) -> Result<()> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
+        println!("over {}", report.transport);
         println!(
             "rollout of a {:.1} MB model ({} {} components) to {} cells: all healthy in {:.2} s (target <= 5 s), {} failed",
             report.model_bytes as f64 / 1e6,
@@ -116,27 +123,40 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
         None => tempfile::tempdir(),
     }
     .context("creating the benchmark's data directory")?;
-    let keys = Keys::new("bench-rollout".parse()?);
-    let endpoint = free_loopback_endpoint()?;
-    let bus = |config: BusConfig| config.with_namespace(keys.namespace().clone());
-    let router = vtp_bus::open(&bus(BusConfig::router(&endpoint))).await?;
+    let cells: Vec<CellId> = (0..args.cells)
+        .map(|index| format!("bench-{index:02}").parse())
+        .collect::<Result<_, _>>()?;
+    let mut members = vec![
+        ("registry", Role::Registry),
+        ("bench-operator", Role::Operator),
+        ("bench-manager", Role::FleetManager),
+    ];
+    members.extend(cells.iter().map(|cell| (cell.as_str(), Role::Cell)));
+    let fleet = BenchFleet::start(
+        &scratch.path().join("pki"),
+        "bench-rollout",
+        &members,
+        args.plain,
+    )
+    .await?;
+    let keys = fleet.keys();
     let shutdown = CancellationToken::new();
     let service = RegistryService::start(
         &RegistryConfig {
             data: scratch.path().join("registry"),
             keys: keys.clone(),
-            authority: None,
-            identity: None,
+            authority: fleet.authority(),
+            identity: fleet.identity("registry")?,
         },
-        router.clone(),
+        fleet.open_as("registry").await?,
         shutdown.clone(),
     )
     .await?;
-    let manager = RegistryClient::new(
-        vtp_bus::open(&bus(BusConfig::client(&endpoint))).await?,
-        keys.clone(),
-    );
-    let pinned = manager.public_key().await?;
+    let operator = RegistryClient::new(fleet.open_as("bench-operator").await?, keys.clone())
+        .with_identity(fleet.identity("bench-operator")?);
+    let manager = RegistryClient::new(fleet.open_as("bench-manager").await?, keys.clone())
+        .with_identity(fleet.identity("bench-manager")?);
+    let pinned = service.registry().public_key();
 
     let progress = (!args.json).then(|| spinner("making two synthetic models of the paper's size"));
     let (image, components) = (args.image, args.components);
@@ -168,7 +188,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
             metrics: None,
             trainer_version: "synthetic".into(),
         };
-        let info = manager
+        let info = operator
             .register(&name, &task, artifact, &lineage, ACTOR, |_, _| {})
             .await?;
         versions.push(info.model);
@@ -179,12 +199,9 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
     if let Some(progress) = &progress {
         progress.set_message(format!("starting {} cells", args.cells));
     }
-    let cells: Vec<CellId> = (0..args.cells)
-        .map(|index| format!("bench-{index:02}").parse())
-        .collect::<Result<_, _>>()?;
     let mut agents = Vec::new();
     for cell in &cells {
-        let session = vtp_bus::open(&bus(BusConfig::client(&endpoint))).await?;
+        let session = fleet.open_as(cell.as_str()).await?;
         let agent = DeployAgent::start(
             DeployConfig {
                 cell: cell.clone(),
@@ -193,7 +210,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
                 registry_key: pinned,
                 image,
                 precision: ComponentPrecision::Int8,
-                identity: None,
+                identity: fleet.identity(cell.as_str())?,
             },
             session.clone(),
             shutdown.clone(),
@@ -285,6 +302,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
     let mut sorted = rollback_seconds_all.clone();
     sorted.sort_by(f64::total_cmp);
     Ok(RolloutReport {
+        transport: fleet.transport(),
         cells: cells.len(),
         image: image.to_string(),
         components,
