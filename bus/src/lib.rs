@@ -91,6 +91,12 @@ pub struct TlsConfig {
     pub private_key: std::path::PathBuf,
 }
 
+/// Whether an endpoint is one of the fleet's authenticated, encrypted
+/// transports: QUIC (the default; see [`secure`]) or TLS over TCP.
+pub fn is_secure_endpoint(endpoint: &str) -> bool {
+    endpoint.starts_with("quic/") || endpoint.starts_with("tls/")
+}
+
 /// Whether an endpoint (`proto/host:port`) stays on this machine.
 pub fn is_loopback_endpoint(endpoint: &str) -> bool {
     let address = endpoint.split_once('/').map_or(endpoint, |(_, rest)| rest);
@@ -183,10 +189,10 @@ impl BusConfig {
             Some(_) => {
                 if let Some(plain) = endpoints
                     .clone()
-                    .find(|endpoint| !endpoint.starts_with("tls/"))
+                    .find(|endpoint| !is_secure_endpoint(endpoint))
                 {
                     return Err(BusError::Insecure(format!(
-                        "{plain} is not a tls/ endpoint: with an identity, every link is TLS (write tls/HOST:PORT)"
+                        "{plain} is neither a quic/ nor a tls/ endpoint: with an identity, every link is authenticated and encrypted (write quic/HOST:PORT)"
                     )));
                 }
             }

@@ -16,6 +16,20 @@ use vtp_proto::keys::Namespace;
 /// The name the router is issued under.
 pub const ROUTER_NAME: &str = "router";
 
+/// The transport of the fleet's links: QUIC, with the same certificates
+/// and mutual authentication as TLS. Not TLS over TCP: Zenoh 1.10.2's TLS
+/// link reads and writes one rustls connection from two tasks at once, and
+/// under two-way load a write meets the connection mid-read ("handshake not
+/// complete") and the link closes (measured: 2 of 4 rollouts of a 16 MB
+/// model to 2 cells lost their links). QUIC's streams are separate.
+pub const SECURE_TRANSPORT: &str = "quic";
+
+/// A UDP port on loopback that was free a moment ago (QUIC is UDP).
+fn free_udp_port() -> Result<u16, BusError> {
+    let socket = std::net::UdpSocket::bind("127.0.0.1:0").map_err(BusError::NoPort)?;
+    Ok(socket.local_addr().map_err(BusError::NoPort)?.port())
+}
+
 impl From<vtp_auth::TlsFiles> for TlsConfig {
     fn from(files: vtp_auth::TlsFiles) -> TlsConfig {
         TlsConfig {
@@ -66,7 +80,7 @@ pub struct SecureFleet {
     authority_key: [u8; PUBLIC_KEY_LEN],
     /// The namespace the access control is written for.
     namespace: Namespace,
-    /// The router's TLS endpoint, on loopback (`tls/localhost:PORT`: the
+    /// The router's endpoint, on loopback (`quic/localhost:PORT`: the
     /// router's certificate names `localhost`).
     endpoint: String,
 }
@@ -96,13 +110,12 @@ impl SecureFleet {
             })?;
             authority.issue(&name, *role, &[], 30, false, &dir.join(name.as_str()))?;
         }
-        let port = crate::free_loopback_endpoint()?;
-        let port = port.rsplit(':').next().unwrap_or_default().to_owned();
+        let port = free_udp_port()?;
         Ok(SecureFleet {
             dir: dir.to_owned(),
             authority_key: authority.public_key(),
             namespace,
-            endpoint: format!("tls/localhost:{port}"),
+            endpoint: format!("{SECURE_TRANSPORT}/localhost:{port}"),
         })
     }
 

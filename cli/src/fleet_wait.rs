@@ -14,6 +14,24 @@ const REGISTRY_POLL: Duration = Duration::from_millis(5);
 /// rollback is timed by it).
 const SLOT_POLL: Duration = Duration::from_millis(1);
 
+/// Waits until the registry answers `client` (through a router, its
+/// queryable reaches a client a moment after it was declared).
+pub async fn registry_answers(client: &RegistryClient, limit: Duration) -> Result<()> {
+    let deadline = Instant::now() + limit;
+    loop {
+        match client.models().await {
+            Ok(_) => return Ok(()),
+            Err(vtp_registry::client::ClientError::NoAnswer(silence))
+                if Instant::now() < deadline =>
+            {
+                let _ = silence;
+            }
+            Err(error) => bail!("the registry did not answer within {limit:?}: {error}"),
+        }
+        tokio::time::sleep(REGISTRY_POLL).await;
+    }
+}
+
 /// Waits until `count` cells are online at the registry.
 pub async fn cells_online(client: &RegistryClient, count: usize, limit: Duration) -> Result<()> {
     let deadline = Instant::now() + limit;

@@ -158,8 +158,8 @@ pub struct RouterArgs {
     /// authority's directory, or a copy of its roster.json's directory.
     #[arg(long, default_value = "vtp-pki")]
     pki: PathBuf,
-    /// Endpoints to listen on (tls/ only), e.g. tls/0.0.0.0:7447.
-    #[arg(long, value_name = "ENDPOINT", default_value = "tls/127.0.0.1:7447")]
+    /// Endpoints to listen on (quic/ or tls/), e.g. quic/0.0.0.0:7447.
+    #[arg(long, value_name = "ENDPOINT", default_value = "quic/127.0.0.1:7447")]
     listen: Vec<String>,
     /// The fleet's namespace.
     #[arg(long, default_value = "vtp")]

@@ -29,13 +29,13 @@ pub fn links(bus: &BusConfig) -> String {
 }
 
 /// Where the fleet's router is by default for a process with an identity.
-pub const DEFAULT_ROUTER_TLS: &str = "tls/localhost:7447";
+pub const DEFAULT_ROUTER_TLS: &str = "quic/localhost:7447";
 
 /// How a service joins the Zenoh network.
 #[derive(clap::Args, Clone, Debug)]
 pub struct BusArgs {
     /// Endpoints to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; beyond
-    /// loopback only tls/ endpoints with --identity).
+    /// loopback only quic/ or tls/ endpoints with --identity).
     #[arg(long, value_name = "ENDPOINT")]
     listen: Vec<String>,
     /// Endpoints to connect to, e.g. tcp/10.0.0.5:7447 (repeatable).
@@ -52,7 +52,7 @@ pub struct BusArgs {
     multicast_scouting: bool,
     /// Who this process is: a directory written by `vtp pki issue` (key,
     /// certificates, credential). With it every link is mutual TLS
-    /// (`tls/HOST:PORT` endpoints) and requests are signed with its key;
+    /// (`quic/HOST:PORT` endpoints) and requests are signed with its key;
     /// without it, only loopback `tcp/` endpoints are accepted.
     #[arg(long, value_name = "DIR", env = "VTP_IDENTITY")]
     pub identity: Option<PathBuf>,

@@ -2,6 +2,7 @@
 //! 30 Hz into one trainer over Zenoh on loopback, through the product's
 //! recorder, spool, uploader, ingest and store; then counts what arrived.
 
+use super::fleet::BenchFleet;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -10,12 +11,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
-use super::fleet::BenchFleet;
-use vtp_proto::auth::Role;
 use vtp_edge::recorder::Recorder;
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::ImageSize;
+use vtp_proto::auth::Role;
 use vtp_proto::episode::{EpisodeStart, Step};
 use vtp_proto::ids::CellId;
 use vtp_trainer::ingest::Ingest;

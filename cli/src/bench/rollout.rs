@@ -8,6 +8,7 @@
 //! signed order, fetching the artifact, checking its hash, passing the
 //! probe health check and switching its model slot.
 
+use super::fleet::BenchFleet;
 use super::spinner;
 use crate::fleet_wait::{cells_online, rollout_finished, slot_runs};
 use anyhow::{Context, Result, bail};
@@ -15,11 +16,10 @@ use serde::Serialize;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
-use super::fleet::BenchFleet;
-use vtp_proto::auth::Role;
 use vtp_edge::deploy::{DeployAgent, DeployConfig};
 use vtp_policy::ComponentPrecision;
 use vtp_proto::ImageSize;
+use vtp_proto::auth::Role;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::registry::{Lineage, ModelVersion, RolloutCellState, RolloutState, RolloutStrategy};
 use vtp_registry::client::RegistryClient;
@@ -86,6 +86,7 @@ struct RolloutReport {
 }
 
 pub fn run(args: &RolloutArgs) -> Result<()> {
+    crate::service_cmd::init_logging();
     if args.cells == 0 {
         bail!("--cells must be at least 1");
     }
@@ -157,6 +158,8 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
     let manager = RegistryClient::new(fleet.open_as("bench-manager").await?, keys.clone())
         .with_identity(fleet.identity("bench-manager")?);
     let pinned = service.registry().public_key();
+    crate::fleet_wait::registry_answers(&operator, STEP_LIMIT).await?;
+    crate::fleet_wait::registry_answers(&manager, STEP_LIMIT).await?;
 
     let progress = (!args.json).then(|| spinner("making two synthetic models of the paper's size"));
     let (image, components) = (args.image, args.components);
