@@ -440,7 +440,7 @@ fn sim_timing(frames: usize) -> Value {
     };
     let mut world = World::new(&WorldConfig::default(), start, [200.0, -90.0]);
     let mut camera = Camera::new(CameraConfig::default(), Lamps::original());
-    let mut operator = ScriptedOperator::new(OperatorConfig::default(), [335.0, 15.0]);
+    let mut operator = ScriptedOperator::new(OperatorConfig::default(), vtp_sim::scenario::GOAL_MM);
     let mut frame = vec![0u8; WIDTH * HEIGHT];
     let (mut render, mut physics) = (Vec::with_capacity(frames), Vec::with_capacity(frames));
     for index in 0..frames {

@@ -32,10 +32,11 @@ use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 use vtp_bus::{BusConfig, free_loopback_endpoint};
 use vtp_edge::evaluation::{
-    Evaluation, EvaluationConfig, Goal, Start, evaluate_model, evaluate_replay, trust_starts,
+    Evaluation, EvaluationConfig, StartPose, evaluate_model, evaluate_replay,
 };
 use vtp_edge::playback::StopCause;
 use vtp_edge::robot::{DriverConfig, RobotDriver};
+use vtp_edge::scenario::{self, paper, targets as accuracy};
 use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
 use vtp_edge::spool::Spool;
 use vtp_edge::teach::{TeachConfig, teach};
@@ -48,30 +49,9 @@ use vtp_proto::{ImageSize, LightingMeasure, Model};
 use vtp_sim::camera::CameraConfig;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
-use vtp_sim::world::BlockPose;
 use vtp_trainer::client::TrainerClient;
 use vtp_trainer::scheduler::SchedulerConfig;
 use vtp_trainer::service::{Trainer, TrainerConfig};
-
-/// The paper's goal for the block, mm (robot base frame).
-const GOAL_MM: [f32; 2] = [335.0, 15.0];
-/// The paper's figures (DESIGN.md), printed beside ours.
-const PAPER_ERROR_DEMO_STARTS_MM: [f32; 2] = [0.5, 1.8];
-const PAPER_CONVENTIONAL_MM: f32 = 1.5;
-const PAPER_NORMALIZE_DARKER_MM: f32 = 1.4;
-const PAPER_DIVERSIFY_DARKER_MM: f32 = 1.0;
-const PAPER_PCA_SECONDS: f64 = 163.0;
-const PAPER_BPM_SECONDS: f64 = 73.0;
-/// The accuracy targets.
-const TARGET_DEMO_STARTS_MM: f32 = 1.0;
-const TARGET_INSIDE_MM: f32 = 2.0;
-const TARGET_INSIDE_SHARE: f64 = 0.95;
-const TARGET_DARKER_MM: f32 = 1.0;
-/// Starts of the trust spread (`vtp_edge::evaluation::trust_starts`) in a
-/// full run and in `--quick`, and its seed.
-const TRUST_STARTS: usize = 40;
-const TRUST_STARTS_QUICK: usize = 4;
-const TRUST_SEED: u64 = 13;
 
 #[derive(clap::Args)]
 pub struct DemoArgs {
@@ -91,41 +71,7 @@ pub struct DemoArgs {
 
 /// The fleet story's demonstration on cell 2: from the midpoint of the
 /// two on cell 1.
-const CELL2_DEMONSTRATION: Demonstration = Demonstration {
-    block: [265.0, 15.0, 0.0],
-    hand_mm: [200.0, 10.0],
-};
-
-/// One demonstration's start.
-#[derive(Clone, Copy, Debug, Serialize)]
-struct Demonstration {
-    block: [f32; 3],
-    hand_mm: [f32; 2],
-}
-
-const DEMONSTRATIONS: [Demonstration; 2] = [
-    Demonstration {
-        block: [265.0, -10.0, 0.0],
-        hand_mm: [200.0, -30.0],
-    },
-    Demonstration {
-        block: [265.0, 40.0, 0.0],
-        hand_mm: [200.0, 50.0],
-    },
-];
-
-impl Demonstration {
-    fn start(&self) -> Start {
-        Start {
-            block: BlockPose {
-                x_mm: self.block[0],
-                y_mm: self.block[1],
-                theta_rad: self.block[2].to_radians(),
-            },
-            hand_mm: self.hand_mm,
-        }
-    }
-}
+const CELL2_DEMONSTRATION: StartPose = scenario::DEMONSTRATIONS_MIDPOINT;
 
 /// A model trained by a job of the trainer.
 #[derive(Clone, Debug, Serialize)]
@@ -365,7 +311,7 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     let teach_bar = progress.add(ProgressBar::new(2).with_prefix("teaching"));
     teach_bar.set_style(bar_style());
     let mut teaching_paths = Vec::new();
-    for (index, demonstration) in DEMONSTRATIONS.iter().enumerate() {
+    for (index, demonstration) in scenario::DEMONSTRATION_STARTS.iter().enumerate() {
         teach_bar.set_message(format!("demonstration {}", index + 1));
         let spool = spools[0].0.clone();
         let cell = cells[0].clone();
@@ -452,34 +398,24 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     fleet_bar.finish_with_message(format!("{v1} active on cell-1 and cell-2"));
 
     // Playback (Fig. 6, 7, 8) and conventional replay from the same starts.
-    let goal = Goal {
-        position_mm: GOAL_MM,
-        theta_rad: 0.0,
-    };
+    let goal = scenario::GOAL;
     let demo_episodes: Vec<_> = (0..2)
         .map(|e| spools[0].0.read(&cells[0], e))
         .collect::<Result<_, _>>()?;
-    let midpoint = Start {
-        block: BlockPose {
-            x_mm: 265.0,
-            y_mm: 15.0,
-            theta_rad: 0.0,
-        },
-        hand_mm: [200.0, 10.0],
-    };
-    let mut starts: Vec<(String, Start, usize)> = DEMONSTRATIONS
+    let midpoint = scenario::DEMONSTRATIONS_MIDPOINT;
+    let mut starts: Vec<(String, StartPose, usize)> = scenario::DEMONSTRATION_STARTS
         .iter()
         .enumerate()
-        .map(|(i, d)| (format!("demonstration {} start", i + 1), d.start(), i))
+        .map(|(i, d)| (format!("demonstration {} start", i + 1), *d, i))
         .collect();
     starts.push(("midpoint".into(), midpoint, 0));
-    let spread = spread_starts(args.quick);
-    let trust = trust_starts(
-        TRUST_SEED,
+    let spread = scenario::spread_starts(args.quick);
+    let trust = scenario::trust_starts(
+        scenario::TRUST_SEED,
         if args.quick {
-            TRUST_STARTS_QUICK
+            scenario::TRUST_STARTS_QUICK
         } else {
-            TRUST_STARTS
+            scenario::TRUST_STARTS
         },
     );
     let total = starts.len() * 2 + spread.len() + 6 + trust.len();
@@ -490,7 +426,7 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     let both = cell1_lease.model.model.clone();
     let original = Lamps::original();
     let darker = Lamps::darker();
-    let evaluate = |model: Arc<Model>, start: Start, lamps: Lamps, seed: u64| {
+    let evaluate = |model: Arc<Model>, start: StartPose, lamps: Lamps, seed: u64| {
         tokio::task::spawn_blocking(move || {
             evaluate_model(
                 &model,
@@ -545,7 +481,7 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     for start in trust {
         let played = evaluate(both.clone(), start, original, 99).await??;
         trust_rows.push(Row {
-            label: if start.hand_mm == vtp_edge::evaluation::HOME_HAND_MM {
+            label: if start.hand_mm == scenario::HOME_HAND_MM {
                 "trust, hand at home"
             } else {
                 "trust, hand behind the block"
@@ -562,7 +498,7 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
         for (lamps_name, lamps) in [("original", original), ("darker", darker)] {
             let played = evaluate(
                 Arc::new(trained.model.clone()),
-                DEMONSTRATIONS[0].start(),
+                scenario::DEMONSTRATION_STARTS[0],
                 lamps,
                 99,
             )
@@ -632,13 +568,8 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     let mut fleet_playback = Vec::new();
     {
         let lease = fleet.lease(&cells[1])?;
-        let played = evaluate(
-            lease.model.model.clone(),
-            cell2_demonstration.start(),
-            original,
-            99,
-        )
-        .await??;
+        let played =
+            evaluate(lease.model.model.clone(), cell2_demonstration, original, 99).await??;
         fleet_playback.push(Row {
             label: format!(
                 "cell-2, {} from its demonstration's start",
@@ -726,10 +657,9 @@ fn teach_one(
     spool: &Spool,
     cell: &CellId,
     task: &TaskId,
-    demonstration: &Demonstration,
+    start: &StartPose,
     seed: u64,
 ) -> Result<Vec<[f32; 2]>> {
-    let start = demonstration.start();
     let simulated = SimulatedCell::start(&SimulatedCellConfig {
         block: start.block,
         hand_mm: start.hand_mm,
@@ -751,7 +681,7 @@ fn teach_one(
         seed,
         ..OperatorConfig::default()
     };
-    let mut teleop = simulated.scripted_operator(operator.clone(), GOAL_MM);
+    let mut teleop = simulated.scripted_operator(operator.clone(), scenario::GOAL_MM);
     let config = TeachConfig::scripted(cell.clone(), task.clone(), &operator);
     let summary = teach(
         &config,
@@ -827,37 +757,6 @@ async fn train(
     })
 }
 
-/// Starts for Fig. 8: a grid over and around the demonstrations' range
-/// (block y from -10 to 40 mm at x 265 mm is inside).
-fn spread_starts(quick: bool) -> Vec<(Start, bool)> {
-    let (xs, ys): (Vec<f32>, Vec<f32>) = if quick {
-        (vec![265.0], vec![0.0, 30.0, 60.0])
-    } else {
-        (
-            vec![255.0, 265.0, 275.0],
-            vec![-25.0, -5.0, 5.0, 15.0, 25.0, 35.0, 55.0],
-        )
-    };
-    let mut starts = Vec::new();
-    for &x in &xs {
-        for &y in &ys {
-            let inside = (-10.0..=40.0).contains(&y) && (258.0..=272.0).contains(&x);
-            starts.push((
-                Start {
-                    block: BlockPose {
-                        x_mm: x,
-                        y_mm: y,
-                        theta_rad: 0.0,
-                    },
-                    hand_mm: vtp_edge::evaluation::demonstration_hand(x, y),
-                },
-                inside,
-            ));
-        }
-    }
-    starts
-}
-
 fn targets(
     demonstration_starts: &[Row],
     spread: &[Row],
@@ -877,7 +776,7 @@ fn targets(
     let all_terminated = ours.iter().all(|r| r.result.terminated);
     targets.push(Target {
         what: "from the demonstrations' starts".into(),
-        target: format!("terminated, <= {TARGET_DEMO_STARTS_MM} mm"),
+        target: format!("terminated, <= {} mm", accuracy::DEMONSTRATION_STARTS_MM),
         ours: format!(
             "{} mm, {}",
             ours.iter()
@@ -890,23 +789,24 @@ fn targets(
                 "not all terminated"
             }
         ),
-        met: all_terminated && worst <= TARGET_DEMO_STARTS_MM,
+        met: all_terminated && worst <= accuracy::DEMONSTRATION_STARTS_MM,
         why_not: Some(stop_causes(&ours)),
     });
     let inside: Vec<&Row> = spread.iter().filter(|r| r.inside == Some(true)).collect();
     let good = inside
         .iter()
-        .filter(|r| r.result.terminated && r.result.positional_error_mm <= TARGET_INSIDE_MM)
+        .filter(|r| r.result.terminated && r.result.positional_error_mm <= accuracy::INSIDE_MM)
         .count();
     let share = good as f64 / inside.len().max(1) as f64;
     targets.push(Target {
         what: "starts inside the demonstrations' range".into(),
         target: format!(
-            ">= {:.0} % terminated within {TARGET_INSIDE_MM} mm",
-            TARGET_INSIDE_SHARE * 100.0
+            ">= {:.0} % terminated within {} mm",
+            accuracy::INSIDE_SHARE * 100.0,
+            accuracy::INSIDE_MM
         ),
         ours: format!("{good} of {} ({:.0} %)", inside.len(), share * 100.0),
-        met: !inside.is_empty() && share >= TARGET_INSIDE_SHARE,
+        met: !inside.is_empty() && share >= accuracy::INSIDE_SHARE,
         why_not: Some(stop_causes(&inside)),
     });
     for measure in ["normalization", "diversification"] {
@@ -916,7 +816,7 @@ fn targets(
         {
             targets.push(Target {
                 what: format!("darker light, {measure}"),
-                target: format!("terminated, <= {TARGET_DARKER_MM} mm"),
+                target: format!("terminated, <= {} mm", accuracy::DARKER_MM),
                 ours: format!(
                     "{:.2} mm, {}",
                     row.result.positional_error_mm,
@@ -926,7 +826,7 @@ fn targets(
                         "not terminated"
                     }
                 ),
-                met: row.result.terminated && row.result.positional_error_mm <= TARGET_DARKER_MM,
+                met: row.result.terminated && row.result.positional_error_mm <= accuracy::DARKER_MM,
                 why_not: Some(stop_causes(&[row])),
             });
         }
@@ -1077,13 +977,17 @@ fn print_rows(rows: &[Row]) {
 fn print_tables(summary: &Summary) {
     println!(
         "\nFig. 6-7: from the demonstrations' starts and their midpoint (paper: {} and {} mm; conventional {} mm)",
-        PAPER_ERROR_DEMO_STARTS_MM[0], PAPER_ERROR_DEMO_STARTS_MM[1], PAPER_CONVENTIONAL_MM
+        paper::ERROR_DEMONSTRATION_STARTS_MM[0],
+        paper::ERROR_DEMONSTRATION_STARTS_MM[1],
+        paper::CONVENTIONAL_MM
     );
     print_rows(&summary.demonstration_starts);
     println!("\nFig. 8: a spread of starts");
     print_rows(&summary.spread);
     println!(
-        "\nTable I: demonstration 1 only (paper, darker: none not terminated, normalization {PAPER_NORMALIZE_DARKER_MM} mm, diversification {PAPER_DIVERSIFY_DARKER_MM} mm)"
+        "\nTable I: demonstration 1 only (paper, darker: none not terminated, normalization {} mm, diversification {} mm)",
+        paper::NORMALIZE_DARKER_MM,
+        paper::DIVERSIFY_DARKER_MM
     );
     print_rows(&summary.lighting);
     println!(
@@ -1103,7 +1007,9 @@ fn print_tables(summary: &Summary) {
         }
     }
     println!(
-        "\noffline timings (paper: PCA {PAPER_PCA_SECONDS} s, BPM {PAPER_BPM_SECONDS} s on a 2009 Core 2 Quad)"
+        "\noffline timings (paper: PCA {} s, BPM {} s on a 2009 Core 2 Quad)",
+        paper::PCA_SECONDS,
+        paper::BPM_SECONDS
     );
     for model in &summary.models {
         println!(

@@ -5,10 +5,8 @@ use crate::model_cmd;
 use crate::sim_cmd::{numbers, two_or_three};
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use vtp_edge::evaluation::{
-    Evaluation, EvaluationConfig, Goal, STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG,
-    SUCCESS_POSITION_MM, Start, evaluate_model,
-};
+use vtp_edge::evaluation::{Evaluation, EvaluationConfig, StartPose, TargetPose, evaluate_model};
+use vtp_edge::scenario::{STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
 use vtp_sim::lamps::Lamps;
 use vtp_sim::world::BlockPose;
 
@@ -32,7 +30,7 @@ pub struct EvalArgs {
     #[arg(long, default_value = "-65,-20", allow_hyphen_values = true)]
     hand_offset: String,
     /// The block's goal X,Y[,THETA] (mm, mm, degrees).
-    #[arg(long, default_value = "335,15,0", allow_hyphen_values = true)]
+    #[arg(long, default_value_t = vtp_edge::scenario::goal_argument(true), allow_hyphen_values = true)]
     goal: String,
     /// Camera noise and cell variation seed.
     #[arg(long, default_value_t = 99)]
@@ -48,7 +46,7 @@ pub struct EvalArgs {
     bus: crate::service_cmd::BusArgs,
 }
 
-fn parse_starts(text: &str, hand_offset: [f32; 2]) -> Result<Vec<Start>> {
+fn parse_starts(text: &str, hand_offset: [f32; 2]) -> Result<Vec<StartPose>> {
     text.split(';')
         .filter(|part| !part.trim().is_empty())
         .map(|part| {
@@ -57,7 +55,7 @@ fn parse_starts(text: &str, hand_offset: [f32; 2]) -> Result<Vec<Start>> {
                 None => (part, None),
             };
             let [x, y, theta] = numbers::<3>(block, "a start")?;
-            let start = Start {
+            let start = StartPose {
                 block: BlockPose {
                     x_mm: x,
                     y_mm: y,
@@ -78,7 +76,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     let starts = parse_starts(&args.starts, hand_offset)?;
     anyhow::ensure!(!starts.is_empty(), "--starts names no start");
     let (position_mm, theta) = two_or_three(&args.goal, "--goal")?;
-    let goal = Goal {
+    let goal = TargetPose {
         position_mm,
         theta_rad: theta.unwrap_or(0.0).to_radians(),
     };

@@ -78,7 +78,7 @@ enum Command {
         #[arg(long = "as", default_value = "operator")]
         operator: String,
         /// Where the scripted operator pushes the block, X,Y (mm).
-        #[arg(long, default_value = "335,15", allow_hyphen_values = true)]
+        #[arg(long, default_value_t = vtp_edge::scenario::goal_argument(false), allow_hyphen_values = true)]
         goal: String,
         /// Seed of the operator's jitter, the camera noise and the cell's
         /// variation.

@@ -8,6 +8,7 @@
 
 use crate::playback::{PlaybackConfig, PlaybackError, PlaybackOutcome, StopCause, play, replay};
 use crate::robot::{DriverConfig, DriverError, RobotDriver};
+use crate::scenario::{STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
 use crate::simulated::{SimulatedCell, SimulatedCellConfig};
 use crate::spool::EpisodeReader;
 use serde::Serialize;
@@ -18,7 +19,7 @@ use vtp_sim::world::BlockPose;
 
 /// Where a playback starts.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
-pub struct Start {
+pub struct StartPose {
     /// The block's pose, robot base frame (x, y mm; theta radians;
     /// serialised as x, y mm and theta degrees).
     #[serde(serialize_with = "pose_as_mm_deg")]
@@ -31,9 +32,10 @@ fn pose_as_mm_deg<S: serde::Serializer>(pose: &BlockPose, s: S) -> Result<S::Ok,
     [pose.x_mm, pose.y_mm, pose.theta_rad.to_degrees()].serialize(s)
 }
 
-/// The target pose of the block.
+/// Where and how the block should end (in the model, a goal is a view
+/// and a hand position; this is the part's pose the evaluation scores).
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Goal {
+pub struct TargetPose {
     /// Where the block should end, mm.
     pub position_mm: [f32; 2],
     /// Its orientation there, radians.
@@ -44,7 +46,7 @@ pub struct Goal {
 #[derive(Clone, Debug)]
 pub struct EvaluationConfig {
     /// The block's target.
-    pub goal: Goal,
+    pub goal: TargetPose,
     /// Lamps during playback.
     pub lamps: Lamps,
     /// Camera noise seed, and the seed of the cell's run-to-run variation.
@@ -58,7 +60,7 @@ pub struct EvaluationConfig {
 
 impl EvaluationConfig {
     /// Settings for lockstep simulation ([`PlaybackConfig::lockstep`]).
-    pub fn lockstep(goal: Goal, lamps: Lamps, seed: u64) -> EvaluationConfig {
+    pub fn lockstep(goal: TargetPose, lamps: Lamps, seed: u64) -> EvaluationConfig {
         EvaluationConfig {
             goal,
             lamps,
@@ -73,7 +75,7 @@ impl EvaluationConfig {
 #[derive(Clone, Debug, Serialize)]
 pub struct Evaluation {
     /// The start.
-    pub start: Start,
+    pub start: StartPose,
     /// Eq. 3 ended it (the goal reached in the model's judgement).
     pub terminated: bool,
     /// Why it stopped.
@@ -95,14 +97,6 @@ pub struct Evaluation {
     /// The loop's record (hand path, timing).
     pub outcome: PlaybackOutcome,
 }
-
-/// A placement counts as a success within this distance of the goal, mm.
-pub const SUCCESS_POSITION_MM: f32 = 2.0;
-/// ... and within this turn of the goal's orientation, degrees.
-pub const SUCCESS_ANGLE_DEG: f32 = 3.0;
-/// A failing playback must be stopped within this long of its closest
-/// view to a goal view, s.
-pub const STOP_AFTER_CLOSEST_S: f64 = 3.0;
 
 impl Evaluation {
     /// The part ended within [`SUCCESS_POSITION_MM`] and
@@ -138,47 +132,6 @@ impl Evaluation {
     }
 }
 
-/// The RV-1A's home pose in the simulated cell: where a real cell's hand
-/// waits between parts, mm.
-pub const HOME_HAND_MM: [f32; 2] = [200.0, 10.0];
-
-/// Where the demonstrations put the hand for a block at (x, y) mm: 65 mm
-/// behind it, on the goal line's far side, 20 mm across at y = -10 and
-/// 10 mm at y = 40 (in between, in proportion).
-pub fn demonstration_hand(x_mm: f32, y_mm: f32) -> [f32; 2] {
-    let across = ((y_mm + 10.0) / 50.0).clamp(0.0, 1.0);
-    [x_mm - 65.0, y_mm - 20.0 + 30.0 * across]
-}
-
-/// The spread the trust targets are measured on (seeded, so every run
-/// plays the same): blocks uniformly in x 255-275 mm, y -20-50 mm, turned
-/// up to +-10 deg; every other start with the hand at [`HOME_HAND_MM`],
-/// the others at [`demonstration_hand`].
-pub fn trust_starts(seed: u64, count: usize) -> Vec<Start> {
-    use rand::{Rng, SeedableRng};
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    (0..count)
-        .map(|index| {
-            let x = rng.random_range(255.0..275.0);
-            let y = rng.random_range(-20.0..50.0);
-            let theta = rng.random_range(-10.0f32..10.0).to_radians();
-            let hand_mm = if index % 2 == 1 {
-                HOME_HAND_MM
-            } else {
-                demonstration_hand(x, y)
-            };
-            Start {
-                block: BlockPose {
-                    x_mm: x,
-                    y_mm: y,
-                    theta_rad: theta,
-                },
-                hand_mm,
-            }
-        })
-        .collect()
-}
-
 /// Why an evaluation could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum EvaluationError {
@@ -191,7 +144,7 @@ pub enum EvaluationError {
 }
 
 fn fresh_cell(
-    start: &Start,
+    start: &StartPose,
     config: &EvaluationConfig,
 ) -> Result<(SimulatedCell, RobotDriver), EvaluationError> {
     let cell = SimulatedCell::start(&SimulatedCellConfig {
@@ -215,7 +168,12 @@ fn fresh_cell(
     Ok((cell, driver))
 }
 
-fn score(start: Start, cell: &SimulatedCell, goal: &Goal, outcome: PlaybackOutcome) -> Evaluation {
+fn score(
+    start: StartPose,
+    cell: &SimulatedCell,
+    goal: &TargetPose,
+    outcome: PlaybackOutcome,
+) -> Evaluation {
     let block = cell.ground_truth().block;
     let turn = (block.theta_rad - goal.theta_rad).to_degrees();
     let turn = (turn + 90.0).rem_euclid(180.0) - 90.0;
@@ -245,7 +203,7 @@ fn score(start: Start, cell: &SimulatedCell, goal: &Goal, outcome: PlaybackOutco
 /// Plays `model` from `start` on a fresh simulated cell.
 pub fn evaluate_model(
     model: &Model,
-    start: Start,
+    start: StartPose,
     config: &EvaluationConfig,
 ) -> Result<Evaluation, EvaluationError> {
     let (cell, driver) = fresh_cell(&start, config)?;
@@ -263,7 +221,7 @@ pub fn evaluate_model(
 /// teaching/playback) from `start` on a fresh simulated cell.
 pub fn evaluate_replay(
     episode: &EpisodeReader,
-    start: Start,
+    start: StartPose,
     config: &EvaluationConfig,
 ) -> Result<Evaluation, EvaluationError> {
     let (cell, driver) = fresh_cell(&start, config)?;

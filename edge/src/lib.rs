@@ -23,6 +23,7 @@ pub mod evaluation;
 pub mod playback;
 pub mod recorder;
 pub mod robot;
+pub mod scenario;
 pub mod simulated;
 pub mod spool;
 pub mod teach;

@@ -13,7 +13,7 @@ use vtp_sim::world::BlockPose;
 
 #[test]
 fn a_scripted_demonstration_lands_complete_in_the_spool() {
-    let goal = [335.0, 15.0];
+    let goal = vtp_sim::scenario::GOAL_MM;
     let block = BlockPose {
         x_mm: 265.0,
         y_mm: -10.0,

@@ -15,7 +15,7 @@
 use vtp_sim::operator::{OperatorConfig, Phase, ScriptedOperator};
 use vtp_sim::world::{BlockPose, Variation, World, WorldConfig};
 
-const GOAL: [f32; 2] = [335.0, 15.0];
+use vtp_sim::scenario::GOAL_MM as GOAL;
 
 fn main() {
     let tasks = [

@@ -149,7 +149,7 @@ mod tests {
                 theta_rad: 0.0,
             },
             hand_mm: [200.0, -30.0],
-            goal_mm: [335.0, 15.0],
+            goal_mm: crate::scenario::GOAL_MM,
         };
         let operator = OperatorConfig::default();
         let world = WorldConfig::default();

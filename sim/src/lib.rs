@@ -10,7 +10,8 @@
 //!   [`teach`], which runs it in-process;
 //! - [`disturbance`]: seeded disturbances of the executed motion while
 //!   teaching, so that demonstrations show recovery;
-//! - [`cell`]: world + camera + pacing, following the controller.
+//! - [`cell`]: world + camera + pacing, following the controller;
+//! - [`scenario`]: the paper's goal for the block.
 //!
 //! The product reaches the simulated robot only through the MXT protocol
 //! over UDP and the simulated camera only through a camera source, as it
@@ -23,5 +24,6 @@ pub mod disturbance;
 pub mod lamps;
 pub mod operator;
 pub mod placement;
+pub mod scenario;
 pub mod teach;
 pub mod world;

@@ -128,7 +128,11 @@ mod tests {
         for (x, y, hand) in [
             (265.0, -10.0, [200.0, -30.0]),
             (265.0, 40.0, [200.0, 50.0]),
-            (335.0, 15.0, [270.0, -5.0]),
+            (
+                crate::scenario::GOAL_MM[0],
+                crate::scenario::GOAL_MM[1],
+                [270.0, -5.0],
+            ),
             (300.0, -10.0, [240.0, -20.0]),
         ] {
             assert_eq!(check_start(block(x, y, 0.0), hand), Ok(()), "{x}, {y}");

@@ -40,7 +40,7 @@ use vtp_sim::teach::{SimDemonstration, Task, demonstrate_disturbed};
 use vtp_sim::world::{BlockPose, World, WorldConfig};
 use vtp_trainer::fit::{Demonstration, FitConfig, fit_model};
 
-const GOAL: [f32; 2] = [335.0, 15.0];
+use vtp_sim::scenario::GOAL_MM as GOAL;
 const GOAL_POSE: BlockPose = BlockPose {
     x_mm: GOAL[0],
     y_mm: GOAL[1],

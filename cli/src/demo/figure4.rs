@@ -4,6 +4,7 @@
 use anyhow::{Result, anyhow};
 use plotters::prelude::*;
 use std::path::Path;
+use vtp_edge::scenario::paper;
 use vtp_proto::Model;
 
 /// How far from the goal the figure reaches, mm: the final approach.
@@ -81,7 +82,7 @@ pub fn write(model: &Model, path: &Path) -> Result<bool> {
                 [(0.0, t_s), (REACH_MM, t_s)],
                 red.stroke_width(1),
             ))?
-            .label(format!("T_S = {t_s:.0} (paper: 400)"))
+            .label(format!("T_S = {t_s:.0} (paper: {})", paper::T_S))
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], red));
         let grey = RGBColor(90, 90, 90);
         chart
@@ -89,7 +90,7 @@ pub fn write(model: &Model, path: &Path) -> Result<bool> {
                 [(t_p, 0.0), (t_p, top)],
                 grey.stroke_width(1),
             ))?
-            .label(format!("T_P = {t_p:.2} mm (paper: 1.5)"))
+            .label(format!("T_P = {t_p:.2} mm (paper: {})", paper::T_P_MM))
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], grey));
         chart
             .configure_series_labels()

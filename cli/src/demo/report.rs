@@ -8,6 +8,7 @@ use anyhow::{Context, Result};
 use std::fmt::Write as _;
 use std::path::Path;
 use vtp_edge::playback::{COMPUTE_HISTOGRAM_BIN_MS, COMPUTE_HISTOGRAM_BINS};
+use vtp_edge::scenario::paper;
 
 type Rgb = [u8; 3];
 const GREY: Rgb = [170, 170, 170];
@@ -129,7 +130,7 @@ fn error_color(row: &Row) -> Rgb {
 /// Fig. 8: start positions coloured by the error at the goal.
 fn starts_figure(summary: &Summary, path: &Path) -> Result<()> {
     let mut canvas = Canvas::new(440, 360, (190.0, 350.0, -60.0, 80.0));
-    canvas.dot(super::GOAL_MM, 6, BLACK);
+    canvas.dot(vtp_edge::scenario::GOAL_MM, 6, BLACK);
     for row in summary.spread.iter().chain(
         summary
             .demonstration_starts
@@ -162,7 +163,7 @@ fn paths_figure(summary: &Summary, path: &Path) -> Result<()> {
     for row in summary.lighting.iter().filter(|r| r.lamps == "darker") {
         canvas.path(&row.result.hand_path_mm, AMBER);
     }
-    canvas.dot(super::GOAL_MM, 4, BLACK);
+    canvas.dot(vtp_edge::scenario::GOAL_MM, 4, BLACK);
     canvas.save(path)
 }
 
@@ -391,9 +392,9 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     let _ = write!(
         html,
         "<h2>Fig. 6 and 7: from the demonstrations' starts and their midpoint</h2><p>The paper: {} and {} mm from the demonstrations' starts; conventional teaching/playback {} mm.</p>",
-        super::PAPER_ERROR_DEMO_STARTS_MM[0],
-        super::PAPER_ERROR_DEMO_STARTS_MM[1],
-        super::PAPER_CONVENTIONAL_MM
+        paper::ERROR_DEMONSTRATION_STARTS_MM[0],
+        paper::ERROR_DEMONSTRATION_STARTS_MM[1],
+        paper::CONVENTIONAL_MM
     );
     rows_table(&mut html, &summary.demonstration_starts);
     html.push_str("<h2>Fig. 8: a spread of starts</h2>");
@@ -402,8 +403,8 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     let _ = write!(
         html,
         "<h2>Table I: lighting, demonstration 1 only</h2><p>The paper, darker light: without measures not terminated; normalization {} mm; diversification {} mm.</p>",
-        super::PAPER_NORMALIZE_DARKER_MM,
-        super::PAPER_DIVERSIFY_DARKER_MM
+        paper::NORMALIZE_DARKER_MM,
+        paper::DIVERSIFY_DARKER_MM
     );
     rows_table(&mut html, &summary.lighting);
     html.push_str("<h2 id=\"trust\">Trust: seeded starts turned up to 10 deg, half from the home pose</h2><p>What false successes and stops are counted on (with every other closed-loop playback above).</p>");
@@ -421,8 +422,8 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     let _ = write!(
         html,
         "<h2 id=\"timings\">Offline timings</h2><p>The paper: PCA {} s and BPM {} s on a 2009 Core 2 Quad.</p><table><tr><th>model</th><th>lighting</th><th>frames</th><th>PCA (s)</th><th>BPM (s)</th><th>epochs</th><th>playback tick median / p99 (ms)</th></tr>",
-        super::PAPER_PCA_SECONDS,
-        super::PAPER_BPM_SECONDS
+        paper::PCA_SECONDS,
+        paper::BPM_SECONDS
     );
     for model in &summary.models {
         let ticks: Vec<&Row> = if model.name == "both-demos" {

@@ -309,7 +309,7 @@ fn each_safety_rule_fires_on_a_constructed_case() {
     ));
 }
 
-const GOAL: [f32; 2] = [335.0, 15.0];
+use crate::scenario::GOAL_MM as GOAL;
 
 struct Taught {
     model: Model,
@@ -608,17 +608,15 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
 /// cell (camera noise and run-to-run variation seeded differently).
 #[test]
 fn playback_from_the_demonstrations_starts_reaches_the_goal() {
-    use crate::evaluation::{EvaluationConfig, Goal, Start, evaluate_model};
+    use crate::evaluation::{EvaluationConfig, StartPose, evaluate_model};
+    let goal = crate::scenario::GOAL;
     let taught = taught();
-    let goal = Goal {
-        position_mm: GOAL,
-        theta_rad: 0.0,
-    };
     let mut failures = Vec::new();
     for (index, &(block, hand_mm, ..)) in taught.ends.iter().enumerate() {
         for seed in [11, 12, 13] {
             let config = EvaluationConfig::lockstep(goal, Lamps::original(), seed);
-            let result = evaluate_model(&taught.model, Start { block, hand_mm }, &config).unwrap();
+            let result =
+                evaluate_model(&taught.model, StartPose { block, hand_mm }, &config).unwrap();
             eprintln!(
                 "demonstration {} start, run {seed}: {:?} after {} steps, {:.2} mm, {:.1} deg",
                 index + 1,
@@ -642,18 +640,16 @@ fn playback_from_the_demonstrations_starts_reaches_the_goal() {
 
 #[test]
 fn a_playback_known_to_fail_is_stopped_promptly_short_of_an_overrun() {
-    use crate::evaluation::{EvaluationConfig, Goal, HOME_HAND_MM, Start, evaluate_model};
+    use crate::evaluation::{EvaluationConfig, StartPose, evaluate_model};
+    use crate::scenario::HOME_HAND_MM;
+    let goal = crate::scenario::GOAL;
     // From the home pose with the block between the demonstrations' starts
     // the two-demonstration model pushes the block by its corner (measured
     // with the sim_playback diagnostic); it must be stopped, not told done.
     let taught = taught();
-    let goal = Goal {
-        position_mm: GOAL,
-        theta_rad: 0.0,
-    };
     let mut failed = 0;
     for (x, y, theta) in [(265.0, 3.0, 0.0f32), (259.0, 1.0, -1.0)] {
-        let start = Start {
+        let start = StartPose {
             block: BlockPose {
                 x_mm: x,
                 y_mm: y,

@@ -144,7 +144,7 @@ mod tests {
                 theta_rad: 0.0,
             },
             hand_mm: [200.0, -30.0],
-            goal_mm: [335.0, 15.0],
+            goal_mm: vtp_sim::scenario::GOAL_MM,
         };
         let config = OperatorConfig::default();
         let world = Arc::new(Mutex::new(World::new(

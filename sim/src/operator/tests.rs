@@ -2,7 +2,7 @@ use super::*;
 use crate::teach::{Task, demonstrate};
 use crate::world::WorldConfig;
 
-const GOAL: [f32; 2] = [335.0, 15.0];
+use crate::scenario::GOAL_MM as GOAL;
 
 /// The paper's Fig. 5: two demonstrations from different starts to one goal.
 fn paper_tasks() -> [Task; 2] {
