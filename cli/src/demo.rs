@@ -2,56 +2,57 @@
 //! the same services and paths as separate machines would use, reproducing
 //! the paper's experiments side by side with its numbers.
 //!
-//! Embedded layout: one Zenoh router session (the back-end) running the
-//! trainer service (`vtp_trainer::service`, as `vtp trainer` does), and two
-//! simulated cells, each with its own Zenoh session and uploader (as `vtp
-//! edge` does), its controller simulator on UDP and its camera. Teaching
-//! goes through the product's teaching loop and spool; models come back
-//! from the trainer over Zenoh; playback runs the product's 30 Hz loop on
-//! fresh simulated cells (`vtp_edge::evaluation`, as `vtp eval` does).
+//! The run is a sequence of phases, each returning what it produced:
+//! [`services::start_services`] (every Zenoh session and service: the
+//! back-end's router with the trainer and the registry, and per cell a
+//! session, spool, uploader and deployment agent), teaching on cell 1
+//! ([`teach_demonstrations`]), streaming to the trainer
+//! ([`wait_for_demonstrations`]), four training jobs ([`train_models`]),
+//! push@1 rolled out as a canary ([`roll_out_first`]), the playback series
+//! of the paper's figures and tables ([`play_series`], typed rows
+//! [`RowKind`]), the fleet story ([`fleet_story`]: a demonstration on cell
+//! 2, retraining, push@2 as a canary, a rollback), then
+//! [`services::Services::stop`], the targets ([`targets`]) and the report
+//! ([`report`]).
 //!
-//! The registry service runs on the back-end's session too (as `vtp
-//! registry` does) and each cell runs a deployment agent (as `vtp edge
-//! --registry-key` does): the model of both demonstrations becomes push@1
-//! in the registry, a canary rollout puts it on cell 1 then cell 2, and
-//! cell 1's playbacks run the model its agent activated. Then the fleet
-//! story: a demonstration on cell 2, a retraining job, push@2 rolled out to
-//! cell 2 as a canary, played there, and rolled back; the history shows
-//! every step and who asked ([`fleet`]).
+//! Playback runs the product's 30 Hz loop on fresh simulated cells
+//! (`vtp_edge::evaluation`, as `vtp eval` does), from the starts of
+//! `vtp_edge::scenario`.
 
 mod figure4;
 mod fleet;
 mod report;
+mod rows;
+mod services;
+mod tables;
+mod targets;
 
 use anyhow::{Context, Result, bail};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use rows::{LampsName, Lighting, NamedStart, Row, RowKind};
 use serde::Serialize;
+use services::{IngestCounts, Services, start_services};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use tokio_util::sync::CancellationToken;
-use vtp_bus::{BusConfig, free_loopback_endpoint};
+use targets::Target;
 use vtp_edge::evaluation::{
     Evaluation, EvaluationConfig, StartPose, evaluate_model, evaluate_replay,
 };
-use vtp_edge::playback::StopCause;
 use vtp_edge::robot::{DriverConfig, RobotDriver};
-use vtp_edge::scenario::{self, paper, targets as accuracy};
+use vtp_edge::scenario;
 use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
 use vtp_edge::spool::Spool;
 use vtp_edge::teach::{TeachConfig, teach};
-use vtp_edge::uploader::{Uploader, UploaderConfig};
-use vtp_proto::ids::{CellId, TaskId};
+use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::jobs::JobSpec;
-use vtp_proto::keys::Keys;
-use vtp_proto::registry::{RolloutStrategy, TrainingMetrics};
-use vtp_proto::{ImageSize, LightingMeasure, Model};
+use vtp_proto::registry::{ModelVersion, RolloutStrategy, TrainingMetrics};
+use vtp_proto::{LightingMeasure, Model};
 use vtp_sim::camera::CameraConfig;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
 use vtp_trainer::client::TrainerClient;
-use vtp_trainer::scheduler::SchedulerConfig;
-use vtp_trainer::service::{Trainer, TrainerConfig};
+use vtp_trainer::store::Store;
 
 #[derive(clap::Args)]
 pub struct DemoArgs {
@@ -72,14 +73,37 @@ pub struct DemoArgs {
 /// The fleet story's demonstration on cell 2: from the midpoint of the
 /// two on cell 1.
 const CELL2_DEMONSTRATION: StartPose = scenario::DEMONSTRATIONS_MIDPOINT;
+/// Camera noise and cell variation seed of every playback: the tables
+/// compare models and measures, not runs of the cell.
+const PLAYBACK_SEED: u64 = 99;
+/// The paper's N in every job: eq. 2's dE_S is an RMS over the N
+/// components, larger over fewer (the leading ones carry the most), so
+/// with N = 20 the paper's T_S was out of reach in darker light.
+const COMPONENTS: u32 = 50;
+/// How long a demonstration may take from its end to complete at the
+/// trainer.
+const STREAM_LIMIT: Duration = Duration::from_secs(60);
+
+/// What a trained model is for in the run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ModelRole {
+    /// Both of cell 1's demonstrations: push@1, the tables' model.
+    BothDemonstrations,
+    /// Demonstration 1 only, under one lighting measure (Table I).
+    DemonstrationOne,
+    /// Cell 2's demonstration: push@2 of the fleet story.
+    Retrained,
+}
 
 /// A model trained by a job of the trainer.
 #[derive(Clone, Debug, Serialize)]
 struct TrainedModel {
     name: String,
+    #[serde(skip)]
+    role: ModelRole,
     job: u64,
     file: PathBuf,
-    lighting: String,
+    lighting: Lighting,
     episodes: Vec<u64>,
     frames: u64,
     pca_seconds: f64,
@@ -99,106 +123,18 @@ struct TrainedModel {
     version: Option<String>,
 }
 
-#[derive(Serialize)]
-struct Row {
-    label: String,
-    lamps: String,
-    inside: Option<bool>,
-    #[serde(flatten)]
-    result: EvaluationSummary,
-}
-
-#[derive(Clone, Serialize)]
-struct EvaluationSummary {
-    start: [f32; 3],
-    /// Where the hand started, mm.
-    hand_start_mm: [f32; 2],
-    terminated: bool,
-    /// Why it stopped, in its stable serialised form (`kind` + numbers).
-    cause: StopCause,
-    /// The same in words.
-    cause_text: String,
-    /// Eq. 3 ended it with the part more than 2 mm or 3 deg off.
-    false_success: bool,
-    /// A stop of a playback that had placed the part.
-    false_stop: bool,
-    /// Not ended by eq. 3, and stopped within 3 s of its closest view.
-    stopped_promptly: bool,
-    /// Seconds from the closest view to a goal view to the end.
-    seconds_after_closest: f64,
-    /// How far the block ended past the goal, mm.
-    past_goal_mm: f32,
-    positional_error_mm: f32,
-    orientational_error_deg: f32,
-    steps: u64,
-    hand_path_mm: Vec<[f32; 2]>,
-    compute_ms_median: f64,
-    compute_ms_p99: f64,
-    /// See `PlaybackOutcome::compute_ms_histogram`.
-    compute_ms_histogram: Vec<u32>,
-}
-
-impl From<&Evaluation> for EvaluationSummary {
-    fn from(e: &Evaluation) -> Self {
-        EvaluationSummary {
-            start: [
-                e.start.block.x_mm,
-                e.start.block.y_mm,
-                e.start.block.theta_rad.to_degrees(),
-            ],
-            hand_start_mm: e.start.hand_mm,
-            terminated: e.terminated,
-            cause: e.cause.clone(),
-            cause_text: e.cause.to_string(),
-            false_success: e.false_success(),
-            false_stop: e.false_stop(),
-            stopped_promptly: e.stopped_promptly(),
-            seconds_after_closest: e.after_closest_s(),
-            past_goal_mm: e.past_goal_mm,
-            positional_error_mm: e.positional_error_mm,
-            orientational_error_deg: e.orientational_error_deg,
-            steps: e.steps,
-            hand_path_mm: e.outcome.hand_path_mm.clone(),
-            compute_ms_median: e.outcome.compute_ms_median,
-            compute_ms_p99: e.outcome.compute_ms_p99,
-            compute_ms_histogram: e.outcome.compute_ms_histogram.clone(),
-        }
-    }
-}
-
-#[derive(Serialize)]
-struct Target {
-    what: String,
-    target: String,
-    ours: String,
-    met: bool,
-    /// For a target not met: how the playbacks it counts ended, tallied
-    /// by stop cause, so the reason is in the summary, not only in a note.
-    why_not: Option<String>,
-}
-
-/// "novelty stop x3, time limit x1": how `rows` ended, by stop cause.
-fn stop_causes(rows: &[&Row]) -> String {
-    let mut tally: Vec<(String, usize)> = Vec::new();
-    for row in rows {
-        let cause = if row.result.terminated {
-            format!(
-                "terminated {:.1} mm from the goal",
-                row.result.positional_error_mm
-            )
-        } else {
-            format!("stopped: {}", row.result.cause.name())
-        };
-        match tally.iter_mut().find(|(known, _)| *known == cause) {
-            Some((_, count)) => *count += 1,
-            None => tally.push((cause, 1)),
-        }
-    }
-    tally
-        .iter()
-        .map(|(cause, count)| format!("{cause} x{count}"))
-        .collect::<Vec<_>>()
-        .join(", ")
+/// The playback series' tables.
+struct PlaybackTables {
+    /// Fig. 6 and 7: demonstration starts and their midpoint, model vs replay.
+    demonstration_starts: Vec<Row>,
+    /// Fig. 8: a spread of starts inside and outside the demonstrations.
+    spread: Vec<Row>,
+    /// Table I: demonstration 1 only, three lighting measures, two lamps.
+    lighting: Vec<Row>,
+    /// The trust spread: seeded random starts inside and around the
+    /// demonstrations' range, turned up to +-10 deg, half from the home
+    /// pose; what false successes and stops are counted on.
+    trust: Vec<Row>,
 }
 
 #[derive(Serialize)]
@@ -211,15 +147,13 @@ struct Summary {
     spread: Vec<Row>,
     /// Table I: demonstration 1 only, three lighting measures, two lamps.
     lighting: Vec<Row>,
-    /// The trust spread: seeded random starts inside and around the
-    /// demonstrations' range, turned up to +-10 deg, half from the home
-    /// pose; what false successes and stops are counted on.
+    /// The trust spread (see [`PlaybackTables::trust`]).
     trust: Vec<Row>,
     /// Teaching hand paths, for Fig. 12.
     teaching_paths: Vec<Vec<[f32; 2]>>,
     targets: Vec<Target>,
     report: PathBuf,
-    ingest: serde_json::Value,
+    ingest: IngestCounts,
     /// Registry, rollouts, rollback and history.
     fleet: fleet::FleetSummary,
     /// The cell-2 playback of push@2 before it was rolled back.
@@ -231,13 +165,19 @@ fn bar_style() -> ProgressStyle {
         .expect("a valid template")
 }
 
+fn spinner(progress: &MultiProgress, prefix: &str) -> ProgressBar {
+    let bar = progress.add(ProgressBar::new_spinner().with_prefix(prefix.to_owned()));
+    bar.enable_steady_tick(Duration::from_millis(100));
+    bar
+}
+
 pub fn run(args: &DemoArgs) -> Result<()> {
     let runtime = crate::service_cmd::runtime()?;
     let summary = runtime.block_on(demo(args))?;
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
-        print_tables(&summary);
+        tables::print_tables(&summary);
     }
     Ok(())
 }
@@ -249,143 +189,209 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     } else {
         MultiProgress::new()
     };
-    if args.data.exists() {
-        // A demo run starts from nothing; say so rather than mix runs.
-        std::fs::remove_dir_all(&args.data)
-            .with_context(|| format!("cannot clear {}", args.data.display()))?;
-    }
-    std::fs::create_dir_all(args.data.join("models"))?;
-    let keys = Keys::new("vtp-demo".parse()?);
-    let endpoint = free_loopback_endpoint()?;
-    let router =
-        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
-            .await?;
-    let shutdown = CancellationToken::new();
-    let trainer = Trainer::start(
-        &TrainerConfig {
-            data: args.data.join("trainer"),
-            keys: keys.clone(),
-            scheduler: SchedulerConfig::default(),
-            auto_train: Vec::new(),
-            publish: false,
-        },
-        router.clone(),
-        shutdown.clone(),
-    )
-    .await?;
-    let cells: Vec<CellId> = vec!["cell-1".parse()?, "cell-2".parse()?];
-    let mut uploaders = Vec::new();
-    let mut spools = Vec::new();
-    for cell in &cells {
-        let session =
-            vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
-                .await?;
-        let spool = Spool::open(args.data.join(format!("spool-{cell}")))?;
-        uploaders.push(Uploader::start(
-            UploaderConfig {
-                cell: cell.clone(),
-                spool: spool.clone(),
-                keys: keys.clone(),
-            },
-            session.clone(),
-        )?);
-        spools.push((spool, session));
-    }
+    clear_data(&args.data)?;
+    let mut services = start_services(&args.data).await?;
     let task: TaskId = "push".parse()?;
-    let cell_sessions: Vec<(CellId, zenoh::Session)> = cells
-        .iter()
-        .cloned()
-        .zip(spools.iter().map(|(_, session)| session.clone()))
-        .collect();
-    let mut fleet = fleet::Fleet::start(
-        &args.data,
-        &keys,
-        router.clone(),
-        &cell_sessions,
-        ImageSize::VGA,
-        shutdown.clone(),
+    let mut teaching_paths = teach_demonstrations(&services, &task, &progress).await?;
+    let stream_bar = spinner(&progress, "streaming");
+    wait_for_demonstrations(
+        &services.trainer.store(),
+        &services.cells[0].id,
+        &task,
+        2,
+        |n| stream_bar.set_message(format!("{n} of 2 complete at the trainer")),
     )
     .await?;
+    stream_bar.finish_with_message("both demonstrations stored at the trainer");
+    let client = services.trainer_client();
+    let mut models =
+        train_models(&client, &services.cells[0].id, &task, &args.data, &progress).await?;
+    let model_name: ModelName = "push".parse()?;
+    let v1 = roll_out_first(&mut services, &model_name, &task, &mut models[0], &progress).await?;
+    let tables = play_series(&services, &models, args.quick, &progress).await?;
+    let story = fleet_story(
+        &mut services,
+        &client,
+        &model_name,
+        &task,
+        &v1,
+        &args.data,
+        &progress,
+    )
+    .await?;
+    teaching_paths.push(story.teaching_path);
+    models.push(story.retrained);
+    let (ingest, fleet) = services.stop().await?;
 
-    // Teach two demonstrations on cell 1 (Fig. 5).
+    let targets = targets::targets(&tables, &story.playback);
+    let PlaybackTables {
+        demonstration_starts,
+        spread,
+        lighting,
+        trust,
+    } = tables;
+    let mut summary = Summary {
+        seconds: 0.0,
+        models,
+        demonstration_starts,
+        spread,
+        lighting,
+        trust,
+        teaching_paths,
+        targets,
+        report: args.report.join("index.html"),
+        ingest,
+        fleet,
+        fleet_playback: story.playback,
+    };
+    report::write(&args.report, &summary).context("writing the report")?;
+    summary.seconds = started.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// A demo run starts from nothing; say so rather than mix runs.
+fn clear_data(data: &Path) -> Result<()> {
+    if data.exists() {
+        std::fs::remove_dir_all(data)
+            .with_context(|| format!("cannot clear {}", data.display()))?;
+    }
+    std::fs::create_dir_all(data.join("models"))?;
+    Ok(())
+}
+
+/// Teaches the two demonstrations on cell 1 (Fig. 5); returns their hand
+/// paths.
+async fn teach_demonstrations(
+    services: &Services,
+    task: &TaskId,
+    progress: &MultiProgress,
+) -> Result<Vec<Vec<[f32; 2]>>> {
     let teach_bar = progress.add(ProgressBar::new(2).with_prefix("teaching"));
     teach_bar.set_style(bar_style());
-    let mut teaching_paths = Vec::new();
-    for (index, demonstration) in scenario::DEMONSTRATION_STARTS.iter().enumerate() {
+    let cell = &services.cells[0];
+    let mut paths = Vec::new();
+    for (index, start) in scenario::DEMONSTRATION_STARTS.iter().enumerate() {
         teach_bar.set_message(format!("demonstration {}", index + 1));
-        let spool = spools[0].0.clone();
-        let cell = cells[0].clone();
-        let task = task.clone();
-        let demonstration = *demonstration;
+        let (spool, id, task, start) = (cell.spool.clone(), cell.id.clone(), task.clone(), *start);
         let path = tokio::task::spawn_blocking(move || {
-            teach_one(&spool, &cell, &task, &demonstration, index as u64 + 1)
+            teach_one(&spool, &id, &task, &start, index as u64 + 1)
         })
         .await??;
-        teaching_paths.push(path);
+        paths.push(path);
         teach_bar.inc(1);
     }
     teach_bar.finish_with_message("2 demonstrations recorded");
+    Ok(paths)
+}
 
-    // They stream to the trainer.
-    let stream_bar = progress.add(ProgressBar::new_spinner().with_prefix("streaming"));
-    stream_bar.enable_steady_tick(Duration::from_millis(100));
-    let deadline = Instant::now() + Duration::from_secs(60);
+/// Waits until `count` of `cell`'s demonstrations of `task` are complete
+/// at the trainer, telling `seen` each count it sees.
+async fn wait_for_demonstrations(
+    store: &Store,
+    cell: &CellId,
+    task: &TaskId,
+    count: usize,
+    mut seen: impl FnMut(usize),
+) -> Result<()> {
+    let deadline = Instant::now() + STREAM_LIMIT;
     loop {
-        let complete = trainer.store().complete_episodes(&cells[0], &task).await?;
-        stream_bar.set_message(format!("{} of 2 complete at the trainer", complete.len()));
-        if complete.len() == 2 {
-            break;
+        let complete = store.complete_episodes(cell, task).await?.len();
+        seen(complete);
+        if complete >= count {
+            return Ok(());
         }
         if Instant::now() > deadline {
-            bail!("the demonstrations did not reach the trainer within 60 s");
+            bail!(
+                "{cell}'s demonstrations did not reach the trainer within {} s",
+                STREAM_LIMIT.as_secs()
+            );
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    stream_bar.finish_with_message("both demonstrations stored at the trainer");
+}
 
-    // Train over Zenoh: the model of both demonstrations, and the lighting
-    // models of demonstration 1 (Table I).
-    let client = TrainerClient::new(spools[0].1.clone(), keys.clone());
-    // The paper's N in both runs: eq. 2's dE_S is an RMS over the N
-    // components, larger over fewer (the leading ones carry the most), so
-    // with N = 20 the paper's T_S was out of reach in darker light.
-    let components = 50;
+/// Trains over Zenoh the model of both demonstrations and the lighting
+/// models of demonstration 1 (Table I).
+async fn train_models(
+    client: &TrainerClient,
+    cell: &CellId,
+    task: &TaskId,
+    data: &Path,
+    progress: &MultiProgress,
+) -> Result<Vec<TrainedModel>> {
     let gammas = vec![0.8, 0.9, 1.1, 1.2];
-    let plans: Vec<(&str, Option<Vec<u64>>, LightingMeasure)> = vec![
-        ("both-demos", None, LightingMeasure::None),
-        ("demo1-none", Some(vec![0]), LightingMeasure::None),
-        ("demo1-normalize", Some(vec![0]), LightingMeasure::Normalize),
+    let plans: Vec<(&str, ModelRole, Option<Vec<u64>>, LightingMeasure)> = vec![
+        (
+            "both-demos",
+            ModelRole::BothDemonstrations,
+            None,
+            LightingMeasure::None,
+        ),
+        (
+            "demo1-none",
+            ModelRole::DemonstrationOne,
+            Some(vec![0]),
+            LightingMeasure::None,
+        ),
+        (
+            "demo1-normalize",
+            ModelRole::DemonstrationOne,
+            Some(vec![0]),
+            LightingMeasure::Normalize,
+        ),
         (
             "demo1-diversify",
+            ModelRole::DemonstrationOne,
             Some(vec![0]),
             LightingMeasure::Diversify { gammas },
         ),
     ];
     let mut models = Vec::new();
-    for (name, episodes, lighting) in plans {
-        let mut spec = JobSpec::paper(cells[0].clone(), task.clone());
+    for (name, role, episodes, lighting) in plans {
+        let mut spec = JobSpec::paper(cell.clone(), task.clone());
         spec.episodes = episodes;
-        spec.lighting = lighting.clone();
-        spec.components = components;
-        let bar = progress.add(ProgressBar::new(1000).with_prefix(name.to_owned()));
-        bar.set_style(bar_style());
-        let trained = train(&client, spec, name, &args.data, &bar).await?;
-        bar.finish_with_message(format!(
-            "PCA {:.2} s, BPM {:.2} s, {} epochs",
-            trained.pca_seconds, trained.bpm_seconds, trained.epochs
-        ));
-        models.push(trained);
+        spec.lighting = lighting;
+        spec.components = COMPONENTS;
+        models.push(train_with_bar(client, spec, name, role, data, progress).await?);
     }
+    Ok(models)
+}
 
-    // The model of both demonstrations becomes push@1 and goes to cell 1
-    // as the canary, then to cell 2.
-    let model_name: vtp_proto::ids::ModelName = "push".parse()?;
-    let fleet_bar = progress.add(ProgressBar::new_spinner().with_prefix("fleet"));
-    fleet_bar.enable_steady_tick(Duration::from_millis(100));
+/// [`train`] with a progress bar of its own.
+async fn train_with_bar(
+    client: &TrainerClient,
+    spec: JobSpec,
+    name: &str,
+    role: ModelRole,
+    data: &Path,
+    progress: &MultiProgress,
+) -> Result<TrainedModel> {
+    let bar = progress.add(ProgressBar::new(1000).with_prefix(name.to_owned()));
+    bar.set_style(bar_style());
+    let trained = train(client, spec, name, role, data, &bar).await?;
+    bar.finish_with_message(format!(
+        "PCA {:.2} s, BPM {:.2} s, {} epochs",
+        trained.pca_seconds, trained.bpm_seconds, trained.epochs
+    ));
+    Ok(trained)
+}
+
+/// The model of both demonstrations becomes push@1 and goes to cell 1 as
+/// the canary, then to cell 2.
+async fn roll_out_first(
+    services: &mut Services,
+    name: &ModelName,
+    task: &TaskId,
+    both: &mut TrainedModel,
+    progress: &MultiProgress,
+) -> Result<ModelVersion> {
+    let fleet_bar = spinner(progress, "fleet");
     fleet_bar.set_message("registering push@1");
-    let v1 = register(&mut fleet, &model_name, &task, &mut models[0]).await?;
+    let v1 = register(&mut services.fleet, name, task, both).await?;
     fleet_bar.set_message(format!("canary rollout of {v1}: cell-1, then cell-2"));
-    fleet
+    let cells: Vec<CellId> = services.cells.iter().map(|c| c.id.clone()).collect();
+    services
+        .fleet
         .rollout(
             "canary rollout: cell-1 first, cell-2 after its health check",
             &v1,
@@ -396,246 +402,224 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
         )
         .await?;
     fleet_bar.finish_with_message(format!("{v1} active on cell-1 and cell-2"));
+    Ok(v1)
+}
 
-    // Playback (Fig. 6, 7, 8) and conventional replay from the same starts.
-    let goal = scenario::GOAL;
-    let demo_episodes: Vec<_> = (0..2)
-        .map(|e| spools[0].0.read(&cells[0], e))
-        .collect::<Result<_, _>>()?;
-    let midpoint = scenario::DEMONSTRATIONS_MIDPOINT;
-    let mut starts: Vec<(String, StartPose, usize)> = scenario::DEMONSTRATION_STARTS
+/// Plays `model` from `start` on a fresh simulated cell under `lamps`.
+async fn play(model: Arc<Model>, start: StartPose, lamps: LampsName) -> Result<Evaluation> {
+    Ok(tokio::task::spawn_blocking(move || {
+        evaluate_model(
+            &model,
+            start,
+            &EvaluationConfig::lockstep(scenario::GOAL, lamps.lamps(), PLAYBACK_SEED),
+        )
+    })
+    .await??)
+}
+
+/// The playback series: the model cell 1's agent activated (push@1) from
+/// the demonstrations' starts and their midpoint beside the open-loop
+/// replay of a demonstration (Fig. 6, 7), over the Fig. 8 grid and the
+/// trust spread, and demonstration 1's lighting models under both lamps
+/// (Table I).
+async fn play_series(
+    services: &Services,
+    models: &[TrainedModel],
+    quick: bool,
+    progress: &MultiProgress,
+) -> Result<PlaybackTables> {
+    let cell = &services.cells[0];
+    let mut starts: Vec<(NamedStart, StartPose, usize)> = scenario::DEMONSTRATION_STARTS
         .iter()
         .enumerate()
-        .map(|(i, d)| (format!("demonstration {} start", i + 1), *d, i))
+        .map(|(i, start)| (NamedStart::Demonstration(i), *start, i))
         .collect();
-    starts.push(("midpoint".into(), midpoint, 0));
-    let spread = scenario::spread_starts(args.quick);
+    starts.push((NamedStart::Midpoint, scenario::DEMONSTRATIONS_MIDPOINT, 0));
+    let spread = scenario::spread_starts(quick);
     let trust = scenario::trust_starts(
         scenario::TRUST_SEED,
-        if args.quick {
+        if quick {
             scenario::TRUST_STARTS_QUICK
         } else {
             scenario::TRUST_STARTS
         },
     );
-    let total = starts.len() * 2 + spread.len() + 6 + trust.len();
+    let lighting_models: Vec<&TrainedModel> = models
+        .iter()
+        .filter(|m| m.role == ModelRole::DemonstrationOne)
+        .collect();
+    let lamps = [LampsName::Original, LampsName::Darker];
+    let total = starts.len() * 2 + spread.len() + lighting_models.len() * lamps.len() + trust.len();
     let play_bar = progress.add(ProgressBar::new(total as u64).with_prefix("playback"));
     play_bar.set_style(bar_style());
     // Cell 1 plays what its agent activated, held for the whole series.
-    let cell1_lease = fleet.lease(&cells[0])?;
-    let both = cell1_lease.model.model.clone();
-    let original = Lamps::original();
-    let darker = Lamps::darker();
-    let evaluate = |model: Arc<Model>, start: StartPose, lamps: Lamps, seed: u64| {
-        tokio::task::spawn_blocking(move || {
-            evaluate_model(
-                &model,
-                start,
-                &EvaluationConfig::lockstep(goal, lamps, seed),
-            )
-        })
-    };
+    let lease = services.fleet.lease(&cell.id)?;
+    let both = lease.model.model.clone();
     let mut demonstration_starts = Vec::new();
-    for (label, start, episode) in &starts {
-        let played = evaluate(both.clone(), *start, original, 99).await??;
-        demonstration_starts.push(Row {
-            label: format!("{label}, vtp"),
-            lamps: "original".into(),
-            inside: Some(true),
-            result: (&played).into(),
-        });
-        let reader = spools[0].0.read(&cells[0], *episode as u64)?;
-        let start = *start;
+    for (from, start, demonstration) in starts {
+        let played = play(both.clone(), start, LampsName::Original).await?;
+        demonstration_starts.push(Row::new(
+            RowKind::Played(from),
+            LampsName::Original,
+            &played,
+        ));
+        let reader = cell.spool.read(&cell.id, demonstration as u64)?;
         let replayed = tokio::task::spawn_blocking(move || {
             evaluate_replay(
                 &reader,
                 start,
-                &EvaluationConfig::lockstep(goal, original, 99),
+                &EvaluationConfig::lockstep(scenario::GOAL, Lamps::original(), PLAYBACK_SEED),
             )
         })
         .await??;
-        demonstration_starts.push(Row {
-            label: format!(
-                "{label}, conventional (replay of demonstration {})",
-                episode + 1
-            ),
-            lamps: "original".into(),
-            inside: Some(true),
-            result: (&replayed).into(),
-        });
+        demonstration_starts.push(Row::new(
+            RowKind::Replayed {
+                from,
+                demonstration,
+            },
+            LampsName::Original,
+            &replayed,
+        ));
         play_bar.inc(2);
     }
-    drop(demo_episodes);
     let mut spread_rows = Vec::new();
     for (start, inside) in spread {
-        let played = evaluate(both.clone(), start, original, 99).await??;
-        spread_rows.push(Row {
-            label: if inside { "inside" } else { "outside" }.into(),
-            lamps: "original".into(),
-            inside: Some(inside),
-            result: (&played).into(),
-        });
+        let played = play(both.clone(), start, LampsName::Original).await?;
+        spread_rows.push(Row::new(
+            RowKind::Spread { inside },
+            LampsName::Original,
+            &played,
+        ));
         play_bar.inc(1);
     }
     let mut trust_rows = Vec::new();
     for start in trust {
-        let played = evaluate(both.clone(), start, original, 99).await??;
-        trust_rows.push(Row {
-            label: if start.hand_mm == scenario::HOME_HAND_MM {
-                "trust, hand at home"
-            } else {
-                "trust, hand behind the block"
-            }
-            .into(),
-            lamps: "original".into(),
-            inside: None,
-            result: (&played).into(),
-        });
+        let played = play(both.clone(), start, LampsName::Original).await?;
+        let hand_at_home = start.hand_mm == scenario::HOME_HAND_MM;
+        trust_rows.push(Row::new(
+            RowKind::Trust { hand_at_home },
+            LampsName::Original,
+            &played,
+        ));
         play_bar.inc(1);
     }
     let mut lighting = Vec::new();
-    for trained in &models[1..] {
-        for (lamps_name, lamps) in [("original", original), ("darker", darker)] {
-            let played = evaluate(
-                Arc::new(trained.model.clone()),
-                scenario::DEMONSTRATION_STARTS[0],
+    for trained in lighting_models {
+        let model = Arc::new(trained.model.clone());
+        for lamps in lamps {
+            let played = play(model.clone(), scenario::DEMONSTRATION_STARTS[0], lamps).await?;
+            lighting.push(Row::new(
+                RowKind::Lighting(trained.lighting),
                 lamps,
-                99,
-            )
-            .await??;
-            lighting.push(Row {
-                label: trained.lighting.clone(),
-                lamps: lamps_name.into(),
-                inside: None,
-                result: (&played).into(),
-            });
+                &played,
+            ));
             play_bar.inc(1);
         }
     }
     play_bar.finish_with_message("done");
-    drop(cell1_lease);
-
-    // The fleet story: a new demonstration on cell 2, retraining, push@2 to
-    // cell 2 as a canary, one playback there, then a rollback.
-    let story_bar = progress.add(ProgressBar::new_spinner().with_prefix("fleet story"));
-    story_bar.enable_steady_tick(Duration::from_millis(100));
-    story_bar.set_message("teaching a demonstration on cell-2");
-    let cell2_demonstration = CELL2_DEMONSTRATION;
-    {
-        let spool = spools[1].0.clone();
-        let cell = cells[1].clone();
-        let task = task.clone();
-        let path = tokio::task::spawn_blocking(move || {
-            teach_one(&spool, &cell, &task, &cell2_demonstration, 3)
-        })
-        .await??;
-        teaching_paths.push(path);
-    }
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while trainer
-        .store()
-        .complete_episodes(&cells[1], &task)
-        .await?
-        .is_empty()
-    {
-        if Instant::now() > deadline {
-            bail!("cell-2's demonstration did not reach the trainer within 60 s");
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    story_bar.set_message("retraining on cell-2's demonstration");
-    let mut spec = JobSpec::paper(cells[1].clone(), task.clone());
-    spec.components = components;
-    let retrain_bar = progress.add(ProgressBar::new(1000).with_prefix("cell2-retrain"));
-    retrain_bar.set_style(bar_style());
-    let mut retrained = train(&client, spec, "cell2-retrain", &args.data, &retrain_bar).await?;
-    retrain_bar.finish_with_message(format!(
-        "PCA {:.2} s, BPM {:.2} s, {} epochs",
-        retrained.pca_seconds, retrained.bpm_seconds, retrained.epochs
-    ));
-    let v2 = register(&mut fleet, &model_name, &task, &mut retrained).await?;
-    story_bar.set_message(format!("{v2} to cell-2 as a canary"));
-    fleet
-        .rollout(
-            "canary rollout of the retrained model to cell-2 only",
-            &v2,
-            &cells[1..],
-            RolloutStrategy::Canary {
-                canary: cells[1].clone(),
-            },
-        )
-        .await?;
-    let mut fleet_playback = Vec::new();
-    {
-        let lease = fleet.lease(&cells[1])?;
-        let played =
-            evaluate(lease.model.model.clone(), cell2_demonstration, original, 99).await??;
-        fleet_playback.push(Row {
-            label: format!(
-                "cell-2, {} from its demonstration's start",
-                lease.model.version
-            ),
-            lamps: "original".into(),
-            inside: Some(true),
-            result: (&played).into(),
-        });
-    }
-    story_bar.set_message("rolling cell-2 back");
-    fleet
-        .rollback("rollback of cell-2 to its previous version", &cells[1])
-        .await?;
-    story_bar.finish_with_message(format!("{v2} rolled back: cell-2 runs {v1} again"));
-    models.push(retrained);
-
-    let ingest = trainer.ingest_stats();
-    let ingest = serde_json::json!({
-        "records_committed": ingest.records_committed.load(std::sync::atomic::Ordering::Relaxed),
-        "records_backfilled": ingest.backfilled.load(std::sync::atomic::Ordering::Relaxed),
-        "duplicates_dropped": ingest.duplicates.load(std::sync::atomic::Ordering::Relaxed),
-    });
-    let fleet = fleet.finish(&shutdown).await?;
-    for uploader in uploaders {
-        tokio::task::spawn_blocking(move || uploader.stop()).await??;
-    }
-    trainer.stopped().await?;
-    for (_, session) in spools {
-        let _ = session.close().await;
-    }
-    let _ = router.close().await;
-
-    let targets = targets(
-        &demonstration_starts,
-        &spread_rows,
-        &lighting,
-        &trust_rows,
-        &fleet_playback,
-    );
-    let mut summary = Summary {
-        seconds: 0.0,
-        models,
+    drop(lease);
+    Ok(PlaybackTables {
         demonstration_starts,
         spread: spread_rows,
         lighting,
         trust: trust_rows,
-        teaching_paths,
-        targets,
-        report: args.report.join("index.html"),
-        ingest,
-        fleet,
-        fleet_playback,
+    })
+}
+
+/// What the fleet story produced.
+struct FleetStory {
+    /// Cell 2's demonstration's hand path.
+    teaching_path: Vec<[f32; 2]>,
+    /// The model retrained on it (push@2).
+    retrained: TrainedModel,
+    /// Its playback on cell 2 before the rollback.
+    playback: Vec<Row>,
+}
+
+/// The fleet story: a new demonstration on cell 2, retraining, push@2 to
+/// cell 2 as a canary, one playback there, then a rollback to `v1`.
+async fn fleet_story(
+    services: &mut Services,
+    client: &TrainerClient,
+    model_name: &ModelName,
+    task: &TaskId,
+    v1: &ModelVersion,
+    data: &Path,
+    progress: &MultiProgress,
+) -> Result<FleetStory> {
+    let story_bar = spinner(progress, "fleet story");
+    story_bar.set_message("teaching a demonstration on cell-2");
+    let cell2 = services.cells[1].id.clone();
+    let teaching_path = {
+        let (spool, cell, task) = (services.cells[1].spool.clone(), cell2.clone(), task.clone());
+        tokio::task::spawn_blocking(move || {
+            teach_one(&spool, &cell, &task, &CELL2_DEMONSTRATION, 3)
+        })
+        .await??
     };
-    report::write(&args.report, &summary).context("writing the report")?;
-    summary.seconds = started.elapsed().as_secs_f64();
-    Ok(summary)
+    wait_for_demonstrations(&services.trainer.store(), &cell2, task, 1, |_| {}).await?;
+    story_bar.set_message("retraining on cell-2's demonstration");
+    let mut spec = JobSpec::paper(cell2.clone(), task.clone());
+    spec.components = COMPONENTS;
+    let mut retrained = train_with_bar(
+        client,
+        spec,
+        "cell2-retrain",
+        ModelRole::Retrained,
+        data,
+        progress,
+    )
+    .await?;
+    let v2 = register(&mut services.fleet, model_name, task, &mut retrained).await?;
+    story_bar.set_message(format!("{v2} to cell-2 as a canary"));
+    services
+        .fleet
+        .rollout(
+            "canary rollout of the retrained model to cell-2 only",
+            &v2,
+            std::slice::from_ref(&cell2),
+            RolloutStrategy::Canary {
+                canary: cell2.clone(),
+            },
+        )
+        .await?;
+    let playback = {
+        let lease = services.fleet.lease(&cell2)?;
+        let played = play(
+            lease.model.model.clone(),
+            CELL2_DEMONSTRATION,
+            LampsName::Original,
+        )
+        .await?;
+        vec![Row::new(
+            RowKind::FleetStory {
+                cell: cell2.clone(),
+                version: lease.model.version.to_string(),
+            },
+            LampsName::Original,
+            &played,
+        )]
+    };
+    story_bar.set_message("rolling cell-2 back");
+    services
+        .fleet
+        .rollback("rollback of cell-2 to its previous version", &cell2)
+        .await?;
+    story_bar.finish_with_message(format!("{v2} rolled back: cell-2 runs {v1} again"));
+    Ok(FleetStory {
+        teaching_path,
+        retrained,
+        playback,
+    })
 }
 
 /// Registers a trained model as the next version of `name`.
 async fn register(
     fleet: &mut fleet::Fleet,
-    name: &vtp_proto::ids::ModelName,
+    name: &ModelName,
     task: &TaskId,
     trained: &mut TrainedModel,
-) -> Result<vtp_proto::registry::ModelVersion> {
+) -> Result<ModelVersion> {
     let version = fleet
         .register(
             name,
@@ -702,19 +686,17 @@ fn teach_one(
         .collect()
 }
 
+/// Runs one training job over Zenoh, following its progress on `bar`,
+/// and downloads its model into `DATA/models/NAME.vtpm`.
 async fn train(
     client: &TrainerClient,
     spec: JobSpec,
     name: &str,
+    role: ModelRole,
     data: &Path,
     bar: &ProgressBar,
 ) -> Result<TrainedModel> {
-    let lighting = match &spec.lighting {
-        LightingMeasure::None => "none",
-        LightingMeasure::Normalize => "normalization",
-        LightingMeasure::Diversify { .. } => "diversification",
-    }
-    .to_owned();
+    let lighting = Lighting::of(&spec.lighting);
     let job = client.submit(spec.clone(), fleet::OPERATOR).await?;
     let mut curve = Vec::new();
     let status = client
@@ -743,6 +725,7 @@ async fn train(
         metrics,
         version: None,
         name: name.into(),
+        role,
         job: job.0,
         file,
         lighting,
@@ -755,307 +738,4 @@ async fn train(
         residual_curve: curve,
         model,
     })
-}
-
-fn targets(
-    demonstration_starts: &[Row],
-    spread: &[Row],
-    lighting: &[Row],
-    trust: &[Row],
-    fleet_playback: &[Row],
-) -> Vec<Target> {
-    let mut targets = Vec::new();
-    let ours: Vec<&Row> = demonstration_starts
-        .iter()
-        .filter(|r| r.label.ends_with("vtp") && r.label.starts_with("demonstration"))
-        .collect();
-    let worst = ours
-        .iter()
-        .map(|r| r.result.positional_error_mm)
-        .fold(0.0f32, f32::max);
-    let all_terminated = ours.iter().all(|r| r.result.terminated);
-    targets.push(Target {
-        what: "from the demonstrations' starts".into(),
-        target: format!("terminated, <= {} mm", accuracy::DEMONSTRATION_STARTS_MM),
-        ours: format!(
-            "{} mm, {}",
-            ours.iter()
-                .map(|r| format!("{:.2}", r.result.positional_error_mm))
-                .collect::<Vec<_>>()
-                .join(" and "),
-            if all_terminated {
-                "terminated"
-            } else {
-                "not all terminated"
-            }
-        ),
-        met: all_terminated && worst <= accuracy::DEMONSTRATION_STARTS_MM,
-        why_not: Some(stop_causes(&ours)),
-    });
-    let inside: Vec<&Row> = spread.iter().filter(|r| r.inside == Some(true)).collect();
-    let good = inside
-        .iter()
-        .filter(|r| r.result.terminated && r.result.positional_error_mm <= accuracy::INSIDE_MM)
-        .count();
-    let share = good as f64 / inside.len().max(1) as f64;
-    targets.push(Target {
-        what: "starts inside the demonstrations' range".into(),
-        target: format!(
-            ">= {:.0} % terminated within {} mm",
-            accuracy::INSIDE_SHARE * 100.0,
-            accuracy::INSIDE_MM
-        ),
-        ours: format!("{good} of {} ({:.0} %)", inside.len(), share * 100.0),
-        met: !inside.is_empty() && share >= accuracy::INSIDE_SHARE,
-        why_not: Some(stop_causes(&inside)),
-    });
-    for measure in ["normalization", "diversification"] {
-        if let Some(row) = lighting
-            .iter()
-            .find(|r| r.label == measure && r.lamps == "darker")
-        {
-            targets.push(Target {
-                what: format!("darker light, {measure}"),
-                target: format!("terminated, <= {} mm", accuracy::DARKER_MM),
-                ours: format!(
-                    "{:.2} mm, {}",
-                    row.result.positional_error_mm,
-                    if row.result.terminated {
-                        "terminated"
-                    } else {
-                        "not terminated"
-                    }
-                ),
-                met: row.result.terminated && row.result.positional_error_mm <= accuracy::DARKER_MM,
-                why_not: Some(stop_causes(&[row])),
-            });
-        }
-    }
-    if let Some(row) = lighting
-        .iter()
-        .find(|r| r.label == "none" && r.lamps == "darker")
-    {
-        targets.push(Target {
-            what: "darker light, no measure (the paper: fails)".into(),
-            target: "not terminated (the paper's failure reproduced)".into(),
-            ours: if row.result.terminated {
-                "terminated".into()
-            } else {
-                format!("not terminated ({})", row.result.cause_text)
-            },
-            met: !row.result.terminated,
-            why_not: None,
-        });
-    }
-    // Trust: every closed-loop playback of the run (not the open-loop
-    // replays), Table I's failure without a measure included.
-    let closed_loop: Vec<&Row> = demonstration_starts
-        .iter()
-        .filter(|r| r.label.ends_with("vtp"))
-        .chain(spread)
-        .chain(lighting)
-        .chain(trust)
-        .chain(fleet_playback)
-        .collect();
-    let false_successes: Vec<&Row> = closed_loop
-        .iter()
-        .copied()
-        .filter(|r| r.result.false_success)
-        .collect();
-    targets.push(Target {
-        what: format!(
-            "false successes (eq. 3 ended > 2 mm or 3 deg off), over all {} playbacks",
-            closed_loop.len()
-        ),
-        target: "0".into(),
-        ours: false_successes.len().to_string(),
-        met: false_successes.is_empty(),
-        why_not: Some(
-            false_successes
-                .iter()
-                .map(|r| {
-                    format!(
-                        "{} from {:.0},{:.0},{:.0}: {:.1} mm, {:.1} deg",
-                        r.label,
-                        r.result.start[0],
-                        r.result.start[1],
-                        r.result.start[2],
-                        r.result.positional_error_mm,
-                        r.result.orientational_error_deg
-                    )
-                })
-                .collect::<Vec<_>>()
-                .join("; "),
-        ),
-    });
-    let failing: Vec<&Row> = closed_loop
-        .iter()
-        .copied()
-        .filter(|r| !r.result.terminated)
-        .collect();
-    let late: Vec<&Row> = failing
-        .iter()
-        .copied()
-        .filter(|r| !r.result.stopped_promptly)
-        .collect();
-    targets.push(Target {
-        what: format!(
-            "failing playbacks stopped within 3 s of their closest view ({} failed)",
-            failing.len()
-        ),
-        target: "all, never by the time limit".into(),
-        ours: format!("{} of {}", failing.len() - late.len(), failing.len()),
-        met: late.is_empty(),
-        why_not: Some(stop_causes(&late)),
-    });
-    let worst_past = failing
-        .iter()
-        .map(|r| r.result.past_goal_mm)
-        .fold(f32::NEG_INFINITY, f32::max);
-    targets.push(Target {
-        what: "failing playbacks: the block pushed past the goal before the stop".into(),
-        target: "<= 5 mm".into(),
-        ours: if failing.is_empty() {
-            "no failing playback".into()
-        } else {
-            format!("at most {worst_past:.1} mm")
-        },
-        met: failing.is_empty() || worst_past <= 5.0,
-        why_not: Some(stop_causes(
-            &failing
-                .iter()
-                .copied()
-                .filter(|r| r.result.past_goal_mm > 5.0)
-                .collect::<Vec<_>>(),
-        )),
-    });
-    let false_stops = closed_loop.iter().filter(|r| r.result.false_stop).count();
-    targets.push(Target {
-        what: "false stops (a stop of a playback that had placed the part)".into(),
-        target: "0".into(),
-        ours: false_stops.to_string(),
-        met: false_stops == 0,
-        why_not: None,
-    });
-    // A met target needs no reason.
-    for target in &mut targets {
-        if target.met {
-            target.why_not = None;
-        }
-    }
-    targets
-}
-
-fn print_rows(rows: &[Row]) {
-    println!(
-        "  {:<58} {:<9} {:<16} {:>9} {:>8} {:>6}",
-        "start", "lamps", "terminated", "error mm", "err deg", "steps"
-    );
-    for row in rows {
-        let ended = if row.result.false_success {
-            "FALSE SUCCESS"
-        } else if row.result.terminated {
-            "yes"
-        } else {
-            row.result.cause.name()
-        };
-        println!(
-            "  {:<58} {:<9} {:<16} {:>9.2} {:>8.1} {:>6}",
-            format!(
-                "{} ({:.0}, {:.0}, {:.0})",
-                row.label, row.result.start[0], row.result.start[1], row.result.start[2]
-            ),
-            row.lamps,
-            ended,
-            row.result.positional_error_mm,
-            row.result.orientational_error_deg,
-            row.result.steps
-        );
-    }
-}
-
-fn print_tables(summary: &Summary) {
-    println!(
-        "\nFig. 6-7: from the demonstrations' starts and their midpoint (paper: {} and {} mm; conventional {} mm)",
-        paper::ERROR_DEMONSTRATION_STARTS_MM[0],
-        paper::ERROR_DEMONSTRATION_STARTS_MM[1],
-        paper::CONVENTIONAL_MM
-    );
-    print_rows(&summary.demonstration_starts);
-    println!("\nFig. 8: a spread of starts");
-    print_rows(&summary.spread);
-    println!(
-        "\nTable I: demonstration 1 only (paper, darker: none not terminated, normalization {} mm, diversification {} mm)",
-        paper::NORMALIZE_DARKER_MM,
-        paper::DIVERSIFY_DARKER_MM
-    );
-    print_rows(&summary.lighting);
-    println!(
-        "\ntrust: {} seeded starts, blocks in x 255-275, y -20-50 mm, turned up to +-10 deg, half with the hand at home (200, 10)",
-        summary.trust.len()
-    );
-    print_rows(&summary.trust);
-    if let Some(model) = summary.models.first() {
-        if let Some(calibration) = &model.model.calibration {
-            println!(
-                "\neq. 3 calibrated from the demonstrations (Fig. 4): T_S = {:.0}, T_P = {:.2} mm (paper: 400, 1.5 by hand); noise floor {:.1}; ends {} ticks after the closest view",
-                model.model.termination.score_threshold,
-                model.model.termination.position_threshold_mm,
-                calibration.noise_floor,
-                calibration.settle_ticks
-            );
-        }
-    }
-    println!(
-        "\noffline timings (paper: PCA {} s, BPM {} s on a 2009 Core 2 Quad)",
-        paper::PCA_SECONDS,
-        paper::BPM_SECONDS
-    );
-    for model in &summary.models {
-        println!(
-            "  {:<16} {:>4} frames  PCA {:>6.2} s  BPM {:>6.2} s ({} epochs)  {}",
-            model.name,
-            model.frames,
-            model.pca_seconds,
-            model.bpm_seconds,
-            model.epochs,
-            model.file.display()
-        );
-    }
-    println!(
-        "\nfleet (registry key {}...; every cell runs only what it signed)",
-        &summary.fleet.registry_key[..16]
-    );
-    for step in &summary.fleet.steps {
-        println!(
-            "  {:<62} {:<8} {:<10} by {:<18} {:>5.2} s",
-            step.what, step.version, step.outcome, step.asked_by, step.seconds
-        );
-    }
-    print_rows(&summary.fleet_playback);
-    println!("  history (what ran where, who asked):");
-    for row in &summary.fleet.history {
-        println!(
-            "    {:<8} {:<8} rollout {:<3} {:<10} asked by {}",
-            row.cell, row.version, row.rollout, row.state, row.requested_by
-        );
-    }
-    println!("\ntargets");
-    for target in &summary.targets {
-        println!(
-            "  [{}] {}: {} (target {})",
-            if target.met { "met" } else { "NOT MET" },
-            target.what,
-            target.ours,
-            target.target
-        );
-        if let Some(why) = &target.why_not {
-            println!("      how those playbacks ended: {why}");
-        }
-    }
-    println!(
-        "\nreport: {} ({:.0} s in all)",
-        summary.report.display(),
-        summary.seconds
-    );
 }

@@ -1,9 +1,8 @@
-//! The demo's fleet: the registry service on the back-end's session (as
-//! `vtp registry` runs it) and one deployment agent per cell on the cell's
-//! own session (as `vtp edge --registry-key` runs it). Versions are
-//! registered, rolled out and rolled back through `RegistryClient`, the
-//! same requests `vtp register`, `vtp rollout` and `vtp rollback` send;
-//! each step is kept for the summary with who asked.
+//! The demo's fleet: the registry service and one deployment agent per
+//! cell (started with everything else in `services::start_services`).
+//! Versions are registered, rolled out and rolled back through
+//! `RegistryClient`, the same requests `vtp register`, `vtp rollout` and
+//! `vtp rollback` send; each step is kept for the summary with who asked.
 
 use crate::fleet_wait::{cells_online, rollout_finished, slot_runs};
 use anyhow::{Context, Result, bail};
@@ -11,19 +10,15 @@ use serde::Serialize;
 use std::path::Path;
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
+use vtp_edge::deploy::DeployAgent;
 use vtp_edge::deploy::installed::PlaybackLease;
-use vtp_edge::deploy::{DeployAgent, DeployConfig};
-use vtp_policy::ComponentPrecision;
-use vtp_proto::ImageSize;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::jobs::{JobId, JobSpec};
-use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
     Lineage, ModelVersion, RolloutId, RolloutState, RolloutStrategy, TrainingMetrics,
 };
 use vtp_registry::client::RegistryClient;
-use vtp_registry::service::{RegistryConfig, RegistryService};
-use zenoh::Session;
+use vtp_registry::service::RegistryService;
 
 /// Who the demo says asked for each step (the audit history keeps it).
 pub const OPERATOR: &str = "operator-ana";
@@ -99,55 +94,27 @@ pub struct Fleet {
 }
 
 impl Fleet {
-    /// Starts the registry on `router` and an agent per cell on the cell's
-    /// session; returns once every cell is online at the registry.
-    pub async fn start(
-        data: &Path,
-        keys: &Keys,
-        router: Session,
-        cells: &[(CellId, Session)],
-        camera: ImageSize,
-        shutdown: CancellationToken,
+    /// The fleet of the registry `service` (reached through `client`)
+    /// and the cells' `agents` (started by `services::start_services`);
+    /// returns once every cell is online at the registry.
+    pub async fn online(
+        service: RegistryService,
+        client: RegistryClient,
+        agents: Vec<(CellId, DeployAgent)>,
     ) -> Result<Fleet> {
-        let service = RegistryService::start(
-            &RegistryConfig {
-                data: data.join("registry"),
-                keys: keys.clone(),
-            },
-            router.clone(),
-            shutdown.clone(),
-        )
-        .await
-        .context("starting the registry")?;
-        let client = RegistryClient::new(router, keys.clone());
-        // Each cell pins the key at set-up, as an integrator would with
-        // the key `vtp registry` prints.
-        let pinned = service.registry().public_key();
-        let mut agents = Vec::new();
-        for (cell, session) in cells {
-            let agent = DeployAgent::start(
-                DeployConfig {
-                    cell: cell.clone(),
-                    keys: keys.clone(),
-                    dir: data.join(format!("deployed-{cell}")),
-                    registry_key: pinned,
-                    image: camera,
-                    precision: ComponentPrecision::Int8,
-                },
-                session.clone(),
-                shutdown.clone(),
-            )
-            .await
-            .with_context(|| format!("starting {cell}'s deployment agent"))?;
-            agents.push((cell.clone(), agent));
-        }
-        cells_online(&client, cells.len(), ROLLOUT_LIMIT).await?;
+        cells_online(&client, agents.len(), ROLLOUT_LIMIT).await?;
+        let registry_key = service
+            .registry()
+            .public_key()
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
         Ok(Fleet {
             service,
             client,
             agents,
             steps: Vec::new(),
-            registry_key: pinned.iter().map(|b| format!("{b:02x}")).collect(),
+            registry_key,
             rollback_seconds: None,
         })
     }

@@ -3,7 +3,8 @@
 //! components, the BPM residual curve). Figures are small rasters drawn
 //! here; their axes and legends are in the HTML beside them.
 
-use super::{Row, Summary};
+use super::rows::{LampsName, Row, RowKind};
+use super::{ModelRole, Summary};
 use anyhow::{Context, Result};
 use std::fmt::Write as _;
 use std::path::Path;
@@ -135,7 +136,7 @@ fn starts_figure(summary: &Summary, path: &Path) -> Result<()> {
         summary
             .demonstration_starts
             .iter()
-            .filter(|r| r.label.ends_with("vtp")),
+            .filter(|r| matches!(r.kind, RowKind::Played(_))),
     ) {
         canvas.dot(
             [row.result.start[0], row.result.start[1]],
@@ -156,11 +157,15 @@ fn paths_figure(summary: &Summary, path: &Path) -> Result<()> {
     for row in summary
         .demonstration_starts
         .iter()
-        .filter(|r| r.label.ends_with("vtp"))
+        .filter(|r| matches!(r.kind, RowKind::Played(_)))
     {
         canvas.path(&row.result.hand_path_mm, RED);
     }
-    for row in summary.lighting.iter().filter(|r| r.lamps == "darker") {
+    for row in summary
+        .lighting
+        .iter()
+        .filter(|r| r.lamps == LampsName::Darker)
+    {
         canvas.path(&row.result.hand_path_mm, AMBER);
     }
     canvas.dot(vtp_edge::scenario::GOAL_MM, 4, BLACK);
@@ -231,7 +236,7 @@ fn loop_histogram(summary: &Summary) -> Vec<u32> {
     let played = summary
         .demonstration_starts
         .iter()
-        .filter(|row| row.label.ends_with("vtp"))
+        .filter(|row| matches!(row.kind, RowKind::Played(_)))
         .chain(&summary.spread)
         .chain(&summary.lighting)
         .chain(&summary.fleet_playback);
@@ -332,10 +337,10 @@ fn rows_table(html: &mut String, rows: &[Row]) {
         let _ = write!(
             html,
             "<tr><td>{}</td><td>{:.0}, {:.0}</td><td>{}</td><td>{}</td><td>{:.2}</td><td>{:.1}</td><td>{}</td><td>{}</td></tr>",
-            row.label,
+            html_escape(&row.label),
             row.result.start[0],
             row.result.start[1],
-            row.lamps,
+            row.lamps.as_str(),
             if row.result.terminated { "yes" } else { "no" },
             row.result.positional_error_mm,
             row.result.orientational_error_deg,
@@ -426,18 +431,18 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
         paper::BPM_SECONDS
     );
     for model in &summary.models {
-        let ticks: Vec<&Row> = if model.name == "both-demos" {
-            summary
+        let ticks: Vec<&Row> = match model.role {
+            ModelRole::BothDemonstrations => summary
                 .demonstration_starts
                 .iter()
-                .filter(|r| r.label.ends_with("vtp"))
-                .collect()
-        } else {
-            summary
+                .filter(|r| matches!(r.kind, RowKind::Played(_)))
+                .collect(),
+            ModelRole::DemonstrationOne => summary
                 .lighting
                 .iter()
-                .filter(|r| r.label == model.lighting)
-                .collect()
+                .filter(|r| r.kind == RowKind::Lighting(model.lighting))
+                .collect(),
+            ModelRole::Retrained => summary.fleet_playback.iter().collect(),
         };
         let timing = ticks.first().map_or("-".into(), |r| {
             format!(
@@ -448,8 +453,8 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
         let _ = write!(
             html,
             "<tr><td>{}</td><td>{}</td><td>{}</td><td>{:.2}</td><td>{:.2}</td><td>{}</td><td>{}</td></tr>",
-            model.name,
-            model.lighting,
+            html_escape(&model.name),
+            model.lighting.as_str(),
             model.frames,
             model.pca_seconds,
             model.bpm_seconds,
@@ -470,9 +475,9 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     let _ = write!(
         html,
         "<p>Streaming: {} records stored at the trainer ({} by back-fill, {} duplicates dropped).</p></body></html>",
-        summary.ingest["records_committed"],
-        summary.ingest["records_backfilled"],
-        summary.ingest["duplicates_dropped"]
+        summary.ingest.records_committed,
+        summary.ingest.records_backfilled,
+        summary.ingest.duplicates_dropped
     );
     crate::atomic::write(&dir.join("index.html"), html.as_bytes())
 }

@@ -1,0 +1,178 @@
+//! Every service the demo runs, started in one place ([`start_services`])
+//! and stopped in one place ([`Services::stop`]): the back-end's Zenoh
+//! router session with the trainer and the registry on it, and per cell a
+//! client session with its spool, uploader and deployment agent, exactly
+//! as separate machines would connect.
+
+use super::fleet::{self, Fleet};
+use anyhow::{Context, Result};
+use serde::Serialize;
+use std::path::Path;
+use std::sync::atomic::Ordering;
+use tokio_util::sync::CancellationToken;
+use vtp_bus::{BusConfig, free_loopback_endpoint};
+use vtp_edge::deploy::{DeployAgent, DeployConfig};
+use vtp_edge::spool::Spool;
+use vtp_edge::uploader::{Uploader, UploaderConfig};
+use vtp_policy::ComponentPrecision;
+use vtp_proto::ImageSize;
+use vtp_proto::ids::CellId;
+use vtp_proto::keys::Keys;
+use vtp_registry::client::RegistryClient;
+use vtp_registry::service::{RegistryConfig, RegistryService};
+use vtp_trainer::client::TrainerClient;
+use vtp_trainer::scheduler::SchedulerConfig;
+use vtp_trainer::service::{Trainer, TrainerConfig};
+use zenoh::Session;
+
+/// The cells the demo simulates: teaching and the tables on the first,
+/// the fleet story's retraining on the second.
+const CELLS: [&str; 2] = ["cell-1", "cell-2"];
+
+/// One simulated cell's side of the network.
+pub struct CellServices {
+    pub id: CellId,
+    /// The cell's own Zenoh session (a client of the back-end's router).
+    pub session: Session,
+    /// Where the cell's teaching loop records; the uploader streams it.
+    pub spool: Spool,
+    uploader: Uploader,
+}
+
+/// The running services.
+pub struct Services {
+    pub keys: Keys,
+    router: Session,
+    pub trainer: Trainer,
+    pub cells: Vec<CellServices>,
+    pub fleet: Fleet,
+    shutdown: CancellationToken,
+}
+
+/// The trainer's ingest counters at the end of the run.
+#[derive(Clone, Debug, Serialize)]
+pub struct IngestCounts {
+    pub records_committed: u64,
+    pub records_backfilled: u64,
+    pub duplicates_dropped: u64,
+}
+
+/// Starts everything on loopback under `data`: the router session on an
+/// ephemeral port, the trainer and the registry on it, and for each cell
+/// a client session, its spool and uploader and its deployment agent
+/// (which pins the registry's key); returns once every cell is online at
+/// the registry.
+pub async fn start_services(data: &Path) -> Result<Services> {
+    let keys = Keys::new("vtp-demo".parse()?);
+    let endpoint = free_loopback_endpoint()?;
+    let router =
+        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
+            .await?;
+    let shutdown = CancellationToken::new();
+    let trainer = Trainer::start(
+        &TrainerConfig {
+            data: data.join("trainer"),
+            keys: keys.clone(),
+            scheduler: SchedulerConfig::default(),
+            auto_train: Vec::new(),
+            publish: false,
+        },
+        router.clone(),
+        shutdown.clone(),
+    )
+    .await?;
+    let mut cells = Vec::new();
+    for name in CELLS {
+        let id: CellId = name.parse()?;
+        let session =
+            vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
+                .await?;
+        let spool = Spool::open(data.join(format!("spool-{id}")))?;
+        let uploader = Uploader::start(
+            UploaderConfig {
+                cell: id.clone(),
+                spool: spool.clone(),
+                keys: keys.clone(),
+            },
+            session.clone(),
+        )?;
+        cells.push(CellServices {
+            id,
+            session,
+            spool,
+            uploader,
+        });
+    }
+    let registry = RegistryService::start(
+        &RegistryConfig {
+            data: data.join("registry"),
+            keys: keys.clone(),
+        },
+        router.clone(),
+        shutdown.clone(),
+    )
+    .await
+    .context("starting the registry")?;
+    let client = RegistryClient::new(router.clone(), keys.clone());
+    // Each cell pins the key at set-up, as an integrator would with the
+    // key `vtp registry` prints.
+    let pinned = registry.registry().public_key();
+    let mut agents = Vec::new();
+    for cell in &cells {
+        let agent = DeployAgent::start(
+            DeployConfig {
+                cell: cell.id.clone(),
+                keys: keys.clone(),
+                dir: data.join(format!("deployed-{}", cell.id)),
+                registry_key: pinned,
+                image: ImageSize::VGA,
+                precision: ComponentPrecision::Int8,
+            },
+            cell.session.clone(),
+            shutdown.clone(),
+        )
+        .await
+        .with_context(|| format!("starting {}'s deployment agent", cell.id))?;
+        agents.push((cell.id.clone(), agent));
+    }
+    let fleet = Fleet::online(registry, client, agents).await?;
+    Ok(Services {
+        keys,
+        router,
+        trainer,
+        cells,
+        fleet,
+        shutdown,
+    })
+}
+
+impl Services {
+    /// A client of the trainer's jobs queryable, on cell 1's session (an
+    /// operator's `vtp train` would be anywhere on the network).
+    pub fn trainer_client(&self) -> TrainerClient {
+        TrainerClient::new(self.cells[0].session.clone(), self.keys.clone())
+    }
+
+    /// Stops everything, the fleet's history read first.
+    pub async fn stop(self) -> Result<(IngestCounts, fleet::FleetSummary)> {
+        let stats = self.trainer.ingest_stats();
+        let ingest = IngestCounts {
+            records_committed: stats.records_committed.load(Ordering::Relaxed),
+            records_backfilled: stats.backfilled.load(Ordering::Relaxed),
+            duplicates_dropped: stats.duplicates.load(Ordering::Relaxed),
+        };
+        let fleet = self.fleet.finish(&self.shutdown).await?;
+        let mut sessions = Vec::new();
+        for cell in self.cells {
+            let uploader = cell.uploader;
+            tokio::task::spawn_blocking(move || uploader.stop()).await??;
+            sessions.push(cell.session);
+        }
+        self.trainer.stopped().await?;
+        for session in sessions {
+            let _ = session.close().await;
+        }
+        let _ = self.router.close().await;
+        Ok((ingest, fleet))
+    }
+}
