@@ -18,12 +18,14 @@
 mod ingest;
 mod loop_bench;
 mod peer;
+mod report;
 mod rollout;
 
 use crate::process;
 use anyhow::{Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde_json::{Value, json};
+use report::{BenchReport, BpmSettings, Data, Int8Error, Machine, Playback, SimTiming, StepTiming};
+use std::collections::BTreeMap;
 use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -231,7 +233,6 @@ pub fn run(args: &BenchArgs) -> Result<()> {
 
     // Playback steps, both storages, and what int8 changes.
     let bar = spinner("timing playback steps");
-    let mut playback = serde_json::Map::new();
     let mut int8_policy = Policy::new(&model, ComponentPrecision::Int8)?;
     let mut f32_policy = Policy::new(&model, ComponentPrecision::F32)?;
     let step_inputs: Vec<([f32; 2], [f32; 2])> = motion
@@ -241,7 +242,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 .map(move |t| (if t == 0 { [0.0, 0.0] } else { movements[t - 1] }, hands[t]))
         })
         .collect();
-    for (name, policy) in [("int8", &mut int8_policy), ("f32", &mut f32_policy)] {
+    let time_steps = |policy: &mut Policy| -> Result<StepTiming> {
         let warmup = 50.min(steps);
         let mut times = Vec::with_capacity(steps);
         for call in 0..steps + warmup {
@@ -256,16 +257,17 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             }
         }
         times.sort_by(f64::total_cmp);
-        playback.insert(
-            name.into(),
-            json!({
-                "median_ms": percentile(&times, 0.5),
-                "p99_ms": percentile(&times, 0.99),
-                "max_ms": times[times.len() - 1],
-                "steps": times.len(),
-            }),
-        );
-    }
+        Ok(StepTiming {
+            median_ms: percentile(&times, 0.5),
+            p99_ms: percentile(&times, 0.99),
+            max_ms: times.last().copied().unwrap_or(f64::NAN),
+            steps: times.len(),
+        })
+    };
+    let playback = Playback {
+        int8: time_steps(&mut int8_policy)?,
+        f32: time_steps(&mut f32_policy)?,
+    };
     let error = int8_error(
         &model,
         &rows,
@@ -311,59 +313,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         None => None,
     };
 
-    let frame_median = playback["int8"]["median_ms"].as_f64().unwrap_or(f64::NAN);
-    let frame_p99 = playback["int8"]["p99_ms"].as_f64().unwrap_or(f64::NAN);
-    let mut report = json!({
-        "machine": {
-            "cpu_kernels": vtp_policy::cpu::describe(),
-            "threads": rayon::current_num_threads(),
-            "quick": args.quick,
-        },
-        "data": {
-            "frames": m,
-            "width": image.width,
-            "height": image.height,
-            "demonstrations": lengths,
-            "generator": "vtp_trainer::synthetic (block pushed by hand over textured table, +-2 gray noise)",
-            "seed": args.seed,
-            "render_seconds": render_s,
-        },
-        "pca_fit_seconds": pca_fit_seconds,
-        "pca_fit_seconds_runs": pca_runs,
-        "pca_gram_seconds": typical.gram_s,
-        "pca_eigen_seconds": typical.eigen_s,
-        "pca_backproject_seconds": typical.backproject_s,
-        "pca_peak_rss_bytes": pca_peak,
-        "pca_peak_rss_covers": if peak_reset { "PCA fits (frames resident)" } else { "whole process" },
-        "components": components,
-        "frame_compute_ms_median": frame_median,
-        "frame_compute_ms_p99": frame_p99,
-        "frame_compute_path": "Policy::step: normalization LUT + int8 projection + MLP + termination + novelty, 2 threads",
-        "playback": playback,
-        "int8_error": error,
-        "bpm_seconds": bpm_seconds,
-        "bpm_seconds_runs": bpm_runs,
-        "bpm_final_residual": model.training.final_residual,
-        "bpm_epochs": model.training.epochs,
-        "bpm_stop_reason": model.training.stop_reason.to_string(),
-        "sim_render_ms_median": simulator["render_ms_median"],
-        "sim_render_ms_p99": simulator["render_ms_p99"],
-        "sim_physics_ms_median": simulator["physics_ms_median"],
-        "simulator": simulator,
-        "bpm_params": {
-            "hidden": config.bpm.hidden,
-            "learning_rate": config.bpm.learning_rate,
-            "momentum": config.bpm.momentum,
-            "batch_size": config.bpm.batch_size,
-            "relative_tolerance": config.bpm.relative_tolerance,
-            "patience": config.bpm.patience,
-        },
-    });
-    let render_median = report["sim_render_ms_median"].as_f64().unwrap_or(f64::NAN);
+    let frame_median = playback.int8.median_ms;
+    let frame_p99 = playback.int8.p99_ms;
     let mut targets = vec![
         (
             "sim frame render <= 5 ms on one core",
-            render_median <= RENDER_TARGET_MS,
+            simulator.render_ms_median <= RENDER_TARGET_MS,
         ),
         ("PCA fit <= 1.0 s", pca_fit_seconds <= PCA_TARGET_S),
         (
@@ -381,53 +336,105 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 && model.training.stop_reason == vtp_proto::StopReason::Converged,
         ),
     ];
-    if let Some(Ok(peer)) = &peer {
-        let ratios = peer.ratios(pca_fit_seconds, frame_median, bpm_seconds);
-        if let Some(ratio) = ratios["pca_speedup_vs_numpy_gram"].as_f64() {
-            targets.push((
-                "PCA >= 3x faster than numpy Gram peer",
-                ratio >= PCA_PEER_RATIO_TARGET,
-            ));
+    let (peer_figures, ratios) = match &peer {
+        Some(Ok(peer)) => {
+            let ratios = peer.ratios(pca_fit_seconds, frame_median, bpm_seconds);
+            if let Some(Some(ratio)) = ratios.get("pca_speedup_vs_numpy_gram") {
+                targets.push((
+                    "PCA >= 3x faster than numpy Gram peer",
+                    *ratio >= PCA_PEER_RATIO_TARGET,
+                ));
+            }
+            (Some(peer.to_json()), Some(ratios))
         }
-        report["peer"] = peer.to_json();
-        report["ratios"] = ratios;
-    } else if let Some(Err(error)) = &peer {
-        report["peer"] = json!({ "skipped": format!("{error:#}") });
-    }
-    if let Some(timing) = loop_timing {
-        let f = |key: &str| timing[key].as_f64().unwrap_or(f64::NAN);
+        Some(Err(error)) => (
+            Some(serde_json::json!({ "skipped": format!("{error:#}") })),
+            None,
+        ),
+        None => (None, None),
+    };
+    if let Some(timing) = &loop_timing {
         targets.push((
             "loop period error p99 <= 1 ms",
-            f("loop_period_error_ms_p99") <= 1.0,
+            timing.loop_period_error_ms_p99 <= 1.0,
         ));
         targets.push((
             "zero missed controller cycles",
-            timing["missed_controller_cycles"] == 0,
+            timing.missed_controller_cycles == 0,
         ));
         targets.push((
             "e-stop latency <= one cycle",
-            f("estop_latency_ms_max") <= f("controller_cycle_ms"),
+            timing.estop_latency_ms_max <= timing.controller_cycle_ms,
         ));
-        report["edge_loop"] = timing;
     }
-    report["targets"] = Value::Object(
-        targets
-            .iter()
-            .map(|(name, met)| ((*name).to_owned(), Value::Bool(*met)))
-            .collect(),
-    );
-
+    let report = BenchReport {
+        machine: Machine {
+            cpu_kernels: vtp_policy::cpu::describe(),
+            threads: rayon::current_num_threads(),
+            quick: args.quick,
+        },
+        data: Data {
+            frames: m,
+            width: image.width,
+            height: image.height,
+            demonstrations: lengths,
+            generator: "vtp_trainer::synthetic (block pushed by hand over textured table, +-2 gray noise)",
+            seed: args.seed,
+            render_seconds: render_s,
+        },
+        pca_fit_seconds,
+        pca_fit_seconds_runs: pca_runs,
+        pca_gram_seconds: typical.gram_s,
+        pca_eigen_seconds: typical.eigen_s,
+        pca_backproject_seconds: typical.backproject_s,
+        pca_peak_rss_bytes: pca_peak,
+        pca_peak_rss_covers: if peak_reset {
+            "PCA fits (frames resident)"
+        } else {
+            "whole process"
+        },
+        components,
+        frame_compute_ms_median: frame_median,
+        frame_compute_ms_p99: frame_p99,
+        frame_compute_path: "Policy::step: normalization LUT + int8 projection + MLP + termination + novelty, 2 threads",
+        playback,
+        int8_error: error,
+        bpm_seconds,
+        bpm_seconds_runs: bpm_runs,
+        bpm_final_residual: model.training.final_residual,
+        bpm_epochs: model.training.epochs,
+        bpm_stop_reason: model.training.stop_reason.to_string(),
+        sim_render_ms_median: simulator.render_ms_median,
+        sim_render_ms_p99: simulator.render_ms_p99,
+        sim_physics_ms_median: simulator.physics_ms_median,
+        simulator,
+        bpm_params: BpmSettings {
+            hidden: config.bpm.hidden,
+            learning_rate: config.bpm.learning_rate,
+            momentum: config.bpm.momentum,
+            batch_size: config.bpm.batch_size,
+            relative_tolerance: config.bpm.relative_tolerance,
+            patience: config.bpm.patience,
+        },
+        peer: peer_figures,
+        ratios,
+        edge_loop: loop_timing,
+        targets: targets
+            .into_iter()
+            .map(|(name, met)| (name.to_owned(), met))
+            .collect::<BTreeMap<_, _>>(),
+    };
     if args.json {
-        println!("{report}");
+        println!("{}", serde_json::to_string(&report)?);
     } else {
-        print_tables(&report);
+        report.print();
     }
     Ok(())
 }
 
 /// Per-frame cost of the simulated cell while the scripted operator
 /// pushes the block: camera render (one thread) and physics step.
-fn sim_timing(frames: usize) -> Value {
+fn sim_timing(frames: usize) -> SimTiming {
     use vtp_sim::camera::{Camera, CameraConfig, HEIGHT, WIDTH};
     use vtp_sim::lamps::Lamps;
     use vtp_sim::operator::{OperatorConfig, ScriptedOperator};
@@ -458,14 +465,14 @@ fn sim_timing(frames: usize) -> Value {
     }
     render.sort_by(f64::total_cmp);
     physics.sort_by(f64::total_cmp);
-    json!({
-        "frames": frames,
-        "render_ms_median": percentile(&render, 0.5),
-        "render_ms_p99": percentile(&render, 0.99),
-        "physics_ms_median": percentile(&physics, 0.5),
-        "physics_ms_p99": percentile(&physics, 0.99),
-        "physics_substeps": WorldConfig::default().substeps,
-    })
+    SimTiming {
+        frames,
+        render_ms_median: percentile(&render, 0.5),
+        render_ms_p99: percentile(&render, 0.99),
+        physics_ms_median: percentile(&physics, 0.5),
+        physics_ms_p99: percentile(&physics, 0.99),
+        physics_substeps: WorldConfig::default().substeps,
+    }
 }
 
 /// Largest effect of int8 storage over all frames: on the factor scores
@@ -476,7 +483,7 @@ fn int8_error(
     step_inputs: &[([f32; 2], [f32; 2])],
     int8_policy: &mut Policy,
     f32_policy: &mut Policy,
-) -> Result<Value> {
+) -> Result<Int8Error> {
     let int8_projector = Projector::new(&model.pca, model.image, ComponentPrecision::Int8)?;
     let (mut worst_score, mut worst_bound, mut worst_movement) = (0f64, 0f64, 0f64);
     let mut score_sum_squares = 0f64;
@@ -495,156 +502,11 @@ fn int8_error(
         worst_bound = worst_bound.max(int8_projector.error_bound(&normalized));
     }
     let score_rms = (score_sum_squares / (rows.len() * model.component_count()) as f64).sqrt();
-    Ok(json!({
-        "max_score_error": worst_score,
-        "max_score_error_bound": worst_bound,
-        "score_rms": score_rms,
-        "max_score_error_over_t_s": worst_score / model.termination.score_threshold as f64,
-        "max_movement_difference_mm": worst_movement,
-    }))
-}
-
-fn print_tables(report: &Value) {
-    let f = |key: &str| report[key].as_f64().unwrap_or(f64::NAN);
-    let data = &report["data"];
-    println!(
-        "vtp bench: {} frames {}x{} ({} kernels), {} threads",
-        data["frames"],
-        data["width"],
-        data["height"],
-        report["machine"]["cpu_kernels"].as_str().unwrap_or("?"),
-        report["machine"]["threads"]
-    );
-    println!();
-    println!("{:<44} {:>12} {:>12}", "figure", "vtp", "target");
-    println!(
-        "{:<44} {:>10.3} s {:>10} s",
-        format!("PCA fit, N = {}", report["components"]),
-        f("pca_fit_seconds"),
-        "<= 1.0"
-    );
-    println!(
-        "{:<44} {:>10.3} s",
-        "  of which Gram / eigen / back-projection",
-        f("pca_gram_seconds")
-    );
-    println!(
-        "{:<44} {:>10.3} s / {:.3} s",
-        "",
-        f("pca_eigen_seconds"),
-        f("pca_backproject_seconds")
-    );
-    println!(
-        "{:<44} {:>9.0} MB {:>9} MB",
-        "PCA peak RSS (frames included)",
-        f("pca_peak_rss_bytes") / 1e6,
-        "<= 1500"
-    );
-    println!(
-        "{:<44} {:>9.3} ms {:>9} ms",
-        "playback step, median (int8)",
-        f("frame_compute_ms_median"),
-        "<= 0.4"
-    );
-    println!(
-        "{:<44} {:>9.3} ms {:>9} ms",
-        "playback step, p99 (int8)",
-        f("frame_compute_ms_p99"),
-        "<= 1.0"
-    );
-    let f32 = &report["playback"]["f32"];
-    println!(
-        "{:<44} {:>9.3} ms",
-        "playback step, median / p99 (f32)",
-        f32["median_ms"].as_f64().unwrap_or(f64::NAN)
-    );
-    println!(
-        "{:<44} {:>9.3} ms",
-        "",
-        f32["p99_ms"].as_f64().unwrap_or(f64::NAN)
-    );
-    println!(
-        "{:<44} {:>10.3} s {:>10} s",
-        format!(
-            "BPM, {} epochs ({})",
-            report["bpm_epochs"],
-            report["bpm_stop_reason"].as_str().unwrap_or("")
-        ),
-        f("bpm_seconds"),
-        "<= 0.5"
-    );
-    println!(
-        "{:<44} {:>12.2e}",
-        "BPM final residual (standardised MSE)",
-        f("bpm_final_residual")
-    );
-    println!(
-        "{:<44} {:>9.3} ms {:>9} ms",
-        "sim camera frame, median (1 thread)",
-        f("sim_render_ms_median"),
-        "<= 5.0"
-    );
-    println!(
-        "{:<44} {:>9.3} ms",
-        "sim physics step (1/30 s), median",
-        f("sim_physics_ms_median")
-    );
-    if let Some(timing) = report.get("edge_loop") {
-        let g = |key: &str| timing[key].as_f64().unwrap_or(f64::NAN);
-        println!(
-            "{:<44} {:>9.3} ms {:>9} ms",
-            format!(
-                "edge loop period error p99 ({:.0} s real time)",
-                g("seconds")
-            ),
-            g("loop_period_error_ms_p99"),
-            "<= 1.0"
-        );
-        println!(
-            "{:<44} {:>12} {:>12}",
-            "missed controller cycles", timing["missed_controller_cycles"], "0"
-        );
-        println!(
-            "{:<44} {:>9.3} ms {:>9.1} ms",
-            "e-stop latency, worst of 20",
-            g("estop_latency_ms_max"),
-            g("controller_cycle_ms")
-        );
-    }
-    let error = &report["int8_error"];
-    println!();
-    println!(
-        "int8 components: max factor-score error {:.3} (bound {:.1}; T_S = 400; score RMS {:.0}), max movement change {:.2e} mm",
-        error["max_score_error"].as_f64().unwrap_or(f64::NAN),
-        error["max_score_error_bound"].as_f64().unwrap_or(f64::NAN),
-        error["score_rms"].as_f64().unwrap_or(f64::NAN),
-        error["max_movement_difference_mm"]
-            .as_f64()
-            .unwrap_or(f64::NAN),
-    );
-    if let Some(ratios) = report.get("ratios").and_then(Value::as_object) {
-        println!();
-        println!("beside the Python peers, same machine, same run (peer time / vtp time):");
-        for (name, value) in ratios {
-            match value.as_f64() {
-                Some(ratio) => println!("  {name:<42} {ratio:>8.1}x"),
-                None => println!("  {name:<42} {:>8}", "n/a"),
-            }
-        }
-        println!("  peer figures: {}", report["peer"]);
-    } else if let Some(skipped) = report["peer"].get("skipped") {
-        println!();
-        println!("peers skipped: {}", skipped.as_str().unwrap_or(""));
-    }
-    println!();
-    for (name, met) in report["targets"].as_object().into_iter().flatten() {
-        println!(
-            "  [{}] {name}",
-            if met.as_bool() == Some(true) {
-                "met"
-            } else {
-                "MISSED"
-            }
-        );
-    }
+    Ok(Int8Error {
+        max_score_error: worst_score,
+        max_score_error_bound: worst_bound,
+        score_rms,
+        max_score_error_over_t_s: worst_score / model.termination.score_threshold as f64,
+        max_movement_difference_mm: worst_movement,
+    })
 }

@@ -2,8 +2,8 @@
 //! loop's period error, the driver's missed controller cycles, and the
 //! emergency-stop latency (from `halt` to the last MOVE on the wire).
 
+use super::report::LoopTiming;
 use anyhow::{Context, Result};
-use serde_json::{Value, json};
 use std::time::{Duration, Instant};
 use vtp_edge::camera::CameraSource;
 use vtp_edge::robot::{DriverConfig, RobotDriver};
@@ -35,7 +35,7 @@ fn start_cell() -> Result<SimulatedCell> {
 /// model's step on the frame (the real compute of playback) but drives the
 /// hand on a fixed 20 mm circle, so the timing does not depend on what the
 /// model would do on this scene.
-pub fn run(model: &Model, seconds: f64, on_progress: &dyn Fn(f64)) -> Result<Value> {
+pub fn run(model: &Model, seconds: f64, on_progress: &dyn Fn(f64)) -> Result<LoopTiming> {
     let cell = start_cell()?;
     let driver = RobotDriver::connect(cell.controller_address(), DriverConfig::default())?;
     let mut camera = cell.camera().wall_clock();
@@ -93,20 +93,20 @@ pub fn run(model: &Model, seconds: f64, on_progress: &dyn Fn(f64)) -> Result<Val
         driver.stop()?;
     }
     latencies.sort_by(f64::total_cmp);
-    Ok(json!({
-        "seconds": started.elapsed().as_secs_f64(),
-        "with_policy_step": policy.is_some(),
-        "ticks": ticks,
-        "loop_period_error_ms_p99": percentile(&errors, 0.99),
-        "loop_period_error_ms_max": errors.last().copied().unwrap_or(0.0),
-        "loop_compute_ms_median": percentile(&computes, 0.5),
-        "loop_compute_ms_p99": percentile(&computes, 0.99),
-        "controller_cycles": status.cycles,
-        "missed_controller_cycles": status.missed_cycles,
-        "max_cycle_lateness_ms": status.max_lateness_us as f64 / 1e3,
-        "lost_replies": status.lost_replies,
-        "estop_latency_ms_median": percentile(&latencies, 0.5),
-        "estop_latency_ms_max": latencies.last().copied().unwrap_or(0.0),
-        "controller_cycle_ms": DriverConfig::default().cycle.as_secs_f64() * 1e3,
-    }))
+    Ok(LoopTiming {
+        seconds: started.elapsed().as_secs_f64(),
+        with_policy_step: policy.is_some(),
+        ticks,
+        loop_period_error_ms_p99: percentile(&errors, 0.99),
+        loop_period_error_ms_max: errors.last().copied().unwrap_or(0.0),
+        loop_compute_ms_median: percentile(&computes, 0.5),
+        loop_compute_ms_p99: percentile(&computes, 0.99),
+        controller_cycles: status.cycles,
+        missed_controller_cycles: status.missed_cycles,
+        max_cycle_lateness_ms: status.max_lateness_us as f64 / 1e3,
+        lost_replies: status.lost_replies,
+        estop_latency_ms_median: percentile(&latencies, 0.5),
+        estop_latency_ms_max: latencies.last().copied().unwrap_or(0.0),
+        controller_cycle_ms: DriverConfig::default().cycle.as_secs_f64() * 1e3,
+    })
 }

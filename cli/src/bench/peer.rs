@@ -4,6 +4,7 @@ use anyhow::{Context, Result, bail};
 use ndarray::{ArrayView2, ArrayView3};
 use ndarray_npy::NpzWriter;
 use serde_json::{Value, json};
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::Command;
 use vtp_proto::ImageSize;
@@ -115,16 +116,28 @@ pub fn run(
 
 impl PeerResult {
     /// Peer time over vtp time for each figure both measure.
-    pub fn ratios(&self, pca_s: f64, frame_ms: f64, bpm_s: f64) -> Value {
+    pub fn ratios(&self, pca_s: f64, frame_ms: f64, bpm_s: f64) -> BTreeMap<String, Option<f64>> {
         let over = |peer: Option<f64>, ours: f64| peer.map(|p| p / ours);
-        let mut ratios = json!({
-            "pca_speedup_vs_numpy_gram": over(self.pca["gram_pca_s"].as_f64(), pca_s),
-            "pca_speedup_vs_sklearn_randomized": over(self.pca["sklearn_randomized_s"].as_f64(), pca_s),
-            "step_speedup_vs_numpy_projection_only": over(self.pca["project_ms_median"].as_f64(), frame_ms),
-        });
+        let mut ratios = BTreeMap::from([
+            (
+                "pca_speedup_vs_numpy_gram".to_owned(),
+                over(self.pca["gram_pca_s"].as_f64(), pca_s),
+            ),
+            (
+                "pca_speedup_vs_sklearn_randomized".to_owned(),
+                over(self.pca["sklearn_randomized_s"].as_f64(), pca_s),
+            ),
+            (
+                "step_speedup_vs_numpy_projection_only".to_owned(),
+                over(self.pca["project_ms_median"].as_f64(), frame_ms),
+            ),
+        ]);
         if let Ok(runs) = &self.bpm {
             for &(batch, seconds, _, _) in runs {
-                ratios[format!("bpm_speedup_vs_sklearn_batch_{batch}")] = json!(seconds / bpm_s);
+                ratios.insert(
+                    format!("bpm_speedup_vs_sklearn_batch_{batch}"),
+                    Some(seconds / bpm_s),
+                );
             }
         }
         ratios
