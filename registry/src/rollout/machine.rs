@@ -22,7 +22,9 @@
 //! at any point restarts from a state it had recorded
 //! ([`Registry::resume_after_restart`]).
 
-use super::{FORWARD_STATES, load_rollout};
+mod transitions;
+
+use super::load_rollout;
 use crate::catalog::version_artifact;
 use crate::store::{
     REGISTRY_ACTOR, Registry, RegistryError, audit, cell_actor, model_version, now_unix_ms,
@@ -32,6 +34,7 @@ use crate::trust::{RegistryKey, new_nonce};
 use sqlx::Row;
 use sqlx::sqlite::SqliteConnection;
 use std::collections::BTreeSet;
+use transitions::{OrderCopy, ReportMatch, cell_transition, match_report};
 use vtp_proto::ids::CellId;
 use vtp_proto::registry::{
     DeploymentOrder, DeploymentOutcome, DeploymentReport, DeploymentState, ModelVersion,
@@ -446,44 +449,29 @@ async fn apply_report(
     .bind(i64::from(report.model.version))
     .fetch_all(&mut *connection)
     .await?;
-    // The newest order of this version to this cell in this rollout is
-    // the one answered (a report of an older copy answers it too); once
-    // it has an answer, another report is a repeat.
-    let mut open_order = None;
-    let mut other_copy = false;
-    if let Some(row) = orders.first() {
-        let state: DeploymentState = parse("deployment state", &row.get::<String, _>(1))?;
-        if matches!(
-            state,
-            DeploymentState::Ordered | DeploymentState::Superseded
-        ) {
-            // An activation of any copy means the cell runs the version; a
-            // failure answers only the copy it names, so a replayed old
-            // copy the cell refused cannot fail the order issued since.
-            let nonce: Vec<u8> = row.get(2);
-            other_copy = !matches!(report.outcome, DeploymentOutcome::Activated)
-                && nonce.as_slice() != report.order_nonce.as_slice();
-            if !other_copy {
-                open_order = Some(row.get::<i64, _>(0));
-            }
-        }
-    }
-    // A failure of an older copy (an order signed again after a restart
-    // or a reconnect) is still an answer the cell gave: the history keeps
-    // it on that copy's row, though it moves nothing.
-    if other_copy {
-        let copy = orders.iter().find(|row| {
-            row.get::<Vec<u8>, _>(2).as_slice() == report.order_nonce.as_slice()
-                && matches!(row.get::<String, _>(1).as_str(), "ordered" | "superseded")
-        });
-        if let Some(copy) = copy {
+    let copies = orders
+        .iter()
+        .map(|row| {
+            Ok(OrderCopy {
+                id: row.get(0),
+                state: parse("deployment state", &row.get::<String, _>(1))?,
+                nonce: row.get(2),
+            })
+        })
+        .collect::<Result<Vec<_>, RegistryError>>()?;
+    let deployment = match match_report(&copies, &report.outcome, &report.order_nonce) {
+        ReportMatch::Open(deployment) => deployment,
+        // A failure of an older copy (an order signed again after a
+        // restart or a reconnect) is still an answer the cell gave: the
+        // history keeps it on that copy's row, though it moves nothing.
+        ReportMatch::OlderCopy(copy) => {
             sqlx::query(
                 "UPDATE deployments SET state = ?, since_unix_ms = ?, reason = ? WHERE id = ?",
             )
             .bind(deployment_state.as_str())
             .bind(report.at_unix_ms.min(i64::MAX as u64) as i64)
             .bind(reason)
-            .bind(copy.get::<i64, _>(0))
+            .bind(copy)
             .execute(&mut *connection)
             .await?;
             let why = format!(
@@ -500,33 +488,31 @@ async fn apply_report(
             .await?;
             return Ok(ReportEffect::RecordedOnly(why));
         }
-    }
-    let Some(deployment) = open_order else {
-        let why = if other_copy {
-            format!(
-                "a failure report for another copy of the order for {}: the order issued last stays open",
-                report.model
+        unanswerable => {
+            let why = match unanswerable {
+                ReportMatch::OtherCopy => format!(
+                    "a failure report for another copy of the order for {}: the order issued last stays open",
+                    report.model
+                ),
+                ReportMatch::NoOrder => format!(
+                    "no order for {} to {} was issued in {subject}",
+                    report.model, report.cell
+                ),
+                _ => format!(
+                    "a repeated report: the order for {} was answered already",
+                    report.model
+                ),
+            };
+            audit(
+                connection,
+                &actor,
+                "report.ignored",
+                &subject,
+                &format!("{text}; {why}"),
             )
-        } else if orders.is_empty() {
-            format!(
-                "no order for {} to {} was issued in {subject}",
-                report.model, report.cell
-            )
-        } else {
-            format!(
-                "a repeated report: the order for {} was answered already",
-                report.model
-            )
-        };
-        audit(
-            connection,
-            &actor,
-            "report.ignored",
-            &subject,
-            &format!("{text}; {why}"),
-        )
-        .await?;
-        return Ok(ReportEffect::Ignored(why));
+            .await?;
+            return Ok(ReportEffect::Ignored(why));
+        }
     };
     sqlx::query("UPDATE deployments SET state = ?, since_unix_ms = ?, reason = ? WHERE id = ?")
         .bind(deployment_state.as_str())
@@ -563,31 +549,28 @@ async fn apply_report(
     let target = model_version(&row.get::<String, _>(1), row.get(2))?;
     let previous = optional_model_version(row.get(3), row.get(4))?;
     let rollout_state: RolloutState = parse("rollout state", &row.get::<String, _>(5))?;
-    let forward = FORWARD_STATES.contains(&cell_state) && report.model == target;
-    let back = matches!(
+    let Some(transition) = cell_transition(
         cell_state,
-        RolloutCellState::RevertPending | RolloutCellState::Reverting
-    ) && previous.as_ref() == Some(&report.model);
-    let next = match (&report.outcome, forward, back) {
-        (DeploymentOutcome::Activated, true, _) => RolloutCellState::Activated,
-        (DeploymentOutcome::HealthCheckFailed(_), true, _) => RolloutCellState::HealthCheckFailed,
-        (DeploymentOutcome::Refused(_), true, _) => RolloutCellState::Refused,
-        (DeploymentOutcome::Activated, false, true) => RolloutCellState::Reverted,
-        (_, false, true) => RolloutCellState::RevertFailed,
-        _ => {
-            return Ok(ReportEffect::RecordedOnly(format!(
-                "cell {} is {cell_state} in {subject}: the report does not move it",
-                report.cell
-            )));
-        }
+        rollout_state,
+        &target,
+        previous.as_ref(),
+        &report.model,
+        &report.outcome,
+    ) else {
+        return Ok(ReportEffect::RecordedOnly(format!(
+            "cell {} is {cell_state} in {subject}: the report does not move it",
+            report.cell
+        )));
     };
-    set_cell_state(connection, report.rollout, &report.cell, next, reason).await?;
-    if rollout_state == RolloutState::Active
-        && matches!(
-            next,
-            RolloutCellState::HealthCheckFailed | RolloutCellState::Refused
-        )
-    {
+    set_cell_state(
+        connection,
+        report.rollout,
+        &report.cell,
+        transition.next,
+        reason,
+    )
+    .await?;
+    if transition.aborts_rollout {
         let why = format!("cell {} {text} for {}", report.cell, report.model);
         abort(connection, report.rollout, &why).await?;
     }

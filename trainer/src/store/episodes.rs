@@ -7,7 +7,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::PathBuf;
 use vtp_proto::ImageSize;
-use vtp_proto::episode::{Record, Step};
+use vtp_proto::episode::{EpisodeEnd, EpisodeStart, Record, Step};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
 
@@ -127,9 +127,17 @@ impl Store {
             }
             None => (0, 0, None),
         };
-        let skip = committed_records
-            .saturating_sub(first_index)
-            .min(framed.len() as u64);
+        let batch = check_batch(
+            cell,
+            episode,
+            StoredSoFar {
+                records: committed_records,
+                ended: steps.is_some(),
+            },
+            first_index,
+            &framed,
+        )?;
+        let skip = batch.duplicates;
         let new = &framed[skip as usize..];
         if new.is_empty() {
             return Ok(AppendOutcome {
@@ -138,75 +146,10 @@ impl Store {
                 ended: steps.is_some(),
             });
         }
-        let next_index = first_index + skip;
-        if next_index > committed_records {
-            return Err(StoreError::Gap {
-                cell: cell.clone(),
-                episode,
-                index: next_index,
-                committed: committed_records,
-            });
+        let start = batch.start;
+        if let Some(end) = &batch.end {
+            steps = Some(end.steps);
         }
-
-        let mut start = None;
-        let bad = |index: u64, reason: String| StoreError::BadRecord {
-            cell: cell.clone(),
-            episode,
-            index,
-            reason,
-        };
-        for (offset, bytes) in new.iter().enumerate() {
-            let index = next_index + offset as u64;
-            if steps.is_some() {
-                return Err(bad(index, "the episode already ended".into()));
-            }
-            let (record, used) = Record::decode(bytes).map_err(|e| bad(index, e.to_string()))?;
-            if used != bytes.len() {
-                return Err(bad(
-                    index,
-                    format!("{} bytes after the record", bytes.len() - used),
-                ));
-            }
-            match (index, record) {
-                (0, Record::Start(record)) => {
-                    if record.cell != *cell || record.episode != episode {
-                        return Err(bad(
-                            0,
-                            format!(
-                                "Start names cell {} episode {}",
-                                record.cell, record.episode
-                            ),
-                        ));
-                    }
-                    start = Some(record);
-                }
-                (0, _) => return Err(bad(0, "the first record is not a Start".into())),
-                (_, Record::Start(_)) => return Err(bad(index, "a second Start".into())),
-                (_, Record::Step(step)) if step.sequence == index - 1 => {}
-                (_, Record::Step(step)) => {
-                    return Err(bad(
-                        index,
-                        format!(
-                            "step has sequence {}, expected {}",
-                            step.sequence,
-                            index - 1
-                        ),
-                    ));
-                }
-                (_, Record::End(end)) if end.steps == index - 1 => steps = Some(end.steps),
-                (_, Record::End(end)) => {
-                    return Err(bad(
-                        index,
-                        format!(
-                            "End counts {} steps, {} were recorded",
-                            end.steps,
-                            index - 1
-                        ),
-                    ));
-                }
-            }
-        }
-
         let path = self.episode_path(cell, episode);
         let to_write: Vec<Vec<u8>> = new.to_vec();
         let written = tokio::task::spawn_blocking({
@@ -254,10 +197,7 @@ impl Store {
             .execute(&mut *transaction)
             .await?;
         }
-        let duration_ns = match new.last().map(|bytes| Record::decode(bytes)) {
-            Some(Ok((Record::End(end), _))) => Some(end.duration_ns as i64),
-            _ => None,
-        };
+        let duration_ns = batch.end.map(|end| end.duration_ns as i64);
         sqlx::query(
             "UPDATE episodes SET committed_records = ?, committed_bytes = ?,
              steps = COALESCE(?, steps), duration_ns = COALESCE(?, duration_ns)
@@ -440,6 +380,126 @@ enum Appended {
     FileShort(u64),
 }
 
+/// What the store holds of an episode before a batch.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct StoredSoFar {
+    /// Records committed, from index 0.
+    pub records: u64,
+    /// Its End is among them.
+    pub ended: bool,
+}
+
+/// A batch of records, checked against the episode's stored records.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct CheckedBatch {
+    /// How many of the batch's first records are stored already (a
+    /// back-fill overlapping a live sample, a resent batch).
+    pub duplicates: u64,
+    /// The episode's Start, when the batch holds record 0.
+    pub start: Option<EpisodeStart>,
+    /// The episode's End, when the batch ends it.
+    pub end: Option<EpisodeEnd>,
+}
+
+/// The record-order rule of the store, without the store: `framed`, the
+/// records from `first_index` on, may only continue the `stored` records
+/// where they end (a batch from beyond them is a gap), begin with the
+/// Start of this cell's `episode` at index 0, carry steps numbered
+/// without gaps, and end with an End that counts them; nothing follows
+/// the End. Every record is decoded once, here.
+pub(crate) fn check_batch(
+    cell: &CellId,
+    episode: u64,
+    stored: StoredSoFar,
+    first_index: u64,
+    framed: &[Vec<u8>],
+) -> Result<CheckedBatch, StoreError> {
+    let duplicates = stored
+        .records
+        .saturating_sub(first_index)
+        .min(framed.len() as u64);
+    let new = &framed[duplicates as usize..];
+    let mut batch = CheckedBatch {
+        duplicates,
+        start: None,
+        end: None,
+    };
+    if new.is_empty() {
+        return Ok(batch);
+    }
+    let next_index = first_index + duplicates;
+    if next_index > stored.records {
+        return Err(StoreError::Gap {
+            cell: cell.clone(),
+            episode,
+            index: next_index,
+            committed: stored.records,
+        });
+    }
+    let bad = |index: u64, reason: String| StoreError::BadRecord {
+        cell: cell.clone(),
+        episode,
+        index,
+        reason,
+    };
+    let mut ended = stored.ended;
+    for (offset, bytes) in new.iter().enumerate() {
+        let index = next_index + offset as u64;
+        if ended {
+            return Err(bad(index, "the episode already ended".into()));
+        }
+        let (record, used) = Record::decode(bytes).map_err(|e| bad(index, e.to_string()))?;
+        if used != bytes.len() {
+            return Err(bad(
+                index,
+                format!("{} bytes after the record", bytes.len() - used),
+            ));
+        }
+        match (index, record) {
+            (0, Record::Start(record)) => {
+                if record.cell != *cell || record.episode != episode {
+                    return Err(bad(
+                        0,
+                        format!(
+                            "Start names cell {} episode {}",
+                            record.cell, record.episode
+                        ),
+                    ));
+                }
+                batch.start = Some(record);
+            }
+            (0, _) => return Err(bad(0, "the first record is not a Start".into())),
+            (_, Record::Start(_)) => return Err(bad(index, "a second Start".into())),
+            (_, Record::Step(step)) if step.sequence == index - 1 => {}
+            (_, Record::Step(step)) => {
+                return Err(bad(
+                    index,
+                    format!(
+                        "step has sequence {}, expected {}",
+                        step.sequence,
+                        index - 1
+                    ),
+                ));
+            }
+            (_, Record::End(end)) if end.steps == index - 1 => {
+                ended = true;
+                batch.end = Some(end);
+            }
+            (_, Record::End(end)) => {
+                return Err(bad(
+                    index,
+                    format!(
+                        "End counts {} steps, {} were recorded",
+                        end.steps,
+                        index - 1
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(batch)
+}
+
 /// Cuts the file back to `committed_bytes` (a crash may have left more),
 /// appends `records`, syncs.
 fn append_synced(
@@ -518,4 +578,170 @@ fn read_steps(
         index += 1;
     }
     Ok(steps)
+}
+
+#[cfg(test)]
+mod check_batch_tests {
+    use super::*;
+
+    fn cell() -> CellId {
+        "cell-1".parse().unwrap()
+    }
+
+    fn start(cell: &str, episode: u64) -> Vec<u8> {
+        Record::Start(EpisodeStart {
+            cell: cell.parse().unwrap(),
+            task: "push".parse().unwrap(),
+            episode,
+            image: ImageSize {
+                width: 2,
+                height: 1,
+            },
+            operator: "ana".into(),
+            started_unix_ms: 5,
+        })
+        .encode()
+    }
+
+    fn step(sequence: u64) -> Vec<u8> {
+        Record::Step(Step {
+            sequence,
+            capture_ns: sequence * 33_000_000,
+            frame: vec![1, 2],
+            movement_mm: [0.5, 0.0],
+            hand_mm: [200.0, 10.0, 24.0],
+        })
+        .encode()
+    }
+
+    fn end(steps: u64) -> Vec<u8> {
+        Record::End(EpisodeEnd {
+            steps,
+            duration_ns: 7,
+        })
+        .encode()
+    }
+
+    const NOTHING: StoredSoFar = StoredSoFar {
+        records: 0,
+        ended: false,
+    };
+
+    fn refusal(result: Result<CheckedBatch, StoreError>) -> (u64, String) {
+        match result {
+            Err(StoreError::BadRecord { index, reason, .. }) => (index, reason),
+            other => panic!("not a bad record: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn a_whole_episode_is_accepted_with_its_start_and_end() {
+        let framed = vec![start("cell-1", 3), step(0), step(1), end(2)];
+        let batch = check_batch(&cell(), 3, NOTHING, 0, &framed).unwrap();
+        assert_eq!(batch.duplicates, 0);
+        assert_eq!(batch.start.unwrap().operator, "ana");
+        assert_eq!(
+            batch.end,
+            Some(EpisodeEnd {
+                steps: 2,
+                duration_ns: 7
+            })
+        );
+    }
+
+    #[test]
+    fn records_already_stored_are_duplicates_and_a_batch_past_them_is_a_gap() {
+        let stored = StoredSoFar {
+            records: 2,
+            ended: false,
+        };
+        // Records 1..=3 after 0 and 1 are stored: one duplicate, then 2, 3.
+        let batch = check_batch(&cell(), 3, stored, 1, &[step(0), step(1), step(2)]).unwrap();
+        assert_eq!((batch.duplicates, batch.start, batch.end), (1, None, None));
+        // Entirely stored already.
+        let batch = check_batch(&cell(), 3, stored, 0, &[start("cell-1", 3)]).unwrap();
+        assert_eq!(batch.duplicates, 1);
+        // Record 3 cannot follow record 1.
+        match check_batch(&cell(), 3, stored, 3, &[step(2)]) {
+            Err(StoreError::Gap {
+                index, committed, ..
+            }) => assert_eq!((index, committed), (3, 2)),
+            other => panic!("not a gap: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn records_out_of_order_or_not_of_this_episode_are_refused_by_index() {
+        let cases: [(&[Vec<u8>], u64, &str); 6] = [
+            (&[step(0)], 0, "the first record is not a Start"),
+            (
+                &[start("cell-2", 3)],
+                0,
+                "Start names cell cell-2 episode 3",
+            ),
+            (
+                &[start("cell-1", 4)],
+                0,
+                "Start names cell cell-1 episode 4",
+            ),
+            (
+                &[start("cell-1", 3), start("cell-1", 3)],
+                1,
+                "a second Start",
+            ),
+            (
+                &[start("cell-1", 3), step(1)],
+                1,
+                "step has sequence 1, expected 0",
+            ),
+            (
+                &[start("cell-1", 3), step(0), end(2)],
+                2,
+                "End counts 2 steps, 1 were recorded",
+            ),
+        ];
+        for (framed, index, reason) in cases {
+            assert_eq!(
+                refusal(check_batch(&cell(), 3, NOTHING, 0, framed)),
+                (index, reason.to_owned())
+            );
+        }
+    }
+
+    #[test]
+    fn nothing_follows_an_end_and_a_record_is_whole() {
+        let framed = vec![start("cell-1", 3), end(0), step(0)];
+        assert_eq!(
+            refusal(check_batch(&cell(), 3, NOTHING, 0, &framed)),
+            (2, "the episode already ended".to_owned())
+        );
+        let ended = StoredSoFar {
+            records: 2,
+            ended: true,
+        };
+        assert_eq!(
+            refusal(check_batch(&cell(), 3, ended, 2, &[step(1)])),
+            (2, "the episode already ended".to_owned())
+        );
+        let mut padded = start("cell-1", 3);
+        padded.extend_from_slice(&[0, 0]);
+        assert_eq!(
+            refusal(check_batch(&cell(), 3, NOTHING, 0, &[padded])),
+            (0, "2 bytes after the record".to_owned())
+        );
+        let mut flipped = step(0);
+        let last = flipped.len() - 1;
+        flipped[last] ^= 1;
+        let (index, _) = refusal(check_batch(
+            &cell(),
+            3,
+            StoredSoFar {
+                records: 1,
+                ended: false,
+            },
+            1,
+            &[flipped],
+        ));
+        assert_eq!(index, 1);
+    }
 }
