@@ -1,8 +1,13 @@
-//! Our PCA against the numpy peer (`../shared/bench/pca_peer.py`) on the
-//! same frames: same mean, same components and factor scores up to sign.
+//! Our PCA against the numpy peer (`pca_peer.py`, found in
+//! `VTP_PEER_DIR`) on the same frames: same mean, same components and
+//! factor scores up to sign.
 //!
-//! Runs only where python3 with numpy and the peer script are present; it
-//! says so on stderr when it skips (numpy is not needed by the test suite).
+//! The peer is not part of the repository and numpy is not needed by the
+//! rest of the suite, so the comparison runs only where both are present;
+//! where they are not, `build.rs` marks it ignored, and cargo's summary
+//! says `1 ignored` with the reason instead of a pass that compared
+//! nothing. `VTP_REQUIRE_PEER=1` (for CI) runs it regardless: it then
+//! fails saying what is missing.
 
 use ndarray::{Array2, Array3, ArrayD};
 use std::process::Command;
@@ -10,17 +15,17 @@ use vtp_proto::ImageSize;
 use vtp_trainer::synthetic;
 
 #[test]
+#[cfg_attr(
+    not(vtp_peer),
+    ignore = "skipped: no python3 with numpy or no pca_peer.py in VTP_PEER_DIR when this test was built (VTP_REQUIRE_PEER=1 runs it)"
+)]
 fn factor_scores_match_the_numpy_peer_up_to_sign() {
-    let Some(peer) = vtp_tests::peer_dir() else {
-        eprintln!("SKIPPED: pca_peer.py not found (set VTP_PEER_DIR to run this comparison)");
-        return;
-    };
-    if !vtp_tests::python_has("numpy") {
-        eprintln!(
-            "SKIPPED: python3 with numpy not available (pip install numpy to run this comparison)"
-        );
-        return;
-    }
+    let peer = vtp_tests::peer_dir()
+        .expect("pca_peer.py not found: set VTP_PEER_DIR to the directory holding it");
+    assert!(
+        vtp_tests::python_has("numpy"),
+        "python3 with numpy not available (pip install numpy)"
+    );
     let image = ImageSize {
         width: 160,
         height: 120,
