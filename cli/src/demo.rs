@@ -20,6 +20,7 @@
 //! `vtp_edge::scenario`.
 
 mod figure4;
+mod figures;
 mod fleet;
 mod report;
 mod rows;

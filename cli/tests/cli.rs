@@ -791,11 +791,12 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
     assert_eq!(summary["fleet_playback"].as_array().unwrap().len(), 1);
     for figure in [
         "index.html",
-        "starts.png",
-        "paths.png",
+        "starts.svg",
+        "paths.svg",
         "pca.png",
-        "residual.png",
-        "loop.png",
+        "residual.svg",
+        "loop.svg",
+        "fig4.svg",
     ] {
         assert!(report.join(figure).exists(), "{figure}");
     }

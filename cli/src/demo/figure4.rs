@@ -3,7 +3,6 @@
 
 use anyhow::{Result, anyhow};
 use plotters::prelude::*;
-use std::path::Path;
 use vtp_edge::scenario::paper;
 use vtp_proto::Model;
 
@@ -18,11 +17,9 @@ const DEMONSTRATION_COLOURS: [RGBColor; 4] = [
     RGBColor(148, 103, 189),
 ];
 
-/// Writes the figure as SVG; a model without a calibration has none.
-pub fn write(model: &Model, path: &Path) -> Result<bool> {
-    let Some(calibration) = &model.calibration else {
-        return Ok(false);
-    };
+/// The figure as an SVG document; a model without a calibration has none.
+pub fn svg(model: &Model) -> Option<Result<String>> {
+    let calibration = model.calibration.as_ref()?;
     let t_s = model.termination.score_threshold as f64;
     let t_p = model.termination.position_threshold_mm as f64;
     let points: Vec<Vec<(f64, f64)>> = calibration
@@ -44,7 +41,8 @@ pub fn write(model: &Model, path: &Path) -> Result<bool> {
         .map(|(_, s)| *s)
         .fold(t_s * 1.5, f64::max)
         * 1.05;
-    let root = SVGBackend::new(path, (640, 420)).into_drawing_area();
+    let mut text = String::new();
+    let root = SVGBackend::with_string(&mut text, (640, 420)).into_drawing_area();
     let plot = || -> Result<(), Box<dyn std::error::Error + '_>> {
         root.fill(&WHITE)?;
         let mut chart = ChartBuilder::on(&root)
@@ -101,6 +99,7 @@ pub fn write(model: &Model, path: &Path) -> Result<bool> {
         root.present()?;
         Ok(())
     };
-    plot().map_err(|error| anyhow!("drawing Fig. 4: {error}"))?;
-    Ok(true)
+    let drawn = plot().map_err(|error| anyhow!("drawing Fig. 4: {error}"));
+    drop(root);
+    Some(drawn.map(|()| text))
 }

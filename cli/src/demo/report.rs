@@ -1,102 +1,16 @@
-//! The demo's report: `index.html` with the tables and PNG figures (start
-//! positions coloured by error, hand paths, the mean image and principal
-//! components, the BPM residual curve). Figures are small rasters drawn
-//! here; their axes and legends are in the HTML beside them.
+//! The demo's report: `index.html` with the tables and figures. The
+//! charts (`figures.rs`, `figure4.rs`) are SVG drawn with plotters, with
+//! axes, units and legends; the mean image and the principal components
+//! are a PNG, as they are images, not charts. Every text from the run is
+//! HTML-escaped on its way into the page.
 
-use super::rows::{LampsName, Row, RowKind};
-use super::{ModelRole, Summary};
+use super::rows::{Row, RowKind};
+use super::{ModelRole, Summary, figure4, figures};
 use anyhow::{Context, Result};
 use std::fmt::Write as _;
 use std::path::Path;
 use vtp_edge::playback::{COMPUTE_HISTOGRAM_BIN_MS, COMPUTE_HISTOGRAM_BINS};
 use vtp_edge::scenario::paper;
-
-type Rgb = [u8; 3];
-const GREY: Rgb = [170, 170, 170];
-const BLACK: Rgb = [0, 0, 0];
-const GREEN: Rgb = [30, 160, 60];
-const AMBER: Rgb = [230, 160, 20];
-const RED: Rgb = [210, 40, 40];
-const BLUE: Rgb = [40, 90, 220];
-
-/// A plot area mapping data coordinates onto pixels.
-struct Canvas {
-    width: usize,
-    height: usize,
-    pixels: Vec<u8>,
-    /// Data range shown: (x min, x max, y min, y max).
-    range: (f32, f32, f32, f32),
-}
-
-impl Canvas {
-    fn new(width: usize, height: usize, range: (f32, f32, f32, f32)) -> Canvas {
-        let mut canvas = Canvas {
-            width,
-            height,
-            pixels: vec![255; width * height * 3],
-            range,
-        };
-        for x in 0..width {
-            canvas.set(x as i64, 0, BLACK);
-            canvas.set(x as i64, height as i64 - 1, BLACK);
-        }
-        for y in 0..height {
-            canvas.set(0, y as i64, BLACK);
-            canvas.set(width as i64 - 1, y as i64, BLACK);
-        }
-        canvas
-    }
-
-    fn set(&mut self, x: i64, y: i64, color: Rgb) {
-        if x >= 0 && y >= 0 && (x as usize) < self.width && (y as usize) < self.height {
-            let at = (y as usize * self.width + x as usize) * 3;
-            self.pixels[at..at + 3].copy_from_slice(&color);
-        }
-    }
-
-    /// Data point to pixel; robot y (left) is drawn leftwards, x upwards,
-    /// as a person standing behind the robot sees the table.
-    fn to_pixel(&self, point: [f32; 2]) -> (i64, i64) {
-        let (x0, x1, y0, y1) = self.range;
-        let column = (y1 - point[1]) / (y1 - y0) * (self.width - 1) as f32;
-        let row = (x1 - point[0]) / (x1 - x0) * (self.height - 1) as f32;
-        (column.round() as i64, row.round() as i64)
-    }
-
-    fn dot(&mut self, point: [f32; 2], radius: i64, color: Rgb) {
-        let (cx, cy) = self.to_pixel(point);
-        for dy in -radius..=radius {
-            for dx in -radius..=radius {
-                if dx * dx + dy * dy <= radius * radius {
-                    self.set(cx + dx, cy + dy, color);
-                }
-            }
-        }
-    }
-
-    fn path(&mut self, points: &[[f32; 2]], color: Rgb) {
-        for pair in points.windows(2) {
-            let (a, b) = (self.to_pixel(pair[0]), self.to_pixel(pair[1]));
-            let steps = (b.0 - a.0).abs().max((b.1 - a.1).abs()).max(1);
-            for i in 0..=steps {
-                let t = i as f32 / steps as f32;
-                let x = a.0 as f32 + (b.0 - a.0) as f32 * t;
-                let y = a.1 as f32 + (b.1 - a.1) as f32 * t;
-                self.set(x.round() as i64, y.round() as i64, color);
-            }
-        }
-    }
-
-    fn save(&self, path: &Path) -> Result<()> {
-        save_png(
-            path,
-            self.width,
-            self.height,
-            png::ColorType::Rgb,
-            &self.pixels,
-        )
-    }
-}
 
 fn save_png(
     path: &Path,
@@ -114,62 +28,6 @@ fn save_png(
         writer.write_image_data(data)?;
     }
     crate::atomic::write(path, &bytes)
-}
-
-fn error_color(row: &Row) -> Rgb {
-    if !row.result.terminated {
-        GREY
-    } else if row.result.positional_error_mm <= 1.0 {
-        GREEN
-    } else if row.result.positional_error_mm <= 2.0 {
-        AMBER
-    } else {
-        RED
-    }
-}
-
-/// Fig. 8: start positions coloured by the error at the goal.
-fn starts_figure(summary: &Summary, path: &Path) -> Result<()> {
-    let mut canvas = Canvas::new(440, 360, (190.0, 350.0, -60.0, 80.0));
-    canvas.dot(vtp_edge::scenario::GOAL_MM, 6, BLACK);
-    for row in summary.spread.iter().chain(
-        summary
-            .demonstration_starts
-            .iter()
-            .filter(|r| matches!(r.kind, RowKind::Played(_))),
-    ) {
-        canvas.dot(
-            [row.result.start[0], row.result.start[1]],
-            5,
-            error_color(row),
-        );
-    }
-    canvas.save(path)
-}
-
-/// Fig. 12: hand paths of teaching (blue) and playback (red), and of the
-/// lighting models under darker lamps (amber).
-fn paths_figure(summary: &Summary, path: &Path) -> Result<()> {
-    let mut canvas = Canvas::new(440, 360, (190.0, 350.0, -60.0, 80.0));
-    for taught in &summary.teaching_paths {
-        canvas.path(taught, BLUE);
-    }
-    for row in summary
-        .demonstration_starts
-        .iter()
-        .filter(|r| matches!(r.kind, RowKind::Played(_)))
-    {
-        canvas.path(&row.result.hand_path_mm, RED);
-    }
-    for row in summary
-        .lighting
-        .iter()
-        .filter(|r| r.lamps == LampsName::Darker)
-    {
-        canvas.path(&row.result.hand_path_mm, AMBER);
-    }
-    canvas.dot(vtp_edge::scenario::GOAL_MM, 4, BLACK);
-    canvas.save(path)
 }
 
 /// The mean image and the first principal components, side by side.
@@ -207,29 +65,6 @@ fn pca_figure(summary: &Summary, path: &Path) -> Result<()> {
     save_png(path, stride, tile_h, png::ColorType::Grayscale, &out)
 }
 
-/// BPM residual (log scale) against epochs, as the job reported it.
-fn residual_figure(summary: &Summary, path: &Path) -> Result<()> {
-    let curve = &summary.models[0].residual_curve;
-    let mut canvas = Canvas::new(440, 240, (0.0, 1.0, 0.0, 1.0));
-    if curve.len() >= 2 {
-        let last_epoch = curve.last().map_or(1, |c| c.0).max(1) as f32;
-        let logs: Vec<f32> = curve.iter().map(|c| c.1.max(1e-9).log10()).collect();
-        let (lo, hi) = logs
-            .iter()
-            .fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
-        let span = (hi - lo).max(1e-3);
-        // Data x = log residual (up), y = epoch (drawn right to left by
-        // `to_pixel`), so map epoch to 1 - fraction.
-        let points: Vec<[f32; 2]> = curve
-            .iter()
-            .zip(&logs)
-            .map(|((epoch, _), log)| [(log - lo) / span, 1.0 - *epoch as f32 / last_epoch])
-            .collect();
-        canvas.path(&points, BLUE);
-    }
-    canvas.save(path)
-}
-
 /// Every playback's per-tick computation times, summed bin by bin.
 fn loop_histogram(summary: &Summary) -> Vec<u32> {
     let mut bins = vec![0u32; COMPUTE_HISTOGRAM_BINS];
@@ -246,29 +81,6 @@ fn loop_histogram(summary: &Summary) -> Vec<u32> {
         }
     }
     bins
-}
-
-/// Bars of `bins` (0.05 ms each, left to right), heights on a log scale
-/// so a few slow ticks stay visible beside thousands of fast ones.
-fn loop_figure(bins: &[u32], path: &Path) -> Result<()> {
-    const BAR: usize = 4;
-    let (width, height) = (bins.len() * BAR + 2, 200usize);
-    let mut canvas = Canvas::new(width, height, (0.0, 1.0, 0.0, 1.0));
-    let top = bins.iter().copied().max().unwrap_or(0).max(1) as f32;
-    for (index, &count) in bins.iter().enumerate() {
-        if count == 0 {
-            continue;
-        }
-        let fraction = (1.0 + count as f32).ln() / (1.0 + top).ln();
-        let bar = ((height - 2) as f32 * fraction).round().max(1.0) as usize;
-        let color = if index == bins.len() - 1 { RED } else { BLUE };
-        for x in 0..BAR - 1 {
-            for y in 0..bar {
-                canvas.set((1 + index * BAR + x) as i64, (height - 2 - y) as i64, color);
-            }
-        }
-    }
-    canvas.save(path)
 }
 
 fn fleet_section(html: &mut String, summary: &Summary) {
@@ -351,25 +163,44 @@ fn rows_table(html: &mut String, rows: &[Row]) {
     html.push_str("</table>");
 }
 
+/// `text` as HTML text or attribute value: `&`, `<`, `>`, and both
+/// quotes escaped.
 fn html_escape(text: &str) -> String {
-    text.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
+    let mut escaped = String::with_capacity(text.len());
+    for c in text.chars() {
+        match c {
+            '&' => escaped.push_str("&amp;"),
+            '<' => escaped.push_str("&lt;"),
+            '>' => escaped.push_str("&gt;"),
+            '"' => escaped.push_str("&quot;"),
+            '\'' => escaped.push_str("&#39;"),
+            c => escaped.push(c),
+        }
+    }
+    escaped
 }
 
 /// Writes `DIR/index.html` and its figures.
 pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    starts_figure(summary, &dir.join("starts.png"))?;
-    paths_figure(summary, &dir.join("paths.png"))?;
+    let svg = |name: &str, text: String| crate::atomic::write(&dir.join(name), text.as_bytes());
+    svg("starts.svg", figures::starts(summary)?)?;
+    svg("paths.svg", figures::paths(summary)?)?;
     pca_figure(summary, &dir.join("pca.png"))?;
-    residual_figure(summary, &dir.join("residual.png"))?;
-    let calibrated = match summary.models.first() {
-        Some(model) => super::figure4::write(&model.model, &dir.join("fig4.svg"))?,
-        None => false,
+    let curve = summary
+        .models
+        .first()
+        .map_or(&[][..], |model| &model.residual_curve[..]);
+    svg("residual.svg", figures::residual(curve)?)?;
+    let calibrated = match summary.models.first().map(|m| figure4::svg(&m.model)) {
+        Some(Some(text)) => {
+            svg("fig4.svg", text?)?;
+            true
+        }
+        _ => false,
     };
     let loop_bins = loop_histogram(summary);
-    loop_figure(&loop_bins, &dir.join("loop.png"))?;
+    svg("loop.svg", figures::loop_timing(&loop_bins)?)?;
     let mut html = String::from(
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>vtp demo report</title><style>\
          body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}\
@@ -404,7 +235,7 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     rows_table(&mut html, &summary.demonstration_starts);
     html.push_str("<h2>Fig. 8: a spread of starts</h2>");
     rows_table(&mut html, &summary.spread);
-    html.push_str("<figure><img src=\"starts.png\"><figcaption>Block start positions seen from behind the robot (x up, 190 to 350 mm; y to the left, -60 to 80 mm), coloured by the error at the goal (black dot): green within 1 mm, amber within 2 mm, red more, grey not terminated by eq. 3.</figcaption></figure>");
+    html.push_str("<figure><img src=\"starts.svg\"><figcaption>Where each playback of the two-demonstration model started (the block's centre), coloured by where eq. 3 left it; the goal and the demonstrations' starts are marked, the latter with our error beside the paper's.</figcaption></figure>");
     let _ = write!(
         html,
         "<h2>Table I: lighting, demonstration 1 only</h2><p>The paper, darker light: without measures not terminated; normalization {} mm; diversification {} mm.</p>",
@@ -421,9 +252,9 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
             model.model.termination.position_threshold_mm, model.model.termination.score_threshold
         );
     }
-    html.push_str("<figure><img src=\"paths.png\"><figcaption>Fig. 12: hand paths, same frame as above: teaching (blue), playback of the two-demonstration model from the demonstrations' starts (red), the lighting models under darker lamps (amber).</figcaption></figure>");
+    html.push_str("<figure><img src=\"paths.svg\"><figcaption>Fig. 12: the hand's paths, same frame as above: teaching (every demonstration, cell 2's included), playback of the two-demonstration model from the demonstrations' starts and their midpoint, and the lighting models under darker lamps.</figcaption></figure>");
     html.push_str("<h2>The model</h2><figure><img src=\"pca.png\"><figcaption>The mean image and the first four principal components of the two-demonstration model (half resolution; components scaled symmetrically, mid-grey is zero).</figcaption></figure>");
-    html.push_str("<figure><img src=\"residual.png\"><figcaption>BPM residual (log scale, up) against epochs (right), as the training job reported it.</figcaption></figure>");
+    html.push_str("<figure><img src=\"residual.svg\"><figcaption>The BPM residual of the two-demonstration model against epochs, as the training job reported it.</figcaption></figure>");
     let _ = write!(
         html,
         "<h2 id=\"timings\">Offline timings</h2><p>The paper: PCA {} s and BPM {} s on a 2009 Core 2 Quad.</p><table><tr><th>model</th><th>lighting</th><th>frames</th><th>PCA (s)</th><th>BPM (s)</th><th>epochs</th><th>playback tick median / p99 (ms)</th></tr>",
@@ -466,7 +297,7 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     let ticks: u32 = loop_bins.iter().sum();
     let _ = write!(
         html,
-        "<figure><img src=\"loop.png\"><figcaption>Loop timing: computation per playback tick (frame to factor scores to network to clamped target), {} ticks of every playback above, in {} ms bins from 0 (left) to 5 ms; the red bar counts every longer tick ({}). Heights are logarithmic. The 30 Hz period is 33.3 ms.</figcaption></figure>",
+        "<figure><img src=\"loop.svg\"><figcaption>Loop timing: computation per playback tick (frame to factor scores to network to clamped target), {} ticks of every playback above, in {} ms bins; the red bar counts every longer tick ({}). The 30 Hz period is 33.3 ms.</figcaption></figure>",
         ticks,
         COMPUTE_HISTOGRAM_BIN_MS,
         loop_bins.last().copied().unwrap_or(0)
@@ -480,4 +311,16 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
         summary.ingest.duplicates_dropped
     );
     crate::atomic::write(&dir.join("index.html"), html.as_bytes())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn html_escape_leaves_no_markup_and_no_open_attribute() {
+        assert_eq!(
+            super::html_escape(r#"<b a="x" b='y'>&amp;"#),
+            "&lt;b a=&quot;x&quot; b=&#39;y&#39;&gt;&amp;amp;"
+        );
+        assert_eq!(super::html_escape("cell-1: 0.26 mm"), "cell-1: 0.26 mm");
+    }
 }
