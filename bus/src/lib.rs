@@ -1,6 +1,6 @@
 //! Zenoh, the way every vtp service uses it.
 //!
-//! What lives here is what DESIGN.md records about Zenoh's defaults, turned
+//! What lives here is what we measured of Zenoh's defaults, turned
 //! into code once: sessions with multicast scouting off and a long
 //! `wait_before_close` for blocking publishers; loopback endpoints for tests
 //! and the embedded demo; and typed messages in and out through

@@ -74,7 +74,6 @@ impl EvaluationConfig {
 /// What happened from one start.
 #[derive(Clone, Debug, Serialize)]
 pub struct Evaluation {
-    /// The start.
     pub start: StartPose,
     /// Eq. 3 ended it (the goal reached in the model's judgement).
     pub terminated: bool,

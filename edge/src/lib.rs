@@ -1,8 +1,9 @@
-//! The cell agent (issue 4, under construction): what runs beside the
-//! robot and moves it.
+//! The cell agent: what runs beside the robot and moves it.
 //!
 //! - [`camera`]: camera sources behind one trait: the simulated camera
 //!   (clocked by the simulated controller) and OpenCV `VideoCapture`;
+//! - [`evaluation`]: a model played on a fresh simulated cell and scored
+//!   against ground truth; [`scenario`]: the pushing task it is scored on;
 //! - [`deploy`]: the deployment agent: signed orders from the registry,
 //!   verified, fetched, health-checked and activated between playbacks;
 //! - [`playback`]: the 30 Hz playback loop, its safety monitor, and the
@@ -13,7 +14,7 @@
 //! - [`spool`]: the durable, append-only, checksummed episode spool;
 //! - [`teach`]: the teaching loop (camera -> teleop -> robot, recorded);
 //! - [`teleop`]: teleoperation devices behind one trait: the simulator's
-//!   scripted operator and the terminal keyboard (next: the gamepad);
+//!   scripted operator, the terminal keyboard and a gamepad;
 //! - [`uploader`]: streams the spool to the trainer over Zenoh and serves
 //!   its back-fill queries.
 

@@ -1,4 +1,5 @@
-//! Signing and verifying what the registry says (DESIGN.md, "Trust").
+//! Signing and verifying what the registry says (ARCHITECTURE.md, the
+//! invariant "A cell acts only on what the registry signed").
 //!
 //! The registry signs with its [`RegistryKey`]; an edge pins the registry's
 //! public key and calls [`verify_order`] on every order it receives and

@@ -8,7 +8,8 @@ use vtp_proto::episode::{EpisodeStart, Step};
 use vtp_proto::ids::CellId;
 
 /// The Python peers' directory: `$VTP_PEER_DIR`, else `../shared/bench`
-/// beside the repository, if it holds the peers.
+/// beside the repository (the development machine's layout; the peers are
+/// not part of the repository), if it holds the peers.
 pub fn peer_dir() -> Option<PathBuf> {
     let directory = std::env::var_os("VTP_PEER_DIR")
         .map(PathBuf::from)

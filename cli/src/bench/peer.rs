@@ -1,4 +1,6 @@
-//! Running `../shared/bench`'s Python peers on the benchmark's own data.
+//! Running the Python peers (`vtp bench --peer DIR`: a directory holding
+//! `pca_peer.py` and `bpm_peer.py`, not part of this repository) on the
+//! benchmark's own data.
 
 use anyhow::{Context, Result, bail};
 use ndarray::{ArrayView2, ArrayView3};

@@ -32,7 +32,7 @@ const ROLLOUT_LIMIT: Duration = Duration::from_secs(120);
 pub struct FleetStep {
     /// What was done, in words.
     pub what: String,
-    /// The version concerned.
+    /// The version registered, rolled out or rolled back to.
     pub version: String,
     /// The rollout, for rollouts and rollbacks.
     pub rollout: Option<u64>,
@@ -189,9 +189,22 @@ impl Fleet {
         });
         if state != RolloutState::Succeeded {
             let status = self.client.rollout(rollout).await?;
+            let cells = status
+                .cells
+                .iter()
+                .map(|cell| match &cell.reason {
+                    Some(reason) => format!("{} {} ({reason})", cell.cell, cell.state),
+                    None => format!("{} {}", cell.cell, cell.state),
+                })
+                .collect::<Vec<_>>()
+                .join(", ");
             bail!(
-                "{what}: rollout {rollout} ended {}: {status:#?}",
-                state.as_str()
+                "{what}: rollout {rollout} ended {}{}: {cells}",
+                state.as_str(),
+                status
+                    .reason
+                    .map(|reason| format!(" ({reason})"))
+                    .unwrap_or_default()
             );
         }
         Ok(())

@@ -88,16 +88,16 @@ fn fleet_section(html: &mut String, summary: &Summary) {
     let _ = write!(
         html,
         "<h2 id=\"fleet\">Fleet: registry, canary rollout, retraining, rollback</h2><p>Every cell pinned the registry's public key <code>{}</code> and runs only what it signed. Each rollout step waits for the cells' reports: a cell reports Activated after verifying the signed order, fetching the artifact, checking its hash and passing the probe health check, between playbacks.</p><table><tr><th>step</th><th>version</th><th>rollout</th><th>outcome</th><th>asked by</th><th>seconds</th></tr>",
-        fleet.registry_key
+        html_escape(&fleet.registry_key)
     );
     for step in &fleet.steps {
         let _ = write!(
             html,
             "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{:.2}</td></tr>",
             html_escape(&step.what),
-            step.version,
+            html_escape(&step.version),
             step.rollout.map_or("-".into(), |r| r.to_string()),
-            step.outcome,
+            html_escape(&step.outcome),
             html_escape(&step.asked_by),
             step.seconds
         );
@@ -116,11 +116,11 @@ fn fleet_section(html: &mut String, summary: &Summary) {
         let _ = write!(
             html,
             "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
-            row.cell,
-            row.version,
+            html_escape(&row.cell),
+            html_escape(&row.version),
             row.rollout,
             html_escape(&row.requested_by),
-            row.state,
+            html_escape(&row.state),
             row.since_unix_ms
         );
     }
@@ -205,7 +205,7 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
         "<!doctype html><html><head><meta charset=\"utf-8\"><title>vtp demo report</title><style>\
          body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}\
          table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 8px;font-size:90%}\
-         .met{color:#1a7f37}.not{color:#c62828}figure{display:inline-block;margin:1em}figcaption{font-size:85%;max-width:440px}\
+         .met{color:#1a7f37}.not{color:#c62828}figure{display:inline-block;margin:1em}figcaption{font-size:85%;max-width:640px}\
          </style></head><body><h1>vtp demo: view-based teaching/playback on simulated cells</h1>",
     );
     html.push_str("<h2>Targets</h2><ul>");
@@ -248,8 +248,11 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     if calibrated && let Some(model) = summary.models.first() {
         let _ = write!(
             html,
-            "<h2 id=\"fig4\">Fig. 4: eq. 3 calibrated from the demonstrations</h2><figure><img src=\"fig4.svg\"><figcaption>Every frame of each demonstration's final approach of the two-demonstration model: its view error dE_S against its hand distance dE_P from where that demonstration ended. T_P is the tolerance ({:.2} mm); T_S ({:.0}) is where the approaches cross it. Playback ends at the view's closest approach inside both, not at the first crossing. The paper chose T_S = 400 and T_P = 1.5 mm by hand from such curves.</figcaption></figure>",
-            model.model.termination.position_threshold_mm, model.model.termination.score_threshold
+            "<h2 id=\"fig4\">Fig. 4: eq. 3 calibrated from the demonstrations</h2><figure><img src=\"fig4.svg\"><figcaption>Every frame of each demonstration's final approach of the two-demonstration model: its view error dE_S against its hand distance dE_P from where that demonstration ended. T_P is the tolerance ({:.2} mm); T_S ({:.0}) is where the approaches cross it. Playback ends at the view's closest approach inside both, not at the first crossing. The paper chose T_S = {} and T_P = {} mm by hand from such curves.</figcaption></figure>",
+            model.model.termination.position_threshold_mm,
+            model.model.termination.score_threshold,
+            paper::T_S,
+            paper::T_P_MM
         );
     }
     html.push_str("<figure><img src=\"paths.svg\"><figcaption>Fig. 12: the hand's paths, same frame as above: teaching (every demonstration, cell 2's included), playback of the two-demonstration model from the demonstrations' starts and their midpoint, and the lighting models under darker lamps.</figcaption></figure>");

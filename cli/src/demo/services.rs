@@ -39,7 +39,7 @@ pub struct CellServices {
     uploader: Uploader,
 }
 
-/// The running services.
+/// The running services; [`Services::stop`] is the one way to end them.
 pub struct Services {
     pub keys: Keys,
     router: Session,
