@@ -125,6 +125,7 @@ struct TrainedModel {
 }
 
 /// The playback series' tables.
+#[derive(Serialize)]
 struct PlaybackTables {
     /// Fig. 6 and 7: demonstration starts and their midpoint, model vs replay.
     demonstration_starts: Vec<Row>,
@@ -142,14 +143,8 @@ struct PlaybackTables {
 struct Summary {
     seconds: f64,
     models: Vec<TrainedModel>,
-    /// Fig. 6 and 7: demonstration starts and their midpoint, model vs replay.
-    demonstration_starts: Vec<Row>,
-    /// Fig. 8: a spread of starts inside and outside the demonstrations.
-    spread: Vec<Row>,
-    /// Table I: demonstration 1 only, three lighting measures, two lamps.
-    lighting: Vec<Row>,
-    /// The trust spread (see [`PlaybackTables::trust`]).
-    trust: Vec<Row>,
+    #[serde(flatten)]
+    tables: PlaybackTables,
     /// Teaching hand paths, for Fig. 12.
     teaching_paths: Vec<Vec<[f32; 2]>>,
     targets: Vec<Target>,
@@ -225,19 +220,10 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     let (ingest, fleet) = services.stop().await?;
 
     let targets = targets::targets(&tables, &story.playback);
-    let PlaybackTables {
-        demonstration_starts,
-        spread,
-        lighting,
-        trust,
-    } = tables;
     let mut summary = Summary {
         seconds: 0.0,
         models,
-        demonstration_starts,
-        spread,
-        lighting,
-        trust,
+        tables,
         teaching_paths,
         targets,
         report: args.report.join("index.html"),

@@ -470,13 +470,14 @@ fn teach_fit_and_play_on_the_simulated_cell() {
     assert!(fitted.status.success(), "{}", stderr(&fitted));
 
     // Conventional playback from the demonstration's own start.
+    let goal = vtp_edge::scenario::goal_argument(false);
     let replayed = vtp(&[
         "play",
         "--sim",
         "--replay",
         episode.to_str().unwrap(),
         "--goal",
-        "335,15",
+        &goal,
         "--json",
         "--outcomes",
         outcomes.to_str().unwrap(),

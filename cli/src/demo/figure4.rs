@@ -43,7 +43,7 @@ pub fn svg(model: &Model) -> Option<Result<String>> {
         * 1.05;
     let mut text = String::new();
     let root = SVGBackend::with_string(&mut text, (640, 420)).into_drawing_area();
-    let plot = || -> Result<(), Box<dyn std::error::Error + '_>> {
+    let plot = || -> Result<(), Box<dyn std::error::Error>> {
         root.fill(&WHITE)?;
         let mut chart = ChartBuilder::on(&root)
             .caption(
@@ -90,12 +90,7 @@ pub fn svg(model: &Model) -> Option<Result<String>> {
             ))?
             .label(format!("T_P = {t_p:.2} mm (paper: {})", paper::T_P_MM))
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], grey));
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
+        super::figures::legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
         root.present()?;
         Ok(())
     };

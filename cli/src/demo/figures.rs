@@ -23,7 +23,7 @@ const RED: RGBColor = RGBColor(210, 40, 40);
 const GREY: RGBColor = RGBColor(150, 150, 150);
 const BLUE: RGBColor = RGBColor(40, 90, 220);
 
-type Plot<'a> = Result<(), Box<dyn std::error::Error + 'a>>;
+pub type Plot<'a> = Result<(), Box<dyn std::error::Error + 'a>>;
 
 /// Draws into an SVG document of `size`; `what` names the figure in an
 /// error.
@@ -42,6 +42,23 @@ fn svg(
             .map_err(|error| anyhow!("drawing {what}: {error}"))?;
     }
     Ok(text)
+}
+
+/// The series' legend, boxed, at `position`.
+pub fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    position: SeriesLabelPosition,
+) -> Plot<'static>
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .position(position)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()?;
+    Ok(())
 }
 
 fn point(mm: [f32; 2]) -> (f64, f64) {
@@ -137,16 +154,19 @@ where
 /// beside the paper's.
 pub fn starts(summary: &Summary) -> Result<String> {
     let rows: Vec<&Row> = summary
+        .tables
         .spread
         .iter()
         .chain(
             summary
+                .tables
                 .demonstration_starts
                 .iter()
                 .filter(|r| matches!(r.kind, RowKind::Played(_))),
         )
         .collect();
     let annotations: Vec<((f64, f64), String)> = summary
+        .tables
         .demonstration_starts
         .iter()
         .filter_map(|row| match row.kind {
@@ -194,12 +214,7 @@ pub fn starts(summary: &Summary) -> Result<String> {
                 .into_iter()
                 .map(|((x, y), text)| Text::new(text, (x + 3.0, y + 6.0), ("sans-serif", 12))),
         )?;
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
         Ok(())
     })
 }
@@ -214,12 +229,14 @@ pub fn paths(summary: &Summary) -> Result<String> {
         .map(|p| to_points(p))
         .collect();
     let played: Vec<Vec<(f64, f64)>> = summary
+        .tables
         .demonstration_starts
         .iter()
         .filter(|r| matches!(r.kind, RowKind::Played(_)))
         .map(|r| to_points(&r.result.hand_path_mm))
         .collect();
     let darker: Vec<Vec<(f64, f64)>> = summary
+        .tables
         .lighting
         .iter()
         .filter(|r| r.lamps == LampsName::Darker)
@@ -246,12 +263,7 @@ pub fn paths(summary: &Summary) -> Result<String> {
             }
         }
         mark_goal_and_demonstrations(&mut chart)?;
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
         Ok(())
     })
 }
@@ -290,12 +302,7 @@ pub fn residual(curve: &[(u32, f32)]) -> Result<String> {
             .label("as the training job reported it")
             .legend(legend_line(BLUE));
         chart.draw_series(points.into_iter().map(|p| Circle::new(p, 2, BLUE.filled())))?;
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         Ok(())
     })
 }
@@ -353,12 +360,7 @@ pub fn loop_timing(bins: &[u32]) -> Result<String> {
                     Rectangle::new([(x, y - 4), (x + 12, y + 4)], colour.filled())
                 });
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
+        legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         Ok(())
     })
 }

@@ -69,11 +69,12 @@ fn pca_figure(summary: &Summary, path: &Path) -> Result<()> {
 fn loop_histogram(summary: &Summary) -> Vec<u32> {
     let mut bins = vec![0u32; COMPUTE_HISTOGRAM_BINS];
     let played = summary
+        .tables
         .demonstration_starts
         .iter()
         .filter(|row| matches!(row.kind, RowKind::Played(_)))
-        .chain(&summary.spread)
-        .chain(&summary.lighting)
+        .chain(&summary.tables.spread)
+        .chain(&summary.tables.lighting)
         .chain(&summary.fleet_playback);
     for row in played {
         for (bin, count) in bins.iter_mut().zip(&row.result.compute_ms_histogram) {
@@ -232,9 +233,9 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
         paper::ERROR_DEMONSTRATION_STARTS_MM[1],
         paper::CONVENTIONAL_MM
     );
-    rows_table(&mut html, &summary.demonstration_starts);
+    rows_table(&mut html, &summary.tables.demonstration_starts);
     html.push_str("<h2>Fig. 8: a spread of starts</h2>");
-    rows_table(&mut html, &summary.spread);
+    rows_table(&mut html, &summary.tables.spread);
     html.push_str("<figure><img src=\"starts.svg\"><figcaption>Where each playback of the two-demonstration model started (the block's centre), coloured by where eq. 3 left it; the goal and the demonstrations' starts are marked, the latter with our error beside the paper's.</figcaption></figure>");
     let _ = write!(
         html,
@@ -242,9 +243,9 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
         paper::NORMALIZE_DARKER_MM,
         paper::DIVERSIFY_DARKER_MM
     );
-    rows_table(&mut html, &summary.lighting);
+    rows_table(&mut html, &summary.tables.lighting);
     html.push_str("<h2 id=\"trust\">Trust: seeded starts turned up to 10 deg, half from the home pose</h2><p>What false successes and stops are counted on (with every other closed-loop playback above).</p>");
-    rows_table(&mut html, &summary.trust);
+    rows_table(&mut html, &summary.tables.trust);
     if calibrated && let Some(model) = summary.models.first() {
         let _ = write!(
             html,
@@ -267,11 +268,13 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     for model in &summary.models {
         let ticks: Vec<&Row> = match model.role {
             ModelRole::BothDemonstrations => summary
+                .tables
                 .demonstration_starts
                 .iter()
                 .filter(|r| matches!(r.kind, RowKind::Played(_)))
                 .collect(),
             ModelRole::DemonstrationOne => summary
+                .tables
                 .lighting
                 .iter()
                 .filter(|r| r.kind == RowKind::Lighting(model.lighting))

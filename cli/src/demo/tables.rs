@@ -40,20 +40,20 @@ pub fn print_tables(summary: &Summary) {
         paper::ERROR_DEMONSTRATION_STARTS_MM[1],
         paper::CONVENTIONAL_MM
     );
-    print_rows(&summary.demonstration_starts);
+    print_rows(&summary.tables.demonstration_starts);
     println!("\nFig. 8: a spread of starts");
-    print_rows(&summary.spread);
+    print_rows(&summary.tables.spread);
     println!(
         "\nTable I: demonstration 1 only (paper, darker: none not terminated, normalization {} mm, diversification {} mm)",
         paper::NORMALIZE_DARKER_MM,
         paper::DIVERSIFY_DARKER_MM
     );
-    print_rows(&summary.lighting);
+    print_rows(&summary.tables.lighting);
     println!(
         "\ntrust: {} seeded starts, blocks in x 255-275, y -20-50 mm, turned up to +-10 deg, half with the hand at home (200, 10)",
-        summary.trust.len()
+        summary.tables.trust.len()
     );
-    print_rows(&summary.trust);
+    print_rows(&summary.tables.trust);
     if let Some(model) = summary.models.first() {
         if let Some(calibration) = &model.model.calibration {
             println!(
