@@ -191,7 +191,7 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     let mut teaching_paths = teach_demonstrations(&services, &task, &progress).await?;
     let stream_bar = spinner(&progress, "streaming");
     wait_for_demonstrations(
-        &services.trainer.store(),
+        services.trainer.store(),
         &services.cells[0].id,
         &task,
         2,
@@ -544,7 +544,7 @@ async fn fleet_story(
         })
         .await??
     };
-    wait_for_demonstrations(&services.trainer.store(), &cell2, task, 1, |_| {}).await?;
+    wait_for_demonstrations(services.trainer.store(), &cell2, task, 1, |_| {}).await?;
     story_bar.set_message("retraining on cell-2's demonstration");
     let mut spec = JobSpec::paper(cell2.clone(), task.clone());
     spec.components = COMPONENTS;

@@ -212,9 +212,9 @@ pub fn starts(summary: &Summary) -> Result<String> {
         chart.draw_series(
             annotations
                 .into_iter()
-                .map(|((x, y), text)| Text::new(text, (x + 3.0, y + 6.0), ("sans-serif", 12))),
+                .map(|((x, y), text)| Text::new(text, (x + 12.0, y + 2.0), ("sans-serif", 12))),
         )?;
-        legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
+        legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         Ok(())
     })
 }
@@ -263,7 +263,7 @@ pub fn paths(summary: &Summary) -> Result<String> {
             }
         }
         mark_goal_and_demonstrations(&mut chart)?;
-        legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
+        legend(&mut chart, SeriesLabelPosition::LowerRight)?;
         Ok(())
     })
 }

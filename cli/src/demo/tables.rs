@@ -54,18 +54,18 @@ pub fn print_tables(summary: &Summary) {
         summary.tables.trust.len()
     );
     print_rows(&summary.tables.trust);
-    if let Some(model) = summary.models.first() {
-        if let Some(calibration) = &model.model.calibration {
-            println!(
-                "\neq. 3 calibrated from the demonstrations (Fig. 4): T_S = {:.0}, T_P = {:.2} mm (paper: {}, {} by hand); noise floor {:.1}; ends {} ticks after the closest view",
-                model.model.termination.score_threshold,
-                model.model.termination.position_threshold_mm,
-                paper::T_S,
-                paper::T_P_MM,
-                calibration.noise_floor,
-                calibration.settle_ticks
-            );
-        }
+    if let Some(model) = summary.models.first()
+        && let Some(calibration) = &model.model.calibration
+    {
+        println!(
+            "\neq. 3 calibrated from the demonstrations (Fig. 4): T_S = {:.0}, T_P = {:.2} mm (paper: {}, {} by hand); noise floor {:.1}; ends {} ticks after the closest view",
+            model.model.termination.score_threshold,
+            model.model.termination.position_threshold_mm,
+            paper::T_S,
+            paper::T_P_MM,
+            calibration.noise_floor,
+            calibration.settle_ticks
+        );
     }
     println!(
         "\noffline timings (paper: PCA {} s, BPM {} s on a 2009 Core 2 Quad)",
