@@ -470,13 +470,14 @@ fn teach_fit_and_play_on_the_simulated_cell() {
     assert!(fitted.status.success(), "{}", stderr(&fitted));
 
     // Conventional playback from the demonstration's own start.
+    let goal = vtp_edge::scenario::goal_argument(false);
     let replayed = vtp(&[
         "play",
         "--sim",
         "--replay",
         episode.to_str().unwrap(),
         "--goal",
-        "335,15",
+        &goal,
         "--json",
         "--outcomes",
         outcomes.to_str().unwrap(),
@@ -791,11 +792,12 @@ fn the_quick_demo_runs_the_whole_loop_and_checks_itself() {
     assert_eq!(summary["fleet_playback"].as_array().unwrap().len(), 1);
     for figure in [
         "index.html",
-        "starts.png",
-        "paths.png",
+        "starts.svg",
+        "paths.svg",
         "pca.png",
-        "residual.png",
-        "loop.png",
+        "residual.svg",
+        "loop.svg",
+        "fig4.svg",
     ] {
         assert!(report.join(figure).exists(), "{figure}");
     }

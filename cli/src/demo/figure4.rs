@@ -3,7 +3,7 @@
 
 use anyhow::{Result, anyhow};
 use plotters::prelude::*;
-use std::path::Path;
+use vtp_edge::scenario::paper;
 use vtp_proto::Model;
 
 /// How far from the goal the figure reaches, mm: the final approach.
@@ -17,11 +17,9 @@ const DEMONSTRATION_COLOURS: [RGBColor; 4] = [
     RGBColor(148, 103, 189),
 ];
 
-/// Writes the figure as SVG; a model without a calibration has none.
-pub fn write(model: &Model, path: &Path) -> Result<bool> {
-    let Some(calibration) = &model.calibration else {
-        return Ok(false);
-    };
+/// The figure as an SVG document; a model without a calibration has none.
+pub fn svg(model: &Model) -> Option<Result<String>> {
+    let calibration = model.calibration.as_ref()?;
     let t_s = model.termination.score_threshold as f64;
     let t_p = model.termination.position_threshold_mm as f64;
     let points: Vec<Vec<(f64, f64)>> = calibration
@@ -43,8 +41,9 @@ pub fn write(model: &Model, path: &Path) -> Result<bool> {
         .map(|(_, s)| *s)
         .fold(t_s * 1.5, f64::max)
         * 1.05;
-    let root = SVGBackend::new(path, (640, 420)).into_drawing_area();
-    let plot = || -> Result<(), Box<dyn std::error::Error + '_>> {
+    let mut text = String::new();
+    let root = SVGBackend::with_string(&mut text, (640, 420)).into_drawing_area();
+    let plot = || -> Result<(), Box<dyn std::error::Error>> {
         root.fill(&WHITE)?;
         let mut chart = ChartBuilder::on(&root)
             .caption(
@@ -81,7 +80,7 @@ pub fn write(model: &Model, path: &Path) -> Result<bool> {
                 [(0.0, t_s), (REACH_MM, t_s)],
                 red.stroke_width(1),
             ))?
-            .label(format!("T_S = {t_s:.0} (paper: 400)"))
+            .label(format!("T_S = {t_s:.0} (paper: {})", paper::T_S))
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], red));
         let grey = RGBColor(90, 90, 90);
         chart
@@ -89,17 +88,13 @@ pub fn write(model: &Model, path: &Path) -> Result<bool> {
                 [(t_p, 0.0), (t_p, top)],
                 grey.stroke_width(1),
             ))?
-            .label(format!("T_P = {t_p:.2} mm (paper: 1.5)"))
+            .label(format!("T_P = {t_p:.2} mm (paper: {})", paper::T_P_MM))
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], grey));
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
+        super::figures::legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
         root.present()?;
         Ok(())
     };
-    plot().map_err(|error| anyhow!("drawing Fig. 4: {error}"))?;
-    Ok(true)
+    let drawn = plot().map_err(|error| anyhow!("drawing Fig. 4: {error}"));
+    drop(root);
+    Some(drawn.map(|()| text))
 }
