@@ -85,7 +85,7 @@ impl BenchFleet {
     /// "TLS + access control" or "plain TCP", for the report.
     pub fn transport(&self) -> &'static str {
         if self.secure.is_some() {
-            "mutual TLS, access control, signed requests"
+            "QUIC with mutual TLS, access control, signed requests"
         } else {
             "plain TCP on loopback"
         }
