@@ -88,7 +88,7 @@ fn fleet_section(html: &mut String, summary: &Summary) {
     let fleet = &summary.fleet;
     let _ = write!(
         html,
-        "<h2 id=\"fleet\">Fleet: registry, canary rollout, retraining, rollback</h2><p>Every cell pinned the registry's public key <code>{}</code> and runs only what it signed. Each rollout step waits for the cells' reports: a cell reports Activated after verifying the signed order, fetching the artifact, checking its hash and passing the probe health check, between playbacks.</p><table><tr><th>step</th><th>version</th><th>rollout</th><th>outcome</th><th>asked by</th><th>seconds</th></tr>",
+        "<h2 id=\"fleet\">Fleet: registry, canary rollout, retraining, rollback</h2><p>The demo runs the secure setup a real fleet runs: its own fleet authority issued every member (trainer, registry, operator, fleet manager, each cell) a key and certificate; every link is QUIC with mutual TLS through a router whose access control lets each member use only its role's keys; every job, registration, rollout, rollback and cell report is signed, and the services record the signer. Every cell pinned the registry's public key <code>{}</code> and runs only what it signed. Each rollout step waits for the cells' reports: a cell reports Activated after verifying the signed order, fetching the artifact, checking its hash and passing the probe health check, between playbacks.</p><table><tr><th>step</th><th>version</th><th>rollout</th><th>outcome</th><th>asked by</th><th>seconds</th></tr>",
         html_escape(&fleet.registry_key)
     );
     for step in &fleet.steps {

@@ -84,7 +84,7 @@ pub fn print_tables(summary: &Summary) {
         );
     }
     println!(
-        "\nfleet (registry key {}...; every cell runs only what it signed)",
+        "\nfleet (registry key {}...; every cell runs only what it signed; every link QUIC with the fleet's certificates through the router's access control, every request and report signed)",
         &summary.fleet.registry_key[..16]
     );
     for step in &summary.fleet.steps {
