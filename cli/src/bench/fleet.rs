@@ -23,7 +23,7 @@ pub struct BenchFleet {
     /// The fleet's namespace.
     namespace: Namespace,
     /// The router, kept open.
-    _router: Session,
+    router: Session,
 }
 
 impl BenchFleet {
@@ -51,8 +51,14 @@ impl BenchFleet {
             secure,
             endpoint,
             namespace,
-            _router: router,
+            router,
         })
+    }
+
+    /// The router's own session, for a service that hosts the router in
+    /// its process (the ingest benchmark's trainer: see there why).
+    pub fn router_session(&self) -> Session {
+        self.router.clone()
     }
 
     /// The fleet's keys.

@@ -97,6 +97,7 @@ fn parse_image(text: &str) -> Result<ImageSize> {
 }
 
 pub fn run(args: &IngestArgs) -> Result<()> {
+    crate::service_cmd::init_logging();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
@@ -155,7 +156,12 @@ async fn measure(args: &IngestArgs) -> Result<IngestReport> {
     )
     .await?;
     let keys = fleet.keys();
-    let trainer = fleet.open_as("trainer").await?;
+    // The trainer hosts the router, as in the benchmark's earlier
+    // figures: with the router a separate session on these 2 cores, the
+    // router's link to the trainer was closed under 16 VGA streams
+    // ("unable to push non droppable network message") and records were
+    // lost to back-fill timeouts, in both setups (open issue).
+    let trainer = fleet.router_session();
     let store = Store::open(scratch.path().join("trainer")).await?;
     let shutdown = CancellationToken::new();
     let ingest = Ingest::start(
