@@ -233,13 +233,13 @@ impl Authority {
         out: &Path,
     ) -> Result<RosterEntry, PkiError> {
         let mut roster = self.roster()?;
-        if let Some(existing) = roster.iter().find(|entry| &entry.name == name) {
-            if !replace {
-                return Err(PkiError::AlreadyIssued {
-                    name: name.to_string(),
-                    role: existing.role,
-                });
-            }
+        if let Some(existing) = roster.iter().find(|entry| &entry.name == name)
+            && !replace
+        {
+            return Err(PkiError::AlreadyIssued {
+                name: name.to_string(),
+                role: existing.role,
+            });
         }
         if out.join(KEY_FILE).exists() {
             return Err(PkiError::BundleExists(out.to_owned()));

@@ -332,13 +332,13 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
     init_logging();
     let cell: CellId = args.cell.parse().context("--cell")?;
     let identity = args.bus.service_identity(vtp_proto::auth::Role::Cell)?;
-    if let Some(identity) = &identity {
-        if identity.name() != cell.as_str() {
-            anyhow::bail!(
-                "--identity is {}'s, not {cell}'s: a cell streams and reports only as itself",
-                identity.name()
-            );
-        }
+    if let Some(identity) = &identity
+        && identity.name() != cell.as_str()
+    {
+        anyhow::bail!(
+            "--identity is {}'s, not {cell}'s: a cell streams and reports only as itself",
+            identity.name()
+        );
     }
     let identity = identity.map(std::sync::Arc::new);
     // Peer, not client: a client cannot open without its router, and an

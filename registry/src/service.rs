@@ -637,12 +637,12 @@ impl Serving {
             message: mut request,
             signer,
         } = admitted;
-        if let Some(action) = action_of(&request) {
-            if let Err(refusal) = self.gate.authorize(signer.as_ref(), action) {
-                self.stats.requests_refused.fetch_add(1, Ordering::Relaxed);
-                errors.record_refusal("registry request", key, &refusal);
-                return RegistryResponse::Refused(refusal.to_string());
-            }
+        if let Some(action) = action_of(&request)
+            && let Err(refusal) = self.gate.authorize(signer.as_ref(), action)
+        {
+            self.stats.requests_refused.fetch_add(1, Ordering::Relaxed);
+            errors.record_refusal("registry request", key, &refusal);
+            return RegistryResponse::Refused(refusal.to_string());
         }
         if let Some(signer) = &signer {
             name_the_signer(&mut request, signer);

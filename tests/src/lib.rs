@@ -140,3 +140,32 @@ impl TestFleet {
         vtp_proto::keys::Keys::new(self.fleet.namespace().clone())
     }
 }
+
+/// How long one step of a fleet test may take before the test fails.
+pub const STEP_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
+
+/// The lineage of a hand-registered test model of `cell`'s task `push`.
+pub fn test_lineage(cell: &CellId) -> vtp_proto::registry::Lineage {
+    vtp_proto::registry::Lineage {
+        cell: cell.clone(),
+        task: "push".parse().unwrap(),
+        episodes: vec![0],
+        job: None,
+        parameters: None,
+        metrics: None,
+        trainer_version: "test".into(),
+    }
+}
+
+/// Polls another service's state until `done` says so (there is no event
+/// to await from outside it), failing the test after [`STEP_TIMEOUT`].
+pub async fn until<F: std::future::Future<Output = bool>>(what: &str, mut done: impl FnMut() -> F) {
+    let deadline = std::time::Instant::now() + STEP_TIMEOUT;
+    while !done().await {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "timed out waiting for {what}"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+}

@@ -11,7 +11,6 @@
 //! control, every state change signed (the operator registers, the fleet
 //! manager rolls out, each cell signs its reports).
 
-use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 use vtp_edge::deploy::{DeployAgent, DeployConfig};
 use vtp_policy::ComponentPrecision;
@@ -20,12 +19,12 @@ use vtp_proto::auth::Role;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
-    Lineage, ModelVersion, RolloutCellState, RolloutId, RolloutState, RolloutStrategy,
+    ModelVersion, RolloutCellState, RolloutId, RolloutState, RolloutStrategy,
 };
 use vtp_registry::artifacts::artifact_location;
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
-use vtp_tests::TestFleet;
+use vtp_tests::{TestFleet, test_lineage, until};
 use vtp_trainer::synthetic_model::probed_model;
 use zenoh::Session;
 
@@ -33,29 +32,6 @@ const IMAGE: ImageSize = ImageSize {
     width: 64,
     height: 48,
 };
-/// How long any step may take before the test fails.
-const STEP_TIMEOUT: Duration = Duration::from_secs(60);
-
-fn lineage(cell: &CellId) -> Lineage {
-    Lineage {
-        cell: cell.clone(),
-        task: "push".parse().unwrap(),
-        episodes: vec![0],
-        job: None,
-        parameters: None,
-        metrics: None,
-        trainer_version: "test".into(),
-    }
-}
-
-/// Polls the registry (another service's state) until `done` says so.
-async fn until<F: std::future::Future<Output = bool>>(what: &str, mut done: impl FnMut() -> F) {
-    let deadline = Instant::now() + STEP_TIMEOUT;
-    while !done().await {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-}
 
 async fn finished(client: &RegistryClient, rollout: RolloutId) -> RolloutState {
     until("the rollout to finish", || async {
@@ -164,7 +140,14 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
     for seed in 1..=3 {
         let bytes = probed_model(IMAGE, 4, seed).unwrap().encode();
         let info = operator
-            .register(&name, &task, &bytes, &lineage(&cells[0]), "ana", |_, _| {})
+            .register(
+                &name,
+                &task,
+                &bytes,
+                &test_lineage(&cells[0]),
+                "ana",
+                |_, _| {},
+            )
             .await
             .unwrap();
         versions.push(info.model);

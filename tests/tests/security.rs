@@ -3,7 +3,6 @@
 //! each try is refused, counted, and changes nothing.
 
 use std::sync::atomic::Ordering;
-use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 use vtp_edge::deploy::{DeployAgent, DeployConfig};
 use vtp_policy::ComponentPrecision;
@@ -11,39 +10,18 @@ use vtp_proto::ImageSize;
 use vtp_proto::auth::Role;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::registry::{
-    DeploymentOutcome, DeploymentReport, Lineage, ModelVersion, RegistryResponse, RolloutId,
-    RolloutState, RolloutStrategy,
+    DeploymentOutcome, DeploymentReport, ModelVersion, RegistryResponse, RolloutId, RolloutState,
+    RolloutStrategy,
 };
 use vtp_registry::client::{ClientError, RegistryClient};
 use vtp_registry::service::{RegistryConfig, RegistryService};
-use vtp_tests::TestFleet;
+use vtp_tests::{TestFleet, test_lineage, until};
 use vtp_trainer::synthetic_model::probed_model;
 
 const IMAGE: ImageSize = ImageSize {
     width: 64,
     height: 48,
 };
-const STEP_TIMEOUT: Duration = Duration::from_secs(60);
-
-fn lineage(cell: &CellId) -> Lineage {
-    Lineage {
-        cell: cell.clone(),
-        task: "push".parse().unwrap(),
-        episodes: vec![0],
-        job: None,
-        parameters: None,
-        metrics: None,
-        trainer_version: "test".into(),
-    }
-}
-
-async fn until<F: std::future::Future<Output = bool>>(what: &str, mut done: impl FnMut() -> F) {
-    let deadline = Instant::now() + STEP_TIMEOUT;
-    while !done().await {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
-}
 
 fn refused(result: Result<impl std::fmt::Debug, ClientError>) -> String {
     match result {
@@ -147,7 +125,7 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
                 &name,
                 &task,
                 &bytes,
-                &lineage(&cells[0]),
+                &test_lineage(&cells[0]),
                 "mallory",
                 |_, _| {},
             )
@@ -163,7 +141,7 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
                 &name,
                 &task,
                 &bytes,
-                &lineage(&cells[0]),
+                &test_lineage(&cells[0]),
                 "mallory",
                 |_, _| {},
             )
@@ -178,7 +156,7 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
             &name,
             &task,
             &bytes,
-            &lineage(&cells[0]),
+            &test_lineage(&cells[0]),
             "plant-manager",
             |_, _| {},
         )
