@@ -35,7 +35,13 @@ const IMAGE: ImageSize = ImageSize {
 
 async fn finished(client: &RegistryClient, rollout: RolloutId) -> RolloutState {
     until("the rollout to finish", || async {
-        !client.rollout(rollout).await.unwrap().state.holds_cells()
+        match client.rollout(rollout).await {
+            Ok(status) => !status.state.holds_cells(),
+            // A registry that just restarted is a moment from being routed
+            // through the router again: ask until it answers.
+            Err(vtp_registry::client::ClientError::NoAnswer(_)) => false,
+            Err(error) => panic!("asking for {rollout}: {error}"),
+        }
     })
     .await;
     client.rollout(rollout).await.unwrap().state
