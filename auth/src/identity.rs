@@ -218,6 +218,23 @@ impl Identity {
         self.sign_at(message, namespace, now_unix_ms())
     }
 
+    /// The bytes to send for `message`: signed as this identity when
+    /// `sign` (a state change, which a service with a fleet authority takes
+    /// only signed), else plainly encoded; without an identity always plain.
+    /// The one rule the registry's and trainer's clients and the edge's
+    /// reports share.
+    pub fn encode_for<M: WireMessage>(
+        identity: Option<&Identity>,
+        message: &M,
+        sign: bool,
+        namespace: &Namespace,
+    ) -> Result<Vec<u8>, RandomnessError> {
+        match identity {
+            Some(identity) if sign => identity.sign(message, namespace),
+            _ => Ok(wire::encode(message)),
+        }
+    }
+
     /// As [`Identity::sign`], at a given time (tests of the replay window).
     pub fn sign_at<M: WireMessage>(
         &self,

@@ -157,6 +157,11 @@ impl SecureFleet {
         Ok(router_config(&identity, listen, &self.namespace, &roster))
     }
 
+    /// A session as `name`, a client of the router.
+    pub async fn open_as(&self, name: &str) -> Result<zenoh::Session, SecureFleetError> {
+        Ok(crate::open(&self.client(name)?).await?)
+    }
+
     /// `name`'s client configuration.
     pub fn client(&self, name: &str) -> Result<BusConfig, SecureFleetError> {
         Ok(client_config(&self.identity(name)?, self.endpoint.clone())

@@ -21,11 +21,8 @@ pub async fn registry_answers(client: &RegistryClient, limit: Duration) -> Resul
     loop {
         match client.models().await {
             Ok(_) => return Ok(()),
-            Err(vtp_registry::client::ClientError::NoAnswer(silence))
-                if Instant::now() < deadline =>
-            {
-                let _ = silence;
-            }
+            // Not routed yet: ask again until the deadline.
+            Err(vtp_registry::client::ClientError::NoAnswer(_)) if Instant::now() < deadline => {}
             Err(error) => bail!("the registry did not answer within {limit:?}: {error}"),
         }
         tokio::time::sleep(REGISTRY_POLL).await;

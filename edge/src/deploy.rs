@@ -32,7 +32,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{DecodeErrors, decode, payload};
+use vtp_bus::{DecodeErrors, decode};
 use vtp_policy::ComponentPrecision;
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
@@ -584,15 +584,17 @@ impl Worker {
             outcome,
             at_unix_ms: now_unix_ms(),
         };
-        let bytes = match &self.config.identity {
-            Some(identity) => match identity.sign(&report, self.config.keys.namespace()) {
-                Ok(signed) => zenoh::bytes::ZBytes::from(signed),
-                Err(error) => {
-                    tracing::warn!(%error, "signing a report");
-                    return;
-                }
-            },
-            None => payload(&report),
+        let bytes = match vtp_auth::Identity::encode_for(
+            self.config.identity.as_deref(),
+            &report,
+            true,
+            self.config.keys.namespace(),
+        ) {
+            Ok(bytes) => zenoh::bytes::ZBytes::from(bytes),
+            Err(error) => {
+                tracing::warn!(%error, "signing a report");
+                return;
+            }
         };
         match self
             .session

@@ -91,12 +91,13 @@ impl RegistryClient {
         request: &RegistryRequest,
     ) -> Result<RegistryResponse, ClientError> {
         let key = self.keys.registry();
-        let bytes = match &self.identity {
-            Some(identity) if request.changes_state() => identity
-                .sign(request, self.keys.namespace())
-                .map_err(|error| ClientError::Zenoh(error.to_string()))?,
-            _ => vtp_proto::wire::encode(request),
-        };
+        let bytes = Identity::encode_for(
+            self.identity.as_deref(),
+            request,
+            request.changes_state(),
+            self.keys.namespace(),
+        )
+        .map_err(|error| ClientError::Zenoh(error.to_string()))?;
         match vtp_bus::ask_bytes(&self.session, &key, bytes, REQUEST_TIMEOUT).await {
             Ok(RegistryResponse::Refused(reason)) | Err(AskError::ErrorReply(reason)) => {
                 Err(ClientError::Refused(reason))

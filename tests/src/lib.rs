@@ -111,9 +111,7 @@ impl TestFleet {
 
     /// A session as `name`, linked to the router.
     pub async fn open_as(&self, name: &str) -> zenoh::Session {
-        let session = vtp_bus::open(&self.fleet.client(name).unwrap())
-            .await
-            .unwrap();
+        let session = self.fleet.open_as(name).await.unwrap();
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
         while session.info().routers_zid().await.next().is_none() {
             assert!(

@@ -68,11 +68,15 @@ impl BenchFleet {
 
     /// A session as `name`.
     pub async fn open_as(&self, name: &str) -> Result<Session> {
-        let config = match &self.secure {
-            Some(fleet) => fleet.client(name)?,
-            None => BusConfig::client(&self.endpoint).with_namespace(self.namespace.clone()),
-        };
-        Ok(vtp_bus::open(&config).await?)
+        Ok(match &self.secure {
+            Some(fleet) => fleet.open_as(name).await?,
+            None => {
+                vtp_bus::open(
+                    &BusConfig::client(&self.endpoint).with_namespace(self.namespace.clone()),
+                )
+                .await?
+            }
+        })
     }
 
     /// `name`'s identity (none on the plain setup).

@@ -83,8 +83,7 @@ pub async fn start_services(data: &Path) -> Result<Services> {
         .context("creating the demo's fleet authority")?;
     let keys = Keys::new(secure.namespace().clone());
     let router = vtp_bus::open(&secure.router()?).await?;
-    let open_as =
-        async |name: &str| -> Result<Session> { Ok(vtp_bus::open(&secure.client(name)?).await?) };
+    let open_as = async |name: &str| -> Result<Session> { Ok(secure.open_as(name).await?) };
     let identity = |name: &str| -> Result<Option<Arc<vtp_auth::Identity>>> {
         Ok(Some(Arc::new(secure.identity(name)?)))
     };

@@ -6,7 +6,7 @@
 use super::*;
 use std::collections::HashMap;
 use std::time::Instant;
-use vtp_bus::{BusConfig, BusMode, free_loopback_endpoint};
+use vtp_bus::{BusConfig, BusMode, free_loopback_endpoint, payload};
 use vtp_proto::ContentHash;
 use vtp_proto::ids::ModelName;
 use vtp_proto::registry::{
