@@ -123,18 +123,18 @@ impl BusArgs {
         role: vtp_proto::auth::Role,
     ) -> Result<Option<vtp_auth::Identity>> {
         let identity = self.load_identity()?;
-        if let Some(identity) = &identity {
-            if identity.role() != role {
-                anyhow::bail!(
-                    "--identity {}: that is {}'s bundle, issued as {}; this service needs one issued with `vtp pki issue --role {role}`",
-                    self.identity
-                        .as_deref()
-                        .unwrap_or(std::path::Path::new(""))
-                        .display(),
-                    identity.name(),
-                    identity.role(),
-                );
-            }
+        if let Some(identity) = &identity
+            && identity.role() != role
+        {
+            anyhow::bail!(
+                "--identity {}: that is {}'s bundle, issued as {}; this service needs one issued with `vtp pki issue --role {role}`",
+                self.identity
+                    .as_deref()
+                    .unwrap_or(std::path::Path::new(""))
+                    .display(),
+                identity.name(),
+                identity.role(),
+            );
         }
         Ok(identity)
     }
@@ -182,7 +182,10 @@ pub struct EdgeArgs {
     spool: PathBuf,
     /// The registry's public key (64 hex digits, as `vtp registry` prints
     /// it). Given, the edge also takes the registry's deployment orders:
-    /// it runs only models signed with this key, for this cell.
+    /// it runs only models signed with this key, for this cell. With
+    /// --identity it can be left out: the cell then learns the key from
+    /// the registry's credential, which the fleet authority signed (and
+    /// keeps it for starts while the registry is out of reach).
     #[arg(long, value_name = "HEX")]
     registry_key: Option<String>,
     /// Where deployed models and the deployment state are kept.
@@ -363,51 +366,80 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
             args.spool.display(),
             bus.connect.join(", ")
         );
-        let deployment = match &registry_key {
-            Some(registry_key) => {
-                let agent = DeployAgent::start(
-                    DeployConfig {
-                        cell: cell.clone(),
-                        keys: bus.keys(),
-                        dir: args.models.clone(),
-                        registry_key: *registry_key,
-                        image: args.camera_size,
-                        precision: args.precision,
-                        identity: identity.clone(),
-                    },
-                    session.clone(),
-                    shutdown.clone(),
-                )
-                .await?;
-                for warning in agent.warnings() {
-                    eprintln!("warning: {warning}");
-                }
-                match agent.slot().current() {
-                    Some(model) => eprintln!(
-                        "edge {cell}: plays {} (activated {}), takes deployment orders",
-                        model.version, model.activated_unix_ms
-                    ),
-                    None => {
-                        eprintln!("edge {cell}: no model deployed yet, takes deployment orders")
+        // The deployment agent starts beside the uploader, not before it:
+        // a cell that has yet to learn the registry's key records and
+        // streams meanwhile.
+        let deployment = async {
+            let trust = match (&registry_key, &identity) {
+                (Some(key), _) => Some((*key, "pinned by --registry-key".to_string())),
+                (None, Some(identity)) => {
+                    match vtp_edge::deploy::registry_key::learn(
+                        &session,
+                        &bus.keys(),
+                        identity,
+                        &args.models,
+                        &shutdown,
+                    )
+                    .await?
+                    {
+                        Some((key, source)) => Some((key, source.to_string())),
+                        None => return Ok(()),
                     }
                 }
-                Some(agent)
+                (None, None) => None,
+            };
+            let Some((registry_key, source)) = trust else {
+                return Ok(());
+            };
+            let agent = DeployAgent::start(
+                DeployConfig {
+                    cell: cell.clone(),
+                    keys: bus.keys(),
+                    dir: args.models.clone(),
+                    registry_key,
+                    image: args.camera_size,
+                    precision: args.precision,
+                    identity: identity.clone(),
+                },
+                session.clone(),
+                shutdown.clone(),
+            )
+            .await?;
+            for warning in agent.warnings() {
+                eprintln!("warning: {warning}");
             }
-            None => None,
-        };
-        uploader::run(
-            UploaderConfig {
-                cell,
-                spool,
-                keys: bus.keys(),
-            },
-            session.clone(),
-            shutdown,
-        )
-        .await?;
-        if let Some(agent) = deployment {
+            let key = vtp_auth::hex(&registry_key);
+            match agent.slot().current() {
+                Some(model) => eprintln!(
+                    "edge {cell}: plays {} (activated {}), takes deployment orders signed by registry key {}... ({source})",
+                    model.version,
+                    model.activated_unix_ms,
+                    &key[..16]
+                ),
+                None => eprintln!(
+                    "edge {cell}: no model deployed yet, takes deployment orders signed by registry key {}... ({source})",
+                    &key[..16]
+                ),
+            }
             agent.stopped().await?;
-        }
+            anyhow::Ok(())
+        };
+        let uploading = async {
+            uploader::run(
+                UploaderConfig {
+                    cell: cell.clone(),
+                    spool,
+                    keys: bus.keys(),
+                },
+                session.clone(),
+                shutdown.clone(),
+            )
+            .await?;
+            anyhow::Ok(())
+        };
+        let (deployed, uploaded) = tokio::join!(deployment, uploading);
+        deployed?;
+        uploaded?;
         session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(())
     })

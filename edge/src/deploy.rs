@@ -24,6 +24,7 @@
 //! registry sends what is due when it sees the token.
 
 pub mod installed;
+pub mod registry_key;
 
 use installed::{DeployedModel, InstalledModels, ModelSlot};
 use std::path::{Path, PathBuf};

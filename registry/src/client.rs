@@ -11,6 +11,7 @@ use std::sync::Arc;
 use std::time::Duration;
 use vtp_auth::Identity;
 use vtp_bus::AskError;
+use vtp_proto::auth::IssuedCredential;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
@@ -262,27 +263,23 @@ impl RegistryClient {
         &self,
         authority: &[u8; PUBLIC_KEY_LEN],
     ) -> Result<[u8; PUBLIC_KEY_LEN], ClientError> {
+        Ok(self.verified_registry_credential(authority).await?.1)
+    }
+
+    /// [`Self::verified_registry_key`] with the credential it was read
+    /// from, which a cell keeps so that it can check the registry's orders
+    /// again after a restart while the registry is out of reach.
+    pub async fn verified_registry_credential(
+        &self,
+        authority: &[u8; PUBLIC_KEY_LEN],
+    ) -> Result<(IssuedCredential, [u8; PUBLIC_KEY_LEN]), ClientError> {
         let issued = match self.request(&RegistryRequest::Credential).await? {
             RegistryResponse::Credential(issued) => issued,
             other => return Err(unexpected(other)),
         };
-        let authority = ed25519_dalek::VerifyingKey::from_bytes(authority).map_err(|_| {
-            ClientError::Untrusted("the pinned fleet authority key is not a valid key".into())
-        })?;
-        let credential = vtp_auth::verify::verify_credential(
-            &authority,
-            &issued.credential,
-            &issued.authority_signature,
-            vtp_auth::now_unix_ms(),
-        )
-        .map_err(|error| ClientError::Untrusted(format!("the registry's credential: {error}")))?;
-        if credential.role != vtp_proto::auth::Role::Registry {
-            return Err(ClientError::Untrusted(format!(
-                "what answered on the registry's key holds {}'s credential, a {}: not a registry",
-                credential.name, credential.role
-            )));
-        }
-        Ok(credential.public_key)
+        let key = registry_key_from_credential(authority, &issued, vtp_auth::now_unix_ms())
+            .map_err(ClientError::Untrusted)?;
+        Ok((issued, key))
     }
 
     /// The registry's ed25519 public key. Pin it at an edge's installation
@@ -429,4 +426,30 @@ impl RegistryClient {
             other => Err(unexpected(other)),
         }
     }
+}
+
+/// The key a registry signs with, read from its credential `issued` if the
+/// fleet authority `authority` signed it, it is valid at `now_unix_ms` and
+/// it is a registry's; otherwise why not, in words.
+pub fn registry_key_from_credential(
+    authority: &[u8; PUBLIC_KEY_LEN],
+    issued: &IssuedCredential,
+    now_unix_ms: u64,
+) -> Result<[u8; PUBLIC_KEY_LEN], String> {
+    let authority = ed25519_dalek::VerifyingKey::from_bytes(authority)
+        .map_err(|_| "the pinned fleet authority key is not a valid key".to_string())?;
+    let credential = vtp_auth::verify::verify_credential(
+        &authority,
+        &issued.credential,
+        &issued.authority_signature,
+        now_unix_ms,
+    )
+    .map_err(|error| format!("the registry's credential: {error}"))?;
+    if credential.role != vtp_proto::auth::Role::Registry {
+        return Err(format!(
+            "what answered on the registry's key holds {}'s credential, a {}: not a registry",
+            credential.name, credential.role
+        ));
+    }
+    Ok(credential.public_key)
 }

@@ -289,3 +289,75 @@ fn futures_reply(query: zenoh::query::Query) -> Result<(), zenoh::Error> {
         )
         .wait()
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cell_learns_the_registrys_key_from_its_credential_and_keeps_it() {
+    use vtp_edge::deploy::registry_key::{self, KeySource, REGISTRY_CREDENTIAL_FILE};
+    let fleet = TestFleet::start(
+        "t-learn-key",
+        &[("registry", Role::Registry), ("cell-a", Role::Cell)],
+    )
+    .await;
+    let keys = fleet.keys();
+    let registry_dir = tempfile::tempdir().unwrap();
+    let config = RegistryConfig {
+        data: registry_dir.path().to_owned(),
+        keys: keys.clone(),
+        authority: fleet.authority(),
+        identity: Some(fleet.identity("registry")),
+    };
+    let start_registry = || async {
+        let stop = CancellationToken::new();
+        let service =
+            RegistryService::start(&config, fleet.open_as("registry").await, stop.clone())
+                .await
+                .unwrap();
+        (service, stop)
+    };
+    let (service, stop) = start_registry().await;
+    let pinned = service.registry().public_key();
+    let cell = fleet.open_as("cell-a").await;
+    let identity = fleet.identity("cell-a");
+    let cell_dir = tempfile::tempdir().unwrap();
+    let never = CancellationToken::new();
+    let learn = || registry_key::learn(&cell, &keys, &identity, cell_dir.path(), &never);
+
+    // Asked of the registry, checked against the authority, and kept.
+    let learnt = learn().await.unwrap();
+    assert_eq!(learnt, Some((pinned, KeySource::Registry)));
+    let kept = cell_dir.path().join(REGISTRY_CREDENTIAL_FILE);
+    assert!(kept.exists());
+
+    // With the registry gone, the kept credential still verifies offline.
+    stop.cancel();
+    service.stopped().await.unwrap();
+    assert_eq!(learn().await.unwrap(), Some((pinned, KeySource::Kept)));
+
+    // A damaged kept credential is not believed: the cell waits for the
+    // registry, and learns the key again when it is back.
+    let mut bytes = std::fs::read(&kept).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&kept, &bytes).unwrap();
+    let waiting = learn();
+    tokio::pin!(waiting);
+    let (service, stop) = tokio::select! {
+        learnt = &mut waiting => panic!("learnt {learnt:?} with no registry and a damaged credential"),
+        started = start_registry() => started,
+    };
+    assert_eq!(waiting.await.unwrap(), Some((pinned, KeySource::Registry)));
+    assert_ne!(
+        std::fs::read(&kept).unwrap(),
+        bytes,
+        "the good credential is kept again"
+    );
+
+    // Shutting down while waiting ends the wait with no key.
+    stop.cancel();
+    service.stopped().await.unwrap();
+    std::fs::remove_file(&kept).unwrap();
+    let shutdown = CancellationToken::new();
+    let waiting = registry_key::learn(&cell, &keys, &identity, cell_dir.path(), &shutdown);
+    shutdown.cancel();
+    assert_eq!(waiting.await.unwrap(), None);
+}

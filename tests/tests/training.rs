@@ -2,13 +2,15 @@
 //! streamed from an edge trigger automatic retraining, jobs are submitted,
 //! watched and their models fetched through the jobs queryable.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::auth::Role;
 use vtp_proto::ids::CellId;
-use vtp_proto::jobs::{JobPhase, JobSpec, JobState};
+use vtp_proto::jobs::{JobId, JobPhase, JobResponse, JobSpec, JobState};
 use vtp_proto::keys::Keys;
 use vtp_proto::{ContentHash, Model};
 use vtp_tests::TestFleet;
@@ -27,6 +29,7 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
             ("trainer", Role::Trainer),
             ("cell-9", Role::Cell),
             ("ada", Role::Operator),
+            ("eve", Role::Operator),
         ],
     )
     .await;
@@ -62,6 +65,34 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
         edge.clone(),
     )
     .unwrap();
+    // A rogue trainer on an operator's certificate, up before anything is
+    // streamed: the router's access control keeps its subscription to the
+    // cells' records and its jobs queryable off the fleet.
+    let eve = fleet.open_as("eve").await;
+    let overheard = Arc::new(AtomicUsize::new(0));
+    let _eavesdropper = eve
+        .declare_subscriber(keys.all_records())
+        .callback({
+            let overheard = overheard.clone();
+            move |_| {
+                overheard.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .await
+        .unwrap();
+    let _rogue_jobs = eve
+        .declare_queryable(keys.jobs())
+        .callback(|query| {
+            use zenoh::Wait;
+            let _ = query
+                .reply(
+                    query.key_expr().clone(),
+                    vtp_bus::payload(&JobResponse::Submitted(JobId(999))),
+                )
+                .wait();
+        })
+        .await
+        .unwrap();
     record(&spool, &cell, 0, 70);
     record(&spool, &cell, 1, 70);
 
@@ -85,6 +116,19 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
     };
     // The later one trained on both demonstrations.
     assert_eq!(automatic[1].result.as_ref().unwrap().episodes, vec![0, 1]);
+    // The rogue heard none of the 140 frames, and every answer to a list
+    // (five in a row, each the first reply to arrive) was the trainer's.
+    assert_eq!(
+        overheard.load(Ordering::Relaxed),
+        0,
+        "the rogue heard records"
+    );
+    for _ in 0..5 {
+        assert_eq!(
+            client.list(Some(cell.clone()), true).await.unwrap().len(),
+            2
+        );
+    }
 
     // A job asked for over the network, watched, and its model fetched.
     let mut spec = JobSpec::paper(cell.clone(), "push".parse().unwrap());

@@ -1,0 +1,138 @@
+//! How a cell enrolled in a fleet learns the key the registry signs with,
+//! so that nobody has to paste 64 hex digits on every cell's command line.
+//!
+//! The cell's bundle pins the fleet authority's key. The registry holds a
+//! credential the authority issued to it (role registry, its signing key,
+//! validity). The cell asks the registry for that credential, checks the
+//! authority's signature and the role, and keeps the credential in its
+//! deployment directory ([`REGISTRY_CREDENTIAL_FILE`]). A cell that starts
+//! while the registry is out of reach checks the kept credential again,
+//! offline, and plays and takes orders on it; a cell that has never seen
+//! the registry waits for it (recording goes on meanwhile).
+//!
+//! Whoever answers on the registry's key without such a credential is not
+//! believed: the answer is refused and logged, and the cell asks again.
+
+use super::DeployError;
+use super::installed::write_atomically;
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio_util::sync::CancellationToken;
+use vtp_auth::Identity;
+use vtp_proto::auth::IssuedCredential;
+use vtp_proto::keys::Keys;
+use vtp_proto::registry::PUBLIC_KEY_LEN;
+use vtp_proto::wire;
+use vtp_registry::client::{ClientError, RegistryClient, registry_key_from_credential};
+use zenoh::Session;
+
+/// The registry's credential as the cell last verified it, inside the
+/// deployment directory.
+pub const REGISTRY_CREDENTIAL_FILE: &str = "registry.credential";
+/// First pause between asks while the registry does not answer; it
+/// doubles up to [`MAX_ASK_PAUSE`].
+const FIRST_ASK_PAUSE: Duration = Duration::from_millis(250);
+/// Longest pause between asks: how late a cell that has never seen the
+/// registry notices it came up.
+const MAX_ASK_PAUSE: Duration = Duration::from_secs(5);
+
+/// Where a learnt key came from, for the cell's start-up line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KeySource {
+    /// The registry answered just now with a valid credential.
+    Registry,
+    /// The registry was out of reach; the kept credential still verifies.
+    Kept,
+}
+
+impl std::fmt::Display for KeySource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            KeySource::Registry => "from the registry's credential",
+            KeySource::Kept => "from the registry's credential kept on this cell",
+        })
+    }
+}
+
+/// The registry's signing key for a cell holding `identity`, learnt as the
+/// module says. `None`: `shutdown` came first.
+pub async fn learn(
+    session: &Session,
+    keys: &Keys,
+    identity: &Arc<Identity>,
+    dir: &Path,
+    shutdown: &CancellationToken,
+) -> Result<Option<([u8; PUBLIC_KEY_LEN], KeySource)>, DeployError> {
+    let authority = identity.authority_key();
+    let path = dir.join(REGISTRY_CREDENTIAL_FILE);
+    let kept = read_kept(&path, &authority);
+    let client = RegistryClient::new(session.clone(), keys.clone());
+    let mut pause = FIRST_ASK_PAUSE;
+    let mut said_waiting = false;
+    loop {
+        match client.verified_registry_credential(&authority).await {
+            Ok((issued, key)) => {
+                if kept != Some(key) {
+                    std::fs::create_dir_all(dir).map_err(|source| DeployError::Io {
+                        path: dir.to_owned(),
+                        source,
+                    })?;
+                    write_atomically(&path, &wire::encode(&issued))?;
+                }
+                return Ok(Some((key, KeySource::Registry)));
+            }
+            Err(error) => {
+                if let Some(key) = kept {
+                    tracing::info!(
+                        "the registry did not give its credential ({error}); using the one kept on this cell"
+                    );
+                    return Ok(Some((key, KeySource::Kept)));
+                }
+                match &error {
+                    ClientError::Untrusted(why) => {
+                        tracing::warn!("refused an answer on the registry's key: {why}")
+                    }
+                    _ if !said_waiting => {
+                        tracing::info!(
+                            "waiting for the registry to learn its key ({error}); recording goes on"
+                        );
+                        said_waiting = true;
+                    }
+                    _ => {}
+                }
+            }
+        }
+        tokio::select! {
+            _ = shutdown.cancelled() => return Ok(None),
+            _ = tokio::time::sleep(pause) => {}
+        }
+        pause = (pause * 2).min(MAX_ASK_PAUSE);
+    }
+}
+
+/// The key in the kept credential, if the file is there, decodes and
+/// still verifies (signed by `authority`, valid now, a registry's). A file
+/// that does not is logged and passed over: the registry is asked again.
+fn read_kept(path: &Path, authority: &[u8; PUBLIC_KEY_LEN]) -> Option<[u8; PUBLIC_KEY_LEN]> {
+    let bytes = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(error) if error.kind() == std::io::ErrorKind::NotFound => return None,
+        Err(error) => {
+            tracing::warn!("{}: {error}; asking the registry again", path.display());
+            return None;
+        }
+    };
+    let verified = wire::decode::<IssuedCredential>(&bytes)
+        .map_err(|error| error.to_string())
+        .and_then(|issued| {
+            registry_key_from_credential(authority, &issued, vtp_auth::now_unix_ms())
+        });
+    match verified {
+        Ok(key) => Some(key),
+        Err(why) => {
+            tracing::warn!("{}: {why}; asking the registry again", path.display());
+            None
+        }
+    }
+}
