@@ -90,22 +90,30 @@ pub struct TestFleet {
     _dir: tempfile::TempDir,
     /// The fleet's setup.
     pub fleet: vtp_bus::secure::SecureFleet,
-    /// The router's session (kept open).
-    pub router: zenoh::Session,
+    /// The router's session (kept open), unless the test runs the router
+    /// itself ([`TestFleet::without_router`]).
+    pub router: Option<zenoh::Session>,
 }
 
 impl TestFleet {
     /// A fleet in `namespace` with these members, its router open.
     pub async fn start(namespace: &str, members: &[(&str, vtp_proto::auth::Role)]) -> TestFleet {
+        let mut fleet = TestFleet::without_router(namespace, members);
+        fleet.router = Some(vtp_bus::open(&fleet.fleet.router().unwrap()).await.unwrap());
+        fleet
+    }
+
+    /// The same with no router open: the test opens (and closes) it, e.g.
+    /// as the session a service runs on, with `self.fleet.router()`.
+    pub fn without_router(namespace: &str, members: &[(&str, vtp_proto::auth::Role)]) -> TestFleet {
         let dir = tempfile::tempdir().unwrap();
         let fleet =
             vtp_bus::secure::SecureFleet::create(dir.path(), namespace.parse().unwrap(), members)
                 .unwrap();
-        let router = vtp_bus::open(&fleet.router().unwrap()).await.unwrap();
         TestFleet {
             _dir: dir,
             fleet,
-            router,
+            router: None,
         }
     }
 

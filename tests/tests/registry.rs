@@ -3,14 +3,17 @@
 //! (a subscriber on their orders, a liveliness token, the trust checks the
 //! real edge runs, reports published), a rollout, a canary rollout, a
 //! rollback of one cell, the history of what ran where, and a malformed
-//! request refused and counted.
+//! request refused and counted. On the secure setup: each person and cell
+//! has its own certificate, requests and reports are signed, and the
+//! history names the keys' holders.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{BusConfig, decode, free_loopback_endpoint, payload};
+use vtp_bus::decode;
+use vtp_proto::auth::Role;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
@@ -24,6 +27,7 @@ use vtp_proto::{
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
 use vtp_registry::trust::{ReplayGuard, verify_artifact_bytes, verify_order};
+use vtp_tests::TestFleet;
 use zenoh::Session;
 
 /// Orders waiting for a fake edge's task; full = the test fails (a test
@@ -127,6 +131,7 @@ struct FakeEdge {
 
 async fn start_edge(
     session: Session,
+    identity: Arc<vtp_auth::Identity>,
     keys: Keys,
     cell: CellId,
     pinned: [u8; 32],
@@ -171,8 +176,11 @@ async fn start_edge(
                         outcome: DeploymentOutcome::Activated,
                         at_unix_ms: at,
                     };
+                    let signed = identity
+                        .sign(&report, keys.namespace())
+                        .map_err(|e| format!("{cell}: signing the report: {e}"))?;
                     session
-                        .put(keys.report(&cell), payload(&report))
+                        .put(keys.report(&cell), signed)
                         .congestion_control(zenoh::qos::CongestionControl::Block)
                         .await
                         .map_err(|e| format!("{cell}: report: {e}"))?;
@@ -223,33 +231,45 @@ async fn until_state(client: &RegistryClient, rollout: RolloutId, state: Rollout
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rollouts_canaries_and_rollbacks_reach_edges_over_zenoh() {
-    let keys = Keys::new("t-registry".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
+    let fleet = TestFleet::start(
+        "t-registry",
+        &[
+            ("registry", Role::Registry),
+            ("ada", Role::Operator),
+            ("bob", Role::FleetManager),
+            ("carol", Role::FleetManager),
+            ("cell-a", Role::Cell),
+            ("cell-b", Role::Cell),
+            ("cell-c", Role::Cell),
+        ],
+    )
+    .await;
+    let keys: Keys = fleet.keys();
     let data = tempfile::tempdir().unwrap();
-    let bus = |config: BusConfig| config.with_namespace(keys.namespace().clone());
-    let router = vtp_bus::open(&bus(BusConfig::router(&endpoint)))
-        .await
-        .unwrap();
     let shutdown = CancellationToken::new();
     let service = RegistryService::start(
         &RegistryConfig {
             data: data.path().to_owned(),
             keys: keys.clone(),
-            authority: None,
-            identity: None,
+            authority: fleet.authority(),
+            identity: Some(fleet.identity("registry")),
         },
-        router.clone(),
+        fleet.open_as("registry").await,
         shutdown.clone(),
     )
     .await
     .unwrap();
 
-    // The fleet manager's side: register two versions, the first larger
-    // than one chunk, and fetch it back with a resumed transfer.
-    let manager = vtp_bus::open(&bus(BusConfig::client(&endpoint)))
-        .await
-        .unwrap();
-    let client = RegistryClient::new(manager.clone(), keys.clone());
+    // The operator's side: register two versions, the first larger than
+    // one chunk, and fetch it back with a resumed transfer. The fleet
+    // managers roll them out and back.
+    let operator = RegistryClient::new(fleet.open_as("ada").await, keys.clone())
+        .with_identity(Some(fleet.identity("ada")));
+    let manager = fleet.open_as("bob").await;
+    let client = RegistryClient::new(manager.clone(), keys.clone())
+        .with_identity(Some(fleet.identity("bob")));
+    let carol = RegistryClient::new(fleet.open_as("carol").await, keys.clone())
+        .with_identity(Some(fleet.identity("carol")));
     let pinned = client.public_key().await.unwrap();
     assert_eq!(pinned, service.registry().public_key());
     let cells: Vec<CellId> = ["cell-a", "cell-b", "cell-c"]
@@ -261,7 +281,7 @@ async fn rollouts_canaries_and_rollbacks_reach_edges_over_zenoh() {
     let big = model_bytes("v1", 1024, 1024);
     assert!(big.len() > 2 * vtp_proto::registry::MAX_ARTIFACT_CHUNK as usize);
     let mut chunks = 0;
-    let v1 = client
+    let v1 = operator
         .register(&name, &task, &big, &lineage(&cells[0]), "ada", |_, _| {
             chunks += 1
         })
@@ -269,7 +289,7 @@ async fn rollouts_canaries_and_rollbacks_reach_edges_over_zenoh() {
         .unwrap();
     assert_eq!(v1.model, ModelVersion::new(name.clone(), 1));
     assert!(chunks >= 3, "{chunks} upload chunks");
-    let v2 = client
+    let v2 = operator
         .register(
             &name,
             &task,
@@ -297,12 +317,11 @@ async fn rollouts_canaries_and_rollbacks_reach_edges_over_zenoh() {
     let clock = Arc::new(AtomicU64::new(1_700_000_000_000));
     let mut edges = Vec::new();
     for cell in &cells {
-        let session = vtp_bus::open(&bus(BusConfig::client(&endpoint)))
-            .await
-            .unwrap();
+        let session = fleet.open_as(cell.as_str()).await;
         edges.push(
             start_edge(
                 session,
+                fleet.identity(cell.as_str()),
                 keys.clone(),
                 cell.clone(),
                 pinned,
@@ -358,10 +377,7 @@ async fn rollouts_canaries_and_rollbacks_reach_edges_over_zenoh() {
     let between = clock.fetch_add(1, Ordering::SeqCst);
 
     // cell-b back to the version before.
-    let rollback = client
-        .rollback_cell(&cells[1], None, "carol")
-        .await
-        .unwrap();
+    let rollback = carol.rollback_cell(&cells[1], None, "carol").await.unwrap();
     let (cell, model, _) = next_activation(&mut activations).await;
     assert_eq!((cell, model), (cells[1].clone(), v1.model.clone()));
     until_state(&client, rollback, RolloutState::Succeeded).await;

@@ -1,20 +1,21 @@
 //! Demonstrations streamed from edges to the trainer over real Zenoh
-//! sessions on loopback: every record arrives exactly once whatever goes
-//! down in between.
+//! sessions on loopback, on the secure setup (mutual TLS in QUIC through a
+//! router with the fleet's access control): every record arrives exactly
+//! once whatever goes down in between, and a cell streams only as itself.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{BusConfig, free_loopback_endpoint};
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::ImageSize;
+use vtp_proto::auth::Role;
 use vtp_proto::episode::{EpisodeStart, Step};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
+use vtp_tests::TestFleet;
 use vtp_trainer::ingest::Ingest;
 use vtp_trainer::store::Store;
-use zenoh::Session;
 
 const IMAGE: ImageSize = ImageSize {
     width: 64,
@@ -65,16 +66,12 @@ fn record_episode(
     writer.finish().unwrap();
 }
 
-async fn trainer_session(endpoint: &str, keys: &Keys) -> Session {
-    vtp_bus::open(&BusConfig::router(endpoint).with_namespace(keys.namespace().clone()))
-        .await
-        .unwrap()
-}
-
-async fn edge_session(endpoint: &str, keys: &Keys) -> Session {
-    vtp_bus::open(&BusConfig::client(endpoint).with_namespace(keys.namespace().clone()))
-        .await
-        .unwrap()
+/// A fleet of a trainer and `cells` cells named `cell-0`, `cell-1`...
+async fn fleet(namespace: &str, cells: usize) -> TestFleet {
+    let names: Vec<String> = (0..cells).map(|index| format!("cell-{index}")).collect();
+    let mut members = vec![("trainer", Role::Trainer)];
+    members.extend(names.iter().map(|name| (name.as_str(), Role::Cell)));
+    TestFleet::start(namespace, &members).await
 }
 
 /// Waits until every expected episode is complete in the store.
@@ -112,10 +109,12 @@ async fn assert_exactly_once(store: &Store, cell_index: usize, episode: u64, ste
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn four_edges_stream_while_a_link_drops_and_the_trainer_restarts() {
-    let keys = Keys::new("t-stream-restart".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
+    const EDGES: usize = 4;
+    const STEPS: u64 = 240;
+    let fleet = fleet("t-stream-restart", EDGES).await;
+    let keys: Keys = fleet.keys();
     let data = tempfile::tempdir().unwrap();
-    let mut trainer = trainer_session(&endpoint, &keys).await;
+    let mut trainer = fleet.open_as("trainer").await;
     let mut store = Store::open(data.path()).await.unwrap();
     let mut shutdown = CancellationToken::new();
     let mut ingest = Ingest::start(
@@ -127,12 +126,10 @@ async fn four_edges_stream_while_a_link_drops_and_the_trainer_restarts() {
     .await
     .unwrap();
 
-    const EDGES: usize = 4;
-    const STEPS: u64 = 240;
     let spools: Vec<_> = (0..EDGES).map(|_| tempfile::tempdir().unwrap()).collect();
     let mut uploaders = Vec::new();
     for (index, spool) in spools.iter().enumerate() {
-        let session = edge_session(&endpoint, &keys).await;
+        let session = fleet.open_as(&format!("cell-{index}")).await;
         let config = UploaderConfig {
             cell: format!("cell-{index}").parse().unwrap(),
             spool: Spool::open(spool.path()).unwrap(),
@@ -189,7 +186,7 @@ async fn four_edges_stream_while_a_link_drops_and_the_trainer_restarts() {
     trainer.close().await.unwrap();
     store.close().await;
     store = Store::open(data.path()).await.unwrap();
-    trainer = trainer_session(&endpoint, &keys).await;
+    trainer = fleet.open_as("trainer").await;
     shutdown = CancellationToken::new();
     ingest = Ingest::start(
         store.clone(),
@@ -202,7 +199,7 @@ async fn four_edges_stream_while_a_link_drops_and_the_trainer_restarts() {
 
     // Step 120: edge 0 is back.
     assert_eq!(link_down_rx.recv().unwrap(), 120);
-    let session = edge_session(&endpoint, &keys).await;
+    let session = fleet.open_as("cell-0").await;
     uploaders[0] = Some((
         Uploader::start(config.clone(), session.clone()).unwrap(),
         session,
@@ -255,10 +252,10 @@ async fn four_edges_stream_while_a_link_drops_and_the_trainer_restarts() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn malformed_and_future_messages_are_counted_and_ingest_goes_on() {
-    let keys = Keys::new("t-stream-bad".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
+    let fleet = fleet("t-stream-bad", 2).await;
+    let keys: Keys = fleet.keys();
     let data = tempfile::tempdir().unwrap();
-    let trainer = trainer_session(&endpoint, &keys).await;
+    let trainer = fleet.open_as("trainer").await;
     let store = Store::open(data.path()).await.unwrap();
     let shutdown = CancellationToken::new();
     let ingest = Ingest::start(
@@ -269,7 +266,7 @@ async fn malformed_and_future_messages_are_counted_and_ingest_goes_on() {
     )
     .await
     .unwrap();
-    let edge = edge_session(&endpoint, &keys).await;
+    let edge = fleet.open_as("cell-0").await;
     let cell: CellId = "cell-0".parse().unwrap();
 
     // Wait until the trainer's subscription reaches the edge.
@@ -295,6 +292,31 @@ async fn malformed_and_future_messages_are_counted_and_ingest_goes_on() {
     }
     assert_eq!(errors.of_kind("future_version"), 1);
     assert_eq!(errors.of_kind("wrong_tag"), 1);
+
+    // Cell 1 publishing on cell 0's key: the router drops it. Its own key
+    // then carries one more bad message on the same link, which arrives
+    // after the first would have: one error more, not two, and nothing is
+    // stored for cell 0.
+    let impostor = fleet.open_as("cell-1").await;
+    let own = impostor
+        .declare_publisher(keys.records(&"cell-1".parse().unwrap()))
+        .await
+        .unwrap();
+    let listener = own.matching_listener().await.unwrap();
+    while !own.matching_status().await.unwrap().matching() {
+        listener.recv_async().await.unwrap();
+    }
+    impostor
+        .put(keys.records(&cell), b"cell 1 as cell 0".to_vec())
+        .await
+        .unwrap();
+    own.put(b"cell 1 as itself".to_vec()).await.unwrap();
+    while errors.total() < 3 {
+        assert!(Instant::now() < deadline, "errors not counted: {errors:?}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert_eq!(errors.of_kind("wrong_tag"), 2, "{errors:?}");
+    assert_eq!(store.episode_state(&cell, 0).await.unwrap(), None);
 
     // Still running: a real episode streams and completes.
     let spool_dir = tempfile::tempdir().unwrap();

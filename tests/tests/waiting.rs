@@ -2,17 +2,19 @@
 //! service go away mid-job and come back on the same endpoint and data
 //! directory; the waiter (a client session, as `vtp train --wait` has)
 //! hears that the trainer stopped answering, keeps waiting, and gets the
-//! job's end when it ran again.
+//! job's end when it ran again. On the secure setup, with the trainer's
+//! session as the fleet's router.
 
 use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{BusConfig, free_loopback_endpoint};
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
+use vtp_proto::auth::Role;
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{JobPhase, JobSpec, JobState};
 use vtp_proto::keys::Keys;
+use vtp_tests::TestFleet;
 use vtp_tests::record_demonstration as record;
 use vtp_trainer::client::{TrainerClient, WaitNotice};
 use vtp_trainer::scheduler::SchedulerConfig;
@@ -26,15 +28,13 @@ enum Heard {
     Back,
 }
 
+/// The trainer on the fleet's router session.
 async fn start_trainer(
-    endpoint: &str,
-    keys: &Keys,
+    fleet: &TestFleet,
     data: &std::path::Path,
 ) -> (zenoh::Session, Trainer, CancellationToken) {
-    let router =
-        vtp_bus::open(&BusConfig::router(endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
+    let keys: Keys = fleet.keys();
+    let router = vtp_bus::open(&fleet.fleet.router().unwrap()).await.unwrap();
     let shutdown = CancellationToken::new();
     let trainer = Trainer::start(
         &TrainerConfig {
@@ -43,8 +43,8 @@ async fn start_trainer(
             scheduler: SchedulerConfig::default(),
             auto_train: Vec::new(),
             publish: false,
-            authority: None,
-            identity: None,
+            authority: fleet.authority(),
+            identity: Some(fleet.identity("trainer")),
         },
         router.clone(),
         shutdown.clone(),
@@ -56,17 +56,21 @@ async fn start_trainer(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_waiter_keeps_waiting_across_a_trainer_restart() {
-    let keys = Keys::new("t-waiting".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
+    let fleet = TestFleet::without_router(
+        "t-waiting",
+        &[
+            ("trainer", Role::Trainer),
+            ("cell-3", Role::Cell),
+            ("ada", Role::Operator),
+        ],
+    );
+    let keys: Keys = fleet.keys();
     let data = tempfile::tempdir().unwrap();
     let cell: CellId = "cell-3".parse().unwrap();
-    let (router, trainer, shutdown) = start_trainer(&endpoint, &keys, data.path()).await;
+    let (router, trainer, shutdown) = start_trainer(&fleet, data.path()).await;
 
     // One demonstration, streamed in.
-    let edge =
-        vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
+    let edge = fleet.open_as("cell-3").await;
     let spool_dir = tempfile::tempdir().unwrap();
     let spool = Spool::open(spool_dir.path()).unwrap();
     let uploader = Uploader::start(
@@ -105,11 +109,9 @@ async fn a_waiter_keeps_waiting_across_a_trainer_restart() {
     spec.training.max_epochs = u32::MAX;
     spec.training.relative_tolerance = 0.0;
     spec.training.time_budget_s = 2.0;
-    let waiter_session =
-        vtp_bus::open(&BusConfig::client(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
-    let client = TrainerClient::new(waiter_session.clone(), keys.clone());
+    let waiter_session = fleet.open_as("ada").await;
+    let client = TrainerClient::new(waiter_session.clone(), keys.clone())
+        .with_identity(Some(fleet.identity("ada")));
     let job = client.submit(spec, "ada").await.unwrap();
     let (heard_tx, mut heard) = mpsc::unbounded_channel();
     let waiting = tokio::spawn({
@@ -152,7 +154,7 @@ async fn a_waiter_keeps_waiting_across_a_trainer_restart() {
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()
         .as_millis() as u64;
-    let (router, trainer, shutdown) = start_trainer(&endpoint, &keys, data.path()).await;
+    let (router, trainer, shutdown) = start_trainer(&fleet, data.path()).await;
     let status = tokio::time::timeout(Duration::from_secs(60), waiting)
         .await
         .expect("the waiter heard the end within a minute of the restart")
