@@ -163,12 +163,12 @@ impl BusConfig {
         let endpoints = self.listen.iter().chain(&self.connect);
         match &self.tls {
             None => {
-                if let Some(tls) = endpoints
+                if let Some(secure) = endpoints
                     .clone()
-                    .find(|endpoint| endpoint.starts_with("tls/"))
+                    .find(|endpoint| is_secure_endpoint(endpoint))
                 {
                     return Err(BusError::Insecure(format!(
-                        "{tls} is a TLS endpoint: pass --identity DIR (a bundle from `vtp pki issue`) to show the fleet's certificate"
+                        "{secure} is a secure (mutual TLS) endpoint: pass --identity DIR (a bundle from `vtp pki issue`) to show the fleet's certificate"
                     )));
                 }
                 if let Some(open) = endpoints
@@ -176,7 +176,7 @@ impl BusConfig {
                     .find(|endpoint| !is_loopback_endpoint(endpoint))
                 {
                     return Err(BusError::Insecure(format!(
-                        "{open} leaves this machine without TLS: enrol this machine (`vtp pki issue --role ROLE --name NAME --out DIR` on the fleet authority's host) and pass `--identity DIR` with a `tls/` endpoint"
+                        "{open} leaves this machine without TLS: enrol this machine (`vtp pki issue --role ROLE --name NAME --out DIR` on the fleet authority's host) and pass `--identity DIR` with a `quic/` endpoint"
                     )));
                 }
                 if self.access_control.is_some() {

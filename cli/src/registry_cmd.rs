@@ -8,7 +8,9 @@ use serde_json::json;
 use std::path::PathBuf;
 use vtp_bus::BusMode;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
-use vtp_proto::registry::{Lineage, ModelVersion, RolloutId, RolloutStrategy, VersionInfo};
+use vtp_proto::registry::{
+    Lineage, ModelVersion, RolloutId, RolloutState, RolloutStrategy, VersionInfo,
+};
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{self, RegistryConfig};
 
@@ -48,7 +50,21 @@ pub struct RolloutArgs {
     #[arg(long, value_name = "CELL")]
     canary: Option<String>,
     #[command(flatten)]
+    follow: FollowArgs,
+    #[command(flatten)]
     fleet: FleetArgs,
+}
+
+/// Following a rollout or rollback to its end.
+#[derive(clap::Args)]
+pub struct FollowArgs {
+    /// Stay until it ends, printing each cell's answer as it comes; exit
+    /// status 1 if it was aborted (with the cells' reasons).
+    #[arg(long)]
+    wait: bool,
+    /// With --wait: give up waiting (the rollout goes on) after this long.
+    #[arg(long, value_name = "SECONDS", default_value_t = 600, requires = "wait")]
+    wait_limit: u64,
 }
 
 /// `vtp rollback`.
@@ -63,6 +79,8 @@ pub struct RollbackArgs {
     /// Undo this whole rollout.
     #[arg(long)]
     rollout: Option<u64>,
+    #[command(flatten)]
+    follow: FollowArgs,
     #[command(flatten)]
     fleet: FleetArgs,
 }
@@ -300,6 +318,75 @@ fn started(id: RolloutId, what: &str, json: bool) {
     }
 }
 
+/// How often `--wait` asks the registry how a rollout stands.
+const FOLLOW_POLL: std::time::Duration = std::time::Duration::from_millis(200);
+
+/// Starts a rollout or rollback with `start`, then, with `--wait`, follows
+/// it to its end on the same session: a line per cell answer, the end, and
+/// an error if it was aborted.
+fn start_and_follow(
+    fleet: &FleetArgs,
+    follow: &FollowArgs,
+    what: &str,
+    start: impl AsyncFnOnce(&RegistryClient) -> Result<RolloutId>,
+) -> Result<()> {
+    with_client(&fleet.bus, async |registry| {
+        let id = start(registry).await?;
+        if !follow.wait {
+            started(id, what, fleet.json);
+            return Ok(());
+        }
+        if !fleet.json {
+            println!("{what} started as {id}; waiting for its cells");
+        }
+        let begun = std::time::Instant::now();
+        let limit = std::time::Duration::from_secs(follow.wait_limit);
+        let mut said = std::collections::HashMap::new();
+        let status = loop {
+            let status = registry.rollout(id).await?;
+            for cell in &status.cells {
+                let line = match &cell.reason {
+                    Some(reason) => format!("{}: {} ({reason})", cell.cell, cell.state),
+                    None => format!("{}: {} {}", cell.cell, cell.state, cell.target),
+                };
+                if said.get(&cell.cell) != Some(&line) {
+                    if !fleet.json {
+                        println!("  {line}");
+                    }
+                    said.insert(cell.cell.clone(), line);
+                }
+            }
+            if !status.state.holds_cells() {
+                break status;
+            }
+            if begun.elapsed() > limit {
+                anyhow::bail!(
+                    "{what} {id} is still {} after {} s; it goes on: follow it with `vtp cells` and `vtp history`",
+                    status.state,
+                    follow.wait_limit
+                );
+            }
+            tokio::time::sleep(FOLLOW_POLL).await;
+        };
+        if fleet.json {
+            println!("{}", serde_json::to_string_pretty(&status)?);
+        } else {
+            println!(
+                "{what} {id} {} after {:.1} s",
+                status.state,
+                begun.elapsed().as_secs_f64()
+            );
+        }
+        if status.state == RolloutState::Aborted {
+            anyhow::bail!(
+                "{what} {id} was aborted: {}",
+                status.reason.as_deref().unwrap_or("no reason given")
+            );
+        }
+        Ok(())
+    })
+}
+
 pub fn rollout(args: &RolloutArgs) -> Result<()> {
     let target: ModelVersion = args.target.parse()?;
     let cells = args
@@ -314,19 +401,17 @@ pub fn rollout(args: &RolloutArgs) -> Result<()> {
         (None, 1) => RolloutStrategy::Single,
         (None, _) => RolloutStrategy::List,
     };
-    let id = with_client(&args.fleet.bus, async |r| {
+    start_and_follow(&args.fleet, &args.follow, "rollout", async |r| {
         Ok(
             r.start_rollout(&target, &cells, &strategy, &args.fleet.requested_by)
                 .await?,
         )
-    })?;
-    started(id, "rollout", args.fleet.json);
-    Ok(())
+    })
 }
 
 pub fn rollback(args: &RollbackArgs) -> Result<()> {
     let by = &args.fleet.requested_by;
-    let id = match (&args.cell, args.rollout) {
+    match (&args.cell, args.rollout) {
         (Some(target_cell), _) => {
             let target_cell = cell(target_cell)?;
             let to = args
@@ -334,17 +419,17 @@ pub fn rollback(args: &RollbackArgs) -> Result<()> {
                 .as_deref()
                 .map(str::parse::<ModelVersion>)
                 .transpose()?;
-            with_client(&args.fleet.bus, async |r| {
+            start_and_follow(&args.fleet, &args.follow, "rollback", async |r| {
                 Ok(r.rollback_cell(&target_cell, to.as_ref(), by).await?)
-            })?
+            })
         }
-        (None, Some(rollout)) => with_client(&args.fleet.bus, async |r| {
-            Ok(r.rollback_rollout(RolloutId(rollout), by).await?)
-        })?,
+        (None, Some(rollout)) => {
+            start_and_follow(&args.fleet, &args.follow, "rollback", async |r| {
+                Ok(r.rollback_rollout(RolloutId(rollout), by).await?)
+            })
+        }
         (None, None) => anyhow::bail!("say --cell ID or --rollout ID"),
-    };
-    started(id, "rollback", args.fleet.json);
-    Ok(())
+    }
 }
 
 pub fn history(args: &HistoryArgs) -> Result<()> {

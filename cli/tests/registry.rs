@@ -1,111 +1,239 @@
-//! The `vtp` binary with a registry: a model registered with `vtp
-//! register`, then evaluated and played as NAME@VERSION, fetched from
-//! `vtp registry` over Zenoh on an ephemeral loopback port.
+//! The `vtp` binary on a secure fleet, as the README's multi-machine
+//! walk-through runs it on one machine: an authority and a bundle per
+//! member (`vtp pki`), a router with the fleet's access control, a registry
+//! and an edge that learns the registry's key from its credential. A model
+//! registered with `vtp register` is evaluated and played as NAME@VERSION
+//! (its signature checked against the registry's key), and rolled out to
+//! the cell by a fleet manager, whose role is the only one that may.
 
-use std::io::BufRead;
-use std::process::{Command, Output, Stdio};
+mod common;
 
-fn vtp(arguments: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vtp"))
-        .args(arguments)
-        .output()
-        .expect("vtp runs")
-}
+use common::{interrupt, json, refused, service, service_until, stderr, vtp};
+use std::path::Path;
 
-fn stderr(output: &Output) -> String {
-    String::from_utf8_lossy(&output.stderr).into_owned()
-}
-
-fn json(output: &Output) -> serde_json::Value {
-    assert!(output.status.success(), "{}", stderr(output));
-    serde_json::from_slice(&output.stdout).expect("one JSON value on stdout")
+fn path(path: &Path) -> &str {
+    path.to_str().unwrap()
 }
 
 #[test]
-fn eval_and_play_take_a_registered_version() {
+fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
     let directory = tempfile::tempdir().unwrap();
     let spool = directory.path().join("spool");
-    let taught = vtp(&["teach", "--sim", "--spool", spool.to_str().unwrap()]);
+    let taught = vtp(&["teach", "--sim", "--spool", path(&spool)]);
     assert!(taught.status.success(), "{}", stderr(&taught));
     let model = directory.path().join("m.vtpm");
     let fitted = vtp(&[
         "fit",
         "--episodes",
-        spool.join("cell-1/00000000").to_str().unwrap(),
+        path(&spool.join("cell-1/00000000")),
         "--out",
-        model.to_str().unwrap(),
+        path(&model),
         "--components",
         "10",
     ]);
     assert!(fitted.status.success(), "{}", stderr(&fitted));
-    let file_hash = json(&vtp(&["model", "show", model.to_str().unwrap(), "--json"]))["hash"]
+    let file_hash = json(&vtp(&["model", "show", path(&model), "--json"]))["hash"]
         .as_str()
         .unwrap()
         .to_owned();
 
-    let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
-    let registry_data = directory.path().join("registry");
-    let mut registry = Command::new(env!("CARGO_BIN_EXE_vtp"))
-        .args(["registry", "--data", registry_data.to_str().unwrap()])
-        .args(["--listen", &endpoint])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    // The public key on stdout: the registry serves.
-    let mut key = String::new();
-    std::io::BufReader::new(registry.stdout.take().unwrap())
-        .read_line(&mut key)
-        .unwrap();
-    assert_eq!(key.trim().len(), 64, "{key:?}");
+    // Enrolment.
+    let pki = directory.path().join("pki");
+    let init = vtp(&["pki", "init", "--pki", path(&pki)]);
+    assert!(init.status.success(), "{}", stderr(&init));
+    for (role, name) in [
+        ("router", "router"),
+        ("registry", "registry"),
+        ("operator", "ada"),
+        ("fleet-manager", "bob"),
+        ("cell", "cell-1"),
+    ] {
+        let issued = vtp(&[
+            "pki",
+            "issue",
+            "--pki",
+            path(&pki),
+            "--role",
+            role,
+            "--name",
+            name,
+        ]);
+        assert!(issued.status.success(), "{name}: {}", stderr(&issued));
+    }
+    let bundle = |name: &str| pki.join(name).to_str().unwrap().to_owned();
 
-    let connect = ["--connect", endpoint.as_str()];
-    let registered = json(&vtp(&[
-        &["register", "--model", "push", "--cell", "cell-1"][..],
-        &["--file", model.to_str().unwrap(), "--as", "ada", "--json"],
-        &connect,
-    ]
-    .concat()));
+    // The router, the registry and the cell, each on its own certificate.
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let listen = format!("quic/127.0.0.1:{port}");
+    let dial = format!("quic/localhost:{port}");
+    let (router, _) = service(
+        &[
+            "router",
+            "--identity",
+            &bundle("router"),
+            "--pki",
+            path(&pki),
+            "--listen",
+            &listen,
+        ],
+        "listening on",
+    );
+    let registry_data = directory.path().join("registry");
+    // Ready when its public key is out, on a line of its own on stdout.
+    let is_key = |line: &str| line.len() == 64 && line.chars().all(|c| c.is_ascii_hexdigit());
+    let (registry, said) = service_until(
+        &[
+            "registry",
+            "--identity",
+            &bundle("registry"),
+            "--data",
+            path(&registry_data),
+            "--connect",
+            &dial,
+        ],
+        is_key,
+    );
+    let registry_key = said.lines().find(|line| is_key(line)).unwrap().to_owned();
+    let (edge, said) = service(
+        &[
+            "edge",
+            "--identity",
+            &bundle("cell-1"),
+            "--cell",
+            "cell-1",
+            "--spool",
+            path(&directory.path().join("edge-spool")),
+            "--models",
+            path(&directory.path().join("cell")),
+            "--connect",
+            &dial,
+        ],
+        "takes deployment orders",
+    );
+    assert!(
+        said.contains(&registry_key[..16]) && said.contains("from the registry's credential"),
+        "the edge learnt another key: {said}"
+    );
+    let as_member = |name: &str| {
+        [
+            "--identity".to_owned(),
+            bundle(name),
+            "--connect".into(),
+            dial.clone(),
+        ]
+    };
+    let ada = as_member("ada");
+    let bob = as_member("bob");
+    let with = |arguments: &[&str], member: &[String; 4]| {
+        let mut all: Vec<&str> = arguments.to_vec();
+        all.extend(member.iter().map(String::as_str));
+        vtp(&all)
+    };
+
+    // Without a bundle the command refuses the secure link, saying how to
+    // enrol; with ada's the version is registered in her name.
+    refused(
+        &vtp(&[
+            "register",
+            "--model",
+            "push",
+            "--cell",
+            "cell-1",
+            "--file",
+            path(&model),
+            "--connect",
+            &dial,
+        ]),
+        &["vtp pki issue"],
+    );
+    let registered = json(&with(
+        &[
+            "register",
+            "--model",
+            "push",
+            "--cell",
+            "cell-1",
+            "--file",
+            path(&model),
+            "--as",
+            "mallory",
+            "--json",
+        ],
+        &ada,
+    ));
     assert_eq!(registered["model"]["version"], 1, "{registered}");
 
-    // The version evaluates as the file does: the same bytes.
-    let evaluated = json(&vtp(&[
-        &["eval", "--model", "push@1", "--starts", "265,-10,0"][..],
-        &["--max-seconds", "1", "--json"],
-        &connect,
-    ]
-    .concat()));
+    // The version evaluates as the file does: the same bytes, checked
+    // against the registry's signature.
+    let evaluated = json(&with(
+        &[
+            "eval",
+            "--model",
+            "push@1",
+            "--starts",
+            "265,-10,0",
+            "--max-seconds",
+            "1",
+            "--json",
+        ],
+        &ada,
+    ));
     assert_eq!(evaluated["model"], "push@1");
     assert_eq!(evaluated["model_hash"], file_hash.as_str());
     assert_eq!(evaluated["results"].as_array().unwrap().len(), 1);
-
-    // `vtp play` takes it too.
     let outcomes = directory.path().join("outcomes");
-    let played = json(&vtp(&[
-        &["play", "--sim", "--model", "push@1", "--max-seconds", "1"][..],
-        &["--json", "--outcomes", outcomes.to_str().unwrap()],
-        &connect,
-    ]
-    .concat()));
+    let played = json(&with(
+        &[
+            "play",
+            "--sim",
+            "--model",
+            "push@1",
+            "--max-seconds",
+            "1",
+            "--json",
+            "--outcomes",
+            path(&outcomes),
+        ],
+        &ada,
+    ));
     assert!(
         played["outcome"]["steps"].as_u64().unwrap() >= 1,
         "{played}"
     );
+    refused(
+        &with(
+            &["eval", "--model", "push@2", "--starts", "265,-10,0"],
+            &ada,
+        ),
+        &["push@2"],
+    );
 
-    // A version that does not exist is refused, saying which.
-    let missing = vtp(&[
-        &["eval", "--model", "push@2", "--starts", "265,-10,0"][..],
-        &connect,
-    ]
-    .concat());
-    assert!(!missing.status.success());
-    assert!(stderr(&missing).contains("push@2"), "{}", stderr(&missing));
+    // An operator may not roll out; the fleet manager may, and the cell
+    // activates the version (its signature checked with the learnt key).
+    refused(
+        &with(&["rollout", "push@1", "--cells", "cell-1"], &ada),
+        &["may not"],
+    );
+    let rolled = with(&["rollout", "push@1", "--cells", "cell-1", "--wait"], &bob);
+    let text = String::from_utf8_lossy(&rolled.stdout).into_owned();
+    assert!(rolled.status.success(), "{text}{}", stderr(&rolled));
+    assert!(text.contains("cell-1: activated push@1"), "{text}");
+    assert!(text.contains("succeeded after"), "{text}");
+    let cells = json(&with(&["cells", "--json"], &bob));
+    assert_eq!(cells[0]["running"]["version"], 1, "{cells}");
+    let history = json(&with(&["history", "--json"], &bob));
+    assert_eq!(history[0]["requested_by"], "bob", "{history}");
+    let models = json(&with(&["model", "show", "push@1", "--json"], &bob));
+    assert_eq!(
+        models["created_by"], "ada",
+        "the signer, not --as: {models}"
+    );
 
-    let status = Command::new("kill")
-        .args(["-INT", &registry.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(status.success());
-    let output = registry.wait_with_output().unwrap();
-    assert!(output.status.success(), "{}", stderr(&output));
+    for child in [edge, registry, router] {
+        interrupt(child);
+    }
 }
