@@ -325,6 +325,10 @@ impl Projector {
 
 /// Quantizes one component row into its place in its group's block;
 /// returns its scale and `row . mean` of the quantized row.
+///
+/// Written chunk by chunk so that the compiler vectorizes it: one pixel at
+/// a time, with the block index worked out per pixel and one chain of f64
+/// additions, it was the largest cost of a cell's health check.
 fn quantize_row(
     row: &[f32],
     mean: &[f32],
@@ -332,17 +336,38 @@ fn quantize_row(
     group_rows: usize,
     block: &mut [i8],
 ) -> (f32, f64) {
-    let largest = row.iter().fold(0f32, |max, value| max.max(value.abs()));
-    let scale = if largest > 0.0 { largest / 127.0 } else { 1.0 };
-    let mut row_mean_dot = 0f64;
-    for (pixel, &value) in row.iter().enumerate() {
-        let q = round_half_away(value / scale).clamp(-127, 127) as i8;
-        let (chunk, lane) = (pixel / CHUNK, pixel % CHUNK);
-        block[(chunk * group_rows + row_in_group) * CHUNK + lane] = q;
-        row_mean_dot += q as f64 * mean[pixel] as f64;
+    let mut maxima = [0f32; DOT_LANES];
+    for values in row.chunks(DOT_LANES) {
+        for (max, value) in maxima.iter_mut().zip(values) {
+            // Not f32::max: its NaN rule keeps this from vectorizing (a
+            // NaN weight is refused when the model decodes).
+            let magnitude = value.abs();
+            *max = if magnitude > *max { magnitude } else { *max };
+        }
     }
-    (scale, row_mean_dot)
+    let largest = maxima.iter().fold(0f32, |max, &value| max.max(value));
+    let scale = if largest > 0.0 { largest / 127.0 } else { 1.0 };
+    // Independent running sums, so each addition need not wait for the
+    // one before.
+    let mut sums = [0f64; DOT_LANES];
+    for (chunk, (values, means)) in row.chunks(CHUNK).zip(mean.chunks(CHUNK)).enumerate() {
+        let start = (chunk * group_rows + row_in_group) * CHUNK;
+        let out = &mut block[start..start + values.len()];
+        for (q, &value) in out.iter_mut().zip(values) {
+            *q = round_half_away(value / scale).clamp(-127, 127) as i8;
+        }
+        for (qs, ms) in out.chunks(DOT_LANES).zip(means.chunks(DOT_LANES)) {
+            for ((sum, &q), &m) in sums.iter_mut().zip(qs).zip(ms) {
+                *sum += q as f64 * m as f64;
+            }
+        }
+    }
+    (scale, sums.iter().sum())
 }
+
+/// Running sums in [`quantize_row`]'s dot product (a multiple of the
+/// vector width in f64 lanes).
+const DOT_LANES: usize = 8;
 
 /// `x.round() as i32` for |x| < 2^23, without the libm call baseline
 /// x86-64 makes of `round` (quantizing a 61 MB basis called it 15 million
@@ -350,13 +375,8 @@ fn quantize_row(
 fn round_half_away(x: f32) -> i32 {
     let truncated = x as i32;
     let fraction = x - truncated as f32;
-    if fraction >= 0.5 {
-        truncated + 1
-    } else if fraction <= -0.5 {
-        truncated - 1
-    } else {
-        truncated
-    }
+    // Branch-free, so that it vectorizes.
+    truncated + i32::from(fraction >= 0.5) - i32::from(fraction <= -0.5)
 }
 
 /// First row and size of the group that row `k` belongs to.

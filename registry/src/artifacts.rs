@@ -176,19 +176,25 @@ impl Registry {
     pub async fn read_artifact(&self, hash: &ContentHash) -> Result<Vec<u8>, RegistryError> {
         let (path, size) = self.artifact_row(hash).await?;
         let hash = *hash;
-        tokio::task::spawn_blocking(move || read_checked(&path, &hash, size))
-            .await
-            .map_err(|error| RegistryError::Io {
-                path: artifact_location(&hash),
-                source: std::io::Error::other(error),
-            })?
+        let inner = self.inner.clone();
+        tokio::task::spawn_blocking(move || {
+            // A failed check also stops the transfers' shortcut; a good one
+            // is not remembered (only transfers are: they come in bursts).
+            read_checked(&path, &hash, size).inspect_err(|_| inner.forget_verified(&hash))
+        })
+        .await
+        .map_err(|error| RegistryError::Io {
+            path: artifact_location(&hash),
+            source: std::io::Error::other(error),
+        })?
     }
 
     /// Up to `max_bytes` (capped at [`MAX_ARTIFACT_CHUNK`]) of the artifact
     /// from `offset`. The chunk at offset 0 checks the whole file's hash
-    /// first, so a transfer of a damaged artifact fails at its start; later
-    /// chunks are read as they are (the receiver checks the hash of the
-    /// whole against the signed order).
+    /// first (unless it matched within [`VERIFIED_FOR`]), so a transfer of a
+    /// damaged artifact fails at its start; later chunks are read as they
+    /// are (the receiver checks the hash of the whole against the signed
+    /// order).
     pub async fn artifact_chunk(
         &self,
         hash: &ContentHash,
@@ -205,9 +211,13 @@ impl Registry {
         }
         let hash = *hash;
         let length = (total - offset).min(u64::from(max_bytes.min(MAX_ARTIFACT_CHUNK)));
+        let inner = self.inner.clone();
         tokio::task::spawn_blocking(move || {
-            if offset == 0 {
-                let mut bytes = read_checked(&path, &hash, total)?;
+            if offset == 0 && !inner.recently_verified(&hash) {
+                let mut bytes = read_checked(&path, &hash, total).inspect_err(|_| {
+                    inner.forget_verified(&hash);
+                })?;
+                inner.verified_now(hash);
                 bytes.truncate(length as usize);
                 return Ok(ArtifactChunk {
                     offset,
@@ -217,6 +227,16 @@ impl Registry {
             }
             let mut bytes = vec![0u8; length as usize];
             let mut file = std::fs::File::open(&path).map_err(io_error(&path))?;
+            // A file cut short since its check is caught without reading it.
+            let on_disk = file.metadata().map_err(io_error(&path))?.len();
+            if on_disk != total {
+                inner.forget_verified(&hash);
+                return Err(RegistryError::CorruptArtifact {
+                    hash,
+                    path: path.clone(),
+                    found: format!("the file is {on_disk} bytes, {total} were stored"),
+                });
+            }
             file.seek(SeekFrom::Start(offset))
                 .and_then(|_| file.read_exact(&mut bytes))
                 .map_err(|error| RegistryError::CorruptArtifact {
@@ -251,6 +271,40 @@ impl Registry {
             what: "artifact signature",
             reason: error.to_string(),
         })
+    }
+}
+
+/// How long a whole-file check of an artifact stands for the transfers
+/// that start after it: long enough for one rollout's cells, short enough
+/// that a file damaged on disk since is caught at the next rollout's first
+/// transfer (a cell checks the whole hash itself in any case).
+pub const VERIFIED_FOR: std::time::Duration = std::time::Duration::from_secs(60);
+/// Artifacts remembered as checked; beyond it the oldest is forgotten (it
+/// is checked again on its next transfer).
+const MAX_VERIFIED: usize = 64;
+
+impl crate::store::Inner {
+    fn recently_verified(&self, hash: &ContentHash) -> bool {
+        let verified = self.verified.lock().unwrap_or_else(|p| p.into_inner());
+        verified
+            .get(hash)
+            .is_some_and(|at| at.elapsed() < VERIFIED_FOR)
+    }
+
+    fn forget_verified(&self, hash: &ContentHash) {
+        let mut verified = self.verified.lock().unwrap_or_else(|p| p.into_inner());
+        verified.remove(hash);
+    }
+
+    fn verified_now(&self, hash: ContentHash) {
+        let mut verified = self.verified.lock().unwrap_or_else(|p| p.into_inner());
+        verified.retain(|_, at| at.elapsed() < VERIFIED_FOR);
+        if verified.len() >= MAX_VERIFIED
+            && let Some(oldest) = verified.iter().min_by_key(|(_, at)| **at).map(|(h, _)| *h)
+        {
+            verified.remove(&oldest);
+        }
+        verified.insert(hash, std::time::Instant::now());
     }
 }
 

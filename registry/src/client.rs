@@ -58,6 +58,11 @@ fn unexpected(response: RegistryResponse) -> ClientError {
     ClientError::Unexpected(format!("{response:?}"))
 }
 
+/// Most room a download takes at once for what the answer says is coming
+/// (an answer could claim any size): four times a VGA model of 50
+/// components (61 MB).
+const MAX_RESERVE: u64 = 256 << 20;
+
 /// The registry, reached through a session. Cheap to clone.
 #[derive(Clone)]
 pub struct RegistryClient {
@@ -347,6 +352,9 @@ impl RegistryClient {
                 )));
             }
             hasher.update(&bytes);
+            // The whole artifact's room at once, not doubling by chunks
+            // (each doubling copied what was held and faulted in new pages).
+            into.reserve(total.saturating_sub(into.len() as u64).min(MAX_RESERVE) as usize);
             into.extend_from_slice(&bytes);
             on_chunk(into.len() as u64, total);
             if into.len() as u64 >= total {

@@ -196,6 +196,12 @@ pub(crate) struct Inner {
     /// with another; the database's constraints guard against another
     /// process.
     pub(crate) writer: tokio::sync::Mutex<()>,
+    /// Artifacts whose whole file matched its hash lately, and when: a
+    /// rollout's cells all start their transfer within seconds, and
+    /// reading and hashing the whole file for each of them was the
+    /// registry's largest cost in a rollout.
+    pub(crate) verified:
+        std::sync::Mutex<std::collections::HashMap<ContentHash, std::time::Instant>>,
 }
 
 /// The model registry, opened on its data directory. Cheap to clone.
@@ -247,6 +253,7 @@ impl Registry {
                 root,
                 key,
                 writer: tokio::sync::Mutex::new(()),
+                verified: Default::default(),
             }),
         })
     }

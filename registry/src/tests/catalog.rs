@@ -174,6 +174,15 @@ async fn artifacts_are_content_addressed_deduplicated_and_checked_on_read() {
     std::fs::write(&path, &bytes[..5]).unwrap();
     let error = registry.read_artifact(&hash).await.unwrap_err();
     assert!(error.to_string().contains("the file is 5 bytes"), "{error}");
+    // A file cut short after a good check (the transfers of one rollout
+    // rely on it for VERIFIED_FOR) is refused at any chunk.
+    registry.put_artifact(&bytes).await.unwrap();
+    registry.artifact_chunk(&hash, 0, 7).await.unwrap();
+    std::fs::write(&path, &bytes[..5]).unwrap();
+    for offset in [0, 7] {
+        let error = registry.artifact_chunk(&hash, offset, 7).await.unwrap_err();
+        assert!(error.to_string().contains("the file is 5 bytes"), "{error}");
+    }
     // Storing the bytes again repairs the file.
     registry.put_artifact(&bytes).await.unwrap();
     assert_eq!(registry.read_artifact(&hash).await.unwrap(), bytes);
