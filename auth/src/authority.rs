@@ -12,7 +12,12 @@
 //! DIR/roster.json        every credential issued: the router's ACL source
 //! ```
 
-use crate::files::{PUBLIC_MODE, SECRET_MODE, write_atomically};
+use vtp_files::{Access, WriteError, write_atomically};
+
+/// Private keys: the owner's only.
+const SECRET_MODE: Access = Access::Private;
+/// Certificates, credentials, public keys, the roster.
+const PUBLIC_MODE: Access = Access::Shared;
 use crate::identity::{AUTHORITY_KEY_FILE, CA_FILE, CERT_FILE, CREDENTIAL_FILE, KEY_FILE};
 use crate::{RandomnessError, hex, now_unix_ms, random_bytes};
 use ed25519_dalek::pkcs8::spki::der::pem::LineEnding;
@@ -74,6 +79,13 @@ fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> PkiError + '_ {
     move |source| PkiError::Io {
         path: path.to_owned(),
         source,
+    }
+}
+
+fn written(error: WriteError) -> PkiError {
+    PkiError::Io {
+        path: error.path,
+        source: error.source,
     }
 }
 
@@ -158,7 +170,7 @@ impl Authority {
             .map_err(|error| PkiError::Certificate(error.to_string()))?;
         let write = |name: &str, bytes: &[u8], mode| {
             let path = dir.join(name);
-            write_atomically(&path, bytes, mode).map_err(io_error(&path))
+            write_atomically(&path, bytes, mode).map_err(written)
         };
         write(CA_FILE, certificate.pem().as_bytes(), PUBLIC_MODE)?;
         write(
@@ -281,7 +293,7 @@ impl Authority {
             .map_err(|error| PkiError::Certificate(error.to_string()))?;
         let write = |file: &str, bytes: &[u8], mode| {
             let path = out.join(file);
-            write_atomically(&path, bytes, mode).map_err(io_error(&path))
+            write_atomically(&path, bytes, mode).map_err(written)
         };
         write(KEY_FILE, key_pem.as_bytes(), SECRET_MODE)?;
         write(CERT_FILE, certificate.pem().as_bytes(), PUBLIC_MODE)?;
@@ -302,8 +314,7 @@ impl Authority {
         roster.push(entry.clone());
         let path = self.dir.join(ROSTER_FILE);
         let text = serde_json::to_string_pretty(&roster).expect("a roster serialises");
-        write_atomically(&path, format!("{text}\n").as_bytes(), PUBLIC_MODE)
-            .map_err(io_error(&path))?;
+        write_atomically(&path, format!("{text}\n").as_bytes(), PUBLIC_MODE).map_err(written)?;
         Ok(entry)
     }
 }

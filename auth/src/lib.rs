@@ -20,7 +20,6 @@
 
 pub mod acl;
 pub mod authority;
-mod files;
 pub mod gate;
 pub mod identity;
 pub mod policy;

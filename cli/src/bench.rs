@@ -23,7 +23,7 @@ mod report;
 mod rollout;
 
 use crate::process;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use indicatif::{ProgressBar, ProgressStyle};
 use report::{BenchReport, BpmSettings, Data, Int8Error, Machine, Playback, SimTiming, StepTiming};
 use std::collections::BTreeMap;
@@ -228,8 +228,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let bpm_seconds = median(&mut bpm_runs.clone());
     let model = outcome.model;
     if let Some(path) = &args.save_model {
-        std::fs::write(path, model.encode())
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        vtp_files::write_atomically(path, &model.encode(), vtp_files::Access::Shared)?;
     }
 
     // Playback steps, both storages, and what int8 changes.

@@ -115,7 +115,7 @@ pub fn fit(args: &FitArgs<'_>) -> Result<()> {
     .context("fitting failed")?;
     bar.finish_and_clear();
     let bytes = outcome.model.encode();
-    crate::atomic::write(args.out, &bytes)?;
+    vtp_files::write_atomically(args.out, &bytes, vtp_files::Access::Shared)?;
     let training = &outcome.model.training;
     println!(
         "wrote {} ({} bytes, hash {})",

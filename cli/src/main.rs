@@ -3,7 +3,6 @@
 //! This binary only parses arguments and hands them to the libraries; each
 //! subcommand lives in its own module.
 
-mod atomic;
 mod bench;
 mod cell_args;
 mod demo;

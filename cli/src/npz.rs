@@ -6,17 +6,17 @@ use ndarray::{ArrayView, IxDyn};
 use ndarray_npy::NpzWriter;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use tempfile::NamedTempFile;
+use vtp_files::{Access, AtomicFile};
 
 /// An .npz being written (to a temporary file beside its destination).
 pub struct Npz {
-    writer: NpzWriter<BufWriter<NamedTempFile>>,
+    writer: NpzWriter<BufWriter<AtomicFile>>,
     path: PathBuf,
 }
 
 impl Npz {
     pub fn create(path: &Path) -> Result<Npz> {
-        let file = crate::atomic::temporary_beside(path)?;
+        let file = AtomicFile::create(path, Access::Shared)?;
         Ok(Npz {
             writer: NpzWriter::new(BufWriter::new(file)),
             path: path.to_owned(),
@@ -45,6 +45,6 @@ impl Npz {
             .into_inner()
             .map_err(|e| e.into_error())
             .with_context(context)?;
-        crate::atomic::persist(file, &self.path)
+        Ok(file.commit()?)
     }
 }

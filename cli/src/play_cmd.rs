@@ -144,7 +144,11 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_millis());
     let path = directory.join(format!("playback-{stamp}.json"));
-    crate::atomic::write(&path, serde_json::to_string_pretty(&record)?.as_bytes())?;
+    vtp_files::write_atomically(
+        &path,
+        serde_json::to_string_pretty(&record)?.as_bytes(),
+        vtp_files::Access::Shared,
+    )?;
     if args.json {
         println!("{record}");
     } else {

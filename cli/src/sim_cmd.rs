@@ -79,10 +79,10 @@ pub fn snapshot(block: &str, hand: &str, lamps: &str, seed: u64, out: &Path) -> 
 
 /// Writes a grey u8 image as PNG, atomically.
 pub fn write_png(path: &Path, pixels: &[u8], width: usize, height: usize) -> Result<()> {
-    let file = crate::atomic::temporary_beside(path)?;
+    let mut file = vtp_files::AtomicFile::create(path, vtp_files::Access::Shared)?;
     {
         let mut encoder = png::Encoder::new(
-            std::io::BufWriter::new(file.as_file()),
+            std::io::BufWriter::new(file.file()),
             width as u32,
             height as u32,
         );
@@ -93,7 +93,7 @@ pub fn write_png(path: &Path, pixels: &[u8], width: usize, height: usize) -> Res
             .write_image_data(pixels)
             .context("cannot write PNG data")?;
     }
-    crate::atomic::persist(file, path)
+    Ok(file.commit()?)
 }
 
 /// `vtp sim controller`: serves MXT until Ctrl-C, reporting changes.

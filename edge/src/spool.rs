@@ -377,13 +377,12 @@ impl EpisodeWriter {
         self.write(&Record::End(end))?;
         self.sync()?;
         let marker = self.directory.join(COMPLETE_MARKER);
-        let temporary = self.directory.join(format!("{COMPLETE_MARKER}.tmp"));
-        fs::write(&temporary, format!("{}\n", self.steps)).map_err(io_error(&temporary))?;
-        File::open(&temporary)
-            .and_then(|file| file.sync_all())
-            .map_err(io_error(&temporary))?;
-        fs::rename(&temporary, &marker).map_err(io_error(&marker))?;
-        sync_directory(&self.directory)?;
+        vtp_files::write_atomically(
+            &marker,
+            format!("{}\n", self.steps).as_bytes(),
+            vtp_files::Access::Shared,
+        )
+        .map_err(|error| io_error(&error.path)(error.source))?;
         Ok(EpisodeSummary {
             path: self.directory.clone(),
             cell: self.start.cell.clone(),

@@ -12,7 +12,7 @@ use crate::store::{Registry, RegistryError, io_error, now_unix_ms, sync_director
 use crate::uploads::Staged;
 use sqlx::Row;
 use sqlx::sqlite::SqliteConnection;
-use std::io::{Read, Seek, SeekFrom, Write};
+use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use vtp_proto::ContentHash;
 use vtp_proto::registry::{ArtifactIdentity, MAX_ARTIFACT_CHUNK, SignedArtifactHash};
@@ -47,27 +47,11 @@ fn write_artifact_file(path: &Path, bytes: &[u8], hash: &ContentHash) -> Result<
     }
     let directory = path.parent().expect("artifact paths have a directory");
     std::fs::create_dir_all(directory).map_err(io_error(directory))?;
-    // Random: two writers of the same artifact never share a temporary file.
-    let suffix = crate::trust::new_nonce()?;
-    let temporary = directory.join(format!(
-        ".{}.{}.tmp",
-        hash,
-        suffix
-            .iter()
-            .map(|b| format!("{b:02x}"))
-            .collect::<String>()
-    ));
-    let written = (|| {
-        let mut file = std::fs::File::create(&temporary)?;
-        file.write_all(bytes)?;
-        file.sync_all()
-    })();
-    if let Err(error) = written {
-        let _ = std::fs::remove_file(&temporary);
-        return Err(io_error(&temporary)(error));
-    }
-    std::fs::rename(&temporary, path).map_err(io_error(path))?;
-    sync_directory(directory)
+    vtp_files::write_atomically(path, bytes, vtp_files::Access::Shared).map_err(written)
+}
+
+pub(crate) fn written(error: vtp_files::WriteError) -> RegistryError {
+    io_error(&error.path)(error.source)
 }
 
 /// Moves a staged upload to `path`. The rename replaces a file already

@@ -14,8 +14,7 @@ use sqlx::sqlite::{
     SqliteSynchronous,
 };
 use std::fmt::Display;
-use std::io::Write;
-use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
+use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
@@ -317,19 +316,8 @@ fn load_or_create_key(path: &Path) -> Result<RegistryKey, RegistryError> {
         }
         Err(error) if error.kind() == std::io::ErrorKind::NotFound => {
             let key = RegistryKey::generate()?;
-            let temporary = path.with_extension("key.tmp");
-            let mut file = std::fs::OpenOptions::new()
-                .write(true)
-                .create(true)
-                .truncate(true)
-                .mode(0o600)
-                .open(&temporary)
-                .map_err(io_error(&temporary))?;
-            file.write_all(&key.secret_bytes())
-                .and_then(|()| file.sync_all())
-                .map_err(io_error(&temporary))?;
-            std::fs::rename(&temporary, path).map_err(io_error(path))?;
-            sync_directory(path.parent().unwrap_or(Path::new(".")))?;
+            vtp_files::write_atomically(path, &key.secret_bytes(), vtp_files::Access::Private)
+                .map_err(crate::artifacts::written)?;
             Ok(key)
         }
         Err(error) => Err(io_error(path)(error)),
@@ -338,7 +326,5 @@ fn load_or_create_key(path: &Path) -> Result<RegistryKey, RegistryError> {
 
 /// Makes a rename in `directory` durable.
 pub(crate) fn sync_directory(directory: &Path) -> Result<(), RegistryError> {
-    std::fs::File::open(directory)
-        .and_then(|handle| handle.sync_all())
-        .map_err(io_error(directory))
+    vtp_files::sync_directory(directory).map_err(crate::artifacts::written)
 }

@@ -24,7 +24,6 @@ use crate::bpm::EpochReport;
 use crate::fit::{Demonstration, FitConfig, FitError, fit_model};
 use crate::queue::Job;
 use crate::store::{EpisodeInfo, Store, StoreError};
-use std::io::Write;
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -456,26 +455,12 @@ impl EpochReporter<'_> {
 /// over `path` and syncs the directory: after a crash `path` holds either
 /// nothing or all of `bytes`.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), JobError> {
-    let error = |source| JobError::Artifact {
-        path: path.to_owned(),
-        source,
-    };
-    // A bare file name has the empty path as its parent.
-    let directory = match path.parent() {
-        Some(parent) if !parent.as_os_str().is_empty() => parent,
-        _ => Path::new("."),
-    };
-    let file_name = path.file_name().unwrap_or_default().to_string_lossy();
-    let temporary = directory.join(format!(".{file_name}.partial"));
-    let mut file = std::fs::File::create(&temporary).map_err(error)?;
-    file.write_all(bytes).map_err(error)?;
-    file.sync_all().map_err(error)?;
-    drop(file);
-    std::fs::rename(&temporary, path).map_err(error)?;
-    std::fs::File::open(directory)
-        .and_then(|directory| directory.sync_all())
-        .map_err(error)?;
-    Ok(())
+    vtp_files::write_atomically(path, bytes, vtp_files::Access::Shared).map_err(|error| {
+        JobError::Artifact {
+            path: error.path,
+            source: error.source,
+        }
+    })
 }
 
 fn panic_text(payload: Box<dyn std::any::Any + Send>) -> String {

@@ -27,7 +27,11 @@ fn save_png(
         let mut writer = encoder.write_header()?;
         writer.write_image_data(data)?;
     }
-    crate::atomic::write(path, &bytes)
+    Ok(vtp_files::write_atomically(
+        path,
+        &bytes,
+        vtp_files::Access::Shared,
+    )?)
 }
 
 /// The mean image and the first principal components, side by side.
@@ -184,7 +188,9 @@ fn html_escape(text: &str) -> String {
 /// Writes `DIR/index.html` and its figures.
 pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let svg = |name: &str, text: String| crate::atomic::write(&dir.join(name), text.as_bytes());
+    let svg = |name: &str, text: String| {
+        vtp_files::write_atomically(&dir.join(name), text.as_bytes(), vtp_files::Access::Shared)
+    };
     svg("starts.svg", figures::starts(summary)?)?;
     svg("paths.svg", figures::paths(summary)?)?;
     pca_figure(summary, &dir.join("pca.png"))?;
@@ -316,7 +322,11 @@ pub fn write(dir: &Path, summary: &Summary) -> Result<()> {
         summary.ingest.records_backfilled,
         summary.ingest.duplicates_dropped
     );
-    crate::atomic::write(&dir.join("index.html"), html.as_bytes())
+    Ok(vtp_files::write_atomically(
+        &dir.join("index.html"),
+        html.as_bytes(),
+        vtp_files::Access::Shared,
+    )?)
 }
 
 #[cfg(test)]

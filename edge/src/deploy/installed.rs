@@ -9,8 +9,7 @@
 //! of an activation: a model file is written before the state names it.
 
 use super::DeployError;
-use std::fs::{self, File, OpenOptions};
-use std::io::Write;
+use std::fs;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use vtp_proto::deployment::{CellDeployment, InstalledModel};
@@ -232,25 +231,8 @@ impl InstalledModels {
 
 /// Temporary file, fsync, rename, fsync of the directory.
 pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DeployError> {
-    let temporary = path.with_extension("partial");
-    let write = || -> std::io::Result<()> {
-        let mut file = OpenOptions::new()
-            .write(true)
-            .create(true)
-            .truncate(true)
-            .open(&temporary)?;
-        file.write_all(bytes)?;
-        file.sync_all()?;
-        fs::rename(&temporary, path)?;
-        if let Some(parent) = path.parent() {
-            File::open(parent)?.sync_all()?;
-        }
-        Ok(())
-    };
-    write().map_err(|source| {
-        let _ = fs::remove_file(&temporary);
-        DeployError::io(path, source)
-    })
+    vtp_files::write_atomically(path, bytes, vtp_files::Access::Shared)
+        .map_err(|error| DeployError::io(&error.path, error.source))
 }
 
 /// The model playback uses, switched only between playbacks.
