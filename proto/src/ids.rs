@@ -173,3 +173,64 @@ mod tests {
         assert_eq!(name.as_str(), "good-id");
     }
 }
+
+/// One version of one model, written `NAME@VERSION` (e.g. `push@3`).
+#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+pub struct ModelVersion {
+    /// The model.
+    pub name: ModelName,
+    /// Its version number: 1 for the first registered, then +1 each time
+    /// (never reused).
+    pub version: u32,
+}
+
+impl ModelVersion {
+    /// `name@version`.
+    pub fn new(name: ModelName, version: u32) -> ModelVersion {
+        ModelVersion { name, version }
+    }
+}
+
+impl fmt::Display for ModelVersion {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(formatter, "{}@{}", self.name, self.version)
+    }
+}
+
+/// Why a string is not `NAME@VERSION`.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum ModelVersionError {
+    #[error("{0:?} is not NAME@VERSION (e.g. push@3)")]
+    NoAt(String),
+    #[error("{value:?}: {source}")]
+    BadName {
+        value: String,
+        #[source]
+        source: IdError,
+    },
+    #[error("{0:?}: the version must be a whole number from 1")]
+    BadVersion(String),
+}
+
+impl FromStr for ModelVersion {
+    type Err = ModelVersionError;
+    fn from_str(value: &str) -> Result<ModelVersion, ModelVersionError> {
+        let (name, version) = value
+            .rsplit_once('@')
+            .ok_or_else(|| ModelVersionError::NoAt(value.to_owned()))?;
+        let name = name.parse().map_err(|source| ModelVersionError::BadName {
+            value: value.to_owned(),
+            source,
+        })?;
+        // Digits only and no leading zero: `Display` and `FromStr` agree.
+        let canonical = !version.is_empty()
+            && version.bytes().all(|b| b.is_ascii_digit())
+            && !version.starts_with('0');
+        let version = version
+            .parse::<u32>()
+            .ok()
+            .filter(|_| canonical)
+            .ok_or_else(|| ModelVersionError::BadVersion(value.to_owned()))?;
+        Ok(ModelVersion { name, version })
+    }
+}

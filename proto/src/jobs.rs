@@ -17,7 +17,7 @@
 
 use crate::ids::{CellId, TaskId};
 use crate::model::{BpmParams, ContentHash, LightingMeasure, StopReason};
-use crate::registry::ModelVersion;
+use crate::ids::ModelVersion;
 use crate::wire::WireMessage;
 use serde::{Deserialize, Serialize};
 use std::fmt;

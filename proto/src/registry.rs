@@ -14,13 +14,12 @@
 //! The registry's queryable answers [`RegistryRequest`] with
 //! [`RegistryResponse`]; its record types are in [`status`].
 
-use crate::ids::{CellId, IdError, ModelName, TaskId};
+use crate::ids::{CellId, ModelName, TaskId};
 use crate::jobs::{JobId, JobResult, JobSpec};
 use crate::model::{ContentHash, StopReason};
 use crate::wire::WireMessage;
 use serde::{Deserialize, Serialize};
 use std::fmt;
-use std::str::FromStr;
 
 pub mod status;
 
@@ -35,66 +34,9 @@ pub const PUBLIC_KEY_LEN: usize = 32;
 /// Length of an ed25519 signature.
 pub const SIGNATURE_LEN: usize = 64;
 
-/// One version of one model, written `NAME@VERSION` (e.g. `push@3`).
-#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
-pub struct ModelVersion {
-    /// The model.
-    pub name: ModelName,
-    /// Its version number: 1 for the first registered, then +1 each time
-    /// (never reused).
-    pub version: u32,
-}
-
-impl ModelVersion {
-    /// `name@version`.
-    pub fn new(name: ModelName, version: u32) -> ModelVersion {
-        ModelVersion { name, version }
-    }
-}
-
-impl fmt::Display for ModelVersion {
-    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(formatter, "{}@{}", self.name, self.version)
-    }
-}
-
-/// Why a string is not `NAME@VERSION`.
-#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-pub enum ModelVersionError {
-    #[error("{0:?} is not NAME@VERSION (e.g. push@3)")]
-    NoAt(String),
-    #[error("{value:?}: {source}")]
-    BadName {
-        value: String,
-        #[source]
-        source: IdError,
-    },
-    #[error("{0:?}: the version must be a whole number from 1")]
-    BadVersion(String),
-}
-
-impl FromStr for ModelVersion {
-    type Err = ModelVersionError;
-    fn from_str(value: &str) -> Result<ModelVersion, ModelVersionError> {
-        let (name, version) = value
-            .rsplit_once('@')
-            .ok_or_else(|| ModelVersionError::NoAt(value.to_owned()))?;
-        let name = name.parse().map_err(|source| ModelVersionError::BadName {
-            value: value.to_owned(),
-            source,
-        })?;
-        // Digits only and no leading zero: `Display` and `FromStr` agree.
-        let canonical = !version.is_empty()
-            && version.bytes().all(|b| b.is_ascii_digit())
-            && !version.starts_with('0');
-        let version = version
-            .parse::<u32>()
-            .ok()
-            .filter(|_| canonical)
-            .ok_or_else(|| ModelVersionError::BadVersion(value.to_owned()))?;
-        Ok(ModelVersion { name, version })
-    }
-}
+// `NAME@VERSION` lives with the other IDs, where the jobs' messages reach
+// it without depending on the registry's.
+pub use crate::ids::{ModelVersion, ModelVersionError};
 
 /// A rollout's number in the registry (a rollback is a rollout too), never
 /// reused.
