@@ -19,7 +19,8 @@ pub struct TrainArgs {
     /// The cell whose demonstrations to train on.
     #[arg(long)]
     cell: String,
-    /// The task.
+    /// The task to learn: the job trains on the cell's complete
+    /// demonstrations of it.
     #[arg(long, default_value = "push")]
     task: String,
     /// Episode numbers to use (default: every complete demonstration of

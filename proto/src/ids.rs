@@ -177,7 +177,7 @@ mod tests {
 /// One version of one model, written `NAME@VERSION` (e.g. `push@3`).
 #[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 pub struct ModelVersion {
-    /// The model.
+    /// The model's name, shared by all its versions.
     pub name: ModelName,
     /// Its version number: 1 for the first registered, then +1 each time
     /// (never reused).

@@ -310,7 +310,7 @@ impl WireMessage for JobResult {
 /// One job as the queue holds it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct JobStatus {
-    /// The job.
+    /// Its number in the trainer's queue.
     pub id: JobId,
     /// What it trains.
     pub spec: JobSpec,
@@ -434,7 +434,7 @@ impl fmt::Display for JobPhase {
 /// How far a job is, published while it runs.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct JobProgress {
-    /// The job.
+    /// Which job progressed (every job's progress shares one key prefix).
     pub job: JobId,
     /// Its cell, so a cell's operator can follow only their jobs.
     pub cell: CellId,
@@ -476,7 +476,7 @@ pub enum JobRequest {
     Status(JobId),
     /// Cancel a queued job now, or stop a running one.
     Cancel {
-        /// The job.
+        /// The job to cancel.
         job: JobId,
         /// Who asks, for the job's record.
         requested_by: String,
@@ -492,7 +492,7 @@ pub enum JobRequest {
     /// [`MAX_ARTIFACT_CHUNK`]) from `offset`, so that a large model travels
     /// in pieces that show progress and resume after a drop.
     Artifact {
-        /// The job.
+        /// The job whose model is fetched.
         job: JobId,
         /// First byte wanted.
         offset: u64,
@@ -532,7 +532,8 @@ pub enum JobResponse {
     Refused(String),
     /// A piece of a job's model artifact.
     ArtifactChunk {
-        /// The job.
+        /// The job whose model this is a piece of (the asker may fetch
+        /// several at once).
         job: JobId,
         /// Where in the artifact `bytes` start.
         offset: u64,

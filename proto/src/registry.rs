@@ -370,7 +370,7 @@ pub enum RegistryRequest {
     },
     /// Put one cell back on an earlier version.
     RollbackCell {
-        /// The cell.
+        /// The cell to put back.
         cell: CellId,
         /// This version; `None` for the one before the current in its
         /// history.
@@ -417,7 +417,7 @@ pub enum RegistryRequest {
     },
     /// Register an uploaded artifact as the next version of `name`.
     Register {
-        /// The model.
+        /// The model this becomes the next version of.
         name: ModelName,
         /// The task it plays (the same for every version of a model).
         task: TaskId,

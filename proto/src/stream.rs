@@ -86,7 +86,7 @@ pub struct SpoolEpisode {
 /// What a cell's spool holds that the trainer has not confirmed complete.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct EpisodeAnnounce {
-    /// The cell.
+    /// The cell that recorded the episode (episode numbers are per cell).
     pub cell: CellId,
     /// Its unconfirmed episodes, oldest first.
     pub episodes: Vec<SpoolEpisode>,
@@ -118,7 +118,7 @@ impl WireMessage for BackfillRequest {
 /// What the trainer has durably stored of one episode.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Commit {
-    /// The cell.
+    /// The cell whose episode the trainer holds.
     pub cell: CellId,
     /// Episode number.
     pub episode: u64,

@@ -27,7 +27,7 @@ pub use machine::{IssuedOrder, ReportEffect, ResumeSummary};
 
 /// One cell of a rollout about to be created.
 struct PlannedCell {
-    /// The cell.
+    /// The cell to order.
     cell: CellId,
     /// What it is to run.
     target: ModelVersion,

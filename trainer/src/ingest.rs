@@ -74,7 +74,7 @@ enum Input {
 /// An episode that just became complete in the store.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct CompletedEpisode {
-    /// The cell.
+    /// The cell that recorded it: auto-training is per cell and task.
     pub cell: CellId,
     /// Its episode number.
     pub episode: u64,

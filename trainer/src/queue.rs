@@ -56,7 +56,7 @@ pub enum QueueError {
 /// A job claimed to run.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Job {
-    /// The job.
+    /// Its number, given at submission and never reused.
     pub id: JobId,
     /// What to train.
     pub spec: JobSpec,

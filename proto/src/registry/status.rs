@@ -186,7 +186,7 @@ named_states!(DeploymentState, "deployment state", {
 /// One model and its newest version.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ModelSummary {
-    /// The model.
+    /// Which model the row is about.
     pub name: ModelName,
     /// The task its versions play.
     pub task: TaskId,
@@ -220,7 +220,8 @@ pub struct VersionInfo {
 /// A cell as the registry knows it.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct CellStatus {
-    /// The cell.
+    /// Which cell this row is about (the registry lists every cell it has
+    /// seen).
     pub cell: CellId,
     /// Its liveliness token is present.
     pub online: bool,
@@ -235,7 +236,7 @@ pub struct CellStatus {
 /// One cell of a rollout.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RolloutCellStatus {
-    /// The cell.
+    /// The cell this part of the rollout orders.
     pub cell: CellId,
     /// The version this rollout puts on it.
     pub target: ModelVersion,
@@ -281,7 +282,7 @@ pub struct RolloutStatus {
 /// where.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct DeploymentRecord {
-    /// The cell.
+    /// The cell the order went to.
     pub cell: CellId,
     /// The version ordered.
     pub model: ModelVersion,
