@@ -15,9 +15,9 @@
 //! tagged, versioned encoding, so a row written by older software is
 //! refused by name instead of misread.
 
+use crate::ids::ModelVersion;
 use crate::ids::{CellId, TaskId};
 use crate::model::{BpmParams, ContentHash, LightingMeasure, StopReason};
-use crate::ids::ModelVersion;
 use crate::wire::WireMessage;
 use serde::{Deserialize, Serialize};
 use std::fmt;

@@ -18,6 +18,8 @@
 pub mod auth;
 pub mod deployment;
 pub mod episode;
+#[cfg(any(test, feature = "test-support"))]
+pub mod fixture;
 pub mod ids;
 pub mod jobs;
 pub mod keys;

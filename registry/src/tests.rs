@@ -13,10 +13,7 @@ use vtp_proto::ids::CellId;
 use vtp_proto::registry::{
     DeploymentOrder, DeploymentOutcome, DeploymentReport, Lineage, ModelVersion,
 };
-use vtp_proto::{
-    BpmParams, Envelope, Goal, ImageSize, LightingMeasure, Model, Network, NoveltyReference,
-    PcaBasis, Preprocessing, StopReason, Termination, TrainingMeta,
-};
+use vtp_proto::{ImageSize, Model};
 
 pub(crate) fn cell(name: &str) -> CellId {
     name.parse().unwrap()
@@ -28,67 +25,13 @@ pub(crate) fn push(version: u32) -> ModelVersion {
 
 /// A tiny valid model; `tag` makes its bytes (and hash) distinct.
 pub(crate) fn model_bytes(tag: &str) -> Vec<u8> {
-    Model {
-        image: ImageSize {
+    vtp_proto::fixture::small_model(
+        ImageSize {
             width: 2,
             height: 1,
         },
-        preprocessing: Preprocessing::None,
-        pca: PcaBasis {
-            component_count: 1,
-            mean: vec![1.0, 2.0],
-            components: vec![0.5, 0.5],
-            eigenvalues: vec![1.0],
-            total_variance: 1.0,
-        },
-        network: Network {
-            inputs: 3,
-            hidden: 1,
-            outputs: 2,
-            hidden_weights: vec![0.1, 0.2, 0.3],
-            hidden_bias: vec![0.0],
-            output_weights: vec![1.0, -1.0],
-            output_bias: vec![0.0, 0.0],
-            input_mean: vec![0.0; 3],
-            input_scale: vec![1.0; 3],
-            output_mean: vec![0.0; 2],
-            output_scale: vec![1.0; 2],
-        },
-        termination: Termination {
-            score_threshold: 400.0,
-            position_threshold_mm: 1.5,
-            goals: vec![Goal {
-                scores: vec![1.0],
-                hand_mm: [300.0, 0.0],
-            }],
-        },
-        novelty: NoveltyReference {
-            sample_count: 1,
-            samples: vec![1.0],
-            spread: 1.0,
-            stop_threshold: 1.0,
-        },
-        envelope: Envelope {
-            max_step_mm: 1.5,
-            hand_min_mm: [200.0, -30.0],
-            hand_max_mm: [300.0, 40.0],
-        },
-        training: TrainingMeta {
-            frames: 1,
-            training_images: 1,
-            demonstrations: 1,
-            lighting: LightingMeasure::None,
-            bpm: BpmParams::default(),
-            epochs: 1,
-            final_residual: 0.5,
-            stop_reason: StopReason::Converged,
-            pca_seconds: 0.0,
-            bpm_seconds: 0.0,
-            trainer_version: tag.into(),
-        },
-        probes: Vec::new(),
-        calibration: None,
-    }
+        tag,
+    )
     .encode()
 }
 

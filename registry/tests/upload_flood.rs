@@ -13,10 +13,7 @@ use tokio_util::sync::CancellationToken;
 use vtp_bus::{BusConfig, free_loopback_endpoint};
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{MAX_ARTIFACT_CHUNK, RegistryRequest, RegistryResponse};
-use vtp_proto::{
-    BpmParams, ContentHash, Envelope, Goal, ImageSize, LightingMeasure, Model, Network,
-    NoveltyReference, PcaBasis, Preprocessing, StopReason, Termination, TrainingMeta,
-};
+use vtp_proto::{ContentHash, ImageSize};
 use vtp_registry::client::{ClientError, RegistryClient};
 use vtp_registry::service::{
     MAX_UPLOAD_BYTES_PER_IDENTITY, MAX_UPLOADS, RegistryConfig, RegistryService,
@@ -69,67 +66,13 @@ fn staged_on_disk(data: &Path) -> (u64, u64) {
 
 /// A tiny valid model.
 fn small_model() -> Vec<u8> {
-    Model {
-        image: ImageSize {
+    vtp_proto::fixture::small_model(
+        ImageSize {
             width: 2,
             height: 1,
         },
-        preprocessing: Preprocessing::None,
-        pca: PcaBasis {
-            component_count: 1,
-            mean: vec![1.0, 2.0],
-            components: vec![0.5, 0.5],
-            eigenvalues: vec![1.0],
-            total_variance: 1.0,
-        },
-        network: Network {
-            inputs: 3,
-            hidden: 1,
-            outputs: 2,
-            hidden_weights: vec![0.1, 0.2, 0.3],
-            hidden_bias: vec![0.0],
-            output_weights: vec![1.0, -1.0],
-            output_bias: vec![0.0, 0.0],
-            input_mean: vec![0.0; 3],
-            input_scale: vec![1.0; 3],
-            output_mean: vec![0.0; 2],
-            output_scale: vec![1.0; 2],
-        },
-        termination: Termination {
-            score_threshold: 400.0,
-            position_threshold_mm: 1.5,
-            goals: vec![Goal {
-                scores: vec![1.0],
-                hand_mm: [300.0, 0.0],
-            }],
-        },
-        novelty: NoveltyReference {
-            sample_count: 1,
-            samples: vec![1.0],
-            spread: 1.0,
-            stop_threshold: 1.0,
-        },
-        envelope: Envelope {
-            max_step_mm: 1.5,
-            hand_min_mm: [200.0, -30.0],
-            hand_max_mm: [300.0, 40.0],
-        },
-        training: TrainingMeta {
-            frames: 1,
-            training_images: 1,
-            demonstrations: 1,
-            lighting: LightingMeasure::None,
-            bpm: BpmParams::default(),
-            epochs: 1,
-            final_residual: 0.5,
-            stop_reason: StopReason::Converged,
-            pca_seconds: 0.0,
-            bpm_seconds: 0.0,
-            trainer_version: "flood".into(),
-        },
-        probes: Vec::new(),
-        calibration: None,
-    }
+        "flood",
+    )
     .encode()
 }
 

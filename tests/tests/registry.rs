@@ -20,10 +20,7 @@ use vtp_proto::registry::{
     DeploymentOutcome, DeploymentReport, Lineage, ModelVersion, RegistryResponse, RolloutId,
     RolloutState, RolloutStrategy, SignedOrder,
 };
-use vtp_proto::{
-    BpmParams, ContentHash, Envelope, Goal, ImageSize, LightingMeasure, Model, Network,
-    NoveltyReference, PcaBasis, Preprocessing, StopReason, Termination, TrainingMeta,
-};
+use vtp_proto::{ContentHash, ImageSize};
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
 use vtp_registry::trust::{ReplayGuard, verify_artifact_bytes, verify_order};
@@ -42,66 +39,7 @@ const STEP_TIMEOUT: Duration = Duration::from_secs(60);
 /// A valid model of `width` x `height` pixels; `tag` makes its bytes
 /// distinct.
 fn model_bytes(tag: &str, width: u32, height: u32) -> Vec<u8> {
-    let pixels = (width * height) as usize;
-    Model {
-        image: ImageSize { width, height },
-        preprocessing: Preprocessing::None,
-        pca: PcaBasis {
-            component_count: 1,
-            mean: (0..pixels).map(|i| (i % 251) as f32).collect(),
-            components: vec![0.5; pixels],
-            eigenvalues: vec![1.0],
-            total_variance: 1.0,
-        },
-        network: Network {
-            inputs: 3,
-            hidden: 1,
-            outputs: 2,
-            hidden_weights: vec![0.1, 0.2, 0.3],
-            hidden_bias: vec![0.0],
-            output_weights: vec![1.0, -1.0],
-            output_bias: vec![0.0, 0.0],
-            input_mean: vec![0.0; 3],
-            input_scale: vec![1.0; 3],
-            output_mean: vec![0.0; 2],
-            output_scale: vec![1.0; 2],
-        },
-        termination: Termination {
-            score_threshold: 400.0,
-            position_threshold_mm: 1.5,
-            goals: vec![Goal {
-                scores: vec![1.0],
-                hand_mm: [300.0, 0.0],
-            }],
-        },
-        novelty: NoveltyReference {
-            sample_count: 1,
-            samples: vec![1.0],
-            spread: 1.0,
-            stop_threshold: 1.0,
-        },
-        envelope: Envelope {
-            max_step_mm: 1.5,
-            hand_min_mm: [200.0, -30.0],
-            hand_max_mm: [300.0, 40.0],
-        },
-        training: TrainingMeta {
-            frames: 1,
-            training_images: 1,
-            demonstrations: 1,
-            lighting: LightingMeasure::None,
-            bpm: BpmParams::default(),
-            epochs: 1,
-            final_residual: 0.5,
-            stop_reason: StopReason::Converged,
-            pca_seconds: 0.0,
-            bpm_seconds: 0.0,
-            trainer_version: tag.into(),
-        },
-        probes: Vec::new(),
-        calibration: None,
-    }
-    .encode()
+    vtp_proto::fixture::small_model(ImageSize { width, height }, tag).encode()
 }
 
 fn lineage(cell: &CellId) -> Lineage {
