@@ -3,10 +3,14 @@
 //!
 //! Per tick: frame -> `Policy::step` (the model's preprocessing, factor
 //! scores, MLP(FS(t), Movement(t-1)), eq. 3, novelty) -> clamp Movement(t)
-//! to the taught envelope (largest taught step; taught hand workspace plus
-//! a margin) -> the driver's target. The loop stops when eq. 3 holds, on a
-//! safety stop, or at the time limit; on any stop other than eq. 3 the
-//! driver is halted (no MOVE after the current controller cycle).
+//! to the largest taught step -> the driver's target, if it lies in the
+//! taught workspace (the demonstrations' hand range plus
+//! [`TAUGHT_WORKSPACE_MARGIN_MM`]; the driver adds the RV-1A's reach). The
+//! loop stops when eq. 3 holds, on a safety stop (a target outside the
+//! taught workspace is one), or at the time limit; on any stop other than
+//! eq. 3 the driver is halted (no MOVE after the current controller
+//! cycle). A hand that starts outside the taught workspace is refused
+//! before anything moves.
 //!
 //! Conventional teaching/playback (`replay`) sends a recorded episode's
 //! movements open loop, for the paper's comparison.
@@ -19,7 +23,12 @@ use serde::Serialize;
 use std::time::{Duration, Instant};
 use vtp_policy::termination::position_error;
 use vtp_policy::{ComponentPrecision, Policy, PolicyError};
-use vtp_proto::{Envelope, Model};
+use vtp_proto::Model;
+
+mod cause;
+mod workspace;
+pub use cause::StopCause;
+pub use workspace::{TAUGHT_WORKSPACE_MARGIN_MM, TaughtWorkspace, advance_target, clamp_step};
 
 /// How playback runs and when it stops.
 #[derive(Clone, Debug)]
@@ -36,7 +45,8 @@ pub struct PlaybackConfig {
     pub frame_timeout: Duration,
     /// A tick's own computation longer than this stops.
     pub max_compute: Duration,
-    /// Margin around the taught hand workspace, mm.
+    /// Margin around the demonstrations' hand range, mm: a target outside
+    /// it stops playback (default [`TAUGHT_WORKSPACE_MARGIN_MM`]).
     pub workspace_margin_mm: f32,
     /// Allowed step as a multiple of the largest taught step.
     pub step_margin: f32,
@@ -88,7 +98,7 @@ impl Default for PlaybackConfig {
             max_divergence_mm: 5.0,
             frame_timeout: Duration::from_millis(100),
             max_compute: Duration::from_millis(20),
-            workspace_margin_mm: 20.0,
+            workspace_margin_mm: TAUGHT_WORKSPACE_MARGIN_MM,
             step_margin: 1.2,
             progress_window: 60,
             progress_view_fraction: 0.02,
@@ -120,137 +130,6 @@ impl PlaybackConfig {
 
 /// Loop-overrun and frame-timeout limits in lockstep simulation.
 const LOCKSTEP_LIMIT: Duration = Duration::from_secs(5);
-
-/// Why playback stopped. Serialised with its kind in snake case under
-/// `"kind"` and its numbers beside it (a stable form for JSON readers);
-/// `Display` says it in words for people.
-#[derive(Clone, Debug, PartialEq, Serialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum StopCause {
-    /// Eq. 3 held: the goal is reached.
-    Terminated,
-    /// The view is unlike anything taught (novelty above the level).
-    Novelty { novelty: f32, limit: f32 },
-    /// The hand does not follow the command (collision, slip).
-    Divergence { divergence_mm: f32, limit_mm: f32 },
-    /// No frame in time.
-    FrameTimeout { waited_ms: f64, limit_ms: f64 },
-    /// A tick's computation took too long.
-    LoopOverrun { compute_ms: f64, limit_ms: f64 },
-    /// The operator pressed stop or emergency stop.
-    Operator,
-    /// The watchdog: neither the view nor the hand came closer to a goal
-    /// for `seconds`; the closest view was `closest_score_error` (dE_S) at
-    /// `closest_step`.
-    NoProgress {
-        seconds: f32,
-        closest_score_error: f32,
-        closest_step: u64,
-    },
-    /// The hand went `past_mm` past every goal along its demonstration's
-    /// approach: the part is being pushed past the goal.
-    Overrun { past_mm: f32, limit_mm: f32 },
-    /// The hand, after coming within `closest_mm` of a goal, is
-    /// `retreated_mm` farther from every goal.
-    Retreat { retreated_mm: f32, closest_mm: f32 },
-    /// With the hand `hand_mm` from the goal the view was `fraction` of
-    /// the demonstrations' dE_S there: the part is ahead of the hand.
-    PartAhead { fraction: f32, hand_mm: f32 },
-    /// The time limit passed.
-    TimeLimit { steps: u64 },
-    /// A replayed episode ended.
-    ReplayEnded,
-}
-
-impl StopCause {
-    /// Whether the robot was halted for it (everything but reaching the
-    /// goal or the end of a replay).
-    pub fn is_safety_stop(&self) -> bool {
-        !matches!(self, StopCause::Terminated | StopCause::ReplayEnded)
-    }
-
-    /// A short name of the kind, without numbers, for tallies.
-    pub fn name(&self) -> &'static str {
-        match self {
-            StopCause::Terminated => "reached the goal",
-            StopCause::Novelty { .. } => "novelty stop",
-            StopCause::Divergence { .. } => "divergence stop",
-            StopCause::FrameTimeout { .. } => "camera timeout",
-            StopCause::LoopOverrun { .. } => "loop overrun",
-            StopCause::Operator => "operator stop",
-            StopCause::NoProgress { .. } => "no progress",
-            StopCause::Overrun { .. } => "overrun",
-            StopCause::Retreat { .. } => "moving away",
-            StopCause::PartAhead { .. } => "part ahead of the hand",
-            StopCause::TimeLimit { .. } => "time limit",
-            StopCause::ReplayEnded => "replay ended",
-        }
-    }
-}
-
-impl std::fmt::Display for StopCause {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            StopCause::Terminated => write!(f, "reached the goal (eq. 3 held)"),
-            StopCause::Novelty { novelty, limit } => write!(
-                f,
-                "the view is unlike anything taught (novelty {novelty:.3}, limit {limit:.3})"
-            ),
-            StopCause::Divergence {
-                divergence_mm,
-                limit_mm,
-            } => write!(
-                f,
-                "the hand does not follow the command ({divergence_mm:.1} mm off, limit {limit_mm:.1} mm): a collision or a slip"
-            ),
-            StopCause::FrameTimeout {
-                waited_ms,
-                limit_ms,
-            } => write!(
-                f,
-                "no camera frame for {waited_ms:.0} ms (limit {limit_ms:.0} ms)"
-            ),
-            StopCause::LoopOverrun {
-                compute_ms,
-                limit_ms,
-            } => write!(
-                f,
-                "a control tick took {compute_ms:.1} ms (limit {limit_ms:.1} ms)"
-            ),
-            StopCause::Operator => write!(f, "stopped by the operator"),
-            StopCause::NoProgress {
-                seconds,
-                closest_score_error,
-                closest_step,
-            } => write!(
-                f,
-                "no progress towards the goal for {seconds:.1} s (closest view dE_S {closest_score_error:.0} at step {closest_step})"
-            ),
-            StopCause::Overrun { past_mm, limit_mm } => write!(
-                f,
-                "the hand went {past_mm:.1} mm past the goal (limit {limit_mm:.1} mm): the part is being pushed past it"
-            ),
-            StopCause::Retreat {
-                retreated_mm,
-                closest_mm,
-            } => write!(
-                f,
-                "the hand is moving away from the goal ({retreated_mm:.1} mm farther than its closest, {closest_mm:.1} mm): the part is not where it can be pushed to the goal"
-            ),
-            StopCause::PartAhead { fraction, hand_mm } => write!(
-                f,
-                "the view is nearer the goal than the hand is ({:.0} % of the demonstrations' dE_S with the hand {hand_mm:.1} mm from the goal, less T_P): the part is ahead of the hand, not in it",
-                fraction * 100.0
-            ),
-            StopCause::TimeLimit { steps } => write!(
-                f,
-                "time limit: {steps} steps ({:.0} s) without reaching the goal",
-                *steps as f64 / TICKS_PER_SECOND
-            ),
-            StopCause::ReplayEnded => write!(f, "the recorded episode ended"),
-        }
-    }
-}
 
 /// The loop's rate.
 pub const TICKS_PER_SECOND: f64 = 30.0;
@@ -629,6 +508,14 @@ pub enum PlaybackError {
         model: vtp_proto::ImageSize,
         camera: vtp_proto::ImageSize,
     },
+    #[error(
+        "the hand starts at ({:.1}, {:.1}) mm, outside the taught workspace ({workspace}): refused before moving",
+        hand_mm[0], hand_mm[1]
+    )]
+    StartOutsideTaughtWorkspace {
+        hand_mm: [f32; 2],
+        workspace: TaughtWorkspace,
+    },
     #[error("camera: {0}")]
     Camera(#[from] CameraError),
     #[error("robot: {0}")]
@@ -697,10 +584,17 @@ pub fn play(
             camera: camera.image(),
         });
     }
+    let mut target = robot.status().commanded_mm;
+    let workspace = TaughtWorkspace::of(&model.envelope, config.workspace_margin_mm);
+    if !workspace.contains([target[0], target[1]]) {
+        return Err(PlaybackError::StartOutsideTaughtWorkspace {
+            hand_mm: [target[0], target[1]],
+            workspace,
+        });
+    }
     let mut policy = Policy::new(model, config.precision)?;
     let mut monitor = SafetyMonitor::for_model(config, model);
     let mut frame = vec![0u8; model.image.pixels()];
-    let mut target = robot.status().commanded_mm;
     let mut previous = [0f32; 2];
     let mut path = Vec::new();
     let mut timing = Timing(Vec::new());
@@ -757,40 +651,15 @@ pub fn play(
             let closest = monitor.closest_view();
             return Ok(timing.outcome(cause, started, errors, closest, path));
         }
-        let movement = clamp_to_envelope(config, &model.envelope, &mut target, step.movement);
+        let movement = clamp_step(config, &model.envelope, step.movement);
+        if let Err(cause) = advance_target(&workspace, &mut target, movement) {
+            robot.halt();
+            let closest = monitor.closest_view();
+            return Ok(timing.outcome(cause, started, errors, closest, path));
+        }
         robot.set_target(target)?;
         previous = movement;
     }
-}
-
-/// Clamps the network's `movement` to the taught envelope (its length to
-/// `step_margin` x the largest taught step, then the target to the taught
-/// hand workspace plus `workspace_margin_mm`), moves `target` (x, y first)
-/// by it and returns the movement made: Movement(t - 1) of the next step.
-pub fn clamp_to_envelope(
-    config: &PlaybackConfig,
-    envelope: &Envelope,
-    target: &mut [f32],
-    movement: [f32; 2],
-) -> [f32; 2] {
-    let max_step = envelope.max_step_mm * config.step_margin;
-    let margin = config.workspace_margin_mm;
-    let mut movement = movement;
-    let length = movement[0].hypot(movement[1]);
-    if length > max_step {
-        movement = [
-            movement[0] * max_step / length,
-            movement[1] * max_step / length,
-        ];
-    }
-    for axis in 0..2 {
-        let low = envelope.hand_min_mm[axis] - margin;
-        let high = envelope.hand_max_mm[axis] + margin;
-        let wanted = (target[axis] + movement[axis]).clamp(low, high);
-        movement[axis] = wanted - target[axis];
-        target[axis] = wanted;
-    }
-    movement
 }
 
 /// Conventional teaching/playback: the episode's movements, open loop,

@@ -310,7 +310,8 @@ pub struct NoveltyReference {
     pub stop_threshold: f32,
 }
 
-/// The taught envelope: playback clamps its commands to it.
+/// The taught envelope: playback clamps its steps to it and refuses or
+/// stops a hand target outside its hand range (plus a margin).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Envelope {
     /// Largest movement of one step in the demonstrations, mm.

@@ -29,7 +29,7 @@
 
 use std::ops::ControlFlow;
 use std::sync::Mutex;
-use vtp_edge::playback::{PlaybackConfig, clamp_to_envelope};
+use vtp_edge::playback::{PlaybackConfig, TaughtWorkspace, advance_target, clamp_step};
 use vtp_policy::{ComponentPrecision, Policy};
 use vtp_proto::{ImageSize, LightingMeasure, Model};
 use vtp_sim::camera::{Camera, CameraConfig};
@@ -531,7 +531,12 @@ fn play(
             cause = format!("{} [closest {closest:.0}@{at}]", stop.name());
             break;
         }
-        let movement = clamp_to_envelope(&clamp, &model.envelope, &mut target, decision.movement);
+        let movement = clamp_step(&clamp, &model.envelope, decision.movement);
+        let workspace = TaughtWorkspace::of(&model.envelope, clamp.workspace_margin_mm);
+        if let Err(stop) = advance_target(&workspace, &mut target, movement) {
+            cause = stop.name().into();
+            break;
+        }
         world.step(target);
         previous = movement;
     }

@@ -225,15 +225,108 @@ fn stop_causes_read_as_words_and_serialise_by_kind() {
         StopCause::TimeLimit { steps: 1800 }.to_string(),
         "time limit: 1800 steps (60 s) without reaching the goal"
     );
+    let outside = StopCause::OutsideTaughtWorkspace {
+        target_mm: [181.0, -52.5],
+        workspace: TaughtWorkspace::of(&taught_envelope(), TAUGHT_WORKSPACE_MARGIN_MM),
+    };
+    assert_eq!(
+        outside.to_string(),
+        "the next target (181.0, -52.5) mm lies outside the taught workspace (x 180.0 to 360.0 mm, \
+         y -50.0 to 70.0 mm: the demonstrations' hand range and a 20 mm margin); the hand was held"
+    );
     for cause in [
         StopCause::Terminated,
         StopCause::Operator,
         StopCause::ReplayEnded,
         StopCause::TimeLimit { steps: 3 },
+        outside,
     ] {
         let text = cause.to_string();
         assert!(!text.contains('{') && !text.contains("::"), "{text}");
     }
+}
+
+/// The two demonstrations' hand range: x 200-340 mm, y -30-50 mm.
+fn taught_envelope() -> vtp_proto::Envelope {
+    vtp_proto::Envelope {
+        max_step_mm: 3.0,
+        hand_min_mm: [200.0, -30.0],
+        hand_max_mm: [340.0, 50.0],
+    }
+}
+
+#[test]
+fn the_taught_workspace_is_the_demonstrations_range_and_the_margin() {
+    let workspace = TaughtWorkspace::of(&taught_envelope(), TAUGHT_WORKSPACE_MARGIN_MM);
+    assert_eq!(workspace.low_mm, [180.0, -50.0]);
+    assert_eq!(workspace.high_mm, [360.0, 70.0]);
+    for inside in [[180.0, -50.0], [360.0, 70.0], [270.0, 10.0], [200.0, 65.0]] {
+        assert!(workspace.contains(inside), "{inside:?}");
+    }
+    for outside in [
+        [179.9, 10.0],
+        [360.1, 10.0],
+        [270.0, -50.1],
+        [270.0, 70.1],
+        [f32::NAN, 10.0],
+        [270.0, f32::INFINITY],
+    ] {
+        assert!(!workspace.contains(outside), "{outside:?}");
+    }
+    // Every start of the scenario's spreads lies inside (the margin's
+    // reason), with a model taught on exactly the demonstrations' starts.
+    let scenario = TaughtWorkspace::of(
+        &vtp_proto::Envelope {
+            hand_min_mm: crate::scenario::DEMONSTRATION_STARTS[0].hand_mm,
+            hand_max_mm: crate::scenario::DEMONSTRATION_STARTS[1].hand_mm,
+            ..taught_envelope()
+        },
+        TAUGHT_WORKSPACE_MARGIN_MM,
+    );
+    let spreads = crate::scenario::spread_starts(false)
+        .into_iter()
+        .map(|(start, _)| start)
+        .chain(crate::scenario::trust_starts(
+            crate::scenario::TRUST_SEED,
+            crate::scenario::TRUST_STARTS,
+        ));
+    for start in spreads {
+        assert!(scenario.contains(start.hand_mm), "{:?}", start.hand_mm);
+    }
+}
+
+#[test]
+fn a_step_out_of_the_taught_workspace_stops_and_leaves_the_target() {
+    let config = PlaybackConfig::default();
+    let envelope = taught_envelope();
+    let workspace = TaughtWorkspace::of(&envelope, config.workspace_margin_mm);
+    // Inside: the target moves by the (clamped) step, z untouched.
+    let mut target = [358.0, 10.0, 24.0];
+    let step = clamp_step(&config, &envelope, [1.5, 0.0]);
+    assert_eq!(step, [1.5, 0.0]);
+    advance_target(&workspace, &mut target, step).unwrap();
+    assert_eq!(target, [359.5, 10.0, 24.0]);
+    // A step that is too long is shortened to 1.2 x the largest taught one.
+    let long = clamp_step(&config, &envelope, [30.0, 40.0]);
+    assert!((long[0].hypot(long[1]) - 3.6).abs() < 1e-5, "{long:?}");
+    // The next step would leave: stop, the target stays where it was.
+    let cause = advance_target(&workspace, &mut target, [1.0, 0.0]).unwrap_err();
+    assert_eq!(
+        cause,
+        StopCause::OutsideTaughtWorkspace {
+            target_mm: [360.5, 10.0],
+            workspace,
+        }
+    );
+    assert!(cause.is_safety_stop());
+    assert_eq!(target, [359.5, 10.0, 24.0]);
+    // So does a movement the network got wrong (NaN).
+    assert!(advance_target(&workspace, &mut target, [f32::NAN, 0.0]).is_err());
+    assert_eq!(target, [359.5, 10.0, 24.0]);
+    assert_eq!(
+        serde_json::to_value(&cause).unwrap()["kind"],
+        "outside_taught_workspace"
+    );
 }
 
 #[test]
@@ -571,6 +664,66 @@ fn novelty_and_time_limit_stop_and_halt_the_robot() {
     assert_eq!(outcome.hand_path_mm.len(), 5);
     assert!(outcome.compute_ms_max > 0.0);
     driver.stop().unwrap();
+}
+
+#[test]
+fn playback_refuses_a_start_outside_the_taught_workspace_and_stops_at_its_edge() {
+    let taught = taught();
+    let (start_block, start_hand, ..) = taught.ends[0];
+    let envelope = &taught.model.envelope;
+    // The hand 5 mm beyond the margin below the taught range: refused
+    // before a frame is taken or the arm commanded.
+    let below = envelope.hand_min_mm[1] - TAUGHT_WORKSPACE_MARGIN_MM - 5.0;
+    let cell = cell_at(start_block, [start_hand[0], below], Lamps::original());
+    let driver = fast_driver(&cell);
+    let before = driver.status().commanded_mm;
+    let error = play(
+        &PlaybackConfig::lockstep(),
+        &taught.model,
+        &mut cell.camera(),
+        &driver,
+        None,
+    )
+    .unwrap_err();
+    assert!(
+        matches!(error, PlaybackError::StartOutsideTaughtWorkspace { .. }),
+        "{error}"
+    );
+    assert!(
+        error.to_string().contains("refused before moving"),
+        "{error}"
+    );
+    assert_eq!(driver.status().commanded_mm, before);
+    driver.stop().unwrap();
+
+    // A model taught to stay within 0.5 mm of this start: playback moves
+    // towards the part and stops at the first target beyond, the hand
+    // never commanded out of it.
+    let mut narrow = taught.model.clone();
+    narrow.envelope.hand_min_mm = start_hand.map(|v| v - 0.5);
+    narrow.envelope.hand_max_mm = start_hand.map(|v| v + 0.5);
+    let config = PlaybackConfig {
+        workspace_margin_mm: 0.0,
+        ..PlaybackConfig::lockstep()
+    };
+    let workspace = TaughtWorkspace::of(&narrow.envelope, 0.0);
+    let cell = cell_at(start_block, start_hand, Lamps::original());
+    let driver = fast_driver(&cell);
+    let outcome = play(&config, &narrow, &mut cell.camera(), &driver, None).unwrap();
+    let StopCause::OutsideTaughtWorkspace { target_mm, .. } = outcome.cause else {
+        panic!("{outcome:?}");
+    };
+    assert!(!workspace.contains(target_mm));
+    assert!(driver.is_halted());
+    let commanded = driver.status().commanded_mm;
+    assert!(
+        workspace.contains([commanded[0], commanded[1]]),
+        "{commanded:?}"
+    );
+    for hand in &outcome.hand_path_mm {
+        assert!(workspace.contains(*hand), "{hand:?}");
+    }
+    driver.stop().ok();
 }
 
 #[test]
