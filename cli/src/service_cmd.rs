@@ -195,8 +195,25 @@ pub struct EdgeArgs {
     /// Component storage playback uses (the health check uses the same).
     #[arg(long, default_value = "int8")]
     precision: vtp_policy::ComponentPrecision,
+    /// How long to keep fetching an order's model while the registry does
+    /// not deliver it, seconds, before refusing the order saying why.
+    #[arg(long, value_name = "SECONDS", default_value = "600", value_parser = parse_patience)]
+    fetch_patience: std::time::Duration,
     #[command(flatten)]
     bus: BusArgs,
+}
+
+/// Seconds, more than 0 and finite (a day at most: an order's patience,
+/// not a way to wait forever).
+fn parse_patience(text: &str) -> Result<std::time::Duration, String> {
+    match text.trim().parse::<f64>() {
+        Ok(seconds) if seconds > 0.0 && seconds <= 86_400.0 => {
+            Ok(std::time::Duration::from_secs_f64(seconds))
+        }
+        _ => Err(format!(
+            "{text:?} is not a patience: give seconds, more than 0 and at most 86400"
+        )),
+    }
 }
 
 /// `WIDTHxHEIGHT` in pixels.
@@ -374,6 +391,7 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
                         image: args.camera_size,
                         precision: args.precision,
                         identity: identity.clone(),
+                        fetch_patience: args.fetch_patience,
                     },
                     session.clone(),
                     shutdown.clone(),

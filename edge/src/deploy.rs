@@ -12,8 +12,10 @@
 //!    playback uses ([`vtp_policy::probe`]);
 //! 4. write the model file, then switch, only between playbacks: the state
 //!    file names the new model active and the old one last-known-good;
-//! 5. report `Activated`, `HealthCheckFailed` or `Refused` on
-//!    `NS/cell/CELL/report` (Block: a report is never dropped by Zenoh).
+//! 5. report `Activated`, `HealthCheckFailed` or `Refused` to the registry
+//!    through the [`outbox`]: kept on disk and sent again until the
+//!    registry acknowledges it, so a report made while the registry is
+//!    down reaches it when it is back.
 //!
 //! An order for the version already active (the registry signs it again
 //! after a restart, or a rollback to it) is answered `Activated` with no
@@ -24,13 +26,16 @@
 //! registry sends what is due when it sees the token.
 
 pub mod installed;
+pub mod outbox;
 
 use installed::{DeployedModel, InstalledModels, ModelSlot};
+pub use outbox::MAX_PENDING_REPORTS;
+use outbox::Outbox;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-use tokio::sync::mpsc;
+use tokio::sync::{Notify, mpsc};
 use tokio_util::sync::CancellationToken;
 use vtp_bus::{DecodeErrors, decode};
 use vtp_policy::ComponentPrecision;
@@ -51,7 +56,8 @@ use zenoh::Session;
 pub const ORDER_QUEUE: usize = 16;
 /// How long a cell keeps fetching an order's artifact while the registry
 /// does not deliver it (a blip, a restart, a link down), each attempt
-/// resuming after the bytes already held. The order stays valid that long
+/// resuming after the bytes already held, by default
+/// ([`DeployConfig::fetch_patience`]). The order stays valid that long
 /// unless a newer one arrives (it supersedes it); then the cell reports
 /// why it gave up.
 pub const FETCH_PATIENCE: Duration = Duration::from_secs(600);
@@ -83,6 +89,9 @@ pub struct DeployConfig {
     /// with a fleet authority takes a cell's reports only from that cell's
     /// key). `None`: reports go unsigned (a registry without an authority).
     pub identity: Option<std::sync::Arc<vtp_auth::Identity>>,
+    /// How long an order's artifact is fetched while the registry does not
+    /// deliver it ([`FETCH_PATIENCE`] unless a cell's setup says otherwise).
+    pub fetch_patience: Duration,
 }
 
 /// What the agent has done, for status output and tests.
@@ -103,8 +112,17 @@ pub struct DeployStats {
     pub health_checks_failed: AtomicU64,
     /// Switches to another model.
     pub activations: AtomicU64,
-    /// Reports published.
+    /// Reports the registry acknowledged.
     pub reports_sent: AtomicU64,
+    /// Reports made (kept in the outbox until acknowledged).
+    pub reports_made: AtomicU64,
+    /// Sends of a report that were not acknowledged (no registry, no
+    /// answer): sent again after a pause.
+    pub report_retries: AtomicU64,
+    /// Reports the registry refused (not sent again).
+    pub reports_refused: AtomicU64,
+    /// Reports dropped from a full outbox ([`MAX_PENDING_REPORTS`]).
+    pub reports_dropped: AtomicU64,
 }
 
 /// Why the agent cannot run.
@@ -165,6 +183,10 @@ pub struct DeployAgent {
     warnings: Vec<String>,
     /// The order-handling task.
     task: tokio::task::JoinHandle<Result<(), DeployError>>,
+    /// The task sending the outbox.
+    sender: tokio::task::JoinHandle<Result<(), DeployError>>,
+    /// Reports not yet acknowledged.
+    outbox: Arc<Mutex<Outbox>>,
     /// Keeps the order subscription alive.
     _orders: zenoh::pubsub::Subscriber<()>,
     /// Keeps the cell online for the registry.
@@ -181,10 +203,20 @@ impl DeployAgent {
         shutdown: CancellationToken,
     ) -> Result<DeployAgent, DeployError> {
         let (directory, cell, key) = (config.dir.clone(), config.cell.clone(), config.registry_key);
-        let opened =
-            tokio::task::spawn_blocking(move || InstalledModels::open(&directory, &cell, &key))
-                .await
-                .expect("opening the deployment directory does not panic")?;
+        let (mut opened, (outbox, outbox_warnings)) = tokio::task::spawn_blocking(move || {
+            Ok::<_, DeployError>((
+                InstalledModels::open(&directory, &cell, &key)?,
+                Outbox::open(&directory)?,
+            ))
+        })
+        .await
+        .expect("opening the deployment directory does not panic")?;
+        opened.warnings.extend(outbox_warnings);
+        if !outbox.is_empty() {
+            tracing::info!(cell = %config.cell, reports = outbox.len(), "reports of an earlier run not yet acknowledged: sending them");
+        }
+        let outbox = Arc::new(Mutex::new(outbox));
+        let wake = Arc::new(Notify::new());
         for warning in &opened.warnings {
             tracing::warn!(cell = %config.cell, "{warning}");
         }
@@ -216,9 +248,19 @@ impl DeployAgent {
             trust::DEFAULT_REPLAY_WINDOW_MS,
             opened.installed.state().replay_guard.clone(),
         );
+        let client = RegistryClient::new(session.clone(), config.keys.clone())
+            .with_identity(config.identity.clone());
+        let sender = tokio::spawn(outbox::send_reports(
+            outbox.clone(),
+            client.clone(),
+            wake.clone(),
+            stats.clone(),
+            shutdown.clone(),
+        ));
         let worker = Worker {
-            client: RegistryClient::new(session.clone(), config.keys.clone()),
-            session: session.clone(),
+            client,
+            outbox: outbox.clone(),
+            wake,
             installed: Arc::new(Mutex::new(opened.installed)),
             guard,
             slot: slot.clone(),
@@ -237,6 +279,8 @@ impl DeployAgent {
             order_errors,
             warnings: opened.warnings,
             task,
+            sender,
+            outbox,
             _orders: orders,
             _alive: alive,
         })
@@ -262,11 +306,19 @@ impl DeployAgent {
         &self.warnings
     }
 
+    /// Reports made and not yet acknowledged by the registry.
+    pub fn pending_reports(&self) -> usize {
+        outbox::lock(&self.outbox).len()
+    }
+
     /// Waits for the agent to stop (after `shutdown` was cancelled); the
-    /// liveliness token goes with it.
+    /// liveliness token goes with it. Unacknowledged reports stay on disk
+    /// for the next start.
     pub async fn stopped(self) -> Result<(), DeployError> {
-        let DeployAgent { task, .. } = self;
-        task.await.expect("the deployment agent does not panic")
+        let DeployAgent { task, sender, .. } = self;
+        let worked = task.await.expect("the deployment agent does not panic");
+        let sent = sender.await.expect("the report sender does not panic");
+        worked.and(sent)
     }
 }
 
@@ -286,8 +338,10 @@ pub async fn run(
 struct Worker {
     /// Fetches artifacts.
     client: RegistryClient,
-    /// Publishes reports.
-    session: Session,
+    /// Reports until the registry has them.
+    outbox: Arc<Mutex<Outbox>>,
+    /// Raised when a report is added to the outbox.
+    wake: Arc<Notify>,
     /// The deployment directory; only this task uses it, the mutex lets
     /// blocking work on it run off the async threads.
     installed: Arc<Mutex<InstalledModels>>,
@@ -557,10 +611,11 @@ impl Worker {
                     tried()
                 )));
             }
-            if started.elapsed() + pause > FETCH_PATIENCE {
+            let patience_limit = self.config.fetch_patience;
+            if started.elapsed() + pause > patience_limit {
                 return Err(Declined::Refused(format!(
-                    "fetching the artifact failed for {} s, as long as a cell tries ({})",
-                    FETCH_PATIENCE.as_secs(),
+                    "fetching the artifact failed for {:.1} s, as long as this cell tries ({})",
+                    patience_limit.as_secs_f32(),
                     tried()
                 )));
             }
@@ -573,8 +628,8 @@ impl Worker {
         }
     }
 
-    /// Publishes a report; a failure is logged (the registry asks again:
-    /// it re-signs unanswered orders when the cell comes back).
+    /// Puts a report in the outbox, which sends it until the registry
+    /// acknowledges it.
     async fn report(&self, order: &DeploymentOrder, outcome: DeploymentOutcome) {
         let report = DeploymentReport {
             cell: self.config.cell.clone(),
@@ -584,29 +639,20 @@ impl Worker {
             outcome,
             at_unix_ms: now_unix_ms(),
         };
-        let bytes = match vtp_auth::Identity::encode_for(
-            self.config.identity.as_deref(),
-            &report,
-            true,
-            self.config.keys.namespace(),
-        ) {
-            Ok(bytes) => zenoh::bytes::ZBytes::from(bytes),
-            Err(error) => {
-                tracing::warn!(%error, "signing a report");
-                return;
-            }
-        };
-        match self
-            .session
-            .put(self.config.keys.report(&self.config.cell), bytes)
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .await
-        {
-            Ok(()) => {
-                self.stats.reports_sent.fetch_add(1, Ordering::Relaxed);
-            }
-            Err(error) => tracing::warn!(cell = %self.config.cell, %error, "publishing a report"),
+        let outbox = self.outbox.clone();
+        let (dropped, written) =
+            tokio::task::spawn_blocking(move || outbox::lock(&outbox).push(report))
+                .await
+                .expect("keeping a report does not panic");
+        self.stats.reports_made.fetch_add(1, Ordering::Relaxed);
+        if let Err(error) = written {
+            tracing::warn!(cell = %self.config.cell, %error, "keeping a report on disk: it is sent, but does not survive a restart");
         }
+        if let Some(dropped) = dropped {
+            self.stats.reports_dropped.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(cell = %self.config.cell, rollout = dropped.rollout.0, model = %dropped.model, limit = MAX_PENDING_REPORTS, "outbox full: the oldest report was dropped (the registry asks again)");
+        }
+        self.wake.notify_one();
     }
 }
 

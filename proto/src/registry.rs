@@ -249,7 +249,9 @@ pub enum DeploymentOutcome {
     Refused(String),
 }
 
-/// An edge's report about one order, published to the registry.
+/// An edge's report about one order, sent to the registry
+/// ([`RegistryRequest::Report`]; a registry also takes it published on
+/// `NS/cell/CELL/report`, unacknowledged, as edges sent it before).
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct DeploymentReport {
     /// The reporting cell.
@@ -493,6 +495,11 @@ pub enum RegistryRequest {
     /// registry's signing key is a registry's (what a CLI checks a fetched
     /// model's signature against, instead of trusting whoever answered).
     Credential,
+    /// A cell's report, acknowledged: the registry answers
+    /// [`RegistryResponse::ReportRecorded`] once it has recorded it (or
+    /// found it recorded already: sending one report again changes
+    /// nothing), so the cell keeps it until then. Signed by the cell.
+    Report(DeploymentReport),
 }
 
 impl RegistryRequest {
@@ -506,6 +513,7 @@ impl RegistryRequest {
                 | RegistryRequest::RollbackRollout { .. }
                 | RegistryRequest::UploadArtifact { .. }
                 | RegistryRequest::Register { .. }
+                | RegistryRequest::Report(_)
         )
     }
 }
@@ -564,6 +572,10 @@ pub enum RegistryResponse {
     ArtifactSignature(SignedArtifactHash),
     /// The registry's fleet credential (see [`RegistryRequest::Credential`]).
     Credential(crate::auth::IssuedCredential),
+    /// For `Report`: recorded, with what it did, in words (moved the
+    /// rollout, recorded only, ignored and why, or a repeat of a report
+    /// already recorded).
+    ReportRecorded(String),
 }
 
 impl WireMessage for RegistryResponse {

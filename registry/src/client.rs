@@ -14,9 +14,9 @@ use vtp_bus::AskError;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
-    AuditEntry, CellStatus, DeploymentRecord, Lineage, MAX_ARTIFACT_CHUNK, ModelSummary,
-    ModelVersion, PUBLIC_KEY_LEN, RegistryRequest, RegistryResponse, RolloutId, RolloutStatus,
-    RolloutStrategy, SignedArtifactHash, VersionInfo,
+    AuditEntry, CellStatus, DeploymentRecord, DeploymentReport, Lineage, MAX_ARTIFACT_CHUNK,
+    ModelSummary, ModelVersion, PUBLIC_KEY_LEN, RegistryRequest, RegistryResponse, RolloutId,
+    RolloutStatus, RolloutStrategy, SignedArtifactHash, VersionInfo,
 };
 use vtp_proto::wire::WireError;
 use vtp_proto::{ContentHash, ContentHasher};
@@ -106,6 +106,19 @@ impl RegistryClient {
             Err(AskError::NoAnswer(silence)) => Err(ClientError::NoAnswer(silence)),
             Err(AskError::Decode(error)) => Err(ClientError::Decode(error)),
             Err(AskError::Zenoh(error)) => Err(ClientError::Zenoh(error)),
+        }
+    }
+
+    /// Sends a cell's report (signed as this client's identity: the cell's)
+    /// and returns what the registry did with it, in words, once it is
+    /// recorded. No answer means not recorded: send it again.
+    pub async fn report(&self, report: &DeploymentReport) -> Result<String, ClientError> {
+        match self
+            .request(&RegistryRequest::Report(report.clone()))
+            .await?
+        {
+            RegistryResponse::ReportRecorded(effect) => Ok(effect),
+            other => Err(unexpected(other)),
         }
     }
 

@@ -7,8 +7,11 @@
 //! - follows the cells' liveliness tokens (`NS/cell/*/alive`, with
 //!   history): a cell that comes online is recorded and the orders due to
 //!   it are sent; one that goes away is recorded offline;
-//! - takes the edges' [`DeploymentReport`]s (`NS/cell/*/report`) and feeds
-//!   them to the rollout state machine, then sends the orders that became
+//! - takes the edges' [`DeploymentReport`]s (as a signed
+//!   [`RegistryRequest::Report`], answered once recorded, so an edge keeps
+//!   re-sending until it hears back; or published on `NS/cell/*/report`,
+//!   unacknowledged) and feeds them to the rollout state machine (a report
+//!   recorded already is recorded once), then sends the orders that became
 //!   due (the canary's success releases the others, a failure releases
 //!   revert orders);
 //! - sends signed orders on `NS/cell/CELL/orders` with
@@ -32,9 +35,9 @@
 //! liveliness token: the registry sends what is due as soon as it sees the
 //! token.
 
+use crate::IssuedOrder;
 use crate::store::{Registry, RegistryError};
 use crate::uploads::{Progress, UploadError, Uploads};
-use crate::{IssuedOrder, ReportEffect};
 use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -133,6 +136,8 @@ pub enum ServiceError {
     #[error("--authority: {0}")]
     Authority(String),
 }
+
+mod reports;
 
 fn zenoh_error(error: impl std::fmt::Display) -> ServiceError {
     ServiceError::Zenoh(error.to_string())
@@ -595,7 +600,10 @@ async fn serve_requests(
             }
             Some(Ok(admitted)) => {
                 let key = query.key_expr().as_str().to_owned();
-                serving.answer(admitted, &key, &errors).await
+                match serving.answer(admitted, &key, &errors).await {
+                    Some(response) => response,
+                    None => continue,
+                }
             }
             Some(Err(Refusal::Malformed(error))) => {
                 errors.record("registry request", query.key_expr().as_str(), &error);
@@ -627,22 +635,34 @@ async fn reply(query: &zenoh::query::Query, response: &RegistryResponse) {
 }
 
 impl Serving {
+    /// The answer to an admitted request; `None` for a report the registry
+    /// could not record (the query goes unanswered, so the cell keeps the
+    /// report and sends it again: a refusal would make it give up).
     async fn answer(
         &mut self,
         admitted: Admitted<RegistryRequest>,
         key: &str,
         errors: &DecodeErrors,
-    ) -> RegistryResponse {
+    ) -> Option<RegistryResponse> {
         let Admitted {
             message: mut request,
             signer,
         } = admitted;
+        if let RegistryRequest::Report(report) = &request
+            && let Err(refusal) = self
+                .gate
+                .authorize(signer.as_ref(), Action::ReportDeployment(&report.cell))
+        {
+            self.stats.reports_refused.fetch_add(1, Ordering::Relaxed);
+            errors.record_refusal("deployment report", key, &refusal);
+            return Some(RegistryResponse::Refused(refusal.to_string()));
+        }
         if let Some(action) = action_of(&request)
             && let Err(refusal) = self.gate.authorize(signer.as_ref(), action)
         {
             self.stats.requests_refused.fetch_add(1, Ordering::Relaxed);
             errors.record_refusal("registry request", key, &refusal);
-            return RegistryResponse::Refused(refusal.to_string());
+            return Some(RegistryResponse::Refused(refusal.to_string()));
         }
         if let Some(signer) = &signer {
             name_the_signer(&mut request, signer);
@@ -651,9 +671,14 @@ impl Serving {
             .as_ref()
             .map_or(UNAUTHENTICATED_UPLOADER, |signer| signer.name.as_str())
             .to_owned();
+        let report = matches!(request, RegistryRequest::Report(_));
         match self.try_answer(request, &uploader).await {
-            Ok(response) => response,
-            Err(error) => RegistryResponse::Refused(error.to_string()),
+            Ok(response) => Some(response),
+            Err(error) if report => {
+                tracing::warn!(%error, "recording a report: left unanswered, the cell sends it again");
+                None
+            }
+            Err(error) => Some(RegistryResponse::Refused(error.to_string())),
         }
     }
 
@@ -720,6 +745,17 @@ impl Serving {
             } => {
                 let rollout = registry.rollback_rollout(rollout, &requested_by).await?;
                 self.started(rollout).await?
+            }
+            RegistryRequest::Report(report) => {
+                let effect = reports::report_received(
+                    registry,
+                    &self.session,
+                    &self.keys,
+                    &self.stats,
+                    &report,
+                )
+                .await?;
+                RegistryResponse::ReportRecorded(effect.to_string())
             }
             RegistryRequest::PublicKey => RegistryResponse::PublicKey(registry.public_key()),
             RegistryRequest::Artifact {
@@ -892,7 +928,7 @@ async fn fleet_events(
             }
             report = inputs.reports.recv() => {
                 let Some(report) = report else { return Ok(()) };
-                if let Err(error) = report_received(&registry, &session, &keys, &stats, &report).await {
+                if let Err(error) = reports::report_received(&registry, &session, &keys, &stats, &report).await {
                     tracing::warn!(cell = %report.cell, %error, "recording a report");
                 }
             }
@@ -912,23 +948,6 @@ async fn cell_seen(
     tracing::info!(%cell, online, "cell presence");
     if came_online {
         let orders = registry.pending_orders().await?;
-        publish_orders(session, keys, stats, &orders).await;
-    }
-    Ok(())
-}
-
-async fn report_received(
-    registry: &Registry,
-    session: &Session,
-    keys: &Keys,
-    stats: &ServiceStats,
-    report: &DeploymentReport,
-) -> Result<(), RegistryError> {
-    let effect = registry.record_report(report).await?;
-    stats.reports_recorded.fetch_add(1, Ordering::Relaxed);
-    tracing::info!(cell = %report.cell, rollout = report.rollout.0, outcome = ?report.outcome, effect = ?effect, "report");
-    if let ReportEffect::Applied(_) = effect {
-        let orders = registry.next_orders(report.rollout).await?;
         publish_orders(session, keys, stats, &orders).await;
     }
     Ok(())

@@ -119,6 +119,7 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
                 image: IMAGE,
                 precision: ComponentPrecision::Int8,
                 identity: Some(fleet.identity(cell.as_str())),
+                fetch_patience: vtp_edge::deploy::FETCH_PATIENCE,
             },
             session,
             agents_stop.clone(),
@@ -244,6 +245,160 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
     for (_, agent) in agents {
         agent.stopped().await.unwrap();
     }
+    registry_stop.cancel();
+    service.stopped().await.unwrap();
+}
+
+/// A report the cell makes while the registry is down is kept (on disk)
+/// and sent again until the registry, back, acknowledges it: the history
+/// shows the activation when it happened, not a later answer to the order
+/// the restarted registry signs again. A report sent again is recorded
+/// once, each copy signed afresh (the replay check passes).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_report_made_while_the_registry_is_down_reaches_it_when_it_is_back() {
+    let fleet = TestFleet::start(
+        "t-deployment-outbox",
+        &[
+            ("registry", Role::Registry),
+            ("ana", Role::Operator),
+            ("bob", Role::FleetManager),
+            ("cell-a", Role::Cell),
+        ],
+    )
+    .await;
+    let keys: Keys = fleet.keys();
+    let registry_session = fleet.open_as("registry").await;
+    let registry_dir = tempfile::tempdir().unwrap();
+    let (service, registry_stop) =
+        start_registry(registry_dir.path(), &fleet, &registry_session).await;
+    let pinned = service.registry().public_key();
+    let manager = RegistryClient::new(fleet.open_as("bob").await, keys.clone())
+        .with_identity(Some(fleet.identity("bob")));
+    let operator = RegistryClient::new(fleet.open_as("ana").await, keys.clone())
+        .with_identity(Some(fleet.identity("ana")));
+    let cell: CellId = "cell-a".parse().unwrap();
+    let cell_dir = tempfile::tempdir().unwrap();
+    let agents_stop = CancellationToken::new();
+    let agent = DeployAgent::start(
+        DeployConfig {
+            cell: cell.clone(),
+            keys: keys.clone(),
+            dir: cell_dir.path().to_owned(),
+            registry_key: pinned,
+            image: IMAGE,
+            precision: ComponentPrecision::Int8,
+            identity: Some(fleet.identity("cell-a")),
+            fetch_patience: vtp_edge::deploy::FETCH_PATIENCE,
+        },
+        fleet.open_as("cell-a").await,
+        agents_stop.clone(),
+    )
+    .await
+    .unwrap();
+    until("the cell online", || async {
+        manager.cells().await.unwrap().iter().any(|c| c.online)
+    })
+    .await;
+    let name: ModelName = "push".parse().unwrap();
+    let task: TaskId = "push".parse().unwrap();
+    let mut versions = Vec::new();
+    for seed in 1..=2 {
+        let bytes = probed_model(IMAGE, 4, seed).unwrap().encode();
+        let info = operator
+            .register(&name, &task, &bytes, &test_lineage(&cell), "ana", |_, _| {})
+            .await
+            .unwrap();
+        versions.push(info.model);
+    }
+    let cells = vec![cell.clone()];
+    let first = manager
+        .start_rollout(&versions[0], &cells, &RolloutStrategy::List, "ana")
+        .await
+        .unwrap();
+    assert_eq!(finished(&manager, first).await, RolloutState::Succeeded);
+
+    // A playback holds push@1, so the switch to push@2 waits for it; the
+    // registry goes down meanwhile, and the playback ends: the cell
+    // activates push@2 and reports it to nobody.
+    let playing = agent.slot().begin_playback().expect("push@1 is deployed");
+    let second = manager
+        .start_rollout(&versions[1], &cells, &RolloutStrategy::List, "ana")
+        .await
+        .unwrap();
+    until("the switch to wait for the playback", || async {
+        agent.slot().is_switch_waiting()
+    })
+    .await;
+    registry_stop.cancel();
+    service.stopped().await.unwrap();
+    drop(playing);
+    let stats = agent.stats().clone();
+    let retries = || {
+        stats
+            .report_retries
+            .load(std::sync::atomic::Ordering::Relaxed)
+    };
+    until("the report tried and kept", || async {
+        retries() > 0 && agent.pending_reports() == 1
+    })
+    .await;
+    let activated_by_then = agent.slot().current().unwrap();
+    assert_eq!(activated_by_then.version, versions[1]);
+    let back_at = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_millis() as u64;
+
+    let (service, registry_stop) =
+        start_registry(registry_dir.path(), &fleet, &registry_session).await;
+    until("the report acknowledged", || async {
+        agent.pending_reports() == 0
+    })
+    .await;
+    assert_eq!(finished(&manager, second).await, RolloutState::Succeeded);
+    let history = manager.history(Some(&cell), None).await.unwrap();
+    let recorded = history
+        .iter()
+        .find(|r| r.rollout == second && r.state.as_str() == "activated")
+        .unwrap_or_else(|| panic!("no activation of push@2 in {history:#?}"));
+    assert_eq!(recorded.model, versions[1]);
+    // The cell's own time of the switch, from before the registry was back.
+    assert!(
+        recorded.since_unix_ms < back_at
+            && recorded.since_unix_ms >= activated_by_then.activated_unix_ms,
+        "recorded at {} (activated {}, registry back {back_at}): {history:#?}",
+        recorded.since_unix_ms,
+        activated_by_then.activated_unix_ms
+    );
+
+    // The same report sent twice more, as the cell (each signed afresh):
+    // acknowledged both times, recorded once (the registry's own tests
+    // show that nothing, not even an audit row, is written for it).
+    let as_cell = RegistryClient::new(fleet.open_as("cell-a").await, keys.clone())
+        .with_identity(Some(fleet.identity("cell-a")));
+    let again = vtp_proto::registry::DeploymentReport {
+        cell: cell.clone(),
+        rollout: second,
+        model: versions[1].clone(),
+        order_nonce: [0; 16],
+        outcome: vtp_proto::registry::DeploymentOutcome::Activated,
+        at_unix_ms: recorded.since_unix_ms,
+    };
+    for _ in 0..2 {
+        let effect = as_cell.report(&again).await.unwrap();
+        assert!(effect.contains("recorded already"), "{effect}");
+    }
+    assert_eq!(manager.history(Some(&cell), None).await.unwrap(), history);
+    assert_eq!(
+        service
+            .stats()
+            .reports_refused
+            .load(std::sync::atomic::Ordering::Relaxed),
+        0
+    );
+
+    agents_stop.cancel();
+    agent.stopped().await.unwrap();
     registry_stop.cancel();
     service.stopped().await.unwrap();
 }

@@ -82,6 +82,7 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
                     image: IMAGE,
                     precision: ComponentPrecision::Int8,
                     identity: Some(fleet.identity(cell.as_str())),
+                    fetch_patience: vtp_edge::deploy::FETCH_PATIENCE,
                 },
                 fleet.open_as(cell.as_str()).await,
                 agents_stop.clone(),

@@ -214,6 +214,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
                 image,
                 precision: ComponentPrecision::Int8,
                 identity: fleet.identity(cell.as_str())?,
+                fetch_patience: vtp_edge::deploy::FETCH_PATIENCE,
             },
             session.clone(),
             shutdown.clone(),

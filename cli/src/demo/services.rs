@@ -153,6 +153,7 @@ pub async fn start_services(data: &Path) -> Result<Services> {
                 image: ImageSize::VGA,
                 precision: ComponentPrecision::Int8,
                 identity: identity(cell.id.as_str())?,
+                fetch_patience: vtp_edge::deploy::FETCH_PATIENCE,
             },
             cell.session.clone(),
             shutdown.clone(),

@@ -231,7 +231,7 @@ impl InstalledModels {
 }
 
 /// Temporary file, fsync, rename, fsync of the directory.
-fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DeployError> {
+pub(super) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), DeployError> {
     let temporary = path.with_extension("partial");
     let write = || -> std::io::Result<()> {
         let mut file = OpenOptions::new()

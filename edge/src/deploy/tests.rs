@@ -42,6 +42,7 @@ fn config(keys: &Keys, dir: &Path, registry_key: [u8; 32]) -> DeployConfig {
         image: IMAGE,
         precision: ComponentPrecision::Int8,
         identity: None,
+        fetch_patience: super::FETCH_PATIENCE,
     }
 }
 
@@ -251,6 +252,46 @@ async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link(
     service.stopped().await.unwrap();
 }
 
+/// A stand-in for the registry's report requests, beside the artifacts'
+/// (each answers only its own kind): every report is acknowledged, and
+/// handed to the test the first time (a cell stopped before it heard an
+/// acknowledgment sends the report again after its restart, and the
+/// registry records it once).
+async fn record_reports(
+    session: &Session,
+    keys: &Keys,
+) -> (
+    zenoh::query::Queryable<()>,
+    mpsc::Receiver<DeploymentReport>,
+) {
+    let (report_tx, reports) = mpsc::channel::<DeploymentReport>(32);
+    let seen = std::sync::Mutex::new(Vec::new());
+    let queryable = session
+        .declare_queryable(keys.registry())
+        .callback(move |query| {
+            let Some(bytes) = query.payload() else { return };
+            let Ok(RegistryRequest::Report(report)) = decode::<RegistryRequest>(bytes) else {
+                return;
+            };
+            let mut seen = seen.lock().unwrap();
+            if !seen.contains(&report) {
+                seen.push(report.clone());
+                report_tx.try_send(report).unwrap();
+            }
+            use zenoh::Wait;
+            query
+                .reply(
+                    query.key_expr().clone(),
+                    payload(&RegistryResponse::ReportRecorded("recorded".into())),
+                )
+                .wait()
+                .unwrap();
+        })
+        .await
+        .unwrap();
+    (queryable, reports)
+}
+
 /// A stand-in for the registry's artifact queries that serves chosen bytes
 /// under a hash (the tampered case serves other bytes than the hash names).
 async fn serve_artifacts(
@@ -329,16 +370,7 @@ async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_
     served.insert(ContentHash::of(&bad_probes), bad_probes.clone());
     let _artifacts = serve_artifacts(&router, &keys, served).await;
 
-    let (report_tx, mut reports) = mpsc::channel::<DeploymentReport>(32);
-    let _reports = router
-        .declare_subscriber(keys.report(&cell()))
-        .callback(move |sample| {
-            report_tx
-                .try_send(decode(sample.payload()).unwrap())
-                .unwrap();
-        })
-        .await
-        .unwrap();
+    let (_reports, mut reports) = record_reports(&router, &keys).await;
     let mut next_report = async || {
         tokio::time::timeout(STEP_TIMEOUT, reports.recv())
             .await
@@ -499,16 +531,7 @@ async fn a_fetch_the_registry_does_not_deliver_is_retried_while_the_order_is_val
             .await
             .unwrap();
     let registry = RegistryKey::generate().unwrap();
-    let (report_tx, mut reports) = mpsc::channel::<DeploymentReport>(32);
-    let _reports = router
-        .declare_subscriber(keys.report(&cell()))
-        .callback(move |sample| {
-            report_tx
-                .try_send(decode(sample.payload()).unwrap())
-                .unwrap();
-        })
-        .await
-        .unwrap();
+    let (_reports, mut reports) = record_reports(&router, &keys).await;
     let mut next_report = async || {
         tokio::time::timeout(STEP_TIMEOUT, reports.recv())
             .await
@@ -599,6 +622,83 @@ async fn a_fetch_the_registry_does_not_deliver_is_retried_while_the_order_is_val
         ("push@3".to_owned(), DeploymentOutcome::Activated)
     );
     assert_eq!(version_of(agent.slot()).as_deref(), Some("push@3"));
+
+    stop.cancel();
+    agent.stopped().await.unwrap();
+}
+
+/// [`FETCH_PATIENCE`] is ten minutes; the rule is the same for any
+/// patience, so a short one shows it: a registry that never delivers is
+/// given up on when the patience is spent, and the report says how many
+/// attempts over how long, and the last error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_fetch_past_its_patience_is_given_up_and_reported_with_why() {
+    let keys = Keys::new("t-deploy-patience".parse().unwrap());
+    let endpoint = free_loopback_endpoint().unwrap();
+    let router =
+        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
+            .await
+            .unwrap();
+    let registry = RegistryKey::generate().unwrap();
+    // Reports are taken; artifacts are served by nobody.
+    let (_reports, mut reports) = record_reports(&router, &keys).await;
+    let cell_dir = tempfile::tempdir().unwrap();
+    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let stop = CancellationToken::new();
+    let patience = Duration::from_millis(1500);
+    let agent = DeployAgent::start(
+        DeployConfig {
+            fetch_patience: patience,
+            ..config(&keys, cell_dir.path(), registry.public_key())
+        },
+        edge_session.clone(),
+        stop.clone(),
+    )
+    .await
+    .unwrap();
+    until("the cell's token", || async {
+        let replies = router
+            .liveliness()
+            .get(keys.cell_alive(&cell()))
+            .await
+            .unwrap();
+        replies.recv_async().await.is_ok()
+    })
+    .await;
+    let bytes = artifact(1);
+    let order = registry.sign_order(&DeploymentOrder {
+        cell: cell(),
+        model: ModelVersion::new("push".parse().unwrap(), 1),
+        artifact_hash: ContentHash::of(&bytes),
+        artifact_bytes: bytes.len() as u64,
+        rollout: RolloutId(1),
+        issued_unix_ms: 1_700_000_000_001,
+        nonce: [1; 16],
+    });
+    let sent = std::time::Instant::now();
+    router
+        .put(keys.orders(&cell()), payload(&order))
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .unwrap();
+    let report = tokio::time::timeout(STEP_TIMEOUT, reports.recv())
+        .await
+        .expect("a report in time")
+        .unwrap();
+    let waited = sent.elapsed();
+    let DeploymentOutcome::Refused(why) = &report.outcome else {
+        panic!("{report:?}");
+    };
+    assert!(why.contains("failed for 1.5 s"), "{why}");
+    let attempts = agent.stats().fetch_retries.load(Ordering::Relaxed) + 1;
+    assert!(attempts >= 3, "{attempts} attempts: {why}");
+    assert!(why.contains(&format!("{attempts} attempts over")), "{why}");
+    assert!(why.contains("0 of") && why.contains("bytes held"), "{why}");
+    assert!(why.contains("the last: no registry answered"), "{why}");
+    // Given up within the patience (the next pause would have passed it),
+    // not long after.
+    assert!(waited < patience + Duration::from_secs(5), "{waited:?}");
+    assert!(agent.slot().current().is_none());
 
     stop.cancel();
     agent.stopped().await.unwrap();

@@ -296,6 +296,18 @@ fn request_golden_bytes() {
             RegistryRequest::ArtifactSignature(ContentHash([7; 32])),
             format!("{h}0e{}", "07".repeat(32)),
         ),
+        (RegistryRequest::Credential, format!("{h}0f")),
+        (
+            RegistryRequest::Report(DeploymentReport {
+                cell: cell(),
+                rollout: RolloutId(4),
+                model: push(3),
+                order_nonce: [9; 16],
+                outcome: DeploymentOutcome::Refused("x".into()),
+                at_unix_ms: 1_700_000_000_000,
+            }),
+            format!("{h}10{CELL}04{PUSH_3}{}020178{T0}", "09".repeat(16)),
+        ),
     ];
     for (request, expected) in requests {
         round_trip(&request, &expected);
@@ -430,6 +442,10 @@ fn response_golden_bytes() {
                 signature: Signature([5; 64]),
             }),
             format!("{h}0d020102{}", "05".repeat(64)),
+        ),
+        (
+            RegistryResponse::ReportRecorded("ok".into()),
+            format!("{h}0f026f6b"),
         ),
     ];
     for (response, expected) in responses {

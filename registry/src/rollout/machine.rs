@@ -65,6 +65,21 @@ pub enum ReportEffect {
     /// It matched no order the registry issued (or repeated one already
     /// recorded), and why; the audit history notes it.
     Ignored(String),
+    /// The same report (cell, rollout, version, outcome, reason and the
+    /// cell's time) is in the history already: a cell sent it again because
+    /// it did not hear the acknowledgment. Nothing is written.
+    AlreadyRecorded,
+}
+
+impl std::fmt::Display for ReportEffect {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ReportEffect::Applied(state) => write!(f, "recorded; the rollout is {state}"),
+            ReportEffect::RecordedOnly(why) => write!(f, "recorded: {why}"),
+            ReportEffect::Ignored(why) => write!(f, "noted and ignored: {why}"),
+            ReportEffect::AlreadyRecorded => write!(f, "recorded already (a repeat)"),
+        }
+    }
 }
 
 /// What [`Registry::resume_after_restart`] found.
@@ -437,6 +452,25 @@ async fn apply_report(
     report: &DeploymentReport,
 ) -> Result<ReportEffect, RegistryError> {
     let (deployment_state, reason, text) = outcome_text(&report.outcome);
+    // A report sent again (its acknowledgment lost, or sent both ways) is
+    // the same answer: recorded once.
+    let recorded: i64 = sqlx::query_scalar(
+        "SELECT COUNT(*) FROM deployments
+         WHERE rollout = ? AND cell = ? AND model = ? AND version = ?
+           AND state = ? AND since_unix_ms = ? AND reason IS ?",
+    )
+    .bind(report.rollout.0 as i64)
+    .bind(report.cell.as_str())
+    .bind(report.model.name.as_str())
+    .bind(i64::from(report.model.version))
+    .bind(deployment_state.as_str())
+    .bind(report.at_unix_ms.min(i64::MAX as u64) as i64)
+    .bind(reason)
+    .fetch_one(&mut *connection)
+    .await?;
+    if recorded > 0 {
+        return Ok(ReportEffect::AlreadyRecorded);
+    }
     let subject = report.rollout.to_string();
     let actor = cell_actor(&report.cell);
     let orders = sqlx::query(

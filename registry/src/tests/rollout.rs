@@ -268,9 +268,25 @@ async fn an_order_lost_while_the_cell_was_away_is_signed_again_and_the_old_one_i
         ]
     );
     assert_eq!(history[1].reason.as_deref(), Some("stale"), "{history:?}");
-    // A repeated report changes nothing.
+    // The same report again (a cell that did not hear the answer) is
+    // recorded once: nothing written, not even an audit row.
+    let audit_before = registry.audit_entries(0, 1000).await.unwrap().len();
     let repeated = registry
         .record_report(&report(&order, DeploymentOutcome::Activated, 2000))
+        .await
+        .unwrap();
+    assert_eq!(repeated, ReportEffect::AlreadyRecorded);
+    assert_eq!(
+        registry.history(Some(&cell("cell-a")), None).await.unwrap(),
+        history
+    );
+    assert_eq!(
+        registry.audit_entries(0, 1000).await.unwrap().len(),
+        audit_before
+    );
+    // Another answer to an answered order is a repeat, noted and ignored.
+    let repeated = registry
+        .record_report(&report(&order, DeploymentOutcome::Activated, 2500))
         .await
         .unwrap();
     assert!(matches!(repeated, ReportEffect::Ignored(_)), "{repeated:?}");

@@ -1,0 +1,290 @@
+//! The cell's reports until the registry has them: a bounded, durable
+//! outbox in the deployment directory, and the task that sends it.
+//!
+//! A report is written to `DIR/outbox/SEQUENCE.report` (the
+//! [`DeploymentReport`]'s wire bytes, written whole or not at all) before
+//! it is sent, and removed once the registry answers that it recorded it
+//! ([`RegistryClient::report`]). Until then it is sent again, oldest first,
+//! with a doubling pause: across a registry that is down, restarting or
+//! out of reach, and across the cell's own restart. Each send is signed
+//! afresh (a new nonce and time, so the registry's replay check passes);
+//! the report itself, its time included, stays the same, and the registry
+//! records a report it already holds once.
+
+use super::{DeployError, DeployStats};
+use std::collections::VecDeque;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
+use tokio::sync::Notify;
+use tokio_util::sync::CancellationToken;
+use vtp_proto::registry::DeploymentReport;
+use vtp_proto::wire;
+use vtp_registry::client::{ClientError, RegistryClient};
+
+/// Reports kept for the registry. Full = the oldest is dropped (counted in
+/// [`DeployStats::reports_dropped`] and logged): a cell makes a report only
+/// for an order, and the registry signs every order it has no answer to
+/// again when it sees the cell, so the order of a dropped report is asked
+/// again; the newest reports say what the cell runs now. A cell gets one
+/// order per rollout step, so 64 is far more than a registry outage
+/// leaves waiting (the order queue alone holds 16).
+pub const MAX_PENDING_REPORTS: usize = 64;
+/// First pause before a report is sent again; it doubles up to
+/// [`REPORT_RETRY_MAX_PAUSE`].
+const REPORT_RETRY_PAUSE: Duration = Duration::from_millis(200);
+/// Longest pause between sends of a report: how late a report reaches a
+/// registry that came back.
+const REPORT_RETRY_MAX_PAUSE: Duration = Duration::from_secs(5);
+/// The outbox's directory inside the deployment directory.
+const OUTBOX_DIR: &str = "outbox";
+/// Extension of a pending report's file.
+const REPORT_EXTENSION: &str = "report";
+
+/// Reports waiting for the registry's acknowledgment, oldest first.
+pub struct Outbox {
+    /// `DIR/outbox`.
+    dir: PathBuf,
+    /// (sequence number, report), oldest first.
+    pending: VecDeque<(u64, DeploymentReport)>,
+    /// The next report's sequence number.
+    next: u64,
+}
+
+impl Outbox {
+    /// The outbox of the deployment directory `dir`, with what a previous
+    /// run left unsent; a file that does not decode (a torn write cannot
+    /// leave one; a damaged disk can) is removed, and said in the warnings.
+    pub fn open(dir: &Path) -> Result<(Outbox, Vec<String>), DeployError> {
+        let dir = dir.join(OUTBOX_DIR);
+        fs::create_dir_all(&dir).map_err(|error| DeployError::io(&dir, error))?;
+        let mut found = Vec::new();
+        let mut warnings = Vec::new();
+        for entry in fs::read_dir(&dir).map_err(|error| DeployError::io(&dir, error))? {
+            let path = entry.map_err(|error| DeployError::io(&dir, error))?.path();
+            let sequence = path
+                .extension()
+                .filter(|extension| *extension == REPORT_EXTENSION)
+                .and_then(|_| path.file_stem()?.to_str()?.parse::<u64>().ok());
+            let Some(sequence) = sequence else {
+                // A write that did not finish: never acknowledged as kept.
+                let _ = fs::remove_file(&path);
+                continue;
+            };
+            let decoded = fs::read(&path)
+                .map_err(|error| error.to_string())
+                .and_then(|bytes| {
+                    wire::decode::<DeploymentReport>(&bytes).map_err(|error| error.to_string())
+                });
+            match decoded {
+                Ok(report) => found.push((sequence, report)),
+                Err(why) => {
+                    warnings.push(format!(
+                        "the unsent report {} was unreadable ({why}) and was removed",
+                        path.display()
+                    ));
+                    let _ = fs::remove_file(&path);
+                }
+            }
+        }
+        found.sort_by_key(|(sequence, _)| *sequence);
+        let next = found.last().map_or(0, |(sequence, _)| sequence + 1);
+        Ok((
+            Outbox {
+                dir,
+                pending: found.into(),
+                next,
+            },
+            warnings,
+        ))
+    }
+
+    fn path(&self, sequence: u64) -> PathBuf {
+        self.dir.join(format!("{sequence:020}.{REPORT_EXTENSION}"))
+    }
+
+    /// Keeps `report` until it is acknowledged; the report dropped to make
+    /// room, if the outbox was full. The report is kept in memory even if
+    /// its file cannot be written (then it does not survive a restart, and
+    /// the error says so).
+    pub fn push(
+        &mut self,
+        report: DeploymentReport,
+    ) -> (Option<DeploymentReport>, Result<(), DeployError>) {
+        let sequence = self.next;
+        self.next += 1;
+        let written =
+            super::installed::write_atomically(&self.path(sequence), &wire::encode(&report));
+        self.pending.push_back((sequence, report));
+        let dropped = if self.pending.len() > MAX_PENDING_REPORTS {
+            self.pending.pop_front().map(|(oldest, report)| {
+                let _ = fs::remove_file(self.path(oldest));
+                report
+            })
+        } else {
+            None
+        };
+        (dropped, written)
+    }
+
+    /// The oldest report not yet acknowledged.
+    pub fn oldest(&self) -> Option<(u64, DeploymentReport)> {
+        self.pending.front().cloned()
+    }
+
+    /// Forgets report `sequence` (acknowledged, or refused for good).
+    pub fn remove(&mut self, sequence: u64) -> Result<(), DeployError> {
+        self.pending.retain(|(kept, _)| *kept != sequence);
+        let path = self.path(sequence);
+        match fs::remove_file(&path) {
+            Err(error) if error.kind() != std::io::ErrorKind::NotFound => {
+                Err(DeployError::io(&path, error))
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Reports waiting.
+    pub fn len(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Whether nothing waits.
+    pub fn is_empty(&self) -> bool {
+        self.pending.is_empty()
+    }
+}
+
+/// The outbox, whatever a panicking holder left (each change is complete
+/// in memory before anything that can panic).
+pub(super) fn lock(outbox: &Mutex<Outbox>) -> MutexGuard<'_, Outbox> {
+    outbox
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// Sends the outbox's reports, oldest first, until `shutdown`: each until
+/// the registry acknowledges it; one the registry refuses (a signature or
+/// role it does not take: sending it again would be refused again) is
+/// dropped, counted and logged. `wake` is raised when a report is added.
+pub(super) async fn send_reports(
+    outbox: Arc<Mutex<Outbox>>,
+    client: RegistryClient,
+    wake: Arc<Notify>,
+    stats: Arc<DeployStats>,
+    shutdown: CancellationToken,
+) -> Result<(), DeployError> {
+    let mut pause = REPORT_RETRY_PAUSE;
+    loop {
+        let Some((sequence, report)) = lock(&outbox).oldest() else {
+            tokio::select! {
+                _ = shutdown.cancelled() => return Ok(()),
+                _ = wake.notified() => continue,
+            }
+        };
+        let sent = tokio::select! {
+            _ = shutdown.cancelled() => return Ok(()),
+            sent = client.report(&report) => sent,
+        };
+        let forget = match sent {
+            Ok(effect) => {
+                stats.reports_sent.fetch_add(1, Ordering::Relaxed);
+                tracing::info!(cell = %report.cell, rollout = report.rollout.0, model = %report.model, %effect, "report acknowledged");
+                true
+            }
+            Err(ClientError::Refused(reason)) => {
+                stats.reports_refused.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(cell = %report.cell, rollout = report.rollout.0, model = %report.model, %reason, "the registry refused a report: not sent again");
+                true
+            }
+            Err(error) => {
+                stats.report_retries.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!(cell = %report.cell, rollout = report.rollout.0, %error, pause_ms = pause.as_millis() as u64, "sending a report: sent again after a pause");
+                tokio::select! {
+                    _ = shutdown.cancelled() => return Ok(()),
+                    _ = tokio::time::sleep(pause) => {}
+                }
+                pause = (pause * 2).min(REPORT_RETRY_MAX_PAUSE);
+                false
+            }
+        };
+        if forget {
+            pause = REPORT_RETRY_PAUSE;
+            let outbox = outbox.clone();
+            tokio::task::spawn_blocking(move || lock(&outbox).remove(sequence))
+                .await
+                .expect("removing a report does not panic")?;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vtp_proto::registry::{DeploymentOutcome, ModelVersion, RolloutId};
+
+    fn report(at_unix_ms: u64) -> DeploymentReport {
+        DeploymentReport {
+            cell: "cell-1".parse().unwrap(),
+            rollout: RolloutId(3),
+            model: ModelVersion::new("push".parse().unwrap(), 2),
+            order_nonce: [7; 16],
+            outcome: DeploymentOutcome::Refused("fetching failed".into()),
+            at_unix_ms,
+        }
+    }
+
+    #[test]
+    fn unsent_reports_survive_a_restart_in_order_and_the_bound_drops_the_oldest() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut outbox, warnings) = Outbox::open(dir.path()).unwrap();
+        assert!(warnings.is_empty() && outbox.is_empty());
+        for at in 0..3 {
+            let (dropped, written) = outbox.push(report(at));
+            assert!(dropped.is_none());
+            written.unwrap();
+        }
+        let (first, _) = outbox.oldest().unwrap();
+        outbox.remove(first).unwrap();
+        // A torn write's leftover and a damaged file.
+        fs::write(dir.path().join(OUTBOX_DIR).join("x.partial"), b"torn").unwrap();
+        fs::write(
+            dir.path()
+                .join(OUTBOX_DIR)
+                .join(format!("{:020}.report", 99)),
+            b"damaged",
+        )
+        .unwrap();
+        drop(outbox);
+
+        let (mut outbox, warnings) = Outbox::open(dir.path()).unwrap();
+        assert_eq!(warnings.len(), 1, "{warnings:?}");
+        assert!(warnings[0].contains("unreadable"), "{warnings:?}");
+        let kept: Vec<u64> = outbox.pending.iter().map(|(_, r)| r.at_unix_ms).collect();
+        assert_eq!(kept, [1, 2]);
+        assert_eq!(
+            fs::read_dir(dir.path().join(OUTBOX_DIR)).unwrap().count(),
+            2
+        );
+        // New reports number on after the kept ones.
+        outbox.push(report(3)).1.unwrap();
+        assert!(outbox.pending.back().unwrap().0 > outbox.pending[1].0);
+
+        // Full: the oldest goes, on disk too.
+        let mut dropped = Vec::new();
+        for at in 4..(MAX_PENDING_REPORTS as u64 + 4) {
+            if let (Some(report), _) = outbox.push(report(at)) {
+                dropped.push(report.at_unix_ms);
+            }
+        }
+        assert_eq!(outbox.len(), MAX_PENDING_REPORTS);
+        assert_eq!(dropped, [1, 2, 3]);
+        assert_eq!(outbox.oldest().unwrap().1.at_unix_ms, 4);
+        assert_eq!(
+            fs::read_dir(dir.path().join(OUTBOX_DIR)).unwrap().count(),
+            MAX_PENDING_REPORTS
+        );
+    }
+}
