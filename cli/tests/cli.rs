@@ -293,7 +293,21 @@ fn sim_controller_serves_mxt_and_stops_on_ctrl_c() {
 #[test]
 fn robot_status_and_move_drive_a_controller() {
     use vtp_sim::controller::{ControllerConfig, ControllerSim, alarm};
-    let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
+    // The controller's link watchdog raised at 5 s instead of 200 ms: the
+    // driver in the `vtp` child and the controller in this test share a
+    // loaded 2-core machine, where either can be descheduled for more than
+    // 200 ms (a timeout alarm seen once under a parallel build). What this
+    // test checks is that status and move drive a controller to the target
+    // without an alarm and that an out-of-reach target is refused before
+    // moving; the watchdog itself is tested in vtp-sim's controller tests.
+    let controller = ControllerSim::spawn(
+        "127.0.0.1:0",
+        ControllerConfig {
+            timeout: std::time::Duration::from_secs(5),
+            ..ControllerConfig::default()
+        },
+    )
+    .unwrap();
     let address = controller.local_addr().to_string();
     let status = vtp(&["robot", "status", "--controller", &address, "--json"]);
     assert!(status.status.success(), "{}", stderr(&status));
