@@ -576,6 +576,12 @@ fn small_arguments_are_refused_saying_what_is_wanted() {
             &["is not a time limit"],
         );
     }
+    for patience in ["nan", "-1", "0", "inf"] {
+        refused(
+            &vtp(&["edge", "--cell", "cell-1", "--fetch-patience", patience]),
+            &["is not a patience", "more than 0"],
+        );
+    }
     refused(
         &vtp(&[
             "eval",

@@ -236,7 +236,7 @@ fn answers(edge: &Process) -> Vec<(String, String)> {
             let field = |name: &str| {
                 let start = line.find(name).unwrap() + name.len();
                 line[start..]
-                    .split(|c: char| c == ' ' || c == '(')
+                    .split([' ', '('])
                     .next()
                     .unwrap()
                     .to_lowercase()

@@ -249,8 +249,9 @@ async fn a_damaged_canary_aborts_the_rollout_and_a_restarted_registry_finishes_o
     service.stopped().await.unwrap();
 }
 
-/// A report the cell makes while the registry is down is kept (on disk)
-/// and sent again until the registry, back, acknowledges it: the history
+/// A report the cell makes while the registry is down is kept (on disk,
+/// across the cell's restart) and sent again until the registry, back,
+/// acknowledges it: the history
 /// shows the activation when it happened, not a later answer to the order
 /// the restarted registry signs again. A report sent again is recorded
 /// once, each copy signed afresh (the replay check passes).
@@ -279,17 +280,18 @@ async fn a_report_made_while_the_registry_is_down_reaches_it_when_it_is_back() {
     let cell: CellId = "cell-a".parse().unwrap();
     let cell_dir = tempfile::tempdir().unwrap();
     let agents_stop = CancellationToken::new();
+    let agent_config = DeployConfig {
+        cell: cell.clone(),
+        keys: keys.clone(),
+        dir: cell_dir.path().to_owned(),
+        registry_key: pinned,
+        image: IMAGE,
+        precision: ComponentPrecision::Int8,
+        identity: Some(fleet.identity("cell-a")),
+        fetch_patience: vtp_edge::deploy::FETCH_PATIENCE,
+    };
     let agent = DeployAgent::start(
-        DeployConfig {
-            cell: cell.clone(),
-            keys: keys.clone(),
-            dir: cell_dir.path().to_owned(),
-            registry_key: pinned,
-            image: IMAGE,
-            precision: ComponentPrecision::Int8,
-            identity: Some(fleet.identity("cell-a")),
-            fetch_patience: vtp_edge::deploy::FETCH_PATIENCE,
-        },
+        agent_config.clone(),
         fleet.open_as("cell-a").await,
         agents_stop.clone(),
     )
@@ -344,6 +346,19 @@ async fn a_report_made_while_the_registry_is_down_reaches_it_when_it_is_back() {
     .await;
     let activated_by_then = agent.slot().current().unwrap();
     assert_eq!(activated_by_then.version, versions[1]);
+    // The cell restarts too before the registry is back: the report is on
+    // its disk.
+    agents_stop.cancel();
+    agent.stopped().await.unwrap();
+    let agents_stop = CancellationToken::new();
+    let agent = DeployAgent::start(
+        agent_config,
+        fleet.open_as("cell-a").await,
+        agents_stop.clone(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(agent.pending_reports(), 1);
     let back_at = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()

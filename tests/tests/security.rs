@@ -235,6 +235,23 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
         stats().1 > before
     })
     .await;
+    // The acknowledged way: cell-b's signed report request for cell-a is
+    // refused and counted too; unsigned, it is refused as unsigned.
+    let as_b = RegistryClient::new(cell_b_session.clone(), keys.clone())
+        .with_identity(Some(fleet.identity("cell-b")));
+    let (_, before) = stats();
+    match as_b.report(&forged).await {
+        Err(vtp_registry::client::ClientError::Refused(why)) => {
+            assert!(why.contains("cell-a"), "{why}")
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(stats().1, before + 1);
+    let unsigned = RegistryClient::new(cell_b_session.clone(), keys.clone());
+    assert!(matches!(
+        unsigned.report(&own).await,
+        Err(vtp_registry::client::ClientError::Refused(_))
+    ));
     // Nothing of it changed what the registry knows runs on the cells.
     for cell in bob.cells().await.unwrap() {
         assert_eq!(cell.running.as_ref(), Some(&version), "{cell:?}");
