@@ -197,6 +197,7 @@ pub struct EdgeArgs {
     precision: vtp_policy::ComponentPrecision,
     /// How long to keep fetching an order's model while the registry does
     /// not deliver it, seconds, before refusing the order saying why.
+    // 600 s: vtp_edge::deploy::FETCH_PATIENCE (clap takes the default as text).
     #[arg(long, value_name = "SECONDS", default_value = "600", value_parser = parse_patience)]
     fetch_patience: std::time::Duration,
     #[command(flatten)]

@@ -528,7 +528,7 @@ fn teach_fit_and_play_on_the_simulated_cell() {
         "--model",
         model.to_str().unwrap(),
         "--starts",
-        "265,-10,0;265,40,0@200,50",
+        "265,-10,0;265,15,0@200,10",
         "--max-seconds",
         "1",
         "--json",
@@ -541,6 +541,27 @@ fn teach_fit_and_play_on_the_simulated_cell() {
         assert!(result["positional_error_mm"].as_f64().unwrap().is_finite());
         assert!(result["steps"].as_u64().unwrap() >= 1);
     }
+
+    // The other demonstration's start puts the hand 50 mm beyond what this
+    // one demonstration taught (y -30 to about 19 mm): refused before
+    // moving, with the taught workspace in words.
+    let beyond = vtp(&[
+        "eval",
+        "--model",
+        model.to_str().unwrap(),
+        "--starts",
+        "265,40,0@200,50",
+        "--max-seconds",
+        "1",
+    ]);
+    assert!(!beyond.status.success());
+    let said = stderr(&beyond);
+    assert!(
+        said.contains("the hand starts at (200.0, 50.0) mm, outside the taught workspace")
+            && said.contains("20 mm margin")
+            && said.contains("refused before moving"),
+        "{said}"
+    );
 
     let neither = vtp(&["play", "--sim"]);
     assert!(
@@ -580,13 +601,13 @@ fn play_with_a_camera_source_and_a_controller() {
     let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
     let address = controller.local_addr().to_string();
     let outcomes = directory.path().join("outcomes");
-    let arguments = |resize: bool| {
+    let arguments = |address: &str, resize: bool| {
         let mut list = vec![
             "play",
             "--camera",
             pattern.to_str().unwrap(),
             "--controller",
-            &address,
+            address,
             "--model",
             model.to_str().unwrap(),
             "--json",
@@ -598,8 +619,36 @@ fn play_with_a_camera_source_and_a_controller() {
         }
         list.iter().map(|s| s.to_string()).collect::<Vec<_>>()
     };
+    // The controller's home (200, -100) lies outside what the quick
+    // model's demonstrations covered: refused, the arm not moved.
+    let home = controller.hand_mm();
+    let outside = vtp(&arguments(&address, true)
+        .iter()
+        .map(String::as_str)
+        .collect::<Vec<_>>());
+    assert!(!outside.status.success());
+    assert!(
+        stderr(&outside).contains("outside the taught workspace"),
+        "{}",
+        stderr(&outside)
+    );
+    assert_eq!(controller.hand_mm(), home);
+    // From a hand inside it: unresized, refused; resized, the model plays
+    // until some stop or the sequence's end.
+    let controller = ControllerSim::spawn(
+        "127.0.0.1:0",
+        ControllerConfig {
+            home: vtp_proto::mxt::Pose {
+                y: 50.0,
+                ..ControllerConfig::default().home
+            },
+            ..ControllerConfig::default()
+        },
+    )
+    .unwrap();
+    let address = controller.local_addr().to_string();
     // The quick model is 160 x 120; the frames are 640 x 480.
-    let refused = vtp(&arguments(false)
+    let refused = vtp(&arguments(&address, false)
         .iter()
         .map(String::as_str)
         .collect::<Vec<_>>());
@@ -609,8 +658,7 @@ fn play_with_a_camera_source_and_a_controller() {
         "{}",
         stderr(&refused)
     );
-    // Resized, the model plays until some stop or the sequence's end.
-    let played = vtp(&arguments(true)
+    let played = vtp(&arguments(&address, true)
         .iter()
         .map(String::as_str)
         .collect::<Vec<_>>());

@@ -578,7 +578,12 @@ fn small_arguments_are_refused_saying_what_is_wanted() {
     }
     for patience in ["nan", "-1", "0", "inf"] {
         refused(
-            &vtp(&["edge", "--cell", "cell-1", "--fetch-patience", patience]),
+            &vtp(&[
+                "edge",
+                "--cell",
+                "cell-1",
+                &format!("--fetch-patience={patience}"),
+            ]),
             &["is not a patience", "more than 0"],
         );
     }
