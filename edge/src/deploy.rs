@@ -306,7 +306,8 @@ impl DeployAgent {
         &self.warnings
     }
 
-    /// Reports made and not yet acknowledged by the registry.
+    /// Reports made and not yet acknowledged by the registry (waits for a
+    /// report being written to disk, milliseconds).
     pub fn pending_reports(&self) -> usize {
         outbox::lock(&self.outbox).len()
     }

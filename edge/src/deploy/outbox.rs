@@ -178,7 +178,15 @@ pub(super) async fn send_reports(
 ) -> Result<(), DeployError> {
     let mut pause = REPORT_RETRY_PAUSE;
     loop {
-        let Some((sequence, report)) = lock(&outbox).oldest() else {
+        // Off the async threads: the worker holds the lock while it syncs a
+        // new report's file.
+        let oldest = {
+            let outbox = outbox.clone();
+            tokio::task::spawn_blocking(move || lock(&outbox).oldest())
+                .await
+                .expect("reading the outbox does not panic")
+        };
+        let Some((sequence, report)) = oldest else {
             tokio::select! {
                 _ = shutdown.cancelled() => return Ok(()),
                 _ = wake.notified() => continue,
