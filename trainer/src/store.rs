@@ -88,6 +88,11 @@ pub struct Store {
     pool: SqlitePool,
     /// The data directory.
     root: Arc<PathBuf>,
+    /// The digest of each episode being streamed, kept up to date as its
+    /// records are committed, so completing an episode does not read its
+    /// whole file again (hundreds of MB for a long VGA demonstration).
+    /// Shared by every clone; empty after a restart, when the file is read.
+    digests: Arc<std::sync::Mutex<episodes::RunningDigests>>,
 }
 
 impl Store {
@@ -112,6 +117,7 @@ impl Store {
         Ok(Store {
             pool,
             root: Arc::new(root),
+            digests: Default::default(),
         })
     }
 
@@ -139,6 +145,7 @@ impl Store {
         Ok(Store {
             pool,
             root: Arc::new(root),
+            digests: Default::default(),
         })
     }
 

@@ -152,6 +152,9 @@ impl Store {
         }
         let path = self.episode_path(cell, episode);
         let to_write: Vec<Vec<u8>> = new.to_vec();
+        // The records' digest goes on from what is committed, taken before
+        // the append and put back once its count is committed.
+        let mut running = self.take_running_digest(cell, episode, committed_bytes);
         let written = tokio::task::spawn_blocking({
             let path = path.clone();
             move || append_synced(&path, committed_bytes, &to_write)
@@ -212,6 +215,14 @@ impl Store {
         .execute(&mut *transaction)
         .await?;
         transaction.commit().await?;
+        if let Some(hasher) = running.as_mut() {
+            for record in new {
+                hasher.add(record);
+            }
+        }
+        if let Some(hasher) = running {
+            self.put_running_digest(cell, episode, committed_bytes, hasher);
+        }
         Ok(AppendOutcome {
             committed_records,
             duplicates: skip,
@@ -239,10 +250,15 @@ impl Store {
             return Ok(false);
         }
         let bytes = self.committed_bytes(cell, episode).await?;
-        let path = self.episode_path(cell, episode);
-        let stored = tokio::task::spawn_blocking(move || digest_of(&path, bytes))
-            .await
-            .expect("the digest thread does not panic")?;
+        let stored = match self.take_running_digest(cell, episode, bytes) {
+            Some(running) if bytes > 0 => running.finish(),
+            _ => {
+                let path = self.episode_path(cell, episode);
+                tokio::task::spawn_blocking(move || digest_of(&path, bytes))
+                    .await
+                    .expect("the digest thread does not panic")?
+            }
+        };
         if stored != digest {
             self.forget(cell, episode).await?;
             return Err(StoreError::BadRecord {
@@ -285,7 +301,40 @@ impl Store {
 
     /// Resets an episode to nothing stored (its records will be fetched
     /// again from the cell, which keeps them until the episode is complete).
+    /// The running digest of `episode` if it covers exactly its first
+    /// `committed_bytes` (a fresh one for an empty episode); it is taken
+    /// out, so a failed append or a forgotten episode leaves none.
+    fn take_running_digest(
+        &self,
+        cell: &CellId,
+        episode: u64,
+        committed_bytes: u64,
+    ) -> Option<EpisodeHasher> {
+        let mut digests = self.digests.lock().unwrap_or_else(|p| p.into_inner());
+        let key = (cell.clone(), episode);
+        match digests.running.remove(&key) {
+            Some((covered, hasher)) if covered == committed_bytes => Some(hasher),
+            _ if committed_bytes == 0 => Some(EpisodeHasher::default()),
+            _ => None,
+        }
+    }
+
+    fn put_running_digest(&self, cell: &CellId, episode: u64, covered: u64, hasher: EpisodeHasher) {
+        let mut digests = self.digests.lock().unwrap_or_else(|p| p.into_inner());
+        if digests.running.len() >= MAX_RUNNING_DIGESTS {
+            // Forgotten: that episode's file is read when it completes.
+            if let Some(oldest) = digests.order.pop_front() {
+                digests.running.remove(&oldest);
+            }
+        }
+        let key = (cell.clone(), episode);
+        digests.order.retain(|other| other != &key);
+        digests.order.push_back(key.clone());
+        digests.running.insert(key, (covered, hasher));
+    }
+
     async fn forget(&self, cell: &CellId, episode: u64) -> Result<(), StoreError> {
+        self.take_running_digest(cell, episode, u64::MAX);
         sqlx::query(
             "UPDATE episodes SET committed_records = 0, committed_bytes = 0, steps = NULL,
              duration_ns = NULL, complete = 0, digest = NULL WHERE cell = ? AND episode = ?",
@@ -544,6 +593,25 @@ fn committed_prefix(path: &std::path::Path, bytes: u64) -> Result<Vec<u8>, Store
         .read_to_end(&mut data)
         .map_err(io_error(path))?;
     Ok(data)
+}
+
+/// Episodes whose digest is kept up to date in memory; beyond it the
+/// oldest is forgotten (its file is read when it completes). Far more than
+/// a trainer's cells stream at once.
+pub(crate) const MAX_RUNNING_DIGESTS: usize = 1024;
+
+/// The digests of the episodes being streamed: the bytes each covers and
+/// its hasher, and their order of last use.
+#[derive(Default)]
+pub(crate) struct RunningDigests {
+    running: std::collections::HashMap<(CellId, u64), (u64, EpisodeHasher)>,
+    order: std::collections::VecDeque<(CellId, u64)>,
+}
+
+impl std::fmt::Debug for RunningDigests {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "RunningDigests({} episodes)", self.running.len())
+    }
 }
 
 fn digest_of(path: &std::path::Path, bytes: u64) -> Result<EpisodeDigest, StoreError> {

@@ -228,3 +228,45 @@ async fn a_wrong_digest_or_a_shortened_file_means_fetch_again() {
     store.append(&cell(), 2, 0, records.clone()).await.unwrap();
     assert!(store.complete(&cell(), 2, digest(&records)).await.unwrap());
 }
+
+#[tokio::test]
+async fn the_digest_is_kept_as_records_arrive_and_read_from_the_file_after_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let records = episode_records(5, 6);
+    // Kept in memory across three appends.
+    let store = Store::open(dir.path()).await.unwrap();
+    store
+        .append(&cell(), 5, 0, records[..2].to_vec())
+        .await
+        .unwrap();
+    store
+        .append(&cell(), 5, 2, records[2..5].to_vec())
+        .await
+        .unwrap();
+    store
+        .append(&cell(), 5, 5, records[5..].to_vec())
+        .await
+        .unwrap();
+    assert!(store.complete(&cell(), 5, digest(&records)).await.unwrap());
+    // A restart between appends: the rest of the episode is hashed from
+    // the file, and a wrong digest is still refused.
+    store
+        .append(&cell(), 6, 0, episode_records(6, 6)[..3].to_vec())
+        .await
+        .unwrap();
+    drop(store);
+    let store = Store::open(dir.path()).await.unwrap();
+    let records = episode_records(6, 6);
+    store
+        .append(&cell(), 6, 3, records[3..].to_vec())
+        .await
+        .unwrap();
+    assert!(
+        store
+            .complete(&cell(), 6, EpisodeDigest([7; 32]))
+            .await
+            .is_err()
+    );
+    store.append(&cell(), 6, 0, records.clone()).await.unwrap();
+    assert!(store.complete(&cell(), 6, digest(&records)).await.unwrap());
+}
