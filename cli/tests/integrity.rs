@@ -1,78 +1,17 @@
 //! The `vtp` binary under bad input and faults (issue 16): what it must
 //! refuse, up front and saying why, instead of running into trouble.
 
-use std::io::{BufRead, BufReader};
+use std::io::BufRead;
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Child, Command};
 
-/// `vtp` as a person runs it (no backtraces asked for in the environment).
-fn command() -> Command {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_vtp"));
-    command
-        .env_remove("RUST_BACKTRACE")
-        .env_remove("RUST_LIB_BACKTRACE");
-    command
-}
+mod common;
 
-fn vtp(arguments: &[&str]) -> Output {
-    command().args(arguments).output().expect("vtp runs")
-}
+use common::{refused, stderr, vtp};
 
-fn stderr(output: &Output) -> String {
-    String::from_utf8_lossy(&output.stderr).into_owned()
-}
-
-/// Asserts `output` failed and its stderr holds every one of `needles`.
-#[track_caller]
-fn refused(output: &Output, needles: &[&str]) -> String {
-    let text = stderr(output);
-    assert!(
-        !output.status.success(),
-        "accepted: {text}\n{}",
-        String::from_utf8_lossy(&output.stdout)
-    );
-    for needle in needles {
-        assert!(text.contains(needle), "{needle:?} not in: {text}");
-    }
-    assert!(!text.contains("panicked"), "{text}");
-    text
-}
-
-/// A `vtp` service, started and read until it says `ready` on stdout or
-/// stderr; the rest of its output is drained so it never blocks.
+/// A `vtp` service, awaited until a line holds `ready`.
 fn service(arguments: &[&str], ready: &str) -> Child {
-    let mut child = command()
-        .args(arguments)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("vtp runs");
-    let (lines_tx, lines) = std::sync::mpsc::channel::<String>();
-    for stream in [
-        Box::new(child.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>,
-        Box::new(child.stderr.take().unwrap()),
-    ] {
-        let lines_tx = lines_tx.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stream).lines().map_while(Result::ok) {
-                let _ = lines_tx.send(line);
-            }
-        });
-    }
-    drop(lines_tx);
-    let mut seen = String::new();
-    for line in lines.iter() {
-        seen.push_str(&line);
-        seen.push('\n');
-        if line.contains(ready) {
-            // Output to a pipe is plain text: no colour codes in logs.
-            assert!(!seen.contains('\u{1b}'), "escape codes in {seen}");
-            // Keep draining in the background.
-            std::thread::spawn(move || for _ in lines {});
-            return child;
-        }
-    }
-    panic!("{arguments:?} ended before {ready:?}: {seen}");
+    common::service(arguments, ready).0
 }
 
 #[test]

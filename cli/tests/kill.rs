@@ -11,27 +11,19 @@ use std::time::{Duration, Instant};
 /// How long one step may take before the test fails.
 const STEP_TIMEOUT: Duration = Duration::from_secs(120);
 
+mod common;
+
+use common::{json, stderr};
+
+/// `vtp` with plain logs (the tests read them).
 fn command() -> Command {
-    let mut command = Command::new(env!("CARGO_BIN_EXE_vtp"));
-    command
-        .env_remove("RUST_BACKTRACE")
-        .env_remove("RUST_LIB_BACKTRACE")
-        .env("NO_COLOR", "1");
+    let mut command = common::command();
+    command.env("NO_COLOR", "1");
     command
 }
 
 fn vtp(arguments: &[&str]) -> Output {
     command().args(arguments).output().expect("vtp runs")
-}
-
-fn stderr(output: &Output) -> String {
-    String::from_utf8_lossy(&output.stderr).into_owned()
-}
-
-#[track_caller]
-fn json(output: &Output) -> serde_json::Value {
-    assert!(output.status.success(), "{}", stderr(output));
-    serde_json::from_slice(&output.stdout).expect("JSON on stdout")
 }
 
 /// Polls `done` (another process's state: there is no event to await
