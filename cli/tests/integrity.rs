@@ -1,7 +1,6 @@
 //! The `vtp` binary under bad input and faults (issue 16): what it must
 //! refuse, up front and saying why, instead of running into trouble.
 
-use std::io::BufRead;
 use std::path::Path;
 use std::process::{Child, Command};
 

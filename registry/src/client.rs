@@ -41,6 +41,8 @@ pub enum ClientError {
     Unexpected(String),
     #[error("Zenoh: {0}")]
     Zenoh(String),
+    #[error("the request could not be signed (no randomness for its nonce): {0}")]
+    Signing(String),
     #[error(
         "artifact {expected}: the bytes received hash to {found}; the partial copy was discarded"
     )]
@@ -103,7 +105,7 @@ impl RegistryClient {
             request.changes_state(),
             self.keys.namespace(),
         )
-        .map_err(|error| ClientError::Zenoh(error.to_string()))?;
+        .map_err(|error| ClientError::Signing(error.to_string()))?;
         match vtp_bus::ask_bytes(&self.session, &key, bytes, REQUEST_TIMEOUT).await {
             Ok(RegistryResponse::Refused(reason)) | Err(AskError::ErrorReply(reason)) => {
                 Err(ClientError::Refused(reason))

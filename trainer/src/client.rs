@@ -37,6 +37,8 @@ pub enum ClientError {
     Unexpected(String),
     #[error("Zenoh: {0}")]
     Zenoh(String),
+    #[error("the request could not be signed (no randomness for its nonce): {0}")]
+    Signing(String),
     #[error("writing the model: {0}")]
     Write(String),
 }
@@ -89,7 +91,7 @@ impl TrainerClient {
             request.changes_state(),
             self.keys.namespace(),
         )
-        .map_err(|error| ClientError::Zenoh(error.to_string()))?;
+        .map_err(|error| ClientError::Signing(error.to_string()))?;
         match vtp_bus::ask_bytes(&self.session, &key, bytes, REQUEST_TIMEOUT).await {
             Ok(JobResponse::Refused(reason)) | Err(AskError::ErrorReply(reason)) => {
                 Err(ClientError::Refused(reason))

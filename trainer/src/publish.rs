@@ -227,8 +227,11 @@ pub fn model_name(status: &JobStatus) -> ModelName {
 
 fn classify(error: ClientError) -> PublishAttempt {
     match error {
+        // A signature that could not be made (no randomness) is tried
+        // again like an unreachable registry: nothing was sent.
         ClientError::NoAnswer(_)
         | ClientError::Zenoh(_)
+        | ClientError::Signing(_)
         | ClientError::Decode(_)
         | ClientError::Unexpected(_) => PublishAttempt::Unreachable(error.to_string()),
         ClientError::Refused(_)
