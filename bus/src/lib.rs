@@ -21,6 +21,7 @@ pub use zenoh;
 pub mod datadir;
 pub mod ratelog;
 pub mod secure;
+pub mod serve;
 
 pub use ratelog::{REFUSAL_LOG_INTERVAL, RateLimitedLog};
 

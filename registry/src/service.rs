@@ -48,6 +48,7 @@ use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
 use vtp_auth::{Action, Admitted, Gate, Refusal, Verifier};
 use vtp_bus::datadir::DataDirLock;
+use vtp_bus::serve::Request;
 use vtp_bus::{DecodeErrors, RateLimitedLog, payload};
 use vtp_proto::auth::{Credential, Role};
 use vtp_proto::ids::CellId;
@@ -545,28 +546,22 @@ fn name_the_signer(request: &mut RegistryRequest, signer: &Credential) {
 
 async fn serve_requests(
     mut serving: Serving,
-    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    queryable: vtp_bus::serve::Requests,
     errors: Arc<DecodeErrors>,
     shutdown: CancellationToken,
 ) -> Result<(), ServiceError> {
+    const WHAT: &str = "registry request";
     let chunk_readers = Arc::new(tokio::sync::Semaphore::new(MAX_CHUNK_TRANSFERS));
     let mut chunk_tasks = JoinSet::new();
-    loop {
-        let query = tokio::select! {
-            _ = shutdown.cancelled() => return Ok(()),
-            query = queryable.recv_async() => match query {
-                Ok(query) => query,
-                Err(_) => return Ok(()),
-            },
-        };
-        let admitted = query
-            .payload()
-            .map(|bytes| serving.gate.admit::<RegistryRequest>(&bytes.to_bytes()));
+    while let Some(Request { query, admitted }) =
+        vtp_bus::serve::next_request::<RegistryRequest>(&queryable, &mut serving.gate, &shutdown)
+            .await
+    {
         let response = match admitted {
             // Artifact chunks are read-only and large: served by their own
             // tasks, so one slow cell's transfer does not hold up every
             // other cell's, nor the fleet manager's commands.
-            Some(Ok(Admitted {
+            Ok(Admitted {
                 message:
                     RegistryRequest::Artifact {
                         hash,
@@ -574,7 +569,7 @@ async fn serve_requests(
                         max_bytes,
                     },
                 ..
-            })) => {
+            }) => {
                 let permit = chunk_readers
                     .clone()
                     .acquire_owned()
@@ -591,47 +586,40 @@ async fn serve_requests(
                         },
                         Err(error) => RegistryResponse::Refused(error.to_string()),
                     };
-                    reply(&query, &response).await;
+                    vtp_bus::serve::reply(&query, &response, WHAT).await;
                     drop(permit);
                 });
                 // Reap finished transfers so the set stays small.
                 while chunk_tasks.try_join_next().is_some() {}
                 continue;
             }
-            Some(Ok(admitted)) => {
+            Ok(admitted) => {
                 let key = query.key_expr().as_str().to_owned();
                 match serving.answer(admitted, &key, &errors).await {
                     Some(response) => response,
                     None => continue,
                 }
             }
-            Some(Err(Refusal::Malformed(error))) => {
-                errors.record("registry request", query.key_expr().as_str(), &error);
-                RegistryResponse::Refused(format!("the request does not decode: {error}"))
+            Err(refusal) => {
+                if !matches!(refusal, Refusal::Malformed(_)) {
+                    serving
+                        .stats
+                        .requests_refused
+                        .fetch_add(1, Ordering::Relaxed);
+                }
+                RegistryResponse::Refused(vtp_bus::serve::refusal_reply(
+                    &errors,
+                    WHAT,
+                    query.key_expr().as_str(),
+                    &refusal,
+                ))
             }
-            Some(Err(refusal)) => {
-                serving
-                    .stats
-                    .requests_refused
-                    .fetch_add(1, Ordering::Relaxed);
-                errors.record_refusal("registry request", query.key_expr().as_str(), &refusal);
-                RegistryResponse::Refused(refusal.to_string())
-            }
-            None => RegistryResponse::Refused("a registry request needs a payload".into()),
         };
-        reply(&query, &response).await;
-    }
-}
-
-async fn reply(query: &zenoh::query::Query, response: &RegistryResponse) {
-    if let Err(error) = query
         // Replies travel with the query's congestion control; our client
         // asks for Block.
-        .reply(query.key_expr().clone(), payload(response))
-        .await
-    {
-        tracing::warn!(%error, "replying to a registry request");
+        vtp_bus::serve::reply(&query, &response, WHAT).await;
     }
+    Ok(())
 }
 
 impl Serving {

@@ -28,8 +28,9 @@ use std::sync::Arc;
 use tokio::sync::{Notify, mpsc, watch};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
-use vtp_auth::{Action, Admitted, Gate, Refusal, Verifier};
+use vtp_auth::{Action, Admitted, Gate, Verifier};
 use vtp_bus::datadir::DataDirLock;
+use vtp_bus::serve::Request;
 use vtp_bus::{DecodeErrors, payload};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::jobs::{
@@ -364,28 +365,21 @@ async fn auto_train(
 
 async fn serve_jobs(
     store: Store,
-    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+    queryable: vtp_bus::serve::Requests,
     scheduler: SchedulerHandle,
     (mut gate, errors): (Gate, Arc<DecodeErrors>),
     shutdown: CancellationToken,
 ) -> Result<(), ServiceError> {
-    loop {
-        let query = tokio::select! {
-            _ = shutdown.cancelled() => return Ok(()),
-            query = queryable.recv_async() => match query {
-                Ok(query) => query,
-                Err(_) => return Ok(()),
-            },
-        };
+    const WHAT: &str = "job request";
+    while let Some(Request { query, admitted }) =
+        vtp_bus::serve::next_request::<JobRequest>(&queryable, &mut gate, &shutdown).await
+    {
         let key = query.key_expr().as_str().to_owned();
-        let admitted = query
-            .payload()
-            .map(|bytes| gate.admit::<JobRequest>(&bytes.to_bytes()));
         let response = match admitted {
-            Some(Ok(Admitted {
+            Ok(Admitted {
                 message: mut request,
                 signer,
-            })) => {
+            }) => {
                 let action = match &request {
                     JobRequest::Submit { .. } => Some(Action::SubmitJob),
                     JobRequest::Cancel { .. } => Some(Action::CancelJob),
@@ -394,10 +388,9 @@ async fn serve_jobs(
                 let refusal =
                     action.and_then(|action| gate.authorize(signer.as_ref(), action).err());
                 match refusal {
-                    Some(refusal) => {
-                        errors.record_refusal("job request", &key, &refusal);
-                        JobResponse::Refused(refusal.to_string())
-                    }
+                    Some(refusal) => JobResponse::Refused(vtp_bus::serve::refusal_reply(
+                        &errors, WHAT, &key, &refusal,
+                    )),
                     None => {
                         // The job's record names the key's holder, never
                         // the name the request claims.
@@ -413,23 +406,13 @@ async fn serve_jobs(
                     }
                 }
             }
-            Some(Err(Refusal::Malformed(error))) => {
-                errors.record("job request", &key, &error);
-                JobResponse::Refused(format!("the request does not decode: {error}"))
+            Err(refusal) => {
+                JobResponse::Refused(vtp_bus::serve::refusal_reply(&errors, WHAT, &key, &refusal))
             }
-            Some(Err(refusal)) => {
-                errors.record_refusal("job request", &key, &refusal);
-                JobResponse::Refused(refusal.to_string())
-            }
-            None => JobResponse::Refused("a job request needs a payload".into()),
         };
-        if let Err(error) = query
-            .reply(query.key_expr().clone(), payload(&response))
-            .await
-        {
-            tracing::warn!(%error, "replying to a job request");
-        }
+        vtp_bus::serve::reply(&query, &response, WHAT).await;
     }
+    Ok(())
 }
 
 async fn answer(store: &Store, scheduler: &SchedulerHandle, request: JobRequest) -> JobResponse {
