@@ -299,8 +299,6 @@ impl Store {
         Ok(row.get::<i64, _>(0) as u64)
     }
 
-    /// Resets an episode to nothing stored (its records will be fetched
-    /// again from the cell, which keeps them until the episode is complete).
     /// The running digest of `episode` if it covers exactly its first
     /// `committed_bytes` (a fresh one for an empty episode); it is taken
     /// out, so a failed append or a forgotten episode leaves none.
@@ -311,8 +309,7 @@ impl Store {
         committed_bytes: u64,
     ) -> Option<EpisodeHasher> {
         let mut digests = self.digests.lock().unwrap_or_else(|p| p.into_inner());
-        let key = (cell.clone(), episode);
-        match digests.running.remove(&key) {
+        match digests.take(&(cell.clone(), episode)) {
             Some((covered, hasher)) if covered == committed_bytes => Some(hasher),
             _ if committed_bytes == 0 => Some(EpisodeHasher::default()),
             _ => None,
@@ -321,20 +318,16 @@ impl Store {
 
     fn put_running_digest(&self, cell: &CellId, episode: u64, covered: u64, hasher: EpisodeHasher) {
         let mut digests = self.digests.lock().unwrap_or_else(|p| p.into_inner());
-        if digests.running.len() >= MAX_RUNNING_DIGESTS {
-            // Forgotten: that episode's file is read when it completes.
-            if let Some(oldest) = digests.order.pop_front() {
-                digests.running.remove(&oldest);
-            }
-        }
-        let key = (cell.clone(), episode);
-        digests.order.retain(|other| other != &key);
-        digests.order.push_back(key.clone());
-        digests.running.insert(key, (covered, hasher));
+        digests.put((cell.clone(), episode), covered, hasher);
     }
 
+    /// Resets an episode to nothing stored (its records will be fetched
+    /// again from the cell, which keeps them until the episode is complete).
     async fn forget(&self, cell: &CellId, episode: u64) -> Result<(), StoreError> {
-        self.take_running_digest(cell, episode, u64::MAX);
+        {
+            let mut digests = self.digests.lock().unwrap_or_else(|p| p.into_inner());
+            digests.take(&(cell.clone(), episode));
+        }
         sqlx::query(
             "UPDATE episodes SET committed_records = 0, committed_bytes = 0, steps = NULL,
              duration_ns = NULL, complete = 0, digest = NULL WHERE cell = ? AND episode = ?",
@@ -608,6 +601,30 @@ pub(crate) struct RunningDigests {
     order: std::collections::VecDeque<(CellId, u64)>,
 }
 
+impl RunningDigests {
+    /// Takes `key`'s digest out (with the bytes it covers).
+    fn take(&mut self, key: &(CellId, u64)) -> Option<(u64, EpisodeHasher)> {
+        let taken = self.running.remove(key)?;
+        self.order.retain(|other| other != key);
+        Some(taken)
+    }
+
+    /// Keeps `key`'s digest, as the most recently used; beyond
+    /// [`MAX_RUNNING_DIGESTS`] the least recently used is forgotten (that
+    /// episode's file is read when it completes).
+    fn put(&mut self, key: (CellId, u64), covered: u64, hasher: EpisodeHasher) {
+        self.take(&key);
+        while self.running.len() >= MAX_RUNNING_DIGESTS {
+            let Some(oldest) = self.order.pop_front() else {
+                break;
+            };
+            self.running.remove(&oldest);
+        }
+        self.order.push_back(key.clone());
+        self.running.insert(key, (covered, hasher));
+    }
+}
+
 impl std::fmt::Debug for RunningDigests {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "RunningDigests({} episodes)", self.running.len())
@@ -811,5 +828,30 @@ mod check_batch_tests {
             &[flipped],
         ));
         assert_eq!(index, 1);
+    }
+}
+
+#[cfg(test)]
+mod running_digest_tests {
+    use super::*;
+
+    fn key(episode: u64) -> (CellId, u64) {
+        ("cell-1".parse().unwrap(), episode)
+    }
+
+    #[test]
+    fn the_running_digests_stay_within_their_bound_forgetting_the_least_recent() {
+        let mut digests = RunningDigests::default();
+        for episode in 0..MAX_RUNNING_DIGESTS as u64 + 5 {
+            digests.put(key(episode), episode, EpisodeHasher::default());
+            // Taken and put back, as every append does.
+            let (covered, hasher) = digests.take(&key(episode)).unwrap();
+            digests.put(key(episode), covered + 1, hasher);
+        }
+        assert_eq!(digests.running.len(), MAX_RUNNING_DIGESTS);
+        assert_eq!(digests.order.len(), MAX_RUNNING_DIGESTS);
+        assert!(digests.take(&key(4)).is_none(), "the oldest are forgotten");
+        assert_eq!(digests.take(&key(5)).map(|(covered, _)| covered), Some(6));
+        assert_eq!(digests.order.len(), MAX_RUNNING_DIGESTS - 1);
     }
 }
