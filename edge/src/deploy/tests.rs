@@ -74,6 +74,17 @@ async fn until<F: std::future::Future<Output = bool>>(
     }
 }
 
+/// Whether the router sees the cell's liveliness token (declared after
+/// its order subscriber: once seen, orders reach the agent).
+async fn token_seen(router: &zenoh::Session, keys: &Keys) -> bool {
+    let replies = router
+        .liveliness()
+        .get(keys.cell_alive(&cell()))
+        .await
+        .unwrap();
+    replies.recv_async().await.is_ok()
+}
+
 fn lineage() -> Lineage {
     Lineage {
         cell: cell(),
@@ -390,14 +401,7 @@ async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_
     .unwrap();
     // The token is declared after the subscriber: once the router sees
     // it, orders reach the agent.
-    let token_seen = || async {
-        let replies = router
-            .liveliness()
-            .get(keys.cell_alive(&cell()))
-            .await
-            .unwrap();
-        replies.recv_async().await.is_ok()
-    };
+    let token_seen = || token_seen(&router, &keys);
     until("the cell's token", token_seen).await;
 
     let mut issued = 1_700_000_000_000u64;
@@ -548,15 +552,7 @@ async fn a_fetch_the_registry_does_not_deliver_is_retried_while_the_order_is_val
     )
     .await
     .unwrap();
-    until("the cell's token", || async {
-        let replies = router
-            .liveliness()
-            .get(keys.cell_alive(&cell()))
-            .await
-            .unwrap();
-        replies.recv_async().await.is_ok()
-    })
-    .await;
+    until("the cell's token", || token_seen(&router, &keys)).await;
     let order = |model: u32, bytes: &[u8]| {
         registry.sign_order(&DeploymentOrder {
             cell: cell(),
@@ -656,15 +652,7 @@ async fn a_fetch_past_its_patience_is_given_up_and_reported_with_why() {
     )
     .await
     .unwrap();
-    until("the cell's token", || async {
-        let replies = router
-            .liveliness()
-            .get(keys.cell_alive(&cell()))
-            .await
-            .unwrap();
-        replies.recv_async().await.is_ok()
-    })
-    .await;
+    until("the cell's token", || token_seen(&router, &keys)).await;
     let bytes = artifact(1);
     let order = registry.sign_order(&DeploymentOrder {
         cell: cell(),
