@@ -127,6 +127,24 @@ enum Command {
         /// How to reach the registry, for --model NAME@VERSION.
         #[command(flatten)]
         bus: service_cmd::BusArgs,
+        /// When the playback stops short (watchdog, novelty, Ctrl-C...),
+        /// take over from where the arm and the part are and record the
+        /// takeover into this spool as a correction of the model: on --sim
+        /// the scripted operator drives on to --goal, on a real cell you
+        /// do, with the keyboard (or --gamepad). `vtp edge` streams it to
+        /// the trainer like any demonstration.
+        #[arg(long, value_name = "SPOOL", conflicts_with = "replay")]
+        take_over: Option<PathBuf>,
+        /// The task a correction teaches.
+        #[arg(long, default_value = "push", requires = "take_over")]
+        task: String,
+        /// Who takes over (kept with the correction).
+        #[arg(long = "as", default_value = "operator", requires = "take_over")]
+        operator: String,
+        /// On a real cell, take over with the first connected gamepad
+        /// instead of the keyboard.
+        #[arg(long, requires = "take_over", conflicts_with = "sim")]
+        gamepad: bool,
     },
     /// Play a model back on fresh simulated cells from chosen block starts
     /// and print, per start, whether eq. 3 ended it and the positional and
@@ -382,6 +400,10 @@ fn main() -> anyhow::Result<()> {
             outcomes,
             json,
             bus,
+            take_over,
+            task,
+            operator,
+            gamepad,
         } => play_cmd::run(&play_cmd::PlayArgs {
             place: &place,
             model: model.as_deref(),
@@ -393,6 +415,12 @@ fn main() -> anyhow::Result<()> {
             max_seconds,
             outcomes: &outcomes,
             json,
+            take_over: take_over.as_deref().map(|spool| play_cmd::TakeOverArgs {
+                spool,
+                task: &task,
+                operator: &operator,
+                gamepad,
+            }),
         }),
         Command::Fit {
             episodes,

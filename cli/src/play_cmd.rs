@@ -10,9 +10,12 @@ use vtp_edge::camera::opencv::OpenCvCamera;
 use vtp_edge::playback::{PlaybackConfig, play, replay};
 use vtp_edge::robot::{DriverConfig, RobotDriver};
 use vtp_edge::simulated::SimulatedCell;
-use vtp_edge::spool::EpisodeReader;
+use vtp_edge::spool::{EpisodeReader, Spool};
+use vtp_edge::takeover::{self, PlayedModel};
+use vtp_edge::teach::TeachConfig;
 use vtp_edge::teleop::{Teleop, TeleopInput};
 use vtp_policy::ComponentPrecision;
+use vtp_sim::operator::OperatorConfig;
 
 pub struct PlayArgs<'a> {
     pub place: &'a crate::cell_args::CellArgs,
@@ -27,6 +30,21 @@ pub struct PlayArgs<'a> {
     pub max_seconds: f32,
     pub outcomes: &'a Path,
     pub json: bool,
+    /// Take over a playback that stops short and record a correction.
+    pub take_over: Option<TakeOverArgs<'a>>,
+}
+
+/// Where and as what a takeover is recorded.
+pub struct TakeOverArgs<'a> {
+    /// The spool the correction goes to (streamed by `vtp edge` like any
+    /// demonstration).
+    pub spool: &'a Path,
+    /// The task the correction teaches.
+    pub task: &'a str,
+    /// Who takes over.
+    pub operator: &'a str,
+    /// A gamepad instead of the keyboard on a real cell.
+    pub gamepad: bool,
 }
 
 /// Ctrl-C as the operator's stop button during playback.
@@ -102,6 +120,9 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         max_steps: (args.max_seconds * 30.0).max(1.0) as u64,
         ..base
     };
+    let started_unix_ms = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as u64);
     let outcome = match (&model, &episode) {
         (Some((model, hash, _)), None) => {
             eprintln!("playing model {hash}");
@@ -115,6 +136,31 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         }
         (None, Some(episode)) => replay(&config, episode, camera.as_mut(), &driver)?,
         _ => bail!("give exactly one of --model FILE or --replay EPISODE"),
+    };
+    let correction = match (&args.take_over, &model) {
+        (Some(take_over), Some((_, hash, _))) => {
+            let played = PlayedModel {
+                version: args
+                    .model
+                    .filter(|model| !Path::new(model).exists())
+                    .and_then(|model| model.parse().ok()),
+                artifact: *hash,
+                started_unix_ms,
+            };
+            match takeover::offered(&played, &outcome) {
+                Some(offer) => Some(correct(
+                    args,
+                    take_over,
+                    offer,
+                    goal,
+                    simulated.as_ref(),
+                    camera.as_mut(),
+                    &driver,
+                )),
+                None => None,
+            }
+        }
+        _ => None,
     };
     let stopped = driver.stop();
     let truth = simulated.as_ref().map(|cell| cell.ground_truth());
@@ -136,6 +182,14 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
             "positional_error_mm": error_mm,
         })),
         "driver_stopped_cleanly": stopped.is_ok(),
+        "correction": correction.as_ref().map(|taken| match taken {
+            Ok(summary) => serde_json::json!({
+                "episode": summary.episode,
+                "steps": summary.steps,
+                "path": summary.path.display().to_string(),
+            }),
+            Err(error) => serde_json::json!({"error": format!("{error:#}")}),
+        }),
     });
     let directory: PathBuf = args.outcomes.join(cell_id.as_str());
     std::fs::create_dir_all(&directory)
@@ -177,6 +231,59 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
             path.display()
         );
     }
+    match &correction {
+        Some(Ok(summary)) if !args.json => println!(
+            "correction recorded: episode {} of {}, {} steps, in {} (stream it with `vtp edge`)",
+            summary.episode,
+            summary.cell,
+            summary.steps,
+            summary.path.display()
+        ),
+        Some(Err(error)) if !args.json => println!("no correction recorded: {error:#}"),
+        _ => {}
+    }
     stopped.context("the robot stopped with an error")?;
     Ok(())
+}
+
+/// The takeover of a playback that stopped short: on the simulated cell
+/// the scripted operator drives on to `goal` from the true current state;
+/// on a real cell the operator does, with the keyboard or a gamepad.
+fn correct(
+    args: &PlayArgs<'_>,
+    take_over: &TakeOverArgs<'_>,
+    offer: vtp_proto::episode::Takeover,
+    goal: Option<[f32; 2]>,
+    simulated: Option<&SimulatedCell>,
+    camera: &mut dyn CameraSource,
+    driver: &RobotDriver,
+) -> Result<vtp_edge::spool::EpisodeSummary> {
+    let spool = Spool::open(take_over.spool)?;
+    let operator = OperatorConfig {
+        seed: args.seed,
+        ..OperatorConfig::default()
+    };
+    let mut teach =
+        TeachConfig::scripted(args.place.cell.parse()?, take_over.task.parse()?, &operator);
+    teach.operator = take_over.operator.to_owned();
+    eprintln!("{}: taking over from where the arm is", offer.stop_reason);
+    let taught = match simulated {
+        Some(cell) => {
+            let goal = goal.context("a takeover on the simulated cell needs --goal X,Y")?;
+            teach.lockstep = !args.place.real_time;
+            let mut scripted = cell.scripted_operator(operator, goal);
+            takeover::take_over(&teach, offer, camera, &mut scripted, driver, &spool)
+        }
+        None => {
+            let mut teleop = crate::teach_cmd::hardware_teleop(take_over.gamepad)?;
+            teach.scaling = vtp_edge::teleop::StickScaling::default();
+            teach.lockstep = false;
+            // A person needs time to decide and to drive the part home.
+            teach.max_wait_ticks = 30 * 120;
+            teach.max_steps = 30 * 600;
+            eprint!("start the takeover when ready; end it at the goal\r\n");
+            takeover::take_over(&teach, offer, camera, teleop.as_mut(), driver, &spool)
+        }
+    };
+    Ok(taught?)
 }

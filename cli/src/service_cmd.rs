@@ -503,6 +503,8 @@ pub fn demos(args: &DemosArgs) -> Result<()> {
                     "duration_s": e.duration_ns.map(|d| d as f64 / 1e9),
                     "complete": e.complete,
                     "digest": e.digest,
+                    "kind": if e.corrects.is_some() { "correction" } else { "demonstration" },
+                    "corrects": e.corrects,
                 })
             })
             .collect();
@@ -533,6 +535,9 @@ pub fn demos(args: &DemosArgs) -> Result<()> {
                 "no (arriving or cut)"
             }
         );
+        if let Some(corrects) = &e.corrects {
+            println!("{:<16} {:>7}  a correction of {corrects}", "", "");
+        }
     }
     Ok(())
 }

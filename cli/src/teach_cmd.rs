@@ -44,6 +44,7 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
         },
         max_steps: 30 * 120,
         max_wait_ticks: 30 * 10,
+        kind: vtp_proto::episode::EpisodeKind::Demonstration,
         disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
         lockstep: !args.place.real_time,
     };
@@ -74,25 +75,12 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
     Ok(())
 }
 
-/// Teaching on a real cell: a camera, the controller, the keyboard or a
-/// gamepad.
-fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
-    use vtp_edge::camera::opencv::OpenCvCamera;
-    use vtp_edge::robot::{DriverConfig, RobotDriver};
-    use vtp_edge::teleop::Teleop;
+/// The teleop device of a real cell, with a line on how to use it: the
+/// first connected gamepad, or the terminal's keyboard.
+pub fn hardware_teleop(gamepad: bool) -> Result<Box<dyn vtp_edge::teleop::Teleop>> {
     use vtp_edge::teleop::gamepad::GamepadTeleop;
     use vtp_edge::teleop::keyboard::KeyboardTeleop;
-    let (Some(source), Some(controller)) = (
-        args.place.camera.as_deref(),
-        args.place.controller.as_deref(),
-    ) else {
-        bail!(
-            "give --sim, or both --camera SOURCE and --controller ADDR (the keyboard, or --gamepad, is the teleop device)"
-        );
-    };
-    let mut camera = OpenCvCamera::open(source, vtp_proto::ImageSize::VGA, args.place.resize)
-        .with_context(|| format!("cannot open camera {source}"))?;
-    let mut teleop: Box<dyn Teleop> = if args.gamepad {
+    Ok(if gamepad {
         let pad = GamepadTeleop::open().context("cannot open the gamepad")?;
         eprintln!(
             "{}: left stick moves the hand, A or Start starts and ends the episode, B or Select stops",
@@ -106,7 +94,25 @@ fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
             "arrows or W/A/S/D move the hand (Shift: half speed), Space starts and ends the episode, Esc stops\r\n"
         );
         Box::new(keyboard)
+    })
+}
+
+/// Teaching on a real cell: a camera, the controller, the keyboard or a
+/// gamepad.
+fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
+    use vtp_edge::camera::opencv::OpenCvCamera;
+    use vtp_edge::robot::{DriverConfig, RobotDriver};
+    let (Some(source), Some(controller)) = (
+        args.place.camera.as_deref(),
+        args.place.controller.as_deref(),
+    ) else {
+        bail!(
+            "give --sim, or both --camera SOURCE and --controller ADDR (the keyboard, or --gamepad, is the teleop device)"
+        );
     };
+    let mut camera = OpenCvCamera::open(source, vtp_proto::ImageSize::VGA, args.place.resize)
+        .with_context(|| format!("cannot open camera {source}"))?;
+    let mut teleop = hardware_teleop(args.gamepad)?;
     let driver = RobotDriver::connect(controller, DriverConfig::default())
         .with_context(|| format!("cannot take control of the robot at {controller}"))?;
     let spool = Spool::open(args.spool)?;
@@ -117,6 +123,7 @@ fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
         scaling: StickScaling::default(),
         max_steps: 30 * 600,
         max_wait_ticks: 30 * 600,
+        kind: vtp_proto::episode::EpisodeKind::Demonstration,
         disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
         lockstep: false,
     };

@@ -388,6 +388,7 @@ fn fit_makes_a_model_from_spooled_episodes_and_refuses_incomplete_ones() {
                 image,
                 operator: "test".into(),
                 started_unix_ms: 0,
+                kind: vtp_proto::episode::EpisodeKind::Demonstration,
             })
             .unwrap();
         for (sequence, frame) in demo.frames.iter().enumerate() {
@@ -435,6 +436,7 @@ fn fit_makes_a_model_from_spooled_episodes_and_refuses_incomplete_ones() {
             image,
             operator: "test".into(),
             started_unix_ms: 0,
+            kind: vtp_proto::episode::EpisodeKind::Demonstration,
         })
         .unwrap();
     writer
@@ -504,7 +506,10 @@ fn teach_fit_and_play_on_the_simulated_cell() {
         .unwrap();
     assert!(error < 2.0, "replay error {error}");
 
-    // The model, with a short time limit: some stop, kept on disk.
+    // The model, with a short time limit: stopped short, kept on disk,
+    // and taken over by the scripted operator from where the arm held;
+    // the takeover is a correction in the corrections spool.
+    let corrections = directory.path().join("corrections");
     let played = vtp(&[
         "play",
         "--sim",
@@ -512,15 +517,43 @@ fn teach_fit_and_play_on_the_simulated_cell() {
         model.to_str().unwrap(),
         "--max-seconds",
         "1",
+        "--goal",
+        &goal,
+        "--take-over",
+        corrections.to_str().unwrap(),
+        "--as",
+        "ana",
         "--json",
         "--outcomes",
         outcomes.to_str().unwrap(),
     ]);
     assert!(played.status.success(), "{}", stderr(&played));
     let record: serde_json::Value = serde_json::from_slice(&played.stdout).unwrap();
+    assert_eq!(record["outcome"]["cause"]["kind"], "time_limit");
     assert!(record["outcome"]["steps"].as_u64().unwrap() >= 1);
     let kept = std::fs::read_dir(outcomes.join("cell-1")).unwrap().count();
     assert_eq!(kept, 2, "both outcomes kept");
+    let steps = record["correction"]["steps"].as_u64().unwrap();
+    let error = record["ground_truth"]["positional_error_mm"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        error < 2.0,
+        "after the takeover the block is {error} mm off"
+    );
+    let correction = vtp_edge::spool::Spool::open(&corrections)
+        .unwrap()
+        .read(&"cell-1".parse().unwrap(), 0)
+        .unwrap();
+    assert!(correction.complete);
+    assert_eq!(correction.steps(), steps);
+    assert_eq!(correction.start.operator, "ana");
+    let vtp_proto::episode::EpisodeKind::Correction(takeover) = &correction.start.kind else {
+        panic!("recorded as a {}", correction.start.kind.name());
+    };
+    assert_eq!(takeover.model, None, "played from a file");
+    assert_eq!(takeover.stop_kind, "time limit");
+    assert_eq!(takeover.policy_steps, 30);
 
     // The model evaluated from two starts on fresh cells, as JSON.
     let evaluated = vtp(&[

@@ -206,6 +206,7 @@ fn small_episode(spool: &Path, episode: u64, steps: u64) -> std::path::PathBuf {
             image,
             operator: "test".into(),
             started_unix_ms: 0,
+            kind: vtp_proto::episode::EpisodeKind::Demonstration,
         })
         .unwrap();
     for sequence in 0..steps {

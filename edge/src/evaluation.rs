@@ -10,11 +10,14 @@ use crate::playback::{PlaybackConfig, PlaybackError, PlaybackOutcome, StopCause,
 use crate::robot::{DriverConfig, DriverError, RobotDriver};
 use crate::scenario::{STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
 use crate::simulated::{SimulatedCell, SimulatedCellConfig};
-use crate::spool::EpisodeReader;
+use crate::spool::{EpisodeReader, EpisodeSummary, Spool};
+use crate::takeover::{PlayedModel, offered, take_over};
+use crate::teach::{TeachConfig, TeachError};
 use serde::Serialize;
 use vtp_proto::Model;
 use vtp_sim::camera::CameraConfig;
 use vtp_sim::lamps::Lamps;
+use vtp_sim::operator::OperatorConfig;
 use vtp_sim::world::BlockPose;
 
 /// Where a playback starts.
@@ -140,6 +143,8 @@ pub enum EvaluationError {
     Driver(#[from] DriverError),
     #[error(transparent)]
     Playback(#[from] PlaybackError),
+    #[error("the takeover: {0}")]
+    Takeover(#[from] TeachError),
 }
 
 fn fresh_cell(
@@ -167,6 +172,17 @@ fn fresh_cell(
     Ok((cell, driver))
 }
 
+/// How far `block` is from `goal`: mm, and degrees (absolute; the block
+/// is the same under a half turn).
+fn block_error(block: &BlockPose, goal: &TargetPose) -> (f32, f32) {
+    let turn = (block.theta_rad - goal.theta_rad).to_degrees();
+    let turn = (turn + 90.0).rem_euclid(180.0) - 90.0;
+    (
+        (block.x_mm - goal.position_mm[0]).hypot(block.y_mm - goal.position_mm[1]),
+        turn.abs(),
+    )
+}
+
 fn score(
     start: StartPose,
     cell: &SimulatedCell,
@@ -174,8 +190,7 @@ fn score(
     outcome: PlaybackOutcome,
 ) -> Evaluation {
     let block = cell.ground_truth().block;
-    let turn = (block.theta_rad - goal.theta_rad).to_degrees();
-    let turn = (turn + 90.0).rem_euclid(180.0) - 90.0;
+    let (positional_error_mm, orientational_error_deg) = block_error(&block, goal);
     let line = [
         goal.position_mm[0] - start.block.x_mm,
         goal.position_mm[1] - start.block.y_mm,
@@ -189,9 +204,8 @@ fn score(
         past_goal_mm,
         terminated: outcome.cause == StopCause::Terminated,
         cause: outcome.cause.clone(),
-        positional_error_mm: (block.x_mm - goal.position_mm[0])
-            .hypot(block.y_mm - goal.position_mm[1]),
-        orientational_error_deg: turn.abs(),
+        positional_error_mm,
+        orientational_error_deg,
         block_end: [block.x_mm, block.y_mm, block.theta_rad.to_degrees()],
         steps: outcome.steps,
         seconds: outcome.seconds,
@@ -214,6 +228,102 @@ pub fn evaluate_model(
         stopped?;
     }
     Ok(score(start, &cell, &config.goal, outcome))
+}
+
+/// How the simulator's operator takes over a playback that stopped short.
+#[derive(Clone, Debug)]
+pub struct TakeoverConfig {
+    /// The teaching loop's settings (cell, task, operator's name...); the
+    /// episode's kind is set to the correction.
+    pub teach: TeachConfig,
+    /// The scripted operator who drives on, looking at the true current
+    /// state of the cell.
+    pub operator: OperatorConfig,
+    /// The model played, as the correction names it.
+    pub played: PlayedModel,
+}
+
+/// A playback and, if it stopped short, the takeover that corrected it.
+#[derive(Clone, Debug)]
+pub struct CorrectedEvaluation {
+    /// The playback, scored where it stopped (before the takeover).
+    pub evaluation: Evaluation,
+    /// The takeover, when the playback stopped short.
+    pub correction: Option<Correction>,
+}
+
+/// A takeover recorded as a correction.
+#[derive(Clone, Debug)]
+pub struct Correction {
+    /// The correction episode in the spool.
+    pub episode: EpisodeSummary,
+    /// Block centre to the goal once the operator ended it, mm.
+    pub positional_error_mm: f32,
+    /// Block orientation against the goal's then, degrees.
+    pub orientational_error_deg: f32,
+}
+
+impl Correction {
+    /// The operator placed the part (the correction shows a success).
+    pub fn placed(&self) -> bool {
+        self.positional_error_mm <= SUCCESS_POSITION_MM
+            && self.orientational_error_deg <= SUCCESS_ANGLE_DEG
+    }
+}
+
+/// Plays `model` from `start` on a fresh simulated cell; if a safety rule
+/// stopped it (not eq. 3), the scripted operator takes over from where
+/// the hand and the block are and drives on to the goal, recorded into
+/// `spool` as a correction of that playback. A playback eq. 3 ended is
+/// not taken over, even a false success: the cell cannot tell, and that
+/// is what the trust rules are for.
+pub fn evaluate_and_correct(
+    model: &Model,
+    start: StartPose,
+    config: &EvaluationConfig,
+    takeover: &TakeoverConfig,
+    spool: &Spool,
+) -> Result<CorrectedEvaluation, EvaluationError> {
+    let (cell, driver) = fresh_cell(&start, config)?;
+    let played = play(&config.playback, model, &mut cell.camera(), &driver, None);
+    let played = match played {
+        Ok(outcome) => outcome,
+        Err(error) => {
+            let _ = driver.stop();
+            return Err(error.into());
+        }
+    };
+    let offer = offered(&takeover.played, &played);
+    let evaluation = score(start, &cell, &config.goal, played);
+    let Some(offer) = offer else {
+        driver.stop()?;
+        return Ok(CorrectedEvaluation {
+            evaluation,
+            correction: None,
+        });
+    };
+    let mut operator = cell.scripted_operator(takeover.operator.clone(), config.goal.position_mm);
+    let taught = take_over(
+        &takeover.teach,
+        offer,
+        &mut cell.camera(),
+        &mut operator,
+        &driver,
+        spool,
+    );
+    let stopped = driver.stop();
+    let episode = taught?;
+    stopped?;
+    let (positional_error_mm, orientational_error_deg) =
+        block_error(&cell.ground_truth().block, &config.goal);
+    Ok(CorrectedEvaluation {
+        evaluation,
+        correction: Some(Correction {
+            episode,
+            positional_error_mm,
+            orientational_error_deg,
+        }),
+    })
 }
 
 /// Replays a recorded episode's movements open loop (conventional

@@ -13,6 +13,8 @@
 //!   UDP on its own thread, with speed and acceleration limits;
 //! - [`spool`]: the durable, append-only, checksummed episode spool;
 //! - [`teach`]: the teaching loop (camera -> teleop -> robot, recorded);
+//! - [`takeover`]: after a playback stops short, the operator drives on
+//!   and the takeover is recorded as a correction;
 //! - [`teleop`]: teleoperation devices behind one trait: the simulator's
 //!   scripted operator, the terminal keyboard and a gamepad;
 //! - [`uploader`]: streams the spool to the trainer over Zenoh and serves
@@ -27,6 +29,7 @@ pub mod robot;
 pub mod scenario;
 pub mod simulated;
 pub mod spool;
+pub mod takeover;
 pub mod teach;
 pub mod teleop;
 pub mod uploader;

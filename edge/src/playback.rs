@@ -718,4 +718,4 @@ pub fn replay(
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

@@ -165,6 +165,7 @@ mod tests {
             },
             operator: "test".into(),
             started_unix_ms: 0,
+            kind: vtp_proto::episode::EpisodeKind::Demonstration,
         }
     }
 

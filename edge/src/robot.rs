@@ -330,6 +330,21 @@ impl RobotDriver {
         self.shared.halted.store(true, Ordering::SeqCst);
     }
 
+    /// Ends a halt on the operator's decision (a takeover of a playback
+    /// that stopped): the arm stays where it held, and targets are
+    /// followed again from there. The target is set to the held pose
+    /// before the halt ends, so the arm never heads for a target given
+    /// before the stop. Fails if the driver has stopped by itself.
+    pub fn resume(&self) -> Result<(), DriverError> {
+        if let Some(fault) = self.fault() {
+            return Err(fault);
+        }
+        *lock(&self.shared.target) = self.status().commanded_mm;
+        *lock(&self.shared.halt_timing) = (None, None);
+        self.shared.halted.store(false, Ordering::SeqCst);
+        Ok(())
+    }
+
     /// Time from `halt` to the last MOVE that left after it (zero if none
     /// did); `None` before `halt`.
     pub fn halt_latency(&self) -> Option<Duration> {

@@ -20,7 +20,7 @@ use crate::robot::{DriverError, RobotDriver};
 use crate::spool::{EpisodeSummary, Spool, SpoolError};
 use crate::teleop::{StickScaling, Teleop, TeleopError};
 use std::time::{SystemTime, UNIX_EPOCH};
-use vtp_proto::episode::{EpisodeStart, Step};
+use vtp_proto::episode::{EpisodeKind, EpisodeStart, Step};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_sim::disturbance::{Disturbance, DisturbanceConfig};
 use vtp_sim::operator::OperatorConfig;
@@ -40,6 +40,9 @@ pub struct TeachConfig {
     pub max_steps: u64,
     /// Ticks to wait for the operator's start before giving up.
     pub max_wait_ticks: u64,
+    /// A demonstration, or the takeover of a playback this teaching
+    /// continues (see [`crate::takeover`]).
+    pub kind: EpisodeKind,
     /// Disturbance of the executed motion (off unless configured).
     pub disturbance: DisturbanceConfig,
     /// The cell is simulated in lockstep (its clock waits for this loop),
@@ -65,6 +68,7 @@ impl TeachConfig {
             },
             max_steps: 3000,
             max_wait_ticks: 30,
+            kind: EpisodeKind::Demonstration,
             disturbance: DisturbanceConfig::default(),
             lockstep: true,
         }
@@ -137,6 +141,7 @@ pub fn teach(
                 started_unix_ms: SystemTime::now()
                     .duration_since(UNIX_EPOCH)
                     .map_or(0, |elapsed| elapsed.as_millis() as u64),
+                kind: config.kind.clone(),
             })?;
             let recorder = if config.lockstep {
                 Recorder::start_lockstep(writer)

@@ -14,14 +14,19 @@
 //! checksum, or does not decode: that is where a crash cut the file.
 //! Everything before it is intact, by the checksum.
 
-use crate::ids::{CellId, TaskId};
-use crate::model::ImageSize;
+use crate::ids::{CellId, ModelVersion, TaskId};
+use crate::model::{ContentHash, ImageSize};
 use serde::{Deserialize, Serialize};
 
 /// First bytes of every framed record.
 pub const RECORD_MAGIC: [u8; 4] = *b"VTPR";
-/// Version of the record body this build writes and reads.
-pub const RECORD_FORMAT_VERSION: u16 = 1;
+/// Version of the record body this build writes. It reads this one and
+/// [`RECORD_FORMAT_V1`] (spools and trainer stores written before
+/// corrections existed: their episodes are demonstrations).
+pub const RECORD_FORMAT_VERSION: u16 = 2;
+/// The first record format: an [`EpisodeStart`] without its
+/// [`EpisodeKind`].
+pub const RECORD_FORMAT_V1: u16 = 1;
 /// Bytes before a record's body: magic, length, checksum.
 pub const FRAME_HEADER_LEN: usize = 16;
 /// Largest body accepted (a VGA frame is 300 KiB; this leaves room for
@@ -54,6 +59,80 @@ pub struct EpisodeStart {
     pub operator: String,
     /// Wall-clock start, ms since the Unix epoch.
     pub started_unix_ms: u64,
+    /// Taught from the start, or a takeover of a playback that stopped
+    /// short: what trains on it and how it is counted depend on it.
+    pub kind: EpisodeKind,
+}
+
+/// Who drove the hand in an episode, and from where.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub enum EpisodeKind {
+    /// An operator taught it from the start: every step is the operator's.
+    #[default]
+    Demonstration,
+    /// An operator took over a playback that stopped short and drove on
+    /// from where the hand and the part were to the goal.
+    Correction(Takeover),
+}
+
+/// The playback a correction took over from: the failure it fixes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Takeover {
+    /// The registered version whose playback stopped (the lineage of the
+    /// version that learns from this correction names it); `None` for a
+    /// model played from a file.
+    pub model: Option<ModelVersion>,
+    /// The played model's artifact: the bytes that failed, registered or
+    /// not.
+    pub artifact: ContentHash,
+    /// When that playback started, ms since the Unix epoch: with the cell,
+    /// it names the playback (its outcome report carries the same time).
+    pub playback_started_unix_ms: u64,
+    /// Steps the policy drove before it stopped.
+    pub policy_steps: u64,
+    /// Why it stopped: a short stable name (e.g. `no progress`), for
+    /// tallies.
+    pub stop_kind: String,
+    /// Why it stopped, in words, with its numbers.
+    pub stop_reason: String,
+    /// How many of this episode's first steps are the policy's own (its
+    /// frames before the takeover, kept so that what trains on a
+    /// correction can be chosen and measured); every later step is the
+    /// operator's. 0: only the takeover was recorded.
+    pub policy_steps_recorded: u64,
+}
+
+impl EpisodeKind {
+    /// `demonstration` or `correction`, as listings and the trainer's
+    /// store name it.
+    pub fn name(&self) -> &'static str {
+        match self {
+            EpisodeKind::Demonstration => "demonstration",
+            EpisodeKind::Correction(_) => "correction",
+        }
+    }
+}
+
+impl Takeover {
+    /// What the correction corrects, in words: `push@3 (no progress)`,
+    /// or the artifact for a model played from a file.
+    pub fn corrects(&self) -> String {
+        match &self.model {
+            Some(model) => format!("{model} ({})", self.stop_kind),
+            None => format!("model {} ({})", self.artifact, self.stop_kind),
+        }
+    }
+}
+
+impl EpisodeStart {
+    /// Whether step `sequence` of this episode was driven by an operator
+    /// (not by a policy).
+    pub fn operator_drove(&self, sequence: u64) -> bool {
+        match &self.kind {
+            EpisodeKind::Demonstration => true,
+            EpisodeKind::Correction(takeover) => sequence >= takeover.policy_steps_recorded,
+        }
+    }
 }
 
 /// One step of teaching.
@@ -93,7 +172,7 @@ pub enum RecordError {
     #[error("record checksum does not match: the record is corrupt")]
     Checksum,
     #[error(
-        "record format version {0} is not supported (this build reads {RECORD_FORMAT_VERSION})"
+        "record format version {0} is not supported (this build reads {RECORD_FORMAT_V1} and {RECORD_FORMAT_VERSION})"
     )]
     Version(u16),
     #[error("record body does not decode: {0}")]
@@ -154,18 +233,69 @@ impl Record {
             ));
         }
         let version = u16::from_le_bytes([body[0], body[1]]);
-        if version != RECORD_FORMAT_VERSION {
-            return Err(RecordError::Version(version));
-        }
-        let (record, rest) = postcard::take_from_bytes::<Record>(&body[2..])
-            .map_err(|error| RecordError::Malformed(error.to_string()))?;
-        if !rest.is_empty() {
-            return Err(RecordError::Malformed(format!(
-                "{} trailing bytes",
-                rest.len()
-            )));
-        }
+        let record = match version {
+            RECORD_FORMAT_VERSION => decode_whole::<Record>(&body[2..])?,
+            RECORD_FORMAT_V1 => decode_whole::<v1::Record>(&body[2..])?.into(),
+            other => return Err(RecordError::Version(other)),
+        };
         Ok((record, total))
+    }
+}
+
+/// `bytes` as one `T`, with nothing left over.
+fn decode_whole<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, RecordError> {
+    let (value, rest) = postcard::take_from_bytes::<T>(bytes)
+        .map_err(|error| RecordError::Malformed(error.to_string()))?;
+    if !rest.is_empty() {
+        return Err(RecordError::Malformed(format!(
+            "{} trailing bytes",
+            rest.len()
+        )));
+    }
+    Ok(value)
+}
+
+/// The records of format 1, read so that nothing recorded before
+/// corrections existed is lost. Only the start differs.
+mod v1 {
+    use super::{EpisodeEnd, EpisodeKind, Step};
+    use crate::ids::{CellId, TaskId};
+    use crate::model::ImageSize;
+    use serde::Deserialize;
+
+    #[derive(Deserialize)]
+    pub(super) enum Record {
+        Start(EpisodeStart),
+        Step(Step),
+        End(EpisodeEnd),
+    }
+
+    #[derive(Deserialize)]
+    pub(super) struct EpisodeStart {
+        cell: CellId,
+        task: TaskId,
+        episode: u64,
+        image: ImageSize,
+        operator: String,
+        started_unix_ms: u64,
+    }
+
+    impl From<Record> for super::Record {
+        fn from(record: Record) -> super::Record {
+            match record {
+                Record::Start(start) => super::Record::Start(super::EpisodeStart {
+                    cell: start.cell,
+                    task: start.task,
+                    episode: start.episode,
+                    image: start.image,
+                    operator: start.operator,
+                    started_unix_ms: start.started_unix_ms,
+                    kind: EpisodeKind::Demonstration,
+                }),
+                Record::Step(step) => super::Record::Step(step),
+                Record::End(end) => super::Record::End(end),
+            }
+        }
     }
 }
 

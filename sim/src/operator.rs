@@ -157,6 +157,15 @@ impl ScriptedOperator {
         {
             self.phase = Phase::Hold;
         }
+        if self.frames == 1 && self.phase == Phase::Approach && Self::in_the_cradle(block, hand_mm)
+        {
+            // Taking over from a playback that was pushing: the block is
+            // already in the cradle, so push on. Going round it (what the
+            // approach does from anywhere else near the block) would drag
+            // it sideways and turn it. From a teaching start the hand is
+            // never there, so demonstrations are unchanged.
+            self.phase = Phase::Push;
+        }
         if self.frames > self.config.max_frames && self.phase != Phase::Done {
             self.phase = Phase::GaveUp;
         }
@@ -276,6 +285,17 @@ impl ScriptedOperator {
             scale(to_goal, 1.0 / remaining.max(1e-6))
         };
         scale(direction, speed)
+    }
+
+    /// The hand is behind the block, no farther than the approach leaves
+    /// it and no deeper than the cradle, and on its centre line: where a
+    /// push goes on from.
+    fn in_the_cradle(block: BlockPose, hand: [f32; 2]) -> bool {
+        let [half_along, _] = Self::half_extents(block);
+        let gap = block.x_mm - half_along - (hand[0] + HAND_THICKNESS_MM / 2.0);
+        let approach_gap = hand_reach_mm() - HAND_THICKNESS_MM / 2.0 + APPROACH_GAP_MM;
+        (-hand_reach_mm()..=approach_gap).contains(&gap)
+            && (hand[1] - block.y_mm).abs() <= LOST_LATERAL_MM
     }
 
     /// Half the block's extent along x and across (y), mm: how far its

@@ -48,6 +48,7 @@ pub fn record_demonstration_of(spool: &Spool, cell: &CellId, task: &str, episode
             image: IMAGE,
             operator: "test".into(),
             started_unix_ms: 0,
+            kind: vtp_proto::episode::EpisodeKind::Demonstration,
         })
         .unwrap();
     let mut noise = 0x2545_f491_4f6c_dd1d_u64 ^ episode;

@@ -10,7 +10,7 @@ use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::ImageSize;
 use vtp_proto::auth::Role;
-use vtp_proto::episode::{EpisodeStart, Step};
+use vtp_proto::episode::{EpisodeKind, EpisodeStart, Step, Takeover};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
 use vtp_tests::TestFleet;
@@ -37,6 +37,27 @@ fn record_episode(
     episode: u64,
     steps: u64,
     period: Duration,
+    at_step: impl FnMut(u64),
+) {
+    record_episode_of_kind(
+        spool,
+        cell_index,
+        episode,
+        steps,
+        period,
+        EpisodeKind::Demonstration,
+        at_step,
+    );
+}
+
+/// The same, of `kind`.
+fn record_episode_of_kind(
+    spool: &Spool,
+    cell_index: usize,
+    episode: u64,
+    steps: u64,
+    period: Duration,
+    kind: EpisodeKind,
     mut at_step: impl FnMut(u64),
 ) {
     let cell: CellId = format!("cell-{cell_index}").parse().unwrap();
@@ -48,6 +69,7 @@ fn record_episode(
             image: IMAGE,
             operator: "test".into(),
             started_unix_ms: 0,
+            kind,
         })
         .unwrap();
     for sequence in 0..steps {
@@ -338,6 +360,89 @@ async fn malformed_and_future_messages_are_counted_and_ingest_goes_on() {
         .unwrap();
     until_complete(&store, &[(cell, 0)], Duration::from_secs(30)).await;
     assert_exactly_once(&store, 0, 0, 20).await;
+    shutdown.cancel();
+    tokio::task::spawn_blocking(move || uploader.stop())
+        .await
+        .unwrap()
+        .unwrap();
+    ingest.stopped().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_correction_streams_and_is_stored_as_a_correction_of_its_playback() {
+    let fleet = fleet("t-stream-correction", 1).await;
+    let keys: Keys = fleet.keys();
+    let data = tempfile::tempdir().unwrap();
+    let trainer = fleet.open_as("trainer").await;
+    let store = Store::open(data.path()).await.unwrap();
+    let shutdown = CancellationToken::new();
+    let ingest = Ingest::start(
+        store.clone(),
+        trainer.clone(),
+        keys.clone(),
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
+    let spool_dir = tempfile::tempdir().unwrap();
+    let spool = Spool::open(spool_dir.path()).unwrap();
+    record_episode(&spool, 0, 0, 20, Duration::ZERO, |_| {});
+    let takeover = Takeover {
+        model: Some("push@2".parse().unwrap()),
+        artifact: vtp_proto::model::ContentHash([3; 32]),
+        playback_started_unix_ms: 1_797_000_000_000,
+        policy_steps: 57,
+        stop_kind: "no progress".into(),
+        stop_reason: "neither the view nor the hand came closer for 2.0 s".into(),
+        policy_steps_recorded: 0,
+    };
+    record_episode_of_kind(
+        &spool,
+        0,
+        1,
+        25,
+        Duration::ZERO,
+        EpisodeKind::Correction(takeover.clone()),
+        |_| {},
+    );
+    let session = fleet.open_as("cell-0").await;
+    let uploader = Uploader::start(
+        UploaderConfig {
+            cell: "cell-0".parse().unwrap(),
+            spool: Spool::open(spool_dir.path()).unwrap(),
+            keys: keys.clone(),
+        },
+        session.clone(),
+    )
+    .unwrap();
+    let cell: CellId = "cell-0".parse().unwrap();
+    until_complete(
+        &store,
+        &[(cell.clone(), 0), (cell.clone(), 1)],
+        Duration::from_secs(30),
+    )
+    .await;
+    assert_exactly_once(&store, 0, 1, 25).await;
+    let listed = store.episodes(Some(&cell)).await.unwrap();
+    assert_eq!(listed[0].corrects, None, "episode 0 is a demonstration");
+    assert_eq!(
+        listed[1].corrects.as_deref(),
+        Some("push@2 (no progress)"),
+        "episode 1 names the playback it corrects"
+    );
+    // A correction is a demonstration of the task to the fit.
+    let task = "push".parse().unwrap();
+    let trainable = store.complete_episodes(&cell, &task).await.unwrap();
+    assert_eq!(trainable.len(), 2);
+    // The stored bytes keep the whole takeover record.
+    let path = store.episode_path(&cell, 1);
+    let bytes = std::fs::read(path).unwrap();
+    let (first, _) = vtp_proto::episode::Record::decode(&bytes).unwrap();
+    let vtp_proto::episode::Record::Start(start) = first else {
+        panic!("the stored episode does not begin with its start");
+    };
+    assert_eq!(start.kind, EpisodeKind::Correction(takeover));
+
     shutdown.cancel();
     tokio::task::spawn_blocking(move || uploader.stop())
         .await

@@ -45,6 +45,7 @@ async fn store_episode(
             image: ImageSize::VGA,
             operator: "bench".into(),
             started_unix_ms: 1_700_000_000_000,
+            kind: vtp_proto::episode::EpisodeKind::Demonstration,
         })
         .encode(),
     );

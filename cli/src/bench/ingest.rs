@@ -218,6 +218,7 @@ async fn measure(args: &IngestArgs) -> Result<IngestReport> {
                 image,
                 operator: "bench".into(),
                 started_unix_ms: 0,
+                kind: vtp_proto::episode::EpisodeKind::Demonstration,
             })?;
             let mut recorder = Recorder::start(writer);
             let started = Instant::now();

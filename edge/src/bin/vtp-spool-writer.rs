@@ -42,6 +42,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         image,
         operator: "spool-writer".into(),
         started_unix_ms: 0,
+        kind: vtp_proto::episode::EpisodeKind::Demonstration,
     })?;
     let started = Instant::now();
     for sequence in 0..steps {

@@ -404,12 +404,12 @@ fn each_safety_rule_fires_on_a_constructed_case() {
 
 use crate::scenario::GOAL_MM as GOAL;
 
-struct Taught {
-    model: Model,
+pub(crate) struct Taught {
+    pub(crate) model: Model,
     _spool_dir: tempfile::TempDir,
     spool: Spool,
     /// (start block, start hand, end block, end hand) of each episode.
-    ends: Vec<(BlockPose, [f32; 2], BlockPose, [f32; 2])>,
+    pub(crate) ends: Vec<(BlockPose, [f32; 2], BlockPose, [f32; 2])>,
 }
 
 fn fast_driver(cell: &SimulatedCell) -> RobotDriver {
@@ -480,7 +480,7 @@ fn taught_spool_dir() -> tempfile::TempDir {
 /// Two demonstrations taught through the product path, and a model: the
 /// blocks square to the table's x axis, the hand behind and off to the
 /// side (the operator pushes them in legs).
-fn taught() -> &'static Taught {
+pub(crate) fn taught() -> &'static Taught {
     static TAUGHT: OnceLock<Taught> = OnceLock::new();
     TAUGHT.get_or_init(|| {
         teach_and_fit([

@@ -12,6 +12,7 @@ fn start(episode: u64) -> EpisodeStart {
         },
         operator: "test".into(),
         started_unix_ms: 0,
+        kind: vtp_proto::episode::EpisodeKind::Demonstration,
     }
 }
 

@@ -107,13 +107,16 @@ impl<Observe: FnMut() -> (BlockPose, [f32; 2]) + Send> Teleop for ScriptedTeleop
         let command = self.operator.decide(block, hand);
         let start_episode = !self.started;
         self.started = true;
-        let stop_episode = matches!(command.phase, Phase::Done | Phase::GaveUp);
-        self.stopped = stop_episode;
+        // An operator who gave up has not shown the task: the episode is
+        // stopped and kept as incomplete (never trained on), not ended.
+        let stop_episode = command.phase == Phase::Done;
+        let gave_up = command.phase == Phase::GaveUp;
+        self.stopped = stop_episode || gave_up;
         Ok(TeleopInput {
             stick: command.stick,
             start_episode,
             stop_episode,
-            emergency_stop: false,
+            emergency_stop: gave_up,
         })
     }
 }

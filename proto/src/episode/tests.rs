@@ -11,6 +11,30 @@ fn start() -> Record {
         },
         operator: "ana".into(),
         started_unix_ms: 1_000,
+        kind: EpisodeKind::Demonstration,
+    })
+}
+
+fn correction_start() -> Record {
+    Record::Start(EpisodeStart {
+        cell: "cell-1".parse().unwrap(),
+        task: "push".parse().unwrap(),
+        episode: 8,
+        image: ImageSize {
+            width: 2,
+            height: 2,
+        },
+        operator: "ana".into(),
+        started_unix_ms: 2_000,
+        kind: EpisodeKind::Correction(Takeover {
+            model: Some("push@3".parse().unwrap()),
+            artifact: ContentHash([7; 32]),
+            playback_started_unix_ms: 1_500,
+            policy_steps: 40,
+            stop_kind: "no progress".into(),
+            stop_reason: "no progress for 2 s".into(),
+            policy_steps_recorded: 0,
+        }),
     })
 }
 
@@ -32,6 +56,7 @@ fn hex(bytes: &[u8]) -> String {
 fn round_trip_and_length() {
     for record in [
         start(),
+        correction_start(),
         step(),
         Record::End(EpisodeEnd {
             steps: 4,
@@ -52,14 +77,14 @@ fn round_trip_and_length() {
 #[test]
 fn golden_step_record() {
     let bytes = step().encode();
-    // Frame header: "VTPR", body length 33, checksum; body: version 1,
+    // Frame header: "VTPR", body length 33, checksum; body: version 2,
     // variant 1 (Step), sequence 3, capture 100 ms as varint, 4 frame
     // bytes, movement 1.5 / -0.5, hand 300 / 0 / 24.
     assert_eq!(&bytes[..8], b"VTPR\x21\x00\x00\x00");
     assert_eq!(
         hex(&bytes[16..]),
         concat!(
-            "0100",
+            "0200",
             "01",
             "03",
             "80c2d72f",
@@ -71,6 +96,98 @@ fn golden_step_record() {
             "0000c041"
         )
     );
+}
+
+#[test]
+fn golden_correction_start_record() {
+    let bytes = correction_start().encode();
+    // Body: version 2, variant 0 (Start), cell, task, episode 8, 2x2,
+    // operator, start 2000 ms; kind variant 1 (Correction): model
+    // Some(push@3),
+    // 32 bytes of artifact hash, playback start 1500 ms, 40 policy steps,
+    // the stop's name and words, 0 policy steps recorded.
+    assert_eq!(
+        hex(&bytes[16..]),
+        concat!(
+            "0200",
+            "00",
+            "0663656c6c2d31",
+            "0470757368",
+            "08",
+            "0202",
+            "03616e61",
+            "d00f",
+            "01",
+            "01047075736803",
+            "0707070707070707070707070707070707070707070707070707070707070707",
+            "dc0b",
+            "28",
+            "0b6e6f2070726f6772657373",
+            "136e6f2070726f677265737320666f722032207300",
+        )
+    );
+}
+
+/// A start record as format 1 wrote it (before corrections): still read,
+/// as a demonstration, so no spool or store written then is lost.
+#[test]
+fn a_format_1_start_reads_as_a_demonstration() {
+    let body_hex = concat!(
+        "0100",
+        "00",
+        "0663656c6c2d31",
+        "0470757368",
+        "07",
+        "0202",
+        "03616e61",
+        "e807"
+    );
+    let body: Vec<u8> = (0..body_hex.len())
+        .step_by(2)
+        .map(|at| u8::from_str_radix(&body_hex[at..at + 2], 16).unwrap())
+        .collect();
+    let mut framed = Vec::new();
+    framed.extend_from_slice(&RECORD_MAGIC);
+    framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
+    framed.extend_from_slice(&checksum(&body));
+    framed.extend_from_slice(&body);
+    let (record, used) = Record::decode(&framed).unwrap();
+    assert_eq!(record, start());
+    assert_eq!(used, framed.len());
+    // A format-1 step is the same as today's apart from the version.
+    let mut step_body = step().encode()[FRAME_HEADER_LEN..].to_vec();
+    step_body[..2].copy_from_slice(&RECORD_FORMAT_V1.to_le_bytes());
+    let mut old_step = Vec::new();
+    old_step.extend_from_slice(&RECORD_MAGIC);
+    old_step.extend_from_slice(&(step_body.len() as u32).to_le_bytes());
+    old_step.extend_from_slice(&checksum(&step_body));
+    old_step.extend_from_slice(&step_body);
+    assert_eq!(Record::decode(&old_step).unwrap().0, step());
+    // A version from the future is refused in words.
+    let mut future = step().encode();
+    future[16..18].copy_from_slice(&3u16.to_le_bytes());
+    let body = future[16..].to_vec();
+    future[8..16].copy_from_slice(&checksum(&body));
+    let error = Record::decode(&future).unwrap_err();
+    assert_eq!(error, RecordError::Version(3));
+    assert!(error.to_string().contains("reads 1 and 2"), "{error}");
+}
+
+#[test]
+fn a_correction_says_which_steps_the_operator_drove() {
+    let Record::Start(mut start) = correction_start() else {
+        unreachable!()
+    };
+    assert!(start.operator_drove(0), "only the takeover was recorded");
+    if let EpisodeKind::Correction(takeover) = &mut start.kind {
+        takeover.policy_steps_recorded = 5;
+    }
+    assert!(!start.operator_drove(4));
+    assert!(start.operator_drove(5));
+    let Record::Start(taught) = self::start() else {
+        unreachable!()
+    };
+    assert!(taught.operator_drove(0));
 }
 
 #[test]

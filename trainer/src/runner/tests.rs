@@ -77,6 +77,7 @@ pub(crate) async fn store_demo(
             image,
             operator: "ada".into(),
             started_unix_ms: 1_700_000_000_000,
+            kind: vtp_proto::episode::EpisodeKind::Demonstration,
         })
         .encode(),
     ];

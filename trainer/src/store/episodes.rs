@@ -7,7 +7,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::PathBuf;
 use vtp_proto::ImageSize;
-use vtp_proto::episode::{EpisodeEnd, EpisodeStart, Record, Step};
+use vtp_proto::episode::{EpisodeEnd, EpisodeKind, EpisodeStart, Record, Step};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
 
@@ -63,6 +63,10 @@ pub struct EpisodeInfo {
     pub complete: bool,
     /// The verified digest, hex.
     pub digest: Option<String>,
+    /// For a correction (a takeover of a playback that stopped short):
+    /// what it corrects, in words (`push@3 (no progress)`); `None` for a
+    /// demonstration.
+    pub corrects: Option<String>,
 }
 
 impl Store {
@@ -188,13 +192,18 @@ impl Store {
         if let Some(start) = &start {
             sqlx::query(
                 "UPDATE episodes SET task = ?, operator = ?, image_width = ?, image_height = ?,
-                 started_unix_ms = ? WHERE cell = ? AND episode = ?",
+                 started_unix_ms = ?, kind = ?, corrects = ? WHERE cell = ? AND episode = ?",
             )
             .bind(start.task.as_str())
             .bind(&start.operator)
             .bind(start.image.width as i64)
             .bind(start.image.height as i64)
             .bind(start.started_unix_ms as i64)
+            .bind(start.kind.name())
+            .bind(match &start.kind {
+                EpisodeKind::Demonstration => None,
+                EpisodeKind::Correction(takeover) => Some(takeover.corrects()),
+            })
             .bind(cell.as_str())
             .bind(episode as i64)
             .execute(&mut *transaction)
@@ -343,7 +352,7 @@ impl Store {
     pub async fn episodes(&self, cell: Option<&CellId>) -> Result<Vec<EpisodeInfo>, StoreError> {
         let rows = sqlx::query(
             "SELECT cell, episode, task, operator, image_width, image_height, started_unix_ms,
-             committed_records, steps, duration_ns, complete, digest
+             committed_records, steps, duration_ns, complete, digest, corrects
              FROM episodes WHERE (?1 IS NULL OR cell = ?1) ORDER BY cell, episode",
         )
         .bind(cell.map(|c| c.as_str().to_owned()))
@@ -412,6 +421,7 @@ fn episode_info(row: sqlx::sqlite::SqliteRow) -> Result<EpisodeInfo, StoreError>
         duration_ns: row.get(9),
         complete: row.get::<i64, _>(10) != 0,
         digest: row.get(11),
+        corrects: row.get(12),
     })
 }
 
@@ -684,6 +694,7 @@ mod check_batch_tests {
             },
             operator: "ana".into(),
             started_unix_ms: 5,
+            kind: vtp_proto::episode::EpisodeKind::Demonstration,
         })
         .encode()
     }

@@ -22,6 +22,7 @@ fn episode_records(episode: u64, steps: u64) -> Vec<Vec<u8>> {
             image: IMAGE,
             operator: "ada".into(),
             started_unix_ms: 1_700_000_000_000,
+            kind: vtp_proto::episode::EpisodeKind::Demonstration,
         })
         .encode(),
     ];
