@@ -24,7 +24,8 @@ pub enum Action<'a> {
     StartRollout,
     /// Roll a cell or a rollout back.
     Rollback,
-    /// Report what a cell did with an order: only that cell.
+    /// Report for a cell (what it did with an order, how a playback
+    /// ended): only that cell.
     ReportDeployment(&'a CellId),
 }
 

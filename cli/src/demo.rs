@@ -392,6 +392,15 @@ async fn roll_out_first(
     Ok(v1)
 }
 
+/// Now, ms since the Unix epoch: when a playback starts, which names it
+/// in its report. Two playbacks of one cell never share a millisecond
+/// here (each takes a fresh simulated cell).
+fn unix_ms_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |elapsed| elapsed.as_millis() as u64)
+}
+
 /// Plays `model` from `start` on a fresh simulated cell under `lamps`.
 async fn play(model: Arc<Model>, start: StartPose, lamps: LampsName) -> Result<Evaluation> {
     Ok(tokio::task::spawn_blocking(move || {
@@ -444,7 +453,12 @@ async fn play_series(
     let both = lease.model.model.clone();
     let mut demonstration_starts = Vec::new();
     for (from, start, demonstration) in starts {
+        let started_unix_ms = unix_ms_now();
         let played = play(both.clone(), start, LampsName::Original).await?;
+        services
+            .fleet
+            .report_playback(&cell.id, &lease, started_unix_ms, &played)
+            .await?;
         demonstration_starts.push(Row::new(
             RowKind::Played(from),
             LampsName::Original,
@@ -471,7 +485,12 @@ async fn play_series(
     }
     let mut spread_rows = Vec::new();
     for (start, inside) in spread {
+        let started_unix_ms = unix_ms_now();
         let played = play(both.clone(), start, LampsName::Original).await?;
+        services
+            .fleet
+            .report_playback(&cell.id, &lease, started_unix_ms, &played)
+            .await?;
         spread_rows.push(Row::new(
             RowKind::Spread { inside },
             LampsName::Original,
@@ -572,12 +591,17 @@ async fn fleet_story(
         .await?;
     let playback = {
         let lease = services.fleet.lease(&cell2)?;
+        let started_unix_ms = unix_ms_now();
         let played = play(
             lease.model.model.clone(),
             CELL2_DEMONSTRATION,
             LampsName::Original,
         )
         .await?;
+        services
+            .fleet
+            .report_playback(&cell2, &lease, started_unix_ms, &played)
+            .await?;
         vec![Row::new(
             RowKind::FleetStory {
                 cell: cell2.clone(),

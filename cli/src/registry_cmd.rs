@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use vtp_bus::BusMode;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::registry::{
-    Lineage, ModelVersion, RolloutId, RolloutState, RolloutStrategy, VersionInfo,
+    FieldResults, Lineage, ModelVersion, RolloutId, RolloutState, RolloutStrategy, VersionInfo,
 };
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{self, RegistryConfig};
@@ -280,8 +280,37 @@ pub fn fetch_artifact(target: &ModelVersion, bus: &BusArgs) -> Result<Vec<u8>> {
 
 /// `vtp model show NAME@VERSION`.
 pub fn show_version(target: &ModelVersion, bus: &BusArgs, json: bool) -> Result<()> {
-    let info = with_client(bus, async |r| Ok(r.version(target).await?))?;
-    print_version(&info, json)
+    let (info, field) = with_client(bus, async |r| {
+        let info = r.version(target).await?;
+        let field: Vec<FieldResults> = r
+            .field_results(&target.name)
+            .await?
+            .into_iter()
+            .filter(|results| results.version == target.version)
+            .collect();
+        Ok((info, field))
+    })?;
+    if json {
+        let mut shown = serde_json::to_value(&info)?;
+        shown["field_results"] = serde_json::to_value(&field)?;
+        println!("{}", serde_json::to_string_pretty(&shown)?);
+        return Ok(());
+    }
+    print_version(&info, false)?;
+    if field.is_empty() {
+        println!("field        no playbacks reported yet");
+    }
+    for results in &field {
+        println!(
+            "field        {}: {} of {} playbacks reached the goal ({:.0} %), {} corrected",
+            results.cell,
+            results.reached_goal,
+            results.playbacks,
+            100.0 * results.reached_goal as f64 / results.playbacks.max(1) as f64,
+            results.corrected
+        );
+    }
+    Ok(())
 }
 
 pub fn cells(args: &FleetArgs) -> Result<()> {

@@ -30,8 +30,8 @@ pub mod outbox;
 pub mod registry_key;
 
 use installed::{DeployedModel, InstalledModels, ModelSlot};
-pub use outbox::MAX_PENDING_REPORTS;
-use outbox::Outbox;
+use outbox::{CellReport, Outbox};
+pub use outbox::{MAX_PENDING_PLAYBACK_REPORTS, MAX_PENDING_REPORTS};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -43,7 +43,8 @@ use vtp_policy::ComponentPrecision;
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
-    DeploymentOrder, DeploymentOutcome, DeploymentReport, PUBLIC_KEY_LEN, SignedOrder,
+    DeploymentOrder, DeploymentOutcome, DeploymentReport, PUBLIC_KEY_LEN, PlaybackReport,
+    SignedOrder,
 };
 use vtp_proto::{ImageSize, Model, wire};
 use vtp_registry::client::{ClientError, RegistryClient};
@@ -188,6 +189,10 @@ pub struct DeployAgent {
     sender: tokio::task::JoinHandle<Result<(), DeployError>>,
     /// Reports not yet acknowledged.
     outbox: Arc<Mutex<Outbox>>,
+    /// Raised when a report is added to the outbox.
+    wake: Arc<Notify>,
+    /// This cell (the playback reports' cell).
+    cell: CellId,
     /// Keeps the order subscription alive.
     _orders: zenoh::pubsub::Subscriber<()>,
     /// Keeps the cell online for the registry.
@@ -258,6 +263,7 @@ impl DeployAgent {
             stats.clone(),
             shutdown.clone(),
         ));
+        let worker_wake = wake.clone();
         let worker = Worker {
             client,
             outbox: outbox.clone(),
@@ -282,6 +288,8 @@ impl DeployAgent {
             task,
             sender,
             outbox,
+            wake: worker_wake,
+            cell: config.cell.clone(),
             _orders: orders,
             _alive: alive,
         })
@@ -311,6 +319,33 @@ impl DeployAgent {
     /// report being written to disk, milliseconds).
     pub fn pending_reports(&self) -> usize {
         outbox::lock(&self.outbox).len()
+    }
+
+    /// Keeps how a playback of the deployed `model` ended until the
+    /// registry has it: written to the outbox and sent like every report
+    /// (exactly once in the registry's field results, across link drops
+    /// and restarts of either side). Returns once the report's file is
+    /// written (on a blocking thread); call it after the playback, never
+    /// from inside its loop.
+    pub async fn report_playback(&self, model: &DeployedModel, playback: PlaybackSummary<'_>) {
+        let report = PlaybackReport {
+            cell: self.cell.clone(),
+            model: model.version.clone(),
+            started_unix_ms: playback.started_unix_ms,
+            steps: playback.outcome.steps,
+            duration_ms: (playback.outcome.seconds * 1000.0).round() as u64,
+            reached_goal: playback.outcome.cause == crate::playback::StopCause::Terminated,
+            stop_kind: playback.outcome.cause.name().to_owned(),
+            stop_reason: playback.outcome.cause.to_string(),
+            true_error_mm: playback.true_error_mm,
+            corrected: playback.corrected,
+        };
+        let (outbox, stats, wake) = (self.outbox.clone(), self.stats.clone(), self.wake.clone());
+        tokio::task::spawn_blocking(move || {
+            keep_report(&outbox, &stats, &wake, CellReport::Playback(report))
+        })
+        .await
+        .expect("keeping a report does not panic");
     }
 
     /// Waits for the agent to stop (after `shutdown` was cancelled); the
@@ -642,20 +677,43 @@ impl Worker {
             at_unix_ms: now_unix_ms(),
         };
         let outbox = self.outbox.clone();
-        let (dropped, written) =
-            tokio::task::spawn_blocking(move || outbox::lock(&outbox).push(report))
-                .await
-                .expect("keeping a report does not panic");
-        self.stats.reports_made.fetch_add(1, Ordering::Relaxed);
-        if let Err(error) = written {
-            tracing::warn!(cell = %self.config.cell, %error, "keeping a report on disk: it is sent, but does not survive a restart");
-        }
-        if let Some(dropped) = dropped {
-            self.stats.reports_dropped.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!(cell = %self.config.cell, rollout = dropped.rollout.0, model = %dropped.model, limit = MAX_PENDING_REPORTS, "outbox full: the oldest report was dropped (the registry asks again)");
-        }
-        self.wake.notify_one();
+        let (stats, wake) = (self.stats.clone(), self.wake.clone());
+        tokio::task::spawn_blocking(move || {
+            keep_report(&outbox, &stats, &wake, CellReport::Deployment(report))
+        })
+        .await
+        .expect("keeping a report does not panic");
     }
+}
+
+/// How one playback of a deployed model went, for
+/// [`DeployAgent::report_playback`].
+#[derive(Clone, Copy, Debug)]
+pub struct PlaybackSummary<'a> {
+    /// When it started, ms since the Unix epoch (names the playback).
+    pub started_unix_ms: u64,
+    /// The loop's outcome.
+    pub outcome: &'a crate::playback::PlaybackOutcome,
+    /// Where the part really ended from its goal, mm: on a simulated cell
+    /// only.
+    pub true_error_mm: Option<f32>,
+    /// The operator took over and a correction was recorded.
+    pub corrected: bool,
+}
+
+/// Puts `report` in the outbox and wakes its sender. Writes a file: call
+/// it off the async threads.
+fn keep_report(outbox: &Mutex<Outbox>, stats: &DeployStats, wake: &Notify, report: CellReport) {
+    let (dropped, written) = outbox::lock(outbox).push(report);
+    stats.reports_made.fetch_add(1, Ordering::Relaxed);
+    if let Err(error) = written {
+        tracing::warn!(%error, "keeping a report on disk: it is sent, but does not survive a restart");
+    }
+    if let Some(dropped) = dropped {
+        stats.reports_dropped.fetch_add(1, Ordering::Relaxed);
+        tracing::warn!(report = %dropped, "outbox full: the oldest report of its kind was dropped");
+    }
+    wake.notify_one();
 }
 
 /// Decodes an artifact and checks it can drive this cell: its image size

@@ -219,6 +219,58 @@ impl WireMessage for DeploymentReport {
     const VERSION: u16 = 2;
 }
 
+/// How one playback on a cell ended, as the cell reports it: what each
+/// version's field results (success rate per cell) are made of.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PlaybackReport {
+    /// The cell that played.
+    pub cell: CellId,
+    /// The version it played.
+    pub model: ModelVersion,
+    /// When the playback started, ms since the Unix epoch by the cell's
+    /// clock: with the cell, it names the playback (a correction of it
+    /// carries the same time), and the registry keeps each once.
+    pub started_unix_ms: u64,
+    /// Ticks run (30 per second).
+    pub steps: u64,
+    /// How long it ran, ms.
+    pub duration_ms: u64,
+    /// Eq. 3 ended it: the cell's "done". Anything else is a stop short.
+    pub reached_goal: bool,
+    /// Why it stopped: a short stable name (`no progress`, `reached the
+    /// goal`...), for tallies.
+    pub stop_kind: String,
+    /// Why it stopped, in words, with its numbers.
+    pub stop_reason: String,
+    /// Where the part really ended from its goal, mm: known only on a
+    /// simulated cell (a real cell cannot see it; `None`).
+    pub true_error_mm: Option<f32>,
+    /// The operator took over and a correction was recorded.
+    pub corrected: bool,
+}
+
+impl WireMessage for PlaybackReport {
+    const TAG: [u8; 4] = *b"VPBR";
+    const VERSION: u16 = 1;
+}
+
+/// One cell's playbacks of one version, as the registry counts them.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FieldResults {
+    /// The version's number (of the model asked about).
+    pub version: u32,
+    /// The cell.
+    pub cell: CellId,
+    /// Playbacks reported.
+    pub playbacks: u64,
+    /// Of those, ended by eq. 3.
+    pub reached_goal: u64,
+    /// Of those, taken over and corrected.
+    pub corrected: u64,
+    /// The newest playback's start, ms since the Unix epoch.
+    pub last_unix_ms: u64,
+}
+
 /// How a training job went, as far as the registry keeps it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainingMetrics {
@@ -442,6 +494,13 @@ pub enum RegistryRequest {
     /// found it recorded already: sending one report again changes
     /// nothing), so the cell keeps it until then. Signed by the cell.
     Report(DeploymentReport),
+    /// How a playback ended, acknowledged like [`RegistryRequest::Report`]
+    /// ([`RegistryResponse::ReportRecorded`]; a playback is recorded once).
+    /// Signed by the cell.
+    PlaybackReport(PlaybackReport),
+    /// Every version's playbacks of the model, per cell
+    /// ([`RegistryResponse::FieldResults`]).
+    FieldResults(ModelName),
 }
 
 impl RegistryRequest {
@@ -456,6 +515,7 @@ impl RegistryRequest {
                 | RegistryRequest::UploadArtifact { .. }
                 | RegistryRequest::Register { .. }
                 | RegistryRequest::Report(_)
+                | RegistryRequest::PlaybackReport(_)
         )
     }
 }
@@ -518,6 +578,8 @@ pub enum RegistryResponse {
     /// rollout, recorded only, ignored and why, or a repeat of a report
     /// already recorded).
     ReportRecorded(String),
+    /// For `FieldResults`: by version, then cell.
+    FieldResults(Vec<FieldResults>),
 }
 
 impl WireMessage for RegistryResponse {

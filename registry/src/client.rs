@@ -15,9 +15,10 @@ use vtp_proto::auth::IssuedCredential;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
-    AuditEntry, CellStatus, DeploymentRecord, DeploymentReport, Lineage, MAX_ARTIFACT_CHUNK,
-    ModelSummary, ModelVersion, PUBLIC_KEY_LEN, RegistryRequest, RegistryResponse, RolloutId,
-    RolloutStatus, RolloutStrategy, SignedArtifactHash, VersionInfo,
+    AuditEntry, CellStatus, DeploymentRecord, DeploymentReport, FieldResults, Lineage,
+    MAX_ARTIFACT_CHUNK, ModelSummary, ModelVersion, PUBLIC_KEY_LEN, PlaybackReport,
+    RegistryRequest, RegistryResponse, RolloutId, RolloutStatus, RolloutStrategy,
+    SignedArtifactHash, VersionInfo,
 };
 use vtp_proto::wire::WireError;
 use vtp_proto::{ContentHash, ContentHasher};
@@ -126,6 +127,30 @@ impl RegistryClient {
             .await?
         {
             RegistryResponse::ReportRecorded(effect) => Ok(effect),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// Sends how a playback ended (signed as this client's identity: the
+    /// cell's) and returns what the registry did with it, in words, once
+    /// it is recorded. No answer means not recorded: send it again.
+    pub async fn report_playback(&self, report: &PlaybackReport) -> Result<String, ClientError> {
+        match self
+            .request(&RegistryRequest::PlaybackReport(report.clone()))
+            .await?
+        {
+            RegistryResponse::ReportRecorded(effect) => Ok(effect),
+            other => Err(unexpected(other)),
+        }
+    }
+
+    /// Every version's playbacks of `model`, per cell.
+    pub async fn field_results(&self, model: &ModelName) -> Result<Vec<FieldResults>, ClientError> {
+        match self
+            .request(&RegistryRequest::FieldResults(model.clone()))
+            .await?
+        {
+            RegistryResponse::FieldResults(results) => Ok(results),
             other => Err(unexpected(other)),
         }
     }

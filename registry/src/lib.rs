@@ -33,6 +33,8 @@ pub mod catalog;
 #[cfg(feature = "store")]
 pub mod fleet;
 #[cfg(feature = "store")]
+pub mod playbacks;
+#[cfg(feature = "store")]
 pub mod rollout;
 #[cfg(feature = "store")]
 pub mod store;

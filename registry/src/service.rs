@@ -636,10 +636,15 @@ impl Serving {
             message: mut request,
             signer,
         } = admitted;
-        if let RegistryRequest::Report(report) = &request
+        let reporting_cell = match &request {
+            RegistryRequest::Report(report) => Some(&report.cell),
+            RegistryRequest::PlaybackReport(report) => Some(&report.cell),
+            _ => None,
+        };
+        if let Some(cell) = reporting_cell
             && let Err(refusal) = self
                 .gate
-                .authorize(signer.as_ref(), Action::ReportDeployment(&report.cell))
+                .authorize(signer.as_ref(), Action::ReportDeployment(cell))
         {
             self.stats.reports_refused.fetch_add(1, Ordering::Relaxed);
             errors.record_refusal("deployment report", key, &refusal);
@@ -659,7 +664,10 @@ impl Serving {
             .as_ref()
             .map_or(UNAUTHENTICATED_UPLOADER, |signer| signer.name.as_str())
             .to_owned();
-        let report = matches!(request, RegistryRequest::Report(_));
+        let report = matches!(
+            request,
+            RegistryRequest::Report(_) | RegistryRequest::PlaybackReport(_)
+        );
         match self.try_answer(request, &uploader).await {
             Ok(response) => Some(response),
             Err(error) if report => {
@@ -744,6 +752,12 @@ impl Serving {
                 )
                 .await?;
                 RegistryResponse::ReportRecorded(effect.to_string())
+            }
+            RegistryRequest::PlaybackReport(report) => {
+                RegistryResponse::ReportRecorded(registry.record_playback(&report).await?.to_string())
+            }
+            RegistryRequest::FieldResults(name) => {
+                RegistryResponse::FieldResults(registry.field_results(&name).await?)
             }
             RegistryRequest::PublicKey => RegistryResponse::PublicKey(registry.public_key()),
             RegistryRequest::Artifact {

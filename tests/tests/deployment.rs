@@ -68,6 +68,24 @@ async fn start_registry(
     (service, stop)
 }
 
+/// A playback's outcome as the loop returns it, stopped by `cause`.
+fn playback_outcome(cause: vtp_edge::playback::StopCause) -> vtp_edge::playback::PlaybackOutcome {
+    vtp_edge::playback::PlaybackOutcome {
+        cause,
+        steps: 90,
+        seconds: 3.0,
+        final_score_error: 100.0,
+        final_position_error_mm: 1.0,
+        closest_score_error: 100.0,
+        closest_step: 80,
+        hand_path_mm: Vec::new(),
+        compute_ms_median: 0.3,
+        compute_ms_p99: 0.5,
+        compute_ms_max: 0.6,
+        compute_ms_histogram: Vec::new(),
+    }
+}
+
 fn running(agents: &[(CellId, DeployAgent)]) -> Vec<Option<String>> {
     agents
         .iter()
@@ -333,6 +351,29 @@ async fn a_report_made_while_the_registry_is_down_reaches_it_when_it_is_back() {
     .await;
     registry_stop.cancel();
     service.stopped().await.unwrap();
+    // Three playbacks of push@1 end while the registry is down: their
+    // reports wait in the outbox with the activation's.
+    for (index, cause) in [
+        vtp_edge::playback::StopCause::Terminated,
+        vtp_edge::playback::StopCause::Terminated,
+        vtp_edge::playback::StopCause::TimeLimit { steps: 90 },
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let outcome = playback_outcome(cause);
+        agent
+            .report_playback(
+                &playing.model,
+                vtp_edge::deploy::PlaybackSummary {
+                    started_unix_ms: 1_797_000_000_000 + index as u64,
+                    outcome: &outcome,
+                    true_error_mm: Some(0.5),
+                    corrected: index == 2,
+                },
+            )
+            .await;
+    }
     drop(playing);
     let stats = agent.stats().clone();
     let retries = || {
@@ -340,8 +381,8 @@ async fn a_report_made_while_the_registry_is_down_reaches_it_when_it_is_back() {
             .report_retries
             .load(std::sync::atomic::Ordering::Relaxed)
     };
-    until("the report tried and kept", || async {
-        retries() > 0 && agent.pending_reports() == 1
+    until("the reports tried and kept", || async {
+        retries() > 0 && agent.pending_reports() == 4
     })
     .await;
     let activated_by_then = agent.slot().current().unwrap();
@@ -358,7 +399,7 @@ async fn a_report_made_while_the_registry_is_down_reaches_it_when_it_is_back() {
     )
     .await
     .unwrap();
-    assert_eq!(agent.pending_reports(), 1);
+    assert_eq!(agent.pending_reports(), 4);
     let back_at = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()
@@ -404,12 +445,50 @@ async fn a_report_made_while_the_registry_is_down_reaches_it_when_it_is_back() {
         assert!(effect.contains("recorded already"), "{effect}");
     }
     assert_eq!(manager.history(Some(&cell), None).await.unwrap(), history);
+
+    // The playbacks, each recorded once, counted for push@1 on the cell;
+    // one sent again is recorded once.
+    let field = vtp_proto::registry::FieldResults {
+        version: 1,
+        cell: cell.clone(),
+        playbacks: 3,
+        reached_goal: 2,
+        corrected: 1,
+        last_unix_ms: 1_797_000_000_002,
+    };
+    assert_eq!(manager.field_results(&name).await.unwrap(), [field.clone()]);
+    let replayed = vtp_proto::registry::PlaybackReport {
+        cell: cell.clone(),
+        model: versions[0].clone(),
+        started_unix_ms: 1_797_000_000_000,
+        steps: 1,
+        duration_ms: 1,
+        reached_goal: false,
+        stop_kind: "x".into(),
+        stop_reason: "x".into(),
+        true_error_mm: None,
+        corrected: false,
+    };
+    let effect = as_cell.report_playback(&replayed).await.unwrap();
+    assert!(effect.contains("already recorded"), "{effect}");
+    assert_eq!(manager.field_results(&name).await.unwrap(), [field]);
+    // The fleet manager cannot report for the cell.
+    let forged = vtp_proto::registry::PlaybackReport {
+        started_unix_ms: 1_797_000_000_100,
+        ..replayed
+    };
+    let refused = manager.report_playback(&forged).await.unwrap_err();
+    assert!(
+        matches!(refused, vtp_registry::client::ClientError::Refused(_)),
+        "{refused}"
+    );
     assert_eq!(
         service
             .stats()
             .reports_refused
             .load(std::sync::atomic::Ordering::Relaxed),
-        0
+        1,
+        "only the fleet manager's forged report"
     );
 
     agents_stop.cancel();

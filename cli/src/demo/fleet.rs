@@ -81,6 +81,18 @@ pub struct FleetSummary {
     /// The rollback of cell 2: command to the previous model active on
     /// the cell (taken from its own disk).
     pub rollback_seconds: Option<f64>,
+    /// The field results the cells reported, by version and cell.
+    pub field: Vec<FieldRow>,
+}
+
+/// One cell's reported playbacks of one version.
+#[derive(Clone, Debug, Serialize)]
+pub struct FieldRow {
+    pub version: String,
+    pub cell: String,
+    pub playbacks: u64,
+    pub reached_goal: u64,
+    pub corrected: u64,
 }
 
 /// The running registry and deployment agents.
@@ -247,6 +259,31 @@ impl Fleet {
             .with_context(|| format!("no deployment agent for {cell}"))
     }
 
+    /// Reports how a playback of `lease`'s model on `cell` ended, as the
+    /// cell does after every playback (its outbox, signed, recorded once
+    /// by the registry); the simulator's true error goes with it.
+    pub async fn report_playback(
+        &self,
+        cell: &CellId,
+        lease: &PlaybackLease,
+        started_unix_ms: u64,
+        played: &vtp_edge::evaluation::Evaluation,
+    ) -> Result<()> {
+        self.agent(cell)?
+            .1
+            .report_playback(
+                &lease.model,
+                vtp_edge::deploy::PlaybackSummary {
+                    started_unix_ms,
+                    outcome: &played.outcome,
+                    true_error_mm: Some(played.positional_error_mm),
+                    corrected: false,
+                },
+            )
+            .await;
+        Ok(())
+    }
+
     /// The model `cell` plays now, held for one playback series (no
     /// switch happens on that cell meanwhile).
     pub fn lease(&self, cell: &CellId) -> Result<PlaybackLease> {
@@ -289,6 +326,31 @@ impl Fleet {
                 detail: entry.detail,
             })
             .collect();
+        // Every playback report acknowledged before the results are read
+        // (each cell's outbox sends on its own).
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while self
+            .agents
+            .iter()
+            .any(|(_, agent)| agent.pending_reports() > 0)
+        {
+            if Instant::now() > deadline {
+                bail!("the cells' reports were not acknowledged within 30 s");
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+        let mut field = Vec::new();
+        for model in self.client.models().await? {
+            for results in self.client.field_results(&model.name).await? {
+                field.push(FieldRow {
+                    version: format!("{}@{}", model.name, results.version),
+                    cell: results.cell.to_string(),
+                    playbacks: results.playbacks,
+                    reached_goal: results.reached_goal,
+                    corrected: results.corrected,
+                });
+            }
+        }
         let cells = self
             .client
             .cells()
@@ -302,6 +364,7 @@ impl Fleet {
         }
         self.service.stopped().await?;
         Ok(FleetSummary {
+            field,
             registry_key: self.registry_key,
             steps: self.steps,
             history,

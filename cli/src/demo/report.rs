@@ -116,6 +116,19 @@ fn fleet_section(html: &mut String, summary: &Summary) {
         );
     }
     rows_table(html, &summary.fleet_playback);
+    html.push_str("<h3>Field results: every playback as the cells reported it</h3><p>After each playback the cell reports how it ended (signed, kept in its outbox until the registry acknowledges it, recorded once).</p><table><tr><th>version</th><th>cell</th><th>playbacks</th><th>reached the goal (eq. 3)</th><th>corrected</th></tr>");
+    for row in &fleet.field {
+        let _ = write!(
+            html,
+            "<tr><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
+            html_escape(&row.version),
+            html_escape(&row.cell),
+            row.playbacks,
+            row.reached_goal,
+            row.corrected
+        );
+    }
+    html.push_str("</table>");
     html.push_str("<h3>History: what ran where, since when, who asked</h3><table><tr><th>cell</th><th>version</th><th>rollout</th><th>asked by</th><th>state</th><th>since (ms since epoch)</th></tr>");
     for row in &fleet.history {
         let _ = write!(

@@ -1,10 +1,11 @@
 //! The cell's reports until the registry has them: a bounded, durable
 //! outbox in the deployment directory, and the task that sends it.
 //!
-//! A report is written to `DIR/outbox/SEQUENCE.report` (the
-//! [`DeploymentReport`]'s wire bytes, written whole or not at all) before
-//! it is sent, and removed once the registry answers that it recorded it
-//! ([`RegistryClient::report`]). Until then it is sent again, oldest first,
+//! A report is written to `DIR/outbox/SEQUENCE.report` (a
+//! [`DeploymentReport`]'s wire bytes) or `SEQUENCE.playback` (a
+//! [`PlaybackReport`]'s), whole or not at all, before it is sent, and
+//! removed once the registry answers that it recorded it
+//! ([`RegistryClient::report`], [`RegistryClient::report_playback`]). Until then it is sent again, oldest first,
 //! with a doubling pause: across a registry that is down, restarting or
 //! out of reach, and across the cell's own restart. Each send is signed
 //! afresh (a new nonce and time, so the registry's replay check passes);
@@ -20,7 +21,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 use tokio::sync::Notify;
 use tokio_util::sync::CancellationToken;
-use vtp_proto::registry::DeploymentReport;
+use vtp_proto::registry::{DeploymentReport, PlaybackReport};
 use vtp_proto::wire;
 use vtp_registry::client::{ClientError, RegistryClient};
 
@@ -32,6 +33,12 @@ use vtp_registry::client::{ClientError, RegistryClient};
 /// order per rollout step, so 64 is far more than a registry outage
 /// leaves waiting (the order queue alone holds 16).
 pub const MAX_PENDING_REPORTS: usize = 64;
+/// Playback reports kept for the registry. Full = the oldest is dropped
+/// (counted in [`DeployStats::reports_dropped`] and logged): the field
+/// results then miss the oldest playbacks, never the newest. A cell plays
+/// at most a few parts a minute, so 4096 (about 1 MB) outlasts a registry
+/// outage of a day.
+pub const MAX_PENDING_PLAYBACK_REPORTS: usize = 4096;
 /// First pause before a report is sent again; it doubles up to
 /// [`REPORT_RETRY_MAX_PAUSE`].
 const REPORT_RETRY_PAUSE: Duration = Duration::from_millis(200);
@@ -40,15 +47,70 @@ const REPORT_RETRY_PAUSE: Duration = Duration::from_millis(200);
 const REPORT_RETRY_MAX_PAUSE: Duration = Duration::from_secs(5);
 /// The outbox's directory inside the deployment directory.
 const OUTBOX_DIR: &str = "outbox";
-/// Extension of a pending report's file.
+/// Extension of a pending deployment report's file.
 const REPORT_EXTENSION: &str = "report";
+/// Extension of a pending playback report's file.
+const PLAYBACK_EXTENSION: &str = "playback";
+
+/// A report the cell owes the registry.
+#[derive(Clone, Debug, PartialEq)]
+pub enum CellReport {
+    /// What the cell did with an order.
+    Deployment(DeploymentReport),
+    /// How a playback ended.
+    Playback(PlaybackReport),
+}
+
+impl CellReport {
+    fn extension(&self) -> &'static str {
+        match self {
+            CellReport::Deployment(_) => REPORT_EXTENSION,
+            CellReport::Playback(_) => PLAYBACK_EXTENSION,
+        }
+    }
+
+    fn encode(&self) -> Vec<u8> {
+        match self {
+            CellReport::Deployment(report) => wire::encode(report),
+            CellReport::Playback(report) => wire::encode(report),
+        }
+    }
+
+    fn limit(&self) -> usize {
+        match self {
+            CellReport::Deployment(_) => MAX_PENDING_REPORTS,
+            CellReport::Playback(_) => MAX_PENDING_PLAYBACK_REPORTS,
+        }
+    }
+
+    fn same_kind(&self, other: &CellReport) -> bool {
+        std::mem::discriminant(self) == std::mem::discriminant(other)
+    }
+}
+
+impl std::fmt::Display for CellReport {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            CellReport::Deployment(report) => write!(
+                formatter,
+                "the report on rollout {} of {}",
+                report.rollout.0, report.model
+            ),
+            CellReport::Playback(report) => write!(
+                formatter,
+                "the report of the playback of {} started at {} ms",
+                report.model, report.started_unix_ms
+            ),
+        }
+    }
+}
 
 /// Reports waiting for the registry's acknowledgment, oldest first.
 pub struct Outbox {
     /// `DIR/outbox`.
     dir: PathBuf,
     /// (sequence number, report), oldest first.
-    pending: VecDeque<(u64, DeploymentReport)>,
+    pending: VecDeque<(u64, CellReport)>,
     /// The next report's sequence number.
     next: u64,
 }
@@ -64,19 +126,32 @@ impl Outbox {
         let mut warnings = Vec::new();
         for entry in fs::read_dir(&dir).map_err(|error| DeployError::io(&dir, error))? {
             let path = entry.map_err(|error| DeployError::io(&dir, error))?.path();
-            let sequence = path
-                .extension()
-                .filter(|extension| *extension == REPORT_EXTENSION)
-                .and_then(|_| path.file_stem()?.to_str()?.parse::<u64>().ok());
-            let Some(sequence) = sequence else {
-                // A write that did not finish: never acknowledged as kept.
+            let extension = path.extension().and_then(|extension| extension.to_str());
+            let playback = match extension {
+                Some(REPORT_EXTENSION) => false,
+                Some(PLAYBACK_EXTENSION) => true,
+                _ => {
+                    // A write that did not finish: never acknowledged as kept.
+                    let _ = fs::remove_file(&path);
+                    continue;
+                }
+            };
+            let Some(sequence) = path
+                .file_stem()
+                .and_then(|stem| stem.to_str()?.parse::<u64>().ok())
+            else {
                 let _ = fs::remove_file(&path);
                 continue;
             };
             let decoded = fs::read(&path)
                 .map_err(|error| error.to_string())
-                .and_then(|bytes| {
-                    wire::decode::<DeploymentReport>(&bytes).map_err(|error| error.to_string())
+                .and_then(|bytes| match playback {
+                    false => wire::decode::<DeploymentReport>(&bytes)
+                        .map(CellReport::Deployment)
+                        .map_err(|error| error.to_string()),
+                    true => wire::decode::<PlaybackReport>(&bytes)
+                        .map(CellReport::Playback)
+                        .map_err(|error| error.to_string()),
                 });
             match decoded {
                 Ok(report) => found.push((sequence, report)),
@@ -101,43 +176,53 @@ impl Outbox {
         ))
     }
 
-    fn path(&self, sequence: u64) -> PathBuf {
-        self.dir.join(format!("{sequence:020}.{REPORT_EXTENSION}"))
+    fn path(&self, sequence: u64, report: &CellReport) -> PathBuf {
+        self.dir
+            .join(format!("{sequence:020}.{}", report.extension()))
     }
 
-    /// Keeps `report` until it is acknowledged; the report dropped to make
-    /// room, if the outbox was full. The report is kept in memory even if
-    /// its file cannot be written (then it does not survive a restart, and
-    /// the error says so).
-    pub fn push(
-        &mut self,
-        report: DeploymentReport,
-    ) -> (Option<DeploymentReport>, Result<(), DeployError>) {
+    /// Keeps `report` until it is acknowledged; the report of its kind
+    /// dropped to make room, if the outbox held its kind's limit. The
+    /// report is kept in memory even if its file cannot be written (then
+    /// it does not survive a restart, and the error says so).
+    pub fn push(&mut self, report: CellReport) -> (Option<CellReport>, Result<(), DeployError>) {
         let sequence = self.next;
         self.next += 1;
         let written =
-            super::installed::write_atomically(&self.path(sequence), &wire::encode(&report));
-        self.pending.push_back((sequence, report));
-        let dropped = if self.pending.len() > MAX_PENDING_REPORTS {
-            self.pending.pop_front().map(|(oldest, report)| {
-                let _ = fs::remove_file(self.path(oldest));
-                report
+            super::installed::write_atomically(&self.path(sequence, &report), &report.encode());
+        let of_its_kind = self
+            .pending
+            .iter()
+            .filter(|(_, kept)| kept.same_kind(&report))
+            .count();
+        let oldest_of_its_kind = (of_its_kind >= report.limit())
+            .then(|| {
+                self.pending
+                    .iter()
+                    .position(|(_, kept)| kept.same_kind(&report))
             })
-        } else {
-            None
-        };
+            .flatten();
+        let dropped = oldest_of_its_kind.and_then(|index| {
+            let (oldest, dropped) = self.pending.remove(index)?;
+            let _ = fs::remove_file(self.path(oldest, &dropped));
+            Some(dropped)
+        });
+        self.pending.push_back((sequence, report));
         (dropped, written)
     }
 
     /// The oldest report not yet acknowledged.
-    pub fn oldest(&self) -> Option<(u64, DeploymentReport)> {
+    pub fn oldest(&self) -> Option<(u64, CellReport)> {
         self.pending.front().cloned()
     }
 
     /// Forgets report `sequence` (acknowledged, or refused for good).
     pub fn remove(&mut self, sequence: u64) -> Result<(), DeployError> {
-        self.pending.retain(|(kept, _)| *kept != sequence);
-        let path = self.path(sequence);
+        let Some(index) = self.pending.iter().position(|(kept, _)| *kept == sequence) else {
+            return Ok(());
+        };
+        let (_, report) = self.pending.remove(index).expect("found");
+        let path = self.path(sequence, &report);
         match fs::remove_file(&path) {
             Err(error) if error.kind() != std::io::ErrorKind::NotFound => {
                 Err(DeployError::io(&path, error))
@@ -194,22 +279,27 @@ pub(super) async fn send_reports(
         };
         let sent = tokio::select! {
             _ = shutdown.cancelled() => return Ok(()),
-            sent = client.report(&report) => sent,
+            sent = async {
+                match &report {
+                    CellReport::Deployment(deployment) => client.report(deployment).await,
+                    CellReport::Playback(playback) => client.report_playback(playback).await,
+                }
+            } => sent,
         };
         let forget = match sent {
             Ok(effect) => {
                 stats.reports_sent.fetch_add(1, Ordering::Relaxed);
-                tracing::info!(cell = %report.cell, rollout = report.rollout.0, model = %report.model, %effect, "report acknowledged");
+                tracing::info!(report = %report, %effect, "report acknowledged");
                 true
             }
             Err(ClientError::Refused(reason)) => {
                 stats.reports_refused.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(cell = %report.cell, rollout = report.rollout.0, model = %report.model, %reason, "the registry refused a report: not sent again");
+                tracing::warn!(report = %report, %reason, "the registry refused a report: not sent again");
                 true
             }
             Err(error) => {
                 stats.report_retries.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!(cell = %report.cell, rollout = report.rollout.0, %error, pause_ms = pause.as_millis() as u64, "sending a report: sent again after a pause");
+                tracing::warn!(report = %report, %error, pause_ms = pause.as_millis() as u64, "sending a report: sent again after a pause");
                 tokio::select! {
                     _ = shutdown.cancelled() => return Ok(()),
                     _ = tokio::time::sleep(pause) => {}
@@ -233,15 +323,37 @@ mod tests {
     use super::*;
     use vtp_proto::registry::{DeploymentOutcome, ModelVersion, RolloutId};
 
-    fn report(at_unix_ms: u64) -> DeploymentReport {
-        DeploymentReport {
+    fn report(at_unix_ms: u64) -> CellReport {
+        CellReport::Deployment(DeploymentReport {
             cell: "cell-1".parse().unwrap(),
             rollout: RolloutId(3),
             model: ModelVersion::new("push".parse().unwrap(), 2),
             order_nonce: [7; 16],
             outcome: DeploymentOutcome::Refused("fetching failed".into()),
             at_unix_ms,
+        })
+    }
+
+    fn at(report: &CellReport) -> u64 {
+        match report {
+            CellReport::Deployment(report) => report.at_unix_ms,
+            CellReport::Playback(report) => report.started_unix_ms,
         }
+    }
+
+    fn playback(started_unix_ms: u64) -> CellReport {
+        CellReport::Playback(PlaybackReport {
+            cell: "cell-1".parse().unwrap(),
+            model: ModelVersion::new("push".parse().unwrap(), 2),
+            started_unix_ms,
+            steps: 40,
+            duration_ms: 1333,
+            reached_goal: false,
+            stop_kind: "no progress".into(),
+            stop_reason: "no progress for 2 s".into(),
+            true_error_mm: None,
+            corrected: false,
+        })
     }
 
     #[test]
@@ -270,7 +382,7 @@ mod tests {
         let (mut outbox, warnings) = Outbox::open(dir.path()).unwrap();
         assert_eq!(warnings.len(), 1, "{warnings:?}");
         assert!(warnings[0].contains("unreadable"), "{warnings:?}");
-        let kept: Vec<u64> = outbox.pending.iter().map(|(_, r)| r.at_unix_ms).collect();
+        let kept: Vec<u64> = outbox.pending.iter().map(|(_, r)| at(r)).collect();
         assert_eq!(kept, [1, 2]);
         assert_eq!(
             fs::read_dir(dir.path().join(OUTBOX_DIR)).unwrap().count(),
@@ -284,15 +396,45 @@ mod tests {
         let mut dropped = Vec::new();
         for at in 4..(MAX_PENDING_REPORTS as u64 + 4) {
             if let (Some(report), _) = outbox.push(report(at)) {
-                dropped.push(report.at_unix_ms);
+                dropped.push(self::at(&report));
             }
         }
         assert_eq!(outbox.len(), MAX_PENDING_REPORTS);
         assert_eq!(dropped, [1, 2, 3]);
-        assert_eq!(outbox.oldest().unwrap().1.at_unix_ms, 4);
+        assert_eq!(at(&outbox.oldest().unwrap().1), 4);
         assert_eq!(
             fs::read_dir(dir.path().join(OUTBOX_DIR)).unwrap().count(),
             MAX_PENDING_REPORTS
+        );
+    }
+
+    #[test]
+    fn playback_reports_survive_a_restart_beside_deployment_reports_and_have_their_own_bound() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mut outbox, _) = Outbox::open(dir.path()).unwrap();
+        outbox.push(report(1)).1.unwrap();
+        outbox.push(playback(2)).1.unwrap();
+        outbox.push(report(3)).1.unwrap();
+        drop(outbox);
+        let (mut outbox, warnings) = Outbox::open(dir.path()).unwrap();
+        assert!(warnings.is_empty(), "{warnings:?}");
+        let kept: Vec<CellReport> = outbox.pending.iter().map(|(_, r)| r.clone()).collect();
+        assert_eq!(kept, [report(1), playback(2), report(3)]);
+        // A full load of playback reports drops only playback reports.
+        let mut dropped = Vec::new();
+        for started in 10..(MAX_PENDING_PLAYBACK_REPORTS as u64 + 10) {
+            if let (Some(gone), _) = outbox.push(playback(started)) {
+                dropped.push(gone);
+            }
+        }
+        assert_eq!(dropped, [playback(2)]);
+        assert_eq!(outbox.len(), MAX_PENDING_PLAYBACK_REPORTS + 2);
+        assert_eq!(outbox.oldest().unwrap().1, report(1));
+        let (sequence, _) = outbox.oldest().unwrap();
+        outbox.remove(sequence).unwrap();
+        assert_eq!(
+            fs::read_dir(dir.path().join(OUTBOX_DIR)).unwrap().count(),
+            MAX_PENDING_PLAYBACK_REPORTS + 1
         );
     }
 }

@@ -308,6 +308,25 @@ fn request_golden_bytes() {
             }),
             format!("{h}10{CELL}04{PUSH_3}{}020178{T0}", "09".repeat(16)),
         ),
+        (
+            RegistryRequest::PlaybackReport(PlaybackReport {
+                cell: cell(),
+                model: push(3),
+                started_unix_ms: 1_700_000_000_000,
+                steps: 40,
+                duration_ms: 1333,
+                reached_goal: false,
+                stop_kind: "x".into(),
+                stop_reason: "y".into(),
+                true_error_mm: Some(1.5),
+                corrected: true,
+            }),
+            format!("{h}11{CELL}{PUSH_3}{T0}28b50a00017801790100 00c03f01").replace(' ', ""),
+        ),
+        (
+            RegistryRequest::FieldResults("push".parse().unwrap()),
+            format!("{h}120470757368"),
+        ),
     ];
     for (request, expected) in requests {
         round_trip(&request, &expected);
@@ -446,6 +465,17 @@ fn response_golden_bytes() {
         (
             RegistryResponse::ReportRecorded("ok".into()),
             format!("{h}0f026f6b"),
+        ),
+        (
+            RegistryResponse::FieldResults(vec![FieldResults {
+                version: 3,
+                cell: cell(),
+                playbacks: 5,
+                reached_goal: 4,
+                corrected: 1,
+                last_unix_ms: 1_700_000_000_000,
+            }]),
+            format!("{h}100103{CELL}050401{T0}"),
         ),
     ];
     for (response, expected) in responses {

@@ -1,0 +1,87 @@
+//! The field results: how each playback on each cell ended, as the cells
+//! report it, counted per version and cell.
+
+use crate::store::{Registry, RegistryError, now_unix_ms, parse};
+use sqlx::Row;
+use vtp_proto::ids::ModelName;
+use vtp_proto::registry::{FieldResults, PlaybackReport};
+
+/// What recording a playback report did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PlaybackRecorded {
+    /// Kept.
+    Recorded,
+    /// The cell had reported this playback before: kept once.
+    AlreadyRecorded,
+}
+
+impl std::fmt::Display for PlaybackRecorded {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        formatter.write_str(match self {
+            PlaybackRecorded::Recorded => "playback recorded",
+            PlaybackRecorded::AlreadyRecorded => "playback already recorded",
+        })
+    }
+}
+
+impl Registry {
+    /// Keeps `report` (once per cell and start time).
+    pub async fn record_playback(
+        &self,
+        report: &PlaybackReport,
+    ) -> Result<PlaybackRecorded, RegistryError> {
+        let inserted = sqlx::query(
+            "INSERT INTO playbacks (cell, started_unix_ms, model, version, steps, duration_ms,
+                 reached_goal, stop_kind, stop_reason, true_error_mm, corrected, recorded_unix_ms)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+             ON CONFLICT (cell, started_unix_ms) DO NOTHING",
+        )
+        .bind(report.cell.as_str())
+        .bind(report.started_unix_ms as i64)
+        .bind(report.model.name.as_str())
+        .bind(i64::from(report.model.version))
+        .bind(report.steps as i64)
+        .bind(report.duration_ms as i64)
+        .bind(report.reached_goal)
+        .bind(&report.stop_kind)
+        .bind(&report.stop_reason)
+        .bind(report.true_error_mm.map(f64::from))
+        .bind(report.corrected)
+        .bind(now_unix_ms() as i64)
+        .execute(self.pool())
+        .await?;
+        Ok(if inserted.rows_affected() == 1 {
+            PlaybackRecorded::Recorded
+        } else {
+            PlaybackRecorded::AlreadyRecorded
+        })
+    }
+
+    /// Every version's playbacks of `model`, per cell, by version then
+    /// cell.
+    pub async fn field_results(
+        &self,
+        model: &ModelName,
+    ) -> Result<Vec<FieldResults>, RegistryError> {
+        let rows = sqlx::query(
+            "SELECT version, cell, COUNT(*), SUM(reached_goal), SUM(corrected),
+                    MAX(started_unix_ms)
+             FROM playbacks WHERE model = ? GROUP BY version, cell ORDER BY version, cell",
+        )
+        .bind(model.as_str())
+        .fetch_all(self.pool())
+        .await?;
+        rows.iter()
+            .map(|row| {
+                Ok(FieldResults {
+                    version: row.get::<i64, _>(0) as u32,
+                    cell: parse("cell ID", &row.get::<String, _>(1))?,
+                    playbacks: row.get::<i64, _>(2) as u64,
+                    reached_goal: row.get::<i64, _>(3) as u64,
+                    corrected: row.get::<i64, _>(4) as u64,
+                    last_unix_ms: row.get::<i64, _>(5) as u64,
+                })
+            })
+            .collect()
+    }
+}
