@@ -2,12 +2,20 @@
 //! real registry service (rollouts, activation between playbacks, restart
 //! with no link, rollback from the cell's own files), and against orders
 //! the test forges (each kind of bad order refused and reported).
+//!
+//! All of it on the secure setup of a throwaway fleet (`SecureFleet`: the
+//! router with mutual TLS in QUIC and the roster's access control; every
+//! registration, rollout and report signed). The `vtp-tests` crate's
+//! `TestFleet` cannot be used here: it depends on this crate.
 
 use super::*;
 use std::collections::HashMap;
 use std::time::Instant;
-use vtp_bus::{BusConfig, BusMode, free_loopback_endpoint, payload};
+use vtp_auth::{Gate, Refusal, Verifier};
+use vtp_bus::secure::SecureFleet;
+use vtp_bus::{BusMode, payload};
 use vtp_proto::ContentHash;
+use vtp_proto::auth::{Credential, Role};
 use vtp_proto::ids::ModelName;
 use vtp_proto::registry::{
     Lineage, ModelVersion, RegistryRequest, RegistryResponse, RolloutId, RolloutState,
@@ -33,32 +41,58 @@ fn artifact(seed: u64) -> Vec<u8> {
     probed_model(IMAGE, 3, seed).unwrap().encode()
 }
 
-fn config(keys: &Keys, dir: &Path, registry_key: [u8; 32]) -> DeployConfig {
+/// The name the stand-ins for the registry (and the real one) hold.
+const REGISTRY: &str = "registry";
+/// The operator who registers and the fleet manager who rolls out.
+const OPERATOR: &str = "ana";
+const FLEET_MANAGER: &str = "bob";
+
+/// A throwaway fleet in `namespace` (its authority and bundles in `dir`)
+/// with the registry, the people and the cell, and its router, open.
+async fn secure_fleet(dir: &Path, namespace: &str) -> (SecureFleet, Session) {
+    let fleet = SecureFleet::create(
+        dir,
+        namespace.parse().unwrap(),
+        &[
+            (REGISTRY, Role::Registry),
+            (OPERATOR, Role::Operator),
+            (FLEET_MANAGER, Role::FleetManager),
+            (cell().as_str(), Role::Cell),
+        ],
+    )
+    .unwrap();
+    let router = vtp_bus::open(&fleet.router().unwrap()).await.unwrap();
+    (fleet, router)
+}
+
+fn identity(fleet: &SecureFleet, name: &str) -> Arc<vtp_auth::Identity> {
+    Arc::new(fleet.identity(name).unwrap())
+}
+
+async fn session(fleet: &SecureFleet, name: &str) -> Session {
+    fleet.open_as(name).await.unwrap()
+}
+
+/// A registry client signing as `name`.
+async fn client(fleet: &SecureFleet, name: &str) -> RegistryClient {
+    RegistryClient::new(
+        session(fleet, name).await,
+        Keys::new(fleet.namespace().clone()),
+    )
+    .with_identity(Some(identity(fleet, name)))
+}
+
+fn config(fleet: &SecureFleet, dir: &Path, registry_key: [u8; 32]) -> DeployConfig {
     DeployConfig {
         cell: cell(),
-        keys: keys.clone(),
+        keys: Keys::new(fleet.namespace().clone()),
         dir: dir.to_owned(),
         registry_key,
         image: IMAGE,
         precision: ComponentPrecision::Int8,
-        identity: None,
+        identity: Some(identity(fleet, cell().as_str())),
         fetch_patience: super::FETCH_PATIENCE,
     }
-}
-
-async fn session(keys: &Keys, mode: BusMode, endpoint: Option<&str>) -> Session {
-    let mut config = match endpoint {
-        Some(endpoint) => BusConfig::client(endpoint),
-        None => BusConfig::router("tcp/127.0.0.1:0"),
-    };
-    config.mode = mode;
-    if endpoint.is_none() {
-        // No link at all: nothing to connect to, nothing listening.
-        config.listen.clear();
-    }
-    vtp_bus::open(&config.with_namespace(keys.namespace().clone()))
-        .await
-        .unwrap()
 }
 
 /// Polls `condition` until it holds (the state it waits for is another
@@ -74,10 +108,11 @@ async fn until<F: std::future::Future<Output = bool>>(
     }
 }
 
-/// Whether the router sees the cell's liveliness token (declared after
-/// its order subscriber: once seen, orders reach the agent).
-async fn token_seen(router: &zenoh::Session, keys: &Keys) -> bool {
-    let replies = router
+/// Whether `session` sees the cell's liveliness token through the router
+/// (declared after the agent's order subscriber: once it is seen, the
+/// router routes orders to the agent).
+async fn token_seen(session: &zenoh::Session, keys: &Keys) -> bool {
+    let replies = session
         .liveliness()
         .get(keys.cell_alive(&cell()))
         .await
@@ -103,43 +138,39 @@ fn version_of(slot: &ModelSlot) -> Option<String> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link() {
-    let keys = Keys::new("t-deploy".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
+    let fleet_dir = tempfile::tempdir().unwrap();
+    let (fleet, _router) = secure_fleet(fleet_dir.path(), "t-deploy").await;
+    let keys = Keys::new(fleet.namespace().clone());
     let registry_dir = tempfile::tempdir().unwrap();
     let cell_dir = tempfile::tempdir().unwrap();
-    let router =
-        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
     let shutdown = CancellationToken::new();
     let service = RegistryService::start(
         &RegistryConfig {
             data: registry_dir.path().to_owned(),
             keys: keys.clone(),
-            authority: None,
-            identity: None,
+            authority: Some(fleet.authority_key()),
+            identity: Some(identity(&fleet, REGISTRY)),
         },
-        router.clone(),
+        session(&fleet, REGISTRY).await,
         shutdown.clone(),
     )
     .await
     .unwrap();
-    let manager = RegistryClient::new(
-        session(&keys, BusMode::Client, Some(&endpoint)).await,
-        keys.clone(),
-    );
+    // Registering is an operator's; rolling out and back a fleet manager's.
+    let operator = client(&fleet, OPERATOR).await;
+    let manager = client(&fleet, FLEET_MANAGER).await;
     let name: ModelName = "push".parse().unwrap();
     let task = "push".parse().unwrap();
-    let v1 = manager
-        .register(&name, &task, &artifact(1), &lineage(), "ana", |_, _| {})
+    let v1 = operator
+        .register(&name, &task, &artifact(1), &lineage(), OPERATOR, |_, _| {})
         .await
         .unwrap();
     let pinned = manager.public_key().await.unwrap();
 
-    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let edge_session = session(&fleet, cell().as_str()).await;
     let agent_stop = CancellationToken::new();
     let agent = DeployAgent::start(
-        config(&keys, cell_dir.path(), pinned),
+        config(&fleet, cell_dir.path(), pinned),
         edge_session.clone(),
         agent_stop.clone(),
     )
@@ -164,7 +195,12 @@ async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link(
         move || async move { manager.rollout(id).await.unwrap().state == RolloutState::Succeeded }
     };
     let first = manager
-        .start_rollout(&v1.model, &[cell()], &RolloutStrategy::Single, "ana")
+        .start_rollout(
+            &v1.model,
+            &[cell()],
+            &RolloutStrategy::Single,
+            FLEET_MANAGER,
+        )
         .await
         .unwrap();
     until("v1 rolled out", rollout_done(first)).await;
@@ -174,12 +210,17 @@ async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link(
     // A playback holds v1: v2 is fetched and checked, but the switch waits
     // for the playback to end.
     let lease = agent.slot().begin_playback().unwrap();
-    let v2 = manager
-        .register(&name, &task, &artifact(2), &lineage(), "ana", |_, _| {})
+    let v2 = operator
+        .register(&name, &task, &artifact(2), &lineage(), OPERATOR, |_, _| {})
         .await
         .unwrap();
     let second = manager
-        .start_rollout(&v2.model, &[cell()], &RolloutStrategy::Single, "ana")
+        .start_rollout(
+            &v2.model,
+            &[cell()],
+            &RolloutStrategy::Single,
+            FLEET_MANAGER,
+        )
         .await
         .unwrap();
     let slot = agent.slot().clone();
@@ -204,10 +245,14 @@ async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link(
     agent_stop.cancel();
     agent.stopped().await.unwrap();
     drop(edge_session);
-    let offline = session(&keys, BusMode::Peer, None).await;
+    // The cell's own secure configuration, its links taken away.
+    let mut no_link = fleet.client(cell().as_str()).unwrap();
+    no_link.mode = BusMode::Peer;
+    no_link.connect.clear();
+    let offline = vtp_bus::open(&no_link).await.unwrap();
     let offline_stop = CancellationToken::new();
     let restarted = DeployAgent::start(
-        config(&keys, cell_dir.path(), pinned),
+        config(&fleet, cell_dir.path(), pinned),
         offline.clone(),
         offline_stop.clone(),
     )
@@ -228,10 +273,10 @@ async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link(
     drop(offline);
 
     // Back online: a rollback to v1 is served from the cell's own file.
-    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let edge_session = session(&fleet, cell().as_str()).await;
     let agent_stop = CancellationToken::new();
     let agent = DeployAgent::start(
-        config(&keys, cell_dir.path(), pinned),
+        config(&fleet, cell_dir.path(), pinned),
         edge_session,
         agent_stop.clone(),
     )
@@ -246,7 +291,10 @@ async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link(
             .any(|c| c.cell == cell() && c.online)
     })
     .await;
-    let back = manager.rollback_cell(&cell(), None, "ana").await.unwrap();
+    let back = manager
+        .rollback_cell(&cell(), None, FLEET_MANAGER)
+        .await
+        .unwrap();
     until("rolled back", rollout_done(back)).await;
     assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
     assert_eq!(
@@ -263,31 +311,47 @@ async fn rollouts_activate_between_playbacks_and_survive_a_restart_with_no_link(
     service.stopped().await.unwrap();
 }
 
+/// What the stand-in for the registry's report requests heard: a report
+/// and who signed it, or why the fleet's gate refused the request.
+type Heard = Result<(DeploymentReport, Option<Credential>), Refusal>;
+
 /// A stand-in for the registry's report requests, beside the artifacts'
-/// (each answers only its own kind): every report is acknowledged, and
-/// handed to the test the first time (a cell stopped before it heard an
-/// acknowledgment sends the report again after its restart, and the
-/// registry records it once).
+/// (each answers only its own kind): every report the fleet's gate admits
+/// is acknowledged, and handed to the test the first time (a cell stopped
+/// before it heard an acknowledgment sends the report again after its
+/// restart, and the registry records it once). A refused one is handed
+/// over too, so a test fails saying why instead of waiting for a report.
 async fn record_reports(
     session: &Session,
-    keys: &Keys,
-) -> (
-    zenoh::query::Queryable<()>,
-    mpsc::Receiver<DeploymentReport>,
-) {
-    let (report_tx, reports) = mpsc::channel::<DeploymentReport>(32);
+    fleet: &SecureFleet,
+) -> (zenoh::query::Queryable<()>, mpsc::Receiver<Heard>) {
+    let (report_tx, reports) = mpsc::channel::<Heard>(32);
     let seen = std::sync::Mutex::new(Vec::new());
+    let gate = std::sync::Mutex::new(Gate::fleet(
+        Verifier::new(&fleet.authority_key(), fleet.namespace()).unwrap(),
+    ));
     let queryable = session
-        .declare_queryable(keys.registry())
+        .declare_queryable(Keys::new(fleet.namespace().clone()).registry())
         .callback(move |query| {
             let Some(bytes) = query.payload() else { return };
-            let Ok(RegistryRequest::Report(report)) = decode::<RegistryRequest>(bytes) else {
-                return;
+            let admitted = gate
+                .lock()
+                .unwrap()
+                .admit::<RegistryRequest>(&bytes.to_bytes());
+            let (report, signer) = match admitted {
+                Ok(admitted) => match admitted.message {
+                    RegistryRequest::Report(report) => (report, admitted.signer),
+                    _ => return,
+                },
+                Err(refusal) => {
+                    let _ = report_tx.try_send(Err(refusal));
+                    return;
+                }
             };
             let mut seen = seen.lock().unwrap();
             if !seen.contains(&report) {
                 seen.push(report.clone());
-                report_tx.try_send(report).unwrap();
+                report_tx.try_send(Ok((report, signer))).unwrap();
             }
             use zenoh::Wait;
             query
@@ -301,6 +365,18 @@ async fn record_reports(
         .await
         .unwrap();
     (queryable, reports)
+}
+
+/// The next report the stand-in heard, which the cell must have signed.
+async fn next_report(reports: &mut mpsc::Receiver<Heard>) -> DeploymentReport {
+    let heard = tokio::time::timeout(STEP_TIMEOUT, reports.recv())
+        .await
+        .expect("a report in time")
+        .unwrap();
+    let (report, signer) = heard.expect("a report the fleet's gate admits");
+    let signer = signer.map(|credential| credential.name.to_string());
+    assert_eq!(signer, Some(cell().to_string()), "{report:?}");
+    report
 }
 
 /// A stand-in for the registry's artifact queries that serves chosen bytes
@@ -347,12 +423,12 @@ async fn serve_artifacts(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_and_reported() {
-    let keys = Keys::new("t-deploy-refusals".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
-    let router =
-        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
+    let fleet_dir = tempfile::tempdir().unwrap();
+    let (fleet, _router) = secure_fleet(fleet_dir.path(), "t-deploy-refusals").await;
+    let keys = Keys::new(fleet.namespace().clone());
+    // The test stands in for the registry, on its certificate: the router
+    // lets only the registry publish orders and answer on its key.
+    let stand_in = session(&fleet, REGISTRY).await;
     let registry = RegistryKey::generate().unwrap();
     let impostor = RegistryKey::generate().unwrap();
 
@@ -379,29 +455,23 @@ async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_
     served.insert(ContentHash::of(&tampered_original), tampered);
     served.insert(ContentHash::of(&wrong_size), wrong_size.clone());
     served.insert(ContentHash::of(&bad_probes), bad_probes.clone());
-    let _artifacts = serve_artifacts(&router, &keys, served).await;
+    let _artifacts = serve_artifacts(&stand_in, &keys, served).await;
 
-    let (_reports, mut reports) = record_reports(&router, &keys).await;
-    let mut next_report = async || {
-        tokio::time::timeout(STEP_TIMEOUT, reports.recv())
-            .await
-            .expect("a report in time")
-            .unwrap()
-    };
+    let (_reports, mut reports) = record_reports(&stand_in, &fleet).await;
 
     let cell_dir = tempfile::tempdir().unwrap();
-    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let edge_session = session(&fleet, cell().as_str()).await;
     let stop = CancellationToken::new();
     let agent = DeployAgent::start(
-        config(&keys, cell_dir.path(), registry.public_key()),
+        config(&fleet, cell_dir.path(), registry.public_key()),
         edge_session.clone(),
         stop.clone(),
     )
     .await
     .unwrap();
-    // The token is declared after the subscriber: once the router sees
-    // it, orders reach the agent.
-    let token_seen = || token_seen(&router, &keys);
+    // The token is declared after the subscriber: once it is seen,
+    // orders reach the agent.
+    let token_seen = || token_seen(&stand_in, &keys);
     until("the cell's token", token_seen).await;
 
     let mut issued = 1_700_000_000_000u64;
@@ -418,9 +488,9 @@ async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_
         }
     };
     let send = |signed: SignedOrder| {
-        let (router, key) = (router.clone(), keys.orders(&cell()));
+        let (stand_in, key) = (stand_in.clone(), keys.orders(&cell()));
         async move {
-            router
+            stand_in
                 .put(key, payload(&signed))
                 .congestion_control(zenoh::qos::CongestionControl::Block)
                 .await
@@ -435,50 +505,50 @@ async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_
     // A good order: activated.
     let first = registry.sign_order(&order_for("cell-1", 1, &good));
     send(first.clone()).await;
-    let report = next_report().await;
+    let report = next_report(&mut reports).await;
     assert_eq!(report.outcome, DeploymentOutcome::Activated);
     assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
 
     // The same order again: a replay.
     send(first.clone()).await;
-    let why = refused_because(next_report().await);
+    let why = refused_because(next_report(&mut reports).await);
     assert!(why.contains("replay"), "{why}");
 
     // Signed by another key; and not signed at all.
     send(impostor.sign_order(&order_for("cell-1", 2, &good))).await;
-    assert!(refused_because(next_report().await).contains("signature"));
+    assert!(refused_because(next_report(&mut reports).await).contains("signature"));
     let unsigned = SignedOrder {
         order: wire::encode(&order_for("cell-1", 3, &good)),
         signature: Signature([0; 64]),
     };
     send(unsigned).await;
-    assert!(refused_because(next_report().await).contains("signature"));
+    assert!(refused_because(next_report(&mut reports).await).contains("signature"));
 
     // Tampered with after signing: the cell field changed.
     let mut altered = registry.sign_order(&order_for("cell-1", 4, &good));
     let at = altered.order.len() - 20;
     altered.order[at] ^= 0x01;
     send(altered).await;
-    assert!(refused_because(next_report().await).contains("signature"));
+    assert!(refused_because(next_report(&mut reports).await).contains("signature"));
 
     // For another cell: the registry signed it, but not for this one.
     send(registry.sign_order(&order_for("cell-2", 5, &good))).await;
-    let why = refused_because(next_report().await);
+    let why = refused_because(next_report(&mut reports).await);
     assert!(why.contains("cell-2"), "{why}");
 
     // The artifact served is not the one signed.
     send(registry.sign_order(&order_for("cell-1", 6, &tampered_original))).await;
-    let why = refused_because(next_report().await);
+    let why = refused_because(next_report(&mut reports).await);
     assert!(why.contains("hash"), "{why}");
 
     // Healthy artifacts only: another image size; probes that disagree.
     send(registry.sign_order(&order_for("cell-1", 7, &wrong_size))).await;
-    match next_report().await.outcome {
+    match next_report(&mut reports).await.outcome {
         DeploymentOutcome::HealthCheckFailed(why) => assert!(why.contains("32x32"), "{why}"),
         other => panic!("{other:?}"),
     }
     send(registry.sign_order(&order_for("cell-1", 8, &bad_probes))).await;
-    match next_report().await.outcome {
+    match next_report(&mut reports).await.outcome {
         DeploymentOutcome::HealthCheckFailed(why) => assert!(why.contains("probe 1"), "{why}"),
         other => panic!("{other:?}"),
     }
@@ -498,10 +568,10 @@ async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_
     agent.stopped().await.unwrap();
     edge_session.close().await.unwrap();
     until("the old token gone", || async { !token_seen().await }).await;
-    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let edge_session = session(&fleet, cell().as_str()).await;
     let stop = CancellationToken::new();
     let agent = DeployAgent::start(
-        config(&keys, cell_dir.path(), registry.public_key()),
+        config(&fleet, cell_dir.path(), registry.public_key()),
         edge_session.clone(),
         stop.clone(),
     )
@@ -509,11 +579,11 @@ async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_
     .unwrap();
     until("the new token", token_seen).await;
     send(first).await;
-    assert!(refused_because(next_report().await).contains("replay"));
+    assert!(refused_because(next_report(&mut reports).await).contains("replay"));
     assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
 
     // Garbage on the order key is counted, not acted on.
-    router
+    stand_in
         .put(keys.orders(&cell()), vec![1u8, 2, 3])
         .await
         .unwrap();
@@ -528,31 +598,25 @@ async fn forged_replayed_misaddressed_tampered_and_unhealthy_orders_are_refused_
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_fetch_the_registry_does_not_deliver_is_retried_while_the_order_is_valid() {
-    let keys = Keys::new("t-deploy-retry".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
-    let router =
-        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
+    let fleet_dir = tempfile::tempdir().unwrap();
+    let (fleet, _router) = secure_fleet(fleet_dir.path(), "t-deploy-retry").await;
+    let keys = Keys::new(fleet.namespace().clone());
+    // The test stands in for the registry, on its certificate: the router
+    // lets only the registry publish orders and answer on its key.
+    let stand_in = session(&fleet, REGISTRY).await;
     let registry = RegistryKey::generate().unwrap();
-    let (_reports, mut reports) = record_reports(&router, &keys).await;
-    let mut next_report = async || {
-        tokio::time::timeout(STEP_TIMEOUT, reports.recv())
-            .await
-            .expect("a report in time")
-            .unwrap()
-    };
+    let (_reports, mut reports) = record_reports(&stand_in, &fleet).await;
     let cell_dir = tempfile::tempdir().unwrap();
-    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let edge_session = session(&fleet, cell().as_str()).await;
     let stop = CancellationToken::new();
     let agent = DeployAgent::start(
-        config(&keys, cell_dir.path(), registry.public_key()),
+        config(&fleet, cell_dir.path(), registry.public_key()),
         edge_session.clone(),
         stop.clone(),
     )
     .await
     .unwrap();
-    until("the cell's token", || token_seen(&router, &keys)).await;
+    until("the cell's token", || token_seen(&stand_in, &keys)).await;
     let order = |model: u32, bytes: &[u8]| {
         registry.sign_order(&DeploymentOrder {
             cell: cell(),
@@ -565,9 +629,9 @@ async fn a_fetch_the_registry_does_not_deliver_is_retried_while_the_order_is_val
         })
     };
     let send = |signed: SignedOrder| {
-        let (router, key) = (router.clone(), keys.orders(&cell()));
+        let (stand_in, key) = (stand_in.clone(), keys.orders(&cell()));
         async move {
-            router
+            stand_in
                 .put(key, payload(&signed))
                 .congestion_control(zenoh::qos::CongestionControl::Block)
                 .await
@@ -583,12 +647,12 @@ async fn a_fetch_the_registry_does_not_deliver_is_retried_while_the_order_is_val
     send(order(1, &good)).await;
     until("four failed fetches", || async { retries() >= 4 }).await;
     let served = serve_artifacts(
-        &router,
+        &stand_in,
         &keys,
         HashMap::from([(ContentHash::of(&good), good.clone())]),
     )
     .await;
-    let report = next_report().await;
+    let report = next_report(&mut reports).await;
     assert_eq!(report.outcome, DeploymentOutcome::Activated, "{report:?}");
     assert_eq!(version_of(agent.slot()).as_deref(), Some("push@1"));
     assert_eq!(agent.stats().downloads.load(Ordering::Relaxed), 1);
@@ -602,7 +666,7 @@ async fn a_fetch_the_registry_does_not_deliver_is_retried_while_the_order_is_val
     let before = retries();
     until("a failed fetch of v2", || async { retries() > before }).await;
     send(order(3, &good)).await;
-    let given_up = next_report().await;
+    let given_up = next_report(&mut reports).await;
     assert_eq!(given_up.model.to_string(), "push@2");
     let DeploymentOutcome::Refused(why) = &given_up.outcome else {
         panic!("{given_up:?}");
@@ -612,7 +676,7 @@ async fn a_fetch_the_registry_does_not_deliver_is_retried_while_the_order_is_val
         "{why}"
     );
     assert!(why.contains("attempts over"), "{why}");
-    let report = next_report().await;
+    let report = next_report(&mut reports).await;
     assert_eq!(
         (report.model.to_string(), report.outcome),
         ("push@3".to_owned(), DeploymentOutcome::Activated)
@@ -629,30 +693,30 @@ async fn a_fetch_the_registry_does_not_deliver_is_retried_while_the_order_is_val
 /// attempts over how long, and the last error.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_fetch_past_its_patience_is_given_up_and_reported_with_why() {
-    let keys = Keys::new("t-deploy-patience".parse().unwrap());
-    let endpoint = free_loopback_endpoint().unwrap();
-    let router =
-        vtp_bus::open(&BusConfig::router(&endpoint).with_namespace(keys.namespace().clone()))
-            .await
-            .unwrap();
+    let fleet_dir = tempfile::tempdir().unwrap();
+    let (fleet, _router) = secure_fleet(fleet_dir.path(), "t-deploy-patience").await;
+    let keys = Keys::new(fleet.namespace().clone());
+    // The test stands in for the registry, on its certificate: the router
+    // lets only the registry publish orders and answer on its key.
+    let stand_in = session(&fleet, REGISTRY).await;
     let registry = RegistryKey::generate().unwrap();
     // Reports are taken; artifacts are served by nobody.
-    let (_reports, mut reports) = record_reports(&router, &keys).await;
+    let (_reports, mut reports) = record_reports(&stand_in, &fleet).await;
     let cell_dir = tempfile::tempdir().unwrap();
-    let edge_session = session(&keys, BusMode::Client, Some(&endpoint)).await;
+    let edge_session = session(&fleet, cell().as_str()).await;
     let stop = CancellationToken::new();
     let patience = Duration::from_millis(1500);
     let agent = DeployAgent::start(
         DeployConfig {
             fetch_patience: patience,
-            ..config(&keys, cell_dir.path(), registry.public_key())
+            ..config(&fleet, cell_dir.path(), registry.public_key())
         },
         edge_session.clone(),
         stop.clone(),
     )
     .await
     .unwrap();
-    until("the cell's token", || token_seen(&router, &keys)).await;
+    until("the cell's token", || token_seen(&stand_in, &keys)).await;
     let bytes = artifact(1);
     let order = registry.sign_order(&DeploymentOrder {
         cell: cell(),
@@ -664,15 +728,12 @@ async fn a_fetch_past_its_patience_is_given_up_and_reported_with_why() {
         nonce: [1; 16],
     });
     let sent = std::time::Instant::now();
-    router
+    stand_in
         .put(keys.orders(&cell()), payload(&order))
         .congestion_control(zenoh::qos::CongestionControl::Block)
         .await
         .unwrap();
-    let report = tokio::time::timeout(STEP_TIMEOUT, reports.recv())
-        .await
-        .expect("a report in time")
-        .unwrap();
+    let report = next_report(&mut reports).await;
     let waited = sent.elapsed();
     let DeploymentOutcome::Refused(why) = &report.outcome else {
         panic!("{report:?}");
