@@ -8,7 +8,7 @@
 
 mod common;
 
-use common::{interrupt, json, refused, service, service_until, stderr, vtp};
+use common::{Fleet, interrupt, json, refused, service, service_until, stderr, vtp};
 use std::path::Path;
 
 fn path(path: &Path) -> &str {
@@ -37,102 +37,47 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
         .unwrap()
         .to_owned();
 
-    // Enrolment.
-    let pki = directory.path().join("pki");
-    let init = vtp(&["pki", "init", "--pki", path(&pki)]);
-    assert!(init.status.success(), "{}", stderr(&init));
-    for (role, name) in [
-        ("router", "router"),
-        ("registry", "registry"),
-        ("operator", "ada"),
-        ("fleet-manager", "bob"),
-        ("cell", "cell-1"),
-    ] {
-        let issued = vtp(&[
-            "pki",
-            "issue",
-            "--pki",
-            path(&pki),
-            "--role",
-            role,
-            "--name",
-            name,
-        ]);
-        assert!(issued.status.success(), "{name}: {}", stderr(&issued));
-    }
-    let bundle = |name: &str| pki.join(name).to_str().unwrap().to_owned();
-
-    // The router, the registry and the cell, each on its own certificate.
-    let port = std::net::UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let listen = format!("quic/127.0.0.1:{port}");
-    let dial = format!("quic/localhost:{port}");
-    let (router, _) = service(
+    // Enrolment, and the router, on the fleet's access control.
+    let fleet = Fleet::start(
+        directory.path(),
         &[
-            "router",
-            "--identity",
-            &bundle("router"),
-            "--pki",
-            path(&pki),
-            "--listen",
-            &listen,
+            ("registry", "registry"),
+            ("operator", "ada"),
+            ("fleet-manager", "bob"),
+            ("cell", "cell-1"),
         ],
-        "listening on",
     );
+
+    // The registry and the cell, each on its own certificate.
     let registry_data = directory.path().join("registry");
     // Ready when its public key is out, on a line of its own on stdout.
     let is_key = |line: &str| line.len() == 64 && line.chars().all(|c| c.is_ascii_hexdigit());
     let (registry, said) = service_until(
         &[
-            "registry",
-            "--identity",
-            &bundle("registry"),
-            "--data",
-            path(&registry_data),
-            "--connect",
-            &dial,
-        ],
+            &["registry", "--data", path(&registry_data)][..],
+            &fleet.member("registry"),
+        ]
+        .concat(),
         is_key,
     );
     let registry_key = said.lines().find(|line| is_key(line)).unwrap().to_owned();
     let (edge, said) = service(
         &[
-            "edge",
-            "--identity",
-            &bundle("cell-1"),
-            "--cell",
-            "cell-1",
-            "--spool",
-            path(&directory.path().join("edge-spool")),
-            "--models",
-            path(&directory.path().join("cell")),
-            "--connect",
-            &dial,
-        ],
+            &["edge", "--cell", "cell-1"][..],
+            &["--spool", path(&directory.path().join("edge-spool"))],
+            &["--models", path(&directory.path().join("cell"))],
+            &fleet.member("cell-1"),
+        ]
+        .concat(),
         "takes deployment orders",
     );
     assert!(
         said.contains(&registry_key[..16]) && said.contains("from the registry's credential"),
         "the edge learnt another key: {said}"
     );
-    let as_member = |name: &str| {
-        [
-            "--identity".to_owned(),
-            bundle(name),
-            "--connect".into(),
-            dial.clone(),
-        ]
-    };
-    let ada = as_member("ada");
-    let bob = as_member("bob");
-    let with = |arguments: &[&str], member: &[String; 4]| {
-        let mut all: Vec<&str> = arguments.to_vec();
-        all.extend(member.iter().map(String::as_str));
-        vtp(&all)
-    };
+    let ada = fleet.member("ada");
+    let bob = fleet.member("bob");
+    let with = |arguments: &[&str], member: &[&str; 4]| vtp(&[arguments, &member[..]].concat());
 
     // Without a bundle the command refuses the secure link, saying how to
     // enrol; with ada's the version is registered in her name.
@@ -146,7 +91,7 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
             "--file",
             path(&model),
             "--connect",
-            &dial,
+            &fleet.dial,
         ]),
         &["vtp pki issue"],
     );
@@ -233,7 +178,8 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
         "the signer, not --as: {models}"
     );
 
-    for child in [edge, registry, router] {
+    for child in [edge, registry] {
         interrupt(child);
     }
+    fleet.stop();
 }

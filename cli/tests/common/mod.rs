@@ -101,3 +101,103 @@ pub fn interrupt(mut child: Child) {
     let ended = child.wait().unwrap();
     assert!(ended.success(), "{ended}");
 }
+
+/// A UDP port on loopback that was free a moment ago (QUIC is UDP).
+pub fn free_udp_port() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A throwaway fleet set up as the README's walk-through does it, with
+/// the binary: an authority (`vtp pki init`), a bundle per member (`vtp pki
+/// issue`) and `vtp router` with the roster's access control, listening on
+/// a free loopback port. Every networked test of the binary runs on one,
+/// so they all go through mutual TLS, the router's access control and
+/// signed requests. The router is killed when the fleet is dropped (a
+/// failed test leaves no process behind); [`Fleet::stop`] checks it ends
+/// cleanly on Ctrl-C.
+pub struct Fleet {
+    /// The authority's directory; the bundles are in `PKI/NAME`.
+    pub pki: std::path::PathBuf,
+    /// Each member's bundle directory, by name.
+    bundles: std::collections::HashMap<String, String>,
+    /// Where members dial the router (`quic/localhost:PORT`: the router's
+    /// certificate names localhost, which a client checks).
+    pub dial: String,
+    router: Option<Child>,
+}
+
+impl Fleet {
+    /// The authority in `dir/pki`, the router and every `(role, name)` of
+    /// `members` issued (the router reads the roster when it starts, so
+    /// every member is issued first), and the router running.
+    pub fn start(dir: &std::path::Path, members: &[(&str, &str)]) -> Fleet {
+        let pki = dir.join("pki");
+        let pki_arg = pki.to_str().unwrap();
+        let init = vtp(&["pki", "init", "--pki", pki_arg]);
+        assert!(init.status.success(), "{}", stderr(&init));
+        let mut bundles = std::collections::HashMap::new();
+        for (role, name) in std::iter::once(&("router", "router")).chain(members) {
+            let issued = vtp(&[
+                "pki", "issue", "--pki", pki_arg, "--role", role, "--name", name,
+            ]);
+            assert!(issued.status.success(), "{name}: {}", stderr(&issued));
+            bundles.insert(
+                name.to_string(),
+                pki.join(name).to_str().unwrap().to_owned(),
+            );
+        }
+        let port = free_udp_port();
+        let listen = format!("quic/127.0.0.1:{port}");
+        let (router, _) = service(
+            &[
+                "router",
+                "--identity",
+                &bundles["router"],
+                "--pki",
+                pki_arg,
+                "--listen",
+                &listen,
+            ],
+            "listening on",
+        );
+        Fleet {
+            pki,
+            bundles,
+            dial: format!("quic/localhost:{port}"),
+            router: Some(router),
+        }
+    }
+
+    /// The directory of `name`'s bundle.
+    #[track_caller]
+    pub fn bundle(&self, name: &str) -> &str {
+        self.bundles
+            .get(name)
+            .unwrap_or_else(|| panic!("{name} is not a member of the fleet"))
+    }
+
+    /// What a networked command run as `name` is given: its bundle and the
+    /// router.
+    #[track_caller]
+    pub fn member(&self, name: &str) -> [&str; 4] {
+        ["--identity", self.bundle(name), "--connect", &self.dial]
+    }
+
+    /// Stops the router as Ctrl-C does and checks it ended cleanly.
+    pub fn stop(mut self) {
+        interrupt(self.router.take().unwrap());
+    }
+}
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        if let Some(mut router) = self.router.take() {
+            let _ = router.kill();
+            let _ = router.wait();
+        }
+    }
+}
