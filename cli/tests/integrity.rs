@@ -6,7 +6,7 @@ use std::process::{Child, Command};
 
 mod common;
 
-use common::{refused, stderr, vtp};
+use common::{Fleet, refused, stderr, vtp};
 
 /// A `vtp` service, awaited until a line holds `ready`.
 fn service(arguments: &[&str], ready: &str) -> Child {
@@ -16,29 +16,30 @@ fn service(arguments: &[&str], ready: &str) -> Child {
 #[test]
 fn two_services_never_share_a_data_directory() {
     let directory = tempfile::tempdir().unwrap();
+    let fleet = Fleet::start(
+        directory.path(),
+        &[("registry", "registry"), ("trainer", "trainer")],
+    );
     for (service_name, ready) in [
         ("registry", "registry started"),
         ("trainer", "trainer started"),
     ] {
         let data = directory.path().join(service_name);
         let data = data.to_str().unwrap();
-        let first_endpoint = vtp_bus::free_loopback_endpoint().unwrap();
-        let mut first = service(
-            &[service_name, "--data", data, "--listen", &first_endpoint],
-            ready,
-        );
-        let second_endpoint = vtp_bus::free_loopback_endpoint().unwrap();
-        let second = vtp(&[service_name, "--data", data, "--listen", &second_endpoint]);
+        let arguments = [
+            &[service_name, "--data", data][..],
+            &fleet.member(service_name),
+        ]
+        .concat();
+        let mut first = service(&arguments, ready);
+        let second = vtp(&arguments);
         let pid = format!("vtp {service_name} (PID {})", first.id());
         refused(&second, &["in use by", &pid]);
         // kill -9 leaves the lock file behind, but not the lock: the next
         // one starts.
         first.kill().unwrap();
         first.wait().unwrap();
-        let mut third = service(
-            &[service_name, "--data", data, "--listen", &second_endpoint],
-            ready,
-        );
+        let mut third = service(&arguments, ready);
         third.kill().unwrap();
         third.wait().unwrap();
     }
@@ -47,12 +48,23 @@ fn two_services_never_share_a_data_directory() {
 #[test]
 fn a_data_directory_that_is_a_file_is_named_as_one() {
     let directory = tempfile::tempdir().unwrap();
+    let fleet = Fleet::start(
+        directory.path(),
+        &[
+            ("registry", "registry"),
+            ("trainer", "trainer"),
+            ("cell", "cell-1"),
+        ],
+    );
     let file = directory.path().join("plain-file");
     std::fs::write(&file, b"not a directory").unwrap();
     let file = file.to_str().unwrap();
     for service_name in ["registry", "trainer"] {
-        let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
-        let run = vtp(&[service_name, "--data", file, "--listen", &endpoint]);
+        let run = vtp(&[
+            &[service_name, "--data", file][..],
+            &fleet.member(service_name),
+        ]
+        .concat());
         refused(&run, &[file, "is a file, not a directory"]);
     }
     refused(
@@ -60,7 +72,11 @@ fn a_data_directory_that_is_a_file_is_named_as_one() {
         &[file, "is a file, not a directory"],
     );
     refused(
-        &vtp(&["edge", "--cell", "cell-1", "--spool", file]),
+        &vtp(&[
+            &["edge", "--cell", "cell-1", "--spool", file][..],
+            &fleet.member("cell-1"),
+        ]
+        .concat()),
         &[file, "is a file, not a directory"],
     );
 }
@@ -129,19 +145,17 @@ fn contents(directory: &Path) -> Vec<(String, Vec<u8>)> {
 #[test]
 fn demos_reads_a_trainer_directory_it_may_not_write() {
     let directory = tempfile::tempdir().unwrap();
+    let fleet = Fleet::start(directory.path(), &[("trainer", "trainer")]);
     // One trainer stopped cleanly (no -wal left), one killed (-wal and
     // -shm left, as after a crash or while one runs).
     for (name, signal) in [("stopped", "-TERM"), ("killed", "-KILL")] {
         let data = directory.path().join(name);
-        let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
         let mut trainer = service(
             &[
-                "trainer",
-                "--data",
-                data.to_str().unwrap(),
-                "--listen",
-                &endpoint,
-            ],
+                &["trainer", "--data", data.to_str().unwrap()][..],
+                &fleet.member("trainer"),
+            ]
+            .concat(),
             "trainer started",
         );
         let sent = Command::new("kill")
@@ -580,26 +594,21 @@ fn small_arguments_are_refused_saying_what_is_wanted() {
 #[test]
 fn training_a_cell_with_no_demonstrations_is_refused_at_submit() {
     let directory = tempfile::tempdir().unwrap();
+    let fleet = Fleet::start(
+        directory.path(),
+        &[("trainer", "trainer"), ("operator", "ana")],
+    );
     let data = directory.path().join("trainer");
-    let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
     let mut trainer = service(
         &[
-            "trainer",
-            "--data",
-            data.to_str().unwrap(),
-            "--listen",
-            &endpoint,
-        ],
+            &["trainer", "--data", data.to_str().unwrap()][..],
+            &fleet.member("trainer"),
+        ]
+        .concat(),
         "trainer started",
     );
-    let train = vtp(&[
-        "train",
-        "--cell",
-        "cell-9",
-        "--wait",
-        "--connect",
-        &endpoint,
-    ]);
+    let ana = fleet.member("ana");
+    let train = vtp(&[&["train", "--cell", "cell-9", "--wait"][..], &ana].concat());
     refused(
         &train,
         &[
@@ -607,7 +616,7 @@ fn training_a_cell_with_no_demonstrations_is_refused_at_submit() {
             "nothing was queued",
         ],
     );
-    let jobs = vtp(&["jobs", "--all", "--json", "--connect", &endpoint]);
+    let jobs = vtp(&[&["jobs", "--all", "--json"][..], &ana].concat());
     assert!(jobs.status.success(), "{}", stderr(&jobs));
     let jobs: serde_json::Value = serde_json::from_slice(&jobs.stdout).unwrap();
     assert_eq!(jobs, serde_json::json!([]), "a job was queued");
@@ -617,29 +626,36 @@ fn training_a_cell_with_no_demonstrations_is_refused_at_submit() {
 
 #[test]
 fn a_request_nobody_answers_says_what_happened() {
+    let directory = tempfile::tempdir().unwrap();
+    let fleet = Fleet::start(
+        directory.path(),
+        &[("registry", "registry"), ("operator", "ana")],
+    );
     // Nothing listens at the address: a client cannot even open.
-    let nowhere = vtp_bus::free_loopback_endpoint().unwrap();
+    let nowhere = format!("quic/localhost:{}", common::free_udp_port());
     let text = refused(
-        &vtp(&["jobs", "--connect", &nowhere]),
+        &vtp(&[
+            "jobs",
+            "--identity",
+            fleet.bundle("ana"),
+            "--connect",
+            &nowhere,
+        ]),
         &["cannot open a Zenoh session", "Unable to connect"],
     );
     assert!(!text.contains("within 30"), "{text}");
     // A registry there, but no trainer: nothing serves the jobs key.
-    let directory = tempfile::tempdir().unwrap();
-    let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
     let registry_data = directory.path().join("registry");
     let mut registry = service(
         &[
-            "registry",
-            "--data",
-            registry_data.to_str().unwrap(),
-            "--listen",
-            &endpoint,
-        ],
+            &["registry", "--data", registry_data.to_str().unwrap()][..],
+            &fleet.member("registry"),
+        ]
+        .concat(),
         "registry started",
     );
     let text = refused(
-        &vtp(&["jobs", "--connect", &endpoint]),
+        &vtp(&[&["jobs"][..], &fleet.member("ana")].concat()),
         &[
             "no trainer answered",
             "serves vtp/trainer/jobs (no route; gave up after 0.",
@@ -653,27 +669,30 @@ fn a_request_nobody_answers_says_what_happened() {
 #[test]
 fn a_person_reattaches_to_a_job_and_fetches_its_model_later() {
     let directory = tempfile::tempdir().unwrap();
+    let fleet = Fleet::start(
+        directory.path(),
+        &[
+            ("trainer", "trainer"),
+            ("operator", "ana"),
+            ("cell", "cell-1"),
+        ],
+    );
     let spool = directory.path().join("spool");
     let spool = spool.to_str().unwrap();
     let taught = vtp(&["teach", "--sim", "--spool", spool]);
     assert!(taught.status.success(), "{}", stderr(&taught));
     let data = directory.path().join("trainer");
     let data = data.to_str().unwrap();
-    let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
     let mut trainer = service(
-        &["trainer", "--data", data, "--listen", &endpoint],
+        &[&["trainer", "--data", data][..], &fleet.member("trainer")].concat(),
         "trainer started",
     );
     let mut edge = service(
         &[
-            "edge",
-            "--cell",
-            "cell-1",
-            "--spool",
-            spool,
-            "--connect",
-            &endpoint,
-        ],
+            &["edge", "--cell", "cell-1", "--spool", spool][..],
+            &fleet.member("cell-1"),
+        ]
+        .concat(),
         "streaming",
     );
     // The demonstration is in once the trainer lists it complete.
@@ -691,7 +710,7 @@ fn a_person_reattaches_to_a_job_and_fetches_its_model_later() {
         );
         std::thread::sleep(std::time::Duration::from_millis(200));
     }
-    let connect = ["--connect", endpoint.as_str()];
+    let connect = fleet.member("ana");
     let queued = vtp(&[
         &[
             "train",
