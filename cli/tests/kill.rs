@@ -1,7 +1,10 @@
 //! `kill -9` of a real `vtp` service in the middle of its work, with the
 //! other parties real `vtp` processes on loopback too: nothing recorded is
 //! lost, and whoever was waiting or answering carries on when the service
-//! is back on the same data directory and endpoint.
+//! is back on the same data directory and router.
+//!
+//! Each on a secure fleet (`common::Fleet`): every process a client of
+//! `vtp router` on its own bundle, every state change signed.
 
 use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
@@ -13,7 +16,7 @@ const STEP_TIMEOUT: Duration = Duration::from_secs(120);
 
 mod common;
 
-use common::{json, stderr};
+use common::{Fleet, json, stderr};
 
 /// `vtp` with plain logs (the tests read them).
 fn command() -> Command {
@@ -117,21 +120,24 @@ fn train_wait_outlives_a_trainer_killed_mid_job() {
     let spool = spool.to_str().unwrap();
     let taught = vtp(&["teach", "--sim", "--spool", spool]);
     assert!(taught.status.success(), "{}", stderr(&taught));
+    let fleet = Fleet::start(
+        directory.path(),
+        &[
+            ("trainer", "trainer"),
+            ("operator", "ana"),
+            ("cell", "cell-1"),
+        ],
+    );
     let data = directory.path().join("trainer");
     let data = data.to_str().unwrap();
-    let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
-    let trainer_arguments = ["trainer", "--data", data, "--listen", &endpoint];
+    let trainer_arguments = [&["trainer", "--data", data][..], &fleet.member("trainer")].concat();
     let trainer = Process::ready(&trainer_arguments, "trainer started");
     let edge = Process::ready(
         &[
-            "edge",
-            "--cell",
-            "cell-1",
-            "--spool",
-            spool,
-            "--connect",
-            &endpoint,
-        ],
+            &["edge", "--cell", "cell-1", "--spool", spool][..],
+            &fleet.member("cell-1"),
+        ]
+        .concat(),
         "streaming",
     );
     let demos = || json(&vtp(&["demos", "--data", data, "--json"]));
@@ -143,7 +149,7 @@ fn train_wait_outlives_a_trainer_killed_mid_job() {
 
     // Five images per frame (diversified) and 50 components: the job runs
     // for seconds, long enough to be caught running.
-    let connect = ["--connect", endpoint.as_str()];
+    let connect = fleet.member("ana");
     let out = directory.path().join("model.vtpm");
     let waiter = Process::start(
         &[
@@ -196,8 +202,8 @@ fn train_wait_outlives_a_trainer_killed_mid_job() {
 
 /// One row of `vtp history --json`, as (cell, model, state), the state's
 /// spelling normalised (`health_check_failed` and `HealthCheckFailed`).
-fn history_rows(connect: &[&str]) -> Vec<(String, String, String)> {
-    let rows = json(&vtp(&[&["history", "--json"][..], connect].concat()));
+fn history_rows(member: &[&str]) -> Vec<(String, String, String)> {
+    let rows = json(&vtp(&[&["history", "--json"][..], member].concat()));
     rows.as_array()
         .unwrap()
         .iter()
@@ -252,35 +258,45 @@ fn write_model(path: &Path, seed: u64) {
 /// A registry killed with SIGKILL right after it started a canary rollout
 /// (the canary activates, the next cell fails its health check, the
 /// rollout aborts and reverts the canary), restarted on the same data
-/// directory and endpoint: every answer each cell gave is in the history,
+/// directory and router: every answer each cell gave is in the history,
 /// each failure on its own row, and every version registered is still
 /// there.
 #[test]
 fn a_registry_killed_mid_rollout_keeps_every_answer_in_its_history() {
     let directory = tempfile::tempdir().unwrap();
     let path = |name: &str| directory.path().join(name).to_str().unwrap().to_owned();
-    let endpoint = vtp_bus::free_loopback_endpoint().unwrap();
+    let fleet = Fleet::start(
+        directory.path(),
+        &[
+            ("registry", "registry"),
+            ("operator", "ana"),
+            ("fleet-manager", "bob"),
+            ("cell", "cell-a"),
+            ("cell", "cell-b"),
+        ],
+    );
+    let registry_data = path("registry");
     let registry_arguments = [
-        "registry",
-        "--data",
-        &path("registry"),
-        "--listen",
-        &endpoint,
-    ];
+        &["registry", "--data", &registry_data][..],
+        &fleet.member("registry"),
+    ]
+    .concat();
     let registry = Process::ready(&registry_arguments, "registry started");
     let key = registry
         .lines()
         .into_iter()
         .find(|line| line.len() == 64 && line.chars().all(|c| c.is_ascii_hexdigit()))
         .expect("the registry's key on stdout");
-    let connect = ["--connect", endpoint.as_str()];
+    // The operator registers; the fleet manager rolls out and reads.
+    let ana = fleet.member("ana");
+    let manager = fleet.member("bob");
     for (version, seed) in [(1, 1), (2, 2)] {
         let file = path(&format!("v{version}.vtpm"));
         write_model(Path::new(&file), seed);
         let registered = json(&vtp(&[
             &["register", "--model", "push", "--cell", "cell-b"][..],
-            &["--file", &file, "--as", "ana", "--json"],
-            &connect,
+            &["--file", &file, "--json"],
+            &ana,
         ]
         .concat()));
         assert_eq!(registered["model"]["version"], version, "{registered}");
@@ -303,7 +319,7 @@ fn a_registry_killed_mid_rollout_keeps_every_answer_in_its_history() {
                     &key,
                 ],
                 &["--camera-size", camera],
-                &connect,
+                &fleet.member(cell),
             ]
             .concat(),
             "takes deployment orders",
@@ -312,7 +328,7 @@ fn a_registry_killed_mid_rollout_keeps_every_answer_in_its_history() {
     let cell_b = edge("cell-b", "64x48");
     let cell_a = edge("cell-a", "32x32");
     let cells_online = || {
-        json(&vtp(&[&["cells", "--json"][..], &connect].concat()))
+        json(&vtp(&[&["cells", "--json"][..], &manager].concat()))
             .as_array()
             .unwrap()
             .iter()
@@ -322,17 +338,17 @@ fn a_registry_killed_mid_rollout_keeps_every_answer_in_its_history() {
     };
     until("both cells online", cells_online);
     let rollout = |target: &str, cells: &str, canary: Option<&str>| {
-        let mut arguments = vec!["rollout", target, "--cells", cells, "--json", "--as", "bob"];
+        let mut arguments = vec!["rollout", target, "--cells", cells, "--json"];
         if let Some(canary) = canary {
             arguments.extend(["--canary", canary]);
         }
-        json(&vtp(&[&arguments[..], &connect].concat()))["rollout"]
+        json(&vtp(&[&arguments[..], &manager].concat()))["rollout"]
             .as_u64()
             .unwrap()
     };
     rollout("push@1", "cell-b", None);
     until("cell-b on push@1", || {
-        history_rows(&connect).contains(&("cell-b".into(), "push@1".into(), "activated".into()))
+        history_rows(&manager).contains(&("cell-b".into(), "push@1".into(), "activated".into()))
     });
 
     // The canary rollout of push@2, and the registry killed at once.
@@ -340,7 +356,7 @@ fn a_registry_killed_mid_rollout_keeps_every_answer_in_its_history() {
     registry.kill();
     let registry = Process::ready(&registry_arguments, "registry started");
     until("cell-a's failure and cell-b's revert recorded", || {
-        let rows = history_rows(&connect);
+        let rows = history_rows(&manager);
         rows.contains(&("cell-a".into(), "push@2".into(), "healthcheckfailed".into()))
             && rows
                 .iter()
@@ -354,7 +370,7 @@ fn a_registry_killed_mid_rollout_keeps_every_answer_in_its_history() {
             edge.count("report acknowledged") >= answers(edge).len()
         });
     }
-    let rows = history_rows(&connect);
+    let rows = history_rows(&manager);
     eprintln!("history: {rows:?}");
     for (cell, edge) in [("cell-a", &cell_a), ("cell-b", &cell_b)] {
         let answered = answers(edge);
@@ -381,7 +397,7 @@ fn a_registry_killed_mid_rollout_keeps_every_answer_in_its_history() {
             }
         }
     }
-    let models = json(&vtp(&[&["models", "--json"][..], &connect].concat()));
+    let models = json(&vtp(&[&["models", "--json"][..], &manager].concat()));
     assert_eq!(models[0]["latest_version"], 2, "{models}");
     cell_a.kill();
     cell_b.kill();
