@@ -49,6 +49,12 @@ pub struct RolloutArgs {
     /// This cell first; the others once it activated.
     #[arg(long, value_name = "CELL")]
     canary: Option<String>,
+    /// With --canary: the others only after the canary has played the new
+    /// version to the goal this many times (its playback reports); once it
+    /// has played it this many times, a lower success rate than with the
+    /// version it replaced rolls the rollout back by itself.
+    #[arg(long, value_name = "N", requires = "canary", value_parser = clap::value_parser!(u32).range(1..))]
+    canary_successes: Option<u32>,
     #[command(flatten)]
     follow: FollowArgs,
     #[command(flatten)]
@@ -424,8 +430,14 @@ pub fn rollout(args: &RolloutArgs) -> Result<()> {
         .map(|c| cell(c))
         .collect::<Result<Vec<_>>>()?;
     let strategy = match (&args.canary, cells.len()) {
-        (Some(canary), _) => RolloutStrategy::Canary {
-            canary: cell(canary)?,
+        (Some(canary), _) => match args.canary_successes {
+            Some(successes) => RolloutStrategy::CanaryPlaybacks {
+                canary: cell(canary)?,
+                successes,
+            },
+            None => RolloutStrategy::Canary {
+                canary: cell(canary)?,
+            },
         },
         (None, 1) => RolloutStrategy::Single,
         (None, _) => RolloutStrategy::List,

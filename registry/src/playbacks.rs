@@ -4,7 +4,7 @@
 use crate::store::{Registry, RegistryError, now_unix_ms, parse};
 use sqlx::Row;
 use vtp_proto::ids::ModelName;
-use vtp_proto::registry::{FieldResults, PlaybackReport};
+use vtp_proto::registry::{FieldResults, PlaybackReport, RolloutId};
 
 /// What recording a playback report did.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -25,11 +25,16 @@ impl std::fmt::Display for PlaybackRecorded {
 }
 
 impl Registry {
-    /// Keeps `report` (once per cell and start time).
+    /// Keeps `report` (once per cell and start time); with it, the
+    /// rollout it released or aborted, if the cell is the canary of a
+    /// rollout released by its playbacks (then sign the orders that became
+    /// due: [`Registry::next_orders`]).
     pub async fn record_playback(
         &self,
         report: &PlaybackReport,
-    ) -> Result<PlaybackRecorded, RegistryError> {
+    ) -> Result<(PlaybackRecorded, Option<RolloutId>), RegistryError> {
+        let _writer = self.inner.writer.lock().await;
+        let mut transaction = self.begin_write().await?;
         let inserted = sqlx::query(
             "INSERT INTO playbacks (cell, started_unix_ms, model, version, steps, duration_ms,
                  reached_goal, stop_kind, stop_reason, true_error_mm, corrected, recorded_unix_ms)
@@ -48,13 +53,15 @@ impl Registry {
         .bind(report.true_error_mm.map(f64::from))
         .bind(report.corrected)
         .bind(now_unix_ms() as i64)
-        .execute(self.pool())
+        .execute(&mut *transaction)
         .await?;
-        Ok(if inserted.rows_affected() == 1 {
-            PlaybackRecorded::Recorded
-        } else {
-            PlaybackRecorded::AlreadyRecorded
-        })
+        if inserted.rows_affected() == 0 {
+            return Ok((PlaybackRecorded::AlreadyRecorded, None));
+        }
+        let moved =
+            crate::rollout::machine::field::after_playback(&mut transaction, &report.cell).await?;
+        transaction.commit().await?;
+        Ok((PlaybackRecorded::Recorded, moved))
     }
 
     /// Every version's playbacks of `model`, per cell, by version then

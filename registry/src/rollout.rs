@@ -35,27 +35,37 @@ struct PlannedCell {
     previous: Option<ModelVersion>,
 }
 
-fn strategy_columns(strategy: &RolloutStrategy) -> (&'static str, Option<&str>) {
+/// The strategy as the `rollouts` row keeps it: name, canary, and the
+/// canary's successful playbacks that release the others.
+fn strategy_columns(strategy: &RolloutStrategy) -> (&'static str, Option<&str>, Option<i64>) {
     match strategy {
-        RolloutStrategy::Single => ("single", None),
-        RolloutStrategy::List => ("list", None),
-        RolloutStrategy::Canary { canary } => ("canary", Some(canary.as_str())),
+        RolloutStrategy::Single => ("single", None, None),
+        RolloutStrategy::List => ("list", None, None),
+        RolloutStrategy::Canary { canary } => ("canary", Some(canary.as_str()), None),
+        RolloutStrategy::CanaryPlaybacks { canary, successes } => {
+            ("canary", Some(canary.as_str()), Some(i64::from(*successes)))
+        }
     }
 }
 
 fn strategy_from_columns(
     name: &str,
     canary: Option<String>,
+    successes: Option<i64>,
 ) -> Result<RolloutStrategy, RegistryError> {
-    match (name, canary) {
-        ("single", _) => Ok(RolloutStrategy::Single),
-        ("list", _) => Ok(RolloutStrategy::List),
-        ("canary", Some(canary)) => Ok(RolloutStrategy::Canary {
+    match (name, canary, successes) {
+        ("single", _, _) => Ok(RolloutStrategy::Single),
+        ("list", _, _) => Ok(RolloutStrategy::List),
+        ("canary", Some(canary), None) => Ok(RolloutStrategy::Canary {
             canary: parse("cell ID", &canary)?,
         }),
-        (name, canary) => Err(RegistryError::Corrupt {
+        ("canary", Some(canary), Some(successes)) => Ok(RolloutStrategy::CanaryPlaybacks {
+            canary: parse("cell ID", &canary)?,
+            successes: successes as u32,
+        }),
+        (name, canary, successes) => Err(RegistryError::Corrupt {
             what: "rollout strategy",
-            reason: format!("{name} {canary:?}"),
+            reason: format!("{name} {canary:?} {successes:?}"),
         }),
     }
 }
@@ -113,11 +123,11 @@ async fn create_rollout(
         refuse_if_held(connection, &planned.cell).await?;
     }
     let now = now_unix_ms() as i64;
-    let (strategy_name, canary) = strategy_columns(strategy);
+    let (strategy_name, canary, canary_successes) = strategy_columns(strategy);
     let id: i64 = sqlx::query_scalar(
         "INSERT INTO rollouts (kind, target_model, target_version, strategy, canary, state,
-                               requested_by, created_unix_ms, undoes)
-         VALUES (?, ?, ?, ?, ?, 'active', ?, ?, ?) RETURNING id",
+                               requested_by, created_unix_ms, undoes, canary_successes)
+         VALUES (?, ?, ?, ?, ?, 'active', ?, ?, ?, ?) RETURNING id",
     )
     .bind(kind.as_str())
     .bind(target.map(|t| t.name.as_str()))
@@ -127,6 +137,7 @@ async fn create_rollout(
     .bind(requested_by)
     .bind(now)
     .bind(undoes.map(|u| u.0 as i64))
+    .bind(canary_successes)
     .fetch_one(&mut *connection)
     .await?;
     for (position, planned) in cells.iter().enumerate() {
@@ -167,6 +178,9 @@ async fn create_rollout(
         .join(", ");
     let detail = match strategy {
         RolloutStrategy::Canary { canary } => format!("{detail} (canary {canary})"),
+        RolloutStrategy::CanaryPlaybacks { canary, successes } => {
+            format!("{detail} (canary {canary} until {successes} successful playbacks)")
+        }
         RolloutStrategy::Single | RolloutStrategy::List => detail,
     };
     audit(
@@ -187,7 +201,7 @@ pub(crate) async fn load_rollout(
 ) -> Result<RolloutStatus, RegistryError> {
     let row = sqlx::query(
         "SELECT kind, target_model, target_version, strategy, canary, state, requested_by,
-                created_unix_ms, finished_unix_ms, reason, undoes
+                created_unix_ms, finished_unix_ms, reason, undoes, canary_successes
          FROM rollouts WHERE id = ?",
     )
     .bind(id.0 as i64)
@@ -219,7 +233,7 @@ pub(crate) async fn load_rollout(
         id,
         kind: parse("rollout kind", &row.get::<String, _>(0))?,
         target: optional_model_version(row.get(1), row.get(2))?,
-        strategy: strategy_from_columns(&row.get::<String, _>(3), row.get(4))?,
+        strategy: strategy_from_columns(&row.get::<String, _>(3), row.get(4), row.get(11))?,
         state: parse("rollout state", &row.get::<String, _>(5))?,
         requested_by: row.get(6),
         created_unix_ms: row.get::<i64, _>(7) as u64,
@@ -250,7 +264,10 @@ fn telling_order(
             "a single-cell rollout names one cell, not {}",
             cells.len()
         ))),
-        RolloutStrategy::Canary { canary } => {
+        RolloutStrategy::CanaryPlaybacks { successes: 0, .. } => Err(RegistryError::BadRollout(
+            "a canary released by its playbacks needs at least one success".into(),
+        )),
+        RolloutStrategy::Canary { canary } | RolloutStrategy::CanaryPlaybacks { canary, .. } => {
             if !cells.contains(canary) {
                 return Err(RegistryError::BadRollout(format!(
                     "the canary {canary} is not among the rollout's cells"

@@ -754,7 +754,17 @@ impl Serving {
                 RegistryResponse::ReportRecorded(effect.to_string())
             }
             RegistryRequest::PlaybackReport(report) => {
-                RegistryResponse::ReportRecorded(registry.record_playback(&report).await?.to_string())
+                let (recorded, moved) = registry.record_playback(&report).await?;
+                let mut effect = recorded.to_string();
+                if let Some(rollout) = moved {
+                    // The canary's field results released the other cells
+                    // or rolled it back: sign what became due.
+                    let orders = registry.next_orders(rollout).await?;
+                    publish_orders(&self.session, &self.keys, &self.stats, &orders)
+                        .await;
+                    effect = format!("{effect}; it moved {rollout}");
+                }
+                RegistryResponse::ReportRecorded(effect)
             }
             RegistryRequest::FieldResults(name) => {
                 RegistryResponse::FieldResults(registry.field_results(&name).await?)

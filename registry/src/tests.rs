@@ -3,6 +3,7 @@
 //! order and artifact with the functions the real edge calls
 //! ([`crate::trust`]) and reports what the test says happened.
 
+mod canary_playbacks;
 mod catalog;
 mod restart;
 mod rollout;

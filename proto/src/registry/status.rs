@@ -72,6 +72,28 @@ pub enum RolloutStrategy {
         /// The first cell, one of the rollout's cells.
         canary: CellId,
     },
+    /// This cell first; the others only after it has played the new
+    /// version to the goal (eq. 3) `successes` times, as its playback
+    /// reports tell. Once it has played it `successes` times, a success
+    /// rate below the one it had with the version it replaced rolls the
+    /// rollout back by itself.
+    CanaryPlaybacks {
+        /// The first cell, one of the rollout's cells.
+        canary: CellId,
+        /// Successful playbacks that release the other cells.
+        successes: u32,
+    },
+}
+
+impl RolloutStrategy {
+    /// The cell told first, if the strategy has one.
+    pub fn canary(&self) -> Option<&CellId> {
+        match self {
+            RolloutStrategy::Canary { canary }
+            | RolloutStrategy::CanaryPlaybacks { canary, .. } => Some(canary),
+            RolloutStrategy::Single | RolloutStrategy::List => None,
+        }
+    }
 }
 
 /// A forward rollout or one that puts cells back.

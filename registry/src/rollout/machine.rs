@@ -3,6 +3,7 @@
 //! ```text
 //! rollout:  active --(every cell activated)--> succeeded
 //!           active --(a cell failed its health check or refused)--> reverting
+//!           active --(a playbacks canary did worse than before)--> reverting
 //!           reverting --(every switched cell is back)--> aborted
 //! cell:     pending -> ordered -> activated | health_check_failed | refused
 //!           on abort: pending -> skipped; activated, ordered -> revert_pending
@@ -22,6 +23,7 @@
 //! at any point restarts from a state it had recorded
 //! ([`Registry::resume_after_restart`]).
 
+pub(crate) mod field;
 mod transitions;
 
 use super::load_rollout;
@@ -215,16 +217,19 @@ async fn issue_due_orders(
     .await?
     .into_iter()
     .collect();
-    let canary = match &status.strategy {
-        RolloutStrategy::Canary { canary } => Some(canary),
-        RolloutStrategy::Single | RolloutStrategy::List => None,
-    };
-    let canary_passed = canary.is_none_or(|canary| {
+    let canary = status.strategy.canary();
+    let canary_activated = canary.is_none_or(|canary| {
         status
             .cells
             .iter()
             .any(|cell| &cell.cell == canary && cell.state == RolloutCellState::Activated)
     });
+    // A canary released by its field results also needs its successes.
+    let canary_passed = canary_activated
+        && match field::verdict(connection, &status).await? {
+            Some((verdict, ..)) => verdict == field::Verdict::Release,
+            None => !matches!(status.strategy, RolloutStrategy::CanaryPlaybacks { .. }),
+        };
     let mut orders = Vec::new();
     for cell in &status.cells {
         if !online.contains(cell.cell.as_str()) {
