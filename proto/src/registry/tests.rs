@@ -247,6 +247,18 @@ fn request_golden_bytes() {
             format!("{h}07{PUSH_3}02{CELL}0663656c6c2d3202{CELL}03616461"),
         ),
         (
+            RegistryRequest::StartRollout {
+                target: push(3),
+                cells: vec![cell()],
+                strategy: RolloutStrategy::CanaryPlaybacks {
+                    canary: cell(),
+                    successes: 5,
+                },
+                requested_by: "ada".into(),
+            },
+            format!("{h}07{PUSH_3}01{CELL}03{CELL}0503616461"),
+        ),
+        (
             RegistryRequest::RollbackCell {
                 cell: cell(),
                 to: None,
