@@ -195,9 +195,25 @@ pub fn registry(args: &RegistryArgs) -> Result<()> {
 }
 
 pub fn models(args: &FleetArgs) -> Result<()> {
-    let models = with_client(&args.bus, async |r| Ok(r.models().await?))?;
+    let (models, field) = with_client(&args.bus, async |r| {
+        let models = r.models().await?;
+        let mut field = Vec::with_capacity(models.len());
+        for model in &models {
+            field.push(r.field_results(&model.name).await?);
+        }
+        Ok((models, field))
+    })?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&models)?);
+        let rows: Vec<_> = models
+            .iter()
+            .zip(&field)
+            .map(|(model, field)| {
+                let mut row = serde_json::to_value(model).unwrap_or_default();
+                row["field_results"] = serde_json::to_value(field).unwrap_or_default();
+                row
+            })
+            .collect();
+        println!("{}", serde_json::to_string_pretty(&rows)?);
         return Ok(());
     }
     if models.is_empty() {
@@ -208,7 +224,7 @@ pub fn models(args: &FleetArgs) -> Result<()> {
         "{:<20} {:<12} {:>7}  {:<12}",
         "model", "task", "latest", "created by"
     );
-    for m in &models {
+    for (m, field) in models.iter().zip(&field) {
         println!(
             "{:<20} {:<12} {:>7}  {:<12}",
             m.name.as_str(),
@@ -216,6 +232,18 @@ pub fn models(args: &FleetArgs) -> Result<()> {
             m.latest_version,
             m.created_by
         );
+        // The field results per version and cell, as the cells reported.
+        for results in field {
+            println!(
+                "  @{:<4} {:<16} {:>4} of {:>4} playbacks reached the goal ({:.0} %), {} corrected",
+                results.version,
+                results.cell.as_str(),
+                results.reached_goal,
+                results.playbacks,
+                100.0 * results.reached_goal as f64 / results.playbacks.max(1) as f64,
+                results.corrected
+            );
+        }
     }
     Ok(())
 }

@@ -177,6 +177,18 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
         models["created_by"], "ada",
         "the signer, not --as: {models}"
     );
+    assert_eq!(
+        models["field_results"],
+        serde_json::json!([]),
+        "no playback reported yet: {models}"
+    );
+    let listed = json(&with(&["models", "--json"], &bob));
+    assert_eq!(listed[0]["name"], "push", "{listed}");
+    assert_eq!(
+        listed[0]["field_results"],
+        serde_json::json!([]),
+        "{listed}"
+    );
 
     for child in [edge, registry] {
         interrupt(child);
