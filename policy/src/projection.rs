@@ -449,7 +449,69 @@ fn int8_group(rows: usize, pixels: &[u8], block: &[i8], sums: &mut [i64]) {
         dispatch!(1 2 3 4 5 6 7 8);
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if cpu::has_avx2_fma() {
+        macro_rules! dispatch {
+            ($($g:literal)*) => {
+                match rows {
+                    // SAFETY: AVX2 was detected; lengths checked above.
+                    $($g => unsafe { int8_group_avx2::<$g>(pixels, block, sums) },)*
+                    _ => unreachable!("group of {rows} rows"),
+                }
+            };
+        }
+        dispatch!(1 2 3 4 5 6 7 8);
+        return;
+    }
     int8_group_portable(rows, pixels, block, sums);
+}
+
+/// Chunks the AVX2 kernel adds into its i32 lanes before widening them: a
+/// lane takes 8 products of at most 255 * 128 per chunk, so 4096 chunks
+/// stay below 2^31.
+#[cfg(target_arch = "x86_64")]
+const AVX2_SPILL_CHUNKS: usize = 4096;
+
+/// The int8 projection without VNNI (AVX2 machines): pixels widened to
+/// i16, weights sign-extended, `vpmaddwd` into i32 lanes. Exact, like the
+/// portable loop, at 16 products per instruction.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn int8_group_avx2<const G: usize>(pixels: &[u8], block: &[i8], sums: &mut [i64]) {
+    use std::arch::x86_64::*;
+    assert!(
+        sums.len() == G && block.len() == pixels.len() * G && pixels.len().is_multiple_of(CHUNK)
+    );
+    let chunk_count = pixels.len() / CHUNK;
+    let mut done = 0;
+    while done < chunk_count {
+        let run = AVX2_SPILL_CHUNKS.min(chunk_count - done);
+        let mut lanes = [_mm256_setzero_si256(); G];
+        for chunk in done..done + run {
+            // SAFETY: chunk < chunk_count and step * 16 + 16 <= CHUNK, so
+            // every read is in bounds (asserted lengths above).
+            unsafe {
+                let base = pixels.as_ptr().add(chunk * CHUNK);
+                let rows = block.as_ptr().add(chunk * G * CHUNK);
+                for step in 0..CHUNK / 16 {
+                    let x = _mm256_cvtepu8_epi16(_mm_loadu_si128(base.add(step * 16).cast()));
+                    for (row, lane) in lanes.iter_mut().enumerate() {
+                        let weights = _mm256_cvtepi8_epi16(_mm_loadu_si128(
+                            rows.add(row * CHUNK + step * 16).cast(),
+                        ));
+                        *lane = _mm256_add_epi32(*lane, _mm256_madd_epi16(x, weights));
+                    }
+                }
+            }
+        }
+        for (sum, lane) in sums.iter_mut().zip(lanes) {
+            let mut parts = [0i32; 8];
+            // SAFETY: 8 i32 fit the 32-byte store.
+            unsafe { _mm256_storeu_si256(parts.as_mut_ptr().cast(), lane) };
+            *sum += parts.iter().map(|&part| part as i64).sum::<i64>();
+        }
+        done += run;
+    }
 }
 
 fn int8_group_portable(rows: usize, pixels: &[u8], block: &[i8], sums: &mut [i64]) {

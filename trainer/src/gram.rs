@@ -134,7 +134,55 @@ fn micro_tile(rows: &[&[u8]; TILE], columns: &[&[u8]; TILE], vnni: bool) -> [[i3
         return unsafe { micro_tile_vnni(rows, columns) };
     }
     let _ = vnni;
+    #[cfg(target_arch = "x86_64")]
+    if vtp_policy::cpu::has_avx2_fma() {
+        // SAFETY: AVX2 detected; slices checked inside.
+        return unsafe { micro_tile_avx2(rows, columns) };
+    }
     std::array::from_fn(|r| std::array::from_fn(|c| dot_portable(rows[r], columns[c]) as i32))
+}
+
+/// The micro tile without VNNI (AVX2 machines): bytes widened to i16 and
+/// multiplied pairwise into i32 lanes (`vpmaddwd`). Exact and unshifted,
+/// like [`dot_portable`]: a lane takes 2 products of at most 255 * 255 per
+/// 16 bytes, at most 33e6 over DEPTH bytes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn micro_tile_avx2(rows: &[&[u8]; TILE], columns: &[&[u8]; TILE]) -> [[i32; TILE]; TILE] {
+    use std::arch::x86_64::*;
+    let length = rows[0].len();
+    assert!(length.is_multiple_of(16) && length <= DEPTH);
+    assert!(
+        rows.iter()
+            .chain(columns)
+            .all(|slice| slice.len() == length)
+    );
+    let mut sums = [[_mm256_setzero_si256(); TILE]; TILE];
+    let mut offset = 0;
+    while offset < length {
+        // SAFETY: offset + 16 <= length for every slice (asserted above).
+        unsafe {
+            let a: [__m256i; TILE] = std::array::from_fn(|r| {
+                _mm256_cvtepu8_epi16(_mm_loadu_si128(rows[r].as_ptr().add(offset).cast()))
+            });
+            for c in 0..TILE {
+                let b =
+                    _mm256_cvtepu8_epi16(_mm_loadu_si128(columns[c].as_ptr().add(offset).cast()));
+                for r in 0..TILE {
+                    sums[r][c] = _mm256_add_epi32(sums[r][c], _mm256_madd_epi16(a[r], b));
+                }
+            }
+        }
+        offset += 16;
+    }
+    std::array::from_fn(|r| {
+        std::array::from_fn(|c| {
+            let mut parts = [0i32; 8];
+            // SAFETY: 8 i32 fit the 32-byte store.
+            unsafe { _mm256_storeu_si256(parts.as_mut_ptr().cast(), sums[r][c]) };
+            parts.iter().sum()
+        })
+    })
 }
 
 /// Exact `a . b`; auto-vectorized by the compiler.

@@ -82,7 +82,7 @@ fn int8_projection_stays_within_its_bound() {
 }
 
 #[test]
-fn vnni_and_portable_int8_kernels_agree_exactly() {
+fn the_fast_int8_kernel_vnni_or_avx2_agrees_exactly_with_the_portable_one() {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     for rows in 1..=GROUP_ROWS {
         // Longer than SPILL_CHUNKS, with extreme values, to exercise the spill.
