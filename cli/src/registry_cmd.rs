@@ -271,6 +271,12 @@ fn print_version(info: &VersionInfo, json: bool) -> Result<()> {
         l.job.map_or("-".into(), |j| j.0.to_string()),
         l.trainer_version
     );
+    for correction in &l.corrections {
+        println!(
+            "learned from correction {} of {}: a takeover of {}",
+            correction.episode, l.cell, correction.corrects
+        );
+    }
     Ok(())
 }
 
@@ -546,6 +552,7 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
             parameters: None,
             metrics: None,
             trainer_version: env!("CARGO_PKG_VERSION").into(),
+            corrections: Vec::new(),
         };
         let bytes = match (&args.file, args.job) {
             (Some(file), _) => {

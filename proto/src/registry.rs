@@ -322,9 +322,62 @@ pub struct Lineage {
     pub metrics: Option<TrainingMetrics>,
     /// Version of the software that trained it.
     pub trainer_version: String,
+    /// The corrections among `episodes` (takeovers of playbacks that
+    /// stopped short) and what each corrected: the failures this version
+    /// learned from.
+    pub corrections: Vec<LineageCorrection>,
+}
+
+/// A correction a version was trained on.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LineageCorrection {
+    /// Its episode number (one of the lineage's `episodes`, same cell).
+    pub episode: u64,
+    /// What it corrected, in words (`push@3 (no progress)`).
+    pub corrects: String,
 }
 
 impl WireMessage for Lineage {
+    const TAG: [u8; 4] = *b"VLIN";
+    /// 2: `corrections`.
+    const VERSION: u16 = 2;
+}
+
+impl Lineage {
+    /// A lineage as the registry stored it: this format, or format 1
+    /// (before corrections; read with none), so no registered version's
+    /// lineage is lost.
+    pub fn decode_stored(bytes: &[u8]) -> Result<Lineage, crate::wire::WireError> {
+        if bytes.len() >= 6 && bytes[..4] == Lineage::TAG && bytes[4..6] == [1, 0] {
+            let old: LineageV1 = crate::wire::decode(bytes)?;
+            return Ok(Lineage {
+                cell: old.cell,
+                task: old.task,
+                episodes: old.episodes,
+                job: old.job,
+                parameters: old.parameters,
+                metrics: old.metrics,
+                trainer_version: old.trainer_version,
+                corrections: Vec::new(),
+            });
+        }
+        crate::wire::decode(bytes)
+    }
+}
+
+/// [`Lineage`] as format 1 wrote it.
+#[derive(Deserialize, Serialize)]
+struct LineageV1 {
+    cell: CellId,
+    task: TaskId,
+    episodes: Vec<u64>,
+    job: Option<JobId>,
+    parameters: Option<JobSpec>,
+    metrics: Option<TrainingMetrics>,
+    trainer_version: String,
+}
+
+impl WireMessage for LineageV1 {
     const TAG: [u8; 4] = *b"VLIN";
     const VERSION: u16 = 1;
 }
@@ -522,7 +575,8 @@ impl RegistryRequest {
 
 impl WireMessage for RegistryRequest {
     const TAG: [u8; 4] = *b"VRRQ";
-    const VERSION: u16 = 1;
+    /// 2: a registration's lineage names its corrections.
+    const VERSION: u16 = 2;
 }
 
 /// The registry's reply to a [`RegistryRequest`].
@@ -584,7 +638,8 @@ pub enum RegistryResponse {
 
 impl WireMessage for RegistryResponse {
     const TAG: [u8; 4] = *b"VRRS";
-    const VERSION: u16 = 1;
+    /// 2: a version's lineage names its corrections.
+    const VERSION: u16 = 2;
 }
 
 /// What an edge's replay guard remembers, persisted by the edge between

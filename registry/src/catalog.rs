@@ -190,7 +190,7 @@ fn version_info(row: &SqliteRow) -> Result<VersionInfo, RegistryError> {
         task: parse("task", &row.get::<String, _>(2))?,
         artifact_hash: parse_hash(&row.get::<String, _>(3))?,
         artifact_bytes: row.get::<i64, _>(4) as u64,
-        lineage: wire::decode(&row.get::<Vec<u8>, _>(5)).map_err(|error| {
+        lineage: Lineage::decode_stored(&row.get::<Vec<u8>, _>(5)).map_err(|error| {
             RegistryError::Corrupt {
                 what: "lineage",
                 reason: error.to_string(),

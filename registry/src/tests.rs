@@ -45,6 +45,7 @@ pub(crate) fn lineage() -> Lineage {
         parameters: None,
         metrics: None,
         trainer_version: "test".into(),
+        corrections: Vec::new(),
     }
 }
 

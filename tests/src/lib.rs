@@ -40,6 +40,25 @@ pub fn record_demonstration(spool: &Spool, cell: &CellId, episode: u64, steps: u
 
 /// [`record_demonstration`] of another task.
 pub fn record_demonstration_of(spool: &Spool, cell: &CellId, task: &str, episode: u64, steps: u64) {
+    record_episode_of_kind(
+        spool,
+        cell,
+        task,
+        episode,
+        steps,
+        vtp_proto::episode::EpisodeKind::Demonstration,
+    );
+}
+
+/// [`record_demonstration_of`] recorded as `kind` (a correction, say).
+pub fn record_episode_of_kind(
+    spool: &Spool,
+    cell: &CellId,
+    task: &str,
+    episode: u64,
+    steps: u64,
+    kind: vtp_proto::episode::EpisodeKind,
+) {
     let mut writer = spool
         .begin(EpisodeStart {
             cell: cell.clone(),
@@ -48,7 +67,7 @@ pub fn record_demonstration_of(spool: &Spool, cell: &CellId, task: &str, episode
             image: IMAGE,
             operator: "test".into(),
             started_unix_ms: 0,
-            kind: vtp_proto::episode::EpisodeKind::Demonstration,
+            kind,
         })
         .unwrap();
     let mut noise = 0x2545_f491_4f6c_dd1d_u64 ^ episode;
@@ -161,6 +180,7 @@ pub fn test_lineage(cell: &CellId) -> vtp_proto::registry::Lineage {
         parameters: None,
         metrics: None,
         trainer_version: "test".into(),
+        corrections: Vec::new(),
     }
 }
 

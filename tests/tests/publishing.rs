@@ -17,15 +17,17 @@ use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::ContentHash;
 use vtp_proto::auth::Role;
+use vtp_proto::episode::{EpisodeKind, Takeover};
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{JobSpec, JobState, Publication};
 use vtp_proto::keys::Keys;
+use vtp_proto::registry::LineageCorrection;
 use vtp_proto::registry::{ModelVersion, VersionRegistered};
 use vtp_proto::stream::Commit;
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
 use vtp_tests::TestFleet;
-use vtp_tests::{record_demonstration, record_demonstration_of};
+use vtp_tests::{record_demonstration, record_demonstration_of, record_episode_of_kind};
 use vtp_trainer::client::TrainerClient;
 use vtp_trainer::publish::TRAINER_VERSION;
 use vtp_trainer::queue::MAX_PUBLISH_REFUSALS;
@@ -113,7 +115,24 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     )
     .unwrap();
     record_demonstration(&spool, &cell, 0, 70);
-    record_demonstration(&spool, &cell, 1, 70);
+    // Episode 1 is a correction: an operator's takeover of a playback of
+    // push@1 that stopped short.
+    record_episode_of_kind(
+        &spool,
+        &cell,
+        "push",
+        1,
+        70,
+        EpisodeKind::Correction(Takeover {
+            model: Some("push@1".parse().unwrap()),
+            artifact: vtp_proto::model::ContentHash([4; 32]),
+            playback_started_unix_ms: 1_797_000_000_000,
+            policy_steps: 61,
+            stop_kind: "no progress".into(),
+            stop_reason: "no progress for 2 s".into(),
+            policy_steps_recorded: 0,
+        }),
+    );
     let mut complete = std::collections::BTreeSet::new();
     within("both demonstrations stored", async {
         while complete.len() < 2 {
@@ -205,6 +224,10 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     assert_eq!(metrics.frames, result.frames);
     assert_eq!(metrics.epochs, result.epochs);
     assert_eq!(lineage.trainer_version, TRAINER_VERSION);
+    assert!(
+        lineage.corrections.is_empty(),
+        "episode 0 is a demonstration"
+    );
     let mut artifact = Vec::new();
     reader
         .download_artifact(&info.artifact_hash, &mut artifact, |_, _| {})
@@ -235,6 +258,14 @@ async fn finished_models_reach_the_registry_also_one_started_later() {
     let versions = reader.versions(&"push".parse().unwrap()).await.unwrap();
     assert_eq!(versions.len(), 2, "{versions:#?}");
     assert_eq!(versions[1].lineage.episodes, vec![0, 1]);
+    assert_eq!(
+        versions[1].lineage.corrections,
+        [LineageCorrection {
+            episode: 1,
+            corrects: "push@1 (no progress)".into(),
+        }],
+        "the version names the correction it learned from"
+    );
     let listed = client.list(Some(cell.clone()), true).await.unwrap();
     let published: Vec<_> = listed.iter().map(|j| j.publication.clone()).collect();
     assert_eq!(

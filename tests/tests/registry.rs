@@ -51,6 +51,7 @@ fn lineage(cell: &CellId) -> Lineage {
         parameters: None,
         metrics: None,
         trainer_version: "test".into(),
+        corrections: Vec::new(),
     }
 }
 

@@ -42,7 +42,7 @@ use tokio::sync::{Notify, watch};
 use tokio_util::sync::CancellationToken;
 use vtp_proto::ids::ModelName;
 use vtp_proto::jobs::{JobStatus, Publication};
-use vtp_proto::registry::{Lineage, ModelVersion};
+use vtp_proto::registry::{Lineage, LineageCorrection, ModelVersion};
 use vtp_registry::client::{ClientError, RegistryClient};
 
 /// First wait before trying an unreachable registry again.
@@ -167,6 +167,26 @@ impl Publisher {
                 ));
             }
         };
+        // The corrections among the episodes fitted, named with what they
+        // corrected, so the version's lineage says which failures it
+        // learned from.
+        let corrections = match self.store.episodes(Some(&status.spec.cell)).await {
+            Ok(stored) => stored
+                .into_iter()
+                .filter(|episode| result.episodes.contains(&episode.episode))
+                .filter_map(|episode| {
+                    Some(LineageCorrection {
+                        episode: episode.episode,
+                        corrects: episode.corrects?,
+                    })
+                })
+                .collect(),
+            Err(error) => {
+                return PublishAttempt::Refused(format!(
+                    "the store's episodes cannot be read: {error}"
+                ));
+            }
+        };
         let lineage = Lineage {
             cell: status.spec.cell.clone(),
             task: status.spec.task.clone(),
@@ -175,6 +195,7 @@ impl Publisher {
             parameters: Some(status.spec.clone()),
             metrics: Some(result.into()),
             trainer_version: TRAINER_VERSION.into(),
+            corrections,
         };
         match self
             .registry

@@ -190,6 +190,7 @@ async fn measure(args: &RolloutArgs) -> Result<RolloutReport> {
             parameters: None,
             metrics: None,
             trainer_version: "synthetic".into(),
+            corrections: Vec::new(),
         };
         let info = operator
             .register(&name, &task, artifact, &lineage, ACTOR, |_, _| {})

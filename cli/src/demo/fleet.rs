@@ -160,6 +160,7 @@ impl Fleet {
             parameters: Some(spec.clone()),
             metrics: Some(metrics),
             trainer_version: env!("CARGO_PKG_VERSION").into(),
+            corrections: Vec::new(),
         };
         let info = self
             .operator

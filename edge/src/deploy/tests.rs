@@ -129,6 +129,7 @@ fn lineage() -> Lineage {
         parameters: None,
         metrics: None,
         trainer_version: "test".into(),
+        corrections: Vec::new(),
     }
 }
 

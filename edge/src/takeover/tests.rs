@@ -5,7 +5,6 @@ use crate::scenario::GOAL;
 use vtp_proto::episode::EpisodeKind;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
-use vtp_sim::world::BlockPose;
 
 fn takeover_config(model: &vtp_proto::Model) -> TakeoverConfig {
     let operator = OperatorConfig {

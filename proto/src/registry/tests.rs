@@ -157,6 +157,10 @@ fn lineage() -> Lineage {
             bpm_seconds: 2.0,
         }),
         trainer_version: "0.1.0".into(),
+        corrections: vec![LineageCorrection {
+            episode: 2,
+            corrects: "x".into(),
+        }],
     }
 }
 
@@ -169,12 +173,41 @@ const LINEAGE_BODY: &str = concat!(
     "00",                               // no parameters
     "01b106b106640000003f00",           // metrics: frames .. stop reason
     "000000000000f03f0000000000000040", // PCA 1 s, BPM 2 s
-    "05302e312e30"                      // "0.1.0"
+    "05302e312e30",                     // "0.1.0"
+    "01020178"                          // episode 2 corrects "x"
 );
+
+/// A lineage stored by a registry before corrections (format 1) still
+/// reads, with none.
+#[test]
+fn a_format_1_lineage_reads_with_no_corrections() {
+    let body = LINEAGE_BODY.strip_suffix("01020178").unwrap();
+    let hex = format!("564c494e0100{body}");
+    let bytes: Vec<u8> = (0..hex.len())
+        .step_by(2)
+        .map(|at| u8::from_str_radix(&hex[at..at + 2], 16).unwrap())
+        .collect();
+    let read = Lineage::decode_stored(&bytes).unwrap();
+    assert_eq!(
+        read,
+        Lineage {
+            corrections: Vec::new(),
+            ..lineage()
+        }
+    );
+    assert!(
+        decode::<Lineage>(&bytes).is_err(),
+        "strict decode refuses it"
+    );
+    assert_eq!(
+        Lineage::decode_stored(&encode(&lineage())).unwrap(),
+        lineage()
+    );
+}
 
 #[test]
 fn lineage_golden_bytes() {
-    round_trip(&lineage(), &format!("564c494e0100{LINEAGE_BODY}"));
+    round_trip(&lineage(), &format!("564c494e0200{LINEAGE_BODY}"));
 }
 
 #[test]
@@ -210,7 +243,7 @@ fn replay_guard_state_golden_bytes() {
 
 #[test]
 fn request_golden_bytes() {
-    let h = "565252510100";
+    let h = "565252510200";
     let requests = [
         (RegistryRequest::Models, format!("{h}00")),
         (
@@ -347,7 +380,7 @@ fn request_golden_bytes() {
 
 #[test]
 fn response_golden_bytes() {
-    let h = "565252530100";
+    let h = "565252530200";
     let rollout = RolloutStatus {
         id: RolloutId(4),
         kind: RolloutKind::Rollout,
