@@ -261,7 +261,8 @@ fn print_version(info: &VersionInfo, json: bool) -> Result<()> {
     );
     println!(
         "registered   {} by {}",
-        info.created_unix_ms, info.created_by
+        local_time(info.created_unix_ms),
+        info.created_by
     );
     let l = &info.lineage;
     println!(
@@ -509,8 +510,10 @@ pub fn rollback(args: &RollbackArgs) -> Result<()> {
 
 pub fn history(args: &HistoryArgs) -> Result<()> {
     let only = args.cell.as_deref().map(cell).transpose()?;
-    let records = with_client(&args.fleet.bus, async |r| {
-        Ok(r.history(only.as_ref(), args.at).await?)
+    let (records, rollouts) = with_client(&args.fleet.bus, async |r| {
+        let records = r.history(only.as_ref(), args.at).await?;
+        let rollouts = r.rollouts(false).await?;
+        Ok((records, rollouts))
     })?;
     if args.fleet.json {
         println!("{}", serde_json::to_string_pretty(&records)?);
@@ -520,22 +523,66 @@ pub fn history(args: &HistoryArgs) -> Result<()> {
         println!("no deployments recorded");
         return Ok(());
     }
+    // A rollback is a rollout of kind rollback: named as what it was.
+    let kinds: std::collections::HashMap<RolloutId, vtp_proto::registry::RolloutKind> =
+        rollouts.iter().map(|r| (r.id, r.kind)).collect();
     println!(
-        "{:<16} {:<20} {:>8}  {:<20} {:<12} {:>15}",
-        "cell", "version", "rollout", "state", "asked by", "since (unix ms)"
+        "{:<16} {:<20} {:<12} {:<20} {:<20} {:<25}  reason",
+        "cell", "version", "by", "state", "asked by", "since (local time)"
     );
     for d in &records {
+        let by = match kinds.get(&d.rollout) {
+            Some(vtp_proto::registry::RolloutKind::Rollback) => format!("rollback {}", d.rollout.0),
+            _ => format!("rollout {}", d.rollout.0),
+        };
         println!(
-            "{:<16} {:<20} {:>8}  {:<20} {:<12} {:>15}",
+            "{:<16} {:<20} {:<12} {:<20} {:<20} {:<25}  {}",
             d.cell.as_str(),
             d.model.to_string(),
-            d.rollout.0,
+            by,
             d.state.as_str(),
             d.requested_by,
-            d.since_unix_ms
+            local_time(d.since_unix_ms),
+            d.reason.as_deref().unwrap_or("")
         );
     }
     Ok(())
+}
+
+/// `unix_ms` as a person reads it: ISO 8601 in this machine's time zone
+/// (`2026-12-18T14:35:02+01:00`), or the raw milliseconds if the time
+/// zone or the time cannot be read.
+pub fn local_time(unix_ms: u64) -> String {
+    let zone = jiff::tz::TimeZone::try_system().unwrap_or(jiff::tz::TimeZone::UTC);
+    time_in(unix_ms, zone)
+}
+
+/// `unix_ms` in ISO 8601 in `zone`.
+fn time_in(unix_ms: u64, zone: jiff::tz::TimeZone) -> String {
+    match jiff::Timestamp::from_millisecond(unix_ms.min(i64::MAX as u64) as i64) {
+        Ok(at) => at
+            .to_zoned(zone)
+            .strftime("%Y-%m-%dT%H:%M:%S%:z")
+            .to_string(),
+        Err(_) => format!("{unix_ms} ms"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::time_in;
+    use jiff::tz::{Offset, TimeZone};
+
+    #[test]
+    fn times_read_as_iso_8601_in_the_zone() {
+        assert_eq!(time_in(0, TimeZone::UTC), "1970-01-01T00:00:00+00:00");
+        let plus_one = TimeZone::fixed(Offset::constant(1));
+        assert_eq!(
+            time_in(1_797_602_046_632, plus_one),
+            "2026-12-18T14:54:06+01:00"
+        );
+        assert_eq!(time_in(u64::MAX, TimeZone::UTC), format!("{} ms", u64::MAX));
+    }
 }
 
 pub fn register(args: &RegisterArgs) -> Result<()> {

@@ -172,6 +172,19 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
     assert_eq!(cells[0]["running"]["version"], 1, "{cells}");
     let history = json(&with(&["history", "--json"], &bob));
     assert_eq!(history[0]["requested_by"], "bob", "{history}");
+    // For a person: local ISO times, the rollout named.
+    let table = String::from_utf8(with(&["history"], &bob).stdout).unwrap();
+    assert!(
+        table.contains("since (local time)") && table.contains("rollout 1"),
+        "{table}"
+    );
+    assert!(
+        table
+            .lines()
+            .skip(1)
+            .all(|line| line.contains("T") && !line.contains("179")),
+        "times as ISO dates, not unix milliseconds: {table}"
+    );
     let models = json(&with(&["model", "show", "push@1", "--json"], &bob));
     assert_eq!(
         models["created_by"], "ada",
