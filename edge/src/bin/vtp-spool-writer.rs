@@ -3,12 +3,15 @@
 //! of steps appended after each one. A tool for the crash test (kill it
 //! mid-episode, then read the spool) and for measuring spool throughput.
 //!
-//!     vtp-spool-writer SPOOL_DIR [--steps N] [--rate HZ]
+//!     vtp-spool-writer SPOOL_DIR [--steps N] [--rate HZ] [--correction]
+//!
+//! `--correction` records the episode as a takeover of a playback (the
+//! crash test of a correction).
 
 use std::time::{Duration, Instant};
 use vtp_edge::spool::Spool;
 use vtp_proto::ImageSize;
-use vtp_proto::episode::{EpisodeStart, Step};
+use vtp_proto::episode::{EpisodeKind, EpisodeStart, Step, Takeover};
 
 /// The frame of step `sequence`: a deterministic pattern a reader can check.
 fn frame(sequence: u64, pixels: usize) -> Vec<u8> {
@@ -21,9 +24,22 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut arguments = std::env::args().skip(1);
     let root = arguments
         .next()
-        .ok_or("usage: vtp-spool-writer SPOOL_DIR [--steps N] [--rate HZ]")?;
+        .ok_or("usage: vtp-spool-writer SPOOL_DIR [--steps N] [--rate HZ] [--correction]")?;
     let (mut steps, mut rate) = (u64::MAX, 0f64);
+    let mut kind = EpisodeKind::Demonstration;
     while let Some(flag) = arguments.next() {
+        if flag == "--correction" {
+            kind = EpisodeKind::Correction(Takeover {
+                model: Some("push@1".parse()?),
+                artifact: vtp_proto::model::ContentHash([1; 32]),
+                playback_started_unix_ms: 1,
+                policy_steps: 42,
+                stop_kind: "operator stop".into(),
+                stop_reason: "the operator pressed stop".into(),
+                policy_steps_recorded: 0,
+            });
+            continue;
+        }
         let value = arguments.next().ok_or("flag without value")?;
         match flag.as_str() {
             "--steps" => steps = value.parse()?,
@@ -42,7 +58,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         image,
         operator: "spool-writer".into(),
         started_unix_ms: 0,
-        kind: vtp_proto::episode::EpisodeKind::Demonstration,
+        kind,
     })?;
     let started = Instant::now();
     for sequence in 0..steps {
