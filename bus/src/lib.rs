@@ -19,6 +19,7 @@ use zenoh::{Session, Wait};
 pub use zenoh;
 
 pub mod datadir;
+pub mod link;
 pub mod ratelog;
 pub mod secure;
 pub mod serve;

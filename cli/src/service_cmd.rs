@@ -456,10 +456,42 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
             .await?;
             anyhow::Ok(())
         };
-        let (deployed, uploaded) = tokio::join!(deployment, uploading);
+        // The person watching the cell hears when its link goes and comes
+        // back: recording never waits for it.
+        let watching = async {
+            let spool = Spool::open(&args.spool).ok();
+            vtp_bus::link::watch_link(&session, &shutdown, |change| match change {
+                vtp_bus::link::LinkChange::Lost => tracing::warn!(
+                    %cell,
+                    "link to the fleet lost: teaching records on into the spool; streaming and deployment go on when it is back"
+                ),
+                vtp_bus::link::LinkChange::Regained { down } => {
+                    let waiting = spool
+                        .as_ref()
+                        .and_then(|spool| spool.unconfirmed(&cell).ok())
+                        .map_or("?".into(), |episodes| episodes.len().to_string());
+                    tracing::info!(
+                        %cell,
+                        down_s = format!("{:.1}", down.as_secs_f64()),
+                        unconfirmed_episodes = %waiting,
+                        "link to the fleet back"
+                    );
+                }
+            })
+            .await;
+        };
+        // The watch ends at shutdown; the work may end before it (an
+        // error), and then the watch is dropped.
+        let work = async { tokio::join!(deployment, uploading) };
+        tokio::pin!(work);
+        let (deployed, uploaded) = tokio::select! {
+            both = &mut work => both,
+            () = watching => work.await,
+        };
         deployed?;
         uploaded?;
         session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        eprintln!("edge {cell}: stopped; the spool keeps everything recorded");
         Ok(())
     })
 }

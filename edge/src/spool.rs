@@ -247,6 +247,21 @@ impl Spool {
         RecordLog::open(self.episode_dir(cell, episode))
     }
 
+    /// The episodes of `cell` the trainer has not yet confirmed holding
+    /// whole, ascending.
+    pub fn unconfirmed(&self, cell: &CellId) -> Result<Vec<u64>, SpoolError> {
+        Ok(self
+            .episode_numbers(cell)?
+            .into_iter()
+            .filter(|&episode| {
+                !self
+                    .episode_dir(cell, episode)
+                    .join(UPLOADED_MARKER)
+                    .exists()
+            })
+            .collect())
+    }
+
     /// Records that the trainer confirmed it holds the whole episode.
     pub fn mark_uploaded(&self, cell: &CellId, episode: u64) -> Result<(), SpoolError> {
         let directory = self.episode_dir(cell, episode);
