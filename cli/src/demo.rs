@@ -392,15 +392,6 @@ async fn roll_out_first(
     Ok(v1)
 }
 
-/// Now, ms since the Unix epoch: when a playback starts, which names it
-/// in its report. Two playbacks of one cell never share a millisecond
-/// here (each takes a fresh simulated cell).
-fn unix_ms_now() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |elapsed| elapsed.as_millis() as u64)
-}
-
 /// Plays `model` from `start` on a fresh simulated cell under `lamps`.
 async fn play(model: Arc<Model>, start: StartPose, lamps: LampsName) -> Result<Evaluation> {
     Ok(tokio::task::spawn_blocking(move || {
@@ -453,7 +444,10 @@ async fn play_series(
     let both = lease.model.model.clone();
     let mut demonstration_starts = Vec::new();
     for (from, start, demonstration) in starts {
-        let started_unix_ms = unix_ms_now();
+        // The start time names a playback in its report; two playbacks of
+        // one cell never share a millisecond here (each takes a fresh
+        // simulated cell).
+        let started_unix_ms = vtp_auth::now_unix_ms();
         let played = play(both.clone(), start, LampsName::Original).await?;
         services
             .fleet
@@ -485,7 +479,7 @@ async fn play_series(
     }
     let mut spread_rows = Vec::new();
     for (start, inside) in spread {
-        let started_unix_ms = unix_ms_now();
+        let started_unix_ms = vtp_auth::now_unix_ms();
         let played = play(both.clone(), start, LampsName::Original).await?;
         services
             .fleet
@@ -591,7 +585,7 @@ async fn fleet_story(
         .await?;
     let playback = {
         let lease = services.fleet.lease(&cell2)?;
-        let started_unix_ms = unix_ms_now();
+        let started_unix_ms = vtp_auth::now_unix_ms();
         let played = play(
             lease.model.model.clone(),
             CELL2_DEMONSTRATION,

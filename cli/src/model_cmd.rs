@@ -32,16 +32,21 @@ pub fn load_file_or_version(
     model: &str,
     bus: &crate::service_cmd::BusArgs,
 ) -> Result<(Model, ContentHash, usize)> {
-    let path = Path::new(model);
-    match model.parse::<vtp_proto::registry::ModelVersion>() {
-        Ok(version) if !path.exists() => {
+    match registered_version(model) {
+        Some(version) => {
             let bytes = crate::registry_cmd::fetch_artifact(&version, bus)?;
             let model = Model::decode(&bytes)
                 .with_context(|| format!("{version} is not a usable vtp model"))?;
             Ok((model, ContentHash::of(&bytes), bytes.len()))
         }
-        _ => load(path),
+        None => load(Path::new(model)),
     }
+}
+
+/// The registered version `model` names, when it is `NAME@VERSION` and no
+/// file of that name exists (then it is a file).
+pub fn registered_version(model: &str) -> Option<vtp_proto::registry::ModelVersion> {
+    model.parse().ok().filter(|_| !Path::new(model).exists())
 }
 
 pub fn show(path: &Path, json: bool) -> Result<()> {

@@ -120,9 +120,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         max_steps: (args.max_seconds * 30.0).max(1.0) as u64,
         ..base
     };
-    let started_unix_ms = SystemTime::now()
-        .duration_since(UNIX_EPOCH)
-        .map_or(0, |d| d.as_millis() as u64);
+    let started_unix_ms = vtp_auth::now_unix_ms();
     let outcome = match (&model, &episode) {
         (Some((model, hash, _)), None) => {
             eprintln!("playing model {hash}");
@@ -140,10 +138,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
     let correction = match (&args.take_over, &model) {
         (Some(take_over), Some((_, hash, _))) => {
             let played = PlayedModel {
-                version: args
-                    .model
-                    .filter(|model| !Path::new(model).exists())
-                    .and_then(|model| model.parse().ok()),
+                version: args.model.and_then(model_cmd::registered_version),
                 artifact: *hash,
                 started_unix_ms,
             };

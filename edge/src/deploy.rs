@@ -340,12 +340,13 @@ impl DeployAgent {
             true_error_mm: playback.true_error_mm,
             corrected: playback.corrected,
         };
-        let (outbox, stats, wake) = (self.outbox.clone(), self.stats.clone(), self.wake.clone());
-        tokio::task::spawn_blocking(move || {
-            keep_report(&outbox, &stats, &wake, CellReport::Playback(report))
-        })
-        .await
-        .expect("keeping a report does not panic");
+        keep_report(
+            &self.outbox,
+            &self.stats,
+            &self.wake,
+            CellReport::Playback(report),
+        )
+        .await;
     }
 
     /// Waits for the agent to stop (after `shutdown` was cancelled); the
@@ -676,13 +677,13 @@ impl Worker {
             outcome,
             at_unix_ms: now_unix_ms(),
         };
-        let outbox = self.outbox.clone();
-        let (stats, wake) = (self.stats.clone(), self.wake.clone());
-        tokio::task::spawn_blocking(move || {
-            keep_report(&outbox, &stats, &wake, CellReport::Deployment(report))
-        })
-        .await
-        .expect("keeping a report does not panic");
+        keep_report(
+            &self.outbox,
+            &self.stats,
+            &self.wake,
+            CellReport::Deployment(report),
+        )
+        .await;
     }
 }
 
@@ -701,10 +702,19 @@ pub struct PlaybackSummary<'a> {
     pub corrected: bool,
 }
 
-/// Puts `report` in the outbox and wakes its sender. Writes a file: call
-/// it off the async threads.
-fn keep_report(outbox: &Mutex<Outbox>, stats: &DeployStats, wake: &Notify, report: CellReport) {
-    let (dropped, written) = outbox::lock(outbox).push(report);
+/// Puts `report` in the outbox (its file written on a blocking thread)
+/// and wakes its sender.
+async fn keep_report(
+    outbox: &Arc<Mutex<Outbox>>,
+    stats: &Arc<DeployStats>,
+    wake: &Notify,
+    report: CellReport,
+) {
+    let outbox = outbox.clone();
+    let (dropped, written) =
+        tokio::task::spawn_blocking(move || outbox::lock(&outbox).push(report))
+            .await
+            .expect("keeping a report does not panic");
     stats.reports_made.fetch_add(1, Ordering::Relaxed);
     if let Err(error) = written {
         tracing::warn!(%error, "keeping a report on disk: it is sent, but does not survive a restart");

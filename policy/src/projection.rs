@@ -435,32 +435,27 @@ fn dot_u8_f32_body<const FUSED: bool>(row: &[f32], pixels: &[u8]) -> f64 {
 /// Adds `row . chunk` for each row of one group over whole chunks.
 fn int8_group(rows: usize, pixels: &[u8], block: &[i8], sums: &mut [i64]) {
     debug_assert_eq!(block.len(), pixels.len() * rows);
+    // One monomorphised kernel per group size (the lanes live in
+    // registers).
+    #[cfg(target_arch = "x86_64")]
+    macro_rules! dispatch {
+        ($kernel:ident: $($g:literal)*) => {
+            match rows {
+                // SAFETY: the caller checked the kernel's CPU features;
+                // lengths checked above.
+                $($g => unsafe { $kernel::<$g>(pixels, block, sums) },)*
+                _ => unreachable!("group of {rows} rows"),
+            }
+        };
+    }
     #[cfg(target_arch = "x86_64")]
     if cpu::has_avx512_vnni() {
-        macro_rules! dispatch {
-            ($($g:literal)*) => {
-                match rows {
-                    // SAFETY: AVX-512 VNNI was detected; lengths checked above.
-                    $($g => unsafe { int8_group_vnni::<$g>(pixels, block, sums) },)*
-                    _ => unreachable!("group of {rows} rows"),
-                }
-            };
-        }
-        dispatch!(1 2 3 4 5 6 7 8);
+        dispatch!(int8_group_vnni: 1 2 3 4 5 6 7 8);
         return;
     }
     #[cfg(target_arch = "x86_64")]
     if cpu::has_avx2_fma() {
-        macro_rules! dispatch {
-            ($($g:literal)*) => {
-                match rows {
-                    // SAFETY: AVX2 was detected; lengths checked above.
-                    $($g => unsafe { int8_group_avx2::<$g>(pixels, block, sums) },)*
-                    _ => unreachable!("group of {rows} rows"),
-                }
-            };
-        }
-        dispatch!(1 2 3 4 5 6 7 8);
+        dispatch!(int8_group_avx2: 1 2 3 4 5 6 7 8);
         return;
     }
     int8_group_portable(rows, pixels, block, sums);

@@ -96,6 +96,19 @@ async fn fleet(namespace: &str, cells: usize) -> TestFleet {
     TestFleet::start(namespace, &members).await
 }
 
+/// The trainer's ingest on its own session and a fresh store (the
+/// directory is returned to keep it); cancel the token to stop it.
+async fn ingesting(fleet: &TestFleet) -> (tempfile::TempDir, Store, Ingest, CancellationToken) {
+    let data = tempfile::tempdir().unwrap();
+    let trainer = fleet.open_as("trainer").await;
+    let store = Store::open(data.path()).await.unwrap();
+    let shutdown = CancellationToken::new();
+    let ingest = Ingest::start(store.clone(), trainer, fleet.keys(), shutdown.clone())
+        .await
+        .unwrap();
+    (data, store, ingest, shutdown)
+}
+
 /// Waits until every expected episode is complete in the store.
 async fn until_complete(store: &Store, expected: &[(CellId, u64)], within: Duration) {
     let deadline = Instant::now() + within;
@@ -276,18 +289,7 @@ async fn four_edges_stream_while_a_link_drops_and_the_trainer_restarts() {
 async fn malformed_and_future_messages_are_counted_and_ingest_goes_on() {
     let fleet = fleet("t-stream-bad", 2).await;
     let keys: Keys = fleet.keys();
-    let data = tempfile::tempdir().unwrap();
-    let trainer = fleet.open_as("trainer").await;
-    let store = Store::open(data.path()).await.unwrap();
-    let shutdown = CancellationToken::new();
-    let ingest = Ingest::start(
-        store.clone(),
-        trainer.clone(),
-        keys.clone(),
-        shutdown.clone(),
-    )
-    .await
-    .unwrap();
+    let (_data, store, ingest, shutdown) = ingesting(&fleet).await;
     let edge = fleet.open_as("cell-0").await;
     let cell: CellId = "cell-0".parse().unwrap();
 
@@ -372,18 +374,7 @@ async fn malformed_and_future_messages_are_counted_and_ingest_goes_on() {
 async fn a_correction_streams_and_is_stored_as_a_correction_of_its_playback() {
     let fleet = fleet("t-stream-correction", 1).await;
     let keys: Keys = fleet.keys();
-    let data = tempfile::tempdir().unwrap();
-    let trainer = fleet.open_as("trainer").await;
-    let store = Store::open(data.path()).await.unwrap();
-    let shutdown = CancellationToken::new();
-    let ingest = Ingest::start(
-        store.clone(),
-        trainer.clone(),
-        keys.clone(),
-        shutdown.clone(),
-    )
-    .await
-    .unwrap();
+    let (_data, store, ingest, shutdown) = ingesting(&fleet).await;
     let spool_dir = tempfile::tempdir().unwrap();
     let spool = Spool::open(spool_dir.path()).unwrap();
     record_episode(&spool, 0, 0, 20, Duration::ZERO, |_| {});

@@ -5,7 +5,8 @@
 //! [`DeploymentReport`]'s wire bytes) or `SEQUENCE.playback` (a
 //! [`PlaybackReport`]'s), whole or not at all, before it is sent, and
 //! removed once the registry answers that it recorded it
-//! ([`RegistryClient::report`], [`RegistryClient::report_playback`]). Until then it is sent again, oldest first,
+//! ([`RegistryClient::report`], [`RegistryClient::report_playback`]).
+//! Until then it is sent again, oldest first,
 //! with a doubling pause: across a registry that is down, restarting or
 //! out of reach, and across the cell's own restart. Each send is signed
 //! afresh (a new nonce and time, so the registry's replay check passes);

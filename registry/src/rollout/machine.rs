@@ -226,9 +226,15 @@ async fn issue_due_orders(
     });
     // A canary released by its field results also needs its successes.
     let canary_passed = canary_activated
-        && match field::verdict(connection, &status).await? {
-            Some((verdict, ..)) => verdict == field::Verdict::Release,
-            None => !matches!(status.strategy, RolloutStrategy::CanaryPlaybacks { .. }),
+        && match status.strategy {
+            RolloutStrategy::CanaryPlaybacks { .. } => matches!(
+                field::verdict(connection, &status).await?,
+                Some(field::CanaryField {
+                    verdict: field::Verdict::Release,
+                    ..
+                })
+            ),
+            _ => true,
         };
     let mut orders = Vec::new();
     for cell in &status.cells {

@@ -81,13 +81,26 @@ async fn tally(
     })
 }
 
+/// What a canary's field results say, and what they are of.
+pub(super) struct CanaryField {
+    pub verdict: Verdict,
+    /// Its playbacks of the new version since it activated it.
+    pub new: Tally,
+    /// Its playbacks of the version it replaced.
+    pub old: Tally,
+    /// The new version.
+    pub target: ModelVersion,
+    /// The version it replaced, if it ran one.
+    pub previous: Option<ModelVersion>,
+}
+
 /// The verdict on `status`'s canary, with its tallies; `None` unless the
 /// rollout is a [`RolloutStrategy::CanaryPlaybacks`] whose canary has
 /// activated the new version.
 pub(super) async fn verdict(
     connection: &mut SqliteConnection,
     status: &RolloutStatus,
-) -> Result<Option<(Verdict, Tally, Tally)>, RegistryError> {
+) -> Result<Option<CanaryField>, RegistryError> {
     let RolloutStrategy::CanaryPlaybacks { canary, successes } = &status.strategy else {
         return Ok(None);
     };
@@ -115,7 +128,13 @@ pub(super) async fn verdict(
         Some(previous) => tally(connection, canary, previous, 0).await?,
         None => Tally::default(),
     };
-    Ok(Some((canary_verdict(*successes, new, old), new, old)))
+    Ok(Some(CanaryField {
+        verdict: canary_verdict(*successes, new, old),
+        new,
+        old,
+        target: cell.target.clone(),
+        previous: cell.previous.clone(),
+    }))
 }
 
 /// After a playback report of `cell` was recorded: the rollout it moved,
@@ -137,22 +156,20 @@ pub(crate) async fn after_playback(
         return Ok(None);
     };
     let status = load_rollout(connection, rollout).await?;
-    let Some((verdict, new, old)) = verdict(connection, &status).await? else {
+    let Some(field) = verdict(connection, &status).await? else {
         return Ok(None);
     };
-    match verdict {
+    match field.verdict {
         Verdict::Wait => Ok(None),
         Verdict::Release => Ok(Some(rollout)),
         Verdict::Worse => {
-            let target = status.target.as_ref().map_or("?".into(), |t| t.to_string());
-            let previous = status
-                .cells
-                .iter()
-                .find(|c| &c.cell == cell)
-                .and_then(|c| c.previous.as_ref())
-                .map_or("?".into(), |p| p.to_string());
+            let previous = field
+                .previous
+                .as_ref()
+                .map_or("nothing".into(), ModelVersion::to_string);
             let why = format!(
-                "the canary {cell} did worse with {target} ({new} playbacks reached the goal) than with {previous} ({old})"
+                "the canary {cell} did worse with {} ({} playbacks reached the goal) than with {previous} ({})",
+                field.target, field.new, field.old
             );
             abort(connection, rollout, &why).await?;
             if finish_if_done(connection, rollout).await? != RolloutState::Reverting {
