@@ -20,6 +20,7 @@ pub use zenoh;
 
 pub mod datadir;
 pub mod link;
+pub mod presence;
 pub mod ratelog;
 pub mod secure;
 pub mod serve;

@@ -6,6 +6,7 @@
 mod bench;
 mod cell_args;
 mod demo;
+mod demos_cmd;
 mod eval_cmd;
 mod fit_cmd;
 mod fleet_wait;
@@ -194,8 +195,10 @@ enum Command {
     /// Run the edge agent's network side: streams this cell's spool to the
     /// trainer and answers its back-fill queries.
     Edge(service_cmd::EdgeArgs),
-    /// List the demonstrations a trainer holds.
-    Demos(service_cmd::DemosArgs),
+    /// List the demonstrations and corrections a trainer holds, newest
+    /// first, and whether each incomplete one is still arriving (asked of
+    /// the trainer; --data reads its directory instead).
+    Demos(demos_cmd::DemosArgs),
     /// Queue a training job on the trainer (PCA + BPM on a cell's
     /// demonstrations); --wait shows its progress and --out fetches the
     /// model.
@@ -463,7 +466,7 @@ fn main() -> anyhow::Result<()> {
         Command::Demo(args) => demo::run(&args),
         Command::Trainer(args) => service_cmd::trainer(&args),
         Command::Edge(args) => service_cmd::edge(&args),
-        Command::Demos(args) => service_cmd::demos(&args),
+        Command::Demos(args) => demos_cmd::demos(&args),
         Command::Train(args) => train_cmd::train(&args),
         Command::Jobs(args) => train_cmd::jobs(&args),
         Command::Registry(args) => registry_cmd::registry(&args),

@@ -1,7 +1,6 @@
 //! `vtp trainer`, `vtp edge`, `vtp demos`: the services and what they hold.
 
 use anyhow::{Context, Result};
-use serde_json::json;
 use std::path::PathBuf;
 use tokio_util::sync::CancellationToken;
 use vtp_bus::{BusConfig, BusMode};
@@ -12,7 +11,6 @@ use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::keys::Namespace;
 use vtp_trainer::scheduler::SchedulerConfig;
 use vtp_trainer::service::{self, TrainerConfig};
-use vtp_trainer::store::Store;
 
 /// Where a service's links are, in words.
 pub fn links(bus: &BusConfig) -> String {
@@ -235,20 +233,6 @@ pub fn parse_image_size(text: &str) -> Result<vtp_proto::ImageSize, String> {
         width: number(width)?,
         height: number(height)?,
     })
-}
-
-/// `vtp demos`.
-#[derive(clap::Args)]
-pub struct DemosArgs {
-    /// The trainer's data directory.
-    #[arg(long, default_value = "vtp-data/trainer")]
-    data: PathBuf,
-    /// Only this cell's demonstrations.
-    #[arg(long)]
-    cell: Option<String>,
-    /// One JSON array instead of a table.
-    #[arg(long)]
-    json: bool,
 }
 
 pub fn runtime() -> Result<tokio::runtime::Runtime> {
@@ -494,82 +478,4 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
         eprintln!("edge {cell}: stopped; the spool keeps everything recorded");
         Ok(())
     })
-}
-
-pub fn demos(args: &DemosArgs) -> Result<()> {
-    let cell = args
-        .cell
-        .as_deref()
-        .map(str::parse::<CellId>)
-        .transpose()
-        .context("--cell")?;
-    if args.data.exists() && !args.data.is_dir() {
-        anyhow::bail!(
-            "{} is a file, not a directory: pass the trainer's --data directory",
-            args.data.display()
-        );
-    }
-    if !args.data.join(vtp_trainer::store::DATABASE_FILE).exists() {
-        anyhow::bail!(
-            "{} holds no trainer database; pass the trainer's --data directory",
-            args.data.display()
-        );
-    }
-    let runtime = runtime()?;
-    let episodes = runtime.block_on(async {
-        let store = Store::open_read_only(&args.data).await?;
-        let episodes = store.episodes(cell.as_ref()).await;
-        store.close().await;
-        episodes
-    })?;
-    if args.json {
-        let rows: Vec<_> = episodes
-            .iter()
-            .map(|e| {
-                json!({
-                    "cell": e.cell.as_str(),
-                    "episode": e.episode,
-                    "task": e.task.as_ref().map(|t| t.as_str()),
-                    "operator": e.operator,
-                    "steps": e.stored_steps,
-                    "duration_s": e.duration_ns.map(|d| d as f64 / 1e9),
-                    "complete": e.complete,
-                    "digest": e.digest,
-                    "kind": if e.corrects.is_some() { "correction" } else { "demonstration" },
-                    "corrects": e.corrects,
-                })
-            })
-            .collect();
-        println!("{}", serde_json::to_string_pretty(&rows)?);
-        return Ok(());
-    }
-    if episodes.is_empty() {
-        println!("no demonstrations yet: record with `vtp teach` and stream with `vtp edge`");
-        return Ok(());
-    }
-    println!(
-        "{:<16} {:>7}  {:<12} {:<12} {:>6} {:>9}  complete",
-        "cell", "episode", "task", "operator", "steps", "duration"
-    );
-    for e in &episodes {
-        println!(
-            "{:<16} {:>7}  {:<12} {:<12} {:>6} {:>9}  {}",
-            e.cell.as_str(),
-            e.episode,
-            e.task.as_ref().map_or("?", |t| t.as_str()),
-            e.operator.as_deref().unwrap_or("?"),
-            e.stored_steps,
-            e.duration_ns
-                .map_or("-".into(), |d| format!("{:.1} s", d as f64 / 1e9)),
-            if e.complete {
-                "yes"
-            } else {
-                "no (arriving or cut)"
-            }
-        );
-        if let Some(corrects) = &e.corrects {
-            println!("{:<16} {:>7}  a correction of {corrects}", "", "");
-        }
-    }
-    Ok(())
 }

@@ -499,6 +499,87 @@ pub enum JobRequest {
         /// Most bytes wanted.
         max_bytes: u32,
     },
+    /// The demonstrations and corrections the trainer holds, newest first
+    /// ([`JobResponse::Episodes`]): `vtp demos` and the fleet page from any
+    /// machine, not only the trainer's.
+    Episodes {
+        /// Only this cell's.
+        cell: Option<CellId>,
+        /// Most episodes wanted (capped at [`MAX_EPISODES_LISTED`]).
+        limit: u32,
+    },
+}
+
+/// Most episodes one [`JobRequest::Episodes`] answer lists.
+pub const MAX_EPISODES_LISTED: u32 = 2000;
+
+/// Where a stored episode stands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum EpisodeArrival {
+    /// Every record stored and the cell's digest matched: it trains.
+    Complete,
+    /// Not complete, and records arrived in the last
+    /// [`ARRIVING_WITHIN_MS`]: the stream is in progress.
+    Arriving,
+    /// Not complete, nothing for a while, and its cell is offline: the
+    /// rest arrives from the cell's spool when it is back.
+    CellOffline,
+    /// Not complete, nothing for a while, its cell online: it was
+    /// interrupted (aborted at the cell, or its end is lost); kept, never
+    /// trained on.
+    Interrupted,
+}
+
+/// How recent an incomplete episode's last record must be for it to count
+/// as still arriving (10 s).
+pub const ARRIVING_WITHIN_MS: u64 = 10_000;
+
+impl EpisodeArrival {
+    /// Its stable name (`--json`, the fleet page).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EpisodeArrival::Complete => "complete",
+            EpisodeArrival::Arriving => "arriving",
+            EpisodeArrival::CellOffline => "cell_offline",
+            EpisodeArrival::Interrupted => "interrupted",
+        }
+    }
+
+    /// The state as a person reads it.
+    pub fn describe(self) -> &'static str {
+        match self {
+            EpisodeArrival::Complete => "yes",
+            EpisodeArrival::Arriving => "no: arriving",
+            EpisodeArrival::CellOffline => {
+                "no: its cell is offline; the rest comes when it is back"
+            }
+            EpisodeArrival::Interrupted => "no: interrupted (kept, not trained on)",
+        }
+    }
+}
+
+/// One stored episode, as the trainer lists it.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct EpisodeSummary {
+    /// The cell that recorded it.
+    pub cell: CellId,
+    /// Its number within the cell.
+    pub episode: u64,
+    /// The task taught (known once its start record is stored).
+    pub task: Option<TaskId>,
+    /// Who taught it.
+    pub operator: Option<String>,
+    /// When it started at the cell, ms since the Unix epoch.
+    pub started_unix_ms: Option<u64>,
+    /// Steps stored so far.
+    pub steps: u64,
+    /// Its length, once its end record is stored, ms.
+    pub duration_ms: Option<u64>,
+    /// Where it stands.
+    pub arrival: EpisodeArrival,
+    /// For a correction, what it corrects, in words (`push@3 (no
+    /// progress)`); `None` for a demonstration.
+    pub corrects: Option<String>,
 }
 
 /// Largest artifact chunk one reply carries (4 MiB).
@@ -514,7 +595,8 @@ impl JobRequest {
 
 impl WireMessage for JobRequest {
     const TAG: [u8; 4] = *b"VJRQ";
-    const VERSION: u16 = 1;
+    /// 2: `Episodes`.
+    const VERSION: u16 = 2;
 }
 
 /// The trainer's reply to a [`JobRequest`].
@@ -543,12 +625,14 @@ pub enum JobResponse {
         #[serde(with = "crate::byte_string")]
         bytes: Vec<u8>,
     },
+    /// For `Episodes`: newest first.
+    Episodes(Vec<EpisodeSummary>),
 }
 
 impl WireMessage for JobResponse {
     const TAG: [u8; 4] = *b"VJRS";
-    /// 2: [`JobStatus::publication`].
-    const VERSION: u16 = 2;
+    /// 2: [`JobStatus::publication`]. 3: `Episodes`.
+    const VERSION: u16 = 3;
 }
 
 #[cfg(test)]

@@ -554,7 +554,21 @@ pub enum RegistryRequest {
     /// Every version's playbacks of the model, per cell
     /// ([`RegistryResponse::FieldResults`]).
     FieldResults(ModelName),
+    /// The newest playbacks as the cells reported them, newest first
+    /// ([`RegistryResponse::Playbacks`]): what a fleet page shows as each
+    /// cell's last playback.
+    Playbacks {
+        /// Only this cell's.
+        cell: Option<CellId>,
+        /// Most playbacks wanted (the registry caps it at
+        /// [`MAX_PLAYBACKS_LISTED`]).
+        limit: u32,
+    },
 }
+
+/// Most playbacks one [`RegistryRequest::Playbacks`] answer lists, so that
+/// one reply stays small however long the fleet has run.
+pub const MAX_PLAYBACKS_LISTED: u32 = 1000;
 
 impl RegistryRequest {
     /// Whether carrying it out changes the registry (then it must be
@@ -575,8 +589,8 @@ impl RegistryRequest {
 
 impl WireMessage for RegistryRequest {
     const TAG: [u8; 4] = *b"VRRQ";
-    /// 2: a registration's lineage names its corrections.
-    const VERSION: u16 = 2;
+    /// 2: a registration's lineage names its corrections. 3: `Playbacks`.
+    const VERSION: u16 = 3;
 }
 
 /// The registry's reply to a [`RegistryRequest`].
@@ -634,12 +648,14 @@ pub enum RegistryResponse {
     ReportRecorded(String),
     /// For `FieldResults`: by version, then cell.
     FieldResults(Vec<FieldResults>),
+    /// For `Playbacks`: newest first.
+    Playbacks(Vec<PlaybackReport>),
 }
 
 impl WireMessage for RegistryResponse {
     const TAG: [u8; 4] = *b"VRRS";
-    /// 2: a version's lineage names its corrections.
-    const VERSION: u16 = 2;
+    /// 2: a version's lineage names its corrections. 3: `Playbacks`.
+    const VERSION: u16 = 3;
 }
 
 /// What an edge's replay guard remembers, persisted by the edge between

@@ -155,6 +155,23 @@ impl RegistryClient {
         }
     }
 
+    /// The newest `limit` playbacks, of `cell` or of every cell, newest
+    /// first.
+    pub async fn playbacks(
+        &self,
+        cell: Option<&CellId>,
+        limit: u32,
+    ) -> Result<Vec<PlaybackReport>, ClientError> {
+        let request = RegistryRequest::Playbacks {
+            cell: cell.cloned(),
+            limit,
+        };
+        match self.request(&request).await? {
+            RegistryResponse::Playbacks(playbacks) => Ok(playbacks),
+            other => Err(unexpected(other)),
+        }
+    }
+
     /// Every model, by name.
     pub async fn models(&self) -> Result<Vec<ModelSummary>, ClientError> {
         match self.request(&RegistryRequest::Models).await? {

@@ -3,8 +3,10 @@
 
 use crate::store::{Registry, RegistryError, now_unix_ms, parse};
 use sqlx::Row;
-use vtp_proto::ids::ModelName;
-use vtp_proto::registry::{FieldResults, PlaybackReport, RolloutId};
+use vtp_proto::ids::{CellId, ModelName};
+use vtp_proto::registry::{
+    FieldResults, MAX_PLAYBACKS_LISTED, ModelVersion, PlaybackReport, RolloutId,
+};
 
 /// What recording a playback report did.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -87,6 +89,45 @@ impl Registry {
                     reached_goal: row.get::<i64, _>(3) as u64,
                     corrected: row.get::<i64, _>(4) as u64,
                     last_unix_ms: row.get::<i64, _>(5) as u64,
+                })
+            })
+            .collect()
+    }
+
+    /// The newest `limit` playbacks (at most [`MAX_PLAYBACKS_LISTED`]), of
+    /// `cell` or of every cell, newest first by when the registry recorded
+    /// them (cells' clocks differ; each report is recorded once).
+    pub async fn playbacks(
+        &self,
+        cell: Option<&CellId>,
+        limit: u32,
+    ) -> Result<Vec<PlaybackReport>, RegistryError> {
+        let rows = sqlx::query(
+            "SELECT cell, model, version, started_unix_ms, steps, duration_ms, reached_goal,
+                    stop_kind, stop_reason, true_error_mm, corrected
+             FROM playbacks WHERE (?1 IS NULL OR cell = ?1)
+             ORDER BY recorded_unix_ms DESC, started_unix_ms DESC LIMIT ?2",
+        )
+        .bind(cell.map(|c| c.as_str().to_owned()))
+        .bind(i64::from(limit.min(MAX_PLAYBACKS_LISTED)))
+        .fetch_all(self.pool())
+        .await?;
+        rows.iter()
+            .map(|row| {
+                Ok(PlaybackReport {
+                    cell: parse("cell ID", &row.get::<String, _>(0))?,
+                    model: ModelVersion::new(
+                        parse("model name", &row.get::<String, _>(1))?,
+                        row.get::<i64, _>(2) as u32,
+                    ),
+                    started_unix_ms: row.get::<i64, _>(3) as u64,
+                    steps: row.get::<i64, _>(4) as u64,
+                    duration_ms: row.get::<i64, _>(5) as u64,
+                    reached_goal: row.get(6),
+                    stop_kind: row.get(7),
+                    stop_reason: row.get(8),
+                    true_error_mm: row.get::<Option<f64>, _>(9).map(|e| e as f32),
+                    corrected: row.get(10),
                 })
             })
             .collect()

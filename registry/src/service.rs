@@ -38,7 +38,6 @@
 use crate::IssuedOrder;
 use crate::store::{Registry, RegistryError};
 use crate::uploads::{Progress, UploadError, Uploads};
-use std::collections::BTreeSet;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -769,6 +768,9 @@ impl Serving {
             RegistryRequest::FieldResults(name) => {
                 RegistryResponse::FieldResults(registry.field_results(&name).await?)
             }
+            RegistryRequest::Playbacks { cell, limit } => {
+                RegistryResponse::Playbacks(registry.playbacks(cell.as_ref(), limit).await?)
+            }
             RegistryRequest::PublicKey => RegistryResponse::PublicKey(registry.public_key()),
             RegistryRequest::Artifact {
                 hash,
@@ -972,20 +974,9 @@ async fn resync_presence(
     keys: &Keys,
     stats: &ServiceStats,
 ) -> Result<(), ServiceError> {
-    let replies = session
-        .liveliness()
-        .get(keys.all_cells_alive())
-        .timeout(crate::client::REQUEST_TIMEOUT)
+    let present = vtp_bus::presence::cells_present(session, keys)
         .await
         .map_err(zenoh_error)?;
-    let mut present = BTreeSet::new();
-    while let Ok(reply) = replies.recv_async().await {
-        if let Ok(sample) = reply.result()
-            && let Some(cell) = keys.cell_of(sample.key_expr().as_str())
-        {
-            present.insert(cell);
-        }
-    }
     let known = registry.cells().await?;
     for status in &known {
         let online = present.contains(&status.cell);

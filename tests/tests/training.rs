@@ -10,7 +10,7 @@ use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::auth::Role;
 use vtp_proto::ids::CellId;
-use vtp_proto::jobs::{JobId, JobPhase, JobResponse, JobSpec, JobState};
+use vtp_proto::jobs::{EpisodeArrival, JobId, JobPhase, JobResponse, JobSpec, JobState};
 use vtp_proto::keys::Keys;
 use vtp_proto::{ContentHash, Model};
 use vtp_tests::TestFleet;
@@ -116,6 +116,26 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
     };
     // The later one trained on both demonstrations.
     assert_eq!(automatic[1].result.as_ref().unwrap().episodes, vec![0, 1]);
+    // An operator on another machine lists what the trainer holds (`vtp
+    // demos` without --data): newest first, both complete.
+    let listed = client.episodes(None, 10).await.unwrap();
+    let seen: Vec<_> = listed
+        .iter()
+        .map(|e| (e.cell.clone(), e.episode, e.arrival))
+        .collect();
+    assert_eq!(
+        seen,
+        vec![
+            (cell.clone(), 1, EpisodeArrival::Complete),
+            (cell.clone(), 0, EpisodeArrival::Complete)
+        ]
+    );
+    assert_eq!(listed[0].steps, 70);
+    assert_eq!(
+        client.episodes(None, 1).await.unwrap().len(),
+        1,
+        "the limit holds"
+    );
     // The rogue heard none of the 140 frames, and every answer to a list
     // (five in a row, each the first reply to arrive) was the trainer's.
     assert_eq!(

@@ -9,7 +9,8 @@ use vtp_auth::Identity;
 use vtp_bus::{AskError, decode};
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{
-    JobId, JobPhase, JobProgress, JobRequest, JobResponse, JobSpec, JobStatus, MAX_ARTIFACT_CHUNK,
+    EpisodeSummary, JobId, JobPhase, JobProgress, JobRequest, JobResponse, JobSpec, JobStatus,
+    MAX_ARTIFACT_CHUNK,
 };
 use vtp_proto::keys::Keys;
 use vtp_proto::wire::WireError;
@@ -153,6 +154,19 @@ impl TrainerClient {
             .await?
         {
             JobResponse::List(jobs) => Ok(jobs),
+            other => Err(ClientError::Unexpected(format!("{other:?}"))),
+        }
+    }
+
+    /// The newest `limit` episodes the trainer holds, of `cell` or of every
+    /// cell, newest first, each with where it stands.
+    pub async fn episodes(
+        &self,
+        cell: Option<CellId>,
+        limit: u32,
+    ) -> Result<Vec<EpisodeSummary>, ClientError> {
+        match self.request(&JobRequest::Episodes { cell, limit }).await? {
+            JobResponse::Episodes(episodes) => Ok(episodes),
             other => Err(ClientError::Unexpected(format!("{other:?}"))),
         }
     }

@@ -11,6 +11,7 @@ pub mod client;
 pub mod fit;
 pub mod gram;
 pub mod ingest;
+pub mod listing;
 pub mod pca;
 pub mod publish;
 pub mod queue;

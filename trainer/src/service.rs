@@ -198,6 +198,7 @@ impl Trainer {
             queryable,
             handle.clone(),
             (gate, request_errors.clone()),
+            (session.clone(), config.keys.clone()),
             shutdown.clone(),
         ));
         let registry_presence = if config.publish {
@@ -368,6 +369,7 @@ async fn serve_jobs(
     queryable: vtp_bus::serve::Requests,
     scheduler: SchedulerHandle,
     (mut gate, errors): (Gate, Arc<DecodeErrors>),
+    (session, keys): (Session, Keys),
     shutdown: CancellationToken,
 ) -> Result<(), ServiceError> {
     const WHAT: &str = "job request";
@@ -402,7 +404,7 @@ async fn serve_jobs(
                         {
                             *requested_by = signer.name.to_string();
                         }
-                        answer(&store, &scheduler, request).await
+                        answer(&store, &scheduler, (&session, &keys), request).await
                     }
                 }
             }
@@ -415,7 +417,34 @@ async fn serve_jobs(
     Ok(())
 }
 
-async fn answer(store: &Store, scheduler: &SchedulerHandle, request: JobRequest) -> JobResponse {
+/// The answer to [`JobRequest::Episodes`]: the store's episodes with where
+/// each stands, given which cells are online now.
+async fn list_episodes(
+    store: &Store,
+    session: &Session,
+    keys: &Keys,
+    cell: Option<CellId>,
+    limit: u32,
+) -> JobResponse {
+    let present = match vtp_bus::presence::cells_present(session, keys).await {
+        Ok(present) => present,
+        Err(error) => {
+            return JobResponse::Refused(format!("cannot see which cells are online: {error}"));
+        }
+    };
+    let now = vtp_auth::now_unix_ms();
+    match crate::listing::episodes(store, cell.as_ref(), limit, &present, now).await {
+        Ok(episodes) => JobResponse::Episodes(episodes),
+        Err(error) => JobResponse::Refused(error.to_string()),
+    }
+}
+
+async fn answer(
+    store: &Store,
+    scheduler: &SchedulerHandle,
+    (session, keys): (&Session, &Keys),
+    request: JobRequest,
+) -> JobResponse {
     let refused = |error: QueueError| JobResponse::Refused(error.to_string());
     match request {
         JobRequest::Submit { spec, requested_by } => {
@@ -471,6 +500,9 @@ async fn answer(store: &Store, scheduler: &SchedulerHandle, request: JobRequest)
             offset,
             max_bytes,
         } => artifact_chunk(store, scheduler, job, offset, max_bytes).await,
+        JobRequest::Episodes { cell, limit } => {
+            list_episodes(store, session, keys, cell, limit).await
+        }
     }
 }
 

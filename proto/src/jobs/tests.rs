@@ -60,7 +60,7 @@ fn request_golden_bytes() {
     assert_eq!(
         hex(&bytes),
         format!(
-            "564a52510100{}{CELL_TASK}{}{}{}{PAPER_TRAINING}{}{}",
+            "564a52510200{}{CELL_TASK}{}{}{}{PAPER_TRAINING}{}{}",
             "00",                   // Submit
             "010203ac02",           // Some([3, 300])
             "0202cdcc4c3f9a99993f", // Diversify [0.8, 1.2]
@@ -74,21 +74,28 @@ fn request_golden_bytes() {
     let others = [
         (
             JobRequest::Status(JobId(7)),
-            "564a52510100".to_owned() + "01" + "07",
+            "564a52510200".to_owned() + "01" + "07",
         ),
         (
             JobRequest::Cancel {
                 job: JobId(7),
                 requested_by: "bob".into(),
             },
-            "564a5251010002".to_owned() + "07" + "03626f62",
+            "564a5251020002".to_owned() + "07" + "03626f62",
         ),
         (
             JobRequest::List {
                 cell: Some(cell()),
                 include_finished: true,
             },
-            "564a5251010003".to_owned() + "01" + "0663656c6c2d31" + "01",
+            "564a5251020003".to_owned() + "01" + "0663656c6c2d31" + "01",
+        ),
+        (
+            JobRequest::Episodes {
+                cell: None,
+                limit: 300,
+            },
+            "564a5251020005".to_owned() + "00" + "ac02",
         ),
     ];
     for (request, expected) in others {
@@ -152,7 +159,7 @@ fn response_golden_bytes() {
     assert_eq!(
         hex(&bytes),
         format!(
-            "564a52530200{}{}{CELL_TASK}{}{PAPER_TRAINING}{}{}{}{}{}{}{}{}{}{result}{}{}",
+            "564a52530300{}{}{CELL_TASK}{}{PAPER_TRAINING}{}{}{}{}{}{}{}{}{}{result}{}{}",
             "01",               // Status
             "0c",               // job 12
             "00003232",         // all episodes, no lighting, N, hidden
@@ -201,15 +208,42 @@ fn response_golden_bytes() {
     }
 
     let others = [
-        (JobResponse::Submitted(JobId(12)), "564a52530200000c"),
-        (JobResponse::Cancelled(JobId(12)), "564a52530200020c"),
+        (JobResponse::Submitted(JobId(12)), "564a52530300000c"),
+        (JobResponse::Cancelled(JobId(12)), "564a52530300020c"),
         (
             JobResponse::List(vec![]),
-            concat!("564a52530200", "03", "00"),
+            concat!("564a52530300", "03", "00"),
         ),
         (
             JobResponse::Refused("no".into()),
-            concat!("564a52530200", "04", "026e6f"),
+            concat!("564a52530300", "04", "026e6f"),
+        ),
+        (
+            JobResponse::Episodes(vec![EpisodeSummary {
+                cell: cell(),
+                episode: 3,
+                task: Some(task()),
+                operator: Some("ada".into()),
+                started_unix_ms: Some(1_700_000_000_000),
+                steps: 300,
+                duration_ms: None,
+                arrival: EpisodeArrival::CellOffline,
+                corrects: None,
+            }]),
+            concat!(
+                "564a52530300",
+                "06",             // Episodes
+                "01",             // one
+                "0663656c6c2d31", // cell-1
+                "03",             // episode 3
+                "010470757368",   // Some(push)
+                "0103616461",     // Some("ada")
+                "0180d095ffbc31", // started
+                "ac02",           // 300 steps
+                "00",             // no duration yet
+                "02",             // cell offline
+                "00"              // a demonstration
+            ),
         ),
     ];
     for (response, expected) in others {

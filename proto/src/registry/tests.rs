@@ -243,7 +243,7 @@ fn replay_guard_state_golden_bytes() {
 
 #[test]
 fn request_golden_bytes() {
-    let h = "565252510200";
+    let h = "565252510300";
     let requests = [
         (RegistryRequest::Models, format!("{h}00")),
         (
@@ -372,6 +372,20 @@ fn request_golden_bytes() {
             RegistryRequest::FieldResults("push".parse().unwrap()),
             format!("{h}120470757368"),
         ),
+        (
+            RegistryRequest::Playbacks {
+                cell: Some(cell()),
+                limit: 300,
+            },
+            format!("{h}1301{CELL}ac02"),
+        ),
+        (
+            RegistryRequest::Playbacks {
+                cell: None,
+                limit: 1,
+            },
+            format!("{h}130001"),
+        ),
     ];
     for (request, expected) in requests {
         round_trip(&request, &expected);
@@ -380,7 +394,7 @@ fn request_golden_bytes() {
 
 #[test]
 fn response_golden_bytes() {
-    let h = "565252530200";
+    let h = "565252530300";
     let rollout = RolloutStatus {
         id: RolloutId(4),
         kind: RolloutKind::Rollout,
@@ -521,6 +535,21 @@ fn response_golden_bytes() {
                 last_unix_ms: 1_700_000_000_000,
             }]),
             format!("{h}100103{CELL}050401{T0}"),
+        ),
+        (
+            RegistryResponse::Playbacks(vec![PlaybackReport {
+                cell: cell(),
+                model: push(3),
+                started_unix_ms: 1_700_000_000_000,
+                steps: 40,
+                duration_ms: 1333,
+                reached_goal: true,
+                stop_kind: "x".into(),
+                stop_reason: "y".into(),
+                true_error_mm: None,
+                corrected: false,
+            }]),
+            format!("{h}1101{CELL}{PUSH_3}{T0}28b50a01017801790000"),
         ),
     ];
     for (response, expected) in responses {
