@@ -5,6 +5,7 @@
 
 mod bench;
 mod cell_args;
+mod dashboard_cmd;
 mod demo;
 mod demos_cmd;
 mod eval_cmd;
@@ -231,6 +232,16 @@ enum Command {
     Rollback(registry_cmd::RollbackArgs),
     /// What ran where (and when, with --at).
     History(registry_cmd::HistoryArgs),
+    /// Serve a live, read-only web page of the fleet: cells (online,
+    /// version, last playback, success per version), rollouts with each
+    /// cell's state, the training queue with progress, recent
+    /// demonstrations and the history. It updates itself as things happen;
+    /// changes stay with the CLI. In a fleet with an authority, give it a
+    /// viewer's identity (`vtp pki issue --role viewer --name NAME`).
+    ///
+    /// Example: vtp dashboard --identity DIR (its bundle), then open
+    /// http://127.0.0.1:8080/
+    Dashboard(dashboard_cmd::DashboardArgs),
     /// Register a model file (--file) or a trainer job's model (--job) as
     /// the next version of a model.
     Register(registry_cmd::RegisterArgs),
@@ -477,6 +488,7 @@ fn main() -> anyhow::Result<()> {
         Command::Rollout(args) => registry_cmd::rollout(&args),
         Command::Rollback(args) => registry_cmd::rollback(&args),
         Command::History(args) => registry_cmd::history(&args),
+        Command::Dashboard(args) => dashboard_cmd::dashboard(&args),
         Command::Register(args) => registry_cmd::register(&args),
         Command::Sim { command } => match command {
             SimCommand::Snapshot {
