@@ -29,7 +29,7 @@ mod tables;
 mod targets;
 
 use anyhow::{Context, Result, bail};
-use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use crate::progress::{Bars, Progress};
 use rows::{LampsName, Lighting, NamedStart, Row, RowKind};
 use serde::Serialize;
 use services::{IngestCounts, Services, start_services};
@@ -156,17 +156,6 @@ struct Summary {
     fleet_playback: Vec<Row>,
 }
 
-fn bar_style() -> ProgressStyle {
-    ProgressStyle::with_template("{prefix:>12} [{bar:30}] {percent:>3}% {msg}")
-        .expect("a valid template")
-}
-
-fn spinner(progress: &MultiProgress, prefix: &str) -> ProgressBar {
-    let bar = progress.add(ProgressBar::new_spinner().with_prefix(prefix.to_owned()));
-    bar.enable_steady_tick(Duration::from_millis(100));
-    bar
-}
-
 pub fn run(args: &DemoArgs) -> Result<()> {
     let runtime = crate::service_cmd::runtime()?;
     let summary = runtime.block_on(demo(args))?;
@@ -180,16 +169,12 @@ pub fn run(args: &DemoArgs) -> Result<()> {
 
 async fn demo(args: &DemoArgs) -> Result<Summary> {
     let started = Instant::now();
-    let progress = if args.json {
-        MultiProgress::with_draw_target(indicatif::ProgressDrawTarget::hidden())
-    } else {
-        MultiProgress::new()
-    };
+    let progress = Bars::new(args.json);
     clear_data(&args.data)?;
     let mut services = start_services(&args.data).await?;
     let task: TaskId = "push".parse()?;
     let mut teaching_paths = teach_demonstrations(&services, &task, &progress).await?;
-    let stream_bar = spinner(&progress, "streaming");
+    let stream_bar = progress.spinner("streaming");
     wait_for_demonstrations(
         services.trainer.store(),
         &services.cells[0].id,
@@ -251,10 +236,9 @@ fn clear_data(data: &Path) -> Result<()> {
 async fn teach_demonstrations(
     services: &Services,
     task: &TaskId,
-    progress: &MultiProgress,
+    progress: &Bars,
 ) -> Result<Vec<Vec<[f32; 2]>>> {
-    let teach_bar = progress.add(ProgressBar::new(2).with_prefix("teaching"));
-    teach_bar.set_style(bar_style());
+    let teach_bar = progress.bar("teaching", 2);
     let cell = &services.cells[0];
     let mut paths = Vec::new();
     for (index, start) in scenario::DEMONSTRATION_STARTS.iter().enumerate() {
@@ -304,7 +288,7 @@ async fn train_models(
     cell: &CellId,
     task: &TaskId,
     data: &Path,
-    progress: &MultiProgress,
+    progress: &Bars,
 ) -> Result<Vec<TrainedModel>> {
     let gammas = vec![0.8, 0.9, 1.1, 1.2];
     let plans: Vec<(&str, ModelRole, Option<Vec<u64>>, LightingMeasure)> = vec![
@@ -351,10 +335,9 @@ async fn train_with_bar(
     name: &str,
     role: ModelRole,
     data: &Path,
-    progress: &MultiProgress,
+    progress: &Bars,
 ) -> Result<TrainedModel> {
-    let bar = progress.add(ProgressBar::new(1000).with_prefix(name.to_owned()));
-    bar.set_style(bar_style());
+    let bar = progress.bar(name, 1000);
     let trained = train(client, spec, name, role, data, &bar).await?;
     bar.finish_with_message(format!(
         "PCA {:.2} s, BPM {:.2} s, {} epochs",
@@ -370,9 +353,9 @@ async fn roll_out_first(
     name: &ModelName,
     task: &TaskId,
     both: &mut TrainedModel,
-    progress: &MultiProgress,
+    progress: &Bars,
 ) -> Result<ModelVersion> {
-    let fleet_bar = spinner(progress, "fleet");
+    let fleet_bar = progress.spinner("fleet");
     fleet_bar.set_message("registering push@1");
     let v1 = register(&mut services.fleet, name, task, both).await?;
     fleet_bar.set_message(format!("canary rollout of {v1}: cell-1, then cell-2"));
@@ -413,7 +396,7 @@ async fn play_series(
     services: &Services,
     models: &[TrainedModel],
     quick: bool,
-    progress: &MultiProgress,
+    progress: &Bars,
 ) -> Result<PlaybackTables> {
     let cell = &services.cells[0];
     let mut starts: Vec<(NamedStart, StartPose, usize)> = scenario::DEMONSTRATION_STARTS
@@ -437,8 +420,7 @@ async fn play_series(
         .collect();
     let lamps = [LampsName::Original, LampsName::Darker];
     let total = starts.len() * 2 + spread.len() + lighting_models.len() * lamps.len() + trust.len();
-    let play_bar = progress.add(ProgressBar::new(total as u64).with_prefix("playback"));
-    play_bar.set_style(bar_style());
+    let play_bar = progress.bar("playback", total as u64);
     // Cell 1 plays what its agent activated, held for the whole series.
     let lease = services.fleet.lease(&cell.id)?;
     let both = lease.model.model.clone();
@@ -476,6 +458,7 @@ async fn play_series(
             &replayed,
         ));
         play_bar.inc(2);
+        play_bar.set_message("from the demonstrations' starts");
     }
     let mut spread_rows = Vec::new();
     for (start, inside) in spread {
@@ -491,6 +474,7 @@ async fn play_series(
             &played,
         ));
         play_bar.inc(1);
+        play_bar.set_message("from starts across the demonstrations' range");
     }
     let mut trust_rows = Vec::new();
     for start in trust {
@@ -502,6 +486,7 @@ async fn play_series(
             &played,
         ));
         play_bar.inc(1);
+        play_bar.set_message("from starts it must refuse (trust)");
     }
     let mut lighting = Vec::new();
     for trained in lighting_models {
@@ -514,9 +499,10 @@ async fn play_series(
                 &played,
             ));
             play_bar.inc(1);
+            play_bar.set_message("under other lamps");
         }
     }
-    play_bar.finish_with_message("done");
+    play_bar.finish_with_message(format!("{total} playbacks"));
     drop(lease);
     Ok(PlaybackTables {
         demonstration_starts,
@@ -545,9 +531,9 @@ async fn fleet_story(
     task: &TaskId,
     v1: &ModelVersion,
     data: &Path,
-    progress: &MultiProgress,
+    progress: &Bars,
 ) -> Result<FleetStory> {
-    let story_bar = spinner(progress, "fleet story");
+    let story_bar = progress.spinner("fleet story");
     story_bar.set_message("teaching a demonstration on cell-2");
     let cell2 = services.cells[1].id.clone();
     let teaching_path = {
@@ -699,7 +685,7 @@ async fn train(
     name: &str,
     role: ModelRole,
     data: &Path,
-    bar: &ProgressBar,
+    bar: &Progress,
 ) -> Result<TrainedModel> {
     let lighting = Lighting::of(&spec.lighting);
     let job = client.submit(spec.clone(), fleet::OPERATOR).await?;

@@ -4,7 +4,7 @@
 use crate::model_cmd;
 use crate::sim_cmd::{numbers, two_or_three};
 use anyhow::{Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::progress::Bars;
 use vtp_edge::evaluation::{Evaluation, EvaluationConfig, StartPose, TargetPose, evaluate_model};
 use vtp_edge::scenario::{STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
 use vtp_sim::lamps::Lamps;
@@ -92,14 +92,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         })
         .collect::<Result<_>>()?;
     let (model, hash, _) = model_cmd::load_file_or_version(&args.model, &args.bus)?;
-    let bar = if args.json {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new((starts.len() * lamp_sets.len()) as u64)
-    };
-    bar.set_style(ProgressStyle::with_template(
-        "evaluating [{bar:30}] {pos}/{len} {msg}",
-    )?);
+    let total = starts.len() * lamp_sets.len();
+    let bar = Bars::new(args.json).bar("evaluating", total as u64);
     let mut rows: Vec<(String, Evaluation)> = Vec::new();
     for (lamps_name, lamps) in &lamp_sets {
         for start in &starts {
@@ -107,11 +101,15 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             config.playback.max_steps = (args.max_seconds * 30.0).max(1.0) as u64;
             let evaluation = evaluate_model(&model, *start, &config)?;
             bar.inc(1);
-            bar.set_message(format!("{:.2} mm", evaluation.positional_error_mm));
+            bar.set_message(format!(
+                "{} of {total} starts, the last {:.2} mm from the goal",
+                rows.len() + 1,
+                evaluation.positional_error_mm
+            ));
             rows.push((lamps_name.clone(), evaluation));
         }
     }
-    bar.finish_and_clear();
+    bar.finish_with_message(format!("{total} playbacks"));
     let terminated = rows.iter().filter(|(_, e)| e.terminated).count();
     let false_successes = rows.iter().filter(|(_, e)| e.false_success()).count();
     // Failing playbacks not stopped within 3 s of their closest view.

@@ -2,7 +2,7 @@
 //! code the trainer service runs.
 
 use anyhow::{Context, Result, bail};
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::progress::Bars;
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use vtp_edge::spool::EpisodeReader;
@@ -104,16 +104,21 @@ pub fn fit(args: &FitArgs<'_>) -> Result<()> {
         lighting,
         ..FitConfig::default()
     };
-    let bar = ProgressBar::new(config.bpm.max_epochs as u64).with_style(
-        ProgressStyle::with_template("BPM {bar:30} epoch {pos} {msg}").expect("valid template"),
-    );
+    let bar = Bars::new(false).bar("fitting", config.bpm.max_epochs as u64);
+    bar.set_message("principal components");
     let outcome = fit_model(image, &demonstrations, &config, &mut |report| {
         bar.set_position(report.epoch as u64);
-        bar.set_message(format!("residual {:.4}", report.residual));
+        bar.set_message(format!(
+            "training the network, epoch {}, residual {:.2e}",
+            report.epoch, report.residual
+        ));
         ControlFlow::Continue(())
     })
     .context("fitting failed")?;
-    bar.finish_and_clear();
+    bar.finish_with_message(format!(
+        "{} epochs ({})",
+        outcome.model.training.epochs, outcome.model.training.stop_reason
+    ));
     let bytes = outcome.model.encode();
     vtp_files::write_atomically(args.out, &bytes, vtp_files::Access::Shared)?;
     let training = &outcome.model.training;

@@ -17,6 +17,7 @@ mod pca_cmd;
 mod pki_cmd;
 mod play_cmd;
 mod process;
+mod progress;
 mod registry_cmd;
 mod robot_cmd;
 mod service_cmd;

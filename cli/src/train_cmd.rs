@@ -4,7 +4,7 @@
 use crate::fit_cmd::Lighting;
 use crate::service_cmd::BusArgs;
 use anyhow::{Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::progress::Bars;
 use std::path::{Path, PathBuf};
 use vtp_bus::BusMode;
 use vtp_proto::LightingMeasure;
@@ -137,46 +137,25 @@ pub fn train(args: &TrainArgs) -> Result<()> {
 /// through trainer restarts; fetches its model into `out`; reports; fails
 /// if the job did not succeed.
 async fn follow(trainer: &TrainerClient, job: JobId, out: Option<&Path>, json: bool) -> Result<()> {
-    let bar = if json {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(1000)
-    };
-    bar.set_style(ProgressStyle::with_template(
-        "job {prefix} [{bar:30}] {percent:>3}% {msg}",
-    )?);
-    bar.set_prefix(job.0.to_string());
+    let bars = Bars::new(json);
+    let bar = bars.bar(&format!("job {}", job.0), 1000);
     bar.set_message("queued");
     let status = trainer
         .follow(job, |notice| match notice {
             WaitNotice::Progress(report) => {
                 bar.set_position((report.fraction * 1000.0) as u64);
-                let mut message = report.phase.to_string();
-                if let Some(epoch) = report.epoch {
-                    message += &format!(" epoch {epoch}");
-                }
-                if let Some(residual) = report.residual {
-                    message += &format!(" residual {residual:.2e}");
-                }
-                if let Some(eta) = report.eta_seconds {
-                    message += &format!(" eta <= {eta:.0} s");
-                }
-                bar.set_message(message);
+                bar.set_message(progress_words(report));
             }
-            WaitNotice::Unreachable(error) => bar.suspend(|| {
-                eprintln!(
-                    "job {}: the trainer does not answer ({error}); still waiting: the job stays in its queue (Ctrl-C stops waiting, `vtp jobs --watch {}` follows it again)",
-                    job.0, job.0
-                )
-            }),
-            WaitNotice::Back => {
-                bar.suspend(|| eprintln!("job {}: the trainer answers again", job.0))
-            }
+            WaitNotice::Unreachable(error) => bar.note(&format!(
+                "job {}: the trainer does not answer ({error}); still waiting: the job stays in its queue (Ctrl-C stops waiting, `vtp jobs --watch {}` follows it again)",
+                job.0, job.0
+            )),
+            WaitNotice::Back => bar.note(&format!("job {}: the trainer answers again", job.0)),
         })
         .await?;
-    bar.finish_and_clear();
+    bar.finish_with_message(status.state.to_string());
     let written = match (out, &status.result) {
-        (Some(out), Some(_)) => Some((out.to_owned(), fetch(trainer, job, out, json).await?)),
+        (Some(out), Some(_)) => Some((out.to_owned(), fetch(trainer, job, out, &bars).await?)),
         _ => None,
     };
     report(&status, written.as_ref(), json)?;
@@ -191,23 +170,34 @@ async fn follow(trainer: &TrainerClient, job: JobId, out: Option<&Path>, json: b
     Ok(())
 }
 
+/// A progress report in words: the phase, BPM's epoch and residual, and
+/// the bound on the time left (BPM may converge sooner: it is a bound,
+/// not a forecast, and says so).
+pub fn progress_words(report: &vtp_proto::jobs::JobProgress) -> String {
+    let mut words = report.phase.to_string();
+    if let Some(epoch) = report.epoch {
+        words += &format!(", epoch {epoch}");
+    }
+    if let Some(residual) = report.residual {
+        words += &format!(", residual {residual:.2e}");
+    }
+    if let Some(eta) = report.eta_seconds {
+        words += &format!(", at most {:.0} s more", eta.ceil());
+    }
+    words
+}
+
 /// Fetches a finished job's model into `out` with a progress bar; its size.
-async fn fetch(trainer: &TrainerClient, job: JobId, out: &Path, json: bool) -> Result<u64> {
-    let bar = if json {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(0)
-    };
-    bar.set_style(ProgressStyle::with_template(
-        "model [{bar:30}] {bytes}/{total_bytes}",
-    )?);
+async fn fetch(trainer: &TrainerClient, job: JobId, out: &Path, bars: &Bars) -> Result<u64> {
+    let bar = bars.bar("model", 0);
+    bar.set_message("fetching");
     let size = trainer
         .download(job, out, |done, total| {
             bar.set_length(total);
             bar.set_position(done);
         })
         .await?;
-    bar.finish_and_clear();
+    bar.finish_with_message(format!("{size} bytes fetched"));
     Ok(size)
 }
 
@@ -316,7 +306,7 @@ pub fn jobs(args: &JobsArgs) -> Result<()> {
                         .map_or(String::new(), |error| format!(" ({error})"))
                 );
             }
-            let size = fetch(&trainer, JobId(job), out, args.json).await?;
+            let size = fetch(&trainer, JobId(job), out, &Bars::new(args.json)).await?;
             session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
             report(&status, Some(&(out.to_owned(), size)), args.json)?;
             return Ok(());
