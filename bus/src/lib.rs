@@ -24,6 +24,7 @@ pub mod presence;
 pub mod ratelog;
 pub mod secure;
 pub mod serve;
+pub mod words;
 
 pub use ratelog::{REFUSAL_LOG_INTERVAL, RateLimitedLog};
 
@@ -221,15 +222,18 @@ impl BusConfig {
                 BusError::Config(format!(
                     "{}: {} (a Zenoh JSON5 configuration file)",
                     path.display(),
-                    first_line(&error.to_string())
+                    words::config_failure(&error.to_string())
                 ))
             })?,
             None => zenoh::Config::default(),
         };
         let set = |config: &mut zenoh::Config, key: &str, value: String| {
-            config
-                .insert_json5(key, &value)
-                .map_err(|error| BusError::Config(format!("{key} = {value}: {error}")))
+            config.insert_json5(key, &value).map_err(|error| {
+                BusError::Config(format!(
+                    "{key} = {value}: {}",
+                    words::config_failure(&error.to_string())
+                ))
+            })
         };
         set(&mut config, "mode", self.mode.as_json().into())?;
         set(
@@ -296,16 +300,6 @@ fn path_string(path: &std::path::Path) -> String {
     format!("\"{}\"", text.replace('\\', "\\\\").replace('"', "\\\""))
 }
 
-/// Zenoh's errors carry their source location (` at /path/file.rs:N.`)
-/// and sometimes more lines: a person needs the first sentence.
-fn first_line(text: &str) -> &str {
-    let line = text.lines().next().unwrap_or(text);
-    match line.find(" at /") {
-        Some(at) => line[..at].trim_end(),
-        None => line,
-    }
-}
-
 fn serde_json_list(items: &[String]) -> String {
     let quoted: Vec<String> = items
         .iter()
@@ -319,9 +313,7 @@ fn serde_json_list(items: &[String]) -> String {
 pub enum BusError {
     #[error("Zenoh configuration: {0}")]
     Config(String),
-    #[error(
-        "cannot open a Zenoh session ({0}); check that the listen endpoint is free and the connect endpoint reachable"
-    )]
+    #[error("cannot open a Zenoh session: {0}")]
     Open(String),
     #[error("no free loopback port: {0}")]
     NoPort(std::io::Error),
@@ -333,7 +325,7 @@ pub enum BusError {
 pub async fn open(config: &BusConfig) -> Result<Session, BusError> {
     zenoh::open(config.zenoh_config()?)
         .await
-        .map_err(|error| BusError::Open(first_line(&error.to_string()).to_owned()))
+        .map_err(|error| BusError::Open(words::open_failure(&error.to_string())))
 }
 
 /// A loopback TCP endpoint on a port that was free a moment ago: the OS

@@ -28,8 +28,8 @@ mod services;
 mod tables;
 mod targets;
 
-use anyhow::{Context, Result, bail};
 use crate::progress::{Bars, Progress};
+use anyhow::{Context, Result, bail};
 use rows::{LampsName, Lighting, NamedStart, Row, RowKind};
 use serde::Serialize;
 use services::{IngestCounts, Services, start_services};

@@ -2,9 +2,9 @@
 //! person chooses, scored against the simulator's ground truth.
 
 use crate::model_cmd;
+use crate::progress::Bars;
 use crate::sim_cmd::{numbers, two_or_three};
 use anyhow::{Context, Result};
-use crate::progress::Bars;
 use vtp_edge::evaluation::{Evaluation, EvaluationConfig, StartPose, TargetPose, evaluate_model};
 use vtp_edge::scenario::{STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
 use vtp_sim::lamps::Lamps;

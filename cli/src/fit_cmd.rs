@@ -1,8 +1,8 @@
 //! `vtp fit`: a model from spooled episodes, at the cell, with the library
 //! code the trainer service runs.
 
-use anyhow::{Context, Result, bail};
 use crate::progress::Bars;
+use anyhow::{Context, Result, bail};
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use vtp_edge::spool::EpisodeReader;

@@ -201,7 +201,10 @@ mod tests {
             shape("training the network, epoch 12, residual 1.5e-3"),
             shape("training the network, epoch 130, residual 9.1e-4")
         );
-        assert_ne!(shape("principal components"), shape("training the network, epoch 1"));
+        assert_ne!(
+            shape("principal components"),
+            shape("training the network, epoch 1")
+        );
     }
 
     #[test]
@@ -212,11 +215,17 @@ mod tests {
             position: 455,
             ..Plain::default()
         };
-        assert_eq!(plain.line("training the network"), "job 3:  45 % training the network");
+        assert_eq!(
+            plain.line("training the network"),
+            "job 3:  45 % training the network"
+        );
         let spinner = Plain {
             label: "streaming".into(),
             ..Plain::default()
         };
-        assert_eq!(spinner.line("1 of 2 complete"), "streaming: 1 of 2 complete");
+        assert_eq!(
+            spinner.line("1 of 2 complete"),
+            "streaming: 1 of 2 complete"
+        );
     }
 }

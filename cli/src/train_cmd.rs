@@ -2,9 +2,9 @@
 //! Zenoh network.
 
 use crate::fit_cmd::Lighting;
+use crate::progress::Bars;
 use crate::service_cmd::BusArgs;
 use anyhow::{Context, Result};
-use crate::progress::Bars;
 use std::path::{Path, PathBuf};
 use vtp_bus::BusMode;
 use vtp_proto::LightingMeasure;

@@ -642,9 +642,18 @@ fn a_request_nobody_answers_says_what_happened() {
             "--connect",
             &nowhere,
         ]),
-        &["cannot open a Zenoh session", "Unable to connect"],
+        &[
+            "cannot open a Zenoh session",
+            "nothing answers at",
+            "is running there",
+        ],
     );
     assert!(!text.contains("within 30"), "{text}");
+    // One sentence, not Zenoh's types and source files.
+    assert!(
+        !text.contains("Single(") && !text.contains(".rs:"),
+        "{text}"
+    );
     // A registry there, but no trainer: nothing serves the jobs key.
     let registry_data = directory.path().join("registry");
     let mut registry = service(
