@@ -24,6 +24,7 @@ mod service_cmd;
 mod sim_cmd;
 mod teach_cmd;
 mod train_cmd;
+mod when;
 
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
@@ -231,7 +232,9 @@ enum Command {
     Rollout(registry_cmd::RolloutArgs),
     /// Put a cell (--cell) or a whole rollout (--rollout) back.
     Rollback(registry_cmd::RollbackArgs),
-    /// What ran where (and when, with --at).
+    /// What ran where: every deployment order and what became of it, in
+    /// local time; --cell, --since and --until narrow it, --at shows what
+    /// ran at one moment.
     History(registry_cmd::HistoryArgs),
     /// Serve a live, read-only web page of the fleet: cells (online,
     /// version, last playback, success per version), rollouts with each

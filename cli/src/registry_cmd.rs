@@ -97,9 +97,17 @@ pub struct HistoryArgs {
     /// Only this cell.
     #[arg(long)]
     cell: Option<String>,
-    /// Only what ran at this moment (ms since the Unix epoch).
-    #[arg(long, value_name = "UNIX_MS")]
+    /// Only what ran at this moment: 2026-12-18T14:35 (local time),
+    /// 2026-12-18T14:35:02+01:00, 2h (ago) or ms since the Unix epoch.
+    #[arg(long, value_name = "WHEN", value_parser = crate::when::parse)]
     at: Option<u64>,
+    /// Only what entered its state at or after this time (same forms as
+    /// --at: `--since 1d` is the last day).
+    #[arg(long, value_name = "WHEN", value_parser = crate::when::parse)]
+    since: Option<u64>,
+    /// Only what entered its state at or before this time.
+    #[arg(long, value_name = "WHEN", value_parser = crate::when::parse)]
+    until: Option<u64>,
     #[command(flatten)]
     fleet: FleetArgs,
 }
@@ -515,6 +523,11 @@ pub fn history(args: &HistoryArgs) -> Result<()> {
         let rollouts = r.rollouts(false).await?;
         Ok((records, rollouts))
     })?;
+    let records: Vec<_> = records
+        .into_iter()
+        .filter(|d| args.since.is_none_or(|since| d.since_unix_ms >= since))
+        .filter(|d| args.until.is_none_or(|until| d.since_unix_ms <= until))
+        .collect();
     if args.fleet.json {
         println!("{}", serde_json::to_string_pretty(&records)?);
         return Ok(());

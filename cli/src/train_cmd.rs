@@ -154,6 +154,29 @@ async fn follow(trainer: &TrainerClient, job: JobId, out: Option<&Path>, json: b
         })
         .await?;
     bar.finish_with_message(status.state.to_string());
+    // A trainer that publishes registers the model a moment later: wait
+    // for it, so that the report says which version it became.
+    let status = if matches!(status.publication, Some(Publication::Pending { .. })) {
+        let registry = bars.spinner("registry");
+        let settled = trainer
+            .until_published(job, PUBLICATION_WAIT, |pending| {
+                registry.set_message(format!("the model is {pending}"))
+            })
+            .await?;
+        registry.finish_with_message(match &settled.publication {
+            Some(Publication::Pending { .. }) => format!(
+                "still pending after {} s; `vtp jobs --watch {}` follows it",
+                PUBLICATION_WAIT.as_secs(),
+                job.0
+            ),
+            Some(Publication::Registered(version)) => format!("registered as {version}"),
+            Some(publication) => publication.to_string(),
+            None => "not published".into(),
+        });
+        settled
+    } else {
+        status
+    };
     let written = match (out, &status.result) {
         (Some(out), Some(_)) => Some((out.to_owned(), fetch(trainer, job, out, &bars).await?)),
         _ => None,
@@ -169,6 +192,10 @@ async fn follow(trainer: &TrainerClient, job: JobId, out: Option<&Path>, json: b
     }
     Ok(())
 }
+
+/// How long `vtp train --wait` and `vtp jobs --watch` wait for a finished
+/// job's model to be registered before they report it as pending.
+const PUBLICATION_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
 
 /// A progress report in words: the phase, BPM's epoch and residual, and
 /// the bound on the time left (BPM may converge sooner: it is a bound,

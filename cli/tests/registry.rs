@@ -185,6 +185,15 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
             .all(|line| line.contains("T") && !line.contains("179")),
         "times as ISO dates, not unix milliseconds: {table}"
     );
+    // Narrowed by time, in the forms a person writes.
+    let recent = json(&with(&["history", "--since", "1h", "--json"], &bob));
+    assert_eq!(recent.as_array().unwrap().len(), 1, "{recent}");
+    let old = json(&with(&["history", "--until", "1d", "--json"], &bob));
+    assert_eq!(old, serde_json::json!([]), "nothing ran a day ago: {old}");
+    refused(
+        &with(&["history", "--since", "yesterday"], &bob),
+        &["is not a time", "2h"],
+    );
     let models = json(&with(&["model", "show", "push@1", "--json"], &bob));
     assert_eq!(
         models["created_by"], "ada",

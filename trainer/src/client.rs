@@ -10,7 +10,7 @@ use vtp_bus::{AskError, decode};
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{
     EpisodeSummary, JobId, JobPhase, JobProgress, JobRequest, JobResponse, JobSpec, JobStatus,
-    MAX_ARTIFACT_CHUNK,
+    MAX_ARTIFACT_CHUNK, Publication,
 };
 use vtp_proto::keys::Keys;
 use vtp_proto::wire::WireError;
@@ -254,6 +254,38 @@ impl TrainerClient {
             if status.state.is_finished() {
                 return Ok(status);
             }
+        }
+    }
+
+    /// Waits until a finished job's model is registered or refused by the
+    /// registry (a trainer that publishes registers it a moment after the
+    /// job ends, later if the registry is out of reach), at most `limit`;
+    /// `on_pending` sees each new pending state on the way. The status it
+    /// ended with, which may still be pending at the limit.
+    pub async fn until_published(
+        &self,
+        job: JobId,
+        limit: Duration,
+        mut on_pending: impl FnMut(&Publication),
+    ) -> Result<JobStatus, ClientError> {
+        let deadline = tokio::time::Instant::now() + limit;
+        let mut last_seen: Option<Publication> = None;
+        loop {
+            let status = self.status(job).await?;
+            match &status.publication {
+                Some(pending @ Publication::Pending { .. }) => {
+                    if last_seen.as_ref() != Some(pending) {
+                        on_pending(pending);
+                        last_seen = Some(pending.clone());
+                    }
+                }
+                _ => return Ok(status),
+            }
+            if tokio::time::Instant::now() >= deadline {
+                return Ok(status);
+            }
+            tokio::time::sleep(WAIT_POLL_INTERVAL.min(deadline - tokio::time::Instant::now()))
+                .await;
         }
     }
 
