@@ -8,6 +8,7 @@ mod cell_args;
 mod dashboard_cmd;
 mod demo;
 mod demos_cmd;
+mod doctor_cmd;
 mod eval_cmd;
 mod fit_cmd;
 mod fleet_wait;
@@ -186,6 +187,14 @@ enum Command {
         #[command(subcommand)]
         command: ModelCommand,
     },
+    /// Check a cell's pieces before its first demonstration, each finding
+    /// with what to fix: the controller (reachable, MXT packet size, alarm,
+    /// pose inside reach, round trip; NULL packets only, the arm does not
+    /// move), the camera (opens, frame size, grey levels, frame rate), the
+    /// clock and the spool's disk. Exits 1 if a check failed.
+    ///
+    /// Example: vtp doctor --controller 192.168.0.20:10000 --camera 0
+    Doctor(doctor_cmd::DoctorArgs),
     /// Drive the robot by hand over MXT real-time external control (the
     /// RV-1A's CR1 controller, or `vtp sim controller`).
     Robot {
@@ -493,6 +502,7 @@ fn main() -> anyhow::Result<()> {
         Command::Rollback(args) => registry_cmd::rollback(&args),
         Command::History(args) => registry_cmd::history(&args),
         Command::Dashboard(args) => dashboard_cmd::dashboard(&args),
+        Command::Doctor(args) => doctor_cmd::doctor(&args),
         Command::Register(args) => registry_cmd::register(&args),
         Command::Sim { command } => match command {
             SimCommand::Snapshot {

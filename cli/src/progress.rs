@@ -181,12 +181,13 @@ impl Progress {
         }
     }
 
-    /// Prints a line of its own without breaking the bar.
+    /// Prints a line of its own on stderr without breaking the bar; also
+    /// when quiet (`--json` keeps stdout for JSON, and a note is news, not
+    /// progress).
     pub fn note(&self, line: &str) {
         match &self.bar {
             Some(bar) => bar.suspend(|| eprintln!("{line}")),
-            None if self.plain.is_some() => eprintln!("{line}"),
-            None => {}
+            None => eprintln!("{line}"),
         }
     }
 }

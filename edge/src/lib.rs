@@ -22,6 +22,7 @@
 
 pub mod camera;
 pub mod deploy;
+pub mod doctor;
 pub mod evaluation;
 pub mod playback;
 pub mod recorder;
