@@ -92,3 +92,11 @@ impl CellArgs {
         Ok((cell, driver))
     }
 }
+
+/// A `--cell` filter: none, or a valid cell ID.
+pub fn cell_filter(text: Option<&str>) -> anyhow::Result<Option<vtp_proto::ids::CellId>> {
+    use anyhow::Context;
+    text.map(str::parse)
+        .transpose()
+        .with_context(|| format!("--cell {:?}", text.unwrap_or_default()))
+}

@@ -5,7 +5,7 @@
 
 use crate::registry_cmd::local_time;
 use crate::service_cmd::{BusArgs, runtime};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use std::path::PathBuf;
 use vtp_bus::BusMode;
 use vtp_proto::ids::CellId;
@@ -45,12 +45,7 @@ struct Row {
 }
 
 pub fn demos(args: &DemosArgs) -> Result<()> {
-    let cell = args
-        .cell
-        .as_deref()
-        .map(str::parse::<CellId>)
-        .transpose()
-        .context("--cell")?;
+    let cell = crate::cell_args::cell_filter(args.cell.as_deref())?;
     let rows = match &args.data {
         Some(data) => read_directory(data, cell.as_ref(), args.limit)?,
         None => ask_trainer(&args.bus, cell, args.limit)?,

@@ -307,12 +307,7 @@ fn report(status: &JobStatus, written: Option<&(PathBuf, u64)>, json: bool) -> R
 }
 
 pub fn jobs(args: &JobsArgs) -> Result<()> {
-    let cell = args
-        .cell
-        .as_deref()
-        .map(str::parse::<CellId>)
-        .transpose()
-        .context("--cell")?;
+    let cell = crate::cell_args::cell_filter(args.cell.as_deref())?;
     crate::service_cmd::runtime()?.block_on(async {
         let (session, trainer) = client(&args.bus).await?;
         if let Some(job) = args.watch {

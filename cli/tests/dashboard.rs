@@ -8,32 +8,13 @@
 mod common;
 
 use common::browser::Browser;
-use common::{Fleet, interrupt, json, service, stderr, vtp};
+use common::{Fleet, Running, json, service, stderr, taught_and_fitted, vtp};
 use std::io::{Read, Write};
 use std::path::Path;
-use std::process::Child;
 use std::time::Duration;
 
 fn path(path: &Path) -> &str {
     path.to_str().unwrap()
-}
-
-/// Kills the service if the test fails before it stops it.
-struct Running(Option<Child>);
-
-impl Running {
-    fn stop(mut self) {
-        interrupt(self.0.take().unwrap());
-    }
-}
-
-impl Drop for Running {
-    fn drop(&mut self) {
-        if let Some(mut child) = self.0.take() {
-            let _ = child.kill();
-            let _ = child.wait();
-        }
-    }
 }
 
 /// One plain HTTP/1.1 request to the page's server; status line and body.
@@ -56,20 +37,7 @@ fn http(address: &str, method: &str, target: &str) -> (String, String) {
 #[test]
 fn the_fleet_page_shows_a_rollout_arriving_on_each_cell_live() {
     let directory = tempfile::tempdir().unwrap();
-    let spool = directory.path().join("spool-1");
-    let taught = vtp(&["teach", "--sim", "--spool", path(&spool)]);
-    assert!(taught.status.success(), "{}", stderr(&taught));
-    let model = directory.path().join("m.vtpm");
-    let fitted = vtp(&[
-        "fit",
-        "--episodes",
-        path(&spool.join("cell-1/00000000")),
-        "--out",
-        path(&model),
-        "--components",
-        "10",
-    ]);
-    assert!(fitted.status.success(), "{}", stderr(&fitted));
+    let (spool, model) = taught_and_fitted(directory.path(), "spool-1");
 
     let fleet = Fleet::start(
         directory.path(),
@@ -162,12 +130,12 @@ fn the_fleet_page_shows_a_rollout_arriving_on_each_cell_live() {
         Duration::from_secs(60),
     );
     assert_eq!(page.evaluate(&cell_row("cell-1", ".running")), "—");
-    let views_before: u64 = page
-        .evaluate("document.body.dataset.views")
-        .as_str()
-        .unwrap()
-        .parse()
-        .unwrap();
+    // How many views the page has rendered since it loaded.
+    let views = |page: &mut Browser| -> u64 {
+        let shown = page.evaluate("document.body.dataset.views");
+        shown.as_str().unwrap().parse().unwrap()
+    };
+    let views_before = views(&mut page);
 
     // The operator registers, the fleet manager rolls out; the page is
     // not touched meanwhile.
@@ -213,12 +181,7 @@ fn the_fleet_page_shows_a_rollout_arriving_on_each_cell_live() {
         "[...document.querySelectorAll('#history tbody tr')].filter(r => r.textContent.includes('rollout 1') && r.textContent.includes('activated')).length === 2",
         Duration::from_secs(30),
     );
-    let views_after: u64 = page
-        .evaluate("document.body.dataset.views")
-        .as_str()
-        .unwrap()
-        .parse()
-        .unwrap();
+    let views_after = views(&mut page);
     assert!(
         views_after > views_before,
         "the page changed by events, not a reload ({views_before} -> {views_after})"

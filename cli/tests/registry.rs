@@ -8,7 +8,9 @@
 
 mod common;
 
-use common::{Fleet, interrupt, json, refused, service, service_until, stderr, vtp};
+use common::{
+    Fleet, interrupt, json, refused, service, service_until, stderr, taught_and_fitted, vtp,
+};
 use std::path::Path;
 
 fn path(path: &Path) -> &str {
@@ -18,20 +20,7 @@ fn path(path: &Path) -> &str {
 #[test]
 fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
     let directory = tempfile::tempdir().unwrap();
-    let spool = directory.path().join("spool");
-    let taught = vtp(&["teach", "--sim", "--spool", path(&spool)]);
-    assert!(taught.status.success(), "{}", stderr(&taught));
-    let model = directory.path().join("m.vtpm");
-    let fitted = vtp(&[
-        "fit",
-        "--episodes",
-        path(&spool.join("cell-1/00000000")),
-        "--out",
-        path(&model),
-        "--components",
-        "10",
-    ]);
-    assert!(fitted.status.success(), "{}", stderr(&fitted));
+    let (_, model) = taught_and_fitted(directory.path(), "spool");
     let file_hash = json(&vtp(&["model", "show", path(&model), "--json"]))["hash"]
         .as_str()
         .unwrap()

@@ -93,6 +93,49 @@ pub fn service_until(arguments: &[&str], ready: impl Fn(&str) -> bool) -> (Child
     panic!("{arguments:?} ended before it was ready: {seen}");
 }
 
+/// A demonstration taught on the simulated cell into `dir/SPOOL` and a
+/// small model (10 components) fitted from it into `dir/m.vtpm`: what a
+/// test of the fleet registers and rolls out.
+pub fn taught_and_fitted(
+    dir: &std::path::Path,
+    spool: &str,
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    let spool = dir.join(spool);
+    let taught = vtp(&["teach", "--sim", "--spool", spool.to_str().unwrap()]);
+    assert!(taught.status.success(), "{}", stderr(&taught));
+    let model = dir.join("m.vtpm");
+    let fitted = vtp(&[
+        "fit",
+        "--episodes",
+        spool.join("cell-1/00000000").to_str().unwrap(),
+        "--out",
+        model.to_str().unwrap(),
+        "--components",
+        "10",
+    ]);
+    assert!(fitted.status.success(), "{}", stderr(&fitted));
+    (spool, model)
+}
+
+/// A service that is killed if the test fails before it stops it.
+pub struct Running(pub Option<Child>);
+
+impl Running {
+    /// Stops it as Ctrl-C does and checks it ended cleanly.
+    pub fn stop(mut self) {
+        interrupt(self.0.take().unwrap());
+    }
+}
+
+impl Drop for Running {
+    fn drop(&mut self) {
+        if let Some(mut child) = self.0.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+}
+
 /// Stops a service as Ctrl-C does and checks it ended cleanly.
 pub fn interrupt(mut child: Child) {
     let status = Command::new("kill")
