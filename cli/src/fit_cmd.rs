@@ -32,12 +32,6 @@ pub struct FitArgs<'a> {
     pub position_threshold_mm: Option<f32>,
 }
 
-struct Loaded {
-    frames: Vec<Vec<u8>>,
-    movements: Vec<[f32; 2]>,
-    hand_mm: Vec<[f32; 2]>,
-}
-
 pub fn fit(args: &FitArgs<'_>) -> Result<()> {
     if args.episodes.is_empty() {
         bail!("give at least one episode directory (SPOOL/CELL/EPISODE)");
@@ -68,27 +62,15 @@ pub fn fit(args: &FitArgs<'_>) -> Result<()> {
             ),
             Some(_) => {}
         }
-        let mut episode = Loaded {
-            frames: Vec::new(),
-            movements: Vec::new(),
-            hand_mm: Vec::new(),
-        };
-        for sequence in 0..reader.steps() {
-            let step = reader.step(sequence)?;
-            episode.frames.push(step.frame);
-            episode.movements.push(step.movement_mm);
-            episode.hand_mm.push([step.hand_mm[0], step.hand_mm[1]]);
-        }
-        loaded.push(episode);
+        let steps = (0..reader.steps())
+            .map(|sequence| reader.step(sequence))
+            .collect::<Result<Vec<_>, _>>()?;
+        loaded.push(steps);
     }
     let image = image.expect("at least one episode");
     let demonstrations: Vec<Demonstration<'_>> = loaded
         .iter()
-        .map(|episode| Demonstration {
-            frames: episode.frames.iter().map(Vec::as_slice).collect(),
-            movements: episode.movements.clone(),
-            hand_mm: episode.hand_mm.clone(),
-        })
+        .map(|steps| Demonstration::from_steps(steps))
         .collect();
     let lighting = match args.lighting {
         Lighting::None => LightingMeasure::None,

@@ -108,14 +108,7 @@ fn fit(spool: &Spool, episodes: &[EpisodeSummary]) -> (Model, f64, usize) {
         .collect();
     let demonstrations: Vec<Demonstration> = steps
         .iter()
-        .map(|episode| Demonstration {
-            frames: episode.iter().map(|s| s.frame.as_slice()).collect(),
-            movements: episode.iter().map(|s| s.movement_mm).collect(),
-            hand_mm: episode
-                .iter()
-                .map(|s| [s.hand_mm[0], s.hand_mm[1]])
-                .collect(),
-        })
+        .map(|episode| Demonstration::from_steps(episode))
         .collect();
     let frames = demonstrations.iter().map(|d| d.frames.len()).sum();
     let config = FitConfig {

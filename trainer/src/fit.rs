@@ -31,6 +31,19 @@ pub struct Demonstration<'a> {
     pub hand_mm: Vec<[f32; 2]>,
 }
 
+impl<'a> Demonstration<'a> {
+    /// A recorded episode's steps as a demonstration: its frames borrowed,
+    /// its commanded movements, the hand's (x, y). What every reader of a
+    /// spool or a trainer store fits from.
+    pub fn from_steps(steps: &'a [vtp_proto::episode::Step]) -> Demonstration<'a> {
+        Demonstration {
+            frames: steps.iter().map(|s| s.frame.as_slice()).collect(),
+            movements: steps.iter().map(|s| s.movement_mm).collect(),
+            hand_mm: steps.iter().map(|s| [s.hand_mm[0], s.hand_mm[1]]).collect(),
+        }
+    }
+}
+
 /// What to fit.
 #[derive(Clone, Debug)]
 pub struct FitConfig {

@@ -325,11 +325,7 @@ impl Fitting {
         let demonstrations: Vec<Demonstration<'_>> = self
             .steps
             .iter()
-            .map(|steps| Demonstration {
-                frames: steps.iter().map(|s| s.frame.as_slice()).collect(),
-                movements: steps.iter().map(|s| s.movement_mm).collect(),
-                hand_mm: steps.iter().map(|s| [s.hand_mm[0], s.hand_mm[1]]).collect(),
-            })
+            .map(|steps| Demonstration::from_steps(steps))
             .collect();
         let frames: usize = demonstrations.iter().map(|d| d.frames.len()).sum();
         let config = FitConfig {

@@ -550,14 +550,7 @@ fn teach_and_fit(starts: [(BlockPose, [f32; 2]); 2]) -> Taught {
         .collect();
     let demonstrations: Vec<Demonstration> = steps
         .iter()
-        .map(|episode| Demonstration {
-            frames: episode.iter().map(|s| s.frame.as_slice()).collect(),
-            movements: episode.iter().map(|s| s.movement_mm).collect(),
-            hand_mm: episode
-                .iter()
-                .map(|s| [s.hand_mm[0], s.hand_mm[1]])
-                .collect(),
-        })
+        .map(|episode| Demonstration::from_steps(episode))
         .collect();
     let config = FitConfig {
         components: 50,

@@ -217,3 +217,27 @@ fn previous_noise_copies_perturb_only_the_previous_movement() {
         set.inputs
     );
 }
+
+#[test]
+fn recorded_steps_become_a_demonstration_with_their_frames_borrowed() {
+    let step = |sequence: u64| vtp_proto::episode::Step {
+        sequence,
+        capture_ns: sequence * 33_333_333,
+        frame: vec![sequence as u8; 4],
+        movement_mm: [1.0, -0.5 * sequence as f32],
+        hand_mm: [200.0 + sequence as f32, 10.0, 24.0],
+    };
+    let steps = [step(0), step(1)];
+    let demonstration = Demonstration::from_steps(&steps);
+    assert_eq!(demonstration.frames, [&[0u8; 4][..], &[1u8; 4][..]]);
+    assert!(std::ptr::eq(
+        demonstration.frames[1],
+        steps[1].frame.as_slice()
+    ));
+    assert_eq!(demonstration.movements, [[1.0, 0.0], [1.0, -0.5]]);
+    assert_eq!(
+        demonstration.hand_mm,
+        [[200.0, 10.0], [201.0, 10.0]],
+        "the height is left out"
+    );
+}
