@@ -162,7 +162,28 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
     let error_mm = truth
         .zip(goal)
         .map(|(truth, goal)| (truth.block.x_mm - goal[0]).hypot(truth.block.y_mm - goal[1]));
+    // A registered version's playback counts in its field results when
+    // the cell itself reports it (signed with its key).
+    let reported = args
+        .model
+        .and_then(model_cmd::registered_version)
+        .map(|version| {
+            let summary = vtp_edge::deploy::PlaybackSummary {
+                started_unix_ms,
+                outcome: &outcome,
+                true_error_mm: error_mm.map(|e| e as f32),
+                corrected: matches!(correction, Some(Ok(_))),
+            };
+            report_playback(
+                args.bus,
+                &vtp_edge::deploy::playback_report(&cell_id, &version, summary),
+            )
+        });
     let record = serde_json::json!({
+        "reported": reported.as_ref().map(|r| match r {
+            Ok(effect) => serde_json::json!({ "recorded": effect }),
+            Err(why) => serde_json::json!({ "not_reported": why }),
+        }),
         "cell": cell_id.as_str(),
         "model": args.model,
         "replay": args.replay.map(|p| p.display().to_string()),
@@ -226,6 +247,11 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
             path.display()
         );
     }
+    match &reported {
+        Some(Ok(effect)) if !args.json => println!("reported to the registry: {effect}"),
+        Some(Err(why)) => eprintln!("not reported to the registry: {why}"),
+        _ => {}
+    }
     match &correction {
         Some(Ok(summary)) if !args.json => println!(
             "correction recorded: episode {} of {}, {} steps, in {} (stream it with `vtp edge`)",
@@ -239,6 +265,31 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
     }
     stopped.context("the robot stopped with an error")?;
     Ok(())
+}
+
+/// Sends a cell's playback report to the registry, signed with the cell's
+/// own identity (the registry counts a cell's reports for itself only);
+/// what the registry did with it, or why it was not sent.
+fn report_playback(
+    bus: &crate::service_cmd::BusArgs,
+    report: &vtp_proto::registry::PlaybackReport,
+) -> std::result::Result<String, String> {
+    let identity = bus.load_identity().map_err(|e| format!("{e:#}"))?;
+    match &identity {
+        Some(identity)
+            if identity.role() == vtp_proto::auth::Role::Cell
+                && identity.name() == report.cell.as_str() => {}
+        _ => {
+            return Err(format!(
+                "the field results count a cell's own reports: play with {}'s --identity (a cell's bundle, `vtp pki issue --role cell --name {}`) for it to count; the outcome is kept on disk",
+                report.cell, report.cell
+            ));
+        }
+    }
+    crate::registry_cmd::with_client(bus, async |registry| {
+        Ok(registry.report_playback(report).await?)
+    })
+    .map_err(|e| format!("{e:#}; the outcome is kept on disk"))
 }
 
 /// The takeover of a playback that stopped short: on the simulated cell

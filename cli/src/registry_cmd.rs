@@ -154,7 +154,7 @@ async fn client(bus: &BusArgs) -> Result<(zenoh::Session, RegistryClient)> {
 }
 
 /// Runs `work` with a registry client, then closes the session.
-fn with_client<T>(
+pub fn with_client<T>(
     bus: &BusArgs,
     work: impl AsyncFnOnce(&RegistryClient) -> Result<T>,
 ) -> Result<T> {

@@ -181,6 +181,32 @@ fn the_fleet_page_shows_a_rollout_arriving_on_each_cell_live() {
         "[...document.querySelectorAll('#history tbody tr')].filter(r => r.textContent.includes('rollout 1') && r.textContent.includes('activated')).length === 2",
         Duration::from_secs(30),
     );
+    // cell-1 plays the version as itself: its last playback and the
+    // version's success rate on it arrive on the page.
+    let played = vtp(&[
+        &[
+            "play",
+            "--sim",
+            "--model",
+            "push@1",
+            "--max-seconds",
+            "1",
+            "--json",
+        ][..],
+        &["--outcomes", path(&directory.path().join("outcomes"))],
+        &fleet.member("cell-1"),
+    ]
+    .concat());
+    assert!(played.status.success(), "{}", stderr(&played));
+    page.wait_for(
+        "cell-1's playback and its success rate",
+        &format!(
+            "/push@1, \\d+ steps/.test({}) && /push@1: \\d of 1 reached the goal/.test({})",
+            cell_row("cell-1", "td:nth-child(5)"),
+            cell_row("cell-1", "td:nth-child(6)")
+        ),
+        Duration::from_secs(30),
+    );
     let views_after = views(&mut page);
     assert!(
         views_after > views_before,

@@ -138,6 +138,12 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
         played["outcome"]["steps"].as_u64().unwrap() >= 1,
         "{played}"
     );
+    assert!(
+        played["reported"]["not_reported"]
+            .as_str()
+            .is_some_and(|why| why.contains("a cell's own reports")),
+        "an operator's playback is not the cell's report: {played}"
+    );
     refused(
         &with(
             &["eval", "--model", "push@2", "--starts", "265,-10,0"],
@@ -200,6 +206,27 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
         serde_json::json!([]),
         "{listed}"
     );
+
+    // Played as the cell itself, the playback counts in the version's
+    // field results (ada's above did not: a cell reports for itself only).
+    let as_cell = json(&with(
+        &[
+            "play",
+            "--sim",
+            "--model",
+            "push@1",
+            "--max-seconds",
+            "1",
+            "--json",
+            "--outcomes",
+            path(&outcomes),
+        ],
+        &fleet.member("cell-1"),
+    ));
+    assert!(as_cell["reported"]["recorded"].is_string(), "{as_cell}");
+    let shown = json(&with(&["model", "show", "push@1", "--json"], &bob));
+    assert_eq!(shown["field_results"][0]["cell"], "cell-1", "{shown}");
+    assert_eq!(shown["field_results"][0]["playbacks"], 1, "{shown}");
 
     for child in [edge, registry] {
         interrupt(child);

@@ -43,8 +43,8 @@ use vtp_policy::ComponentPrecision;
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
 use vtp_proto::registry::{
-    DeploymentOrder, DeploymentOutcome, DeploymentReport, PUBLIC_KEY_LEN, PlaybackReport,
-    SignedOrder,
+    DeploymentOrder, DeploymentOutcome, DeploymentReport, ModelVersion, PUBLIC_KEY_LEN,
+    PlaybackReport, SignedOrder,
 };
 use vtp_proto::{ImageSize, Model, wire};
 use vtp_registry::client::{ClientError, RegistryClient};
@@ -328,18 +328,7 @@ impl DeployAgent {
     /// written (on a blocking thread); call it after the playback, never
     /// from inside its loop.
     pub async fn report_playback(&self, model: &DeployedModel, playback: PlaybackSummary<'_>) {
-        let report = PlaybackReport {
-            cell: self.cell.clone(),
-            model: model.version.clone(),
-            started_unix_ms: playback.started_unix_ms,
-            steps: playback.outcome.steps,
-            duration_ms: (playback.outcome.seconds * 1000.0).round() as u64,
-            reached_goal: playback.outcome.cause == crate::playback::StopCause::Terminated,
-            stop_kind: playback.outcome.cause.name().to_owned(),
-            stop_reason: playback.outcome.cause.to_string(),
-            true_error_mm: playback.true_error_mm,
-            corrected: playback.corrected,
-        };
+        let report = playback_report(&self.cell, &model.version, playback);
         keep_report(
             &self.outbox,
             &self.stats,
@@ -700,6 +689,27 @@ pub struct PlaybackSummary<'a> {
     pub true_error_mm: Option<f32>,
     /// The operator took over and a correction was recorded.
     pub corrected: bool,
+}
+
+/// The report a cell makes of one playback of `version`: what the agent
+/// keeps in its outbox, and what `vtp play` sends for a registered version.
+pub fn playback_report(
+    cell: &CellId,
+    version: &ModelVersion,
+    playback: PlaybackSummary<'_>,
+) -> PlaybackReport {
+    PlaybackReport {
+        cell: cell.clone(),
+        model: version.clone(),
+        started_unix_ms: playback.started_unix_ms,
+        steps: playback.outcome.steps,
+        duration_ms: (playback.outcome.seconds * 1000.0).round() as u64,
+        reached_goal: playback.outcome.cause == crate::playback::StopCause::Terminated,
+        stop_kind: playback.outcome.cause.name().to_owned(),
+        stop_reason: playback.outcome.cause.to_string(),
+        true_error_mm: playback.true_error_mm,
+        corrected: playback.corrected,
+    }
 }
 
 /// Puts `report` in the outbox (its file written on a blocking thread)
