@@ -142,8 +142,8 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
                 artifact: *hash,
                 started_unix_ms,
             };
-            match takeover::offered(&played, &outcome) {
-                Some(offer) => Some(correct(
+            takeover::offered(&played, &outcome).map(|offer| {
+                correct(
                     args,
                     take_over,
                     offer,
@@ -151,9 +151,8 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
                     simulated.as_ref(),
                     camera.as_mut(),
                     &driver,
-                )),
-                None => None,
-            }
+                )
+            })
         }
         _ => None,
     };
@@ -171,7 +170,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
             let summary = vtp_edge::deploy::PlaybackSummary {
                 started_unix_ms,
                 outcome: &outcome,
-                true_error_mm: error_mm.map(|e| e as f32),
+                true_error_mm: error_mm,
                 corrected: matches!(correction, Some(Ok(_))),
             };
             report_playback(

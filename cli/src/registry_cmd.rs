@@ -581,23 +581,6 @@ fn time_in(unix_ms: u64, zone: jiff::tz::TimeZone) -> String {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::time_in;
-    use jiff::tz::{Offset, TimeZone};
-
-    #[test]
-    fn times_read_as_iso_8601_in_the_zone() {
-        assert_eq!(time_in(0, TimeZone::UTC), "1970-01-01T00:00:00+00:00");
-        let plus_one = TimeZone::fixed(Offset::constant(1));
-        assert_eq!(
-            time_in(1_797_602_046_632, plus_one),
-            "2026-12-18T14:54:06+01:00"
-        );
-        assert_eq!(time_in(u64::MAX, TimeZone::UTC), format!("{} ms", u64::MAX));
-    }
-}
-
 pub fn register(args: &RegisterArgs) -> Result<()> {
     let name: ModelName = args.model.parse().context("--model")?;
     let task: TaskId = args.task.parse().context("--task")?;
@@ -654,4 +637,21 @@ pub fn register(args: &RegisterArgs) -> Result<()> {
         Ok::<_, anyhow::Error>(info?)
     })?;
     print_version(&info, args.fleet.json)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::time_in;
+    use jiff::tz::{Offset, TimeZone};
+
+    #[test]
+    fn times_read_as_iso_8601_in_the_zone() {
+        assert_eq!(time_in(0, TimeZone::UTC), "1970-01-01T00:00:00+00:00");
+        let plus_one = TimeZone::fixed(Offset::constant(1));
+        assert_eq!(
+            time_in(1_797_602_046_632, plus_one),
+            "2026-12-18T14:54:06+01:00"
+        );
+        assert_eq!(time_in(u64::MAX, TimeZone::UTC), format!("{} ms", u64::MAX));
+    }
 }

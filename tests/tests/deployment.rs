@@ -456,7 +456,10 @@ async fn a_report_made_while_the_registry_is_down_reaches_it_when_it_is_back() {
         corrected: 1,
         last_unix_ms: 1_797_000_000_002,
     };
-    assert_eq!(manager.field_results(&name).await.unwrap(), [field.clone()]);
+    assert_eq!(
+        manager.field_results(&name).await.unwrap(),
+        std::slice::from_ref(&field)
+    );
     let replayed = vtp_proto::registry::PlaybackReport {
         cell: cell.clone(),
         model: versions[0].clone(),
