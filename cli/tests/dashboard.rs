@@ -181,6 +181,19 @@ fn the_fleet_page_shows_a_rollout_arriving_on_each_cell_live() {
         "[...document.querySelectorAll('#history tbody tr')].filter(r => r.textContent.includes('rollout 1') && r.textContent.includes('activated')).length === 2",
         Duration::from_secs(30),
     );
+    // The history narrows by cell and by time, in the page.
+    let rows_with = |page: &mut Browser, cell: &str, since: &str| {
+        let shown = page.evaluate(&format!(
+            "document.getElementById('history-cell').value = '{cell}';
+             document.getElementById('history-since').value = '{since}';
+             document.getElementById('history-since').dispatchEvent(new Event('change'));
+             document.querySelectorAll('#history tbody tr').length"
+        ));
+        shown.as_u64().unwrap()
+    };
+    assert_eq!(rows_with(&mut page, "cell-2", ""), 1);
+    assert_eq!(rows_with(&mut page, "", "3600000"), 2);
+    assert_eq!(rows_with(&mut page, "", ""), 2);
     // cell-1 plays the version as itself: its last playback and the
     // version's success rate on it arrive on the page.
     let played = vtp(&[

@@ -149,8 +149,11 @@ function renderHistory(view) {
   select.replaceChildren(el("option", { value: "" }, "every cell"),
     ...cells.map((c) => el("option", { value: c }, c)));
   select.value = cells.includes(chosen) ? chosen : "";
+  const span = Number(document.getElementById("history-since").value || 0);
+  const since = span ? Date.now() - span : 0;
   fill("history", view.history
     .filter((h) => !select.value || h.cell === select.value)
+    .filter((h) => h.since_unix_ms >= since)
     .map((h) => el("tr", { "data-cell": h.cell },
       el("td", {}, localTime(h.since_unix_ms)),
       el("td", {}, h.cell),
@@ -207,7 +210,9 @@ function connect() {
   });
 }
 
-document.getElementById("history-cell").addEventListener("change", () => {
-  if (latest) renderHistory(latest);
-});
+for (const id of ["history-cell", "history-since"]) {
+  document.getElementById(id).addEventListener("change", () => {
+    if (latest) renderHistory(latest);
+  });
+}
 connect();
