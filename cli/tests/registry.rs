@@ -120,20 +120,24 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
     assert_eq!(evaluated["model_hash"], file_hash.as_str());
     assert_eq!(evaluated["results"].as_array().unwrap().len(), 1);
     let outcomes = directory.path().join("outcomes");
-    let played = json(&with(
-        &[
-            "play",
-            "--sim",
-            "--model",
-            "push@1",
-            "--max-seconds",
-            "1",
-            "--json",
-            "--outcomes",
-            path(&outcomes),
-        ],
-        &ada,
-    ));
+    // A second of push@1 on the simulated cell, as `member`.
+    let play_as = |member: &[&str; 4]| {
+        json(&with(
+            &[
+                "play",
+                "--sim",
+                "--model",
+                "push@1",
+                "--max-seconds",
+                "1",
+                "--json",
+                "--outcomes",
+                path(&outcomes),
+            ],
+            member,
+        ))
+    };
+    let played = play_as(&ada);
     assert!(
         played["outcome"]["steps"].as_u64().unwrap() >= 1,
         "{played}"
@@ -209,20 +213,7 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
 
     // Played as the cell itself, the playback counts in the version's
     // field results (ada's above did not: a cell reports for itself only).
-    let as_cell = json(&with(
-        &[
-            "play",
-            "--sim",
-            "--model",
-            "push@1",
-            "--max-seconds",
-            "1",
-            "--json",
-            "--outcomes",
-            path(&outcomes),
-        ],
-        &fleet.member("cell-1"),
-    ));
+    let as_cell = play_as(&fleet.member("cell-1"));
     assert!(as_cell["reported"]["recorded"].is_string(), "{as_cell}");
     let shown = json(&with(&["model", "show", "push@1", "--json"], &bob));
     assert_eq!(shown["field_results"][0]["cell"], "cell-1", "{shown}");
