@@ -629,6 +629,22 @@ pub enum JobResponse {
     Episodes(Vec<EpisodeSummary>),
 }
 
+impl JobResponse {
+    /// What kind of answer it is, in words (for an error that says the
+    /// answer did not fit the question, without dumping it).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            JobResponse::Submitted { .. } => "a submitted job",
+            JobResponse::Status { .. } => "a job's status",
+            JobResponse::Cancelled { .. } => "a cancelled job",
+            JobResponse::List { .. } => "a list of jobs",
+            JobResponse::Refused { .. } => "a refusal",
+            JobResponse::ArtifactChunk { .. } => "an artifact chunk",
+            JobResponse::Episodes { .. } => "episodes",
+        }
+    }
+}
+
 impl WireMessage for JobResponse {
     const TAG: [u8; 4] = *b"VJRS";
     /// 2: [`JobStatus::publication`]. 3: `Episodes`.

@@ -652,6 +652,33 @@ pub enum RegistryResponse {
     Playbacks(Vec<PlaybackReport>),
 }
 
+impl RegistryResponse {
+    /// What kind of answer it is, in words (for an error that says the
+    /// answer did not fit the question, without dumping it).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            RegistryResponse::Models { .. } => "models",
+            RegistryResponse::Versions { .. } => "versions",
+            RegistryResponse::Cells { .. } => "cells",
+            RegistryResponse::History { .. } => "history",
+            RegistryResponse::Audit { .. } => "audit entries",
+            RegistryResponse::Rollout { .. } => "a rollout",
+            RegistryResponse::Rollouts { .. } => "rollouts",
+            RegistryResponse::Started { .. } => "a started rollout",
+            RegistryResponse::PublicKey { .. } => "a public key",
+            RegistryResponse::ArtifactChunk { .. } => "an artifact chunk",
+            RegistryResponse::Refused { .. } => "a refusal",
+            RegistryResponse::Uploaded { .. } => "an upload's progress",
+            RegistryResponse::Registered { .. } => "a registered version",
+            RegistryResponse::ArtifactSignature { .. } => "an artifact signature",
+            RegistryResponse::Credential { .. } => "a credential",
+            RegistryResponse::ReportRecorded { .. } => "a recorded report",
+            RegistryResponse::FieldResults { .. } => "field results",
+            RegistryResponse::Playbacks { .. } => "playbacks",
+        }
+    }
+}
+
 impl WireMessage for RegistryResponse {
     const TAG: [u8; 4] = *b"VRRS";
     /// 2: a version's lineage names its corrections. 3: `Playbacks`.

@@ -58,7 +58,7 @@ pub enum ClientError {
 }
 
 fn unexpected(response: RegistryResponse) -> ClientError {
-    ClientError::Unexpected(format!("{response:?}"))
+    ClientError::Unexpected(format!("{} instead of what was asked", response.kind()))
 }
 
 /// Most room a download takes at once for what the answer says is coming

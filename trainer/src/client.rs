@@ -44,6 +44,12 @@ pub enum ClientError {
     Write(String),
 }
 
+/// An answer that does not fit the request, named by its kind (never
+/// dumped: it may be a large artifact chunk).
+fn unexpected(response: &JobResponse) -> ClientError {
+    ClientError::Unexpected(format!("{} instead of what was asked", response.kind()))
+}
+
 /// What [`TrainerClient::follow`] tells its caller on the way.
 #[derive(Debug)]
 pub enum WaitNotice<'a> {
@@ -114,7 +120,7 @@ impl TrainerClient {
             .await?
         {
             JobResponse::Submitted(job) => Ok(job),
-            other => Err(ClientError::Unexpected(format!("{other:?}"))),
+            other => Err(unexpected(&other)),
         }
     }
 
@@ -122,7 +128,7 @@ impl TrainerClient {
     pub async fn status(&self, job: JobId) -> Result<JobStatus, ClientError> {
         match self.request(&JobRequest::Status(job)).await? {
             JobResponse::Status(status) => Ok(*status),
-            other => Err(ClientError::Unexpected(format!("{other:?}"))),
+            other => Err(unexpected(&other)),
         }
     }
 
@@ -136,7 +142,7 @@ impl TrainerClient {
             .await?
         {
             JobResponse::Cancelled(_) => Ok(()),
-            other => Err(ClientError::Unexpected(format!("{other:?}"))),
+            other => Err(unexpected(&other)),
         }
     }
 
@@ -154,7 +160,7 @@ impl TrainerClient {
             .await?
         {
             JobResponse::List(jobs) => Ok(jobs),
-            other => Err(ClientError::Unexpected(format!("{other:?}"))),
+            other => Err(unexpected(&other)),
         }
     }
 
@@ -167,7 +173,7 @@ impl TrainerClient {
     ) -> Result<Vec<EpisodeSummary>, ClientError> {
         match self.request(&JobRequest::Episodes { cell, limit }).await? {
             JobResponse::Episodes(episodes) => Ok(episodes),
-            other => Err(ClientError::Unexpected(format!("{other:?}"))),
+            other => Err(unexpected(&other)),
         }
     }
 
@@ -314,7 +320,7 @@ impl TrainerClient {
                 ..
             } = response
             else {
-                return Err(ClientError::Unexpected(format!("{response:?}")));
+                return Err(unexpected(&response));
             };
             if offset != artifact.len() as u64 || (bytes.is_empty() && offset < total) {
                 return Err(ClientError::Unexpected(format!(

@@ -419,3 +419,9 @@ fn job_states_have_stable_names() {
     assert!("done".parse::<JobState>().is_err());
     assert_eq!(JobId(4).to_string(), "job 4");
 }
+
+#[test]
+fn an_answer_names_its_kind_in_words() {
+    assert_eq!(JobResponse::Submitted(JobId(1)).kind(), "a submitted job");
+    assert_eq!(JobResponse::Episodes(vec![]).kind(), "episodes");
+}

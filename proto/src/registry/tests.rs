@@ -571,3 +571,13 @@ fn state_names_round_trip_and_unknown_names_are_refused() {
     let error = "done".parse::<RolloutState>().unwrap_err();
     assert!(error.to_string().contains("active, reverting"), "{error}");
 }
+
+#[test]
+fn an_answer_names_its_kind_in_words() {
+    assert_eq!(RegistryResponse::Refused("x".into()).kind(), "a refusal");
+    assert_eq!(
+        RegistryResponse::FieldResults(vec![]).kind(),
+        "field results"
+    );
+    assert_eq!(RegistryResponse::Playbacks(vec![]).kind(), "playbacks");
+}
