@@ -144,9 +144,7 @@ fn read_directory(data: &std::path::Path, cell: Option<&CellId>, limit: u32) -> 
         let episodes = store.episodes(cell).await;
         store.close().await;
         let mut episodes = episodes?;
-        episodes
-            .sort_by_key(|e| std::cmp::Reverse((e.started_unix_ms.unwrap_or(i64::MAX), e.episode)));
-        episodes.truncate(limit as usize);
+        vtp_trainer::listing::newest_first(&mut episodes, limit);
         Ok(episodes
             .into_iter()
             .map(|info| Row {

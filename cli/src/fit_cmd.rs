@@ -62,10 +62,7 @@ pub fn fit(args: &FitArgs<'_>) -> Result<()> {
             ),
             Some(_) => {}
         }
-        let steps = (0..reader.steps())
-            .map(|sequence| reader.step(sequence))
-            .collect::<Result<Vec<_>, _>>()?;
-        loaded.push(steps);
+        loaded.push(reader.all_steps()?);
     }
     let image = image.expect("at least one episode");
     let demonstrations: Vec<Demonstration<'_>> = loaded

@@ -631,6 +631,13 @@ impl EpisodeReader {
         }
     }
 
+    /// Every readable step, in order (what a fit or a comparison takes).
+    pub fn all_steps(&self) -> Result<Vec<Step>, SpoolError> {
+        (0..self.steps())
+            .map(|sequence| self.step(sequence))
+            .collect()
+    }
+
     /// Step `sequence`, read from disk and checked again.
     pub fn step(&self, sequence: u64) -> Result<Step, SpoolError> {
         let offset = *self

@@ -99,12 +99,7 @@ fn teach_from(start: StartPose, seed: u64, spool: &Spool) -> Option<EpisodeSumma
 fn fit(spool: &Spool, episodes: &[EpisodeSummary]) -> (Model, f64, usize) {
     let steps: Vec<Vec<Step>> = episodes
         .iter()
-        .map(|e| {
-            let reader = spool.read(&e.cell, e.episode).unwrap();
-            (0..reader.steps())
-                .map(|s| reader.step(s).unwrap())
-                .collect()
-        })
+        .map(|e| spool.read(&e.cell, e.episode).unwrap().all_steps().unwrap())
         .collect();
     let demonstrations: Vec<Demonstration> = steps
         .iter()

@@ -40,10 +40,7 @@ pub async fn episodes(
     now_unix_ms: u64,
 ) -> Result<Vec<EpisodeSummary>, StoreError> {
     let mut stored = store.episodes(cell).await?;
-    // Newest first: by start at the cell, then number (an episode whose
-    // start has not arrived sorts as the newest of its cell).
-    stored.sort_by_key(|e| std::cmp::Reverse((e.started_unix_ms.unwrap_or(i64::MAX), e.episode)));
-    stored.truncate(limit.min(MAX_EPISODES_LISTED) as usize);
+    newest_first(&mut stored, limit);
     Ok(stored
         .iter()
         .map(|info| {
@@ -61,6 +58,15 @@ pub async fn episodes(
             )
         })
         .collect())
+}
+
+/// Keeps the newest `limit` of `episodes` (at most
+/// [`MAX_EPISODES_LISTED`]), newest first: by start at the cell, then
+/// number (an episode whose start has not arrived sorts as the newest of
+/// its cell).
+pub fn newest_first(episodes: &mut Vec<EpisodeInfo>, limit: u32) {
+    episodes.sort_by_key(|e| std::cmp::Reverse((e.started_unix_ms.unwrap_or(i64::MAX), e.episode)));
+    episodes.truncate(limit.min(MAX_EPISODES_LISTED) as usize);
 }
 
 /// When the episode's file last grew: the last record the trainer wrote.

@@ -540,13 +540,9 @@ fn teach_and_fit(starts: [(BlockPose, [f32; 2]); 2]) -> Taught {
         ends.push((block, hand, truth.block, truth.hand_mm));
         episodes.push(summary);
     }
-    let readers: Vec<_> = episodes
+    let steps: Vec<Vec<vtp_proto::episode::Step>> = episodes
         .iter()
-        .map(|e| spool.read(&e.cell, e.episode).unwrap())
-        .collect();
-    let steps: Vec<Vec<vtp_proto::episode::Step>> = readers
-        .iter()
-        .map(|r| (0..r.steps()).map(|s| r.step(s).unwrap()).collect())
+        .map(|e| spool.read(&e.cell, e.episode).unwrap().all_steps().unwrap())
         .collect();
     let demonstrations: Vec<Demonstration> = steps
         .iter()

@@ -320,9 +320,7 @@ fn every_bit_flip_of_a_spooled_episode_is_refused() {
                     *refused.entry(kind).or_default() += 1;
                 }
                 Ok(reader) => {
-                    let read: Vec<Step> = (0..reader.steps())
-                        .map(|s| reader.step(s).unwrap())
-                        .collect();
+                    let read = reader.all_steps().unwrap();
                     assert_eq!(
                         (read, reader.start.clone()),
                         (expected.clone(), start(0)),
