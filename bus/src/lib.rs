@@ -321,6 +321,35 @@ pub enum BusError {
     Insecure(String),
 }
 
+/// Threads of Zenoh's receive pool that [`raise_receive_threads`] asks
+/// for (Zenoh's default is 2).
+pub const RECEIVE_THREADS: usize = 8;
+
+/// The `ZENOH_RUNTIME` setting [`raise_receive_threads`] makes.
+pub const RECEIVE_THREADS_SETTING: &str = "(rx: (worker_threads: 8))";
+
+/// Gives Zenoh's receive pool [`RECEIVE_THREADS`] threads, unless
+/// `ZENOH_RUNTIME` is set already. Why: a node routing a message to a link
+/// whose send queue is full (a 1 MB artifact chunk fills it) waits on the
+/// receive thread that carried the message, and every further message for
+/// that link waits behind it on another. Where the reader that would empty
+/// that queue runs in the same process (the demo's and the tests' fleets,
+/// a router beside its services), it needs a receive thread too; with 2,
+/// both can be taken, and everything stalls until Zenoh gives up on the
+/// link 60 s later (seen: `vtp improve` publishing a model while the fleet
+/// manager polled the registry). More threads make that take several
+/// blocked messages at once instead of two.
+///
+/// Call it first thing in `main`, before any other thread exists: it sets
+/// an environment variable, which Zenoh reads once, when it first starts.
+pub fn raise_receive_threads() {
+    if std::env::var_os("ZENOH_RUNTIME").is_none() {
+        // SAFETY: called at the start of `main`, when no other thread can
+        // read or write the environment.
+        unsafe { std::env::set_var("ZENOH_RUNTIME", RECEIVE_THREADS_SETTING) };
+    }
+}
+
 /// Opens a session.
 pub async fn open(config: &BusConfig) -> Result<Session, BusError> {
     zenoh::open(config.zenoh_config()?)
@@ -399,6 +428,10 @@ impl std::fmt::Display for Silence {
     }
 }
 
+/// The error reply a Zenoh router sends for a query it forwarded when no
+/// final reply came back within the query's timeout.
+const ZENOH_TIMEOUT_REPLY: &[u8] = b"Timeout";
+
 /// Why [`ask`] got no answer it could read.
 #[derive(Debug, thiserror::Error)]
 pub enum AskError {
@@ -454,6 +487,17 @@ pub async fn ask_bytes<Response: WireMessage>(
     };
     match reply.result() {
         Ok(sample) => Ok(decode(sample.payload())?),
+        // A router that forwarded the query and heard nothing back in time
+        // answers with this error of its own: that is no answer (try again
+        // later), not a refusal by the service.
+        Err(error) if error.payload().to_bytes().as_ref() == ZENOH_TIMEOUT_REPLY => {
+            Err(AskError::NoAnswer(Silence {
+                key: key.to_owned(),
+                waited: asked.elapsed(),
+                timeout,
+                linked: true,
+            }))
+        }
         Err(error) => Err(AskError::ErrorReply(
             String::from_utf8_lossy(&error.payload().to_bytes()).into_owned(),
         )),
@@ -547,6 +591,24 @@ pub fn close_blocking(session: &Session) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_test_processes_get_the_receive_threads_vtp_asks_for() {
+        // The cargo configuration's setting for the test binaries is the
+        // one `vtp` makes, and it reaches them.
+        let config = include_str!("../../.cargo/config.toml");
+        assert!(
+            config.contains(&format!("ZENOH_RUNTIME = \"{RECEIVE_THREADS_SETTING}\"")),
+            "{config}"
+        );
+        assert!(RECEIVE_THREADS_SETTING.contains(&format!("worker_threads: {RECEIVE_THREADS}")));
+        if let Some(setting) = std::env::var_os("ZENOH_RUNTIME") {
+            // Cargo sets it unless the environment already had one.
+            assert!(!setting.is_empty());
+        } else {
+            panic!("ZENOH_RUNTIME is not set in a test process: .cargo/config.toml not applied");
+        }
+    }
 
     #[test]
     fn endpoints_are_quoted_json() {

@@ -21,10 +21,10 @@
 
 mod figure4;
 mod figures;
-mod fleet;
+pub(crate) mod fleet;
 mod report;
 mod rows;
-mod services;
+pub(crate) mod services;
 mod tables;
 mod targets;
 
@@ -32,7 +32,7 @@ use crate::progress::{Bars, Progress};
 use anyhow::{Context, Result, bail};
 use rows::{LampsName, Lighting, NamedStart, Row, RowKind};
 use serde::Serialize;
-use services::{IngestCounts, Services, start_services};
+use services::{IngestCounts, Services, TrainerSetup, start_services};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -43,7 +43,7 @@ use vtp_edge::evaluation::{
 use vtp_edge::robot::{DriverConfig, RobotDriver};
 use vtp_edge::scenario;
 use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
-use vtp_edge::spool::Spool;
+use vtp_edge::spool::{EpisodeSummary, Spool};
 use vtp_edge::teach::{TeachConfig, teach};
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::jobs::JobSpec;
@@ -171,7 +171,7 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
     let started = Instant::now();
     let progress = Bars::new(args.json);
     clear_data(&args.data)?;
-    let mut services = start_services(&args.data).await?;
+    let mut services = start_services(&args.data, &TrainerSetup::default()).await?;
     let task: TaskId = "push".parse()?;
     let mut teaching_paths = teach_demonstrations(&services, &task, &progress).await?;
     let stream_bar = progress.spinner("streaming");
@@ -222,7 +222,7 @@ async fn demo(args: &DemoArgs) -> Result<Summary> {
 }
 
 /// A demo run starts from nothing; say so rather than mix runs.
-fn clear_data(data: &Path) -> Result<()> {
+pub(crate) fn clear_data(data: &Path) -> Result<()> {
     if data.exists() {
         std::fs::remove_dir_all(data)
             .with_context(|| format!("cannot clear {}", data.display()))?;
@@ -247,7 +247,8 @@ async fn teach_demonstrations(
         let path = tokio::task::spawn_blocking(move || {
             teach_one(&spool, &id, &task, &start, index as u64 + 1)
         })
-        .await??;
+        .await??
+        .1;
         paths.push(path);
         teach_bar.inc(1);
     }
@@ -433,7 +434,7 @@ async fn play_series(
         let played = play(both.clone(), start, LampsName::Original).await?;
         services
             .fleet
-            .report_playback(&cell.id, &lease, started_unix_ms, &played)
+            .report_playback(&cell.id, &lease, started_unix_ms, &played, false)
             .await?;
         demonstration_starts.push(Row::new(
             RowKind::Played(from),
@@ -466,7 +467,7 @@ async fn play_series(
         let played = play(both.clone(), start, LampsName::Original).await?;
         services
             .fleet
-            .report_playback(&cell.id, &lease, started_unix_ms, &played)
+            .report_playback(&cell.id, &lease, started_unix_ms, &played, false)
             .await?;
         spread_rows.push(Row::new(
             RowKind::Spread { inside },
@@ -542,6 +543,7 @@ async fn fleet_story(
             teach_one(&spool, &cell, &task, &CELL2_DEMONSTRATION, 3)
         })
         .await??
+        .1
     };
     wait_for_demonstrations(services.trainer.store(), &cell2, task, 1, |_| {}).await?;
     story_bar.set_message("retraining on cell-2's demonstration");
@@ -580,7 +582,7 @@ async fn fleet_story(
         .await?;
         services
             .fleet
-            .report_playback(&cell2, &lease, started_unix_ms, &played)
+            .report_playback(&cell2, &lease, started_unix_ms, &played, false)
             .await?;
         vec![Row::new(
             RowKind::FleetStory {
@@ -627,14 +629,15 @@ async fn register(
 }
 
 /// Teaches one demonstration on a fresh simulated cell through the
-/// product's teaching loop into `spool`; returns the taught hand path.
-fn teach_one(
+/// product's teaching loop into `spool`; returns the episode and its
+/// taught hand path.
+pub(crate) fn teach_one(
     spool: &Spool,
     cell: &CellId,
     task: &TaskId,
     start: &StartPose,
     seed: u64,
-) -> Result<Vec<[f32; 2]>> {
+) -> Result<(EpisodeSummary, Vec<[f32; 2]>)> {
     let simulated = SimulatedCell::start(&SimulatedCellConfig {
         block: start.block,
         hand_mm: start.hand_mm,
@@ -668,13 +671,12 @@ fn teach_one(
     driver.stop()?;
     let summary = summary?;
     let reader = spool.read(&summary.cell, summary.episode)?;
-    (0..reader.steps())
-        .map(|s| {
-            Ok(reader
-                .step(s)
-                .map(|step| [step.hand_mm[0], step.hand_mm[1]])?)
-        })
-        .collect()
+    let path = reader
+        .all_steps()?
+        .iter()
+        .map(|step| [step.hand_mm[0], step.hand_mm[1]])
+        .collect();
+    Ok((summary, path))
 }
 
 /// Runs one training job over Zenoh, following its progress on `bar`,

@@ -12,6 +12,7 @@ mod doctor_cmd;
 mod eval_cmd;
 mod fit_cmd;
 mod fleet_wait;
+mod improve;
 mod model_cmd;
 mod npz;
 mod pca_cmd;
@@ -50,6 +51,14 @@ enum Command {
     /// starts and lamps, print the paper's tables beside ours and write an
     /// HTML report.
     Demo(demo::DemoArgs),
+    /// The corrections loop on simulated cells, unattended, through the
+    /// fleet's services: two demonstrations with the hand at home, then
+    /// per round a random start, a playback, and on a stop a takeover by
+    /// the scripted operator that the trainer retrains on by itself; each
+    /// new version goes to cell-1 as a canary (released to cell-2 by its
+    /// successful playbacks) and is scored from held-out starts. Prints the
+    /// learning curve.
+    Improve(improve::ImproveArgs),
     /// Principal component analysis of frames (the compression step of
     /// teaching).
     Pca {
@@ -388,6 +397,7 @@ enum ModelCommand {
 }
 
 fn main() -> anyhow::Result<()> {
+    vtp_bus::raise_receive_threads();
     let cli = Cli::parse();
     match cli.command {
         Command::Pca {
@@ -488,6 +498,7 @@ fn main() -> anyhow::Result<()> {
         },
         Command::Eval(args) => eval_cmd::run(&args),
         Command::Demo(args) => demo::run(&args),
+        Command::Improve(args) => improve::run(&args),
         Command::Trainer(args) => service_cmd::trainer(&args),
         Command::Edge(args) => service_cmd::edge(&args),
         Command::Demos(args) => demos_cmd::demos(&args),

@@ -82,7 +82,9 @@ pub struct RollbackArgs {
     /// With --cell: this version (NAME@VERSION); default the one before.
     #[arg(long, requires = "cell")]
     to: Option<String>,
-    /// Undo this whole rollout.
+    /// Undo this whole rollout: a finished one goes back as a new rollout;
+    /// one still under way (a canary waiting for its successes) is stopped,
+    /// and the cells it switched go back.
     #[arg(long)]
     rollout: Option<u64>,
     #[command(flatten)]

@@ -248,8 +248,13 @@ pub struct TakeoverConfig {
 pub struct CorrectedEvaluation {
     /// The playback, scored where it stopped (before the takeover).
     pub evaluation: Evaluation,
-    /// The takeover, when the playback stopped short.
+    /// The takeover, when the playback stopped short and the operator
+    /// ended it as a correction.
     pub correction: Option<Correction>,
+    /// Why the takeover was given up, when the operator stopped it instead
+    /// (an emergency stop): the episode is kept incomplete, so it never
+    /// trains.
+    pub abandoned: Option<String>,
 }
 
 /// A takeover recorded as a correction.
@@ -276,7 +281,9 @@ impl Correction {
 /// the hand and the block are and drives on to the goal, recorded into
 /// `spool` as a correction of that playback. A playback eq. 3 ended is
 /// not taken over, even a false success: the cell cannot tell, and that
-/// is what the trust rules are for.
+/// is what the trust rules are for. A takeover the operator gives up
+/// (its emergency stop) is [`CorrectedEvaluation::abandoned`], not an
+/// error.
 pub fn evaluate_and_correct(
     model: &Model,
     start: StartPose,
@@ -300,9 +307,17 @@ pub fn evaluate_and_correct(
         return Ok(CorrectedEvaluation {
             evaluation,
             correction: None,
+            abandoned: None,
         });
     };
-    let mut operator = cell.scripted_operator(takeover.operator.clone(), config.goal.position_mm);
+    // The operator ends a correction only with the part placed as a
+    // placement is scored (square too): a correction that leaves it turned
+    // would teach the turn.
+    let operator_config = OperatorConfig {
+        accept_turn_deg: SUCCESS_ANGLE_DEG,
+        ..takeover.operator.clone()
+    };
+    let mut operator = cell.scripted_operator(operator_config, config.goal.position_mm);
     let taught = take_over(
         &takeover.teach,
         offer,
@@ -312,7 +327,19 @@ pub fn evaluate_and_correct(
         spool,
     );
     let stopped = driver.stop();
-    let episode = taught?;
+    let episode = match taught {
+        Ok(episode) => episode,
+        // The operator gave the takeover up: the playback's score stands,
+        // and the halted arm is the driver's stop (not an error of it).
+        Err(error @ TeachError::EmergencyStop { .. }) => {
+            return Ok(CorrectedEvaluation {
+                evaluation,
+                correction: None,
+                abandoned: Some(error.to_string()),
+            });
+        }
+        Err(error) => return Err(error.into()),
+    };
     stopped?;
     let (positional_error_mm, orientational_error_deg) =
         block_error(&cell.ground_truth().block, &config.goal);
@@ -323,6 +350,7 @@ pub fn evaluate_and_correct(
             positional_error_mm,
             orientational_error_deg,
         }),
+        abandoned: None,
     })
 }
 

@@ -106,34 +106,59 @@ pub const TRUST_STARTS: usize = 40;
 pub const TRUST_STARTS_QUICK: usize = 4;
 pub const TRUST_SEED: u64 = 13;
 
+/// A block placed uniformly at random where the part may be put: x
+/// 255-275 mm, y -20-50 mm, turned up to +-10 deg.
+fn placed_at_random(rng: &mut impl rand::Rng) -> BlockPose {
+    BlockPose {
+        x_mm: rng.random_range(255.0..275.0),
+        y_mm: rng.random_range(-20.0..50.0),
+        theta_rad: rng.random_range(-10.0f32..10.0).to_radians(),
+    }
+}
+
 /// The spread the trust targets are measured on (seeded, so every run
-/// plays the same): blocks uniformly in x 255-275 mm, y -20-50 mm, turned
-/// up to +-10 deg; every other start with the hand at [`HOME_HAND_MM`],
-/// the others at [`demonstration_hand`].
+/// plays the same): blocks placed at random (x 255-275 mm, y -20-50 mm,
+/// turned up to +-10 deg); every other start with the hand at
+/// [`HOME_HAND_MM`], the others at [`demonstration_hand`].
 pub fn trust_starts(seed: u64, count: usize) -> Vec<StartPose> {
-    use rand::{Rng, SeedableRng};
+    use rand::SeedableRng;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     (0..count)
         .map(|index| {
-            let x = rng.random_range(255.0..275.0);
-            let y = rng.random_range(-20.0..50.0);
-            let theta = rng.random_range(-10.0f32..10.0).to_radians();
+            let block = placed_at_random(&mut rng);
             let hand_mm = if index % 2 == 1 {
                 HOME_HAND_MM
             } else {
-                demonstration_hand(x, y)
+                demonstration_hand(block.x_mm, block.y_mm)
             };
-            StartPose {
-                block: BlockPose {
-                    x_mm: x,
-                    y_mm: y,
-                    theta_rad: theta,
-                },
-                hand_mm,
-            }
+            StartPose { block, hand_mm }
         })
         .collect()
 }
+
+/// Starts as a real cell has them (seeded): the hand at its home pose,
+/// the part wherever it was put (x 255-275 mm, y -20-50 mm, turned up to
+/// +-10 deg). The improvement loop and the coverage benchmark draw their
+/// rounds' and their held-out starts from here, with different seeds.
+pub fn home_starts(seed: u64, count: usize) -> Vec<StartPose> {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..count)
+        .map(|_| StartPose {
+            block: placed_at_random(&mut rng),
+            hand_mm: HOME_HAND_MM,
+        })
+        .collect()
+}
+
+/// The first two demonstrations of an improvement run: the block square,
+/// 50 mm apart across the goal line as in Fig. 5, but the hand at home
+/// (where a real cell starts), so what the model lacks is what the
+/// corrections must teach.
+pub const HOME_DEMONSTRATION_STARTS: [StartPose; 2] = [
+    start(265.0, -10.0, HOME_HAND_MM),
+    start(265.0, 40.0, HOME_HAND_MM),
+];
 
 /// The accuracy the product is held to on this task.
 pub mod targets {
@@ -196,5 +221,28 @@ mod tests {
             quick.iter().map(|(_, inside)| *inside).collect::<Vec<_>>(),
             [true, true, false]
         );
+    }
+
+    #[test]
+    fn home_starts_are_seeded_in_the_placement_region_with_the_hand_at_home() {
+        let starts = home_starts(5, 200);
+        assert_eq!(
+            starts,
+            home_starts(5, 200),
+            "the same seed, the same starts"
+        );
+        assert_ne!(starts[..10], home_starts(6, 10)[..], "another seed, others");
+        for start in &starts {
+            assert_eq!(start.hand_mm, HOME_HAND_MM);
+            assert!((255.0..275.0).contains(&start.block.x_mm));
+            assert!((-20.0..50.0).contains(&start.block.y_mm));
+            assert!(start.block.theta_rad.to_degrees().abs() <= 10.0);
+        }
+        // The turns spread over the whole range, both ways.
+        let turns: Vec<f32> = starts
+            .iter()
+            .map(|s| s.block.theta_rad.to_degrees())
+            .collect();
+        assert!(turns.iter().any(|&t| t > 8.0) && turns.iter().any(|&t| t < -8.0));
     }
 }

@@ -485,7 +485,8 @@ pub enum RegistryRequest {
         /// Who asks.
         requested_by: String,
     },
-    /// Put every cell of a finished rollout back on what it ran before.
+    /// Put every cell of a rollout back on what it ran before: a succeeded
+    /// one as a new rollout, one still under way by stopping it.
     RollbackRollout {
         /// The rollout to undo.
         rollout: RolloutId,

@@ -419,8 +419,10 @@ impl Registry {
     }
 
     /// Puts every cell of the succeeded rollout `id` back on what it ran
-    /// before it, all at once. Refused if a cell has moved on since, ran
-    /// nothing before, or the rollout was undone already.
+    /// before it, all at once, as a new rollout (its id returned). Refused
+    /// if a cell has moved on since, ran nothing before, or the rollout was
+    /// undone already. A rollout still under way is stopped instead: it
+    /// is aborted, its switched cells go back, and its own id is returned.
     pub async fn rollback_rollout(
         &self,
         id: RolloutId,
@@ -431,10 +433,16 @@ impl Registry {
         let original = load_rollout(&mut transaction, id).await?;
         match original.state {
             RolloutState::Succeeded => {}
-            RolloutState::Active | RolloutState::Reverting => {
+            RolloutState::Active => {
+                // Still under way: stopping it is the way back (its cells
+                // not told yet stay where they are).
+                machine::stop_by_request(&mut transaction, id, requested_by).await?;
+                transaction.commit().await?;
+                return Ok(id);
+            }
+            RolloutState::Reverting => {
                 return Err(RegistryError::NothingToRollBack(format!(
-                    "{id} is still {}; a failing cell aborts it and puts its cells back",
-                    original.state
+                    "{id} is being put back already"
                 )));
             }
             RolloutState::Aborted => {

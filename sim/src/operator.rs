@@ -37,6 +37,13 @@ pub struct OperatorConfig {
     /// the goal along the push), the operator also accepts a block this
     /// close to the goal, mm; farther off, it comes back from the side.
     pub accept_tolerance_mm: f32,
+    /// The operator ends an episode only with the block turned at most
+    /// this far from square, degrees (the block is the same under a half
+    /// turn); more turned, it gives up instead (the episode is kept
+    /// incomplete, never trained on). Unbounded for teaching (the
+    /// demonstrations end as they always have); a correction is held to
+    /// what a placement is scored by.
+    pub accept_turn_deg: f32,
     /// Frames held still at the end of a demonstration.
     pub hold_frames: u32,
     /// Give up after this many frames.
@@ -59,6 +66,7 @@ impl Default for OperatorConfig {
             // mm in the cli test), and a looser end did not make the closed
             // loop terminate more often.
             accept_tolerance_mm: 0.7,
+            accept_turn_deg: f32::INFINITY,
             // A second of holding still: the network sees the goal's view
             // with a zero movement often enough to stop there (with 10
             // frames it crept on in playback).
@@ -76,11 +84,16 @@ pub enum Phase {
     Approach,
     /// Pushing the block to the goal.
     Push,
+    /// The block is level with the goal but off to one side (where a
+    /// playback that stopped short may leave it): going round to that
+    /// side and pushing it across with the cradle's side, at its middle.
+    SidePush,
     /// Goal reached; holding still for the last frames.
     Hold,
     /// Demonstration over (goal reached and held).
     Done,
-    /// Gave up: `max_frames` passed.
+    /// Gave up: `max_frames` passed, or the block is past the goal (the
+    /// plate cannot pull it back).
     GaveUp,
 }
 
@@ -114,6 +127,15 @@ const DETOUR_CLEARANCE_MM: f32 = 10.0;
 /// Along the push, the block this close to level with the goal counts as
 /// done, mm.
 const AXIS_DONE_MM: f32 = 0.1;
+/// A block level with the goal but off to one side is pushed across from
+/// that side (the takeover of a playback that stopped short) if it is no
+/// farther past the goal along the push than this, mm: it then ends
+/// within this (and the acceptance) of the goal, inside the 2 mm a
+/// placement is scored by.
+const SLIDE_PAST_MM: f32 = 1.2;
+/// How far out beside the block the hand goes round it for a side push,
+/// mm.
+const SIDE_LANE_MM: f32 = 8.0;
 /// The hand this far off the block's centre line (across) has missed it:
 /// the block is outside the cradle's flares.
 const LOST_LATERAL_MM: f32 = 8.0;
@@ -172,6 +194,7 @@ impl ScriptedOperator {
         let wanted_velocity = match self.phase {
             Phase::Approach => self.approach(block, hand_mm, to_goal, remaining),
             Phase::Push => self.push(block, hand_mm, to_goal, remaining),
+            Phase::SidePush => self.side_push(block, hand_mm, to_goal, remaining),
             Phase::Hold => {
                 self.held += 1;
                 if self.held >= self.config.hold_frames {
@@ -181,6 +204,10 @@ impl ScriptedOperator {
             }
             Phase::Done | Phase::GaveUp => [0.0, 0.0],
         };
+        if self.phase == Phase::Hold && Self::turn_deg(block) > self.config.accept_turn_deg {
+            // In place but turned: not a placement this operator accepts.
+            self.phase = Phase::GaveUp;
+        }
         let stopping = matches!(self.phase, Phase::Hold | Phase::Done | Phase::GaveUp);
         let mut intended = scale(wanted_velocity, 1.0 / self.config.full_speed_mm);
         let magnitude = length(intended);
@@ -254,13 +281,19 @@ impl ScriptedOperator {
         remaining: f32,
     ) -> [f32; 2] {
         if to_goal[0] < AXIS_DONE_MM {
-            // Level with the goal: the plate cannot pull the block back, so
-            // this push has run its course.
-            self.phase = if remaining <= self.config.accept_tolerance_mm {
-                Phase::Hold
-            } else {
-                Phase::GaveUp
-            };
+            if remaining <= self.config.accept_tolerance_mm {
+                self.phase = Phase::Hold;
+                return [0.0, 0.0];
+            }
+            // Level with the goal but off to one side (where a playback
+            // that stopped short may leave it): push it across from the
+            // side. Farther past the goal along the push, the plate cannot
+            // pull it back: this push has run its course.
+            if -to_goal[0] <= SLIDE_PAST_MM {
+                self.phase = Phase::SidePush;
+                return self.side_push(block, hand, to_goal, remaining);
+            }
+            self.phase = Phase::GaveUp;
             return [0.0, 0.0];
         }
         let [half_along, _] = Self::half_extents(block);
@@ -287,6 +320,67 @@ impl ScriptedOperator {
         scale(direction, speed)
     }
 
+    /// The block is level with the goal but `to_goal[1]` off across: from
+    /// behind it, back off until the cradle clears its back face, go out
+    /// to the side it must be pushed from, along that side to where the
+    /// cradle's flare meets its middle, then push straight across (through
+    /// its middle, so it slides without turning) until it is level with
+    /// the goal across too.
+    fn side_push(
+        &mut self,
+        block: BlockPose,
+        hand: [f32; 2],
+        to_goal: [f32; 2],
+        remaining: f32,
+    ) -> [f32; 2] {
+        let across = to_goal[1];
+        if across.abs() <= self.config.accept_tolerance_mm / 2.0 {
+            // Pushed across: as near as the plate can bring it.
+            self.phase = if remaining <= SLIDE_PAST_MM + self.config.accept_tolerance_mm {
+                Phase::Hold
+            } else {
+                Phase::GaveUp
+            };
+            return [0.0, 0.0];
+        }
+        // The hand works from the side away from where the block must go.
+        let side = -across.signum();
+        let [half_along, half_across] = Self::half_extents(block);
+        let face = half_across + hand_half_width_mm();
+        let off_centre = (hand[1] - block.y_mm) * side;
+        // The flare's outer corner is the cradle's widest point: put it at
+        // the block's middle along x.
+        let working_x = block.x_mm - (hand_reach_mm() - HAND_THICKNESS_MM / 4.0);
+        let lane_y = block.y_mm + side * (face + SIDE_LANE_MM);
+        let target = if off_centre < face - 1.0 {
+            // Not out at the side yet: first clear the block's back face.
+            let clear_x = block.x_mm - half_along - hand_reach_mm() - SIDE_LANE_MM;
+            if hand[0] > clear_x + 1.0 {
+                [clear_x, hand[1]]
+            } else {
+                [hand[0], lane_y]
+            }
+        } else if (hand[0] - working_x).abs() > 1.0 {
+            [working_x, lane_y]
+        } else {
+            // Beside its middle: push across, slowing as the block nears
+            // the goal's line, holding x.
+            let gap = (off_centre - face).max(0.0);
+            let speed = self
+                .config
+                .full_speed_mm
+                .min(0.12 * gap + 0.04 * across.abs() + 0.04);
+            let hold_x = (0.2 * (working_x - hand[0])).clamp(-speed, speed);
+            return [hold_x, -side * speed];
+        };
+        let to_target = sub(target, hand);
+        let speed = self
+            .config
+            .full_speed_mm
+            .min(0.12 * length(to_target) + 0.25);
+        scale(to_target, speed / length(to_target).max(1e-6))
+    }
+
     /// The hand is behind the block, no farther than the approach leaves
     /// it and no deeper than the cradle, and on its centre line: where a
     /// push goes on from.
@@ -296,6 +390,13 @@ impl ScriptedOperator {
         let approach_gap = hand_reach_mm() - HAND_THICKNESS_MM / 2.0 + APPROACH_GAP_MM;
         (-hand_reach_mm()..=approach_gap).contains(&gap)
             && (hand[1] - block.y_mm).abs() <= LOST_LATERAL_MM
+    }
+
+    /// How far the block is turned from square, degrees, in [0, 90] (the
+    /// block is the same under a half turn).
+    fn turn_deg(block: BlockPose) -> f32 {
+        let turn = block.theta_rad.to_degrees();
+        ((turn + 90.0).rem_euclid(180.0) - 90.0).abs()
     }
 
     /// Half the block's extent along x and across (y), mm: how far its

@@ -11,7 +11,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 use vtp_edge::deploy::DeployAgent;
-use vtp_edge::deploy::installed::PlaybackLease;
+use vtp_edge::deploy::installed::{ModelSlot, PlaybackLease};
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::jobs::{JobId, JobSpec};
 use vtp_proto::registry::{
@@ -262,13 +262,15 @@ impl Fleet {
 
     /// Reports how a playback of `lease`'s model on `cell` ended, as the
     /// cell does after every playback (its outbox, signed, recorded once
-    /// by the registry); the simulator's true error goes with it.
+    /// by the registry); the simulator's true error goes with it, and
+    /// whether the operator took it over and corrected it.
     pub async fn report_playback(
         &self,
         cell: &CellId,
         lease: &PlaybackLease,
         started_unix_ms: u64,
         played: &vtp_edge::evaluation::Evaluation,
+        corrected: bool,
     ) -> Result<()> {
         self.agent(cell)?
             .1
@@ -278,11 +280,21 @@ impl Fleet {
                     started_unix_ms,
                     outcome: &played.outcome,
                     true_error_mm: Some(played.positional_error_mm),
-                    corrected: false,
+                    corrected,
                 },
             )
             .await;
         Ok(())
+    }
+
+    /// The fleet manager's client of the registry.
+    pub fn client(&self) -> &RegistryClient {
+        &self.client
+    }
+
+    /// What `cell`'s deployment agent runs.
+    pub fn slot(&self, cell: &CellId) -> Result<&ModelSlot> {
+        Ok(self.agent(cell)?.1.slot())
     }
 
     /// The model `cell` plays now, held for one playback series (no

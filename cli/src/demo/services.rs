@@ -18,7 +18,7 @@ use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_policy::ComponentPrecision;
 use vtp_proto::ImageSize;
 use vtp_proto::auth::Role;
-use vtp_proto::ids::CellId;
+use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::keys::Keys;
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
@@ -55,6 +55,17 @@ pub struct Services {
     shutdown: CancellationToken,
 }
 
+/// What the trainer does on its own, beside the jobs it is asked for.
+#[derive(Clone, Debug, Default)]
+pub struct TrainerSetup {
+    /// The cells and tasks retrained whenever one of their episodes
+    /// (demonstration or correction) is complete at the trainer.
+    pub auto_train: Vec<(CellId, TaskId)>,
+    /// Every model a job produces is registered as the next version of
+    /// the model named after its task.
+    pub publish: bool,
+}
+
 /// The trainer's ingest counters at the end of the run.
 #[derive(Clone, Debug, Serialize)]
 pub struct IngestCounts {
@@ -69,9 +80,10 @@ pub struct IngestCounts {
 /// the roster) on an ephemeral port, and as its clients, each on its own
 /// certificate, the trainer, the registry, the operator, the fleet manager
 /// and for each cell a session, its spool and uploader and its deployment
-/// agent (which pins the registry's key, and signs its reports); returns
+/// agent (which pins the registry's key, and signs its reports); the
+/// trainer retrains and publishes on its own as `setup` says. Returns
 /// once every cell is online at the registry.
-pub async fn start_services(data: &Path) -> Result<Services> {
+pub async fn start_services(data: &Path, setup: &TrainerSetup) -> Result<Services> {
     let mut members = vec![
         ("trainer", Role::Trainer),
         ("registry", Role::Registry),
@@ -93,8 +105,8 @@ pub async fn start_services(data: &Path) -> Result<Services> {
             data: data.join("trainer"),
             keys: keys.clone(),
             scheduler: SchedulerConfig::default(),
-            auto_train: Vec::new(),
-            publish: false,
+            auto_train: setup.auto_train.clone(),
+            publish: setup.publish,
             authority: Some(secure.authority_key()),
             identity: identity("trainer")?,
         },

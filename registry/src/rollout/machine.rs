@@ -302,6 +302,30 @@ async fn abort(
     .await
 }
 
+/// Stops the active `rollout` on a person's word (`vtp rollback
+/// --rollout` of a rollout still under way, e.g. a canary that never
+/// reaches its successes): it is aborted exactly as a failing cell aborts
+/// it (cells not told yet are skipped; cells that switched, or were
+/// ordered to, go back), and the audit history names who stopped it.
+/// Returns the state it is left in (reverting while cells go back).
+pub(crate) async fn stop_by_request(
+    connection: &mut SqliteConnection,
+    rollout: RolloutId,
+    requested_by: &str,
+) -> Result<RolloutState, RegistryError> {
+    let why = format!("stopped by {requested_by} before it finished");
+    abort(connection, rollout, &why).await?;
+    audit(
+        connection,
+        requested_by,
+        "rollout.stop",
+        &rollout.to_string(),
+        "asked to put its cells back while it was under way",
+    )
+    .await?;
+    finish_if_done(connection, rollout).await
+}
+
 /// Ends `rollout` if nothing is left to do, releasing its cells.
 async fn finish_if_done(
     connection: &mut SqliteConnection,

@@ -172,3 +172,67 @@ async fn a_canary_doing_worse_than_before_is_rolled_back_by_itself() {
         "{audit:?}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_canary_still_waiting_for_its_successes_can_be_stopped_and_goes_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let (registry, mut edges, rollout) = canary_activated(&dir).await;
+    // One success of two: the rollout waits, holding both cells, and a
+    // newer version could not be rolled out to them.
+    registry
+        .record_playback(&playback("cell-a", push(2), 2100, true))
+        .await
+        .unwrap();
+    assert_eq!(
+        registry.rollout(rollout).await.unwrap().state,
+        RolloutState::Active
+    );
+    // The fleet manager stops it: the same id, now reverting.
+    let stopped = registry.rollback_rollout(rollout, "ben").await.unwrap();
+    assert_eq!(stopped, rollout);
+    let status = registry.rollout(rollout).await.unwrap();
+    assert_eq!(status.state, RolloutState::Reverting);
+    assert!(status.reason.unwrap().contains("stopped by ben"));
+    let states: Vec<RolloutCellState> = status.cells.iter().map(|c| c.state).collect();
+    assert_eq!(
+        states,
+        [RolloutCellState::RevertPending, RolloutCellState::Skipped],
+        "the canary goes back; the cell never told stays as it is"
+    );
+    // Stopping it again is refused, with the reason.
+    let again = registry.rollback_rollout(rollout, "ben").await.unwrap_err();
+    assert!(
+        again.to_string().contains("being put back already"),
+        "{again}"
+    );
+    let reverts = registry.next_orders(rollout).await.unwrap();
+    let revert = edges[0]
+        .accept(&registry, order_for(&reverts, "cell-a"))
+        .await;
+    assert_eq!(revert.model, push(1));
+    registry
+        .record_report(&report(&revert, DeploymentOutcome::Activated, 2500))
+        .await
+        .unwrap();
+    assert_eq!(
+        registry.rollout(rollout).await.unwrap().state,
+        RolloutState::Aborted
+    );
+    assert_eq!(
+        registry.running(&cell("cell-a")).await.unwrap(),
+        Some(push(1))
+    );
+    // The cells are free again: push@2 can go out anew.
+    let cells: Vec<CellId> = CELLS.iter().map(|name| cell(name)).collect();
+    registry
+        .start_rollout(&push(2), &cells, &RolloutStrategy::List, "ben")
+        .await
+        .unwrap();
+    let audit = registry.audit_entries(0, 1000).await.unwrap();
+    assert!(
+        audit
+            .iter()
+            .any(|e| e.action == "rollout.stop" && e.actor == "ben"),
+        "{audit:?}"
+    );
+}

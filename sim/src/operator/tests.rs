@@ -132,3 +132,89 @@ fn seeded_and_deterministic() {
     assert_eq!(run(3), run(3));
     assert_ne!(run(3), run(4));
 }
+
+#[test]
+fn a_block_left_level_with_the_goal_but_to_one_side_is_pushed_across_from_that_side() {
+    // Where a playback that stopped short leaves it: the block in the
+    // cradle, level with the goal along x, 4 mm off across.
+    for across in [4.0f32, -4.0] {
+        let block = BlockPose {
+            x_mm: GOAL[0],
+            y_mm: GOAL[1] + across,
+            theta_rad: 0.0,
+        };
+        let hand_x = block.x_mm - BLOCK_SIZE_MM[0] / 2.0 - HAND_THICKNESS_MM / 2.0;
+        let task = Task {
+            block,
+            hand_mm: [hand_x, block.y_mm],
+            goal_mm: GOAL,
+        };
+        let demo = demonstrate(
+            &WorldConfig::default(),
+            None,
+            task,
+            &OperatorConfig::default(),
+            0,
+        );
+        let goal = BlockPose {
+            x_mm: GOAL[0],
+            y_mm: GOAL[1],
+            theta_rad: 0.0,
+        };
+        assert!(
+            demo.reached,
+            "{across} mm across: gave up after {} frames at {:?}",
+            demo.movements.len(),
+            demo.final_block
+        );
+        let error = demo.final_block.distance_mm(&goal);
+        assert!(error <= 1.3, "{across} mm across: ended {error} mm off");
+        assert!(
+            demo.final_block.theta_rad.to_degrees().abs() < 3.0,
+            "{across} mm across: turned {} deg",
+            demo.final_block.theta_rad.to_degrees()
+        );
+    }
+}
+
+#[test]
+fn an_operator_held_to_square_placements_gives_up_on_a_turned_block() {
+    // The block in the cradle just short of the goal but turned 20 deg:
+    // pushed home it stays turned. Teaching accepts that end; a correction
+    // does not.
+    let block = BlockPose {
+        x_mm: GOAL[0] - 2.0,
+        y_mm: GOAL[1],
+        theta_rad: 20f32.to_radians(),
+    };
+    let [half_along, _] = ScriptedOperator::half_extents(block);
+    let task = Task {
+        block,
+        hand_mm: [
+            block.x_mm - half_along - HAND_THICKNESS_MM / 2.0,
+            block.y_mm,
+        ],
+        goal_mm: GOAL,
+    };
+    let teaching = demonstrate(
+        &WorldConfig::default(),
+        None,
+        task,
+        &OperatorConfig::default(),
+        0,
+    );
+    let held = OperatorConfig {
+        accept_turn_deg: 3.0,
+        ..OperatorConfig::default()
+    };
+    let correcting = demonstrate(&WorldConfig::default(), None, task, &held, 0);
+    let turned =
+        |demo: &crate::teach::SimDemonstration| ScriptedOperator::turn_deg(demo.final_block);
+    assert!(
+        turned(&teaching) > 3.0,
+        "the push squared it: {}",
+        turned(&teaching)
+    );
+    assert!(teaching.reached, "teaching accepts the end");
+    assert!(!correcting.reached, "a correction gives up on it");
+}

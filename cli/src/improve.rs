@@ -1,0 +1,671 @@
+//! `vtp improve --sim`: the corrections loop run unattended on simulated
+//! cells, through the product's own services, as a fleet would run it.
+//!
+//! The fleet is the demo's (`demo::services`): a router with mutual TLS,
+//! the trainer, the registry, and two cells with their spools, uploaders
+//! and deployment agents. The trainer retrains on its own whenever one of
+//! cell-1's episodes is complete (`auto_train`) and publishes every model
+//! it fits to the registry, its lineage naming the corrections it learned
+//! from. This module only plays the parts people play: the operator who
+//! teaches two demonstrations and takes over failed playbacks, and the
+//! fleet manager whose policy rolls each new version out as a canary on
+//! cell-1, released to cell-2 by the canary's successful playbacks
+//! ([`RolloutStrategy::CanaryPlaybacks`], rolled back by the registry if
+//! it does worse than the version it replaced).
+//!
+//! Each round places the block at random with the hand at home
+//! (`scenario::home_starts`), plays what cell-1 runs, and on a stop the
+//! scripted operator takes over from the true state of the cell; the
+//! correction streams to the trainer, the retrained version is rolled
+//! out, and it is scored on held-out starts from the same distribution
+//! (never trained on) played on cell-1 and reported as its field results:
+//! the evaluation from fixed starts that gates its release.
+
+use crate::demo::fleet::{FLEET_MANAGER, FleetSummary};
+use crate::demo::services::{Services, TrainerSetup, start_services};
+use crate::demo::{clear_data, teach_one};
+use crate::fleet_wait::{rollout_finished, slot_runs};
+use crate::progress::Bars;
+use anyhow::{Context, Result, bail};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use vtp_edge::deploy::installed::PlaybackLease;
+use vtp_edge::evaluation::{
+    EvaluationConfig, StartPose, TakeoverConfig, evaluate_and_correct, evaluate_model,
+};
+use vtp_edge::scenario::{self, GOAL, HOME_DEMONSTRATION_STARTS};
+use vtp_edge::takeover::PlayedModel;
+use vtp_edge::teach::TeachConfig;
+use vtp_proto::Model;
+use vtp_proto::ids::{CellId, ModelName, TaskId};
+use vtp_proto::registry::{ModelVersion, RolloutId, RolloutStrategy, VersionInfo};
+use vtp_registry::client::RegistryClient;
+use vtp_sim::lamps::Lamps;
+use vtp_sim::operator::OperatorConfig;
+
+/// How long the trainer may take from a complete episode to the version
+/// fitted on it being registered (streaming, queue, fit, publication).
+const RETRAIN_LIMIT: Duration = Duration::from_secs(600);
+/// How long a rollout may take to reach the canary, or to finish once
+/// stopped.
+const ROLLOUT_LIMIT: Duration = Duration::from_secs(120);
+/// How often the registry is asked for the version awaited (a retrain
+/// takes seconds; asking more often only adds to the registry's queue).
+const VERSION_POLL: Duration = Duration::from_millis(250);
+/// Camera noise and cell variation seeds of the held-out playbacks start
+/// here, one per start, the same for every version: the points compare
+/// versions, not runs of the cell.
+const HELD_OUT_PLAYBACK_SEED: u64 = 500;
+/// The held-out starts are drawn with the run's seed plus this, so they
+/// never coincide with the rounds' starts.
+const HELD_OUT_SEED_OFFSET: u64 = 1_000_003;
+
+/// `vtp improve`.
+#[derive(clap::Args)]
+pub struct ImproveArgs {
+    /// Run the loop on simulated cells: cell-1 plays and is corrected by
+    /// the scripted operator, cell-2 gets each version once cell-1's
+    /// playbacks release it. (On a real cell the same loop is `vtp play
+    /// --take-over`, `vtp trainer --auto-train --publish` and `vtp rollout
+    /// --canary-successes`.)
+    #[arg(long)]
+    sim: bool,
+    /// The task taught and corrected; the model is named after it.
+    #[arg(long, default_value = "push")]
+    task: TaskId,
+    /// Rounds: each places the block at random with the hand at home,
+    /// plays, and corrects a failure.
+    #[arg(long, default_value_t = 5, value_parser = clap::value_parser!(u32).range(1..))]
+    rounds: u32,
+    /// Seed of the rounds' starts (the held-out starts derive from it).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Held-out starts every new version is scored on (never trained on).
+    #[arg(long, default_value_t = 12, value_parser = clap::value_parser!(u32).range(1..))]
+    held_out: u32,
+    /// Successful playbacks on cell-1 (the canary) that release a version
+    /// to cell-2.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+    canary_successes: u32,
+    /// Data directory (trainer, registry, spools, the fleet's authority);
+    /// emptied first.
+    #[arg(long, default_value = "vtp-data/improve")]
+    data: PathBuf,
+    /// Print the run as one JSON object instead of tables.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The whole run, as `--json` prints it.
+#[derive(Clone, Debug, Serialize)]
+pub struct ImprovementRun {
+    pub seed: u64,
+    pub canary: String,
+    pub held_out_starts: Vec<StartPose>,
+    /// One point per version scored: the first model, then each version a
+    /// correction produced.
+    pub curve: Vec<CurvePoint>,
+    pub rounds: Vec<RoundRecord>,
+    /// Every rollout the fleet manager started, with how it ended.
+    pub rollouts: Vec<RolloutRecord>,
+    /// The registry's account: history, audit, field results, what runs.
+    pub fleet: FleetSummary,
+    pub seconds: f64,
+}
+
+/// A version and how it did from the held-out starts.
+#[derive(Clone, Debug, Serialize)]
+pub struct CurvePoint {
+    /// The round whose correction produced it (0: the first model).
+    pub round: u32,
+    pub version: String,
+    /// Episodes it was fitted on: demonstrations, then corrections.
+    pub demonstrations: usize,
+    pub corrections: usize,
+    /// Captured frames fitted.
+    pub frames: u64,
+    /// Held-out starts eq. 3 ended with the block within 2 mm and 3 deg.
+    pub placed: usize,
+    pub held_out: usize,
+    /// Eq. 3 said done with the block not placed.
+    pub false_successes: usize,
+    /// The trainer's PCA and BPM, s.
+    pub fit_seconds: f64,
+    /// From the end of the correction to the version running on the
+    /// canary: streaming, queue, fit, publication and rollout, s.
+    pub correction_to_active_seconds: Option<f64>,
+}
+
+/// One round: its start, the playback, and the takeover.
+#[derive(Clone, Debug, Serialize)]
+pub struct RoundRecord {
+    pub round: u32,
+    pub start: StartPose,
+    /// The version cell-1 played.
+    pub played: String,
+    /// How the playback ended: its kind, in words.
+    pub ended: String,
+    /// ... and the whole reason.
+    pub reason: String,
+    /// Eq. 3 ended it with the block placed.
+    pub placed: bool,
+    /// Where the playback left the block (x, y mm, theta degrees): where
+    /// a takeover starts.
+    pub block_at_stop: [f32; 3],
+    /// The correction the operator recorded, when it took over and ended
+    /// the episode.
+    pub correction: Option<CorrectionRecord>,
+    /// Why the takeover was given up (kept incomplete, never trained).
+    pub abandoned: Option<String>,
+    /// The version fitted on the correction.
+    pub retrained: Option<String>,
+}
+
+/// A correction, as the round recorded it.
+#[derive(Clone, Debug, Serialize)]
+pub struct CorrectionRecord {
+    pub episode: u64,
+    pub steps: u64,
+    /// Where the operator left the block, mm and degrees from the goal.
+    pub positional_error_mm: f32,
+    pub orientational_error_deg: f32,
+}
+
+/// A rollout the fleet manager started, and how it ended.
+#[derive(Clone, Debug, Serialize)]
+pub struct RolloutRecord {
+    pub rollout: u64,
+    pub version: String,
+    /// Its state at the end of the run (active: the canary has not had
+    /// its successes yet).
+    pub state: String,
+    /// Why it ended so, when the registry says.
+    pub reason: Option<String>,
+}
+
+pub fn run(args: &ImproveArgs) -> Result<()> {
+    if !args.sim {
+        bail!(
+            "vtp improve runs the loop on simulated cells only: add --sim. On a real cell the \
+             loop is `vtp play --take-over`, a trainer with --auto-train and --publish, and \
+             `vtp rollout --canary CELL --canary-successes N`"
+        );
+    }
+    if std::env::var_os("VTP_LOG").is_some() {
+        // The services' own log, when asked for (the run prints its own
+        // account either way).
+        crate::service_cmd::init_logging();
+    }
+    let runtime = crate::service_cmd::runtime()?;
+    let run = runtime.block_on(improve(args))?;
+    if args.json {
+        println!("{}", serde_json::to_string(&run)?);
+    } else {
+        print_run(&run);
+    }
+    Ok(())
+}
+
+/// The parts the run plays, and what it has seen.
+struct Loop<'a> {
+    args: &'a ImproveArgs,
+    services: Services,
+    model_name: ModelName,
+    canary: CellId,
+    /// Every cell of the fleet, the canary first.
+    cells: Vec<CellId>,
+    held_out: Vec<StartPose>,
+    progress: &'a Bars,
+    /// Every rollout started, oldest first; only the last may still hold
+    /// the cells.
+    rollouts: Vec<(RolloutId, ModelVersion)>,
+}
+
+async fn improve(args: &ImproveArgs) -> Result<ImprovementRun> {
+    let started = Instant::now();
+    let progress = Bars::new(args.json);
+    clear_data(&args.data)?;
+    let canary: CellId = "cell-1".parse()?;
+    let services = start_services(
+        &args.data,
+        &TrainerSetup {
+            auto_train: vec![(canary.clone(), args.task.clone())],
+            publish: true,
+        },
+    )
+    .await?;
+    let cells = services.cells.iter().map(|c| c.id.clone()).collect();
+    let mut run = Loop {
+        args,
+        model_name: args.task.as_str().parse()?,
+        services,
+        canary,
+        cells,
+        held_out: scenario::home_starts(
+            args.seed.wrapping_add(HELD_OUT_SEED_OFFSET),
+            args.held_out as usize,
+        ),
+        progress: &progress,
+        rollouts: Vec::new(),
+    };
+    let mut curve = Vec::new();
+    let mut rounds = Vec::new();
+    let first = run.teach_first_demonstrations().await?;
+    curve.push(run.deploy_and_score(0, &first, None).await?);
+    let starts = scenario::home_starts(args.seed, args.rounds as usize);
+    let round_bar = progress.bar("rounds", u64::from(args.rounds));
+    for (index, start) in starts.into_iter().enumerate() {
+        let round = index as u32 + 1;
+        round_bar.set_message(format!("round {round}: playing"));
+        let (mut record, corrected) = run.play_round(round, start).await?;
+        if let Some((episode, corrected_at)) = corrected {
+            round_bar.set_message(format!("round {round}: retraining on the correction"));
+            let version = run.published_with(&[episode]).await?;
+            record.retrained = Some(version.model.to_string());
+            curve.push(
+                run.deploy_and_score(round, &version, Some(corrected_at))
+                    .await?,
+            );
+        }
+        rounds.push(record);
+        round_bar.inc(1);
+    }
+    round_bar.finish_with_message(format!("{} rounds", args.rounds));
+    let rollouts = run.rollout_records().await?;
+    let held_out_starts = run.held_out.clone();
+    let canary = run.canary.to_string();
+    let (_, fleet) = run.services.stop().await?;
+    Ok(ImprovementRun {
+        seed: args.seed,
+        canary,
+        held_out_starts,
+        curve,
+        rounds,
+        rollouts,
+        fleet,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+impl Loop<'_> {
+    fn client(&self) -> &RegistryClient {
+        self.services.fleet.client()
+    }
+
+    /// The operator teaches the first two demonstrations on cell-1, the
+    /// hand at home; returns the version the trainer published of both.
+    async fn teach_first_demonstrations(&mut self) -> Result<VersionInfo> {
+        let bar = self.progress.bar("teaching", 2);
+        let cell = &self.services.cells[0];
+        let mut episodes = Vec::new();
+        for (index, start) in HOME_DEMONSTRATION_STARTS.iter().enumerate() {
+            let (spool, id, task, start) = (
+                cell.spool.clone(),
+                cell.id.clone(),
+                self.args.task.clone(),
+                *start,
+            );
+            let seed = self.args.seed * 10 + index as u64 + 1;
+            let (taught, _) =
+                tokio::task::spawn_blocking(move || teach_one(&spool, &id, &task, &start, seed))
+                    .await??;
+            episodes.push(taught.episode);
+            bar.inc(1);
+        }
+        bar.finish_with_message("2 demonstrations recorded; the trainer retrains on its own");
+        self.published_with(&episodes).await
+    }
+
+    /// Waits for the trainer to publish a version fitted on `episodes` of
+    /// the canary (among others).
+    async fn published_with(&self, episodes: &[u64]) -> Result<VersionInfo> {
+        let deadline = Instant::now() + RETRAIN_LIMIT;
+        let mut last_error = None;
+        loop {
+            match self.client().versions(&self.model_name).await {
+                Ok(versions) => {
+                    let fitted = versions.into_iter().rev().find(|v| {
+                        v.lineage.cell == self.canary
+                            && episodes.iter().all(|e| v.lineage.episodes.contains(e))
+                    });
+                    if let Some(version) = fitted {
+                        return Ok(version);
+                    }
+                }
+                // No version of the model yet: the registry says so.
+                Err(error) => last_error = Some(error.to_string()),
+            }
+            if Instant::now() > deadline {
+                bail!(
+                    "no version of {} fitted on episodes {episodes:?} of {} was published within \
+                     {} s{}: see `vtp jobs` for the trainer's side",
+                    self.model_name,
+                    self.canary,
+                    RETRAIN_LIMIT.as_secs(),
+                    last_error.map(|e| format!(" ({e})")).unwrap_or_default()
+                );
+            }
+            tokio::time::sleep(VERSION_POLL).await;
+        }
+    }
+
+    /// The fleet manager's policy: `version` goes to the canary first,
+    /// released to the rest by its successful playbacks; a rollout still
+    /// waiting for its successes is stopped first (the newer version
+    /// supersedes it). Then the version is scored from the held-out
+    /// starts on the canary, each playback reported as its field results.
+    async fn deploy_and_score(
+        &mut self,
+        round: u32,
+        version: &VersionInfo,
+        corrected_at: Option<Instant>,
+    ) -> Result<CurvePoint> {
+        let spinner = self.progress.spinner("rollout");
+        spinner.set_message(format!(
+            "{} to {} as the canary",
+            version.model, self.canary
+        ));
+        self.free_the_cells().await?;
+        let rollout = self
+            .client()
+            .start_rollout(
+                &version.model,
+                &self.cells,
+                &RolloutStrategy::CanaryPlaybacks {
+                    canary: self.canary.clone(),
+                    successes: self.args.canary_successes,
+                },
+                FLEET_MANAGER,
+            )
+            .await?;
+        self.rollouts.push((rollout, version.model.clone()));
+        slot_runs(
+            self.services.fleet.slot(&self.canary)?,
+            &version.model,
+            ROLLOUT_LIMIT,
+        )
+        .await
+        .with_context(|| format!("{} activating {}", self.canary, version.model))?;
+        let correction_to_active_seconds = corrected_at.map(|at| at.elapsed().as_secs_f64());
+        spinner.finish_with_message(format!("{} active on {}", version.model, self.canary));
+        let (placed, false_successes) = self.score_held_out(&version.model).await?;
+        let lineage = &version.lineage;
+        let metrics = lineage.metrics.as_ref();
+        Ok(CurvePoint {
+            round,
+            version: version.model.to_string(),
+            demonstrations: lineage.episodes.len() - lineage.corrections.len(),
+            corrections: lineage.corrections.len(),
+            frames: metrics.map_or(0, |m| m.frames),
+            placed,
+            held_out: self.held_out.len(),
+            false_successes,
+            fit_seconds: metrics.map_or(0.0, |m| m.pca_seconds + m.bpm_seconds),
+            correction_to_active_seconds,
+        })
+    }
+
+    /// Stops the last rollout if it still holds the cells (a canary that
+    /// has not had its successes), and waits until it let them go.
+    async fn free_the_cells(&self) -> Result<()> {
+        let Some((rollout, _)) = self.rollouts.last() else {
+            return Ok(());
+        };
+        let status = self.client().rollout(*rollout).await?;
+        if status.state == vtp_proto::registry::RolloutState::Active {
+            self.client()
+                .rollback_rollout(*rollout, FLEET_MANAGER)
+                .await
+                .with_context(|| format!("stopping rollout {rollout}"))?;
+        }
+        rollout_finished(self.client(), *rollout, ROLLOUT_LIMIT).await?;
+        Ok(())
+    }
+
+    /// Plays `expected` (what the canary must run) from every held-out
+    /// start, reporting each playback; returns the starts placed and the
+    /// false successes.
+    async fn score_held_out(&self, expected: &ModelVersion) -> Result<(usize, usize)> {
+        let bar = self.progress.bar("held-out", self.held_out.len() as u64);
+        bar.set_message(format!("{expected} from held-out starts"));
+        let lease = self.lease()?;
+        if &lease.model.version != expected {
+            bail!(
+                "{} runs {}, not {expected}, when its held-out playbacks begin",
+                self.canary,
+                lease.model.version
+            );
+        }
+        let (mut placed, mut false_successes) = (0, 0);
+        let mut last_start = 0;
+        for (index, start) in self.held_out.iter().enumerate() {
+            // A playback is named by its cell and start time: never two
+            // in one millisecond.
+            let started_unix_ms = vtp_auth::now_unix_ms().max(last_start + 1);
+            last_start = started_unix_ms;
+            let model = lease.model.model.clone();
+            let config = EvaluationConfig::lockstep(
+                GOAL,
+                Lamps::original(),
+                HELD_OUT_PLAYBACK_SEED + index as u64,
+            );
+            let start = *start;
+            let played =
+                tokio::task::spawn_blocking(move || evaluate_model(&model, start, &config))
+                    .await??;
+            self.services
+                .fleet
+                .report_playback(&self.canary, &lease, started_unix_ms, &played, false)
+                .await?;
+            placed += usize::from(played.terminated && played.placed());
+            false_successes += usize::from(played.false_success());
+            bar.inc(1);
+        }
+        bar.finish_with_message(format!(
+            "{expected}: {placed} of {} held-out starts placed",
+            self.held_out.len()
+        ));
+        Ok((placed, false_successes))
+    }
+
+    fn lease(&self) -> Result<PlaybackLease> {
+        self.services.fleet.lease(&self.canary)
+    }
+
+    /// One round: the canary plays from `start`; a stop is taken over by
+    /// the scripted operator from the true state of the cell, recorded as
+    /// a correction in the cell's spool (its uploader streams it).
+    /// Returns the round, and the correction's episode with when it ended.
+    async fn play_round(
+        &self,
+        round: u32,
+        start: StartPose,
+    ) -> Result<(RoundRecord, Option<(u64, Instant)>)> {
+        let lease = self.lease()?;
+        let started_unix_ms = vtp_auth::now_unix_ms();
+        let seed = self.args.seed * 1000 + u64::from(round);
+        let operator = OperatorConfig {
+            seed,
+            ..OperatorConfig::default()
+        };
+        let takeover = TakeoverConfig {
+            teach: TeachConfig::scripted(self.canary.clone(), self.args.task.clone(), &operator),
+            operator,
+            played: PlayedModel {
+                version: Some(lease.model.version.clone()),
+                artifact: lease.model.hash,
+                started_unix_ms,
+            },
+        };
+        let model: Arc<Model> = lease.model.model.clone();
+        let spool = self.services.cells[0].spool.clone();
+        let config = EvaluationConfig::lockstep(GOAL, Lamps::original(), seed);
+        let result = tokio::task::spawn_blocking(move || {
+            evaluate_and_correct(&model, start, &config, &takeover, &spool)
+        })
+        .await??;
+        let ended_at = Instant::now();
+        let played = &result.evaluation;
+        self.services
+            .fleet
+            .report_playback(
+                &self.canary,
+                &lease,
+                started_unix_ms,
+                played,
+                result.correction.is_some(),
+            )
+            .await?;
+        let correction = result.correction.as_ref().map(|c| CorrectionRecord {
+            episode: c.episode.episode,
+            steps: c.episode.steps,
+            positional_error_mm: c.positional_error_mm,
+            orientational_error_deg: c.orientational_error_deg,
+        });
+        let corrected = correction.as_ref().map(|c| (c.episode, ended_at));
+        Ok((
+            RoundRecord {
+                round,
+                start,
+                played: lease.model.version.to_string(),
+                ended: played.cause.name().into(),
+                reason: played.cause.to_string(),
+                placed: played.terminated && played.placed(),
+                block_at_stop: played.block_end,
+                correction,
+                abandoned: result.abandoned.clone(),
+                retrained: None,
+            },
+            corrected,
+        ))
+    }
+
+    /// How each rollout stands at the end, once the last has put back
+    /// any cells it was putting back.
+    async fn rollout_records(&self) -> Result<Vec<RolloutRecord>> {
+        if let Some((rollout, _)) = self.rollouts.last() {
+            let status = self.client().rollout(*rollout).await?;
+            if status.state == vtp_proto::registry::RolloutState::Reverting {
+                rollout_finished(self.client(), *rollout, ROLLOUT_LIMIT).await?;
+            }
+        }
+        let mut records = Vec::new();
+        for (rollout, version) in &self.rollouts {
+            let status = self.client().rollout(*rollout).await?;
+            records.push(RolloutRecord {
+                rollout: rollout.0,
+                version: version.to_string(),
+                state: status.state.as_str().into(),
+                reason: status.reason,
+            });
+        }
+        Ok(records)
+    }
+}
+
+fn print_run(run: &ImprovementRun) {
+    println!(
+        "Corrections on {} (the canary), from starts with the hand at home and the block placed \
+         at random (x 255-275 mm, y -20-50 mm, +-10 deg); seed {}",
+        run.canary, run.seed
+    );
+    println!();
+    println!("Rounds");
+    println!(
+        "  {:>5}  {:<22}  {:<8}  {:<28}  {:<34}  retrained",
+        "round", "block start (mm, deg)", "played", "ended", "taken over"
+    );
+    for round in &run.rounds {
+        let block = round.start.block;
+        let taken_over = match (&round.correction, &round.abandoned) {
+            (Some(c), _) => format!(
+                "correction {}: {} steps, ended {:.1} mm",
+                c.episode, c.steps, c.positional_error_mm
+            ),
+            (None, Some(_)) => "given up by the operator".into(),
+            (None, None) if round.placed => "-".into(),
+            (None, None) => "not offered".into(),
+        };
+        println!(
+            "  {:>5}  {:<22}  {:<8}  {:<28}  {:<34}  {}",
+            round.round,
+            format!(
+                "{:.1}, {:.1}, {:+.1}",
+                block.x_mm,
+                block.y_mm,
+                block.theta_rad.to_degrees()
+            ),
+            round.played,
+            round.ended,
+            taken_over,
+            round.retrained.as_deref().unwrap_or("-")
+        );
+    }
+    println!();
+    println!("Learning curve (held-out starts, never trained on)");
+    println!(
+        "  {:>5}  {:<8}  {:>14}  {:>14}  {:>6}  {:>15}  {:>6}  {:>6}  {:>20}",
+        "round",
+        "version",
+        "demonstrations",
+        "corrections",
+        "frames",
+        "placed",
+        "false",
+        "fit s",
+        "correction to active"
+    );
+    for point in &run.curve {
+        println!(
+            "  {:>5}  {:<8}  {:>14}  {:>14}  {:>6}  {:>15}  {:>6}  {:>6.1}  {:>20}",
+            point.round,
+            point.version,
+            point.demonstrations,
+            point.corrections,
+            point.frames,
+            format!(
+                "{} of {} ({:.0} %)",
+                point.placed,
+                point.held_out,
+                100.0 * point.placed as f64 / point.held_out.max(1) as f64
+            ),
+            point.false_successes,
+            point.fit_seconds,
+            point
+                .correction_to_active_seconds
+                .map_or("-".into(), |s| format!("{s:.1} s"))
+        );
+    }
+    println!();
+    println!("Rollouts (canary {} first)", run.canary);
+    for rollout in &run.rollouts {
+        match &rollout.reason {
+            Some(reason) => println!(
+                "  rollout {}: {} {} ({reason})",
+                rollout.rollout, rollout.version, rollout.state
+            ),
+            None => println!(
+                "  rollout {}: {} {}",
+                rollout.rollout, rollout.version, rollout.state
+            ),
+        }
+    }
+    for (cell, running) in &run.fleet.cells {
+        println!(
+            "  {cell} runs {}",
+            running.as_deref().unwrap_or("nothing yet")
+        );
+    }
+    println!();
+    println!("Field results the cells reported");
+    for row in &run.fleet.field {
+        println!(
+            "  {} on {}: {} of {} reached the goal, {} corrected",
+            row.version, row.cell, row.reached_goal, row.playbacks, row.corrected
+        );
+    }
+    println!();
+    println!("{:.0} s in all", run.seconds);
+}

@@ -1,0 +1,108 @@
+//! `vtp improve --sim` end to end: two demonstrations, then two rounds of
+//! play, take over, retrain (the trainer on its own), canary rollout and
+//! held-out scoring, through the real services on loopback (router with
+//! mutual TLS, trainer, registry, two cells) in one run of the binary.
+
+mod common;
+
+use common::{json, refused, vtp};
+
+/// Its rounds' starts give a playback that stops short and a takeover the
+/// scripted operator ends at the goal (found by running seeds; if the
+/// simulator or the policy changes, another seed may be needed: the
+/// assertion below says so).
+const SEED: &str = "4";
+
+#[test]
+fn two_rounds_turn_failed_playbacks_into_corrections_the_fleet_learns_from() {
+    let directory = tempfile::tempdir().unwrap();
+    let data = directory.path().join("data");
+    let run = json(&vtp(&[
+        "improve",
+        "--sim",
+        "--rounds",
+        "2",
+        "--held-out",
+        "2",
+        "--canary-successes",
+        "1",
+        "--seed",
+        SEED,
+        "--data",
+        data.to_str().unwrap(),
+        "--json",
+    ]));
+    let rounds = run["rounds"].as_array().unwrap();
+    assert_eq!(rounds.len(), 2);
+    let corrections: Vec<&serde_json::Value> = rounds
+        .iter()
+        .filter(|round| !round["correction"].is_null())
+        .collect();
+    assert!(
+        !corrections.is_empty(),
+        "no round of seed {SEED} was corrected (pick another seed): {rounds:#?}"
+    );
+    // One curve point for the first model and one per correction: each
+    // version was fitted by the trainer on its own, on one more correction.
+    let curve = run["curve"].as_array().unwrap();
+    assert_eq!(curve.len(), 1 + corrections.len(), "{curve:#?}");
+    for (index, point) in curve.iter().enumerate() {
+        assert_eq!(point["demonstrations"], 2);
+        assert_eq!(point["corrections"], index);
+        assert_eq!(point["held_out"], 2);
+        assert!(point["frames"].as_u64().unwrap() > 200);
+        assert!(point["fit_seconds"].as_f64().unwrap() > 0.0);
+        if index > 0 {
+            assert!(
+                point["correction_to_active_seconds"].as_f64().unwrap() > 0.0,
+                "measured from the correction to the canary running it"
+            );
+            assert!(
+                point["frames"].as_u64().unwrap() > curve[index - 1]["frames"].as_u64().unwrap()
+            );
+        }
+    }
+    for (round, point) in corrections.iter().zip(&curve[1..]) {
+        // The round names the version trained on its correction, and the
+        // correction was taken over from a stop (not from eq. 3's end).
+        assert_eq!(round["retrained"], point["version"]);
+        assert_ne!(round["ended"], "reached the goal");
+        let correction = &round["correction"];
+        assert!(correction["steps"].as_u64().unwrap() > 10);
+        assert!(correction["orientational_error_deg"].as_f64().unwrap() <= 3.0);
+    }
+    // Every version went out as a canary on cell-1 by the fleet manager's
+    // policy; all but the last were released or stopped by then.
+    let rollouts = run["rollouts"].as_array().unwrap();
+    assert_eq!(rollouts.len(), curve.len());
+    for (rollout, point) in rollouts.iter().zip(curve) {
+        assert_eq!(rollout["version"], point["version"]);
+    }
+    for rollout in &rollouts[..rollouts.len() - 1] {
+        let state = rollout["state"].as_str().unwrap();
+        assert!(state == "succeeded" || state == "aborted", "{rollout}");
+    }
+    // The cells reported every playback: the rounds' (taken over ones
+    // counted as corrected) and the held-out ones, per version.
+    let field = run["fleet"]["field"].as_array().unwrap();
+    let reported: u64 = field.iter().map(|r| r["playbacks"].as_u64().unwrap()).sum();
+    assert_eq!(reported, 2 + 2 * curve.len() as u64, "{field:#?}");
+    let corrected: u64 = field.iter().map(|r| r["corrected"].as_u64().unwrap()).sum();
+    assert_eq!(corrected, corrections.len() as u64);
+    // The history names the fleet manager for every rollout.
+    let history = run["fleet"]["history"].as_array().unwrap();
+    assert!(
+        history
+            .iter()
+            .all(|row| row["requested_by"] == "fleet-manager-ben"),
+        "{history:#?}"
+    );
+}
+
+#[test]
+fn without_sim_it_says_how_the_loop_runs_on_a_real_cell() {
+    refused(
+        &vtp(&["improve"]),
+        &["--sim", "vtp play --take-over", "--canary-successes"],
+    );
+}
