@@ -136,6 +136,26 @@ pub struct CurvePoint {
     /// From the end of the correction to the version running on the
     /// canary: streaming, queue, fit, publication and rollout, s.
     pub correction_to_active_seconds: Option<f64>,
+    /// ... and where that time went.
+    pub latency: Option<RetrainLatency>,
+}
+
+/// Where the time from the end of a correction to the version running on
+/// the canary went, s (one machine, one clock).
+#[derive(Clone, Debug, Serialize)]
+pub struct RetrainLatency {
+    /// The correction streamed to the trainer, stored complete, and the
+    /// automatic job queued (the trainer queues it on completion).
+    pub stream_s: f64,
+    /// Waiting in the trainer's queue.
+    pub queue_s: f64,
+    /// The job: reading the episodes, PCA, BPM, writing the model.
+    pub fit_s: f64,
+    /// From the job's end to the version registered (upload, signature).
+    pub publish_s: f64,
+    /// From the registration to the canary running it: the fleet
+    /// manager's rollout, the cell's download, check and health check.
+    pub rollout_s: f64,
 }
 
 /// One round: its start, the playback, and the takeover.
@@ -360,7 +380,7 @@ impl Loop<'_> {
         &mut self,
         round: u32,
         version: &VersionInfo,
-        corrected_at: Option<Instant>,
+        corrected_at: Option<(Instant, u64)>,
     ) -> Result<CurvePoint> {
         let spinner = self.progress.spinner("rollout");
         spinner.set_message(format!(
@@ -388,7 +408,14 @@ impl Loop<'_> {
         )
         .await
         .with_context(|| format!("{} activating {}", self.canary, version.model))?;
-        let correction_to_active_seconds = corrected_at.map(|at| at.elapsed().as_secs_f64());
+        let active_unix_ms = vtp_auth::now_unix_ms();
+        let correction_to_active_seconds = corrected_at.map(|(at, _)| at.elapsed().as_secs_f64());
+        let latency = match corrected_at {
+            Some((_, ended_unix_ms)) => {
+                Some(self.latency(version, ended_unix_ms, active_unix_ms).await?)
+            }
+            None => None,
+        };
         spinner.finish_with_message(format!("{} active on {}", version.model, self.canary));
         let (placed, false_successes) = self.score_held_out(&version.model).await?;
         let lineage = &version.lineage;
@@ -404,6 +431,33 @@ impl Loop<'_> {
             false_successes,
             fit_seconds: metrics.map_or(0.0, |m| m.pca_seconds + m.bpm_seconds),
             correction_to_active_seconds,
+            latency,
+        })
+    }
+
+    /// Where the time from `ended_unix_ms` (the correction's end) to
+    /// `active_unix_ms` (the canary running `version`) went, by the job's
+    /// and the version's own times.
+    async fn latency(
+        &self,
+        version: &VersionInfo,
+        ended_unix_ms: u64,
+        active_unix_ms: u64,
+    ) -> Result<RetrainLatency> {
+        let job = version
+            .lineage
+            .job
+            .with_context(|| format!("{} names no trainer job", version.model))?;
+        let status = self.services.trainer_client()?.status(job).await?;
+        let seconds = |from: u64, to: u64| to.saturating_sub(from) as f64 / 1000.0;
+        let started = status.started_unix_ms.unwrap_or(status.submitted_unix_ms);
+        let finished = status.finished_unix_ms.unwrap_or(started);
+        Ok(RetrainLatency {
+            stream_s: seconds(ended_unix_ms, status.submitted_unix_ms),
+            queue_s: seconds(status.submitted_unix_ms, started),
+            fit_s: seconds(started, finished),
+            publish_s: seconds(finished, version.created_unix_ms),
+            rollout_s: seconds(version.created_unix_ms, active_unix_ms),
         })
     }
 
@@ -477,12 +531,13 @@ impl Loop<'_> {
     /// One round: the canary plays from `start`; a stop is taken over by
     /// the scripted operator from the true state of the cell, recorded as
     /// a correction in the cell's spool (its uploader streams it).
-    /// Returns the round, and the correction's episode with when it ended.
+    /// Returns the round, and the correction's episode with when it ended
+    /// (an instant, and ms since the Unix epoch for the job's times).
     async fn play_round(
         &self,
         round: u32,
         start: StartPose,
-    ) -> Result<(RoundRecord, Option<(u64, Instant)>)> {
+    ) -> Result<(RoundRecord, Option<(u64, (Instant, u64))>)> {
         let lease = self.lease()?;
         let started_unix_ms = vtp_auth::now_unix_ms();
         let seed = self.args.seed * 1000 + u64::from(round);
@@ -506,7 +561,7 @@ impl Loop<'_> {
             evaluate_and_correct(&model, start, &config, &takeover, &spool)
         })
         .await??;
-        let ended_at = Instant::now();
+        let ended_at = (Instant::now(), vtp_auth::now_unix_ms());
         let played = &result.evaluation;
         self.services
             .fleet
@@ -637,6 +692,31 @@ fn print_run(run: &ImprovementRun) {
                 .correction_to_active_seconds
                 .map_or("-".into(), |s| format!("{s:.1} s"))
         );
+    }
+    let latencies: Vec<(&CurvePoint, &RetrainLatency)> = run
+        .curve
+        .iter()
+        .filter_map(|point| point.latency.as_ref().map(|latency| (point, latency)))
+        .collect();
+    if !latencies.is_empty() {
+        println!();
+        println!("From the end of a correction to the new version on the canary, s");
+        println!(
+            "  {:<8}  {:>7}  {:>6}  {:>6}  {:>8}  {:>8}  {:>6}",
+            "version", "stream", "queue", "fit", "publish", "rollout", "all"
+        );
+        for (point, latency) in latencies {
+            println!(
+                "  {:<8}  {:>7.2}  {:>6.2}  {:>6.2}  {:>8.2}  {:>8.2}  {:>6.2}",
+                point.version,
+                latency.stream_s,
+                latency.queue_s,
+                latency.fit_s,
+                latency.publish_s,
+                latency.rollout_s,
+                point.correction_to_active_seconds.unwrap_or_default()
+            );
+        }
     }
     println!();
     println!("Rollouts (canary {} first)", run.canary);

@@ -53,9 +53,22 @@ fn two_rounds_turn_failed_playbacks_into_corrections_the_fleet_learns_from() {
         assert!(point["frames"].as_u64().unwrap() > 200);
         assert!(point["fit_seconds"].as_f64().unwrap() > 0.0);
         if index > 0 {
+            let whole = point["correction_to_active_seconds"].as_f64().unwrap();
             assert!(
-                point["correction_to_active_seconds"].as_f64().unwrap() > 0.0,
+                whole > 0.0,
                 "measured from the correction to the canary running it"
+            );
+            // Its parts, by the job's and the version's own times, add up
+            // to it (to the clocks' milliseconds and the polls between).
+            let latency = &point["latency"];
+            let parts: f64 = ["stream_s", "queue_s", "fit_s", "publish_s", "rollout_s"]
+                .iter()
+                .map(|part| latency[part].as_f64().unwrap())
+                .sum();
+            assert!(latency["fit_s"].as_f64().unwrap() > 0.0, "{latency}");
+            assert!(
+                (parts - whole).abs() < 1.0,
+                "{parts} s of parts, {whole} s in all"
             );
             assert!(
                 point["frames"].as_u64().unwrap() > curve[index - 1]["frames"].as_u64().unwrap()
