@@ -20,6 +20,7 @@ mod ingest;
 mod loop_bench;
 mod peer;
 mod report;
+mod retrain;
 mod rollout;
 
 use crate::process;
@@ -67,6 +68,12 @@ enum BenchTarget {
     /// passed their health check), then one cell rolled back to the model
     /// it holds on disk.
     Rollout(rollout::RolloutArgs),
+    /// From the end of a demonstration on a cell to the model retrained on
+    /// it running there, through the fleet's services on loopback (the
+    /// trainer retrains and publishes by itself, a canary rollout with its
+    /// health check), split into streaming, queue, fit, publication and
+    /// rollout.
+    Retrain(retrain::RetrainArgs),
 }
 
 /// Runs the benchmark asked for.
@@ -74,6 +81,7 @@ pub fn run_command(command: &BenchCommand) -> Result<()> {
     match &command.target {
         Some(BenchTarget::Ingest(args)) => ingest::run(args),
         Some(BenchTarget::Rollout(args)) => rollout::run(args),
+        Some(BenchTarget::Retrain(args)) => retrain::run(args),
         None => run(&command.policy),
     }
 }

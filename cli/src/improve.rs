@@ -44,6 +44,7 @@ use vtp_proto::registry::{ModelVersion, RolloutId, RolloutStrategy, VersionInfo}
 use vtp_registry::client::RegistryClient;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
+use vtp_trainer::client::TrainerClient;
 
 /// How long the trainer may take from a complete episode to the version
 /// fitted on it being registered (streaming, queue, fit, publication).
@@ -341,34 +342,7 @@ impl Loop<'_> {
     /// Waits for the trainer to publish a version fitted on `episodes` of
     /// the canary (among others).
     async fn published_with(&self, episodes: &[u64]) -> Result<VersionInfo> {
-        let deadline = Instant::now() + RETRAIN_LIMIT;
-        let mut last_error = None;
-        loop {
-            match self.client().versions(&self.model_name).await {
-                Ok(versions) => {
-                    let fitted = versions.into_iter().rev().find(|v| {
-                        v.lineage.cell == self.canary
-                            && episodes.iter().all(|e| v.lineage.episodes.contains(e))
-                    });
-                    if let Some(version) = fitted {
-                        return Ok(version);
-                    }
-                }
-                // No version of the model yet: the registry says so.
-                Err(error) => last_error = Some(error.to_string()),
-            }
-            if Instant::now() > deadline {
-                bail!(
-                    "no version of {} fitted on episodes {episodes:?} of {} was published within \
-                     {} s{}: see `vtp jobs` for the trainer's side",
-                    self.model_name,
-                    self.canary,
-                    RETRAIN_LIMIT.as_secs(),
-                    last_error.map(|e| format!(" ({e})")).unwrap_or_default()
-                );
-            }
-            tokio::time::sleep(VERSION_POLL).await;
-        }
+        published_with(self.client(), &self.model_name, &self.canary, episodes).await
     }
 
     /// The fleet manager's policy: `version` goes to the canary first,
@@ -435,30 +409,14 @@ impl Loop<'_> {
         })
     }
 
-    /// Where the time from `ended_unix_ms` (the correction's end) to
-    /// `active_unix_ms` (the canary running `version`) went, by the job's
-    /// and the version's own times.
     async fn latency(
         &self,
         version: &VersionInfo,
         ended_unix_ms: u64,
         active_unix_ms: u64,
     ) -> Result<RetrainLatency> {
-        let job = version
-            .lineage
-            .job
-            .with_context(|| format!("{} names no trainer job", version.model))?;
-        let status = self.services.trainer_client()?.status(job).await?;
-        let seconds = |from: u64, to: u64| to.saturating_sub(from) as f64 / 1000.0;
-        let started = status.started_unix_ms.unwrap_or(status.submitted_unix_ms);
-        let finished = status.finished_unix_ms.unwrap_or(started);
-        Ok(RetrainLatency {
-            stream_s: seconds(ended_unix_ms, status.submitted_unix_ms),
-            queue_s: seconds(status.submitted_unix_ms, started),
-            fit_s: seconds(started, finished),
-            publish_s: seconds(finished, version.created_unix_ms),
-            rollout_s: seconds(version.created_unix_ms, active_unix_ms),
-        })
+        let trainer = self.services.trainer_client()?;
+        retrain_latency(&trainer, version, ended_unix_ms, active_unix_ms).await
     }
 
     /// Stops the last rollout if it still holds the cells (a canary that
@@ -618,6 +576,71 @@ impl Loop<'_> {
         }
         Ok(records)
     }
+}
+
+/// Waits for the trainer to publish a version of `name` fitted on
+/// `episodes` of `cell` (among others), asking the registry.
+pub(crate) async fn published_with(
+    client: &RegistryClient,
+    name: &ModelName,
+    cell: &CellId,
+    episodes: &[u64],
+) -> Result<VersionInfo> {
+    let deadline = Instant::now() + RETRAIN_LIMIT;
+    let mut last_error = None;
+    loop {
+        match client.versions(name).await {
+            Ok(versions) => {
+                let fitted = versions.into_iter().rev().find(|v| {
+                    &v.lineage.cell == cell
+                        && episodes.iter().all(|e| v.lineage.episodes.contains(e))
+                });
+                if let Some(version) = fitted {
+                    return Ok(version);
+                }
+            }
+            // No version of the model yet: the registry says so.
+            Err(error) => last_error = Some(error.to_string()),
+        }
+        if Instant::now() > deadline {
+            bail!(
+                "no version of {name} fitted on episodes {episodes:?} of {cell} was published \
+                 within {} s{}: see `vtp jobs` for the trainer's side",
+                RETRAIN_LIMIT.as_secs(),
+                last_error.map(|e| format!(" ({e})")).unwrap_or_default()
+            );
+        }
+        tokio::time::sleep(VERSION_POLL).await;
+    }
+}
+
+/// Where the time from `ended_unix_ms` (the end of the episode `version`
+/// was retrained on) to `active_unix_ms` (the cell running `version`)
+/// went, by the job's and the version's own times.
+pub(crate) async fn retrain_latency(
+    trainer: &TrainerClient,
+    version: &VersionInfo,
+    ended_unix_ms: u64,
+    active_unix_ms: u64,
+) -> Result<RetrainLatency> {
+    let job = version
+        .lineage
+        .job
+        .with_context(|| format!("{} names no trainer job", version.model))?;
+    let status = trainer.status(job).await?;
+    let seconds = |from: u64, to: u64| to.saturating_sub(from) as f64 / 1000.0;
+    let started = status.started_unix_ms.unwrap_or(status.submitted_unix_ms);
+    let finished = status.finished_unix_ms.unwrap_or(started);
+    // A job queued before the episode ended (one it joined, since a job
+    // reads its episodes when it starts) is counted as queued from then.
+    let queued = status.submitted_unix_ms.max(ended_unix_ms);
+    Ok(RetrainLatency {
+        stream_s: seconds(ended_unix_ms, queued),
+        queue_s: seconds(queued, started),
+        fit_s: seconds(started, finished),
+        publish_s: seconds(finished, version.created_unix_ms),
+        rollout_s: seconds(version.created_unix_ms, active_unix_ms),
+    })
 }
 
 fn print_run(run: &ImprovementRun) {

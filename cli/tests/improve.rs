@@ -1,7 +1,9 @@
-//! `vtp improve --sim` end to end: two demonstrations, then two rounds of
-//! play, take over, retrain (the trainer on its own), canary rollout and
-//! held-out scoring, through the real services on loopback (router with
-//! mutual TLS, trainer, registry, two cells) in one run of the binary.
+//! The retraining loop through the real services on loopback (router
+//! with mutual TLS, trainer, registry, two cells), each in one run of the
+//! binary: `vtp improve --sim` end to end (two demonstrations, then two
+//! rounds of play, take over, retrain by the trainer on its own, canary
+//! rollout and held-out scoring), and `vtp bench retrain`, which times
+//! that path for a demonstration.
 
 mod common;
 
@@ -118,4 +120,43 @@ fn without_sim_it_says_how_the_loop_runs_on_a_real_cell() {
         &vtp(&["improve"]),
         &["--sim", "vtp play --take-over", "--canary-successes"],
     );
+}
+
+#[test]
+fn the_retrain_benchmark_times_a_demonstration_to_its_version_on_the_cell() {
+    let directory = tempfile::tempdir().unwrap();
+    let data = directory.path().join("data");
+    let report = json(&vtp(&[
+        "bench",
+        "retrain",
+        "--demos",
+        "1",
+        "--runs",
+        "1",
+        "--data",
+        data.to_str().unwrap(),
+        "--json",
+    ]));
+    let runs = report["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 1);
+    let run = &runs[0];
+    // The trainer fitted push@1 on the first demonstration by itself, and
+    // push@2 on both once the timed one was complete.
+    assert_eq!(run["version"], "push@2");
+    assert_eq!(run["episodes"], 2);
+    let total = run["total_s"].as_f64().unwrap();
+    assert!(total > 0.0);
+    assert_eq!(report["median_s"].as_f64().unwrap(), total);
+    let latency = &run["latency"];
+    let parts: f64 = ["stream_s", "queue_s", "fit_s", "publish_s", "rollout_s"]
+        .iter()
+        .map(|part| latency[part].as_f64().unwrap())
+        .sum();
+    assert!(
+        (parts - total).abs() < 0.01,
+        "{parts} s of parts, {total} s in all"
+    );
+    for part in ["fit_s", "publish_s", "rollout_s"] {
+        assert!(latency[part].as_f64().unwrap() > 0.0, "{part}: {latency}");
+    }
 }

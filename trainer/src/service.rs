@@ -34,7 +34,8 @@ use vtp_bus::serve::Request;
 use vtp_bus::{DecodeErrors, payload};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::jobs::{
-    JobId, JobPhase, JobProgress, JobRequest, JobResponse, JobSpec, MAX_ARTIFACT_CHUNK,
+    JobId, JobPhase, JobProgress, JobRequest, JobResponse, JobSpec, JobState, JobStatus,
+    MAX_ARTIFACT_CHUNK,
 };
 use vtp_proto::keys::Keys;
 use vtp_registry::client::RegistryClient;
@@ -352,6 +353,16 @@ async fn auto_train(
         if !policy.contains(&(notice.cell.clone(), task.clone())) {
             continue;
         }
+        match scheduler.queue().list(Some(&notice.cell), false).await {
+            Ok(jobs) if retraining_already_queued(&jobs, &task) => {
+                tracing::info!(cell = %notice.cell, %task, episode = notice.episode, "a queued retraining will fit this episode too");
+                continue;
+            }
+            Ok(_) => {}
+            // Not knowing, retrain: a redundant job costs time, a missing
+            // one the episode.
+            Err(error) => tracing::warn!(%error, "reading the job queue before retraining"),
+        }
         let spec = JobSpec::paper(notice.cell.clone(), task.clone());
         match scheduler.submit(&spec, AUTO_TRAIN_REQUESTER).await {
             Ok(job) => {
@@ -362,6 +373,20 @@ async fn auto_train(
             }
         }
     }
+}
+
+/// Whether `jobs` (a cell's queued and running jobs) hold an automatic
+/// retraining of `task` that has not started: it reads the cell's complete
+/// episodes when it starts, so an episode completed now is fitted by it,
+/// and a second job would fit the same episodes again. (Episodes that
+/// complete in a burst, as when a cell comes back online, make one job.)
+fn retraining_already_queued(jobs: &[JobStatus], task: &TaskId) -> bool {
+    jobs.iter().any(|job| {
+        job.state == JobState::Queued
+            && job.submitted_by == AUTO_TRAIN_REQUESTER
+            && &job.spec.task == task
+            && job.spec.episodes.is_none()
+    })
 }
 
 async fn serve_jobs(
@@ -544,5 +569,58 @@ async fn artifact_chunk(
             bytes,
         },
         Err(error) => JobResponse::Refused(format!("job {}'s artifact: {error}", job.0)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job(
+        state: JobState,
+        submitted_by: &str,
+        task: &str,
+        episodes: Option<Vec<u64>>,
+    ) -> JobStatus {
+        let mut spec = JobSpec::paper("cell-1".parse().unwrap(), task.parse().unwrap());
+        spec.episodes = episodes;
+        JobStatus {
+            id: JobId(1),
+            spec,
+            state,
+            submitted_by: submitted_by.into(),
+            submitted_unix_ms: 0,
+            started_unix_ms: None,
+            finished_unix_ms: None,
+            attempts: 0,
+            cancel_requested_by: None,
+            error: None,
+            result: None,
+            progress: None,
+            publication: None,
+        }
+    }
+
+    #[test]
+    fn an_episode_joins_an_automatic_retraining_that_has_not_started() {
+        let push: TaskId = "push".parse().unwrap();
+        let queued = job(JobState::Queued, AUTO_TRAIN_REQUESTER, "push", None);
+        assert!(retraining_already_queued(&[queued], &push));
+        // Not when the job runs already (it read its episodes), is an
+        // operator's, another task's, or names its episodes.
+        for other in [
+            job(JobState::Running, AUTO_TRAIN_REQUESTER, "push", None),
+            job(JobState::Queued, "ada", "push", None),
+            job(JobState::Queued, AUTO_TRAIN_REQUESTER, "stack", None),
+            job(
+                JobState::Queued,
+                AUTO_TRAIN_REQUESTER,
+                "push",
+                Some(vec![0]),
+            ),
+        ] {
+            assert!(!retraining_already_queued(&[other], &push));
+        }
+        assert!(!retraining_already_queued(&[], &push));
     }
 }
