@@ -88,6 +88,11 @@ pub enum Phase {
     /// playback that stopped short may leave it): going round to that
     /// side and pushing it across with the cradle's side, at its middle.
     SidePush,
+    /// The block is past the goal, or turned where the operator will not
+    /// end (a correction): going round to its front and pushing it back
+    /// short of the goal with the back of the plate, which squares it
+    /// against the plate on the way, then pushing it home from behind.
+    BackPush,
     /// Goal reached; holding still for the last frames.
     Hold,
     /// Demonstration over (goal reached and held).
@@ -116,6 +121,8 @@ pub struct ScriptedOperator {
     stick: [f32; 2],
     frames: u32,
     held: u32,
+    /// Pushes back from the front so far: a bounded number of tries.
+    back_pushes: u32,
     rng: u64,
 }
 
@@ -133,9 +140,17 @@ const AXIS_DONE_MM: f32 = 0.1;
 /// within this (and the acceptance) of the goal, inside the 2 mm a
 /// placement is scored by.
 const SLIDE_PAST_MM: f32 = 1.2;
-/// How far out beside the block the hand goes round it for a side push,
-/// mm.
+/// How far out beside the block the hand goes round it for a side or back
+/// push, mm.
 const SIDE_LANE_MM: f32 = 8.0;
+/// How far inside the turned block's bounding box the hand may be while
+/// pushing it across (it touches the corner, not the box), mm.
+const SIDE_CONTACT_MM: f32 = 5.0;
+/// A push back from the front leaves the block this far short of the
+/// goal, mm: room for the push home to square it against the plate again.
+const BACK_SHORT_MM: f32 = 12.0;
+/// Pushes back from the front the operator tries before giving up.
+const MAX_BACK_PUSHES: u32 = 2;
 /// The hand this far off the block's centre line (across) has missed it:
 /// the block is outside the cradle's flares.
 const LOST_LATERAL_MM: f32 = 8.0;
@@ -155,6 +170,7 @@ impl ScriptedOperator {
             stick: [0.0, 0.0],
             frames: 0,
             held: 0,
+            back_pushes: 0,
             rng,
         }
     }
@@ -195,6 +211,7 @@ impl ScriptedOperator {
             Phase::Approach => self.approach(block, hand_mm, to_goal, remaining),
             Phase::Push => self.push(block, hand_mm, to_goal, remaining),
             Phase::SidePush => self.side_push(block, hand_mm, to_goal, remaining),
+            Phase::BackPush => self.back_push(block, hand_mm),
             Phase::Hold => {
                 self.held += 1;
                 if self.held >= self.config.hold_frames {
@@ -206,7 +223,9 @@ impl ScriptedOperator {
         };
         if self.phase == Phase::Hold && Self::turn_deg(block) > self.config.accept_turn_deg {
             // In place but turned: not a placement this operator accepts.
-            self.phase = Phase::GaveUp;
+            // Push it back from the front (which squares it), then home.
+            self.held = 0;
+            self.start_back_push(block, hand_mm);
         }
         let stopping = matches!(self.phase, Phase::Hold | Phase::Done | Phase::GaveUp);
         let mut intended = scale(wanted_velocity, 1.0 / self.config.full_speed_mm);
@@ -293,8 +312,7 @@ impl ScriptedOperator {
                 self.phase = Phase::SidePush;
                 return self.side_push(block, hand, to_goal, remaining);
             }
-            self.phase = Phase::GaveUp;
-            return [0.0, 0.0];
+            return self.start_back_push(block, hand);
         }
         let [half_along, _] = Self::half_extents(block);
         let gap = block.x_mm - half_along - (hand[0] + HAND_THICKNESS_MM / 2.0);
@@ -352,7 +370,9 @@ impl ScriptedOperator {
         // the block's middle along x.
         let working_x = block.x_mm - (hand_reach_mm() - HAND_THICKNESS_MM / 4.0);
         let lane_y = block.y_mm + side * (face + SIDE_LANE_MM);
-        let target = if off_centre < face - 1.0 {
+        // `face` is where the turned block's corner reaches: in contact the
+        // hand may be a few mm inside it.
+        let target = if off_centre < face - SIDE_CONTACT_MM {
             // Not out at the side yet: first clear the block's back face.
             let clear_x = block.x_mm - half_along - hand_reach_mm() - SIDE_LANE_MM;
             if hand[0] > clear_x + 1.0 {
@@ -372,6 +392,72 @@ impl ScriptedOperator {
                 .min(0.12 * gap + 0.04 * across.abs() + 0.04);
             let hold_x = (0.2 * (working_x - hand[0])).clamp(-speed, speed);
             return [hold_x, -side * speed];
+        };
+        let to_target = sub(target, hand);
+        let speed = self
+            .config
+            .full_speed_mm
+            .min(0.12 * length(to_target) + 0.25);
+        scale(to_target, speed / length(to_target).max(1e-6))
+    }
+
+    /// Begins a push back from the front, or gives up after
+    /// [`MAX_BACK_PUSHES`].
+    fn start_back_push(&mut self, block: BlockPose, hand: [f32; 2]) -> [f32; 2] {
+        if self.back_pushes >= MAX_BACK_PUSHES {
+            self.phase = Phase::GaveUp;
+            return [0.0, 0.0];
+        }
+        self.back_pushes += 1;
+        self.phase = Phase::BackPush;
+        self.back_push(block, hand)
+    }
+
+    /// Round the block to its front (out to the side, along it, in), then
+    /// back along x with the back of the plate until the block is
+    /// [`BACK_SHORT_MM`] short of the goal; then the push home from behind
+    /// begins again (the approach goes round the block).
+    fn back_push(&mut self, block: BlockPose, hand: [f32; 2]) -> [f32; 2] {
+        let [half_along, half_across] = Self::half_extents(block);
+        let short = self.goal_mm[0] - BACK_SHORT_MM;
+        if block.x_mm <= short {
+            self.phase = Phase::Approach;
+            return [0.0, 0.0];
+        }
+        let front = block.x_mm + half_along;
+        // Where the plate's back face meets the block's front face.
+        let pushing_x = front + HAND_THICKNESS_MM / 2.0;
+        let in_front = hand[0] - HAND_THICKNESS_MM / 2.0 >= front - 1.0;
+        let across = hand[1] - block.y_mm;
+        let lane = half_across + hand_half_width_mm() + SIDE_LANE_MM;
+        let target = if !in_front {
+            if across.abs() < lane - 1.0 {
+                // Behind or beside it: out to the nearer side first.
+                let side = if across >= 0.0 { 1.0 } else { -1.0 };
+                if hand[0] + hand_reach_mm() > block.x_mm - half_along - 2.0
+                    && across.abs() < half_across + hand_half_width_mm() + 1.0
+                {
+                    // The cradle is round the block: back off first.
+                    [
+                        block.x_mm - half_along - hand_reach_mm() - SIDE_LANE_MM,
+                        hand[1],
+                    ]
+                } else {
+                    [hand[0], block.y_mm + side * lane]
+                }
+            } else {
+                // Out at the side: along it, past the front.
+                [pushing_x + SIDE_LANE_MM, hand[1]]
+            }
+        } else if across.abs() > 1.0 {
+            // In front: onto its centre line, clear of its face.
+            [pushing_x + SIDE_LANE_MM, block.y_mm]
+        } else {
+            // Back along x, slowly near contact.
+            let gap = (hand[0] - pushing_x).max(0.0);
+            let speed = self.config.full_speed_mm.min(0.12 * gap + 0.3);
+            let steer = (-0.1 * across).clamp(-speed, speed);
+            return [-speed, steer];
         };
         let to_target = sub(target, hand);
         let speed = self

@@ -178,7 +178,7 @@ fn a_block_left_level_with_the_goal_but_to_one_side_is_pushed_across_from_that_s
 }
 
 #[test]
-fn an_operator_held_to_square_placements_gives_up_on_a_turned_block() {
+fn an_operator_held_to_square_placements_squares_a_turned_block_before_ending() {
     // The block in the cradle just short of the goal but turned 20 deg:
     // pushed home it stays turned. Teaching accepts that end; a correction
     // does not.
@@ -216,5 +216,65 @@ fn an_operator_held_to_square_placements_gives_up_on_a_turned_block() {
         turned(&teaching)
     );
     assert!(teaching.reached, "teaching accepts the end");
-    assert!(!correcting.reached, "a correction gives up on it");
+    // A correction goes round to the front, pushes it back (squaring it
+    // against the plate) and home again.
+    assert!(
+        correcting.reached,
+        "gave up after {} frames at {:?}",
+        correcting.movements.len(),
+        correcting.final_block
+    );
+    assert!(
+        turned(&correcting) <= 3.0,
+        "ended turned {}",
+        turned(&correcting)
+    );
+}
+
+#[test]
+fn a_block_pushed_past_the_goal_and_turned_is_pushed_back_squared_and_home() {
+    // Where a playback that overran leaves it: a few mm past the goal,
+    // turned, the cradle behind it.
+    for (past, turn) in [(5.0f32, 12.0f32), (4.0, -15.0), (3.0, 0.0)] {
+        let block = BlockPose {
+            x_mm: GOAL[0] + past,
+            y_mm: GOAL[1] + 2.0,
+            theta_rad: turn.to_radians(),
+        };
+        let [half_along, _] = ScriptedOperator::half_extents(block);
+        let task = Task {
+            block,
+            hand_mm: [
+                block.x_mm - half_along - HAND_THICKNESS_MM / 2.0,
+                block.y_mm,
+            ],
+            goal_mm: GOAL,
+        };
+        let held = OperatorConfig {
+            accept_turn_deg: 3.0,
+            ..OperatorConfig::default()
+        };
+        let demo = demonstrate(&WorldConfig::default(), None, task, &held, 0);
+        let goal = BlockPose {
+            x_mm: GOAL[0],
+            y_mm: GOAL[1],
+            theta_rad: 0.0,
+        };
+        assert!(
+            demo.reached,
+            "{past} mm past, {turn} deg: gave up after {} frames at {:?}",
+            demo.movements.len(),
+            demo.final_block
+        );
+        let error = demo.final_block.distance_mm(&goal);
+        assert!(
+            error <= 1.3,
+            "{past} mm past, {turn} deg: ended {error} mm off"
+        );
+        let turned = ScriptedOperator::turn_deg(demo.final_block);
+        assert!(
+            turned <= 3.0,
+            "{past} mm past, {turn} deg: ended turned {turned}"
+        );
+    }
 }
