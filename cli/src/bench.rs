@@ -15,6 +15,7 @@
 //!   MLP, termination and novelty) over the 817 frames in turn, one call
 //!   path, int8 and f32 component storage.
 
+mod coverage;
 mod fleet;
 mod ingest;
 mod loop_bench;
@@ -74,6 +75,11 @@ enum BenchTarget {
     /// health check), split into streaming, queue, fit, publication and
     /// rollout.
     Retrain(retrain::RetrainArgs),
+    /// How held-out success grows with episodes on the simulated cell:
+    /// corrections from failed playbacks against fresh demonstrations (the
+    /// paper's remedy), beside conventional replay of the nearest
+    /// demonstration; `--plot FILE.svg` draws the curves.
+    Coverage(coverage::CoverageArgs),
 }
 
 /// Runs the benchmark asked for.
@@ -82,6 +88,7 @@ pub fn run_command(command: &BenchCommand) -> Result<()> {
         Some(BenchTarget::Ingest(args)) => ingest::run(args),
         Some(BenchTarget::Rollout(args)) => rollout::run(args),
         Some(BenchTarget::Retrain(args)) => retrain::run(args),
+        Some(BenchTarget::Coverage(args)) => coverage::run(args),
         None => run(&command.policy),
     }
 }

@@ -30,6 +30,8 @@ mod targets;
 
 use crate::progress::{Bars, Progress};
 use anyhow::{Context, Result, bail};
+/// The charts' SVG canvas and legend, which the benchmarks' plots share.
+pub(crate) use figures::{legend, svg};
 use rows::{LampsName, Lighting, NamedStart, Row, RowKind};
 use serde::Serialize;
 use services::{IngestCounts, Services, TrainerSetup, start_services};

@@ -3,7 +3,8 @@
 //! binary: `vtp improve --sim` end to end (two demonstrations, then two
 //! rounds of play, take over, retrain by the trainer on its own, canary
 //! rollout and held-out scoring), and `vtp bench retrain`, which times
-//! that path for a demonstration.
+//! that path for a demonstration; and `vtp bench coverage`, the learning
+//! curves offline.
 
 mod common;
 
@@ -158,5 +159,53 @@ fn the_retrain_benchmark_times_a_demonstration_to_its_version_on_the_cell() {
     );
     for part in ["fit_s", "publish_s", "rollout_s"] {
         assert!(latency[part].as_f64().unwrap() > 0.0, "{part}: {latency}");
+    }
+}
+
+#[test]
+fn the_coverage_benchmark_scores_both_arms_and_replay_on_the_same_held_out_starts() {
+    let directory = tempfile::tempdir().unwrap();
+    let plot = directory.path().join("coverage.svg");
+    let report = json(&vtp(&[
+        "bench",
+        "coverage",
+        "--rounds",
+        "1",
+        "--held-out",
+        "2",
+        "--plot",
+        plot.to_str().unwrap(),
+        "--json",
+    ]));
+    assert_eq!(report["held_out_starts"].as_array().unwrap().len(), 2);
+    let corrections = report["corrections"].as_array().unwrap();
+    let fresh = report["fresh_demonstrations"].as_array().unwrap();
+    let replay = report["replay"].as_array().unwrap();
+    // Both arms start from the same two demonstrations, scored alike.
+    assert_eq!(corrections[0]["episodes"], 2);
+    assert_eq!(corrections[0]["placed"], fresh[0]["placed"]);
+    assert_eq!(corrections[0]["frames"], fresh[0]["frames"]);
+    // The fresh arm taught one more demonstration; replay follows it.
+    assert_eq!(fresh.len(), 2, "{fresh:#?}");
+    assert_eq!(fresh[1]["episodes"], 3);
+    assert_eq!(fresh[1]["corrections"], 0);
+    assert_eq!(replay.len(), fresh.len());
+    assert!(corrections.len() <= 2);
+    for point in corrections.iter().chain(fresh).chain(replay) {
+        assert_eq!(point["held_out"], 2);
+        let rate = point["success_rate"].as_f64().unwrap();
+        assert_eq!(rate, point["placed"].as_f64().unwrap() / 2.0);
+    }
+    // The plot: an SVG with its axes named and the three curves' legend.
+    let svg = std::fs::read_to_string(&plot).unwrap();
+    assert!(svg.starts_with("<svg"), "{}", &svg[..80.min(svg.len())]);
+    for text in [
+        "episodes fitted",
+        "held-out starts placed, %",
+        "corrections",
+        "fresh demonstrations",
+        "replay of the nearest",
+    ] {
+        assert!(svg.contains(text), "the plot lacks {text}");
     }
 }

@@ -27,7 +27,7 @@ pub type Plot<'a> = Result<(), Box<dyn std::error::Error + 'a>>;
 
 /// Draws into an SVG document of `size`; `what` names the figure in an
 /// error.
-fn svg(
+pub(crate) fn svg(
     size: (u32, u32),
     what: &str,
     draw: impl FnOnce(&DrawingArea<SVGBackend, Shift>) -> Plot<'static>,

@@ -1,0 +1,475 @@
+//! `vtp bench coverage`: how success from held-out starts grows with the
+//! episodes a model is fitted on, two ways, beside conventional replay.
+//!
+//! Task: the hand at home, the block placed at random (seeded; x 255-275
+//! mm, y -20-50 mm, turned up to 10 deg: `scenario::home_starts`), goal
+//! (335, 15, 0). Both arms start from the same two demonstrations taught
+//! with the hand at home. Each round takes the next training start (never
+//! a held-out one) and (a) *corrections*: plays the arm's current model
+//! from it, and a playback that stops short is taken over by the scripted
+//! operator and kept if the operator ended it (placed and square); (b)
+//! *fresh demonstrations* (the paper's remedy): the operator teaches a
+//! whole demonstration from it. After a round that added an episode, the
+//! arm is refitted (the trainer's fit, the job's parameters) and played
+//! from every held-out start. The baseline replays, open loop, the fresh
+//! arm's demonstration whose block started nearest each held-out start.
+//! Success is eq. 3 ending with the block within 2 mm and 3 deg.
+//!
+//! Everything runs in this process on lockstep simulated cells through
+//! the edge's own loops (teaching, playback, takeover) and the trainer's
+//! fit; `vtp improve --sim` runs the corrections arm through the fleet's
+//! services and times it from correction to running.
+
+use crate::demo::teach_one;
+use crate::progress::Bars;
+use anyhow::{Context, Result, anyhow};
+use plotters::prelude::*;
+use serde::Serialize;
+use std::ops::ControlFlow;
+use std::path::PathBuf;
+use std::time::Instant;
+use vtp_edge::evaluation::{
+    EvaluationConfig, StartPose, TakeoverConfig, evaluate_and_correct, evaluate_model,
+    evaluate_replay,
+};
+use vtp_edge::scenario::{self, GOAL, HOME_DEMONSTRATION_STARTS};
+use vtp_edge::spool::{EpisodeSummary, Spool};
+use vtp_edge::takeover::PlayedModel;
+use vtp_edge::teach::TeachConfig;
+use vtp_proto::ids::{CellId, TaskId};
+use vtp_proto::jobs::JobSpec;
+use vtp_proto::model::ContentHash;
+use vtp_proto::{ImageSize, Model};
+use vtp_sim::lamps::Lamps;
+use vtp_sim::operator::OperatorConfig;
+use vtp_trainer::fit::{Demonstration, FitConfig, fit_model};
+
+/// The held-out starts are drawn with the run's seed plus this, so they
+/// never coincide with the training starts.
+const HELD_OUT_SEED_OFFSET: u64 = 1_000_003;
+/// Camera noise and cell variation seeds of the held-out playbacks start
+/// here, one per start, the same for every model.
+const HELD_OUT_PLAYBACK_SEED: u64 = 500;
+
+/// `vtp bench coverage`.
+#[derive(clap::Args)]
+pub struct CoverageArgs {
+    /// Training starts after the first two demonstrations (each adds at
+    /// most one episode to each arm).
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..))]
+    rounds: u32,
+    /// Held-out starts every model is scored on.
+    #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u32).range(1..))]
+    held_out: u32,
+    /// Seed of the training starts (the held-out starts derive from it).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Also draw the curves (success against episodes) as an SVG here.
+    #[arg(long, value_name = "FILE.svg")]
+    plot: Option<PathBuf>,
+    /// Print one JSON object instead of tables.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The benchmark's result, as `--json` prints it.
+#[derive(Clone, Debug, Serialize)]
+pub struct CoverageReport {
+    pub seed: u64,
+    pub held_out_starts: Vec<StartPose>,
+    /// Corrections from failed playbacks.
+    pub corrections: Vec<CoveragePoint>,
+    /// Fresh whole demonstrations (the paper's remedy).
+    pub fresh_demonstrations: Vec<CoveragePoint>,
+    /// Conventional replay of the nearest of the fresh arm's
+    /// demonstrations.
+    pub replay: Vec<CoveragePoint>,
+    pub seconds: f64,
+}
+
+/// One model (or replay set) scored from the held-out starts.
+#[derive(Clone, Debug, Serialize)]
+pub struct CoveragePoint {
+    /// The round after which it was fitted (0: the first two
+    /// demonstrations).
+    pub round: u32,
+    /// Episodes in all, and the corrections among them.
+    pub episodes: usize,
+    pub corrections: usize,
+    /// Captured frames fitted.
+    pub frames: usize,
+    /// Held-out starts placed (eq. 3 ended within 2 mm and 3 deg).
+    pub placed: usize,
+    pub held_out: usize,
+    pub success_rate: f64,
+    /// Eq. 3 said done with the block not placed.
+    pub false_successes: usize,
+    /// PCA and BPM, s (0 for replay).
+    pub fit_seconds: f64,
+}
+
+pub fn run(args: &CoverageArgs) -> Result<()> {
+    let report = measure(args)?;
+    if let Some(path) = &args.plot {
+        let svg = plot(&report)?;
+        vtp_files::write_atomically(path, svg.as_bytes(), vtp_files::Access::Shared)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print_report(&report);
+    }
+    Ok(())
+}
+
+/// An arm's episodes and model.
+struct Arm {
+    episodes: Vec<EpisodeSummary>,
+    corrections: usize,
+    model: Option<Model>,
+}
+
+fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
+    let started = Instant::now();
+    let progress = Bars::new(args.json);
+    let spool_dir = tempfile::tempdir()?;
+    let spool = Spool::open(spool_dir.path())?;
+    let cell: CellId = "cell-1".parse()?;
+    let task: TaskId = "push".parse()?;
+    let held_out = scenario::home_starts(
+        args.seed.wrapping_add(HELD_OUT_SEED_OFFSET),
+        args.held_out as usize,
+    );
+    let training = scenario::home_starts(args.seed, args.rounds as usize);
+    let total = (1 + 2 * u64::from(args.rounds)) * held_out.len() as u64 * 3 / 2;
+    let bar = progress.bar("coverage", total);
+    let mut base = Vec::new();
+    let mut starts_taught: Vec<StartPose> = Vec::new();
+    for (index, start) in HOME_DEMONSTRATION_STARTS.iter().enumerate() {
+        let (episode, _) = teach_one(&spool, &cell, &task, start, index as u64 + 1)?;
+        base.push(episode);
+        starts_taught.push(*start);
+    }
+    let mut corrections = Arm {
+        episodes: base.clone(),
+        corrections: 0,
+        model: None,
+    };
+    let mut fresh = Arm {
+        episodes: base,
+        corrections: 0,
+        model: None,
+    };
+    let score = |arm: &mut Arm, round: u32| -> Result<CoveragePoint> {
+        let (model, frames, fit_seconds) = fit(&spool, &arm.episodes)?;
+        let (placed, false_successes) = score_model(&model, &held_out, &bar)?;
+        arm.model = Some(model);
+        Ok(point(
+            round,
+            arm,
+            frames,
+            placed,
+            false_successes,
+            fit_seconds,
+            held_out.len(),
+        ))
+    };
+    let mut corrections_curve = vec![score(&mut corrections, 0)?];
+    let mut fresh_curve = vec![score(&mut fresh, 0)?];
+    let mut replay_curve = vec![score_replay(
+        &spool,
+        &fresh,
+        &starts_taught,
+        &held_out,
+        0,
+        &bar,
+    )?];
+    for (index, start) in training.iter().enumerate() {
+        let round = index as u32 + 1;
+        let seed = 100 + u64::from(round);
+        bar.set_message(format!("round {round}: corrections"));
+        if let Some(episode) = correct(&spool, &cell, &task, &corrections, *start, seed)? {
+            corrections.episodes.push(episode);
+            corrections.corrections += 1;
+            corrections_curve.push(score(&mut corrections, round)?);
+        }
+        bar.set_message(format!("round {round}: a fresh demonstration"));
+        // A demonstration the operator gave up on is not one.
+        if let Ok((episode, _)) = teach_one(&spool, &cell, &task, start, seed) {
+            fresh.episodes.push(episode);
+            starts_taught.push(*start);
+            fresh_curve.push(score(&mut fresh, round)?);
+            replay_curve.push(score_replay(
+                &spool,
+                &fresh,
+                &starts_taught,
+                &held_out,
+                round,
+                &bar,
+            )?);
+        }
+    }
+    bar.finish_with_message("done");
+    Ok(CoverageReport {
+        seed: args.seed,
+        held_out_starts: held_out,
+        corrections: corrections_curve,
+        fresh_demonstrations: fresh_curve,
+        replay: replay_curve,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+fn point(
+    round: u32,
+    arm: &Arm,
+    frames: usize,
+    placed: usize,
+    false_successes: usize,
+    fit_seconds: f64,
+    held_out: usize,
+) -> CoveragePoint {
+    CoveragePoint {
+        round,
+        episodes: arm.episodes.len(),
+        corrections: arm.corrections,
+        frames,
+        placed,
+        held_out,
+        success_rate: placed as f64 / held_out.max(1) as f64,
+        false_successes,
+        fit_seconds,
+    }
+}
+
+/// The trainer's fit of `episodes`, with a job's parameters.
+fn fit(spool: &Spool, episodes: &[EpisodeSummary]) -> Result<(Model, usize, f64)> {
+    let steps = episodes
+        .iter()
+        .map(|e| Ok(spool.read(&e.cell, e.episode)?.all_steps()?))
+        .collect::<Result<Vec<_>>>()?;
+    let demonstrations: Vec<Demonstration> =
+        steps.iter().map(|s| Demonstration::from_steps(s)).collect();
+    let frames = demonstrations.iter().map(|d| d.frames.len()).sum();
+    let spec = JobSpec::paper("cell-1".parse()?, "push".parse()?);
+    let config = FitConfig {
+        components: spec.components as usize,
+        lighting: spec.lighting.clone(),
+        bpm: spec.bpm_params(),
+        ..FitConfig::default()
+    };
+    let started = Instant::now();
+    let outcome = fit_model(ImageSize::VGA, &demonstrations, &config, &mut |_| {
+        ControlFlow::Continue(())
+    })?;
+    Ok((outcome.model, frames, started.elapsed().as_secs_f64()))
+}
+
+/// Held-out starts placed by `model`, and its false successes.
+fn score_model(
+    model: &Model,
+    starts: &[StartPose],
+    bar: &crate::progress::Progress,
+) -> Result<(usize, usize)> {
+    let (mut placed, mut false_successes) = (0, 0);
+    for (index, start) in starts.iter().enumerate() {
+        let config = EvaluationConfig::lockstep(
+            GOAL,
+            Lamps::original(),
+            HELD_OUT_PLAYBACK_SEED + index as u64,
+        );
+        let played = evaluate_model(model, *start, &config)?;
+        placed += usize::from(played.terminated && played.placed());
+        false_successes += usize::from(played.false_success());
+        bar.inc(1);
+    }
+    Ok((placed, false_successes))
+}
+
+/// Conventional replay: from each held-out start, the fresh arm's
+/// demonstration whose block started nearest, open loop.
+fn score_replay(
+    spool: &Spool,
+    arm: &Arm,
+    taught_from: &[StartPose],
+    starts: &[StartPose],
+    round: u32,
+    bar: &crate::progress::Progress,
+) -> Result<CoveragePoint> {
+    let (mut placed, mut false_successes) = (0, 0);
+    for (index, start) in starts.iter().enumerate() {
+        let nearest = taught_from
+            .iter()
+            .enumerate()
+            .min_by(|(_, a), (_, b)| {
+                let distance = |s: &StartPose| {
+                    (s.block.x_mm - start.block.x_mm).hypot(s.block.y_mm - start.block.y_mm)
+                };
+                distance(a).total_cmp(&distance(b))
+            })
+            .map(|(i, _)| i)
+            .ok_or_else(|| anyhow!("no demonstration to replay"))?;
+        let episode = &arm.episodes[nearest];
+        let reader = spool.read(&episode.cell, episode.episode)?;
+        let config = EvaluationConfig::lockstep(
+            GOAL,
+            Lamps::original(),
+            HELD_OUT_PLAYBACK_SEED + index as u64,
+        );
+        let replayed = evaluate_replay(&reader, *start, &config)?;
+        // Replay has no eq. 3: it ends where the taught movements end.
+        placed += usize::from(replayed.placed());
+        false_successes += usize::from(replayed.false_success());
+        bar.inc(1);
+    }
+    Ok(point(
+        round,
+        arm,
+        0,
+        placed,
+        false_successes,
+        0.0,
+        starts.len(),
+    ))
+}
+
+/// Plays `arm`'s model from `start`; a playback that stops short is taken
+/// over by the scripted operator, and the correction returned if the
+/// operator ended it (placed and square).
+fn correct(
+    spool: &Spool,
+    cell: &CellId,
+    task: &TaskId,
+    arm: &Arm,
+    start: StartPose,
+    seed: u64,
+) -> Result<Option<EpisodeSummary>> {
+    let model = arm.model.as_ref().context("the arm has a model")?;
+    let operator = OperatorConfig {
+        seed,
+        ..OperatorConfig::default()
+    };
+    let takeover = TakeoverConfig {
+        teach: TeachConfig::scripted(cell.clone(), task.clone(), &operator),
+        operator,
+        played: PlayedModel {
+            version: None,
+            artifact: ContentHash::of(&model.encode()),
+            started_unix_ms: vtp_auth::now_unix_ms(),
+        },
+    };
+    let config = EvaluationConfig::lockstep(GOAL, Lamps::original(), seed);
+    let result = evaluate_and_correct(model, start, &config, &takeover, spool)?;
+    Ok(result
+        .correction
+        .filter(|correction| correction.placed())
+        .map(|correction| correction.episode))
+}
+
+fn print_report(report: &CoverageReport) {
+    println!(
+        "Success from {} held-out starts (hand at home, block at random: x 255-275 mm, y -20-50 mm, \
+         +-10 deg), seed {}",
+        report.held_out_starts.len(),
+        report.seed
+    );
+    for (name, curve) in [
+        ("corrections from failed playbacks", &report.corrections),
+        (
+            "fresh demonstrations (the paper's remedy)",
+            &report.fresh_demonstrations,
+        ),
+        (
+            "conventional replay of the nearest demonstration",
+            &report.replay,
+        ),
+    ] {
+        println!();
+        println!("{name}");
+        println!(
+            "  {:>5}  {:>8}  {:>11}  {:>6}  {:>15}  {:>6}  {:>6}",
+            "round", "episodes", "corrections", "frames", "placed", "false", "fit s"
+        );
+        for point in curve {
+            println!(
+                "  {:>5}  {:>8}  {:>11}  {:>6}  {:>15}  {:>6}  {:>6.1}",
+                point.round,
+                point.episodes,
+                point.corrections,
+                point.frames,
+                format!(
+                    "{} of {} ({:.0} %)",
+                    point.placed,
+                    point.held_out,
+                    100.0 * point.success_rate
+                ),
+                point.false_successes,
+                point.fit_seconds
+            );
+        }
+    }
+    println!();
+    println!("{:.0} s in all", report.seconds);
+}
+
+/// The three curves: held-out success (%) against episodes.
+fn plot(report: &CoverageReport) -> Result<String> {
+    let most = [
+        &report.corrections,
+        &report.fresh_demonstrations,
+        &report.replay,
+    ]
+    .iter()
+    .flat_map(|curve| curve.iter().map(|p| p.episodes))
+    .max()
+    .unwrap_or(2)
+    .max(3);
+    crate::demo::svg((640, 420), "the coverage curves", |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption("Held-out success against episodes", ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(1.5f64..most as f64 + 0.5, 0f64..100f64)?;
+        chart
+            .configure_mesh()
+            // Episodes are whole: one tick each.
+            .x_labels(most)
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .x_desc("episodes fitted (demonstrations and corrections)")
+            .y_desc("held-out starts placed, %")
+            .draw()?;
+        for (name, curve, colour) in [
+            ("corrections", &report.corrections, RGBColor(40, 90, 220)),
+            (
+                "fresh demonstrations",
+                &report.fresh_demonstrations,
+                RGBColor(30, 160, 60),
+            ),
+            (
+                "replay of the nearest",
+                &report.replay,
+                RGBColor(150, 150, 150),
+            ),
+        ] {
+            let points: Vec<(f64, f64)> = curve
+                .iter()
+                .map(|p| (p.episodes as f64, 100.0 * p.success_rate))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(points.clone(), colour.stroke_width(2)))?
+                .label(name)
+                .legend(move |(x, y)| {
+                    PathElement::new([(x, y), (x + 16, y)], colour.stroke_width(2))
+                });
+            chart.draw_series(
+                points
+                    .into_iter()
+                    .map(|p| Circle::new(p, 3, colour.filled())),
+            )?;
+        }
+        crate::demo::legend(&mut chart, SeriesLabelPosition::UpperLeft)
+    })
+}
