@@ -11,6 +11,9 @@
 //! old bytes or the new ones; a failed write removes its temporary file.
 //! Synchronous: async callers reach it through `spawn_blocking`.
 
+#[cfg(feature = "sqlite")]
+pub mod database;
+
 use std::fs::{File, Permissions};
 use std::io::{self, Write};
 use std::os::unix::fs::PermissionsExt;

@@ -9,16 +9,12 @@
 //! ```
 
 use crate::trust::{RandomnessError, RegistryKey, SECRET_KEY_LEN};
-use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteConnection, SqliteJournalMode, SqlitePool, SqlitePoolOptions,
-    SqliteSynchronous,
-};
+use sqlx::sqlite::{SqliteConnection, SqlitePool};
 use std::fmt::Display;
 use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
-use std::time::Duration;
 use vtp_proto::ArtifactError;
 use vtp_proto::ContentHash;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
@@ -233,18 +229,10 @@ impl Registry {
             Some(secret) => RegistryKey::from_secret_bytes(&secret),
             None => load_or_create_key(&root.join(KEY_FILE))?,
         };
-        let options = SqliteConnectOptions::new()
-            .filename(root.join(DATABASE_FILE))
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            // A recorded deployment must survive a power cut, not only a crash.
-            .synchronous(SqliteSynchronous::Full)
-            .foreign_keys(true)
-            .busy_timeout(Duration::from_secs(10));
-        let pool = SqlitePoolOptions::new()
-            .max_connections(POOL_CONNECTIONS)
-            .connect_with(options)
-            .await?;
+        // A recorded deployment must survive a power cut, not only a crash.
+        let pool =
+            vtp_files::database::open_durable(&root.join(DATABASE_FILE), POOL_CONNECTIONS, true)
+                .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
         Ok(Registry {
             inner: Arc::new(Inner {

@@ -18,11 +18,9 @@ mod episodes;
 
 pub use episodes::{AppendOutcome, EpisodeInfo, EpisodeState};
 
-use sqlx::sqlite::SqliteSynchronous;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions};
+use sqlx::sqlite::{SqliteConnectOptions, SqlitePool, SqlitePoolOptions};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Duration;
 use vtp_proto::ids::CellId;
 
 /// Name of the database file in the data directory.
@@ -102,17 +100,10 @@ impl Store {
         for directory in [root.clone(), root.join("episodes"), root.join("models")] {
             std::fs::create_dir_all(&directory).map_err(io_error(&directory))?;
         }
-        let options = SqliteConnectOptions::new()
-            .filename(root.join(DATABASE_FILE))
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            // A commit position must survive a power cut, not only a crash.
-            .synchronous(SqliteSynchronous::Full)
-            .busy_timeout(Duration::from_secs(10));
-        let pool = SqlitePoolOptions::new()
-            .max_connections(POOL_CONNECTIONS)
-            .connect_with(options)
-            .await?;
+        // A commit position must survive a power cut, not only a crash.
+        let pool =
+            vtp_files::database::open_durable(&root.join(DATABASE_FILE), POOL_CONNECTIONS, false)
+                .await?;
         sqlx::migrate!("./migrations").run(&pool).await?;
         Ok(Store {
             pool,
@@ -137,7 +128,7 @@ impl Store {
             .filename(&database)
             .read_only(true)
             .immutable(nobody_writing)
-            .busy_timeout(Duration::from_secs(10));
+            .busy_timeout(vtp_files::database::BUSY_TIMEOUT);
         let pool = SqlitePoolOptions::new()
             .max_connections(1)
             .connect_with(options)
