@@ -98,10 +98,26 @@ fn a_healthy_cell_passes_and_each_broken_piece_is_named_with_its_fix() {
         "grey levels",
         "frame rate",
         "clock",
-        "disk for the spool",
     ] {
         assert_eq!(finding(&report, check).0, "ok", "{check}: {report:#}");
     }
+    // The disk is this machine's, not the cell's: under an hour of
+    // recording free it warns (the thresholds are the unit tests' in
+    // `vtp_edge::doctor`); it never fails with gigabytes free, and it
+    // says how much.
+    let (verdict, _) = finding(&report, "disk for the spool");
+    assert!(verdict == "ok" || verdict == "warn", "{report:#}");
+    let disk = report["findings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|f| f["check"] == "disk for the spool")
+        .unwrap();
+    let seen = disk["seen"].as_str().unwrap();
+    assert!(
+        seen.contains("GB free") && seen.contains("of 30 Hz VGA recording"),
+        "{seen}"
+    );
     // The table a person reads says the same, and what comes next.
     let table = vtp(&["doctor", "--controller", &address, "--spool", spool]);
     let text = String::from_utf8_lossy(&table.stdout);
