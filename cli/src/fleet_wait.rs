@@ -8,6 +8,11 @@ use vtp_edge::deploy::installed::ModelSlot;
 use vtp_proto::registry::{ModelVersion, RolloutId, RolloutState};
 use vtp_registry::client::RegistryClient;
 
+/// How long the CLI's fleet drivers (the demo, `vtp improve`, `vtp bench
+/// retrain`) let a rollout take to reach a cell, or to finish, before
+/// giving up.
+pub const ROLLOUT_LIMIT: Duration = Duration::from_secs(120);
+
 /// How often the registry is asked how things stand.
 const REGISTRY_POLL: Duration = Duration::from_millis(5);
 /// How often a cell's slot is looked at (in-process: cheap, and a

@@ -24,7 +24,7 @@
 use crate::demo::fleet::{FLEET_MANAGER, FleetSummary};
 use crate::demo::services::{Services, TrainerSetup, start_services};
 use crate::demo::{clear_data, teach_one};
-use crate::fleet_wait::{rollout_finished, slot_runs};
+use crate::fleet_wait::{ROLLOUT_LIMIT, rollout_finished, slot_runs};
 use crate::progress::Bars;
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
@@ -49,19 +49,9 @@ use vtp_trainer::client::TrainerClient;
 /// How long the trainer may take from a complete episode to the version
 /// fitted on it being registered (streaming, queue, fit, publication).
 const RETRAIN_LIMIT: Duration = Duration::from_secs(600);
-/// How long a rollout may take to reach the canary, or to finish once
-/// stopped.
-const ROLLOUT_LIMIT: Duration = Duration::from_secs(120);
 /// How often the registry is asked for the version awaited (a retrain
 /// takes seconds; asking more often only adds to the registry's queue).
 const VERSION_POLL: Duration = Duration::from_millis(250);
-/// Camera noise and cell variation seeds of the held-out playbacks start
-/// here, one per start, the same for every version: the points compare
-/// versions, not runs of the cell.
-const HELD_OUT_PLAYBACK_SEED: u64 = 500;
-/// The held-out starts are drawn with the run's seed plus this, so they
-/// never coincide with the rounds' starts.
-const HELD_OUT_SEED_OFFSET: u64 = 1_000_003;
 
 /// `vtp improve`.
 #[derive(clap::Args)]
@@ -264,10 +254,7 @@ async fn improve(args: &ImproveArgs) -> Result<ImprovementRun> {
         services,
         canary,
         cells,
-        held_out: scenario::home_starts(
-            args.seed.wrapping_add(HELD_OUT_SEED_OFFSET),
-            args.held_out as usize,
-        ),
+        held_out: scenario::held_out_starts(args.seed, args.held_out as usize),
         progress: &progress,
         rollouts: Vec::new(),
     };
@@ -458,11 +445,7 @@ impl Loop<'_> {
             let started_unix_ms = vtp_auth::now_unix_ms().max(last_start + 1);
             last_start = started_unix_ms;
             let model = lease.model.model.clone();
-            let config = EvaluationConfig::lockstep(
-                GOAL,
-                Lamps::original(),
-                HELD_OUT_PLAYBACK_SEED + index as u64,
-            );
+            let config = scenario::held_out_playback(index);
             let start = *start;
             let played =
                 tokio::task::spawn_blocking(move || evaluate_model(&model, start, &config))

@@ -316,13 +316,8 @@ fn correct(
         Some(cell) => {
             let goal = goal.context("a takeover on the simulated cell needs --goal X,Y")?;
             teach.lockstep = !args.place.real_time;
-            // A correction ends with the part square, as placements are
-            // scored (see `evaluation::evaluate_and_correct`).
-            let operator = OperatorConfig {
-                accept_turn_deg: vtp_edge::scenario::SUCCESS_ANGLE_DEG,
-                ..operator
-            };
-            let mut scripted = cell.scripted_operator(operator, goal);
+            let mut scripted =
+                cell.scripted_operator(vtp_edge::evaluation::correcting_operator(operator), goal);
             takeover::take_over(&teach, offer, camera, &mut scripted, driver, &spool)
         }
         None => {

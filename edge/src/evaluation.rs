@@ -276,6 +276,17 @@ impl Correction {
     }
 }
 
+/// The scripted operator `operator` as it takes over a playback: it ends
+/// a correction only with the part placed as a placement is scored,
+/// square too (a correction that leaves it turned would teach the turn);
+/// teaching keeps its own acceptance.
+pub fn correcting_operator(operator: OperatorConfig) -> OperatorConfig {
+    OperatorConfig {
+        accept_turn_deg: SUCCESS_ANGLE_DEG,
+        ..operator
+    }
+}
+
 /// Plays `model` from `start` on a fresh simulated cell; if a safety rule
 /// stopped it (not eq. 3), the scripted operator takes over from where
 /// the hand and the block are and drives on to the goal, recorded into
@@ -310,14 +321,10 @@ pub fn evaluate_and_correct(
             abandoned: None,
         });
     };
-    // The operator ends a correction only with the part placed as a
-    // placement is scored (square too): a correction that leaves it turned
-    // would teach the turn.
-    let operator_config = OperatorConfig {
-        accept_turn_deg: SUCCESS_ANGLE_DEG,
-        ..takeover.operator.clone()
-    };
-    let mut operator = cell.scripted_operator(operator_config, config.goal.position_mm);
+    let mut operator = cell.scripted_operator(
+        correcting_operator(takeover.operator.clone()),
+        config.goal.position_mm,
+    );
     let taught = take_over(
         &takeover.teach,
         offer,

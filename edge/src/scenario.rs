@@ -6,7 +6,8 @@
 //! here, so a change of the task is one change. The method behind the
 //! numbers is in `docs/METHOD.md`.
 
-use crate::evaluation::{StartPose, TargetPose};
+use crate::evaluation::{EvaluationConfig, StartPose, TargetPose};
+use vtp_sim::lamps::Lamps;
 use vtp_sim::world::BlockPose;
 
 pub use vtp_sim::scenario::GOAL_MM;
@@ -150,6 +151,31 @@ pub fn home_starts(seed: u64, count: usize) -> Vec<StartPose> {
         })
         .collect()
 }
+
+/// The held-out starts of a run whose training starts are
+/// `home_starts(seed, ..)`: the same distribution under a seed those never
+/// use, so nothing scored on them was trained on them.
+pub fn held_out_starts(seed: u64, count: usize) -> Vec<StartPose> {
+    home_starts(seed.wrapping_add(HELD_OUT_SEED_OFFSET), count)
+}
+
+/// What the held-out starts' seed adds to the run's.
+const HELD_OUT_SEED_OFFSET: u64 = 1_000_003;
+
+/// How the `index`th held-out start is played: lockstep, the original
+/// lamps, and camera noise and cell variation seeded by the index alone,
+/// the same for every model scored (the points compare models, not runs
+/// of the cell).
+pub fn held_out_playback(index: usize) -> EvaluationConfig {
+    EvaluationConfig::lockstep(
+        GOAL,
+        Lamps::original(),
+        HELD_OUT_PLAYBACK_SEED + index as u64,
+    )
+}
+
+/// The first held-out playback's seed.
+const HELD_OUT_PLAYBACK_SEED: u64 = 500;
 
 /// The first two demonstrations of an improvement run: the block square,
 /// 50 mm apart across the goal line as in Fig. 5, but the hand at home

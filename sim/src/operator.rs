@@ -284,12 +284,7 @@ impl ScriptedOperator {
                 block.y_mm + side * (half_across + hand_half_width_mm() + DETOUR_CLEARANCE_MM),
             ]
         };
-        let to_target = sub(target, hand);
-        let speed = self
-            .config
-            .full_speed_mm
-            .min(0.12 * length(to_target) + 0.25);
-        scale(to_target, speed / length(to_target).max(1e-6))
+        self.head_for(target, hand)
     }
 
     fn push(
@@ -393,12 +388,7 @@ impl ScriptedOperator {
             let hold_x = (0.2 * (working_x - hand[0])).clamp(-speed, speed);
             return [hold_x, -side * speed];
         };
-        let to_target = sub(target, hand);
-        let speed = self
-            .config
-            .full_speed_mm
-            .min(0.12 * length(to_target) + 0.25);
-        scale(to_target, speed / length(to_target).max(1e-6))
+        self.head_for(target, hand)
     }
 
     /// Begins a push back from the front, or gives up after
@@ -459,6 +449,12 @@ impl ScriptedOperator {
             let steer = (-0.1 * across).clamp(-speed, speed);
             return [-speed, steer];
         };
+        self.head_for(target, hand)
+    }
+
+    /// The hand's velocity towards `target`, mm per frame: full speed far
+    /// off, slowing as it arrives (how every move round the block goes).
+    fn head_for(&self, target: [f32; 2], hand: [f32; 2]) -> [f32; 2] {
         let to_target = sub(target, hand);
         let speed = self
             .config

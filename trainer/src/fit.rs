@@ -78,6 +78,19 @@ pub struct FitConfig {
     pub previous_noise_copies: usize,
 }
 
+impl FitConfig {
+    /// What a training job with `spec` fits: its N, lighting measure and
+    /// BPM parameters, the rest as [`FitConfig::default`].
+    pub fn of_job(spec: &vtp_proto::jobs::JobSpec) -> FitConfig {
+        FitConfig {
+            components: spec.components as usize,
+            lighting: spec.lighting.clone(),
+            bpm: spec.bpm_params(),
+            ..FitConfig::default()
+        }
+    }
+}
+
 impl Default for FitConfig {
     fn default() -> Self {
         FitConfig {

@@ -328,12 +328,7 @@ impl Fitting {
             .map(|steps| Demonstration::from_steps(steps))
             .collect();
         let frames: usize = demonstrations.iter().map(|d| d.frames.len()).sum();
-        let config = FitConfig {
-            components: spec.components as usize,
-            lighting: spec.lighting.clone(),
-            bpm: spec.bpm_params(),
-            ..FitConfig::default()
-        };
+        let config = FitConfig::of_job(spec);
         self.reporter.report(JobPhase::Pca, PCA_FRACTION, |p| {
             p.message = Some(format!(
                 "PCA of {frames} frames of {}, N = {}",

@@ -44,13 +44,6 @@ use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
 use vtp_trainer::fit::{Demonstration, FitConfig, fit_model};
 
-/// The held-out starts are drawn with the run's seed plus this, so they
-/// never coincide with the training starts.
-const HELD_OUT_SEED_OFFSET: u64 = 1_000_003;
-/// Camera noise and cell variation seeds of the held-out playbacks start
-/// here, one per start, the same for every model.
-const HELD_OUT_PLAYBACK_SEED: u64 = 500;
-
 /// `vtp bench coverage`.
 #[derive(clap::Args)]
 pub struct CoverageArgs {
@@ -137,12 +130,11 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
     let spool = Spool::open(spool_dir.path())?;
     let cell: CellId = "cell-1".parse()?;
     let task: TaskId = "push".parse()?;
-    let held_out = scenario::home_starts(
-        args.seed.wrapping_add(HELD_OUT_SEED_OFFSET),
-        args.held_out as usize,
-    );
+    let held_out = scenario::held_out_starts(args.seed, args.held_out as usize);
     let training = scenario::home_starts(args.seed, args.rounds as usize);
-    let total = (1 + 2 * u64::from(args.rounds)) * held_out.len() as u64 * 3 / 2;
+    // At most: each of the three curves scored once per round and at the
+    // start (a round without a correction scores nothing for that arm).
+    let total = 3 * (1 + u64::from(args.rounds)) * held_out.len() as u64;
     let bar = progress.bar("coverage", total);
     let mut base = Vec::new();
     let mut starts_taught: Vec<StartPose> = Vec::new();
@@ -253,12 +245,7 @@ fn fit(spool: &Spool, episodes: &[EpisodeSummary]) -> Result<(Model, usize, f64)
         steps.iter().map(|s| Demonstration::from_steps(s)).collect();
     let frames = demonstrations.iter().map(|d| d.frames.len()).sum();
     let spec = JobSpec::paper("cell-1".parse()?, "push".parse()?);
-    let config = FitConfig {
-        components: spec.components as usize,
-        lighting: spec.lighting.clone(),
-        bpm: spec.bpm_params(),
-        ..FitConfig::default()
-    };
+    let config = FitConfig::of_job(&spec);
     let started = Instant::now();
     let outcome = fit_model(ImageSize::VGA, &demonstrations, &config, &mut |_| {
         ControlFlow::Continue(())
@@ -274,11 +261,7 @@ fn score_model(
 ) -> Result<(usize, usize)> {
     let (mut placed, mut false_successes) = (0, 0);
     for (index, start) in starts.iter().enumerate() {
-        let config = EvaluationConfig::lockstep(
-            GOAL,
-            Lamps::original(),
-            HELD_OUT_PLAYBACK_SEED + index as u64,
-        );
+        let config = scenario::held_out_playback(index);
         let played = evaluate_model(model, *start, &config)?;
         placed += usize::from(played.terminated && played.placed());
         false_successes += usize::from(played.false_success());
@@ -312,11 +295,7 @@ fn score_replay(
             .ok_or_else(|| anyhow!("no demonstration to replay"))?;
         let episode = &arm.episodes[nearest];
         let reader = spool.read(&episode.cell, episode.episode)?;
-        let config = EvaluationConfig::lockstep(
-            GOAL,
-            Lamps::original(),
-            HELD_OUT_PLAYBACK_SEED + index as u64,
-        );
+        let config = scenario::held_out_playback(index);
         let replayed = evaluate_replay(&reader, *start, &config)?;
         // Replay has no eq. 3: it ends where the taught movements end.
         placed += usize::from(replayed.placed());

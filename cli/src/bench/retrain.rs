@@ -16,7 +16,7 @@
 use crate::demo::fleet::FLEET_MANAGER;
 use crate::demo::services::{TrainerSetup, start_services};
 use crate::demo::{clear_data, teach_one};
-use crate::fleet_wait::{rollout_finished, slot_runs};
+use crate::fleet_wait::{ROLLOUT_LIMIT, rollout_finished, slot_runs};
 use crate::improve::{RetrainLatency, published_with, retrain_latency};
 use crate::progress::Bars;
 use anyhow::{Context, Result};
@@ -28,8 +28,6 @@ use vtp_edge::scenario;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::registry::{RolloutStrategy, VersionInfo};
 
-/// How long a rollout may take to reach the canary, or to finish.
-const ROLLOUT_LIMIT: Duration = Duration::from_secs(120);
 /// How long the trainer may take to finish the untimed demonstrations'
 /// jobs, and how often it is asked.
 const IDLE_LIMIT: Duration = Duration::from_secs(600);

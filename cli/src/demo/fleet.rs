@@ -4,7 +4,7 @@
 //! `RegistryClient`, the same requests `vtp register`, `vtp rollout` and
 //! `vtp rollback` send; each step is kept for the summary with who asked.
 
-use crate::fleet_wait::{cells_online, rollout_finished, slot_runs};
+use crate::fleet_wait::{ROLLOUT_LIMIT, cells_online, rollout_finished, slot_runs};
 use anyhow::{Context, Result, bail};
 use serde::Serialize;
 use std::path::Path;
@@ -24,8 +24,6 @@ use vtp_registry::service::RegistryService;
 pub const OPERATOR: &str = "operator-ana";
 /// Who rolls versions out and back.
 pub const FLEET_MANAGER: &str = "fleet-manager-ben";
-/// How long a rollout may take before the demo gives up.
-const ROLLOUT_LIMIT: Duration = Duration::from_secs(120);
 
 /// One step of the fleet story, as it happened.
 #[derive(Clone, Debug, Serialize)]

@@ -81,6 +81,32 @@ async fn canary_activated(dir: &tempfile::TempDir) -> (Registry, Vec<SimEdge>, R
     (registry, edges, rollout)
 }
 
+/// The reverting `rollout`'s order puts the canary back on push@1; its
+/// report ends the rollout aborted.
+async fn the_canary_goes_back_to_push1(
+    registry: &Registry,
+    edges: &mut [SimEdge],
+    rollout: RolloutId,
+) {
+    let reverts = registry.next_orders(rollout).await.unwrap();
+    let revert = edges[0]
+        .accept(registry, order_for(&reverts, "cell-a"))
+        .await;
+    assert_eq!(revert.model, push(1));
+    registry
+        .record_report(&report(&revert, DeploymentOutcome::Activated, 2500))
+        .await
+        .unwrap();
+    assert_eq!(
+        registry.rollout(rollout).await.unwrap().state,
+        RolloutState::Aborted
+    );
+    assert_eq!(
+        registry.running(&cell("cell-a")).await.unwrap(),
+        Some(push(1))
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_others_are_told_after_the_canarys_successful_playbacks() {
     let dir = tempfile::tempdir().unwrap();
@@ -147,23 +173,7 @@ async fn a_canary_doing_worse_than_before_is_rolled_back_by_itself() {
         states,
         [RolloutCellState::RevertPending, RolloutCellState::Skipped]
     );
-    let reverts = registry.next_orders(rollout).await.unwrap();
-    let revert = edges[0]
-        .accept(&registry, order_for(&reverts, "cell-a"))
-        .await;
-    assert_eq!(revert.model, push(1));
-    registry
-        .record_report(&report(&revert, DeploymentOutcome::Activated, 2500))
-        .await
-        .unwrap();
-    assert_eq!(
-        registry.rollout(rollout).await.unwrap().state,
-        RolloutState::Aborted
-    );
-    assert_eq!(
-        registry.running(&cell("cell-a")).await.unwrap(),
-        Some(push(1))
-    );
+    the_canary_goes_back_to_push1(&registry, &mut edges, rollout).await;
     let audit = registry.audit_entries(0, 1000).await.unwrap();
     assert!(
         audit
@@ -205,23 +215,7 @@ async fn a_canary_still_waiting_for_its_successes_can_be_stopped_and_goes_back()
         again.to_string().contains("being put back already"),
         "{again}"
     );
-    let reverts = registry.next_orders(rollout).await.unwrap();
-    let revert = edges[0]
-        .accept(&registry, order_for(&reverts, "cell-a"))
-        .await;
-    assert_eq!(revert.model, push(1));
-    registry
-        .record_report(&report(&revert, DeploymentOutcome::Activated, 2500))
-        .await
-        .unwrap();
-    assert_eq!(
-        registry.rollout(rollout).await.unwrap().state,
-        RolloutState::Aborted
-    );
-    assert_eq!(
-        registry.running(&cell("cell-a")).await.unwrap(),
-        Some(push(1))
-    );
+    the_canary_goes_back_to_push1(&registry, &mut edges, rollout).await;
     // The cells are free again: push@2 can go out anew.
     let cells: Vec<CellId> = CELLS.iter().map(|name| cell(name)).collect();
     registry
