@@ -1,7 +1,19 @@
 //! Zenoh's errors as one sentence that says what to check. Zenoh's own
 //! text names Rust types (`[Single(tcp/...)]`, `Message { msg: ... }`) and
 //! the source file it came from; a person needs what failed, where, and
-//! what to do.
+//! what to do. Also lists as a sentence has them ([`list`]), not as Rust
+//! prints a `Vec`.
+
+/// `[196, 12, 64]` as a person reads it: `196, 12 and 64`; `none` for an
+/// empty list.
+pub fn list<T: std::fmt::Display>(items: &[T]) -> String {
+    let items: Vec<String> = items.iter().map(T::to_string).collect();
+    match items.split_last() {
+        Some((last, [])) => last.clone(),
+        Some((last, rest)) => format!("{} and {last}", rest.join(", ")),
+        None => "none".into(),
+    }
+}
 
 /// Why a session did not open, in words.
 pub fn open_failure(raw: &str) -> String {
@@ -117,6 +129,14 @@ fn first_line(text: &str) -> &str {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn lists_read_as_a_sentence() {
+        assert_eq!(list(&[196, 12, 64]), "196, 12 and 64");
+        assert_eq!(list(&[4, 5]), "4 and 5");
+        assert_eq!(list(&["cell-1"]), "cell-1");
+        assert_eq!(list::<u64>(&[]), "none");
+    }
 
     #[test]
     fn nothing_at_the_endpoint_says_what_to_check() {

@@ -587,8 +587,9 @@ pub(crate) async fn published_with(
         }
         if Instant::now() > deadline {
             bail!(
-                "no version of {name} fitted on episodes {episodes:?} of {cell} was published \
+                "no version of {name} fitted on episodes {} of {cell} was published \
                  within {} s{}: see `vtp jobs` for the trainer's side",
+                vtp_bus::words::list(episodes),
                 RETRAIN_LIMIT.as_secs(),
                 last_error.map(|e| format!(" ({e})")).unwrap_or_default()
             );

@@ -189,7 +189,7 @@ pub fn judge_controller(controller: &str, probe: &ControllerProbe) -> Vec<Findin
             format!(
                 "{} datagrams came back from {controller}, none an MXT reply ({} bytes; MXT is {PACKET_LEN} or {LEGACY_PACKET_LEN})",
                 probe.undecodable,
-                sizes_in_words(&probe.sizes)
+                vtp_bus::words::list(&probe.sizes)
             )
         } else {
             format!("no reply from {controller} to {} NULL packets", probe.sent)
@@ -236,7 +236,7 @@ pub fn judge_controller(controller: &str, probe: &ControllerProbe) -> Vec<Findin
         ),
         _ => Finding::warn(
             "MXT packet size",
-            format!("replies of {} bytes", sizes_in_words(&probe.sizes)),
+            format!("replies of {} bytes", vtp_bus::words::list(&probe.sizes)),
             "mixed sizes: check that only one program answers on the controller's port",
         ),
     });
@@ -250,16 +250,6 @@ pub fn judge_controller(controller: &str, probe: &ControllerProbe) -> Vec<Findin
     findings.push(judge_pose(probe.pose));
     findings.push(judge_round_trip(&probe.round_trips));
     findings
-}
-
-/// `[196, 12]` as a person reads it: `196 and 12`.
-fn sizes_in_words(sizes: &[usize]) -> String {
-    let sizes: Vec<String> = sizes.iter().map(usize::to_string).collect();
-    match sizes.split_last() {
-        Some((last, [])) => last.clone(),
-        Some((last, rest)) => format!("{} and {last}", rest.join(", ")),
-        None => "no".into(),
-    }
 }
 
 /// Whether the pose the controller reports is plausible and inside the

@@ -65,7 +65,11 @@ fn strategy_from_columns(
         }),
         (name, canary, successes) => Err(RegistryError::Corrupt {
             what: "rollout strategy",
-            reason: format!("{name} {canary:?} {successes:?}"),
+            reason: format!(
+                "{name}, canary {}, successes {}",
+                canary.as_deref().unwrap_or("none"),
+                successes.map_or("none".to_owned(), |n| n.to_string())
+            ),
         }),
     }
 }

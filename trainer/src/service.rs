@@ -544,7 +544,7 @@ async fn artifact_chunk(
     };
     let Some(result) = status.result else {
         return JobResponse::Refused(format!(
-            "job {} has no model (it is {:?})",
+            "job {} has no model (it is {})",
             job.0, status.state
         ));
     };
