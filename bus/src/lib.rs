@@ -6,7 +6,8 @@
 //! and the embedded demo; and typed messages in and out through
 //! [`vtp_proto::wire`], with every decode error counted by kind instead of
 //! ending a task. Beside that, what every service does with its disk:
-//! [`datadir::DataDirLock`], one process per data directory.
+//! [`datadir::DataDirLock`], one process per data directory; and
+//! [`wait`], the one way to wait on state another service owns.
 
 use std::collections::BTreeMap;
 use std::sync::Mutex;
@@ -24,6 +25,7 @@ pub mod presence;
 pub mod ratelog;
 pub mod secure;
 pub mod serve;
+pub mod wait;
 pub mod words;
 
 pub use ratelog::{REFUSAL_LOG_INTERVAL, RateLimitedLog};

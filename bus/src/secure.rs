@@ -60,6 +60,9 @@ pub fn router_config(
         .with_access_control(access_control)
 }
 
+/// How often [`SecureFleet::open_linked`] looks whether the link is up.
+const LINK_POLL: std::time::Duration = std::time::Duration::from_millis(10);
+
 /// Why a throwaway fleet could not be made.
 #[derive(Debug, thiserror::Error)]
 pub enum SecureFleetError {
@@ -69,6 +72,11 @@ pub enum SecureFleetError {
     Identity(#[from] IdentityError),
     #[error(transparent)]
     Bus(#[from] BusError),
+    #[error("{name} did not link to the router within {} s", .waited.as_secs())]
+    NotLinked {
+        name: String,
+        waited: std::time::Duration,
+    },
 }
 
 /// A throwaway fleet: an authority and bundles under one directory.
@@ -160,6 +168,31 @@ impl SecureFleet {
     /// A session as `name`, a client of the router.
     pub async fn open_as(&self, name: &str) -> Result<zenoh::Session, SecureFleetError> {
         Ok(crate::open(&self.client(name)?).await?)
+    }
+
+    /// A session as `name`, once it is linked to the router (a client's
+    /// session opens before its link is up; a query sent before that
+    /// finds no one), waiting at most `limit`.
+    pub async fn open_linked(
+        &self,
+        name: &str,
+        limit: std::time::Duration,
+    ) -> Result<zenoh::Session, SecureFleetError> {
+        let session = self.open_as(name).await?;
+        crate::wait::until(limit, LINK_POLL, async || {
+            session.info().routers_zid().await.next().is_some()
+        })
+        .await
+        .map_err(|timed_out| SecureFleetError::NotLinked {
+            name: name.to_owned(),
+            waited: timed_out.waited,
+        })?;
+        Ok(session)
+    }
+
+    /// The keys of the fleet's namespace.
+    pub fn keys(&self) -> vtp_proto::keys::Keys {
+        vtp_proto::keys::Keys::new(self.namespace.clone())
     }
 
     /// `name`'s client configuration.

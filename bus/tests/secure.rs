@@ -6,8 +6,7 @@ use std::time::Duration;
 use vtp_bus::secure::SecureFleet;
 use vtp_bus::{BusConfig, open};
 use vtp_proto::auth::Role;
-use vtp_proto::keys::{Keys, Namespace};
-use zenoh::Session;
+use vtp_proto::keys::Namespace;
 use zenoh::sample::Sample;
 
 const WAIT: Duration = Duration::from_secs(20);
@@ -27,17 +26,6 @@ fn fleet(dir: &std::path::Path) -> SecureFleet {
     .unwrap()
 }
 
-/// Waits until `session` has a router.
-async fn linked(session: &Session) {
-    tokio::time::timeout(WAIT, async {
-        while session.info().routers_zid().await.next().is_none() {
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-    })
-    .await
-    .expect("linked to the router");
-}
-
 async fn next(receiver: &zenoh::handlers::FifoChannelHandler<Sample>) -> Sample {
     tokio::time::timeout(WAIT, receiver.recv_async())
         .await
@@ -49,16 +37,13 @@ async fn next(receiver: &zenoh::handlers::FifoChannelHandler<Sample>) -> Sample 
 async fn each_holder_sends_and_hears_only_what_its_role_allows() {
     let dir = tempfile::tempdir().unwrap();
     let fleet = fleet(dir.path());
-    let keys = Keys::new(fleet.namespace().clone());
+    let keys = fleet.keys();
     let _router = open(&fleet.router().unwrap()).await.unwrap();
-    let trainer = open(&fleet.client("trainer").unwrap()).await.unwrap();
-    let cell_1 = open(&fleet.client("cell-1").unwrap()).await.unwrap();
-    let cell_2 = open(&fleet.client("cell-2").unwrap()).await.unwrap();
-    let alice = open(&fleet.client("alice").unwrap()).await.unwrap();
-    let bob = open(&fleet.client("bob").unwrap()).await.unwrap();
-    for session in [&trainer, &cell_1, &cell_2, &alice, &bob] {
-        linked(session).await;
-    }
+    let trainer = fleet.open_linked("trainer", WAIT).await.unwrap();
+    let cell_1 = fleet.open_linked("cell-1", WAIT).await.unwrap();
+    let cell_2 = fleet.open_linked("cell-2", WAIT).await.unwrap();
+    let alice = fleet.open_linked("alice", WAIT).await.unwrap();
+    let bob = fleet.open_linked("bob", WAIT).await.unwrap();
     let records = trainer
         .declare_subscriber(keys.all_records())
         .await
@@ -132,8 +117,7 @@ async fn nothing_without_the_fleets_certificate_links() {
     let dir = tempfile::tempdir().unwrap();
     let fleet = fleet(dir.path());
     let _router = open(&fleet.router().unwrap()).await.unwrap();
-    let member = open(&fleet.client("cell-1").unwrap()).await.unwrap();
-    linked(&member).await;
+    let _member = fleet.open_linked("cell-1", WAIT).await.unwrap();
 
     // Plain TCP to the TLS port, and TLS with another fleet's certificate:
     // neither gets a router. (An absence has no event to await: the

@@ -3,8 +3,8 @@
 
 use crate::sim_cmd::numbers;
 use anyhow::{Context, Result};
-use vtp_edge::robot::{DriverConfig, RobotDriver};
-use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
+use vtp_edge::robot::RobotDriver;
+use vtp_edge::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig};
 use vtp_sim::camera::CameraConfig;
 use vtp_sim::world::BlockPose;
 
@@ -70,26 +70,23 @@ impl CellArgs {
             theta_rad: theta.to_radians(),
         };
         vtp_sim::placement::check_start(block, hand).context("--block and --hand")?;
-        let cell = SimulatedCell::start(&SimulatedCellConfig {
-            block,
-            hand_mm: hand,
-            lamps: self.lamps.parse()?,
-            camera: CameraConfig {
-                seed,
-                ..CameraConfig::default()
+        Ok(SimulatedCell::start_with_driver(
+            &SimulatedCellConfig {
+                block,
+                hand_mm: hand,
+                lamps: self.lamps.parse()?,
+                camera: CameraConfig {
+                    seed,
+                    ..CameraConfig::default()
+                },
+                variation: Some(seed),
             },
-            variation: Some(seed),
-        })
-        .context("cannot start the simulated cell")?;
-        let driver = RobotDriver::connect(
-            cell.controller_address(),
-            DriverConfig {
-                real_time: self.real_time,
-                ..DriverConfig::default()
+            if self.real_time {
+                DriverClock::RealTime
+            } else {
+                DriverClock::Lockstep
             },
-        )
-        .context("cannot take control of the simulated robot")?;
-        Ok((cell, driver))
+        )?)
     }
 }
 

@@ -42,9 +42,8 @@ use targets::Target;
 use vtp_edge::evaluation::{
     Evaluation, EvaluationConfig, StartPose, evaluate_model, evaluate_replay,
 };
-use vtp_edge::robot::{DriverConfig, RobotDriver};
 use vtp_edge::scenario;
-use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
+use vtp_edge::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig};
 use vtp_edge::spool::{EpisodeSummary, Spool};
 use vtp_edge::teach::{TeachConfig, teach};
 use vtp_proto::ids::{CellId, ModelName, TaskId};
@@ -267,20 +266,25 @@ async fn wait_for_demonstrations(
     count: usize,
     mut seen: impl FnMut(usize),
 ) -> Result<()> {
-    let deadline = Instant::now() + STREAM_LIMIT;
-    loop {
-        let complete = store.complete_episodes(cell, task).await?.len();
-        seen(complete);
-        if complete >= count {
-            return Ok(());
-        }
-        if Instant::now() > deadline {
-            bail!(
-                "{cell}'s demonstrations did not reach the trainer within {} s",
-                STREAM_LIMIT.as_secs()
-            );
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
+    let arrived =
+        vtp_bus::wait::until_some(
+            STREAM_LIMIT,
+            Duration::from_millis(50),
+            async || match store.complete_episodes(cell, task).await {
+                Ok(complete) => {
+                    seen(complete.len());
+                    (complete.len() >= count).then_some(Ok(()))
+                }
+                Err(error) => Some(Err(error)),
+            },
+        )
+        .await;
+    match arrived {
+        Ok(read) => Ok(read?),
+        Err(_) => bail!(
+            "{cell}'s demonstrations did not reach the trainer within {} s",
+            STREAM_LIMIT.as_secs()
+        ),
     }
 }
 
@@ -640,22 +644,18 @@ pub(crate) fn teach_one(
     start: &StartPose,
     seed: u64,
 ) -> Result<(EpisodeSummary, Vec<[f32; 2]>)> {
-    let simulated = SimulatedCell::start(&SimulatedCellConfig {
-        block: start.block,
-        hand_mm: start.hand_mm,
-        lamps: Lamps::original(),
-        camera: CameraConfig {
-            seed,
-            ..CameraConfig::default()
+    let (simulated, driver) = SimulatedCell::start_with_driver(
+        &SimulatedCellConfig {
+            block: start.block,
+            hand_mm: start.hand_mm,
+            lamps: Lamps::original(),
+            camera: CameraConfig {
+                seed,
+                ..CameraConfig::default()
+            },
+            variation: None,
         },
-        variation: None,
-    })?;
-    let driver = RobotDriver::connect(
-        simulated.controller_address(),
-        DriverConfig {
-            real_time: false,
-            ..DriverConfig::default()
-        },
+        DriverClock::Lockstep,
     )?;
     let operator = OperatorConfig {
         seed,

@@ -96,8 +96,16 @@ pub fn doctor(args: &DoctorArgs) -> Result<()> {
             "{}",
             match (failed, warned) {
                 (0, 0) => "every check passed: teach with `vtp teach` (docs/BRINGUP.md has the first-run sequence)".to_owned(),
-                (0, w) => format!("{w} warning(s); nothing stops teaching"),
-                (f, _) => format!("{f} check(s) failed: fix them before teaching"),
+                (0, w) => format!(
+                    "{w} {}; nothing stops teaching: teach with `vtp teach`, and see to {} when you can",
+                    if w == 1 { "warning" } else { "warnings" },
+                    if w == 1 { "it" } else { "them" }
+                ),
+                (f, _) => format!(
+                    "{f} {} failed: fix {} before teaching",
+                    if f == 1 { "check" } else { "checks" },
+                    if f == 1 { "it" } else { "them" }
+                ),
             }
         );
     }

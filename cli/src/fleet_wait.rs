@@ -3,7 +3,8 @@
 //! cell agent's), seen by asking it, so these poll with a deadline.
 
 use anyhow::{Result, bail};
-use std::time::{Duration, Instant};
+use std::time::Duration;
+use vtp_bus::wait::{until, until_some};
 use vtp_edge::deploy::installed::ModelSlot;
 use vtp_proto::registry::{ModelVersion, RolloutId, RolloutState};
 use vtp_registry::client::RegistryClient;
@@ -22,30 +23,44 @@ const SLOT_POLL: Duration = Duration::from_millis(1);
 /// Waits until the registry answers `client` (through a router, its
 /// queryable reaches a client a moment after it was declared).
 pub async fn registry_answers(client: &RegistryClient, limit: Duration) -> Result<()> {
-    let deadline = Instant::now() + limit;
-    loop {
-        match client.models().await {
-            Ok(_) => return Ok(()),
-            // Not routed yet: ask again until the deadline.
-            Err(vtp_registry::client::ClientError::NoAnswer(_)) if Instant::now() < deadline => {}
-            Err(error) => bail!("the registry did not answer within {limit:?}: {error}"),
+    let mut last_error = None;
+    let answered = until_some(limit, REGISTRY_POLL, async || match client.models().await {
+        Ok(_) => Some(()),
+        // Not routed yet: ask again until the limit.
+        Err(vtp_registry::client::ClientError::NoAnswer(_)) => None,
+        Err(error) => {
+            last_error = Some(error.to_string());
+            Some(())
         }
-        tokio::time::sleep(REGISTRY_POLL).await;
+    })
+    .await;
+    match (answered, last_error) {
+        (Ok(()), None) => Ok(()),
+        (_, Some(error)) => bail!("the registry refused: {error}"),
+        (Err(_), None) => bail!(
+            "the registry did not answer within {} s: is `vtp registry` running and reachable?",
+            limit.as_secs()
+        ),
     }
 }
 
 /// Waits until `count` cells are online at the registry.
 pub async fn cells_online(client: &RegistryClient, count: usize, limit: Duration) -> Result<()> {
-    let deadline = Instant::now() + limit;
-    loop {
-        let online = client.cells().await?.iter().filter(|c| c.online).count();
-        if online == count {
-            return Ok(());
+    let mut online = 0;
+    let came = until_some(limit, REGISTRY_POLL, async || match client.cells().await {
+        Ok(cells) => {
+            online = cells.iter().filter(|c| c.online).count();
+            (online == count).then_some(Ok(()))
         }
-        if Instant::now() > deadline {
-            bail!("only {online} of {count} cells came online at the registry within {limit:?}");
-        }
-        tokio::time::sleep(REGISTRY_POLL).await;
+        Err(error) => Some(Err(error)),
+    })
+    .await;
+    match came {
+        Ok(asked) => Ok(asked?),
+        Err(_) => bail!(
+            "only {online} of {count} cells came online at the registry within {} s",
+            limit.as_secs()
+        ),
     }
 }
 
@@ -55,33 +70,41 @@ pub async fn rollout_finished(
     rollout: RolloutId,
     limit: Duration,
 ) -> Result<RolloutState> {
-    let deadline = Instant::now() + limit;
-    loop {
-        let status = client.rollout(rollout).await?;
-        if !status.state.holds_cells() {
-            return Ok(status.state);
+    let mut state = None;
+    let finished = until_some(limit, REGISTRY_POLL, async || {
+        match client.rollout(rollout).await {
+            Ok(status) => {
+                state = Some(status.state);
+                (!status.state.holds_cells()).then_some(Ok(status.state))
+            }
+            Err(error) => Some(Err(error)),
         }
-        if Instant::now() > deadline {
-            bail!(
-                "rollout {rollout} still {} after {limit:?}",
-                status.state.as_str()
-            );
-        }
-        tokio::time::sleep(REGISTRY_POLL).await;
+    })
+    .await;
+    match finished {
+        Ok(asked) => Ok(asked?),
+        Err(_) => bail!(
+            "rollout {rollout} still {} after {} s",
+            state.map_or("unknown", |state| state.as_str()),
+            limit.as_secs()
+        ),
     }
 }
 
 /// Waits until `slot` holds `version` (a cell's agent switched to it).
 pub async fn slot_runs(slot: &ModelSlot, version: &ModelVersion, limit: Duration) -> Result<()> {
-    let deadline = Instant::now() + limit;
-    loop {
-        let current = slot.current().map(|model| model.version.clone());
-        if current.as_ref() == Some(version) {
-            return Ok(());
-        }
-        if Instant::now() > deadline {
-            bail!("the cell runs {current:?}, not {version}, after {limit:?}");
-        }
-        tokio::time::sleep(SLOT_POLL).await;
+    let mut current = None;
+    let switched = until(limit, SLOT_POLL, async || {
+        current = slot.current().map(|model| model.version.clone());
+        current.as_ref() == Some(version)
+    })
+    .await;
+    if switched.is_err() {
+        bail!(
+            "the cell runs {}, not {version}, after {} s",
+            current.map_or("no model".to_owned(), |running| running.to_string()),
+            limit.as_secs()
+        );
     }
+    Ok(())
 }

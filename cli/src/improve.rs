@@ -569,33 +569,32 @@ pub(crate) async fn published_with(
     cell: &CellId,
     episodes: &[u64],
 ) -> Result<VersionInfo> {
-    let deadline = Instant::now() + RETRAIN_LIMIT;
     let mut last_error = None;
-    loop {
+    let published = vtp_bus::wait::until_some(RETRAIN_LIMIT, VERSION_POLL, async || {
         match client.versions(name).await {
-            Ok(versions) => {
-                let fitted = versions.into_iter().rev().find(|v| {
-                    &v.lineage.cell == cell
-                        && episodes.iter().all(|e| v.lineage.episodes.contains(e))
-                });
-                if let Some(version) = fitted {
-                    return Ok(version);
-                }
-            }
+            Ok(versions) => versions.into_iter().rev().find(|v| {
+                &v.lineage.cell == cell && episodes.iter().all(|e| v.lineage.episodes.contains(e))
+            }),
             // No version of the model yet: the registry says so.
-            Err(error) => last_error = Some(error.to_string()),
+            Err(error) => {
+                last_error = Some(error.to_string());
+                None
+            }
         }
-        if Instant::now() > deadline {
-            bail!(
-                "no version of {name} fitted on episodes {} of {cell} was published \
-                 within {} s{}: see `vtp jobs` for the trainer's side",
-                vtp_bus::words::list(episodes),
-                RETRAIN_LIMIT.as_secs(),
-                last_error.map(|e| format!(" ({e})")).unwrap_or_default()
-            );
-        }
-        tokio::time::sleep(VERSION_POLL).await;
-    }
+    })
+    .await;
+    published.map_err(|_| {
+        anyhow::anyhow!(
+            "no version of {name} fitted on episodes {} of {cell} was published \
+             within {} s{}: see `vtp jobs` for the trainer's side",
+            vtp_bus::words::list(episodes),
+            RETRAIN_LIMIT.as_secs(),
+            last_error
+                .as_ref()
+                .map(|e| format!(" ({e})"))
+                .unwrap_or_default()
+        )
+    })
 }
 
 /// Where the time from `ended_unix_ms` (the end of the episode `version`

@@ -45,7 +45,6 @@ pub fn run(args: &TeachArgs<'_>) -> Result<()> {
         max_steps: 30 * 120,
         max_wait_ticks: 30 * 10,
         kind: vtp_proto::episode::EpisodeKind::Demonstration,
-        disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
         lockstep: !args.place.real_time,
     };
     let bar = ProgressBar::new_spinner()
@@ -124,7 +123,6 @@ fn run_on_hardware(args: &TeachArgs<'_>) -> Result<()> {
         max_steps: 30 * 600,
         max_wait_ticks: 30 * 600,
         kind: vtp_proto::episode::EpisodeKind::Demonstration,
-        disturbance: vtp_sim::disturbance::DisturbanceConfig::default(),
         lockstep: false,
     };
     let result = teach(&config, &mut camera, teleop.as_mut(), &driver, &spool);

@@ -706,20 +706,18 @@ fn a_person_reattaches_to_a_job_and_fetches_its_model_later() {
         "streaming",
     );
     // The demonstration is in once the trainer lists it complete.
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-    loop {
-        let listed = vtp(&["demos", "--data", data, "--json"]);
-        assert!(listed.status.success(), "{}", stderr(&listed));
-        let rows: serde_json::Value = serde_json::from_slice(&listed.stdout).unwrap();
-        if rows[0]["complete"] == true {
-            break;
-        }
-        assert!(
-            std::time::Instant::now() < deadline,
-            "never complete: {rows}"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(200));
-    }
+    let mut rows = serde_json::Value::Null;
+    let complete = vtp_bus::wait::until_blocking(
+        std::time::Duration::from_secs(60),
+        std::time::Duration::from_millis(200),
+        || {
+            let listed = vtp(&["demos", "--data", data, "--json"]);
+            assert!(listed.status.success(), "{}", stderr(&listed));
+            rows = serde_json::from_slice(&listed.stdout).unwrap();
+            rows[0]["complete"] == true
+        },
+    );
+    assert!(complete.is_ok(), "never complete: {rows}");
     let connect = fleet.member("ana");
     let queued = vtp(&[
         &[

@@ -9,7 +9,7 @@
 use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::{Arc, Mutex};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// How long one step may take before the test fails.
 const STEP_TIMEOUT: Duration = Duration::from_secs(120);
@@ -32,12 +32,9 @@ fn vtp(arguments: &[&str]) -> Output {
 /// Polls `done` (another process's state: there is no event to await
 /// across processes but its output) until it holds.
 #[track_caller]
-fn until(what: &str, mut done: impl FnMut() -> bool) {
-    let deadline = Instant::now() + STEP_TIMEOUT;
-    while !done() {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+fn until(what: &str, done: impl FnMut() -> bool) {
+    vtp_bus::wait::until_blocking(STEP_TIMEOUT, Duration::from_millis(50), done)
+        .unwrap_or_else(|timed_out| panic!("waiting for {what}: {timed_out}"));
 }
 
 /// A running `vtp` process whose stdout and stderr lines are collected
@@ -91,15 +88,14 @@ impl Process {
 
     #[track_caller]
     fn wait_for(&self, needle: &str) {
-        let deadline = Instant::now() + STEP_TIMEOUT;
-        while self.count(needle) == 0 {
-            assert!(
-                Instant::now() < deadline,
-                "no {needle:?} in: {}",
-                self.lines().join("\n")
-            );
-            std::thread::sleep(Duration::from_millis(20));
-        }
+        let said = vtp_bus::wait::until_blocking(STEP_TIMEOUT, Duration::from_millis(20), || {
+            self.count(needle) > 0
+        });
+        assert!(
+            said.is_ok(),
+            "no {needle:?} in: {}",
+            self.lines().join("\n")
+        );
     }
 
     /// `kill -9`.
@@ -167,14 +163,11 @@ fn train_wait_outlives_a_trainer_killed_mid_job() {
 
     let trainer = Process::ready(&trainer_arguments, "trainer started");
     let mut waiter = waiter;
-    let deadline = Instant::now() + STEP_TIMEOUT;
-    let status = loop {
-        if let Some(status) = waiter.child.try_wait().unwrap() {
-            break status;
-        }
-        assert!(Instant::now() < deadline, "{}", waiter.lines().join("\n"));
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let status =
+        vtp_bus::wait::until_some_blocking(STEP_TIMEOUT, Duration::from_millis(50), || {
+            waiter.child.try_wait().unwrap()
+        })
+        .unwrap_or_else(|timed_out| panic!("{timed_out}: {}", waiter.lines().join("\n")));
     let said = waiter.lines();
     assert!(status.success(), "{}", said.join("\n"));
     let ended: serde_json::Value = said

@@ -7,9 +7,9 @@
 //! frames); ground truth is read only after the playback, to score it.
 
 use crate::playback::{PlaybackConfig, PlaybackError, PlaybackOutcome, StopCause, play, replay};
-use crate::robot::{DriverConfig, DriverError, RobotDriver};
+use crate::robot::{DriverError, RobotDriver};
 use crate::scenario::{STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
-use crate::simulated::{SimulatedCell, SimulatedCellConfig};
+use crate::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig, SimulatedCellError};
 use crate::spool::{EpisodeReader, EpisodeSummary, Spool};
 use crate::takeover::{PlayedModel, offered, take_over};
 use crate::teach::{TeachConfig, TeachError};
@@ -137,8 +137,8 @@ impl Evaluation {
 /// Why an evaluation could not run.
 #[derive(Debug, thiserror::Error)]
 pub enum EvaluationError {
-    #[error("the simulated cell: {0}")]
-    Cell(String),
+    #[error(transparent)]
+    Cell(#[from] SimulatedCellError),
     #[error(transparent)]
     Driver(#[from] DriverError),
     #[error(transparent)]
@@ -151,25 +151,19 @@ fn fresh_cell(
     start: &StartPose,
     config: &EvaluationConfig,
 ) -> Result<(SimulatedCell, RobotDriver), EvaluationError> {
-    let cell = SimulatedCell::start(&SimulatedCellConfig {
-        block: start.block,
-        hand_mm: start.hand_mm,
-        lamps: config.lamps,
-        camera: CameraConfig {
-            seed: config.seed,
-            ..CameraConfig::default()
+    Ok(SimulatedCell::start_with_driver(
+        &SimulatedCellConfig {
+            block: start.block,
+            hand_mm: start.hand_mm,
+            lamps: config.lamps,
+            camera: CameraConfig {
+                seed: config.seed,
+                ..CameraConfig::default()
+            },
+            variation: config.vary.then_some(config.seed),
         },
-        variation: config.vary.then_some(config.seed),
-    })
-    .map_err(|error| EvaluationError::Cell(error.to_string()))?;
-    let driver = RobotDriver::connect(
-        cell.controller_address(),
-        DriverConfig {
-            real_time: false,
-            ..DriverConfig::default()
-        },
-    )?;
-    Ok((cell, driver))
+        DriverClock::Lockstep,
+    )?)
 }
 
 /// How far `block` is from `goal`: mm, and degrees (absolute; the block

@@ -5,6 +5,7 @@
 //! [`SimCamera`]; the scripted operator through the [`Teleop`] trait.
 
 use crate::camera::SimCamera;
+use crate::robot::{DriverConfig, DriverError, RobotDriver};
 use crate::teleop::ScriptedTeleop;
 use std::net::SocketAddr;
 use std::sync::{Arc, Mutex, PoisonError};
@@ -18,6 +19,17 @@ use vtp_sim::world::{BlockPose, Variation, WorldConfig};
 /// Communication timeout of the simulated cell's controller (the RV-1A
 /// default the simulator models otherwise: 200 ms).
 pub const SIMULATED_LINK_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(2);
+
+/// How the driver of a simulated cell is paced.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DriverClock {
+    /// The next packet as soon as the reply is in: the cell runs faster
+    /// than real time, consistently (its clock is the packet count).
+    Lockstep,
+    /// One packet per controller cycle of wall-clock time, as a real
+    /// controller needs.
+    RealTime,
+}
 
 /// How to set the simulated cell up.
 #[derive(Clone, Debug)]
@@ -33,6 +45,15 @@ pub struct SimulatedCellConfig {
     /// Run-to-run variation of friction and block placement (`None`: the
     /// nominal world, exactly).
     pub variation: Option<u64>,
+}
+
+/// Why a simulated cell could not be started or driven.
+#[derive(Debug, thiserror::Error)]
+pub enum SimulatedCellError {
+    #[error("cannot start the simulated controller: {0}")]
+    Controller(#[from] std::io::Error),
+    #[error("cannot take control of the simulated robot: {0}")]
+    Driver(#[from] DriverError),
 }
 
 /// The running simulated cell.
@@ -77,6 +98,26 @@ impl SimulatedCell {
             controller,
             cell: Arc::new(Mutex::new(cell)),
         })
+    }
+
+    /// Starts the cell and connects the product's driver to its
+    /// controller over UDP, as an agent on a real cell does: in lockstep
+    /// (`real_time: false`, the cell as fast as the driver talks, which
+    /// the evaluation, the demo and the tests use) or at the controller's
+    /// wall-clock cycle.
+    pub fn start_with_driver(
+        config: &SimulatedCellConfig,
+        clock: DriverClock,
+    ) -> Result<(SimulatedCell, RobotDriver), SimulatedCellError> {
+        let cell = SimulatedCell::start(config)?;
+        let driver = RobotDriver::connect(
+            cell.controller_address(),
+            DriverConfig {
+                real_time: clock == DriverClock::RealTime,
+                ..DriverConfig::default()
+            },
+        )?;
+        Ok((cell, driver))
     }
 
     /// Where the simulated controller listens.

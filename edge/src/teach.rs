@@ -8,11 +8,10 @@
 //! queues) or the network (the driver's own thread talks to the
 //! controller).
 //!
-//! A teaching config may disturb the executed motion (DART, see
-//! [`vtp_sim::disturbance`]): the robot's target then moves by Movement(t)
-//! plus a seeded offset while the recorded Movement(t) stays the
-//! operator's, so that the demonstration shows how the operator recovers.
-//! The hand feedback records where the hand actually went. Off by default.
+//! The loop moves the robot by exactly the Movement(t) it records: a
+//! disturbance of the executed motion (DART) is the simulated world's
+//! business, applied by the simulator's own teaching, never by the agent
+//! that runs beside a real robot.
 
 use crate::camera::{CameraError, CameraSource};
 use crate::recorder::{Recorder, RecorderError};
@@ -22,8 +21,6 @@ use crate::teleop::{StickScaling, Teleop, TeleopError};
 use std::time::{SystemTime, UNIX_EPOCH};
 use vtp_proto::episode::{EpisodeKind, EpisodeStart, Step};
 use vtp_proto::ids::{CellId, TaskId};
-use vtp_sim::disturbance::{Disturbance, DisturbanceConfig};
-use vtp_sim::operator::OperatorConfig;
 
 /// What to teach and how.
 #[derive(Clone, Debug)]
@@ -43,8 +40,6 @@ pub struct TeachConfig {
     /// A demonstration, or the takeover of a playback this teaching
     /// continues (see [`crate::takeover`]).
     pub kind: EpisodeKind,
-    /// Disturbance of the executed motion (off unless configured).
-    pub disturbance: DisturbanceConfig,
     /// The cell is simulated in lockstep (its clock waits for this loop),
     /// so the recorder may wait for the disk instead of stopping the
     /// episode. Must be false on a real cell, whose loop never waits on
@@ -57,7 +52,12 @@ impl TeachConfig {
     /// simulated cell: its stick at full speed is `operator.full_speed_mm`
     /// (no deadzone), 3000 steps at most (100 s), and it must start within
     /// a second. Tests and the demo teach this way.
-    pub fn scripted(cell: CellId, task: TaskId, operator: &OperatorConfig) -> TeachConfig {
+    #[cfg(feature = "sim")]
+    pub fn scripted(
+        cell: CellId,
+        task: TaskId,
+        operator: &vtp_sim::operator::OperatorConfig,
+    ) -> TeachConfig {
         TeachConfig {
             cell,
             task,
@@ -69,7 +69,6 @@ impl TeachConfig {
             max_steps: 3000,
             max_wait_ticks: 30,
             kind: EpisodeKind::Demonstration,
-            disturbance: DisturbanceConfig::default(),
             lockstep: true,
         }
     }
@@ -111,7 +110,6 @@ pub fn teach(
     let mut target = robot.status().commanded_mm;
     let mut recording: Option<(Recorder, u64, u64)> = None; // recorder, steps, start ns
     let mut waited = 0u64;
-    let mut disturbance = Disturbance::new(config.disturbance.clone());
     loop {
         let info = camera.capture(&mut frame)?;
         let input = teleop.poll()?;
@@ -158,7 +156,6 @@ pub fn teach(
             info.capture_ns,
             &input.stick,
             &mut target,
-            &mut disturbance,
             recorder,
             steps,
             *start_ns,
@@ -183,7 +180,6 @@ fn record_tick(
     capture_ns: u64,
     stick: &[f32; 2],
     target: &mut [f32; 3],
-    disturbance: &mut Disturbance,
     recorder: &mut Recorder,
     steps: &mut u64,
     start_ns: u64,
@@ -198,9 +194,8 @@ fn record_tick(
         hand_mm: [feedback.x, feedback.y, feedback.z],
     })?;
     *steps += 1;
-    let executed = disturbance.apply(movement);
-    target[0] += executed[0];
-    target[1] += executed[1];
+    target[0] += movement[0];
+    target[1] += movement[1];
     robot.set_target(*target)?;
     Ok(())
 }

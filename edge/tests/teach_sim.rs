@@ -2,8 +2,7 @@
 //! the scripted operator as a teleop device, the RV-1A driver over UDP to
 //! the controller simulator, the simulated camera, the recorder and spool.
 
-use vtp_edge::robot::{DriverConfig, RobotDriver};
-use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
+use vtp_edge::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig};
 use vtp_edge::spool::Spool;
 use vtp_edge::teach::{TeachConfig, teach};
 use vtp_sim::camera::CameraConfig;
@@ -19,20 +18,15 @@ fn a_scripted_demonstration_lands_complete_in_the_spool() {
         y_mm: -10.0,
         theta_rad: 0.0,
     };
-    let cell = SimulatedCell::start(&SimulatedCellConfig {
-        block,
-        hand_mm: [200.0, -30.0],
-        lamps: Lamps::original(),
-        camera: CameraConfig::default(),
-        variation: None,
-    })
-    .unwrap();
-    let driver = RobotDriver::connect(
-        cell.controller_address(),
-        DriverConfig {
-            real_time: false,
-            ..DriverConfig::default()
+    let (cell, driver) = SimulatedCell::start_with_driver(
+        &SimulatedCellConfig {
+            block,
+            hand_mm: [200.0, -30.0],
+            lamps: Lamps::original(),
+            camera: CameraConfig::default(),
+            variation: None,
         },
+        DriverClock::Lockstep,
     )
     .unwrap();
     let operator = OperatorConfig::default();

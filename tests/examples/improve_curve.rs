@@ -18,9 +18,8 @@ use std::time::Instant;
 use vtp_edge::evaluation::{
     EvaluationConfig, StartPose, TakeoverConfig, evaluate_and_correct, evaluate_model,
 };
-use vtp_edge::robot::{DriverConfig, RobotDriver};
 use vtp_edge::scenario::{GOAL, HOME_HAND_MM};
-use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
+use vtp_edge::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig};
 use vtp_edge::spool::{EpisodeSummary, Spool};
 use vtp_edge::takeover::PlayedModel;
 use vtp_edge::teach::{TeachConfig, teach};
@@ -65,23 +64,18 @@ fn operator(seed: u64) -> OperatorConfig {
 }
 
 fn teach_from(start: StartPose, seed: u64, spool: &Spool) -> Option<EpisodeSummary> {
-    let cell = SimulatedCell::start(&SimulatedCellConfig {
-        block: start.block,
-        hand_mm: start.hand_mm,
-        lamps: Lamps::original(),
-        camera: CameraConfig {
-            seed,
-            ..CameraConfig::default()
+    let (cell, driver) = SimulatedCell::start_with_driver(
+        &SimulatedCellConfig {
+            block: start.block,
+            hand_mm: start.hand_mm,
+            lamps: Lamps::original(),
+            camera: CameraConfig {
+                seed,
+                ..CameraConfig::default()
+            },
+            variation: None,
         },
-        variation: None,
-    })
-    .unwrap();
-    let driver = RobotDriver::connect(
-        cell.controller_address(),
-        DriverConfig {
-            real_time: false,
-            ..DriverConfig::default()
-        },
+        DriverClock::Lockstep,
     )
     .unwrap();
     let operator = operator(seed);

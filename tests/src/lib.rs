@@ -139,16 +139,10 @@ impl TestFleet {
 
     /// A session as `name`, linked to the router.
     pub async fn open_as(&self, name: &str) -> zenoh::Session {
-        let session = self.fleet.open_as(name).await.unwrap();
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
-        while session.info().routers_zid().await.next().is_none() {
-            assert!(
-                std::time::Instant::now() < deadline,
-                "{name} did not link to the router"
-            );
-            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
-        }
-        session
+        self.fleet
+            .open_linked(name, STEP_TIMEOUT)
+            .await
+            .unwrap_or_else(|error| panic!("{error}"))
     }
 
     /// `name`'s identity, shared.
@@ -163,7 +157,7 @@ impl TestFleet {
 
     /// The namespace's keys.
     pub fn keys(&self) -> vtp_proto::keys::Keys {
-        vtp_proto::keys::Keys::new(self.fleet.namespace().clone())
+        self.fleet.keys()
     }
 }
 
@@ -184,15 +178,21 @@ pub fn test_lineage(cell: &CellId) -> vtp_proto::registry::Lineage {
     }
 }
 
-/// Polls another service's state until `done` says so (there is no event
-/// to await from outside it), failing the test after [`STEP_TIMEOUT`].
-pub async fn until<F: std::future::Future<Output = bool>>(what: &str, mut done: impl FnMut() -> F) {
-    let deadline = std::time::Instant::now() + STEP_TIMEOUT;
-    while !done().await {
-        assert!(
-            std::time::Instant::now() < deadline,
-            "timed out waiting for {what}"
-        );
-        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
-    }
+/// How often the tests ask another service's state again.
+pub const POLL: std::time::Duration = std::time::Duration::from_millis(10);
+
+/// Waits until `done` says so (another service's state: there is no
+/// event to await from outside it), failing the test after
+/// [`STEP_TIMEOUT`] with `what`.
+pub async fn until(what: &str, done: impl AsyncFnMut() -> bool) {
+    vtp_bus::wait::until(STEP_TIMEOUT, POLL, done)
+        .await
+        .unwrap_or_else(|timed_out| panic!("waiting for {what}: {timed_out}"));
+}
+
+/// [`until`] for a value: what `check` gives once it gives one.
+pub async fn until_some<T>(what: &str, check: impl AsyncFnMut() -> Option<T>) -> T {
+    vtp_bus::wait::until_some(STEP_TIMEOUT, POLL, check)
+        .await
+        .unwrap_or_else(|timed_out| panic!("waiting for {what}: {timed_out}"))
 }

@@ -9,7 +9,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use vtp_bus::decode;
@@ -24,7 +24,7 @@ use vtp_proto::{ContentHash, ImageSize};
 use vtp_registry::client::RegistryClient;
 use vtp_registry::service::{RegistryConfig, RegistryService};
 use vtp_registry::trust::{ReplayGuard, verify_artifact_bytes, verify_order};
-use vtp_tests::TestFleet;
+use vtp_tests::{POLL, TestFleet, until};
 use zenoh::Session;
 
 /// Orders waiting for a fake edge's task; full = the test fails (a test
@@ -157,15 +157,15 @@ async fn next_activation(
 /// Waits for `rollout` to reach `state` (the registry applies the last
 /// report after the edge sent it: polled, with a deadline).
 async fn until_state(client: &RegistryClient, rollout: RolloutId, state: RolloutState) {
-    let deadline = Instant::now() + STEP_TIMEOUT;
-    loop {
+    let mut last = None;
+    let reached = vtp_bus::wait::until(STEP_TIMEOUT, POLL, async || {
         let status = client.rollout(rollout).await.unwrap();
-        if status.state == state {
-            return;
-        }
-        assert!(Instant::now() < deadline, "{status:#?}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+        let reached = status.state == state;
+        last = Some(status);
+        reached
+    })
+    .await;
+    assert!(reached.is_ok(), "{last:#?}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -270,15 +270,11 @@ async fn rollouts_canaries_and_rollbacks_reach_edges_over_zenoh() {
             .await,
         );
     }
-    let deadline = Instant::now() + STEP_TIMEOUT;
-    loop {
+    until("three cells online at the registry", async || {
         let seen = client.cells().await.unwrap();
-        if seen.iter().filter(|c| c.online).count() == 3 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "{seen:#?}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+        seen.iter().filter(|c| c.online).count() == 3
+    })
+    .await;
 
     // push@1 everywhere at once.
     let first = client

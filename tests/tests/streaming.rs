@@ -4,7 +4,7 @@
 //! once whatever goes down in between, and a cell streams only as itself.
 
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use tokio_util::sync::CancellationToken;
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
@@ -13,7 +13,7 @@ use vtp_proto::auth::Role;
 use vtp_proto::episode::{EpisodeKind, EpisodeStart, Step, Takeover};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
-use vtp_tests::TestFleet;
+use vtp_tests::{TestFleet, until};
 use vtp_trainer::ingest::Ingest;
 use vtp_trainer::store::Store;
 
@@ -111,24 +111,19 @@ async fn ingesting(fleet: &TestFleet) -> (tempfile::TempDir, Store, Ingest, Canc
 
 /// Waits until every expected episode is complete in the store.
 async fn until_complete(store: &Store, expected: &[(CellId, u64)], within: Duration) {
-    let deadline = Instant::now() + within;
-    loop {
-        let mut missing = Vec::new();
+    let mut missing = Vec::new();
+    let complete = vtp_bus::wait::until(within, Duration::from_millis(50), async || {
+        missing.clear();
         for (cell, episode) in expected {
             let state = store.episode_state(cell, *episode).await.unwrap();
             if !state.is_some_and(|s| s.complete) {
                 missing.push((cell.clone(), *episode, state));
             }
         }
-        if missing.is_empty() {
-            return;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "not complete in time: {missing:?}"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+        missing.is_empty()
+    })
+    .await;
+    assert!(complete.is_ok(), "not complete in time: {missing:?}");
 }
 
 /// Every step of every episode exactly once, in order, with its content.
@@ -266,14 +261,15 @@ async fn four_edges_stream_while_a_link_drops_and_the_trainer_restarts() {
     for (index, spool) in spools.iter().enumerate() {
         let spool = Spool::open(spool.path()).unwrap();
         let cell: CellId = format!("cell-{index}").parse().unwrap();
-        let deadline = Instant::now() + Duration::from_secs(20);
-        while ![0, 1]
-            .iter()
-            .all(|&e| spool.record_log(&cell, e).uploaded())
-        {
-            assert!(Instant::now() < deadline, "cell {index} never confirmed");
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        until(
+            &format!("cell {index} to see its episodes confirmed"),
+            async || {
+                [0, 1]
+                    .iter()
+                    .all(|&e| spool.record_log(&cell, e).uploaded())
+            },
+        )
+        .await;
     }
     shutdown.cancel();
     for (uploader, _, _) in uploaders.into_iter().flatten() {
@@ -309,11 +305,10 @@ async fn malformed_and_future_messages_are_counted_and_ingest_goes_on() {
     future[4] = 9; // version 9 of the record message
     publisher.put(future).await.unwrap();
     let errors = &ingest.stats().decode_errors;
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while errors.total() < 2 {
-        assert!(Instant::now() < deadline, "errors not counted: {errors:?}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    until("the two malformed messages to be counted", async || {
+        errors.total() >= 2
+    })
+    .await;
     assert_eq!(errors.of_kind("future_version"), 1);
     assert_eq!(errors.of_kind("wrong_tag"), 1);
 
@@ -335,10 +330,10 @@ async fn malformed_and_future_messages_are_counted_and_ingest_goes_on() {
         .await
         .unwrap();
     own.put(b"cell 1 as itself".to_vec()).await.unwrap();
-    while errors.total() < 3 {
-        assert!(Instant::now() < deadline, "errors not counted: {errors:?}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    until("the message on the wrong key to be counted", async || {
+        errors.total() >= 3
+    })
+    .await;
     assert_eq!(errors.of_kind("wrong_tag"), 2, "{errors:?}");
     assert_eq!(store.episode_state(&cell, 0).await.unwrap(), None);
 

@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use tokio_util::sync::CancellationToken;
 use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
@@ -100,20 +100,24 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
     let operator = fleet.open_as("ada").await;
     let client = TrainerClient::new(operator.clone(), keys.clone())
         .with_identity(Some(fleet.identity("ada")));
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let automatic = loop {
-        let jobs = client.list(Some(cell.clone()), true).await.unwrap();
-        let finished: Vec<_> = jobs
-            .iter()
-            .filter(|j| j.submitted_by == AUTO_TRAIN_REQUESTER && j.state == JobState::Succeeded)
-            .cloned()
-            .collect();
-        if finished.len() == 2 {
-            break finished;
-        }
-        assert!(Instant::now() < deadline, "automatic jobs: {jobs:#?}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
+    let mut jobs = Vec::new();
+    let automatic = vtp_bus::wait::until_some(
+        Duration::from_secs(60),
+        Duration::from_millis(100),
+        async || {
+            jobs = client.list(Some(cell.clone()), true).await.unwrap();
+            let finished: Vec<_> = jobs
+                .iter()
+                .filter(|j| {
+                    j.submitted_by == AUTO_TRAIN_REQUESTER && j.state == JobState::Succeeded
+                })
+                .cloned()
+                .collect();
+            (finished.len() == 2).then_some(finished)
+        },
+    )
+    .await
+    .unwrap_or_else(|timed_out| panic!("two automatic jobs: {timed_out}: {jobs:#?}"));
     // The later one trained on both demonstrations.
     assert_eq!(automatic[1].result.as_ref().unwrap().episodes, vec![0, 1]);
     // An operator on another machine lists what the trainer holds (`vtp

@@ -5,7 +5,7 @@
 //! job's end when it ran again. On the secure setup, with the trainer's
 //! session as the fleet's router.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use vtp_edge::spool::Spool;
@@ -83,20 +83,15 @@ async fn a_waiter_keeps_waiting_across_a_trainer_restart() {
     )
     .unwrap();
     record(&spool, &cell, 0, 70);
-    let deadline = Instant::now() + Duration::from_secs(30);
-    while trainer
-        .store()
-        .complete_episodes(&cell, &"push".parse().unwrap())
-        .await
-        .unwrap()
-        .is_empty()
-    {
-        assert!(
-            Instant::now() < deadline,
-            "the demonstration never completed"
-        );
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    vtp_tests::until("the demonstration to complete at the trainer", async || {
+        !trainer
+            .store()
+            .complete_episodes(&cell, &"push".parse().unwrap())
+            .await
+            .unwrap()
+            .is_empty()
+    })
+    .await;
     tokio::task::spawn_blocking(move || uploader.stop())
         .await
         .unwrap()

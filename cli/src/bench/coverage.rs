@@ -57,6 +57,17 @@ pub struct CoverageArgs {
     /// Seed of the training starts (the held-out starts derive from it).
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// How much a correction's frames weigh in the corrections arm's fit
+    /// against a whole demonstration's: 1 counts every frame once; 2 fits
+    /// each correction twice; 0.5 fits each demonstration twice instead
+    /// (PCA and BPM both see the copies). Sirius found about half the
+    /// weight on interventions best.
+    #[arg(long, default_value_t = 1.0, value_parser = correction_weight)]
+    correction_weight: f64,
+    /// Only the corrections arm (measuring what trains on a correction
+    /// without paying for the fresh arm and replay again).
+    #[arg(long)]
+    corrections_only: bool,
     /// Also draw the curves (success against episodes) as an SVG here.
     #[arg(long, value_name = "FILE.svg")]
     plot: Option<PathBuf>,
@@ -65,10 +76,38 @@ pub struct CoverageArgs {
     json: bool,
 }
 
+/// `--correction-weight`: a whole number of copies, or one over one.
+fn correction_weight(text: &str) -> Result<f64, String> {
+    let weight: f64 = text
+        .parse()
+        .map_err(|_| format!("{text:?} is not a number"))?;
+    let copies = if weight >= 1.0 { weight } else { 1.0 / weight };
+    if weight.is_finite() && weight > 0.0 && (copies - copies.round()).abs() < 1e-6 && copies <= 8.0
+    {
+        Ok(weight)
+    } else {
+        Err("give 1 to 8 (copies of each correction) or 1/2 to 1/8 as 0.5, 0.333...".into())
+    }
+}
+
+/// How many times each episode of an arm enters its fit, so that a
+/// correction weighs `weight` of a demonstration: (demonstration copies,
+/// correction copies).
+fn copies_for(weight: f64) -> (usize, usize) {
+    if weight >= 1.0 {
+        (1, weight.round() as usize)
+    } else {
+        ((1.0 / weight).round() as usize, 1)
+    }
+}
+
 /// The benchmark's result, as `--json` prints it.
 #[derive(Clone, Debug, Serialize)]
 pub struct CoverageReport {
     pub seed: u64,
+    /// A correction's weight in the corrections arm's fit, against a
+    /// demonstration's.
+    pub correction_weight: f64,
     pub held_out_starts: Vec<StartPose>,
     /// Corrections from failed playbacks.
     pub corrections: Vec<CoveragePoint>,
@@ -134,7 +173,8 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
     let training = scenario::home_starts(args.seed, args.rounds as usize);
     // At most: each of the three curves scored once per round and at the
     // start (a round without a correction scores nothing for that arm).
-    let total = 3 * (1 + u64::from(args.rounds)) * held_out.len() as u64;
+    let arms = if args.corrections_only { 1 } else { 3 };
+    let total = arms * (1 + u64::from(args.rounds)) * held_out.len() as u64;
     let bar = progress.bar("coverage", total);
     let mut base = Vec::new();
     let mut starts_taught: Vec<StartPose> = Vec::new();
@@ -153,8 +193,19 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
         corrections: 0,
         model: None,
     };
+    let (demonstration_copies, correction_copies) = copies_for(args.correction_weight);
     let score = |arm: &mut Arm, round: u32| -> Result<CoveragePoint> {
-        let (model, frames, fit_seconds) = fit(&spool, &arm.episodes)?;
+        let demonstrations = arm.episodes.len() - arm.corrections;
+        let copies: Vec<usize> = (0..arm.episodes.len())
+            .map(|index| {
+                if index < demonstrations {
+                    demonstration_copies
+                } else {
+                    correction_copies
+                }
+            })
+            .collect();
+        let (model, frames, fit_seconds) = fit(&spool, &arm.episodes, &copies)?;
         let (placed, false_successes) = score_model(&model, &held_out, &bar)?;
         arm.model = Some(model);
         Ok(point(
@@ -168,15 +219,19 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
         ))
     };
     let mut corrections_curve = vec![score(&mut corrections, 0)?];
-    let mut fresh_curve = vec![score(&mut fresh, 0)?];
-    let mut replay_curve = vec![score_replay(
-        &spool,
-        &fresh,
-        &starts_taught,
-        &held_out,
-        0,
-        &bar,
-    )?];
+    let mut fresh_curve = Vec::new();
+    let mut replay_curve = Vec::new();
+    if !args.corrections_only {
+        fresh_curve.push(score(&mut fresh, 0)?);
+        replay_curve.push(score_replay(
+            &spool,
+            &fresh,
+            &starts_taught,
+            &held_out,
+            0,
+            &bar,
+        )?);
+    }
     for (index, start) in training.iter().enumerate() {
         let round = index as u32 + 1;
         let seed = 100 + u64::from(round);
@@ -185,6 +240,9 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
             corrections.episodes.push(episode);
             corrections.corrections += 1;
             corrections_curve.push(score(&mut corrections, round)?);
+        }
+        if args.corrections_only {
+            continue;
         }
         bar.set_message(format!("round {round}: a fresh demonstration"));
         // A demonstration the operator gave up on is not one.
@@ -205,6 +263,7 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
     bar.finish_with_message("done");
     Ok(CoverageReport {
         seed: args.seed,
+        correction_weight: args.correction_weight,
         held_out_starts: held_out,
         corrections: corrections_curve,
         fresh_demonstrations: fresh_curve,
@@ -235,15 +294,24 @@ fn point(
     }
 }
 
-/// The trainer's fit of `episodes`, with a job's parameters.
-fn fit(spool: &Spool, episodes: &[EpisodeSummary]) -> Result<(Model, usize, f64)> {
+/// The trainer's fit of `episodes`, each `copies[i]` times, with a job's
+/// parameters; the frames are the episodes' own (copies not counted).
+fn fit(
+    spool: &Spool,
+    episodes: &[EpisodeSummary],
+    copies: &[usize],
+) -> Result<(Model, usize, f64)> {
     let steps = episodes
         .iter()
         .map(|e| Ok(spool.read(&e.cell, e.episode)?.all_steps()?))
         .collect::<Result<Vec<_>>>()?;
-    let demonstrations: Vec<Demonstration> =
-        steps.iter().map(|s| Demonstration::from_steps(s)).collect();
-    let frames = demonstrations.iter().map(|d| d.frames.len()).sum();
+    let frames = steps.iter().map(Vec::len).sum();
+    let demonstrations: Vec<Demonstration> = steps
+        .iter()
+        .zip(copies)
+        .flat_map(|(s, &n)| std::iter::repeat_n(s, n))
+        .map(|s| Demonstration::from_steps(s))
+        .collect();
     let spec = JobSpec::paper("cell-1".parse()?, "push".parse()?);
     let config = FitConfig::of_job(&spec);
     let started = Instant::now();
@@ -353,8 +421,16 @@ fn print_report(report: &CoverageReport) {
         report.held_out_starts.len(),
         report.seed
     );
+    let weighed = format!(
+        "corrections from failed playbacks (each weighs {} of a demonstration)",
+        match copies_for(report.correction_weight) {
+            (1, 1) => "as much as one".to_owned(),
+            (1, n) => format!("{n} times as much as one"),
+            (n, _) => format!("1/{n}"),
+        }
+    );
     for (name, curve) in [
-        ("corrections from failed playbacks", &report.corrections),
+        (weighed.as_str(), &report.corrections),
         (
             "fresh demonstrations (the paper's remedy)",
             &report.fresh_demonstrations,
@@ -364,6 +440,9 @@ fn print_report(report: &CoverageReport) {
             &report.replay,
         ),
     ] {
+        if curve.is_empty() {
+            continue;
+        }
         println!();
         println!("{name}");
         println!(

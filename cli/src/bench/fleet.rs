@@ -14,6 +14,9 @@ use vtp_proto::auth::Role;
 use vtp_proto::keys::{Keys, Namespace};
 use zenoh::Session;
 
+/// How long a member's session may take to link to the router.
+const LINK_LIMIT: std::time::Duration = std::time::Duration::from_secs(30);
+
 /// A running router and how members join it.
 pub struct BenchFleet {
     /// The secure setup, or `None` for plain loopback TCP.
@@ -66,10 +69,10 @@ impl BenchFleet {
         Keys::new(self.namespace.clone())
     }
 
-    /// A session as `name`.
+    /// A session as `name`, linked to the router before it is timed.
     pub async fn open_as(&self, name: &str) -> Result<Session> {
         Ok(match &self.secure {
-            Some(fleet) => fleet.open_as(name).await?,
+            Some(fleet) => fleet.open_linked(name, LINK_LIMIT).await?,
             None => {
                 vtp_bus::open(
                     &BusConfig::client(&self.endpoint).with_namespace(self.namespace.clone()),

@@ -3,11 +3,11 @@
 //! emergency-stop latency (from `halt` to the last MOVE on the wire).
 
 use super::report::LoopTiming;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use std::time::{Duration, Instant};
 use vtp_edge::camera::CameraSource;
 use vtp_edge::robot::{DriverConfig, RobotDriver};
-use vtp_edge::simulated::{SimulatedCell, SimulatedCellConfig};
+use vtp_edge::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig};
 use vtp_policy::{ComponentPrecision, Policy};
 use vtp_proto::Model;
 use vtp_sim::camera::CameraConfig;
@@ -16,19 +16,23 @@ use vtp_sim::world::BlockPose;
 
 use vtp_edge::playback::percentile;
 
-fn start_cell() -> Result<SimulatedCell> {
-    SimulatedCell::start(&SimulatedCellConfig {
-        block: BlockPose {
-            x_mm: 330.0,
-            y_mm: 60.0,
-            theta_rad: 0.0,
+/// A simulated cell with the product's driver at the controller's real
+/// 7.1 ms cycle, as on a real cell (the loop is timed in wall-clock time).
+fn start_cell() -> Result<(SimulatedCell, RobotDriver)> {
+    Ok(SimulatedCell::start_with_driver(
+        &SimulatedCellConfig {
+            block: BlockPose {
+                x_mm: 330.0,
+                y_mm: 60.0,
+                theta_rad: 0.0,
+            },
+            hand_mm: [250.0, -20.0],
+            lamps: Lamps::original(),
+            camera: CameraConfig::default(),
+            variation: None,
         },
-        hand_mm: [250.0, -20.0],
-        lamps: Lamps::original(),
-        camera: CameraConfig::default(),
-        variation: None,
-    })
-    .context("cannot start the simulated cell")
+        DriverClock::RealTime,
+    )?)
 }
 
 /// Runs the loop for `seconds` of wall-clock time. Each tick computes the
@@ -36,8 +40,7 @@ fn start_cell() -> Result<SimulatedCell> {
 /// hand on a fixed 20 mm circle, so the timing does not depend on what the
 /// model would do on this scene.
 pub fn run(model: &Model, seconds: f64, on_progress: &dyn Fn(f64)) -> Result<LoopTiming> {
-    let cell = start_cell()?;
-    let driver = RobotDriver::connect(cell.controller_address(), DriverConfig::default())?;
+    let (cell, driver) = start_cell()?;
     let mut camera = cell.camera().wall_clock();
     // A model of another frame size (the --quick bench) cannot run on the
     // simulated camera's frames: the loop then runs without it, and says so.
@@ -83,8 +86,7 @@ pub fn run(model: &Model, seconds: f64, on_progress: &dyn Fn(f64)) -> Result<Loo
     // Emergency-stop latency: halt at scattered moments of the cycle.
     let mut latencies = Vec::new();
     for trial in 0..20u32 {
-        let cell = start_cell()?;
-        let driver = RobotDriver::connect(cell.controller_address(), DriverConfig::default())?;
+        let (_cell, driver) = start_cell()?;
         driver.set_target([330.0, -40.0, 24.0])?;
         std::thread::sleep(Duration::from_micros(20_000 + (trial as u64 * 370) % 7_100));
         driver.halt();

@@ -25,6 +25,10 @@ pub const OPERATOR: &str = "operator-ana";
 /// Who rolls versions out and back.
 pub const FLEET_MANAGER: &str = "fleet-manager-ben";
 
+/// How long the cells' outboxes may take to have every playback report
+/// acknowledged by the registry before the field results are read.
+const REPORTS_ACKNOWLEDGED_LIMIT: Duration = Duration::from_secs(30);
+
 /// One step of the fleet story, as it happened.
 #[derive(Clone, Debug, Serialize)]
 pub struct FleetStep {
@@ -339,16 +343,21 @@ impl Fleet {
             .collect();
         // Every playback report acknowledged before the results are read
         // (each cell's outbox sends on its own).
-        let deadline = Instant::now() + Duration::from_secs(30);
-        while self
-            .agents
-            .iter()
-            .any(|(_, agent)| agent.pending_reports() > 0)
-        {
-            if Instant::now() > deadline {
-                bail!("the cells' reports were not acknowledged within 30 s");
-            }
-            tokio::time::sleep(Duration::from_millis(20)).await;
+        let acknowledged = vtp_bus::wait::until(
+            REPORTS_ACKNOWLEDGED_LIMIT,
+            Duration::from_millis(20),
+            async || {
+                self.agents
+                    .iter()
+                    .all(|(_, agent)| agent.pending_reports() == 0)
+            },
+        )
+        .await;
+        if acknowledged.is_err() {
+            bail!(
+                "the cells' reports were not acknowledged within {} s",
+                REPORTS_ACKNOWLEDGED_LIMIT.as_secs()
+            );
         }
         let mut field = Vec::new();
         for model in self.client.models().await? {

@@ -10,7 +10,6 @@
 
 use super::*;
 use std::collections::HashMap;
-use std::time::Instant;
 use vtp_auth::{Gate, Refusal, Verifier};
 use vtp_bus::secure::SecureFleet;
 use vtp_bus::{BusMode, payload};
@@ -97,15 +96,10 @@ fn config(fleet: &SecureFleet, dir: &Path, registry_key: [u8; 32]) -> DeployConf
 
 /// Polls `condition` until it holds (the state it waits for is another
 /// process's, seen through a query), failing after [`STEP_TIMEOUT`].
-async fn until<F: std::future::Future<Output = bool>>(
-    what: &str,
-    mut condition: impl FnMut() -> F,
-) {
-    let deadline = Instant::now() + STEP_TIMEOUT;
-    while !condition().await {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(10)).await;
-    }
+async fn until(what: &str, condition: impl AsyncFnMut() -> bool) {
+    vtp_bus::wait::until(STEP_TIMEOUT, Duration::from_millis(10), condition)
+        .await
+        .unwrap_or_else(|timed_out| panic!("waiting for {what}: {timed_out}"));
 }
 
 /// Whether `session` sees the cell's liveliness token through the router

@@ -1,6 +1,5 @@
 use super::*;
-use crate::robot::DriverConfig;
-use crate::simulated::{SimulatedCell, SimulatedCellConfig};
+use crate::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig};
 use crate::spool::Spool;
 use crate::teach::{TeachConfig, teach};
 use std::ops::ControlFlow;
@@ -412,18 +411,8 @@ pub(crate) struct Taught {
     pub(crate) ends: Vec<(BlockPose, [f32; 2], BlockPose, [f32; 2])>,
 }
 
-fn fast_driver(cell: &SimulatedCell) -> RobotDriver {
-    RobotDriver::connect(
-        cell.controller_address(),
-        DriverConfig {
-            real_time: false,
-            ..DriverConfig::default()
-        },
-    )
-    .unwrap()
-}
-
-fn cell_at(block: BlockPose, hand: [f32; 2], lamps: Lamps) -> SimulatedCell {
+/// A fresh simulated cell and the product's driver on it, in lockstep.
+fn cell_at(block: BlockPose, hand: [f32; 2], lamps: Lamps) -> (SimulatedCell, RobotDriver) {
     varied_cell_at(block, hand, lamps, None)
 }
 
@@ -432,17 +421,20 @@ fn varied_cell_at(
     hand: [f32; 2],
     lamps: Lamps,
     variation: Option<u64>,
-) -> SimulatedCell {
-    SimulatedCell::start(&SimulatedCellConfig {
-        block,
-        hand_mm: hand,
-        lamps,
-        camera: CameraConfig {
-            seed: 77,
-            ..CameraConfig::default()
+) -> (SimulatedCell, RobotDriver) {
+    SimulatedCell::start_with_driver(
+        &SimulatedCellConfig {
+            block,
+            hand_mm: hand,
+            lamps,
+            camera: CameraConfig {
+                seed: 77,
+                ..CameraConfig::default()
+            },
+            variation,
         },
-        variation,
-    })
+        DriverClock::Lockstep,
+    )
     .unwrap()
 }
 
@@ -512,18 +504,20 @@ fn teach_and_fit(starts: [(BlockPose, [f32; 2]); 2]) -> Taught {
     let mut ends = Vec::new();
     let mut episodes = Vec::new();
     for (index, (block, hand)) in starts.into_iter().enumerate() {
-        let cell = SimulatedCell::start(&SimulatedCellConfig {
-            block,
-            hand_mm: hand,
-            lamps: Lamps::original(),
-            camera: CameraConfig {
-                seed: index as u64 + 1,
-                ..CameraConfig::default()
+        let (cell, driver) = SimulatedCell::start_with_driver(
+            &SimulatedCellConfig {
+                block,
+                hand_mm: hand,
+                lamps: Lamps::original(),
+                camera: CameraConfig {
+                    seed: index as u64 + 1,
+                    ..CameraConfig::default()
+                },
+                variation: None,
             },
-            variation: None,
-        })
+            DriverClock::Lockstep,
+        )
         .unwrap();
-        let driver = fast_driver(&cell);
         let operator = OperatorConfig {
             seed: index as u64 + 1,
             ..OperatorConfig::default()
@@ -603,8 +597,7 @@ fn a_model_fitted_on_simulated_demonstrations_carries_calibrated_thresholds() {
 fn playback_from_the_goal_terminates_at_once() {
     let taught = taught();
     let (_, _, end_block, end_hand) = taught.ends[0];
-    let cell = cell_at(end_block, end_hand, Lamps::original());
-    let driver = fast_driver(&cell);
+    let (cell, driver) = cell_at(end_block, end_hand, Lamps::original());
     let outcome = play(
         &PlaybackConfig::lockstep(),
         &taught.model,
@@ -626,8 +619,7 @@ fn novelty_and_time_limit_stop_and_halt_the_robot() {
     let taught = taught();
     let (start_block, start_hand, ..) = taught.ends[0];
     // Any view is too novel for a zero level: stop at the first tick.
-    let cell = cell_at(start_block, start_hand, Lamps::original());
-    let driver = fast_driver(&cell);
+    let (cell, driver) = cell_at(start_block, start_hand, Lamps::original());
     let strict = PlaybackConfig {
         novelty_stop: Some(0.0),
         ..PlaybackConfig::lockstep()
@@ -641,8 +633,7 @@ fn novelty_and_time_limit_stop_and_halt_the_robot() {
     assert!(driver.is_halted());
     driver.stop().unwrap();
 
-    let cell = cell_at(start_block, start_hand, Lamps::original());
-    let driver = fast_driver(&cell);
+    let (cell, driver) = cell_at(start_block, start_hand, Lamps::original());
     let short = PlaybackConfig {
         max_steps: 5,
         novelty_stop: Some(f32::INFINITY),
@@ -663,8 +654,7 @@ fn playback_refuses_a_start_outside_the_taught_workspace_and_stops_at_its_edge()
     // The hand 5 mm beyond the margin below the taught range: refused
     // before a frame is taken or the arm commanded.
     let below = envelope.hand_min_mm[1] - TAUGHT_WORKSPACE_MARGIN_MM - 5.0;
-    let cell = cell_at(start_block, [start_hand[0], below], Lamps::original());
-    let driver = fast_driver(&cell);
+    let (cell, driver) = cell_at(start_block, [start_hand[0], below], Lamps::original());
     let before = driver.status().commanded_mm;
     let error = play(
         &PlaybackConfig::lockstep(),
@@ -696,8 +686,7 @@ fn playback_refuses_a_start_outside_the_taught_workspace_and_stops_at_its_edge()
         ..PlaybackConfig::lockstep()
     };
     let workspace = TaughtWorkspace::of(&narrow.envelope, 0.0);
-    let cell = cell_at(start_block, start_hand, Lamps::original());
-    let driver = fast_driver(&cell);
+    let (cell, driver) = cell_at(start_block, start_hand, Lamps::original());
     let outcome = play(&config, &narrow, &mut cell.camera(), &driver, None).unwrap();
     let StopCause::OutsideTaughtWorkspace { target_mm, .. } = outcome.cause else {
         panic!("{outcome:?}");
@@ -721,8 +710,7 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
     let (start_block, start_hand, end_block, _) = taught.ends[0];
     // Another run of the cell: friction and block placement vary, as when
     // a person puts the block back.
-    let cell = varied_cell_at(start_block, start_hand, Lamps::original(), Some(1234));
-    let driver = fast_driver(&cell);
+    let (cell, driver) = varied_cell_at(start_block, start_hand, Lamps::original(), Some(1234));
     let episode = taught.spool.read(&"cell-1".parse().unwrap(), 0).unwrap();
     let outcome = replay(
         &PlaybackConfig::lockstep(),

@@ -1,12 +1,9 @@
 use super::*;
 use vtp_sim::controller::{ControllerConfig, ControllerSim, alarm};
 
-fn wait_until(what: &str, mut done: impl FnMut() -> bool) {
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while !done() {
-        assert!(Instant::now() < deadline, "timed out waiting for {what}");
-        std::thread::sleep(Duration::from_millis(2));
-    }
+fn wait_until(what: &str, done: impl FnMut() -> bool) {
+    vtp_bus::wait::until_blocking(Duration::from_secs(10), Duration::from_millis(2), done)
+        .unwrap_or_else(|timed_out| panic!("waiting for {what}: {timed_out}"));
 }
 
 #[test]
