@@ -50,7 +50,6 @@ use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::jobs::JobSpec;
 use vtp_proto::registry::{ModelVersion, RolloutStrategy, TrainingMetrics};
 use vtp_proto::{LightingMeasure, Model};
-use vtp_sim::camera::CameraConfig;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
 use vtp_trainer::client::TrainerClient;
@@ -645,16 +644,7 @@ pub(crate) fn teach_one(
     seed: u64,
 ) -> Result<(EpisodeSummary, Vec<[f32; 2]>)> {
     let (simulated, driver) = SimulatedCell::start_with_driver(
-        &SimulatedCellConfig {
-            block: start.block,
-            hand_mm: start.hand_mm,
-            lamps: Lamps::original(),
-            camera: CameraConfig {
-                seed,
-                ..CameraConfig::default()
-            },
-            variation: None,
-        },
+        &SimulatedCellConfig::nominal(start.block, start.hand_mm, seed),
         DriverClock::Lockstep,
     )?;
     let operator = OperatorConfig {

@@ -82,7 +82,7 @@ enum Command {
     Teach {
         #[command(flatten)]
         place: cell_args::CellArgs,
-        /// The task taught.
+        /// The task taught (the trainer fits a model per task).
         #[arg(long, default_value = "push")]
         task: String,
         /// Spool directory.

@@ -92,7 +92,6 @@ fn a_healthy_cell_passes_and_each_broken_piece_is_named_with_its_fix() {
         "controller reachable",
         "MXT packet size",
         "pose inside reach",
-        "round trip",
         "camera opens",
         "frame size",
         "grey levels",
@@ -101,6 +100,12 @@ fn a_healthy_cell_passes_and_each_broken_piece_is_named_with_its_fix() {
     ] {
         assert_eq!(finding(&report, check).0, "ok", "{check}: {report:#}");
     }
+    // The round trip is this machine's load, not the link's: a test
+    // machine busy with other work may see a reply over half a cycle,
+    // which warns (the thresholds are the unit tests' in
+    // `vtp_edge::doctor`); it never fails on loopback.
+    let (verdict, _) = finding(&report, "round trip");
+    assert!(verdict == "ok" || verdict == "warn", "{report:#}");
     // The disk is this machine's, not the cell's: under an hour of
     // recording free it warns (the thresholds are the unit tests' in
     // `vtp_edge::doctor`); it never fails with gigabytes free, and it

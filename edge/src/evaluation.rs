@@ -15,7 +15,6 @@ use crate::takeover::{PlayedModel, offered, take_over};
 use crate::teach::{TeachConfig, TeachError};
 use serde::Serialize;
 use vtp_proto::Model;
-use vtp_sim::camera::CameraConfig;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
 use vtp_sim::world::BlockPose;
@@ -153,14 +152,9 @@ fn fresh_cell(
 ) -> Result<(SimulatedCell, RobotDriver), EvaluationError> {
     Ok(SimulatedCell::start_with_driver(
         &SimulatedCellConfig {
-            block: start.block,
-            hand_mm: start.hand_mm,
             lamps: config.lamps,
-            camera: CameraConfig {
-                seed: config.seed,
-                ..CameraConfig::default()
-            },
             variation: config.vary.then_some(config.seed),
+            ..SimulatedCellConfig::nominal(start.block, start.hand_mm, config.seed)
         },
         DriverClock::Lockstep,
     )?)

@@ -56,6 +56,24 @@ pub enum SimulatedCellError {
     Driver(#[from] DriverError),
 }
 
+impl SimulatedCellConfig {
+    /// The nominal cell (the original lamps, no run-to-run variation) with
+    /// the block and hand where a start puts them, its camera's noise
+    /// seeded by `seed`: what teaching and the lockstep evaluations use.
+    pub fn nominal(block: BlockPose, hand_mm: [f32; 2], seed: u64) -> SimulatedCellConfig {
+        SimulatedCellConfig {
+            block,
+            hand_mm,
+            lamps: Lamps::original(),
+            camera: CameraConfig {
+                seed,
+                ..CameraConfig::default()
+            },
+            variation: None,
+        }
+    }
+}
+
 /// The running simulated cell.
 pub struct SimulatedCell {
     controller: Arc<ControllerSim>,

@@ -25,9 +25,10 @@ use vtp_proto::ids::{CellId, TaskId};
 /// What to teach and how.
 #[derive(Clone, Debug)]
 pub struct TeachConfig {
-    /// This cell.
+    /// The cell recording: every episode it spools is named by it.
     pub cell: CellId,
-    /// The task taught.
+    /// What is taught: the trainer keeps episodes, and fits models, per
+    /// task.
     pub task: TaskId,
     /// Who teaches.
     pub operator: String,

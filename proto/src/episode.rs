@@ -49,7 +49,7 @@ pub enum Record {
 pub struct EpisodeStart {
     /// The cell that recorded it.
     pub cell: CellId,
-    /// The task taught.
+    /// What was taught: a model is fitted on one task's episodes.
     pub task: TaskId,
     /// Episode number, unique per cell.
     pub episode: u64,

@@ -259,7 +259,8 @@ impl WireMessage for PlaybackReport {
 pub struct FieldResults {
     /// The version's number (of the model asked about).
     pub version: u32,
-    /// The cell.
+    /// The cell that played it: field results are kept per cell, so a
+    /// canary's are judged on its own playbacks.
     pub cell: CellId,
     /// Playbacks reported.
     pub playbacks: u64,

@@ -26,7 +26,6 @@ use vtp_edge::teach::{TeachConfig, teach};
 use vtp_proto::Model;
 use vtp_proto::episode::Step;
 use vtp_proto::model::ContentHash;
-use vtp_sim::camera::CameraConfig;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
 use vtp_sim::world::BlockPose;
@@ -65,16 +64,7 @@ fn operator(seed: u64) -> OperatorConfig {
 
 fn teach_from(start: StartPose, seed: u64, spool: &Spool) -> Option<EpisodeSummary> {
     let (cell, driver) = SimulatedCell::start_with_driver(
-        &SimulatedCellConfig {
-            block: start.block,
-            hand_mm: start.hand_mm,
-            lamps: Lamps::original(),
-            camera: CameraConfig {
-                seed,
-                ..CameraConfig::default()
-            },
-            variation: None,
-        },
+        &SimulatedCellConfig::nominal(start.block, start.hand_mm, seed),
         DriverClock::Lockstep,
     )
     .unwrap();

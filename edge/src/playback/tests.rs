@@ -505,16 +505,7 @@ fn teach_and_fit(starts: [(BlockPose, [f32; 2]); 2]) -> Taught {
     let mut episodes = Vec::new();
     for (index, (block, hand)) in starts.into_iter().enumerate() {
         let (cell, driver) = SimulatedCell::start_with_driver(
-            &SimulatedCellConfig {
-                block,
-                hand_mm: hand,
-                lamps: Lamps::original(),
-                camera: CameraConfig {
-                    seed: index as u64 + 1,
-                    ..CameraConfig::default()
-                },
-                variation: None,
-            },
+            &SimulatedCellConfig::nominal(block, hand, index as u64 + 1),
             DriverClock::Lockstep,
         )
         .unwrap();
