@@ -176,6 +176,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
             report_playback(
                 args.bus,
                 &vtp_edge::deploy::playback_report(&cell_id, &version, summary),
+                &args.outcomes.join(cell_id.as_str()),
             )
         });
     let record = serde_json::json!({
@@ -269,10 +270,19 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
 /// Sends a cell's playback report to the registry, signed with the cell's
 /// own identity (the registry counts a cell's reports for itself only);
 /// what the registry did with it, or why it was not sent.
+///
+/// The report goes through the cell's outbox in `OUTCOMES/CELL/outbox` first
+/// (the agent's durable outbox, `vtp_edge::deploy::outbox`): kept there
+/// until the registry records it, so a registry that is down, restarting
+/// or out of reach loses nothing; the next `vtp play` as this cell sends
+/// what is left, oldest first, before its own. The registry records a
+/// playback once per cell and start time, however often it is sent.
 fn report_playback(
     bus: &crate::service_cmd::BusArgs,
     report: &vtp_proto::registry::PlaybackReport,
+    outcomes: &std::path::Path,
 ) -> std::result::Result<String, String> {
+    use vtp_edge::deploy::outbox::{CellReport, Outbox, send_pending};
     let identity = bus.load_identity().map_err(|e| format!("{e:#}"))?;
     match &identity {
         Some(identity)
@@ -285,10 +295,53 @@ fn report_playback(
             ));
         }
     }
-    crate::registry_cmd::with_client(bus, async |registry| {
-        Ok(registry.report_playback(report).await?)
-    })
-    .map_err(|e| format!("{e:#}; the outcome is kept on disk"))
+    let (mut outbox, damaged) = Outbox::open(outcomes).map_err(|e| e.to_string())?;
+    for warning in damaged {
+        eprintln!("{warning}");
+    }
+    let earlier = outbox.len();
+    let (dropped, written) = outbox.push(CellReport::Playback(report.clone()));
+    if let Some(dropped) = dropped {
+        eprintln!("the outbox was full: {dropped} was dropped to make room");
+    }
+    written.map_err(|e| format!("{e}; the outcome is kept on disk"))?;
+    let delivered = crate::registry_cmd::with_client(bus, async |registry| {
+        Ok(send_pending(&mut outbox, registry).await?)
+    });
+    let waiting = outbox.len();
+    let kept = outcomes.join("outbox");
+    match delivered {
+        Err(error) => Err(format!(
+            "{error:#}; the report waits in {} and goes with the next `vtp play` as {}",
+            kept.display(),
+            report.cell
+        )),
+        Ok(delivery) => {
+            for refusal in &delivery.refused {
+                eprintln!("the registry refused {refusal}");
+            }
+            match delivery.stopped {
+                Some(why) => Err(format!(
+                    "{why}; {} waiting in {}, sent with the next `vtp play` as {}",
+                    if waiting == 1 {
+                        "this report is".to_owned()
+                    } else {
+                        format!("{waiting} reports are")
+                    },
+                    kept.display(),
+                    report.cell
+                )),
+                None => {
+                    let effect = delivery.last_effect.unwrap_or_else(|| "recorded".into());
+                    Ok(match delivery.sent.saturating_sub(1).min(earlier) {
+                        0 => effect,
+                        1 => format!("{effect}, with 1 earlier report that had waited"),
+                        n => format!("{effect}, with {n} earlier reports that had waited"),
+                    })
+                }
+            }
+        }
+    }
 }
 
 /// The takeover of a playback that stopped short: on the simulated cell

@@ -499,3 +499,99 @@ async fn a_report_made_while_the_registry_is_down_reaches_it_when_it_is_back() {
     registry_stop.cancel();
     service.stopped().await.unwrap();
 }
+
+/// `vtp play`'s path for a playback report: through an outbox of the
+/// cell's own, kept while the registry is down (and across the command's
+/// end: a later run opens it from disk), sent by the next pass once the
+/// registry is back, and counted once however often it is sent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_playback_report_the_registry_cannot_take_waits_on_disk_and_counts_once() {
+    use vtp_edge::deploy::outbox::{CellReport, Outbox, send_pending};
+    let fleet = TestFleet::start(
+        "t-play-outbox",
+        &[
+            ("registry", Role::Registry),
+            ("ana", Role::Operator),
+            ("cell-a", Role::Cell),
+        ],
+    )
+    .await;
+    let keys = fleet.keys();
+    let registry_session = fleet.open_as("registry").await;
+    let registry_dir = tempfile::tempdir().unwrap();
+    let (service, registry_stop) =
+        start_registry(registry_dir.path(), &fleet, &registry_session).await;
+    let operator = RegistryClient::new(fleet.open_as("ana").await, keys.clone())
+        .with_identity(Some(fleet.identity("ana")));
+    let cell: CellId = "cell-a".parse().unwrap();
+    let name: ModelName = "push".parse().unwrap();
+    let bytes = probed_model(IMAGE, 4, 1).unwrap().encode();
+    let version = operator
+        .register(
+            &name,
+            &"push".parse().unwrap(),
+            &bytes,
+            &test_lineage(&cell),
+            "ana",
+            |_, _| {},
+        )
+        .await
+        .unwrap()
+        .model;
+    registry_stop.cancel();
+    service.stopped().await.unwrap();
+
+    let as_cell = RegistryClient::new(fleet.open_as("cell-a").await, keys.clone())
+        .with_identity(Some(fleet.identity("cell-a")));
+    let report = |index: u64| {
+        CellReport::Playback(vtp_edge::deploy::playback_report(
+            &cell,
+            &version,
+            vtp_edge::deploy::PlaybackSummary {
+                started_unix_ms: 1_797_000_000_000 + index,
+                outcome: &playback_outcome(vtp_edge::playback::StopCause::Terminated),
+                true_error_mm: Some(0.4),
+                corrected: false,
+            },
+        ))
+    };
+    let outcomes = tempfile::tempdir().unwrap();
+    // Two plays while the registry is down: each report stays.
+    for index in 0..2 {
+        let (mut outbox, damaged) = Outbox::open(outcomes.path()).unwrap();
+        assert!(damaged.is_empty(), "{damaged:?}");
+        outbox.push(report(index)).1.unwrap();
+        let delivery = send_pending(&mut outbox, &as_cell).await.unwrap();
+        assert_eq!(delivery.sent, 0);
+        assert!(delivery.stopped.is_some(), "{delivery:?}");
+        assert_eq!(outbox.len(), index as usize + 1);
+    }
+
+    // The registry is back: the next play's pass sends both, oldest
+    // first, and the outbox is empty on disk too.
+    let (service, registry_stop) =
+        start_registry(registry_dir.path(), &fleet, &registry_session).await;
+    let (mut outbox, _) = Outbox::open(outcomes.path()).unwrap();
+    assert_eq!(outbox.len(), 2, "kept across the command's end");
+    let mut sent = 0;
+    until("the waiting reports sent", async || {
+        // The restarted registry's queryable reaches the cell a moment
+        // after it is declared: a pass before that sends nothing.
+        sent += send_pending(&mut outbox, &as_cell).await.unwrap().sent;
+        outbox.is_empty()
+    })
+    .await;
+    assert_eq!(sent, 2);
+    assert!(Outbox::open(outcomes.path()).unwrap().0.is_empty());
+    // One sent again (its answer lost, say) still counts once.
+    outbox.push(report(0)).1.unwrap();
+    let again = send_pending(&mut outbox, &as_cell).await.unwrap();
+    assert_eq!(again.sent, 1, "{again:?}");
+    let results = operator.field_results(&name).await.unwrap();
+    assert_eq!(results.len(), 1, "{results:?}");
+    assert_eq!(results[0].cell, cell);
+    assert_eq!(results[0].playbacks, 2, "{results:?}");
+    assert_eq!(results[0].reached_goal, 2);
+    registry_stop.cancel();
+    service.stopped().await.unwrap();
+}

@@ -251,6 +251,56 @@ pub(super) fn lock(outbox: &Mutex<Outbox>) -> MutexGuard<'_, Outbox> {
         .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
+/// What one pass over an outbox delivered ([`send_pending`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Delivery {
+    /// Reports the registry recorded (or already held), now forgotten.
+    pub sent: usize,
+    /// What the registry said it did with the last of them.
+    pub last_effect: Option<String>,
+    /// Reports the registry refused (a signature or role it does not
+    /// take), forgotten with why: sending them again would be refused
+    /// again.
+    pub refused: Vec<String>,
+    /// Why the pass stopped with reports still waiting (the registry did
+    /// not answer); `None` when the outbox is empty.
+    pub stopped: Option<String>,
+}
+
+/// One pass over `outbox` for a command that runs and ends (`vtp play`):
+/// its reports sent oldest first, each forgotten once the registry
+/// recorded or refused it; the first that gets no answer stops the pass
+/// and stays, with every later one, for the next pass (the next run).
+/// The registry records a report it already holds once, so a report sent
+/// again after a lost answer still counts once.
+pub async fn send_pending(
+    outbox: &mut Outbox,
+    client: &RegistryClient,
+) -> Result<Delivery, DeployError> {
+    let mut delivery = Delivery::default();
+    while let Some((sequence, report)) = outbox.oldest() {
+        let sent = match &report {
+            CellReport::Deployment(deployment) => client.report(deployment).await,
+            CellReport::Playback(playback) => client.report_playback(playback).await,
+        };
+        match sent {
+            Ok(effect) => {
+                delivery.sent += 1;
+                delivery.last_effect = Some(effect);
+            }
+            Err(ClientError::Refused(reason)) => {
+                delivery.refused.push(format!("{report}: {reason}"))
+            }
+            Err(error) => {
+                delivery.stopped = Some(error.to_string());
+                break;
+            }
+        }
+        outbox.remove(sequence)?;
+    }
+    Ok(delivery)
+}
+
 /// Sends the outbox's reports, oldest first, until `shutdown`: each until
 /// the registry acknowledges it; one the registry refuses (a signature or
 /// role it does not take: sending it again would be refused again) is
