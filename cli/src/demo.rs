@@ -248,7 +248,7 @@ async fn teach_demonstrations(
             teach_one(&spool, &id, &task, &start, index as u64 + 1)
         })
         .await??
-        .1;
+        .hand_path;
         paths.push(path);
         teach_bar.inc(1);
     }
@@ -548,7 +548,7 @@ async fn fleet_story(
             teach_one(&spool, &cell, &task, &CELL2_DEMONSTRATION, 3)
         })
         .await??
-        .1
+        .hand_path
     };
     wait_for_demonstrations(services.trainer.store(), &cell2, task, 1, |_| {}).await?;
     story_bar.set_message("retraining on cell-2's demonstration");
@@ -633,16 +633,28 @@ async fn register(
     Ok(version)
 }
 
+/// One demonstration taught by [`teach_one`].
+pub(crate) struct Taught {
+    /// The episode, complete in the spool.
+    pub summary: EpisodeSummary,
+    /// The hand's taught path, mm.
+    pub hand_path: Vec<[f32; 2]>,
+    /// When the episode was marked complete, ms since the Unix epoch:
+    /// taken before the simulated cell is torn down and the episode read
+    /// back, so a latency measured from it (the uploader streams the
+    /// episode meanwhile) does not count that work.
+    pub ended_unix_ms: u64,
+}
+
 /// Teaches one demonstration on a fresh simulated cell through the
-/// product's teaching loop into `spool`; returns the episode and its
-/// taught hand path.
+/// product's teaching loop into `spool`.
 pub(crate) fn teach_one(
     spool: &Spool,
     cell: &CellId,
     task: &TaskId,
     start: &StartPose,
     seed: u64,
-) -> Result<(EpisodeSummary, Vec<[f32; 2]>)> {
+) -> Result<Taught> {
     let (simulated, driver) = SimulatedCell::start_with_driver(
         &SimulatedCellConfig::nominal(start.block, start.hand_mm, seed),
         DriverClock::Lockstep,
@@ -660,15 +672,20 @@ pub(crate) fn teach_one(
         &driver,
         spool,
     );
+    let ended_unix_ms = vtp_auth::now_unix_ms();
     driver.stop()?;
     let summary = summary?;
     let reader = spool.read(&summary.cell, summary.episode)?;
-    let path = reader
+    let hand_path = reader
         .all_steps()?
         .iter()
         .map(|step| [step.hand_mm[0], step.hand_mm[1]])
         .collect();
-    Ok((summary, path))
+    Ok(Taught {
+        summary,
+        hand_path,
+        ended_unix_ms,
+    })
 }
 
 /// Runs one training job over Zenoh, following its progress on `bar`,

@@ -316,10 +316,10 @@ impl Loop<'_> {
                 *start,
             );
             let seed = self.args.seed * 10 + index as u64 + 1;
-            let (taught, _) =
+            let taught =
                 tokio::task::spawn_blocking(move || teach_one(&spool, &id, &task, &start, seed))
                     .await??;
-            episodes.push(taught.episode);
+            episodes.push(taught.summary.episode);
             bar.inc(1);
         }
         bar.finish_with_message("2 demonstrations recorded; the trainer retrains on its own");
@@ -611,19 +611,44 @@ pub(crate) async fn retrain_latency(
         .job
         .with_context(|| format!("{} names no trainer job", version.model))?;
     let status = trainer.status(job).await?;
-    let seconds = |from: u64, to: u64| to.saturating_sub(from) as f64 / 1000.0;
     let started = status.started_unix_ms.unwrap_or(status.submitted_unix_ms);
     let finished = status.finished_unix_ms.unwrap_or(started);
-    // A job queued before the episode ended (one it joined, since a job
-    // reads its episodes when it starts) is counted as queued from then.
-    let queued = status.submitted_unix_ms.max(ended_unix_ms);
-    Ok(RetrainLatency {
-        stream_s: seconds(ended_unix_ms, queued),
-        queue_s: seconds(queued, started),
-        fit_s: seconds(started, finished),
-        publish_s: seconds(finished, version.created_unix_ms),
-        rollout_s: seconds(version.created_unix_ms, active_unix_ms),
-    })
+    Ok(latency_parts(
+        ended_unix_ms,
+        [
+            status.submitted_unix_ms,
+            started,
+            finished,
+            version.created_unix_ms,
+        ],
+        active_unix_ms,
+    ))
+}
+
+/// The parts of the time from `ended_unix_ms` to `active_unix_ms`, split
+/// at the job's submission, start and finish and the version's creation
+/// (`between`, in that order). Each instant is clamped between the one
+/// before it and the cell's activation, so the parts add up to the whole:
+/// a job queued before the episode ended (one it joined, since a job reads
+/// its episodes when it starts) is counted as queued from then, and an end
+/// noted late takes its lead out of the first parts, never beyond the
+/// whole.
+fn latency_parts(ended_unix_ms: u64, between: [u64; 4], active_unix_ms: u64) -> RetrainLatency {
+    let mut at = ended_unix_ms;
+    let mut until = |instant: u64| {
+        let instant = instant.clamp(at, active_unix_ms.max(at));
+        let seconds = (instant - at) as f64 / 1000.0;
+        at = instant;
+        seconds
+    };
+    let [submitted, started, finished, created] = between;
+    RetrainLatency {
+        stream_s: until(submitted),
+        queue_s: until(started),
+        fit_s: until(finished),
+        publish_s: until(created),
+        rollout_s: until(active_unix_ms),
+    }
 }
 
 fn print_run(run: &ImprovementRun) {
@@ -754,4 +779,38 @@ fn print_run(run: &ImprovementRun) {
     }
     println!();
     println!("{:.0} s in all", run.seconds);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parts(latency: &RetrainLatency) -> [f64; 5] {
+        [
+            latency.stream_s,
+            latency.queue_s,
+            latency.fit_s,
+            latency.publish_s,
+            latency.rollout_s,
+        ]
+    }
+
+    #[test]
+    fn the_latency_parts_add_up_to_the_whole_even_when_the_end_is_noted_late() {
+        // In order: each part is its own span.
+        let ordered = latency_parts(1_000, [1_500, 2_000, 5_000, 5_500], 7_000);
+        assert_eq!(parts(&ordered), [0.5, 0.5, 3.0, 0.5, 1.5]);
+        // A job queued before the episode ended: queued from the end.
+        let joined = latency_parts(1_000, [400, 2_000, 5_000, 5_500], 7_000);
+        assert_eq!(parts(&joined), [0.0, 1.0, 3.0, 0.5, 1.5]);
+        // The end noted after the job had started (the episode streamed
+        // while the cell was torn down): the lead comes out of the fit,
+        // and the parts still make the whole.
+        let late = latency_parts(2_300, [1_500, 2_000, 5_000, 5_500], 7_000);
+        assert_eq!(parts(&late), [0.0, 0.0, 2.7, 0.5, 1.5]);
+        for (latency, whole) in [(ordered, 6.0), (joined, 6.0), (late, 4.7)] {
+            let sum: f64 = parts(&latency).iter().sum();
+            assert!((sum - whole).abs() < 1e-9, "{sum} of {whole}");
+        }
+    }
 }

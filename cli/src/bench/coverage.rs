@@ -179,8 +179,7 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
     let mut base = Vec::new();
     let mut starts_taught: Vec<StartPose> = Vec::new();
     for (index, start) in HOME_DEMONSTRATION_STARTS.iter().enumerate() {
-        let (episode, _) = teach_one(&spool, &cell, &task, start, index as u64 + 1)?;
-        base.push(episode);
+        base.push(teach_one(&spool, &cell, &task, start, index as u64 + 1)?.summary);
         starts_taught.push(*start);
     }
     let mut corrections = Arm {
@@ -246,8 +245,8 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
         }
         bar.set_message(format!("round {round}: a fresh demonstration"));
         // A demonstration the operator gave up on is not one.
-        if let Ok((episode, _)) = teach_one(&spool, &cell, &task, start, seed) {
-            fresh.episodes.push(episode);
+        if let Ok(taught) = teach_one(&spool, &cell, &task, start, seed) {
+            fresh.episodes.push(taught.summary);
             starts_taught.push(*start);
             fresh_curve.push(score(&mut fresh, round)?);
             replay_curve.push(score_replay(

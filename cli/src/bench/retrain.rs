@@ -109,11 +109,11 @@ async fn measure(args: &RetrainArgs) -> Result<RetrainReport> {
     let starts = scenario::home_starts(STARTS_SEED, (args.demos + args.runs) as usize);
     let teach = async |index: usize| -> Result<(u64, u64)> {
         let (spool, cell, task, start) = (spool.clone(), cell.clone(), task.clone(), starts[index]);
-        let (taught, _) = tokio::task::spawn_blocking(move || {
+        let taught = tokio::task::spawn_blocking(move || {
             teach_one(&spool, &cell, &task, &start, index as u64 + 1)
         })
         .await??;
-        Ok((taught.episode, vtp_auth::now_unix_ms()))
+        Ok((taught.summary.episode, taught.ended_unix_ms))
     };
     // The fleet manager's canary rollout of `version`, awaited until the
     // canary runs it; returns when, then lets the rollout finish.
