@@ -36,7 +36,7 @@ pub async fn registry_answers(client: &RegistryClient, limit: Duration) -> Resul
     .await;
     match (answered, last_error) {
         (Ok(()), None) => Ok(()),
-        (_, Some(error)) => bail!("the registry refused: {error}"),
+        (_, Some(error)) => bail!("asking the registry failed: {error}"),
         (Err(_), None) => bail!(
             "the registry did not answer within {} s: is `vtp registry` running and reachable?",
             limit.as_secs()
