@@ -502,7 +502,19 @@ impl Loop<'_> {
             evaluate_and_correct(&model, start, &config, &takeover, &spool)
         })
         .await??;
-        let ended_at = (Instant::now(), vtp_auth::now_unix_ms());
+        // From when the operator ended the correction, not from now (the
+        // cell was torn down since, while the uploader streamed it).
+        let ended_at = match &result.correction {
+            Some(correction) => {
+                let since = vtp_auth::now_unix_ms().saturating_sub(correction.ended_unix_ms);
+                let now = Instant::now();
+                (
+                    now.checked_sub(Duration::from_millis(since)).unwrap_or(now),
+                    correction.ended_unix_ms,
+                )
+            }
+            None => (Instant::now(), vtp_auth::now_unix_ms()),
+        };
         let played = &result.evaluation;
         self.services
             .fleet

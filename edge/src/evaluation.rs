@@ -254,6 +254,11 @@ pub struct Correction {
     pub positional_error_mm: f32,
     /// Block orientation against the goal's then, degrees.
     pub orientational_error_deg: f32,
+    /// When the operator ended it, ms since the Unix epoch: taken as the
+    /// takeover returns, before the simulated cell is torn down, so a
+    /// latency measured from it (the uploader streams the episode
+    /// meanwhile) does not count that work.
+    pub ended_unix_ms: u64,
 }
 
 impl Correction {
@@ -321,6 +326,7 @@ pub fn evaluate_and_correct(
         &driver,
         spool,
     );
+    let ended_unix_ms = vtp_auth::now_unix_ms();
     let stopped = driver.stop();
     let episode = match taught {
         Ok(episode) => episode,
@@ -344,6 +350,7 @@ pub fn evaluate_and_correct(
             episode,
             positional_error_mm,
             orientational_error_deg,
+            ended_unix_ms,
         }),
         abandoned: None,
     })
