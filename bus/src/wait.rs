@@ -49,6 +49,30 @@ pub async fn until(
     until_some(limit, interval, async || done().await.then_some(())).await
 }
 
+/// Why [`until_ok`] gave up.
+#[derive(Debug, thiserror::Error)]
+pub enum Waited<E> {
+    /// The state did not come within the limit.
+    #[error(transparent)]
+    TimedOut(TimedOut),
+    /// Asking failed: not asked again.
+    #[error(transparent)]
+    Failed(E),
+}
+
+/// [`until_some`] for a `check` that can fail (asking another service):
+/// the first error ends the wait with it.
+pub async fn until_ok<T, E>(
+    limit: Duration,
+    interval: Duration,
+    mut check: impl AsyncFnMut() -> Result<Option<T>, E>,
+) -> Result<T, Waited<E>> {
+    match until_some(limit, interval, async || check().await.transpose()).await {
+        Ok(asked) => asked.map_err(Waited::Failed),
+        Err(timed_out) => Err(Waited::TimedOut(timed_out)),
+    }
+}
+
 /// [`until_some`] on a thread that may block (a synchronous test, a
 /// driver's thread): sleeps between the checks instead of yielding.
 pub fn until_some_blocking<T>(
@@ -140,5 +164,25 @@ mod tests {
         )
         .await;
         assert!(never.is_err());
+        // A check that fails ends the wait with its error, asked once.
+        let mut asked = 0;
+        let failed = until_ok::<(), _>(
+            Duration::from_secs(5),
+            Duration::from_millis(2),
+            async || {
+                asked += 1;
+                Err("refused")
+            },
+        )
+        .await;
+        assert!(matches!(failed, Err(Waited::Failed("refused"))));
+        assert_eq!(asked, 1);
+        let late = until_ok::<(), &str>(
+            Duration::from_millis(10),
+            Duration::from_millis(2),
+            async || Ok(None),
+        )
+        .await;
+        assert!(matches!(late, Err(Waited::TimedOut(_))));
     }
 }

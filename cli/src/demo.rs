@@ -265,22 +265,16 @@ async fn wait_for_demonstrations(
     count: usize,
     mut seen: impl FnMut(usize),
 ) -> Result<()> {
-    let arrived =
-        vtp_bus::wait::until_some(
-            STREAM_LIMIT,
-            Duration::from_millis(50),
-            async || match store.complete_episodes(cell, task).await {
-                Ok(complete) => {
-                    seen(complete.len());
-                    (complete.len() >= count).then_some(Ok(()))
-                }
-                Err(error) => Some(Err(error)),
-            },
-        )
-        .await;
+    let arrived = vtp_bus::wait::until_ok(STREAM_LIMIT, Duration::from_millis(50), async || {
+        let complete = store.complete_episodes(cell, task).await?.len();
+        seen(complete);
+        Ok::<_, vtp_trainer::store::StoreError>((complete >= count).then_some(()))
+    })
+    .await;
     match arrived {
-        Ok(read) => Ok(read?),
-        Err(_) => bail!(
+        Ok(()) => Ok(()),
+        Err(vtp_bus::wait::Waited::Failed(error)) => Err(error.into()),
+        Err(vtp_bus::wait::Waited::TimedOut(_)) => bail!(
             "{cell}'s demonstrations did not reach the trainer within {} s",
             STREAM_LIMIT.as_secs()
         ),

@@ -4,10 +4,10 @@
 
 use anyhow::{Result, bail};
 use std::time::Duration;
-use vtp_bus::wait::{until, until_some};
+use vtp_bus::wait::{Waited, until, until_ok};
 use vtp_edge::deploy::installed::ModelSlot;
 use vtp_proto::registry::{ModelVersion, RolloutId, RolloutState};
-use vtp_registry::client::RegistryClient;
+use vtp_registry::client::{ClientError, RegistryClient};
 
 /// How long the CLI's fleet drivers (the demo, `vtp improve`, `vtp bench
 /// retrain`) let a rollout take to reach a cell, or to finish, before
@@ -23,21 +23,17 @@ const SLOT_POLL: Duration = Duration::from_millis(1);
 /// Waits until the registry answers `client` (through a router, its
 /// queryable reaches a client a moment after it was declared).
 pub async fn registry_answers(client: &RegistryClient, limit: Duration) -> Result<()> {
-    let mut last_error = None;
-    let answered = until_some(limit, REGISTRY_POLL, async || match client.models().await {
-        Ok(_) => Some(()),
+    let answered = until_ok(limit, REGISTRY_POLL, async || match client.models().await {
+        Ok(_) => Ok(Some(())),
         // Not routed yet: ask again until the limit.
-        Err(vtp_registry::client::ClientError::NoAnswer(_)) => None,
-        Err(error) => {
-            last_error = Some(error.to_string());
-            Some(())
-        }
+        Err(ClientError::NoAnswer(_)) => Ok(None),
+        Err(error) => Err(error),
     })
     .await;
-    match (answered, last_error) {
-        (Ok(()), None) => Ok(()),
-        (_, Some(error)) => bail!("asking the registry failed: {error}"),
-        (Err(_), None) => bail!(
+    match answered {
+        Ok(()) => Ok(()),
+        Err(Waited::Failed(error)) => bail!("asking the registry failed: {error}"),
+        Err(Waited::TimedOut(_)) => bail!(
             "the registry did not answer within {} s: is `vtp registry` running and reachable?",
             limit.as_secs()
         ),
@@ -47,17 +43,15 @@ pub async fn registry_answers(client: &RegistryClient, limit: Duration) -> Resul
 /// Waits until `count` cells are online at the registry.
 pub async fn cells_online(client: &RegistryClient, count: usize, limit: Duration) -> Result<()> {
     let mut online = 0;
-    let came = until_some(limit, REGISTRY_POLL, async || match client.cells().await {
-        Ok(cells) => {
-            online = cells.iter().filter(|c| c.online).count();
-            (online == count).then_some(Ok(()))
-        }
-        Err(error) => Some(Err(error)),
+    let came = until_ok(limit, REGISTRY_POLL, async || {
+        online = client.cells().await?.iter().filter(|c| c.online).count();
+        Ok::<_, ClientError>((online == count).then_some(()))
     })
     .await;
     match came {
-        Ok(asked) => Ok(asked?),
-        Err(_) => bail!(
+        Ok(()) => Ok(()),
+        Err(Waited::Failed(error)) => Err(error.into()),
+        Err(Waited::TimedOut(_)) => bail!(
             "only {online} of {count} cells came online at the registry within {} s",
             limit.as_secs()
         ),
@@ -71,19 +65,16 @@ pub async fn rollout_finished(
     limit: Duration,
 ) -> Result<RolloutState> {
     let mut state = None;
-    let finished = until_some(limit, REGISTRY_POLL, async || {
-        match client.rollout(rollout).await {
-            Ok(status) => {
-                state = Some(status.state);
-                (!status.state.holds_cells()).then_some(Ok(status.state))
-            }
-            Err(error) => Some(Err(error)),
-        }
+    let finished = until_ok(limit, REGISTRY_POLL, async || {
+        let status = client.rollout(rollout).await?;
+        state = Some(status.state);
+        Ok::<_, ClientError>((!status.state.holds_cells()).then_some(status.state))
     })
     .await;
     match finished {
-        Ok(asked) => Ok(asked?),
-        Err(_) => bail!(
+        Ok(state) => Ok(state),
+        Err(Waited::Failed(error)) => Err(error.into()),
+        Err(Waited::TimedOut(_)) => bail!(
             "rollout {rollout} still {} after {} s",
             state.map_or("unknown", |state| state.as_str()),
             limit.as_secs()

@@ -268,12 +268,12 @@ async fn improve(args: &ImproveArgs) -> Result<ImprovementRun> {
         let round = index as u32 + 1;
         round_bar.set_message(format!("round {round}: playing"));
         let (mut record, corrected) = run.play_round(round, start).await?;
-        if let Some((episode, corrected_at)) = corrected {
+        if let Some((episode, corrected_unix_ms)) = corrected {
             round_bar.set_message(format!("round {round}: retraining on the correction"));
             let version = run.published_with(&[episode]).await?;
             record.retrained = Some(version.model.to_string());
             curve.push(
-                run.deploy_and_score(round, &version, Some(corrected_at))
+                run.deploy_and_score(round, &version, Some(corrected_unix_ms))
                     .await?,
             );
         }
@@ -341,7 +341,7 @@ impl Loop<'_> {
         &mut self,
         round: u32,
         version: &VersionInfo,
-        corrected_at: Option<(Instant, u64)>,
+        corrected_unix_ms: Option<u64>,
     ) -> Result<CurvePoint> {
         let spinner = self.progress.spinner("rollout");
         spinner.set_message(format!(
@@ -370,9 +370,11 @@ impl Loop<'_> {
         .await
         .with_context(|| format!("{} activating {}", self.canary, version.model))?;
         let active_unix_ms = vtp_auth::now_unix_ms();
-        let correction_to_active_seconds = corrected_at.map(|(at, _)| at.elapsed().as_secs_f64());
-        let latency = match corrected_at {
-            Some((_, ended_unix_ms)) => {
+        // One clock for the whole and its parts (`latency_parts`).
+        let correction_to_active_seconds = corrected_unix_ms
+            .map(|ended_unix_ms| active_unix_ms.saturating_sub(ended_unix_ms) as f64 / 1000.0);
+        let latency = match corrected_unix_ms {
+            Some(ended_unix_ms) => {
                 Some(self.latency(version, ended_unix_ms, active_unix_ms).await?)
             }
             None => None,
@@ -472,13 +474,13 @@ impl Loop<'_> {
     /// One round: the canary plays from `start`; a stop is taken over by
     /// the scripted operator from the true state of the cell, recorded as
     /// a correction in the cell's spool (its uploader streams it).
-    /// Returns the round, and the correction's episode with when it ended
-    /// (an instant, and ms since the Unix epoch for the job's times).
+    /// Returns the round, and the correction's episode with when the
+    /// operator ended it (ms since the Unix epoch).
     async fn play_round(
         &self,
         round: u32,
         start: StartPose,
-    ) -> Result<(RoundRecord, Option<(u64, (Instant, u64))>)> {
+    ) -> Result<(RoundRecord, Option<(u64, u64)>)> {
         let lease = self.lease()?;
         let started_unix_ms = vtp_auth::now_unix_ms();
         let seed = self.args.seed * 1000 + u64::from(round);
@@ -502,19 +504,6 @@ impl Loop<'_> {
             evaluate_and_correct(&model, start, &config, &takeover, &spool)
         })
         .await??;
-        // From when the operator ended the correction, not from now (the
-        // cell was torn down since, while the uploader streamed it).
-        let ended_at = match &result.correction {
-            Some(correction) => {
-                let since = vtp_auth::now_unix_ms().saturating_sub(correction.ended_unix_ms);
-                let now = Instant::now();
-                (
-                    now.checked_sub(Duration::from_millis(since)).unwrap_or(now),
-                    correction.ended_unix_ms,
-                )
-            }
-            None => (Instant::now(), vtp_auth::now_unix_ms()),
-        };
         let played = &result.evaluation;
         self.services
             .fleet
@@ -532,7 +521,12 @@ impl Loop<'_> {
             positional_error_mm: c.positional_error_mm,
             orientational_error_deg: c.orientational_error_deg,
         });
-        let corrected = correction.as_ref().map(|c| (c.episode, ended_at));
+        // Timed from when the operator ended it, not from now (the cell was
+        // torn down since, while the uploader streamed the correction).
+        let corrected = result
+            .correction
+            .as_ref()
+            .map(|c| (c.episode.episode, c.ended_unix_ms));
         Ok((
             RoundRecord {
                 round,

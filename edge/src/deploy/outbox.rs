@@ -251,6 +251,31 @@ pub(super) fn lock(outbox: &Mutex<Outbox>) -> MutexGuard<'_, Outbox> {
         .unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
+/// What the registry did with one report sent.
+enum Sent {
+    /// Recorded (or already held), with what the registry said.
+    Recorded(String),
+    /// Refused (a signature or role it does not take): sending it again
+    /// would be refused again, so it is forgotten.
+    Refused(String),
+    /// No answer: kept, and sent again later.
+    NoAnswer(ClientError),
+}
+
+/// Sends `report` once and classifies the answer, for both ways an
+/// outbox is emptied ([`send_reports`], [`send_pending`]).
+async fn send_one(client: &RegistryClient, report: &CellReport) -> Sent {
+    let sent = match report {
+        CellReport::Deployment(deployment) => client.report(deployment).await,
+        CellReport::Playback(playback) => client.report_playback(playback).await,
+    };
+    match sent {
+        Ok(effect) => Sent::Recorded(effect),
+        Err(ClientError::Refused(reason)) => Sent::Refused(reason),
+        Err(error) => Sent::NoAnswer(error),
+    }
+}
+
 /// What one pass over an outbox delivered ([`send_pending`]).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Delivery {
@@ -279,19 +304,13 @@ pub async fn send_pending(
 ) -> Result<Delivery, DeployError> {
     let mut delivery = Delivery::default();
     while let Some((sequence, report)) = outbox.oldest() {
-        let sent = match &report {
-            CellReport::Deployment(deployment) => client.report(deployment).await,
-            CellReport::Playback(playback) => client.report_playback(playback).await,
-        };
-        match sent {
-            Ok(effect) => {
+        match send_one(client, &report).await {
+            Sent::Recorded(effect) => {
                 delivery.sent += 1;
                 delivery.last_effect = Some(effect);
             }
-            Err(ClientError::Refused(reason)) => {
-                delivery.refused.push(format!("{report}: {reason}"))
-            }
-            Err(error) => {
+            Sent::Refused(reason) => delivery.refused.push(format!("{report}: {reason}")),
+            Sent::NoAnswer(error) => {
                 delivery.stopped = Some(error.to_string());
                 break;
             }
@@ -330,25 +349,20 @@ pub(super) async fn send_reports(
         };
         let sent = tokio::select! {
             _ = shutdown.cancelled() => return Ok(()),
-            sent = async {
-                match &report {
-                    CellReport::Deployment(deployment) => client.report(deployment).await,
-                    CellReport::Playback(playback) => client.report_playback(playback).await,
-                }
-            } => sent,
+            sent = send_one(&client, &report) => sent,
         };
         let forget = match sent {
-            Ok(effect) => {
+            Sent::Recorded(effect) => {
                 stats.reports_sent.fetch_add(1, Ordering::Relaxed);
                 tracing::info!(report = %report, %effect, "report acknowledged");
                 true
             }
-            Err(ClientError::Refused(reason)) => {
+            Sent::Refused(reason) => {
                 stats.reports_refused.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(report = %report, %reason, "the registry refused a report: not sent again");
                 true
             }
-            Err(error) => {
+            Sent::NoAnswer(error) => {
                 stats.report_retries.fetch_add(1, Ordering::Relaxed);
                 tracing::warn!(report = %report, %error, pause_ms = pause.as_millis() as u64, "sending a report: sent again after a pause");
                 tokio::select! {
