@@ -108,11 +108,14 @@ pub fn fit(args: &FitArgs<'_>) -> Result<()> {
         ContentHash::of(&bytes)
     );
     println!(
-        "{} frames from {} episodes, {} training images; PCA {:.2} s, BPM {} epochs ({}) {:.2} s, residual {:.2e}",
+        "{} frames from {} episodes, {} training images; PCA {:.2} s (Gram {:.2} s, eigen {:.2} s, back-projection {:.2} s), BPM {} epochs ({}) {:.2} s, residual {:.2e}",
         training.frames,
         training.demonstrations,
         training.training_images,
         training.pca_seconds,
+        outcome.pca_timings.gram_s,
+        outcome.pca_timings.eigen_s,
+        outcome.pca_timings.backproject_s,
         training.epochs,
         training.stop_reason,
         training.bpm_seconds,

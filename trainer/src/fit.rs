@@ -8,9 +8,13 @@
 //! the frame it was made from.
 
 use crate::bpm::{self, BpmError, BpmOutcome, EpochReport, TrainingSet};
+use crate::gram_cache::{GramCache, GramReuse, Group, GroupKey, Variant};
 use crate::pca::{self, PcaError, PcaTimings};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par};
 use std::borrow::Cow;
 use std::ops::ControlFlow;
+use std::sync::{Arc, Mutex};
 use vtp_policy::calibration::{self, CalibrationError, CalibrationSettings, DemonstrationErrors};
 use vtp_policy::lighting::{self, GrayLut, LightingError};
 use vtp_policy::novelty::{self, NoveltyError};
@@ -146,6 +150,31 @@ pub enum FitError {
     Calibration(#[from] CalibrationError),
 }
 
+/// What a fit may take from earlier fits instead of computing it again.
+/// The default takes nothing.
+#[derive(Clone, Copy, Default)]
+pub struct Reuse<'a> {
+    /// Gram blocks kept between fits.
+    pub gram: Option<KeptGram<'a>>,
+    /// A model fitted earlier on some of these demonstrations, the same
+    /// way (image, N, hidden units, lighting): BPM starts from its network,
+    /// carried into the new PCA basis, instead of from random weights. One
+    /// that does not match is not used. Unlike the Gram blocks this changes
+    /// the model: it is the earlier one refined, not a fresh fit.
+    pub warm_start: Option<&'a Model>,
+}
+
+/// Gram blocks kept between fits, and what the demonstrations are.
+#[derive(Clone, Copy)]
+pub struct KeptGram<'a> {
+    /// The blocks, shared by the fits of one trainer.
+    pub cache: &'a Mutex<GramCache>,
+    /// Each demonstration's identity, in their order: its content (the
+    /// same identity must mean the same frames); `None` for one whose
+    /// blocks are never kept.
+    pub identities: &'a [Option<Arc<str>>],
+}
+
 /// A fitted model and how fitting went.
 #[derive(Debug)]
 pub struct FitOutcome {
@@ -157,6 +186,10 @@ pub struct FitOutcome {
     pub bpm: BpmOutcome,
     /// The eq. 1 samples BPM was trained on (raw units).
     pub training_set: TrainingSet,
+    /// How much of the Gram matrix came from earlier fits.
+    pub gram_reuse: GramReuse,
+    /// Whether BPM started from [`Reuse::warm_start`]'s network.
+    pub warm_started: bool,
 }
 
 /// Fits a model to demonstrations. `on_epoch` sees BPM's progress and may
@@ -165,6 +198,18 @@ pub fn fit_model(
     image: ImageSize,
     demonstrations: &[Demonstration<'_>],
     config: &FitConfig,
+    on_epoch: &mut dyn FnMut(&EpochReport) -> ControlFlow<()>,
+) -> Result<FitOutcome, FitError> {
+    fit_model_reusing(image, demonstrations, config, Reuse::default(), on_epoch)
+}
+
+/// [`fit_model`] taking what `reuse` offers from earlier fits; the model is
+/// the same as without it.
+pub fn fit_model_reusing(
+    image: ImageSize,
+    demonstrations: &[Demonstration<'_>],
+    config: &FitConfig,
+    reuse: Reuse<'_>,
     on_epoch: &mut dyn FnMut(&EpochReport) -> ControlFlow<()>,
 ) -> Result<FitOutcome, FitError> {
     check(image, demonstrations)?;
@@ -199,7 +244,21 @@ pub fn fit_model(
         }
     }
     let rows: Vec<&[u8]> = images.iter().map(|image| image.as_ref()).collect();
-    let fit = pca::fit(&rows, config.components)?;
+    let mut gram_reuse = GramReuse::default();
+    let fit = match reuse.gram {
+        Some(KeptGram { cache, identities }) => {
+            let groups = image_groups(demonstrations, identities, &config.lighting);
+            pca::fit_with_gram(&rows, config.components, |rows| {
+                // A poisoned lock only means another fit panicked while
+                // holding it; the blocks it kept are whole.
+                let mut cache = cache.lock().unwrap_or_else(|poison| poison.into_inner());
+                let (gram, how) = cache.gram(rows, &groups);
+                gram_reuse = how;
+                gram
+            })?
+        }
+        None => pca::fit(&rows, config.components)?,
+    };
     drop(rows);
     drop(images);
     let n = config.components;
@@ -211,7 +270,18 @@ pub fn fit_model(
         config.previous_noise_copies,
         config.bpm.seed,
     );
-    let outcome = bpm::train(&set, &config.bpm, on_epoch)?;
+    let carried = reuse
+        .warm_start
+        .and_then(|earlier| carried_input_map(earlier, image, &fit, config));
+    let warm = carried
+        .as_ref()
+        .map(|(earlier, map, offset)| bpm::WarmStart {
+            network: &earlier.network,
+            input_map: map,
+            input_offset: offset,
+        });
+    let outcome = bpm::train_from(&set, &config.bpm, warm, on_epoch)?;
+    let warm_started = carried.is_some();
 
     // One goal per demonstration and training image of its last view: the
     // captured view, and under diversification each gamma's copy too, so
@@ -304,7 +374,103 @@ pub fn fit_model(
         pca_timings: fit.timings,
         bpm: outcome,
         training_set: set,
+        gram_reuse,
+        warm_started,
     })
+}
+
+/// How this fit's BPM inputs (its factor scores, then the previous
+/// movement) map onto `earlier`'s, if `earlier` was fitted the same way:
+/// an image's earlier scores are `U_e (x - m_e)`, and `x - m` is `U^T s`
+/// up to what the new basis leaves out, so `s_e = U_e U^T s + U_e (m - m_e)`;
+/// the previous movement is the same input in both.
+fn carried_input_map<'m>(
+    earlier: &'m Model,
+    image: ImageSize,
+    fit: &pca::PcaFit,
+    config: &FitConfig,
+) -> Option<(&'m Model, Vec<f32>, Vec<f32>)> {
+    let n = fit.components_count;
+    let inputs = n + 2;
+    let same_way = earlier.image == image
+        && earlier.pca.component_count as usize == n
+        && earlier.pca.mean.len() == fit.pixels
+        && earlier.network.inputs as usize == inputs
+        && earlier.network.hidden == config.bpm.hidden
+        && earlier.network.outputs == 2
+        && earlier.training.lighting == config.lighting;
+    if !same_way {
+        return None;
+    }
+    let d = fit.pixels;
+    let earlier_basis = MatRef::from_row_major_slice(&earlier.pca.components, n, d);
+    let basis = MatRef::from_row_major_slice(&fit.components, n, d);
+    let mut rotation = Mat::<f32>::zeros(n, n);
+    matmul(
+        rotation.as_mut(),
+        Accum::Replace,
+        earlier_basis,
+        basis.transpose(),
+        1.0f32,
+        Par::rayon(0),
+    );
+    let mean_shift: Vec<f32> = fit
+        .mean
+        .iter()
+        .zip(&earlier.pca.mean)
+        .map(|(new, old)| new - old)
+        .collect();
+    let mut map = vec![0f32; inputs * inputs];
+    let mut offset = vec![0f32; inputs];
+    for i in 0..n {
+        for j in 0..n {
+            map[i * inputs + j] = rotation[(i, j)];
+        }
+        let component = &earlier.pca.components[i * d..(i + 1) * d];
+        offset[i] = component
+            .iter()
+            .zip(&mean_shift)
+            .map(|(&u, &shift)| u as f64 * shift as f64)
+            .sum::<f64>() as f32;
+    }
+    map[n * inputs + n] = 1.0;
+    map[(n + 1) * inputs + n + 1] = 1.0;
+    Some((earlier, map, offset))
+}
+
+/// The groups of training images in the order [`fit_model_reusing`] makes
+/// them: each demonstration's frames as captured (or normalised), then,
+/// for each diversification gamma, each demonstration's copy.
+fn image_groups(
+    demonstrations: &[Demonstration<'_>],
+    identities: &[Option<Arc<str>>],
+    lighting: &LightingMeasure,
+) -> Vec<Group> {
+    let mut variants = vec![match lighting {
+        LightingMeasure::Normalize => Variant::Normalized,
+        _ => Variant::Captured,
+    }];
+    if let LightingMeasure::Diversify { gammas } = lighting {
+        variants.extend(gammas.iter().map(|gamma| Variant::Gamma(gamma.to_bits())));
+    }
+    let mut groups = Vec::with_capacity(variants.len() * demonstrations.len());
+    let mut first_row = 0;
+    for variant in variants {
+        for (index, demo) in demonstrations.iter().enumerate() {
+            let key = identities
+                .get(index)
+                .cloned()
+                .flatten()
+                .map(|episode| GroupKey { episode, variant });
+            groups.push(Group {
+                key,
+                first_row,
+                rows: demo.frames.len(),
+            });
+            first_row += demo.frames.len();
+        }
+    }
+    groups
 }
 
 /// Eq. 3's thresholds from the captured views' factor scores (the first

@@ -84,6 +84,95 @@ fn gram_u8_with(rows: &[&[u8]], vnni: bool) -> Vec<i64> {
     gram
 }
 
+/// `A B^T` exactly: the `a.len() x b.len()` products of every row of `a`
+/// with every row of `b`, row-major. All rows must have one length. What
+/// a Gram matrix needs for rows added to frames whose products are known
+/// ([`crate::gram_cache`]): the new rows against all rows.
+pub fn cross_u8(a: &[&[u8]], b: &[&[u8]]) -> Vec<i64> {
+    cross_u8_with(a, b, vtp_policy::cpu::has_avx512_vnni())
+}
+
+fn cross_u8_with(a: &[&[u8]], b: &[&[u8]], vnni: bool) -> Vec<i64> {
+    let (rows, columns) = (a.len(), b.len());
+    let mut products = vec![0i64; rows * columns];
+    if rows == 0 || columns == 0 {
+        return products;
+    }
+    let depth = a[0].len();
+    let simd_depth = depth / LANE_BYTES * LANE_BYTES;
+    let mut start = 0;
+    while start < simd_depth {
+        let end = (start + DEPTH).min(simd_depth);
+        products
+            .par_chunks_mut(BLOCK_ROWS * columns)
+            .enumerate()
+            .for_each(|(block, block_rows)| {
+                let first = block * BLOCK_ROWS;
+                let last = (first + BLOCK_ROWS).min(rows);
+                accumulate_cross(&a[first..last], b, start..end, block_rows, vnni);
+            });
+        start = end;
+    }
+    for (i, row) in a.iter().enumerate() {
+        let line = &mut products[i * columns..(i + 1) * columns];
+        if vnni {
+            // The VNNI kernel's shift (module docs), over the SIMD depth.
+            let shift = 128 * row[..simd_depth].iter().map(|&v| v as i64).sum::<i64>();
+            line.iter_mut().for_each(|product| *product += shift);
+        }
+        if simd_depth < depth {
+            for (product, column) in line.iter_mut().zip(b) {
+                *product += dot_portable(&row[simd_depth..], &column[simd_depth..]);
+            }
+        }
+    }
+    products
+}
+
+/// Adds the products of `rows` (one block) with every one of `columns`,
+/// over one depth slice.
+fn accumulate_cross(
+    rows: &[&[u8]],
+    columns: &[&[u8]],
+    depth: std::ops::Range<usize>,
+    block: &mut [i64],
+    vnni: bool,
+) {
+    let width = columns.len();
+    // Missing members of an edge tile repeat the first and are discarded.
+    fn tile_of<'a>(
+        slices: &[&'a [u8]],
+        first: usize,
+        depth: &std::ops::Range<usize>,
+    ) -> [&'a [u8]; TILE] {
+        std::array::from_fn(|k| {
+            let index = if first + k < slices.len() {
+                first + k
+            } else {
+                0
+            };
+            &slices[index][depth.clone()]
+        })
+    }
+    let mut column_tile = 0;
+    while column_tile < width {
+        let tile_columns = tile_of(columns, column_tile, &depth);
+        let mut row_tile = 0;
+        while row_tile < rows.len() {
+            let tile_rows = tile_of(rows, row_tile, &depth);
+            let products = micro_tile(&tile_rows, &tile_columns, vnni);
+            for (r, row_products) in products.iter().enumerate().take(rows.len() - row_tile) {
+                let line = &mut block[(row_tile + r) * width..(row_tile + r + 1) * width];
+                for (c, &product) in row_products.iter().enumerate().take(width - column_tile) {
+                    line[column_tile + c] += product as i64;
+                }
+            }
+            row_tile += TILE;
+        }
+        column_tile += TILE;
+    }
+}
+
 /// Adds the lower-triangle products of rows `first_row..` (one block) with
 /// every column `j <= i`, over one depth slice.
 fn accumulate_block(
@@ -295,6 +384,41 @@ mod tests {
             .collect();
         let rows: Vec<&[u8]> = data.iter().map(Vec::as_slice).collect();
         assert_eq!(gram_u8_with(&rows, true), gram_u8_with(&rows, false));
+    }
+
+    #[test]
+    fn cross_products_match_naive_on_odd_shapes() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for (rows, columns, d) in [
+            (1, 1, 1),
+            (3, 7, 64),
+            (33, 5, 4096 + 64 * 2 + 9),
+            (6, 41, 300),
+        ] {
+            let data: Vec<Vec<u8>> = (0..rows + columns)
+                .map(|i| {
+                    (0..d)
+                        .map(|k| match (i * 3 + k) % 5 {
+                            0 => 255,
+                            1 => 0,
+                            _ => rng.random(),
+                        })
+                        .collect()
+                })
+                .collect();
+            let all: Vec<&[u8]> = data.iter().map(Vec::as_slice).collect();
+            let (a, b) = all.split_at(rows);
+            let whole = naive(&all);
+            let m = rows + columns;
+            let expected: Vec<i64> = (0..rows)
+                .flat_map(|i| (rows..m).map(move |j| (i, j)))
+                .map(|(i, j)| whole[i * m + j])
+                .collect();
+            assert_eq!(cross_u8(a, b), expected, "{rows} x {columns}, d = {d}");
+            if vtp_policy::cpu::has_avx512_vnni() {
+                assert_eq!(cross_u8_with(a, b, true), cross_u8_with(a, b, false));
+            }
+        }
     }
 
     #[test]

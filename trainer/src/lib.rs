@@ -10,6 +10,7 @@ pub mod bpm;
 pub mod client;
 pub mod fit;
 pub mod gram;
+pub mod gram_cache;
 pub mod ingest;
 pub mod listing;
 pub mod pca;

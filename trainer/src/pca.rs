@@ -96,6 +96,16 @@ pub struct PcaFit {
 
 /// Fits N components to frames of equal size.
 pub fn fit(frames: &[&[u8]], n: usize) -> Result<PcaFit, PcaError> {
+    fit_with_gram(frames, n, crate::gram::gram_u8)
+}
+
+/// [`fit`] with the frames' Gram matrix (`M x M`, row-major, exact) made
+/// by `gram`, e.g. from blocks kept by [`crate::gram_cache`].
+pub fn fit_with_gram(
+    frames: &[&[u8]],
+    n: usize,
+    gram: impl FnOnce(&[&[u8]]) -> Vec<i64>,
+) -> Result<PcaFit, PcaError> {
     let started = Instant::now();
     let m = frames.len();
     if m == 0 {
@@ -122,7 +132,8 @@ pub fn fit(frames: &[&[u8]], n: usize) -> Result<PcaFit, PcaError> {
         });
     }
 
-    let gram = crate::gram::gram_u8(frames);
+    let gram = gram(frames);
+    assert_eq!(gram.len(), m * m, "a Gram matrix is M x M");
     let gram_s = started.elapsed().as_secs_f64();
 
     let eigen_started = Instant::now();

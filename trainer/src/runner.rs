@@ -21,18 +21,20 @@
 //! for a job nobody waits for.
 
 use crate::bpm::EpochReport;
-use crate::fit::{Demonstration, FitConfig, FitError, fit_model};
+use crate::fit::{Demonstration, FitConfig, FitError, KeptGram, Reuse, fit_model_reusing};
+use crate::gram_cache::GramCache;
 use crate::queue::Job;
+use crate::queue::JobQueue;
 use crate::store::{EpisodeInfo, Store, StoreError};
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
 use vtp_proto::episode::Step;
 use vtp_proto::ids::{CellId, TaskId};
-use vtp_proto::jobs::{JobPhase, JobProgress, JobResult};
-use vtp_proto::{ContentHash, ImageSize, StopReason};
+use vtp_proto::jobs::{JobId, JobPhase, JobProgress, JobResult, JobSpec, JobState};
+use vtp_proto::{ContentHash, ImageSize, Model, StopReason};
 
 /// Least time between two BPM progress reports.
 pub const PROGRESS_INTERVAL: Duration = Duration::from_millis(250);
@@ -98,13 +100,24 @@ pub enum JobError {
     Cancelled,
 }
 
+/// What a trainer keeps from one job to the next so that a retrain does
+/// not pay again for what earlier fits computed. Losing it (a restart)
+/// costs time, never a different model.
+#[derive(Debug, Default)]
+pub struct JobMemory {
+    /// Gram blocks of the demonstrations fitted so far, by episode
+    /// identity and preprocessing.
+    pub gram: Mutex<GramCache>,
+}
+
 /// Runs `job` on the demonstrations in `store` and writes its artifact to
-/// `store.models_dir()`. `progress` is called from async and blocking
-/// threads and must return at once; `cancel` stops the job (see the module
-/// docs for when it is seen).
+/// `store.models_dir()`, reusing what `memory` kept from earlier jobs.
+/// `progress` is called from async and blocking threads and must return at
+/// once; `cancel` stops the job (see the module docs for when it is seen).
 pub async fn run_job(
     store: &Store,
     job: &Job,
+    memory: &Arc<JobMemory>,
     progress: impl Fn(JobProgress) + Send + Sync + 'static,
     cancel: CancellationToken,
 ) -> Result<JobResult, JobError> {
@@ -142,10 +155,14 @@ pub async fn run_job(
     if stop.is_cancelled() {
         return Err(JobError::Cancelled);
     }
+    let earlier = earlier_model(store, job, &episodes).await;
     let fitting = Fitting {
         reporter,
         image,
         episodes: episodes.iter().map(|e| e.episode).collect(),
+        identities: episodes.iter().map(episode_identity).collect(),
+        memory: memory.clone(),
+        earlier,
         steps: loaded,
         models_dir: store.models_dir(),
         root: store.root().to_owned(),
@@ -247,6 +264,73 @@ async fn resolve_episodes(store: &Store, job: &Job) -> Result<Vec<EpisodeInfo>, 
     Ok(chosen)
 }
 
+/// The newest model this trainer fitted for the same cell and task, with
+/// the same parameters, from fewer of these episodes (none it lacks): a
+/// retrain after more demonstrations continues from it. `None` when there
+/// is none or it cannot be read; BPM then starts from random weights,
+/// which costs time, not correctness.
+async fn earlier_model(
+    store: &Store,
+    job: &Job,
+    episodes: &[EpisodeInfo],
+) -> Option<(JobId, Model)> {
+    let jobs = match JobQueue::new(store.pool().clone())
+        .list(Some(&job.spec.cell), true)
+        .await
+    {
+        Ok(jobs) => jobs,
+        Err(error) => {
+            tracing::warn!(job = job.id.0, %error, "cannot look for an earlier model; BPM starts fresh");
+            return None;
+        }
+    };
+    let wanted: Vec<u64> = episodes.iter().map(|info| info.episode).collect();
+    let same_way = |spec: &JobSpec| {
+        spec.task == job.spec.task
+            && spec.lighting == job.spec.lighting
+            && spec.components == job.spec.components
+            && spec.bpm_params() == job.spec.bpm_params()
+    };
+    let (id, result) = jobs.iter().rev().find_map(|status| {
+        let result = status.result.as_ref()?;
+        let fewer = result.episodes.len() < wanted.len()
+            && result
+                .episodes
+                .iter()
+                .all(|episode| wanted.contains(episode));
+        (status.id != job.id
+            && status.state == JobState::Succeeded
+            && same_way(&status.spec)
+            && fewer)
+            .then_some((status.id, result))
+    })?;
+    let path = artifact_path(store, result);
+    let read = tokio::task::spawn_blocking(move || -> Result<Model, String> {
+        let bytes = std::fs::read(&path).map_err(|error| format!("{}: {error}", path.display()))?;
+        Model::decode(&bytes).map_err(|error| format!("{}: {error}", path.display()))
+    })
+    .await;
+    match read {
+        Ok(Ok(model)) => Some((id, model)),
+        Ok(Err(error)) => {
+            tracing::warn!(job = job.id.0, earlier = id.0, %error, "cannot read the earlier model; BPM starts fresh");
+            None
+        }
+        Err(error) => {
+            tracing::warn!(job = job.id.0, %error, "reading the earlier model failed; BPM starts fresh");
+            None
+        }
+    }
+}
+
+/// What names an episode's frames for as long as they are the same: the
+/// cell, the number and the verified digest of its records (`None` before
+/// the digest is known: its Gram blocks are not kept).
+fn episode_identity(info: &EpisodeInfo) -> Option<Arc<str>> {
+    let digest = info.digest.as_ref()?;
+    Some(format!("{}/{}/{digest}", info.cell, info.episode).into())
+}
+
 /// The one image size of complete episodes (which always have one).
 fn common_image(cell: &CellId, episodes: &[EpisodeInfo]) -> Result<ImageSize, JobError> {
     let first = &episodes[0];
@@ -309,6 +393,13 @@ struct Fitting {
     image: ImageSize,
     /// The episodes fitted, in order (the result's lineage).
     episodes: Vec<u64>,
+    /// Their identities for kept Gram blocks, in the same order.
+    identities: Vec<Option<Arc<str>>>,
+    /// What earlier jobs kept.
+    memory: Arc<JobMemory>,
+    /// The model of an earlier job on some of these episodes, fitted the
+    /// same way: BPM starts from its network.
+    earlier: Option<(JobId, Model)>,
     /// Their steps, in the same order.
     steps: Vec<Vec<Step>>,
     /// Where the artifact goes.
@@ -330,8 +421,12 @@ impl Fitting {
         let frames: usize = demonstrations.iter().map(|d| d.frames.len()).sum();
         let config = FitConfig::of_job(spec);
         self.reporter.report(JobPhase::Pca, PCA_FRACTION, |p| {
+            let start = match &self.earlier {
+                Some((id, _)) => format!("BPM from job {}'s network", id.0),
+                None => "BPM from random weights".into(),
+            };
             p.message = Some(format!(
-                "PCA of {frames} frames of {}, N = {}",
+                "PCA of {frames} frames of {}, N = {}; {start}",
                 self.image, config.components
             ));
         });
@@ -345,9 +440,23 @@ impl Fitting {
             pca_seconds: None,
             last_report: None,
         };
-        let outcome = fit_model(self.image, &demonstrations, &config, &mut |report| {
-            epochs.on_epoch(report)
-        })?;
+        let reuse = Reuse {
+            gram: Some(KeptGram {
+                cache: &self.memory.gram,
+                identities: &self.identities,
+            }),
+            warm_start: self.earlier.as_ref().map(|(_, model)| model),
+        };
+        let outcome =
+            fit_model_reusing(self.image, &demonstrations, &config, reuse, &mut |report| {
+                epochs.on_epoch(report)
+            })?;
+        tracing::debug!(
+            job = self.reporter.job.id.0,
+            reused = outcome.gram_reuse.reused_products,
+            computed = outcome.gram_reuse.computed_products,
+            "Gram products"
+        );
         drop(demonstrations);
         if outcome.bpm.stop_reason == StopReason::Cancelled || self.stop.is_cancelled() {
             return Err(JobError::Cancelled);

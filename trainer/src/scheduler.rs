@@ -20,7 +20,7 @@
 //! A job that had already finished fitting is recorded as finished.
 
 use crate::queue::{CancelOutcome, Job, JobQueue, QueueError};
-use crate::runner::{JobError, run_job};
+use crate::runner::{JobError, JobMemory, run_job};
 use crate::store::Store;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -133,6 +133,8 @@ pub struct Scheduler {
     config: SchedulerConfig,
     /// Shared with the service.
     handle: SchedulerHandle,
+    /// What one job keeps for the next (Gram blocks).
+    memory: Arc<JobMemory>,
 }
 
 /// Runs a scheduler without a handle: jobs submitted meanwhile are found
@@ -167,6 +169,7 @@ impl Scheduler {
             store,
             config,
             handle,
+            memory: Arc::default(),
         }
     }
 
@@ -212,6 +215,7 @@ impl Scheduler {
                         jobs.spawn(supervise(
                             self.store.clone(),
                             self.handle.clone(),
+                            self.memory.clone(),
                             job,
                             progress.clone(),
                             stop,
@@ -259,6 +263,7 @@ impl Scheduler {
 async fn supervise(
     store: Store,
     handle: SchedulerHandle,
+    memory: Arc<JobMemory>,
     job: Job,
     progress: ProgressSink,
     stop: CancellationToken,
@@ -278,7 +283,7 @@ async fn supervise(
         latest.send_replace(Some(report.clone()));
         sink(report);
     };
-    let outcome = run_job(&store, &job, callback, stop.clone()).await;
+    let outcome = run_job(&store, &job, &memory, callback, stop.clone()).await;
     // The callback (and the watch sender) ended with the job.
     if let Err(error) = writer.await {
         tracing::error!(%error, job = job.id.0, "the progress writer failed");

@@ -309,3 +309,117 @@ fn shared_columns_get_one_pooled_deviation() {
     assert!((own.input_scale[0] - 1.0).abs() < 1e-6);
     assert!((own.input_scale[1] - 1.0 / 3.0).abs() < 1e-6);
 }
+
+/// `set` with every input row `x` replaced by `B x + d`.
+fn transformed(set: &TrainingSet, b: [[f32; 2]; 2], d: [f32; 2]) -> TrainingSet {
+    let mut moved = set.clone();
+    for row in moved.inputs.chunks_exact_mut(2) {
+        let x = [row[0], row[1]];
+        for k in 0..2 {
+            row[k] = b[k][0] * x[0] + b[k][1] * x[1] + d[k];
+        }
+    }
+    moved
+}
+
+#[test]
+fn a_carried_over_network_computes_the_same_function_in_the_new_inputs() {
+    let params = BpmParams {
+        hidden: 8,
+        max_epochs: 40,
+        ..BpmParams::default()
+    };
+    let earlier_set = grid(9, 0.0);
+    let earlier = train(&earlier_set, &params, &mut quiet).unwrap().network;
+    // The new set: more samples (other scaling of inputs and targets), in
+    // inputs rotated, stretched and moved: x_new = B x + d, so
+    // x = A x_new + c with A = B^-1, c = -A d.
+    let (b, d) = ([[0.0, 2.0], [-0.5, 0.0]], [3.0, -1.0]);
+    let a = [[0.0, -2.0], [0.5, 0.0]];
+    let c = [
+        -(a[0][0] * d[0] + a[0][1] * d[1]),
+        -(a[1][0] * d[0] + a[1][1] * d[1]),
+    ];
+    let mut bigger = grid(9, 0.0);
+    let extra = grid(5, 0.3);
+    bigger.inputs.extend(extra.inputs.iter().map(|v| v * 1.5));
+    bigger
+        .targets
+        .extend(extra.targets.iter().map(|v| v * 3.0 + 1.0));
+    let new_set = transformed(&bigger, b, d);
+    let standardised = standardise_set(&new_set);
+    let map = [a[0][0], a[0][1], a[1][0], a[1][1]];
+    let warm = WarmStart {
+        network: &earlier,
+        input_map: &map,
+        input_offset: &c,
+    };
+    let weights = carried_over(
+        &warm,
+        8,
+        2,
+        (&standardised.input_mean, &standardised.input_scale),
+        (&standardised.target_mean, &standardised.target_scale),
+    )
+    .unwrap();
+    let carried = to_network(
+        &weights,
+        standardised.input_mean.clone(),
+        standardised.input_scale.clone(),
+        standardised.target_mean.clone(),
+        standardised.target_scale.iter().map(|s| 1.0 / s).collect(),
+    );
+    let (before, after) = (Mlp::new(&earlier).unwrap(), Mlp::new(&carried).unwrap());
+    for (old_input, new_input) in bigger
+        .inputs
+        .chunks_exact(2)
+        .zip(new_set.inputs.chunks_exact(2))
+    {
+        let (mut expected, mut found) = ([0f32; 2], [0f32; 2]);
+        before.forward(old_input, &mut expected);
+        after.forward(new_input, &mut found);
+        for k in 0..2 {
+            assert!(
+                (expected[k] - found[k]).abs() < 1e-4 * (1.0 + expected[k].abs()),
+                "{old_input:?}: {expected:?} before, {found:?} carried over"
+            );
+        }
+    }
+    // A shape that does not fit is refused, not guessed at.
+    let short = WarmStart {
+        input_map: &map[..3],
+        ..warm
+    };
+    let error = train_from(&new_set, &params, Some(short), &mut quiet).unwrap_err();
+    assert!(error.to_string().contains("input map"), "{error}");
+}
+
+#[test]
+fn a_warm_start_from_the_solution_needs_far_fewer_epochs() {
+    let params = BpmParams {
+        hidden: 8,
+        ..BpmParams::default()
+    };
+    let set = grid(9, 0.0);
+    let cold = train(&set, &params, &mut quiet).unwrap();
+    let identity = [1.0, 0.0, 0.0, 1.0];
+    let warm = WarmStart {
+        network: &cold.network,
+        input_map: &identity,
+        input_offset: &[0.0, 0.0],
+    };
+    let again = train_from(&set, &params, Some(warm), &mut quiet).unwrap();
+    assert_eq!(again.stop_reason, StopReason::Converged);
+    assert!(
+        again.epochs < cold.epochs / 4,
+        "{} epochs warm, {} cold",
+        again.epochs,
+        cold.epochs
+    );
+    assert!(
+        again.final_residual <= cold.final_residual * 1.05,
+        "residual {} warm, {} cold",
+        again.final_residual,
+        cold.final_residual
+    );
+}

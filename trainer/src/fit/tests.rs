@@ -241,3 +241,101 @@ fn recorded_steps_become_a_demonstration_with_their_frames_borrowed() {
         "the height is left out"
     );
 }
+
+#[test]
+fn kept_gram_blocks_give_the_same_model_and_only_new_frames_are_computed() {
+    let demos = synthetic::demonstrations(SMALL, &synthetic::paper_plans(), 1);
+    let config = FitConfig {
+        components: 20,
+        lighting: LightingMeasure::Diversify {
+            gammas: vec![0.8, 1.2],
+        },
+        bpm: BpmParams {
+            max_epochs: 3,
+            ..BpmParams::default()
+        },
+        ..FitConfig::default()
+    };
+    let all = borrowed(&demos);
+    let cache = Mutex::new(GramCache::new());
+    let identities: Vec<Option<Arc<str>>> = vec![Some("first".into()), Some("second".into())];
+    // The first demonstration alone, then both: the second fit reuses the
+    // first's blocks (under each variant) and computes the rest.
+    let reuse = |count: usize| Reuse {
+        gram: Some(KeptGram {
+            cache: &cache,
+            identities: &identities[..count],
+        }),
+        warm_start: None,
+    };
+    fit_model_reusing(SMALL, &all[..1], &config, reuse(1), &mut quiet).unwrap();
+    let reused = fit_model_reusing(SMALL, &all, &config, reuse(2), &mut quiet).unwrap();
+    let fresh = fit_model(SMALL, &all, &config, &mut quiet).unwrap();
+    // The same model but for how long its steps took.
+    let untimed = |mut model: Model| {
+        model.training.pca_seconds = 0.0;
+        model.training.bpm_seconds = 0.0;
+        model.encode()
+    };
+    assert!(
+        untimed(reused.model) == untimed(fresh.model),
+        "a model fitted with kept Gram blocks differs from a fresh fit"
+    );
+    let (first, images) = (demos[0].frames.len(), 3 * 817);
+    // The 6 block pairs of the first demonstration's 3 variants.
+    assert_eq!(reused.gram_reuse.reused_products, 6 * first * first);
+    assert_eq!(
+        reused.gram_reuse.computed_products,
+        (images - 3 * first) * images
+    );
+    assert_eq!(fresh.gram_reuse, GramReuse::default());
+}
+
+#[test]
+fn a_retrain_starts_bpm_from_the_earlier_model_and_still_reproduces_the_demonstrations() {
+    let demos = synthetic::demonstrations(SMALL, &synthetic::paper_plans(), 1);
+    let config = FitConfig {
+        components: 20,
+        ..FitConfig::default()
+    };
+    let all = borrowed(&demos);
+    let earlier = fit_model(SMALL, &all[..1], &config, &mut quiet)
+        .unwrap()
+        .model;
+    let cold = fit_model(SMALL, &all, &config, &mut quiet).unwrap();
+    let reuse = Reuse {
+        gram: None,
+        warm_start: Some(&earlier),
+    };
+    let warm = fit_model_reusing(SMALL, &all, &config, reuse, &mut quiet).unwrap();
+    assert!(warm.warm_started && !cold.warm_started);
+    assert!(
+        warm.bpm.epochs < cold.bpm.epochs,
+        "{} epochs warm, {} cold",
+        warm.bpm.epochs,
+        cold.bpm.epochs
+    );
+    let (warm_error, cold_error) = (
+        relative_replay_error(&warm.model, &demos),
+        relative_replay_error(&cold.model, &demos),
+    );
+    assert!(
+        warm_error < 0.1 && warm_error < cold_error * 1.5,
+        "replay error {warm_error} warm, {cold_error} cold"
+    );
+    // A model fitted another way (other N) is not started from.
+    let other = FitConfig {
+        components: 10,
+        ..config.clone()
+    };
+    let unlike = fit_model(SMALL, &all[..1], &other, &mut quiet)
+        .unwrap()
+        .model;
+    let reuse = Reuse {
+        gram: None,
+        warm_start: Some(&unlike),
+    };
+    let fresh = fit_model_reusing(SMALL, &all, &config, reuse, &mut quiet).unwrap();
+    assert!(!fresh.warm_started);
+    assert_eq!(fresh.bpm.epochs, cold.bpm.epochs);
+}

@@ -183,9 +183,15 @@ async fn a_job_fits_stored_demonstrations_into_a_matching_artifact() {
         ..tiny_spec("cell-a")
     };
     let (sink, mut receiver) = progress_channel();
-    let result = run_job(&store, &job(spec), sink, CancellationToken::new())
-        .await
-        .unwrap();
+    let result = run_job(
+        &store,
+        &job(spec),
+        &Arc::default(),
+        sink,
+        CancellationToken::new(),
+    )
+    .await
+    .unwrap();
 
     assert_eq!(result.episodes, [2, 1]);
     assert_eq!((result.frames, result.training_images), (70, 70));
@@ -242,6 +248,7 @@ async fn without_a_list_every_complete_demonstration_of_the_task_is_fitted() {
     let result = run_job(
         &store,
         &job(tiny_spec("cell-a")),
+        &Arc::default(),
         sink,
         CancellationToken::new(),
     )
@@ -272,9 +279,15 @@ async fn missing_incomplete_or_mismatched_episodes_are_refused_by_name() {
                 ..tiny_spec(cell_name)
             };
             let (sink, _receiver) = progress_channel();
-            run_job(&store, &job(spec), sink, CancellationToken::new())
-                .await
-                .unwrap_err()
+            run_job(
+                &store,
+                &job(spec),
+                &Arc::default(),
+                sink,
+                CancellationToken::new(),
+            )
+            .await
+            .unwrap_err()
         }
     };
     let missing = run(Some(vec![1, 9]), "cell-a").await;
@@ -322,7 +335,16 @@ async fn cancelling_stops_bpm_and_writes_no_artifact() {
     let running = tokio::spawn({
         let store = store.clone();
         let cancel = cancel.clone();
-        async move { run_job(&store, &job(endless_spec("cell-a")), sink, cancel).await }
+        async move {
+            run_job(
+                &store,
+                &job(endless_spec("cell-a")),
+                &Arc::default(),
+                sink,
+                cancel,
+            )
+            .await
+        }
     });
     first_report(&mut receiver, |p| p.phase == JobPhase::Bpm).await;
     cancel.cancel();
@@ -346,6 +368,7 @@ async fn dropping_a_running_job_stops_its_fitting_thread() {
             run_job(
                 &store,
                 &job(endless_spec("cell-a")),
+                &Arc::default(),
                 sink,
                 CancellationToken::new(),
             )
@@ -380,4 +403,45 @@ async fn the_paper_spec_fits_with_the_fitting_defaults() {
         .submit(&spec, "ada")
         .await
         .unwrap();
+}
+
+#[tokio::test]
+async fn a_retrain_starts_from_the_model_of_fewer_episodes_and_a_damaged_one_is_passed_over() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).await.unwrap();
+    store_two_demos(&store, &cell("cell-a")).await;
+    let queue = JobQueue::new(store.pool().clone());
+    let memory = Arc::default();
+    // Runs a job on these episodes through the queue; the message with
+    // which its PCA phase begins, and its result.
+    let run = async |episodes: Vec<u64>| {
+        let spec = JobSpec {
+            episodes: Some(episodes),
+            ..tiny_spec("cell-a")
+        };
+        let id = queue.submit(&spec, "ada").await.unwrap();
+        let job = queue.claim_next(1).await.unwrap().unwrap();
+        assert_eq!(job.id, id);
+        let (sink, mut receiver) = progress_channel();
+        let result = run_job(&store, &job, &memory, sink, CancellationToken::new())
+            .await
+            .unwrap();
+        queue.succeed(id, &result).await.unwrap();
+        let pca = first_report(&mut receiver, |p| p.phase == JobPhase::Pca).await;
+        (id, pca.message.unwrap(), result)
+    };
+    let (first, message, first_result) = run(vec![1]).await;
+    assert!(message.ends_with("BPM from random weights"), "{message}");
+    let (_, message, _) = run(vec![1, 2]).await;
+    assert!(
+        message.ends_with(&format!("BPM from job {}'s network", first.0)),
+        "{message}"
+    );
+    // The same episodes again: the model of the same episodes is not one
+    // of fewer, and the one-episode model's file is damaged, so BPM starts
+    // afresh (logged), and the job still succeeds.
+    std::fs::write(artifact_path(&store, &first_result), b"not a model").unwrap();
+    let (_, message, result) = run(vec![2, 1]).await;
+    assert!(message.ends_with("BPM from random weights"), "{message}");
+    assert!(result.final_residual.is_finite());
 }
