@@ -94,6 +94,13 @@ struct Tracked {
     log: RecordLog,
     /// Records the trainer last said it holds.
     committed: u64,
+    /// An announcement with its digest has gone out. The `End` record is
+    /// read before its writer has synced it and marked the episode
+    /// complete, so the announcement made on the `End` has no digest yet;
+    /// this says whether the one with it is still due (at once, not at the
+    /// next [`ANNOUNCE_INTERVAL`]: the trainer completes the episode, and
+    /// starts training on it, from that announcement).
+    announced_complete: bool,
 }
 
 /// The episodes followed, shared by the scanner and the server.
@@ -245,7 +252,8 @@ impl Scanner {
                 last_list = Some(Instant::now());
             }
             let ended = self.publish_new_records()?;
-            if ended || last_announce.elapsed() >= ANNOUNCE_INTERVAL {
+            let completed = self.newly_complete();
+            if ended || completed || last_announce.elapsed() >= ANNOUNCE_INTERVAL {
                 self.announce()?;
                 last_announce = Instant::now();
             }
@@ -293,7 +301,14 @@ impl Scanner {
                 Err(SpoolError::Io { .. }) => continue,
                 Err(error) => return Err(error.into()),
             }
-            episodes.insert(episode, Tracked { log, committed: 0 });
+            episodes.insert(
+                episode,
+                Tracked {
+                    log,
+                    committed: 0,
+                    announced_complete: false,
+                },
+            );
         }
         Ok(())
     }
@@ -330,18 +345,31 @@ impl Scanner {
         Ok(ended)
     }
 
+    /// Whether an ended episode has been marked complete since its last
+    /// announcement (so the one with its digest is due).
+    fn newly_complete(&self) -> bool {
+        let episodes = self.episodes.lock().expect("episode lock");
+        episodes.values().any(|tracked| {
+            tracked.log.ended() && !tracked.announced_complete && tracked.log.complete()
+        })
+    }
+
     fn announce(&self) -> Result<(), UploadError> {
         let episodes: Vec<SpoolEpisode> = {
-            let episodes = self.episodes.lock().expect("episode lock");
+            let mut episodes = self.episodes.lock().expect("episode lock");
             episodes
-                .iter()
+                .iter_mut()
                 // An episode cut by a crash that the trainer holds entirely
                 // needs no more announcing.
                 .filter(|(_, t)| !(t.log.torn() && t.committed >= t.log.len()))
-                .map(|(&episode, tracked)| SpoolEpisode {
-                    episode,
-                    records: tracked.log.len(),
-                    complete: tracked.log.digest(),
+                .map(|(&episode, tracked)| {
+                    let complete = tracked.log.digest();
+                    tracked.announced_complete |= complete.is_some();
+                    SpoolEpisode {
+                        episode,
+                        records: tracked.log.len(),
+                        complete,
+                    }
                 })
                 .collect()
         };

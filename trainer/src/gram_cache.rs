@@ -67,7 +67,6 @@ struct Block {
 }
 
 /// Kept Gram blocks, by the ordered pair of group keys (the smaller first).
-#[derive(Default)]
 pub struct GramCache {
     /// Blocks by (smaller key, larger key).
     blocks: HashMap<(GroupKey, GroupKey), Block>,
@@ -104,6 +103,13 @@ fn covering_groups(count: usize, mut unkept: Vec<(usize, usize)>) -> Vec<usize> 
     chosen
 }
 
+impl Default for GramCache {
+    /// [`GramCache::new`].
+    fn default() -> GramCache {
+        GramCache::new()
+    }
+}
+
 impl std::fmt::Debug for GramCache {
     fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         formatter
@@ -133,8 +139,10 @@ impl GramCache {
     /// An empty cache of at most `limit` bytes.
     pub fn with_limit(limit: usize) -> GramCache {
         GramCache {
+            blocks: HashMap::new(),
+            bytes: 0,
+            uses: 0,
             limit,
-            ..GramCache::default()
         }
     }
 

@@ -140,18 +140,12 @@ pub fn fit_with_gram(
     let centred = centre_gram(&gram, m);
     drop(gram);
     let total_gram_variance: f64 = (0..m).map(|i| centred[(i, i)]).sum();
-    let decomposition = centred
-        .self_adjoint_eigen(Side::Lower)
-        .map_err(|error| PcaError::Eigen(format!("{error:?}")))?;
-    let vectors = decomposition.U();
-    let values = decomposition.S().column_vector();
-    // faer sorts ascending: component k is column m - 1 - k.
-    let column_of = |k: usize| m - 1 - k;
-    let rank = (0..m)
-        .filter(|&k| {
-            values[column_of(k)] > RANK_TOLERANCE * total_gram_variance.max(f64::MIN_POSITIVE)
-        })
-        .count();
+    let floor = RANK_TOLERANCE * total_gram_variance.max(f64::MIN_POSITIVE);
+    let (values, vectors) = match strongest_by_subspace(&centred, n) {
+        Some(pairs) => pairs,
+        None => strongest_by_full_decomposition(&centred, n, floor)?,
+    };
+    let rank = values.iter().filter(|&&value| value > floor).count();
     if rank < n {
         return Err(PcaError::RankDeficient { rank, requested: n });
     }
@@ -159,7 +153,7 @@ pub fn fit_with_gram(
     let mut back_projection = Mat::<f32>::zeros(n, m);
     let mut eigenvalues = Vec::with_capacity(n);
     for k in 0..n {
-        let column = column_of(k);
+        let column = k;
         let lambda = values[column];
         let largest = (0..m)
             .max_by(|&a, &b| {
@@ -206,6 +200,129 @@ pub fn fit_with_gram(
             total_s: started.elapsed().as_secs_f64(),
         },
     })
+}
+
+/// The `n` largest eigenvalues of `centred`, strongest first, and their
+/// unit eigenvectors as the columns of an `M x n` matrix, by faer's full
+/// decomposition; a rank below `n` is an error naming the rank.
+fn strongest_by_full_decomposition(
+    centred: &Mat<f64>,
+    n: usize,
+    floor: f64,
+) -> Result<(Vec<f64>, Mat<f64>), PcaError> {
+    let m = centred.nrows();
+    let decomposition = centred
+        .self_adjoint_eigen(Side::Lower)
+        .map_err(|error| PcaError::Eigen(format!("{error:?}")))?;
+    let all_vectors = decomposition.U();
+    let all_values = decomposition.S().column_vector();
+    // faer sorts ascending: the k-th strongest is column m - 1 - k.
+    let rank = (0..m).filter(|&k| all_values[k] > floor).count();
+    if rank < n {
+        return Err(PcaError::RankDeficient { rank, requested: n });
+    }
+    let values = (0..n).map(|k| all_values[m - 1 - k]).collect();
+    let vectors = Mat::from_fn(m, n, |i, k| all_vectors[(i, m - 1 - k)]);
+    Ok((values, vectors))
+}
+
+/// Frames from which the strongest components are found by subspace
+/// iteration: a full decomposition costs about M^3 (0.8 s at 2158 frames,
+/// 5 s at 4000), the iteration about M^2 per step. Below this the full
+/// decomposition is cheap, and exact.
+pub const SUBSPACE_MIN_FRAMES: usize = 1200;
+/// Steps of subspace iteration before falling back to the full
+/// decomposition.
+const SUBSPACE_MAX_STEPS: usize = 40;
+/// Converged when every wanted pair's residual `|G v - theta v|` is at most
+/// this fraction of the strongest `theta`. Relative to the strongest, not
+/// to its own: a weak component inside a cluster of nearly equal
+/// eigenvalues has no one direction to converge to (any orthonormal basis
+/// of the cluster serves, as a full decomposition's choice would), while
+/// its residual against the strongest still bounds the variance it misses.
+const SUBSPACE_TOLERANCE: f64 = 1e-7;
+
+/// The `n` strongest eigenpairs of `centred` (as
+/// [`strongest_by_full_decomposition`]) by subspace iteration with
+/// Rayleigh-Ritz on `2n` vectors from a seeded start; `None` below
+/// [`SUBSPACE_MIN_FRAMES`] or when it has not converged in
+/// [`SUBSPACE_MAX_STEPS`]. Rayleigh-Ritz makes the returned vectors exactly
+/// orthonormal and `V^T G V` diagonal, so components and scores are
+/// consistent whatever the residual.
+fn strongest_by_subspace(centred: &Mat<f64>, n: usize) -> Option<(Vec<f64>, Mat<f64>)> {
+    use rand::{Rng, SeedableRng};
+    let m = centred.nrows();
+    let width = (2 * n).max(n + 16);
+    if m < SUBSPACE_MIN_FRAMES || width >= m / 2 {
+        return None;
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed_5ab5_9ace);
+    let start = Mat::from_fn(m, width, |_, _| rng.random_range(-1.0..1.0f64));
+    let times = |block: MatRef<'_, f64>| {
+        let mut product = Mat::<f64>::zeros(m, block.ncols());
+        matmul(
+            product.as_mut(),
+            Accum::Replace,
+            centred.as_ref(),
+            block,
+            1.0,
+            Par::rayon(0),
+        );
+        product
+    };
+    let mut basis = times(start.as_ref()).qr().compute_thin_Q();
+    for _ in 0..SUBSPACE_MAX_STEPS {
+        let image = times(basis.as_ref());
+        // Rayleigh-Ritz on the span of `basis`.
+        let mut projected = Mat::<f64>::zeros(width, width);
+        matmul(
+            projected.as_mut(),
+            Accum::Replace,
+            basis.transpose(),
+            image.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        let symmetric = Mat::from_fn(width, width, |i, j| {
+            0.5 * (projected[(i, j)] + projected[(j, i)])
+        });
+        let small = symmetric.self_adjoint_eigen(Side::Lower).ok()?;
+        let ritz = small.U();
+        let thetas = small.S().column_vector();
+        let strongest = Mat::from_fn(width, n, |i, k| ritz[(i, width - 1 - k)]);
+        let values: Vec<f64> = (0..n).map(|k| thetas[width - 1 - k]).collect();
+        let mut vectors = Mat::<f64>::zeros(m, n);
+        matmul(
+            vectors.as_mut(),
+            Accum::Replace,
+            basis.as_ref(),
+            strongest.as_ref(),
+            1.0,
+            Par::rayon(0),
+        );
+        let mut mapped = Mat::<f64>::zeros(m, n);
+        matmul(
+            mapped.as_mut(),
+            Accum::Replace,
+            image.as_ref(),
+            strongest.as_ref(),
+            1.0,
+            Par::rayon(0),
+        );
+        let scale = values[0].abs().max(f64::MIN_POSITIVE);
+        let converged = (0..n).all(|k| {
+            let residual: f64 = (0..m)
+                .map(|i| (mapped[(i, k)] - values[k] * vectors[(i, k)]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            residual <= SUBSPACE_TOLERANCE * scale
+        });
+        if converged {
+            return Some((values, vectors));
+        }
+        basis = image.qr().compute_thin_Q();
+    }
+    None
 }
 
 /// `Gc = G - r 1^T / M - 1 r^T / M + s / M^2`, exact in i128 (as

@@ -175,3 +175,48 @@ fn bad_input_gives_typed_errors() {
         PcaError::RankDeficient { rank: 0, .. }
     ));
 }
+
+#[test]
+fn subspace_iteration_finds_the_full_decompositions_strongest_pairs() {
+    // Enough frames for the subspace path; 3 planted directions over
+    // noise, and 8 components asked (5 of them in the noise).
+    let (frames, _) = planted(SUBSPACE_MIN_FRAMES + 100, 700);
+    let rows = as_rows(&frames);
+    let centred = centre_gram(&crate::gram::gram_u8(&rows), rows.len());
+    let n = 8;
+    let (values, vectors) = strongest_by_subspace(&centred, n).expect("converges");
+    let (exact_values, exact_vectors) = strongest_by_full_decomposition(&centred, n, 0.0).unwrap();
+    for k in 0..n {
+        let relative = (values[k] - exact_values[k]).abs() / exact_values[0];
+        assert!(
+            relative < 1e-7,
+            "eigenvalue {k}: {} vs {}",
+            values[k],
+            exact_values[k]
+        );
+    }
+    // What the components explain is what the full decomposition's explain.
+    let (found, exact) = (values.iter().sum::<f64>(), exact_values.iter().sum::<f64>());
+    assert!((exact - found) / exact < 1e-8, "{found} vs {exact}");
+    // The planted directions stand well apart: the same vectors (up to
+    // sign); all vectors are orthonormal.
+    for k in 0..3 {
+        let dot: f64 = (0..rows.len())
+            .map(|i| vectors[(i, k)] * exact_vectors[(i, k)])
+            .sum();
+        assert!(dot.abs() > 1.0 - 1e-9, "vector {k}: |dot| {}", dot.abs());
+    }
+    for a in 0..n {
+        for b in 0..n {
+            let dot: f64 = (0..rows.len())
+                .map(|i| vectors[(i, a)] * vectors[(i, b)])
+                .sum();
+            let expected = if a == b { 1.0 } else { 0.0 };
+            assert!((dot - expected).abs() < 1e-9, "({a}, {b}): {dot}");
+        }
+    }
+    // Below the threshold the full decomposition is used.
+    let few = as_rows(&frames[..SUBSPACE_MIN_FRAMES - 1]);
+    let small = centre_gram(&crate::gram::gram_u8(&few), few.len());
+    assert!(strongest_by_subspace(&small, n).is_none());
+}

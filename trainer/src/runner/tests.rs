@@ -411,7 +411,7 @@ async fn a_retrain_starts_from_the_model_of_fewer_episodes_and_a_damaged_one_is_
     let store = Store::open(dir.path()).await.unwrap();
     store_two_demos(&store, &cell("cell-a")).await;
     let queue = JobQueue::new(store.pool().clone());
-    let memory = Arc::default();
+    let memory: Arc<JobMemory> = Arc::default();
     // Runs a job on these episodes through the queue; the message with
     // which its PCA phase begins, and its result.
     let run = async |episodes: Vec<u64>| {
@@ -432,6 +432,9 @@ async fn a_retrain_starts_from_the_model_of_fewer_episodes_and_a_damaged_one_is_
     };
     let (first, message, first_result) = run(vec![1]).await;
     assert!(message.ends_with("BPM from random weights"), "{message}");
+    // The trainer kept the first episode's Gram block for the next job.
+    let kept = memory.gram.lock().unwrap().bytes();
+    assert_eq!(kept, 30 * 30 * size_of::<i64>());
     let (_, message, _) = run(vec![1, 2]).await;
     assert!(
         message.ends_with(&format!("BPM from job {}'s network", first.0)),
