@@ -246,14 +246,14 @@ impl Scanner {
         let mut last_list: Option<Instant> = None;
         let mut last_announce = Instant::now();
         while !self.shutdown.is_cancelled() {
-            self.apply_commits()?;
+            let held_but_open = self.apply_commits()?;
             if last_list.is_none_or(|at| at.elapsed() >= LIST_INTERVAL) {
                 self.list()?;
                 last_list = Some(Instant::now());
             }
             let ended = self.publish_new_records()?;
             let completed = self.newly_complete();
-            if ended || completed || last_announce.elapsed() >= ANNOUNCE_INTERVAL {
+            if ended || completed || held_but_open || last_announce.elapsed() >= ANNOUNCE_INTERVAL {
                 self.announce()?;
                 last_announce = Instant::now();
             }
@@ -262,13 +262,22 @@ impl Scanner {
         Ok(())
     }
 
-    fn apply_commits(&self) -> Result<(), UploadError> {
+    /// Applies the trainer's commits; whether one says the trainer holds
+    /// every record of a complete episode but has not completed it (the
+    /// digest's announcement came before its last records): announcing
+    /// again at once lets it complete now rather than at the next
+    /// [`ANNOUNCE_INTERVAL`].
+    fn apply_commits(&self) -> Result<bool, UploadError> {
+        let mut announce = false;
         while let Ok(commit) = self.commits.try_recv() {
             let mut episodes = self.episodes.lock().expect("episode lock");
             let Some(tracked) = episodes.get_mut(&commit.episode) else {
                 continue;
             };
             tracked.committed = tracked.committed.max(commit.committed_records);
+            announce |= !commit.complete
+                && commit.committed_records >= tracked.log.len()
+                && tracked.log.complete();
             if commit.complete && tracked.log.complete() {
                 self.config
                     .spool
@@ -279,7 +288,7 @@ impl Scanner {
                     .fetch_add(1, Ordering::Relaxed);
             }
         }
-        Ok(())
+        Ok(announce)
     }
 
     /// Starts following episodes not yet confirmed; what they already

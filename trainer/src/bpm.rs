@@ -233,6 +233,73 @@ fn accumulate_sample(
     squared_error
 }
 
+/// [`accumulate_sample`] for exactly `H` hidden units, the same arithmetic
+/// in the same order (so the same bits), with the hidden activations and
+/// deltas in fixed-size arrays the compiler keeps in vector registers
+/// instead of reloading and storing them for every input.
+#[inline(always)]
+fn accumulate_sample_fixed<const H: usize>(
+    weights: &Weights,
+    input: &[f32],
+    target: &[f32],
+    gradient: &mut Weights,
+) -> f32 {
+    let bias: &[f32; H] = weights.hidden_bias[..H].try_into().expect("H hidden units");
+    let mut hidden = *bias;
+    for (&x, row) in input.iter().zip(weights.input_hidden.chunks_exact(H)) {
+        let row: &[f32; H] = row.try_into().expect("rows of H");
+        for j in 0..H {
+            hidden[j] += x * row[j];
+        }
+    }
+    for h in hidden.iter_mut() {
+        *h = sigmoid(*h);
+    }
+    let mut squared_error = 0.0;
+    let mut delta = [0f32; H];
+    let mut errors = [0f32; 8];
+    let outputs = weights.outputs;
+    for o in 0..outputs {
+        let row: &[f32; H] = weights.hidden_output[o * H..(o + 1) * H]
+            .try_into()
+            .expect("rows of H");
+        let mut out = weights.output_bias[o];
+        for j in 0..H {
+            out += row[j] * hidden[j];
+        }
+        let error = out - target[o];
+        errors[o] = error;
+        squared_error += error * error;
+    }
+    for o in 0..outputs {
+        let error = errors[o];
+        gradient.output_bias[o] += error;
+        let row: &[f32; H] = weights.hidden_output[o * H..(o + 1) * H]
+            .try_into()
+            .expect("rows of H");
+        let gradient_row: &mut [f32; H] = (&mut gradient.hidden_output[o * H..(o + 1) * H])
+            .try_into()
+            .expect("rows of H");
+        for j in 0..H {
+            gradient_row[j] += error * hidden[j];
+            delta[j] += error * row[j];
+        }
+    }
+    for j in 0..H {
+        delta[j] *= hidden[j] * (1.0 - hidden[j]);
+    }
+    for j in 0..H {
+        gradient.hidden_bias[j] += delta[j];
+    }
+    for (&x, gradient_row) in input.iter().zip(gradient.input_hidden.chunks_exact_mut(H)) {
+        let gradient_row: &mut [f32; H] = gradient_row.try_into().expect("rows of H");
+        for j in 0..H {
+            gradient_row[j] += x * delta[j];
+        }
+    }
+    squared_error
+}
+
 /// Everything one descent updates: weights, their velocities (momentum),
 /// the gradient being accumulated and per-sample scratch.
 struct Descent {
@@ -258,9 +325,35 @@ impl Descent {
     }
 
     /// Squared error of one sample, its gradient added to `gradient`.
+    /// Inlined into the epoch so that it is compiled with the epoch's
+    /// vector unit (a target feature does not reach a called function).
+    /// The paper's 50 hidden units and the tests' 8 have a fixed-size
+    /// kernel (the same bits as the general one).
+    #[inline(always)]
     fn sample(&mut self, set: &TrainingSet, sample: usize) -> f32 {
         let input = &set.inputs[sample * set.input_width..(sample + 1) * set.input_width];
         let target = &set.targets[sample * set.target_width..(sample + 1) * set.target_width];
+        if self.weights.outputs <= 8 {
+            match self.weights.hidden {
+                50 => {
+                    return accumulate_sample_fixed::<50>(
+                        &self.weights,
+                        input,
+                        target,
+                        &mut self.gradient,
+                    );
+                }
+                8 => {
+                    return accumulate_sample_fixed::<8>(
+                        &self.weights,
+                        input,
+                        target,
+                        &mut self.gradient,
+                    );
+                }
+                _ => {}
+            }
+        }
         accumulate_sample(
             &self.weights,
             input,

@@ -423,3 +423,34 @@ fn a_warm_start_from_the_solution_needs_far_fewer_epochs() {
         cold.final_residual
     );
 }
+
+#[test]
+fn the_fixed_size_kernels_give_the_general_kernels_bits() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    for hidden in [8, 50] {
+        let mut weights = Weights::initial(52, hidden, 2, &mut rng);
+        weights
+            .hidden_bias
+            .iter_mut()
+            .for_each(|b| *b = rng.random_range(-0.5..0.5));
+        let input: Vec<f32> = (0..52).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let target = [0.3f32, -0.7];
+        let mut general = Weights::zeros(52, hidden, 2);
+        let mut scratch = Activations {
+            hidden: vec![0.0; hidden],
+            delta: vec![0.0; hidden],
+            output: vec![0.0; 2],
+        };
+        let mut fixed = Weights::zeros(52, hidden, 2);
+        // Twice, so that the gradients accumulate as over a batch.
+        for _ in 0..2 {
+            let expected = accumulate_sample(&weights, &input, &target, &mut scratch, &mut general);
+            let found = match hidden {
+                8 => accumulate_sample_fixed::<8>(&weights, &input, &target, &mut fixed),
+                _ => accumulate_sample_fixed::<50>(&weights, &input, &target, &mut fixed),
+            };
+            assert_eq!(found.to_bits(), expected.to_bits(), "{hidden} hidden units");
+        }
+        assert_eq!(fixed, general, "{hidden} hidden units");
+    }
+}
