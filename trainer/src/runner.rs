@@ -134,28 +134,44 @@ pub async fn run_job(
     });
     let episodes = resolve_episodes(store, job).await?;
     let image = common_image(&job.spec.cell, &episodes)?;
-    let mut loaded = Vec::with_capacity(episodes.len());
-    for (index, episode) in episodes.iter().enumerate() {
-        if stop.is_cancelled() {
-            return Err(JobError::Cancelled);
+    // Each episode is read while the one before it is checked, and the
+    // earlier model to start BPM from is read beside them.
+    let loading = async {
+        let read = |episode: u64| {
+            let (store, cell) = (store.clone(), job.spec.cell.clone());
+            tokio::spawn(async move { store.read_steps(&cell, episode).await })
+        };
+        let mut next = episodes.first().map(|episode| read(episode.episode));
+        let mut loaded = Vec::with_capacity(episodes.len());
+        for (index, episode) in episodes.iter().enumerate() {
+            let current = next.take().expect("a read per episode");
+            next = episodes.get(index + 1).map(|after| read(after.episode));
+            let steps = match current.await {
+                Ok(steps) => steps?,
+                Err(join) => return Err(JobError::Panicked(join.to_string())),
+            };
+            if stop.is_cancelled() {
+                return Err(JobError::Cancelled);
+            }
+            check_steps(&job.spec.cell, episode.episode, image, &steps)?;
+            loaded.push(steps);
+            let fraction = LOADING_END * (index + 1) as f32 / episodes.len() as f32;
+            reporter.report(JobPhase::Loading, fraction, |p| {
+                p.message = Some(format!(
+                    "episode {} loaded ({} of {})",
+                    episode.episode,
+                    index + 1,
+                    episodes.len()
+                ));
+            });
         }
-        let steps = store.read_steps(&job.spec.cell, episode.episode).await?;
-        check_steps(&job.spec.cell, episode.episode, image, &steps)?;
-        loaded.push(steps);
-        let fraction = LOADING_END * (index + 1) as f32 / episodes.len() as f32;
-        reporter.report(JobPhase::Loading, fraction, |p| {
-            p.message = Some(format!(
-                "episode {} loaded ({} of {})",
-                episode.episode,
-                index + 1,
-                episodes.len()
-            ));
-        });
-    }
+        Ok(loaded)
+    };
+    let (loaded, earlier) = tokio::join!(loading, earlier_model(store, job, &episodes));
+    let loaded = loaded?;
     if stop.is_cancelled() {
         return Err(JobError::Cancelled);
     }
-    let earlier = earlier_model(store, job, &episodes).await;
     let fitting = Fitting {
         reporter,
         image,
@@ -451,11 +467,22 @@ impl Fitting {
             fit_model_reusing(self.image, &demonstrations, &config, reuse, &mut |report| {
                 epochs.on_epoch(report)
             })?;
-        tracing::debug!(
+        let gram = outcome.gram_reuse;
+        let reused_percent = 100.0 * gram.reused_products as f64
+            / (gram.reused_products + gram.computed_products).max(1) as f64;
+        tracing::info!(
             job = self.reporter.job.id.0,
-            reused = outcome.gram_reuse.reused_products,
-            computed = outcome.gram_reuse.computed_products,
-            "Gram products"
+            "fitted {frames} frames: PCA {:.2} s (Gram {:.2} s, {reused_percent:.0} % of it kept from earlier jobs; eigen {:.2} s; back-projection {:.2} s), BPM {:.2} s, {} epochs{}",
+            outcome.pca_timings.total_s,
+            outcome.pca_timings.gram_s,
+            outcome.pca_timings.eigen_s,
+            outcome.pca_timings.backproject_s,
+            outcome.bpm.seconds,
+            outcome.bpm.epochs,
+            match (&self.earlier, outcome.warm_started) {
+                (Some((id, _)), true) => format!(" from job {}'s network", id.0),
+                _ => String::new(),
+            }
         );
         drop(demonstrations);
         if outcome.bpm.stop_reason == StopReason::Cancelled || self.stop.is_cancelled() {
