@@ -160,6 +160,17 @@ fn the_retrain_benchmark_times_a_demonstration_to_its_version_on_the_cell() {
     for part in ["fit_s", "publish_s", "rollout_s"] {
         assert!(latency[part].as_f64().unwrap() > 0.0, "{part}: {latency}");
     }
+    // PCA and BPM are parts of the fit.
+    let (pca, bpm) = (
+        run["pca_s"].as_f64().unwrap(),
+        run["bpm_s"].as_f64().unwrap(),
+    );
+    assert!(pca > 0.0 && bpm > 0.0, "{run}");
+    assert!(
+        pca + bpm <= latency["fit_s"].as_f64().unwrap() + 0.01,
+        "{run}"
+    );
+    assert!(run["epochs"].as_u64().unwrap() >= 1, "{run}");
 }
 
 #[test]

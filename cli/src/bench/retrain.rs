@@ -75,6 +75,11 @@ pub struct RetrainRun {
     /// From the demonstration's end to the canary running the version, s.
     pub total_s: f64,
     pub latency: RetrainLatency,
+    /// Of the fit: PCA and BPM, s, and BPM's epochs (the rest is reading
+    /// the episodes and writing the model).
+    pub pca_s: f64,
+    pub bpm_s: f64,
+    pub epochs: u32,
 }
 
 pub fn run(args: &RetrainArgs) -> Result<()> {
@@ -172,7 +177,19 @@ async fn measure(args: &RetrainArgs) -> Result<RetrainReport> {
         let active_unix_ms = deploy(&version).await?;
         let total_s = active_unix_ms.saturating_sub(ended_unix_ms) as f64 / 1000.0;
         let latency = retrain_latency(&trainer, &version, ended_unix_ms, active_unix_ms).await?;
+        let job = version
+            .lineage
+            .job
+            .with_context(|| format!("{} names no trainer job", version.model))?;
+        let fitted = trainer
+            .status(job)
+            .await?
+            .result
+            .with_context(|| format!("trainer job {} has no result", job.0))?;
         runs.push(RetrainRun {
+            pca_s: fitted.pca_seconds,
+            bpm_s: fitted.bpm_seconds,
+            epochs: fitted.epochs,
             version: version.model.to_string(),
             episodes: version.lineage.episodes.len(),
             frames: version.lineage.metrics.as_ref().map_or(0, |m| m.frames),
@@ -200,24 +217,41 @@ fn print_report(report: &RetrainReport) {
         report.demos_before
     );
     println!(
-        "  {:<8}  {:>8}  {:>6}  {:>7}  {:>6}  {:>6}  {:>8}  {:>8}  {:>6}",
-        "version", "episodes", "frames", "stream", "queue", "fit", "publish", "rollout", "all"
+        "  {:<8}  {:>8}  {:>6}  {:>7}  {:>6}  {:>6}  {:>5}  {:>5}  {:>6}  {:>8}  {:>8}  {:>6}",
+        "version",
+        "episodes",
+        "frames",
+        "stream",
+        "queue",
+        "fit",
+        "PCA",
+        "BPM",
+        "epochs",
+        "publish",
+        "rollout",
+        "all"
     );
     for run in &report.runs {
         let l = &run.latency;
         println!(
-            "  {:<8}  {:>8}  {:>6}  {:>7.2}  {:>6.2}  {:>6.2}  {:>8.2}  {:>8.2}  {:>6.2}",
+            "  {:<8}  {:>8}  {:>6}  {:>7.2}  {:>6.2}  {:>6.2}  {:>5.2}  {:>5.2}  {:>6}  {:>8.2}  {:>8.2}  {:>6.2}",
             run.version,
             run.episodes,
             run.frames,
             l.stream_s,
             l.queue_s,
             l.fit_s,
+            run.pca_s,
+            run.bpm_s,
+            run.epochs,
             l.publish_s,
             l.rollout_s,
             run.total_s
         );
     }
+    println!(
+        "  (PCA and BPM are parts of the fit; the rest of it reads the episodes and writes the model)"
+    );
     println!(
         "median {:.2} s, worst {:.2} s over {} runs",
         report.median_s,
