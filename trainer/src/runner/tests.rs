@@ -163,6 +163,22 @@ fn job(spec: JobSpec) -> Job {
     }
 }
 
+/// Runs `job` with nothing kept from earlier jobs and no cancellation.
+async fn run_alone(
+    store: &Store,
+    job: &Job,
+    progress: impl Fn(JobProgress) + Send + Sync + 'static,
+) -> Result<JobResult, JobError> {
+    run_job(
+        store,
+        job,
+        &Arc::default(),
+        progress,
+        CancellationToken::new(),
+    )
+    .await
+}
+
 fn models(store: &Store) -> Vec<String> {
     let mut names: Vec<String> = std::fs::read_dir(store.models_dir())
         .unwrap()
@@ -183,15 +199,7 @@ async fn a_job_fits_stored_demonstrations_into_a_matching_artifact() {
         ..tiny_spec("cell-a")
     };
     let (sink, mut receiver) = progress_channel();
-    let result = run_job(
-        &store,
-        &job(spec),
-        &Arc::default(),
-        sink,
-        CancellationToken::new(),
-    )
-    .await
-    .unwrap();
+    let result = run_alone(&store, &job(spec), sink).await.unwrap();
 
     assert_eq!(result.episodes, [2, 1]);
     assert_eq!((result.frames, result.training_images), (70, 70));
@@ -245,15 +253,9 @@ async fn without_a_list_every_complete_demonstration_of_the_task_is_fitted() {
     store_demo(&store, &a, &push(), 4, TINY, 20, false).await;
     store_demo(&store, &cell("cell-b"), &push(), 5, TINY, 20, true).await;
     let (sink, _receiver) = progress_channel();
-    let result = run_job(
-        &store,
-        &job(tiny_spec("cell-a")),
-        &Arc::default(),
-        sink,
-        CancellationToken::new(),
-    )
-    .await
-    .unwrap();
+    let result = run_alone(&store, &job(tiny_spec("cell-a")), sink)
+        .await
+        .unwrap();
     assert_eq!(result.episodes, [1, 2]);
 }
 
@@ -279,15 +281,7 @@ async fn missing_incomplete_or_mismatched_episodes_are_refused_by_name() {
                 ..tiny_spec(cell_name)
             };
             let (sink, _receiver) = progress_channel();
-            run_job(
-                &store,
-                &job(spec),
-                &Arc::default(),
-                sink,
-                CancellationToken::new(),
-            )
-            .await
-            .unwrap_err()
+            run_alone(&store, &job(spec), sink).await.unwrap_err()
         }
     };
     let missing = run(Some(vec![1, 9]), "cell-a").await;
@@ -364,16 +358,7 @@ async fn dropping_a_running_job_stops_its_fitting_thread() {
     let (sink, mut receiver) = progress_channel();
     let running = tokio::spawn({
         let store = store.clone();
-        async move {
-            run_job(
-                &store,
-                &job(endless_spec("cell-a")),
-                &Arc::default(),
-                sink,
-                CancellationToken::new(),
-            )
-            .await
-        }
+        async move { run_alone(&store, &job(endless_spec("cell-a")), sink).await }
     });
     first_report(&mut receiver, |p| p.phase == JobPhase::Bpm).await;
     running.abort();
