@@ -95,6 +95,10 @@ pub struct BpmOutcome {
     pub stop_reason: StopReason,
     /// Wall-clock seconds.
     pub seconds: f64,
+    /// Started from the [`WarmStart`] given; `false` without one, or when
+    /// it did not fit (its shape, or non-finite carried weights), in which
+    /// case training started from random weights instead.
+    pub warm_started: bool,
 }
 
 /// Weights in training layout: the input-to-hidden matrix is stored
@@ -602,15 +606,21 @@ pub fn train_from(
     } = standardise_set(set);
     let hidden = params.hidden as usize;
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
-    let initial = match warm {
-        Some(warm) => carried_over(
+    let carried = warm.map(|warm| {
+        carried_over(
             &warm,
             hidden,
             set.target_width,
             (&input_mean, &input_scale),
             (&target_mean, &target_deviation_inverse),
-        )?,
-        None => Weights::initial(set.input_width, hidden, set.target_width, &mut rng),
+        )
+    });
+    // A start that does not fit costs the time it would have saved, never
+    // the fit.
+    let warm_started = matches!(carried, Some(Ok(_)));
+    let initial = match carried {
+        Some(Ok(weights)) => weights,
+        _ => Weights::initial(set.input_width, hidden, set.target_width, &mut rng),
     };
     let (weights, history, stop_reason) =
         descend(&scaled, params, initial, &mut rng, started, on_epoch)?;
@@ -631,6 +641,7 @@ pub fn train_from(
         final_residual,
         stop_reason,
         seconds: started.elapsed().as_secs_f64(),
+        warm_started,
     })
 }
 

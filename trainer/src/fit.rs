@@ -188,7 +188,8 @@ pub struct FitOutcome {
     pub training_set: TrainingSet,
     /// How much of the Gram matrix came from earlier fits.
     pub gram_reuse: GramReuse,
-    /// Whether BPM started from [`Reuse::warm_start`]'s network.
+    /// Whether BPM started from [`Reuse::warm_start`]'s network (not when
+    /// it was fitted another way or did not carry over).
     pub warm_started: bool,
 }
 
@@ -281,7 +282,7 @@ pub fn fit_model_reusing(
             input_offset: offset,
         });
     let outcome = bpm::train_from(&set, &config.bpm, warm, on_epoch)?;
-    let warm_started = carried.is_some();
+    let warm_started = outcome.warm_started;
 
     // One goal per demonstration and training image of its last view: the
     // captured view, and under diversification each gamma's copy too, so

@@ -481,7 +481,11 @@ impl Fitting {
             outcome.bpm.epochs,
             match (&self.earlier, outcome.warm_started) {
                 (Some((id, _)), true) => format!(" from job {}'s network", id.0),
-                _ => String::new(),
+                (Some((id, _)), false) => format!(
+                    " from random weights (job {}'s network was fitted another way or did not carry over)",
+                    id.0
+                ),
+                (None, _) => String::new(),
             }
         );
         drop(demonstrations);

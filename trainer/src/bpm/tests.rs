@@ -385,13 +385,25 @@ fn a_carried_over_network_computes_the_same_function_in_the_new_inputs() {
             );
         }
     }
-    // A shape that does not fit is refused, not guessed at.
+    // A shape that does not fit is refused, not guessed at, and training
+    // starts from random weights instead: the same as without a start.
     let short = WarmStart {
         input_map: &map[..3],
         ..warm
     };
-    let error = train_from(&new_set, &params, Some(short), &mut quiet).unwrap_err();
+    let error = carried_over(
+        &short,
+        8,
+        2,
+        (&standardised.input_mean, &standardised.input_scale),
+        (&standardised.target_mean, &standardised.target_scale),
+    )
+    .unwrap_err();
     assert!(error.to_string().contains("input map"), "{error}");
+    let refused = train_from(&new_set, &params, Some(short), &mut quiet).unwrap();
+    let fresh = train(&new_set, &params, &mut quiet).unwrap();
+    assert!(!refused.warm_started && !fresh.warm_started);
+    assert_eq!(refused.network, fresh.network);
 }
 
 #[test]
@@ -409,6 +421,7 @@ fn a_warm_start_from_the_solution_needs_far_fewer_epochs() {
         input_offset: &[0.0, 0.0],
     };
     let again = train_from(&set, &params, Some(warm), &mut quiet).unwrap();
+    assert!(again.warm_started);
     assert_eq!(again.stop_reason, StopReason::Converged);
     assert!(
         again.epochs < cold.epochs / 4,
