@@ -40,6 +40,7 @@ use vtp_edge::takeover::PlayedModel;
 use vtp_edge::teach::TeachConfig;
 use vtp_proto::Model;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
+use vtp_proto::jobs::JobStatus;
 use vtp_proto::registry::{ModelVersion, RolloutId, RolloutStrategy, VersionInfo};
 use vtp_registry::client::RegistryClient;
 use vtp_sim::lamps::Lamps;
@@ -405,7 +406,13 @@ impl Loop<'_> {
         active_unix_ms: u64,
     ) -> Result<RetrainLatency> {
         let trainer = self.services.trainer_client()?;
-        retrain_latency(&trainer, version, ended_unix_ms, active_unix_ms).await
+        let status = retraining_job(&trainer, version).await?;
+        Ok(retrain_latency(
+            &status,
+            version,
+            ended_unix_ms,
+            active_unix_ms,
+        ))
     }
 
     /// Stops the last rollout if it still holds the cells (a canary that
@@ -603,23 +610,31 @@ pub(crate) async fn published_with(
     })
 }
 
-/// Where the time from `ended_unix_ms` (the end of the episode `version`
-/// was retrained on) to `active_unix_ms` (the cell running `version`)
-/// went, by the job's and the version's own times.
-pub(crate) async fn retrain_latency(
+/// The trainer's job that fitted `version`, as the trainer holds it now.
+pub(crate) async fn retraining_job(
     trainer: &TrainerClient,
     version: &VersionInfo,
-    ended_unix_ms: u64,
-    active_unix_ms: u64,
-) -> Result<RetrainLatency> {
+) -> Result<JobStatus> {
     let job = version
         .lineage
         .job
         .with_context(|| format!("{} names no trainer job", version.model))?;
-    let status = trainer.status(job).await?;
+    Ok(trainer.status(job).await?)
+}
+
+/// Where the time from `ended_unix_ms` (the end of the episode `version`
+/// was retrained on) to `active_unix_ms` (the cell running `version`)
+/// went, by the job's (`status`, [`retraining_job`]) and the version's own
+/// times.
+pub(crate) fn retrain_latency(
+    status: &JobStatus,
+    version: &VersionInfo,
+    ended_unix_ms: u64,
+    active_unix_ms: u64,
+) -> RetrainLatency {
     let started = status.started_unix_ms.unwrap_or(status.submitted_unix_ms);
     let finished = status.finished_unix_ms.unwrap_or(started);
-    Ok(latency_parts(
+    latency_parts(
         ended_unix_ms,
         [
             status.submitted_unix_ms,
@@ -628,7 +643,7 @@ pub(crate) async fn retrain_latency(
             version.created_unix_ms,
         ],
         active_unix_ms,
-    ))
+    )
 }
 
 /// The parts of the time from `ended_unix_ms` to `active_unix_ms`, split

@@ -358,9 +358,9 @@ impl Scanner {
     /// announcement (so the one with its digest is due).
     fn newly_complete(&self) -> bool {
         let episodes = self.episodes.lock().expect("episode lock");
-        episodes.values().any(|tracked| {
-            tracked.log.ended() && !tracked.announced_complete && tracked.log.complete()
-        })
+        episodes
+            .values()
+            .any(|tracked| !tracked.announced_complete && tracked.log.complete())
     }
 
     fn announce(&self) -> Result<(), UploadError> {

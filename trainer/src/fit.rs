@@ -204,8 +204,9 @@ pub fn fit_model(
     fit_model_reusing(image, demonstrations, config, Reuse::default(), on_epoch)
 }
 
-/// [`fit_model`] taking what `reuse` offers from earlier fits; the model is
-/// the same as without it.
+/// [`fit_model`] taking what `reuse` offers from earlier fits: kept Gram
+/// blocks give the same model as without them; a warm start gives the
+/// earlier model refined (see [`Reuse::warm_start`]).
 pub fn fit_model_reusing(
     image: ImageSize,
     demonstrations: &[Demonstration<'_>],

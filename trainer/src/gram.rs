@@ -129,6 +129,24 @@ fn cross_u8_with(a: &[&[u8]], b: &[&[u8]], vnni: bool) -> Vec<i64> {
     products
 }
 
+/// The depth slice of `slices[first..first + TILE]`; members past the end
+/// of an edge tile repeat the first slice, and their products are
+/// discarded.
+fn tile_of<'a>(
+    slices: &[&'a [u8]],
+    first: usize,
+    depth: &std::ops::Range<usize>,
+) -> [&'a [u8]; TILE] {
+    std::array::from_fn(|k| {
+        let index = if first + k < slices.len() {
+            first + k
+        } else {
+            0
+        };
+        &slices[index][depth.clone()]
+    })
+}
+
 /// Adds the products of `rows` (one block) with every one of `columns`,
 /// over one depth slice.
 fn accumulate_cross(
@@ -139,21 +157,6 @@ fn accumulate_cross(
     vnni: bool,
 ) {
     let width = columns.len();
-    // Missing members of an edge tile repeat the first and are discarded.
-    fn tile_of<'a>(
-        slices: &[&'a [u8]],
-        first: usize,
-        depth: &std::ops::Range<usize>,
-    ) -> [&'a [u8]; TILE] {
-        std::array::from_fn(|k| {
-            let index = if first + k < slices.len() {
-                first + k
-            } else {
-                0
-            };
-            &slices[index][depth.clone()]
-        })
-    }
     let mut column_tile = 0;
     while column_tile < width {
         let tile_columns = tile_of(columns, column_tile, &depth);
@@ -184,17 +187,14 @@ fn accumulate_block(
 ) {
     let m = rows.len();
     let block_end = (first_row + BLOCK_ROWS).min(m);
-    // Missing rows of an edge tile read row 0 and are discarded.
-    let row_at =
-        |index: usize| -> &[u8] { &rows[if index < m { index } else { 0 }][depth.clone()] };
     let mut column_tile = 0;
     while column_tile < block_end {
-        let columns: [&[u8]; TILE] = std::array::from_fn(|c| row_at(column_tile + c));
+        let columns = tile_of(rows, column_tile, &depth);
         // Tiles start at multiples of TILE, so the first row tile that
         // reaches the diagonal starts at the column tile itself.
         let mut row_tile = first_row.max(column_tile);
         while row_tile < block_end {
-            let tile_rows: [&[u8]; TILE] = std::array::from_fn(|r| row_at(row_tile + r));
+            let tile_rows = tile_of(rows, row_tile, &depth);
             let products = micro_tile(&tile_rows, &columns, vnni);
             for (r, row_products) in products.iter().enumerate() {
                 let i = row_tile + r;

@@ -159,8 +159,6 @@ impl GramCache {
         debug_assert_eq!(groups.iter().map(|g| g.rows).sum::<usize>(), m);
         self.uses += 1;
         let use_now = self.uses;
-        let mut gram = vec![0i64; m * m];
-        let mut reuse = GramReuse::default();
         // Which group pairs are kept, and which are not.
         let mut found: Vec<(usize, usize, Arc<[i64]>, bool)> = Vec::new();
         let mut unkept: Vec<(usize, usize)> = Vec::new();
@@ -172,6 +170,20 @@ impl GramCache {
                 }
             }
         }
+        let missing = covering_groups(groups.len(), unkept);
+        if missing.len() == groups.len() {
+            // Every group has a pair to compute: the triangle of the whole
+            // is cheapest, and what is kept is not copied first.
+            let gram = gram_u8(rows);
+            self.keep(&gram, m, groups, use_now);
+            let computed = GramReuse {
+                reused_products: 0,
+                computed_products: m * (m + 1) / 2,
+            };
+            return (gram, computed);
+        }
+        let mut gram = vec![0i64; m * m];
+        let mut reuse = GramReuse::default();
         for (a, b, products, swapped) in &found {
             let (first, second) = (&groups[*a], &groups[*b]);
             for i in 0..first.rows {
@@ -188,15 +200,7 @@ impl GramCache {
             }
             reuse.reused_products += first.rows * second.rows;
         }
-        let missing = covering_groups(groups.len(), unkept);
-        if missing.len() == groups.len() {
-            // Nothing to reuse: the triangle of the whole is cheapest.
-            gram = gram_u8(rows);
-            reuse = GramReuse {
-                reused_products: 0,
-                computed_products: m * (m + 1) / 2,
-            };
-        } else if !missing.is_empty() {
+        if !missing.is_empty() {
             // The rows of every group with a missing pair, against all rows.
             let missing_rows: Vec<usize> = missing
                 .iter()
@@ -212,8 +216,6 @@ impl GramCache {
                 }
             }
             reuse.computed_products += left.len() * m;
-        }
-        if !missing.is_empty() {
             self.keep(&gram, m, groups, use_now);
         }
         (gram, reuse)

@@ -143,7 +143,7 @@ pub fn fit_with_gram(
     let floor = RANK_TOLERANCE * total_gram_variance.max(f64::MIN_POSITIVE);
     let (values, vectors) = match strongest_by_subspace(&centred, n) {
         Some(pairs) => pairs,
-        None => strongest_by_full_decomposition(&centred, n, floor)?,
+        None => strongest_by_full_decomposition(&centred, n)?,
     };
     let rank = values.iter().filter(|&&value| value > floor).count();
     if rank < n {
@@ -153,23 +153,18 @@ pub fn fit_with_gram(
     let mut back_projection = Mat::<f32>::zeros(n, m);
     let mut eigenvalues = Vec::with_capacity(n);
     for k in 0..n {
-        let column = k;
-        let lambda = values[column];
+        let lambda = values[k];
         let largest = (0..m)
-            .max_by(|&a, &b| {
-                vectors[(a, column)]
-                    .abs()
-                    .total_cmp(&vectors[(b, column)].abs())
-            })
+            .max_by(|&a, &b| vectors[(a, k)].abs().total_cmp(&vectors[(b, k)].abs()))
             .expect("m > 0");
-        let sign = if vectors[(largest, column)] < 0.0 {
+        let sign = if vectors[(largest, k)] < 0.0 {
             -1.0
         } else {
             1.0
         };
         let root = lambda.sqrt();
         for i in 0..m {
-            let v = sign * vectors[(i, column)];
+            let v = sign * vectors[(i, k)];
             scores[i * n + k] = (root * v) as f32;
             back_projection[(k, i)] = (v / root) as f32;
         }
@@ -204,11 +199,11 @@ pub fn fit_with_gram(
 
 /// The `n` largest eigenvalues of `centred`, strongest first, and their
 /// unit eigenvectors as the columns of an `M x n` matrix, by faer's full
-/// decomposition; a rank below `n` is an error naming the rank.
+/// decomposition. (The caller counts the rank among them: below `n`, the
+/// count among the strongest `n` is the whole rank.)
 fn strongest_by_full_decomposition(
     centred: &Mat<f64>,
     n: usize,
-    floor: f64,
 ) -> Result<(Vec<f64>, Mat<f64>), PcaError> {
     let m = centred.nrows();
     let decomposition = centred
@@ -217,10 +212,6 @@ fn strongest_by_full_decomposition(
     let all_vectors = decomposition.U();
     let all_values = decomposition.S().column_vector();
     // faer sorts ascending: the k-th strongest is column m - 1 - k.
-    let rank = (0..m).filter(|&k| all_values[k] > floor).count();
-    if rank < n {
-        return Err(PcaError::RankDeficient { rank, requested: n });
-    }
     let values = (0..n).map(|k| all_values[m - 1 - k]).collect();
     let vectors = Mat::from_fn(m, n, |i, k| all_vectors[(i, m - 1 - k)]);
     Ok((values, vectors))

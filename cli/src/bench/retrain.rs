@@ -17,7 +17,7 @@ use crate::demo::fleet::FLEET_MANAGER;
 use crate::demo::services::{TrainerSetup, start_services};
 use crate::demo::{clear_data, teach_one};
 use crate::fleet_wait::{ROLLOUT_LIMIT, rollout_finished, slot_runs};
-use crate::improve::{RetrainLatency, published_with, retrain_latency};
+use crate::improve::{RetrainLatency, published_with, retrain_latency, retraining_job};
 use crate::progress::Bars;
 use anyhow::{Context, Result};
 use serde::Serialize;
@@ -176,16 +176,11 @@ async fn measure(args: &RetrainArgs) -> Result<RetrainReport> {
         let version = published_with(&client, &name, &cell, &[episode]).await?;
         let active_unix_ms = deploy(&version).await?;
         let total_s = active_unix_ms.saturating_sub(ended_unix_ms) as f64 / 1000.0;
-        let latency = retrain_latency(&trainer, &version, ended_unix_ms, active_unix_ms).await?;
-        let job = version
-            .lineage
-            .job
-            .with_context(|| format!("{} names no trainer job", version.model))?;
-        let fitted = trainer
-            .status(job)
-            .await?
+        let job = retraining_job(&trainer, &version).await?;
+        let latency = retrain_latency(&job, &version, ended_unix_ms, active_unix_ms);
+        let fitted = job
             .result
-            .with_context(|| format!("trainer job {} has no result", job.0))?;
+            .with_context(|| format!("trainer job {} has no result", job.id.0))?;
         runs.push(RetrainRun {
             pca_s: fitted.pca_seconds,
             bpm_s: fitted.bpm_seconds,

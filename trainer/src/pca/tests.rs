@@ -185,7 +185,7 @@ fn subspace_iteration_finds_the_full_decompositions_strongest_pairs() {
     let centred = centre_gram(&crate::gram::gram_u8(&rows), rows.len());
     let n = 8;
     let (values, vectors) = strongest_by_subspace(&centred, n).expect("converges");
-    let (exact_values, exact_vectors) = strongest_by_full_decomposition(&centred, n, 0.0).unwrap();
+    let (exact_values, exact_vectors) = strongest_by_full_decomposition(&centred, n).unwrap();
     for k in 0..n {
         let relative = (values[k] - exact_values[k]).abs() / exact_values[0];
         assert!(
