@@ -302,6 +302,9 @@ pub struct ControllerSim {
     state: Arc<Mutex<ControllerState>>,
     /// Notified after every handled packet (see `wait_for_cycles`).
     cycle_signal: Arc<Condvar>,
+    /// The cycles a lockstep cell's camera has asked for (see
+    /// [`ControllerSim::demand_cycles`]).
+    demand: Arc<Demand>,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
     local_addr: SocketAddr,
@@ -309,6 +312,21 @@ pub struct ControllerSim {
 
 /// How often the server thread wakes up to check the timeout and stop flag.
 const POLL: Duration = Duration::from_millis(5);
+
+/// How long a reply is held, at most, once the cycles a lockstep camera
+/// asked for are done: the driver's next packet then waits for the next
+/// frame's demand instead of spinning. Far below the driver's reply
+/// timeout (20 ms), so a driver that is not waiting for a camera (homing,
+/// a stop) still moves, one cycle per hold.
+pub const LOCKSTEP_REPLY_HOLD: Duration = Duration::from_millis(1);
+
+/// The cycles asked for by the camera of a lockstep cell, which is its
+/// clock. `None` until the first demand: a real-time cell never holds.
+#[derive(Default)]
+struct Demand {
+    cycles: Mutex<Option<u64>>,
+    raised: Condvar,
+}
 
 impl ControllerSim {
     /// Binds `address` (port 0 picks a free port) and starts serving.
@@ -321,18 +339,21 @@ impl ControllerSim {
         let local_addr = socket.local_addr()?;
         let state = Arc::new(Mutex::new(ControllerState::new(config)));
         let cycle_signal = Arc::new(Condvar::new());
+        let demand = Arc::new(Demand::default());
         let stop = Arc::new(AtomicBool::new(false));
         let thread = std::thread::Builder::new()
             .name("mxt-controller-sim".into())
             .spawn({
                 let state = Arc::clone(&state);
                 let signal = Arc::clone(&cycle_signal);
+                let demand = Arc::clone(&demand);
                 let stop = Arc::clone(&stop);
-                move || serve(socket, state, signal, stop)
+                move || serve(socket, state, signal, &demand, stop)
             })?;
         Ok(ControllerSim {
             state,
             cycle_signal,
+            demand,
             stop,
             thread: Some(thread),
             local_addr,
@@ -375,6 +396,27 @@ impl ControllerSim {
         state.status.cycles
     }
 
+    /// A lockstep cell's camera needs `cycles` handled packets in all
+    /// before its next frame. From the first demand on, a reply to a
+    /// packet beyond what was asked for is held (up to
+    /// [`LOCKSTEP_REPLY_HOLD`]) until more is asked: a lockstep driver
+    /// sends its next packet as soon as a reply is in, and without this
+    /// the driver and this thread passed packets back and forth for the
+    /// whole of every policy step, a core's worth of work for nothing.
+    /// Where the hand is at a frame does not change: the driver settles on
+    /// a target within the cycles a frame asks for
+    /// (`LOCKSTEP_MAX_ACCEL_MM_S2` in the edge's driver).
+    pub fn demand_cycles(&self, cycles: u64) {
+        let mut demanded = self
+            .demand
+            .cycles
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        *demanded = Some(demanded.map_or(cycles, |earlier| earlier.max(cycles)));
+        drop(demanded);
+        self.demand.raised.notify_all();
+    }
+
     /// The controller's cycle.
     pub fn cycle(&self) -> Duration {
         self.lock().config.cycle
@@ -413,6 +455,7 @@ fn serve(
     socket: UdpSocket,
     state: Arc<Mutex<ControllerState>>,
     signal: Arc<Condvar>,
+    demand: &Demand,
     stop: Arc<AtomicBool>,
 ) {
     // One byte more than a packet, so an over-long datagram shows as such.
@@ -424,14 +467,29 @@ fn serve(
         match received {
             Ok((length, peer)) => {
                 if let Some(reply) = state.receive(&buffer[..length], now) {
+                    let cycles = state.status.cycles;
                     drop(state);
                     signal.notify_all();
+                    hold_while_ahead(demand, cycles);
                     // A lost reply is the client's to notice, as on the wire.
                     let _ = socket.send_to(&reply, peer);
                 }
             }
             Err(_) => state.tick(now),
         }
+    }
+}
+
+/// Holds the reply to packet `cycles` while a lockstep camera has asked
+/// for no more than that, up to [`LOCKSTEP_REPLY_HOLD`].
+fn hold_while_ahead(demand: &Demand, cycles: u64) {
+    let demanded = demand.cycles.lock().unwrap_or_else(PoisonError::into_inner);
+    if demanded.is_some_and(|asked| cycles >= asked) {
+        let _ = demand
+            .raised
+            .wait_timeout_while(demanded, LOCKSTEP_REPLY_HOLD, |asked| {
+                asked.is_some_and(|asked| cycles >= asked)
+            });
     }
 }
 

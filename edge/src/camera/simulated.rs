@@ -100,21 +100,14 @@ impl CameraSource for SimCamera {
             // A frame's worth of cycles after this request at least: the
             // target the loop set since the last frame has then been driven
             // for that long, not for however few cycles the driver happened
-            // to run (it runs ahead of a lockstep loop, as fast as it can),
-            // so the hand in the frame does not depend on the process's
-            // timing.
-            let now = self.controller.status().cycles as f64;
-            self.next_frame_cycle = self.next_frame_cycle.max(now + self.cycles_per_frame);
-            // At least a frame's worth of cycles after this request, so the
-            // target the loop set since the last frame has been driven for
-            // that long (a lockstep driver settles on it in fewer cycles; see
-            // `LOCKSTEP_MAX_ACCEL_MM_S2`), not for however few cycles the
-            // driver, running ahead of the loop as fast as it can, happened to
-            // run: the hand in the frame does not depend on the process's
-            // timing.
+            // to run (between frames it runs on slowly, one cycle per
+            // `LOCKSTEP_REPLY_HOLD`), so the hand in the frame does not
+            // depend on the process's timing.
             let now = self.controller.status().cycles as f64;
             self.next_frame_cycle = self.next_frame_cycle.max(now + self.cycles_per_frame);
             let due = self.next_frame_cycle.ceil() as u64;
+            // The cycles between frames are asked for, not run ahead.
+            self.controller.demand_cycles(due);
             if self.controller.wait_for_cycles(due, self.timeout) < due {
                 return Err(CameraError::Timeout {
                     source_name: self.name().into(),
