@@ -217,14 +217,16 @@ impl Camera {
         } else {
             1.0
         };
-        let mut noise = Noise::new(self.config.seed, frame);
         let gain = EXPOSURE * flicker;
         // Triangular noise on [-a, a] has deviation a / sqrt(6).
         let amplitude = self.config.noise_gray * 6f32.sqrt();
-        for (pixel, &radiance) in out.iter_mut().zip(&self.radiance) {
-            let value = radiance * gain + amplitude * noise.triangular();
-            *pixel = value.round().clamp(0.0, 255.0) as u8;
-        }
+        expose(
+            &self.radiance,
+            gain,
+            amplitude,
+            Noise::new(self.config.seed, frame),
+            out,
+        );
     }
 
     /// Renders a new frame.
@@ -423,6 +425,39 @@ fn fill_polygon(image: &mut [f32], polygon: &[[f32; 2]], shade: f32) {
 }
 
 /// Per-frame sensor noise: xorshift64* seeded by (seed, frame).
+/// Grey levels from radiance: `round(radiance * gain + amplitude * n)`
+/// clamped to 0..=255, with `n` the frame's triangular noise, pixel after
+/// pixel. Four pixels share one draw of the generator (its four pairs of
+/// bytes, in order, as [`Noise::triangular`] hands them out), and the
+/// rounding is written out so the loop vectorises: `f32::round` is a libm
+/// call on baseline x86-64, and was a quarter of the camera's cost.
+fn expose(radiance: &[f32], gain: f32, amplitude: f32, mut noise: Noise, out: &mut [u8]) {
+    debug_assert_eq!(noise.spare_left, 0, "a fresh generator");
+    let whole = out.len() / 4 * 4;
+    let (quads, rest) = out.split_at_mut(whole);
+    for (pixels, radiances) in quads.chunks_exact_mut(4).zip(radiance.chunks_exact(4)) {
+        let mut bytes = noise.draw();
+        for (pixel, &radiance) in pixels.iter_mut().zip(radiances) {
+            let a = (bytes & 0xff) as f32;
+            let b = ((bytes >> 8) & 0xff) as f32;
+            bytes >>= 16;
+            *pixel = grey_level(radiance * gain + amplitude * ((a - b) / 255.0));
+        }
+    }
+    for (pixel, &radiance) in rest.iter_mut().zip(&radiance[whole..]) {
+        *pixel = grey_level(radiance * gain + amplitude * noise.triangular());
+    }
+}
+
+/// `value.round().clamp(0.0, 255.0) as u8` (NaN: 0), without the libm
+/// call: on 0..=255 truncation is exact, and so is the fraction it leaves.
+#[inline(always)]
+fn grey_level(value: f32) -> u8 {
+    let clamped = value.clamp(0.0, 255.0);
+    let whole = clamped as i32;
+    (whole + i32::from(clamped - whole as f32 >= 0.5)) as u8
+}
+
 struct Noise {
     state: u64,
     spare: u64,
@@ -442,13 +477,18 @@ impl Noise {
         }
     }
 
+    /// The generator's next 64 bits (xorshift64*): four pairs of bytes.
+    fn draw(&mut self) -> u64 {
+        self.state ^= self.state >> 12;
+        self.state ^= self.state << 25;
+        self.state ^= self.state >> 27;
+        self.state.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    }
+
     /// Triangular on [-1, 1]: the difference of two uniform bytes.
     fn triangular(&mut self) -> f32 {
         if self.spare_left == 0 {
-            self.state ^= self.state >> 12;
-            self.state ^= self.state << 25;
-            self.state ^= self.state >> 27;
-            self.spare = self.state.wrapping_mul(0x2545_f491_4f6c_dd1d);
+            self.spare = self.draw();
             self.spare_left = 4;
         }
         let a = (self.spare & 0xff) as f32;

@@ -159,3 +159,37 @@ fn flicker_changes_brightness_between_frames() {
     );
     assert!(high - low > 5.0, "{means:?}");
 }
+
+/// The exposure loop gives what one pixel at a time with `f32::round`
+/// gave (the frames every recorded episode and test was made with), on
+/// radiances around every rounding edge, out of range and NaN, with and
+/// without noise, and on a length that is not a multiple of four.
+#[test]
+fn exposure_is_the_per_pixel_rounding_bit_for_bit() {
+    let mut radiance: Vec<f32> = (0..4003)
+        .map(|i| match i % 7 {
+            0 => (i % 300) as f32 / 1.37 - 20.0,
+            1 => (i % 256) as f32 + 0.5,
+            2 => (i % 256) as f32 + 0.49999997,
+            3 => -(i as f32) * 0.25,
+            4 => 1e9,
+            5 => f32::NAN,
+            _ => (i as f32).sqrt() * 9.0,
+        })
+        .collect();
+    radiance.extend([254.5, 255.49, 0.5, -0.5, 0.49999997]);
+    for (gain, amplitude) in [(1.0, 0.0), (0.93, 2.0 * 6f32.sqrt()), (1.7, 40.0)] {
+        let mut reference = Noise::new(7, 3);
+        let expected: Vec<u8> = radiance
+            .iter()
+            .map(|&r| {
+                (r * gain + amplitude * reference.triangular())
+                    .round()
+                    .clamp(0.0, 255.0) as u8
+            })
+            .collect();
+        let mut out = vec![0u8; radiance.len()];
+        expose(&radiance, gain, amplitude, Noise::new(7, 3), &mut out);
+        assert_eq!(out, expected, "gain {gain}, amplitude {amplitude}");
+    }
+}
