@@ -40,7 +40,8 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use targets::Target;
 use vtp_edge::evaluation::{
-    Evaluation, EvaluationConfig, StartPose, evaluate_model, evaluate_replay,
+    Evaluation, EvaluationConfig, StartPose, TimedEvaluation, evaluate_all, evaluate_model,
+    evaluate_replay,
 };
 use vtp_edge::scenario;
 use vtp_edge::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig};
@@ -375,16 +376,29 @@ async fn roll_out_first(
     Ok(v1)
 }
 
+/// How the demo plays a model under `lamps`: lockstep, one seed for all.
+fn playback_config(lamps: LampsName) -> EvaluationConfig {
+    EvaluationConfig::lockstep(scenario::GOAL, lamps.lamps(), PLAYBACK_SEED)
+}
+
 /// Plays `model` from `start` on a fresh simulated cell under `lamps`.
 async fn play(model: Arc<Model>, start: StartPose, lamps: LampsName) -> Result<Evaluation> {
-    Ok(tokio::task::spawn_blocking(move || {
-        evaluate_model(
-            &model,
-            start,
-            &EvaluationConfig::lockstep(scenario::GOAL, lamps.lamps(), PLAYBACK_SEED),
-        )
-    })
-    .await??)
+    Ok(
+        tokio::task::spawn_blocking(move || evaluate_model(&model, start, &playback_config(lamps)))
+            .await??,
+    )
+}
+
+/// Plays `model` from each start, side by side on fresh simulated cells
+/// ([`evaluate_all`]), each counted on `bar` as it ends; in `runs`' order,
+/// with each playback's start time.
+async fn play_all(
+    model: Arc<Model>,
+    runs: Vec<(StartPose, EvaluationConfig)>,
+    bar: &Progress,
+) -> Result<Vec<TimedEvaluation>> {
+    let bar = bar.clone();
+    Ok(tokio::task::spawn_blocking(move || evaluate_all(&model, &runs, &|| bar.inc(1))).await?)
 }
 
 /// The playback series: the model cell 1's agent activated (push@1) from
@@ -460,46 +474,56 @@ async fn play_series(
         play_bar.inc(2);
         play_bar.set_message("from the demonstrations' starts");
     }
+    play_bar.set_message("from starts across the demonstrations' range");
+    let spread_runs: Vec<(StartPose, EvaluationConfig)> = spread
+        .iter()
+        .map(|(start, _)| (*start, playback_config(LampsName::Original)))
+        .collect();
     let mut spread_rows = Vec::new();
-    for (start, inside) in spread {
-        let started_unix_ms = vtp_auth::now_unix_ms();
-        let played = play(both.clone(), start, LampsName::Original).await?;
+    let played_spread = play_all(both.clone(), spread_runs, &play_bar).await?;
+    for ((_, inside), (started_unix_ms, played)) in spread.iter().zip(played_spread) {
+        let played = played?;
         services
             .fleet
             .report_playback(&cell.id, &lease, started_unix_ms, &played, false)
             .await?;
         spread_rows.push(Row::new(
-            RowKind::Spread { inside },
+            RowKind::Spread { inside: *inside },
             LampsName::Original,
             &played,
         ));
-        play_bar.inc(1);
-        play_bar.set_message("from starts across the demonstrations' range");
     }
+    play_bar.set_message("from starts it must refuse (trust)");
+    let trust_runs: Vec<(StartPose, EvaluationConfig)> = trust
+        .iter()
+        .map(|start| (*start, playback_config(LampsName::Original)))
+        .collect();
     let mut trust_rows = Vec::new();
-    for start in trust {
-        let played = play(both.clone(), start, LampsName::Original).await?;
+    for (start, (_, played)) in trust
+        .iter()
+        .zip(play_all(both.clone(), trust_runs, &play_bar).await?)
+    {
         let hand_at_home = start.hand_mm == scenario::HOME_HAND_MM;
         trust_rows.push(Row::new(
             RowKind::Trust { hand_at_home },
             LampsName::Original,
-            &played,
+            &played?,
         ));
-        play_bar.inc(1);
-        play_bar.set_message("from starts it must refuse (trust)");
     }
+    play_bar.set_message("under other lamps");
     let mut lighting = Vec::new();
     for trained in lighting_models {
         let model = Arc::new(trained.model.clone());
-        for lamps in lamps {
-            let played = play(model.clone(), scenario::DEMONSTRATION_STARTS[0], lamps).await?;
+        let runs: Vec<(StartPose, EvaluationConfig)> = lamps
+            .iter()
+            .map(|lamps| (scenario::DEMONSTRATION_STARTS[0], playback_config(*lamps)))
+            .collect();
+        for (lamps, (_, played)) in lamps.iter().zip(play_all(model, runs, &play_bar).await?) {
             lighting.push(Row::new(
                 RowKind::Lighting(trained.lighting),
-                lamps,
-                &played,
+                *lamps,
+                &played?,
             ));
-            play_bar.inc(1);
-            play_bar.set_message("under other lamps");
         }
     }
     play_bar.finish_with_message(format!("{total} playbacks"));

@@ -218,6 +218,63 @@ pub fn evaluate_model(
     Ok(score(start, &cell, &config.goal, outcome))
 }
 
+/// Playbacks [`evaluate_all`] runs at once, at most: one per core (each
+/// lockstep playback keeps one core busy with rendering and the step).
+pub fn parallel_evaluations() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// One playback of [`evaluate_all`]: when it started (Unix ms), and how it
+/// went.
+pub type TimedEvaluation = (u64, Result<Evaluation, EvaluationError>);
+
+/// Plays `model` from each start with its settings, [`parallel_evaluations`]
+/// at a time. The results come in the order of `runs`, each as
+/// [`evaluate_model`] gives it, with when it started (Unix ms, distinct
+/// across the runs of one call, so each can name its playback in a
+/// report). Every playback has its own simulated cell, and lockstep
+/// playback depends on its seed alone, so running them side by side
+/// changes no result. `done` is called as each one ends.
+pub fn evaluate_all(
+    model: &Model,
+    runs: &[(StartPose, EvaluationConfig)],
+    done: &(dyn Fn() + Sync),
+) -> Vec<TimedEvaluation> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let last_start = std::sync::Mutex::new(0u64);
+    let results: Vec<std::sync::Mutex<Option<TimedEvaluation>>> =
+        runs.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..parallel_evaluations().min(runs.len()) {
+            scope.spawn(|| {
+                loop {
+                    let index = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some((start, config)) = runs.get(index) else {
+                        break;
+                    };
+                    let started_unix_ms = {
+                        let mut last = last_start.lock().unwrap_or_else(|p| p.into_inner());
+                        *last = vtp_auth::now_unix_ms().max(*last + 1);
+                        *last
+                    };
+                    let result = evaluate_model(model, *start, config);
+                    *results[index].lock().unwrap_or_else(|p| p.into_inner()) =
+                        Some((started_unix_ms, result));
+                    done();
+                }
+            });
+        }
+    });
+    results
+        .into_iter()
+        .map(|slot| {
+            slot.into_inner()
+                .unwrap_or_else(|p| p.into_inner())
+                .expect("every run was played")
+        })
+        .collect()
+}
+
 /// How the simulator's operator takes over a playback that stopped short.
 #[derive(Clone, Debug)]
 pub struct TakeoverConfig {

@@ -29,7 +29,7 @@ use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::time::Instant;
 use vtp_edge::evaluation::{
-    EvaluationConfig, StartPose, TakeoverConfig, evaluate_and_correct, evaluate_model,
+    EvaluationConfig, StartPose, TakeoverConfig, evaluate_all, evaluate_and_correct,
     evaluate_replay,
 };
 use vtp_edge::scenario::{self, GOAL, HOME_DEMONSTRATION_STARTS};
@@ -326,13 +326,16 @@ fn score_model(
     starts: &[StartPose],
     bar: &crate::progress::Progress,
 ) -> Result<(usize, usize)> {
+    let runs: Vec<(StartPose, EvaluationConfig)> = starts
+        .iter()
+        .enumerate()
+        .map(|(index, start)| (*start, scenario::held_out_playback(index)))
+        .collect();
     let (mut placed, mut false_successes) = (0, 0);
-    for (index, start) in starts.iter().enumerate() {
-        let config = scenario::held_out_playback(index);
-        let played = evaluate_model(model, *start, &config)?;
+    for (_, played) in evaluate_all(model, &runs, &|| bar.inc(1)) {
+        let played = played?;
         placed += usize::from(played.terminated && played.placed());
         false_successes += usize::from(played.false_success());
-        bar.inc(1);
     }
     Ok((placed, false_successes))
 }

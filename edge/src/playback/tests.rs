@@ -729,34 +729,73 @@ fn replay_reproduces_a_demonstration_from_its_own_start() {
 /// cell (camera noise and run-to-run variation seeded differently).
 #[test]
 fn playback_from_the_demonstrations_starts_reaches_the_goal() {
-    use crate::evaluation::{EvaluationConfig, StartPose, evaluate_model};
+    use crate::evaluation::{EvaluationConfig, StartPose, evaluate_all, evaluate_model};
     let goal = crate::scenario::GOAL;
     let taught = taught();
+    let runs: Vec<((usize, u64), (StartPose, EvaluationConfig))> = taught
+        .ends
+        .iter()
+        .enumerate()
+        .flat_map(|(index, &(block, hand_mm, ..))| {
+            [11, 12, 13].map(|seed| {
+                (
+                    (index + 1, seed),
+                    (
+                        StartPose { block, hand_mm },
+                        EvaluationConfig::lockstep(goal, Lamps::original(), seed),
+                    ),
+                )
+            })
+        })
+        .collect();
+    let (names, runs): (Vec<_>, Vec<_>) = runs.into_iter().unzip();
+    let results = evaluate_all(&taught.model, &runs, &|| {});
     let mut failures = Vec::new();
-    for (index, &(block, hand_mm, ..)) in taught.ends.iter().enumerate() {
-        for seed in [11, 12, 13] {
-            let config = EvaluationConfig::lockstep(goal, Lamps::original(), seed);
-            let result =
-                evaluate_model(&taught.model, StartPose { block, hand_mm }, &config).unwrap();
-            eprintln!(
-                "demonstration {} start, run {seed}: {:?} after {} steps, {:.2} mm, {:.1} deg",
-                index + 1,
-                result.cause,
-                result.steps,
+    let mut started = Vec::new();
+    for (&(demonstration, seed), (started_unix_ms, result)) in names.iter().zip(&results) {
+        let result = result.as_ref().unwrap();
+        started.push(*started_unix_ms);
+        eprintln!(
+            "demonstration {demonstration} start, run {seed}: {:?} after {} steps, {:.2} mm, {:.1} deg",
+            result.cause, result.steps, result.positional_error_mm, result.orientational_error_deg
+        );
+        // The trust issue's target: within 1 mm of the goal (the
+        // paper: 0.5 and 1.8 mm).
+        if !result.terminated || result.positional_error_mm > 1.0 {
+            failures.push((
+                demonstration,
+                seed,
+                result.cause.clone(),
                 result.positional_error_mm,
-                result.orientational_error_deg
-            );
-            // The trust issue's target: within 1 mm of the goal (the
-            // paper: 0.5 and 1.8 mm).
-            if !result.terminated || result.positional_error_mm > 1.0 {
-                failures.push((index + 1, seed, result.cause, result.positional_error_mm));
-            }
+            ));
         }
     }
     assert!(
         failures.is_empty(),
         "not terminated within 1 mm (demonstration, run, cause, mm): {failures:?}"
     );
+    // Side by side is the same as one after another: lockstep playback
+    // depends on its seed alone. Each run has its own start time.
+    let (start, config) = &runs[runs.len() - 1];
+    let alone = evaluate_model(&taught.model, *start, config).unwrap();
+    let beside = results[runs.len() - 1].1.as_ref().unwrap();
+    assert_eq!(
+        (
+            alone.steps,
+            &alone.cause,
+            alone.block_end,
+            &alone.outcome.hand_path_mm
+        ),
+        (
+            beside.steps,
+            &beside.cause,
+            beside.block_end,
+            &beside.outcome.hand_path_mm
+        )
+    );
+    started.sort_unstable();
+    started.dedup();
+    assert_eq!(started.len(), runs.len(), "distinct start times");
 }
 
 #[test]
