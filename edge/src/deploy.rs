@@ -491,10 +491,12 @@ impl Worker {
             self.switch(next, signed).await?;
             return Ok(Ok(()));
         }
+        let fetch_started = Instant::now();
         let (bytes, downloaded) = match self.artifact(order, patience).await {
             Ok(found) => found,
             Err(declined) => return Ok(Err(declined)),
         };
+        let fetch_seconds = fetch_started.elapsed().as_secs_f64();
         // The health check (CPU) and writing the model file (disk) run at
         // once; the file is removed again if the check fails.
         let bytes = Arc::new(bytes);
@@ -507,9 +509,27 @@ impl Worker {
             })
         };
         let (image, precision) = (self.config.image, self.config.precision);
-        let check = tokio::task::spawn_blocking(move || health_check(&bytes, image, precision));
-        let (checked, stored) = tokio::join!(check, store);
-        let model = match checked.expect("the health check does not panic") {
+        let check = tokio::task::spawn_blocking(move || {
+            let started = Instant::now();
+            (health_check(&bytes, image, precision), started.elapsed())
+        });
+        let store = async {
+            let started = Instant::now();
+            (store.await, started.elapsed())
+        };
+        let (checked, (stored, store_time)) = tokio::join!(check, store);
+        let (checked, check_time) = checked.expect("the health check does not panic");
+        // What an activation cost, for whoever tunes a cell or a fleet.
+        tracing::info!(
+            cell = %self.config.cell,
+            model = %order.model,
+            fetch_s = format!("{fetch_seconds:.3}"),
+            downloaded,
+            check_s = format!("{:.3}", check_time.as_secs_f64()),
+            store_s = format!("{:.3}", store_time.as_secs_f64()),
+            "model fetched and checked"
+        );
+        let model = match checked {
             Ok(model) => model,
             Err(why) => {
                 if downloaded {

@@ -197,17 +197,8 @@ impl Registry {
         let length = (total - offset).min(u64::from(max_bytes.min(MAX_ARTIFACT_CHUNK)));
         let inner = self.inner.clone();
         tokio::task::spawn_blocking(move || {
-            if offset == 0 && !inner.recently_verified(&hash) {
-                let mut bytes = read_checked(&path, &hash, total).inspect_err(|_| {
-                    inner.forget_verified(&hash);
-                })?;
-                inner.verified_now(hash);
-                bytes.truncate(length as usize);
-                return Ok(ArtifactChunk {
-                    offset,
-                    total,
-                    bytes,
-                });
+            if offset == 0 {
+                inner.check_once(&path, &hash, total)?;
             }
             let mut bytes = vec![0u8; length as usize];
             let mut file = std::fs::File::open(&path).map_err(io_error(&path))?;
@@ -275,7 +266,22 @@ impl crate::store::Inner {
             .is_some_and(|at| at.elapsed() < VERIFIED_FOR)
     }
 
-    fn forget_verified(&self, hash: &ContentHash) {
+    /// Checks the whole file of `hash` unless it matched within
+    /// [`VERIFIED_FOR`]; one check at a time, so the cells of a rollout
+    /// that ask at once wait for one check instead of each making its own.
+    fn check_once(&self, path: &Path, hash: &ContentHash, size: u64) -> Result<(), RegistryError> {
+        let _one_at_a_time = self.checking.lock().unwrap_or_else(|p| p.into_inner());
+        if self.recently_verified(hash) {
+            return Ok(());
+        }
+        self.whole_file_checks
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        check_file(path, hash, size).inspect_err(|_| self.forget_verified(hash))?;
+        self.verified_now(*hash);
+        Ok(())
+    }
+
+    pub(crate) fn forget_verified(&self, hash: &ContentHash) {
         let mut verified = self.verified.lock().unwrap_or_else(|p| p.into_inner());
         verified.remove(hash);
     }
@@ -291,6 +297,50 @@ impl crate::store::Inner {
         verified.insert(hash, std::time::Instant::now());
     }
 }
+
+/// Checks the file's size and hash, reading it through one small buffer
+/// (not into memory whole: the registry serves many cells at once).
+fn check_file(path: &Path, hash: &ContentHash, size: u64) -> Result<(), RegistryError> {
+    let corrupt = |found: String| RegistryError::CorruptArtifact {
+        hash: *hash,
+        path: path.to_owned(),
+        found,
+    };
+    let mut file = match std::fs::File::open(path) {
+        Ok(file) => file,
+        Err(error) if error.kind() == std::io::ErrorKind::NotFound => {
+            return Err(corrupt("the file is missing".into()));
+        }
+        Err(error) => return Err(io_error(path)(error)),
+    };
+    let mut hasher = vtp_proto::model::ContentHasher::default();
+    let mut buffer = vec![0u8; CHECK_BUFFER_BYTES];
+    let mut read = 0u64;
+    loop {
+        let got = match file.read(&mut buffer) {
+            Ok(0) => break,
+            Ok(got) => got,
+            Err(error) if error.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(error) => return Err(io_error(path)(error)),
+        };
+        hasher.update(&buffer[..got]);
+        read += got as u64;
+    }
+    if read != size {
+        return Err(corrupt(format!(
+            "the file is {read} bytes, {size} were stored"
+        )));
+    }
+    let found = hasher.finish();
+    if found != *hash {
+        return Err(corrupt(format!("its bytes hash to {found}")));
+    }
+    Ok(())
+}
+
+/// The read size of a whole-file check: large enough for blake3's wide
+/// kernels, small enough to stay in cache.
+const CHECK_BUFFER_BYTES: usize = 1 << 20;
 
 fn read_checked(path: &Path, hash: &ContentHash, size: u64) -> Result<Vec<u8>, RegistryError> {
     let corrupt = |found: String| RegistryError::CorruptArtifact {

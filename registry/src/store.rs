@@ -197,6 +197,14 @@ pub(crate) struct Inner {
     /// registry's largest cost in a rollout.
     pub(crate) verified:
         std::sync::Mutex<std::collections::HashMap<ContentHash, std::time::Instant>>,
+    /// Held while a whole file is checked: the cells of a rollout ask for
+    /// their first chunk at the same moment, and without it each of them
+    /// read and hashed the whole file before any check was remembered.
+    /// The ones that waited find the check in `verified`.
+    pub(crate) checking: std::sync::Mutex<()>,
+    /// Whole-file checks made for transfers, for the test that a burst of
+    /// first chunks makes one.
+    pub(crate) whole_file_checks: std::sync::atomic::AtomicU64,
 }
 
 /// The model registry, opened on its data directory. Cheap to clone.
@@ -241,6 +249,8 @@ impl Registry {
                 key,
                 writer: tokio::sync::Mutex::new(()),
                 verified: Default::default(),
+                checking: Default::default(),
+                whole_file_checks: Default::default(),
             }),
         })
     }

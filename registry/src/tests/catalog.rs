@@ -111,6 +111,46 @@ async fn registration_refuses_what_is_not_a_model_and_a_task_change() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_burst_of_first_chunks_checks_the_whole_file_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let registry = registry_with(&dir, 1, &[]).await;
+    let bytes = model_bytes("v1");
+    let hash = registry.put_artifact(&bytes).await.unwrap();
+    let checks = || {
+        registry
+            .inner
+            .whole_file_checks
+            .load(std::sync::atomic::Ordering::Relaxed)
+    };
+    assert_eq!(checks(), 0);
+    // Sixteen cells of a rollout ask for their first chunk at once.
+    let firsts = (0..16).map(|_| {
+        let registry = registry.clone();
+        tokio::spawn(async move { registry.artifact_chunk(&hash, 0, 7).await })
+    });
+    for first in firsts {
+        let chunk = first.await.unwrap().unwrap();
+        assert_eq!(chunk.bytes, bytes[..7]);
+    }
+    assert_eq!(checks(), 1, "one check stands for the burst");
+    // A later chunk is not a check; a damaged file is still found by the
+    // next check once the last one has expired.
+    registry.artifact_chunk(&hash, 7, 7).await.unwrap();
+    assert_eq!(checks(), 1);
+    registry.inner.forget_verified(&hash);
+    let path = dir.path().join(artifact_location(&hash));
+    let mut damaged = bytes.clone();
+    damaged[3] ^= 0x10;
+    std::fs::write(&path, &damaged).unwrap();
+    let error = registry.artifact_chunk(&hash, 0, 7).await.unwrap_err();
+    assert!(error.to_string().contains("its bytes hash to"), "{error}");
+    assert_eq!(checks(), 2);
+    // The failed check is not remembered: the next transfer checks again.
+    assert!(registry.artifact_chunk(&hash, 0, 7).await.is_err());
+    assert_eq!(checks(), 3);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn artifacts_are_content_addressed_deduplicated_and_checked_on_read() {
     let dir = tempfile::tempdir().unwrap();
     let registry = registry_with(&dir, 1, &[]).await;
