@@ -98,6 +98,18 @@ impl Process {
         );
     }
 
+    /// The first line `matches` accepts, once it has come in.
+    #[track_caller]
+    fn wait_for_line(&self, matches: impl Fn(&str) -> bool) -> String {
+        let mut found = None;
+        let said = vtp_bus::wait::until_blocking(STEP_TIMEOUT, Duration::from_millis(20), || {
+            found = self.lines().into_iter().find(|line| matches(line));
+            found.is_some()
+        });
+        assert!(said.is_ok(), "no such line in: {}", self.lines().join("\n"));
+        found.expect("found when the wait succeeded")
+    }
+
     /// `kill -9`.
     fn kill(mut self) {
         self.child.kill().unwrap();
@@ -275,11 +287,10 @@ fn a_registry_killed_mid_rollout_keeps_every_answer_in_its_history() {
     ]
     .concat();
     let registry = Process::ready(&registry_arguments, "registry started");
+    // The key is on stdout and "started" in the log on stderr: two pipes,
+    // read by two threads, so the key may come in after the log line.
     let key = registry
-        .lines()
-        .into_iter()
-        .find(|line| line.len() == 64 && line.chars().all(|c| c.is_ascii_hexdigit()))
-        .expect("the registry's key on stdout");
+        .wait_for_line(|line| line.len() == 64 && line.chars().all(|c| c.is_ascii_hexdigit()));
     // The operator registers; the fleet manager rolls out and reads.
     let ana = fleet.member("ana");
     let manager = fleet.member("bob");
