@@ -18,6 +18,7 @@
 
 use crate::lamps::{LAMP_POSITIONS_MM, Lamps};
 use crate::world::{BLOCK_SIZE_MM, HAND_CLEARANCE_MM, HAND_HEIGHT_MM, World, hand_parts};
+use std::sync::Arc;
 
 /// Image width in pixels.
 pub const WIDTH: usize = 640;
@@ -82,10 +83,13 @@ pub struct Camera {
     /// Camera axes in world coordinates: right, down, forward.
     axes: [[f32; 3]; 3],
     lamps: Lamps,
-    /// Table radiance per pixel under `lamps` (before exposure).
-    background: Vec<f32>,
+    /// Table radiance per pixel under `lamps` (before exposure); shared by
+    /// every camera of the process with the same view and lamps.
+    background: Arc<Vec<f32>>,
     /// Scratch radiance image of the frame being drawn.
     radiance: Vec<f32>,
+    /// Scratch sensor noise of the frame being exposed.
+    noise: Vec<f32>,
 }
 
 impl Camera {
@@ -98,10 +102,11 @@ impl Camera {
             config,
             axes: [right, down, forward],
             lamps,
-            background: vec![0.0; WIDTH * HEIGHT],
+            background: Arc::new(Vec::new()),
             radiance: vec![0.0; WIDTH * HEIGHT],
+            noise: vec![0.0; WIDTH * HEIGHT],
         };
-        camera.light_table();
+        camera.background = camera.light_table();
         camera
     }
 
@@ -114,7 +119,7 @@ impl Camera {
     pub fn set_lamps(&mut self, lamps: Lamps) {
         if lamps != self.lamps {
             self.lamps = lamps;
-            self.light_table();
+            self.background = self.light_table();
         }
     }
 
@@ -148,7 +153,28 @@ impl Camera {
         total
     }
 
-    fn light_table(&mut self) {
+    /// The table's radiance under the lamps, from the process's cache: a
+    /// playback, a teaching run and every held-out start each start a new
+    /// simulated cell, and working the table out again was a twentieth of
+    /// their time. Keyed by the exact bits of what it depends on.
+    fn light_table(&self) -> Arc<Vec<f32>> {
+        static TABLES: std::sync::Mutex<Vec<(TableKey, Arc<Vec<f32>>)>> =
+            std::sync::Mutex::new(Vec::new());
+        let key = TableKey::of(&self.config, &self.lamps);
+        let mut tables = TABLES.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some((_, table)) = tables.iter().find(|(known, _)| *known == key) {
+            return Arc::clone(table);
+        }
+        let table = Arc::new(self.compute_light_table());
+        if tables.len() >= LIGHT_TABLES_KEPT {
+            tables.remove(0);
+        }
+        tables.push((key, Arc::clone(&table)));
+        table
+    }
+
+    fn compute_light_table(&self) -> Vec<f32> {
+        let mut background = vec![0.0; WIDTH * HEIGHT];
         for y in 0..HEIGHT {
             for x in 0..WIDTH {
                 let ray = self.ray(x as f32 + 0.5, y as f32 + 0.5);
@@ -159,9 +185,10 @@ impl Camera {
                 } else {
                     0.02
                 };
-                self.background[y * WIDTH + x] = value;
+                background[y * WIDTH + x] = value;
             }
         }
+        background
     }
 
     fn ray(&self, u: f32, v: f32) -> [f32; 3] {
@@ -225,6 +252,7 @@ impl Camera {
             gain,
             amplitude,
             Noise::new(self.config.seed, frame),
+            &mut self.noise,
             out,
         );
     }
@@ -409,8 +437,11 @@ fn fill_polygon(image: &mut [f32], polygon: &[[f32; 2]], shade: f32) {
     let y1 = ((max_y + 1.0).ceil().max(0.0) as usize).min(HEIGHT);
     for y in y0..y1 {
         let py = y as f32 + 0.5;
+        let Some((from, to)) = covered_span(&edges, py, x0, x1) else {
+            continue;
+        };
         let row = &mut image[y * WIDTH..(y + 1) * WIDTH];
-        for (x, value) in row.iter_mut().enumerate().take(x1).skip(x0) {
+        for (x, value) in row.iter_mut().enumerate().take(to).skip(from) {
             let px = x as f32 + 0.5;
             let mut distance = f32::MAX;
             for edge in &edges {
@@ -424,28 +455,109 @@ fn fill_polygon(image: &mut [f32], polygon: &[[f32; 2]], shade: f32) {
     }
 }
 
-/// Per-frame sensor noise: xorshift64* seeded by (seed, frame).
-/// Grey levels from radiance: `round(radiance * gain + amplitude * n)`
-/// clamped to 0..=255, with `n` the frame's triangular noise, pixel after
-/// pixel. Four pixels share one draw of the generator (its four pairs of
-/// bytes, in order, as [`Noise::triangular`] hands them out), and the
-/// rounding is written out so the loop vectorises: `f32::round` is a libm
-/// call on baseline x86-64, and was a quarter of the camera's cost.
-fn expose(radiance: &[f32], gain: f32, amplitude: f32, mut noise: Noise, out: &mut [u8]) {
-    debug_assert_eq!(noise.spare_left, 0, "a fresh generator");
-    let whole = out.len() / 4 * 4;
-    let (quads, rest) = out.split_at_mut(whole);
-    for (pixels, radiances) in quads.chunks_exact_mut(4).zip(radiance.chunks_exact(4)) {
-        let mut bytes = noise.draw();
-        for (pixel, &radiance) in pixels.iter_mut().zip(radiances) {
-            let a = (bytes & 0xff) as f32;
-            let b = ((bytes >> 8) & 0xff) as f32;
-            bytes >>= 16;
-            *pixel = grey_level(radiance * gain + amplitude * ((a - b) / 255.0));
+/// Light tables a process keeps (1.2 MB each; the oldest goes first): the
+/// demo and the benchmarks use a few lamp settings.
+const LIGHT_TABLES_KEPT: usize = 8;
+
+/// What the table's radiance depends on, as exact bits: the camera's view
+/// and the lamps' intensities.
+#[derive(PartialEq)]
+struct TableKey(Vec<u32>);
+
+impl TableKey {
+    fn of(config: &CameraConfig, lamps: &Lamps) -> TableKey {
+        let view = config
+            .position_mm
+            .into_iter()
+            .chain(config.look_at_mm)
+            .chain([config.focal_px]);
+        TableKey(view.chain(lamps.intensities()).map(f32::to_bits).collect())
+    }
+}
+
+/// The pixels of a row (centres at `py`) that a convex polygon's edges
+/// may cover, within `x0..x1`: where every edge's distance exceeds -0.5,
+/// widened by a pixel each side so that rounding never leaves out a pixel
+/// the per-pixel test would shade (that test still decides each pixel, so
+/// the frame is the same as over the whole bounding box; a long, turned
+/// forearm's box is mostly outside it). `None`: none on this row.
+/// Distance slack of [`covered_span`]: far above the rounding of an edge's
+/// distance, far below a pixel.
+const SPAN_SLACK: f32 = 0.01;
+
+fn covered_span(edges: &[[f32; 3]], py: f32, x0: usize, x1: usize) -> Option<(usize, usize)> {
+    let (mut lower, mut upper) = (x0 as f32, x1 as f32);
+    for &[a, b, c] in edges {
+        // a px + b py + c > -0.5, solved for px, with room in distance
+        // for the rounding of the terms (each below about 1e-4).
+        let rest = -0.5 - SPAN_SLACK - b * py - c;
+        if a > 1e-6 {
+            lower = lower.max(rest / a);
+        } else if a < -1e-6 {
+            upper = upper.min(rest / a);
+        } else if rest >= 0.5 {
+            // Parallel to the row and (with a margin) outside it.
+            return None;
         }
     }
-    for (pixel, &radiance) in rest.iter_mut().zip(&radiance[whole..]) {
-        *pixel = grey_level(radiance * gain + amplitude * noise.triangular());
+    // Pixel x's centre is x + 0.5.
+    let from = ((lower - 0.5).floor() - 1.0).max(x0 as f32) as usize;
+    let to = ((upper - 0.5).ceil() + 2.0).min(x1 as f32).max(from as f32) as usize;
+    (from < to).then_some((from, to))
+}
+
+/// Grey levels from radiance: `round(radiance * gain + amplitude * n)`
+/// clamped to 0..=255, with `n` the frame's triangular noise, pixel after
+/// pixel, as [`Noise::triangular`] hands it out. The noise goes to
+/// `scratch` first, four pixels per draw of the generator, each from a
+/// table of the 511 values `(a - b) / 255` can take (the same bits as the
+/// division); then the pixels in one loop the compiler vectorises (with
+/// AVX2 where the processor has it; the same operations, so the same
+/// bits). `f32::round` per pixel, a libm call on baseline x86-64, was a
+/// quarter of the camera's cost.
+fn expose(
+    radiance: &[f32],
+    gain: f32,
+    amplitude: f32,
+    mut noise: Noise,
+    scratch: &mut [f32],
+    out: &mut [u8],
+) {
+    debug_assert_eq!(noise.spare_left, 0, "a fresh generator");
+    let differences: [f32; 511] = std::array::from_fn(|i| (i as f32 - 255.0) / 255.0);
+    let scratch = &mut scratch[..out.len()];
+    let whole = out.len() / 4 * 4;
+    let (quads, rest) = scratch.split_at_mut(whole);
+    for values in quads.chunks_exact_mut(4) {
+        let mut bytes = noise.draw();
+        for value in values {
+            let (a, b) = ((bytes & 0xff) as usize, ((bytes >> 8) & 0xff) as usize);
+            bytes >>= 16;
+            *value = differences[a + 255 - b];
+        }
+    }
+    for value in rest {
+        *value = noise.triangular();
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the processor has AVX2 (checked just above).
+        unsafe { grey_levels_avx2(radiance, scratch, gain, amplitude, out) };
+        return;
+    }
+    grey_levels(radiance, scratch, gain, amplitude, out);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn grey_levels_avx2(radiance: &[f32], noise: &[f32], gain: f32, amplitude: f32, out: &mut [u8]) {
+    grey_levels(radiance, noise, gain, amplitude, out);
+}
+
+#[inline(always)]
+fn grey_levels(radiance: &[f32], noise: &[f32], gain: f32, amplitude: f32, out: &mut [u8]) {
+    for ((pixel, &radiance), &noise) in out.iter_mut().zip(radiance).zip(noise) {
+        *pixel = grey_level(radiance * gain + amplitude * noise);
     }
 }
 
@@ -458,6 +570,7 @@ fn grey_level(value: f32) -> u8 {
     (whole + i32::from(clamped - whole as f32 >= 0.5)) as u8
 }
 
+/// Per-frame sensor noise: xorshift64* seeded by (seed, frame).
 struct Noise {
     state: u64,
     spare: u64,

@@ -189,7 +189,102 @@ fn exposure_is_the_per_pixel_rounding_bit_for_bit() {
             })
             .collect();
         let mut out = vec![0u8; radiance.len()];
-        expose(&radiance, gain, amplitude, Noise::new(7, 3), &mut out);
+        let mut scratch = vec![0f32; radiance.len()];
+        expose(
+            &radiance,
+            gain,
+            amplitude,
+            Noise::new(7, 3),
+            &mut scratch,
+            &mut out,
+        );
         assert_eq!(out, expected, "gain {gain}, amplitude {amplitude}");
+    }
+}
+
+/// The polygon fill over each row's covered span shades every pixel as the
+/// fill over the whole bounding box did, bit for bit: turned boxes of all
+/// sizes, edges close to level and upright, partly off the image.
+#[test]
+fn a_polygon_fill_over_its_spans_is_the_bounding_box_fill() {
+    fn bounding_box_fill(image: &mut [f32], polygon: &[[f32; 2]], shade: f32) {
+        let count = polygon.len();
+        let signed_area: f32 = (0..count)
+            .map(|i| {
+                let (a, b) = (polygon[i], polygon[(i + 1) % count]);
+                a[0] * b[1] - b[0] * a[1]
+            })
+            .sum();
+        if signed_area.abs() < 1e-3 {
+            return;
+        }
+        let orientation = signed_area.signum();
+        let edges: Vec<[f32; 3]> = (0..count)
+            .filter_map(|i| {
+                let (p, q) = (polygon[i], polygon[(i + 1) % count]);
+                let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
+                let length = dx.hypot(dy);
+                if length < 1e-6 {
+                    return None;
+                }
+                let (a, b) = (-dy * orientation / length, dx * orientation / length);
+                Some([a, b, -(a * p[0] + b * p[1])])
+            })
+            .collect();
+        for y in 0..HEIGHT {
+            let py = y as f32 + 0.5;
+            for x in 0..WIDTH {
+                let px = x as f32 + 0.5;
+                let distance = edges
+                    .iter()
+                    .fold(f32::MAX, |d, e| d.min(e[0] * px + e[1] * py + e[2]));
+                let coverage = (distance + 0.5).clamp(0.0, 1.0);
+                if coverage > 0.0 {
+                    let value = &mut image[y * WIDTH + x];
+                    *value += (shade - *value) * coverage;
+                }
+            }
+        }
+    }
+    let mut noise = Noise::new(3, 1);
+    let mut uniform = |low: f32, high: f32| low + (high - low) * (noise.triangular() + 1.0) / 2.0;
+    let angles = [
+        0.0f32,
+        1e-4,
+        -1e-3,
+        0.01,
+        0.3,
+        1.0,
+        std::f32::consts::FRAC_PI_2 - 1e-4,
+    ];
+    for case in 0..60 {
+        let angle = angles[case % angles.len()]
+            + if case >= angles.len() {
+                uniform(-3.2, 3.2)
+            } else {
+                0.0
+            };
+        let (sin, cos) = angle.sin_cos();
+        let centre = [uniform(-50.0, 690.0), uniform(-50.0, 530.0)];
+        let half = [uniform(0.3, 300.0), uniform(0.3, 80.0)];
+        let polygon: Vec<[f32; 2]> = [[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]
+            .iter()
+            .map(|[u, v]| {
+                let (x, y) = (u * half[0], v * half[1]);
+                [centre[0] + x * cos - y * sin, centre[1] + x * sin + y * cos]
+            })
+            .collect();
+        let background: Vec<f32> = (0..WIDTH * HEIGHT)
+            .map(|i| (i % 251) as f32 * 0.7)
+            .collect();
+        let (mut spans, mut whole) = (background.clone(), background);
+        fill_polygon(&mut spans, &polygon, 180.0);
+        bounding_box_fill(&mut whole, &polygon, 180.0);
+        let differing = spans
+            .iter()
+            .zip(&whole)
+            .filter(|(a, b)| a.to_bits() != b.to_bits())
+            .count();
+        assert_eq!(differing, 0, "case {case}: {polygon:?}");
     }
 }
