@@ -397,33 +397,9 @@ fn push_box(
 /// anti-aliased edges: coverage is the clamped signed distance of the pixel
 /// centre to the nearest edge, plus one half.
 fn fill_polygon(image: &mut [f32], polygon: &[[f32; 2]], shade: f32) {
-    let count = polygon.len();
-    if count < 3 {
+    let Some(edges) = polygon_edges(polygon) else {
         return;
-    }
-    let signed_area: f32 = (0..count)
-        .map(|i| {
-            let (a, b) = (polygon[i], polygon[(i + 1) % count]);
-            a[0] * b[1] - b[0] * a[1]
-        })
-        .sum();
-    if signed_area.abs() < 1e-3 {
-        return;
-    }
-    let orientation = signed_area.signum();
-    // Edge lines as (a, b, c) with a x + b y + c = distance, positive inside.
-    let edges: Vec<[f32; 3]> = (0..count)
-        .filter_map(|i| {
-            let (p, q) = (polygon[i], polygon[(i + 1) % count]);
-            let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
-            let length = dx.hypot(dy);
-            if length < 1e-6 {
-                return None;
-            }
-            let (a, b) = (-dy * orientation / length, dx * orientation / length);
-            Some([a, b, -(a * p[0] + b * p[1])])
-        })
-        .collect();
+    };
     let (mut min_x, mut min_y, mut max_x, mut max_y) = (f32::MAX, f32::MAX, f32::MIN, f32::MIN);
     for p in polygon {
         min_x = min_x.min(p[0]);
@@ -453,6 +429,40 @@ fn fill_polygon(image: &mut [f32], polygon: &[[f32; 2]], shade: f32) {
             }
         }
     }
+}
+
+/// A convex polygon's edge lines as `(a, b, c)` with `a x + b y + c` the
+/// distance from the edge, positive inside; `None` for fewer than three
+/// corners or no area.
+fn polygon_edges(polygon: &[[f32; 2]]) -> Option<Vec<[f32; 3]>> {
+    let count = polygon.len();
+    if count < 3 {
+        return None;
+    }
+    let signed_area: f32 = (0..count)
+        .map(|i| {
+            let (a, b) = (polygon[i], polygon[(i + 1) % count]);
+            a[0] * b[1] - b[0] * a[1]
+        })
+        .sum();
+    if signed_area.abs() < 1e-3 {
+        return None;
+    }
+    let orientation = signed_area.signum();
+    Some(
+        (0..count)
+            .filter_map(|i| {
+                let (p, q) = (polygon[i], polygon[(i + 1) % count]);
+                let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
+                let length = dx.hypot(dy);
+                if length < 1e-6 {
+                    return None;
+                }
+                let (a, b) = (-dy * orientation / length, dx * orientation / length);
+                Some([a, b, -(a * p[0] + b * p[1])])
+            })
+            .collect(),
+    )
 }
 
 /// Light tables a process keeps (1.2 MB each; the oldest goes first): the

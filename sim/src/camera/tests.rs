@@ -208,29 +208,9 @@ fn exposure_is_the_per_pixel_rounding_bit_for_bit() {
 #[test]
 fn a_polygon_fill_over_its_spans_is_the_bounding_box_fill() {
     fn bounding_box_fill(image: &mut [f32], polygon: &[[f32; 2]], shade: f32) {
-        let count = polygon.len();
-        let signed_area: f32 = (0..count)
-            .map(|i| {
-                let (a, b) = (polygon[i], polygon[(i + 1) % count]);
-                a[0] * b[1] - b[0] * a[1]
-            })
-            .sum();
-        if signed_area.abs() < 1e-3 {
+        let Some(edges) = polygon_edges(polygon) else {
             return;
-        }
-        let orientation = signed_area.signum();
-        let edges: Vec<[f32; 3]> = (0..count)
-            .filter_map(|i| {
-                let (p, q) = (polygon[i], polygon[(i + 1) % count]);
-                let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
-                let length = dx.hypot(dy);
-                if length < 1e-6 {
-                    return None;
-                }
-                let (a, b) = (-dy * orientation / length, dx * orientation / length);
-                Some([a, b, -(a * p[0] + b * p[1])])
-            })
-            .collect();
+        };
         for y in 0..HEIGHT {
             let py = y as f32 + 0.5;
             for x in 0..WIDTH {
