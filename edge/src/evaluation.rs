@@ -6,7 +6,9 @@
 //! person chooses. The product's path is unchanged (MXT over UDP, camera
 //! frames); ground truth is read only after the playback, to score it.
 
-use crate::playback::{PlaybackConfig, PlaybackError, PlaybackOutcome, StopCause, play, replay};
+use crate::playback::{
+    PlaybackConfig, PlaybackError, PlaybackOutcome, StopCause, play, play_prepared, replay,
+};
 use crate::robot::{DriverError, RobotDriver};
 use crate::scenario::{STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
 use crate::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig, SimulatedCellError};
@@ -207,8 +209,25 @@ pub fn evaluate_model(
     start: StartPose,
     config: &EvaluationConfig,
 ) -> Result<Evaluation, EvaluationError> {
+    evaluate_prepared(model, None, start, config)
+}
+
+/// [`evaluate_model`] with the policy from `prepared` ([`play_prepared`]).
+fn evaluate_prepared(
+    model: &Model,
+    prepared: Option<&vtp_policy::Policy>,
+    start: StartPose,
+    config: &EvaluationConfig,
+) -> Result<Evaluation, EvaluationError> {
     let (cell, driver) = fresh_cell(&start, config)?;
-    let outcome = play(&config.playback, model, &mut cell.camera(), &driver, None);
+    let outcome = play_prepared(
+        &config.playback,
+        model,
+        prepared,
+        &mut cell.camera(),
+        &driver,
+        None,
+    );
     let stopped = driver.stop();
     let outcome = outcome?;
     // After a safety stop the driver reports the halt; that is the outcome.
@@ -240,6 +259,11 @@ pub fn evaluate_all(
     runs: &[(StartPose, EvaluationConfig)],
     done: &(dyn Fn() + Sync),
 ) -> Vec<TimedEvaluation> {
+    // Prepared once for all the runs (a run at another precision prepares
+    // its own); a model that cannot be prepared fails in each run as alone.
+    let prepared = runs
+        .first()
+        .and_then(|(_, config)| vtp_policy::Policy::new(model, config.playback.precision).ok());
     let next = std::sync::atomic::AtomicUsize::new(0);
     let last_start = std::sync::Mutex::new(0u64);
     let results: Vec<std::sync::Mutex<Option<TimedEvaluation>>> =
@@ -257,7 +281,7 @@ pub fn evaluate_all(
                         *last = vtp_auth::now_unix_ms().max(*last + 1);
                         *last
                     };
-                    let result = evaluate_model(model, *start, config);
+                    let result = evaluate_prepared(model, prepared.as_ref(), *start, config);
                     *results[index].lock().unwrap_or_else(|p| p.into_inner()) =
                         Some((started_unix_ms, result));
                     done();

@@ -576,6 +576,21 @@ pub fn play(
     model: &Model,
     camera: &mut dyn CameraSource,
     robot: &RobotDriver,
+    teleop: Option<&mut dyn Teleop>,
+) -> Result<PlaybackOutcome, PlaybackError> {
+    play_prepared(config, model, None, camera, robot, teleop)
+}
+
+/// [`play`], with the policy taken from `prepared` (a policy of the same
+/// model, [`Policy::for_next_playback`]) when it projects at the
+/// configured precision: one model played many times prepares its
+/// components once.
+pub fn play_prepared(
+    config: &PlaybackConfig,
+    model: &Model,
+    prepared: Option<&Policy>,
+    camera: &mut dyn CameraSource,
+    robot: &RobotDriver,
     mut teleop: Option<&mut dyn Teleop>,
 ) -> Result<PlaybackOutcome, PlaybackError> {
     if camera.image() != model.image {
@@ -592,7 +607,12 @@ pub fn play(
             workspace,
         });
     }
-    let mut policy = Policy::new(model, config.precision)?;
+    let mut policy = match prepared {
+        Some(prepared) if prepared.projector().precision() == config.precision => {
+            prepared.for_next_playback(model)
+        }
+        _ => Policy::new(model, config.precision)?,
+    };
     let mut monitor = SafetyMonitor::for_model(config, model);
     let mut frame = vec![0u8; model.image.pixels()];
     let mut previous = [0f32; 2];

@@ -89,6 +89,26 @@ impl Policy {
         })
     }
 
+    /// A policy for the next playback of the same model, as `Policy::new`
+    /// would make it, sharing this one's prepared (quantized) components
+    /// instead of preparing them again: what playing one model many times
+    /// costs at each start.
+    pub fn for_next_playback(&self, model: &Model) -> Policy {
+        let n = self.projector.component_count();
+        Policy {
+            preprocessing: self.preprocessing,
+            partials: [self.projector.partial(), self.projector.partial()],
+            projector: self.projector.clone(),
+            network: self.network.clone(),
+            termination: self.termination.clone(),
+            settling: Settling::new(model.calibration.as_ref()),
+            novelty: self.novelty.clone(),
+            normalized: vec![0; self.normalized.len()],
+            scores: vec![0.0; n],
+            network_input: vec![0.0; n + 2],
+        }
+    }
+
     /// Factor scores of the last frame stepped.
     pub fn scores(&self) -> &[f32] {
         &self.scores

@@ -86,16 +86,19 @@ enum Storage {
     },
 }
 
-/// Projects frames of one size onto one PCA basis.
+/// Projects frames of one size onto one PCA basis. Cheap to clone: the
+/// prepared rows and the mean are shared, so the playbacks of one model
+/// prepare (and quantize) them once.
+#[derive(Clone)]
 pub struct Projector {
     image: ImageSize,
     /// N.
     components: usize,
     /// D rounded up to whole chunks, over CHUNK.
     chunks: usize,
-    storage: Storage,
+    storage: std::sync::Arc<Storage>,
     /// The mean frame, kept for the per-frame error bound.
-    mean: Vec<f32>,
+    mean: std::sync::Arc<Vec<f32>>,
     /// `row_k . mean` in f64, for the stored (possibly quantized) rows, so
     /// that the hot loop projects the raw frame and subtracts once.
     mean_dot: Vec<f64>,
@@ -172,8 +175,8 @@ impl Projector {
             image,
             components: n,
             chunks,
-            storage,
-            mean: basis.mean.clone(),
+            storage: std::sync::Arc::new(storage),
+            mean: std::sync::Arc::new(basis.mean.clone()),
             mean_dot,
         })
     }
@@ -190,7 +193,7 @@ impl Projector {
 
     /// The storage in use.
     pub fn precision(&self) -> ComponentPrecision {
-        match self.storage {
+        match *self.storage {
             Storage::F32 { .. } => ComponentPrecision::F32,
             Storage::Int8 { .. } => ComponentPrecision::Int8,
         }
@@ -242,7 +245,7 @@ impl Projector {
 
     fn accumulate_whole(&self, first_chunk: usize, pixels: &[u8], partial: &mut Partial) {
         let chunk_count = pixels.len() / CHUNK;
-        match &self.storage {
+        match &*self.storage {
             Storage::F32 { rows } => {
                 let pixel_count = self.image.pixels();
                 let start = first_chunk * CHUNK;
@@ -272,7 +275,7 @@ impl Projector {
     pub fn finish(&self, partials: &[&Partial], scores: &mut [f32]) {
         assert_eq!(scores.len(), self.components, "score buffer length");
         for (k, score) in scores.iter_mut().enumerate() {
-            *score = match &self.storage {
+            *score = match &*self.storage {
                 Storage::F32 { .. } => {
                     let sum: f64 = partials.iter().map(|partial| partial.float[k]).sum();
                     (sum - self.mean_dot[k]) as f32
@@ -308,12 +311,12 @@ impl Projector {
     /// this frame: 0 for f32 storage, `max_k scale_k / 2 * ||x - mean||_1`
     /// for int8.
     pub fn error_bound(&self, frame: &[u8]) -> f64 {
-        match &self.storage {
+        match &*self.storage {
             Storage::F32 { .. } => 0.0,
             Storage::Int8 { scales, .. } => {
                 let distance: f64 = frame
                     .iter()
-                    .zip(&self.mean)
+                    .zip(self.mean.iter())
                     .map(|(&pixel, &mean)| (pixel as f64 - mean as f64).abs())
                     .sum();
                 let largest = scales.iter().fold(0f32, |max, &scale| max.max(scale));
