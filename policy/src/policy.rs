@@ -71,11 +71,35 @@ impl Policy {
             });
         }
         let novelty = NoveltyDetector::new(&model.novelty, n)?;
+        Ok(Policy::ready(model, projector, network, novelty))
+    }
+
+    /// A policy for the next playback of the same model, as `Policy::new`
+    /// would make it, sharing this one's prepared (quantized) components
+    /// instead of preparing them again: what playing one model many times
+    /// costs at each start.
+    pub fn for_next_playback(&self, model: &Model) -> Policy {
+        Policy::ready(
+            model,
+            self.projector.clone(),
+            self.network.clone(),
+            self.novelty.clone(),
+        )
+    }
+
+    /// The checked parts of `model` with a playback's state at its start.
+    fn ready(
+        model: &Model,
+        projector: Projector,
+        network: Mlp,
+        novelty: NoveltyDetector,
+    ) -> Policy {
+        let n = projector.component_count();
         let normalized = match model.preprocessing {
             Preprocessing::Normalize => vec![0; model.image.pixels()],
             Preprocessing::None => Vec::new(),
         };
-        Ok(Policy {
+        Policy {
             preprocessing: model.preprocessing,
             partials: [projector.partial(), projector.partial()],
             projector,
@@ -84,26 +108,6 @@ impl Policy {
             settling: Settling::new(model.calibration.as_ref()),
             novelty,
             normalized,
-            scores: vec![0.0; n],
-            network_input: vec![0.0; n + 2],
-        })
-    }
-
-    /// A policy for the next playback of the same model, as `Policy::new`
-    /// would make it, sharing this one's prepared (quantized) components
-    /// instead of preparing them again: what playing one model many times
-    /// costs at each start.
-    pub fn for_next_playback(&self, model: &Model) -> Policy {
-        let n = self.projector.component_count();
-        Policy {
-            preprocessing: self.preprocessing,
-            partials: [self.projector.partial(), self.projector.partial()],
-            projector: self.projector.clone(),
-            network: self.network.clone(),
-            termination: self.termination.clone(),
-            settling: Settling::new(model.calibration.as_ref()),
-            novelty: self.novelty.clone(),
-            normalized: vec![0; self.normalized.len()],
             scores: vec![0.0; n],
             network_input: vec![0.0; n + 2],
         }

@@ -301,18 +301,7 @@ impl crate::store::Inner {
 /// Checks the file's size and hash, reading it through one small buffer
 /// (not into memory whole: the registry serves many cells at once).
 fn check_file(path: &Path, hash: &ContentHash, size: u64) -> Result<(), RegistryError> {
-    let corrupt = |found: String| RegistryError::CorruptArtifact {
-        hash: *hash,
-        path: path.to_owned(),
-        found,
-    };
-    let mut file = match std::fs::File::open(path) {
-        Ok(file) => file,
-        Err(error) if error.kind() == std::io::ErrorKind::NotFound => {
-            return Err(corrupt("the file is missing".into()));
-        }
-        Err(error) => return Err(io_error(path)(error)),
-    };
+    let mut file = open_stored(path, hash)?;
     let mut hasher = vtp_proto::model::ContentHasher::default();
     let mut buffer = vec![0u8; CHECK_BUFFER_BYTES];
     let mut read = 0u64;
@@ -326,16 +315,50 @@ fn check_file(path: &Path, hash: &ContentHash, size: u64) -> Result<(), Registry
         hasher.update(&buffer[..got]);
         read += got as u64;
     }
-    if read != size {
-        return Err(corrupt(format!(
-            "the file is {read} bytes, {size} were stored"
-        )));
+    judge_stored(path, hash, size, read, || hasher.finish())
+}
+
+/// The stored file of `hash`; a missing one is a corrupt artifact (its row
+/// says it is there).
+fn open_stored(path: &Path, hash: &ContentHash) -> Result<std::fs::File, RegistryError> {
+    match std::fs::File::open(path) {
+        Ok(file) => Ok(file),
+        Err(error) if error.kind() == std::io::ErrorKind::NotFound => {
+            Err(corrupt(path, hash, "the file is missing".into()))
+        }
+        Err(error) => Err(io_error(path)(error)),
     }
-    let found = hasher.finish();
+}
+
+/// A stored file of `read` bytes against its row: the size first, then
+/// the hash (`found`, computed only for the right size).
+fn judge_stored(
+    path: &Path,
+    hash: &ContentHash,
+    size: u64,
+    read: u64,
+    found: impl FnOnce() -> ContentHash,
+) -> Result<(), RegistryError> {
+    if read != size {
+        return Err(corrupt(
+            path,
+            hash,
+            format!("the file is {read} bytes, {size} were stored"),
+        ));
+    }
+    let found = found();
     if found != *hash {
-        return Err(corrupt(format!("its bytes hash to {found}")));
+        return Err(corrupt(path, hash, format!("its bytes hash to {found}")));
     }
     Ok(())
+}
+
+fn corrupt(path: &Path, hash: &ContentHash, found: String) -> RegistryError {
+    RegistryError::CorruptArtifact {
+        hash: *hash,
+        path: path.to_owned(),
+        found,
+    }
 }
 
 /// The read size of a whole-file check: large enough for blake3's wide
@@ -343,27 +366,12 @@ fn check_file(path: &Path, hash: &ContentHash, size: u64) -> Result<(), Registry
 const CHECK_BUFFER_BYTES: usize = 1 << 20;
 
 fn read_checked(path: &Path, hash: &ContentHash, size: u64) -> Result<Vec<u8>, RegistryError> {
-    let corrupt = |found: String| RegistryError::CorruptArtifact {
-        hash: *hash,
-        path: path.to_owned(),
-        found,
-    };
-    let bytes = match std::fs::read(path) {
-        Ok(bytes) => bytes,
-        Err(error) if error.kind() == std::io::ErrorKind::NotFound => {
-            return Err(corrupt("the file is missing".into()));
-        }
-        Err(error) => return Err(io_error(path)(error)),
-    };
-    if bytes.len() as u64 != size {
-        return Err(corrupt(format!(
-            "the file is {} bytes, {size} were stored",
-            bytes.len()
-        )));
-    }
-    let found = ContentHash::of(&bytes);
-    if found != *hash {
-        return Err(corrupt(format!("its bytes hash to {found}")));
-    }
+    let mut bytes = Vec::new();
+    open_stored(path, hash)?
+        .read_to_end(&mut bytes)
+        .map_err(io_error(path))?;
+    judge_stored(path, hash, size, bytes.len() as u64, || {
+        ContentHash::of(&bytes)
+    })?;
     Ok(bytes)
 }
