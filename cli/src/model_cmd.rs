@@ -75,6 +75,10 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
                     "position_errors_mm": curve.position_errors_mm,
                 })).collect::<Vec<_>>(),
             })),
+            "goal_residual": model.goal_residual.as_ref().map(|g| serde_json::json!({
+                "floor": g.floor,
+                "threshold": g.threshold,
+            })),
             "score_threshold": model.termination.score_threshold,
             "position_threshold_mm": model.termination.position_threshold_mm,
             "goals_hand_mm": model.termination.goals.iter().map(|g| g.hand_mm).collect::<Vec<_>>(),
@@ -148,6 +152,15 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
         ),
         None => println!(
             "             not calibrated (an older model): playback ends at eq. 3's first crossing"
+        ),
+    }
+    match &model.goal_residual {
+        Some(g) => println!(
+            "             and only on a view the components explain as well as a goal's: residual under {:.2} gray levels (held goal views: {:.2})",
+            g.threshold, g.floor
+        ),
+        None => println!(
+            "             no goal-residual check (a model before format 4): a part at the goal but turned can end playback"
         ),
     }
     println!(

@@ -36,6 +36,10 @@ pub struct CalibrationSettings {
     pub hold_mm: f32,
     /// T_S is at least this many noise floors.
     pub floor_factor: f32,
+    /// A goal view's residual may be this many times the largest residual
+    /// of the demonstrations' held goal views (see
+    /// [`vtp_proto::GoalResidual`]).
+    pub residual_factor: f32,
     /// The final approach's direction is taken from the hand this far from
     /// its goal, mm.
     pub approach_mm: f32,
@@ -54,6 +58,7 @@ impl Default for CalibrationSettings {
             settle_ticks: DEFAULT_SETTLE_TICKS,
             hold_mm: 0.05,
             floor_factor: 3.0,
+            residual_factor: DEFAULT_RESIDUAL_FACTOR,
             approach_mm: 10.0,
             score_threshold: None,
             tolerance_given: false,
@@ -71,6 +76,18 @@ impl Default for CalibrationSettings {
 /// taken for done. Playback ends at the closest approach, so a tight T_S
 /// costs no accuracy.
 pub const DEFAULT_TOLERANCE_MM: f32 = 1.0;
+/// How many times the held goal views' residual a goal view may have.
+/// Measured on the simulated cell with the demo's models (floors 1.62 to
+/// 1.97 gray levels), on views they never saw with the hand where a
+/// demonstration ended: the part at the goal 1.06-1.14 times the floor;
+/// under darker lamps with either lighting measure 1.7 times; moved 2 mm
+/// across 2.7-2.8 times (3.5 with normalization); turned 3 deg 2.2-2.3
+/// times, 6 deg 3.0-3.2, 10 deg 3.9-4.0, 13 deg 4.2-4.5. At 2.5 a part
+/// placed 1.4 mm off was refused (a false stop in the demo); 3 refuses a
+/// part turned 6 deg or more, which dE_S passed (about 200 against T_S
+/// about 280 at 13 deg).
+pub const DEFAULT_RESIDUAL_FACTOR: f32 = 3.0;
+
 /// Ticks inside eq. 3 without a closer view before playback ends: long
 /// enough to see the view stop improving through camera noise (a frame's
 /// dE_S changes by tens of gray levels per 0.1 mm near the goal, noise by

@@ -7,6 +7,8 @@
 //! - [`mlp`]: forward pass of the 3-layer network (eq. 1);
 //! - [`termination`]: eq. 2-3;
 //! - [`novelty`]: how unlike the training views a view is;
+//! - [`residual`]: what of a view the components do not explain (eq. 3's
+//!   check at the goal);
 //! - [`Policy`]: all of the above for one playback step;
 //! - [`probe`]: the health check a cell runs before it activates a model.
 //!
@@ -22,6 +24,7 @@ pub mod novelty;
 mod policy;
 pub mod probe;
 pub mod projection;
+pub mod residual;
 pub mod termination;
 
 pub use policy::{Policy, PolicyError, Step};

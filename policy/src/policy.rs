@@ -5,6 +5,7 @@ use crate::lighting::{GrayLut, Histogram};
 use crate::mlp::{Mlp, MlpError};
 use crate::novelty::{NoveltyDetector, NoveltyError};
 use crate::projection::{CHUNK, ComponentPrecision, Partial, ProjectionError, Projector};
+use crate::residual::ResidualMeter;
 use crate::termination::{self, Settling, TerminationCheck};
 use vtp_proto::{Model, Preprocessing, Termination};
 
@@ -48,6 +49,8 @@ pub struct Policy {
     /// Where inside eq. 3 playback ends; reset by every new `Policy`.
     settling: Settling,
     novelty: NoveltyDetector,
+    /// Eq. 3's goal-view check, for models that have one.
+    residual: Option<ResidualMeter>,
     /// The normalized frame (empty without normalization).
     normalized: Vec<u8>,
     /// Partial projection sums of the two halves of the frame.
@@ -71,7 +74,11 @@ impl Policy {
             });
         }
         let novelty = NoveltyDetector::new(&model.novelty, n)?;
-        Ok(Policy::ready(model, projector, network, novelty))
+        let residual = model
+            .goal_residual
+            .as_ref()
+            .map(|goal| ResidualMeter::new(&model.pca, goal));
+        Ok(Policy::ready(model, projector, network, novelty, residual))
     }
 
     /// A policy for the next playback of the same model, as `Policy::new`
@@ -84,6 +91,7 @@ impl Policy {
             self.projector.clone(),
             self.network.clone(),
             self.novelty.clone(),
+            self.residual.clone(),
         )
     }
 
@@ -93,6 +101,7 @@ impl Policy {
         projector: Projector,
         network: Mlp,
         novelty: NoveltyDetector,
+        residual: Option<ResidualMeter>,
     ) -> Policy {
         let n = projector.component_count();
         let normalized = match model.preprocessing {
@@ -107,6 +116,7 @@ impl Policy {
             termination: model.termination.clone(),
             settling: Settling::new(model.calibration.as_ref()),
             novelty,
+            residual,
             normalized,
             scores: vec![0.0; n],
             network_input: vec![0.0; n + 2],
@@ -180,7 +190,19 @@ impl Policy {
         self.network_input[n..].copy_from_slice(&previous_movement);
         let mut movement = [0f32; 2];
         self.network.forward(&self.network_input, &mut movement);
-        let termination = termination::check(&self.termination, &self.scores, hand_mm);
+        let mut termination = termination::check(&self.termination, &self.scores, hand_mm);
+        if termination.terminated
+            && let Some(meter) = &mut self.residual
+        {
+            // The view the scores were taken from: normalized or raw.
+            let view = match self.preprocessing {
+                Preprocessing::Normalize => &self.normalized[..],
+                Preprocessing::None => frame,
+            };
+            let residual = meter.residual(view);
+            termination.residual = Some(residual);
+            termination.terminated = residual < meter.threshold();
+        }
         Ok(Step {
             movement,
             reached_goal: self.settling.reached(&termination),

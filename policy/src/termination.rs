@@ -35,8 +35,13 @@ pub struct TerminationCheck {
     /// Index of that goal: the one that holds, or else the nearest one
     /// (smallest `max(dE_S / T_S, dE_P / T_P)`).
     pub goal: usize,
-    /// `dE_S < T_S and dE_P < T_P` for some goal.
+    /// `dE_S < T_S and dE_P < T_P` for some goal, and the view's goal
+    /// residual under its threshold where the model has one.
     pub terminated: bool,
+    /// The view's goal residual, measured only where dE_S and dE_P held
+    /// (see [`crate::residual`]); `None` elsewhere and for models without
+    /// one.
+    pub residual: Option<f32>,
 }
 
 /// Evaluates eq. 3 for the current view and hand position against every
@@ -56,6 +61,7 @@ pub fn check(termination: &Termination, scores: &[f32], hand_mm: [f32; 2]) -> Te
             goal,
             terminated: score_error < termination.score_threshold
                 && position_error_mm < termination.position_threshold_mm,
+            residual: None,
         };
         if check.terminated {
             if holding.is_none_or(|best| score_error < best.score_error) {
@@ -77,6 +83,7 @@ pub fn check(termination: &Termination, scores: &[f32], hand_mm: [f32; 2]) -> Te
         position_error_mm: f32::INFINITY,
         goal: 0,
         terminated: false,
+        residual: None,
     })
 }
 
@@ -158,6 +165,7 @@ mod tests {
             position_error_mm: 0.5,
             goal: 0,
             terminated: true,
+            residual: None,
         }
     }
 

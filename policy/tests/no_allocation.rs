@@ -9,8 +9,8 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use vtp_policy::{ComponentPrecision, Policy};
 use vtp_proto::{
-    BpmParams, Envelope, Goal, ImageSize, LightingMeasure, Model, Network, NoveltyReference,
-    PcaBasis, Preprocessing, StopReason, Termination, TrainingMeta,
+    BpmParams, Envelope, Goal, GoalResidual, ImageSize, LightingMeasure, Model, Network,
+    NoveltyReference, PcaBasis, Preprocessing, StopReason, Termination, TrainingMeta,
 };
 
 struct Counting;
@@ -59,9 +59,11 @@ fn model(image: ImageSize, n: usize, preprocessing: Preprocessing) -> Model {
             output_mean: vec![0.0; 2],
             output_scale: vec![1.0; 2],
         },
+        // Eq. 3 holds on every view, so every step measures the goal
+        // residual too.
         termination: Termination {
-            score_threshold: 400.0,
-            position_threshold_mm: 1.5,
+            score_threshold: f32::MAX,
+            position_threshold_mm: f32::MAX,
             goals: vec![Goal {
                 scores: vec![0.0; n],
                 hand_mm: [0.0, 0.0],
@@ -93,6 +95,10 @@ fn model(image: ImageSize, n: usize, preprocessing: Preprocessing) -> Model {
         },
         probes: Vec::new(),
         calibration: None,
+        goal_residual: Some(GoalResidual {
+            floor: 1.0,
+            threshold: 1e9,
+        }),
     }
 }
 

@@ -71,6 +71,7 @@ pub fn small_model(image: ImageSize, tag: &str) -> Model {
         },
         probes: Vec::new(),
         calibration: None,
+        goal_residual: None,
     }
 }
 

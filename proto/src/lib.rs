@@ -34,6 +34,6 @@ mod f32_bytes;
 
 pub use model::{
     ArtifactError, BpmParams, Calibration, CalibrationCurve, ContentHash, ContentHasher, Envelope,
-    Goal, ImageSize, LightingMeasure, Model, Network, NoveltyReference, PcaBasis, Preprocessing,
-    Probe, StopReason, Termination, TrainingMeta, format_of,
+    Goal, GoalResidual, ImageSize, LightingMeasure, Model, Network, NoveltyReference, PcaBasis,
+    Preprocessing, Probe, StopReason, Termination, TrainingMeta, format_of,
 };

@@ -1,6 +1,6 @@
 //! The model artifact: everything a cell needs to play a taught task back.
 //!
-//! Byte layout of an encoded artifact (format version 3):
+//! Byte layout of an encoded artifact (format version 4):
 //!
 //! ```text
 //! offset 0       4 bytes   magic "VTPM"
@@ -14,7 +14,8 @@
 //! it, most flipped bits in the body decoded into another, plausible model
 //! (a flag turned normalization on). Versions 1 (no probes) and 2 (no
 //! termination calibration) have no checksum; they are still read, and
-//! [`format_of`] lets a reader say so.
+//! [`format_of`] lets a reader say so. Version 3 (no goal residual) is
+//! read with its checksum.
 //!
 //! [`Model::decode`] is strict: wrong magic, another version, a checksum
 //! that does not match, a truncated or over-long body, and arrays whose
@@ -32,9 +33,9 @@ use std::fmt;
 /// First bytes of every encoded model.
 pub const MODEL_MAGIC: [u8; 4] = *b"VTPM";
 /// The format version this build writes (it reads 1 to this).
-pub const MODEL_FORMAT_VERSION: u16 = 3;
+pub const MODEL_FORMAT_VERSION: u16 = 4;
 const HEADER_LEN: usize = 6;
-/// Length of the trailing blake3 checksum of format 3.
+/// Length of the trailing blake3 checksum of formats 3 and 4.
 const CHECKSUM_LEN: usize = 32;
 
 /// The format version in an artifact's header, if it has one: format 1 and
@@ -74,6 +75,27 @@ pub struct Model {
     /// rule that ends playback at the view's closest approach; `None` in
     /// models of format 1 and 2, which end at eq. 3's first crossing.
     pub calibration: Option<Calibration>,
+    /// Eq. 3's check of what the scores cannot see; `None` in models of
+    /// format 1 to 3, which end on the scores and the hand alone.
+    pub goal_residual: Option<GoalResidual>,
+}
+
+/// The part of a view the components leave unexplained (RMS over the
+/// pixels, gray levels: `sqrt((|x - mean|^2 - |FS|^2) / D)`), at the goal.
+/// Eq. 2 compares factor scores only, and near the goal the hand and arm
+/// dominate them: a part at the goal turned 13 deg is as near the goal's
+/// scores (dE_S about 200) as a hand 1 mm off (T_S about 280), because a
+/// turned part at the goal is a view no demonstration showed, and most of
+/// what makes it different lies outside the components. That is where the
+/// residual sees it: about 1.8 at the goal, 3.7 turned 3 deg, 7 turned 13
+/// deg. Playback ends only on a view whose residual is below `threshold`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GoalResidual {
+    /// The largest residual of the demonstrations' held goal views
+    /// (camera noise and flicker, which no component explains).
+    pub floor: f32,
+    /// A view with a larger residual is not the goal, whatever its scores.
+    pub threshold: f32,
 }
 
 /// The paper's Fig. 4 made from a model's own demonstrations: the relation
@@ -504,32 +526,38 @@ impl Model {
         let found = u16::from_le_bytes([bytes[4], bytes[5]]);
         // Older versions are the current body without its last fields:
         // postcard concatenates fields, so appending what an absent field
-        // encodes as (an empty probe list, length 0; no calibration, the
-        // `None` tag 0) makes them a current body.
+        // encodes as (an empty probe list, length 0; no calibration and no
+        // goal residual, the `None` tag 0) makes them a current body.
         let older = |missing: &[u8]| {
             let mut body = Vec::with_capacity(bytes.len() - HEADER_LEN + missing.len());
             body.extend_from_slice(&bytes[HEADER_LEN..]);
             body.extend_from_slice(missing);
             Cow::Owned(body)
         };
+        let checked = || {
+            if bytes.len() < HEADER_LEN + CHECKSUM_LEN {
+                return Err(ArtifactError::Malformed(format!(
+                    "{} bytes leave no room for the body and its 32-byte checksum",
+                    bytes.len()
+                )));
+            }
+            let (content, checksum) = bytes.split_at(bytes.len() - CHECKSUM_LEN);
+            if blake3::hash(content).as_bytes() != checksum {
+                return Err(ArtifactError::Checksum);
+            }
+            Ok(&content[HEADER_LEN..])
+        };
         let body = match found {
-            MODEL_FORMAT_VERSION => {
-                if bytes.len() < HEADER_LEN + CHECKSUM_LEN {
-                    return Err(ArtifactError::Malformed(format!(
-                        "{} bytes leave no room for the body and its 32-byte checksum",
-                        bytes.len()
-                    )));
-                }
-                let (content, checksum) = bytes.split_at(bytes.len() - CHECKSUM_LEN);
-                if blake3::hash(content).as_bytes() != checksum {
-                    return Err(ArtifactError::Checksum);
-                }
-                Cow::Borrowed(&content[HEADER_LEN..])
+            MODEL_FORMAT_VERSION => Cow::Borrowed(checked()?),
+            3 => {
+                let mut body = checked()?.to_vec();
+                body.push(0);
+                Cow::Owned(body)
             }
             // A version-1 model plays, but no cell's health check passes it
             // (it has no probes).
-            1 => older(&[0, 0]),
-            2 => older(&[0]),
+            1 => older(&[0, 0, 0]),
+            2 => older(&[0, 0]),
             found => return Err(ArtifactError::UnsupportedVersion { found }),
         };
         let (model, rest): (Model, &[u8]) = postcard::take_from_bytes(&body)
@@ -661,6 +689,17 @@ impl Model {
             return Err(ArtifactError::Inconsistent(format!(
                 "termination thresholds T_S = {}, T_P = {} must be positive",
                 self.termination.score_threshold, self.termination.position_threshold_mm
+            )));
+        }
+        if let Some(residual) = &self.goal_residual
+            && !(residual.floor.is_finite()
+                && residual.threshold.is_finite()
+                && residual.floor >= 0.0
+                && residual.threshold > 0.0)
+        {
+            return Err(ArtifactError::Inconsistent(format!(
+                "goal residual floor {} and threshold {} must be finite, the threshold positive",
+                residual.floor, residual.threshold
             )));
         }
         if let Some(calibration) = &self.calibration {

@@ -85,8 +85,12 @@ fn main() {
     let config = FitConfig {
         previous_noise_mm: env("NOISE", config.previous_noise_mm),
         previous_noise_copies: env("NOISE_COPIES", config.previous_noise_copies),
+        score_noise: env("SCORE_NOISE", config.score_noise),
         ..config
     };
+    let mut config = config;
+    config.bpm.hidden = env("HIDDEN", config.bpm.hidden);
+    config.bpm.seed = env("FIT_SEED", config.bpm.seed);
     let started = Instant::now();
     let ensemble: u64 = env("ENSEMBLE", 1);
     let fits: Vec<vtp_proto::Model> = (0..ensemble)
@@ -189,10 +193,12 @@ fn main() {
             .join(" ")
     };
     let mut placed = 0;
+    let mut false_successes = 0;
     for (start, played) in held_out.iter().zip(results) {
         let played = played.1.unwrap();
         let good = played.terminated && played.placed();
         placed += usize::from(good);
+        false_successes += usize::from(played.terminated && !played.placed());
         println!(
             "{:6.1} {:6.1} {:5.1}   {:5}  {:26} {:6.1} {:5.1}   {:6.1} {:6.1} {:5.1}  {:5}{}",
             start.block.x_mm,
@@ -225,5 +231,8 @@ fn main() {
         }
     }
     println!("held-out playbacks in {evaluation_seconds:.1} s");
-    println!("placed {placed} of {}", held_out.len());
+    println!(
+        "placed {placed} of {}, {false_successes} false successes",
+        held_out.len()
+    );
 }

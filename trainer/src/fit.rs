@@ -20,8 +20,8 @@ use vtp_policy::lighting::{self, GrayLut, LightingError};
 use vtp_policy::novelty::{self, NoveltyError};
 use vtp_policy::{PolicyError, probe};
 use vtp_proto::{
-    BpmParams, Envelope, Goal, ImageSize, LightingMeasure, Model, PcaBasis, Termination,
-    TrainingMeta,
+    BpmParams, Envelope, Goal, GoalResidual, ImageSize, LightingMeasure, Model, PcaBasis,
+    Termination, TrainingMeta,
 };
 
 /// One demonstration as fitting needs it, borrowed from wherever it lives.
@@ -72,7 +72,7 @@ pub struct FitConfig {
     pub novelty_stop: f32,
     /// Deviation of the seeded Gaussian noise added to the previous
     /// movement input of extra copies of the training set, mm (see
-    /// [`with_previous_noise`]). Consecutive taught movements differ by
+    /// [`with_noisy_copies`]). Consecutive taught movements differ by
     /// a few hundredths of a millimetre, so without it the network learns
     /// to copy Movement(t - 1) and ignore the view; in closed loop its own
     /// small errors then feed back and the hand drifts off the taught
@@ -80,6 +80,18 @@ pub struct FitConfig {
     pub previous_noise_mm: f32,
     /// Noisy copies added (0: none).
     pub previous_noise_copies: usize,
+    /// Deviation of the seeded Gaussian noise added to each factor score
+    /// of the noisy copies, as a fraction of that score's own deviation
+    /// over the training images (0: the scores are copied as they are).
+    /// A start between the demonstrations shows views none of them showed;
+    /// without it the network maps such a view to whatever its fit to a
+    /// few paths happens to give there (measured: a first move backwards,
+    /// an approach that misses the block's back). Jittered views teach it
+    /// that views near a taught one call for the taught movement, so it
+    /// interpolates between demonstrations instead. Measured on the
+    /// coverage task, 20 held-out starts, 3 fit seeds: 12 demonstrations
+    /// place 16-18 of 20 with 0.3 and 9-10 without.
+    pub score_noise: f32,
 }
 
 impl FitConfig {
@@ -108,6 +120,7 @@ impl Default for FitConfig {
             novelty_stop: novelty::DEFAULT_STOP_THRESHOLD,
             previous_noise_mm: 0.2,
             previous_noise_copies: 8,
+            score_noise: 0.3,
         }
     }
 }
@@ -261,15 +274,21 @@ pub fn fit_model_reusing(
         }
         None => pca::fit(&rows, config.components)?,
     };
+    let goal_residual = goal_residual(demonstrations, &rows[..captured], &fit, &config.calibration);
     drop(rows);
     drop(images);
     let n = config.components;
 
     let set = training_set(demonstrations, &sources, &fit.scores, n);
-    let set = with_previous_noise(
+    let set = with_noisy_copies(
         set,
-        config.previous_noise_mm,
         config.previous_noise_copies,
+        config.previous_noise_mm,
+        if demonstrations.len() >= SCORE_NOISE_MIN_DEMONSTRATIONS {
+            config.score_noise
+        } else {
+            0.0
+        },
         config.bpm.seed,
     );
     let carried = reuse
@@ -369,6 +388,7 @@ pub fn fit_model_reusing(
         },
         probes: Vec::new(),
         calibration: Some(calibration),
+        goal_residual: Some(goal_residual),
     };
     model.probes = probe::record(&model, &probe_inputs(demonstrations))?;
     Ok(FitOutcome {
@@ -516,6 +536,70 @@ fn calibrate_termination(
     Ok(calibration::calibrate(&errors, &settings)?)
 }
 
+/// The factor scores of the noisy copies are jittered only for this many
+/// demonstrations or more ([`FitConfig::score_noise`]). The jitter teaches
+/// the views between demonstrations; one or two demonstrations have few
+/// such views to teach, and it costs them precision: measured with two (the
+/// demo's fits), held-out success was unchanged (5 and 7 of 20 with 0.3,
+/// 4 and 7 without) while from the demonstrations' own starts and under
+/// darker lamps the error grew (0.51 to 0.70 mm; 0.43 to 1.98 mm with
+/// normalization). From four demonstrations on it helps (5-6 to 8-10 of
+/// 20).
+pub const SCORE_NOISE_MIN_DEMONSTRATIONS: usize = 3;
+
+/// Held goal views per demonstration whose residual is measured: spread
+/// over the hold, enough to see its noise, few enough that the fit hardly
+/// notices (each is two passes over the frame per component).
+const RESIDUAL_VIEWS_PER_DEMONSTRATION: usize = 4;
+
+/// What rounding a frame to u8 leaves unexplained at the least, RMS gray
+/// levels (`1 / sqrt(12)`): the floor never goes under it, so noise-free
+/// demonstrations still leave a goal room for a real camera.
+const ROUNDING_RESIDUAL: f32 = 0.288_675_13;
+
+/// Eq. 3's goal residual (see [`vtp_proto::GoalResidual`]): the largest
+/// residual of the demonstrations' held goal views (`images`: the captured
+/// views as projected, in demonstration order), times the settings'
+/// factor.
+fn goal_residual(
+    demonstrations: &[Demonstration<'_>],
+    images: &[&[u8]],
+    fit: &pca::PcaFit,
+    settings: &CalibrationSettings,
+) -> GoalResidual {
+    use rayon::prelude::*;
+    let mut held: Vec<&[u8]> = Vec::new();
+    let mut first = 0;
+    for demo in demonstrations {
+        let goal = *demo.hand_mm.last().expect("checked non-empty");
+        let steps: Vec<usize> = (0..demo.hand_mm.len())
+            .filter(|&step| {
+                vtp_policy::termination::position_error(demo.hand_mm[step], goal)
+                    <= settings.hold_mm
+            })
+            .collect();
+        let picks = RESIDUAL_VIEWS_PER_DEMONSTRATION.min(steps.len());
+        for pick in 0..picks {
+            let step = steps[pick * (steps.len() - 1) / (picks - 1).max(1)];
+            held.push(images[first + step]);
+        }
+        first += demo.frames.len();
+    }
+    let floor = held
+        .par_iter()
+        .map_init(
+            || vec![0f32; fit.pixels],
+            |scratch, view| {
+                vtp_policy::residual::view_residual(&fit.components, &fit.mean, view, scratch)
+            },
+        )
+        .reduce(|| 0.0, f32::max);
+    GoalResidual {
+        floor,
+        threshold: settings.residual_factor * floor.max(ROUNDING_RESIDUAL),
+    }
+}
+
 /// The health-check probes' inputs: the first, middle and last captured
 /// view (start, approach, goal), each with its eq. 1 previous movement.
 fn probe_inputs<'a>(demonstrations: &[Demonstration<'a>]) -> Vec<(&'a [u8], [f32; 2])> {
@@ -597,31 +681,51 @@ pub fn interpolation_gap(scores: &[f32], sources: &[(usize, usize)], n: usize, s
     gap
 }
 
-/// The set followed by `copies` copies of itself whose previous-movement
-/// inputs (the last two columns) carry seeded Gaussian noise of deviation
-/// `deviation_mm`.
-pub fn with_previous_noise(
+/// The set followed by `copies` copies of itself whose inputs carry
+/// seeded Gaussian noise: the previous movement (the last two columns) of
+/// deviation `deviation_mm`, each factor score of `score_noise` times
+/// that score's deviation over the set. Targets are copied as they are.
+pub fn with_noisy_copies(
     mut set: TrainingSet,
-    deviation_mm: f32,
     copies: usize,
+    deviation_mm: f32,
+    score_noise: f32,
     seed: u64,
 ) -> TrainingSet {
     use rand::{Rng, SeedableRng};
-    if copies == 0 || deviation_mm <= 0.0 {
+    if copies == 0 || (deviation_mm <= 0.0 && score_noise <= 0.0) {
         return set;
     }
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x05ee_d0fa_015e);
     let width = set.input_width;
     let (inputs, targets) = (set.inputs.clone(), set.targets.clone());
+    let rows = (inputs.len() / width).max(1) as f64;
+    let mut score_deviation = vec![0f32; width - 2];
+    if score_noise > 0.0 {
+        for (column, deviation) in score_deviation.iter_mut().enumerate() {
+            let values = inputs.chunks_exact(width).map(|row| row[column] as f64);
+            let mean = values.clone().sum::<f64>() / rows;
+            let variance = values.map(|v| (v - mean).powi(2)).sum::<f64>() / rows;
+            *deviation = score_noise * variance.sqrt() as f32;
+        }
+    }
+    let mut gaussian = move || {
+        // Box-Muller.
+        let radius = (-2.0 * (1.0 - rng.random::<f64>()).ln()).sqrt();
+        let angle = std::f64::consts::TAU * rng.random::<f64>();
+        (radius * angle.cos()) as f32
+    };
     for _ in 0..copies {
         for row in inputs.chunks_exact(width) {
-            set.inputs.extend_from_slice(&row[..width - 2]);
+            if score_noise > 0.0 {
+                for (&value, &deviation) in row[..width - 2].iter().zip(&score_deviation) {
+                    set.inputs.push(value + deviation * gaussian());
+                }
+            } else {
+                set.inputs.extend_from_slice(&row[..width - 2]);
+            }
             for &value in &row[width - 2..] {
-                // Box-Muller.
-                let radius = (-2.0 * (1.0 - rng.random::<f64>()).ln()).sqrt();
-                let angle = std::f64::consts::TAU * rng.random::<f64>();
-                set.inputs
-                    .push(value + deviation_mm * (radius * angle.cos()) as f32);
+                set.inputs.push(value + deviation_mm * gaussian());
             }
         }
         set.targets.extend_from_slice(&targets);

@@ -86,6 +86,7 @@ pub fn probed_model(image: ImageSize, components: usize, seed: u64) -> Result<Mo
         },
         probes: Vec::new(),
         calibration: None,
+        goal_residual: None,
     };
     let frames: Vec<Vec<u8>> = (0..probe::PROBES_PER_MODEL)
         .map(|_| {

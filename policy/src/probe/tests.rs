@@ -76,6 +76,7 @@ fn model(preprocessing: Preprocessing) -> Model {
         },
         probes: Vec::new(),
         calibration: None,
+        goal_residual: None,
     }
 }
 

@@ -104,6 +104,10 @@ fn tiny_model() -> Model {
                 position_errors_mm: vec![1.0, 0.0],
             }],
         }),
+        goal_residual: Some(GoalResidual {
+            floor: 1.5,
+            threshold: 4.0,
+        }),
     }
 }
 
@@ -134,29 +138,54 @@ macro_rules! probe_hex {
 /// format 2 wrote it (no checksum): format 3 must go on reading it.
 const GOLDEN_V2_HEX: &str = concat!("5654504d", "0200", v1_body_hex!(), probe_hex!());
 
+/// The calibration of `tiny_model()`: Some, tolerance 2.0, floor 3.0, not
+/// explicit, settle 3, one direction (1, 0), one curve (10, 0) / (1, 0).
+macro_rules! calibration_hex {
+    () => {
+        concat!(
+            "01",
+            "00000040",
+            "00004040",
+            "00",
+            "03",
+            "01",
+            "0000803f00000000",
+            "01",
+            "020000204100000000",
+            "020000803f00000000",
+        )
+    };
+}
+
+/// The format-3 encoding of `tiny_model()` without its goal residual, as
+/// format 3 wrote it (with its checksum): format 4 must go on reading it.
+const GOLDEN_V3_HEX: &str = concat!(
+    "5654504d",
+    "0300",
+    v1_body_hex!(),
+    probe_hex!(),
+    calibration_hex!(),
+    // blake3 of everything above.
+    "3168ca7eaf751ed20526821c0886e591",
+    "86cd777d732a7add14ec0bdb757d05c4",
+);
+
 /// The encoding of `tiny_model()`. If this test fails, the artifact format
 /// changed: bump MODEL_FORMAT_VERSION and keep a reader for the old one
 /// instead of editing these bytes.
 const GOLDEN_HEX: &str = concat!(
     "5654504d",
-    "0300",
+    "0400",
     v1_body_hex!(),
     probe_hex!(),
-    // Calibration: Some, tolerance 2.0, floor 3.0, not explicit, settle 3,
-    // one direction (1, 0), one curve (10, 0) / (1, 0).
+    calibration_hex!(),
+    // Goal residual: Some, floor 1.5, threshold 4.0.
     "01",
-    "00000040",
-    "00004040",
-    "00",
-    "03",
-    "01",
-    "0000803f00000000",
-    "01",
-    "020000204100000000",
-    "020000803f00000000",
+    "0000c03f",
+    "00008040",
     // blake3 of everything above.
-    "3168ca7eaf751ed20526821c0886e591",
-    "86cd777d732a7add14ec0bdb757d05c4",
+    "bb56c47f4f1b288867ce5f390741766a",
+    "4572411a4cd59a30d0b2a201b77c0cec",
 );
 
 fn hex(bytes: &[u8]) -> String {
@@ -174,7 +203,7 @@ fn round_trip_is_exact() {
 fn golden_bytes() {
     let bytes = tiny_model().encode();
     assert_eq!(&bytes[..4], b"VTPM");
-    assert_eq!(&bytes[4..6], &3u16.to_le_bytes());
+    assert_eq!(&bytes[4..6], &4u16.to_le_bytes());
     assert_eq!(hex(&bytes), GOLDEN_HEX);
 }
 
@@ -191,11 +220,27 @@ fn format_2_is_read_with_no_calibration_and_no_checksum() {
     assert_eq!(format_of(&bytes), Some(2));
     let mut expected = tiny_model();
     expected.calibration = None;
+    expected.goal_residual = None;
     assert_eq!(Model::decode(&bytes).unwrap(), expected);
 }
 
 #[test]
-fn every_flipped_bit_of_a_format_3_file_is_refused() {
+fn format_3_is_read_with_no_goal_residual_and_its_checksum() {
+    let bytes = unhex(GOLDEN_V3_HEX);
+    assert_eq!(format_of(&bytes), Some(3));
+    let mut expected = tiny_model();
+    expected.goal_residual = None;
+    assert_eq!(Model::decode(&bytes).unwrap(), expected);
+    let mut corrupt = bytes.clone();
+    corrupt[20] ^= 1;
+    assert!(matches!(
+        Model::decode(&corrupt),
+        Err(ArtifactError::Checksum)
+    ));
+}
+
+#[test]
+fn every_flipped_bit_of_a_format_4_file_is_refused() {
     // The checksum covers header and body, so no flip can pass as another
     // model; a flip in the checksum itself is refused the same way.
     let bytes = tiny_model().encode();
@@ -227,6 +272,7 @@ fn format_1_is_read_with_no_probes() {
     let mut expected = tiny_model();
     expected.probes.clear();
     expected.calibration = None;
+    expected.goal_residual = None;
     assert_eq!(Model::decode(&bytes).unwrap(), expected);
 }
 
@@ -265,18 +311,18 @@ fn rejects_bad_header() {
         Err(ArtifactError::BadMagic(_))
     ));
     let mut wrong_version = bytes.clone();
-    wrong_version[4] = 4;
+    wrong_version[4] = 5;
     let error = Model::decode(&wrong_version).unwrap_err();
     assert!(matches!(
         error,
-        ArtifactError::UnsupportedVersion { found: 4 }
+        ArtifactError::UnsupportedVersion { found: 5 }
     ));
-    assert!(error.to_string().contains("reads versions 1 to 3"));
+    assert!(error.to_string().contains("reads versions 1 to 4"));
 }
 
 #[test]
 fn rejects_trailing_and_truncated_bytes() {
-    // Format 3: the checksum sees added and missing bytes.
+    // Format 4: the checksum sees added and missing bytes.
     let bytes = tiny_model().encode();
     let mut longer = bytes.clone();
     longer.extend_from_slice(&[0, 0, 0]);
@@ -409,4 +455,14 @@ fn lighting_measure_implies_preprocessing() {
         LightingMeasure::Diversify { gammas: vec![0.8] }.preprocessing(),
         Preprocessing::None
     );
+}
+
+#[test]
+fn a_goal_residual_that_is_not_a_finite_positive_threshold_is_refused() {
+    for (floor, threshold) in [(f32::NAN, 4.0), (1.5, f32::INFINITY), (1.5, 0.0), (-1.0, 4.0)] {
+        let mut model = tiny_model();
+        model.goal_residual = Some(GoalResidual { floor, threshold });
+        let error = Model::decode(&model.encode()).unwrap_err();
+        assert!(error.to_string().contains("goal residual"), "{error}");
+    }
 }

@@ -191,7 +191,7 @@ fn previous_noise_copies_perturb_only_the_previous_movement() {
         targets: vec![0.1, 0.2, 0.3, 0.4],
         shared_scale_columns: 2,
     };
-    let noisy = with_previous_noise(set.clone(), 0.2, 3, 7);
+    let noisy = with_noisy_copies(set.clone(), 3, 0.2, 0.0, 7);
     assert_eq!(noisy.inputs.len(), 4 * set.inputs.len());
     assert_eq!(noisy.targets.len(), 4 * set.targets.len());
     assert_eq!(noisy.inputs[..8], set.inputs[..]);
@@ -209,13 +209,60 @@ fn previous_noise_copies_perturb_only_the_previous_movement() {
         }
     }
     assert_eq!(
-        with_previous_noise(set.clone(), 0.2, 3, 7).inputs,
+        with_noisy_copies(set.clone(), 3, 0.2, 0.0, 7).inputs,
         noisy.inputs
     );
     assert_eq!(
-        with_previous_noise(set.clone(), 0.0, 3, 7).inputs,
+        with_noisy_copies(set.clone(), 3, 0.0, 0.0, 7).inputs,
         set.inputs
     );
+}
+
+#[test]
+fn score_noise_jitters_each_score_by_its_own_spread() {
+    // Two score columns of very different spread (deviation 10 and 0.1),
+    // then the previous movement.
+    let rows = 2000;
+    let mut inputs = Vec::new();
+    for row in 0..rows {
+        let sign = if row % 2 == 0 { 1.0 } else { -1.0 };
+        inputs.extend_from_slice(&[10.0 * sign, 0.1 * sign, 0.5, -0.5]);
+    }
+    let set = TrainingSet {
+        input_width: 4,
+        target_width: 2,
+        targets: (0..rows * 2).map(|i| i as f32).collect(),
+        inputs,
+        shared_scale_columns: 2,
+    };
+    let noisy = with_noisy_copies(set.clone(), 2, 0.0, 0.3, 7);
+    assert_eq!(noisy.inputs[..set.inputs.len()], set.inputs[..]);
+    assert_eq!(
+        noisy.targets[..],
+        [&set.targets[..], &set.targets[..], &set.targets[..]].concat()[..]
+    );
+    let copied = &noisy.inputs[set.inputs.len()..];
+    let deviation = |column: usize| {
+        let squares: f64 = copied
+            .chunks_exact(4)
+            .zip(set.inputs.chunks_exact(4).cycle())
+            .map(|(noisy, taught)| ((noisy[column] - taught[column]) as f64).powi(2))
+            .sum();
+        (squares / (2 * rows) as f64).sqrt()
+    };
+    // 0.3 of each column's own deviation, within sampling error (4000
+    // draws: about 1.1 %).
+    assert!((deviation(0) - 3.0).abs() < 0.1, "{}", deviation(0));
+    assert!((deviation(1) - 0.03).abs() < 0.001, "{}", deviation(1));
+    // No movement noise asked for: the previous movement as taught.
+    assert_eq!(deviation(2), 0.0);
+    assert_eq!(deviation(3), 0.0);
+    // Seeded.
+    assert_eq!(
+        with_noisy_copies(set.clone(), 2, 0.0, 0.3, 7).inputs,
+        noisy.inputs
+    );
+    assert_ne!(with_noisy_copies(set, 2, 0.0, 0.3, 8).inputs, noisy.inputs);
 }
 
 #[test]
@@ -338,4 +385,56 @@ fn a_retrain_starts_bpm_from_the_earlier_model_and_still_reproduces_the_demonstr
     let fresh = fit_model_reusing(SMALL, &all, &config, reuse, &mut quiet).unwrap();
     assert!(!fresh.warm_started);
     assert_eq!(fresh.bpm.epochs, cold.bpm.epochs);
+}
+
+#[test]
+fn a_goal_view_the_components_do_not_explain_does_not_end_playback() {
+    let demos = synthetic::demonstrations(SMALL, &synthetic::paper_plans(), 1);
+    let config = FitConfig {
+        components: 20,
+        ..FitConfig::default()
+    };
+    let model = fit_model(SMALL, &borrowed(&demos), &config, &mut quiet)
+        .unwrap()
+        .model;
+    let goal = model.goal_residual.clone().expect("a fitted model has one");
+    assert!(
+        goal.floor > 0.0 && goal.threshold >= 2.0 * goal.floor,
+        "{goal:?}"
+    );
+    let demo = &demos[0];
+    let last = demo.frames.len() - 1;
+    // The goal view with a fine checkerboard (+-40 gray levels) over a
+    // 30 x 30 patch: a change the smooth components hardly see (dE_S
+    // stays inside T_S) but the residual does.
+    let mut altered = demo.frames[last].clone();
+    for y in 40..70 {
+        for x in 60..90 {
+            let pixel = &mut altered[y * SMALL.width as usize + x];
+            let delta: i16 = if (x + y) % 2 == 0 { 40 } else { -40 };
+            *pixel = (*pixel as i16 + delta).clamp(0, 255) as u8;
+        }
+    }
+    let step = |model: &Model, frame: &[u8]| {
+        Policy::new(model, ComponentPrecision::F32)
+            .unwrap()
+            .step(frame, [0.0, 0.0], demo.hand_mm[last])
+            .unwrap()
+            .termination
+    };
+    let unchecked = Model {
+        goal_residual: None,
+        ..model.clone()
+    };
+    assert!(
+        step(&unchecked, &altered).terminated,
+        "eq. 2 alone passes it"
+    );
+    let checked = step(&model, &altered);
+    assert!(!checked.terminated, "{checked:?}");
+    assert!(checked.residual.unwrap() > goal.threshold);
+    // The goal view itself still ends playback, its residual measured.
+    let at_goal = step(&model, &demo.frames[last]);
+    assert!(at_goal.terminated, "{at_goal:?}");
+    assert!(at_goal.residual.unwrap() <= goal.floor * 1.01);
 }
