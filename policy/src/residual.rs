@@ -5,8 +5,8 @@
 //! the RMS over the pixels in gray levels. It is computed as modified
 //! Gram-Schmidt: each orthonormal row's score is taken from what the rows
 //! before it left, and removed. That never forms `|x - mean|^2 - |FS|^2`,
-//! a difference of two numbers about a hundred times larger than the
-//! residual's square, which f32 sums could not resolve. It costs two
+//! a difference of two numbers far larger than the residual's square,
+//! which f32 sums cannot resolve over a whole frame. It costs two
 //! passes over the frame per component, so playback measures it only on
 //! the ticks where eq. 3 already holds on the scores and the hand.
 

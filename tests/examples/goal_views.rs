@@ -3,7 +3,7 @@
 //!
 //!     cargo run --release -p vtp-tests --example goal_views -- MODEL.vtpm
 //!
-//! For the block at the goal (turned 0 to 15 deg, or moved 1 to 3 mm)
+//! For the block at the goal (square, turned 3 to 13 deg, or moved 1 to 3 mm)
 //! with the hand where each demonstration ended, prints dE_S against
 //! that goal and the residual the components leave (RMS over pixels).
 
@@ -79,5 +79,4 @@ fn main() {
             println!("  {label:12} dE_S {de_s:7.1}  residual {residual:6.2}");
         }
     }
-    let _ = n;
 }

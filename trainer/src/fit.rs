@@ -90,7 +90,7 @@ pub struct FitConfig {
     /// that views near a taught one call for the taught movement, so it
     /// interpolates between demonstrations instead. Measured on the
     /// coverage task, 20 held-out starts, 3 fit seeds: 12 demonstrations
-    /// place 16-18 of 20 with 0.3 and 9-10 without.
+    /// place 14-18 of 20 with 0.3 and 9-10 without.
     pub score_noise: f32,
 }
 

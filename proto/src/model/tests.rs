@@ -459,7 +459,12 @@ fn lighting_measure_implies_preprocessing() {
 
 #[test]
 fn a_goal_residual_that_is_not_a_finite_positive_threshold_is_refused() {
-    for (floor, threshold) in [(f32::NAN, 4.0), (1.5, f32::INFINITY), (1.5, 0.0), (-1.0, 4.0)] {
+    for (floor, threshold) in [
+        (f32::NAN, 4.0),
+        (1.5, f32::INFINITY),
+        (1.5, 0.0),
+        (-1.0, 4.0),
+    ] {
         let mut model = tiny_model();
         model.goal_residual = Some(GoalResidual { floor, threshold });
         let error = Model::decode(&model.encode()).unwrap_err();
