@@ -20,7 +20,6 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use std::ops::ControlFlow;
 use std::time::Instant;
-use vtp_policy::mlp::sigmoid;
 use vtp_proto::{BpmParams, Network, StopReason};
 
 /// Input/target pairs, row-major.
@@ -102,8 +101,8 @@ pub struct BpmOutcome {
 }
 
 /// Weights in training layout: the input-to-hidden matrix is stored
-/// input-major (`inputs x hidden`) so that both the forward pass and the
-/// gradient are contiguous axpy loops over the hidden units.
+/// input-major (`inputs x hidden`), as the batch kernel's padded layout
+/// (`kernel::Packed`) has it, so that converting is a copy per row.
 #[derive(Clone, Debug, PartialEq)]
 pub(crate) struct Weights {
     pub(crate) inputs: usize,
@@ -156,220 +155,32 @@ impl Weights {
             &mut self.output_bias,
         ]
     }
-
-    fn clear(&mut self) {
-        for values in self.slices_mut() {
-            values.iter_mut().for_each(|v| *v = 0.0);
-        }
-    }
 }
 
-/// Scratch of one sample's forward/backward pass.
-struct Activations {
-    hidden: Vec<f32>,
-    delta: Vec<f32>,
-    output: Vec<f32>,
-}
-
-/// Adds one sample's gradient of `1/2 |f(x) - y|^2` to `gradient` and
-/// returns its squared error.
-#[inline(always)]
-fn accumulate_sample(
-    weights: &Weights,
-    input: &[f32],
-    target: &[f32],
-    scratch: &mut Activations,
-    gradient: &mut Weights,
-) -> f32 {
-    let hidden_count = weights.hidden;
-    let hidden = &mut scratch.hidden;
-    hidden.copy_from_slice(&weights.hidden_bias);
-    for (&x, row) in input
-        .iter()
-        .zip(weights.input_hidden.chunks_exact(hidden_count))
-    {
-        for (h, &w) in hidden.iter_mut().zip(row) {
-            *h += x * w;
-        }
-    }
-    hidden.iter_mut().for_each(|h| *h = sigmoid(*h));
-    let mut squared_error = 0.0;
-    for o in 0..weights.outputs {
-        let row = &weights.hidden_output[o * hidden_count..(o + 1) * hidden_count];
-        let mut out = weights.output_bias[o];
-        for (&w, &h) in row.iter().zip(hidden.iter()) {
-            out += w * h;
-        }
-        let error = out - target[o];
-        scratch.output[o] = error;
-        squared_error += error * error;
-    }
-    let delta = &mut scratch.delta;
-    delta.iter_mut().for_each(|d| *d = 0.0);
-    for o in 0..weights.outputs {
-        let error = scratch.output[o];
-        gradient.output_bias[o] += error;
-        let row = &weights.hidden_output[o * hidden_count..(o + 1) * hidden_count];
-        let gradient_row = &mut gradient.hidden_output[o * hidden_count..(o + 1) * hidden_count];
-        for ((g, d), (&w, &h)) in gradient_row
-            .iter_mut()
-            .zip(delta.iter_mut())
-            .zip(row.iter().zip(hidden.iter()))
-        {
-            *g += error * h;
-            *d += error * w;
-        }
-    }
-    for (d, &h) in delta.iter_mut().zip(hidden.iter()) {
-        *d *= h * (1.0 - h);
-    }
-    for (g, &d) in gradient.hidden_bias.iter_mut().zip(delta.iter()) {
-        *g += d;
-    }
-    for (&x, gradient_row) in input
-        .iter()
-        .zip(gradient.input_hidden.chunks_exact_mut(hidden_count))
-    {
-        for (g, &d) in gradient_row.iter_mut().zip(delta.iter()) {
-            *g += x * d;
-        }
-    }
-    squared_error
-}
-
-/// [`accumulate_sample`] for exactly `H` hidden units, the same arithmetic
-/// in the same order (so the same bits), with the hidden activations and
-/// deltas in fixed-size arrays the compiler keeps in vector registers
-/// instead of reloading and storing them for every input.
-#[inline(always)]
-fn accumulate_sample_fixed<const H: usize>(
-    weights: &Weights,
-    input: &[f32],
-    target: &[f32],
-    gradient: &mut Weights,
-) -> f32 {
-    let bias: &[f32; H] = weights.hidden_bias[..H].try_into().expect("H hidden units");
-    let mut hidden = *bias;
-    for (&x, row) in input.iter().zip(weights.input_hidden.chunks_exact(H)) {
-        let row: &[f32; H] = row.try_into().expect("rows of H");
-        for j in 0..H {
-            hidden[j] += x * row[j];
-        }
-    }
-    for h in hidden.iter_mut() {
-        *h = sigmoid(*h);
-    }
-    let mut squared_error = 0.0;
-    let mut delta = [0f32; H];
-    let mut errors = [0f32; 8];
-    let outputs = weights.outputs;
-    for o in 0..outputs {
-        let row: &[f32; H] = weights.hidden_output[o * H..(o + 1) * H]
-            .try_into()
-            .expect("rows of H");
-        let mut out = weights.output_bias[o];
-        for j in 0..H {
-            out += row[j] * hidden[j];
-        }
-        let error = out - target[o];
-        errors[o] = error;
-        squared_error += error * error;
-    }
-    for o in 0..outputs {
-        let error = errors[o];
-        gradient.output_bias[o] += error;
-        let row: &[f32; H] = weights.hidden_output[o * H..(o + 1) * H]
-            .try_into()
-            .expect("rows of H");
-        let gradient_row: &mut [f32; H] = (&mut gradient.hidden_output[o * H..(o + 1) * H])
-            .try_into()
-            .expect("rows of H");
-        for j in 0..H {
-            gradient_row[j] += error * hidden[j];
-            delta[j] += error * row[j];
-        }
-    }
-    for j in 0..H {
-        delta[j] *= hidden[j] * (1.0 - hidden[j]);
-    }
-    for j in 0..H {
-        gradient.hidden_bias[j] += delta[j];
-    }
-    for (&x, gradient_row) in input.iter().zip(gradient.input_hidden.chunks_exact_mut(H)) {
-        let gradient_row: &mut [f32; H] = gradient_row.try_into().expect("rows of H");
-        for j in 0..H {
-            gradient_row[j] += x * delta[j];
-        }
-    }
-    squared_error
-}
-
-/// Everything one descent updates: weights, their velocities (momentum),
-/// the gradient being accumulated and per-sample scratch.
+/// Everything one descent updates: weights, their velocities (momentum)
+/// and the batch's gradient, in the kernel's padded layout, and the
+/// batch's scratch.
 struct Descent {
-    weights: Weights,
-    velocity: Weights,
-    gradient: Weights,
-    scratch: Activations,
+    weights: Packed,
+    velocity: Packed,
+    gradient: Packed,
+    scratch: BatchScratch,
 }
 
 impl Descent {
-    fn new(weights: Weights) -> Descent {
+    fn new(weights: &Weights) -> Descent {
         let (inputs, hidden, outputs) = (weights.inputs, weights.hidden, weights.outputs);
         Descent {
-            velocity: Weights::zeros(inputs, hidden, outputs),
-            gradient: Weights::zeros(inputs, hidden, outputs),
-            scratch: Activations {
-                hidden: vec![0.0; hidden],
-                delta: vec![0.0; hidden],
-                output: vec![0.0; outputs],
-            },
-            weights,
+            weights: Packed::from_weights(weights),
+            velocity: Packed::zeros(inputs, hidden, outputs),
+            gradient: Packed::zeros(inputs, hidden, outputs),
+            scratch: BatchScratch::new(),
         }
-    }
-
-    /// Squared error of one sample, its gradient added to `gradient`.
-    /// Inlined into the epoch so that it is compiled with the epoch's
-    /// vector unit (a target feature does not reach a called function).
-    /// The paper's 50 hidden units and the tests' 8 have a fixed-size
-    /// kernel (the same bits as the general one).
-    #[inline(always)]
-    fn sample(&mut self, set: &TrainingSet, sample: usize) -> f32 {
-        let input = &set.inputs[sample * set.input_width..(sample + 1) * set.input_width];
-        let target = &set.targets[sample * set.target_width..(sample + 1) * set.target_width];
-        if self.weights.outputs <= 8 {
-            match self.weights.hidden {
-                50 => {
-                    return accumulate_sample_fixed::<50>(
-                        &self.weights,
-                        input,
-                        target,
-                        &mut self.gradient,
-                    );
-                }
-                8 => {
-                    return accumulate_sample_fixed::<8>(
-                        &self.weights,
-                        input,
-                        target,
-                        &mut self.gradient,
-                    );
-                }
-                _ => {}
-            }
-        }
-        accumulate_sample(
-            &self.weights,
-            input,
-            target,
-            &mut self.scratch,
-            &mut self.gradient,
-        )
     }
 
     /// One epoch on the widest vector unit available; returns the summed
     /// squared error. Both paths do the same arithmetic in the same order
-    /// (no fused multiply-add is introduced), so they give bit-identical
+    /// (every multiply-add is one `mul_add`), so they give bit-identical
     /// weights.
     fn epoch(&mut self, set: &TrainingSet, order: &[usize], params: &BpmParams) -> f64 {
         #[cfg(target_arch = "x86_64")]
@@ -390,20 +201,23 @@ impl Descent {
     fn epoch_body(&mut self, set: &TrainingSet, order: &[usize], params: &BpmParams) -> f64 {
         let mut total = 0f64;
         for batch in order.chunks(params.batch_size as usize) {
-            self.gradient.clear();
-            for &sample in batch {
-                total += self.sample(set, sample) as f64;
-            }
+            total += kernel::batch(
+                &self.weights,
+                set,
+                batch,
+                &mut self.scratch,
+                Some(&mut self.gradient),
+            );
             let step = params.learning_rate / batch.len() as f32;
             let momentum = params.momentum;
             for ((w, v), g) in self
                 .weights
-                .slices_mut()
+                .values_mut()
                 .into_iter()
-                .zip(self.velocity.slices_mut())
-                .zip(self.gradient.slices_mut())
+                .zip(self.velocity.values_mut())
+                .zip(self.gradient.values_mut())
             {
-                for ((w, v), &g) in w.iter_mut().zip(v.iter_mut()).zip(g.iter()) {
+                for ((w, v), &mut g) in w.iter_mut().zip(v.iter_mut()).zip(g.iter_mut()) {
                     *v = momentum * *v - step * g;
                     *w += *v;
                 }
@@ -411,7 +225,39 @@ impl Descent {
         }
         total
     }
+
+    /// The summed squared error of every sample, the weights unchanged.
+    fn squared_error(&mut self, set: &TrainingSet) -> f64 {
+        #[cfg(target_arch = "x86_64")]
+        if vtp_policy::cpu::has_avx2_fma() {
+            // SAFETY: AVX2 and FMA were detected.
+            return unsafe { self.squared_error_avx2(set) };
+        }
+        self.squared_error_body(set)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    fn squared_error_avx2(&mut self, set: &TrainingSet) -> f64 {
+        self.squared_error_body(set)
+    }
+
+    #[inline(always)]
+    fn squared_error_body(&mut self, set: &TrainingSet) -> f64 {
+        let samples: Vec<usize> = (0..set.len()).collect();
+        let mut total = 0.0;
+        // A plain loop: a closure would be compiled without the vector
+        // features (see `kernel`).
+        for batch in samples.chunks(ERROR_BATCH) {
+            total += kernel::batch(&self.weights, set, batch, &mut self.scratch, None);
+        }
+        total
+    }
 }
+
+/// Samples per kernel call when only the error is wanted: a few hundred
+/// keeps the scratch in cache.
+const ERROR_BATCH: usize = 256;
 
 /// Column means and inverse deviations; constant columns get scale 1.
 /// The first `shared` columns get one inverse deviation, that of their
@@ -640,7 +486,7 @@ fn descend(
     on_epoch: &mut dyn FnMut(&EpochReport) -> ControlFlow<()>,
 ) -> Result<(Weights, Vec<f32>, StopReason), BpmError> {
     let outputs = weights.outputs;
-    let mut descent = Descent::new(weights);
+    let mut descent = Descent::new(&weights);
     let mut order: Vec<usize> = (0..set.len()).collect();
     let mut history = Vec::new();
     // best_so_far[e] = lowest residual up to epoch e.
@@ -685,15 +531,12 @@ fn descend(
             break StopReason::TimeBudget;
         }
     };
-    Ok((descent.weights, history, stop_reason))
+    Ok((descent.weights.to_weights(), history, stop_reason))
 }
 
 /// Mean squared error per output of `weights` over a standardised set.
 pub(crate) fn mean_squared_error(weights: &Weights, set: &TrainingSet) -> f32 {
-    let mut descent = Descent::new(weights.clone());
-    let total: f64 = (0..set.len())
-        .map(|sample| descent.sample(set, sample) as f64)
-        .sum();
+    let total = Descent::new(weights).squared_error(set);
     (total / (set.len() * weights.outputs) as f64) as f32
 }
 
@@ -727,7 +570,9 @@ fn to_network(
     }
 }
 
+mod kernel;
 mod warm;
+use kernel::{BatchScratch, Packed};
 pub use warm::WarmStart;
 use warm::carried_over;
 

@@ -1,6 +1,6 @@
 use super::*;
 use rand::Rng;
-use vtp_policy::mlp::Mlp;
+use vtp_policy::mlp::{Mlp, sigmoid};
 
 fn quiet(_: &EpochReport) -> ControlFlow<()> {
     ControlFlow::Continue(())
@@ -57,21 +57,16 @@ fn gradient_matches_finite_differences() {
     };
     // E = 1/2 sum |f(x) - y|^2 over the set, in f64 via f32 passes.
     let loss = |w: &Weights| mean_squared_error(w, &set) as f64 * (set.len() * 2) as f64 / 2.0;
-    let mut gradient = Weights::zeros(3, 4, 2);
-    let mut scratch = Activations {
-        hidden: vec![0.0; 4],
-        delta: vec![0.0; 4],
-        output: vec![0.0; 2],
-    };
-    for sample in 0..set.len() {
-        accumulate_sample(
-            &weights,
-            &set.inputs[sample * 3..sample * 3 + 3],
-            &set.targets[sample * 2..sample * 2 + 2],
-            &mut scratch,
-            &mut gradient,
-        );
-    }
+    let samples: Vec<usize> = (0..set.len()).collect();
+    let mut packed_gradient = Packed::zeros(3, 4, 2);
+    kernel::batch(
+        &Packed::from_weights(&weights),
+        &set,
+        &samples,
+        &mut BatchScratch::new(),
+        Some(&mut packed_gradient),
+    );
+    let mut gradient = packed_gradient.to_weights();
     let analytic: Vec<f32> = gradient
         .slices_mut()
         .into_iter()
@@ -437,33 +432,107 @@ fn a_warm_start_from_the_solution_needs_far_fewer_epochs() {
     );
 }
 
-#[test]
-fn the_fixed_size_kernels_give_the_general_kernels_bits() {
+/// A descent of a few epochs on a 52-input problem like the paper's, on
+/// the portable path or the vector one.
+fn few_epochs(hidden: usize, vector: bool) -> (Packed, f64) {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    for hidden in [8, 50] {
-        let mut weights = Weights::initial(52, hidden, 2, &mut rng);
-        weights
-            .hidden_bias
-            .iter_mut()
-            .for_each(|b| *b = rng.random_range(-0.5..0.5));
-        let input: Vec<f32> = (0..52).map(|_| rng.random_range(-2.0..2.0)).collect();
-        let target = [0.3f32, -0.7];
-        let mut general = Weights::zeros(52, hidden, 2);
-        let mut scratch = Activations {
-            hidden: vec![0.0; hidden],
-            delta: vec![0.0; hidden],
-            output: vec![0.0; 2],
+    let inputs: Vec<f32> = (0..200 * 52).map(|_| rng.random_range(-2.0..2.0)).collect();
+    let targets: Vec<f32> = inputs
+        .chunks_exact(52)
+        .flat_map(|row| {
+            [
+                (row[0] * row[1]).tanh(),
+                row[2..6].iter().sum::<f32>() / 4.0,
+            ]
+        })
+        .collect();
+    let set = TrainingSet {
+        input_width: 52,
+        target_width: 2,
+        inputs,
+        targets,
+        shared_scale_columns: 0,
+    };
+    let params = BpmParams {
+        hidden: hidden as u32,
+        ..BpmParams::default()
+    };
+    let mut descent = Descent::new(&Weights::initial(52, hidden, 2, &mut rng));
+    let mut order: Vec<usize> = (0..set.len()).collect();
+    let mut total = 0.0;
+    for _ in 0..3 {
+        order.shuffle(&mut rng);
+        total = if vector {
+            descent.epoch(&set, &order, &params)
+        } else {
+            descent.epoch_body(&set, &order, &params)
         };
-        let mut fixed = Weights::zeros(52, hidden, 2);
-        // Twice, so that the gradients accumulate as over a batch.
-        for _ in 0..2 {
-            let expected = accumulate_sample(&weights, &input, &target, &mut scratch, &mut general);
-            let found = match hidden {
-                8 => accumulate_sample_fixed::<8>(&weights, &input, &target, &mut fixed),
-                _ => accumulate_sample_fixed::<50>(&weights, &input, &target, &mut fixed),
-            };
-            assert_eq!(found.to_bits(), expected.to_bits(), "{hidden} hidden units");
-        }
-        assert_eq!(fixed, general, "{hidden} hidden units");
     }
+    (descent.weights, total)
+}
+
+#[test]
+fn the_vector_path_gives_the_portable_paths_bits() {
+    // 50 hidden units pad to 7 lane groups, 8 fill one, 70 take a whole
+    // block of 8 and a partial one.
+    for hidden in [8, 50, 70] {
+        let (portable, portable_error) = few_epochs(hidden, false);
+        let (vector, vector_error) = few_epochs(hidden, true);
+        assert_eq!(
+            vector_error.to_bits(),
+            portable_error.to_bits(),
+            "{hidden} hidden units"
+        );
+        assert_eq!(vector, portable, "{hidden} hidden units");
+        let padding = &portable.hidden_bias.as_flattened()[hidden..];
+        assert!(padding.iter().all(|&b| b == 0.0), "padding stays zero");
+        let weights = portable.to_weights();
+        assert_eq!(Packed::from_weights(&weights), portable);
+    }
+}
+
+#[test]
+fn the_lane_sigmoid_is_libms_to_a_few_units_in_the_last_place() {
+    let mut worst = 0f32;
+    let mut z = -100.0f32;
+    while z < 100.0 {
+        let mut lanes: kernel::Lane = std::array::from_fn(|lane| z + lane as f32 * 1e-3);
+        let expected = lanes.map(sigmoid);
+        kernel::sigmoid_lanes(&mut lanes);
+        for (found, expected) in lanes.iter().zip(expected) {
+            // Relative to the value, and absolute near 0 where f32's steps
+            // are finer than anything BPM can resolve.
+            let error = (found - expected).abs() / expected.max(1e-30);
+            let allowed = if expected < 1e-30 {
+                f32::INFINITY
+            } else {
+                4.0 * f32::EPSILON
+            };
+            assert!(error <= allowed, "sigmoid({z}): {found} against {expected}");
+            worst = worst.max(error);
+        }
+        z += 0.0137;
+    }
+    assert!(worst > 0.0, "the comparison ran");
+    let mut special = [
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        0.0,
+        -0.0,
+        1e30,
+        -1e30,
+        89.0,
+    ];
+    kernel::sigmoid_lanes(&mut special);
+    assert!(
+        special[0].is_nan(),
+        "NaN passes through, so divergence is seen"
+    );
+    assert_eq!(
+        [special[1], special[3], special[4], special[5]],
+        [1.0, 0.5, 0.5, 1.0]
+    );
+    // e^x is held at f32's normal range: 0 to within 1e-37.
+    assert!((0.0..1e-37).contains(&special[2]) && (0.0..1e-37).contains(&special[6]));
 }

@@ -1,0 +1,430 @@
+//! BPM's batch kernel: the forward and backward passes of one mini-batch,
+//! laid out for the vector unit.
+//!
+//! Why a batch at a time and not a sample at a time: the per-sample pass
+//! loaded and stored every row of the input-to-hidden gradient for every
+//! sample (load/store-bound) and called libm's `expf` fifty times. Here
+//! the gradient of a batch is summed in registers over its samples and
+//! written once, and the sigmoid runs eight hidden units at a time.
+//!
+//! Every multiply-add is `f32::mul_add` (one rounding): the vector path
+//! compiles it to FMA instructions and the portable path to an exact
+//! software fma, so both give the same bits on every machine.
+
+use super::{TrainingSet, Weights};
+
+/// Hidden units per vector lane group (one AVX2 register of f32).
+pub(super) const LANES: usize = 8;
+
+/// Eight hidden units' values.
+pub(super) type Lane = [f32; LANES];
+
+/// Lane groups whose accumulators stay in registers at once: 8 of the 16
+/// AVX2 registers, leaving room for the broadcast input; the weights come
+/// straight from memory into the multiply-adds. (Two samples side by
+/// side, 14 accumulators, measured slower: 381 against 328 ns a sample.)
+const BLOCK: usize = 8;
+
+/// Weights with the hidden units padded to whole lane groups. The padding
+/// lanes start at zero and stay zero: their activations are masked to 0,
+/// so every gradient that reaches them is 0.
+#[derive(Clone, Debug, PartialEq)]
+pub(super) struct Packed {
+    /// Input values per sample.
+    pub(super) inputs: usize,
+    /// Real hidden units (the padding excluded).
+    pub(super) hidden: usize,
+    /// Output values per sample.
+    pub(super) outputs: usize,
+    /// Lane groups per row of hidden units: `ceil(hidden / LANES)`.
+    pub(super) chunks: usize,
+    /// `inputs x chunks`.
+    pub(super) input_hidden: Vec<Lane>,
+    /// `chunks`.
+    pub(super) hidden_bias: Vec<Lane>,
+    /// `outputs x chunks`.
+    pub(super) hidden_output: Vec<Lane>,
+    /// `outputs`.
+    pub(super) output_bias: Vec<f32>,
+}
+
+impl Packed {
+    pub(super) fn zeros(inputs: usize, hidden: usize, outputs: usize) -> Packed {
+        let chunks = hidden.div_ceil(LANES);
+        Packed {
+            inputs,
+            hidden,
+            outputs,
+            chunks,
+            input_hidden: vec![[0.0; LANES]; inputs * chunks],
+            hidden_bias: vec![[0.0; LANES]; chunks],
+            hidden_output: vec![[0.0; LANES]; outputs * chunks],
+            output_bias: vec![0.0; outputs],
+        }
+    }
+
+    pub(super) fn from_weights(weights: &Weights) -> Packed {
+        let (inputs, hidden, outputs) = (weights.inputs, weights.hidden, weights.outputs);
+        let mut packed = Packed::zeros(inputs, hidden, outputs);
+        let stride = packed.chunks * LANES;
+        let rows = |values: &[f32], into: &mut [Lane]| {
+            let into = into.as_flattened_mut();
+            for (row, source) in values.chunks_exact(hidden).enumerate() {
+                into[row * stride..row * stride + hidden].copy_from_slice(source);
+            }
+        };
+        rows(&weights.input_hidden, &mut packed.input_hidden);
+        rows(&weights.hidden_bias, &mut packed.hidden_bias);
+        rows(&weights.hidden_output, &mut packed.hidden_output);
+        packed.output_bias.copy_from_slice(&weights.output_bias);
+        packed
+    }
+
+    pub(super) fn to_weights(&self) -> Weights {
+        let (hidden, stride) = (self.hidden, self.chunks * LANES);
+        let rows = |values: &[Lane]| -> Vec<f32> {
+            values
+                .as_flattened()
+                .chunks_exact(stride)
+                .flat_map(|row| row[..hidden].iter().copied())
+                .collect()
+        };
+        Weights {
+            inputs: self.inputs,
+            hidden,
+            outputs: self.outputs,
+            input_hidden: rows(&self.input_hidden),
+            hidden_bias: rows(&self.hidden_bias),
+            hidden_output: rows(&self.hidden_output),
+            output_bias: self.output_bias.clone(),
+        }
+    }
+
+    /// Every value, padding included, as four flat slices in one order.
+    pub(super) fn values_mut(&mut self) -> [&mut [f32]; 4] {
+        [
+            self.input_hidden.as_flattened_mut(),
+            self.hidden_bias.as_flattened_mut(),
+            self.hidden_output.as_flattened_mut(),
+            &mut self.output_bias,
+        ]
+    }
+
+    /// 1 on the last lane group's real hidden units, 0 on its padding.
+    fn last_lane_mask(&self) -> Lane {
+        let real = self.hidden - (self.chunks - 1) * LANES;
+        std::array::from_fn(|lane| if lane < real { 1.0 } else { 0.0 })
+    }
+}
+
+/// A batch's activations and deltas, kept between the passes.
+pub(super) struct BatchScratch {
+    /// `batch x chunks` hidden activations.
+    hidden: Vec<Lane>,
+    /// `batch x chunks` back-propagated deltas.
+    delta: Vec<Lane>,
+    /// `outputs x batch` output errors `f(x) - y`: one output's errors
+    /// side by side, as the gradient sums them.
+    errors: Vec<f32>,
+    /// `inputs x batch`: the batch's inputs transposed, for the same
+    /// reason.
+    inputs: Vec<f32>,
+    /// `batch` ones: the hidden biases' gradient is the deltas' plain sum.
+    ones: Vec<f32>,
+}
+
+impl BatchScratch {
+    pub(super) fn new() -> BatchScratch {
+        BatchScratch {
+            hidden: Vec::new(),
+            delta: Vec::new(),
+            errors: Vec::new(),
+            inputs: Vec::new(),
+            ones: Vec::new(),
+        }
+    }
+
+    fn fit(&mut self, batch: usize, weights: &Packed) {
+        self.hidden.resize(batch * weights.chunks, [0.0; LANES]);
+        self.delta.resize(batch * weights.chunks, [0.0; LANES]);
+        self.errors.resize(batch * weights.outputs, 0.0);
+        self.inputs.resize(batch * weights.inputs, 0.0);
+        self.ones.resize(batch, 1.0);
+    }
+}
+
+/// Calls `$f::<W>($args)` for the run-time width `$width` in `1..=BLOCK`,
+/// so that each width's accumulators are a fixed-size register array.
+macro_rules! with_width {
+    ($width:expr, $f:ident($($arg:expr),*)) => {
+        match $width {
+            1 => $f::<1>($($arg),*),
+            2 => $f::<2>($($arg),*),
+            3 => $f::<3>($($arg),*),
+            4 => $f::<4>($($arg),*),
+            5 => $f::<5>($($arg),*),
+            6 => $f::<6>($($arg),*),
+            7 => $f::<7>($($arg),*),
+            _ => $f::<BLOCK>($($arg),*),
+        }
+    };
+}
+
+/// Runs `$body` with `$start` and `$width` over `0..$chunks` in blocks of
+/// at most [`BLOCK`] lane groups. A macro, not a function taking a
+/// closure: a closure is compiled without the caller's vector features,
+/// and its `mul_add`s would become calls.
+macro_rules! for_blocks {
+    ($chunks:expr, |$start:ident, $width:ident| $body:expr) => {{
+        let mut $start = 0;
+        while $start < $chunks {
+            let $width = ($chunks - $start).min(BLOCK);
+            $body;
+            $start += $width;
+        }
+    }};
+}
+
+/// The sum of `1/2 |f(x) - y|^2`'s squared errors over `samples` (each
+/// sample's in f32, their sum in f64); with `gradient`, that loss's
+/// gradient over the batch is written there (not added).
+#[inline(always)]
+pub(super) fn batch(
+    weights: &Packed,
+    set: &TrainingSet,
+    samples: &[usize],
+    scratch: &mut BatchScratch,
+    gradient: Option<&mut Packed>,
+) -> f64 {
+    scratch.fit(samples.len(), weights);
+    forward_hidden(weights, set, samples, scratch);
+    let total = output_errors(weights, set, samples, scratch);
+    if let Some(gradient) = gradient {
+        backward(weights, set, samples, scratch, gradient);
+    }
+    total
+}
+
+/// The hidden activations of every sample of the batch.
+#[inline(always)]
+fn forward_hidden(
+    weights: &Packed,
+    set: &TrainingSet,
+    samples: &[usize],
+    scratch: &mut BatchScratch,
+) {
+    let chunks = weights.chunks;
+    let mask = weights.last_lane_mask();
+    let rows = scratch.hidden.chunks_exact_mut(chunks);
+    for (&sample, hidden) in samples.iter().zip(rows) {
+        let input = &set.inputs[sample * set.input_width..(sample + 1) * set.input_width];
+        for_blocks!(chunks, |start, width| {
+            with_width!(width, forward_block(weights, input, start, hidden))
+        });
+        // A plain loop, not `for_each`: a closure would be compiled
+        // without the caller's vector features (and its `mul_add` become
+        // a call).
+        for lanes in hidden.iter_mut() {
+            sigmoid_lanes(lanes);
+        }
+        let last = &mut hidden[chunks - 1];
+        for lane in 0..LANES {
+            last[lane] *= mask[lane];
+        }
+    }
+}
+
+/// Pre-activations of lane groups `start..start + W` of one sample.
+#[inline(always)]
+fn forward_block<const W: usize>(
+    weights: &Packed,
+    input: &[f32],
+    start: usize,
+    hidden: &mut [Lane],
+) {
+    let chunks = weights.chunks;
+    let mut accumulators: [Lane; W] = weights.hidden_bias[start..start + W]
+        .try_into()
+        .expect("W lane groups");
+    for (&x, row) in input.iter().zip(weights.input_hidden.chunks_exact(chunks)) {
+        let row: &[Lane; W] = row[start..start + W].try_into().expect("W lane groups");
+        for (accumulator, weight) in accumulators.iter_mut().zip(row) {
+            for lane in 0..LANES {
+                accumulator[lane] = x.mul_add(weight[lane], accumulator[lane]);
+            }
+        }
+    }
+    hidden[start..start + W].copy_from_slice(&accumulators);
+}
+
+/// The outputs' errors, and each sample's delta at the hidden units;
+/// returns the summed squared error.
+#[inline(always)]
+fn output_errors(
+    weights: &Packed,
+    set: &TrainingSet,
+    samples: &[usize],
+    scratch: &mut BatchScratch,
+) -> f64 {
+    let (chunks, outputs, batch) = (weights.chunks, weights.outputs, samples.len());
+    let mut total = 0f64;
+    for (slot, &sample) in samples.iter().enumerate() {
+        let target = &set.targets[sample * set.target_width..(sample + 1) * set.target_width];
+        let hidden = &scratch.hidden[slot * chunks..(slot + 1) * chunks];
+        let mut squared_error = 0f32;
+        for (output, &target) in target.iter().enumerate() {
+            let row = &weights.hidden_output[output * chunks..(output + 1) * chunks];
+            let mut sums = [0f32; LANES];
+            for (weight, activation) in row.iter().zip(hidden) {
+                for lane in 0..LANES {
+                    sums[lane] = weight[lane].mul_add(activation[lane], sums[lane]);
+                }
+            }
+            let error = weights.output_bias[output] + lane_sum(sums) - target;
+            scratch.errors[output * batch + slot] = error;
+            squared_error = error.mul_add(error, squared_error);
+        }
+        total += squared_error as f64;
+        for chunk in 0..chunks {
+            let mut back = [0f32; LANES];
+            for output in 0..outputs {
+                let error = scratch.errors[output * batch + slot];
+                let weight = weights.hidden_output[output * chunks + chunk];
+                for lane in 0..LANES {
+                    back[lane] = error.mul_add(weight[lane], back[lane]);
+                }
+            }
+            let activation = scratch.hidden[slot * chunks + chunk];
+            let mut delta = [0f32; LANES];
+            for lane in 0..LANES {
+                let h = activation[lane];
+                delta[lane] = back[lane] * (h * (1.0 - h));
+            }
+            scratch.delta[slot * chunks + chunk] = delta;
+        }
+    }
+    total
+}
+
+/// The batch's gradient from its errors and deltas: every sum over the
+/// batch runs in registers, in the batch's order.
+#[inline(always)]
+fn backward(
+    weights: &Packed,
+    set: &TrainingSet,
+    samples: &[usize],
+    scratch: &mut BatchScratch,
+    gradient: &mut Packed,
+) {
+    let (chunks, batch) = (weights.chunks, samples.len());
+    for (slot, &sample) in samples.iter().enumerate() {
+        let input = &set.inputs[sample * set.input_width..(sample + 1) * set.input_width];
+        for (index, &x) in input.iter().enumerate() {
+            scratch.inputs[index * batch + slot] = x;
+        }
+    }
+    for output in 0..weights.outputs {
+        let errors = &scratch.errors[output * batch..(output + 1) * batch];
+        gradient.output_bias[output] = errors.iter().sum();
+        let row = &mut gradient.hidden_output[output * chunks..(output + 1) * chunks];
+        weighted_sums(errors, &scratch.hidden, chunks, row);
+    }
+    weighted_sums(
+        &scratch.ones,
+        &scratch.delta,
+        chunks,
+        &mut gradient.hidden_bias,
+    );
+    let rows = gradient.input_hidden.chunks_exact_mut(chunks);
+    for (xs, sums) in scratch.inputs.chunks_exact(batch).zip(rows) {
+        weighted_sums(xs, &scratch.delta, chunks, sums);
+    }
+}
+
+/// `sums = sum over slots of scalars[slot] * lanes[slot]`, where `lanes`
+/// is `slots x chunks` and `sums` one row of `chunks`.
+#[inline(always)]
+fn weighted_sums(scalars: &[f32], lanes: &[Lane], chunks: usize, sums: &mut [Lane]) {
+    for_blocks!(chunks, |start, width| {
+        with_width!(
+            width,
+            weighted_sums_block(scalars, lanes, chunks, start, sums)
+        )
+    });
+}
+
+/// [`weighted_sums`] for lane groups `start..start + W`, summed in
+/// registers in the slots' order.
+#[inline(always)]
+fn weighted_sums_block<const W: usize>(
+    scalars: &[f32],
+    lanes: &[Lane],
+    chunks: usize,
+    start: usize,
+    sums: &mut [Lane],
+) {
+    let mut accumulators = [[0f32; LANES]; W];
+    for (&scalar, row) in scalars.iter().zip(lanes.chunks_exact(chunks)) {
+        let row: &[Lane; W] = row[start..start + W].try_into().expect("W lane groups");
+        for (accumulator, values) in accumulators.iter_mut().zip(row) {
+            for lane in 0..LANES {
+                accumulator[lane] = scalar.mul_add(values[lane], accumulator[lane]);
+            }
+        }
+    }
+    sums[start..start + W].copy_from_slice(&accumulators);
+}
+
+/// The lanes' sum as a fixed tree, the same on every path.
+#[inline(always)]
+fn lane_sum(lanes: Lane) -> f32 {
+    let quads = [
+        lanes[0] + lanes[4],
+        lanes[1] + lanes[5],
+        lanes[2] + lanes[6],
+        lanes[3] + lanes[7],
+    ];
+    (quads[0] + quads[2]) + (quads[1] + quads[3])
+}
+
+/// `1 / (1 + e^-z)` for eight values at once, in place. `e^x` is
+/// Cephes' `expf` (range reduction by ln 2, a degree-6 polynomial, the
+/// exponent set in the bits), written so that it vectorizes: within a few
+/// units in the last place of libm's sigmoid over the whole range.
+#[inline(always)]
+pub(super) fn sigmoid_lanes(values: &mut Lane) {
+    // Beyond these e^x leaves f32's normal range; the sigmoid is then 0 or
+    // 1 to f32 precision anyway.
+    const EXP_MIN: f32 = -87.0;
+    const EXP_MAX: f32 = 88.0;
+    const LOG2_E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HIGH: f32 = 0.693_359_4;
+    const LN2_LOW: f32 = -2.121_944_4e-4;
+    // Adding and subtracting 1.5 * 2^23 rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    const POLYNOMIAL: [f32; 6] = [
+        1.987_569_1e-4,
+        1.398_199_9e-3,
+        8.333_452e-3,
+        4.166_579_6e-2,
+        1.666_666_5e-1,
+        0.5,
+    ];
+    for value in values.iter_mut() {
+        // NaN stays NaN (clamp passes it on), so a diverging BPM is seen.
+        let x = (-*value).clamp(EXP_MIN, EXP_MAX);
+        let rounded = x * LOG2_E + ROUND;
+        let n = rounded - ROUND;
+        let r = n.mul_add(-LN2_LOW, n.mul_add(-LN2_HIGH, x));
+        let mut p = POLYNOMIAL[0];
+        for &c in &POLYNOMIAL[1..] {
+            p = p.mul_add(r, c);
+        }
+        let e = (p * r).mul_add(r, r) + 1.0;
+        // n itself sits in the low bits of `rounded` (an integer cast
+        // would not vectorize: it saturates). 2^n = (n + 127) << 23.
+        let n_bits = rounded.to_bits().wrapping_sub(ROUND.to_bits());
+        let scale = f32::from_bits(n_bits.wrapping_add(127) << 23);
+        *value = 1.0 / (1.0 + e * scale);
+    }
+}
