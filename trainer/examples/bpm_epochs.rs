@@ -1,7 +1,8 @@
 //! Times BPM's epochs alone on a problem of the benchmark's shape (7353
 //! samples of 52 inputs and 2 targets, 50 hidden units, batch 32): a
 //! profiling aid for the kernel, not a benchmark to quote (`vtp bench`
-//! is). `EPOCHS` (default 100) fixed epochs, best of `RUNS` (default 5).
+//! is). `EPOCHS` (default 100) fixed epochs, best of `RUNS` (default 5),
+//! `SAMPLES` (default 7353; a 12-demonstration retrain has about 20000).
 
 use rand::{Rng, SeedableRng};
 use std::ops::ControlFlow;
@@ -17,7 +18,7 @@ fn main() {
     };
     let (epochs, runs) = (number("EPOCHS", 100), number("RUNS", 5));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-    let samples = 7353;
+    let samples = number("SAMPLES", 7353) as usize;
     let inputs: Vec<f32> = (0..samples * 52)
         .map(|_| rng.random_range(-2.0..2.0))
         .collect();

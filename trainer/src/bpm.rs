@@ -493,11 +493,20 @@ fn descend(
     let mut best_so_far: Vec<f32> = Vec::new();
     let full_batch = params.batch_size as usize >= set.len();
     let outputs_total = (set.len() * outputs) as f64;
+    // The epoch's samples in their shuffled order, copied: the kernel
+    // then reads each batch from one contiguous stretch instead of rows
+    // scattered over a set larger than the caches (a 12-demonstration
+    // retrain's set is 4 MB), which the prefetcher cannot follow.
+    let mut shuffled = set.clone();
+    let in_order: Vec<usize> = (0..set.len()).collect();
     let stop_reason = loop {
-        if !full_batch {
+        let total = if full_batch {
+            descent.epoch(set, &in_order, params)
+        } else {
             order.shuffle(rng);
-        }
-        let total = descent.epoch(set, &order, params);
+            gather(set, &order, &mut shuffled);
+            descent.epoch(&shuffled, &in_order, params)
+        };
         let residual = (total / outputs_total) as f32;
         let epoch_number = history.len() as u32 + 1;
         if !residual.is_finite() {
@@ -532,6 +541,18 @@ fn descend(
         }
     };
     Ok((descent.weights.to_weights(), history, stop_reason))
+}
+
+/// `into`'s rows = `set`'s rows in `order` (`into` already has `set`'s
+/// shape).
+fn gather(set: &TrainingSet, order: &[usize], into: &mut TrainingSet) {
+    let (inputs, targets) = (set.input_width, set.target_width);
+    for (slot, &sample) in order.iter().enumerate() {
+        into.inputs[slot * inputs..(slot + 1) * inputs]
+            .copy_from_slice(&set.inputs[sample * inputs..(sample + 1) * inputs]);
+        into.targets[slot * targets..(slot + 1) * targets]
+            .copy_from_slice(&set.targets[sample * targets..(sample + 1) * targets]);
+    }
 }
 
 /// Mean squared error per output of `weights` over a standardised set.
