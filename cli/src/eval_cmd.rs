@@ -130,6 +130,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
                     "false_success": e.false_success(),
                     "closest_score_error": e.outcome.closest_score_error,
                     "closest_step": e.outcome.closest_step,
+                    "refused_goal_views": e.outcome.refused_goal_views,
                     "seconds_after_closest": e.after_closest_s(),
                     "positional_error_mm": e.positional_error_mm,
                     "orientational_error_deg": e.orientational_error_deg,
@@ -202,6 +203,9 @@ pub fn run(args: &EvalArgs) -> Result<()> {
             e.start.block.theta_rad.to_degrees(),
             e.cause
         );
+        if e.outcome.refused_goal_views.ticks > 0 {
+            println!("    eq. 3: {}", e.outcome.refused_goal_views);
+        }
     }
     Ok(())
 }

@@ -230,6 +230,9 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
             outcome.final_score_error,
             outcome.final_position_error_mm
         );
+        if outcome.refused_goal_views.ticks > 0 {
+            println!("eq. 3: {}", outcome.refused_goal_views);
+        }
         if let Some(truth) = truth {
             println!(
                 "block at {:.2}, {:.2} mm ({:.1} deg){}",

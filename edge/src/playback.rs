@@ -471,6 +471,11 @@ pub struct PlaybackOutcome {
     pub closest_score_error: f32,
     /// The tick of that closest view (1-based, like `steps`).
     pub closest_step: u64,
+    /// Views that eq. 3's scores and hand passed but the goal residual
+    /// refused: a part at the goal turned or out of place looks like the
+    /// goal to the factor scores. Why a playback that came close did not
+    /// end.
+    pub refused_goal_views: RefusedGoalViews,
     /// Hand feedback per tick (x, y mm).
     pub hand_path_mm: Vec<[f32; 2]>,
     /// Per-tick computation time, ms: median.
@@ -482,6 +487,47 @@ pub struct PlaybackOutcome {
     /// Ticks per [`COMPUTE_HISTOGRAM_BIN_MS`]-wide bin of computation
     /// time, from 0 ms; the last bin also counts every longer tick.
     pub compute_ms_histogram: Vec<u32>,
+}
+
+/// Ticks where dE_S and dE_P held but the view's goal residual was over
+/// its threshold.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct RefusedGoalViews {
+    /// How many.
+    pub ticks: u64,
+    /// The largest residual among them (gray levels, RMS; 0 for none).
+    pub largest_residual: f32,
+    /// The model's threshold they were over (0 for none).
+    pub threshold: f32,
+}
+
+impl RefusedGoalViews {
+    fn observe(&mut self, check: &vtp_policy::termination::TerminationCheck, threshold: f32) {
+        if let Some(residual) = check.residual
+            && !check.terminated
+        {
+            self.ticks += 1;
+            self.largest_residual = self.largest_residual.max(residual);
+            self.threshold = threshold;
+        }
+    }
+}
+
+impl std::fmt::Display for RefusedGoalViews {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.ticks == 0 {
+            return Ok(());
+        }
+        write!(
+            f,
+            "{} view{} passed dE_S and dE_P but not the goal residual (up to {:.1} against {:.1}: \
+             the part there is turned or out of place)",
+            self.ticks,
+            if self.ticks == 1 { "" } else { "s" },
+            self.largest_residual,
+            self.threshold
+        )
+    }
 }
 
 /// Width of a bin of [`PlaybackOutcome::compute_ms_histogram`], ms.
@@ -547,6 +593,7 @@ impl Timing {
         errors: (f32, f32),
         closest: (f32, u64),
         hand_path_mm: Vec<[f32; 2]>,
+        refused_goal_views: RefusedGoalViews,
     ) -> PlaybackOutcome {
         self.0.sort_by(f64::total_cmp);
         PlaybackOutcome {
@@ -561,6 +608,7 @@ impl Timing {
                 f32::NAN
             },
             closest_step: closest.1,
+            refused_goal_views,
             compute_ms_median: percentile(&self.0, 0.5),
             compute_ms_p99: percentile(&self.0, 0.99),
             compute_ms_max: self.0.last().copied().unwrap_or(0.0),
@@ -617,6 +665,11 @@ pub fn play_prepared(
     let mut frame = vec![0u8; model.image.pixels()];
     let mut previous = [0f32; 2];
     let mut path = Vec::new();
+    let mut refused = RefusedGoalViews::default();
+    let residual_threshold = model
+        .goal_residual
+        .as_ref()
+        .map_or(0.0, |residual| residual.threshold);
     let mut timing = Timing(Vec::new());
     let started = Instant::now();
     loop {
@@ -635,6 +688,7 @@ pub fn play_prepared(
             step.termination.score_error,
             step.termination.position_error_mm,
         );
+        refused.observe(&step.termination, residual_threshold);
         if step.reached_goal {
             let closest = monitor.closest_view();
             let closest = if errors.0 < closest.0 {
@@ -642,7 +696,14 @@ pub fn play_prepared(
             } else {
                 closest
             };
-            return Ok(timing.outcome(StopCause::Terminated, started, errors, closest, path));
+            return Ok(timing.outcome(
+                StopCause::Terminated,
+                started,
+                errors,
+                closest,
+                path,
+                refused,
+            ));
         }
         let operator_stop = match teleop.as_deref_mut() {
             Some(device) => {
@@ -669,13 +730,13 @@ pub fn play_prepared(
         if let Some(cause) = monitor.check(&tick) {
             robot.halt();
             let closest = monitor.closest_view();
-            return Ok(timing.outcome(cause, started, errors, closest, path));
+            return Ok(timing.outcome(cause, started, errors, closest, path, refused));
         }
         let movement = clamp_step(config, &model.envelope, step.movement);
         if let Err(cause) = advance_target(&workspace, &mut target, movement) {
             robot.halt();
             let closest = monitor.closest_view();
-            return Ok(timing.outcome(cause, started, errors, closest, path));
+            return Ok(timing.outcome(cause, started, errors, closest, path, refused));
         }
         robot.set_target(target)?;
         previous = movement;
@@ -725,7 +786,14 @@ pub fn replay(
         let none = (f32::NAN, f32::NAN);
         if let Some(cause) = monitor.check(&tick) {
             robot.halt();
-            return Ok(timing.outcome(cause, started, none, (f32::NAN, 0), path));
+            return Ok(timing.outcome(
+                cause,
+                started,
+                none,
+                (f32::NAN, 0),
+                path,
+                RefusedGoalViews::default(),
+            ));
         }
     }
     Ok(timing.outcome(
@@ -734,6 +802,7 @@ pub fn replay(
         (f32::NAN, f32::NAN),
         (f32::NAN, 0),
         path,
+        RefusedGoalViews::default(),
     ))
 }
 

@@ -128,13 +128,25 @@ impl SimulatedCell {
         clock: DriverClock,
     ) -> Result<(SimulatedCell, RobotDriver), SimulatedCellError> {
         let cell = SimulatedCell::start(config)?;
-        let driver = RobotDriver::connect(
-            cell.controller_address(),
-            DriverConfig {
-                real_time: clock == DriverClock::RealTime,
-                ..DriverConfig::default()
+        let defaults = DriverConfig::default();
+        let driver_config = match clock {
+            DriverClock::RealTime => DriverConfig {
+                real_time: true,
+                ..defaults
             },
-        )?;
+            // Nothing runs against the wall clock in lockstep, so a
+            // machine that holds the cell's threads off (a build beside a
+            // benchmark on two cores) is not a dead link: the driver is as
+            // patient as the lockstep camera. One `vtp bench coverage` run
+            // lost its cell this way (5 late replies in a row) and failed
+            // whole.
+            DriverClock::Lockstep => DriverConfig {
+                real_time: false,
+                max_lost_replies: lockstep_lost_replies(defaults.reply_timeout),
+                ..defaults
+            },
+        };
+        let driver = RobotDriver::connect(cell.controller_address(), driver_config)?;
         Ok((cell, driver))
     }
 
@@ -176,4 +188,12 @@ impl SimulatedCell {
             .unwrap_or_else(PoisonError::into_inner)
             .ground_truth()
     }
+}
+
+/// Lost replies in a row a lockstep driver takes before it stops: as many
+/// reply timeouts as fit in [`crate::camera::LOCKSTEP_FRAME_TIMEOUT`].
+fn lockstep_lost_replies(reply_timeout: std::time::Duration) -> u32 {
+    let timeouts =
+        crate::camera::LOCKSTEP_FRAME_TIMEOUT.as_millis() / reply_timeout.as_millis().max(1);
+    timeouts.clamp(1, u128::from(u32::MAX)) as u32
 }

@@ -78,6 +78,7 @@ fn playback_outcome(cause: vtp_edge::playback::StopCause) -> vtp_edge::playback:
         final_position_error_mm: 1.0,
         closest_score_error: 100.0,
         closest_step: 80,
+        refused_goal_views: Default::default(),
         hand_path_mm: Vec::new(),
         compute_ms_median: 0.3,
         compute_ms_p99: 0.5,

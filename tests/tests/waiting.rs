@@ -97,12 +97,16 @@ async fn a_waiter_keeps_waiting_across_a_trainer_restart() {
         .unwrap()
         .unwrap();
 
-    // A job whose BPM runs for its whole 2 s budget (it never converges),
-    // so it is still running when the trainer goes.
+    // A job whose BPM runs for its whole 2 s budget (it never converges:
+    // the convergence rule needs more epochs than it can run; a tolerance
+    // of 0 alone still stops a residual that rises for `patience` epochs,
+    // which on a loaded machine ended the job before the waiter heard
+    // BPM), so it is still running when the trainer goes.
     let mut spec = JobSpec::paper(cell.clone(), "push".parse().unwrap());
     spec.components = 5;
     spec.training.max_epochs = u32::MAX;
     spec.training.relative_tolerance = 0.0;
+    spec.training.patience = u32::MAX;
     spec.training.time_budget_s = 2.0;
     let waiter_session = fleet.open_as("ada").await;
     let client = TrainerClient::new(waiter_session.clone(), keys.clone())

@@ -11,7 +11,10 @@
 //! *fresh demonstrations* (the paper's remedy): the operator teaches a
 //! whole demonstration from it. After a round that added an episode, the
 //! arm is refitted (the trainer's fit, the job's parameters) and played
-//! from every held-out start. The baseline replays, open loop, the fresh
+//! from every held-out start. An arm stops at `--episodes` (12): the
+//! fresh arm gets there in 10 rounds, the corrections arm only after as
+//! many failed playbacks whose takeover placed the part, so it plays up
+//! to `--rounds` starts. The baseline replays, open loop, the fresh
 //! arm's demonstration whose block started nearest each held-out start.
 //! Success is eq. 3 ending with the block within 2 mm and 3 deg.
 //!
@@ -47,10 +50,16 @@ use vtp_trainer::fit::{Demonstration, FitConfig, fit_model};
 /// `vtp bench coverage`.
 #[derive(clap::Args)]
 pub struct CoverageArgs {
-    /// Training starts after the first two demonstrations (each adds at
-    /// most one episode to each arm).
-    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..))]
+    /// Training starts after the first two demonstrations, at most (each
+    /// adds at most one episode to each arm; an arm stops taking them at
+    /// `--episodes`). The corrections arm adds an episode only when its
+    /// model fails, so it needs more starts than the fresh arm.
+    #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u32).range(1..))]
     rounds: u32,
+    /// Episodes at which an arm stops: both curves run to the same count
+    /// (the issue's target: 90 % with at most 12).
+    #[arg(long, default_value_t = 12, value_parser = clap::value_parser!(u32).range(3..))]
+    episodes: u32,
     /// Held-out starts every model is scored on.
     #[arg(long, default_value_t = 30, value_parser = clap::value_parser!(u32).range(1..))]
     held_out: u32,
@@ -64,6 +73,12 @@ pub struct CoverageArgs {
     /// weight on interventions best.
     #[arg(long, default_value_t = 1.0, value_parser = correction_weight)]
     correction_weight: f64,
+    /// Fit only the last this many frames of each correction (0: all of
+    /// it). A takeover from a failed state is long (the operator backs
+    /// off, goes round the part, pushes again): several demonstrations'
+    /// frames, most of them views no playback from a start sees.
+    #[arg(long, default_value_t = 0)]
+    correction_tail: usize,
     /// Only the corrections arm (measuring what trains on a correction
     /// without paying for the fresh arm and replay again).
     #[arg(long)]
@@ -108,15 +123,34 @@ pub struct CoverageReport {
     /// A correction's weight in the corrections arm's fit, against a
     /// demonstration's.
     pub correction_weight: f64,
+    /// Frames fitted of each correction, its last ones (0: all).
+    pub correction_tail: usize,
     pub held_out_starts: Vec<StartPose>,
     /// Corrections from failed playbacks.
     pub corrections: Vec<CoveragePoint>,
+    /// How the corrections arm's rounds went.
+    pub correction_rounds: CorrectionRounds,
+    /// Where each arm stopped taking episodes (`--episodes`).
+    pub episodes_per_arm: u32,
     /// Fresh whole demonstrations (the paper's remedy).
     pub fresh_demonstrations: Vec<CoveragePoint>,
     /// Conventional replay of the nearest of the fresh arm's
     /// demonstrations.
     pub replay: Vec<CoveragePoint>,
     pub seconds: f64,
+}
+
+/// The corrections arm's rounds: each plays the arm's model from a new
+/// training start, and only a stopped playback whose takeover placed the
+/// part adds an episode.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct CorrectionRounds {
+    /// Training starts played.
+    pub played: u32,
+    /// Eq. 3 ended the playback (no correction needed).
+    pub not_stopped: u32,
+    /// Stopped, but the takeover could not place the part.
+    pub unrecovered: u32,
 }
 
 /// One model (or replay set) scored from the held-out starts.
@@ -171,10 +205,12 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
     let task: TaskId = "push".parse()?;
     let held_out = scenario::held_out_starts(args.seed, args.held_out as usize);
     let training = scenario::home_starts(args.seed, args.rounds as usize);
-    // At most: each of the three curves scored once per round and at the
-    // start (a round without a correction scores nothing for that arm).
+    // Each of the three curves is scored at the start and after each
+    // episode it adds, up to `--episodes`.
     let arms = if args.corrections_only { 1 } else { 3 };
-    let total = arms * (1 + u64::from(args.rounds)) * held_out.len() as u64;
+    let full = args.episodes as usize;
+    let points = 1 + full.saturating_sub(HOME_DEMONSTRATION_STARTS.len()) as u64;
+    let total = arms * points * held_out.len() as u64;
     let bar = progress.bar("coverage", total);
     let mut base = Vec::new();
     let mut starts_taught: Vec<StartPose> = Vec::new();
@@ -204,7 +240,13 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
                 }
             })
             .collect();
-        let (model, frames, fit_seconds) = fit(&spool, &arm.episodes, &copies)?;
+        let tails: Vec<Option<usize>> = (0..arm.episodes.len())
+            .map(|index| {
+                (index >= demonstrations && args.correction_tail > 0)
+                    .then_some(args.correction_tail)
+            })
+            .collect();
+        let (model, frames, fit_seconds) = fit(&spool, &arm.episodes, &copies, &tails)?;
         let (placed, false_successes) = score_model(&model, &held_out, &bar)?;
         arm.model = Some(model);
         Ok(point(
@@ -217,6 +259,7 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
             held_out.len(),
         ))
     };
+    let mut rounds = CorrectionRounds::default();
     let mut corrections_curve = vec![score(&mut corrections, 0)?];
     let mut fresh_curve = Vec::new();
     let mut replay_curve = Vec::new();
@@ -234,13 +277,24 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
     for (index, start) in training.iter().enumerate() {
         let round = index as u32 + 1;
         let seed = 100 + u64::from(round);
-        bar.set_message(format!("round {round}: corrections"));
-        if let Some(episode) = correct(&spool, &cell, &task, &corrections, *start, seed)? {
-            corrections.episodes.push(episode);
-            corrections.corrections += 1;
-            corrections_curve.push(score(&mut corrections, round)?);
+        let fresh_full = args.corrections_only || fresh.episodes.len() >= full;
+        if corrections.episodes.len() >= full && fresh_full {
+            break;
         }
-        if args.corrections_only {
+        if corrections.episodes.len() < full {
+            bar.set_message(format!("round {round}: corrections"));
+            match correct(&spool, &cell, &task, &corrections, *start, seed)? {
+                Round::Corrected(episode) => {
+                    corrections.episodes.push(episode);
+                    corrections.corrections += 1;
+                    corrections_curve.push(score(&mut corrections, round)?);
+                }
+                Round::NotStopped => rounds.not_stopped += 1,
+                Round::Unrecovered => rounds.unrecovered += 1,
+            }
+            rounds.played = round;
+        }
+        if fresh_full {
             continue;
         }
         bar.set_message(format!("round {round}: a fresh demonstration"));
@@ -263,8 +317,11 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
     Ok(CoverageReport {
         seed: args.seed,
         correction_weight: args.correction_weight,
+        correction_tail: args.correction_tail,
         held_out_starts: held_out,
         corrections: corrections_curve,
+        correction_rounds: rounds,
+        episodes_per_arm: args.episodes,
         fresh_demonstrations: fresh_curve,
         replay: replay_curve,
         seconds: started.elapsed().as_secs_f64(),
@@ -294,15 +351,24 @@ fn point(
 }
 
 /// The trainer's fit of `episodes`, each `copies[i]` times, with a job's
-/// parameters; the frames are the episodes' own (copies not counted).
+/// parameters, a correction cut to its last `tails[i]` frames where
+/// given; the frames are those fitted (copies not counted).
 fn fit(
     spool: &Spool,
     episodes: &[EpisodeSummary],
     copies: &[usize],
+    tails: &[Option<usize>],
 ) -> Result<(Model, usize, f64)> {
     let steps = episodes
         .iter()
-        .map(|e| Ok(spool.read(&e.cell, e.episode)?.all_steps()?))
+        .zip(tails)
+        .map(|(e, tail)| {
+            let mut steps = spool.read(&e.cell, e.episode)?.all_steps()?;
+            if let Some(tail) = *tail {
+                steps.drain(..steps.len().saturating_sub(tail));
+            }
+            Ok(steps)
+        })
         .collect::<Result<Vec<_>>>()?;
     let frames = steps.iter().map(Vec::len).sum();
     let demonstrations: Vec<Demonstration> = steps
@@ -383,9 +449,20 @@ fn score_replay(
     ))
 }
 
+/// What a round's playback of the corrections arm gave.
+enum Round {
+    /// Eq. 3 ended it: nothing to correct.
+    NotStopped,
+    /// Stopped, and the operator's takeover placed the part: a correction.
+    Corrected(EpisodeSummary),
+    /// Stopped, and the takeover did not place the part (pushed past the
+    /// goal or turned: a pusher cannot pull it back): no episode.
+    Unrecovered,
+}
+
 /// Plays `arm`'s model from `start`; a playback that stops short is taken
-/// over by the scripted operator, and the correction returned if the
-/// operator ended it (placed and square).
+/// over by the scripted operator, and the correction kept if the operator
+/// ended it (placed and square).
 fn correct(
     spool: &Spool,
     cell: &CellId,
@@ -393,7 +470,7 @@ fn correct(
     arm: &Arm,
     start: StartPose,
     seed: u64,
-) -> Result<Option<EpisodeSummary>> {
+) -> Result<Round> {
     let model = arm.model.as_ref().context("the arm has a model")?;
     let operator = OperatorConfig {
         seed,
@@ -410,10 +487,12 @@ fn correct(
     };
     let config = EvaluationConfig::lockstep(GOAL, Lamps::original(), seed);
     let result = evaluate_and_correct(model, start, &config, &takeover, spool)?;
-    Ok(result
-        .correction
-        .filter(|correction| correction.placed())
-        .map(|correction| correction.episode))
+    Ok(match result.correction {
+        Some(correction) if correction.placed() => Round::Corrected(correction.episode),
+        Some(_) => Round::Unrecovered,
+        None if result.abandoned.is_some() => Round::Unrecovered,
+        None => Round::NotStopped,
+    })
 }
 
 fn print_report(report: &CoverageReport) {
@@ -430,6 +509,23 @@ fn print_report(report: &CoverageReport) {
             (1, n) => format!("{n} times as much as one"),
             (n, _) => format!("1/{n}"),
         }
+    );
+    let rounds = &report.correction_rounds;
+    let weighed = format!(
+        "{weighed}{}: {} training starts played, {} not stopped, {} stopped and not recovered by \
+         the takeover, {} corrections (each arm stops at {} episodes)",
+        match report.correction_tail {
+            0 => String::new(),
+            tail => format!(", its last {tail} frames"),
+        },
+        rounds.played,
+        rounds.not_stopped,
+        rounds.unrecovered,
+        report
+            .corrections
+            .last()
+            .map_or(0, |point| point.corrections),
+        report.episodes_per_arm
     );
     for (name, curve) in [
         (weighed.as_str(), &report.corrections),

@@ -216,7 +216,10 @@ impl From<&Evaluation> for EvaluationSummary {
             hand_start_mm: e.start.hand_mm,
             terminated: e.terminated,
             cause: e.cause.clone(),
-            cause_text: e.cause.to_string(),
+            cause_text: match e.outcome.refused_goal_views.ticks {
+                0 => e.cause.to_string(),
+                _ => format!("{}; {}", e.cause, e.outcome.refused_goal_views),
+            },
             false_success: e.false_success(),
             false_stop: e.false_stop(),
             stopped_promptly: e.stopped_promptly(),

@@ -842,3 +842,40 @@ fn a_playback_known_to_fail_is_stopped_promptly_short_of_an_overrun() {
     }
     assert!(failed > 0, "no start failed: the test would show nothing");
 }
+
+#[test]
+fn an_outcome_counts_the_goal_views_the_residual_refused() {
+    use vtp_policy::termination::TerminationCheck;
+    let check = |residual: Option<f32>, terminated: bool| TerminationCheck {
+        score_error: 10.0,
+        position_error_mm: 0.5,
+        goal: 0,
+        terminated,
+        residual,
+    };
+    let mut refused = RefusedGoalViews::default();
+    assert_eq!(refused.to_string(), "", "nothing refused, nothing said");
+    // Refused twice; a view eq. 3 accepted, and one the residual was not
+    // measured on (dE_S or dE_P did not hold), are not refusals.
+    for (residual, terminated) in [
+        (Some(7.5), false),
+        (Some(3.0), true),
+        (None, false),
+        (Some(6.1), false),
+    ] {
+        refused.observe(&check(residual, terminated), 5.4);
+    }
+    assert_eq!(
+        refused,
+        RefusedGoalViews {
+            ticks: 2,
+            largest_residual: 7.5,
+            threshold: 5.4
+        }
+    );
+    let said = refused.to_string();
+    assert!(
+        said.starts_with("2 views passed") && said.contains("7.5 against 5.4"),
+        "{said}"
+    );
+}
