@@ -493,19 +493,32 @@ fn descend(
     let mut best_so_far: Vec<f32> = Vec::new();
     let full_batch = params.batch_size as usize >= set.len();
     let outputs_total = (set.len() * outputs) as f64;
-    // The epoch's samples in their shuffled order, copied: the kernel
-    // then reads each batch from one contiguous stretch instead of rows
-    // scattered over a set larger than the caches (a 12-demonstration
-    // retrain's set is 4 MB), which the prefetcher cannot follow.
-    let mut shuffled = set.clone();
+    // A set larger than the caches (a 12-demonstration retrain's is 4 MB)
+    // is copied into each epoch's shuffled order: the kernel then reads
+    // each batch from one stretch instead of rows scattered where the
+    // prefetcher cannot follow. A smaller one is read where it is: the
+    // copy would cost more than it saves. The same values either way.
+    let copy_shuffled = set.inputs.len() * size_of::<f32>() >= SHUFFLED_COPY_MIN_BYTES;
+    let mut shuffled = if copy_shuffled {
+        set.clone()
+    } else {
+        TrainingSet {
+            inputs: Vec::new(),
+            targets: Vec::new(),
+            ..set.clone()
+        }
+    };
     let in_order: Vec<usize> = (0..set.len()).collect();
     let stop_reason = loop {
         let total = if full_batch {
             descent.epoch(set, &in_order, params)
-        } else {
+        } else if copy_shuffled {
             order.shuffle(rng);
             gather(set, &order, &mut shuffled);
             descent.epoch(&shuffled, &in_order, params)
+        } else {
+            order.shuffle(rng);
+            descent.epoch(set, &order, params)
         };
         let residual = (total / outputs_total) as f32;
         let epoch_number = history.len() as u32 + 1;
@@ -542,6 +555,13 @@ fn descend(
     };
     Ok((descent.weights.to_weights(), history, stop_reason))
 }
+
+/// Training sets whose inputs take at least this many bytes are copied
+/// into each epoch's order (see `descend`). Measured with the
+/// `bpm_epochs` example: at 7353 samples (1.5 MB) copying made `vtp
+/// bench`'s BPM about 10 % slower; at 20880 (4.3 MB) it made an epoch 22 %
+/// faster.
+const SHUFFLED_COPY_MIN_BYTES: usize = 3 << 20;
 
 /// `into`'s rows = `set`'s rows in `order` (`into` already has `set`'s
 /// shape).

@@ -536,3 +536,18 @@ fn the_lane_sigmoid_is_libms_to_a_few_units_in_the_last_place() {
     // e^x is held at f32's normal range: 0 to within 1e-37.
     assert!((0.0..1e-37).contains(&special[2]) && (0.0..1e-37).contains(&special[6]));
 }
+
+#[test]
+fn an_epochs_copy_holds_the_rows_in_the_shuffled_order() {
+    let set = TrainingSet {
+        input_width: 2,
+        target_width: 1,
+        inputs: vec![0.0, 0.5, 1.0, 1.5, 2.0, 2.5],
+        targets: vec![10.0, 11.0, 12.0],
+        shared_scale_columns: 0,
+    };
+    let mut copy = set.clone();
+    gather(&set, &[2, 0, 1], &mut copy);
+    assert_eq!(copy.inputs, vec![2.0, 2.5, 0.0, 0.5, 1.0, 1.5]);
+    assert_eq!(copy.targets, vec![12.0, 10.0, 11.0]);
+}
