@@ -174,7 +174,7 @@ impl Descent {
             weights: Packed::from_weights(weights),
             velocity: Packed::zeros(inputs, hidden, outputs),
             gradient: Packed::zeros(inputs, hidden, outputs),
-            scratch: BatchScratch::new(),
+            scratch: BatchScratch::default(),
         }
     }
 
@@ -497,28 +497,21 @@ fn descend(
     // is copied into each epoch's shuffled order: the kernel then reads
     // each batch from one stretch instead of rows scattered where the
     // prefetcher cannot follow. A smaller one is read where it is: the
-    // copy would cost more than it saves. The same values either way.
-    let copy_shuffled = set.inputs.len() * size_of::<f32>() >= SHUFFLED_COPY_MIN_BYTES;
-    let mut shuffled = if copy_shuffled {
-        set.clone()
-    } else {
-        TrainingSet {
-            inputs: Vec::new(),
-            targets: Vec::new(),
-            ..set.clone()
-        }
-    };
-    let in_order: Vec<usize> = (0..set.len()).collect();
+    // copy would cost more than it saves, and a full batch needs no order.
+    // The same values either way.
+    let mut shuffled = (!full_batch
+        && set.inputs.len() * size_of::<f32>() >= SHUFFLED_COPY_MIN_BYTES)
+        .then(|| (set.clone(), (0..set.len()).collect::<Vec<usize>>()));
     let stop_reason = loop {
-        let total = if full_batch {
-            descent.epoch(set, &in_order, params)
-        } else if copy_shuffled {
+        if !full_batch {
             order.shuffle(rng);
-            gather(set, &order, &mut shuffled);
-            descent.epoch(&shuffled, &in_order, params)
-        } else {
-            order.shuffle(rng);
-            descent.epoch(set, &order, params)
+        }
+        let total = match &mut shuffled {
+            Some((copy, in_order)) => {
+                gather(set, &order, copy);
+                descent.epoch(copy, in_order, params)
+            }
+            None => descent.epoch(set, &order, params),
         };
         let residual = (total / outputs_total) as f32;
         let epoch_number = history.len() as u32 + 1;

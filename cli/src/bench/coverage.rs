@@ -231,22 +231,19 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
     let (demonstration_copies, correction_copies) = copies_for(args.correction_weight);
     let score = |arm: &mut Arm, round: u32| -> Result<CoveragePoint> {
         let demonstrations = arm.episodes.len() - arm.corrections;
-        let copies: Vec<usize> = (0..arm.episodes.len())
-            .map(|index| {
-                if index < demonstrations {
-                    demonstration_copies
-                } else {
-                    correction_copies
-                }
+        let fitted: Vec<Fitted> = (0..arm.episodes.len())
+            .map(|index| match index < demonstrations {
+                true => Fitted {
+                    copies: demonstration_copies,
+                    tail: None,
+                },
+                false => Fitted {
+                    copies: correction_copies,
+                    tail: (args.correction_tail > 0).then_some(args.correction_tail),
+                },
             })
             .collect();
-        let tails: Vec<Option<usize>> = (0..arm.episodes.len())
-            .map(|index| {
-                (index >= demonstrations && args.correction_tail > 0)
-                    .then_some(args.correction_tail)
-            })
-            .collect();
-        let (model, frames, fit_seconds) = fit(&spool, &arm.episodes, &copies, &tails)?;
+        let (model, frames, fit_seconds) = fit(&spool, &arm.episodes, &fitted)?;
         let (placed, false_successes) = score_model(&model, &held_out, &bar)?;
         arm.model = Some(model);
         Ok(point(
@@ -350,21 +347,27 @@ fn point(
     }
 }
 
-/// The trainer's fit of `episodes`, each `copies[i]` times, with a job's
-/// parameters, a correction cut to its last `tails[i]` frames where
-/// given; the frames are those fitted (copies not counted).
+/// How an episode enters an arm's fit.
+struct Fitted {
+    /// Times it is fitted (its weight).
+    copies: usize,
+    /// Only its last this many frames (a correction's `--correction-tail`).
+    tail: Option<usize>,
+}
+
+/// The trainer's fit of `episodes` as `fitted` says for each, with a
+/// job's parameters; the frames are those fitted (copies not counted).
 fn fit(
     spool: &Spool,
     episodes: &[EpisodeSummary],
-    copies: &[usize],
-    tails: &[Option<usize>],
+    fitted: &[Fitted],
 ) -> Result<(Model, usize, f64)> {
     let steps = episodes
         .iter()
-        .zip(tails)
-        .map(|(e, tail)| {
+        .zip(fitted)
+        .map(|(e, fitted)| {
             let mut steps = spool.read(&e.cell, e.episode)?.all_steps()?;
-            if let Some(tail) = *tail {
+            if let Some(tail) = fitted.tail {
                 steps.drain(..steps.len().saturating_sub(tail));
             }
             Ok(steps)
@@ -373,8 +376,8 @@ fn fit(
     let frames = steps.iter().map(Vec::len).sum();
     let demonstrations: Vec<Demonstration> = steps
         .iter()
-        .zip(copies)
-        .flat_map(|(s, &n)| std::iter::repeat_n(s, n))
+        .zip(fitted)
+        .flat_map(|(s, fitted)| std::iter::repeat_n(s, fitted.copies))
         .map(|s| Demonstration::from_steps(s))
         .collect();
     let spec = JobSpec::paper("cell-1".parse()?, "push".parse()?);

@@ -118,6 +118,7 @@ impl Packed {
 }
 
 /// A batch's activations and deltas, kept between the passes.
+#[derive(Default)]
 pub(super) struct BatchScratch {
     /// `batch x chunks` hidden activations.
     hidden: Vec<Lane>,
@@ -134,16 +135,6 @@ pub(super) struct BatchScratch {
 }
 
 impl BatchScratch {
-    pub(super) fn new() -> BatchScratch {
-        BatchScratch {
-            hidden: Vec::new(),
-            delta: Vec::new(),
-            errors: Vec::new(),
-            inputs: Vec::new(),
-            ones: Vec::new(),
-        }
-    }
-
     fn fit(&mut self, batch: usize, weights: &Packed) {
         self.hidden.resize(batch * weights.chunks, [0.0; LANES]);
         self.delta.resize(batch * weights.chunks, [0.0; LANES]);

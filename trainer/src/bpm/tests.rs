@@ -63,7 +63,7 @@ fn gradient_matches_finite_differences() {
         &Packed::from_weights(&weights),
         &set,
         &samples,
-        &mut BatchScratch::new(),
+        &mut BatchScratch::default(),
         Some(&mut packed_gradient),
     );
     let mut gradient = packed_gradient.to_weights();
