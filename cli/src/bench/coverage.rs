@@ -57,7 +57,7 @@ pub struct CoverageArgs {
     #[arg(long, default_value_t = 40, value_parser = clap::value_parser!(u32).range(1..))]
     rounds: u32,
     /// Episodes at which an arm stops: both curves run to the same count
-    /// (the target: 90 % with at most 12).
+    /// (the product target: 90 % held-out success with at most 12).
     #[arg(long, default_value_t = 12, value_parser = clap::value_parser!(u32).range(3..))]
     episodes: u32,
     /// Held-out starts every model is scored on.
