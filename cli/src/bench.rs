@@ -65,9 +65,9 @@ enum BenchTarget {
     /// lost and duplicated, and the throughput.
     Ingest(ingest::IngestArgs),
     /// A registry and many cells' deployment agents over Zenoh on
-    /// loopback: a 61 MB model rolled out to every cell (time until all
-    /// passed their health check), then one cell rolled back to the model
-    /// it holds on disk.
+    /// loopback: a model of the paper's size (33 MB) rolled out to every
+    /// cell (time until all passed their health check), then one cell
+    /// rolled back to the model it holds on disk.
     Rollout(rollout::RolloutArgs),
     /// From the end of a demonstration on a cell to the model retrained on
     /// it running there, through the fleet's services on loopback (the

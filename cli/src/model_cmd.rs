@@ -103,12 +103,18 @@ pub fn show(path: &Path, json: bool) -> Result<()> {
     let explained: f32 = model.pca.eigenvalues.iter().sum();
     println!("model        {}", path.display());
     println!("hash         {hash} ({size} bytes)");
+    let current = vtp_proto::model::MODEL_FORMAT_VERSION;
     match format {
-        Some(format) if format < vtp_proto::model::MODEL_FORMAT_VERSION => println!(
-            "format       {format}: no checksum of its own and no calibrated eq. 3 (ends at the first crossing); retrain for format {}",
-            vtp_proto::model::MODEL_FORMAT_VERSION
+        Some(format @ (1 | 2)) => println!(
+            "format       {format}: no checksum of its own and no calibrated eq. 3 (ends at the first crossing); retrain for format {current}"
         ),
-        Some(format) => println!("format       {format} (checksummed)"),
+        Some(3) => println!(
+            "format       3 (checksummed): no goal-residual check; retrain for format {current}"
+        ),
+        Some(4) => println!(
+            "format       4 (checksummed): f32 components, twice the size of format {current} to send and store; retraining makes it smaller"
+        ),
+        Some(format) => println!("format       {format} (checksummed, half-float components)"),
         None => {}
     }
     println!(

@@ -1,14 +1,18 @@
 //! The model artifact: everything a cell needs to play a taught task back.
 //!
-//! Byte layout of an encoded artifact (format version 4):
+//! Byte layout of an encoded artifact (format version 5):
 //!
 //! ```text
 //! offset 0       4 bytes   magic "VTPM"
 //! offset 4       u16 LE    format version (MODEL_FORMAT_VERSION)
 //! offset 6       ...       postcard encoding of `Model`; large f32 arrays
-//!                          are length-prefixed little-endian byte strings
+//!                          are length-prefixed little-endian byte strings,
+//!                          the components little-endian half floats
 //! last 32 bytes            blake3 of everything before them
 //! ```
+//!
+//! Format 4 is the same with f32 components (see [`components`] for why
+//! they are half floats now, and how both are read).
 //!
 //! The trailing checksum makes a damaged file an error of its own: before
 //! it, most flipped bits in the body decoded into another, plausible model
@@ -33,9 +37,9 @@ use std::fmt;
 /// First bytes of every encoded model.
 pub const MODEL_MAGIC: [u8; 4] = *b"VTPM";
 /// The format version this build writes (it reads 1 to this).
-pub const MODEL_FORMAT_VERSION: u16 = 4;
+pub const MODEL_FORMAT_VERSION: u16 = 5;
 const HEADER_LEN: usize = 6;
-/// Length of the trailing blake3 checksum of formats 3 and 4.
+/// Length of the trailing blake3 checksum of formats 3 to 5.
 const CHECKSUM_LEN: usize = 32;
 
 /// The format version in an artifact's header, if it has one: format 1 and
@@ -238,16 +242,17 @@ impl fmt::Display for LightingMeasure {
     }
 }
 
-/// Mean and principal components of the teaching frames.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+/// Mean and principal components of the teaching frames. Encoded by
+/// hand ([`components`]): the components are stored as half floats.
+#[derive(Clone, Debug, PartialEq)]
 pub struct PcaBasis {
     /// N, the number of factor scores (the paper: 50).
     pub component_count: u32,
     /// Mean frame, D values in gray levels.
-    #[serde(with = "crate::f32_bytes")]
     pub mean: Vec<f32>,
     /// N orthonormal rows of D values, row-major; row k gives score k.
-    #[serde(with = "crate::f32_bytes")]
+    /// Stored as half floats: values not already rounded with
+    /// [`components::round_to_stored`] change when encoded.
     pub components: Vec<f32>,
     /// Variance (gray levels squared) along each component, descending; a
     /// person reads how much of the view each score explains.
@@ -548,7 +553,9 @@ impl Model {
             Ok(&content[HEADER_LEN..])
         };
         let body = match found {
-            MODEL_FORMAT_VERSION => Cow::Borrowed(checked()?),
+            // Format 4 is format 5 with f32 components, which the basis's
+            // reader tells by their length.
+            MODEL_FORMAT_VERSION | 4 => Cow::Borrowed(checked()?),
             3 => {
                 let mut body = checked()?.to_vec();
                 body.push(0);
@@ -760,11 +767,13 @@ impl Model {
 
     fn approximate_size(&self) -> usize {
         let probes: usize = self.probes.iter().map(|probe| probe.frame.len()).sum();
-        4 * (self.pca.mean.len() + self.pca.components.len() + self.novelty.samples.len())
+        4 * (self.pca.mean.len() + self.novelty.samples.len())
+            + 2 * self.pca.components.len()
             + probes
             + 4096
     }
 }
 
+pub mod components;
 #[cfg(test)]
 mod tests;

@@ -63,7 +63,7 @@ fn unexpected(response: RegistryResponse) -> ClientError {
 
 /// Most room a download takes at once for what the answer says is coming
 /// (an answer could claim any size): four times a VGA model of 50
-/// components (61 MB).
+/// components with f32 components (format 4, 61 MB; 33 MB in format 5).
 const MAX_RESERVE: u64 = 256 << 20;
 
 /// The registry, reached through a session. Cheap to clone.

@@ -217,7 +217,7 @@ async fn rollouts_canaries_and_rollbacks_reach_edges_over_zenoh() {
         .collect();
     let name: ModelName = "push".parse().unwrap();
     let task: TaskId = "push".parse().unwrap();
-    let big = model_bytes("v1", 1024, 1024);
+    let big = model_bytes("v1", 1536, 1024);
     assert!(big.len() > 2 * vtp_proto::registry::MAX_ARTIFACT_CHUNK as usize);
     let mut chunks = 0;
     let v1 = operator

@@ -260,7 +260,7 @@ pub fn fit_model_reusing(
     }
     let rows: Vec<&[u8]> = images.iter().map(|image| image.as_ref()).collect();
     let mut gram_reuse = GramReuse::default();
-    let fit = match reuse.gram {
+    let mut fit = match reuse.gram {
         Some(KeptGram { cache, identities }) => {
             let groups = image_groups(demonstrations, identities, &config.lighting);
             pca::fit_with_gram(&rows, config.components, |rows| {
@@ -274,6 +274,10 @@ pub fn fit_model_reusing(
         }
         None => pca::fit(&rows, config.components)?,
     };
+    // The components as the artifact stores them (half floats), before
+    // anything is computed from them: the goal residual and the probes are
+    // then what a cell computes from the decoded model.
+    vtp_proto::model::components::round_to_stored(&mut fit.components);
     let goal_residual = goal_residual(demonstrations, &rows[..captured], &fit, &config.calibration);
     drop(rows);
     drop(images);

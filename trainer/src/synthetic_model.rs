@@ -17,7 +17,7 @@ const HIDDEN: usize = 50;
 
 /// A model for `image` frames with `components` factor scores; `seed`
 /// makes its bytes (two seeds: two different artifacts). At VGA with 50
-/// components it is the paper's 61 MB.
+/// components it is the paper's size (33 MB, the components half floats).
 pub fn probed_model(image: ImageSize, components: usize, seed: u64) -> Result<Model, PolicyError> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let pixels = image.pixels();
@@ -26,9 +26,11 @@ pub fn probed_model(image: ImageSize, components: usize, seed: u64) -> Result<Mo
     let row_scale = 2.0 / (pixels as f32).sqrt();
     let mut uniform = move |scale: f32| (rng.random::<f32>() - 0.5) * scale;
     let mean: Vec<f32> = (0..pixels).map(|_| 110.0 + uniform(60.0)).collect();
-    let basis: Vec<f32> = (0..components * pixels)
+    let mut basis: Vec<f32> = (0..components * pixels)
         .map(|_| uniform(row_scale * 1.7))
         .collect();
+    // As the artifact stores them, so the probes are what a cell computes.
+    vtp_proto::model::components::round_to_stored(&mut basis);
     let mut model = Model {
         image,
         preprocessing: Preprocessing::None,

@@ -1,7 +1,8 @@
 //! `vtp bench rollout`: a registry and many cells' deployment agents over
 //! Zenoh on loopback, each with its own session and deployment directory;
-//! a model of the paper's size (VGA, 50 components, f32: 61 MB) rolled out
-//! to all of them, then one cell rolled back to the model it still holds.
+//! a model of the paper's size (VGA, 50 components: 33 MB, 61 MB before
+//! the components were stored as half floats) rolled out to all of them,
+//! then one cell rolled back to the model it still holds.
 //!
 //! "Healthy" is the registry's word: the rollout has succeeded when every
 //! cell reported `Activated`, which each sends only after verifying the

@@ -1,27 +1,64 @@
 use super::*;
 
-/// Every field before the probes, as both formats encode them (a macro:
-/// `concat!` takes literals only).
-macro_rules! v1_body_hex {
+/// The fields before the components: image 3 x 2, Normalize, N = 2, the
+/// mean (24 bytes: 1.0 to 6.0). Macros: `concat!` takes literals only.
+macro_rules! head_hex {
     () => {
         concat!(
             "0302",
             "01",
             "02",
             "18",
-            "0000803f",
-            "0000004000004040000080400000a0400000c040300000003f0000003f000000",
-            "3f0000003f000000000000000000000000000000000000000000000000000000",
-            "3f000000bf02000010410000803f000040410403020c000080bf000040bf0000",
-            "00bf000080be000000000000803e0000003f0000403f0000803f0000a03f0000",
-            "c03f0000e03f03000000000000003f000000bf060000803f000080bf0000003f",
-            "0000803e00000000000080be020000003e000000be0400000000000000000000",
-            "000000000000040000803f0000803f0000803f0000803f020000000000000000",
-            "0200000040000000400000c8430000c03f010200002041000020c10000964300",
-            "00c84101080000803f00000040000040400000803f0000c03f000048430000f0",
-            "c100009643000020420707010202cdcc4c3f9a99993f32cdcc4c3d6666663f20",
-            "018827000096430ad7233c190c6f12833a000000003f0000803e0474657374",
+            "0000803f0000004000004040000080400000a0400000c040",
         )
+    };
+}
+
+/// The components as formats 1 to 4 wrote them: 48 bytes of f32.
+macro_rules! components_f32_hex {
+    () => {
+        concat!(
+            "30",
+            "0000003f0000003f0000003f0000003f",
+            "000000000000000000000000000000000000000000000000",
+            "0000003f000000bf",
+        )
+    };
+}
+
+/// The components as format 5 writes them: 24 bytes of half floats.
+macro_rules! components_f16_hex {
+    () => {
+        concat!(
+            "18",
+            "0038003800380038",
+            "000000000000000000000000",
+            "003800b8"
+        )
+    };
+}
+
+/// Every field after the components and before the probes.
+macro_rules! tail_hex {
+    () => {
+        concat!(
+            "02000010410000803f000040410403020c000080bf000040bf000000bf000080",
+            "be000000000000803e0000003f0000403f0000803f0000a03f0000c03f0000e0",
+            "3f03000000000000003f000000bf060000803f000080bf0000003f0000803e00",
+            "000000000080be020000003e000000be04000000000000000000000000000000",
+            "00040000803f0000803f0000803f0000803f0200000000000000000200000040",
+            "000000400000c8430000c03f010200002041000020c1000096430000c8410108",
+            "0000803f00000040000040400000803f0000c03f000048430000f0c100009643",
+            "000020420707010202cdcc4c3f9a99993f32cdcc4c3d6666663f200188270000",
+            "96430ad7233c190c6f12833a000000003f0000803e0474657374",
+        )
+    };
+}
+
+/// Every field before the probes, as formats 1 to 4 encode them.
+macro_rules! v1_body_hex {
+    () => {
+        concat!(head_hex!(), components_f32_hex!(), tail_hex!())
     };
 }
 
@@ -170,10 +207,9 @@ const GOLDEN_V3_HEX: &str = concat!(
     "86cd777d732a7add14ec0bdb757d05c4",
 );
 
-/// The encoding of `tiny_model()`. If this test fails, the artifact format
-/// changed: bump MODEL_FORMAT_VERSION and keep a reader for the old one
-/// instead of editing these bytes.
-const GOLDEN_HEX: &str = concat!(
+/// The format-4 encoding of `tiny_model()` (f32 components), as format 4
+/// wrote it: format 5 must go on reading it.
+const GOLDEN_V4_HEX: &str = concat!(
     "5654504d",
     "0400",
     v1_body_hex!(),
@@ -186,6 +222,26 @@ const GOLDEN_HEX: &str = concat!(
     // blake3 of everything above.
     "bb56c47f4f1b288867ce5f390741766a",
     "4572411a4cd59a30d0b2a201b77c0cec",
+);
+
+/// The encoding of `tiny_model()`. If this test fails, the artifact format
+/// changed: bump MODEL_FORMAT_VERSION and keep a reader for the old one
+/// instead of editing these bytes.
+const GOLDEN_HEX: &str = concat!(
+    "5654504d",
+    "0500",
+    head_hex!(),
+    components_f16_hex!(),
+    tail_hex!(),
+    probe_hex!(),
+    calibration_hex!(),
+    // Goal residual: Some, floor 1.5, threshold 4.0.
+    "01",
+    "0000c03f",
+    "00008040",
+    // blake3 of everything above.
+    "ecbe10bc39cf31e504de19a0620cb78b",
+    "4ca0163caafb7d1bc29fbfc502bbedd1",
 );
 
 fn hex(bytes: &[u8]) -> String {
@@ -203,7 +259,7 @@ fn round_trip_is_exact() {
 fn golden_bytes() {
     let bytes = tiny_model().encode();
     assert_eq!(&bytes[..4], b"VTPM");
-    assert_eq!(&bytes[4..6], &4u16.to_le_bytes());
+    assert_eq!(&bytes[4..6], &5u16.to_le_bytes());
     assert_eq!(hex(&bytes), GOLDEN_HEX);
 }
 
@@ -240,7 +296,80 @@ fn format_3_is_read_with_no_goal_residual_and_its_checksum() {
 }
 
 #[test]
-fn every_flipped_bit_of_a_format_4_file_is_refused() {
+fn format_4_is_read_with_its_f32_components() {
+    let bytes = unhex(GOLDEN_V4_HEX);
+    assert_eq!(format_of(&bytes), Some(4));
+    assert_eq!(Model::decode(&bytes).unwrap(), tiny_model());
+}
+
+/// `hex` (header and body) with its checksum appended.
+fn sealed(hex: &str) -> Vec<u8> {
+    let mut bytes = unhex(hex);
+    let checksum = *blake3::hash(&bytes).as_bytes();
+    bytes.extend_from_slice(&checksum);
+    bytes
+}
+
+/// The rest of `tiny_model()`'s encoding after its components.
+fn after_components_hex() -> String {
+    let mut rest = String::from(tail_hex!());
+    rest.push_str(probe_hex!());
+    rest.push_str(calibration_hex!());
+    rest.push_str("010000c03f00008040");
+    rest
+}
+
+#[test]
+fn a_format_4_model_keeps_every_bit_of_its_components() {
+    // 0.1 and 1/3 have no exact half float: read as f32, they stay f32.
+    let components = [
+        0.1f32,
+        1.0 / 3.0,
+        0.5,
+        0.5,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.5,
+        -0.5,
+    ];
+    let components_hex: String = components
+        .iter()
+        .map(|value| hex(&value.to_le_bytes()))
+        .collect();
+    let bytes = sealed(&format!(
+        "5654504d0400{}30{components_hex}{}",
+        head_hex!(),
+        after_components_hex()
+    ));
+    let model = Model::decode(&bytes).unwrap();
+    assert_eq!(model.pca.components, components);
+    // Written again, it is format 5, with the components rounded.
+    let written = Model::decode(&model.encode()).unwrap();
+    let mut rounded = components.to_vec();
+    components::round_to_stored(&mut rounded);
+    assert_eq!(written.pca.components, rounded);
+    assert_ne!(written.pca.components, components);
+}
+
+#[test]
+fn components_of_neither_width_are_refused() {
+    // 36 bytes for 12 values: neither 24 (half floats) nor 48 (f32).
+    let bytes = sealed(&format!(
+        "5654504d0500{}24{}{}",
+        head_hex!(),
+        "00".repeat(36),
+        after_components_hex()
+    ));
+    let error = Model::decode(&bytes).unwrap_err().to_string();
+    assert!(error.contains("components length vs N x pixels"), "{error}");
+}
+
+#[test]
+fn every_flipped_bit_of_a_format_5_file_is_refused() {
     // The checksum covers header and body, so no flip can pass as another
     // model; a flip in the checksum itself is refused the same way.
     let bytes = tiny_model().encode();
@@ -311,13 +440,13 @@ fn rejects_bad_header() {
         Err(ArtifactError::BadMagic(_))
     ));
     let mut wrong_version = bytes.clone();
-    wrong_version[4] = 5;
+    wrong_version[4] = 6;
     let error = Model::decode(&wrong_version).unwrap_err();
     assert!(matches!(
         error,
-        ArtifactError::UnsupportedVersion { found: 5 }
+        ArtifactError::UnsupportedVersion { found: 6 }
     ));
-    assert!(error.to_string().contains("reads versions 1 to 4"));
+    assert!(error.to_string().contains("reads versions 1 to 5"));
 }
 
 #[test]
