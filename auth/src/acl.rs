@@ -217,7 +217,7 @@ pub fn access_control(namespace: &Namespace, roster: &[RosterEntry]) -> Value {
         rules.extend(own);
         subjects.push(json!({
             "id": entry.name.as_str(),
-            "cert_common_names": [entry.name.as_str()],
+            "cert_common_names": [entry.common_name()],
         }));
         if !ids.is_empty() {
             policies.push(json!({

@@ -3,14 +3,20 @@
 //! One ed25519 key signs two things for every holder, over the holder's
 //! one key: a vtp [`Credential`] (name, role, validity), which services
 //! check on signed requests, and an X.509 certificate (common name = the
-//! name), which Zenoh's TLS links check. The authority directory:
+//! name and the key's first 16 hex digits, see [`certificate_name`]), which
+//! Zenoh's TLS links check. The authority directory:
 //!
 //! ```text
 //! DIR/authority.key.pem  the authority's key (mode 0600; keep it offline)
 //! DIR/ca.pem             its self-signed certificate, every link's trust root
 //! DIR/authority.pub      its public key, hex: what services pin
 //! DIR/roster.json        every credential issued: the router's ACL source
+//! DIR/revocations.bin    the keys withdrawn (`vtp pki revoke`), signed
 //! ```
+//!
+//! Revoking a name takes it off the roster (so `vtp pki acl` leaves it
+//! out) and adds its key to the signed list; re-issuing a name with
+//! `--replace` does the same to its old key.
 
 use vtp_files::{Access, WriteError, write_atomically};
 
@@ -19,6 +25,7 @@ const SECRET_MODE: Access = Access::Private;
 /// Certificates, credentials, public keys, the roster.
 const PUBLIC_MODE: Access = Access::Shared;
 use crate::identity::{AUTHORITY_KEY_FILE, CA_FILE, CERT_FILE, CREDENTIAL_FILE, KEY_FILE};
+use crate::revocation::{REVOCATIONS_FILE, read_list};
 use crate::{RandomnessError, hex, now_unix_ms, random_bytes};
 use ed25519_dalek::pkcs8::spki::der::pem::LineEnding;
 use ed25519_dalek::pkcs8::{DecodePrivateKey, EncodePrivateKey};
@@ -29,7 +36,10 @@ use rcgen::{
 };
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
-use vtp_proto::auth::{Credential, IssuedCredential, PUBLIC_KEY_LEN, PrincipalName, Role};
+use vtp_proto::auth::{
+    Credential, IssuedCredential, PUBLIC_KEY_LEN, PrincipalName, RevocationList, RevokedKey, Role,
+    SignedRevocationList,
+};
 use vtp_proto::registry::Signature;
 use vtp_proto::wire;
 
@@ -39,7 +49,7 @@ pub const AUTHORITY_SECRET_FILE: &str = "authority.key.pem";
 pub const ROSTER_FILE: &str = "roster.json";
 
 /// How long an issued credential is valid by default: a year, then it is
-/// re-issued (no revocation list yet: a short life limits a lost key).
+/// re-issued (a lost key is revoked sooner with `vtp pki revoke`).
 pub const DEFAULT_VALIDITY_DAYS: u32 = 365;
 
 /// The authority's own certificate's life.
@@ -64,9 +74,16 @@ pub enum PkiError {
     #[error("{path}: the roster does not read: {detail}")]
     BadRoster { path: PathBuf, detail: String },
     #[error(
-        "{name} is already issued (as {role}): pass --replace to issue it a new key (the old one stays valid until it expires)"
+        "{name} is already issued (as {role}): pass --replace to issue it a new key (the old one is revoked)"
     )]
     AlreadyIssued { name: String, role: Role },
+    #[error("{name} is not on the roster (`vtp pki list` shows who is): nothing to revoke")]
+    NotIssued { name: String },
+    #[error("{path}: {source}")]
+    Revocations {
+        path: PathBuf,
+        source: crate::revocation::RevocationError,
+    },
     #[error("{0} already holds an identity: choose an empty directory")]
     BundleExists(PathBuf),
     #[error("certificate: {0}")]
@@ -104,6 +121,29 @@ pub struct RosterEntry {
     pub public_key: String,
     /// Valid until, ms since the Unix epoch.
     pub not_after_unix_ms: u64,
+    /// The common name of its certificate, which the router's access
+    /// control matches: the name and the first 16 hex digits of the key
+    /// ([`certificate_name`]), so that a name issued again is a new
+    /// subject and its old certificate matches no rule. Absent in rosters
+    /// written before it (whose certificates carry the bare name).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub certificate_name: Option<String>,
+}
+
+impl RosterEntry {
+    /// The common name the router's access control matches for this holder.
+    pub fn common_name(&self) -> &str {
+        self.certificate_name
+            .as_deref()
+            .unwrap_or(self.name.as_str())
+    }
+}
+
+/// The common name of a certificate issued to `name` for `public_key`: a
+/// stolen certificate of a re-issued name then matches no access-control
+/// rule (Zenoh 1.10 checks no revocation list on its TLS links).
+pub fn certificate_name(name: &PrincipalName, public_key: &[u8; PUBLIC_KEY_LEN]) -> String {
+    format!("{name}.{}", &hex(public_key)[..16])
 }
 
 /// An open authority directory.
@@ -245,7 +285,8 @@ impl Authority {
         out: &Path,
     ) -> Result<RosterEntry, PkiError> {
         let mut roster = self.roster()?;
-        if let Some(existing) = roster.iter().find(|entry| &entry.name == name)
+        let replaced = roster.iter().find(|entry| &entry.name == name).cloned();
+        if let Some(existing) = &replaced
             && !replace
         {
             return Err(PkiError::AlreadyIssued {
@@ -270,7 +311,8 @@ impl Authority {
         );
         let mut params = CertificateParams::new(hosts.to_vec()).map_err(certificate_error)?;
         let mut subject = DistinguishedName::new();
-        subject.push(DnType::CommonName, name.as_str());
+        let common_name = certificate_name(name, &holder.verifying_key().to_bytes());
+        subject.push(DnType::CommonName, common_name.as_str());
         subject.push(DnType::OrganizationalUnitName, role.name());
         params.distinguished_name = subject;
         params.is_ca = IsCa::ExplicitNoCa;
@@ -309,13 +351,95 @@ impl Authority {
             role,
             public_key: hex(&holder.verifying_key().to_bytes()),
             not_after_unix_ms: not_before + u64::from(validity_days) * DAY_MS,
+            certificate_name: Some(common_name),
         };
+        // The old key is withdrawn before the roster names the new one: a
+        // crash between the two leaves the name with no valid key, never
+        // with two.
+        if let Some(old) = &replaced {
+            self.withdraw(old)?;
+        }
+        if let Some(list) = self.signed_revocations()? {
+            write(REVOCATIONS_FILE, &wire::encode(&list), PUBLIC_MODE)?;
+        }
         roster.retain(|existing| &existing.name != name);
         roster.push(entry.clone());
-        let path = self.dir.join(ROSTER_FILE);
-        let text = serde_json::to_string_pretty(&roster).expect("a roster serialises");
-        write_atomically(&path, format!("{text}\n").as_bytes(), PUBLIC_MODE).map_err(written)?;
+        self.write_roster(&roster)?;
         Ok(entry)
+    }
+
+    /// Withdraws `name`'s key: it comes off the roster and onto the signed
+    /// revocation list (see the module docs).
+    pub fn revoke(&self, name: &PrincipalName) -> Result<RevokedKey, PkiError> {
+        let mut roster = self.roster()?;
+        let entry = roster
+            .iter()
+            .find(|entry| &entry.name == name)
+            .cloned()
+            .ok_or_else(|| PkiError::NotIssued {
+                name: name.to_string(),
+            })?;
+        let revoked = self.withdraw(&entry)?;
+        roster.retain(|existing| &existing.name != name);
+        self.write_roster(&roster)?;
+        Ok(revoked)
+    }
+
+    /// The list of withdrawn keys, as checked against this authority's key
+    /// (`None`: nothing withdrawn yet).
+    pub fn revocations(&self) -> Result<Option<RevocationList>, PkiError> {
+        let path = self.dir.join(REVOCATIONS_FILE);
+        read_list(&path, &self.public_key())
+            .map_err(|source| PkiError::Revocations { path, source })
+    }
+
+    /// The list file's contents, signed (`None`: nothing withdrawn yet).
+    fn signed_revocations(&self) -> Result<Option<SignedRevocationList>, PkiError> {
+        Ok(self.revocations()?.map(|list| self.sign_list(&list)))
+    }
+
+    pub(crate) fn sign_list(&self, list: &RevocationList) -> SignedRevocationList {
+        let bytes = wire::encode(list);
+        SignedRevocationList {
+            authority_signature: Signature(self.signing.sign(&bytes).to_bytes()),
+            list: bytes,
+        }
+    }
+
+    /// Adds `entry`'s key to the signed list, with the next number.
+    fn withdraw(&self, entry: &RosterEntry) -> Result<RevokedKey, PkiError> {
+        let public_key =
+            crate::parse_key_hex(&entry.public_key).ok_or_else(|| PkiError::BadRoster {
+                path: self.dir.join(ROSTER_FILE),
+                detail: format!("{}'s public key is not 64 hex digits", entry.name),
+            })?;
+        let mut list = self.revocations()?.unwrap_or(RevocationList {
+            sequence: 0,
+            issued_unix_ms: 0,
+            revoked: Vec::new(),
+        });
+        let now = now_unix_ms();
+        let revoked = RevokedKey {
+            public_key,
+            name: entry.name.clone(),
+            revoked_unix_ms: now,
+        };
+        list.revoked.push(revoked.clone());
+        list.sequence += 1;
+        list.issued_unix_ms = now;
+        write_atomically(
+            &self.dir.join(REVOCATIONS_FILE),
+            &wire::encode(&self.sign_list(&list)),
+            PUBLIC_MODE,
+        )
+        .map_err(written)?;
+        Ok(revoked)
+    }
+
+    fn write_roster(&self, roster: &[RosterEntry]) -> Result<(), PkiError> {
+        let path = self.dir.join(ROSTER_FILE);
+        let text = serde_json::to_string_pretty(roster).expect("a roster serialises");
+        write_atomically(&path, format!("{text}\n").as_bytes(), PUBLIC_MODE).map_err(written)
     }
 }
 

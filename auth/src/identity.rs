@@ -3,7 +3,7 @@
 //!
 //! ```text
 //! DIR/key.pem         the holder's ed25519 key, PKCS#8 (mode 0600)
-//! DIR/cert.pem        X.509 certificate of that key, CN = the name
+//! DIR/cert.pem        X.509 certificate of that key, CN = NAME.KEYHEX16
 //! DIR/credential      the vtp credential of that key, signed by the authority
 //! DIR/ca.pem          the authority's certificate (TLS trust root)
 //! DIR/authority.pub   the authority's ed25519 public key, hex (pinned)
@@ -161,6 +161,11 @@ impl Identity {
             credential,
             authority,
         })
+    }
+
+    /// The directory the bundle was loaded from.
+    pub fn dir(&self) -> &Path {
+        &self.dir
     }
 
     /// Who this is, as the authority vouched.

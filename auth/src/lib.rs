@@ -9,6 +9,8 @@
 //!   the credential, validity, the holder's signature, namespace, time and
 //!   nonce (no replays);
 //! - [`policy`]: the one table of which role may do what;
+//! - [`revocation`]: the keys the authority withdrew (`vtp pki revoke`),
+//!   which verifiers refuse;
 //! - [`acl`]: the router's Zenoh access control, generated from the roster
 //!   and the same roles.
 //!
@@ -23,12 +25,14 @@ pub mod authority;
 pub mod gate;
 pub mod identity;
 pub mod policy;
+pub mod revocation;
 pub mod verify;
 
 pub use authority::{Authority, PkiError, RosterEntry};
 pub use gate::{Admitted, Gate, Refusal};
 pub use identity::{Identity, IdentityError, TlsFiles};
 pub use policy::{Action, Forbidden, authorize};
+pub use revocation::{RevocationError, RevocationFile, Revocations};
 pub use verify::{AuthError, Verified, Verifier};
 
 use std::time::{SystemTime, UNIX_EPOCH};

@@ -4,7 +4,8 @@
 //! 1. the bytes decode as a [`SignedEnvelope`] (strictly);
 //! 2. the fleet authority's signature over the credential's exact bytes
 //!    (ed25519 strict), then the credential decodes;
-//! 3. the credential is valid now;
+//! 3. the credential is valid now, and its key is not on the
+//!    [`Revocations`] list held;
 //! 4. the holder's signature over the stamped bytes, then the stamp decodes;
 //! 5. the stamp names this namespace;
 //! 6. it was signed within [`REPLAY_WINDOW_MS`] of now (either way: clocks
@@ -14,6 +15,7 @@
 //! Only an envelope that passes everything has its nonce remembered, so a
 //! flood of forgeries cannot push real nonces out of the cache.
 
+use crate::revocation::Revocations;
 use ed25519_dalek::{Signature as DalekSignature, VerifyingKey};
 use std::collections::{HashSet, VecDeque};
 use vtp_proto::auth::{Credential, NONCE_LEN, PUBLIC_KEY_LEN, SignedEnvelope, Stamp};
@@ -46,6 +48,10 @@ pub enum AuthError {
     Expired { name: String, ago_s: u64 },
     #[error("{name}'s credential is not valid for another {in_s} s (check the clocks)")]
     NotYetValid { name: String, in_s: u64 },
+    #[error(
+        "{name}'s key was revoked by the fleet authority {ago_s} s ago: requests signed with it are refused (`vtp pki issue --replace` gives {name} a new one)"
+    )]
+    Revoked { name: String, ago_s: u64 },
     #[error("the signature is not {name}'s")]
     BadSignature { name: String },
     #[error("signed for namespace {found:?}, not this fleet's {expected:?}")]
@@ -68,6 +74,7 @@ impl AuthError {
             AuthError::UnknownAuthority => "unknown_authority",
             AuthError::Expired { .. } => "expired",
             AuthError::NotYetValid { .. } => "not_yet_valid",
+            AuthError::Revoked { .. } => "revoked",
             AuthError::BadSignature { .. } => "bad_signature",
             AuthError::WrongNamespace { .. } => "wrong_namespace",
             AuthError::Stale { .. } => "stale",
@@ -159,6 +166,9 @@ pub struct Verifier {
     namespace: String,
     /// Accepted nonces.
     nonces: NonceCache,
+    /// Keys withdrawn before they expired (shared with whoever keeps the
+    /// list up to date).
+    revocations: Revocations,
 }
 
 /// The bytes are not an ed25519 public key.
@@ -176,7 +186,15 @@ impl Verifier {
             authority: VerifyingKey::from_bytes(authority).map_err(|_| BadAuthorityKey)?,
             namespace: namespace.as_str().to_owned(),
             nonces: NonceCache::default(),
+            revocations: Revocations::default(),
         })
+    }
+
+    /// The same verifier, refusing the keys `revocations` holds (now and
+    /// as it is updated).
+    pub fn with_revocations(mut self, revocations: Revocations) -> Verifier {
+        self.revocations = revocations;
+        self
     }
 
     /// Checks `bytes` (see the module docs) at `now_unix_ms`.
@@ -188,6 +206,12 @@ impl Verifier {
             &envelope.credential.authority_signature,
             now_unix_ms,
         )?;
+        if let Some(revoked) = self.revocations.lookup(&credential.public_key) {
+            return Err(AuthError::Revoked {
+                name: credential.name.to_string(),
+                ago_s: now_unix_ms.saturating_sub(revoked.revoked_unix_ms) / 1000,
+            });
+        }
         let holder = VerifyingKey::from_bytes(&credential.public_key).map_err(|_| {
             AuthError::BadSignature {
                 name: credential.name.to_string(),

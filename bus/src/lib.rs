@@ -23,6 +23,7 @@ pub mod datadir;
 pub mod link;
 pub mod presence;
 pub mod ratelog;
+pub mod revocations;
 pub mod secure;
 pub mod serve;
 pub mod wait;

@@ -45,13 +45,29 @@ pub enum PkiCommand {
         /// Days the credential is valid.
         #[arg(long, default_value_t = DEFAULT_VALIDITY_DAYS)]
         days: u32,
-        /// Issue a name again (a new key; the old one stays valid until it
-        /// expires, and the router must restart to pick up the roster).
+        /// Issue a name again: a new key, and the old one revoked (copy the
+        /// new revocations.bin to the services, and restart the router to
+        /// pick up the roster).
         #[arg(long)]
         replace: bool,
         /// Where the bundle goes (default: PKI/NAME).
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+    /// Withdraw a holder's key before it expires (a stolen cell, a person
+    /// who left): it comes off the roster and onto the authority's signed
+    /// revocation list, PKI/revocations.bin. Copy that file into every
+    /// registry's and trainer's identity directory: they re-read it within
+    /// seconds and refuse the key's requests and reports from then on.
+    /// Restart the router (`vtp router`, or zenohd with `vtp pki acl`) so
+    /// its access control leaves the name out.
+    Revoke {
+        /// The authority's directory.
+        #[arg(long, default_value = "vtp-pki")]
+        pki: PathBuf,
+        /// Whose key.
+        #[arg(long)]
+        name: String,
     },
     /// Print the roster: every credential issued.
     List {
@@ -117,6 +133,21 @@ pub fn run(command: &PkiCommand) -> Result<()> {
                 } else {
                     "; restart `vtp router` so its access control includes it".into()
                 }
+            );
+        }
+        PkiCommand::Revoke { pki, name } => {
+            let name: PrincipalName = name.parse().context("--name")?;
+            let authority = Authority::open(pki)?;
+            let revoked = authority.revoke(&name)?;
+            let list = pki.join(vtp_auth::revocation::REVOCATIONS_FILE);
+            println!("{}", list.display());
+            eprintln!(
+                "revoked {}'s key {}; off the roster. Next: copy {} into every registry's and trainer's --identity directory (they re-read it within {} s), and restart the router so its access control leaves {} out",
+                revoked.name,
+                &hex(&revoked.public_key)[..16],
+                list.display(),
+                vtp_bus::revocations::POLL_INTERVAL.as_secs(),
+                revoked.name
             );
         }
         PkiCommand::List { pki } => {

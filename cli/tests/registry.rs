@@ -219,6 +219,56 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
     assert_eq!(shown["field_results"][0]["cell"], "cell-1", "{shown}");
     assert_eq!(shown["field_results"][0]["playbacks"], 1, "{shown}");
 
+    // Ada's key is withdrawn: `vtp pki revoke` says where the list is and
+    // what to do with it; once it is in the registry's identity directory
+    // the running registry refuses her (it re-reads the list by itself).
+    let pki = fleet.pki.to_str().unwrap();
+    let revoked = vtp(&["pki", "revoke", "--pki", pki, "--name", "ada"]);
+    assert!(revoked.status.success(), "{}", stderr(&revoked));
+    let list = String::from_utf8(revoked.stdout.clone()).unwrap();
+    let told = stderr(&revoked);
+    assert!(
+        told.contains("revoked ada's key") && told.contains("restart the router"),
+        "{told}"
+    );
+    refused(
+        &vtp(&["pki", "revoke", "--pki", pki, "--name", "ada"]),
+        &["not on the roster"],
+    );
+    let listed = String::from_utf8(vtp(&["pki", "list", "--pki", pki]).stdout).unwrap();
+    assert!(!listed.contains("ada"), "{listed}");
+    std::fs::copy(
+        list.trim(),
+        Path::new(fleet.bundle("registry")).join("revocations.bin"),
+    )
+    .unwrap();
+    let register_as_ada = || {
+        with(
+            &[
+                "register",
+                "--model",
+                "push",
+                "--cell",
+                "cell-1",
+                "--file",
+                path(&model),
+            ],
+            &ada,
+        )
+    };
+    let started = std::time::Instant::now();
+    let refusal = loop {
+        let tried = register_as_ada();
+        if !tried.status.success() {
+            break stderr(&tried);
+        }
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(60),
+            "the registry still takes ada's requests a minute after her key was revoked"
+        );
+    };
+    assert!(refusal.contains("ada's key was revoked"), "{refusal}");
+
     for child in [edge, registry] {
         interrupt(child);
     }

@@ -219,5 +219,51 @@ impl WireMessage for SignedEnvelope {
     const VERSION: u16 = 1;
 }
 
+/// One key the fleet's authority withdrew before it expired.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RevokedKey {
+    /// The withdrawn key: what verifiers refuse (a name may hold a new
+    /// key after `vtp pki issue --replace`).
+    pub public_key: [u8; PUBLIC_KEY_LEN],
+    /// Who held it, for people and refusal messages.
+    pub name: PrincipalName,
+    /// When it was withdrawn, ms since the Unix epoch.
+    pub revoked_unix_ms: u64,
+}
+
+/// Every key the authority withdrew (`vtp pki revoke`). Lists only grow,
+/// and each has a higher `sequence` than the one before it, so that a
+/// service never goes back to an older list (which would restore a key).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RevocationList {
+    /// 1 for the first list, one more for each that follows.
+    pub sequence: u64,
+    /// When this list was signed, ms since the Unix epoch.
+    pub issued_unix_ms: u64,
+    /// The withdrawn keys, oldest first.
+    pub revoked: Vec<RevokedKey>,
+}
+
+impl WireMessage for RevocationList {
+    const TAG: [u8; 4] = *b"VRVL";
+    const VERSION: u16 = 1;
+}
+
+/// A [`RevocationList`] as the authority signed it (its exact encoded
+/// bytes, checked before they are decoded).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SignedRevocationList {
+    /// `wire::encode(&RevocationList)`.
+    #[serde(with = "crate::byte_string")]
+    pub list: Vec<u8>,
+    /// The authority's signature over `list`.
+    pub authority_signature: Signature,
+}
+
+impl WireMessage for SignedRevocationList {
+    const TAG: [u8; 4] = *b"VSRL";
+    const VERSION: u16 = 1;
+}
+
 #[cfg(test)]
 mod tests;

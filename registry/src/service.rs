@@ -45,7 +45,7 @@ use std::time::Instant;
 use tokio::sync::{Notify, mpsc};
 use tokio::task::JoinSet;
 use tokio_util::sync::CancellationToken;
-use vtp_auth::{Action, Admitted, Gate, Refusal, Verifier};
+use vtp_auth::{Action, Admitted, Gate, Refusal, Revocations, Verifier};
 use vtp_bus::datadir::DataDirLock;
 use vtp_bus::serve::Request;
 use vtp_bus::{DecodeErrors, RateLimitedLog, payload};
@@ -110,12 +110,14 @@ pub struct RegistryConfig {
 }
 
 impl RegistryConfig {
-    /// The admission rule this configuration asks for.
-    fn gate(&self) -> Result<Gate, ServiceError> {
+    /// The admission rule this configuration asks for, refusing the keys
+    /// `revocations` holds.
+    fn gate(&self, revocations: &Revocations) -> Result<Gate, ServiceError> {
         Ok(match &self.authority {
             Some(key) => Gate::fleet(
                 Verifier::new(key, self.keys.namespace())
-                    .map_err(|error| ServiceError::Authority(error.to_string()))?,
+                    .map_err(|error| ServiceError::Authority(error.to_string()))?
+                    .with_revocations(revocations.clone()),
             ),
             None => Gate::open(),
         })
@@ -213,8 +215,20 @@ impl RegistryService {
         shutdown: CancellationToken,
     ) -> Result<RegistryService, ServiceError> {
         let lock = DataDirLock::acquire(&config.data, "vtp registry")?;
-        let request_gate = config.gate()?;
-        let report_gate = std::sync::Mutex::new(config.gate()?);
+        // Both gates refuse the same withdrawn keys, kept up to date from
+        // the identity directory's list while the service runs.
+        let revocations = Revocations::default();
+        let watching = match (&config.authority, &config.identity) {
+            (Some(_), Some(identity)) => Some(vtp_bus::revocations::watch(
+                identity,
+                revocations.clone(),
+                "registry",
+                shutdown.clone(),
+            )),
+            _ => None,
+        };
+        let request_gate = config.gate(&revocations)?;
+        let report_gate = std::sync::Mutex::new(config.gate(&revocations)?);
         if request_gate.checks_signatures() {
             tracing::info!("signed requests required (fleet authority pinned)");
         } else {
@@ -241,6 +255,12 @@ impl RegistryService {
         let request_errors = Arc::new(DecodeErrors::default());
         let report_errors = Arc::new(DecodeErrors::default());
         let mut tasks = JoinSet::new();
+        if let Some(watching) = watching {
+            tasks.spawn(async move {
+                watching.await;
+                Ok(())
+            });
+        }
         let (uploads, leftovers) = Uploads::open(&config.data)?;
         if leftovers.files > 0 {
             tracing::info!(

@@ -182,9 +182,23 @@ impl Trainer {
         let gate = match &config.authority {
             Some(key) => {
                 tracing::info!("signed job requests required (fleet authority pinned)");
+                let revocations = vtp_auth::Revocations::default();
+                if let Some(identity) = &config.identity {
+                    let watching = vtp_bus::revocations::watch(
+                        identity,
+                        revocations.clone(),
+                        "trainer",
+                        shutdown.clone(),
+                    );
+                    tasks.spawn(async move {
+                        watching.await;
+                        Ok(())
+                    });
+                }
                 Gate::fleet(
                     Verifier::new(key, config.keys.namespace())
-                        .map_err(|error| ServiceError::Authority(error.to_string()))?,
+                        .map_err(|error| ServiceError::Authority(error.to_string()))?
+                        .with_revocations(revocations),
                 )
             }
             None => {

@@ -254,3 +254,11 @@ fn roles_do_what_the_table_says() {
         "{other}"
     );
 }
+
+#[test]
+fn a_roster_written_before_certificate_names_still_reads() {
+    // Its certificates carry the bare name, so access control must too.
+    let legacy = r#"[{"name":"cell-1","role":"Cell","public_key":"00","not_after_unix_ms":1}]"#;
+    let roster: Vec<RosterEntry> = serde_json::from_str(legacy).unwrap();
+    assert_eq!(roster[0].common_name(), "cell-1");
+}

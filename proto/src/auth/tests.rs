@@ -73,6 +73,33 @@ fn envelope_golden_bytes() {
 }
 
 #[test]
+fn revocation_golden_bytes() {
+    round_trip(
+        &RevocationList {
+            sequence: 2,
+            issued_unix_ms: 1_700_000_000_000,
+            revoked: vec![RevokedKey {
+                public_key: [3; 32],
+                name: "cell-1".parse().unwrap(),
+                revoked_unix_ms: 1_700_000_000_000,
+            }],
+        },
+        &format!(
+            "5652564c0100 02 {T0} 01 {} 0663656c6c2d31 {T0}",
+            "03".repeat(32)
+        )
+        .replace(' ', ""),
+    );
+    round_trip(
+        &SignedRevocationList {
+            list: vec![0xab, 0xcd],
+            authority_signature: Signature([5; 64]),
+        },
+        &format!("5653524c0100 02abcd {}", "05".repeat(64)).replace(' ', ""),
+    );
+}
+
+#[test]
 fn roles_read_back_from_their_names() {
     for role in Role::ALL {
         assert_eq!(role.name().parse::<Role>().unwrap(), role);
