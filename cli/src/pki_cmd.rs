@@ -168,6 +168,31 @@ pub fn run(command: &PkiCommand) -> Result<()> {
                     }
                 );
             }
+            // The list needs only the authority's public key to check, so
+            // a copy of the directory without its secret shows it too.
+            let authority_key = vtp_auth::identity::read_authority_key(
+                &pki.join(vtp_auth::identity::AUTHORITY_KEY_FILE),
+            )?;
+            let list = pki.join(vtp_auth::revocation::REVOCATIONS_FILE);
+            if let Some(list) = vtp_auth::revocation::read_list(&list, &authority_key)
+                .with_context(|| list.display().to_string())?
+            {
+                println!();
+                println!("revoked keys (revocation list {}):", list.sequence);
+                println!(
+                    "{:<24} {:<14} {:<18} revoked (local time)",
+                    "name", "", "key"
+                );
+                for revoked in list.revoked {
+                    println!(
+                        "{:<24} {:<14} {:<18} {}",
+                        revoked.name.as_str(),
+                        "",
+                        &hex(&revoked.public_key)[..16],
+                        crate::registry_cmd::local_time(revoked.revoked_unix_ms)
+                    );
+                }
+            }
         }
         PkiCommand::Acl { pki, namespace } => {
             let namespace: Namespace = namespace.parse().context("--namespace")?;

@@ -236,7 +236,14 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
         &["not on the roster"],
     );
     let listed = String::from_utf8(vtp(&["pki", "list", "--pki", pki]).stdout).unwrap();
-    assert!(!listed.contains("ada"), "{listed}");
+    let (roster, revoked) = listed
+        .split_once("revoked keys")
+        .unwrap_or_else(|| panic!("no revoked keys in: {listed}"));
+    assert!(!roster.contains("ada"), "{listed}");
+    assert!(
+        revoked.starts_with(" (revocation list 1)") && revoked.contains("ada"),
+        "{listed}"
+    );
     std::fs::copy(
         list.trim(),
         Path::new(fleet.bundle("registry")).join("revocations.bin"),

@@ -321,8 +321,8 @@ pub struct CorrectedEvaluation {
     /// ended it as a correction.
     pub correction: Option<Correction>,
     /// Why the takeover was given up, when the operator stopped it instead
-    /// (an emergency stop): the episode is kept incomplete, so it never
-    /// trains.
+    /// (an emergency stop) or could not finish it (out of reach, too many
+    /// steps): the episode is kept incomplete, so it never trains.
     pub abandoned: Option<String>,
 }
 
@@ -367,8 +367,8 @@ pub fn correcting_operator(operator: OperatorConfig) -> OperatorConfig {
 /// `spool` as a correction of that playback. A playback eq. 3 ended is
 /// not taken over, even a false success: the cell cannot tell, and that
 /// is what the trust rules are for. A takeover the operator gives up
-/// (its emergency stop) is [`CorrectedEvaluation::abandoned`], not an
-/// error.
+/// (its emergency stop) or cannot finish (a target out of the arm's reach,
+/// too many steps) is [`CorrectedEvaluation::abandoned`], not an error.
 pub fn evaluate_and_correct(
     model: &Model,
     start: StartPose,
@@ -411,9 +411,17 @@ pub fn evaluate_and_correct(
     let stopped = driver.stop();
     let episode = match taught {
         Ok(episode) => episode,
-        // The operator gave the takeover up: the playback's score stands,
-        // and the halted arm is the driver's stop (not an error of it).
-        Err(error @ TeachError::EmergencyStop { .. }) => {
+        // The operator gave the takeover up, or could not finish it: the
+        // part lies where the hand cannot get behind it (the driver
+        // refused the target, nothing moved), or the episode ran out of
+        // steps. The playback's score stands, the episode stays
+        // incomplete (it never trains), and the halted arm is the driver's
+        // stop, not an error of it.
+        Err(
+            error @ (TeachError::EmergencyStop { .. }
+            | TeachError::TooLong { .. }
+            | TeachError::Robot(DriverError::OutOfReach { .. })),
+        ) => {
             return Ok(CorrectedEvaluation {
                 evaluation,
                 correction: None,

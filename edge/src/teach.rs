@@ -150,7 +150,7 @@ pub fn teach(
             recording = Some((recorder, 0, info.capture_ns));
         }
         let (recorder, steps, start_ns) = recording.as_mut().expect("recording");
-        record_tick(
+        let ticked = record_tick(
             config,
             robot,
             &frame,
@@ -160,7 +160,15 @@ pub fn teach(
             recorder,
             steps,
             *start_ns,
-        )?;
+        );
+        if let Err(error) = ticked {
+            // What was recorded is written out before the error returns
+            // (the episode stays incomplete), so whoever handles the error
+            // finds the spool settled.
+            let (recorder, ..) = recording.take().expect("recording");
+            let _ = recorder.abort();
+            return Err(error);
+        }
         if input.stop_episode {
             let (recorder, ..) = recording.take().expect("recording");
             return Ok(recorder.finish()?);
