@@ -110,6 +110,20 @@ impl Revocations {
         Ok(true)
     }
 
+    /// The list in a holder's bundle directory (`dir`), checked against
+    /// `authority`: what a command or a cell holds when it starts. No file:
+    /// nothing withdrawn.
+    pub fn of_bundle(
+        dir: &Path,
+        authority: &[u8; PUBLIC_KEY_LEN],
+    ) -> Result<Revocations, RevocationError> {
+        let revocations = Revocations::default();
+        if let Some(list) = read_list(&dir.join(REVOCATIONS_FILE), authority)? {
+            revocations.take(list)?;
+        }
+        Ok(revocations)
+    }
+
     /// The withdrawal of `key`, if it was withdrawn.
     pub fn lookup(&self, key: &[u8; PUBLIC_KEY_LEN]) -> Option<RevokedKey> {
         let held = self.0.read().unwrap_or_else(|poison| poison.into_inner());

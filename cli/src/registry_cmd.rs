@@ -313,8 +313,11 @@ pub fn fetch_artifact(target: &ModelVersion, bus: &BusArgs) -> Result<Vec<u8>> {
         );
         match &identity {
             Some(identity) => {
+                let revocations =
+                    vtp_auth::Revocations::of_bundle(identity.dir(), &identity.authority_key())
+                        .context("the revocation list in --identity")?;
                 let registry_key = r
-                    .verified_registry_key(&identity.authority_key())
+                    .verified_registry_key(&identity.authority_key(), &revocations)
                     .await
                     .with_context(|| format!("checking who signed {target}"))?;
                 let signed = r.artifact_signature(&info.artifact_hash).await?;

@@ -324,8 +324,12 @@ impl RegistryClient {
     pub async fn verified_registry_key(
         &self,
         authority: &[u8; PUBLIC_KEY_LEN],
+        revocations: &vtp_auth::Revocations,
     ) -> Result<[u8; PUBLIC_KEY_LEN], ClientError> {
-        Ok(self.verified_registry_credential(authority).await?.1)
+        Ok(self
+            .verified_registry_credential(authority, revocations)
+            .await?
+            .1)
     }
 
     /// [`Self::verified_registry_key`] with the credential it was read
@@ -334,13 +338,15 @@ impl RegistryClient {
     pub async fn verified_registry_credential(
         &self,
         authority: &[u8; PUBLIC_KEY_LEN],
+        revocations: &vtp_auth::Revocations,
     ) -> Result<(IssuedCredential, [u8; PUBLIC_KEY_LEN]), ClientError> {
         let issued = match self.request(&RegistryRequest::Credential).await? {
             RegistryResponse::Credential(issued) => issued,
             other => return Err(unexpected(other)),
         };
-        let key = registry_key_from_credential(authority, &issued, vtp_auth::now_unix_ms())
-            .map_err(ClientError::Untrusted)?;
+        let key =
+            registry_key_from_credential(authority, &issued, vtp_auth::now_unix_ms(), revocations)
+                .map_err(ClientError::Untrusted)?;
         Ok((issued, key))
     }
 
@@ -494,12 +500,14 @@ impl RegistryClient {
 }
 
 /// The key a registry signs with, read from its credential `issued` if the
-/// fleet authority `authority` signed it, it is valid at `now_unix_ms` and
-/// it is a registry's; otherwise why not, in words.
+/// fleet authority `authority` signed it, it is valid at `now_unix_ms`, it
+/// is a registry's and it is not on the list `revocations` holds;
+/// otherwise why not, in words.
 pub fn registry_key_from_credential(
     authority: &[u8; PUBLIC_KEY_LEN],
     issued: &IssuedCredential,
     now_unix_ms: u64,
+    revocations: &vtp_auth::Revocations,
 ) -> Result<[u8; PUBLIC_KEY_LEN], String> {
     let authority = ed25519_dalek::VerifyingKey::from_bytes(authority)
         .map_err(|_| "the pinned fleet authority key is not a valid key".to_string())?;
@@ -514,6 +522,12 @@ pub fn registry_key_from_credential(
         return Err(format!(
             "what answered on the registry's key holds {}'s credential, a {}: not a registry",
             credential.name, credential.role
+        ));
+    }
+    if revocations.lookup(&credential.public_key).is_some() {
+        return Err(format!(
+            "the registry's credential ({}) is for a key the fleet authority revoked: whatever answers with it is not the fleet's registry",
+            credential.name
         ));
     }
     Ok(credential.public_key)

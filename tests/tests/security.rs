@@ -273,19 +273,36 @@ async fn requests_beyond_a_role_and_forged_reports_are_refused_and_counted() {
     // What a CLI checks a fetched model against: the registry's key, as the
     // fleet authority vouches for it.
     let vouched = bob
-        .verified_registry_key(&fleet.authority().unwrap())
+        .verified_registry_key(&fleet.authority().unwrap(), &Default::default())
         .await
         .unwrap();
     assert_eq!(vouched, pinned);
     let other_fleet = TestFleet::start("t-security", &[("x", Role::Viewer)]).await;
     let refused_key = bob
-        .verified_registry_key(&other_fleet.authority().unwrap())
+        .verified_registry_key(&other_fleet.authority().unwrap(), &Default::default())
         .await
         .unwrap_err()
         .to_string();
     assert!(
         refused_key.contains("not signed by this fleet"),
         "{refused_key}"
+    );
+    // Once the authority revoked the registry's key (stolen, say), a
+    // command holding the list takes nothing signed with it.
+    let pki = fleet.fleet.pki_dir();
+    vtp_auth::Authority::open(&pki)
+        .unwrap()
+        .revoke(&"registry".parse().unwrap())
+        .unwrap();
+    let revocations = vtp_auth::Revocations::of_bundle(&pki, &fleet.authority().unwrap()).unwrap();
+    let revoked_key = bob
+        .verified_registry_key(&fleet.authority().unwrap(), &revocations)
+        .await
+        .unwrap_err()
+        .to_string();
+    assert!(
+        revoked_key.contains("a key the fleet authority revoked"),
+        "{revoked_key}"
     );
     drop(rogue);
 

@@ -65,13 +65,25 @@ pub async fn learn(
     shutdown: &CancellationToken,
 ) -> Result<Option<([u8; PUBLIC_KEY_LEN], KeySource)>, DeployError> {
     let authority = identity.authority_key();
+    // The list in the cell's bundle, as it was at start: a registry key
+    // revoked on it is neither learnt nor kept.
+    let revocations =
+        vtp_auth::Revocations::of_bundle(identity.dir(), &authority).unwrap_or_else(|error| {
+            tracing::warn!(
+                "the cell's revocation list is not taken ({error}); going on without it"
+            );
+            vtp_auth::Revocations::default()
+        });
     let path = dir.join(REGISTRY_CREDENTIAL_FILE);
-    let kept = read_kept(&path, &authority);
+    let kept = read_kept(&path, &authority, &revocations);
     let client = RegistryClient::new(session.clone(), keys.clone());
     let mut pause = FIRST_ASK_PAUSE;
     let mut said_waiting = false;
     loop {
-        match client.verified_registry_credential(&authority).await {
+        match client
+            .verified_registry_credential(&authority, &revocations)
+            .await
+        {
             Ok((issued, key)) => {
                 if kept != Some(key) {
                     std::fs::create_dir_all(dir).map_err(|source| DeployError::Io {
@@ -114,7 +126,11 @@ pub async fn learn(
 /// The key in the kept credential, if the file is there, decodes and
 /// still verifies (signed by `authority`, valid now, a registry's). A file
 /// that does not is logged and passed over: the registry is asked again.
-fn read_kept(path: &Path, authority: &[u8; PUBLIC_KEY_LEN]) -> Option<[u8; PUBLIC_KEY_LEN]> {
+fn read_kept(
+    path: &Path,
+    authority: &[u8; PUBLIC_KEY_LEN],
+    revocations: &vtp_auth::Revocations,
+) -> Option<[u8; PUBLIC_KEY_LEN]> {
     let bytes = match std::fs::read(path) {
         Ok(bytes) => bytes,
         Err(error) if error.kind() == std::io::ErrorKind::NotFound => return None,
@@ -126,7 +142,7 @@ fn read_kept(path: &Path, authority: &[u8; PUBLIC_KEY_LEN]) -> Option<[u8; PUBLI
     let verified = wire::decode::<IssuedCredential>(&bytes)
         .map_err(|error| error.to_string())
         .and_then(|issued| {
-            registry_key_from_credential(authority, &issued, vtp_auth::now_unix_ms())
+            registry_key_from_credential(authority, &issued, vtp_auth::now_unix_ms(), revocations)
         });
     match verified {
         Ok(key) => Some(key),
