@@ -31,11 +31,17 @@ impl F32Visitor {
                 bytes.len()
             )));
         }
-        Ok(bytes
-            .chunks_exact(4)
-            .map(|chunk| f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]))
-            .collect())
+        Ok(from_le_bytes(bytes))
     }
+}
+
+/// The values of little-endian f32 bytes (a trailing partial value is
+/// ignored: callers check the length).
+pub(crate) fn from_le_bytes(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|chunk| f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]))
+        .collect()
 }
 
 impl<'de> Visitor<'de> for F32Visitor {

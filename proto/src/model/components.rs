@@ -67,14 +67,6 @@ fn from_half_bytes(bytes: &[u8]) -> Vec<f32> {
     values
 }
 
-/// The values of a little-endian f32 byte string (formats 1 to 4).
-fn from_single_bytes(bytes: &[u8]) -> Vec<f32> {
-    bytes
-        .chunks_exact(4)
-        .map(|chunk| f32::from_le_bytes([chunk[0], chunk[1], chunk[2], chunk[3]]))
-        .collect()
-}
-
 /// The fields in the order they are encoded (postcard writes a struct as
 /// its fields in sequence, without names).
 const FIELDS: [&str; 5] = [
@@ -86,44 +78,21 @@ const FIELDS: [&str; 5] = [
 ];
 
 /// The mean, as an f32 byte string (unchanged since format 1).
-struct Mean<'a>(&'a [f32]);
+#[derive(Serialize)]
+struct Mean<'a>(#[serde(serialize_with = "crate::f32_bytes::serialize")] &'a [f32]);
 
-impl Serialize for Mean<'_> {
-    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
-        crate::f32_bytes::serialize(self.0, serializer)
-    }
-}
-
-struct MeanOwned(Vec<f32>);
-
-impl<'de> Deserialize<'de> for MeanOwned {
-    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        crate::f32_bytes::deserialize(deserializer).map(MeanOwned)
-    }
-}
+#[derive(Deserialize)]
+struct MeanOwned(#[serde(deserialize_with = "crate::f32_bytes::deserialize")] Vec<f32>);
 
 /// The components' byte string as it arrived; its width is decided once
 /// the count is known.
-struct RawBytes(Vec<u8>);
+#[derive(Deserialize)]
+struct RawBytes(#[serde(deserialize_with = "crate::byte_string::deserialize")] Vec<u8>);
 
-impl<'de> Deserialize<'de> for RawBytes {
-    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        struct BytesVisitor;
-        impl<'de> Visitor<'de> for BytesVisitor {
-            type Value = RawBytes;
-            fn expecting(&self, formatter: &mut fmt::Formatter) -> fmt::Result {
-                formatter.write_str("a byte string of components")
-            }
-            fn visit_bytes<E: de::Error>(self, bytes: &[u8]) -> Result<RawBytes, E> {
-                Ok(RawBytes(bytes.to_vec()))
-            }
-            fn visit_byte_buf<E: de::Error>(self, bytes: Vec<u8>) -> Result<RawBytes, E> {
-                Ok(RawBytes(bytes))
-            }
-        }
-        deserializer.deserialize_bytes(BytesVisitor)
-    }
-}
+/// A byte slice that serializes as one byte string (not a sequence of
+/// numbers).
+#[derive(Serialize)]
+struct ByteString<'a>(#[serde(serialize_with = "crate::byte_string::serialize")] &'a [u8]);
 
 impl Serialize for PcaBasis {
     fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
@@ -134,16 +103,6 @@ impl Serialize for PcaBasis {
         fields.serialize_field(FIELDS[3], &self.eigenvalues)?;
         fields.serialize_field(FIELDS[4], &self.total_variance)?;
         fields.end()
-    }
-}
-
-/// A byte slice that serializes as one byte string (not a sequence of
-/// numbers).
-struct ByteString<'a>(&'a [u8]);
-
-impl Serialize for ByteString<'_> {
-    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
-        serializer.serialize_bytes(self.0)
     }
 }
 
@@ -175,7 +134,7 @@ impl<'de> Visitor<'de> for BasisVisitor {
         let components = if count.checked_mul(2) == Some(bytes.len()) {
             from_half_bytes(&bytes)
         } else if count.checked_mul(4) == Some(bytes.len()) {
-            from_single_bytes(&bytes)
+            crate::f32_bytes::from_le_bytes(&bytes)
         } else {
             // Neither width: one value too many, which `Model::validate`
             // refuses by name ("components length vs N x pixels"). An
