@@ -359,8 +359,12 @@ impl Authority {
         if let Some(old) = &replaced {
             self.withdraw(old)?;
         }
-        if let Some(list) = self.signed_revocations()? {
-            write(REVOCATIONS_FILE, &wire::encode(&list), PUBLIC_MODE)?;
+        // The bundle carries the list as the authority wrote it.
+        let list_path = self.dir.join(REVOCATIONS_FILE);
+        match std::fs::read(&list_path) {
+            Ok(list) => write(REVOCATIONS_FILE, &list, PUBLIC_MODE)?,
+            Err(error) if error.kind() == std::io::ErrorKind::NotFound => {}
+            Err(error) => return Err(io_error(&list_path)(error)),
         }
         roster.retain(|existing| &existing.name != name);
         roster.push(entry.clone());
@@ -391,11 +395,6 @@ impl Authority {
         let path = self.dir.join(REVOCATIONS_FILE);
         read_list(&path, &self.public_key())
             .map_err(|source| PkiError::Revocations { path, source })
-    }
-
-    /// The list file's contents, signed (`None`: nothing withdrawn yet).
-    fn signed_revocations(&self) -> Result<Option<SignedRevocationList>, PkiError> {
-        Ok(self.revocations()?.map(|list| self.sign_list(&list)))
     }
 
     pub(crate) fn sign_list(&self, list: &RevocationList) -> SignedRevocationList {

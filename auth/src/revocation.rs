@@ -11,7 +11,7 @@
 //! is taken only if the authority signed it and it is not older than the
 //! one held: going back to an older list would give a key back.
 
-use ed25519_dalek::{Signature as DalekSignature, VerifyingKey};
+use ed25519_dalek::VerifyingKey;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, RwLock};
@@ -45,11 +45,8 @@ pub fn verify_list(
     signed: &SignedRevocationList,
 ) -> Result<RevocationList, RevocationError> {
     let key = VerifyingKey::from_bytes(authority).map_err(|_| RevocationError::UnknownAuthority)?;
-    key.verify_strict(
-        &signed.list,
-        &DalekSignature::from_bytes(&signed.authority_signature.0),
-    )
-    .map_err(|_| RevocationError::UnknownAuthority)?;
+    crate::verify::verify_signature(&key, &signed.list, &signed.authority_signature)
+        .map_err(|()| RevocationError::UnknownAuthority)?;
     wire::decode(&signed.list).map_err(RevocationError::Malformed)
 }
 

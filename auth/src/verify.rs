@@ -278,7 +278,12 @@ pub fn verify_credential(
     Ok(credential)
 }
 
-fn verify_signature(key: &VerifyingKey, bytes: &[u8], signature: &Signature) -> Result<(), ()> {
+/// Whether `signature` is `key`'s over `bytes` (ed25519, strict).
+pub(crate) fn verify_signature(
+    key: &VerifyingKey,
+    bytes: &[u8],
+    signature: &Signature,
+) -> Result<(), ()> {
     key.verify_strict(bytes, &DalekSignature::from_bytes(&signature.0))
         .map_err(|_| ())
 }

@@ -13,7 +13,7 @@ use vtp_auth::{Identity, RevocationFile, Revocations};
 pub const POLL_INTERVAL: Duration = Duration::from_secs(2);
 
 /// The list file of `identity`'s directory.
-pub fn list_path(identity: &Identity) -> PathBuf {
+fn list_path(identity: &Identity) -> PathBuf {
     identity.dir().join(vtp_auth::revocation::REVOCATIONS_FILE)
 }
 
