@@ -119,6 +119,7 @@ pub fn run(command: &PkiCommand) -> Result<()> {
             };
             let authority = Authority::open(pki)?;
             let out = out.clone().unwrap_or_else(|| pki.join(name.as_str()));
+            let replacing = *replace && authority.roster()?.iter().any(|entry| entry.name == name);
             let entry = authority.issue(&name, *role, &hosts, *days, *replace, &out)?;
             println!("{}", out.display());
             eprintln!(
@@ -134,6 +135,13 @@ pub fn run(command: &PkiCommand) -> Result<()> {
                     "; restart `vtp router` so its access control includes it".into()
                 }
             );
+            if replacing {
+                eprintln!(
+                    "{}'s previous key is revoked: copy {} into every registry's and trainer's --identity directory",
+                    entry.name,
+                    pki.join(vtp_auth::revocation::REVOCATIONS_FILE).display()
+                );
+            }
         }
         PkiCommand::Revoke { pki, name } => {
             let name: PrincipalName = name.parse().context("--name")?;
