@@ -24,6 +24,7 @@ pub mod link;
 pub mod presence;
 pub mod ratelog;
 pub mod revocations;
+pub mod router;
 pub mod secure;
 pub mod serve;
 pub mod wait;

@@ -165,6 +165,19 @@ impl SecureFleet {
         Ok(router_config(&identity, listen, &self.namespace, &roster))
     }
 
+    /// The router as a service: the same configuration, and its access
+    /// control rebuilt whenever the authority's roster changes (`vtp pki
+    /// revoke` or `issue` while the fleet runs).
+    pub fn router_service_config(&self) -> Result<crate::router::RouterConfig, SecureFleetError> {
+        Ok(crate::router::RouterConfig {
+            identity: self.identity(ROUTER_NAME)?,
+            roster_dir: self.pki_dir(),
+            listen: vec![self.endpoint.replace("localhost", "127.0.0.1")],
+            namespace: self.namespace.clone(),
+            site_config: None,
+        })
+    }
+
     /// A session as `name`, a client of the router.
     pub async fn open_as(&self, name: &str) -> Result<zenoh::Session, SecureFleetError> {
         Ok(crate::open(&self.client(name)?).await?)

@@ -240,7 +240,9 @@ enum Command {
     /// Run the fleet's router: the one place every machine connects to,
     /// over mutual TLS, with access control built from the roster (each
     /// role may use only its own keys). Registry, trainer, edges and the
-    /// CLI connect to it with --identity.
+    /// CLI connect to it with --identity. It re-reads the roster when `vtp
+    /// pki issue` or `revoke` changes it and reopens with the new rules
+    /// (every link drops for a moment and relinks by itself).
     Router(pki_cmd::RouterArgs),
     /// List the registry's models.
     Models(registry_cmd::FleetArgs),

@@ -46,8 +46,8 @@ pub enum PkiCommand {
         #[arg(long, default_value_t = DEFAULT_VALIDITY_DAYS)]
         days: u32,
         /// Issue a name again: a new key, and the old one revoked (copy the
-        /// new revocations.bin to the services, and restart the router to
-        /// pick up the roster).
+        /// new revocations.bin to the services; a running `vtp router`
+        /// picks up the roster by itself).
         #[arg(long)]
         replace: bool,
         /// Where the bundle goes (default: PKI/NAME).
@@ -59,8 +59,9 @@ pub enum PkiCommand {
     /// revocation list, PKI/revocations.bin. Copy that file into every
     /// registry's and trainer's identity directory: they re-read it within
     /// seconds and refuse the key's requests and reports from then on.
-    /// Restart the router (`vtp router`, or zenohd with `vtp pki acl`) so
-    /// its access control leaves the name out.
+    /// A running `vtp router` reads the roster again within seconds and
+    /// shuts the name's certificate out (zenohd with `vtp pki acl`: write
+    /// its access control again and restart it).
     Revoke {
         /// The authority's directory.
         #[arg(long, default_value = "vtp-pki")]
@@ -132,7 +133,11 @@ pub fn run(command: &PkiCommand) -> Result<()> {
                 if *role == Role::Router {
                     String::new()
                 } else {
-                    "; restart `vtp router` so its access control includes it".into()
+                    format!(
+                        "; a `vtp router` reading {} lets it in within {} s (a router elsewhere: copy roster.json to its --pki directory)",
+                        pki.display(),
+                        vtp_bus::router::ROSTER_POLL_INTERVAL.as_secs()
+                    )
                 }
             );
             if replacing {
@@ -150,12 +155,13 @@ pub fn run(command: &PkiCommand) -> Result<()> {
             let list = pki.join(vtp_auth::revocation::REVOCATIONS_FILE);
             println!("{}", list.display());
             eprintln!(
-                "revoked {}'s key {}; off the roster. Next: copy {} into every registry's and trainer's --identity directory (they re-read it within {} s), and restart the router so its access control leaves {} out",
+                "revoked {}'s key {}; off the roster, so a `vtp router` reading {} shuts its certificate out within {} s (a router elsewhere: copy roster.json to its --pki directory). Next: copy {} into every registry's and trainer's --identity directory (they re-read it within {} s)",
                 revoked.name,
                 &hex(&revoked.public_key)[..16],
+                pki.display(),
+                vtp_bus::router::ROSTER_POLL_INTERVAL.as_secs(),
                 list.display(),
                 vtp_bus::revocations::POLL_INTERVAL.as_secs(),
-                revoked.name
             );
         }
         PkiCommand::List { pki } => {
@@ -244,32 +250,33 @@ pub fn router(args: &RouterArgs) -> Result<()> {
         );
     }
     let namespace: Namespace = args.namespace.parse().context("--namespace")?;
-    let roster = read_roster(&args.pki).context("--pki")?;
-    let mut config = vtp_bus::secure::router_config(
-        &identity,
-        args.listen.first().cloned().unwrap_or_default(),
-        &namespace,
-        &roster,
-    );
-    config.listen = args.listen.clone();
-    config.site_config = args.zenoh_config.clone();
+    let config = vtp_bus::router::RouterConfig {
+        identity,
+        roster_dir: args.pki.clone(),
+        listen: args.listen.clone(),
+        namespace: namespace.clone(),
+        site_config: args.zenoh_config.clone(),
+    };
+    let name = config.identity.name().to_owned();
+    let listen = config.listen.join(", ");
     let runtime = crate::service_cmd::runtime()?;
     let shutdown = crate::service_cmd::shutdown_on_signal(&runtime);
     runtime.block_on(async {
-        let session = vtp_bus::open(&config).await?;
+        let router = vtp_bus::router::RouterService::start(config, shutdown.clone())
+            .await
+            .context("--pki")?;
+        let members = router.state().borrow().members;
         tracing::info!(
-            listen = %config.listen.join(", "),
-            members = roster.len(),
-            "router up: mutual TLS, access control from the roster (read now only: restart after issuing)"
+            listen = %listen,
+            members,
+            "router up: mutual TLS, access control from the roster (re-read when it changes)"
         );
         eprintln!(
-            "router {}: listening on {} for {} enrolled members of namespace {namespace} (Ctrl-C stops)",
-            identity.name(),
-            config.listen.join(", "),
-            roster.len()
+            "router {name}: listening on {listen} for {members} enrolled members of namespace {namespace}; the roster is re-read within {} s of a change (Ctrl-C stops)",
+            vtp_bus::router::ROSTER_POLL_INTERVAL.as_secs()
         );
         shutdown.cancelled().await;
-        session.close().await.map_err(|e| anyhow::anyhow!("{e}"))?;
+        router.stopped().await;
         Ok(())
     })
 }

@@ -436,3 +436,126 @@ async fn a_correction_streams_and_is_stored_as_a_correction_of_its_playback() {
         .unwrap();
     ingest.stopped().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cell_revoked_mid_episode_streams_no_more_and_the_others_lose_nothing() {
+    const STEPS: u64 = 120;
+    const REVOKED_AT: u64 = 40;
+    let fleet = TestFleet::without_router(
+        "t-stream-revoke",
+        &[
+            ("trainer", Role::Trainer),
+            ("cell-0", Role::Cell),
+            ("cell-1", Role::Cell),
+        ],
+    );
+    let router_stop = CancellationToken::new();
+    let router = vtp_bus::router::RouterService::start(
+        fleet.fleet.router_service_config().unwrap(),
+        router_stop.clone(),
+    )
+    .await
+    .unwrap();
+    let mut router_state = router.state();
+    let (_data, store, ingest, shutdown) = ingesting(&fleet).await;
+    let keys = fleet.keys();
+
+    let spools: Vec<_> = (0..2).map(|_| tempfile::tempdir().unwrap()).collect();
+    let mut uploaders = Vec::new();
+    for (index, spool) in spools.iter().enumerate() {
+        uploaders.push(
+            Uploader::start(
+                UploaderConfig {
+                    cell: format!("cell-{index}").parse().unwrap(),
+                    spool: Spool::open(spool.path()).unwrap(),
+                    keys: keys.clone(),
+                },
+                fleet.open_as(&format!("cell-{index}")).await,
+            )
+            .unwrap(),
+        );
+    }
+    // Both cells record; at step REVOKED_AT each waits until the router
+    // runs without cell-1 (the authority revokes it meanwhile), then goes
+    // on: what cell-0 records across the router's reopen must all arrive,
+    // and what cell-1 records after its revocation must not.
+    let reloaded = Arc::new(tokio::sync::Barrier::new(3));
+    let writers: Vec<_> = spools
+        .iter()
+        .enumerate()
+        .map(|(index, dir)| {
+            let spool = Spool::open(dir.path()).unwrap();
+            let reloaded = reloaded.clone();
+            let runtime = tokio::runtime::Handle::current();
+            std::thread::spawn(move || {
+                record_episode(&spool, index, 0, STEPS, Duration::from_millis(4), |step| {
+                    if step == REVOKED_AT {
+                        runtime.block_on(reloaded.wait());
+                    }
+                });
+            })
+        })
+        .collect();
+    // Before the revocation, cell-1's first records do arrive.
+    until("cell-1's first records to be stored", async || {
+        store
+            .episode_state(&"cell-1".parse().unwrap(), 0)
+            .await
+            .unwrap()
+            .is_some()
+    })
+    .await;
+    vtp_auth::Authority::open(&fleet.fleet.pki_dir())
+        .unwrap()
+        .revoke(&"cell-1".parse().unwrap())
+        .unwrap();
+    tokio::time::timeout(
+        Duration::from_secs(30),
+        router_state.wait_for(|state| state.reloads == 1),
+    )
+    .await
+    .expect("the router reloads within its poll interval")
+    .unwrap();
+    reloaded.wait().await;
+    for writer in writers {
+        tokio::task::spawn_blocking(move || writer.join().unwrap())
+            .await
+            .unwrap();
+    }
+
+    until_complete(
+        &store,
+        &[("cell-0".parse().unwrap(), 0)],
+        Duration::from_secs(60),
+    )
+    .await;
+    assert_exactly_once(&store, 0, 0, STEPS).await;
+    // cell-0 relinked and caught up; cell-1 had as long and its records
+    // after the revocation went nowhere (an absence: a bounded look).
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let revoked = store
+        .episode_state(&"cell-1".parse().unwrap(), 0)
+        .await
+        .unwrap()
+        .expect("its records before the revocation are kept");
+    assert!(!revoked.complete, "a revoked cell's episode was completed");
+    let stored = store
+        .read_steps(&"cell-1".parse().unwrap(), 0)
+        .await
+        .unwrap();
+    assert!(
+        stored.iter().all(|step| step.sequence < REVOKED_AT),
+        "a step cell-1 recorded after its revocation was stored"
+    );
+
+    shutdown.cancel();
+    for uploader in uploaders {
+        tokio::task::spawn_blocking(move || uploader.stop())
+            .await
+            .unwrap()
+            .unwrap();
+    }
+    ingest.stopped().await;
+    router_stop.cancel();
+    router.stopped().await;
+}

@@ -1,0 +1,262 @@
+//! The fleet's router as a service: mutual TLS on every link, and access
+//! control built from the fleet authority's roster, kept up to date while
+//! it runs.
+//!
+//! Zenoh 1.10 reads a router's access control once, when its session
+//! opens, and checks no revocation list on its links. So the router
+//! watches the roster (`roster.json`, which `vtp pki issue` and `vtp pki
+//! revoke` rewrite) and, when the access control it gives changes, closes
+//! its session and opens a new one on the same endpoints. Every link drops
+//! for that moment and the members link again by themselves (clients retry
+//! their router); a revoked name's certificate then matches no rule and is
+//! refused everything (deny by default), and a newly issued one is let in.
+//! What the members had in flight is theirs to send again: the edge's
+//! spool, the registry's rollout and the CLI's requests already survive a
+//! dropped link.
+
+use crate::{BusConfig, BusError};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, SystemTime};
+use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
+use vtp_auth::authority::ROSTER_FILE;
+use vtp_auth::{Identity, PkiError, RosterEntry};
+use vtp_proto::keys::Namespace;
+
+/// How often the roster file is looked at (a `stat`; read only when it
+/// changed): a revoked certificate is shut out this soon after the
+/// authority writes the roster, the same bound as the services' lists.
+pub const ROSTER_POLL_INTERVAL: Duration = crate::revocations::POLL_INTERVAL;
+
+/// How long a reopened router waits between tries to bind its endpoints
+/// again (the closed session's sockets may take a moment to go).
+const REOPEN_RETRY: Duration = Duration::from_millis(200);
+
+/// Why the router could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum RouterError {
+    #[error("the roster in {}: {source}", .dir.display())]
+    Roster {
+        dir: PathBuf,
+        #[source]
+        source: PkiError,
+    },
+    #[error(transparent)]
+    Bus(#[from] BusError),
+}
+
+/// What the router runs with.
+#[derive(Debug)]
+pub struct RouterConfig {
+    /// The router's own bundle (issued with `--role router`).
+    pub identity: Identity,
+    /// The directory holding the roster the access control is built from:
+    /// the authority's own directory, or where a copy of its
+    /// `roster.json` is kept up to date.
+    pub roster_dir: PathBuf,
+    /// The endpoints to listen on (`quic/` or `tls/`).
+    pub listen: Vec<String>,
+    /// The fleet's namespace: the access control names only its keys.
+    pub namespace: Namespace,
+    /// A site's own Zenoh configuration, read first (`--zenoh-config`).
+    pub site_config: Option<PathBuf>,
+}
+
+impl RouterConfig {
+    /// The session configuration for `roster`.
+    fn bus_config(&self, roster: &[RosterEntry]) -> BusConfig {
+        let mut config = crate::secure::router_config(
+            &self.identity,
+            self.listen.first().cloned().unwrap_or_default(),
+            &self.namespace,
+            roster,
+        );
+        config.listen = self.listen.clone();
+        config.site_config = self.site_config.clone();
+        config
+    }
+
+    /// The access control `roster` gives, as the router is configured
+    /// with it (compared to tell whether a new roster changes anything).
+    fn access_control(&self, roster: &[RosterEntry]) -> String {
+        vtp_auth::acl::access_control(&self.namespace, roster).to_string()
+    }
+}
+
+/// What the router is running with now.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct RouterState {
+    /// How many times the access control was rebuilt since start (0: the
+    /// roster read at start is the one in force).
+    pub reloads: u64,
+    /// How many enrolled members the access control in force names.
+    pub members: usize,
+}
+
+/// A running router.
+pub struct RouterService {
+    /// Published by the watching task after every reload.
+    state: watch::Receiver<RouterState>,
+    /// The task holding the session: it closes it on shutdown.
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl RouterService {
+    /// Reads the roster, opens the router's session (an unreadable roster
+    /// or an endpoint that cannot be bound is an error now, not later) and
+    /// keeps it up to date with the roster until `shutdown`.
+    pub async fn start(
+        config: RouterConfig,
+        shutdown: CancellationToken,
+    ) -> Result<RouterService, RouterError> {
+        let mut roster_file = Stamped::new(config.roster_dir.join(ROSTER_FILE));
+        roster_file.changed();
+        let roster = read_roster(&config.roster_dir)?;
+        let session = crate::open(&config.bus_config(&roster)).await?;
+        let access_control = config.access_control(&roster);
+        let (publish, state) = watch::channel(RouterState {
+            reloads: 0,
+            members: roster.len(),
+        });
+        let task = tokio::spawn(watch_roster(
+            config,
+            session,
+            access_control,
+            roster_file,
+            publish,
+            shutdown,
+        ));
+        Ok(RouterService { state, task })
+    }
+
+    /// What the router runs with now; changes after every reload.
+    pub fn state(&self) -> watch::Receiver<RouterState> {
+        self.state.clone()
+    }
+
+    /// Waits until the router has stopped and closed its session.
+    pub async fn stopped(self) {
+        let _ = self.task.await;
+    }
+}
+
+/// Polls the roster until `shutdown`, reopening the session whenever the
+/// access control it gives is not the one in force.
+async fn watch_roster(
+    config: RouterConfig,
+    mut session: zenoh::Session,
+    mut access_control: String,
+    mut roster_file: Stamped,
+    publish: watch::Sender<RouterState>,
+    shutdown: CancellationToken,
+) {
+    let mut ticks = tokio::time::interval(ROSTER_POLL_INTERVAL);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = shutdown.cancelled() => break,
+            _ = ticks.tick() => {}
+        }
+        // A `stat` and a small read: off the runtime's threads.
+        let checked = {
+            let dir = config.roster_dir.clone();
+            tokio::task::spawn_blocking(move || {
+                let roster = roster_file.changed().then(|| read_roster(&dir));
+                (roster_file, roster)
+            })
+            .await
+        };
+        let Ok((file, roster)) = checked else { break };
+        roster_file = file;
+        let roster = match roster {
+            None => continue,
+            Some(Ok(roster)) => roster,
+            Some(Err(error)) => {
+                // Half-written, or damaged by hand: the rules in force stay.
+                tracing::warn!(%error, "roster not read: the router keeps the access control it has");
+                continue;
+            }
+        };
+        let next = config.access_control(&roster);
+        if next == access_control {
+            continue;
+        }
+        let _ = session.close().await;
+        let Some(reopened) = reopen(&config, &roster, &shutdown).await else {
+            return;
+        };
+        session = reopened;
+        access_control = next;
+        let reloads = publish.borrow().reloads + 1;
+        tracing::info!(
+            members = roster.len(),
+            reloads,
+            "router reopened with the new roster's access control: every member links again"
+        );
+        publish.send_replace(RouterState {
+            reloads,
+            members: roster.len(),
+        });
+    }
+    let _ = session.close().await;
+}
+
+/// A session with `roster`'s access control, tried until it binds or the
+/// router is shut down (`None`). Until then nothing is routed: a router
+/// cannot keep the old rules while the new ones wait for its port.
+async fn reopen(
+    config: &RouterConfig,
+    roster: &[RosterEntry],
+    shutdown: &CancellationToken,
+) -> Option<zenoh::Session> {
+    let bus = config.bus_config(roster);
+    let mut attempt = 0u32;
+    loop {
+        match crate::open(&bus).await {
+            Ok(session) => return Some(session),
+            Err(error) => {
+                attempt += 1;
+                tracing::warn!(attempt, %error, "the router could not reopen yet: nothing is routed until it does");
+                tokio::select! {
+                    _ = shutdown.cancelled() => return None,
+                    _ = tokio::time::sleep(REOPEN_RETRY) => {}
+                }
+            }
+        }
+    }
+}
+
+fn read_roster(dir: &Path) -> Result<Vec<RosterEntry>, RouterError> {
+    vtp_auth::authority::read_roster(dir).map_err(|source| RouterError::Roster {
+        dir: dir.to_owned(),
+        source,
+    })
+}
+
+/// A file whose size and modification time were last seen at a poll.
+struct Stamped {
+    path: PathBuf,
+    seen: Option<(u64, Option<SystemTime>)>,
+}
+
+impl Stamped {
+    fn new(path: PathBuf) -> Stamped {
+        Stamped { path, seen: None }
+    }
+
+    /// Whether the file's size or time differs from the last call (a
+    /// missing file is "no change": the rules in force stay).
+    fn changed(&mut self) -> bool {
+        let Some(stamp) = stamp(&self.path) else {
+            return false;
+        };
+        let changed = self.seen != Some(stamp);
+        self.seen = Some(stamp);
+        changed
+    }
+}
+
+fn stamp(path: &Path) -> Option<(u64, Option<SystemTime>)> {
+    let metadata = std::fs::metadata(path).ok()?;
+    Some((metadata.len(), metadata.modified().ok()))
+}
