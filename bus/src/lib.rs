@@ -27,6 +27,7 @@ pub mod revocations;
 pub mod router;
 pub mod secure;
 pub mod serve;
+pub mod udp_buffers;
 pub mod wait;
 pub mod words;
 
@@ -356,9 +357,19 @@ pub fn raise_receive_threads() {
 
 /// Opens a session.
 pub async fn open(config: &BusConfig) -> Result<Session, BusError> {
-    zenoh::open(config.zenoh_config()?)
+    let session = zenoh::open(config.zenoh_config()?)
         .await
-        .map_err(|error| BusError::Open(words::open_failure(&error.to_string())))
+        .map_err(|error| BusError::Open(words::open_failure(&error.to_string())))?;
+    let quic = config
+        .listen
+        .iter()
+        .chain(&config.connect)
+        .any(|endpoint| endpoint.starts_with("quic/"));
+    if quic {
+        // A look at /proc/self/fd: small, but the disk's business.
+        let _ = tokio::task::spawn_blocking(udp_buffers::keep_raised).await;
+    }
+    Ok(session)
 }
 
 /// A loopback TCP endpoint on a port that was free a moment ago: the OS

@@ -200,9 +200,12 @@ impl Record {
         framed
     }
 
-    /// Decodes the framed record at the start of `bytes`; returns it and
-    /// the bytes it used.
-    pub fn decode(bytes: &[u8]) -> Result<(Record, usize), RecordError> {
+    /// Checks the frame of the record at the start of `bytes` (magic,
+    /// length, checksum) without decoding its body; returns the body and
+    /// the bytes the record uses. What a reader that only passes the
+    /// record on needs: a frame that checks was written whole by the
+    /// recorder (it was decoded when first read).
+    pub fn check_frame(bytes: &[u8]) -> Result<(&[u8], usize), RecordError> {
         if bytes.len() < FRAME_HEADER_LEN {
             return Err(RecordError::Short {
                 available: bytes.len(),
@@ -227,6 +230,13 @@ impl Record {
         if checksum(body) != bytes[8..16] {
             return Err(RecordError::Checksum);
         }
+        Ok((body, total))
+    }
+
+    /// Decodes the framed record at the start of `bytes`; returns it and
+    /// the bytes it used.
+    pub fn decode(bytes: &[u8]) -> Result<(Record, usize), RecordError> {
+        let (body, total) = Record::check_frame(bytes)?;
         if body.len() < 2 {
             return Err(RecordError::Malformed(
                 "body shorter than its version".into(),

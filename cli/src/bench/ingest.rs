@@ -84,6 +84,10 @@ struct IngestReport {
     records_backfilled: u64,
     recorder_overruns: u64,
     decode_errors: u64,
+    /// UDP datagrams the kernel dropped for a full receive buffer during
+    /// the run, machine-wide (`null` where it does not say): what slows
+    /// QUIC links down (each drop is resent, and the rate halved).
+    kernel_udp_drops: Option<u64>,
 }
 
 fn parse_image(text: &str) -> Result<ImageSize> {
@@ -131,12 +135,18 @@ pub fn run(args: &IngestArgs) -> Result<()> {
             report.recorder_overruns,
             report.decode_errors
         );
+        if let Some(drops) = report.kernel_udp_drops {
+            println!(
+                "  UDP datagrams the kernel dropped for full receive buffers (whole machine): {drops}"
+            );
+        }
     }
     Ok(())
 }
 
 async fn measure(args: &IngestArgs) -> Result<IngestReport> {
     let image = parse_image(&args.image)?;
+    let drops_before = vtp_bus::udp_buffers::kernel_receive_drops();
     let parent = args.data.clone().unwrap_or_else(std::env::temp_dir);
     std::fs::create_dir_all(&parent)?;
     let scratch = tempfile::Builder::new()
@@ -354,5 +364,8 @@ async fn measure(args: &IngestArgs) -> Result<IngestReport> {
         records_backfilled: stats.backfilled.load(Ordering::Relaxed),
         recorder_overruns: overruns.load(Ordering::Relaxed),
         decode_errors: stats.decode_errors.total(),
+        kernel_udp_drops: drops_before
+            .zip(vtp_bus::udp_buffers::kernel_receive_drops())
+            .map(|(before, after)| after.saturating_sub(before)),
     })
 }

@@ -91,13 +91,17 @@ impl RecordLog {
         file.seek(SeekFrom::Start(self.scanned))
             .map_err(io_error(&path))?;
         let mut pending: Vec<u8> = Vec::new();
-        let mut chunk = vec![0u8; SCAN_CHUNK_BYTES];
         loop {
-            let read = file.read(&mut chunk).map_err(io_error(&path))?;
+            // Only what was appended, straight into `pending`: a buffer of
+            // the chunk's size, zeroed at every call, cost more than the
+            // records (16 cells polling 100 times a second).
+            let read = (&mut file)
+                .take(SCAN_CHUNK_BYTES as u64)
+                .read_to_end(&mut pending)
+                .map_err(io_error(&path))?;
             if read == 0 {
                 return Ok(());
             }
-            pending.extend_from_slice(&chunk[..read]);
             let mut used_total = 0;
             while used_total < pending.len() {
                 match Record::decode(&pending[used_total..]) {
@@ -134,7 +138,7 @@ impl RecordLog {
             }
             pending.drain(..used_total);
             // Part of a record is buffered and the file has no more yet.
-            if !pending.is_empty() && read < chunk.len() {
+            if !pending.is_empty() && read < SCAN_CHUNK_BYTES {
                 return Ok(());
             }
         }
@@ -151,7 +155,9 @@ impl RecordLog {
             let mut framed = vec![0u8; length as usize];
             file.read_exact_at(&mut framed, offset)
                 .map_err(io_error(&path))?;
-            if let Err(error) = Record::decode(&framed) {
+            // The checksum tells a changed record; decoding it again
+            // would copy the frame only to drop it.
+            if let Err(error) = Record::check_frame(&framed) {
                 return Err(SpoolError::NotAnEpisode {
                     path,
                     reason: format!("record {index} changed on disk since it was scanned: {error}"),
