@@ -665,7 +665,7 @@ pub(crate) struct Taught {
 }
 
 /// Teaches one demonstration on a fresh simulated cell through the
-/// product's teaching loop into `spool`.
+/// product's teaching loop into `spool`, faster than real time.
 pub(crate) fn teach_one(
     spool: &Spool,
     cell: &CellId,
@@ -673,9 +673,24 @@ pub(crate) fn teach_one(
     start: &StartPose,
     seed: u64,
 ) -> Result<Taught> {
+    teach_one_at(spool, cell, task, start, seed, DriverClock::Lockstep)
+}
+
+/// The same at `clock`'s pace: `RealTime` records at a real cell's 30 Hz,
+/// for a latency measured from the episode's end (faster than real time,
+/// the recorder outruns the stream and the end finds a backlog no real
+/// cell makes).
+pub(crate) fn teach_one_at(
+    spool: &Spool,
+    cell: &CellId,
+    task: &TaskId,
+    start: &StartPose,
+    seed: u64,
+    clock: DriverClock,
+) -> Result<Taught> {
     let (simulated, driver) = SimulatedCell::start_with_driver(
         &SimulatedCellConfig::nominal(start.block, start.hand_mm, seed),
-        DriverClock::Lockstep,
+        clock,
     )?;
     let operator = OperatorConfig {
         seed,

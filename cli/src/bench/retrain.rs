@@ -12,10 +12,13 @@
 //! fitted on it, and split by the job's and the version's own times
 //! (`improve::retrain_latency`): streaming, queue, fit, publication and
 //! rollout. Each run adds a demonstration, so the fit grows run by run.
+//! The timed demonstrations are taught at a real cell's 30 Hz (the untimed
+//! ones faster): taught faster than real time, the recorder outran the
+//! stream, and the last second of the measured "stream" was that backlog.
 
 use crate::demo::fleet::FLEET_MANAGER;
 use crate::demo::services::{TrainerSetup, start_services};
-use crate::demo::{clear_data, teach_one};
+use crate::demo::{clear_data, teach_one_at};
 use crate::fleet_wait::{ROLLOUT_LIMIT, rollout_finished, slot_runs};
 use crate::improve::{RetrainLatency, published_with, retrain_latency, retraining_job};
 use crate::progress::Bars;
@@ -25,6 +28,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 use vtp_edge::playback::percentile;
 use vtp_edge::scenario;
+use vtp_edge::simulated::DriverClock;
 use vtp_proto::ids::{CellId, ModelName, TaskId};
 use vtp_proto::registry::{RolloutStrategy, VersionInfo};
 
@@ -83,6 +87,11 @@ pub struct RetrainRun {
 }
 
 pub fn run(args: &RetrainArgs) -> Result<()> {
+    // The services' log lines only when asked for (VTP_LOG=info): they
+    // would bury the table.
+    if std::env::var_os("VTP_LOG").is_some() {
+        crate::service_cmd::init_logging();
+    }
     let runtime = crate::service_cmd::runtime()?;
     let report = runtime.block_on(measure(args))?;
     if args.json {
@@ -112,10 +121,18 @@ async fn measure(args: &RetrainArgs) -> Result<RetrainReport> {
     let client = services.fleet.client().clone();
     let trainer = services.trainer_client()?;
     let starts = scenario::home_starts(STARTS_SEED, (args.demos + args.runs) as usize);
+    // The untimed demonstrations faster than real time; the timed ones at
+    // a real cell's pace, since their end is where the latency starts.
+    let untimed = args.demos as usize;
     let teach = async |index: usize| -> Result<(u64, u64)> {
         let (spool, cell, task, start) = (spool.clone(), cell.clone(), task.clone(), starts[index]);
+        let clock = if index < untimed {
+            DriverClock::Lockstep
+        } else {
+            DriverClock::RealTime
+        };
         let taught = tokio::task::spawn_blocking(move || {
-            teach_one(&spool, &cell, &task, &start, index as u64 + 1)
+            teach_one_at(&spool, &cell, &task, &start, index as u64 + 1, clock)
         })
         .await??;
         Ok((taught.summary.episode, taught.ended_unix_ms))
