@@ -436,7 +436,7 @@ impl std::fmt::Display for Silence {
         } else {
             write!(
                 f,
-                "nothing on the network this process reaches serves {} (no route; gave up after {waited:.1} s)",
+                "nothing on the network this process reaches serves {} (no route: the service is down, or, on a secure fleet, the router's access control does not let this identity reach it, as after `vtp pki revoke`; gave up after {waited:.1} s)",
                 self.key
             )
         }

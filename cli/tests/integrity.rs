@@ -668,7 +668,8 @@ fn a_request_nobody_answers_says_what_happened() {
         &vtp(&[&["jobs"][..], &fleet.member("ana")].concat()),
         &[
             "no trainer answered",
-            "serves vtp/trainer/jobs (no route; gave up after 0.",
+            "serves vtp/trainer/jobs (no route: the service is down",
+            "gave up after 0.",
         ],
     );
     assert!(!text.contains("within 30"), "{text}");

@@ -228,7 +228,7 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
     let list = String::from_utf8(revoked.stdout.clone()).unwrap();
     let told = stderr(&revoked);
     assert!(
-        told.contains("revoked ada's key") && told.contains("restart the router"),
+        told.contains("revoked ada's key") && told.contains("shuts its certificate out"),
         "{told}"
     );
     refused(
@@ -274,7 +274,14 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
             "the registry still takes ada's requests a minute after her key was revoked"
         );
     };
-    assert!(refusal.contains("ada's key was revoked"), "{refusal}");
+    // Two layers shut her out, whichever is first: the registry's list
+    // ("ada's key was revoked"), or the running router, which re-read the
+    // roster and no longer routes her requests at all.
+    assert!(
+        refusal.contains("ada's key was revoked")
+            || refusal.contains("does not let this identity reach it"),
+        "{refusal}"
+    );
 
     for child in [edge, registry] {
         interrupt(child);
