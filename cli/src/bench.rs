@@ -260,23 +260,35 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let time_steps = |policy: &mut Policy| -> Result<StepTiming> {
         let warmup = 50.min(steps);
         let mut times = Vec::with_capacity(steps);
+        let mut residual_times = Vec::new();
         for call in 0..steps + warmup {
             let index = call % m;
             let (previous, hand) = step_inputs[index];
             let started = Instant::now();
             let step = policy.step(rows[index], previous, hand)?;
             let elapsed = started.elapsed().as_secs_f64() * 1e3;
+            let measured_residual = step.termination.residual.is_some();
             std::hint::black_box(step);
             if call >= warmup {
                 times.push(elapsed);
+                if measured_residual {
+                    residual_times.push(elapsed);
+                }
             }
         }
         times.sort_by(f64::total_cmp);
+        residual_times.sort_by(f64::total_cmp);
         Ok(StepTiming {
             median_ms: percentile(&times, 0.5),
             p99_ms: percentile(&times, 0.99),
             max_ms: times.last().copied().unwrap_or(f64::NAN),
             steps: times.len(),
+            residual_steps: residual_times.len(),
+            residual_median_ms: if residual_times.is_empty() {
+                f64::NAN
+            } else {
+                percentile(&residual_times, 0.5)
+            },
         })
     };
     let playback = Playback {

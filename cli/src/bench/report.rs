@@ -34,6 +34,11 @@ pub struct StepTiming {
     pub p99_ms: f64,
     pub max_ms: f64,
     pub steps: usize,
+    /// Steps on which eq. 3 held on the scores and the hand, so the goal
+    /// residual was measured too (the slow ones, if any are).
+    pub residual_steps: usize,
+    /// Their median, ms (NaN when there were none).
+    pub residual_median_ms: f64,
 }
 
 /// Both storages' step times.
@@ -189,6 +194,21 @@ impl BenchReport {
             "playback step, median / p99 (f32)", self.playback.f32.median_ms
         );
         println!("{:<44} {:>9.3} ms", "", self.playback.f32.p99_ms);
+        let int8 = &self.playback.int8;
+        if int8.residual_steps > 0 {
+            println!(
+                "{:<44} {:>9.3} ms",
+                format!(
+                    "  steps that measured the goal residual ({} of {})",
+                    int8.residual_steps, int8.steps
+                ),
+                int8.residual_median_ms
+            );
+        } else {
+            println!(
+                "  no step measured the goal residual (eq. 3 held on none, or the model has none)"
+            );
+        }
         println!(
             "{:<44} {:>10.3} s {:>10} s",
             format!("BPM, {} epochs ({})", self.bpm_epochs, self.bpm_stop_reason),
