@@ -252,6 +252,88 @@ impl Record {
     }
 }
 
+/// What a record is, read without copying a step's frame out of it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RecordKind {
+    /// The episode's first record.
+    Start,
+    /// A step, with its sequence number.
+    Step { sequence: u64 },
+    /// The last record of a complete episode.
+    End,
+}
+
+impl Record {
+    /// What the framed record at the start of `bytes` is, and the bytes it
+    /// uses: as strict as [`Record::decode`] (frame, checksum, version,
+    /// body with nothing left over), but a step's frame is borrowed, not
+    /// copied. For a reader that checks the order of records and passes
+    /// their bytes on (the uploader's scan: a copy of every frame only to
+    /// drop it was a tenth of the 16-cell ingest's memory copying).
+    pub fn peek(bytes: &[u8]) -> Result<(RecordKind, usize), RecordError> {
+        let (body, total) = Record::check_frame(bytes)?;
+        if body.len() < 2 {
+            return Err(RecordError::Malformed(
+                "body shorter than its version".into(),
+            ));
+        }
+        let kind = match u16::from_le_bytes([body[0], body[1]]) {
+            RECORD_FORMAT_VERSION => {
+                let (view, rest) = postcard::take_from_bytes::<view::Record<'_>>(&body[2..])
+                    .map_err(|error| RecordError::Malformed(error.to_string()))?;
+                if !rest.is_empty() {
+                    return Err(RecordError::Malformed(format!(
+                        "{} trailing bytes",
+                        rest.len()
+                    )));
+                }
+                match view {
+                    view::Record::Start(_) => RecordKind::Start,
+                    view::Record::Step(step) => RecordKind::Step {
+                        sequence: step.sequence,
+                    },
+                    view::Record::End(_) => RecordKind::End,
+                }
+            }
+            // Older spools: decoded whole, as rare as they are.
+            _ => match Record::decode(bytes)?.0 {
+                Record::Start(_) => RecordKind::Start,
+                Record::Step(step) => RecordKind::Step {
+                    sequence: step.sequence,
+                },
+                Record::End(_) => RecordKind::End,
+            },
+        };
+        Ok((kind, total))
+    }
+}
+
+/// The current format's records with a step's frame borrowed: the same
+/// fields in the same order as [`Record`] and [`Step`] (tested: a record
+/// peeked and decoded agree), so the same bytes decode as either.
+mod view {
+    use serde::Deserialize;
+
+    // Start's and End's fields are decoded to be checked, not read.
+    #[allow(dead_code)]
+    #[derive(Deserialize)]
+    pub(super) enum Record<'a> {
+        Start(super::EpisodeStart),
+        #[serde(borrow)]
+        Step(Step<'a>),
+        End(super::EpisodeEnd),
+    }
+
+    #[derive(Deserialize)]
+    pub(super) struct Step<'a> {
+        pub sequence: u64,
+        pub _capture_ns: u64,
+        pub _frame: &'a [u8],
+        pub _movement_mm: [f32; 2],
+        pub _hand_mm: [f32; 3],
+    }
+}
+
 /// `bytes` as one `T`, with nothing left over.
 fn decode_whole<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, RecordError> {
     let (value, rest) = postcard::take_from_bytes::<T>(bytes)

@@ -6,7 +6,7 @@ use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::os::unix::fs::FileExt;
 use std::path::PathBuf;
-use vtp_proto::episode::{Record, RecordError};
+use vtp_proto::episode::{Record, RecordError, RecordKind};
 use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
 
 /// Bytes read from the file per read call while scanning.
@@ -104,14 +104,15 @@ impl RecordLog {
             }
             let mut used_total = 0;
             while used_total < pending.len() {
-                match Record::decode(&pending[used_total..]) {
-                    Ok((record, used)) => {
+                // Peeked, not decoded: the frame stays where it is.
+                match Record::peek(&pending[used_total..]) {
+                    Ok((kind, used)) => {
                         let framed = &pending[used_total..used_total + used];
                         let index = self.records.len() as u64;
-                        let in_order = match (&record, index) {
-                            (Record::Start(_), 0) => true,
-                            (Record::Step(step), i) if i > 0 => step.sequence == i - 1,
-                            (Record::End(_), i) => i > 0,
+                        let in_order = match (kind, index) {
+                            (RecordKind::Start, 0) => true,
+                            (RecordKind::Step { sequence }, i) if i > 0 => sequence == i - 1,
+                            (RecordKind::End, i) => i > 0,
                             _ => false,
                         };
                         if !in_order {
@@ -123,7 +124,7 @@ impl RecordLog {
                         self.hasher.add(framed);
                         on_record(index, framed);
                         used_total += used;
-                        if matches!(record, Record::End(_)) {
+                        if kind == RecordKind::End {
                             self.ended = true;
                             return Ok(());
                         }

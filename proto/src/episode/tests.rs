@@ -216,3 +216,67 @@ fn every_kind_of_damage_is_detected() {
         Err(RecordError::TooLong(_))
     ));
 }
+
+#[test]
+fn a_peek_reads_what_the_decode_reads_without_the_frame() {
+    let big_step = Record::Step(Step {
+        sequence: 1_234_567,
+        capture_ns: 41_152_000_000,
+        frame: (0..640 * 480).map(|i| (i % 251) as u8).collect(),
+        movement_mm: [0.25, -1.0],
+        hand_mm: [255.0, 12.5, 24.0],
+    });
+    let end = Record::End(EpisodeEnd {
+        steps: 4,
+        duration_ns: 133_333_333,
+    });
+    for record in [start(), correction_start(), step(), big_step, end] {
+        let mut bytes = record.encode();
+        let used = bytes.len();
+        // Another record after it: the peek, like the decode, takes one.
+        bytes.extend_from_slice(&step().encode());
+        let (kind, peeked) = Record::peek(&bytes).unwrap();
+        assert_eq!(peeked, used);
+        let expected = match Record::decode(&bytes).unwrap().0 {
+            Record::Start(_) => RecordKind::Start,
+            Record::Step(step) => RecordKind::Step {
+                sequence: step.sequence,
+            },
+            Record::End(_) => RecordKind::End,
+        };
+        assert_eq!(kind, expected);
+        // As strict as the decode: a changed byte, a cut record.
+        let mut damaged = record.encode();
+        let last = damaged.len() - 1;
+        damaged[last] ^= 1;
+        assert_eq!(Record::peek(&damaged), Err(RecordError::Checksum));
+        assert!(matches!(
+            Record::peek(&record.encode()[..used - 1]),
+            Err(RecordError::Short { .. })
+        ));
+    }
+    // A body that checks but holds a trailing byte is refused in words.
+    let mut body = step().encode()[FRAME_HEADER_LEN..].to_vec();
+    body.push(0);
+    let mut framed = Vec::new();
+    framed.extend_from_slice(&RECORD_MAGIC);
+    framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
+    framed.extend_from_slice(&checksum(&body));
+    framed.extend_from_slice(&body);
+    assert_eq!(
+        Record::peek(&framed),
+        Err(RecordError::Malformed("1 trailing bytes".into()))
+    );
+    // A format-1 step peeks as the step it is.
+    let mut old_body = step().encode()[FRAME_HEADER_LEN..].to_vec();
+    old_body[..2].copy_from_slice(&RECORD_FORMAT_V1.to_le_bytes());
+    let mut old_step = Vec::new();
+    old_step.extend_from_slice(&RECORD_MAGIC);
+    old_step.extend_from_slice(&(old_body.len() as u32).to_le_bytes());
+    old_step.extend_from_slice(&checksum(&old_body));
+    old_step.extend_from_slice(&old_body);
+    assert_eq!(
+        Record::peek(&old_step).unwrap().0,
+        RecordKind::Step { sequence: 3 }
+    );
+}
