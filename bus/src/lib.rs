@@ -369,8 +369,27 @@ pub async fn open(config: &BusConfig) -> Result<Session, BusError> {
         // A look at /proc/self/fd: small, but the disk's business.
         let _ = tokio::task::spawn_blocking(udp_buffers::keep_raised).await;
     }
+    if config.mode == BusMode::Client && !config.connect.is_empty() {
+        // A client opened while its router is down, or reopening with a
+        // new roster, returns with no link and links at Zenoh's next retry
+        // (a second later): wait for that rather than send a first query
+        // to no one. An open router links before `open` returns.
+        let started = std::time::Instant::now();
+        while started.elapsed() < CLIENT_LINK_WAIT
+            && session.info().routers_zid().await.next().is_none()
+        {
+            tokio::time::sleep(CLIENT_LINK_POLL).await;
+        }
+    }
     Ok(session)
 }
+
+/// How long [`open`] waits for a client's first router link (Zenoh retries
+/// a refused connection every second at first).
+pub const CLIENT_LINK_WAIT: std::time::Duration = std::time::Duration::from_secs(3);
+
+/// How often [`open`] looks whether the client's link is up.
+const CLIENT_LINK_POLL: std::time::Duration = std::time::Duration::from_millis(20);
 
 /// A loopback TCP endpoint on a port that was free a moment ago: the OS
 /// picks it, we release it and hand it to Zenoh. Zenoh cannot report the

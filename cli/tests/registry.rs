@@ -266,9 +266,7 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
     let started = std::time::Instant::now();
     let refusal = loop {
         let tried = register_as_ada();
-        // The moment the router reopens with the new roster, a command
-        // finds no router at all: that is the reload, not a refusal.
-        if !tried.status.success() && !stderr(&tried).contains("connected to no Zenoh router") {
+        if !tried.status.success() {
             break stderr(&tried);
         }
         assert!(
