@@ -15,7 +15,6 @@ use ed25519_dalek::VerifyingKey;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, RwLock};
-use std::time::SystemTime;
 use vtp_proto::auth::{PUBLIC_KEY_LEN, RevocationList, RevokedKey, SignedRevocationList};
 use vtp_proto::wire::{self, WireError};
 
@@ -154,28 +153,24 @@ impl Revocations {
 /// changes.
 #[derive(Debug)]
 pub struct RevocationFile {
-    /// Where the list is.
-    path: PathBuf,
+    /// Where the list is, and how it looked when last read.
+    file: vtp_files::WatchedFile,
     /// The fleet authority's key, which must have signed it.
     authority: [u8; PUBLIC_KEY_LEN],
-    /// Size and modification time when last read (`None`: not yet, or
-    /// absent).
-    seen: Option<(u64, Option<SystemTime>)>,
 }
 
 impl RevocationFile {
     /// Watches `path` for lists signed by `authority`.
     pub fn new(path: PathBuf, authority: [u8; PUBLIC_KEY_LEN]) -> RevocationFile {
         RevocationFile {
-            path,
+            file: vtp_files::WatchedFile::new(path),
             authority,
-            seen: None,
         }
     }
 
     /// Where the list is.
     pub fn path(&self) -> &Path {
-        &self.path
+        self.file.path()
     }
 
     /// Reads the file if it changed since the last poll and hands a newer
@@ -183,17 +178,12 @@ impl RevocationFile {
     /// A missing file changes nothing (a deleted list gives no key back);
     /// a bad one is an error and the list held stays.
     pub fn poll(&mut self, revocations: &Revocations) -> Result<Option<u64>, RevocationError> {
-        let stamp = match std::fs::metadata(&self.path) {
-            Ok(metadata) => (metadata.len(), metadata.modified().ok()),
-            Err(_) => return Ok(None),
-        };
-        if self.seen == Some(stamp) {
-            return Ok(None);
-        }
         // Remembered before reading: a bad file is reported once, not on
         // every poll, until it changes again.
-        self.seen = Some(stamp);
-        match read_list(&self.path, &self.authority)? {
+        if !self.file.changed() {
+            return Ok(None);
+        }
+        match read_list(self.file.path(), &self.authority)? {
             Some(list) => {
                 let sequence = list.sequence;
                 Ok(revocations.take(list)?.then_some(sequence))

@@ -16,7 +16,7 @@
 
 use crate::{BusConfig, BusError};
 use std::path::{Path, PathBuf};
-use std::time::{Duration, SystemTime};
+use std::time::Duration;
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 use vtp_auth::authority::ROSTER_FILE;
@@ -109,7 +109,7 @@ impl RouterService {
         config: RouterConfig,
         shutdown: CancellationToken,
     ) -> Result<RouterService, RouterError> {
-        let mut roster_file = Stamped::new(config.roster_dir.join(ROSTER_FILE));
+        let mut roster_file = vtp_files::WatchedFile::new(config.roster_dir.join(ROSTER_FILE));
         roster_file.changed();
         let roster = read_roster(&config.roster_dir)?;
         let session = crate::open(&config.bus_config(&roster)).await?;
@@ -146,7 +146,7 @@ async fn watch_roster(
     config: RouterConfig,
     mut session: zenoh::Session,
     mut access_control: String,
-    mut roster_file: Stamped,
+    mut roster_file: vtp_files::WatchedFile,
     publish: watch::Sender<RouterState>,
     shutdown: CancellationToken,
 ) {
@@ -231,32 +231,4 @@ fn read_roster(dir: &Path) -> Result<Vec<RosterEntry>, RouterError> {
         dir: dir.to_owned(),
         source,
     })
-}
-
-/// A file whose size and modification time were last seen at a poll.
-struct Stamped {
-    path: PathBuf,
-    seen: Option<(u64, Option<SystemTime>)>,
-}
-
-impl Stamped {
-    fn new(path: PathBuf) -> Stamped {
-        Stamped { path, seen: None }
-    }
-
-    /// Whether the file's size or time differs from the last call (a
-    /// missing file is "no change": the rules in force stay).
-    fn changed(&mut self) -> bool {
-        let Some(stamp) = stamp(&self.path) else {
-            return false;
-        };
-        let changed = self.seen != Some(stamp);
-        self.seen = Some(stamp);
-        changed
-    }
-}
-
-fn stamp(path: &Path) -> Option<(u64, Option<SystemTime>)> {
-    let metadata = std::fs::metadata(path).ok()?;
-    Some((metadata.len(), metadata.modified().ok()))
 }

@@ -21,9 +21,9 @@
 //! same room: a bigger buffer only holds what the kernel would have
 //! dropped.
 
-use std::collections::HashSet;
+use std::collections::BTreeSet;
 use std::os::fd::BorrowedFd;
-use std::sync::Once;
+use std::sync::{Mutex, Once};
 use std::time::Duration;
 
 /// The receive buffer asked for: about 55 ms of a 16-cell fleet's frames
@@ -36,22 +36,24 @@ pub const SCAN_INTERVAL: Duration = Duration::from_secs(1);
 
 static STARTED: Once = Once::new();
 
+/// The inodes of the process's sockets already looked at (an fd number is
+/// reused, a socket's inode is not): each is raised once, whoever looks.
+static SEEN: Mutex<BTreeSet<u64>> = Mutex::new(BTreeSet::new());
+
 /// Raises the UDP sockets open now, and starts (once per process) the
 /// thread that raises those opened later. Called by [`crate::open`] for a
 /// QUIC session.
 pub fn keep_raised() {
-    let mut seen = HashSet::new();
-    raise_new(&mut seen);
+    raise_new(&mut SEEN.lock().unwrap_or_else(|poisoned| poisoned.into_inner()));
     STARTED.call_once(|| {
         // A thread of its own, not a task: it is the process's, not one
         // runtime's, and sleeps nearly always. It holds nothing to release.
         let spawned = std::thread::Builder::new()
             .name("vtp-udp-buffers".into())
-            .spawn(move || {
-                let mut seen = seen;
+            .spawn(|| {
                 loop {
                     std::thread::sleep(SCAN_INTERVAL);
-                    raise_new(&mut seen);
+                    raise_new(&mut SEEN.lock().unwrap_or_else(|poisoned| poisoned.into_inner()));
                 }
             });
         if let Err(error) = spawned {
@@ -60,9 +62,8 @@ pub fn keep_raised() {
     });
 }
 
-/// Raises every UDP socket of the process not raised before (`seen` holds
-/// their inodes: an fd number is reused, a socket's inode is not).
-fn raise_new(seen: &mut HashSet<u64>) {
+/// Raises every UDP socket of the process whose inode `seen` does not hold.
+fn raise_new(seen: &mut BTreeSet<u64>) {
     let Ok(entries) = std::fs::read_dir("/proc/self/fd") else {
         return;
     };
@@ -152,7 +153,7 @@ mod tests {
         let before = rustix::net::sockopt::socket_recv_buffer_size(&socket).unwrap();
         let tcp = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
         let tcp_before = rustix::net::sockopt::socket_recv_buffer_size(&tcp).unwrap();
-        raise_new(&mut HashSet::new());
+        raise_new(&mut BTreeSet::new());
         let after = rustix::net::sockopt::socket_recv_buffer_size(&socket).unwrap();
         let max: usize = std::fs::read_to_string("/proc/sys/net/core/rmem_max")
             .unwrap()

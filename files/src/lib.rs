@@ -13,6 +13,9 @@
 
 #[cfg(feature = "sqlite")]
 pub mod database;
+mod watched;
+
+pub use watched::WatchedFile;
 
 use std::fs::{File, Permissions};
 use std::io::{self, Write};

@@ -237,18 +237,33 @@ impl Record {
     /// the bytes it used.
     pub fn decode(bytes: &[u8]) -> Result<(Record, usize), RecordError> {
         let (body, total) = Record::check_frame(bytes)?;
-        if body.len() < 2 {
-            return Err(RecordError::Malformed(
-                "body shorter than its version".into(),
-            ));
-        }
-        let version = u16::from_le_bytes([body[0], body[1]]);
-        let record = match version {
-            RECORD_FORMAT_VERSION => decode_whole::<Record>(&body[2..])?,
-            RECORD_FORMAT_V1 => decode_whole::<v1::Record>(&body[2..])?.into(),
-            other => return Err(RecordError::Version(other)),
+        let record = match split_version(body)? {
+            (RECORD_FORMAT_VERSION, rest) => decode_whole::<Record>(rest)?,
+            (RECORD_FORMAT_V1, rest) => decode_whole::<v1::Record>(rest)?.into(),
+            (other, _) => return Err(RecordError::Version(other)),
         };
         Ok((record, total))
+    }
+
+    /// What kind of record this is.
+    pub fn kind(&self) -> RecordKind {
+        match self {
+            Record::Start(_) => RecordKind::Start,
+            Record::Step(step) => RecordKind::Step {
+                sequence: step.sequence,
+            },
+            Record::End(_) => RecordKind::End,
+        }
+    }
+}
+
+/// A record body's format version and the rest of it.
+fn split_version(body: &[u8]) -> Result<(u16, &[u8]), RecordError> {
+    match body {
+        [low, high, rest @ ..] => Ok((u16::from_le_bytes([*low, *high]), rest)),
+        _ => Err(RecordError::Malformed(
+            "body shorter than its version".into(),
+        )),
     }
 }
 
@@ -272,37 +287,17 @@ impl Record {
     /// drop it was a tenth of the 16-cell ingest's memory copying).
     pub fn peek(bytes: &[u8]) -> Result<(RecordKind, usize), RecordError> {
         let (body, total) = Record::check_frame(bytes)?;
-        if body.len() < 2 {
-            return Err(RecordError::Malformed(
-                "body shorter than its version".into(),
-            ));
-        }
-        let kind = match u16::from_le_bytes([body[0], body[1]]) {
-            RECORD_FORMAT_VERSION => {
-                let (view, rest) = postcard::take_from_bytes::<view::Record<'_>>(&body[2..])
-                    .map_err(|error| RecordError::Malformed(error.to_string()))?;
-                if !rest.is_empty() {
-                    return Err(RecordError::Malformed(format!(
-                        "{} trailing bytes",
-                        rest.len()
-                    )));
-                }
-                match view {
-                    view::Record::Start(_) => RecordKind::Start,
-                    view::Record::Step(step) => RecordKind::Step {
-                        sequence: step.sequence,
-                    },
-                    view::Record::End(_) => RecordKind::End,
-                }
-            }
-            // Older spools: decoded whole, as rare as they are.
-            _ => match Record::decode(bytes)?.0 {
-                Record::Start(_) => RecordKind::Start,
-                Record::Step(step) => RecordKind::Step {
+        let kind = match split_version(body)? {
+            (RECORD_FORMAT_VERSION, fields) => match decode_whole::<view::Record<'_>>(fields)? {
+                view::Record::Start(_) => RecordKind::Start,
+                view::Record::Step(step) => RecordKind::Step {
                     sequence: step.sequence,
                 },
-                Record::End(_) => RecordKind::End,
+                view::Record::End(_) => RecordKind::End,
             },
+            // Older spools (and refused versions) through the decoder, as
+            // rare as they are.
+            _ => Record::decode(bytes)?.0.kind(),
         };
         Ok((kind, total))
     }
@@ -334,8 +329,8 @@ mod view {
     }
 }
 
-/// `bytes` as one `T`, with nothing left over.
-fn decode_whole<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, RecordError> {
+/// `bytes` as one `T`, with nothing left over (`T` may borrow from them).
+fn decode_whole<'a, T: serde::Deserialize<'a>>(bytes: &'a [u8]) -> Result<T, RecordError> {
     let (value, rest) = postcard::take_from_bytes::<T>(bytes)
         .map_err(|error| RecordError::Malformed(error.to_string()))?;
     if !rest.is_empty() {

@@ -237,14 +237,7 @@ fn a_peek_reads_what_the_decode_reads_without_the_frame() {
         bytes.extend_from_slice(&step().encode());
         let (kind, peeked) = Record::peek(&bytes).unwrap();
         assert_eq!(peeked, used);
-        let expected = match Record::decode(&bytes).unwrap().0 {
-            Record::Start(_) => RecordKind::Start,
-            Record::Step(step) => RecordKind::Step {
-                sequence: step.sequence,
-            },
-            Record::End(_) => RecordKind::End,
-        };
-        assert_eq!(kind, expected);
+        assert_eq!(kind, Record::decode(&bytes).unwrap().0.kind());
         // As strict as the decode: a changed byte, a cut record.
         let mut damaged = record.encode();
         let last = damaged.len() - 1;
