@@ -338,7 +338,7 @@ impl Scanner {
                         cell: self.config.cell.clone(),
                         episode,
                         index,
-                        framed: framed.to_vec(),
+                        framed,
                     })
                 })?;
                 ended |= tracked.log.ended();

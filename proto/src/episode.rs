@@ -4,11 +4,19 @@
 //! A spool file is a sequence of framed records:
 //!
 //! ```text
-//! u32 LE  magic "VTPR"
+//! u32 LE  magic "VTPC"
 //! u32 LE  body length
-//! 8 bytes blake3 of the body, first 8 bytes
+//! u32 LE  CRC-32 (IEEE) of the body, then 4 zero bytes
 //! body    u16 LE format version, then the postcard encoding of `Record`
 //! ```
+//!
+//! Records framed before the CRC have the magic "VTPR" and the first
+//! 8 bytes of the body's blake3 in place of CRC and zeros; they are read as
+//! they are. The checksum only has to catch a torn or corrupted record
+//! (nothing adversarial: the fleet's links are authenticated), and every
+//! frame is checked three times on its way (recorder, uploader, trainer):
+//! at 16 cells of VGA, blake3 was a tenth of the machine, the hardware
+//! CRC (`crc32fast`) is a fraction of that.
 //!
 //! A reader stops at the first frame that is short, has the wrong magic or
 //! checksum, or does not decode: that is where a crash cut the file.
@@ -18,8 +26,11 @@ use crate::ids::{CellId, ModelVersion, TaskId};
 use crate::model::{ContentHash, ImageSize};
 use serde::{Deserialize, Serialize};
 
-/// First bytes of every framed record.
-pub const RECORD_MAGIC: [u8; 4] = *b"VTPR";
+/// First bytes of every framed record this build writes (CRC-32 framing).
+pub const RECORD_MAGIC: [u8; 4] = *b"VTPC";
+/// First bytes of a record framed with the blake3 checksum (spools and
+/// trainer stores written before the CRC); read, never written.
+pub const RECORD_MAGIC_BLAKE3: [u8; 4] = *b"VTPR";
 /// Version of the record body this build writes. It reads this one and
 /// [`RECORD_FORMAT_V1`] (spools and trainer stores written before
 /// corrections existed: their episodes are demonstrations).
@@ -179,25 +190,52 @@ pub enum RecordError {
     Malformed(String),
 }
 
-fn checksum(body: &[u8]) -> [u8; 8] {
-    let hash = blake3::hash(body);
-    let mut first = [0u8; 8];
-    first.copy_from_slice(&hash.as_bytes()[..8]);
-    first
+/// The checksum field of a record framed with `magic` (one of the two).
+fn checksum(magic: &[u8; 4], body: &[u8]) -> [u8; 8] {
+    let mut field = [0u8; 8];
+    if *magic == RECORD_MAGIC_BLAKE3 {
+        field.copy_from_slice(&blake3::hash(body).as_bytes()[..8]);
+    } else {
+        field[..4].copy_from_slice(&crc32fast::hash(body).to_le_bytes());
+    }
+    field
 }
 
 impl Record {
     /// The framed record.
     pub fn encode(&self) -> Vec<u8> {
-        let mut body = Vec::with_capacity(64);
-        body.extend_from_slice(&RECORD_FORMAT_VERSION.to_le_bytes());
-        let body = postcard::to_extend(self, body).expect("encoding to a Vec cannot fail");
-        let mut framed = Vec::with_capacity(FRAME_HEADER_LEN + body.len());
+        // One buffer of about the right size, the body encoded in place
+        // behind a header filled in afterwards: a frame is 300 KB at VGA,
+        // and growing a small body then copying it into the frame moved it
+        // a dozen times per step.
+        let body_hint = match self {
+            Record::Step(step) => step.frame.len() + 64,
+            _ => 256,
+        };
+        let mut framed = Vec::with_capacity(FRAME_HEADER_LEN + body_hint);
         framed.extend_from_slice(&RECORD_MAGIC);
-        framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
-        framed.extend_from_slice(&checksum(&body));
-        framed.extend_from_slice(&body);
+        framed.extend_from_slice(&[0; FRAME_HEADER_LEN - 4]);
+        framed.extend_from_slice(&RECORD_FORMAT_VERSION.to_le_bytes());
+        let mut framed = postcard::to_extend(self, framed).expect("encoding to a Vec cannot fail");
+        let body_len = (framed.len() - FRAME_HEADER_LEN) as u32;
+        let sum = checksum(&RECORD_MAGIC, &framed[FRAME_HEADER_LEN..]);
+        framed[4..8].copy_from_slice(&body_len.to_le_bytes());
+        framed[8..FRAME_HEADER_LEN].copy_from_slice(&sum);
         framed
+    }
+
+    /// The bytes a framed record uses, header included, from its header
+    /// (magic and length checked; the body is not seen): how a reader of a
+    /// growing file knows how much to read.
+    pub fn framed_len(header: &[u8; FRAME_HEADER_LEN]) -> Result<usize, RecordError> {
+        if header[..4] != RECORD_MAGIC && header[..4] != RECORD_MAGIC_BLAKE3 {
+            return Err(RecordError::BadMagic);
+        }
+        let body_len = u32::from_le_bytes([header[4], header[5], header[6], header[7]]) as usize;
+        if body_len > MAX_RECORD_BODY {
+            return Err(RecordError::TooLong(body_len));
+        }
+        Ok(FRAME_HEADER_LEN + body_len)
     }
 
     /// Checks the frame of the record at the start of `bytes` (magic,
@@ -206,20 +244,13 @@ impl Record {
     /// record on needs: a frame that checks was written whole by the
     /// recorder (it was decoded when first read).
     pub fn check_frame(bytes: &[u8]) -> Result<(&[u8], usize), RecordError> {
-        if bytes.len() < FRAME_HEADER_LEN {
+        let Some(header) = bytes.first_chunk::<FRAME_HEADER_LEN>() else {
             return Err(RecordError::Short {
                 available: bytes.len(),
                 needed: FRAME_HEADER_LEN,
             });
-        }
-        if bytes[..4] != RECORD_MAGIC {
-            return Err(RecordError::BadMagic);
-        }
-        let body_len = u32::from_le_bytes([bytes[4], bytes[5], bytes[6], bytes[7]]) as usize;
-        if body_len > MAX_RECORD_BODY {
-            return Err(RecordError::TooLong(body_len));
-        }
-        let total = FRAME_HEADER_LEN + body_len;
+        };
+        let total = Record::framed_len(header)?;
         if bytes.len() < total {
             return Err(RecordError::Short {
                 available: bytes.len(),
@@ -227,7 +258,8 @@ impl Record {
             });
         }
         let body = &bytes[FRAME_HEADER_LEN..total];
-        if checksum(body) != bytes[8..16] {
+        let magic = bytes.first_chunk::<4>().expect("a header is longer");
+        if checksum(magic, body) != bytes[8..16] {
             return Err(RecordError::Checksum);
         }
         Ok((body, total))

@@ -18,6 +18,7 @@
 //!   complete there when its `End` is stored and the digest of all its
 //!   records equals the one the edge announced.
 
+use crate::episode::FRAME_HEADER_LEN;
 use crate::ids::CellId;
 use crate::wire::WireMessage;
 use serde::{Deserialize, Serialize};
@@ -26,7 +27,13 @@ use serde::{Deserialize, Serialize};
 /// so a reply stream stays short and a slow link shows progress.
 pub const MAX_BACKFILL_RECORDS: u32 = 32;
 
-/// blake3 over the concatenated framed records of an episode, in order.
+/// blake3 over the frame headers (magic, length, body checksum) of an
+/// episode's records, in order. The headers pin the whole episode: every
+/// record's body is checked against its checksum wherever it is read or
+/// received (the spool's scan, the trainer's store), so equal digests mean
+/// the same records in the same order. Hashing the headers rather than the
+/// records spares each side a second pass over every frame (at 16 cells of
+/// VGA, 147 MB/s each way).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub struct EpisodeDigest(pub [u8; 32]);
 
@@ -42,9 +49,11 @@ impl EpisodeDigest {
 pub struct EpisodeHasher(blake3::Hasher);
 
 impl EpisodeHasher {
-    /// Adds the next framed record.
+    /// Adds the next framed record (one whose frame was checked): its
+    /// header, or all of it if it is shorter than a header.
     pub fn add(&mut self, framed: &[u8]) {
-        self.0.update(framed);
+        self.0
+            .update(framed.get(..FRAME_HEADER_LEN).unwrap_or(framed));
     }
 
     /// The digest of the records added.
@@ -70,6 +79,11 @@ pub struct EpisodeRecord {
 impl WireMessage for EpisodeRecord {
     const TAG: [u8; 4] = *b"VREC";
     const VERSION: u16 = 1;
+
+    fn body_size_hint(&self) -> usize {
+        // The cell's name, three varints and the record's length prefix.
+        self.framed.len() + self.cell.as_str().len() + 40
+    }
 }
 
 /// One episode as a cell's spool holds it.
@@ -94,7 +108,10 @@ pub struct EpisodeAnnounce {
 
 impl WireMessage for EpisodeAnnounce {
     const TAG: [u8; 4] = *b"VANN";
-    const VERSION: u16 = 1;
+    /// 2: the digest is over the records' frame headers (1: over the whole
+    /// records), so a cell and a trainer of different versions refuse each
+    /// other's announcements rather than disagree on every digest.
+    const VERSION: u16 = 2;
 }
 
 /// A `get` on a cell's spool: "send records `from_index..` of `episode`".

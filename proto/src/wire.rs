@@ -26,6 +26,13 @@ pub trait WireMessage: Serialize + DeserializeOwned {
     const TAG: [u8; 4];
     /// Version of the encoding this build writes and the only one it reads.
     const VERSION: u16;
+
+    /// About how many bytes the body encodes to, so that [`encode`]
+    /// allocates once: a 300 KB frame grown from a small buffer was copied
+    /// a dozen times on its way out. A guess; any value is correct.
+    fn body_size_hint(&self) -> usize {
+        64
+    }
 }
 
 /// Why bytes are not the message expected.
@@ -61,7 +68,7 @@ impl WireError {
 
 /// The message's bytes.
 pub fn encode<M: WireMessage>(message: &M) -> Vec<u8> {
-    let mut bytes = Vec::with_capacity(64);
+    let mut bytes = Vec::with_capacity(WIRE_HEADER_LEN + message.body_size_hint());
     bytes.extend_from_slice(&M::TAG);
     bytes.extend_from_slice(&M::VERSION.to_le_bytes());
     postcard::to_extend(message, bytes).expect("encoding to a Vec cannot fail")

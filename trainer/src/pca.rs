@@ -24,9 +24,13 @@ use faer::{Accum, Mat, MatMut, MatRef, Par, Side};
 use rayon::prelude::*;
 use std::time::Instant;
 
-/// Pixels per back-projection block: M x 256 f32 (0.8 MB at M = 817) stays
-/// in L2.
-const BACKPROJECT_PIXELS: usize = 256;
+/// Pixels per back-projection block, and frames per tile of it: each
+/// frame is read 4 KiB at a time, and a tile of centred pixels is
+/// 16 x 4096 f32 (256 KiB, in L2). Blocks of 256 pixels down all M frames
+/// read 256 bytes from each frame in turn, which stalled on memory: at
+/// M = 2158 the back-projection took 2.1-2.5 s, tiled 1.2-1.4 s.
+const BACKPROJECT_PIXELS: usize = 4096;
+const BACKPROJECT_FRAMES: usize = 16;
 /// Eigenvalues below this fraction of the total variance count as zero.
 const RANK_TOLERANCE: f64 = 1e-10;
 
@@ -334,7 +338,7 @@ fn centre_gram(gram: &[i64], m: usize) -> Mat<f64> {
 }
 
 /// Mean frame and `components = back_projection . (X - mean)`, block by
-/// block of pixels, in parallel.
+/// block of pixels in parallel, each block tile by tile of frames.
 fn back_project(
     frames: &[&[u8]],
     back_projection: MatRef<'_, f32>,
@@ -349,8 +353,8 @@ fn back_project(
         .zip(components.par_col_chunks_mut(BACKPROJECT_PIXELS))
         .enumerate()
         .for_each_init(
-            || vec![0f32; m * BACKPROJECT_PIXELS],
-            |centred, (block, (block_mean, block_components))| {
+            || vec![0f32; BACKPROJECT_FRAMES * BACKPROJECT_PIXELS],
+            |centred, (block, (block_mean, mut block_components))| {
                 let start = block * BACKPROJECT_PIXELS;
                 let width = block_mean.len();
                 let mut sums = [0u32; BACKPROJECT_PIXELS];
@@ -362,25 +366,36 @@ fn back_project(
                 for (value, &sum) in block_mean.iter_mut().zip(&sums) {
                     *value = (sum as f64 / m as f64) as f32;
                 }
-                for (i, frame) in frames.iter().enumerate() {
-                    let row = &mut centred[i * width..(i + 1) * width];
-                    for ((out, &pixel), &average) in row
-                        .iter_mut()
-                        .zip(&frame[start..start + width])
-                        .zip(block_mean.iter())
-                    {
-                        *out = pixel as f32 - average;
+                for first in (0..m).step_by(BACKPROJECT_FRAMES) {
+                    let tile = &frames[first..(first + BACKPROJECT_FRAMES).min(m)];
+                    for (i, frame) in tile.iter().enumerate() {
+                        let row = &mut centred[i * width..(i + 1) * width];
+                        for ((out, &pixel), &average) in row
+                            .iter_mut()
+                            .zip(&frame[start..start + width])
+                            .zip(block_mean.iter())
+                        {
+                            *out = pixel as f32 - average;
+                        }
                     }
+                    let centred_tile = MatRef::from_row_major_slice(
+                        &centred[..tile.len() * width],
+                        tile.len(),
+                        width,
+                    );
+                    matmul(
+                        block_components.as_mut(),
+                        if first == 0 {
+                            Accum::Replace
+                        } else {
+                            Accum::Add
+                        },
+                        back_projection.subcols(first, tile.len()),
+                        centred_tile,
+                        1.0f32,
+                        Par::Seq,
+                    );
                 }
-                let centred_block = MatRef::from_row_major_slice(&centred[..m * width], m, width);
-                matmul(
-                    block_components,
-                    Accum::Replace,
-                    back_projection,
-                    centred_block,
-                    1.0f32,
-                    Par::Seq,
-                );
             },
         );
 }

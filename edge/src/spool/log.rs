@@ -6,11 +6,8 @@ use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::os::unix::fs::FileExt;
 use std::path::PathBuf;
-use vtp_proto::episode::{Record, RecordError, RecordKind};
+use vtp_proto::episode::{FRAME_HEADER_LEN, Record, RecordKind};
 use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
-
-/// Bytes read from the file per read call while scanning.
-const SCAN_CHUNK_BYTES: usize = 4 << 20;
 
 /// The readable records of one spooled episode, indexed from 0 (`Start`)
 /// without a gap, extended by [`refresh`](RecordLog::refresh) as the
@@ -82,67 +79,69 @@ impl RecordLog {
     /// Reads records appended since the last call, handing each new one
     /// (its index and framed bytes) to `on_record`. A record still being
     /// written is left for the next call.
-    pub fn refresh(&mut self, mut on_record: impl FnMut(u64, &[u8])) -> Result<(), SpoolError> {
+    pub fn refresh(&mut self, mut on_record: impl FnMut(u64, Vec<u8>)) -> Result<(), SpoolError> {
         if self.ended || self.torn {
             return Ok(());
         }
         let path = self.directory.join(RECORDS_FILE);
         let mut file = File::open(&path).map_err(io_error(&path))?;
-        file.seek(SeekFrom::Start(self.scanned))
-            .map_err(io_error(&path))?;
-        let mut pending: Vec<u8> = Vec::new();
-        loop {
-            // Only what was appended, straight into `pending`: a buffer of
-            // the chunk's size, zeroed at every call, cost more than the
-            // records (16 cells polling 100 times a second).
-            let read = (&mut file)
-                .take(SCAN_CHUNK_BYTES as u64)
-                .read_to_end(&mut pending)
+        // What the writer had appended when looked at; a record that ends
+        // past it is still being written and waits for the next call.
+        let length = file.metadata().map_err(io_error(&path))?.len();
+        while length.saturating_sub(self.scanned) >= FRAME_HEADER_LEN as u64 {
+            let mut header = [0u8; FRAME_HEADER_LEN];
+            file.read_exact_at(&mut header, self.scanned)
                 .map_err(io_error(&path))?;
-            if read == 0 {
+            let Ok(total) = Record::framed_len(&header) else {
+                self.torn = true;
+                return Ok(());
+            };
+            if length - self.scanned < total as u64 {
                 return Ok(());
             }
-            let mut used_total = 0;
-            while used_total < pending.len() {
-                // Peeked, not decoded: the frame stays where it is.
-                match Record::peek(&pending[used_total..]) {
-                    Ok((kind, used)) => {
-                        let framed = &pending[used_total..used_total + used];
-                        let index = self.records.len() as u64;
-                        let in_order = match (kind, index) {
-                            (RecordKind::Start, 0) => true,
-                            (RecordKind::Step { sequence }, i) if i > 0 => sequence == i - 1,
-                            (RecordKind::End, i) => i > 0,
-                            _ => false,
-                        };
-                        if !in_order {
-                            self.torn = true;
-                            return Ok(());
-                        }
-                        self.records.push((self.scanned, used as u32));
-                        self.scanned += used as u64;
-                        self.hasher.add(framed);
-                        on_record(index, framed);
-                        used_total += used;
-                        if kind == RecordKind::End {
-                            self.ended = true;
-                            return Ok(());
-                        }
-                    }
-                    // The writer is part-way through this record.
-                    Err(RecordError::Short { .. }) => break,
-                    Err(_) => {
-                        self.torn = true;
-                        return Ok(());
-                    }
-                }
+            // Each record read into a buffer of its own size, which then
+            // travels as it is: growing one scan buffer and copying every
+            // record out of it cost more than the reading (16 cells of VGA
+            // at 30 Hz).
+            let mut framed = Vec::with_capacity(total);
+            file.seek(SeekFrom::Start(self.scanned))
+                .map_err(io_error(&path))?;
+            (&mut file)
+                .take(total as u64)
+                .read_to_end(&mut framed)
+                .map_err(io_error(&path))?;
+            if framed.len() < total {
+                return Ok(());
             }
-            pending.drain(..used_total);
-            // Part of a record is buffered and the file has no more yet.
-            if !pending.is_empty() && read < SCAN_CHUNK_BYTES {
+            // Peeked, not decoded: the frame is checked, the body not copied.
+            let kind = match Record::peek(&framed) {
+                Ok((kind, used)) if used == total => kind,
+                _ => {
+                    self.torn = true;
+                    return Ok(());
+                }
+            };
+            let index = self.records.len() as u64;
+            let in_order = match (kind, index) {
+                (RecordKind::Start, 0) => true,
+                (RecordKind::Step { sequence }, i) if i > 0 => sequence == i - 1,
+                (RecordKind::End, i) => i > 0,
+                _ => false,
+            };
+            if !in_order {
+                self.torn = true;
+                return Ok(());
+            }
+            self.records.push((self.scanned, total as u32));
+            self.scanned += total as u64;
+            self.hasher.add(&framed);
+            on_record(index, framed);
+            if kind == RecordKind::End {
+                self.ended = true;
                 return Ok(());
             }
         }
+        Ok(())
     }
 
     /// Framed records `from..` (at most `max`) as they are on disk, each

@@ -77,10 +77,12 @@ fn round_trip_and_length() {
 #[test]
 fn golden_step_record() {
     let bytes = step().encode();
-    // Frame header: "VTPR", body length 33, checksum; body: version 2,
+    // Frame header: "VTPC", body length 33, CRC-32; body: version 2,
     // variant 1 (Step), sequence 3, capture 100 ms as varint, 4 frame
     // bytes, movement 1.5 / -0.5, hand 300 / 0 / 24.
-    assert_eq!(&bytes[..8], b"VTPR\x21\x00\x00\x00");
+    assert_eq!(&bytes[..8], b"VTPC\x21\x00\x00\x00");
+    // CRC-32 of the body (as zlib computes it), little-endian, then zeros.
+    assert_eq!(hex(&bytes[8..16]), "244fad8000000000");
     assert_eq!(
         hex(&bytes[16..]),
         concat!(
@@ -149,7 +151,7 @@ fn a_format_1_start_reads_as_a_demonstration() {
     let mut framed = Vec::new();
     framed.extend_from_slice(&RECORD_MAGIC);
     framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
-    framed.extend_from_slice(&checksum(&body));
+    framed.extend_from_slice(&checksum(&RECORD_MAGIC, &body));
     framed.extend_from_slice(&body);
     let (record, used) = Record::decode(&framed).unwrap();
     assert_eq!(record, start());
@@ -160,14 +162,14 @@ fn a_format_1_start_reads_as_a_demonstration() {
     let mut old_step = Vec::new();
     old_step.extend_from_slice(&RECORD_MAGIC);
     old_step.extend_from_slice(&(step_body.len() as u32).to_le_bytes());
-    old_step.extend_from_slice(&checksum(&step_body));
+    old_step.extend_from_slice(&checksum(&RECORD_MAGIC, &step_body));
     old_step.extend_from_slice(&step_body);
     assert_eq!(Record::decode(&old_step).unwrap().0, step());
     // A version from the future is refused in words.
     let mut future = step().encode();
     future[16..18].copy_from_slice(&3u16.to_le_bytes());
     let body = future[16..].to_vec();
-    future[8..16].copy_from_slice(&checksum(&body));
+    future[8..16].copy_from_slice(&checksum(&RECORD_MAGIC, &body));
     let error = Record::decode(&future).unwrap_err();
     assert_eq!(error, RecordError::Version(3));
     assert!(error.to_string().contains("reads 1 and 2"), "{error}");
@@ -254,7 +256,7 @@ fn a_peek_reads_what_the_decode_reads_without_the_frame() {
     let mut framed = Vec::new();
     framed.extend_from_slice(&RECORD_MAGIC);
     framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
-    framed.extend_from_slice(&checksum(&body));
+    framed.extend_from_slice(&checksum(&RECORD_MAGIC, &body));
     framed.extend_from_slice(&body);
     assert_eq!(
         Record::peek(&framed),
@@ -266,10 +268,39 @@ fn a_peek_reads_what_the_decode_reads_without_the_frame() {
     let mut old_step = Vec::new();
     old_step.extend_from_slice(&RECORD_MAGIC);
     old_step.extend_from_slice(&(old_body.len() as u32).to_le_bytes());
-    old_step.extend_from_slice(&checksum(&old_body));
+    old_step.extend_from_slice(&checksum(&RECORD_MAGIC, &old_body));
     old_step.extend_from_slice(&old_body);
     assert_eq!(
         Record::peek(&old_step).unwrap().0,
         RecordKind::Step { sequence: 3 }
     );
+}
+
+#[test]
+fn a_record_framed_with_blake3_still_reads_and_its_damage_is_found() {
+    let framed = step().encode();
+    let body = &framed[FRAME_HEADER_LEN..];
+    let mut old = RECORD_MAGIC_BLAKE3.to_vec();
+    old.extend_from_slice(&framed[4..8]);
+    old.extend_from_slice(&blake3::hash(body).as_bytes()[..8]);
+    old.extend_from_slice(body);
+    let (decoded, used) = Record::decode(&old).unwrap();
+    assert_eq!((decoded, used), (step(), old.len()));
+    assert_eq!(Record::peek(&old).unwrap().1, old.len());
+    // The same body under the other framing's checksum is refused both
+    // ways, and so is one changed byte.
+    let mut crossed = old.clone();
+    crossed[..4].copy_from_slice(&RECORD_MAGIC);
+    assert!(matches!(
+        Record::check_frame(&crossed),
+        Err(RecordError::Checksum)
+    ));
+    for mut damaged in [old, framed] {
+        let last = damaged.len() - 1;
+        damaged[last] ^= 1;
+        assert!(matches!(
+            Record::check_frame(&damaged),
+            Err(RecordError::Checksum)
+        ));
+    }
 }

@@ -49,7 +49,7 @@ fn announce_golden_bytes() {
     assert_eq!(
         hex(&bytes),
         format!(
-            "56414e4e0100{}{}010501{}{}",
+            "56414e4e0200{}{}010501{}{}",
             "0663656c6c2d31",
             "02",
             "07".repeat(32),
@@ -136,4 +136,39 @@ fn the_digest_covers_every_record_in_order() {
     swapped.add(b"start");
     assert_ne!(forward.finish(), swapped.finish());
     assert_eq!(forward.finish().to_hex().len(), 64);
+}
+
+#[test]
+fn the_digest_is_over_the_frame_headers_in_order() {
+    use crate::episode::Record;
+    let records: Vec<Vec<u8>> = [b"first".as_slice(), b"second", b"third"]
+        .iter()
+        .map(|body| {
+            let mut framed = b"VTPR".to_vec();
+            framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
+            framed.extend_from_slice(&blake3::hash(body).as_bytes()[..8]);
+            framed.extend_from_slice(body);
+            framed
+        })
+        .collect();
+    let digest = |order: &[usize]| {
+        let mut hasher = EpisodeHasher::default();
+        order.iter().for_each(|&i| hasher.add(&records[i]));
+        hasher.finish()
+    };
+    let mut headers = blake3::Hasher::new();
+    records.iter().for_each(|r| {
+        headers.update(&r[..FRAME_HEADER_LEN]);
+    });
+    assert_eq!(
+        digest(&[0, 1, 2]),
+        EpisodeDigest(*headers.finalize().as_bytes())
+    );
+    assert_ne!(digest(&[0, 2, 1]), digest(&[0, 1, 2]), "order counts");
+    assert_ne!(
+        digest(&[0, 1]),
+        digest(&[0, 1, 2]),
+        "a missing record counts"
+    );
+    let _ = Record::check_frame(&records[0]).expect("a well-framed record");
 }

@@ -263,7 +263,8 @@ impl Store {
             Some(running) if bytes > 0 => running.finish(),
             _ => {
                 let path = self.episode_path(cell, episode);
-                tokio::task::spawn_blocking(move || digest_of(&path, bytes))
+                let cell = cell.clone();
+                tokio::task::spawn_blocking(move || digest_of(&path, bytes, &cell, episode))
                     .await
                     .expect("the digest thread does not panic")?
             }
@@ -641,10 +642,30 @@ impl std::fmt::Debug for RunningDigests {
     }
 }
 
-fn digest_of(path: &std::path::Path, bytes: u64) -> Result<EpisodeDigest, StoreError> {
+/// The digest of the first `bytes` of a stored episode, read back (after a
+/// restart, or for an episode whose running digest was forgotten); each
+/// record's frame is checked again on the way.
+fn digest_of(
+    path: &std::path::Path,
+    bytes: u64,
+    cell: &CellId,
+    episode: u64,
+) -> Result<EpisodeDigest, StoreError> {
     let data = committed_prefix(path, bytes)?;
     let mut hasher = EpisodeHasher::default();
-    hasher.add(&data);
+    let (mut offset, mut index) = (0, 0);
+    while offset < data.len() {
+        let (_, used) =
+            Record::check_frame(&data[offset..]).map_err(|e| StoreError::BadRecord {
+                cell: cell.clone(),
+                episode,
+                index,
+                reason: format!("stored record no longer reads back: {e}"),
+            })?;
+        hasher.add(&data[offset..offset + used]);
+        offset += used;
+        index += 1;
+    }
     Ok(hasher.finish())
 }
 
