@@ -191,9 +191,9 @@ pub enum RecordError {
 }
 
 /// The checksum field of a record framed with `magic` (one of the two).
-fn checksum(magic: &[u8; 4], body: &[u8]) -> [u8; 8] {
+fn checksum(magic: &[u8], body: &[u8]) -> [u8; 8] {
     let mut field = [0u8; 8];
-    if *magic == RECORD_MAGIC_BLAKE3 {
+    if magic == RECORD_MAGIC_BLAKE3 {
         field.copy_from_slice(&blake3::hash(body).as_bytes()[..8]);
     } else {
         field[..4].copy_from_slice(&crc32fast::hash(body).to_le_bytes());
@@ -258,8 +258,7 @@ impl Record {
             });
         }
         let body = &bytes[FRAME_HEADER_LEN..total];
-        let magic = bytes.first_chunk::<4>().expect("a header is longer");
-        if checksum(magic, body) != bytes[8..16] {
+        if checksum(&header[..4], body) != header[8..] {
             return Err(RecordError::Checksum);
         }
         Ok((body, total))

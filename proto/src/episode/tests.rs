@@ -52,6 +52,15 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// `body` framed by hand under `magic` (length, that framing's checksum).
+fn frame_by_hand(magic: &[u8; 4], body: &[u8]) -> Vec<u8> {
+    let mut framed = magic.to_vec();
+    framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
+    framed.extend_from_slice(&checksum(magic, body));
+    framed.extend_from_slice(body);
+    framed
+}
+
 #[test]
 fn round_trip_and_length() {
     for record in [
@@ -148,22 +157,14 @@ fn a_format_1_start_reads_as_a_demonstration() {
         .step_by(2)
         .map(|at| u8::from_str_radix(&body_hex[at..at + 2], 16).unwrap())
         .collect();
-    let mut framed = Vec::new();
-    framed.extend_from_slice(&RECORD_MAGIC);
-    framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
-    framed.extend_from_slice(&checksum(&RECORD_MAGIC, &body));
-    framed.extend_from_slice(&body);
+    let framed = frame_by_hand(&RECORD_MAGIC, &body);
     let (record, used) = Record::decode(&framed).unwrap();
     assert_eq!(record, start());
     assert_eq!(used, framed.len());
     // A format-1 step is the same as today's apart from the version.
     let mut step_body = step().encode()[FRAME_HEADER_LEN..].to_vec();
     step_body[..2].copy_from_slice(&RECORD_FORMAT_V1.to_le_bytes());
-    let mut old_step = Vec::new();
-    old_step.extend_from_slice(&RECORD_MAGIC);
-    old_step.extend_from_slice(&(step_body.len() as u32).to_le_bytes());
-    old_step.extend_from_slice(&checksum(&RECORD_MAGIC, &step_body));
-    old_step.extend_from_slice(&step_body);
+    let old_step = frame_by_hand(&RECORD_MAGIC, &step_body);
     assert_eq!(Record::decode(&old_step).unwrap().0, step());
     // A version from the future is refused in words.
     let mut future = step().encode();
@@ -253,11 +254,7 @@ fn a_peek_reads_what_the_decode_reads_without_the_frame() {
     // A body that checks but holds a trailing byte is refused in words.
     let mut body = step().encode()[FRAME_HEADER_LEN..].to_vec();
     body.push(0);
-    let mut framed = Vec::new();
-    framed.extend_from_slice(&RECORD_MAGIC);
-    framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
-    framed.extend_from_slice(&checksum(&RECORD_MAGIC, &body));
-    framed.extend_from_slice(&body);
+    let framed = frame_by_hand(&RECORD_MAGIC, &body);
     assert_eq!(
         Record::peek(&framed),
         Err(RecordError::Malformed("1 trailing bytes".into()))
@@ -265,11 +262,7 @@ fn a_peek_reads_what_the_decode_reads_without_the_frame() {
     // A format-1 step peeks as the step it is.
     let mut old_body = step().encode()[FRAME_HEADER_LEN..].to_vec();
     old_body[..2].copy_from_slice(&RECORD_FORMAT_V1.to_le_bytes());
-    let mut old_step = Vec::new();
-    old_step.extend_from_slice(&RECORD_MAGIC);
-    old_step.extend_from_slice(&(old_body.len() as u32).to_le_bytes());
-    old_step.extend_from_slice(&checksum(&RECORD_MAGIC, &old_body));
-    old_step.extend_from_slice(&old_body);
+    let old_step = frame_by_hand(&RECORD_MAGIC, &old_body);
     assert_eq!(
         Record::peek(&old_step).unwrap().0,
         RecordKind::Step { sequence: 3 }
@@ -278,12 +271,10 @@ fn a_peek_reads_what_the_decode_reads_without_the_frame() {
 
 #[test]
 fn a_record_framed_with_blake3_still_reads_and_its_damage_is_found() {
-    let framed = step().encode();
-    let body = &framed[FRAME_HEADER_LEN..];
-    let mut old = RECORD_MAGIC_BLAKE3.to_vec();
-    old.extend_from_slice(&framed[4..8]);
-    old.extend_from_slice(&blake3::hash(body).as_bytes()[..8]);
-    old.extend_from_slice(body);
+    let current = step().encode();
+    let body = &current[FRAME_HEADER_LEN..];
+    let old = frame_by_hand(&RECORD_MAGIC_BLAKE3, body);
+    assert_eq!(&old[8..16], &blake3::hash(body).as_bytes()[..8]);
     let (decoded, used) = Record::decode(&old).unwrap();
     assert_eq!((decoded, used), (step(), old.len()));
     assert_eq!(Record::peek(&old).unwrap().1, old.len());
@@ -295,7 +286,7 @@ fn a_record_framed_with_blake3_still_reads_and_its_damage_is_found() {
         Record::check_frame(&crossed),
         Err(RecordError::Checksum)
     ));
-    for mut damaged in [old, framed] {
+    for mut damaged in [old, current] {
         let last = damaged.len() - 1;
         damaged[last] ^= 1;
         assert!(matches!(

@@ -140,15 +140,14 @@ fn the_digest_covers_every_record_in_order() {
 
 #[test]
 fn the_digest_is_over_the_frame_headers_in_order() {
-    use crate::episode::Record;
-    let records: Vec<Vec<u8>> = [b"first".as_slice(), b"second", b"third"]
-        .iter()
-        .map(|body| {
-            let mut framed = b"VTPR".to_vec();
-            framed.extend_from_slice(&(body.len() as u32).to_le_bytes());
-            framed.extend_from_slice(&blake3::hash(body).as_bytes()[..8]);
-            framed.extend_from_slice(body);
-            framed
+    use crate::episode::{EpisodeEnd, FRAME_HEADER_LEN, Record};
+    let records: Vec<Vec<u8>> = (1..=3)
+        .map(|steps| {
+            Record::End(EpisodeEnd {
+                steps,
+                duration_ns: steps * 33_333_333,
+            })
+            .encode()
         })
         .collect();
     let digest = |order: &[usize]| {
@@ -170,5 +169,4 @@ fn the_digest_is_over_the_frame_headers_in_order() {
         digest(&[0, 1, 2]),
         "a missing record counts"
     );
-    let _ = Record::check_frame(&records[0]).expect("a well-framed record");
 }

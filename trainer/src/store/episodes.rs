@@ -7,7 +7,7 @@ use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::PathBuf;
 use vtp_proto::ImageSize;
-use vtp_proto::episode::{EpisodeEnd, EpisodeKind, EpisodeStart, Record, Step};
+use vtp_proto::episode::{EpisodeEnd, EpisodeKind, EpisodeStart, Record, RecordError, Step};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
 
@@ -653,20 +653,34 @@ fn digest_of(
 ) -> Result<EpisodeDigest, StoreError> {
     let data = committed_prefix(path, bytes)?;
     let mut hasher = EpisodeHasher::default();
+    walk_stored(&data, cell, episode, |rest| {
+        let (_, used) = Record::check_frame(rest)?;
+        hasher.add(&rest[..used]);
+        Ok(used)
+    })?;
+    Ok(hasher.finish())
+}
+
+/// Hands `read` the stored bytes from each record on, in turn; it returns
+/// the bytes that record used. A record that no longer reads back is the
+/// store's error, naming its index.
+fn walk_stored(
+    data: &[u8],
+    cell: &CellId,
+    episode: u64,
+    mut read: impl FnMut(&[u8]) -> Result<usize, RecordError>,
+) -> Result<(), StoreError> {
     let (mut offset, mut index) = (0, 0);
     while offset < data.len() {
-        let (_, used) =
-            Record::check_frame(&data[offset..]).map_err(|e| StoreError::BadRecord {
-                cell: cell.clone(),
-                episode,
-                index,
-                reason: format!("stored record no longer reads back: {e}"),
-            })?;
-        hasher.add(&data[offset..offset + used]);
-        offset += used;
+        offset += read(&data[offset..]).map_err(|e| StoreError::BadRecord {
+            cell: cell.clone(),
+            episode,
+            index,
+            reason: format!("stored record no longer reads back: {e}"),
+        })?;
         index += 1;
     }
-    Ok(hasher.finish())
+    Ok(())
 }
 
 fn read_steps(
@@ -677,22 +691,13 @@ fn read_steps(
 ) -> Result<Vec<Step>, StoreError> {
     let data = committed_prefix(path, bytes)?;
     let mut steps = Vec::new();
-    let mut offset = 0;
-    let mut index = 0;
-    while offset < data.len() {
-        let (record, used) =
-            Record::decode(&data[offset..]).map_err(|e| StoreError::BadRecord {
-                cell: cell.clone(),
-                episode,
-                index,
-                reason: format!("stored record no longer reads back: {e}"),
-            })?;
+    walk_stored(&data, cell, episode, |rest| {
+        let (record, used) = Record::decode(rest)?;
         if let Record::Step(step) = record {
             steps.push(step);
         }
-        offset += used;
-        index += 1;
-    }
+        Ok(used)
+    })?;
     Ok(steps)
 }
 
