@@ -407,6 +407,17 @@ pub fn payload<M: WireMessage>(message: &M) -> ZBytes {
     ZBytes::from(wire::encode(message))
 }
 
+/// An episode record as Zenoh bytes, the record's own buffer handed over
+/// rather than copied behind the message's head (the same bytes as
+/// [`payload`]; see [`vtp_proto::stream::EpisodeRecord::into_wire_parts`]).
+pub fn record_payload(record: vtp_proto::stream::EpisodeRecord) -> ZBytes {
+    let (head, framed) = record.into_wire_parts();
+    let mut writer = ZBytes::writer();
+    writer.append(ZBytes::from(head));
+    writer.append(ZBytes::from(framed));
+    writer.finish()
+}
+
 /// A message out of Zenoh bytes (copied only if Zenoh fragmented them).
 pub fn decode<M: WireMessage>(bytes: &ZBytes) -> Result<M, WireError> {
     wire::decode(&bytes.to_bytes())
@@ -625,6 +636,23 @@ pub fn close_blocking(session: &Session) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_record_in_two_parts_decodes_as_the_one_it_was() {
+        let record = vtp_proto::stream::EpisodeRecord {
+            cell: "cell-7".parse().unwrap(),
+            episode: 9,
+            index: 12,
+            framed: (0..300_000u32).map(|i| (i % 251) as u8).collect(),
+        };
+        let parts = record_payload(record.clone());
+        assert!(parts.slices().count() >= 2, "handed over, not joined");
+        assert_eq!(parts.to_bytes(), payload(&record).to_bytes());
+        assert_eq!(
+            decode::<vtp_proto::stream::EpisodeRecord>(&parts).unwrap(),
+            record
+        );
+    }
 
     #[test]
     fn the_test_processes_get_the_receive_threads_vtp_asks_for() {

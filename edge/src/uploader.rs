@@ -26,7 +26,7 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{DecodeErrors, decode, payload};
+use vtp_bus::{DecodeErrors, decode, payload, record_payload};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
 use vtp_proto::stream::{
@@ -344,9 +344,9 @@ impl Scanner {
                 ended |= tracked.log.ended();
             }
         }
-        for record in &fresh {
+        for record in fresh {
             self.publisher
-                .put(payload(record))
+                .put(record_payload(record))
                 .wait()
                 .map_err(zenoh_error)?;
             self.stats.records_published.fetch_add(1, Ordering::Relaxed);
@@ -451,7 +451,7 @@ impl Server {
                     framed,
                 };
                 query
-                    .reply(&key, payload(&record))
+                    .reply(&key, record_payload(record))
                     .wait()
                     .map_err(zenoh_error)?;
                 self.stats.records_served.fetch_add(1, Ordering::Relaxed);

@@ -86,6 +86,44 @@ impl WireMessage for EpisodeRecord {
     }
 }
 
+impl EpisodeRecord {
+    /// The message's encoding as two parts, `head` then the record's bytes
+    /// as they are: the same bytes as [`crate::wire::encode`], for a sender
+    /// that hands both buffers to Zenoh without joining them (a copy of
+    /// every frame, 147 MB/s at 16 cells of VGA). `framed` is the last field
+    /// and is encoded as its length then its bytes, so the head is the
+    /// encoding of the record without its bytes, its length prefix (0)
+    /// replaced by the real one.
+    pub fn into_wire_parts(self) -> (Vec<u8>, Vec<u8>) {
+        let EpisodeRecord {
+            cell,
+            episode,
+            index,
+            framed,
+        } = self;
+        let mut head = crate::wire::encode(&EpisodeRecord {
+            cell,
+            episode,
+            index,
+            framed: Vec::new(),
+        });
+        let empty_length = head.pop();
+        debug_assert_eq!(empty_length, Some(0), "an empty byte string's length");
+        let mut length = framed.len() as u64;
+        // Postcard's length prefix: LEB128, 7 bits a byte, low bits first.
+        loop {
+            let low = (length & 0x7f) as u8;
+            length >>= 7;
+            if length == 0 {
+                head.push(low);
+                break;
+            }
+            head.push(low | 0x80);
+        }
+        (head, framed)
+    }
+}
+
 /// One episode as a cell's spool holds it.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct SpoolEpisode {

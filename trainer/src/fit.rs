@@ -15,6 +15,7 @@ use faer::{Accum, Mat, MatRef, Par};
 use std::borrow::Cow;
 use std::ops::ControlFlow;
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 use vtp_policy::calibration::{self, CalibrationError, CalibrationSettings, DemonstrationErrors};
 use vtp_policy::lighting::{self, GrayLut, LightingError};
 use vtp_policy::novelty::{self, NoveltyError};
@@ -204,6 +205,30 @@ pub struct FitOutcome {
     /// Whether BPM started from [`Reuse::warm_start`]'s network (not when
     /// it was fitted another way or did not carry over).
     pub warm_started: bool,
+    /// Where the time outside PCA and BPM went.
+    pub stages: StageTimings,
+}
+
+/// Seconds spent on the fit's stages other than PCA and BPM: small at 2
+/// demonstrations, but each grows with the frames, and a retrain's budget
+/// is the sum.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StageTimings {
+    /// Light measure on every frame (normalization, gamma copies).
+    pub preprocess_s: f64,
+    /// Eq. 3's goal residual over the demonstrations' views.
+    pub goal_residual_s: f64,
+    /// Eq. 1's training set and its noisy copies.
+    pub training_set_s: f64,
+    /// Eq. 3's thresholds, the novelty reference and the probes.
+    pub termination_s: f64,
+}
+
+impl StageTimings {
+    /// Their sum.
+    pub fn total_s(&self) -> f64 {
+        self.preprocess_s + self.goal_residual_s + self.training_set_s + self.termination_s
+    }
 }
 
 /// Fits a model to demonstrations. `on_epoch` sees BPM's progress and may
@@ -229,6 +254,13 @@ pub fn fit_model_reusing(
 ) -> Result<FitOutcome, FitError> {
     check(image, demonstrations)?;
     let captured: usize = demonstrations.iter().map(|d| d.frames.len()).sum();
+    let mut stages = StageTimings::default();
+    let mut stage_started = Instant::now();
+    let mut lap = || {
+        let seconds = stage_started.elapsed().as_secs_f64();
+        stage_started = Instant::now();
+        seconds
+    };
 
     // Training images, in order: every captured frame (preprocessed), then
     // each diversification gamma's copies. `sources[i]` = (demo, step).
@@ -259,6 +291,7 @@ pub fn fit_model_reusing(
         }
     }
     let rows: Vec<&[u8]> = images.iter().map(|image| image.as_ref()).collect();
+    stages.preprocess_s = lap();
     let mut gram_reuse = GramReuse::default();
     let mut fit = match reuse.gram {
         Some(KeptGram { cache, identities }) => {
@@ -278,7 +311,9 @@ pub fn fit_model_reusing(
     // anything is computed from them: the goal residual and the probes are
     // then what a cell computes from the decoded model.
     vtp_proto::model::components::round_to_stored(&mut fit.components);
+    lap();
     let goal_residual = goal_residual(demonstrations, &rows[..captured], &fit, &config.calibration);
+    stages.goal_residual_s = lap();
     drop(rows);
     drop(images);
     let n = config.components;
@@ -305,7 +340,9 @@ pub fn fit_model_reusing(
             input_map: map,
             input_offset: offset,
         });
+    stages.training_set_s = lap();
     let outcome = bpm::train_from(&set, &config.bpm, warm, on_epoch)?;
+    lap();
     let warm_started = outcome.warm_started;
 
     // One goal per demonstration and training image of its last view: the
@@ -395,6 +432,7 @@ pub fn fit_model_reusing(
         goal_residual: Some(goal_residual),
     };
     model.probes = probe::record(&model, &probe_inputs(demonstrations))?;
+    stages.termination_s = lap();
     Ok(FitOutcome {
         model,
         pca_timings: fit.timings,
@@ -402,6 +440,7 @@ pub fn fit_model_reusing(
         training_set: set,
         gram_reuse,
         warm_started,
+        stages,
     })
 }
 

@@ -132,6 +132,7 @@ pub async fn run_job(
     reporter.report(JobPhase::Loading, 0.0, |p| {
         p.message = Some(format!("attempt {}", job.attempts));
     });
+    let loading_started = Instant::now();
     let episodes = resolve_episodes(store, job).await?;
     let image = common_image(&job.spec.cell, &episodes)?;
     // Each episode is read while the one before it is checked, and the
@@ -180,6 +181,7 @@ pub async fn run_job(
         memory: memory.clone(),
         earlier,
         steps: loaded,
+        loading_s: loading_started.elapsed().as_secs_f64(),
         models_dir: store.models_dir(),
         root: store.root().to_owned(),
         stop: stop.clone(),
@@ -418,6 +420,8 @@ struct Fitting {
     earlier: Option<(JobId, Model)>,
     /// Their steps, in the same order.
     steps: Vec<Vec<Step>>,
+    /// Seconds spent reading them from the store, for the fit's log line.
+    loading_s: f64,
     /// Where the artifact goes.
     models_dir: PathBuf,
     /// The data directory, to which the result's path is relative.
@@ -467,27 +471,6 @@ impl Fitting {
             fit_model_reusing(self.image, &demonstrations, &config, reuse, &mut |report| {
                 epochs.on_epoch(report)
             })?;
-        let gram = outcome.gram_reuse;
-        let reused_percent = 100.0 * gram.reused_products as f64
-            / (gram.reused_products + gram.computed_products).max(1) as f64;
-        tracing::info!(
-            job = self.reporter.job.id.0,
-            "fitted {frames} frames: PCA {:.2} s (Gram {:.2} s, {reused_percent:.0} % of it kept from earlier jobs; eigen {:.2} s; back-projection {:.2} s), BPM {:.2} s, {} epochs{}",
-            outcome.pca_timings.total_s,
-            outcome.pca_timings.gram_s,
-            outcome.pca_timings.eigen_s,
-            outcome.pca_timings.backproject_s,
-            outcome.bpm.seconds,
-            outcome.bpm.epochs,
-            match (&self.earlier, outcome.warm_started) {
-                (Some((id, _)), true) => format!(" from job {}'s network", id.0),
-                (Some((id, _)), false) => format!(
-                    " from random weights (job {}'s network was fitted another way or did not carry over)",
-                    id.0
-                ),
-                (None, _) => String::new(),
-            }
-        );
         drop(demonstrations);
         if outcome.bpm.stop_reason == StopReason::Cancelled || self.stop.is_cancelled() {
             return Err(JobError::Cancelled);
@@ -498,6 +481,7 @@ impl Fitting {
             p.epoch = Some(outcome.bpm.epochs);
             p.residual = Some(outcome.bpm.final_residual);
         });
+        let saving_started = Instant::now();
         let bytes = outcome.model.encode();
         let hash = ContentHash::of(&bytes);
         let name = format!(
@@ -512,6 +496,35 @@ impl Fitting {
             .unwrap_or(&path)
             .to_string_lossy()
             .into_owned();
+        let gram = outcome.gram_reuse;
+        let reused_percent = 100.0 * gram.reused_products as f64
+            / (gram.reused_products + gram.computed_products).max(1) as f64;
+        let stages = outcome.stages;
+        tracing::info!(
+            job = self.reporter.job.id.0,
+            "fitted {frames} frames in {:.2} s: loading {:.2} s, light {:.2} s, PCA {:.2} s (Gram {:.2} s, {reused_percent:.0} % of it kept from earlier jobs; eigen {:.2} s; back-projection {:.2} s), goal residual {:.2} s, training set {:.2} s, BPM {:.2} s ({} epochs{}), termination and probes {:.2} s, saving {:.2} s",
+            self.loading_s + started.elapsed().as_secs_f64(),
+            self.loading_s,
+            stages.preprocess_s,
+            outcome.pca_timings.total_s,
+            outcome.pca_timings.gram_s,
+            outcome.pca_timings.eigen_s,
+            outcome.pca_timings.backproject_s,
+            stages.goal_residual_s,
+            stages.training_set_s,
+            outcome.bpm.seconds,
+            outcome.bpm.epochs,
+            match (&self.earlier, outcome.warm_started) {
+                (Some((id, _)), true) => format!(" from job {}'s network", id.0),
+                (Some((id, _)), false) => format!(
+                    " from random weights: job {}'s network was fitted another way or did not carry over",
+                    id.0
+                ),
+                (None, _) => String::new(),
+            },
+            stages.termination_s,
+            saving_started.elapsed().as_secs_f64(),
+        );
         let result = JobResult {
             model_hash: hash,
             model_bytes: bytes.len() as u64,

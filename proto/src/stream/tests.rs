@@ -26,6 +26,30 @@ fn episode_record_golden_bytes() {
         concat!("5652454301", "00", "0663656c6c2d31", "03", "ac02", "02dead")
     );
     assert_eq!(decode::<EpisodeRecord>(&bytes).unwrap(), message);
+    let (head, framed) = message.into_wire_parts();
+    assert_eq!(
+        hex(&head),
+        concat!("5652454301", "00", "0663656c6c2d31", "03", "ac02", "02")
+    );
+    assert_eq!(framed, [0xde, 0xad]);
+}
+
+#[test]
+fn a_record_in_two_parts_is_the_same_bytes_whatever_its_length() {
+    // Lengths at each width of the length prefix, and a VGA frame's.
+    for length in [0, 1, 127, 128, 16_383, 16_384, 307_250, 2_097_152] {
+        let message = EpisodeRecord {
+            cell: cell(),
+            episode: u64::MAX,
+            index: 1 << 40,
+            framed: (0..length).map(|i| (i * 7) as u8).collect(),
+        };
+        let whole = encode(&message);
+        let (mut head, framed) = message.clone().into_wire_parts();
+        assert_eq!(framed, message.framed);
+        head.extend_from_slice(&framed);
+        assert_eq!(head, whole, "length {length}");
+    }
 }
 
 #[test]

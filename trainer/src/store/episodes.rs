@@ -7,7 +7,9 @@ use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::PathBuf;
 use vtp_proto::ImageSize;
-use vtp_proto::episode::{EpisodeEnd, EpisodeKind, EpisodeStart, Record, RecordError, Step};
+use vtp_proto::episode::{
+    EpisodeEnd, EpisodeKind, EpisodeStart, Record, RecordError, RecordKind, Step,
+};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
 
@@ -142,7 +144,9 @@ impl Store {
             &framed,
         )?;
         let skip = batch.duplicates;
-        let new = &framed[skip as usize..];
+        let mut framed = framed;
+        // Moved, not copied, to the writing thread and back.
+        let new = framed.split_off(skip as usize);
         if new.is_empty() {
             return Ok(AppendOutcome {
                 committed_records,
@@ -155,16 +159,16 @@ impl Store {
             steps = Some(end.steps);
         }
         let path = self.episode_path(cell, episode);
-        let to_write: Vec<Vec<u8>> = new.to_vec();
         // The records' digest goes on from what is committed, taken before
         // the append and put back once its count is committed.
         let mut running = self.take_running_digest(cell, episode, committed_bytes);
-        let written = tokio::task::spawn_blocking({
+        let (written, new) = tokio::task::spawn_blocking({
             let path = path.clone();
-            move || append_synced(&path, committed_bytes, &to_write)
+            move || (append_synced(&path, committed_bytes, &new), new)
         })
         .await
-        .expect("the append thread does not panic")?;
+        .expect("the append thread does not panic");
+        let written = written?;
         let committed_records = committed_records + new.len() as u64;
         let committed_bytes = match written {
             Appended::To(bytes) => bytes,
@@ -225,7 +229,7 @@ impl Store {
         .await?;
         transaction.commit().await?;
         if let Some(hasher) = running.as_mut() {
-            for record in new {
+            for record in &new {
                 hasher.add(record);
             }
         }
@@ -501,15 +505,25 @@ pub(crate) fn check_batch(
         if ended {
             return Err(bad(index, "the episode already ended".into()));
         }
-        let (record, used) = Record::decode(bytes).map_err(|e| bad(index, e.to_string()))?;
+        // Peeked first: a step's frame is checked in place, not copied out
+        // only to be dropped (a copy of every frame at 16 cells of VGA);
+        // only the small Start and End are decoded.
+        let (kind, used) = Record::peek(bytes).map_err(|e| bad(index, e.to_string()))?;
         if used != bytes.len() {
             return Err(bad(
                 index,
                 format!("{} bytes after the record", bytes.len() - used),
             ));
         }
-        match (index, record) {
-            (0, Record::Start(record)) => {
+        let decoded = || match Record::decode(bytes) {
+            Ok((record, _)) => Ok(record),
+            Err(error) => Err(bad(index, error.to_string())),
+        };
+        match (index, kind) {
+            (0, RecordKind::Start) => {
+                let Record::Start(record) = decoded()? else {
+                    return Err(bad(0, "the first record is not a Start".into()));
+                };
                 if record.cell != *cell || record.episode != episode {
                     return Err(bad(
                         0,
@@ -522,31 +536,30 @@ pub(crate) fn check_batch(
                 batch.start = Some(record);
             }
             (0, _) => return Err(bad(0, "the first record is not a Start".into())),
-            (_, Record::Start(_)) => return Err(bad(index, "a second Start".into())),
-            (_, Record::Step(step)) if step.sequence == index - 1 => {}
-            (_, Record::Step(step)) => {
+            (_, RecordKind::Start) => return Err(bad(index, "a second Start".into())),
+            (_, RecordKind::Step { sequence }) if sequence == index - 1 => {}
+            (_, RecordKind::Step { sequence }) => {
                 return Err(bad(
                     index,
-                    format!(
-                        "step has sequence {}, expected {}",
-                        step.sequence,
-                        index - 1
-                    ),
+                    format!("step has sequence {sequence}, expected {}", index - 1),
                 ));
             }
-            (_, Record::End(end)) if end.steps == index - 1 => {
+            (_, RecordKind::End) => {
+                let Record::End(end) = decoded()? else {
+                    return Err(bad(index, "an End that does not decode as one".into()));
+                };
+                if end.steps != index - 1 {
+                    return Err(bad(
+                        index,
+                        format!(
+                            "End counts {} steps, {} were recorded",
+                            end.steps,
+                            index - 1
+                        ),
+                    ));
+                }
                 ended = true;
                 batch.end = Some(end);
-            }
-            (_, Record::End(end)) => {
-                return Err(bad(
-                    index,
-                    format!(
-                        "End counts {} steps, {} were recorded",
-                        end.steps,
-                        index - 1
-                    ),
-                ));
             }
         }
     }
