@@ -411,10 +411,10 @@ pub fn evaluate_and_correct(
     let stopped = driver.stop();
     let episode = match taught {
         Ok(episode) => episode,
-        // The operator gave the takeover up, or could not finish it: the
-        // part lies where the hand cannot get behind it (the driver
-        // refused the target, nothing moved), or the episode ran out of
-        // steps. The playback's score stands, the episode stays
+        // The operator gave the takeover up, or could not finish it (the
+        // part lies where the hand cannot get behind it: teaching holds
+        // the hand at the edge of the reach, and the operator gives up or
+        // the episode runs out of steps). The playback's score stands, the episode stays
         // incomplete (it never trains), and the halted arm is the driver's
         // stop, not an error of it.
         Err(

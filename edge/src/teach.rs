@@ -8,6 +8,12 @@
 //! queues) or the network (the driver's own thread talks to the
 //! controller).
 //!
+//! At the edge of the arm's reach the stick's push past it is held: the
+//! hand slides along the edge if one axis of the push still fits, or stays
+//! where it is, and the step records the movement the arm was given, so
+//! the episode goes on and its labels match what the camera saw (a
+//! teach pendant stops at the limit, it does not end the program).
+//!
 //! The loop moves the robot by exactly the Movement(t) it records: a
 //! disturbance of the executed motion (DART) is the simulated world's
 //! business, applied by the simulator's own teaching, never by the agent
@@ -15,7 +21,7 @@
 
 use crate::camera::{CameraError, CameraSource};
 use crate::recorder::{Recorder, RecorderError};
-use crate::robot::{DriverError, RobotDriver};
+use crate::robot::{DriverError, RV1A_REACH, RobotDriver};
 use crate::spool::{EpisodeSummary, Spool, SpoolError};
 use crate::teleop::{StickScaling, Teleop, TeleopError};
 use std::time::{SystemTime, UNIX_EPOCH};
@@ -111,6 +117,8 @@ pub fn teach(
     let mut target = robot.status().commanded_mm;
     let mut recording: Option<(Recorder, u64, u64)> = None; // recorder, steps, start ns
     let mut waited = 0u64;
+    // Said once per episode, not at every held tick.
+    let mut at_reach_limit = false;
     loop {
         let info = camera.capture(&mut frame)?;
         let input = teleop.poll()?;
@@ -160,6 +168,7 @@ pub fn teach(
             recorder,
             steps,
             *start_ns,
+            &mut at_reach_limit,
         );
         if let Err(error) = ticked {
             // What was recorded is written out before the error returns
@@ -192,8 +201,18 @@ fn record_tick(
     recorder: &mut Recorder,
     steps: &mut u64,
     start_ns: u64,
+    at_reach_limit: &mut bool,
 ) -> Result<(), TeachError> {
-    let movement = config.scaling.movement(*stick);
+    let wanted = config.scaling.movement(*stick);
+    let movement = within_reach(*target, wanted);
+    if movement != wanted && !*at_reach_limit {
+        *at_reach_limit = true;
+        tracing::warn!(
+            cell = %config.cell,
+            step = *steps,
+            "the hand is at the edge of the arm's reach: the push past it is held (recorded as the movement the arm got); steer back inside to go on"
+        );
+    }
     let feedback = robot.status().feedback;
     recorder.record(Step {
         sequence: *steps,
@@ -207,4 +226,17 @@ fn record_tick(
     target[1] += movement[1];
     robot.set_target(*target)?;
     Ok(())
+}
+
+/// The part of `wanted` (x, y mm) that keeps the target from `target` inside
+/// the arm's reach: all of it, else the one axis that fits (sliding along
+/// the edge), else none.
+fn within_reach(target: [f32; 3], wanted: [f32; 2]) -> [f32; 2] {
+    let fits = |movement: [f32; 2]| {
+        RV1A_REACH.contains([target[0] + movement[0], target[1] + movement[1], target[2]])
+    };
+    [wanted, [wanted[0], 0.0], [0.0, wanted[1]]]
+        .into_iter()
+        .find(|&movement| fits(movement))
+        .unwrap_or([0.0, 0.0])
 }

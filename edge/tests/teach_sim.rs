@@ -76,3 +76,105 @@ fn a_scripted_demonstration_lands_complete_in_the_spool() {
         last.hand_mm[0] - first.hand_mm[0]
     );
 }
+
+/// Pushes the stick one way for a number of ticks, then ends the episode.
+struct PushingTeleop {
+    ticks: u64,
+    pushed: u64,
+    stick: [f32; 2],
+}
+
+impl vtp_edge::teleop::Teleop for PushingTeleop {
+    fn name(&self) -> &str {
+        "pushing"
+    }
+
+    fn poll(&mut self) -> Result<vtp_edge::teleop::TeleopInput, vtp_edge::teleop::TeleopError> {
+        self.pushed += 1;
+        Ok(vtp_edge::teleop::TeleopInput {
+            stick: self.stick,
+            start_episode: self.pushed == 1,
+            stop_episode: self.pushed > self.ticks,
+            emergency_stop: false,
+        })
+    }
+}
+
+#[test]
+fn teaching_into_the_reach_limit_holds_the_hand_there_and_keeps_the_episode() {
+    // The hand starts 202 mm from the base axis and is pushed towards it,
+    // diagonally, for far longer than it takes to reach the arm's nearest
+    // 120 mm: the push past the limit is held, sliding along it where one
+    // axis still fits, and the episode ends complete.
+    let start = [200.0, -30.0];
+    let (cell, driver) = SimulatedCell::start_with_driver(
+        &SimulatedCellConfig {
+            block: BlockPose {
+                x_mm: 300.0,
+                y_mm: 60.0,
+                theta_rad: 0.0,
+            },
+            hand_mm: start,
+            lamps: Lamps::original(),
+            camera: CameraConfig::default(),
+            variation: None,
+        },
+        DriverClock::Lockstep,
+    )
+    .unwrap();
+    let operator = OperatorConfig::default();
+    let mut teleop = PushingTeleop {
+        ticks: 120,
+        pushed: 0,
+        stick: [-1.0, -0.2],
+    };
+    let directory = tempfile::tempdir().unwrap();
+    let spool = Spool::open(directory.path()).unwrap();
+    let config = TeachConfig::scripted(
+        "cell-1".parse().unwrap(),
+        "push".parse().unwrap(),
+        &operator,
+    );
+    let summary = teach(&config, &mut cell.camera(), &mut teleop, &driver, &spool)
+        .expect("the reach limit does not end the episode");
+    driver.stop().unwrap();
+    assert!(summary.complete);
+    // Every tick is a step, the one that ends the episode too.
+    assert_eq!(summary.steps, 121);
+    assert_eq!(cell.controller().status().alarm, 0, "no workspace alarm");
+
+    // Every recorded movement kept the target inside the reach, the hand
+    // ended at its edge, and the recorded movements add up to where the
+    // target went: the labels are the motion the arm was given.
+    let reader = spool.read(&config.cell, summary.episode).unwrap();
+    let mut target = start;
+    let mut held = 0;
+    let free = reader.step(0).unwrap().movement_mm;
+    assert!(
+        free[0] < 0.0 && free[1] < 0.0,
+        "the first step moves freely: {free:?}"
+    );
+    for step in 0..reader.steps() {
+        let movement = reader.step(step).unwrap().movement_mm;
+        if movement != free {
+            held += 1;
+        }
+        target = [target[0] + movement[0], target[1] + movement[1]];
+        let radius = target[0].hypot(target[1]);
+        assert!(
+            radius >= 120.0 - 1e-3,
+            "step {step}: target {target:?} at {radius} mm"
+        );
+    }
+    assert!(held > 20, "only {held} steps were held at the limit");
+    let radius = target[0].hypot(target[1]);
+    assert!(
+        radius < 120.0 + operator.full_speed_mm * 1.1,
+        "ended {radius} mm out"
+    );
+    let hand = cell.ground_truth().hand_mm;
+    assert!(
+        (hand[0] - target[0]).hypot(hand[1] - target[1]) < 1.0,
+        "hand {hand:?}, target {target:?}"
+    );
+}

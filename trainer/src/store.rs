@@ -15,6 +15,7 @@
 //! leaves a half-written one visible.
 
 mod episodes;
+mod group_commit;
 
 pub use episodes::{AppendOutcome, EpisodeInfo, EpisodeState};
 
@@ -70,6 +71,8 @@ pub enum StoreError {
     },
     #[error("cell {cell} episode {episode} is not in the store")]
     NoSuchEpisode { cell: CellId, episode: u64 },
+    #[error("trainer database: a group of commit positions failed: {0}")]
+    GroupCommit(String),
 }
 
 pub(crate) fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
@@ -91,6 +94,9 @@ pub struct Store {
     /// whole file again (hundreds of MB for a long VGA demonstration).
     /// Shared by every clone; empty after a restart, when the file is read.
     digests: Arc<std::sync::Mutex<episodes::RunningDigests>>,
+    /// Appends' commit positions, committed in groups (see
+    /// `group_commit`). Shared by every clone.
+    group: Arc<group_commit::GroupCommit>,
 }
 
 impl Store {
@@ -109,6 +115,7 @@ impl Store {
             pool,
             root: Arc::new(root),
             digests: Default::default(),
+            group: Default::default(),
         })
     }
 
@@ -137,6 +144,7 @@ impl Store {
             pool,
             root: Arc::new(root),
             digests: Default::default(),
+            group: Default::default(),
         })
     }
 

@@ -1,15 +1,14 @@
 //! Demonstrations in the store: appended record by record, in order,
 //! checked, synced, then counted.
 
+use super::group_commit::Position;
 use super::{Store, StoreError, io_error, now_unix_ms};
 use sqlx::Row;
 use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::PathBuf;
 use vtp_proto::ImageSize;
-use vtp_proto::episode::{
-    EpisodeEnd, EpisodeKind, EpisodeStart, Record, RecordError, RecordKind, Step,
-};
+use vtp_proto::episode::{EpisodeEnd, EpisodeStart, Record, RecordError, RecordKind, Step};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
 
@@ -183,51 +182,21 @@ impl Store {
             }
         };
 
-        let mut transaction = self.pool.begin().await?;
-        sqlx::query(
-            "INSERT INTO episodes (cell, episode, first_seen_unix_ms) VALUES (?, ?, ?)
-             ON CONFLICT (cell, episode) DO NOTHING",
-        )
-        .bind(cell.as_str())
-        .bind(episode as i64)
-        .bind(now_unix_ms())
-        .execute(&mut *transaction)
-        .await?;
-        if let Some(start) = &start {
-            sqlx::query(
-                "UPDATE episodes SET task = ?, operator = ?, image_width = ?, image_height = ?,
-                 started_unix_ms = ?, kind = ?, corrects = ? WHERE cell = ? AND episode = ?",
+        self.group
+            .commit(
+                &self.pool,
+                Position {
+                    cell: cell.clone(),
+                    episode,
+                    first_seen_unix_ms: now_unix_ms(),
+                    start,
+                    committed_records,
+                    committed_bytes,
+                    steps,
+                    duration_ns: batch.end.map(|end| end.duration_ns as i64),
+                },
             )
-            .bind(start.task.as_str())
-            .bind(&start.operator)
-            .bind(start.image.width as i64)
-            .bind(start.image.height as i64)
-            .bind(start.started_unix_ms as i64)
-            .bind(start.kind.name())
-            .bind(match &start.kind {
-                EpisodeKind::Demonstration => None,
-                EpisodeKind::Correction(takeover) => Some(takeover.corrects()),
-            })
-            .bind(cell.as_str())
-            .bind(episode as i64)
-            .execute(&mut *transaction)
             .await?;
-        }
-        let duration_ns = batch.end.map(|end| end.duration_ns as i64);
-        sqlx::query(
-            "UPDATE episodes SET committed_records = ?, committed_bytes = ?,
-             steps = COALESCE(?, steps), duration_ns = COALESCE(?, duration_ns)
-             WHERE cell = ? AND episode = ?",
-        )
-        .bind(committed_records as i64)
-        .bind(committed_bytes as i64)
-        .bind(steps.map(|s| s as i64))
-        .bind(duration_ns)
-        .bind(cell.as_str())
-        .bind(episode as i64)
-        .execute(&mut *transaction)
-        .await?;
-        transaction.commit().await?;
         if let Some(hasher) = running.as_mut() {
             for record in &new {
                 hasher.add(record);

@@ -56,6 +56,68 @@ fn digest(records: &[Vec<u8>]) -> EpisodeDigest {
     hasher.finish()
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn appends_of_many_episodes_at_once_commit_in_groups_and_each_is_kept() {
+    let directory = tempfile::tempdir().unwrap();
+    let store = Store::open(directory.path()).await.unwrap();
+    const EPISODES: u64 = 16;
+    const STEPS: u64 = 10;
+    // Each episode appended record by record by its own task, as ingest's
+    // per-cell workers do, all at once.
+    let appends = (0..EPISODES).map(|episode| {
+        let store = store.clone();
+        tokio::spawn(async move {
+            let records = episode_records(episode, STEPS);
+            for (index, record) in records.iter().enumerate() {
+                let outcome = store
+                    .append(&cell(), episode, index as u64, vec![record.clone()])
+                    .await
+                    .unwrap();
+                assert_eq!(outcome.committed_records, index as u64 + 1);
+            }
+            assert!(
+                store
+                    .complete(&cell(), episode, digest(&records))
+                    .await
+                    .unwrap()
+            );
+        })
+    });
+    for append in appends.collect::<Vec<_>>() {
+        append.await.unwrap();
+    }
+    let appended = EPISODES * (STEPS + 2);
+    let groups = store
+        .group
+        .groups
+        .load(std::sync::atomic::Ordering::Relaxed);
+    assert!(
+        groups < appended,
+        "{groups} transactions for {appended} appends: none were grouped"
+    );
+    for episode in 0..EPISODES {
+        let state = store
+            .episode_state(&cell(), episode)
+            .await
+            .unwrap()
+            .unwrap();
+        assert!(state.complete && state.steps == Some(STEPS), "{state:?}");
+        let steps = store.read_steps(&cell(), episode).await.unwrap();
+        assert_eq!(steps.len() as u64, STEPS);
+    }
+    // Reopened: every position was durable.
+    drop(store);
+    let store = Store::open(directory.path()).await.unwrap();
+    for episode in 0..EPISODES {
+        let state = store
+            .episode_state(&cell(), episode)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(state.committed_records, STEPS + 2);
+    }
+}
+
 #[tokio::test]
 async fn records_arrive_once_in_order_and_read_back() {
     let dir = tempfile::tempdir().unwrap();
