@@ -2,30 +2,74 @@
 //! (see [`vtp_proto::GoalResidual`] for why eq. 3 needs it).
 //!
 //! `residual(x) = |r| / sqrt(D)` with `r = (x - mean) - sum_k FS_k row_k`,
-//! the RMS over the pixels in gray levels. It is computed as modified
-//! Gram-Schmidt: each orthonormal row's score is taken from what the rows
-//! before it left, and removed. That never forms `|x - mean|^2 - |FS|^2`,
-//! a difference of two numbers far larger than the residual's square,
-//! which f32 sums cannot resolve over a whole frame. It costs two
-//! passes over the frame per component, so playback measures it only on
-//! the ticks where eq. 3 already holds on the scores and the hand.
+//! the RMS over the pixels in gray levels. The rows are orthogonal, so
+//! `|r|^2 = |x - mean|^2 - sum_k FS_k^2 / |row_k|^2` (the squared norms
+//! taken of the rows as stored: rounding to half floats moves a norm by
+//! up to 1e-4, which this difference would otherwise carry whole), and
+//! both terms are taken in one pass over the rows, tile by tile of
+//! [`TILE`] pixels: each tile's dot
+//! products are f32 lanes over a few KB, summed across tiles in f64. A
+//! difference of squares summed in f32 over a whole frame could not
+//! resolve a residual this small; summed this way it does (the known
+//! answer of a VGA ramp below, to 1e-3). The rows are kept as the half
+//! floats the model stores (exact: the trainer rounds them so), 31 MB at
+//! VGA rather than 61: the check reads every row once, and the memory it
+//! reads is its time. Two threads take half the tiles each.
+//!
+//! Playback measures it only on the ticks where eq. 3 already holds on the
+//! scores and the hand; the trainer calibrates the threshold with the same
+//! function, so a cell and its trainer agree to the bit.
 
+use half::f16;
 use std::sync::Arc;
 use vtp_proto::{GoalResidual, PcaBasis};
 
-/// The exact (f32) components of a model, kept for the residual even when
-/// playback projects with int8 ones. Cheap to clone: shared.
+/// Pixels per tile: a tile of the view and one row's tile (4 KB and 2 KB)
+/// stay in the first-level cache while the rows stream past; an f32 lane
+/// sums 128 products of a tile before the f64 sum takes it.
+pub const TILE: usize = 1024;
+
+/// Components as half floats and the mean: what a residual is measured
+/// against. Cheap to clone: shared.
 #[derive(Clone)]
-pub struct ResidualMeter {
-    /// N x D, orthonormal rows, as stored in the model.
-    rows: Arc<Vec<f32>>,
+pub struct ResidualBasis {
+    /// N x D, orthonormal rows, as a model stores them.
+    rows: Arc<Vec<f16>>,
     /// The mean frame, D values.
     mean: Arc<Vec<f32>>,
+    /// Each stored row's squared norm.
+    norms: Arc<Vec<f64>>,
+}
+
+impl ResidualBasis {
+    /// `rows` (N x D) rounded to half floats, as a model stores them (the
+    /// trainer's already are: exact), and the `mean` (D values).
+    pub fn new(rows: &[f32], mean: &[f32]) -> ResidualBasis {
+        let rows: Vec<f16> = rows.iter().map(|&v| f16::from_f32(v)).collect();
+        let norms = rows
+            .chunks(mean.len().max(1))
+            .map(|row| row.iter().map(|v| v.to_f64().powi(2)).sum())
+            .collect();
+        ResidualBasis {
+            rows: Arc::new(rows),
+            mean: Arc::new(mean.to_vec()),
+            norms: Arc::new(norms),
+        }
+    }
+
+    /// The residual of a (preprocessed) frame of the basis's size.
+    pub fn residual(&self, frame: &[u8]) -> f32 {
+        residual_of(&self.rows, &self.norms, &self.mean, frame)
+    }
+}
+
+/// A model's residual basis and its eq. 3 threshold, kept beside the int8
+/// components playback projects with. Cheap to clone: shared.
+#[derive(Clone)]
+pub struct ResidualMeter {
+    basis: ResidualBasis,
     /// The model's threshold (and floor, for people).
     goal: GoalResidual,
-    /// `x - mean` and then the residual: scratch, so a check allocates
-    /// nothing.
-    remainder: Vec<f32>,
 }
 
 impl ResidualMeter {
@@ -33,10 +77,8 @@ impl ResidualMeter {
     /// consistent (as [`vtp_proto::Model::validate`] checks).
     pub fn new(basis: &PcaBasis, goal: &GoalResidual) -> ResidualMeter {
         ResidualMeter {
-            rows: Arc::new(basis.components.clone()),
-            mean: Arc::new(basis.mean.clone()),
+            basis: ResidualBasis::new(&basis.components, &basis.mean),
             goal: goal.clone(),
-            remainder: vec![0.0; basis.mean.len()],
         }
     }
 
@@ -46,63 +88,148 @@ impl ResidualMeter {
     }
 
     /// The residual of a (preprocessed) frame of the basis's size.
-    pub fn residual(&mut self, frame: &[u8]) -> f32 {
-        view_residual(&self.rows, &self.mean, frame, &mut self.remainder)
+    pub fn residual(&self, frame: &[u8]) -> f32 {
+        self.basis.residual(frame)
     }
 }
 
-/// The residual of `frame` (D pixels) against `rows` (N x D orthonormal)
-/// and `mean`, using `remainder` (D values) as scratch.
-pub fn view_residual(rows: &[f32], mean: &[f32], frame: &[u8], remainder: &mut [f32]) -> f32 {
+fn residual_of(rows: &[f16], norms: &[f64], mean: &[f32], frame: &[u8]) -> f32 {
     let pixels = mean.len();
     assert!(
-        frame.len() == pixels
-            && remainder.len() == pixels
-            && rows.len().is_multiple_of(pixels.max(1)),
-        "residual: frame {}, mean {}, scratch {}, rows {}",
+        frame.len() == pixels && rows.len().is_multiple_of(pixels.max(1)),
+        "residual: frame {}, mean {}, rows {}",
         frame.len(),
         pixels,
-        remainder.len(),
         rows.len()
     );
     if pixels == 0 {
         return 0.0;
     }
-    for ((r, &x), &m) in remainder.iter_mut().zip(frame).zip(mean) {
-        *r = x as f32 - m;
-    }
-    for row in rows.chunks_exact(pixels) {
-        let score = dot(row, remainder);
-        for (r, &v) in remainder.iter_mut().zip(row) {
-            *r -= score * v;
-        }
-    }
-    (dot(remainder, remainder) as f64 / pixels as f64).sqrt() as f32
+    let components = rows.len() / pixels;
+    // Split at a fixed tile, whatever the threads: the same sums in the
+    // same order on every machine.
+    let tiles = pixels.div_ceil(TILE);
+    let split = (tiles / 2) * TILE;
+    let ((deviation_head, scores_head), (deviation_tail, scores_tail)) = rayon::join(
+        || sums(rows, mean, frame, components, 0..split),
+        || sums(rows, mean, frame, components, split..pixels),
+    );
+    let explained: f64 = scores_head
+        .iter()
+        .zip(&scores_tail)
+        .zip(norms)
+        .filter(|(_, norm)| **norm > 0.0)
+        .map(|((head, tail), norm)| (head + tail).powi(2) / norm)
+        .sum();
+    let squared = (deviation_head + deviation_tail - explained).max(0.0);
+    (squared / pixels as f64).sqrt() as f32
 }
 
-/// A dot product summed in blocks (f32 lanes within a block, f64 across
-/// blocks): fast, and accurate over a whole frame.
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    const BLOCK: usize = 1024;
-    let mut total = 0f64;
-    for (a, b) in a.chunks(BLOCK).zip(b.chunks(BLOCK)) {
-        let mut lanes = [0f32; 8];
-        let mut a8 = a.chunks_exact(8);
-        let mut b8 = b.chunks_exact(8);
-        for (x, y) in (&mut a8).zip(&mut b8) {
-            for lane in 0..8 {
-                lanes[lane] += x[lane] * y[lane];
-            }
+/// Over `range` of the pixels: `|x - mean|^2` and each row's dot with
+/// `x - mean`.
+fn sums(
+    rows: &[f16],
+    mean: &[f32],
+    frame: &[u8],
+    components: usize,
+    range: std::ops::Range<usize>,
+) -> (f64, Vec<f64>) {
+    let pixels = mean.len();
+    let mut deviation_squared = 0f64;
+    let mut scores = vec![0f64; components];
+    let mut deviation = [0f32; TILE];
+    let mut start = range.start;
+    while start < range.end {
+        let end = (start + TILE).min(range.end);
+        let width = end - start;
+        let deviation = &mut deviation[..width];
+        for ((d, &x), &m) in deviation
+            .iter_mut()
+            .zip(&frame[start..end])
+            .zip(&mean[start..end])
+        {
+            *d = x as f32 - m;
         }
-        let tail: f32 = a8
-            .remainder()
-            .iter()
-            .zip(b8.remainder())
-            .map(|(x, y)| x * y)
-            .sum();
-        total += lanes.iter().map(|&v| v as f64).sum::<f64>() + tail as f64;
+        deviation_squared += dot(deviation, deviation);
+        for (component, score) in scores.iter_mut().enumerate() {
+            let offset = component * pixels;
+            *score += dot_half(&rows[offset + start..offset + end], deviation);
+        }
+        start = end;
     }
-    total as f32
+    (deviation_squared, scores)
+}
+
+/// A row's tile (half floats) dotted with the view's: eight f32 lanes,
+/// products and sums in that order, then f64; with F16C the same
+/// arithmetic eight lanes at a time, so every processor gives the same
+/// bits.
+fn dot_half(row: &[f16], deviation: &[f32]) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") && std::arch::is_x86_feature_detected!("f16c") {
+        // SAFETY: the features are present (checked just above).
+        return unsafe { dot_half_f16c(row, deviation) };
+    }
+    let mut lanes = [0f32; 8];
+    let mut rows8 = row.chunks_exact(8);
+    let mut deviations8 = deviation.chunks_exact(8);
+    for (r, d) in (&mut rows8).zip(&mut deviations8) {
+        for lane in 0..8 {
+            lanes[lane] += r[lane].to_f32() * d[lane];
+        }
+    }
+    lanes.iter().map(|&v| v as f64).sum::<f64>()
+        + dot_half_tail(rows8.remainder(), deviations8.remainder())
+}
+
+fn dot_half_tail(row: &[f16], deviation: &[f32]) -> f64 {
+    row.iter()
+        .zip(deviation)
+        .map(|(r, d)| (r.to_f32() * d) as f64)
+        .sum()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,f16c")]
+unsafe fn dot_half_f16c(row: &[f16], deviation: &[f32]) -> f64 {
+    use std::arch::x86_64::*;
+    assert_eq!(row.len(), deviation.len());
+    let whole = row.len() / 8 * 8;
+    let mut lanes = _mm256_setzero_ps();
+    let mut index = 0;
+    while index < whole {
+        // SAFETY: index + 8 <= whole <= both lengths.
+        unsafe {
+            let halves = _mm_loadu_si128(row.as_ptr().add(index).cast());
+            let values = _mm256_cvtph_ps(halves);
+            let view = _mm256_loadu_ps(deviation.as_ptr().add(index));
+            lanes = _mm256_add_ps(lanes, _mm256_mul_ps(values, view));
+        }
+        index += 8;
+    }
+    let mut sums = [0f32; 8];
+    // SAFETY: eight f32 fill the 32-byte store.
+    unsafe { _mm256_storeu_ps(sums.as_mut_ptr(), lanes) };
+    sums.iter().map(|&v| v as f64).sum::<f64>() + dot_half_tail(&row[whole..], &deviation[whole..])
+}
+
+/// A tile's dot product: eight f32 lanes (vectorized), then f64.
+fn dot(a: &[f32], b: &[f32]) -> f64 {
+    let mut lanes = [0f32; 8];
+    let mut a8 = a.chunks_exact(8);
+    let mut b8 = b.chunks_exact(8);
+    for (x, y) in (&mut a8).zip(&mut b8) {
+        for lane in 0..8 {
+            lanes[lane] += x[lane] * y[lane];
+        }
+    }
+    let tail: f64 = a8
+        .remainder()
+        .iter()
+        .zip(b8.remainder())
+        .map(|(x, y)| (x * y) as f64)
+        .sum();
+    lanes.iter().map(|&v| v as f64).sum::<f64>() + tail
 }
 
 #[cfg(test)]
@@ -118,19 +245,17 @@ mod tests {
     #[test]
     fn a_view_in_the_components_span_has_no_residual() {
         let mean = vec![10.0; 4];
-        let mut scratch = vec![0.0; 4];
         // x - mean = (5, 5, -3, -3): 5 sqrt2 row 0 - 3 sqrt2 row 1.
-        let residual = view_residual(&rows(), &mean, &[15, 15, 7, 7], &mut scratch);
+        let residual = ResidualBasis::new(&rows(), &mean).residual(&[15, 15, 7, 7]);
         assert!(residual.abs() < 1e-5, "{residual}");
     }
 
     #[test]
     fn the_residual_is_the_rms_of_what_the_components_miss() {
         let mean = vec![10.0; 4];
-        let mut scratch = vec![0.0; 4];
         // x - mean = (6, 4, -3, -3): the rows explain (5, 5, -3, -3) and
         // miss (1, -1, 0, 0), RMS over 4 pixels = sqrt(2 / 4).
-        let residual = view_residual(&rows(), &mean, &[16, 14, 7, 7], &mut scratch);
+        let residual = ResidualBasis::new(&rows(), &mean).residual(&[16, 14, 7, 7]);
         assert!((residual - 0.5f32.sqrt()).abs() < 1e-6, "{residual}");
     }
 
@@ -155,8 +280,85 @@ mod tests {
                 (20.0 + ramp[i] * 0.25 + noise) as u8
             })
             .collect();
-        let mut scratch = vec![0.0; pixels];
-        let residual = view_residual(&row, &mean, &frame, &mut scratch);
+        let residual = ResidualBasis::new(&row, &mean).residual(&frame);
         assert!((residual - 1.0).abs() < 1e-3, "{residual}");
+    }
+
+    #[test]
+    fn many_components_over_many_tiles_match_a_double_precision_projection() {
+        // VGA, 7 rows of smooth patterns with overlapping supports (made
+        // orthonormal in f64, then stored as half floats), a view that
+        // is part explained and part not.
+        let pixels = 640 * 480;
+        let mut rows: Vec<Vec<f64>> = Vec::new();
+        for k in 0..7 {
+            let mut row: Vec<f64> = (0..pixels)
+                .map(|i| ((i as f64) * 0.001 * (k + 1) as f64).sin() + 0.1 * k as f64)
+                .collect();
+            for earlier in &rows {
+                let along: f64 = row.iter().zip(earlier).map(|(a, b)| a * b).sum();
+                row.iter_mut()
+                    .zip(earlier)
+                    .for_each(|(a, b)| *a -= along * b);
+            }
+            let norm = row.iter().map(|v| v * v).sum::<f64>().sqrt();
+            row.iter_mut().for_each(|v| *v /= norm);
+            rows.push(row);
+        }
+        let flat: Vec<f32> = rows.iter().flatten().map(|&v| v as f32).collect();
+        let mean: Vec<f32> = (0..pixels).map(|i| 100.0 + (i % 13) as f32).collect();
+        let frame: Vec<u8> = (0..pixels)
+            .map(|i| {
+                (mean[i] + 40.0 * rows[2][i] as f32 * 500.0 + ((i * 7919) % 9) as f32 - 4.0) as u8
+            })
+            .collect();
+        // The reference: least squares on the stored (half-float) rows, in
+        // f64 by modified Gram-Schmidt.
+        let stored: Vec<Vec<f64>> = rows
+            .iter()
+            .map(|row| {
+                row.iter()
+                    .map(|&v| f16::from_f32(v as f32).to_f64())
+                    .collect()
+            })
+            .collect();
+        let mut remainder: Vec<f64> = (0..pixels)
+            .map(|i| frame[i] as f64 - mean[i] as f64)
+            .collect();
+        for row in &stored {
+            let score: f64 = row.iter().zip(&remainder).map(|(a, b)| a * b).sum();
+            remainder
+                .iter_mut()
+                .zip(row)
+                .for_each(|(r, v)| *r -= score * v);
+        }
+        let expected = (remainder.iter().map(|r| r * r).sum::<f64>() / pixels as f64).sqrt();
+        let residual = ResidualBasis::new(&flat, &mean).residual(&frame) as f64;
+        assert!(
+            (residual - expected).abs() < 1e-3 * expected,
+            "{residual} against {expected}"
+        );
+        assert!(
+            expected > 1.0,
+            "the view has a residual to measure: {expected}"
+        );
+    }
+
+    #[test]
+    fn the_vector_unit_and_the_portable_loop_give_the_same_bits() {
+        let row: Vec<f16> = (0..1029)
+            .map(|i| f16::from_f32(((i * 37) % 101) as f32 / 97.0 - 0.5))
+            .collect();
+        let view: Vec<f32> = (0..1029).map(|i| ((i * 13) % 255) as f32 - 127.5).collect();
+        let mut lanes = [0f32; 8];
+        for (r, d) in row.chunks_exact(8).zip(view.chunks_exact(8)) {
+            for lane in 0..8 {
+                lanes[lane] += r[lane].to_f32() * d[lane];
+            }
+        }
+        let whole = 1029 / 8 * 8;
+        let portable = lanes.iter().map(|&v| v as f64).sum::<f64>()
+            + dot_half_tail(&row[whole..], &view[whole..]);
+        assert_eq!(dot_half(&row, &view).to_bits(), portable.to_bits());
     }
 }

@@ -628,14 +628,10 @@ fn goal_residual(
         }
         first += demo.frames.len();
     }
+    let basis = vtp_policy::residual::ResidualBasis::new(&fit.components, &fit.mean);
     let floor = held
         .par_iter()
-        .map_init(
-            || vec![0f32; fit.pixels],
-            |scratch, view| {
-                vtp_policy::residual::view_residual(&fit.components, &fit.mean, view, scratch)
-            },
-        )
+        .map(|view| basis.residual(view))
         .reduce(|| 0.0, f32::max);
     GoalResidual {
         floor,
