@@ -418,7 +418,8 @@ pub fn record_payload(record: vtp_proto::stream::EpisodeRecord) -> ZBytes {
     writer.finish()
 }
 
-/// A message out of Zenoh bytes (copied only if Zenoh fragmented them).
+/// A message out of Zenoh bytes (copied first when they are in more than
+/// one slice: fragmented by Zenoh, or sent in parts by [`record_payload`]).
 pub fn decode<M: WireMessage>(bytes: &ZBytes) -> Result<M, WireError> {
     wire::decode(&bytes.to_bytes())
 }

@@ -367,8 +367,8 @@ pub fn correcting_operator(operator: OperatorConfig) -> OperatorConfig {
 /// `spool` as a correction of that playback. A playback eq. 3 ended is
 /// not taken over, even a false success: the cell cannot tell, and that
 /// is what the trust rules are for. A takeover the operator gives up
-/// (its emergency stop) or cannot finish (a target out of the arm's reach,
-/// too many steps) is [`CorrectedEvaluation::abandoned`], not an error.
+/// (its emergency stop, or its frame limit where the part lies past the
+/// arm's reach) or cannot finish (too many steps) is [`CorrectedEvaluation::abandoned`], not an error.
 pub fn evaluate_and_correct(
     model: &Model,
     start: StartPose,

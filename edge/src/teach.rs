@@ -228,12 +228,31 @@ fn record_tick(
     Ok(())
 }
 
-/// The part of `wanted` (x, y mm) that keeps the target from `target` inside
-/// the arm's reach: all of it, else the one axis that fits (sliding along
-/// the edge), else none.
+/// How far inside the arm's reach a held hand is kept, mm: the controller
+/// checks the points its motion passes through, not only the targets, and
+/// a turn along the edge can cut a corner of a step's length.
+pub const REACH_MARGIN_MM: f32 = 2.0;
+
+/// The part of `wanted` (x, y mm) the target may take from `target`: all
+/// of it, else the one axis that keeps it (sliding along the edge), else
+/// none. A move is kept when it ends [`REACH_MARGIN_MM`] inside the reach,
+/// or at least no deeper into that margin than the target already is
+/// (back out of it, or along it). A movement that is not a number is
+/// passed on, for the driver to refuse.
 fn within_reach(target: [f32; 3], wanted: [f32; 2]) -> [f32; 2] {
+    if !wanted.iter().all(|v| v.is_finite()) {
+        return wanted;
+    }
+    let into_margin = |x: f32, y: f32| {
+        let radius = x.hypot(y);
+        (RV1A_REACH.min_radius_mm + REACH_MARGIN_MM - radius)
+            .max(radius - (RV1A_REACH.max_radius_mm - REACH_MARGIN_MM))
+            .max(0.0)
+    };
+    let now = into_margin(target[0], target[1]);
     let fits = |movement: [f32; 2]| {
-        RV1A_REACH.contains([target[0] + movement[0], target[1] + movement[1], target[2]])
+        let (x, y) = (target[0] + movement[0], target[1] + movement[1]);
+        RV1A_REACH.contains([x, y, target[2]]) && into_margin(x, y) <= now
     };
     [wanted, [wanted[0], 0.0], [0.0, wanted[1]]]
         .into_iter()

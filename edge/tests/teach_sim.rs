@@ -148,6 +148,9 @@ fn teaching_into_the_reach_limit_holds_the_hand_there_and_keeps_the_episode() {
     // target went: the labels are the motion the arm was given.
     let reader = spool.read(&config.cell, summary.episode).unwrap();
     let mut target = start;
+    // Where the hand was sent before the last step's movement: the last
+    // frame shows it there (the last movement goes out after it).
+    let mut before_last = start;
     let mut held = 0;
     let free = reader.step(0).unwrap().movement_mm;
     assert!(
@@ -159,22 +162,23 @@ fn teaching_into_the_reach_limit_holds_the_hand_there_and_keeps_the_episode() {
         if movement != free {
             held += 1;
         }
+        before_last = target;
         target = [target[0] + movement[0], target[1] + movement[1]];
         let radius = target[0].hypot(target[1]);
         assert!(
-            radius >= 120.0 - 1e-3,
-            "step {step}: target {target:?} at {radius} mm"
+            radius >= 120.0 + vtp_edge::teach::REACH_MARGIN_MM - 1e-3,
+            "step {step}: target {target:?} at {radius} mm, inside the margin"
         );
     }
     assert!(held > 20, "only {held} steps were held at the limit");
     let radius = target[0].hypot(target[1]);
     assert!(
-        radius < 120.0 + operator.full_speed_mm * 1.1,
+        radius < 120.0 + vtp_edge::teach::REACH_MARGIN_MM + operator.full_speed_mm * 1.1,
         "ended {radius} mm out"
     );
-    let hand = cell.ground_truth().hand_mm;
+    let hand = reader.step(reader.steps() - 1).unwrap().hand_mm;
     assert!(
-        (hand[0] - target[0]).hypot(hand[1] - target[1]) < 1.0,
-        "hand {hand:?}, target {target:?}"
+        (hand[0] - before_last[0]).hypot(hand[1] - before_last[1]) < 1.0,
+        "hand {hand:?}, target {before_last:?}"
     );
 }

@@ -2,11 +2,13 @@
 //! (see [`vtp_proto::GoalResidual`] for why eq. 3 needs it).
 //!
 //! `residual(x) = |r| / sqrt(D)` with `r = (x - mean) - sum_k FS_k row_k`,
-//! the RMS over the pixels in gray levels. The rows are orthogonal, so
-//! `|r|^2 = |x - mean|^2 - sum_k FS_k^2 / |row_k|^2` (the squared norms
-//! taken of the rows as stored: rounding to half floats moves a norm by
-//! up to 1e-4, which this difference would otherwise carry whole), and
-//! both terms are taken in one pass over the rows, tile by tile of
+//! the RMS over the pixels in gray levels, `FS` the least-squares scores
+//! on the rows as stored. So `|r|^2 = |x - mean|^2 - s^T G^-1 s` with
+//! `s` the rows' dot products with `x - mean` and `G` the stored rows'
+//! Gram matrix (N x N, factored once per basis). The rows are orthonormal
+//! only to about 1e-4 once rounded to half floats, and a plain
+//! `sum s_k^2` would carry that error whole into a difference this
+//! small. Both terms are taken in one pass over the rows, tile by tile of
 //! [`TILE`] pixels: each tile's dot
 //! products are f32 lanes over a few KB, summed across tiles in f64. A
 //! difference of squares summed in f32 over a whole frame could not
@@ -37,8 +39,9 @@ pub struct ResidualBasis {
     rows: Arc<Vec<f16>>,
     /// The mean frame, D values.
     mean: Arc<Vec<f32>>,
-    /// Each stored row's squared norm.
-    norms: Arc<Vec<f64>>,
+    /// The Cholesky factor of the stored rows' Gram matrix (N x N, lower,
+    /// row-major); a zero column for a row dependent on those before it.
+    gram_factor: Arc<Vec<f64>>,
 }
 
 impl ResidualBasis {
@@ -46,20 +49,17 @@ impl ResidualBasis {
     /// trainer's already are: exact), and the `mean` (D values).
     pub fn new(rows: &[f32], mean: &[f32]) -> ResidualBasis {
         let rows: Vec<f16> = rows.iter().map(|&v| f16::from_f32(v)).collect();
-        let norms = rows
-            .chunks(mean.len().max(1))
-            .map(|row| row.iter().map(|v| v.to_f64().powi(2)).sum())
-            .collect();
+        let gram_factor = cholesky(gram_of(&rows, mean.len()), rows.len() / mean.len().max(1));
         ResidualBasis {
             rows: Arc::new(rows),
             mean: Arc::new(mean.to_vec()),
-            norms: Arc::new(norms),
+            gram_factor: Arc::new(gram_factor),
         }
     }
 
     /// The residual of a (preprocessed) frame of the basis's size.
     pub fn residual(&self, frame: &[u8]) -> f32 {
-        residual_of(&self.rows, &self.norms, &self.mean, frame)
+        residual_of(&self.rows, &self.gram_factor, &self.mean, frame)
     }
 }
 
@@ -93,7 +93,7 @@ impl ResidualMeter {
     }
 }
 
-fn residual_of(rows: &[f16], norms: &[f64], mean: &[f32], frame: &[u8]) -> f32 {
+fn residual_of(rows: &[f16], gram_factor: &[f64], mean: &[f32], frame: &[u8]) -> f32 {
     let pixels = mean.len();
     assert!(
         frame.len() == pixels && rows.len().is_multiple_of(pixels.max(1)),
@@ -114,15 +114,113 @@ fn residual_of(rows: &[f16], norms: &[f64], mean: &[f32], frame: &[u8]) -> f32 {
         || sums(rows, mean, frame, components, 0..split),
         || sums(rows, mean, frame, components, split..pixels),
     );
-    let explained: f64 = scores_head
+    let scores: Vec<f64> = scores_head
         .iter()
         .zip(&scores_tail)
-        .zip(norms)
-        .filter(|(_, norm)| **norm > 0.0)
-        .map(|((head, tail), norm)| (head + tail).powi(2) / norm)
-        .sum();
+        .map(|(head, tail)| head + tail)
+        .collect();
+    let explained = explained_squared(gram_factor, &scores);
     let squared = (deviation_head + deviation_tail - explained).max(0.0);
     (squared / pixels as f64).sqrt() as f32
+}
+
+/// `G` of the stored rows (N x N, row-major), tile by tile: each tile's
+/// rows as f32, every pair's dot, summed in f64; two threads take half the
+/// tiles each (the same fixed split as the residual).
+fn gram_of(rows: &[f16], pixels: usize) -> Vec<f64> {
+    if pixels == 0 {
+        return Vec::new();
+    }
+    let components = rows.len() / pixels;
+    let tiles = pixels.div_ceil(TILE);
+    let split = (tiles / 2) * TILE;
+    let part = |range: std::ops::Range<usize>| {
+        let mut gram = vec![0f64; components * components];
+        let mut tile_rows = vec![0f32; components * TILE];
+        let mut start = range.start;
+        while start < range.end {
+            let end = (start + TILE).min(range.end);
+            let width = end - start;
+            for (component, tile) in tile_rows.chunks_mut(TILE).enumerate() {
+                for (value, half) in tile[..width]
+                    .iter_mut()
+                    .zip(&rows[component * pixels + start..component * pixels + end])
+                {
+                    *value = half.to_f32();
+                }
+            }
+            for j in 0..components {
+                let row_j = &tile_rows[j * TILE..j * TILE + width];
+                for k in 0..=j {
+                    gram[j * components + k] += dot(row_j, &tile_rows[k * TILE..k * TILE + width]);
+                }
+            }
+            start = end;
+        }
+        gram
+    };
+    let (head, tail) = rayon::join(|| part(0..split), || part(split..pixels));
+    let mut gram: Vec<f64> = head.iter().zip(&tail).map(|(h, t)| h + t).collect();
+    for j in 0..components {
+        for k in 0..j {
+            gram[k * components + j] = gram[j * components + k];
+        }
+    }
+    gram
+}
+
+/// The lower Cholesky factor of `gram` (N x N). A pivot that is not
+/// clearly positive (a row in the span of those before it, or all zero)
+/// gets a zero column: that row explains nothing the others do not.
+fn cholesky(mut gram: Vec<f64>, n: usize) -> Vec<f64> {
+    let largest = (0..n).map(|i| gram[i * n + i]).fold(0.0, f64::max);
+    for j in 0..n {
+        let mut pivot = gram[j * n + j];
+        for k in 0..j {
+            pivot -= gram[j * n + k] * gram[j * n + k];
+        }
+        if pivot <= 1e-9 * largest.max(f64::MIN_POSITIVE) {
+            for i in j..n {
+                gram[i * n + j] = 0.0;
+            }
+            continue;
+        }
+        let root = pivot.sqrt();
+        gram[j * n + j] = root;
+        for i in j + 1..n {
+            let mut value = gram[i * n + j];
+            for k in 0..j {
+                value -= gram[i * n + k] * gram[j * n + k];
+            }
+            gram[i * n + j] = value / root;
+        }
+    }
+    for i in 0..n {
+        for k in i + 1..n {
+            gram[i * n + k] = 0.0;
+        }
+    }
+    gram
+}
+
+/// `s^T G^-1 s` from `G`'s factor `L`: `|y|^2` with `L y = s`.
+fn explained_squared(factor: &[f64], scores: &[f64]) -> f64 {
+    let n = scores.len();
+    let mut solved = vec![0f64; n];
+    let mut total = 0.0;
+    for i in 0..n {
+        let diagonal = factor[i * n + i];
+        if diagonal == 0.0 {
+            continue;
+        }
+        let mut value = scores[i];
+        for k in 0..i {
+            value -= factor[i * n + k] * solved[k];
+        }
+        solved[i] = value / diagonal;
+        total += solved[i] * solved[i];
+    }
+    total
 }
 
 /// Over `range` of the pixels: `|x - mean|^2` and each row's dot with
@@ -170,6 +268,10 @@ fn dot_half(row: &[f16], deviation: &[f32]) -> f64 {
         // SAFETY: the features are present (checked just above).
         return unsafe { dot_half_f16c(row, deviation) };
     }
+    dot_half_portable(row, deviation)
+}
+
+fn dot_half_portable(row: &[f16], deviation: &[f32]) -> f64 {
     let mut lanes = [0f32; 8];
     let mut rows8 = row.chunks_exact(8);
     let mut deviations8 = deviation.chunks_exact(8);
@@ -271,7 +373,11 @@ mod tests {
                 [v, v]
             })
             .collect();
-        let norm = ramp.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt() as f32;
+        let norm = ramp
+            .iter()
+            .map(|v| (*v as f64) * (*v as f64))
+            .sum::<f64>()
+            .sqrt() as f32;
         let row: Vec<f32> = ramp.iter().map(|v| v / norm).collect();
         let mean = vec![20.0; pixels];
         let frame: Vec<u8> = (0..pixels)
@@ -286,9 +392,11 @@ mod tests {
 
     #[test]
     fn many_components_over_many_tiles_match_a_double_precision_projection() {
-        // VGA, 7 rows of smooth patterns with overlapping supports (made
-        // orthonormal in f64, then stored as half floats), a view that
-        // is part explained and part not.
+        // VGA, 7 rows of smooth patterns with overlapping supports, made
+        // orthonormal in f64 and then tilted (each row takes a tenth of the
+        // one before it: far from the 1e-4 a model's rows are off by, so a
+        // sum of squared scores would be far off here), stored as half
+        // floats; a view that is part explained and part not.
         let pixels = 640 * 480;
         let mut rows: Vec<Vec<f64>> = Vec::new();
         for k in 0..7 {
@@ -305,6 +413,13 @@ mod tests {
             row.iter_mut().for_each(|v| *v /= norm);
             rows.push(row);
         }
+        for k in (1..rows.len()).rev() {
+            let before = rows[k - 1].clone();
+            rows[k]
+                .iter_mut()
+                .zip(&before)
+                .for_each(|(v, b)| *v += 0.1 * b);
+        }
         let flat: Vec<f32> = rows.iter().flatten().map(|&v| v as f32).collect();
         let mean: Vec<f32> = (0..pixels).map(|i| 100.0 + (i % 13) as f32).collect();
         let frame: Vec<u8> = (0..pixels)
@@ -313,7 +428,7 @@ mod tests {
             })
             .collect();
         // The reference: least squares on the stored (half-float) rows, in
-        // f64 by modified Gram-Schmidt.
+        // f64.
         let stored: Vec<Vec<f64>> = rows
             .iter()
             .map(|row| {
@@ -322,14 +437,29 @@ mod tests {
                     .collect()
             })
             .collect();
+        // An orthonormal basis of their span (Gram-Schmidt twice, f64),
+        // then the view's remainder off it.
+        let mut basis: Vec<Vec<f64>> = Vec::new();
+        for row in &stored {
+            let mut q = row.clone();
+            for _ in 0..2 {
+                for earlier in &basis {
+                    let along: f64 = q.iter().zip(earlier).map(|(a, b)| a * b).sum();
+                    q.iter_mut().zip(earlier).for_each(|(a, b)| *a -= along * b);
+                }
+            }
+            let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+            q.iter_mut().for_each(|v| *v /= norm);
+            basis.push(q);
+        }
         let mut remainder: Vec<f64> = (0..pixels)
             .map(|i| frame[i] as f64 - mean[i] as f64)
             .collect();
-        for row in &stored {
-            let score: f64 = row.iter().zip(&remainder).map(|(a, b)| a * b).sum();
+        for q in &basis {
+            let score: f64 = q.iter().zip(&remainder).map(|(a, b)| a * b).sum();
             remainder
                 .iter_mut()
-                .zip(row)
+                .zip(q)
                 .for_each(|(r, v)| *r -= score * v);
         }
         let expected = (remainder.iter().map(|r| r * r).sum::<f64>() / pixels as f64).sqrt();
@@ -346,19 +476,22 @@ mod tests {
 
     #[test]
     fn the_vector_unit_and_the_portable_loop_give_the_same_bits() {
-        let row: Vec<f16> = (0..1029)
-            .map(|i| f16::from_f32(((i * 37) % 101) as f32 / 97.0 - 0.5))
-            .collect();
-        let view: Vec<f32> = (0..1029).map(|i| ((i * 13) % 255) as f32 - 127.5).collect();
-        let mut lanes = [0f32; 8];
-        for (r, d) in row.chunks_exact(8).zip(view.chunks_exact(8)) {
-            for lane in 0..8 {
-                lanes[lane] += r[lane].to_f32() * d[lane];
-            }
+        // Every tail length, a whole tile and more, subnormal halves too.
+        for length in [0, 1, 5, 7, 8, 9, 1024, 1029] {
+            let row: Vec<f16> = (0..length)
+                .map(|i| match i % 5 {
+                    0 => f16::from_bits(0x0001 + i as u16 % 7), // subnormal
+                    _ => f16::from_f32(((i * 37) % 101) as f32 / 97.0 - 0.5),
+                })
+                .collect();
+            let view: Vec<f32> = (0..length)
+                .map(|i| ((i * 13) % 255) as f32 - 127.5)
+                .collect();
+            assert_eq!(
+                dot_half(&row, &view).to_bits(),
+                dot_half_portable(&row, &view).to_bits(),
+                "length {length}"
+            );
         }
-        let whole = 1029 / 8 * 8;
-        let portable = lanes.iter().map(|&v| v as f64).sum::<f64>()
-            + dot_half_tail(&row[whole..], &view[whole..]);
-        assert_eq!(dot_half(&row, &view).to_bits(), portable.to_bits());
     }
 }

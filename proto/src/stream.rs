@@ -107,8 +107,10 @@ impl EpisodeRecord {
             index,
             framed: Vec::new(),
         });
+        // `framed` is the last field: an empty one is encoded as the
+        // single byte 0, its length, at the very end.
         let empty_length = head.pop();
-        debug_assert_eq!(empty_length, Some(0), "an empty byte string's length");
+        assert_eq!(empty_length, Some(0), "an empty byte string's length");
         let mut length = framed.len() as u64;
         // Postcard's length prefix: LEB128, 7 bits a byte, low bits first.
         loop {

@@ -592,7 +592,7 @@ pub const SCORE_NOISE_MIN_DEMONSTRATIONS: usize = 3;
 
 /// Held goal views per demonstration whose residual is measured: spread
 /// over the hold, enough to see its noise, few enough that the fit hardly
-/// notices (each is two passes over the frame per component).
+/// notices (each is one pass over the half-float components).
 const RESIDUAL_VIEWS_PER_DEMONSTRATION: usize = 4;
 
 /// What rounding a frame to u8 leaves unexplained at the least, RMS gray

@@ -280,7 +280,8 @@ impl CellWorker {
             let outcome = match input {
                 Input::Record(record) => {
                     // Records queued behind this one that continue it are
-                    // stored with it: one sync and one transaction per batch.
+                    // stored with it: one file sync per batch, its count committed in
+                    // the store's next group.
                     let mut batch = vec![record];
                     while batch.len() < MAX_BATCH_RECORDS {
                         match inputs.try_recv() {

@@ -432,7 +432,8 @@ pub(crate) struct CheckedBatch {
 /// where they end (a batch from beyond them is a gap), begin with the
 /// Start of this cell's `episode` at index 0, carry steps numbered
 /// without gaps, and end with an End that counts them; nothing follows
-/// the End. Every record is decoded once, here.
+/// the End. Every record is checked here: a step peeked (its frame is not
+/// copied), the Start and End decoded.
 pub(crate) fn check_batch(
     cell: &CellId,
     episode: u64,

@@ -9,16 +9,18 @@
 //! queues overflowed, and the dropped records were back-filled.
 //!
 //! So appends commit in groups: an append puts its new position on a
-//! pending list and takes the writer lock; whoever holds the lock commits
-//! everything pending in one transaction (one sync) and tells each waiting
-//! append its outcome. While one group is being synced the next one
-//! gathers, so the number of syncs follows the disk's speed, not the
-//! number of cells.
+//! pending list and waits for whichever comes first, a group with its
+//! position committed or the writer lock; whoever gets the lock commits
+//! everything pending in one transaction (one sync) and tells each member
+//! its outcome. An append whose position went out in a group before the
+//! lock came to it does not take the lock at all. While one group is being
+//! synced the next one gathers, so the number of syncs follows the disk's
+//! speed, not the number of cells.
 
 use super::StoreError;
 use sqlx::SqlitePool;
-use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use tokio::sync::oneshot;
 use vtp_proto::episode::{EpisodeKind, EpisodeStart};
 use vtp_proto::ids::CellId;
@@ -43,6 +45,9 @@ pub(super) struct Position {
 
 /// A position waiting for the writer, and who to tell.
 struct Waiting {
+    /// Which append it is, for taking it back if that append is dropped
+    /// before a writer took it.
+    id: u64,
     position: Position,
     /// The group's outcome: `None` committed, `Some(why)` it failed.
     done: oneshot::Sender<Option<String>>,
@@ -54,9 +59,13 @@ struct Waiting {
 pub(super) struct GroupCommit {
     /// Positions not yet taken by a writer. A std mutex: held only to push
     /// or take, never across an await.
-    pending: Mutex<Vec<Waiting>>,
-    /// Held by the append committing a group.
-    writer: tokio::sync::Mutex<()>,
+    pending: Arc<Mutex<Vec<Waiting>>>,
+    /// Held while a group is being committed; owned by the task that
+    /// commits it, so the group finishes (and every member hears how) even
+    /// if the append that started it is dropped.
+    writer: Arc<tokio::sync::Mutex<()>>,
+    /// Numbers the appends.
+    next_id: AtomicU64,
     /// Transactions committed (or tried), for tests.
     pub(super) groups: AtomicU64,
 }
@@ -67,6 +76,26 @@ impl std::fmt::Debug for GroupCommit {
     }
 }
 
+/// Takes a dropped append's position back off the pending list: committed
+/// later, after the worker had appended that episode again from the count
+/// it read, it could count records its file no longer holds.
+struct TakeBackIfDropped<'a> {
+    pending: &'a Mutex<Vec<Waiting>>,
+    id: u64,
+}
+
+impl Drop for TakeBackIfDropped<'_> {
+    fn drop(&mut self) {
+        lock(self.pending).retain(|waiting| waiting.id != self.id);
+    }
+}
+
+fn lock(pending: &Mutex<Vec<Waiting>>) -> std::sync::MutexGuard<'_, Vec<Waiting>> {
+    // A poisoned lock only means a thread panicked holding it; the list
+    // itself is whole (pushes and takes are single operations).
+    pending.lock().unwrap_or_else(|poison| poison.into_inner())
+}
+
 impl GroupCommit {
     /// Commits `position`, with whatever other appends have pending, and
     /// returns once it is durable (or the group failed).
@@ -75,37 +104,48 @@ impl GroupCommit {
         pool: &SqlitePool,
         position: Position,
     ) -> Result<(), StoreError> {
-        let (done, outcome) = oneshot::channel();
-        self.pending
-            .lock()
-            .unwrap_or_else(|poison| poison.into_inner())
-            .push(Waiting { position, done });
-        {
-            let _writer = self.writer.lock().await;
-            // The holder before may have committed this position already;
-            // then the list holds only what came after it, or nothing.
-            let group = std::mem::take(
-                &mut *self
-                    .pending
-                    .lock()
-                    .unwrap_or_else(|poison| poison.into_inner()),
-            );
-            if !group.is_empty() {
-                self.groups.fetch_add(1, Ordering::Relaxed);
-                let failure = write_group(pool, &group).await.err();
-                let said = failure.as_ref().map(|error| error.to_string());
-                for waiting in group {
-                    // An append that went away (its caller stopped) is
-                    // committed all the same; nobody is left to tell.
-                    let _ = waiting.done.send(said.clone());
+        let id = self.next_id.fetch_add(1, Ordering::Relaxed);
+        let (done, mut outcome) = oneshot::channel();
+        lock(&self.pending).push(Waiting { id, position, done });
+        let take_back = TakeBackIfDropped {
+            pending: &self.pending,
+            id,
+        };
+        // Either a group with this position in it finishes, or the writer
+        // is free and this append commits what is pending itself.
+        let said = tokio::select! {
+            biased;
+            said = &mut outcome => said,
+            writer = self.writer.clone().lock_owned() => {
+                let group = std::mem::take(&mut *lock(&self.pending));
+                if !group.is_empty() {
+                    self.groups.fetch_add(1, Ordering::Relaxed);
+                    let pool = pool.clone();
+                    // Spawned: a dropped append does not cut its group short.
+                    tokio::spawn(async move {
+                        let failure = write_group(&pool, &group).await.err();
+                        let said = failure.map(|error| error.to_string());
+                        for waiting in group {
+                            // An append that went away hears nothing.
+                            let _ = waiting.done.send(said.clone());
+                        }
+                        drop(writer);
+                    });
+                } else {
+                    drop(writer);
                 }
+                // This position was in the group taken (or in one taken
+                // just before the lock came free).
+                outcome.await
             }
-        }
-        match outcome.await {
+        };
+        // Taken by a writer by now: nothing to take back.
+        std::mem::forget(take_back);
+        match said {
             Ok(None) => Ok(()),
             Ok(Some(why)) => Err(StoreError::GroupCommit(why)),
-            // Unreachable while the writer sends to every waiting append;
-            // said as a failure rather than assumed committed.
+            // Only if the runtime shut down under a committing task; said
+            // as a failure rather than assumed committed.
             Err(_) => Err(StoreError::GroupCommit(
                 "the commit was dropped before its outcome was known".into(),
             )),

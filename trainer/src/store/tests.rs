@@ -91,9 +91,11 @@ async fn appends_of_many_episodes_at_once_commit_in_groups_and_each_is_kept() {
         .group
         .groups
         .load(std::sync::atomic::Ordering::Relaxed);
+    // 16 appends wait while each group syncs; a commit per append (or
+    // groups that shrink to one under load) would give `appended`.
     assert!(
-        groups < appended,
-        "{groups} transactions for {appended} appends: none were grouped"
+        groups * 2 <= appended,
+        "{groups} transactions for {appended} appends: hardly any were grouped"
     );
     for episode in 0..EPISODES {
         let state = store
