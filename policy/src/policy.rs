@@ -192,7 +192,7 @@ impl Policy {
         self.network.forward(&self.network_input, &mut movement);
         let mut termination = termination::check(&self.termination, &self.scores, hand_mm);
         if termination.terminated
-            && let Some(meter) = &self.residual
+            && let Some(meter) = &mut self.residual
         {
             // The view the scores were taken from: normalized or raw.
             let view = match self.preprocessing {

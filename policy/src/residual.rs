@@ -59,7 +59,13 @@ impl ResidualBasis {
 
     /// The residual of a (preprocessed) frame of the basis's size.
     pub fn residual(&self, frame: &[u8]) -> f32 {
-        residual_of(&self.rows, &self.gram_factor, &self.mean, frame)
+        self.residual_with(frame, &mut Scratch::default())
+    }
+
+    /// [`residual`](Self::residual) with sums kept in `scratch` (no
+    /// allocation once it has held this basis's).
+    pub fn residual_with(&self, frame: &[u8], scratch: &mut Scratch) -> f32 {
+        residual_of(&self.rows, &self.gram_factor, &self.mean, frame, scratch)
     }
 }
 
@@ -68,6 +74,8 @@ impl ResidualBasis {
 #[derive(Clone)]
 pub struct ResidualMeter {
     basis: ResidualBasis,
+    /// Sums of a check, kept: a playback step allocates nothing.
+    scratch: Scratch,
     /// The model's threshold (and floor, for people).
     goal: GoalResidual,
 }
@@ -78,6 +86,7 @@ impl ResidualMeter {
     pub fn new(basis: &PcaBasis, goal: &GoalResidual) -> ResidualMeter {
         ResidualMeter {
             basis: ResidualBasis::new(&basis.components, &basis.mean),
+            scratch: Scratch::default(),
             goal: goal.clone(),
         }
     }
@@ -88,12 +97,18 @@ impl ResidualMeter {
     }
 
     /// The residual of a (preprocessed) frame of the basis's size.
-    pub fn residual(&self, frame: &[u8]) -> f32 {
-        self.basis.residual(frame)
+    pub fn residual(&mut self, frame: &[u8]) -> f32 {
+        self.basis.residual_with(frame, &mut self.scratch)
     }
 }
 
-fn residual_of(rows: &[f16], gram_factor: &[f64], mean: &[f32], frame: &[u8]) -> f32 {
+fn residual_of(
+    rows: &[f16],
+    gram_factor: &[f64],
+    mean: &[f32],
+    frame: &[u8],
+    scratch: &mut Scratch,
+) -> f32 {
     let pixels = mean.len();
     assert!(
         frame.len() == pixels && rows.len().is_multiple_of(pixels.max(1)),
@@ -110,18 +125,37 @@ fn residual_of(rows: &[f16], gram_factor: &[f64], mean: &[f32], frame: &[u8]) ->
     // same order on every machine.
     let tiles = pixels.div_ceil(TILE);
     let split = (tiles / 2) * TILE;
-    let ((deviation_head, scores_head), (deviation_tail, scores_tail)) = rayon::join(
-        || sums(rows, mean, frame, components, 0..split),
-        || sums(rows, mean, frame, components, split..pixels),
+    scratch.fit(components);
+    let Scratch { head, tail, solved } = scratch;
+    let (deviation_head, deviation_tail) = rayon::join(
+        || sums(rows, mean, frame, &mut head[..], 0..split),
+        || sums(rows, mean, frame, &mut tail[..], split..pixels),
     );
-    let scores: Vec<f64> = scores_head
-        .iter()
-        .zip(&scores_tail)
-        .map(|(head, tail)| head + tail)
-        .collect();
-    let explained = explained_squared(gram_factor, &scores);
+    for (score, tail) in head.iter_mut().zip(tail.iter()) {
+        *score += tail;
+    }
+    let explained = explained_squared(gram_factor, head, solved);
     let squared = (deviation_head + deviation_tail - explained).max(0.0);
     (squared / pixels as f64).sqrt() as f32
+}
+
+/// Per-residual sums, kept so that a playback step allocates nothing.
+#[derive(Clone, Default)]
+pub struct Scratch {
+    /// Scores over the first half of the tiles, then over all.
+    head: Vec<f64>,
+    /// Scores over the second half.
+    tail: Vec<f64>,
+    /// `L^-1 s`.
+    solved: Vec<f64>,
+}
+
+impl Scratch {
+    fn fit(&mut self, components: usize) {
+        for buffer in [&mut self.head, &mut self.tail, &mut self.solved] {
+            buffer.resize(components, 0.0);
+        }
+    }
 }
 
 /// `G` of the stored rows (N x N, row-major), tile by tile: each tile's
@@ -204,9 +238,9 @@ fn cholesky(mut gram: Vec<f64>, n: usize) -> Vec<f64> {
 }
 
 /// `s^T G^-1 s` from `G`'s factor `L`: `|y|^2` with `L y = s`.
-fn explained_squared(factor: &[f64], scores: &[f64]) -> f64 {
+fn explained_squared(factor: &[f64], scores: &[f64], solved: &mut [f64]) -> f64 {
     let n = scores.len();
-    let mut solved = vec![0f64; n];
+    solved.fill(0.0);
     let mut total = 0.0;
     for i in 0..n {
         let diagonal = factor[i * n + i];
@@ -229,12 +263,12 @@ fn sums(
     rows: &[f16],
     mean: &[f32],
     frame: &[u8],
-    components: usize,
+    scores: &mut [f64],
     range: std::ops::Range<usize>,
-) -> (f64, Vec<f64>) {
+) -> f64 {
     let pixels = mean.len();
     let mut deviation_squared = 0f64;
-    let mut scores = vec![0f64; components];
+    scores.fill(0.0);
     let mut deviation = [0f32; TILE];
     let mut start = range.start;
     while start < range.end {
@@ -255,7 +289,7 @@ fn sums(
         }
         start = end;
     }
-    (deviation_squared, scores)
+    deviation_squared
 }
 
 /// A row's tile (half floats) dotted with the view's: eight f32 lanes,

@@ -120,12 +120,13 @@ fn a_warm_policy_step_allocates_nothing() {
             }
             let allocated = ALLOCATIONS.load(Ordering::SeqCst) - before;
             // One rayon job per step, two with normalization (histogram and
-            // projection halves); 63 jobs per injector block.
+            // projection halves), and one for the goal residual's halves
+            // (every step here measures it); 63 jobs per injector block.
             let jobs = steps
                 * if preprocessing == Preprocessing::Normalize {
-                    2
+                    3
                 } else {
-                    1
+                    2
                 };
             let allowed = jobs.div_ceil(63) + 1;
             assert!(
