@@ -10,6 +10,25 @@ use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
 use vtp_sim::world::BlockPose;
 
+/// A simulated cell in the original light, its driver on the lockstep
+/// clock (the hand reaches each target before the next frame).
+fn lockstep_cell(
+    block: BlockPose,
+    hand_mm: [f32; 2],
+) -> (SimulatedCell, vtp_edge::robot::RobotDriver) {
+    SimulatedCell::start_with_driver(
+        &SimulatedCellConfig {
+            block,
+            hand_mm,
+            lamps: Lamps::original(),
+            camera: CameraConfig::default(),
+            variation: None,
+        },
+        DriverClock::Lockstep,
+    )
+    .unwrap()
+}
+
 #[test]
 fn a_scripted_demonstration_lands_complete_in_the_spool() {
     let goal = vtp_sim::scenario::GOAL_MM;
@@ -18,17 +37,7 @@ fn a_scripted_demonstration_lands_complete_in_the_spool() {
         y_mm: -10.0,
         theta_rad: 0.0,
     };
-    let (cell, driver) = SimulatedCell::start_with_driver(
-        &SimulatedCellConfig {
-            block,
-            hand_mm: [200.0, -30.0],
-            lamps: Lamps::original(),
-            camera: CameraConfig::default(),
-            variation: None,
-        },
-        DriverClock::Lockstep,
-    )
-    .unwrap();
+    let (cell, driver) = lockstep_cell(block, [200.0, -30.0]);
     let operator = OperatorConfig::default();
     let mut teleop = cell.scripted_operator(operator.clone(), goal);
     let mut camera = cell.camera();
@@ -107,21 +116,12 @@ fn teaching_into_the_reach_limit_holds_the_hand_there_and_keeps_the_episode() {
     // 120 mm: the push past the limit is held, sliding along it where one
     // axis still fits, and the episode ends complete.
     let start = [200.0, -30.0];
-    let (cell, driver) = SimulatedCell::start_with_driver(
-        &SimulatedCellConfig {
-            block: BlockPose {
-                x_mm: 300.0,
-                y_mm: 60.0,
-                theta_rad: 0.0,
-            },
-            hand_mm: start,
-            lamps: Lamps::original(),
-            camera: CameraConfig::default(),
-            variation: None,
-        },
-        DriverClock::Lockstep,
-    )
-    .unwrap();
+    let block = BlockPose {
+        x_mm: 300.0,
+        y_mm: 60.0,
+        theta_rad: 0.0,
+    };
+    let (cell, driver) = lockstep_cell(block, start);
     let operator = OperatorConfig::default();
     let mut teleop = PushingTeleop {
         ticks: 120,

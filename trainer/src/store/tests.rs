@@ -97,26 +97,22 @@ async fn appends_of_many_episodes_at_once_commit_in_groups_and_each_is_kept() {
         groups * 2 <= appended,
         "{groups} transactions for {appended} appends: hardly any were grouped"
     );
-    for episode in 0..EPISODES {
-        let state = store
-            .episode_state(&cell(), episode)
-            .await
-            .unwrap()
-            .unwrap();
-        assert!(state.complete && state.steps == Some(STEPS), "{state:?}");
-        let steps = store.read_steps(&cell(), episode).await.unwrap();
-        assert_eq!(steps.len() as u64, STEPS);
-    }
-    // Reopened: every position was durable.
-    drop(store);
-    let store = Store::open(directory.path()).await.unwrap();
-    for episode in 0..EPISODES {
-        let state = store
-            .episode_state(&cell(), episode)
-            .await
-            .unwrap()
-            .unwrap();
-        assert_eq!(state.committed_records, STEPS + 2);
+    // Every episode whole, and so again after reopening: every position
+    // was durable.
+    for reopened in [false, true] {
+        let store = if reopened {
+            Store::open(directory.path()).await.unwrap()
+        } else {
+            store.clone()
+        };
+        for episode in 0..EPISODES {
+            let state = store.episode_state(&cell(), episode).await.unwrap();
+            let state = state.unwrap();
+            assert!(state.complete && state.steps == Some(STEPS), "{state:?}");
+            assert_eq!(state.committed_records, STEPS + 2);
+            let steps = store.read_steps(&cell(), episode).await.unwrap();
+            assert_eq!(steps.len() as u64, STEPS);
+        }
     }
 }
 
