@@ -42,6 +42,12 @@ pub const SCAN_INTERVAL: Duration = Duration::from_millis(10);
 pub const LIST_INTERVAL: Duration = Duration::from_millis(200);
 /// How often unconfirmed episodes are announced.
 pub const ANNOUNCE_INTERVAL: Duration = Duration::from_secs(1);
+/// Records a newly listed episode already holds that are published live
+/// rather than left to back-fill: what a 30 Hz recorder writes between two
+/// listings ([`LIST_INTERVAL`]) and more. A larger backlog (the spool after
+/// a restart or a long outage) is left to the trainer's back-fill, at its
+/// own pace.
+pub const LIVE_BACKLOG_RECORDS: usize = 30;
 /// Commits waiting for the scanner; see the module comment for when full.
 pub const COMMIT_QUEUE: usize = 256;
 /// How long the server waits for a query before checking for shutdown.
@@ -248,7 +254,8 @@ impl Scanner {
         while !self.shutdown.is_cancelled() {
             let held_but_open = self.apply_commits()?;
             if last_list.is_none_or(|at| at.elapsed() >= LIST_INTERVAL) {
-                self.list()?;
+                let backlog = self.list()?;
+                self.publish(backlog)?;
                 last_list = Some(Instant::now());
             }
             let ended = self.publish_new_records()?;
@@ -291,9 +298,12 @@ impl Scanner {
         Ok(announce)
     }
 
-    /// Starts following episodes not yet confirmed; what they already
-    /// hold is left to back-fill.
-    fn list(&self) -> Result<(), UploadError> {
+    /// Starts following episodes not yet confirmed. What one already holds
+    /// is returned for publishing if it is at most [`LIVE_BACKLOG_RECORDS`]
+    /// (an episode that began since the last listing), else left to
+    /// back-fill.
+    fn list(&self) -> Result<Vec<EpisodeRecord>, UploadError> {
+        let mut backlog = Vec::new();
         let numbers = self.config.spool.episode_numbers(&self.config.cell)?;
         let mut episodes = self.episodes.lock().expect("episode lock");
         for episode in numbers {
@@ -304,11 +314,28 @@ impl Scanner {
             if log.uploaded() {
                 continue;
             }
-            match log.refresh(|_, _| {}) {
+            let mut held = Vec::new();
+            let mut more = false;
+            let refreshed = log.refresh(|index, framed| {
+                if held.len() < LIVE_BACKLOG_RECORDS {
+                    held.push(EpisodeRecord {
+                        cell: self.config.cell.clone(),
+                        episode,
+                        index,
+                        framed,
+                    });
+                } else {
+                    more = true;
+                }
+            });
+            match refreshed {
                 Ok(()) => {}
                 // The recorder has created the directory but not the file.
                 Err(SpoolError::Io { .. }) => continue,
                 Err(error) => return Err(error.into()),
+            }
+            if !more {
+                backlog.extend(held);
             }
             episodes.insert(
                 episode,
@@ -319,7 +346,7 @@ impl Scanner {
                 },
             );
         }
-        Ok(())
+        Ok(backlog)
     }
 
     /// Publishes records appended since the last scan; returns whether an
@@ -344,14 +371,20 @@ impl Scanner {
                 ended |= tracked.log.ended();
             }
         }
-        for record in fresh {
+        self.publish(fresh)?;
+        Ok(ended)
+    }
+
+    /// Publishes records live, in order.
+    fn publish(&self, records: Vec<EpisodeRecord>) -> Result<(), UploadError> {
+        for record in records {
             self.publisher
                 .put(record_payload(record))
                 .wait()
                 .map_err(zenoh_error)?;
             self.stats.records_published.fetch_add(1, Ordering::Relaxed);
         }
-        Ok(ended)
+        Ok(())
     }
 
     /// Whether an ended episode has been marked complete since its last

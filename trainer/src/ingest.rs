@@ -34,6 +34,13 @@ pub const MAX_BATCH_RECORDS: usize = 32;
 /// retried at the cell's next announcement).
 pub const BACKFILL_TIMEOUT: Duration = Duration::from_secs(10);
 
+/// An append (file sync and commit) slower than this is logged: while it
+/// lasts the cell's queue fills, and past [`CELL_QUEUE_INPUTS`] records
+/// (about 2 s) live records are dropped and back-filled.
+pub const SLOW_APPEND: Duration = Duration::from_secs(1);
+/// Shortest time between two slow-append lines of one cell.
+pub const SLOW_APPEND_LOG_INTERVAL: Duration = Duration::from_secs(10);
+
 /// What ingest has done, for status, benchmarks and tests.
 #[derive(Debug, Default)]
 pub struct IngestStats {
@@ -116,6 +123,7 @@ impl Router {
                 cell,
                 shared: self.shared.clone(),
                 episodes: HashMap::new(),
+                slow_logged: None,
             };
             let handle = self.runtime.spawn(worker.run(inputs));
             self.workers.lock().expect("router lock").push(handle);
@@ -259,6 +267,9 @@ struct CellWorker {
     cell: CellId,
     shared: Arc<Shared>,
     episodes: HashMap<u64, Progress>,
+    /// When a slow append was last logged: at most one line per
+    /// [`SLOW_APPEND_LOG_INTERVAL`].
+    slow_logged: Option<std::time::Instant>,
 }
 
 impl CellWorker {
@@ -382,12 +393,28 @@ impl CellWorker {
     ) -> Result<u64, StoreError> {
         let offered = framed.len() as u64;
         let stats = self.shared.stats.clone();
-        match self
+        let started = std::time::Instant::now();
+        let appended = self
             .shared
             .store
             .append(&self.cell, episode, first_index, framed)
-            .await
+            .await;
+        let took = started.elapsed();
+        if took >= SLOW_APPEND
+            && self
+                .slow_logged
+                .is_none_or(|at| at.elapsed() >= SLOW_APPEND_LOG_INTERVAL)
         {
+            self.slow_logged = Some(std::time::Instant::now());
+            tracing::warn!(
+                cell = %self.cell,
+                episode,
+                records = offered,
+                "storing records took {:.1} s (the trainer's disk or database is slow): live records that arrive meanwhile past the cell's queue of {CELL_QUEUE_INPUTS} are back-filled from its spool",
+                took.as_secs_f64()
+            );
+        }
+        match appended {
             Ok(outcome) => {
                 let stored = offered - outcome.duplicates;
                 stats.records_committed.fetch_add(stored, Ordering::Relaxed);
