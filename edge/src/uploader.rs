@@ -64,6 +64,18 @@ pub struct UploaderConfig {
     pub keys: Keys,
 }
 
+impl UploaderConfig {
+    /// Record `index` of `episode` of this cell, as the spool holds it.
+    fn record(&self, episode: u64, index: u64, framed: Vec<u8>) -> EpisodeRecord {
+        EpisodeRecord {
+            cell: self.cell.clone(),
+            episode,
+            index,
+            framed,
+        }
+    }
+}
+
 /// What the uploader has done, for status and tests.
 #[derive(Debug, Default)]
 pub struct UploaderStats {
@@ -318,12 +330,7 @@ impl Scanner {
             let mut more = false;
             let refreshed = log.refresh(|index, framed| {
                 if held.len() < LIVE_BACKLOG_RECORDS {
-                    held.push(EpisodeRecord {
-                        cell: self.config.cell.clone(),
-                        episode,
-                        index,
-                        framed,
-                    });
+                    held.push(self.config.record(episode, index, framed));
                 } else {
                     more = true;
                 }
@@ -361,12 +368,7 @@ impl Scanner {
                     continue;
                 }
                 tracked.log.refresh(|index, framed| {
-                    fresh.push(EpisodeRecord {
-                        cell: self.config.cell.clone(),
-                        episode,
-                        index,
-                        framed,
-                    })
+                    fresh.push(self.config.record(episode, index, framed))
                 })?;
                 ended |= tracked.log.ended();
             }
@@ -477,12 +479,7 @@ impl Server {
             self.stats.backfill_queries.fetch_add(1, Ordering::Relaxed);
             let key = self.config.keys.spool(&self.config.cell);
             for (index, framed) in records {
-                let record = EpisodeRecord {
-                    cell: self.config.cell.clone(),
-                    episode: request.episode,
-                    index,
-                    framed,
-                };
+                let record = self.config.record(request.episode, index, framed);
                 query
                     .reply(&key, record_payload(record))
                     .wait()

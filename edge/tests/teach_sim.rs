@@ -29,6 +29,18 @@ fn lockstep_cell(
     .unwrap()
 }
 
+/// A spool in a directory of its own (kept while the directory lives).
+fn empty_spool() -> (tempfile::TempDir, Spool) {
+    let directory = tempfile::tempdir().unwrap();
+    let spool = Spool::open(directory.path()).unwrap();
+    (directory, spool)
+}
+
+/// The scripted operator's settings for teaching `push` on `cell-1`.
+fn push_on_cell_1(operator: &OperatorConfig) -> TeachConfig {
+    TeachConfig::scripted("cell-1".parse().unwrap(), "push".parse().unwrap(), operator)
+}
+
 #[test]
 fn a_scripted_demonstration_lands_complete_in_the_spool() {
     let goal = vtp_sim::scenario::GOAL_MM;
@@ -41,13 +53,8 @@ fn a_scripted_demonstration_lands_complete_in_the_spool() {
     let operator = OperatorConfig::default();
     let mut teleop = cell.scripted_operator(operator.clone(), goal);
     let mut camera = cell.camera();
-    let directory = tempfile::tempdir().unwrap();
-    let spool = Spool::open(directory.path()).unwrap();
-    let config = TeachConfig::scripted(
-        "cell-1".parse().unwrap(),
-        "push".parse().unwrap(),
-        &operator,
-    );
+    let (_directory, spool) = empty_spool();
+    let config = push_on_cell_1(&operator);
     let summary = teach(&config, &mut camera, &mut teleop, &driver, &spool).unwrap();
     driver.stop().unwrap();
     assert!(summary.complete);
@@ -128,13 +135,8 @@ fn teaching_into_the_reach_limit_holds_the_hand_there_and_keeps_the_episode() {
         pushed: 0,
         stick: [-1.0, -0.2],
     };
-    let directory = tempfile::tempdir().unwrap();
-    let spool = Spool::open(directory.path()).unwrap();
-    let config = TeachConfig::scripted(
-        "cell-1".parse().unwrap(),
-        "push".parse().unwrap(),
-        &operator,
-    );
+    let (_directory, spool) = empty_spool();
+    let config = push_on_cell_1(&operator);
     let summary = teach(&config, &mut cell.camera(), &mut teleop, &driver, &spool)
         .expect("the reach limit does not end the episode");
     driver.stop().unwrap();

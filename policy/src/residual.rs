@@ -121,10 +121,7 @@ fn residual_of(
         return 0.0;
     }
     let components = rows.len() / pixels;
-    // Split at a fixed tile, whatever the threads: the same sums in the
-    // same order on every machine.
-    let tiles = pixels.div_ceil(TILE);
-    let split = (tiles / 2) * TILE;
+    let split = halfway(pixels);
     scratch.fit(components);
     let Scratch { head, tail, solved } = scratch;
     let (deviation_head, deviation_tail) = rayon::join(
@@ -137,6 +134,13 @@ fn residual_of(
     let explained = explained_squared(gram_factor, head, solved);
     let squared = (deviation_head + deviation_tail - explained).max(0.0);
     (squared / pixels as f64).sqrt() as f32
+}
+
+/// Where the two threads' halves of `pixels` meet: at a fixed tile,
+/// whatever the threads, so the same sums come in the same order on every
+/// machine (the residual's and the Gram matrix's alike).
+fn halfway(pixels: usize) -> usize {
+    (pixels.div_ceil(TILE) / 2) * TILE
 }
 
 /// Per-residual sums, kept so that a playback step allocates nothing.
@@ -158,16 +162,16 @@ impl Scratch {
     }
 }
 
-/// `G` of the stored rows (N x N, row-major), tile by tile: each tile's
-/// rows as f32, every pair's dot, summed in f64; two threads take half the
-/// tiles each (the same fixed split as the residual).
+/// The lower triangle (diagonal included) of `G` of the stored rows (N x
+/// N, row-major; the upper part is left zero, nothing reads it), tile by
+/// tile: each tile's rows as f32, every pair's dot, summed in f64; two
+/// threads take half the tiles each.
 fn gram_of(rows: &[f16], pixels: usize) -> Vec<f64> {
     if pixels == 0 {
         return Vec::new();
     }
     let components = rows.len() / pixels;
-    let tiles = pixels.div_ceil(TILE);
-    let split = (tiles / 2) * TILE;
+    let split = halfway(pixels);
     let part = |range: std::ops::Range<usize>| {
         let mut gram = vec![0f64; components * components];
         let mut tile_rows = vec![0f32; components * TILE];
@@ -194,18 +198,13 @@ fn gram_of(rows: &[f16], pixels: usize) -> Vec<f64> {
         gram
     };
     let (head, tail) = rayon::join(|| part(0..split), || part(split..pixels));
-    let mut gram: Vec<f64> = head.iter().zip(&tail).map(|(h, t)| h + t).collect();
-    for j in 0..components {
-        for k in 0..j {
-            gram[k * components + j] = gram[j * components + k];
-        }
-    }
-    gram
+    head.iter().zip(&tail).map(|(h, t)| h + t).collect()
 }
 
-/// The lower Cholesky factor of `gram` (N x N). A pivot that is not
-/// clearly positive (a row in the span of those before it, or all zero)
-/// gets a zero column: that row explains nothing the others do not.
+/// The lower Cholesky factor of `gram` (N x N; only its lower triangle is
+/// read, and the factor is written over it). A pivot that is not clearly
+/// positive (a row in the span of those before it, or all zero) gets a
+/// zero column: that row explains nothing the others do not.
 fn cholesky(mut gram: Vec<f64>, n: usize) -> Vec<f64> {
     let largest = (0..n).map(|i| gram[i * n + i]).fold(0.0, f64::max);
     for j in 0..n {
@@ -227,11 +226,6 @@ fn cholesky(mut gram: Vec<f64>, n: usize) -> Vec<f64> {
                 value -= gram[i * n + k] * gram[j * n + k];
             }
             gram[i * n + j] = value / root;
-        }
-    }
-    for i in 0..n {
-        for k in i + 1..n {
-            gram[i * n + k] = 0.0;
         }
     }
     gram

@@ -224,13 +224,6 @@ pub struct StageTimings {
     pub termination_s: f64,
 }
 
-impl StageTimings {
-    /// Their sum.
-    pub fn total_s(&self) -> f64 {
-        self.preprocess_s + self.goal_residual_s + self.training_set_s + self.termination_s
-    }
-}
-
 /// Fits a model to demonstrations. `on_epoch` sees BPM's progress and may
 /// cancel it.
 pub fn fit_model(

@@ -15,7 +15,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
-use vtp_bus::{DecodeErrors, decode, payload};
+use vtp_bus::{DecodeErrors, RateLimitedLog, decode, payload};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
 use vtp_proto::stream::{
@@ -123,7 +123,7 @@ impl Router {
                 cell,
                 shared: self.shared.clone(),
                 episodes: HashMap::new(),
-                slow_logged: None,
+                slow_appends: RateLimitedLog::new(SLOW_APPEND_LOG_INTERVAL),
             };
             let handle = self.runtime.spawn(worker.run(inputs));
             self.workers.lock().expect("router lock").push(handle);
@@ -267,9 +267,9 @@ struct CellWorker {
     cell: CellId,
     shared: Arc<Shared>,
     episodes: HashMap<u64, Progress>,
-    /// When a slow append was last logged: at most one line per
-    /// [`SLOW_APPEND_LOG_INTERVAL`].
-    slow_logged: Option<std::time::Instant>,
+    /// Slow appends' log lines: at most one per
+    /// [`SLOW_APPEND_LOG_INTERVAL`], saying how many were left out.
+    slow_appends: RateLimitedLog<()>,
 }
 
 impl CellWorker {
@@ -401,15 +401,13 @@ impl CellWorker {
             .await;
         let took = started.elapsed();
         if took >= SLOW_APPEND
-            && self
-                .slow_logged
-                .is_none_or(|at| at.elapsed() >= SLOW_APPEND_LOG_INTERVAL)
+            && let Some(left_out) = self.slow_appends.admit((), std::time::Instant::now())
         {
-            self.slow_logged = Some(std::time::Instant::now());
             tracing::warn!(
                 cell = %self.cell,
                 episode,
                 records = offered,
+                slow_appends_not_logged = left_out,
                 "storing records took {:.1} s (the trainer's disk or database is slow): live records that arrive meanwhile past the cell's queue of {CELL_QUEUE_INPUTS} are back-filled from its spool",
                 took.as_secs_f64()
             );

@@ -112,7 +112,7 @@ impl Store {
         cell: &CellId,
         episode: u64,
         first_index: u64,
-        framed: Vec<Vec<u8>>,
+        mut framed: Vec<Vec<u8>>,
     ) -> Result<AppendOutcome, StoreError> {
         let state = self.episode_state(cell, episode).await?;
         let (committed_records, committed_bytes, mut steps) = match &state {
@@ -143,7 +143,6 @@ impl Store {
             &framed,
         )?;
         let skip = batch.duplicates;
-        let mut framed = framed;
         // Moved, not copied, to the writing thread and back.
         let new = framed.split_off(skip as usize);
         if new.is_empty() {

@@ -59,7 +59,7 @@ struct Waiting {
 pub(super) struct GroupCommit {
     /// Positions not yet taken by a writer. A std mutex: held only to push
     /// or take, never across an await.
-    pending: Arc<Mutex<Vec<Waiting>>>,
+    pending: Mutex<Vec<Waiting>>,
     /// Held while a group is being committed; owned by the task that
     /// commits it, so the group finishes (and every member hears how) even
     /// if the append that started it is dropped.
