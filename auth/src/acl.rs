@@ -8,7 +8,8 @@
 //! (`vtp_proto::keys` documents the layout):
 //!
 //! - every member may see declarations (which keys exist, liveliness) and
-//!   ask who is alive: that is presence, not data;
+//!   ask who is alive: that is presence, not data; and ask the router for
+//!   the authority's newest revocation list;
 //! - a cell publishes only its own records, announcements and reports,
 //!   declares only its own token and spool, hears only its own commits and
 //!   orders;
@@ -20,9 +21,9 @@
 //!   registry and hear progress and new versions; what they may change is
 //!   decided by the signed-request table ([`crate::policy`]).
 //!
-//! Zenoh reads the access control when the router starts: a holder issued
-//! after that is refused until the router restarts (`vtp router` says so
-//! in its log line).
+//! Zenoh reads the access control when a session opens: `vtp router`
+//! rebuilds it whenever the roster changes and reopens its session with
+//! it, so a holder issued or revoked takes effect within seconds.
 
 use crate::authority::RosterEntry;
 use serde_json::{Value, json};
@@ -51,6 +52,14 @@ fn rules_for(namespace: &Namespace, entry: &RosterEntry) -> Vec<Value> {
             "ingress",
             &["declare_liveliness_subscriber", "liveliness_query"],
             &[key("**")],
+        ),
+        // Every member asks the router for the newest revocation list
+        // (signed by the authority: whoever answers cannot forge one).
+        rule(
+            &id("revocations"),
+            "ingress",
+            &["query"],
+            &[key("revocations")],
         ),
         rule(
             &id("presence-out"),
@@ -198,7 +207,8 @@ fn rules_for(namespace: &Namespace, entry: &RosterEntry) -> Vec<Value> {
             ),
         ]),
         Role::Operator | Role::FleetManager | Role::Viewer => rules.extend(people()),
-        // A router routes; it sends nothing of its own.
+        // A router routes; what it serves itself (the revocation list) is
+        // on its own session, which no link rule binds.
         Role::Router => {}
     }
     rules

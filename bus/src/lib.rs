@@ -320,6 +320,8 @@ pub enum BusError {
     Config(String),
     #[error("cannot open a Zenoh session: {0}")]
     Open(String),
+    #[error("cannot declare on a Zenoh session: {0}")]
+    Declare(String),
     #[error("no free loopback port: {0}")]
     NoPort(std::io::Error),
     #[error("refused: {0}")]
@@ -439,6 +441,10 @@ pub struct Silence {
     /// query ended (no link: the address is wrong, refused, or the link is
     /// still being set up).
     pub linked: bool,
+    /// Whether it was linked when the query was sent: linked then and not
+    /// at the end, the link dropped with the request in flight, and
+    /// whether it was carried out is unknown.
+    pub linked_at_send: bool,
 }
 
 impl Silence {
@@ -456,6 +462,12 @@ impl std::fmt::Display for Silence {
             write!(
                 f,
                 "{} did not answer: timed out after {waited:.1} s",
+                self.key
+            )
+        } else if !self.linked && self.linked_at_send {
+            write!(
+                f,
+                "the link to the fleet dropped while {} was being asked, after {waited:.1} s (a router reopening with a new roster after `vtp pki issue` or `vtp pki revoke` drops every link for a moment): the request may or may not have been carried out, so look before asking again",
                 self.key
             )
         } else if !self.linked {
@@ -511,26 +523,74 @@ pub async fn ask_bytes<Response: WireMessage>(
     request: Vec<u8>,
     timeout: std::time::Duration,
 ) -> Result<Response, AskError> {
+    let payload = ZBytes::from(request);
+    let linked_at_send = has_link(session).await;
     let asked = std::time::Instant::now();
-    let replies = session
-        .get(key)
-        .payload(ZBytes::from(request))
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .timeout(timeout)
-        .await
-        .map_err(|error| AskError::Zenoh(error.to_string()))?;
-    let Ok(reply) = replies.recv_async().await else {
-        let waited = asked.elapsed();
-        let info = session.info();
-        let linked =
-            info.routers_zid().await.next().is_some() || info.peers_zid().await.next().is_some();
-        return Err(AskError::NoAnswer(Silence {
+    let mut unanswered = None;
+    // A query sent with no link went nowhere, so it is safe to send again
+    // once a link is up: a client whose router is reopening (every link
+    // drops for a moment) gets its answer instead of a refusal. A query
+    // sent on a link that then dropped is not sent again: it may have
+    // been carried out.
+    for attempt in 0..2 {
+        let replies = session
+            .get(key)
+            .payload(payload.clone())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .timeout(timeout.saturating_sub(asked.elapsed()))
+            .await
+            .map_err(|error| AskError::Zenoh(error.to_string()))?;
+        if let Ok(reply) = replies.recv_async().await {
+            return read_reply(key, reply, asked, timeout);
+        }
+        let linked = has_link(session).await;
+        unanswered = Some(Silence {
             key: key.to_owned(),
-            waited,
+            waited: asked.elapsed(),
             timeout,
             linked,
-        }));
-    };
+            linked_at_send,
+        });
+        if attempt > 0 || linked || linked_at_send || !wait_for_link(session, asked, timeout).await
+        {
+            break;
+        }
+    }
+    Err(AskError::NoAnswer(
+        unanswered.expect("the loop runs at least once"),
+    ))
+}
+
+/// Whether `session` is linked to any router or peer now.
+async fn has_link(session: &Session) -> bool {
+    let info = session.info();
+    info.routers_zid().await.next().is_some() || info.peers_zid().await.next().is_some()
+}
+
+/// Waits until `session` has a link, for at most [`CLIENT_LINK_WAIT`] and
+/// never past the query's `timeout` from `asked`; whether one came up.
+async fn wait_for_link(
+    session: &Session,
+    asked: std::time::Instant,
+    timeout: std::time::Duration,
+) -> bool {
+    let started = std::time::Instant::now();
+    while started.elapsed() < CLIENT_LINK_WAIT && asked.elapsed() < timeout {
+        tokio::time::sleep(CLIENT_LINK_POLL).await;
+        if has_link(session).await {
+            return true;
+        }
+    }
+    false
+}
+
+/// The first reply to a query, decoded.
+fn read_reply<Response: WireMessage>(
+    key: &str,
+    reply: zenoh::query::Reply,
+    asked: std::time::Instant,
+    timeout: std::time::Duration,
+) -> Result<Response, AskError> {
     match reply.result() {
         Ok(sample) => Ok(decode(sample.payload())?),
         // A router that forwarded the query and heard nothing back in time
@@ -542,6 +602,7 @@ pub async fn ask_bytes<Response: WireMessage>(
                 waited: asked.elapsed(),
                 timeout,
                 linked: true,
+                linked_at_send: true,
             }))
         }
         Err(error) => Err(AskError::ErrorReply(

@@ -11,17 +11,29 @@
 //! their router); a revoked name's certificate then matches no rule and is
 //! refused everything (deny by default), and a newly issued one is let in.
 //! What the members had in flight is theirs to send again: the edge's
-//! spool, the registry's rollout and the CLI's requests already survive a
-//! dropped link.
+//! spool and the registry's rollout survive a dropped link, and a request
+//! sent while no link was up is sent again once it is.
+//!
+//! The router also serves the authority's newest signed revocation list
+//! (`revocations.bin`, which `vtp pki revoke` writes beside the roster) on
+//! the fleet's revocation key: the services and cells ask for it every
+//! few seconds ([`crate::revocations`]), so a withdrawn key is refused
+//! everywhere without a copy by hand. Its own session's queryable needs no
+//! access-control rule (rules bind links); the members' rules let them
+//! ask on that key.
 
 use crate::{BusConfig, BusError};
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, RwLock};
 use std::time::Duration;
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 use vtp_auth::authority::ROSTER_FILE;
+use vtp_auth::revocation::REVOCATIONS_FILE;
 use vtp_auth::{Identity, PkiError, RosterEntry};
-use vtp_proto::keys::Namespace;
+use vtp_proto::auth::SignedRevocationList;
+use vtp_proto::keys::{Keys, Namespace};
+use vtp_proto::wire;
 
 /// How often the roster file is looked at (a `stat`; read only when it
 /// changed): a revoked certificate is shut out this soon after the
@@ -114,13 +126,22 @@ impl RouterService {
         let roster = read_roster(&config.roster_dir)?;
         let session = crate::open(&config.bus_config(&roster)).await?;
         let access_control = config.access_control(&roster);
+        let served = ServedList::default();
+        let mut list_file = vtp_files::WatchedFile::new(config.roster_dir.join(REVOCATIONS_FILE));
+        served.refresh(&mut list_file, &config.identity.authority_key());
+        let queryable = serve_list(&session, &config.namespace, &served).await?;
         let (publish, state) = watch::channel(RouterState {
             reloads: 0,
             members: roster.len(),
         });
         let task = tokio::spawn(watch_roster(
             config,
-            session,
+            Serving {
+                session,
+                queryable,
+                served,
+                list_file,
+            },
             access_control,
             roster_file,
             publish,
@@ -144,7 +165,7 @@ impl RouterService {
 /// access control it gives is not the one in force.
 async fn watch_roster(
     config: RouterConfig,
-    mut session: zenoh::Session,
+    mut serving: Serving,
     mut access_control: String,
     mut roster_file: vtp_files::WatchedFile,
     publish: watch::Sender<RouterState>,
@@ -157,17 +178,24 @@ async fn watch_roster(
             _ = shutdown.cancelled() => break,
             _ = ticks.tick() => {}
         }
-        // A `stat` and a small read: off the runtime's threads.
+        // `stat`s and small reads: off the runtime's threads.
         let checked = {
             let dir = config.roster_dir.clone();
+            let served = serving.served.clone();
+            let mut list_file = serving.list_file;
+            let authority = config.identity.authority_key();
             tokio::task::spawn_blocking(move || {
+                served.refresh(&mut list_file, &authority);
                 let roster = roster_file.changed().then(|| read_roster(&dir));
-                (roster_file, roster)
+                (roster_file, list_file, roster)
             })
             .await
         };
-        let Ok((file, roster)) = checked else { break };
+        let Ok((file, list_file, roster)) = checked else {
+            return;
+        };
         roster_file = file;
+        serving.list_file = list_file;
         let roster = match roster {
             None => continue,
             Some(Ok(roster)) => roster,
@@ -181,11 +209,24 @@ async fn watch_roster(
         if next == access_control {
             continue;
         }
-        let _ = session.close().await;
+        drop(serving.queryable);
+        let _ = serving.session.close().await;
         let Some(reopened) = reopen(&config, &roster, &shutdown).await else {
             return;
         };
-        session = reopened;
+        serving.session = reopened;
+        serving.queryable = loop {
+            match serve_list(&serving.session, &config.namespace, &serving.served).await {
+                Ok(queryable) => break queryable,
+                Err(error) => {
+                    tracing::warn!(%error, "the router could not serve the revocation list yet");
+                    tokio::select! {
+                        _ = shutdown.cancelled() => return,
+                        _ = tokio::time::sleep(REOPEN_RETRY) => {}
+                    }
+                }
+            }
+        };
         access_control = next;
         let reloads = publish.borrow().reloads + 1;
         tracing::info!(
@@ -198,7 +239,96 @@ async fn watch_roster(
             members: roster.len(),
         });
     }
-    let _ = session.close().await;
+    drop(serving.queryable);
+    let _ = serving.session.close().await;
+}
+
+/// What the router's watching task holds: its session and what it serves.
+struct Serving {
+    /// The router's session, reopened with every new access control.
+    session: zenoh::Session,
+    /// The revocation list's queryable on `session` (declared again with
+    /// every new session).
+    queryable: zenoh::query::Queryable<()>,
+    /// The list it answers with.
+    served: ServedList,
+    /// The authority's list file beside the roster, as last read.
+    list_file: vtp_files::WatchedFile,
+}
+
+/// The authority's newest signed revocation list, as the router serves it
+/// (`None`: no key withdrawn yet). Shared with the queryable's callback.
+#[derive(Clone, Default)]
+struct ServedList(Arc<RwLock<Option<Vec<u8>>>>);
+
+impl ServedList {
+    /// Reads the list file again if it changed; serves it from now on if
+    /// the authority signed it. A bad file is logged, and the list served
+    /// stays (the services would refuse it anyway).
+    fn refresh(&self, file: &mut vtp_files::WatchedFile, authority: &[u8; 32]) {
+        if !file.changed() {
+            return;
+        }
+        let bytes = match std::fs::read(file.path()) {
+            Ok(bytes) => bytes,
+            Err(error) if error.kind() == std::io::ErrorKind::NotFound => return,
+            Err(error) => {
+                tracing::warn!(path = %file.path().display(), %error, "revocation list not read: the router serves the one it had");
+                return;
+            }
+        };
+        let checked = wire::decode::<SignedRevocationList>(&bytes)
+            .map_err(|error| error.to_string())
+            .and_then(|signed| {
+                vtp_auth::revocation::verify_list(authority, &signed)
+                    .map_err(|error| error.to_string())
+            });
+        match checked {
+            Ok(list) => {
+                tracing::info!(
+                    list = list.sequence,
+                    revoked = list.revoked.len(),
+                    "router serves the authority's revocation list"
+                );
+                *self.0.write().unwrap_or_else(|poison| poison.into_inner()) = Some(bytes);
+            }
+            Err(error) => {
+                tracing::warn!(path = %file.path().display(), %error, "revocation list not served: the router serves the one it had")
+            }
+        }
+    }
+
+    fn current(&self) -> Option<Vec<u8>> {
+        self.0
+            .read()
+            .unwrap_or_else(|poison| poison.into_inner())
+            .clone()
+    }
+}
+
+/// Declares the revocation list's queryable on `session`: every query
+/// gets the list served now, or no reply before any key is withdrawn.
+async fn serve_list(
+    session: &zenoh::Session,
+    namespace: &Namespace,
+    served: &ServedList,
+) -> Result<zenoh::query::Queryable<()>, BusError> {
+    use zenoh::Wait;
+    let key = Keys::new(namespace.clone()).revocations();
+    let served = served.clone();
+    let reply_key = key.clone();
+    session
+        .declare_queryable(key)
+        .callback(move |query| {
+            if let Some(bytes) = served.current() {
+                // A few hundred bytes to a link: the callback may wait.
+                if let Err(error) = query.reply(&reply_key, bytes).wait() {
+                    tracing::debug!(%error, "revocation list reply not sent");
+                }
+            }
+        })
+        .await
+        .map_err(|error| BusError::Declare(error.to_string()))
 }
 
 /// A session with `roster`'s access control, tried until it binds or the

@@ -142,8 +142,11 @@ pub fn run(command: &PkiCommand) -> Result<()> {
             );
             if replacing {
                 eprintln!(
-                    "{}'s previous key is revoked: copy {} into every registry's and trainer's --identity directory",
+                    "{}'s previous key is revoked: a `vtp router` reading {} serves the new list, and every registry, trainer and cell linked to it refuses the old key within {} s (no router of vtp's: copy {} into their --identity directories)",
                     entry.name,
+                    pki.display(),
+                    vtp_bus::router::ROSTER_POLL_INTERVAL.as_secs()
+                        + vtp_bus::revocations::POLL_INTERVAL.as_secs(),
                     pki.join(vtp_auth::revocation::REVOCATIONS_FILE).display()
                 );
             }
@@ -155,7 +158,7 @@ pub fn run(command: &PkiCommand) -> Result<()> {
             let list = pki.join(vtp_auth::revocation::REVOCATIONS_FILE);
             println!("{}", list.display());
             eprintln!(
-                "revoked {}'s key {}; off the roster, so a `vtp router` reading {} shuts its certificate out within {} s (a router elsewhere: copy roster.json to its --pki directory). Next: copy {} into every registry's and trainer's --identity directory (they re-read it within {} s)",
+                "revoked {}'s key {}; off the roster, so a `vtp router` reading {} shuts its certificate out within {} s, and serves the new list {}: every registry, trainer and cell linked to it refuses the key within {} s more (a router elsewhere: copy roster.json and the list to its --pki directory; no router of vtp's: copy the list into every registry's, trainer's and cell's --identity directory)",
                 revoked.name,
                 &hex(&revoked.public_key)[..16],
                 pki.display(),

@@ -371,61 +371,127 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
         // The deployment agent starts beside the uploader, not before it:
         // a cell that has yet to learn the registry's key records and
         // streams meanwhile.
-        let deployment = async {
-            let trust = match (&registry_key, &identity) {
-                (Some(key), _) => Some((*key, "pinned by --registry-key".to_string())),
-                (None, Some(identity)) => {
-                    match vtp_edge::deploy::registry_key::learn(
-                        &session,
-                        &bus.keys(),
+        // The cell's revocation list: its bundle's, then every newer one
+        // the fleet's router serves. A registry key on it is not trusted
+        // even while the cell runs.
+        let revocations = identity.as_ref().map(|identity| {
+            vtp_auth::Revocations::of_bundle(identity.dir(), &identity.authority_key())
+                .unwrap_or_else(|error| {
+                    tracing::warn!(
+                        "the cell's revocation list is not taken ({error}); going on without it"
+                    );
+                    vtp_auth::Revocations::default()
+                })
+        });
+        let watching_revocations = async {
+            match (&identity, &revocations) {
+                (Some(identity), Some(revocations)) => {
+                    vtp_bus::revocations::watch(
                         identity,
-                        &args.models,
-                        &shutdown,
+                        revocations.clone(),
+                        "edge",
+                        Some(vtp_bus::revocations::FleetSource {
+                            session: session.clone(),
+                            keys: bus.keys(),
+                        }),
+                        shutdown.clone(),
                     )
-                    .await?
-                    {
-                        Some((key, source)) => Some((key, source.to_string())),
-                        None => return Ok(()),
-                    }
+                    .await
                 }
-                (None, None) => None,
-            };
-            let Some((registry_key, source)) = trust else {
-                return Ok(());
-            };
-            let agent = DeployAgent::start(
-                DeployConfig {
-                    cell: cell.clone(),
-                    keys: bus.keys(),
-                    dir: args.models.clone(),
-                    registry_key,
-                    image: args.camera_size,
-                    precision: args.precision,
-                    identity: identity.clone(),
-                    fetch_patience: args.fetch_patience,
-                },
-                session.clone(),
-                shutdown.clone(),
-            )
-            .await?;
-            for warning in agent.warnings() {
-                eprintln!("warning: {warning}");
+                _ => shutdown.cancelled().await,
             }
-            let key = vtp_auth::hex(&registry_key);
-            match agent.slot().current() {
-                Some(model) => eprintln!(
-                    "edge {cell}: plays {} (activated {}), takes deployment orders signed by registry key {}... ({source})",
-                    model.version,
-                    model.activated_unix_ms,
-                    &key[..16]
-                ),
-                None => eprintln!(
-                    "edge {cell}: no model deployed yet, takes deployment orders signed by registry key {}... ({source})",
-                    &key[..16]
-                ),
+        };
+        let deployment = async {
+            loop {
+                let trust = match (&registry_key, &identity, &revocations) {
+                    (Some(key), _, _) => Some((*key, "pinned by --registry-key".to_string(), true)),
+                    (None, Some(identity), Some(revocations)) => {
+                        match vtp_edge::deploy::registry_key::learn(
+                            &session,
+                            &bus.keys(),
+                            identity,
+                            &args.models,
+                            revocations,
+                            &shutdown,
+                        )
+                        .await?
+                        {
+                            Some((key, source)) => Some((key, source.to_string(), false)),
+                            None => return Ok(()),
+                        }
+                    }
+                    _ => None,
+                };
+                let Some((registry_key, source, pinned)) = trust else {
+                    return Ok(());
+                };
+                let agent_shutdown = shutdown.child_token();
+                let agent = DeployAgent::start(
+                    DeployConfig {
+                        cell: cell.clone(),
+                        keys: bus.keys(),
+                        dir: args.models.clone(),
+                        registry_key,
+                        image: args.camera_size,
+                        precision: args.precision,
+                        identity: identity.clone(),
+                        fetch_patience: args.fetch_patience,
+                    },
+                    session.clone(),
+                    agent_shutdown.clone(),
+                )
+                .await?;
+                for warning in agent.warnings() {
+                    eprintln!("warning: {warning}");
+                }
+                let key = vtp_auth::hex(&registry_key);
+                match agent.slot().current() {
+                    Some(model) => eprintln!(
+                        "edge {cell}: plays {} (activated {}), takes deployment orders signed by registry key {}... ({source})",
+                        model.version,
+                        model.activated_unix_ms,
+                        &key[..16]
+                    ),
+                    None => eprintln!(
+                        "edge {cell}: no model deployed yet, takes deployment orders signed by registry key {}... ({source})",
+                        &key[..16]
+                    ),
+                }
+                let revoked = async {
+                    match &revocations {
+                        Some(revocations) => {
+                            vtp_edge::deploy::registry_key::revoked(revocations, &registry_key)
+                                .await
+                        }
+                        None => std::future::pending().await,
+                    }
+                };
+                let stopped = agent.stopped();
+                tokio::pin!(stopped);
+                let withdrawn = tokio::select! {
+                    stopped = &mut stopped => {
+                        stopped?;
+                        return anyhow::Ok(());
+                    }
+                    withdrawn = revoked => withdrawn,
+                };
+                agent_shutdown.cancel();
+                stopped.await?;
+                if pinned {
+                    tracing::error!(
+                        %cell,
+                        "the registry key pinned by --registry-key was revoked (held by {}): this cell takes no deployment orders until it is restarted with the registry's new key; recording goes on",
+                        withdrawn.name
+                    );
+                    shutdown.cancelled().await;
+                    return Ok(());
+                }
+                tracing::warn!(
+                    %cell,
+                    "the registry's key was revoked (held by {}): this cell takes no orders signed with it, and models it ordered are not played until the registry orders them with its new key; asking the registry for its new credential",
+                    withdrawn.name
+                );
             }
-            agent.stopped().await?;
-            anyhow::Ok(())
         };
         let uploading = async {
             uploader::run(
@@ -466,7 +532,10 @@ pub fn edge(args: &EdgeArgs) -> Result<()> {
         };
         // The watch ends at shutdown; the work may end before it (an
         // error), and then the watch is dropped.
-        let work = async { tokio::join!(deployment, uploading) };
+        let work = async {
+            let (deployed, uploaded, ()) = tokio::join!(deployment, uploading, watching_revocations);
+            (deployed, uploaded)
+        };
         tokio::pin!(work);
         let (deployed, uploaded) = tokio::select! {
             both = &mut work => both,

@@ -220,8 +220,8 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
     assert_eq!(shown["field_results"][0]["playbacks"], 1, "{shown}");
 
     // Ada's key is withdrawn: `vtp pki revoke` says where the list is and
-    // what to do with it; once it is in the registry's identity directory
-    // the running registry refuses her (it re-reads the list by itself).
+    // how it reaches the fleet; the running registry refuses her once its
+    // router serves the list.
     let pki = fleet.pki.to_str().unwrap();
     let revoked = vtp(&["pki", "revoke", "--pki", pki, "--name", "ada"]);
     assert!(revoked.status.success(), "{}", stderr(&revoked));
@@ -244,11 +244,21 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
         revoked.starts_with(" (revocation list 1)") && revoked.contains("ada"),
         "{listed}"
     );
-    std::fs::copy(
-        list.trim(),
-        Path::new(fleet.bundle("registry")).join("revocations.bin"),
-    )
-    .unwrap();
+    // Nothing is copied by hand: the router serves the new list, and the
+    // registry and the cell each take it and keep it in their identity
+    // directory (for a restart while the router is down).
+    let authority_list = std::fs::read(list.trim()).unwrap();
+    for member in ["registry", "cell-1"] {
+        let kept = Path::new(fleet.bundle(member)).join("revocations.bin");
+        let started = std::time::Instant::now();
+        while std::fs::read(&kept).ok().as_ref() != Some(&authority_list) {
+            assert!(
+                started.elapsed() < std::time::Duration::from_secs(60),
+                "{member} did not take the revocation list from the router within a minute"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(200));
+        }
+    }
     let register_as_ada = || {
         with(
             &[
@@ -263,25 +273,33 @@ fn a_registered_version_is_evaluated_played_and_rolled_out_on_a_secure_fleet() {
             &ada,
         )
     };
+    // Two layers shut her out, whichever is first: the registry's list
+    // ("ada's key was revoked"), or the running router, which re-read the
+    // roster and no longer routes her requests at all. While the router
+    // reopens with the new roster, a request can also find no link at all
+    // for a moment (seen in CI): that is no refusal yet, so ask again.
     let started = std::time::Instant::now();
-    let refusal = loop {
+    let mut last = String::new();
+    loop {
         let tried = register_as_ada();
         if !tried.status.success() {
-            break stderr(&tried);
+            last = stderr(&tried);
+            if last.contains("ada's key was revoked")
+                || last.contains("does not let this identity reach it")
+            {
+                break;
+            }
+            assert!(
+                last.contains("connected to no Zenoh router")
+                    || last.contains("the link to the fleet dropped"),
+                "not a refusal of a revoked key: {last}"
+            );
         }
         assert!(
             started.elapsed() < std::time::Duration::from_secs(60),
-            "the registry still takes ada's requests a minute after her key was revoked"
+            "the fleet still takes ada's requests a minute after her key was revoked (last: {last})"
         );
-    };
-    // Two layers shut her out, whichever is first: the registry's list
-    // ("ada's key was revoked"), or the running router, which re-read the
-    // roster and no longer routes her requests at all.
-    assert!(
-        refusal.contains("ada's key was revoked")
-            || refusal.contains("does not let this identity reach it"),
-        "{refusal}"
-    );
+    }
 
     for child in [edge, registry] {
         interrupt(child);

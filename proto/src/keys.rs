@@ -214,6 +214,13 @@ impl Keys {
         format!("{}/cell/*/report", self.namespace)
     }
 
+    /// The queryable the fleet's router serves the authority's newest
+    /// signed revocation list on: every service asks it, so a key revoked
+    /// with `vtp pki revoke` reaches them without a copy by hand.
+    pub fn revocations(&self) -> String {
+        format!("{}/revocations", self.namespace)
+    }
+
     /// The cell a per-cell key belongs to, if `key` is one of this
     /// namespace's per-cell keys.
     pub fn cell_of(&self, key: &str) -> Option<CellId> {
@@ -247,6 +254,7 @@ mod tests {
         assert_eq!(keys.orders(&cell()), "fleet/site-a/cell/cell-7/orders");
         assert_eq!(keys.all_reports(), "fleet/site-a/cell/*/report");
         assert_eq!(Keys::default().registry(), "vtp/registry");
+        assert_eq!(keys.revocations(), "fleet/site-a/revocations");
     }
 
     #[test]

@@ -223,6 +223,10 @@ impl RegistryService {
                 identity,
                 revocations.clone(),
                 "registry",
+                Some(vtp_bus::revocations::FleetSource {
+                    session: session.clone(),
+                    keys: config.keys.clone(),
+                }),
                 shutdown.clone(),
             )),
             _ => None,

@@ -355,7 +355,17 @@ async fn a_cell_learns_the_registrys_key_from_its_credential_and_keeps_it() {
     let identity = fleet.identity("cell-a");
     let cell_dir = tempfile::tempdir().unwrap();
     let never = CancellationToken::new();
-    let learn = || registry_key::learn(&cell, &keys, &identity, cell_dir.path(), &never);
+    let revocations = vtp_auth::Revocations::default();
+    let learn = || {
+        registry_key::learn(
+            &cell,
+            &keys,
+            &identity,
+            cell_dir.path(),
+            &revocations,
+            &never,
+        )
+    };
 
     // Asked of the registry, checked against the authority, and kept.
     let learnt = learn().await.unwrap();
@@ -392,7 +402,14 @@ async fn a_cell_learns_the_registrys_key_from_its_credential_and_keeps_it() {
     service.stopped().await.unwrap();
     std::fs::remove_file(&kept).unwrap();
     let shutdown = CancellationToken::new();
-    let waiting = registry_key::learn(&cell, &keys, &identity, cell_dir.path(), &shutdown);
+    let waiting = registry_key::learn(
+        &cell,
+        &keys,
+        &identity,
+        cell_dir.path(),
+        &revocations,
+        &shutdown,
+    );
     shutdown.cancel();
     assert_eq!(waiting.await.unwrap(), None);
 }

@@ -188,6 +188,10 @@ impl Trainer {
                         identity,
                         revocations.clone(),
                         "trainer",
+                        Some(vtp_bus::revocations::FleetSource {
+                            session: session.clone(),
+                            keys: config.keys.clone(),
+                        }),
                         shutdown.clone(),
                     );
                     tasks.spawn(async move {

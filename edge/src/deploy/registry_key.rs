@@ -56,24 +56,18 @@ impl std::fmt::Display for KeySource {
 }
 
 /// The registry's signing key for a cell holding `identity`, learnt as the
-/// module says. `None`: `shutdown` came first.
+/// module says; a key on the list `revocations` holds is neither learnt
+/// nor kept. `None`: `shutdown` came first.
 pub async fn learn(
     session: &Session,
     keys: &Keys,
     identity: &Arc<Identity>,
     dir: &Path,
+    revocations: &vtp_auth::Revocations,
     shutdown: &CancellationToken,
 ) -> Result<Option<([u8; PUBLIC_KEY_LEN], KeySource)>, DeployError> {
     let authority = identity.authority_key();
-    // The list in the cell's bundle, as it was at start: a registry key
-    // revoked on it is neither learnt nor kept.
-    let revocations =
-        vtp_auth::Revocations::of_bundle(identity.dir(), &authority).unwrap_or_else(|error| {
-            tracing::warn!(
-                "the cell's revocation list is not taken ({error}); going on without it"
-            );
-            vtp_auth::Revocations::default()
-        });
+    let revocations = revocations.clone();
     let path = dir.join(REGISTRY_CREDENTIAL_FILE);
     let kept = read_kept(&path, &authority, &revocations);
     let client = RegistryClient::new(session.clone(), keys.clone());
@@ -120,6 +114,23 @@ pub async fn learn(
             _ = tokio::time::sleep(pause) => {}
         }
         pause = (pause * 2).min(MAX_ASK_PAUSE);
+    }
+}
+
+/// The withdrawal of `key`, once the list `revocations` holds names it
+/// (looked at every [`vtp_bus::revocations::POLL_INTERVAL`], as often as
+/// the list itself is renewed): a running cell stops trusting a registry
+/// key the authority withdrew, as one starting would.
+pub async fn revoked(
+    revocations: &vtp_auth::Revocations,
+    key: &[u8; PUBLIC_KEY_LEN],
+) -> vtp_proto::auth::RevokedKey {
+    let mut ticks = tokio::time::interval(vtp_bus::revocations::POLL_INTERVAL);
+    loop {
+        ticks.tick().await;
+        if let Some(withdrawn) = revocations.lookup(key) {
+            return withdrawn;
+        }
     }
 }
 
