@@ -39,14 +39,16 @@ use vtp_trainer::bpm;
 use vtp_trainer::fit::{self, Demonstration, FitConfig};
 use vtp_trainer::synthetic;
 
-/// Issue targets, printed beside the measurements.
-const PCA_TARGET_S: f64 = 1.0;
+/// Issue targets, printed beside the measurements (the speed issue's:
+/// the playback step with every model feature of today, PCA at this
+/// machine's f32 limit).
+pub(crate) const PCA_TARGET_S: f64 = 0.65;
 const PCA_PEER_RATIO_TARGET: f64 = 3.0;
-const PCA_PEAK_TARGET_BYTES: u64 = 1_500_000_000;
-const FRAME_MEDIAN_TARGET_MS: f64 = 0.4;
-const FRAME_P99_TARGET_MS: f64 = 1.0;
-const BPM_TARGET_S: f64 = 0.5;
-const RENDER_TARGET_MS: f64 = 5.0;
+pub(crate) const PCA_PEAK_TARGET_BYTES: u64 = 1_500_000_000;
+pub(crate) const FRAME_MEDIAN_TARGET_MS: f64 = 0.3;
+pub(crate) const FRAME_P99_TARGET_MS: f64 = 0.6;
+pub(crate) const BPM_TARGET_S: f64 = 0.5;
+pub(crate) const RENDER_TARGET_MS: f64 = 5.0;
 
 /// `vtp bench`: the policy math by default, or one service benchmark.
 #[derive(clap::Args)]
@@ -344,21 +346,30 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let frame_p99 = playback.int8.p99_ms;
     let mut targets = vec![
         (
-            "sim frame render <= 5 ms on one core",
+            format!("sim frame render <= {RENDER_TARGET_MS} ms on one core"),
             simulator.render_ms_median <= RENDER_TARGET_MS,
         ),
-        ("PCA fit <= 1.0 s", pca_fit_seconds <= PCA_TARGET_S),
         (
-            "PCA peak memory <= 1.5 GB",
+            format!("PCA fit <= {PCA_TARGET_S} s"),
+            pca_fit_seconds <= PCA_TARGET_S,
+        ),
+        (
+            format!(
+                "PCA peak memory <= {:.1} GB",
+                PCA_PEAK_TARGET_BYTES as f64 / 1e9
+            ),
             pca_peak <= PCA_PEAK_TARGET_BYTES,
         ),
         (
-            "frame median <= 0.4 ms",
+            format!("frame median <= {FRAME_MEDIAN_TARGET_MS} ms"),
             frame_median <= FRAME_MEDIAN_TARGET_MS,
         ),
-        ("frame p99 <= 1 ms", frame_p99 <= FRAME_P99_TARGET_MS),
         (
-            "BPM converged in <= 0.5 s",
+            format!("frame p99 <= {FRAME_P99_TARGET_MS} ms"),
+            frame_p99 <= FRAME_P99_TARGET_MS,
+        ),
+        (
+            format!("BPM converged in <= {BPM_TARGET_S} s"),
             bpm_seconds <= BPM_TARGET_S
                 && model.training.stop_reason == vtp_proto::StopReason::Converged,
         ),
@@ -368,7 +379,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             let ratios = peer.ratios(pca_fit_seconds, frame_median, bpm_seconds);
             if let Some(Some(ratio)) = ratios.get("pca_speedup_vs_numpy_gram") {
                 targets.push((
-                    "PCA >= 3x faster than numpy Gram peer",
+                    format!("PCA >= {PCA_PEER_RATIO_TARGET}x faster than numpy Gram peer"),
                     *ratio >= PCA_PEER_RATIO_TARGET,
                 ));
             }
@@ -382,15 +393,19 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     };
     if let Some(timing) = &loop_timing {
         targets.push((
-            "loop period error p99 <= 1 ms",
+            "loop period error p99 <= 1 ms".to_owned(),
             timing.loop_period_error_ms_p99 <= 1.0,
         ));
         targets.push((
-            "zero missed controller cycles",
+            "zero missed controller cycles".to_owned(),
             timing.missed_controller_cycles == 0,
         ));
         targets.push((
-            "e-stop latency <= one cycle",
+            "worst controller cycle lateness under half a cycle".to_owned(),
+            timing.max_cycle_lateness_ms < timing.controller_cycle_ms / 2.0,
+        ));
+        targets.push((
+            "e-stop latency <= one cycle".to_owned(),
             timing.estop_latency_ms_max <= timing.controller_cycle_ms,
         ));
     }
@@ -446,10 +461,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         peer: peer_figures,
         ratios,
         edge_loop: loop_timing,
-        targets: targets
-            .into_iter()
-            .map(|(name, met)| (name.to_owned(), met))
-            .collect::<BTreeMap<_, _>>(),
+        targets: targets.into_iter().collect::<BTreeMap<_, _>>(),
     };
     if args.json {
         println!("{}", serde_json::to_string(&report)?);

@@ -77,7 +77,8 @@ impl Policy {
         let residual = model
             .goal_residual
             .as_ref()
-            .map(|goal| ResidualMeter::new(&model.pca, goal));
+            .map(|goal| ResidualMeter::new(&projector, &model.pca, goal))
+            .transpose()?;
         Ok(Policy::ready(model, projector, network, novelty, residual))
     }
 
@@ -199,7 +200,8 @@ impl Policy {
                 Preprocessing::Normalize => &self.normalized[..],
                 Preprocessing::None => frame,
             };
-            let residual = meter.residual(view);
+            let [first, second] = &self.partials;
+            let residual = meter.residual(view, &[first, second]);
             termination.residual = Some(residual);
             termination.terminated = residual < meter.threshold();
         }

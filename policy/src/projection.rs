@@ -105,7 +105,7 @@ pub struct Projector {
 }
 
 /// Per-thread partial sums of one projection.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct Partial {
     integer: Vec<i64>,
     float: Vec<f64>,
@@ -117,6 +117,11 @@ impl Partial {
         self.integer.iter_mut().for_each(|sum| *sum = 0);
         self.float.iter_mut().for_each(|sum| *sum = 0.0);
     }
+
+    /// Whether these sums are sized for `components` rows.
+    pub fn fits(&self, components: usize) -> bool {
+        self.integer.len() == components && self.float.len() == components
+    }
 }
 
 impl Projector {
@@ -126,24 +131,42 @@ impl Projector {
         image: ImageSize,
         precision: ComponentPrecision,
     ) -> Result<Projector, ProjectionError> {
+        Projector::of_rows(
+            &basis.components,
+            &basis.mean,
+            basis.component_count as usize,
+            image,
+            precision,
+        )
+    }
+
+    /// [`new`](Self::new) from the basis's parts: `n` rows of `components`
+    /// (row-major) and the `mean`, what a trainer holds before it has a
+    /// model.
+    pub fn of_rows(
+        components: &[f32],
+        mean: &[f32],
+        n: usize,
+        image: ImageSize,
+        precision: ComponentPrecision,
+    ) -> Result<Projector, ProjectionError> {
         let pixels = image.pixels();
-        let n = basis.component_count as usize;
-        if basis.mean.len() != pixels || basis.components.len() != n * pixels || n == 0 {
+        if mean.len() != pixels || components.len() != n * pixels || n == 0 {
             return Err(ProjectionError::BasisMismatch {
                 image,
-                mean: basis.mean.len(),
-                components: basis.components.len(),
+                mean: mean.len(),
+                components: components.len(),
                 n,
             });
         }
         let chunks = pixels.div_ceil(CHUNK);
-        let rows = |k: usize| &basis.components[k * pixels..(k + 1) * pixels];
+        let rows = |k: usize| &components[k * pixels..(k + 1) * pixels];
         let (storage, mean_dot) = match precision {
             ComponentPrecision::F32 => {
-                let mean_dot = (0..n).map(|k| dot_f64(rows(k), &basis.mean)).collect();
+                let mean_dot = (0..n).map(|k| dot_f64(rows(k), mean)).collect();
                 (
                     Storage::F32 {
-                        rows: basis.components.clone(),
+                        rows: components.to_vec(),
                     },
                     mean_dot,
                 )
@@ -162,7 +185,7 @@ impl Projector {
                         (0..group_rows)
                             .map(|row_in_group| {
                                 let row = rows(group_start + row_in_group);
-                                quantize_row(row, &basis.mean, row_in_group, group_rows, block)
+                                quantize_row(row, mean, row_in_group, group_rows, block)
                             })
                             .collect()
                     })
@@ -176,7 +199,7 @@ impl Projector {
             components: n,
             chunks,
             storage: std::sync::Arc::new(storage),
-            mean: std::sync::Arc::new(basis.mean.clone()),
+            mean: std::sync::Arc::new(mean.to_vec()),
             mean_dot,
         })
     }
@@ -288,6 +311,81 @@ impl Projector {
         }
     }
 
+    /// The mean frame the scores are taken from.
+    pub fn mean(&self) -> &[f32] {
+        &self.mean
+    }
+
+    /// For int8 storage, each row's exact integer sum with the frame less
+    /// its dot with the mean, `t_k = q_k . x - q_k . mean` (the score
+    /// before its scale), into `centred`; `false` (and `centred` left
+    /// alone) for f32 storage. What the goal residual is measured from:
+    /// exact, so a trainer and a cell get the same bits.
+    pub fn centred_sums(&self, partials: &[&Partial], centred: &mut [f64]) -> bool {
+        let Storage::Int8 { .. } = &*self.storage else {
+            return false;
+        };
+        assert_eq!(centred.len(), self.components, "centred sums length");
+        for (k, value) in centred.iter_mut().enumerate() {
+            let sum: i64 = partials.iter().map(|partial| partial.integer[k]).sum();
+            *value = sum as f64 - self.mean_dot[k];
+        }
+        true
+    }
+
+    /// For int8 storage, the quantized rows' Gram matrix `q_j . q_k`:
+    /// exact integers (as f64), N x N row-major, the lower triangle
+    /// (diagonal included) filled and the upper left zero. `None` for f32
+    /// storage. Tile by tile of [`GRAM_TILE_CHUNKS`] chunks: every row's
+    /// tile widened to i16 (N x 2 KB, in the second-level cache), then
+    /// every pair's dot in i32 lanes; two threads take half the tiles
+    /// each. A cell pays this at each model's health check.
+    pub fn quantized_gram(&self) -> Option<Vec<f64>> {
+        let Storage::Int8 { quantized, .. } = &*self.storage else {
+            return None;
+        };
+        let n = self.components;
+        let tile_pixels = GRAM_TILE_CHUNKS * CHUNK;
+        let part = |chunk_range: std::ops::Range<usize>| {
+            let mut gram = vec![0i64; n * n];
+            let mut tile = vec![0i16; n * tile_pixels];
+            let mut first = chunk_range.start;
+            while first < chunk_range.end {
+                let last = (first + GRAM_TILE_CHUNKS).min(chunk_range.end);
+                let width = (last - first) * CHUNK;
+                for (k, row_tile) in tile.chunks_exact_mut(tile_pixels).enumerate() {
+                    let (group_start, group_rows) = group_of(k, n);
+                    for (chunk, widened) in (first..last).zip(row_tile.chunks_exact_mut(CHUNK)) {
+                        let start = group_start * self.chunks * CHUNK
+                            + (chunk * group_rows + (k - group_start)) * CHUNK;
+                        for (wide, &narrow) in
+                            widened.iter_mut().zip(&quantized[start..start + CHUNK])
+                        {
+                            *wide = i16::from(narrow);
+                        }
+                    }
+                }
+                for j in 0..n {
+                    let row_j = &tile[j * tile_pixels..j * tile_pixels + width];
+                    for k in 0..=j {
+                        let row_k = &tile[k * tile_pixels..k * tile_pixels + width];
+                        gram[j * n + k] += i64::from(dot_i16(row_j, row_k));
+                    }
+                }
+                first = last;
+            }
+            gram
+        };
+        let half = self.chunks / 2;
+        let (head, tail) = rayon::join(|| part(0..half), || part(half..self.chunks));
+        Some(
+            head.iter()
+                .zip(&tail)
+                .map(|(h, t)| (h + t) as f64)
+                .collect(),
+        )
+    }
+
     /// Factor scores of a frame, on two threads for large frames.
     pub fn project(&self, frame: &[u8], scores: &mut [f32]) -> Result<(), ProjectionError> {
         self.check(frame)?;
@@ -386,6 +484,18 @@ fn round_half_away(x: f32) -> i32 {
 fn group_of(k: usize, n: usize) -> (usize, usize) {
     let start = k / GROUP_ROWS * GROUP_ROWS;
     (start, GROUP_ROWS.min(n - start))
+}
+
+/// Chunks per tile of [`Projector::quantized_gram`]: 1024 pixels, so a
+/// pair's dot is at most 1024 * 127^2, well inside i32.
+const GRAM_TILE_CHUNKS: usize = 16;
+
+/// Two widened row tiles dotted (`vpmaddwd` once vectorized).
+fn dot_i16(a: &[i16], b: &[i16]) -> i32 {
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| i32::from(x) * i32::from(y))
+        .sum()
 }
 
 fn dot_f64(a: &[f32], b: &[f32]) -> f64 {

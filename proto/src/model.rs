@@ -85,7 +85,8 @@ pub struct Model {
 }
 
 /// The part of a view the components leave unexplained (RMS over the
-/// pixels, gray levels: `sqrt((|x - mean|^2 - |FS|^2) / D)`), at the goal.
+/// pixels, gray levels: what least squares on the component rows, as a
+/// cell's int8 projection rounds them, leaves of `x - mean`), at the goal.
 /// Eq. 2 compares factor scores only, and near the goal the hand and arm
 /// dominate them: a part at the goal turned 13 deg is as near the goal's
 /// scores (dE_S about 200) as a hand 1 mm off (T_S about 280), because a

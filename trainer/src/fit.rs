@@ -156,6 +156,8 @@ pub enum FitError {
     Bpm(#[from] BpmError),
     #[error("lighting: {0}")]
     Lighting(#[from] LightingError),
+    #[error("goal residual: {0}")]
+    GoalResidual(#[from] vtp_policy::projection::ProjectionError),
     #[error("novelty reference: {0}")]
     Novelty(#[from] NoveltyError),
     #[error("recording the health-check probes: {0}")]
@@ -305,7 +307,13 @@ pub fn fit_model_reusing(
     // then what a cell computes from the decoded model.
     vtp_proto::model::components::round_to_stored(&mut fit.components);
     lap();
-    let goal_residual = goal_residual(demonstrations, &rows[..captured], &fit, &config.calibration);
+    let goal_residual = goal_residual(
+        demonstrations,
+        &rows[..captured],
+        &fit,
+        image,
+        &config.calibration,
+    )?;
     stages.goal_residual_s = lap();
     drop(rows);
     drop(images);
@@ -601,8 +609,9 @@ fn goal_residual(
     demonstrations: &[Demonstration<'_>],
     images: &[&[u8]],
     fit: &pca::PcaFit,
+    image: ImageSize,
     settings: &CalibrationSettings,
-) -> GoalResidual {
+) -> Result<GoalResidual, FitError> {
     use rayon::prelude::*;
     let mut held: Vec<&[u8]> = Vec::new();
     let mut first = 0;
@@ -621,15 +630,20 @@ fn goal_residual(
         }
         first += demo.frames.len();
     }
-    let basis = vtp_policy::residual::ResidualBasis::new(&fit.components, &fit.mean);
+    let basis = vtp_policy::residual::ResidualBasis::new(
+        &fit.components,
+        &fit.mean,
+        fit.components_count,
+        image,
+    )?;
     let floor = held
         .par_iter()
         .map(|view| basis.residual(view))
         .reduce(|| 0.0, f32::max);
-    GoalResidual {
+    Ok(GoalResidual {
         floor,
         threshold: settings.residual_factor * floor.max(ROUNDING_RESIDUAL),
-    }
+    })
 }
 
 /// The health-check probes' inputs: the first, middle and last captured

@@ -165,7 +165,7 @@ impl BenchReport {
             "{:<44} {:>10.3} s {:>10} s",
             format!("PCA fit, N = {}", self.components),
             self.pca_fit_seconds,
-            "<= 1.0"
+            format!("<= {:.2}", super::PCA_TARGET_S)
         );
         println!(
             "{:<44} {:>10.3} s",
@@ -179,15 +179,19 @@ impl BenchReport {
             "{:<44} {:>9.0} MB {:>9} MB",
             "PCA peak RSS (frames included)",
             self.pca_peak_rss_bytes as f64 / 1e6,
-            "<= 1500"
+            format!("<= {:.0}", super::PCA_PEAK_TARGET_BYTES as f64 / 1e6)
         );
         println!(
             "{:<44} {:>9.3} ms {:>9} ms",
-            "playback step, median (int8)", self.frame_compute_ms_median, "<= 0.4"
+            "playback step, median (int8)",
+            self.frame_compute_ms_median,
+            format!("<= {:.1}", super::FRAME_MEDIAN_TARGET_MS)
         );
         println!(
             "{:<44} {:>9.3} ms {:>9} ms",
-            "playback step, p99 (int8)", self.frame_compute_ms_p99, "<= 1.0"
+            "playback step, p99 (int8)",
+            self.frame_compute_ms_p99,
+            format!("<= {:.1}", super::FRAME_P99_TARGET_MS)
         );
         println!(
             "{:<44} {:>9.3} ms",
@@ -213,7 +217,7 @@ impl BenchReport {
             "{:<44} {:>10.3} s {:>10} s",
             format!("BPM, {} epochs ({})", self.bpm_epochs, self.bpm_stop_reason),
             self.bpm_seconds,
-            "<= 0.5"
+            format!("<= {:.1}", super::BPM_TARGET_S)
         );
         println!(
             "{:<44} {:>12.2e}",
@@ -221,7 +225,9 @@ impl BenchReport {
         );
         println!(
             "{:<44} {:>9.3} ms {:>9} ms",
-            "sim camera frame, median (1 thread)", self.sim_render_ms_median, "<= 5.0"
+            "sim camera frame, median (1 thread)",
+            self.sim_render_ms_median,
+            format!("<= {:.1}", super::RENDER_TARGET_MS)
         );
         println!(
             "{:<44} {:>9.3} ms",
