@@ -163,3 +163,54 @@ fn read_kept(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vtp_proto::auth::{RevocationList, RevokedKey};
+
+    fn withdrawn(key: [u8; PUBLIC_KEY_LEN], name: &str) -> RevokedKey {
+        RevokedKey {
+            public_key: key,
+            name: name.parse().unwrap(),
+            revoked_unix_ms: 1,
+        }
+    }
+
+    #[tokio::test]
+    async fn a_trusted_registry_key_is_given_up_once_a_newer_list_names_it() {
+        let revocations = vtp_auth::Revocations::default();
+        let registry_key = [7u8; PUBLIC_KEY_LEN];
+        let cell_key = withdrawn([9u8; PUBLIC_KEY_LEN], "cell-9");
+        revocations
+            .take(RevocationList {
+                sequence: 1,
+                issued_unix_ms: 1,
+                revoked: vec![cell_key.clone()],
+            })
+            .unwrap();
+        let watch = tokio::spawn({
+            let revocations = revocations.clone();
+            async move { revoked(&revocations, &registry_key).await }
+        });
+        // Another key on the list is no reason to give this one up: the
+        // watch has looked (its first look is at once) and goes on.
+        tokio::task::yield_now().await;
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        assert!(!watch.is_finished(), "gave up a key the list does not name");
+
+        revocations
+            .take(RevocationList {
+                sequence: 2,
+                issued_unix_ms: 2,
+                revoked: vec![cell_key, withdrawn(registry_key, "registry")],
+            })
+            .unwrap();
+        let given_up = tokio::time::timeout(vtp_bus::revocations::POLL_INTERVAL * 3, watch)
+            .await
+            .expect("the withdrawal is seen within a poll interval")
+            .unwrap();
+        assert_eq!(given_up.name.to_string(), "registry");
+        assert_eq!(given_up.public_key, registry_key);
+    }
+}
