@@ -248,6 +248,13 @@ impl BenchReport {
                 "missed controller cycles", timing.missed_controller_cycles, "0"
             );
             println!(
+                "{:<44} {:>9.3} ms {:>8} {:.1} ms",
+                "worst controller cycle lateness",
+                timing.max_cycle_lateness_ms,
+                "<",
+                timing.controller_cycle_ms / 2.0
+            );
+            println!(
                 "{:<44} {:>9.3} ms {:>9.1} ms",
                 "e-stop latency, worst of 20",
                 timing.estop_latency_ms_max,
