@@ -2,7 +2,8 @@
 //!
 //! Both are per-pixel maps of a u8 gray level to a u8 gray level, so both
 //! are 256-entry look-up tables: building one costs 256 `powf`, applying it
-//! is one table read per pixel (a byte-permute on AVX-512 VBMI).
+//! is one table read per pixel (a byte-permute on AVX-512 VBMI, byte
+//! shuffles of the table's 16 rows on AVX2).
 //!
 //! Gray levels are u8 on both sides: eq. 5 and 6 work on I in [0, 1];
 //! we read I = v / 255 and write round(255 * I').
@@ -139,6 +140,12 @@ impl GrayLut {
             unsafe { apply_vbmi(&self.0, src, dst) };
             return;
         }
+        #[cfg(target_arch = "x86_64")]
+        if crate::cpu::has_avx2_fma() {
+            // SAFETY: AVX2 was detected (with FMA, which this leaves unused).
+            unsafe { apply_avx2(&self.0, src, dst) };
+            return;
+        }
         apply_portable(&self.0, src, dst);
     }
 
@@ -202,6 +209,41 @@ unsafe fn apply_vbmi(table: &[u8; 256], src: &[u8], dst: &mut [u8]) {
             let mapped = _mm512_mask_blend_epi8(upper_half, low, high);
             _mm512_storeu_si512(dst.as_mut_ptr().add(offset).cast(), mapped);
             offset += 64;
+        }
+        apply_portable(table, &src[full..], &mut dst[full..]);
+    }
+}
+
+/// The table without VBMI: a byte shuffle reads 16 entries, so each of the
+/// 16 rows of the table (one high nibble) is shuffled by the low nibbles
+/// and kept where the high nibble is that row's. About twice as fast as a
+/// table read per pixel, which is bound by loads (the playback step
+/// applies it to every frame of a normalized model).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn apply_avx2(table: &[u8; 256], src: &[u8], dst: &mut [u8]) {
+    use std::arch::x86_64::*;
+    // SAFETY (whole body): every load and store stays inside `table`,
+    // `src[..full]` and `dst[..full]`, 32 bytes at a time.
+    unsafe {
+        let rows: [__m256i; 16] = std::array::from_fn(|high| {
+            _mm256_broadcastsi128_si256(_mm_loadu_si128(table.as_ptr().add(16 * high).cast()))
+        });
+        let nibble = _mm256_set1_epi8(0x0f);
+        let full = src.len() / 32 * 32;
+        let mut offset = 0;
+        while offset < full {
+            let levels = _mm256_loadu_si256(src.as_ptr().add(offset).cast());
+            let low = _mm256_and_si256(levels, nibble);
+            let high = _mm256_and_si256(_mm256_srli_epi16::<4>(levels), nibble);
+            let mut mapped = _mm256_setzero_si256();
+            for (row_index, row) in rows.iter().enumerate() {
+                let here = _mm256_cmpeq_epi8(high, _mm256_set1_epi8(row_index as i8));
+                let looked_up = _mm256_shuffle_epi8(*row, low);
+                mapped = _mm256_or_si256(mapped, _mm256_and_si256(here, looked_up));
+            }
+            _mm256_storeu_si256(dst.as_mut_ptr().add(offset).cast(), mapped);
+            offset += 32;
         }
         apply_portable(table, &src[full..], &mut dst[full..]);
     }
@@ -326,12 +368,24 @@ mod tests {
 
     #[test]
     fn simd_and_portable_application_agree() {
-        let lut = GrayLut::gamma(0.7).unwrap();
-        for len in [0, 1, 63, 64, 65, 640 * 480 + 13] {
-            let frame = random_frame(len as u64, len, 0, 255);
-            let mut portable = vec![0; len];
-            apply_portable(&lut.0, &frame, &mut portable);
-            assert_eq!(lut.applied(&frame), portable, "length {len}");
+        // A gamma table and a table of random entries (every row and
+        // column of it different), every length around the vector widths.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let scrambled = GrayLut(std::array::from_fn(|_| rng.random::<u8>()));
+        for lut in [GrayLut::gamma(0.7).unwrap(), scrambled] {
+            for len in [0, 1, 31, 32, 33, 63, 64, 65, 640 * 480 + 13] {
+                let frame = random_frame(len as u64, len, 0, 255);
+                let mut portable = vec![0; len];
+                apply_portable(&lut.0, &frame, &mut portable);
+                assert_eq!(lut.applied(&frame), portable, "length {len}");
+                #[cfg(target_arch = "x86_64")]
+                if crate::cpu::has_avx2_fma() {
+                    let mut avx2 = vec![0; len];
+                    // SAFETY: AVX2 was detected.
+                    unsafe { apply_avx2(&lut.0, &frame, &mut avx2) };
+                    assert_eq!(avx2, portable, "AVX2, length {len}");
+                }
+            }
         }
     }
 }
