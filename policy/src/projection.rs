@@ -429,7 +429,11 @@ impl Projector {
 ///
 /// Written chunk by chunk so that the compiler vectorizes it: one pixel at
 /// a time, with the block index worked out per pixel and one chain of f64
-/// additions, it was the largest cost of a cell's health check.
+/// additions, it was the largest cost of a cell's health check. Compiled
+/// for AVX2 where there is one (baseline x86-64 gives it four lanes and
+/// shuffles to convert; it was still the largest cost of a rollout's
+/// health checks): the same IEEE operations in the same order, so the
+/// same bits either way.
 fn quantize_row(
     row: &[f32],
     mean: &[f32],
@@ -437,19 +441,57 @@ fn quantize_row(
     group_rows: usize,
     block: &mut [i8],
 ) -> (f32, f64) {
+    #[cfg(target_arch = "x86_64")]
+    if cpu::has_avx2_fma() {
+        // SAFETY: AVX2 was detected (FMA too; nothing here fuses).
+        return unsafe { quantize_row_avx2(row, mean, row_in_group, group_rows, block) };
+    }
+    quantize_row_body(row, mean, row_in_group, group_rows, block)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn quantize_row_avx2(
+    row: &[f32],
+    mean: &[f32],
+    row_in_group: usize,
+    group_rows: usize,
+    block: &mut [i8],
+) -> (f32, f64) {
+    quantize_row_body(row, mean, row_in_group, group_rows, block)
+}
+
+#[inline(always)]
+fn quantize_row_body(
+    row: &[f32],
+    mean: &[f32],
+    row_in_group: usize,
+    group_rows: usize,
+    block: &mut [i8],
+) -> (f32, f64) {
+    // Whole groups of lanes first and the rest after: a partial group in
+    // the loop made the compiler keep the lanes in memory (masked stores
+    // and reloads every step, most of the cost).
+    let magnitude_max = |max: f32, value: f32| {
+        // Not f32::max: its NaN rule keeps this from vectorizing (a NaN
+        // weight is refused when the model decodes).
+        let magnitude = value.abs();
+        if magnitude > max { magnitude } else { max }
+    };
     let mut maxima = [0f32; DOT_LANES];
-    for values in row.chunks(DOT_LANES) {
-        for (max, value) in maxima.iter_mut().zip(values) {
-            // Not f32::max: its NaN rule keeps this from vectorizing (a
-            // NaN weight is refused when the model decodes).
-            let magnitude = value.abs();
-            *max = if magnitude > *max { magnitude } else { *max };
+    let mut whole = row.chunks_exact(DOT_LANES);
+    for values in &mut whole {
+        for (max, &value) in maxima.iter_mut().zip(values) {
+            *max = magnitude_max(*max, value);
         }
     }
-    let largest = maxima.iter().fold(0f32, |max, &value| max.max(value));
+    let largest = whole.remainder().iter().fold(
+        maxima.iter().fold(0f32, |max, &value| max.max(value)),
+        |max, &value| magnitude_max(max, value),
+    );
     let scale = if largest > 0.0 { largest / 127.0 } else { 1.0 };
     // Independent running sums, so each addition need not wait for the
-    // one before.
+    // one before: pixel i adds to lane i % DOT_LANES, in pixel order.
     let mut sums = [0f64; DOT_LANES];
     for (chunk, (values, means)) in row.chunks(CHUNK).zip(mean.chunks(CHUNK)).enumerate() {
         let start = (chunk * group_rows + row_in_group) * CHUNK;
@@ -457,10 +499,15 @@ fn quantize_row(
         for (q, &value) in out.iter_mut().zip(values) {
             *q = round_half_away(value / scale).clamp(-127, 127) as i8;
         }
-        for (qs, ms) in out.chunks(DOT_LANES).zip(means.chunks(DOT_LANES)) {
-            for ((sum, &q), &m) in sums.iter_mut().zip(qs).zip(ms) {
-                *sum += q as f64 * m as f64;
+        let mut qs = out.chunks_exact(DOT_LANES);
+        let mut ms = means.chunks_exact(DOT_LANES);
+        for (q, m) in (&mut qs).zip(&mut ms) {
+            for lane in 0..DOT_LANES {
+                sums[lane] += q[lane] as f64 * m[lane] as f64;
             }
+        }
+        for ((sum, &q), &m) in sums.iter_mut().zip(qs.remainder()).zip(ms.remainder()) {
+            *sum += q as f64 * m as f64;
         }
     }
     (scale, sums.iter().sum())

@@ -190,3 +190,26 @@ fn quantization_rounds_like_round() {
         x += 0.003_906_25 * 1.37;
     }
 }
+
+#[test]
+fn quantization_gives_the_same_bits_with_and_without_avx2() {
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let pixels = 3 * CHUNK + 17;
+    // Values on and beside the half-way points of the quantization steps
+    // too (the largest is 127 steps of 1).
+    let row: Vec<f32> = (0..pixels)
+        .map(|i| match i % 4 {
+            0 => (i % 255) as f32 / 2.0 - 63.5,
+            1 => 127.0,
+            _ => rng.random_range(-127.0..127.0),
+        })
+        .collect();
+    let mean: Vec<f32> = (0..pixels).map(|_| rng.random_range(0.0..255.0)).collect();
+    let padded = pixels.div_ceil(CHUNK) * CHUNK;
+    let (mut dispatched, mut baseline) = (vec![0i8; padded * 2], vec![0i8; padded * 2]);
+    let fast = quantize_row(&row, &mean, 1, 2, &mut dispatched);
+    let portable = quantize_row_body(&row, &mean, 1, 2, &mut baseline);
+    assert_eq!(fast.0.to_bits(), portable.0.to_bits());
+    assert_eq!(fast.1.to_bits(), portable.1.to_bits());
+    assert_eq!(dispatched, baseline);
+}
