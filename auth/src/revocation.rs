@@ -55,6 +55,15 @@ pub fn read_list(
     path: &Path,
     authority: &[u8; PUBLIC_KEY_LEN],
 ) -> Result<Option<RevocationList>, RevocationError> {
+    Ok(read_signed_list(path, authority)?.map(|(_, list)| list))
+}
+
+/// [`read_list`], with the file's bytes (the signed list as written, what
+/// a router hands on).
+pub fn read_signed_list(
+    path: &Path,
+    authority: &[u8; PUBLIC_KEY_LEN],
+) -> Result<Option<(Vec<u8>, RevocationList)>, RevocationError> {
     let bytes = match std::fs::read(path) {
         Ok(bytes) => bytes,
         Err(error) if error.kind() == std::io::ErrorKind::NotFound => return Ok(None),
@@ -66,7 +75,8 @@ pub fn read_list(
         }
     };
     let signed: SignedRevocationList = wire::decode(&bytes).map_err(RevocationError::Malformed)?;
-    verify_list(authority, &signed).map(Some)
+    let list = verify_list(authority, &signed)?;
+    Ok(Some((bytes, list)))
 }
 
 /// The withdrawn keys a service holds now. Cheap to clone: every clone

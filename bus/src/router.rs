@@ -31,9 +31,7 @@ use tokio_util::sync::CancellationToken;
 use vtp_auth::authority::ROSTER_FILE;
 use vtp_auth::revocation::REVOCATIONS_FILE;
 use vtp_auth::{Identity, PkiError, RosterEntry};
-use vtp_proto::auth::SignedRevocationList;
 use vtp_proto::keys::{Keys, Namespace};
-use vtp_proto::wire;
 
 /// How often the roster file is looked at (a `stat`; read only when it
 /// changed): a revoked certificate is shut out this soon after the
@@ -269,22 +267,8 @@ impl ServedList {
         if !file.changed() {
             return;
         }
-        let bytes = match std::fs::read(file.path()) {
-            Ok(bytes) => bytes,
-            Err(error) if error.kind() == std::io::ErrorKind::NotFound => return,
-            Err(error) => {
-                tracing::warn!(path = %file.path().display(), %error, "revocation list not read: the router serves the one it had");
-                return;
-            }
-        };
-        let checked = wire::decode::<SignedRevocationList>(&bytes)
-            .map_err(|error| error.to_string())
-            .and_then(|signed| {
-                vtp_auth::revocation::verify_list(authority, &signed)
-                    .map_err(|error| error.to_string())
-            });
-        match checked {
-            Ok(list) => {
+        match vtp_auth::revocation::read_signed_list(file.path(), authority) {
+            Ok(Some((bytes, list))) => {
                 tracing::info!(
                     list = list.sequence,
                     revoked = list.revoked.len(),
@@ -292,6 +276,7 @@ impl ServedList {
                 );
                 *self.0.write().unwrap_or_else(|poison| poison.into_inner()) = Some(bytes);
             }
+            Ok(None) => {}
             Err(error) => {
                 tracing::warn!(path = %file.path().display(), %error, "revocation list not served: the router serves the one it had")
             }
@@ -361,4 +346,58 @@ fn read_roster(dir: &Path) -> Result<Vec<RosterEntry>, RouterError> {
         dir: dir.to_owned(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vtp_auth::Authority;
+    use vtp_proto::auth::Role;
+
+    #[test]
+    fn the_router_serves_only_the_authoritys_list_and_keeps_it_through_a_bad_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let authority = Authority::init(dir.path()).unwrap();
+        let key = authority.public_key();
+        let list_path = dir.path().join(REVOCATIONS_FILE);
+        let mut file = vtp_files::WatchedFile::new(list_path.clone());
+        let served = ServedList::default();
+
+        // No key withdrawn yet: nothing to serve.
+        served.refresh(&mut file, &key);
+        assert_eq!(served.current(), None);
+
+        // A withdrawal: the file as the authority wrote it is served.
+        let name = "cell-3".parse().unwrap();
+        let bundle = dir.path().join("cell-3");
+        authority
+            .issue(&name, Role::Cell, &[], 30, false, &bundle)
+            .unwrap();
+        authority.revoke(&name).unwrap();
+        served.refresh(&mut file, &key);
+        let written = std::fs::read(&list_path).unwrap();
+        assert_eq!(served.current(), Some(written.clone()));
+
+        // A corrupt file, then one from another authority: neither is
+        // served, and the authority's list stays.
+        std::fs::write(&list_path, b"not a list, and longer than the list").unwrap();
+        served.refresh(&mut file, &key);
+        assert_eq!(served.current(), Some(written.clone()));
+        let other = tempfile::tempdir().unwrap();
+        let stranger = Authority::init(other.path()).unwrap();
+        stranger
+            .issue(
+                &name,
+                Role::Cell,
+                &[],
+                30,
+                false,
+                &other.path().join("cell-3"),
+            )
+            .unwrap();
+        stranger.revoke(&name).unwrap();
+        std::fs::copy(other.path().join(REVOCATIONS_FILE), &list_path).unwrap();
+        served.refresh(&mut file, &key);
+        assert_eq!(served.current(), Some(written));
+    }
 }

@@ -389,20 +389,29 @@ impl Projector {
     /// Factor scores of a frame, on two threads for large frames.
     pub fn project(&self, frame: &[u8], scores: &mut [f32]) -> Result<(), ProjectionError> {
         self.check(frame)?;
-        let split = self.split_chunk();
-        let (head, tail) = frame.split_at((split * CHUNK).min(frame.len()));
         let mut first = self.partial();
         let mut second = self.partial();
-        if tail.is_empty() {
-            self.accumulate(0, head, &mut first);
-        } else {
-            rayon::join(
-                || self.accumulate(0, head, &mut first),
-                || self.accumulate(split, tail, &mut second),
-            );
-        }
+        self.accumulate_frame(frame, &mut first, &mut second);
         self.finish(&[&first, &second], scores);
         Ok(())
+    }
+
+    /// A whole frame's sums (of this projector's size, not checked) into
+    /// `first` and `second`, cleared first: the two halves on two threads
+    /// for large frames, all in `first` otherwise.
+    pub fn accumulate_frame(&self, frame: &[u8], first: &mut Partial, second: &mut Partial) {
+        first.clear();
+        second.clear();
+        let split = self.split_chunk();
+        let (head, tail) = frame.split_at((split * CHUNK).min(frame.len()));
+        if tail.is_empty() {
+            self.accumulate(0, head, first);
+        } else {
+            rayon::join(
+                || self.accumulate(0, head, first),
+                || self.accumulate(split, tail, second),
+            );
+        }
     }
 
     /// Upper bound of `|FS_k(stored rows) - FS_k(exact rows)|` over k for

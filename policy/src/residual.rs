@@ -115,29 +115,14 @@ impl ResidualBasis {
             solved,
             partials,
         } = scratch;
-        let projected = match projected {
-            Some(projected) => {
-                self.projector.centred_sums(projected, centred);
-                true
+        match projected {
+            Some(projected) => self.projector.centred_sums(projected, centred),
+            None => {
+                let [first, second] = partials;
+                self.projector.accumulate_frame(frame, first, second);
+                self.projector.centred_sums(&[first, second], centred)
             }
-            None => false,
         };
-        if !projected {
-            let [first, second] = partials;
-            first.clear();
-            second.clear();
-            let split = self.projector.split_chunk();
-            let (head, tail) = frame.split_at((split * crate::projection::CHUNK).min(frame.len()));
-            if tail.is_empty() {
-                self.projector.accumulate(0, head, first);
-            } else {
-                rayon::join(
-                    || self.projector.accumulate(0, head, first),
-                    || self.projector.accumulate(split, tail, second),
-                );
-            }
-            self.projector.centred_sums(&[first, second], centred);
-        }
         let deviation = deviation_squared(frame, self.projector.mean());
         let explained = explained_squared(&self.gram_factor, centred, solved);
         ((deviation - explained).max(0.0) / pixels as f64).sqrt() as f32

@@ -67,15 +67,14 @@ pub async fn learn(
     shutdown: &CancellationToken,
 ) -> Result<Option<([u8; PUBLIC_KEY_LEN], KeySource)>, DeployError> {
     let authority = identity.authority_key();
-    let revocations = revocations.clone();
     let path = dir.join(REGISTRY_CREDENTIAL_FILE);
-    let kept = read_kept(&path, &authority, &revocations);
+    let kept = read_kept(&path, &authority, revocations);
     let client = RegistryClient::new(session.clone(), keys.clone());
     let mut pause = FIRST_ASK_PAUSE;
     let mut said_waiting = false;
     loop {
         match client
-            .verified_registry_credential(&authority, &revocations)
+            .verified_registry_credential(&authority, revocations)
             .await
         {
             Ok((issued, key)) => {
