@@ -235,10 +235,15 @@ fn micro_tile(rows: &[&[u8]; TILE], columns: &[&[u8]; TILE], vnni: bool) -> [[i3
 /// multiplied pairwise into i32 lanes (`vpmaddwd`). Exact and unshifted,
 /// like [`dot_portable`]: a lane takes 2 products of at most 255 * 255 per
 /// 16 bytes, at most 33e6 over DEPTH bytes.
+///
+/// Two passes of 2 rows x 4 columns, not one of 4 x 4: sixteen i32
+/// accumulators and the five widened operands need 21 of AVX2's 16
+/// registers, and the compiler kept seven accumulators on the stack (a
+/// load and a store beside every multiply). Eight accumulators stay in
+/// registers; the columns are read twice, from L1.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn micro_tile_avx2(rows: &[&[u8]; TILE], columns: &[&[u8]; TILE]) -> [[i32; TILE]; TILE] {
-    use std::arch::x86_64::*;
     let length = rows[0].len();
     assert!(length.is_multiple_of(16) && length <= DEPTH);
     assert!(
@@ -246,18 +251,37 @@ unsafe fn micro_tile_avx2(rows: &[&[u8]; TILE], columns: &[&[u8]; TILE]) -> [[i3
             .chain(columns)
             .all(|slice| slice.len() == length)
     );
-    let mut sums = [[_mm256_setzero_si256(); TILE]; TILE];
+    // SAFETY: AVX2 is enabled on this function; the lengths were checked.
+    let [first, second] = unsafe {
+        [
+            half_tile_avx2([rows[0], rows[1]], columns),
+            half_tile_avx2([rows[2], rows[3]], columns),
+        ]
+    };
+    [first[0], first[1], second[0], second[1]]
+}
+
+/// Two rows' products with four columns, for [`micro_tile_avx2`]; every
+/// slice has one length, a multiple of 16 (the caller checks).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn half_tile_avx2(rows: [&[u8]; 2], columns: &[&[u8]; TILE]) -> [[i32; TILE]; 2] {
+    use std::arch::x86_64::*;
+    let length = rows[0].len();
+    let mut sums = [[_mm256_setzero_si256(); TILE]; 2];
     let mut offset = 0;
     while offset < length {
-        // SAFETY: offset + 16 <= length for every slice (asserted above).
+        // SAFETY: offset + 16 <= length for every slice (checked by the
+        // caller).
         unsafe {
-            let a: [__m256i; TILE] = std::array::from_fn(|r| {
+            let a: [__m256i; 2] = std::array::from_fn(|r| {
                 _mm256_cvtepu8_epi16(_mm_loadu_si128(rows[r].as_ptr().add(offset).cast()))
             });
             for c in 0..TILE {
                 let b =
                     _mm256_cvtepu8_epi16(_mm_loadu_si128(columns[c].as_ptr().add(offset).cast()));
-                for r in 0..TILE {
+                for r in 0..2 {
                     sums[r][c] = _mm256_add_epi32(sums[r][c], _mm256_madd_epi16(a[r], b));
                 }
             }
