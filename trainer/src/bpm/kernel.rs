@@ -110,6 +110,16 @@ impl Packed {
         ]
     }
 
+    /// [`Packed::values_mut`], read only.
+    pub(super) fn values(&self) -> [&[f32]; 4] {
+        [
+            self.input_hidden.as_flattened(),
+            self.hidden_bias.as_flattened(),
+            self.hidden_output.as_flattened(),
+            &self.output_bias,
+        ]
+    }
+
     /// 1 on the last lane group's real hidden units, 0 on its padding.
     fn last_lane_mask(&self) -> Lane {
         let real = self.hidden - (self.chunks - 1) * LANES;

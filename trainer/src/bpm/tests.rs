@@ -1,3 +1,4 @@
+use super::kernel::BatchScratch;
 use super::*;
 use rand::Rng;
 use vtp_policy::mlp::{Mlp, sigmoid};
@@ -432,9 +433,19 @@ fn a_warm_start_from_the_solution_needs_far_fewer_epochs() {
     );
 }
 
-/// A descent of a few epochs on a 52-input problem like the paper's, on
-/// the portable path or the vector one.
-fn few_epochs(hidden: usize, vector: bool) -> (Packed, f64) {
+/// How [`few_epochs`] runs its epochs.
+#[derive(Clone, Copy, Debug)]
+enum Path {
+    /// The portable code, one thread.
+    Portable,
+    /// The vector unit, one thread.
+    Vector,
+    /// The vector unit, each batch's second half offered to a helper.
+    TwoThreads,
+}
+
+/// A descent of a few epochs on a 52-input problem like the paper's.
+fn few_epochs(hidden: usize, path: Path) -> (Packed, f64) {
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     let inputs: Vec<f32> = (0..200 * 52).map(|_| rng.random_range(-2.0..2.0)).collect();
     let targets: Vec<f32> = inputs
@@ -462,28 +473,30 @@ fn few_epochs(hidden: usize, vector: bool) -> (Packed, f64) {
     let mut total = 0.0;
     for _ in 0..3 {
         order.shuffle(&mut rng);
-        total = if vector {
-            descent.epoch(&set, &order, &params)
-        } else {
-            descent.epoch_body(&set, &order, &params)
+        total = match path {
+            Path::Portable => descent.epoch_body(&set, &order, &params, None),
+            Path::Vector => descent.epoch_with(&set, &order, &params, false),
+            Path::TwoThreads => descent.epoch_with(&set, &order, &params, true),
         };
     }
     (descent.weights, total)
 }
 
 #[test]
-fn the_vector_path_gives_the_portable_paths_bits() {
+fn the_vector_and_two_thread_paths_give_the_portable_paths_bits() {
     // 50 hidden units pad to 7 lane groups, 8 fill one, 70 take a whole
     // block of 8 and a partial one.
     for hidden in [8, 50, 70] {
-        let (portable, portable_error) = few_epochs(hidden, false);
-        let (vector, vector_error) = few_epochs(hidden, true);
-        assert_eq!(
-            vector_error.to_bits(),
-            portable_error.to_bits(),
-            "{hidden} hidden units"
-        );
-        assert_eq!(vector, portable, "{hidden} hidden units");
+        let (portable, portable_error) = few_epochs(hidden, Path::Portable);
+        for path in [Path::Vector, Path::TwoThreads] {
+            let (other, other_error) = few_epochs(hidden, path);
+            assert_eq!(
+                other_error.to_bits(),
+                portable_error.to_bits(),
+                "{hidden} hidden units, {path:?}"
+            );
+            assert_eq!(other, portable, "{hidden} hidden units, {path:?}");
+        }
         let padding = &portable.hidden_bias.as_flattened()[hidden..];
         assert!(padding.iter().all(|&b| b == 0.0), "padding stays zero");
         let weights = portable.to_weights();
