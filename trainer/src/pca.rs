@@ -25,12 +25,15 @@ use rayon::prelude::*;
 use std::time::Instant;
 
 /// Pixels per back-projection block, and frames per tile of it: each
-/// frame is read 4 KiB at a time, and a tile of centred pixels is
-/// 16 x 4096 f32 (256 KiB, in L2). Blocks of 256 pixels down all M frames
-/// read 256 bytes from each frame in turn, which stalled on memory: at
-/// M = 2158 the back-projection took 2.1-2.5 s, tiled 1.2-1.4 s.
-const BACKPROJECT_PIXELS: usize = 4096;
-const BACKPROJECT_FRAMES: usize = 16;
+/// frame is read 2 KiB at a time, and a tile of centred pixels is
+/// 32 x 2048 f32 (256 KiB, in L2), the block's 50 x 2048 sums 400 KiB.
+/// Blocks of 256 pixels down all M frames read 256 bytes from each frame
+/// in turn, which stalled on memory: at M = 2158 the back-projection took
+/// 2.1-2.5 s, tiled 1.2-1.4 s. 4096 x 16 gave each tile's product only 16
+/// frames' depth against 800 KiB of sums: 0.30 s at the bench's 817
+/// frames, 0.26 s as now.
+const BACKPROJECT_PIXELS: usize = 2048;
+const BACKPROJECT_FRAMES: usize = 32;
 /// Eigenvalues below this fraction of the total variance count as zero.
 const RANK_TOLERANCE: f64 = 1e-10;
 
