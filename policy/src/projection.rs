@@ -341,6 +341,16 @@ impl Projector {
     /// every pair's dot in i32 lanes; two threads take half the tiles
     /// each. A cell pays this at each model's health check.
     pub fn quantized_gram(&self) -> Option<Vec<f64>> {
+        #[cfg(target_arch = "x86_64")]
+        let vector = cpu::has_avx2_fma();
+        #[cfg(not(target_arch = "x86_64"))]
+        let vector = false;
+        self.quantized_gram_with(vector)
+    }
+
+    /// [`Projector::quantized_gram`] on the AVX2 kernel (`vector`, only
+    /// where AVX2 was detected) or the portable one: the same integers.
+    fn quantized_gram_with(&self, vector: bool) -> Option<Vec<f64>> {
         let Storage::Int8 { quantized, .. } = &*self.storage else {
             return None;
         };
@@ -365,13 +375,20 @@ impl Projector {
                         }
                     }
                 }
-                for j in 0..n {
-                    let row_j = &tile[j * tile_pixels..j * tile_pixels + width];
-                    for k in 0..=j {
-                        let row_k = &tile[k * tile_pixels..k * tile_pixels + width];
-                        gram[j * n + k] += i64::from(dot_i16(row_j, row_k));
-                    }
+                let rows = TileRows {
+                    tile: &tile,
+                    stride: tile_pixels,
+                    width,
+                };
+                #[cfg(target_arch = "x86_64")]
+                if vector {
+                    // SAFETY: AVX2 was detected (the caller's `vector`).
+                    unsafe { tile_gram_avx2(&rows, n, &mut gram) };
+                    first = last;
+                    continue;
                 }
+                let _ = vector;
+                tile_gram_portable(&rows, n, &mut gram);
                 first = last;
             }
             gram
@@ -546,7 +563,76 @@ fn group_of(k: usize, n: usize) -> (usize, usize) {
 /// pair's dot is at most 1024 * 127^2, well inside i32.
 const GRAM_TILE_CHUNKS: usize = 16;
 
-/// Two widened row tiles dotted (`vpmaddwd` once vectorized).
+/// One tile of every quantized row, widened to i16: row `k` is
+/// `tile[k * stride..][..width]`.
+struct TileRows<'a> {
+    tile: &'a [i16],
+    stride: usize,
+    width: usize,
+}
+
+impl TileRows<'_> {
+    fn row(&self, k: usize) -> &[i16] {
+        &self.tile[k * self.stride..k * self.stride + self.width]
+    }
+}
+
+/// Adds the tile's products `row_j . row_k`, `k <= j`, to `gram`.
+fn tile_gram_portable(rows: &TileRows<'_>, n: usize, gram: &mut [i64]) {
+    for j in 0..n {
+        for k in 0..=j {
+            gram[j * n + k] += i64::from(dot_i16(rows.row(j), rows.row(k)));
+        }
+    }
+}
+
+/// [`tile_gram_portable`] with AVX2, four products at a time: row `j` is
+/// loaded once for four rows `k`, sixteen values a step, into four i32
+/// lane sums (a lane takes 2 products of at most 127 * 127 per step, at
+/// most 2.1e6 over the tile's 1024 values). One pair at a time, compiled
+/// for baseline x86-64, this was 4-5 % of a retrain's whole profile (every
+/// health check and every calibration pays it).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn tile_gram_avx2(rows: &TileRows<'_>, n: usize, gram: &mut [i64]) {
+    use std::arch::x86_64::*;
+    let width = rows.width;
+    assert!(width.is_multiple_of(16));
+    for j in 0..n {
+        let row_j = rows.row(j);
+        let mut k = 0;
+        while k + 4 <= j + 1 {
+            let others: [&[i16]; 4] = std::array::from_fn(|r| rows.row(k + r));
+            let mut sums = [_mm256_setzero_si256(); 4];
+            let mut offset = 0;
+            while offset < width {
+                // SAFETY: offset + 16 <= width for every row (width is a
+                // multiple of 16 and each row holds width values).
+                unsafe {
+                    let a = _mm256_loadu_si256(row_j.as_ptr().add(offset).cast());
+                    for (sum, other) in sums.iter_mut().zip(&others) {
+                        let b = _mm256_loadu_si256(other.as_ptr().add(offset).cast());
+                        *sum = _mm256_add_epi32(*sum, _mm256_madd_epi16(a, b));
+                    }
+                }
+                offset += 16;
+            }
+            for (r, sum) in sums.into_iter().enumerate() {
+                let mut parts = [0i32; 8];
+                // SAFETY: 8 i32 fit the 32-byte store.
+                unsafe { _mm256_storeu_si256(parts.as_mut_ptr().cast(), sum) };
+                gram[j * n + k + r] += parts.iter().map(|&part| i64::from(part)).sum::<i64>();
+            }
+            k += 4;
+        }
+        for k in k..=j {
+            gram[j * n + k] += i64::from(dot_i16(row_j, rows.row(k)));
+        }
+    }
+}
+
+/// Two widened row tiles dotted.
+#[inline(always)]
 fn dot_i16(a: &[i16], b: &[i16]) -> i32 {
     a.iter()
         .zip(b)

@@ -213,3 +213,25 @@ fn quantization_gives_the_same_bits_with_and_without_avx2() {
     assert_eq!(fast.1.to_bits(), portable.1.to_bits());
     assert_eq!(dispatched, baseline);
 }
+
+#[test]
+fn the_quantized_rows_gram_is_the_same_on_avx2_and_portably() {
+    if !cpu::has_avx2_fma() {
+        eprintln!("SKIPPED: no AVX2 on this CPU; the portable kernel is the one in use");
+        return;
+    }
+    // 13 components: three whole blocks of four and a rest; an image whose
+    // chunk count leaves a partial last tile on each thread.
+    let image = ImageSize {
+        width: 160,
+        height: 123,
+    };
+    for n in [1, 4, 13] {
+        let basis = random_basis(29, image, n);
+        let projector = Projector::new(&basis, image, ComponentPrecision::Int8).unwrap();
+        let vector = projector.quantized_gram_with(true).unwrap();
+        let portable = projector.quantized_gram_with(false).unwrap();
+        assert_eq!(vector, portable, "{n} components");
+        assert!(vector[0] > 0.0, "a row's own product is positive");
+    }
+}
