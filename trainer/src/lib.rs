@@ -19,6 +19,7 @@ pub mod queue;
 pub mod runner;
 pub mod scheduler;
 pub mod service;
+pub mod steps_cache;
 pub mod store;
 pub mod synthetic;
 pub mod synthetic_model;

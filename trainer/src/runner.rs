@@ -25,6 +25,7 @@ use crate::fit::{Demonstration, FitConfig, FitError, KeptGram, Reuse, fit_model_
 use crate::gram_cache::GramCache;
 use crate::queue::Job;
 use crate::queue::JobQueue;
+use crate::steps_cache::StepsCache;
 use crate::store::{EpisodeInfo, Store, StoreError};
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
@@ -108,6 +109,8 @@ pub struct JobMemory {
     /// Gram blocks of the demonstrations fitted so far, by episode
     /// identity and preprocessing.
     pub gram: Mutex<GramCache>,
+    /// The decoded steps of the episodes fitted last, by episode identity.
+    pub steps: Mutex<StepsCache>,
 }
 
 /// Runs `job` on the demonstrations in `store` and writes its artifact to
@@ -135,26 +138,46 @@ pub async fn run_job(
     let loading_started = Instant::now();
     let episodes = resolve_episodes(store, job).await?;
     let image = common_image(&job.spec.cell, &episodes)?;
-    // Each episode is read while the one before it is checked, and the
+    // Episodes fitted lately come from memory (the steps cache); each of
+    // the others is read while the one before it is checked, and the
     // earlier model to start BPM from is read beside them.
+    let identities: Vec<Option<Arc<str>>> = episodes.iter().map(episode_identity).collect();
+    let kept: Vec<Option<Arc<Vec<Step>>>> = {
+        let mut cache = lock(&memory.steps);
+        identities
+            .iter()
+            .map(|identity| identity.as_deref().and_then(|identity| cache.get(identity)))
+            .collect()
+    };
     let loading = async {
         let read = |episode: u64| {
             let (store, cell) = (store.clone(), job.spec.cell.clone());
             tokio::spawn(async move { store.read_steps(&cell, episode).await })
         };
-        let mut next = episodes.first().map(|episode| read(episode.episode));
+        let mut unread = (0..episodes.len()).filter(|&index| kept[index].is_none());
+        let mut next = unread.next().map(|index| read(episodes[index].episode));
         let mut loaded = Vec::with_capacity(episodes.len());
         for (index, episode) in episodes.iter().enumerate() {
-            let current = next.take().expect("a read per episode");
-            next = episodes.get(index + 1).map(|after| read(after.episode));
-            let steps = match current.await {
-                Ok(steps) => steps?,
-                Err(join) => return Err(JobError::Panicked(join.to_string())),
+            let steps = match &kept[index] {
+                Some(steps) => steps.clone(),
+                None => {
+                    let current = next.take().expect("a read per episode not kept");
+                    next = unread.next().map(|index| read(episodes[index].episode));
+                    let steps = match current.await {
+                        Ok(steps) => steps?,
+                        Err(join) => return Err(JobError::Panicked(join.to_string())),
+                    };
+                    if stop.is_cancelled() {
+                        return Err(JobError::Cancelled);
+                    }
+                    check_steps(&job.spec.cell, episode.episode, image, &steps)?;
+                    let steps = Arc::new(steps);
+                    if let Some(identity) = &identities[index] {
+                        lock(&memory.steps).insert(identity.clone(), steps.clone());
+                    }
+                    steps
+                }
             };
-            if stop.is_cancelled() {
-                return Err(JobError::Cancelled);
-            }
-            check_steps(&job.spec.cell, episode.episode, image, &steps)?;
             loaded.push(steps);
             let fraction = LOADING_END * (index + 1) as f32 / episodes.len() as f32;
             reporter.report(JobPhase::Loading, fraction, |p| {
@@ -177,7 +200,7 @@ pub async fn run_job(
         reporter,
         image,
         episodes: episodes.iter().map(|e| e.episode).collect(),
-        identities: episodes.iter().map(episode_identity).collect(),
+        identities,
         memory: memory.clone(),
         earlier,
         steps: loaded,
@@ -191,6 +214,12 @@ pub async fn run_job(
         Err(join) if join.is_panic() => Err(JobError::Panicked(panic_text(join.into_panic()))),
         Err(join) => Err(JobError::Panicked(join.to_string())),
     }
+}
+
+/// A cache's lock; a fit that panicked while holding it left nothing half
+/// changed that matters (a cache only ever loses time).
+fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    mutex.lock().unwrap_or_else(|poison| poison.into_inner())
 }
 
 /// The artifact file of a job's result.
@@ -418,8 +447,8 @@ struct Fitting {
     /// The model of an earlier job on some of these episodes, fitted the
     /// same way: BPM starts from its network.
     earlier: Option<(JobId, Model)>,
-    /// Their steps, in the same order.
-    steps: Vec<Vec<Step>>,
+    /// Their steps, in the same order (shared with the steps cache).
+    steps: Vec<Arc<Vec<Step>>>,
     /// Seconds spent reading them from the store, for the fit's log line.
     loading_s: f64,
     /// Where the artifact goes.

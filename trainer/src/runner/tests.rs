@@ -433,3 +433,59 @@ async fn a_retrain_starts_from_the_model_of_fewer_episodes_and_a_damaged_one_is_
     assert!(message.ends_with("BPM from random weights"), "{message}");
     assert!(result.final_residual.is_finite());
 }
+
+#[tokio::test]
+async fn a_retrain_takes_the_steps_it_kept_and_fits_the_same_model_from_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path()).await.unwrap();
+    let cell_a = cell("cell-a");
+    store_two_demos(&store, &cell_a).await;
+    let queue = JobQueue::new(store.pool().clone());
+    let run = async |memory: &Arc<JobMemory>| {
+        let spec = JobSpec {
+            episodes: Some(vec![1, 2]),
+            ..tiny_spec("cell-a")
+        };
+        let id = queue.submit(&spec, "ada").await.unwrap();
+        let job = queue.claim_next(1).await.unwrap().unwrap();
+        let (sink, _receiver) = progress_channel();
+        let result = run_job(&store, &job, memory, sink, CancellationToken::new())
+            .await
+            .unwrap();
+        queue.succeed(id, &result).await.unwrap();
+        result
+    };
+    let memory: Arc<JobMemory> = Arc::default();
+    let first = run(&memory).await;
+    // Both episodes' frames (30 and 40 of them) are kept.
+    let kept = memory.steps.lock().unwrap().bytes();
+    assert_eq!(kept, 70 * TINY.pixels());
+    // The next job does not read the store: its episode files are gone.
+    for episode in [1, 2] {
+        std::fs::remove_file(store.episode_path(&cell_a, episode)).unwrap();
+    }
+    let again = run(&memory).await;
+    let model = |result: &JobResult| {
+        Model::decode(&std::fs::read(artifact_path(&store, result)).unwrap()).unwrap()
+    };
+    let (first, again) = (model(&first), model(&again));
+    // The same model (what it records of how long training took aside).
+    assert_eq!(again.pca, first.pca);
+    assert_eq!(again.network, first.network);
+    assert_eq!(again.termination, first.termination);
+    assert_eq!(again.training.epochs, first.training.epochs);
+    // Without the kept steps the job has to read them, and cannot.
+    let spec = JobSpec {
+        episodes: Some(vec![1, 2]),
+        ..tiny_spec("cell-a")
+    };
+    queue.submit(&spec, "ada").await.unwrap();
+    let job = queue.claim_next(1).await.unwrap().unwrap();
+    let (sink, _receiver) = progress_channel();
+    let fresh: Arc<JobMemory> = Arc::default();
+    assert!(
+        run_job(&store, &job, &fresh, sink, CancellationToken::new())
+            .await
+            .is_err()
+    );
+}
