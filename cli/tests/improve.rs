@@ -220,3 +220,43 @@ fn the_coverage_benchmark_scores_both_arms_and_replay_on_the_same_held_out_start
         assert!(svg.contains(text), "the plot lacks {text}");
     }
 }
+
+#[test]
+fn retaking_failures_teaches_whole_demonstrations_only_where_the_model_failed() {
+    let report = json(&vtp(&[
+        "bench",
+        "coverage",
+        "--rounds",
+        "2",
+        "--held-out",
+        "2",
+        "--corrections-only",
+        "--retake-failures",
+        "--json",
+    ]));
+    assert_eq!(report["retake_failures"], true);
+    assert!(
+        report["fresh_demonstrations"]
+            .as_array()
+            .unwrap()
+            .is_empty()
+    );
+    let curve = report["corrections"].as_array().unwrap();
+    let rounds = &report["correction_rounds"];
+    let played = rounds["played"].as_u64().unwrap();
+    let placed_by_the_model = rounds["not_stopped"].as_u64().unwrap();
+    let not_taught = rounds["unrecovered"].as_u64().unwrap();
+    assert_eq!(played, 2, "{rounds}");
+    // Every start the model failed became one whole demonstration (no
+    // correction), and each was scored as it came.
+    let added = curve.len() as u64 - 1;
+    assert_eq!(played, placed_by_the_model + added + not_taught, "{rounds}");
+    for (index, point) in curve.iter().enumerate() {
+        assert_eq!(point["episodes"], 2 + index as u64, "{point}");
+        assert_eq!(point["corrections"], 0, "{point}");
+        assert_eq!(point["held_out"], 2);
+    }
+    // The two-demonstration model places about one start in five, so the
+    // first rounds fail and teach.
+    assert!(added >= 1, "{curve:#?}");
+}

@@ -83,6 +83,13 @@ pub struct CoverageArgs {
     /// without paying for the fresh arm and replay again).
     #[arg(long)]
     corrections_only: bool,
+    /// In the corrections arm, teach a failed start again from its
+    /// beginning (the part put back where it was, the hand at home: a
+    /// whole demonstration) instead of taking over where the playback
+    /// stopped. Demonstrations only where the model fails: the paper's
+    /// remedy aimed by the failures.
+    #[arg(long)]
+    retake_failures: bool,
     /// Also draw the curves (success against episodes) as an SVG here.
     #[arg(long, value_name = "FILE.svg")]
     plot: Option<PathBuf>,
@@ -125,6 +132,9 @@ pub struct CoverageReport {
     pub correction_weight: f64,
     /// Frames fitted of each correction, its last ones (0: all).
     pub correction_tail: usize,
+    /// The corrections arm taught failed starts again from their
+    /// beginning instead of taking them over.
+    pub retake_failures: bool,
     pub held_out_starts: Vec<StartPose>,
     /// Corrections from failed playbacks.
     pub corrections: Vec<CoveragePoint>,
@@ -280,16 +290,28 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
         }
         if corrections.episodes.len() < full {
             bar.set_message(format!("round {round}: corrections"));
-            match correct(&spool, &cell, &task, &corrections, *start, seed)? {
-                Round::Corrected(episode) => {
-                    corrections.episodes.push(episode);
-                    corrections.corrections += 1;
+            if args.retake_failures {
+                if succeeds(&corrections, *start, seed)? {
+                    rounds.not_stopped += 1;
+                } else if let Ok(taught) = teach_one(&spool, &cell, &task, start, seed) {
+                    corrections.episodes.push(taught.summary);
                     corrections_curve.push(score(&mut corrections, round)?);
+                } else {
+                    rounds.unrecovered += 1;
                 }
-                Round::NotStopped => rounds.not_stopped += 1,
-                Round::Unrecovered => rounds.unrecovered += 1,
+                rounds.played = round;
+            } else {
+                match correct(&spool, &cell, &task, &corrections, *start, seed)? {
+                    Round::Corrected(episode) => {
+                        corrections.episodes.push(episode);
+                        corrections.corrections += 1;
+                        corrections_curve.push(score(&mut corrections, round)?);
+                    }
+                    Round::NotStopped => rounds.not_stopped += 1,
+                    Round::Unrecovered => rounds.unrecovered += 1,
+                }
+                rounds.played = round;
             }
-            rounds.played = round;
         }
         if fresh_full {
             continue;
@@ -315,6 +337,7 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
         seed: args.seed,
         correction_weight: args.correction_weight,
         correction_tail: args.correction_tail,
+        retake_failures: args.retake_failures,
         held_out_starts: held_out,
         corrections: corrections_curve,
         correction_rounds: rounds,
@@ -466,6 +489,15 @@ enum Round {
 /// Plays `arm`'s model from `start`; a playback that stops short is taken
 /// over by the scripted operator, and the correction kept if the operator
 /// ended it (placed and square).
+/// Whether the arm's model places the part from `start` (eq. 3 ended it
+/// within the placement tolerance), played as a correction round would.
+fn succeeds(arm: &Arm, start: StartPose, seed: u64) -> Result<bool> {
+    let model = arm.model.as_ref().context("the arm has a model")?;
+    let config = EvaluationConfig::lockstep(GOAL, Lamps::original(), seed);
+    let played = vtp_edge::evaluation::evaluate_model(model, start, &config)?;
+    Ok(played.terminated && played.placed())
+}
+
 fn correct(
     spool: &Spool,
     cell: &CellId,
@@ -514,22 +546,37 @@ fn print_report(report: &CoverageReport) {
         }
     );
     let rounds = &report.correction_rounds;
-    let weighed = format!(
-        "{weighed}{}: {} training starts played, {} not stopped, {} stopped and not recovered by \
+    let weighed = if report.retake_failures {
+        format!(
+            "failed starts taught again from their beginning (a whole demonstration where the \
+             model failed): {} training starts played, {} placed by the model, {} demonstrations \
+             added (each arm stops at {} episodes)",
+            rounds.played,
+            rounds.not_stopped,
+            report
+                .corrections
+                .last()
+                .map_or(0, |point| point.episodes - HOME_DEMONSTRATION_STARTS.len()),
+            report.episodes_per_arm
+        )
+    } else {
+        format!(
+            "{weighed}{}: {} training starts played, {} not stopped, {} stopped and not recovered by \
          the takeover, {} corrections (each arm stops at {} episodes)",
-        match report.correction_tail {
-            0 => String::new(),
-            tail => format!(", its last {tail} frames"),
-        },
-        rounds.played,
-        rounds.not_stopped,
-        rounds.unrecovered,
-        report
-            .corrections
-            .last()
-            .map_or(0, |point| point.corrections),
-        report.episodes_per_arm
-    );
+            match report.correction_tail {
+                0 => String::new(),
+                tail => format!(", its last {tail} frames"),
+            },
+            rounds.played,
+            rounds.not_stopped,
+            rounds.unrecovered,
+            report
+                .corrections
+                .last()
+                .map_or(0, |point| point.corrections),
+            report.episodes_per_arm
+        )
+    };
     for (name, curve) in [
         (weighed.as_str(), &report.corrections),
         (

@@ -281,7 +281,9 @@ impl BenchReport {
                 }
             }
             if let Some(peer) = &self.peer {
-                println!("  peer figures: {peer}");
+                for line in peer_lines(peer) {
+                    println!("  {line}");
+                }
             }
         } else if let Some(skipped) = self
             .peer
@@ -297,4 +299,39 @@ impl BenchReport {
             println!("  [{}] {name}", if *met { "met" } else { "MISSED" });
         }
     }
+}
+
+/// The peers' own figures, in words (the JSON has them all).
+fn peer_lines(peer: &serde_json::Value) -> Vec<String> {
+    let number = |value: &serde_json::Value, key: &str| value.get(key).and_then(|v| v.as_f64());
+    let mut lines = Vec::new();
+    if let Some(pca) = peer.get("pca") {
+        if let Some(seconds) = number(pca, "gram_pca_s") {
+            lines.push(format!("numpy Gram PCA: {seconds:.3} s"));
+        }
+        if let Some(seconds) = number(pca, "sklearn_randomized_s") {
+            lines.push(format!("scikit-learn randomized PCA: {seconds:.3} s"));
+        }
+        if let Some(ms) = number(pca, "project_ms_median") {
+            lines.push(format!("numpy projection of a frame, median: {ms:.3} ms"));
+        }
+    }
+    for run in peer
+        .get("bpm")
+        .and_then(|bpm| bpm.as_array())
+        .into_iter()
+        .flatten()
+    {
+        if let (Some(batch), Some(epochs), Some(seconds)) = (
+            number(run, "batch"),
+            number(run, "epochs"),
+            number(run, "seconds"),
+        ) {
+            let mse = number(run, "mse").map_or(String::new(), |mse| format!(", MSE {mse:.2e}"));
+            lines.push(format!(
+                "scikit-learn BPM, batch {batch:.0}: {epochs:.0} epochs in {seconds:.2} s{mse}"
+            ));
+        }
+    }
+    lines
 }
