@@ -178,6 +178,9 @@ struct Shared {
     /// When `halt` was called and when the last MOVE left (for the
     /// emergency-stop latency).
     halt_timing: Mutex<(Option<Instant>, Option<Instant>)>,
+    /// The cycle thread got real-time scheduling (see
+    /// [`RobotDriver::runs_real_time`]).
+    real_time_scheduling: AtomicBool,
 }
 
 fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -276,6 +279,7 @@ impl RobotDriver {
             stop: AtomicBool::new(false),
             halted: AtomicBool::new(false),
             halt_timing: Mutex::new((None, None)),
+            real_time_scheduling: AtomicBool::new(false),
         });
         let thread = std::thread::Builder::new()
             .name("rv1a-mxt-cycle".into())
@@ -312,6 +316,13 @@ impl RobotDriver {
         }
         *lock(&self.shared.target) = target_mm;
         Ok(())
+    }
+
+    /// Whether the cycle thread runs at real-time priority (`SCHED_FIFO`):
+    /// a real-time driver asks for it as its thread starts and gets it as
+    /// root or with `CAP_SYS_NICE`; a lockstep one never asks.
+    pub fn runs_real_time(&self) -> bool {
+        self.shared.real_time_scheduling.load(Ordering::SeqCst)
     }
 
     /// Current status.
@@ -530,6 +541,9 @@ impl MotionLimiter {
 
 fn cycle_loop(mut link: Link, shared: Arc<Shared>, start: Pose) {
     let config = link.config.clone();
+    if config.real_time && raise_to_real_time() {
+        shared.real_time_scheduling.store(true, Ordering::SeqCst);
+    }
     let dt = config.cycle.as_secs_f32();
     let mut limiter = MotionLimiter {
         position: [start.x, start.y, start.z],
@@ -621,6 +635,43 @@ fn cycle_loop(mut link: Link, shared: Arc<Shared>, start: Pose) {
     lock(&shared.status).stopped = true;
     if let Some(fault) = fault {
         *lock(&shared.fault) = Some(fault);
+    }
+}
+
+/// Real-time priority of the MXT cycle thread (`SCHED_FIFO`, 1-99): above
+/// every ordinary thread (the policy step's, the camera's, the
+/// simulator's), below the kernel's own real-time work. The thread sleeps
+/// between cycles and blocks on the controller's reply, so it never holds
+/// a core for long.
+const CYCLE_THREAD_PRIORITY: i32 = 50;
+
+/// Moves the calling thread (the MXT cycle) to real-time scheduling, so
+/// that the policy step's threads and anything else on the machine cannot
+/// delay a cycle (the controller alarms on a missing one). Without the
+/// right to (not root, no `CAP_SYS_NICE`), it says so once and the cycle
+/// runs at normal priority. Returns whether it got it.
+fn raise_to_real_time() -> bool {
+    let parameters = libc::sched_param {
+        sched_priority: CYCLE_THREAD_PRIORITY,
+    };
+    // SAFETY: pthread_self is the calling thread, and the parameters
+    // outlive the call.
+    let error =
+        unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &parameters) };
+    if error == 0 {
+        tracing::info!(
+            priority = CYCLE_THREAD_PRIORITY,
+            "the MXT cycle thread runs at real-time priority (SCHED_FIFO)"
+        );
+        true
+    } else {
+        tracing::warn!(
+            error = %std::io::Error::from_raw_os_error(error),
+            "the MXT cycle thread runs at normal priority, so a busy machine can delay its \
+             cycles: run as root, or give the binary the right to real-time scheduling \
+             (sudo setcap cap_sys_nice+ep \"$(command -v vtp)\")"
+        );
+        false
     }
 }
 

@@ -233,3 +233,29 @@ fn a_target_out_of_reach_is_refused_before_the_arm_moves() {
     assert_eq!(controller.status().alarm, alarm::NONE);
     driver.stop().unwrap();
 }
+
+#[test]
+fn a_real_time_driver_cycles_at_real_time_priority_where_the_process_may() {
+    let controller = ControllerSim::spawn("127.0.0.1:0", ControllerConfig::default()).unwrap();
+    let lockstep = DriverConfig {
+        real_time: false,
+        ..DriverConfig::default()
+    };
+    let driver = RobotDriver::connect(controller.local_addr(), lockstep).unwrap();
+    wait_until("a few lockstep cycles", || driver.status().cycles > 3);
+    assert!(!driver.runs_real_time(), "a lockstep driver never asks");
+    driver.stop().unwrap();
+    // SAFETY: geteuid has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        eprintln!(
+            "SKIPPED: not root, so SCHED_FIFO may be refused (the driver says so and cycles on)"
+        );
+        return;
+    }
+    let driver = RobotDriver::connect(controller.local_addr(), DriverConfig::default()).unwrap();
+    wait_until("the cycle thread to take real-time priority", || {
+        driver.runs_real_time()
+    });
+    assert!(driver.status().cycles < 1000);
+    driver.stop().unwrap();
+}
