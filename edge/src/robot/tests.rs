@@ -245,10 +245,21 @@ fn a_real_time_driver_cycles_at_real_time_priority_where_the_process_may() {
     wait_until("a few lockstep cycles", || driver.status().cycles > 3);
     assert!(!driver.runs_real_time(), "a lockstep driver never asks");
     driver.stop().unwrap();
-    // SAFETY: geteuid has no preconditions.
-    if unsafe { libc::geteuid() } != 0 {
+    // Whether this process may schedule a thread SCHED_FIFO at all (root
+    // in a container can lack CAP_SYS_NICE): tried on a scratch thread.
+    let allowed = std::thread::spawn(|| {
+        let parameters = libc::sched_param { sched_priority: 1 };
+        // SAFETY: the calling thread, parameters outliving the call.
+        let error = unsafe {
+            libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &parameters)
+        };
+        error == 0
+    })
+    .join()
+    .unwrap();
+    if !allowed {
         eprintln!(
-            "SKIPPED: not root, so SCHED_FIFO may be refused (the driver says so and cycles on)"
+            "SKIPPED: this process may not use SCHED_FIFO (no CAP_SYS_NICE); the driver says so and cycles on"
         );
         return;
     }
