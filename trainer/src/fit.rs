@@ -292,9 +292,7 @@ pub fn fit_model_reusing(
         Some(KeptGram { cache, identities }) => {
             let groups = image_groups(demonstrations, identities, &config.lighting);
             pca::fit_with_gram(&rows, config.components, |rows| {
-                // A poisoned lock only means another fit panicked while
-                // holding it; the blocks it kept are whole.
-                let mut cache = cache.lock().unwrap_or_else(|poison| poison.into_inner());
+                let mut cache = crate::lock_ignoring_poison(cache);
                 let (gram, how) = cache.gram(rows, &groups);
                 gram_reuse = how;
                 gram

@@ -23,3 +23,13 @@ pub mod steps_cache;
 pub mod store;
 pub mod synthetic;
 pub mod synthetic_model;
+
+/// `mutex`'s guard, poisoned or not. A poisoned lock only means a thread
+/// panicked while holding it; what the trainer keeps under a lock (caches,
+/// the group commit's waiting list) is changed in whole steps, so it is
+/// still whole, and a cache only ever costs time.
+pub(crate) fn lock_ignoring_poison<T>(mutex: &std::sync::Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    mutex
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}

@@ -23,6 +23,7 @@
 use crate::bpm::EpochReport;
 use crate::fit::{Demonstration, FitConfig, FitError, KeptGram, Reuse, fit_model_reusing};
 use crate::gram_cache::GramCache;
+use crate::lock_ignoring_poison;
 use crate::queue::Job;
 use crate::queue::JobQueue;
 use crate::steps_cache::StepsCache;
@@ -143,7 +144,7 @@ pub async fn run_job(
     // earlier model to start BPM from is read beside them.
     let identities: Vec<Option<Arc<str>>> = episodes.iter().map(episode_identity).collect();
     let kept: Vec<Option<Arc<Vec<Step>>>> = {
-        let mut cache = lock(&memory.steps);
+        let mut cache = lock_ignoring_poison(&memory.steps);
         identities
             .iter()
             .map(|identity| identity.as_deref().and_then(|identity| cache.get(identity)))
@@ -173,7 +174,7 @@ pub async fn run_job(
                     check_steps(&job.spec.cell, episode.episode, image, &steps)?;
                     let steps = Arc::new(steps);
                     if let Some(identity) = &identities[index] {
-                        lock(&memory.steps).insert(identity.clone(), steps.clone());
+                        lock_ignoring_poison(&memory.steps).insert(identity.clone(), steps.clone());
                     }
                     steps
                 }
@@ -214,12 +215,6 @@ pub async fn run_job(
         Err(join) if join.is_panic() => Err(JobError::Panicked(panic_text(join.into_panic()))),
         Err(join) => Err(JobError::Panicked(join.to_string())),
     }
-}
-
-/// A cache's lock; a fit that panicked while holding it left nothing half
-/// changed that matters (a cache only ever loses time).
-fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    mutex.lock().unwrap_or_else(|poison| poison.into_inner())
 }
 
 /// The artifact file of a job's result.

@@ -18,6 +18,7 @@
 //! speed, not the number of cells.
 
 use super::StoreError;
+use crate::lock_ignoring_poison;
 use sqlx::SqlitePool;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -86,14 +87,8 @@ struct TakeBackIfDropped<'a> {
 
 impl Drop for TakeBackIfDropped<'_> {
     fn drop(&mut self) {
-        lock(self.pending).retain(|waiting| waiting.id != self.id);
+        lock_ignoring_poison(self.pending).retain(|waiting| waiting.id != self.id);
     }
-}
-
-fn lock(pending: &Mutex<Vec<Waiting>>) -> std::sync::MutexGuard<'_, Vec<Waiting>> {
-    // A poisoned lock only means a thread panicked holding it; the list
-    // itself is whole (pushes and takes are single operations).
-    pending.lock().unwrap_or_else(|poison| poison.into_inner())
 }
 
 impl GroupCommit {
@@ -106,7 +101,7 @@ impl GroupCommit {
     ) -> Result<(), StoreError> {
         let id = self.next_id.fetch_add(1, Ordering::Relaxed);
         let (done, mut outcome) = oneshot::channel();
-        lock(&self.pending).push(Waiting { id, position, done });
+        lock_ignoring_poison(&self.pending).push(Waiting { id, position, done });
         let take_back = TakeBackIfDropped {
             pending: &self.pending,
             id,
@@ -117,7 +112,7 @@ impl GroupCommit {
             biased;
             said = &mut outcome => said,
             writer = self.writer.clone().lock_owned() => {
-                let group = std::mem::take(&mut *lock(&self.pending));
+                let group = std::mem::take(&mut *lock_ignoring_poison(&self.pending));
                 if !group.is_empty() {
                     self.groups.fetch_add(1, Ordering::Relaxed);
                     let pool = pool.clone();
