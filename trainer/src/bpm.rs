@@ -187,18 +187,19 @@ impl Descent {
         }
     }
 
-    /// One epoch on the widest vector unit available, each batch's halves
-    /// on two cores where there are two and the batch is large enough;
-    /// returns the summed squared error. Every path does the same
-    /// arithmetic in the same order (every multiply-add is one `mul_add`,
-    /// and the halves are split and added alike), so all give
-    /// bit-identical weights.
-    fn epoch(&mut self, set: &TrainingSet, order: &[usize], params: &BpmParams) -> f64 {
+    /// Whether each batch's second half goes to a helper thread: with two
+    /// cores or more and batches large enough to split. Asked once per
+    /// descent (the core count comes from the system).
+    fn wants_helper(params: &BpmParams) -> bool {
         let two_cores = std::thread::available_parallelism().is_ok_and(|cores| cores.get() >= 2);
-        let worth_it = params.batch_size as usize >= 2 * MIN_SAMPLES_PER_HALF;
-        self.epoch_with(set, order, params, two_cores && worth_it)
+        two_cores && params.batch_size as usize >= 2 * MIN_SAMPLES_PER_HALF
     }
 
+    /// One epoch on the widest vector unit available, each batch's halves
+    /// on two cores with `helper`; returns the summed squared error. Every
+    /// path does the same arithmetic in the same order (every multiply-add
+    /// is one `mul_add`, and the halves are split and added alike), so all
+    /// give bit-identical weights.
     fn epoch_with(
         &mut self,
         set: &TrainingSet,
@@ -216,9 +217,11 @@ impl Descent {
         let pair = Pair::new(set, second);
         let total = std::thread::scope(|scope| {
             scope.spawn(|| pair.serve());
-            let total = self.epoch_vector(set, order, params, Some(&pair));
-            pair.stop();
-            total
+            // Stops the helper however the epoch ends: a panic in this
+            // thread's half would otherwise leave the scope waiting for a
+            // helper that spins on.
+            let _stop = pair.stop_on_drop();
+            self.epoch_vector(set, order, params, Some(&pair))
         });
         self.second = Some(pair.into_half());
         total
@@ -614,6 +617,7 @@ fn descend(
     // prefetcher cannot follow. A smaller one is read where it is: the
     // copy would cost more than it saves, and a full batch needs no order.
     // The same values either way.
+    let helper = Descent::wants_helper(params);
     let mut shuffled = (!full_batch
         && set.inputs.len() * size_of::<f32>() >= SHUFFLED_COPY_MIN_BYTES)
         .then(|| (set.clone(), (0..set.len()).collect::<Vec<usize>>()));
@@ -624,9 +628,9 @@ fn descend(
         let total = match &mut shuffled {
             Some((copy, in_order)) => {
                 gather(set, &order, copy);
-                descent.epoch(copy, in_order, params)
+                descent.epoch_with(copy, in_order, params, helper)
             }
-            None => descent.epoch(set, &order, params),
+            None => descent.epoch_with(set, &order, params, helper),
         };
         let residual = (total / outputs_total) as f32;
         let epoch_number = history.len() as u32 + 1;

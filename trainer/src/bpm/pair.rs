@@ -85,10 +85,10 @@ struct Job {
     samples: *const [usize],
 }
 
-/// Spins before a waiting thread starts yielding its core (about 10-50 us
-/// of `spin_loop`): long enough to cover the caller's weight update
-/// between two batches, short enough not to hold a core another process
-/// needs for long.
+/// Spins before a waiting thread starts yielding its core (20 000
+/// `spin_loop` hints, a fraction of a millisecond): long enough to cover
+/// the caller's weight update between two batches, short enough not to
+/// hold a core another process needs for long.
 const SPINS_BEFORE_YIELD: u32 = 20_000;
 
 /// The second half of every batch of one epoch, shared with the helper.
@@ -139,8 +139,8 @@ impl<'a> Pair<'a> {
         self.half.into_inner()
     }
 
-    /// The helper's loop: claims and computes second halves until
-    /// [`Pair::stop`].
+    /// The helper's loop: claims and computes second halves until the
+    /// [`Pair::stop_on_drop`] guard is dropped.
     pub(super) fn serve(&self) {
         let mut seen = 0;
         loop {
@@ -166,9 +166,10 @@ impl<'a> Pair<'a> {
         }
     }
 
-    /// Tells the helper to return (after any half it is computing).
-    pub(super) fn stop(&self) {
-        self.stop.store(true, Ordering::Release);
+    /// Tells the helper to return (after any half it is computing) when
+    /// the guard is dropped.
+    pub(super) fn stop_on_drop(&self) -> StopOnDrop<'_, 'a> {
+        StopOnDrop(self)
     }
 
     fn claim(&self, generation: u64) -> bool {
@@ -231,6 +232,15 @@ impl<'a> Pair<'a> {
         // it (or the weights) until the next generation is published.
         let half = unsafe { &*self.half.get() };
         then(weights, own, half);
+    }
+}
+
+/// Stops a [`Pair`]'s helper when dropped.
+pub(super) struct StopOnDrop<'p, 'a>(&'p Pair<'a>);
+
+impl Drop for StopOnDrop<'_, '_> {
+    fn drop(&mut self) {
+        self.0.stop.store(true, Ordering::Release);
     }
 }
 
