@@ -380,15 +380,7 @@ impl Projector {
                     stride: tile_pixels,
                     width,
                 };
-                #[cfg(target_arch = "x86_64")]
-                if vector {
-                    // SAFETY: AVX2 was detected (the caller's `vector`).
-                    unsafe { tile_gram_avx2(&rows, n, &mut gram) };
-                    first = last;
-                    continue;
-                }
-                let _ = vector;
-                tile_gram_portable(&rows, n, &mut gram);
+                tile_gram(&rows, n, &mut gram, vector);
                 first = last;
             }
             gram
@@ -577,7 +569,20 @@ impl TileRows<'_> {
     }
 }
 
-/// Adds the tile's products `row_j . row_k`, `k <= j`, to `gram`.
+/// Adds the tile's products `row_j . row_k`, `k <= j`, to `gram`, on the
+/// AVX2 kernel with `vector` (only where AVX2 was detected).
+fn tile_gram(rows: &TileRows<'_>, n: usize, gram: &mut [i64], vector: bool) {
+    #[cfg(target_arch = "x86_64")]
+    if vector {
+        // SAFETY: AVX2 was detected (the caller's `vector`).
+        unsafe { tile_gram_avx2(rows, n, gram) };
+        return;
+    }
+    let _ = vector;
+    tile_gram_portable(rows, n, gram);
+}
+
+/// [`tile_gram`] one pair at a time.
 fn tile_gram_portable(rows: &TileRows<'_>, n: usize, gram: &mut [i64]) {
     for j in 0..n {
         for k in 0..=j {

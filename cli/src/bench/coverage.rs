@@ -87,8 +87,9 @@ pub struct CoverageArgs {
     /// beginning (the part put back where it was, the hand at home: a
     /// whole demonstration) instead of taking over where the playback
     /// stopped. Demonstrations only where the model fails: the paper's
-    /// remedy aimed by the failures.
-    #[arg(long)]
+    /// remedy aimed by the failures. (No corrections then, so nothing for
+    /// `--correction-weight` or `--correction-tail` to weigh.)
+    #[arg(long, conflicts_with_all = ["correction_weight", "correction_tail"])]
     retake_failures: bool,
     /// Also draw the curves (success against episodes) as an SVG here.
     #[arg(long, value_name = "FILE.svg")]
@@ -299,7 +300,6 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
                 } else {
                     rounds.unrecovered += 1;
                 }
-                rounds.played = round;
             } else {
                 match correct(&spool, &cell, &task, &corrections, *start, seed)? {
                     Round::Corrected(episode) => {
@@ -310,8 +310,8 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
                     Round::NotStopped => rounds.not_stopped += 1,
                     Round::Unrecovered => rounds.unrecovered += 1,
                 }
-                rounds.played = round;
             }
+            rounds.played = round;
         }
         if fresh_full {
             continue;
@@ -486,9 +486,6 @@ enum Round {
     Unrecovered,
 }
 
-/// Plays `arm`'s model from `start`; a playback that stops short is taken
-/// over by the scripted operator, and the correction kept if the operator
-/// ended it (placed and square).
 /// Whether the arm's model places the part from `start` (eq. 3 ended it
 /// within the placement tolerance), played as a correction round would.
 fn succeeds(arm: &Arm, start: StartPose, seed: u64) -> Result<bool> {
@@ -498,6 +495,9 @@ fn succeeds(arm: &Arm, start: StartPose, seed: u64) -> Result<bool> {
     Ok(played.terminated && played.placed())
 }
 
+/// Plays `arm`'s model from `start`; a playback that stops short is taken
+/// over by the scripted operator, and the correction kept if the operator
+/// ended it (placed and square).
 fn correct(
     spool: &Spool,
     cell: &CellId,
