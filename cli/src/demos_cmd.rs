@@ -66,7 +66,11 @@ pub fn demos(args: &DemosArgs) -> Result<()> {
                     "complete": e.arrival == EpisodeArrival::Complete,
                     "arrival": row.arrival.map(EpisodeArrival::as_str),
                     "digest": row.digest,
-                    "kind": if e.corrects.is_some() { "correction" } else { "demonstration" },
+                    "kind": match &e.corrects {
+                        None => "demonstration",
+                        Some(words) if words.ends_with(vtp_proto::episode::RETAKE_WORDS) => "retake",
+                        Some(_) => "correction",
+                    },
                     "corrects": e.corrects,
                 })
             })

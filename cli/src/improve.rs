@@ -33,7 +33,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use vtp_edge::deploy::installed::PlaybackLease;
 use vtp_edge::evaluation::{
-    EvaluationConfig, StartPose, TakeoverConfig, evaluate_and_correct, evaluate_model,
+    CorrectBy, EvaluationConfig, StartPose, TakeoverConfig, evaluate_and_correct, evaluate_model,
 };
 use vtp_edge::scenario::{self, GOAL, HOME_DEMONSTRATION_STARTS};
 use vtp_edge::takeover::PlayedModel;
@@ -77,6 +77,13 @@ pub struct ImproveArgs {
     /// Held-out starts every new version is scored on (never trained on).
     #[arg(long, default_value_t = 12, value_parser = clap::value_parser!(u32).range(1..))]
     held_out: u32,
+    /// How the operator corrects a stopped playback: `retake` sends the
+    /// hand back to the playback's start, the part is put back, and the
+    /// start is taught again from its beginning (measured the better: see
+    /// `vtp bench coverage --retake-failures`); `takeover` drives on from
+    /// where the hand and the part are.
+    #[arg(long, value_enum, default_value_t = CorrectByArg::Retake)]
+    correct_by: CorrectByArg,
     /// Successful playbacks on cell-1 (the canary) that release a version
     /// to cell-2.
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
@@ -90,10 +97,30 @@ pub struct ImproveArgs {
     json: bool,
 }
 
+/// `--correct-by`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum CorrectByArg {
+    /// Drive on from where the playback stopped.
+    Takeover,
+    /// Teach the failed start again from its beginning.
+    Retake,
+}
+
+impl From<CorrectByArg> for CorrectBy {
+    fn from(arg: CorrectByArg) -> CorrectBy {
+        match arg {
+            CorrectByArg::Takeover => CorrectBy::TakingOver,
+            CorrectByArg::Retake => CorrectBy::Retaking,
+        }
+    }
+}
+
 /// The whole run, as `--json` prints it.
 #[derive(Clone, Debug, Serialize)]
 pub struct ImprovementRun {
     pub seed: u64,
+    /// How stopped playbacks were corrected: `takeover` or `retake`.
+    pub corrected_by: &'static str,
     pub canary: String,
     pub held_out_starts: Vec<StartPose>,
     /// One point per version scored: the first model, then each version a
@@ -178,6 +205,8 @@ pub struct RoundRecord {
 /// A correction, as the round recorded it.
 #[derive(Clone, Debug, Serialize)]
 pub struct CorrectionRecord {
+    /// `correction` (a takeover) or `retake`, as the episode records it.
+    pub kind: String,
     pub episode: u64,
     pub steps: u64,
     /// Where the operator left the block, mm and degrees from the goal.
@@ -288,6 +317,7 @@ async fn improve(args: &ImproveArgs) -> Result<ImprovementRun> {
     let (_, fleet) = run.services.stop().await?;
     Ok(ImprovementRun {
         seed: args.seed,
+        corrected_by: CorrectBy::from(args.correct_by).name(),
         canary,
         held_out_starts,
         curve,
@@ -503,6 +533,7 @@ impl Loop<'_> {
                 artifact: lease.model.hash,
                 started_unix_ms,
             },
+            by: self.args.correct_by.into(),
         };
         let model: Arc<Model> = lease.model.model.clone();
         let spool = self.services.cells[0].spool.clone();
@@ -523,6 +554,7 @@ impl Loop<'_> {
             )
             .await?;
         let correction = result.correction.as_ref().map(|c| CorrectionRecord {
+            kind: c.kind.to_owned(),
             episode: c.episode.episode,
             steps: c.episode.steps,
             positional_error_mm: c.positional_error_mm,
@@ -674,22 +706,22 @@ fn latency_parts(ended_unix_ms: u64, between: [u64; 4], active_unix_ms: u64) -> 
 
 fn print_run(run: &ImprovementRun) {
     println!(
-        "Corrections on {} (the canary), from starts with the hand at home and the block placed \
-         at random (x 255-275 mm, y -20-50 mm, +-10 deg); seed {}",
-        run.canary, run.seed
+        "Corrections ({}s) on {} (the canary), from starts with the hand at home and the block \
+         placed at random (x 255-275 mm, y -20-50 mm, +-10 deg); seed {}",
+        run.corrected_by, run.canary, run.seed
     );
     println!();
     println!("Rounds");
     println!(
         "  {:>5}  {:<22}  {:<8}  {:<28}  {:<34}  retrained",
-        "round", "block start (mm, deg)", "played", "ended", "taken over"
+        "round", "block start (mm, deg)", "played", "ended", "corrected"
     );
     for round in &run.rounds {
         let block = round.start.block;
         let taken_over = match (&round.correction, &round.abandoned) {
             (Some(c), _) => format!(
-                "correction {}: {} steps, ended {:.1} mm",
-                c.episode, c.steps, c.positional_error_mm
+                "{} {}: {} steps, ended {:.1} mm",
+                c.kind, c.episode, c.steps, c.positional_error_mm
             ),
             (None, Some(_)) => "given up by the operator".into(),
             (None, None) if round.placed => "-".into(),

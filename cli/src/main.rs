@@ -159,6 +159,15 @@ enum Command {
         /// instead of the keyboard.
         #[arg(long, requires = "take_over", conflicts_with = "sim")]
         gamepad: bool,
+        /// Instead of taking over where the playback stopped, retake it:
+        /// the hand goes back to where the playback started it (on a real
+        /// cell once you press start), the part is put back where it was
+        /// (on --sim the simulator does it; on a real cell you do), and
+        /// the start is taught again from its beginning, recorded into the
+        /// --take-over spool as a retake of the model. Measured the faster
+        /// way to cover new starts (`vtp bench coverage --retake-failures`).
+        #[arg(long, requires = "take_over")]
+        retake: bool,
     },
     /// Play a model back on fresh simulated cells from chosen block starts
     /// and print, per start, whether eq. 3 ended it and the positional and
@@ -443,6 +452,7 @@ fn main() -> anyhow::Result<()> {
             task,
             operator,
             gamepad,
+            retake,
         } => play_cmd::run(&play_cmd::PlayArgs {
             place: &place,
             model: model.as_deref(),
@@ -459,6 +469,7 @@ fn main() -> anyhow::Result<()> {
                 task: &task,
                 operator: &operator,
                 gamepad,
+                retake,
             }),
         }),
         Command::Fit {

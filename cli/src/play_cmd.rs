@@ -45,6 +45,17 @@ pub struct TakeOverArgs<'a> {
     pub operator: &'a str,
     /// A gamepad instead of the keyboard on a real cell.
     pub gamepad: bool,
+    /// Retake instead: the hand back to where the playback started it,
+    /// the part put back, and the start taught again from its beginning.
+    pub retake: bool,
+}
+
+/// Where a playback started: what a retake puts back.
+struct PlaybackStart {
+    /// The hand, as the driver commanded it, mm.
+    hand_mm: [f32; 3],
+    /// The block, on the simulated cell (on a real cell a person knows).
+    block: Option<vtp_sim::world::BlockPose>,
 }
 
 /// Ctrl-C as the operator's stop button during playback.
@@ -121,6 +132,10 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         ..base
     };
     let started_unix_ms = vtp_auth::now_unix_ms();
+    let playback_start = PlaybackStart {
+        hand_mm: driver.status().commanded_mm,
+        block: simulated.as_ref().map(|cell| cell.ground_truth().block),
+    };
     let outcome = match (&model, &episode) {
         (Some((model, hash, _)), None) => {
             eprintln!("playing model {hash}");
@@ -147,6 +162,7 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
                     args,
                     take_over,
                     offer,
+                    &playback_start,
                     goal,
                     simulated.as_ref(),
                     camera.as_mut(),
@@ -200,6 +216,10 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
         "driver_stopped_cleanly": stopped.is_ok(),
         "correction": correction.as_ref().map(|taken| match taken {
             Ok(summary) => serde_json::json!({
+                "kind": match args.take_over.as_ref().is_some_and(|t| t.retake) {
+                    true => "retake",
+                    false => "correction",
+                },
                 "episode": summary.episode,
                 "steps": summary.steps,
                 "path": summary.path.display().to_string(),
@@ -349,11 +369,13 @@ fn report_playback(
 
 /// The takeover of a playback that stopped short: on the simulated cell
 /// the scripted operator drives on to `goal` from the true current state;
-/// on a real cell the operator does, with the keyboard or a gamepad.
+/// on a real cell the operator does, with the keyboard or a gamepad. Or
+/// its retake ([`retake`]).
 fn correct(
     args: &PlayArgs<'_>,
     take_over: &TakeOverArgs<'_>,
     offer: vtp_proto::episode::Takeover,
+    start: &PlaybackStart,
     goal: Option<[f32; 2]>,
     simulated: Option<&SimulatedCell>,
     camera: &mut dyn CameraSource,
@@ -367,6 +389,11 @@ fn correct(
     let mut teach =
         TeachConfig::scripted(args.place.cell.parse()?, take_over.task.parse()?, &operator);
     teach.operator = take_over.operator.to_owned();
+    if take_over.retake {
+        return retake(
+            args, &teach, operator, offer, start, goal, simulated, camera, driver, &spool,
+        );
+    }
     eprintln!("{}: taking over from where the arm is", offer.stop_reason);
     let taught = match simulated {
         Some(cell) => {
@@ -385,6 +412,74 @@ fn correct(
             teach.max_steps = 30 * 600;
             eprint!("start the takeover when ready; end it at the goal\r\n");
             takeover::take_over(&teach, offer, camera, teleop.as_mut(), driver, &spool)
+        }
+    };
+    Ok(taught?)
+}
+
+/// The retake of a playback that stopped short: the hand goes back to
+/// where the playback started it, the part is put back where the playback
+/// found it, and the start is taught again from its beginning. On the
+/// simulated cell the simulator puts the block back and the scripted
+/// operator teaches; on a real cell the arm moves only once the operator
+/// presses start, and the operator puts the part back and teaches.
+#[allow(clippy::too_many_arguments)]
+fn retake(
+    args: &PlayArgs<'_>,
+    teach: &TeachConfig,
+    operator: OperatorConfig,
+    offer: vtp_proto::episode::Takeover,
+    start: &PlaybackStart,
+    goal: Option<[f32; 2]>,
+    simulated: Option<&SimulatedCell>,
+    camera: &mut dyn CameraSource,
+    driver: &RobotDriver,
+    spool: &Spool,
+) -> Result<vtp_edge::spool::EpisodeSummary> {
+    let mut teach = teach.clone();
+    eprintln!(
+        "{}: retaking it, the hand back to where the playback started",
+        offer.stop_reason
+    );
+    let taught = match (simulated, start.block) {
+        (Some(cell), Some(block)) => {
+            let goal = goal.context("a retake on the simulated cell needs --goal X,Y")?;
+            teach.lockstep = !args.place.real_time;
+            takeover::return_to_start(
+                start.hand_mm,
+                camera,
+                &mut vtp_edge::teleop::HandsOff,
+                driver,
+                None,
+            )?;
+            cell.put_block(block);
+            let mut scripted =
+                cell.scripted_operator(vtp_edge::evaluation::correcting_operator(operator), goal);
+            takeover::teach_again(&teach, offer, camera, &mut scripted, driver, spool)
+        }
+        _ => {
+            let take_over = args.take_over.as_ref().expect("a retake is a takeover's");
+            let mut teleop = crate::teach_cmd::hardware_teleop(take_over.gamepad)?;
+            teach.scaling = vtp_edge::teleop::StickScaling::default();
+            teach.lockstep = false;
+            teach.max_wait_ticks = 30 * 120;
+            teach.max_steps = 30 * 600;
+            eprint!(
+                "keep clear of the arm and press start to send the hand back to where the \
+                 playback started (emergency stop halts it)\r\n"
+            );
+            takeover::return_to_start(
+                start.hand_mm,
+                camera,
+                teleop.as_mut(),
+                driver,
+                Some(teach.max_wait_ticks),
+            )?;
+            eprint!(
+                "put the part back where it was when the playback started, then start the \
+                 demonstration; end it at the goal\r\n"
+            );
+            takeover::teach_again(&teach, offer, camera, teleop.as_mut(), driver, spool)
         }
     };
     Ok(taught?)

@@ -555,6 +555,57 @@ fn teach_fit_and_play_on_the_simulated_cell() {
     assert_eq!(takeover.stop_kind, "time limit");
     assert_eq!(takeover.policy_steps, 30);
 
+    // The same stop retaken: the hand back at the playback's start, the
+    // block put back, the start taught again into the same spool.
+    let retaken = vtp(&[
+        "play",
+        "--sim",
+        "--model",
+        model.to_str().unwrap(),
+        "--max-seconds",
+        "1",
+        "--goal",
+        &goal,
+        "--take-over",
+        corrections.to_str().unwrap(),
+        "--retake",
+        "--json",
+        "--outcomes",
+        outcomes.to_str().unwrap(),
+    ]);
+    assert!(retaken.status.success(), "{}", stderr(&retaken));
+    let record: serde_json::Value = serde_json::from_slice(&retaken.stdout).unwrap();
+    assert_eq!(record["correction"]["kind"], "retake", "{record}");
+    let error = record["ground_truth"]["positional_error_mm"]
+        .as_f64()
+        .unwrap();
+    assert!(error < 2.0, "after the retake the block is {error} mm off");
+    let retake = vtp_edge::spool::Spool::open(&corrections)
+        .unwrap()
+        .read(&"cell-1".parse().unwrap(), 1)
+        .unwrap();
+    assert!(retake.complete);
+    let vtp_proto::episode::EpisodeKind::Retake(retaken) = &retake.start.kind else {
+        panic!("recorded as a {}", retake.start.kind.name());
+    };
+    assert_eq!(retaken.stop_kind, "time limit");
+    // Taught from where the playback started the hand (--hand's default,
+    // 200, -30), where the takeover did not begin.
+    let from_start =
+        |step: &vtp_proto::episode::Step| (step.hand_mm[0] - 200.0).hypot(step.hand_mm[1] + 30.0);
+    let retake_began = retake.step(0).unwrap();
+    let takeover_began = correction.step(0).unwrap();
+    assert!(
+        from_start(&retake_began) < 1.0,
+        "the retake began at {:?}",
+        retake_began.hand_mm
+    );
+    assert!(
+        from_start(&takeover_began) > 1.0,
+        "the takeover began at {:?}",
+        takeover_began.hand_mm
+    );
+
     // The model evaluated from two starts on fresh cells, as JSON.
     let evaluated = vtp(&[
         "eval",

@@ -1,7 +1,7 @@
 //! The retraining loop through the real services on loopback (router
 //! with mutual TLS, trainer, registry, two cells), each in one run of the
 //! binary: `vtp improve --sim` end to end (two demonstrations, then two
-//! rounds of play, take over, retrain by the trainer on its own, canary
+//! rounds of play, retake, retrain by the trainer on its own, canary
 //! rollout and held-out scoring), and `vtp bench retrain`, which times
 //! that path for a demonstration; and `vtp bench coverage`, the learning
 //! curves offline.
@@ -80,10 +80,11 @@ fn two_rounds_turn_failed_playbacks_into_corrections_the_fleet_learns_from() {
     }
     for (round, point) in corrections.iter().zip(&curve[1..]) {
         // The round names the version trained on its correction, and the
-        // correction was taken over from a stop (not from eq. 3's end).
+        // correction was retaken from a stop (not from eq. 3's end).
         assert_eq!(round["retrained"], point["version"]);
         assert_ne!(round["ended"], "reached the goal");
         let correction = &round["correction"];
+        assert_eq!(correction["kind"], "retake", "the default correction");
         assert!(correction["steps"].as_u64().unwrap() > 10);
         assert!(correction["orientational_error_deg"].as_f64().unwrap() <= 3.0);
     }
@@ -247,13 +248,14 @@ fn retaking_failures_teaches_whole_demonstrations_only_where_the_model_failed() 
     let placed_by_the_model = rounds["not_stopped"].as_u64().unwrap();
     let not_taught = rounds["unrecovered"].as_u64().unwrap();
     assert_eq!(played, 2, "{rounds}");
-    // Every start the model failed became one whole demonstration (no
-    // correction), and each was scored as it came.
+    // Every start whose playback stopped became one retake (a whole
+    // demonstration, counted as a correction), and each was scored as it
+    // came.
     let added = curve.len() as u64 - 1;
     assert_eq!(played, placed_by_the_model + added + not_taught, "{rounds}");
     for (index, point) in curve.iter().enumerate() {
         assert_eq!(point["episodes"], 2 + index as u64, "{point}");
-        assert_eq!(point["corrections"], 0, "{point}");
+        assert_eq!(point["corrections"], index as u64, "{point}");
         assert_eq!(point["held_out"], 2);
     }
     // The two-demonstration model places about one start in five, so the

@@ -13,8 +13,9 @@ use crate::robot::{DriverError, RobotDriver};
 use crate::scenario::{STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
 use crate::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig, SimulatedCellError};
 use crate::spool::{EpisodeReader, EpisodeSummary, Spool};
-use crate::takeover::{PlayedModel, offered, take_over};
+use crate::takeover::{PlayedModel, offered, return_to_start, take_over, teach_again};
 use crate::teach::{TeachConfig, TeachError};
+use crate::teleop::HandsOff;
 use serde::Serialize;
 use vtp_proto::Model;
 use vtp_sim::lamps::Lamps;
@@ -299,7 +300,30 @@ pub fn evaluate_all(
         .collect()
 }
 
-/// How the simulator's operator takes over a playback that stopped short.
+/// How a playback that stopped short is corrected.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub enum CorrectBy {
+    /// The operator takes over from where the hand and the part are and
+    /// drives on to the goal (a [`vtp_proto::episode::EpisodeKind::Correction`]).
+    #[default]
+    TakingOver,
+    /// The hand goes back to the playback's start, the part is put back,
+    /// and the operator teaches that start again from its beginning (a
+    /// [`vtp_proto::episode::EpisodeKind::Retake`]).
+    Retaking,
+}
+
+impl CorrectBy {
+    /// `takeover` or `retake`, as the command line and reports name it.
+    pub fn name(self) -> &'static str {
+        match self {
+            CorrectBy::TakingOver => "takeover",
+            CorrectBy::Retaking => "retake",
+        }
+    }
+}
+
+/// How the simulator's operator corrects a playback that stopped short.
 #[derive(Clone, Debug)]
 pub struct TakeoverConfig {
     /// The teaching loop's settings (cell, task, operator's name...); the
@@ -310,6 +334,8 @@ pub struct TakeoverConfig {
     pub operator: OperatorConfig,
     /// The model played, as the correction names it.
     pub played: PlayedModel,
+    /// Taking over where it stopped, or teaching its start again.
+    pub by: CorrectBy,
 }
 
 /// A playback and, if it stopped short, the takeover that corrected it.
@@ -326,11 +352,14 @@ pub struct CorrectedEvaluation {
     pub abandoned: Option<String>,
 }
 
-/// A takeover recorded as a correction.
+/// A takeover or a retake recorded as a correction.
 #[derive(Clone, Debug)]
 pub struct Correction {
-    /// The correction episode in the spool.
+    /// The correction episode in the spool (a correction or a retake).
     pub episode: EpisodeSummary,
+    /// How it was recorded: `correction` (a takeover) or `retake`, as the
+    /// episode's kind names it.
+    pub kind: &'static str,
     /// Block centre to the goal once the operator ended it, mm.
     pub positional_error_mm: f32,
     /// Block orientation against the goal's then, degrees.
@@ -350,7 +379,8 @@ impl Correction {
     }
 }
 
-/// The scripted operator `operator` as it takes over a playback: it ends
+/// The scripted operator `operator` as it corrects a playback (a takeover
+/// or a retake): it ends
 /// a correction only with the part placed as a placement is scored,
 /// square too (a correction that leaves it turned would teach the turn);
 /// teaching keeps its own acceptance.
@@ -364,7 +394,9 @@ pub fn correcting_operator(operator: OperatorConfig) -> OperatorConfig {
 /// Plays `model` from `start` on a fresh simulated cell; if a safety rule
 /// stopped it (not eq. 3), the scripted operator takes over from where
 /// the hand and the block are and drives on to the goal, recorded into
-/// `spool` as a correction of that playback. A playback eq. 3 ended is
+/// `spool` as a correction of that playback (or, retaking, the hand goes
+/// back to the start, the simulator puts the block back where the
+/// playback found it, and the operator teaches the start again). A playback eq. 3 ended is
 /// not taken over, even a false success: the cell cannot tell, and that
 /// is what the trust rules are for. A takeover the operator gives up
 /// (its emergency stop, or its frame limit where the part lies past the
@@ -395,18 +427,23 @@ pub fn evaluate_and_correct(
             abandoned: None,
         });
     };
-    let mut operator = cell.scripted_operator(
-        correcting_operator(takeover.operator.clone()),
-        config.goal.position_mm,
-    );
-    let taught = take_over(
-        &takeover.teach,
-        offer,
-        &mut cell.camera(),
-        &mut operator,
-        &driver,
-        spool,
-    );
+    let taught = match takeover.by {
+        CorrectBy::TakingOver => {
+            let mut operator = cell.scripted_operator(
+                correcting_operator(takeover.operator.clone()),
+                config.goal.position_mm,
+            );
+            take_over(
+                &takeover.teach,
+                offer,
+                &mut cell.camera(),
+                &mut operator,
+                &driver,
+                spool,
+            )
+        }
+        CorrectBy::Retaking => retake(start, config, takeover, offer, &cell, &driver, spool),
+    };
     let ended_unix_ms = vtp_auth::now_unix_ms();
     let stopped = driver.stop();
     let episode = match taught {
@@ -420,6 +457,7 @@ pub fn evaluate_and_correct(
         Err(
             error @ (TeachError::EmergencyStop { .. }
             | TeachError::TooLong { .. }
+            | TeachError::NotReturned { .. }
             | TeachError::Robot(DriverError::OutOfReach { .. })),
         ) => {
             return Ok(CorrectedEvaluation {
@@ -437,12 +475,51 @@ pub fn evaluate_and_correct(
         evaluation,
         correction: Some(Correction {
             episode,
+            kind: match takeover.by {
+                CorrectBy::TakingOver => "correction",
+                CorrectBy::Retaking => "retake",
+            },
             positional_error_mm,
             orientational_error_deg,
             ended_unix_ms,
         }),
         abandoned: None,
     })
+}
+
+/// The simulated cell's retake: the hand back at the playback's start
+/// (the scripted operator stands clear meanwhile), the block put back
+/// where the playback found it, and a fresh scripted operator teaching
+/// from there, ending it only with the part placed as a placement is
+/// scored, as it ends a takeover.
+fn retake(
+    start: StartPose,
+    config: &EvaluationConfig,
+    takeover: &TakeoverConfig,
+    offer: vtp_proto::episode::Takeover,
+    cell: &SimulatedCell,
+    driver: &RobotDriver,
+    spool: &Spool,
+) -> Result<EpisodeSummary, TeachError> {
+    let start_mm = [
+        start.hand_mm[0],
+        start.hand_mm[1],
+        driver.status().commanded_mm[2],
+    ];
+    return_to_start(start_mm, &mut cell.camera(), &mut HandsOff, driver, None)?;
+    cell.put_block(start.block);
+    let mut operator = cell.scripted_operator(
+        correcting_operator(takeover.operator.clone()),
+        config.goal.position_mm,
+    );
+    teach_again(
+        &takeover.teach,
+        offer,
+        &mut cell.camera(),
+        &mut operator,
+        driver,
+        spool,
+    )
 }
 
 /// Replays a recorded episode's movements open loop (conventional

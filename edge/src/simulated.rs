@@ -181,6 +181,15 @@ impl SimulatedCell {
         })
     }
 
+    /// The simulator's stand-in for a person's hands: puts the block down
+    /// at `block`, at rest (the part put back for a retake).
+    pub fn put_block(&self, block: BlockPose) {
+        self.cell
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .put_block(block);
+    }
+
     /// The evaluation camera: true block and hand poses now.
     pub fn ground_truth(&self) -> GroundTruth {
         self.cell

@@ -17,6 +17,15 @@
 //! and Sirius gives the robot's last seconds before a takeover no weight;
 //! the record format can carry the policy's own frames before the
 //! takeover should a measurement show they help.
+//!
+//! The other correction is a retake ([`return_to_start`], then
+//! [`teach_again`]): the hand goes back to where the playback started it,
+//! the part is put back where the playback found it, and the operator
+//! teaches that start again from its beginning, recorded as an
+//! [`EpisodeKind::Retake`]. On the simulated cells' learning curve it
+//! grew coverage far faster than takeovers, which are long (a person
+//! backs off and goes round a part the policy left turned) and show views
+//! no playback from a start sees.
 
 use crate::camera::CameraSource;
 use crate::playback::PlaybackOutcome;
@@ -27,6 +36,7 @@ use crate::teleop::Teleop;
 use vtp_proto::episode::{EpisodeKind, Takeover};
 use vtp_proto::ids::ModelVersion;
 use vtp_proto::model::ContentHash;
+use vtp_proto::mxt::Pose;
 
 /// The model a playback ran, as a correction names it.
 #[derive(Clone, Debug, PartialEq)]
@@ -76,6 +86,107 @@ pub fn take_over(
     let taught = teach(&config, camera, teleop, robot, spool);
     if taught.is_err() {
         // Whatever ended it, the arm holds until a person decides again.
+        robot.halt();
+    }
+    taught
+}
+
+/// Ticks the hand may take to get back to where a playback started it
+/// (30 s: the arm's speed limit covers its whole reach in a few).
+pub const RETURN_LIMIT_TICKS: u64 = 30 * 30;
+/// How near the read-back pose must come to the playback's start, mm.
+pub const RETURNED_WITHIN_MM: f32 = 0.5;
+
+/// Ends the halt of a stopped playback and sends the hand back to
+/// `start_mm`, where the playback started it, at the driver's speed and
+/// acceleration limits, camera frames flowing meanwhile (a simulated
+/// cell's world moves with them; nothing is recorded). With
+/// `wait_for_start`, it first waits that many ticks for the operator's
+/// start (on a real cell the arm moves only when a person says so); an
+/// emergency stop on `teleop` at any time halts the arm. Returns the
+/// ticks the return took; the part is then put back by a person (on the
+/// simulated cell, [`crate::simulated::SimulatedCell::put_block`]) before
+/// [`teach_again`].
+pub fn return_to_start(
+    start_mm: [f32; 3],
+    camera: &mut dyn CameraSource,
+    teleop: &mut dyn Teleop,
+    robot: &RobotDriver,
+    wait_for_start: Option<u64>,
+) -> Result<u64, TeachError> {
+    let image = camera.image();
+    let mut frame = vec![0u8; image.pixels()];
+    if let Some(max_wait_ticks) = wait_for_start {
+        let mut waited = 0;
+        loop {
+            camera.capture(&mut frame)?;
+            let input = teleop.poll()?;
+            if input.emergency_stop {
+                return Err(TeachError::EmergencyStop { steps: 0 });
+            }
+            if input.start_episode {
+                break;
+            }
+            waited += 1;
+            if waited > max_wait_ticks {
+                return Err(TeachError::NeverStarted { ticks: waited });
+            }
+        }
+    }
+    robot.resume()?;
+    let returned = (|| {
+        robot.set_target(start_mm)?;
+        for tick in 1..=RETURN_LIMIT_TICKS {
+            camera.capture(&mut frame)?;
+            if teleop.poll()?.emergency_stop {
+                return Err(TeachError::EmergencyStop { steps: 0 });
+            }
+            if let Some(fault) = robot.fault() {
+                return Err(fault.into());
+            }
+            let status = robot.status();
+            if distance_mm(status.feedback, start_mm) <= RETURNED_WITHIN_MM
+                && status.speed_mm_s == 0.0
+            {
+                return Ok(tick);
+            }
+        }
+        Err(TeachError::NotReturned {
+            ticks: RETURN_LIMIT_TICKS,
+            distance_mm: distance_mm(robot.status().feedback, start_mm),
+        })
+    })();
+    if returned.is_err() {
+        robot.set_target(robot.status().commanded_mm).ok();
+        robot.halt();
+    }
+    returned
+}
+
+fn distance_mm(pose: Pose, target_mm: [f32; 3]) -> f32 {
+    let [x, y, z] = target_mm;
+    ((pose.x - x).powi(2) + (pose.y - y).powi(2) + (pose.z - z).powi(2)).sqrt()
+}
+
+/// The operator teaches the failed start again from its beginning (the
+/// hand back at the playback's start, the part put back): ordinary
+/// teaching with `teleop`, recorded into `spool` as a retake of the
+/// playback `takeover` describes (`config.kind` is replaced). The
+/// operator starts and ends the episode as when teaching.
+pub fn teach_again(
+    config: &TeachConfig,
+    takeover: Takeover,
+    camera: &mut dyn CameraSource,
+    teleop: &mut dyn Teleop,
+    robot: &RobotDriver,
+    spool: &Spool,
+) -> Result<EpisodeSummary, TeachError> {
+    let config = TeachConfig {
+        kind: EpisodeKind::Retake(takeover),
+        ..config.clone()
+    };
+    let taught = teach(&config, camera, teleop, robot, spool);
+    if taught.is_err() {
         robot.halt();
     }
     taught

@@ -102,6 +102,10 @@ pub enum TeachError {
     TooLong { steps: u64 },
     #[error("the operator did not start an episode within {ticks} ticks")]
     NeverStarted { ticks: u64 },
+    #[error(
+        "the hand did not get back to where the playback started within {ticks} ticks ({distance_mm:.1} mm away); the robot holds"
+    )]
+    NotReturned { ticks: u64, distance_mm: f32 },
 }
 
 /// Teaches one episode into the spool.

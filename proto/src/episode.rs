@@ -31,12 +31,17 @@ pub const RECORD_MAGIC: [u8; 4] = *b"VTPC";
 /// First bytes of a record framed with the blake3 checksum (spools and
 /// trainer stores written before the CRC); read, never written.
 pub const RECORD_MAGIC_BLAKE3: [u8; 4] = *b"VTPR";
-/// Version of the record body this build writes. It reads this one and
-/// [`RECORD_FORMAT_V1`] (spools and trainer stores written before
-/// corrections existed: their episodes are demonstrations).
-pub const RECORD_FORMAT_VERSION: u16 = 2;
+/// Version of the record body this build writes. It reads this one,
+/// [`RECORD_FORMAT_V2`] and [`RECORD_FORMAT_V1`], so no spool or trainer
+/// store written by an earlier build is lost.
+pub const RECORD_FORMAT_VERSION: u16 = 3;
+/// The format before retakes ([`EpisodeKind::Retake`]): the same fields,
+/// one kind fewer, so it decodes as this build's records, and a format-2
+/// record that claims a retake is refused.
+pub const RECORD_FORMAT_V2: u16 = 2;
 /// The first record format: an [`EpisodeStart`] without its
-/// [`EpisodeKind`].
+/// [`EpisodeKind`] (written before corrections existed: its episodes are
+/// demonstrations).
 pub const RECORD_FORMAT_V1: u16 = 1;
 /// Bytes before a record's body: magic, length, checksum.
 pub const FRAME_HEADER_LEN: usize = 16;
@@ -84,6 +89,13 @@ pub enum EpisodeKind {
     /// An operator took over a playback that stopped short and drove on
     /// from where the hand and the part were to the goal.
     Correction(Takeover),
+    /// An operator taught again, from its beginning, the start a playback
+    /// failed from: the hand back where the playback started it, the part
+    /// put back where the playback found it, every step the operator's.
+    /// A whole demonstration of exactly the case the model failed on
+    /// (a takeover from the failed state is long, and shows views no
+    /// playback from a start sees).
+    Retake(Takeover),
 }
 
 /// The playback a correction took over from: the failure it fixes.
@@ -120,9 +132,37 @@ impl EpisodeKind {
         match self {
             EpisodeKind::Demonstration => "demonstration",
             EpisodeKind::Correction(_) => "correction",
+            EpisodeKind::Retake(_) => "retake",
+        }
+    }
+
+    /// The failed playback this episode corrects (a takeover or a retake
+    /// of it); `None` for a demonstration.
+    pub fn corrected(&self) -> Option<&Takeover> {
+        match self {
+            EpisodeKind::Demonstration => None,
+            EpisodeKind::Correction(takeover) | EpisodeKind::Retake(takeover) => Some(takeover),
+        }
+    }
+
+    /// What the episode corrects, in words, as listings and lineage name
+    /// it: `push@3 (no progress)` for a takeover, `push@3 (no progress),
+    /// taught again from its start` for a retake; `None` for a
+    /// demonstration.
+    pub fn corrects(&self) -> Option<String> {
+        match self {
+            EpisodeKind::Demonstration => None,
+            EpisodeKind::Correction(takeover) => Some(takeover.corrects()),
+            EpisodeKind::Retake(takeover) => {
+                Some(format!("{}, {RETAKE_WORDS}", takeover.corrects()))
+            }
         }
     }
 }
+
+/// How a retake's `corrects` words end (a listing tells a retake from a
+/// takeover by them).
+pub const RETAKE_WORDS: &str = "taught again from its start";
 
 impl Takeover {
     /// What the correction corrects, in words: `push@3 (no progress)`,
@@ -140,7 +180,7 @@ impl EpisodeStart {
     /// (not by a policy).
     pub fn operator_drove(&self, sequence: u64) -> bool {
         match &self.kind {
-            EpisodeKind::Demonstration => true,
+            EpisodeKind::Demonstration | EpisodeKind::Retake(_) => true,
             EpisodeKind::Correction(takeover) => sequence >= takeover.policy_steps_recorded,
         }
     }
@@ -183,7 +223,7 @@ pub enum RecordError {
     #[error("record checksum does not match: the record is corrupt")]
     Checksum,
     #[error(
-        "record format version {0} is not supported (this build reads {RECORD_FORMAT_V1} and {RECORD_FORMAT_VERSION})"
+        "record format version {0} is not supported (this build reads {RECORD_FORMAT_V1} to {RECORD_FORMAT_VERSION})"
     )]
     Version(u16),
     #[error("record body does not decode: {0}")]
@@ -270,6 +310,11 @@ impl Record {
         let (body, total) = Record::check_frame(bytes)?;
         let record = match split_version(body)? {
             (RECORD_FORMAT_VERSION, rest) => decode_whole::<Record>(rest)?,
+            (RECORD_FORMAT_V2, rest) => {
+                let record = decode_whole::<Record>(rest)?;
+                refuse_kind_newer_than_v2(&record)?;
+                record
+            }
             (RECORD_FORMAT_V1, rest) => decode_whole::<v1::Record>(rest)?.into(),
             (other, _) => return Err(RecordError::Version(other)),
         };
@@ -285,6 +330,19 @@ impl Record {
             },
             Record::End(_) => RecordKind::End,
         }
+    }
+}
+
+/// A format-2 record cannot hold a kind format 3 added.
+fn refuse_kind_newer_than_v2(record: &Record) -> Result<(), RecordError> {
+    match record {
+        Record::Start(EpisodeStart {
+            kind: EpisodeKind::Retake(_),
+            ..
+        }) => Err(RecordError::Malformed(
+            "a format-2 record names a retake, which format 2 has not".into(),
+        )),
+        _ => Ok(()),
     }
 }
 
@@ -319,13 +377,20 @@ impl Record {
     pub fn peek(bytes: &[u8]) -> Result<(RecordKind, usize), RecordError> {
         let (body, total) = Record::check_frame(bytes)?;
         let kind = match split_version(body)? {
-            (RECORD_FORMAT_VERSION, fields) => match decode_whole::<view::Record<'_>>(fields)? {
-                view::Record::Start(_) => RecordKind::Start,
-                view::Record::Step(step) => RecordKind::Step {
-                    sequence: step.sequence,
-                },
-                view::Record::End(_) => RecordKind::End,
-            },
+            (version @ (RECORD_FORMAT_VERSION | RECORD_FORMAT_V2), fields) => {
+                match decode_whole::<view::Record<'_>>(fields)? {
+                    view::Record::Start(start) => {
+                        if version == RECORD_FORMAT_V2 {
+                            refuse_kind_newer_than_v2(&Record::Start(start))?;
+                        }
+                        RecordKind::Start
+                    }
+                    view::Record::Step(step) => RecordKind::Step {
+                        sequence: step.sequence,
+                    },
+                    view::Record::End(_) => RecordKind::End,
+                }
+            }
             // Older spools (and refused versions) through the decoder, as
             // rare as they are.
             _ => Record::decode(bytes)?.0.kind(),
@@ -340,7 +405,7 @@ impl Record {
 mod view {
     use serde::Deserialize;
 
-    // Start's and End's fields are decoded to be checked, not read.
+    // End's fields are decoded to be checked, not read.
     #[allow(dead_code)]
     #[derive(Deserialize)]
     pub(super) enum Record<'a> {

@@ -82,6 +82,11 @@ impl SimCell {
         }
     }
 
+    /// A person puts the block down at `block` (see [`World::put_block`]).
+    pub fn put_block(&mut self, block: BlockPose) {
+        self.world.put_block(block);
+    }
+
     /// Advances 1/30 s with the hand moving to `hand_target_mm`; in real
     /// time, first waits for the frame's deadline.
     pub fn advance(&mut self, hand_target_mm: [f32; 2]) {

@@ -356,6 +356,23 @@ impl World {
         self.frame += 1;
     }
 
+    /// A person puts the block down at `block`, at rest, resting flat
+    /// (the part put back after a failed playback, for a retake). The
+    /// hand is not moved: a person clears it first.
+    pub fn put_block(&mut self, block: BlockPose) {
+        let half_height = BLOCK_SIZE_MM[2] / 2.0 * MM;
+        let body = &mut self.physics.bodies[self.block];
+        body.set_position(
+            Pose::new(
+                Vector::new(block.x_mm * MM, block.y_mm * MM, half_height),
+                Vector::new(0.0, 0.0, block.theta_rad),
+            ),
+            true,
+        );
+        body.set_linvel(Vector::ZERO, true);
+        body.set_angvel(Vector::ZERO, true);
+    }
+
     /// Ground truth: where the block is (the paper's evaluation camera).
     pub fn block(&self) -> BlockPose {
         let body = &self.physics.bodies[self.block];

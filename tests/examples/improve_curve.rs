@@ -16,7 +16,7 @@
 use std::ops::ControlFlow;
 use std::time::Instant;
 use vtp_edge::evaluation::{
-    EvaluationConfig, StartPose, TakeoverConfig, evaluate_and_correct, evaluate_model,
+    CorrectBy, EvaluationConfig, StartPose, TakeoverConfig, evaluate_and_correct, evaluate_model,
 };
 use vtp_edge::scenario::{GOAL, HOME_HAND_MM};
 use vtp_edge::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig};
@@ -182,6 +182,7 @@ fn main() {
                     artifact: ContentHash::of(&corrected_model.encode()),
                     started_unix_ms: 0,
                 },
+                by: CorrectBy::TakingOver,
             };
             let config = EvaluationConfig::lockstep(GOAL, Lamps::original(), seed);
             match evaluate_and_correct(&corrected_model, *start, &config, &takeover, &spool) {

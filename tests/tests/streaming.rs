@@ -391,6 +391,16 @@ async fn a_correction_streams_and_is_stored_as_a_correction_of_its_playback() {
         EpisodeKind::Correction(takeover.clone()),
         |_| {},
     );
+    // The same failure retaken: the start taught again.
+    record_episode_of_kind(
+        &spool,
+        0,
+        2,
+        30,
+        Duration::ZERO,
+        EpisodeKind::Retake(takeover.clone()),
+        |_| {},
+    );
     let session = fleet.open_as("cell-0").await;
     let uploader = Uploader::start(
         UploaderConfig {
@@ -404,11 +414,12 @@ async fn a_correction_streams_and_is_stored_as_a_correction_of_its_playback() {
     let cell: CellId = "cell-0".parse().unwrap();
     until_complete(
         &store,
-        &[(cell.clone(), 0), (cell.clone(), 1)],
+        &[(cell.clone(), 0), (cell.clone(), 1), (cell.clone(), 2)],
         Duration::from_secs(30),
     )
     .await;
     assert_exactly_once(&store, 0, 1, 25).await;
+    assert_exactly_once(&store, 0, 2, 30).await;
     let listed = store.episodes(Some(&cell)).await.unwrap();
     assert_eq!(listed[0].corrects, None, "episode 0 is a demonstration");
     assert_eq!(
@@ -416,10 +427,15 @@ async fn a_correction_streams_and_is_stored_as_a_correction_of_its_playback() {
         Some("push@2 (no progress)"),
         "episode 1 names the playback it corrects"
     );
+    assert_eq!(
+        listed[2].corrects.as_deref(),
+        Some("push@2 (no progress), taught again from its start"),
+        "episode 2 names the playback it retakes"
+    );
     // A correction is a demonstration of the task to the fit.
     let task = "push".parse().unwrap();
     let trainable = store.complete_episodes(&cell, &task).await.unwrap();
-    assert_eq!(trainable.len(), 2);
+    assert_eq!(trainable.len(), 3);
     // The stored bytes keep the whole takeover record.
     let path = store.episode_path(&cell, 1);
     let bytes = std::fs::read(path).unwrap();

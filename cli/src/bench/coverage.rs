@@ -7,7 +7,8 @@
 //! with the hand at home. Each round takes the next training start (never
 //! a held-out one) and (a) *corrections*: plays the arm's current model
 //! from it, and a playback that stops short is taken over by the scripted
-//! operator and kept if the operator ended it (placed and square); (b)
+//! operator (or, `--retake-failures`, taught again from its start) and
+//! kept if the operator ended it with the part placed; (b)
 //! *fresh demonstrations* (the paper's remedy): the operator teaches a
 //! whole demonstration from it. After a round that added an episode, the
 //! arm is refitted (the trainer's fit, the job's parameters) and played
@@ -32,7 +33,7 @@ use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::time::Instant;
 use vtp_edge::evaluation::{
-    EvaluationConfig, StartPose, TakeoverConfig, evaluate_all, evaluate_and_correct,
+    CorrectBy, EvaluationConfig, StartPose, TakeoverConfig, evaluate_all, evaluate_and_correct,
     evaluate_replay,
 };
 use vtp_edge::scenario::{self, GOAL, HOME_DEMONSTRATION_STARTS};
@@ -83,11 +84,12 @@ pub struct CoverageArgs {
     /// without paying for the fresh arm and replay again).
     #[arg(long)]
     corrections_only: bool,
-    /// In the corrections arm, teach a failed start again from its
-    /// beginning (the part put back where it was, the hand at home: a
-    /// whole demonstration) instead of taking over where the playback
-    /// stopped. Demonstrations only where the model fails: the paper's
-    /// remedy aimed by the failures. (No corrections then, so nothing for
+    /// In the corrections arm, retake a stopped playback (the edge's
+    /// retake: the hand back at home, the part put back where the
+    /// playback found it, and the start taught again from its beginning,
+    /// a whole demonstration) instead of taking over where it stopped.
+    /// Demonstrations only where the model fails: the paper's remedy aimed
+    /// by the failures. (Whole demonstrations then, so nothing for
     /// `--correction-weight` or `--correction-tail` to weigh.)
     #[arg(long, conflicts_with_all = ["correction_weight", "correction_tail"])]
     retake_failures: bool,
@@ -291,25 +293,19 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
         }
         if corrections.episodes.len() < full {
             bar.set_message(format!("round {round}: corrections"));
-            if args.retake_failures {
-                if succeeds(&corrections, *start, seed)? {
-                    rounds.not_stopped += 1;
-                } else if let Ok(taught) = teach_one(&spool, &cell, &task, start, seed) {
-                    corrections.episodes.push(taught.summary);
-                    corrections_curve.push(score(&mut corrections, round)?);
-                } else {
-                    rounds.unrecovered += 1;
-                }
+            let by = if args.retake_failures {
+                CorrectBy::Retaking
             } else {
-                match correct(&spool, &cell, &task, &corrections, *start, seed)? {
-                    Round::Corrected(episode) => {
-                        corrections.episodes.push(episode);
-                        corrections.corrections += 1;
-                        corrections_curve.push(score(&mut corrections, round)?);
-                    }
-                    Round::NotStopped => rounds.not_stopped += 1,
-                    Round::Unrecovered => rounds.unrecovered += 1,
+                CorrectBy::TakingOver
+            };
+            match correct(&spool, &cell, &task, &corrections, *start, seed, by)? {
+                Round::Corrected(episode) => {
+                    corrections.episodes.push(episode);
+                    corrections.corrections += 1;
+                    corrections_curve.push(score(&mut corrections, round)?);
                 }
+                Round::NotStopped => rounds.not_stopped += 1,
+                Round::Unrecovered => rounds.unrecovered += 1,
             }
             rounds.played = round;
         }
@@ -486,18 +482,9 @@ enum Round {
     Unrecovered,
 }
 
-/// Whether the arm's model places the part from `start` (eq. 3 ended it
-/// within the placement tolerance), played as a correction round would.
-fn succeeds(arm: &Arm, start: StartPose, seed: u64) -> Result<bool> {
-    let model = arm.model.as_ref().context("the arm has a model")?;
-    let config = EvaluationConfig::lockstep(GOAL, Lamps::original(), seed);
-    let played = vtp_edge::evaluation::evaluate_model(model, start, &config)?;
-    Ok(played.terminated && played.placed())
-}
-
-/// Plays `arm`'s model from `start`; a playback that stops short is taken
-/// over by the scripted operator, and the correction kept if the operator
-/// ended it (placed and square).
+/// Plays `arm`'s model from `start`; a playback that stops short is
+/// corrected by the scripted operator `by` taking over or retaking it, and
+/// the correction kept if the operator ended it with the part placed.
 fn correct(
     spool: &Spool,
     cell: &CellId,
@@ -505,6 +492,7 @@ fn correct(
     arm: &Arm,
     start: StartPose,
     seed: u64,
+    by: CorrectBy,
 ) -> Result<Round> {
     let model = arm.model.as_ref().context("the arm has a model")?;
     let operator = OperatorConfig {
@@ -519,6 +507,7 @@ fn correct(
             artifact: ContentHash::of(&model.encode()),
             started_unix_ms: vtp_auth::now_unix_ms(),
         },
+        by,
     };
     let config = EvaluationConfig::lockstep(GOAL, Lamps::original(), seed);
     let result = evaluate_and_correct(model, start, &config, &takeover, spool)?;
@@ -548,15 +537,16 @@ fn print_report(report: &CoverageReport) {
     let rounds = &report.correction_rounds;
     let weighed = if report.retake_failures {
         format!(
-            "failed starts taught again from their beginning (a whole demonstration where the \
-             model failed): {} training starts played, {} placed by the model, {} demonstrations \
-             added (each arm stops at {} episodes)",
+            "stopped playbacks retaken (the start taught again from its beginning: a whole \
+             demonstration where the model failed): {} training starts played, {} not stopped, {} \
+             retakes not placed, {} retakes (each arm stops at {} episodes)",
             rounds.played,
             rounds.not_stopped,
+            rounds.unrecovered,
             report
                 .corrections
                 .last()
-                .map_or(0, |point| point.episodes - HOME_DEMONSTRATION_STARTS.len()),
+                .map_or(0, |point| point.corrections),
             report.episodes_per_arm
         )
     } else {

@@ -1,7 +1,11 @@
 use super::*;
-use crate::evaluation::{EvaluationConfig, StartPose, TakeoverConfig, evaluate_and_correct};
+use crate::evaluation::{
+    CorrectBy, EvaluationConfig, StartPose, TakeoverConfig, evaluate_and_correct,
+};
 use crate::playback::tests::taught;
 use crate::scenario::GOAL;
+use crate::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig};
+use crate::teleop::{TeleopError, TeleopInput};
 use vtp_proto::episode::EpisodeKind;
 use vtp_sim::lamps::Lamps;
 use vtp_sim::operator::OperatorConfig;
@@ -23,6 +27,7 @@ fn takeover_config(model: &vtp_proto::Model) -> TakeoverConfig {
             artifact: ContentHash::of(&model.encode()),
             started_unix_ms: 1_797_000_000_000,
         },
+        by: CorrectBy::TakingOver,
     }
 }
 
@@ -121,4 +126,171 @@ fn a_playback_eq3_ended_offers_no_takeover() {
     assert!(result.evaluation.terminated, "{}", result.evaluation.cause);
     assert!(result.correction.is_none());
     assert!(spool.episodes().unwrap().is_empty(), "nothing was recorded");
+}
+
+#[test]
+fn a_stopped_playback_is_retaken_from_its_start_and_recorded_as_a_linked_retake() {
+    let taught = taught();
+    let spool_dir = tempfile::tempdir().unwrap();
+    let spool = Spool::open(spool_dir.path()).unwrap();
+    let takeover = TakeoverConfig {
+        by: CorrectBy::Retaking,
+        ..takeover_config(&taught.model)
+    };
+    // Stopped after 40 ticks with the block pushed on its way, as in the
+    // takeover's test.
+    let (block, hand_mm, ..) = taught.ends[0];
+    let start = StartPose { block, hand_mm };
+    let mut config = EvaluationConfig::lockstep(GOAL, Lamps::original(), 21);
+    config.playback.max_steps = 40;
+    let result = evaluate_and_correct(&taught.model, start, &config, &takeover, &spool).unwrap();
+    let playback = &result.evaluation;
+    let pushed = (playback.block_end[0] - block.x_mm).hypot(playback.block_end[1] - block.y_mm);
+    assert!(pushed > 1.0, "the playback moved the block {pushed} mm");
+    let retake = result.correction.expect("a stopped playback is retaken");
+    assert_eq!(retake.kind, "retake");
+    assert!(
+        retake.placed(),
+        "the operator taught the start to the goal: {:.2} mm, {:.1} deg",
+        retake.positional_error_mm,
+        retake.orientational_error_deg
+    );
+
+    let reader = spool
+        .read(&retake.episode.cell, retake.episode.episode)
+        .unwrap();
+    assert!(reader.complete);
+    let EpisodeKind::Retake(linked) = &reader.start.kind else {
+        panic!("recorded as {}", reader.start.kind.name());
+    };
+    assert_eq!(linked.model, takeover.played.version);
+    assert_eq!(linked.policy_steps, playback.steps);
+    assert_eq!(linked.stop_kind, playback.cause.name());
+    assert!((0..reader.steps()).all(|sequence| reader.start.operator_drove(sequence)));
+    // It starts back where the playback started the hand, not where the
+    // playback left it.
+    let first = reader.step(0).unwrap().hand_mm;
+    let from_start = (first[0] - hand_mm[0]).hypot(first[1] - hand_mm[1]);
+    assert!(
+        from_start < 1.0,
+        "first step at {first:?}, the start at {hand_mm:?}"
+    );
+}
+
+/// Presses the emergency stop at its `at`-th poll.
+struct StopAt {
+    at: u32,
+    polls: u32,
+}
+
+impl Teleop for StopAt {
+    fn name(&self) -> &str {
+        "stop button"
+    }
+    fn poll(&mut self) -> Result<TeleopInput, TeleopError> {
+        self.polls += 1;
+        Ok(TeleopInput {
+            emergency_stop: self.polls >= self.at,
+            ..TeleopInput::default()
+        })
+    }
+}
+
+#[test]
+fn an_emergency_stop_on_the_way_back_halts_the_arm_where_it_is() {
+    let home = [200.0, 10.0];
+    let block = vtp_sim::world::BlockPose {
+        x_mm: 265.0,
+        y_mm: 10.0,
+        theta_rad: 0.0,
+    };
+    let (cell, driver) = SimulatedCell::start_with_driver(
+        &SimulatedCellConfig::nominal(block, home, 3),
+        DriverClock::Lockstep,
+    )
+    .unwrap();
+    let mut camera = cell.camera();
+    let mut frame = vec![0u8; camera.image().pixels()];
+    // The arm away from home, then halted as a safety stop leaves it.
+    let z = driver.status().commanded_mm[2];
+    driver.set_target([200.0, 90.0, z]).unwrap();
+    for _ in 0..90 {
+        camera.capture(&mut frame).unwrap();
+    }
+    driver.halt();
+    let away = cell.ground_truth().hand_mm;
+    assert!(away[1] > 85.0, "{away:?}");
+
+    // Stopped at the first tick on the way: in lockstep the controller
+    // runs as fast as the driver talks, so the arm may have moved some
+    // way by then, but it must not move on after the stop.
+    let mut stop = StopAt { at: 1, polls: 0 };
+    let returned = return_to_start([home[0], home[1], z], &mut camera, &mut stop, &driver, None);
+    assert!(
+        matches!(returned, Err(TeachError::EmergencyStop { steps: 0 })),
+        "{returned:?}"
+    );
+    assert!(driver.is_halted());
+    let at_stop = driver.status().commanded_mm;
+    for _ in 0..30 {
+        camera.capture(&mut frame).unwrap();
+    }
+    // The cycle in progress may still carry it on: at most one cycle at
+    // the speed limit (200 mm/s x 7.1 ms = 1.4 mm).
+    let held = cell.ground_truth().hand_mm;
+    assert!(
+        (held[0] - at_stop[0]).hypot(held[1] - at_stop[1]) < 2.0,
+        "the arm moved on after the stop: at {at_stop:?} then, {held:?} now"
+    );
+    assert!(
+        held[1] > home[1] + 10.0,
+        "the arm got home before the first tick's stop: {held:?}"
+    );
+    // Asked to wait for the operator's start, an operator who never
+    // presses it moves nothing.
+    let mut nobody = crate::teleop::HandsOff;
+    let waited = return_to_start(
+        [home[0], home[1], z],
+        &mut camera,
+        &mut nobody,
+        &driver,
+        Some(10),
+    );
+    assert!(
+        matches!(waited, Err(TeachError::NeverStarted { .. })),
+        "{waited:?}"
+    );
+    assert!(driver.is_halted());
+    // Started, it gets home.
+    let mut press = Press(true);
+    let ticks = return_to_start(
+        [home[0], home[1], z],
+        &mut camera,
+        &mut press,
+        &driver,
+        Some(10),
+    )
+    .unwrap();
+    let back = cell.ground_truth().hand_mm;
+    assert!(
+        (back[0] - home[0]).hypot(back[1] - home[1]) < 1.0,
+        "{back:?} after {ticks} ticks"
+    );
+    driver.stop().unwrap();
+}
+
+/// Presses start once.
+struct Press(bool);
+
+impl Teleop for Press {
+    fn name(&self) -> &str {
+        "start button"
+    }
+    fn poll(&mut self) -> Result<TeleopInput, TeleopError> {
+        let start_episode = std::mem::take(&mut self.0);
+        Ok(TeleopInput {
+            start_episode,
+            ..TeleopInput::default()
+        })
+    }
 }

@@ -42,6 +42,19 @@ pub trait Teleop: Send {
     fn poll(&mut self) -> Result<TeleopInput, TeleopError>;
 }
 
+/// A device nobody touches: no deflection, no buttons. The simulator's
+/// operator standing clear while the hand goes back for a retake.
+pub struct HandsOff;
+
+impl Teleop for HandsOff {
+    fn name(&self) -> &str {
+        "nobody"
+    }
+    fn poll(&mut self) -> Result<TeleopInput, TeleopError> {
+        Ok(TeleopInput::default())
+    }
+}
+
 /// Stick deflection to hand displacement.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StickScaling {

@@ -38,6 +38,25 @@ fn correction_start() -> Record {
     })
 }
 
+fn retake_start() -> Record {
+    let Record::Start(mut start) = correction_start() else {
+        unreachable!()
+    };
+    let EpisodeKind::Correction(takeover) = start.kind else {
+        unreachable!()
+    };
+    start.kind = EpisodeKind::Retake(takeover);
+    Record::Start(start)
+}
+
+/// Hex as bytes.
+fn unhex(text: &str) -> Vec<u8> {
+    (0..text.len())
+        .step_by(2)
+        .map(|at| u8::from_str_radix(&text[at..at + 2], 16).unwrap())
+        .collect()
+}
+
 fn step() -> Record {
     Record::Step(Step {
         sequence: 3,
@@ -66,6 +85,7 @@ fn round_trip_and_length() {
     for record in [
         start(),
         correction_start(),
+        retake_start(),
         step(),
         Record::End(EpisodeEnd {
             steps: 4,
@@ -86,16 +106,16 @@ fn round_trip_and_length() {
 #[test]
 fn golden_step_record() {
     let bytes = step().encode();
-    // Frame header: "VTPC", body length 33, CRC-32; body: version 2,
+    // Frame header: "VTPC", body length 33, CRC-32; body: version 3,
     // variant 1 (Step), sequence 3, capture 100 ms as varint, 4 frame
     // bytes, movement 1.5 / -0.5, hand 300 / 0 / 24.
     assert_eq!(&bytes[..8], b"VTPC\x21\x00\x00\x00");
     // CRC-32 of the body (as zlib computes it), little-endian, then zeros.
-    assert_eq!(hex(&bytes[8..16]), "244fad8000000000");
+    assert_eq!(hex(&bytes[8..16]), "d7df5fb600000000");
     assert_eq!(
         hex(&bytes[16..]),
         concat!(
-            "0200",
+            "0300",
             "01",
             "03",
             "80c2d72f",
@@ -109,34 +129,82 @@ fn golden_step_record() {
     );
 }
 
+/// The correction start's body after its version: the same in formats 2
+/// and 3.
+const CORRECTION_START_FIELDS: &str = concat!(
+    "00",
+    "0663656c6c2d31",
+    "0470757368",
+    "08",
+    "0202",
+    "03616e61",
+    "d00f",
+    "01",
+    "01047075736803",
+    "0707070707070707070707070707070707070707070707070707070707070707",
+    "dc0b",
+    "28",
+    "0b6e6f2070726f6772657373",
+    "136e6f2070726f677265737320666f722032207300",
+);
+
 #[test]
 fn golden_correction_start_record() {
     let bytes = correction_start().encode();
-    // Body: version 2, variant 0 (Start), cell, task, episode 8, 2x2,
+    // Body: version 3, variant 0 (Start), cell, task, episode 8, 2x2,
     // operator, start 2000 ms; kind variant 1 (Correction): model
     // Some(push@3),
     // 32 bytes of artifact hash, playback start 1500 ms, 40 policy steps,
     // the stop's name and words, 0 policy steps recorded.
-    assert_eq!(
-        hex(&bytes[16..]),
-        concat!(
-            "0200",
-            "00",
-            "0663656c6c2d31",
-            "0470757368",
-            "08",
-            "0202",
-            "03616e61",
-            "d00f",
-            "01",
-            "01047075736803",
-            "0707070707070707070707070707070707070707070707070707070707070707",
-            "dc0b",
-            "28",
-            "0b6e6f2070726f6772657373",
-            "136e6f2070726f677265737320666f722032207300",
-        )
+    assert_eq!(hex(&bytes[16..]), format!("0300{CORRECTION_START_FIELDS}"));
+    // The same start as format 2 wrote it reads as the same record, so no
+    // correction spooled or stored before retakes is lost.
+    let old = frame_by_hand(
+        &RECORD_MAGIC,
+        &unhex(&format!("0200{CORRECTION_START_FIELDS}")),
     );
+    assert_eq!(Record::decode(&old).unwrap().0, correction_start());
+    assert_eq!(Record::peek(&old).unwrap().0, RecordKind::Start);
+}
+
+#[test]
+fn golden_retake_start_record() {
+    let bytes = retake_start().encode();
+    // The correction's start with kind variant 2 (Retake) in place of 1.
+    let fields = CORRECTION_START_FIELDS.replacen("d00f01", "d00f02", 1);
+    assert_eq!(hex(&bytes[16..]), format!("0300{fields}"));
+    // Format 2 had no retakes: a format-2 record naming one is refused,
+    // by the decode and by the peek alike.
+    let forged = frame_by_hand(&RECORD_MAGIC, &unhex(&format!("0200{fields}")));
+    for refused in [
+        Record::decode(&forged).map(|(record, _)| record.kind()),
+        Record::peek(&forged).map(|(kind, _)| kind),
+    ] {
+        let Err(RecordError::Malformed(why)) = refused else {
+            panic!("{refused:?}")
+        };
+        assert!(why.contains("retake"), "{why}");
+    }
+}
+
+#[test]
+fn a_retake_is_the_operator_s_from_its_first_step_and_names_the_failure() {
+    let Record::Start(retake) = retake_start() else {
+        unreachable!()
+    };
+    assert_eq!(retake.kind.name(), "retake");
+    assert!(retake.operator_drove(0));
+    let corrected = retake.kind.corrected().expect("a retake corrects");
+    assert_eq!(corrected.corrects(), "push@3 (no progress)");
+    assert_eq!(
+        retake.kind.corrects().unwrap(),
+        "push@3 (no progress), taught again from its start"
+    );
+    let Record::Start(taught) = start() else {
+        unreachable!()
+    };
+    assert_eq!(taught.kind.corrected(), None);
+    assert_eq!(taught.kind.corrects(), None);
 }
 
 /// A start record as format 1 wrote it (before corrections): still read,
@@ -153,10 +221,7 @@ fn a_format_1_start_reads_as_a_demonstration() {
         "03616e61",
         "e807"
     );
-    let body: Vec<u8> = (0..body_hex.len())
-        .step_by(2)
-        .map(|at| u8::from_str_radix(&body_hex[at..at + 2], 16).unwrap())
-        .collect();
+    let body = unhex(body_hex);
     let framed = frame_by_hand(&RECORD_MAGIC, &body);
     let (record, used) = Record::decode(&framed).unwrap();
     assert_eq!(record, start());
@@ -168,12 +233,12 @@ fn a_format_1_start_reads_as_a_demonstration() {
     assert_eq!(Record::decode(&old_step).unwrap().0, step());
     // A version from the future is refused in words.
     let mut future = step().encode();
-    future[16..18].copy_from_slice(&3u16.to_le_bytes());
+    future[16..18].copy_from_slice(&4u16.to_le_bytes());
     let body = future[16..].to_vec();
     future[8..16].copy_from_slice(&checksum(&RECORD_MAGIC, &body));
     let error = Record::decode(&future).unwrap_err();
-    assert_eq!(error, RecordError::Version(3));
-    assert!(error.to_string().contains("reads 1 and 2"), "{error}");
+    assert_eq!(error, RecordError::Version(4));
+    assert!(error.to_string().contains("reads 1 to 3"), "{error}");
 }
 
 #[test]
@@ -233,7 +298,14 @@ fn a_peek_reads_what_the_decode_reads_without_the_frame() {
         steps: 4,
         duration_ns: 133_333_333,
     });
-    for record in [start(), correction_start(), step(), big_step, end] {
+    for record in [
+        start(),
+        correction_start(),
+        retake_start(),
+        step(),
+        big_step,
+        end,
+    ] {
         let mut bytes = record.encode();
         let used = bytes.len();
         // Another record after it: the peek, like the decode, takes one.

@@ -164,3 +164,31 @@ fn variation_is_seeded_and_bounded() {
     .block();
     assert_ne!(a, b);
 }
+
+#[test]
+fn a_block_put_back_rests_where_it_was_put_and_is_pushed_as_before() {
+    let pushed = push(&WorldConfig::default(), 0.0, 120, 1.0);
+    let mut world = pushed;
+    let back = BlockPose {
+        x_mm: 265.0,
+        y_mm: -12.0,
+        theta_rad: 0.1,
+    };
+    // The hand moved clear first, as a person would have it.
+    world.step([150.0, 100.0]);
+    world.put_block(back);
+    for _ in 0..30 {
+        world.step([150.0, 100.0]);
+    }
+    let rested = world.block();
+    assert!(rested.distance_mm(&back) < 0.05, "{rested:?}");
+    assert!(
+        (rested.theta_rad - back.theta_rad).abs() < 0.002,
+        "{rested:?}"
+    );
+    assert!(
+        (world.block_height_mm() - 15.0).abs() < 0.6,
+        "{}",
+        world.block_height_mm()
+    );
+}

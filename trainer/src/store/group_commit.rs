@@ -23,7 +23,7 @@ use sqlx::SqlitePool;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use tokio::sync::oneshot;
-use vtp_proto::episode::{EpisodeKind, EpisodeStart};
+use vtp_proto::episode::EpisodeStart;
 use vtp_proto::ids::CellId;
 
 /// One episode's new commit position.
@@ -174,10 +174,7 @@ async fn write_group(pool: &SqlitePool, group: &[Waiting]) -> Result<(), sqlx::E
             .bind(start.image.height as i64)
             .bind(start.started_unix_ms as i64)
             .bind(start.kind.name())
-            .bind(match &start.kind {
-                EpisodeKind::Demonstration => None,
-                EpisodeKind::Correction(takeover) => Some(takeover.corrects()),
-            })
+            .bind(start.kind.corrects())
             .bind(cell)
             .bind(episode)
             .execute(&mut *transaction)
