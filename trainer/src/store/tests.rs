@@ -331,3 +331,93 @@ async fn the_digest_is_kept_as_records_arrive_and_read_from_the_file_after_a_res
     store.append(&cell(), 6, 0, records.clone()).await.unwrap();
     assert!(store.complete(&cell(), 6, digest(&records)).await.unwrap());
 }
+
+/// `episode_records` with the start's kind set to `kind`.
+fn episode_records_of_kind(
+    episode: u64,
+    steps: u64,
+    kind: vtp_proto::episode::EpisodeKind,
+) -> Vec<Vec<u8>> {
+    let mut records = episode_records(episode, steps);
+    let (Record::Start(mut start), _) = Record::decode(&records[0]).unwrap() else {
+        unreachable!("episode_records begins with its start")
+    };
+    start.kind = kind;
+    records[0] = Record::Start(start).encode();
+    records
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_store_from_before_retakes_keeps_its_corrections_and_stores_retakes() {
+    use vtp_proto::episode::{EpisodeKind, Takeover};
+    let directory = tempfile::tempdir().unwrap();
+    // The schema as the builds before retakes left it: migrations 1 to 4,
+    // with a correction stored.
+    let before = tempfile::tempdir().unwrap();
+    let migrations = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("migrations");
+    for name in [
+        "0001_episodes.sql",
+        "0002_jobs.sql",
+        "0003_publication.sql",
+        "0004_corrections.sql",
+    ] {
+        std::fs::copy(migrations.join(name), before.path().join(name)).unwrap();
+    }
+    {
+        let pool =
+            vtp_files::database::open_durable(&directory.path().join(DATABASE_FILE), 1, false)
+                .await
+                .unwrap();
+        sqlx::migrate::Migrator::new(before.path())
+            .await
+            .unwrap()
+            .run(&pool)
+            .await
+            .unwrap();
+        sqlx::query(
+            "INSERT INTO episodes (cell, episode, task, kind, corrects, first_seen_unix_ms)
+             VALUES ('cell-1', 0, 'push', 'correction', 'push@3 (no progress)', 1)",
+        )
+        .execute(&pool)
+        .await
+        .unwrap();
+        pool.close().await;
+    }
+
+    let store = Store::open(directory.path()).await.unwrap();
+    let kind_of = |episode: i64| {
+        sqlx::query_scalar::<_, String>("SELECT kind FROM episodes WHERE episode = ?")
+            .bind(episode)
+            .fetch_one(&store.pool)
+    };
+    assert_eq!(kind_of(0).await.unwrap(), "correction", "kept as it was");
+    let takeover = Takeover {
+        model: Some("push@3".parse().unwrap()),
+        artifact: vtp_proto::model::ContentHash([1; 32]),
+        playback_started_unix_ms: 1_700_000_000_000,
+        policy_steps: 12,
+        stop_kind: "no progress".into(),
+        stop_reason: "no progress for 2 s".into(),
+        policy_steps_recorded: 0,
+    };
+    let records = episode_records_of_kind(1, 3, EpisodeKind::Retake(takeover));
+    for (index, record) in records.iter().enumerate() {
+        store
+            .append(&cell(), 1, index as u64, vec![record.clone()])
+            .await
+            .unwrap();
+    }
+    assert!(store.complete(&cell(), 1, digest(&records)).await.unwrap());
+    assert_eq!(kind_of(1).await.unwrap(), "retake");
+    let listed = store.episodes(Some(&cell())).await.unwrap();
+    assert_eq!(listed[0].corrects.as_deref(), Some("push@3 (no progress)"));
+    assert_eq!(
+        listed[1].corrects.as_deref(),
+        Some("push@3 (no progress), taught again from its start")
+    );
+    // Any other kind is still refused by the schema.
+    let refused = sqlx::query("UPDATE episodes SET kind = 'rumour' WHERE episode = 1")
+        .execute(&store.pool)
+        .await;
+    assert!(refused.is_err(), "the kind's check was lost");
+}
