@@ -164,9 +164,11 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
                     offer,
                     &playback_start,
                     goal,
-                    simulated.as_ref(),
-                    camera.as_mut(),
-                    &driver,
+                    CellParts {
+                        simulated: simulated.as_ref(),
+                        camera: camera.as_mut(),
+                        driver: &driver,
+                    },
                 )
             })
         }
@@ -367,19 +369,30 @@ fn report_playback(
     }
 }
 
-/// The takeover of a playback that stopped short: on the simulated cell
-/// the scripted operator drives on to `goal` from the true current state;
-/// on a real cell the operator does, with the keyboard or a gamepad. Or
-/// its retake ([`retake`]).
+/// The cell a correction is recorded on.
+struct CellParts<'a> {
+    /// The simulated cell, for its scripted operator and the simulator's
+    /// hands; `None` on a real cell.
+    simulated: Option<&'a SimulatedCell>,
+    camera: &'a mut dyn CameraSource,
+    driver: &'a RobotDriver,
+}
+
+/// The correction of a playback that stopped short. A takeover: on the
+/// simulated cell the scripted operator drives on to `goal` from the true
+/// current state; on a real cell the operator does, with the keyboard or
+/// a gamepad. A retake (`--retake`): the hand goes back to where the
+/// playback started it, the part is put back where the playback found it
+/// (by the simulator, or by the operator, prompted), and the start is
+/// taught again from its beginning; on a real cell the arm moves back
+/// only once the operator presses start.
 fn correct(
     args: &PlayArgs<'_>,
     take_over: &TakeOverArgs<'_>,
     offer: vtp_proto::episode::Takeover,
     start: &PlaybackStart,
     goal: Option<[f32; 2]>,
-    simulated: Option<&SimulatedCell>,
-    camera: &mut dyn CameraSource,
-    driver: &RobotDriver,
+    cell: CellParts<'_>,
 ) -> Result<vtp_edge::spool::EpisodeSummary> {
     let spool = Spool::open(take_over.spool)?;
     let operator = OperatorConfig {
@@ -389,19 +402,49 @@ fn correct(
     let mut teach =
         TeachConfig::scripted(args.place.cell.parse()?, take_over.task.parse()?, &operator);
     teach.operator = take_over.operator.to_owned();
+    let CellParts {
+        simulated,
+        camera,
+        driver,
+    } = cell;
     if take_over.retake {
-        return retake(
-            args, &teach, operator, offer, start, goal, simulated, camera, driver, &spool,
+        eprintln!(
+            "{}: retaking it, the hand back to where the playback started",
+            offer.stop_reason
         );
+    } else {
+        eprintln!("{}: taking over from where the arm is", offer.stop_reason);
     }
-    eprintln!("{}: taking over from where the arm is", offer.stop_reason);
     let taught = match simulated {
         Some(cell) => {
-            let goal = goal.context("a takeover on the simulated cell needs --goal X,Y")?;
+            let what = if take_over.retake {
+                "retake"
+            } else {
+                "takeover"
+            };
+            let goal =
+                goal.with_context(|| format!("a {what} on the simulated cell needs --goal X,Y"))?;
             teach.lockstep = !args.place.real_time;
+            // It looks at the cell only from its first tick on, after the
+            // block is back for a retake.
             let mut scripted =
                 cell.scripted_operator(vtp_edge::evaluation::correcting_operator(operator), goal);
-            takeover::take_over(&teach, offer, camera, &mut scripted, driver, &spool)
+            if take_over.retake {
+                let mut standing_clear = vtp_edge::teleop::HandsOff;
+                takeover::return_to_start(
+                    start.hand_mm,
+                    camera,
+                    &mut standing_clear,
+                    driver,
+                    None,
+                )?;
+                if let Some(block) = start.block {
+                    cell.put_block(block);
+                }
+                takeover::teach_again(&teach, offer, camera, &mut scripted, driver, &spool)
+            } else {
+                takeover::take_over(&teach, offer, camera, &mut scripted, driver, &spool)
+            }
         }
         None => {
             let mut teleop = crate::teach_cmd::hardware_teleop(take_over.gamepad)?;
@@ -410,76 +453,27 @@ fn correct(
             // A person needs time to decide and to drive the part home.
             teach.max_wait_ticks = 30 * 120;
             teach.max_steps = 30 * 600;
-            eprint!("start the takeover when ready; end it at the goal\r\n");
-            takeover::take_over(&teach, offer, camera, teleop.as_mut(), driver, &spool)
-        }
-    };
-    Ok(taught?)
-}
-
-/// The retake of a playback that stopped short: the hand goes back to
-/// where the playback started it, the part is put back where the playback
-/// found it, and the start is taught again from its beginning. On the
-/// simulated cell the simulator puts the block back and the scripted
-/// operator teaches; on a real cell the arm moves only once the operator
-/// presses start, and the operator puts the part back and teaches.
-#[allow(clippy::too_many_arguments)]
-fn retake(
-    args: &PlayArgs<'_>,
-    teach: &TeachConfig,
-    operator: OperatorConfig,
-    offer: vtp_proto::episode::Takeover,
-    start: &PlaybackStart,
-    goal: Option<[f32; 2]>,
-    simulated: Option<&SimulatedCell>,
-    camera: &mut dyn CameraSource,
-    driver: &RobotDriver,
-    spool: &Spool,
-) -> Result<vtp_edge::spool::EpisodeSummary> {
-    let mut teach = teach.clone();
-    eprintln!(
-        "{}: retaking it, the hand back to where the playback started",
-        offer.stop_reason
-    );
-    let taught = match (simulated, start.block) {
-        (Some(cell), Some(block)) => {
-            let goal = goal.context("a retake on the simulated cell needs --goal X,Y")?;
-            teach.lockstep = !args.place.real_time;
-            takeover::return_to_start(
-                start.hand_mm,
-                camera,
-                &mut vtp_edge::teleop::HandsOff,
-                driver,
-                None,
-            )?;
-            cell.put_block(block);
-            let mut scripted =
-                cell.scripted_operator(vtp_edge::evaluation::correcting_operator(operator), goal);
-            takeover::teach_again(&teach, offer, camera, &mut scripted, driver, spool)
-        }
-        _ => {
-            let take_over = args.take_over.as_ref().expect("a retake is a takeover's");
-            let mut teleop = crate::teach_cmd::hardware_teleop(take_over.gamepad)?;
-            teach.scaling = vtp_edge::teleop::StickScaling::default();
-            teach.lockstep = false;
-            teach.max_wait_ticks = 30 * 120;
-            teach.max_steps = 30 * 600;
-            eprint!(
-                "keep clear of the arm and press start to send the hand back to where the \
-                 playback started (emergency stop halts it)\r\n"
-            );
-            takeover::return_to_start(
-                start.hand_mm,
-                camera,
-                teleop.as_mut(),
-                driver,
-                Some(teach.max_wait_ticks),
-            )?;
-            eprint!(
-                "put the part back where it was when the playback started, then start the \
-                 demonstration; end it at the goal\r\n"
-            );
-            takeover::teach_again(&teach, offer, camera, teleop.as_mut(), driver, spool)
+            if take_over.retake {
+                eprint!(
+                    "keep clear of the arm and press start to send the hand back to where the \
+                     playback started (the emergency stop halts it)\r\n"
+                );
+                takeover::return_to_start(
+                    start.hand_mm,
+                    camera,
+                    teleop.as_mut(),
+                    driver,
+                    Some(teach.max_wait_ticks),
+                )?;
+                eprint!(
+                    "put the part back where it was when the playback started, then start the \
+                     demonstration; end it at the goal\r\n"
+                );
+                takeover::teach_again(&teach, offer, camera, teleop.as_mut(), driver, &spool)
+            } else {
+                eprint!("start the takeover when ready; end it at the goal\r\n");
+                takeover::take_over(&teach, offer, camera, teleop.as_mut(), driver, &spool)
+            }
         }
     };
     Ok(taught?)
