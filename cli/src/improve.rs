@@ -84,6 +84,12 @@ pub struct ImproveArgs {
     /// where the hand and the part are.
     #[arg(long, value_enum, default_value_t = CorrectByArg::Retake)]
     correct_by: CorrectByArg,
+    /// The scripted operator also looks at every round's playback that
+    /// eq. 3 ended and rejects one that left the part off (beyond 2 mm or
+    /// 3 deg), as a person at the cell would; a rejected playback is
+    /// corrected like a stopped one and reported as not reaching the goal.
+    #[arg(long)]
+    operator_inspects: bool,
     /// Successful playbacks on cell-1 (the canary) that release a version
     /// to cell-2.
     #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
@@ -534,6 +540,7 @@ impl Loop<'_> {
                 started_unix_ms,
             },
             by: self.args.correct_by.into(),
+            inspect: self.args.operator_inspects,
         };
         let model: Arc<Model> = lease.model.model.clone();
         let spool = self.services.cells[0].spool.clone();

@@ -707,7 +707,9 @@ pub struct PlaybackSummary<'a> {
     /// Where the part really ended from its goal, mm: on a simulated cell
     /// only.
     pub true_error_mm: Option<f32>,
-    /// The operator took over and a correction was recorded.
+    /// The operator corrected it (a takeover or a retake was recorded):
+    /// then it did not reach the goal by itself, even if eq. 3 ended it
+    /// (the operator rejected the part's place).
     pub corrected: bool,
 }
 
@@ -724,7 +726,8 @@ pub fn playback_report(
         started_unix_ms: playback.started_unix_ms,
         steps: playback.outcome.steps,
         duration_ms: (playback.outcome.seconds * 1000.0).round() as u64,
-        reached_goal: playback.outcome.cause == crate::playback::StopCause::Terminated,
+        reached_goal: playback.outcome.cause == crate::playback::StopCause::Terminated
+            && !playback.corrected,
         stop_kind: playback.outcome.cause.name().to_owned(),
         stop_reason: playback.outcome.cause.to_string(),
         true_error_mm: playback.true_error_mm,

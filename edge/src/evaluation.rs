@@ -13,7 +13,7 @@ use crate::robot::{DriverError, RobotDriver};
 use crate::scenario::{STOP_AFTER_CLOSEST_S, SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
 use crate::simulated::{DriverClock, SimulatedCell, SimulatedCellConfig, SimulatedCellError};
 use crate::spool::{EpisodeReader, EpisodeSummary, Spool};
-use crate::takeover::{PlayedModel, offered, return_to_start, take_over, teach_again};
+use crate::takeover::{PlayedModel, offered, rejected, return_to_start, take_over, teach_again};
 use crate::teach::{TeachConfig, TeachError};
 use crate::teleop::HandsOff;
 use serde::Serialize;
@@ -336,6 +336,11 @@ pub struct TakeoverConfig {
     pub played: PlayedModel,
     /// Taking over where it stopped, or teaching its start again.
     pub by: CorrectBy,
+    /// The operator also looks at every playback eq. 3 ended and rejects
+    /// one that left the part off (beyond the placement tolerance), as a
+    /// person at the cell with the part in view would; a rejected playback
+    /// is corrected like a stopped one. Without it only safety stops are.
+    pub inspect: bool,
 }
 
 /// A playback and, if it stopped short, the takeover that corrected it.
@@ -396,9 +401,11 @@ pub fn correcting_operator(operator: OperatorConfig) -> OperatorConfig {
 /// the hand and the block are and drives on to the goal, recorded into
 /// `spool` as a correction of that playback (or, retaking, the hand goes
 /// back to the start, the simulator puts the block back where the
-/// playback found it, and the operator teaches the start again). A playback eq. 3 ended is
+/// playback found it, and the operator teaches the start again). With
+/// [`TakeoverConfig::inspect`] a playback eq. 3 ended with the part off is
+/// rejected by the operator and corrected the same way. A playback eq. 3 ended is
 /// not taken over, even a false success: the cell cannot tell, and that
-/// is what the trust rules are for. A takeover the operator gives up
+/// is what the trust rules are for (unless the operator inspects). A takeover the operator gives up
 /// (its emergency stop, or its frame limit where the part lies past the
 /// arm's reach) or cannot finish (too many steps) is [`CorrectedEvaluation::abandoned`], not an error.
 pub fn evaluate_and_correct(
@@ -417,8 +424,15 @@ pub fn evaluate_and_correct(
             return Err(error.into());
         }
     };
-    let offer = offered(&takeover.played, &played);
+    let mut offer = offered(&takeover.played, &played);
     let evaluation = score(start, &cell, &config.goal, played);
+    if takeover.inspect && offer.is_none() && !evaluation.placed() {
+        let why = format!(
+            "the part is {:.1} mm and {:.1} deg from the goal",
+            evaluation.positional_error_mm, evaluation.orientational_error_deg
+        );
+        offer = rejected(&takeover.played, &evaluation.outcome, &why);
+    }
     let Some(offer) = offer else {
         driver.stop()?;
         return Ok(CorrectedEvaluation {

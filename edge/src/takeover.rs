@@ -64,6 +64,26 @@ pub fn offered(played: &PlayedModel, outcome: &PlaybackOutcome) -> Option<Takeov
     })
 }
 
+/// What [`Takeover::stop_kind`] names a playback by when eq. 3 ended it
+/// and the operator, looking at the part, rejected it.
+pub const REJECTED_KIND: &str = "rejected by the operator";
+
+/// The correction a playback eq. 3 ended offers once the operator,
+/// looking at the part, rejects it (`why`: what the operator saw): eq. 3
+/// said done with the part not placed, which the cell cannot tell by
+/// itself. `None` for a playback a safety rule stopped (see [`offered`]).
+pub fn rejected(played: &PlayedModel, outcome: &PlaybackOutcome, why: &str) -> Option<Takeover> {
+    (!outcome.cause.is_safety_stop()).then(|| Takeover {
+        model: played.version.clone(),
+        artifact: played.artifact,
+        playback_started_unix_ms: played.started_unix_ms,
+        policy_steps: outcome.steps,
+        stop_kind: REJECTED_KIND.to_owned(),
+        stop_reason: format!("{}, rejected by the operator: {why}", outcome.cause),
+        policy_steps_recorded: 0,
+    })
+}
+
 /// The operator takes over the playback `takeover` describes: the halted
 /// driver resumes holding where the arm is, and teaching from there with
 /// `teleop` is recorded into `spool` as a correction (`config.kind` is

@@ -183,6 +183,7 @@ fn main() {
                     started_unix_ms: 0,
                 },
                 by: CorrectBy::TakingOver,
+                inspect: false,
             };
             let config = EvaluationConfig::lockstep(GOAL, Lamps::original(), seed);
             match evaluate_and_correct(&corrected_model, *start, &config, &takeover, &spool) {

@@ -596,3 +596,34 @@ async fn a_playback_report_the_registry_cannot_take_waits_on_disk_and_counts_onc
     registry_stop.cancel();
     service.stopped().await.unwrap();
 }
+
+#[test]
+fn a_playback_the_operator_corrected_did_not_reach_the_goal_by_itself() {
+    use vtp_edge::playback::StopCause;
+    let cell: CellId = "cell-a".parse().unwrap();
+    let version: vtp_proto::registry::ModelVersion = "push@1".parse().unwrap();
+    for (cause, corrected, reached) in [
+        (StopCause::Terminated, false, true),
+        // Eq. 3 ended it and the operator rejected the part's place.
+        (StopCause::Terminated, true, false),
+        (StopCause::TimeLimit { steps: 90 }, false, false),
+        (StopCause::TimeLimit { steps: 90 }, true, false),
+    ] {
+        let outcome = playback_outcome(cause.clone());
+        let report = vtp_edge::deploy::playback_report(
+            &cell,
+            &version,
+            vtp_edge::deploy::PlaybackSummary {
+                started_unix_ms: 1_797_000_000_000,
+                outcome: &outcome,
+                true_error_mm: None,
+                corrected,
+            },
+        );
+        assert_eq!(
+            report.reached_goal, reached,
+            "{cause}, corrected {corrected}"
+        );
+        assert_eq!(report.corrected, corrected);
+    }
+}

@@ -93,6 +93,12 @@ pub struct CoverageArgs {
     /// `--correction-weight` or `--correction-tail` to weigh.)
     #[arg(long, conflicts_with_all = ["correction_weight", "correction_tail"])]
     retake_failures: bool,
+    /// In the corrections arm, the operator also looks at every playback
+    /// eq. 3 ended and rejects one that left the part off (beyond 2 mm or
+    /// 3 deg), as a person at the cell would; a rejected playback is
+    /// corrected like a stopped one.
+    #[arg(long)]
+    operator_inspects: bool,
     /// Also draw the curves (success against episodes) as an SVG here.
     #[arg(long, value_name = "FILE.svg")]
     plot: Option<PathBuf>,
@@ -138,6 +144,8 @@ pub struct CoverageReport {
     /// The corrections arm taught failed starts again from their
     /// beginning instead of taking them over.
     pub retake_failures: bool,
+    /// The operator also rejected playbacks eq. 3 ended with the part off.
+    pub operator_inspects: bool,
     pub held_out_starts: Vec<StartPose>,
     /// Corrections from failed playbacks.
     pub corrections: Vec<CoveragePoint>,
@@ -298,7 +306,11 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
             } else {
                 CorrectBy::TakingOver
             };
-            match correct(&spool, &cell, &task, &corrections, *start, seed, by)? {
+            let correcting = Correcting {
+                by,
+                inspect: args.operator_inspects,
+            };
+            match correct(&spool, &cell, &task, &corrections, *start, seed, correcting)? {
                 Round::Corrected(episode) => {
                     corrections.episodes.push(episode);
                     corrections.corrections += 1;
@@ -334,6 +346,7 @@ fn measure(args: &CoverageArgs) -> Result<CoverageReport> {
         correction_weight: args.correction_weight,
         correction_tail: args.correction_tail,
         retake_failures: args.retake_failures,
+        operator_inspects: args.operator_inspects,
         held_out_starts: held_out,
         corrections: corrections_curve,
         correction_rounds: rounds,
@@ -471,6 +484,14 @@ fn score_replay(
     ))
 }
 
+/// How the corrections arm corrects its playbacks.
+#[derive(Clone, Copy)]
+struct Correcting {
+    by: CorrectBy,
+    /// The operator rejects a playback eq. 3 ended with the part off.
+    inspect: bool,
+}
+
 /// What a round's playback of the corrections arm gave.
 enum Round {
     /// Eq. 3 ended it: nothing to correct.
@@ -483,8 +504,10 @@ enum Round {
 }
 
 /// Plays `arm`'s model from `start`; a playback that stops short is
-/// corrected by the scripted operator `by` taking over or retaking it, and
-/// the correction kept if the operator ended it with the part placed.
+/// corrected by the scripted operator as `correcting` says (taking it over
+/// or retaking it; with the operator inspecting, a playback eq. 3 ended
+/// with the part off is corrected too), and the correction kept if the
+/// operator ended it with the part placed.
 fn correct(
     spool: &Spool,
     cell: &CellId,
@@ -492,7 +515,7 @@ fn correct(
     arm: &Arm,
     start: StartPose,
     seed: u64,
-    by: CorrectBy,
+    correcting: Correcting,
 ) -> Result<Round> {
     let model = arm.model.as_ref().context("the arm has a model")?;
     let operator = OperatorConfig {
@@ -507,7 +530,8 @@ fn correct(
             artifact: ContentHash::of(&model.encode()),
             started_unix_ms: vtp_auth::now_unix_ms(),
         },
-        by,
+        by: correcting.by,
+        inspect: correcting.inspect,
     };
     let config = EvaluationConfig::lockstep(GOAL, Lamps::original(), seed);
     let result = evaluate_and_correct(model, start, &config, &takeover, spool)?;

@@ -28,6 +28,7 @@ fn takeover_config(model: &vtp_proto::Model) -> TakeoverConfig {
             started_unix_ms: 1_797_000_000_000,
         },
         by: CorrectBy::TakingOver,
+        inspect: false,
     }
 }
 
@@ -292,5 +293,55 @@ impl Teleop for Press {
             start_episode,
             ..TeleopInput::default()
         })
+    }
+}
+
+#[test]
+fn an_inspecting_operator_rejects_a_playback_eq3_ended_with_the_part_off_and_retakes_it() {
+    let taught = taught();
+    // Started where a demonstration ended, the model's goal in view: eq. 3
+    // ends the playback at once. The operator's goal lies 8 mm further on,
+    // so to the operator the part is off.
+    let (_, _, end_block, end_hand) = taught.ends[0];
+    let start = StartPose {
+        block: end_block,
+        hand_mm: end_hand,
+    };
+    let mut config = EvaluationConfig::lockstep(GOAL, Lamps::original(), 21);
+    config.goal.position_mm[0] = end_block.x_mm + 8.0;
+    config.goal.position_mm[1] = end_block.y_mm;
+    for inspect in [false, true] {
+        let spool_dir = tempfile::tempdir().unwrap();
+        let spool = Spool::open(spool_dir.path()).unwrap();
+        let takeover = TakeoverConfig {
+            by: CorrectBy::Retaking,
+            inspect,
+            ..takeover_config(&taught.model)
+        };
+        let result =
+            evaluate_and_correct(&taught.model, start, &config, &takeover, &spool).unwrap();
+        assert!(result.evaluation.terminated, "{}", result.evaluation.cause);
+        assert!(!result.evaluation.placed());
+        let Some(retake) = result.correction else {
+            assert!(!inspect, "the inspecting operator let it pass");
+            assert!(spool.episodes().unwrap().is_empty(), "nothing was recorded");
+            continue;
+        };
+        assert!(inspect, "a playback eq. 3 ended was corrected uninspected");
+        let reader = spool
+            .read(&retake.episode.cell, retake.episode.episode)
+            .unwrap();
+        let EpisodeKind::Retake(linked) = &reader.start.kind else {
+            panic!("recorded as {}", reader.start.kind.name());
+        };
+        assert_eq!(linked.stop_kind, REJECTED_KIND);
+        assert!(
+            linked
+                .stop_reason
+                .contains("rejected by the operator: the part is 8."),
+            "{}",
+            linked.stop_reason
+        );
+        assert!(retake.placed(), "the operator pushed it on to its goal");
     }
 }
