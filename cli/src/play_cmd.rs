@@ -426,9 +426,14 @@ fn correct(
                 goal.with_context(|| format!("a {what} on the simulated cell needs --goal X,Y"))?;
             teach.lockstep = !args.place.real_time;
             // It looks at the cell only from its first tick on, after the
-            // block is back for a retake.
-            let mut scripted =
-                cell.scripted_operator(vtp_edge::evaluation::correcting_operator(operator), goal);
+            // block is back for a retake; a retake is taught as teaching
+            // is, a takeover ends only with the part square.
+            let operator = if take_over.retake {
+                operator
+            } else {
+                vtp_edge::evaluation::correcting_operator(operator)
+            };
+            let mut scripted = cell.scripted_operator(operator, goal);
             if take_over.retake {
                 let mut standing_clear = vtp_edge::teleop::HandsOff;
                 takeover::return_to_start(

@@ -384,11 +384,10 @@ impl Correction {
     }
 }
 
-/// The scripted operator `operator` as it corrects a playback (a takeover
-/// or a retake): it ends
+/// The scripted operator `operator` as it takes over a playback: it ends
 /// a correction only with the part placed as a placement is scored,
 /// square too (a correction that leaves it turned would teach the turn);
-/// teaching keeps its own acceptance.
+/// teaching, and a retake, keep teaching's own acceptance.
 pub fn correcting_operator(operator: OperatorConfig) -> OperatorConfig {
     OperatorConfig {
         accept_turn_deg: SUCCESS_ANGLE_DEG,
@@ -504,8 +503,9 @@ pub fn evaluate_and_correct(
 /// The simulated cell's retake: the hand back at the playback's start
 /// (the scripted operator stands clear meanwhile), the block put back
 /// where the playback found it, and a fresh scripted operator teaching
-/// from there, ending it only with the part placed as a placement is
-/// scored, as it ends a takeover.
+/// from there as it teaches any demonstration (with teaching's
+/// acceptance: measured on the learning curve, a retake taught like a
+/// demonstration did better than one ended only with the part square).
 fn retake(
     start: StartPose,
     config: &EvaluationConfig,
@@ -522,10 +522,7 @@ fn retake(
     ];
     return_to_start(start_mm, &mut cell.camera(), &mut HandsOff, driver, None)?;
     cell.put_block(start.block);
-    let mut operator = cell.scripted_operator(
-        correcting_operator(takeover.operator.clone()),
-        config.goal.position_mm,
-    );
+    let mut operator = cell.scripted_operator(takeover.operator.clone(), config.goal.position_mm);
     teach_again(
         &takeover.teach,
         offer,
