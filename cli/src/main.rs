@@ -168,6 +168,13 @@ enum Command {
         /// way to cover new starts (`vtp bench coverage --retake-failures`).
         #[arg(long, requires = "take_over")]
         retake: bool,
+        /// When eq. 3 ends the playback, look at the part and reject the
+        /// end if it is not placed: then it is corrected like a stop (and
+        /// reported as not reaching the goal). On --sim the scripted
+        /// operator judges it against --goal (2 mm, 3 deg); on a real cell
+        /// you are asked.
+        #[arg(long, requires = "take_over")]
+        inspect: bool,
     },
     /// Play a model back on fresh simulated cells from chosen block starts
     /// and print, per start, whether eq. 3 ended it and the positional and
@@ -453,6 +460,7 @@ fn main() -> anyhow::Result<()> {
             operator,
             gamepad,
             retake,
+            inspect,
         } => play_cmd::run(&play_cmd::PlayArgs {
             place: &place,
             model: model.as_deref(),
@@ -470,6 +478,7 @@ fn main() -> anyhow::Result<()> {
                 operator: &operator,
                 gamepad,
                 retake,
+                inspect,
             }),
         }),
         Command::Fit {

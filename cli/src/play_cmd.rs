@@ -48,6 +48,9 @@ pub struct TakeOverArgs<'a> {
     /// Retake instead: the hand back to where the playback started it,
     /// the part put back, and the start taught again from its beginning.
     pub retake: bool,
+    /// Look at the part when eq. 3 ends the playback, and correct the
+    /// playback if it is not placed.
+    pub inspect: bool,
 }
 
 /// Where a playback started: what a retake puts back.
@@ -157,7 +160,14 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
                 artifact: *hash,
                 started_unix_ms,
             };
-            takeover::offered(&played, &outcome).map(|offer| {
+            let offer = takeover::offered(&played, &outcome).or_else(|| {
+                let why = take_over
+                    .inspect
+                    .then(|| inspection(simulated.as_ref(), goal))
+                    .flatten()?;
+                takeover::rejected(&played, &outcome, &why)
+            });
+            offer.map(|offer| {
                 correct(
                     args,
                     take_over,
@@ -482,4 +492,37 @@ fn correct(
         }
     };
     Ok(taught?)
+}
+
+/// The operator's look at the part once eq. 3 ended a playback: what is
+/// wrong with it, or `None` if it is placed (or cannot be asked). On the
+/// simulated cell the scripted operator compares the block with `goal`
+/// (placed: within 2 mm and 3 deg, square to the goal's line); on a real
+/// cell the operator is asked at the terminal.
+fn inspection(simulated: Option<&SimulatedCell>, goal: Option<[f32; 2]>) -> Option<String> {
+    use std::io::{BufRead, IsTerminal, Write};
+    use vtp_edge::scenario::{SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
+    match simulated {
+        Some(cell) => {
+            let goal = goal?;
+            let block = cell.ground_truth().block;
+            let off_mm = (block.x_mm - goal[0]).hypot(block.y_mm - goal[1]);
+            let turn = block.theta_rad.to_degrees();
+            let turned_deg = ((turn + 90.0).rem_euclid(180.0) - 90.0).abs();
+            (off_mm > SUCCESS_POSITION_MM || turned_deg > SUCCESS_ANGLE_DEG).then(|| {
+                format!("the part is {off_mm:.1} mm and {turned_deg:.1} deg from the goal")
+            })
+        }
+        None => {
+            if !std::io::stdin().is_terminal() {
+                return None;
+            }
+            eprint!("eq. 3 ended the playback: is the part where it should be? [Y/n] ");
+            std::io::stderr().flush().ok();
+            let mut answer = String::new();
+            std::io::stdin().lock().read_line(&mut answer).ok()?;
+            matches!(answer.trim(), "n" | "N" | "no" | "No")
+                .then(|| "the operator saw the part out of place".to_owned())
+        }
+    }
 }

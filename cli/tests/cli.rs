@@ -606,6 +606,67 @@ fn teach_fit_and_play_on_the_simulated_cell() {
         takeover_began.hand_mm
     );
 
+    // Started where the demonstration ended (block at the goal, hand
+    // where it left it), eq. 3 ends the playback at once; against a goal
+    // 8 mm further on, the part is off. The inspecting operator rejects
+    // that end and retakes it; without --inspect nothing is corrected.
+    let demonstration = vtp_edge::spool::EpisodeReader::open_complete(&episode).unwrap();
+    let end_hand = demonstration
+        .step(demonstration.steps() - 1)
+        .unwrap()
+        .hand_mm;
+    let [goal_x, goal_y] = vtp_edge::scenario::GOAL_MM;
+    let block_at_goal = format!("{goal_x},{goal_y},0");
+    let hand_at_end = format!("{},{}", end_hand[0], end_hand[1]);
+    let further_goal = format!("{},{goal_y}", goal_x + 8.0);
+    let rejected_spool = directory.path().join("rejected");
+    for inspect in [false, true] {
+        let mut arguments = vec![
+            "play",
+            "--sim",
+            "--model",
+            model.to_str().unwrap(),
+            "--block",
+            &block_at_goal,
+            "--hand",
+            &hand_at_end,
+            "--goal",
+            &further_goal,
+            "--max-seconds",
+            "5",
+            "--take-over",
+            rejected_spool.to_str().unwrap(),
+            "--retake",
+            "--json",
+            "--outcomes",
+            outcomes.to_str().unwrap(),
+        ];
+        if inspect {
+            arguments.push("--inspect");
+        }
+        let played = vtp(&arguments);
+        assert!(played.status.success(), "{}", stderr(&played));
+        let record: serde_json::Value = serde_json::from_slice(&played.stdout).unwrap();
+        assert_eq!(record["outcome"]["cause"]["kind"], "terminated", "{record}");
+        if !inspect {
+            assert!(record["correction"].is_null(), "{record}");
+            continue;
+        }
+        assert_eq!(record["correction"]["kind"], "retake", "{record}");
+        let retake = vtp_edge::spool::Spool::open(&rejected_spool)
+            .unwrap()
+            .read(&"cell-1".parse().unwrap(), 0)
+            .unwrap();
+        let vtp_proto::episode::EpisodeKind::Retake(rejected) = &retake.start.kind else {
+            panic!("recorded as a {}", retake.start.kind.name());
+        };
+        assert_eq!(rejected.stop_kind, vtp_edge::takeover::REJECTED_KIND);
+        let error = record["ground_truth"]["positional_error_mm"]
+            .as_f64()
+            .unwrap();
+        assert!(error < 2.0, "after the retake the block is {error} mm off");
+    }
+
     // The model evaluated from two starts on fresh cells, as JSON.
     let evaluated = vtp(&[
         "eval",

@@ -80,9 +80,12 @@ fn two_rounds_turn_failed_playbacks_into_corrections_the_fleet_learns_from() {
     }
     for (round, point) in corrections.iter().zip(&curve[1..]) {
         // The round names the version trained on its correction, and the
-        // correction was retaken from a stop (not from eq. 3's end).
+        // correction was retaken from a stop, or from an end of eq. 3 the
+        // inspecting operator rejected (the part not placed).
         assert_eq!(round["retrained"], point["version"]);
-        assert_ne!(round["ended"], "reached the goal");
+        if round["ended"] == "reached the goal" {
+            assert_eq!(round["placed"], false, "{round}");
+        }
         let correction = &round["correction"];
         assert_eq!(correction["kind"], "retake", "the default correction");
         assert!(correction["steps"].as_u64().unwrap() > 10);

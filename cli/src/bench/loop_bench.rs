@@ -77,6 +77,7 @@ pub fn run(model: &Model, seconds: f64, on_progress: &dyn Fn(f64)) -> Result<Loo
             on_progress(started.elapsed().as_secs_f64());
         }
     }
+    let cycle_thread_real_time = driver.runs_real_time();
     let status = driver.stop()?;
     let period_ms = 1e3 / 30.0;
     let mut errors: Vec<f64> = periods.iter().map(|p| (p - period_ms).abs()).collect();
@@ -98,6 +99,7 @@ pub fn run(model: &Model, seconds: f64, on_progress: &dyn Fn(f64)) -> Result<Loo
     Ok(LoopTiming {
         seconds: started.elapsed().as_secs_f64(),
         with_policy_step: policy.is_some(),
+        cycle_thread_real_time,
         ticks,
         loop_period_error_ms_p99: percentile(&errors, 0.99),
         loop_period_error_ms_max: errors.last().copied().unwrap_or(0.0),

@@ -92,6 +92,9 @@ pub struct LoopTiming {
     /// The model's step ran each tick (not for a model of another frame
     /// size, as in `--quick`).
     pub with_policy_step: bool,
+    /// The MXT cycle thread ran at real-time priority (`SCHED_FIFO`; it
+    /// needs root or `CAP_SYS_NICE`).
+    pub cycle_thread_real_time: bool,
     pub ticks: u64,
     pub loop_period_error_ms_p99: f64,
     pub loop_period_error_ms_max: f64,
@@ -246,6 +249,15 @@ impl BenchReport {
             println!(
                 "{:<44} {:>12} {:>12}",
                 "missed controller cycles", timing.missed_controller_cycles, "0"
+            );
+            println!(
+                "{:<44} {:>12}",
+                "  MXT cycle thread at real-time priority",
+                if timing.cycle_thread_real_time {
+                    "yes"
+                } else {
+                    "no"
+                }
             );
             println!(
                 "{:<44} {:>9.3} ms {:>8} {:.1} ms",
