@@ -99,13 +99,32 @@ pub fn take_over(
     spool: &Spool,
 ) -> Result<EpisodeSummary, TeachError> {
     robot.resume()?;
+    teach_correction(
+        config,
+        EpisodeKind::Correction(takeover),
+        camera,
+        teleop,
+        robot,
+        spool,
+    )
+}
+
+/// Teaching recorded as `kind`; whatever ends it short, the arm holds
+/// until a person decides again.
+fn teach_correction(
+    config: &TeachConfig,
+    kind: EpisodeKind,
+    camera: &mut dyn CameraSource,
+    teleop: &mut dyn Teleop,
+    robot: &RobotDriver,
+    spool: &Spool,
+) -> Result<EpisodeSummary, TeachError> {
     let config = TeachConfig {
-        kind: EpisodeKind::Correction(takeover),
+        kind,
         ..config.clone()
     };
     let taught = teach(&config, camera, teleop, robot, spool);
     if taught.is_err() {
-        // Whatever ended it, the arm holds until a person decides again.
         robot.halt();
     }
     taught
@@ -201,15 +220,14 @@ pub fn teach_again(
     robot: &RobotDriver,
     spool: &Spool,
 ) -> Result<EpisodeSummary, TeachError> {
-    let config = TeachConfig {
-        kind: EpisodeKind::Retake(takeover),
-        ..config.clone()
-    };
-    let taught = teach(&config, camera, teleop, robot, spool);
-    if taught.is_err() {
-        robot.halt();
-    }
-    taught
+    teach_correction(
+        config,
+        EpisodeKind::Retake(takeover),
+        camera,
+        teleop,
+        robot,
+        spool,
+    )
 }
 
 #[cfg(test)]
