@@ -66,8 +66,8 @@ pub struct ImproveArgs {
     /// Run the loop on simulated cells: cell-1 plays and is corrected by
     /// the scripted operator, cell-2 gets each version once cell-1's
     /// playbacks release it. (On a real cell the same loop is `vtp play
-    /// --take-over`, `vtp trainer --auto-train --publish` and `vtp rollout
-    /// --canary-successes`.)
+    /// --take-over SPOOL --retake --inspect`, `vtp trainer --auto-train
+    /// --publish` and `vtp rollout --canary-successes`.)
     #[arg(long)]
     sim: bool,
     /// The task taught and corrected; the model is named after it.
@@ -133,7 +133,8 @@ pub fn run(args: &ImproveArgs) -> Result<()> {
     if !args.sim {
         bail!(
             "vtp improve runs the loop on simulated cells only: add --sim. On a real cell the \
-             loop is `vtp play --take-over`, a trainer with --auto-train and --publish, and \
+             loop is `vtp play --take-over SPOOL --retake --inspect`, a trainer with --auto-train \
+             and --publish, and \
              `vtp rollout --canary CELL --canary-successes N`"
         );
     }
