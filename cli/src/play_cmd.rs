@@ -496,22 +496,18 @@ fn correct(
 
 /// The operator's look at the part once eq. 3 ended a playback: what is
 /// wrong with it, or `None` if it is placed (or cannot be asked). On the
-/// simulated cell the scripted operator compares the block with `goal`
-/// (placed: within 2 mm and 3 deg, square to the goal's line); on a real
-/// cell the operator is asked at the terminal.
+/// simulated cell the scripted operator compares the block with `goal`,
+/// square (placed as the evaluation scores it: within 2 mm and 3 deg);
+/// on a real cell the operator is asked at the terminal.
 fn inspection(simulated: Option<&SimulatedCell>, goal: Option<[f32; 2]>) -> Option<String> {
     use std::io::{BufRead, IsTerminal, Write};
-    use vtp_edge::scenario::{SUCCESS_ANGLE_DEG, SUCCESS_POSITION_MM};
     match simulated {
         Some(cell) => {
-            let goal = goal?;
-            let block = cell.ground_truth().block;
-            let off_mm = (block.x_mm - goal[0]).hypot(block.y_mm - goal[1]);
-            let turn = block.theta_rad.to_degrees();
-            let turned_deg = ((turn + 90.0).rem_euclid(180.0) - 90.0).abs();
-            (off_mm > SUCCESS_POSITION_MM || turned_deg > SUCCESS_ANGLE_DEG).then(|| {
-                format!("the part is {off_mm:.1} mm and {turned_deg:.1} deg from the goal")
-            })
+            let goal = vtp_edge::evaluation::TargetPose {
+                position_mm: goal?,
+                theta_rad: 0.0,
+            };
+            vtp_edge::evaluation::misplacement(&cell.ground_truth().block, &goal)
         }
         None => {
             if !std::io::stdin().is_terminal() {

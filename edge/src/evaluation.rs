@@ -106,8 +106,7 @@ impl Evaluation {
     /// The part ended within [`SUCCESS_POSITION_MM`] and
     /// [`SUCCESS_ANGLE_DEG`] of the goal.
     pub fn placed(&self) -> bool {
-        self.positional_error_mm <= SUCCESS_POSITION_MM
-            && self.orientational_error_deg <= SUCCESS_ANGLE_DEG
+        within_placement(self.positional_error_mm, self.orientational_error_deg)
     }
 
     /// Eq. 3 said "done" and the part was not placed: the worst outcome a
@@ -161,6 +160,23 @@ fn fresh_cell(
         },
         DriverClock::Lockstep,
     )?)
+}
+
+/// Whether a part `positional_mm` and `orientational_deg` from its goal
+/// counts as placed: within [`SUCCESS_POSITION_MM`] and
+/// [`SUCCESS_ANGLE_DEG`].
+fn within_placement(positional_mm: f32, orientational_deg: f32) -> bool {
+    positional_mm <= SUCCESS_POSITION_MM && orientational_deg <= SUCCESS_ANGLE_DEG
+}
+
+/// What an operator looking at the part sees wrong with `block` against
+/// `goal`, in words; `None` when it is placed. Why an inspecting operator
+/// rejects a playback eq. 3 ended.
+pub fn misplacement(block: &BlockPose, goal: &TargetPose) -> Option<String> {
+    let (positional_mm, orientational_deg) = block_error(block, goal);
+    (!within_placement(positional_mm, orientational_deg)).then(|| {
+        format!("the part is {positional_mm:.1} mm and {orientational_deg:.1} deg from the goal")
+    })
 }
 
 /// How far `block` is from `goal`: mm, and degrees (absolute; the block
@@ -379,8 +395,7 @@ pub struct Correction {
 impl Correction {
     /// The operator placed the part (the correction shows a success).
     pub fn placed(&self) -> bool {
-        self.positional_error_mm <= SUCCESS_POSITION_MM
-            && self.orientational_error_deg <= SUCCESS_ANGLE_DEG
+        within_placement(self.positional_error_mm, self.orientational_error_deg)
     }
 }
 
@@ -425,11 +440,10 @@ pub fn evaluate_and_correct(
     };
     let mut offer = offered(&takeover.played, &played);
     let evaluation = score(start, &cell, &config.goal, played);
-    if takeover.inspect && offer.is_none() && !evaluation.placed() {
-        let why = format!(
-            "the part is {:.1} mm and {:.1} deg from the goal",
-            evaluation.positional_error_mm, evaluation.orientational_error_deg
-        );
+    if takeover.inspect
+        && offer.is_none()
+        && let Some(why) = misplacement(&cell.ground_truth().block, &config.goal)
+    {
         offer = rejected(&takeover.played, &evaluation.outcome, &why);
     }
     let Some(offer) = offer else {
