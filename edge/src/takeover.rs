@@ -53,15 +53,33 @@ pub struct PlayedModel {
 /// The takeover a finished playback offers: `None` when nothing needs
 /// correcting (eq. 3 ended it, or a replay ran out).
 pub fn offered(played: &PlayedModel, outcome: &PlaybackOutcome) -> Option<Takeover> {
-    outcome.cause.is_safety_stop().then(|| Takeover {
+    outcome.cause.is_safety_stop().then(|| {
+        naming(
+            played,
+            outcome,
+            outcome.cause.name().to_owned(),
+            outcome.cause.to_string(),
+        )
+    })
+}
+
+/// The playback `played` ended as `outcome`, as a correction of it names
+/// it, with why it is corrected (only the takeover is recorded).
+fn naming(
+    played: &PlayedModel,
+    outcome: &PlaybackOutcome,
+    stop_kind: String,
+    stop_reason: String,
+) -> Takeover {
+    Takeover {
         model: played.version.clone(),
         artifact: played.artifact,
         playback_started_unix_ms: played.started_unix_ms,
         policy_steps: outcome.steps,
-        stop_kind: outcome.cause.name().to_owned(),
-        stop_reason: outcome.cause.to_string(),
+        stop_kind,
+        stop_reason,
         policy_steps_recorded: 0,
-    })
+    }
 }
 
 /// What [`Takeover::stop_kind`] names a playback by when eq. 3 ended it
@@ -73,14 +91,13 @@ pub const REJECTED_KIND: &str = "rejected by the operator";
 /// said done with the part not placed, which the cell cannot tell by
 /// itself. `None` for a playback a safety rule stopped (see [`offered`]).
 pub fn rejected(played: &PlayedModel, outcome: &PlaybackOutcome, why: &str) -> Option<Takeover> {
-    (!outcome.cause.is_safety_stop()).then(|| Takeover {
-        model: played.version.clone(),
-        artifact: played.artifact,
-        playback_started_unix_ms: played.started_unix_ms,
-        policy_steps: outcome.steps,
-        stop_kind: REJECTED_KIND.to_owned(),
-        stop_reason: format!("{}, rejected by the operator: {why}", outcome.cause),
-        policy_steps_recorded: 0,
+    (!outcome.cause.is_safety_stop()).then(|| {
+        naming(
+            played,
+            outcome,
+            REJECTED_KIND.to_owned(),
+            format!("{}, rejected by the operator: {why}", outcome.cause),
+        )
     })
 }
 
