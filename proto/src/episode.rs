@@ -136,15 +136,6 @@ impl EpisodeKind {
         }
     }
 
-    /// The failed playback this episode corrects (a takeover or a retake
-    /// of it); `None` for a demonstration.
-    pub fn corrected(&self) -> Option<&Takeover> {
-        match self {
-            EpisodeKind::Demonstration => None,
-            EpisodeKind::Correction(takeover) | EpisodeKind::Retake(takeover) => Some(takeover),
-        }
-    }
-
     /// What the episode corrects, in words, as listings and lineage name
     /// it: `push@3 (no progress)` for a takeover, `push@3 (no progress),
     /// taught again from its start` for a retake; `None` for a

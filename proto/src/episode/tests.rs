@@ -194,7 +194,9 @@ fn a_retake_is_the_operator_s_from_its_first_step_and_names_the_failure() {
     };
     assert_eq!(retake.kind.name(), "retake");
     assert!(retake.operator_drove(0));
-    let corrected = retake.kind.corrected().expect("a retake corrects");
+    let EpisodeKind::Retake(corrected) = &retake.kind else {
+        unreachable!()
+    };
     assert_eq!(corrected.corrects(), "push@3 (no progress)");
     assert_eq!(
         retake.kind.corrects().unwrap(),
@@ -203,7 +205,6 @@ fn a_retake_is_the_operator_s_from_its_first_step_and_names_the_failure() {
     let Record::Start(taught) = start() else {
         unreachable!()
     };
-    assert_eq!(taught.kind.corrected(), None);
     assert_eq!(taught.kind.corrects(), None);
 }
 
