@@ -550,47 +550,45 @@ fn print_report(report: &CoverageReport) {
         report.held_out_starts.len(),
         report.seed
     );
-    let weighed = format!(
-        "corrections from failed playbacks (each weighs {} of a demonstration)",
-        match copies_for(report.correction_weight) {
-            (1, 1) => "as much as one".to_owned(),
-            (1, n) => format!("{n} times as much as one"),
-            (n, _) => format!("1/{n}"),
-        }
-    );
-    let rounds = &report.correction_rounds;
-    let weighed = if report.retake_failures {
-        format!(
+    let (corrected_by, not_recovered, added) = if report.retake_failures {
+        (
             "stopped playbacks retaken (the start taught again from its beginning: a whole \
-             demonstration where the model failed): {} training starts played, {} not stopped, {} \
-             retakes not placed, {} retakes (each arm stops at {} episodes)",
-            rounds.played,
-            rounds.not_stopped,
-            rounds.unrecovered,
-            report
-                .corrections
-                .last()
-                .map_or(0, |point| point.corrections),
-            report.episodes_per_arm
+             demonstration where the model failed)"
+                .to_owned(),
+            "retakes not placed",
+            "retakes",
         )
     } else {
-        format!(
-            "{weighed}{}: {} training starts played, {} not stopped, {} stopped and not recovered by \
-         the takeover, {} corrections (each arm stops at {} episodes)",
-            match report.correction_tail {
-                0 => String::new(),
-                tail => format!(", its last {tail} frames"),
-            },
-            rounds.played,
-            rounds.not_stopped,
-            rounds.unrecovered,
-            report
-                .corrections
-                .last()
-                .map_or(0, |point| point.corrections),
-            report.episodes_per_arm
+        (
+            format!(
+                "corrections from failed playbacks (each weighs {} of a demonstration){}",
+                match copies_for(report.correction_weight) {
+                    (1, 1) => "as much as one".to_owned(),
+                    (1, n) => format!("{n} times as much as one"),
+                    (n, _) => format!("1/{n}"),
+                },
+                match report.correction_tail {
+                    0 => String::new(),
+                    tail => format!(", its last {tail} frames"),
+                }
+            ),
+            "stopped and not recovered by the takeover",
+            "corrections",
         )
     };
+    let rounds = &report.correction_rounds;
+    let weighed = format!(
+        "{corrected_by}: {} training starts played, {} not stopped, {} {not_recovered}, {} \
+         {added} (each arm stops at {} episodes)",
+        rounds.played,
+        rounds.not_stopped,
+        rounds.unrecovered,
+        report
+            .corrections
+            .last()
+            .map_or(0, |point| point.corrections),
+        report.episodes_per_arm
+    );
     for (name, curve) in [
         (weighed.as_str(), &report.corrections),
         (
