@@ -86,9 +86,10 @@ struct Job {
 }
 
 /// Spins before a waiting thread starts yielding its core (20 000
-/// `spin_loop` hints, a fraction of a millisecond): long enough to cover
-/// the caller's weight update between two batches, short enough not to
-/// hold a core another process needs for long.
+/// `spin_loop` hints; how long that takes depends on the CPU's pause
+/// instruction, and was not measured): meant to cover the caller's weight
+/// update between two batches without holding a core another process
+/// needs for long.
 const SPINS_BEFORE_YIELD: u32 = 20_000;
 
 /// The second half of every batch of one epoch, shared with the helper.
