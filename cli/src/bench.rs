@@ -50,6 +50,9 @@ pub(crate) const FRAME_P99_TARGET_MS: f64 = 0.6;
 pub(crate) const BPM_TARGET_S: f64 = 0.5;
 pub(crate) const RENDER_TARGET_MS: f64 = 5.0;
 
+/// Steps timed at the loop's 30 Hz pace (10 s of the bench's time).
+const PACED_STEPS: usize = 300;
+
 /// `vtp bench`: the policy math by default, or one service benchmark.
 #[derive(clap::Args)]
 #[command(args_conflicts_with_subcommands = true)]
@@ -259,43 +262,55 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 .map(move |t| (if t == 0 { [0.0, 0.0] } else { movements[t - 1] }, hands[t]))
         })
         .collect();
-    let time_steps = |policy: &mut Policy| -> Result<StepTiming> {
-        let warmup = 50.min(steps);
-        let mut times = Vec::with_capacity(steps);
-        let mut residual_times = Vec::new();
-        for call in 0..steps + warmup {
-            let index = call % m;
-            let (previous, hand) = step_inputs[index];
-            let started = Instant::now();
-            let step = policy.step(rows[index], previous, hand)?;
-            let elapsed = started.elapsed().as_secs_f64() * 1e3;
-            let measured_residual = step.termination.residual.is_some();
-            std::hint::black_box(step);
-            if call >= warmup {
-                times.push(elapsed);
-                if measured_residual {
-                    residual_times.push(elapsed);
+    // `pace`: each step after that much idle, as the 30 Hz loop calls it
+    // (the helper thread has parked by then and is woken by the step);
+    // without, back to back.
+    let time_steps =
+        |policy: &mut Policy, steps: usize, pace: Option<Duration>| -> Result<StepTiming> {
+            let warmup = 50.min(steps);
+            let mut times = Vec::with_capacity(steps);
+            let mut residual_times = Vec::new();
+            for call in 0..steps + warmup {
+                let index = call % m;
+                let (previous, hand) = step_inputs[index];
+                if let Some(pace) = pace {
+                    std::thread::sleep(pace);
+                }
+                let started = Instant::now();
+                let step = policy.step(rows[index], previous, hand)?;
+                let elapsed = started.elapsed().as_secs_f64() * 1e3;
+                let measured_residual = step.termination.residual.is_some();
+                std::hint::black_box(step);
+                if call >= warmup {
+                    times.push(elapsed);
+                    if measured_residual {
+                        residual_times.push(elapsed);
+                    }
                 }
             }
-        }
-        times.sort_by(f64::total_cmp);
-        residual_times.sort_by(f64::total_cmp);
-        Ok(StepTiming {
-            median_ms: percentile(&times, 0.5),
-            p99_ms: percentile(&times, 0.99),
-            max_ms: times.last().copied().unwrap_or(f64::NAN),
-            steps: times.len(),
-            residual_steps: residual_times.len(),
-            residual_median_ms: if residual_times.is_empty() {
-                f64::NAN
-            } else {
-                percentile(&residual_times, 0.5)
-            },
-        })
-    };
+            times.sort_by(f64::total_cmp);
+            residual_times.sort_by(f64::total_cmp);
+            Ok(StepTiming {
+                median_ms: percentile(&times, 0.5),
+                p99_ms: percentile(&times, 0.99),
+                max_ms: times.last().copied().unwrap_or(f64::NAN),
+                steps: times.len(),
+                residual_steps: residual_times.len(),
+                residual_median_ms: if residual_times.is_empty() {
+                    f64::NAN
+                } else {
+                    percentile(&residual_times, 0.5)
+                },
+            })
+        };
     let playback = Playback {
-        int8: time_steps(&mut int8_policy)?,
-        f32: time_steps(&mut f32_policy)?,
+        int8: time_steps(&mut int8_policy, steps, None)?,
+        int8_paced: time_steps(
+            &mut int8_policy,
+            if args.quick { 20 } else { PACED_STEPS },
+            Some(Duration::from_secs_f64(1.0 / 30.0)),
+        )?,
+        f32: time_steps(&mut f32_policy, steps, None)?,
     };
     let error = int8_error(
         &model,

@@ -8,6 +8,7 @@ use crate::service_cmd::{BusArgs, runtime};
 use anyhow::Result;
 use std::path::PathBuf;
 use vtp_bus::BusMode;
+use vtp_proto::episode::EpisodeClass;
 use vtp_proto::ids::CellId;
 use vtp_proto::jobs::{EpisodeArrival, EpisodeSummary, MAX_EPISODES_LISTED};
 use vtp_trainer::client::TrainerClient;
@@ -66,11 +67,7 @@ pub fn demos(args: &DemosArgs) -> Result<()> {
                     "complete": e.arrival == EpisodeArrival::Complete,
                     "arrival": row.arrival.map(EpisodeArrival::as_str),
                     "digest": row.digest,
-                    "kind": match &e.corrects {
-                        None => "demonstration",
-                        Some(words) if words.ends_with(vtp_proto::episode::RETAKE_WORDS) => "retake",
-                        Some(_) => "correction",
-                    },
+                    "kind": e.kind.name(),
                     "corrects": e.corrects,
                 })
             })
@@ -105,7 +102,11 @@ pub fn demos(args: &DemosArgs) -> Result<()> {
             e.started_unix_ms.map_or("?".into(), local_time),
         );
         if let Some(corrects) = &e.corrects {
-            println!("{:<16} {:>7}  a correction of {corrects}", "", "");
+            let what = match e.kind {
+                EpisodeClass::Retake => "a retake",
+                _ => "a correction",
+            };
+            println!("{:<16} {:>7}  {what} of {corrects}", "", "");
         }
     }
     Ok(())

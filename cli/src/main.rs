@@ -172,7 +172,8 @@ enum Command {
         /// end if it is not placed: then it is corrected like a stop (and
         /// reported as not reaching the goal). On --sim the scripted
         /// operator judges it against --goal (2 mm, 3 deg); on a real cell
-        /// you are asked.
+        /// you answer on the teleop device (gamepad X yes / Y no, keyboard
+        /// Y or Enter yes / N no) within 2 min, or the end stands.
         #[arg(long, requires = "take_over")]
         inspect: bool,
     },

@@ -160,13 +160,18 @@ pub fn run(args: &PlayArgs<'_>) -> Result<()> {
                 artifact: *hash,
                 started_unix_ms,
             };
-            let offer = takeover::offered(&played, &outcome).or_else(|| {
-                let why = take_over
-                    .inspect
-                    .then(|| inspection(simulated.as_ref(), goal))
-                    .flatten()?;
-                takeover::rejected(&played, &outcome, &why)
-            });
+            let offer = match takeover::offered(&played, &outcome) {
+                Some(offer) => Some(offer),
+                None if take_over.inspect && !outcome.cause.is_safety_stop() => inspection(
+                    take_over,
+                    simulated.as_ref(),
+                    goal,
+                    camera.as_mut(),
+                    &driver,
+                )?
+                .and_then(|why| takeover::rejected(&played, &outcome, &why)),
+                None => None,
+            };
             offer.map(|offer| {
                 correct(
                     args,
@@ -495,30 +500,60 @@ fn correct(
 }
 
 /// The operator's look at the part once eq. 3 ended a playback: what is
-/// wrong with it, or `None` if it is placed (or cannot be asked). On the
-/// simulated cell the scripted operator compares the block with `goal`,
-/// square (placed as the evaluation scores it: within 2 mm and 3 deg);
-/// on a real cell the operator is asked at the terminal.
-fn inspection(simulated: Option<&SimulatedCell>, goal: Option<[f32; 2]>) -> Option<String> {
-    use std::io::{BufRead, IsTerminal, Write};
-    match simulated {
-        Some(cell) => {
-            let goal = vtp_edge::evaluation::TargetPose {
-                position_mm: goal?,
-                theta_rad: 0.0,
-            };
-            vtp_edge::evaluation::misplacement(&cell.ground_truth().block, &goal)
-        }
-        None => {
-            if !std::io::stdin().is_terminal() {
-                return None;
-            }
-            eprint!("eq. 3 ended the playback: is the part where it should be? [Y/n] ");
-            std::io::stderr().flush().ok();
-            let mut answer = String::new();
-            std::io::stdin().lock().read_line(&mut answer).ok()?;
-            matches!(answer.trim(), "n" | "N" | "no" | "No")
-                .then(|| "the operator saw the part out of place".to_owned())
-        }
+/// wrong with it, or `None` if it is placed. On the simulated cell the
+/// scripted operator compares the block with `goal`, square (placed as
+/// the evaluation scores it: within 2 mm and 3 deg); on a real cell the
+/// operator answers on the teleop device (a gamepad's X / Y, the
+/// keyboard's Y or Enter / N), and no answer within 2 min leaves the
+/// playback as eq. 3 ended it.
+fn inspection(
+    take_over: &TakeOverArgs<'_>,
+    simulated: Option<&SimulatedCell>,
+    goal: Option<[f32; 2]>,
+    camera: &mut dyn CameraSource,
+    driver: &RobotDriver,
+) -> Result<Option<String>> {
+    use takeover::Verdict;
+    if let Some(cell) = simulated {
+        let Some(goal) = goal else {
+            return Ok(None);
+        };
+        let goal = vtp_edge::evaluation::TargetPose {
+            position_mm: goal,
+            theta_rad: 0.0,
+        };
+        return Ok(vtp_edge::evaluation::misplacement(
+            &cell.ground_truth().block,
+            &goal,
+        ));
     }
+    let mut teleop = crate::teach_cmd::hardware_teleop(take_over.gamepad)?;
+    let (yes, no) = if take_over.gamepad {
+        ("X (square)", "Y (triangle)")
+    } else {
+        ("Y or Enter", "N")
+    };
+    eprint!(
+        "eq. 3 ended the playback: is the part where it should be? {yes}: yes, {no}: no, it is \
+         to be corrected (waiting up to {} s)\r\n",
+        takeover::VERDICT_WAIT_TICKS / 30
+    );
+    Ok(
+        match takeover::ask_operator(camera, teleop.as_mut(), takeover::VERDICT_WAIT_TICKS)? {
+            Verdict::NotPlaced => Some("the operator saw the part out of place".to_owned()),
+            Verdict::Placed => None,
+            Verdict::EmergencyStop => {
+                driver.halt();
+                eprint!("emergency stop: the arm is halted and nothing is corrected\r\n");
+                None
+            }
+            Verdict::NoAnswer { ticks } => {
+                eprint!(
+                    "no answer in {} s: the playback stands as eq. 3 ended it\r\n",
+                    ticks / 30
+                );
+                None
+            }
+        },
+    )
 }

@@ -82,7 +82,7 @@ pub fn hardware_teleop(gamepad: bool) -> Result<Box<dyn vtp_edge::teleop::Teleop
     Ok(if gamepad {
         let pad = GamepadTeleop::open().context("cannot open the gamepad")?;
         eprintln!(
-            "{}: left stick moves the hand, A or Start starts and ends the episode, B or Select stops",
+            "{}: left stick moves the hand, A or Start starts and ends the episode, B or Select stops; asked, X answers yes and Y no",
             pad.pad_name()
         );
         Box::new(pad)
@@ -90,7 +90,7 @@ pub fn hardware_teleop(gamepad: bool) -> Result<Box<dyn vtp_edge::teleop::Teleop
         let keyboard =
             KeyboardTeleop::open().context("the keyboard teleop needs an interactive terminal")?;
         eprint!(
-            "arrows or W/A/S/D move the hand (Shift: half speed), Space starts and ends the episode, Esc stops\r\n"
+            "arrows or W/A/S/D move the hand (Shift: half speed), Space starts and ends the episode, Esc stops; asked, Y or Enter answers yes and N no\r\n"
         );
         Box::new(keyboard)
     })

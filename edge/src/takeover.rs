@@ -101,6 +101,55 @@ pub fn rejected(played: &PlayedModel, outcome: &PlaybackOutcome, why: &str) -> O
     })
 }
 
+/// What the operator answered, asked whether a playback eq. 3 ended left
+/// the part where it should be ([`ask_operator`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Verdict {
+    /// Yes: the playback stands as eq. 3 ended it.
+    Placed,
+    /// No: the playback is to be corrected ([`rejected`]).
+    NotPlaced,
+    /// The emergency stop was pressed instead: nothing more moves.
+    EmergencyStop,
+    /// No answer within the wait: the playback stands, unconfirmed.
+    NoAnswer {
+        /// Ticks waited.
+        ticks: u64,
+    },
+}
+
+/// How long [`ask_operator`] waits on a real cell: 2 min at 30 Hz (a
+/// person walks round the cell to look at the part).
+pub const VERDICT_WAIT_TICKS: u64 = 30 * 120;
+
+/// Asks the operator, on `teleop`, whether the playback eq. 3 just ended
+/// left the part where it should be: the accept or reject button (gamepad
+/// West / North, keyboard Y or Enter / N), waiting up to `wait_ticks`
+/// camera frames (they pace the wait; the arm holds still). Only a
+/// reject asks for a correction; the cell cannot tell a part off its
+/// goal by itself once eq. 3 said done.
+pub fn ask_operator(
+    camera: &mut dyn CameraSource,
+    teleop: &mut dyn Teleop,
+    wait_ticks: u64,
+) -> Result<Verdict, TeachError> {
+    let mut frame = vec![0u8; camera.image().pixels()];
+    for _ in 0..wait_ticks {
+        camera.capture(&mut frame)?;
+        let input = teleop.poll()?;
+        if input.emergency_stop {
+            return Ok(Verdict::EmergencyStop);
+        }
+        // Both at once is no answer a person meant: ask on.
+        match (input.accept, input.reject) {
+            (true, false) => return Ok(Verdict::Placed),
+            (false, true) => return Ok(Verdict::NotPlaced),
+            _ => {}
+        }
+    }
+    Ok(Verdict::NoAnswer { ticks: wait_ticks })
+}
+
 /// The operator takes over the playback `takeover` describes: the halted
 /// driver resumes holding where the arm is, and teaching from there with
 /// `teleop` is recorded into `spool` as a correction (`config.kind` is

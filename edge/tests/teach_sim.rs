@@ -111,7 +111,7 @@ impl vtp_edge::teleop::Teleop for PushingTeleop {
             stick: self.stick,
             start_episode: self.pushed == 1,
             stop_episode: self.pushed > self.ticks,
-            emergency_stop: false,
+            ..Default::default()
         })
     }
 }

@@ -12,8 +12,10 @@
 //! - [`Policy`]: all of the above for one playback step;
 //! - [`probe`]: the health check a cell runs before it activates a model.
 //!
-//! Nothing here does I/O, blocks, or depends on time; the same inputs give
-//! the same outputs on the same CPU. The accelerated kernels have portable
+//! Nothing here does I/O or depends on time; the same inputs give the same
+//! outputs on the same CPU. A [`Policy`] keeps one helper thread for the
+//! second half of its steps (the `pair` module), which waits for work but
+//! never changes a result. The accelerated kernels have portable
 //! twins ([`cpu`]).
 
 pub mod calibration;
@@ -21,6 +23,7 @@ pub mod cpu;
 pub mod lighting;
 pub mod mlp;
 pub mod novelty;
+mod pair;
 mod policy;
 pub mod probe;
 pub mod projection;

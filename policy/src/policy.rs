@@ -4,6 +4,7 @@
 use crate::lighting::{GrayLut, Histogram};
 use crate::mlp::{Mlp, MlpError};
 use crate::novelty::{NoveltyDetector, NoveltyError};
+use crate::pair::Pair;
 use crate::projection::{CHUNK, ComponentPrecision, Partial, ProjectionError, Projector};
 use crate::residual::ResidualMeter;
 use crate::termination::{self, Settling, TerminationCheck};
@@ -37,9 +38,8 @@ pub struct Step {
     pub novelty: f32,
 }
 
-/// A model ready for the 30 Hz loop; holds its own scratch buffers so a
-/// step allocates nothing of its own (rayon's job queue allocates a block
-/// per 63 jobs submitted from outside its pool; see
+/// A model ready for the 30 Hz loop; holds its own scratch buffers and its
+/// own helper thread, so a step allocates nothing (see
 /// `tests/no_allocation.rs`).
 pub struct Policy {
     preprocessing: Preprocessing,
@@ -59,6 +59,9 @@ pub struct Policy {
     scores: Vec<f32>,
     /// Network input: scores, then the previous movement.
     network_input: Vec<f32>,
+    /// The second core's half of each step (`pair`'s module docs: why
+    /// not rayon's pool).
+    pair: Pair,
 }
 
 impl Policy {
@@ -121,6 +124,7 @@ impl Policy {
             normalized,
             scores: vec![0.0; n],
             network_input: vec![0.0; n + 2],
+            pair: Pair::new(),
         }
     }
 
@@ -142,26 +146,27 @@ impl Policy {
         let split = split.min(frame.len());
         let [first, second] = &mut self.partials;
         let projector = &self.projector;
+        let pair = &mut self.pair;
         first.clear();
         second.clear();
         let (head, tail) = frame.split_at(split);
         match self.preprocessing {
             Preprocessing::None => {
-                rayon::join(
+                pair.join(
                     || projector.accumulate(0, head, first),
                     || projector.accumulate(split / CHUNK, tail, second),
                 );
             }
             Preprocessing::Normalize => {
                 let (mut histogram, rest) =
-                    rayon::join(|| Histogram::of(head), || Histogram::of(tail));
+                    pair.join(|| Histogram::of(head), || Histogram::of(tail));
                 histogram.merge(&rest);
                 let lut = match histogram.stats() {
                     Some(stats) => GrayLut::normalization(stats),
                     None => GrayLut::identity(),
                 };
                 let (normalized_head, normalized_tail) = self.normalized.split_at_mut(split);
-                rayon::join(
+                pair.join(
                     || {
                         lut.apply(head, normalized_head);
                         projector.accumulate(0, normalized_head, first);

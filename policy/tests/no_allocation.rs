@@ -1,9 +1,11 @@
 //! `Policy::step` allocates nothing of its own once warm: the 30 Hz loop
 //! must not depend on the allocator. Counted with a wrapping global
-//! allocator. The one allocation left is rayon's: jobs submitted from a
-//! thread outside the pool go through its global injector queue, which
-//! allocates a block per 63 jobs (about one small allocation every two
-//! seconds at 30 Hz). The bound below allows exactly that.
+//! allocator. The step's halves run on the policy's own helper thread,
+//! which allocates nothing per step. The one allocation left is rayon's,
+//! for f32 playback's goal residual (its frame is projected again on
+//! rayon's pool): jobs submitted from a thread outside the pool go through
+//! its global injector queue, which allocates a block per 63 jobs. The
+//! bound below allows exactly that, and nothing for int8 playback.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -109,7 +111,7 @@ fn a_warm_policy_step_allocates_nothing() {
     for preprocessing in [Preprocessing::None, Preprocessing::Normalize] {
         for precision in [ComponentPrecision::Int8, ComponentPrecision::F32] {
             let mut policy = Policy::new(&model(image, 10, preprocessing), precision).unwrap();
-            // Warm up: the thread pool starts on first use.
+            // Warm up: the helper and the thread pool start on first use.
             for _ in 0..3 {
                 policy.step(&frame, [0.0, 0.0], [0.0, 0.0]).unwrap();
             }
@@ -119,19 +121,16 @@ fn a_warm_policy_step_allocates_nothing() {
                 std::hint::black_box(policy.step(&frame, [0.1, 0.0], [0.0, 0.0]).unwrap());
             }
             let allocated = ALLOCATIONS.load(Ordering::SeqCst) - before;
-            // One rayon job per step, two with normalization (histogram and
-            // projection halves), and one for the goal residual's halves
-            // (every step here measures it); 63 jobs per injector block.
-            let jobs = steps
-                * if preprocessing == Preprocessing::Normalize {
-                    3
-                } else {
-                    2
-                };
-            let allowed = jobs.div_ceil(63) + 1;
+            // Int8 playback: none. F32: one rayon job per step for the goal
+            // residual's halves (every step here measures it); 63 jobs per
+            // injector block.
+            let allowed = match precision {
+                ComponentPrecision::Int8 => 0,
+                ComponentPrecision::F32 => steps.div_ceil(63) + 1,
+            };
             assert!(
                 allocated <= allowed,
-                "{preprocessing:?} {precision:?}: {allocated} allocations in {steps} steps (rayon alone: {allowed})"
+                "{preprocessing:?} {precision:?}: {allocated} allocations in {steps} steps (allowed: {allowed})"
             );
         }
     }

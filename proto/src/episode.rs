@@ -125,15 +125,55 @@ pub struct Takeover {
     pub policy_steps_recorded: u64,
 }
 
-impl EpisodeKind {
-    /// `demonstration` or `correction`, as listings and the trainer's
-    /// store name it.
-    pub fn name(&self) -> &'static str {
+/// What kind an episode is, without the failure it corrects: what the
+/// trainer's listing carries and its store keeps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum EpisodeClass {
+    /// Taught from a start by an operator.
+    Demonstration,
+    /// A takeover: an operator drove on from where a playback stopped.
+    Correction,
+    /// A failed playback's start taught again from its beginning.
+    Retake,
+}
+
+impl EpisodeClass {
+    /// `demonstration`, `correction` or `retake`, as listings and the
+    /// trainer's store name it.
+    pub fn name(self) -> &'static str {
         match self {
-            EpisodeKind::Demonstration => "demonstration",
-            EpisodeKind::Correction(_) => "correction",
-            EpisodeKind::Retake(_) => "retake",
+            EpisodeClass::Demonstration => "demonstration",
+            EpisodeClass::Correction => "correction",
+            EpisodeClass::Retake => "retake",
         }
+    }
+
+    /// The class [`name`](Self::name) names.
+    pub fn from_name(name: &str) -> Option<EpisodeClass> {
+        [
+            EpisodeClass::Demonstration,
+            EpisodeClass::Correction,
+            EpisodeClass::Retake,
+        ]
+        .into_iter()
+        .find(|class| class.name() == name)
+    }
+}
+
+impl EpisodeKind {
+    /// Its class: what a listing says it is.
+    pub fn class(&self) -> EpisodeClass {
+        match self {
+            EpisodeKind::Demonstration => EpisodeClass::Demonstration,
+            EpisodeKind::Correction(_) => EpisodeClass::Correction,
+            EpisodeKind::Retake(_) => EpisodeClass::Retake,
+        }
+    }
+
+    /// `demonstration`, `correction` or `retake`, as listings and the
+    /// trainer's store name it.
+    pub fn name(&self) -> &'static str {
+        self.class().name()
     }
 
     /// What the episode corrects, in words, as listings and lineage name
@@ -151,8 +191,7 @@ impl EpisodeKind {
     }
 }
 
-/// How a retake's `corrects` words end (a listing tells a retake from a
-/// takeover by them).
+/// How a retake's `corrects` words end.
 pub const RETAKE_WORDS: &str = "taught again from its start";
 
 impl Takeover {

@@ -15,6 +15,7 @@
 //! tagged, versioned encoding, so a row written by older software is
 //! refused by name instead of misread.
 
+use crate::episode::EpisodeClass;
 use crate::ids::ModelVersion;
 use crate::ids::{CellId, TaskId};
 use crate::model::{BpmParams, ContentHash, LightingMeasure, StopReason};
@@ -577,8 +578,11 @@ pub struct EpisodeSummary {
     pub duration_ms: Option<u64>,
     /// Where it stands.
     pub arrival: EpisodeArrival,
-    /// For a correction, what it corrects, in words (`push@3 (no
-    /// progress)`); `None` for a demonstration.
+    /// Demonstration, correction or retake (a demonstration until its
+    /// start record is stored).
+    pub kind: EpisodeClass,
+    /// For a correction or a retake, what it corrects, in words (`push@3
+    /// (no progress)`); `None` for a demonstration.
     pub corrects: Option<String>,
 }
 
@@ -647,8 +651,9 @@ impl JobResponse {
 
 impl WireMessage for JobResponse {
     const TAG: [u8; 4] = *b"VJRS";
-    /// 2: [`JobStatus::publication`]. 3: `Episodes`.
-    const VERSION: u16 = 3;
+    /// 2: [`JobStatus::publication`]. 3: `Episodes`. 4: an episode's
+    /// [`EpisodeSummary::kind`].
+    const VERSION: u16 = 4;
 }
 
 #[cfg(test)]

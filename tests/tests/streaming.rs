@@ -10,7 +10,7 @@ use vtp_edge::spool::Spool;
 use vtp_edge::uploader::{Uploader, UploaderConfig};
 use vtp_proto::ImageSize;
 use vtp_proto::auth::Role;
-use vtp_proto::episode::{EpisodeKind, EpisodeStart, Step, Takeover};
+use vtp_proto::episode::{EpisodeClass, EpisodeKind, EpisodeStart, Step, Takeover};
 use vtp_proto::ids::CellId;
 use vtp_proto::keys::Keys;
 use vtp_tests::{TestFleet, until};
@@ -431,6 +431,15 @@ async fn a_correction_streams_and_is_stored_as_a_correction_of_its_playback() {
         listed[2].corrects.as_deref(),
         Some("push@2 (no progress), taught again from its start"),
         "episode 2 names the playback it retakes"
+    );
+    let kinds: Vec<EpisodeClass> = listed.iter().map(|episode| episode.kind).collect();
+    assert_eq!(
+        kinds,
+        [
+            EpisodeClass::Demonstration,
+            EpisodeClass::Correction,
+            EpisodeClass::Retake
+        ]
     );
     // A correction is a demonstration of the task to the fit.
     let task = "push".parse().unwrap();

@@ -135,6 +135,12 @@ async fn new_demonstrations_retrain_and_models_come_back_over_zenoh() {
         ]
     );
     assert_eq!(listed[0].steps, 70);
+    assert!(
+        listed
+            .iter()
+            .all(|e| e.kind == vtp_proto::episode::EpisodeClass::Demonstration),
+        "taught episodes are listed as demonstrations"
+    );
     assert_eq!(
         client.episodes(None, 1).await.unwrap().len(),
         1,

@@ -88,6 +88,7 @@ pub fn summary(info: &EpisodeInfo, arrival: EpisodeArrival) -> EpisodeSummary {
         steps: info.stored_steps,
         duration_ms: info.duration_ns.map(|d| (d.max(0) / 1_000_000) as u64),
         arrival,
+        kind: info.kind,
         corrects: info.corrects.clone(),
     }
 }

@@ -44,7 +44,10 @@ pub struct StepTiming {
 /// Both storages' step times.
 #[derive(Serialize)]
 pub struct Playback {
+    /// Back to back: the headline figures.
     pub int8: StepTiming,
+    /// Each step after 1/30 s of idle, as the loop calls it.
+    pub int8_paced: StepTiming,
     pub f32: StepTiming,
 }
 
@@ -196,6 +199,13 @@ impl BenchReport {
             self.frame_compute_ms_p99,
             format!("<= {:.1}", super::FRAME_P99_TARGET_MS)
         );
+        let paced = &self.playback.int8_paced;
+        println!(
+            "{:<44} {:>9.3} ms",
+            format!("  paced at 30 Hz, median / p99 ({} steps)", paced.steps),
+            paced.median_ms
+        );
+        println!("{:<44} {:>9.3} ms", "", paced.p99_ms);
         println!(
             "{:<44} {:>9.3} ms",
             "playback step, median / p99 (f32)", self.playback.f32.median_ms

@@ -1,4 +1,5 @@
 use super::*;
+use vtp_proto::episode::EpisodeClass;
 use vtp_proto::jobs::{JobPhase, JobSpec, JobState};
 use vtp_proto::registry::{DeploymentState, RolloutId, RolloutState, RolloutStrategy};
 
@@ -112,6 +113,7 @@ fn episode(name: &str, number: u64) -> EpisodeSummary {
         steps: 100,
         duration_ms: Some(3300),
         arrival: vtp_proto::jobs::EpisodeArrival::Complete,
+        kind: EpisodeClass::Demonstration,
         corrects: None,
     }
 }

@@ -345,3 +345,72 @@ fn an_inspecting_operator_rejects_a_playback_eq3_ended_with_the_part_off_and_ret
         assert!(retake.placed(), "the operator pushed it on to its goal");
     }
 }
+
+/// Gives one scripted input per poll, then nothing.
+struct Answers(std::collections::VecDeque<TeleopInput>);
+
+impl Teleop for Answers {
+    fn name(&self) -> &str {
+        "scripted answers"
+    }
+    fn poll(&mut self) -> Result<TeleopInput, TeleopError> {
+        Ok(self.0.pop_front().unwrap_or_default())
+    }
+}
+
+#[test]
+fn the_operator_answers_whether_the_part_is_placed_on_the_teleop_device() {
+    let block = vtp_sim::world::BlockPose {
+        x_mm: 265.0,
+        y_mm: 10.0,
+        theta_rad: 0.0,
+    };
+    let (cell, driver) = SimulatedCell::start_with_driver(
+        &SimulatedCellConfig::nominal(block, [200.0, 10.0], 3),
+        DriverClock::Lockstep,
+    )
+    .unwrap();
+    let mut camera = cell.camera();
+    let nothing = TeleopInput::default();
+    let accept = TeleopInput {
+        accept: true,
+        ..nothing
+    };
+    let reject = TeleopInput {
+        reject: true,
+        ..nothing
+    };
+    let both = TeleopInput {
+        accept: true,
+        reject: true,
+        ..nothing
+    };
+    let stop = TeleopInput {
+        emergency_stop: true,
+        reject: true,
+        ..nothing
+    };
+    // The stick and the episode button are no answer.
+    let fidget = TeleopInput {
+        stick: [1.0, 0.0],
+        start_episode: true,
+        ..nothing
+    };
+    let cases = [
+        (vec![nothing, nothing, reject], Verdict::NotPlaced),
+        (vec![fidget, accept], Verdict::Placed),
+        // Both buttons at once is asked again.
+        (vec![both, reject], Verdict::NotPlaced),
+        (vec![stop], Verdict::EmergencyStop),
+        (vec![fidget, both], Verdict::NoAnswer { ticks: 5 }),
+    ];
+    for (inputs, expected) in cases {
+        let mut teleop = Answers(inputs.clone().into());
+        let verdict = ask_operator(&mut camera, &mut teleop, 5).unwrap();
+        assert_eq!(verdict, expected, "{inputs:?}");
+    }
+    // Asking moves nothing: the arm holds where it is.
+    let hand = cell.ground_truth().hand_mm;
+    assert!((hand[0] - 200.0).hypot(hand[1] - 10.0) < 0.5, "{hand:?}");
+    driver.stop().unwrap();
+}

@@ -4,7 +4,8 @@
 //! Controls: the left stick moves the hand (forward = x, left = y), with a
 //! deadzone against stick drift; South (A / cross) starts and ends an
 //! episode, Start does the same; East (B / circle) or Select is the
-//! emergency stop. A pad unplugged mid-episode is an error, which the
+//! emergency stop. Asked whether a playback left the part where it should
+//! be, West (X / square) answers yes and North (Y / triangle) no. A pad unplugged mid-episode is an error, which the
 //! teaching loop treats like an operator stop.
 //!
 //! gilrs is polled on its own thread (its handle is not `Send` on every
@@ -38,6 +39,10 @@ pub enum PadEvent {
     EpisodeButton,
     /// The emergency-stop button (East or Select).
     EmergencyButton,
+    /// The part is where it should be (West).
+    AcceptButton,
+    /// The part is not where it should be (North).
+    RejectButton,
     /// The pad is gone.
     Disconnected,
 }
@@ -70,6 +75,8 @@ impl GamepadState {
                 self.recording = !self.recording;
             }
             PadEvent::EmergencyButton => self.pending.emergency_stop = true,
+            PadEvent::AcceptButton => self.pending.accept = true,
+            PadEvent::RejectButton => self.pending.reject = true,
             PadEvent::Disconnected => self.disconnected = true,
         }
     }
@@ -119,6 +126,8 @@ fn button_event(button: gilrs::Button) -> Option<PadEvent> {
     match button {
         Button::South | Button::Start => Some(PadEvent::EpisodeButton),
         Button::East | Button::Select => Some(PadEvent::EmergencyButton),
+        Button::West => Some(PadEvent::AcceptButton),
+        Button::North => Some(PadEvent::RejectButton),
         _ => None,
     }
 }
@@ -261,6 +270,15 @@ mod tests {
         pad.apply(PadEvent::EmergencyButton);
         let second = pad.tick().unwrap();
         assert!(second.stop_episode && second.emergency_stop && !second.start_episode);
+        // The answers to "is the part placed?" leave the episode toggle be.
+        pad.apply(PadEvent::RejectButton);
+        let rejected = pad.tick().unwrap();
+        assert!(rejected.reject && !rejected.accept && !rejected.start_episode);
+        pad.apply(PadEvent::AcceptButton);
+        let accepted = pad.tick().unwrap();
+        assert!(accepted.accept && !accepted.reject);
+        pad.apply(PadEvent::EpisodeButton);
+        assert!(pad.tick().unwrap().start_episode);
     }
 
     #[test]
@@ -289,7 +307,9 @@ mod tests {
             button_event(Button::Select),
             Some(PadEvent::EmergencyButton)
         );
-        assert_eq!(button_event(Button::North), None);
+        assert_eq!(button_event(Button::West), Some(PadEvent::AcceptButton));
+        assert_eq!(button_event(Button::North), Some(PadEvent::RejectButton));
+        assert_eq!(button_event(Button::LeftTrigger), None);
         assert_eq!(
             pad_event(gilrs::EventType::Disconnected),
             Some(PadEvent::Disconnected)

@@ -2,7 +2,8 @@
 //!
 //! Keys: arrows or W/A/S/D move the hand (x forward = up/W, y left =
 //! left/A), Shift for half speed; Space starts and ends an episode;
-//! Esc or Q is the emergency stop. A terminal reports key presses, and
+//! Esc or Q is the emergency stop. Asked whether a playback left the part
+//! where it should be, Y or Enter answers yes and N no. A terminal reports key presses, and
 //! repeats them while a key is held, but usually not releases: the stick
 //! holds a direction for [`HOLD`] after its last press or repeat, then
 //! springs back to centre, as a thumbstick let go does.
@@ -24,6 +25,10 @@ pub enum KeyAction {
     StartStop,
     /// Emergency stop.
     EmergencyStop,
+    /// Yes, the part is where it should be.
+    Accept,
+    /// No, the part is not where it should be.
+    Reject,
     /// Nothing.
     None,
 }
@@ -51,8 +56,11 @@ pub fn action(key: &KeyEvent) -> KeyAction {
             'd' => stick(0.0, -1.0),
             'q' => KeyAction::EmergencyStop,
             ' ' => KeyAction::StartStop,
+            'y' => KeyAction::Accept,
+            'n' => KeyAction::Reject,
             _ => KeyAction::None,
         },
+        KeyCode::Enter => KeyAction::Accept,
         KeyCode::Esc => KeyAction::EmergencyStop,
         _ => KeyAction::None,
     }
@@ -84,6 +92,8 @@ impl KeyboardState {
                 self.recording = !self.recording;
             }
             KeyAction::EmergencyStop => self.pending.emergency_stop = true,
+            KeyAction::Accept => self.pending.accept = true,
+            KeyAction::Reject => self.pending.reject = true,
             KeyAction::None => {}
         }
     }
@@ -184,6 +194,18 @@ mod tests {
             action(&key(KeyCode::Char('x'), KeyModifiers::NONE)),
             KeyAction::None
         );
+        assert_eq!(
+            action(&key(KeyCode::Char('N'), KeyModifiers::SHIFT)),
+            KeyAction::Reject
+        );
+        assert_eq!(
+            action(&key(KeyCode::Char('y'), KeyModifiers::NONE)),
+            KeyAction::Accept
+        );
+        assert_eq!(
+            action(&key(KeyCode::Enter, KeyModifiers::NONE)),
+            KeyAction::Accept
+        );
     }
 
     #[test]
@@ -207,5 +229,9 @@ mod tests {
         assert!(state.tick(start + Duration::from_secs(1)).stop_episode);
         state.press(KeyAction::EmergencyStop, start + Duration::from_secs(2));
         assert!(state.tick(start + Duration::from_secs(2)).emergency_stop);
+        state.press(KeyAction::Reject, start + Duration::from_secs(3));
+        let rejected = state.tick(start + Duration::from_secs(3));
+        assert!(rejected.reject && !rejected.accept);
+        assert!(!state.tick(start + Duration::from_secs(4)).reject, "once");
     }
 }

@@ -25,6 +25,11 @@ pub struct TeleopInput {
     pub stop_episode: bool,
     /// Emergency stop: halt the robot at once.
     pub emergency_stop: bool,
+    /// Asked whether a playback left the part where it should be: yes.
+    pub accept: bool,
+    /// Asked whether a playback left the part where it should be: no, it
+    /// is to be corrected.
+    pub reject: bool,
 }
 
 /// Why a device cannot be read.

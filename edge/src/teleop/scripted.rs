@@ -50,6 +50,7 @@ impl<Observe: FnMut() -> (BlockPose, [f32; 2]) + Send> Teleop for ScriptedTeleop
             start_episode,
             stop_episode,
             emergency_stop: gave_up,
+            ..TeleopInput::default()
         })
     }
 }

@@ -159,7 +159,7 @@ fn response_golden_bytes() {
     assert_eq!(
         hex(&bytes),
         format!(
-            "564a52530300{}{}{CELL_TASK}{}{PAPER_TRAINING}{}{}{}{}{}{}{}{}{}{result}{}{}",
+            "564a52530400{}{}{CELL_TASK}{}{PAPER_TRAINING}{}{}{}{}{}{}{}{}{}{result}{}{}",
             "01",               // Status
             "0c",               // job 12
             "00003232",         // all episodes, no lighting, N, hidden
@@ -208,15 +208,15 @@ fn response_golden_bytes() {
     }
 
     let others = [
-        (JobResponse::Submitted(JobId(12)), "564a52530300000c"),
-        (JobResponse::Cancelled(JobId(12)), "564a52530300020c"),
+        (JobResponse::Submitted(JobId(12)), "564a52530400000c"),
+        (JobResponse::Cancelled(JobId(12)), "564a52530400020c"),
         (
             JobResponse::List(vec![]),
-            concat!("564a52530300", "03", "00"),
+            concat!("564a52530400", "03", "00"),
         ),
         (
             JobResponse::Refused("no".into()),
-            concat!("564a52530300", "04", "026e6f"),
+            concat!("564a52530400", "04", "026e6f"),
         ),
         (
             JobResponse::Episodes(vec![EpisodeSummary {
@@ -228,21 +228,30 @@ fn response_golden_bytes() {
                 steps: 300,
                 duration_ms: None,
                 arrival: EpisodeArrival::CellOffline,
-                corrects: None,
+                kind: EpisodeClass::Retake,
+                corrects: Some("push@3 (no progress), taught again from its start".into()),
             }]),
             concat!(
-                "564a52530300",
-                "06",             // Episodes
-                "01",             // one
-                "0663656c6c2d31", // cell-1
-                "03",             // episode 3
-                "010470757368",   // Some(push)
-                "0103616461",     // Some("ada")
-                "0180d095ffbc31", // started
-                "ac02",           // 300 steps
-                "00",             // no duration yet
-                "02",             // cell offline
-                "00"              // a demonstration
+                "564a52530400",
+                "06",                 // Episodes
+                "01",                 // one
+                "0663656c6c2d31",     // cell-1
+                "03",                 // episode 3
+                "010470757368",       // Some(push)
+                "0103616461",         // Some("ada")
+                "0180d095ffbc31",     // started
+                "ac02",               // 300 steps
+                "00",                 // no duration yet
+                "02",                 // cell offline
+                "02",                 // a retake
+                "01",                 // Some(what it corrects)
+                "31",                 // 49 bytes
+                "7075736840332028",   // "push@3 ("
+                "6e6f2070726f677265", // "no progre"
+                "7373292c2074617567", // "ss), taug"
+                "687420616761696e20", // "ht again "
+                "66726f6d2069747320", // "from its "
+                "7374617274"          // "start"
             ),
         ),
     ];

@@ -8,7 +8,9 @@ use std::fs::{File, OpenOptions};
 use std::io::{Read, Seek, SeekFrom, Write};
 use std::path::PathBuf;
 use vtp_proto::ImageSize;
-use vtp_proto::episode::{EpisodeEnd, EpisodeStart, Record, RecordError, RecordKind, Step};
+use vtp_proto::episode::{
+    EpisodeClass, EpisodeEnd, EpisodeStart, Record, RecordError, RecordKind, Step,
+};
 use vtp_proto::ids::{CellId, TaskId};
 use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
 
@@ -68,6 +70,9 @@ pub struct EpisodeInfo {
     /// what it corrects, in words (`push@3 (no progress)`); `None` for a
     /// demonstration.
     pub corrects: Option<String>,
+    /// Demonstration, correction or retake (a demonstration until the
+    /// `Start` record is stored).
+    pub kind: EpisodeClass,
 }
 
 impl Store {
@@ -325,7 +330,7 @@ impl Store {
     pub async fn episodes(&self, cell: Option<&CellId>) -> Result<Vec<EpisodeInfo>, StoreError> {
         let rows = sqlx::query(
             "SELECT cell, episode, task, operator, image_width, image_height, started_unix_ms,
-             committed_records, steps, duration_ns, complete, digest, corrects
+             committed_records, steps, duration_ns, complete, digest, corrects, kind
              FROM episodes WHERE (?1 IS NULL OR cell = ?1) ORDER BY cell, episode",
         )
         .bind(cell.map(|c| c.as_str().to_owned()))
@@ -379,6 +384,12 @@ fn episode_info(row: sqlx::sqlite::SqliteRow) -> Result<EpisodeInfo, StoreError>
         _ => None,
     };
     let committed: i64 = row.get(7);
+    let kind: String = row.get(13);
+    let kind = EpisodeClass::from_name(&kind).ok_or_else(|| {
+        StoreError::Database(sqlx::Error::Decode(
+            format!("stored episode kind {kind:?} is not one this build knows").into(),
+        ))
+    })?;
     Ok(EpisodeInfo {
         cell,
         episode: row.get::<i64, _>(1) as u64,
@@ -395,6 +406,7 @@ fn episode_info(row: sqlx::sqlite::SqliteRow) -> Result<EpisodeInfo, StoreError>
         complete: row.get::<i64, _>(10) != 0,
         digest: row.get(11),
         corrects: row.get(12),
+        kind,
     })
 }
 

@@ -1,6 +1,6 @@
 use super::*;
 use vtp_proto::ImageSize;
-use vtp_proto::episode::{EpisodeEnd, EpisodeStart, Record, Step};
+use vtp_proto::episode::{EpisodeClass, EpisodeEnd, EpisodeStart, Record, Step};
 use vtp_proto::stream::{EpisodeDigest, EpisodeHasher};
 
 fn cell() -> CellId {
@@ -411,6 +411,8 @@ async fn a_store_from_before_retakes_keeps_its_corrections_and_stores_retakes() 
     assert_eq!(kind_of(1).await.unwrap(), "retake");
     let listed = store.episodes(Some(&cell())).await.unwrap();
     assert_eq!(listed[0].corrects.as_deref(), Some("push@3 (no progress)"));
+    assert_eq!(listed[0].kind, EpisodeClass::Correction);
+    assert_eq!(listed[1].kind, EpisodeClass::Retake);
     assert_eq!(
         listed[1].corrects.as_deref(),
         Some("push@3 (no progress), taught again from its start")
