@@ -296,6 +296,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 max_ms: times.last().copied().unwrap_or(f64::NAN),
                 steps: times.len(),
                 residual_steps: residual_times.len(),
+                two_cores: policy.two_cores(),
                 residual_median_ms: if residual_times.is_empty() {
                     f64::NAN
                 } else {
@@ -305,8 +306,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         };
     let playback = Playback {
         int8: time_steps(&mut int8_policy, steps, None)?,
+        // A fresh policy, as each playback starts with: it times both
+        // ways of stepping again, at the loop's pace.
         int8_paced: time_steps(
-            &mut int8_policy,
+            &mut int8_policy.for_next_playback(&model),
             if args.quick { 20 } else { PACED_STEPS },
             Some(Duration::from_secs_f64(1.0 / 30.0)),
         )?,

@@ -10,7 +10,8 @@
 //! - [`residual`]: what of a view the components do not explain (eq. 3's
 //!   check at the goal);
 //! - [`Policy`]: all of the above for one playback step;
-//! - [`probe`]: the health check a cell runs before it activates a model.
+//! - [`probe`]: the health check a cell runs before it activates a model;
+//! - [`cores`]: whether split work runs faster on two cores or one here.
 //!
 //! Nothing here does I/O or depends on time; the same inputs give the same
 //! outputs on the same CPU. A [`Policy`] keeps one helper thread for the
@@ -19,6 +20,7 @@
 //! twins ([`cpu`]).
 
 pub mod calibration;
+pub mod cores;
 pub mod cpu;
 pub mod lighting;
 pub mod mlp;

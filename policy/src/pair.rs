@@ -122,16 +122,22 @@ impl Pair {
         pair
     }
 
+    /// Whether there is a helper (a second core and a thread for it).
+    pub(crate) fn has_helper(&self) -> bool {
+        self.parallel
+    }
+
     /// Runs `first` here and `second` on the helper (or here, if the
     /// helper has not claimed it by the time `first` is done), and returns
-    /// both results: `rayon::join`'s contract.
-    pub(crate) fn join<A, B, RA, RB>(&mut self, first: A, second: B) -> (RA, RB)
+    /// both results: `rayon::join`'s contract. With `two_cores` false (or
+    /// no helper) both run here, one after the other.
+    pub(crate) fn join<A, B, RA, RB>(&mut self, two_cores: bool, first: A, second: B) -> (RA, RB)
     where
         A: FnOnce() -> RA,
         B: FnOnce() -> RB + Send,
         RB: Send,
     {
-        if !self.parallel {
+        if !self.parallel || !two_cores {
             return (first(), second());
         }
         let mut second = Some(second);
@@ -284,7 +290,7 @@ fn serve(shared: &Shared) {
         }
         spins += 1;
         // Reading the clock every spin would cost more than the spin.
-        if spins % 64 == 0 && awake_since.elapsed() >= SPIN_BEFORE_PARK {
+        if spins.is_multiple_of(64) && awake_since.elapsed() >= SPIN_BEFORE_PARK {
             shared.sleeping.store(true, Ordering::SeqCst);
             if shared.generation.load(Ordering::SeqCst) == seen
                 && !shared.stop.load(Ordering::SeqCst)
@@ -311,6 +317,7 @@ mod tests {
             let mut left = vec![0u64; 64];
             let mut right = vec![0u64; 64];
             let (a, b) = pair.join(
+                true,
                 || {
                     left.iter_mut().for_each(|x| *x += round);
                     left.iter().sum::<u64>()
@@ -329,12 +336,12 @@ mod tests {
     #[test]
     fn a_join_after_the_helper_parked_still_runs() {
         let mut pair = Pair::new();
-        let _ = pair.join(|| 1, || 2);
+        let _ = pair.join(true, || 1, || 2);
         // Well past SPIN_BEFORE_PARK, so the helper is asleep (or the
         // caller takes the half itself): either way the join completes.
         std::thread::sleep(Duration::from_millis(5));
         for _ in 0..100 {
-            assert_eq!(pair.join(|| 3, || 4), (3, 4));
+            assert_eq!(pair.join(true, || 3, || 4), (3, 4));
             std::thread::sleep(Duration::from_micros(300));
         }
     }
@@ -344,11 +351,12 @@ mod tests {
         // A second half slow enough that the helper, awake after the
         // first join, claims it before the caller's quick first half ends.
         let mut pair = Pair::new();
-        let _ = pair.join(|| (), || ());
+        let _ = pair.join(true, || (), || ());
         let caller = std::thread::current().id();
         let mut elsewhere = 0;
         for _ in 0..200 {
             let ((), ran_on) = pair.join(
+                true,
                 || std::thread::sleep(Duration::from_micros(50)),
                 || std::thread::current().id(),
             );
@@ -366,15 +374,16 @@ mod tests {
     #[test]
     fn a_panic_in_the_helpers_half_reaches_the_caller() {
         let mut pair = Pair::new();
-        let _ = pair.join(|| (), || ());
+        let _ = pair.join(true, || (), || ());
         let outcome = catch_unwind(AssertUnwindSafe(|| {
             pair.join(
+                true,
                 || std::thread::sleep(Duration::from_millis(2)),
                 || panic!("half failed"),
             )
         }));
         assert!(outcome.is_err());
         // The pair still works after it.
-        assert_eq!(pair.join(|| 5, || 6), (5, 6));
+        assert_eq!(pair.join(true, || 5, || 6), (5, 6));
     }
 }

@@ -1,6 +1,7 @@
 //! One playback step: frame -> (normalize) -> factor scores -> network,
 //! with the termination check and the novelty score.
 
+use crate::cores::CoreChoice;
 use crate::lighting::{GrayLut, Histogram};
 use crate::mlp::{Mlp, MlpError};
 use crate::novelty::{NoveltyDetector, NoveltyError};
@@ -62,7 +63,16 @@ pub struct Policy {
     /// The second core's half of each step (`pair`'s module docs: why
     /// not rayon's pool).
     pair: Pair,
+    /// Whether steps use the second core: timed over the first steps of
+    /// each playback ([`crate::cores`]: on some machines a step paced at
+    /// 30 Hz is faster on one).
+    cores: CoreChoice,
 }
+
+/// Steps of each kind (two cores, one) a playback times before it keeps
+/// the faster: 16 steps, about half a second of the first playback
+/// second, every one of them well inside the tick either way.
+pub const STEP_CORE_TRIALS: usize = 8;
 
 impl Policy {
     /// Prepares a decoded model for playback.
@@ -108,6 +118,7 @@ impl Policy {
         residual: Option<ResidualMeter>,
     ) -> Policy {
         let n = projector.component_count();
+        let pair = Pair::new();
         let normalized = match model.preprocessing {
             Preprocessing::Normalize => vec![0; model.image.pixels()],
             Preprocessing::None => Vec::new(),
@@ -124,8 +135,15 @@ impl Policy {
             normalized,
             scores: vec![0.0; n],
             network_input: vec![0.0; n + 2],
-            pair: Pair::new(),
+            cores: CoreChoice::new(pair.has_helper(), STEP_CORE_TRIALS),
+            pair,
         }
+    }
+
+    /// Whether its steps run on two cores: `None` while its first steps
+    /// still time both ways ([`STEP_CORE_TRIALS`]).
+    pub fn two_cores(&self) -> Option<bool> {
+        self.cores.chosen()
     }
 
     /// Factor scores of the last frame stepped.
@@ -147,26 +165,30 @@ impl Policy {
         let [first, second] = &mut self.partials;
         let projector = &self.projector;
         let pair = &mut self.pair;
+        let normalized = &mut self.normalized;
+        let preprocessing = self.preprocessing;
         first.clear();
         second.clear();
         let (head, tail) = frame.split_at(split);
-        match self.preprocessing {
+        self.cores.run(|two_cores| match preprocessing {
             Preprocessing::None => {
                 pair.join(
+                    two_cores,
                     || projector.accumulate(0, head, first),
                     || projector.accumulate(split / CHUNK, tail, second),
                 );
             }
             Preprocessing::Normalize => {
                 let (mut histogram, rest) =
-                    pair.join(|| Histogram::of(head), || Histogram::of(tail));
+                    pair.join(two_cores, || Histogram::of(head), || Histogram::of(tail));
                 histogram.merge(&rest);
                 let lut = match histogram.stats() {
                     Some(stats) => GrayLut::normalization(stats),
                     None => GrayLut::identity(),
                 };
-                let (normalized_head, normalized_tail) = self.normalized.split_at_mut(split);
+                let (normalized_head, normalized_tail) = normalized.split_at_mut(split);
                 pair.join(
+                    two_cores,
                     || {
                         lut.apply(head, normalized_head);
                         projector.accumulate(0, normalized_head, first);
@@ -177,7 +199,7 @@ impl Policy {
                     },
                 );
             }
-        }
+        });
         self.projector.finish(&[first, second], &mut self.scores);
         Ok(&self.scores)
     }

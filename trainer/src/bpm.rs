@@ -10,9 +10,13 @@
 //! `E = 1 / (2B) * sum |y - f(x)|^2` on the standardised problem.
 //!
 //! Each batch's gradient is the sum of its two halves' (the first
-//! `ceil(B / 2)` samples and the rest), computed on two cores where there
-//! are two ([`pair`]) and one after the other where not: the same bits
-//! either way. On the bench problem an epoch takes 2.2 against 3.2 ms.
+//! `ceil(B / 2)` samples and the rest), computed on two cores ([`pair`])
+//! or one after the other: the same bits either way. Which is faster
+//! depends on the machine, so each descent times both on its first
+//! epochs and keeps the faster ([`vtp_policy::cores`]). On the bench problem an
+//! epoch took 2.2 ms on two cores against 3.2 on one on one 2-core VM
+//! (Intel, shared caches); on another (AMD EPYC) two cores took 2.6 ms
+//! and one 1.9.
 //!
 //! Stopping: the residual (mean squared error per output, standardised) of
 //! each epoch is recorded. BPM stops when the best residual has improved by
@@ -25,6 +29,7 @@ use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use std::ops::ControlFlow;
 use std::time::Instant;
+use vtp_policy::cores::CoreChoice;
 use vtp_proto::{BpmParams, Network, StopReason};
 
 /// Input/target pairs, row-major.
@@ -617,7 +622,7 @@ fn descend(
     // prefetcher cannot follow. A smaller one is read where it is: the
     // copy would cost more than it saves, and a full batch needs no order.
     // The same values either way.
-    let helper = Descent::wants_helper(params);
+    let mut cores = CoreChoice::new(Descent::wants_helper(params), CORE_TRIAL_EPOCHS);
     let mut shuffled = (!full_batch
         && set.inputs.len() * size_of::<f32>() >= SHUFFLED_COPY_MIN_BYTES)
         .then(|| (set.clone(), (0..set.len()).collect::<Vec<usize>>()));
@@ -628,9 +633,9 @@ fn descend(
         let total = match &mut shuffled {
             Some((copy, in_order)) => {
                 gather(set, &order, copy);
-                descent.epoch_with(copy, in_order, params, helper)
+                cores.run(|helper| descent.epoch_with(copy, in_order, params, helper))
             }
-            None => descent.epoch_with(set, &order, params, helper),
+            None => cores.run(|helper| descent.epoch_with(set, &order, params, helper)),
         };
         let residual = (total / outputs_total) as f32;
         let epoch_number = history.len() as u32 + 1;
@@ -667,6 +672,12 @@ fn descend(
     };
     Ok((descent.weights.to_weights(), history, stop_reason))
 }
+
+/// Epochs of each kind (two cores, one) a descent times before it keeps
+/// the faster ([`CoreChoice`]): few against the hundreds a fit runs,
+/// enough that one epoch slowed by something else running does not
+/// decide.
+const CORE_TRIAL_EPOCHS: usize = 3;
 
 /// Training sets whose inputs take at least this many bytes are copied
 /// into each epoch's order (see `descend`). Measured with the

@@ -39,6 +39,20 @@ pub struct StepTiming {
     pub residual_steps: usize,
     /// Their median, ms (NaN when there were none).
     pub residual_median_ms: f64,
+    /// Whether the policy kept two cores for its steps after timing both
+    /// ways on its first steps (`None`: still timing).
+    pub two_cores: Option<bool>,
+}
+
+impl StepTiming {
+    /// How the steps ran, for the table.
+    fn cores(&self) -> &'static str {
+        match self.two_cores {
+            Some(true) => "2 cores",
+            Some(false) => "1 core",
+            None => "cores untimed",
+        }
+    }
 }
 
 /// Both storages' step times.
@@ -189,7 +203,10 @@ impl BenchReport {
         );
         println!(
             "{:<44} {:>9.3} ms {:>9} ms",
-            "playback step, median (int8)",
+            format!(
+                "playback step, median (int8, {})",
+                self.playback.int8.cores()
+            ),
             self.frame_compute_ms_median,
             format!("<= {:.1}", super::FRAME_MEDIAN_TARGET_MS)
         );
@@ -202,7 +219,7 @@ impl BenchReport {
         let paced = &self.playback.int8_paced;
         println!(
             "{:<44} {:>9.3} ms",
-            format!("  paced at 30 Hz, median / p99 ({} steps)", paced.steps),
+            format!("  paced at 30 Hz, median / p99 ({})", paced.cores()),
             paced.median_ms
         );
         println!("{:<44} {:>9.3} ms", "", paced.p99_ms);
