@@ -97,8 +97,21 @@ async fn each_holder_sends_and_hears_only_what_its_role_allows() {
         .await
         .unwrap();
     let _ = next(&records).await;
-    trainer.put(&progress_key, "real progress").await.unwrap();
-    let heard = next(&progress).await;
+    // Bob's subscription, too, travels to the trainer's router on its own
+    // time (on a loaded machine it once had not arrived here): retry the
+    // trainer's put until Bob hears one.
+    let heard = tokio::time::timeout(WAIT, async {
+        loop {
+            trainer.put(&progress_key, "real progress").await.unwrap();
+            if let Ok(Ok(sample)) =
+                tokio::time::timeout(Duration::from_millis(200), progress.recv_async()).await
+            {
+                break sample;
+            }
+        }
+    })
+    .await
+    .expect("the trainer's progress reaches Bob");
     assert_eq!(heard.payload().try_to_string().unwrap(), "real progress");
     // Alice's `**` hears her own put (local delivery) and nothing else.
     while let Some(sample) = everything.try_recv().unwrap() {
