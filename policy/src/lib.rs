@@ -11,11 +11,13 @@
 //!   check at the goal);
 //! - [`Policy`]: all of the above for one playback step;
 //! - [`probe`]: the health check a cell runs before it activates a model;
+//! - [`pair`]: work in two halves on two cores, with a helper thread kept
+//!   awake between halves;
 //! - [`cores`]: whether split work runs faster on two cores or one here.
 //!
 //! Nothing here does I/O or depends on time; the same inputs give the same
 //! outputs on the same CPU. A [`Policy`] keeps one helper thread for the
-//! second half of its steps (the `pair` module), which waits for work but
+//! second half of its steps ([`pair`]), which waits for work but
 //! never changes a result. The accelerated kernels have portable
 //! twins ([`cpu`]).
 
@@ -25,7 +27,7 @@ pub mod cpu;
 pub mod lighting;
 pub mod mlp;
 pub mod novelty;
-mod pair;
+pub mod pair;
 mod policy;
 pub mod probe;
 pub mod projection;

@@ -1,5 +1,6 @@
-//! A playback step's two halves on two cores: the stepping thread takes
-//! the first half, a helper thread kept by the policy the second.
+//! Work in two halves on two cores: the calling thread takes the first
+//! half, a helper thread the second. A [`crate::Policy`] keeps one for
+//! its steps; the trainer's BPM one for each descent's mini-batches.
 //!
 //! Why not `rayon::join`: the playback thread is not one of rayon's
 //! workers, so each join from it is injected into the pool, wakes a
@@ -90,7 +91,7 @@ unsafe impl Send for Shared {}
 /// when it is made (before any step: a thread's start allocates, and the
 /// loop's steps must not), and waits until it runs; with one core, or no
 /// thread to be had, there is no helper and the caller runs both halves.
-pub(crate) struct Pair {
+pub struct Pair {
     /// What the helper reads.
     shared: Arc<Shared>,
     /// The helper, once started; joined when the pair is dropped.
@@ -100,7 +101,7 @@ pub(crate) struct Pair {
 }
 
 impl Pair {
-    pub(crate) fn new() -> Pair {
+    pub fn new() -> Pair {
         let mut pair = Pair {
             shared: Arc::new(Shared {
                 generation: AtomicU64::new(0),
@@ -123,7 +124,7 @@ impl Pair {
     }
 
     /// Whether there is a helper (a second core and a thread for it).
-    pub(crate) fn has_helper(&self) -> bool {
+    pub fn has_helper(&self) -> bool {
         self.parallel
     }
 
@@ -131,7 +132,7 @@ impl Pair {
     /// helper has not claimed it by the time `first` is done), and returns
     /// both results: `rayon::join`'s contract. With `two_cores` false (or
     /// no helper) both run here, one after the other.
-    pub(crate) fn join<A, B, RA, RB>(&mut self, two_cores: bool, first: A, second: B) -> (RA, RB)
+    pub fn join<A, B, RA, RB>(&mut self, two_cores: bool, first: A, second: B) -> (RA, RB)
     where
         A: FnOnce() -> RA,
         B: FnOnce() -> RB + Send,

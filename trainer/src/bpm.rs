@@ -10,8 +10,10 @@
 //! `E = 1 / (2B) * sum |y - f(x)|^2` on the standardised problem.
 //!
 //! Each batch's gradient is the sum of its two halves' (the first
-//! `ceil(B / 2)` samples and the rest), computed on two cores ([`pair`])
-//! or one after the other: the same bits either way. Which is faster
+//! `ceil(B / 2)` samples and the rest), computed on two cores (a
+//! [`vtp_policy::pair`] helper kept for the descent: a batch of 32
+//! samples takes about 10 us, and a pool's wake-up costs a good part of
+//! that) or one after the other: the same bits either way. Which is faster
 //! depends on the machine, so each descent times both on its first
 //! epochs and keeps the faster ([`vtp_policy::cores`]). On the bench problem an
 //! epoch took 2.2 ms on two cores against 3.2 on one on one 2-core VM
@@ -174,19 +176,26 @@ struct Descent {
     weights: Packed,
     velocity: Packed,
     /// Every batch is split in two halves whose gradients are added
-    /// ([`pair`]): the first half's memory.
+    /// ([`half`]): the first half's memory.
     first: Half,
-    /// The second half's; lent to the epoch's [`Pair`] while it runs.
-    second: Option<Half>,
+    /// The second half's (computed on the helper, when there is one).
+    second: Half,
+    /// The helper thread that takes second halves, kept for the whole
+    /// descent (it spins between batches, parks when none come); `None`
+    /// on one core or for batches too small to split.
+    pair: Option<Pair>,
 }
 
 impl Descent {
-    fn new(weights: &Weights) -> Descent {
+    /// `helper`: start a helper thread for second halves (where there is
+    /// a second core).
+    fn new(weights: &Weights, helper: bool) -> Descent {
         let (inputs, hidden, outputs) = (weights.inputs, weights.hidden, weights.outputs);
         let packed = Packed::from_weights(weights);
         Descent {
             first: Half::new(&packed),
-            second: Some(Half::new(&packed)),
+            second: Half::new(&packed),
+            pair: helper.then(Pair::new).filter(Pair::has_helper),
             velocity: Packed::zeros(inputs, hidden, outputs),
             weights: packed,
         }
@@ -201,10 +210,10 @@ impl Descent {
     }
 
     /// One epoch on the widest vector unit available, each batch's halves
-    /// on two cores with `helper`; returns the summed squared error. Every
-    /// path does the same arithmetic in the same order (every multiply-add
-    /// is one `mul_add`, and the halves are split and added alike), so all
-    /// give bit-identical weights.
+    /// on two cores with `helper` (and a helper to use); returns the
+    /// summed squared error. Every path does the same arithmetic in the
+    /// same order (every multiply-add is one `mul_add`, and the halves are
+    /// split and added alike), so all give bit-identical weights.
     fn epoch_with(
         &mut self,
         set: &TrainingSet,
@@ -212,24 +221,7 @@ impl Descent {
         params: &BpmParams,
         helper: bool,
     ) -> f64 {
-        if !helper {
-            return self.epoch_vector(set, order, params, None);
-        }
-        let second = self
-            .second
-            .take()
-            .expect("the second half is home between epochs");
-        let pair = Pair::new(set, second);
-        let total = std::thread::scope(|scope| {
-            scope.spawn(|| pair.serve());
-            // Stops the helper however the epoch ends: a panic in this
-            // thread's half would otherwise leave the scope waiting for a
-            // helper that spins on.
-            let _stop = pair.stop_on_drop();
-            self.epoch_vector(set, order, params, Some(&pair))
-        });
-        self.second = Some(pair.into_half());
-        total
+        self.epoch_vector(set, order, params, helper)
     }
 
     fn epoch_vector(
@@ -237,14 +229,14 @@ impl Descent {
         set: &TrainingSet,
         order: &[usize],
         params: &BpmParams,
-        pair: Option<&Pair<'_>>,
+        helper: bool,
     ) -> f64 {
         #[cfg(target_arch = "x86_64")]
         if vtp_policy::cpu::has_avx2_fma() {
             // SAFETY: AVX2 and FMA were detected.
-            return unsafe { self.epoch_avx2(set, order, params, pair) };
+            return unsafe { self.epoch_avx2(set, order, params, helper) };
         }
-        self.epoch_body(set, order, params, pair)
+        self.epoch_body(set, order, params, helper)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -254,57 +246,62 @@ impl Descent {
         set: &TrainingSet,
         order: &[usize],
         params: &BpmParams,
-        pair: Option<&Pair<'_>>,
+        helper: bool,
     ) -> f64 {
-        self.epoch_body(set, order, params, pair)
+        self.epoch_body(set, order, params, helper)
     }
 
-    /// The epoch's batches; with `pair`, each batch's second half is
-    /// offered to its helper.
+    /// The epoch's batches; with `helper`, each batch's second half is
+    /// offered to the pair's helper.
     #[inline(always)]
     fn epoch_body(
         &mut self,
         set: &TrainingSet,
         order: &[usize],
         params: &BpmParams,
-        pair: Option<&Pair<'_>>,
+        helper: bool,
     ) -> f64 {
         let mut total = 0f64;
         for batch in order.chunks(params.batch_size as usize) {
             let (first, second) = batch.split_at(batch.len().div_ceil(2));
             let step = params.learning_rate / batch.len() as f32;
-            let momentum = params.momentum;
-            let velocity = &mut self.velocity;
-            let mut update = |weights: &mut Packed, one: &Half, other: Option<&Half>| {
-                total += one.total + other.map_or(0.0, |half| half.total);
-                let other = other.map(|half| &half.gradient);
-                descend_step(weights, velocity, &one.gradient, other, step, momentum);
-            };
-            match (pair, second.is_empty()) {
-                (Some(pair), false) => {
-                    // SAFETY: this thread created the pair; its helper
-                    // only serves.
-                    unsafe {
-                        pair.batch(
-                            &mut self.weights,
-                            first,
-                            second,
-                            &mut self.first,
-                            |weights, one, other| update(weights, one, Some(other)),
-                        )
+            let Descent {
+                weights,
+                velocity,
+                first: own,
+                second: other,
+                pair,
+            } = self;
+            match pair.as_mut().filter(|_| helper && !second.is_empty()) {
+                Some(pair) => {
+                    let weights: &Packed = weights;
+                    // The closures call the halves' dispatching `compute`:
+                    // a closure is compiled without this function's vector
+                    // features (see `kernel`).
+                    pair.join(
+                        true,
+                        || own.compute(weights, set, first),
+                        || other.compute(weights, set, second),
+                    );
+                }
+                None => {
+                    own.compute_body(weights, set, first);
+                    if !second.is_empty() {
+                        other.compute_body(weights, set, second);
                     }
                 }
-                (_, true) => {
-                    self.first.compute_body(&self.weights, set, first);
-                    update(&mut self.weights, &self.first, None);
-                }
-                (None, false) => {
-                    let other = self.second.as_mut().expect("no pair: the half is home");
-                    self.first.compute_body(&self.weights, set, first);
-                    other.compute_body(&self.weights, set, second);
-                    update(&mut self.weights, &self.first, Some(other));
-                }
             }
+            let both = !second.is_empty();
+            total += own.total + if both { other.total } else { 0.0 };
+            let other = both.then_some(&other.gradient);
+            descend_step(
+                weights,
+                velocity,
+                &own.gradient,
+                other,
+                step,
+                params.momentum,
+            );
         }
         total
     }
@@ -609,7 +606,7 @@ fn descend(
     on_epoch: &mut dyn FnMut(&EpochReport) -> ControlFlow<()>,
 ) -> Result<(Weights, Vec<f32>, StopReason), BpmError> {
     let outputs = weights.outputs;
-    let mut descent = Descent::new(&weights);
+    let mut descent = Descent::new(&weights, Descent::wants_helper(params));
     let mut order: Vec<usize> = (0..set.len()).collect();
     let mut history = Vec::new();
     // best_so_far[e] = lowest residual up to epoch e.
@@ -622,7 +619,7 @@ fn descend(
     // prefetcher cannot follow. A smaller one is read where it is: the
     // copy would cost more than it saves, and a full batch needs no order.
     // The same values either way.
-    let mut cores = CoreChoice::new(Descent::wants_helper(params), CORE_TRIAL_EPOCHS);
+    let mut cores = CoreChoice::new(descent.pair.is_some(), CORE_TRIAL_EPOCHS);
     let mut shuffled = (!full_batch
         && set.inputs.len() * size_of::<f32>() >= SHUFFLED_COPY_MIN_BYTES)
         .then(|| (set.clone(), (0..set.len()).collect::<Vec<usize>>()));
@@ -700,7 +697,7 @@ fn gather(set: &TrainingSet, order: &[usize], into: &mut TrainingSet) {
 
 /// Mean squared error per output of `weights` over a standardised set.
 pub(crate) fn mean_squared_error(weights: &Weights, set: &TrainingSet) -> f32 {
-    let total = Descent::new(weights).squared_error(set);
+    let total = Descent::new(weights, false).squared_error(set);
     (total / (set.len() * weights.outputs) as f64) as f32
 }
 
@@ -734,11 +731,12 @@ fn to_network(
     }
 }
 
+mod half;
 mod kernel;
-mod pair;
 mod warm;
+use half::Half;
 use kernel::Packed;
-use pair::{Half, Pair};
+use vtp_policy::pair::Pair;
 pub use warm::WarmStart;
 use warm::carried_over;
 

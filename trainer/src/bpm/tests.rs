@@ -434,7 +434,7 @@ fn a_warm_start_from_the_solution_needs_far_fewer_epochs() {
 }
 
 /// How [`few_epochs`] runs its epochs.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 enum Path {
     /// The portable code, one thread.
     Portable,
@@ -468,13 +468,16 @@ fn few_epochs(hidden: usize, path: Path) -> (Packed, f64) {
         hidden: hidden as u32,
         ..BpmParams::default()
     };
-    let mut descent = Descent::new(&Weights::initial(52, hidden, 2, &mut rng));
+    let mut descent = Descent::new(
+        &Weights::initial(52, hidden, 2, &mut rng),
+        path == Path::TwoThreads,
+    );
     let mut order: Vec<usize> = (0..set.len()).collect();
     let mut total = 0.0;
     for _ in 0..3 {
         order.shuffle(&mut rng);
         total = match path {
-            Path::Portable => descent.epoch_body(&set, &order, &params, None),
+            Path::Portable => descent.epoch_body(&set, &order, &params, false),
             Path::Vector => descent.epoch_with(&set, &order, &params, false),
             Path::TwoThreads => descent.epoch_with(&set, &order, &params, true),
         };
