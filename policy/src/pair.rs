@@ -6,8 +6,9 @@
 //! workers, so each join from it is injected into the pool, wakes a
 //! worker (which then wakes a second one to steal the other half) and puts
 //! the caller to sleep until both are done. A step made two such joins,
-//! and on this project's 2-core machines their wake-ups cost about as much
-//! CPU as the LUT (a `perf` profile of `vtp bench`). Here the caller
+//! and on one of this project's 2-core machines their waits and wake-ups
+//! cost about 0.15 ms of CPU a step, twice the LUT's (a `perf` profile of
+//! `vtp bench`). Here the caller
 //! computes its own half while the helper computes the other, and the
 //! helper spins a short while after each half, so the step's second join
 //! finds it awake.
