@@ -33,6 +33,28 @@ async fn next(receiver: &zenoh::handlers::FifoChannelHandler<Sample>) -> Sample 
         .unwrap()
 }
 
+/// Puts `payload` from `session` again every 200 ms until `receiver`
+/// hears something (a subscription reaches the publisher's router on its
+/// own time), for at most [`WAIT`].
+async fn put_until_heard(
+    session: &zenoh::Session,
+    key: &str,
+    payload: &str,
+    receiver: &zenoh::handlers::FifoChannelHandler<Sample>,
+) -> Result<Sample, tokio::time::error::Elapsed> {
+    tokio::time::timeout(WAIT, async {
+        loop {
+            session.put(key, payload).await.unwrap();
+            if let Ok(Ok(sample)) =
+                tokio::time::timeout(Duration::from_millis(200), receiver.recv_async()).await
+            {
+                break sample;
+            }
+        }
+    })
+    .await
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn each_holder_sends_and_hears_only_what_its_role_allows() {
     let dir = tempfile::tempdir().unwrap();
@@ -60,18 +82,9 @@ async fn each_holder_sends_and_hears_only_what_its_role_allows() {
     let cell_2_key = keys.records(&"cell-2".parse().unwrap());
     // Declarations travel to the publishers' router before the first
     // put is routed: retry the first legitimate put until it arrives.
-    let first = tokio::time::timeout(WAIT, async {
-        loop {
-            cell_1.put(&cell_1_key, "from cell-1").await.unwrap();
-            if let Ok(Ok(sample)) =
-                tokio::time::timeout(Duration::from_millis(200), records.recv_async()).await
-            {
-                break sample;
-            }
-        }
-    })
-    .await
-    .expect("cell-1's record reaches the trainer");
+    let first = put_until_heard(&cell_1, &cell_1_key, "from cell-1", &records)
+        .await
+        .expect("cell-1's record reaches the trainer");
     assert_eq!(first.key_expr().as_str(), cell_1_key);
 
     // cell-2 publishing as cell-1 is dropped at the router; its own record,
@@ -100,18 +113,9 @@ async fn each_holder_sends_and_hears_only_what_its_role_allows() {
     // Bob's subscription, too, travels to the trainer's router on its own
     // time (on a loaded machine it once had not arrived here): retry the
     // trainer's put until Bob hears one.
-    let heard = tokio::time::timeout(WAIT, async {
-        loop {
-            trainer.put(&progress_key, "real progress").await.unwrap();
-            if let Ok(Ok(sample)) =
-                tokio::time::timeout(Duration::from_millis(200), progress.recv_async()).await
-            {
-                break sample;
-            }
-        }
-    })
-    .await
-    .expect("the trainer's progress reaches Bob");
+    let heard = put_until_heard(&trainer, &progress_key, "real progress", &progress)
+        .await
+        .expect("the trainer's progress reaches Bob");
     assert_eq!(heard.payload().try_to_string().unwrap(), "real progress");
     // Alice's `**` hears her own put (local delivery) and nothing else.
     while let Some(sample) = everything.try_recv().unwrap() {
