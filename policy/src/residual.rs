@@ -115,7 +115,7 @@ impl ResidualBasis {
             solved,
             partials,
         } = scratch;
-        match projected {
+        let filled = match projected {
             Some(projected) => self.projector.centred_sums(projected, centred),
             None => {
                 let [first, second] = partials;
@@ -123,6 +123,9 @@ impl ResidualBasis {
                 self.projector.centred_sums(&[first, second], centred)
             }
         };
+        // A basis is built on int8 rows only (`of_int8`), whose sums are
+        // exact: f32 rows would leave `centred` stale.
+        assert!(filled, "residual: the basis's rows are int8");
         let deviation = deviation_squared(frame, self.projector.mean());
         let explained = explained_squared(&self.gram_factor, centred, solved);
         ((deviation - explained).max(0.0) / pixels as f64).sqrt() as f32
