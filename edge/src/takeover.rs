@@ -32,7 +32,7 @@ use crate::playback::PlaybackOutcome;
 use crate::robot::RobotDriver;
 use crate::spool::{EpisodeSummary, Spool};
 use crate::teach::{TeachConfig, TeachError, teach};
-use crate::teleop::Teleop;
+use crate::teleop::{Teleop, TeleopInput};
 use vtp_proto::episode::{EpisodeKind, Takeover};
 use vtp_proto::ids::ModelVersion;
 use vtp_proto::model::ContentHash;
@@ -134,20 +134,37 @@ pub fn ask_operator(
     wait_ticks: u64,
 ) -> Result<Verdict, TeachError> {
     let mut frame = vec![0u8; camera.image().pixels()];
-    for _ in 0..wait_ticks {
-        camera.capture(&mut frame)?;
-        let input = teleop.poll()?;
+    let verdict = wait_for(camera, teleop, &mut frame, wait_ticks, |input| {
         if input.emergency_stop {
-            return Ok(Verdict::EmergencyStop);
+            return Some(Verdict::EmergencyStop);
         }
         // Both at once is no answer a person meant: ask on.
         match (input.accept, input.reject) {
-            (true, false) => return Ok(Verdict::Placed),
-            (false, true) => return Ok(Verdict::NotPlaced),
-            _ => {}
+            (true, false) => Some(Verdict::Placed),
+            (false, true) => Some(Verdict::NotPlaced),
+            _ => None,
+        }
+    })?;
+    Ok(verdict.unwrap_or(Verdict::NoAnswer { ticks: wait_ticks }))
+}
+
+/// Polls `teleop` once a camera frame (the frames pace the wait; nothing
+/// is recorded) until `answer` makes something of an input, at most
+/// `polls` times; `None` if it never did.
+fn wait_for<T>(
+    camera: &mut dyn CameraSource,
+    teleop: &mut dyn Teleop,
+    frame: &mut [u8],
+    polls: u64,
+    mut answer: impl FnMut(&TeleopInput) -> Option<T>,
+) -> Result<Option<T>, TeachError> {
+    for _ in 0..polls {
+        camera.capture(frame)?;
+        if let Some(answered) = answer(&teleop.poll()?) {
+            return Ok(Some(answered));
         }
     }
-    Ok(Verdict::NoAnswer { ticks: wait_ticks })
+    Ok(None)
 }
 
 /// The operator takes over the playback `takeover` describes: the halted
@@ -222,20 +239,19 @@ pub fn return_to_start(
     let image = camera.image();
     let mut frame = vec![0u8; image.pixels()];
     if let Some(max_wait_ticks) = wait_for_start {
-        let mut waited = 0;
-        loop {
-            camera.capture(&mut frame)?;
-            let input = teleop.poll()?;
+        // The start may come on the poll after `max_wait_ticks` of waiting.
+        let polls = max_wait_ticks + 1;
+        let started = wait_for(camera, teleop, &mut frame, polls, |input| {
             if input.emergency_stop {
-                return Err(TeachError::EmergencyStop { steps: 0 });
+                Some(false)
+            } else {
+                input.start_episode.then_some(true)
             }
-            if input.start_episode {
-                break;
-            }
-            waited += 1;
-            if waited > max_wait_ticks {
-                return Err(TeachError::NeverStarted { ticks: waited });
-            }
+        })?;
+        match started {
+            Some(true) => {}
+            Some(false) => return Err(TeachError::EmergencyStop { steps: 0 }),
+            None => return Err(TeachError::NeverStarted { ticks: polls }),
         }
     }
     robot.resume()?;

@@ -214,16 +214,6 @@ impl Descent {
     /// summed squared error. Every path does the same arithmetic in the
     /// same order (every multiply-add is one `mul_add`, and the halves are
     /// split and added alike), so all give bit-identical weights.
-    fn epoch_with(
-        &mut self,
-        set: &TrainingSet,
-        order: &[usize],
-        params: &BpmParams,
-        helper: bool,
-    ) -> f64 {
-        self.epoch_vector(set, order, params, helper)
-    }
-
     fn epoch_vector(
         &mut self,
         set: &TrainingSet,
@@ -264,6 +254,7 @@ impl Descent {
         let mut total = 0f64;
         for batch in order.chunks(params.batch_size as usize) {
             let (first, second) = batch.split_at(batch.len().div_ceil(2));
+            let both = !second.is_empty();
             let step = params.learning_rate / batch.len() as f32;
             let Descent {
                 weights,
@@ -272,7 +263,7 @@ impl Descent {
                 second: other,
                 pair,
             } = self;
-            match pair.as_mut().filter(|_| helper && !second.is_empty()) {
+            match pair.as_mut().filter(|_| helper && both) {
                 Some(pair) => {
                     let weights: &Packed = weights;
                     // The closures call the halves' dispatching `compute`:
@@ -286,12 +277,11 @@ impl Descent {
                 }
                 None => {
                     own.compute_body(weights, set, first);
-                    if !second.is_empty() {
+                    if both {
                         other.compute_body(weights, set, second);
                     }
                 }
             }
-            let both = !second.is_empty();
             total += own.total + if both { other.total } else { 0.0 };
             let other = both.then_some(&other.gradient);
             descend_step(
@@ -630,9 +620,9 @@ fn descend(
         let total = match &mut shuffled {
             Some((copy, in_order)) => {
                 gather(set, &order, copy);
-                cores.run(|helper| descent.epoch_with(copy, in_order, params, helper))
+                cores.run(|helper| descent.epoch_vector(copy, in_order, params, helper))
             }
-            None => cores.run(|helper| descent.epoch_with(set, &order, params, helper)),
+            None => cores.run(|helper| descent.epoch_vector(set, &order, params, helper)),
         };
         let residual = (total / outputs_total) as f32;
         let epoch_number = history.len() as u32 + 1;

@@ -5,8 +5,9 @@
 //! deadzone against stick drift; South (A / cross) starts and ends an
 //! episode, Start does the same; East (B / circle) or Select is the
 //! emergency stop. Asked whether a playback left the part where it should
-//! be, West (X / square) answers yes and North (Y / triangle) no. A pad unplugged mid-episode is an error, which the
-//! teaching loop treats like an operator stop.
+//! be, West (X / square) answers yes and North (Y / triangle) no. A pad
+//! unplugged mid-episode is an error, which the teaching loop treats like
+//! an operator stop.
 //!
 //! gilrs is polled on its own thread (its handle is not `Send` on every
 //! platform); events reach the teaching loop through a queue of

@@ -1,12 +1,12 @@
 //! The keyboard in a terminal as a teleop device.
 //!
 //! Keys: arrows or W/A/S/D move the hand (x forward = up/W, y left =
-//! left/A), Shift for half speed; Space starts and ends an episode;
-//! Esc or Q is the emergency stop. Asked whether a playback left the part
-//! where it should be, Y or Enter answers yes and N no. A terminal reports key presses, and
-//! repeats them while a key is held, but usually not releases: the stick
-//! holds a direction for [`HOLD`] after its last press or repeat, then
-//! springs back to centre, as a thumbstick let go does.
+//! left/A), Shift for half speed; Space starts and ends an episode; Esc or
+//! Q is the emergency stop. Asked whether a playback left the part where
+//! it should be, Y or Enter answers yes and N no. A terminal reports key
+//! presses, and repeats them while a key is held, but usually not
+//! releases: the stick holds a direction for [`HOLD`] after its last press
+//! or repeat, then springs back to centre, as a thumbstick let go does.
 
 use super::{Teleop, TeleopError, TeleopInput};
 use crossterm::event::{self, Event, KeyCode, KeyEvent, KeyEventKind, KeyModifiers};

@@ -478,8 +478,8 @@ fn few_epochs(hidden: usize, path: Path) -> (Packed, f64) {
         order.shuffle(&mut rng);
         total = match path {
             Path::Portable => descent.epoch_body(&set, &order, &params, false),
-            Path::Vector => descent.epoch_with(&set, &order, &params, false),
-            Path::TwoThreads => descent.epoch_with(&set, &order, &params, true),
+            Path::Vector => descent.epoch_vector(&set, &order, &params, false),
+            Path::TwoThreads => descent.epoch_vector(&set, &order, &params, true),
         };
     }
     (descent.weights, total)
