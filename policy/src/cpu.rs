@@ -11,6 +11,7 @@ use std::sync::OnceLock;
 struct Features {
     avx512_vbmi: bool,
     avx512_vnni: bool,
+    avx512_fma: bool,
     avx2_fma: bool,
 }
 
@@ -30,6 +31,10 @@ fn detect(portable: bool) -> Features {
     Features {
         avx512_vbmi: avx512 && std::arch::is_x86_feature_detected!("avx512vbmi"),
         avx512_vnni: avx512 && std::arch::is_x86_feature_detected!("avx512vnni"),
+        avx512_fma: avx512
+            && std::arch::is_x86_feature_detected!("avx512vl")
+            && std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma"),
         avx2_fma: !portable
             && std::arch::is_x86_feature_detected!("avx2")
             && std::arch::is_x86_feature_detected!("fma"),
@@ -41,6 +46,7 @@ fn detect(_portable: bool) -> Features {
     Features {
         avx512_vbmi: false,
         avx512_vnni: false,
+        avx512_fma: false,
         avx2_fma: false,
     }
 }
@@ -55,6 +61,12 @@ pub fn has_avx512_vnni() -> bool {
     features().avx512_vnni
 }
 
+/// AVX-512 (with VL, so 32 registers for 256-bit values too) besides
+/// AVX2 and FMA: f32 kernels that keep more sums in registers.
+pub fn has_avx512_fma() -> bool {
+    features().avx512_fma
+}
+
 /// AVX2 with FMA (f32 kernels).
 pub fn has_avx2_fma() -> bool {
     features().avx2_fma
@@ -64,7 +76,7 @@ pub fn has_avx2_fma() -> bool {
 pub fn describe() -> String {
     let f = features();
     format!(
-        "avx512-vnni: {}, avx512-vbmi: {}, avx2+fma: {}",
-        f.avx512_vnni, f.avx512_vbmi, f.avx2_fma
+        "avx512-vnni: {}, avx512-vbmi: {}, avx512+fma: {}, avx2+fma: {}",
+        f.avx512_vnni, f.avx512_vbmi, f.avx512_fma, f.avx2_fma
     )
 }

@@ -18,7 +18,8 @@
 //! epochs and keeps the faster ([`vtp_policy::cores`]). On the bench problem an
 //! epoch took 2.2 ms on two cores against 3.2 on one on one 2-core VM
 //! (Intel, shared caches); on another (AMD EPYC) two cores took 2.6 ms
-//! and one 1.9.
+//! and one 1.9 (AVX2's kernel; AVX-512's, several samples side by side,
+//! takes 1.35 on one).
 //!
 //! Stopping: the residual (mean squared error per output, standardised) of
 //! each epoch is recorded. BPM stops when the best residual has improved by
@@ -222,11 +223,28 @@ impl Descent {
         helper: bool,
     ) -> f64 {
         #[cfg(target_arch = "x86_64")]
+        if vtp_policy::cpu::has_avx512_fma() {
+            // SAFETY: AVX-512 (F, VL), AVX2 and FMA were detected.
+            return unsafe { self.epoch_avx512(set, order, params, helper) };
+        }
+        #[cfg(target_arch = "x86_64")]
         if vtp_policy::cpu::has_avx2_fma() {
             // SAFETY: AVX2 and FMA were detected.
             return unsafe { self.epoch_avx2(set, order, params, helper) };
         }
-        self.epoch_body(set, order, params, helper)
+        self.epoch_body::<1>(set, order, params, helper)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,avx512f,avx512vl")]
+    fn epoch_avx512(
+        &mut self,
+        set: &TrainingSet,
+        order: &[usize],
+        params: &BpmParams,
+        helper: bool,
+    ) -> f64 {
+        self.epoch_body::<{ kernel::AVX512_SAMPLES }>(set, order, params, helper)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -238,13 +256,14 @@ impl Descent {
         params: &BpmParams,
         helper: bool,
     ) -> f64 {
-        self.epoch_body(set, order, params, helper)
+        self.epoch_body::<1>(set, order, params, helper)
     }
 
     /// The epoch's batches; with `helper`, each batch's second half is
-    /// offered to the pair's helper.
+    /// offered to the pair's helper. `S`: samples side by side in the
+    /// kernel ([`kernel::batch`]).
     #[inline(always)]
-    fn epoch_body(
+    fn epoch_body<const S: usize>(
         &mut self,
         set: &TrainingSet,
         order: &[usize],
@@ -276,9 +295,9 @@ impl Descent {
                     );
                 }
                 None => {
-                    own.compute_body(weights, set, first);
+                    own.compute_body::<S>(weights, set, first);
                     if both {
-                        other.compute_body(weights, set, second);
+                        other.compute_body::<S>(weights, set, second);
                     }
                 }
             }
@@ -299,27 +318,38 @@ impl Descent {
     /// The summed squared error of every sample, the weights unchanged.
     fn squared_error(&mut self, set: &TrainingSet) -> f64 {
         #[cfg(target_arch = "x86_64")]
+        if vtp_policy::cpu::has_avx512_fma() {
+            // SAFETY: AVX-512 (F, VL), AVX2 and FMA were detected.
+            return unsafe { self.squared_error_avx512(set) };
+        }
+        #[cfg(target_arch = "x86_64")]
         if vtp_policy::cpu::has_avx2_fma() {
             // SAFETY: AVX2 and FMA were detected.
             return unsafe { self.squared_error_avx2(set) };
         }
-        self.squared_error_body(set)
+        self.squared_error_body::<1>(set)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,avx512f,avx512vl")]
+    fn squared_error_avx512(&mut self, set: &TrainingSet) -> f64 {
+        self.squared_error_body::<{ kernel::AVX512_SAMPLES }>(set)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn squared_error_avx2(&mut self, set: &TrainingSet) -> f64 {
-        self.squared_error_body(set)
+        self.squared_error_body::<1>(set)
     }
 
     #[inline(always)]
-    fn squared_error_body(&mut self, set: &TrainingSet) -> f64 {
+    fn squared_error_body<const S: usize>(&mut self, set: &TrainingSet) -> f64 {
         let samples: Vec<usize> = (0..set.len()).collect();
         let mut total = 0.0;
         // A plain loop: a closure would be compiled without the vector
         // features (see `kernel`).
         for batch in samples.chunks(ERROR_BATCH) {
-            total += kernel::batch(&self.weights, set, batch, &mut self.first.scratch, None);
+            total += kernel::batch::<S>(&self.weights, set, batch, &mut self.first.scratch, None);
         }
         total
     }

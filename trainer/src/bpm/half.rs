@@ -30,23 +30,41 @@ impl Half {
     /// is (the same bits on every path: `kernel`'s module docs).
     pub(super) fn compute(&mut self, weights: &Packed, set: &TrainingSet, samples: &[usize]) {
         #[cfg(target_arch = "x86_64")]
+        if vtp_policy::cpu::has_avx512_fma() {
+            // SAFETY: AVX-512 (F, VL), AVX2 and FMA were detected.
+            unsafe { self.compute_avx512(weights, set, samples) };
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
         if vtp_policy::cpu::has_avx2_fma() {
             // SAFETY: AVX2 and FMA were detected.
             unsafe { self.compute_avx2(weights, set, samples) };
             return;
         }
-        self.compute_body(weights, set, samples);
+        self.compute_body::<1>(weights, set, samples);
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma,avx512f,avx512vl")]
+    fn compute_avx512(&mut self, weights: &Packed, set: &TrainingSet, samples: &[usize]) {
+        self.compute_body::<{ kernel::AVX512_SAMPLES }>(weights, set, samples);
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn compute_avx2(&mut self, weights: &Packed, set: &TrainingSet, samples: &[usize]) {
-        self.compute_body(weights, set, samples);
+        self.compute_body::<1>(weights, set, samples);
     }
 
+    /// `S`: samples side by side in the kernel ([`kernel::batch`]).
     #[inline(always)]
-    pub(super) fn compute_body(&mut self, weights: &Packed, set: &TrainingSet, samples: &[usize]) {
-        self.total = kernel::batch(
+    pub(super) fn compute_body<const S: usize>(
+        &mut self,
+        weights: &Packed,
+        set: &TrainingSet,
+        samples: &[usize],
+    ) {
+        self.total = kernel::batch::<S>(
             weights,
             set,
             samples,

@@ -25,6 +25,10 @@ pub(super) type Lane = [f32; LANES];
 /// side, 14 accumulators, measured slower: 381 against 328 ns a sample.)
 const BLOCK: usize = 8;
 
+/// Samples side by side in the kernel on the AVX-512 path (see
+/// [`batch`]); the other paths take one.
+pub(super) const AVX512_SAMPLES: usize = 4;
+
 /// Weights with the hidden units padded to whole lane groups. The padding
 /// lanes start at zero and stay zero: their activations are masked to 0,
 /// so every gradient that reaches them is 0.
@@ -154,19 +158,20 @@ impl BatchScratch {
     }
 }
 
-/// Calls `$f::<W>($args)` for the run-time width `$width` in `1..=BLOCK`,
-/// so that each width's accumulators are a fixed-size register array.
+/// Calls `$f::<$leading.., W>($args)` for the run-time width `$width` in
+/// `1..=BLOCK`, so that each width's accumulators are a fixed-size
+/// register array.
 macro_rules! with_width {
-    ($width:expr, $f:ident($($arg:expr),*)) => {
+    ($width:expr, $f:ident::<$($leading:tt),*>($($arg:expr),*)) => {
         match $width {
-            1 => $f::<1>($($arg),*),
-            2 => $f::<2>($($arg),*),
-            3 => $f::<3>($($arg),*),
-            4 => $f::<4>($($arg),*),
-            5 => $f::<5>($($arg),*),
-            6 => $f::<6>($($arg),*),
-            7 => $f::<7>($($arg),*),
-            _ => $f::<BLOCK>($($arg),*),
+            1 => $f::<$($leading,)* 1>($($arg),*),
+            2 => $f::<$($leading,)* 2>($($arg),*),
+            3 => $f::<$($leading,)* 3>($($arg),*),
+            4 => $f::<$($leading,)* 4>($($arg),*),
+            5 => $f::<$($leading,)* 5>($($arg),*),
+            6 => $f::<$($leading,)* 6>($($arg),*),
+            7 => $f::<$($leading,)* 7>($($arg),*),
+            _ => $f::<$($leading,)* BLOCK>($($arg),*),
         }
     };
 }
@@ -189,8 +194,16 @@ macro_rules! for_blocks {
 /// The sum of `1/2 |f(x) - y|^2`'s squared errors over `samples` (each
 /// sample's in f32, their sum in f64); with `gradient`, that loss's
 /// gradient over the batch is written there (not added).
+///
+/// `S`: samples (and gradient rows) whose sums run side by side, each in
+/// its own accumulators. One lane group's sum is a chain of dependent
+/// multiply-adds; a sample's 7 lane groups (50 hidden units) are too few
+/// chains to keep the FMA units busy, and each weight loaded serves `S`
+/// samples. AVX-512's 32 registers fit [`AVX512_SAMPLES`]; AVX2's 16 fit
+/// one. Every sum still runs in the same order, so `S` does not change a
+/// bit.
 #[inline(always)]
-pub(super) fn batch(
+pub(super) fn batch<const S: usize>(
     weights: &Packed,
     set: &TrainingSet,
     samples: &[usize],
@@ -198,33 +211,43 @@ pub(super) fn batch(
     gradient: Option<&mut Packed>,
 ) -> f64 {
     scratch.fit(samples.len(), weights);
-    forward_hidden(weights, set, samples, scratch);
+    forward_hidden::<S>(weights, set, samples, scratch);
     let total = output_errors(weights, set, samples, scratch);
     if let Some(gradient) = gradient {
-        backward(weights, set, samples, scratch, gradient);
+        backward::<S>(weights, set, samples, scratch, gradient);
     }
     total
 }
 
-/// The hidden activations of every sample of the batch.
+/// The hidden activations of every sample of the batch, `S` samples at a
+/// time (the remainder one at a time).
 #[inline(always)]
-fn forward_hidden(
+fn forward_hidden<const S: usize>(
     weights: &Packed,
     set: &TrainingSet,
     samples: &[usize],
     scratch: &mut BatchScratch,
 ) {
     let chunks = weights.chunks;
-    let mask = weights.last_lane_mask();
-    let rows = scratch.hidden.chunks_exact_mut(chunks);
-    for (&sample, hidden) in samples.iter().zip(rows) {
-        let input = &set.inputs[sample * set.input_width..(sample + 1) * set.input_width];
+    let mut groups = samples.chunks_exact(S);
+    let mut rows = scratch.hidden.chunks_exact_mut(chunks * S);
+    for (group, hidden) in (&mut groups).zip(&mut rows) {
+        let group: &[usize; S] = group.try_into().expect("S samples");
         for_blocks!(chunks, |start, width| {
-            with_width!(width, forward_block(weights, input, start, hidden))
+            with_width!(width, forward_block::<S>(weights, set, group, start, hidden))
         });
-        // A plain loop, not `for_each`: a closure would be compiled
-        // without the caller's vector features (and its `mul_add` become
-        // a call).
+    }
+    let rest = groups.remainder();
+    let hidden = rows.into_remainder();
+    for (&sample, hidden) in rest.iter().zip(hidden.chunks_exact_mut(chunks)) {
+        for_blocks!(chunks, |start, width| {
+            with_width!(width, forward_block::<1>(weights, set, &[sample], start, hidden))
+        });
+    }
+    let mask = weights.last_lane_mask();
+    // Plain loops, not `for_each`: a closure would be compiled without the
+    // caller's vector features (and its `mul_add` become a call).
+    for hidden in scratch.hidden.chunks_exact_mut(chunks) {
         for lanes in hidden.iter_mut() {
             sigmoid_lanes(lanes);
         }
@@ -235,27 +258,37 @@ fn forward_hidden(
     }
 }
 
-/// Pre-activations of lane groups `start..start + W` of one sample.
+/// Pre-activations of lane groups `start..start + W` of `S` samples, into
+/// their rows of `hidden` (`S x chunks`).
 #[inline(always)]
-fn forward_block<const W: usize>(
+fn forward_block<const S: usize, const W: usize>(
     weights: &Packed,
-    input: &[f32],
+    set: &TrainingSet,
+    samples: &[usize; S],
     start: usize,
     hidden: &mut [Lane],
 ) {
-    let chunks = weights.chunks;
-    let mut accumulators: [Lane; W] = weights.hidden_bias[start..start + W]
+    let (chunks, width) = (weights.chunks, set.input_width);
+    let bias: [Lane; W] = weights.hidden_bias[start..start + W]
         .try_into()
         .expect("W lane groups");
-    for (&x, row) in input.iter().zip(weights.input_hidden.chunks_exact(chunks)) {
+    let mut accumulators = [bias; S];
+    let inputs: [&[f32]; S] =
+        std::array::from_fn(|slot| &set.inputs[samples[slot] * width..][..width]);
+    for (index, row) in weights.input_hidden.chunks_exact(chunks).enumerate() {
         let row: &[Lane; W] = row[start..start + W].try_into().expect("W lane groups");
-        for (accumulator, weight) in accumulators.iter_mut().zip(row) {
-            for lane in 0..LANES {
-                accumulator[lane] = x.mul_add(weight[lane], accumulator[lane]);
+        for slot in 0..S {
+            let x = inputs[slot][index];
+            for (accumulator, weight) in accumulators[slot].iter_mut().zip(row) {
+                for lane in 0..LANES {
+                    accumulator[lane] = x.mul_add(weight[lane], accumulator[lane]);
+                }
             }
         }
     }
-    hidden[start..start + W].copy_from_slice(&accumulators);
+    for (slot, accumulators) in accumulators.iter().enumerate() {
+        hidden[slot * chunks + start..][..W].copy_from_slice(accumulators);
+    }
 }
 
 /// The outputs' errors, and each sample's delta at the hidden units;
@@ -308,9 +341,10 @@ fn output_errors(
 }
 
 /// The batch's gradient from its errors and deltas: every sum over the
-/// batch runs in registers, in the batch's order.
+/// batch runs in registers, in the batch's order; the input-to-hidden
+/// rows `S` at a time.
 #[inline(always)]
-fn backward(
+fn backward<const S: usize>(
     weights: &Packed,
     set: &TrainingSet,
     samples: &[usize],
@@ -328,28 +362,40 @@ fn backward(
         let errors = &scratch.errors[output * batch..(output + 1) * batch];
         gradient.output_bias[output] = errors.iter().sum();
         let row = &mut gradient.hidden_output[output * chunks..(output + 1) * chunks];
-        weighted_sums(errors, &scratch.hidden, chunks, row);
+        weighted_sums::<1>(errors, &scratch.hidden, chunks, row);
     }
-    weighted_sums(
+    weighted_sums::<1>(
         &scratch.ones,
         &scratch.delta,
         chunks,
         &mut gradient.hidden_bias,
     );
-    let rows = gradient.input_hidden.chunks_exact_mut(chunks);
-    for (xs, sums) in scratch.inputs.chunks_exact(batch).zip(rows) {
-        weighted_sums(xs, &scratch.delta, chunks, sums);
+    let mut groups = scratch.inputs.chunks_exact(batch * S);
+    let mut rows = gradient.input_hidden.chunks_exact_mut(chunks * S);
+    for (xs, sums) in (&mut groups).zip(&mut rows) {
+        weighted_sums::<S>(xs, &scratch.delta, chunks, sums);
+    }
+    let rest = groups.remainder();
+    let sums = rows.into_remainder();
+    for (xs, sums) in rest.chunks_exact(batch).zip(sums.chunks_exact_mut(chunks)) {
+        weighted_sums::<1>(xs, &scratch.delta, chunks, sums);
     }
 }
 
-/// `sums = sum over slots of scalars[slot] * lanes[slot]`, where `lanes`
-/// is `slots x chunks` and `sums` one row of `chunks`.
+/// For each of `S` rows of `scalars` (`S x slots`): its row of `sums` (`S
+/// x chunks`) is the sum over slots of `scalars[slot] * lanes[slot]`,
+/// where `lanes` is `slots x chunks`.
 #[inline(always)]
-fn weighted_sums(scalars: &[f32], lanes: &[Lane], chunks: usize, sums: &mut [Lane]) {
+fn weighted_sums<const S: usize>(
+    scalars: &[f32],
+    lanes: &[Lane],
+    chunks: usize,
+    sums: &mut [Lane],
+) {
     for_blocks!(chunks, |start, width| {
         with_width!(
             width,
-            weighted_sums_block(scalars, lanes, chunks, start, sums)
+            weighted_sums_block::<S>(scalars, lanes, chunks, start, sums)
         )
     });
 }
@@ -357,23 +403,29 @@ fn weighted_sums(scalars: &[f32], lanes: &[Lane], chunks: usize, sums: &mut [Lan
 /// [`weighted_sums`] for lane groups `start..start + W`, summed in
 /// registers in the slots' order.
 #[inline(always)]
-fn weighted_sums_block<const W: usize>(
+fn weighted_sums_block<const S: usize, const W: usize>(
     scalars: &[f32],
     lanes: &[Lane],
     chunks: usize,
     start: usize,
     sums: &mut [Lane],
 ) {
-    let mut accumulators = [[0f32; LANES]; W];
-    for (&scalar, row) in scalars.iter().zip(lanes.chunks_exact(chunks)) {
+    let slots = scalars.len() / S;
+    let mut accumulators = [[[0f32; LANES]; W]; S];
+    for (slot, row) in lanes.chunks_exact(chunks).take(slots).enumerate() {
         let row: &[Lane; W] = row[start..start + W].try_into().expect("W lane groups");
-        for (accumulator, values) in accumulators.iter_mut().zip(row) {
-            for lane in 0..LANES {
-                accumulator[lane] = scalar.mul_add(values[lane], accumulator[lane]);
+        for (which, accumulators) in accumulators.iter_mut().enumerate() {
+            let scalar = scalars[which * slots + slot];
+            for (accumulator, values) in accumulators.iter_mut().zip(row) {
+                for lane in 0..LANES {
+                    accumulator[lane] = scalar.mul_add(values[lane], accumulator[lane]);
+                }
             }
         }
     }
-    sums[start..start + W].copy_from_slice(&accumulators);
+    for (which, accumulators) in accumulators.iter().enumerate() {
+        sums[which * chunks + start..][..W].copy_from_slice(accumulators);
+    }
 }
 
 /// The lanes' sum as a fixed tree, the same on every path.

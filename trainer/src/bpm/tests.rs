@@ -60,7 +60,9 @@ fn gradient_matches_finite_differences() {
     let loss = |w: &Weights| mean_squared_error(w, &set) as f64 * (set.len() * 2) as f64 / 2.0;
     let samples: Vec<usize> = (0..set.len()).collect();
     let mut packed_gradient = Packed::zeros(3, 4, 2);
-    kernel::batch(
+    // Two samples side by side: 5 samples and 3 input rows leave a
+    // remainder of each (the bits test below compares with one at a time).
+    kernel::batch::<2>(
         &Packed::from_weights(&weights),
         &set,
         &samples,
@@ -438,7 +440,11 @@ fn a_warm_start_from_the_solution_needs_far_fewer_epochs() {
 enum Path {
     /// The portable code, one thread.
     Portable,
-    /// The vector unit, one thread.
+    /// The portable code, two samples side by side in the kernel.
+    PortablePairs,
+    /// AVX2's kernel where the CPU has it (whatever wider one it has too).
+    Avx2,
+    /// The widest vector unit, one thread.
     Vector,
     /// The vector unit, each batch's second half offered to a helper.
     TwoThreads,
@@ -477,7 +483,13 @@ fn few_epochs(hidden: usize, path: Path) -> (Packed, f64) {
     for _ in 0..3 {
         order.shuffle(&mut rng);
         total = match path {
-            Path::Portable => descent.epoch_body(&set, &order, &params, false),
+            Path::Portable => descent.epoch_body::<1>(&set, &order, &params, false),
+            Path::PortablePairs => descent.epoch_body::<2>(&set, &order, &params, false),
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the caller checked for AVX2 and FMA.
+            Path::Avx2 => unsafe { descent.epoch_avx2(&set, &order, &params, false) },
+            #[cfg(not(target_arch = "x86_64"))]
+            Path::Avx2 => unreachable!("AVX2 is x86-64's"),
             Path::Vector => descent.epoch_vector(&set, &order, &params, false),
             Path::TwoThreads => descent.epoch_vector(&set, &order, &params, true),
         };
@@ -491,7 +503,11 @@ fn the_vector_and_two_thread_paths_give_the_portable_paths_bits() {
     // block of 8 and a partial one.
     for hidden in [8, 50, 70] {
         let (portable, portable_error) = few_epochs(hidden, Path::Portable);
-        for path in [Path::Vector, Path::TwoThreads] {
+        let mut paths = vec![Path::PortablePairs, Path::Vector, Path::TwoThreads];
+        if vtp_policy::cpu::has_avx2_fma() {
+            paths.push(Path::Avx2);
+        }
+        for path in paths {
             let (other, other_error) = few_epochs(hidden, path);
             assert_eq!(
                 other_error.to_bits(),
