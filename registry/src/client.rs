@@ -78,6 +78,15 @@ pub struct RegistryClient {
     identity: Option<Arc<Identity>>,
 }
 
+/// Bytes asked for per artifact request when downloading: less than the
+/// [`MAX_ARTIFACT_CHUNK`] a reply may carry. Sixteen cells fetching one
+/// 33 MB model at once through the router, `vtp bench rollout --cells
+/// 16`, six runs each: 1 MiB chunks 2.10-2.67 s to all healthy (median
+/// 2.41), 4 MiB 2.48-3.07 s (median 2.65), 256 KiB 2.54-2.58 s. Smaller
+/// replies interleave on the registry's one link to the router, so no
+/// cell's next request waits behind another cell's 4 MiB.
+pub const DOWNLOAD_CHUNK: u32 = 1 << 20;
+
 impl RegistryClient {
     /// A client of the registry in `keys`' namespace.
     pub fn new(session: Session, keys: Keys) -> RegistryClient {
@@ -395,7 +404,7 @@ impl RegistryClient {
                 .request(&RegistryRequest::Artifact {
                     hash: *hash,
                     offset: into.len() as u64,
-                    max_bytes: MAX_ARTIFACT_CHUNK,
+                    max_bytes: DOWNLOAD_CHUNK,
                 })
                 .await?;
             let RegistryResponse::ArtifactChunk {

@@ -234,14 +234,20 @@ fn forward_hidden<const S: usize>(
     for (group, hidden) in (&mut groups).zip(&mut rows) {
         let group: &[usize; S] = group.try_into().expect("S samples");
         for_blocks!(chunks, |start, width| {
-            with_width!(width, forward_block::<S>(weights, set, group, start, hidden))
+            with_width!(
+                width,
+                forward_block::<S>(weights, set, group, start, hidden)
+            )
         });
     }
     let rest = groups.remainder();
     let hidden = rows.into_remainder();
     for (&sample, hidden) in rest.iter().zip(hidden.chunks_exact_mut(chunks)) {
         for_blocks!(chunks, |start, width| {
-            with_width!(width, forward_block::<1>(weights, set, &[sample], start, hidden))
+            with_width!(
+                width,
+                forward_block::<1>(weights, set, &[sample], start, hidden)
+            )
         });
     }
     let mask = weights.last_lane_mask();
