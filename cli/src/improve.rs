@@ -166,6 +166,9 @@ struct Loop<'a> {
     /// Every rollout started, oldest first; only the last may still hold
     /// the cells.
     rollouts: Vec<(RolloutId, ModelVersion)>,
+    /// The rollouts this run stopped itself to start a newer version's,
+    /// so that the report says "superseded" and not just "aborted".
+    superseded: Vec<RolloutId>,
 }
 
 async fn improve(args: &ImproveArgs) -> Result<ImprovementRun> {
@@ -191,6 +194,7 @@ async fn improve(args: &ImproveArgs) -> Result<ImprovementRun> {
         held_out: scenario::held_out_starts(args.seed, args.held_out as usize),
         progress: &progress,
         rollouts: Vec::new(),
+        superseded: Vec::new(),
     };
     let mut curve = Vec::new();
     let mut rounds = Vec::new();
@@ -351,18 +355,19 @@ impl Loop<'_> {
 
     /// Stops the last rollout if it still holds the cells (a canary that
     /// has not had its successes), and waits until it let them go.
-    async fn free_the_cells(&self) -> Result<()> {
-        let Some((rollout, _)) = self.rollouts.last() else {
+    async fn free_the_cells(&mut self) -> Result<()> {
+        let Some(&(rollout, _)) = self.rollouts.last() else {
             return Ok(());
         };
-        let status = self.client().rollout(*rollout).await?;
+        let status = self.client().rollout(rollout).await?;
         if status.state == vtp_proto::registry::RolloutState::Active {
             self.client()
-                .rollback_rollout(*rollout, FLEET_MANAGER)
+                .rollback_rollout(rollout, FLEET_MANAGER)
                 .await
                 .with_context(|| format!("stopping rollout {rollout}"))?;
+            self.superseded.push(rollout);
         }
-        rollout_finished(self.client(), *rollout, ROLLOUT_LIMIT).await?;
+        rollout_finished(self.client(), rollout, ROLLOUT_LIMIT).await?;
         Ok(())
     }
 
@@ -498,13 +503,20 @@ impl Loop<'_> {
             }
         }
         let mut records = Vec::new();
-        for (rollout, version) in &self.rollouts {
+        for (index, (rollout, version)) in self.rollouts.iter().enumerate() {
             let status = self.client().rollout(*rollout).await?;
+            let superseded_by = self
+                .superseded
+                .contains(rollout)
+                .then(|| self.rollouts.get(index + 1))
+                .flatten()
+                .map(|(_, newer)| newer.to_string());
             records.push(RolloutRecord {
                 rollout: rollout.0,
                 version: version.to_string(),
                 state: status.state.as_str().into(),
                 reason: status.reason,
+                superseded_by,
             });
         }
         Ok(records)

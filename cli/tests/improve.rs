@@ -98,10 +98,17 @@ fn two_rounds_turn_failed_playbacks_into_corrections_the_fleet_learns_from() {
     for (rollout, point) in rollouts.iter().zip(curve) {
         assert_eq!(rollout["version"], point["version"]);
     }
-    for rollout in &rollouts[..rollouts.len() - 1] {
+    for (index, rollout) in rollouts[..rollouts.len() - 1].iter().enumerate() {
         let state = rollout["state"].as_str().unwrap();
         assert!(state == "succeeded" || state == "aborted", "{rollout}");
+        // Only the run stops a rollout here, and only for the next one.
+        let superseded = &rollout["superseded_by"];
+        match state {
+            "aborted" => assert_eq!(superseded, &rollouts[index + 1]["version"], "{rollout}"),
+            _ => assert!(superseded.is_null(), "{rollout}"),
+        }
     }
+    assert!(rollouts.last().unwrap()["superseded_by"].is_null());
     // The cells reported every playback: the rounds' (taken over ones
     // counted as corrected) and the held-out ones, per version.
     let field = run["fleet"]["field"].as_array().unwrap();

@@ -114,6 +114,9 @@ pub struct RolloutRecord {
     pub state: String,
     /// Why it ended so, when the registry says.
     pub reason: Option<String>,
+    /// The newer version this run stopped it for, while its canary had
+    /// not yet had its successes.
+    pub superseded_by: Option<String>,
 }
 
 pub(super) fn print_run(run: &ImprovementRun) {
@@ -217,6 +220,14 @@ pub(super) fn print_run(run: &ImprovementRun) {
     println!();
     println!("Rollouts (canary {} first)", run.canary);
     for rollout in &run.rollouts {
+        if let Some(newer) = &rollout.superseded_by {
+            println!(
+                "  rollout {}: {} superseded by {newer} (stopped before its canary had its \
+                 successes, its cells put back)",
+                rollout.rollout, rollout.version
+            );
+            continue;
+        }
         match &rollout.reason {
             Some(reason) => println!(
                 "  rollout {}: {} {} ({reason})",
