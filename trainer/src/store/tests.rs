@@ -423,3 +423,77 @@ async fn a_store_from_before_retakes_keeps_its_corrections_and_stores_retakes() 
         .await;
     assert!(refused.is_err(), "the kind's check was lost");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_group_whose_commit_fails_tells_every_member_and_loses_nothing_committed() {
+    let directory = tempfile::tempdir().unwrap();
+    let store = Store::open(directory.path()).await.unwrap();
+    const EPISODES: u64 = 4;
+    let records: Vec<Vec<Vec<u8>>> = (0..EPISODES).map(|e| episode_records(e, 6)).collect();
+    for (episode, records) in records.iter().enumerate() {
+        store
+            .append(&cell(), episode as u64, 0, records[..3].to_vec())
+            .await
+            .unwrap();
+    }
+    // The database refuses every new position from now on, as a full disk
+    // or a failing sync would (the file appends before it succeed).
+    sqlx::query(
+        "CREATE TRIGGER refuse_positions BEFORE UPDATE OF committed_records ON episodes
+         BEGIN SELECT RAISE(ABORT, 'database or disk is full'); END",
+    )
+    .execute(store.pool())
+    .await
+    .unwrap();
+    let appends = records.iter().enumerate().map(|(episode, records)| {
+        let (store, rest) = (store.clone(), records[3..].to_vec());
+        tokio::spawn(async move { store.append(&cell(), episode as u64, 3, rest).await })
+    });
+    for append in appends.collect::<Vec<_>>() {
+        // Every member of whichever group it went out in hears the failure,
+        // with the database's words.
+        let error = append.await.unwrap().unwrap_err();
+        assert!(matches!(error, StoreError::GroupCommit(_)), "{error}");
+        assert!(error.to_string().contains("disk is full"), "{error}");
+    }
+    // Nothing moved: the positions committed before stand, no episode
+    // counts records its commit did not make durable.
+    for episode in 0..EPISODES {
+        let state = store
+            .episode_state(&cell(), episode)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(state.committed_records, 3, "episode {episode}");
+        assert!(!state.complete && state.steps.is_none());
+    }
+    // Once the database takes positions again, the same records are sent
+    // again from the committed count (as ingest's back-fill does) and every
+    // episode is whole, also after a restart.
+    sqlx::query("DROP TRIGGER refuse_positions")
+        .execute(store.pool())
+        .await
+        .unwrap();
+    for (episode, records) in records.iter().enumerate() {
+        let outcome = store
+            .append(&cell(), episode as u64, 3, records[3..].to_vec())
+            .await
+            .unwrap();
+        assert_eq!(outcome.committed_records, records.len() as u64);
+        assert_eq!(
+            outcome.duplicates, 0,
+            "the refused records were not counted"
+        );
+        assert!(
+            store
+                .complete(&cell(), episode as u64, digest(records))
+                .await
+                .unwrap()
+        );
+    }
+    store.close().await;
+    let store = Store::open(directory.path()).await.unwrap();
+    for episode in 0..EPISODES {
+        assert_eq!(store.read_steps(&cell(), episode).await.unwrap().len(), 6);
+    }
+}
