@@ -497,6 +497,16 @@ impl Fitting {
             })?;
         drop(demonstrations);
         if outcome.bpm.stop_reason == StopReason::Cancelled || self.stop.is_cancelled() {
+            // What the cancelled fit had cost, for whoever wonders where
+            // the trainer's time went; nothing of it is kept.
+            tracing::info!(
+                job = self.reporter.job.id.0,
+                "fit cancelled after {:.2} s on {frames} frames: PCA {:.2} s, BPM {} epochs in {:.2} s; nothing saved",
+                self.loading_s + started.elapsed().as_secs_f64(),
+                outcome.pca_timings.total_s,
+                outcome.bpm.epochs,
+                outcome.bpm.seconds,
+            );
             return Err(JobError::Cancelled);
         }
         let pca_seconds = outcome.pca_timings.total_s;
