@@ -4,9 +4,15 @@
 //! Zenoh callbacks only decode and route: each cell has a worker task with
 //! a queue of [`CELL_QUEUE_INPUTS`]; when a cell's queue is full the record
 //! is dropped and counted, and the hole it leaves is back-filled from the
-//! cell's spool like any other gap. The worker stores records strictly in
-//! index order; anything before the next expected index is a duplicate and
-//! is dropped, anything after it starts a back-fill.
+//! cell's spool like any other gap. An announcement that finds the queue
+//! full is not dropped: it waits in its cell's one held slot (a newer one
+//! replaces it, as it lists every episode the cell has not had confirmed)
+//! until the queue is drained. Dropped, it could take an episode's `End`
+//! record's only sign with it (the `End` dropped too), and the episode
+//! would wait for the cell's next periodic announcement (measured: a 1 s
+//! stall in one of three retakes of `vtp improve`). The worker stores
+//! records strictly in index order; anything before the next expected index
+//! is a duplicate and is dropped, anything after it starts a back-fill.
 
 use crate::store::{Store, StoreError};
 use std::collections::HashMap;
@@ -54,6 +60,9 @@ pub struct IngestStats {
     pub gaps: AtomicU64,
     /// Records dropped because their cell's queue was full.
     pub dropped_queue_full: AtomicU64,
+    /// Announcements that found their cell's queue full and were held
+    /// for the worker (see the module comment).
+    pub announcements_held: AtomicU64,
     /// Back-fill queries sent.
     pub backfill_queries: AtomicU64,
     /// Records stored from back-fill replies.
@@ -103,13 +112,36 @@ struct Shared {
     shutdown: CancellationToken,
 }
 
+/// A cell's announcement that found its queue full, held for its worker.
+#[derive(Default)]
+struct HeldAnnouncement {
+    /// The latest such announcement (it supersedes earlier ones: each
+    /// lists every episode the cell has not had confirmed).
+    announce: Mutex<Option<EpisodeAnnounce>>,
+    /// Wakes the worker if it is already waiting on an empty queue (a
+    /// permit is kept when it is not, so no wake-up is lost).
+    wake: tokio::sync::Notify,
+}
+
+impl HeldAnnouncement {
+    fn take(&self) -> Option<EpisodeAnnounce> {
+        self.announce.lock().expect("held announcement lock").take()
+    }
+}
+
+/// Where a cell's inputs go.
+struct CellQueue {
+    inputs: mpsc::Sender<Input>,
+    held: Arc<HeldAnnouncement>,
+}
+
 /// Hands inputs to per-cell workers, starting a worker on a cell's first
 /// message.
 struct Router {
     shared: Arc<Shared>,
     runtime: tokio::runtime::Handle,
     /// One queue per cell seen.
-    cells: Mutex<HashMap<CellId, mpsc::Sender<Input>>>,
+    cells: Mutex<HashMap<CellId, CellQueue>>,
     /// The workers, for a clean stop.
     workers: Mutex<Vec<tokio::task::JoinHandle<()>>>,
 }
@@ -119,21 +151,37 @@ impl Router {
         let mut cells = self.cells.lock().expect("router lock");
         let queue = cells.entry(cell.clone()).or_insert_with(|| {
             let (queue, inputs) = mpsc::channel(CELL_QUEUE_INPUTS);
+            let held = Arc::new(HeldAnnouncement::default());
             let worker = CellWorker {
                 cell,
                 shared: self.shared.clone(),
                 episodes: HashMap::new(),
                 slow_appends: RateLimitedLog::new(SLOW_APPEND_LOG_INTERVAL),
             };
-            let handle = self.runtime.spawn(worker.run(inputs));
+            let handle = self.runtime.spawn(worker.run(inputs, held.clone()));
             self.workers.lock().expect("router lock").push(handle);
-            queue
+            CellQueue {
+                inputs: queue,
+                held,
+            }
         });
-        if let Err(mpsc::error::TrySendError::Full(Input::Record(_))) = queue.try_send(input) {
-            self.shared
-                .stats
-                .dropped_queue_full
-                .fetch_add(1, Ordering::Relaxed);
+        match queue.inputs.try_send(input) {
+            Err(mpsc::error::TrySendError::Full(Input::Record(_))) => {
+                self.shared
+                    .stats
+                    .dropped_queue_full
+                    .fetch_add(1, Ordering::Relaxed);
+            }
+            Err(mpsc::error::TrySendError::Full(Input::Announce(announce))) => {
+                *queue.held.announce.lock().expect("held announcement lock") = Some(announce);
+                queue.held.wake.notify_one();
+                self.shared
+                    .stats
+                    .announcements_held
+                    .fetch_add(1, Ordering::Relaxed);
+            }
+            // The worker has stopped (shutdown): nothing is stored anyway.
+            Ok(()) | Err(mpsc::error::TrySendError::Closed(_)) => {}
         }
     }
 }
@@ -273,7 +321,7 @@ struct CellWorker {
 }
 
 impl CellWorker {
-    async fn run(mut self, mut inputs: mpsc::Receiver<Input>) {
+    async fn run(mut self, mut inputs: mpsc::Receiver<Input>, announcement: Arc<HeldAnnouncement>) {
         // An input taken from the queue while batching that did not fit
         // the batch; handled next.
         let mut held: Option<Input> = None;
@@ -281,10 +329,19 @@ impl CellWorker {
             let input = match held.take() {
                 Some(input) => input,
                 None => tokio::select! {
+                    // The queue before a held announcement: it came after
+                    // what the queue holds, and handled first it would
+                    // back-fill records already on their way.
+                    biased;
                     _ = self.shared.shutdown.cancelled() => return,
                     input = inputs.recv() => match input {
                         Some(input) => input,
                         None => return,
+                    },
+                    _ = announcement.wake.notified() => match announcement.take() {
+                        Some(announce) => Input::Announce(announce),
+                        // Taken already, after an earlier wake-up.
+                        None => continue,
                     },
                 },
             };
@@ -594,3 +651,6 @@ impl CellWorker {
         }
     }
 }
+
+#[cfg(test)]
+mod tests;
