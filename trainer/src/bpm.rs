@@ -232,7 +232,7 @@ impl Descent {
             // SAFETY: AVX2 and FMA were detected.
             return unsafe { self.epoch_avx2(set, order, params, helper) };
         }
-        self.epoch_body::<1>(set, order, params, helper)
+        self.epoch_body::<1, { kernel::BLOCK }>(set, order, params, helper)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -244,7 +244,9 @@ impl Descent {
         params: &BpmParams,
         helper: bool,
     ) -> f64 {
-        self.epoch_body::<{ kernel::AVX512_SAMPLES }>(set, order, params, helper)
+        self.epoch_body::<{ kernel::AVX512_SAMPLES }, { kernel::AVX512_GROUPS }>(
+            set, order, params, helper,
+        )
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -256,14 +258,16 @@ impl Descent {
         params: &BpmParams,
         helper: bool,
     ) -> f64 {
-        self.epoch_body::<1>(set, order, params, helper)
+        self.epoch_body::<{ kernel::AVX2_SAMPLES }, { kernel::AVX2_GROUPS }>(
+            set, order, params, helper,
+        )
     }
 
     /// The epoch's batches; with `helper`, each batch's second half is
-    /// offered to the pair's helper. `S`: samples side by side in the
-    /// kernel ([`kernel::batch`]).
+    /// offered to the pair's helper. `S`, `G`: samples side by side and
+    /// lane groups at a time in the kernel ([`kernel::batch`]).
     #[inline(always)]
-    fn epoch_body<const S: usize>(
+    fn epoch_body<const S: usize, const G: usize>(
         &mut self,
         set: &TrainingSet,
         order: &[usize],
@@ -295,9 +299,9 @@ impl Descent {
                     );
                 }
                 None => {
-                    own.compute_body::<S>(weights, set, first);
+                    own.compute_body::<S, G>(weights, set, first);
                     if both {
-                        other.compute_body::<S>(weights, set, second);
+                        other.compute_body::<S, G>(weights, set, second);
                     }
                 }
             }
@@ -327,29 +331,30 @@ impl Descent {
             // SAFETY: AVX2 and FMA were detected.
             return unsafe { self.squared_error_avx2(set) };
         }
-        self.squared_error_body::<1>(set)
+        self.squared_error_body::<1, { kernel::BLOCK }>(set)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma,avx512f,avx512vl")]
     fn squared_error_avx512(&mut self, set: &TrainingSet) -> f64 {
-        self.squared_error_body::<{ kernel::AVX512_SAMPLES }>(set)
+        self.squared_error_body::<{ kernel::AVX512_SAMPLES }, { kernel::AVX512_GROUPS }>(set)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn squared_error_avx2(&mut self, set: &TrainingSet) -> f64 {
-        self.squared_error_body::<1>(set)
+        self.squared_error_body::<{ kernel::AVX2_SAMPLES }, { kernel::AVX2_GROUPS }>(set)
     }
 
     #[inline(always)]
-    fn squared_error_body<const S: usize>(&mut self, set: &TrainingSet) -> f64 {
+    fn squared_error_body<const S: usize, const G: usize>(&mut self, set: &TrainingSet) -> f64 {
         let samples: Vec<usize> = (0..set.len()).collect();
         let mut total = 0.0;
         // A plain loop: a closure would be compiled without the vector
         // features (see `kernel`).
         for batch in samples.chunks(ERROR_BATCH) {
-            total += kernel::batch::<S>(&self.weights, set, batch, &mut self.first.scratch, None);
+            total +=
+                kernel::batch::<S, G>(&self.weights, set, batch, &mut self.first.scratch, None);
         }
         total
     }

@@ -41,30 +41,35 @@ impl Half {
             unsafe { self.compute_avx2(weights, set, samples) };
             return;
         }
-        self.compute_body::<1>(weights, set, samples);
+        self.compute_body::<1, { kernel::BLOCK }>(weights, set, samples);
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma,avx512f,avx512vl")]
     fn compute_avx512(&mut self, weights: &Packed, set: &TrainingSet, samples: &[usize]) {
-        self.compute_body::<{ kernel::AVX512_SAMPLES }>(weights, set, samples);
+        self.compute_body::<{ kernel::AVX512_SAMPLES }, { kernel::AVX512_GROUPS }>(
+            weights, set, samples,
+        );
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn compute_avx2(&mut self, weights: &Packed, set: &TrainingSet, samples: &[usize]) {
-        self.compute_body::<1>(weights, set, samples);
+        self.compute_body::<{ kernel::AVX2_SAMPLES }, { kernel::AVX2_GROUPS }>(
+            weights, set, samples,
+        );
     }
 
-    /// `S`: samples side by side in the kernel ([`kernel::batch`]).
+    /// `S`, `G`: samples side by side and lane groups at a time in the
+    /// kernel ([`kernel::batch`]).
     #[inline(always)]
-    pub(super) fn compute_body<const S: usize>(
+    pub(super) fn compute_body<const S: usize, const G: usize>(
         &mut self,
         weights: &Packed,
         set: &TrainingSet,
         samples: &[usize],
     ) {
-        self.total = kernel::batch::<S>(
+        self.total = kernel::batch::<S, G>(
             weights,
             set,
             samples,

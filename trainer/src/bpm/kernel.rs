@@ -19,15 +19,27 @@ pub(super) const LANES: usize = 8;
 /// Eight hidden units' values.
 pub(super) type Lane = [f32; LANES];
 
-/// Lane groups whose accumulators stay in registers at once: 8 of the 16
-/// AVX2 registers, leaving room for the broadcast input; the weights come
-/// straight from memory into the multiply-adds. (Two samples side by
-/// side, 14 accumulators, measured slower: 381 against 328 ns a sample.)
-const BLOCK: usize = 8;
+/// Most lane groups summed at once (a block; see [`batch`]'s `G`): the
+/// widest block the kernel is compiled for.
+pub(super) const BLOCK: usize = 8;
 
-/// Samples side by side in the kernel on the AVX-512 path (see
-/// [`batch`]); the other paths take one.
+/// Samples side by side on the AVX-512 path (see [`batch`]), each in 7
+/// lane groups' accumulators (a block of [`AVX512_GROUPS`] holds 50 hidden
+/// units): 28 of the 32 registers. Measured on the bench problem, one core
+/// of an AMD EPYC (Zen 5): 1 sample 0.56 s, 2 samples 0.51 s, 3 samples
+/// 0.48-0.49 s, 4 samples 0.47-0.48 s.
 pub(super) const AVX512_SAMPLES: usize = 4;
+/// Lane groups per block on the AVX-512 path.
+pub(super) const AVX512_GROUPS: usize = BLOCK;
+/// Samples side by side on the AVX2 path, in blocks of [`AVX2_GROUPS`]:
+/// 8 accumulators of its 16 registers, with room for the broadcast
+/// inputs. Measured as above, AVX2's kernel: 1 sample in blocks of 8 lane
+/// groups 0.72-0.73 s, 2 in blocks of 4 0.64 s, 3 in blocks of 3 0.67 s,
+/// 5 in blocks of 2 0.81 s (and earlier, on an Intel VM, 2 in blocks of
+/// 8, 14 accumulators, slower than 1: 381 against 328 ns a sample).
+pub(super) const AVX2_SAMPLES: usize = 2;
+/// Lane groups per block on the AVX2 path.
+pub(super) const AVX2_GROUPS: usize = 4;
 
 /// Weights with the hidden units padded to whole lane groups. The padding
 /// lanes start at zero and stay zero: their activations are masked to 0,
@@ -177,14 +189,14 @@ macro_rules! with_width {
 }
 
 /// Runs `$body` with `$start` and `$width` over `0..$chunks` in blocks of
-/// at most [`BLOCK`] lane groups. A macro, not a function taking a
-/// closure: a closure is compiled without the caller's vector features,
-/// and its `mul_add`s would become calls.
+/// at most `$groups` (at most [`BLOCK`]) lane groups. A macro, not a
+/// function taking a closure: a closure is compiled without the caller's
+/// vector features, and its `mul_add`s would become calls.
 macro_rules! for_blocks {
-    ($chunks:expr, |$start:ident, $width:ident| $body:expr) => {{
+    ($chunks:expr, $groups:expr, |$start:ident, $width:ident| $body:expr) => {{
         let mut $start = 0;
         while $start < $chunks {
-            let $width = ($chunks - $start).min(BLOCK);
+            let $width = ($chunks - $start).min($groups).min(BLOCK);
             $body;
             $start += $width;
         }
@@ -196,14 +208,14 @@ macro_rules! for_blocks {
 /// gradient over the batch is written there (not added).
 ///
 /// `S`: samples (and gradient rows) whose sums run side by side, each in
-/// its own accumulators. One lane group's sum is a chain of dependent
-/// multiply-adds; a sample's 7 lane groups (50 hidden units) are too few
-/// chains to keep the FMA units busy, and each weight loaded serves `S`
-/// samples. AVX-512's 32 registers fit [`AVX512_SAMPLES`]; AVX2's 16 fit
-/// one. Every sum still runs in the same order, so `S` does not change a
-/// bit.
+/// its own accumulators, `G` lane groups at a time. One lane group's sum
+/// is a chain of dependent multiply-adds; a sample's 7 lane groups (50
+/// hidden units) are too few chains to keep the FMA units busy, and each
+/// weight loaded serves `S` samples. `S x G` accumulators must fit the
+/// registers ([`AVX512_SAMPLES`], [`AVX2_SAMPLES`]). Every sum still runs
+/// in the same order, so neither changes a bit.
 #[inline(always)]
-pub(super) fn batch<const S: usize>(
+pub(super) fn batch<const S: usize, const G: usize>(
     weights: &Packed,
     set: &TrainingSet,
     samples: &[usize],
@@ -211,10 +223,10 @@ pub(super) fn batch<const S: usize>(
     gradient: Option<&mut Packed>,
 ) -> f64 {
     scratch.fit(samples.len(), weights);
-    forward_hidden::<S>(weights, set, samples, scratch);
+    forward_hidden::<S, G>(weights, set, samples, scratch);
     let total = output_errors(weights, set, samples, scratch);
     if let Some(gradient) = gradient {
-        backward::<S>(weights, set, samples, scratch, gradient);
+        backward::<S, G>(weights, set, samples, scratch, gradient);
     }
     total
 }
@@ -222,7 +234,7 @@ pub(super) fn batch<const S: usize>(
 /// The hidden activations of every sample of the batch, `S` samples at a
 /// time (the remainder one at a time).
 #[inline(always)]
-fn forward_hidden<const S: usize>(
+fn forward_hidden<const S: usize, const G: usize>(
     weights: &Packed,
     set: &TrainingSet,
     samples: &[usize],
@@ -233,7 +245,7 @@ fn forward_hidden<const S: usize>(
     let mut rows = scratch.hidden.chunks_exact_mut(chunks * S);
     for (group, hidden) in (&mut groups).zip(&mut rows) {
         let group: &[usize; S] = group.try_into().expect("S samples");
-        for_blocks!(chunks, |start, width| {
+        for_blocks!(chunks, G, |start, width| {
             with_width!(
                 width,
                 forward_block::<S>(weights, set, group, start, hidden)
@@ -243,7 +255,7 @@ fn forward_hidden<const S: usize>(
     let rest = groups.remainder();
     let hidden = rows.into_remainder();
     for (&sample, hidden) in rest.iter().zip(hidden.chunks_exact_mut(chunks)) {
-        for_blocks!(chunks, |start, width| {
+        for_blocks!(chunks, G, |start, width| {
             with_width!(
                 width,
                 forward_block::<1>(weights, set, &[sample], start, hidden)
@@ -350,7 +362,7 @@ fn output_errors(
 /// batch runs in registers, in the batch's order; the input-to-hidden
 /// rows `S` at a time.
 #[inline(always)]
-fn backward<const S: usize>(
+fn backward<const S: usize, const G: usize>(
     weights: &Packed,
     set: &TrainingSet,
     samples: &[usize],
@@ -368,9 +380,9 @@ fn backward<const S: usize>(
         let errors = &scratch.errors[output * batch..(output + 1) * batch];
         gradient.output_bias[output] = errors.iter().sum();
         let row = &mut gradient.hidden_output[output * chunks..(output + 1) * chunks];
-        weighted_sums::<1>(errors, &scratch.hidden, chunks, row);
+        weighted_sums::<1, G>(errors, &scratch.hidden, chunks, row);
     }
-    weighted_sums::<1>(
+    weighted_sums::<1, G>(
         &scratch.ones,
         &scratch.delta,
         chunks,
@@ -379,12 +391,12 @@ fn backward<const S: usize>(
     let mut groups = scratch.inputs.chunks_exact(batch * S);
     let mut rows = gradient.input_hidden.chunks_exact_mut(chunks * S);
     for (xs, sums) in (&mut groups).zip(&mut rows) {
-        weighted_sums::<S>(xs, &scratch.delta, chunks, sums);
+        weighted_sums::<S, G>(xs, &scratch.delta, chunks, sums);
     }
     let rest = groups.remainder();
     let sums = rows.into_remainder();
     for (xs, sums) in rest.chunks_exact(batch).zip(sums.chunks_exact_mut(chunks)) {
-        weighted_sums::<1>(xs, &scratch.delta, chunks, sums);
+        weighted_sums::<1, G>(xs, &scratch.delta, chunks, sums);
     }
 }
 
@@ -392,13 +404,13 @@ fn backward<const S: usize>(
 /// x chunks`) is the sum over slots of `scalars[slot] * lanes[slot]`,
 /// where `lanes` is `slots x chunks`.
 #[inline(always)]
-fn weighted_sums<const S: usize>(
+fn weighted_sums<const S: usize, const G: usize>(
     scalars: &[f32],
     lanes: &[Lane],
     chunks: usize,
     sums: &mut [Lane],
 ) {
-    for_blocks!(chunks, |start, width| {
+    for_blocks!(chunks, G, |start, width| {
         with_width!(
             width,
             weighted_sums_block::<S>(scalars, lanes, chunks, start, sums)

@@ -62,7 +62,7 @@ fn gradient_matches_finite_differences() {
     let mut packed_gradient = Packed::zeros(3, 4, 2);
     // Two samples side by side: 5 samples and 3 input rows leave a
     // remainder of each (the bits test below compares with one at a time).
-    kernel::batch::<2>(
+    kernel::batch::<2, 4>(
         &Packed::from_weights(&weights),
         &set,
         &samples,
@@ -440,7 +440,8 @@ fn a_warm_start_from_the_solution_needs_far_fewer_epochs() {
 enum Path {
     /// The portable code, one thread.
     Portable,
-    /// The portable code, two samples side by side in the kernel.
+    /// The portable code, two samples side by side in blocks of 3 lane
+    /// groups.
     PortablePairs,
     /// AVX2's kernel where the CPU has it (whatever wider one it has too).
     Avx2,
@@ -483,8 +484,8 @@ fn few_epochs(hidden: usize, path: Path) -> (Packed, f64) {
     for _ in 0..3 {
         order.shuffle(&mut rng);
         total = match path {
-            Path::Portable => descent.epoch_body::<1>(&set, &order, &params, false),
-            Path::PortablePairs => descent.epoch_body::<2>(&set, &order, &params, false),
+            Path::Portable => descent.epoch_body::<1, 8>(&set, &order, &params, false),
+            Path::PortablePairs => descent.epoch_body::<2, 3>(&set, &order, &params, false),
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the caller checked for AVX2 and FMA.
             Path::Avx2 => unsafe { descent.epoch_avx2(&set, &order, &params, false) },
