@@ -2,8 +2,9 @@
 //!
 //! Every accelerated kernel has a portable twin that gives the same result
 //! (bit-identical for the integer kernels); `VTP_PORTABLE=1` in the
-//! environment forces the portable twins, so tests and benchmarks can
-//! compare both on one machine.
+//! environment forces the portable twins, and `VTP_NO_AVX512=1` the AVX2
+//! kernels where AVX-512 ones exist, so tests and benchmarks can compare
+//! the paths on one machine (what a CPU without AVX-512 runs).
 
 use std::sync::OnceLock;
 
@@ -18,14 +19,15 @@ struct Features {
 fn features() -> Features {
     static FEATURES: OnceLock<Features> = OnceLock::new();
     *FEATURES.get_or_init(|| {
-        let portable = std::env::var_os("VTP_PORTABLE").is_some_and(|value| value != "0");
-        detect(portable)
+        let set = |name: &str| std::env::var_os(name).is_some_and(|value| value != "0");
+        detect(set("VTP_PORTABLE"), set("VTP_NO_AVX512"))
     })
 }
 
 #[cfg(target_arch = "x86_64")]
-fn detect(portable: bool) -> Features {
+fn detect(portable: bool, no_avx512: bool) -> Features {
     let avx512 = !portable
+        && !no_avx512
         && std::arch::is_x86_feature_detected!("avx512f")
         && std::arch::is_x86_feature_detected!("avx512bw");
     Features {
@@ -42,7 +44,7 @@ fn detect(portable: bool) -> Features {
 }
 
 #[cfg(not(target_arch = "x86_64"))]
-fn detect(_portable: bool) -> Features {
+fn detect(_portable: bool, _no_avx512: bool) -> Features {
     Features {
         avx512_vbmi: false,
         avx512_vnni: false,
