@@ -158,6 +158,11 @@ struct Summary {
 }
 
 pub fn run(args: &DemoArgs) -> Result<()> {
+    if std::env::var_os("VTP_LOG").is_some() {
+        // The services' own log, when asked for (as `vtp improve`): the
+        // demo prints its own account either way.
+        crate::service_cmd::init_logging();
+    }
     let runtime = crate::service_cmd::runtime()?;
     let summary = runtime.block_on(demo(args))?;
     if args.json {

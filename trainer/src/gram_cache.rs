@@ -171,9 +171,15 @@ impl GramCache {
             }
         }
         let missing = covering_groups(groups.len(), unkept);
-        if missing.len() == groups.len() {
-            // Every group has a pair to compute: the triangle of the whole
-            // is cheapest, and what is kept is not copied first.
+        let missing_rows: usize = missing.iter().map(|&g| groups[g].rows).sum();
+        // The missing groups' rows against all rows cost `missing_rows x
+        // m` products; the triangle of the whole `m (m + 1) / 2`. A
+        // lighting-diversified fit adds 4 variants of the kept frames, 80 %
+        // of the rows: its rectangle was 1.6 times the triangle (Gram 0.32
+        // s against 0.21 s in `vtp demo`).
+        if missing.len() == groups.len() || missing_rows * m >= m * (m + 1) / 2 {
+            // Every group has a pair to compute, or nearly: the triangle of
+            // the whole is cheapest, and what is kept is not copied first.
             let gram = gram_u8(rows);
             self.keep(&gram, m, groups, use_now);
             let computed = GramReuse {
@@ -372,26 +378,51 @@ mod tests {
         let all: Vec<&[u8]> = data.iter().map(Vec::as_slice).collect();
         let mut cache = GramCache::new();
         cache.gram(
-            &all[..8],
+            &all[..10],
             &groups(
-                &[4, 4],
+                &[2, 8],
                 &[key("a", Variant::Captured), key("b", Variant::Captured)],
             ),
         );
         // a under another variant (other content), a's frames unnamed,
-        // and b as before: only b x b is b x b.
+        // and b as before: only b x b is b x b (b large enough that the
+        // other rows against all cost less than the whole triangle).
         let other = groups(
-            &[4, 4, 4],
+            &[2, 2, 8],
             &[
                 key("a", Variant::Gamma(1.2f32.to_bits())),
                 None,
                 key("b", Variant::Captured),
             ],
         );
-        let rows: Vec<&[u8]> = all[8..].iter().chain(&all[..8]).copied().collect();
+        let rows: Vec<&[u8]> = all[10..].iter().chain(&all[..10]).copied().collect();
         let (gram, reuse) = cache.gram(&rows, &other);
         assert_eq!(gram, gram_u8(&rows));
-        assert_eq!(reuse.reused_products, 4 * 4);
+        assert_eq!(reuse.reused_products, 8 * 8);
+        assert_eq!(reuse.computed_products, 4 * 12);
+    }
+
+    #[test]
+    fn mostly_new_rows_compute_the_whole_triangle_instead() {
+        let data = frames(10, 300, 4);
+        let all: Vec<&[u8]> = data.iter().map(Vec::as_slice).collect();
+        let mut cache = GramCache::new();
+        let captured = key("a", Variant::Captured);
+        cache.gram(&all[..2], &groups(&[2], &[captured.clone()]));
+        // Four lighting variants of the kept frames, as a diversified fit
+        // has: their rows against all (8 x 10) would cost more than the
+        // triangle of the whole (55), so the whole is computed.
+        let variants: Vec<Option<GroupKey>> = std::iter::once(captured)
+            .chain([0.8f32, 0.9, 1.1, 1.2].map(|gamma| key("a", Variant::Gamma(gamma.to_bits()))))
+            .collect();
+        let (gram, reuse) = cache.gram(&all, &groups(&[2, 2, 2, 2, 2], &variants));
+        assert_eq!(gram, gram_u8(&all));
+        assert_eq!(reuse.reused_products, 0);
+        assert_eq!(reuse.computed_products, 10 * 11 / 2);
+        // All of it is kept for the next fit.
+        let (again, reuse) = cache.gram(&all, &groups(&[2, 2, 2, 2, 2], &variants));
+        assert_eq!(again, gram);
+        assert_eq!(reuse.computed_products, 0);
     }
 
     #[test]

@@ -306,17 +306,27 @@ fn kept_gram_blocks_give_the_same_model_and_only_new_frames_are_computed() {
     let all = borrowed(&demos);
     let cache = Mutex::new(GramCache::new());
     let identities: Vec<Option<Arc<str>>> = vec![Some("first".into()), Some("second".into())];
-    // The first demonstration alone, then both: the second fit reuses the
-    // first's blocks (under each variant) and computes the rest.
-    let reuse = |count: usize| Reuse {
+    // The second (longer) demonstration alone, then both: the second fit
+    // reuses the first fit's blocks (under each variant) and computes the
+    // rest. (Kept the other way round, the new rows against all would cost
+    // more than the whole triangle, which is then computed instead:
+    // `gram_cache`.)
+    let reuse = |identities| Reuse {
         gram: Some(KeptGram {
             cache: &cache,
-            identities: &identities[..count],
+            identities,
         }),
         warm_start: None,
     };
-    fit_model_reusing(SMALL, &all[..1], &config, reuse(1), &mut quiet).unwrap();
-    let reused = fit_model_reusing(SMALL, &all, &config, reuse(2), &mut quiet).unwrap();
+    fit_model_reusing(
+        SMALL,
+        &all[1..],
+        &config,
+        reuse(&identities[1..]),
+        &mut quiet,
+    )
+    .unwrap();
+    let reused = fit_model_reusing(SMALL, &all, &config, reuse(&identities), &mut quiet).unwrap();
     let fresh = fit_model(SMALL, &all, &config, &mut quiet).unwrap();
     // The same model but for how long its steps took.
     let untimed = |mut model: Model| {
@@ -328,12 +338,12 @@ fn kept_gram_blocks_give_the_same_model_and_only_new_frames_are_computed() {
         untimed(reused.model) == untimed(fresh.model),
         "a model fitted with kept Gram blocks differs from a fresh fit"
     );
-    let (first, images) = (demos[0].frames.len(), 3 * 817);
-    // The 6 block pairs of the first demonstration's 3 variants.
-    assert_eq!(reused.gram_reuse.reused_products, 6 * first * first);
+    let (kept, images) = (demos[1].frames.len(), 3 * 817);
+    // The 6 block pairs of the second demonstration's 3 variants.
+    assert_eq!(reused.gram_reuse.reused_products, 6 * kept * kept);
     assert_eq!(
         reused.gram_reuse.computed_products,
-        (images - 3 * first) * images
+        (images - 3 * kept) * images
     );
     assert_eq!(fresh.gram_reuse, GramReuse::default());
 }
