@@ -408,7 +408,7 @@ mod tests {
         let all: Vec<&[u8]> = data.iter().map(Vec::as_slice).collect();
         let mut cache = GramCache::new();
         let captured = key("a", Variant::Captured);
-        cache.gram(&all[..2], &groups(&[2], &[captured.clone()]));
+        cache.gram(&all[..2], &groups(&[2], std::slice::from_ref(&captured)));
         // Four lighting variants of the kept frames, as a diversified fit
         // has: their rows against all (8 x 10) would cost more than the
         // triangle of the whole (55), so the whole is computed.
