@@ -30,16 +30,14 @@ fn detect(portable: bool, no_avx512: bool) -> Features {
         && !no_avx512
         && std::arch::is_x86_feature_detected!("avx512f")
         && std::arch::is_x86_feature_detected!("avx512bw");
+    let avx2_fma = !portable
+        && std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma");
     Features {
         avx512_vbmi: avx512 && std::arch::is_x86_feature_detected!("avx512vbmi"),
         avx512_vnni: avx512 && std::arch::is_x86_feature_detected!("avx512vnni"),
-        avx512_fma: avx512
-            && std::arch::is_x86_feature_detected!("avx512vl")
-            && std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma"),
-        avx2_fma: !portable
-            && std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma"),
+        avx512_fma: avx512 && avx2_fma && std::arch::is_x86_feature_detected!("avx512vl"),
+        avx2_fma,
     }
 }
 

@@ -176,10 +176,11 @@ impl GramCache {
         // m` products; the triangle of the whole `m (m + 1) / 2`. A
         // lighting-diversified fit adds 4 variants of the kept frames, 80 %
         // of the rows: its rectangle was 1.6 times the triangle (Gram 0.32
-        // s against 0.21 s in `vtp demo`).
-        if missing.len() == groups.len() || missing_rows * m >= m * (m + 1) / 2 {
-            // Every group has a pair to compute, or nearly: the triangle of
-            // the whole is cheapest, and what is kept is not copied first.
+        // s against 0.21 s in `vtp demo`). Every group missing is the case
+        // `missing_rows == m`.
+        if missing_rows * m >= m * (m + 1) / 2 {
+            // The triangle of the whole is cheapest, and what is kept is
+            // not copied first.
             let gram = gram_u8(rows);
             self.keep(&gram, m, groups, use_now);
             let computed = GramReuse {
