@@ -86,35 +86,13 @@ struct Mean<'a>(#[serde(serialize_with = "crate::f32_bytes::serialize")] &'a [f3
 struct MeanOwned(#[serde(deserialize_with = "crate::f32_bytes::deserialize")] Vec<f32>);
 
 /// The components' byte string as it arrived; its width is decided once
-/// the count is known. Borrowed from the artifact where the decoder can
-/// (postcard from a slice does): at VGA it is 30 MB that every cell's
-/// health check would otherwise copy before converting.
-struct RawBytes<'de>(Cow<'de, [u8]>);
-
-impl<'de> Deserialize<'de> for RawBytes<'de> {
-    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        struct Bytes;
-        impl<'de> Visitor<'de> for Bytes {
-            type Value = RawBytes<'de>;
-            fn expecting(&self, formatter: &mut fmt::Formatter) -> fmt::Result {
-                formatter.write_str("a byte string")
-            }
-            fn visit_borrowed_bytes<E: de::Error>(
-                self,
-                bytes: &'de [u8],
-            ) -> Result<Self::Value, E> {
-                Ok(RawBytes(Cow::Borrowed(bytes)))
-            }
-            fn visit_bytes<E: de::Error>(self, bytes: &[u8]) -> Result<Self::Value, E> {
-                Ok(RawBytes(Cow::Owned(bytes.to_vec())))
-            }
-            fn visit_byte_buf<E: de::Error>(self, bytes: Vec<u8>) -> Result<Self::Value, E> {
-                Ok(RawBytes(Cow::Owned(bytes)))
-            }
-        }
-        deserializer.deserialize_bytes(Bytes)
-    }
-}
+/// the count is known. Borrowed from the artifact where the decoder can:
+/// at VGA it is 30 MB that every cell's health check would otherwise copy
+/// before converting.
+#[derive(Deserialize)]
+struct RawBytes<'a>(
+    #[serde(borrow, deserialize_with = "crate::byte_string::deserialize_borrowed")] Cow<'a, [u8]>,
+);
 
 /// A byte slice that serializes as one byte string (not a sequence of
 /// numbers).
