@@ -170,42 +170,25 @@ mod tests {
 
     #[test]
     fn keys_map_to_the_robot_frame() {
-        assert_eq!(
-            action(&key(KeyCode::Up, KeyModifiers::NONE)),
-            KeyAction::Stick([1.0, 0.0])
-        );
-        assert_eq!(
-            action(&key(KeyCode::Char('a'), KeyModifiers::NONE)),
-            KeyAction::Stick([0.0, 1.0])
-        );
-        assert_eq!(
-            action(&key(KeyCode::Right, KeyModifiers::SHIFT)),
-            KeyAction::Stick([0.0, -0.5])
-        );
-        assert_eq!(
-            action(&key(KeyCode::Esc, KeyModifiers::NONE)),
-            KeyAction::EmergencyStop
-        );
-        assert_eq!(
-            action(&key(KeyCode::Char(' '), KeyModifiers::NONE)),
-            KeyAction::StartStop
-        );
-        assert_eq!(
-            action(&key(KeyCode::Char('x'), KeyModifiers::NONE)),
-            KeyAction::None
-        );
-        assert_eq!(
-            action(&key(KeyCode::Char('N'), KeyModifiers::SHIFT)),
-            KeyAction::Reject
-        );
-        assert_eq!(
-            action(&key(KeyCode::Char('y'), KeyModifiers::NONE)),
-            KeyAction::Accept
-        );
-        assert_eq!(
-            action(&key(KeyCode::Enter, KeyModifiers::NONE)),
-            KeyAction::Accept
-        );
+        let (none, shift) = (KeyModifiers::NONE, KeyModifiers::SHIFT);
+        let mappings = [
+            (KeyCode::Up, none, KeyAction::Stick([1.0, 0.0])),
+            (KeyCode::Char('a'), none, KeyAction::Stick([0.0, 1.0])),
+            (KeyCode::Right, shift, KeyAction::Stick([0.0, -0.5])),
+            (KeyCode::Esc, none, KeyAction::EmergencyStop),
+            (KeyCode::Char(' '), none, KeyAction::StartStop),
+            (KeyCode::Char('x'), none, KeyAction::None),
+            (KeyCode::Char('N'), shift, KeyAction::Reject),
+            (KeyCode::Char('y'), none, KeyAction::Accept),
+            (KeyCode::Enter, none, KeyAction::Accept),
+        ];
+        for (code, modifiers, expected) in mappings {
+            assert_eq!(
+                action(&key(code, modifiers)),
+                expected,
+                "{code:?} with {modifiers:?}"
+            );
+        }
     }
 
     #[test]
